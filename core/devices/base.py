@@ -1,0 +1,90 @@
+"""The device Protocols the control loop talks to; sim and real implementations share them.
+
+Units are SI (Pa, s). kPa appears only at the serial wire (core/devices/serial_board.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = [
+    "BoardFault",
+    "CameraFault",
+    "BoardReading",
+    "BoardStatus",
+    "Frame",
+    "PressureBoard",
+    "Camera",
+]
+
+
+class BoardFault(RuntimeError):
+    """The board is gone, latched in a fault, or answered something that cannot be trusted."""
+
+
+class CameraFault(RuntimeError):
+    """The camera is gone or silent."""
+
+
+@dataclass(frozen=True)
+class BoardReading:
+    """One READ: what the board was told and what the regulators' sensors measure."""
+
+    setpoints_pa: tuple[float, float]
+    measured_pa: tuple[float, float]
+    timestamp_s: float
+
+
+@dataclass(frozen=True)
+class BoardStatus:
+    connected: bool
+    armed: bool
+    fault: str | None = None
+    detail: dict = field(default_factory=dict)
+
+
+@runtime_checkable
+class PressureBoard(Protocol):
+    """Two pressure channels (one per muscle).
+
+    ``set_pressures`` refuses (ValueError) any value that is not finite or lies outside
+    [0, max_pressure_pa] of its channel: it never clamps silently upward. Callers that want
+    clamping do it before the call (the control step does). Any transport failure raises
+    BoardFault and leaves ``status().fault`` set.
+    """
+
+    max_pressures_pa: tuple[float, float]
+
+    def arm(self) -> None: ...
+
+    def set_pressures(self, pressures_pa: tuple[float, float]) -> None: ...
+
+    def read(self) -> BoardReading: ...
+
+    def vent(self) -> None: ...
+
+    def status(self) -> BoardStatus: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera image: BGR uint8 of shape (H, W, 3), with its capture time and index."""
+
+    image: np.ndarray
+    timestamp_s: float
+    index: int
+
+
+@runtime_checkable
+class Camera(Protocol):
+    """A source of frames. ``grab`` returns the newest frame not yet returned, waiting at most
+    ``timeout_s``; None when none came (the loop treats that as camera silence)."""
+
+    def grab(self, timeout_s: float) -> Frame | None: ...
+
+    def close(self) -> None: ...

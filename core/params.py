@@ -1,0 +1,483 @@
+"""Rig parameters: frozen dataclasses in SI units, loadable from a TOML rig file.
+
+Defaults are the paper's Table 1 (rho, E, A_c, J_x, L) and section IV (d = 1.8 cm, r0 = 1.5 cm,
+fabric cut on a 45 degree bias). Every dataclass checks itself in ``__post_init__`` so that a bad
+value is refused where it is made, with a message naming the field and the rule.
+
+In a rig file a field whose SI name ends in ``_rad`` may instead be given as ``<stem>_deg``, and
+one ending in ``_pa`` as ``<stem>_kpa``; the loader converts at this edge and nowhere else.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "RigError",
+    "RodParams",
+    "MuscleParams",
+    "GridParams",
+    "PlantParams",
+    "RegulatorParams",
+    "CameraParams",
+    "VisionParams",
+    "BoardParams",
+    "ControllerParams",
+    "RigParams",
+    "load_rig",
+    "rig_from_dict",
+    "rig_to_dict",
+    "DEFAULT_RIG_PATH",
+]
+
+DEFAULT_RIG_PATH = Path(__file__).resolve().parent.parent / "rigs" / "sim.toml"
+
+
+class RigError(ValueError):
+    """A rig file or parameter set that breaks a rule; the message names the key and the rule."""
+
+
+def _positive(owner: str, name: str, value: float) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+        raise RigError(f"{owner}.{name} must be a positive finite number, got {value!r}")
+
+
+def _non_negative(owner: str, name: str, value: float) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+        raise RigError(f"{owner}.{name} must be a non-negative finite number, got {value!r}")
+
+
+def _finite(owner: str, name: str, value: float) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value)):
+        raise RigError(f"{owner}.{name} must be a finite number, got {value!r}")
+
+
+@dataclass(frozen=True)
+class RodParams:
+    """The silicone backbone (paper Table 1) and its clamp."""
+
+    length_m: float = 0.3
+    density_kg_m3: float = 1070.0
+    youngs_modulus_pa: float = 90e3
+    area_m2: float = 1.68e-4
+    second_moment_m4: float = 1.2e-9
+    # Tangent angle at the clamp, from the downward vertical (docs/conventions.md).
+    clamp_angle_rad: float = 0.0
+    gravity_m_s2: float = 9.81
+
+    def __post_init__(self) -> None:
+        for name in ("length_m", "density_kg_m3", "youngs_modulus_pa", "area_m2",
+                     "second_moment_m4"):
+            _positive("rod", name, getattr(self, name))
+        _non_negative("rod", "gravity_m_s2", self.gravity_m_s2)
+        _finite("rod", "clamp_angle_rad", self.clamp_angle_rad)
+        if abs(self.clamp_angle_rad) > math.pi / 2:
+            raise RigError("rod.clamp_angle_rad must lie within [-pi/2, pi/2]")
+
+    @property
+    def bending_stiffness_n_m2(self) -> float:
+        """EJ, N m^2."""
+        return self.youngs_modulus_pa * self.second_moment_m4
+
+    @property
+    def weight_per_length_n_m(self) -> float:
+        """w = rho A g, N/m."""
+        return self.density_kg_m3 * self.area_m2 * self.gravity_m_s2
+
+    @property
+    def rotational_inertia_kg_m(self) -> float:
+        """rho J_x, kg m: the paper's scaling of l (eq. l*)."""
+        return self.density_kg_m3 * self.second_moment_m4
+
+
+@dataclass(frozen=True)
+class MuscleParams:
+    """One fabric sPAM (section III-B), modelled as an ideal McKibben actuator.
+
+    ``side`` is +1 for muscle 1 (bends toward +theta) and -1 for muscle 2. ``force_scale`` and
+    ``dead_zone_pa`` are calibration knobs (issue 8): the force is
+    ``force_scale * pi r0^2 max(P - dead_zone, 0) [a(1-eps)^2 - b]``.
+    """
+
+    name: str = "muscle1"
+    side: int = 1
+    radius_m: float = 0.015
+    braid_angle_rad: float = math.radians(45.0)
+    offset_m: float = 0.018
+    span_start_m: float = 0.0
+    span_end_m: float = 0.3
+    max_pressure_pa: float = 30e3
+    force_scale: float = 1.0
+    dead_zone_pa: float = 0.0
+
+    def __post_init__(self) -> None:
+        owner = f"muscles[{self.name}]"
+        if self.side not in (1, -1):
+            raise RigError(f"{owner}.side must be +1 or -1, got {self.side!r}")
+        for name in ("radius_m", "offset_m", "max_pressure_pa", "force_scale"):
+            _positive(owner, name, getattr(self, name))
+        _non_negative(owner, "span_start_m", self.span_start_m)
+        _non_negative(owner, "dead_zone_pa", self.dead_zone_pa)
+        if not self.span_end_m > self.span_start_m:
+            raise RigError(f"{owner}.span_end_m must be greater than span_start_m")
+        if not (0.0 < self.braid_angle_rad < math.pi / 2):
+            raise RigError(f"{owner}.braid_angle_rad must lie in (0, 90) degrees")
+        # A McKibben muscle pulls only while a > b at zero contraction, i.e. 3 cos^2 > 1:
+        # alpha0 < arccos(1/sqrt 3) = 54.7 deg. A larger braid angle makes it push.
+        if self.coefficient_a <= self.coefficient_b:
+            raise RigError(
+                f"{owner}.braid_angle_rad = {math.degrees(self.braid_angle_rad):.1f} deg makes "
+                "the muscle push (a <= b); it must be below 54.7 deg"
+            )
+
+    @property
+    def coefficient_a(self) -> float:
+        """a = 3 / tan^2(alpha0)."""
+        return 3.0 / math.tan(self.braid_angle_rad) ** 2
+
+    @property
+    def coefficient_b(self) -> float:
+        """b = 1 / sin^2(alpha0)."""
+        return 1.0 / math.sin(self.braid_angle_rad) ** 2
+
+    @property
+    def max_contraction(self) -> float:
+        """eps_max = 1 - sqrt(b/a): the contraction at which the force vanishes."""
+        return 1.0 - math.sqrt(self.coefficient_b / self.coefficient_a)
+
+    @property
+    def area_m2(self) -> float:
+        return math.pi * self.radius_m**2
+
+
+def _default_markers() -> tuple[float, ...]:
+    return tuple(round(0.03 * (i + 1), 6) for i in range(10))
+
+
+@dataclass(frozen=True)
+class GridParams:
+    """The discretisation of s in [0, L].
+
+    theta lives at ``n_nodes`` segment centres s_k = (k + 1/2) L / n_nodes (docs/model.md);
+    the ten markers sit at ``marker_s_m``.
+    """
+
+    n_nodes: int = 30
+    marker_s_m: tuple[float, ...] = field(default_factory=_default_markers)
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.n_nodes, int) and 4 <= self.n_nodes <= 400):
+            raise RigError(f"grid.n_nodes must be an integer in [4, 400], got {self.n_nodes!r}")
+        object.__setattr__(self, "marker_s_m", tuple(float(s) for s in self.marker_s_m))
+        if len(self.marker_s_m) < 3:
+            raise RigError("grid.marker_s_m needs at least three markers")
+        if any(b <= a for a, b in zip(self.marker_s_m, self.marker_s_m[1:], strict=False)):
+            raise RigError("grid.marker_s_m must be strictly increasing")
+
+
+@dataclass(frozen=True)
+class RegulatorParams:
+    """A QB3 proportional regulator as the sim sees it: first-order lag, slew limit, noise."""
+
+    time_constant_s: float = 0.15
+    slew_rate_pa_s: float = 100e3
+    sensor_noise_pa: float = 50.0
+    max_pressure_pa: float = 30e3
+
+    def __post_init__(self) -> None:
+        for name in ("time_constant_s", "slew_rate_pa_s", "max_pressure_pa"):
+            _positive("regulator", name, getattr(self, name))
+        _non_negative("regulator", "sensor_noise_pa", self.sensor_noise_pa)
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """The digital twin's physics beyond the controller's model (docs/model.md, section plant)."""
+
+    joint_damping_n_m_s: float = 2e-4
+    air_damping_n_s_m2: float = 0.05
+    max_step_s: float = 0.01
+    # Relative perturbations a seed may draw (experiments: "small parameter perturbations").
+    youngs_modulus_scale: float = 1.0
+    muscle_force_scale: float = 1.0
+    clamp_angle_offset_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("joint_damping_n_m_s", "air_damping_n_s_m2"):
+            _non_negative("plant", name, getattr(self, name))
+        for name in ("max_step_s", "youngs_modulus_scale", "muscle_force_scale"):
+            _positive("plant", name, getattr(self, name))
+        _finite("plant", "clamp_angle_offset_rad", self.clamp_angle_offset_rad)
+
+
+@dataclass(frozen=True)
+class CameraParams:
+    """Pinhole camera looking at the arm's plane (docs/conventions.md, image frame).
+
+    ``source`` is ``"sim"`` for the rendered camera, a device index (``"0"``), a URL or a video
+    file path for the hardware rig. The calibration fields map pixels to the rod frame.
+    """
+
+    source: str = "sim"
+    width_px: int = 1280
+    height_px: int = 720
+    fps: float = 30.0
+    focal_px: float = 930.0
+    distance_m: float = 0.5
+    roll_rad: float = 0.0
+    # Rod-frame point (y, z) on the optical axis.
+    look_at_y_m: float = 0.0
+    look_at_z_m: float = 0.13
+    marker_diameter_m: float = 0.02
+    latency_s: float = 0.0
+    pixel_noise: float = 2.0
+    blur_px: float = 0.0
+    lighting_gradient: float = 0.0
+    twist_rad: float = 0.0
+    occluded_markers: tuple[int, ...] = ()
+    seed: int = 0
+    # Pixel -> rod-frame calibration (softarm vision calibrate). Empty clamp means "derive
+    # from the camera model", which is exact for the sim camera.
+    calib_clamp_px: tuple[float, ...] = ()
+    calib_gravity_angle_rad: float = 0.0
+    calib_scale_m_per_px: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("width_px", "height_px"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and 16 <= v <= 8192):
+                raise RigError(f"camera.{name} must be an integer in [16, 8192], got {v!r}")
+        for name in ("fps", "focal_px", "distance_m", "marker_diameter_m"):
+            _positive("camera", name, getattr(self, name))
+        for name in ("latency_s", "pixel_noise", "blur_px", "lighting_gradient",
+                     "calib_scale_m_per_px"):
+            _non_negative("camera", name, getattr(self, name))
+        for name in ("roll_rad", "look_at_y_m", "look_at_z_m", "twist_rad",
+                     "calib_gravity_angle_rad"):
+            _finite("camera", name, getattr(self, name))
+        object.__setattr__(self, "occluded_markers", tuple(int(i) for i in self.occluded_markers))
+        object.__setattr__(self, "calib_clamp_px", tuple(float(v) for v in self.calib_clamp_px))
+        if len(self.calib_clamp_px) not in (0, 2):
+            raise RigError("camera.calib_clamp_px must be empty or [x_px, y_px]")
+
+
+@dataclass(frozen=True)
+class VisionParams:
+    """Marker detection settings (core/vision)."""
+
+    method: str = "contour"
+    track_roi: bool = True
+    min_markers: int = 10
+
+    def __post_init__(self) -> None:
+        if self.method not in ("contour", "hough"):
+            raise RigError(f"vision.method must be 'contour' or 'hough', got {self.method!r}")
+        if not (isinstance(self.min_markers, int) and 3 <= self.min_markers):
+            raise RigError("vision.min_markers must be an integer >= 3")
+
+
+@dataclass(frozen=True)
+class BoardParams:
+    """The pressure board: ``kind`` "sim" or "serial" (the Arduino, docs/protocol.md).
+
+    The PWM <-> pressure map per channel is linear: pwm = pwm_zero + pressure * pwm_per_pa.
+    """
+
+    kind: str = "sim"
+    port: str = ""
+    baudrate: int = 115200
+    timeout_s: float = 0.2
+    watchdog_s: float = 0.5
+    pwm_zero: tuple[float, ...] = (0.0, 0.0)
+    pwm_per_pa: tuple[float, ...] = (255.0 / 30e3, 255.0 / 30e3)
+    safe_pressure_pa: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("sim", "serial"):
+            raise RigError(f"board.kind must be 'sim' or 'serial', got {self.kind!r}")
+        for name in ("baudrate", "timeout_s", "watchdog_s"):
+            _positive("board", name, getattr(self, name))
+        _non_negative("board", "safe_pressure_pa", self.safe_pressure_pa)
+        object.__setattr__(self, "pwm_zero", tuple(float(v) for v in self.pwm_zero))
+        object.__setattr__(self, "pwm_per_pa", tuple(float(v) for v in self.pwm_per_pa))
+        if len(self.pwm_zero) != 2 or len(self.pwm_per_pa) != 2:
+            raise RigError("board.pwm_zero and board.pwm_per_pa need one value per channel (2)")
+        if any(v <= 0 for v in self.pwm_per_pa):
+            raise RigError("board.pwm_per_pa must be positive for both channels")
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """The QP controller's configuration (section III, eq. programming)."""
+
+    mode: str = "p"
+    gain_lower_bound: float = 1e5
+    # Fixed k_theta of the PD form, in the same 1/(rho J) scaling as the paper's gain bound.
+    k_theta: float = 1e5
+    gain_upper_ratio: float = 1e3
+    regularization: float = 1e-6
+    stop_error: float = 0.15
+    rate_hz: float = 30.0
+    max_pressure_pa: float = 30e3
+    safe_pressure_pa: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("p", "pd"):
+            raise RigError(f"controller.mode must be 'p' or 'pd', got {self.mode!r}")
+        for name in ("gain_lower_bound", "k_theta", "stop_error", "rate_hz",
+                     "max_pressure_pa", "regularization"):
+            _positive("controller", name, getattr(self, name))
+        _non_negative("controller", "safe_pressure_pa", self.safe_pressure_pa)
+        if not self.gain_upper_ratio > 1:
+            raise RigError("controller.gain_upper_ratio must be > 1")
+
+
+@dataclass(frozen=True)
+class RigParams:
+    """Everything a rig is: physics, grid, devices and controller defaults."""
+
+    kind: str = "sim"
+    name: str = "sim"
+    rod: RodParams = field(default_factory=RodParams)
+    muscles: tuple[MuscleParams, ...] = field(
+        default_factory=lambda: (
+            MuscleParams(name="muscle1", side=1),
+            MuscleParams(name="muscle2", side=-1),
+        )
+    )
+    grid: GridParams = field(default_factory=GridParams)
+    plant: PlantParams = field(default_factory=PlantParams)
+    regulator: RegulatorParams = field(default_factory=RegulatorParams)
+    camera: CameraParams = field(default_factory=CameraParams)
+    vision: VisionParams = field(default_factory=VisionParams)
+    board: BoardParams = field(default_factory=BoardParams)
+    controller: ControllerParams = field(default_factory=ControllerParams)
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("sim", "hardware"):
+            raise RigError(f"kind must be 'sim' or 'hardware', got {self.kind!r}")
+        if len(self.muscles) != 2:
+            raise RigError(f"muscles must list exactly two muscles, got {len(self.muscles)}")
+        if sorted(m.side for m in self.muscles) != [-1, 1]:
+            raise RigError("muscles need one with side = +1 and one with side = -1")
+        L = self.rod.length_m
+        for s in self.grid.marker_s_m:
+            if not (0.0 <= s <= L):
+                raise RigError(f"grid.marker_s_m: marker at {s} m lies outside [0, L = {L}] m")
+        for m in self.muscles:
+            if m.span_end_m > L + 1e-12:
+                raise RigError(f"muscles[{m.name}].span_end_m = {m.span_end_m} exceeds L = {L}")
+        if self.controller.max_pressure_pa > min(m.max_pressure_pa for m in self.muscles):
+            raise RigError("controller.max_pressure_pa exceeds a muscle's max_pressure_pa")
+
+    @property
+    def max_pressures_pa(self) -> tuple[float, float]:
+        return (self.muscles[0].max_pressure_pa, self.muscles[1].max_pressure_pa)
+
+    def replace(self, **sections: Any) -> RigParams:
+        """A copy with whole sections replaced (``rig.replace(rod=...)``)."""
+        return dataclasses.replace(self, **sections)
+
+
+_SECTIONS: dict[str, type] = {
+    "rod": RodParams,
+    "grid": GridParams,
+    "plant": PlantParams,
+    "regulator": RegulatorParams,
+    "camera": CameraParams,
+    "vision": VisionParams,
+    "board": BoardParams,
+    "controller": ControllerParams,
+}
+
+_UNIT_ALIASES = {"_deg": ("_rad", math.radians), "_kpa": ("_pa", lambda v: v * 1e3)}
+
+
+def _build(cls: type, owner: str, raw: Any) -> Any:
+    if not isinstance(raw, dict):
+        raise RigError(f"[{owner}] must be a table")
+    names = {f.name: f for f in fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in raw.items():
+        target, convert = key, None
+        for suffix, (si_suffix, fn) in _UNIT_ALIASES.items():
+            if key.endswith(suffix) and key[: -len(suffix)] + si_suffix in names:
+                target, convert = key[: -len(suffix)] + si_suffix, fn
+        if target not in names:
+            raise RigError(f"{owner}.{key}: unknown key (known: {', '.join(sorted(names))})")
+        if target in kwargs:
+            raise RigError(f"{owner}.{key}: given twice (in two units?)")
+        if convert is not None:
+            if not isinstance(value, int | float) or isinstance(value, bool):
+                raise RigError(f"{owner}.{key} must be a number, got {value!r}")
+            value = convert(float(value))
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[target] = value
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:  # e.g. a string where a number belongs
+        raise RigError(f"[{owner}]: {exc}") from exc
+
+
+def rig_from_dict(raw: dict[str, Any]) -> RigParams:
+    """Build and validate a rig from the parsed TOML tables."""
+    known = {"kind", "name", "muscles", *_SECTIONS}
+    for key in raw:
+        if key not in known:
+            raise RigError(f"{key}: unknown key (known: {', '.join(sorted(known))})")
+    kwargs: dict[str, Any] = {}
+    for key in ("kind", "name"):
+        if key in raw:
+            if not isinstance(raw[key], str):
+                raise RigError(f"{key} must be a string")
+            kwargs[key] = raw[key]
+    for key, cls in _SECTIONS.items():
+        if key in raw:
+            kwargs[key] = _build(cls, key, raw[key])
+    if "muscles" in raw:
+        if not isinstance(raw["muscles"], list):
+            raise RigError("muscles must be an array of tables ([[muscles]])")
+        muscles = []
+        for i, m in enumerate(raw["muscles"]):
+            for required in ("name", "side"):
+                if not isinstance(m, dict) or required not in m:
+                    raise RigError(f"muscles[{i}].{required}: missing required value")
+            muscles.append(_build(MuscleParams, f"muscles[{i}]", m))
+        kwargs["muscles"] = tuple(muscles)
+    try:
+        return RigParams(**kwargs)
+    except TypeError as exc:
+        raise RigError(str(exc)) from exc
+
+
+def load_rig(path: str | Path | None = None) -> RigParams:
+    """Read and validate a TOML rig file (default ``rigs/sim.toml``)."""
+    p = Path(path) if path is not None else DEFAULT_RIG_PATH
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise RigError(f"cannot read rig file {p}: {exc.strerror or exc}") from exc
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise RigError(f"{p}: not valid TOML: {exc}") from exc
+    return rig_from_dict(raw)
+
+
+def rig_to_dict(rig: RigParams) -> dict[str, Any]:
+    """Plain-data form of a rig (SI field names), e.g. to store with a trial record."""
+
+    def plain(obj: Any) -> Any:
+        if dataclasses.is_dataclass(obj):
+            return {f.name: plain(getattr(obj, f.name)) for f in fields(obj)}
+        if isinstance(obj, tuple | list):
+            return [plain(v) for v in obj]
+        return obj
+
+    return plain(rig)
