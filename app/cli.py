@@ -1,0 +1,49 @@
+"""The `softarm` command: one CLI, one module per subcommand group.
+
+Each ``app/cli_*.py`` module has ``register(subparsers)`` that adds its subcommands; each
+subcommand's handler returns an exit code. Bad arguments exit non-zero with one line on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from app import cli_board, cli_experiment, cli_serve, cli_shape, cli_vision
+from core.params import RigError
+
+GROUPS = (cli_shape, cli_experiment, cli_vision, cli_board, cli_serve)
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="softarm",
+        description="PDE-based feedback control of a pneumatic soft arm (sim or hardware rig).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for group in GROUPS:
+        group.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "handler", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.handler(args) or 0)
+    except (CliError, RigError, ValueError, FileNotFoundError) as exc:
+        print(f"softarm {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

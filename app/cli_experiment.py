@@ -1,0 +1,9 @@
+"""`softarm experiment ...` subcommands (filled in by the issue that owns them)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add this group's subcommands."""
