@@ -123,7 +123,10 @@ def contraction(kappa: np.ndarray, muscle: MuscleParams) -> np.ndarray:
 
 def _theta_profile(grid: Grid, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     s = np.concatenate([[0.0], grid.s_nodes, [grid.length_m]])
-    th = np.concatenate([[grid.clamp_angle_rad], theta, [theta[-1]]])
+    # The tip carries curvature (the muscles' moment does not vanish there), so theta(L) is
+    # extrapolated half a segment past the last centre rather than held.
+    tip = theta[-1] + 0.5 * (theta[-1] - theta[-2]) if theta.shape[-1] > 1 else theta[-1]
+    th = np.concatenate([[grid.clamp_angle_rad], theta, [tip]])
     return s, th
 
 

@@ -4,8 +4,9 @@ Defaults are the paper's Table 1 (rho, E, A_c, J_x, L) and section IV (d = 1.8 c
 fabric cut on a 45 degree bias). Every dataclass checks itself in ``__post_init__`` so that a bad
 value is refused where it is made, with a message naming the field and the rule.
 
-In a rig file a field whose SI name ends in ``_rad`` may instead be given as ``<stem>_deg``, and
-one ending in ``_pa`` as ``<stem>_kpa``; the loader converts at this edge and nowhere else.
+In a rig file a field whose SI name contains ``_rad`` may instead be given with ``_deg``, and
+one containing ``_pa`` with ``_kpa`` (``slew_rate_kpa_s``); the loader converts at this edge
+and nowhere else.
 """
 
 from __future__ import annotations
@@ -405,9 +406,10 @@ def _build(cls: type, owner: str, raw: Any) -> Any:
     kwargs: dict[str, Any] = {}
     for key, value in raw.items():
         target, convert = key, None
-        for suffix, (si_suffix, fn) in _UNIT_ALIASES.items():
-            if key.endswith(suffix) and key[: -len(suffix)] + si_suffix in names:
-                target, convert = key[: -len(suffix)] + si_suffix, fn
+        for alias, (si_token, fn) in _UNIT_ALIASES.items():
+            candidate = key.replace(alias, si_token, 1)
+            if alias in key and candidate in names:
+                target, convert = candidate, fn
         if target not in names:
             raise RigError(f"{owner}.{key}: unknown key (known: {', '.join(sorted(names))})")
         if target in kwargs:
