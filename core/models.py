@@ -15,8 +15,6 @@ physics.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from core.kinematics import Grid, joint_curvature, make_grid
@@ -25,11 +23,25 @@ from core.params import RigParams
 __all__ = ["muscle_shape_factor", "muscle_force", "RodModel"]
 
 
-def muscle_shape_factor(eps: np.ndarray, a: float, b: float, eps_max: float) -> np.ndarray:
-    """[a (1 - eps)^2 - b], the ideal McKibben law's contraction factor, held at 0 beyond
-    eps_max (the fabric cannot push), shape of ``eps``."""
-    e = np.minimum(np.asarray(eps, dtype=float), eps_max)
-    return np.maximum(a * (1.0 - e) ** 2 - b, 0.0)
+# Beyond eps_max the plant keeps the law's own continuation, capped here (docs/model.md).
+_EPS_CAP = 0.5
+
+
+def muscle_shape_factor(eps: np.ndarray, a: float, b: float, eps_max: float,
+                        slack: bool = True) -> np.ndarray:
+    """[a (1 - eps)^2 - b], the ideal McKibben law's contraction factor, shape of ``eps``.
+
+    ``slack=True`` (the controller's model, the paper's validity range): held at 0 beyond
+    eps_max, the muscle cannot push. ``slack=False`` (the plant): the law continues below zero
+    beyond eps_max, the pressurised chambers resisting over-contraction, so the arm cannot
+    whip past the contraction limit; equilibria with eps <= eps_max are the same either way.
+    """
+    e = np.asarray(eps, dtype=float)
+    if slack:
+        e = np.minimum(e, eps_max)
+        return np.maximum(a * (1.0 - e) ** 2 - b, 0.0)
+    e = np.minimum(e, _EPS_CAP)
+    return a * (1.0 - e) ** 2 - b
 
 
 def muscle_force(pressure_pa: float, eps: np.ndarray, *, radius_m: float, a: float, b: float,
@@ -39,26 +51,16 @@ def muscle_force(pressure_pa: float, eps: np.ndarray, *, radius_m: float, a: flo
     return force_scale * np.pi * radius_m**2 * p_eff * muscle_shape_factor(eps, a, b, eps_max)
 
 
-@dataclass(frozen=True)
-class _MuscleArrays:
-    side: float
-    offset_m: float
-    a: float
-    b: float
-    eps_max: float
-    force_per_pa: float  # force_scale * pi r0^2, N/Pa
-    dead_zone_pa: float
-    span_mask: np.ndarray  # (n,) 1 where the muscle spans the joint
-
-
 class RodModel:
     """The rod + muscles + gravity on a grid, for one rig.
 
     Arrays are over the n joints (moments, curvature) or the n segments (theta).
     """
 
-    def __init__(self, rig: RigParams, n_nodes: int | None = None) -> None:
+    def __init__(self, rig: RigParams, n_nodes: int | None = None, *,
+                 slack_muscles: bool = True) -> None:
         self.rig = rig
+        self.slack = slack_muscles
         self.grid: Grid = make_grid(rig, n_nodes)
         g = self.grid
         n = g.n
@@ -69,62 +71,61 @@ class RodModel:
         # S_k = sum_l m_l c_lk: the mass "beyond" segment k seen from its own joint, with the
         # segment itself counting half (its centre lies ds/2 past the joint).
         self.mass_beyond = self.segment_mass_kg * (n - 1 - np.arange(n) + 0.5)
-        self.muscles = tuple(
-            _MuscleArrays(
-                side=float(m.side),
-                offset_m=m.offset_m,
-                a=m.coefficient_a,
-                b=m.coefficient_b,
-                eps_max=m.max_contraction,
-                force_per_pa=m.force_scale * m.area_m2,
-                dead_zone_pa=m.dead_zone_pa,
-                span_mask=((g.s_joints >= m.span_start_m - 1e-12)
-                           & (g.s_joints <= m.span_end_m + 1e-12)).astype(float),
-            )
-            for m in rig.muscles
-        )
+        ms = rig.muscles
+        col = lambda values: np.array(values, dtype=float)[:, None]  # noqa: E731
+        # Per-muscle constants as (2, 1) columns so that both muscles evaluate in one
+        # expression over the (2, n) joints: the plant calls these thousands of times a second.
+        self._side = col([m.side for m in ms])
+        self._offset = col([m.offset_m for m in ms])
+        self._a = col([m.coefficient_a for m in ms])
+        self._b = col([m.coefficient_b for m in ms])
+        self._eps_max = col([m.max_contraction for m in ms])
+        self._eps_limit = self._eps_max if slack_muscles else np.full((2, 1), _EPS_CAP)
+        self._force_per_pa = col([m.force_scale * m.area_m2 for m in ms])
+        self._dead_zone = np.array([m.dead_zone_pa for m in ms])
+        self._span = np.array([(g.s_joints >= m.span_start_m - 1e-12)
+                               & (g.s_joints <= m.span_end_m + 1e-12) for m in ms], dtype=float)
+        self._moment_per_pa = self._side * self._offset * self._force_per_pa * self._span
+        self._upper = np.triu(np.ones((n, n)))
+        self._gds = rig.rod.gravity_m_s2 * g.ds * self.mass_beyond
+        idx = np.arange(n)
+        self._diag, self._sub = (idx, idx), (idx[1:], idx[:-1])
 
     # -- pressures -----------------------------------------------------------------------
     def effective_pressures(self, pressures_pa: np.ndarray) -> np.ndarray:
         """P beyond each muscle's dead zone, (2,), Pa: the quantity the moment is linear in."""
-        p = np.asarray(pressures_pa, dtype=float)
-        dz = np.array([m.dead_zone_pa for m in self.muscles])
-        return np.maximum(p - dz, 0.0)
+        return np.maximum(np.asarray(pressures_pa, dtype=float) - self._dead_zone, 0.0)
 
     # -- moments -------------------------------------------------------------------------
     def curvature(self, theta: np.ndarray) -> np.ndarray:
         return joint_curvature(self.grid, theta)
 
+    def _contraction(self, kappa: np.ndarray) -> np.ndarray:
+        """(2, n) contraction of each muscle (kinematics.contraction, both muscles at once)."""
+        return np.maximum(self._side * kappa, 0.0) * self._offset
+
     def actuator_matrix(self, kappa: np.ndarray) -> np.ndarray:
         """B (n, 2), N m / Pa: M_act = B @ P_eff for the current curvature (eq. l*, linear in P)."""
-        cols = []
-        for m in self.muscles:
-            eps = np.maximum(m.side * kappa, 0.0) * m.offset_m
-            factor = muscle_shape_factor(eps, m.a, m.b, m.eps_max)
-            cols.append(m.side * m.offset_m * m.force_per_pa * factor * m.span_mask)
-        return np.stack(cols, axis=-1)
+        factor = muscle_shape_factor(self._contraction(kappa), self._a, self._b, self._eps_max,
+                                     self.slack)
+        return (self._moment_per_pa * factor).T
 
     def actuator_stiffness(self, kappa: np.ndarray, p_eff: np.ndarray) -> np.ndarray:
         """dM_act/dkappa at each joint, N m^2 (<= 0: the muscle law stiffens the rod)."""
-        out = np.zeros_like(kappa)
-        for m, p in zip(self.muscles, p_eff, strict=True):
-            eps = np.maximum(m.side * kappa, 0.0) * m.offset_m
-            active = (m.side * kappa > 0) & (eps < m.eps_max)
-            # d/dkappa of side d F(eps(kappa)) = side d * force_per_pa P * (-2a(1-eps)) * side d
-            out += np.where(active, -2.0 * m.a * (1.0 - eps) * m.offset_m**2
-                            * m.force_per_pa * p, 0.0) * m.span_mask
-        return out
+        eps = self._contraction(kappa)
+        active = (self._side * kappa > 0) & (eps < self._eps_limit)
+        # d/dkappa [side d F(eps)] with d eps/d kappa = side d and dF/d eps = -2 a (1 - eps).
+        per = -2.0 * self._a * (1.0 - eps) * self._offset**2 * self._force_per_pa * self._span
+        return np.sum(np.where(active, per, 0.0) * p_eff[:, None], axis=0)
 
     def gravity_moment(self, theta: np.ndarray) -> np.ndarray:
         """G_i = g ds sum_{k>=i} S_k sin(theta_k), N m (model eq. M2; the paper's l_g with
         the pin's reaction folded in, since we take moments of the part beyond s)."""
-        terms = self.rig.rod.gravity_m_s2 * self.grid.ds * self.mass_beyond * np.sin(theta)
-        return np.cumsum(terms[::-1])[::-1]
+        return np.cumsum((self._gds * np.sin(theta))[::-1])[::-1]
 
     def gravity_jacobian(self, theta: np.ndarray) -> np.ndarray:
         """dG_i/dtheta_k, (n, n): g ds S_k cos(theta_k) for k >= i."""
-        col = self.rig.rod.gravity_m_s2 * self.grid.ds * self.mass_beyond * np.cos(theta)
-        return np.triu(np.broadcast_to(col, (col.size, col.size)))
+        return self._upper * (self._gds * np.cos(theta))
 
     def residual(self, theta: np.ndarray, pressures_pa: np.ndarray) -> np.ndarray:
         """R (n,), N m: moment imbalance at each joint (model eq. M1); zero at equilibrium."""
@@ -134,14 +135,12 @@ class RodModel:
 
     def residual_jacobian(self, theta: np.ndarray, pressures_pa: np.ndarray) -> np.ndarray:
         """dR/dtheta (n, n)."""
-        n = self.grid.n
         kappa = self.curvature(theta)
-        stiff = (self.ej - self.actuator_stiffness(kappa, self.effective_pressures(pressures_pa)))
+        stiff = self.ej - self.actuator_stiffness(kappa, self.effective_pressures(pressures_pa))
         stiff = stiff / self.grid.joint_lengths
         jac = self.gravity_jacobian(theta)
-        idx = np.arange(n)
-        jac[idx, idx] += stiff
-        jac[idx[1:], idx[:-1]] -= stiff[1:]
+        jac[self._diag] += stiff
+        jac[self._sub] -= stiff[1:]
         return jac
 
     def actual_input(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

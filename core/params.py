@@ -200,9 +200,9 @@ class RegulatorParams:
 class PlantParams:
     """The digital twin's physics beyond the controller's model (docs/model.md, section plant)."""
 
-    joint_damping_n_m_s: float = 2e-4
-    air_damping_n_s_m2: float = 0.05
-    max_step_s: float = 0.01
+    joint_damping_n_m_s: float = 1e-3
+    air_damping_n_s_m2: float = 0.5
+    max_step_s: float = 0.034
     # Relative perturbations a seed may draw (experiments: "small parameter perturbations").
     youngs_modulus_scale: float = 1.0
     muscle_force_scale: float = 1.0
@@ -274,19 +274,40 @@ class VisionParams:
     method: str = "contour"
     track_roi: bool = True
     min_markers: int = 10
+    # HSV thresholds (OpenCV 0..255) of a marker pixel: coloured quadrants are saturated, the
+    # white/grey background and the backbone are not.
+    saturation_min: int = 90
+    value_min: int = 40
+    # A marker's orientation and the direction between its neighbours' centres may disagree
+    # by this much before the orientation is distrusted (twist, a smeared quadrant).
+    cross_check_rad: float = 0.35
 
     def __post_init__(self) -> None:
         if self.method not in ("contour", "hough"):
             raise RigError(f"vision.method must be 'contour' or 'hough', got {self.method!r}")
+        if not isinstance(self.track_roi, bool):
+            raise RigError("vision.track_roi must be true or false")
         if not (isinstance(self.min_markers, int) and 3 <= self.min_markers):
             raise RigError("vision.min_markers must be an integer >= 3")
+        for name in ("saturation_min", "value_min"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 254):
+                raise RigError(f"vision.{name} must be an integer in [1, 254], got {v!r}")
+        _positive("vision", "cross_check_rad", self.cross_check_rad)
 
 
 @dataclass(frozen=True)
 class BoardParams:
     """The pressure board: ``kind`` "sim" or "serial" (the Arduino, docs/protocol.md).
 
-    The PWM <-> pressure map per channel is linear: pwm = pwm_zero + pressure * pwm_per_pa.
+    The PWM <-> pressure map per channel is linear: pwm = pwm_zero + pressure * pwm_per_pa
+    (``softarm board calibrate`` measures it). The QB3 monitor signal is read by the Arduino's
+    10-bit ADC: pressure = (counts - monitor_zero_counts) * monitor_pa_per_count, from the QB3's
+    monitor range and the divider (default: full scale 1023 counts = 50 kPa). ``port`` empty
+    means "probe the serial ports for the banner". ``watchdog_s`` is the board's own watchdog
+    (it vents and latches when no valid command came for that long); ``banner_timeout_s`` covers
+    an Uno's reset on port open; ``reconnect_timeout_s`` bounds ``arm()``'s reconnect attempts.
+    Keep the sketch's ``WATCHDOG_MIN_MS``/``WATCHDOG_MAX_MS`` (20 ms .. 5 s) in mind.
     """
 
     kind: str = "sim"
@@ -297,6 +318,10 @@ class BoardParams:
     pwm_zero: tuple[float, ...] = (0.0, 0.0)
     pwm_per_pa: tuple[float, ...] = (255.0 / 30e3, 255.0 / 30e3)
     safe_pressure_pa: float = 0.0
+    monitor_zero_counts: tuple[float, ...] = (0.0, 0.0)
+    monitor_pa_per_count: tuple[float, ...] = (50e3 / 1023, 50e3 / 1023)
+    banner_timeout_s: float = 2.5
+    reconnect_timeout_s: float = 5.0
 
     def __post_init__(self) -> None:
         if self.kind not in ("sim", "serial"):
@@ -310,6 +335,21 @@ class BoardParams:
             raise RigError("board.pwm_zero and board.pwm_per_pa need one value per channel (2)")
         if any(v <= 0 for v in self.pwm_per_pa):
             raise RigError("board.pwm_per_pa must be positive for both channels")
+        for name in ("banner_timeout_s", "reconnect_timeout_s"):
+            _positive("board", name, getattr(self, name))
+        if not 0.02 <= self.watchdog_s <= 5.0:
+            raise RigError("board.watchdog_s must lie in [0.02, 5] s (the firmware's range)")
+        for name in ("monitor_zero_counts", "monitor_pa_per_count"):
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
+            if len(getattr(self, name)) != 2:
+                raise RigError(f"board.{name} needs one value per channel (2)")
+        if any(not 0 <= v <= 1023 for v in self.monitor_zero_counts):
+            raise RigError("board.monitor_zero_counts must lie in [0, 1023]")
+        if any(v <= 0 for v in self.monitor_pa_per_count):
+            raise RigError("board.monitor_pa_per_count must be positive for both channels")
+        for i in range(2):
+            if not 0 <= self.pwm_zero[i] <= 255:
+                raise RigError(f"board.pwm_zero[{i}] must lie in [0, 255]")
 
 
 @dataclass(frozen=True)
