@@ -1,0 +1,217 @@
+"""The pressure board's line protocol (docs/protocol.md): framing and parsing, pure functions.
+
+Shared by the host driver (serial_board.py) and the firmware emulator (emulator.py); the Arduino
+sketch (firmware/softarm_board/softarm_board.ino) implements the same rules in C.
+
+A frame is one ASCII line::
+
+    #SS PAYLOAD*CC\\n
+
+``SS`` is the sequence number (two hex digits; the host counts 01..FF and wraps, skipping 00,
+which the board uses for unsolicited lines such as the READY banner). ``CC`` is the CRC-8
+(polynomial 0x07, init 0, the SMBus CRC) of every byte between ``#`` and ``*``, as two hex
+digits. Pressures travel in kPa with at most three decimals (1 Pa resolution); everything inside
+the host is Pa.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+__all__ = [
+    "PROTOCOL_VERSION",
+    "FIRMWARE_NAME",
+    "FIRMWARE_VERSION",
+    "MAX_LINE_BYTES",
+    "UNSOLICITED_SEQ",
+    "ERROR_CODES",
+    "STATES",
+    "FrameError",
+    "Frame",
+    "crc8",
+    "encode_frame",
+    "parse_frame",
+    "next_seq",
+    "parse_decimal",
+    "format_kpa",
+    "kpa_to_pa",
+    "ReadReply",
+    "parse_read_reply",
+    "Banner",
+    "parse_banner",
+]
+
+PROTOCOL_VERSION = 1
+FIRMWARE_NAME = "softarm-board"
+FIRMWARE_VERSION = "1.0.0"
+# Longest line either side may send, without the newline; longer input is discarded whole.
+MAX_LINE_BYTES = 80
+UNSOLICITED_SEQ = 0
+ERROR_CODES = ("FRAME", "CRC", "CMD", "ARG", "RANGE", "STATE")
+STATES = ("VENTED", "ARMED", "FAULT")
+
+_DECIMAL = re.compile(r"-?[0-9]{1,6}(\.[0-9]{1,6})?")
+
+
+class FrameError(ValueError):
+    """A line that is not a valid frame. ``code`` is the protocol's error code (FRAME or CRC),
+    ``text`` one hyphenated word (it goes on the wire in the ERR reply); ``seq`` is the sequence
+    number when it could be read, else None."""
+
+    def __init__(self, code: str, text: str, seq: int | None = None) -> None:
+        super().__init__(f"{code}: {text}")
+        self.code = code
+        self.text = text
+        self.seq = seq
+
+
+@dataclass(frozen=True)
+class Frame:
+    seq: int
+    payload: str
+
+    @property
+    def words(self) -> list[str]:
+        return self.payload.split(" ")
+
+
+def _crc8_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x07) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC8 = _crc8_table()
+
+
+def crc8(data: bytes) -> int:
+    """CRC-8/SMBus (poly 0x07, init 0, no reflection, no xorout); crc8(b"123456789") == 0xF4."""
+    crc = 0
+    for b in data:
+        crc = _CRC8[crc ^ b]
+    return crc
+
+
+def encode_frame(seq: int, payload: str) -> bytes:
+    """``#SS PAYLOAD*CC\\n`` for a payload of printable ASCII without ``#``, ``*`` or newline."""
+    if not 0 <= seq <= 0xFF:
+        raise ValueError(f"sequence number {seq} outside 0..255")
+    body = f"{seq:02X} {payload}".encode("ascii")
+    if any(b < 0x20 or b > 0x7E or b in (0x23, 0x2A) for b in body):
+        raise ValueError(f"payload {payload!r} holds a byte the protocol forbids")
+    if len(body) + 5 > MAX_LINE_BYTES:
+        raise ValueError(f"frame for {payload!r} exceeds {MAX_LINE_BYTES} bytes")
+    return b"#" + body + b"*" + f"{crc8(body):02X}".encode("ascii") + b"\n"
+
+
+def parse_frame(line: bytes) -> Frame:
+    """Check and split one received line (with or without its ``\\n`` / ``\\r\\n``).
+
+    Raises FrameError("FRAME", ...) for anything not shaped like a frame and FrameError("CRC", ...)
+    when the checksum disagrees; never returns a frame it cannot trust.
+    """
+    line = line.rstrip(b"\r\n")
+    if len(line) > MAX_LINE_BYTES:
+        raise FrameError("FRAME", "too-long")
+    if any(b < 0x20 or b > 0x7E for b in line):
+        raise FrameError("FRAME", "non-printable")
+    if len(line) < 9 or line[:1] != b"#" or line[-3:-2] != b"*" or line[3:4] != b" ":
+        raise FrameError("FRAME", "shape")
+    seq_text, crc_text = line[1:3], line[-2:]
+    if not _is_hex2(seq_text):
+        raise FrameError("FRAME", "bad-seq")
+    seq = int(seq_text, 16)
+    if not _is_hex2(crc_text):
+        raise FrameError("FRAME", "bad-crc-field", seq)
+    body = line[1:-3]
+    if b"#" in body or b"*" in body:
+        raise FrameError("FRAME", "stray-marker", seq)
+    if crc8(body) != int(crc_text, 16):
+        raise FrameError("CRC", "mismatch", seq)
+    payload = body[3:].decode("ascii")
+    if not payload or payload.startswith(" ") or payload.endswith(" ") or "  " in payload:
+        raise FrameError("FRAME", "empty-word", seq)
+    return Frame(seq, payload)
+
+
+def _is_hex2(text: bytes) -> bool:
+    return len(text) == 2 and all(c in b"0123456789ABCDEFabcdef" for c in text)
+
+
+def next_seq(seq: int) -> int:
+    """The host's next sequence number: 1..255, wrapping, never 0 (reserved for the board)."""
+    return seq % 255 + 1
+
+
+def parse_decimal(token: str) -> float:
+    """A protocol number: optional minus, 1-6 digits, optional point and 1-6 digits. No
+    exponents, no nan/inf, no plus sign; ValueError otherwise."""
+    if not _DECIMAL.fullmatch(token):
+        raise ValueError(f"not a protocol number: {token!r}")
+    return float(token)
+
+
+def format_kpa(pressure_pa: float) -> str:
+    """Pa -> the wire's kPa text, rounded *down* to whole Pa so that no value grows in transit."""
+    if not math.isfinite(pressure_pa):
+        raise ValueError(f"pressure {pressure_pa!r} is not finite")
+    pa = math.floor(pressure_pa + 1e-9)
+    sign = "-" if pa < 0 else ""
+    pa = abs(pa)
+    return f"{sign}{pa // 1000}.{pa % 1000:03d}"
+
+
+def kpa_to_pa(token: str) -> float:
+    return parse_decimal(token) * 1e3
+
+
+@dataclass(frozen=True)
+class ReadReply:
+    """``OK READ sp1 sp2 m1 m2 STATE REASON UPTIME_MS``, in SI units."""
+
+    setpoints_pa: tuple[float, float]
+    measured_pa: tuple[float, float]
+    state: str
+    reason: str
+    uptime_ms: int
+
+
+def parse_read_reply(words: list[str]) -> ReadReply:
+    if len(words) != 9 or words[:2] != ["OK", "READ"]:
+        raise ValueError(f"not a READ reply: {' '.join(words)!r}")
+    sp = (kpa_to_pa(words[2]), kpa_to_pa(words[3]))
+    meas = (kpa_to_pa(words[4]), kpa_to_pa(words[5]))
+    if words[6] not in STATES:
+        raise ValueError(f"unknown board state {words[6]!r}")
+    if not words[8].isdigit():
+        raise ValueError(f"bad uptime {words[8]!r}")
+    return ReadReply(sp, meas, words[6], words[7], int(words[8]))
+
+
+@dataclass(frozen=True)
+class Banner:
+    """``READY softarm-board FW_VERSION PROTO CHANNELS`` (unsolicited at boot, seq 00), also the
+    body of the ``OK HELLO ...`` reply."""
+
+    name: str
+    firmware_version: str
+    protocol_version: int
+    channels: int
+
+
+def parse_banner(words: list[str]) -> Banner:
+    if words[:1] == ["READY"]:
+        rest = words[1:]
+    elif words[:2] == ["OK", "HELLO"]:
+        rest = words[2:]
+    else:
+        raise ValueError(f"not a banner: {' '.join(words)!r}")
+    if len(rest) != 4 or not rest[2].isdigit() or not rest[3].isdigit():
+        raise ValueError(f"malformed banner: {' '.join(words)!r}")
+    return Banner(rest[0], rest[1], int(rest[2]), int(rest[3]))

@@ -1,0 +1,393 @@
+"""The Arduino pressure board over a serial line (docs/protocol.md), behind PressureBoard.
+
+``SerialBoard(transport, board_params, max_pressures_pa)`` takes any object with ``write(bytes)``
+and ``readline() -> bytes`` (a pyserial port, a pseudo-terminal, a scripted fake), like
+PyMeasure's ``Instrument(adapter)``. This is the only place where Pa become kPa and where the
+channel limits are checked before anything is sent; the firmware checks them again.
+
+Failure model: a write that fails, or a command unanswered after one retry, marks the link down
+and raises BoardFault; ``status()`` then says ``connected=False`` with the reason, and every call
+raises BoardFault until ``arm()`` (or ``reconnect()``) reopens the port with backoff, redoes the
+handshake and re-arms. A fault the board latched itself (watchdog, overpressure) shows the same way
+until ``arm()``. The board vents on its own when the host goes quiet, so a dead link is safe.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import termios
+import time
+from collections.abc import Callable, Iterable
+from typing import Protocol
+
+from core.devices import protocol as proto
+from core.devices.base import BoardFault, BoardReading, BoardStatus, PressureBoard
+from core.devices.sim_board import channel_limits_pa, check_setpoints
+from core.params import BoardParams, RigParams
+
+__all__ = ["Transport", "SerialBoard", "open_serial", "probe_ports", "open_board"]
+
+_LINK_ERRORS = (OSError, ValueError, termios.error)
+
+
+class Transport(Protocol):
+    """What the driver needs of a port. ``readline`` returns b"" (or a partial line) when its own
+    short timeout passes without a newline."""
+
+    def write(self, data: bytes) -> int | None: ...
+
+    def readline(self) -> bytes: ...
+
+
+def open_serial(port: str, params: BoardParams):  # -> serial.Serial
+    """A pyserial port configured for the board. Opening an Uno pulses DTR and resets it: the
+    handshake waits for its banner."""
+    import serial  # pyserial; imported here so the module loads without it for the sim rig
+
+    # A short read timeout: readline returns as soon as a line is complete, and the driver's own
+    # deadline (params.timeout_s) decides when a reply is late.
+    return serial.Serial(port, baudrate=params.baudrate, timeout=min(params.timeout_s, 0.02),
+                         write_timeout=params.timeout_s)
+
+
+class SerialBoard:
+    """Two channels on the Arduino; see the module docstring for the failure model."""
+
+    def __init__(self, transport: Transport, board_params: BoardParams,
+                 max_pressures_pa: tuple[float, float], *,
+                 reopen: Callable[[], Transport] | None = None,
+                 port_name: str = "", handshake: bool = True,
+                 clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        self.params = board_params
+        self.max_pressures_pa = (float(max_pressures_pa[0]), float(max_pressures_pa[1]))
+        for i in range(2):
+            p = board_params
+            top_pwm = p.pwm_zero[i] + self.max_pressures_pa[i] * p.pwm_per_pa[i]
+            if top_pwm > 255 + 1e-9:
+                raise ValueError(
+                    f"channel {i + 1}: max {self.max_pressures_pa[i]:.0f} Pa needs PWM "
+                    f"{top_pwm:.1f} > 255 with this calibration; lower the max or recalibrate")
+        self._transport: Transport | None = transport
+        self._reopen = reopen
+        self._clock, self._sleep = clock, sleep
+        self._seq = 0
+        self._rx = bytearray()
+        self._armed = False
+        self._link_ok = True
+        self._fault: str | None = None
+        self.banner: proto.Banner | None = None
+        self.counters = {"commands": 0, "retries": 0, "bad_lines": 0, "stale_replies": 0,
+                         "reconnects": 0}
+        self.last_error = ""
+        self.port_name = port_name
+        self.last_board_state = ""
+        if handshake:
+            try:
+                self._handshake()
+            except BoardFault:
+                self._close_transport()
+                raise
+
+    # -- construction -------------------------------------------------------------------------
+
+    @classmethod
+    def open(cls, port: str | None, board_params: BoardParams,
+             max_pressures_pa: tuple[float, float], *,
+             candidates: Iterable[str] | None = None) -> SerialBoard:
+        """Open ``port`` (or the first of ``candidates`` / the system's ports that answers with
+        the banner when ``port`` is empty) and handshake. Raises BoardFault when none answers."""
+        if not port:
+            port = probe_ports(board_params, candidates)
+
+        def reopen() -> Transport:
+            return open_serial(port, board_params)
+
+        try:
+            transport = reopen()
+        except _LINK_ERRORS as exc:
+            raise BoardFault(f"cannot open {port}: {exc}") from exc
+        return cls(transport, board_params, max_pressures_pa, reopen=reopen, port_name=port)
+
+    # -- PressureBoard ------------------------------------------------------------------------
+
+    def arm(self) -> None:
+        """Clear any fault (reconnecting first if the link is down) and arm at zero pressure,
+        with the board's watchdog set to ``board_params.watchdog_s``."""
+        if not self._link_ok:
+            self.reconnect()
+        words = self._command(f"ARM {round(self.params.watchdog_s * 1000)}")
+        self._expect_ok(words, "ARM")
+        self._armed = True
+        self._fault = None
+
+    def set_pressures(self, pressures_pa: tuple[float, float]) -> None:
+        values = check_setpoints(pressures_pa, self.max_pressures_pa)
+        self._check_usable()
+        if not self._armed:
+            raise BoardFault("not armed")
+        sent = [proto.format_kpa(v) for v in values]
+        words = self._command(f"SET {sent[0]} {sent[1]}")
+        self._expect_ok(words, "SET")
+        if words[2:] != sent:
+            self._fault = f"board echoed {words[2:]} for SET {sent}"
+            self._armed = False
+            raise BoardFault(self._fault)
+
+    def read(self) -> BoardReading:
+        self._check_usable()
+        words = self._command("READ")
+        self._expect_ok(words, "READ")
+        try:
+            reply = proto.parse_read_reply(words)
+        except ValueError as exc:
+            raise self._lose_link(f"unreadable READ reply: {exc}") from exc
+        self.last_board_state = reply.state
+        if reply.state == "FAULT":
+            self._latch(f"board: {reply.reason}")
+            raise BoardFault(self._fault)
+        if reply.state == "VENTED":
+            self._armed = False
+        return BoardReading(reply.setpoints_pa, reply.measured_pa, self._clock())
+
+    def vent(self) -> None:
+        """Both channels to zero, disarmed. Raises BoardFault when the link is down (the board's
+        own watchdog then vents it within ``watchdog_s``)."""
+        self._armed = False
+        if not self._link_ok:
+            raise BoardFault(f"cannot vent, link down ({self._fault}); the board's watchdog "
+                             f"vents within {self.params.watchdog_s} s")
+        self._expect_ok(self._command("VENT"), "VENT")
+
+    def status(self) -> BoardStatus:
+        detail = {"kind": "serial", "port": self.port_name, "board_state": self.last_board_state,
+                  "last_error": self.last_error, **self.counters}
+        if self.banner is not None:
+            detail["firmware"] = f"{self.banner.name} {self.banner.firmware_version}"
+        return BoardStatus(connected=self._link_ok, armed=self._armed and self._link_ok,
+                           fault=self._fault, detail=detail)
+
+    def close(self) -> None:
+        with contextlib.suppress(BoardFault):
+            if self._link_ok and self._transport is not None:
+                self.vent()
+        self._close_transport()
+        self._link_ok = False
+        self._armed = False
+        self._fault = self._fault or "closed"
+
+    # -- raw access for calibration (softarm board calibrate) ---------------------------------
+
+    def set_pwm(self, duty: tuple[int, int]) -> None:
+        """Drive the regulators with raw PWM duties 0..255 (calibration only; armed; the board's
+        overpressure trip still applies)."""
+        if not all(isinstance(d, int) and 0 <= d <= 255 for d in duty) or len(duty) != 2:
+            raise ValueError(f"PWM duties must be two integers in [0, 255], got {duty!r}")
+        self._check_usable()
+        if not self._armed:
+            raise BoardFault("not armed")
+        self._expect_ok(self._command(f"PWM {duty[0]} {duty[1]}"), "PWM")
+
+    # -- link ---------------------------------------------------------------------------------
+
+    def reconnect(self, timeout_s: float | None = None) -> None:
+        """Reopen the port with exponential backoff until it answers the handshake, or raise
+        BoardFault after ``timeout_s`` (default ``board_params.reconnect_timeout_s``)."""
+        if self._reopen is None:
+            raise BoardFault(f"link down ({self._fault}) and no way to reopen it")
+        deadline = self._clock() + (timeout_s or self.params.reconnect_timeout_s)
+        backoff = 0.05
+        while True:
+            self._close_transport()
+            try:
+                self._transport = self._reopen()
+                self._link_ok = True
+                self._handshake()
+                self.counters["reconnects"] += 1
+                self._fault = None
+                return
+            except (BoardFault, *_LINK_ERRORS) as exc:
+                self._link_ok = False
+                self.last_error = f"reconnect: {exc}"
+            if self._clock() + backoff > deadline:
+                self._fault = f"link: reconnect failed ({self.last_error})"
+                raise BoardFault(self._fault)
+            self._sleep(backoff)
+            backoff = min(backoff * 2, 1.0)
+
+    def _handshake(self) -> None:
+        """Wait for the READY banner (an Uno resets when the port opens); if none comes, ask
+        with HELLO (boards that do not reset). Then vent and send each channel's calibration."""
+        self._rx.clear()
+        self.banner = None
+        deadline = self._clock() + self.params.banner_timeout_s
+        while self.banner is None and self._clock() < deadline:
+            line = self._readline()
+            if line is None:
+                continue
+            with contextlib.suppress(proto.FrameError, ValueError):
+                frame = proto.parse_frame(line)
+                if frame.seq == proto.UNSOLICITED_SEQ and frame.words[0] == "READY":
+                    self.banner = proto.parse_banner(frame.words)
+        if self.banner is None:
+            self.banner = self._parse_banner(self._command("HELLO"))
+        if (self.banner.name != proto.FIRMWARE_NAME
+                or self.banner.protocol_version != proto.PROTOCOL_VERSION
+                or self.banner.channels != 2):
+            raise self._lose_link(f"not a softarm board (protocol {proto.PROTOCOL_VERSION}): "
+                                  f"{self.banner}")
+        self._armed = False
+        self._expect_ok(self._command("VENT"), "VENT")
+        p = self.params
+        for i in range(2):
+            words = self._command(
+                f"CFG {i + 1} {proto.format_kpa(self.max_pressures_pa[i])} "
+                f"{p.pwm_zero[i]:.3f} {p.pwm_per_pa[i] * 1e3:.6f} "
+                f"{p.monitor_zero_counts[i]:.3f} {p.monitor_pa_per_count[i] / 1e3:.6f}")
+            self._expect_ok(words, "CFG")
+
+    def _parse_banner(self, words: list[str]) -> proto.Banner:
+        try:
+            return proto.parse_banner(words)
+        except ValueError as exc:
+            raise self._lose_link(f"bad HELLO reply: {exc}") from exc
+
+    def _command(self, payload: str) -> list[str]:
+        """Send one framed command and return the words of its reply (same sequence number).
+        One retry on silence or corruption; then the link counts as dead."""
+        if self._transport is None or not self._link_ok:
+            raise BoardFault(f"link down ({self._fault})")
+        self.counters["commands"] += 1
+        for attempt in range(2):
+            if attempt:
+                self.counters["retries"] += 1
+            self._seq = proto.next_seq(self._seq)
+            try:
+                self._transport.write(proto.encode_frame(self._seq, payload))
+            except _LINK_ERRORS as exc:
+                raise self._lose_link(f"write failed: {exc}") from exc
+            words = self._await_reply(self._seq)
+            if words is not None:
+                return words
+        raise self._lose_link(f"no valid reply to {payload.split(' ')[0]}")
+
+    def _await_reply(self, seq: int) -> list[str] | None:
+        deadline = self._clock() + self.params.timeout_s
+        while self._clock() < deadline:
+            line = self._readline()
+            if line is None:
+                continue
+            try:
+                frame = proto.parse_frame(line)
+            except proto.FrameError as exc:
+                self.counters["bad_lines"] += 1
+                self.last_error = f"bad line from board: {exc}"
+                continue
+            words = frame.words
+            if frame.seq == proto.UNSOLICITED_SEQ:
+                if words[0] == "FAULT":
+                    self._latch(f"board: {' '.join(words[1:])}")
+                elif words[0] == "READY":
+                    # The board rebooted under us (brown-out, reset): it is vented and default.
+                    self._latch("board: rebooted")
+                elif words[0] == "ERR":
+                    # The board could not even read our frame's number: resend now.
+                    self.last_error = f"board: {' '.join(words)}"
+                    return None
+                continue
+            if frame.seq != seq:
+                self.counters["stale_replies"] += 1
+                continue
+            if words[:2] == ["ERR", "CRC"]:
+                self.last_error = "board saw a corrupted command"
+                return None
+            return words
+        return None
+
+    def _readline(self) -> bytes | None:
+        """One complete line, or None when the transport's short timeout passed first."""
+        assert self._transport is not None
+        try:
+            chunk = self._transport.readline()
+        except _LINK_ERRORS as exc:
+            raise self._lose_link(f"read failed: {exc}") from exc
+        if chunk:
+            self._rx += chunk
+        if len(self._rx) > 4 * proto.MAX_LINE_BYTES and b"\n" not in self._rx:
+            self._rx.clear()
+            self.counters["bad_lines"] += 1
+        if b"\n" not in self._rx:
+            return None
+        line, _, rest = bytes(self._rx).partition(b"\n")
+        self._rx[:] = rest
+        return line
+
+    def _expect_ok(self, words: list[str], command: str) -> None:
+        if words[:2] == ["OK", command]:
+            return
+        text = " ".join(words)
+        self.last_error = f"board refused {command}: {text}"
+        if words[:2] == ["ERR", "STATE"]:
+            detail = words[2] if len(words) > 2 else ""
+            if detail.startswith("FAULT-"):
+                self._latch(f"board: {detail[6:]}")
+                raise BoardFault(self._fault)
+            self._armed = False
+            raise BoardFault(f"not armed (board {detail.lower() or 'refused'})")
+        raise BoardFault(self.last_error)
+
+    def _latch(self, reason: str) -> None:
+        self._fault = reason
+        self._armed = False
+
+    def _lose_link(self, reason: str) -> BoardFault:
+        self._link_ok = False
+        self._armed = False
+        self._fault = f"link: {reason}"
+        self.last_error = reason
+        return BoardFault(self._fault)
+
+    def _check_usable(self) -> None:
+        if not self._link_ok:
+            raise BoardFault(f"link down ({self._fault})")
+        if self._fault is not None:
+            raise BoardFault(self._fault)
+
+    def _close_transport(self) -> None:
+        transport, self._transport = self._transport, None
+        close = getattr(transport, "close", None)
+        if close is not None:
+            with contextlib.suppress(*_LINK_ERRORS):
+                close()
+
+
+def probe_ports(board_params: BoardParams, candidates: Iterable[str] | None = None) -> str:
+    """The first serial port whose device answers with the softarm banner. ``candidates``
+    default to the system's ports, USB CDC (ttyACM) and USB serial (ttyUSB) first."""
+    if candidates is None:
+        from serial.tools import list_ports
+
+        names = [p.device for p in list_ports.comports()]
+        names.sort(key=lambda n: (0 if "ACM" in n else 1 if "USB" in n else 2, n))
+    else:
+        names = list(candidates)
+    tried = []
+    for name in names:
+        try:
+            board = SerialBoard(open_serial(name, board_params), board_params, (1.0, 1.0))
+        except (BoardFault, ValueError, *_LINK_ERRORS) as exc:
+            tried.append(f"{name} ({exc})")
+            continue
+        board.close()
+        return name
+    raise BoardFault("no softarm board found" + (f"; tried {', '.join(tried)}" if tried
+                                                 else " (no serial ports)"))
+
+
+def open_board(rig: RigParams) -> PressureBoard:
+    """The hardware rig's board: a SerialBoard on ``rig.board.port`` (probing when empty), with
+    each channel's limit the smaller of its muscle's and the regulator's maximum."""
+    if rig.board.kind != "serial":
+        raise ValueError(f"open_board needs board.kind = 'serial', got {rig.board.kind!r} "
+                         "(the sim rig builds SimBoard around its plant)")
+    return SerialBoard.open(rig.board.port or None, rig.board, channel_limits_pa(rig))
