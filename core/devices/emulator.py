@@ -326,6 +326,7 @@ class PtyBoardEmulator:
         self._banner: list[bytes] = []
         self._booted_at = 0.0
         self.boots = 0
+        self._corrupt = 0
         self._requests: queue.Queue[tuple[Callable[[], None], threading.Event]] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -350,6 +351,17 @@ class PtyBoardEmulator:
         """A fresh pty and a freshly booted (vented) board, as after plugging the cable back."""
         self._in_thread(self._unplug)
         self._in_thread(self._plug)
+
+    def inject(self, data: bytes) -> None:
+        """Test hook: send raw bytes to the host (line noise, a partial line, a forged frame)."""
+        def write() -> None:
+            if self._master is not None:
+                os.write(self._master, data)
+        self._in_thread(write)
+
+    def corrupt_replies(self, count: int = 1) -> None:
+        """Test hook: flip one payload bit in each of the next ``count`` lines sent."""
+        self._corrupt += count
 
     def stop(self) -> None:
         self._stop.set()
@@ -439,6 +451,11 @@ class PtyBoardEmulator:
         if data:
             out += self.emulator.feed(data, now)
         out += self.emulator.tick(now)
+        if out and self._corrupt > 0:
+            first = bytearray(out[0])
+            first[5] ^= 0x01
+            out[0] = bytes(first)
+            self._corrupt -= 1
         if out:
             try:
                 os.write(master, b"".join(out))

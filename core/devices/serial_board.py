@@ -130,8 +130,8 @@ class SerialBoard:
         words = self._command(f"SET {sent[0]} {sent[1]}")
         self._expect_ok(words, "SET")
         if words[2:] != sent:
-            self._fault = f"board echoed {words[2:]} for SET {sent}"
-            self._armed = False
+            self._latch(f"board echoed {words[2:]} for SET {sent}")
+        if self._fault is not None:  # latched by an unsolicited line while we waited
             raise BoardFault(self._fault)
 
     def read(self) -> BoardReading:
@@ -145,6 +145,7 @@ class SerialBoard:
         self.last_board_state = reply.state
         if reply.state == "FAULT":
             self._latch(f"board: {reply.reason}")
+        if self._fault is not None:
             raise BoardFault(self._fault)
         if reply.state == "VENTED":
             self._armed = False
