@@ -361,7 +361,10 @@ class ControllerParams:
     # Fixed k_theta of the PD form, in the same 1/(rho J) scaling as the paper's gain bound.
     k_theta: float = 1e5
     gain_upper_ratio: float = 1e3
-    regularization: float = 1e-6
+    # Tikhonov weights of the scaled QP (core/controller.py): gains toward k_bar, pressures
+    # toward zero. They make the problem strongly convex; docs/model.md discusses the bias.
+    regularization: float = 1e-2
+    pressure_regularization: float = 1e-4
     stop_error: float = 0.15
     rate_hz: float = 30.0
     max_pressure_pa: float = 30e3
@@ -371,7 +374,7 @@ class ControllerParams:
         if self.mode not in ("p", "pd"):
             raise RigError(f"controller.mode must be 'p' or 'pd', got {self.mode!r}")
         for name in ("gain_lower_bound", "k_theta", "stop_error", "rate_hz",
-                     "max_pressure_pa", "regularization"):
+                     "max_pressure_pa", "regularization", "pressure_regularization"):
             _positive("controller", name, getattr(self, name))
         _non_negative("controller", "safe_pressure_pa", self.safe_pressure_pa)
         if not self.gain_upper_ratio > 1:

@@ -1,0 +1,264 @@
+"""The paper's realizability QP (section III, eq. programming), solved with OSQP every period.
+
+    min_{P, k(s)}  || l(P) - l*(k) ||^2_{L2}     s.t.  0 <= P_i <= P_max,  k(s) >= k_bar
+
+l(P) = l0 + B P is the actual input of eq. (l*) for the current shape (``RodModel.actual_input``:
+the same physics the statics and the plant use), and l* the desired controller of
+eq. (PD controller) with theta*_tt = 0 (static targets):
+- proportional form (what the paper ran, the default): l* = -k(s) e_theta, k the decision
+  variable, k >= k_bar;
+- PD form (Theorem 1): l* = -k_theta e_theta - k_w(s) e_w, k_theta fixed, k_w >= k_bar.
+e_theta = sin(theta - theta*), e_w = omega - omega* (omega* = 0).
+
+Well-posedness and scaling (docs/model.md, "The QP"):
+- variables are scaled, x = [P_eff / P_max (2), k / k_bar (n)], and the objective by 1/k_bar^2,
+  so every entry is O(1) whatever the units;
+- where e = 0 a gain is free and the Hessian singular, so a small Tikhonov term
+  lambda ||k/k_bar - 1||^2 pulls idle gains to k_bar; gains are also bounded above
+  (k <= gain_upper_ratio k_bar), which removes OSQP's "dual infeasible" without an upper bound;
+- a muscle cannot push, so the paper's |P| <= P_max reads 0 <= P <= P_max.
+The Hessian's sparsity (an arrow: a dense 2x2 pressure block, a diagonal gain block, and their
+2 x n coupling) is fixed, so OSQP is set up once and only its values are updated each period.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from core.models import RodModel
+from core.params import ControllerParams, RigParams
+
+__all__ = ["QPResult", "QPController", "reduced_oracle", "QPProblem"]
+
+# Below this error (rad) the desired input counts as zero when the residual is normalised.
+_RESIDUAL_FLOOR_RAD = 1e-3
+
+
+@dataclass(frozen=True)
+class QPProblem:
+    """One period's problem in scaled form (see module docstring), for the solver and oracle.
+
+    r(x) = c + Bs p + diag(e) kappa;  cost = sum w r^2 + lam sum w (kappa - 1)^2.
+    """
+
+    c: np.ndarray  # (n,)
+    bs: np.ndarray  # (n, 2)
+    e: np.ndarray  # (n,)
+    w: np.ndarray  # (n,) quadrature weights / L
+    lam: float
+    mu: float  # Tikhonov weight on the scaled pressures (uniqueness where l is flat in P)
+    kappa_max: float
+    scale: float  # k_bar: l = scale * r
+    p_max_pa: np.ndarray  # (2,) effective-pressure bound
+    l0: np.ndarray  # (n,) l0 / k_bar: the actual input at zero pressure, scaled
+
+
+@dataclass(frozen=True)
+class QPResult:
+    """One solve. ``pressures_pa`` are the pressures to command (dead zones added back),
+    already clamped to [0, P_max]; on a failed solve they are the safe pressures."""
+
+    pressures_pa: np.ndarray  # (2,)
+    gain: np.ndarray  # (n,) the tuned gain function k(s) (or k_w(s) in the PD form)
+    realizability_residual: float
+    status: str
+    solved: bool
+    solve_time_s: float
+    iterations: int
+
+
+def problem_cost(prob: QPProblem, p: np.ndarray, kappa: np.ndarray) -> float:
+    r = prob.c + prob.bs @ p + prob.e * kappa
+    return float(np.sum(prob.w * r * r) + prob.lam * np.sum(prob.w * (kappa - 1.0) ** 2)
+                 + prob.mu * float(p @ p))
+
+
+def _optimal_gains(prob: QPProblem, p: np.ndarray) -> np.ndarray:
+    """For fixed pressures each scaled gain has a closed-form clipped optimum."""
+    base = prob.c + prob.bs @ p
+    kappa = (prob.lam - prob.e * base) / (prob.e**2 + prob.lam)
+    return np.clip(kappa, 1.0, prob.kappa_max)
+
+
+def reduced_oracle(prob: QPProblem) -> tuple[np.ndarray, np.ndarray]:
+    """Exact solution by eliminating the gains: a convex problem in the 2 scaled pressures,
+    minimised to machine precision. The test oracle for OSQP; returns (p, kappa)."""
+    from scipy.optimize import minimize
+
+    def f(p):
+        kappa = _optimal_gains(prob, p)
+        r = prob.c + prob.bs @ p + prob.e * kappa
+        # Envelope theorem: the gains are optimal, so only the explicit p-dependence counts.
+        return problem_cost(prob, p, kappa), 2.0 * prob.bs.T @ (prob.w * r) + 2.0 * prob.mu * p
+
+    best = None
+    for start in ([0.5, 0.5], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]):
+        res = minimize(f, np.array(start), jac=True, method="L-BFGS-B",
+                       bounds=[(0.0, 1.0)] * 2,
+                       options={"ftol": 1e-16, "gtol": 1e-13, "maxiter": 500})
+        if best is None or res.fun < best.fun:
+            best = res
+    p = best.x
+    return p, _optimal_gains(prob, p)
+
+
+class QPController:
+    """The QP for one rig and controller configuration; OSQP set up once, warm-started."""
+
+    def __init__(self, rig: RigParams, config: ControllerParams | None = None,
+                 n_nodes: int | None = None, *, eps: float = 1e-6,
+                 osqp_settings: dict | None = None) -> None:
+        self.rig = rig
+        self.config = config or rig.controller
+        self.model = RodModel(rig, n_nodes)
+        grid = self.model.grid
+        n = grid.n
+        self.n = n
+        self.w = grid.weights / grid.length_m
+        self.dead_zone_pa = np.array([m.dead_zone_pa for m in rig.muscles])
+        p_max = np.minimum(np.array(rig.max_pressures_pa), self.config.max_pressure_pa)
+        self.p_max_command_pa = p_max
+        self.p_max_eff_pa = np.maximum(p_max - self.dead_zone_pa, 1.0)
+        self.kappa_max = self.config.gain_upper_ratio
+        self.lam = self.config.regularization
+        self.mu = self.config.pressure_regularization
+        # Fixed upper-triangular CSC pattern of the Hessian: column j lists its rows.
+        rows, cols = [0, 0, 1], [0, 1, 1]
+        for i in range(n):
+            rows += [0, 1, 2 + i]
+            cols += [2 + i] * 3
+        self._pattern = sp.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=(n + 2, n + 2))
+        self._pattern.sort_indices()
+        # Map our (row, col) entries to the CSC data order once.
+        order = {}
+        for col in range(n + 2):
+            for k in range(self._pattern.indptr[col], self._pattern.indptr[col + 1]):
+                order[(self._pattern.indices[k], col)] = k
+        self._idx_pp = [order[(0, 0)], order[(0, 1)], order[(1, 1)]]
+        self._idx_p0k = np.array([order[(0, 2 + i)] for i in range(n)])
+        self._idx_p1k = np.array([order[(1, 2 + i)] for i in range(n)])
+        self._idx_kk = np.array([order[(2 + i, 2 + i)] for i in range(n)])
+        lower = np.concatenate([[0.0, 0.0], np.ones(n)])
+        upper = np.concatenate([[1.0, 1.0], np.full(n, self.kappa_max)])
+        settings = dict(eps_abs=eps, eps_rel=eps, max_iter=4000, polishing=True,
+                        polish_refine_iter=3, warm_starting=True, verbose=False,
+                        check_termination=5, adaptive_rho=True, rho=0.1)
+        settings.update(osqp_settings or {})
+        self._solver = osqp.OSQP()
+        # Set up with a PSD placeholder of the same pattern (identity, explicit zeros kept).
+        placeholder = self._pattern.copy()
+        placeholder.data[:] = 0.0
+        placeholder.data[self._idx_pp[0]] = placeholder.data[self._idx_pp[2]] = 1.0
+        placeholder.data[self._idx_kk] = 1.0
+        self._solver.setup(
+            P=placeholder, q=np.zeros(n + 2), A=sp.identity(n + 2, format="csc"),
+            l=lower, u=upper, **settings,
+        )
+
+    # -- the problem -------------------------------------------------------------------------
+    def problem(self, theta: np.ndarray, theta_target: np.ndarray,
+                omega: np.ndarray | None = None) -> QPProblem:
+        """The scaled QP for the current shape ``theta`` (n,) and target (n,) on the grid."""
+        cfg = self.config
+        scale = cfg.gain_lower_bound
+        l0, b = self.model.actual_input(theta)
+        e_theta = np.sin(theta - theta_target)
+        c = l0 / scale
+        if cfg.mode == "p":
+            e = e_theta
+        else:
+            if omega is None:
+                raise ValueError("the PD form needs an angular-velocity estimate")
+            e = np.asarray(omega, float)
+            c = c + (cfg.k_theta / scale) * e_theta
+        return QPProblem(c=c, bs=b * (self.p_max_eff_pa / scale), e=e, w=self.w,
+                         lam=self.lam, mu=self.mu, kappa_max=self.kappa_max, scale=scale,
+                         p_max_pa=self.p_max_eff_pa, l0=l0 / scale)
+
+    def _hessian_and_q(self, prob: QPProblem) -> tuple[np.ndarray, np.ndarray]:
+        w, bs, e, c = prob.w, prob.bs, prob.e, prob.c
+        data = np.zeros(self._pattern.nnz)
+        wb = bs * w[:, None]
+        hpp = 2.0 * bs.T @ wb
+        data[self._idx_pp] = [hpp[0, 0] + 2.0 * prob.mu, hpp[0, 1], hpp[1, 1] + 2.0 * prob.mu]
+        data[self._idx_p0k] = 2.0 * wb[:, 0] * e
+        data[self._idx_p1k] = 2.0 * wb[:, 1] * e
+        data[self._idx_kk] = 2.0 * w * (e * e + prob.lam)
+        q = np.concatenate([2.0 * wb.T @ c, 2.0 * w * (e * c - prob.lam)])
+        return data, q
+
+    def safe_pressures(self) -> np.ndarray:
+        return np.minimum(np.full(2, self.config.safe_pressure_pa), self.p_max_command_pa)
+
+    def solve(self, theta: np.ndarray, theta_target: np.ndarray,
+              omega: np.ndarray | None = None) -> QPResult:
+        """Solve this period's QP. Never raises on bad numbers: a non-finite input or a
+        non-solved status gives ``solved=False`` and the safe pressures."""
+        t0 = time.perf_counter()
+        theta = np.asarray(theta, float)
+        theta_target = np.asarray(theta_target, float)
+        n = self.n
+        if (theta.shape != (n,) or theta_target.shape != (n,)
+                or not (np.all(np.isfinite(theta)) and np.all(np.isfinite(theta_target)))
+                or (omega is not None and not np.all(np.isfinite(omega)))):
+            return self._failed("non-finite or mis-shaped state", t0)
+        try:
+            prob = self.problem(theta, theta_target, omega)
+        except ValueError as exc:
+            return self._failed(str(exc), t0)
+        data, q = self._hessian_and_q(prob)
+        if not (np.all(np.isfinite(data)) and np.all(np.isfinite(q))):
+            return self._failed("non-finite problem data", t0)
+        # OSQP keeps its last primal and dual iterates: that is the warm start.
+        self._solver.update(Px=data, q=q)
+        res = self._solver.solve()
+        status = str(res.info.status)
+        solved = status in ("solved", "solved inaccurate") and res.x is not None \
+            and np.all(np.isfinite(res.x))
+        if not solved:
+            return self._failed(f"OSQP: {status}", t0, iterations=int(res.info.iter))
+        x = res.x
+        p_hat = np.clip(x[:2], 0.0, 1.0)
+        kappa = np.clip(x[2:], 1.0, self.kappa_max)
+        return QPResult(
+            pressures_pa=self.command_pressures(p_hat * prob.p_max_pa),
+            gain=kappa * prob.scale,
+            realizability_residual=self.realizability_residual(prob, p_hat, kappa),
+            status=status,
+            solved=True,
+            solve_time_s=time.perf_counter() - t0,
+            iterations=int(res.info.iter),
+        )
+
+    def command_pressures(self, p_eff_pa: np.ndarray) -> np.ndarray:
+        """Effective pressures -> commanded ones: the dead zone added back where a muscle is
+        used, then clamped to [0, P_max] whatever happened before."""
+        p = np.where(p_eff_pa > 0.0, p_eff_pa + self.dead_zone_pa, 0.0)
+        return np.clip(np.nan_to_num(p, nan=0.0), 0.0, self.p_max_command_pa)
+
+    def realizability_residual(self, prob: QPProblem, p_hat: np.ndarray,
+                               kappa: np.ndarray) -> float:
+        """||l - l*||_{L2} / ||l*||_{L2}; the denominator is floored at the l* of a 1 mrad error
+        at k_bar, so a state at its target does not divide by zero."""
+        r = prob.c + prob.bs @ p_hat + prob.e * kappa
+        # r = (l - l*) / k_bar, so l* / k_bar = l / k_bar - r.
+        l_star = (prob.l0 + prob.bs @ p_hat) - r
+        num = np.sqrt(np.sum(prob.w * r * r))
+        den = max(np.sqrt(np.sum(prob.w * l_star * l_star)), _RESIDUAL_FLOOR_RAD)
+        return float(num / den)
+
+    def _failed(self, status: str, t0: float, iterations: int = 0) -> QPResult:
+        return QPResult(
+            pressures_pa=self.safe_pressures(),
+            gain=np.full(self.n, self.config.gain_lower_bound),
+            realizability_residual=float("nan"),
+            status=status,
+            solved=False,
+            solve_time_s=time.perf_counter() - t0,
+            iterations=iterations,
+        )

@@ -1,0 +1,117 @@
+"""One control period as a pure function, and the safety rules around it.
+
+``control_step(controller, estimate, target, velocity)`` turns the newest state estimate into
+the pressures to command plus diagnostics. It holds no clock and no thread: the server's runner
+thread and the experiments call it, time it, and act on its ``fault``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.controller import QPController, QPResult
+from core.estimation import StateEstimate, grid_from_markers
+from core.kinematics import Grid
+from core.statics import StaticsSolver
+
+__all__ = [
+    "Target",
+    "target_from_pressures",
+    "target_from_markers",
+    "error_norm",
+    "VelocityEstimator",
+    "StepOutput",
+    "control_step",
+]
+
+
+@dataclass(frozen=True)
+class Target:
+    """A desired static shape theta*(s): at the markers (m,) and on the grid (n,)."""
+
+    theta_markers_rad: np.ndarray
+    theta_grid_rad: np.ndarray
+    source: str  # "pressure" | "markers" | "capture" | "named"
+    pressures_pa: tuple[float, float] | None = None
+
+
+def target_from_pressures(statics: StaticsSolver, pressures_pa) -> Target:
+    """The static shape the model predicts at known pressures (the paper's targets)."""
+    shape = statics.solve(pressures_pa)
+    return Target(shape.theta_markers_rad, shape.theta, "pressure",
+                  (float(shape.pressures_pa[0]), float(shape.pressures_pa[1])))
+
+
+def target_from_markers(grid: Grid, theta_markers_rad, source: str = "markers") -> Target:
+    """A target given as theta at the markers, interpolated to the grid like an estimate."""
+    th = np.asarray(theta_markers_rad, dtype=float)
+    if th.shape != grid.marker_s_m.shape:
+        raise ValueError(f"theta_markers_rad needs {grid.marker_s_m.size} values, got {th.size}")
+    if not np.all(np.isfinite(th)):
+        raise ValueError("theta_markers_rad must be finite numbers")
+    return Target(th, grid_from_markers(grid, th), source)
+
+
+def error_norm(theta_markers_rad: np.ndarray, target: Target) -> float:
+    """The paper's error measure: the Euclidean norm over the markers of the angle error (rad),
+    each error wrapped to (-pi, pi]."""
+    d = np.asarray(theta_markers_rad, float) - target.theta_markers_rad
+    d = (d + np.pi) % (2 * np.pi) - np.pi
+    return float(np.linalg.norm(d))
+
+
+@dataclass
+class VelocityEstimator:
+    """omega(s) from successive estimates: a finite difference low-passed with time constant
+    ``tau_s`` (camera noise would otherwise dominate the PD form's velocity term)."""
+
+    tau_s: float = 0.1
+    _theta: np.ndarray | None = None
+    _t: float | None = None
+    omega: np.ndarray | None = None
+
+    def update(self, theta_grid: np.ndarray, t: float) -> np.ndarray:
+        if self._theta is None or self._t is None or t <= self._t:
+            self._theta, self._t = theta_grid.copy(), t
+            self.omega = np.zeros_like(theta_grid)
+            return self.omega
+        dt = t - self._t
+        raw = (theta_grid - self._theta) / dt
+        a = dt / (self.tau_s + dt)
+        self.omega = (1 - a) * self.omega + a * raw
+        self._theta, self._t = theta_grid.copy(), t
+        return self.omega
+
+    def reset(self) -> None:
+        self._theta = self._t = self.omega = None
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    """What one period decided. ``fault`` is None when the command is the controller's; else
+    the reason, and ``command_pa`` is the safe pressure."""
+
+    command_pa: np.ndarray  # (2,) clamped to [0, P_max]
+    error_norm: float  # nan when the estimate is invalid
+    qp: QPResult | None
+    fault: str | None
+    converged: bool
+    extra: dict = field(default_factory=dict)
+
+
+def control_step(controller: QPController, estimate: StateEstimate, target: Target,
+                 omega: np.ndarray | None = None) -> StepOutput:
+    """One period: estimate -> QP -> pressures. Never raises for bad data: an invalid estimate
+    or a failed solve is a fault with the safe pressure."""
+    safe = controller.safe_pressures()
+    if not estimate.valid or estimate.theta_grid_rad is None:
+        return StepOutput(safe, float("nan"), None, estimate.reason or "invalid estimate", False)
+    err = error_norm(estimate.theta_markers_rad, target)
+    qp = controller.solve(estimate.theta_grid_rad, target.theta_grid_rad,
+                          omega if controller.config.mode == "pd" else None)
+    if not qp.solved:
+        return StepOutput(safe, err, qp, f"solver failure: {qp.status}", False)
+    command = np.clip(qp.pressures_pa, 0.0, controller.p_max_command_pa)
+    return StepOutput(command, err, qp, None, bool(err < controller.config.stop_error))
