@@ -121,7 +121,7 @@ def parse_frame(line: bytes) -> Frame:
         raise FrameError("FRAME", "too-long")
     if any(b < 0x20 or b > 0x7E for b in line):
         raise FrameError("FRAME", "non-printable")
-    if len(line) < 9 or line[:1] != b"#" or line[-3:-2] != b"*" or line[3:4] != b" ":
+    if len(line) < 8 or line[:1] != b"#" or line[-3:-2] != b"*" or line[3:4] != b" ":
         raise FrameError("FRAME", "shape")
     seq_text, crc_text = line[1:3], line[-2:]
     if not _is_hex2(seq_text):
@@ -141,7 +141,8 @@ def parse_frame(line: bytes) -> Frame:
 
 
 def _is_hex2(text: bytes) -> bool:
-    return len(text) == 2 and all(c in b"0123456789ABCDEFabcdef" for c in text)
+    # Upper case only: accepting both would let a case flip (one bit, 0x20) pass the CRC.
+    return len(text) == 2 and all(c in b"0123456789ABCDEF" for c in text)
 
 
 def next_seq(seq: int) -> int:
