@@ -1,4 +1,4 @@
-"""State estimates: theta(s) from marker observations (section IV).
+"""State estimates: theta(s) from marker observations (section IV), and the contraction estimate.
 
 A ``StateEstimate`` is what the control step consumes, whichever way it was made: from camera
 frames (core/vision), or from the plant's true shape plus noise (``--state truth``). It is honest:
@@ -11,19 +11,33 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.kinematics import Grid, theta_at
+from core.kinematics import Grid, contraction, theta_at
+from core.params import MuscleParams
 
-__all__ = ["MarkerObservation", "StateEstimate", "grid_from_markers", "truth_estimate"]
+__all__ = [
+    "MarkerObservation",
+    "StateEstimate",
+    "grid_from_markers",
+    "truth_estimate",
+    "pratt_circle_fit",
+    "signed_curvature_from_points",
+    "contraction_from_points",
+]
 
 
 @dataclass(frozen=True)
 class MarkerObservation:
-    """One detected marker in the image: centre (px), orientation (rad), radius (px)."""
+    """One detected marker in the image: centre (px), orientation (rad), radius (px).
+
+    ``angle_rad`` is the image angle of the marker's axis (from image +y toward +x, NaN when
+    its colours could not be read); ``index`` its number from the clamp (0-based, -1 unknown).
+    """
 
     x_px: float
     y_px: float
     angle_rad: float
     radius_px: float = 0.0
+    index: int = -1
 
 
 @dataclass(frozen=True)
@@ -38,6 +52,9 @@ class StateEstimate:
         theta_markers_rad: (m,) theta at the markers, or None when invalid.
         theta_grid_rad: (n,) theta on the controller's grid, or None when invalid.
         markers: the image observations, ordered from the clamp (empty for truth estimates).
+        cross_check_rad: the largest gap between a marker's orientation and the direction
+            between its neighbours' centres (NaN when not measured); orientations further off
+            than vision.cross_check_rad were replaced by that direction.
     """
 
     valid: bool
@@ -47,6 +64,7 @@ class StateEstimate:
     theta_markers_rad: np.ndarray | None = None
     theta_grid_rad: np.ndarray | None = None
     markers: tuple[MarkerObservation, ...] = field(default_factory=tuple)
+    cross_check_rad: float = float("nan")
 
     @staticmethod
     def invalid(reason: str, found: int, timestamp_s: float,
@@ -71,3 +89,64 @@ def truth_estimate(grid: Grid, theta_grid: np.ndarray, timestamp_s: float,
         theta_m = theta_m + rng.normal(0.0, noise_rad, theta_m.shape)
     return StateEstimate(True, None, theta_m.shape[0], timestamp_s, theta_m,
                          grid_from_markers(grid, theta_m))
+
+
+def pratt_circle_fit(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Pratt's (1987) algebraic circle fit of (k, 2) points, k >= 3: (centre (2,), radius).
+
+    Minimises sum (A z + B x + C y + D)^2 with z = x^2 + y^2 subject to the Pratt constraint
+    B^2 + C^2 - 4 A D = 1, which makes the fit invariant to translation and rotation and keeps
+    it finite for nearly straight arcs. Solved by SVD as in Chernov's PrattSVD. Collinear
+    points give an infinite radius (and a NaN centre).
+    """
+    p = np.asarray(points, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 3 or not np.all(np.isfinite(p)):
+        raise ValueError(f"pratt_circle_fit needs (k >= 3, 2) finite points, got {p.shape}")
+    centroid = p.mean(axis=0)
+    q = p - centroid
+    scale = float(np.sqrt(np.mean(np.sum(q**2, axis=1))))
+    if scale == 0.0:
+        raise ValueError("pratt_circle_fit: all points coincide")
+    q = q / scale  # conditioning only; undone below
+    z = np.sum(q**2, axis=1)
+    m = np.column_stack([z, q[:, 0], q[:, 1], np.ones(len(q))])
+    _, sv, vt = np.linalg.svd(m, full_matrices=False)
+    v = vt.T
+    if sv[3] / sv[0] < 1e-12:
+        a = v[:, 3]
+    else:
+        w = v @ np.diag(sv) @ vt
+        n_inv = np.array([[0, 0, 0, -0.5], [0, 1, 0, 0], [0, 0, 1, 0], [-0.5, 0, 0, 0]])
+        evals, evecs = np.linalg.eig(w @ n_inv @ w)
+        order = np.argsort(evals.real)
+        # The smallest non-negative eigenvalue of the pencil: the second, since one is negative.
+        a = evecs[:, order[1]].real
+        a = v @ np.diag(1.0 / sv) @ vt @ a
+    disc = a[1] ** 2 + a[2] ** 2 - 4 * a[0] * a[3]
+    if abs(a[0]) < 1e-12 * np.sqrt(max(disc, 1e-300)):
+        return np.full(2, np.nan), float("inf")
+    centre = -a[1:3] / (2 * a[0])
+    radius = float(np.sqrt(disc) / (2 * abs(a[0])))
+    return centroid + scale * centre, scale * radius
+
+
+def signed_curvature_from_points(points_yz: np.ndarray) -> float:
+    """Curvature (1/m) of the Pratt circle through rod-frame (k, 2) points (y, z) ordered
+    from the clamp, positive when the arc turns toward +theta (muscle 1 on the concave side)."""
+    p = np.asarray(points_yz, dtype=float)
+    centre, radius = pratt_circle_fit(p)
+    if not np.isfinite(radius):
+        return 0.0
+    t = p[-1] - p[0]
+    mid = p[len(p) // 2]
+    # For tangent t = (sin th, cos th), d t / d th = (cos th, -sin th): the centre of a
+    # positive-curvature arc lies on that side.
+    normal = np.array([t[1], -t[0]])
+    side = np.sign(np.dot(centre - mid, normal)) or 1.0
+    return float(side / radius)
+
+
+def contraction_from_points(points_yz: np.ndarray, muscle: MuscleParams) -> float:
+    """The paper's contraction estimate eps = d / r (section IV-A) of ``muscle`` over the
+    section through ``points_yz``: 0 when the muscle is on the convex side."""
+    return float(contraction(signed_curvature_from_points(points_yz), muscle))

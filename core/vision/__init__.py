@@ -1,0 +1,10 @@
+"""Camera state observation (paper section IV): four-quadrant markers from pixels to theta(s).
+
+markers   the marker design (colours, quadrant order, angle rule) and the printable sheet
+render    the simulated camera's renderer (rod frame -> pixels, with noise, blur, twist...)
+detect    marker centres: contour (chroma threshold) or the paper's circular Hough, ROI tracking
+orient    each marker's rotation from its four colour-segment centroids
+calibrate pixel <-> rod-frame maps: from the camera model or from an image of the hanging arm
+estimator MarkerEstimator: a Frame -> StateEstimate
+overlay   detections drawn on the frame (paper Fig. 5)
+"""
