@@ -18,7 +18,7 @@ from pathlib import Path
 
 import cv2
 
-from core.devices.base import Frame
+from core.devices.base import CameraFault, Frame
 from core.devices.camera import VideoFileCamera
 from core.params import DEFAULT_RIG_PATH, load_rig
 from core.vision.estimator import MarkerEstimator, calibrate_from_image
@@ -72,7 +72,10 @@ def _frames(path: Path, fps: float):
             raise ValueError(f"cannot read image {path}")
         yield Frame(img, 0.0, 0)
         return
-    cam = VideoFileCamera(path, fps)
+    try:
+        cam = VideoFileCamera(path, fps)
+    except CameraFault as exc:
+        raise ValueError(str(exc)) from exc
     try:
         first = cam.grab()
         if first is None:
