@@ -1,9 +1,249 @@
-"""`softarm board ...` subcommands (filled in by the issue that owns them)."""
+"""`softarm board ...`: run the firmware emulator, probe for the board, calibrate PWM <-> kPa.
+
+kPa appear here (printed tables, the emulator's true map) and on the wire only.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from core.devices.base import BoardFault
+from core.devices.emulator import BoardEmulator, EmulatorConfig, PtyBoardEmulator
+from core.devices.serial_board import SerialBoard
+from core.devices.sim_board import channel_limits_pa
+from core.params import RigParams, load_rig, rig_from_dict
+
+HARDWARE_RIG = Path(__file__).resolve().parent.parent / "rigs" / "hardware.toml"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this group's subcommands."""
+    board = sub.add_parser("board", help="the pressure board: emulate, probe, calibrate",
+                           description="The Arduino pressure board (docs/protocol.md).")
+    actions = board.add_subparsers(dest="board_command", metavar="ACTION")
+
+    def usage(_: argparse.Namespace) -> int:
+        board.print_help()
+        return 2
+
+    board.set_defaults(handler=usage)
+
+    emulate = actions.add_parser(
+        "emulate", help="serve the emulated firmware on a pseudo-terminal until Ctrl-C",
+        description="Open a pty, print its path, and answer the board protocol on it exactly as "
+                    "the Arduino would (watchdog, latch and reset-on-open included).")
+    emulate.add_argument("--rig", default=None, help="rig file (regulator dynamics, calibration)")
+    emulate.add_argument("--link", default=None,
+                         help="also keep a symlink to the pty at this path (stable across replug)")
+    emulate.add_argument("--boot-delay", type=float, default=0.0, metavar="S",
+                         help="seconds deaf after each reset, like an Uno's bootloader")
+    emulate.add_argument("--miscalibrated", action="store_true",
+                         help="regulators whose true PWM map differs from the rig's (to try "
+                              "`softarm board calibrate`)")
+    emulate.add_argument("--seconds", type=float, default=None, help=argparse.SUPPRESS)
+    emulate.set_defaults(handler=run_emulate)
+
+    probe = actions.add_parser("probe", help="find the board, print its banner and one READ")
+    probe.add_argument("--port", default="", help="serial port (default: the rig's, else probe)")
+    probe.add_argument("--rig", default=None, help=f"rig file (default {HARDWARE_RIG.name})")
+    probe.set_defaults(handler=run_probe)
+
+    cal = actions.add_parser(
+        "calibrate", help="measure each channel's PWM <-> kPa map and write it to the rig file",
+        description="Step each channel's raw PWM duty, read the QB3 monitor, fit "
+                    "pwm = pwm_zero + pwm_per_pa * pressure, and write [board] of the rig file.")
+    cal.add_argument("--port", required=True, help="serial port of the board (or the emulator's)")
+    cal.add_argument("--rig", default=None, help=f"rig file to start from (default "
+                                                 f"{HARDWARE_RIG.name})")
+    cal.add_argument("--out", default=None, help="rig file to write (default: --rig)")
+    cal.add_argument("--points", type=int, default=12, help="PWM steps per channel (>= 4)")
+    cal.add_argument("--settle", type=float, default=0.8, metavar="S",
+                     help="seconds to wait at each step (several regulator time constants)")
+    cal.set_defaults(handler=run_calibrate)
+
+
+def _serial_rig(path: str | None, port: str = "") -> RigParams:
+    rig = load_rig(path if path is not None else HARDWARE_RIG)
+    fields = {"kind": "serial", **({"port": port} if port else {})}
+    return rig.replace(board=dataclasses.replace(rig.board, **fields))
+
+
+# -- emulate ------------------------------------------------------------------------------------
+
+def emulator_config(rig: RigParams, miscalibrated: bool = False, seed: int = 0) -> EmulatorConfig:
+    """The emulated hardware for a rig: its regulator dynamics and, unless ``miscalibrated``,
+    regulators that behave exactly as the rig's calibration says."""
+    b = rig.board
+    zero = tuple(b.pwm_zero)
+    per_kpa = tuple(v * 1e3 for v in b.pwm_per_pa)
+    if miscalibrated:
+        zero = (zero[0] + 6.0, zero[1] + 9.0)
+        per_kpa = (per_kpa[0] * 0.9, per_kpa[1] * 0.85)
+    return EmulatorConfig(
+        true_pwm_zero=zero,  # type: ignore[arg-type]
+        true_pwm_per_kpa=per_kpa,  # type: ignore[arg-type]
+        true_monitor_kpa_per_count=tuple(v / 1e3 for v in b.monitor_pa_per_count),  # type: ignore[arg-type]
+        time_constant_s=rig.regulator.time_constant_s,
+        slew_rate_kpa_s=rig.regulator.slew_rate_pa_s / 1e3,
+        seed=seed,
+    )
+
+
+def run_emulate(args: argparse.Namespace) -> int:
+    rig = load_rig(args.rig) if args.rig else load_rig()
+    if args.boot_delay < 0:
+        raise ValueError("--boot-delay must be >= 0")
+    config = emulator_config(rig, args.miscalibrated)
+    config.boot_delay_s = args.boot_delay
+    pty = PtyBoardEmulator(BoardEmulator(config), link_path=args.link)
+    pty.start()
+    try:
+        print(pty.path, flush=True)
+        if args.link:
+            print(f"(symlink {args.link} -> {pty._slave_name})", flush=True)
+        print("serving the softarm board protocol; Ctrl-C to stop", flush=True)
+        deadline = None if args.seconds is None else time.monotonic() + args.seconds
+        while deadline is None or time.monotonic() < deadline:
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        pty.stop()
+    return 0
+
+
+# -- probe --------------------------------------------------------------------------------------
+
+def run_probe(args: argparse.Namespace) -> int:
+    rig = _serial_rig(args.rig, args.port)
+    try:
+        board = SerialBoard.open(rig.board.port or None, rig.board, channel_limits_pa(rig))
+    except BoardFault as exc:
+        print(f"softarm board probe: {exc}")
+        return 1
+    try:
+        reading = board.read()
+        banner = board.banner
+        print(f"port      {board.port_name}")
+        print(f"firmware  {banner.name} {banner.firmware_version} (protocol "
+              f"{banner.protocol_version}, {banner.channels} channels)")
+        print(f"state     {board.status().detail['board_state']}")
+        for i in range(2):
+            print(f"channel {i + 1} setpoint {reading.setpoints_pa[i] / 1e3:7.3f} kPa   "
+                  f"measured {reading.measured_pa[i] / 1e3:7.3f} kPa   "
+                  f"max {board.max_pressures_pa[i] / 1e3:.3f} kPa")
+    finally:
+        board.close()
+    return 0
+
+
+# -- calibrate ----------------------------------------------------------------------------------
+
+def _hold(board: SerialBoard, seconds: float, samples: int = 4) -> np.ndarray:
+    """Keep the watchdog fed while waiting, then average the last readings: (2,) Pa."""
+    period = min(0.05, board.params.watchdog_s / 4)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        board.read()
+        time.sleep(period)
+    return np.mean([board.read().measured_pa for _ in range(samples)], axis=0)
+
+
+def measure_channel(board: SerialBoard, channel: int, points: int, settle_s: float,
+                    max_pa: float) -> tuple[np.ndarray, np.ndarray]:
+    """Step channel ``channel`` (0 or 1) through raw duties (the other at 0) until the measured
+    pressure reaches ``max_pa``; returns (duties, measured pressures in Pa)."""
+    duties, measured = [], []
+    for duty in np.unique(np.linspace(0, 255, points).round().astype(int)):
+        pair = (int(duty), 0) if channel == 0 else (0, int(duty))
+        board.set_pwm(pair)
+        pressure = _hold(board, settle_s)[channel]
+        duties.append(int(duty))
+        measured.append(float(pressure))
+        if pressure >= 0.95 * max_pa:
+            break
+    board.set_pwm((0, 0))
+    return np.array(duties, dtype=float), np.array(measured)
+
+
+def fit_channel(duties: np.ndarray, measured_pa: np.ndarray, max_pa: float,
+                floor_pa: float = 300.0) -> tuple[float, float, float]:
+    """Least-squares pwm = pwm_zero + pwm_per_pa * P over the points above the regulator's dead
+    zone (``floor_pa``) and below ``max_pa``; returns (pwm_zero, pwm_per_pa, rms residual Pa)."""
+    keep = (measured_pa > floor_pa) & (measured_pa <= 1.02 * max_pa)
+    if keep.sum() < 3:
+        raise ValueError(f"only {int(keep.sum())} usable points (need 3): is the regulator "
+                         "supplied and its monitor wired?")
+    per_pa, zero = np.polyfit(measured_pa[keep], duties[keep], 1)
+    if per_pa <= 0:
+        raise ValueError("pressure falls as PWM rises: channel wiring reversed?")
+    predicted_pa = (duties[keep] - zero) / per_pa
+    rms = float(np.sqrt(np.mean((predicted_pa - measured_pa[keep]) ** 2)))
+    return float(zero), float(per_pa), rms
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    if args.points < 4:
+        raise ValueError("--points must be at least 4")
+    if args.settle <= 0:
+        raise ValueError("--settle must be positive")
+    rig_path = Path(args.rig) if args.rig else HARDWARE_RIG
+    out_path = Path(args.out) if args.out else rig_path
+    rig = _serial_rig(str(rig_path), args.port)
+    limits = channel_limits_pa(rig)
+    try:
+        board = SerialBoard.open(args.port, rig.board, limits)
+    except BoardFault as exc:
+        print(f"softarm board calibrate: {exc}")
+        return 1
+    zeros, slopes = [], []
+    try:
+        board.arm()
+        for ch in range(2):
+            duties, measured = measure_channel(board, ch, args.points, args.settle, limits[ch])
+            zero, per_pa, rms = fit_channel(duties, measured, limits[ch])
+            if zero < 0:
+                print(f"channel {ch + 1}: fitted pwm_zero {zero:.2f} < 0, using 0")
+                zero = 0.0
+            zeros.append(zero)
+            slopes.append(per_pa)
+            print(f"channel {ch + 1}: pwm = {zero:.2f} + {per_pa * 1e3:.4f} * P[kPa]   "
+                  f"({len(duties)} steps, rms {rms:.0f} Pa)")
+            for d, p in zip(duties, measured, strict=True):
+                print(f"    duty {int(d):3d}  measured {p / 1e3:7.3f} kPa")
+    except BoardFault as exc:
+        print(f"softarm board calibrate: board fault: {exc}")
+        return 1
+    finally:
+        try:
+            board.vent()
+        except BoardFault:
+            pass
+        board.close()
+    write_calibration(rig_path, out_path, zeros, slopes)
+    print(f"wrote [board] pwm_zero, pwm_per_pa to {out_path}")
+    return 0
+
+
+def write_calibration(rig_path: Path, out_path: Path, zeros: list[float],
+                      slopes: list[float]) -> None:
+    """Put the fitted map into the rig file's [board] table (checked by loading it back)."""
+    import tomli_w
+
+    raw = tomllib.loads(rig_path.read_text())
+    table = raw.setdefault("board", {})
+    table["pwm_zero"] = [round(z, 3) for z in zeros]
+    table["pwm_per_pa"] = [float(f"{s:.6g}") for s in slopes]
+    rig = rig_from_dict(raw)
+    for i, top in enumerate(channel_limits_pa(rig)):
+        if table["pwm_zero"][i] + top * table["pwm_per_pa"][i] > 255:
+            raise ValueError(f"channel {i + 1}: the measured map cannot reach {top / 1e3:.1f} kPa "
+                             "within PWM 255; check the supply pressure or lower the maximum")
+    text = tomli_w.dumps(raw)
+    out_path.write_text("# Written by `softarm board calibrate`.\n" + text)
