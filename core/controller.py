@@ -145,7 +145,7 @@ class QPController:
         self._idx_kk = np.array([order[(2 + i, 2 + i)] for i in range(n)])
         lower = np.concatenate([[0.0, 0.0], np.ones(n)])
         upper = np.concatenate([[1.0, 1.0], np.full(n, self.kappa_max)])
-        settings = dict(eps_abs=eps, eps_rel=eps, max_iter=4000, polishing=True,
+        settings = dict(eps_abs=eps, eps_rel=eps, max_iter=4000, polishing=False,
                         polish_refine_iter=3, warm_starting=True, verbose=False,
                         check_termination=5, adaptive_rho=True, rho=0.1)
         settings.update(osqp_settings or {})

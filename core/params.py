@@ -364,7 +364,7 @@ class ControllerParams:
     # Tikhonov weights of the scaled QP (core/controller.py): gains toward k_bar, pressures
     # toward zero. They make the problem strongly convex; docs/model.md discusses the bias.
     regularization: float = 1e-2
-    pressure_regularization: float = 1e-4
+    pressure_regularization: float = 1e-5
     stop_error: float = 0.15
     rate_hz: float = 30.0
     max_pressure_pa: float = 30e3
