@@ -32,7 +32,7 @@ from core.vision.calibrate import (
     wrap_angle,
 )
 from core.vision.detect import Blob, clip_rect, detect_contour, detect_hough
-from core.vision.orient import marker_orientation
+from core.vision.orient import orient_markers
 
 __all__ = ["MarkerEstimator", "validate_image", "calibrate_from_image"]
 
@@ -80,18 +80,11 @@ class MarkerEstimator:
         why = validate_image(image)
         if why is not None:
             raise ValueError(why)
-        return [(b, self._orientation(image, b.x_px, b.y_px)) for b in self._detect_full(image)]
-
-    def _orientation(self, image: np.ndarray, x: float, y: float) -> float:
-        h, w = image.shape[:2]
-        r = self.radius_px
-        rect = clip_rect(x - r - 2, y - r - 2, x + r + 3, y + r + 3, w, h)
-        if rect is None:
-            return math.nan
-        hsv = cv2.cvtColor(image[rect[1]:rect[3], rect[0]:rect[2]], cv2.COLOR_BGR2HSV)
+        blobs = self._detect_full(image)
         v = self.vision
-        return marker_orientation(hsv, x - rect[0], y - rect[1], r, v.saturation_min,
-                                  v.value_min).angle_rad
+        angles = orient_markers(image, np.array([[b.x_px, b.y_px] for b in blobs]),
+                                self.radius_px, v.saturation_min, v.value_min)[0]
+        return list(zip(blobs, angles.tolist(), strict=True))
 
     def _detect_full(self, image: np.ndarray) -> list[Blob]:
         v = self.vision
@@ -119,26 +112,36 @@ class MarkerEstimator:
                                  cv2.cvtColor(crop, cv2.COLOR_BGR2HSV), r,
                                  v.saturation_min, v.value_min, (rect[0], rect[1]))
             return self._match(blobs, pred)
-        out: list[Blob] = []
-        for i in range(self.n_markers):
-            # Neighbours sit 3 r apart; the window reaches 2 r beyond the prediction, so the
-            # nearest blob to the prediction is this marker unless it moved > 1.5 r unpredicted.
-            half = 2.0 * r + 2.0
-            rect = clip_rect(pred[i, 0] - half, pred[i, 1] - half, pred[i, 0] + half,
-                             pred[i, 1] + half, w, h)
-            if rect is None:
-                return None
-            crop = image[rect[1]:rect[3], rect[0]:rect[2]]
-            hsv = cv2.cvtColor(crop, cv2.COLOR_BGR2HSV)
-            blobs = detect_contour(hsv, r, v.saturation_min, v.value_min, (rect[0], rect[1]))
-            if not blobs:
-                return None
-            d = [math.hypot(b.x_px - pred[i, 0], b.y_px - pred[i, 1]) for b in blobs]
-            best = int(np.argmin(d))
-            if d[best] > 1.5 * r:
-                return None
-            out.append(blobs[best])
-        return out
+        # Neighbours sit 3 r apart; the window reaches 2 r beyond the prediction, so the nearest
+        # blob to the prediction is this marker unless it moved > 1.5 r unpredicted. The m
+        # windows are stacked into one image (a blank row between them keeps their blobs
+        # apart) so that conversion, threshold and contours are one OpenCV call each.
+        half = int(math.ceil(2.0 * r)) + 2
+        size = 2 * half + 1
+        pitch = size + 1
+        corners = np.rint(pred).astype(int) - half
+        if (corners[:, 0] + size <= 0).any() or (corners[:, 1] + size <= 0).any() or \
+                (corners[:, 0] >= w).any() or (corners[:, 1] >= h).any():
+            return None
+        stack = np.zeros((self.n_markers * pitch, size, 3), np.uint8)
+        for i, (x0, y0) in enumerate(corners):
+            xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + size, w), min(y0 + size, h)
+            stack[i * pitch + ya - y0:i * pitch + yb - y0, xa - x0:xb - x0] = image[ya:yb, xa:xb]
+        hsv = cv2.cvtColor(stack, cv2.COLOR_BGR2HSV)
+        blobs = detect_contour(hsv, r, v.saturation_min, v.value_min)
+        best: list[Blob | None] = [None] * self.n_markers
+        best_d = np.full(self.n_markers, np.inf)
+        for b in blobs:
+            i = min(int(b.y_px // pitch), self.n_markers - 1)
+            x = b.x_px + corners[i, 0]
+            y = b.y_px - i * pitch + corners[i, 1]
+            d = math.hypot(x - pred[i, 0], y - pred[i, 1])
+            if d < best_d[i]:
+                best_d[i] = d
+                best[i] = Blob(x, y, b.radius_px)
+        if not np.all(best_d <= 1.5 * r):
+            return None
+        return [b for b in best if b is not None]
 
     def _match(self, blobs: list[Blob], pred: np.ndarray) -> list[Blob] | None:
         if len(blobs) < self.n_markers:
@@ -222,8 +225,9 @@ class MarkerEstimator:
             self.last_path = "full"
         idx = sorted(found)
         centres = np.array([[found[i].x_px, found[i].y_px] for i in idx]).reshape(-1, 2)
-        angles = np.array([self._orientation(image, x, y) for x, y in centres])
         v = self.vision
+        angles = orient_markers(image, centres, self.radius_px, v.saturation_min,
+                                v.value_min)[0]
         self._update_track(idx, centres)
         obs = tuple(
             MarkerObservation(float(c[0]), float(c[1]), float(a), float(found[i].radius_px), i)

@@ -19,7 +19,7 @@ import numpy as np
 
 from core.vision.markers import QUADRANT_HUE
 
-__all__ = ["Orientation", "marker_orientation", "HUE_TO_QUADRANT"]
+__all__ = ["Orientation", "marker_orientation", "orient_markers", "HUE_TO_QUADRANT"]
 
 
 def _hue_table() -> np.ndarray:
@@ -31,8 +31,8 @@ def _hue_table() -> np.ndarray:
 
 
 HUE_TO_QUADRANT = _hue_table()
-_LABEL_LUT = HUE_TO_QUADRANT  # cv2.LUT needs 256 entries; hue never exceeds 180
 _KERNEL = np.ones((3, 3), np.uint8)
+_CLASSES = np.arange(4, dtype=np.uint8)
 _OFFSETS = tuple(math.pi / 4 + k * math.pi / 2 for k in range(4))
 
 
@@ -51,71 +51,85 @@ class Orientation:
 
 def marker_orientation(hsv: np.ndarray, x_px: float, y_px: float, radius_px: float,
                        sat_min: int, val_min: int, outlier_rad: float = 0.35) -> Orientation:
-    """Orientation of the marker centred near (x_px, y_px) in ``hsv`` (H, W, 3) uint8.
+    """Orientation of one marker centred near (x_px, y_px) in an HSV (H, W, 3) uint8 image."""
+    a, spread, q = orient_markers(hsv, np.array([[x_px, y_px]]), radius_px, sat_min, val_min,
+                                  outlier_rad, is_hsv=True)
+    return Orientation(float(a[0]), float(spread[0]), int(q[0]))
 
-    (x, y) are in ``hsv``'s own pixel coordinates (a crop is fine).
+
+def _stack_crops(image: np.ndarray, corners: np.ndarray, size: int) -> np.ndarray:
+    """(k*size, size, 3) crops of ``image`` with top-left ``corners`` (k, 2); zeros (unusable:
+    value 0) where a crop leaves the image."""
+    h, w = image.shape[:2]
+    out = np.zeros((corners.shape[0] * size, size, 3), np.uint8)
+    for i, (x0, y0) in enumerate(corners):
+        xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + size, w), min(y0 + size, h)
+        if xb > xa and yb > ya:
+            out[i * size + ya - y0:i * size + yb - y0, xa - x0:xb - x0] = image[ya:yb, xa:xb]
+    return out
+
+
+def orient_markers(image: np.ndarray, centres_px: np.ndarray, radius_px: float, sat_min: int,
+                   val_min: int, outlier_rad: float = 0.35,
+                   is_hsv: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Orientations of k markers at once: (angles (k,) rad or NaN, spread (k,), quadrants (k,)).
+
+    ``image`` is BGR (or HSV with ``is_hsv``); ``centres_px`` (k, 2) in its pixel coordinates.
+    The k crops are stacked into one image so that the colour conversion, thresholds and
+    morphology are one OpenCV call each rather than k.
     """
-    h, w = hsv.shape[:2]
+    c = np.asarray(centres_px, dtype=float).reshape(-1, 2)
+    k = c.shape[0]
+    nan = np.full(k, np.nan)
+    if k == 0:
+        return nan, nan, np.zeros(0, int)
     rr = 0.92 * radius_px  # keep off the anti-aliased rim and the backbone behind it
-    x0, x1 = max(int(math.floor(x_px - rr)), 0), min(int(math.ceil(x_px + rr)) + 1, w)
-    y0, y1 = max(int(math.floor(y_px - rr)), 0), min(int(math.ceil(y_px + rr)) + 1, h)
-    if x1 - x0 < 3 or y1 - y0 < 3:
-        return Orientation(math.nan, math.nan, 0)
-    crop = hsv[y0:y1, x0:x1]
-    ph, pw = crop.shape[:2]
-    disc = np.zeros((ph, pw), np.uint8)
-    cv2.circle(disc, (int(round((x_px - x0) * 16)), int(round((y_px - y0) * 16))),
-               int(rr * 16), 255, -1, cv2.LINE_8, 4)
-    usable = cv2.bitwise_and(cv2.inRange(crop, (0, sat_min, val_min), (180, 255, 255)), disc)
-    label = cv2.LUT(np.ascontiguousarray(crop[..., 0]), _LABEL_LUT)
-    label[usable == 0] = 4
+    half = int(math.ceil(rr)) + 1
+    size = 2 * half + 1
+    corners = np.rint(c).astype(int) - half
+    stack = _stack_crops(image, corners, size)
+    hsv = stack if is_hsv else cv2.cvtColor(stack, cv2.COLOR_BGR2HSV)
+    usable = cv2.inRange(hsv, (0, sat_min, val_min), (180, 255, 255)) > 0
+    # Offsets of every stacked pixel from its own marker's centre.
+    off = c - corners  # centre within its crop
+    grid = np.arange(size, dtype=np.float32)
+    grid64 = grid.astype(np.float64)
+    dx = grid[None, None, :] - off[:, 0, None, None].astype(np.float32)
+    dy = grid[None, :, None] - off[:, 1, None, None].astype(np.float32)
+    inside = (dx * dx + dy * dy <= rr * rr).reshape(k * size, size)
+    label = cv2.LUT(np.ascontiguousarray(hsv[..., 0]), HUE_TO_QUADRANT)
+    label[~(usable & inside)] = 4
     # A pixel counts only if its 3x3 neighbourhood has one label: this drops the one-pixel
     # seams between quadrants, whose mixed colours take another quadrant's hue (red + green
     # mixes to yellow). A quarter disc erodes symmetrically about its bisector, so its
-    # centroid direction is kept.
+    # centroid direction is kept. Crop borders are outside every disc, so crops don't mix.
     pure = cv2.erode(label, _KERNEL) == cv2.dilate(label, _KERNEL)
-    lab = label[pure]
-    ys, xs = np.nonzero(pure)
-    counts = np.bincount(lab, minlength=5)
-    sx = np.bincount(lab, weights=xs, minlength=5)
-    sy = np.bincount(lab, weights=ys, minlength=5)
-    min_count = 0.15 * (math.pi * rr * rr / 4)
-    ok = [bool(counts[k] >= min_count) for k in range(4)]
-    if sum(ok) < 2:
-        return Orientation(math.nan, math.nan, sum(ok))
-    cent = [(sx[k] / counts[k] + x0 - x_px, sy[k] / counts[k] + y0 - y_px) if ok[k] else None
-            for k in range(4)]
-    if all(ok):
-        mx = sum(c[0] for c in cent) / 4
-        my = sum(c[1] for c in cent) / 4
-        cent = [(c[0] - mx, c[1] - my) for c in cent]
-    votes = [(math.atan2(c[0], c[1]) - _OFFSETS[k], float(counts[k]))
-             for k, c in enumerate(cent) if c is not None]
-    angle, kept = _robust_circular_mean(votes, outlier_rad)
-    if len(kept) < 2:
-        return Orientation(math.nan, math.nan, len(kept))
-    spread = max(abs(_wrap(v - angle)) for v in kept)
-    return Orientation(angle, spread, len(kept))
-
-
-def _wrap(a: float) -> float:
-    return math.remainder(a, 2 * math.pi)
-
-
-def _robust_circular_mean(votes: list[tuple[float, float]],
-                          outlier_rad: float) -> tuple[float, list[float]]:
-    """Weighted circular mean of (angle, weight) votes, retaken without votes beyond
-    ``outlier_rad`` (at most twice); returns it and the kept angles."""
-
-    def mean(vs: list[tuple[float, float]]) -> float:
-        return math.atan2(sum(w * math.sin(a) for a, w in vs), sum(w * math.cos(a) for a, w in vs))
-
-    kept = votes
-    angle = mean(kept)
+    lab = np.where(pure, label, 4).reshape(k, 1, size, size)
+    onehot = lab == _CLASSES[None, :, None, None]  # (k, 4, i, j)
+    along_x = onehot.sum(axis=2, dtype=np.int32)  # (k, 4, j)
+    along_y = onehot.sum(axis=3, dtype=np.int32)  # (k, 4, i)
+    counts = along_x.sum(axis=2).astype(float)
+    sx = along_x @ grid64 - counts * off[:, :1]
+    sy = along_y @ grid64 - counts * off[:, 1:]
+    ok = counts >= 0.15 * (math.pi * rr * rr / 4)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cx = np.where(ok, sx / counts, 0.0)
+        cy = np.where(ok, sy / counts, 0.0)
+    full = ok.all(axis=1)
+    cx[full] -= cx[full].mean(axis=1, keepdims=True)
+    cy[full] -= cy[full].mean(axis=1, keepdims=True)
+    votes = np.arctan2(cx, cy) - np.asarray(_OFFSETS)
+    z = np.exp(1j * votes)
+    weights = np.where(ok, counts, 0.0)
+    keep = ok.copy()
+    angle = np.angle(np.sum(weights * z, axis=1))
     for _ in range(2):
-        new = [(a, w) for a, w in votes if abs(_wrap(a - angle)) <= outlier_rad]
-        if len(new) < 2 or len(new) == len(kept):
-            break
-        kept = new
-        angle = mean(kept)
-    return angle, [a for a, _ in kept]
+        dev = np.abs(np.angle(z * np.exp(-1j * angle)[:, None]))
+        new = ok & (dev <= outlier_rad)
+        redo = new.sum(axis=1) >= 2
+        keep = np.where(redo[:, None], new, keep)
+        angle = np.angle(np.sum(np.where(keep, weights, 0.0) * z, axis=1))
+    dev = np.where(keep, np.abs(np.angle(z * np.exp(-1j * angle)[:, None])), 0.0)
+    nq = keep.sum(axis=1)
+    good = nq >= 2
+    return np.where(good, angle, np.nan), np.where(good, dev.max(axis=1), np.nan), nq
