@@ -1,15 +1,17 @@
 """Pressure board over a pseudo-terminal: SET+READ round trip and sustained command rate.
 
-    .venv/bin/python bench/bench_board.py [--pairs 3000] [--seconds 5]
+    .venv/bin/python bench/bench_board.py [--pairs 3000] [--seconds 5] [--port /dev/ttyACM0]
 
 The driver (pyserial) talks to the firmware emulator on a pty, so this measures the host side
 (framing, CRC, pyserial, the emulator thread), not the Uno: a pty has no baud rate. The line
-"wire budget" gives what 115200 baud allows for the same bytes on a real board.
+"wire budget" gives what 115200 baud allows for the same bytes on a real board. With ``--port``
+the same measurement runs against a real board (it is armed and commanded to at most 3 kPa).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import platform
 import statistics
 import sys
@@ -33,20 +35,26 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pairs", type=int, default=3000, help="SET+READ pairs to time")
     parser.add_argument("--seconds", type=float, default=5.0, help="sustained-rate run length")
+    parser.add_argument("--port", default="", help="a real board's port instead of the emulator")
     args = parser.parse_args()
 
     params = BoardParams(kind="serial", watchdog_s=0.5)
-    with PtyBoardEmulator(BoardEmulator(EmulatorConfig(seed=0))) as emu:
-        board = SerialBoard.open(emu.path, params, (30e3, 30e3))
+    with contextlib.ExitStack() as stack:
+        if args.port:
+            port = args.port
+        else:
+            port = stack.enter_context(PtyBoardEmulator(BoardEmulator(EmulatorConfig(seed=0)))).path
+        board = SerialBoard.open(port, params, (30e3, 30e3))
+        stack.callback(board.close)
         board.arm()
         for _ in range(200):  # warm up
             board.set_pressures((1000.0, 1000.0))
             board.read()
         rtt = []
         for i in range(args.pairs):
-            p = 1000.0 + (i % 20) * 1000.0
+            p = 100.0 * (i % 30)  # at most 3 kPa, also on a real arm
             t0 = time.perf_counter()
-            board.set_pressures((p, 30e3 - p))
+            board.set_pressures((p, 3000.0 - p))
             board.read()
             rtt.append(time.perf_counter() - t0)
         commands = 0
@@ -58,7 +66,7 @@ def main() -> int:
             commands += 2
         rate = commands / (time.perf_counter() - t0)
         counters = dict(board.counters)
-        board.close()
+        board.vent()
 
     set_bytes = len(proto.encode_frame(0x42, "SET 12.500 30.000"))
     set_reply = len(proto.encode_frame(0x42, "OK SET 12.500 30.000"))

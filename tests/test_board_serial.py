@@ -313,3 +313,26 @@ def test_open_board_builds_the_hardware_rigs_board(emu):
         board.close()
     with pytest.raises(ValueError, match="serial"):
         open_board(RigParams())
+
+
+def test_two_threads_share_the_board_without_mixing_replies(board):
+    import threading
+
+    board.arm()
+    errors = []
+
+    def reader():
+        try:
+            for _ in range(200):
+                board.read()
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    worker = threading.Thread(target=reader)
+    worker.start()
+    for i in range(200):
+        board.set_pressures((float(i), 0.0))
+    worker.join()
+    assert errors == []
+    assert board.counters["retries"] == 0 and board.counters["stale_replies"] == 0
+    assert board.read().setpoints_pa == (199.0, 0.0)

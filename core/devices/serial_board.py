@@ -15,7 +15,9 @@ until ``arm()``. The board vents on its own when the host goes quiet, so a dead 
 from __future__ import annotations
 
 import contextlib
+import functools
 import termios
+import threading
 import time
 from collections.abc import Callable, Iterable
 from typing import Protocol
@@ -50,8 +52,20 @@ def open_serial(port: str, params: BoardParams):  # -> serial.Serial
                          write_timeout=params.timeout_s)
 
 
+def _locked(method):
+    """One exchange at a time: the loop thread and, say, a status route may share the board."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with self._lock:
+            return method(self, *args, **kwargs)
+
+    return wrapper
+
+
 class SerialBoard:
-    """Two channels on the Arduino; see the module docstring for the failure model."""
+    """Two channels on the Arduino; see the module docstring for the failure model. Safe to
+    call from several threads (one exchange at a time)."""
 
     def __init__(self, transport: Transport, board_params: BoardParams,
                  max_pressures_pa: tuple[float, float], *,
@@ -68,6 +82,7 @@ class SerialBoard:
                 raise ValueError(
                     f"channel {i + 1}: max {self.max_pressures_pa[i]:.0f} Pa needs PWM "
                     f"{top_pwm:.1f} > 255 with this calibration; lower the max or recalibrate")
+        self._lock = threading.RLock()
         self._transport: Transport | None = transport
         self._reopen = reopen
         self._clock, self._sleep = clock, sleep
@@ -111,6 +126,7 @@ class SerialBoard:
 
     # -- PressureBoard ------------------------------------------------------------------------
 
+    @_locked
     def arm(self) -> None:
         """Clear any fault (reconnecting first if the link is down) and arm at zero pressure,
         with the board's watchdog set to ``board_params.watchdog_s``."""
@@ -121,6 +137,7 @@ class SerialBoard:
         self._armed = True
         self._fault = None
 
+    @_locked
     def set_pressures(self, pressures_pa: tuple[float, float]) -> None:
         values = check_setpoints(pressures_pa, self.max_pressures_pa)
         self._check_usable()
@@ -134,6 +151,7 @@ class SerialBoard:
         if self._fault is not None:  # latched by an unsolicited line while we waited
             raise BoardFault(self._fault)
 
+    @_locked
     def read(self) -> BoardReading:
         self._check_usable()
         words = self._command("READ")
@@ -151,6 +169,7 @@ class SerialBoard:
             self._armed = False
         return BoardReading(reply.setpoints_pa, reply.measured_pa, self._clock())
 
+    @_locked
     def vent(self) -> None:
         """Both channels to zero, disarmed. Raises BoardFault when the link is down (the board's
         own watchdog then vents it within ``watchdog_s``)."""
@@ -168,6 +187,7 @@ class SerialBoard:
         return BoardStatus(connected=self._link_ok, armed=self._armed and self._link_ok,
                            fault=self._fault, detail=detail)
 
+    @_locked
     def close(self) -> None:
         with contextlib.suppress(BoardFault):
             if self._link_ok and self._transport is not None:
@@ -179,6 +199,7 @@ class SerialBoard:
 
     # -- raw access for calibration (softarm board calibrate) ---------------------------------
 
+    @_locked
     def set_pwm(self, duty: tuple[int, int]) -> None:
         """Drive the regulators with raw PWM duties 0..255 (calibration only; armed; the board's
         overpressure trip still applies)."""
@@ -191,6 +212,7 @@ class SerialBoard:
 
     # -- link ---------------------------------------------------------------------------------
 
+    @_locked
     def reconnect(self, timeout_s: float | None = None) -> None:
         """Reopen the port with exponential backoff until it answers the handshake, or raise
         BoardFault after ``timeout_s`` (default ``board_params.reconnect_timeout_s``)."""
