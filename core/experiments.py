@@ -1,0 +1,253 @@
+"""The paper's experiments (section V) as functions of a rig, on the digital twin.
+
+1. posture convergence: targets are the shapes the plant settles at under a known pressure on one
+   muscle; each trial starts from rest at zero pressure with its own seed (sensor noise and small
+   parameter perturbations of the plant);
+2. the gain lower bound trade-off: convergence time, overshoot and failures against k_bar;
+3. shape replication: the pressure the controller settles at against the one that made the
+   target.
+
+The closed loop is ``core.loop.control_step`` against ``core.plant.Plant``. The state comes from
+the plant's theta at the markers plus noise (``state="truth"``) or from rendered camera frames
+through the marker estimator (``state="vision"``). No I/O here: the CLI writes the files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.controller import QPController
+from core.estimation import StateEstimate, truth_estimate
+from core.kinematics import theta_at
+from core.loop import Target, VelocityEstimator, control_step, target_from_pressures
+from core.params import ControllerParams, RigParams
+from core.plant import Plant
+from core.statics import StaticsSolver
+
+__all__ = [
+    "TrialSpec",
+    "TrialResult",
+    "run_trial",
+    "plant_target",
+    "perturb_rig",
+    "convergence_experiment",
+    "gain_sweep",
+    "replication",
+]
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """How one simulated trial runs."""
+
+    rate_hz: float = 30.0
+    duration_s: float = 15.0
+    delay_s: float = 0.0
+    noise_rad: float = 0.01
+    state: str = "truth"  # "truth" | "vision"
+    hold_s: float = 0.5
+    seed: int = 0
+    perturbation: float = 0.05  # relative std of the plant's E and muscle force per seed
+
+    def __post_init__(self) -> None:
+        if self.state not in ("truth", "vision"):
+            raise ValueError(f"state must be 'truth' or 'vision', got {self.state!r}")
+        for name in ("rate_hz", "duration_s", "hold_s"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive, got {v!r}")
+        for name in ("delay_s", "noise_rad", "perturbation"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be non-negative, got {v!r}")
+
+
+@dataclass
+class TrialResult:
+    """One trial's time series and summary (SI units)."""
+
+    seed: int
+    target: Target
+    t_s: np.ndarray
+    error: np.ndarray
+    command_pa: np.ndarray  # (k, 2)
+    measured_pa: np.ndarray  # (k, 2)
+    theta_final_markers_rad: np.ndarray
+    converged: bool
+    time_to_converge_s: float | None
+    final_error: float
+    overshoot_rad: float
+    final_pressures_pa: np.ndarray
+    faults: list[str] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        tp = self.target.pressures_pa
+        return {
+            "seed": self.seed,
+            "target_pressure_kpa": None if tp is None else [tp[0] / 1e3, tp[1] / 1e3],
+            "converged": self.converged,
+            "time_to_converge_s": self.time_to_converge_s,
+            "final_error": self.final_error,
+            "overshoot_rad": self.overshoot_rad,
+            "final_pressures_kpa": (self.final_pressures_pa / 1e3).round(4).tolist(),
+            "faults": len(self.faults),
+        }
+
+
+def perturb_rig(rig: RigParams, seed: int, relative_std: float) -> RigParams:
+    """The plant a seed draws: E and the muscles' force scaled by 1 + N(0, std) (clipped to
+    +-3 std). The controller keeps the nominal model, as on the real arm."""
+    if relative_std <= 0:
+        return rig
+    rng = np.random.default_rng([seed, 7919])
+    e_scale, f_scale = 1.0 + np.clip(rng.normal(0.0, relative_std, 2), -3 * relative_std,
+                                     3 * relative_std)
+    plant = dataclasses.replace(
+        rig.plant,
+        youngs_modulus_scale=rig.plant.youngs_modulus_scale * float(e_scale),
+        muscle_force_scale=rig.plant.muscle_force_scale * float(f_scale),
+    )
+    return rig.replace(plant=plant)
+
+
+def plant_target(rig: RigParams, pressures_pa) -> Target:
+    """The shape the nominal arm settles at under known pressures, as the paper recorded its
+    targets. The plant's equilibria are exactly the statics' (tests/test_plant.py), so the
+    statics gives it without simulating the settling."""
+    return target_from_pressures(StaticsSolver(rig), pressures_pa)
+
+
+def _tip_overshoot(theta_tip: np.ndarray, start: float, goal: float) -> float:
+    direction = np.sign(goal - start) or 1.0
+    return float(max(0.0, np.max((theta_tip - goal) * direction)))
+
+
+def _vision_source(rig: RigParams, plant: Plant, seed: int) -> Callable[[float], StateEstimate]:
+    from core.devices.camera import SimCamera
+    from core.vision.estimator import MarkerEstimator
+
+    cam_params = dataclasses.replace(rig.camera, seed=seed)
+    camera = SimCamera(rig.replace(camera=cam_params), lambda: (plant.theta.copy(), plant.time_s))
+    estimator = MarkerEstimator(rig)
+
+    def estimate(_t: float) -> StateEstimate:
+        frame = camera.grab(0.0)
+        if frame is None:
+            return StateEstimate.invalid("camera silent", 0, plant.time_s)
+        return estimator.estimate(frame)
+
+    return estimate
+
+
+def run_trial(rig: RigParams, target: Target, spec: TrialSpec,
+              controller: ControllerParams | None = None) -> TrialResult:
+    """One closed-loop trial from rest at zero pressure."""
+    config = controller or rig.controller
+    ctrl = QPController(rig, config)
+    plant = Plant(perturb_rig(rig, spec.seed, spec.perturbation))
+    rng = np.random.default_rng(spec.seed)
+    dt = 1.0 / spec.rate_hz
+    n_steps = int(round(spec.duration_s / dt))
+    delay_steps = int(round(spec.delay_s / dt))
+    if spec.state == "vision":
+        source = _vision_source(rig, plant, spec.seed)
+    else:
+        def source(t: float) -> StateEstimate:
+            return truth_estimate(plant.grid, plant.theta, t, rng, spec.noise_rad)
+    queue: deque[StateEstimate] = deque(maxlen=delay_steps + 1)
+    velocity = VelocityEstimator()
+    hold_steps = max(1, int(round(spec.hold_s / dt)))
+    ts, errs, cmds, meas, tips, faults = [], [], [], [], [], []
+    below = 0
+    converged_at: float | None = None
+    for k in range(n_steps):
+        t = k * dt
+        queue.append(source(t))
+        est = queue[0]
+        omega = velocity.update(est.theta_grid_rad, est.timestamp_s) if est.valid else None
+        out = control_step(ctrl, est, target, omega)
+        if out.fault:
+            faults.append(out.fault)
+        plant.step(dt, out.command_pa)
+        ts.append(t)
+        errs.append(out.error_norm)
+        cmds.append(out.command_pa)
+        meas.append(plant.regulator_pressures_pa)
+        tips.append(plant.theta[-1])
+        below = below + 1 if out.error_norm < config.stop_error else 0
+        if converged_at is None and below >= hold_steps:
+            converged_at = t - (hold_steps - 1) * dt
+    err = np.array(errs)
+    return TrialResult(
+        seed=spec.seed,
+        target=target,
+        t_s=np.array(ts),
+        error=err,
+        command_pa=np.array(cmds),
+        measured_pa=np.array(meas),
+        theta_final_markers_rad=theta_at(plant.grid, plant.theta),
+        converged=converged_at is not None and bool(err[-1] < config.stop_error),
+        time_to_converge_s=converged_at,
+        final_error=float(err[-1]),
+        overshoot_rad=_tip_overshoot(np.array(tips), 0.0, float(target.theta_grid_rad[-1])),
+        final_pressures_pa=np.array(cmds[-1]),
+        faults=faults,
+    )
+
+
+Progress = Callable[[int, int], None]
+
+
+def _noop(_done: int, _total: int) -> None:
+    pass
+
+
+def convergence_experiment(rig: RigParams, pressures_pa: list[float], trials: int,
+                           spec: TrialSpec, progress: Progress = _noop,
+                           controller: ControllerParams | None = None
+                           ) -> dict[float, list[TrialResult]]:
+    """Experiment 1: per pressure (on muscle 1), ``trials`` seeded trials."""
+    out: dict[float, list[TrialResult]] = {}
+    total, done = len(pressures_pa) * trials, 0
+    for p in pressures_pa:
+        target = plant_target(rig, (p, 0.0))
+        out[p] = []
+        for i in range(trials):
+            out[p].append(run_trial(rig, target, dataclasses.replace(spec, seed=spec.seed + i),
+                                    controller))
+            done += 1
+            progress(done, total)
+    return out
+
+
+def gain_sweep(rig: RigParams, lower_bounds: list[float], trials: int, spec: TrialSpec,
+               pressure_pa: float = 20e3, progress: Progress = _noop
+               ) -> dict[float, list[TrialResult]]:
+    """Experiment 2: the same targets for each gain lower bound k_bar."""
+    target = plant_target(rig, (pressure_pa, 0.0))
+    out: dict[float, list[TrialResult]] = {}
+    total, done = len(lower_bounds) * trials, 0
+    for kb in lower_bounds:
+        cfg = dataclasses.replace(rig.controller, gain_lower_bound=kb)
+        out[kb] = []
+        for i in range(trials):
+            out[kb].append(run_trial(rig, target, dataclasses.replace(spec, seed=spec.seed + i),
+                                     cfg))
+            done += 1
+            progress(done, total)
+    return out
+
+
+def replication(rig: RigParams, pressures_pa: list[float], spec: TrialSpec,
+                progress: Progress = _noop) -> list[TrialResult]:
+    """Experiment 3: one trial per known pressure; compare settled with known pressure."""
+    out = []
+    for i, p in enumerate(pressures_pa):
+        out.append(run_trial(rig, plant_target(rig, (p, 0.0)), spec))
+        progress(i + 1, len(pressures_pa))
+    return out
