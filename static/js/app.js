@@ -1,0 +1,287 @@
+// The operator's dashboard: wires the telemetry socket to the status bar, charts and panels.
+
+import { get, getToken, initToken, post, setToken } from "./api.js";
+import { LiveCharts } from "./charts.js";
+import { ControllerPanel, OpenLoopPanel, TargetPanel, TrialPanel } from "./controls.js";
+import { HistoryPanel } from "./history.js";
+import { Telemetry } from "./telemetry.js";
+import { $, fmtTime, num, showError, throttle } from "./ui.js";
+
+const state = {
+  snapshot: null,
+  connection: "offline",
+  health: null,
+  faultShown: false,
+  events: [],
+  consoleErrors: [],
+};
+// For the browser tests and for an operator poking at the console.
+window.softarm = state;
+
+const token = initToken();
+
+const charts = new LiveCharts({
+  error: $("#chart-error"),
+  pressure: $("#chart-pressure"),
+  theta: $("#chart-theta"),
+  residual: $("#chart-residual"),
+});
+state.charts = charts;
+
+const target = new TargetPanel($("#panel-target"), { getSnapshot: () => state.snapshot });
+const controller = new ControllerPanel($("#panel-controller"));
+const history = new HistoryPanel($("#panel-history"));
+const trial = new TrialPanel($("#panel-trial"), { target, onStarted: () => history.load() });
+const openLoop = new OpenLoopPanel($("#panel-openloop"));
+state.history = history;
+
+// ---------- status bar ----------
+
+function setConnection(status) {
+  state.connection = status;
+  const el = $("#sb-conn");
+  el.dataset.conn = status;
+  $("#sb-conn-text").textContent = status;
+}
+
+function setStatusBar(s) {
+  $("#sb-rig").textContent = s.rig || state.health?.rig || "—";
+  const pill = $("#sb-state");
+  pill.dataset.state = s.state;
+  pill.textContent = String(s.state).toUpperCase();
+  const loop = s.loop || {};
+  $("#sb-loop").textContent = `${num(loop.rate_hz, 1)} Hz${loop.missed ? ` · ${loop.missed} missed` : ""}`;
+  $("#sb-loop").classList.toggle("warn", !!loop.missed);
+  $("#sb-step").textContent = `${num(loop.step_p50_ms, 1)} / ${num(loop.step_p99_ms, 1)} ms`;
+  const err = $("#sb-error");
+  err.textContent = num(s.error_norm, 3);
+  err.classList.toggle("good", s.error_norm !== null && s.error_norm !== undefined && s.error_norm < s.stop_error);
+  $("#sb-markers").textContent = s.markers_found ?? "—";
+  const tr = s.trial;
+  const sbTrial = $("#sb-trial");
+  if (tr) {
+    sbTrial.innerHTML = "";
+    const name = document.createElement("span");
+    name.textContent = `#${tr.id} ${tr.name || ""} `;
+    const badge = document.createElement("span");
+    badge.className = "badge";
+    badge.dataset.status = tr.status;
+    badge.textContent = tr.status;
+    const el = document.createElement("span");
+    el.className = "mono";
+    el.textContent = ` ${num(tr.elapsed_s, 1)} s`;
+    sbTrial.append(name, badge, el);
+  } else {
+    sbTrial.textContent = "none";
+  }
+}
+
+// ---------- faults ----------
+
+function setFault(s) {
+  const latched = s.state === "fault" || s.state === "estop";
+  const banner = $("#fault-banner");
+  banner.hidden = !latched;
+  document.body.classList.toggle("faulted", latched);
+  if (!latched) { state.faultShown = false; return; }
+  state.faultShown = true;
+  $("#fault-title").textContent = s.state === "estop" ? "EMERGENCY STOP — vented" : "FAULT — vented";
+  $("#fault-reason").textContent = s.fault?.reason || (s.state === "estop" ? "e-stop pressed" : "unknown reason");
+  $("#fault-at").textContent = s.fault?.at ? `at ${fmtTime(s.fault.at)}` : "";
+}
+
+async function estop() {
+  const b = $("#estop");
+  b.classList.add("pressed");
+  try {
+    await post("/api/estop");
+  } catch (e) {
+    // Stay loud: an e-stop that did not reach the server must be obvious.
+    $("#fault-banner").hidden = false;
+    $("#fault-title").textContent = "E-STOP NOT DELIVERED";
+    $("#fault-reason").textContent = `${e.message} — vent the supply by hand`;
+  } finally {
+    setTimeout(() => b.classList.remove("pressed"), 300);
+  }
+}
+
+$("#estop").addEventListener("click", estop);
+// Capture phase so focus in a text field cannot swallow it.
+window.addEventListener("keydown", (e) => {
+  if (e.key === "Escape" && !e.repeat) { e.preventDefault(); estop(); }
+}, true);
+
+$("#fault-ack").addEventListener("click", async () => {
+  const msg = $("#fault-ack-msg");
+  msg.textContent = "";
+  try {
+    await post("/api/resume");
+  } catch (e) {
+    showError($("#fault-banner"), e, msg);
+  }
+});
+
+// ---------- events ----------
+
+function logEvent(ev) {
+  const li = document.createElement("li");
+  li.dataset.event = ev.event;
+  const when = new Date().toLocaleTimeString();
+  li.textContent = `${when}  ${ev.event.replace("_", " ")}${ev.trial_id !== undefined && ev.trial_id !== null ? ` #${ev.trial_id}` : ""}${ev.reason ? ` — ${ev.reason}` : ""}`;
+  const log = $("#event-log");
+  log.prepend(li);
+  while (log.children.length > 30) log.lastChild.remove();
+}
+
+const reloadHistory = throttle(() => history.load(), 500);
+
+// ---------- camera ----------
+
+class Camera {
+  constructor(img, overlay, info) {
+    this.img = img;
+    this.overlay = overlay;
+    this.info = info;
+    this.n = 0;
+    this.frames = 0;
+    this.rateT0 = performance.now();
+    img.addEventListener("load", () => {
+      this.overlay.hidden = true;
+      this.frames += 1;
+      this.schedule(100);
+    });
+    img.addEventListener("error", () => {
+      this.overlay.hidden = false;
+      this.overlay.textContent = "no camera frame";
+      this.schedule(1000);
+    });
+    setInterval(() => {
+      const dt = (performance.now() - this.rateT0) / 1000;
+      this.info.textContent = `${num(this.frames / dt, 1)} fps shown`;
+      this.frames = 0;
+      this.rateT0 = performance.now();
+    }, 2000);
+  }
+  // The next frame is asked for only once the last one arrived, so a slow link never piles requests.
+  schedule(ms) {
+    clearTimeout(this.timer);
+    this.timer = setTimeout(() => this.next(), ms);
+  }
+  next() {
+    if (document.hidden) { this.schedule(500); return; }
+    this.n += 1;
+    this.img.src = `/api/camera.jpg?token=${encodeURIComponent(getToken())}&n=${this.n}`;
+  }
+}
+
+// ---------- viser ----------
+
+function viserUrl() {
+  const h = state.health || {};
+  if (h.viser_url) {
+    try {
+      const u = new URL(h.viser_url, window.location.href);
+      // A server bound to 0.0.0.0 reports that; the browser must use the host it reached us at.
+      if (u.hostname === "0.0.0.0" || u.hostname === "::") u.hostname = window.location.hostname;
+      return u.toString();
+    } catch { /* fall through */ }
+  }
+  const port = h.viser_port || 8080;
+  return `${window.location.protocol}//${window.location.hostname}:${port}/`;
+}
+
+// A cross-origin iframe cannot tell us it failed, so probe the viser server first (opaque no-cors
+// fetch: it resolves when something answers and rejects when nothing listens).
+async function loadViser() {
+  const url = viserUrl();
+  const frame = $("#viser");
+  const overlay = $("#viser-overlay");
+  $("#viser-link").href = url;
+  try {
+    await fetch(url, { mode: "no-cors", cache: "no-store" });
+  } catch {
+    overlay.textContent = `3D view not reachable at ${url} — retrying`;
+    overlay.hidden = false;
+    clearTimeout(loadViser.retry);
+    loadViser.retry = setTimeout(loadViser, 3000);
+    return;
+  }
+  frame.src = url;
+  overlay.hidden = true;
+}
+
+// ---------- start ----------
+
+async function loadHealth() {
+  try {
+    state.health = await get("/api/health");
+    $("#sb-rig").textContent = state.health.rig || "—";
+    return true;
+  } catch {
+    return false;
+  }
+}
+
+let telemetry = null;
+let lastPreviewDraw = 0;
+
+function startTelemetry() {
+  telemetry = new Telemetry({
+    token: getToken(),
+    onStatus: async (status, detail) => {
+      setConnection(status);
+      if (status === "unauthorized") $("#token-prompt").hidden = false;
+      if (status === "connected") {
+        $("#token-prompt").hidden = true;
+        // (Re)connected: the server may have restarted, so reread what it owns and bring viser back.
+        await loadHealth();
+        controller.load();
+        controller.loadRanges();
+        target.loadNamed();
+        history.load();
+        if (detail && detail.reconnected) loadViser();
+      }
+      if (status === "reconnecting" || status === "offline") $("#viser-overlay").hidden = false;
+    },
+    onSnapshot: (s) => {
+      state.snapshot = s;
+      charts.push(s);
+      setStatusBar(s);
+      setFault(s);
+      trial.update(s);
+      openLoop.update(s);
+      const now = performance.now();
+      if (now - lastPreviewDraw > 200) { target.drawPreview(); lastPreviewDraw = now; }
+    },
+    onEvent: (ev) => {
+      state.events.push(ev);
+      logEvent(ev);
+      if (ev.event.startsWith("trial_") || ev.event === "estop" || ev.event === "fault") reloadHistory();
+    },
+  });
+  telemetry.connect();
+}
+
+$("#token-save").addEventListener("click", () => {
+  const v = $("#token-input").value.trim();
+  if (!v) return;
+  setToken(v);
+  if (telemetry) telemetry.close();
+  startTelemetry();
+  camera.schedule(0);
+});
+
+const camera = new Camera($("#camera"), $("#cam-overlay"), $("#cam-info"));
+
+(async () => {
+  await loadHealth();
+  loadViser();
+  target.refreshPreview();
+  if (!token) {
+    $("#token-prompt").hidden = false;
+    setConnection("no token");
+    return;
+  }
+  startTelemetry();
+  camera.schedule(0);
+})();

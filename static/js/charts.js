@@ -1,0 +1,194 @@
+// Live uPlot charts fed by the telemetry snapshots: a 60 s window, redrawn at most at 30 Hz.
+
+/* global uPlot */
+
+export const COLORS = {
+  error: "#1f5fbf",
+  stop: "#c62828",
+  m1: "#1f77b4",
+  m2: "#d9711c",
+  estimate: "#1f5fbf",
+  target: "#d9711c",
+  residual: "#6a3d9a",
+  grid: "rgba(0,0,0,0.07)",
+  axis: "#4a5563",
+};
+
+const WINDOW_S = 60;
+const FRAME_MS = 1000 / 30;
+
+function axis(label, extra = {}) {
+  return {
+    label,
+    stroke: COLORS.axis,
+    grid: { stroke: COLORS.grid, width: 1 },
+    ticks: { stroke: COLORS.grid, width: 1 },
+    font: "11px system-ui, sans-serif",
+    labelFont: "11px system-ui, sans-serif",
+    size: 42,
+    labelSize: 16,
+    ...extra,
+  };
+}
+
+// A chart that follows its container's width (and the CSS height of the container).
+export function makeChart(el, opts, data) {
+  const size = () => ({ width: Math.max(200, el.clientWidth), height: Math.max(120, el.clientHeight || 170) });
+  const chart = new uPlot({ ...size(), ...opts }, data, el);
+  new ResizeObserver(() => chart.setSize(size())).observe(el);
+  return chart;
+}
+
+// Columnar buffer of the last WINDOW_S seconds.
+class Window {
+  constructor(nSeries) {
+    this.t = [];
+    this.cols = Array.from({ length: nSeries }, () => []);
+  }
+  push(t, values) {
+    if (this.t.length && t < this.t[this.t.length - 1]) this.clear(); // server restarted: time went back
+    this.t.push(t);
+    values.forEach((v, i) => this.cols[i].push(v === undefined ? null : v));
+    let drop = 0;
+    while (drop < this.t.length && this.t[drop] < t - WINDOW_S) drop++;
+    if (drop > 0) {
+      this.t.splice(0, drop);
+      this.cols.forEach((c) => c.splice(0, drop));
+    }
+  }
+  clear() {
+    this.t.length = 0;
+    this.cols.forEach((c) => { c.length = 0; });
+  }
+  // x relative to the newest sample, so the axis reads −60 … 0 s and its ticks do not crawl.
+  data() {
+    const last = this.t.length ? this.t[this.t.length - 1] : 0;
+    return [this.t.map((t) => t - last), ...this.cols];
+  }
+}
+
+const xScale = { time: false, range: () => [-WINDOW_S, 0] };
+const xAxis = axis("t − now [s]");
+const cursor = { drag: { x: false, y: false }, points: { size: 5 } };
+// Live values in the legend would flicker at 30 Hz; the status bar carries the numbers.
+const legend = { live: false };
+
+export class LiveCharts {
+  constructor(els) {
+    this.errorWin = new Window(2);
+    this.pressureWin = new Window(4);
+    this.residualWin = new Window(1);
+    this.latestTheta = { estimate: new Array(10).fill(null), target: new Array(10).fill(null) };
+    this.dirty = false;
+    this.lastDraw = 0;
+    this.lastSnapshot = null;
+
+    this.error = makeChart(els.error, {
+      scales: { x: xScale, y: { range: (u, min, max) => [0, Math.max(0.3, (max || 0) * 1.1)] } },
+      axes: [xAxis, axis("rad")],
+      cursor,
+      legend,
+      series: [
+        { label: "t" },
+        { label: "‖e‖", stroke: COLORS.error, width: 1.75, value: fmt(3) },
+        { label: "stop", stroke: COLORS.stop, width: 1.25, dash: [6, 4], value: fmt(3) },
+      ],
+    }, this.errorWin.data());
+
+    this.pressure = makeChart(els.pressure, {
+      scales: { x: xScale, y: { range: (u, min, max) => [0, Math.max(5, (max || 0) * 1.1)] } },
+      axes: [xAxis, axis("kPa")],
+      cursor,
+      legend,
+      series: [
+        { label: "t" },
+        { label: "P1 meas", stroke: COLORS.m1, width: 1.75, value: fmt(2) },
+        { label: "P1 cmd", stroke: COLORS.m1, width: 1, dash: [5, 4], value: fmt(2) },
+        { label: "P2 meas", stroke: COLORS.m2, width: 1.75, value: fmt(2) },
+        { label: "P2 cmd", stroke: COLORS.m2, width: 1, dash: [5, 4], value: fmt(2) },
+      ],
+    }, this.pressureWin.data());
+
+    this.theta = makeChart(els.theta, {
+      scales: {
+        x: { time: false, range: [0.5, 10.5] },
+        y: { range: (u, min, max) => symmetricRange(min, max) },
+      },
+      axes: [axis("marker", { values: (u, s) => s.map((v) => (Number.isInteger(v) ? v : "")) }), axis("rad")],
+      cursor,
+      legend,
+      series: [
+        { label: "marker" },
+        { label: "estimate", stroke: COLORS.estimate, width: 2, points: { show: true, size: 7, fill: COLORS.estimate }, value: fmt(3) },
+        { label: "target", stroke: COLORS.target, width: 1.5, dash: [6, 4], points: { show: true, size: 7, fill: "#fff" }, value: fmt(3) },
+      ],
+    }, this.thetaData());
+
+    this.residual = makeChart(els.residual, {
+      scales: { x: xScale, y: { range: (u, min, max) => [0, Math.max(1e-3, (max || 0) * 1.15)] } },
+      axes: [xAxis, axis("", { size: 50 })],
+      cursor,
+      legend,
+      series: [{ label: "t" }, { label: "residual", stroke: COLORS.residual, width: 1.5, value: fmt(4) }],
+    }, this.residualWin.data());
+
+    const tick = (now) => {
+      if (this.dirty && now - this.lastDraw >= FRAME_MS - 2) {
+        this.draw();
+        this.lastDraw = now;
+      }
+      requestAnimationFrame(tick);
+    };
+    requestAnimationFrame(tick);
+  }
+
+  thetaData() {
+    return [[1, 2, 3, 4, 5, 6, 7, 8, 9, 10], this.latestTheta.estimate, this.latestTheta.target];
+  }
+
+  push(s) {
+    this.lastSnapshot = s;
+    const t = s.t;
+    this.errorWin.push(t, [s.error_norm, s.error_norm === null || s.error_norm === undefined ? null : s.stop_error]);
+    const c = s.command_kpa || [null, null];
+    const m = s.measured_kpa || [null, null];
+    this.pressureWin.push(t, [m[0], c[0], m[1], c[1]]);
+    this.residualWin.push(t, [s.residual]);
+    this.latestTheta = {
+      estimate: padTen(s.theta_markers_rad),
+      target: padTen(s.target_markers_rad),
+    };
+    this.dirty = true;
+  }
+
+  draw() {
+    this.dirty = false;
+    this.error.setData(this.errorWin.data());
+    this.pressure.setData(this.pressureWin.data());
+    this.residual.setData(this.residualWin.data());
+    this.theta.setData(this.thetaData());
+  }
+
+  // What the error chart currently plots, for tests and the status bar.
+  plotted() {
+    const d = this.errorWin.data();
+    return { n: d[0].length, error: d[1].slice(-1)[0] ?? null, stop: d[2].slice(-1)[0] ?? null, min: Math.min(...d[1].filter((v) => v !== null)) };
+  }
+}
+
+function padTen(a) {
+  if (!Array.isArray(a)) return new Array(10).fill(null);
+  return Array.from({ length: 10 }, (_, i) => (a[i] === undefined ? null : a[i]));
+}
+
+function symmetricRange(min, max) {
+  if (min === null || max === null || !isFinite(min) || !isFinite(max)) return [-1, 1];
+  const lo = Math.min(min, 0);
+  const hi = Math.max(max, 0);
+  const pad = Math.max(0.1, (hi - lo) * 0.1);
+  return [lo - pad, hi + pad];
+}
+
+export function fmt(digits) {
+  return (u, v) => (v === null || v === undefined ? "—" : v.toFixed(digits));
+}

@@ -1,0 +1,364 @@
+// Target, controller, trial and open-loop panels.
+
+import { get, post, put } from "./api.js";
+import { $, $$, clearMessages, debounce, num, parseField, showError, showOk, throttle } from "./ui.js";
+
+// ---------- target ----------
+
+export class TargetPanel {
+  constructor(root, { getSnapshot }) {
+    this.root = root;
+    this.getSnapshot = getSnapshot;
+    this.tab = "pressure";
+    this.previewPoints = null;
+    this.canvas = $("#shape-preview", root);
+
+    const grid = $("#marker-grid", root);
+    for (let i = 0; i < 10; i++) {
+      const label = document.createElement("label");
+      label.innerHTML = `θ<sub>${i + 1}</sub><input type="text" inputmode="decimal" data-marker="${i}" value="0.000">`;
+      grid.appendChild(label);
+    }
+
+    $$(".tab", root).forEach((b) => b.addEventListener("click", () => this.selectTab(b.dataset.tab)));
+    const refresh = debounce(() => this.refreshPreview(), 150);
+    ["#tp-p1", "#tp-p2"].forEach((s) => $(s, root).addEventListener("input", refresh));
+    $("#target-set", root).addEventListener("click", () => this.apply());
+    $("#target-save", root).addEventListener("click", () => this.save());
+    $("#target-pick", root).addEventListener("change", (e) => this.pick(e.target.value));
+    $("#markers-from-current", root).addEventListener("click", () => this.fillMarkers(this.getSnapshot()?.theta_markers_rad));
+    $("#markers-from-target", root).addEventListener("click", () => this.fillMarkers(this.getSnapshot()?.target_markers_rad));
+    this.named = [];
+  }
+
+  selectTab(tab) {
+    this.tab = tab;
+    $$(".tab", this.root).forEach((b) => b.classList.toggle("active", b.dataset.tab === tab));
+    $$(".tab-body", this.root).forEach((b) => { b.hidden = b.dataset.tabBody !== tab; });
+    document.dispatchEvent(new CustomEvent("target-form-changed"));
+  }
+
+  // The target as the API's one-of form, from whichever tab is showing.
+  form() {
+    if (this.tab === "pressure") return { from_pressure_kpa: [parseField($("#tp-p1", this.root).value), parseField($("#tp-p2", this.root).value)] };
+    if (this.tab === "markers") return { theta_markers_rad: $$("[data-marker]", this.root).map((el) => parseField(el.value)) };
+    return { capture: true };
+  }
+
+  describe() {
+    const f = this.form();
+    if (f.from_pressure_kpa) return `static shape at ${f.from_pressure_kpa.map((p) => num(p, 1)).join(" / ")} kPa`;
+    if (f.theta_markers_rad) return "the 10 marker angles in the Target panel";
+    return "the current shape (capture)";
+  }
+
+  fillMarkers(values) {
+    if (!Array.isArray(values)) return;
+    $$("[data-marker]", this.root).forEach((el, i) => { el.value = num(values[i], 3); });
+  }
+
+  async apply() {
+    clearMessages(this.root);
+    const msg = $("#target-msg", this.root);
+    try {
+      const res = await put("/api/target", this.form());
+      showOk(msg, "target set");
+      $("#target-summary", this.root).textContent = this.describe();
+      if (res && Array.isArray(res.theta_markers_rad)) this.fillMarkers(res.theta_markers_rad);
+    } catch (e) {
+      showError(this.root, e, msg);
+    }
+  }
+
+  async save() {
+    clearMessages(this.root);
+    const msg = $("#target-save-msg", this.root);
+    const name = $("#target-name", this.root).value.trim();
+    try {
+      await post("/api/targets", { name, ...this.form() });
+      showOk(msg, `saved "${name}"`);
+      await this.loadNamed(name);
+    } catch (e) {
+      showError(this.root, e, msg);
+    }
+  }
+
+  async loadNamed(select) {
+    try {
+      const list = await get("/api/targets");
+      this.named = Array.isArray(list) ? list : list.items || [];
+    } catch {
+      return;
+    }
+    const sel = $("#target-pick", this.root);
+    sel.innerHTML = '<option value="">saved targets…</option>';
+    for (const t of this.named) {
+      const o = document.createElement("option");
+      o.value = String(t.id);
+      o.textContent = t.name;
+      if (select && t.name === select) o.selected = true;
+      sel.appendChild(o);
+    }
+  }
+
+  pick(id) {
+    const t = this.named.find((x) => String(x.id) === id);
+    if (!t) return;
+    this.fillMarkers(t.theta_markers_rad);
+    $("#target-name", this.root).value = t.name;
+    this.selectTab("markers");
+  }
+
+  async refreshPreview() {
+    const p1 = Number($("#tp-p1", this.root).value);
+    const p2 = Number($("#tp-p2", this.root).value);
+    const tip = $("#preview-tip", this.root);
+    if (!Number.isFinite(p1) || !Number.isFinite(p2)) return;
+    try {
+      const shape = await get(`/api/shape?p1_kpa=${p1}&p2_kpa=${p2}`);
+      this.previewPoints = shape.points_m;
+      const t = shape.tip_m || (shape.points_m && shape.points_m[shape.points_m.length - 1]);
+      tip.textContent = t ? `tip y ${num(t[0] * 100, 1)} cm, z ${num(t[1] * 100, 1)} cm` : "";
+      $(".field-msg[data-field=from_pressure_kpa]", this.root).textContent = "";
+    } catch (e) {
+      this.previewPoints = null;
+      tip.textContent = "";
+      showError(this.root, e, $(".field-msg[data-field=from_pressure_kpa]", this.root));
+    }
+    this.drawPreview();
+  }
+
+  // Rod frame: y to the right, z down, clamp at the top centre.
+  drawPreview() {
+    const c = this.canvas;
+    const ctx = c.getContext("2d");
+    const dpr = window.devicePixelRatio || 1;
+    const w = c.clientWidth || 220;
+    const h = c.clientHeight || 200;
+    if (c.width !== w * dpr) { c.width = w * dpr; c.height = h * dpr; }
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    ctx.clearRect(0, 0, w, h);
+    const L = 0.32;
+    const scale = Math.min(w / (2 * L), (h - 14) / L);
+    const ox = w / 2;
+    const oy = 10;
+    const toPx = ([y, z]) => [ox + y * scale, oy + z * scale];
+
+    ctx.strokeStyle = "#e3e7ec";
+    ctx.lineWidth = 1;
+    ctx.beginPath();
+    for (let cm = -30; cm <= 30; cm += 10) { const [x] = toPx([cm / 100, 0]); ctx.moveTo(x, oy); ctx.lineTo(x, h); }
+    for (let cm = 10; cm <= 30; cm += 10) { const [, y] = toPx([0, cm / 100]); ctx.moveTo(0, y); ctx.lineTo(w, y); }
+    ctx.stroke();
+
+    ctx.fillStyle = "#4a5563";
+    ctx.fillRect(ox - 22, oy - 8, 44, 8);
+
+    const line = (pts, color, width, dash) => {
+      if (!Array.isArray(pts) || pts.length < 2) return;
+      ctx.strokeStyle = color;
+      ctx.lineWidth = width;
+      ctx.setLineDash(dash || []);
+      ctx.beginPath();
+      pts.forEach((p, i) => { const [x, y] = toPx(p); if (i) ctx.lineTo(x, y); else ctx.moveTo(x, y); });
+      ctx.stroke();
+      ctx.setLineDash([]);
+      const [tx, ty] = toPx(pts[pts.length - 1]);
+      ctx.fillStyle = color;
+      ctx.beginPath();
+      ctx.arc(tx, ty, 3, 0, 2 * Math.PI);
+      ctx.fill();
+    };
+    const snap = this.getSnapshot();
+    line(snap && snap.points_m, "#1f5fbf", 2.5);
+    line(this.previewPoints, "#d9711c", 2, [6, 4]);
+  }
+}
+
+// ---------- controller ----------
+
+const CONTROLLER_FIELDS = ["gain_lower_bound", "p_max_kpa", "stop_error"];
+
+export class ControllerPanel {
+  constructor(root) {
+    this.root = root;
+    this.form = $("#ctl-form", root);
+    this.form.addEventListener("submit", (e) => { e.preventDefault(); this.apply(); });
+    $("#ctl-reload", root).addEventListener("click", () => this.load());
+    this.current = null;
+  }
+
+  async load() {
+    try {
+      this.current = await get("/api/controller");
+      this.fill(this.current);
+      $("#ctl-status", this.root).textContent = this.summary(this.current);
+    } catch (e) {
+      showError(this.root, e, $("#ctl-msg", this.root));
+    }
+  }
+
+  fill(c) {
+    $("#ctl-mode", this.root).value = c.mode;
+    $("#ctl-gain", this.root).value = c.gain_lower_bound !== undefined ? Number(c.gain_lower_bound).toExponential(2).replace("e+", "e") : "";
+    $("#ctl-pmax", this.root).value = c.p_max_kpa ?? "";
+    $("#ctl-stop", this.root).value = c.stop_error ?? "";
+  }
+
+  summary(c) {
+    return `${String(c.mode).toUpperCase()} · k̄ ${Number(c.gain_lower_bound).toExponential(0)} · stop ${c.stop_error}`;
+  }
+
+  async apply() {
+    clearMessages(this.root);
+    const body = { ...(this.current || {}), mode: $("#ctl-mode", this.root).value };
+    body.gain_lower_bound = parseField($("#ctl-gain", this.root).value);
+    body.p_max_kpa = parseField($("#ctl-pmax", this.root).value);
+    body.stop_error = parseField($("#ctl-stop", this.root).value);
+    try {
+      this.current = await put("/api/controller", body);
+      if (!this.current || typeof this.current !== "object") this.current = body;
+      this.fill(this.current);
+      $("#ctl-status", this.root).textContent = this.summary(this.current);
+      showOk($("#ctl-msg", this.root), "applied");
+    } catch (e) {
+      showError(this.root, e, $("#ctl-msg", this.root));
+    }
+  }
+
+  // The ranges the server enforces, read from its own OpenAPI schema so the page cannot drift.
+  async loadRanges() {
+    let spec;
+    try { spec = await get("/openapi.json"); } catch { return; }
+    const op = spec?.paths?.["/api/controller"]?.put;
+    let schema = op?.requestBody?.content?.["application/json"]?.schema;
+    const deref = (s) => {
+      if (s && s.$ref) return spec.components?.schemas?.[s.$ref.split("/").pop()];
+      if (s && Array.isArray(s.anyOf)) return deref(s.anyOf.find((x) => x.type !== "null")) || s;
+      if (s && Array.isArray(s.allOf) && s.allOf.length === 1) return deref(s.allOf[0]);
+      return s;
+    };
+    schema = deref(schema);
+    if (!schema || !schema.properties) return;
+    for (const f of CONTROLLER_FIELDS) {
+      const p = deref(schema.properties[f]);
+      const el = $(`.range[data-range="${f}"]`, this.root);
+      if (!p || !el) continue;
+      const lo = p.exclusiveMinimum !== undefined ? `(${p.exclusiveMinimum}` : p.minimum !== undefined ? `[${p.minimum}` : "(−∞";
+      const hi = p.exclusiveMaximum !== undefined ? `${p.exclusiveMaximum})` : p.maximum !== undefined ? `${p.maximum}]` : "∞)";
+      el.textContent = `${lo}, ${hi}`;
+      const input = this.form.querySelector(`[name="${f}"]`);
+      if (input) input.title = `allowed ${lo}, ${hi}`;
+    }
+  }
+}
+
+// ---------- trial ----------
+
+export class TrialPanel {
+  constructor(root, { target, onStarted }) {
+    this.root = root;
+    this.target = target;
+    this.onStarted = onStarted;
+    this.running = null;
+    $("#trial-start", root).addEventListener("click", () => this.start());
+    $("#trial-stop", root).addEventListener("click", () => this.stop());
+    const describe = () => { $("#trial-target", root).textContent = this.target.describe(); };
+    document.addEventListener("target-form-changed", describe);
+    ["#tp-p1", "#tp-p2"].forEach((s) => $(s).addEventListener("input", describe));
+    describe();
+  }
+
+  async start() {
+    clearMessages(this.root);
+    const msg = $("#trial-msg", this.root);
+    const body = {
+      name: $("#trial-name", this.root).value.trim(),
+      target: this.target.form(),
+      timeout_s: parseField($("#trial-timeout", this.root).value),
+    };
+    try {
+      const res = await post("/api/trials", body);
+      showOk(msg, `trial #${res.id} started`);
+      this.onStarted(res.id);
+    } catch (e) {
+      showError(this.root, e, msg);
+    }
+  }
+
+  async stop() {
+    if (!this.running) return;
+    const msg = $("#trial-msg", this.root);
+    try {
+      await post(`/api/trials/${this.running.id}/stop`);
+      showOk(msg, `trial #${this.running.id} stopped`);
+    } catch (e) {
+      showError(this.root, e, msg);
+    }
+  }
+
+  update(snap) {
+    const tr = snap.trial && (!snap.trial.status || snap.trial.status === "running") ? snap.trial : null;
+    this.running = tr;
+    $("#trial-start", this.root).disabled = !!tr || snap.state === "fault" || snap.state === "estop";
+    $("#trial-stop", this.root).disabled = !tr;
+    $("#trial-state", this.root).textContent = tr ? `#${tr.id} running` : snap.state;
+    $("#trial-elapsed", this.root).textContent = tr ? `${tr.name || "trial"} · ${num(tr.elapsed_s, 1)} s · ‖e‖ ${num(snap.error_norm, 3)}` : "";
+  }
+}
+
+// ---------- open loop ----------
+
+export class OpenLoopPanel {
+  constructor(root) {
+    this.root = root;
+    this.sliders = [$("#ol-p1", root), $("#ol-p2", root)];
+    this.outs = [$("#ol-p1-out", root), $("#ol-p2-out", root)];
+    this.touchedAt = 0;
+    this.enabled = true;
+    const send = throttle(() => this.send(), 120);
+    this.sliders.forEach((s, i) => {
+      s.addEventListener("input", () => {
+        this.touchedAt = performance.now();
+        this.outs[i].textContent = Number(s.value).toFixed(1);
+        send();
+      });
+    });
+    $("#ol-vent", root).addEventListener("click", () => {
+      this.sliders.forEach((s, i) => { s.value = 0; this.outs[i].textContent = "0.0"; });
+      this.touchedAt = performance.now();
+      this.send();
+    });
+  }
+
+  async send() {
+    const msg = $("#ol-msg", this.root);
+    msg.textContent = "";
+    msg.classList.remove("ok");
+    try {
+      await post("/api/pressure", { pressure_kpa: this.sliders.map((s) => Number(s.value)) });
+    } catch (e) {
+      showError(this.root, e, msg);
+    }
+  }
+
+  setMax(kpa) {
+    this.sliders.forEach((s) => { s.max = String(kpa); });
+  }
+
+  update(snap) {
+    const busy = snap.state === "running" || (snap.trial && snap.trial.status === "running");
+    const latched = snap.state === "fault" || snap.state === "estop";
+    const enabled = !busy && !latched;
+    this.sliders.forEach((s) => { s.disabled = !enabled; });
+    $("#ol-vent", this.root).disabled = !enabled;
+    $("#ol-state", this.root).textContent = busy ? "disabled: trial running" : latched ? "disabled: fault latched" : "enabled";
+    // Follow the commanded pressures unless the operator is dragging (or just let go).
+    if (performance.now() - this.touchedAt > 1500 && Array.isArray(snap.command_kpa)) {
+      this.sliders.forEach((s, i) => {
+        s.value = snap.command_kpa[i];
+        this.outs[i].textContent = num(snap.command_kpa[i], 1);
+      });
+    }
+  }
+}

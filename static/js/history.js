@@ -1,0 +1,240 @@
+// Trial history: filtered, paged table; one trial's curves; several overlaid with mean ± 1 std.
+
+import { download, get } from "./api.js";
+import { COLORS, fmt, makeChart } from "./charts.js";
+import { $, fmtTime, num, showError } from "./ui.js";
+
+const PAGE = 10;
+const PALETTE = ["#1f77b4", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f", "#d62728", "#ff7f0e"];
+
+// Sample keys as the server writes them, with the obvious alternatives.
+const sT = (s) => s.t ?? s.t_s ?? s.time_s ?? s.elapsed_s;
+const sErr = (s) => s.error_norm ?? s.error;
+const sPair = (s, k) => s[k] ?? s[k.replace("_kpa", "")] ?? [null, null];
+
+export class HistoryPanel {
+  constructor(root) {
+    this.root = root;
+    this.offset = 0;
+    this.selected = new Set();
+    this.rows = [];
+    this.total = null;
+    this.detail = null;
+    this.detailP = null;
+    this.openId = null;
+
+    $("#hist-filters", root).addEventListener("submit", (e) => { e.preventDefault(); this.offset = 0; this.load(); });
+    $("#hf-status", root).addEventListener("change", () => { this.offset = 0; this.load(); });
+    $("#hist-prev", root).addEventListener("click", () => { this.offset = Math.max(0, this.offset - PAGE); this.load(); });
+    $("#hist-next", root).addEventListener("click", () => { this.offset += PAGE; this.load(); });
+    $("#hist-overlay", root).addEventListener("click", () => this.overlay([...this.selected]));
+    $("#hist-all", root).addEventListener("change", (e) => {
+      for (const r of this.rows) { if (e.target.checked) this.selected.add(r.id); else this.selected.delete(r.id); }
+      this.render();
+    });
+  }
+
+  query() {
+    const q = new URLSearchParams({ limit: String(PAGE), offset: String(this.offset) });
+    const status = $("#hf-status", this.root).value;
+    const name = $("#hf-name", this.root).value.trim();
+    const since = $("#hf-since", this.root).value;
+    if (status) q.set("status", status);
+    if (name) q.set("name", name);
+    if (since) q.set("since", new Date(`${since}T00:00:00`).toISOString());
+    return q.toString();
+  }
+
+  async load() {
+    const msg = $("#hist-msg", this.root);
+    try {
+      const res = await get(`/api/trials?${this.query()}`);
+      this.rows = Array.isArray(res) ? res : res.items || res.trials || [];
+      this.total = Array.isArray(res) ? null : res.total ?? null;
+      msg.textContent = "";
+    } catch (e) {
+      showError(this.root, e, msg);
+      return;
+    }
+    this.render();
+  }
+
+  render() {
+    const tbody = $("#hist-table tbody", this.root);
+    tbody.innerHTML = "";
+    for (const r of this.rows) {
+      const tr = document.createElement("tr");
+      tr.dataset.id = r.id;
+      tr.dataset.status = r.status;
+      if (r.id === this.openId) tr.classList.add("open");
+      const fp = Array.isArray(r.final_pressure_kpa) ? r.final_pressure_kpa.map((p) => num(p, 1)).join(" / ") : "—";
+      tr.innerHTML = `
+        <td><input type="checkbox" ${this.selected.has(r.id) ? "checked" : ""} aria-label="select trial ${r.id}"></td>
+        <td class="mono">${r.id}</td>
+        <td class="name"></td>
+        <td><span class="badge" data-status="${r.status}">${r.status}</span></td>
+        <td class="mono">${fmtTime(r.started_at)}</td>
+        <td class="mono num">${num(r.time_to_converge_s, 2)}</td>
+        <td class="mono num">${num(r.final_error, 3)}</td>
+        <td class="mono num">${fp}</td>
+        <td class="mono num">${r.samples_count ?? "—"}</td>
+        <td><a href="#" class="csv">CSV</a></td>`;
+      tr.querySelector(".name").textContent = r.name || "";
+      tr.querySelector(".name").title = r.reason ? `reason: ${r.reason}` : "";
+      tr.querySelector("input").addEventListener("click", (e) => {
+        e.stopPropagation();
+        if (e.target.checked) this.selected.add(r.id); else this.selected.delete(r.id);
+        this.updateButtons();
+      });
+      tr.querySelector(".csv").addEventListener("click", async (e) => {
+        e.preventDefault();
+        e.stopPropagation();
+        try {
+          await download(`/api/trials/${r.id}/samples?format=csv`, `trial-${r.id}.csv`);
+        } catch (err) {
+          showError(this.root, err, $("#hist-msg", this.root));
+        }
+      });
+      tr.addEventListener("click", () => this.open(r.id));
+      tbody.appendChild(tr);
+    }
+    if (!this.rows.length) {
+      tbody.innerHTML = `<tr class="empty"><td colspan="10">no trials${this.offset ? " on this page" : " yet"}</td></tr>`;
+    }
+    const page = Math.floor(this.offset / PAGE) + 1;
+    const pages = this.total !== null ? Math.max(1, Math.ceil(this.total / PAGE)) : null;
+    $("#hist-page", this.root).textContent = pages ? `${page} / ${pages}` : String(page);
+    $("#hist-prev", this.root).disabled = this.offset === 0;
+    $("#hist-next", this.root).disabled = pages ? page >= pages : this.rows.length < PAGE;
+    this.updateButtons();
+  }
+
+  updateButtons() {
+    const n = this.selected.size;
+    const b = $("#hist-overlay", this.root);
+    b.disabled = n < 2;
+    b.textContent = n >= 2 ? `Overlay ${n} selected (mean ± 1σ)` : "Overlay selected (mean ± 1σ)";
+  }
+
+  async samples(id) {
+    const s = await get(`/api/trials/${id}/samples?format=json`);
+    return Array.isArray(s) ? s : s.samples || s.items || [];
+  }
+
+  async open(id) {
+    this.openId = id;
+    this.render();
+    let trial;
+    let samples;
+    try {
+      [trial, samples] = await Promise.all([get(`/api/trials/${id}`), this.samples(id)]);
+    } catch (e) {
+      showError(this.root, e, $("#hist-msg", this.root));
+      return;
+    }
+    const t0 = samples.length ? sT(samples[0]) : 0;
+    const t = samples.map((s) => sT(s) - t0);
+    const stop = trial.controller?.stop_error ?? 0.15;
+    $("#detail-title", this.root).textContent = `Trial #${trial.id} — ${trial.name || ""}`;
+    $("#detail-info", this.root).textContent =
+      `${trial.status}${trial.reason ? ` (${trial.reason})` : ""} · ${samples.length} samples · t_conv ${num(trial.time_to_converge_s, 2)} s · final ‖e‖ ${num(trial.final_error, 3)}`;
+    this.setDetail({
+      scales: { x: { time: false }, y: { range: (u, min, max) => [0, Math.max(0.3, (max || 0) * 1.05)] } },
+      axes: axes("t [s]", "‖e‖ [rad]"),
+      series: [{ label: "t" }, { label: "‖e‖", stroke: COLORS.error, width: 1.75, value: fmt(3) },
+        { label: "stop", stroke: COLORS.stop, dash: [6, 4], width: 1.25, value: fmt(3) }],
+    }, [t, samples.map(sErr), t.map(() => stop)]);
+    const cmd = samples.map((s) => sPair(s, "command_kpa"));
+    const meas = samples.map((s) => sPair(s, "measured_kpa"));
+    this.setDetailP({
+      scales: { x: { time: false }, y: { range: (u, min, max) => [0, Math.max(5, (max || 0) * 1.05)] } },
+      axes: axes("t [s]", "kPa"),
+      series: [{ label: "t" },
+        { label: "P1 meas", stroke: COLORS.m1, width: 1.5, value: fmt(2) }, { label: "P1 cmd", stroke: COLORS.m1, dash: [5, 4], value: fmt(2) },
+        { label: "P2 meas", stroke: COLORS.m2, width: 1.5, value: fmt(2) }, { label: "P2 cmd", stroke: COLORS.m2, dash: [5, 4], value: fmt(2) }],
+    }, [t, meas.map((p) => p[0]), cmd.map((p) => p[0]), meas.map((p) => p[1]), cmd.map((p) => p[1])]);
+  }
+
+  // Fig. 6 of the paper: each trial's ‖e‖(t) from its start, their mean and a ±1 std band.
+  async overlay(ids) {
+    ids.sort((a, b) => a - b);
+    let all;
+    try {
+      all = await Promise.all(ids.map((id) => this.samples(id)));
+    } catch (e) {
+      showError(this.root, e, $("#hist-msg", this.root));
+      return;
+    }
+    const curves = all.map((s) => {
+      const t0 = s.length ? sT(s[0]) : 0;
+      return { t: s.map((x) => sT(x) - t0), e: s.map(sErr) };
+    }).filter((c) => c.t.length > 1);
+    if (!curves.length) return;
+    const tMax = Math.max(...curves.map((c) => c.t[c.t.length - 1]));
+    const dt = Math.max(tMax / 600, 1 / 30);
+    const grid = [];
+    for (let x = 0; x <= tMax + 1e-9; x += dt) grid.push(x);
+    const resampled = curves.map((c) => grid.map((x) => interp(c.t, c.e, x)));
+    const mean = [];
+    const lo = [];
+    const hi = [];
+    grid.forEach((_, k) => {
+      const v = resampled.map((r) => r[k]).filter((y) => y !== null);
+      if (!v.length) { mean.push(null); lo.push(null); hi.push(null); return; }
+      const m = v.reduce((a, b) => a + b, 0) / v.length;
+      const sd = v.length > 1 ? Math.sqrt(v.reduce((a, b) => a + (b - m) ** 2, 0) / (v.length - 1)) : 0;
+      mean.push(m); lo.push(Math.max(0, m - sd)); hi.push(m + sd);
+    });
+    const n = resampled.length;
+    const series = [{ label: "t" }];
+    resampled.forEach((_, i) => series.push({ label: `#${ids[i]}`, stroke: PALETTE[i % PALETTE.length] + "99", width: 1, value: fmt(3) }));
+    series.push({ label: "+1σ", stroke: "rgba(31,95,191,0.25)", width: 0.5, value: fmt(3) });
+    series.push({ label: "−1σ", stroke: "rgba(31,95,191,0.25)", width: 0.5, value: fmt(3) });
+    series.push({ label: "mean", stroke: "#0d2f66", width: 2.5, value: fmt(3) });
+    series.push({ label: "stop", stroke: COLORS.stop, dash: [6, 4], width: 1.25, value: fmt(3) });
+    const stopVal = 0.15;
+    this.openId = null;
+    this.render();
+    $("#detail-title", this.root).textContent = `Overlay of ${n} trials: ${ids.map((i) => `#${i}`).join(", ")}`;
+    $("#detail-info", this.root).textContent = "thin: each trial · bold: mean · band: ±1 std";
+    this.setDetail({
+      scales: { x: { time: false }, y: { range: (u, min, max) => [0, Math.max(0.3, (max || 0) * 1.05)] } },
+      axes: axes("t from trial start [s]", "‖e‖ [rad]"),
+      series,
+      bands: [{ series: [n + 1, n + 2], fill: "rgba(31,95,191,0.15)" }],
+    }, [grid, ...resampled, hi, lo, mean, grid.map(() => stopVal)]);
+    this.setDetailP(null);
+  }
+
+  setDetail(opts, data) {
+    if (this.detail) this.detail.destroy();
+    const el = $("#chart-detail", this.root);
+    el.innerHTML = "";
+    this.detail = makeChart(el, { cursor: { drag: { x: true, y: false } }, ...opts }, data);
+  }
+
+  setDetailP(opts, data) {
+    if (this.detailP) { this.detailP.destroy(); this.detailP = null; }
+    const el = $("#chart-detail-p", this.root);
+    el.hidden = !opts;
+    if (opts) this.detailP = makeChart(el, { cursor: { drag: { x: true, y: false } }, ...opts }, data);
+  }
+}
+
+function axes(xLabel, yLabel) {
+  const a = (label) => ({ label, stroke: COLORS.axis, grid: { stroke: COLORS.grid }, ticks: { stroke: COLORS.grid },
+    font: "11px system-ui, sans-serif", labelFont: "11px system-ui, sans-serif", size: 42, labelSize: 16 });
+  return [a(xLabel), a(yLabel)];
+}
+
+function interp(ts, ys, x) {
+  if (!ts.length || x < ts[0] || x > ts[ts.length - 1]) return null;
+  let lo = 0;
+  let hi = ts.length - 1;
+  while (hi - lo > 1) { const mid = (lo + hi) >> 1; if (ts[mid] <= x) lo = mid; else hi = mid; }
+  const a = ys[lo];
+  const b = ys[hi];
+  if (a === null || a === undefined) return b ?? null;
+  if (b === null || b === undefined || ts[hi] === ts[lo]) return a;
+  return a + ((b - a) * (x - ts[lo])) / (ts[hi] - ts[lo]);
+}
