@@ -1,9 +1,58 @@
-"""`softarm serve ...` subcommands (filled in by the issue that owns them)."""
+"""`softarm serve`: the lab server (FastAPI + loop thread + viser) on one rig."""
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this group's subcommands."""
+    p = sub.add_parser("serve", help="run the lab server (REST, websocket, dashboard, viser)",
+                       description="Run the lab server on a rig. Settings also come from "
+                       "SOFTARM_* environment variables (SOFTARM_TOKEN sets the access token).")
+    p.add_argument("--rig", type=Path, default=None, help="rig file (default rigs/sim.toml)")
+    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
+    p.add_argument("--viser-port", type=int, default=None,
+                   help="viser port (default 8080; 0 picks a free one)")
+    p.add_argument("--no-viser", action="store_true", help="run without the viser 3D view")
+    p.add_argument("--db", type=Path, default=None, help="SQLite file (default data/softarm.db)")
+    p.add_argument("--state", choices=("vision", "truth"), default=None,
+                   help="state source: camera + vision (default) or the sim's truth")
+    p.set_defaults(handler=_serve)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import uvicorn
+    from pydantic import ValidationError
+
+    from app.main import create_app
+    from app.settings import Settings
+
+    overrides = {k: v for k, v in {
+        "rig": args.rig, "host": args.host, "port": args.port, "viser_port": args.viser_port,
+        "db": args.db, "state_source": args.state,
+    }.items() if v is not None}
+    if args.no_viser:
+        overrides["viser"] = False
+    try:
+        settings = Settings(**overrides).with_token()
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        raise ValueError(f"{'.'.join(map(str, first['loc']))}: {first['msg']}") from exc
+    shown_host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
+
+    def announce(lab) -> None:
+        print(f"softarm: rig {lab.rig_params.name} ({lab.rig_params.kind}), "
+              f"database {settings.database_url}", file=sys.stderr)
+        print(f"softarm: dashboard  http://{shown_host}:{settings.port}/?token={settings.token}",
+              file=sys.stderr, flush=True)
+        if lab.viz is not None:
+            print(f"softarm: viser 3D   {lab.viz.url} (display only, no authentication)",
+                  file=sys.stderr, flush=True)
+
+    app = create_app(settings, on_started=announce)
+    uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level="warning")
+    return 0

@@ -1,0 +1,229 @@
+"""The server's parts wired together: database, rig, loop runner, recorder, telemetry, viser.
+
+One ``Lab`` per process, built from the ``Settings`` and started in the FastAPI lifespan. The
+routes reach it through ``app.deps``; they read from it and send commands to its runner.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import hashlib
+import json
+import logging
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from fastapi import HTTPException
+from sqlmodel import Session, select
+
+from app.db import RigConfig, mark_interrupted, open_database
+from app.recorder import Recorder
+from app.runner import LoopRunner
+from app.schemas import ControllerSpec, TargetSpec
+from app.settings import Settings
+from app.telemetry import TelemetryHub
+from core.controller import QPController
+from core.loop import Target, target_from_markers, target_from_pressures
+from core.params import ControllerParams, RigError, RigParams, load_rig, rig_to_dict
+from core.rig import Rig, build_rig
+from core.statics import StaticShape, StaticsSolver
+
+__all__ = ["Lab", "unprocessable"]
+
+log = logging.getLogger("softarm.lab")
+
+
+def unprocessable(field: str, message: str) -> HTTPException:
+    """The 422 the routes raise for rig-dependent rules (same shape as validation errors)."""
+    return HTTPException(422, detail=f"{field}: {message}")
+
+
+class Lab:
+    def __init__(self, settings: Settings, rig_params: RigParams | None = None) -> None:
+        self.settings = settings
+        self.rig_params = rig_params or load_rig(settings.rig)
+        self.hub = TelemetryHub(settings.client_queue)
+        self.statics = StaticsSolver(self.rig_params)
+        self._statics_lock = threading.Lock()
+        self.trial_lock = threading.Lock()
+        self.controller_config: ControllerParams = self.rig_params.controller
+        self.hold_s = settings.hold_s
+        self.engine = None
+        self.rig: Rig | None = None
+        self.runner: LoopRunner | None = None
+        self.recorder: Recorder | None = None
+        self.viz: Any = None
+        self.rig_config_id: int | None = None
+        self.interrupted_at_start = 0
+        self.replay_dir = settings.data_dir / "replays"
+        self.target_record: dict[str, Any] | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self, loop: asyncio.AbstractEventLoop | None) -> None:
+        s = self.settings
+        self.engine = open_database(s.database_url)
+        self.interrupted_at_start = mark_interrupted(self.engine)
+        self.rig_config_id = self._store_rig_config()
+        self.hub.attach(loop)
+        self.recorder = Recorder(self.engine, s.flush_s)
+        self.recorder.start()
+        self.rig = build_rig(self.rig_params, s.seed)
+        estimator = None
+        if s.state_source == "vision":
+            from core.vision.estimator import MarkerEstimator
+
+            estimator = MarkerEstimator(self.rig_params)
+        self.runner = LoopRunner(
+            self.rig, self.hub, estimator=estimator,
+            controller=QPController(self.rig_params, self.controller_config),
+            recorder=self.recorder, state_source=s.state_source,
+            truth_noise_rad=s.truth_noise_rad, sim_speed=s.sim_speed,
+            camera_silence_s=s.camera_silence_s,
+            estimate_grace_periods=s.estimate_grace_periods, hold_s=s.hold_s, seed=s.seed)
+        if s.viser:
+            from app.viz import SceneView
+
+            self.replay_dir.mkdir(parents=True, exist_ok=True)
+            self.viz = SceneView(self, host=s.host, port=s.viser_port, rate_hz=s.viser_rate_hz)
+            self.viz.start()
+        self.runner.start()
+
+    def stop(self) -> None:
+        if self.runner is not None:
+            self.runner.stop()
+        if self.viz is not None:
+            self.viz.stop()
+        if self.recorder is not None:
+            self.recorder.stop()
+        if self.rig is not None:
+            self.rig.close()
+        if self.engine is not None:
+            self.engine.dispose()
+
+    def _store_rig_config(self) -> int | None:
+        params = rig_to_dict(self.rig_params)
+        text = json.dumps(params, sort_keys=True, default=str)
+        digest = hashlib.sha256(text.encode()).hexdigest()
+        with Session(self.engine) as session:
+            row = session.exec(select(RigConfig).where(RigConfig.digest == digest)).first()
+            if row is None:
+                row = RigConfig(name=self.rig_params.name, kind=self.rig_params.kind,
+                                digest=digest, params_json=text)
+                session.add(row)
+                session.commit()
+                session.refresh(row)
+            return row.id
+
+    # -- rig-dependent validation and resolution ---------------------------------------------
+    @property
+    def n_markers(self) -> int:
+        return len(self.rig_params.grid.marker_s_m)
+
+    @property
+    def max_pressure_kpa(self) -> float:
+        """The highest pressure any request may name: the controller's cap, itself within
+        each muscle's and the regulator's limit."""
+        caps = [*self.rig_params.max_pressures_pa, self.rig_params.regulator.max_pressure_pa]
+        return min(caps) * 1e-3
+
+    def check_pressures_kpa(self, field: str, values: list[float]) -> tuple[float, float]:
+        top = self.max_pressure_kpa
+        for i, v in enumerate(values):
+            if not 0.0 <= v <= top:
+                raise unprocessable(f"{field}[{i}]", f"{v:g} kPa lies outside [0, {top:g}] kPa")
+        return (values[0] * 1e3, values[1] * 1e3)
+
+    def shape(self, pressures_pa: tuple[float, float]) -> StaticShape:
+        with self._statics_lock:
+            return self.statics.solve(pressures_pa)
+
+    def resolve_target(self, spec: TargetSpec, field: str = "target"
+                       ) -> tuple[Target, dict[str, Any]]:
+        """A TargetSpec -> (Target, its JSON record). 422 for rig-dependent rules, 409 when
+        a capture finds no valid estimate, 404 for an unknown name."""
+        grid = self.rig.grid if self.rig is not None else None
+        if spec.from_pressure_kpa is not None:
+            p = self.check_pressures_kpa(f"{field}.from_pressure_kpa", spec.from_pressure_kpa)
+            with self._statics_lock:
+                target = target_from_pressures(self.statics, p)
+            record = {"source": "pressure", "pressure_kpa": list(spec.from_pressure_kpa)}
+        elif spec.theta_markers_rad is not None:
+            if len(spec.theta_markers_rad) != self.n_markers:
+                raise unprocessable(f"{field}.theta_markers_rad",
+                                    f"needs {self.n_markers} values, got "
+                                    f"{len(spec.theta_markers_rad)}")
+            target = target_from_markers(grid, spec.theta_markers_rad)
+            record = {"source": "markers"}
+        elif spec.capture:
+            est = self.runner.latest_estimate if self.runner is not None else None
+            if est is None or not est.valid or est.theta_markers_rad is None:
+                raise HTTPException(409, detail=f"{field}.capture: no valid estimate to capture"
+                                    + (f" ({est.reason})" if est is not None else ""))
+            target = target_from_markers(grid, est.theta_markers_rad, source="capture")
+            record = {"source": "capture"}
+        else:
+            from app.db import NamedTarget
+
+            with Session(self.engine) as session:
+                row = session.exec(select(NamedTarget).where(NamedTarget.name == spec.named)
+                                   ).first()
+            if row is None:
+                raise HTTPException(404, detail=f"{field}.named: no target named {spec.named!r}")
+            theta = json.loads(row.theta_markers_json)
+            if len(theta) != self.n_markers:
+                raise unprocessable(f"{field}.named", "saved for a rig with another marker count")
+            target = target_from_markers(grid, theta, source="named")
+            record = {"source": "named", "name": row.name}
+            if row.pressure_kpa_json:
+                record["pressure_kpa"] = json.loads(row.pressure_kpa_json)
+        record["theta_markers_rad"] = [round(float(v), 6) for v in target.theta_markers_rad]
+        return target, record
+
+    def merged_controller(self, spec: ControllerSpec | None, field: str = "controller"
+                          ) -> tuple[ControllerParams, float]:
+        """The current configuration with ``spec``'s fields replaced; 422 on a broken rule."""
+        config, hold = self.controller_config, self.hold_s
+        if spec is None:
+            return config, hold
+        updates = spec.model_dump(exclude_none=True)
+        if "hold_s" in updates:
+            hold = float(updates.pop("hold_s"))
+        if "p_max_kpa" in updates:
+            p_max = float(updates.pop("p_max_kpa"))
+            if p_max > self.max_pressure_kpa + 1e-9:
+                raise unprocessable(f"{field}.p_max_kpa", f"{p_max:g} kPa exceeds the rig's "
+                                    f"{self.max_pressure_kpa:g} kPa")
+            updates["max_pressure_pa"] = p_max * 1e3
+        try:
+            config = dataclasses.replace(config, **updates)
+        except RigError as exc:
+            raise unprocessable(field, str(exc)) from exc
+        return config, hold
+
+    def controller_public(self, config: ControllerParams | None = None,
+                          hold_s: float | None = None) -> dict[str, Any]:
+        c = config or self.controller_config
+        return {
+            "mode": c.mode,
+            "gain_lower_bound": c.gain_lower_bound,
+            "k_theta": c.k_theta,
+            "gain_upper_ratio": c.gain_upper_ratio,
+            "regularization": c.regularization,
+            "pressure_regularization": c.pressure_regularization,
+            "p_max_kpa": c.max_pressure_pa * 1e-3,
+            "stop_error": c.stop_error,
+            "hold_s": self.hold_s if hold_s is None else hold_s,
+            "rate_hz": c.rate_hz,
+        }
+
+    def replay_path(self, trial_id: int) -> Path:
+        return self.replay_dir / f"trial_{trial_id}.viser"
+
+    def points(self, theta_grid: np.ndarray) -> list[list[float]]:
+        from core.kinematics import centreline
+
+        return [[round(float(y), 5), round(float(z), 5)]
+                for y, z in centreline(self.rig.grid, theta_grid)]

@@ -1,0 +1,109 @@
+"""The one writer thread for the loop's records: samples in batches, trial ends in order.
+
+The loop thread only puts plain tuples on a queue. The writer inserts samples at least every
+``flush_s`` (so a crash loses at most that much) and applies a trial's end after its samples,
+so a finished trial's record is complete when its end is visible.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from typing import Any
+
+from sqlalchemy import insert, update
+from sqlalchemy.engine import Engine
+
+from app.db import Sample, Trial
+
+__all__ = ["Recorder"]
+
+log = logging.getLogger("softarm.recorder")
+
+_STOP = object()
+
+
+class Recorder:
+    def __init__(self, engine: Engine, flush_s: float = 0.5) -> None:
+        self.engine = engine
+        self.flush_s = flush_s
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="softarm-recorder", daemon=True)
+        self._idle = threading.Event()
+        self.written = 0
+        self.errors = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._q.put(_STOP)
+        self._thread.join(timeout_s)
+
+    # -- called from the loop thread (never blocks) ------------------------------------------
+    def sample(self, row: dict[str, Any]) -> None:
+        self._q.put(("sample", row))
+
+    def end_trial(self, trial_id: int, fields: dict[str, Any]) -> None:
+        self._q.put(("end", trial_id, fields))
+
+    def flush(self, timeout_s: float = 5.0) -> bool:
+        """Wait until everything queued so far is written (tests, shutdown)."""
+        done = threading.Event()
+        self._q.put(("barrier", done))
+        return done.wait(timeout_s)
+
+    # -- writer thread -----------------------------------------------------------------------
+    def _run(self) -> None:
+        batch: list[dict[str, Any]] = []
+        deadline = time.monotonic() + self.flush_s
+        while True:
+            timeout = max(deadline - time.monotonic(), 0.0)
+            try:
+                item = self._q.get(timeout=timeout)
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                self._write_samples(batch)
+                return
+            if item is not None:
+                kind = item[0]
+                if kind == "sample":
+                    batch.append(item[1])
+                    if time.monotonic() < deadline:
+                        continue
+                elif kind == "end":
+                    self._write_samples(batch)
+                    batch = []
+                    self._write_end(item[1], item[2])
+                elif kind == "barrier":
+                    self._write_samples(batch)
+                    batch = []
+                    item[1].set()
+            if time.monotonic() >= deadline:
+                self._write_samples(batch)
+                batch = []
+                deadline = time.monotonic() + self.flush_s
+
+    def _write_samples(self, batch: list[dict[str, Any]]) -> None:
+        if not batch:
+            return
+        try:
+            with self.engine.begin() as conn:
+                conn.execute(insert(Sample.__table__), batch)
+            self.written += len(batch)
+        except Exception:  # noqa: BLE001 - the writer must outlive a bad batch
+            self.errors += 1
+            log.exception("could not write %d samples", len(batch))
+        batch.clear()
+
+    def _write_end(self, trial_id: int, fields: dict[str, Any]) -> None:
+        try:
+            with self.engine.begin() as conn:
+                conn.execute(update(Trial.__table__).where(Trial.__table__.c.id == trial_id)
+                             .values(**fields))
+        except Exception:  # noqa: BLE001
+            self.errors += 1
+            log.exception("could not end trial %d", trial_id)

@@ -1,0 +1,1 @@
+"""REST and websocket routers (docs/api.md is the contract)."""

@@ -1,0 +1,589 @@
+"""The control-loop thread: it owns the rig and runs one period at the controller's rate.
+
+Each period: let sim time pass (sim rig), grab the newest frame, estimate theta, then either run
+the pure control step toward the trial's target or hold the open-loop setpoints, command the
+board, read it back, and publish a snapshot. Web routes never touch the rig: they ``submit``
+small functions that the loop runs at the start of its next period and wait for the answer.
+The one exception is the e-stop, which vents the board from the caller's thread at once (a
+vented board is disarmed, so a command the loop sends in the same instant is refused).
+
+Safety (ARCHITECTURE.md, "Layers"): camera silence, an invalid estimate (after a short grace),
+a board fault, a solver failure or any exception in the period vents the board, records the
+fault, ends a running trial as ``aborted`` with the reason and leaves the loop in ``fault``
+until ``resume`` re-arms it. The thread's ``finally`` vents.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import math
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+
+from app.db import utcnow
+from app.telemetry import TelemetryHub
+from core.controller import QPController
+from core.devices.base import BoardFault, BoardReading, CameraFault, Frame
+from core.estimation import StateEstimate, truth_estimate
+from core.kinematics import centreline
+from core.loop import StepOutput, Target, VelocityEstimator, control_step, error_norm
+from core.params import ControllerParams
+from core.rig import Rig
+
+__all__ = ["LoopRunner", "TrialSpec", "RunnerError", "StepStats"]
+
+log = logging.getLogger("softarm.loop")
+
+IDLE, RUNNING, FAULT, ESTOP = "idle", "running", "fault", "estop"
+
+
+class RunnerError(RuntimeError):
+    """A command the loop refuses in its current state (the API answers 409)."""
+
+
+@dataclass
+class TrialSpec:
+    """What a trial needs; the route resolves the target and builds the controller."""
+
+    id: int
+    name: str
+    target: Target
+    controller: QPController
+    timeout_s: float
+    hold_s: float
+
+
+@dataclass
+class _TrialRun:
+    spec: TrialSpec
+    started_t: float
+    k: int = 0
+    below_since: float | None = None
+    last_command: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    last_error: float | None = None
+
+
+class StepStats:
+    """Step-time percentiles over the last ``window`` periods and the missed-period count."""
+
+    def __init__(self, window: int = 600) -> None:
+        self.times_s: deque[float] = deque(maxlen=window)
+        self.missed = 0
+        self.periods = 0
+
+    def add(self, step_s: float) -> None:
+        self.times_s.append(step_s)
+        self.periods += 1
+
+    def percentiles_ms(self) -> tuple[float, float]:
+        if not self.times_s:
+            return 0.0, 0.0
+        a = np.fromiter(self.times_s, float)
+        p50, p99 = np.percentile(a, [50, 99])
+        return float(p50 * 1e3), float(p99 * 1e3)
+
+
+def _num(x: Any) -> float | None:
+    """A JSON-safe float (None for NaN/inf/None)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _list(a: np.ndarray | None, scale: float = 1.0, nd: int = 6) -> list | None:
+    if a is None:
+        return None
+    return [round(float(v) * scale, nd) if math.isfinite(float(v)) else None
+            for v in np.asarray(a).ravel()]
+
+
+def _now_iso() -> str:
+    return datetime.now(UTC).isoformat().replace("+00:00", "Z")
+
+
+class LoopRunner:
+    """The loop thread. ``estimator`` maps a Frame to a StateEstimate (core.vision's
+    MarkerEstimator); ``state_source="truth"`` uses the sim plant's true shape instead."""
+
+    def __init__(self, rig: Rig, hub: TelemetryHub, *, estimator: Any = None,
+                 controller: QPController | None = None, recorder: Any = None,
+                 state_source: str = "vision", truth_noise_rad: float = 0.0,
+                 sim_speed: float = 1.0, camera_silence_s: float = 0.5,
+                 estimate_grace_periods: int = 2, hold_s: float = 0.5, seed: int = 0) -> None:
+        if state_source == "truth" and not rig.simulated:
+            raise ValueError("state_source 'truth' needs the sim rig")
+        if state_source == "vision" and estimator is None:
+            raise ValueError("state_source 'vision' needs an estimator")
+        self.rig = rig
+        self.hub = hub
+        self.estimator = estimator
+        self.recorder = recorder
+        self.state_source = state_source
+        self.truth_noise_rad = truth_noise_rad
+        self.rng = np.random.default_rng(seed)
+        self.sim_speed = sim_speed
+        self.camera_silence_s = camera_silence_s
+        self.estimate_grace_periods = estimate_grace_periods
+        self.hold_s = hold_s
+        self.controller = controller or QPController(rig.params)
+        self.rate_hz = float(self.controller.config.rate_hz)
+        self.dt = 1.0 / self.rate_hz
+        self.max_pressures_pa = tuple(float(v) for v in self.rig.board.max_pressures_pa)
+
+        self.state = IDLE
+        self.fault: dict[str, str] | None = None
+        self.target: Target | None = None
+        self.open_loop_pa = np.array(self.controller.safe_pressures(), dtype=float)
+        self.trial: _TrialRun | None = None
+        self.t = 0.0
+        self.stats = StepStats()
+        self.latest_estimate: StateEstimate | None = None
+        self.latest_view: tuple[Frame, StateEstimate] | None = None
+        self.velocity = VelocityEstimator()
+        self._last_frame_t: float | None = None
+        self._invalid_run = 0
+        self._last_output: StepOutput | None = None
+        self._last_reading: BoardReading | None = None
+        self._commands: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._estop_flag = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._t0_wall = time.monotonic()
+        # Test hook: called inside the guarded period (raise to simulate a bug in the step).
+        self.step_hook: Callable[[], None] | None = None
+        self.period_listeners: list[Callable[[dict], None]] = []
+        self.trial_end_listeners: list[Callable[[int, str], None]] = []
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> None:
+        self.rig.board.arm()
+        self._thread = threading.Thread(target=self._run, name="softarm-loop", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # -- commands (any thread) ---------------------------------------------------------------
+    def submit(self, fn: Callable[[], Any], timeout_s: float = 3.0) -> Any:
+        """Run ``fn`` on the loop thread at the start of its next period; return its result
+        (or raise its exception). Raises TimeoutError when the loop does not answer."""
+        if not self.alive:
+            raise RunnerError("the control loop is not running")
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        self._commands.put((fn, fut))
+        return fut.result(timeout=timeout_s)
+
+    def estop(self, reason: str = "e-stop") -> None:
+        """Vent now, from the caller's thread; the loop then records the e-stop."""
+        self._estop_flag.set()
+        try:
+            self.rig.board.vent()
+        except Exception:  # noqa: BLE001 - venting is best effort; the loop vents again
+            log.exception("vent on e-stop failed")
+        if self.alive:
+            self._commands.put((lambda: self._enter_estop(reason), None))
+        else:
+            self._enter_estop(reason)
+
+    def set_target(self, target: Target) -> None:
+        def do() -> None:
+            if self.state == RUNNING:
+                raise RunnerError("a trial is running; its target is fixed")
+            self.target = target
+        self.submit(do)
+
+    def set_open_loop(self, pressures_pa: tuple[float, float]) -> None:
+        def do() -> None:
+            if self.state != IDLE:
+                raise RunnerError(f"open-loop pressures need the idle state (now {self.state})")
+            self.open_loop_pa = np.array(pressures_pa, dtype=float)
+        self.submit(do)
+
+    def set_controller(self, controller: QPController) -> None:
+        def do() -> None:
+            if self.state == RUNNING:
+                raise RunnerError("a trial is running; change the controller between trials")
+            self.controller = controller
+        self.submit(do)
+
+    def start_trial(self, spec: TrialSpec) -> None:
+        def do() -> None:
+            if self.trial is not None:
+                raise RunnerError(f"trial {self.trial.spec.id} is running")
+            if self.state != IDLE:
+                raise RunnerError(f"cannot start a trial in state {self.state}; resume first")
+            self.trial = _TrialRun(spec, self.t)
+            self.target = spec.target
+            self.velocity.reset()
+            self._invalid_run = 0
+            self.state = RUNNING
+            self.hub.publish_event("trial_started", spec.id, None)
+        self.submit(do)
+
+    def stop_trial(self, trial_id: int) -> bool:
+        def do() -> bool:
+            if self.trial is None or self.trial.spec.id != trial_id:
+                return False
+            self._end_trial("stopped", "stopped by request")
+            self.open_loop_pa = np.array(self.controller.safe_pressures(), dtype=float)
+            return True
+        return self.submit(do)
+
+    def resume(self) -> None:
+        def do() -> None:
+            if self.state not in (FAULT, ESTOP):
+                return
+            self._estop_flag.clear()
+            self.rig.board.arm()
+            self.fault = None
+            self.state = IDLE
+            self.open_loop_pa = np.array(self.controller.safe_pressures(), dtype=float)
+            self._last_frame_t = None
+            self.hub.publish_event("resumed", None, None)
+        self.submit(do)
+
+    @property
+    def running_trial_id(self) -> int | None:
+        tr = self.trial
+        return None if tr is None else tr.spec.id
+
+    # -- the thread --------------------------------------------------------------------------
+    def _run(self) -> None:
+        period_wall = self.dt / self.sim_speed if self.rig.simulated else self.dt
+        next_t = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                t_start = time.perf_counter()
+                self._run_commands()
+                snap = None
+                try:
+                    snap = self._period()
+                except Exception as exc:  # noqa: BLE001 - any bug in a period is a fault
+                    log.exception("exception in the loop period")
+                    self._enter_fault(f"exception in step: {type(exc).__name__}: {exc}")
+                step_s = time.perf_counter() - t_start
+                self.stats.add(step_s)
+                if snap is None:
+                    snap = self._snapshot(None)
+                self._publish(snap)
+                next_t += period_wall
+                now = time.monotonic()
+                if now > next_t:
+                    # Overran: count it and start afresh rather than bursting to catch up.
+                    self.stats.missed += int((now - next_t) // period_wall) + 1
+                    next_t = now
+                else:
+                    self._stop.wait(next_t - now)
+        finally:
+            try:
+                self.rig.board.vent()
+            except Exception:  # noqa: BLE001
+                log.exception("vent on loop exit failed")
+            if self.trial is not None:
+                self._end_trial("aborted", "server stopped")
+            self._fail_pending()
+
+    def _run_commands(self) -> None:
+        while True:
+            try:
+                fn, fut = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if fut is None:
+                try:
+                    fn()
+                except Exception:  # noqa: BLE001
+                    log.exception("loop command failed")
+                continue
+            if not fut.set_running_or_notify_cancel():
+                continue
+            try:
+                fut.set_result(fn())
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller
+                fut.set_exception(exc)
+
+    def _fail_pending(self) -> None:
+        while True:
+            try:
+                _fn, fut = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if fut is not None and fut.set_running_or_notify_cancel():
+                fut.set_exception(RunnerError("the control loop stopped"))
+
+    # -- one period --------------------------------------------------------------------------
+    def _clock(self) -> float:
+        if self.rig.simulated:
+            self.rig.advance(self.dt)
+            self.t += self.dt
+        else:
+            self.t = time.monotonic() - self._t0_wall
+        return self.t
+
+    def _observe(self) -> StateEstimate | None:
+        """The newest estimate, or None when no frame came this period (silence within limits).
+        Raises CameraFault when the camera has been silent too long."""
+        if self.state_source == "truth":
+            snap = self.rig.true_theta()
+            assert snap is not None
+            theta, ts = snap
+            self._last_frame_t = self.t
+            return truth_estimate(self.rig.grid, theta, ts, self.rng, self.truth_noise_rad)
+        frame = self.rig.camera.grab(min(self.dt, 0.1))
+        if frame is None:
+            if self._last_frame_t is None:
+                self._last_frame_t = self.t
+            silent = self.t - self._last_frame_t
+            if silent > self.camera_silence_s:
+                raise CameraFault(f"camera silent for {silent:.2f} s")
+            return None
+        self._last_frame_t = self.t
+        estimate = self.estimator.estimate(frame)
+        # One reference, swapped whole, so a reader gets a frame with its own estimate.
+        self.latest_view = (frame, estimate)
+        return estimate
+
+    def _period(self) -> dict[str, Any]:
+        t = self._clock()
+        if self.step_hook is not None:
+            self.step_hook()
+        try:
+            estimate = self._observe()
+        except CameraFault as exc:
+            if self.state in (IDLE, RUNNING):
+                self._enter_fault(str(exc))
+            estimate = None
+        if estimate is not None:
+            self.latest_estimate = estimate
+            if estimate.valid and estimate.theta_grid_rad is not None:
+                self.velocity.update(estimate.theta_grid_rad, t)
+        output: StepOutput | None = None
+        command: np.ndarray | None = None
+        if self.state == RUNNING and self.trial is not None:
+            command, output = self._closed_loop(estimate, t)
+        elif self.state == IDLE:
+            command = self.open_loop_pa
+        reading: BoardReading | None = None
+        board = self.rig.board
+        if command is not None and self.state in (IDLE, RUNNING):
+            if self._estop_flag.is_set():
+                command = None
+            else:
+                try:
+                    board.set_pressures((float(command[0]), float(command[1])))
+                except BoardFault as exc:
+                    if not self._estop_flag.is_set():
+                        self._enter_fault(f"board fault: {exc}")
+                    command = None
+        if self.state in (IDLE, RUNNING):
+            try:
+                reading = board.read()
+            except BoardFault as exc:
+                if not self._estop_flag.is_set():
+                    self._enter_fault(f"board fault: {exc}")
+            else:
+                status = board.status()
+                if status.fault:
+                    self._enter_fault(f"board fault: {status.fault}")
+        self._last_reading = reading
+        if self.trial is not None and self.state == RUNNING and command is not None:
+            self._record(estimate, output, command, reading, t)
+            self._check_end(t)
+        return self._snapshot(estimate, output, command, reading)
+
+    def _closed_loop(self, estimate: StateEstimate | None, t: float
+                     ) -> tuple[np.ndarray | None, StepOutput | None]:
+        trial = self.trial
+        assert trial is not None
+        if estimate is None:
+            return trial.last_command, None  # no new frame: hold (silence is checked above)
+        if not estimate.valid:
+            self._invalid_run += 1
+            if self._invalid_run > self.estimate_grace_periods:
+                self._enter_fault(estimate.reason or "invalid estimate")
+                return None, None
+            return trial.last_command, None
+        self._invalid_run = 0
+        omega = self.velocity.omega if trial.spec.controller.config.mode == "pd" else None
+        output = control_step(trial.spec.controller, estimate, trial.spec.target, omega)
+        self._last_output = output
+        if output.fault is not None:
+            self._enter_fault(output.fault)
+            return None, output
+        trial.last_command = output.command_pa
+        trial.last_error = output.error_norm
+        return output.command_pa, output
+
+    def _record(self, estimate: StateEstimate | None, output: StepOutput | None,
+                command: np.ndarray, reading: BoardReading | None, t: float) -> None:
+        trial = self.trial
+        assert trial is not None
+        trial.k += 1
+        if self.recorder is None:
+            return
+        theta = estimate.theta_markers_rad if estimate is not None and estimate.valid else None
+        self.recorder.sample({
+            "trial_id": trial.spec.id,
+            "k": trial.k,
+            "t_s": t - trial.started_t,
+            "error_norm": _num(output.error_norm) if output is not None else None,
+            "command1_pa": float(command[0]),
+            "command2_pa": float(command[1]),
+            "measured1_pa": _num(reading.measured_pa[0]) if reading else None,
+            "measured2_pa": _num(reading.measured_pa[1]) if reading else None,
+            "residual": _num(output.qp.realizability_residual)
+            if output is not None and output.qp is not None else None,
+            "markers_found": estimate.found if estimate is not None else 0,
+            "theta_markers_json": None if theta is None else
+            "[" + ",".join(f"{v:.6f}" for v in theta) + "]",
+        })
+
+    def _check_end(self, t: float) -> None:
+        trial = self.trial
+        assert trial is not None
+        stop_error = trial.spec.controller.config.stop_error
+        err = trial.last_error
+        if err is not None and math.isfinite(err) and err < stop_error:
+            if trial.below_since is None:
+                trial.below_since = t
+            if t - trial.below_since >= trial.spec.hold_s - 1e-9:
+                self._end_trial("converged", None, time_to_converge=trial.below_since
+                                - trial.started_t)
+                return
+        elif err is not None:
+            trial.below_since = None
+        if t - trial.started_t >= trial.spec.timeout_s:
+            self._end_trial("timeout", f"not converged within {trial.spec.timeout_s:g} s")
+
+    # -- state changes (loop thread) ---------------------------------------------------------
+    def _end_trial(self, status: str, reason: str | None,
+                   time_to_converge: float | None = None) -> None:
+        trial = self.trial
+        if trial is None:
+            return
+        self.trial = None
+        tid = trial.spec.id
+        if self.state == RUNNING:
+            self.state = IDLE
+        if status in ("converged", "timeout"):
+            # Hold the controller's last command: the arm stays where the trial left it.
+            self.open_loop_pa = np.clip(trial.last_command, 0.0, np.array(self.max_pressures_pa))
+        if self.recorder is not None:
+            self.recorder.end_trial(tid, {
+                "status": status,
+                "reason": reason,
+                "ended_at": utcnow(),
+                "time_to_converge_s": time_to_converge,
+                "final_error": _num(trial.last_error),
+                "final_pressure1_pa": float(trial.last_command[0]),
+                "final_pressure2_pa": float(trial.last_command[1]),
+            })
+        event = {"converged": "trial_converged", "timeout": "trial_timeout",
+                 "stopped": "trial_stopped"}.get(status, "trial_aborted")
+        self.hub.publish_event(event, tid, reason)
+        for fn in self.trial_end_listeners:
+            try:
+                fn(tid, status)
+            except Exception:  # noqa: BLE001
+                log.exception("trial-end listener failed")
+
+    def _enter_fault(self, reason: str) -> None:
+        try:
+            self.rig.board.vent()
+        except Exception:  # noqa: BLE001
+            log.exception("vent on fault failed")
+        if self.state in (FAULT, ESTOP):
+            return
+        log.warning("fault: %s", reason)
+        self.state = FAULT
+        self.fault = {"reason": reason, "at": _now_iso()}
+        if self.trial is not None:
+            self._end_trial("aborted", reason)
+        self.state = FAULT
+        self.hub.publish_event("fault", None, reason)
+
+    def _enter_estop(self, reason: str) -> None:
+        try:
+            self.rig.board.vent()
+        except Exception:  # noqa: BLE001
+            log.exception("vent on e-stop failed")
+        if self.trial is not None:
+            self._end_trial("aborted", reason)
+        self.state = ESTOP
+        self.fault = {"reason": reason, "at": _now_iso()}
+        self.hub.publish_event("estop", None, reason)
+
+    # -- publishing --------------------------------------------------------------------------
+    def _snapshot(self, estimate: StateEstimate | None, output: StepOutput | None = None,
+                  command: np.ndarray | None = None, reading: BoardReading | None = None
+                  ) -> dict[str, Any]:
+        est = estimate if estimate is not None else self.latest_estimate
+        theta_m = est.theta_markers_rad if est is not None and est.valid else None
+        points = None
+        if est is not None and est.valid and est.theta_grid_rad is not None:
+            points = _list(centreline(self.rig.grid, est.theta_grid_rad), nd=5)
+            points = [points[i:i + 2] for i in range(0, len(points), 2)]
+        target = self.target
+        err = None
+        if output is not None:
+            err = _num(output.error_norm)
+        elif theta_m is not None and target is not None:
+            err = _num(error_norm(theta_m, target))
+        trial = self.trial
+        ctl = trial.spec.controller if trial is not None else self.controller
+        qp = output.qp if output is not None else None
+        if command is None:
+            command = np.zeros(2) if self.state in (FAULT, ESTOP) else self.open_loop_pa
+        p50, p99 = self.stats.percentiles_ms()
+        return {
+            "type": "snapshot",
+            "seq": 0,
+            "t": round(self.t, 4),
+            "state": self.state,
+            "theta_markers_rad": _list(theta_m),
+            "target_markers_rad": _list(target.theta_markers_rad) if target is not None
+            else None,
+            "error_norm": err,
+            "stop_error": ctl.config.stop_error,
+            "command_kpa": _list(command, 1e-3, 4),
+            "measured_kpa": _list(np.asarray(reading.measured_pa), 1e-3, 4)
+            if reading is not None else [0.0, 0.0],
+            "gain": _list(qp.gain, 1.0, 1) if qp is not None and qp.solved else None,
+            "residual": _num(qp.realizability_residual) if qp is not None else None,
+            "markers_found": int(est.found) if est is not None else 0,
+            "points_m": points,
+            "loop": {"rate_hz": self.rate_hz, "step_p50_ms": round(p50, 3),
+                     "step_p99_ms": round(p99, 3), "missed": self.stats.missed},
+            "trial": None if trial is None else {
+                "id": trial.spec.id, "name": trial.spec.name, "status": "running",
+                "elapsed_s": round(self.t - trial.started_t, 3)},
+            "fault": self.fault,
+            "rig": self.rig.kind,
+        }
+
+    def _publish(self, snap: dict[str, Any]) -> None:
+        self.hub.publish_snapshot(snap)
+        for fn in self.period_listeners:
+            try:
+                fn(snap)
+            except Exception:  # noqa: BLE001
+                log.exception("period listener failed")
+
+    def controller_params(self) -> ControllerParams:
+        return self.controller.config

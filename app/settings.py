@@ -1,0 +1,90 @@
+"""The server's one configuration object (pydantic-settings, prefix ``SOFTARM_``).
+
+Built once at start (``softarm serve`` fills it from its flags and the environment) and passed
+down; nothing deeper reads the environment. Physical parameters live in the rig file instead.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import secrets
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from core.params import DEFAULT_RIG_PATH
+
+__all__ = ["Settings", "is_loopback"]
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and ``localhost``: the hosts on which reads need no token."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class Settings(BaseSettings):
+    """Everything the server needs besides the rig file."""
+
+    model_config = SettingsConfigDict(env_prefix="SOFTARM_", extra="ignore")
+
+    rig: Path = DEFAULT_RIG_PATH
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    # viser's own port; 0 picks a free one. ``viser = False`` runs without it (tests).
+    viser: bool = True
+    viser_port: int = Field(8080, ge=0, le=65535)
+    viser_rate_hz: float = Field(15.0, ge=1.0, le=60.0)
+    # Default: a SQLite file under data/; replays sit next to it.
+    db: Path = Path("data/softarm.db")
+    db_url: str | None = None
+    token: str | None = None
+    # "vision": frames -> MarkerEstimator (the real pipeline, the default);
+    # "truth": the sim plant's true shape plus noise (sim rig only; fast tests, no pixels).
+    state_source: Literal["vision", "truth"] = "vision"
+    truth_noise_rad: float = Field(0.005, ge=0.0, le=0.5)
+    seed: int = 0
+    # Sim rig only: sim seconds per wall second (the loop paces itself by wall clock).
+    sim_speed: float = Field(1.0, gt=0.0, le=50.0)
+    # Safety timings.
+    camera_silence_s: float = Field(0.5, gt=0.0, le=10.0)
+    # Consecutive invalid estimates held through (last command kept) before the fault.
+    estimate_grace_periods: int = Field(2, ge=0, le=30)
+    hold_s: float = Field(0.5, ge=0.0, le=60.0)
+    default_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
+    # Sample writer: at most this much of a trial's samples in memory.
+    flush_s: float = Field(0.5, gt=0.0, le=1.0)
+    # Per-websocket-client snapshot queue (newest kept).
+    client_queue: int = Field(4, ge=1, le=256)
+
+    @field_validator("token")
+    @classmethod
+    def _token_ok(cls, v: str | None) -> str | None:
+        if v is not None and (len(v) < 8 or not v.isprintable() or " " in v):
+            raise ValueError("SOFTARM_TOKEN must be at least 8 printable characters, no spaces")
+        return v or None
+
+    @property
+    def database_url(self) -> str:
+        return self.db_url or f"sqlite:///{self.db}"
+
+    @property
+    def data_dir(self) -> Path:
+        """Where replays go: next to the SQLite file (or data/ for another database)."""
+        return self.db.parent if self.db_url is None else Path("data")
+
+    @property
+    def reads_need_token(self) -> bool:
+        return not is_loopback(self.host)
+
+    def with_token(self) -> Settings:
+        """A copy whose token is set (generated when none was given)."""
+        if self.token:
+            return self
+        return self.model_copy(update={"token": secrets.token_urlsafe(24)})

@@ -1,0 +1,141 @@
+"""Fan-out of the loop's snapshots and events to websocket clients, never blocking the loop.
+
+The loop thread calls ``publish_snapshot`` / ``publish_event``: each stores its message and, when
+an asyncio loop is attached, schedules one wake-up on it (``call_soon_threadsafe`` only writes to
+a self-pipe, it never waits). The wake-up, on the event loop, encodes each message once and hands
+it to every client: snapshots into a small deque that keeps the newest (a slow client loses old
+snapshots, nobody waits for it), events into an unbounded list (never dropped). One sequence
+counter numbers both, so a client can order what it gets.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+from collections import deque
+from typing import Any
+
+__all__ = ["TelemetryHub", "Subscriber"]
+
+# A client this far behind on events (which are rare) is not reading at all: drop the client.
+_MAX_PENDING_EVENTS = 10_000
+
+
+class Subscriber:
+    """One websocket client's queues; read by its own task on the event loop."""
+
+    def __init__(self, maxlen: int) -> None:
+        self.snapshots: deque[str] = deque(maxlen=maxlen)
+        self.events: deque[str] = deque()
+        self.wake = asyncio.Event()
+        self.overflowed = False
+        self.dropped = 0
+
+    def next_batch(self) -> list[str]:
+        """Everything pending, events first (in order), then the newest snapshot(s)."""
+        out = list(self.events)
+        self.events.clear()
+        out.extend(self.snapshots)
+        self.snapshots.clear()
+        self.wake.clear()
+        return out
+
+
+class TelemetryHub:
+    """Latest snapshot + subscribers. Thread-safe publish; delivery on one asyncio loop."""
+
+    def __init__(self, client_queue: int = 4) -> None:
+        self.client_queue = client_queue
+        self._lock = threading.Lock()
+        self._seq = 0
+        self._latest: dict[str, Any] | None = None
+        self._pending_snapshot: dict[str, Any] | None = None
+        self._pending_events: list[dict[str, Any]] = []
+        self._wake_scheduled = False
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._subscribers: set[Subscriber] = set()
+        self.events_log: deque[dict[str, Any]] = deque(maxlen=200)
+
+    # -- loop thread side --------------------------------------------------------------------
+    def attach(self, loop: asyncio.AbstractEventLoop | None) -> None:
+        self._loop = loop
+
+    def next_seq(self) -> int:
+        with self._lock:
+            self._seq += 1
+            return self._seq
+
+    def publish_snapshot(self, snapshot: dict[str, Any]) -> None:
+        with self._lock:
+            self._seq += 1
+            snapshot["seq"] = self._seq
+            self._latest = snapshot
+            self._pending_snapshot = snapshot
+        self._schedule()
+
+    def publish_event(self, event: str, trial_id: int | None = None,
+                      reason: str | None = None) -> dict[str, Any]:
+        with self._lock:
+            self._seq += 1
+            msg = {"type": "event", "seq": self._seq, "event": event, "trial_id": trial_id,
+                   "reason": reason}
+            self._pending_events.append(msg)
+            self.events_log.append(msg)
+        self._schedule()
+        return msg
+
+    @property
+    def latest(self) -> dict[str, Any] | None:
+        return self._latest
+
+    def _schedule(self) -> None:
+        loop = self._loop
+        if loop is None:
+            with self._lock:
+                self._pending_events.clear()
+                self._pending_snapshot = None
+            return
+        with self._lock:
+            if self._wake_scheduled:
+                return
+            self._wake_scheduled = True
+        try:
+            loop.call_soon_threadsafe(self._deliver)
+        except RuntimeError:  # the event loop is closed (shutdown)
+            with self._lock:
+                self._wake_scheduled = False
+
+    # -- event loop side ---------------------------------------------------------------------
+    def _deliver(self) -> None:
+        with self._lock:
+            self._wake_scheduled = False
+            events, self._pending_events = self._pending_events, []
+            snap, self._pending_snapshot = self._pending_snapshot, None
+        encoded_events = [json.dumps(e) for e in events]
+        encoded_snap = json.dumps(snap) if snap is not None else None
+        for sub in list(self._subscribers):
+            if encoded_events:
+                sub.events.extend(encoded_events)
+                if len(sub.events) > _MAX_PENDING_EVENTS:
+                    sub.overflowed = True
+            if encoded_snap is not None:
+                if len(sub.snapshots) == sub.snapshots.maxlen:
+                    sub.dropped += 1
+                sub.snapshots.append(encoded_snap)
+            sub.wake.set()
+
+    def subscribe(self) -> Subscriber:
+        sub = Subscriber(self.client_queue)
+        if self._latest is not None:
+            sub.snapshots.append(json.dumps(self._latest))
+            sub.wake.set()
+        self._subscribers.add(sub)
+        return sub
+
+    def unsubscribe(self, sub: Subscriber) -> None:
+        self._subscribers.discard(sub)
+
+    @property
+    def n_subscribers(self) -> int:
+        return len(self._subscribers)
