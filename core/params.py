@@ -439,7 +439,9 @@ _SECTIONS: dict[str, type] = {
     "controller": ControllerParams,
 }
 
-_UNIT_ALIASES = {"_deg": ("_rad", math.radians), "_kpa": ("_pa", lambda v: v * 1e3)}
+# Edge units a rig file may use instead of SI: a key with the alias converts to the SI key; a
+# rate "per" the unit (``pwm_per_kpa``) converts the other way.
+_UNIT_ALIASES = {"_deg": ("_rad", math.pi / 180.0), "_kpa": ("_pa", 1e3)}
 
 
 def _build(cls: type, owner: str, raw: Any) -> Any:
@@ -449,18 +451,23 @@ def _build(cls: type, owner: str, raw: Any) -> Any:
     kwargs: dict[str, Any] = {}
     for key, value in raw.items():
         target, convert = key, None
-        for alias, (si_token, fn) in _UNIT_ALIASES.items():
+        for alias, (si_token, factor) in _UNIT_ALIASES.items():
             candidate = key.replace(alias, si_token, 1)
             if alias in key and candidate in names:
-                target, convert = candidate, fn
+                per_unit = f"_per{alias}" in key
+                target = candidate
+                convert = (lambda v, f=factor: v / f) if per_unit else (lambda v, f=factor: v * f)
         if target not in names:
             raise RigError(f"{owner}.{key}: unknown key (known: {', '.join(sorted(names))})")
         if target in kwargs:
             raise RigError(f"{owner}.{key}: given twice (in two units?)")
         if convert is not None:
-            if not isinstance(value, int | float) or isinstance(value, bool):
-                raise RigError(f"{owner}.{key} must be a number, got {value!r}")
-            value = convert(float(value))
+            items = value if isinstance(value, list) else [value]
+            if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in items):
+                raise RigError(f"{owner}.{key} must be a number or a list of numbers, "
+                               f"got {value!r}")
+            converted = [convert(float(v)) for v in items]
+            value = tuple(converted) if isinstance(value, list) else converted[0]
         elif isinstance(value, list):
             value = tuple(value)
         kwargs[target] = value

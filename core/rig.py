@@ -70,7 +70,8 @@ def build_sim_rig(params: RigParams, seed: int = 0) -> Rig:
     from core.devices.sim_board import SimBoard
 
     plant = Plant(params)
-    board = SimBoard(params, lambda: plant.regulator_pressures_pa, seed=seed)
+    board = SimBoard(params, lambda: plant.regulator_pressures_pa, seed=seed,
+                     clock=lambda: plant.time_s)
     rig_holder: dict[str, Rig] = {}
 
     def state() -> tuple[np.ndarray, float]:

@@ -74,3 +74,11 @@ def test_missing_and_malformed_files(tmp_path):
         load_rig(tmp_path / "nope.toml")
     with pytest.raises(RigError, match="not valid TOML"):
         load_rig(_write(tmp_path, "kind = "))
+
+
+def test_per_unit_rates_convert_the_other_way(tmp_path):
+    text = BASE.replace('kind = "sim"\n\n[controller]', 'kind = "sim"\npwm_per_kpa = [8.5, 8.5]\n\n'
+                        '[controller]')
+    assert text != BASE
+    rig = load_rig(_write(tmp_path, text))
+    assert rig.board.pwm_per_pa == pytest.approx((8.5e-3, 8.5e-3))
