@@ -23,13 +23,15 @@ export function setToken(token) {
 }
 
 export class ApiError extends Error {
-  constructor(status, detail) {
+  constructor(status, detail, body) {
     super(ApiError.describe(status, detail));
     this.status = status;
     this.detail = detail;
+    this.body = body;
   }
 
-  // FastAPI: {"detail": "text"} or, for 422, {"detail": [{loc, msg, type}, ...]}.
+  // FastAPI: {"detail": "text"} or {"detail": [{loc, msg}, ...]}; this server's 422 adds
+  // {"errors": [{field, message}]} and words its detail "field: message; field: message".
   static describe(status, detail) {
     if (Array.isArray(detail)) return detail.map((d) => d.msg || JSON.stringify(d)).join("; ");
     if (typeof detail === "string") return detail;
@@ -37,20 +39,35 @@ export class ApiError extends Error {
     return `HTTP ${status}`;
   }
 
-  // Map each 422 item to the field it names: loc is ["body", "field", ...] or ["query", "field"].
-  fieldErrors() {
-    const out = {};
-    if (!Array.isArray(this.detail)) return out;
-    for (const d of this.detail) {
-      const loc = (d.loc || []).filter((p) => p !== "body" && p !== "query" && typeof p === "string");
-      const key = loc.length ? loc[0] : "_";
-      const msg = d.msg || "invalid";
-      // A nested loc like ["target", "from_pressure_kpa", 0] reads better with its path and index.
-      const where = (d.loc || []).slice(1).join(".");
-      (out[key] = out[key] || []).push(loc.length > 1 || typeof (d.loc || [])[2] === "number" ? `${msg} (${where})` : msg);
+  // [{path: "target.from_pressure_kpa[0]", msg}], whichever of the three shapes came back.
+  items() {
+    const body = this.body && typeof this.body === "object" ? this.body : {};
+    if (Array.isArray(body.errors)) return body.errors.map((e) => ({ path: String(e.field ?? ""), msg: e.message ?? e.msg ?? "" }));
+    if (Array.isArray(this.detail)) {
+      return this.detail.map((d) => ({
+        path: (d.loc || []).filter((p) => p !== "body" && p !== "query" && p !== "path")
+          .map((p, i) => (typeof p === "number" ? `[${p}]` : i ? `.${p}` : p)).join(""),
+        msg: d.msg || "invalid",
+      }));
     }
-    return out;
+    if (this.status === 422 && typeof this.detail === "string") {
+      return this.detail.split("; ").map((part) => {
+        const m = /^([A-Za-z_][\w.[\]]*): (.*)$/s.exec(part);
+        return m ? { path: m[1], msg: m[2] } : { path: "", msg: part };
+      });
+    }
+    return [];
   }
+}
+
+// "target.from_pressure_kpa[0]" -> the keys a page may have a message slot for, most specific first.
+export function fieldKeys(path) {
+  const keys = [path];
+  const noIndex = path.replace(/\[\d+\]/g, "");
+  keys.push(noIndex);
+  const parts = noIndex.split(".").filter(Boolean);
+  for (let i = parts.length - 1; i >= 0; i--) keys.push(parts[i]);
+  return [...new Set(keys.filter(Boolean))];
 }
 
 export async function api(method, path, body) {
@@ -73,7 +90,7 @@ export async function api(method, path, body) {
   if (text) {
     try { data = JSON.parse(text); } catch { data = text; }
   }
-  if (!res.ok) throw new ApiError(res.status, data && data.detail !== undefined ? data.detail : data || res.statusText);
+  if (!res.ok) throw new ApiError(res.status, data && data.detail !== undefined ? data.detail : data || res.statusText, data);
   return data;
 }
 

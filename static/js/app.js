@@ -148,7 +148,8 @@ class Camera {
     img.addEventListener("load", () => {
       this.overlay.hidden = true;
       this.frames += 1;
-      this.schedule(100);
+      // ~10 Hz: the request time counts toward the period.
+      this.schedule(Math.max(0, 100 - (performance.now() - this.askedAt)));
     });
     img.addEventListener("error", () => {
       this.overlay.hidden = false;
@@ -170,6 +171,7 @@ class Camera {
   next() {
     if (document.hidden) { this.schedule(500); return; }
     this.n += 1;
+    this.askedAt = performance.now();
     this.img.src = `/api/camera.jpg?token=${encodeURIComponent(getToken())}&n=${this.n}`;
   }
 }

@@ -75,7 +75,7 @@ const legend = { live: false };
 
 export class LiveCharts {
   constructor(els) {
-    this.errorWin = new Window(2);
+    this.errorWin = new Window(1);
     this.pressureWin = new Window(4);
     this.residualWin = new Window(1);
     this.latestTheta = { estimate: new Array(10).fill(null), target: new Array(10).fill(null) };
@@ -83,16 +83,18 @@ export class LiveCharts {
     this.lastDraw = 0;
     this.lastSnapshot = null;
 
+    // Log axis: the operator must see both the first second (‖e‖ ~ 3) and the approach to 0.15.
+    this.stopError = null;
     this.error = makeChart(els.error, {
-      scales: { x: xScale, y: { range: (u, min, max) => [0, Math.max(0.3, (max || 0) * 1.1)] } },
-      axes: [xAxis, axis("rad")],
+      scales: { x: xScale, y: { distr: 3, log: 10, range: (u, min, max) => [0.01, Math.max(1, (max || 0) * 1.5)] } },
+      axes: [xAxis, axis("rad", { values: (u, splits) => splits.map((v) => (v === null ? "" : v >= 1 ? v.toFixed(0) : String(+v.toPrecision(1)))) })],
       cursor,
       legend,
       series: [
         { label: "t" },
         { label: "‖e‖", stroke: COLORS.error, width: 1.75, value: fmt(3) },
-        { label: "stop", stroke: COLORS.stop, width: 1.25, dash: [6, 4], value: fmt(3) },
       ],
+      hooks: { draw: [(u) => this.drawStopLine(u)] },
     }, this.errorWin.data());
 
     this.pressure = makeChart(els.pressure, {
@@ -142,6 +144,30 @@ export class LiveCharts {
     requestAnimationFrame(tick);
   }
 
+  // The stopping criterion across the whole window, labelled, in the chart's own pixels.
+  drawStopLine(u) {
+    const stop = this.stopError;
+    if (!(stop > 0)) return;
+    const { ctx, bbox } = u;
+    const y = Math.round(u.valToPos(stop, "y", true)) + 0.5;
+    if (y < bbox.top || y > bbox.top + bbox.height) return;
+    const dpr = window.devicePixelRatio || 1;
+    ctx.save();
+    ctx.strokeStyle = COLORS.stop;
+    ctx.lineWidth = 1.5 * dpr;
+    ctx.setLineDash([6 * dpr, 4 * dpr]);
+    ctx.beginPath();
+    ctx.moveTo(bbox.left, y);
+    ctx.lineTo(bbox.left + bbox.width, y);
+    ctx.stroke();
+    ctx.setLineDash([]);
+    ctx.fillStyle = COLORS.stop;
+    ctx.font = `${11 * dpr}px system-ui, sans-serif`;
+    ctx.textBaseline = "bottom";
+    ctx.fillText(`stop ${stop}`, bbox.left + 4 * dpr, y - 2 * dpr);
+    ctx.restore();
+  }
+
   thetaData() {
     return [[1, 2, 3, 4, 5, 6, 7, 8, 9, 10], this.latestTheta.estimate, this.latestTheta.target];
   }
@@ -149,7 +175,8 @@ export class LiveCharts {
   push(s) {
     this.lastSnapshot = s;
     const t = s.t;
-    this.errorWin.push(t, [s.error_norm, s.error_norm === null || s.error_norm === undefined ? null : s.stop_error]);
+    this.stopError = s.stop_error ?? this.stopError;
+    this.errorWin.push(t, [s.error_norm]);
     const c = s.command_kpa || [null, null];
     const m = s.measured_kpa || [null, null];
     this.pressureWin.push(t, [m[0], c[0], m[1], c[1]]);
@@ -172,7 +199,8 @@ export class LiveCharts {
   // What the error chart currently plots, for tests and the status bar.
   plotted() {
     const d = this.errorWin.data();
-    return { n: d[0].length, error: d[1].slice(-1)[0] ?? null, stop: d[2].slice(-1)[0] ?? null, min: Math.min(...d[1].filter((v) => v !== null)) };
+    const vals = d[1].filter((v) => v !== null);
+    return { n: d[0].length, error: d[1].slice(-1)[0] ?? null, stop: this.stopError, min: vals.length ? Math.min(...vals) : null };
   }
 }
 

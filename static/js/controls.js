@@ -211,7 +211,8 @@ export class ControllerPanel {
 
   async apply() {
     clearMessages(this.root);
-    const body = { ...(this.current || {}), mode: $("#ctl-mode", this.root).value };
+    // A partial update: only the fields this panel edits (the server keeps the rest).
+    const body = { mode: $("#ctl-mode", this.root).value };
     body.gain_lower_bound = parseField($("#ctl-gain", this.root).value);
     body.p_max_kpa = parseField($("#ctl-pmax", this.root).value);
     body.stop_error = parseField($("#ctl-stop", this.root).value);
@@ -271,6 +272,7 @@ export class TrialPanel {
 
   async start() {
     clearMessages(this.root);
+    clearMessages(this.target.root);
     const msg = $("#trial-msg", this.root);
     const body = {
       name: $("#trial-name", this.root).value.trim(),
@@ -282,7 +284,8 @@ export class TrialPanel {
       showOk(msg, `trial #${res.id} started`);
       this.onStarted(res.id);
     } catch (e) {
-      showError(this.root, e, msg);
+      // A bad target is reported next to the Target panel's field, the rest here.
+      showError([this.root, this.target.root], e, msg);
     }
   }
 

@@ -1,5 +1,7 @@
 // Small DOM helpers shared by the panels.
 
+import { fieldKeys } from "./api.js";
+
 export const $ = (sel, root = document) => root.querySelector(sel);
 export const $$ = (sel, root = document) => Array.from(root.querySelectorAll(sel));
 
@@ -8,22 +10,24 @@ export function clearMessages(root) {
   $$(".invalid", root).forEach((el) => el.classList.remove("invalid"));
 }
 
-// Show an ApiError: 422 items next to the field their loc names, anything else in `general`.
-export function showError(root, err, general) {
-  const byField = typeof err.fieldErrors === "function" ? err.fieldErrors() : {};
+// Show an ApiError: each 422 item next to the field its path names, the rest in `general`.
+export function showError(rootOrRoots, err, general) {
+  const roots = Array.isArray(rootOrRoots) ? rootOrRoots : [rootOrRoots];
+  const slotFor = (k) => roots.map((r) => r.querySelector(`.field-msg[data-field="${k}"]`)).find(Boolean);
+  const items = typeof err.items === "function" ? err.items() : [];
   const leftovers = [];
-  const keys = Object.keys(byField);
-  if (!keys.length) leftovers.push(err.message || String(err));
-  for (const key of keys) {
-    const el = root.querySelector(`.field-msg[data-field="${key}"]`);
-    if (el) {
-      el.textContent = byField[key].join("; ");
-      const input = root.querySelector(`[name="${key}"]`);
-      if (input) input.classList.add("invalid");
-    } else {
-      leftovers.push(`${key}: ${byField[key].join("; ")}`);
-    }
+  if (!items.length) leftovers.push(err.message || String(err));
+  const slots = new Map();
+  for (const { path, msg } of items) {
+    const key = fieldKeys(path).find((k) => slotFor(k));
+    if (!key) { leftovers.push(path ? `${path}: ${msg}` : msg); continue; }
+    const where = path !== key && !path.endsWith(`.${key}`) ? ` (${path})` : "";
+    const slot = slotFor(key);
+    (slots.get(slot) || slots.set(slot, []).get(slot)).push(msg + where);
+    const input = slot.closest(".field")?.querySelector("input, select");
+    if (input) input.classList.add("invalid");
   }
+  for (const [slot, msgs] of slots) slot.textContent = msgs.join("; ");
   if (general && leftovers.length) general.textContent = leftovers.join(" · ");
 }
 
