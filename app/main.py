@@ -33,7 +33,8 @@ def _field(loc: tuple) -> str:
 
 
 async def _validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
-    errors = [{"field": _field(tuple(e.get("loc", ()))), "message": e.get("msg", ""),
+    errors = [{"field": "body" if e.get("type") == "json_invalid" else
+               _field(tuple(e.get("loc", ()))), "message": e.get("msg", ""),
                "type": e.get("type", "")} for e in exc.errors()]
     detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors)
     return JSONResponse({"detail": detail, "errors": errors}, status_code=422)

@@ -26,20 +26,19 @@ class Subscriber:
     """One websocket client's queues; read by its own task on the event loop."""
 
     def __init__(self, maxlen: int) -> None:
-        self.snapshots: deque[str] = deque(maxlen=maxlen)
-        self.events: deque[str] = deque()
+        self.snapshots: deque[tuple[int, str]] = deque(maxlen=maxlen)
+        self.events: deque[tuple[int, str]] = deque()
         self.wake = asyncio.Event()
         self.overflowed = False
         self.dropped = 0
 
     def next_batch(self) -> list[str]:
-        """Everything pending, events first (in order), then the newest snapshot(s)."""
-        out = list(self.events)
+        """Everything pending in sequence order: all events, the snapshots still queued."""
+        out = sorted([*self.events, *self.snapshots])
         self.events.clear()
-        out.extend(self.snapshots)
         self.snapshots.clear()
         self.wake.clear()
-        return out
+        return [text for _seq, text in out]
 
 
 class TelemetryHub:
@@ -112,8 +111,8 @@ class TelemetryHub:
             self._wake_scheduled = False
             events, self._pending_events = self._pending_events, []
             snap, self._pending_snapshot = self._pending_snapshot, None
-        encoded_events = [json.dumps(e) for e in events]
-        encoded_snap = json.dumps(snap) if snap is not None else None
+        encoded_events = [(e["seq"], json.dumps(e)) for e in events]
+        encoded_snap = (snap["seq"], json.dumps(snap)) if snap is not None else None
         for sub in list(self._subscribers):
             if encoded_events:
                 sub.events.extend(encoded_events)
@@ -128,7 +127,7 @@ class TelemetryHub:
     def subscribe(self) -> Subscriber:
         sub = Subscriber(self.client_queue)
         if self._latest is not None:
-            sub.snapshots.append(json.dumps(self._latest))
+            sub.snapshots.append((self._latest["seq"], json.dumps(self._latest)))
             sub.wake.set()
         self._subscribers.add(sub)
         return sub
