@@ -143,6 +143,8 @@ class QPController:
         self._idx_p0k = np.array([order[(0, 2 + i)] for i in range(n)])
         self._idx_p1k = np.array([order[(1, 2 + i)] for i in range(n)])
         self._idx_kk = np.array([order[(2 + i, 2 + i)] for i in range(n)])
+        interleaved = np.column_stack([self._idx_p0k, self._idx_p1k, self._idx_kk]).ravel()
+        assert self._idx_pp == [0, 1, 2] and np.array_equal(interleaved, np.arange(3, 3 + 3 * n))
         lower = np.concatenate([[0.0, 0.0], np.ones(n)])
         upper = np.concatenate([[1.0, 1.0], np.full(n, self.kappa_max)])
         settings = dict(eps_abs=eps, eps_rel=eps, max_iter=4000, polishing=False,
@@ -181,14 +183,17 @@ class QPController:
                          p_max_pa=self.p_max_eff_pa, l0=l0 / scale)
 
     def _hessian_and_q(self, prob: QPProblem) -> tuple[np.ndarray, np.ndarray]:
+        """Hessian values in the fixed CSC order (checked in __init__): the 2 x 2 pressure
+        block, then per gain column its two couplings and its diagonal."""
         w, bs, e, c = prob.w, prob.bs, prob.e, prob.c
-        data = np.zeros(self._pattern.nnz)
         wb = bs * w[:, None]
         hpp = 2.0 * bs.T @ wb
-        data[self._idx_pp] = [hpp[0, 0] + 2.0 * prob.mu, hpp[0, 1], hpp[1, 1] + 2.0 * prob.mu]
-        data[self._idx_p0k] = 2.0 * wb[:, 0] * e
-        data[self._idx_p1k] = 2.0 * wb[:, 1] * e
-        data[self._idx_kk] = 2.0 * w * (e * e + prob.lam)
+        head = np.array([hpp[0, 0] + 2.0 * prob.mu, hpp[0, 1], hpp[1, 1] + 2.0 * prob.mu])
+        cols = np.empty((self.n, 3))
+        cols[:, 0] = 2.0 * wb[:, 0] * e
+        cols[:, 1] = 2.0 * wb[:, 1] * e
+        cols[:, 2] = 2.0 * w * (e * e + prob.lam)
+        data = np.concatenate([head, cols.ravel()])
         q = np.concatenate([2.0 * wb.T @ c, 2.0 * w * (e * c - prob.lam)])
         return data, q
 
