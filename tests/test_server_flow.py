@@ -116,11 +116,11 @@ def test_named_targets_capture_and_one_trial_at_a_time(tmp_path):
 
         # A trial without a target uses the live one; a per-trial controller override.
         assert srv.http.put("/api/target", json={"named": "bend10"}).status_code == 200
-        second = srv.start_trial(name="k2", controller={"gain_lower_bound": 2e5}, timeout_s=30)
+        second = srv.start_trial(name="k2", controller={"stop_error": 0.2}, timeout_s=30)
         t = srv.wait_trial_end(second)
         assert t["status"] == "converged", t
-        assert t["controller"]["gain_lower_bound"] == 2e5
-        assert srv.http.get("/api/controller").json()["gain_lower_bound"] == 1e5
+        assert t["controller"]["stop_error"] == 0.2 and t["final_error"] < 0.2
+        assert srv.http.get("/api/controller").json()["stop_error"] == 0.15
         assert [e["event"] for e in srv.events()].count("trial_converged") == 1
 
 
