@@ -144,10 +144,12 @@ class Camera {
     this.info = info;
     this.n = 0;
     this.frames = 0;
+    this.total = 0;
     this.rateT0 = performance.now();
     img.addEventListener("load", () => {
       this.overlay.hidden = true;
       this.frames += 1;
+      this.total += 1;
       // ~10 Hz: the request time counts toward the period.
       this.schedule(Math.max(0, 100 - (performance.now() - this.askedAt)));
     });
@@ -274,6 +276,7 @@ $("#token-save").addEventListener("click", () => {
 });
 
 const camera = new Camera($("#camera"), $("#cam-overlay"), $("#cam-info"));
+state.camera = camera;
 
 (async () => {
   await loadHealth();

@@ -87,7 +87,11 @@ export class LiveCharts {
     this.stopError = null;
     this.error = makeChart(els.error, {
       scales: { x: xScale, y: { distr: 3, log: 10, range: (u, min, max) => [0.01, Math.max(1, (max || 0) * 1.5)] } },
-      axes: [xAxis, axis("rad", { values: (u, splits) => splits.map((v) => (v === null ? "" : v >= 1 ? v.toFixed(0) : String(+v.toPrecision(1)))) })],
+      // Decades only: minor log ticks would bury the stop line.
+      axes: [xAxis, axis("rad", {
+        splits: (u, i, min, max) => [0.01, 0.1, 1, 10, 100].filter((v) => v >= min * 0.999 && v <= max * 1.001),
+        values: (u, splits) => splits.map((v) => String(v)),
+      })],
       cursor,
       legend,
       series: [

@@ -142,7 +142,7 @@ export class HistoryPanel {
       scales: { x: { time: false }, y: { range: (u, min, max) => [0, Math.max(0.3, (max || 0) * 1.05)] } },
       axes: axes("t [s]", "‖e‖ [rad]"),
       series: [{ label: "t" }, { label: "‖e‖", stroke: COLORS.error, width: 1.75, value: fmt(3) },
-        { label: "stop", stroke: COLORS.stop, dash: [6, 4], width: 1.25, value: fmt(3) }],
+        { label: "stop", stroke: COLORS.stop, dash: [6, 4], width: 1.25, points: { show: false }, value: fmt(3) }],
     }, [t, samples.map(sErr), t.map(() => stop)]);
     const cmd = samples.map((s) => sPair(s, "command_kpa"));
     const meas = samples.map((s) => sPair(s, "measured_kpa"));
@@ -187,11 +187,12 @@ export class HistoryPanel {
     });
     const n = resampled.length;
     const series = [{ label: "t" }];
-    resampled.forEach((_, i) => series.push({ label: `#${ids[i]}`, stroke: PALETTE[i % PALETTE.length] + "99", width: 1, value: fmt(3) }));
-    series.push({ label: "+1σ", stroke: "rgba(31,95,191,0.25)", width: 0.5, value: fmt(3) });
-    series.push({ label: "−1σ", stroke: "rgba(31,95,191,0.25)", width: 0.5, value: fmt(3) });
-    series.push({ label: "mean", stroke: "#0d2f66", width: 2.5, value: fmt(3) });
-    series.push({ label: "stop", stroke: COLORS.stop, dash: [6, 4], width: 1.25, value: fmt(3) });
+    resampled.forEach((_, i) => series.push({ label: `#${ids[i]}`, stroke: PALETTE[i % PALETTE.length] + "aa", width: 1, points: { show: false }, value: fmt(3) }));
+    const plain = { show: false };
+    series.push({ label: "+1σ", stroke: "rgba(31,95,191,0.35)", width: 0.5, points: plain, value: fmt(3) });
+    series.push({ label: "−1σ", stroke: "rgba(31,95,191,0.35)", width: 0.5, points: plain, value: fmt(3) });
+    series.push({ label: "mean", stroke: "#0d2f66", width: 2.5, points: plain, value: fmt(3) });
+    series.push({ label: "stop", stroke: COLORS.stop, dash: [6, 4], width: 1.25, points: plain, value: fmt(3) });
     const stopVal = 0.15;
     this.openId = null;
     this.render();

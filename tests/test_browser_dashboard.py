@@ -1,0 +1,365 @@
+"""The operator's dashboard in a real browser: Debian's Chromium, headless, driven by Playwright,
+against `softarm serve` on the sim rig started as a subprocess (the real CLI, HTTP, websocket,
+vision pipeline and viser).
+
+Skips with a plain reason when Chromium is missing, unless SOFTARM_REQUIRE_BROWSER=1 (CI sets it),
+in which case a missing browser fails the run. Never downloads a browser (`playwright install`).
+
+The test that watches a converging trial also writes docs/img/dashboard.png, the README's picture.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.browser
+
+ROOT = Path(__file__).resolve().parent.parent
+SCREENSHOT = ROOT / "docs" / "img" / "dashboard.png"
+TOKEN = "browser-test-token-42"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--no-first-run"]
+VIEWPORT = {"width": 1600, "height": 1000}
+
+
+def _chromium() -> str | None:
+    candidates = ("/usr/bin/chromium", shutil.which("chromium"), shutil.which("chromium-browser"))
+    for candidate in candidates:
+        if candidate and Path(candidate).is_file() and os.access(candidate, os.X_OK):
+            return candidate
+    return None
+
+
+def _unavailable(reason: str):
+    if os.environ.get("SOFTARM_REQUIRE_BROWSER") == "1":
+        pytest.fail(f"browser tests required (SOFTARM_REQUIRE_BROWSER=1) but {reason}")
+    pytest.skip(f"browser tests skipped: {reason} (install Debian's chromium to run them)")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _softarm_cmd() -> list[str]:
+    script = Path(sys.executable).with_name("softarm")
+    if script.is_file():
+        return [str(script)]
+    return [sys.executable, "-m", "app.cli"]
+
+
+class Server:
+    """`softarm serve` on the sim rig in a subprocess, with a small REST client."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.port = _free_port()
+        self.viser_port = _free_port()
+        self.base = f"http://127.0.0.1:{self.port}"
+        self.log_path = tmp / "server.log"
+        self.log = open(self.log_path, "w")  # noqa: SIM115 - closed in stop()
+        env = {**os.environ, "SOFTARM_TOKEN": TOKEN}
+        self.proc = subprocess.Popen(
+            [*_softarm_cmd(), "serve", "--rig", str(ROOT / "rigs" / "sim.toml"),
+             "--port", str(self.port), "--viser-port", str(self.viser_port),
+             "--db", str(tmp / "lab.db")],
+            cwd=ROOT, env=env, stdout=self.log, stderr=subprocess.STDOUT)
+
+    def wait_healthy(self, timeout_s: float = 60.0) -> dict:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"softarm serve exited ({self.proc.returncode}):\n{self.logs()}")
+            try:
+                health = self.request("GET", "/api/health")
+                if health.get("status") == "ok":
+                    return health
+            except (OSError, urllib.error.URLError, ValueError):
+                pass
+            time.sleep(0.2)
+        raise RuntimeError(f"softarm serve not healthy after {timeout_s} s:\n{self.logs()}")
+
+    def request(self, method: str, path: str, body=None) -> dict:
+        data = None if body is None else json.dumps(body).encode()
+        req = urllib.request.Request(self.base + path, data=data, method=method, headers={
+            "Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"})
+        with urllib.request.urlopen(req, timeout=10) as res:
+            return json.loads(res.read() or b"null")
+
+    def error(self, method: str, path: str, body) -> tuple[int, dict]:
+        """The status and JSON body of a request that is expected to fail."""
+        try:
+            self.request(method, path, body)
+        except urllib.error.HTTPError as exc:
+            return exc.code, json.loads(exc.read())
+        raise AssertionError(f"{method} {path} {body} did not fail")
+
+    def logs(self) -> str:
+        self.log.flush()
+        return self.log_path.read_text()[-4000:]
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+        self.log.close()
+
+
+@pytest.fixture(scope="module")
+def chromium_path() -> str:
+    path = _chromium()
+    if path is None:
+        _unavailable("no Chromium at /usr/bin/chromium or `chromium` on PATH")
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        _unavailable("the playwright Python package is not installed")
+    return path
+
+
+@pytest.fixture(scope="module")
+def server(chromium_path, tmp_path_factory):
+    srv = Server(tmp_path_factory.mktemp("browser-server"))
+    try:
+        srv.health = srv.wait_healthy()
+        yield srv
+    finally:
+        srv.stop()
+
+
+@pytest.fixture(scope="module")
+def browser(chromium_path):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=chromium_path, headless=True, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+VISER_STAND_IN = "<!doctype html><title>viser stand-in</title>"
+
+
+def _new_context(browser, server, real_viser: bool):
+    context = browser.new_context(viewport=VIEWPORT)
+    if not real_viser:
+        # viser's WebGL client renders in software here and would take the CPU the sim loop
+        # needs; the tests that do not look at it get a stand-in page at the same address.
+        context.route(f"http://127.0.0.1:{server.viser_port}/**", lambda route: route.fulfill(
+            status=200, content_type="text/html", body=VISER_STAND_IN))
+    return context
+
+
+def _converged(trial_id: int) -> str:
+    return ("window.softarm.events.some(e => e.event === 'trial_converged'"
+            f" && e.trial_id === {trial_id})")
+
+
+def _open_dashboard(browser, server, real_viser: bool):
+    context = _new_context(browser, server, real_viser)
+    pg = context.new_page()
+    pg.errors = []
+    pg.on("console", lambda m: pg.errors.append(f"console.{m.type}: {m.text} @ {m.location}")
+          if m.type == "error" else None)
+    pg.on("pageerror", lambda e: pg.errors.append(f"pageerror: {e}"))
+    pg.goto(f"{server.base}/?token={TOKEN}")
+    pg.wait_for_function("window.softarm && window.softarm.connection === 'connected'"
+                         " && window.softarm.snapshot", timeout=15000)
+    return context, pg
+
+
+@pytest.fixture()
+def page(browser, server):
+    """A fresh tab on the dashboard, with the token, connected; collects console errors."""
+    context, pg = _open_dashboard(browser, server, real_viser=False)
+    yield pg
+    context.close()
+
+
+@pytest.fixture()
+def page_with_viser(browser, server):
+    context, pg = _open_dashboard(browser, server, real_viser=True)
+    yield pg
+    context.close()
+
+
+def _settle_at_rest(server: Server, page) -> None:
+    """Idle, vented and hanging still, so a trial starts from the straight arm."""
+    snap = server.request("GET", "/api/state")
+    if snap["state"] in ("fault", "estop"):
+        server.request("POST", "/api/resume")
+    server.request("POST", "/api/pressure", {"pressure_kpa": [0.0, 0.0]})
+    page.wait_for_function(
+        "(() => { const s = window.softarm.snapshot; return s && s.state === 'idle'"
+        " && !s.trial && Math.max(...s.measured_kpa) < 0.3; })()", timeout=10000)
+    page.wait_for_timeout(1500)  # the chain stops swinging
+
+
+def _run_trial_from_ui(page, name: str, p1: float = 20.0) -> None:
+    page.click(".tab[data-tab=pressure]")
+    page.fill("#tp-p1", str(p1))
+    page.fill("#tp-p2", "0")
+    page.fill("#trial-name", name)
+    page.fill("#trial-timeout", "30")
+    page.click("#trial-start")
+
+
+def test_page_loads_without_console_errors(page, server):
+    assert page.title().startswith("softarm")
+    # Let the charts, camera polling, named targets, history and viser all run for a moment.
+    page.wait_for_timeout(2500)
+    assert page.evaluate("window.softarm.camera.total") > 0, "camera frames arrive"
+    assert page.errors == [], "\n".join(page.errors)
+
+
+def test_connects_with_token_and_shows_status(page, server):
+    assert page.locator("#sb-conn-text").inner_text() == "connected"
+    assert page.locator("#sb-rig").inner_text() == "sim"
+    assert page.locator("#sb-state").inner_text() in ("IDLE", "RUNNING")
+    assert "Hz" in page.locator("#sb-loop").inner_text()
+    assert "ms" in page.locator("#sb-step").inner_text()
+    assert "?token=" not in page.url, "the token stays out of the address bar"
+    # The token survives a reload through sessionStorage.
+    page.reload()
+    page.wait_for_function("window.softarm && window.softarm.connection === 'connected'",
+                           timeout=15000)
+    # The 3D view is embedded from the server's viser URL.
+    assert str(server.viser_port) in page.locator("#viser").get_attribute("src")
+
+
+def test_no_token_asks_for_one(browser, server):
+    context = _new_context(browser, server, real_viser=False)
+    pg = context.new_page()
+    pg.goto(server.base + "/")
+    pg.wait_for_selector("#token-prompt:not([hidden])")
+    assert pg.locator("#sb-conn-text").inner_text() == "no token"
+    pg.fill("#token-input", "wrong-token-123")
+    pg.click("#token-save")
+    pg.wait_for_function("window.softarm.connection === 'unauthorized'", timeout=10000)
+    pg.fill("#token-input", TOKEN)
+    pg.click("#token-save")
+    pg.wait_for_function("window.softarm.connection === 'connected'", timeout=10000)
+    context.close()
+
+
+def test_trial_from_20kpa_converges_in_the_plot_and_history(page, server):
+    _settle_at_rest(server, page)
+    _run_trial_from_ui(page, "browser-20kpa")
+    page.wait_for_function("window.softarm.snapshot.trial !== null", timeout=5000)
+    trial_id = page.evaluate("window.softarm.snapshot.trial.id")
+    # The plotted error starts above the stopping line and falls below it.
+    page.wait_for_function(_converged(trial_id), timeout=30000)
+    plotted = page.evaluate("window.softarm.charts.plotted()")
+    assert plotted["stop"] == pytest.approx(0.15)
+    assert plotted["error"] < plotted["stop"], plotted
+    trial = server.request("GET", f"/api/trials/{trial_id}")
+    assert trial["status"] == "converged" and trial["final_error"] < 0.15
+    row = page.locator(f"#hist-table tbody tr[data-id='{trial_id}']")
+    row.wait_for(timeout=5000)
+    assert row.locator(".badge").inner_text() == "converged"
+    assert row.locator(".name").inner_text() == "browser-20kpa"
+    # Opening it plots its samples.
+    row.click()
+    page.wait_for_selector("#chart-detail .uplot")
+    assert f"#{trial_id}" in page.locator("#detail-title").inner_text()
+    assert page.errors == [], "\n".join(page.errors)
+
+
+def test_estop_vents_and_the_fault_shows_until_acknowledged(page, server):
+    _settle_at_rest(server, page)
+    # Open loop from the sliders, then the keyboard shortcut from inside a text field.
+    page.locator("#ol-p1").fill("12")
+    page.wait_for_function("window.softarm.snapshot.measured_kpa[0] > 6", timeout=10000)
+    page.focus("#trial-name")
+    page.keyboard.press("Escape")
+    banner = page.locator("#fault-banner")
+    banner.wait_for(state="visible", timeout=5000)
+    assert "e-stop" in page.locator("#fault-reason").inner_text().lower()
+    assert page.locator("#sb-state").inner_text() == "ESTOP"
+    # Vented: commanded zero at once, the measured pressure follows.
+    page.wait_for_function("(() => { const s = window.softarm.snapshot; return s.state === 'estop'"
+                           " && Math.max(...s.command_kpa) === 0 && s.measured_kpa[0] < 1; })()",
+                           timeout=10000)
+    assert page.locator("#ol-p1").is_disabled()
+    assert page.locator("#trial-start").is_disabled()
+    page.wait_for_timeout(500)
+    assert banner.is_visible(), "the fault stays up until acknowledged"
+    page.click("#fault-ack")
+    banner.wait_for(state="hidden", timeout=5000)
+    page.wait_for_function("window.softarm.snapshot.state === 'idle'", timeout=5000)
+    assert page.locator("#ol-p1").is_enabled()
+    # The big button works as well as the shortcut.
+    page.click("#estop")
+    banner.wait_for(state="visible", timeout=5000)
+    page.click("#fault-ack")
+    banner.wait_for(state="hidden", timeout=5000)
+    assert page.errors == [], "\n".join(page.errors)
+
+
+def test_wrong_gain_shows_the_servers_message_next_to_the_field(page, server):
+    status, body = server.error("PUT", "/api/controller", {"gain_lower_bound": -5})
+    assert status == 422
+    page.wait_for_function("document.querySelector('#ctl-gain').value !== ''")
+    before = server.request("GET", "/api/controller")
+    page.fill("#ctl-gain", "-5")
+    page.click("#ctl-apply")
+    msg = page.locator(".field-msg[data-field=gain_lower_bound]")
+    msg.wait_for(state="visible", timeout=5000)
+    page.wait_for_function(
+        "document.querySelector('.field-msg[data-field=gain_lower_bound]').textContent !== ''")
+    server_msgs = [e["message"] for e in body.get("errors", [])] or [body["detail"]]
+    assert any(m in msg.inner_text() for m in server_msgs), (msg.inner_text(), body)
+    assert "invalid" in page.locator("#ctl-gain").get_attribute("class")
+    assert server.request("GET", "/api/controller") == before, "a refused update changes nothing"
+    # A good value clears the message and is applied.
+    page.fill("#ctl-gain", "2e5")
+    page.click("#ctl-apply")
+    page.wait_for_function("document.querySelector('#ctl-msg').textContent === 'applied'")
+    assert msg.inner_text() == ""
+    assert server.request("GET", "/api/controller")["gain_lower_bound"] == pytest.approx(2e5)
+    server.request("PUT", "/api/controller", {"gain_lower_bound": before["gain_lower_bound"]})
+
+
+def test_overlay_and_screenshot_during_a_converging_trial(page_with_viser, server):
+    """Two more trials at 20 kPa overlaid with mean ± 1 std, then the README's screenshot taken
+    while a third converges."""
+    page = page_with_viser
+    ids = []
+    for k in range(2):
+        _settle_at_rest(server, page)
+        _run_trial_from_ui(page, f"fig6-20kpa-{k + 1}")
+        page.wait_for_function("window.softarm.snapshot.trial !== null", timeout=5000)
+        ids.append(page.evaluate("window.softarm.snapshot.trial.id"))
+        page.wait_for_function(_converged(ids[-1]), timeout=30000)
+    for trial_id in ids:
+        page.locator(f"#hist-table tbody tr[data-id='{trial_id}'] input[type=checkbox]").check()
+    page.click("#hist-overlay")
+    page.wait_for_function("document.querySelector('#detail-title').textContent.startsWith('Overlay')")
+    assert page.locator("#chart-detail .u-legend").inner_text().count("#") == len(ids)
+
+    _settle_at_rest(server, page)
+    _run_trial_from_ui(page, "fig6-20kpa-3")
+    page.wait_for_function("(() => { const s = window.softarm.snapshot;"
+                           " return s.trial && s.error_norm !== null && s.error_norm < 0.6; })()",
+                           timeout=30000, polling="raf")
+    SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
+    # A viewport as tall as the page: full_page scrolling would paint the sticky bar mid-page.
+    height = page.evaluate("document.documentElement.scrollHeight")
+    page.set_viewport_size({"width": VIEWPORT["width"], "height": height})
+    page.screenshot(path=str(SCREENSHOT))
+    assert SCREENSHOT.stat().st_size > 50_000
+    assert page.errors == [], "\n".join(page.errors)
