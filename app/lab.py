@@ -11,6 +11,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import sys
 import threading
 from pathlib import Path
 from typing import Any
@@ -64,6 +65,8 @@ class Lab:
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self, loop: asyncio.AbstractEventLoop | None) -> None:
         s = self.settings
+        if s.gil_switch_interval_s > 0:
+            sys.setswitchinterval(s.gil_switch_interval_s)
         self.engine = open_database(s.database_url)
         self.interrupted_at_start = mark_interrupted(self.engine)
         self.rig_config_id = self._store_rig_config()

@@ -60,6 +60,9 @@ class Settings(BaseSettings):
     default_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
     # Sample writer: at most this much of a trial's samples in memory.
     flush_s: float = Field(0.5, gt=0.0, le=1.0)
+    # Python's GIL switch interval for the server process: shorter lets the loop thread win the
+    # GIL back sooner from request threads (sys.setswitchinterval; 0 leaves Python's 5 ms).
+    gil_switch_interval_s: float = Field(0.001, ge=0.0, le=0.1)
     # Per-websocket-client snapshot queue (newest kept).
     client_queue: int = Field(4, ge=1, le=256)
 

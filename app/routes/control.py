@@ -58,12 +58,13 @@ def health(lab: LabDep) -> dict:
 
 
 @router.get("/state", dependencies=[ReadAuth])
-def state(lab: LabDep) -> dict:
+def state(lab: LabDep) -> Response:
     """The latest snapshot (the websocket's ``snapshot`` message)."""
     snap = lab.hub.latest
     if snap is None:
         raise HTTPException(503, detail="no snapshot yet")
-    return snap
+    # Already JSON-safe: json.dumps directly is ~10x cheaper than FastAPI's encoder.
+    return Response(json.dumps(snap), media_type="application/json")
 
 
 @router.put("/target", dependencies=[WriteAuth])
