@@ -209,6 +209,17 @@ def _settle_at_rest(server: Server, page) -> None:
     page.wait_for_timeout(1500)  # the chain stops swinging
 
 
+def _tidy_viser(page) -> None:
+    """Best effort, for the picture only: dismiss viser's software-WebGL notice (headless
+    Chromium renders without a GPU) and collapse its control panel so the scene shows."""
+    frame = page.frame_locator("#viser")
+    for selector in (".mantine-Notification-closeButton", ".mantine-ActionIcon-root >> nth=1"):
+        try:
+            frame.locator(selector).first.click(timeout=1500)
+        except Exception:  # noqa: BLE001 - viser's markup is not ours; the picture is still fine
+            pass
+
+
 def _run_trial_from_ui(page, name: str, p1: float = 20.0) -> None:
     page.click(".tab[data-tab=pressure]")
     page.fill("#tp-p1", str(p1))
@@ -351,6 +362,7 @@ def test_overlay_and_screenshot_during_a_converging_trial(page_with_viser, serve
     page.wait_for_function("document.querySelector('#detail-title').textContent.startsWith('Overlay')")
     assert page.locator("#chart-detail .u-legend").inner_text().count("#") == len(ids)
 
+    _tidy_viser(page)
     _settle_at_rest(server, page)
     _run_trial_from_ui(page, "fig6-20kpa-3")
     page.wait_for_function("(() => { const s = window.softarm.snapshot;"

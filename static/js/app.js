@@ -148,6 +148,7 @@ class Camera {
     this.rateT0 = performance.now();
     img.addEventListener("load", () => {
       this.overlay.hidden = true;
+      this.errorDelay = 0;
       this.frames += 1;
       this.total += 1;
       // ~10 Hz: the request time counts toward the period.
@@ -155,8 +156,10 @@ class Camera {
     });
     img.addEventListener("error", () => {
       this.overlay.hidden = false;
-      this.overlay.textContent = "no camera frame";
-      this.schedule(1000);
+      this.overlay.textContent = "no camera frame (retrying)";
+      // Back off: a server on the truth state source has no camera at all.
+      this.errorDelay = Math.min((this.errorDelay || 500) * 2, 8000);
+      this.schedule(this.errorDelay);
     });
     setInterval(() => {
       const dt = (performance.now() - this.rateT0) / 1000;
