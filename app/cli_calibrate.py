@@ -197,10 +197,12 @@ def format_fit(result: CalibrationResult) -> str:
                    else (1.0, row["unit"]))
         lines.append(f"{n:<15}{unit:>7}{row['nominal'] * k:>13.6g}{row['fitted'] * k:>13.6g}"
                      f"{row['sigma'] * k:>12.3g}")
-    lines.append(f"rms residual {math.degrees(result.rms_rad):.4f} deg (uncalibrated "
+    lines.append(f"rms residual of the {result.observable} {math.degrees(result.rms_rad):.4f} "
+                 f"deg (uncalibrated "
                  f"{math.degrees(result.nominal_rms_rad):.4f} deg) over {result.n_points} "
                  f"shapes; condition number of J^T J {result.condition_number:.3g}")
-    lines.append("residual per marker (deg): " + " ".join(
+    where = "marker" if result.observable == "angles" else "interior marker (chord)"
+    lines.append(f"residual per {where} (deg): " + " ".join(
         f"{math.degrees(v):.3f}" for v in result.residual_per_marker_rad))
     return "\n".join(lines)
 

@@ -153,13 +153,20 @@ def split_calibration_table(raw: dict[str, Any]) -> tuple[dict[str, Any], Calibr
 class SweepData:
     """Settled shapes: per point j the commanded pressures (k, 2) Pa, the mean marker angles
     (k, m) rad, their frame-to-frame std (k, m) rad, the frames averaged (k,), and the mean
-    measured pressures (k, 2) Pa (NaN when the board gave none)."""
+    measured pressures (k, 2) Pa (NaN when the board gave none).
+
+    ``chord_rad`` (k, m - 2), when the estimates carried marker positions: the rod-frame
+    direction from marker i - 1 to marker i + 1, for each interior marker i (``chord_angles``).
+    The fit prefers it to the angles: a marker's centre is found to a small fraction of a
+    pixel, its orientation only to ~0.5 deg (the quadrant pattern's rendering), and the
+    stiffness moves the angles by little more than that."""
 
     pressures_pa: np.ndarray
     theta_markers_rad: np.ndarray
     std_rad: np.ndarray
     frames: np.ndarray
     measured_pa: np.ndarray
+    chord_rad: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         p = np.asarray(self.pressures_pa, dtype=float).reshape(-1, 2)
@@ -176,6 +183,12 @@ class SweepData:
             if v.shape != shape:
                 raise ValueError(f"{name} must have shape {shape}, got {v.shape}")
             object.__setattr__(self, name, v)
+        if self.chord_rad is not None:
+            c = np.asarray(self.chord_rad, dtype=float)
+            if c.shape != (th.shape[0], th.shape[1] - 2) or not np.all(np.isfinite(c)):
+                raise ValueError("chord_rad must be finite, of shape "
+                                 f"{(th.shape[0], th.shape[1] - 2)}")
+            object.__setattr__(self, "chord_rad", c)
 
     @staticmethod
     def from_points(pressures_pa, theta_markers_rad) -> SweepData:
@@ -183,6 +196,15 @@ class SweepData:
         p = np.asarray(pressures_pa, dtype=float).reshape(-1, 2)
         th = np.asarray(theta_markers_rad, dtype=float)
         return SweepData(p, th, np.zeros_like(th), np.ones(p.shape[0]), np.full(p.shape, np.nan))
+
+
+def chord_angles(points_m: np.ndarray) -> np.ndarray:
+    """(m, 2) rod-frame marker centres (y, z) -> (m - 2,) directions (from the downward
+    vertical toward +y, like theta) of the chord from marker i - 1 to marker i + 1. On a
+    circular arc with equal spacing that chord is parallel to the tangent at marker i."""
+    p = np.asarray(points_m, dtype=float)
+    d = p[2:] - p[:-2]
+    return np.arctan2(d[:, 0], d[:, 1])
 
 
 def default_sweep_pressures(max_pressures_pa: tuple[float, float]) -> list[tuple[float, float]]:
@@ -203,7 +225,9 @@ def default_sweep_pressures(max_pressures_pa: tuple[float, float]) -> list[tuple
 
 
 def vision_source(rig: Any, estimator: Any) -> Callable[[], StateEstimate]:
-    """Estimates from the rig's camera: grab a frame, run the estimator on it."""
+    """Estimates from the rig's camera: grab a frame, run the estimator on it. The returned
+    callable's ``marker_points(est)`` gives the rod-frame marker centres (m, 2) through the
+    estimator's pixel map, or None unless every marker was found."""
 
     def source() -> StateEstimate:
         frame = rig.camera.grab(0.5)
@@ -211,6 +235,13 @@ def vision_source(rig: Any, estimator: Any) -> Callable[[], StateEstimate]:
             return StateEstimate.invalid("camera silent", 0, math.nan)
         return estimator.estimate(frame)
 
+    def marker_points(est: StateEstimate) -> np.ndarray | None:
+        obs = est.markers
+        if [o.index for o in obs] != list(range(len(rig.grid.marker_s_m))):
+            return None
+        return estimator.pixel_map.to_rod(np.array([[o.x_px, o.y_px] for o in obs]))
+
+    source.marker_points = marker_points  # type: ignore[attr-defined]
     return source
 
 
@@ -249,11 +280,12 @@ def run_sweep(rig: Any, source: Callable[[], StateEstimate],
             raise ValueError(f"sweep pressures must be pairs of finite values >= 0, got {p!r}")
     if not points:
         raise ValueError("the sweep needs at least one pressure pair")
+    points_of = getattr(source, "marker_points", None)
     board = rig.board
     dt = spec.frame_period_s
     window = max(2, int(round(spec.settle_window_s / dt)))
     half = window // 2
-    thetas, stds, frames, measured = [], [], [], []
+    thetas, stds, frames, measured, chords = [], [], [], [], []
     try:
         board.arm()
         for j, p in enumerate(points):
@@ -263,6 +295,7 @@ def run_sweep(rig: Any, source: Callable[[], StateEstimate],
                 raise SweepAborted(f"point {j}: {exc}") from exc
             recent: list[np.ndarray] = []
             averaged: list[np.ndarray] = []
+            chord_frames: list[np.ndarray] = []
             readings: list[np.ndarray] = []
             settled = False
             elapsed = invalid_for = 0.0
@@ -284,6 +317,9 @@ def run_sweep(rig: Any, source: Callable[[], StateEstimate],
                 th = np.asarray(est.theta_markers_rad, dtype=float)
                 if settled:
                     averaged.append(th)
+                    pts = points_of(est) if points_of is not None else None
+                    if pts is not None:
+                        chord_frames.append(chord_angles(pts))
                     readings.append(np.asarray(reading.measured_pa, dtype=float))
                     continue
                 if elapsed > spec.settle_timeout_s:
@@ -301,6 +337,9 @@ def run_sweep(rig: Any, source: Callable[[], StateEstimate],
             stds.append(stack.std(axis=0))
             frames.append(len(averaged))
             measured.append(np.mean(readings, axis=0))
+            # Chords only where every averaged frame had them, so each point means one thing.
+            chords.append(np.mean(chord_frames, axis=0) if len(chord_frames) == len(averaged)
+                          else None)
             if progress is not None:
                 progress(j + 1, len(points))
     except BoardFault as exc:
@@ -311,8 +350,9 @@ def run_sweep(rig: Any, source: Callable[[], StateEstimate],
             board.vent()
         except Exception:  # noqa: BLE001 - venting is best effort once the link is gone
             pass
+    chord = np.array(chords) if all(c is not None for c in chords) else None
     return SweepData(np.array(points), np.array(thetas), np.array(stds), np.array(frames),
-                     np.array(measured))
+                     np.array(measured), chord)
 
 
 def _kpa(p: Sequence[float]) -> str:
@@ -326,7 +366,8 @@ def _kpa(p: Sequence[float]) -> str:
 class CalibrationResult:
     """A successful fit. Values, nominal values and 1-sigma uncertainties in SI (see
     PARAMETER_UNITS); ``camera_roll`` is the offset to add to the camera's roll. ``residual_rad``
-    is (k, m) modelled minus measured at the fit; ``residual_per_marker_rad`` its rms over the
+    is (k, m) modelled minus measured at the fit (k, m - 2 when the ``observable`` was the
+    chords); ``residual_per_marker_rad`` its rms over the
     points; ``nominal_rms_rad`` the uncalibrated model's rms on the same data."""
 
     free: tuple[str, ...]
@@ -339,6 +380,7 @@ class CalibrationResult:
     residual_per_marker_rad: np.ndarray
     model_theta_rad: np.ndarray
     condition_number: float
+    observable: str
     rig: RigParams
     n_points: int = 0
     message: str = ""
@@ -430,17 +472,25 @@ def _bounds(rig: RigParams, name: str) -> tuple[float, float]:
 
 
 def _model(rig: RigParams, values: dict[str, float], pressures_pa: np.ndarray,
-           start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Modelled marker angles (k, m), including the camera-roll offset, and the grid shapes
-    (k, n). ``start`` (k, n): warm-start each point's Newton solve from these shapes at the
-    same pressures (for the Jacobian's tiny steps); without it, continuation from zero finds
-    the branch a slowly inflated arm follows."""
+           start: np.ndarray | None = None, chords: bool = False
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Modelled marker angles (k, m) (or chord directions (k, m - 2)), including the
+    camera-roll offset, and the grid shapes (k, n). ``start`` (k, n): warm-start each
+    point's Newton solve from these shapes at the same pressures (for the Jacobian's tiny
+    steps); without it, continuation from zero finds the branch a slowly inflated arm
+    follows."""
     r = apply_parameters(rig, {k: v for k, v in values.items() if k != "camera_roll"})
     solver = StaticsSolver(r)
     shapes = [solver.solve(p) if start is None else solver.solve(p, start[j], p)
               for j, p in enumerate(pressures_pa)]
-    markers = np.array([s.theta_markers_rad for s in shapes])
-    return markers + values.get("camera_roll", 0.0), np.array([s.theta for s in shapes])
+    if chords:
+        s_joints = np.linspace(0.0, r.rod.length_m, solver.model.grid.n + 1)
+        s_m = np.asarray(r.grid.marker_s_m)
+        obs = np.array([chord_angles(np.column_stack([np.interp(s_m, s_joints, sh.points_m[:, i])
+                                                      for i in range(2)])) for sh in shapes])
+    else:
+        obs = np.array([s.theta_markers_rad for s in shapes])
+    return obs + values.get("camera_roll", 0.0), np.array([s.theta for s in shapes])
 
 
 _MIN_IMPROVEMENT = 0.01
@@ -460,10 +510,12 @@ def fit(rig: RigParams, data: SweepData, free: Sequence[str] | None = None,
     names = tuple(free) if free is not None else spec.free
     spec = dataclasses.replace(spec, free=names)  # validates the names
     p = data.pressures_pa
-    measured = data.theta_markers_rad
     m = len(rig.grid.marker_s_m)
-    if measured.shape[1] != m:
-        raise ValueError(f"data has {measured.shape[1]} marker angles, the rig {m} markers")
+    if data.theta_markers_rad.shape[1] != m:
+        raise ValueError(f"data has {data.theta_markers_rad.shape[1]} marker angles, the rig "
+                         f"{m} markers")
+    use_chords = data.chord_rad is not None
+    measured = data.chord_rad if use_chords else data.theta_markers_rad
     pmax = np.array(rig.max_pressures_pa)
     if np.any(p < 0) or np.any(p > pmax + 1e-9):
         raise ValueError("data pressures lie outside the rig's [0, max] range")
@@ -489,7 +541,7 @@ def fit(rig: RigParams, data: SweepData, free: Sequence[str] | None = None,
 
     def residual(u: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
         try:
-            model, shapes = _model(rig, values_of(u), p, start)
+            model, shapes = _model(rig, values_of(u), p, start, use_chords)
         except (StaticsError, ValueError):
             # A parameter set where the statics fails is far from the data; a large finite
             # residual steers the trust region away instead of aborting the fit.
@@ -553,6 +605,7 @@ def fit(rig: RigParams, data: SweepData, free: Sequence[str] | None = None,
         residual_per_marker_rad=np.sqrt(np.mean(resid**2, axis=0)),
         model_theta_rad=resid + measured,
         condition_number=cond,
+        observable="chords" if use_chords else "angles",
         rig=apply_parameters(rig, fitted),
         n_points=int(p.shape[0]),
         message=str(res.message),

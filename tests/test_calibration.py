@@ -282,3 +282,30 @@ def test_cli_from_trials_fits_and_writes_a_loadable_rig(tmp_path, capsys, nomina
     # The SI keys replace the file's degree aliases (the loader refuses a key given twice).
     raw = tomllib.loads(text)
     assert "clamp_angle_deg" not in raw["rod"] and "roll_deg" not in raw["camera"]
+
+
+def test_chords_are_tangents_on_an_arc_and_fit_like_angles(nominal):
+    from core.calibration import chord_angles
+
+    # Markers every 30 mm on a circle of curvature 8 /m starting downward: the chord from
+    # marker i-1 to i+1 points along the tangent at marker i, theta = kappa s.
+    s = np.asarray(nominal.grid.marker_s_m)
+    kappa = 8.0
+    pts = np.column_stack([(1 - np.cos(kappa * s)) / kappa, np.sin(kappa * s) / kappa])
+    assert np.allclose(chord_angles(pts), kappa * s[1:-1], atol=1e-12)
+    true = {"ej": nominal.rod.bending_stiffness_n_m2 * E_SCALE, "force_scale_1": F_SCALE,
+            "force_scale_2": F_SCALE, "clamp_angle": CLAMP}
+    roll = math.radians(2.0)
+    solver = StaticsSolver(apply_parameters(nominal, true))
+    shapes = [solver.solve(p) for p in POINTS]
+    sj = np.linspace(0.0, nominal.rod.length_m, nominal.grid.n_nodes + 1)
+    chords = np.array([chord_angles(np.column_stack([np.interp(s, sj, sh.points_m[:, i])
+                                                     for i in range(2)])) for sh in shapes])
+    angles = np.array([sh.theta_markers_rad for sh in shapes]) + roll
+    data = dataclasses.replace(SweepData.from_points(POINTS, angles), chord_rad=chords + roll)
+    res = fit(nominal, data, free=("ej", "force_scale_1", "force_scale_2", "clamp_angle",
+                                   "camera_roll"))
+    assert res.observable == "chords" and res.residual_per_marker_rad.shape == (8,)
+    assert res.values["ej"] == pytest.approx(true["ej"], rel=1e-3)
+    assert res.values["clamp_angle"] == pytest.approx(CLAMP, abs=1e-4)
+    assert res.values["camera_roll"] == pytest.approx(roll, abs=1e-4)
