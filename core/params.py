@@ -479,7 +479,9 @@ def _build(cls: type, owner: str, raw: Any) -> Any:
 
 def rig_from_dict(raw: dict[str, Any]) -> RigParams:
     """Build and validate a rig from the parsed TOML tables."""
-    known = {"kind", "name", "muscles", *_SECTIONS}
+    # [calibration] marks the parameters `softarm calibrate` may fit (core/calibration.py);
+    # it is not part of the rig's physics, so it is accepted here and read there.
+    known = {"kind", "name", "muscles", "calibration", *_SECTIONS}
     for key in raw:
         if key not in known:
             raise RigError(f"{key}: unknown key (known: {', '.join(sorted(known))})")
