@@ -51,6 +51,10 @@ class SceneView:
         self.lab = lab
         self.period_s = 1.0 / rate_hz
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        # Display only: no controls live in viser, so its panel is docked out of the way of
+        # the scene when embedded in the dashboard.
+        self.server.gui.configure_theme(control_layout="collapsible", control_width="small",
+                                        show_share_button=False, show_logo=False)
         self.port = self.server.get_port()
         shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
         self.url = f"http://{shown}:{self.port}/"
