@@ -221,7 +221,7 @@ class QPController:
             return self._failed("non-finite problem data", t0)
         # OSQP keeps its last primal and dual iterates: that is the warm start.
         self._solver.update(Px=data, q=q)
-        res = self._solver.solve()
+        res = self._solver.solve(raise_error=False)  # the status is read below
         status = str(res.info.status)
         solved = status in ("solved", "solved inaccurate") and res.x is not None \
             and np.all(np.isfinite(res.x))
