@@ -209,22 +209,22 @@ class QPController:
         theta_target = np.asarray(theta_target, float)
         n = self.n
         if (theta.shape != (n,) or theta_target.shape != (n,)
-                or not (np.all(np.isfinite(theta)) and np.all(np.isfinite(theta_target)))
-                or (omega is not None and not np.all(np.isfinite(omega)))):
+                or not (np.isfinite(theta).all() and np.isfinite(theta_target).all())
+                or (omega is not None and not np.isfinite(omega).all())):
             return self._failed("non-finite or mis-shaped state", t0)
         try:
             prob = self.problem(theta, theta_target, omega)
         except ValueError as exc:
             return self._failed(str(exc), t0)
         data, q = self._hessian_and_q(prob)
-        if not (np.all(np.isfinite(data)) and np.all(np.isfinite(q))):
+        if not (np.isfinite(data).all() and np.isfinite(q).all()):
             return self._failed("non-finite problem data", t0)
         # OSQP keeps its last primal and dual iterates: that is the warm start.
         self._solver.update(Px=data, q=q)
         res = self._solver.solve(raise_error=False)  # the status is read below
         status = str(res.info.status)
         solved = status in ("solved", "solved inaccurate") and res.x is not None \
-            and np.all(np.isfinite(res.x))
+            and np.isfinite(res.x).all()
         if not solved:
             return self._failed(f"OSQP: {status}", t0, iterations=int(res.info.iter))
         x = res.x
@@ -243,8 +243,12 @@ class QPController:
     def command_pressures(self, p_eff_pa: np.ndarray) -> np.ndarray:
         """Effective pressures -> commanded ones: the dead zone added back where a muscle is
         used, then clamped to [0, P_max] whatever happened before."""
-        p = np.where(p_eff_pa > 0.0, p_eff_pa + self.dead_zone_pa, 0.0)
-        return np.clip(np.nan_to_num(p, nan=0.0), 0.0, self.p_max_command_pa)
+        out = np.zeros(2)
+        for i in range(2):  # two floats: plain Python is cheaper than numpy's ufunc overhead
+            p = float(p_eff_pa[i])
+            p = p + self.dead_zone_pa[i] if p > 0.0 else 0.0
+            out[i] = min(max(p, 0.0), self.p_max_command_pa[i]) if p == p else 0.0
+        return out
 
     def realizability_residual(self, prob: QPProblem, p_hat: np.ndarray,
                                kappa: np.ndarray) -> float:
