@@ -280,6 +280,7 @@ $("#token-save").addEventListener("click", () => {
 
 const camera = new Camera($("#camera"), $("#cam-overlay"), $("#cam-info"));
 state.camera = camera;
+state.reloadViser = loadViser;
 
 (async () => {
   await loadHealth();
