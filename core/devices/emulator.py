@@ -428,6 +428,8 @@ class PtyBoardEmulator:
                 finally:
                     done.set()
             if self._master is None:
+                # Cable pulled: the board itself runs on, so its watchdog still vents it.
+                self.emulator.tick(time.monotonic())
                 time.sleep(self.poll_s)
             else:
                 self._serve_once(self._master)
