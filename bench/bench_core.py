@@ -71,11 +71,16 @@ def bench_qp(rig) -> None:
         # A closed-loop-like sequence: shapes along a pressure ramp toward the target, noisy.
         states = [statics.solve((p, 0.0)).theta + rng.normal(0, 0.005, n)
                   for p in np.linspace(0, 25e3, 120)]
-        t_osqp, t_gen, err, gen_err, its = [], [], [], [], []
+        # Pass 1 times OSQP alone, as the loop runs it; pass 2 checks it against the oracle and
+        # times the generic path (interleaving them would put their cache misses in OSQP's p99).
+        t_osqp, its, results = [], [], []
         for th in states:
             res = ctrl.solve(th, target)
             t_osqp.append(res.solve_time_s)
             its.append(res.iterations)
+            results.append(res)
+        t_gen, err, gen_err = [], [], []
+        for th, res in zip(states, results, strict=True):
             prob = ctrl.problem(th, target)
             t0 = time.perf_counter()
             x = _generic(prob)
