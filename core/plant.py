@@ -17,6 +17,7 @@ Euler with Newton iterations: the muscle law's stiffness would need ~40 us steps
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -53,12 +54,18 @@ class RegulatorState:
         self.pressures_pa = np.zeros(2)
 
     def step(self, dt: float, commanded_pa) -> np.ndarray:
-        target = np.clip(np.nan_to_num(np.asarray(commanded_pa, float)), 0.0, self.max_pa)
-        lagged = target + (self.pressures_pa - target) * np.exp(-dt / self.params.time_constant_s)
+        decay = math.exp(-dt / self.params.time_constant_s)
         max_change = self.params.slew_rate_pa_s * dt
-        self.pressures_pa = self.pressures_pa + np.clip(lagged - self.pressures_pa,
-                                                        -max_change, max_change)
-        return self.pressures_pa
+        out = np.empty(2)
+        # Two channels in plain floats: numpy's per-call overhead dominated the plant's step.
+        for i in range(2):
+            cmd = float(commanded_pa[i])
+            target = min(max(cmd, 0.0), self.max_pa[i]) if cmd == cmd else 0.0
+            p = float(self.pressures_pa[i])
+            lagged = target + (p - target) * decay
+            out[i] = p + min(max(lagged - p, -max_change), max_change)
+        self.pressures_pa = out
+        return out
 
 
 class Plant:
