@@ -20,9 +20,10 @@ import numpy as np
 from fastapi import HTTPException
 from sqlmodel import Session, select
 
+from app.calibration import CalibrationService
 from app.db import RigConfig, mark_interrupted, open_database
 from app.recorder import Recorder
-from app.runner import LoopRunner
+from app.runner import LoopRunner, RunnerError
 from app.schemas import ControllerSpec, TargetSpec
 from app.settings import Settings
 from app.telemetry import TelemetryHub
@@ -61,6 +62,7 @@ class Lab:
         self.interrupted_at_start = 0
         self.replay_dir = settings.data_dir / "replays"
         self.target_record: dict[str, Any] | None = None
+        self.calibrations = CalibrationService(self)
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self, loop: asyncio.AbstractEventLoop | None) -> None:
@@ -86,6 +88,7 @@ class Lab:
             truth_noise_rad=s.truth_noise_rad, sim_speed=s.sim_speed,
             camera_silence_s=s.camera_silence_s,
             estimate_grace_periods=s.estimate_grace_periods, hold_s=s.hold_s, seed=s.seed)
+        self.calibrations.attach(self.runner)
         if s.viser:
             from app.viz import SceneView
 
@@ -105,6 +108,31 @@ class Lab:
             self.rig.close()
         if self.engine is not None:
             self.engine.dispose()
+
+    def apply_rig(self, rig_params: RigParams) -> None:
+        """Swap the model the controller, the statics and the estimator use (a calibration);
+        the physical rig (board, sim plant, camera) stays. Raises RunnerError (409) while a
+        trial runs; nothing is swapped then."""
+        controller = QPController(rig_params, self.controller_config)
+        estimator = None
+        if self.settings.state_source == "vision":
+            from core.vision.estimator import MarkerEstimator
+
+            estimator = MarkerEstimator(rig_params)  # a fitted camera roll changes gravity
+        runner = self.runner
+        assert runner is not None
+
+        def do() -> None:
+            if runner.state == "running":
+                raise RunnerError("a trial is running; apply a calibration between trials")
+            runner.controller = controller
+            if estimator is not None:
+                runner.estimator = estimator
+        runner.submit(do)
+        with self._statics_lock:
+            self.rig_params = rig_params
+            self.statics = StaticsSolver(rig_params)
+        self.rig_config_id = self._store_rig_config()
 
     def _store_rig_config(self) -> int | None:
         params = rig_to_dict(self.rig_params)

@@ -15,7 +15,7 @@ from fastapi.staticfiles import StaticFiles
 
 from app.deps import require_read
 from app.lab import Lab
-from app.routes import control, telemetry, trials
+from app.routes import calibration, control, telemetry, trials
 from app.settings import Settings
 from core.params import RigParams
 
@@ -66,6 +66,7 @@ def create_app(settings: Settings, rig_params: RigParams | None = None,
     app.include_router(control.router)
     app.include_router(trials.router)
     app.include_router(telemetry.router)
+    app.include_router(calibration.router)
 
     @app.get("/", include_in_schema=False, dependencies=[Depends(require_read)])
     def index():

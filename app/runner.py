@@ -56,10 +56,14 @@ class TrialSpec:
 
     id: int
     name: str
-    target: Target
+    target: Target | None
     controller: QPController
     timeout_s: float
     hold_s: float
+    # A calibration sweep (app/calibration.py SweepStepper) instead of a closed loop: each
+    # period it gets the estimate and answers the open-loop pressures, in this same thread,
+    # so a sweep loads the loop no more than a trial does.
+    sweep: Any = None
 
 
 @dataclass
@@ -163,6 +167,7 @@ class LoopRunner:
         self.step_hook: Callable[[], None] | None = None
         self.period_listeners: list[Callable[[dict], None]] = []
         self.trial_end_listeners: list[Callable[[int, str], None]] = []
+        self.last_end_reason: str | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -229,7 +234,8 @@ class LoopRunner:
             if self.state != IDLE:
                 raise RunnerError(f"cannot start a trial in state {self.state}; resume first")
             self.trial = _TrialRun(spec, self.t)
-            self.target = spec.target
+            if spec.sweep is None:
+                self.target = spec.target
             self.velocity.reset()
             self._invalid_run = 0
             self.state = RUNNING
@@ -375,7 +381,9 @@ class LoopRunner:
                 self.velocity.update(estimate.theta_grid_rad, t)
         output: StepOutput | None = None
         command: np.ndarray | None = None
-        if self.state == RUNNING and self.trial is not None:
+        if self.state == RUNNING and self.trial is not None and self.trial.spec.sweep is not None:
+            command = self._sweep_step(estimate)
+        elif self.state == RUNNING and self.trial is not None:
             command, output = self._closed_loop(estimate, t)
         elif self.state == IDLE:
             command = self.open_loop_pa
@@ -404,7 +412,8 @@ class LoopRunner:
         self._last_reading = reading
         if self.trial is not None and self.state == RUNNING and command is not None:
             self._record(estimate, output, command, reading, t)
-            self._check_end(t)
+            if self.trial.spec.sweep is None:  # a sweep ends itself (_sweep_step)
+                self._check_end(t)
         return self._snapshot(estimate, output, command, reading)
 
     def _closed_loop(self, estimate: StateEstimate | None, t: float
@@ -429,6 +438,35 @@ class LoopRunner:
         trial.last_command = output.command_pa
         trial.last_error = output.error_norm
         return output.command_pa, output
+
+    def _sweep_step(self, estimate: StateEstimate | None) -> np.ndarray | None:
+        """One period of a calibration sweep: the same invalid-estimate grace as a trial (a
+        fault), then the sweep's own rule. A point that does not settle in time ends the
+        sweep ``aborted`` and returns the arm to the safe pressure (not a fault: nothing is
+        wrong with the rig); the last point settled ends it ``completed``."""
+        trial = self.trial
+        assert trial is not None
+        sweep = trial.spec.sweep
+        if estimate is not None and not estimate.valid:
+            self._invalid_run += 1
+            if self._invalid_run > self.estimate_grace_periods:
+                self._enter_fault(estimate.reason or "invalid estimate")
+                return None
+            estimate = None  # within the grace: hold the point, the frame does not count
+        else:
+            self._invalid_run = 0
+        try:
+            command = sweep.step(estimate)
+        except Exception as exc:  # noqa: BLE001 - SweepAborted, or a bug in the sweep
+            self._end_trial("aborted", str(exc))
+            self.open_loop_pa = np.array(self.controller.safe_pressures(), dtype=float)
+            return self.open_loop_pa
+        if command is None:
+            self._end_trial("completed", None)
+            self.open_loop_pa = np.array(self.controller.safe_pressures(), dtype=float)
+            return self.open_loop_pa
+        trial.last_command = np.asarray(command, dtype=float)
+        return trial.last_command
 
     def _record(self, estimate: StateEstimate | None, output: StepOutput | None,
                 command: np.ndarray, reading: BoardReading | None, t: float) -> None:
@@ -495,8 +533,10 @@ class LoopRunner:
                 "final_pressure2_pa": float(trial.last_command[1]),
             })
         event = {"converged": "trial_converged", "timeout": "trial_timeout",
-                 "stopped": "trial_stopped"}.get(status, "trial_aborted")
+                 "stopped": "trial_stopped", "completed": "trial_completed"
+                 }.get(status, "trial_aborted")
         self.hub.publish_event(event, tid, reason)
+        self.last_end_reason = reason  # for listeners, which get (id, status) only
         for fn in self.trial_end_listeners:
             try:
                 fn(tid, status)

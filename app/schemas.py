@@ -18,6 +18,7 @@ __all__ = [
     "ControllerSpec",
     "TrialCreate",
     "PressureCommand",
+    "CalibrationCreate",
 ]
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -88,3 +89,33 @@ class PressureCommand(_Strict):
 
 class CaptureFlag(_Strict):
     capture: StrictBool
+
+
+FreeParameter = Literal["ej", "force_scale_1", "force_scale_2", "dead_zone_1", "dead_zone_2",
+                        "clamp_angle", "camera_roll"]
+
+
+class CalibrationCreate(_Strict):
+    """A calibration sweep (app/calibration.py). Unset: the default sweep (each muscle alone at
+    1..30 kPa, then pairs), every parameter free, core.calibration.CalibrationSpec's settling.
+    Pairs are checked against the rig's maximum by the route."""
+
+    pressures_kpa: list[Annotated[list[NonNegative], Field(min_length=2, max_length=2)]] | None \
+        = Field(None, min_length=3, max_length=200)
+    free: list[FreeParameter] | None = Field(None, min_length=1, max_length=7)
+    settle_timeout_s: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=600.0)] | None = None
+    settle_window_s: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=60.0)] | None = None
+    settle_tolerance_rad: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=0.5)] | None \
+        = None
+    average_frames: Annotated[int, Field(ge=1, le=1000)] | None = None
+
+    @model_validator(mode="after")
+    def _distinct(self) -> CalibrationCreate:
+        if self.pressures_kpa is not None:
+            distinct = {(round(a, 9), round(b, 9)) for a, b in self.pressures_kpa}
+            if len(distinct) < 3:
+                raise ValueError(f"pressures_kpa: needs at least 3 distinct pairs, got "
+                                 f"{len(distinct)}")
+        if self.free is not None and len(set(self.free)) != len(self.free):
+            raise ValueError("free: lists a parameter twice")
+        return self

@@ -74,11 +74,12 @@ class TelemetryHub:
         self._schedule()
 
     def publish_event(self, event: str, trial_id: int | None = None,
-                      reason: str | None = None) -> dict[str, Any]:
+                      reason: str | None = None, **extra: Any) -> dict[str, Any]:
+        """``extra``: event-specific JSON-safe fields (e.g. a calibration's progress)."""
         with self._lock:
             self._seq += 1
             msg = {"type": "event", "seq": self._seq, "event": event, "trial_id": trial_id,
-                   "reason": reason}
+                   "reason": reason, **extra}
             self._pending_events.append(msg)
             self.events_log.append(msg)
         self._schedule()

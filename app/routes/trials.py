@@ -23,7 +23,8 @@ from core.controller import QPController
 
 router = APIRouter(prefix="/api/trials")
 
-STATUSES = ("running", "converged", "timeout", "stopped", "aborted", "interrupted")
+STATUSES = ("running", "converged", "timeout", "stopped", "aborted", "interrupted",
+            "completed")  # completed: a calibration sweep (app/calibration.py)
 
 
 def trial_public(row: Trial, samples_count: int, lab: Lab) -> dict:
