@@ -175,7 +175,8 @@ class Lab:
                        ) -> tuple[Target, dict[str, Any]]:
         """A TargetSpec -> (Target, its JSON record). 422 for rig-dependent rules, 409 when
         a capture finds no valid estimate, 404 for an unknown name."""
-        grid = self.rig.grid if self.rig is not None else None
+        # Marker targets go onto the model's grid (its clamp angle anchors theta(0)).
+        grid = self.statics.model.grid
         if spec.from_pressure_kpa is not None:
             p = self.check_pressures_kpa(f"{field}.from_pressure_kpa", spec.from_pressure_kpa)
             with self._statics_lock:

@@ -350,7 +350,9 @@ class LoopRunner:
             assert snap is not None
             theta, ts = snap
             self._last_frame_t = self.t
-            return truth_estimate(self.rig.grid, theta, ts, self.rng, self.truth_noise_rad)
+            plant_grid = self.rig.plant.grid if self.rig.plant is not None else self.rig.grid
+            return truth_estimate(plant_grid, theta, ts, self.rng, self.truth_noise_rad,
+                                  model_grid=self.controller.model.grid)
         frame = self.rig.camera.grab(min(self.dt, 0.1))
         if frame is None:
             if self._last_frame_t is None:

@@ -82,13 +82,19 @@ def grid_from_markers(grid: Grid, theta_markers: np.ndarray) -> np.ndarray:
 
 def truth_estimate(grid: Grid, theta_grid: np.ndarray, timestamp_s: float,
                    rng: np.random.Generator | None = None,
-                   noise_rad: float = 0.0) -> StateEstimate:
-    """An estimate from the plant's true shape: theta at the markers plus Gaussian noise."""
+                   noise_rad: float = 0.0, model_grid: Grid | None = None) -> StateEstimate:
+    """An estimate from the plant's true shape: theta at the markers plus Gaussian noise.
+
+    ``grid`` is the plant's (its true clamp angle places the markers); ``model_grid`` the
+    controller's, whose clamp angle anchors theta(0) when the markers are interpolated back
+    onto the grid, as the camera estimator does with its rig's clamp. Mixing the two would
+    put the difference of clamp angles into the first joint's curvature.
+    """
     theta_m = theta_at(grid, theta_grid)
     if rng is not None and noise_rad > 0:
         theta_m = theta_m + rng.normal(0.0, noise_rad, theta_m.shape)
     return StateEstimate(True, None, theta_m.shape[0], timestamp_s, theta_m,
-                         grid_from_markers(grid, theta_m))
+                         grid_from_markers(model_grid or grid, theta_m))
 
 
 def pratt_circle_fit(points: np.ndarray) -> tuple[np.ndarray, float]:

@@ -158,7 +158,8 @@ def run_trial(rig: RigParams, target: Target, spec: TrialSpec,
         source = _vision_source(rig, plant, spec.seed)
     else:
         def source(t: float) -> StateEstimate:
-            return truth_estimate(plant.grid, plant.theta, t, rng, spec.noise_rad)
+            return truth_estimate(plant.grid, plant.theta, t, rng, spec.noise_rad,
+                                  model_grid=ctrl.model.grid)
     queue: deque[StateEstimate] = deque(maxlen=delay_steps + 1)
     velocity = VelocityEstimator()
     hold_steps = max(1, int(round(spec.hold_s / dt)))

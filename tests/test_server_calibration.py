@@ -119,6 +119,9 @@ def test_sweep_fits_the_misspecified_plant_and_apply_lets_trials_converge(tmp_pa
         assert max(abs(a - b) for a, b in zip(arm, model["theta_markers_rad"], strict=True)) \
             < 0.02
         assert r.json()["rig_config_id"] != srv.trial(cid)["rig_config_id"]
+        # And the closed loop on the calibrated model converges on the mis-specified arm.
+        tid = srv.start_trial(target={"from_pressure_kpa": [10, 0]}, timeout_s=30)
+        assert srv.wait_trial_end(tid, timeout_s=60.0)["status"] == "converged"
 
 
 def test_board_fault_mid_sweep_vents_aborts_and_applies_nothing(tmp_path):
