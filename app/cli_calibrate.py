@@ -39,7 +39,7 @@ from core.calibration import (
     truth_source,
     vision_source,
 )
-from core.params import DEFAULT_RIG_PATH, RigError, RigParams, rig_from_dict
+from core.params import DEFAULT_RIG_PATH, RigParams, read_rig_tables, rig_from_dict
 
 # Exit codes: 2 bad input (as app/cli.py), 3 the sweep aborted or the fit refused.
 EXIT_REFUSED = 3
@@ -69,14 +69,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def load_with_spec(path: Path) -> tuple[dict[str, Any], RigParams, CalibrationSpec]:
     """The raw rig file, its rig and its [calibration] spec."""
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise RigError(f"cannot read rig file {path}: {exc.strerror or exc}") from exc
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise RigError(f"{path}: not valid TOML: {exc}") from exc
+    raw = read_rig_tables(path)
     rest, spec = split_calibration_table(raw)
     return raw, rig_from_dict(rest), spec
 
@@ -294,19 +287,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """This group alone, with app/cli.py's error handling (one line, exit 2)."""
-    parser = argparse.ArgumentParser(prog="softarm")
-    sub = parser.add_subparsers(dest="command")
-    register(sub)
-    args = parser.parse_args(argv)
-    if not getattr(args, "handler", None):
-        parser.print_help()
-        return 2
-    try:
-        return int(args.handler(args) or 0)
-    except (RigError, ValueError, FileNotFoundError) as exc:
-        print(f"softarm {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    """`softarm calibrate ...` through the one CLI (app/cli.py's parsing and error handling)."""
+    from app.cli import main as softarm
+
+    return softarm(argv)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -31,6 +31,7 @@ __all__ = [
     "ControllerParams",
     "RigParams",
     "load_rig",
+    "read_rig_tables",
     "rig_from_dict",
     "rig_to_dict",
     "DEFAULT_RIG_PATH",
@@ -510,18 +511,22 @@ def rig_from_dict(raw: dict[str, Any]) -> RigParams:
         raise RigError(str(exc)) from exc
 
 
-def load_rig(path: str | Path | None = None) -> RigParams:
-    """Read and validate a TOML rig file (default ``rigs/sim.toml``)."""
+def read_rig_tables(path: str | Path | None = None) -> dict[str, Any]:
+    """The parsed TOML tables of a rig file (default ``rigs/sim.toml``), not yet validated."""
     p = Path(path) if path is not None else DEFAULT_RIG_PATH
     try:
         text = p.read_text()
     except OSError as exc:
         raise RigError(f"cannot read rig file {p}: {exc.strerror or exc}") from exc
     try:
-        raw = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise RigError(f"{p}: not valid TOML: {exc}") from exc
-    return rig_from_dict(raw)
+
+
+def load_rig(path: str | Path | None = None) -> RigParams:
+    """Read and validate a TOML rig file (default ``rigs/sim.toml``)."""
+    return rig_from_dict(read_rig_tables(path))
 
 
 def rig_to_dict(rig: RigParams) -> dict[str, Any]:
