@@ -23,6 +23,7 @@ The Hessian's sparsity (an arrow: a dense 2x2 pressure block, a diagonal gain bl
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -254,12 +255,12 @@ class QPController:
                                kappa: np.ndarray) -> float:
         """||l - l*||_{L2} / ||l*||_{L2}; the denominator is floored at the l* of a 1 mrad error
         at k_bar, so a state at its target does not divide by zero."""
-        r = prob.c + prob.bs @ p_hat + prob.e * kappa
-        # r = (l - l*) / k_bar, so l* / k_bar = l / k_bar - r.
-        l_star = (prob.l0 + prob.bs @ p_hat) - r
-        num = np.sqrt(np.sum(prob.w * r * r))
-        den = max(np.sqrt(np.sum(prob.w * l_star * l_star)), _RESIDUAL_FLOOR_RAD)
-        return float(num / den)
+        gain_term = prob.e * kappa
+        r = prob.c + prob.bs @ p_hat + gain_term  # (l - l*) / k_bar
+        l_star = (prob.l0 - prob.c) - gain_term  # l* / k_bar: -e k, plus -k_theta e_theta in PD
+        num = math.sqrt(r @ (prob.w * r))
+        den = max(math.sqrt(l_star @ (prob.w * l_star)), _RESIDUAL_FLOOR_RAD)
+        return num / den
 
     def _failed(self, status: str, t0: float, iterations: int = 0) -> QPResult:
         return QPResult(
