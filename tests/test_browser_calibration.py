@@ -1,0 +1,133 @@
+"""The model-calibration page (static/calibration.html, issue 8) in a real browser: Debian's
+Chromium, headless, driven by Playwright, against `softarm serve` on the mis-specified sim rig
+(the real CLI, HTTP, websocket and vision pipeline). Same skip/require rules as
+tests/test_browser_dashboard.py (SOFTARM_REQUIRE_BROWSER=1 turns a missing browser into a failure;
+never `playwright install`). Writes /tmp/calibration.png."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import urllib.request
+
+import pytest
+from test_browser_dashboard import (
+    CHROMIUM_ARGS,
+    ROOT,
+    TOKEN,
+    VIEWPORT,
+    Server,
+    _chromium,
+    _softarm_cmd,
+    _unavailable,
+)
+
+pytestmark = pytest.mark.browser
+
+SCREENSHOT = "/tmp/calibration.png"
+MISSPECIFIED = ROOT / "rigs" / "sim_misspecified.toml"
+
+
+class CalibrationServer(Server):
+    """`softarm serve` on the sim rig whose plant differs from its rig file, without viser."""
+
+    def start(self) -> None:
+        self.log = open(self.log_path, "a")  # noqa: SIM115 - closed in stop()
+        env = {**os.environ, "SOFTARM_TOKEN": TOKEN}
+        self.proc = subprocess.Popen(
+            [*_softarm_cmd(), "serve", "--rig", str(MISSPECIFIED), "--port", str(self.port),
+             "--no-viser", "--db", str(self.tmp / "lab.db")],
+            cwd=ROOT, env=env, stdout=self.log, stderr=subprocess.STDOUT)
+
+
+@pytest.fixture(scope="module")
+def chromium_path() -> str:
+    path = _chromium()
+    if path is None:
+        _unavailable("no Chromium at /usr/bin/chromium or `chromium` on PATH")
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        _unavailable("the playwright Python package is not installed")
+    return path
+
+
+@pytest.fixture(scope="module")
+def server(chromium_path, tmp_path_factory):
+    srv = CalibrationServer(tmp_path_factory.mktemp("browser-calibration"))
+    try:
+        srv.health = srv.wait_healthy()
+        yield srv
+    finally:
+        srv.stop()
+
+
+@pytest.fixture()
+def page(chromium_path, server):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=chromium_path, headless=True,
+                                     args=CHROMIUM_ARGS)
+        pg = browser.new_context(viewport=VIEWPORT).new_page()
+        pg.errors = []
+        pg.on("console", lambda m: pg.errors.append(f"console.{m.type}: {m.text} @ {m.location}")
+              if m.type == "error" else None)
+        pg.on("pageerror", lambda e: pg.errors.append(f"pageerror: {e}"))
+        yield pg
+        browser.close()
+
+
+def test_calibration_page_runs_a_short_sweep_shows_the_fit_and_applies_it(page, server):
+    # The dashboard links here.
+    with urllib.request.urlopen(f"{server.base}/static/index.html", timeout=10) as res:
+        assert 'href="/static/calibration.html"' in res.read().decode()
+
+    page.goto(f"{server.base}/static/calibration.html?token={TOKEN}")
+    page.wait_for_function("window.softarm && window.softarm.connection === 'connected'"
+                           " && window.softarm.snapshot", timeout=20000)
+    assert "?token=" not in page.url
+    assert page.locator("#pairs .pair").count() >= 13, "the server's default sweep is filled in"
+
+    # A short sweep with fast settling (tests/test_server_calibration.py's numbers).
+    page.click("#preset-quick")
+    assert page.locator("#pairs .pair").count() == 4
+    for name, value in (("settle_window_s", "0.5"), ("settle_tolerance_rad", "0.003"),
+                        ("average_frames", "5"), ("settle_timeout_s", "10")):
+        page.fill(f"#cal-form input[name={name}]", value)
+    for name in ("dead_zone_1", "dead_zone_2", "camera_roll"):
+        page.uncheck(f"#free-list input[value={name}]")
+
+    # The server's 422 lands next to the pair and the field it names.
+    page.fill("#pairs .pair:nth-child(2) .p1", "45")
+    page.click("#cal-start")
+    msg = page.locator("#pairs .pair:nth-child(2) .pair-msg")
+    msg.wait_for(state="visible", timeout=5000)
+    assert "45" in msg.inner_text() and "outside" in msg.inner_text(), msg.inner_text()
+    assert "invalid" in page.locator("#pairs .pair:nth-child(2) .p1").get_attribute("class")
+    # Chromium logs the refused request itself; that one is expected, nothing else.
+    assert all("status of 422" in e for e in page.errors), "\n".join(page.errors)
+    page.errors.clear()
+    page.fill("#pairs .pair:nth-child(2) .p1", "10")
+
+    page.click("#cal-start")
+    page.wait_for_function("window.softarm.events.some(e => e.event === 'calibration_progress')",
+                           timeout=15000)
+    assert "pairs settled" in page.locator("#prog-text").inner_text()
+    page.wait_for_selector("#fit-table tbody tr", timeout=30000)
+    rows = page.locator("#fit-table tbody tr")
+    assert sorted(rows.nth(i).get_attribute("data-param") for i in range(rows.count())) == \
+        ["clamp_angle", "ej", "force_scale_1", "force_scale_2"]
+    assert page.locator("#prog-status").inner_text() == "fit done"
+    assert page.locator("#resid-table tbody td").count() == 11  # label + 10 markers
+    assert page.locator("#chart-shape canvas").count() >= 1
+    assert page.locator("#pt-pick option").count() == 4
+    page.click("#pt-next")
+    assert page.locator("#pt-pick").input_value() == "1"
+
+    page.click("#cal-apply")
+    page.wait_for_function("document.querySelector('#apply-msg').textContent.includes('applied')",
+                           timeout=10000)
+    assert page.locator("#cal-apply").is_disabled()
+    page.screenshot(path=SCREENSHOT, full_page=True)
+    assert page.errors == [], "\n".join(page.errors)
