@@ -51,10 +51,15 @@ class SceneView:
         self.lab = lab
         self.period_s = 1.0 / rate_hz
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
-        # Display only: no controls live in viser, so its panel is docked out of the way of
-        # the scene when embedded in the dashboard.
-        self.server.gui.configure_theme(control_layout="collapsible", control_width="small",
-                                        show_share_button=False, show_logo=False)
+        # Display only: no controls live in viser, so its panel starts minimised, out of the
+        # way of the scene when embedded in the dashboard.
+        self.server.gui.configure_theme(control_width="small", show_share_button=False,
+                                        show_logo=False)
+        self.server.gui.main_panel.minimize()
+        # Face the arm's plane (world x-z, the rod frame's y and -z) from the front.
+        centre = (0.0, 0.0, CLAMP_HEIGHT_M - 0.15)
+        self.server.initial_camera.position = (0.0, -0.5, centre[2] + 0.02)
+        self.server.initial_camera.look_at = centre
         self.port = self.server.get_port()
         shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
         self.url = f"http://{shown}:{self.port}/"
