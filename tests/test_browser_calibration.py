@@ -6,21 +6,10 @@ never `playwright install`). Writes /tmp/calibration.png."""
 
 from __future__ import annotations
 
-import os
-import subprocess
 import urllib.request
 
 import pytest
-from test_browser_dashboard import (
-    CHROMIUM_ARGS,
-    ROOT,
-    TOKEN,
-    VIEWPORT,
-    Server,
-    _chromium,
-    _softarm_cmd,
-    _unavailable,
-)
+from browser_harness import CHROMIUM_ARGS, ROOT, TOKEN, VIEWPORT, Server, require_chromium
 
 pytestmark = pytest.mark.browser
 
@@ -28,33 +17,15 @@ SCREENSHOT = "/tmp/calibration.png"
 MISSPECIFIED = ROOT / "rigs" / "sim_misspecified.toml"
 
 
-class CalibrationServer(Server):
-    """`softarm serve` on the sim rig whose plant differs from its rig file, without viser."""
-
-    def start(self) -> None:
-        self.log = open(self.log_path, "a")  # noqa: SIM115 - closed in stop()
-        env = {**os.environ, "SOFTARM_TOKEN": TOKEN}
-        self.proc = subprocess.Popen(
-            [*_softarm_cmd(), "serve", "--rig", str(MISSPECIFIED), "--port", str(self.port),
-             "--no-viser", "--db", str(self.tmp / "lab.db")],
-            cwd=ROOT, env=env, stdout=self.log, stderr=subprocess.STDOUT)
-
-
 @pytest.fixture(scope="module")
 def chromium_path() -> str:
-    path = _chromium()
-    if path is None:
-        _unavailable("no Chromium at /usr/bin/chromium or `chromium` on PATH")
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
-        _unavailable("the playwright Python package is not installed")
-    return path
+    return require_chromium()
 
 
 @pytest.fixture(scope="module")
 def server(chromium_path, tmp_path_factory):
-    srv = CalibrationServer(tmp_path_factory.mktemp("browser-calibration"))
+    # The sim rig whose plant differs from its rig file, without viser.
+    srv = Server(tmp_path_factory.mktemp("browser-calibration"), rig=MISSPECIFIED, viser=False)
     try:
         srv.health = srv.wait_healthy()
         yield srv

@@ -10,129 +10,26 @@ The test that watches a converging trial also writes docs/img/dashboard.png, the
 
 from __future__ import annotations
 
-import json
-import os
-import shutil
-import socket
-import subprocess
-import sys
 import time
-import urllib.error
-import urllib.request
-from pathlib import Path
 
 import pytest
+from browser_harness import (
+    CHROMIUM_ARGS,
+    ROOT,
+    TOKEN,
+    VIEWPORT,
+    Server,
+    require_chromium,
+)
 
 pytestmark = pytest.mark.browser
 
-ROOT = Path(__file__).resolve().parent.parent
 SCREENSHOT = ROOT / "docs" / "img" / "dashboard.png"
-TOKEN = "browser-test-token-42"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--no-first-run"]
-VIEWPORT = {"width": 1600, "height": 1000}
-
-
-def _chromium() -> str | None:
-    candidates = ("/usr/bin/chromium", shutil.which("chromium"), shutil.which("chromium-browser"))
-    for candidate in candidates:
-        if candidate and Path(candidate).is_file() and os.access(candidate, os.X_OK):
-            return candidate
-    return None
-
-
-def _unavailable(reason: str):
-    if os.environ.get("SOFTARM_REQUIRE_BROWSER") == "1":
-        pytest.fail(f"browser tests required (SOFTARM_REQUIRE_BROWSER=1) but {reason}")
-    pytest.skip(f"browser tests skipped: {reason} (install Debian's chromium to run them)")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _softarm_cmd() -> list[str]:
-    script = Path(sys.executable).with_name("softarm")
-    if script.is_file():
-        return [str(script)]
-    return [sys.executable, "-m", "app.cli"]
-
-
-class Server:
-    """`softarm serve` on the sim rig in a subprocess, with a small REST client."""
-
-    def __init__(self, tmp: Path) -> None:
-        self.tmp = tmp
-        self.port = _free_port()
-        self.viser_port = _free_port()
-        self.base = f"http://127.0.0.1:{self.port}"
-        self.log_path = tmp / "server.log"
-        self.start()
-
-    def start(self) -> None:
-        self.log = open(self.log_path, "a")  # noqa: SIM115 - closed in stop()
-        env = {**os.environ, "SOFTARM_TOKEN": TOKEN}
-        self.proc = subprocess.Popen(
-            [*_softarm_cmd(), "serve", "--rig", str(ROOT / "rigs" / "sim.toml"),
-             "--port", str(self.port), "--viser-port", str(self.viser_port),
-             "--db", str(self.tmp / "lab.db")],
-            cwd=ROOT, env=env, stdout=self.log, stderr=subprocess.STDOUT)
-
-    def wait_healthy(self, timeout_s: float = 60.0) -> dict:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"softarm serve exited ({self.proc.returncode}):\n{self.logs()}")
-            try:
-                health = self.request("GET", "/api/health")
-                if health.get("status") == "ok":
-                    return health
-            except (OSError, urllib.error.URLError, ValueError):
-                pass
-            time.sleep(0.2)
-        raise RuntimeError(f"softarm serve not healthy after {timeout_s} s:\n{self.logs()}")
-
-    def request(self, method: str, path: str, body=None) -> dict:
-        data = None if body is None else json.dumps(body).encode()
-        req = urllib.request.Request(self.base + path, data=data, method=method, headers={
-            "Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"})
-        with urllib.request.urlopen(req, timeout=10) as res:
-            return json.loads(res.read() or b"null")
-
-    def error(self, method: str, path: str, body) -> tuple[int, dict]:
-        """The status and JSON body of a request that is expected to fail."""
-        try:
-            self.request(method, path, body)
-        except urllib.error.HTTPError as exc:
-            return exc.code, json.loads(exc.read())
-        raise AssertionError(f"{method} {path} {body} did not fail")
-
-    def logs(self) -> str:
-        self.log.flush()
-        return self.log_path.read_text()[-4000:]
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(5)
-        self.log.close()
 
 
 @pytest.fixture(scope="module")
 def chromium_path() -> str:
-    path = _chromium()
-    if path is None:
-        _unavailable("no Chromium at /usr/bin/chromium or `chromium` on PATH")
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
-        _unavailable("the playwright Python package is not installed")
-    return path
+    return require_chromium()
 
 
 @pytest.fixture(scope="module")
