@@ -4,6 +4,7 @@ import { get, getToken, initToken, post, setToken } from "./api.js";
 import { LiveCharts } from "./charts.js";
 import { ControllerPanel, OpenLoopPanel, TargetPanel, TrialPanel } from "./controls.js";
 import { HistoryPanel } from "./history.js";
+import { wireEmergencyStop } from "./estop.js";
 import { Telemetry } from "./telemetry.js";
 import { $, fmtTime, num, showError, throttle } from "./ui.js";
 
@@ -90,36 +91,8 @@ function setFault(s) {
   $("#fault-at").textContent = s.fault?.at ? `at ${fmtTime(s.fault.at)}` : "";
 }
 
-async function estop() {
-  const b = $("#estop");
-  b.classList.add("pressed");
-  try {
-    await post("/api/estop");
-  } catch (e) {
-    // Stay loud: an e-stop that did not reach the server must be obvious.
-    $("#fault-banner").hidden = false;
-    $("#fault-title").textContent = "E-STOP NOT DELIVERED";
-    $("#fault-reason").textContent = `${e.message} — vent the supply by hand`;
-  } finally {
-    setTimeout(() => b.classList.remove("pressed"), 300);
-  }
-}
+wireEmergencyStop();
 
-$("#estop").addEventListener("click", estop);
-// Capture phase so focus in a text field cannot swallow it.
-window.addEventListener("keydown", (e) => {
-  if (e.key === "Escape" && !e.repeat) { e.preventDefault(); estop(); }
-}, true);
-
-$("#fault-ack").addEventListener("click", async () => {
-  const msg = $("#fault-ack-msg");
-  msg.textContent = "";
-  try {
-    await post("/api/resume");
-  } catch (e) {
-    showError($("#fault-banner"), e, msg);
-  }
-});
 
 // ---------- events ----------
 

@@ -4,6 +4,7 @@
 
 import { get, getToken, initToken, post, setToken } from "./api.js";
 import { COLORS, fmt, makeChart } from "./charts.js";
+import { wireEmergencyStop } from "./estop.js";
 import { Telemetry } from "./telemetry.js";
 import { $, $$, clearMessages, num, parseField, showError, showOk } from "./ui.js";
 
@@ -452,28 +453,8 @@ function onEvent(ev) {
   if (ev.event.startsWith("calibration_") || ev.event.startsWith("trial_")) refresh();
 }
 
-async function estop() {
-  const b = $("#estop");
-  b.classList.add("pressed");
-  try {
-    await post("/api/estop");
-  } catch (e) {
-    $("#fault-banner").hidden = false;
-    $("#fault-title").textContent = "E-STOP NOT DELIVERED";
-    $("#fault-reason").textContent = `${e.message} — vent the supply by hand`;
-  } finally {
-    setTimeout(() => b.classList.remove("pressed"), 300);
-  }
-}
-$("#estop").addEventListener("click", estop);
-window.addEventListener("keydown", (e) => {
-  if (e.key === "Escape" && !e.repeat) { e.preventDefault(); estop(); }
-}, true);
-$("#fault-ack").addEventListener("click", async () => {
-  const msg = $("#fault-ack-msg");
-  msg.textContent = "";
-  try { await post("/api/resume"); } catch (e) { showError($("#fault-banner"), e, msg); }
-});
+wireEmergencyStop();
+
 
 // ---------- start ----------
 
