@@ -112,6 +112,17 @@ def _fmt(v, spec=".2f") -> str:
     return "—" if v is None else format(v, spec)
 
 
+def _stats_table(label: str, rows: dict[str, dict]) -> list[str]:
+    """Markdown lines of per-row ``_stats``: converged count, time to 0.15, overshoot, error."""
+    lines = [f"| {label} | converged | time to 0.15 (s) | overshoot (rad) | final error |",
+             "|---|---|---|---|---|"]
+    for key, s in rows.items():
+        lines.append(f"| {key} | {s['converged']}/{s['trials']} | "
+                     f"{_fmt(s['time_to_converge_s_mean'])} ± {_fmt(s['time_to_converge_s_std'])}"
+                     f" | {s['overshoot_rad_mean']:.3f} | {s['final_error_mean']:.3f} |")
+    return lines
+
+
 def run_convergence(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig)
     _check_trials(args.trials)
@@ -130,13 +141,7 @@ def run_convergence(args: argparse.Namespace) -> int:
         "trials": [r.summary() for rs in results.values() for r in rs],
     }
     (out / "convergence.json").write_text(json.dumps(payload, indent=2))
-    lines = ["| P (kPa) | converged | time to 0.15 (s) | overshoot (rad) | final error |",
-             "|---|---|---|---|---|"]
-    for p, rs in results.items():
-        s = _stats(rs)
-        lines.append(f"| {p / 1e3:g} | {s['converged']}/{s['trials']} | "
-                     f"{_fmt(s['time_to_converge_s_mean'])} ± {_fmt(s['time_to_converge_s_std'])}"
-                     f" | {s['overshoot_rad_mean']:.3f} | {s['final_error_mean']:.3f} |")
+    lines = _stats_table("P (kPa)", {f"{p / 1e3:g}": _stats(rs) for p, rs in results.items()})
     (out / "convergence.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"wrote {out / 'convergence.png'}, {out / 'convergence.json'}")
@@ -162,12 +167,7 @@ def run_gain_sweep(args: argparse.Namespace) -> int:
          "per_lower_bound": rows,
          "trials": {k: [r.summary() for r in rs] for k, rs in
                     zip(rows, results.values(), strict=True)}}, indent=2))
-    lines = ["| k̄ | converged | time to 0.15 (s) | overshoot (rad) | final error |",
-             "|---|---|---|---|---|"]
-    for kb, s in rows.items():
-        lines.append(f"| {kb} | {s['converged']}/{s['trials']} | "
-                     f"{_fmt(s['time_to_converge_s_mean'])} ± {_fmt(s['time_to_converge_s_std'])}"
-                     f" | {s['overshoot_rad_mean']:.3f} | {s['final_error_mean']:.3f} |")
+    lines = _stats_table("k̄", rows)
     (out / "gain_sweep.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"wrote {out / 'gain_sweep.png'}, {out / 'gain_sweep.json'}")
