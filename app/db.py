@@ -75,6 +75,11 @@ class Trial(SQLModel, table=True):
     target_json: str = Field(sa_column=Column(Text, nullable=False))
     controller_json: str = Field(sa_column=Column(Text, nullable=False))
     rig_config_id: int | None = Field(default=None, foreign_key="rig_configs.id")
+    # Migration 0002: run metadata, the rig's name (one database, many rigs), frames on disk.
+    tags_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+    note: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+    rig_name: str | None = Field(default=None, max_length=200, index=True)
+    frames_dir: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
 
 
 class Sample(SQLModel, table=True):
