@@ -18,6 +18,17 @@ from app.db import mark_interrupted, open_database, run_migrations
 TABLES = {"rig_configs", "trials", "samples", "named_targets"}
 
 
+def _head() -> str:
+    from alembic.config import Config
+    from alembic.script import ScriptDirectory
+
+    from app.db import MIGRATIONS_DIR
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    return ScriptDirectory.from_config(cfg).get_current_head()
+
+
 def test_migrations_upgrade_and_downgrade_an_empty_database(tmp_path):
     url = f"sqlite:///{tmp_path / 'm.db'}"
     run_migrations(url)
@@ -27,7 +38,13 @@ def test_migrations_upgrade_and_downgrade_an_empty_database(tmp_path):
     assert {c["name"] for c in insp.get_columns("samples")} >= {
         "trial_id", "k", "t_s", "error_norm", "command1_pa", "measured1_pa", "theta_markers_json"}
     with engine.connect() as c:
-        assert c.execute(sa.text("select version_num from alembic_version")).scalar() == "0001"
+        assert c.execute(sa.text("select version_num from alembic_version")).scalar() == _head()
+    assert _head() == "0002"  # this round's shared columns
+    assert {c["name"] for c in insp.get_columns("trials")} >= {
+        "tags_json", "note", "rig_name", "frames_dir"}
+    run_migrations(url, "0001", downgrade=True)
+    assert "rig_name" not in {c["name"] for c in
+                              sa.inspect(sa.create_engine(url)).get_columns("trials")}
     run_migrations(url, "base", downgrade=True)
     assert not TABLES & set(sa.inspect(sa.create_engine(url)).get_table_names())
     run_migrations(url)  # and up again
