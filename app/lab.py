@@ -58,6 +58,7 @@ class Lab:
         self.runner: LoopRunner | None = None
         self.recorder: Recorder | None = None
         self.viz: Any = None
+        self.frames: Any = None  # app.frames.FrameStore, when frames are recorded
         self.rig_config_id: int | None = None
         self.interrupted_at_start = 0
         self.replay_dir = settings.data_dir / "replays"
@@ -89,6 +90,13 @@ class Lab:
             camera_silence_s=s.camera_silence_s,
             estimate_grace_periods=s.estimate_grace_periods, hold_s=s.hold_s, seed=s.seed)
         self.calibrations.attach(self.runner)
+        if s.frames_every > 0 and s.state_source == "vision":
+            from app.frames import FrameStore
+
+            self.frames = FrameStore(s.data_dir, every=s.frames_every,
+                                     max_bytes=int(s.frames_max_mb * (1 << 20)))
+            self.frames.attach(self.runner, self.recorder)
+            self.frames.start()
         if s.viser:
             from app.viz import SceneView
 
@@ -102,6 +110,8 @@ class Lab:
             self.runner.stop()
         if self.viz is not None:
             self.viz.stop()
+        if self.frames is not None:
+            self.frames.stop()
         if self.recorder is not None:
             self.recorder.stop()
         if self.rig is not None:
@@ -250,6 +260,10 @@ class Lab:
             "hold_s": self.hold_s if hold_s is None else hold_s,
             "rate_hz": c.rate_hz,
         }
+
+    def frames_path(self, frames_dir: str | None) -> Path | None:
+        """A trial's frames directory (Trial.frames_dir is relative to the data directory)."""
+        return None if not frames_dir else self.settings.data_dir / frames_dir
 
     def replay_path(self, trial_id: int) -> Path:
         return self.replay_dir / f"trial_{trial_id}.viser"

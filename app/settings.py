@@ -63,6 +63,10 @@ class Settings(BaseSettings):
     # Python's GIL switch interval for the server process: shorter lets the loop thread win the
     # GIL back sooner from request threads (sys.setswitchinterval; 0 leaves Python's 5 ms).
     gil_switch_interval_s: float = Field(0.001, ge=0.0, le=0.1)
+    # Camera frames recorded with each trial (app/frames.py): one in ``frames_every`` new frames
+    # (0: none), at most ``frames_max_mb`` per trial, under data_dir/frames/.
+    frames_every: int = Field(1, ge=0, le=1000)
+    frames_max_mb: float = Field(64.0, gt=0.0, le=10_000.0)
     # Per-websocket-client snapshot queue (newest kept).
     client_queue: int = Field(4, ge=1, le=256)
 
