@@ -64,11 +64,12 @@ def test_target_from_20_kpa_converges_through_the_vision_path(tmp_path):
         # The controller settles near the pressure that made the target (paper experiment 3).
         assert 10 < t["final_pressure_kpa"][0] < 30 and t["final_pressure_kpa"][1] < 2
 
+        text = srv.http.get(f"/api/trials/{trial_id}/samples", params={"format": "csv"}).text
         rows = list(csv.reader(io.StringIO(
-            srv.http.get(f"/api/trials/{trial_id}/samples", params={"format": "csv"}).text)))
+            "".join(line for line in text.splitlines(True) if not line.startswith("#")))))
         header, body = rows[0], rows[1:]
         assert header[:4] == ["k", "t_s", "error_norm", "command1_kpa"]
-        assert len(header) == 9 + 10
+        assert len(header) == 9 + 10 + 10  # the estimate's theta, then the target's
         assert len(body) == t["samples_count"]
         assert float(body[-1][2]) < 0.15
         js = srv.http.get(f"/api/trials/{trial_id}/samples").json()

@@ -103,7 +103,7 @@ def test_restart_after_a_kill_mid_trial_leaves_it_interrupted_with_its_samples(t
         assert t["ended_at"] is not None
         assert srv.anon.get("/api/health").json()["interrupted_at_start"] == 1
         rows = srv.http.get(f"/api/trials/{tid}/samples", params={"format": "csv"}).text
-        assert len(rows.strip().splitlines()) == n + 1
+        assert len([r for r in rows.strip().splitlines() if not r.startswith("#")]) == n + 1
         # A new trial runs normally on the same database.
         new = srv.start_trial(target={"from_pressure_kpa": [5, 0]}, timeout_s=30)
         assert new > tid

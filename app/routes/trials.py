@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import csv
-import io
 import json
+import tempfile
 from datetime import UTC, datetime
 from typing import Annotated, Literal
 
@@ -15,6 +14,7 @@ from sqlmodel import Session, select
 
 from app.db import Sample, Trial, dumps, iso
 from app.deps import LabDep, ReadAuth, WriteAuth
+from app.export_csv import samples_csv
 from app.lab import Lab
 from app.routes.control import _command, _runner
 from app.runner import RunnerError, TrialSpec
@@ -47,6 +47,10 @@ def trial_public(row: Trial, samples_count: int, lab: Lab) -> dict:
         "samples_count": samples_count,
         "rig_config_id": row.rig_config_id,
         "replay": lab.replay_path(row.id).is_file(),
+        "tags": json.loads(row.tags_json) if row.tags_json else [],
+        "note": row.note,
+        "rig_name": row.rig_name,
+        "frames": bool(row.frames_dir),
     }
 
 
@@ -74,7 +78,7 @@ def create_trial(body: TrialCreate, lab: LabDep) -> dict:
         row = Trial(name=body.name, status="running", timeout_s=timeout, hold_s=hold,
                     target_json=dumps(record),
                     controller_json=dumps(lab.controller_public(config, hold)),
-                    rig_config_id=lab.rig_config_id)
+                    rig_config_id=lab.rig_config_id, rig_name=lab.rig_params.name)
         with Session(lab.engine) as session:
             session.add(row)
             session.commit()
@@ -142,10 +146,6 @@ def get_trial(trial_id: int, lab: LabDep) -> dict:
     return trial_public(row, n, lab)
 
 
-SAMPLE_COLUMNS = ["k", "t_s", "error_norm", "command1_kpa", "command2_kpa", "measured1_kpa",
-                  "measured2_kpa", "residual", "markers_found"]
-
-
 @router.get("/{trial_id}/samples", dependencies=[ReadAuth])
 def get_samples(trial_id: int, lab: LabDep,
                 format: Annotated[Literal["json", "csv"], Query()] = "json") -> Response:
@@ -159,16 +159,8 @@ def get_samples(trial_id: int, lab: LabDep,
         return None if v is None else round(v * 1e-3, 4)
 
     if format == "csv":
-        buf = io.StringIO()
-        w = csv.writer(buf, lineterminator="\n")
-        m = lab.n_markers
-        w.writerow(SAMPLE_COLUMNS + [f"theta{i + 1}_rad" for i in range(m)])
-        for s in samples:
-            theta = json.loads(s.theta_markers_json) if s.theta_markers_json else [None] * m
-            w.writerow([s.k, round(s.t_s, 4), s.error_norm, kpa(s.command1_pa),
-                        kpa(s.command2_pa), kpa(s.measured1_pa), kpa(s.measured2_pa),
-                        s.residual, s.markers_found, *theta])
-        return Response(buf.getvalue(), media_type="text/csv", headers={
+        text = samples_csv(trial_public(row, len(samples), lab), samples, lab.n_markers)
+        return Response(text, media_type="text/csv", headers={
             "Content-Disposition": f'attachment; filename="trial_{trial_id}.csv"'})
     out = [{"k": s.k, "t_s": s.t_s, "error_norm": s.error_norm,
             "command_kpa": [kpa(s.command1_pa), kpa(s.command2_pa)],
@@ -202,3 +194,33 @@ def get_replay(trial_id: int, lab: LabDep) -> FileResponse:
         raise HTTPException(404, detail=f"trial {trial_id} has no replay (viser off, or running)")
     return FileResponse(path, media_type="application/octet-stream",
                         filename=f"trial_{trial_id}.viser")
+
+
+@router.get("/{trial_id}/export.mcap", dependencies=[ReadAuth],
+            response_class=FileResponse,
+            responses={200: {"content": {"application/octet-stream": {}},
+                             "description": "the trial as MCAP (Foxglove schemas)"},
+                       404: {"description": "no such trial"}})
+def export_mcap(trial_id: int, lab: LabDep) -> Response:
+    """The trial as an MCAP file for Foxglove: camera frames, detections, the rod and target
+    as a 3D scene, and the scalar signals (app/export_mcap.py lists the channels)."""
+    from app.export_mcap import TrialExport, write_trial_mcap
+    from app.frames import read_index
+
+    row, _n = _get_trial(lab, trial_id)
+    with Session(lab.engine) as session:
+        samples = session.exec(select(Sample).where(Sample.trial_id == trial_id)
+                               .order_by(Sample.k)).all()
+    if lab.frames is not None and row.status == "running":
+        lab.frames.flush(2.0)
+    frames_dir = lab.frames_path(row.frames_dir)
+    data = TrialExport(trial=trial_public(row, len(samples), lab), started_at=row.started_at,
+                       samples=samples, grid=lab.statics.model.grid,
+                       frames=read_index(frames_dir) if frames_dir else [],
+                       frames_dir=frames_dir)
+    with tempfile.SpooledTemporaryFile(max_size=32 << 20) as tmp:
+        write_trial_mcap(tmp, data)  # type: ignore[arg-type]
+        tmp.seek(0)
+        body = tmp.read()
+    return Response(body, media_type="application/octet-stream", headers={
+        "Content-Disposition": f'attachment; filename="trial_{trial_id}.mcap"'})
