@@ -76,11 +76,29 @@ class ControllerSpec(_Strict):
     hold_s: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=60.0)] | None = None
 
 
+Tag = Annotated[str, Field(min_length=1, max_length=50, pattern=r"^[\w .:+/=-]+$")]
+Note = Annotated[str, Field(max_length=4000)]
+
+
+def _distinct_tags(tags: list[str] | None) -> list[str] | None:
+    if tags is not None and len(set(tags)) != len(tags):
+        raise ValueError("tags: lists a tag twice")
+    return tags
+
+
 class TrialCreate(_Strict):
     name: str = Field(min_length=1, max_length=200)
+    tags: list[Tag] | None = Field(None, max_length=20)
+    note: Note | None = None
     target: TargetSpec | None = None
     controller: ControllerSpec | None = None
     timeout_s: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=3600.0)] | None = None
+
+
+    @model_validator(mode="after")
+    def _tags_once(self) -> TrialCreate:
+        _distinct_tags(self.tags)
+        return self
 
 
 class PressureCommand(_Strict):

@@ -78,7 +78,8 @@ def create_trial(body: TrialCreate, lab: LabDep) -> dict:
         row = Trial(name=body.name, status="running", timeout_s=timeout, hold_s=hold,
                     target_json=dumps(record),
                     controller_json=dumps(lab.controller_public(config, hold)),
-                    rig_config_id=lab.rig_config_id, rig_name=lab.rig_params.name)
+                    rig_config_id=lab.rig_config_id, rig_name=lab.rig_params.name,
+                    tags_json=dumps(body.tags or []), note=body.note)
         with Session(lab.engine) as session:
             session.add(row)
             session.commit()

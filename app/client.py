@@ -1,0 +1,211 @@
+"""A Python client of the lab server for notebooks and scripts.
+
+    from app.client import LabClient
+    lab = LabClient("http://127.0.0.1:8000", token)
+    trial = lab.run_trial("p10", from_pressure_kpa=[10, 0], timeout_s=20, tags=["fig6"])
+    df = lab.samples([trial["id"]])        # one row per loop period, the trial's record as columns
+
+Only the standard library for HTTP (it runs from any lab machine that reaches the server);
+pandas for ``samples``. Pressures are in kPa and angles in rad, as the API gives them.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+from collections.abc import Iterable
+from typing import Any
+
+__all__ = ["LabClient", "LabError", "flatten"]
+
+# The trial's record copied onto each of its sample rows by ``samples``.
+_TRIAL_COLUMNS = ("name", "status", "started_at", "rig_name", "rig_config_id",
+                  "time_to_converge_s", "final_error", "note")
+
+
+class LabError(RuntimeError):
+    """The server answered with an error (``status``: the HTTP code, 0 when unreachable)."""
+
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(f"{status}: {message}" if status else message)
+        self.status = status
+        self.message = message
+
+
+def flatten(prefix: str, value: Any, out: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Nested dicts to ``prefix.key.sub`` columns (lists stay whole)."""
+    out = {} if out is None else out
+    if isinstance(value, dict):
+        for k, v in value.items():
+            flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
+    else:
+        out[prefix] = value
+    return out
+
+
+class LabClient:
+    def __init__(self, url: str = "http://127.0.0.1:8000", token: str | None = None,
+                 timeout_s: float = 30.0) -> None:
+        self.url = url.rstrip("/")
+        self.token = token
+        self.timeout_s = timeout_s
+        self._rig_configs: dict[int, dict | None] = {}
+
+    # -- HTTP ------------------------------------------------------------------------------------
+    def request(self, method: str, path: str, body: Any = None,
+                params: dict[str, Any] | None = None, raw: bool = False) -> Any:
+        query = ""
+        if params:
+            pairs = [(k, str(v)) for k, v in params.items() if v is not None]
+            query = "?" + urllib.parse.urlencode(pairs) if pairs else ""
+        headers = {"Content-Type": "application/json"}
+        if self.token:
+            headers["Authorization"] = f"Bearer {self.token}"
+        data = None if body is None else json.dumps(body).encode()
+        req = urllib.request.Request(self.url + path + query, data=data, method=method,
+                                     headers=headers)
+        try:
+            with urllib.request.urlopen(req, timeout=self.timeout_s) as resp:
+                payload = resp.read()
+        except urllib.error.HTTPError as exc:
+            text = exc.read().decode(errors="replace")
+            try:
+                detail = json.loads(text).get("detail", text)
+            except (json.JSONDecodeError, AttributeError):
+                detail = text
+            raise LabError(exc.code, f"{method} {path}: {detail}") from exc
+        except urllib.error.URLError as exc:
+            raise LabError(0, f"{method} {self.url}{path}: {exc.reason}") from exc
+        if raw:
+            return payload
+        return json.loads(payload) if payload else None
+
+    # -- the loop --------------------------------------------------------------------------------
+    def state(self) -> dict:
+        return self.request("GET", "/api/state")
+
+    def set_pressure(self, p1_kpa: float, p2_kpa: float) -> dict:
+        return self.request("POST", "/api/pressure", {"pressure_kpa": [p1_kpa, p2_kpa]})
+
+    def rest(self, rest_s: float = 2.0) -> None:
+        """Back to zero pressure (resuming a latched fault first) and let the arm hang."""
+        if self.state()["state"] in ("fault", "estop"):
+            self.request("POST", "/api/resume")
+        self.set_pressure(0.0, 0.0)
+        time.sleep(rest_s)
+
+    # -- trials ----------------------------------------------------------------------------------
+    def start_trial(self, name: str, *, target: dict | None = None,
+                    from_pressure_kpa: Iterable[float] | None = None,
+                    controller: dict | None = None, timeout_s: float | None = None,
+                    tags: Iterable[str] | None = None, note: str | None = None) -> int:
+        """Start a trial; returns its id. ``from_pressure_kpa`` is a shortcut for the target
+        ``{"from_pressure_kpa": [...]}``."""
+        body: dict[str, Any] = {"name": name}
+        if from_pressure_kpa is not None:
+            if target is not None:
+                raise ValueError("give target or from_pressure_kpa, not both")
+            target = {"from_pressure_kpa": [float(v) for v in from_pressure_kpa]}
+        for key, value in (("target", target), ("controller", controller),
+                           ("timeout_s", timeout_s), ("note", note)):
+            if value is not None:
+                body[key] = value
+        if tags is not None:
+            body["tags"] = list(tags)
+        return int(self.request("POST", "/api/trials", body)["id"])
+
+    def wait(self, trial_id: int, poll_s: float = 0.2, timeout_s: float | None = None) -> dict:
+        """Poll until the trial is no longer running; returns its record."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while (trial := self.trial(trial_id))["status"] == "running":
+            if deadline is not None and time.monotonic() > deadline:
+                raise TimeoutError(f"trial {trial_id} still running after {timeout_s:g} s")
+            time.sleep(poll_s)
+        return trial
+
+    def run_trial(self, name: str, **kwargs: Any) -> dict:
+        """``start_trial`` then ``wait``; returns the finished trial's record."""
+        return self.wait(self.start_trial(name, **kwargs))
+
+    def stop_trial(self, trial_id: int) -> dict:
+        return self.request("POST", f"/api/trials/{trial_id}/stop")
+
+    def trial(self, trial_id: int) -> dict:
+        return self.request("GET", f"/api/trials/{trial_id}")
+
+    def trials(self, *, status: str | None = None, q: str | None = None,
+               name: str | None = None, tag: str | None = None, since: str | None = None,
+               limit: int = 100, offset: int = 0) -> list[dict]:
+        """Trials, newest first, filtered by the server (``q``: substring of name, tags or
+        note); ``tag`` keeps those carrying that exact tag."""
+        rows = self.request("GET", "/api/trials", params={
+            "status": status, "q": q, "name": name, "since": since, "limit": limit,
+            "offset": offset})
+        if tag is not None:
+            rows = [r for r in rows if tag in (r.get("tags") or [])]
+        return rows
+
+    def rig_config(self, rig_config_id: int | None) -> dict | None:
+        """The stored rig parameters a trial ran with (None when the server has no such
+        endpoint or record); fetched once per id."""
+        if rig_config_id is None:
+            return None
+        if rig_config_id not in self._rig_configs:
+            try:
+                row = self.request("GET", f"/api/rig-configs/{rig_config_id}")
+                self._rig_configs[rig_config_id] = row.get("params")
+            except LabError as exc:
+                if exc.status != 404:
+                    raise
+                self._rig_configs[rig_config_id] = None
+        return self._rig_configs[rig_config_id]
+
+    def samples(self, trial_ids: int | Iterable[int], *, rig_params: bool = True):
+        """A pandas DataFrame of the samples of one or many trials: one row per loop period,
+        ``theta<i>_rad`` and ``target_theta<i>_rad`` per marker, and each trial's record as
+        columns (``trial_id``, ``name``, ``status``, ``tags`` as one comma-joined string,
+        ``target.*``, ``controller.*``, ``rig_name``, ``rig_config_id``, and with ``rig_params``
+        the rig's parameters as ``rig.<section>.<name>``)."""
+        import pandas as pd
+
+        ids = [int(trial_ids)] if isinstance(trial_ids, int) else [int(t) for t in trial_ids]
+        frames = []
+        for tid in ids:
+            trial = self.trial(tid)
+            rows = self.request("GET", f"/api/trials/{tid}/samples")["samples"]
+            target = (trial.get("target") or {}).get("theta_markers_rad") or []
+            meta: dict[str, Any] = {"trial_id": tid}
+            meta.update({k: trial.get(k) for k in _TRIAL_COLUMNS})
+            meta["tags"] = ",".join(trial.get("tags") or [])
+            flatten("target", {k: v for k, v in (trial.get("target") or {}).items()
+                               if k != "theta_markers_rad"}, meta)
+            flatten("controller", trial.get("controller") or {}, meta)
+            if rig_params:
+                rig = self.rig_config(trial.get("rig_config_id"))
+                if rig:
+                    flatten("rig", rig, meta)
+            records = []
+            for s in rows:
+                r = {"k": s["k"], "t_s": s["t_s"], "error_norm": s["error_norm"],
+                     "command1_kpa": s["command_kpa"][0], "command2_kpa": s["command_kpa"][1],
+                     "measured1_kpa": s["measured_kpa"][0],
+                     "measured2_kpa": s["measured_kpa"][1],
+                     "residual": s["residual"], "markers_found": s["markers_found"]}
+                for i, v in enumerate(s["theta_markers_rad"] or [None] * len(target)):
+                    r[f"theta{i + 1}_rad"] = v
+                for i, v in enumerate(target):
+                    r[f"target_theta{i + 1}_rad"] = v
+                records.append(r)
+            df = pd.DataFrame.from_records(records)
+            for k, v in meta.items():
+                df[k] = [v] * len(df) if isinstance(v, list) else v
+            frames.append(df)
+        if not frames:
+            return pd.DataFrame()
+        return pd.concat(frames, ignore_index=True)
+
+    def export_mcap(self, trial_id: int) -> bytes:
+        return self.request("GET", f"/api/trials/{trial_id}/export.mcap", raw=True)

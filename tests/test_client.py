@@ -1,0 +1,42 @@
+"""app/client.py against a live sim server: run and wait, list and filter, samples as one
+DataFrame with each trial's record as columns, errors as LabError."""
+
+from __future__ import annotations
+
+import pytest
+
+from app.client import LabClient, LabError
+from tests.server_harness import TOKEN, LiveServer, free_port
+
+
+def test_run_list_and_samples(tmp_path):
+    with LiveServer(tmp_path, sim_speed=4.0) as srv:
+        lab = LabClient(srv.base, TOKEN)
+        a = lab.run_trial("near", from_pressure_kpa=[6, 0], timeout_s=1.0)
+        b = lab.run_trial("far", target={"from_pressure_kpa": [0, 9]},
+                          controller={"gain_lower_bound": 5e4}, timeout_s=1.0)
+        assert a["status"] != "running" and b["status"] != "running"
+        assert [t["id"] for t in lab.trials()] == [b["id"], a["id"]]
+        assert [t["id"] for t in lab.trials(name="far")] == [b["id"]]
+        df = lab.samples([a["id"], b["id"]])
+        with pytest.raises(LabError) as err:
+            lab.trial(12345)
+        assert err.value.status == 404 and "not found" in err.value.message
+        with pytest.raises(LabError) as err:
+            LabClient(srv.base, "wrong-token-123").start_trial("x", from_pressure_kpa=[1, 0])
+        assert err.value.status in (401, 403)
+    assert len(df) == a["samples_count"] + b["samples_count"]
+    assert set(df["trial_id"]) == {a["id"], b["id"]}
+    by = df.groupby("trial_id")
+    assert by["name"].first().to_dict() == {a["id"]: "near", b["id"]: "far"}
+    assert by["target.pressure_kpa"].first().to_dict() == {a["id"]: [6, 0], b["id"]: [0, 9]}
+    assert by["controller.gain_lower_bound"].first()[b["id"]] == 5e4
+    assert (by["k"].min() == 1).all()
+    assert df["target_theta10_rad"].notna().all() and "theta10_rad" in df
+    assert {"rig_name", "rig_config_id", "tags", "command1_kpa", "measured2_kpa"} <= set(df)
+
+
+def test_unreachable_server_is_a_lab_error():
+    with pytest.raises(LabError) as err:
+        LabClient(f"http://127.0.0.1:{free_port()}", TOKEN, timeout_s=2).state()
+    assert err.value.status == 0
