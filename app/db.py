@@ -16,6 +16,8 @@ from sqlalchemy import Column, Text, event, update
 from sqlalchemy.engine import Engine
 from sqlmodel import Field, Session, SQLModel, create_engine
 
+from app.resources import migrations_dir
+
 __all__ = [
     "RigConfig",
     "Trial",
@@ -29,7 +31,7 @@ __all__ = [
     "MIGRATIONS_DIR",
 ]
 
-MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
+MIGRATIONS_DIR = migrations_dir()  # top-level migrations/, or the wheel's package data
 
 
 def utcnow() -> datetime:

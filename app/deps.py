@@ -1,8 +1,12 @@
 """FastAPI dependencies: the Lab, and the token checks.
 
-Mutating endpoints need ``Authorization: Bearer <token>`` (401 without one, 403 for a wrong one).
-Reads need it too when the server is bound beyond loopback; a GET may carry it as ``?token=``
-instead (the dashboard's first page load, the camera image). A wrong token is refused always.
+Mutating endpoints need ``Authorization: Bearer <token>`` (401 without one, 403 for a wrong one),
+except ``POST /api/estop``: stopping is always safe, so it needs none. Reads need the token when
+the server is bound beyond loopback; a GET may carry it as ``?token=`` instead (the dashboard's
+first page load, the camera image). A wrong token is refused always.
+
+Every dependency here is ``async def``: FastAPI runs a plain ``def`` dependency on its shared
+worker pool, and nothing on the e-stop's or health's path may wait for that pool.
 """
 
 from __future__ import annotations
@@ -10,14 +14,18 @@ from __future__ import annotations
 import secrets
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import Depends, HTTPException, Request, Security
+from fastapi.security import HTTPBearer
 
 from app.lab import Lab
 
 __all__ = ["LabDep", "WriteAuth", "ReadAuth", "token_ok", "get_lab"]
 
+# Only so /openapi.json declares the scheme on the routes that need it; the checks are below.
+_bearer_scheme = HTTPBearer(auto_error=False, description="the token softarm serve prints")
 
-def get_lab(request: Request) -> Lab:
+
+async def get_lab(request: Request) -> Lab:
     return request.app.state.lab
 
 
@@ -37,7 +45,8 @@ def token_ok(lab: Lab, token: str) -> bool:
     return bool(expected) and secrets.compare_digest(token.encode(), expected.encode())
 
 
-def require_write(request: Request, lab: Annotated[Lab, Depends(get_lab)]) -> None:
+async def require_write(request: Request, lab: Annotated[Lab, Depends(get_lab)],
+                        _declared=Security(_bearer_scheme)) -> None:
     token = _bearer(request)
     if token is None:
         raise HTTPException(401, detail="Authorization: a Bearer token is required",
@@ -46,7 +55,7 @@ def require_write(request: Request, lab: Annotated[Lab, Depends(get_lab)]) -> No
         raise HTTPException(403, detail="Authorization: wrong token")
 
 
-def require_read(request: Request, lab: Annotated[Lab, Depends(get_lab)]) -> None:
+async def require_read(request: Request, lab: Annotated[Lab, Depends(get_lab)]) -> None:
     token = _bearer(request)
     if token is None and request.method in ("GET", "HEAD"):
         token = request.query_params.get("token")

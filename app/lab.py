@@ -17,11 +17,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from fastapi import HTTPException
 from sqlmodel import Session, select
 
 from app.calibration import CalibrationService
 from app.db import RigConfig, mark_interrupted, open_database
+from app.errors import Conflict, NotFound, Unprocessable
 from app.recorder import Recorder
 from app.runner import LoopRunner, RunnerError
 from app.schemas import ControllerSpec, TargetSpec
@@ -38,9 +38,9 @@ __all__ = ["Lab", "unprocessable"]
 log = logging.getLogger("softarm.lab")
 
 
-def unprocessable(field: str, message: str) -> HTTPException:
-    """The 422 the routes raise for rig-dependent rules (same shape as validation errors)."""
-    return HTTPException(422, detail=f"{field}: {message}")
+def unprocessable(field: str, message: str) -> Unprocessable:
+    """The 422 for rig-dependent rules (same shape as validation errors)."""
+    return Unprocessable(field, message)
 
 
 class Lab:
@@ -64,6 +64,8 @@ class Lab:
         self.replay_dir = settings.data_dir / "replays"
         self.target_record: dict[str, Any] | None = None
         self.calibrations = CalibrationService(self)
+        # Per-lab state of the web layer (e.g. the camera's encoder and stream slots).
+        self.extras: dict[str, Any] = {}
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self, loop: asyncio.AbstractEventLoop | None) -> None:
@@ -170,11 +172,26 @@ class Lab:
         caps = [*self.rig_params.max_pressures_pa, self.rig_params.regulator.max_pressure_pa]
         return min(caps) * 1e-3
 
+    @property
+    def period_s(self) -> float:
+        """One loop period: the shortest timeout a request may name."""
+        return 1.0 / float(self.rig_params.controller.rate_hz)
+
+    def schema_limits(self) -> dict[str, float]:
+        """The rig's values for the ``x-rig-*`` markers of app/schemas.py."""
+        return {"max_pressure_kpa": self.max_pressure_kpa, "period_s": self.period_s,
+                "n_markers": self.n_markers}
+
     def check_pressures_kpa(self, field: str, values: list[float]) -> tuple[float, float]:
+        """Each value within [0, the rig's maximum] kPa -> Pa. A single value is named by the
+        field alone (a query parameter), a pair by index."""
         top = self.max_pressure_kpa
         for i, v in enumerate(values):
             if not 0.0 <= v <= top:
-                raise unprocessable(f"{field}[{i}]", f"{v:g} kPa lies outside [0, {top:g}] kPa")
+                name = field if len(values) == 1 else f"{field}[{i}]"
+                raise unprocessable(name, f"{v:g} kPa lies outside [0, {top:g}] kPa")
+        if len(values) == 1:
+            return (values[0] * 1e3, values[0] * 1e3)
         return (values[0] * 1e3, values[1] * 1e3)
 
     def shape(self, pressures_pa: tuple[float, float]) -> StaticShape:
@@ -202,8 +219,8 @@ class Lab:
         elif spec.capture:
             est = self.runner.latest_estimate if self.runner is not None else None
             if est is None or not est.valid or est.theta_markers_rad is None:
-                raise HTTPException(409, detail=f"{field}.capture: no valid estimate to capture"
-                                    + (f" ({est.reason})" if est is not None else ""))
+                raise Conflict(f"{field}.capture: no valid estimate to capture"
+                               + (f" ({est.reason})" if est is not None else ""))
             target = target_from_markers(grid, est.theta_markers_rad, source="capture")
             record = {"source": "capture"}
         else:
@@ -213,7 +230,7 @@ class Lab:
                 row = session.exec(select(NamedTarget).where(NamedTarget.name == spec.named)
                                    ).first()
             if row is None:
-                raise HTTPException(404, detail=f"{field}.named: no target named {spec.named!r}")
+                raise NotFound(f"{field}.named: no target named {spec.named!r}")
             theta = json.loads(row.theta_markers_json)
             if len(theta) != self.n_markers:
                 raise unprocessable(f"{field}.named", "saved for a rig with another marker count")

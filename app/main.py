@@ -1,48 +1,71 @@
 """The FastAPI application: ``create_app(settings)`` builds it; its lifespan starts the Lab
-(migrations, rig, loop thread, writer, viser) and stops it (the loop vents on exit)."""
+(lock, migrations, rig, loop thread, writer, viser) and stops it (the loop vents on exit)."""
 
 from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable
 from contextlib import asynccontextmanager
-from pathlib import Path
+from typing import Any
 
-from fastapi import Depends, FastAPI, Request
-from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
+from fastapi import Depends, FastAPI
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import FileResponse, HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
+from app import errors
 from app.deps import require_read
+from app.guard import HostOriginGuard
 from app.lab import Lab
-from app.routes import calibration, control, telemetry, trials
+from app.resources import static_dir
+from app.routes import calibration, camera, control, telemetry, trials
 from app.settings import Settings
 from core.params import RigParams
 
-__all__ = ["create_app", "STATIC_DIR"]
+__all__ = ["create_app", "STATIC_DIR", "rig_openapi"]
 
-STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
-
-
-def _field(loc: tuple) -> str:
-    parts = [str(p) for p in loc if p not in ("body", "query", "path")]
-    out = ""
-    for p in parts:
-        out += f"[{p}]" if p.isdigit() else (f".{p}" if out else p)
-    return out or "body"
+STATIC_DIR = static_dir()
 
 
-async def _validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
-    errors = [{"field": "body" if e.get("type") == "json_invalid" else
-               _field(tuple(e.get("loc", ()))), "message": e.get("msg", ""),
-               "type": e.get("type", "")} for e in exc.errors()]
-    detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors)
-    return JSONResponse({"detail": detail, "errors": errors}, status_code=422)
+def _patch(node: Any, limits: dict[str, float]) -> None:
+    """Write the rig's values where app/schemas.py put an ``x-rig-*`` marker."""
+    if isinstance(node, dict):
+        key = node.get("x-rig-maximum")
+        if key in limits:
+            node.pop("exclusiveMaximum", None)
+            node["maximum"] = limits[key]
+        key = node.get("x-rig-minimum")
+        if key in limits:
+            node.pop("exclusiveMinimum", None)
+            node["minimum"] = limits[key]
+        key = node.get("x-rig-items")
+        if key in limits:
+            node["minItems"] = node["maxItems"] = int(limits[key])
+        for v in node.values():
+            _patch(v, limits)
+    elif isinstance(node, list):
+        for v in node:
+            _patch(v, limits)
+
+
+def rig_openapi(app: FastAPI, lab: Lab) -> Callable[[], dict[str, Any]]:
+    """/openapi.json with this rig's limits in place (pressure maximum, loop period, marker
+    count): the schema states the ranges the server enforces."""
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version,
+                                 description=app.description, routes=app.routes)
+            _patch(schema, lab.schema_limits())
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    return openapi
 
 
 def create_app(settings: Settings, rig_params: RigParams | None = None,
                on_started: Callable[[Lab], None] | None = None) -> FastAPI:
-    """The app for one rig (a token is generated when ``settings`` has none);
+    """The app for one rig (the stored or a generated token when ``settings`` has none);
     ``on_started(lab)`` runs once the lab is up (the CLI prints the URLs there)."""
     if not settings.token:
         settings = settings.with_token()
@@ -62,21 +85,24 @@ def create_app(settings: Settings, rig_params: RigParams | None = None,
     app = FastAPI(title="softarm lab server", version="0.1.0", lifespan=lifespan,
                   description="Closed-loop shape control of a pneumatic soft arm; see docs/api.md.")
     app.state.lab = lab
-    app.add_exception_handler(RequestValidationError, _validation_error)
+    errors.install(app)
+    app.add_middleware(HostOriginGuard, settings=settings)
     app.include_router(control.router)
+    app.include_router(camera.router)
     app.include_router(trials.router)
     app.include_router(telemetry.router)
     app.include_router(calibration.router)
+    app.openapi = rig_openapi(app, lab)  # type: ignore[method-assign]
 
     @app.get("/", include_in_schema=False, dependencies=[Depends(require_read)])
-    def index():
-        page = STATIC_DIR / "index.html"
-        if page.is_file():
+    async def index():
+        page = STATIC_DIR / "index.html" if STATIC_DIR is not None else None
+        if page is not None and page.is_file():
             return FileResponse(page, headers={"Cache-Control": "no-store"})
         return HTMLResponse("<!doctype html><title>softarm</title><p>softarm lab server: the "
                             "dashboard (static/index.html) is not installed. API: "
                             "<a href='/docs'>/docs</a></p>")
 
-    if STATIC_DIR.is_dir():
+    if STATIC_DIR is not None:
         app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     return app

@@ -1,45 +1,80 @@
 """Request and response models of the REST API (kPa and named units at this edge).
 
-Every request model forbids unknown fields and refuses NaN and infinities. Limits that depend on
-the rig (the number of markers, the pressure maximum) are checked by the routes against the
-running rig, with the same 422 and a message that names the field.
+One model family per resource, as in the FastAPI full-stack template: ``XCreate``/``XSpec`` for
+what a client sends, ``XPublic`` for what the server answers (every route names its
+``response_model``). Request models are strict (no ``true`` → 1.0, no ``"10"`` → 10.0), forbid
+unknown fields, refuse NaN and infinities, and give every number a range the loop can use.
+
+Limits that depend on the running rig carry a marker in their JSON schema
+(``x-rig-maximum: max_pressure_kpa``, ``x-rig-minimum: period_s``, ``x-rig-items: n_markers``):
+app/main.py writes the rig's value into /openapi.json, and the service checks the same value,
+with a 422 naming the field.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+import math
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator, model_validator
 
 __all__ = [
-    "Finite",
-    "TargetSpec",
-    "NamedTargetCreate",
-    "ControllerSpec",
-    "TrialCreate",
-    "PressureCommand",
+    "Finite", "ANGLE_MAX_RAD", "PRESSURE_LIMIT_KPA", "ID_MAX",
+    "TargetSpec", "NamedTargetCreate", "ControllerSpec", "TrialCreate", "PressureCommand",
     "CalibrationCreate",
+    "ErrorBody", "FieldError", "HealthPublic", "Snapshot", "TargetPublic", "NamedTargetPublic",
+    "ControllerPublic", "TrialCreated", "TrialPublic", "SamplePublic", "SamplesPublic",
+    "PressurePublic", "LoopStatePublic", "ShapePublic", "CalibrationCreated",
+    "CalibrationPublic", "CalibrationApplied",
 ]
 
+# Marker angles: a few turns either way. A real arm bends well under one turn; beyond this a
+# number is a typo or a fuzzer, and would drive the QP to a pressure limit.
+ANGLE_MAX_RAD = round(4 * math.pi, 6)
+# The schema's ceiling for any pressure; the running rig's (lower) maximum is checked too and
+# written into /openapi.json.
+PRESSURE_LIMIT_KPA = 1000.0
+# The largest id/offset the database stores (SQLite INTEGER, PostgreSQL BIGINT).
+ID_MAX = 2**63 - 1
+
+_RIG_PRESSURE = {"x-rig-maximum": "max_pressure_kpa"}
+_RIG_PERIOD = {"x-rig-minimum": "period_s"}
+
 Finite = Annotated[float, Field(allow_inf_nan=False)]
-NonNegative = Annotated[float, Field(allow_inf_nan=False, ge=0.0)]
-Positive = Annotated[float, Field(allow_inf_nan=False, gt=0.0)]
+PressureKPa = Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=PRESSURE_LIMIT_KPA,
+                                     json_schema_extra=_RIG_PRESSURE)]
+AngleRad = Annotated[float, Field(allow_inf_nan=False, ge=-ANGLE_MAX_RAD, le=ANGLE_MAX_RAD)]
+
+
+def _range(lo: float, hi: float, *, lo_open: bool = False) -> Any:
+    if lo_open:
+        return Annotated[float, Field(allow_inf_nan=False, gt=lo, le=hi)]
+    return Annotated[float, Field(allow_inf_nan=False, ge=lo, le=hi)]
+
 
 _TARGET_FORMS = ("from_pressure_kpa", "theta_markers_rad", "capture", "named")
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class TargetSpec(_Strict):
-    """Exactly one of: the static shape at two pressures, ten marker angles, the current
-    estimate (``capture: true``), or a saved target's ``named`` (an extension)."""
+    """Exactly one of: the static shape at two pressures, the marker angles (one per marker of
+    the rig), the current estimate (``capture: true``), or a saved target's ``named``."""
 
-    from_pressure_kpa: list[NonNegative] | None = Field(None, min_length=2, max_length=2)
-    theta_markers_rad: list[Finite] | None = Field(None, min_length=1, max_length=200)
-    capture: Literal[True] | None = None
+    from_pressure_kpa: list[PressureKPa] | None = Field(None, min_length=2, max_length=2)
+    theta_markers_rad: list[AngleRad] | None = Field(
+        None, min_length=1, max_length=200, json_schema_extra={"x-rig-items": "n_markers"})
+    capture: StrictBool | None = Field(None, description="true: the current estimate")
     named: str | None = Field(None, min_length=1, max_length=100)
+
+    @field_validator("capture")
+    @classmethod
+    def _capture_true(cls, v: bool | None) -> bool | None:
+        if v is False:
+            raise ValueError("capture: only true is meaningful (omit it otherwise)")
+        return v
 
     @model_validator(mode="after")
     def _exactly_one(self) -> TargetSpec:
@@ -63,17 +98,25 @@ class NamedTargetCreate(TargetSpec):
 
 
 class ControllerSpec(_Strict):
-    """A partial update of the controller configuration (unset fields keep their value)."""
+    """A partial update of the controller configuration (unset fields keep their value).
+
+    Ranges: where the scaled QP stays well-conditioned (measured: OSQP solves every state of
+    a grid of shapes across them; 1e308 made the problem non-convex in floating point)."""
 
     mode: Literal["p", "pd"] | None = None
-    gain_lower_bound: Positive | None = None
-    k_theta: Positive | None = None
-    gain_upper_ratio: Annotated[float, Field(allow_inf_nan=False, gt=1.0)] | None = None
-    regularization: Positive | None = None
-    pressure_regularization: Positive | None = None
-    p_max_kpa: Positive | None = None
-    stop_error: Positive | None = None
-    hold_s: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=60.0)] | None = None
+    gain_lower_bound: _range(1.0, 1e9) | None = None
+    k_theta: _range(1.0, 1e9) | None = None
+    gain_upper_ratio: _range(1.0, 1e6, lo_open=True) | None = None
+    regularization: _range(1e-6, 1e3) | None = None
+    pressure_regularization: _range(1e-9, 1e3) | None = None
+    p_max_kpa: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=PRESSURE_LIMIT_KPA,
+                                      json_schema_extra=_RIG_PRESSURE)] | None = None
+    stop_error: _range(0.0, 10.0, lo_open=True) | None = None
+    hold_s: _range(0.0, 60.0) | None = None
+
+
+TimeoutS = Annotated[float, Field(allow_inf_nan=False, ge=0.001, le=3600.0,
+                                  json_schema_extra=_RIG_PERIOD)]
 
 
 Tag = Annotated[str, Field(min_length=1, max_length=50, pattern=r"^[\w .:+/=-]+$")]
@@ -88,12 +131,11 @@ def _distinct_tags(tags: list[str] | None) -> list[str] | None:
 
 class TrialCreate(_Strict):
     name: str = Field(min_length=1, max_length=200)
-    tags: list[Tag] | None = Field(None, max_length=20)
+    tags: list[Tag] | None = Field(None, max_length=20, json_schema_extra={"uniqueItems": True})
     note: Note | None = None
     target: TargetSpec | None = None
     controller: ControllerSpec | None = None
-    timeout_s: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=3600.0)] | None = None
-
+    timeout_s: TimeoutS | None = Field(None, description="at least one loop period")
 
     @model_validator(mode="after")
     def _tags_once(self) -> TrialCreate:
@@ -102,11 +144,7 @@ class TrialCreate(_Strict):
 
 
 class PressureCommand(_Strict):
-    pressure_kpa: list[NonNegative] = Field(min_length=2, max_length=2)
-
-
-class CaptureFlag(_Strict):
-    capture: StrictBool
+    pressure_kpa: list[PressureKPa] = Field(min_length=2, max_length=2)
 
 
 FreeParameter = Literal["ej", "force_scale_1", "force_scale_2", "dead_zone_1", "dead_zone_2",
@@ -115,16 +153,16 @@ FreeParameter = Literal["ej", "force_scale_1", "force_scale_2", "dead_zone_1", "
 
 class CalibrationCreate(_Strict):
     """A calibration sweep (app/calibration.py). Unset: the default sweep (each muscle alone at
-    1..30 kPa, then pairs), every parameter free, core.calibration.CalibrationSpec's settling.
-    Pairs are checked against the rig's maximum by the route."""
+    1..30 kPa, then pairs), every parameter free, core.calibration.CalibrationSpec's settling."""
 
-    pressures_kpa: list[Annotated[list[NonNegative], Field(min_length=2, max_length=2)]] | None \
+    pressures_kpa: list[Annotated[list[PressureKPa], Field(min_length=2, max_length=2)]] | None \
         = Field(None, min_length=3, max_length=200)
     free: list[FreeParameter] | None = Field(None, min_length=1, max_length=7)
-    settle_timeout_s: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=600.0)] | None = None
-    settle_window_s: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=60.0)] | None = None
-    settle_tolerance_rad: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=0.5)] | None \
-        = None
+    settle_timeout_s: Annotated[float, Field(allow_inf_nan=False, ge=0.001, le=600.0,
+                                             json_schema_extra=_RIG_PERIOD)] | None = None
+    settle_window_s: Annotated[float, Field(allow_inf_nan=False, ge=0.001, le=60.0,
+                                            json_schema_extra=_RIG_PERIOD)] | None = None
+    settle_tolerance_rad: _range(0.0, 0.5, lo_open=True) | None = None
     average_frames: Annotated[int, Field(ge=1, le=1000)] | None = None
 
     @model_validator(mode="after")
@@ -137,3 +175,201 @@ class CalibrationCreate(_Strict):
         if self.free is not None and len(set(self.free)) != len(self.free):
             raise ValueError("free: lists a parameter twice")
         return self
+
+
+# -- responses -------------------------------------------------------------------------------
+class FieldError(BaseModel):
+    field: str = Field(description="dotted with indices, e.g. target.from_pressure_kpa[0]")
+    message: str
+    type: str
+
+
+class ErrorBody(BaseModel):
+    """Every error: ``detail`` is text; a 422 adds one entry per field in ``errors``."""
+
+    detail: str
+    errors: list[FieldError] | None = None
+
+
+LoopState = Literal["idle", "running", "fault", "estop"]
+
+
+class HealthPublic(BaseModel):
+    status: Literal["ok", "down"]
+    rig: Literal["sim", "hardware"]
+    rig_name: str
+    state: LoopState | None
+    state_source: Literal["vision", "truth"]
+    n_markers: int
+    max_pressure_kpa: float
+    rate_hz: float
+    viser_url: str | None
+    interrupted_at_start: int
+
+
+class LoopStats(BaseModel):
+    rate_hz: float
+    step_p50_ms: float
+    step_p99_ms: float
+    missed: int
+
+
+class TrialBrief(BaseModel):
+    id: int
+    name: str
+    status: str
+    elapsed_s: float
+
+
+class FaultInfo(BaseModel):
+    reason: str
+    at: str
+
+
+class Snapshot(BaseModel):
+    """The loop's latest state (also the websocket's ``snapshot`` message)."""
+
+    type: Literal["snapshot"]
+    seq: int
+    t: float
+    state: LoopState
+    theta_markers_rad: list[float] | None
+    target_markers_rad: list[float] | None
+    error_norm: float | None
+    stop_error: float
+    command_kpa: list[float]
+    measured_kpa: list[float]
+    gain: list[float] | None
+    residual: float | None
+    markers_found: int
+    points_m: list[list[float]] | None
+    loop: LoopStats
+    trial: TrialBrief | None
+    fault: FaultInfo | None
+    rig: Literal["sim", "hardware"]
+
+
+class TargetPublic(BaseModel):
+    source: str = Field(description="pressure, markers, capture or named")
+    theta_markers_rad: list[float]
+    pressure_kpa: list[float] | None = None
+    name: str | None = None
+
+
+class NamedTargetPublic(BaseModel):
+    id: int
+    name: str
+    source: str
+    theta_markers_rad: list[float]
+    pressure_kpa: list[float] | None
+    created_at: str
+
+
+class ControllerPublic(BaseModel):
+    model_config = ConfigDict(extra="allow")  # fields other rounds add (e.g. model_correction)
+
+    mode: Literal["p", "pd"]
+    gain_lower_bound: float
+    k_theta: float
+    gain_upper_ratio: float
+    regularization: float
+    pressure_regularization: float
+    p_max_kpa: float
+    stop_error: float
+    hold_s: float
+    rate_hz: float
+
+
+class TrialCreated(BaseModel):
+    id: int
+    status: Literal["running"]
+
+
+TrialStatus = Literal["running", "converged", "timeout", "stopped", "aborted", "interrupted",
+                      "completed"]
+
+
+class TrialPublic(BaseModel):
+    model_config = ConfigDict(extra="allow")  # metadata other rounds add (tags, note, ...)
+
+    id: int
+    name: str
+    status: TrialStatus
+    reason: str | None
+    started_at: str | None
+    ended_at: str | None
+    time_to_converge_s: float | None
+    final_error: float | None
+    final_pressure_kpa: list[float] | None
+    target: dict[str, Any]
+    controller: dict[str, Any]
+    timeout_s: float
+    samples_count: int
+    rig_config_id: int | None
+    replay: bool
+    tags: list[str] = Field(default_factory=list)
+    note: str | None = None
+    rig_name: str | None = None
+    frames: bool = False
+
+
+class SamplePublic(BaseModel):
+    k: int
+    t_s: float
+    error_norm: float | None
+    command_kpa: list[float | None]
+    measured_kpa: list[float | None]
+    residual: float | None
+    markers_found: int
+    theta_markers_rad: list[float] | None
+
+
+class SamplesPublic(BaseModel):
+    trial_id: int
+    samples: list[SamplePublic]
+
+
+class PressurePublic(BaseModel):
+    pressure_kpa: list[float]
+
+
+class LoopStatePublic(BaseModel):
+    state: LoopState
+
+
+class ShapePublic(BaseModel):
+    pressure_kpa: list[float]
+    points_m: list[list[float]]
+    theta_markers_rad: list[float]
+    tip_m: list[float]
+
+
+class CalibrationCreated(BaseModel):
+    id: int
+    status: Literal["running"]
+    total: int
+
+
+class CalibrationPublic(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    id: int
+    status: TrialStatus
+    fit_status: Literal["sweeping", "fitting", "done", "refused", "aborted"]
+    reason: str | None
+    trial_reason: str | None
+    progress: dict[str, int]
+    pressures_kpa: list[list[float]]
+    free: list[str]
+    spec: dict[str, Any]
+    applied: bool
+    samples_count: int
+    started_at: str | None
+    fit: dict[str, Any] | None
+
+
+class CalibrationApplied(BaseModel):
+    id: int
+    applied: bool
+    rig_config_id: int | None
+    parameters: dict[str, float]

@@ -7,6 +7,7 @@ down; nothing deeper reads the environment. Physical parameters live in the rig 
 from __future__ import annotations
 
 import ipaddress
+import os
 import secrets
 from pathlib import Path
 from typing import Literal
@@ -16,7 +17,9 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from core.params import DEFAULT_RIG_PATH
 
-__all__ = ["Settings", "is_loopback"]
+__all__ = ["Settings", "is_loopback", "TOKEN_FILE", "stored_token"]
+
+TOKEN_FILE = "token"
 
 
 def is_loopback(host: str) -> bool:
@@ -69,6 +72,12 @@ class Settings(BaseSettings):
     frames_max_mb: float = Field(64.0, gt=0.0, le=10_000.0)
     # Per-websocket-client snapshot queue (newest kept).
     client_queue: int = Field(4, ge=1, le=256)
+    # Open MJPEG camera streams: per client address and in all (429 beyond).
+    camera_streams_per_client: int = Field(3, ge=1, le=64)
+    camera_streams_max: int = Field(8, ge=1, le=256)
+    # Host names (besides loopback ones) a loopback-bound server answers to; any other Host
+    # header or a foreign Origin is refused (DNS rebinding). Beyond loopback the token guards.
+    allowed_hosts: list[str] = Field(default_factory=list)
 
     @field_validator("token")
     @classmethod
@@ -91,7 +100,30 @@ class Settings(BaseSettings):
         return not is_loopback(self.host)
 
     def with_token(self) -> Settings:
-        """A copy whose token is set (generated when none was given)."""
+        """A copy whose token is set: ``SOFTARM_TOKEN`` (or the setting) when given, else the
+        one stored in the data directory, generated there once (owner-only) so a restart
+        does not lock out an open dashboard."""
         if self.token:
             return self
-        return self.model_copy(update={"token": secrets.token_urlsafe(24)})
+        return self.model_copy(update={"token": stored_token(self.data_dir)})
+
+
+def stored_token(data_dir: Path) -> str:
+    """The token in ``data_dir/token``, created with mode 0600 when there is none."""
+    path = data_dir / TOKEN_FILE
+    try:
+        text = path.read_text().strip()
+    except FileNotFoundError:
+        text = ""
+    if len(text) >= 8 and text.isprintable() and " " not in text:
+        if path.stat().st_mode & 0o077:
+            os.chmod(path, 0o600)  # someone loosened it: the token is a password
+        return text
+    data_dir.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_urlsafe(24)
+    tmp = path.with_name(f".{TOKEN_FILE}.{os.getpid()}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(token + "\n")
+    os.replace(tmp, path)
+    return token

@@ -31,6 +31,11 @@ class Subscriber:
         self.wake = asyncio.Event()
         self.overflowed = False
         self.dropped = 0
+        # The newest snapshot's seq handed to this client: a delivery scheduled before the
+        # client subscribed may carry the snapshot it got on subscribing (sent twice before).
+        self.snapshot_seq = 0
+        # Messages numbered up to here predate the client (it starts from that snapshot).
+        self.joined_seq = 0
 
     def next_batch(self) -> list[str]:
         """Everything pending in sequence order: all events, the snapshots still queued."""
@@ -115,11 +120,13 @@ class TelemetryHub:
         encoded_events = [(e["seq"], json.dumps(e)) for e in events]
         encoded_snap = (snap["seq"], json.dumps(snap)) if snap is not None else None
         for sub in list(self._subscribers):
-            if encoded_events:
-                sub.events.extend(encoded_events)
+            fresh = [e for e in encoded_events if e[0] > sub.joined_seq]
+            if fresh:
+                sub.events.extend(fresh)
                 if len(sub.events) > _MAX_PENDING_EVENTS:
                     sub.overflowed = True
-            if encoded_snap is not None:
+            if encoded_snap is not None and encoded_snap[0] > sub.snapshot_seq:
+                sub.snapshot_seq = encoded_snap[0]
                 if len(sub.snapshots) == sub.snapshots.maxlen:
                     sub.dropped += 1
                 sub.snapshots.append(encoded_snap)
@@ -127,8 +134,10 @@ class TelemetryHub:
 
     def subscribe(self) -> Subscriber:
         sub = Subscriber(self.client_queue)
-        if self._latest is not None:
-            sub.snapshots.append((self._latest["seq"], json.dumps(self._latest)))
+        latest = self._latest
+        if latest is not None:
+            sub.snapshot_seq = sub.joined_seq = latest["seq"]
+            sub.snapshots.append((latest["seq"], json.dumps(latest)))
             sub.wake.set()
         self._subscribers.add(sub)
         return sub

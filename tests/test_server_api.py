@@ -93,8 +93,8 @@ def test_bad_input_is_422_naming_the_field_and_changes_nothing(srv, method, url,
 @pytest.mark.parametrize("query,field", [
     ({"p1_kpa": "nan", "p2_kpa": 0}, "p1_kpa"),
     ({"p1_kpa": "inf", "p2_kpa": 0}, "p1_kpa"),
-    ({"p1_kpa": -1, "p2_kpa": 0}, "p_kpa[0]"),
-    ({"p1_kpa": 0, "p2_kpa": 31}, "p_kpa[1]"),
+    ({"p1_kpa": -1, "p2_kpa": 0}, "p1_kpa"),
+    ({"p1_kpa": 0, "p2_kpa": 31}, "p2_kpa"),
     ({"p1_kpa": 1}, "p2_kpa"),
 ])
 def test_bad_shape_queries(srv, query, field):
@@ -118,7 +118,6 @@ MUTATING = [("PUT", "/api/target", {"from_pressure_kpa": [1, 0]}),
             ("PUT", "/api/controller", {"mode": "p"}),
             ("POST", "/api/trials", {"name": "x"}),
             ("POST", "/api/trials/1/stop", None),
-            ("POST", "/api/estop", None),
             ("POST", "/api/resume", None),
             ("POST", "/api/pressure", {"pressure_kpa": [0, 0]})]
 

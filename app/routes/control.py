@@ -1,47 +1,48 @@
 """The loop's live controls: health, state, target, named targets, controller, open-loop
-pressure, e-stop, resume, the shape preview, and the camera image."""
+pressure, e-stop, resume and the shape preview (the camera is app/routes/camera.py).
+
+``/api/health`` and ``POST /api/estop`` are ``async def`` with async dependencies only: they run
+on the event loop and never wait for the worker pool the plain-``def`` routes share (which a
+flood of slow requests can fill)."""
 
 from __future__ import annotations
 
+import asyncio
 import json
-import math
-import time
 from typing import Annotated
 
-import cv2
-from fastapi import APIRouter, HTTPException, Query
-from fastapi.responses import Response, StreamingResponse
-from sqlalchemy.exc import IntegrityError
-from sqlmodel import Session, select
+from fastapi import APIRouter, Query
+from fastapi.responses import Response
 
-from app.db import NamedTarget, dumps, iso
+from app import service
 from app.deps import LabDep, ReadAuth, WriteAuth
-from app.lab import Lab, unprocessable
-from app.runner import RunnerError
-from app.schemas import ControllerSpec, NamedTargetCreate, PressureCommand, TargetSpec
-from core.controller import QPController
+from app.errors import Unavailable
+from app.routes.common import errors
+from app.schemas import (
+    PRESSURE_LIMIT_KPA,
+    ControllerPublic,
+    ControllerSpec,
+    HealthPublic,
+    LoopStatePublic,
+    NamedTargetCreate,
+    NamedTargetPublic,
+    PressureCommand,
+    PressurePublic,
+    ShapePublic,
+    Snapshot,
+    TargetPublic,
+    TargetSpec,
+)
 
 router = APIRouter(prefix="/api")
 
-
-def _runner(lab: Lab):
-    if lab.runner is None or not lab.runner.alive:
-        raise HTTPException(503, detail="the control loop is not running")
-    return lab.runner
+READ = errors(401, 403)
+WRITE = errors(401, 403, 409, 422, 503)
 
 
-def _command(fn, *args):
-    try:
-        return fn(*args)
-    except RunnerError as exc:
-        raise HTTPException(409, detail=str(exc)) from exc
-    except TimeoutError as exc:
-        raise HTTPException(503, detail="the control loop did not answer in time") from exc
-
-
-@router.get("/health")
-def health(lab: LabDep) -> dict:
-    """Liveness; no token needed."""
+@router.get("/health", response_model=HealthPublic)
+async def health(lab: LabDep) -> dict:
+    """Liveness; no token needed. Answered on the event loop (never queued)."""
     runner = lab.runner
     return {
         "status": "ok" if runner is not None and runner.alive else "down",
@@ -57,174 +58,98 @@ def health(lab: LabDep) -> dict:
     }
 
 
-@router.get("/state", dependencies=[ReadAuth])
-def state(lab: LabDep) -> Response:
+@router.post("/estop", response_model=LoopStatePublic, responses=errors(503))
+async def post_estop(lab: LabDep) -> dict:
+    """Vent at once, from any state; ends a running trial as aborted. No token needed
+    (stopping is always safe). The vent is sent from here, on the event loop, not queued
+    behind the loop's period or any worker thread."""
+    runner = lab.runner
+    if runner is None:
+        raise Unavailable("the control loop is not running")
+    runner.estop("e-stop")
+    await asyncio.sleep(0)
+    return {"state": "estop"}
+
+
+@router.get("/state", dependencies=[ReadAuth], response_model=Snapshot,
+            responses=errors(401, 403, 503))
+async def state(lab: LabDep) -> Response:
     """The latest snapshot (the websocket's ``snapshot`` message)."""
     snap = lab.hub.latest
     if snap is None:
-        raise HTTPException(503, detail="no snapshot yet")
+        raise Unavailable("no snapshot yet")
     # Already JSON-safe: json.dumps directly is ~10x cheaper than FastAPI's encoder.
     return Response(json.dumps(snap), media_type="application/json")
 
 
-@router.put("/target", dependencies=[WriteAuth])
+@router.put("/target", dependencies=[WriteAuth], response_model=TargetPublic,
+            responses=errors(401, 403, 404, 409, 422, 503))
 def put_target(body: TargetSpec, lab: LabDep) -> dict:
     """Set the live target (shown and used by the next trial that names none)."""
-    runner = _runner(lab)
-    target, record = lab.resolve_target(body, field="target")
-    _command(runner.set_target, target)
-    lab.target_record = record
-    return record
+    return service.set_target(lab, body)
 
 
-@router.get("/target", dependencies=[ReadAuth])
+@router.get("/target", dependencies=[ReadAuth], response_model=TargetPublic | None,
+            responses=errors(401, 403, 503))
 def get_target(lab: LabDep) -> dict | None:
-    runner = _runner(lab)
-    if runner.target is None:
-        return None
-    return lab.target_record or {
-        "source": runner.target.source,
-        "theta_markers_rad": [float(v) for v in runner.target.theta_markers_rad]}
+    return service.live_target(lab)
 
 
-@router.post("/targets", status_code=201, dependencies=[WriteAuth])
+@router.post("/targets", status_code=201, dependencies=[WriteAuth],
+             response_model=NamedTargetPublic, responses=errors(401, 403, 409, 422))
 def create_named_target(body: NamedTargetCreate, lab: LabDep) -> dict:
-    spec = TargetSpec(**body.model_dump(exclude={"name"}, exclude_none=True))
-    _target, record = lab.resolve_target(spec, field="target")
-    row = NamedTarget(name=body.name, source=record["source"],
-                      theta_markers_json=dumps(record["theta_markers_rad"]),
-                      pressure_kpa_json=dumps(record["pressure_kpa"])
-                      if "pressure_kpa" in record else None)
-    with Session(lab.engine) as session:
-        session.add(row)
-        try:
-            session.commit()
-        except IntegrityError as exc:
-            raise HTTPException(409, detail=f"name: a target named {body.name!r} exists") from exc
-        session.refresh(row)
-        return _named_public(row)
+    return service.save_named_target(lab, body)
 
 
-def _named_public(row: NamedTarget) -> dict:
-    return {"id": row.id, "name": row.name, "source": row.source,
-            "theta_markers_rad": json.loads(row.theta_markers_json),
-            "pressure_kpa": json.loads(row.pressure_kpa_json) if row.pressure_kpa_json else None,
-            "created_at": iso(row.created_at)}
-
-
-@router.get("/targets", dependencies=[ReadAuth])
+@router.get("/targets", dependencies=[ReadAuth], response_model=list[NamedTargetPublic],
+            responses=READ)
 def list_named_targets(lab: LabDep) -> list[dict]:
-    with Session(lab.engine) as session:
-        rows = session.exec(select(NamedTarget).order_by(NamedTarget.name)).all()
-        return [_named_public(r) for r in rows]
+    return service.named_targets(lab)
 
 
-@router.get("/controller", dependencies=[ReadAuth])
+@router.get("/controller", dependencies=[ReadAuth], response_model=ControllerPublic,
+            responses=READ)
 def get_controller(lab: LabDep) -> dict:
     return lab.controller_public()
 
 
-@router.put("/controller", dependencies=[WriteAuth])
+@router.put("/controller", dependencies=[WriteAuth], response_model=ControllerPublic,
+            responses=WRITE)
 def put_controller(body: ControllerSpec, lab: LabDep) -> dict:
     """Change the controller between trials (a new QP is set up); unset fields are kept."""
-    runner = _runner(lab)
-    config, hold = lab.merged_controller(body)
-    if runner.running_trial_id is not None:
-        raise HTTPException(409, detail="a trial is running; change the controller between "
-                            "trials")
-    controller = QPController(lab.rig_params, config)
-    _command(runner.set_controller, controller)
-    lab.controller_config, lab.hold_s = config, hold
-    return lab.controller_public()
+    return service.set_controller(lab, body)
 
 
-@router.post("/pressure", dependencies=[WriteAuth])
+@router.post("/pressure", dependencies=[WriteAuth], response_model=PressurePublic,
+             responses=WRITE)
 def post_pressure(body: PressureCommand, lab: LabDep) -> dict:
     """Open-loop setpoints, only while idle."""
-    runner = _runner(lab)
-    p = lab.check_pressures_kpa("pressure_kpa", body.pressure_kpa)
-    _command(runner.set_open_loop, p)
+    service.set_open_loop(lab, body.pressure_kpa)
     return {"pressure_kpa": body.pressure_kpa}
 
 
-@router.post("/estop", dependencies=[WriteAuth])
-def post_estop(lab: LabDep) -> dict:
-    """Vent at once, from any state; ends a running trial as aborted."""
-    if lab.runner is None:
-        raise HTTPException(503, detail="the control loop is not running")
-    lab.runner.estop("e-stop")
-    return {"state": "estop"}
-
-
-@router.post("/resume", dependencies=[WriteAuth])
+@router.post("/resume", dependencies=[WriteAuth], response_model=LoopStatePublic,
+             responses=errors(401, 403, 409, 503))
 def post_resume(lab: LabDep) -> dict:
-    """Leave ``fault`` or ``estop``: re-arm the board at the safe pressure, state idle."""
-    runner = _runner(lab)
-    try:
-        _command(runner.resume)
-    except HTTPException:
-        raise
-    except Exception as exc:  # noqa: BLE001 - a board that will not arm
-        raise HTTPException(409, detail=f"resume failed: {exc}") from exc
-    return {"state": runner.state}
+    """Leave ``fault`` or ``estop``: re-arm the board at the safe pressure, state idle; 409
+    when the board will not re-arm."""
+    return {"state": service.resume(lab)}
 
 
-@router.get("/shape", dependencies=[ReadAuth])
-def get_shape(lab: LabDep, p1_kpa: Annotated[float, Query()],
-              p2_kpa: Annotated[float, Query()]) -> dict:
+PressureQuery = Annotated[float, Query(allow_inf_nan=False, ge=0.0, le=PRESSURE_LIMIT_KPA,
+                                       json_schema_extra={"x-rig-maximum": "max_pressure_kpa"})]
+
+
+@router.get("/shape", dependencies=[ReadAuth], response_model=ShapePublic,
+            responses=errors(401, 403, 422))
+def get_shape(lab: LabDep, p1_kpa: PressureQuery, p2_kpa: PressureQuery) -> dict:
     """The model's static shape at two pressures (the target preview)."""
-    for name, v in (("p1_kpa", p1_kpa), ("p2_kpa", p2_kpa)):
-        if not math.isfinite(v):
-            raise unprocessable(name, "must be a finite number")
-    p = lab.check_pressures_kpa("p_kpa", [p1_kpa, p2_kpa])
-    shape = lab.shape(p)
+    lab.check_pressures_kpa("p1_kpa", [p1_kpa])
+    lab.check_pressures_kpa("p2_kpa", [p2_kpa])
+    shape = lab.shape((p1_kpa * 1e3, p2_kpa * 1e3))
     return {
         "pressure_kpa": [p1_kpa, p2_kpa],
         "points_m": [[round(float(y), 5), round(float(z), 5)] for y, z in shape.points_m],
         "theta_markers_rad": [round(float(v), 6) for v in shape.theta_markers_rad],
         "tip_m": [round(float(v), 5) for v in shape.tip_m],
     }
-
-
-def _camera_jpeg(lab: Lab, quality: int = 80) -> bytes | None:
-    runner = lab.runner
-    view = runner.latest_view if runner is not None else None
-    if view is None:
-        return None
-    frame, estimate = view
-    from core.vision.overlay import draw_overlay
-
-    image = draw_overlay(frame.image, estimate)
-    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
-    return buf.tobytes() if ok else None
-
-
-@router.get("/camera.jpg", dependencies=[ReadAuth])
-def camera_jpg(lab: LabDep) -> Response:
-    """The newest frame with the detections drawn (encoded on request, never by the loop)."""
-    data = _camera_jpeg(lab)
-    if data is None:
-        raise HTTPException(404, detail="no camera frame (state_source truth, or none yet)")
-    return Response(data, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
-
-
-@router.get("/camera.mjpeg", dependencies=[ReadAuth])
-def camera_mjpeg(lab: LabDep, fps: Annotated[float, Query(gt=0, le=30)] = 10.0
-                 ) -> StreamingResponse:
-    """An MJPEG stream of the annotated frames at ``fps`` (default 10)."""
-    boundary = "softarmframe"
-
-    def frames():
-        period = 1.0 / fps
-        last = None
-        while lab.runner is not None and lab.runner.alive:
-            view = lab.runner.latest_view
-            if view is not None and view is not last:
-                last = view
-                data = _camera_jpeg(lab, 70)
-                if data:
-                    yield (f"--{boundary}\r\nContent-Type: image/jpeg\r\n"
-                           f"Content-Length: {len(data)}\r\n\r\n").encode() + data + b"\r\n"
-            time.sleep(period)
-
-    return StreamingResponse(frames(), media_type=f"multipart/x-mixed-replace; boundary={boundary}")

@@ -1,0 +1,371 @@
+"""What the routes ask of the lab, in one place: start a trial or a calibration (one sequence for
+both), read and stop trials, change the controller, and the loop's commands.
+
+Everything here raises the domain errors of app/errors.py (or the runner's RunnerError and
+TimeoutError); app/errors.py maps them to HTTP. The routes only translate between HTTP and these
+calls.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import func
+from sqlmodel import Session, select
+
+from app.calibration import CALIBRATION_SOURCE
+from app.db import NamedTarget, Sample, Trial, dumps, iso
+from app.errors import Conflict, NotFound, Unavailable, Unprocessable
+from app.lab import Lab
+from app.runner import LoopRunner, RunnerError, TrialSpec
+from app.schemas import (
+    ID_MAX,
+    CalibrationCreate,
+    ControllerSpec,
+    NamedTargetCreate,
+    TargetSpec,
+    TrialCreate,
+)
+from core.calibration import CalibrationSpec, default_sweep_pressures
+from core.controller import QPController
+
+__all__ = [
+    "CALIBRATION_NAME", "runner_of", "start_trial", "start_calibration", "get_trial",
+    "trial_public", "list_trials", "samples_of", "sample_public", "stop_trial",
+    "calibration_public", "apply_calibration", "set_controller", "set_target", "live_target",
+    "save_named_target", "named_targets", "set_open_loop", "resume",
+]
+
+CALIBRATION_NAME = "calibration"
+
+
+def runner_of(lab: Lab) -> LoopRunner:
+    if lab.runner is None or not lab.runner.alive:
+        raise Unavailable("the control loop is not running")
+    return lab.runner
+
+
+def _check_period(lab: Lab, field: str, value: float) -> None:
+    period = lab.period_s
+    if value < period - 1e-12:
+        raise Unprocessable(field, f"{value:g} s is shorter than one loop period "
+                            f"({period:g} s)")
+
+
+# -- starting: one sequence for trials and calibrations --------------------------------------
+def _start(lab: Lab, runner: LoopRunner, make_row: Callable[[], Trial],
+           make_spec: Callable[[int], TrialSpec],
+           on_refused: Callable[[int], None] | None = None) -> int:
+    """Under the trial lock: refuse unless idle, insert the ``running`` row, hand the spec to
+    the loop; on the loop's refusal the row is deleted again (no trial that never ran)."""
+    with lab.trial_lock:
+        if runner.running_trial_id is not None:
+            raise Conflict(f"trial {runner.running_trial_id} is running")
+        if runner.state != "idle":
+            raise Conflict(f"the loop is in state {runner.state}; resume first")
+        row = make_row()
+        with Session(lab.engine) as session:
+            session.add(row)
+            session.commit()
+            session.refresh(row)
+            trial_id = int(row.id)
+        try:
+            runner.start_trial(make_spec(trial_id))
+        except (RunnerError, TimeoutError):
+            if on_refused is not None:
+                on_refused(trial_id)
+            with Session(lab.engine) as session:
+                stale = session.get(Trial, trial_id)
+                if stale is not None:
+                    session.delete(stale)
+                    session.commit()
+            raise
+    return trial_id
+
+
+def start_trial(lab: Lab, body: TrialCreate) -> int:
+    """A closed-loop trial toward ``body.target`` (or the live target)."""
+    runner = runner_of(lab)
+    if body.timeout_s is not None:
+        _check_period(lab, "timeout_s", body.timeout_s)
+    if body.target is not None:
+        target, record = lab.resolve_target(body.target, field="target")
+    elif runner.target is not None:
+        target = runner.target
+        record = lab.target_record or {
+            "source": target.source,
+            "theta_markers_rad": [float(v) for v in target.theta_markers_rad]}
+    else:
+        raise Unprocessable("target", "no live target set; give one")
+    config, hold = lab.merged_controller(body.controller)
+    controller = QPController(lab.rig_params, config)
+    timeout = body.timeout_s or lab.settings.default_timeout_s
+
+    def row() -> Trial:
+        return Trial(name=body.name, status="running", timeout_s=timeout, hold_s=hold,
+                     target_json=dumps(record),
+                     controller_json=dumps(lab.controller_public(config, hold)),
+                     rig_config_id=lab.rig_config_id, rig_name=lab.rig_params.name,
+                     tags_json=dumps(body.tags or []), note=body.note)
+
+    return _start(lab, runner, row,
+                  lambda tid: TrialSpec(tid, body.name, target, controller, timeout, hold))
+
+
+def _calibration_spec(lab: Lab, body: CalibrationCreate) -> CalibrationSpec:
+    updates = {k: v for k, v in body.model_dump(exclude_none=True).items()
+               if k in ("settle_timeout_s", "settle_window_s", "settle_tolerance_rad",
+                        "average_frames")}
+    for k in ("settle_timeout_s", "settle_window_s"):
+        if k in updates:
+            _check_period(lab, k, updates[k])
+    if body.free is not None:
+        updates["free"] = tuple(body.free)
+    try:
+        return dataclasses.replace(CalibrationSpec(), **updates)
+    except ValueError as exc:  # e.g. a settle window shorter than two frames
+        raise Unprocessable("body", str(exc)) from exc
+
+
+def start_calibration(lab: Lab, body: CalibrationCreate) -> tuple[int, int]:
+    """A calibration sweep as a special trial; returns (id, number of points)."""
+    runner = runner_of(lab)
+    spec = _calibration_spec(lab, body)
+    if body.pressures_kpa is not None:
+        points = [lab.check_pressures_kpa(f"pressures_kpa[{i}]", list(p))
+                  for i, p in enumerate(body.pressures_kpa)]
+    else:
+        cap = lab.max_pressure_kpa * 1e3
+        points = [p for p in default_sweep_pressures(lab.rig_params.max_pressures_pa)
+                  if max(p) <= cap]
+    # A sweep point lasts at most the settle timeout plus the frames averaged: the trial's
+    # recorded timeout is that bound (the sweep enforces it per point).
+    timeout = len(points) * (spec.settle_timeout_s + spec.average_frames * runner.dt + 1.0)
+
+    def row() -> Trial:
+        record = {"source": CALIBRATION_SOURCE,
+                  "pressure_kpa": [[p[0] / 1e3, p[1] / 1e3] for p in points]}
+        settings = {"calibration": {**dataclasses.asdict(spec), "free": list(spec.free)}}
+        return Trial(name=CALIBRATION_NAME, status="running", timeout_s=timeout, hold_s=0.0,
+                     target_json=dumps(record), controller_json=dumps(settings),
+                     rig_config_id=lab.rig_config_id, rig_name=lab.rig_params.name)
+
+    def make_spec(tid: int) -> TrialSpec:
+        stepper = lab.calibrations.stepper(tid, points, spec, spec.free)
+        return TrialSpec(tid, CALIBRATION_NAME, None, runner.controller, timeout, 0.0,
+                         sweep=stepper)
+
+    trial_id = _start(lab, runner, row, make_spec, on_refused=lab.calibrations.forget)
+    return trial_id, len(points)
+
+
+# -- trial records ---------------------------------------------------------------------------
+def _kpa(v: float | None) -> float | None:
+    return None if v is None else round(v * 1e-3, 4)
+
+
+def trial_public(lab: Lab, row: Trial, samples_count: int) -> dict[str, Any]:
+    p = None
+    if row.final_pressure1_pa is not None and row.final_pressure2_pa is not None:
+        p = [round(row.final_pressure1_pa * 1e-3, 4), round(row.final_pressure2_pa * 1e-3, 4)]
+    return {
+        "id": row.id,
+        "name": row.name,
+        "status": row.status,
+        "reason": row.reason,
+        "started_at": iso(row.started_at),
+        "ended_at": iso(row.ended_at),
+        "time_to_converge_s": row.time_to_converge_s,
+        "final_error": row.final_error,
+        "final_pressure_kpa": p,
+        "target": json.loads(row.target_json),
+        "controller": json.loads(row.controller_json),
+        "timeout_s": row.timeout_s,
+        "samples_count": samples_count,
+        "rig_config_id": row.rig_config_id,
+        "replay": lab.replay_path(row.id).is_file(),
+        "tags": json.loads(row.tags_json) if row.tags_json else [],
+        "note": row.note,
+        "rig_name": row.rig_name,
+        "frames": bool(row.frames_dir),
+    }
+
+
+def get_trial(lab: Lab, trial_id: int) -> tuple[Trial, int]:
+    """The row and its sample count; NotFound for an unknown id (any integer: ids beyond
+    the database's range are simply unknown)."""
+    if not 0 <= trial_id <= ID_MAX:
+        raise NotFound(f"trial {trial_id} not found")
+    with Session(lab.engine) as session:
+        row = session.get(Trial, trial_id)
+        if row is None:
+            raise NotFound(f"trial {trial_id} not found")
+        if row.status == "running" and lab.runner is not None \
+                and lab.runner.running_trial_id != trial_id and lab.recorder is not None:
+            # It ended in the loop; its end is queued behind samples at the writer.
+            lab.recorder.flush(2.0)
+            session.refresh(row)
+        n = session.exec(select(func.count(Sample.id)).where(Sample.trial_id == trial_id)).one()
+        session.expunge(row)
+        return row, int(n)
+
+
+def list_trials(lab: Lab, status: str | None, since: datetime | None, name: str | None,
+                limit: int, offset: int) -> list[dict[str, Any]]:
+    counts = (select(Sample.trial_id, func.count(Sample.id).label("n"))
+              .group_by(Sample.trial_id).subquery())
+    q = select(Trial, func.coalesce(counts.c.n, 0)).outerjoin(counts,
+                                                              counts.c.trial_id == Trial.id)
+    if status is not None:
+        q = q.where(Trial.status == status)
+    if since is not None:
+        if since.utcoffset() is None:
+            since = since.replace(tzinfo=UTC)
+        q = q.where(Trial.started_at >= since)
+    if name is not None:
+        q = q.where(Trial.name == name)
+    q = q.order_by(Trial.id.desc()).offset(offset).limit(limit)
+    with Session(lab.engine) as session:
+        return [trial_public(lab, row, int(n)) for row, n in session.exec(q).all()]
+
+
+def samples_of(lab: Lab, trial_id: int) -> list[Sample]:
+    get_trial(lab, trial_id)
+    with Session(lab.engine) as session:
+        return list(session.exec(select(Sample).where(Sample.trial_id == trial_id)
+                                 .order_by(Sample.k)).all())
+
+
+def sample_public(s: Sample) -> dict[str, Any]:
+    return {"k": s.k, "t_s": s.t_s, "error_norm": s.error_norm,
+            "command_kpa": [_kpa(s.command1_pa), _kpa(s.command2_pa)],
+            "measured_kpa": [_kpa(s.measured1_pa), _kpa(s.measured2_pa)],
+            "residual": s.residual, "markers_found": s.markers_found,
+            "theta_markers_rad": json.loads(s.theta_markers_json)
+            if s.theta_markers_json else None}
+
+
+def stop_trial(lab: Lab, trial_id: int) -> dict[str, Any]:
+    runner = runner_of(lab)
+    get_trial(lab, trial_id)
+    if not runner.stop_trial(trial_id):
+        raise Conflict(f"trial {trial_id} is not running")
+    if lab.recorder is not None:
+        lab.recorder.flush(2.0)
+    row, n = get_trial(lab, trial_id)
+    return trial_public(lab, row, n)
+
+
+# -- calibrations ----------------------------------------------------------------------------
+def calibration_public(lab: Lab, trial_id: int) -> dict[str, Any]:
+    row, n = get_trial(lab, trial_id)
+    rec = lab.calibrations.record(trial_id)
+    if rec is None or row.name != CALIBRATION_NAME:
+        raise NotFound(f"calibration {trial_id} not found")
+    return {**rec, "status": row.status, "trial_reason": row.reason,
+            "samples_count": n, "started_at": iso(row.started_at)}
+
+
+def apply_calibration(lab: Lab, trial_id: int) -> dict[str, Any]:
+    """Swap the controller's model for the calibrated rig (between trials only)."""
+    runner = runner_of(lab)
+    rec = calibration_public(lab, trial_id)
+    if rec["fit_status"] != "done":
+        raise Conflict(f"calibration {trial_id} has no fit to apply "
+                       f"({rec['fit_status']}{': ' + rec['reason'] if rec['reason'] else ''})")
+    rig = lab.calibrations.calibrated_rig(trial_id)
+    if rig is None:
+        raise Conflict(f"calibration {trial_id} has no fit to apply")
+    with lab.trial_lock:
+        if runner.running_trial_id is not None:
+            raise Conflict(f"trial {runner.running_trial_id} is running; apply a calibration "
+                           "between trials")
+        lab.apply_rig(rig)
+    lab.calibrations.mark_applied(trial_id)
+    return {"id": trial_id, "applied": True, "rig_config_id": lab.rig_config_id,
+            "parameters": {p["name"]: p["fitted"] for p in rec["fit"]["parameters"]}}
+
+
+# -- live controls ---------------------------------------------------------------------------
+def set_controller(lab: Lab, spec: ControllerSpec) -> dict[str, Any]:
+    runner = runner_of(lab)
+    config, hold = lab.merged_controller(spec)
+    if runner.running_trial_id is not None:
+        raise Conflict("a trial is running; change the controller between trials")
+    runner.set_controller(QPController(lab.rig_params, config))
+    lab.controller_config, lab.hold_s = config, hold
+    return lab.controller_public()
+
+
+def set_target(lab: Lab, spec: TargetSpec) -> dict[str, Any]:
+    runner = runner_of(lab)
+    target, record = lab.resolve_target(spec, field="target")
+    runner.set_target(target)
+    lab.target_record = record
+    return record
+
+
+def live_target(lab: Lab) -> dict[str, Any] | None:
+    runner = runner_of(lab)
+    if runner.target is None:
+        return None
+    return lab.target_record or {
+        "source": runner.target.source,
+        "theta_markers_rad": [float(v) for v in runner.target.theta_markers_rad]}
+
+
+def _named_public(row: NamedTarget) -> dict[str, Any]:
+    return {"id": row.id, "name": row.name, "source": row.source,
+            "theta_markers_rad": json.loads(row.theta_markers_json),
+            "pressure_kpa": json.loads(row.pressure_kpa_json) if row.pressure_kpa_json else None,
+            "created_at": iso(row.created_at)}
+
+
+def save_named_target(lab: Lab, body: NamedTargetCreate) -> dict[str, Any]:
+    from sqlalchemy.exc import IntegrityError
+
+    spec = TargetSpec(**body.model_dump(exclude={"name"}, exclude_none=True))
+    _target, record = lab.resolve_target(spec, field="target")
+    row = NamedTarget(name=body.name, source=record["source"],
+                      theta_markers_json=dumps(record["theta_markers_rad"]),
+                      pressure_kpa_json=dumps(record["pressure_kpa"])
+                      if "pressure_kpa" in record else None)
+    with Session(lab.engine) as session:
+        session.add(row)
+        try:
+            session.commit()
+        except IntegrityError as exc:
+            raise Conflict(f"name: a target named {body.name!r} exists") from exc
+        session.refresh(row)
+        return _named_public(row)
+
+
+def named_targets(lab: Lab) -> list[dict[str, Any]]:
+    with Session(lab.engine) as session:
+        rows = session.exec(select(NamedTarget).order_by(NamedTarget.name)).all()
+        return [_named_public(r) for r in rows]
+
+
+def set_open_loop(lab: Lab, pressure_kpa: list[float]) -> None:
+    runner = runner_of(lab)
+    runner.set_open_loop(lab.check_pressures_kpa("pressure_kpa", pressure_kpa))
+
+
+def resume(lab: Lab) -> str:
+    """Leave fault/estop. A board that will not re-arm (gone, or not answering within the
+    runner's 3 s) is a 409 with the reason, as documented: the state stays latched."""
+    runner = runner_of(lab)
+    try:
+        runner.resume()
+    except TimeoutError as exc:
+        raise Conflict(f"resume failed: the board did not re-arm within 3 s (state "
+                       f"{runner.state})") from exc
+    except RunnerError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a board that will not arm
+        raise Conflict(f"resume failed: {exc}") from exc
+    return runner.state
