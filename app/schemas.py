@@ -16,7 +16,15 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    field_validator,
+    model_validator,
+)
+
+from core.calibration import CalibrationSpec
 
 __all__ = [
     "Finite", "ANGLE_MAX_RAD", "PRESSURE_LIMIT_KPA", "ID_MAX",
@@ -46,11 +54,21 @@ PressureKPa = Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=PRESSURE_LI
 AngleRad = Annotated[float, Field(allow_inf_nan=False, ge=-ANGLE_MAX_RAD, le=ANGLE_MAX_RAD)]
 
 
+def _integral(v: Any) -> Any:
+    # JSON Schema's "integer" includes 5.0; strict validation would refuse it (but true and
+    # "5" stay refused).
+    return int(v) if isinstance(v, float) and v.is_integer() else v
+
+
+
+
 def _range(lo: float, hi: float, *, lo_open: bool = False) -> Any:
     if lo_open:
         return Annotated[float, Field(allow_inf_nan=False, gt=lo, le=hi)]
     return Annotated[float, Field(allow_inf_nan=False, ge=lo, le=hi)]
 
+
+_TWO_FRAMES_S = math.ceil(2 * CalibrationSpec.frame_period_s * 1e6) / 1e6
 
 _TARGET_FORMS = ("from_pressure_kpa", "theta_markers_rad", "capture", "named")
 
@@ -59,20 +77,28 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
 
+def _one_of(*forms: str) -> dict[str, Any]:
+    return {"oneOf": [{"required": [f]} for f in forms]}
+
+
 class TargetSpec(_Strict):
     """Exactly one of: the static shape at two pressures, the marker angles (one per marker of
-    the rig), the current estimate (``capture: true``), or a saved target's ``named``."""
+    the rig), the current estimate (``capture: true``), or a saved target's ``named``. The
+    forms are not nullable: a form is given or left out (the schema's ``oneOf`` says so)."""
 
-    from_pressure_kpa: list[PressureKPa] | None = Field(None, min_length=2, max_length=2)
-    theta_markers_rad: list[AngleRad] | None = Field(
+    model_config = ConfigDict(json_schema_extra=_one_of(*_TARGET_FORMS))
+
+    from_pressure_kpa: list[PressureKPa] = Field(None, min_length=2, max_length=2)
+    theta_markers_rad: list[AngleRad] = Field(
         None, min_length=1, max_length=200, json_schema_extra={"x-rig-items": "n_markers"})
-    capture: StrictBool | None = Field(None, description="true: the current estimate")
-    named: str | None = Field(None, min_length=1, max_length=100)
+    capture: Literal[True] = Field(None, description="true: the current estimate",
+                                   json_schema_extra={"type": "boolean"})
+    named: str = Field(None, min_length=1, max_length=100)
 
-    @field_validator("capture")
+    @field_validator("capture", mode="before")
     @classmethod
-    def _capture_true(cls, v: bool | None) -> bool | None:
-        if v is False:
+    def _capture_true(cls, v: Any) -> Any:
+        if v is not True:  # strict: 1 is not true, false is not meaningful
             raise ValueError("capture: only true is meaningful (omit it otherwise)")
         return v
 
@@ -88,6 +114,10 @@ class TargetSpec(_Strict):
 
 
 class NamedTargetCreate(TargetSpec):
+    model_config = ConfigDict(json_schema_extra={
+        **_one_of("from_pressure_kpa", "theta_markers_rad", "capture"),
+        "not": {"required": ["named"]}})
+
     name: str = Field(min_length=1, max_length=100, pattern=r"^[\w .:+-]+$")
 
     @model_validator(mode="after")
@@ -156,22 +186,29 @@ class CalibrationCreate(_Strict):
     1..30 kPa, then pairs), every parameter free, core.calibration.CalibrationSpec's settling."""
 
     pressures_kpa: list[Annotated[list[PressureKPa], Field(min_length=2, max_length=2)]] | None \
-        = Field(None, min_length=3, max_length=200)
-    free: list[FreeParameter] | None = Field(None, min_length=1, max_length=7)
+        = Field(None, min_length=3, max_length=200, json_schema_extra={"uniqueItems": True})
+    free: list[FreeParameter] | None = Field(None, min_length=1, max_length=7,
+                                             json_schema_extra={"uniqueItems": True})
     settle_timeout_s: Annotated[float, Field(allow_inf_nan=False, ge=0.001, le=600.0,
                                              json_schema_extra=_RIG_PERIOD)] | None = None
-    settle_window_s: Annotated[float, Field(allow_inf_nan=False, ge=0.001, le=60.0,
-                                            json_schema_extra=_RIG_PERIOD)] | None = None
+    # At least two camera frames (core.calibration.CalibrationSpec.frame_period_s).
+    settle_window_s: Annotated[float, Field(allow_inf_nan=False, ge=_TWO_FRAMES_S, le=60.0)] \
+        | None = None
     settle_tolerance_rad: _range(0.0, 0.5, lo_open=True) | None = None
     average_frames: Annotated[int, Field(ge=1, le=1000)] | None = None
+
+    _integral_frames = field_validator("average_frames", mode="before")(
+        classmethod(lambda cls, v: _integral(v)))
 
     @model_validator(mode="after")
     def _distinct(self) -> CalibrationCreate:
         if self.pressures_kpa is not None:
-            distinct = {(round(a, 9), round(b, 9)) for a, b in self.pressures_kpa}
-            if len(distinct) < 3:
-                raise ValueError(f"pressures_kpa: needs at least 3 distinct pairs, got "
-                                 f"{len(distinct)}")
+            seen: dict[tuple[float, float], int] = {}
+            for i, (a, b) in enumerate(self.pressures_kpa):
+                if (a, b) in seen:
+                    raise ValueError(f"pressures_kpa: needs at least 3 distinct pairs, each "
+                                     f"once; pair {i} repeats pair {seen[(a, b)]}")
+                seen[(a, b)] = i
         if self.free is not None and len(set(self.free)) != len(self.free):
             raise ValueError("free: lists a parameter twice")
         return self
