@@ -12,7 +12,9 @@ WORKDIR /srv/softarm
 COPY pyproject.toml README.md ./
 COPY app/__init__.py app/__init__.py
 COPY core/__init__.py core/__init__.py
-RUN pip install .
+# The postgres extra (psycopg) lets the same image keep its records in PostgreSQL
+# (docker compose --profile postgres).
+RUN pip install ".[postgres]"
 
 COPY . .
 # Editable: rigs/, migrations/ and static/ are found next to the packages, not in site-packages.

@@ -1,7 +1,10 @@
 # `docker compose up`: the server on the simulated rig (digital twin, simulated camera and board).
 # `docker compose --profile hardware up softarm-hardware`: the real arm (serial board + webcam);
 # name the service so the sim one does not start too (both want the same ports).
-# Both publish on the host's loopback only; open the URL the server prints (…/?token=…).
+# `docker compose --profile postgres up postgres softarm-pg`: the sim server with its trial
+# records in a PostgreSQL service (one database for several rigs: point each rig's server at it
+# with SOFTARM_DB_URL and its own --rig-name). Set SOFTARM_PG_PASSWORD to replace the default.
+# The servers publish on the host's loopback only; open the URL the server prints (…/?token=…).
 # Set SOFTARM_TOKEN in the environment (or an .env file) to keep the same token across restarts.
 
 x-server: &server
@@ -41,5 +44,36 @@ services:
       - dialout
       - video
 
+  # Trial records in PostgreSQL; replays and other large files stay in the server's /data.
+  softarm-pg:
+    <<: *server
+    profiles: ["postgres"]
+    environment:
+      - SOFTARM_TOKEN
+      - SOFTARM_DB_URL=postgresql+psycopg://softarm:${SOFTARM_PG_PASSWORD:-softarm}@postgres:5432/softarm
+    command: ["softarm", "serve", "--rig", "rigs/sim.toml", "--host", "0.0.0.0",
+              "--port", "8000", "--viser-port", "8080", "--data-dir", "/data"]
+    depends_on:
+      postgres:
+        condition: service_healthy
+
+  postgres:
+    image: postgres:15
+    profiles: ["postgres"]
+    restart: unless-stopped
+    environment:
+      POSTGRES_USER: softarm
+      POSTGRES_PASSWORD: ${SOFTARM_PG_PASSWORD:-softarm}
+      POSTGRES_DB: softarm
+    volumes:
+      - softarm-pg:/var/lib/postgresql/data
+    # Reached by the servers on compose's network; publish 127.0.0.1:5432 to add rigs elsewhere.
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U softarm -d softarm"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+
 volumes:
   softarm-data:
+  softarm-pg:

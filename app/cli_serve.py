@@ -19,6 +19,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="viser port (default 8080; 0 picks a free one)")
     p.add_argument("--no-viser", action="store_true", help="run without the viser 3D view")
     p.add_argument("--db", type=Path, default=None, help="SQLite file (default data/softarm.db)")
+    p.add_argument("--db-url", default=None,
+                   help="another database instead of the SQLite file, e.g. "
+                   "postgresql+psycopg://user:pw@host/softarm (also SOFTARM_DB_URL); "
+                   "one database may hold several rigs' records")
+    p.add_argument("--data-dir", type=Path, default=None,
+                   help="where replays and other large files go (default: the --db folder)")
+    p.add_argument("--rig-name", default=None,
+                   help="the name this rig's trials carry (default: the rig file's name); "
+                   "rigs sharing a database need different names")
     p.add_argument("--state", choices=("vision", "truth"), default=None,
                    help="state source: camera + vision (default) or the sim's truth")
     p.set_defaults(handler=_serve)
@@ -28,12 +37,14 @@ def _serve(args: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
 
+    from app.db import display_url
     from app.main import create_app
     from app.settings import Settings
 
     overrides = {k: v for k, v in {
         "rig": args.rig, "host": args.host, "port": args.port, "viser_port": args.viser_port,
-        "db": args.db, "state_source": args.state,
+        "db": args.db, "db_url": args.db_url, "data_dir": args.data_dir,
+        "rig_name": args.rig_name, "state_source": args.state,
     }.items() if v is not None}
     if args.no_viser:
         overrides["viser"] = False
@@ -41,12 +52,13 @@ def _serve(args: argparse.Namespace) -> int:
         settings = Settings(**overrides).with_token()
     except ValidationError as exc:
         first = exc.errors()[0]
-        raise ValueError(f"{'.'.join(map(str, first['loc']))}: {first['msg']}") from exc
+        msg = str(first["msg"]).removeprefix("Value error, ")
+        raise ValueError(f"{'.'.join(map(str, first['loc']))}: {msg}") from exc
     shown_host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
 
     def announce(lab) -> None:
-        print(f"softarm: rig {lab.rig_params.name} ({lab.rig_params.kind}), "
-              f"database {settings.database_url}", file=sys.stderr)
+        print(f"softarm: rig {lab.rig_name} ({lab.rig_params.kind}), "
+              f"database {display_url(settings.database_url)}", file=sys.stderr)
         print(f"softarm: dashboard  http://{shown_host}:{settings.port}/?token={settings.token}",
               file=sys.stderr, flush=True)
         if lab.viz is not None:

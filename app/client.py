@@ -138,12 +138,13 @@ class LabClient:
 
     def trials(self, *, status: str | None = None, q: str | None = None,
                name: str | None = None, tag: str | None = None, since: str | None = None,
-               limit: int = 100, offset: int = 0) -> list[dict]:
+               rig: str | None = None, limit: int = 100, offset: int = 0) -> list[dict]:
         """Trials, newest first, filtered by the server (``q``: substring of name, tags or
-        note); ``tag`` keeps those carrying that exact tag."""
+        note; ``rig``: one rig's trials of a shared database); ``tag`` keeps those carrying
+        that exact tag."""
         rows = self.request("GET", "/api/trials", params={
-            "status": status, "q": q, "name": name, "since": since, "limit": limit,
-            "offset": offset})
+            "status": status, "q": q, "name": name, "since": since, "rig": rig,
+            "limit": limit, "offset": offset})
         if tag is not None:
             rows = [r for r in rows if tag in (r.get("tags") or [])]
         return rows

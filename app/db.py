@@ -3,7 +3,9 @@
 The schema changes only through ``migrations/`` (Alembic, batch mode for SQLite); ``open_database``
 applies ``upgrade head`` before anything else touches the database. Pressures are stored in Pa
 (SI inside); the API converts to kPa at its edge. The SQL is kept portable (no SQLite-only
-types), so the URL may point at PostgreSQL.
+types): SQLite is the embedded default, and a ``postgresql+psycopg://`` URL puts the records of
+one or many rigs in one PostgreSQL database (each trial carries its ``rig_name``). Large blobs
+(replays, camera frames) stay on the rig's disk; the records only name them.
 """
 
 from __future__ import annotations
@@ -12,8 +14,9 @@ import json
 from datetime import UTC, datetime
 from pathlib import Path
 
-from sqlalchemy import Column, Text, event, update
-from sqlalchemy.engine import Engine
+from sqlalchemy import Column, Text, event, or_, update
+from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.exc import ArgumentError, OperationalError
 from sqlmodel import Field, Session, SQLModel, create_engine
 
 from app.resources import migrations_dir
@@ -26,6 +29,8 @@ __all__ = [
     "utcnow",
     "iso",
     "open_database",
+    "check_database_url",
+    "display_url",
     "run_migrations",
     "mark_interrupted",
     "MIGRATIONS_DIR",
@@ -137,30 +142,76 @@ def _sqlite_pragmas(dbapi_connection, _record) -> None:
     cur.close()
 
 
+# The backends the migrations and the tests cover; anything else is refused at start.
+SUPPORTED_DRIVERS = ("sqlite", "postgresql+psycopg")
+
+
+def display_url(url: str) -> str:
+    """The URL with any password masked (for logs and the start banner)."""
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except ArgumentError:
+        return "<unparseable database URL>"
+
+
+def check_database_url(url: str) -> str:
+    """``url`` if it names a supported backend; ValueError with the reason otherwise."""
+    try:
+        parsed = make_url(url)
+    except ArgumentError as exc:
+        raise ValueError(f"database URL {url!r} is not a SQLAlchemy URL ({exc})") from None
+    if parsed.drivername not in SUPPORTED_DRIVERS:
+        raise ValueError(f"database URL {display_url(url)}: driver {parsed.drivername!r} is not "
+                         f"supported (use {' or '.join(d + '://' for d in SUPPORTED_DRIVERS)})")
+    if parsed.drivername.startswith("postgresql"):
+        try:
+            import psycopg  # noqa: F401
+        except ImportError:
+            raise ValueError("database URL names PostgreSQL but psycopg is not installed "
+                             "(pip install 'softarm[postgres]')") from None
+    return url
+
+
 def open_database(url: str) -> Engine:
-    """Migrate to head and return an engine (SQLite: WAL, busy timeout, foreign keys)."""
+    """Migrate to head and return an engine (SQLite: WAL, busy timeout, foreign keys;
+    PostgreSQL: sessions in UTC, stale pooled connections replaced)."""
+    check_database_url(url)
     if url.startswith("sqlite:///"):
         path = Path(url.removeprefix("sqlite:///"))
         if str(path) not in ("", ":memory:"):
             path.parent.mkdir(parents=True, exist_ok=True)
-    run_migrations(url)
+    try:
+        run_migrations(url)
+    except OperationalError as exc:
+        # The usual first-run mistake (server down, wrong host or password): one clear line.
+        first = str(exc.orig or exc).strip().splitlines()[0]
+        raise ValueError(f"cannot open database {display_url(url)}: {first}") from exc
     kwargs: dict = {}
     if url.startswith("sqlite"):
         kwargs["connect_args"] = {"check_same_thread": False}
+    else:
+        # A database server restarts under a long-running lab server: ping before reuse.
+        kwargs["pool_pre_ping"] = True
+        kwargs["connect_args"] = {"options": "-c timezone=UTC"}
     engine = create_engine(url, **kwargs)
     if url.startswith("sqlite"):
         event.listen(engine, "connect", _sqlite_pragmas)
     return engine
 
 
-def mark_interrupted(engine: Engine) -> int:
-    """Trials left ``running`` by a previous process become ``interrupted``; returns how many."""
+def mark_interrupted(engine: Engine, rig_name: str | None = None) -> int:
+    """Trials left ``running`` by a previous process become ``interrupted``; returns how many.
+
+    With ``rig_name`` only that rig's trials (and unattributed ones, from before migration
+    0002) are touched: in a database shared by several rigs, one server's restart must not end
+    another rig's running trial."""
+    q = update(Trial).where(Trial.status == "running")
+    if rig_name is not None:
+        q = q.where(or_(Trial.rig_name == rig_name, Trial.rig_name.is_(None)))
     with Session(engine) as session:
         result = session.exec(  # type: ignore[call-overload]
-            update(Trial)
-            .where(Trial.status == "running")
-            .values(status="interrupted", reason="server stopped while the trial ran",
-                    ended_at=utcnow())
+            q.values(status="interrupted", reason="server stopped while the trial ran",
+                     ended_at=utcnow())
         )
         session.commit()
         return int(result.rowcount or 0)

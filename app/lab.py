@@ -47,6 +47,9 @@ class Lab:
     def __init__(self, settings: Settings, rig_params: RigParams | None = None) -> None:
         self.settings = settings
         self.rig_params = rig_params or load_rig(settings.rig)
+        # Fixed at start (a calibration swaps rig_params, not which rig this is): the name
+        # every trial record carries, and the scope of the restart's interrupted marking.
+        self.rig_name = settings.rig_name or self.rig_params.name
         self.hub = TelemetryHub(settings.client_queue)
         self.statics = StaticsSolver(self.rig_params)
         self._statics_lock = threading.Lock()
@@ -73,7 +76,7 @@ class Lab:
         if s.gil_switch_interval_s > 0:
             sys.setswitchinterval(s.gil_switch_interval_s)
         self.engine = open_database(s.database_url)
-        self.interrupted_at_start = mark_interrupted(self.engine)
+        self.interrupted_at_start = mark_interrupted(self.engine, self.rig_name)
         self.rig_config_id = self._store_rig_config()
         self.hub.attach(loop)
         self.recorder = Recorder(self.engine, s.flush_s)

@@ -109,7 +109,7 @@ def start_trial(lab: Lab, body: TrialCreate) -> int:
         return Trial(name=body.name, status="running", timeout_s=timeout, hold_s=hold,
                      target_json=dumps(record),
                      controller_json=dumps(lab.controller_public(config, hold)),
-                     rig_config_id=lab.rig_config_id, rig_name=lab.rig_params.name,
+                     rig_config_id=lab.rig_config_id, rig_name=lab.rig_name,
                      tags_json=dumps(body.tags or []), note=body.note)
 
     return _start(lab, runner, row,
@@ -152,7 +152,7 @@ def start_calibration(lab: Lab, body: CalibrationCreate) -> tuple[int, int]:
         settings = {"calibration": {**dataclasses.asdict(spec), "free": list(spec.free)}}
         return Trial(name=CALIBRATION_NAME, status="running", timeout_s=timeout, hold_s=0.0,
                      target_json=dumps(record), controller_json=dumps(settings),
-                     rig_config_id=lab.rig_config_id, rig_name=lab.rig_params.name)
+                     rig_config_id=lab.rig_config_id, rig_name=lab.rig_name)
 
     def make_spec(tid: int) -> TrialSpec:
         stepper = lab.calibrations.stepper(tid, points, spec, spec.free)
@@ -215,7 +215,8 @@ def get_trial(lab: Lab, trial_id: int) -> tuple[Trial, int]:
 
 
 def list_trials(lab: Lab, status: str | None, since: datetime | None, name: str | None,
-                limit: int, offset: int) -> list[dict[str, Any]]:
+                limit: int, offset: int, rig: str | None = None) -> list[dict[str, Any]]:
+    """``rig``: one rig's trials of a database several rigs share."""
     counts = (select(Sample.trial_id, func.count(Sample.id).label("n"))
               .group_by(Sample.trial_id).subquery())
     q = select(Trial, func.coalesce(counts.c.n, 0)).outerjoin(counts,
@@ -228,6 +229,8 @@ def list_trials(lab: Lab, status: str | None, since: datetime | None, name: str 
         q = q.where(Trial.started_at >= since)
     if name is not None:
         q = q.where(Trial.name == name)
+    if rig is not None:
+        q = q.where(Trial.rig_name == rig)
     q = q.order_by(Trial.id.desc()).offset(offset).limit(limit)
     with Session(lab.engine) as session:
         return [trial_public(lab, row, int(n)) for row, n in session.exec(q).all()]

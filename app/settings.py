@@ -12,7 +12,7 @@ import secrets
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from core.params import DEFAULT_RIG_PATH
@@ -46,7 +46,14 @@ class Settings(BaseSettings):
     viser_rate_hz: float = Field(15.0, ge=1.0, le=60.0)
     # Default: a SQLite file under data/; replays sit next to it.
     db: Path = Path("data/softarm.db")
+    # Any other database (``postgresql+psycopg://user:pw@host/db``): one database, many rigs.
     db_url: str | None = None
+    # Where this rig's large blobs (replays, calibration files, frames) live; the records only
+    # name them. Default: the SQLite file's folder.
+    data_dir: Path | None = None
+    # The name this rig's trials carry in the records (default: the rig file's ``name``); two
+    # rigs sharing one database need different names.
+    rig_name: str | None = Field(None, min_length=1, max_length=200)
     token: str | None = None
     # "vision": frames -> MarkerEstimator (the real pipeline, the default);
     # "truth": the sim plant's true shape plus noise (sim rig only; fast tests, no pixels).
@@ -86,14 +93,22 @@ class Settings(BaseSettings):
             raise ValueError("SOFTARM_TOKEN must be at least 8 printable characters, no spaces")
         return v or None
 
+    @field_validator("db_url")
+    @classmethod
+    def _db_url_ok(cls, v: str | None) -> str | None:
+        from app.db import check_database_url
+
+        return check_database_url(v) if v else None
+
+    @model_validator(mode="after")
+    def _default_data_dir(self) -> Settings:
+        if self.data_dir is None:
+            self.data_dir = self.db.parent
+        return self
+
     @property
     def database_url(self) -> str:
         return self.db_url or f"sqlite:///{self.db}"
-
-    @property
-    def data_dir(self) -> Path:
-        """Where replays go: next to the SQLite file (or data/ for another database)."""
-        return self.db.parent if self.db_url is None else Path("data")
 
     @property
     def reads_need_token(self) -> bool:

@@ -1,5 +1,7 @@
-"""Records: migrations up and down on an empty database; a server killed mid-trial leaves the
-trial ``interrupted`` with the samples it had written."""
+"""Records, on SQLite and on PostgreSQL (the ``db_url`` fixture, tests/conftest.py): migrations
+up and down; one database shared by several rigs (rig names, the list filter, a restart that
+touches only its own rig's trials); a server killed mid-trial leaves the trial ``interrupted``
+with the samples it had written."""
 
 from __future__ import annotations
 
@@ -10,65 +12,138 @@ import sys
 import time
 
 import httpx
+import pytest
 import sqlalchemy as sa
+from alembic.config import Config
+from alembic.script import ScriptDirectory
 from server_harness import AUTH, TOKEN, LiveServer, free_port, wait_for
 
-from app.db import mark_interrupted, open_database, run_migrations
+from app.db import MIGRATIONS_DIR, mark_interrupted, open_database, run_migrations
 
 TABLES = {"rig_configs", "trials", "samples", "named_targets"}
 
 
 def _head() -> str:
-    from alembic.config import Config
-    from alembic.script import ScriptDirectory
-
-    from app.db import MIGRATIONS_DIR
-
     cfg = Config()
     cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
     return ScriptDirectory.from_config(cfg).get_current_head()
 
 
-def test_migrations_upgrade_and_downgrade_an_empty_database(tmp_path):
-    url = f"sqlite:///{tmp_path / 'm.db'}"
-    run_migrations(url)
-    engine = sa.create_engine(url)
+def _version(engine) -> str:
+    with engine.connect() as c:
+        return c.execute(sa.text("select version_num from alembic_version")).scalar()
+
+
+def test_migrations_upgrade_and_downgrade_an_empty_database(db_url):
+    run_migrations(db_url)
+    engine = sa.create_engine(db_url, poolclass=sa.pool.NullPool)
     insp = sa.inspect(engine)
     assert TABLES <= set(insp.get_table_names())
     assert {c["name"] for c in insp.get_columns("samples")} >= {
         "trial_id", "k", "t_s", "error_norm", "command1_pa", "measured1_pa", "theta_markers_json"}
+    assert {c["name"] for c in insp.get_columns("trials")} >= {"rig_name", "tags_json", "note",
+                                                                "frames_dir"}
+    assert _version(engine) == _head()
+    run_migrations(db_url, "base", downgrade=True)
+    assert not TABLES & set(sa.inspect(engine).get_table_names())
+    run_migrations(db_url)  # and up again
+    assert TABLES <= set(sa.inspect(engine).get_table_names())
+    engine.dispose()
+
+
+def test_migration_0002_names_existing_trials_by_their_rig_and_goes_back_down(db_url):
+    run_migrations(db_url, "0001")
+    engine = sa.create_engine(db_url, poolclass=sa.pool.NullPool)
+    with engine.begin() as c:
+        c.execute(sa.text(
+            "insert into rig_configs (name, kind, digest, params_json, created_at) "
+            "values ('bench-arm', 'sim', 'd1', '{}', CURRENT_TIMESTAMP)"))
+        rc = c.execute(sa.text("select id from rig_configs")).scalar()
+        c.execute(sa.text(
+            "insert into trials (name, status, started_at, timeout_s, hold_s, target_json, "
+            "controller_json, rig_config_id) values ('old', 'converged', CURRENT_TIMESTAMP, "
+            "10, 0.5, '{}', '{}', :rc)"), {"rc": rc})
+    run_migrations(db_url, "0002")
     with engine.connect() as c:
-        assert c.execute(sa.text("select version_num from alembic_version")).scalar() == _head()
-    assert _head() == "0002"  # this round's shared columns
-    assert {c["name"] for c in insp.get_columns("trials")} >= {
-        "tags_json", "note", "rig_name", "frames_dir"}
-    run_migrations(url, "0001", downgrade=True)
-    assert "rig_name" not in {c["name"] for c in
-                              sa.inspect(sa.create_engine(url)).get_columns("trials")}
-    run_migrations(url, "base", downgrade=True)
-    assert not TABLES & set(sa.inspect(sa.create_engine(url)).get_table_names())
-    run_migrations(url)  # and up again
-    assert TABLES <= set(sa.inspect(sa.create_engine(url)).get_table_names())
+        assert c.execute(sa.text("select rig_name from trials")).scalar() == "bench-arm"
+    run_migrations(db_url, "0001", downgrade=True)
+    assert "rig_name" not in {c["name"] for c in sa.inspect(engine).get_columns("trials")}
+    with engine.connect() as c:  # the row itself survives the downgrade
+        assert c.execute(sa.text("select name from trials")).scalar() == "old"
+    engine.dispose()
 
 
-def test_wal_mode_and_interrupted_marking(tmp_path):
-    engine = open_database(f"sqlite:///{tmp_path / 'w.db'}")
+def test_servers_starting_together_migrate_once(db_url):
+    if db_url.startswith("sqlite"):
+        pytest.skip("one SQLite file belongs to one server; the lock is PostgreSQL's")
+    # Processes, as real servers are (Alembic's context is one per process, not per thread).
+    code = "import sys; from app.db import open_database; open_database(sys.argv[1]).dispose()"
+    procs = [subprocess.Popen([sys.executable, "-c", code, db_url], stderr=subprocess.PIPE)
+             for _ in range(3)]
+    failures = [p.stderr.read().decode()[-500:] for p in procs if p.wait(60) != 0]
+    assert failures == []
+    engine = sa.create_engine(db_url, poolclass=sa.pool.NullPool)
+    assert _version(engine) == _head()
+    engine.dispose()
+
+
+def _running_trial(engine, rig_name: str | None) -> int:
+    with engine.begin() as c:
+        return c.execute(sa.text(
+            "insert into trials (name, status, started_at, timeout_s, hold_s, target_json, "
+            "controller_json, rig_name) values ('t', 'running', CURRENT_TIMESTAMP, 10, 0.5, "
+            "'{}', '{}', :r) returning id"), {"r": rig_name}).scalar()
+
+
+def test_a_restart_interrupts_only_its_own_rigs_trials(db_url):
+    engine = open_database(db_url)
+    if db_url.startswith("sqlite"):
+        with engine.connect() as c:
+            assert c.execute(sa.text("pragma journal_mode")).scalar() == "wal"
+    assert mark_interrupted(engine, "rig-a") == 0
+    mine, other, legacy = (_running_trial(engine, n) for n in ("rig-a", "rig-b", None))
+    assert mark_interrupted(engine, "rig-a") == 2
     with engine.connect() as c:
-        assert c.execute(sa.text("pragma journal_mode")).scalar() == "wal"
-    assert mark_interrupted(engine) == 0
+        status = dict(c.execute(sa.text("select id, status from trials")).all())
+    assert status == {mine: "interrupted", other: "running", legacy: "interrupted"}
+    engine.dispose()
 
 
-def test_restart_after_a_kill_mid_trial_leaves_it_interrupted_with_its_samples(tmp_path):
-    db = tmp_path / "kill.db"
-    port = free_port()
+def test_two_rigs_share_one_database_and_the_list_filters_by_rig(db_url, tmp_path):
+    with LiveServer(tmp_path, db_url=db_url, rig_name="rig-a") as a, \
+            LiveServer(tmp_path, db_url=db_url, rig_name="rig-b") as b:
+        ta = a.start_trial(name="on-a", target={"from_pressure_kpa": [5, 0]}, timeout_s=0.5)
+        tb = b.start_trial(name="on-b", target={"from_pressure_kpa": [5, 0]}, timeout_s=0.5)
+        a.wait_trial_end(ta)
+        b.wait_trial_end(tb)
+        assert a.http.get("/api/health").json()["rig_name"] == "rig-a"
+        # Either server reads the whole database; ?rig= keeps one rig's trials.
+        both = {t["id"]: t["rig_name"] for t in b.http.get("/api/trials").json()}
+        assert both == {ta: "rig-a", tb: "rig-b"}
+        only_a = a.http.get("/api/trials", params={"rig": "rig-a"}).json()
+        assert [t["id"] for t in only_a] == [ta]
+        assert b.http.get("/api/trials", params={"rig": "rig-c"}).json() == []
+        r = a.http.get("/api/trials", params={"rig": ""})
+        assert r.status_code == 422 and "rig" in r.text
+        assert b.trial(ta)["samples_count"] > 0
+
+
+def _server(db_url: str, port: int) -> subprocess.Popen:
     env = dict(os.environ, SOFTARM_TOKEN=TOKEN, SOFTARM_STATE_SOURCE="truth",
                SOFTARM_FLUSH_S="0.2", SOFTARM_SIM_SPEED="2")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "serve", "--db", str(db), "--port", str(port),
+    return subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "serve", "--db-url", db_url, "--port", str(port),
          "--no-viser"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def test_restart_after_a_kill_mid_trial_leaves_it_interrupted_with_its_samples(db_url, tmp_path):
+    port = free_port()
+    proc = _server(db_url, port)
     base = f"http://127.0.0.1:{port}"
     try:
         def up():
+            if proc.poll() is not None:
+                raise AssertionError(proc.stderr.read().decode())
             try:
                 return httpx.get(f"{base}/api/health", timeout=1).json()["status"] == "ok"
             except httpx.HTTPError:
@@ -88,15 +163,16 @@ def test_restart_after_a_kill_mid_trial_leaves_it_interrupted_with_its_samples(t
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
-    on_disk = sa.create_engine(f"sqlite:///{db}")
+    on_disk = sa.create_engine(db_url, poolclass=sa.pool.NullPool)
     with on_disk.connect() as c:
         n = c.execute(sa.text("select count(*) from samples where trial_id = :t"),
                       {"t": tid}).scalar()
-        status = c.execute(sa.text("select status from trials where id = :t"),
-                           {"t": tid}).scalar()
-    assert status == "running" and n >= 10
+        status, rig_name = c.execute(sa.text("select status, rig_name from trials where id = :t"),
+                                     {"t": tid}).one()
+    on_disk.dispose()
+    assert status == "running" and n >= 10 and rig_name == "sim"
 
-    with LiveServer(tmp_path, db=db) as srv:
+    with LiveServer(tmp_path, db_url=db_url) as srv:
         t = srv.trial(tid)
         assert t["status"] == "interrupted" and "stopped" in t["reason"]
         assert t["samples_count"] == n
@@ -107,3 +183,23 @@ def test_restart_after_a_kill_mid_trial_leaves_it_interrupted_with_its_samples(t
         # A new trial runs normally on the same database.
         new = srv.start_trial(target={"from_pressure_kpa": [5, 0]}, timeout_s=30)
         assert new > tid
+
+
+@pytest.mark.parametrize("url, says", [
+    ("mysql://lab@db/softarm", "driver 'mysql' is not supported"),
+    ("postgresql://lab@db/softarm", "driver 'postgresql' is not supported"),
+    ("not a url", "is not a SQLAlchemy URL"),
+])
+def test_an_unsupported_database_url_is_a_one_line_cli_error(url, says, capsys):
+    from app.cli import main
+
+    assert main(["serve", "--db-url", url, "--no-viser"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and says in err
+
+
+def test_an_unreachable_database_says_so_without_the_password(tmp_path):
+    url = f"postgresql+psycopg://lab:s3cret@/softarm?host={tmp_path}&port=5999"
+    with pytest.raises(ValueError, match="cannot open database") as info:
+        open_database(url)
+    assert "s3cret" not in str(info.value) and "***" in str(info.value)

@@ -47,7 +47,7 @@ async def health(lab: LabDep) -> dict:
     return {
         "status": "ok" if runner is not None and runner.alive else "down",
         "rig": lab.rig_params.kind,
-        "rig_name": lab.rig_params.name,
+        "rig_name": lab.rig_name,
         "state": runner.state if runner is not None else None,
         "state_source": lab.settings.state_source,
         "n_markers": lab.n_markers,

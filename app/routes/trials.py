@@ -43,11 +43,13 @@ def list_trials(
     since: Annotated[datetime | None, Query(description="ISO time: trials started at or "
                                                         "after it")] = None,
     name: Annotated[str | None, Query(max_length=200)] = None,
+    rig: Annotated[str | None, Query(min_length=1, max_length=200,
+                                     description="one rig's trials (a shared database)")] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0, le=ID_MAX)] = 0,
 ) -> list[dict]:
     """Newest first."""
-    return service.list_trials(lab, status, since, name, limit, offset)
+    return service.list_trials(lab, status, since, name, limit, offset, rig)
 
 
 @router.get("/{trial_id}", dependencies=[ReadAuth], response_model=TrialPublic,
