@@ -125,6 +125,10 @@ def test_two_rigs_share_one_database_and_the_list_filters_by_rig(db_url, tmp_pat
         assert b.http.get("/api/trials", params={"rig": "rig-c"}).json() == []
         r = a.http.get("/api/trials", params={"rig": ""})
         assert r.status_code == 422 and "rig" in r.text
+        from app.client import LabClient
+
+        client = LabClient(a.base, TOKEN)
+        assert [t["id"] for t in client.trials(rig="rig-b")] == [tb]
         assert b.trial(ta)["samples_count"] > 0
 
 
