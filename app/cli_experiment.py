@@ -1,26 +1,38 @@
 """`softarm experiment convergence|gain-sweep|replication`: the paper's experiments on the sim.
 
 Each writes a PNG, a JSON file and a markdown table into ``--out`` and prints a progress bar.
+
+Every experiment is planned as a flat list of ``TrialTask``s (app/trial_tasks.py: rig, target,
+spec with its own seed, controller) and run by ``app.cluster.run_tasks``: in this process
+(``--workers 1``), on a Dask LocalCluster (``--workers N``, the default N = the cores) or on a
+running cluster (``--scheduler``). Results are regrouped by each task's ``group``, so the files
+are the same whatever ran them. ``--sweep SECTION.FIELD=V1,V2`` (app/sweep.py) repeats the
+experiment at every point of a grid of rig / controller / trial fields; the table gains one
+column per axis and the JSON one entry per point (``"sweep"``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from core.experiments import (
-    TrialResult,
-    TrialSpec,
-    convergence_experiment,
-    gain_sweep,
-    replication,
-)
-from core.params import load_rig
+from app.cluster import Outcome, add_arguments, execution_from_args, run_tasks
+from app.sweep import Axis, SweepPoint, apply_point, grid, parse_axis
+from app.trial_tasks import TrialTask, run_task, task_label
+from core.experiments import TrialResult, TrialSpec, plant_target
+from core.params import RigError, RigParams, load_rig
+
+# Exit code when some trials failed (their records are in the JSON, the others written).
+EXIT_TRIALS_FAILED = 1
+EXIT_INTERRUPTED = 130
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -35,6 +47,11 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="state from the plant + noise, or through rendered camera frames")
     p.add_argument("--perturbation", type=float, default=0.05,
                    help="relative std of the plant's E and muscle force per seed")
+    p.add_argument("--sweep", action="append", default=[], metavar="SECTION.FIELD=V1,V2,...",
+                   help="repeat the experiment for each value of a rig field (rod., plant., "
+                   "controller., muscles., ...) or trial field (trial.noise_rad, ...); "
+                   "repeat the option for a grid")
+    add_arguments(p)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -58,6 +75,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 class _Bar:
+    """Finished trials out of all, on stderr."""
+
     def __init__(self, label: str) -> None:
         self.label, self.t0 = label, time.perf_counter()
 
@@ -112,40 +131,152 @@ def _fmt(v, spec=".2f") -> str:
     return "—" if v is None else format(v, spec)
 
 
-def _stats_table(label: str, rows: dict[str, dict]) -> list[str]:
-    """Markdown lines of per-row ``_stats``: converged count, time to 0.15, overshoot, error."""
-    lines = [f"| {label} | converged | time to 0.15 (s) | overshoot (rad) | final error |",
-             "|---|---|---|---|---|"]
+def _cell(v: Any) -> str:
+    return format(v, "g") if isinstance(v, float) else str(v)
+
+
+def _stats_table(label: str, rows: dict[tuple, dict], axes: list[str]) -> list[str]:
+    """Markdown lines of per-row ``_stats``: converged count, time to 0.15, overshoot, error.
+    Row keys are (axis values..., the experiment's own key)."""
+    head = "".join(f"| {a} " for a in axes)
+    lines = [f"{head}| {label} | converged | time to 0.15 (s) | overshoot (rad) | final error |",
+             "|---" * (len(axes) + 5) + "|"]
     for key, s in rows.items():
-        lines.append(f"| {key} | {s['converged']}/{s['trials']} | "
+        cells = "".join(f"| {_cell(v)} " for v in key)
+        lines.append(f"{cells}| {s['converged']}/{s['trials']} | "
                      f"{_fmt(s['time_to_converge_s_mean'])} ± {_fmt(s['time_to_converge_s_std'])}"
                      f" | {s['overshoot_rad_mean']:.3f} | {s['final_error_mean']:.3f} |")
     return lines
 
 
+# -- planning and running -------------------------------------------------------------------
+@dataclasses.dataclass
+class _Points:
+    """The sweep's axes and, per grid point, the rig and trial spec it makes."""
+
+    axes: list[Axis]
+    points: list[SweepPoint]
+    setups: list[tuple[RigParams, TrialSpec]]
+
+    @property
+    def names(self) -> list[str]:
+        return [a.name for a in self.axes]
+
+
+def _points(args: argparse.Namespace, rig: RigParams, spec: TrialSpec,
+            taken: dict[str, str] | None = None) -> _Points:
+    """Parse ``--sweep`` options; ``taken`` maps fields the experiment sets itself to the
+    option that sets them (refused as axes)."""
+    taken = {"trial.seed": "--seed and --trials", **(taken or {})}
+    axes = []
+    for text in args.sweep:
+        axis = parse_axis(text, rig, spec)
+        if axis.name in taken:
+            raise RigError(f"--sweep {axis.name}: this experiment sets it ({taken[axis.name]})")
+        axes.append(axis)
+    points = grid(axes)
+    return _Points(axes, points, [apply_point(rig, spec, pt) for pt in points])
+
+
+def _where(point: SweepPoint) -> str:
+    return f" [{point.label()}]" if point.values else ""
+
+
+def _execute(args: argparse.Namespace, tasks: list[TrialTask], what: str) -> Outcome:
+    outcome = run_tasks(run_task, tasks, execution_from_args(args), _Bar(what), task_label)
+    for f in outcome.failures:
+        print(f"softarm experiment {what}: trial failed: {f.label}: {f.error}", file=sys.stderr)
+    if outcome.interrupted:
+        print(f"\nsoftarm experiment {what}: interrupted; writing the {outcome.finished} of "
+              f"{len(tasks)} trials that finished", file=sys.stderr)
+    return outcome
+
+
+def _regroup(tasks: list[TrialTask], outcome: Outcome, n_points: int, keys: list
+             ) -> list[dict[Any, list[TrialResult]]]:
+    """Per grid point, the experiment's key -> its finished trials, in task order (not
+    completion order); keys with no finished trial are left out."""
+    per_point: list[dict[Any, list[TrialResult]]] = [{k: [] for k in keys}
+                                                     for _ in range(n_points)]
+    for task, result in zip(tasks, outcome.results, strict=True):
+        if result is not None:
+            point, key = task.group
+            per_point[point][key].append(result)
+    return [{k: rs for k, rs in d.items() if rs} for d in per_point]
+
+
+def _finish(payload: dict, outcome: Outcome, tasks: list[TrialTask]) -> int:
+    """Add failures / interruption to the payload (only when there are any, so a clean run's
+    JSON keeps its fields) and return the exit code."""
+    if outcome.failures:
+        payload["failed"] = [{**tasks[f.index].describe(), "error": f.error}
+                             for f in outcome.failures]
+    if outcome.interrupted:
+        payload["interrupted"] = {"finished": outcome.finished, "planned": len(tasks)}
+        return EXIT_INTERRUPTED
+    return EXIT_TRIALS_FAILED if outcome.failures else 0
+
+
+def _write(out: Path, stem: str, payload: dict, lines: list[str], pictures: list[Path]) -> None:
+    (out / f"{stem}.json").write_text(json.dumps(payload, indent=2))
+    (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"wrote {', '.join(str(p) for p in [*pictures, out / f'{stem}.json'])}")
+
+
+def _per_point(pts: _Points, bodies: list[dict], header: dict) -> dict:
+    """Without --sweep: the header and the one body (today's JSON, field for field). With it:
+    the axes and one entry per grid point."""
+    if not pts.axes:
+        return {**header, **bodies[0]}
+    return {**header, "axes": pts.names,
+            "sweep": [{"point": pt.as_dict(), **body}
+                      for pt, body in zip(pts.points, bodies, strict=True)]}
+
+
+def _plot_if_single(pts: _Points, draw: Callable[[], Path]) -> list[Path]:
+    # One figure per run; a sweep's points are compared in its table and JSON instead.
+    return [] if pts.axes else [draw()]
+
+
+# -- the experiments ------------------------------------------------------------------------
 def run_convergence(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig)
     _check_trials(args.trials)
     pressures = _check_pressures(rig, args.pressures_kpa)
-    spec = _spec(args)
+    pts = _points(args, rig, _spec(args))
     out = _outdir(args.out)
-    results = convergence_experiment(rig, pressures, args.trials, spec, _Bar("convergence"))
-    from app.plots import plot_convergence
+    tasks = []
+    for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
+        for p in pressures:
+            target = plant_target(prig, (p, 0.0))
+            for k in range(args.trials):
+                tasks.append(TrialTask((i, p), f"convergence P={p / 1e3:g} kPa{_where(point)}",
+                                       prig, target, dataclasses.replace(pspec,
+                                                                         seed=pspec.seed + k)))
+    outcome = _execute(args, tasks, "convergence")
+    groups = _regroup(tasks, outcome, len(pts.points), pressures)
+    bodies, rows = [], {}
+    for point, results in zip(pts.points, groups, strict=True):
+        per = {f"{p / 1e3:g}": _stats(rs) for p, rs in results.items()}
+        bodies.append({"per_pressure": per,
+                       "trials": [r.summary() for rs in results.values() for r in rs]})
+        rows.update({(*[v for _, v in point.values], k): s for k, s in per.items()})
 
-    plot_convergence(results, rig.controller.stop_error, out / "convergence.png",
-                     f"Posture convergence ({args.state}, {args.rate_hz:g} Hz)")
-    payload = {
-        "experiment": "convergence", "rate_hz": args.rate_hz, "state": args.state,
-        "stop_error": rig.controller.stop_error,
-        "per_pressure": {f"{p / 1e3:g}": _stats(rs) for p, rs in results.items()},
-        "trials": [r.summary() for rs in results.values() for r in rs],
-    }
-    (out / "convergence.json").write_text(json.dumps(payload, indent=2))
-    lines = _stats_table("P (kPa)", {f"{p / 1e3:g}": _stats(rs) for p, rs in results.items()})
-    (out / "convergence.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    print(f"wrote {out / 'convergence.png'}, {out / 'convergence.json'}")
-    return 0
+    def draw() -> Path:
+        from app.plots import plot_convergence
+
+        plot_convergence(groups[0], rig.controller.stop_error, out / "convergence.png",
+                         f"Posture convergence ({args.state}, {args.rate_hz:g} Hz)")
+        return out / "convergence.png"
+
+    pictures = _plot_if_single(pts, draw) if groups[0] else []
+    payload = _per_point(pts, bodies, {"experiment": "convergence", "rate_hz": args.rate_hz,
+                                       "state": args.state,
+                                       "stop_error": rig.controller.stop_error})
+    code = _finish(payload, outcome, tasks)
+    _write(out, "convergence", payload, _stats_table("P (kPa)", rows, pts.names), pictures)
+    return code
 
 
 def run_gain_sweep(args: argparse.Namespace) -> int:
@@ -155,48 +286,79 @@ def run_gain_sweep(args: argparse.Namespace) -> int:
     for kb in args.lower_bounds:
         if not (np.isfinite(kb) and kb > 0):
             raise ValueError(f"--lower-bounds: {kb:g} must be positive")
-    spec = _spec(args)
+    pts = _points(args, rig, _spec(args),
+                  taken={"controller.gain_lower_bound": "--lower-bounds"})
     out = _outdir(args.out)
-    results = gain_sweep(rig, args.lower_bounds, args.trials, spec, pressure, _Bar("gain-sweep"))
-    from app.plots import plot_gain_sweep
+    tasks = []
+    for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
+        target = plant_target(prig, (pressure, 0.0))
+        for kb in args.lower_bounds:
+            cfg = dataclasses.replace(prig.controller, gain_lower_bound=kb)
+            for k in range(args.trials):
+                tasks.append(TrialTask((i, kb), f"gain-sweep k_bar={kb:g}{_where(point)}", prig,
+                                       target, dataclasses.replace(pspec, seed=pspec.seed + k),
+                                       cfg))
+    outcome = _execute(args, tasks, "gain-sweep")
+    groups = _regroup(tasks, outcome, len(pts.points), list(args.lower_bounds))
+    bodies, rows = [], {}
+    for point, results in zip(pts.points, groups, strict=True):
+        per = {f"{kb:g}": _stats(rs) for kb, rs in results.items()}
+        bodies.append({"per_lower_bound": per,
+                       "trials": {k: [r.summary() for r in rs]
+                                  for k, rs in zip(per, results.values(), strict=True)}})
+        rows.update({(*[v for _, v in point.values], k): s for k, s in per.items()})
 
-    plot_gain_sweep(results, rig.controller.stop_error, out / "gain_sweep.png")
-    rows = {f"{kb:g}": _stats(rs) for kb, rs in results.items()}
-    (out / "gain_sweep.json").write_text(json.dumps(
-        {"experiment": "gain-sweep", "pressure_kpa": args.pressure_kpa, "rate_hz": args.rate_hz,
-         "per_lower_bound": rows,
-         "trials": {k: [r.summary() for r in rs] for k, rs in
-                    zip(rows, results.values(), strict=True)}}, indent=2))
-    lines = _stats_table("k̄", rows)
-    (out / "gain_sweep.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    print(f"wrote {out / 'gain_sweep.png'}, {out / 'gain_sweep.json'}")
-    return 0
+    def draw() -> Path:
+        from app.plots import plot_gain_sweep
+
+        plot_gain_sweep(groups[0], rig.controller.stop_error, out / "gain_sweep.png")
+        return out / "gain_sweep.png"
+
+    pictures = _plot_if_single(pts, draw) if groups[0] else []
+    payload = _per_point(pts, bodies, {"experiment": "gain-sweep",
+                                       "pressure_kpa": args.pressure_kpa,
+                                       "rate_hz": args.rate_hz})
+    code = _finish(payload, outcome, tasks)
+    _write(out, "gain_sweep", payload, _stats_table("k̄", rows, pts.names), pictures)
+    return code
 
 
 def run_replication(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig)
     pressures = _check_pressures(rig, args.pressures_kpa)
-    spec = _spec(args)
+    pts = _points(args, rig, _spec(args))
     out = _outdir(args.out)
-    results = replication(rig, pressures, spec, _Bar("replication"))
-    from app.plots import plot_replication
+    tasks = []
+    for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
+        for p in pressures:
+            tasks.append(TrialTask((i, p), f"replication P={p / 1e3:g} kPa{_where(point)}",
+                                   prig, plant_target(prig, (p, 0.0)), pspec))
+    outcome = _execute(args, tasks, "replication")
+    groups = _regroup(tasks, outcome, len(pts.points), pressures)
+    head = "".join(f"| {a} " for a in pts.names)
+    lines = [f"{head}| target P (kPa) | settled P (kPa) | ΔP (kPa) | final error | converged |",
+             "|---" * (len(pts.names) + 5) + "|"]
+    bodies = []
+    for point, results in zip(pts.points, groups, strict=True):
+        rows = []
+        cells = "".join(f"| {_cell(v)} " for _, v in point.values)
+        for p, (r,) in results.items():
+            settled = float(np.mean(r.command_pa[-30:, 0])) / 1e3
+            rows.append({**r.summary(), "settled_pressure_kpa": settled,
+                         "target_markers_rad": r.target.theta_markers_rad.round(5).tolist(),
+                         "reached_markers_rad": r.theta_final_markers_rad.round(5).tolist()})
+            lines.append(f"{cells}| {p / 1e3:g} | {settled:.2f} | {settled - p / 1e3:+.2f} | "
+                         f"{r.final_error:.3f} | {r.converged} |")
+        bodies.append({"trials": rows})
 
-    plot_replication(rig, results, out / "replication.png")
-    rows = []
-    lines = ["| target P (kPa) | settled P (kPa) | ΔP (kPa) | final error | converged |",
-             "|---|---|---|---|---|"]
-    for p, r in zip(pressures, results, strict=True):
-        settled = float(np.mean(r.command_pa[-30:, 0])) / 1e3
-        rows.append({**r.summary(), "settled_pressure_kpa": settled,
-                     "target_markers_rad": r.target.theta_markers_rad.round(5).tolist(),
-                     "reached_markers_rad": r.theta_final_markers_rad.round(5).tolist()})
-        lines.append(f"| {p / 1e3:g} | {settled:.2f} | {settled - p / 1e3:+.2f} | "
-                     f"{r.final_error:.3f} | {r.converged} |")
-    (out / "replication.json").write_text(json.dumps({"experiment": "replication",
-                                                      "rate_hz": args.rate_hz,
-                                                      "trials": rows}, indent=2))
-    (out / "replication.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    print(f"wrote {out / 'replication.png'}, {out / 'replication.json'}")
-    return 0
+    def draw() -> Path:
+        from app.plots import plot_replication
+
+        plot_replication(rig, [rs[0] for rs in groups[0].values()], out / "replication.png")
+        return out / "replication.png"
+
+    pictures = _plot_if_single(pts, draw) if groups[0] else []
+    payload = _per_point(pts, bodies, {"experiment": "replication", "rate_hz": args.rate_hz})
+    code = _finish(payload, outcome, tasks)
+    _write(out, "replication", payload, lines, pictures)
+    return code

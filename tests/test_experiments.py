@@ -43,7 +43,7 @@ def test_measurement_delay_is_applied(rig):
 
 def test_cli_convergence_writes_png_and_json(tmp_path, capsys):
     rc = main(["experiment", "convergence", "--pressures-kpa", "10", "--trials", "1",
-               "--duration-s", "4", "--out", str(tmp_path)])
+               "--duration-s", "4", "--workers", "1", "--out", str(tmp_path)])
     assert rc == 0
     data = json.loads((tmp_path / "convergence.json").read_text())
     assert data["trials"][0]["target_pressure_kpa"] == [10.0, 0.0]
