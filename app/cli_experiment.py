@@ -74,7 +74,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.set_defaults(handler=run_replication)
 
 
-class _Bar:
+class ProgressBar:
     """Finished trials out of all, on stderr."""
 
     def __init__(self, label: str) -> None:
@@ -183,7 +183,7 @@ def _where(point: SweepPoint) -> str:
 
 
 def _execute(args: argparse.Namespace, tasks: list[TrialTask], what: str) -> Outcome:
-    outcome = run_tasks(run_task, tasks, execution_from_args(args), _Bar(what), task_label)
+    outcome = run_tasks(run_task, tasks, execution_from_args(args), ProgressBar(what), task_label)
     for f in outcome.failures:
         print(f"softarm experiment {what}: trial failed: {f.label}: {f.error}", file=sys.stderr)
     if outcome.interrupted:

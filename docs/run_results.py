@@ -14,12 +14,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import logging
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from app.cli import main as cli
+from app.cli_experiment import ProgressBar
 from app.cluster import Execution, add_arguments, execution_from_args, run_tasks
 from app.trial_tasks import TrialTask, run_task, task_label
 from core.experiments import TrialSpec, plant_target
@@ -49,7 +51,7 @@ def _table(cases: list, trials: int, execution: Execution, first: str) -> list[s
             for k in range(trials):
                 tasks.append(TrialTask((i, p), f"{label} P={p / 1e3:g} kPa", rig, target,
                                        dataclasses.replace(spec, seed=spec.seed + k)))
-    outcome = run_tasks(run_task, tasks, execution, label=task_label)
+    outcome = run_tasks(run_task, tasks, execution, ProgressBar(first), task_label)
     if outcome.failures or outcome.interrupted:
         for f in outcome.failures:
             print(f"trial failed: {f.label}: {f.error}", file=sys.stderr)
@@ -101,7 +103,8 @@ def main() -> None:
             from distributed import LocalCluster
 
             cluster = stack.enter_context(LocalCluster(
-                n_workers=execution.workers, threads_per_worker=1, dashboard_address=":0"))
+                n_workers=execution.workers, threads_per_worker=1, dashboard_address=":0",
+                silence_logs=logging.ERROR))
             execution = Execution(scheduler=cluster.scheduler_address)
         where = ["--scheduler", execution.scheduler] if execution.scheduler else ["--workers",
                                                                                   "1"]
