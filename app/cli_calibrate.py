@@ -50,8 +50,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate", help="fit the model's parameters to measured shapes")
     p.add_argument("--rig", default=str(DEFAULT_RIG_PATH), help="rig TOML file to start from")
     p.add_argument("--pressures-kpa", nargs="+", metavar="P1,P2",
-                   help="sweep points as pressure pairs in kPa (default: each muscle alone at "
-                        "1..30 kPa, then pairs)")
+                   help="sweep points as pressure pairs in kPa")
+    p.add_argument("--default-sweep", action="store_true",
+                   help="sweep the default points (each muscle alone at 1..30 kPa, then pairs: "
+                        "21 shapes, minutes on the arm)")
     p.add_argument("--free", nargs="+", metavar="NAME",
                    help=f"parameters to fit (default: the rig's [calibration] free, else all: "
                         f"{' '.join(FREE_PARAMETERS)})")
@@ -259,13 +261,20 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if args.from_trials:
             if not args.db:
                 raise ValueError("--from-trials needs --db PATH")
-            if args.pressures_kpa:
-                raise ValueError("--from-trials and --pressures-kpa exclude each other")
+            if args.pressures_kpa or args.default_sweep:
+                raise ValueError("--from-trials excludes --pressures-kpa and --default-sweep")
             data = data_from_trials(Path(args.db), args.from_trials, rig)
             source = f"trials {' '.join(args.from_trials)} of {args.db}"
         else:
             if args.db:
                 raise ValueError("--db is only used with --from-trials")
+            if not args.pressures_kpa and not args.default_sweep:
+                # Run bare, it used to start a 21-point sweep at once: the arm moves only when
+                # asked to.
+                raise ValueError("say what to fit: --default-sweep (21 shapes), "
+                                 "--pressures-kpa P1,P2 ... or --from-trials ID ... --db PATH")
+            if args.pressures_kpa and args.default_sweep:
+                raise ValueError("--pressures-kpa and --default-sweep exclude each other")
             data = sweep_data(args, rig, spec)
             source = f"a {len(data.pressures_pa)}-point sweep ({args.state})"
         result = fit(rig, data, spec=spec)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 
 from core.params import load_rig
 from core.statics import StaticsSolver
@@ -21,6 +22,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig)
+    for flag, value, top_pa in (("--p1-kpa", args.p1_kpa, rig.max_pressures_pa[0]),
+                                ("--p2-kpa", args.p2_kpa, rig.max_pressures_pa[1])):
+        if not (math.isfinite(value) and 0.0 <= value <= top_pa * 1e-3):
+            raise ValueError(f"{flag} {value:g} lies outside [0, {top_pa * 1e-3:g}] kPa "
+                             f"(muscle {flag[3]}'s range on rig '{rig.name}')")
     shape = StaticsSolver(rig).solve((args.p1_kpa * 1e3, args.p2_kpa * 1e3))
     tip = shape.tip_m
     if args.json:
@@ -42,4 +48,5 @@ def run(args: argparse.Namespace) -> int:
         from app.plots import plot_shapes
 
         plot_shapes([shape], [f"{args.p1_kpa:g} / {args.p2_kpa:g} kPa"], args.plot)
+        print(f"wrote {args.plot}")
     return 0

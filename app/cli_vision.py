@@ -91,12 +91,36 @@ def _num(v: float) -> float | None:
     return round(float(v), 6) if math.isfinite(v) else None
 
 
+def _calibration_hint(est: MarkerEstimator, image, identified: int, rig_arg: str,
+                      path: Path) -> str | None:
+    """When markers are seen but too few are identified, the likely cause is a camera that is
+    not calibrated for this rig (the clamp is not where the rig file puts it): say so."""
+    try:
+        detected = len(est.detect(image))
+    except ValueError:
+        return None
+    if detected < est.vision.min_markers or identified >= est.vision.min_markers:
+        return None
+    clamp = est.pixel_map.clamp_px
+    return (f"{detected} markers detected but {identified} identified from the clamp: the "
+            f"camera is not calibrated for this rig (the rig file puts the clamp at "
+            f"({clamp[0]:.0f}, {clamp[1]:.0f}) px). Calibrate it from an image of the arm "
+            f"hanging at rest: softarm vision calibrate --rig {rig_arg} --image {path} "
+            f"--out {rig_arg}")
+
+
 def cmd_estimate(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig)
     est = MarkerEstimator(rig)
     path = Path(args.path)
+    hinted = False
     for frame in _frames(path, rig.camera.fps):
         e = est.estimate(frame)
+        if not e.valid and not hinted and (e.reason or "").startswith("too few markers"):
+            hint = _calibration_hint(est, frame.image, e.found, args.rig, path)
+            if hint is not None:
+                hinted = True
+                print(f"softarm vision estimate: {hint}", file=sys.stderr)
         rec = {
             "frame": frame.index,
             "found": e.found,

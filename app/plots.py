@@ -35,7 +35,8 @@ def mean_std_band(ax, t: np.ndarray, series: Sequence[np.ndarray], color, label:
     arr = np.vstack(series)
     mean, std = np.nanmean(arr, axis=0), np.nanstd(arr, axis=0)
     ax.plot(t, mean, color=color, lw=2, label=label)
-    ax.fill_between(t, mean - std, mean + std, color=color, alpha=0.25, lw=0)
+    # Floored above zero: the error axes are logarithmic (a band to 0 would vanish there).
+    ax.fill_between(t, np.maximum(mean - std, 1e-4), mean + std, color=color, alpha=0.25, lw=0)
 
 
 _COLOURS = ["tab:blue", "tab:green", "tab:red", "tab:purple", "tab:orange", "tab:brown"]
@@ -48,9 +49,10 @@ def plot_convergence(results: dict, stop_error: float, path, title: str) -> None
         mean_std_band(ax, rs[0].t_s, [r.error for r in rs], colour, f"{p / 1e3:g} kPa")
     ax.axhline(stop_error, color="k", ls="--", lw=1, label=f"stop {stop_error:g}")
     ax.set_xlabel("time [s]")
-    ax.set_ylabel("‖e_θ‖ over the 10 markers [rad]")
+    ax.set_ylabel(r"$\|e_\theta\|$ over the 10 markers [rad]")
     ax.set_title(title)
-    ax.set_ylim(bottom=0)
+    # Log: the paper's convergence spans two decades; linear hides the approach to 0.15.
+    ax.set_yscale("log")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -71,7 +73,7 @@ def plot_gain_sweep(results: dict, stop_error: float, path) -> None:
         fails.append(sum(not r.converged for r in rs))
     ax.axhline(stop_error, color="k", ls="--", lw=1)
     ax.set_xlabel("time [s]")
-    ax.set_ylabel("‖e_θ‖ [rad]")
+    ax.set_ylabel(r"$\|e_\theta\|$ [rad]")
     ax.set_yscale("log")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)

@@ -5,12 +5,17 @@ vision pipeline and viser).
 Skips with a plain reason when Chromium is missing, unless SOFTARM_REQUIRE_BROWSER=1 (CI sets it),
 in which case a missing browser fails the run. Never downloads a browser (`playwright install`).
 
-The test that watches a converging trial also writes docs/img/dashboard.png, the README's picture.
+The test that watches a converging trial also takes the README's picture: into a temporary file,
+or into docs/img/dashboard.png when SOFTARM_SCREENSHOT=docs/img/dashboard.png (or another path) is
+set, so `make test` leaves the tracked picture alone.
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
 import time
+from pathlib import Path
 
 import pytest
 from browser_harness import (
@@ -24,7 +29,10 @@ from browser_harness import (
 
 pytestmark = pytest.mark.browser
 
-SCREENSHOT = ROOT / "docs" / "img" / "dashboard.png"
+SCREENSHOT = Path(os.environ.get("SOFTARM_SCREENSHOT")
+                  or Path(tempfile.gettempdir()) / "softarm-dashboard.png")
+if not SCREENSHOT.is_absolute():
+    SCREENSHOT = ROOT / SCREENSHOT
 
 
 @pytest.fixture(scope="module")

@@ -216,7 +216,9 @@ def test_settled_segments_from_samples():
     (["--pressures-kpa", "5,abc"], "not a pair"),
     (["--pressures-kpa", "50,0"], "outside"),
     (["--free", "ej", "bogus"], "unknown parameter"),
-    (["--state", "guess"], "--state"),
+    (["--state", "guess", "--default-sweep"], "--state"),
+    ([], "say what to fit: --default-sweep"),  # run bare, nothing moves
+    (["--default-sweep", "--pressures-kpa", "5,0"], "exclude each other"),
     (["--from-trials", "1"], "needs --db"),
     (["--from-trials", "x", "--db", "{db}"], "not a trial id"),
     (["--from-trials", "1", "--db", "{tmp}/none.db"], "no such database"),

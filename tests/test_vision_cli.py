@@ -15,7 +15,7 @@ import pytest
 from vision_helpers import rig_with, shape
 
 from app import cli_vision
-from core.params import load_rig
+from core.params import DEFAULT_RIG_PATH, load_rig
 from core.vision.calibrate import pixel_map_from_camera
 from core.vision.render import Renderer
 
@@ -49,6 +49,21 @@ def test_estimate_of_an_empty_image_says_why(tmp_path, capsys):
     rec = json.loads(capsys.readouterr().out)
     assert rec["valid"] is False and rec["theta_markers_rad"] is None
     assert rec["reason"] == "too few markers: 0 of 10"
+
+
+def test_estimate_on_an_uncalibrated_camera_says_how_to_calibrate(tmp_path, capsys):
+    """Markers in view but the arm elsewhere than the rig file's clamp (a camera moved or never
+    calibrated): the reason stays, and one line says to calibrate and how."""
+    rig = rig_with()
+    img, _truth = Renderer(rig).render(shape(rig, 0.3))
+    path = tmp_path / "moved.png"
+    cv2.imwrite(str(path), np.roll(img, (-150, 250), axis=(0, 1)))
+    assert run(["vision", "estimate", str(path), "--json"]) == 0
+    out, err = capsys.readouterr()
+    rec = json.loads(out)
+    assert rec["valid"] is False and rec["reason"].startswith("too few markers")
+    assert "markers detected but" in err and "not calibrated" in err
+    assert f"softarm vision calibrate --rig {DEFAULT_RIG_PATH} --image {path}" in err
 
 
 def test_estimate_refuses_missing_and_unreadable_files(tmp_path):
