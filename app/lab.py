@@ -69,6 +69,9 @@ class Lab:
         self.calibrations = CalibrationService(self)
         # Per-lab state of the web layer (e.g. the camera's encoder and stream slots).
         self.extras: dict[str, Any] = {}
+        from app.playback import PlaybackCache
+
+        self.playback = PlaybackCache(self)
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self, loop: asyncio.AbstractEventLoop | None) -> None:

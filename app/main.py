@@ -18,7 +18,7 @@ from app.deps import require_read
 from app.guard import HostOriginGuard
 from app.lab import Lab
 from app.resources import static_dir
-from app.routes import calibration, camera, control, telemetry, trials
+from app.routes import calibration, camera, control, playback, telemetry, trials
 from app.settings import Settings
 from core.params import RigParams
 
@@ -92,6 +92,7 @@ def create_app(settings: Settings, rig_params: RigParams | None = None,
     app.include_router(trials.router)
     app.include_router(telemetry.router)
     app.include_router(calibration.router)
+    app.include_router(playback.router)
     app.openapi = rig_openapi(app, lab)  # type: ignore[method-assign]
 
     @app.get("/", include_in_schema=False, dependencies=[Depends(require_read)])

@@ -26,6 +26,7 @@ __all__ = ["SceneView", "to_world"]
 log = logging.getLogger("softarm.viz")
 
 CLAMP_HEIGHT_M = 0.35
+PLAYBACK_IDLE_S = 300.0
 
 
 def to_world(points_yz: np.ndarray) -> np.ndarray:
@@ -74,6 +75,10 @@ class SceneView:
         self._recording: tuple[int, Any] | None = None
         self._last_t = time.monotonic()
         self.updates = 0
+        # Playback (app/playback.py): a recorded instant shown instead of the live arm, until
+        # cleared, a trial starts, or PLAYBACK_IDLE_S pass without a new instant.
+        self._playback: tuple[int, dict, float] | None = None
+        self._playback_version = 0
         self._build()
 
     def _build(self) -> None:
@@ -109,14 +114,40 @@ class SceneView:
         except Exception:  # noqa: BLE001
             log.exception("viser stop failed")
 
+    def show_playback(self, snap: dict | None) -> None:
+        """Show a recorded instant (a snapshot-shaped dict: points_m, theta_markers_rad,
+        target_markers_rad, command_kpa), or None to go back to the live arm."""
+        self._playback_version += 1
+        self._playback = None if snap is None else (self._playback_version, snap,
+                                                    time.monotonic())
+
+    def _playback_snap(self, live: dict | None) -> tuple[int, dict] | None:
+        pb = self._playback
+        if pb is None:
+            return None
+        if (live is not None and live.get("trial")) or \
+                time.monotonic() - pb[2] > PLAYBACK_IDLE_S:
+            self._playback = None  # the live arm wins while a trial runs
+            return None
+        return pb[0], pb[1]
+
     def _run(self) -> None:
         last_seq = -1
+        last_playback = -1
         while not self._stop.wait(self.period_s):
             snap = self.lab.hub.latest
-            if snap is None or snap.get("seq") == last_seq:
-                continue
-            last_seq = snap["seq"]
             try:
+                pb = self._playback_snap(snap)
+                if pb is not None:
+                    if pb[0] != last_playback:
+                        last_playback = pb[0]
+                        self.update(pb[1])
+                    last_seq = -1  # back to live: redraw at once
+                    continue
+                last_playback = -1
+                if snap is None or snap.get("seq") == last_seq:
+                    continue
+                last_seq = snap["seq"]
                 self._track_recording(snap)
                 self.update(snap)
             except Exception:  # noqa: BLE001 - the view must not die of one bad snapshot
