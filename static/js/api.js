@@ -97,6 +97,8 @@ export async function api(method, path, body) {
 export const get = (p) => api("GET", p);
 export const put = (p, b) => api("PUT", p, b);
 export const post = (p, b) => api("POST", p, b);
+export const patch = (p, b) => api("PATCH", p, b);
+export const del = (p) => api("DELETE", p);
 
 // A download that needs the Authorization header: fetch, then hand the blob to an <a download>.
 export async function download(path, filename) {

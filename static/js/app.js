@@ -4,6 +4,8 @@ import { get, getToken, initToken, post, setToken } from "./api.js";
 import { LiveCharts } from "./charts.js";
 import { ControllerPanel, OpenLoopPanel, TargetPanel, TrialPanel } from "./controls.js";
 import { HistoryPanel } from "./history.js";
+import { TrialView } from "./playback.js";
+import { SignalPlot } from "./signalplot.js";
 import { wireEmergencyStop } from "./estop.js";
 import { Telemetry } from "./telemetry.js";
 import { $, fmtTime, num, showError, throttle } from "./ui.js";
@@ -31,7 +33,24 @@ state.charts = charts;
 
 const target = new TargetPanel($("#panel-target"), { getSnapshot: () => state.snapshot });
 const controller = new ControllerPanel($("#panel-controller"));
-const history = new HistoryPanel($("#panel-history"));
+const trialView = new TrialView($("#panel-trialview"));
+const history = new HistoryPanel($("#panel-history"), { onView: (id) => trialView.open(id) });
+state.trialView = trialView;
+
+// The live chosen-signal plot: the last 60 s of snapshots, redrawn at ~5 Hz.
+const liveChosen = new SignalPlot($("#live-chosen"), { chosen: ["‖e‖", "residual"], log: true, xLabel: "t − now [s]" });
+const liveRows = [];
+let liveDrawn = 0;
+function pushLive(s) {
+  liveRows.push(s);
+  while (liveRows.length && liveRows[0].t < s.t - 60) liveRows.shift();
+  if (liveRows.length > 1 && liveRows[liveRows.length - 2].t > s.t) liveRows.splice(0, liveRows.length - 1);
+  const now = performance.now();
+  if (now - liveDrawn < 200) return;
+  liveDrawn = now;
+  liveChosen.setRows(liveRows.map((r) => r.t - s.t), liveRows);
+}
+state.liveChosen = liveChosen;
 const trial = new TrialPanel($("#panel-trial"), { target, onStarted: () => history.load() });
 const openLoop = new OpenLoopPanel($("#panel-openloop"));
 state.history = history;
@@ -226,6 +245,7 @@ function startTelemetry() {
     onSnapshot: (s) => {
       state.snapshot = s;
       charts.push(s);
+      pushLive(s);
       setStatusBar(s);
       setFault(s);
       trial.update(s);

@@ -12,9 +12,22 @@ const sT = (s) => s.t ?? s.t_s ?? s.time_s ?? s.elapsed_s;
 const sErr = (s) => s.error_norm ?? s.error;
 const sPair = (s, k) => s[k] ?? s[k.replace("_kpa", "")] ?? [null, null];
 
+// One key per distinct target: trials toward different shapes are not averaged together.
+export function targetKey(trial) {
+  const t = trial?.target || {};
+  if (t.source === "pressure" && Array.isArray(t.pressure_kpa)) return `from ${t.pressure_kpa.map((p) => Number(p).toFixed(1)).join(" / ")} kPa`;
+  if (t.source === "named" && t.name) return `named “${t.name}”`;
+  const th = t.theta_markers_rad || [];
+  return `θ ${th.map((v) => Number(v).toFixed(2)).join(",")}`;
+}
+
+const GROUP_COLORS = ["#1f5fbf", "#d9711c", "#2ca02c", "#9467bd", "#8c564b", "#17becf"];
+
 export class HistoryPanel {
-  constructor(root) {
+  constructor(root, { onView } = {}) {
     this.root = root;
+    this.onView = onView;
+    this.log = false;
     this.offset = 0;
     this.selected = new Set();
     this.rows = [];
@@ -28,6 +41,8 @@ export class HistoryPanel {
     $("#hist-prev", root).addEventListener("click", () => { this.offset = Math.max(0, this.offset - PAGE); this.load(); });
     $("#hist-next", root).addEventListener("click", () => { this.offset += PAGE; this.load(); });
     $("#hist-overlay", root).addEventListener("click", () => this.overlay([...this.selected]));
+    const logBox = $("#detail-log", root);
+    if (logBox) logBox.addEventListener("change", () => { this.log = logBox.checked; this.redraw(); });
     $("#hist-all", root).addEventListener("change", (e) => {
       for (const r of this.rows) { if (e.target.checked) this.selected.add(r.id); else this.selected.delete(r.id); }
       this.render();
@@ -78,7 +93,22 @@ export class HistoryPanel {
         <td class="mono num">${num(r.final_error, 3)}</td>
         <td class="mono num">${fp}</td>
         <td class="mono num">${r.samples_count ?? "—"}</td>
-        <td><a href="#" class="csv">CSV</a></td>`;
+        <td class="meta"></td>
+        <td><a href="#" class="view" title="play the trial back: frames, 3D, plots on one timeline">view</a> · <a href="#" class="csv">CSV</a></td>`;
+      const meta = tr.querySelector(".meta");
+      for (const tag of r.tags || []) {
+        const t = document.createElement("span");
+        t.className = "tag";
+        t.textContent = tag;
+        meta.appendChild(t);
+      }
+      if (r.note) meta.appendChild(document.createTextNode(r.note));
+      meta.title = [...(r.tags || []), r.note || ""].filter(Boolean).join(" · ");
+      tr.querySelector(".view").addEventListener("click", (e) => {
+        e.preventDefault();
+        e.stopPropagation();
+        if (this.onView) this.onView(r.id);
+      });
       tr.querySelector(".name").textContent = r.name || "";
       tr.querySelector(".name").title = r.reason ? `reason: ${r.reason}` : "";
       tr.querySelector("input").addEventListener("click", (e) => {
@@ -99,7 +129,7 @@ export class HistoryPanel {
       tbody.appendChild(tr);
     }
     if (!this.rows.length) {
-      tbody.innerHTML = `<tr class="empty"><td colspan="10">no trials${this.offset ? " on this page" : " yet"}</td></tr>`;
+      tbody.innerHTML = `<tr class="empty"><td colspan="11">no trials${this.offset ? " on this page" : " yet"}</td></tr>`;
     }
     const page = Math.floor(this.offset / PAGE) + 1;
     const pages = this.total !== null ? Math.max(1, Math.ceil(this.total / PAGE)) : null;
@@ -121,7 +151,19 @@ export class HistoryPanel {
     return Array.isArray(s) ? s : s.samples || s.items || [];
   }
 
+  redraw() {
+    if (this.lastView === "overlay" && this.lastOverlay) this.overlay(this.lastOverlay);
+    else if (this.openId !== null) this.open(this.openId);
+  }
+
+  yError() {
+    return this.log
+      ? { distr: 3, log: 10, range: (u, min, max) => [Math.max(1e-3, (min || 0.01) * 0.8), Math.max(1, (max || 0) * 1.3)] }
+      : { range: (u, min, max) => [0, Math.max(0.3, (max || 0) * 1.05)] };
+  }
+
   async open(id) {
+    this.lastView = "trial";
     this.openId = id;
     this.render();
     let trial;
@@ -139,7 +181,7 @@ export class HistoryPanel {
     $("#detail-info", this.root).textContent =
       `${trial.status}${trial.reason ? ` (${trial.reason})` : ""} · ${samples.length} samples · t_conv ${num(trial.time_to_converge_s, 2)} s · final ‖e‖ ${num(trial.final_error, 3)}`;
     this.setDetail({
-      scales: { x: { time: false }, y: { range: (u, min, max) => [0, Math.max(0.3, (max || 0) * 1.05)] } },
+      scales: { x: { time: false }, y: this.yError() },
       axes: axes("t [s]", "‖e‖ [rad]"),
       series: [{ label: "t" }, { label: "‖e‖", stroke: COLORS.error, width: 1.75, value: fmt(3) },
         { label: "stop", stroke: COLORS.stop, dash: [6, 4], width: 1.25, points: { show: false }, value: fmt(3) }],
@@ -155,56 +197,81 @@ export class HistoryPanel {
     }, [t, meas.map((p) => p[0]), cmd.map((p) => p[0]), meas.map((p) => p[1]), cmd.map((p) => p[1])]);
   }
 
-  // Fig. 6 of the paper: each trial's ‖e‖(t) from its start, their mean and a ±1 std band.
+  // Fig. 6 of the paper: trials grouped by target (different targets are never averaged
+  // together); per group each trial's ‖e‖(t) thin, the mean bold with a ±1 std band; the
+  // pressures' group means below.
   async overlay(ids) {
     ids.sort((a, b) => a - b);
+    this.lastView = "overlay";
+    this.lastOverlay = ids;
     let all;
+    let trials;
     try {
-      all = await Promise.all(ids.map((id) => this.samples(id)));
+      [all, trials] = await Promise.all([Promise.all(ids.map((id) => this.samples(id))),
+        Promise.all(ids.map((id) => get(`/api/trials/${id}`)))]);
     } catch (e) {
       showError(this.root, e, $("#hist-msg", this.root));
       return;
     }
-    const curves = all.map((s) => {
+    const curves = all.map((s, i) => {
       const t0 = s.length ? sT(s[0]) : 0;
-      return { t: s.map((x) => sT(x) - t0), e: s.map(sErr) };
+      return { id: ids[i], key: targetKey(trials[i]), t: s.map((x) => sT(x) - t0), e: s.map(sErr),
+        p1: s.map((x) => sPair(x, "measured_kpa")[0]), p2: s.map((x) => sPair(x, "measured_kpa")[1]) };
     }).filter((c) => c.t.length > 1);
     if (!curves.length) return;
+    const groups = new Map();
+    for (const c of curves) (groups.get(c.key) || groups.set(c.key, []).get(c.key)).push(c);
     const tMax = Math.max(...curves.map((c) => c.t[c.t.length - 1]));
     const dt = Math.max(tMax / 600, 1 / 30);
     const grid = [];
     for (let x = 0; x <= tMax + 1e-9; x += dt) grid.push(x);
-    const resampled = curves.map((c) => grid.map((x) => interp(c.t, c.e, x)));
-    const mean = [];
-    const lo = [];
-    const hi = [];
-    grid.forEach((_, k) => {
-      const v = resampled.map((r) => r[k]).filter((y) => y !== null);
-      if (!v.length) { mean.push(null); lo.push(null); hi.push(null); return; }
-      const m = v.reduce((a, b) => a + b, 0) / v.length;
-      const sd = v.length > 1 ? Math.sqrt(v.reduce((a, b) => a + (b - m) ** 2, 0) / (v.length - 1)) : 0;
-      mean.push(m); lo.push(Math.max(0, m - sd)); hi.push(m + sd);
-    });
-    const n = resampled.length;
-    const series = [{ label: "t" }];
-    resampled.forEach((_, i) => series.push({ label: `#${ids[i]}`, stroke: PALETTE[i % PALETTE.length] + "aa", width: 1, points: { show: false }, value: fmt(3) }));
+    const floor = this.log ? 1e-4 : 0;
+    const stats = (rows) => {
+      const mean = []; const lo = []; const hi = [];
+      grid.forEach((_, k) => {
+        const v = rows.map((r) => r[k]).filter((y) => y !== null);
+        if (!v.length) { mean.push(null); lo.push(null); hi.push(null); return; }
+        const m = v.reduce((a, b) => a + b, 0) / v.length;
+        const sd = v.length > 1 ? Math.sqrt(v.reduce((a, b) => a + (b - m) ** 2, 0) / (v.length - 1)) : 0;
+        mean.push(m); lo.push(Math.max(floor, m - sd)); hi.push(m + sd);
+      });
+      return { mean, lo, hi };
+    };
     const plain = { show: false };
-    series.push({ label: "+1σ", stroke: "rgba(31,95,191,0.35)", width: 0.5, points: plain, value: fmt(3) });
-    series.push({ label: "−1σ", stroke: "rgba(31,95,191,0.35)", width: 0.5, points: plain, value: fmt(3) });
-    series.push({ label: "mean", stroke: "#0d2f66", width: 2.5, points: plain, value: fmt(3) });
+    const series = [{ label: "t" }];
+    const data = [grid];
+    const bands = [];
+    const pSeries = [{ label: "t" }];
+    const pData = [grid];
+    const stop = trials[0]?.controller?.stop_error ?? 0.15;
+    [...groups.entries()].forEach(([key, cs], g) => {
+      const colour = GROUP_COLORS[g % GROUP_COLORS.length];
+      const rows = cs.map((c) => grid.map((x) => interp(c.t, c.e, x)));
+      rows.forEach((r, i) => { series.push({ label: `#${cs[i].id}`, stroke: `${colour}66`, width: 1, points: plain, value: fmt(3) }); data.push(r); });
+      const st = stats(rows);
+      series.push({ label: `+1σ ${key}`, stroke: `${colour}55`, width: 0.5, points: plain, value: fmt(3) }); data.push(st.hi);
+      series.push({ label: `−1σ ${key}`, stroke: `${colour}55`, width: 0.5, points: plain, value: fmt(3) }); data.push(st.lo);
+      bands.push({ series: [data.length - 2, data.length - 1], fill: `${colour}26` });
+      series.push({ label: `mean ${key} (n=${cs.length})`, stroke: colour, width: 2.5, points: plain, value: fmt(3) }); data.push(st.mean);
+      for (const [name, k, dash] of [["P1", "p1", undefined], ["P2", "p2", [5, 4]]]) {
+        pSeries.push({ label: `${name} ${key}`, stroke: colour, width: 1.5, dash, points: plain, value: fmt(2) });
+        pData.push(stats(cs.map((c) => grid.map((x) => interp(c.t, c[k], x)))).mean);
+      }
+    });
     series.push({ label: "stop", stroke: COLORS.stop, dash: [6, 4], width: 1.25, points: plain, value: fmt(3) });
-    const stopVal = 0.15;
+    data.push(grid.map(() => stop));
     this.openId = null;
     this.render();
-    $("#detail-title", this.root).textContent = `Overlay of ${n} trials: ${ids.map((i) => `#${i}`).join(", ")}`;
-    $("#detail-info", this.root).textContent = "thin: each trial · bold: mean · band: ±1 std";
-    this.setDetail({
-      scales: { x: { time: false }, y: { range: (u, min, max) => [0, Math.max(0.3, (max || 0) * 1.05)] } },
-      axes: axes("t from trial start [s]", "‖e‖ [rad]"),
-      series,
-      bands: [{ series: [n + 1, n + 2], fill: "rgba(31,95,191,0.15)" }],
-    }, [grid, ...resampled, hi, lo, mean, grid.map(() => stopVal)]);
-    this.setDetailP(null);
+    const n = curves.length;
+    $("#detail-title", this.root).textContent = `Overlay of ${n} trials, grouped by target (${groups.size} group${groups.size > 1 ? "s" : ""})`;
+    $("#detail-info", this.root).textContent = `${[...groups.keys()].join(" · ")} — thin: each trial · bold: group mean · band: ±1 std`;
+    this.root.dataset.groups = String(groups.size);
+    this.setDetail({ scales: { x: { time: false }, y: this.yError() }, axes: axes("t from trial start [s]", "‖e‖ [rad]"), series, bands }, data);
+    this.setDetailP({
+      scales: { x: { time: false }, y: { range: (u, min, max) => [0, Math.max(5, (max || 0) * 1.05)] } },
+      axes: axes("t from trial start [s]", "measured P, group mean [kPa]"),
+      series: pSeries,
+    }, pData);
   }
 
   setDetail(opts, data) {

@@ -1,0 +1,185 @@
+// The trial view: one timeline for a recorded trial. The scrubber (or play at 0.25–4×) moves
+// the camera frame with its detections, the viser 3D view (the rod estimate and the target
+// ghost at that instant, PUT /api/viz/playback) and a cursor on every plot, together.
+
+import { del, download, get, getToken, put } from "./api.js";
+import { SignalPlot } from "./signalplot.js";
+import { $, num, showError } from "./ui.js";
+
+const VIZ_MIN_MS = 120; // the 3D view is asked for at most ~8 instants a second
+
+function lastAtOrBefore(ts, t) {
+  let lo = 0;
+  let hi = ts.length - 1;
+  if (hi < 0) return -1;
+  if (t < ts[0]) return 0;
+  while (lo < hi) { const mid = (lo + hi + 1) >> 1; if (ts[mid] <= t + 1e-9) lo = mid; else hi = mid - 1; }
+  return lo;
+}
+
+export class TrialView {
+  constructor(root, { onClose } = {}) {
+    this.root = root;
+    this.onClose = onClose;
+    this.trial = null;
+    this.samples = [];
+    this.frames = [];
+    this.frameTs = [];
+    this.t = 0;
+    this.duration = 0;
+    this.speed = 1;
+    this.playing = false;
+    this.viz = { busy: false, want: null, last: 0, shown: null };
+    this.frameLoad = { busy: false, want: null };
+    this.plots = [
+      new SignalPlot($("#tv-plot-error", root), { chosen: ["‖e‖"], log: true }),
+      new SignalPlot($("#tv-plot-pressure", root), { chosen: ["P1 cmd", "P1 meas", "P2 cmd", "P2 meas"] }),
+      new SignalPlot($("#tv-plot-theta", root), { chosen: ["θ10", "θ10 target", "θ5", "θ5 target"] }),
+    ];
+    this.img = $("#tv-frame", root);
+    this.img.addEventListener("load", () => {
+      this.img.dataset.n = this.frameLoad.loading;
+      this.frameLoad.busy = false;
+      this.loadFrame();
+    });
+    // A failed frame (a busy server) is asked for again; the newest wish still wins.
+    this.img.addEventListener("error", () => {
+      this.frameLoad.busy = false;
+      this.frameLoad.errors = (this.frameLoad.errors || 0) + 1;
+      setTimeout(() => this.loadFrame(), 300);
+    });
+    const scrub = $("#tv-scrub", root);
+    scrub.addEventListener("input", () => { this.pause(); this.seek(Number(scrub.value)); });
+    $("#tv-play", root).addEventListener("click", () => (this.playing ? this.pause() : this.play()));
+    $("#tv-speed", root).addEventListener("change", (e) => { this.speed = Number(e.target.value); });
+    $("#tv-close", root).addEventListener("click", () => this.close());
+    $("#tv-mcap", root).addEventListener("click", (e) => { e.preventDefault(); this.download("export.mcap", "mcap"); });
+    $("#tv-csv", root).addEventListener("click", (e) => { e.preventDefault(); this.download("samples?format=csv", "csv"); });
+    root.addEventListener("keydown", (e) => {
+      if (e.target.tagName === "INPUT" && e.target.type !== "range") return;
+      if (e.key === " ") { e.preventDefault(); this.playing ? this.pause() : this.play(); }
+    });
+  }
+
+  async download(path, ext) {
+    if (!this.trial) return;
+    try {
+      await download(`/api/trials/${this.trial.id}/${path}`, `trial-${this.trial.id}.${ext}`);
+    } catch (err) {
+      showError(this.root, err, $("#tv-msg", this.root));
+    }
+  }
+
+  async open(id) {
+    const msg = $("#tv-msg", this.root);
+    msg.textContent = "";
+    let trial;
+    let samples;
+    let frames;
+    try {
+      [trial, samples, frames] = await Promise.all([
+        get(`/api/trials/${id}`), get(`/api/trials/${id}/samples`), get(`/api/trials/${id}/frames`)]);
+    } catch (err) {
+      showError(this.root, err, msg);
+      return;
+    }
+    this.pause();
+    this.trial = trial;
+    const target = trial.target?.theta_markers_rad || null;
+    this.samples = (samples.samples || []).map((s) => ({ ...s, target_markers_rad: target }));
+    this.frames = frames.frames || [];
+    this.frameTs = this.frames.map((f) => f.t_s);
+    this.sampleTs = this.samples.map((s) => s.t_s);
+    this.duration = Math.max(frames.duration_s || 0, this.sampleTs[this.sampleTs.length - 1] || 0);
+    this.root.hidden = false;
+    this.root.dataset.trial = String(id);
+    $("#tv-title", this.root).textContent = `Trial #${trial.id} — ${trial.name || ""}`;
+    const tags = (trial.tags || []).length ? ` · tags ${trial.tags.join(", ")}` : "";
+    $("#tv-info", this.root).textContent =
+      `${trial.status}${trial.reason ? ` (${trial.reason})` : ""} · ${this.samples.length} samples · ${this.frames.length} frames${tags}`;
+    $("#tv-frame-info", this.root).textContent = this.frames.length ? "" : "no frames recorded for this trial (truth state source, or frames off)";
+    this.img.hidden = !this.frames.length;
+    const scrub = $("#tv-scrub", this.root);
+    scrub.max = String(this.duration);
+    scrub.step = String(Math.max(this.duration / 1000, 0.001));
+    for (const p of this.plots) p.setRows(this.sampleTs, this.samples);
+    this.seek(0);
+    this.root.scrollIntoView({ block: "nearest" });
+  }
+
+  async close() {
+    this.pause();
+    this.root.hidden = true;
+    this.trial = null;
+    try { await del("/api/viz/playback"); } catch { /* the 3D view goes back to live by itself */ }
+    if (this.onClose) this.onClose();
+  }
+
+  seek(t) {
+    this.t = Math.min(Math.max(0, t), this.duration);
+    $("#tv-scrub", this.root).value = String(this.t);
+    const i = lastAtOrBefore(this.sampleTs, this.t);
+    const s = i >= 0 ? this.samples[i] : null;
+    $("#tv-time", this.root).textContent = `${num(this.t, 2)} / ${num(this.duration, 2)} s` +
+      (s ? ` · k ${s.k} · ‖e‖ ${num(s.error_norm, 3)} · P ${num(s.command_kpa?.[0], 1)} / ${num(s.command_kpa?.[1], 1)} kPa` : "");
+    this.root.dataset.t = String(this.t);
+    for (const p of this.plots) p.setCursor(this.t);
+    if (this.frames.length) {
+      this.frameLoad.want = this.frames[lastAtOrBefore(this.frameTs, this.t)].n;
+      this.loadFrame();
+    }
+    this.viz.want = this.t;
+    this.sendViz();
+  }
+
+  // One frame request in flight; the newest wish wins.
+  loadFrame() {
+    const f = this.frameLoad;
+    if (f.busy || f.want === null || String(f.want) === this.img.dataset.n) return;
+    f.busy = true;
+    f.loading = f.want;
+    this.img.src = `/api/trials/${this.trial.id}/frames/${f.want}.jpg?token=${encodeURIComponent(getToken())}`;
+  }
+
+  async sendViz() {
+    const v = this.viz;
+    if (v.busy || v.want === null || !this.trial) return;
+    const wait = VIZ_MIN_MS - (performance.now() - v.last);
+    if (wait > 0) { clearTimeout(v.timer); v.timer = setTimeout(() => this.sendViz(), wait); return; }
+    const t = v.want;
+    v.want = null;
+    v.busy = true;
+    v.last = performance.now();
+    try {
+      v.shown = await put("/api/viz/playback", { trial_id: this.trial.id, t_s: t });
+      this.root.dataset.vizK = String(v.shown.k);
+      $("#tv-viz", this.root).textContent = `3D view (above): this trial at ${num(v.shown.t_s, 2)} s`;
+    } catch (err) {
+      $("#tv-viz", this.root).textContent = `3D view: ${err.message}`;
+    } finally {
+      v.busy = false;
+      if (v.want !== null) this.sendViz();
+    }
+  }
+
+  play() {
+    if (!this.trial) return;
+    if (this.t >= this.duration - 1e-6) this.seek(0);
+    this.playing = true;
+    $("#tv-play", this.root).textContent = "❚❚ Pause";
+    let last = performance.now();
+    const step = (now) => {
+      if (!this.playing) return;
+      this.seek(this.t + ((now - last) / 1000) * this.speed);
+      last = now;
+      if (this.t >= this.duration) { this.pause(); return; }
+      requestAnimationFrame(step);
+    };
+    requestAnimationFrame(step);
+  }
+
+  pause() {
+    this.playing = false;
+    $("#tv-play", this.root).textContent = "▶ Play";
+  }
+}

@@ -1,0 +1,168 @@
+// PlotJuggler-style plots: the operator picks any recorded signal(s), a log or linear axis,
+// zooms (drag a box, or the wheel) and pans (shift + wheel); double-click resets. A vertical
+// cursor marks the timeline's instant (trial view). Used by the live view and the trial view.
+
+import { COLORS, fmt, makeChart } from "./charts.js";
+
+const PALETTE = ["#1f5fbf", "#d9711c", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f", "#d62728"];
+
+// Signals by name: how to read each from a sample (the API's JSON) or a live snapshot.
+export function signalCatalogue(nMarkers = 10) {
+  const pair = (k, i) => (s) => (s[k] ? s[k][i] : null);
+  const cat = [
+    { name: "‖e‖", unit: "rad", get: (s) => s.error_norm, positive: true },
+    { name: "residual", unit: "", get: (s) => s.residual, positive: true },
+    { name: "P1 cmd", unit: "kPa", get: pair("command_kpa", 0) },
+    { name: "P1 meas", unit: "kPa", get: pair("measured_kpa", 0) },
+    { name: "P2 cmd", unit: "kPa", get: pair("command_kpa", 1) },
+    { name: "P2 meas", unit: "kPa", get: pair("measured_kpa", 1) },
+    { name: "markers found", unit: "", get: (s) => s.markers_found },
+  ];
+  for (let i = 0; i < nMarkers; i++) {
+    cat.push({ name: `θ${i + 1}`, unit: "rad", get: (s) => (s.theta_markers_rad ? s.theta_markers_rad[i] : null) });
+    cat.push({ name: `θ${i + 1} target`, unit: "rad", get: (s) => (s.target_markers_rad ? s.target_markers_rad[i] : null), dash: [5, 4] });
+  }
+  return cat;
+}
+
+export class SignalPlot {
+  // el: a container; opts: { chosen: [names], log: bool, xLabel, cursor: bool }
+  constructor(el, opts = {}) {
+    this.el = el;
+    this.catalogue = opts.catalogue || signalCatalogue();
+    this.chosen = new Set(opts.chosen || ["‖e‖"]);
+    this.log = !!opts.log;
+    this.xLabel = opts.xLabel || "t [s]";
+    this.cursorT = null;
+    this.t = [];
+    this.cols = new Map(); // name -> values
+    this.chart = null;
+    this.zoomed = false;
+    el.classList.add("signal-plot");
+    el.innerHTML = `
+      <div class="sp-bar">
+        <details class="sp-pick"><summary>signals…</summary><div class="sp-list"></div></details>
+        <label class="sp-log"><input type="checkbox"> log</label>
+        <span class="hint">drag: zoom · wheel: zoom · shift+wheel: pan · double-click: reset</span>
+      </div>
+      <div class="chart sp-chart"></div>`;
+    this.chartEl = el.querySelector(".sp-chart");
+    const list = el.querySelector(".sp-list");
+    for (const sig of this.catalogue) {
+      const lab = document.createElement("label");
+      lab.innerHTML = `<input type="checkbox" value="${sig.name}"> ${sig.name}${sig.unit ? ` [${sig.unit}]` : ""}`;
+      const box = lab.querySelector("input");
+      box.checked = this.chosen.has(sig.name);
+      box.addEventListener("change", () => {
+        if (box.checked) this.chosen.add(sig.name); else this.chosen.delete(sig.name);
+        this.rebuild();
+      });
+      list.appendChild(lab);
+    }
+    const logBox = el.querySelector(".sp-log input");
+    logBox.checked = this.log;
+    logBox.addEventListener("change", () => { this.log = logBox.checked; this.rebuild(); });
+    this.chartEl.addEventListener("wheel", (e) => this.wheel(e), { passive: false });
+    this.chartEl.addEventListener("dblclick", () => { this.zoomed = false; this.rebuild(); });
+  }
+
+  setChosen(names) {
+    this.chosen = new Set(names);
+    this.el.querySelectorAll(".sp-list input").forEach((b) => { b.checked = this.chosen.has(b.value); });
+    this.rebuild();
+  }
+
+  // rows: samples or snapshots; t: their times (same length).
+  setRows(t, rows) {
+    this.t = t;
+    this.cols = new Map(this.catalogue.map((sig) => [sig.name, rows.map((r) => {
+      const v = sig.get(r);
+      return v === undefined ? null : v;
+    })]));
+    if (this.chart && this.sameSeries()) this.chart.setData(this.data(), !this.zoomed);
+    else this.rebuild();
+  }
+
+  sameSeries() {
+    return this.builtFor === [...this.chosen].join("|") + (this.log ? "/log" : "/lin");
+  }
+
+  selected() {
+    return this.catalogue.filter((s) => this.chosen.has(s.name));
+  }
+
+  data() {
+    // A log axis cannot show zero or negative values: they become gaps.
+    const clean = (vs) => (this.log ? vs.map((v) => (v !== null && v > 0 ? v : null)) : vs);
+    return [this.t, ...this.selected().map((s) => clean(this.cols.get(s.name) || []))];
+  }
+
+  rebuild() {
+    if (this.chart) { this.chart.destroy(); this.chart = null; }
+    this.chartEl.innerHTML = "";
+    const sel = this.selected();
+    const units = [...new Set(sel.map((s) => s.unit).filter(Boolean))];
+    const axis = (label) => ({ label, stroke: COLORS.axis, grid: { stroke: COLORS.grid }, ticks: { stroke: COLORS.grid },
+      font: "11px system-ui, sans-serif", labelFont: "11px system-ui, sans-serif", size: 50, labelSize: 16 });
+    const y = this.log ? { distr: 3, log: 10 } : {};
+    this.builtFor = [...this.chosen].join("|") + (this.log ? "/log" : "/lin");
+    this.chart = makeChart(this.chartEl, {
+      scales: { x: { time: false }, y },
+      axes: [axis(this.xLabel), axis(units.join(", ") || "value")],
+      cursor: { drag: { x: true, y: false, setScale: true }, points: { size: 5 } },
+      series: [{ label: "t" }, ...sel.map((s, i) => ({ label: s.name, stroke: PALETTE[i % PALETTE.length], width: 1.5, dash: s.dash, points: { show: false }, value: fmt(3) }))],
+      hooks: {
+        draw: [(u) => this.drawCursor(u)],
+        setSelect: [() => { this.zoomed = true; }],
+      },
+    }, this.data());
+    this.el.dataset.signals = sel.map((s) => s.name).join(",");
+    this.el.dataset.scale = this.log ? "log" : "linear";
+  }
+
+  setCursor(t) {
+    this.cursorT = t;
+    if (this.chart) this.chart.redraw(false, false);
+  }
+
+  drawCursor(u) {
+    const t = this.cursorT;
+    if (t === null || t === undefined) return;
+    const x = Math.round(u.valToPos(t, "x", true)) + 0.5;
+    const { ctx, bbox } = u;
+    if (x >= bbox.left && x <= bbox.left + bbox.width) {
+      const dpr = window.devicePixelRatio || 1;
+      ctx.save();
+      ctx.strokeStyle = COLORS.stop;
+      ctx.lineWidth = 1.5 * dpr;
+      ctx.beginPath();
+      ctx.moveTo(x, bbox.top);
+      ctx.lineTo(x, bbox.top + bbox.height);
+      ctx.stroke();
+      ctx.restore();
+    }
+    // What this plot last drew its cursor at (the browser test reads it).
+    this.el.dataset.cursorT = String(t);
+  }
+
+  wheel(e) {
+    const u = this.chart;
+    if (!u || !this.t.length) return;
+    e.preventDefault();
+    const { min, max } = u.scales.x;
+    const span = max - min;
+    let lo;
+    let hi;
+    if (e.shiftKey) {
+      const shift = span * 0.1 * Math.sign(e.deltaY || e.deltaX);
+      lo = min + shift; hi = max + shift;
+    } else {
+      const rect = u.over.getBoundingClientRect();
+      const at = u.posToVal(e.clientX - rect.left, "x");
+      const k = e.deltaY > 0 ? 1.25 : 0.8;
+      lo = at - (at - min) * k; hi = at + (max - at) * k;
+    }
+    this.zoomed = true;
+    u.setScale("x", { min: lo, max: hi });
+  }
+}
