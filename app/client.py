@@ -140,14 +140,24 @@ class LabClient:
                name: str | None = None, tag: str | None = None, since: str | None = None,
                rig: str | None = None, limit: int = 100, offset: int = 0) -> list[dict]:
         """Trials, newest first, filtered by the server (``q``: substring of name, tags or
-        note; ``rig``: one rig's trials of a shared database); ``tag`` keeps those carrying
-        that exact tag."""
-        rows = self.request("GET", "/api/trials", params={
-            "status": status, "q": q, "name": name, "since": since, "rig": rig,
+        note; ``tag``: carrying exactly this tag; ``rig``: one rig's trials of a shared
+        database)."""
+        return self.request("GET", "/api/trials", params={
+            "status": status, "q": q, "name": name, "tag": tag, "since": since, "rig": rig,
             "limit": limit, "offset": offset})
-        if tag is not None:
-            rows = [r for r in rows if tag in (r.get("tags") or [])]
-        return rows
+
+    def update_trial(self, trial_id: int, *, name: str | None = None,
+                     tags: Iterable[str] | None = None, note: str | None = None) -> dict:
+        body = {k: v for k, v in (("name", name), ("note", note)) if v is not None}
+        if tags is not None:
+            body["tags"] = list(tags)
+        return self.request("PATCH", f"/api/trials/{trial_id}", body)
+
+    def groups(self, by: str = "target", **filters: Any) -> list[dict]:
+        return self.request("GET", "/api/trials/groups", params={"by": by, **filters})
+
+    def diff(self, a: int, b: int) -> dict:
+        return self.request("GET", "/api/trials/diff", params={"a": a, "b": b})
 
     def rig_config(self, rig_config_id: int | None) -> dict | None:
         """The stored rig parameters a trial ran with (None when the server has no such

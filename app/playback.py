@@ -88,6 +88,15 @@ class PlaybackCache:
         self._timeline: TrialTimeline | None = None
         self.shown: dict[str, Any] | None = None  # the instant viser shows (None: live)
 
+    def forget(self, trial_id: int) -> None:
+        with self._lock:
+            if self._timeline is not None and self._timeline.trial_id == trial_id:
+                self._timeline = None
+            if self.shown is not None and self.shown.get("trial_id") == trial_id:
+                self.shown = None
+                if self.lab.viz is not None:
+                    self.lab.viz.show_playback(None)
+
     def timeline(self, trial_id: int) -> TrialTimeline | None:
         with self._lock:
             tl = self._timeline

@@ -34,6 +34,8 @@ __all__ = [
     "ControllerPublic", "TrialCreated", "TrialPublic", "SamplePublic", "SamplesPublic",
     "PressurePublic", "LoopStatePublic", "ShapePublic", "CalibrationCreated",
     "CalibrationPublic", "CalibrationApplied",
+    "TrialUpdate", "TrialGroup", "TrialDiff", "DiffRow", "RigConfigPublic",
+    "FramePublic", "FramesPublic", "PlaybackRequest", "PlaybackInstant",
 ]
 
 # Marker angles: a few turns either way. A real arm bends well under one turn; beyond this a
@@ -169,6 +171,25 @@ class TrialCreate(_Strict):
 
     @model_validator(mode="after")
     def _tags_once(self) -> TrialCreate:
+        _distinct_tags(self.tags)
+        return self
+
+
+class TrialUpdate(_Strict):
+    """Run metadata changed after the fact (unset fields keep their value; ``note: ""``
+    clears the note). No field may be null: leave it out instead."""
+
+    model_config = ConfigDict(json_schema_extra={"minProperties": 1})
+
+    name: str = Field(None, min_length=1, max_length=200)  # type: ignore[assignment]
+    tags: list[Tag] = Field(None, max_length=20,  # type: ignore[assignment]
+                            json_schema_extra={"uniqueItems": True})
+    note: Note = None  # type: ignore[assignment]
+
+    @model_validator(mode="after")
+    def _something(self) -> TrialUpdate:
+        if self.name is None and self.tags is None and self.note is None:
+            raise ValueError("give at least one of name, tags, note")
         _distinct_tags(self.tags)
         return self
 
@@ -320,6 +341,88 @@ class ControllerPublic(BaseModel):
 class TrialCreated(BaseModel):
     id: int
     status: Literal["running"]
+    # The QP's realizability residual at the target (||l - l*|| / ||l*|| with the arm at the
+    # target): near 0 when some pressure pair holds the shape; ``warnings`` says when not.
+    target_residual: float | None = None
+    warnings: list[str] = Field(default_factory=list)
+
+
+class TrialGroup(BaseModel):
+    key: str
+    count: int
+    converged: int
+    trial_ids: list[int]
+    mean_time_to_converge_s: float | None
+    mean_final_error: float | None
+
+
+class DiffRow(BaseModel):
+    key: str
+    a: Any = None
+    b: Any = None
+    same: bool
+
+
+class TrialDiff(BaseModel):
+    a: int
+    b: int
+    target: list[DiffRow]
+    controller: list[DiffRow]
+    rig: list[DiffRow]
+    differing: int
+
+
+class RigConfigPublic(BaseModel):
+    id: int
+    name: str
+    kind: str
+    digest: str
+    created_at: str | None
+    params: dict[str, Any]
+
+
+class FramePublic(BaseModel):
+    n: int
+    t_s: float
+    found: int
+    valid: bool
+    reason: str | None
+
+
+class FramesPublic(BaseModel):
+    trial_id: int
+    duration_s: float
+    frames: list[FramePublic]
+
+
+class PlaybackRequest(_Strict):
+    trial_id: int = Field(ge=0, le=ID_MAX)
+    t_s: float = Field(ge=0.0, le=1e6, allow_inf_nan=False)
+
+    _integral_id = field_validator("trial_id", mode="before")(
+        classmethod(lambda cls, v: _integral(v)))
+
+
+class PlaybackInstant(BaseModel):
+    """A recorded trial at ``t_s``: the sample at or before it (``k``, ``sample_t_s``), the
+    rod's joints in the rod frame (``points_m``: y, z down, m), the target's marker angles and
+    the camera frame taken then (``frame``, for /frames/{n}.jpg). ``mode`` live: the 3D view
+    shows the live arm and the other fields are null."""
+
+    mode: Literal["live", "playback"] = "playback"
+    trial_id: int | None = None
+    t_s: float | None = None
+    duration_s: float | None = None
+    k: int | None = None
+    sample_t_s: float | None = None
+    error_norm: float | None = None
+    theta_markers_rad: list[float] | None = None
+    target_markers_rad: list[float] | None = None
+    points_m: list[list[float]] | None = None
+    command_kpa: list[float | None] | None = None
+    measured_kpa: list[float | None] | None = None
+    frame: int | None = None
+    frame_t_s: float | None = None
 
 
 TrialStatus = Literal["running", "converged", "timeout", "stopped", "aborted", "interrupted",

@@ -10,15 +10,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import func
+from sqlalchemy import delete, func, or_
 from sqlmodel import Session, select
 
 from app.calibration import CALIBRATION_SOURCE
-from app.db import NamedTarget, Sample, Trial, dumps, iso
+from app.db import NamedTarget, RigConfig, Sample, Trial, dumps, iso
 from app.errors import Conflict, NotFound, Unavailable, Unprocessable
 from app.lab import Lab
 from app.runner import LoopRunner, RunnerError, TrialSpec
@@ -87,8 +88,9 @@ def _start(lab: Lab, runner: LoopRunner, make_row: Callable[[], Trial],
     return trial_id
 
 
-def start_trial(lab: Lab, body: TrialCreate) -> int:
-    """A closed-loop trial toward ``body.target`` (or the live target)."""
+def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = None) -> int:
+    """A closed-loop trial toward ``body.target`` (or the live target). With ``report``, the
+    target's realizability residual is measured before the start and put there."""
     runner = runner_of(lab)
     if body.timeout_s is not None:
         _check_period(lab, "timeout_s", body.timeout_s)
@@ -104,6 +106,8 @@ def start_trial(lab: Lab, body: TrialCreate) -> int:
     config, hold = lab.merged_controller(body.controller)
     controller = QPController(lab.rig_params, config)
     timeout = body.timeout_s or lab.settings.default_timeout_s
+    if report is not None:
+        report["target_residual"] = target_residual(lab, target, config)
 
     def row() -> Trial:
         return Trial(name=body.name, status="running", timeout_s=timeout, hold_s=hold,
@@ -114,6 +118,23 @@ def start_trial(lab: Lab, body: TrialCreate) -> int:
 
     return _start(lab, runner, row,
                   lambda tid: TrialSpec(tid, body.name, target, controller, timeout, hold))
+
+
+def start_trial_checked(lab: Lab, body: TrialCreate) -> dict[str, Any]:
+    """start_trial, with the target's realizability residual measured first and a warning
+    when the target is out of reach (the trial still runs: the operator may want to see it
+    fail, and an unreachable shape is not an input error)."""
+    report: dict[str, Any] = {}
+    trial_id = start_trial(lab, body, report)
+    residual = report.get("target_residual", float("nan"))
+    warnings = []
+    if not residual <= UNREACHABLE_RESIDUAL:
+        warnings.append(
+            f"target unreachable: the QP's realizability residual at the target is "
+            f"{residual:.3g} (reachable shapes: below {UNREACHABLE_RESIDUAL:g}); no pressure "
+            f"pair holds it, so the muscles will chatter until the timeout")
+    return {"id": trial_id, "status": "running", "warnings": warnings,
+            "target_residual": residual if math.isfinite(residual) else None}
 
 
 def _calibration_spec(lab: Lab, body: CalibrationCreate) -> CalibrationSpec:
@@ -214,13 +235,14 @@ def get_trial(lab: Lab, trial_id: int) -> tuple[Trial, int]:
         return row, int(n)
 
 
-def list_trials(lab: Lab, status: str | None, since: datetime | None, name: str | None,
-                limit: int, offset: int, rig: str | None = None) -> list[dict[str, Any]]:
-    """``rig``: one rig's trials of a database several rigs share."""
-    counts = (select(Sample.trial_id, func.count(Sample.id).label("n"))
-              .group_by(Sample.trial_id).subquery())
-    q = select(Trial, func.coalesce(counts.c.n, 0)).outerjoin(counts,
-                                                              counts.c.trial_id == Trial.id)
+def _like(text: str) -> str:
+    """A LIKE pattern matching ``text`` literally anywhere (``\\`` escapes % and _)."""
+    return "%" + text.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%"
+
+
+def _filtered(q, status: str | None, since: datetime | None, name: str | None,
+              text: str | None = None, tag: str | None = None, kind: str | None = None,
+              rig: str | None = None):
     if status is not None:
         q = q.where(Trial.status == status)
     if since is not None:
@@ -231,6 +253,33 @@ def list_trials(lab: Lab, status: str | None, since: datetime | None, name: str 
         q = q.where(Trial.name == name)
     if rig is not None:
         q = q.where(Trial.rig_name == rig)
+    if text:
+        pat = _like(text.lower())
+        q = q.where(or_(func.lower(Trial.name).like(pat, escape="\\"),
+                        func.lower(func.coalesce(Trial.tags_json, "")).like(pat, escape="\\"),
+                        func.lower(func.coalesce(Trial.note, "")).like(pat, escape="\\")))
+    if tag:
+        # tags_json is a JSON list of strings as app.db.dumps writes it: ["a","b"].
+        q = q.where(func.coalesce(Trial.tags_json, "").like(_like(json.dumps(tag)),
+                                                             escape="\\"))
+    if kind is not None:
+        is_cal = Trial.target_json.like(_like(f'"source":"{CALIBRATION_SOURCE}"'),
+                                        escape="\\")
+        q = q.where(is_cal if kind == "calibration" else ~is_cal)
+    return q
+
+
+def list_trials(lab: Lab, status: str | None, since: datetime | None, name: str | None,
+                limit: int, offset: int, rig: str | None = None, text: str | None = None,
+                tag: str | None = None, kind: str | None = None) -> list[dict[str, Any]]:
+    """Newest first. ``rig``: one rig's trials of a database several rigs share; ``text``: a
+    case-insensitive substring of the name, a tag or the note; ``tag``: carries exactly this
+    tag; ``kind``: trial or calibration (sweeps)."""
+    counts = (select(Sample.trial_id, func.count(Sample.id).label("n"))
+              .group_by(Sample.trial_id).subquery())
+    q = select(Trial, func.coalesce(counts.c.n, 0)).outerjoin(counts,
+                                                              counts.c.trial_id == Trial.id)
+    q = _filtered(q, status, since, name, text, tag, kind, rig)
     q = q.order_by(Trial.id.desc()).offset(offset).limit(limit)
     with Session(lab.engine) as session:
         return [trial_public(lab, row, int(n)) for row, n in session.exec(q).all()]
@@ -372,3 +421,129 @@ def resume(lab: Lab) -> str:
     except Exception as exc:  # noqa: BLE001 - a board that will not arm
         raise Conflict(f"resume failed: {exc}") from exc
     return runner.state
+
+
+# -- run metadata ----------------------------------------------------------------------------
+# Above this the target is out of the model's reach: reachable targets (static shapes at any
+# pressure pair on the sim rig) measure <= 0.05, hand-made unreachable ones 36..212
+# (tests/test_trial_metadata.py); the muscles would chatter between 0 and P_max to timeout.
+UNREACHABLE_RESIDUAL = 1.0
+
+
+def target_residual(lab: Lab, target, config) -> float:
+    """The QP's realizability residual with the arm at the target (e = 0): how far the best
+    pressure pair is from holding that shape. A fresh controller: the loop's keeps its warm
+    start."""
+    qp = QPController(lab.rig_params, config).solve(target.theta_grid_rad,
+                                                    target.theta_grid_rad)
+    return float(qp.realizability_residual) if qp.solved else float("inf")
+
+
+def update_trial(lab: Lab, trial_id: int, body) -> dict[str, Any]:
+    get_trial(lab, trial_id)
+    with Session(lab.engine) as session:
+        row = session.get(Trial, trial_id)
+        if row is None:
+            raise NotFound(f"trial {trial_id} not found")
+        if body.name is not None:
+            row.name = body.name
+        if body.tags is not None:
+            row.tags_json = dumps(body.tags)
+        if body.note is not None:
+            row.note = body.note or None
+        session.add(row)
+        session.commit()
+    row, n = get_trial(lab, trial_id)
+    return trial_public(lab, row, n)
+
+
+def delete_trial(lab: Lab, trial_id: int) -> None:
+    """The record, its samples, its frames and its replay; refused while it runs."""
+    row, _n = get_trial(lab, trial_id)
+    if row.status == "running":
+        raise Conflict(f"trial {trial_id} is running; stop it first")
+    with Session(lab.engine) as session:
+        session.exec(delete(Sample).where(Sample.trial_id == trial_id))  # type: ignore[call-overload]
+        stale = session.get(Trial, trial_id)
+        if stale is not None:
+            session.delete(stale)
+        session.commit()
+    frames = lab.frames_path(row.frames_dir)
+    if frames is not None:
+        import shutil
+
+        shutil.rmtree(frames, ignore_errors=True)
+    lab.replay_path(trial_id).unlink(missing_ok=True)
+    lab.playback.forget(trial_id)
+
+
+def _target_key(target: dict[str, Any]) -> str:
+    if target.get("source") == "pressure" and target.get("pressure_kpa") is not None:
+        return "from " + " / ".join(f"{float(p):.1f}" for p in target["pressure_kpa"]) + " kPa"
+    if target.get("source") == "named" and target.get("name"):
+        return f"named {target['name']}"
+    theta = target.get("theta_markers_rad") or []
+    return "theta " + ",".join(f"{float(v):.2f}" for v in theta)
+
+
+def group_trials(lab: Lab, by: str, **filters: Any) -> list[dict[str, Any]]:
+    """Trials (filtered as list_trials) grouped by target or by tag (a trial is in each of its
+    tags' groups; untagged ones under ``""``), biggest group first."""
+    rows = list_trials(lab, limit=10_000, offset=0, **filters)
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        keys = [_target_key(r["target"])] if by == "target" else (r["tags"] or [""])
+        for k in keys:
+            groups.setdefault(k, []).append(r)
+
+    def mean(values: list[float | None]) -> float | None:
+        vals = [v for v in values if v is not None]
+        return sum(vals) / len(vals) if vals else None
+
+    out = [{"key": k, "count": len(g), "converged": sum(r["status"] == "converged" for r in g),
+            "trial_ids": [r["id"] for r in g],
+            "mean_time_to_converge_s": mean([r["time_to_converge_s"] for r in g]),
+            "mean_final_error": mean([r["final_error"] for r in g])} for k, g in groups.items()]
+    return sorted(out, key=lambda g: (-g["count"], g["key"]))
+
+
+def _flat(prefix: str, value: Any, out: dict[str, Any]) -> dict[str, Any]:
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _flat(f"{prefix}.{k}" if prefix else str(k), v, out)
+    else:
+        out[prefix] = value
+    return out
+
+
+def _diff(a: dict[str, Any], b: dict[str, Any]) -> list[dict[str, Any]]:
+    fa, fb = _flat("", a, {}), _flat("", b, {})
+    return [{"key": k, "a": fa.get(k), "b": fb.get(k), "same": fa.get(k) == fb.get(k)}
+            for k in sorted(set(fa) | set(fb))]
+
+
+def rig_config_public(lab: Lab, rig_config_id: int) -> dict[str, Any]:
+    if not 0 <= rig_config_id <= ID_MAX:
+        raise NotFound(f"rig config {rig_config_id} not found")
+    with Session(lab.engine) as session:
+        row = session.get(RigConfig, rig_config_id)
+        if row is None:
+            raise NotFound(f"rig config {rig_config_id} not found")
+        return {"id": row.id, "name": row.name, "kind": row.kind, "digest": row.digest,
+                "created_at": iso(row.created_at), "params": json.loads(row.params_json)}
+
+
+def diff_trials(lab: Lab, a: int, b: int) -> dict[str, Any]:
+    """Two trials' settings side by side: target, controller, rig parameters."""
+    ra, rb = (trial_public(lab, *get_trial(lab, i)) for i in (a, b))
+
+    def rig(r: dict[str, Any]) -> dict[str, Any]:
+        return {} if r["rig_config_id"] is None else \
+            rig_config_public(lab, r["rig_config_id"])["params"]
+
+    out = {"a": a, "b": b, "target": _diff(ra["target"], rb["target"]),
+           "controller": _diff(ra["controller"], rb["controller"]),
+           "rig": _diff(rig(ra), rig(rb))}
+    out["differing"] = sum(not r["same"] for part in ("target", "controller", "rig")
+                           for r in out[part])
+    return out

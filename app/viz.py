@@ -121,6 +121,10 @@ class SceneView:
         self._playback = None if snap is None else (self._playback_version, snap,
                                                     time.monotonic())
 
+    @property
+    def showing_playback(self) -> bool:
+        return self._playback is not None
+
     def _playback_snap(self, live: dict | None) -> tuple[int, dict] | None:
         pb = self._playback
         if pb is None:

@@ -12,12 +12,15 @@ from tests.server_harness import TOKEN, LiveServer, free_port
 def test_run_list_and_samples(tmp_path):
     with LiveServer(tmp_path, sim_speed=4.0) as srv:
         lab = LabClient(srv.base, TOKEN)
-        a = lab.run_trial("near", from_pressure_kpa=[6, 0], timeout_s=1.0)
+        a = lab.run_trial("near", from_pressure_kpa=[6, 0], timeout_s=1.0, tags=["x", "y"],
+                          note="a note")
         b = lab.run_trial("far", target={"from_pressure_kpa": [0, 9]},
                           controller={"gain_lower_bound": 5e4}, timeout_s=1.0)
         assert a["status"] != "running" and b["status"] != "running"
         assert [t["id"] for t in lab.trials()] == [b["id"], a["id"]]
         assert [t["id"] for t in lab.trials(name="far")] == [b["id"]]
+        assert [t["id"] for t in lab.trials(q="NOTE")] == [a["id"]]
+        assert [t["id"] for t in lab.trials(tag="y")] == [a["id"]]
         df = lab.samples([a["id"], b["id"]])
         with pytest.raises(LabError) as err:
             lab.trial(12345)
@@ -31,9 +34,11 @@ def test_run_list_and_samples(tmp_path):
     assert by["name"].first().to_dict() == {a["id"]: "near", b["id"]: "far"}
     assert by["target.pressure_kpa"].first().to_dict() == {a["id"]: [6, 0], b["id"]: [0, 9]}
     assert by["controller.gain_lower_bound"].first()[b["id"]] == 5e4
+    assert by["tags"].first().to_dict() == {a["id"]: "x,y", b["id"]: ""}
     assert (by["k"].min() == 1).all()
     assert df["target_theta10_rad"].notna().all() and "theta10_rad" in df
     assert {"rig_name", "rig_config_id", "tags", "command1_kpa", "measured2_kpa"} <= set(df)
+    assert (df["rig.name"] == "sim").all() and "rig.grid.n_nodes" in df  # the stored rig
 
 
 def test_unreachable_server_is_a_lab_error():

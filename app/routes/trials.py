@@ -1,4 +1,5 @@
-"""Trials: start (one at a time), list, read, samples as JSON or CSV, stop, 3D replay.
+"""Trials: start (one at a time), list (search, filter, group), read, change the metadata,
+diff two, delete, samples as JSON or CSV, MCAP, stop, 3D replay.
 
 The work is app/service.py's; these routes translate HTTP to it and back."""
 
@@ -17,7 +18,16 @@ from app.deps import LabDep, ReadAuth, WriteAuth
 from app.errors import NotFound
 from app.export_csv import samples_csv
 from app.routes.common import errors
-from app.schemas import ID_MAX, SamplesPublic, TrialCreate, TrialCreated, TrialPublic
+from app.schemas import (
+    ID_MAX,
+    SamplesPublic,
+    TrialCreate,
+    TrialCreated,
+    TrialDiff,
+    TrialGroup,
+    TrialPublic,
+    TrialUpdate,
+)
 
 router = APIRouter(prefix="/api/trials")
 
@@ -31,25 +41,67 @@ TrialId = Annotated[int, Path(ge=0, description="a trial's id")]
 @router.post("", status_code=201, dependencies=[WriteAuth], response_model=TrialCreated,
              responses=errors(401, 403, 404, 409, 422, 503))
 def create_trial(body: TrialCreate, lab: LabDep) -> dict:
-    """Start a closed-loop trial; 409 while another runs or the loop is faulted."""
-    return {"id": service.start_trial(lab, body), "status": "running"}
+    """Start a closed-loop trial; 409 while another runs or the loop is faulted. The answer
+    carries the target's realizability residual and a warning when the target is out of the
+    model's reach (the trial runs all the same)."""
+    return service.start_trial_checked(lab, body)
+
+
+StatusQ = Annotated[Literal[STATUSES] | None, Query(  # type: ignore[valid-type]
+    description="completed: a calibration sweep that finished")]
+SinceQ = Annotated[datetime | None, Query(description="ISO time: trials started at or after it")]
+NameQ = Annotated[str | None, Query(max_length=200, description="the exact name")]
+TextQ = Annotated[str | None, Query(max_length=200, description="a case-insensitive "
+                                    "substring of the name, a tag or the note")]
+TagQ = Annotated[str | None, Query(max_length=50, description="carries exactly this tag")]
+RigQ = Annotated[str | None, Query(min_length=1, max_length=200,
+                                   description="one rig's trials (a shared database)")]
+KindQ = Annotated[Literal["trial", "calibration"] | None, Query(
+    description="closed-loop trials or calibration sweeps")]
 
 
 @router.get("", dependencies=[ReadAuth], response_model=list[TrialPublic],
             responses=errors(401, 403, 422))
 def list_trials(
     lab: LabDep,
-    status: Annotated[Literal[STATUSES] | None, Query()] = None,  # type: ignore[valid-type]
-    since: Annotated[datetime | None, Query(description="ISO time: trials started at or "
-                                                        "after it")] = None,
-    name: Annotated[str | None, Query(max_length=200)] = None,
-    rig: Annotated[str | None, Query(min_length=1, max_length=200,
-                                     description="one rig's trials (a shared database)")] = None,
+    status: StatusQ = None,
+    since: SinceQ = None,
+    name: NameQ = None,
+    q: TextQ = None,
+    tag: TagQ = None,
+    kind: KindQ = None,
+    rig: RigQ = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0, le=ID_MAX)] = 0,
 ) -> list[dict]:
     """Newest first."""
-    return service.list_trials(lab, status, since, name, limit, offset, rig)
+    return service.list_trials(lab, status, since, name, limit, offset, rig, text=q, tag=tag,
+                               kind=kind)
+
+
+@router.get("/groups", dependencies=[ReadAuth], response_model=list[TrialGroup],
+            responses=errors(401, 403, 422))
+def group_trials(
+    lab: LabDep,
+    by: Annotated[Literal["target", "tag"], Query(description="one group per distinct "
+                                                  "target, or per tag")] = "target",
+    status: StatusQ = None, since: SinceQ = None, name: NameQ = None, q: TextQ = None,
+    tag: TagQ = None, kind: KindQ = None, rig: RigQ = None,
+) -> list[dict]:
+    """The trials the same filters as GET /api/trials select, grouped; biggest group first."""
+    return service.group_trials(lab, by, status=status, since=since, name=name, text=q,
+                                tag=tag, kind=kind, rig=rig)
+
+
+@router.get("/diff", dependencies=[ReadAuth], response_model=TrialDiff,
+            responses=errors(401, 403, 404, 422))
+def diff_trials(lab: LabDep,
+                a: Annotated[int, Query(ge=0, le=ID_MAX, description="a trial's id")],
+                b: Annotated[int, Query(ge=0, le=ID_MAX, description="another trial's id")]
+                ) -> dict:
+    """Two trials' settings side by side (target, controller, rig parameters), one row per
+    setting, ``same`` false where they differ."""
+    return service.diff_trials(lab, a, b)
 
 
 @router.get("/{trial_id}", dependencies=[ReadAuth], response_model=TrialPublic,
@@ -57,6 +109,22 @@ def list_trials(
 def get_trial(trial_id: TrialId, lab: LabDep) -> dict:
     row, n = service.get_trial(lab, trial_id)
     return service.trial_public(lab, row, n)
+
+
+@router.patch("/{trial_id}", dependencies=[WriteAuth], response_model=TrialPublic,
+              responses=errors(401, 403, 404, 422))
+def update_trial(trial_id: TrialId, body: TrialUpdate, lab: LabDep) -> dict:
+    """Change a trial's name, tags or note (running or not)."""
+    return service.update_trial(lab, trial_id, body)
+
+
+@router.delete("/{trial_id}", status_code=204, dependencies=[WriteAuth],
+               response_class=Response, responses=errors(401, 403, 404, 409, 422))
+def delete_trial(trial_id: TrialId, lab: LabDep) -> Response:
+    """Delete the trial with its samples, its camera frames and its replay; 409 while it
+    runs."""
+    service.delete_trial(lab, trial_id)
+    return Response(status_code=204)
 
 
 CSV = {"text/csv": {"schema": {"type": "string"}}}
