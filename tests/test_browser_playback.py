@@ -112,15 +112,23 @@ def test_scrub_moves_frame_pose_and_cursors_together(page, server):
     ft = page.evaluate("(n) => window.softarm.trialView.frames[n].t_s", b["frame"])
     assert 1.6 - 0.1 < ft <= 1.6 + 1e-9
 
-    # Play at 4x: time, frame and cursors advance on their own, then pause holds them.
+    # Play at 4x to the end (2 s of trial in about half a second), where it stops by itself.
     _scrub(page, 0.0)
     page.select_option("#tv-speed", "4")
     page.click("#tv-play")
-    page.wait_for_function("Number(document.querySelector('#panel-trialview').dataset.t) > 1.0",
+    page.wait_for_function("!window.softarm.trialView.playing", timeout=10000)
+    end = _view(page, server)
+    assert end["t"] == pytest.approx(page.evaluate("window.softarm.trialView.duration"))
+    assert end["frame"] == end["n_frames"] - 1 and end["cursors"] == [end["t"]] * 3
+    # At 1x, pause mid-way: time, frame and cursors advanced on their own, and pause holds.
+    _scrub(page, 0.0)
+    page.select_option("#tv-speed", "1")
+    page.click("#tv-play")
+    page.wait_for_function("Number(document.querySelector('#panel-trialview').dataset.t) > 0.5",
                            timeout=10000)
     page.click("#tv-play")
     c = _view(page, server)
-    assert c["t"] > 1.0 and c["cursors"] == [c["t"]] * 3
+    assert 0.5 < c["t"] < end["t"] and c["cursors"] == [c["t"]] * 3
     assert c["viz_t"] == pytest.approx(c["t"], abs=1e-3)
     time.sleep(0.3)
     assert float(page.get_attribute("#panel-trialview", "data-t")) == c["t"]
@@ -166,3 +174,43 @@ def test_overlay_groups_by_target(page, server):
     page.wait_for_function("document.querySelector('#detail-title').textContent"
                            ".includes('grouped by target')")
     assert page.errors == [], page.errors
+
+
+def test_search_groups_diff_and_tags(page, server):
+    near, far_a, far_b = server.ids
+    page.fill("#hf-q", "FAR-")
+    page.click("#hist-filters button[type=submit]")
+    page.wait_for_function(
+        "document.querySelectorAll('#hist-table tbody tr[data-id]').length === 2")
+    page.select_option("#hf-group", "target")
+    page.wait_for_function("document.querySelectorAll('#hist-groups tbody tr').length === 1")
+    assert "from 12.0 / 0.0 kPa" in page.text_content("#hist-groups")
+    page.fill("#hf-q", "")
+    page.click("#hist-filters button[type=submit]")
+    page.wait_for_function("document.querySelectorAll('#hist-groups tbody tr').length === 2")
+    page.select_option("#hf-group", "")
+
+    page.evaluate("window.softarm.history.selected.clear(); window.softarm.history.render()")
+    for tid in (near, far_a):
+        page.locator(f"#hist-table tbody tr[data-id='{tid}'] input[type=checkbox]").check()
+    page.click("#hist-diff")
+    page.wait_for_function(
+        "document.querySelector('#detail-title').textContent.startsWith('Settings')")
+    differs = page.locator("#chart-detail tr.differs")
+    assert differs.count() == int(page.get_attribute("#panel-history", "data-differing")) >= 1
+    assert "pressure_kpa" in differs.first.text_content()
+
+    page.locator(f"#hist-table tbody tr[data-id='{near}'] a.view").click()
+    page.wait_for_function(f"document.querySelector('#panel-trialview').dataset.trial === '{near}'")
+    page.fill("#tv-tags", "playback, looked-at")
+    page.fill("#tv-note", "seen in the trial view")
+    page.click("#tv-meta button")
+    page.wait_for_function("document.querySelector('#tv-msg').textContent === 'saved'")
+    t = server.request("GET", f"/api/trials/{near}")
+    assert t["tags"] == ["playback", "looked-at"] and t["note"] == "seen in the trial view"
+    page.fill("#tv-tags", "bad,,tag!")
+    page.click("#tv-meta button")
+    page.wait_for_function("document.querySelector('#tv-msg').textContent.includes('tags')")
+    page.click("#tv-close")
+    # The refused PATCH is the browser's one logged 422; nothing else went wrong.
+    assert [e for e in page.errors if "status of 422" not in e] == [], page.errors

@@ -33,7 +33,7 @@ state.charts = charts;
 
 const target = new TargetPanel($("#panel-target"), { getSnapshot: () => state.snapshot });
 const controller = new ControllerPanel($("#panel-controller"));
-const trialView = new TrialView($("#panel-trialview"));
+const trialView = new TrialView($("#panel-trialview"), { onSaved: () => history.load() });
 const history = new HistoryPanel($("#panel-history"), { onView: (id) => trialView.open(id) });
 state.trialView = trialView;
 
@@ -257,6 +257,7 @@ function startTelemetry() {
       state.events.push(ev);
       logEvent(ev);
       if (ev.event.startsWith("trial_") || ev.event === "estop" || ev.event === "fault") reloadHistory();
+      if (ev.event.startsWith("trial_") && ev.event !== "trial_started") trial.ended(ev);
     },
   });
   telemetry.connect();

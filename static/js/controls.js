@@ -262,6 +262,7 @@ export class TrialPanel {
     this.target = target;
     this.onStarted = onStarted;
     this.running = null;
+    this.timeouts = {};
     $("#trial-start", root).addEventListener("click", () => this.start());
     $("#trial-stop", root).addEventListener("click", () => this.stop());
     const describe = () => { $("#trial-target", root).textContent = this.target.describe(); };
@@ -279,9 +280,17 @@ export class TrialPanel {
       target: this.target.form(),
       timeout_s: parseField($("#trial-timeout", this.root).value),
     };
+    const tags = $("#trial-tags", this.root).value.split(",").map((t) => t.trim()).filter(Boolean);
+    if (tags.length) body.tags = tags;
+    const note = $("#trial-note", this.root).value.trim();
+    if (note) body.note = note;
+    const warn = $("#trial-warn", this.root);
+    warn.textContent = "";
     try {
       const res = await post("/api/trials", body);
-      showOk(msg, `trial #${res.id} started`);
+      showOk(msg, `trial #${res.id} running`);
+      this.timeouts[res.id] = body.timeout_s;
+      warn.textContent = (res.warnings || []).join(" · ");
       this.onStarted(res.id);
     } catch (e) {
       // A bad target is reported next to the Target panel's field, the rest here.
@@ -306,7 +315,21 @@ export class TrialPanel {
     $("#trial-start", this.root).disabled = !!tr || snap.state === "fault" || snap.state === "estop";
     $("#trial-stop", this.root).disabled = !tr;
     $("#trial-state", this.root).textContent = tr ? `#${tr.id} running` : snap.state;
-    $("#trial-elapsed", this.root).textContent = tr ? `${tr.name || "trial"} · ${num(tr.elapsed_s, 1)} s · ‖e‖ ${num(snap.error_norm, 3)}` : "";
+    if (tr && !(tr.id in this.timeouts)) {
+      // Started elsewhere (a script, another tab): read its timeout once.
+      this.timeouts[tr.id] = null;
+      get(`/api/trials/${tr.id}`).then((t) => { this.timeouts[tr.id] = t.timeout_s; }).catch(() => {});
+    }
+    const of = tr && this.timeouts[tr.id] ? ` of ${num(this.timeouts[tr.id], 0)} s` : " s";
+    $("#trial-elapsed", this.root).textContent = tr ? `${tr.name || "trial"} · ${num(tr.elapsed_s, 1)}${of} · ‖e‖ ${num(snap.error_norm, 3)}` : "";
+  }
+
+  // A trial's end (from the socket's events): the message says how it ended, not "running".
+  ended(ev) {
+    const msg = $("#trial-msg", this.root);
+    const how = ev.event.replace("trial_", "");
+    msg.classList.toggle("ok", how === "converged" || how === "completed");
+    msg.textContent = `trial #${ev.trial_id} ${how}${ev.reason ? ` — ${ev.reason}` : ""}`;
   }
 }
 

@@ -37,7 +37,10 @@ export class HistoryPanel {
     this.openId = null;
 
     $("#hist-filters", root).addEventListener("submit", (e) => { e.preventDefault(); this.offset = 0; this.load(); });
-    $("#hf-status", root).addEventListener("change", () => { this.offset = 0; this.load(); });
+    for (const sel of ["#hf-status", "#hf-kind", "#hf-group"]) {
+      $(sel, root).addEventListener("change", () => { this.offset = 0; this.load(); });
+    }
+    $("#hist-diff", root).addEventListener("click", () => this.diff([...this.selected]));
     $("#hist-prev", root).addEventListener("click", () => { this.offset = Math.max(0, this.offset - PAGE); this.load(); });
     $("#hist-next", root).addEventListener("click", () => { this.offset += PAGE; this.load(); });
     $("#hist-overlay", root).addEventListener("click", () => this.overlay([...this.selected]));
@@ -52,10 +55,12 @@ export class HistoryPanel {
   query() {
     const q = new URLSearchParams({ limit: String(PAGE), offset: String(this.offset) });
     const status = $("#hf-status", this.root).value;
-    const name = $("#hf-name", this.root).value.trim();
+    const text = $("#hf-q", this.root).value.trim();
+    const kind = $("#hf-kind", this.root).value;
     const since = $("#hf-since", this.root).value;
     if (status) q.set("status", status);
-    if (name) q.set("name", name);
+    if (text) q.set("q", text);
+    if (kind) q.set("kind", kind);
     if (since) q.set("since", new Date(`${since}T00:00:00`).toISOString());
     return q.toString();
   }
@@ -72,6 +77,78 @@ export class HistoryPanel {
       return;
     }
     this.render();
+    this.loadGroups();
+  }
+
+  // Groups of the whole filtered selection (not just this page), each with its overlay.
+  async loadGroups() {
+    const by = $("#hf-group", this.root).value;
+    const box = $("#hist-groups", this.root);
+    box.hidden = !by;
+    if (!by) return;
+    const q = new URLSearchParams(this.query());
+    q.delete("limit"); q.delete("offset"); q.set("by", by);
+    let groups;
+    try {
+      groups = await get(`/api/trials/groups?${q}`);
+    } catch (e) {
+      showError(this.root, e, $("#hist-msg", this.root));
+      return;
+    }
+    box.innerHTML = `<table><thead><tr><th>${by}</th><th>trials</th><th>converged</th><th>mean t<sub>conv</sub> [s]</th><th>mean final ‖e‖</th><th></th></tr></thead><tbody></tbody></table>`;
+    const tbody = box.querySelector("tbody");
+    for (const g of groups) {
+      const tr = document.createElement("tr");
+      tr.innerHTML = `<td class="key"></td><td class="mono">${g.count}</td><td class="mono">${g.converged}</td>
+        <td class="mono">${num(g.mean_time_to_converge_s, 2)}</td><td class="mono">${num(g.mean_final_error, 3)}</td>
+        <td><a href="#" class="ov">overlay</a></td>`;
+      tr.querySelector(".key").textContent = g.key || "(untagged)";
+      tr.querySelector(".ov").addEventListener("click", (e) => { e.preventDefault(); this.overlay([...g.trial_ids]); });
+      tbody.appendChild(tr);
+    }
+    if (!groups.length) tbody.innerHTML = `<tr><td colspan="6" class="muted">no trials</td></tr>`;
+  }
+
+  // Two trials' settings side by side; the differing rows first and marked.
+  async diff(ids) {
+    if (ids.length !== 2) return;
+    ids.sort((a, b) => a - b);
+    let d;
+    try {
+      d = await get(`/api/trials/diff?a=${ids[0]}&b=${ids[1]}`);
+    } catch (e) {
+      showError(this.root, e, $("#hist-msg", this.root));
+      return;
+    }
+    this.lastView = "diff";
+    this.setDetailP(null);
+    if (this.detail) { this.detail.destroy(); this.detail = null; }
+    $("#detail-title", this.root).textContent = `Settings of #${d.a} and #${d.b}`;
+    $("#detail-info", this.root).textContent = `${d.differing} setting${d.differing === 1 ? "" : "s"} differ`;
+    const el = $("#chart-detail", this.root);
+    const show = (v) => (v === null || v === undefined ? "—" : typeof v === "object" ? JSON.stringify(v) : String(v));
+    let html = `<table class="diff-table"><thead><tr><th></th><th>setting</th><th>#${d.a}</th><th>#${d.b}</th></tr></thead><tbody>`;
+    for (const part of ["target", "controller", "rig"]) {
+      const rows = [...d[part]].sort((x, y) => Number(x.same) - Number(y.same));
+      const shown = part === "rig" ? rows.filter((r) => !r.same) : rows;
+      if (part === "rig" && !shown.length) { html += `<tr><td>rig</td><td colspan="3" class="muted">same rig parameters</td></tr>`; continue; }
+      shown.forEach((r, i) => {
+        html += `<tr class="${r.same ? "" : "differs"}"><td>${i ? "" : part}</td><td class="mono"></td><td class="mono"></td><td class="mono"></td></tr>`;
+      });
+    }
+    el.innerHTML = `${html}</tbody></table>`;
+    // Values as text, never as HTML (names and notes come from users).
+    const cells = [...el.querySelectorAll("tbody tr")].filter((tr) => tr.children.length === 4);
+    const all = ["target", "controller", "rig"].flatMap((part) => {
+      const rows = [...d[part]].sort((x, y) => Number(x.same) - Number(y.same));
+      return part === "rig" ? rows.filter((r) => !r.same) : rows;
+    });
+    cells.forEach((tr, i) => {
+      tr.children[1].textContent = all[i].key;
+      tr.children[2].textContent = show(all[i].a);
+      tr.children[3].textContent = show(all[i].b);
+    });
+    this.root.dataset.differing = String(d.differing);
   }
 
   render() {
@@ -141,6 +218,7 @@ export class HistoryPanel {
 
   updateButtons() {
     const n = this.selected.size;
+    $("#hist-diff", this.root).disabled = n !== 2;
     const b = $("#hist-overlay", this.root);
     b.disabled = n < 2;
     b.textContent = n >= 2 ? `Overlay ${n} selected (mean ± 1σ)` : "Overlay selected (mean ± 1σ)";

@@ -2,7 +2,7 @@
 // the camera frame with its detections, the viser 3D view (the rod estimate and the target
 // ghost at that instant, PUT /api/viz/playback) and a cursor on every plot, together.
 
-import { del, download, get, getToken, put } from "./api.js";
+import { del, download, get, getToken, patch, put } from "./api.js";
 import { SignalPlot } from "./signalplot.js";
 import { $, num, showError } from "./ui.js";
 
@@ -18,9 +18,10 @@ function lastAtOrBefore(ts, t) {
 }
 
 export class TrialView {
-  constructor(root, { onClose } = {}) {
+  constructor(root, { onClose, onSaved } = {}) {
     this.root = root;
     this.onClose = onClose;
+    this.onSaved = onSaved;
     this.trial = null;
     this.samples = [];
     this.frames = [];
@@ -55,6 +56,7 @@ export class TrialView {
     $("#tv-close", root).addEventListener("click", () => this.close());
     $("#tv-mcap", root).addEventListener("click", (e) => { e.preventDefault(); this.download("export.mcap", "mcap"); });
     $("#tv-csv", root).addEventListener("click", (e) => { e.preventDefault(); this.download("samples?format=csv", "csv"); });
+    $("#tv-meta", root).addEventListener("submit", (e) => { e.preventDefault(); this.saveMeta(); });
     root.addEventListener("keydown", (e) => {
       if (e.target.tagName === "INPUT" && e.target.type !== "range") return;
       if (e.key === " ") { e.preventDefault(); this.playing ? this.pause() : this.play(); }
@@ -67,6 +69,21 @@ export class TrialView {
       await download(`/api/trials/${this.trial.id}/${path}`, `trial-${this.trial.id}.${ext}`);
     } catch (err) {
       showError(this.root, err, $("#tv-msg", this.root));
+    }
+  }
+
+  async saveMeta() {
+    if (!this.trial) return;
+    const msg = $("#tv-msg", this.root);
+    const tags = $("#tv-tags", this.root).value.split(",").map((t) => t.trim()).filter(Boolean);
+    try {
+      this.trial = await patch(`/api/trials/${this.trial.id}`, { tags, note: $("#tv-note", this.root).value.trim() });
+      msg.textContent = "saved";
+      msg.classList.add("ok");
+      if (this.onSaved) this.onSaved(this.trial);
+    } catch (err) {
+      msg.classList.remove("ok");
+      showError(this.root, err, msg);
     }
   }
 
@@ -93,6 +110,8 @@ export class TrialView {
     this.duration = Math.max(frames.duration_s || 0, this.sampleTs[this.sampleTs.length - 1] || 0);
     this.root.hidden = false;
     this.root.dataset.trial = String(id);
+    $("#tv-tags", this.root).value = (trial.tags || []).join(", ");
+    $("#tv-note", this.root).value = trial.note || "";
     $("#tv-title", this.root).textContent = `Trial #${trial.id} — ${trial.name || ""}`;
     const tags = (trial.tags || []).length ? ` · tags ${trial.tags.join(", ")}` : "";
     $("#tv-info", this.root).textContent =
