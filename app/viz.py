@@ -79,6 +79,7 @@ class SceneView:
         # cleared, a trial starts, or PLAYBACK_IDLE_S pass without a new instant.
         self._playback: tuple[int, dict, float] | None = None
         self._playback_version = 0
+        self.playback_drawn = 0  # the version of the last instant drawn (tests wait on it)
         self._build()
 
     def _build(self) -> None:
@@ -146,6 +147,7 @@ class SceneView:
                     if pb[0] != last_playback:
                         last_playback = pb[0]
                         self.update(pb[1])
+                        self.playback_drawn = pb[0]
                     last_seq = -1  # back to live: redraw at once
                     continue
                 last_playback = -1

@@ -56,10 +56,11 @@ def test_viser_shows_the_instant_then_live(srv):
     assert shown["mode"] == "playback" and shown["t_s"] == 0.5
     assert srv.http.get("/api/viz/playback").json()["k"] == shown["k"]
     view = srv.lab.viz
-    wait_for(lambda: view._playback is not None and view.updates > 0, 5.0)
-    n = view.updates
+    wait_for(lambda: view._playback is not None and view.playback_drawn == view._playback[0],
+             5.0)
     srv.http.put("/api/viz/playback", json={"trial_id": srv.tid, "t_s": 1.2})
-    wait_for(lambda: view.updates > n, 5.0, what="viser to redraw the new instant")
+    wait_for(lambda: view.playback_drawn == view._playback[0], 5.0,
+             what="viser to draw the new instant")
     seg = np.asarray(view.backbone.points)
     expected = srv.http.get(f"/api/trials/{srv.tid}/at", params={"t_s": 1.2}).json()["points_m"]
     tip = expected[-1]
