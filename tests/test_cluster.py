@@ -72,13 +72,28 @@ def _json(path):
     return json.loads(path.read_text())
 
 
+def _without_wall_clock(value):
+    """The JSON less fields named ``wall_*`` (how long the run took: the one thing that may
+    differ between a serial and a parallel run); everything else must match exactly."""
+    if isinstance(value, dict):
+        return {k: _without_wall_clock(v) for k, v in value.items()
+                if not k.startswith("wall_")}
+    if isinstance(value, list):
+        return [_without_wall_clock(v) for v in value]
+    return value
+
+
 @pytest.mark.slow
 def test_serial_and_two_worker_processes_write_the_same_files_bit_for_bit(tmp_path):
     argv = ["experiment", "convergence", *SMALL, "--sweep", "rod.youngs_modulus_pa=80e3,100e3"]
     assert main([*argv, "--workers", "1", "--out", str(tmp_path / "serial")]) == 0
     assert main([*argv, "--workers", "2", "--out", str(tmp_path / "dask")]) == 0
-    for name in ("convergence.json", "convergence.md"):
-        assert (tmp_path / "serial" / name).read_bytes() == (tmp_path / "dask" / name).read_bytes()
+    assert (tmp_path / "serial" / "convergence.md").read_bytes() == \
+        (tmp_path / "dask" / "convergence.md").read_bytes()
+    # Floats compare exactly here (json round-trips them bit for bit).
+    serial, dask = (_without_wall_clock(_json(tmp_path / d / "convergence.json"))
+                    for d in ("serial", "dask"))
+    assert serial == dask
     data = _json(tmp_path / "dask" / "convergence.json")
     assert len(data["sweep"]) == 2 and all(len(p["trials"]) == 2 for p in data["sweep"])
 
