@@ -45,6 +45,7 @@ class Execution:
     # Threads instead of processes for a LocalCluster: cheap to start (tests of the Dask path
     # that need no process isolation). Never for results that must match across machines.
     threads: bool = False
+    connect_timeout_s: float = 10.0
 
     def __post_init__(self) -> None:
         if self.workers < 1:
@@ -147,7 +148,11 @@ def _client(execution: Execution):
     from distributed import Client, LocalCluster
 
     if execution.scheduler is not None:
-        client = Client(execution.scheduler, timeout="10s")
+        try:
+            client = Client(execution.scheduler, timeout=execution.connect_timeout_s)
+        except (OSError, TimeoutError) as exc:
+            raise ValueError(f"--scheduler {execution.scheduler}: no Dask scheduler answered "
+                             f"within {execution.connect_timeout_s:g} s ({exc})") from None
         try:
             yield client
         finally:

@@ -65,6 +65,14 @@ def test_execution_refuses_bad_options():
         Execution(scheduler="localhost:8786")
 
 
+def test_an_unreachable_scheduler_is_a_clear_error():
+    from server_harness import free_port
+
+    gone = Execution(scheduler=f"tcp://127.0.0.1:{free_port()}", connect_timeout_s=1.0)
+    with pytest.raises(ValueError, match="no Dask scheduler answered"):
+        run_tasks(_slow, [1], gone, announce=lambda line: None)
+
+
 SMALL = ["--trials", "2", "--duration-s", "1.5", "--pressures-kpa", "10"]
 
 
