@@ -10,14 +10,15 @@ one or many rigs in one PostgreSQL database (each trial carries its ``rig_name``
 
 from __future__ import annotations
 
+import hashlib
 import json
 from datetime import UTC, datetime
 from pathlib import Path
 
 from sqlalchemy import Column, Text, event, or_, update
 from sqlalchemy.engine import Engine, make_url
-from sqlalchemy.exc import ArgumentError, OperationalError
-from sqlmodel import Field, Session, SQLModel, create_engine
+from sqlalchemy.exc import ArgumentError, IntegrityError, OperationalError
+from sqlmodel import Field, Session, SQLModel, create_engine, select
 
 from app.resources import migrations_dir
 
@@ -33,6 +34,7 @@ __all__ = [
     "display_url",
     "run_migrations",
     "mark_interrupted",
+    "store_rig_config",
     "MIGRATIONS_DIR",
 ]
 
@@ -215,6 +217,27 @@ def mark_interrupted(engine: Engine, rig_name: str | None = None) -> int:
         )
         session.commit()
         return int(result.rowcount or 0)
+
+
+def store_rig_config(engine: Engine, name: str, kind: str, params_json: str) -> int:
+    """The id of the ``rig_configs`` row with these parameters, inserted if new.
+
+    Rigs with the same parameters share one row (``digest``). Two servers starting together on
+    one database may both find it missing: the second insert then fails on the unique digest,
+    and the row the first one wrote is the answer."""
+    digest = hashlib.sha256(params_json.encode()).hexdigest()
+    query = select(RigConfig).where(RigConfig.digest == digest)
+    with Session(engine) as session:
+        row = session.exec(query).first()
+        if row is not None:
+            return int(row.id)
+        session.add(RigConfig(name=name, kind=kind, digest=digest, params_json=params_json))
+        try:
+            session.commit()
+        except IntegrityError:
+            session.rollback()
+        row = session.exec(query).one()
+        return int(row.id)
 
 
 def dumps(value) -> str:

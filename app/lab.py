@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import hashlib
 import json
 import logging
 import sys
@@ -20,7 +19,7 @@ import numpy as np
 from sqlmodel import Session, select
 
 from app.calibration import CalibrationService
-from app.db import RigConfig, mark_interrupted, open_database
+from app.db import mark_interrupted, open_database, store_rig_config
 from app.errors import Conflict, NotFound, Unprocessable
 from app.recorder import Recorder
 from app.runner import LoopRunner, RunnerError
@@ -155,16 +154,7 @@ class Lab:
     def _store_rig_config(self) -> int | None:
         params = rig_to_dict(self.rig_params)
         text = json.dumps(params, sort_keys=True, default=str)
-        digest = hashlib.sha256(text.encode()).hexdigest()
-        with Session(self.engine) as session:
-            row = session.exec(select(RigConfig).where(RigConfig.digest == digest)).first()
-            if row is None:
-                row = RigConfig(name=self.rig_params.name, kind=self.rig_params.kind,
-                                digest=digest, params_json=text)
-                session.add(row)
-                session.commit()
-                session.refresh(row)
-            return row.id
+        return store_rig_config(self.engine, self.rig_params.name, self.rig_params.kind, text)
 
     # -- rig-dependent validation and resolution ---------------------------------------------
     @property

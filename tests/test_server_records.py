@@ -207,3 +207,41 @@ def test_an_unreachable_database_says_so_without_the_password(tmp_path):
     with pytest.raises(ValueError, match="cannot open database") as info:
         open_database(url)
     assert "s3cret" not in str(info.value) and "***" in str(info.value)
+
+
+def test_servers_racing_to_store_the_same_rig_config_share_one_row(db_url):
+    """Two servers with identical rigs both find no row and both insert: the second insert
+    loses on the unique digest, and it answers with the winner's row."""
+    import hashlib
+
+    from sqlalchemy import event
+    from sqlmodel import Session
+
+    from app.db import store_rig_config
+
+    engine = open_database(db_url)
+    text = '{"rig": "same"}'
+    digest = hashlib.sha256(text.encode()).hexdigest()
+    other = sa.create_engine(db_url, poolclass=sa.pool.NullPool)
+    raced = []
+
+    def the_other_server_wins(_session):
+        if not raced:
+            raced.append(True)
+            with other.begin() as c:
+                c.execute(sa.text("insert into rig_configs (name, kind, digest, params_json, "
+                                  "created_at) values ('winner', 'sim', :d, :p, "
+                                  "CURRENT_TIMESTAMP)"), {"d": digest, "p": text})
+
+    event.listen(Session, "before_commit", the_other_server_wins)
+    try:
+        rid = store_rig_config(engine, "loser", "sim", text)
+    finally:
+        event.remove(Session, "before_commit", the_other_server_wins)
+    assert raced
+    with engine.connect() as c:
+        rows = c.execute(sa.text("select id, name from rig_configs")).all()
+    assert rows == [(rid, "winner")]
+    assert store_rig_config(engine, "again", "sim", text) == rid
+    other.dispose()
+    engine.dispose()
