@@ -1,13 +1,13 @@
 """Calibration on the running rig (issue 8): ``POST /api/calibrations`` runs a sweep as a special
 trial, a worker fits it, ``apply`` swaps the controller's model.
 
-The sweep runs inside the loop thread, one period at a time, like a trial: ``SweepStepper.step``
-gets the period's estimate and answers the pressures to command (the settling rule is
-core.calibration.run_sweep's, re-expressed per period because the loop, not the sweep, owns the
-clock and the board). The loop's own safety rules hold unchanged: a board fault, camera
-silence, invalid estimates beyond the grace or an e-stop vent the board and end the trial
-``aborted`` with the reason. The fit (seconds of statics solves) never runs on the loop thread
-or the event loop: the trial-end listener hands the data to a worker thread.
+The sweep runs inside the loop thread, one period at a time, like a trial: it is
+core.procedure.SweepProcedure, the same object ``softarm calibrate`` drives through
+core.calibration.run_sweep, so both settle by one rule. The loop's own safety rules hold
+unchanged: a board fault, camera silence, invalid estimates beyond the grace or an e-stop vent
+the board and end the trial ``aborted`` with the reason. The fit (seconds of statics solves)
+never runs on the loop thread or the event loop: the trial-end listener hands the data to a
+worker thread.
 
 Records: the trial row (name ``calibration``, target ``{"source": "calibration", ...}``; the
 trials table has no kind column and needs none) and, once fitted, one JSON file per calibration
@@ -21,7 +21,6 @@ import json
 import logging
 import math
 import threading
-from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,130 +30,19 @@ from core.calibration import (
     PARAMETER_UNITS,
     CalibrationRefused,
     CalibrationSpec,
-    SweepAborted,
     SweepData,
     calibrated_sim_rig,
-    chord_angles,
     fit,
 )
 from core.estimation import StateEstimate
+from core.procedure import SweepProcedure
 from core.statics import StaticsSolver
 
-__all__ = ["SweepStepper", "CalibrationService", "CALIBRATION_SOURCE"]
+__all__ = ["CalibrationService", "CALIBRATION_SOURCE"]
 
 log = logging.getLogger("softarm.calibration")
 
 CALIBRATION_SOURCE = "calibration"
-
-
-def _kpa(p: Sequence[float]) -> str:
-    return f"({p[0] / 1e3:g}, {p[1] / 1e3:g}) kPa"
-
-
-class SweepStepper:
-    """A pressure sweep advanced one loop period per ``step``.
-
-    ``step(estimate)`` is called once per period with that period's estimate (None: no frame,
-    or an invalid one the loop holds through) and returns the pressures (2,) Pa to command, or
-    None once the last point has its frames. The first call only commands point 0: its estimate
-    shows the arm before the sweep. Raises SweepAborted when a point does not settle within
-    ``spec.settle_timeout_s``. ``points_of(est)``, when given, maps an estimate to its rod-frame
-    marker centres (m, 2) or None (chords for the fit, as core.calibration.vision_source)."""
-
-    def __init__(self, points_pa: Sequence[Sequence[float]], spec: CalibrationSpec, dt: float,
-                 progress: Callable[[int, int], None] | None = None,
-                 points_of: Callable[[StateEstimate], np.ndarray | None] | None = None) -> None:
-        self.points = [np.array([float(p[0]), float(p[1])]) for p in points_pa]
-        if not self.points:
-            raise ValueError("the sweep needs at least one pressure pair")
-        self.spec = spec
-        self.dt = float(dt)
-        self.progress = progress
-        self.points_of = points_of
-        self.window = max(2, int(round(spec.settle_window_s / self.dt)))
-        self.j = 0
-        self._started = False
-        self._thetas: list[np.ndarray] = []
-        self._stds: list[np.ndarray] = []
-        self._frames: list[int] = []
-        self._chords: list[np.ndarray | None] = []
-        self._reset_point()
-
-    def _reset_point(self) -> None:
-        self._recent: list[np.ndarray] = []
-        self._averaged: list[np.ndarray] = []
-        self._chord_frames: list[np.ndarray] = []
-        self._settled = False
-        self._elapsed = 0.0
-
-    @property
-    def total(self) -> int:
-        return len(self.points)
-
-    @property
-    def done(self) -> int:
-        return len(self._thetas)
-
-    def step(self, estimate: StateEstimate | None) -> np.ndarray | None:
-        if not self._started:
-            self._started = True
-            return self.points[0]
-        if self.j >= len(self.points):
-            return None
-        self._elapsed += self.dt
-        p = self.points[self.j]
-        if estimate is None or not estimate.valid or estimate.theta_markers_rad is None:
-            self._check_timeout(p)
-            return p
-        th = np.asarray(estimate.theta_markers_rad, dtype=float)
-        if self._settled:
-            self._averaged.append(th)
-            pts = self.points_of(estimate) if self.points_of is not None else None
-            if pts is not None:
-                self._chord_frames.append(chord_angles(pts))
-            if len(self._averaged) >= self.spec.average_frames:
-                return self._finish_point()
-            return p
-        self._check_timeout(p)
-        self._recent.append(th)
-        if len(self._recent) > self.window:
-            self._recent.pop(0)
-        if len(self._recent) == self.window:
-            half = self.window // 2
-            older = np.mean(self._recent[:half], axis=0)
-            newer = np.mean(self._recent[half:], axis=0)
-            self._settled = bool(np.max(np.abs(newer - older)) < self.spec.settle_tolerance_rad)
-        return p
-
-    def _check_timeout(self, p: np.ndarray) -> None:
-        if not self._settled and self._elapsed > self.spec.settle_timeout_s:
-            raise SweepAborted(f"point {self.j} ({_kpa(p)}): the shape did not settle within "
-                               f"{self.spec.settle_timeout_s:g} s")
-
-    def _finish_point(self) -> np.ndarray | None:
-        stack = np.array(self._averaged)
-        self._thetas.append(stack.mean(axis=0))
-        self._stds.append(stack.std(axis=0))
-        self._frames.append(len(self._averaged))
-        # Chords only where every averaged frame had them, so each point means one thing.
-        self._chords.append(np.mean(self._chord_frames, axis=0)
-                            if len(self._chord_frames) == len(self._averaged) else None)
-        self.j += 1
-        if self.progress is not None:
-            self.progress(self.done, self.total)
-        if self.j >= len(self.points):
-            return None
-        self._reset_point()
-        return self.points[self.j]
-
-    def data(self) -> SweepData:
-        """The settled shapes (after the last point; the board's readings are not kept)."""
-        if self.done != self.total:
-            raise SweepAborted(f"the sweep has {self.done} of {self.total} points")
-        chord = (np.array(self._chords) if all(c is not None for c in self._chords) else None)
-        p = np.array(self.points)
-        return SweepData(p, np.array(self._thetas), np.array(self._stds),
-                         np.array(self._frames), np.full(p.shape, np.nan), chord)
 
 
 def _r(v: float, nd: int = 9) -> float | None:
@@ -170,7 +58,7 @@ class CalibrationService:
         self._lock = threading.Lock()
         self._records: dict[int, dict[str, Any]] = {}
         self._results: dict[int, Any] = {}  # id -> CalibrationResult (this process only)
-        self._steppers: dict[int, SweepStepper] = {}
+        self._steppers: dict[int, SweepProcedure] = {}
         self._workers: list[threading.Thread] = []
 
     @property
@@ -182,7 +70,7 @@ class CalibrationService:
 
     # -- start (route thread) ----------------------------------------------------------------
     def stepper(self, trial_id: int, points_pa: list[tuple[float, float]],
-                spec: CalibrationSpec, free: tuple[str, ...]) -> SweepStepper:
+                spec: CalibrationSpec, free: tuple[str, ...]) -> SweepProcedure:
         runner = self.lab.runner
         hub = self.lab.hub
 
@@ -203,7 +91,7 @@ class CalibrationService:
                     return None
                 return estimator.pixel_map.to_rod(np.array([[o.x_px, o.y_px] for o in obs]))
 
-        st = SweepStepper(points_pa, spec, runner.dt, progress, points_of)
+        st = SweepProcedure(points_pa, spec, runner.dt, progress, points_of)
         with self._lock:
             self._steppers[trial_id] = st
             self._records[trial_id] = {

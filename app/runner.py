@@ -1,11 +1,14 @@
 """The control-loop thread: it owns the rig and runs one period at the controller's rate.
 
-Each period: let sim time pass (sim rig), grab the newest frame, estimate theta, then either run
-the pure control step toward the trial's target or hold the open-loop setpoints, command the
-board, read it back, and publish a snapshot. Web routes never touch the rig: they ``submit``
-small functions that the loop runs at the start of its next period and wait for the answer.
-The one exception is the e-stop, which vents the board from the caller's thread at once (a
-vented board is disarmed, so a command the loop sends in the same instant is refused).
+Each period: let sim time pass (in-process sim rig), grab the newest frame, estimate theta,
+then ask the running procedure (core.procedure: a trial or a calibration sweep) for the
+pressures, or hold the open-loop setpoints; command the board, read it back (in every state,
+so a vented arm is seen falling), and publish a snapshot (app/snapshot.py has its format). The
+runner keeps only pacing, the command queue, the fault rules, the vent and publishing. Web
+routes never touch the rig: they ``submit`` small functions that the loop runs at the start of
+its next period and wait for the answer. The one exception is the e-stop, which vents the board
+from the caller's thread at once (a vented board is disarmed, so a command the loop sends in the
+same instant is refused).
 
 Safety (ARCHITECTURE.md, "Layers"): camera silence, an invalid estimate (after a short grace),
 a board fault, a solver failure or any exception in the period vents the board, records the
@@ -17,26 +20,25 @@ from __future__ import annotations
 
 import concurrent.futures
 import logging
-import math
 import queue
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
 
+from app import snapshot as wire
 from app.db import utcnow
+from app.loop_timing import PeriodTimer, StepStats
 from app.telemetry import TelemetryHub
 from core.controller import QPController
 from core.devices.base import BoardFault, BoardReading, CameraFault, Frame
 from core.estimation import StateEstimate, truth_estimate
-from core.kinematics import centreline
-from core.loop import StepOutput, Target, VelocityEstimator, control_step, error_norm
+from core.loop import StepOutput, Target
 from core.params import ControllerParams
+from core.procedure import Decision, Procedure, TrialProcedure
 from core.rig import Rig
 
 __all__ = ["LoopRunner", "TrialSpec", "RunnerError", "StepStats"]
@@ -60,59 +62,26 @@ class TrialSpec:
     controller: QPController
     timeout_s: float
     hold_s: float
-    # A calibration sweep (app/calibration.py SweepStepper) instead of a closed loop: each
-    # period it gets the estimate and answers the open-loop pressures, in this same thread,
-    # so a sweep loads the loop no more than a trial does.
+    # A calibration sweep (core.procedure.SweepProcedure) instead of a closed loop; it runs in
+    # this same thread, so a sweep loads the loop no more than a trial does.
     sweep: Any = None
+
+    def procedure(self) -> Procedure:
+        if self.sweep is not None:
+            return self.sweep
+        if self.target is None:
+            raise RunnerError("a trial needs a target")
+        return TrialProcedure(self.controller, self.target, self.timeout_s, self.hold_s)
 
 
 @dataclass
 class _TrialRun:
     spec: TrialSpec
+    procedure: Procedure
     started_t: float
     k: int = 0
-    below_since: float | None = None
     last_command: np.ndarray = field(default_factory=lambda: np.zeros(2))
     last_error: float | None = None
-
-
-class StepStats:
-    """Step-time percentiles over the last ``window`` periods and the missed-period count."""
-
-    def __init__(self, window: int = 600) -> None:
-        self.times_s: deque[float] = deque(maxlen=window)
-        self.missed = 0
-        self.periods = 0
-
-    def add(self, step_s: float) -> None:
-        self.times_s.append(step_s)
-        self.periods += 1
-
-    def percentiles_ms(self) -> tuple[float, float]:
-        if not self.times_s:
-            return 0.0, 0.0
-        a = np.fromiter(self.times_s, float)
-        p50, p99 = np.percentile(a, [50, 99])
-        return float(p50 * 1e3), float(p99 * 1e3)
-
-
-def _num(x: Any) -> float | None:
-    """A JSON-safe float (None for NaN/inf/None)."""
-    if x is None:
-        return None
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
-def _list(a: np.ndarray | None, scale: float = 1.0, nd: int = 6) -> list | None:
-    if a is None:
-        return None
-    return [round(float(v) * scale, nd) if math.isfinite(float(v)) else None
-            for v in np.asarray(a).ravel()]
-
-
-def _now_iso() -> str:
-    return datetime.now(UTC).isoformat().replace("+00:00", "Z")
 
 
 class LoopRunner:
@@ -142,6 +111,9 @@ class LoopRunner:
         self.controller = controller or QPController(rig.params)
         self.rate_hz = float(self.controller.config.rate_hz)
         self.dt = 1.0 / self.rate_hz
+        # A camera that runs on its own clock gets half a period to deliver a new frame; after
+        # that the period holds and the loop keeps its pace (the in-process sim renders now).
+        self.grab_timeout_s = 0.5 * self.dt
         self.max_pressures_pa = tuple(float(v) for v in self.rig.board.max_pressures_pa)
 
         self.state = IDLE
@@ -153,7 +125,6 @@ class LoopRunner:
         self.stats = StepStats()
         self.latest_estimate: StateEstimate | None = None
         self.latest_view: tuple[Frame, StateEstimate] | None = None
-        self.velocity = VelocityEstimator()
         self._last_frame_t: float | None = None
         self._invalid_run = 0
         self._last_output: StepOutput | None = None
@@ -233,10 +204,9 @@ class LoopRunner:
                 raise RunnerError(f"trial {self.trial.spec.id} is running")
             if self.state != IDLE:
                 raise RunnerError(f"cannot start a trial in state {self.state}; resume first")
-            self.trial = _TrialRun(spec, self.t)
+            self.trial = _TrialRun(spec, spec.procedure(), self.t)
             if spec.sweep is None:
                 self.target = spec.target
-            self.velocity.reset()
             self._invalid_run = 0
             self.state = RUNNING
             self.hub.publish_event("trial_started", spec.id, None)
@@ -275,24 +245,29 @@ class LoopRunner:
         next_t = time.monotonic()
         try:
             while not self._stop.is_set():
-                t_start = time.perf_counter()
                 self._run_commands()
+                timer = PeriodTimer()
                 snap = None
                 try:
-                    snap = self._period()
+                    snap = self._period(timer)
                 except Exception as exc:  # noqa: BLE001 - any bug in a period is a fault
                     log.exception("exception in the loop period")
                     self._enter_fault(f"exception in step: {type(exc).__name__}: {exc}")
-                step_s = time.perf_counter() - t_start
-                self.stats.add(step_s)
+                if timer.frame_in_hand is not None and timer.written is not None:
+                    step_s = timer.written - timer.frame_in_hand
+                else:  # no new frame or nothing written: the period's compute as a whole
+                    step_s = time.perf_counter() - timer.started
                 if snap is None:
                     snap = self._snapshot(None)
+                timer.restart()
                 self._publish(snap)
+                timer.mark("publish")
+                self.stats.add(step_s, timer.parts)
                 next_t += period_wall
                 now = time.monotonic()
                 if now > next_t:
                     # Overran: count it and start afresh rather than bursting to catch up.
-                    self.stats.missed += int((now - next_t) // period_wall) + 1
+                    self.stats.add_missed(int((now - next_t) // period_wall) + 1)
                     next_t = now
                 else:
                     self._stop.wait(next_t - now)
@@ -342,19 +317,25 @@ class LoopRunner:
             self.t = time.monotonic() - self._t0_wall
         return self.t
 
-    def _observe(self) -> StateEstimate | None:
+    def _observe(self, timer: PeriodTimer) -> StateEstimate | None:
         """The newest estimate, or None when no frame came this period (silence within limits).
         Raises CameraFault when the camera has been silent too long."""
         if self.state_source == "truth":
             snap = self.rig.true_theta()
-            assert snap is not None
+            if snap is None:
+                raise CameraFault("the twin's true shape is not available")
             theta, ts = snap
             self._last_frame_t = self.t
-            plant_grid = self.rig.plant.grid if self.rig.plant is not None else self.rig.grid
-            return truth_estimate(plant_grid, theta, ts, self.rng, self.truth_noise_rad,
-                                  model_grid=self.controller.model.grid)
-        frame = self.rig.camera.grab(min(self.dt, 0.1))
+            timer.frame_in_hand = timer.mark("grab")
+            plant_grid = self.rig.plant_grid
+            est = truth_estimate(plant_grid, theta, ts, self.rng, self.truth_noise_rad,
+                                 model_grid=self.controller.model.grid)
+            timer.mark("estimate")
+            return est
+        frame = self.rig.camera.grab(self.grab_timeout_s)
+        timer.frame_in_hand = timer.mark("grab")
         if frame is None:
+            timer.frame_in_hand = None
             if self._last_frame_t is None:
                 self._last_frame_t = self.t
             silent = self.t - self._last_frame_t
@@ -363,153 +344,143 @@ class LoopRunner:
             return None
         self._last_frame_t = self.t
         estimate = self.estimator.estimate(frame)
+        timer.mark("estimate")
         # One reference, swapped whole, so a reader gets a frame with its own estimate.
         self.latest_view = (frame, estimate)
         return estimate
 
-    def _period(self) -> dict[str, Any]:
+    def _period(self, timer: PeriodTimer) -> dict[str, Any]:
         t = self._clock()
+        timer.restart()
         if self.step_hook is not None:
             self.step_hook()
         try:
-            estimate = self._observe()
+            estimate = self._observe(timer)
         except CameraFault as exc:
             if self.state in (IDLE, RUNNING):
                 self._enter_fault(str(exc))
             estimate = None
         if estimate is not None:
             self.latest_estimate = estimate
-            if estimate.valid and estimate.theta_grid_rad is not None:
-                self.velocity.update(estimate.theta_grid_rad, t)
-        output: StepOutput | None = None
+        trial = self.trial if self.state == RUNNING else None
+        decision: Decision | None = None
         command: np.ndarray | None = None
-        if self.state == RUNNING and self.trial is not None and self.trial.spec.sweep is not None:
-            command = self._sweep_step(estimate)
-        elif self.state == RUNNING and self.trial is not None:
-            command, output = self._closed_loop(estimate, t)
+        if trial is not None:
+            decision = self._procedure_step(trial, estimate, t)
+            if decision is not None and self.trial is trial:
+                command = decision.command_pa
+                if decision.outcome is not None and decision.outcome.status not in (
+                        "converged", "timeout"):
+                    command = None  # a sweep's end: the safe pressure below
         elif self.state == IDLE:
             command = self.open_loop_pa
-        reading: BoardReading | None = None
-        board = self.rig.board
-        if command is not None and self.state in (IDLE, RUNNING):
-            if self._estop_flag.is_set():
-                command = None
-            else:
-                try:
-                    board.set_pressures((float(command[0]), float(command[1])))
-                except BoardFault as exc:
-                    if not self._estop_flag.is_set():
-                        self._enter_fault(f"board fault: {exc}")
-                    command = None
-        if self.state in (IDLE, RUNNING):
-            try:
-                reading = board.read()
-            except BoardFault as exc:
-                if not self._estop_flag.is_set():
-                    self._enter_fault(f"board fault: {exc}")
-            else:
-                status = board.status()
-                if status.fault:
-                    self._enter_fault(f"board fault: {status.fault}")
-        self._last_reading = reading
-        if self.trial is not None and self.state == RUNNING and command is not None:
-            self._record(estimate, output, command, reading, t)
-            if self.trial.spec.sweep is None:  # a sweep ends itself (_sweep_step)
-                self._check_end(t)
+        timer.mark("qp")
+        reading = self._board(command, timer)
+        if (trial is not None and self.trial is trial and command is not None
+                and self.state == RUNNING):
+            self._record(trial, estimate, decision.output if decision else None, command,
+                         reading, t)
+        if (decision is not None and decision.outcome is not None and self.trial is trial
+                and self.state == RUNNING):
+            self._finish(trial, decision)
+            if command is None:
+                command = self.open_loop_pa
+        timer.mark("record")
+        output = decision.output if decision is not None else None
         return self._snapshot(estimate, output, command, reading)
 
-    def _closed_loop(self, estimate: StateEstimate | None, t: float
-                     ) -> tuple[np.ndarray | None, StepOutput | None]:
-        trial = self.trial
-        assert trial is not None
-        if estimate is None:
-            return trial.last_command, None  # no new frame: hold (silence is checked above)
-        if not estimate.valid:
-            self._invalid_run += 1
-            if self._invalid_run > self.estimate_grace_periods:
-                self._enter_fault(estimate.reason or "invalid estimate")
-                return None, None
-            return trial.last_command, None
-        self._invalid_run = 0
-        omega = self.velocity.omega if trial.spec.controller.config.mode == "pd" else None
-        output = control_step(trial.spec.controller, estimate, trial.spec.target, omega)
-        self._last_output = output
-        if output.fault is not None:
-            self._enter_fault(output.fault)
-            return None, output
-        trial.last_command = output.command_pa
-        trial.last_error = output.error_norm
-        return output.command_pa, output
-
-    def _sweep_step(self, estimate: StateEstimate | None) -> np.ndarray | None:
-        """One period of a calibration sweep: the same invalid-estimate grace as a trial (a
-        fault), then the sweep's own rule. A point that does not settle in time ends the
-        sweep ``aborted`` and returns the arm to the safe pressure (not a fault: nothing is
-        wrong with the rig); the last point settled ends it ``completed``."""
-        trial = self.trial
-        assert trial is not None
-        sweep = trial.spec.sweep
+    def _procedure_step(self, trial: _TrialRun, estimate: StateEstimate | None,
+                        t: float) -> Decision | None:
+        """The fault rules around the procedure: an invalid estimate is held through for
+        ``estimate_grace_periods`` (the procedure sees no frame), then it is a fault; a
+        control-step fault (solver failure) is a fault."""
         if estimate is not None and not estimate.valid:
             self._invalid_run += 1
             if self._invalid_run > self.estimate_grace_periods:
                 self._enter_fault(estimate.reason or "invalid estimate")
                 return None
-            estimate = None  # within the grace: hold the point, the frame does not count
-        else:
+            estimate = None
+        elif estimate is not None:
             self._invalid_run = 0
         try:
-            command = sweep.step(estimate)
-        except Exception as exc:  # noqa: BLE001 - SweepAborted, or a bug in the sweep
-            self._end_trial("aborted", str(exc))
+            decision = trial.procedure.step(estimate, t - trial.started_t, self._last_reading)
+        except Exception as exc:  # noqa: BLE001 - a bug in a sweep ends it, not the loop
+            log.exception("procedure step failed")
+            self._end_trial("aborted", f"{type(exc).__name__}: {exc}")
             self.open_loop_pa = np.array(self.controller.safe_pressures(), dtype=float)
-            return self.open_loop_pa
-        if command is None:
-            self._end_trial("completed", None)
-            self.open_loop_pa = np.array(self.controller.safe_pressures(), dtype=float)
-            return self.open_loop_pa
-        trial.last_command = np.asarray(command, dtype=float)
-        return trial.last_command
+            return None
+        if decision.output is not None:
+            self._last_output = decision.output
+        if decision.fault is not None:
+            self._enter_fault(decision.fault)
+            return None
+        if decision.command_pa is not None:
+            trial.last_command = np.asarray(decision.command_pa, dtype=float)
+        if decision.output is not None:
+            trial.last_error = decision.output.error_norm
+        return decision
 
-    def _record(self, estimate: StateEstimate | None, output: StepOutput | None,
-                command: np.ndarray, reading: BoardReading | None, t: float) -> None:
-        trial = self.trial
-        assert trial is not None
+    def _board(self, command: np.ndarray | None, timer: PeriodTimer) -> BoardReading | None:
+        """Write ``command`` (when the state allows it), then read the board back: in every
+        state, so that after a vent the operator sees the pressure fall."""
+        board = self.rig.board
+        if command is not None and self.state in (IDLE, RUNNING) \
+                and not self._estop_flag.is_set():
+            try:
+                board.set_pressures((float(command[0]), float(command[1])))
+            except BoardFault as exc:
+                if not self._estop_flag.is_set():
+                    self._enter_fault(f"board fault: {exc}")
+        timer.written = time.perf_counter()
+        reading: BoardReading | None = None
+        try:
+            reading = board.read()
+        except BoardFault as exc:
+            if self.state in (IDLE, RUNNING) and not self._estop_flag.is_set():
+                self._enter_fault(f"board fault: {exc}")
+        else:
+            if self.state in (IDLE, RUNNING):
+                status = board.status()
+                if status.fault:
+                    self._enter_fault(f"board fault: {status.fault}")
+        self._last_reading = reading
+        timer.mark("board")
+        return reading
+
+    def _finish(self, trial: _TrialRun, decision: Decision) -> None:
+        outcome = decision.outcome
+        assert outcome is not None
+        if outcome.status in ("converged", "timeout"):
+            # Hold the controller's last command: the arm stays where the trial left it.
+            self._end_trial(outcome.status, outcome.reason, outcome.time_to_converge_s)
+        else:
+            # A sweep's end, completed or not (not a fault: nothing is wrong with the rig).
+            self._end_trial(outcome.status, outcome.reason)
+            self.open_loop_pa = np.array(self.controller.safe_pressures(), dtype=float)
+
+    def _record(self, trial: _TrialRun, estimate: StateEstimate | None,
+                output: StepOutput | None, command: np.ndarray, reading: BoardReading | None,
+                t: float) -> None:
         trial.k += 1
         if self.recorder is None:
             return
+        num = wire.num
         theta = estimate.theta_markers_rad if estimate is not None and estimate.valid else None
         self.recorder.sample({
             "trial_id": trial.spec.id,
             "k": trial.k,
             "t_s": t - trial.started_t,
-            "error_norm": _num(output.error_norm) if output is not None else None,
+            "error_norm": num(output.error_norm) if output is not None else None,
             "command1_pa": float(command[0]),
             "command2_pa": float(command[1]),
-            "measured1_pa": _num(reading.measured_pa[0]) if reading else None,
-            "measured2_pa": _num(reading.measured_pa[1]) if reading else None,
-            "residual": _num(output.qp.realizability_residual)
+            "measured1_pa": num(reading.measured_pa[0]) if reading else None,
+            "measured2_pa": num(reading.measured_pa[1]) if reading else None,
+            "residual": num(output.qp.realizability_residual)
             if output is not None and output.qp is not None else None,
             "markers_found": estimate.found if estimate is not None else 0,
             "theta_markers_json": None if theta is None else
             "[" + ",".join(f"{v:.6f}" for v in theta) + "]",
         })
-
-    def _check_end(self, t: float) -> None:
-        trial = self.trial
-        assert trial is not None
-        stop_error = trial.spec.controller.config.stop_error
-        err = trial.last_error
-        if err is not None and math.isfinite(err) and err < stop_error:
-            if trial.below_since is None:
-                trial.below_since = t
-            if t - trial.below_since >= trial.spec.hold_s - 1e-9:
-                self._end_trial("converged", None, time_to_converge=trial.below_since
-                                - trial.started_t)
-                return
-        elif err is not None:
-            trial.below_since = None
-        if t - trial.started_t >= trial.spec.timeout_s:
-            self._end_trial("timeout", f"not converged within {trial.spec.timeout_s:g} s")
 
     # -- state changes (loop thread) ---------------------------------------------------------
     def _end_trial(self, status: str, reason: str | None,
@@ -522,7 +493,7 @@ class LoopRunner:
         if self.state == RUNNING:
             self.state = IDLE
         if status in ("converged", "timeout"):
-            # Hold the controller's last command: the arm stays where the trial left it.
+            # Hold the procedure's last command: the arm stays where the trial left it.
             self.open_loop_pa = np.clip(trial.last_command, 0.0, np.array(self.max_pressures_pa))
         if self.recorder is not None:
             self.recorder.end_trial(tid, {
@@ -530,7 +501,7 @@ class LoopRunner:
                 "reason": reason,
                 "ended_at": utcnow(),
                 "time_to_converge_s": time_to_converge,
-                "final_error": _num(trial.last_error),
+                "final_error": wire.num(trial.last_error),
                 "final_pressure1_pa": float(trial.last_command[0]),
                 "final_pressure2_pa": float(trial.last_command[1]),
             })
@@ -554,7 +525,7 @@ class LoopRunner:
             return
         log.warning("fault: %s", reason)
         self.state = FAULT
-        self.fault = {"reason": reason, "at": _now_iso()}
+        self.fault = {"reason": reason, "at": wire.now_iso()}
         if self.trial is not None:
             self._end_trial("aborted", reason)
         self.state = FAULT
@@ -568,56 +539,27 @@ class LoopRunner:
         if self.trial is not None:
             self._end_trial("aborted", reason)
         self.state = ESTOP
-        self.fault = {"reason": reason, "at": _now_iso()}
+        self.fault = {"reason": reason, "at": wire.now_iso()}
         self.hub.publish_event("estop", None, reason)
 
     # -- publishing --------------------------------------------------------------------------
     def _snapshot(self, estimate: StateEstimate | None, output: StepOutput | None = None,
                   command: np.ndarray | None = None, reading: BoardReading | None = None
                   ) -> dict[str, Any]:
-        est = estimate if estimate is not None else self.latest_estimate
-        theta_m = est.theta_markers_rad if est is not None and est.valid else None
-        points = None
-        if est is not None and est.valid and est.theta_grid_rad is not None:
-            points = _list(centreline(self.rig.grid, est.theta_grid_rad), nd=5)
-            points = [points[i:i + 2] for i in range(0, len(points), 2)]
-        target = self.target
-        err = None
-        if output is not None:
-            err = _num(output.error_norm)
-        elif theta_m is not None and target is not None:
-            err = _num(error_norm(theta_m, target))
         trial = self.trial
         ctl = trial.spec.controller if trial is not None else self.controller
-        qp = output.qp if output is not None else None
         if command is None:
             command = np.zeros(2) if self.state in (FAULT, ESTOP) else self.open_loop_pa
-        p50, p99 = self.stats.percentiles_ms()
-        return {
-            "type": "snapshot",
-            "seq": 0,
-            "t": round(self.t, 4),
-            "state": self.state,
-            "theta_markers_rad": _list(theta_m),
-            "target_markers_rad": _list(target.theta_markers_rad) if target is not None
-            else None,
-            "error_norm": err,
-            "stop_error": ctl.config.stop_error,
-            "command_kpa": _list(command, 1e-3, 4),
-            "measured_kpa": _list(np.asarray(reading.measured_pa), 1e-3, 4)
-            if reading is not None else [0.0, 0.0],
-            "gain": _list(qp.gain, 1.0, 1) if qp is not None and qp.solved else None,
-            "residual": _num(qp.realizability_residual) if qp is not None else None,
-            "markers_found": int(est.found) if est is not None else 0,
-            "points_m": points,
-            "loop": {"rate_hz": self.rate_hz, "step_p50_ms": round(p50, 3),
-                     "step_p99_ms": round(p99, 3), "missed": self.stats.missed},
-            "trial": None if trial is None else {
+        return wire.snapshot(
+            t_s=self.t, state=self.state, rig_kind=self.rig.kind, grid=self.rig.grid,
+            estimate=estimate if estimate is not None else self.latest_estimate,
+            target=self.target, output=output, command_pa=command,
+            measured_pa=reading.measured_pa if reading is not None else None,
+            stop_error=ctl.config.stop_error, loop=self.stats.summary(self.rate_hz),
+            trial=None if trial is None else {
                 "id": trial.spec.id, "name": trial.spec.name, "status": "running",
                 "elapsed_s": round(self.t - trial.started_t, 3)},
-            "fault": self.fault,
-            "rig": self.rig.kind,
-        }
+            fault=self.fault)
 
     def _publish(self, snap: dict[str, Any]) -> None:
         self.hub.publish_snapshot(snap)

@@ -41,6 +41,7 @@ from scipy.optimize import least_squares
 from core.devices.base import BoardFault
 from core.estimation import StateEstimate, truth_estimate
 from core.params import RigParams
+from core.procedure import SweepAborted, SweepProcedure
 from core.statics import StaticsError, StaticsSolver
 
 __all__ = [
@@ -74,10 +75,6 @@ PARAMETER_UNITS = {
 
 class CalibrationRefused(RuntimeError):
     """The data cannot give a trustworthy calibration; the message says why."""
-
-
-class SweepAborted(RuntimeError):
-    """The sweep stopped on a fault; the board was vented and no data is returned."""
 
 
 @dataclass(frozen=True)
@@ -270,8 +267,10 @@ def run_sweep(rig: Any, source: Callable[[], StateEstimate],
               progress: Callable[[int, int], None] | None = None) -> SweepData:
     """Drive ``rig`` (core.rig.Rig) through ``pressures_pa`` and record the settled shapes.
 
-    ``source()`` returns the current StateEstimate (``vision_source``/``truth_source``). The
-    board is armed at the start and vented at the end, also on any error.
+    The sweep is core.procedure.SweepProcedure, the same object the server's loop drives; this
+    is its driver for the CLI: one period of ``spec.frame_period_s`` per step (lock-step on the
+    sim rig), ``source()`` giving the estimate (``vision_source``/``truth_source``). The board
+    is armed at the start and vented at the end, also on any error.
     """
     spec = spec or CalibrationSpec()
     points = [tuple(float(v) for v in p) for p in pressures_pa]
@@ -280,68 +279,32 @@ def run_sweep(rig: Any, source: Callable[[], StateEstimate],
             raise ValueError(f"sweep pressures must be pairs of finite values >= 0, got {p!r}")
     if not points:
         raise ValueError("the sweep needs at least one pressure pair")
-    points_of = getattr(source, "marker_points", None)
-    board = rig.board
     dt = spec.frame_period_s
-    window = max(2, int(round(spec.settle_window_s / dt)))
-    half = window // 2
-    thetas, stds, frames, measured, chords = [], [], [], [], []
+    procedure = SweepProcedure(points, spec, dt, progress,
+                               getattr(source, "marker_points", None))
+    board = rig.board
+    t = 0.0
     try:
         board.arm()
-        for j, p in enumerate(points):
+        estimate: StateEstimate | None = None
+        reading = None
+        while True:
+            decision = procedure.step(estimate, t, reading)
+            if decision.outcome is not None:
+                if decision.outcome.status != "completed":
+                    raise SweepAborted(decision.outcome.reason or decision.outcome.status)
+                break
             try:
-                board.set_pressures(p)
+                board.set_pressures(tuple(decision.command_pa))
             except ValueError as exc:  # outside the board's range: refused, not clamped
-                raise SweepAborted(f"point {j}: {exc}") from exc
-            recent: list[np.ndarray] = []
-            averaged: list[np.ndarray] = []
-            chord_frames: list[np.ndarray] = []
-            readings: list[np.ndarray] = []
-            settled = False
-            elapsed = invalid_for = 0.0
-            while len(averaged) < spec.average_frames:
-                _wait(rig, dt)
-                elapsed += dt
-                fault = board.status().fault
-                if fault is not None:
-                    raise BoardFault(fault)
-                reading = board.read()
-                est = source()
-                if not est.valid or est.theta_markers_rad is None:
-                    invalid_for += dt
-                    if invalid_for > spec.max_invalid_s:
-                        raise SweepAborted(f"point {j} ({_kpa(p)}): the estimate stayed invalid "
-                                           f"for {invalid_for:.1f} s ({est.reason})")
-                    continue
-                invalid_for = 0.0
-                th = np.asarray(est.theta_markers_rad, dtype=float)
-                if settled:
-                    averaged.append(th)
-                    pts = points_of(est) if points_of is not None else None
-                    if pts is not None:
-                        chord_frames.append(chord_angles(pts))
-                    readings.append(np.asarray(reading.measured_pa, dtype=float))
-                    continue
-                if elapsed > spec.settle_timeout_s:
-                    raise SweepAborted(f"point {j} ({_kpa(p)}): the shape did not settle within "
-                                       f"{spec.settle_timeout_s:g} s")
-                recent.append(th)
-                if len(recent) > window:
-                    recent.pop(0)
-                if len(recent) == window:
-                    older = np.mean(recent[:half], axis=0)
-                    newer = np.mean(recent[half:], axis=0)
-                    settled = bool(np.max(np.abs(newer - older)) < spec.settle_tolerance_rad)
-            stack = np.array(averaged)
-            thetas.append(stack.mean(axis=0))
-            stds.append(stack.std(axis=0))
-            frames.append(len(averaged))
-            measured.append(np.mean(readings, axis=0))
-            # Chords only where every averaged frame had them, so each point means one thing.
-            chords.append(np.mean(chord_frames, axis=0) if len(chord_frames) == len(averaged)
-                          else None)
-            if progress is not None:
-                progress(j + 1, len(points))
+                raise SweepAborted(f"point {procedure.j}: {exc}") from exc
+            _wait(rig, dt)
+            t += dt
+            fault = board.status().fault
+            if fault is not None:
+                raise BoardFault(fault)
+            reading = board.read()
+            estimate = source()
     except BoardFault as exc:
         raise SweepAborted(f"board fault: {exc}") from exc
     finally:
@@ -350,9 +313,7 @@ def run_sweep(rig: Any, source: Callable[[], StateEstimate],
             board.vent()
         except Exception:  # noqa: BLE001 - venting is best effort once the link is gone
             pass
-    chord = np.array(chords) if all(c is not None for c in chords) else None
-    return SweepData(np.array(points), np.array(thetas), np.array(stds), np.array(frames),
-                     np.array(measured), chord)
+    return procedure.data()
 
 
 def _kpa(p: Sequence[float]) -> str:

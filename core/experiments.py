@@ -7,9 +7,10 @@
 3. shape replication: the pressure the controller settles at against the one that made the
    target.
 
-The closed loop is ``core.loop.control_step`` against ``core.plant.Plant``. The state comes from
-the plant's theta at the markers plus noise (``state="truth"``) or from rendered camera frames
-through the marker estimator (``state="vision"``). No I/O here: the CLI writes the files.
+The closed loop is ``core.procedure.TrialProcedure`` (the server's) against
+``core.plant.Plant``. The state comes from the plant's theta at the markers plus noise
+(``state="truth"``) or from rendered camera frames through the marker estimator
+(``state="vision"``). No I/O here: the CLI writes the files.
 """
 
 from __future__ import annotations
@@ -24,9 +25,10 @@ import numpy as np
 from core.controller import QPController
 from core.estimation import StateEstimate, truth_estimate
 from core.kinematics import theta_at
-from core.loop import Target, VelocityEstimator, control_step, target_from_pressures
+from core.loop import Target, target_from_pressures
 from core.params import ControllerParams, RigParams
 from core.plant import Plant
+from core.procedure import TrialProcedure
 from core.statics import StaticsSolver
 
 __all__ = [
@@ -146,13 +148,16 @@ def _vision_source(rig: RigParams, plant: Plant, seed: int) -> Callable[[float],
 
 def run_trial(rig: RigParams, target: Target, spec: TrialSpec,
               controller: ControllerParams | None = None) -> TrialResult:
-    """One closed-loop trial from rest at zero pressure."""
+    """One closed-loop trial from rest at zero pressure, in lock-step with the plant.
+
+    The trial is core.procedure.TrialProcedure, the object the server's loop drives; here it
+    runs the whole ``duration_s`` (the paper plots ||e|| over the window) and keeps going
+    through control-step faults (each is recorded in ``faults``, the safe pressure commanded)."""
     config = controller or rig.controller
     ctrl = QPController(rig, config)
     plant = Plant(perturb_rig(rig, spec.seed, spec.perturbation))
     rng = np.random.default_rng(spec.seed)
     dt = 1.0 / spec.rate_hz
-    n_steps = int(round(spec.duration_s / dt))
     delay_steps = int(round(spec.delay_s / dt))
     if spec.state == "vision":
         source = _vision_source(rig, plant, spec.seed)
@@ -160,29 +165,29 @@ def run_trial(rig: RigParams, target: Target, spec: TrialSpec,
         def source(t: float) -> StateEstimate:
             return truth_estimate(plant.grid, plant.theta, t, rng, spec.noise_rad,
                                   model_grid=ctrl.model.grid)
+    procedure = TrialProcedure(ctrl, target, spec.duration_s, spec.hold_s,
+                               stop_at_convergence=False)
     queue: deque[StateEstimate] = deque(maxlen=delay_steps + 1)
-    velocity = VelocityEstimator()
-    hold_steps = max(1, int(round(spec.hold_s / dt)))
     ts, errs, cmds, meas, tips, faults = [], [], [], [], [], []
-    below = 0
-    converged_at: float | None = None
-    for k in range(n_steps):
+    k = 0
+    while True:
         t = k * dt
         queue.append(source(t))
-        est = queue[0]
-        omega = velocity.update(est.theta_grid_rad, est.timestamp_s) if est.valid else None
-        out = control_step(ctrl, est, target, omega)
-        if out.fault:
-            faults.append(out.fault)
-        plant.step(dt, out.command_pa)
+        decision = procedure.step(queue[0], t)
+        if decision.outcome is not None:
+            break
+        out = decision.output
+        if decision.fault:
+            faults.append(decision.fault)
+        command = decision.command_pa
+        plant.step(dt, command)
         ts.append(t)
-        errs.append(out.error_norm)
-        cmds.append(out.command_pa)
+        errs.append(out.error_norm if out is not None else float("nan"))
+        cmds.append(command)
         meas.append(plant.regulator_pressures_pa)
         tips.append(plant.theta[-1])
-        below = below + 1 if out.error_norm < config.stop_error else 0
-        if converged_at is None and below >= hold_steps:
-            converged_at = t - (hold_steps - 1) * dt
+        k += 1
+    outcome = decision.outcome
     err = np.array(errs)
     return TrialResult(
         seed=spec.seed,
@@ -192,8 +197,8 @@ def run_trial(rig: RigParams, target: Target, spec: TrialSpec,
         command_pa=np.array(cmds),
         measured_pa=np.array(meas),
         theta_final_markers_rad=theta_at(plant.grid, plant.theta),
-        converged=converged_at is not None and bool(err[-1] < config.stop_error),
-        time_to_converge_s=converged_at,
+        converged=outcome.status == "converged",
+        time_to_converge_s=outcome.time_to_converge_s,
         final_error=float(err[-1]),
         overshoot_rad=_tip_overshoot(np.array(tips), 0.0, float(target.theta_grid_rad[-1])),
         final_pressures_pa=np.array(cmds[-1]),

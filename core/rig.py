@@ -45,6 +45,11 @@ class Rig:
             with self._lock:
                 self.plant.step(dt, self.board.commanded_pa)  # type: ignore[attr-defined]
 
+    @property
+    def plant_grid(self) -> Grid:
+        """The grid the true shape lives on (the plant's; the model's when there is none)."""
+        return self.plant.grid if self.plant is not None else self.grid
+
     def true_theta(self) -> tuple[np.ndarray, float] | None:
         """The plant's true shape and time (sim only; for ``--state truth`` and tests)."""
         if self.plant is None:

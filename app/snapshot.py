@@ -1,0 +1,80 @@
+"""The telemetry snapshot's wire format: what one loop period publishes, as JSON-safe values.
+
+Units at this edge are the API's (kPa, ms); the loop hands SI values. The websocket, the
+``/api/state`` route and the viser view read these dicts; docs/api.md documents the fields.
+"""
+
+from __future__ import annotations
+
+import math
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+
+from core.kinematics import Grid, centreline
+from core.loop import StepOutput, Target, error_norm
+
+__all__ = ["num", "values", "now_iso", "snapshot"]
+
+
+def num(x: Any) -> float | None:
+    """A JSON-safe float (None for NaN/inf/None)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def values(a: np.ndarray | None, scale: float = 1.0, nd: int = 6) -> list | None:
+    """An array as a flat list of rounded floats (None for non-finite entries)."""
+    if a is None:
+        return None
+    return [round(float(v) * scale, nd) if math.isfinite(float(v)) else None
+            for v in np.asarray(a).ravel()]
+
+
+def now_iso() -> str:
+    return datetime.now(UTC).isoformat().replace("+00:00", "Z")
+
+
+def snapshot(*, t_s: float, state: str, rig_kind: str, grid: Grid, estimate: Any,
+             target: Target | None, output: StepOutput | None, command_pa: np.ndarray | None,
+             measured_pa: tuple[float, float] | None, stop_error: float,
+             loop: dict[str, Any], trial: dict[str, Any] | None,
+             fault: dict[str, str] | None) -> dict[str, Any]:
+    """One period's snapshot. ``measured_pa`` None when the board gave no reading this period
+    (its field is then null, never a made-up zero: a vented arm shows its pressure falling)."""
+    est = estimate
+    theta_m = est.theta_markers_rad if est is not None and est.valid else None
+    points = None
+    if est is not None and est.valid and est.theta_grid_rad is not None:
+        flat = values(centreline(grid, est.theta_grid_rad), nd=5)
+        points = [flat[i:i + 2] for i in range(0, len(flat), 2)]
+    err = None
+    if output is not None:
+        err = num(output.error_norm)
+    elif theta_m is not None and target is not None:
+        err = num(error_norm(theta_m, target))
+    qp = output.qp if output is not None else None
+    return {
+        "type": "snapshot",
+        "seq": 0,
+        "t": round(t_s, 4),
+        "state": state,
+        "theta_markers_rad": values(theta_m),
+        "target_markers_rad": values(target.theta_markers_rad) if target is not None else None,
+        "error_norm": err,
+        "stop_error": stop_error,
+        "command_kpa": values(command_pa, 1e-3, 4),
+        "measured_kpa": values(np.asarray(measured_pa), 1e-3, 4)
+        if measured_pa is not None else None,
+        "gain": values(qp.gain, 1.0, 1) if qp is not None and qp.solved else None,
+        "residual": num(qp.realizability_residual) if qp is not None else None,
+        "markers_found": int(est.found) if est is not None else 0,
+        "points_m": points,
+        "loop": loop,
+        "trial": trial,
+        "fault": fault,
+        "rig": rig_kind,
+    }
