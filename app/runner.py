@@ -376,8 +376,11 @@ class LoopRunner:
             command = self.open_loop_pa
         timer.mark("qp")
         reading = self._board(command, timer)
+        # A sample per period the procedure commanded; not for an end it answered without
+        # a control step (a timeout holds the last command: nothing new to record).
         if (trial is not None and self.trial is trial and command is not None
-                and self.state == RUNNING):
+                and self.state == RUNNING
+                and (decision.outcome is None or decision.output is not None)):
             self._record(trial, estimate, decision.output if decision else None, command,
                          reading, t)
         if (decision is not None and decision.outcome is not None and self.trial is trial
