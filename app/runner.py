@@ -376,6 +376,8 @@ class LoopRunner:
             command = self.open_loop_pa
         timer.mark("qp")
         reading = self._board(command, timer)
+        if self.state in (FAULT, ESTOP):
+            command = None  # vented (a fault this period, or before): the snapshot says zero
         # A sample per period the procedure commanded; not for an end it answered without
         # a control step (a timeout holds the last command: nothing new to record).
         if (trial is not None and self.trial is trial and command is not None
