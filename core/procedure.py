@@ -132,25 +132,27 @@ class TrialProcedure:
 
     def step(self, estimate: StateEstimate | None, t_s: float,
              reading: object | None = None) -> Decision:
-        if t_s >= self.timeout_s - _EPS_S:
+        timed_out = t_s >= self.timeout_s - _EPS_S
+        if timed_out and not self.stop_at_convergence:
+            # The experiments' window is [0, timeout): its last period was the one before.
             return Decision(self.last_command, self._final())
-        if estimate is None:  # no new frame: hold (the driver checks silence)
-            if self.stop_at_convergence and self.rule.held(t_s):
-                return Decision(self.last_command, self._converged())
-            return Decision(self.last_command)
-        omega = None
-        if estimate.valid and estimate.theta_grid_rad is not None:
-            omega = self.velocity.update(estimate.theta_grid_rad, estimate.timestamp_s)
-        out = control_step(self.controller, estimate, self.target,
-                           omega if self.controller.config.mode == "pd" else None)
-        if out.fault is not None:
-            return Decision(out.command_pa, output=out, fault=out.fault)
-        self.last_command = out.command_pa
-        self.last_error = out.error_norm
-        self.rule.update(out.error_norm, t_s)
+        out = None
+        if estimate is not None:  # None: no new frame, hold (the driver checks silence)
+            omega = None
+            if estimate.valid and estimate.theta_grid_rad is not None:
+                omega = self.velocity.update(estimate.theta_grid_rad, estimate.timestamp_s)
+            out = control_step(self.controller, estimate, self.target,
+                               omega if self.controller.config.mode == "pd" else None)
+            if out.fault is not None:
+                return Decision(out.command_pa, output=out, fault=out.fault)
+            self.last_command = out.command_pa
+            self.last_error = out.error_norm
+            self.rule.update(out.error_norm, t_s)
         if self.stop_at_convergence and self.rule.held(t_s):
-            return Decision(out.command_pa, self._converged(), output=out)
-        return Decision(out.command_pa, output=out)
+            return Decision(self.last_command, self._converged(), output=out)
+        if timed_out:  # the server's last period still controls (and is recorded)
+            return Decision(self.last_command, self._final(), output=out)
+        return Decision(self.last_command, output=out)
 
     def _converged(self) -> Outcome:
         return Outcome("converged", None, self.rule.below_since if self.stop_at_convergence
