@@ -51,6 +51,14 @@ def _identical(a, b) -> bool:
     return a == b
 
 
+def _timed(task: TrialTask):
+    """The trial and the CPU seconds its process spent on it (all the process's threads:
+    in a worker that includes Dask's own, e.g. its profiler sampling every 10 ms)."""
+    c0 = time.process_time()
+    result = run_task(task)
+    return result, time.process_time() - c0
+
+
 def _noop(task: TrialTask) -> int:
     # Defined in __main__, so cloudpickle ships it by value; the task still travels whole.
     return task.spec.seed
@@ -77,7 +85,7 @@ def main() -> None:
     print(f"pickled TrialTask: {len(pickle.dumps(tasks[0]))} bytes")
 
     t0 = time.perf_counter()
-    serial = run_tasks(run_task, tasks, Execution(workers=1))
+    serial = run_tasks(_timed, tasks, Execution(workers=1))
     t_serial = time.perf_counter() - t0
     assert not serial.failures, serial.failures
 
@@ -93,7 +101,7 @@ def main() -> None:
         t_warm = time.perf_counter() - t0
         at = Execution(scheduler=cluster.scheduler_address)
         t0 = time.perf_counter()
-        parallel = run_tasks(run_task, tasks, at, announce=lambda line: None)
+        parallel = run_tasks(_timed, tasks, at, announce=lambda line: None)
         t_parallel = time.perf_counter() - t0
         t0 = time.perf_counter()
         noop = run_tasks(_noop, tasks * (args.noop_tasks // n + 1), at,
@@ -101,7 +109,10 @@ def main() -> None:
         t_noop = time.perf_counter() - t0
         n_noop = len(noop.results)
     assert not parallel.failures, parallel.failures
-    same = all(_identical(a, b) for a, b in zip(serial.results, parallel.results, strict=True))
+    same = all(_identical(a[0], b[0])
+               for a, b in zip(serial.results, parallel.results, strict=True))
+    cpu_serial = sum(r[1] for r in serial.results) / n
+    cpu_parallel = sum(r[1] for r in parallel.results) / n
     print(f"cluster start ({args.workers} processes): {t_start:.2f} s; first imports on "
           f"{len(set(pids))} workers: {t_warm:.2f} s")
     print(f"serial (--workers 1, no Dask): {t_serial:6.2f} s  {n / t_serial:6.2f} trials/s")
@@ -109,6 +120,8 @@ def main() -> None:
           f"{n / t_parallel:6.2f} trials/s  (warm cluster)")
     print(f"speed-up: {t_serial / t_parallel:.2f}x; with the cluster's start and warm-up: "
           f"{t_serial / (t_parallel + t_start + t_warm):.2f}x")
+    print(f"CPU s per trial: {cpu_serial:.3f} serially, {cpu_parallel:.3f} in the workers "
+          f"({cpu_parallel / cpu_serial:.2f}x); wall s per trial serially {t_serial / n:.3f}")
     print(f"overhead per task (no-op with a TrialTask, {n_noop} tasks): "
           f"{1e3 * t_noop / n_noop:.2f} ms")
     print(f"results equal to the serial run bit for bit: {same}")
