@@ -122,6 +122,9 @@ def main() -> None:
           f"{t_serial / (t_parallel + t_start + t_warm):.2f}x")
     print(f"CPU s per trial: {cpu_serial:.3f} serially, {cpu_parallel:.3f} in the workers "
           f"({cpu_parallel / cpu_serial:.2f}x); wall s per trial serially {t_serial / n:.3f}")
+    # A starved box shows here: the ideal is 1.00 core serially and 2.00 on 2 workers.
+    print(f"cores the sweep got (its CPU s / wall s): {cpu_serial * n / t_serial:.2f} serially, "
+          f"{cpu_parallel * n / t_parallel:.2f} on {args.workers} workers")
     print(f"overhead per task (no-op with a TrialTask, {n_noop} tasks): "
           f"{1e3 * t_noop / n_noop:.2f} ms")
     print(f"results equal to the serial run bit for bit: {same}")
