@@ -38,6 +38,14 @@ def _serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from app.db import display_url
+    from app.instance import (
+        InstanceLock,
+        StartupError,
+        bind_socket,
+        check_database_file,
+        check_port_free,
+        open_checked,
+    )
     from app.main import create_app
     from app.settings import Settings
 
@@ -49,22 +57,44 @@ def _serve(args: argparse.Namespace) -> int:
     if args.no_viser:
         overrides["viser"] = False
     try:
-        settings = Settings(**overrides).with_token()
+        settings = Settings(**overrides)
     except ValidationError as exc:
         first = exc.errors()[0]
         msg = str(first["msg"]).removeprefix("Value error, ")
         raise ValueError(f"{'.'.join(map(str, first['loc']))}: {msg}") from exc
+    # Everything that can refuse comes before anything is printed (URLs, the token) and
+    # before any record is touched: the database's lock, its file, the ports.
+    from core.params import load_rig
+
+    lock = InstanceLock.acquire(settings, settings.rig_name or load_rig(settings.rig).name)
+    try:
+        check_database_file(settings)
+        open_checked(settings)
+        if settings.viser:
+            check_port_free("127.0.0.1", settings.viser_port, "--viser-port")
+        sock = bind_socket(settings.host, settings.port)
+    except StartupError:
+        lock.release()
+        raise
+    port = sock.getsockname()[1]  # --port 0: the one the system picked
+    lock.note(port=port)
+    settings = settings.with_token()
     shown_host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
 
     def announce(lab) -> None:
         print(f"softarm: rig {lab.rig_name} ({lab.rig_params.kind}), "
               f"database {display_url(settings.database_url)}", file=sys.stderr)
-        print(f"softarm: dashboard  http://{shown_host}:{settings.port}/?token={settings.token}",
+        print(f"softarm: dashboard  http://{shown_host}:{port}/?token={settings.token}",
               file=sys.stderr, flush=True)
         if lab.viz is not None:
-            print(f"softarm: viser 3D   {lab.viz.url} (display only, no authentication)",
+            print(f"softarm: viser 3D   {lab.viz.url} (display only, loopback only)",
                   file=sys.stderr, flush=True)
 
-    app = create_app(settings, on_started=announce)
-    uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level="warning")
-    return 0
+    app = create_app(settings, on_started=announce, instance_lock=lock)
+    config = uvicorn.Config(app, workers=1, log_level="warning")
+    server = uvicorn.Server(config)
+    try:
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+    return 0 if server.started else 1

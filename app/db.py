@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
-from sqlalchemy import Column, Text, event, or_, update
+from sqlalchemy import Column, Text, event, func, or_, select
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, IntegrityError, OperationalError
 from sqlmodel import Field, Session, SQLModel, create_engine, select
@@ -206,17 +206,23 @@ def mark_interrupted(engine: Engine, rig_name: str | None = None) -> int:
 
     With ``rig_name`` only that rig's trials (and unattributed ones, from before migration
     0002) are touched: in a database shared by several rigs, one server's restart must not end
-    another rig's running trial."""
-    q = update(Trial).where(Trial.status == "running")
+    another rig's running trial. Each one's ``ended_at`` is its last recorded sample's time (its
+    start plus the sample's ``t_s``), not this restart's: the records say when it stopped."""
+    last = (select(Sample.trial_id, func.max(Sample.t_s).label("t"))
+            .group_by(Sample.trial_id).subquery())
+    q = (select(Trial, last.c.t).outerjoin(last, last.c.trial_id == Trial.id)
+         .where(Trial.status == "running"))
     if rig_name is not None:
         q = q.where(or_(Trial.rig_name == rig_name, Trial.rig_name.is_(None)))
     with Session(engine) as session:
-        result = session.exec(  # type: ignore[call-overload]
-            q.values(status="interrupted", reason="server stopped while the trial ran",
-                     ended_at=utcnow())
-        )
+        rows = session.exec(q).all()  # type: ignore[call-overload]
+        for row, t_last in rows:
+            row.status = "interrupted"
+            row.reason = "server stopped while the trial ran"
+            row.ended_at = row.started_at + timedelta(seconds=float(t_last or 0.0))
+            session.add(row)
         session.commit()
-        return int(result.rowcount or 0)
+        return len(rows)
 
 
 def store_rig_config(engine: Engine, name: str, kind: str, params_json: str) -> int:

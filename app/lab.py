@@ -21,6 +21,7 @@ from sqlmodel import Session, select
 from app.calibration import CalibrationService
 from app.db import mark_interrupted, open_database, store_rig_config
 from app.errors import Conflict, NotFound, Unprocessable
+from app.instance import InstanceLock, StartupError, check_database_file, database_error_line
 from app.recorder import Recorder
 from app.runner import LoopRunner, RunnerError
 from app.schemas import ControllerSpec, TargetSpec
@@ -71,13 +72,26 @@ class Lab:
         from app.playback import PlaybackCache
 
         self.playback = PlaybackCache(self)
+        self.instance_lock: InstanceLock | None = None  # app/instance.py; taken in start()
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self, loop: asyncio.AbstractEventLoop | None) -> None:
         s = self.settings
         if s.gil_switch_interval_s > 0:
             sys.setswitchinterval(s.gil_switch_interval_s)
-        self.engine = open_database(s.database_url)
+        # One server per database: the lock comes before any record is read or written (a
+        # second server must not mark the first one's running trial interrupted).
+        if self.instance_lock is None:
+            self.instance_lock = InstanceLock.acquire(s, self.rig_name)
+        try:
+            check_database_file(s)
+            self.engine = open_database(s.database_url)
+        except StartupError:
+            self._release_lock()
+            raise
+        except Exception as exc:  # noqa: BLE001 - SQLAlchemy/Alembic: say it in one line
+            self._release_lock()
+            raise StartupError(database_error_line(s, exc)) from exc
         self.interrupted_at_start = mark_interrupted(self.engine, self.rig_name)
         self.rig_config_id = self._store_rig_config()
         self.hub.attach(loop)
@@ -108,7 +122,9 @@ class Lab:
             from app.viz import SceneView
 
             self.replay_dir.mkdir(parents=True, exist_ok=True)
-            self.viz = SceneView(self, host=s.host, port=s.viser_port, rate_hz=s.viser_rate_hz)
+            # Loopback always: viser has no authentication (the dashboard links to it).
+            self.viz = SceneView(self, host="127.0.0.1", port=s.viser_port,
+                                 rate_hz=s.viser_rate_hz)
             self.viz.start()
         self.runner.start()
 
@@ -125,6 +141,12 @@ class Lab:
             self.rig.close()
         if self.engine is not None:
             self.engine.dispose()
+        self._release_lock()
+
+    def _release_lock(self) -> None:
+        if self.instance_lock is not None:
+            self.instance_lock.release()
+            self.instance_lock = None
 
     def apply_rig(self, rig_params: RigParams) -> None:
         """Swap the model the controller, the statics and the estimator use (a calibration);

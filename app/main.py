@@ -16,6 +16,7 @@ from fastapi.staticfiles import StaticFiles
 from app import errors
 from app.deps import require_read
 from app.guard import HostOriginGuard
+from app.instance import InstanceLock
 from app.lab import Lab
 from app.resources import static_dir
 from app.routes import calibration, camera, control, playback, telemetry, trials
@@ -64,12 +65,15 @@ def rig_openapi(app: FastAPI, lab: Lab) -> Callable[[], dict[str, Any]]:
 
 
 def create_app(settings: Settings, rig_params: RigParams | None = None,
-               on_started: Callable[[Lab], None] | None = None) -> FastAPI:
+               on_started: Callable[[Lab], None] | None = None,
+               instance_lock: InstanceLock | None = None) -> FastAPI:
     """The app for one rig (the stored or a generated token when ``settings`` has none);
-    ``on_started(lab)`` runs once the lab is up (the CLI prints the URLs there)."""
+    ``on_started(lab)`` runs once the lab is up (the CLI prints the URLs there);
+    ``instance_lock``: the database's lock when the caller took it already (softarm serve)."""
     if not settings.token:
         settings = settings.with_token()
     lab = Lab(settings, rig_params)
+    lab.instance_lock = instance_lock
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

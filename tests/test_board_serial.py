@@ -336,3 +336,12 @@ def test_two_threads_share_the_board_without_mixing_replies(board):
     assert errors == []
     assert board.counters["retries"] == 0 and board.counters["stale_replies"] == 0
     assert board.read().setpoints_pa == (199.0, 0.0)
+
+
+def test_a_second_open_of_the_same_port_is_refused(board, emu):
+    # Exclusive open: a second server on the same board must not interleave its commands
+    # with the running loop's (it aborted the running trial with "no valid reply to SET").
+    with pytest.raises(BoardFault, match="cannot open"):
+        open_on(emu)
+    board.arm()  # the first keeps working
+    board.set_pressures((1000.0, 0.0))

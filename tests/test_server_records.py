@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from datetime import datetime
 
 import httpx
 import pytest
@@ -180,7 +181,10 @@ def test_restart_after_a_kill_mid_trial_leaves_it_interrupted_with_its_samples(d
         t = srv.trial(tid)
         assert t["status"] == "interrupted" and "stopped" in t["reason"]
         assert t["samples_count"] == n
-        assert t["ended_at"] is not None
+        # Its end is its last sample's time (loop time from its start), not the restart's.
+        last_t = srv.http.get(f"/api/trials/{tid}/samples").json()["samples"][-1]["t_s"]
+        span = (datetime.fromisoformat(t["ended_at"]) - datetime.fromisoformat(t["started_at"]))
+        assert span.total_seconds() == pytest.approx(last_t, abs=1e-3)
         assert srv.anon.get("/api/health").json()["interrupted_at_start"] == 1
         rows = srv.http.get(f"/api/trials/{tid}/samples", params={"format": "csv"}).text
         assert len([r for r in rows.strip().splitlines() if not r.startswith("#")]) == n + 1

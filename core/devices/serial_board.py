@@ -48,8 +48,10 @@ def open_serial(port: str, params: BoardParams):  # -> serial.Serial
 
     # A short read timeout: readline returns as soon as a line is complete, and the driver's own
     # deadline (params.timeout_s) decides when a reply is late.
+    # exclusive: flock on the port, so a second server (or `softarm board`) on the same board
+    # fails to open it instead of interleaving commands with the running loop's.
     return serial.Serial(port, baudrate=params.baudrate, timeout=min(params.timeout_s, 0.02),
-                         write_timeout=params.timeout_s)
+                         write_timeout=params.timeout_s, exclusive=True)
 
 
 def _locked(method):
