@@ -8,24 +8,27 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 WORKDIR /srv/softarm
 
-# Dependencies first, so editing the code does not reinstall them.
+# Dependencies first (read from pyproject.toml), so editing the code does not reinstall them.
 COPY pyproject.toml README.md ./
-COPY app/__init__.py app/__init__.py
-COPY core/__init__.py core/__init__.py
 # The postgres extra (psycopg) lets the same image keep its records in PostgreSQL
 # (docker compose --profile postgres).
-RUN pip install ".[postgres]"
+RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
+print('\n'.join(p['dependencies'] + p['optional-dependencies']['postgres']))" \
+    > /tmp/requirements.txt \
+ && pip install -r /tmp/requirements.txt
 
 COPY . .
-# Editable: rigs/, migrations/ and static/ are found next to the packages, not in site-packages.
-RUN pip install --no-deps -e . \
+# A plain (wheel) install: rigs/, migrations/ and static/ ship as package data.
+RUN pip install --no-deps . \
  && useradd --system --create-home --groups dialout,video softarm \
  && mkdir -p /data && chown softarm /data
 USER softarm
 
-EXPOSE 8000 8080
+# viser (8080) listens on the container's loopback only (it has no authentication), so it is
+# not reachable through a published port; the dashboard on 8000 is.
+EXPOSE 8000
 VOLUME ["/data"]
 # 0.0.0.0 inside the container; compose publishes the ports on the host's loopback only.
 # Off loopback every read needs the token too (SOFTARM_TOKEN, or the one printed at start).
-CMD ["softarm", "serve", "--rig", "rigs/sim.toml", "--host", "0.0.0.0", "--port", "8000", \
+CMD ["softarm", "serve", "--host", "0.0.0.0", "--port", "8000", \
      "--viser-port", "8080", "--db", "/data/softarm.db"]

@@ -18,7 +18,7 @@ x-server: &server
     - softarm-data:/data
   ports:
     - "127.0.0.1:8000:8000"   # dashboard + REST + websocket
-    - "127.0.0.1:8080:8080"   # viser 3D view
+    # viser (8080) stays on the container's loopback (no authentication): not published.
   healthcheck:
     test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/health', timeout=2)"]
     interval: 10s

@@ -37,7 +37,18 @@ __all__ = [
     "DEFAULT_RIG_PATH",
 ]
 
-DEFAULT_RIG_PATH = Path(__file__).resolve().parent.parent / "rigs" / "sim.toml"
+
+
+def _rigs_dir() -> Path:
+    """The shipped rig files: a wheel's package data (core/rigs, through importlib.resources),
+    else the source tree's top-level rigs/."""
+    from importlib import resources
+
+    packaged = Path(str(resources.files(__package__ or "core") / "rigs"))
+    return packaged if packaged.is_dir() else Path(__file__).resolve().parent.parent / "rigs"
+
+
+DEFAULT_RIG_PATH = _rigs_dir() / "sim.toml"
 
 
 class RigError(ValueError):
