@@ -40,12 +40,13 @@ def sqlite_path(settings: Settings) -> Path | None:
 
 
 def lock_path(settings: Settings, rig_name: str | None = None) -> Path:
-    """``<db>.lock`` beside a SQLite file. A shared database (PostgreSQL) holds several rigs'
-    records: there the lock is per rig, ``<data dir>/server-<rig name>.lock``."""
+    """One lock per rig and database (a database may hold several rigs' records, each served
+    by its own server): ``<db>.<rig>.lock`` beside a SQLite file, else
+    ``<data dir>/server-<rig>.lock``."""
+    safe = re.sub(r"[^\w.-]+", "_", rig_name or settings.rig_name or "rig")
     db = sqlite_path(settings)
     if db is not None:
-        return db.with_name(db.name + ".lock")
-    safe = re.sub(r"[^\w.-]+", "_", rig_name or settings.rig_name or "rig")
+        return db.with_name(f"{db.name}.{safe}.lock")
     return settings.data_dir / f"server-{safe}.lock"
 
 
@@ -76,9 +77,9 @@ class InstanceLock:
             os.close(fd)
             who = (f"pid {holder.get('pid', '?')}, port {holder.get('port', '?')}"
                    if holder else "another process")
-            raise StartupError(f"another softarm server ({who}) is using {_where(settings)}"
-                               f"{'' if sqlite_path(settings) else ' for this rig'}; stop it "
-                               "or give this one another --db") from None
+            raise StartupError(f"another softarm server ({who}) serves rig "
+                               f"{rig_name or settings.rig_name or '?'!r} on {_where(settings)};"
+                               " stop it, or give this one another --db or --rig-name") from None
         lock = cls(path, fd)
         lock.note(pid=os.getpid(), host=settings.host, port=settings.port,
                   started_at=datetime.now(UTC).isoformat())
