@@ -266,6 +266,8 @@ class HealthPublic(BaseModel):
 
 
 class LoopStats(BaseModel):
+    model_config = ConfigDict(extra="allow")  # the runner's timing of the period's parts
+
     rate_hz: float
     step_p50_ms: float
     step_p99_ms: float
@@ -295,8 +297,10 @@ class Snapshot(BaseModel):
     target_markers_rad: list[float] | None
     error_norm: float | None
     stop_error: float
-    command_kpa: list[float]
-    measured_kpa: list[float]
+    command_kpa: list[float] | None
+    measured_kpa: list[float] | None = Field(
+        description="the board's reading this period (null when it gave none; read in every "
+                    "state, so a vent shows the pressure falling)")
     gain: list[float] | None
     residual: float | None
     markers_found: int
