@@ -63,6 +63,9 @@ def test_calibration_page_runs_a_short_sweep_shows_the_fit_and_applies_it(page, 
     # A short sweep with fast settling (tests/test_server_calibration.py's numbers).
     page.click("#preset-quick")
     assert page.locator("#pairs .pair").count() == 4
+    # Four shapes identify only these: the preset frees no more (else the fit is refused).
+    assert page.eval_on_selector_all("#free-list input:checked", "els => els.map(e => e.value)"
+                                     ) == ["ej", "force_scale_1", "force_scale_2", "clamp_angle"]
     for name, value in (("settle_window_s", "0.5"), ("settle_tolerance_rad", "0.003"),
                         ("average_frames", "5"), ("settle_timeout_s", "10")):
         page.fill(f"#cal-form input[name={name}]", value)
@@ -90,6 +93,8 @@ def test_calibration_page_runs_a_short_sweep_shows_the_fit_and_applies_it(page, 
     assert sorted(rows.nth(i).get_attribute("data-param") for i in range(rows.count())) == \
         ["clamp_angle", "ej", "force_scale_1", "force_scale_2"]
     assert page.locator("#prog-status").inner_text() == "fit done"
+    assert "better than the rig file" in page.locator("#fit-summary").inner_text() or \
+        "worse than the rig file" in page.locator("#fit-summary").inner_text()
     assert page.locator("#resid-table tbody td").count() == 11  # label + 10 markers
     assert page.locator("#chart-shape canvas").count() >= 1
     assert page.locator("#pt-pick option").count() == 4
@@ -102,3 +107,8 @@ def test_calibration_page_runs_a_short_sweep_shows_the_fit_and_applies_it(page, 
     assert page.locator("#cal-apply").is_disabled()
     page.screenshot(path=SCREENSHOT, full_page=True)
     assert page.errors == [], "\n".join(page.errors)
+    # The calibration is on the page's list after a reload, to open again.
+    page.reload()
+    page.wait_for_function("document.querySelectorAll('#open-list option').length > 1")
+    assert "completed" in page.locator("#open-list option").nth(1).inner_text()
+

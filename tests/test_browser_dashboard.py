@@ -310,10 +310,16 @@ def test_server_restart_reconnects_and_brings_the_3d_view_back(page, server):
     page.wait_for_function("window.softarm.connection === 'reconnecting'", timeout=10000)
     assert page.locator("#sb-conn-text").inner_text() == "reconnecting"
     assert page.locator("#viser-overlay").is_visible()
+    # The last numbers are stale: greyed, and the state pill no longer claims IDLE.
+    assert page.locator("#sb-state").inner_text() == "DISCONNECTED"
+    assert "stale" in page.get_attribute("#statusbar", "class")
     page.errors.clear()  # refused connections while it is down are expected
     server.start()
     server.wait_healthy()
     page.wait_for_function("window.softarm.connection === 'connected'", timeout=20000)
+    page.wait_for_function("!document.querySelector('#statusbar').classList.contains('stale')"
+                           " && document.querySelector('#sb-state').textContent !== 'DISCONNECTED'",
+                           timeout=10000)
     page.wait_for_function("window.viserLoads >= 1", timeout=15000)
     page.locator("#viser-overlay").wait_for(state="hidden", timeout=15000)
     # The history is read again from the restarted server.

@@ -214,3 +214,22 @@ def test_search_groups_diff_and_tags(page, server):
     page.click("#tv-close")
     # The refused PATCH is the browser's one logged 422; nothing else went wrong.
     assert [e for e in page.errors if "status of 422" not in e] == [], page.errors
+
+
+def test_reload_shows_the_live_target_and_marker_tab_counts_from_one(page, server):
+    server.request("PUT", "/api/target", {"from_pressure_kpa": [7, 0]})
+    page.reload()
+    page.wait_for_function("window.softarm && window.softarm.connection === 'connected'",
+                           timeout=20000)
+    page.wait_for_function("document.querySelector('#target-summary').textContent"
+                           ".includes('7.0 / 0.0 kPa')", timeout=10000)
+    # A bad 4th angle: the message names θ4 (as the box is labelled), not index 3.
+    page.click(".tab[data-tab=markers]")
+    page.fill("[data-marker='3']", "99")
+    page.click("#target-set")
+    page.wait_for_function("document.querySelector('#target-msg').textContent.includes('θ4')",
+                           timeout=5000)
+    assert "theta_markers_rad[3]" not in page.text_content("#target-msg")
+    assert "invalid" in page.get_attribute("[data-marker='3']", "class")
+    assert "rad" in page.text_content("#panel-target .tab-body[data-tab-body=markers]")
+    page.click(".tab[data-tab=pressure]")

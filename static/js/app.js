@@ -57,14 +57,24 @@ state.history = history;
 
 // ---------- status bar ----------
 
+// Off the socket, the last numbers are stale: the bar greys them and the pill says so, until the
+// next snapshot repaints it.
 function setConnection(status) {
   state.connection = status;
   const el = $("#sb-conn");
   el.dataset.conn = status;
   $("#sb-conn-text").textContent = status;
+  const off = status !== "connected";
+  $("#statusbar").classList.toggle("stale", off);
+  if (off) {
+    const pill = $("#sb-state");
+    pill.dataset.state = "disconnected";
+    pill.textContent = "DISCONNECTED";
+  }
 }
 
 function setStatusBar(s) {
+  $("#statusbar").classList.remove("stale");
   $("#sb-rig").textContent = s.rig || state.health?.rig || "—";
   const pill = $("#sb-state");
   pill.dataset.state = s.state;
@@ -237,6 +247,7 @@ function startTelemetry() {
         controller.load();
         controller.loadRanges();
         target.loadNamed();
+        target.loadLive();
         history.load();
         if (detail && detail.reconnected) loadViser();
       }

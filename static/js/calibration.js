@@ -278,13 +278,19 @@ function fmtVal(d, v) {
   return d.exp ? x.toExponential(3) : x.toFixed(d.digits);
 }
 
+// "1× better" said nothing for a fit 1.4× better; and a worse fit must say worse.
+function ratioText(better) {
+  if (better >= 1) return `${better >= 10 ? num(better, 0) : num(better, 2)}× better than the rig file`;
+  return `${num(1 / better, 2)}× worse than the rig file`;
+}
+
 function renderFit(c) {
   const fit = c.fit;
   $("#panel-fit").hidden = false;
   const better = fit.nominal_rms_rad > 0 ? fit.nominal_rms_rad / fit.rms_rad : null;
   $("#fit-summary").textContent = `fit residual on the ${fit.observable === "chords" ? "chord angles" : "marker angles"}: `
     + `${num(fit.rms_rad * 1e3, 2)} mrad rms, rig file ${num(fit.nominal_rms_rad * 1e3, 2)} mrad`
-    + `${better ? ` (${num(better, 0)}× better)` : ""} · condition number ${num(fit.condition_number, 0)}`;
+    + `${better ? ` (${ratioText(better)})` : ""} · condition number ${num(fit.condition_number, 0)}`;
   const tbody = $("#fit-table tbody");
   tbody.innerHTML = "";
   for (const p of fit.parameters) {
@@ -484,7 +490,30 @@ $("#token-save").addEventListener("click", () => {
 $("#cal-form").addEventListener("submit", start);
 $("#cal-form").addEventListener("input", (e) => { if (e.target.name) estimate(); });
 $("#preset-default").addEventListener("click", () => setPairs(defaultSweep(state.health?.max_pressure_kpa)));
-$("#preset-quick").addEventListener("click", () => setPairs(QUICK));
+// Four shapes cannot identify all seven parameters (the server refuses them as
+// unidentifiable): the quick preset frees only what it can fit.
+const QUICK_FREE = new Set(["ej", "force_scale_1", "force_scale_2", "clamp_angle"]);
+$("#preset-quick").addEventListener("click", () => {
+  setPairs(QUICK);
+  $$("#free-list input").forEach((c) => { c.checked = QUICK_FREE.has(c.value); });
+});
+
+// The calibrations on record, newest first, to open one.
+async function loadCalibrationList() {
+  const sel = $("#open-list");
+  if (!sel) return;
+  let rows = [];
+  try { rows = await get("/api/trials?kind=calibration&limit=50"); } catch { return; }
+  sel.innerHTML = `<option value="">${rows.length ? "calibrations on record…" : "no calibrations yet"}</option>`;
+  for (const r of rows) {
+    const o = document.createElement("option");
+    o.value = String(r.id);
+    o.textContent = `#${r.id} · ${r.status} · ${new Date(r.started_at).toLocaleString()}`;
+    sel.appendChild(o);
+  }
+}
+$("#open-list").addEventListener("change", (e) => { const id = Number(e.target.value); if (id > 0) open(id); });
+loadCalibrationList();
 $("#pair-add").addEventListener("click", () => { addPair(); renumber(); });
 $("#open-btn").addEventListener("click", () => { const id = Number($("#open-id").value); if (id > 0) open(id); });
 

@@ -86,7 +86,8 @@ export class LiveCharts {
     // Log axis: the operator must see both the first second (‖e‖ ~ 3) and the approach to 0.15.
     this.stopError = null;
     this.error = makeChart(els.error, {
-      scales: { x: xScale, y: { distr: 3, log: 10, range: (u, min, max) => [0.01, Math.max(1, (max || 0) * 1.5)] } },
+      // Up to the decade above the largest error: the pre-trial error (~5) is not clipped.
+      scales: { x: xScale, y: { distr: 3, log: 10, range: (u, min, max) => [0.01, 10 ** Math.ceil(Math.log10(Math.max(1, (max || 0) * 1.2)))] } },
       // Decades only: minor log ticks would bury the stop line.
       axes: [xAxis, axis("rad", {
         splits: (u, i, min, max) => [0.01, 0.1, 1, 10, 100].filter((v) => v >= min * 0.999 && v <= max * 1.001),
@@ -132,7 +133,9 @@ export class LiveCharts {
 
     this.residual = makeChart(els.residual, {
       scales: { x: xScale, y: { range: (u, min, max) => [0, Math.max(1e-3, (max || 0) * 1.15)] } },
-      axes: [xAxis, axis("", { size: 50 })],
+      // A ratio (||l - l*|| / ||l*||, no unit); ticks with as many digits as they need, so
+      // small values do not print as "0.001, 0.001, 0.001".
+      axes: [xAxis, axis("ratio ‖l−l*‖/‖l*‖", { size: 56, values: (u, splits) => splits.map(tickLabel) })],
       cursor,
       legend,
       series: [{ label: "t" }, { label: "residual", stroke: COLORS.residual, width: 1.5, value: fmt(4) }],
@@ -168,7 +171,9 @@ export class LiveCharts {
     ctx.fillStyle = COLORS.stop;
     ctx.font = `${11 * dpr}px system-ui, sans-serif`;
     ctx.textBaseline = "bottom";
-    ctx.fillText(`stop ${stop}`, bbox.left + 4 * dpr, y - 2 * dpr);
+    // At the right end, clear of the axis and its label.
+    ctx.textAlign = "right";
+    ctx.fillText(`stop ${stop}`, bbox.left + bbox.width - 4 * dpr, y - 2 * dpr);
     ctx.restore();
   }
 
@@ -219,6 +224,12 @@ function symmetricRange(min, max) {
   const hi = Math.max(max, 0);
   const pad = Math.max(0.1, (hi - lo) * 0.1);
   return [lo - pad, hi + pad];
+}
+
+function tickLabel(v) {
+  if (v === 0) return "0";
+  const a = Math.abs(v);
+  return a < 1e-3 || a >= 1e4 ? v.toExponential(1) : String(Number(v.toPrecision(3)));
 }
 
 export function fmt(digits) {

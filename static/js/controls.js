@@ -16,9 +16,10 @@ export class TargetPanel {
     const grid = $("#marker-grid", root);
     for (let i = 0; i < 10; i++) {
       const label = document.createElement("label");
-      label.innerHTML = `θ<sub>${i + 1}</sub><input type="text" inputmode="decimal" data-marker="${i}" value="0.000">`;
+      label.innerHTML = `θ<sub>${i + 1}</sub><input type="text" inputmode="decimal" data-marker="${i}" value="0.000" title="θ${i + 1} [rad]"> <span class="unit">rad</span>`;
       grid.appendChild(label);
     }
+    grid.addEventListener("input", () => this.drawPreview());
 
     $$(".tab", root).forEach((b) => b.addEventListener("click", () => this.selectTab(b.dataset.tab)));
     const refresh = debounce(() => this.refreshPreview(), 150);
@@ -36,6 +37,53 @@ export class TargetPanel {
     $$(".tab", this.root).forEach((b) => b.classList.toggle("active", b.dataset.tab === tab));
     $$(".tab-body", this.root).forEach((b) => { b.hidden = b.dataset.tabBody !== tab; });
     document.dispatchEvent(new CustomEvent("target-form-changed"));
+    this.drawPreview();
+  }
+
+  // The marker-angle tab's preview: theta linear between the markers from the clamp (theta(0)
+  // = 0), integrated along s. Markers assumed evenly spaced to L = 0.3 m (the sim rig's), so
+  // on another rig it is a sketch, not the model's shape.
+  markerPreview() {
+    const th = $$("[data-marker]", this.root).map((el) => Number(el.value));
+    if (!th.every(Number.isFinite)) return null;
+    const L = 0.3;
+    const m = th.length;
+    const s = th.map((_, i) => (L * (i + 1)) / m);
+    const pts = [[0, 0]];
+    const n = 60;
+    let y = 0;
+    let z = 0;
+    for (let k = 0; k < n; k++) {
+      const sm = ((k + 0.5) * L) / n;
+      let t;
+      if (sm <= s[0]) t = (th[0] * sm) / s[0];
+      else {
+        let i = 0;
+        while (i < m - 1 && s[i + 1] < sm) i++;
+        t = i >= m - 1 ? th[m - 1] : th[i] + ((th[i + 1] - th[i]) * (sm - s[i])) / (s[i + 1] - s[i]);
+      }
+      y += (L / n) * Math.sin(t);
+      z += (L / n) * Math.cos(t);
+      pts.push([y, z]);
+    }
+    return pts;
+  }
+
+  // 422s about one marker angle: the box is marked and the message counts from 1, as the
+  // labels do (the API's path counts from 0). True when it handled them.
+  showMarkerErrors(err, msg) {
+    const items = typeof err.items === "function" ? err.items() : [];
+    const lines = [];
+    for (const it of items) {
+      const m = /theta_markers_rad\[(\d+)\]/.exec(it.path);
+      if (!m) continue;
+      const box = $(`[data-marker="${m[1]}"]`, this.root);
+      if (box) box.classList.add("invalid");
+      lines.push(`θ${Number(m[1]) + 1}: ${it.msg}`);
+    }
+    if (!lines.length) return false;
+    (msg || $("[data-field=theta_markers_rad]", this.root)).textContent = lines.join("; ");
+    return true;
   }
 
   // The target as the API's one-of form, from whichever tab is showing.
@@ -66,8 +114,20 @@ export class TargetPanel {
       $("#target-summary", this.root).textContent = this.describe();
       if (res && Array.isArray(res.theta_markers_rad)) this.fillMarkers(res.theta_markers_rad);
     } catch (e) {
-      showError(this.root, e, msg);
+      if (!this.showMarkerErrors(e, msg)) showError(this.root, e, msg);
     }
+  }
+
+  // After a reload: the live target the server holds (the panel said "none set").
+  async loadLive() {
+    try {
+      const t = await get("/api/target");
+      const el = $("#target-summary", this.root);
+      if (!t) { el.textContent = "none set"; return; }
+      el.textContent = t.source === "pressure" && Array.isArray(t.pressure_kpa)
+        ? `static shape at ${t.pressure_kpa.map((p) => num(p, 1)).join(" / ")} kPa`
+        : t.source === "named" ? `named “${t.name}”` : `${t.source} (10 marker angles)`;
+    } catch { /* the socket's status says why */ }
   }
 
   async save() {
@@ -171,7 +231,9 @@ export class TargetPanel {
     };
     const snap = this.getSnapshot();
     line(snap && snap.points_m, "#1f5fbf", 2.5);
-    line(this.previewPoints, "#d9711c", 2, [6, 4]);
+    const target = this.tab === "markers" ? this.markerPreview()
+      : this.tab === "capture" ? snap && snap.points_m : this.previewPoints;
+    line(target, "#d9711c", 2, [6, 4]);
   }
 }
 
@@ -294,7 +356,7 @@ export class TrialPanel {
       this.onStarted(res.id);
     } catch (e) {
       // A bad target is reported next to the Target panel's field, the rest here.
-      showError([this.root, this.target.root], e, msg);
+      if (!this.target.showMarkerErrors(e)) showError([this.root, this.target.root], e, msg);
     }
   }
 

@@ -342,7 +342,8 @@ export class HistoryPanel {
     this.render();
     const n = curves.length;
     $("#detail-title", this.root).textContent = `Overlay of ${n} trials, grouped by target (${groups.size} group${groups.size > 1 ? "s" : ""})`;
-    $("#detail-info", this.root).textContent = `${[...groups.keys()].join(" · ")} — thin: each trial · bold: group mean · band: ±1 std`;
+    $("#detail-info", this.root).textContent = "thin: each trial · bold: group mean · band: ±1 std";
+    $("#detail-info", this.root).title = [...groups.keys()].join(" · ");
     this.root.dataset.groups = String(groups.size);
     this.setDetail({ scales: { x: { time: false }, y: this.yError() }, axes: axes("t from trial start [s]", "‖e‖ [rad]"), series, bands }, data);
     this.setDetailP({
