@@ -33,18 +33,48 @@ def bench_statics(rig) -> None:
           f" ms, max {t.max():.2f} ms ({len(t)} solves)")
 
 
+def _plant_run(rig, pressures, hold: bool, sim_s: float = 10.0) -> float:
+    """Real-time factor of ``sim_s`` at 30 Hz periods: holding ``pressures`` from their
+    equilibrium, or the first ``sim_s`` after a step to them from rest."""
+    plant = Plant(rig)
+    if hold:
+        plant.settle(pressures, duration_s=5.0, dt=1 / 30)
+    t0 = time.perf_counter()
+    for _ in range(int(sim_s * 30)):
+        plant.step(1 / 30, pressures)
+    return sim_s / (time.perf_counter() - t0)
+
+
+def _settling_time(rig, dt: float, pressure_pa: float, duration_s: float = 10.0) -> float:
+    """When the tip was last more than 1 mm from where it ends, after a 0 -> P step."""
+    plant = Plant(rig)
+    tips, times = [], []
+    for _ in range(int(round(duration_s / dt))):
+        plant.step(dt, (pressure_pa, 0.0))
+        tips.append(plant.points_m[-1].copy())
+        times.append(plant.time_s)
+    gap = np.linalg.norm(np.array(tips) - tips[-1], axis=1)
+    outside = np.flatnonzero(gap > 1e-3)
+    return times[outside[-1] + 1] if outside.size else 0.0
+
+
 def bench_plant(rig) -> None:
-    for label, pressures in (("hold 10 kPa", (10e3, 0.0)), ("step 0->30 kPa", (30e3, 0.0))):
-        plant = Plant(rig)
-        if label.startswith("hold"):
-            plant.settle(pressures, duration_s=5.0, dt=1 / 30)
-        t0 = time.perf_counter()
-        sim = 10.0
-        for _ in range(int(sim * 30)):
-            plant.step(1 / 30, pressures)
-        wall = time.perf_counter() - t0
-        print(f"plant n=30 at 30 Hz steps, {label}: real-time factor {sim / wall:.0f}x "
-              f"({wall / (sim * 30) * 1e3:.2f} ms per 33 ms step)")
+    # Hold and step interleaved, three rounds, medians: the ratio is what the issue asks for,
+    # and on a shared box both halves of it must see the same load.
+    hold, step = [], []
+    for _ in range(3):
+        hold.append(_plant_run(rig, (10e3, 0.0), hold=True))
+        step.append(_plant_run(rig, (30e3, 0.0), hold=False))
+    h, s = float(np.median(hold)), float(np.median(step))
+    print(f"plant n=30 at 30 Hz periods: holding 10 kPa {h:.0f}x real time "
+          f"({1e3 / (30 * h):.2f} ms a period), the 10 s after 0->30 kPa {s:.0f}x "
+          f"({1e3 / (30 * s):.2f} ms), ratio {s / h:.2f} (rounds: hold "
+          f"{', '.join(f'{v:.0f}' for v in hold)}; step {', '.join(f'{v:.0f}' for v in step)})")
+    for p in (5e3, 10e3, 20e3, 30e3):
+        coarse, fine = _settling_time(rig, 1 / 30, p), _settling_time(rig, 1e-3, p)
+        print(f"plant step 0->{p / 1e3:.0f} kPa, tip within 1 mm of its end after: "
+              f"{coarse:.2f} s at 1/30 s periods, {fine:.2f} s at 1 ms "
+              f"({(coarse - fine) / fine:+.1%})")
 
 
 def _generic(prob):

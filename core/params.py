@@ -213,8 +213,14 @@ class PlantParams:
     """The digital twin's physics beyond the controller's model (docs/model.md, section plant)."""
 
     joint_damping_n_m_s: float = 1e-3
-    air_damping_n_s_m2: float = 0.5
+    # Drag per unit length. 1.0 (was 0.5): with backward Euler at 33 ms the integrator itself
+    # added damping of the same order; once the stepping stopped doing so, 0.5 left the 30 Hz
+    # P-form loop whipping (docs/model.md, "Plant"). The arm's true damping is not measured.
+    air_damping_n_s_m2: float = 1.0
     max_step_s: float = 0.034
+    # The plant's time stepping: a period is sub-stepped until BDF2's local error estimate of
+    # theta per sub-step is below this (core/plant.py, docs/model.md "Plant").
+    step_error_rad: float = 1e-4
     # Relative perturbations a seed may draw (experiments: "small parameter perturbations").
     youngs_modulus_scale: float = 1.0
     muscle_force_scale: float = 1.0
@@ -223,7 +229,8 @@ class PlantParams:
     def __post_init__(self) -> None:
         for name in ("joint_damping_n_m_s", "air_damping_n_s_m2"):
             _non_negative("plant", name, getattr(self, name))
-        for name in ("max_step_s", "youngs_modulus_scale", "muscle_force_scale"):
+        for name in ("max_step_s", "step_error_rad", "youngs_modulus_scale",
+                     "muscle_force_scale"):
             _positive("plant", name, getattr(self, name))
         _finite("plant", "clamp_angle_offset_rad", self.clamp_angle_offset_rad)
 

@@ -117,9 +117,12 @@ def test_invalid_estimate_is_a_fault_with_safe_pressure(controller, statics):
 @pytest.mark.parametrize("mode", ["p", "pd"])
 def test_closed_loop_converges_on_the_digital_twin(rig, statics, mode):
     # k_bar bounds the tuned gain: on e_theta in the P form, on e_w (damping) in the PD form,
-    # where 1e5 over-damps this arm (docs/results.md); 1e4 is the PD form's working value.
+    # where 1e5 over-damps this arm (docs/results.md); 1e4 is the PD form's working value. On
+    # the plant stepped without numerical damping (BDF2), the PD form's fixed k_theta = 1e5
+    # whips the arm; 3e4 converges (docs/model.md, "Plant").
     cfg = dataclasses.replace(rig.controller, mode=mode,
-                              gain_lower_bound=1e5 if mode == "p" else 1e4)
+                              gain_lower_bound=1e5 if mode == "p" else 1e4,
+                              k_theta=1e5 if mode == "p" else 3e4)
     ctrl, plant = QPController(rig, cfg), Plant(rig)
     target = target_from_pressures(statics, (10e3, 0.0))
     rng, vel, dt = np.random.default_rng(0), VelocityEstimator(), 1 / 30

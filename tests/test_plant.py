@@ -10,13 +10,52 @@ import pytest
 from core.plant import Plant, RegulatorState
 
 
-@pytest.mark.parametrize("pressures", [(10e3, 0.0), (0.0, 30e3), (8e3, 20e3)])
-def test_settled_plant_matches_statics_within_1_mm(rig, statics, pressures):
+def test_settled_plant_matches_statics_on_the_5x5_grid(rig, statics):
+    """From rest, 12 s at the loop's 1/30 s period, every pair on the 5 x 5 grid over
+    [0, 30] kPa^2 settles with its tip within 1e-6 m of the statics (docs/model.md, "Plant")."""
+    worst = 0.0
+    for p1 in np.linspace(0.0, 30e3, 5):
+        for p2 in np.linspace(0.0, 30e3, 5):
+            plant = Plant(rig)
+            plant.settle((p1, p2), duration_s=12.0, dt=1 / 30)
+            gap = np.linalg.norm(plant.points_m[-1] - statics.solve((p1, p2)).tip_m)
+            worst = max(worst, gap)
+            assert np.max(np.abs(plant.omega)) < 1e-4, (p1, p2)
+    assert worst < 1e-6
+
+
+def _settling_time(rig, dt: float, pressures, duration_s: float = 8.0) -> float:
+    """When the tip last was more than 1 mm from where it ends (the issue's measure)."""
     plant = Plant(rig)
-    plant.settle(pressures, duration_s=8.0, dt=1 / 30)
-    tip = plant.points_m[-1]
-    assert np.linalg.norm(tip - statics.solve(pressures).tip_m) < 1e-3
-    assert np.max(np.abs(plant.omega)) < 1e-2
+    tips, times = [], []
+    for _ in range(int(round(duration_s / dt))):
+        plant.step(dt, pressures)
+        tips.append(plant.points_m[-1].copy())
+        times.append(plant.time_s)
+    gap = np.linalg.norm(np.array(tips) - tips[-1], axis=1)
+    outside = np.flatnonzero(gap > 1e-3)
+    return times[outside[-1] + 1] if outside.size else 0.0
+
+
+@pytest.mark.parametrize("pressure", [10e3, 30e3])
+def test_step_response_at_the_loop_period_matches_its_fine_step_limit(rig, pressure):
+    """Time stepping is not physics: at 1/30 s the settling after a 0 -> P step is within 10 %
+    of the same plant at 2 ms (backward Euler at 1/30 s settled in half the time)."""
+    coarse = _settling_time(rig, 1 / 30, (pressure, 0.0))
+    fine = _settling_time(rig, 1 / 500, (pressure, 0.0))
+    assert fine > 1.0  # the swing really takes a second or more to die out
+    assert abs(coarse - fine) < 0.1 * fine
+
+
+def test_error_control_substeps_a_swing_and_not_a_hold(rig):
+    plant = Plant(rig)
+    counts = []
+    for _ in range(90):
+        plant.step(1 / 30, (30e3, 0.0))
+        counts.append(plant.substeps)
+    assert max(counts[:45]) == 2  # the first 1.5 s: a fast swing
+    plant.settle((30e3, 0.0), duration_s=10.0, dt=1 / 30)
+    assert plant.substeps == 1
 
 
 def test_plant_is_deterministic(rig):
