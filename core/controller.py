@@ -31,6 +31,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from core.model_correction import MomentCorrection
 from core.models import RodModel
 from core.params import ControllerParams, RigParams
 
@@ -117,6 +118,11 @@ class QPController:
         self.rig = rig
         self.config = config or rig.controller
         self.model = RodModel(rig, n_nodes)
+        # Beyond the paper (config.model_correction): the model's moment error, estimated
+        # while the arm holds, taken out of l (core/model_correction.py).
+        self.correction = MomentCorrection(self.model) if self.config.model_correction else None
+        self._last_command_pa = np.zeros(2)
+        self._theta_model: np.ndarray | None = None
         grid = self.model.grid
         n = grid.n
         self.n = n
@@ -165,11 +171,15 @@ class QPController:
 
     # -- the problem -------------------------------------------------------------------------
     def problem(self, theta: np.ndarray, theta_target: np.ndarray,
-                omega: np.ndarray | None = None) -> QPProblem:
-        """The scaled QP for the current shape ``theta`` (n,) and target (n,) on the grid."""
+                omega: np.ndarray | None = None,
+                theta_model: np.ndarray | None = None) -> QPProblem:
+        """The scaled QP for the current shape ``theta`` (n,) and target (n,) on the grid;
+        ``theta_model`` (default ``theta``) is the shape the model's l is evaluated at."""
         cfg = self.config
         scale = cfg.gain_lower_bound
-        l0, b = self.model.actual_input(theta)
+        l0, b = self.model.actual_input(theta if theta_model is None else theta_model)
+        if self.correction is not None:
+            l0 = l0 + self.correction.bias_n_m / self.model.rho_j
         e_theta = np.sin(theta - theta_target)
         c = l0 / scale
         if cfg.mode == "p":
@@ -182,6 +192,19 @@ class QPController:
         return QPProblem(c=c, bs=b * (self.p_max_eff_pa / scale), e=e, w=self.w,
                          lam=self.lam, mu=self.mu, kappa_max=self.kappa_max, scale=scale,
                          p_max_pa=self.p_max_eff_pa, l0=l0 / scale)
+
+    def _model_shape(self, theta: np.ndarray) -> np.ndarray:
+        """The shape l is evaluated at: ``theta`` itself, or its low-pass with time constant
+        config.model_shape_lowpass_s (one period = 1 / config.rate_hz)."""
+        tau = self.config.model_shape_lowpass_s
+        if tau <= 0.0:
+            return theta
+        if self._theta_model is None:
+            self._theta_model = theta.copy()
+        else:
+            dt = 1.0 / self.config.rate_hz
+            self._theta_model += dt / (tau + dt) * (theta - self._theta_model)
+        return self._theta_model
 
     def _hessian_and_q(self, prob: QPProblem) -> tuple[np.ndarray, np.ndarray]:
         """Hessian values in the fixed CSC order (checked in __init__): the 2 x 2 pressure
@@ -213,8 +236,11 @@ class QPController:
                 or not (np.isfinite(theta).all() and np.isfinite(theta_target).all())
                 or (omega is not None and not np.isfinite(omega).all())):
             return self._failed("non-finite or mis-shaped state", t0)
+        if self.correction is not None:
+            self.correction.update(theta, self._last_command_pa)
+        theta_model = self._model_shape(theta)
         try:
-            prob = self.problem(theta, theta_target, omega)
+            prob = self.problem(theta, theta_target, omega, theta_model)
         except ValueError as exc:
             return self._failed(str(exc), t0)
         data, q = self._hessian_and_q(prob)
@@ -231,8 +257,10 @@ class QPController:
         x = res.x
         p_hat = np.clip(x[:2], 0.0, 1.0)
         kappa = np.clip(x[2:], 1.0, self.kappa_max)
+        command = self.command_pressures(p_hat * prob.p_max_pa)
+        self._last_command_pa = command
         return QPResult(
-            pressures_pa=self.command_pressures(p_hat * prob.p_max_pa),
+            pressures_pa=command,
             gain=kappa * prob.scale,
             realizability_residual=self.realizability_residual(prob, p_hat, kappa),
             status=status,
@@ -263,6 +291,7 @@ class QPController:
         return num / den
 
     def _failed(self, status: str, t0: float, iterations: int = 0) -> QPResult:
+        self._last_command_pa = self.safe_pressures()
         return QPResult(
             pressures_pa=self.safe_pressures(),
             gain=np.full(self.n, self.config.gain_lower_bound),

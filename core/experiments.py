@@ -27,7 +27,7 @@ from core.estimation import StateEstimate, truth_estimate
 from core.kinematics import theta_at
 from core.loop import Target, target_from_pressures
 from core.params import ControllerParams, RigParams
-from core.plant import Plant
+from core.plant import PLANTS, Plant, make_plant
 from core.procedure import TrialProcedure
 from core.statics import StaticsSolver
 
@@ -55,10 +55,13 @@ class TrialSpec:
     hold_s: float = 0.5
     seed: int = 0
     perturbation: float = 0.05  # relative std of the plant's E and muscle force per seed
+    plant: str = "chain"  # one of core.plant.PLANTS: "chain" | "elastica"
 
     def __post_init__(self) -> None:
         if self.state not in ("truth", "vision"):
             raise ValueError(f"state must be 'truth' or 'vision', got {self.state!r}")
+        if self.plant not in PLANTS:
+            raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {self.plant!r}")
         for name in ("rate_hz", "duration_s", "hold_s"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
@@ -155,7 +158,7 @@ def run_trial(rig: RigParams, target: Target, spec: TrialSpec,
     through control-step faults (each is recorded in ``faults``, the safe pressure commanded)."""
     config = controller or rig.controller
     ctrl = QPController(rig, config)
-    plant = Plant(perturb_rig(rig, spec.seed, spec.perturbation))
+    plant = make_plant(spec.plant, perturb_rig(rig, spec.seed, spec.perturbation))
     rng = np.random.default_rng(spec.seed)
     dt = 1.0 / spec.rate_hz
     delay_steps = int(round(spec.delay_s / dt))

@@ -212,10 +212,11 @@ class RegulatorParams:
 class PlantParams:
     """The digital twin's physics beyond the controller's model (docs/model.md, section plant)."""
 
-    joint_damping_n_m_s: float = 1e-3
-    # Drag per unit length. 1.0 (was 0.5): with backward Euler at 33 ms the integrator itself
-    # added damping of the same order; once the stepping stopped doing so, 0.5 left the 30 Hz
-    # P-form loop whipping (docs/model.md, "Plant"). The arm's true damping is not measured.
+    joint_damping_n_m_s: float = 1e-2
+    # Joint damping 1e-2 (was 1e-3) and drag per unit length 1.0 (was 0.5): backward Euler at
+    # 33 ms used to add damping growing with frequency (~ w^2 h / 2, as joint damping does);
+    # once the stepping stopped doing so, the old values left the 30 Hz P-form loop whipping
+    # (docs/model.md, "Plant"). The arm's true damping is not measured.
     air_damping_n_s_m2: float = 1.0
     max_step_s: float = 0.034
     # The plant's time stepping: a period is sub-stepped until BDF2's local error estimate of
@@ -388,8 +389,19 @@ class ControllerParams:
     rate_hz: float = 30.0
     max_pressure_pa: float = 30e3
     safe_pressure_pa: float = 0.0
+    # Beyond the paper: estimate the model's moment error online while the arm holds and take
+    # it out of l (core/model_correction.py). Off by default: the paper's controller.
+    model_correction: bool = False
+    # Low-pass time constant of the shape the model's l is evaluated at (core/controller.py);
+    # e_theta always uses the newest estimate. 0 = the paper's form (l at the newest shape).
+    # The muscle law is convex and clipped near eps_max, so marker noise in the shape biases
+    # the model's moment per Pa high (docs/results.md, "Why the pressure settles low").
+    model_shape_lowpass_s: float = 0.0
 
     def __post_init__(self) -> None:
+        _non_negative("controller", "model_shape_lowpass_s", self.model_shape_lowpass_s)
+        if not isinstance(self.model_correction, bool):
+            raise RigError("controller.model_correction must be true or false")
         if self.mode not in ("p", "pd"):
             raise RigError(f"controller.mode must be 'p' or 'pd', got {self.mode!r}")
         for name in ("gain_lower_bound", "k_theta", "stop_error", "rate_hz",

@@ -1,0 +1,78 @@
+"""Online model correction (beyond the paper): integral action on the moment balance while the
+arm holds (docs/model.md, "Model correction").
+
+At any equilibrium of the real arm its moment balance is zero, so whatever the model's residual
+R_model(theta, P) (models.py eq. M1) reads there, at the measured shape and the pressures that
+hold it, is the model's error delta (N m per joint): a wrong muscle force, a wrong E, a clamp
+off by a few degrees. The correction keeps a low-passed estimate b of delta, updated only while
+the arm is still (the residual then has no inertia in it), and the controller uses the corrected
+actual input l = -(R_model - b) / (rho J). At a steady state b = R_model, so the corrected l is
+zero there and the P-form QP (l* = -k e) has nothing left to balance but the error itself: the
+steady offset model error / k_bar of the paper's form goes away. With b = 0 (the default, the
+switch off) it is the paper's controller.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.models import RodModel
+
+__all__ = ["MomentCorrection"]
+
+
+class MomentCorrection:
+    """The model's moment error b (n,), N m, estimated from (shape, applied pressure) pairs.
+
+    Args:
+        model: the controller's model (its residual is what is corrected).
+        time_constant_periods: the estimate's low-pass, in control periods (30 = 1 s at 30 Hz):
+            slow against the loop, so it acts as an integrator, and it averages the marker noise.
+        smoothing_periods: the shape's own low-pass before the residual is evaluated (the
+            muscle law is convex in the curvature, so a noisy shape biases the residual).
+        still_rad: the arm counts as still when the rms change of the smoothed shape over
+            ``window_periods`` periods is below this ...
+        steady_pa: ... and no pressure moved by more than this over the window (the
+            regulators lag the command by ~0.15 s: a fresh command is not yet in the muscles).
+    """
+
+    def __init__(self, model: RodModel, *, time_constant_periods: float = 30.0,
+                 smoothing_periods: float = 5.0, still_rad: float = 0.01,
+                 steady_pa: float = 1e3, window_periods: int = 10) -> None:
+        self.model = model
+        self.bias_n_m = np.zeros(model.grid.n)
+        self._gain = 1.0 / time_constant_periods
+        self._smooth = 1.0 / smoothing_periods
+        self._still_rad = still_rad
+        self._steady_pa = steady_pa
+        self._window = int(window_periods)
+        self._theta: np.ndarray | None = None
+        self._past: list[tuple[np.ndarray, np.ndarray]] = []
+        self.updates = 0
+
+    def reset(self) -> None:
+        self.bias_n_m[:] = 0.0
+        self._theta, self._past, self.updates = None, [], 0
+
+    def update(self, theta: np.ndarray, applied_pa: np.ndarray) -> bool:
+        """One period's shape (n,) and the pressures that acted during it (2,), Pa; returns
+        whether the estimate moved (the arm was still)."""
+        theta = np.asarray(theta, float)
+        if self._theta is None:
+            self._theta = theta.copy()
+        else:
+            self._theta += self._smooth * (theta - self._theta)
+        applied = np.asarray(applied_pa, float)
+        self._past.append((self._theta.copy(), applied.copy()))
+        if len(self._past) <= self._window:
+            return False
+        self._past.pop(0)
+        shapes = np.array([s for s, _ in self._past])
+        pressures = np.array([p for _, p in self._past])
+        if (np.sqrt(np.mean((shapes[-1] - shapes[0]) ** 2)) > self._still_rad
+                or np.max(np.ptp(pressures, axis=0)) > self._steady_pa):
+            return False
+        residual = self.model.residual(self._theta, applied)
+        self.bias_n_m += self._gain * (residual - self.bias_n_m)
+        self.updates += 1
+        return True

@@ -1,0 +1,223 @@
+"""A second plant on PyElastica's Cosserat rod: mechanics nobody here wrote (docs/model.md,
+"The Cosserat plant").
+
+Same interface as ``core.plant.Plant`` (``step(dt, commanded_pa)``, ``theta``, ``omega``,
+``points_m``, ``time_s``, ``regulator_pressures_pa``, ``grid``, ``reset``, ``settle``), so the
+experiments drive either. What is PyElastica's: the rod (its own discretisation into n elements
+with shear, stretch and bending; its Voronoi-point curvature), the clamp (``OneEndFixedBC``),
+gravity (``GravityForces``), the damper (``AnalyticalLinearDamper``) and the explicit
+position-Verlet time stepper. What is ours: the muscles' law as forcing, evaluated from the rod's
+own curvature at every Voronoi point (contraction eps = d kappa on the concave side, force
+F = pi r0^2 P [a (1 - eps)^2 - b] at offset d, an internal bending moment d F), and the
+regulators' lag and slew (``core.plant.RegulatorState``).
+
+World frame: PyElastica's x is our y (toward muscle 1), its y is our z (down, gravity), the arm
+bends in that plane about PyElastica's z. Needs the optional extra ``.[elastica]``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:  # the optional extra: core.plant.make_plant says what to install when it is missing
+    import elastica as ea
+except ImportError as exc:  # pragma: no cover - exercised only where the extra is missing
+    raise ImportError("the elastica plant needs PyElastica: pip install -e '.[elastica]'") from exc
+
+from core.kinematics import Grid, make_grid
+from core.models import muscle_shape_factor
+from core.params import RigParams
+from core.plant import RegulatorState, perturbed_rig
+
+__all__ = ["ElasticaPlant", "stable_time_step_s"]
+
+
+def stable_time_step_s(rig: RigParams, n_elements: int, safety: float = 0.5) -> float:
+    """The explicit stepper's step, s: the smallest of the axial wave's CFL limit
+    ds / sqrt(E / rho), the bending wave's ds^2 / sqrt(B / (rho A)) and the elements' spin
+    ds / sqrt(B / (rho I)) (I = A^2 / (4 pi), PyElastica's circular section), with B the
+    bending stiffness plus the muscle law's own stiffness at the largest pressure
+    (2 a d^2 pi r0^2 P, ~380 EJ at 30 kPa: what makes an explicit rod under this law need
+    ~tens of us). The spin limit is the binding one; 30 kPa blew up at 2.6x it."""
+    rod = rig.rod
+    ds = rod.length_m / n_elements
+    axial = ds / math.sqrt(rod.youngs_modulus_pa / rod.density_kg_m3)
+    muscle = max(2.0 * m.coefficient_a * m.offset_m**2 * m.area_m2 * m.force_scale
+                 * m.max_pressure_pa for m in rig.muscles)
+    bend = rod.bending_stiffness_n_m2 + muscle
+    bending = ds**2 / math.sqrt(bend / (rod.density_kg_m3 * rod.area_m2))
+    spin = ds / math.sqrt(bend / (rod.density_kg_m3 * rod.area_m2**2 / (4.0 * math.pi)))
+    return safety * min(axial, bending, spin)
+
+
+class _Simulator(ea.BaseSystemCollection, ea.Constraints, ea.Forcing, ea.Damping):
+    """PyElastica's system collection with the modules this plant uses."""
+
+
+class _MuscleMoments(ea.NoForces):
+    """Both muscles as an internal bending moment M(s) = sum_i side_i d_i F_i(eps_i(kappa(s)))
+    at each Voronoi point, from the rod's own curvature. A moment field acts on element k as
+    the difference of M across its two faces (M beyond the tip is zero; element 0 is held by
+    the clamp). The muscles' axial pull (compression F of the backbone) is not applied, as in
+    the chain and the paper's model (docs/model.md says why)."""
+
+    def __init__(self, plant: ElasticaPlant) -> None:
+        super().__init__()
+        self.plant = plant
+
+    def apply_torques(self, system, time: np.float64 = np.float64(0.0)) -> None:
+        plant = self.plant
+        # kappa[0] (material d1 component) is the in-plane curvature; with d1 = -z it is our
+        # kappa = d theta / ds (checked by tests/test_elastica_plant.py's sign test).
+        kappa = system.kappa[0]
+        eps = np.maximum(plant._side * kappa, 0.0) * plant._offset  # (2, n-1)
+        factor = muscle_shape_factor(eps, plant._a, plant._b, plant._eps_max,
+                                     slack=plant.slack_muscles)
+        moment = np.sum(plant._moment_per_pa * factor * plant._p_eff[:, None], axis=0)
+        torque = np.zeros(system.n_elems)
+        # Element k (k >= 1): + M at its proximal Voronoi point (k-1), - M at its distal one.
+        torque[1:] += moment
+        torque[:-1] -= moment
+        # Our +theta torque is a torque about -z = +d1 in the material frame.
+        system.external_torques[0] += torque
+
+
+class ElasticaPlant:
+    """The simulated arm as a PyElastica Cosserat rod of ``n_elements`` elements.
+
+    ``theta`` (n,) is each element's tangent angle from the downward vertical (positive toward
+    muscle 1), at the rest arc lengths of the element centres (``grid``); ``omega`` (n,) its
+    rate. Deterministic, like ``core.plant.Plant``.
+    """
+
+    def __init__(self, rig: RigParams, n_elements: int | None = None, *,
+                 time_step_s: float | None = None, slack_muscles: bool = False) -> None:
+        self.rig = rig
+        # False (default, as the chain plant): the law continues below zero past eps_max, the
+        # chambers resisting over-contraction; True: the controller's clipped law (slack).
+        self.slack_muscles = bool(slack_muscles)
+        self.true_rig = perturbed_rig(rig)
+        self.n_elements = int(n_elements or rig.grid.n_nodes)
+        if self.n_elements < 4:
+            raise ValueError(f"n_elements must be at least 4, got {self.n_elements}")
+        self.time_step_s = float(time_step_s or stable_time_step_s(self.true_rig,
+                                                                  self.n_elements))
+        if not (math.isfinite(self.time_step_s) and self.time_step_s > 0):
+            raise ValueError(f"time_step_s must be positive, got {self.time_step_s!r}")
+        self._grid = make_grid(self.true_rig, self.n_elements)
+        self.regulators = RegulatorState(rig)
+        ms = self.true_rig.muscles
+        col = lambda values: np.array(values, dtype=float)[:, None]  # noqa: E731
+        self._side = col([m.side for m in ms])
+        self._offset = col([m.offset_m for m in ms])
+        self._a = col([m.coefficient_a for m in ms])
+        self._b = col([m.coefficient_b for m in ms])
+        self._eps_max = col([m.max_contraction for m in ms])
+        self._dead_zone = np.array([m.dead_zone_pa for m in ms])
+        ds = self.true_rig.rod.length_m / self.n_elements
+        s_voronoi = (np.arange(1, self.n_elements)) * ds
+        span = np.array([(s_voronoi >= m.span_start_m - 1e-12) & (s_voronoi <= m.span_end_m
+                                                                 + 1e-12) for m in ms], float)
+        self._moment_per_pa = (self._side * self._offset
+                               * col([m.force_scale * m.area_m2 for m in ms]) * span)
+        self._p_eff = np.zeros(2)
+        self._build()
+
+    def _build(self) -> None:
+        rig = self.true_rig
+        rod_p = rig.rod
+        n = self.n_elements
+        ds = rod_p.length_m / n
+        clamp = rod_p.clamp_angle_rad
+        direction = np.array([math.sin(clamp), math.cos(clamp), 0.0])
+        # The area is Table 1's; PyElastica's circular section then has J = A^2 / (4 pi), not
+        # Table 1's J, so the bending stiffness is set to E J below, the mass and the axial and
+        # shear stiffness (E A, G A) staying the rod's.
+        radius = math.sqrt(rod_p.area_m2 / math.pi)
+        rod = ea.CosseratRod.straight_rod(
+            n, start=np.zeros(3), direction=direction, normal=np.array([0.0, 0.0, -1.0]),
+            base_length=rod_p.length_m, base_radius=radius, density=rod_p.density_kg_m3,
+            youngs_modulus=rod_p.youngs_modulus_pa,
+            shear_modulus=rod_p.youngs_modulus_pa / 3.0,  # incompressible silicone, nu = 0.5
+        )
+        ej = rod_p.bending_stiffness_n_m2
+        rod.bend_matrix[0, 0, :] = ej
+        rod.bend_matrix[1, 1, :] = ej
+        sim = _Simulator()
+        sim.append(rod)
+        sim.constrain(rod).using(ea.OneEndFixedBC, constrained_position_idx=(0,),
+                                 constrained_director_idx=(0,))
+        sim.add_forcing_to(rod).using(ea.GravityForces,
+                                      acc_gravity=np.array([0.0, rod_p.gravity_m_s2, 0.0]))
+        sim.add_forcing_to(rod).using(_MuscleMoments, plant=self)
+        # The chain's air drag c per length: c ds per node on the translation, and on each
+        # element's spin the drag moment of a segment, c ds^3 / 12 (joint damping has no
+        # counterpart in PyElastica's dampers and is left out).
+        c_air = rig.plant.air_damping_n_s_m2
+        sim.dampen(rod).using(ea.AnalyticalLinearDamper,
+                              translational_damping_constant=c_air * ds,
+                              rotational_damping_constant=c_air * ds**3 / 12.0,
+                              time_step=np.float64(self.time_step_s))
+        sim.finalize()
+        self._sim, self._rod = sim, rod
+        self._stepper = ea.PositionVerlet()
+        self._time = np.float64(0.0)
+        self.time_s = 0.0
+
+    # -- the Plant interface ---------------------------------------------------------------
+    @property
+    def grid(self) -> Grid:
+        return self._grid
+
+    @property
+    def regulator_pressures_pa(self) -> np.ndarray:
+        return self.regulators.pressures_pa.copy()
+
+    @property
+    def theta(self) -> np.ndarray:
+        t = self._rod.tangents
+        return np.arctan2(t[0], t[1])
+
+    @property
+    def omega(self) -> np.ndarray:
+        # The element's spin about d1 = -z is d theta / dt (material frame, like the torques).
+        return self._rod.omega_collection[0].copy()
+
+    @property
+    def points_m(self) -> np.ndarray:
+        """Node positions (n+1, 2), columns (y, z) in m, row 0 the clamp."""
+        return self._rod.position_collection[:2].T.copy()
+
+    @property
+    def curvature_per_m(self) -> np.ndarray:
+        """The rod's in-plane curvature at its n-1 Voronoi points, 1/m."""
+        return self._rod.kappa[0].copy()
+
+    def reset(self, pressures_pa=None) -> None:
+        """Back to the hanging rod at rest (a fresh PyElastica system)."""
+        self._build()
+        self.regulators.pressures_pa = (np.zeros(2) if pressures_pa is None
+                                        else np.asarray(pressures_pa, float).copy())
+
+    def step(self, dt: float, commanded_pressures_pa) -> None:
+        """Advance by ``dt`` seconds: ceil(dt / time_step_s) PyElastica steps, the regulators
+        stepped once per period (their lag is 150 ms; the pressures are held in between)."""
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
+        n_sub = max(1, math.ceil(dt / self.time_step_s - 1e-9))
+        h = np.float64(dt / n_sub)
+        p = self.regulators.step(dt, commanded_pressures_pa)
+        self._p_eff = np.maximum(p - self._dead_zone, 0.0)
+        stepper, sim, t = self._stepper, self._sim, self._time
+        for _ in range(n_sub):
+            t = stepper.step(sim, t, h)
+        self._time = t
+        self.time_s = float(t)
+        if not np.all(np.isfinite(self._rod.position_collection)):
+            raise FloatingPointError("the Cosserat rod blew up (non-finite positions)")
+
+    def settle(self, commanded_pressures_pa, duration_s: float = 10.0, dt: float = 0.02) -> None:
+        for _ in range(int(round(duration_s / dt))):
+            self.step(dt, commanded_pressures_pa)
