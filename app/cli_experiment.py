@@ -29,6 +29,7 @@ from app.sweep import Axis, SweepPoint, apply_point, grid, parse_axis
 from app.trial_tasks import TrialTask, run_task, task_label
 from core.experiments import TrialResult, TrialSpec, plant_target
 from core.params import RigError, RigParams, load_rig
+from core.plant import PLANTS
 
 # Exit code when some trials failed (their records are in the JSON, the others written).
 EXIT_TRIALS_FAILED = 1
@@ -47,6 +48,12 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="state from the plant + noise, or through rendered camera frames")
     p.add_argument("--perturbation", type=float, default=0.05,
                    help="relative std of the plant's E and muscle force per seed")
+    p.add_argument("--plant", choices=PLANTS, default="chain",
+                   help="the simulated arm: the chain twin or PyElastica's Cosserat rod "
+                        "(needs .[elastica]); lock-step, not real time")
+    p.add_argument("--model-correction", action="store_true",
+                   help="estimate the model's moment error online while the arm holds "
+                        "(beyond the paper; the plant's true parameters: the rig's [plant])")
     p.add_argument("--sweep", action="append", default=[], metavar="SECTION.FIELD=V1,V2,...",
                    help="repeat the experiment for each value of a rig field (rod., plant., "
                    "controller., muscles., ...) or trial field (trial.noise_rad, ...); "
@@ -93,7 +100,25 @@ class ProgressBar:
 def _spec(args: argparse.Namespace) -> TrialSpec:
     return TrialSpec(rate_hz=args.rate_hz, duration_s=args.duration_s, delay_s=args.delay_s,
                      noise_rad=args.noise_rad, state=args.state, seed=args.seed,
-                     perturbation=args.perturbation)
+                     perturbation=args.perturbation, plant=args.plant)
+
+
+def _load(args: argparse.Namespace) -> RigParams:
+    """The rig, with the controller's model correction switched on by --model-correction."""
+    rig = load_rig(args.rig)
+    if args.model_correction:
+        rig = rig.replace(controller=dataclasses.replace(rig.controller, model_correction=True))
+    return rig
+
+
+def _run_info(args: argparse.Namespace, outcome: Outcome, wall_s: float) -> dict:
+    """What every output file says about how it was made: the plant, the switch, and the
+    run's wall-clock seconds per simulated second (lock-step: the plant's speed, not real
+    time; over all workers together when the run was spread)."""
+    done = [r for r in outcome.results if r is not None]
+    sim_s = sum(float(r.t_s[-1]) + 1.0 / args.rate_hz for r in done)
+    return {"plant": args.plant, "model_correction": bool(args.model_correction),
+            "wall_s_per_sim_s": round(wall_s / sim_s, 4) if sim_s else None}
 
 
 def _check_pressures(rig, values_kpa) -> list[float]:
@@ -241,7 +266,7 @@ def _plot_if_single(pts: _Points, draw: Callable[[], Path]) -> list[Path]:
 
 # -- the experiments ------------------------------------------------------------------------
 def run_convergence(args: argparse.Namespace) -> int:
-    rig = load_rig(args.rig)
+    rig = _load(args)
     _check_trials(args.trials)
     pressures = _check_pressures(rig, args.pressures_kpa)
     pts = _points(args, rig, _spec(args))
@@ -249,12 +274,14 @@ def run_convergence(args: argparse.Namespace) -> int:
     tasks = []
     for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
         for p in pressures:
-            target = plant_target(prig, (p, 0.0))
+            target = plant_target(prig, (p, 0.0), pspec.plant)
             for k in range(args.trials):
                 tasks.append(TrialTask((i, p), f"convergence P={p / 1e3:g} kPa{_where(point)}",
                                        prig, target, dataclasses.replace(pspec,
                                                                          seed=pspec.seed + k)))
+    t0 = time.perf_counter()
     outcome = _execute(args, tasks, "convergence")
+    info = _run_info(args, outcome, time.perf_counter() - t0)
     groups = _regroup(tasks, outcome, len(pts.points), pressures)
     bodies, rows = [], {}
     for point, results in zip(pts.points, groups, strict=True):
@@ -273,14 +300,14 @@ def run_convergence(args: argparse.Namespace) -> int:
     pictures = _plot_if_single(pts, draw) if groups[0] else []
     payload = _per_point(pts, bodies, {"experiment": "convergence", "rate_hz": args.rate_hz,
                                        "state": args.state,
-                                       "stop_error": rig.controller.stop_error})
+                                       "stop_error": rig.controller.stop_error, **info})
     code = _finish(payload, outcome, tasks)
     _write(out, "convergence", payload, _stats_table("P (kPa)", rows, pts.names), pictures)
     return code
 
 
 def run_gain_sweep(args: argparse.Namespace) -> int:
-    rig = load_rig(args.rig)
+    rig = _load(args)
     _check_trials(args.trials)
     (pressure,) = _check_pressures(rig, [args.pressure_kpa])
     for kb in args.lower_bounds:
@@ -291,14 +318,16 @@ def run_gain_sweep(args: argparse.Namespace) -> int:
     out = _outdir(args.out)
     tasks = []
     for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
-        target = plant_target(prig, (pressure, 0.0))
+        target = plant_target(prig, (pressure, 0.0), pspec.plant)
         for kb in args.lower_bounds:
             cfg = dataclasses.replace(prig.controller, gain_lower_bound=kb)
             for k in range(args.trials):
                 tasks.append(TrialTask((i, kb), f"gain-sweep k_bar={kb:g}{_where(point)}", prig,
                                        target, dataclasses.replace(pspec, seed=pspec.seed + k),
                                        cfg))
+    t0 = time.perf_counter()
     outcome = _execute(args, tasks, "gain-sweep")
+    info = _run_info(args, outcome, time.perf_counter() - t0)
     groups = _regroup(tasks, outcome, len(pts.points), list(args.lower_bounds))
     bodies, rows = [], {}
     for point, results in zip(pts.points, groups, strict=True):
@@ -317,14 +346,14 @@ def run_gain_sweep(args: argparse.Namespace) -> int:
     pictures = _plot_if_single(pts, draw) if groups[0] else []
     payload = _per_point(pts, bodies, {"experiment": "gain-sweep",
                                        "pressure_kpa": args.pressure_kpa,
-                                       "rate_hz": args.rate_hz})
+                                       "rate_hz": args.rate_hz, **info})
     code = _finish(payload, outcome, tasks)
     _write(out, "gain_sweep", payload, _stats_table("k̄", rows, pts.names), pictures)
     return code
 
 
 def run_replication(args: argparse.Namespace) -> int:
-    rig = load_rig(args.rig)
+    rig = _load(args)
     pressures = _check_pressures(rig, args.pressures_kpa)
     pts = _points(args, rig, _spec(args))
     out = _outdir(args.out)
@@ -332,8 +361,10 @@ def run_replication(args: argparse.Namespace) -> int:
     for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
         for p in pressures:
             tasks.append(TrialTask((i, p), f"replication P={p / 1e3:g} kPa{_where(point)}",
-                                   prig, plant_target(prig, (p, 0.0)), pspec))
+                                   prig, plant_target(prig, (p, 0.0), pspec.plant), pspec))
+    t0 = time.perf_counter()
     outcome = _execute(args, tasks, "replication")
+    info = _run_info(args, outcome, time.perf_counter() - t0)
     groups = _regroup(tasks, outcome, len(pts.points), pressures)
     head = "".join(f"| {a} " for a in pts.names)
     lines = [f"{head}| target P (kPa) | settled P (kPa) | ΔP (kPa) | final error | converged |",
@@ -358,7 +389,8 @@ def run_replication(args: argparse.Namespace) -> int:
         return out / "replication.png"
 
     pictures = _plot_if_single(pts, draw) if groups[0] else []
-    payload = _per_point(pts, bodies, {"experiment": "replication", "rate_hz": args.rate_hz})
+    payload = _per_point(pts, bodies, {"experiment": "replication", "rate_hz": args.rate_hz,
+                                       **info})
     code = _finish(payload, outcome, tasks)
     _write(out, "replication", payload, lines, pictures)
     return code

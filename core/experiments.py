@@ -27,7 +27,7 @@ from core.estimation import StateEstimate, truth_estimate
 from core.kinematics import theta_at
 from core.loop import Target, target_from_pressures
 from core.params import ControllerParams, RigParams
-from core.plant import PLANTS, Plant, make_plant
+from core.plant import PLANTS, Plant, make_plant, perturbed_rig
 from core.procedure import TrialProcedure
 from core.statics import StaticsSolver
 
@@ -121,10 +121,11 @@ def perturb_rig(rig: RigParams, seed: int, relative_std: float) -> RigParams:
 
 
 def plant_target(rig: RigParams, pressures_pa) -> Target:
-    """The shape the nominal arm settles at under known pressures, as the paper recorded its
-    targets. The plant's equilibria are exactly the statics' (tests/test_plant.py), so the
-    statics gives it without simulating the settling."""
-    return target_from_pressures(StaticsSolver(rig), pressures_pa)
+    """The shape the arm settles at under known pressures, as the paper recorded its targets:
+    the statics of the rig's plant (its [plant] section applied, no per-seed perturbation), so
+    a mis-specified model is not handed an unreachable target. The chain plant's equilibria are
+    exactly the statics' (tests/test_plant.py), so the statics gives it without simulating."""
+    return target_from_pressures(StaticsSolver(perturbed_rig(rig)), pressures_pa)
 
 
 def _tip_overshoot(theta_tip: np.ndarray, start: float, goal: float) -> float:

@@ -11,6 +11,7 @@ import pytest
 from core.controller import QPController, problem_cost, reduced_oracle
 from core.estimation import StateEstimate, truth_estimate
 from core.loop import VelocityEstimator, control_step, target_from_pressures
+from core.params import RigError
 from core.plant import Plant
 
 
@@ -135,3 +136,28 @@ def test_closed_loop_converges_on_the_digital_twin(rig, statics, mode):
         errors.append(out.error_norm)
     assert errors[0] > 1.0
     assert max(errors[-60:]) < rig.controller.stop_error
+
+
+def test_model_correction_removes_the_offset_of_a_weak_muscle(rig):
+    """Beyond the paper: with the muscles 25 % weaker than the model, the paper's P form stops
+    short (offset = model error / k_bar); the moment correction, estimated while the arm holds,
+    takes the offset out. Chain plant, exact sensing, 10 kPa, 8 s."""
+    from core.experiments import TrialSpec, plant_target, run_trial
+
+    weak = rig.replace(plant=dataclasses.replace(rig.plant, muscle_force_scale=0.75))
+    target = plant_target(weak, (10e3, 0.0))  # the shape the weak arm makes at 10 kPa
+    spec = TrialSpec(duration_s=8.0, noise_rad=0.0, perturbation=0.0)
+    paper = run_trial(weak, target, spec)
+    corrected = run_trial(weak, target, spec,
+                          dataclasses.replace(rig.controller, model_correction=True))
+    assert paper.final_error > 0.15  # the offset the issue describes
+    assert corrected.converged and corrected.final_error < 0.05
+    # No sustained oscillation: the last 2 s stay within a narrow band.
+    assert np.ptp(corrected.error[-60:]) < 0.02
+
+
+def test_model_correction_is_off_by_default_and_validated(rig):
+    assert rig.controller.model_correction is False
+    assert QPController(rig).correction is None
+    with pytest.raises(RigError):
+        dataclasses.replace(rig.controller, model_correction="yes")

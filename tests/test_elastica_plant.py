@@ -5,6 +5,7 @@ seconds; docs/model.md has the 30/50/100-element comparison (docs/elastica_check
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 
 import numpy as np
@@ -76,3 +77,17 @@ def test_settles_near_the_statics(short_rig, statics):
     plant.settle((10e3, 0.0), duration_s=2.0, dt=1 / 30)
     gap = np.linalg.norm(plant.points_m[-1] - statics.solve((10e3, 0.0)).tip_m)
     assert gap < 0.035
+
+
+def test_cli_runs_an_experiment_on_the_cosserat_plant(tmp_path):
+    """Lock-step on PyElastica: a 0.3 s replication trial says which plant made it and what
+    it cost in wall seconds per simulated second."""
+    from app.cli import main
+
+    rc = main(["experiment", "replication", "--plant", "elastica", "--pressures-kpa", "5",
+               "--duration-s", "0.3", "--out", str(tmp_path)])
+    assert rc == 0
+    data = json.loads((tmp_path / "replication.json").read_text())
+    assert data["plant"] == "elastica" and data["model_correction"] is False
+    assert data["wall_s_per_sim_s"] > 0
+    assert set(data["trials"][0]) >= {"settled_pressure_kpa", "converged", "final_error"}
