@@ -39,6 +39,8 @@ __all__ = ["QPResult", "QPController", "reduced_oracle", "QPProblem"]
 
 # Below this error (rad) the desired input counts as zero when the residual is normalised.
 _RESIDUAL_FLOOR_RAD = 1e-3
+# The shape low-pass the model correction uses unless config.model_shape_lowpass_s sets one.
+_CORRECTION_LOWPASS_S = 0.15
 
 
 @dataclass(frozen=True)
@@ -120,7 +122,9 @@ class QPController:
         self.model = RodModel(rig, n_nodes)
         # Beyond the paper (config.model_correction): the model's moment error, estimated
         # while the arm holds, taken out of l (core/model_correction.py).
-        self.correction = MomentCorrection(self.model) if self.config.model_correction else None
+        self.correction = (MomentCorrection(self.model, lag_periods=rig.regulator.time_constant_s
+                                            * self.config.rate_hz)
+                           if self.config.model_correction else None)
         self._last_command_pa = np.zeros(2)
         self._theta_model: np.ndarray | None = None
         grid = self.model.grid
@@ -197,6 +201,10 @@ class QPController:
         """The shape l is evaluated at: ``theta`` itself, or its low-pass with time constant
         config.model_shape_lowpass_s (one period = 1 / config.rate_hz)."""
         tau = self.config.model_shape_lowpass_s
+        if tau <= 0.0 and self.config.model_correction:
+            # The correction cancels the model error but not the marker noise's own bias of l;
+            # a 0.15 s low-pass of the shape l sees does (docs/results.md, "Model correction").
+            tau = _CORRECTION_LOWPASS_S
         if tau <= 0.0:
             return theta
         if self._theta_model is None:

@@ -28,51 +28,53 @@ class MomentCorrection:
         model: the controller's model (its residual is what is corrected).
         time_constant_periods: the estimate's low-pass, in control periods (30 = 1 s at 30 Hz):
             slow against the loop, so it acts as an integrator, and it averages the marker noise.
-        smoothing_periods: the shape's own low-pass before the residual is evaluated (the
-            muscle law is convex in the curvature, so a noisy shape biases the residual).
+        smoothing_periods: the shape's low-pass for the stillness test.
         still_rad: the arm counts as still when the rms change of the smoothed shape over
             ``window_periods`` periods is below this ...
-        steady_pa: ... and no pressure moved by more than this over the window (the
-            regulators lag the command by ~0.15 s: a fresh command is not yet in the muscles).
+        lag_periods: the regulators' lag in periods: the pressure in the muscles is taken as
+            the commands through that first-order lag (the residual is linear in P for a given
+            shape, so a command that jitters with the noise averages out).
     """
 
     def __init__(self, model: RodModel, *, time_constant_periods: float = 30.0,
                  smoothing_periods: float = 5.0, still_rad: float = 0.01,
-                 steady_pa: float = 1e3, window_periods: int = 10) -> None:
+                 lag_periods: float = 4.5, window_periods: int = 10) -> None:
         self.model = model
         self.bias_n_m = np.zeros(model.grid.n)
         self._gain = 1.0 / time_constant_periods
         self._smooth = 1.0 / smoothing_periods
         self._still_rad = still_rad
-        self._steady_pa = steady_pa
+        self._lag = 1.0 - np.exp(-1.0 / lag_periods)
+        self._applied = np.zeros(2)
         self._window = int(window_periods)
         self._theta: np.ndarray | None = None
-        self._past: list[tuple[np.ndarray, np.ndarray]] = []
+        self._past: list[np.ndarray] = []
         self.updates = 0
 
     def reset(self) -> None:
         self.bias_n_m[:] = 0.0
         self._theta, self._past, self.updates = None, [], 0
+        self._applied = np.zeros(2)
 
     def update(self, theta: np.ndarray, applied_pa: np.ndarray) -> bool:
-        """One period's shape (n,) and the pressures that acted during it (2,), Pa; returns
-        whether the estimate moved (the arm was still)."""
+        """One period's shape (n,) and the pressures commanded in the period before (2,), Pa;
+        returns whether the estimate moved (the arm was still)."""
         theta = np.asarray(theta, float)
         if self._theta is None:
             self._theta = theta.copy()
         else:
             self._theta += self._smooth * (theta - self._theta)
-        applied = np.asarray(applied_pa, float)
-        self._past.append((self._theta.copy(), applied.copy()))
+        self._applied += self._lag * (np.asarray(applied_pa, float) - self._applied)
+        self._past.append(self._theta.copy())
         if len(self._past) <= self._window:
             return False
-        self._past.pop(0)
-        shapes = np.array([s for s, _ in self._past])
-        pressures = np.array([p for _, p in self._past])
-        if (np.sqrt(np.mean((shapes[-1] - shapes[0]) ** 2)) > self._still_rad
-                or np.max(np.ptp(pressures, axis=0)) > self._steady_pa):
+        oldest = self._past.pop(0)
+        if np.sqrt(np.mean((self._theta - oldest) ** 2)) > self._still_rad:
             return False
-        residual = self.model.residual(self._theta, applied)
+        # The residual at the newest (noisy) shape, the one the QP evaluates l at: averaged by
+        # the low-pass it then carries the noise's own bias of l (the muscle law is convex),
+        # which the correction takes out with the model error.
+        residual = self.model.residual(theta, self._applied)
         self.bias_n_m += self._gain * (residual - self.bias_n_m)
         self.updates += 1
         return True

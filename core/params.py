@@ -390,7 +390,8 @@ class ControllerParams:
     max_pressure_pa: float = 30e3
     safe_pressure_pa: float = 0.0
     # Beyond the paper: estimate the model's moment error online while the arm holds and take
-    # it out of l (core/model_correction.py). Off by default: the paper's controller.
+    # it out of l (core/model_correction.py), with l evaluated at a 0.15 s low-pass of the shape
+    # unless model_shape_lowpass_s says otherwise. Off by default: the paper's controller.
     model_correction: bool = False
     # Low-pass time constant of the shape the model's l is evaluated at (core/controller.py);
     # e_theta always uses the newest estimate. 0 = the paper's form (l at the newest shape).
