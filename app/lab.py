@@ -294,6 +294,7 @@ class Lab:
             "stop_error": c.stop_error,
             "hold_s": self.hold_s if hold_s is None else hold_s,
             "rate_hz": c.rate_hz,
+            "model_correction": c.model_correction,
         }
 
     def frames_path(self, frames_dir: str | None) -> Path | None:

@@ -145,6 +145,7 @@ class ControllerSpec(_Strict):
                                       json_schema_extra=_RIG_PRESSURE)] | None = None
     stop_error: _range(0.0, 10.0, lo_open=True) | None = None
     hold_s: _range(0.0, 60.0) | None = None
+    model_correction: bool | None = None  # beyond the paper (core/model_correction.py)
 
 
 TimeoutS = Annotated[float, Field(allow_inf_nan=False, ge=0.001, le=3600.0,
@@ -340,6 +341,7 @@ class ControllerPublic(BaseModel):
     stop_error: float
     hold_s: float
     rate_hz: float
+    model_correction: bool = False
 
 
 class TrialCreated(BaseModel):
