@@ -25,7 +25,7 @@ import numpy as np
 from core.controller import QPController
 from core.estimation import StateEstimate, truth_estimate
 from core.kinematics import theta_at
-from core.loop import Target, target_from_pressures
+from core.loop import Target, target_from_markers, target_from_pressures
 from core.params import ControllerParams, RigParams
 from core.plant import PLANTS, Plant, make_plant, perturbed_rig
 from core.procedure import TrialProcedure
@@ -120,11 +120,20 @@ def perturb_rig(rig: RigParams, seed: int, relative_std: float) -> RigParams:
     return rig.replace(plant=plant)
 
 
-def plant_target(rig: RigParams, pressures_pa) -> Target:
+def plant_target(rig: RigParams, pressures_pa, plant: str = "chain") -> Target:
     """The shape the arm settles at under known pressures, as the paper recorded its targets:
-    the statics of the rig's plant (its [plant] section applied, no per-seed perturbation), so
-    a mis-specified model is not handed an unreachable target. The chain plant's equilibria are
-    exactly the statics' (tests/test_plant.py), so the statics gives it without simulating."""
+    the rig's plant ([plant] section applied, no per-seed perturbation), so a mis-specified
+    model is not handed an unreachable target. The chain plant's equilibria are exactly the
+    statics' (tests/test_plant.py), so the statics gives them without simulating; the Cosserat
+    rod's are its own (core.plant_elastica.settled_theta), a centimetre or two off the chain's."""
+    if plant == "elastica":
+        from core.plant_elastica import settled_theta
+
+        theta, grid = settled_theta(perturbed_rig(rig), pressures_pa)
+        target = target_from_markers(StaticsSolver(rig).model.grid, theta_at(grid, theta),
+                                     "pressure")
+        return dataclasses.replace(target, pressures_pa=(float(pressures_pa[0]),
+                                                         float(pressures_pa[1])))
     return target_from_pressures(StaticsSolver(perturbed_rig(rig)), pressures_pa)
 
 
@@ -225,7 +234,7 @@ def convergence_experiment(rig: RigParams, pressures_pa: list[float], trials: in
     out: dict[float, list[TrialResult]] = {}
     total, done = len(pressures_pa) * trials, 0
     for p in pressures_pa:
-        target = plant_target(rig, (p, 0.0))
+        target = plant_target(rig, (p, 0.0), spec.plant)
         out[p] = []
         for i in range(trials):
             out[p].append(run_trial(rig, target, dataclasses.replace(spec, seed=spec.seed + i),
@@ -239,7 +248,7 @@ def gain_sweep(rig: RigParams, lower_bounds: list[float], trials: int, spec: Tri
                pressure_pa: float = 20e3, progress: Progress = _noop
                ) -> dict[float, list[TrialResult]]:
     """Experiment 2: the same targets for each gain lower bound k_bar."""
-    target = plant_target(rig, (pressure_pa, 0.0))
+    target = plant_target(rig, (pressure_pa, 0.0), spec.plant)
     out: dict[float, list[TrialResult]] = {}
     total, done = len(lower_bounds) * trials, 0
     for kb in lower_bounds:
@@ -258,6 +267,6 @@ def replication(rig: RigParams, pressures_pa: list[float], spec: TrialSpec,
     """Experiment 3: one trial per known pressure; compare settled with known pressure."""
     out = []
     for i, p in enumerate(pressures_pa):
-        out.append(run_trial(rig, plant_target(rig, (p, 0.0)), spec))
+        out.append(run_trial(rig, plant_target(rig, (p, 0.0), spec.plant), spec))
         progress(i + 1, len(pressures_pa))
     return out

@@ -17,6 +17,7 @@ bends in that plane about PyElastica's z. Needs the optional extra ``.[elastica]
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -31,7 +32,7 @@ from core.models import muscle_shape_factor
 from core.params import RigParams
 from core.plant import RegulatorState, perturbed_rig
 
-__all__ = ["ElasticaPlant", "stable_time_step_s"]
+__all__ = ["ElasticaPlant", "settled_theta", "stable_time_step_s"]
 
 
 def stable_time_step_s(rig: RigParams, n_elements: int, safety: float = 0.5) -> float:
@@ -221,3 +222,15 @@ class ElasticaPlant:
     def settle(self, commanded_pressures_pa, duration_s: float = 10.0, dt: float = 0.02) -> None:
         for _ in range(int(round(duration_s / dt))):
             self.step(dt, commanded_pressures_pa)
+
+
+def settled_theta(rig: RigParams, pressures_pa, *, settle_s: float = 3.0,
+                  drag_factor: float = 3.0) -> tuple[np.ndarray, Grid]:
+    """The Cosserat rod's own equilibrium at fixed pressures: theta (n,) and its grid, after
+    ``settle_s`` simulated seconds from rest with the air drag raised ``drag_factor`` times
+    (the equilibrium does not depend on the damping; near-critical drag settles it sooner)."""
+    damped = rig.replace(plant=dataclasses.replace(
+        rig.plant, air_damping_n_s_m2=rig.plant.air_damping_n_s_m2 * drag_factor))
+    plant = ElasticaPlant(damped)
+    plant.settle(pressures_pa, duration_s=settle_s, dt=1 / 30)
+    return plant.theta, plant.grid

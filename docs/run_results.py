@@ -24,7 +24,7 @@ from app.cli import main as cli
 from app.cli_experiment import ProgressBar
 from app.cluster import Execution, add_arguments, execution_from_args, run_tasks
 from app.trial_tasks import TrialTask, run_task, task_label
-from core.experiments import TrialSpec, plant_target
+from core.experiments import TrialSpec, plant_target, run_trial
 from core.params import load_rig
 
 OUT = Path(__file__).resolve().parent / "results"
@@ -42,15 +42,17 @@ def _row(label: str, rs: list) -> str:
 
 
 def _table(cases: list, trials: int, execution: Execution, first: str) -> list[str]:
-    """One row per (label, rig, spec) case: ``trials`` seeds at each of PRESSURES_PA, all the
-    cases' trials run as one batch of tasks."""
+    """One row per (label, rig, spec[, controller]) case: ``trials`` seeds at each of
+    PRESSURES_PA, all the cases' trials run as one batch of tasks. Targets are the arm's own
+    shapes (core.experiments.plant_target) on the spec's plant."""
     tasks = []
-    for i, (label, rig, spec) in enumerate(cases):
+    for i, (label, rig, spec, *controller) in enumerate(cases):
         for p in PRESSURES_PA:
-            target = plant_target(rig, (p, 0.0))
+            target = plant_target(rig, (p, 0.0), spec.plant)
             for k in range(trials):
                 tasks.append(TrialTask((i, p), f"{label} P={p / 1e3:g} kPa", rig, target,
-                                       dataclasses.replace(spec, seed=spec.seed + k)))
+                                       dataclasses.replace(spec, seed=spec.seed + k),
+                                       *controller))
     outcome = run_tasks(run_task, tasks, execution, ProgressBar(first), task_label)
     if outcome.failures or outcome.interrupted:
         for f in outcome.failures:
@@ -59,7 +61,7 @@ def _table(cases: list, trials: int, execution: Execution, first: str) -> list[s
                          + (", interrupted" if outcome.interrupted else ""))
     lines = [f"| {first} | converged | time to 0.15 (s) | worst (s) | final error | "
              "overshoot (rad) |", "|---|---|---|---|---|---|"]
-    for i, (label, _rig, _spec) in enumerate(cases):
+    for i, (label, *_setup) in enumerate(cases):
         rs = [r for t, r in zip(tasks, outcome.results, strict=True) if t.group[0] == i]
         lines.append(_row(label, rs))
     return lines
@@ -91,12 +93,91 @@ def vision_vs_truth(trials: int, execution: Execution) -> list[str]:
     return _table(cases, trials, execution, "state")
 
 
+def _case_rig(rig, **plant):
+    return rig.replace(plant=dataclasses.replace(rig.plant, **plant))
+
+
+MODEL_ERRORS = ((0.75, 0.7), (0.75, 1.3), (1.25, 0.7), (1.25, 1.3))
+
+
+def model_error_goal(trials: int, execution: Execution, plant: str = "chain",
+                     duration_s: float = 15.0, corners=MODEL_ERRORS) -> list[str]:
+    """Issue 12's goal: 10/20/30 kPa with the plant's muscle force x0.75/x1.25 and E
+    x0.7/x1.3, no calibration, the paper's form against the model correction."""
+    rig = load_rig()
+    spec = TrialSpec(duration_s=duration_s, plant=plant, perturbation=0.0)
+    cases = []
+    for fs, es in corners:
+        arm = _case_rig(rig, muscle_force_scale=fs, youngs_modulus_scale=es)
+        for label, mc in (("paper (P form)", False), ("model correction", True)):
+            cases.append((f"{plant}, force × {fs}, E × {es}, {label}", arm, spec,
+                          dataclasses.replace(rig.controller, model_correction=mc)))
+    return _table(cases, trials, execution, "plant, model error, controller")
+
+
+def noise_mechanism(pressures_kpa=(5, 10, 15, 20, 25, 30), duration_s: float = 15.0
+                    ) -> list[str]:
+    """Why the pressure settles low at high targets: the exact model (no per-seed
+    perturbation), marker noise on and off, and the shape low-pass of l (the fix) on and off.
+    One trial per pressure (seed 0); settled P = mean command over the last second."""
+    rig = load_rig()
+    cases = [("no noise", 0.0, 0.0), ("noise 0.01 rad (the paper's form)", 0.01, 0.0),
+             ("noise 0.01 rad, l at a 0.15 s low-pass of the shape", 0.01, 0.15)]
+    lines = ["| case | " + " | ".join(f"{p:g} kPa: P, error" for p in pressures_kpa) + " |",
+             "|---|" + "---|" * len(pressures_kpa)]
+    for label, noise, tau in cases:
+        cfg = dataclasses.replace(rig.controller, model_shape_lowpass_s=tau)
+        cells = []
+        for p in pressures_kpa:
+            r = run_trial(rig, plant_target(rig, (p * 1e3, 0.0)),
+                          TrialSpec(duration_s=duration_s, noise_rad=noise, perturbation=0.0),
+                          cfg)
+            cells.append(f"{np.mean(r.command_pa[-30:, 0]) / 1e3:.2f}, "
+                         f"{np.mean(r.error[-30:]):.3f}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        print(lines[-1], flush=True)
+    return lines
+
+
+def damping_sensitivity(trials: int, execution: Execution) -> list[str]:
+    """The loop on the plant's old damping (joint 1e-3, drag 0.5) and on the default."""
+    rig = load_rig()
+    old = _case_rig(rig, joint_damping_n_m_s=1e-3, air_damping_n_s_m2=0.5)
+    cases = []
+    for label, r in (("joint 1e-2, drag 1.0 (default)", rig),
+                     ("joint 1e-3, drag 0.5 (old)", old)):
+        cases.append((f"{label}, 30 Hz", r, TrialSpec(duration_s=15.0)))
+        cases.append((f"{label}, 2 Hz", r, TrialSpec(rate_hz=2.0, duration_s=30.0)))
+    return _table(cases, trials, execution, "plant damping, loop")
+
+
+def elastica(duration_s: float, execution: Execution) -> None:
+    """The paper's experiments and the model-error goal on the Cosserat plant, sized for a
+    shared 2-core box: one trial per point, ``duration_s`` each, fewer points."""
+    out = OUT / "elastica"
+    out.mkdir(parents=True, exist_ok=True)
+    common = ["--plant", "elastica", "--duration-s", f"{duration_s:g}", "--out", str(out),
+              "--workers", "1"]
+    cli(["experiment", "convergence", "--trials", "1", *common])
+    text = ["## Model error, Cosserat plant",
+            *model_error_goal(1, execution, "elastica", duration_s, corners=((0.75, 0.7),))]
+    (out / "model_error.md").write_text("\n".join(text) + "\n")
+    cli(["experiment", "replication", "--pressures-kpa", "5", "15", "30", *common])
+    cli(["experiment", "gain-sweep", "--trials", "1", "--lower-bounds", "1e4", "1e6",
+         *common])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description="Reproduce docs/results.md")
     ap.add_argument("--quick", action="store_true", help="2-trial smoke run")
+    ap.add_argument("--elastica", action="store_true",
+                    help="the Cosserat plant's runs only (heavy: run it niced)")
     add_arguments(ap)
     args = ap.parse_args()
     execution = execution_from_args(args)
+    if args.elastica:
+        elastica(3.0 if args.quick else 8.0, Execution(workers=1))
+        return
     with contextlib.ExitStack() as stack:
         if execution.uses_dask and execution.scheduler is None:
             # One LocalCluster for every experiment and table, not one started per command.
@@ -120,7 +201,10 @@ def _run(trials: int, quick: bool, where: list[str], execution: Execution) -> No
     cli(["experiment", "convergence", "--trials", str(trials), "--rate-hz", "2",
          "--duration-s", "30", "--out", str(OUT / "rate_2hz"), *where])
     text = ["## Robustness", *robustness(1 if quick else 3, execution), "",
-            "## Vision vs truth", *vision_vs_truth(1 if quick else 2, execution)]
+            "## Vision vs truth", *vision_vs_truth(1 if quick else 2, execution), "",
+            "## Noise mechanism", *noise_mechanism(), "",
+            "## Model error, chain plant", *model_error_goal(1 if quick else 3, execution), "",
+            "## Damping", *damping_sensitivity(1 if quick else 3, execution)]
     (OUT / "robustness.md").write_text("\n".join(text) + "\n")
     print("\n".join(text))
 

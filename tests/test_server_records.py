@@ -155,8 +155,11 @@ def test_restart_after_a_kill_mid_trial_leaves_it_interrupted_with_its_samples(d
                 return False
         wait_for(up, 30.0, 0.1, "subprocess server")
         with httpx.Client(base_url=base, headers=AUTH, timeout=5) as http:
+            # A stop error no noisy estimate reaches: the trial must still be running at the
+            # kill (the twin now converges at 30 kPa in ~1 s of sim time).
             r = http.post("/api/trials", json={"name": "doomed", "timeout_s": 600,
-                                               "target": {"from_pressure_kpa": [30, 0]}})
+                                               "target": {"from_pressure_kpa": [30, 0]},
+                                               "controller": {"stop_error": 1e-6}})
             assert r.status_code == 201, r.text
             tid = r.json()["id"]
             wait_for(lambda: http.get(f"/api/trials/{tid}").json()["samples_count"] >= 10,
