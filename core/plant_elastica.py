@@ -94,8 +94,12 @@ class ElasticaPlant:
     """
 
     def __init__(self, rig: RigParams, n_elements: int | None = None, *,
-                 time_step_s: float | None = None, slack_muscles: bool = False) -> None:
+                 time_step_s: float | None = None, slack_muscles: bool = False,
+                 axial_stiffness_scale: float = 1.0) -> None:
         self.rig = rig
+        # > 1 stiffens shear and stretch (docs/model.md: how much of the gap to the
+        # inextensible statics is the rod's stretch); 1 = the rod's own E A, G A.
+        self.axial_stiffness_scale = float(axial_stiffness_scale)
         # False (default, as the chain plant): the law continues below zero past eps_max, the
         # chambers resisting over-contraction; True: the controller's clipped law (slack).
         self.slack_muscles = bool(slack_muscles)
@@ -146,6 +150,7 @@ class ElasticaPlant:
         ej = rod_p.bending_stiffness_n_m2
         rod.bend_matrix[0, 0, :] = ej
         rod.bend_matrix[1, 1, :] = ej
+        rod.shear_matrix *= self.axial_stiffness_scale
         sim = _Simulator()
         sim.append(rod)
         sim.constrain(rod).using(ea.OneEndFixedBC, constrained_position_idx=(0,),

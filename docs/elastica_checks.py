@@ -30,7 +30,7 @@ OUT = Path(__file__).resolve().parent / "results"
 
 
 def statics_table(elements: list[int], pressures_kpa: list[float], settle_s: float,
-                  drag_factor: float) -> list[dict]:
+                  drag_factor: float, axial_scale: float = 1.0) -> list[dict]:
     rig = load_rig()
     damped = rig.replace(plant=dataclasses.replace(
         rig.plant, air_damping_n_s_m2=rig.plant.air_damping_n_s_m2 * drag_factor))
@@ -39,14 +39,14 @@ def statics_table(elements: list[int], pressures_kpa: list[float], settle_s: flo
     for n in elements:
         for p_kpa in pressures_kpa:
             p = (p_kpa * 1e3, 0.0)
-            plant = ElasticaPlant(damped, n)
+            plant = ElasticaPlant(damped, n, axial_stiffness_scale=axial_scale)
             t0 = time.perf_counter()
             plant.settle(p, duration_s=settle_s, dt=1 / 30)
             wall = time.perf_counter() - t0
             tip, ref = plant.points_m[-1], exact.solve(p).tip_m
             before = plant.points_m[-1].copy()
             plant.settle(p, duration_s=0.2, dt=1 / 30)
-            row = {"elements": n, "pressure_kpa": p_kpa,
+            row = {"elements": n, "pressure_kpa": p_kpa, "axial_stiffness_scale": axial_scale,
                    "tip_gap_mm": float(np.linalg.norm(tip - ref) * 1e3),
                    "tip_m": tip.round(5).tolist(), "exact_tip_m": ref.round(5).tolist(),
                    "still_moving_mm_per_s": float(np.linalg.norm(plant.points_m[-1] - before)
@@ -91,12 +91,16 @@ if __name__ == "__main__":
     ap.add_argument("--elements", type=int, nargs="+", default=[30, 50, 100])
     ap.add_argument("--pressures-kpa", type=float, nargs="+", default=[5, 10, 20, 30])
     ap.add_argument("--settle-s", type=float, default=3.0)
-    ap.add_argument("--drag-factor", type=float, default=5.0)
+    ap.add_argument("--drag-factor", type=float, default=3.0)
+    ap.add_argument("--axial-scale", type=float, default=1.0,
+                    help="stiffen shear and stretch this many times (isolates the stretch)")
     args = ap.parse_args()
     OUT.mkdir(exist_ok=True)
     if args.what == "statics":
-        out = statics_table(args.elements, args.pressures_kpa, args.settle_s, args.drag_factor)
+        out = statics_table(args.elements, args.pressures_kpa, args.settle_s, args.drag_factor,
+                            args.axial_scale)
     else:
         out = step_table(args.elements[0])
-    (OUT / f"elastica_{args.what}_{'_'.join(map(str, args.elements))}.json").write_text(
+    tag = "" if args.axial_scale == 1.0 else f"_axial{args.axial_scale:g}"
+    (OUT / f"elastica_{args.what}_{'_'.join(map(str, args.elements))}{tag}.json").write_text(
         json.dumps(out, indent=2))
