@@ -111,14 +111,23 @@ def _load(args: argparse.Namespace) -> RigParams:
     return rig
 
 
-def _run_info(args: argparse.Namespace, outcome: Outcome, wall_s: float) -> dict:
-    """What every output file says about how it was made: the plant, the switch, and the
-    run's wall-clock seconds per simulated second (lock-step: the plant's speed, not real
-    time; over all workers together when the run was spread)."""
+def _run_info(args: argparse.Namespace) -> dict:
+    """What every output file says about how it was made: the plant and the switch."""
+    return {"plant": args.plant, "model_correction": bool(args.model_correction)}
+
+
+def _report_cost(out: Path, stem: str, args: argparse.Namespace, outcome: Outcome,
+                 wall_s: float) -> None:
+    """The run's wall-clock seconds per simulated second (lock-step: the plant's speed, not
+    real time; over all workers together when the run was spread), printed and written to
+    ``<stem>.cost.json`` beside the results, which stay the same bit for bit on any run."""
     done = [r for r in outcome.results if r is not None]
     sim_s = sum(float(r.t_s[-1]) + 1.0 / args.rate_hz for r in done)
-    return {"plant": args.plant, "model_correction": bool(args.model_correction),
+    cost = {"plant": args.plant, "wall_s": round(wall_s, 3), "simulated_s": round(sim_s, 3),
             "wall_s_per_sim_s": round(wall_s / sim_s, 4) if sim_s else None}
+    (out / f"{stem}.cost.json").write_text(json.dumps(cost, indent=2))
+    print(f"{args.plant} plant: {cost['wall_s_per_sim_s']} wall s per simulated s "
+          f"({cost['wall_s']} s for {cost['simulated_s']} simulated s)")
 
 
 def _check_pressures(rig, values_kpa) -> list[float]:
@@ -281,7 +290,7 @@ def run_convergence(args: argparse.Namespace) -> int:
                                                                          seed=pspec.seed + k)))
     t0 = time.perf_counter()
     outcome = _execute(args, tasks, "convergence")
-    info = _run_info(args, outcome, time.perf_counter() - t0)
+    wall_s, info = time.perf_counter() - t0, _run_info(args)
     groups = _regroup(tasks, outcome, len(pts.points), pressures)
     bodies, rows = [], {}
     for point, results in zip(pts.points, groups, strict=True):
@@ -303,6 +312,7 @@ def run_convergence(args: argparse.Namespace) -> int:
                                        "stop_error": rig.controller.stop_error, **info})
     code = _finish(payload, outcome, tasks)
     _write(out, "convergence", payload, _stats_table("P (kPa)", rows, pts.names), pictures)
+    _report_cost(out, "convergence", args, outcome, wall_s)
     return code
 
 
@@ -327,7 +337,7 @@ def run_gain_sweep(args: argparse.Namespace) -> int:
                                        cfg))
     t0 = time.perf_counter()
     outcome = _execute(args, tasks, "gain-sweep")
-    info = _run_info(args, outcome, time.perf_counter() - t0)
+    wall_s, info = time.perf_counter() - t0, _run_info(args)
     groups = _regroup(tasks, outcome, len(pts.points), list(args.lower_bounds))
     bodies, rows = [], {}
     for point, results in zip(pts.points, groups, strict=True):
@@ -349,6 +359,7 @@ def run_gain_sweep(args: argparse.Namespace) -> int:
                                        "rate_hz": args.rate_hz, **info})
     code = _finish(payload, outcome, tasks)
     _write(out, "gain_sweep", payload, _stats_table("k̄", rows, pts.names), pictures)
+    _report_cost(out, "gain_sweep", args, outcome, wall_s)
     return code
 
 
@@ -364,7 +375,7 @@ def run_replication(args: argparse.Namespace) -> int:
                                    prig, plant_target(prig, (p, 0.0), pspec.plant), pspec))
     t0 = time.perf_counter()
     outcome = _execute(args, tasks, "replication")
-    info = _run_info(args, outcome, time.perf_counter() - t0)
+    wall_s, info = time.perf_counter() - t0, _run_info(args)
     groups = _regroup(tasks, outcome, len(pts.points), pressures)
     head = "".join(f"| {a} " for a in pts.names)
     lines = [f"{head}| target P (kPa) | settled P (kPa) | ΔP (kPa) | final error | converged |",
@@ -393,4 +404,5 @@ def run_replication(args: argparse.Namespace) -> int:
                                        **info})
     code = _finish(payload, outcome, tasks)
     _write(out, "replication", payload, lines, pictures)
+    _report_cost(out, "replication", args, outcome, wall_s)
     return code

@@ -85,9 +85,10 @@ def test_cli_runs_an_experiment_on_the_cosserat_plant(tmp_path):
     from app.cli import main
 
     rc = main(["experiment", "replication", "--plant", "elastica", "--pressures-kpa", "5",
-               "--duration-s", "0.3", "--out", str(tmp_path)])
+               "--duration-s", "0.3", "--workers", "1", "--out", str(tmp_path)])
     assert rc == 0
     data = json.loads((tmp_path / "replication.json").read_text())
     assert data["plant"] == "elastica" and data["model_correction"] is False
-    assert data["wall_s_per_sim_s"] > 0
+    cost = json.loads((tmp_path / "replication.cost.json").read_text())
+    assert cost["plant"] == "elastica" and cost["wall_s_per_sim_s"] > 0
     assert set(data["trials"][0]) >= {"settled_pressure_kpa", "converged", "final_error"}
