@@ -6,9 +6,9 @@ said): switch a suspect off and on and see the result move.
 
 ``noise``: 20 and 30 kPa targets, 12 s, marker noise 0.01 rad; the QP's model l (l0, B) built
 from the noisy shape (the paper's loop) or from the noise-free one with e_theta still noisy, the
-reverse, and both through a 0.2-per-period low-pass. ``gain``: the 20 kPa target at k_bar =
-1e4 ... 1e6, seeds 0-2: as run, without the per-seed 5 % plant perturbation, without noise too,
-and at 2 Hz.
+reverse, both through a 0.2-per-period low-pass, and the gains held at k_bar. ``gain``: the
+20 kPa target at k_bar = 1e4 ... 1e6, seeds 0-2: as run, without the per-seed 5 % plant
+perturbation, without noise too, and at 2 Hz.
 """
 
 from __future__ import annotations
@@ -28,7 +28,10 @@ from core.plant import Plant
 
 def _noise_trial(rig, pressure_pa: float, mode: str, duration_s: float = 12.0):
     target = plant_target(rig, (pressure_pa, 0.0))
-    ctrl, plant, rng = QPController(rig), Plant(rig), np.random.default_rng(0)
+    config = rig.controller
+    if mode == "gains held at k_bar":
+        config = dataclasses.replace(config, gain_upper_ratio=1.000001)
+    ctrl, plant, rng = QPController(rig, config), Plant(rig), np.random.default_rng(0)
     model_input = ctrl.model.actual_input
     dt, cmds, errs, smooth = 1 / 30, [], [], None
     for k in range(int(duration_s * 30)):
@@ -55,7 +58,8 @@ def noise() -> None:
     rig = load_rig()
     print("| case | 20 kPa: settled P, error | 30 kPa: settled P, error |\n|---|---|---|")
     for mode in ("the paper's loop", "l from the noise-free shape",
-                 "e from the noise-free shape", "both through a low-pass"):
+                 "e from the noise-free shape", "both through a low-pass",
+                 "gains held at k_bar"):
         cells = [_noise_trial(rig, p, mode) for p in (20e3, 30e3)]
         print(f"| {mode} | " + " | ".join(f"{p:.2f} kPa, {e:.3f}" for p, e in cells) + " |",
               flush=True)
