@@ -23,8 +23,11 @@ def server(tmp_path_factory):
         srv.wait_healthy()
         ids = []
         for name, p1 in (("near", 6.0), ("far-a", 12.0), ("far-b", 12.0)):
+            # A stop error no noisy estimate reaches: each trial runs its full 2 s (the twin
+            # converges at 6 kPa within that since the plant's BDF2 stepping, issue 12).
             ids.append(srv.request("POST", "/api/trials", {
                 "name": name, "target": {"from_pressure_kpa": [p1, 0]}, "timeout_s": 2.0,
+                "controller": {"stop_error": 1e-6},
                 "tags": ["playback"], "note": f"{name} target"})["id"])
             deadline = time.monotonic() + 30
             while srv.request("GET", f"/api/trials/{ids[-1]}")["status"] == "running":
