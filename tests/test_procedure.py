@@ -74,13 +74,16 @@ def test_same_trial_same_outcome_through_experiments_and_server(tmp_path, rig):
     is the rig file's, and its noise stream has been drawn from while it idled before the
     trial); the server's loop steps the plant before it observes, so its times run one
     period behind the experiments' at most."""
-    target = plant_target(rig, (20e3, 0.0))
+    # 30 kPa: its error stays below 0.12 once under 0.15. At 20 kPa the less damped BDF2 plant
+    # (issue 12) swings back to 0.146-0.188 after first crossing 0.15, so the one-period shift
+    # between the two paths moved the start of the hold by several periods.
+    target = plant_target(rig, (30e3, 0.0))
     spec = TrialSpec(duration_s=10.0, noise_rad=0.0, perturbation=0.0, hold_s=0.5, seed=3)
     res = run_trial(rig, target, spec)
     assert res.converged
     with LiveServer(tmp_path, state_source="truth", truth_noise_rad=0.0, seed=3,
                     sim_speed=8.0, hold_s=0.5) as srv:
-        tid = srv.start_trial(target={"from_pressure_kpa": [20.0, 0.0]}, timeout_s=10.0)
+        tid = srv.start_trial(target={"from_pressure_kpa": [30.0, 0.0]}, timeout_s=10.0)
         row = srv.wait_trial_end(tid, 30.0)
     assert row["status"] == "converged"
     assert row["time_to_converge_s"] == pytest.approx(res.time_to_converge_s, abs=DT + 1e-6)
