@@ -9,10 +9,18 @@ from __future__ import annotations
 import argparse
 import sys
 
-from app import cli_board, cli_calibrate, cli_experiment, cli_serve, cli_shape, cli_vision
+from app import (
+    cli_board,
+    cli_calibrate,
+    cli_experiment,
+    cli_serve,
+    cli_shape,
+    cli_twin,
+    cli_vision,
+)
 from core.params import RigError
 
-GROUPS = (cli_shape, cli_experiment, cli_vision, cli_board, cli_calibrate, cli_serve)
+GROUPS = (cli_shape, cli_experiment, cli_vision, cli_board, cli_calibrate, cli_serve, cli_twin)
 
 
 class CliError(Exception):

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from core.devices.base import BoardFault
-from core.devices.emulator import BoardEmulator, EmulatorConfig, PtyBoardEmulator
+from core.devices.emulator import BoardEmulator, PtyBoardEmulator, emulator_config
 from core.devices.serial_board import SerialBoard
 from core.devices.sim_board import channel_limits_pa
 from core.params import RigParams, load_rig, rig_from_dict
@@ -75,25 +75,6 @@ def _serial_rig(path: str | None, port: str = "") -> RigParams:
 
 
 # -- emulate ------------------------------------------------------------------------------------
-
-def emulator_config(rig: RigParams, miscalibrated: bool = False, seed: int = 0) -> EmulatorConfig:
-    """The emulated hardware for a rig: its regulator dynamics and, unless ``miscalibrated``,
-    regulators that behave exactly as the rig's calibration says."""
-    b = rig.board
-    zero = tuple(b.pwm_zero)
-    per_kpa = tuple(v * 1e3 for v in b.pwm_per_pa)
-    if miscalibrated:
-        zero = (zero[0] + 6.0, zero[1] + 9.0)
-        per_kpa = (per_kpa[0] * 0.9, per_kpa[1] * 0.85)
-    return EmulatorConfig(
-        true_pwm_zero=zero,  # type: ignore[arg-type]
-        true_pwm_per_kpa=per_kpa,  # type: ignore[arg-type]
-        true_monitor_kpa_per_count=tuple(v / 1e3 for v in b.monitor_pa_per_count),  # type: ignore[arg-type]
-        time_constant_s=rig.regulator.time_constant_s,
-        slew_rate_kpa_s=rig.regulator.slew_rate_pa_s / 1e3,
-        seed=seed,
-    )
-
 
 def run_emulate(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig) if args.rig else load_rig()

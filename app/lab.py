@@ -62,6 +62,7 @@ class Lab:
         self.recorder: Recorder | None = None
         self.viz: Any = None
         self.frames: Any = None  # app.frames.FrameStore, when frames are recorded
+        self.twin: Any = None  # app.twin_supervisor.TwinSupervisor on a sim rig with a twin
         self.rig_config_id: int | None = None
         self.interrupted_at_start = 0
         self.replay_dir = settings.data_dir / "replays"
@@ -97,7 +98,7 @@ class Lab:
         self.hub.attach(loop)
         self.recorder = Recorder(self.engine, s.flush_s)
         self.recorder.start()
-        self.rig = build_rig(self.rig_params, s.seed)
+        self.rig = self._build_rig()
         estimator = None
         if s.state_source == "vision":
             from core.vision.estimator import MarkerEstimator
@@ -118,6 +119,9 @@ class Lab:
                                      max_bytes=int(s.frames_max_mb * (1 << 20)))
             self.frames.attach(self.runner, self.recorder)
             self.frames.start()
+        if self.twin is not None:
+            self.runner.health_checks.append(self.twin.fault)
+            self.runner.fault_context = self.twin.explain
         if s.viser:
             from app.viz import SceneView
 
@@ -139,6 +143,8 @@ class Lab:
             self.recorder.stop()
         if self.rig is not None:
             self.rig.close()
+        if self.twin is not None:
+            self.twin.stop()
         if self.engine is not None:
             self.engine.dispose()
         self._release_lock()
@@ -147,6 +153,22 @@ class Lab:
         if self.instance_lock is not None:
             self.instance_lock.release()
             self.instance_lock = None
+
+    def _build_rig(self) -> Rig:
+        """The rig file's rig; on a sim rig with ``settings.twin`` the twin as a child process
+        reached like hardware (app/twin_supervisor.py)."""
+        if self.rig_params.kind != "sim" or not self.settings.twin:
+            return build_rig(self.rig_params, self.settings.seed)
+        from app.twin_supervisor import TwinSupervisor
+        from core.rig import build_twin_rig
+
+        self.twin = TwinSupervisor(self.rig_params, self.settings.seed)
+        endpoints = self.twin.start()
+        try:
+            return build_twin_rig(self.rig_params, endpoints)
+        except Exception:
+            self.twin.stop()
+            raise
 
     def apply_rig(self, rig_params: RigParams) -> None:
         """Swap the model the controller, the statics and the estimator use (a calibration);

@@ -93,7 +93,7 @@ class LoopRunner:
                  state_source: str = "vision", truth_noise_rad: float = 0.0,
                  sim_speed: float = 1.0, camera_silence_s: float = 0.5,
                  estimate_grace_periods: int = 2, hold_s: float = 0.5, seed: int = 0) -> None:
-        if state_source == "truth" and not rig.simulated:
+        if state_source == "truth" and not rig.has_truth:
             raise ValueError("state_source 'truth' needs the sim rig")
         if state_source == "vision" and estimator is None:
             raise ValueError("state_source 'vision' needs an estimator")
@@ -139,6 +139,11 @@ class LoopRunner:
         self.period_listeners: list[Callable[[dict], None]] = []
         self.trial_end_listeners: list[Callable[[int, str], None]] = []
         self.last_end_reason: str | None = None
+        # Device health outside the drivers (the twin process): each returns a fault reason or
+        # None, checked every period. ``fault_context`` names a cause behind a device fault
+        # (e.g. "digital twin died ...") for the fault's reason.
+        self.health_checks: list[Callable[[], str | None]] = []
+        self.fault_context: Callable[[], str | None] | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -354,6 +359,12 @@ class LoopRunner:
         timer.restart()
         if self.step_hook is not None:
             self.step_hook()
+        if self.state in (IDLE, RUNNING):
+            for check in self.health_checks:
+                reason = check()
+                if reason is not None:
+                    self._enter_fault(reason)
+                    break
         try:
             estimate = self._observe(timer)
         except CameraFault as exc:
@@ -528,6 +539,14 @@ class LoopRunner:
             log.exception("vent on fault failed")
         if self.state in (FAULT, ESTOP):
             return
+        if self.fault_context is not None:
+            try:
+                cause = self.fault_context()
+            except Exception:  # noqa: BLE001 - the fault stands without its context
+                log.exception("fault context failed")
+                cause = None
+            if cause and cause not in reason:
+                reason = f"{cause}: {reason}"
         log.warning("fault: %s", reason)
         self.state = FAULT
         self.fault = {"reason": reason, "at": wire.now_iso()}

@@ -60,7 +60,11 @@ class Settings(BaseSettings):
     state_source: Literal["vision", "truth"] = "vision"
     truth_noise_rad: float = Field(0.005, ge=0.0, le=0.5)
     seed: int = 0
-    # Sim rig only: sim seconds per wall second (the loop paces itself by wall clock).
+    # Sim rig only: run the digital twin as its own process (``softarm twin``), reached through
+    # SerialBoard on a pty and the shared-memory camera exactly like hardware. False: the
+    # in-process, lock-step sim (fast tests, fault injection on SimBoard / SimCamera).
+    twin: bool = True
+    # In-process sim only: sim seconds per wall second (the loop paces itself by wall clock).
     sim_speed: float = Field(1.0, gt=0.0, le=50.0)
     # Safety timings.
     camera_silence_s: float = Field(0.5, gt=0.0, le=10.0)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -18,7 +19,7 @@ from core.kinematics import Grid, make_grid
 from core.params import RigParams
 from core.plant import Plant
 
-__all__ = ["Rig", "build_rig", "build_sim_rig", "build_hardware_rig"]
+__all__ = ["Rig", "build_rig", "build_sim_rig", "build_twin_rig", "build_hardware_rig"]
 
 
 @dataclass
@@ -30,6 +31,10 @@ class Rig:
     camera: Camera
     board: PressureBoard
     plant: Plant | None = None
+    # The twin process's side channel (core.devices.shm_camera.ShmTruthReader) and the grid
+    # its true shape lives on: the true shape without an in-process plant.
+    truth: Any = None
+    truth_grid: Grid | None = None
 
     @property
     def kind(self) -> str:
@@ -37,7 +42,13 @@ class Rig:
 
     @property
     def simulated(self) -> bool:
+        """In-process, lock-step sim: the loop lets its time pass (``advance``)."""
         return self.plant is not None
+
+    @property
+    def has_truth(self) -> bool:
+        """The true shape can be read (the in-process sim, or the twin's side channel)."""
+        return self.plant is not None or self.truth is not None
 
     def advance(self, dt: float) -> None:
         """Let ``dt`` seconds pass: the sim plant is stepped toward the board's setpoints."""
@@ -48,17 +59,28 @@ class Rig:
     @property
     def plant_grid(self) -> Grid:
         """The grid the true shape lives on (the plant's; the model's when there is none)."""
-        return self.plant.grid if self.plant is not None else self.grid
+        if self.plant is not None:
+            return self.plant.grid
+        return self.truth_grid if self.truth_grid is not None else self.grid
 
     def true_theta(self) -> tuple[np.ndarray, float] | None:
-        """The plant's true shape and time (sim only; for ``--state truth`` and tests)."""
+        """The plant's true shape and time (sim only; for ``--state truth`` and tests). From
+        the twin: the plant time on the shared monotonic clock, the frames' clock."""
         if self.plant is None:
-            return None
+            if self.truth is None:
+                return None
+            sample = self.truth.read()
+            if sample is None:
+                return None
+            theta, _plant_t, _rtf, _commands, stamp = sample
+            return theta, stamp
         with self._lock:
             return self.plant.theta.copy(), self.plant.time_s
 
     def close(self) -> None:
-        for device in (self.board, self.camera):
+        for device in (self.board, self.camera, self.truth):
+            if device is None:
+                continue
             try:
                 device.close()
             except Exception:  # noqa: BLE001 - closing must reach every device
@@ -88,6 +110,30 @@ def build_sim_rig(params: RigParams, seed: int = 0) -> Rig:
     rig = Rig(params, make_grid(params), camera, board, plant)
     rig_holder["rig"] = rig
     return rig
+
+
+def build_twin_rig(params: RigParams, endpoints: Any) -> Rig:
+    """The sim rig reached as hardware: ``SerialBoard`` on the twin's pty, ``ShmCamera`` on
+    its frames, the true shape from its side channel (``endpoints``: core.twin.TwinEndpoints).
+    The twin's plant runs in its own process on its own clock: the rig is not ``simulated``."""
+    from core.devices.serial_board import SerialBoard
+    from core.devices.shm_camera import ShmCamera, ShmTruthReader
+    from core.devices.sim_board import channel_limits_pa
+
+    camera = ShmCamera(endpoints.camera)
+    try:
+        truth = ShmTruthReader(endpoints.truth)
+        try:
+            board = SerialBoard.open(endpoints.board_port, params.board,
+                                     channel_limits_pa(params))
+        except Exception:
+            truth.close()
+            raise
+    except Exception:
+        camera.close()
+        raise
+    return Rig(params, make_grid(params), camera, board, None, truth=truth,
+               truth_grid=Plant(params).grid)
 
 
 def build_hardware_rig(params: RigParams) -> Rig:

@@ -41,8 +41,11 @@ def wait_for(predicate, timeout_s: float = 20.0, interval_s: float = 0.02, what:
 
 class LiveServer:
     def __init__(self, tmp_path: Path, **overrides: Any) -> None:
+        # The in-process, lock-step sim by default (fast, and faults can be injected into its
+        # SimBoard and SimCamera); tests of the twin process pass twin=True.
         defaults: dict[str, Any] = dict(db=tmp_path / "lab.db", token=TOKEN, viser=False,
-                                        state_source="truth", sim_speed=3.0, flush_s=0.2)
+                                        state_source="truth", sim_speed=3.0, flush_s=0.2,
+                                        twin=False)
         defaults.update(overrides)
         self.settings = Settings(**defaults)
         self.app = create_app(self.settings)

@@ -25,12 +25,14 @@ import tty
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
 from core.devices import protocol as proto
 
-__all__ = ["EmulatorConfig", "BoardEmulator", "PtyBoardEmulator"]
+__all__ = ["EmulatorConfig", "RegulatorLink", "BoardEmulator", "PtyBoardEmulator",
+           "emulator_config"]
 
 # Compile-time limits of the firmware (the sketch has the same constants).
 HARD_MAX_KPA = 100.0
@@ -54,6 +56,34 @@ class EmulatorConfig:
     monitor_noise_counts: float = 0.3
     boot_delay_s: float = 0.0
     seed: int = 0
+
+
+class RegulatorLink(Protocol):
+    """Regulators outside the emulator (the digital twin's plant, core/twin.py): the board's
+    PWM sets what they are told, their pressures feed its monitor ADC. Pa, shape (2,)."""
+
+    def command_pa(self, pressures_pa: tuple[float, float]) -> None: ...
+
+    def pressures_pa(self) -> tuple[float, float]: ...
+
+
+def emulator_config(rig, miscalibrated: bool = False, seed: int = 0) -> EmulatorConfig:
+    """The emulated hardware for a rig (core.params.RigParams): its regulator dynamics and,
+    unless ``miscalibrated``, regulators that behave exactly as the rig's calibration says."""
+    b = rig.board
+    zero = tuple(b.pwm_zero)
+    per_kpa = tuple(v * 1e3 for v in b.pwm_per_pa)
+    if miscalibrated:
+        zero = (zero[0] + 6.0, zero[1] + 9.0)
+        per_kpa = (per_kpa[0] * 0.9, per_kpa[1] * 0.85)
+    return EmulatorConfig(
+        true_pwm_zero=zero,  # type: ignore[arg-type]
+        true_pwm_per_kpa=per_kpa,  # type: ignore[arg-type]
+        true_monitor_kpa_per_count=tuple(v / 1e3 for v in b.monitor_pa_per_count),  # type: ignore[arg-type]
+        time_constant_s=rig.regulator.time_constant_s,
+        slew_rate_kpa_s=rig.regulator.slew_rate_pa_s / 1e3,
+        seed=seed,
+    )
 
 
 @dataclass
@@ -82,6 +112,8 @@ class BoardEmulator:
     would send. States: VENTED (boot), ARMED, FAULT (latched until ARM)."""
 
     config: EmulatorConfig = field(default_factory=EmulatorConfig)
+    # Set on the digital twin: the plant's regulators stand in for the emulated ones.
+    regulators: RegulatorLink | None = None
 
     def __post_init__(self) -> None:
         self.channels = [_Channel(), _Channel()]
@@ -119,10 +151,17 @@ class BoardEmulator:
         dt = max(0.0, now_s - self._last_tick_s)
         self._last_tick_s = now_s
         cfg = self.config
+        targets_kpa = [min(max(0.0, (ch.pwm - cfg.true_pwm_zero[i]) / cfg.true_pwm_per_kpa[i]),
+                           cfg.supply_kpa) for i, ch in enumerate(self.channels)]
+        outside = None
+        if self.regulators is not None:
+            self.regulators.command_pa((targets_kpa[0] * 1e3, targets_kpa[1] * 1e3))
+            outside = self.regulators.pressures_pa()
         for i, ch in enumerate(self.channels):
-            target = max(0.0, (ch.pwm - cfg.true_pwm_zero[i]) / cfg.true_pwm_per_kpa[i])
-            target = min(target, cfg.supply_kpa)
-            if dt > 0:
+            target = targets_kpa[i]
+            if outside is not None:
+                ch.true_kpa = max(0.0, float(outside[i]) / 1e3)
+            elif dt > 0:
                 step = (target - ch.true_kpa) * (1.0 - math.exp(-dt / cfg.time_constant_s))
                 limit = cfg.slew_rate_kpa_s * dt
                 ch.true_kpa += max(-limit, min(limit, step))
