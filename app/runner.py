@@ -132,6 +132,10 @@ class LoopRunner:
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self._estop_flag = threading.Event()
+        # The e-stop's own thread to the board, so that stopping never waits on the loop.
+        self._vent_wanted = threading.Event()
+        self._vented = threading.Event()
+        self._venter: threading.Thread | None = None
         self._thread: threading.Thread | None = None
         self._t0_wall = time.monotonic()
         # Test hook: called inside the guarded period (raise to simulate a bug in the step).
@@ -148,6 +152,9 @@ class LoopRunner:
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
         self.rig.board.arm()
+        self._venter = threading.Thread(target=self._vent_worker, name="softarm-vent",
+                                        daemon=True)
+        self._venter.start()
         self._thread = threading.Thread(target=self._run, name="softarm-loop", daemon=True)
         self._thread.start()
 
@@ -170,13 +177,22 @@ class LoopRunner:
         self._commands.put((fn, fut))
         return fut.result(timeout=timeout_s)
 
-    def estop(self, reason: str = "e-stop") -> None:
-        """Vent now, from the caller's thread; the loop then records the e-stop."""
+    def estop(self, reason: str = "e-stop", wait_s: float = 0.05) -> None:
+        """Vent now, without waiting on the loop: the flag stops the loop's commands at once
+        and the vent thread sends the vent (a serial board may be mid-exchange with the loop;
+        the caller, perhaps the event loop, waits at most ``wait_s`` for the vent to go out).
+        The loop then records the e-stop and vents again."""
         self._estop_flag.set()
-        try:
-            self.rig.board.vent()
-        except Exception:  # noqa: BLE001 - venting is best effort; the loop vents again
-            log.exception("vent on e-stop failed")
+        venter = self._venter
+        if venter is not None and venter.is_alive():
+            self._vented.clear()
+            self._vent_wanted.set()
+            self._vented.wait(wait_s)
+        else:
+            try:
+                self.rig.board.vent()
+            except Exception:  # noqa: BLE001 - venting is best effort; the loop vents again
+                log.exception("vent on e-stop failed")
         if self.alive:
             self._commands.put((lambda: self._enter_estop(reason), None))
         else:
@@ -284,6 +300,17 @@ class LoopRunner:
             if self.trial is not None:
                 self._end_trial("aborted", "server stopped")
             self._fail_pending()
+
+    def _vent_worker(self) -> None:
+        while not self._stop.is_set():
+            if not self._vent_wanted.wait(0.5):
+                continue
+            self._vent_wanted.clear()
+            try:
+                self.rig.board.vent()
+            except Exception:  # noqa: BLE001 - venting is best effort; the loop vents again
+                log.exception("vent on e-stop failed")
+            self._vented.set()
 
     def _run_commands(self) -> None:
         while True:

@@ -1,11 +1,13 @@
 """Fan-out of the loop's snapshots and events to websocket clients, never blocking the loop.
 
-The loop thread calls ``publish_snapshot`` / ``publish_event``: each stores its message and, when
-an asyncio loop is attached, schedules one wake-up on it (``call_soon_threadsafe`` only writes to
-a self-pipe, it never waits). The wake-up, on the event loop, encodes each message once and hands
-it to every client: snapshots into a small deque that keeps the newest (a slow client loses old
-snapshots, nobody waits for it), events into an unbounded list (never dropped). One sequence
-counter numbers both, so a client can order what it gets.
+The loop thread calls ``publish_snapshot`` / ``publish_event``: each stores its message and,
+when an asyncio loop is attached, schedules one wake-up on it (``call_soon_threadsafe`` only
+writes to a self-pipe, it never waits), so no JSON is encoded on the loop thread. The wake-up,
+on the event loop, encodes each message once and hands the same text to every client (and
+``latest_json`` serves that text to ``GET /api/state``, so 50 reads a second do not encode it 50
+times): snapshots into a small deque that keeps the newest (a slow client loses old snapshots,
+nobody waits for it), events into an unbounded list (never dropped). One sequence counter
+numbers both, so a client can order what it gets.
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ class TelemetryHub:
         self._lock = threading.Lock()
         self._seq = 0
         self._latest: dict[str, Any] | None = None
+        self._latest_text: tuple[int, str] | None = None  # (seq, JSON) of a snapshot
         self._pending_snapshot: dict[str, Any] | None = None
         self._pending_events: list[dict[str, Any]] = []
         self._wake_scheduled = False
@@ -94,6 +97,20 @@ class TelemetryHub:
     def latest(self) -> dict[str, Any] | None:
         return self._latest
 
+    def latest_json(self) -> str | None:
+        """The latest snapshot as JSON text, encoded once per snapshot whoever asks first."""
+        with self._lock:
+            snap, cached = self._latest, self._latest_text
+        if snap is None:
+            return None
+        if cached is not None and cached[0] == snap["seq"]:
+            return cached[1]
+        text = json.dumps(snap)
+        with self._lock:
+            if self._latest is snap:
+                self._latest_text = (snap["seq"], text)
+        return text
+
     def _schedule(self) -> None:
         loop = self._loop
         if loop is None:
@@ -118,7 +135,14 @@ class TelemetryHub:
             events, self._pending_events = self._pending_events, []
             snap, self._pending_snapshot = self._pending_snapshot, None
         encoded_events = [(e["seq"], json.dumps(e)) for e in events]
-        encoded_snap = (snap["seq"], json.dumps(snap)) if snap is not None else None
+        encoded_snap = None
+        if snap is not None:
+            cached = self._latest_text
+            encoded_snap = cached if cached is not None and cached[0] == snap["seq"] \
+                else (snap["seq"], json.dumps(snap))
+            with self._lock:
+                if self._latest is snap:
+                    self._latest_text = encoded_snap
         for sub in list(self._subscribers):
             fresh = [e for e in encoded_events if e[0] > sub.joined_seq]
             if fresh:

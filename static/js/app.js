@@ -80,8 +80,11 @@ function setStatusBar(s) {
   pill.dataset.state = s.state;
   pill.textContent = String(s.state).toUpperCase();
   const loop = s.loop || {};
-  $("#sb-loop").textContent = `${num(loop.rate_hz, 1)} Hz${loop.missed ? ` · ${loop.missed} missed` : ""}`;
-  $("#sb-loop").classList.toggle("warn", !!loop.missed);
+  // The loop's health now: missed periods over the last minute; the total since start on hover.
+  const recent = loop.missed_last_minute ?? loop.missed;
+  $("#sb-loop").textContent = `${num(loop.rate_hz, 1)} Hz${recent ? ` · ${recent} missed/min` : ""}`;
+  $("#sb-loop").title = `missed periods: ${recent ?? 0} in the last minute, ${loop.missed ?? 0} since start`;
+  $("#sb-loop").classList.toggle("warn", !!recent);
   $("#sb-step").textContent = `${num(loop.step_p50_ms, 1)} / ${num(loop.step_p99_ms, 1)} ms`;
   const err = $("#sb-error");
   err.textContent = num(s.error_norm, 3);
