@@ -1,4 +1,7 @@
-# `docker compose up`: the server on the simulated rig (digital twin, simulated camera and board).
+# `docker compose up`: the server on the simulated rig, the digital twin as a second service
+# (`softarm twin`: plant, camera frames in shared memory, the board emulator on TCP), reached
+# like hardware. After restarting the twin service, restart the server too (it maps the
+# twin's shared memory at start).
 # `docker compose --profile hardware up softarm-hardware`: the real arm (serial board + webcam);
 # name the service so the sim one does not start too (both want the same ports).
 # `docker compose --profile postgres up postgres softarm-pg`: the sim server with its trial
@@ -27,8 +30,31 @@ x-server: &server
     start_period: 20s
 
 services:
+  # The sim rig's hardware: its frames in shared memory (the server shares this IPC namespace,
+  # hence /dev/shm), its board on TCP (a pty cannot cross containers).
+  twin:
+    build: .
+    image: softarm:latest
+    restart: unless-stopped
+    ipc: shareable
+    command: ["softarm", "twin", "--rig", "rigs/sim.toml", "--name", "softarm-twin",
+              "--board-tcp", "0.0.0.0:7000"]
+    healthcheck:
+      test: ["CMD", "python", "-c", "import os; os.stat('/dev/shm/softarm-twin-truth')"]
+      interval: 5s
+      timeout: 3s
+      retries: 3
+      start_period: 20s
+
   softarm:
     <<: *server
+    ipc: "service:twin"
+    environment:
+      - SOFTARM_TOKEN
+      - 'SOFTARM_TWIN_ENDPOINTS={"board_port": "socket://twin:7000", "camera": "softarm-twin-camera", "truth": "softarm-twin-truth"}'
+    depends_on:
+      twin:
+        condition: service_healthy
     command: ["softarm", "serve", "--rig", "rigs/sim.toml", "--host", "0.0.0.0",
               "--port", "8000", "--viser-port", "8080", "--db", "/data/softarm.db"]
 

@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--name", default=None,
                    help="shared-memory name prefix (default softarm-<pid>)")
     p.add_argument("--link", default=None, help="also keep a symlink to the board's pty here")
+    p.add_argument("--board-tcp", default=None, metavar="HOST:PORT",
+                   help="serve the board on TCP instead of a pty (a server in another "
+                        "container opens socket://HOST:PORT)")
     p.add_argument("--rig-json", type=Path, default=None, help=argparse.SUPPRESS)
     p.add_argument("--watch-stdin", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(handler=run_twin)
@@ -58,7 +61,13 @@ def run_twin(args: argparse.Namespace) -> int:
     if args.name is not None and not (args.name.replace("-", "").replace("_", "").isalnum()
                                       and len(args.name) <= 60):
         raise ValueError("--name: letters, digits, '-' and '_' only, at most 60 characters")
-    twin = Twin(rig, args.seed, name=args.name, link_path=args.link)
+    board_tcp = None
+    if args.board_tcp is not None:
+        host, _, port = args.board_tcp.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"--board-tcp: need HOST:PORT, got {args.board_tcp!r}")
+        board_tcp = (host, int(port))
+    twin = Twin(rig, args.seed, name=args.name, link_path=args.link, board_tcp=board_tcp)
     done = threading.Event()
 
     def on_signal(_signum, _frame) -> None:

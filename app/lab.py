@@ -159,10 +159,13 @@ class Lab:
         reached like hardware (app/twin_supervisor.py)."""
         if self.rig_params.kind != "sim" or not self.settings.twin:
             return build_rig(self.rig_params, self.settings.seed)
-        from app.twin_supervisor import TwinSupervisor
+        from app.twin_supervisor import ExternalTwin, TwinSupervisor
         from core.rig import build_twin_rig
 
-        self.twin = TwinSupervisor(self.rig_params, self.settings.seed)
+        if self.settings.twin_endpoints:
+            self.twin = ExternalTwin(self.settings.twin_endpoints)
+        else:
+            self.twin = TwinSupervisor(self.rig_params, self.settings.seed)
         endpoints = self.twin.start()
         try:
             return build_twin_rig(self.rig_params, endpoints)

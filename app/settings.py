@@ -64,6 +64,9 @@ class Settings(BaseSettings):
     # SerialBoard on a pty and the shared-memory camera exactly like hardware. False: the
     # in-process, lock-step sim (fast tests, fault injection on SimBoard / SimCamera).
     twin: bool = True
+    # A twin that runs elsewhere (docker-compose.yml's ``twin`` service): its endpoints as
+    # ``softarm twin`` prints them (JSON); the server then starts none and reaches that one.
+    twin_endpoints: str | None = None
     # In-process sim only: sim seconds per wall second (the loop paces itself by wall clock).
     sim_speed: float = Field(1.0, gt=0.0, le=50.0)
     # Safety timings.

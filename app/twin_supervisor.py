@@ -22,7 +22,7 @@ from pathlib import Path
 from core.params import RigParams, rig_to_dict
 from core.twin import TwinEndpoints
 
-__all__ = ["TwinSupervisor", "TwinError"]
+__all__ = ["TwinSupervisor", "ExternalTwin", "TwinError"]
 
 log = logging.getLogger("softarm.twin")
 
@@ -145,3 +145,43 @@ class TwinSupervisor:
                     pass
         if self._rig_file is not None:
             self._rig_file.unlink(missing_ok=True)
+
+
+class ExternalTwin:
+    """A twin this server did not start (another container): nothing to supervise, so its
+    health is its side channel's age. A twin whose true shape has not moved on for
+    ``stale_s`` is reported as gone, like a supervised one that died."""
+
+    def __init__(self, endpoints_json: str, stale_s: float = 2.0) -> None:
+        try:
+            self.endpoints = TwinEndpoints.from_json(endpoints_json)
+        except ValueError as exc:
+            raise TwinError(f"twin_endpoints: {exc}") from exc
+        self.stale_s = stale_s
+        self.pid = self.endpoints.pid or None
+        self._truth = None
+
+    def start(self) -> TwinEndpoints:
+        from core.devices.shm_camera import ShmTruthReader
+
+        self._truth = ShmTruthReader(self.endpoints.truth)
+        return self.endpoints
+
+    def fault(self) -> str | None:
+        import time
+
+        sample = self._truth.read() if self._truth is not None else None
+        if sample is None:
+            return None
+        age = time.monotonic() - sample[4]
+        if age > self.stale_s:
+            return f"digital twin not running (its side channel is {age:.1f} s old)"
+        return None
+
+    def explain(self) -> str | None:
+        return self.fault()
+
+    def stop(self) -> None:
+        if self._truth is not None:
+            self._truth.close()
+            self._truth = None

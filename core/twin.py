@@ -23,7 +23,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.devices.camera import SimCamera
-from core.devices.emulator import BoardEmulator, PtyBoardEmulator, emulator_config
+from core.devices.emulator import (
+    BoardEmulator,
+    PtyBoardEmulator,
+    TcpBoardEmulator,
+    emulator_config,
+)
 from core.devices.shm_camera import ShmFrameWriter, ShmTruthWriter
 from core.params import RigParams
 from core.plant import Plant
@@ -51,7 +56,7 @@ class TwinEndpoints:
             raise ValueError("twin endpoints: expected a JSON object")
         try:
             return TwinEndpoints(str(raw["board_port"]), str(raw["camera"]), str(raw["truth"]),
-                                 int(raw["pid"]))
+                                 int(raw.get("pid", 0)))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"twin endpoints: {exc}") from exc
 
@@ -65,7 +70,8 @@ class Twin:
 
     def __init__(self, params: RigParams, seed: int = 0, *, name: str | None = None,
                  plant_period_s: float = 0.005, max_step_s: float = 0.05,
-                 link_path: str | None = None) -> None:
+                 link_path: str | None = None,
+                 board_tcp: tuple[str, int] | None = None) -> None:
         self.params = params
         self.plant = Plant(params)  # touched by the plant thread only
         # What the other threads see, swapped under the lock after each step (the step itself
@@ -84,7 +90,9 @@ class Twin:
         self._camera_mono = 0.0
         self._camera_plant_t = 0.0
         self.emulator = BoardEmulator(emulator_config(params, seed=seed), regulators=self)
-        self.pty = PtyBoardEmulator(self.emulator, link_path=link_path)
+        # The board on a pty (same machine), or on TCP (``board_tcp``: another container).
+        self.pty = (TcpBoardEmulator(self.emulator, *board_tcp) if board_tcp is not None
+                    else PtyBoardEmulator(self.emulator, link_path=link_path))
         prefix = name or f"softarm-{os.getpid()}"
         self.frames = ShmFrameWriter(f"{prefix}-camera", cam.height_px, cam.width_px)
         try:
@@ -108,8 +116,12 @@ class Twin:
 
     # -- life cycle ---------------------------------------------------------------------------
     def endpoints(self) -> TwinEndpoints:
-        return TwinEndpoints(self.pty.path, self.frames.block.name, self.truth.block.name,
-                             os.getpid())
+        if isinstance(self.pty, TcpBoardEmulator):
+            host, port = self.pty.address
+            board = f"socket://{host}:{port}"
+        else:
+            board = self.pty.path
+        return TwinEndpoints(board, self.frames.block.name, self.truth.block.name, os.getpid())
 
     def start(self) -> TwinEndpoints:
         self.pty.start()

@@ -93,3 +93,33 @@ def test_restarting_the_server_restarts_the_twin(tmp_path):
                  and srv.state()["measured_kpa"] is not None, 10.0, what="idle on a new twin")
     twin_pid = srv.lab.twin.pid
     wait_for(lambda: not os.path.exists(f"/proc/{twin_pid}"), 5.0, what="the twin to stop")
+
+
+def test_a_twin_in_another_process_over_tcp(tmp_path):
+    """docker-compose.yml's layout: the twin started on its own (board on TCP, fixed names),
+    the server given its endpoints; a trial converges through it."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from server_harness import free_port
+
+    name = f"softarm-ext-{os.getpid()}"
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "twin", "--name", name,
+                             "--board-tcp", f"127.0.0.1:{port}"], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True,
+                            cwd=Path(__file__).resolve().parent.parent)
+    try:
+        endpoints = json.loads(proc.stdout.readline())
+        assert endpoints["board_port"] == f"socket://127.0.0.1:{port}"
+        with LiveServer(tmp_path, twin=True, twin_endpoints=json.dumps(endpoints)) as srv:
+            assert srv.lab.twin.pid == proc.pid
+            tid = srv.start_trial(target={"from_pressure_kpa": [10.0, 0.0]}, timeout_s=25.0)
+            row = srv.wait_trial_end(tid, 40.0)
+            assert row["status"] == "converged", row
+        assert proc.poll() is None  # the server stops no twin it did not start
+    finally:
+        proc.terminate()
+        proc.wait(10)

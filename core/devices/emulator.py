@@ -17,6 +17,7 @@ import math
 import os
 import queue
 import select
+import socket
 import struct
 import termios
 import threading
@@ -32,7 +33,7 @@ import numpy as np
 from core.devices import protocol as proto
 
 __all__ = ["EmulatorConfig", "RegulatorLink", "BoardEmulator", "PtyBoardEmulator",
-           "emulator_config"]
+           "TcpBoardEmulator", "emulator_config"]
 
 # Compile-time limits of the firmware (the sketch has the same constants).
 HARD_MAX_KPA = 100.0
@@ -502,3 +503,66 @@ class PtyBoardEmulator:
                 os.write(master, b"".join(out))
             except OSError:
                 pass
+
+
+class TcpBoardEmulator:
+    """Serve a BoardEmulator on a TCP port (pyserial's ``socket://host:port``), one host at a
+    time, for a twin in another container where a pty cannot reach. A new connection resets
+    the board, as opening an Uno's port does; the board runs on (watchdog included) between
+    connections."""
+
+    def __init__(self, emulator: BoardEmulator, host: str, port: int,
+                 poll_s: float = 0.002) -> None:
+        self.emulator = emulator
+        self.poll_s = poll_s
+        self._server = socket.create_server((host, port), reuse_port=False)
+        self._server.setblocking(False)
+        self.address = self._server.getsockname()[:2]
+        self._conn: socket.socket | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> TcpBoardEmulator:
+        self._thread = threading.Thread(target=self._serve, name="board-emulator-tcp",
+                                        daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2)
+        for s in (self._conn, self._server):
+            if s is not None:
+                s.close()
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            watch = [self._server] if self._conn is None else [self._conn, self._server]
+            ready, _, _ = select.select(watch, [], [], self.poll_s)
+            now = time.monotonic()
+            out: list[bytes] = []
+            if self._server in ready:
+                conn, _addr = self._server.accept()
+                if self._conn is not None:
+                    self._conn.close()  # the newest host wins, as a replugged cable
+                self._conn = conn
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                out += self.emulator.boot(now)
+            elif self._conn is not None and self._conn in ready:
+                try:
+                    data = self._conn.recv(4096)
+                except OSError:
+                    data = b""
+                if not data:
+                    self._conn.close()
+                    self._conn = None
+                else:
+                    out += self.emulator.feed(data, now)
+            out += self.emulator.tick(now)
+            if out and self._conn is not None:
+                try:
+                    self._conn.sendall(b"".join(out))
+                except OSError:
+                    self._conn.close()
+                    self._conn = None

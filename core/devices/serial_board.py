@@ -48,10 +48,13 @@ def open_serial(port: str, params: BoardParams):  # -> serial.Serial
 
     # A short read timeout: readline returns as soon as a line is complete, and the driver's own
     # deadline (params.timeout_s) decides when a reply is late.
+    kwargs = dict(baudrate=params.baudrate, timeout=min(params.timeout_s, 0.02),
+                  write_timeout=params.timeout_s)
+    if "://" in port:  # a pyserial URL, e.g. socket://twin:7000 (the twin in another container)
+        return serial.serial_for_url(port, **kwargs)
     # exclusive: flock on the port, so a second server (or `softarm board`) on the same board
     # fails to open it instead of interleaving commands with the running loop's.
-    return serial.Serial(port, baudrate=params.baudrate, timeout=min(params.timeout_s, 0.02),
-                         write_timeout=params.timeout_s, exclusive=True)
+    return serial.Serial(port, exclusive=True, **kwargs)
 
 
 def _locked(method):
