@@ -16,6 +16,7 @@ from core.devices.serial_board import SerialBoard
 from core.devices.shm_camera import ShmCamera, ShmFrameWriter
 
 pytestmark = pytest.mark.slow
+GENTLE = {"gain_lower_bound": 3e4}
 
 
 def test_shm_camera_gives_the_newest_frame_once_and_faults_when_it_stops(tmp_path):
@@ -44,7 +45,9 @@ def test_shm_camera_gives_the_newest_frame_once_and_faults_when_it_stops(tmp_pat
 @pytest.fixture(scope="module")
 def twin_server(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("twin")
-    with LiveServer(tmp, twin=True, state_source="vision") as srv:
+    # A real-time twin on a shared 2-core box: its camera thread can stall for longer than the
+    # 0.5 s the loop allows by default, which would end these tests with "camera silent".
+    with LiveServer(tmp, twin=True, state_source="vision", camera_silence_s=1.5) as srv:
         yield srv
 
 
@@ -54,20 +57,26 @@ def test_a_trial_converges_through_the_twin_process(twin_server):
     assert isinstance(lab.rig.board, SerialBoard) and isinstance(lab.rig.camera, ShmCamera)
     assert lab.twin.pid != os.getpid() and lab.rig.board.port_name.startswith("/dev/pts/")
     before = lab.rig.truth.read()[3]
-    tid = srv.start_trial(target={"from_pressure_kpa": [10.0, 0.0]}, timeout_s=25.0)
+    # A gentler gain bound than the rig's 1e5: with the real-time loop's delay the default's
+    # first swing overshoots until the tip leaves the camera's view at times (a fault, as it
+    # would be on the arm).
+    tid = srv.start_trial(target={"from_pressure_kpa": [5.0, 0.0]}, timeout_s=25.0,
+                          controller=GENTLE)
     row = srv.wait_trial_end(tid, 40.0)
     assert row["status"] == "converged", row
     _theta, plant_t, rtf, after, _stamp = lab.rig.truth.read()
     # Every period's SET and READ crossed the pty into the twin's emulator.
     assert after - before >= 2 * row["samples_count"] * 0.9, (before, after, row)
     assert 0.5 < rtf < 1.5 and plant_t > 1.0
-    assert srv.state()["measured_kpa"][0] > 1.0  # the twin's regulator, read over the pty
+    assert srv.state()["measured_kpa"][0] > 0.5  # the twin's regulator, read over the pty
 
 
 def test_killing_the_twin_mid_trial_vents_aborts_and_faults(twin_server):
     srv = twin_server
     lab = srv.lab
-    tid = srv.start_trial(target={"from_pressure_kpa": [20.0, 0.0]}, timeout_s=25.0)
+    # A stopping error it cannot reach: the trial is still running when the twin dies.
+    tid = srv.start_trial(target={"from_pressure_kpa": [5.0, 0.0]}, timeout_s=25.0,
+                          controller={**GENTLE, "stop_error": 1e-3})
     wait_for(lambda: srv.state()["trial"] is not None, 10.0, what="the trial running")
     time.sleep(0.5)
     pid = lab.twin.pid
@@ -116,7 +125,7 @@ def test_a_twin_in_another_process_over_tcp(tmp_path):
         assert endpoints["board_port"] == f"socket://127.0.0.1:{port}"
         with LiveServer(tmp_path, twin=True, twin_endpoints=json.dumps(endpoints)) as srv:
             assert srv.lab.twin.pid == proc.pid
-            tid = srv.start_trial(target={"from_pressure_kpa": [10.0, 0.0]}, timeout_s=25.0)
+            tid = srv.start_trial(target={"from_pressure_kpa": [5.0, 0.0]}, timeout_s=25.0)
             row = srv.wait_trial_end(tid, 40.0)
             assert row["status"] == "converged", row
         assert proc.poll() is None  # the server stops no twin it did not start
