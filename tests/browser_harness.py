@@ -66,7 +66,11 @@ class Server:
 
     def start(self) -> None:
         self.log = open(self.log_path, "a")  # noqa: SIM115 - closed in stop()
-        env = {**os.environ, "SOFTARM_TOKEN": TOKEN}
+        # The in-process sim (lock-step, exact periods) unless asked: the dashboard tests read
+        # trial timings and sweeps that a real-time twin on a loaded box makes ragged; the twin
+        # process has its own tests (tests/test_twin.py).
+        env = {**os.environ, "SOFTARM_TOKEN": TOKEN,
+               "SOFTARM_TWIN": os.environ.get("SOFTARM_TWIN", "false")}
         self.proc = subprocess.Popen(
             [*_softarm_cmd(), "serve", "--rig", str(self.rig), "--port", str(self.port),
              *(["--viser-port", str(self.viser_port)] if self.viser else ["--no-viser"]),
