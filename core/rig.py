@@ -8,6 +8,7 @@ the hardware rig it does nothing, since real time passes by itself.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -20,6 +21,9 @@ from core.params import RigParams
 from core.plant import Plant
 
 __all__ = ["Rig", "build_rig", "build_sim_rig", "build_twin_rig", "build_hardware_rig"]
+
+TWIN_BOARD_TIMEOUT_S = 0.5
+TWIN_BOARD_WATCHDOG_S = 2.0
 
 
 @dataclass
@@ -123,8 +127,15 @@ def build_twin_rig(params: RigParams, endpoints: Any) -> Rig:
     camera = ShmCamera(endpoints.camera)
     try:
         truth = ShmTruthReader(endpoints.truth)
+        # The twin's board is the firmware emulator in a process that shares its machine with
+        # the server and everything else: on a loaded box a reply can be later than the
+        # Arduino's 0.2 s and the loop can stall past a 0.5 s watchdog. The sim rig's board
+        # gets looser timings (the hardware rig keeps its own).
+        board_params = dataclasses.replace(
+            params.board, timeout_s=max(params.board.timeout_s, TWIN_BOARD_TIMEOUT_S),
+            watchdog_s=max(params.board.watchdog_s, TWIN_BOARD_WATCHDOG_S))
         try:
-            board = SerialBoard.open(endpoints.board_port, params.board,
+            board = SerialBoard.open(endpoints.board_port, board_params,
                                      channel_limits_pa(params))
         except Exception:
             truth.close()

@@ -125,7 +125,8 @@ def test_a_twin_in_another_process_over_tcp(tmp_path):
         assert endpoints["board_port"] == f"socket://127.0.0.1:{port}"
         with LiveServer(tmp_path, twin=True, twin_endpoints=json.dumps(endpoints)) as srv:
             assert srv.lab.twin.pid == proc.pid
-            tid = srv.start_trial(target={"from_pressure_kpa": [5.0, 0.0]}, timeout_s=25.0)
+            tid = srv.start_trial(target={"from_pressure_kpa": [5.0, 0.0]}, timeout_s=25.0,
+                                  controller=GENTLE)
             row = srv.wait_trial_end(tid, 40.0)
             assert row["status"] == "converged", row
         assert proc.poll() is None  # the server stops no twin it did not start
