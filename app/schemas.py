@@ -44,8 +44,12 @@ ANGLE_MAX_RAD = round(4 * math.pi, 6)
 # The schema's ceiling for any pressure; the running rig's (lower) maximum is checked too and
 # written into /openapi.json.
 PRESSURE_LIMIT_KPA = 1000.0
-# The largest id/offset the database stores (SQLite INTEGER, PostgreSQL BIGINT).
-ID_MAX = 2**63 - 1
+# The largest id/offset a request may name (the database stores up to 2^63 - 1). Ids and
+# offsets beyond it are unknown (404) or refused (422), never a database overflow (500).
+# 2^53, not the database's 2^63 - 1: JSON numbers are doubles to most clients (JavaScript, and
+# the schema's own "maximum"), and 2^63 - 1 is not one, so a validator compares against
+# 9223372036854775808 and lets 2^63 + 191 through.
+ID_MAX = 2**53
 
 _RIG_PRESSURE = {"x-rig-maximum": "max_pressure_kpa"}
 _RIG_PERIOD = {"x-rig-minimum": "period_s"}

@@ -157,9 +157,10 @@ def test_ids_beyond_the_database_range_are_unknown(srv, path):
 
 
 def test_offsets_beyond_the_database_range_are_422(srv):
-    r = srv.http.get("/api/trials", params={"offset": 2**63})
-    assert r.status_code == 422 and "offset" in r.json()["detail"]
-    assert srv.http.get("/api/trials", params={"offset": 2**63 - 1}).json() == []
+    for offset in (2**63, 2**53 + 1):
+        r = srv.http.get("/api/trials", params={"offset": offset})
+        assert r.status_code == 422 and "offset" in r.json()["detail"]
+    assert srv.http.get("/api/trials", params={"offset": 2**53}).json() == []
 
 
 def test_deeply_nested_json_is_422_in_the_error_format(srv):
