@@ -1,5 +1,5 @@
 """Assemble a rig: the same object for the sim and the hardware, so the loop cannot tell them
-apart (ARCHITECTURE.md, "Two rigs share every line of code above the drivers").
+apart (docs/architecture.md, "Two rigs share every line of code above the drivers").
 
 A ``Rig`` owns a camera, a pressure board and, on the sim rig, the plant they observe and drive.
 ``advance(dt)`` lets simulated time pass (the plant is stepped with the board's setpoints); on

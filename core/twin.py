@@ -1,6 +1,6 @@
 """The digital twin as hardware: the chain plant on its own real-time clock, the board firmware
 emulator on a pseudo-terminal driving the plant's regulators, and the camera renderer writing
-the newest frame into shared memory (ARCHITECTURE.md, "Round 2: where the house goes").
+the newest frame into shared memory (docs/architecture.md, "Processes").
 
 The server reaches it exactly as it reaches the arm: ``SerialBoard`` on the pty, a camera
 driver on the frames (core/devices/shm_camera.py ``ShmCamera``). The true shape goes on a side
