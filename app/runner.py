@@ -10,10 +10,10 @@ its next period and wait for the answer. The one exception is the e-stop, which 
 from the caller's thread at once (a vented board is disarmed, so a command the loop sends in the
 same instant is refused).
 
-Safety (docs/architecture.md, "Safety rules"): camera silence, an invalid estimate (after a short grace),
-a board fault, a solver failure or any exception in the period vents the board, records the
-fault, ends a running trial as ``aborted`` with the reason and leaves the loop in ``fault``
-until ``resume`` re-arms it. The thread's ``finally`` vents.
+Safety (docs/architecture.md, "Safety rules"): camera silence, an invalid estimate (after a
+short grace), a board fault, a solver failure or any exception in the period vents the board,
+records the fault, ends a running trial as ``aborted`` with the reason and leaves the loop in
+``fault`` until ``resume`` re-arms it. The thread's ``finally`` vents.
 """
 
 from __future__ import annotations

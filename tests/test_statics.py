@@ -60,7 +60,8 @@ def test_mirror_symmetry(statics):
 def test_bend_grows_with_pressure_and_saturates(statics):
     tips = [statics.solve((p, 0.0)).theta_markers_rad[-1] for p in (1e3, 2e3, 5e3, 10e3, 30e3)]
     assert np.all(np.diff(tips) > 0)
-    # The team's independent solver: 1.19, 1.56, 2.13, 2.51, 2.87 rad (docs/architecture.md, model notes).
+    # The team's independent solver: 1.19, 1.56, 2.13, 2.51, 2.87 rad
+    # (docs/architecture.md, model notes).
     np.testing.assert_allclose(tips, [1.19, 1.56, 2.13, 2.51, 2.87], atol=0.02)
     # Contraction saturates: 10 -> 30 kPa moves the tip far less than 0 -> 10 kPa.
     assert tips[-1] - tips[-2] < 0.5 * tips[-2]
