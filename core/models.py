@@ -20,7 +20,7 @@ import numpy as np
 from core.kinematics import Grid, joint_curvature, make_grid
 from core.params import RigParams
 
-__all__ = ["muscle_shape_factor", "muscle_force", "RodModel"]
+__all__ = ["muscle_shape_factor", "muscle_force", "MuscleColumns", "RodModel"]
 
 
 # Beyond eps_max the plant keeps the law's own continuation, capped here (docs/model.md).
@@ -51,6 +51,40 @@ def muscle_force(pressure_pa: float, eps: np.ndarray, *, radius_m: float, a: flo
     return force_scale * np.pi * radius_m**2 * p_eff * muscle_shape_factor(eps, a, b, eps_max)
 
 
+class MuscleColumns:
+    """Each muscle's constants as (m, 1) columns, so that every muscle evaluates in one
+    expression over the joints (the plants call these thousands of times a second). One table
+    for the controller's model and both plants, whatever points they evaluate the rod at."""
+
+    def __init__(self, muscles) -> None:
+        col = lambda values: np.array(values, dtype=float)[:, None]  # noqa: E731
+        self.side = col([m.side for m in muscles])
+        self.offset = col([m.offset_m for m in muscles])
+        self.a = col([m.coefficient_a for m in muscles])
+        self.b = col([m.coefficient_b for m in muscles])
+        self.eps_max = col([m.max_contraction for m in muscles])
+        self.force_per_pa = col([m.force_scale * m.area_m2 for m in muscles])
+        self.dead_zone = np.array([m.dead_zone_pa for m in muscles])
+        self._span_m = [(m.span_start_m, m.span_end_m) for m in muscles]
+
+    def span(self, s_m: np.ndarray) -> np.ndarray:
+        """(m, len(s)) 1 where a muscle spans the point s, else 0."""
+        return np.array([(s_m >= a - 1e-12) & (s_m <= b + 1e-12) for a, b in self._span_m],
+                        dtype=float)
+
+    def moment_per_pa(self, s_m: np.ndarray) -> np.ndarray:
+        """side d pi r0^2 (force scale) at each point, N m / Pa, before the law's factor."""
+        return self.side * self.offset * self.force_per_pa * self.span(s_m)
+
+    def contraction(self, kappa: np.ndarray) -> np.ndarray:
+        """(m, len(kappa)) contraction of each muscle: eps = d max(side kappa, 0)."""
+        return np.maximum(self.side * kappa, 0.0) * self.offset
+
+    def effective_pressures(self, pressures_pa) -> np.ndarray:
+        """P beyond each muscle's dead zone, Pa: the quantity the moment is linear in."""
+        return np.maximum(np.asarray(pressures_pa, dtype=float) - self.dead_zone, 0.0)
+
+
 class RodModel:
     """The rod + muscles + gravity on a grid, for one rig.
 
@@ -71,21 +105,11 @@ class RodModel:
         # S_k = sum_l m_l c_lk: the mass "beyond" segment k seen from its own joint, with the
         # segment itself counting half (its centre lies ds/2 past the joint).
         self.mass_beyond = self.segment_mass_kg * (n - 1 - np.arange(n) + 0.5)
-        ms = rig.muscles
-        col = lambda values: np.array(values, dtype=float)[:, None]  # noqa: E731
-        # Per-muscle constants as (2, 1) columns so that both muscles evaluate in one
-        # expression over the (2, n) joints: the plant calls these thousands of times a second.
-        self._side = col([m.side for m in ms])
-        self._offset = col([m.offset_m for m in ms])
-        self._a = col([m.coefficient_a for m in ms])
-        self._b = col([m.coefficient_b for m in ms])
-        self._eps_max = col([m.max_contraction for m in ms])
-        self._eps_limit = self._eps_max if slack_muscles else np.full((2, 1), _EPS_CAP)
-        self._force_per_pa = col([m.force_scale * m.area_m2 for m in ms])
-        self._dead_zone = np.array([m.dead_zone_pa for m in ms])
-        self._span = np.array([(g.s_joints >= m.span_start_m - 1e-12)
-                               & (g.s_joints <= m.span_end_m + 1e-12) for m in ms], dtype=float)
-        self._moment_per_pa = self._side * self._offset * self._force_per_pa * self._span
+        self.muscles = MuscleColumns(rig.muscles)
+        mc = self.muscles
+        self._eps_limit = mc.eps_max if slack_muscles else np.full_like(mc.eps_max, _EPS_CAP)
+        self._span = mc.span(g.s_joints)
+        self._moment_per_pa = mc.moment_per_pa(g.s_joints)
         self._upper = np.triu(np.ones((n, n)))
         self._gds = rig.rod.gravity_m_s2 * g.ds * self.mass_beyond
         idx = np.arange(n)
@@ -94,7 +118,7 @@ class RodModel:
     # -- pressures -----------------------------------------------------------------------
     def effective_pressures(self, pressures_pa: np.ndarray) -> np.ndarray:
         """P beyond each muscle's dead zone, (2,), Pa: the quantity the moment is linear in."""
-        return np.maximum(np.asarray(pressures_pa, dtype=float) - self._dead_zone, 0.0)
+        return self.muscles.effective_pressures(pressures_pa)
 
     # -- moments -------------------------------------------------------------------------
     def curvature(self, theta: np.ndarray) -> np.ndarray:
@@ -102,20 +126,22 @@ class RodModel:
 
     def _contraction(self, kappa: np.ndarray) -> np.ndarray:
         """(2, n) contraction of each muscle (kinematics.contraction, both muscles at once)."""
-        return np.maximum(self._side * kappa, 0.0) * self._offset
+        return self.muscles.contraction(kappa)
 
     def actuator_matrix(self, kappa: np.ndarray) -> np.ndarray:
         """B (n, 2), N m / Pa: M_act = B @ P_eff for the current curvature (eq. l*, linear in P)."""
-        factor = muscle_shape_factor(self._contraction(kappa), self._a, self._b, self._eps_max,
+        mc = self.muscles
+        factor = muscle_shape_factor(self._contraction(kappa), mc.a, mc.b, mc.eps_max,
                                      self.slack)
         return (self._moment_per_pa * factor).T
 
     def actuator_stiffness(self, kappa: np.ndarray, p_eff: np.ndarray) -> np.ndarray:
         """dM_act/dkappa at each joint, N m^2 (<= 0: the muscle law stiffens the rod)."""
         eps = self._contraction(kappa)
-        active = (self._side * kappa > 0) & (eps < self._eps_limit)
+        mc = self.muscles
+        active = (mc.side * kappa > 0) & (eps < self._eps_limit)
         # d/dkappa [side d F(eps)] with d eps/d kappa = side d and dF/d eps = -2 a (1 - eps).
-        per = -2.0 * self._a * (1.0 - eps) * self._offset**2 * self._force_per_pa * self._span
+        per = -2.0 * mc.a * (1.0 - eps) * mc.offset**2 * mc.force_per_pa * self._span
         return np.sum(np.where(active, per, 0.0) * p_eff[:, None], axis=0)
 
     def gravity_moment(self, theta: np.ndarray) -> np.ndarray:

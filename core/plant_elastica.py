@@ -28,7 +28,7 @@ except ImportError as exc:  # pragma: no cover - exercised only where the extra 
     raise ImportError("the elastica plant needs PyElastica: pip install -e '.[elastica]'") from exc
 
 from core.kinematics import Grid, make_grid
-from core.models import muscle_shape_factor
+from core.models import MuscleColumns, muscle_shape_factor
 from core.params import RigParams
 from core.plant import RegulatorState, perturbed_rig
 
@@ -73,8 +73,8 @@ class _MuscleMoments(ea.NoForces):
         # kappa[0] (material d1 component) is the in-plane curvature; with d1 = -z it is our
         # kappa = d theta / ds (checked by tests/test_elastica_plant.py's sign test).
         kappa = system.kappa[0]
-        eps = np.maximum(plant._side * kappa, 0.0) * plant._offset  # (2, n-1)
-        factor = muscle_shape_factor(eps, plant._a, plant._b, plant._eps_max,
+        mc = plant._muscles
+        factor = muscle_shape_factor(mc.contraction(kappa), mc.a, mc.b, mc.eps_max,
                                      slack=plant.slack_muscles)
         moment = np.sum(plant._moment_per_pa * factor * plant._p_eff[:, None], axis=0)
         torque = np.zeros(system.n_elems)
@@ -113,20 +113,10 @@ class ElasticaPlant:
             raise ValueError(f"time_step_s must be positive, got {self.time_step_s!r}")
         self._grid = make_grid(self.true_rig, self.n_elements)
         self.regulators = RegulatorState(rig)
-        ms = self.true_rig.muscles
-        col = lambda values: np.array(values, dtype=float)[:, None]  # noqa: E731
-        self._side = col([m.side for m in ms])
-        self._offset = col([m.offset_m for m in ms])
-        self._a = col([m.coefficient_a for m in ms])
-        self._b = col([m.coefficient_b for m in ms])
-        self._eps_max = col([m.max_contraction for m in ms])
-        self._dead_zone = np.array([m.dead_zone_pa for m in ms])
+        self._muscles = MuscleColumns(self.true_rig.muscles)
         ds = self.true_rig.rod.length_m / self.n_elements
         s_voronoi = (np.arange(1, self.n_elements)) * ds
-        span = np.array([(s_voronoi >= m.span_start_m - 1e-12) & (s_voronoi <= m.span_end_m
-                                                                 + 1e-12) for m in ms], float)
-        self._moment_per_pa = (self._side * self._offset
-                               * col([m.force_scale * m.area_m2 for m in ms]) * span)
+        self._moment_per_pa = self._muscles.moment_per_pa(s_voronoi)
         self._p_eff = np.zeros(2)
         self._build()
 
@@ -215,7 +205,7 @@ class ElasticaPlant:
         n_sub = max(1, math.ceil(dt / self.time_step_s - 1e-9))
         h = np.float64(dt / n_sub)
         p = self.regulators.step(dt, commanded_pressures_pa)
-        self._p_eff = np.maximum(p - self._dead_zone, 0.0)
+        self._p_eff = self._muscles.effective_pressures(p)
         stepper, sim, t = self._stepper, self._sim, self._time
         for _ in range(n_sub):
             t = stepper.step(sim, t, h)
