@@ -19,6 +19,7 @@ from sqlalchemy import delete, func, or_
 from sqlmodel import Session, select
 
 from app.calibration import CALIBRATION_SOURCE
+from app.client import flatten
 from app.db import NamedTarget, RigConfig, Sample, Trial, dumps, iso
 from app.errors import Conflict, NotFound, Unavailable, Unprocessable
 from app.lab import Lab
@@ -507,17 +508,9 @@ def group_trials(lab: Lab, by: str, **filters: Any) -> list[dict[str, Any]]:
     return sorted(out, key=lambda g: (-g["count"], g["key"]))
 
 
-def _flat(prefix: str, value: Any, out: dict[str, Any]) -> dict[str, Any]:
-    if isinstance(value, dict):
-        for k, v in value.items():
-            _flat(f"{prefix}.{k}" if prefix else str(k), v, out)
-    else:
-        out[prefix] = value
-    return out
-
-
 def _diff(a: dict[str, Any], b: dict[str, Any]) -> list[dict[str, Any]]:
-    fa, fb = _flat("", a, {}), _flat("", b, {})
+    # Keys as the client DataFrame's column names (app.client.flatten): one flattening.
+    fa, fb = flatten("", a), flatten("", b)
     return [{"key": k, "a": fa.get(k), "b": fb.get(k), "same": fa.get(k) == fb.get(k)}
             for k in sorted(set(fa) | set(fb))]
 
