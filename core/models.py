@@ -106,6 +106,7 @@ class RodModel:
         # segment itself counting half (its centre lies ds/2 past the joint).
         self.mass_beyond = self.segment_mass_kg * (n - 1 - np.arange(n) + 0.5)
         self.muscles = MuscleColumns(rig.muscles)
+        self.n_muscles = len(rig.muscles)
         mc = self.muscles
         self._eps_limit = mc.eps_max if slack_muscles else np.full_like(mc.eps_max, _EPS_CAP)
         self._span = mc.span(g.s_joints)
@@ -117,7 +118,7 @@ class RodModel:
 
     # -- pressures -----------------------------------------------------------------------
     def effective_pressures(self, pressures_pa: np.ndarray) -> np.ndarray:
-        """P beyond each muscle's dead zone, (2,), Pa: the quantity the moment is linear in."""
+        """P beyond each muscle's dead zone, (N,), Pa: the quantity the moment is linear in."""
         return self.muscles.effective_pressures(pressures_pa)
 
     # -- moments -------------------------------------------------------------------------
@@ -125,11 +126,11 @@ class RodModel:
         return joint_curvature(self.grid, theta)
 
     def _contraction(self, kappa: np.ndarray) -> np.ndarray:
-        """(2, n) contraction of each muscle (kinematics.contraction, both muscles at once)."""
+        """(N, n) contraction of each muscle (kinematics.contraction, all muscles at once)."""
         return self.muscles.contraction(kappa)
 
     def actuator_matrix(self, kappa: np.ndarray) -> np.ndarray:
-        """B (n, 2), N m / Pa: M_act = B @ P_eff for the current curvature (eq. l*, linear in P)."""
+        """B (n, N), N m / Pa: M_act = B @ P_eff for the current curvature (eq. l*, linear in P)."""
         mc = self.muscles
         factor = muscle_shape_factor(self._contraction(kappa), mc.a, mc.b, mc.eps_max,
                                      self.slack)
@@ -171,7 +172,7 @@ class RodModel:
 
     def actual_input(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The affine map P_eff -> l = l0 + B P_eff of eq. (l*), in the paper's 1/(rho J)
-        scaling: returns (l0 (n,), B (n, 2)). Built from ``residual``'s pieces."""
+        scaling: returns (l0 (n,), B (n, N)). Built from ``residual``'s pieces."""
         kappa = self.curvature(theta)
         l0 = -(self.ej * kappa + self.gravity_moment(theta)) / self.rho_j
         return l0, self.actuator_matrix(kappa) / self.rho_j

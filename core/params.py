@@ -35,6 +35,7 @@ __all__ = [
     "rig_from_dict",
     "rig_to_dict",
     "DEFAULT_RIG_PATH",
+    "MAX_MUSCLES",
 ]
 
 
@@ -112,7 +113,9 @@ class RodParams:
 class MuscleParams:
     """One fabric sPAM (section III-B), modelled as an ideal McKibben actuator.
 
-    ``side`` is +1 for muscle 1 (bends toward +theta) and -1 for muscle 2. ``force_scale`` and
+    ``side`` is +1 for a muscle that bends the rod toward +theta (the paper's muscle 1) and -1
+    for one that bends it toward -theta; the muscle acts on the joints of its span
+    [``span_start_m``, ``span_end_m``] only (a section's muscle). ``force_scale`` and
     ``dead_zone_pa`` are calibration knobs (issue 8): the force is
     ``force_scale * pi r0^2 max(P - dead_zone, 0) [a(1-eps)^2 - b]``.
     """
@@ -335,11 +338,13 @@ class BoardParams:
     baudrate: int = 115200
     timeout_s: float = 0.2
     watchdog_s: float = 0.5
-    pwm_zero: tuple[float, ...] = (0.0, 0.0)
-    pwm_per_pa: tuple[float, ...] = (255.0 / 30e3, 255.0 / 30e3)
+    # One value per channel (channel i drives muscles[i]). Left empty, every channel takes the
+    # default below; RigParams fills them to the rig's muscle count (``for_channels``).
+    pwm_zero: tuple[float, ...] = ()
+    pwm_per_pa: tuple[float, ...] = ()
     safe_pressure_pa: float = 0.0
-    monitor_zero_counts: tuple[float, ...] = (0.0, 0.0)
-    monitor_pa_per_count: tuple[float, ...] = (50e3 / 1023, 50e3 / 1023)
+    monitor_zero_counts: tuple[float, ...] = ()
+    monitor_pa_per_count: tuple[float, ...] = ()
     banner_timeout_s: float = 2.5
     reconnect_timeout_s: float = 5.0
 
@@ -349,27 +354,55 @@ class BoardParams:
         for name in ("baudrate", "timeout_s", "watchdog_s"):
             _positive("board", name, getattr(self, name))
         _non_negative("board", "safe_pressure_pa", self.safe_pressure_pa)
-        object.__setattr__(self, "pwm_zero", tuple(float(v) for v in self.pwm_zero))
-        object.__setattr__(self, "pwm_per_pa", tuple(float(v) for v in self.pwm_per_pa))
-        if len(self.pwm_zero) != 2 or len(self.pwm_per_pa) != 2:
-            raise RigError("board.pwm_zero and board.pwm_per_pa need one value per channel (2)")
+        for name in _BOARD_CHANNEL_FIELDS:
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
         if any(v <= 0 for v in self.pwm_per_pa):
-            raise RigError("board.pwm_per_pa must be positive for both channels")
+            raise RigError("board.pwm_per_pa must be positive for every channel")
         for name in ("banner_timeout_s", "reconnect_timeout_s"):
             _positive("board", name, getattr(self, name))
         if not 0.02 <= self.watchdog_s <= 5.0:
             raise RigError("board.watchdog_s must lie in [0.02, 5] s (the firmware's range)")
-        for name in ("monitor_zero_counts", "monitor_pa_per_count"):
-            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
-            if len(getattr(self, name)) != 2:
-                raise RigError(f"board.{name} needs one value per channel (2)")
         if any(not 0 <= v <= 1023 for v in self.monitor_zero_counts):
             raise RigError("board.monitor_zero_counts must lie in [0, 1023]")
         if any(v <= 0 for v in self.monitor_pa_per_count):
-            raise RigError("board.monitor_pa_per_count must be positive for both channels")
-        for i in range(2):
-            if not 0 <= self.pwm_zero[i] <= 255:
+            raise RigError("board.monitor_pa_per_count must be positive for every channel")
+        for i, v in enumerate(self.pwm_zero):
+            if not 0 <= v <= 255:
                 raise RigError(f"board.pwm_zero[{i}] must lie in [0, 255]")
+
+    @property
+    def n_channels(self) -> int:
+        """Channels the per-channel tables describe (0 while any is still unfilled)."""
+        lengths = {len(getattr(self, name)) for name in _BOARD_CHANNEL_FIELDS}
+        return lengths.pop() if len(lengths) == 1 else 0
+
+    def for_channels(self, n: int) -> BoardParams:
+        """A copy whose per-channel tables have ``n`` entries: empty ones take the defaults;
+        a table of another length is refused (the rig lists one muscle per channel)."""
+        filled = {}
+        for name, default in _BOARD_CHANNEL_FIELDS.items():
+            values = getattr(self, name)
+            if not values:
+                values = (default,) * n
+            elif len(values) != n:
+                raise RigError(f"board.{name} needs one value per channel ({n}, one per "
+                               f"muscle), got {len(values)}")
+            filled[name] = values
+        return dataclasses.replace(self, **filled)
+
+
+# The per-channel board tables and each one's default: duty 0 at 0 Pa, 255 at 30 kPa; the
+# QB3 monitor's full scale 1023 counts = 50 kPa.
+_BOARD_CHANNEL_FIELDS = {
+    "pwm_zero": 0.0,
+    "pwm_per_pa": 255.0 / 30e3,
+    "monitor_zero_counts": 0.0,
+    "monitor_pa_per_count": 50e3 / 1023,
+}
+
+# The most muscles (= board channels) a rig may list: the firmware's compile-time ceiling
+# (firmware/softarm_board, N_CHANNELS <= 8).
+MAX_MUSCLES = 8
 
 
 @dataclass(frozen=True)
@@ -437,10 +470,16 @@ class RigParams:
     def __post_init__(self) -> None:
         if self.kind not in ("sim", "hardware"):
             raise RigError(f"kind must be 'sim' or 'hardware', got {self.kind!r}")
-        if len(self.muscles) != 2:
-            raise RigError(f"muscles must list exactly two muscles, got {len(self.muscles)}")
-        if sorted(m.side for m in self.muscles) != [-1, 1]:
-            raise RigError("muscles need one with side = +1 and one with side = -1")
+        object.__setattr__(self, "muscles", tuple(self.muscles))
+        n = len(self.muscles)
+        if not 1 <= n <= MAX_MUSCLES:
+            raise RigError(f"muscles must list 1 to {MAX_MUSCLES} muscles, got {n}")
+        names = [m.name for m in self.muscles]
+        if len(set(names)) != n:
+            raise RigError(f"muscles need distinct names, got {names}")
+        # The board drives one regulator per muscle: fill or check its per-channel tables.
+        if self.board.n_channels != n:
+            object.__setattr__(self, "board", self.board.for_channels(n))
         L = self.rod.length_m
         for s in self.grid.marker_s_m:
             if not (0.0 <= s <= L):
@@ -452,8 +491,18 @@ class RigParams:
             raise RigError("controller.max_pressure_pa exceeds a muscle's max_pressure_pa")
 
     @property
-    def max_pressures_pa(self) -> tuple[float, float]:
-        return (self.muscles[0].max_pressure_pa, self.muscles[1].max_pressure_pa)
+    def n_muscles(self) -> int:
+        """N: muscles = board channels = entries of every pressure vector."""
+        return len(self.muscles)
+
+    @property
+    def muscle_names(self) -> tuple[str, ...]:
+        return tuple(m.name for m in self.muscles)
+
+    @property
+    def max_pressures_pa(self) -> tuple[float, ...]:
+        """Each muscle's maximum pressure, Pa, in muscle (= channel) order."""
+        return tuple(m.max_pressure_pa for m in self.muscles)
 
     def replace(self, **sections: Any) -> RigParams:
         """A copy with whole sections replaced (``rig.replace(rod=...)``)."""

@@ -30,7 +30,7 @@ class StaticsError(RuntimeError):
 class StaticShape:
     """An equilibrium: theta on the grid, the centreline, and theta at the markers."""
 
-    pressures_pa: tuple[float, float]
+    pressures_pa: tuple[float, ...]  # one per muscle, Pa
     theta: np.ndarray  # (n,) rad at segment centres
     points_m: np.ndarray  # (n+1, 2) joint positions (y, z)
     theta_markers_rad: np.ndarray  # (m,)
@@ -79,8 +79,9 @@ class StaticsSolver:
 
     def _check(self, pressures_pa: np.ndarray) -> np.ndarray:
         p = np.asarray(pressures_pa, dtype=float)
-        if p.shape != (2,) or not np.all(np.isfinite(p)):
-            raise ValueError(f"pressures must be two finite numbers, got {pressures_pa!r}")
+        if p.shape != (self.model.n_muscles,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"pressures must be {self.model.n_muscles} finite numbers (one per "
+                             f"muscle), got {pressures_pa!r}")
         pmax = np.array(self.rig.max_pressures_pa)
         if np.any(p < 0) or np.any(p > pmax + 1e-9):
             raise ValueError(
@@ -91,16 +92,16 @@ class StaticsSolver:
 
     def solve(self, pressures_pa, theta0: np.ndarray | None = None,
               p0: np.ndarray | None = None) -> StaticShape:
-        """Equilibrium at ``pressures_pa`` (2,), by continuation from (theta0, p0)
+        """Equilibrium at ``pressures_pa`` (N,), by continuation from (theta0, p0)
         (default: hanging straight at zero pressure)."""
         p = self._check(pressures_pa)
         n = self.model.grid.n
         if theta0 is None:
             theta = np.full(n, self.rig.rod.clamp_angle_rad)
-            p_from = np.zeros(2)
+            p_from = np.zeros(self.model.n_muscles)
         else:
             theta = np.asarray(theta0, dtype=float).copy()
-            p_from = np.zeros(2) if p0 is None else np.asarray(p0, dtype=float)
+            p_from = np.zeros(self.model.n_muscles) if p0 is None else np.asarray(p0, dtype=float)
         # Most of the shape change happens below ~5 kPa (docs/model.md), so continuation steps
         # are taken uniformly in sqrt(P), which puts more of them where the shape moves fastest.
         root_from, root_to = np.sqrt(p_from), np.sqrt(p)
@@ -118,7 +119,7 @@ class StaticsSolver:
             )
         grid = self.model.grid
         return StaticShape(
-            pressures_pa=(float(p[0]), float(p[1])),
+            pressures_pa=tuple(float(v) for v in p),
             theta=theta,
             points_m=centreline(grid, theta),
             theta_markers_rad=theta_at(grid, theta),
@@ -128,5 +129,5 @@ class StaticsSolver:
 
 
 def solve_statics(rig: RigParams, pressures_pa, n_nodes: int | None = None) -> StaticShape:
-    """The equilibrium shape at ``pressures_pa`` = (P1, P2) in Pa, from the hanging rod."""
+    """The equilibrium shape at ``pressures_pa`` (one per muscle, Pa), from the hanging rod."""
     return StaticsSolver(rig, n_nodes).solve(pressures_pa)

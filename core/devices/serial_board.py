@@ -78,6 +78,8 @@ class SerialBoard:
                  port_name: str = "", handshake: bool = True,
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep) -> None:
+        # A BoardParams built on its own may have empty per-channel tables: fill to the count.
+        board_params = board_params.for_channels(len(max_pressures_pa))
         self.params = board_params
         self.max_pressures_pa = (float(max_pressures_pa[0]), float(max_pressures_pa[1]))
         for i in range(2):
