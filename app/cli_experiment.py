@@ -27,7 +27,7 @@ import numpy as np
 from app.cluster import Outcome, add_arguments, execution_from_args, run_tasks
 from app.sweep import Axis, SweepPoint, apply_point, grid, parse_axis
 from app.trial_tasks import TrialTask, run_task, task_label
-from core.experiments import TrialResult, TrialSpec, plant_target
+from core.experiments import TrialResult, TrialSpec, plant_target, target_pressures
 from core.params import RigError, RigParams, load_rig
 from core.plant import PLANTS
 
@@ -65,7 +65,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     exp = sub.add_parser("experiment", help="run one of the paper's experiments on the sim")
     esub = exp.add_subparsers(dest="experiment", metavar="EXPERIMENT", required=True)
     c = esub.add_parser("convergence", help="posture convergence (paper Fig. 6)")
-    c.add_argument("--pressures-kpa", type=float, nargs="+", default=[10, 20, 30])
+    c.add_argument("--pressures-kpa", type=float, nargs="+", default=None,
+                   help="targets: the shapes at these pressures on muscle 1 alone "
+                        "(default 10 20 30)")
+    c.add_argument("--targets-kpa", nargs="+", default=None, metavar="P1,P2,...",
+                   help="targets: the shapes at these pressure vectors, one comma-separated "
+                        "value per muscle each (e.g. 0,15,15,0 20,0,0,20 on a four-muscle rig)")
     c.add_argument("--trials", type=int, default=5)
     _common(c)
     c.set_defaults(handler=run_convergence)
@@ -131,11 +136,38 @@ def _report_cost(out: Path, stem: str, args: argparse.Namespace, outcome: Outcom
 
 
 def _check_pressures(rig, values_kpa) -> list[float]:
-    pmax = min(rig.max_pressures_pa) / 1e3
+    pmax = rig.max_pressures_pa[0] / 1e3
     for v in values_kpa:
         if not (0 < v <= pmax):
-            raise ValueError(f"--pressures-kpa: {v:g} is outside (0, {pmax:g}] kPa")
+            raise ValueError(f"--pressures-kpa: {v:g} is outside (0, {pmax:g}] kPa "
+                             f"(muscle 1's range)")
     return [v * 1e3 for v in values_kpa]
+
+
+def parse_pressure_vector(text: str, rig: RigParams, flag: str) -> tuple[float, ...]:
+    """"P1,P2,..." in kPa -> one pressure per muscle in Pa, each within its muscle's range."""
+    parts = text.split(",")
+    try:
+        values = [float(v) for v in parts]
+    except ValueError:
+        raise ValueError(f"{flag}: {text!r} is not a comma-separated list of numbers") from None
+    if len(values) != rig.n_muscles:
+        raise ValueError(f"{flag}: {text!r} has {len(values)} values; rig '{rig.name}' has "
+                         f"{rig.n_muscles} muscles ({', '.join(rig.muscle_names)})")
+    for v, m in zip(values, rig.muscles, strict=True):
+        top = m.max_pressure_pa / 1e3
+        if not (v == v and 0 <= v <= top):
+            raise ValueError(f"{flag}: {m.name} at {v:g} kPa is outside [0, {top:g}] kPa")
+    if not any(values):
+        raise ValueError(f"{flag}: {text!r} is all zeros (the hanging arm is not a target)")
+    return tuple(v * 1e3 for v in values)
+
+
+def _target_label(key) -> str:
+    """A convergence target's name in tables and JSON: "10" (kPa on muscle 1) or "0,15,15,0"."""
+    if isinstance(key, tuple):
+        return ",".join(f"{v / 1e3:g}" for v in key)
+    return f"{key / 1e3:g}"
 
 
 def _check_trials(n: int) -> None:
@@ -277,24 +309,31 @@ def _plot_if_single(pts: _Points, draw: Callable[[], Path]) -> list[Path]:
 def run_convergence(args: argparse.Namespace) -> int:
     rig = _load(args)
     _check_trials(args.trials)
-    pressures = _check_pressures(rig, args.pressures_kpa)
+    if args.targets_kpa is not None and args.pressures_kpa is not None:
+        raise ValueError("give --pressures-kpa or --targets-kpa, not both")
+    # Keys: a number (muscle 1 alone, the paper's targets) or a pressure vector (any muscles).
+    pressures: list = ([parse_pressure_vector(t, rig, "--targets-kpa") for t in args.targets_kpa]
+                       if args.targets_kpa is not None
+                       else _check_pressures(rig, args.pressures_kpa or [10, 20, 30]))
+    if len(set(pressures)) != len(pressures):
+        raise ValueError("the same target is given twice")
     pts = _points(args, rig, _spec(args))
     out = _outdir(args.out)
     tasks = []
     for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
         for p in pressures:
-            target = plant_target(prig, (p, 0.0), pspec.plant)
+            target = plant_target(prig, target_pressures(prig, p), pspec.plant)
             for k in range(args.trials):
-                tasks.append(TrialTask((i, p), f"convergence P={p / 1e3:g} kPa{_where(point)}",
-                                       prig, target, dataclasses.replace(pspec,
-                                                                         seed=pspec.seed + k)))
+                tasks.append(TrialTask((i, p), f"convergence P={_target_label(p)} kPa"
+                                       f"{_where(point)}", prig, target,
+                                       dataclasses.replace(pspec, seed=pspec.seed + k)))
     t0 = time.perf_counter()
     outcome = _execute(args, tasks, "convergence")
     wall_s, info = time.perf_counter() - t0, _run_info(args)
     groups = _regroup(tasks, outcome, len(pts.points), pressures)
     bodies, rows = [], {}
     for point, results in zip(pts.points, groups, strict=True):
-        per = {f"{p / 1e3:g}": _stats(rs) for p, rs in results.items()}
+        per = {_target_label(p): _stats(rs) for p, rs in results.items()}
         bodies.append({"per_pressure": per,
                        "trials": [r.summary() for rs in results.values() for r in rs]})
         rows.update({(*[v for _, v in point.values], k): s for k, s in per.items()})
@@ -328,7 +367,7 @@ def run_gain_sweep(args: argparse.Namespace) -> int:
     out = _outdir(args.out)
     tasks = []
     for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
-        target = plant_target(prig, (pressure, 0.0), pspec.plant)
+        target = plant_target(prig, target_pressures(prig, pressure), pspec.plant)
         for kb in args.lower_bounds:
             cfg = dataclasses.replace(prig.controller, gain_lower_bound=kb)
             for k in range(args.trials):
@@ -372,7 +411,8 @@ def run_replication(args: argparse.Namespace) -> int:
     for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
         for p in pressures:
             tasks.append(TrialTask((i, p), f"replication P={p / 1e3:g} kPa{_where(point)}",
-                                   prig, plant_target(prig, (p, 0.0), pspec.plant), pspec))
+                                   prig, plant_target(prig, target_pressures(prig, p),
+                                                      pspec.plant), pspec))
     t0 = time.perf_counter()
     outcome = _execute(args, tasks, "replication")
     wall_s, info = time.perf_counter() - t0, _run_info(args)

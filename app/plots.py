@@ -46,7 +46,9 @@ def plot_convergence(results: dict, stop_error: float, path, title: str) -> None
     """Mean +- 1 std of the error norm against time per target pressure (paper Fig. 6)."""
     fig, ax = plt.subplots(figsize=(6.5, 4), dpi=120)
     for colour, (p, rs) in zip(_COLOURS, results.items(), strict=False):
-        mean_std_band(ax, rs[0].t_s, [r.error for r in rs], colour, f"{p / 1e3:g} kPa")
+        label = (",".join(f"{v / 1e3:g}" for v in p) if isinstance(p, tuple)
+                 else f"{p / 1e3:g}")
+        mean_std_band(ax, rs[0].t_s, [r.error for r in rs], colour, f"{label} kPa")
     ax.axhline(stop_error, color="k", ls="--", lw=1, label=f"stop {stop_error:g}")
     ax.set_xlabel("time [s]")
     ax.set_ylabel(r"$\|e_\theta\|$ over the 10 markers [rad]")

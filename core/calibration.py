@@ -40,18 +40,20 @@ from scipy.optimize import least_squares
 
 from core.devices.base import BoardFault
 from core.estimation import StateEstimate, truth_estimate
-from core.params import RigParams
+from core.params import MAX_MUSCLES, RigParams
 from core.procedure import SweepAborted, SweepProcedure
 from core.statics import StaticsError, StaticsSolver
 
 __all__ = [
     "FREE_PARAMETERS",
+    "parameter_names",
     "CalibrationSpec",
     "CalibrationRefused",
     "CalibrationResult",
     "SweepAborted",
     "SweepData",
     "default_sweep_pressures",
+    "antagonist_pairs",
     "run_sweep",
     "vision_source",
     "truth_source",
@@ -62,15 +64,32 @@ __all__ = [
     "split_calibration_table",
 ]
 
-# Name -> (what it sets, SI unit). Indices 1 and 2 are the order of rig.muscles.
-FREE_PARAMETERS: tuple[str, ...] = (
-    "ej", "force_scale_1", "force_scale_2", "dead_zone_1", "dead_zone_2", "clamp_angle",
-    "camera_roll",
-)
+
+
+def parameter_names(n_muscles: int) -> tuple[str, ...]:
+    """Every parameter the fit can change on a rig of ``n_muscles`` muscles: EJ, one force
+    scale and one dead zone per muscle (``force_scale_k``, ``dead_zone_k``, k = 1..N in the
+    order of rig.muscles), the clamp angle and the camera roll."""
+    ks = range(1, n_muscles + 1)
+    return ("ej", *(f"force_scale_{k}" for k in ks), *(f"dead_zone_{k}" for k in ks),
+            "clamp_angle", "camera_roll")
+
+
+# The paper's two-muscle arm. As a spec's ``free`` (its default) it means "every parameter",
+# whatever the rig's muscle count: ``CalibrationSpec.free_for`` expands it.
+FREE_PARAMETERS: tuple[str, ...] = parameter_names(2)
 PARAMETER_UNITS = {
-    "ej": "N m^2", "force_scale_1": "-", "force_scale_2": "-", "dead_zone_1": "Pa",
-    "dead_zone_2": "Pa", "clamp_angle": "rad", "camera_roll": "rad",
+    name: ("N m^2" if name == "ej" else "-" if name.startswith("force_scale") else
+           "Pa" if name.startswith("dead_zone") else "rad")
+    for name in parameter_names(MAX_MUSCLES)
 }
+
+
+def _muscle_index(name: str) -> int | None:
+    """0-based muscle of ``force_scale_k`` / ``dead_zone_k``; None for the rod's parameters."""
+    if name.startswith(("force_scale_", "dead_zone_")):
+        return int(name.rsplit("_", 1)[1]) - 1
+    return None
 
 
 class CalibrationRefused(RuntimeError):
@@ -81,8 +100,9 @@ class CalibrationRefused(RuntimeError):
 class CalibrationSpec:
     """What to fit and how the sweep waits (a rig file's ``[calibration]`` table).
 
-    ``free`` lists the parameters the fit may change (FREE_PARAMETERS); the rest keep the rig's
-    values. Settling: the shape counts as settled when, over the last ``settle_window_s``, the
+    ``free`` lists the parameters the fit may change (``parameter_names``); the rest keep the
+    rig's values. The default, FREE_PARAMETERS, means all of them for any muscle count.
+    Settling: the shape counts as settled when, over the last ``settle_window_s``, the
     mean of the newer half of the estimates differs from the older half's by less than
     ``settle_tolerance_rad`` at every marker (comparing means rather than single frames keeps
     the camera's frame-to-frame noise out of the test); then ``average_frames`` more estimates
@@ -106,9 +126,10 @@ class CalibrationSpec:
         if not free:
             raise ValueError("calibration.free must name at least one parameter")
         for name in free:
-            if name not in FREE_PARAMETERS:
-                raise ValueError(f"calibration.free: unknown parameter {name!r} "
-                                 f"(known: {', '.join(FREE_PARAMETERS)})")
+            if name not in PARAMETER_UNITS:
+                raise ValueError(f"calibration.free: unknown parameter {name!r} (known: ej, "
+                                 "force_scale_<k>, dead_zone_<k> for muscle k = 1.."
+                                 f"{MAX_MUSCLES}, clamp_angle, camera_roll)")
         if len(set(free)) != len(free):
             raise ValueError("calibration.free lists a parameter twice")
         for name in ("settle_window_s", "settle_tolerance_rad", "settle_timeout_s",
@@ -120,6 +141,23 @@ class CalibrationSpec:
             raise ValueError("calibration.average_frames must be an integer >= 1")
         if self.settle_window_s < 2 * self.frame_period_s:
             raise ValueError("calibration.settle_window_s must cover at least two frames")
+
+    def free_for(self, n_muscles: int) -> tuple[str, ...]:
+        """``free`` on a rig of ``n_muscles`` muscles: the default expanded to every muscle's
+        parameters; a parameter of a muscle the rig does not have is refused."""
+        return _free_for(self.free, n_muscles)
+
+
+def _free_for(free: Sequence[str], n_muscles: int) -> tuple[str, ...]:
+    free = tuple(free)
+    if free == FREE_PARAMETERS:
+        return parameter_names(n_muscles)
+    known = parameter_names(n_muscles)
+    for name in free:
+        if name not in known:
+            raise ValueError(f"calibration.free: {name!r} names a muscle this rig does not "
+                             f"have (it has {n_muscles})")
+    return free
 
 
 def split_calibration_table(raw: dict[str, Any]) -> tuple[dict[str, Any], CalibrationSpec]:
@@ -148,9 +186,9 @@ def split_calibration_table(raw: dict[str, Any]) -> tuple[dict[str, Any], Calibr
 
 @dataclass(frozen=True)
 class SweepData:
-    """Settled shapes: per point j the commanded pressures (k, 2) Pa, the mean marker angles
-    (k, m) rad, their frame-to-frame std (k, m) rad, the frames averaged (k,), and the mean
-    measured pressures (k, 2) Pa (NaN when the board gave none).
+    """Settled shapes: per point j the commanded pressures (k, N) Pa (N muscles), the mean
+    marker angles (k, m) rad, their frame-to-frame std (k, m) rad, the frames averaged (k,),
+    and the mean measured pressures (k, N) Pa (NaN when the board gave none).
 
     ``chord_rad`` (k, m - 2), when the estimates carried marker positions: the rod-frame
     direction from marker i - 1 to marker i + 1, for each interior marker i (``chord_angles``).
@@ -166,7 +204,8 @@ class SweepData:
     chord_rad: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        p = np.asarray(self.pressures_pa, dtype=float).reshape(-1, 2)
+        p = np.asarray(self.pressures_pa, dtype=float)
+        p = p.reshape(-1, p.shape[-1] if p.ndim else 1)
         th = np.asarray(self.theta_markers_rad, dtype=float)
         if th.ndim != 2 or th.shape[0] != p.shape[0]:
             raise ValueError(f"theta_markers_rad must be (k={p.shape[0]}, m), got {th.shape}")
@@ -190,7 +229,8 @@ class SweepData:
     @staticmethod
     def from_points(pressures_pa, theta_markers_rad) -> SweepData:
         """Data without frame statistics (recorded segments, synthetic tests)."""
-        p = np.asarray(pressures_pa, dtype=float).reshape(-1, 2)
+        p = np.asarray(pressures_pa, dtype=float)
+        p = p.reshape(-1, p.shape[-1] if p.ndim else 1)
         th = np.asarray(theta_markers_rad, dtype=float)
         return SweepData(p, th, np.zeros_like(th), np.ones(p.shape[0]), np.full(p.shape, np.nan))
 
@@ -204,21 +244,45 @@ def chord_angles(points_m: np.ndarray) -> np.ndarray:
     return np.arctan2(d[:, 0], d[:, 1])
 
 
-def default_sweep_pressures(max_pressures_pa: tuple[float, float]) -> list[tuple[float, float]]:
+def default_sweep_pressures(max_pressures_pa: Sequence[float],
+                            antagonists: Sequence[tuple[int, int]] | None = None
+                            ) -> list[tuple[float, ...]]:
     """Each muscle alone (1, 2, 5, 10, 20, 30 kPa, capped at its maximum), back to zero between,
-    then pairs. Low pressures matter most: most of the shape change is below ~5 kPa (model.md),
-    and they separate a muscle's dead zone from its force scale."""
+    then antagonist pairs together. Low pressures matter most: most of the shape change is
+    below ~5 kPa (model.md), and they separate a muscle's dead zone from its force scale.
+
+    ``antagonists``: the (i, j) muscle pairs to press together (``antagonist_pairs(rig)``);
+    default (0, 1), the paper's arm."""
+    n = len(max_pressures_pa)
     levels = (1e3, 2e3, 5e3, 10e3, 20e3, 30e3)
-    out: list[tuple[float, float]] = [(0.0, 0.0)]
-    for i in range(2):
+    zero = (0.0,) * n
+
+    def alone(i: int, p: float) -> tuple[float, ...]:
+        return tuple(p if k == i else 0.0 for k in range(n))
+
+    out: list[tuple[float, ...]] = [zero]
+    for i in range(n):
         for p in levels:
             if p <= max_pressures_pa[i]:
-                out.append((p, 0.0) if i == 0 else (0.0, p))
-        out.append((0.0, 0.0))
-    for a, b in ((5e3, 2e3), (2e3, 5e3), (10e3, 5e3), (5e3, 10e3), (20e3, 10e3), (10e3, 20e3)):
-        if a <= max_pressures_pa[0] and b <= max_pressures_pa[1]:
-            out.append((a, b))
+                out.append(alone(i, p))
+        out.append(zero)
+    pairs = [(0, 1)] if antagonists is None and n >= 2 else list(antagonists or [])
+    for i, j in pairs:
+        for a, b in ((5e3, 2e3), (2e3, 5e3), (10e3, 5e3), (5e3, 10e3), (20e3, 10e3),
+                     (10e3, 20e3)):
+            if a <= max_pressures_pa[i] and b <= max_pressures_pa[j]:
+                out.append(tuple(a if k == i else b if k == j else 0.0 for k in range(n)))
     return out
+
+
+def antagonist_pairs(rig: RigParams) -> list[tuple[int, int]]:
+    """Muscle pairs (i < j) on opposite sides whose spans overlap: pressed together, they
+    show each one's dead zone and force scale apart from the other's."""
+    ms = rig.muscles
+    return [(i, j) for i in range(len(ms)) for j in range(i + 1, len(ms))
+            if ms[i].side != ms[j].side
+            and min(ms[i].span_end_m, ms[j].span_end_m) > max(ms[i].span_start_m,
+                                                              ms[j].span_start_m)]
 
 
 def vision_source(rig: Any, estimator: Any) -> Callable[[], StateEstimate]:
@@ -275,10 +339,11 @@ def run_sweep(rig: Any, source: Callable[[], StateEstimate],
     spec = spec or CalibrationSpec()
     points = [tuple(float(v) for v in p) for p in pressures_pa]
     for p in points:
-        if len(p) != 2 or not all(math.isfinite(v) and v >= 0 for v in p):
-            raise ValueError(f"sweep pressures must be pairs of finite values >= 0, got {p!r}")
+        if len(p) != rig.params.n_muscles or not all(math.isfinite(v) and v >= 0 for v in p):
+            raise ValueError(f"sweep pressures must be {rig.params.n_muscles} finite values "
+                             f">= 0 (one per muscle), got {p!r}")
     if not points:
-        raise ValueError("the sweep needs at least one pressure pair")
+        raise ValueError("the sweep needs at least one pressure vector")
     dt = spec.frame_period_s
     procedure = SweepProcedure(points, spec, dt, progress,
                                getattr(source, "marker_points", None))
@@ -354,14 +419,11 @@ class CalibrationResult:
 
 
 def _nominal_values(rig: RigParams) -> dict[str, float]:
-    m1, m2 = rig.muscles
-    return {
-        "ej": rig.rod.bending_stiffness_n_m2,
-        "force_scale_1": m1.force_scale, "force_scale_2": m2.force_scale,
-        "dead_zone_1": m1.dead_zone_pa, "dead_zone_2": m2.dead_zone_pa,
-        "clamp_angle": rig.rod.clamp_angle_rad,
-        "camera_roll": 0.0,
-    }
+    out = {"ej": rig.rod.bending_stiffness_n_m2}
+    out.update({f"force_scale_{k}": m.force_scale for k, m in enumerate(rig.muscles, 1)})
+    out.update({f"dead_zone_{k}": m.dead_zone_pa for k, m in enumerate(rig.muscles, 1)})
+    out.update({"clamp_angle": rig.rod.clamp_angle_rad, "camera_roll": 0.0})
+    return out
 
 
 def apply_parameters(rig: RigParams, values: dict[str, float]) -> RigParams:
@@ -374,7 +436,7 @@ def apply_parameters(rig: RigParams, values: dict[str, float]) -> RigParams:
     if "clamp_angle" in values:
         rod = dataclasses.replace(rod, clamp_angle_rad=values["clamp_angle"])
     muscles = list(rig.muscles)
-    for i in range(2):
+    for i in range(len(muscles)):
         kw = {}
         if f"force_scale_{i + 1}" in values:
             kw["force_scale"] = values[f"force_scale_{i + 1}"]
@@ -398,7 +460,7 @@ def calibrated_sim_rig(rig: RigParams, result: CalibrationResult) -> RigParams:
     clamp exactly; the one muscle-force scale as the mean over both muscles, since PlantParams
     has one). Dead zones are not a plant perturbation, so they stay the rig's."""
     values = {k: v for k, v in result.values.items()
-              if k not in ("camera_roll", "dead_zone_1", "dead_zone_2")}
+              if k != "camera_roll" and not k.startswith("dead_zone_")}
     fitted = apply_parameters(rig, values)
     pp = rig.plant
     true_e = rig.rod.youngs_modulus_pa * pp.youngs_modulus_scale
@@ -416,9 +478,9 @@ def calibrated_sim_rig(rig: RigParams, result: CalibrationResult) -> RigParams:
 # Optimiser variables are (value - nominal) / scale, so that every step is O(1): EJ and force
 # scales relative, dead zones per kPa, angles per 10 mrad (~0.6 deg).
 def _scales(nominal: dict[str, float]) -> dict[str, float]:
-    return {"ej": nominal["ej"], "force_scale_1": nominal["force_scale_1"],
-            "force_scale_2": nominal["force_scale_2"], "dead_zone_1": 1e3, "dead_zone_2": 1e3,
-            "clamp_angle": 1e-2, "camera_roll": 1e-2}
+    return {name: (value if name == "ej" or name.startswith("force_scale") else
+                   1e3 if name.startswith("dead_zone") else 1e-2)
+            for name, value in nominal.items()}
 
 
 def _bounds(rig: RigParams, name: str) -> tuple[float, float]:
@@ -428,7 +490,7 @@ def _bounds(rig: RigParams, name: str) -> tuple[float, float]:
     if name == "ej" or name.startswith("force_scale"):
         return nominal[name] / 20.0, nominal[name] * 20.0
     if name.startswith("dead_zone"):
-        return 0.0, 0.5 * rig.muscles[int(name[-1]) - 1].max_pressure_pa
+        return 0.0, 0.5 * rig.muscles[_muscle_index(name)].max_pressure_pa
     return -math.radians(30.0), math.radians(30.0)
 
 
@@ -468,9 +530,12 @@ def fit(rig: RigParams, data: SweepData, free: Sequence[str] | None = None,
     Raises CalibrationRefused when the parameters are not identifiable from the data, when the
     model cannot be evaluated, or when the fit does not improve on the uncalibrated model."""
     spec = spec or CalibrationSpec()
-    names = tuple(free) if free is not None else spec.free
+    names = _free_for(tuple(free) if free is not None else spec.free, rig.n_muscles)
     spec = dataclasses.replace(spec, free=names)  # validates the names
     p = data.pressures_pa
+    if p.shape[1] != rig.n_muscles:
+        raise ValueError(f"data has {p.shape[1]} pressures per point, the rig "
+                         f"{rig.n_muscles} muscles")
     m = len(rig.grid.marker_s_m)
     if data.theta_markers_rad.shape[1] != m:
         raise ValueError(f"data has {data.theta_markers_rad.shape[1]} marker angles, the rig "
@@ -620,9 +685,9 @@ def settled_segments(t_s, command_pa, theta_markers_rad, *, min_duration_s: floa
     """Settled segments of one trial's samples: stretches where the commanded pressures held
     still, after ``settle_skip_s`` for the arm to follow, lasting ``min_duration_s`` or more,
     over which the marker angles moved less than ``tolerance_rad`` (newer half's mean vs older
-    half's). Returns (pressures (2,) Pa, mean marker angles (m,) rad) per segment.
+    half's). Returns (pressures (N,) Pa, mean marker angles (m,) rad) per segment.
 
-    ``t_s`` (k,), ``command_pa`` (k, 2), ``theta_markers_rad`` (k, m) with NaN rows where the
+    ``t_s`` (k,), ``command_pa`` (k, N), ``theta_markers_rad`` (k, m) with NaN rows where the
     estimate was invalid. A closed-loop trial that converged holds its pressures at the end,
     which is the segment this finds; the QP's own tiny pressure changes count as still when
     within ``pressure_tolerance_pa``."""
@@ -630,8 +695,8 @@ def settled_segments(t_s, command_pa, theta_markers_rad, *, min_duration_s: floa
     cmd = np.asarray(command_pa, dtype=float)
     th = np.asarray(theta_markers_rad, dtype=float)
     k = t.size
-    if cmd.shape != (k, 2) or th.ndim != 2 or th.shape[0] != k:
-        raise ValueError(f"samples: need t (k,), command (k, 2), theta (k, m); got {t.shape}, "
+    if cmd.ndim != 2 or cmd.shape[0] != k or th.ndim != 2 or th.shape[0] != k:
+        raise ValueError(f"samples: need t (k,), command (k, N), theta (k, m); got {t.shape}, "
                          f"{cmd.shape}, {th.shape}")
     if k and not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
         raise ValueError("samples: times must be finite and increasing")

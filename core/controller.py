@@ -11,14 +11,15 @@ eq. (PD controller) with theta*_tt = 0 (static targets):
 e_theta = sin(theta - theta*), e_w = omega - omega* (omega* = 0).
 
 Well-posedness and scaling (docs/model.md, "The QP"):
-- variables are scaled, x = [P_eff / P_max (2), k / k_bar (n)], and the objective by 1/k_bar^2,
+- variables are scaled, x = [P_eff / P_max (N), k / k_bar (n)], and the objective by 1/k_bar^2,
   so every entry is O(1) whatever the units;
 - where e = 0 a gain is free and the Hessian singular, so a small Tikhonov term
   lambda ||k/k_bar - 1||^2 pulls idle gains to k_bar; gains are also bounded above
   (k <= gain_upper_ratio k_bar), which removes OSQP's "dual infeasible" without an upper bound;
 - a muscle cannot push, so the paper's |P| <= P_max reads 0 <= P <= P_max.
-The Hessian's sparsity (an arrow: a dense 2x2 pressure block, a diagonal gain block, and their
-2 x n coupling) is fixed, so OSQP is set up once and only its values are updated each period.
+The Hessian's sparsity (an arrow: a dense N x N pressure block for the N muscles, a diagonal
+gain block, and their N x n coupling) is fixed, so OSQP is set up once and only its values are
+updated each period.
 """
 
 from __future__ import annotations
@@ -51,14 +52,14 @@ class QPProblem:
     """
 
     c: np.ndarray  # (n,)
-    bs: np.ndarray  # (n, 2)
+    bs: np.ndarray  # (n, N)
     e: np.ndarray  # (n,)
     w: np.ndarray  # (n,) quadrature weights / L
     lam: float
     mu: float  # Tikhonov weight on the scaled pressures (uniqueness where l is flat in P)
     kappa_max: float
     scale: float  # k_bar: l = scale * r
-    p_max_pa: np.ndarray  # (2,) effective-pressure bound
+    p_max_pa: np.ndarray  # (N,) effective-pressure bound
     l0: np.ndarray  # (n,) l0 / k_bar: the actual input at zero pressure, scaled
 
 
@@ -67,7 +68,7 @@ class QPResult:
     """One solve. ``pressures_pa`` are the pressures to command (dead zones added back),
     already clamped to [0, P_max]; on a failed solve they are the safe pressures."""
 
-    pressures_pa: np.ndarray  # (2,)
+    pressures_pa: np.ndarray  # (N,) one per muscle
     gain: np.ndarray  # (n,) the tuned gain function k(s) (or k_w(s) in the PD form)
     realizability_residual: float
     status: str
@@ -90,7 +91,7 @@ def _optimal_gains(prob: QPProblem, p: np.ndarray) -> np.ndarray:
 
 
 def reduced_oracle(prob: QPProblem) -> tuple[np.ndarray, np.ndarray]:
-    """Exact solution by eliminating the gains: a convex problem in the 2 scaled pressures,
+    """Exact solution by eliminating the gains: a convex problem in the N scaled pressures,
     minimised to machine precision. The test oracle for OSQP; returns (p, kappa)."""
     from scipy.optimize import minimize
 
@@ -100,10 +101,12 @@ def reduced_oracle(prob: QPProblem) -> tuple[np.ndarray, np.ndarray]:
         # Envelope theorem: the gains are optimal, so only the explicit p-dependence counts.
         return problem_cost(prob, p, kappa), 2.0 * prob.bs.T @ (prob.w * r) + 2.0 * prob.mu * p
 
+    m = prob.bs.shape[1]
     best = None
-    for start in ([0.5, 0.5], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]):
-        res = minimize(f, np.array(start), jac=True, method="L-BFGS-B",
-                       bounds=[(0.0, 1.0)] * 2,
+    # The box's centre, its origin and each pressure alone at its maximum.
+    for start in [np.full(m, 0.5), np.zeros(m), *np.eye(m)]:
+        res = minimize(f, start, jac=True, method="L-BFGS-B",
+                       bounds=[(0.0, 1.0)] * m,
                        options={"ftol": 1e-16, "gtol": 1e-13, "maxiter": 500})
         if best is None or res.fun < best.fun:
             best = res
@@ -125,7 +128,9 @@ class QPController:
         self.correction = (MomentCorrection(self.model, lag_periods=rig.regulator.time_constant_s
                                             * self.config.rate_hz)
                            if self.config.model_correction else None)
-        self._last_command_pa = np.zeros(2)
+        m = rig.n_muscles
+        self.n_muscles = m
+        self._last_command_pa = np.zeros(m)
         self._theta_model: np.ndarray | None = None
         grid = self.model.grid
         n = grid.n
@@ -138,26 +143,29 @@ class QPController:
         self.kappa_max = self.config.gain_upper_ratio
         self.lam = self.config.regularization
         self.mu = self.config.pressure_regularization
-        # Fixed upper-triangular CSC pattern of the Hessian: column j lists its rows.
-        rows, cols = [0, 0, 1], [0, 1, 1]
+        # Fixed upper-triangular CSC pattern of the Hessian: column j lists its rows. The
+        # pressure block's upper triangle (column j: rows 0..j), then per gain column i its N
+        # couplings to the pressures and its diagonal.
+        rows = [r for j in range(m) for r in range(j + 1)]
+        cols = [j for j in range(m) for _ in range(j + 1)]
         for i in range(n):
-            rows += [0, 1, 2 + i]
-            cols += [2 + i] * 3
-        self._pattern = sp.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=(n + 2, n + 2))
+            rows += [*range(m), m + i]
+            cols += [m + i] * (m + 1)
+        size = n + m
+        self._pattern = sp.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=(size, size))
         self._pattern.sort_indices()
-        # Map our (row, col) entries to the CSC data order once.
+        # The values are written in exactly that order (``_hessian_and_q``): check it once.
         order = {}
-        for col in range(n + 2):
+        for col in range(size):
             for k in range(self._pattern.indptr[col], self._pattern.indptr[col + 1]):
-                order[(self._pattern.indices[k], col)] = k
-        self._idx_pp = [order[(0, 0)], order[(0, 1)], order[(1, 1)]]
-        self._idx_p0k = np.array([order[(0, 2 + i)] for i in range(n)])
-        self._idx_p1k = np.array([order[(1, 2 + i)] for i in range(n)])
-        self._idx_kk = np.array([order[(2 + i, 2 + i)] for i in range(n)])
-        interleaved = np.column_stack([self._idx_p0k, self._idx_p1k, self._idx_kk]).ravel()
-        assert self._idx_pp == [0, 1, 2] and np.array_equal(interleaved, np.arange(3, 3 + 3 * n))
-        lower = np.concatenate([[0.0, 0.0], np.ones(n)])
-        upper = np.concatenate([[1.0, 1.0], np.full(n, self.kappa_max)])
+                order[(int(self._pattern.indices[k]), col)] = k
+        written = [order[(r, c)] for r, c in zip(rows, cols, strict=True)]
+        assert written == list(range(len(rows))), "Hessian data order"
+        head = m * (m + 1) // 2
+        self._head_rows, self._head_cols = np.array(rows[:head]), np.array(cols[:head])
+        self._idx_kk = np.array([order[(m + i, m + i)] for i in range(n)])
+        lower = np.concatenate([np.zeros(m), np.ones(n)])
+        upper = np.concatenate([np.ones(m), np.full(n, self.kappa_max)])
         settings = dict(eps_abs=eps, eps_rel=eps, max_iter=4000, polishing=False,
                         polish_refine_iter=3, warm_starting=True, verbose=False,
                         check_termination=5, adaptive_rho=True, rho=0.1)
@@ -166,10 +174,10 @@ class QPController:
         # Set up with a PSD placeholder of the same pattern (identity, explicit zeros kept).
         placeholder = self._pattern.copy()
         placeholder.data[:] = 0.0
-        placeholder.data[self._idx_pp[0]] = placeholder.data[self._idx_pp[2]] = 1.0
+        placeholder.data[[order[(j, j)] for j in range(m)]] = 1.0
         placeholder.data[self._idx_kk] = 1.0
         self._solver.setup(
-            P=placeholder, q=np.zeros(n + 2), A=sp.identity(n + 2, format="csc"),
+            P=placeholder, q=np.zeros(size), A=sp.identity(size, format="csc"),
             l=lower, u=upper, **settings,
         )
 
@@ -215,22 +223,24 @@ class QPController:
         return self._theta_model
 
     def _hessian_and_q(self, prob: QPProblem) -> tuple[np.ndarray, np.ndarray]:
-        """Hessian values in the fixed CSC order (checked in __init__): the 2 x 2 pressure
-        block, then per gain column its two couplings and its diagonal."""
+        """Hessian values in the fixed CSC order (checked in __init__): the N x N pressure
+        block's upper triangle by columns, then per gain column its N couplings and its
+        diagonal."""
         w, bs, e, c = prob.w, prob.bs, prob.e, prob.c
+        m = self.n_muscles
         wb = bs * w[:, None]
-        hpp = 2.0 * bs.T @ wb
-        head = np.array([hpp[0, 0] + 2.0 * prob.mu, hpp[0, 1], hpp[1, 1] + 2.0 * prob.mu])
-        cols = np.empty((self.n, 3))
-        cols[:, 0] = 2.0 * wb[:, 0] * e
-        cols[:, 1] = 2.0 * wb[:, 1] * e
-        cols[:, 2] = 2.0 * w * (e * e + prob.lam)
+        hpp = 2.0 * bs.T @ wb + 2.0 * prob.mu * np.eye(m)
+        head = hpp[self._head_rows, self._head_cols]
+        cols = np.empty((self.n, m + 1))
+        cols[:, :m] = 2.0 * wb * e[:, None]
+        cols[:, m] = 2.0 * w * (e * e + prob.lam)
         data = np.concatenate([head, cols.ravel()])
         q = np.concatenate([2.0 * wb.T @ c, 2.0 * w * (e * c - prob.lam)])
         return data, q
 
     def safe_pressures(self) -> np.ndarray:
-        return np.minimum(np.full(2, self.config.safe_pressure_pa), self.p_max_command_pa)
+        return np.minimum(np.full(self.n_muscles, self.config.safe_pressure_pa),
+                          self.p_max_command_pa)
 
     def solve(self, theta: np.ndarray, theta_target: np.ndarray,
               omega: np.ndarray | None = None) -> QPResult:
@@ -263,8 +273,9 @@ class QPController:
         if not solved:
             return self._failed(f"OSQP: {status}", t0, iterations=int(res.info.iter))
         x = res.x
-        p_hat = np.clip(x[:2], 0.0, 1.0)
-        kappa = np.clip(x[2:], 1.0, self.kappa_max)
+        m = self.n_muscles
+        p_hat = np.clip(x[:m], 0.0, 1.0)
+        kappa = np.clip(x[m:], 1.0, self.kappa_max)
         command = self.command_pressures(p_hat * prob.p_max_pa)
         self._last_command_pa = command
         return QPResult(
@@ -280,8 +291,8 @@ class QPController:
     def command_pressures(self, p_eff_pa: np.ndarray) -> np.ndarray:
         """Effective pressures -> commanded ones: the dead zone added back where a muscle is
         used, then clamped to [0, P_max] whatever happened before."""
-        out = np.zeros(2)
-        for i in range(2):  # two floats: plain Python is cheaper than numpy's ufunc overhead
+        out = np.zeros(self.n_muscles)
+        for i in range(self.n_muscles):  # a few floats: plain Python beats numpy's overhead
             p = float(p_eff_pa[i])
             p = p + self.dead_zone_pa[i] if p > 0.0 else 0.0
             out[i] = min(max(p, 0.0), self.p_max_command_pa[i]) if p == p else 0.0

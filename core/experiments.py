@@ -36,6 +36,7 @@ __all__ = [
     "TrialResult",
     "run_trial",
     "plant_target",
+    "target_pressures",
     "perturb_rig",
     "convergence_experiment",
     "gain_sweep",
@@ -80,8 +81,8 @@ class TrialResult:
     target: Target
     t_s: np.ndarray
     error: np.ndarray
-    command_pa: np.ndarray  # (k, 2)
-    measured_pa: np.ndarray  # (k, 2)
+    command_pa: np.ndarray  # (k, N)
+    measured_pa: np.ndarray  # (k, N)
     theta_final_markers_rad: np.ndarray
     converged: bool
     time_to_converge_s: float | None
@@ -94,7 +95,7 @@ class TrialResult:
         tp = self.target.pressures_pa
         return {
             "seed": self.seed,
-            "target_pressure_kpa": None if tp is None else [tp[0] / 1e3, tp[1] / 1e3],
+            "target_pressure_kpa": None if tp is None else [v / 1e3 for v in tp],
             "converged": self.converged,
             "time_to_converge_s": self.time_to_converge_s,
             "final_error": self.final_error,
@@ -124,17 +125,20 @@ def plant_target(rig: RigParams, pressures_pa, plant: str = "chain") -> Target:
     """The shape the arm settles at under known pressures, as the paper recorded its targets:
     the rig's plant ([plant] section applied, no per-seed perturbation), so a mis-specified
     model is not handed an unreachable target. The chain plant's equilibria are exactly the
-    statics' (tests/test_plant.py), so the statics gives them without simulating; the Cosserat
-    rod's are its own (core.plant_elastica.settled_theta), a centimetre or two off the chain's."""
+    statics' of its own muscle law (tests/test_plant.py), so the statics gives them without
+    simulating. That law, not the controller's slack one: where a muscle would be contracted
+    past eps_max (the kink between two sections bent opposite ways) the slack law lets gravity
+    fold the joint, the arm's chambers do not. The Cosserat rod's equilibria are its own
+    (core.plant_elastica.settled_theta), a centimetre or two off the chain's."""
     if plant == "elastica":
         from core.plant_elastica import settled_theta
 
         theta, grid = settled_theta(perturbed_rig(rig), pressures_pa)
         target = target_from_markers(StaticsSolver(rig).model.grid, theta_at(grid, theta),
                                      "pressure")
-        return dataclasses.replace(target, pressures_pa=(float(pressures_pa[0]),
-                                                         float(pressures_pa[1])))
-    return target_from_pressures(StaticsSolver(perturbed_rig(rig)), pressures_pa)
+        return dataclasses.replace(target, pressures_pa=tuple(float(v) for v in pressures_pa))
+    return target_from_pressures(StaticsSolver(perturbed_rig(rig), slack_muscles=False),
+                                 pressures_pa)
 
 
 def _tip_overshoot(theta_tip: np.ndarray, start: float, goal: float) -> float:
@@ -226,15 +230,29 @@ def _noop(_done: int, _total: int) -> None:
     pass
 
 
-def convergence_experiment(rig: RigParams, pressures_pa: list[float], trials: int,
+def target_pressures(rig: RigParams, pressure) -> tuple[float, ...]:
+    """A target's pressure vector (one per muscle, Pa): a vector as given, or a single number
+    for muscle 1 alone with the others at zero (the paper's targets, on any arm)."""
+    if np.ndim(pressure) == 0:
+        return (float(pressure),) + (0.0,) * (rig.n_muscles - 1)
+    vector = tuple(float(v) for v in pressure)
+    if len(vector) != rig.n_muscles:
+        raise ValueError(f"a target needs {rig.n_muscles} pressures (one per muscle), got "
+                         f"{len(vector)}")
+    return vector
+
+
+def convergence_experiment(rig: RigParams, pressures_pa: list, trials: int,
                            spec: TrialSpec, progress: Progress = _noop,
                            controller: ControllerParams | None = None
-                           ) -> dict[float, list[TrialResult]]:
-    """Experiment 1: per pressure (on muscle 1), ``trials`` seeded trials."""
-    out: dict[float, list[TrialResult]] = {}
+                           ) -> dict:
+    """Experiment 1: per target, ``trials`` seeded trials. A target is the shape at a pressure
+    vector (one per muscle) or at a single pressure on muscle 1 (``target_pressures``); the
+    result is keyed by the target as given."""
+    out: dict = {}
     total, done = len(pressures_pa) * trials, 0
     for p in pressures_pa:
-        target = plant_target(rig, (p, 0.0), spec.plant)
+        target = plant_target(rig, target_pressures(rig, p), spec.plant)
         out[p] = []
         for i in range(trials):
             out[p].append(run_trial(rig, target, dataclasses.replace(spec, seed=spec.seed + i),
@@ -248,7 +266,7 @@ def gain_sweep(rig: RigParams, lower_bounds: list[float], trials: int, spec: Tri
                pressure_pa: float = 20e3, progress: Progress = _noop
                ) -> dict[float, list[TrialResult]]:
     """Experiment 2: the same targets for each gain lower bound k_bar."""
-    target = plant_target(rig, (pressure_pa, 0.0), spec.plant)
+    target = plant_target(rig, target_pressures(rig, pressure_pa), spec.plant)
     out: dict[float, list[TrialResult]] = {}
     total, done = len(lower_bounds) * trials, 0
     for kb in lower_bounds:
@@ -267,6 +285,7 @@ def replication(rig: RigParams, pressures_pa: list[float], spec: TrialSpec,
     """Experiment 3: one trial per known pressure; compare settled with known pressure."""
     out = []
     for i, p in enumerate(pressures_pa):
-        out.append(run_trial(rig, plant_target(rig, (p, 0.0), spec.plant), spec))
+        out.append(run_trial(rig, plant_target(rig, target_pressures(rig, p), spec.plant),
+                             spec))
         progress(i + 1, len(pressures_pa))
     return out

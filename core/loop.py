@@ -34,14 +34,14 @@ class Target:
     theta_markers_rad: np.ndarray
     theta_grid_rad: np.ndarray
     source: str  # "pressure" | "markers" | "capture" | "named"
-    pressures_pa: tuple[float, float] | None = None
+    pressures_pa: tuple[float, ...] | None = None  # one per muscle, when made by pressures
 
 
 def target_from_pressures(statics: StaticsSolver, pressures_pa) -> Target:
     """The static shape the model predicts at known pressures (the paper's targets)."""
     shape = statics.solve(pressures_pa)
     return Target(shape.theta_markers_rad, shape.theta, "pressure",
-                  (float(shape.pressures_pa[0]), float(shape.pressures_pa[1])))
+                  tuple(float(v) for v in shape.pressures_pa))
 
 
 def target_from_markers(grid: Grid, theta_markers_rad, source: str = "markers") -> Target:
@@ -93,7 +93,7 @@ class StepOutput:
     """What one period decided. ``fault`` is None when the command is the controller's; else
     the reason, and ``command_pa`` is the safe pressure."""
 
-    command_pa: np.ndarray  # (2,) clamped to [0, P_max]
+    command_pa: np.ndarray  # (N,) clamped to [0, P_max]
     error_norm: float  # nan when the estimate is invalid
     qp: QPResult | None
     fault: str | None

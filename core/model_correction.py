@@ -45,7 +45,7 @@ class MomentCorrection:
         self._smooth = 1.0 / smoothing_periods
         self._still_rad = still_rad
         self._lag = 1.0 - np.exp(-1.0 / lag_periods)
-        self._applied = np.zeros(2)
+        self._applied = np.zeros(model.n_muscles)
         self._window = int(window_periods)
         self._theta: np.ndarray | None = None
         self._past: list[np.ndarray] = []
@@ -54,10 +54,10 @@ class MomentCorrection:
     def reset(self) -> None:
         self.bias_n_m[:] = 0.0
         self._theta, self._past, self.updates = None, [], 0
-        self._applied = np.zeros(2)
+        self._applied = np.zeros(self.model.n_muscles)
 
     def update(self, theta: np.ndarray, applied_pa: np.ndarray) -> bool:
-        """One period's shape (n,) and the pressures commanded in the period before (2,), Pa;
+        """One period's shape (n,) and the pressures commanded in the period before (N,), Pa;
         returns whether the estimate moved (the arm was still)."""
         theta = np.asarray(theta, float)
         if self._theta is None:

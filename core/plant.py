@@ -74,20 +74,21 @@ def _extrapolate(states: list[tuple[np.ndarray, np.ndarray, float]],
 
 
 class RegulatorState:
-    """Two QB3 regulators: first-order lag toward the setpoint, slew-rate limited."""
+    """One QB3 regulator per muscle: first-order lag toward the setpoint, slew-rate limited."""
 
     def __init__(self, rig: RigParams) -> None:
         self.params = rig.regulator
         self.max_pa = np.minimum(np.array([m.max_pressure_pa for m in rig.muscles]),
                                  rig.regulator.max_pressure_pa)
-        self.pressures_pa = np.zeros(2)
+        self.n = len(rig.muscles)
+        self.pressures_pa = np.zeros(self.n)
 
     def step(self, dt: float, commanded_pa) -> np.ndarray:
         decay = math.exp(-dt / self.params.time_constant_s)
         max_change = self.params.slew_rate_pa_s * dt
-        out = np.empty(2)
-        # Two channels in plain floats: numpy's per-call overhead dominated the plant's step.
-        for i in range(2):
+        out = np.empty(self.n)
+        # A few channels in plain floats: numpy's per-call overhead dominated the plant's step.
+        for i in range(self.n):
             cmd = float(commanded_pa[i])
             target = min(max(cmd, 0.0), self.max_pa[i]) if cmd == cmd else 0.0
             p = float(self.pressures_pa[i])
@@ -162,7 +163,7 @@ class Plant:
         self.theta = (np.full(n, self.true_rig.rod.clamp_angle_rad) if theta is None
                       else np.asarray(theta, float).copy())
         self.omega = np.zeros(n)
-        self.regulators.pressures_pa = (np.zeros(2) if pressures_pa is None
+        self.regulators.pressures_pa = (np.zeros(self.regulators.n) if pressures_pa is None
                                         else np.asarray(pressures_pa, float).copy())
         self.time_s = 0.0
         self._reset_stepper()

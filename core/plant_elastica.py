@@ -58,7 +58,7 @@ class _Simulator(ea.BaseSystemCollection, ea.Constraints, ea.Forcing, ea.Damping
 
 
 class _MuscleMoments(ea.NoForces):
-    """Both muscles as an internal bending moment M(s) = sum_i side_i d_i F_i(eps_i(kappa(s)))
+    """The muscles as an internal bending moment M(s) = sum_i side_i d_i F_i(eps_i(kappa(s)))
     at each Voronoi point, from the rod's own curvature. A moment field acts on element k as
     the difference of M across its two faces (M beyond the tip is zero; element 0 is held by
     the clamp). The muscles' axial pull (compression F of the backbone) is not applied, as in
@@ -117,7 +117,7 @@ class ElasticaPlant:
         ds = self.true_rig.rod.length_m / self.n_elements
         s_voronoi = (np.arange(1, self.n_elements)) * ds
         self._moment_per_pa = self._muscles.moment_per_pa(s_voronoi)
-        self._p_eff = np.zeros(2)
+        self._p_eff = np.zeros(len(rig.muscles))
         self._build()
 
     def _build(self) -> None:
@@ -194,7 +194,7 @@ class ElasticaPlant:
     def reset(self, pressures_pa=None) -> None:
         """Back to the hanging rod at rest (a fresh PyElastica system)."""
         self._build()
-        self.regulators.pressures_pa = (np.zeros(2) if pressures_pa is None
+        self.regulators.pressures_pa = (np.zeros(self.regulators.n) if pressures_pa is None
                                         else np.asarray(pressures_pa, float).copy())
 
     def step(self, dt: float, commanded_pressures_pa) -> None:

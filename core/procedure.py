@@ -62,7 +62,7 @@ class Outcome:
 
 @dataclass(frozen=True)
 class Decision:
-    """One period's answer. ``command_pa`` (2,) Pa: what to command now (with an outcome: the
+    """One period's answer. ``command_pa`` (N,) Pa: what to command now (with an outcome: the
     pressures to leave the arm at, None for the safe pressure). ``output``: the control step's
     diagnostics when one ran this period. ``fault``: a control-step fault (the command is then
     the safe pressure); the driver decides what a fault means for it."""
@@ -191,11 +191,11 @@ class SettlingRule:
 
 
 def _kpa(p: Sequence[float]) -> str:
-    return f"({p[0] / 1e3:g}, {p[1] / 1e3:g}) kPa"
+    return "(" + ", ".join(f"{v / 1e3:g}" for v in p) + ") kPa"
 
 
 class SweepProcedure:
-    """A calibration sweep: each pressure pair held until the shape settles, then
+    """A calibration sweep: each pressure vector (one per muscle) held until the shape settles, then
     ``average_frames`` estimates averaged. ``spec`` is a core.calibration.CalibrationSpec.
 
     The first step only commands point 0 (its estimate shows the arm before the sweep). Ends
@@ -208,9 +208,11 @@ class SweepProcedure:
     def __init__(self, points_pa: Sequence[Sequence[float]], spec, period_s: float,
                  progress: Callable[[int, int], None] | None = None,
                  points_of: Callable[[StateEstimate], np.ndarray | None] | None = None) -> None:
-        self.points = [np.array([float(p[0]), float(p[1])]) for p in points_pa]
+        self.points = [np.array([float(v) for v in p]) for p in points_pa]
         if not self.points:
-            raise ValueError("the sweep needs at least one pressure pair")
+            raise ValueError("the sweep needs at least one pressure vector")
+        if len({p.shape for p in self.points}) != 1:
+            raise ValueError("the sweep's pressure vectors must all have one entry per muscle")
         for p in self.points:
             if not (np.all(np.isfinite(p)) and np.all(p >= 0)):
                 raise ValueError(f"sweep pressures must be finite values >= 0, got {p.tolist()}")
@@ -304,7 +306,7 @@ class SweepProcedure:
         self._frames.append(len(self._averaged))
         self._measured.append(np.mean(self._readings, axis=0)
                               if len(self._readings) == len(self._averaged)
-                              else np.full(2, np.nan))
+                              else np.full(len(self.points[0]), np.nan))
         # Chords only where every averaged frame had them, so each point means one thing.
         self._chords.append(np.mean(self._chord_frames, axis=0)
                             if len(self._chord_frames) == len(self._averaged) else None)

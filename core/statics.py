@@ -70,9 +70,13 @@ class StaticsSolver:
     """Reusable statics for one rig (and grid), warm-started from its last solution."""
 
     def __init__(self, rig: RigParams, n_nodes: int | None = None, *, tol_n_m: float = 1e-11,
-                 max_pressure_step_pa: float = 10e3, max_iter: int = 60) -> None:
+                 max_pressure_step_pa: float = 10e3, max_iter: int = 60,
+                 slack_muscles: bool = True) -> None:
+        """``slack_muscles``: True, the controller's muscle law (no force past eps_max); False,
+        the plants' (the chambers resist over-contraction, core.models.muscle_shape_factor).
+        Their equilibria differ only where some muscle would be contracted past eps_max."""
         self.rig = rig
-        self.model = RodModel(rig, n_nodes)
+        self.model = RodModel(rig, n_nodes, slack_muscles=slack_muscles)
         self.tol = tol_n_m
         self.max_dp = max_pressure_step_pa
         self.max_iter = max_iter
