@@ -56,7 +56,7 @@ class MuscleColumns:
     expression over the joints (the plants call these thousands of times a second). One table
     for the controller's model and both plants, whatever points they evaluate the rod at."""
 
-    def __init__(self, muscles) -> None:
+    def __init__(self, muscles, length_m: float) -> None:
         col = lambda values: np.array(values, dtype=float)[:, None]  # noqa: E731
         self.side = col([m.side for m in muscles])
         self.offset = col([m.offset_m for m in muscles])
@@ -66,11 +66,22 @@ class MuscleColumns:
         self.force_per_pa = col([m.force_scale * m.area_m2 for m in muscles])
         self.dead_zone = np.array([m.dead_zone_pa for m in muscles])
         self._span_m = [(m.span_start_m, m.span_end_m) for m in muscles]
+        self._length_m = float(length_m)
 
     def span(self, s_m: np.ndarray) -> np.ndarray:
-        """(m, len(s)) 1 where a muscle spans the point s, else 0."""
-        return np.array([(s_m >= a - 1e-12) & (s_m <= b + 1e-12) for a, b in self._span_m],
-                        dtype=float)
+        """(m, len(s)) 1 where a muscle spans the point s, else 0; 1/2 at a point on the end of
+        a span inside the rod (a section's boundary), where the muscle's end cap sits: the
+        muscles of two sections meeting at one joint share it, as the midpoint rule of the
+        moment's jump there would, instead of both acting in full."""
+        s = np.asarray(s_m, dtype=float)
+        rows = []
+        for a, b in self._span_m:
+            inside = ((s >= a - 1e-12) & (s <= b + 1e-12)).astype(float)
+            for end in (a, b):
+                if 1e-12 < end < self._length_m - 1e-12:
+                    inside[np.abs(s - end) <= 1e-12] *= 0.5
+            rows.append(inside)
+        return np.array(rows, dtype=float).reshape(len(self._span_m), s.size)
 
     def moment_per_pa(self, s_m: np.ndarray) -> np.ndarray:
         """side d pi r0^2 (force scale) at each point, N m / Pa, before the law's factor."""
@@ -105,7 +116,7 @@ class RodModel:
         # S_k = sum_l m_l c_lk: the mass "beyond" segment k seen from its own joint, with the
         # segment itself counting half (its centre lies ds/2 past the joint).
         self.mass_beyond = self.segment_mass_kg * (n - 1 - np.arange(n) + 0.5)
-        self.muscles = MuscleColumns(rig.muscles)
+        self.muscles = MuscleColumns(rig.muscles, rig.rod.length_m)
         self.n_muscles = len(rig.muscles)
         mc = self.muscles
         self._eps_limit = mc.eps_max if slack_muscles else np.full_like(mc.eps_max, _EPS_CAP)

@@ -377,12 +377,14 @@ class BoardParams:
         return lengths.pop() if len(lengths) == 1 else 0
 
     def for_channels(self, n: int) -> BoardParams:
-        """A copy whose per-channel tables have ``n`` entries: empty ones take the defaults;
-        a table of another length is refused (the rig lists one muscle per channel)."""
+        """A copy whose per-channel tables have ``n`` entries: empty ones (or ones holding only
+        the default) take the defaults; a table of another length is refused (the rig lists
+        one muscle per channel)."""
         filled = {}
         for name, default in _BOARD_CHANNEL_FIELDS.items():
             values = getattr(self, name)
-            if not values:
+            # All defaults says nothing per channel (a rig copied with another muscle list).
+            if not values or all(v == default for v in values):
                 values = (default,) * n
             elif len(values) != n:
                 raise RigError(f"board.{name} needs one value per channel ({n}, one per "

@@ -113,7 +113,7 @@ class ElasticaPlant:
             raise ValueError(f"time_step_s must be positive, got {self.time_step_s!r}")
         self._grid = make_grid(self.true_rig, self.n_elements)
         self.regulators = RegulatorState(rig)
-        self._muscles = MuscleColumns(self.true_rig.muscles)
+        self._muscles = MuscleColumns(self.true_rig.muscles, self.true_rig.rod.length_m)
         ds = self.true_rig.rod.length_m / self.n_elements
         s_voronoi = (np.arange(1, self.n_elements)) * ds
         self._moment_per_pa = self._muscles.moment_per_pa(s_voronoi)
