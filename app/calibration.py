@@ -97,7 +97,7 @@ class CalibrationService:
             self._records[trial_id] = {
                 "id": trial_id, "fit_status": "sweeping", "reason": None,
                 "progress": {"done": 0, "total": len(points_pa)},
-                "pressures_kpa": [[p[0] / 1e3, p[1] / 1e3] for p in points_pa],
+                "pressures_kpa": [[v / 1e3 for v in p] for p in points_pa],
                 "free": list(free), "spec": dataclasses.asdict(spec), "fit": None,
                 "applied": False}
         return st
@@ -175,7 +175,7 @@ class CalibrationService:
             model = fitted.solve(p).theta_markers_rad + roll
             model_all.append(model)
             points.append({
-                "pressure_kpa": [_r(p[0] / 1e3, 4), _r(p[1] / 1e3, 4)],
+                "pressure_kpa": [_r(v / 1e3, 4) for v in p],
                 "measured_rad": [_r(v, 6) for v in data.theta_markers_rad[j]],
                 "model_rad": [_r(v, 6) for v in model],
                 "nominal_rad": [_r(v, 6) for v in nominal.solve(p).theta_markers_rad]})

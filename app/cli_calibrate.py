@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from app.cli_pressures import parse_pressure_vector
 from core.calibration import (
     FREE_PARAMETERS,
     CalibrationRefused,
@@ -31,6 +32,7 @@ from core.calibration import (
     CalibrationSpec,
     SweepAborted,
     SweepData,
+    antagonist_pairs,
     default_sweep_pressures,
     fit,
     run_sweep,
@@ -49,8 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add ``calibrate``."""
     p = sub.add_parser("calibrate", help="fit the model's parameters to measured shapes")
     p.add_argument("--rig", default=str(DEFAULT_RIG_PATH), help="rig TOML file to start from")
-    p.add_argument("--pressures-kpa", nargs="+", metavar="P1,P2",
-                   help="sweep points as pressure pairs in kPa")
+    p.add_argument("--pressures-kpa", nargs="+", metavar="P1,P2,...",
+                   help="sweep points: one comma-separated pressure per muscle each, kPa")
     p.add_argument("--default-sweep", action="store_true",
                    help="sweep the default points (each muscle alone at 1..30 kPa, then pairs: "
                         "21 shapes, minutes on the arm)")
@@ -76,24 +78,9 @@ def load_with_spec(path: Path) -> tuple[dict[str, Any], RigParams, CalibrationSp
     return raw, rig_from_dict(rest), spec
 
 
-def parse_pairs(values: list[str], rig: RigParams) -> list[tuple[float, float]]:
-    """"P1,P2" strings in kPa -> pairs in Pa, each within the muscles' range."""
-    out = []
-    pmax = rig.max_pressures_pa
-    for v in values:
-        parts = v.split(",")
-        try:
-            pair = tuple(float(x) * 1e3 for x in parts)
-        except ValueError:
-            raise ValueError(f"--pressures-kpa: {v!r} is not a pair P1,P2 of numbers") from None
-        if len(pair) != 2 or not all(math.isfinite(x) for x in pair):
-            raise ValueError(f"--pressures-kpa: {v!r} is not a pair P1,P2 of finite numbers")
-        for i in range(2):
-            if not 0.0 <= pair[i] <= pmax[i]:
-                raise ValueError(f"--pressures-kpa: {v!r}: muscle {i + 1} outside "
-                                 f"[0, {pmax[i] / 1e3:g}] kPa")
-        out.append((pair[0], pair[1]))
-    return out
+def parse_pairs(values: list[str], rig: RigParams) -> list[tuple[float, ...]]:
+    """"P1,...,PN" strings in kPa -> sweep points in Pa, one pressure per muscle each."""
+    return [parse_pressure_vector(v, rig, "--pressures-kpa", allow_zero=True) for v in values]
 
 
 def trial_samples(db: Path, trial_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -156,7 +143,7 @@ def sweep_data(args: argparse.Namespace, rig: RigParams, spec: CalibrationSpec) 
     if rig.kind != "sim" and (roll != 0.0 or args.state == "truth"):
         raise ValueError("--state truth and --sim-camera-roll-deg need a sim rig")
     points = (parse_pairs(args.pressures_kpa, rig) if args.pressures_kpa
-              else default_sweep_pressures(rig.max_pressures_pa))
+              else default_sweep_pressures(rig.max_pressures_pa, antagonist_pairs(rig)))
     # The rendering camera may differ from the rig file's; the estimator keeps the file's, as
     # it would on a real arm whose camera was mounted off true.
     world = rig
@@ -216,7 +203,7 @@ def calibrated_raw(raw: dict[str, Any], result: CalibrationResult) -> dict[str, 
         rod.pop("clamp_angle_deg", None)
         rod["clamp_angle_rad"] = round(rig.rod.clamp_angle_rad, 6)
     muscles = out.get("muscles")
-    if not isinstance(muscles, list) or len(muscles) != 2:
+    if not isinstance(muscles, list) or len(muscles) != rig.n_muscles:
         muscles = out["muscles"] = [{"name": m.name, "side": m.side} for m in rig.muscles]
     for i, m in enumerate(rig.muscles):
         if f"force_scale_{i + 1}" in v:

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from app.cli_pressures import parse_pressure_vector
 from app.cluster import Outcome, add_arguments, execution_from_args, run_tasks
 from app.sweep import Axis, SweepPoint, apply_point, grid, parse_axis
 from app.trial_tasks import TrialTask, run_task, task_label
@@ -142,25 +143,6 @@ def _check_pressures(rig, values_kpa) -> list[float]:
             raise ValueError(f"--pressures-kpa: {v:g} is outside (0, {pmax:g}] kPa "
                              f"(muscle 1's range)")
     return [v * 1e3 for v in values_kpa]
-
-
-def parse_pressure_vector(text: str, rig: RigParams, flag: str) -> tuple[float, ...]:
-    """"P1,P2,..." in kPa -> one pressure per muscle in Pa, each within its muscle's range."""
-    parts = text.split(",")
-    try:
-        values = [float(v) for v in parts]
-    except ValueError:
-        raise ValueError(f"{flag}: {text!r} is not a comma-separated list of numbers") from None
-    if len(values) != rig.n_muscles:
-        raise ValueError(f"{flag}: {text!r} has {len(values)} values; rig '{rig.name}' has "
-                         f"{rig.n_muscles} muscles ({', '.join(rig.muscle_names)})")
-    for v, m in zip(values, rig.muscles, strict=True):
-        top = m.max_pressure_pa / 1e3
-        if not (v == v and 0 <= v <= top):
-            raise ValueError(f"{flag}: {m.name} at {v:g} kPa is outside [0, {top:g}] kPa")
-    if not any(values):
-        raise ValueError(f"{flag}: {text!r} is all zeros (the hanging arm is not a target)")
-    return tuple(v * 1e3 for v in values)
 
 
 def _target_label(key) -> str:

@@ -212,8 +212,8 @@ def test_settled_segments_from_samples():
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--pressures-kpa", "5"], "not a pair"),
-    (["--pressures-kpa", "5,abc"], "not a pair"),
+    (["--pressures-kpa", "5"], "has 2 muscles"),
+    (["--pressures-kpa", "5,abc"], "not a comma-separated list"),
     (["--pressures-kpa", "50,0"], "outside"),
     (["--free", "ej", "bogus"], "unknown parameter"),
     (["--state", "guess", "--default-sweep"], "--state"),

@@ -6,6 +6,7 @@ exact optimum) besides the reduced oracle."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -232,3 +233,99 @@ def test_at_a_four_muscle_target_the_qp_asks_for_the_pressures_that_made_it():
     res = QPController(rig).solve(target, target)
     assert res.solved
     np.testing.assert_allclose(res.pressures_pa, p, atol=60.0)
+
+
+# -- the command lines ------------------------------------------------------------------------
+
+
+def test_shape_cli_takes_one_pressure_per_muscle(capsys):
+    from app.cli import main
+
+    assert main(["shape", "--rig", SECTIONED, "--pressures-kpa", "0", "15", "15", "0",
+                 "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["p_kpa"] == [0, 15, 15, 0]
+    assert data["muscles"] == ["base_plus", "base_minus", "tip_plus", "tip_minus"]
+    # The mirror of (15, 0, 0, 15): the base bends toward -theta, the tip back toward +theta.
+    theta = np.array(data["theta_markers_rad"])
+    assert theta[4] < -0.5 and theta[-1] > theta[4] + 0.5
+    # The two-muscle flags still work, and give what the vector form gives.
+    assert main(["shape", "--p1-kpa", "10", "--p2-kpa", "0", "--json"]) == 0
+    pair = json.loads(capsys.readouterr().out)
+    assert main(["shape", "--pressures-kpa", "10", "0", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["theta_markers_rad"] == pair["theta_markers_rad"]
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--rig", SECTIONED, "--pressures-kpa", "0", "15"], "has 4 muscles"),
+    (["--rig", SECTIONED, "--p1-kpa", "1", "--p2-kpa", "0"], "has 4 muscles"),
+    (["--rig", SECTIONED, "--pressures-kpa", "0", "15", "31", "0"], "tip_plus"),
+    (["--pressures-kpa", "1", "1", "--p1-kpa", "1", "--p2-kpa", "1"], "not both"),
+    (["--p1-kpa", "1"], "go together"),
+    ([], "give the pressures"),
+])
+def test_shape_cli_refuses_a_wrong_pressure_vector_in_one_line(argv, words, capsys):
+    from app.cli import main
+
+    assert main(["shape", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0]
+
+
+@pytest.mark.parametrize("targets, words", [
+    (["0,15"], "has 2 values"), (["0,15,15,x"], "not a comma-separated"),
+    (["0,0,0,0"], "all zeros"), (["0,15,15,0", "0,15,15,0"], "twice"),
+    (["0,15,45,0"], "outside [0, 30] kPa"),
+])
+def test_convergence_cli_refuses_bad_target_vectors(targets, words, capsys, tmp_path):
+    from app.cli import main
+
+    argv = ["experiment", "convergence", "--rig", SECTIONED, "--targets-kpa", *targets,
+            "--trials", "1", "--workers", "1", "--out", str(tmp_path)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0]
+    assert not (tmp_path / "convergence.json").exists()
+
+
+# -- calibration: one force scale and dead zone per muscle ------------------------------------
+
+
+def test_calibration_fits_each_muscle_of_the_two_section_arm():
+    from core.calibration import (
+        SweepData,
+        antagonist_pairs,
+        apply_parameters,
+        default_sweep_pressures,
+        fit,
+        parameter_names,
+    )
+
+    rig = load_rig(SECTIONED)
+    assert antagonist_pairs(rig) == [(0, 1), (2, 3)]
+    assert parameter_names(4)[1:5] == tuple(f"force_scale_{k}" for k in range(1, 5))
+    points = [p for p in default_sweep_pressures(rig.max_pressures_pa, antagonist_pairs(rig))
+              if max(p) <= 10e3]
+    assert all(len(p) == 4 for p in points)
+    # The true arm: the tip's +side muscle 30 % weak, the base's -side one with a 1 kPa dead
+    # zone. Noise-free angles from the statics; the fit must find those two and no others.
+    truth = {"force_scale_3": 0.7, "dead_zone_2": 1e3}
+    solver = StaticsSolver(apply_parameters(rig, truth))
+    data = SweepData.from_points(points, [solver.solve(p).theta_markers_rad for p in points])
+    free = ("force_scale_1", "force_scale_2", "force_scale_3", "force_scale_4", "dead_zone_2")
+    result = fit(rig, data, free)
+    assert result.values["force_scale_3"] == pytest.approx(0.7, abs=2e-3)
+    assert result.values["dead_zone_2"] == pytest.approx(1e3, abs=20.0)
+    for k in (1, 2, 4):
+        assert result.values[f"force_scale_{k}"] == pytest.approx(1.0, abs=2e-3)
+
+
+def test_calibration_refuses_a_muscle_the_rig_does_not_have():
+    from core.calibration import SweepData, fit
+
+    rig = load_rig()
+    data = SweepData.from_points([(0.0, 0.0), (5e3, 0.0), (0.0, 5e3)],
+                                 [StaticsSolver(rig).solve(p).theta_markers_rad
+                                  for p in [(0.0, 0.0), (5e3, 0.0), (0.0, 5e3)]])
+    with pytest.raises(ValueError, match="does not have"):
+        fit(rig, data, ("force_scale_3",))
