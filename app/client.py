@@ -53,6 +53,7 @@ class LabClient:
         self.token = token
         self.timeout_s = timeout_s
         self._rig_configs: dict[int, dict | None] = {}
+        self._n_muscles: int | None = None
 
     # -- HTTP ------------------------------------------------------------------------------------
     def request(self, method: str, path: str, body: Any = None,
@@ -87,14 +88,30 @@ class LabClient:
     def state(self) -> dict:
         return self.request("GET", "/api/state")
 
-    def set_pressure(self, p1_kpa: float, p2_kpa: float) -> dict:
-        return self.request("POST", "/api/pressure", {"pressure_kpa": [p1_kpa, p2_kpa]})
+    def health(self) -> dict:
+        return self.request("GET", "/api/health")
+
+    @property
+    def n_muscles(self) -> int:
+        """The rig's muscle count (asked once): the length of every pressure vector."""
+        if self._n_muscles is None:
+            self._n_muscles = int(self.health()["n_muscles"])
+        return self._n_muscles
+
+    def set_pressure(self, *pressure_kpa: float) -> dict:
+        """Open-loop setpoints, one per muscle in channel order: ``set_pressure(10, 0)`` on
+        the two-muscle arm, ``set_pressure(0, 15, 15, 0)`` on a four-muscle one (a single
+        sequence works too)."""
+        if len(pressure_kpa) == 1 and isinstance(pressure_kpa[0], Iterable):
+            pressure_kpa = tuple(pressure_kpa[0])
+        return self.request("POST", "/api/pressure",
+                            {"pressure_kpa": [float(v) for v in pressure_kpa]})
 
     def rest(self, rest_s: float = 2.0) -> None:
         """Back to zero pressure (resuming a latched fault first) and let the arm hang."""
         if self.state()["state"] in ("fault", "estop"):
             self.request("POST", "/api/resume")
-        self.set_pressure(0.0, 0.0)
+        self.set_pressure([0.0] * self.n_muscles)
         time.sleep(rest_s)
 
     # -- trials ----------------------------------------------------------------------------------
@@ -176,7 +193,9 @@ class LabClient:
 
     def samples(self, trial_ids: int | Iterable[int], *, rig_params: bool = True):
         """A pandas DataFrame of the samples of one or many trials: one row per loop period,
-        ``theta<i>_rad`` and ``target_theta<i>_rad`` per marker, and each trial's record as
+        ``command<i>_kpa`` and ``measured<i>_kpa`` per muscle (i = 1..N, channel order; the
+        CSV export's columns), ``theta<i>_rad`` and ``target_theta<i>_rad`` per marker, and
+        each trial's record as
         columns (``trial_id``, ``name``, ``status``, ``tags`` as one comma-joined string,
         ``target.*``, ``controller.*``, ``rig_name``, ``rig_config_id``, and with ``rig_params``
         the rig's parameters as ``rig.<section>.<name>``)."""
@@ -200,11 +219,11 @@ class LabClient:
                     flatten("rig", rig, meta)
             records = []
             for s in rows:
-                r = {"k": s["k"], "t_s": s["t_s"], "error_norm": s["error_norm"],
-                     "command1_kpa": s["command_kpa"][0], "command2_kpa": s["command_kpa"][1],
-                     "measured1_kpa": s["measured_kpa"][0],
-                     "measured2_kpa": s["measured_kpa"][1],
-                     "residual": s["residual"], "markers_found": s["markers_found"]}
+                r = {"k": s["k"], "t_s": s["t_s"], "error_norm": s["error_norm"]}
+                for name in ("command", "measured"):
+                    for i, v in enumerate(s[f"{name}_kpa"] or []):
+                        r[f"{name}{i + 1}_kpa"] = v
+                r["residual"], r["markers_found"] = s["residual"], s["markers_found"]
                 for i, v in enumerate(s["theta_markers_rad"] or [None] * len(target)):
                     r[f"theta{i + 1}_rad"] = v
                 for i, v in enumerate(target):

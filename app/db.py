@@ -6,12 +6,18 @@ applies ``upgrade head`` before anything else touches the database. Pressures ar
 types): SQLite is the embedded default, and a ``postgresql+psycopg://`` URL puts the records of
 one or many rigs in one PostgreSQL database (each trial carries its ``rig_name``). Large blobs
 (replays, camera frames) stay on the rig's disk; the records only name them.
+
+Pressure vectors (one entry per muscle, channel order: a rig has 1..8) are stored as JSON arrays
+of Pa in text columns (migration 0003): ``samples.command_pa_json``/``measured_pa_json``,
+``trials.final_pressure_pa_json``; ``samples.gain_json`` is the QP's gain that period. A
+non-finite entry is stored as null. ``vector_json``/``vector_of`` write and read them.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -36,6 +42,8 @@ __all__ = [
     "mark_interrupted",
     "store_rig_config",
     "MIGRATIONS_DIR",
+    "vector_json",
+    "vector_of",
 ]
 
 MIGRATIONS_DIR = migrations_dir()  # top-level migrations/, or the wheel's package data
@@ -79,8 +87,9 @@ class Trial(SQLModel, table=True):
     hold_s: float
     time_to_converge_s: float | None = None
     final_error: float | None = None
-    final_pressure1_pa: float | None = None
-    final_pressure2_pa: float | None = None
+    # Migration 0003: the last commanded pressures, a JSON array of Pa (one per muscle).
+    final_pressure_pa_json: str | None = Field(default=None,
+                                               sa_column=Column(Text, nullable=True))
     target_json: str = Field(sa_column=Column(Text, nullable=False))
     controller_json: str = Field(sa_column=Column(Text, nullable=False))
     rig_config_id: int | None = Field(default=None, foreign_key="rig_configs.id")
@@ -100,10 +109,11 @@ class Sample(SQLModel, table=True):
     k: int
     t_s: float
     error_norm: float | None = None
-    command1_pa: float
-    command2_pa: float
-    measured1_pa: float | None = None
-    measured2_pa: float | None = None
+    # Migration 0003: JSON arrays of Pa, one entry per muscle (channel order); measured is
+    # null when the board gave no reading that period. gain: the QP's gain (null unsolved).
+    command_pa_json: str = Field(sa_column=Column(Text, nullable=False))
+    measured_pa_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+    gain_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
     residual: float | None = None
     markers_found: int
     theta_markers_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
@@ -244,6 +254,32 @@ def store_rig_config(engine: Engine, name: str, kind: str, params_json: str) -> 
             session.rollback()
         row = session.exec(query).one()
         return int(row.id)
+
+
+def vector_json(values) -> str:
+    """A vector (any iterable of numbers) as the records store it: a compact JSON array,
+    non-finite entries as null."""
+    out = []
+    for v in values:
+        f = float(v)
+        out.append(repr(f) if math.isfinite(f) else "null")
+    return "[" + ",".join(out) + "]"
+
+
+def vector_of(text: str | None, scale: float = 1.0, nd: int | None = None
+              ) -> list[float | None] | None:
+    """A stored vector back as a list (times ``scale``, rounded to ``nd`` places); None for
+    None."""
+    if text is None:
+        return None
+    out: list[float | None] = []
+    for v in json.loads(text):
+        if v is None:
+            out.append(None)
+        else:
+            x = float(v) * scale
+            out.append(round(x, nd) if nd is not None else x)
+    return out
 
 
 def dumps(value) -> str:

@@ -1,6 +1,10 @@
 """A trial's samples as CSV: leading ``#`` lines carry the trial's record (target, controller
-settings, rig, tags), then one row per loop period with the target's θ beside the estimate's.
+settings, rig, tags, the muscles' names), then one row per loop period with the target's θ
+beside the estimate's.
 
+Pressures: one column per muscle, numbered in channel order, ``command1_kpa..commandN_kpa`` then
+``measured1_kpa..measuredN_kpa`` (N = the trial's rig's muscle count; a two-muscle trial has
+the columns it always had). The ``# muscles:`` line names muscle i (channel i) of the columns.
 Read it with ``pandas.read_csv(path, comment="#")``; the comment lines are ``# key: <json>``.
 """
 
@@ -12,34 +16,49 @@ import json
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["samples_csv", "SAMPLE_COLUMNS", "read_csv_header"]
+from app.db import vector_of
 
-SAMPLE_COLUMNS = ["k", "t_s", "error_norm", "command1_kpa", "command2_kpa", "measured1_kpa",
-                  "measured2_kpa", "residual", "markers_found"]
+__all__ = ["samples_csv", "sample_columns", "read_csv_header"]
+
 HEADER_KEYS = ("id", "name", "status", "started_at", "rig_name", "rig_config_id", "tags",
                "note", "target", "controller", "timeout_s")
 
 
-def _kpa(v: float | None) -> float | None:
-    return None if v is None else round(v * 1e-3, 4)
+def sample_columns(n_muscles: int) -> list[str]:
+    """The per-period columns before the θ ones, for a trial of ``n_muscles`` muscles."""
+    return (["k", "t_s", "error_norm"]
+            + [f"command{i + 1}_kpa" for i in range(n_muscles)]
+            + [f"measured{i + 1}_kpa" for i in range(n_muscles)]
+            + ["residual", "markers_found"])
 
 
-def samples_csv(trial: dict[str, Any], samples: Sequence[Any], n_markers: int) -> str:
-    """``trial``: the trial as the API shows it; ``samples``: app.db.Sample rows (Pa)."""
+def samples_csv(trial: dict[str, Any], samples: Sequence[Any], n_markers: int,
+                muscles: Sequence[str]) -> str:
+    """``trial``: the trial as the API shows it; ``samples``: app.db.Sample rows (Pa);
+    ``muscles``: the names of its muscles in channel order (their count is N)."""
+    n = len(muscles)
     buf = io.StringIO()
     for key in HEADER_KEYS:
         if key in trial:
             buf.write(f"# {key}: {json.dumps(trial[key], separators=(',', ':'))}\n")
+    buf.write(f"# muscles: {json.dumps(list(muscles), separators=(',', ':'))}\n")
     target = (trial.get("target") or {}).get("theta_markers_rad") or [None] * n_markers
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(SAMPLE_COLUMNS + [f"theta{i + 1}_rad" for i in range(n_markers)]
+    w.writerow(sample_columns(n) + [f"theta{i + 1}_rad" for i in range(n_markers)]
                + [f"target_theta{i + 1}_rad" for i in range(n_markers)])
     for s in samples:
         theta = json.loads(s.theta_markers_json) if s.theta_markers_json else [None] * n_markers
-        w.writerow([s.k, round(s.t_s, 4), s.error_norm, _kpa(s.command1_pa),
-                    _kpa(s.command2_pa), _kpa(s.measured1_pa), _kpa(s.measured2_pa),
+        command = _fit(vector_of(s.command_pa_json, 1e-3, 4), n)
+        measured = _fit(vector_of(s.measured_pa_json, 1e-3, 4), n)
+        w.writerow([s.k, round(s.t_s, 4), s.error_norm, *command, *measured,
                     s.residual, s.markers_found, *theta, *target])
     return buf.getvalue()
+
+
+def _fit(values: list[float | None] | None, n: int) -> list[float | None]:
+    """``values`` as exactly n cells (empty cells for a missing reading)."""
+    values = values or []
+    return [values[i] if i < len(values) else None for i in range(n)]
 
 
 def read_csv_header(text: str) -> dict[str, Any]:

@@ -7,8 +7,10 @@ Channels (every message stamped at the trial's start plus its loop time ``t_s``)
 - ``/arm/scene``           foxglove.SceneUpdate: entity ``rod`` (the estimated backbone) and
   entity ``target`` (the target's shape, a ghost), in frame ``world`` (the viser scene's axes);
 - ``/signals``             JSON (with its JSON schema): ‖e_θ‖, command and measured pressure per
-  muscle (kPa), the QP's realizability residual, markers found, θ at each marker and the target's
-  θ. A Plot panel reads them as ``/signals.error_norm``, ``/signals.theta_rad[3]``...
+  muscle (kPa, N entries in channel order; measured null without a reading), the QP's gain
+  (null for records made before migration 0003 or when unsolved), its realizability residual,
+  markers found, θ at each marker and the target's θ. A Plot panel reads them as
+  ``/signals.error_norm``, ``/signals.command_kpa[3]``, ``/signals.theta_rad[3]``...
 The trial's record (target, controller settings, rig, tags, note) is written as MCAP metadata
 ``trial`` and as a JSON attachment ``trial.json``.
 """
@@ -24,6 +26,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
+from app.db import vector_of
 from app.frames import FrameRecord
 from app.viz import to_world
 from core.estimation import grid_from_markers
@@ -41,7 +44,7 @@ SIGNALS_SCHEMA: dict[str, Any] = {
     "properties": {
         "k": {"type": "integer"}, "t_s": {"type": "number"},
         "error_norm": _NUM, "residual": _NUM, "markers_found": {"type": "integer"},
-        "command_kpa": _NUMS, "measured_kpa": _NUMS,
+        "command_kpa": _NUMS, "measured_kpa": _NUMS, "gain": _NUMS,
         "theta_rad": _NUMS, "target_theta_rad": _NUMS,
     },
 }
@@ -67,10 +70,6 @@ def _stamp(t_ns: int):
     from foxglove.messages import Timestamp
 
     return Timestamp(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000)
-
-
-def _kpa(v: float | None) -> float | None:
-    return None if v is None else round(v * 1e-3, 4)
 
 
 def _line(points_world: np.ndarray, rgba: tuple[float, float, float, float], thickness: float):
@@ -135,8 +134,9 @@ def write_trial_mcap(dest: Path | BinaryIO, data: TrialExport) -> dict[str, int]
             signals_ch.log({
                 "k": s.k, "t_s": s.t_s, "error_norm": s.error_norm, "residual": s.residual,
                 "markers_found": s.markers_found,
-                "command_kpa": [_kpa(s.command1_pa), _kpa(s.command2_pa)],
-                "measured_kpa": [_kpa(s.measured1_pa), _kpa(s.measured2_pa)],
+                "command_kpa": vector_of(s.command_pa_json, 1e-3, 4),
+                "measured_kpa": vector_of(s.measured_pa_json, 1e-3, 4),
+                "gain": vector_of(s.gain_json),
                 "theta_rad": theta, "target_theta_rad": target,
             }, log_time=t_ns)
             counts["/signals"] += 1

@@ -209,11 +209,31 @@ class Lab:
         return len(self.rig_params.grid.marker_s_m)
 
     @property
+    def n_muscles(self) -> int:
+        """N: the length of every pressure vector this rig takes (channel i drives
+        muscles[i])."""
+        return self.rig_params.n_muscles
+
+    @property
+    def channel_max_pressures_kpa(self) -> tuple[float, ...]:
+        """Each channel's highest pressure a request may name: its muscle's and the
+        regulator's limit, whichever is lower (muscle = channel order)."""
+        reg = self.rig_params.regulator.max_pressure_pa
+        return tuple(min(p, reg) * 1e-3 for p in self.rig_params.max_pressures_pa)
+
+    @property
     def max_pressure_kpa(self) -> float:
-        """The highest pressure any request may name: the controller's cap, itself within
-        each muscle's and the regulator's limit."""
-        caps = [*self.rig_params.max_pressures_pa, self.rig_params.regulator.max_pressure_pa]
-        return min(caps) * 1e-3
+        """The highest pressure any channel accepts everywhere: the lowest channel's limit
+        (the schema's one maximum for every entry; /api/health's ``muscles`` give each)."""
+        return min(self.channel_max_pressures_kpa)
+
+    def muscles_public(self) -> list[dict[str, Any]]:
+        """The rig's muscles in channel order, as /api/health shows them."""
+        tops = self.channel_max_pressures_kpa
+        return [{"name": m.name, "side": m.side, "span_start_m": m.span_start_m,
+                 "span_end_m": m.span_end_m, "offset_m": m.offset_m,
+                 "max_pressure_kpa": round(top, 6)}
+                for m, top in zip(self.rig_params.muscles, tops, strict=True)]
 
     @property
     def period_s(self) -> float:
@@ -223,21 +243,22 @@ class Lab:
     def schema_limits(self) -> dict[str, float]:
         """The rig's values for the ``x-rig-*`` markers of app/schemas.py."""
         return {"max_pressure_kpa": self.max_pressure_kpa, "period_s": self.period_s,
-                "n_markers": self.n_markers}
+                "n_markers": self.n_markers, "n_muscles": self.n_muscles}
 
-    def check_pressures_kpa(self, field: str, values: list[float]) -> tuple[float, float]:
-        """Each value within [0, the rig's maximum] kPa -> Pa. A single value is named by the
-        field alone (a query parameter), a pair by index."""
-        top = self.max_pressure_kpa
-        for i, v in enumerate(values):
+    def check_pressures_kpa(self, field: str, values: list[float]) -> tuple[float, ...]:
+        """A pressure vector from a request, kPa -> Pa: one entry per muscle (channel order),
+        each within [0, its channel's maximum]. The one place the rig's length is checked
+        (a 422 naming ``field``); entries are named by index."""
+        n = self.n_muscles
+        if len(values) != n:
+            raise unprocessable(field, f"needs {n} values (one per muscle: the rig has {n} "
+                                f"muscle{'s' if n != 1 else ''}), got {len(values)}")
+        for i, (v, top) in enumerate(zip(values, self.channel_max_pressures_kpa, strict=True)):
             if not 0.0 <= v <= top:
-                name = field if len(values) == 1 else f"{field}[{i}]"
-                raise unprocessable(name, f"{v:g} kPa lies outside [0, {top:g}] kPa")
-        if len(values) == 1:
-            return (values[0] * 1e3, values[0] * 1e3)
-        return (values[0] * 1e3, values[1] * 1e3)
+                raise unprocessable(f"{field}[{i}]", f"{v:g} kPa lies outside [0, {top:g}] kPa")
+        return tuple(float(v) * 1e3 for v in values)
 
-    def shape(self, pressures_pa: tuple[float, float]) -> StaticShape:
+    def shape(self, pressures_pa: tuple[float, ...]) -> StaticShape:
         with self._statics_lock:
             return self.statics.solve(pressures_pa)
 

@@ -18,16 +18,12 @@ from typing import Any
 import numpy as np
 from sqlmodel import Session, select
 
-from app.db import Sample, Trial
+from app.db import Sample, Trial, vector_of
 from app.frames import FrameRecord, read_index
 from core.estimation import grid_from_markers
 from core.kinematics import centreline
 
 __all__ = ["TrialTimeline", "PlaybackCache"]
-
-
-def _kpa(v: float | None) -> float | None:
-    return None if v is None else round(v * 1e-3, 4)
 
 
 @dataclass
@@ -66,14 +62,15 @@ class TrialTimeline:
                        command_kpa=None, measured_kpa=None, error_norm=None)
             return out
         s = self.samples[i]
+        command = vector_of(s.command_pa_json, 1e-3, 4) or []
         theta = json.loads(s.theta_markers_json) if s.theta_markers_json else None
         points = None
         if theta is not None:
             rod = centreline(grid, grid_from_markers(grid, np.asarray(theta, float)))
             points = [[round(float(y), 5), round(float(z), 5)] for y, z in rod]
         out.update(k=s.k, sample_t_s=s.t_s, theta_markers_rad=theta, points_m=points,
-                   command_kpa=[_kpa(s.command1_pa), _kpa(s.command2_pa)],
-                   measured_kpa=[_kpa(s.measured1_pa), _kpa(s.measured2_pa)],
+                   command_kpa=command,
+                   measured_kpa=vector_of(s.measured_pa_json, 1e-3, 4) or [None] * len(command),
                    error_norm=s.error_norm)
         return out
 

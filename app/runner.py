@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from app import snapshot as wire
-from app.db import utcnow
+from app.db import utcnow, vector_json
 from app.loop_timing import PeriodTimer, StepStats
 from app.telemetry import TelemetryHub
 from core.controller import QPController
@@ -79,8 +79,9 @@ class _TrialRun:
     spec: TrialSpec
     procedure: Procedure
     started_t: float
+    # The last pressures commanded (N,), Pa; zeros until the first command.
+    last_command: np.ndarray = field(default_factory=lambda: np.zeros(0))
     k: int = 0
-    last_command: np.ndarray = field(default_factory=lambda: np.zeros(2))
     last_error: float | None = None
 
 
@@ -115,6 +116,8 @@ class LoopRunner:
         # that the period holds and the loop keeps its pace (the in-process sim renders now).
         self.grab_timeout_s = 0.5 * self.dt
         self.max_pressures_pa = tuple(float(v) for v in self.rig.board.max_pressures_pa)
+        # N: every pressure vector the loop handles has one entry per muscle (= channel).
+        self.n_muscles = int(rig.params.n_muscles)
 
         self.state = IDLE
         self.fault: dict[str, str] | None = None
@@ -205,11 +208,17 @@ class LoopRunner:
             self.target = target
         self.submit(do)
 
-    def set_open_loop(self, pressures_pa: tuple[float, float]) -> None:
+    def set_open_loop(self, pressures_pa: tuple[float, ...]) -> None:
+        """Setpoints (N,), Pa, held while idle (the service checked length and range)."""
+        pressures = np.array(pressures_pa, dtype=float)
+        if pressures.shape != (self.n_muscles,):
+            raise ValueError(f"set_open_loop needs {self.n_muscles} pressures, "
+                             f"got {pressures.size}")
+
         def do() -> None:
             if self.state != IDLE:
                 raise RunnerError(f"open-loop pressures need the idle state (now {self.state})")
-            self.open_loop_pa = np.array(pressures_pa, dtype=float)
+            self.open_loop_pa = pressures
         self.submit(do)
 
     def set_controller(self, controller: QPController) -> None:
@@ -225,7 +234,8 @@ class LoopRunner:
                 raise RunnerError(f"trial {self.trial.spec.id} is running")
             if self.state != IDLE:
                 raise RunnerError(f"cannot start a trial in state {self.state}; resume first")
-            self.trial = _TrialRun(spec, spec.procedure(), self.t)
+            self.trial = _TrialRun(spec, spec.procedure(), self.t,
+                                   last_command=np.zeros(self.n_muscles))
             if spec.sweep is None:
                 self.target = spec.target
             self._invalid_run = 0
@@ -470,7 +480,7 @@ class LoopRunner:
         if command is not None and self.state in (IDLE, RUNNING) \
                 and not self._estop_flag.is_set():
             try:
-                board.set_pressures((float(command[0]), float(command[1])))
+                board.set_pressures(tuple(float(v) for v in command))
             except BoardFault as exc:
                 if not self._estop_flag.is_set():
                     self._enter_fault(f"board fault: {exc}")
@@ -514,10 +524,10 @@ class LoopRunner:
             "k": trial.k,
             "t_s": t - trial.started_t,
             "error_norm": num(output.error_norm) if output is not None else None,
-            "command1_pa": float(command[0]),
-            "command2_pa": float(command[1]),
-            "measured1_pa": num(reading.measured_pa[0]) if reading else None,
-            "measured2_pa": num(reading.measured_pa[1]) if reading else None,
+            "command_pa_json": vector_json(command),
+            "measured_pa_json": vector_json(reading.measured_pa) if reading else None,
+            "gain_json": vector_json(output.qp.gain)
+            if output is not None and output.qp is not None and output.qp.solved else None,
             "residual": num(output.qp.realizability_residual)
             if output is not None and output.qp is not None else None,
             "markers_found": estimate.found if estimate is not None else 0,
@@ -545,8 +555,7 @@ class LoopRunner:
                 "ended_at": utcnow(),
                 "time_to_converge_s": time_to_converge,
                 "final_error": wire.num(trial.last_error),
-                "final_pressure1_pa": float(trial.last_command[0]),
-                "final_pressure2_pa": float(trial.last_command[1]),
+                "final_pressure_pa_json": vector_json(trial.last_command),
             })
         event = {"converged": "trial_converged", "timeout": "trial_timeout",
                  "stopped": "trial_stopped", "completed": "trial_completed"
@@ -600,7 +609,8 @@ class LoopRunner:
         trial = self.trial
         ctl = trial.spec.controller if trial is not None else self.controller
         if command is None:
-            command = np.zeros(2) if self.state in (FAULT, ESTOP) else self.open_loop_pa
+            command = np.zeros(self.n_muscles) if self.state in (FAULT, ESTOP) \
+                else self.open_loop_pa
         return wire.snapshot(
             t_s=self.t, state=self.state, rig_kind=self.rig.kind, grid=self.rig.grid,
             estimate=estimate if estimate is not None else self.latest_estimate,

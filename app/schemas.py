@@ -6,9 +6,10 @@ what a client sends, ``XPublic`` for what the server answers (every route names 
 unknown fields, refuse NaN and infinities, and give every number a range the loop can use.
 
 Limits that depend on the running rig carry a marker in their JSON schema
-(``x-rig-maximum: max_pressure_kpa``, ``x-rig-minimum: period_s``, ``x-rig-items: n_markers``):
-app/main.py writes the rig's value into /openapi.json, and the service checks the same value,
-with a 422 naming the field.
+(``x-rig-maximum: max_pressure_kpa``, ``x-rig-minimum: period_s``, ``x-rig-items: n_markers``
+or ``n_muscles``): app/main.py writes the rig's value into /openapi.json, and the service checks
+the same value, with a 422 naming the field. Every pressure vector has one entry per muscle in
+channel order (``rig.muscles``; 1..MAX_MUSCLES here, the rig's N in /openapi.json).
 """
 
 from __future__ import annotations
@@ -25,12 +26,14 @@ from pydantic import (
 )
 
 from core.calibration import CalibrationSpec
+from core.params import MAX_MUSCLES
 
 __all__ = [
     "Finite", "ANGLE_MAX_RAD", "PRESSURE_LIMIT_KPA", "ID_MAX",
     "TargetSpec", "NamedTargetCreate", "ControllerSpec", "TrialCreate", "PressureCommand",
     "CalibrationCreate",
-    "ErrorBody", "FieldError", "HealthPublic", "Snapshot", "TargetPublic", "NamedTargetPublic",
+    "ErrorBody", "FieldError", "HealthPublic", "MusclePublic", "PressureVector", "Snapshot",
+    "TargetPublic", "NamedTargetPublic",
     "ControllerPublic", "TrialCreated", "TrialPublic", "SamplePublic", "SamplesPublic",
     "PressurePublic", "LoopStatePublic", "ShapePublic", "CalibrationCreated",
     "CalibrationPublic", "CalibrationApplied",
@@ -57,6 +60,11 @@ _RIG_PERIOD = {"x-rig-minimum": "period_s"}
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 PressureKPa = Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=PRESSURE_LIMIT_KPA,
                                      json_schema_extra=_RIG_PRESSURE)]
+# A pressure vector: one entry per muscle (channel order). The schema allows 1..MAX_MUSCLES;
+# /openapi.json and the service (app/lab.py check_pressures_kpa) hold it to the rig's N.
+_RIG_MUSCLES = {"x-rig-items": "n_muscles"}
+PressureVector = Annotated[list[PressureKPa], Field(min_length=1, max_length=MAX_MUSCLES,
+                                                    json_schema_extra=_RIG_MUSCLES)]
 AngleRad = Annotated[float, Field(allow_inf_nan=False, ge=-ANGLE_MAX_RAD, le=ANGLE_MAX_RAD)]
 
 
@@ -88,13 +96,14 @@ def _one_of(*forms: str) -> dict[str, Any]:
 
 
 class TargetSpec(_Strict):
-    """Exactly one of: the static shape at two pressures, the marker angles (one per marker of
-    the rig), the current estimate (``capture: true``), or a saved target's ``named``. The
-    forms are not nullable: a form is given or left out (the schema's ``oneOf`` says so)."""
+    """Exactly one of: the static shape at given pressures (one per muscle), the marker
+    angles (one per marker of the rig), the current estimate (``capture: true``), or a saved
+    target's ``named``. The forms are not nullable: a form is given or left out (the schema's
+    ``oneOf`` says so)."""
 
     model_config = ConfigDict(json_schema_extra=_one_of(*_TARGET_FORMS))
 
-    from_pressure_kpa: list[PressureKPa] = Field(None, min_length=2, max_length=2)
+    from_pressure_kpa: PressureVector = Field(None)
     theta_markers_rad: list[AngleRad] = Field(
         None, min_length=1, max_length=200, json_schema_extra={"x-rig-items": "n_markers"})
     capture: Literal[True] = Field(None, description="true: the current estimate",
@@ -200,20 +209,26 @@ class TrialUpdate(_Strict):
 
 
 class PressureCommand(_Strict):
-    pressure_kpa: list[PressureKPa] = Field(min_length=2, max_length=2)
+    """Open-loop setpoints, one per muscle (channel order)."""
+
+    pressure_kpa: PressureVector
 
 
-FreeParameter = Literal["ej", "force_scale_1", "force_scale_2", "dead_zone_1", "dead_zone_2",
-                        "clamp_angle", "camera_roll"]
+# Per-muscle knobs are numbered 1..N in channel order; a number beyond the rig's N is a 422.
+FreeParameter = Literal[("ej", *(f"force_scale_{i}" for i in range(1, MAX_MUSCLES + 1)),
+                         *(f"dead_zone_{i}" for i in range(1, MAX_MUSCLES + 1)),
+                         "clamp_angle", "camera_roll")]
+N_FREE_PARAMETERS = 3 + 2 * MAX_MUSCLES
 
 
 class CalibrationCreate(_Strict):
     """A calibration sweep (app/calibration.py). Unset: the default sweep (each muscle alone at
-    1..30 kPa, then pairs), every parameter free, core.calibration.CalibrationSpec's settling."""
+    1..30 kPa, then pairs), every parameter free, core.calibration.CalibrationSpec's settling.
+    ``pressures_kpa``: sweep points, each a pressure vector (one entry per muscle)."""
 
-    pressures_kpa: list[Annotated[list[PressureKPa], Field(min_length=2, max_length=2)]] | None \
+    pressures_kpa: list[PressureVector] | None \
         = Field(None, min_length=3, max_length=200, json_schema_extra={"uniqueItems": True})
-    free: list[FreeParameter] | None = Field(None, min_length=1, max_length=7,
+    free: list[FreeParameter] | None = Field(None, min_length=1, max_length=N_FREE_PARAMETERS,
                                              json_schema_extra={"uniqueItems": True})
     settle_timeout_s: Annotated[float, Field(allow_inf_nan=False, ge=0.001, le=600.0,
                                              json_schema_extra=_RIG_PERIOD)] | None = None
@@ -229,12 +244,13 @@ class CalibrationCreate(_Strict):
     @model_validator(mode="after")
     def _distinct(self) -> CalibrationCreate:
         if self.pressures_kpa is not None:
-            seen: dict[tuple[float, float], int] = {}
-            for i, (a, b) in enumerate(self.pressures_kpa):
-                if (a, b) in seen:
-                    raise ValueError(f"pressures_kpa: needs at least 3 distinct pairs, each "
-                                     f"once; pair {i} repeats pair {seen[(a, b)]}")
-                seen[(a, b)] = i
+            seen: dict[tuple[float, ...], int] = {}
+            for i, p in enumerate(self.pressures_kpa):
+                key = tuple(p)
+                if key in seen:
+                    raise ValueError(f"pressures_kpa: needs at least 3 distinct points, each "
+                                     f"once; point {i} repeats point {seen[key]}")
+                seen[key] = i
         if self.free is not None and len(set(self.free)) != len(self.free):
             raise ValueError("free: lists a parameter twice")
         return self
@@ -257,6 +273,18 @@ class ErrorBody(BaseModel):
 LoopState = Literal["idle", "running", "fault", "estop"]
 
 
+class MusclePublic(BaseModel):
+    """One muscle of the rig; its index in ``muscles`` is its board channel minus one."""
+
+    name: str
+    side: Literal[1, -1] = Field(description="+1 bends toward +theta, -1 toward -theta")
+    span_start_m: float
+    span_end_m: float
+    offset_m: float
+    max_pressure_kpa: float = Field(description="the most this channel accepts: the "
+                                    "muscle's and the regulator's limit, whichever is lower")
+
+
 class HealthPublic(BaseModel):
     status: Literal["ok", "down"]
     rig: Literal["sim", "hardware"]
@@ -264,7 +292,10 @@ class HealthPublic(BaseModel):
     state: LoopState | None
     state_source: Literal["vision", "truth"]
     n_markers: int
-    max_pressure_kpa: float
+    n_muscles: int = Field(description="N: the length of every pressure vector")
+    muscles: list[MusclePublic] = Field(description="in channel order (channel i+1 drives "
+                                        "muscles[i])")
+    max_pressure_kpa: float = Field(description="the lowest channel's maximum")
     rate_hz: float
     viser_url: str | None
     interrupted_at_start: int

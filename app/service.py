@@ -20,7 +20,7 @@ from sqlmodel import Session, select
 
 from app.calibration import CALIBRATION_SOURCE
 from app.client import flatten
-from app.db import NamedTarget, RigConfig, Sample, Trial, dumps, iso
+from app.db import NamedTarget, RigConfig, Sample, Trial, dumps, iso, vector_of
 from app.errors import Conflict, NotFound, Unavailable, Unprocessable
 from app.lab import Lab
 from app.runner import LoopRunner, RunnerError, TrialSpec
@@ -37,9 +37,10 @@ from core.controller import QPController
 
 __all__ = [
     "CALIBRATION_NAME", "runner_of", "start_trial", "start_calibration", "get_trial",
-    "trial_public", "list_trials", "samples_of", "sample_public", "stop_trial",
+    "trial_public", "list_trials", "samples_of", "sample_public", "trial_muscles",
+    "stop_trial",
     "calibration_public", "apply_calibration", "set_controller", "set_target", "live_target",
-    "save_named_target", "named_targets", "set_open_loop", "resume",
+    "save_named_target", "named_targets", "set_open_loop", "shape_pressures_kpa", "resume",
 ]
 
 CALIBRATION_NAME = "calibration"
@@ -146,6 +147,12 @@ def _calibration_spec(lab: Lab, body: CalibrationCreate) -> CalibrationSpec:
         if k in updates:
             _check_period(lab, k, updates[k])
     if body.free is not None:
+        n = lab.n_muscles
+        for i, name in enumerate(body.free):
+            muscle = name.rpartition("_")[2]
+            if name.startswith(("force_scale_", "dead_zone_")) and int(muscle) > n:
+                raise Unprocessable(f"free[{i}]", f"{name} names muscle {muscle}; the rig has "
+                                    f"{n} muscle{'s' if n != 1 else ''}")
         updates["free"] = tuple(body.free)
     try:
         return dataclasses.replace(CalibrationSpec(), **updates)
@@ -161,16 +168,16 @@ def start_calibration(lab: Lab, body: CalibrationCreate) -> tuple[int, int]:
         points = [lab.check_pressures_kpa(f"pressures_kpa[{i}]", list(p))
                   for i, p in enumerate(body.pressures_kpa)]
     else:
-        cap = lab.max_pressure_kpa * 1e3
-        points = [p for p in default_sweep_pressures(lab.rig_params.max_pressures_pa)
-                  if max(p) <= cap]
+        caps = [top * 1e3 for top in lab.channel_max_pressures_kpa]
+        points = [tuple(p) for p in default_sweep_pressures(lab.rig_params.max_pressures_pa)
+                  if all(v <= cap for v, cap in zip(p, caps, strict=True))]
     # A sweep point lasts at most the settle timeout plus the frames averaged: the trial's
     # recorded timeout is that bound (the sweep enforces it per point).
     timeout = len(points) * (spec.settle_timeout_s + spec.average_frames * runner.dt + 1.0)
 
     def row() -> Trial:
         record = {"source": CALIBRATION_SOURCE,
-                  "pressure_kpa": [[p[0] / 1e3, p[1] / 1e3] for p in points]}
+                  "pressure_kpa": [[v / 1e3 for v in p] for p in points]}
         settings = {"calibration": {**dataclasses.asdict(spec), "free": list(spec.free)}}
         return Trial(name=CALIBRATION_NAME, status="running", timeout_s=timeout, hold_s=0.0,
                      target_json=dumps(record), controller_json=dumps(settings),
@@ -186,14 +193,8 @@ def start_calibration(lab: Lab, body: CalibrationCreate) -> tuple[int, int]:
 
 
 # -- trial records ---------------------------------------------------------------------------
-def _kpa(v: float | None) -> float | None:
-    return None if v is None else round(v * 1e-3, 4)
-
-
 def trial_public(lab: Lab, row: Trial, samples_count: int) -> dict[str, Any]:
-    p = None
-    if row.final_pressure1_pa is not None and row.final_pressure2_pa is not None:
-        p = [round(row.final_pressure1_pa * 1e-3, 4), round(row.final_pressure2_pa * 1e-3, 4)]
+    p = vector_of(row.final_pressure_pa_json, 1e-3, 4)
     return {
         "id": row.id,
         "name": row.name,
@@ -294,12 +295,32 @@ def samples_of(lab: Lab, trial_id: int) -> list[Sample]:
 
 
 def sample_public(s: Sample) -> dict[str, Any]:
+    """A sample as the API shows it (kPa, one entry per muscle); ``measured_kpa`` is N nulls
+    when the board gave no reading that period."""
+    command = vector_of(s.command_pa_json, 1e-3, 4) or []
     return {"k": s.k, "t_s": s.t_s, "error_norm": s.error_norm,
-            "command_kpa": [_kpa(s.command1_pa), _kpa(s.command2_pa)],
-            "measured_kpa": [_kpa(s.measured1_pa), _kpa(s.measured2_pa)],
+            "command_kpa": command,
+            "measured_kpa": vector_of(s.measured_pa_json, 1e-3, 4) or [None] * len(command),
             "residual": s.residual, "markers_found": s.markers_found,
             "theta_markers_rad": json.loads(s.theta_markers_json)
             if s.theta_markers_json else None}
+
+
+def trial_muscles(lab: Lab, row: Trial, samples: list[Sample]) -> list[str]:
+    """The names of the muscles a trial's pressure vectors list, in channel order: from the
+    rig config it ran with (a shared database holds other rigs' trials), else the running
+    rig's; trimmed or numbered to the length its samples have."""
+    names: list[str] = list(lab.rig_params.muscle_names)
+    if row.rig_config_id is not None:
+        with Session(lab.engine) as session:
+            rc = session.get(RigConfig, row.rig_config_id)
+        if rc is not None:
+            muscles = json.loads(rc.params_json).get("muscles")
+            if isinstance(muscles, list) and muscles:
+                names = [str(m.get("name", f"muscle{i + 1}")) if isinstance(m, dict)
+                         else f"muscle{i + 1}" for i, m in enumerate(muscles)]
+    n = len(vector_of(samples[0].command_pa_json) or []) if samples else len(names)
+    return [names[i] if i < len(names) else f"muscle{i + 1}" for i in range(n)]
 
 
 def stop_trial(lab: Lab, trial_id: int) -> dict[str, Any]:
@@ -401,6 +422,34 @@ def named_targets(lab: Lab) -> list[dict[str, Any]]:
     with Session(lab.engine) as session:
         rows = session.exec(select(NamedTarget).order_by(NamedTarget.name)).all()
         return [_named_public(r) for r in rows]
+
+
+def shape_pressures_kpa(lab: Lab, pressure_kpa: list[float] | None, p1_kpa: float | None,
+                        p2_kpa: float | None) -> tuple[list[float], tuple[float, ...]]:
+    """The shape preview's pressures from its query, as (kPa list, Pa tuple): ``pressure_kpa``
+    (any N), or the two-muscle form ``p1_kpa``/``p2_kpa`` (kept for two-muscle rigs, its
+    errors named by those fields as before); one form only."""
+    pair = {k: v for k, v in (("p1_kpa", p1_kpa), ("p2_kpa", p2_kpa)) if v is not None}
+    n = lab.n_muscles
+    if pressure_kpa is not None:
+        if pair:
+            raise Unprocessable("pressure_kpa", "give pressure_kpa or p1_kpa/p2_kpa, not both")
+        return list(pressure_kpa), lab.check_pressures_kpa("pressure_kpa", pressure_kpa)
+    if n != 2:
+        raise Unprocessable(next(iter(pair), "pressure_kpa"),
+                            f"the rig has {n} muscle{'s' if n != 1 else ''}: give "
+                            f"pressure_kpa {n} time{'s' if n != 1 else ''} (p1_kpa/p2_kpa "
+                            "are for two-muscle rigs)")
+    for name in ("p1_kpa", "p2_kpa"):
+        if name not in pair:
+            raise Unprocessable(name, "required (or give pressure_kpa once per muscle)",
+                                "missing")
+    tops = lab.channel_max_pressures_kpa
+    for (name, v), top in zip(pair.items(), tops, strict=True):
+        if not 0.0 <= v <= top:
+            raise Unprocessable(name, f"{v:g} kPa lies outside [0, {top:g}] kPa")
+    values = [float(p1_kpa), float(p2_kpa)]  # type: ignore[arg-type]
+    return values, (values[0] * 1e3, values[1] * 1e3)
 
 
 def set_open_loop(lab: Lab, pressure_kpa: list[float]) -> None:

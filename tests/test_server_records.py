@@ -41,9 +41,11 @@ def test_migrations_upgrade_and_downgrade_an_empty_database(db_url):
     insp = sa.inspect(engine)
     assert TABLES <= set(insp.get_table_names())
     assert {c["name"] for c in insp.get_columns("samples")} >= {
-        "trial_id", "k", "t_s", "error_norm", "command1_pa", "measured1_pa", "theta_markers_json"}
+        "trial_id", "k", "t_s", "error_norm", "command_pa_json", "measured_pa_json", "gain_json",
+        "theta_markers_json"}
     assert {c["name"] for c in insp.get_columns("trials")} >= {"rig_name", "tags_json", "note",
-                                                                "frames_dir"}
+                                                                "frames_dir",
+                                                                "final_pressure_pa_json"}
     assert _version(engine) == _head()
     run_migrations(db_url, "base", downgrade=True)
     assert not TABLES & set(sa.inspect(engine).get_table_names())
@@ -251,4 +253,113 @@ def test_servers_racing_to_store_the_same_rig_config_share_one_row(db_url):
     assert rows == [(rid, "winner")]
     assert store_rig_config(engine, "again", "sim", text) == rid
     other.dispose()
+    engine.dispose()
+
+
+# -- migration 0003: pressure vectors --------------------------------------------------------
+# Awkward floats (no short decimal form) so a lossy conversion would show.
+_P = (1e4 / 3, 12345.678901234567, 0.1, 29999.999999999996)
+
+
+def _db_at_0002_with_records(db_url: str):
+    """A database made at revision 0002 holding two finished trials (one with final
+    pressures, one without) and their samples, one sample with no reading."""
+    run_migrations(db_url, "0002")
+    engine = sa.create_engine(db_url, poolclass=sa.pool.NullPool)
+    with engine.begin() as c:
+        c.execute(sa.text(
+            "insert into rig_configs (name, kind, digest, params_json, created_at) "
+            "values ('sim', 'sim', 'd0002', '{}', CURRENT_TIMESTAMP)"))
+        rc = c.execute(sa.text("select id from rig_configs")).scalar()
+        ids = []
+        for name, final in (("kept", (_P[0], _P[1])), ("no-final", (None, None))):
+            ids.append(c.execute(sa.text(
+                "insert into trials (name, status, started_at, timeout_s, hold_s, target_json, "
+                "controller_json, rig_config_id, rig_name, final_error, final_pressure1_pa, "
+                "final_pressure2_pa) values (:n, 'converged', CURRENT_TIMESTAMP, 10, 0.5, "
+                "'{\"source\":\"pressure\",\"pressure_kpa\":[10,0]}', '{}', :rc, 'sim', 0.1, "
+                ":f1, :f2) returning id"), {"n": name, "rc": rc, "f1": final[0],
+                                            "f2": final[1]}).scalar())
+        rows = [(ids[0], 1, _P[0], _P[1], _P[2], _P[3]), (ids[0], 2, 0.0, 30000.0, None, None),
+                (ids[1], 1, 5000.0, 0.0, 4999.5, 0.25)]
+        for tid, k, c1, c2, m1, m2 in rows:
+            c.execute(sa.text(
+                "insert into samples (trial_id, k, t_s, error_norm, command1_pa, command2_pa, "
+                "measured1_pa, measured2_pa, residual, markers_found, theta_markers_json) "
+                "values (:t, :k, :ts, 0.5, :c1, :c2, :m1, :m2, 0.01, 10, '[0.1,0.2]')"),
+                {"t": tid, "k": k, "ts": k / 30, "c1": c1, "c2": c2, "m1": m1, "m2": m2})
+    return engine, ids, rows
+
+
+def test_migration_0003_keeps_every_pressure_of_existing_records_and_goes_back_down(db_url):
+    import json
+
+    engine, (kept, no_final), rows = _db_at_0002_with_records(db_url)
+    run_migrations(db_url, "0003")
+    cols = {c["name"] for c in sa.inspect(engine).get_columns("samples")}
+    assert {"command_pa_json", "measured_pa_json", "gain_json"} <= cols
+    assert not {"command1_pa", "command2_pa", "measured1_pa", "measured2_pa"} & cols
+    assert not {"final_pressure1_pa", "final_pressure2_pa"} & {
+        c["name"] for c in sa.inspect(engine).get_columns("trials")}
+    with engine.connect() as c:
+        samples = c.execute(sa.text(
+            "select trial_id, k, command_pa_json, measured_pa_json, gain_json from samples "
+            "order by trial_id, k")).all()
+        trials = dict(c.execute(sa.text("select id, final_pressure_pa_json from trials")).all())
+    assert len(samples) == len(rows)
+    for (tid, k, command, measured, gain), (tid0, k0, c1, c2, m1, m2) in zip(
+            samples, rows, strict=True):
+        assert (tid, k) == (tid0, k0)
+        assert json.loads(command) == [c1, c2]  # every digit: floats compare exactly
+        assert (None if measured is None else json.loads(measured)) == (
+            None if m1 is None else [m1, m2])
+        assert gain is None
+    assert json.loads(trials[kept]) == [_P[0], _P[1]] and trials[no_final] is None
+    run_migrations(db_url, "0002", downgrade=True)
+    with engine.connect() as c:
+        back = c.execute(sa.text(
+            "select trial_id, k, command1_pa, command2_pa, measured1_pa, measured2_pa "
+            "from samples order by trial_id, k")).all()
+        finals = dict((r[0], (r[1], r[2])) for r in c.execute(sa.text(
+            "select id, final_pressure1_pa, final_pressure2_pa from trials")).all())
+    assert [tuple(r) for r in back] == rows
+    assert finals == {kept: (_P[0], _P[1]), no_final: (None, None)}
+    engine.dispose()
+
+
+def test_the_server_shows_trials_recorded_before_0003(tmp_path):
+    db = tmp_path / "lab.db"
+    engine, (kept, _), rows = _db_at_0002_with_records(f"sqlite:///{db}")
+    engine.dispose()
+    with LiveServer(tmp_path, db=db) as srv:
+        t = srv.trial(kept)
+        assert t["final_pressure_kpa"] == [round(_P[0] * 1e-3, 4), round(_P[1] * 1e-3, 4)]
+        samples = srv.http.get(f"/api/trials/{kept}/samples").json()["samples"]
+        assert [s["command_kpa"] for s in samples] == [
+            [round(r[2] * 1e-3, 4), round(r[3] * 1e-3, 4)] for r in rows[:2]]
+        assert samples[1]["measured_kpa"] == [None, None]
+        csv = srv.http.get(f"/api/trials/{kept}/samples", params={"format": "csv"}).text
+        header = [line for line in csv.splitlines() if not line.startswith("#")][0]
+        assert header.startswith("k,t_s,error_norm,command1_kpa,command2_kpa,measured1_kpa,"
+                                 "measured2_kpa,residual")
+
+
+def test_downgrade_below_0003_refuses_while_a_record_holds_more_than_two_pressures(db_url):
+    run_migrations(db_url)
+    engine = sa.create_engine(db_url, poolclass=sa.pool.NullPool)
+    with engine.begin() as c:
+        tid = c.execute(sa.text(
+            "insert into trials (name, status, started_at, timeout_s, hold_s, target_json, "
+            "controller_json, final_pressure_pa_json) values ('four', 'converged', "
+            "CURRENT_TIMESTAMP, 10, 0.5, '{}', '{}', '[1.0,2.0,3.0,4.0]') returning id"
+        )).scalar()
+        c.execute(sa.text(
+            "insert into samples (trial_id, k, t_s, command_pa_json, markers_found) "
+            "values (:t, 1, 0.0, '[1.0,2.0,3.0,4.0]', 10)"), {"t": tid})
+    with pytest.raises(RuntimeError, match="1 samples and 1 trials hold more than two"):
+        run_migrations(db_url, "0002", downgrade=True)
+    assert _version(engine) == _head()  # nothing changed: the records are all there
+    with engine.connect() as c:
+        assert c.execute(sa.text("select command_pa_json from samples")).scalar() \
+            == "[1.0,2.0,3.0,4.0]"
     engine.dispose()

@@ -13,6 +13,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query
 from fastapi.responses import Response
+from pydantic import Field
 
 from app import service
 from app.deps import LabDep, ReadAuth, WriteAuth
@@ -33,6 +34,7 @@ from app.schemas import (
     TargetPublic,
     TargetSpec,
 )
+from core.params import MAX_MUSCLES
 
 router = APIRouter(prefix="/api")
 
@@ -51,6 +53,8 @@ async def health(lab: LabDep) -> dict:
         "state": runner.state if runner is not None else None,
         "state_source": lab.settings.state_source,
         "n_markers": lab.n_markers,
+        "n_muscles": lab.n_muscles,
+        "muscles": lab.muscles_public(),
         "max_pressure_kpa": lab.max_pressure_kpa,
         "rate_hz": lab.rig_params.controller.rate_hz,
         "viser_url": lab.viz.url if lab.viz is not None else None,
@@ -136,19 +140,28 @@ def post_resume(lab: LabDep) -> dict:
     return {"state": service.resume(lab)}
 
 
-PressureQuery = Annotated[float, Query(allow_inf_nan=False, ge=0.0, le=PRESSURE_LIMIT_KPA,
-                                       json_schema_extra={"x-rig-maximum": "max_pressure_kpa"})]
+_PRESSURE_ITEM = dict(allow_inf_nan=False, ge=0.0, le=PRESSURE_LIMIT_KPA,
+                      json_schema_extra={"x-rig-maximum": "max_pressure_kpa"})
+PressureQuery = Annotated[float | None, Query(**_PRESSURE_ITEM,
+                                              description="two-muscle rigs: muscle 1's "
+                                              "pressure (or give pressure_kpa)")]
+PressureListQuery = Annotated[
+    list[Annotated[float, Field(**_PRESSURE_ITEM)]] | None,
+    Query(min_length=1, max_length=MAX_MUSCLES, json_schema_extra={"x-rig-items": "n_muscles"},
+          description="one per muscle in channel order, repeated: "
+                      "pressure_kpa=0&pressure_kpa=15&...")]
 
 
 @router.get("/shape", dependencies=[ReadAuth], response_model=ShapePublic,
             responses=errors(401, 403, 422))
-def get_shape(lab: LabDep, p1_kpa: PressureQuery, p2_kpa: PressureQuery) -> dict:
-    """The model's static shape at two pressures (the target preview)."""
-    lab.check_pressures_kpa("p1_kpa", [p1_kpa])
-    lab.check_pressures_kpa("p2_kpa", [p2_kpa])
-    shape = lab.shape((p1_kpa * 1e3, p2_kpa * 1e3))
+def get_shape(lab: LabDep, pressure_kpa: PressureListQuery = None,
+              p1_kpa: PressureQuery = None, p2_kpa: PressureQuery = None) -> dict:
+    """The model's static shape at one pressure per muscle (the target preview):
+    ``pressure_kpa`` repeated N times, or on a two-muscle rig ``p1_kpa`` and ``p2_kpa``."""
+    p, pressures_pa = service.shape_pressures_kpa(lab, pressure_kpa, p1_kpa, p2_kpa)
+    shape = lab.shape(pressures_pa)
     return {
-        "pressure_kpa": [p1_kpa, p2_kpa],
+        "pressure_kpa": p,
         "points_m": [[round(float(y), 5), round(float(z), 5)] for y, z in shape.points_m],
         "theta_markers_rad": [round(float(v), 6) for v in shape.theta_markers_rad],
         "tip_m": [round(float(v), 5) for v in shape.tip_m],

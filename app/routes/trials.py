@@ -140,7 +140,8 @@ def get_samples(trial_id: TrialId, lab: LabDep,
     row, _n = service.get_trial(lab, trial_id)
     samples = service.samples_of(lab, trial_id)
     if format == "csv":
-        text = samples_csv(service.trial_public(lab, row, len(samples)), samples, lab.n_markers)
+        text = samples_csv(service.trial_public(lab, row, len(samples)), samples, lab.n_markers,
+                           service.trial_muscles(lab, row, samples))
         return Response(text, media_type="text/csv", headers={
             "Content-Disposition": f'attachment; filename="trial_{trial_id}.csv"'})
     out = [service.sample_public(s) for s in samples]
