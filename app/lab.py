@@ -24,7 +24,7 @@ from app.errors import Conflict, NotFound, Unprocessable
 from app.instance import InstanceLock, StartupError, check_database_file, database_error_line
 from app.recorder import Recorder
 from app.runner import LoopRunner, RunnerError
-from app.schemas import ControllerSpec, TargetSpec
+from app.schemas import ControllerSpec, TargetSpec, free_parameters
 from app.settings import Settings
 from app.telemetry import TelemetryHub
 from core.controller import QPController
@@ -240,10 +240,13 @@ class Lab:
         """One loop period: the shortest timeout a request may name."""
         return 1.0 / float(self.rig_params.controller.rate_hz)
 
-    def schema_limits(self) -> dict[str, float]:
-        """The rig's values for the ``x-rig-*`` markers of app/schemas.py."""
+    def schema_limits(self) -> dict[str, Any]:
+        """The rig's values for the ``x-rig-*`` markers of app/schemas.py (and the shape
+        query's: ``two_muscles`` documents p1_kpa/p2_kpa, ``n_muscles_query`` pressure_kpa)."""
         return {"max_pressure_kpa": self.max_pressure_kpa, "period_s": self.period_s,
-                "n_markers": self.n_markers, "n_muscles": self.n_muscles}
+                "n_markers": self.n_markers, "n_muscles": self.n_muscles,
+                "free_parameters": free_parameters(self.n_muscles),
+                "two_muscles": self.n_muscles == 2, "n_muscles_query": self.n_muscles != 2}
 
     def check_pressures_kpa(self, field: str, values: list[float]) -> tuple[float, ...]:
         """A pressure vector from a request, kPa -> Pa: one entry per muscle (channel order),

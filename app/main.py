@@ -28,8 +28,18 @@ __all__ = ["create_app", "STATIC_DIR", "rig_openapi"]
 STATIC_DIR = static_dir()
 
 
-def _patch(node: Any, limits: dict[str, float]) -> None:
-    """Write the rig's values where app/schemas.py put an ``x-rig-*`` marker."""
+def _not_null(schema: dict[str, Any]) -> dict[str, Any]:
+    """An optional parameter's schema (``anyOf: [X, null]``) as the required one's (X)."""
+    branches = [b for b in schema.get("anyOf", ()) if b != {"type": "null"}]
+    if len(branches) != 1:
+        return schema
+    return {**{k: v for k, v in schema.items() if k != "anyOf"}, **branches[0]}
+
+
+def _patch(node: Any, limits: dict[str, Any]) -> None:
+    """Write the rig's values where app/schemas.py put an ``x-rig-*`` marker: a maximum, a
+    minimum, an array's length, an enum (``x-rig-enum``), and parameters that only some rigs
+    take (``x-rig-param``: kept where ``limits[value]`` is true, required there)."""
     if isinstance(node, dict):
         key = node.get("x-rig-maximum")
         if key in limits:
@@ -42,6 +52,20 @@ def _patch(node: Any, limits: dict[str, float]) -> None:
         key = node.get("x-rig-items")
         if key in limits:
             node["minItems"] = node["maxItems"] = int(limits[key])
+        key = node.get("x-rig-enum")
+        if key in limits:
+            node["enum"] = list(limits[key])
+        params = node.get("parameters")
+        if isinstance(params, list):
+            kept = []
+            for param in params:
+                schema = param.get("schema", {}) if isinstance(param, dict) else {}
+                key = schema.get("x-rig-param")
+                if key is None:
+                    kept.append(param)
+                elif limits.get(key):
+                    kept.append({**param, "required": True, "schema": _not_null(schema)})
+            node["parameters"] = kept
         for v in node.values():
             _patch(v, limits)
     elif isinstance(node, list):
@@ -51,7 +75,8 @@ def _patch(node: Any, limits: dict[str, float]) -> None:
 
 def rig_openapi(app: FastAPI, lab: Lab) -> Callable[[], dict[str, Any]]:
     """/openapi.json with this rig's limits in place (pressure maximum, loop period, marker
-    count): the schema states the ranges the server enforces."""
+    and muscle counts, the calibration's parameters, the shape query's form): the schema
+    states the ranges the server enforces."""
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:

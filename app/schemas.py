@@ -29,7 +29,7 @@ from core.calibration import CalibrationSpec
 from core.params import MAX_MUSCLES
 
 __all__ = [
-    "Finite", "ANGLE_MAX_RAD", "PRESSURE_LIMIT_KPA", "ID_MAX",
+    "Finite", "ANGLE_MAX_RAD", "PRESSURE_LIMIT_KPA", "ID_MAX", "free_parameters",
     "TargetSpec", "NamedTargetCreate", "ControllerSpec", "TrialCreate", "PressureCommand",
     "CalibrationCreate",
     "ErrorBody", "FieldError", "HealthPublic", "MusclePublic", "PressureVector", "Snapshot",
@@ -214,11 +214,17 @@ class PressureCommand(_Strict):
     pressure_kpa: PressureVector
 
 
-# Per-muscle knobs are numbered 1..N in channel order; a number beyond the rig's N is a 422.
-FreeParameter = Literal[("ej", *(f"force_scale_{i}" for i in range(1, MAX_MUSCLES + 1)),
-                         *(f"dead_zone_{i}" for i in range(1, MAX_MUSCLES + 1)),
-                         "clamp_angle", "camera_roll")]
-N_FREE_PARAMETERS = 3 + 2 * MAX_MUSCLES
+def free_parameters(n_muscles: int) -> tuple[str, ...]:
+    """The calibration's free parameters on a rig of ``n_muscles`` muscles: per-muscle knobs
+    are numbered 1..N in channel order (core.calibration's names)."""
+    return ("ej", *(f"force_scale_{i}" for i in range(1, n_muscles + 1)),
+            *(f"dead_zone_{i}" for i in range(1, n_muscles + 1)), "clamp_angle", "camera_roll")
+
+
+# Any rig's; /openapi.json lists the running rig's (x-rig-enum), the service refuses others.
+FreeParameter = Annotated[Literal[free_parameters(MAX_MUSCLES)],  # type: ignore[misc]
+                          Field(json_schema_extra={"x-rig-enum": "free_parameters"})]
+N_FREE_PARAMETERS = len(free_parameters(MAX_MUSCLES))
 
 
 class CalibrationCreate(_Strict):

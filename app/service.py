@@ -31,6 +31,7 @@ from app.schemas import (
     NamedTargetCreate,
     TargetSpec,
     TrialCreate,
+    free_parameters,
 )
 from core.calibration import CalibrationSpec, default_sweep_pressures
 from core.controller import QPController
@@ -147,12 +148,12 @@ def _calibration_spec(lab: Lab, body: CalibrationCreate) -> CalibrationSpec:
         if k in updates:
             _check_period(lab, k, updates[k])
     if body.free is not None:
-        n = lab.n_muscles
+        n, known = lab.n_muscles, free_parameters(lab.n_muscles)
         for i, name in enumerate(body.free):
-            muscle = name.rpartition("_")[2]
-            if name.startswith(("force_scale_", "dead_zone_")) and int(muscle) > n:
-                raise Unprocessable(f"free[{i}]", f"{name} names muscle {muscle}; the rig has "
-                                    f"{n} muscle{'s' if n != 1 else ''}")
+            if name not in known:
+                raise Unprocessable(f"free[{i}]", f"{name} names muscle "
+                                    f"{name.rpartition('_')[2]}; the rig has {n} muscle"
+                                    f"{'s' if n != 1 else ''}")
         updates["free"] = tuple(body.free)
     try:
         return dataclasses.replace(CalibrationSpec(), **updates)

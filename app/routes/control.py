@@ -142,12 +142,17 @@ def post_resume(lab: LabDep) -> dict:
 
 _PRESSURE_ITEM = dict(allow_inf_nan=False, ge=0.0, le=PRESSURE_LIMIT_KPA,
                       json_schema_extra={"x-rig-maximum": "max_pressure_kpa"})
-PressureQuery = Annotated[float | None, Query(**_PRESSURE_ITEM,
-                                              description="two-muscle rigs: muscle 1's "
-                                              "pressure (or give pressure_kpa)")]
+# Two forms of one query. /openapi.json documents the rig's (app/main.py, x-rig-param): on a
+# two-muscle rig p1_kpa and p2_kpa, required, as always (pressure_kpa works there too, and is
+# in docs/api.md); on any other rig pressure_kpa, N times. The service checks the form.
+PressureQuery = Annotated[float | None, Query(
+    allow_inf_nan=False, ge=0.0, le=PRESSURE_LIMIT_KPA,
+    json_schema_extra={"x-rig-maximum": "max_pressure_kpa", "x-rig-param": "two_muscles"},
+    description="two-muscle rigs: this muscle's pressure")]
 PressureListQuery = Annotated[
     list[Annotated[float, Field(**_PRESSURE_ITEM)]] | None,
-    Query(min_length=1, max_length=MAX_MUSCLES, json_schema_extra={"x-rig-items": "n_muscles"},
+    Query(min_length=1, max_length=MAX_MUSCLES,
+          json_schema_extra={"x-rig-items": "n_muscles", "x-rig-param": "n_muscles_query"},
           description="one per muscle in channel order, repeated: "
                       "pressure_kpa=0&pressure_kpa=15&...")]
 

@@ -1,0 +1,183 @@
+"""Pressure vectors of the rig's length (issue 16): every pressure vector the API takes has one
+entry per muscle; a wrong length is a 422 naming the field and the rig's muscle count, and
+/api/health lists the muscles in channel order. On the paper's two-muscle arm (rigs/sim.toml)
+and on the four-muscle two-section arm (rigs/sim_2section.toml)."""
+
+from __future__ import annotations
+
+import pytest
+from server_harness import LiveServer, raw_json
+
+from app.errors import Unprocessable
+from app.lab import Lab
+from app.service import shape_pressures_kpa
+from app.settings import Settings
+from core.params import load_rig
+
+TWO_SECTION = "rigs/sim_2section.toml"
+
+
+@pytest.fixture(scope="module")
+def srv(tmp_path_factory):
+    with LiveServer(tmp_path_factory.mktemp("muscles")) as s:
+        yield s
+
+
+def _wrong_length(n: int) -> list[tuple[str, str, str, str]]:
+    """(method, url, body, field) with a pressure vector of length n."""
+    v = ", ".join(["1"] * n)
+    return [
+        ("POST", "/api/pressure", f'{{"pressure_kpa": [{v}]}}', "pressure_kpa"),
+        # The live target's errors are named under target., as its range errors always were.
+        ("PUT", "/api/target", f'{{"from_pressure_kpa": [{v}]}}', "target.from_pressure_kpa"),
+        ("POST", "/api/trials", f'{{"name": "x", "target": {{"from_pressure_kpa": [{v}]}}}}',
+         "target.from_pressure_kpa"),
+        ("POST", "/api/targets", f'{{"name": "wrong", "from_pressure_kpa": [{v}]}}',
+         "target.from_pressure_kpa"),
+        ("POST", "/api/calibrations",
+         f'{{"pressures_kpa": [[0, 0], [{v}], [0, 2]]}}', "pressures_kpa[1]"),
+    ]
+
+
+@pytest.mark.parametrize("n", [1, 3, 8])
+def test_a_pressure_vector_of_the_wrong_length_is_refused_naming_the_count(srv, n):
+    for method, url, body, field in _wrong_length(n):
+        before = (srv.http.get("/api/target").json(), list(srv.lab.runner.open_loop_pa),
+                  srv.http.get("/api/trials").json(), srv.http.get("/api/targets").json())
+        r = raw_json(srv.http, method, url, body)
+        assert r.status_code == 422, (url, r.text)
+        err = r.json()["errors"][0]
+        assert err["field"] == field, (url, err)
+        assert "the rig has 2 muscles" in err["message"] and f"got {n}" in err["message"]
+        after = (srv.http.get("/api/target").json(), list(srv.lab.runner.open_loop_pa),
+                 srv.http.get("/api/trials").json(), srv.http.get("/api/targets").json())
+        assert after == before
+
+
+def test_more_than_eight_pressures_are_refused_by_the_schema(srv):
+    r = srv.http.post("/api/pressure", json={"pressure_kpa": [0] * 9})
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "pressure_kpa"
+
+
+def test_health_lists_the_two_muscles_in_channel_order(srv):
+    h = srv.http.get("/api/health").json()
+    assert h["n_muscles"] == 2
+    assert h["muscles"] == [
+        {"name": "muscle1", "side": 1, "span_start_m": 0.0, "span_end_m": 0.3,
+         "offset_m": 0.018, "max_pressure_kpa": 30.0},
+        {"name": "muscle2", "side": -1, "span_start_m": 0.0, "span_end_m": 0.3,
+         "offset_m": 0.018, "max_pressure_kpa": 30.0}]
+    assert h["max_pressure_kpa"] == 30.0  # as before: the lowest channel's
+
+
+def test_the_schema_states_the_rigs_length_for_every_pressure_vector(srv):
+    schemas = srv.http.get("/openapi.json").json()["components"]["schemas"]
+    vectors = [schemas["PressureCommand"]["properties"]["pressure_kpa"],
+               schemas["TargetSpec"]["properties"]["from_pressure_kpa"]]
+    calib = schemas["CalibrationCreate"]["properties"]["pressures_kpa"]
+    vectors.append(next(a for a in calib["anyOf"] if a.get("type") == "array")["items"])
+    for v in vectors:
+        assert (v["minItems"], v["maxItems"]) == (2, 2), v
+        assert v["items"]["maximum"] == 30.0
+
+
+def test_the_shape_preview_takes_the_list_form_and_the_pair_form_alike(srv):
+    pair = srv.http.get("/api/shape", params={"p1_kpa": 12, "p2_kpa": 3})
+    listed = srv.http.get("/api/shape?pressure_kpa=12&pressure_kpa=3")
+    assert pair.status_code == listed.status_code == 200
+    assert pair.json() == listed.json() and listed.json()["pressure_kpa"] == [12, 3]
+    for query, field in (("pressure_kpa=1", "pressure_kpa"),
+                         ("pressure_kpa=1&pressure_kpa=2&pressure_kpa=3", "pressure_kpa"),
+                         ("pressure_kpa=1&pressure_kpa=31", "pressure_kpa[1]"),
+                         ("pressure_kpa=1&pressure_kpa=2&p1_kpa=1", "pressure_kpa"),
+                         ("", "p1_kpa")):
+        r = srv.http.get(f"/api/shape?{query}")
+        assert r.status_code == 422 and r.json()["errors"][0]["field"] == field, (query, r.text)
+
+
+def test_open_loop_pressures_reach_the_loop_in_channel_order(srv):
+    assert srv.http.post("/api/pressure", json={"pressure_kpa": [7, 2]}).status_code == 200
+    assert list(srv.lab.runner.open_loop_pa) == [7e3, 2e3]
+    srv.http.post("/api/pressure", json={"pressure_kpa": [0, 0]})
+
+
+# -- the four-muscle rig, at the lab (the service's one length check) ------------------------
+@pytest.fixture(scope="module")
+def lab4(tmp_path_factory):
+    d = tmp_path_factory.mktemp("lab4")
+    return Lab(Settings(db=d / "lab.db", token="t" * 20, viser=False, rig=TWO_SECTION))
+
+
+def test_the_four_muscle_lab_takes_four_pressures_and_refuses_two(lab4):
+    assert lab4.n_muscles == 4
+    assert lab4.check_pressures_kpa("pressure_kpa", [0, 15, 15, 0]) == (0.0, 15e3, 15e3, 0.0)
+    with pytest.raises(Unprocessable) as exc:
+        lab4.check_pressures_kpa("target.from_pressure_kpa", [10, 0])
+    assert exc.value.field == "target.from_pressure_kpa"
+    assert "the rig has 4 muscles" in exc.value.field_message
+    with pytest.raises(Unprocessable) as exc:
+        lab4.check_pressures_kpa("pressure_kpa", [0, 0, 31, 0])
+    assert exc.value.field == "pressure_kpa[2]"
+    assert [m["name"] for m in lab4.muscles_public()] == [
+        "base_plus", "base_minus", "tip_plus", "tip_minus"]
+    assert [(m["span_start_m"], m["span_end_m"], m["side"]) for m in lab4.muscles_public()] \
+        == [(0.0, 0.15, 1), (0.0, 0.15, -1), (0.15, 0.3, 1), (0.15, 0.3, -1)]
+
+
+def test_the_four_muscle_shape_query_needs_the_list_form(lab4):
+    kpa, pa = shape_pressures_kpa(lab4, [0, 15, 15, 0], None, None)
+    assert kpa == [0, 15, 15, 0] and pa == (0.0, 15e3, 15e3, 0.0)
+    with pytest.raises(Unprocessable) as exc:
+        shape_pressures_kpa(lab4, None, 10.0, 0.0)
+    assert exc.value.field == "p1_kpa" and "the rig has 4 muscles" in exc.value.field_message
+    # The model's S-shape at opposite-side pressures on the two sections: the base bends one
+    # way, the tip the other.
+    shape = lab4.shape(pa)
+    theta = shape.theta_markers_rad
+    assert theta[4] < -0.05 and theta[-1] > theta[4] + 0.05
+
+
+def test_the_channel_limits_are_each_muscles_own(tmp_path):
+    rig = load_rig(TWO_SECTION)
+    low = rig.muscles[3].__class__(**{**rig.muscles[3].__dict__, "max_pressure_pa": 20e3})
+    controller = rig.controller.__class__(**{**rig.controller.__dict__,
+                                             "max_pressure_pa": 20e3})
+    rig = rig.replace(muscles=(*rig.muscles[:3], low), controller=controller)
+    lab = Lab(Settings(db=tmp_path / "lab.db", token="t" * 20, viser=False), rig)
+    assert lab.channel_max_pressures_kpa == (30.0, 30.0, 30.0, 20.0)
+    assert lab.max_pressure_kpa == 20.0
+    assert lab.check_pressures_kpa("p", [25, 25, 25, 20])[0] == 25e3
+    with pytest.raises(Unprocessable, match=r"p\[3\]: 21 kPa lies outside \[0, 20\] kPa"):
+        lab.check_pressures_kpa("p", [0, 0, 0, 21])
+
+
+def test_the_four_muscle_schema_asks_for_four_pressures_and_its_own_parameters(tmp_path):
+    from app.main import create_app
+
+    app = create_app(Settings(db=tmp_path / "lab.db", token="t" * 20, viser=False,
+                              rig=TWO_SECTION))
+    schema = app.openapi()
+    params = schema["paths"]["/api/shape"]["get"]["parameters"]
+    assert [(p["name"], p["required"]) for p in params] == [("pressure_kpa", True)]
+    assert (params[0]["schema"]["minItems"], params[0]["schema"]["maxItems"]) == (4, 4)
+    command = schema["components"]["schemas"]["PressureCommand"]["properties"]["pressure_kpa"]
+    assert (command["minItems"], command["maxItems"]) == (4, 4)
+    free = schema["components"]["schemas"]["CalibrationCreate"]["properties"]["free"]
+    enum = next(a for a in free["anyOf"] if a.get("type") == "array")["items"]["enum"]
+    assert "force_scale_4" in enum and "force_scale_5" not in enum and "dead_zone_4" in enum
+
+
+def test_a_calibration_parameter_of_a_muscle_the_rig_lacks_is_refused(srv):
+    r = srv.http.post("/api/calibrations", json={"free": ["ej", "force_scale_3"]})
+    assert r.status_code == 422
+    assert r.json()["errors"][0] == {"field": "free[1]", "type": "value_error",
+                                     "message": "force_scale_3 names muscle 3; the rig has 2 "
+                                                "muscles"}
+    schema = srv.http.get("/openapi.json").json()["components"]["schemas"]
+    params = srv.http.get("/openapi.json").json()["paths"]["/api/shape"]["get"]["parameters"]
+    assert [(p["name"], p["required"]) for p in params] == [("p1_kpa", True),
+                                                            ("p2_kpa", True)]
+    free = schema["CalibrationCreate"]["properties"]["free"]
+    assert next(a for a in free["anyOf"] if a.get("type") == "array")["items"]["enum"] == [
+        "ej", "force_scale_1", "force_scale_2", "dead_zone_1", "dead_zone_2", "clamp_angle",
+        "camera_roll"]
