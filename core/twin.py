@@ -77,7 +77,8 @@ class Twin:
         # What the other threads see, swapped under the lock after each step (the step itself
         # runs outside it, so the emulator's replies never wait for the plant).
         self._lock = threading.Lock()
-        self._commanded = np.zeros(2)
+        # One pressure per board channel = per muscle, in the rig's order.
+        self._commanded = np.zeros(params.n_muscles)
         self._theta = self.plant.theta.copy()
         self._time_s = self.plant.time_s
         self._pressures = self.plant.regulator_pressures_pa
@@ -105,14 +106,14 @@ class Twin:
         self._threads: list[threading.Thread] = []
 
     # -- core.devices.emulator.RegulatorLink (emulator thread) --------------------------------
-    def command_pa(self, pressures_pa: tuple[float, float]) -> None:
+    def command_pa(self, pressures_pa: tuple[float, ...]) -> None:
         with self._lock:
             self._commanded[:] = pressures_pa
 
-    def pressures_pa(self) -> tuple[float, float]:
+    def pressures_pa(self) -> tuple[float, ...]:
         with self._lock:
             p = self._pressures
-        return float(p[0]), float(p[1])
+        return tuple(float(v) for v in p)
 
     # -- life cycle ---------------------------------------------------------------------------
     def endpoints(self) -> TwinEndpoints:

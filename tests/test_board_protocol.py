@@ -51,7 +51,8 @@ def test_any_single_bit_flip_is_rejected(seq, payload, data):
     (b"#01 READ*ZZ", "FRAME"),
     (b"#01 READ*00", "CRC"),
     (b"#01 RE\x00AD*00", "FRAME"),
-    (b"#01 " + b"X" * 100 + b"*00", "FRAME"),
+    # Protocol 2's lines are 200 bytes at most (80 in protocol 1).
+    (b"#01 " + b"X" * (proto.MAX_LINE_BYTES - 6) + b"*00", "FRAME"),
 ])
 def test_malformed_lines_are_rejected_with_a_code(line, code):
     with pytest.raises(proto.FrameError) as info:
@@ -68,7 +69,7 @@ def test_a_wrong_checksum_keeps_the_sequence_number_for_the_error_reply():
 
 
 def test_encode_refuses_forbidden_bytes_and_long_frames():
-    for bad in ("SET *1", "A#B", "X\n", "X" * 80):
+    for bad in ("SET *1", "A#B", "X\n", "X" * (proto.MAX_LINE_BYTES - 6)):
         with pytest.raises(ValueError):
             proto.encode_frame(1, bad)
 
@@ -101,3 +102,59 @@ def test_read_reply_is_parsed_into_si_units():
     assert (reply.state, reply.reason, reply.uptime_ms) == ("ARMED", "-", 1234)
     with pytest.raises(ValueError):
         proto.parse_read_reply("OK READ 1 2 3 4 SLEEPY - 5".split())
+
+
+def test_the_longest_payload_that_fits_the_line_is_accepted():
+    payload = "X" * (proto.MAX_LINE_BYTES - 7)  # "#SS " + payload + "*CC" = the limit
+    line = proto.encode_frame(1, payload)
+    assert len(line) == proto.MAX_LINE_BYTES + 1
+    assert proto.parse_frame(line).payload == payload
+
+
+@pytest.mark.parametrize("n", [1, 2, 4, 6, 8])
+def test_read_replies_of_n_channels_are_parsed_in_channel_order(n):
+    sp = [f"{k}.000" for k in range(1, n + 1)]
+    meas = [f"{k}.500" for k in range(1, n + 1)]
+    words = ["OK", "READ", *sp, *meas, "ARMED", "-", "77"]
+    reply = proto.parse_read_reply(words, n)
+    assert reply.setpoints_pa == tuple(1e3 * k for k in range(1, n + 1))
+    assert reply.measured_pa == pytest.approx([1e3 * k + 500 for k in range(1, n + 1)])
+    assert proto.parse_read_reply(words) == reply  # the count follows from the length
+    with pytest.raises(ValueError, match="channel"):
+        proto.parse_read_reply(words, n + 1)
+    with pytest.raises(ValueError):
+        proto.parse_read_reply(words[:-1])  # an odd count of words is no READ reply
+
+
+def test_the_longest_read_reply_fits_the_line():
+    # The bound read_reply_bytes promises, against a reply the emulator really builds: 8
+    # channels, every number as long as CFG allows ("1000.000" setpoints from raw PWM on a
+    # 0.255 duty/kPa map, "-1000.000" from a monitor zero at 1023 counts), FAULT overpressure8
+    # and a 10-digit uptime.
+    from core.devices.emulator import BoardEmulator, EmulatorConfig
+
+    n = proto.MAX_CHANNELS
+    board = BoardEmulator(EmulatorConfig(n_channels=n, monitor_noise_counts=0.0))
+    board.boot(0.0)
+    for k in range(1, n + 1):
+        reply = board.feed(proto.encode_frame(k, f"CFG {k} 100 0 0.255 1023 0.977517"), 0.0)
+        assert proto.parse_frame(reply[0]).words[:2] == ["OK", "CFG"]
+    board.feed(proto.encode_frame(10, "ARM 5000"), 0.0)
+    board.feed(proto.encode_frame(11, "PWM " + " ".join(["255"] * n)), 0.0)
+    board.state, board.reason = "FAULT", f"overpressure{n}"  # as a trip would leave it
+    now = (2**32 - 1) / 1e3
+    (line,) = board.feed(proto.encode_frame(12, "READ"), now)
+    words = proto.parse_frame(line).words
+    assert words[2:2 + n] == ["1000.000"] * n and words[2 + n:2 + 2 * n] == ["-1000.000"] * n
+    assert len(line) - 1 == proto.read_reply_bytes(n) - 1  # "FAULT" is one shorter than "VENTED"
+    assert proto.read_reply_bytes(n) <= proto.MAX_LINE_BYTES
+
+
+def test_a_banner_names_its_channel_count():
+    banner = proto.parse_banner("READY softarm-board 2.0.0 2 6".split())
+    assert (banner.protocol_version, banner.channels) == (2, 6)
+    assert proto.parse_banner("OK HELLO softarm-board 2.0.0 2 6".split()) == banner
+    for bad in ("READY softarm-board 2.0.0 2", "READY softarm-board 2.0.0 2 x",
+                "READY softarm-board 2.0.0 2 -1"):
+        with pytest.raises(ValueError):
+            proto.parse_banner(bad.split())

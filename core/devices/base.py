@@ -31,10 +31,11 @@ class CameraFault(RuntimeError):
 
 @dataclass(frozen=True)
 class BoardReading:
-    """One READ: what the board was told and what the regulators' sensors measure."""
+    """One READ: what the board was told and what the regulators' sensors measure, one value
+    per channel (channel i drives the rig's muscles[i])."""
 
-    setpoints_pa: tuple[float, float]
-    measured_pa: tuple[float, float]
+    setpoints_pa: tuple[float, ...]
+    measured_pa: tuple[float, ...]
     timestamp_s: float
 
 
@@ -48,19 +49,19 @@ class BoardStatus:
 
 @runtime_checkable
 class PressureBoard(Protocol):
-    """Two pressure channels (one per muscle).
+    """N pressure channels, one per muscle, in the rig's muscle order; N = len(max_pressures_pa).
 
-    ``set_pressures`` refuses (ValueError) any value that is not finite or lies outside
-    [0, max_pressure_pa] of its channel: it never clamps silently upward. Callers that want
-    clamping do it before the call (the control step does). Any transport failure raises
+    ``set_pressures`` refuses (ValueError) a vector of another length than N and any value that
+    is not finite or lies outside [0, max_pressure_pa] of its channel: it never clamps. Callers
+    that want clamping do it before the call (the control step does). Any transport failure raises
     BoardFault and leaves ``status().fault`` set.
     """
 
-    max_pressures_pa: tuple[float, float]
+    max_pressures_pa: tuple[float, ...]
 
     def arm(self) -> None: ...
 
-    def set_pressures(self, pressures_pa: tuple[float, float]) -> None: ...
+    def set_pressures(self, pressures_pa: tuple[float, ...]) -> None: ...
 
     def read(self) -> BoardReading: ...
 

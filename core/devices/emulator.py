@@ -8,6 +8,9 @@ talks to it exactly as it would to an Arduino, and ``unplug()`` / ``replug()`` i
 The two QB3 regulators behind the board are emulated too: the PWM duty drives a "true" PWM -> kPa
 map (which the rig's calibration may or may not know), a first-order lag with slew limit, and a
 monitor signal read by a 10-bit ADC, so that ``softarm board calibrate`` has something to measure.
+
+The channel count is the firmware's compile-time ``N_CHANNELS`` (``EmulatorConfig.n_channels``,
+1..protocol.MAX_CHANNELS, default 2); channel k on the wire is ``channels[k - 1]`` here.
 """
 
 from __future__ import annotations
@@ -44,13 +47,21 @@ ADC_COUNTS = 1023
 PWM_TOP = 255
 
 
+# The regulators' true maps when the config gives none: the firmware's boot defaults.
+_TRUE_DEFAULTS = {"true_pwm_zero": 0.0, "true_pwm_per_kpa": 8.5,
+                  "true_monitor_kpa_per_count": 50.0 / 1023}
+
+
 @dataclass
 class EmulatorConfig:
-    """The emulated hardware: the regulators' *true* behaviour, not what the host believes."""
+    """The emulated hardware: the regulators' *true* behaviour, not what the host believes.
+    ``n_channels`` is the firmware's compile-time channel count; the per-channel tables, left
+    empty, take the boot defaults for every channel, and otherwise need one value per channel."""
 
-    true_pwm_zero: tuple[float, float] = (0.0, 0.0)
-    true_pwm_per_kpa: tuple[float, float] = (8.5, 8.5)
-    true_monitor_kpa_per_count: tuple[float, float] = (50.0 / 1023, 50.0 / 1023)
+    n_channels: int = 2
+    true_pwm_zero: tuple[float, ...] = ()
+    true_pwm_per_kpa: tuple[float, ...] = ()
+    true_monitor_kpa_per_count: tuple[float, ...] = ()
     supply_kpa: float = 60.0
     time_constant_s: float = 0.15
     slew_rate_kpa_s: float = 100.0
@@ -58,29 +69,45 @@ class EmulatorConfig:
     boot_delay_s: float = 0.0
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if not 1 <= self.n_channels <= proto.MAX_CHANNELS:
+            raise ValueError(f"n_channels must lie in 1..{proto.MAX_CHANNELS}, "
+                             f"got {self.n_channels}")
+        for name, default in _TRUE_DEFAULTS.items():
+            values = tuple(float(v) for v in getattr(self, name)) or (default,) * self.n_channels
+            if len(values) != self.n_channels:
+                raise ValueError(f"{name} needs {self.n_channels} values (one per channel), "
+                                 f"got {len(values)}")
+            setattr(self, name, values)
+
 
 class RegulatorLink(Protocol):
     """Regulators outside the emulator (the digital twin's plant, core/twin.py): the board's
-    PWM sets what they are told, their pressures feed its monitor ADC. Pa, shape (2,)."""
+    PWM sets what they are told, their pressures feed its monitor ADC. Pa, one per channel
+    (shape (N,), channel order = the rig's muscle order)."""
 
-    def command_pa(self, pressures_pa: tuple[float, float]) -> None: ...
+    def command_pa(self, pressures_pa: tuple[float, ...]) -> None: ...
 
-    def pressures_pa(self) -> tuple[float, float]: ...
+    def pressures_pa(self) -> tuple[float, ...]: ...
 
 
 def emulator_config(rig, miscalibrated: bool = False, seed: int = 0) -> EmulatorConfig:
     """The emulated hardware for a rig (core.params.RigParams): its regulator dynamics and,
-    unless ``miscalibrated``, regulators that behave exactly as the rig's calibration says."""
-    b = rig.board
+    unless ``miscalibrated``, regulators that behave exactly as the rig's calibration says.
+    One channel per muscle."""
+    n = rig.n_muscles
+    b = rig.board.for_channels(n)
     zero = tuple(b.pwm_zero)
     per_kpa = tuple(v * 1e3 for v in b.pwm_per_pa)
     if miscalibrated:
-        zero = (zero[0] + 6.0, zero[1] + 9.0)
-        per_kpa = (per_kpa[0] * 0.9, per_kpa[1] * 0.85)
+        # Off by a few duty counts and 10-15 % in slope, alternating between channels.
+        zero = tuple(z + (6.0, 9.0)[i % 2] for i, z in enumerate(zero))
+        per_kpa = tuple(k * (0.9, 0.85)[i % 2] for i, k in enumerate(per_kpa))
     return EmulatorConfig(
-        true_pwm_zero=zero,  # type: ignore[arg-type]
-        true_pwm_per_kpa=per_kpa,  # type: ignore[arg-type]
-        true_monitor_kpa_per_count=tuple(v / 1e3 for v in b.monitor_pa_per_count),  # type: ignore[arg-type]
+        n_channels=n,
+        true_pwm_zero=zero,
+        true_pwm_per_kpa=per_kpa,
+        true_monitor_kpa_per_count=tuple(v / 1e3 for v in b.monitor_pa_per_count),
         time_constant_s=rig.regulator.time_constant_s,
         slew_rate_kpa_s=rig.regulator.slew_rate_pa_s / 1e3,
         seed=seed,
@@ -117,7 +144,8 @@ class BoardEmulator:
     regulators: RegulatorLink | None = None
 
     def __post_init__(self) -> None:
-        self.channels = [_Channel(), _Channel()]
+        self.n_channels = self.config.n_channels
+        self.channels = [_Channel() for _ in range(self.n_channels)]
         self.state = "VENTED"
         self.reason = "-"
         self.watchdog_ms = 500
@@ -137,11 +165,17 @@ class BoardEmulator:
         self._boot_s = self._last_tick_s = self._last_valid_s = now_s
         return [proto.encode_frame(
             proto.UNSOLICITED_SEQ,
-            f"READY {proto.FIRMWARE_NAME} {proto.FIRMWARE_VERSION} {proto.PROTOCOL_VERSION} 2",
+            f"READY {self._identity()}",
         )]
 
+    def _identity(self) -> str:
+        return (f"{proto.FIRMWARE_NAME} {proto.FIRMWARE_VERSION} {proto.PROTOCOL_VERSION} "
+                f"{self.n_channels}")
+
     def uptime_ms(self, now_s: float) -> int:
-        return int(max(0.0, now_s - (self._boot_s or now_s)) * 1000)
+        """Milliseconds since boot, wrapping at 2^32 like the Uno's millis()."""
+        boot_s = self._boot_s if self._boot_s is not None else now_s  # a boot at t = 0 counts
+        return int(max(0.0, now_s - boot_s) * 1000) % 2**32
 
     # -- the loop -----------------------------------------------------------------------------
 
@@ -156,8 +190,11 @@ class BoardEmulator:
                            cfg.supply_kpa) for i, ch in enumerate(self.channels)]
         outside = None
         if self.regulators is not None:
-            self.regulators.command_pa((targets_kpa[0] * 1e3, targets_kpa[1] * 1e3))
+            self.regulators.command_pa(tuple(t * 1e3 for t in targets_kpa))
             outside = self.regulators.pressures_pa()
+            if len(outside) != self.n_channels:
+                raise ValueError(f"the regulators report {len(outside)} pressures for a "
+                                 f"{self.n_channels}-channel board")
         for i, ch in enumerate(self.channels):
             target = targets_kpa[i]
             if outside is not None:
@@ -221,6 +258,8 @@ class BoardEmulator:
             seq = exc.seq if exc.seq is not None else proto.UNSOLICITED_SEQ
             return self._error(seq, exc.code, exc.text)
         words = frame.words
+        if len(words) > proto.max_words(self.n_channels):
+            return self._error(frame.seq, "ARG", "too-many")
         handler = _COMMANDS.get(words[0])
         if handler is None:
             return self._error(frame.seq, "CMD", words[0][:12])
@@ -239,20 +278,23 @@ class BoardEmulator:
 
     def _cmd_hello(self, args: list[str], now_s: float) -> str:
         _arity(args, 0)
-        return (f"OK HELLO {proto.FIRMWARE_NAME} {proto.FIRMWARE_VERSION} "
-                f"{proto.PROTOCOL_VERSION} 2")
+        return f"OK HELLO {self._identity()}"
 
     def _cmd_cfg(self, args: list[str], now_s: float) -> str:
         _arity(args, 6)
         if self.state == "ARMED":
             raise _Refused("STATE", "ARMED")
-        ch_index = _channel(args[0])
+        ch_index = _channel(args[0], self.n_channels)
         max_kpa, zero, per, mzero, mscale = (_number(a) for a in args[1:])
         if not 0 < max_kpa <= HARD_MAX_KPA:
             raise _Refused("RANGE", "max")
-        if not (0 <= zero <= PWM_TOP and per > 0 and zero + max_kpa * per <= PWM_TOP):
+        # The full PWM range and the monitor's full scale stand for at most MAX_SCALE_KPA, so
+        # that every number in a READ reply stays short enough for the line.
+        if not (0 <= zero <= PWM_TOP and per > 0 and zero + max_kpa * per <= PWM_TOP
+                and per * proto.MAX_SCALE_KPA >= PWM_TOP):
             raise _Refused("RANGE", "pwm-map")
-        if not (0 <= mzero <= ADC_COUNTS and mscale > 0):
+        if not (0 <= mzero <= ADC_COUNTS and mscale > 0
+                and mscale * ADC_COUNTS <= proto.MAX_SCALE_KPA):
             raise _Refused("RANGE", "monitor")
         ch = self.channels[ch_index]
         ch.max_kpa, ch.pwm_zero, ch.pwm_per_kpa = max_kpa, zero, per
@@ -269,7 +311,7 @@ class BoardEmulator:
         return f"OK ARM {self.watchdog_ms}"
 
     def _cmd_set(self, args: list[str], now_s: float) -> str:
-        _arity(args, 2)
+        _arity(args, self.n_channels)
         values = [_number(a) for a in args]
         self._require_armed()
         for i, (v, ch) in enumerate(zip(values, self.channels, strict=True)):
@@ -281,7 +323,7 @@ class BoardEmulator:
         return "OK SET " + " ".join(_fmt(ch.setpoint_kpa) for ch in self.channels)
 
     def _cmd_pwm(self, args: list[str], now_s: float) -> str:
-        _arity(args, 2)
+        _arity(args, self.n_channels)
         if not all(a.isdigit() and int(a) <= PWM_TOP for a in args):
             raise _Refused("ARG", "duty")
         self._require_armed()
@@ -328,8 +370,9 @@ def _number(token: str) -> float:
         raise _Refused("ARG", "number") from None
 
 
-def _channel(token: str) -> int:
-    if token not in ("1", "2"):
+def _channel(token: str, n_channels: int) -> int:
+    # Exactly "1".."N": no leading zero or sign, as the sketch compares the text.
+    if token not in {str(k) for k in range(1, n_channels + 1)}:
         raise _Refused("ARG", "channel")
     return int(token) - 1
 

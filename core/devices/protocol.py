@@ -12,6 +12,9 @@ which the board uses for unsolicited lines such as the READY banner). ``CC`` is 
 (polynomial 0x07, init 0, the SMBus CRC) of every byte between ``#`` and ``*``, as two hex
 digits. Pressures travel in kPa with at most three decimals (1 Pa resolution); everything inside
 the host is Pa.
+
+A board has N channels (1..MAX_CHANNELS, fixed when the firmware is compiled; it says how many in
+its banner). Commands and replies carry one value per channel, channel 1 first.
 """
 
 from __future__ import annotations
@@ -25,6 +28,10 @@ __all__ = [
     "FIRMWARE_NAME",
     "FIRMWARE_VERSION",
     "MAX_LINE_BYTES",
+    "MAX_CHANNELS",
+    "MAX_SCALE_KPA",
+    "max_words",
+    "read_reply_bytes",
     "UNSOLICITED_SEQ",
     "ERROR_CODES",
     "STATES",
@@ -43,11 +50,20 @@ __all__ = [
     "parse_banner",
 ]
 
-PROTOCOL_VERSION = 1
+# Version 2 (firmware 2.0.0): N channels and 200-byte lines. Version 1 was the two-channel board
+# with 80-byte lines; its frames are version 2's for N = 2, so the host still accepts a version-1
+# board that says it has two channels.
+PROTOCOL_VERSION = 2
 FIRMWARE_NAME = "softarm-board"
-FIRMWARE_VERSION = "1.0.0"
+FIRMWARE_VERSION = "2.0.0"
+# The most channels a board may have (core.params.MAX_MUSCLES: one channel per muscle).
+MAX_CHANNELS = 8
+# The most kPa a channel's full PWM range (255) or its monitor's full scale (1023 counts) may
+# stand for (CFG refuses more): it keeps every number in a READ reply within 9 characters
+# ("-1000.000"), so that the longest reply, for 8 channels, fits the line (read_reply_bytes).
+MAX_SCALE_KPA = 1000.0
 # Longest line either side may send, without the newline; longer input is discarded whole.
-MAX_LINE_BYTES = 80
+MAX_LINE_BYTES = 200
 UNSOLICITED_SEQ = 0
 ERROR_CODES = ("FRAME", "CRC", "CMD", "ARG", "RANGE", "STATE")
 STATES = ("VENTED", "ARMED", "FAULT")
@@ -105,7 +121,7 @@ def encode_frame(seq: int, payload: str) -> bytes:
     body = f"{seq:02X} {payload}".encode("ascii")
     if any(b < 0x20 or b > 0x7E or b in (0x23, 0x2A) for b in body):
         raise ValueError(f"payload {payload!r} holds a byte the protocol forbids")
-    if len(body) + 5 > MAX_LINE_BYTES:
+    if len(body) + 4 > MAX_LINE_BYTES:  # "#" body "*CC"
         raise ValueError(f"frame for {payload!r} exceeds {MAX_LINE_BYTES} bytes")
     return b"#" + body + b"*" + f"{crc8(body):02X}".encode("ascii") + b"\n"
 
@@ -145,6 +161,21 @@ def _is_hex2(text: bytes) -> bool:
     return len(text) == 2 and all(c in b"0123456789ABCDEF" for c in text)
 
 
+def max_words(channels: int) -> int:
+    """Words a command may have on a board of ``channels`` channels (the command word included);
+    a longer payload is refused ``ERR ARG too-many`` before the command is looked at. Eight, as
+    in version 1, or one per channel plus the command word where that is more."""
+    return max(8, channels + 1)
+
+
+def read_reply_bytes(channels: int) -> int:
+    """The longest READ reply frame for ``channels`` channels, newline excluded: ``#SS OK READ``,
+    N setpoints of at most 8 characters (``1000.000``), N measurements of at most 9
+    (``-1000.000``), ``VENTED``, the longest reason (``overpressure8``), a 32-bit uptime in ms
+    (10 digits, the Uno's millis() wraps there), ``*CC``; single spaces between words."""
+    return 11 + channels * (1 + 8) + channels * (1 + 9) + 7 + 14 + 11 + 3
+
+
 def next_seq(seq: int) -> int:
     """The host's next sequence number: 1..255, wrapping, never 0 (reserved for the board)."""
     return seq % 255 + 1
@@ -174,25 +205,31 @@ def kpa_to_pa(token: str) -> float:
 
 @dataclass(frozen=True)
 class ReadReply:
-    """``OK READ sp1 sp2 m1 m2 STATE REASON UPTIME_MS``, in SI units."""
+    """``OK READ sp1 .. spN m1 .. mN STATE REASON UPTIME_MS``, in SI units."""
 
-    setpoints_pa: tuple[float, float]
-    measured_pa: tuple[float, float]
+    setpoints_pa: tuple[float, ...]
+    measured_pa: tuple[float, ...]
     state: str
     reason: str
     uptime_ms: int
 
 
-def parse_read_reply(words: list[str]) -> ReadReply:
-    if len(words) != 9 or words[:2] != ["OK", "READ"]:
+def parse_read_reply(words: list[str], channels: int | None = None) -> ReadReply:
+    """The words of a READ reply -> SI units. With ``channels`` the reply must carry exactly that
+    many channels; without, the count follows from the length (2N + 5 words)."""
+    n, odd = divmod(len(words) - 5, 2)
+    if words[:2] != ["OK", "READ"] or odd or not 1 <= n <= MAX_CHANNELS:
         raise ValueError(f"not a READ reply: {' '.join(words)!r}")
-    sp = (kpa_to_pa(words[2]), kpa_to_pa(words[3]))
-    meas = (kpa_to_pa(words[4]), kpa_to_pa(words[5]))
-    if words[6] not in STATES:
-        raise ValueError(f"unknown board state {words[6]!r}")
-    if not words[8].isdigit():
-        raise ValueError(f"bad uptime {words[8]!r}")
-    return ReadReply(sp, meas, words[6], words[7], int(words[8]))
+    if channels is not None and n != channels:
+        raise ValueError(f"READ reply for {n} channels from a {channels}-channel board")
+    sp = tuple(kpa_to_pa(w) for w in words[2:2 + n])
+    meas = tuple(kpa_to_pa(w) for w in words[2 + n:2 + 2 * n])
+    state, reason, uptime = words[2 + 2 * n:]
+    if state not in STATES:
+        raise ValueError(f"unknown board state {state!r}")
+    if not uptime.isdigit():
+        raise ValueError(f"bad uptime {uptime!r}")
+    return ReadReply(sp, meas, state, reason, int(uptime))
 
 
 @dataclass(frozen=True)
@@ -213,6 +250,7 @@ def parse_banner(words: list[str]) -> Banner:
         rest = words[2:]
     else:
         raise ValueError(f"not a banner: {' '.join(words)!r}")
-    if len(rest) != 4 or not rest[2].isdigit() or not rest[3].isdigit():
+    if (len(rest) != 4 or not rest[2].isdigit() or not rest[3].isdigit()
+            or len(rest[2]) > 3 or len(rest[3]) > 3):
         raise ValueError(f"malformed banner: {' '.join(words)!r}")
     return Banner(rest[0], rest[1], int(rest[2]), int(rest[3]))

@@ -10,12 +10,16 @@ and raises BoardFault; ``status()`` then says ``connected=False`` with the reaso
 raises BoardFault until ``arm()`` (or ``reconnect()``) reopens the port with backoff, redoes the
 handshake and re-arms. A fault the board latched itself (watchdog, overpressure) shows the same way
 until ``arm()``. The board vents on its own when the host goes quiet, so a dead link is safe.
+
+Channels: one per entry of ``max_pressures_pa`` (the rig's muscles, in order). The board's banner
+must announce that many; a board built for another count is refused at the handshake.
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
+import math
 import termios
 import threading
 import time
@@ -27,9 +31,20 @@ from core.devices.base import BoardFault, BoardReading, BoardStatus, PressureBoa
 from core.devices.sim_board import channel_limits_pa, check_setpoints
 from core.params import BoardParams, RigParams
 
-__all__ = ["Transport", "SerialBoard", "open_serial", "probe_ports", "open_board"]
+__all__ = ["Transport", "SerialBoard", "open_serial", "probe_ports", "open_board",
+           "BoardMismatch"]
 
 _LINK_ERRORS = (OSError, ValueError, termios.error)
+# The firmware's ceiling on a channel's maximum (HARD_MAX_KPA in the sketch and the emulator).
+_HARD_MAX_PA = 100e3
+# Protocol versions this host speaks: 2, and 1 (the two-channel board, whose frames are
+# version 2's for two channels).
+_SUPPORTED_PROTOCOLS = (1, proto.PROTOCOL_VERSION)
+
+
+class BoardMismatch(BoardFault):
+    """The device on the port is not a board this rig can drive (another firmware, protocol or
+    channel count); reconnecting will not help."""
 
 
 class Transport(Protocol):
@@ -69,26 +84,42 @@ def _locked(method):
 
 
 class SerialBoard:
-    """Two channels on the Arduino; see the module docstring for the failure model. Safe to
-    call from several threads (one exchange at a time)."""
+    """N channels on the Arduino, N = len(max_pressures_pa); see the module docstring for the
+    failure model. Safe to call from several threads (one exchange at a time)."""
 
     def __init__(self, transport: Transport, board_params: BoardParams,
-                 max_pressures_pa: tuple[float, float], *,
+                 max_pressures_pa: tuple[float, ...], *,
                  reopen: Callable[[], Transport] | None = None,
                  port_name: str = "", handshake: bool = True,
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep) -> None:
         # A BoardParams built on its own may have empty per-channel tables: fill to the count.
-        board_params = board_params.for_channels(len(max_pressures_pa))
+        n = len(max_pressures_pa)
+        if not 1 <= n <= proto.MAX_CHANNELS:
+            raise ValueError(f"a board has 1 to {proto.MAX_CHANNELS} channels, got {n} limits")
+        board_params = board_params.for_channels(n)
         self.params = board_params
-        self.max_pressures_pa = (float(max_pressures_pa[0]), float(max_pressures_pa[1]))
-        for i in range(2):
-            p = board_params
-            top_pwm = p.pwm_zero[i] + self.max_pressures_pa[i] * p.pwm_per_pa[i]
+        self.n_channels = n
+        self.max_pressures_pa = tuple(float(v) for v in max_pressures_pa)
+        p = board_params
+        for i, top in enumerate(self.max_pressures_pa):
+            # What the board's CFG would refuse, refused here with the reason in SI units.
+            if not (math.isfinite(top) and 0 < top <= _HARD_MAX_PA):
+                raise ValueError(f"channel {i + 1}: max {top!r} Pa outside (0, "
+                                 f"{_HARD_MAX_PA:.0f}] Pa, the firmware's limit")
+            top_pwm = p.pwm_zero[i] + top * p.pwm_per_pa[i]
             if top_pwm > 255 + 1e-9:
                 raise ValueError(
-                    f"channel {i + 1}: max {self.max_pressures_pa[i]:.0f} Pa needs PWM "
+                    f"channel {i + 1}: max {top:.0f} Pa needs PWM "
                     f"{top_pwm:.1f} > 255 with this calibration; lower the max or recalibrate")
+            if 255 / p.pwm_per_pa[i] > proto.MAX_SCALE_KPA * 1e3 * (1 + 1e-9):
+                raise ValueError(f"channel {i + 1}: pwm_per_pa {p.pwm_per_pa[i]:.4g} maps PWM "
+                                 f"255 beyond {proto.MAX_SCALE_KPA:.0f} kPa (the protocol's "
+                                 "limit)")
+            if 1023 * p.monitor_pa_per_count[i] > proto.MAX_SCALE_KPA * 1e3 * (1 + 1e-9):
+                raise ValueError(f"channel {i + 1}: monitor_pa_per_count "
+                                 f"{p.monitor_pa_per_count[i]:.4g} puts the monitor's full "
+                                 f"scale beyond {proto.MAX_SCALE_KPA:.0f} kPa")
         self._lock = threading.RLock()
         self._transport: Transport | None = transport
         self._reopen = reopen
@@ -115,12 +146,14 @@ class SerialBoard:
 
     @classmethod
     def open(cls, port: str | None, board_params: BoardParams,
-             max_pressures_pa: tuple[float, float], *,
+             max_pressures_pa: tuple[float, ...], *,
              candidates: Iterable[str] | None = None) -> SerialBoard:
         """Open ``port`` (or the first of ``candidates`` / the system's ports that answers with
-        the banner when ``port`` is empty) and handshake. Raises BoardFault when none answers."""
+        the banner of a ``len(max_pressures_pa)``-channel board when ``port`` is empty) and
+        handshake. Raises BoardFault when none answers (BoardMismatch for a board that answers
+        but is not one this rig can drive)."""
         if not port:
-            port = probe_ports(board_params, candidates)
+            port = probe_ports(board_params, candidates, channels=len(max_pressures_pa))
 
         def reopen() -> Transport:
             return open_serial(port, board_params)
@@ -145,13 +178,13 @@ class SerialBoard:
         self._fault = None
 
     @_locked
-    def set_pressures(self, pressures_pa: tuple[float, float]) -> None:
+    def set_pressures(self, pressures_pa: tuple[float, ...]) -> None:
         values = check_setpoints(pressures_pa, self.max_pressures_pa)
         self._check_usable()
         if not self._armed:
             raise BoardFault("not armed")
         sent = [proto.format_kpa(v) for v in values]
-        words = self._command(f"SET {sent[0]} {sent[1]}")
+        words = self._command("SET " + " ".join(sent))
         self._expect_ok(words, "SET")
         if words[2:] != sent:
             self._latch(f"board echoed {words[2:]} for SET {sent}")
@@ -164,7 +197,7 @@ class SerialBoard:
         words = self._command("READ")
         self._expect_ok(words, "READ")
         try:
-            reply = proto.parse_read_reply(words)
+            reply = proto.parse_read_reply(words, self.n_channels)
         except ValueError as exc:
             raise self._lose_link(f"unreadable READ reply: {exc}") from exc
         self.last_board_state = reply.state
@@ -178,7 +211,7 @@ class SerialBoard:
 
     @_locked
     def vent(self) -> None:
-        """Both channels to zero, disarmed. Raises BoardFault when the link is down (the board's
+        """Every channel to zero, disarmed. Raises BoardFault when the link is down (the board's
         own watchdog then vents it within ``watchdog_s``)."""
         self._armed = False
         if not self._link_ok:
@@ -188,7 +221,7 @@ class SerialBoard:
 
     def status(self) -> BoardStatus:
         detail = {"kind": "serial", "port": self.port_name, "board_state": self.last_board_state,
-                  "last_error": self.last_error, **self.counters}
+                  "channels": self.n_channels, "last_error": self.last_error, **self.counters}
         if self.banner is not None:
             detail["firmware"] = f"{self.banner.name} {self.banner.firmware_version}"
         return BoardStatus(connected=self._link_ok, armed=self._armed and self._link_ok,
@@ -207,15 +240,18 @@ class SerialBoard:
     # -- raw access for calibration (softarm board calibrate) ---------------------------------
 
     @_locked
-    def set_pwm(self, duty: tuple[int, int]) -> None:
-        """Drive the regulators with raw PWM duties 0..255 (calibration only; armed; the board's
-        overpressure trip still applies)."""
-        if not all(isinstance(d, int) and 0 <= d <= 255 for d in duty) or len(duty) != 2:
-            raise ValueError(f"PWM duties must be two integers in [0, 255], got {duty!r}")
+    def set_pwm(self, duty: tuple[int, ...]) -> None:
+        """Drive the regulators with raw PWM duties 0..255, one per channel (calibration only;
+        armed; the board's overpressure trip still applies)."""
+        duty = tuple(duty)
+        if len(duty) != self.n_channels or not all(
+                isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= 255 for d in duty):
+            raise ValueError(f"PWM duties must be {self.n_channels} integers in [0, 255] (one "
+                             f"per channel), got {duty!r}")
         self._check_usable()
         if not self._armed:
             raise BoardFault("not armed")
-        self._expect_ok(self._command(f"PWM {duty[0]} {duty[1]}"), "PWM")
+        self._expect_ok(self._command("PWM " + " ".join(str(d) for d in duty)), "PWM")
 
     # -- link ---------------------------------------------------------------------------------
 
@@ -236,6 +272,10 @@ class SerialBoard:
                 self.counters["reconnects"] += 1
                 self._fault = None
                 return
+            except BoardMismatch:
+                # Another board was plugged in: retrying cannot make it this rig's board.
+                self._link_ok = False
+                raise
             except (BoardFault, *_LINK_ERRORS) as exc:
                 self._link_ok = False
                 self.last_error = f"reconnect: {exc}"
@@ -261,20 +301,37 @@ class SerialBoard:
                     self.banner = proto.parse_banner(frame.words)
         if self.banner is None:
             self.banner = self._parse_banner(self._command("HELLO"))
-        if (self.banner.name != proto.FIRMWARE_NAME
-                or self.banner.protocol_version != proto.PROTOCOL_VERSION
-                or self.banner.channels != 2):
-            raise self._lose_link(f"not a softarm board (protocol {proto.PROTOCOL_VERSION}): "
-                                  f"{self.banner}")
+        self._check_banner(self.banner)
         self._armed = False
         self._expect_ok(self._command("VENT"), "VENT")
         p = self.params
-        for i in range(2):
+        for i in range(self.n_channels):
             words = self._command(
                 f"CFG {i + 1} {proto.format_kpa(self.max_pressures_pa[i])} "
                 f"{p.pwm_zero[i]:.3f} {p.pwm_per_pa[i] * 1e3:.6f} "
                 f"{p.monitor_zero_counts[i]:.3f} {p.monitor_pa_per_count[i] / 1e3:.6f}")
             self._expect_ok(words, "CFG")
+
+    def _check_banner(self, banner: proto.Banner) -> None:
+        """Refuse anything but a softarm board of a protocol this host speaks with exactly one
+        channel per muscle: a board with fewer channels would leave muscles undriven, one with
+        more would hold channels this rig never commands (nor vents by name)."""
+        if (banner.name != proto.FIRMWARE_NAME
+                or banner.protocol_version not in _SUPPORTED_PROTOCOLS):
+            raise self._mismatch(f"not a softarm board (protocol "
+                                 f"{'/'.join(map(str, _SUPPORTED_PROTOCOLS))}): {banner}")
+        if banner.protocol_version == 1 and banner.channels != 2:
+            raise self._mismatch(f"a protocol-1 board must have 2 channels: {banner}")
+        if banner.channels != self.n_channels:
+            raise self._mismatch(
+                f"the board on {self.port_name or 'the port'} has {banner.channels} channels "
+                f"but the rig has {self.n_channels} muscles (one channel each): flash firmware "
+                f"built with -DN_CHANNELS={self.n_channels} (firmware/README.md) or use a rig "
+                f"file with {banner.channels} muscles")
+
+    def _mismatch(self, reason: str) -> BoardMismatch:
+        self._lose_link(reason)
+        return BoardMismatch(self._fault)
 
     def _parse_banner(self, words: list[str]) -> proto.Banner:
         try:
@@ -391,9 +448,12 @@ class SerialBoard:
                 close()
 
 
-def probe_ports(board_params: BoardParams, candidates: Iterable[str] | None = None) -> str:
-    """The first serial port whose device answers with the softarm banner. ``candidates``
-    default to the system's ports, USB CDC (ttyACM) and USB serial (ttyUSB) first."""
+def probe_ports(board_params: BoardParams, candidates: Iterable[str] | None = None, *,
+                channels: int = 2) -> str:
+    """The first serial port whose device answers with the banner of a softarm board with
+    ``channels`` channels. ``candidates`` default to the system's ports, USB CDC (ttyACM) and
+    USB serial (ttyUSB) first; a board with another channel count is listed among those tried,
+    with the reason."""
     if candidates is None:
         from serial.tools import list_ports
 
@@ -404,7 +464,8 @@ def probe_ports(board_params: BoardParams, candidates: Iterable[str] | None = No
     tried = []
     for name in names:
         try:
-            board = SerialBoard(open_serial(name, board_params), board_params, (1.0, 1.0))
+            board = SerialBoard(open_serial(name, board_params), board_params,
+                                (1.0,) * channels, port_name=name)
         except (BoardFault, ValueError, *_LINK_ERRORS) as exc:
             tried.append(f"{name} ({exc})")
             continue
@@ -415,8 +476,9 @@ def probe_ports(board_params: BoardParams, candidates: Iterable[str] | None = No
 
 
 def open_board(rig: RigParams) -> PressureBoard:
-    """The hardware rig's board: a SerialBoard on ``rig.board.port`` (probing when empty), with
-    each channel's limit the smaller of its muscle's and the regulator's maximum."""
+    """The hardware rig's board: a SerialBoard on ``rig.board.port`` (probing when empty), one
+    channel per muscle, each channel's limit the smaller of its muscle's and the regulator's
+    maximum."""
     if rig.board.kind != "serial":
         raise ValueError(f"open_board needs board.kind = 'serial', got {rig.board.kind!r} "
                          "(the sim rig builds SimBoard around its plant)")

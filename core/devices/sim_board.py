@@ -9,7 +9,7 @@ Semantics shared with the serial board (tests/board_contract.py):
 - boots vented and disarmed; ``set_pressures`` before ``arm()`` raises BoardFault("not armed");
 - ``set_pressures`` refuses (ValueError) non-finite values and values outside [0, max] and leaves
   the setpoints unchanged;
-- ``vent()`` sets both setpoints to 0 *and disarms*: resuming needs ``arm()``;
+- ``vent()`` sets every setpoint to 0 *and disarms*: resuming needs ``arm()``;
 - a fault (``inject_fault`` here; a dead link, the board's watchdog or overpressure trip there)
   vents, makes ``set_pressures`` and ``read`` raise BoardFault and shows in ``status().fault``,
   latched until ``arm()``, which clears it and arms at zero pressure. ``vent()`` always works.
@@ -29,38 +29,47 @@ from core.params import RigParams
 __all__ = ["SimBoard", "channel_limits_pa", "check_setpoints"]
 
 
-def channel_limits_pa(rig: RigParams) -> tuple[float, float]:
-    """Each channel's maximum: its muscle's limit, capped by the regulator's."""
+def channel_limits_pa(rig: RigParams) -> tuple[float, ...]:
+    """Each channel's maximum, one per muscle in the rig's order: its muscle's limit, capped by
+    the regulator's."""
     cap = rig.regulator.max_pressure_pa
-    return (min(rig.max_pressures_pa[0], cap), min(rig.max_pressures_pa[1], cap))
+    return tuple(min(top, cap) for top in rig.max_pressures_pa)
 
 
-def check_setpoints(pressures_pa: object, max_pressures_pa: tuple[float, float]
-                    ) -> tuple[float, float]:
-    """The contract's refusal rule: two finite values within [0, max] each, else ValueError."""
-    values = np.asarray(pressures_pa, dtype=float).reshape(-1)
-    if values.shape != (2,):
-        raise ValueError(f"need two pressures (one per channel), got {values.shape[0]}")
+def check_setpoints(pressures_pa: object, max_pressures_pa: tuple[float, ...]
+                    ) -> tuple[float, ...]:
+    """The contract's refusal rule: one finite value per channel, each within [0, max] of its
+    channel, else ValueError (nothing is clamped)."""
+    n = len(max_pressures_pa)
+    try:
+        values = np.asarray(pressures_pa, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"need {n} pressures (one per channel), got {pressures_pa!r}") from exc
+    if values.shape != (n,):
+        raise ValueError(f"need {n} pressures (one per channel), got {values.shape[0]}")
     for i, (v, top) in enumerate(zip(values, max_pressures_pa, strict=True)):
         if not math.isfinite(v):
             raise ValueError(f"channel {i + 1}: pressure {v!r} is not finite")
         if not 0.0 <= v <= top:
             raise ValueError(f"channel {i + 1}: {v:.1f} Pa outside [0, {top:.1f}] Pa; refused")
-    return (float(values[0]), float(values[1]))
+    return tuple(float(v) for v in values)
 
 
 class SimBoard:
-    """Two simulated channels. ``pressure_source()`` returns the true regulator pressures, shape
-    (2,), Pa; ``clock()`` gives reading timestamps (e.g. ``lambda: plant.time_s``)."""
+    """One simulated channel per muscle. ``pressure_source()`` returns the true regulator
+    pressures, shape (N,), Pa; ``clock()`` gives reading timestamps (e.g. ``lambda:
+    plant.time_s``)."""
 
     def __init__(self, rig: RigParams, pressure_source: Callable[[], np.ndarray], seed: int = 0,
                  *, clock: Callable[[], float] = time.monotonic) -> None:
         self.max_pressures_pa = channel_limits_pa(rig)
+        self.n_channels = len(self.max_pressures_pa)
+        self._zero = (0.0,) * self.n_channels
         self._source = pressure_source
         self._clock = clock
         self._noise_pa = rig.regulator.sensor_noise_pa
         self._rng = np.random.default_rng(seed)
-        self._setpoints = (0.0, 0.0)
+        self._setpoints = self._zero
         self._armed = False
         self._fault: str | None = None
         self._closed = False
@@ -68,19 +77,19 @@ class SimBoard:
 
     @property
     def commanded_pa(self) -> np.ndarray:
-        """What the regulators are told now, shape (2,), Pa: zero unless armed."""
-        return np.array(self._setpoints if self._armed else (0.0, 0.0))
+        """What the regulators are told now, shape (N,), Pa: zero unless armed."""
+        return np.array(self._setpoints if self._armed else self._zero)
 
     def inject_fault(self, reason: str = "injected") -> None:
         """Test hook: behave as a board that just latched a fault (vented, disarmed)."""
         self._fault = reason
         self._armed = False
-        self._setpoints = (0.0, 0.0)
+        self._setpoints = self._zero
 
     def arm(self) -> None:
         self._check_open()
         self._fault = None
-        self._setpoints = (0.0, 0.0)
+        self._setpoints = self._zero
         self._armed = True
 
     def set_pressures(self, pressures_pa: tuple[float, float]) -> None:
@@ -93,16 +102,19 @@ class SimBoard:
 
     def read(self) -> BoardReading:
         self._check_usable()
-        true = np.asarray(self._source(), dtype=float).reshape(2)
-        measured = true + self._noise_pa * self._rng.standard_normal(2)
+        true = np.asarray(self._source(), dtype=float).reshape(-1)
+        if true.shape != (self.n_channels,):
+            raise BoardFault(f"the plant reports {true.shape[0]} regulator pressures for "
+                             f"{self.n_channels} channels")
+        measured = true + self._noise_pa * self._rng.standard_normal(self.n_channels)
         return BoardReading(
-            setpoints_pa=self._setpoints if self._armed else (0.0, 0.0),
-            measured_pa=(float(measured[0]), float(measured[1])),
+            setpoints_pa=self._setpoints if self._armed else self._zero,
+            measured_pa=tuple(float(v) for v in measured),
             timestamp_s=float(self._clock()),
         )
 
     def vent(self) -> None:
-        self._setpoints = (0.0, 0.0)
+        self._setpoints = self._zero
         self._armed = False
 
     def status(self) -> BoardStatus:
