@@ -13,11 +13,13 @@ from board_fakes import FakeClock, ScriptedTransport, frame
 from core.devices import protocol as proto
 from core.devices.base import BoardFault
 from core.devices.emulator import BoardEmulator, EmulatorConfig, PtyBoardEmulator
-from core.devices.serial_board import SerialBoard, open_board, probe_ports
+from core.devices.serial_board import BoardMismatch, SerialBoard, open_board, probe_ports
 from core.params import BoardParams, RigParams
 
 MAX = (30e3, 30e3)
-BANNER = frame(0, "READY softarm-board 1.0.0 1 2")
+# Protocol 2 (firmware 2.0.0), two channels: the only bytes of the two-channel handshake that
+# differ from protocol 1's "#00 READY softarm-board 1.0.0 1 2*C6".
+BANNER = b"#00 READY softarm-board 2.0.0 2 2*F0\n"
 CFG1 = b"#02 CFG 1 30.000 0.000 8.500000 0.000 0.048876*55\n"
 CFG2 = b"#03 CFG 2 30.000 0.000 8.500000 0.000 0.048876*CD\n"
 
@@ -64,13 +66,127 @@ def test_set_rounds_down_to_whole_pa_never_up():
 
 def test_without_a_banner_the_driver_asks_hello():
     script = handshake_script()[1:]
-    script = [(frame(1, "HELLO"), frame(1, "OK HELLO softarm-board 1.0.0 1 2"))] + [
+    script = [(b"#01 HELLO*FA\n", frame(1, "OK HELLO softarm-board 2.0.0 2 2"))] + [
         (frame(seq + 1, proto.parse_frame(w).payload), frame(seq + 1, proto.parse_frame(r).payload))
         for seq, (w, r) in enumerate(script, start=1)
     ]
     board, transport = scripted_board(script)
     transport.assert_done()
-    assert board.banner.firmware_version == "1.0.0"
+    assert board.banner.firmware_version == "2.0.0"
+
+
+def test_a_protocol_1_board_of_two_channels_is_still_driven():
+    # Version 1's frames are version 2's for two channels: boards flashed before N channels work.
+    v1 = [(None, frame(0, "READY softarm-board 1.0.0 1 2"))] + handshake_script()[1:] + [
+        (b"#04 ARM 500*2E\n", frame(4, "OK ARM 500")),
+        (b"#05 SET 12.500 0.000*25\n", frame(5, "OK SET 12.500 0.000")),
+    ]
+    board, transport = scripted_board(v1)
+    board.arm()
+    board.set_pressures((12500.0, 0.0))
+    transport.assert_done()
+    assert board.banner.protocol_version == 1
+
+
+@pytest.mark.parametrize("banner, match", [
+    ("READY softarm-board 2.0.0 2 4", "has 4 channels but the rig has 2 muscles"),
+    ("READY softarm-board 2.0.0 2 1", "has 1 channels but the rig has 2 muscles"),
+    ("READY softarm-board 1.0.0 1 4", "protocol-1 board must have 2 channels"),
+    ("READY softarm-board 3.0.0 3 2", "not a softarm board"),
+])
+def test_a_board_of_another_channel_count_or_protocol_is_refused(banner, match):
+    transport = ScriptedTransport([(None, frame(0, banner))])
+    with pytest.raises(BoardMismatch, match=match):
+        SerialBoard(transport, BoardParams(kind="serial"), MAX)
+    assert transport.closed and transport.written == []  # not even a VENT or CFG was sent
+
+
+# Four channels: the handshake configures each, SET and READ carry four values in channel order.
+CFG4 = [frame(k + 1, f"CFG {k} 30.000 0.000 8.500000 0.000 0.048876") for k in range(1, 5)]
+
+
+def four_channel_script() -> list[tuple[bytes | None, bytes]]:
+    return [
+        (None, b"#00 READY softarm-board 2.0.0 2 4*E2\n"),
+        (b"#01 VENT*72\n", frame(1, "OK VENT")),
+        *[(cfg, frame(k + 1, "OK " + proto.parse_frame(cfg).payload))
+          for k, cfg in enumerate(CFG4, start=1)],
+    ]
+
+
+def test_four_channels_exact_bytes():
+    assert CFG4[0] == CFG1 and CFG4[3] == b"#05 CFG 4 30.000 0.000 8.500000 0.000 0.048876*31\n"
+    transport = ScriptedTransport(four_channel_script() + [
+        (b"#06 ARM 500*DC\n", frame(6, "OK ARM 500")),
+        (b"#07 SET 1.000 2.000 3.000 4.000*43\n", frame(7, "OK SET 1.000 2.000 3.000 4.000")),
+        (frame(8, "READ"), frame(8, "OK READ 1.000 2.000 3.000 4.000 0.900 2.100 3.000 3.999 "
+                                    "ARMED - 1234")),
+        (frame(9, "PWM 0 10 200 255"), frame(9, "OK PWM 0 10 200 255")),
+    ])
+    clock = FakeClock()
+    board = SerialBoard(transport, BoardParams(kind="serial"), (30e3,) * 4, clock=clock,
+                        sleep=clock.sleep)
+    board.arm()
+    board.set_pressures((1e3, 2e3, 3e3, 4e3))
+    reading = board.read()
+    assert reading.setpoints_pa == (1e3, 2e3, 3e3, 4e3)
+    assert reading.measured_pa == pytest.approx((900.0, 2100.0, 3000.0, 3999.0))
+    board.set_pwm((0, 10, 200, 255))
+    transport.assert_done()
+    assert board.status().detail["channels"] == 4
+
+
+@pytest.mark.parametrize("duty", [(0, 0), (0, 0, 0, 0, 0), (0, 0, 0, 256), (0, 0, 0, -1),
+                                  (0, 0, 0, 1.5), (0, 0, 0, True)])
+def test_pwm_duties_are_checked_per_channel_before_sending(duty):
+    transport = ScriptedTransport(four_channel_script() + [
+        (b"#06 ARM 500*DC\n", frame(6, "OK ARM 500"))])
+    clock = FakeClock()
+    board = SerialBoard(transport, BoardParams(kind="serial"), (30e3,) * 4, clock=clock,
+                        sleep=clock.sleep)
+    board.arm()
+    with pytest.raises(ValueError, match="4 integers"):
+        board.set_pwm(duty)
+    transport.assert_done()
+
+
+def test_a_read_reply_for_another_channel_count_drops_the_link():
+    transport = ScriptedTransport(four_channel_script() + [
+        (frame(6, "READ"), frame(6, "OK READ 1.000 2.000 0.900 2.100 ARMED - 1234"))])
+    clock = FakeClock()
+    board = SerialBoard(transport, BoardParams(kind="serial"), (30e3,) * 4, clock=clock,
+                        sleep=clock.sleep)
+    with pytest.raises(BoardFault, match="unreadable READ reply"):
+        board.read()
+    assert not board.status().connected
+
+
+@pytest.mark.parametrize("n", [1, 3, 6, 8])
+def test_set_sends_one_value_per_channel_never_above_its_maximum(n):
+    tops = tuple(10e3 + 1e3 * k for k in range(n))
+    script = [(None, frame(0, f"READY softarm-board 2.0.0 2 {n}")),
+              (frame(1, "VENT"), frame(1, "OK VENT"))]
+    for k in range(1, n + 1):
+        cfg = frame(k + 1, f"CFG {k} {tops[k - 1] / 1e3:.3f} 0.000 8.500000 0.000 0.048876")
+        script.append((cfg, frame(k + 1, "OK " + proto.parse_frame(cfg).payload)))
+    seq = n + 2
+    sent = " ".join(f"{t / 1e3:.3f}" for t in tops)
+    script += [(frame(seq, "ARM 500"), frame(seq, "OK ARM 500")),
+               (frame(seq + 1, f"SET {sent}"), frame(seq + 1, f"OK SET {sent}"))]
+    transport = ScriptedTransport(script)
+    clock = FakeClock()
+    board = SerialBoard(transport, BoardParams(kind="serial"), tops, clock=clock,
+                        sleep=clock.sleep)
+    board.arm()
+    board.set_pressures(tops)  # each at its own maximum: accepted, sent digit for digit
+    for k in range(n):
+        over = tuple(t + 1.0 if i == k else 0.0 for i, t in enumerate(tops))
+        with pytest.raises(ValueError, match=f"channel {k + 1}"):
+            board.set_pressures(over)
+    for wrong in ((0.0,) * (n + 1), (0.0,) * (n - 1)):
+        with pytest.raises(ValueError, match=f"need {n} pressures"):
+            board.set_pressures(wrong)
+    transport.assert_done()  # nothing else went out
 
 
 def test_a_silent_board_is_a_dead_link_after_one_retry():
@@ -120,6 +236,24 @@ def test_a_calibration_that_cannot_reach_the_maximum_is_refused():
     with pytest.raises(ValueError, match="PWM"):
         SerialBoard(ScriptedTransport([]), BoardParams(kind="serial", pwm_zero=(20.0, 0.0)), MAX,
                     handshake=False)
+
+
+@pytest.mark.parametrize("params, match", [
+    (dict(pwm_per_pa=(0.25e-3, 8.5e-3)), "maps PWM 255 beyond 1000 kPa"),
+    (dict(monitor_pa_per_count=(50e3 / 1023, 1000.0)), "full scale beyond 1000 kPa"),
+    (dict(pwm_zero=(0.0, 0.0, 0.0)), "one value per channel"),
+])
+def test_a_calibration_the_board_would_refuse_is_refused_before_connecting(params, match):
+    with pytest.raises(ValueError, match=match):
+        SerialBoard(ScriptedTransport([]), BoardParams(kind="serial", **params), MAX,
+                    handshake=False)
+
+
+@pytest.mark.parametrize("limits", [(), (30e3,) * 9, (0.0, 30e3), (30e3, 100.001e3),
+                                    (30e3, float("nan"))])
+def test_channel_limits_outside_the_firmwares_are_refused(limits):
+    with pytest.raises(ValueError):
+        SerialBoard(ScriptedTransport([]), BoardParams(kind="serial"), limits, handshake=False)
 
 
 @pytest.mark.parametrize("bad", [(30001.0, 0.0), (-1.0, 0.0), (math.nan, 0.0), (0.0, math.inf),
@@ -345,3 +479,59 @@ def test_a_second_open_of_the_same_port_is_refused(board, emu):
         open_on(emu)
     board.arm()  # the first keeps working
     board.set_pressures((1000.0, 0.0))
+
+
+def test_a_board_with_another_channel_count_is_refused_on_the_pty(emu):
+    # A two-channel board (the emulator, firmware N_CHANNELS=2) for a four-muscle rig.
+    with pytest.raises(BoardMismatch, match="has 2 channels but the rig has 4 muscles.*"
+                                            "-DN_CHANNELS=4"):
+        SerialBoard.open(emu.path, BoardParams(**PTY_PARAMS), (30e3,) * 4)
+    assert [ch.pwm for ch in emu.emulator.channels] == [0, 0]  # nothing was commanded
+
+
+def test_reconnecting_to_a_board_of_another_count_fails_at_once(tmp_path):
+    link = tmp_path / "ttyBOARD"
+    with PtyBoardEmulator(BoardEmulator(EmulatorConfig(n_channels=4)), link_path=link) as emu:
+        board = SerialBoard.open(emu.path, BoardParams(**PTY_PARAMS), (30e3,) * 4)
+        board.arm()
+        board.set_pressures((1e3, 2e3, 3e3, 4e3))
+        emu.unplug()
+        with pytest.raises(BoardFault):
+            board.read()
+    # Someone plugs in a two-channel board under the same name: no backoff loop, a clear refusal.
+    with PtyBoardEmulator(BoardEmulator(EmulatorConfig(n_channels=2)), link_path=link):
+        started = time.monotonic()
+        with pytest.raises(BoardMismatch, match="has 2 channels but the rig has 4"):
+            board.arm()
+        assert time.monotonic() - started < PTY_PARAMS["reconnect_timeout_s"]
+        assert not board.status().connected
+
+
+def test_probe_finds_only_a_board_with_the_rigs_channel_count(tmp_path):
+    params = BoardParams(**PTY_PARAMS)
+    with PtyBoardEmulator(BoardEmulator(EmulatorConfig(n_channels=2))) as two, \
+            PtyBoardEmulator(BoardEmulator(EmulatorConfig(n_channels=4))) as four:
+        assert probe_ports(params, [two.path, four.path], channels=4) == four.path
+        with pytest.raises(BoardFault, match="has 2 channels but the rig has 4"):
+            probe_ports(params, [two.path], channels=4)
+
+
+@pytest.mark.parametrize("n", [4, 6])
+def test_n_channels_over_the_pty(tmp_path, n):
+    emulator = BoardEmulator(EmulatorConfig(n_channels=n, time_constant_s=0.03,
+                                            slew_rate_kpa_s=1000.0, seed=1))
+    with PtyBoardEmulator(emulator, link_path=tmp_path / "ttyBOARD") as pty:
+        board = SerialBoard.open(pty.path, BoardParams(**PTY_PARAMS), (30e3,) * n)
+        try:
+            board.arm()
+            command = tuple(2e3 * (k + 1) for k in range(n))
+            board.set_pressures(command)
+            time.sleep(0.3)
+            reading = board.read()
+            assert reading.setpoints_pa == command
+            assert reading.measured_pa == pytest.approx(command, abs=150.0)
+            assert [ch.pwm for ch in emulator.channels] == [round(2 * (k + 1) * 8.5)
+                                                            for k in range(n)]
+        finally:
+            board.close()
+        assert [ch.pwm for ch in emulator.channels] == [0] * n  # close vents every channel

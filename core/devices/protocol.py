@@ -164,8 +164,9 @@ def _is_hex2(text: bytes) -> bool:
 def max_words(channels: int) -> int:
     """Words a command may have on a board of ``channels`` channels (the command word included);
     a longer payload is refused ``ERR ARG too-many`` before the command is looked at. Eight, as
-    in version 1, or one per channel plus the command word where that is more."""
-    return max(8, channels + 1)
+    in version 1, or where that is more, the command word, one per channel and one over (so that
+    a SET one value too long is still answered ``want-N``)."""
+    return max(8, channels + 2)
 
 
 def read_reply_bytes(channels: int) -> int:

@@ -34,8 +34,9 @@
 // Longest line either way, newline excluded (protocol.MAX_LINE_BYTES): the READ reply of 8
 // channels is at most 198 bytes (protocol.read_reply_bytes).
 #define MAX_LINE 200
-// Words a command may have (protocol.max_words): 8, or SET/PWM's N + 1 where that is more.
-#define MAX_WORDS (N_CHANNELS + 1 > 8 ? N_CHANNELS + 1 : 8)
+// Words a command may have (protocol.max_words): 8, or SET/PWM's N + 1 and one over where
+// that is more (so that one value too many is answered want-N).
+#define MAX_WORDS (N_CHANNELS + 2 > 8 ? N_CHANNELS + 2 : 8)
 
 // Pin tables: channel 1 first. Channels 1-2 keep the two-channel board's D9/D10 and A0/A1.
 #if defined(__AVR_ATmega2560__) || defined(__AVR_ATmega1280__)
