@@ -1,5 +1,6 @@
 """`softarm board ...`: run the firmware emulator, probe for the board, calibrate PWM <-> kPa.
 
+One board channel per muscle of the rig, in the rig's order (channel k drives muscles[k - 1]).
 kPa appear here (printed tables, the emulator's true map) and on the wire only.
 """
 
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.devices import protocol as proto
 from core.devices.base import BoardFault
 from core.devices.emulator import BoardEmulator, PtyBoardEmulator, emulator_config
 from core.devices.serial_board import SerialBoard
@@ -39,6 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Open a pty, print its path, and answer the board protocol on it exactly as "
                     "the Arduino would (watchdog, latch and reset-on-open included).")
     emulate.add_argument("--rig", default=None, help="rig file (regulator dynamics, calibration)")
+    emulate.add_argument("--channels", type=int, default=None, metavar="N",
+                         help=f"channels of the emulated board, 1..{proto.MAX_CHANNELS} (default: "
+                              "the rig's muscle count; like the firmware's -DN_CHANNELS=N)")
     emulate.add_argument("--link", default=None,
                          help="also keep a symlink to the pty at this path (stable across replug)")
     emulate.add_argument("--boot-delay", type=float, default=0.0, metavar="S",
@@ -62,6 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     cal.add_argument("--rig", default=None, help=f"rig file to start from (default "
                                                  f"{HARDWARE_RIG.name})")
     cal.add_argument("--out", default=None, help="rig file to write (default: --rig)")
+    cal.add_argument("--channel", type=int, action="append", default=None, metavar="K",
+                     help="calibrate channel K only (1-based, repeatable; default: every "
+                          "channel); the others keep the rig file's values")
     cal.add_argument("--points", type=int, default=12, help="PWM steps per channel (>= 4)")
     cal.add_argument("--settle", type=float, default=0.8, metavar="S",
                      help="seconds to wait at each step (several regulator time constants)")
@@ -80,12 +88,22 @@ def run_emulate(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig) if args.rig else load_rig()
     if args.boot_delay < 0:
         raise ValueError("--boot-delay must be >= 0")
+    channels = rig.n_muscles if args.channels is None else args.channels
+    if not 1 <= channels <= proto.MAX_CHANNELS:
+        raise ValueError(f"--channels must lie in 1..{proto.MAX_CHANNELS}, got {channels}")
+    if channels != rig.n_muscles:
+        # A board for another rig: its true maps are the firmware's defaults, which are also
+        # what a rig file without [board] tables assumes.
+        print(f"(the rig has {rig.n_muscles} muscles; emulating a {channels}-channel board "
+              "with the default PWM and monitor maps)", flush=True)
+        rig = _rig_with_channels(rig, channels)
     config = emulator_config(rig, args.miscalibrated)
     config.boot_delay_s = args.boot_delay
     pty = PtyBoardEmulator(BoardEmulator(config), link_path=args.link)
     pty.start()
     try:
         print(pty.path, flush=True)
+        print(f"({channels} channels)", flush=True)
         if args.link:
             print(f"(symlink {args.link} -> {pty._slave_name})", flush=True)
         print("serving the softarm board protocol; Ctrl-C to stop", flush=True)
@@ -115,10 +133,10 @@ def run_probe(args: argparse.Namespace) -> int:
         print(f"firmware  {banner.name} {banner.firmware_version} (protocol "
               f"{banner.protocol_version}, {banner.channels} channels)")
         print(f"state     {board.status().detail['board_state']}")
-        for i in range(2):
+        for i, name in enumerate(rig.muscle_names):
             print(f"channel {i + 1} setpoint {reading.setpoints_pa[i] / 1e3:7.3f} kPa   "
                   f"measured {reading.measured_pa[i] / 1e3:7.3f} kPa   "
-                  f"max {board.max_pressures_pa[i] / 1e3:.3f} kPa")
+                  f"max {board.max_pressures_pa[i] / 1e3:.3f} kPa   ({name})")
     finally:
         board.close()
     return 0
@@ -127,7 +145,7 @@ def run_probe(args: argparse.Namespace) -> int:
 # -- calibrate ----------------------------------------------------------------------------------
 
 def _hold(board: SerialBoard, seconds: float, samples: int = 4) -> np.ndarray:
-    """Keep the watchdog fed while waiting, then average the last readings: (2,) Pa."""
+    """Keep the watchdog fed while waiting, then average the last readings: (N,) Pa."""
     period = min(0.05, board.params.watchdog_s / 4)
     end = time.monotonic() + seconds
     while time.monotonic() < end:
@@ -138,18 +156,18 @@ def _hold(board: SerialBoard, seconds: float, samples: int = 4) -> np.ndarray:
 
 def measure_channel(board: SerialBoard, channel: int, points: int, settle_s: float,
                     max_pa: float) -> tuple[np.ndarray, np.ndarray]:
-    """Step channel ``channel`` (0 or 1) through raw duties (the other at 0) until the measured
-    pressure reaches ``max_pa``; returns (duties, measured pressures in Pa)."""
+    """Step channel index ``channel`` (0-based) through raw duties (every other channel at 0)
+    until the measured pressure reaches ``max_pa``; returns (duties, measured pressures in Pa)."""
+    n = board.n_channels
     duties, measured = [], []
     for duty in np.unique(np.linspace(0, 255, points).round().astype(int)):
-        pair = (int(duty), 0) if channel == 0 else (0, int(duty))
-        board.set_pwm(pair)
+        board.set_pwm(tuple(int(duty) if i == channel else 0 for i in range(n)))
         pressure = _hold(board, settle_s)[channel]
         duties.append(int(duty))
         measured.append(float(pressure))
         if pressure >= 0.95 * max_pa:
             break
-    board.set_pwm((0, 0))
+    board.set_pwm((0,) * n)
     return np.array(duties, dtype=float), np.array(measured)
 
 
@@ -177,25 +195,32 @@ def run_calibrate(args: argparse.Namespace) -> int:
     rig_path = Path(args.rig) if args.rig else HARDWARE_RIG
     out_path = Path(args.out) if args.out else rig_path
     rig = _serial_rig(str(rig_path), args.port)
+    n = rig.n_muscles
+    chosen = sorted(set(args.channel)) if args.channel else list(range(1, n + 1))
+    if not all(1 <= k <= n for k in chosen):
+        raise ValueError(f"--channel must lie in 1..{n} (the rig has {n} muscles), got "
+                         f"{args.channel}")
     limits = channel_limits_pa(rig)
     try:
         board = SerialBoard.open(args.port, rig.board, limits)
     except BoardFault as exc:
         print(f"softarm board calibrate: {exc}")
         return 1
-    zeros, slopes = [], []
+    # Channels not calibrated now keep the rig's values.
+    zeros, slopes = list(rig.board.pwm_zero), list(rig.board.pwm_per_pa)
     try:
         board.arm()
-        for ch in range(2):
+        for k in chosen:
+            ch = k - 1
             duties, measured = measure_channel(board, ch, args.points, args.settle, limits[ch])
             zero, per_pa, rms = fit_channel(duties, measured, limits[ch])
             if zero < 0:
-                print(f"channel {ch + 1}: fitted pwm_zero {zero:.2f} < 0, using 0")
+                print(f"channel {k}: fitted pwm_zero {zero:.2f} < 0, using 0")
                 zero = 0.0
-            zeros.append(zero)
-            slopes.append(per_pa)
-            print(f"channel {ch + 1}: pwm = {zero:.2f} + {per_pa * 1e3:.4f} * P[kPa]   "
-                  f"({len(duties)} steps, rms {rms:.0f} Pa)")
+            zeros[ch] = zero
+            slopes[ch] = per_pa
+            print(f"channel {k} ({rig.muscle_names[ch]}): pwm = {zero:.2f} + "
+                  f"{per_pa * 1e3:.4f} * P[kPa]   ({len(duties)} steps, rms {rms:.0f} Pa)")
             for d, p in zip(duties, measured, strict=True):
                 print(f"    duty {int(d):3d}  measured {p / 1e3:7.3f} kPa")
     except BoardFault as exc:
@@ -208,8 +233,19 @@ def run_calibrate(args: argparse.Namespace) -> int:
             pass
         board.close()
     write_calibration(rig_path, out_path, zeros, slopes)
-    print(f"wrote [board] pwm_zero, pwm_per_pa to {out_path}")
+    print(f"wrote [board] pwm_zero, pwm_per_pa ({n} channels; calibrated "
+          f"{', '.join(map(str, chosen))}) to {out_path}")
     return 0
+
+
+def _rig_with_channels(rig: RigParams, channels: int) -> RigParams:
+    """``rig`` as far as the emulator reads it (regulator dynamics) with ``channels`` muscles
+    like its first and the default board tables."""
+    muscles = tuple(dataclasses.replace(rig.muscles[i % rig.n_muscles], name=f"muscle{i + 1}")
+                    for i in range(channels))
+    board = dataclasses.replace(rig.board, pwm_zero=(), pwm_per_pa=(), monitor_zero_counts=(),
+                                monitor_pa_per_count=())
+    return rig.replace(muscles=muscles, board=board)
 
 
 def write_calibration(rig_path: Path, out_path: Path, zeros: list[float],
@@ -223,7 +259,8 @@ def write_calibration(rig_path: Path, out_path: Path, zeros: list[float],
     table["pwm_per_pa"] = [float(f"{s:.6g}") for s in slopes]
     rig = rig_from_dict(raw)
     for i, top in enumerate(channel_limits_pa(rig)):
-        if table["pwm_zero"][i] + top * table["pwm_per_pa"][i] > 255:
+        # A tolerance: the default 255 / 30 kPa map reaches 255.00000000000003 in floats.
+        if table["pwm_zero"][i] + top * table["pwm_per_pa"][i] > 255 + 1e-9:
             raise ValueError(f"channel {i + 1}: the measured map cannot reach {top / 1e3:.1f} kPa "
                              "within PWM 255; check the supply pressure or lower the maximum")
     text = tomli_w.dumps(raw)
