@@ -1,12 +1,20 @@
 """The real sketch, compiled for the Uno and run under simavr, against the real driver.
 
+Built twice: the default two-channel sketch and a four-channel one (``-DN_CHANNELS=4``), and a
+six-channel one (the Uno's whole pin table) for the slow run. Each build passes the board
+contract and answers a script of lines byte for byte like the Python emulator of the same
+channel count.
+
 Skipped unless the tools are installed (apt: arduino-builder arduino-core-avr simavr
-libsimavr-dev, and gcc). simavr's UART is a pty (/tmp/simavr-uart0); its clock runs faster than
-the wall clock, so the firmware's watchdog trips early in wall-clock terms, never late.
+libsimavr-dev, and gcc). simavr's UART is a pty; the tests open the pty the harness reports, not
+simavr's fixed symlink /tmp/simavr-uart0, which another run on the same machine may repoint. Its
+clock runs faster than the wall clock, so the firmware's watchdog trips early in wall-clock
+terms, never late.
 """
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import time
@@ -17,7 +25,7 @@ import serial
 from board_contract import BoardContract, BoardKit
 
 from core.devices import protocol as proto
-from core.devices.emulator import BoardEmulator
+from core.devices.emulator import BoardEmulator, EmulatorConfig
 from core.devices.serial_board import SerialBoard
 from core.params import BoardParams
 
@@ -25,31 +33,48 @@ ROOT = Path(__file__).resolve().parent.parent
 TOOLS = ("arduino-builder", "gcc", "simavr")
 HAVE_TOOLS = all(shutil.which(t) for t in TOOLS) and Path("/usr/include/simavr/parts").is_dir()
 pytestmark = pytest.mark.skipif(not HAVE_TOOLS, reason="needs arduino-builder, simavr, gcc")
-LINK = "/tmp/simavr-uart0"
 PARAMS = BoardParams(kind="serial", timeout_s=1.0, watchdog_s=1.0, banner_timeout_s=0.3)
+# The channel counts built: the default sketch, a two-section arm's, the Uno's most.
+BUILDS = [2, 4, pytest.param(6, marks=pytest.mark.slow)]
 
 
 @pytest.fixture(scope="session")
-def firmware_build(tmp_path_factory):
-    out = tmp_path_factory.mktemp("firmware")
-    result = subprocess.run([str(ROOT / "firmware/sim/build.sh"), str(out)],
-                            capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stdout + result.stderr
-    return out / "sketch" / "softarm_board.ino.elf", out / "harness"
+def firmware_builds(tmp_path_factory):
+    """N -> (elf, harness): each channel count built once per session, in its own directory
+    (arduino-builder reuses what it finds in a build directory)."""
+    root = tmp_path_factory.mktemp("firmware")
+    built: dict[int, tuple[Path, Path]] = {}
+
+    def build(n: int) -> tuple[Path, Path]:
+        if n not in built:
+            out = root / f"n{n}"
+            result = subprocess.run([str(ROOT / "firmware/sim/build.sh"), str(out), str(n)],
+                                    capture_output=True, text=True, timeout=120)
+            assert result.returncode == 0, result.stdout + result.stderr
+            built[n] = (out / "sketch" / "softarm_board.ino.elf", out / "harness")
+        return built[n]
+
+    return build
 
 
-@pytest.fixture
-def simavr(firmware_build):
-    elf, harness = firmware_build
+@pytest.fixture(params=BUILDS, ids=lambda n: f"{n}ch")
+def simavr(request, firmware_builds):
+    n = request.param
+    elf, harness = firmware_builds(n)
     proc = subprocess.Popen([str(harness), str(elf)], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 10
+        pty = None
         for line in proc.stdout:
-            if "now points to" in line or time.monotonic() > deadline:
+            # "uart_pty_connect: /tmp/simavr-uart0 now points to /dev/pts/N"
+            found = re.search(r"now points to (\S+)", line)
+            if found or time.monotonic() > deadline:
+                pty = found.group(1) if found else None
                 break
+        assert pty, "the simavr harness did not report its pty"
         time.sleep(0.1)  # let the boot banner go out before the host opens (and flushes)
-        yield LINK
+        yield pty, n
     finally:
         proc.terminate()
         proc.wait(timeout=5)
@@ -66,52 +91,104 @@ def wait_for_unsolicited(board: SerialBoard, timeout_s: float = 10.0) -> None:
 class TestFirmwareUnderSimavr(BoardContract):
     @pytest.fixture
     def kit(self, simavr):
-        board = SerialBoard.open(simavr, PARAMS, (30e3, 30e3))
-        yield BoardKit(board, lambda: wait_for_unsolicited(board))
+        link, n = simavr
+        board = SerialBoard.open(link, PARAMS, (30e3,) * n)
+        yield BoardKit(board, lambda: wait_for_unsolicited(board), n)
         board.close()
 
 
-# Inputs whose replies must be byte-identical from the sketch and from the Python emulator.
-SCRIPT = [
-    b"garbage\n",
-    proto.encode_frame(1, "SET 5 5"),
-    proto.encode_frame(2, "HELLO"),
-    proto.encode_frame(3, "ARM 5000"),
-    proto.encode_frame(4, "SET 12.5 3"),
-    proto.encode_frame(5, "SET 30.001 0"),
-    proto.encode_frame(6, "SET nan 0"),
-    proto.encode_frame(7, "SET 1e3 0"),
-    proto.encode_frame(8, "SET 1 2 3"),
-    proto.encode_frame(9, "FLY 1"),
-    proto.encode_frame(10, "READ")[:-3] + b"00\n",
-    b"#0b READ*00\n",
-    b"#0C  READ*" + f"{proto.crc8(b'0C  READ'):02X}".encode() + b"\n",
-    b"\x01\x02\xff\n",
-    b"#" + b"A" * 120 + b"\n",
-    proto.encode_frame(13, "PWM 100 256"),
-    proto.encode_frame(14, "PWM 100 0"),
-    proto.encode_frame(15, "CFG 1 10 0 8.5 0 0.048876"),
-    proto.encode_frame(16, "VENT"),
-    proto.encode_frame(17, "SET 1 1"),
-    proto.encode_frame(18, "CFG 1 10 0 8.5 0 0.048876"),
-    proto.encode_frame(19, "CFG 2 30 10 8.5 0 0.05"),
-    proto.encode_frame(20, "CFG 3 30 0 8.5 0 0.05"),
-    proto.encode_frame(21, "ARM 10"),
-    proto.encode_frame(22, "ARM 5000"),
-    proto.encode_frame(23, "SET 10.001 0"),
-    proto.encode_frame(24, "SET 10 0.5"),
-]
+def script(n: int) -> list[bytes]:
+    """Lines whose replies must be byte-identical from the sketch and from the Python emulator,
+    for a board of ``n`` channels: garbage, bad CRCs, line-length edges, arity, range and state
+    errors per channel, CFG rules, and READ replies as long as the channel count makes them."""
+    seq = iter(range(1, 256))
+
+    def f(payload: str) -> bytes:
+        return proto.encode_frame(next(seq), payload)
+
+    def vec(*values: str) -> str:
+        return " ".join(values)
+
+    ones = ["1"] * n
+    lines = [
+        b"garbage\n",
+        f("SET " + vec(*["5"] * n)),
+        f("HELLO"),
+        f("READ"),
+        f("ARM 5000"),
+        f("SET " + vec(*[f"{12.5 - k:.1f}" for k in range(n)])),
+        f("READ"),
+        f("SET " + vec("30.001", *["0"] * (n - 1))),
+        f("SET " + vec(*["0"] * (n - 1), "30.001")),
+        f("SET " + vec("nan", *["0"] * (n - 1))),
+        f("SET " + vec("1e3", *["0"] * (n - 1))),
+        f("SET " + vec(*ones, "3")),
+        f(("SET " + vec(*ones[1:])).strip()),
+        f("FLY 1"),
+        f("READ")[:-3] + b"00\n",
+        b"#0b READ*00\n",
+        b"#0C  READ*" + f"{proto.crc8(b'0C  READ'):02X}".encode() + b"\n",
+        b"\x01\x02\xff\n",
+        b"#" + b"A" * 250 + b"\n",
+        # One byte over the limit, and exactly at it (a frame shape with a wrong CRC).
+        b"#10 " + b"B" * (proto.MAX_LINE_BYTES - 6) + b"*00\n",
+        b"#11 " + b"B" * (proto.MAX_LINE_BYTES - 7) + b"*00\n",
+        b"#12 " + b"B" * (proto.MAX_LINE_BYTES - 7) + b"*00\r\n",
+        f("FLY" + " 1" * proto.max_words(n)),
+        f("PWM " + vec(*["100"] * (n - 1), "256")),
+        f("PWM " + vec(*[str(100 + 10 * k) for k in range(n)])),
+        f("READ"),
+        f("CFG 1 10 0 8.5 0 0.048876"),
+        f("VENT"),
+        f("SET " + vec(*ones)),
+        f("CFG 1 10 0 8.5 0 0.048876"),
+        f(f"CFG {n} 30 10 8.5 0 0.05"),  # PWM 265 at the maximum
+        f(f"CFG {n} 20 0 0.25 0 0.05"),  # PWM 255 would stand for 1020 kPa
+        f(f"CFG {n} 20 0 8.5 0 1"),  # the monitor's full scale 1023 kPa
+        f(f"CFG {n + 1} 30 0 8.5 0 0.05"),
+        f("CFG 01 30 0 8.5 0 0.05"),
+        # Monitors zeroed at 1023 counts: the ADC's 0 reads as -50 kPa, the longest numbers.
+        *[f(f"CFG {k} 30 0 8.5 1023 0.048876") for k in range(2, n + 1)],
+        f("READ"),
+        f("ARM 10"),
+        f("ARM 5000"),
+        f("SET " + vec("10.001", *["0"] * (n - 1))),
+        f("SET " + vec("10", *["0.5"] * (n - 1))),
+        f("READ"),
+    ]
+    return lines
+
+
+def without_uptime(replies: bytes) -> list[list[str]]:
+    """The replies' words, the READ uptime left out (simavr's clock is not the emulator's)."""
+    out = []
+    for line in replies.splitlines(keepends=True):
+        words = proto.parse_frame(line).words
+        out.append(words[:-1] if words[:2] == ["OK", "READ"] else words)
+    return out
 
 
 def test_the_sketch_answers_exactly_like_the_emulator(simavr):
-    emulator = BoardEmulator()
+    link, n = simavr
+    emulator = BoardEmulator(EmulatorConfig(n_channels=n, monitor_noise_counts=0.0))
     emulator.boot(0.0)
-    expected = [emulator.feed(line, 0.001 * i) for i, line in enumerate(SCRIPT)]
-    with serial.Serial(simavr, 115200, timeout=0.05) as port:
-        for line, want in zip(SCRIPT, expected, strict=True):
+    lines = script(n)
+    expected = [b"".join(emulator.feed(line, 0.001 * i)) for i, line in enumerate(lines)]
+    reads = 0
+    with serial.Serial(link, 115200, timeout=0.05) as port:
+        for line, want in zip(lines, expected, strict=True):
             port.write(line)
             got = b""
             deadline = time.monotonic() + 2.0
-            while got.count(b"\n") < len(want) and time.monotonic() < deadline:
+            while got.count(b"\n") < want.count(b"\n") and time.monotonic() < deadline:
                 got += port.read(256)
-            assert got == b"".join(want), f"for {line!r}"
+            if b" OK READ " in want:
+                # Everything but the uptime (and so the CRC) byte for byte.
+                assert without_uptime(got) == without_uptime(want), f"for {line!r}"
+                reads += 1
+            else:
+                assert got == want, f"for {line!r}"
+    assert reads == 5
+    # The last READ: setpoints and the -50 kPa monitors of channels 2..n, n of each.
+    words = without_uptime(want)[0]
+    assert len(words) == 2 + 2 * n + 2 and words[-2:] == ["ARMED", "-"]
