@@ -338,3 +338,4 @@ def test_outside_regulators_take_and_give_one_pressure_per_channel():
     regs.pressures = (1e3, 2e3)  # a plant sized for another rig
     with pytest.raises(ValueError, match="2 pressures for a 4-channel board"):
         board.tick(0.02)
+    assert regs.commanded == (0.0,) * 4  # vented on the way out

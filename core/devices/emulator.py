@@ -193,6 +193,10 @@ class BoardEmulator:
             self.regulators.command_pa(tuple(t * 1e3 for t in targets_kpa))
             outside = self.regulators.pressures_pa()
             if len(outside) != self.n_channels:
+                # A plant built for another rig: vent it before giving up (this stops the
+                # emulator's thread, so the host sees a dead board and faults too).
+                self._vent_outputs()
+                self.regulators.command_pa((0.0,) * self.n_channels)
                 raise ValueError(f"the regulators report {len(outside)} pressures for a "
                                  f"{self.n_channels}-channel board")
         for i, ch in enumerate(self.channels):
