@@ -241,7 +241,7 @@ def test_a_calibration_that_cannot_reach_the_maximum_is_refused():
 @pytest.mark.parametrize("params, match", [
     (dict(pwm_per_pa=(0.25e-3, 8.5e-3)), "maps PWM 255 beyond 1000 kPa"),
     (dict(monitor_pa_per_count=(50e3 / 1023, 1000.0)), "full scale beyond 1000 kPa"),
-    (dict(pwm_zero=(0.0, 0.0, 0.0)), "one value per channel"),
+    (dict(pwm_zero=(1.0, 2.0, 3.0)), "one value per channel"),
 ])
 def test_a_calibration_the_board_would_refuse_is_refused_before_connecting(params, match):
     with pytest.raises(ValueError, match=match):
