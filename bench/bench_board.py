@@ -1,6 +1,7 @@
 """Pressure board over a pseudo-terminal: SET+READ round trip and sustained command rate.
 
-    .venv/bin/python bench/bench_board.py [--pairs 3000] [--seconds 5] [--port /dev/ttyACM0]
+    .venv/bin/python bench/bench_board.py [--pairs 3000] [--seconds 5] [--channels 2]
+                                          [--port /dev/ttyACM0]
 
 The driver (pyserial) talks to the firmware emulator on a pty, so this measures the host side
 (framing, CRC, pyserial, the emulator thread), not the Uno: a pty has no baud rate. The line
@@ -36,47 +37,56 @@ def main() -> int:
     parser.add_argument("--pairs", type=int, default=3000, help="SET+READ pairs to time")
     parser.add_argument("--seconds", type=float, default=5.0, help="sustained-rate run length")
     parser.add_argument("--port", default="", help="a real board's port instead of the emulator")
+    parser.add_argument("--channels", type=int, default=2,
+                        help=f"channels of the board, 1..{proto.MAX_CHANNELS} (a real board's "
+                             "must match)")
     args = parser.parse_args()
+    n = args.channels
+    if not 1 <= n <= proto.MAX_CHANNELS:
+        parser.error(f"--channels must lie in 1..{proto.MAX_CHANNELS}")
 
     params = BoardParams(kind="serial", watchdog_s=0.5)
     with contextlib.ExitStack() as stack:
         if args.port:
             port = args.port
         else:
-            port = stack.enter_context(PtyBoardEmulator(BoardEmulator(EmulatorConfig(seed=0)))).path
-        board = SerialBoard.open(port, params, (30e3, 30e3))
+            emulator = BoardEmulator(EmulatorConfig(n_channels=n, seed=0))
+            port = stack.enter_context(PtyBoardEmulator(emulator)).path
+        board = SerialBoard.open(port, params, (30e3,) * n)
         stack.callback(board.close)
         board.arm()
         for _ in range(200):  # warm up
-            board.set_pressures((1000.0, 1000.0))
+            board.set_pressures((1000.0,) * n)
             board.read()
         rtt = []
         for i in range(args.pairs):
             p = 100.0 * (i % 30)  # at most 3 kPa, also on a real arm
             t0 = time.perf_counter()
-            board.set_pressures((p, 3000.0 - p))
+            board.set_pressures(tuple(p if k % 2 == 0 else 3000.0 - p for k in range(n)))
             board.read()
             rtt.append(time.perf_counter() - t0)
         commands = 0
         t0 = time.perf_counter()
         end = t0 + args.seconds
         while time.perf_counter() < end:
-            board.set_pressures((2000.0, 3000.0))
+            board.set_pressures((2000.0,) * (n - 1) + (3000.0,))
             board.read()
             commands += 2
         rate = commands / (time.perf_counter() - t0)
         counters = dict(board.counters)
         board.vent()
 
-    set_bytes = len(proto.encode_frame(0x42, "SET 12.500 30.000"))
-    set_reply = len(proto.encode_frame(0x42, "OK SET 12.500 30.000"))
+    setpoints = " ".join(["12.500"] * (n - 1) + ["30.000"])
+    measured = " ".join(["12.463"] * (n - 1) + ["29.961"])
+    set_bytes = len(proto.encode_frame(0x42, f"SET {setpoints}"))
+    set_reply = len(proto.encode_frame(0x42, f"OK SET {setpoints}"))
     read_bytes = len(proto.encode_frame(0x42, "READ"))
-    read_reply = len(proto.encode_frame(
-        0x42, "OK READ 12.500 30.000 12.463 29.961 ARMED - 4294967"))
+    read_reply = len(proto.encode_frame(0x42, f"OK READ {setpoints} {measured} ARMED - 4294967"))
     pair_bytes = set_bytes + set_reply + read_bytes + read_reply
     wire_pairs = 115200 / 10 / pair_bytes  # 8N1: 10 bits a byte, half duplex worst case
     print(f"machine          {platform.machine()} {platform.processor() or ''} "
           f"python {platform.python_version()}")
+    print(f"channels         {n}")
     print(f"SET+READ rtt     median {statistics.median(rtt) * 1e3:.3f} ms   "
           f"p99 {percentile(rtt, 0.99) * 1e3:.3f} ms   max {max(rtt) * 1e3:.3f} ms   "
           f"(n = {len(rtt)})")
