@@ -92,6 +92,8 @@ def main() -> int:
             print(f"convergence run failed ({code})", file=sys.stderr)
             return code
         data = json.loads((out / "convergence.json").read_text())
+        # Wall time differs run to run; the results beside it do not.
+        (out / "convergence.cost.json").unlink(missing_ok=True)
         for text in TARGETS_KPA:
             s = data["per_pressure"][text]
             trials = [t for t in data["trials"]

@@ -288,6 +288,20 @@ def test_convergence_cli_refuses_bad_target_vectors(targets, words, capsys, tmp_
     assert not (tmp_path / "convergence.json").exists()
 
 
+def test_convergence_cli_runs_s_shaped_targets_on_the_two_section_arm(capsys, tmp_path):
+    from app.cli import main
+
+    assert main(["experiment", "convergence", "--rig", SECTIONED, "--targets-kpa",
+                 "15,0,0,15", "--trials", "1", "--duration-s", "6", "--workers", "1",
+                 "--out", str(tmp_path)]) == 0
+    data = json.loads((tmp_path / "convergence.json").read_text())
+    (trial,) = data["trials"]
+    assert trial["target_pressure_kpa"] == [15, 0, 0, 15]
+    assert len(trial["final_pressures_kpa"]) == 4
+    assert set(data["per_pressure"]) == {"15,0,0,15"}
+    assert trial["converged"] and trial["final_error"] < 0.15
+
+
 # -- calibration: one force scale and dead zone per muscle ------------------------------------
 
 
