@@ -84,27 +84,42 @@ def parse_pairs(values: list[str], rig: RigParams) -> list[tuple[float, ...]]:
 
 
 def trial_samples(db: Path, trial_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(t_s (k,), command_pa (k, 2), theta_markers_rad (k, m), NaN rows where invalid) of one
-    trial in app/db.py's ``samples`` table. Read-only: the file is opened with mode=ro."""
+    """(t_s (k,), command_pa (k, N), theta_markers_rad (k, m), NaN rows where invalid) of one
+    trial in app/db.py's ``samples`` table: the pressures from ``command_pa_json`` (migration
+    0003), or from ``command1_pa``/``command2_pa`` in a database the server has not migrated
+    since. Read-only: the file is opened with mode=ro, so it is never migrated from here."""
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
     try:
         if con.execute("SELECT 1 FROM trials WHERE id = ?", (trial_id,)).fetchone() is None:
             raise ValueError(f"--from-trials: no trial {trial_id} in {db}")
+        columns = {r[1] for r in con.execute("PRAGMA table_info(samples)")}
+        pressures = ("command_pa_json" if "command_pa_json" in columns
+                     else "'[' || command1_pa || ',' || command2_pa || ']'")
         rows = con.execute(
-            "SELECT t_s, command1_pa, command2_pa, theta_markers_json FROM samples "
+            f"SELECT t_s, {pressures}, theta_markers_json FROM samples "
             "WHERE trial_id = ? ORDER BY k", (trial_id,)).fetchall()
     except sqlite3.DatabaseError as exc:
         raise ValueError(f"--db {db}: {exc}") from exc
     finally:
         con.close()
-    thetas = [json.loads(r[3]) if r[3] else None for r in rows]
+    try:
+        commands = [json.loads(r[1]) for r in rows]
+    except (TypeError, ValueError):
+        raise ValueError(f"--from-trials: trial {trial_id} has a sample without its "
+                         "commanded pressures") from None
+    widths = {len(c) if isinstance(c, list) else -1 for c in commands}
+    if len(widths) > 1 or any(w < 1 for w in widths):
+        raise ValueError(f"--from-trials: trial {trial_id}'s samples do not all hold one "
+                         "pressure per muscle")
+    thetas = [json.loads(r[2]) if r[2] else None for r in rows]
     m = max((len(t) for t in thetas if t), default=0)
     th = np.full((len(rows), m), np.nan)
     for i, t in enumerate(thetas):
         if t and len(t) == m:
             th[i] = t
     t_s = np.array([r[0] for r in rows], dtype=float)
-    cmd = np.array([[r[1], r[2]] for r in rows], dtype=float).reshape(-1, 2)
+    n = widths.pop() if widths else 1
+    cmd = np.array(commands, dtype=float).reshape(-1, n)
     return t_s, cmd, th
 
 
@@ -123,6 +138,9 @@ def data_from_trials(db: Path, ids: list[str], rig: RigParams) -> SweepData:
                              f"{len(rig.grid.marker_s_m)}")
         if th.shape[1] == 0:
             continue
+        if cmd.shape[0] and cmd.shape[1] != rig.n_muscles:
+            raise ValueError(f"trial {trial_id} commanded {cmd.shape[1]} pressures per sample; "
+                             f"rig '{rig.name}' has {rig.n_muscles} muscles")
         for p, theta in settled_segments(t_s, cmd, th):
             pressures.append(np.clip(p, 0.0, rig.max_pressures_pa))
             thetas.append(theta)

@@ -244,22 +244,27 @@ def test_cli_refusal_writes_nothing(tmp_path, capsys):
     assert not out.exists()
 
 
-def _trials_db(path, segments):
-    """A database with app/db.py's trials/samples columns that calibrate reads."""
-    con = sqlite3.connect(path)
-    con.execute("CREATE TABLE trials (id INTEGER PRIMARY KEY)")
-    con.execute("CREATE TABLE samples (id INTEGER PRIMARY KEY, trial_id INTEGER, k INTEGER, "
-                "t_s REAL, command1_pa REAL, command2_pa REAL, theta_markers_json TEXT)")
-    con.execute("INSERT INTO trials (id) VALUES (7)")
-    k = 0
-    for p, theta in segments:
-        for _ in range(120):  # 4 s at 30 Hz, settled throughout
-            con.execute("INSERT INTO samples (trial_id, k, t_s, command1_pa, command2_pa, "
-                        "theta_markers_json) VALUES (7, ?, ?, ?, ?, ?)",
-                        (k, k / 30, p[0], p[1], "[" + ",".join(map(str, theta)) + "]"))
-            k += 1
-    con.commit()
-    con.close()
+def _trials_db(path, segments, trial_id=7):
+    """A database made by the server's own schema (app/db.py, migrated to head), holding one
+    trial whose samples hold each segment's pressures and shape for 4 s."""
+    from sqlmodel import Session
+
+    from app.db import Sample, Trial, open_database, vector_json
+
+    engine = open_database(f"sqlite:///{path}")
+    with Session(engine) as session:
+        session.add(Trial(id=trial_id, name="recorded", status="completed", timeout_s=60.0,
+                          hold_s=0.5, target_json="{}", controller_json="{}"))
+        session.flush()  # the trial's row first: the samples' foreign key names it
+        k = 0
+        for p, theta in segments:
+            for _ in range(120):  # 4 s at 30 Hz, settled throughout
+                session.add(Sample(trial_id=trial_id, k=k, t_s=k / 30,
+                                   command_pa_json=vector_json(p), markers_found=len(theta),
+                                   theta_markers_json=vector_json(theta)))
+                k += 1
+        session.commit()
+    engine.dispose()
 
 
 def test_cli_from_trials_fits_and_writes_a_loadable_rig(tmp_path, capsys, nominal):

@@ -343,3 +343,27 @@ def test_calibration_refuses_a_muscle_the_rig_does_not_have():
                                   for p in [(0.0, 0.0), (5e3, 0.0), (0.0, 5e3)]])
     with pytest.raises(ValueError, match="does not have"):
         fit(rig, data, ("force_scale_3",))
+
+
+def test_calibrate_from_recorded_four_muscle_trials(tmp_path, capsys):
+    from test_calibration import _trials_db
+
+    from app import cli_calibrate
+    from core.calibration import apply_parameters
+
+    rig = load_rig(SECTIONED)
+    points = [(0.0, 0.0, 0.0, 0.0), (3e3, 0.0, 0.0, 0.0), (0.0, 3e3, 0.0, 0.0),
+              (0.0, 0.0, 3e3, 0.0), (0.0, 0.0, 0.0, 3e3), (8e3, 0.0, 0.0, 8e3),
+              (0.0, 8e3, 8e3, 0.0), (5e3, 2e3, 2e3, 5e3)]
+    solver = StaticsSolver(apply_parameters(rig, {"force_scale_4": 0.8}))
+    _trials_db(tmp_path / "lab.db", [(p, solver.solve(p).theta_markers_rad) for p in points])
+    code = cli_calibrate.main(["calibrate", "--rig", SECTIONED, "--from-trials", "7", "--db",
+                               str(tmp_path / "lab.db"), "--free", "force_scale_4", "--json"])
+    assert code == 0, capsys.readouterr().err
+    out = json.loads(capsys.readouterr().out)
+    fitted = {row["name"]: row["fitted"] for row in out["fit"]}
+    assert fitted["force_scale_4"] == pytest.approx(0.8, abs=2e-3)
+    # The two-muscle rig refuses those four-pressure samples, in one line.
+    assert cli_calibrate.main(["calibrate", "--from-trials", "7", "--db",
+                               str(tmp_path / "lab.db")]) == 2
+    assert "has 2 muscles" in capsys.readouterr().err
