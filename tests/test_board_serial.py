@@ -505,6 +505,8 @@ def test_reconnecting_to_a_board_of_another_count_fails_at_once(tmp_path):
             board.arm()
         assert time.monotonic() - started < PTY_PARAMS["reconnect_timeout_s"]
         assert not board.status().connected
+        assert board._transport is None  # the other board's port is not held (nor locked)
+        SerialBoard.open(str(link), BoardParams(**PTY_PARAMS), (30e3, 30e3)).close()
 
 
 def test_probe_finds_only_a_board_with_the_rigs_channel_count(tmp_path):

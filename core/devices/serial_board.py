@@ -273,7 +273,9 @@ class SerialBoard:
                 self._fault = None
                 return
             except BoardMismatch:
-                # Another board was plugged in: retrying cannot make it this rig's board.
+                # Another board was plugged in: retrying cannot make it this rig's board. Let
+                # go of its port (an exclusive lock) for whoever drives it next.
+                self._close_transport()
                 self._link_ok = False
                 raise
             except (BoardFault, *_LINK_ERRORS) as exc:
