@@ -422,11 +422,47 @@ def test_reconnect_gives_up_when_the_board_stays_away(emu):
 
 def test_a_board_that_reboots_under_the_host_is_a_fault(board, emu):
     board.arm()
+    emu.emulator.channels[0].max_kpa = 99.0  # stands for the configuration a reboot loses
     emu.inject(BANNER)
     with pytest.raises(BoardFault, match="rebooted"):
         board.read()
-    board.arm()
+    board.arm()  # configures the board again before arming it
+    assert emu.emulator.channels[0].max_kpa == 30.0
     board.read()
+
+
+def test_a_reboot_during_the_handshake_configures_the_board_again():
+    # An Uno's reset on open can come late: its READY arrives after the CFG lines it forgot.
+    late_reset = handshake_script()
+    late_reset[1] = (late_reset[1][0], late_reset[1][1] + BANNER)
+    again = [(frame(4, "VENT"), frame(4, "OK VENT")),
+             (frame(5, proto.parse_frame(CFG1).payload),
+              frame(5, "OK CFG 1 30.000 0.000 8.500000 0.000 0.048876")),
+             (frame(6, proto.parse_frame(CFG2).payload),
+              frame(6, "OK CFG 2 30.000 0.000 8.500000 0.000 0.048876")),
+             (frame(7, "READ"), frame(7, "OK READ 0.000 0.000 0.000 0.000 VENTED - 12"))]
+    board, transport = scripted_board(late_reset + again)
+    assert board.status().fault is None
+    assert board.read().setpoints_pa == (0.0, 0.0)
+    transport.assert_done()
+
+
+def test_a_board_that_keeps_rebooting_is_a_dead_link():
+    script = handshake_script()[:2]
+    script[1] = (script[1][0], script[1][1] + BANNER)
+    seq = 2
+    for attempt in range(3):
+        for payload in (proto.parse_frame(CFG1).payload, proto.parse_frame(CFG2).payload):
+            script.append((frame(seq, payload), frame(seq, "OK " + payload)))
+            seq += 1
+        if attempt < 2:
+            script.append((frame(seq, "VENT"), frame(seq, "OK VENT") + BANNER))
+            seq += 1
+    transport = ScriptedTransport(script)
+    clock = FakeClock()
+    with pytest.raises(BoardFault, match="kept rebooting"):
+        SerialBoard(transport, BoardParams(kind="serial"), MAX, clock=clock, sleep=clock.sleep)
+    transport.assert_done()
 
 
 def test_probe_finds_the_board_among_ports(emu):

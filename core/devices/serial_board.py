@@ -129,6 +129,9 @@ class SerialBoard:
         self._armed = False
         self._link_ok = True
         self._fault: str | None = None
+        # READY banners seen since the handshake: the board rebooted and lost its CFG.
+        self._reboots_seen = 0
+        self._configured_at_reboots = -1
         self.banner: proto.Banner | None = None
         self.counters = {"commands": 0, "retries": 0, "bad_lines": 0, "stale_replies": 0,
                          "reconnects": 0}
@@ -172,6 +175,10 @@ class SerialBoard:
         with the board's watchdog set to ``board_params.watchdog_s``."""
         if not self._link_ok:
             self.reconnect()
+        elif self._reboots_seen != self._configured_at_reboots:
+            # The board rebooted since it was configured: it runs on boot defaults (maximum,
+            # PWM map) until it hears the rig's CFG again.
+            self._configure()
         words = self._command(f"ARM {round(self.params.watchdog_s * 1000)}")
         self._expect_ok(words, "ARM")
         self._armed = True
@@ -304,15 +311,30 @@ class SerialBoard:
         if self.banner is None:
             self.banner = self._parse_banner(self._command("HELLO"))
         self._check_banner(self.banner)
+        self._configure()
+
+    def _configure(self) -> None:
+        """Vent and send each channel's CFG. An Uno's reset on open can come late, its READY
+        arriving among these replies after the CFG lines it forgot: configure it again then
+        (three tries), so that a board is never left on its boot defaults."""
         self._armed = False
-        self._expect_ok(self._command("VENT"), "VENT")
         p = self.params
-        for i in range(self.n_channels):
-            words = self._command(
-                f"CFG {i + 1} {proto.format_kpa(self.max_pressures_pa[i])} "
-                f"{p.pwm_zero[i]:.3f} {p.pwm_per_pa[i] * 1e3:.6f} "
-                f"{p.monitor_zero_counts[i]:.3f} {p.monitor_pa_per_count[i] / 1e3:.6f}")
-            self._expect_ok(words, "CFG")
+        for _ in range(3):
+            seen = self._reboots_seen
+            self._expect_ok(self._command("VENT"), "VENT")
+            for i in range(self.n_channels):
+                words = self._command(
+                    f"CFG {i + 1} {proto.format_kpa(self.max_pressures_pa[i])} "
+                    f"{p.pwm_zero[i]:.3f} {p.pwm_per_pa[i] * 1e3:.6f} "
+                    f"{p.monitor_zero_counts[i]:.3f} {p.monitor_pa_per_count[i] / 1e3:.6f}")
+                self._expect_ok(words, "CFG")
+            if self._reboots_seen == seen:
+                self._configured_at_reboots = seen
+                if self._fault == "board: rebooted":
+                    self._fault = None  # that reboot is configured away
+                return
+            self.last_error = "board rebooted during its configuration; configuring it again"
+        raise self._lose_link("the board kept rebooting while it was being configured")
 
     def _check_banner(self, banner: proto.Banner) -> None:
         """Refuse anything but a softarm board of a protocol this host speaks with exactly one
@@ -378,6 +400,7 @@ class SerialBoard:
                     self._latch(f"board: {' '.join(words[1:])}")
                 elif words[0] == "READY":
                     # The board rebooted under us (brown-out, reset): it is vented and default.
+                    self._reboots_seen += 1
                     self._latch("board: rebooted")
                 elif words[0] == "ERR":
                     # The board could not even read our frame's number: resend now.
