@@ -45,3 +45,17 @@ def test_unreachable_server_is_a_lab_error():
     with pytest.raises(LabError) as err:
         LabClient(f"http://127.0.0.1:{free_port()}", TOKEN, timeout_s=2).state()
     assert err.value.status == 0
+
+
+def test_set_pressure_takes_one_pressure_per_muscle(tmp_path):
+    with LiveServer(tmp_path, sim_speed=4.0) as srv:
+        lab = LabClient(srv.base, TOKEN)
+        assert lab.n_muscles == 2
+        assert lab.set_pressure(7, 2) == {"pressure_kpa": [7.0, 2.0]}
+        assert list(srv.lab.runner.open_loop_pa) == [7e3, 2e3]
+        assert lab.set_pressure([3, 4]) == {"pressure_kpa": [3.0, 4.0]}
+        with pytest.raises(LabError) as err:
+            lab.set_pressure(1, 2, 3)
+        assert err.value.status == 422 and "the rig has 2 muscles" in err.value.message
+        lab.rest(0.0)
+        assert list(srv.lab.runner.open_loop_pa) == [0.0, 0.0]
