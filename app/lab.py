@@ -33,7 +33,7 @@ from core.params import ControllerParams, RigError, RigParams, load_rig, rig_to_
 from core.rig import Rig, build_rig
 from core.statics import StaticShape, StaticsSolver
 
-__all__ = ["Lab", "unprocessable"]
+__all__ = ["Lab", "unprocessable", "target_statics"]
 
 log = logging.getLogger("softarm.lab")
 
@@ -41,6 +41,16 @@ log = logging.getLogger("softarm.lab")
 def unprocessable(field: str, message: str) -> Unprocessable:
     """The 422 for rig-dependent rules (same shape as validation errors)."""
     return Unprocessable(field, message)
+
+
+def target_statics(rig: RigParams) -> StaticsSolver:
+    """The statics behind targets from pressures and the shape preview: the shape the arm
+    settles at, as the paper recorded its targets and core.experiments.plant_target computes
+    them, i.e. the muscle law without the controller's slack past eps_max. On the two-muscle
+    arm the two laws give the same shapes; where two sections bend opposite ways (an S on
+    rigs/sim_2section.toml) the slack law lets gravity fold the joint between them, 0.41 rad
+    away at 0/15/15/0 kPa, a shape the arm does not take and the loop could not reach."""
+    return StaticsSolver(rig, slack_muscles=False)
 
 
 class Lab:
@@ -51,7 +61,7 @@ class Lab:
         # every trial record carries, and the scope of the restart's interrupted marking.
         self.rig_name = settings.rig_name or self.rig_params.name
         self.hub = TelemetryHub(settings.client_queue)
-        self.statics = StaticsSolver(self.rig_params)
+        self.statics = target_statics(self.rig_params)
         self._statics_lock = threading.Lock()
         self.trial_lock = threading.Lock()
         self.controller_config: ControllerParams = self.rig_params.controller
@@ -195,7 +205,7 @@ class Lab:
         runner.submit(do)
         with self._statics_lock:
             self.rig_params = rig_params
-            self.statics = StaticsSolver(rig_params)
+            self.statics = target_statics(rig_params)
         self.rig_config_id = self._store_rig_config()
 
     def _store_rig_config(self) -> int | None:

@@ -11,8 +11,9 @@ from server_harness import LiveServer, raw_json
 from app.errors import Unprocessable
 from app.lab import Lab
 from app.service import shape_pressures_kpa
+from app.schemas import TargetSpec
 from app.settings import Settings
-from core.params import load_rig
+from core.params import PlantParams, load_rig
 
 TWO_SECTION = "rigs/sim_2section.toml"
 
@@ -124,6 +125,22 @@ def test_the_four_muscle_lab_takes_four_pressures_and_refuses_two(lab4):
         == [(0.0, 0.15, 1), (0.0, 0.15, -1), (0.15, 0.3, 1), (0.15, 0.3, -1)]
 
 
+def test_targets_are_the_shape_the_arm_settles_at_not_the_slack_laws(lab4):
+    """The S at 0/15/15/0 kPa: the controller's slack muscle law folds the joint between the
+    sections (no force past eps_max), the arm (and core.experiments.plant_target) does not."""
+    import numpy as np
+
+    from core.experiments import plant_target
+    from core.statics import StaticsSolver
+
+    pa = (0.0, 15e3, 15e3, 0.0)
+    target, _ = lab4.resolve_target(TargetSpec(from_pressure_kpa=[0, 15, 15, 0]))
+    arm = plant_target(lab4.rig_params.replace(plant=PlantParams()), pa)
+    np.testing.assert_allclose(target.theta_markers_rad, arm.theta_markers_rad, atol=1e-9)
+    slack = StaticsSolver(lab4.rig_params).solve(pa).theta_markers_rad
+    assert np.max(np.abs(slack - target.theta_markers_rad)) > 0.3
+
+
 def test_the_four_muscle_shape_query_needs_the_list_form(lab4):
     kpa, pa = shape_pressures_kpa(lab4, [0, 15, 15, 0], None, None)
     assert kpa == [0, 15, 15, 0] and pa == (0.0, 15e3, 15e3, 0.0)
@@ -181,3 +198,89 @@ def test_a_calibration_parameter_of_a_muscle_the_rig_lacks_is_refused(srv):
     assert next(a for a in free["anyOf"] if a.get("type") == "array")["items"]["enum"] == [
         "ej", "force_scale_1", "force_scale_2", "dead_zone_1", "dead_zone_2", "clamp_angle",
         "camera_roll"]
+
+
+# -- the four-muscle rig, end to end: a trial recorded and exported with four pressures ------
+@pytest.fixture(scope="module")
+def srv4(tmp_path_factory):
+    with LiveServer(tmp_path_factory.mktemp("four"), rig=TWO_SECTION, sim_speed=4.0) as s:
+        # The S-shape: base bent one way, tip the other (opposite sides on the two sections).
+        # Converges in 1.07 s of loop time (measured; the experiments' 0.97 s).
+        s.tid = s.start_trial(name="S", target={"from_pressure_kpa": [0, 15, 15, 0]},
+                              timeout_s=4.0)
+        s.trial4 = s.wait_trial_end(s.tid, 60.0)
+        yield s
+
+
+def test_the_four_muscle_server_refuses_two_pressures(srv4):
+    h = srv4.http.get("/api/health").json()
+    assert h["n_muscles"] == 4 and [m["name"] for m in h["muscles"]] == [
+        "base_plus", "base_minus", "tip_plus", "tip_minus"]
+    for method, url, body, field in _wrong_length(2):
+        body = body.replace("[[0, 0], [1, 1], [0, 2]]", "[[0, 0, 0, 0], [1, 1], [0, 2, 0, 0]]")
+        r = raw_json(srv4.http, method, url, body)
+        assert r.status_code == 422, (url, r.text)
+        err = r.json()["errors"][0]
+        assert err["field"] == field and "the rig has 4 muscles" in err["message"], (url, err)
+    r = srv4.http.get("/api/shape", params={"p1_kpa": 1, "p2_kpa": 2})
+    assert r.status_code == 422 and "give pressure_kpa 4 times" in r.json()["detail"]
+    shape = srv4.http.get("/api/shape?" + "&".join(f"pressure_kpa={p}" for p in (0, 15, 15, 0)))
+    assert shape.status_code == 200 and shape.json()["pressure_kpa"] == [0, 15, 15, 0]
+
+
+def test_a_four_muscle_trial_is_recorded_with_four_pressures_per_sample(srv4):
+    t = srv4.trial4
+    assert t["status"] == "converged" and t["samples_count"] > 5, t
+    assert len(t["final_pressure_kpa"]) == 4
+    assert t["target"]["pressure_kpa"] == [0, 15, 15, 0]
+    samples = srv4.http.get(f"/api/trials/{t['id']}/samples").json()["samples"]
+    assert all(len(s["command_kpa"]) == 4 and len(s["measured_kpa"]) == 4 for s in samples)
+    assert samples[-1]["command_kpa"] == t["final_pressure_kpa"]
+    # The QP works the S: both sections' pressures move, the opposite pair of each stays low.
+    last = samples[-1]["command_kpa"]
+    assert last[1] > 3 and last[2] > 3 and last[0] < last[1] and last[3] < last[2], last
+    from sqlmodel import Session, select
+
+    from app.db import Sample
+
+    with Session(srv4.lab.engine) as session:
+        gains = session.exec(select(Sample.gain_json).where(Sample.trial_id == t["id"])).all()
+    assert sum(g is not None for g in gains) > len(gains) // 2  # the QP's gain, recorded
+
+
+def test_a_four_muscle_trial_exports_four_pressure_columns(srv4):
+    import io
+    import json
+
+    import pandas as pd
+    from mcap.reader import make_reader
+
+    from app.client import LabClient
+    from app.export_csv import read_csv_header
+    from tests.server_harness import TOKEN
+
+    tid = srv4.tid
+    text = srv4.http.get(f"/api/trials/{tid}/samples", params={"format": "csv"}).text
+    assert read_csv_header(text)["muscles"] == ["base_plus", "base_minus", "tip_plus",
+                                                "tip_minus"]
+    df = pd.read_csv(io.StringIO(text), comment="#")
+    cols = [f"command{i}_kpa" for i in range(1, 5)] + [f"measured{i}_kpa" for i in range(1, 5)]
+    assert list(df.columns[3:11]) == cols and "command5_kpa" not in df
+    samples = srv4.http.get(f"/api/trials/{tid}/samples").json()["samples"]
+    assert df[cols[:4]].values.tolist() == [s["command_kpa"] for s in samples]
+    mcap = srv4.http.get(f"/api/trials/{tid}/export.mcap")
+    signals = [json.loads(m.data) for _s, c, m in make_reader(io.BytesIO(mcap.content))
+               .iter_messages() if c.topic == "/signals"]
+    assert [s["command_kpa"] for s in signals] == [s["command_kpa"] for s in samples]
+    assert all(len(s["measured_kpa"]) == 4 for s in signals)
+    at = srv4.http.get(f"/api/trials/{tid}/at", params={"t_s": 1e5}).json()
+    assert at["command_kpa"] == samples[-1]["command_kpa"] and len(at["measured_kpa"]) == 4
+    lab = LabClient(srv4.base, TOKEN)
+    frame = lab.samples(tid)
+    assert frame[cols].shape == (len(samples), 8) and "command5_kpa" not in frame
+    assert lab.n_muscles == 4
+    lab.set_pressure(1, 2, 3, 4)
+    assert list(srv4.lab.runner.open_loop_pa) == [1e3, 2e3, 3e3, 4e3]
+    state = srv4.http.get("/api/state").json()
+    assert len(state["command_kpa"]) == 4
+    lab.rest(0.0)
