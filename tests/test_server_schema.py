@@ -13,9 +13,17 @@ schemathesis = pytest.importorskip("schemathesis")
 MAX_EXAMPLES = 12
 
 
-def test_every_route_answers_as_its_schema_says(tmp_path):
-    with LiveServer(tmp_path) as live:
-        assert live.http.put("/api/target", json={"from_pressure_kpa": [5, 0]}).status_code == 200
+# The paper's two-muscle arm, and the four-muscle arm (pressure vectors, free parameters and
+# the shape query's form differ by rig: /openapi.json states each rig's).
+RIGS = {"sim": ({}, [5, 0]), "sim_2section": ({"rig": "rigs/sim_2section.toml"}, [5, 0, 0, 5])}
+
+
+@pytest.mark.parametrize("rig", list(RIGS))
+def test_every_route_answers_as_its_schema_says(tmp_path, rig):
+    overrides, target = RIGS[rig]
+    with LiveServer(tmp_path, **overrides) as live:
+        assert live.http.put("/api/target", json={"from_pressure_kpa": target}).status_code \
+            == 200
         schema = schemathesis.openapi.from_url(f"{live.base}/openapi.json")
         ops = [r.ok() for r in schema.get_all_operations()]
         assert len(ops) >= 18, [op.label for op in ops]
