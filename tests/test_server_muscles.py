@@ -284,3 +284,16 @@ def test_a_four_muscle_trial_exports_four_pressure_columns(srv4):
     state = srv4.http.get("/api/state").json()
     assert len(state["command_kpa"]) == 4
     lab.rest(0.0)
+
+
+def test_a_four_muscle_calibration_takes_points_of_four_pressures(srv4):
+    points = [[0, 0, 0, 0], [5, 0, 0, 0], [0, 0, 5, 5]]
+    r = srv4.http.post("/api/calibrations", json={"pressures_kpa": points,
+                                                   "free": ["ej", "force_scale_4"]})
+    assert r.status_code == 201, r.text
+    cid = r.json()["id"]
+    assert r.json()["total"] == 3
+    assert srv4.trial(cid)["target"]["pressure_kpa"] == points
+    assert srv4.http.post(f"/api/trials/{cid}/stop").status_code == 200
+    r = srv4.http.post("/api/calibrations", json={"free": ["force_scale_5"]})
+    assert r.status_code == 422 and "the rig has 4 muscles" in r.json()["detail"]
