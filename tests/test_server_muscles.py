@@ -10,8 +10,8 @@ from server_harness import LiveServer, raw_json
 
 from app.errors import Unprocessable
 from app.lab import Lab
-from app.service import shape_pressures_kpa
 from app.schemas import TargetSpec
+from app.service import shape_pressures_kpa
 from app.settings import Settings
 from core.params import PlantParams, load_rig
 
