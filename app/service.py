@@ -111,6 +111,7 @@ def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = Non
     timeout = body.timeout_s or lab.settings.default_timeout_s
     if report is not None:
         report["target_residual"] = target_residual(lab, target, config)
+        report["target_source"] = record.get("source")
 
     def row() -> Trial:
         return Trial(name=body.name, status="running", timeout_s=timeout, hold_s=hold,
@@ -126,16 +127,18 @@ def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = Non
 def start_trial_checked(lab: Lab, body: TrialCreate) -> dict[str, Any]:
     """start_trial, with the target's realizability residual measured first and a warning
     when the target is out of reach (the trial still runs: the operator may want to see it
-    fail, and an unreachable shape is not an input error)."""
+    fail, and an unreachable shape is not an input error). A target from pressures is the
+    shape the arm settles at under in-range pressures, reachable by construction: no warning
+    (its residual is still reported; see UNREACHABLE_RESIDUAL for why it can be large)."""
     report: dict[str, Any] = {}
     trial_id = start_trial(lab, body, report)
     residual = report.get("target_residual", float("nan"))
     warnings = []
-    if not residual <= UNREACHABLE_RESIDUAL:
+    if not residual <= UNREACHABLE_RESIDUAL and report.get("target_source") != "pressure":
         warnings.append(
             f"target unreachable: the QP's realizability residual at the target is "
             f"{residual:.3g} (reachable shapes: below {UNREACHABLE_RESIDUAL:g}); no pressure "
-            f"pair holds it, so the muscles will chatter until the timeout")
+            f"vector holds it, so the muscles will chatter until the timeout")
     return {"id": trial_id, "status": "running", "warnings": warnings,
             "target_residual": residual if math.isfinite(residual) else None}
 
@@ -478,6 +481,10 @@ def resume(lab: Lab) -> str:
 # Above this the target is out of the model's reach: reachable targets (static shapes at any
 # pressure pair on the sim rig) measure <= 0.05, hand-made unreachable ones 36..212
 # (tests/test_trial_metadata.py); the muscles would chatter between 0 and P_max to timeout.
+# Not a proof either way on a sectioned arm: an S on rigs/sim_2section.toml (sections bent
+# opposite ways, e.g. 0/15/15/0 or 20/0/0/20 kPa) measures 7..17, because the controller's
+# slack muscle law gives no force where the kink contracts a muscle past eps_max, yet the
+# loop converges to it (1.07 s, final error 0.12; tests/test_server_muscles.py).
 UNREACHABLE_RESIDUAL = 1.0
 
 

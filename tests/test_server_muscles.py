@@ -206,8 +206,11 @@ def srv4(tmp_path_factory):
     with LiveServer(tmp_path_factory.mktemp("four"), rig=TWO_SECTION, sim_speed=4.0) as s:
         # The S-shape: base bent one way, tip the other (opposite sides on the two sections).
         # Converges in 1.07 s of loop time (measured; the experiments' 0.97 s).
-        s.tid = s.start_trial(name="S", target={"from_pressure_kpa": [0, 15, 15, 0]},
-                              timeout_s=4.0)
+        r = s.http.post("/api/trials", json={"name": "S", "timeout_s": 4.0,
+                                             "target": {"from_pressure_kpa": [0, 15, 15, 0]}})
+        assert r.status_code == 201, r.text
+        s.created = r.json()
+        s.tid = s.created["id"]
         s.trial4 = s.wait_trial_end(s.tid, 60.0)
         yield s
 
@@ -231,6 +234,9 @@ def test_the_four_muscle_server_refuses_two_pressures(srv4):
 def test_a_four_muscle_trial_is_recorded_with_four_pressures_per_sample(srv4):
     t = srv4.trial4
     assert t["status"] == "converged" and t["samples_count"] > 5, t
+    # Reachable by construction (the arm's shape at those pressures): no "unreachable"
+    # warning, though the controller's slack law puts its residual far above the threshold.
+    assert srv4.created["warnings"] == [] and srv4.created["target_residual"] > 1
     assert len(t["final_pressure_kpa"]) == 4
     assert t["target"]["pressure_kpa"] == [0, 15, 15, 0]
     samples = srv4.http.get(f"/api/trials/{t['id']}/samples").json()["samples"]
@@ -273,6 +279,7 @@ def test_a_four_muscle_trial_exports_four_pressure_columns(srv4):
                .iter_messages() if c.topic == "/signals"]
     assert [s["command_kpa"] for s in signals] == [s["command_kpa"] for s in samples]
     assert all(len(s["measured_kpa"]) == 4 for s in signals)
+    assert sum(s["gain"] is not None for s in signals) > len(signals) // 2
     at = srv4.http.get(f"/api/trials/{tid}/at", params={"t_s": 1e5}).json()
     assert at["command_kpa"] == samples[-1]["command_kpa"] and len(at["measured_kpa"]) == 4
     lab = LabClient(srv4.base, TOKEN)
