@@ -506,6 +506,9 @@ class SamplePublic(BaseModel):
     error_norm: float | None
     command_kpa: list[float | None]
     measured_kpa: list[float | None]
+    gain: list[float | None] | None = Field(
+        None, description="the QP's gain that period (the snapshot's gain); null when "
+        "unsolved or recorded before migration 0003")
     residual: float | None
     markers_found: int
     theta_markers_rad: list[float] | None

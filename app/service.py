@@ -305,6 +305,7 @@ def sample_public(s: Sample) -> dict[str, Any]:
     return {"k": s.k, "t_s": s.t_s, "error_norm": s.error_norm,
             "command_kpa": command,
             "measured_kpa": vector_of(s.measured_pa_json, 1e-3, 4) or [None] * len(command),
+            "gain": vector_of(s.gain_json, 1.0, 1),
             "residual": s.residual, "markers_found": s.markers_found,
             "theta_markers_rad": json.loads(s.theta_markers_json)
             if s.theta_markers_json else None}

@@ -252,6 +252,7 @@ def test_a_four_muscle_trial_is_recorded_with_four_pressures_per_sample(srv4):
     with Session(srv4.lab.engine) as session:
         gains = session.exec(select(Sample.gain_json).where(Sample.trial_id == t["id"])).all()
     assert sum(g is not None for g in gains) > len(gains) // 2  # the QP's gain, recorded
+    assert sum(s["gain"] is not None for s in samples) == sum(g is not None for g in gains)
 
 
 def test_a_four_muscle_trial_exports_four_pressure_columns(srv4):
@@ -304,3 +305,22 @@ def test_a_four_muscle_calibration_takes_points_of_four_pressures(srv4):
     assert srv4.http.post(f"/api/trials/{cid}/stop").status_code == 200
     r = srv4.http.post("/api/calibrations", json={"free": ["force_scale_5"]})
     assert r.status_code == 422 and "the rig has 4 muscles" in r.json()["detail"]
+
+
+def test_the_four_muscle_e_stop_vents_every_channel(srv4):
+    from server_harness import wait_for
+
+    wait_for(lambda: srv4.http.get("/api/state").json()["state"] == "idle", 10.0, what="idle")
+    assert srv4.http.post("/api/pressure", json={"pressure_kpa": [10, 10, 10, 10]}) \
+        .status_code == 200
+    wait_for(lambda: min(srv4.http.get("/api/state").json()["measured_kpa"] or [0]) > 5,
+             10.0, what="four channels pressurised")
+    assert srv4.anon.post("/api/estop").status_code == 200
+    state = wait_for(lambda: (s := srv4.http.get("/api/state").json())["state"] == "estop"
+                     and s, 5.0, what="estop")
+    assert state["command_kpa"] == [0.0, 0.0, 0.0, 0.0]
+    # Every regulator falls, not only the first two channels.
+    wait_for(lambda: max(srv4.http.get("/api/state").json()["measured_kpa"]) < 2.0, 10.0,
+             what="four channels vented")
+    assert srv4.http.post("/api/resume").json()["state"] == "idle"
+    assert list(srv4.lab.runner.open_loop_pa) == [0.0] * 4
