@@ -7,6 +7,10 @@ cannot wait for it. While a trial runs it records the scene with viser's seriali
 
 Scene frame: the arm's plane is the world x-z plane; rod y -> world x, rod z (down) -> world -z,
 the clamp at height ``CLAMP_HEIGHT_M`` above the grid.
+
+Each of the rig's N muscles is a line along its own span (span_start_m..span_end_m) at its
+offset on its side, in its own colour (``MUSCLE_COLOURS``, the dashboard's static/js/muscles.js
+list): pale when vented, full at its maximum pressure.
 """
 
 from __future__ import annotations
@@ -21,12 +25,18 @@ import numpy as np
 from core.estimation import grid_from_markers
 from core.kinematics import centreline
 
-__all__ = ["SceneView", "to_world"]
+__all__ = ["MUSCLE_COLOURS", "SceneView", "muscle_colour", "muscle_polyline", "to_world"]
 
 log = logging.getLogger("softarm.viz")
 
 CLAMP_HEIGHT_M = 0.35
 PLAYBACK_IDLE_S = 300.0
+# One colour per muscle in channel order, as static/js/muscles.js MUSCLE_COLOURS (checked by
+# tests/test_viz.py), so a muscle looks the same in the plots, the sliders and here.
+MUSCLE_COLOURS = ("#1f77b4", "#d9711c", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf",
+                  "#bcbd22")
+_VENTED_GREY = np.array([185.0, 185.0, 185.0])
+_VENTED_TINT = 0.35  # how much of its colour a vented muscle keeps
 
 
 def to_world(points_yz: np.ndarray) -> np.ndarray:
@@ -39,9 +49,41 @@ def _segments(points: np.ndarray) -> np.ndarray:
     return np.stack([points[:-1], points[1:]], axis=1).astype(np.float32)
 
 
-def _pressure_colour(fraction: float) -> tuple[int, int, int]:
-    f = float(np.clip(fraction, 0.0, 1.0))
-    return (int(120 + 135 * f), int(120 * (1 - f)), int(120 * (1 - f)))
+def muscle_colour(index: int, fraction: float) -> tuple[int, int, int]:
+    """Muscle ``index``'s RGB at ``fraction`` of its maximum pressure: its colour mixed with grey,
+    ``_VENTED_TINT`` of it when vented, all of it at the maximum (clipped to [0, 1])."""
+    hex_ = MUSCLE_COLOURS[index % len(MUSCLE_COLOURS)]
+    full = np.array([int(hex_[k:k + 2], 16) for k in (1, 3, 5)], dtype=float)
+    f = float(np.clip(fraction if np.isfinite(fraction) else 0.0, 0.0, 1.0))
+    w = _VENTED_TINT + (1.0 - _VENTED_TINT) * f
+    rgb = np.rint(w * full + (1.0 - w) * _VENTED_GREY)
+    return (int(rgb[0]), int(rgb[1]), int(rgb[2]))
+
+
+def _segments_along(span_m: float, length_m: float, n_segments: int) -> int:
+    """Segments to draw a span with: the rod's resolution, at least one."""
+    return max(1, int(round(n_segments * span_m / length_m)))
+
+
+def muscle_polyline(rod_yz: np.ndarray, length_m: float, span_start_m: float,
+                    span_end_m: float, side_offset_m: float, n_segments: int) -> np.ndarray:
+    """A muscle's line in the rod frame: (n_segments + 1, 2) points (y, z down) along
+    s in [span_start_m, span_end_m], ``side_offset_m`` (side * offset) along the rod's normal.
+
+    ``rod_yz`` is the centreline, (k, 2) points evenly spaced in s from 0 to ``length_m``. The
+    normal at s is (cos θ, -sin θ), θ the tangent's angle from hanging straight down (+z), so
+    a positive offset lies on the +y side of the straight rod.
+    """
+    rod = np.asarray(rod_yz, dtype=float).reshape(-1, 2)
+    s_nodes = np.linspace(0.0, length_m, len(rod))
+    s = np.linspace(span_start_m, min(span_end_m, length_m), n_segments + 1)
+    y = np.interp(s, s_nodes, rod[:, 0])
+    z = np.interp(s, s_nodes, rod[:, 1])
+    theta_mid = np.arctan2(np.diff(rod[:, 0]), np.diff(rod[:, 1]))
+    # Interpolate the tangent angle unwrapped, so a coiled rod's normal does not flip.
+    theta = np.interp(s, 0.5 * (s_nodes[:-1] + s_nodes[1:]), np.unwrap(theta_mid))
+    normal = np.column_stack([np.cos(theta), -np.sin(theta)])
+    return np.column_stack([y, z]) + side_offset_m * normal
 
 
 class SceneView:
@@ -67,8 +109,7 @@ class SceneView:
         grid = lab.rig_params.grid
         self._n = lab.rig_params.grid.n_nodes
         self._grid = lab.rig.grid
-        self._offsets = {m.side: m.offset_m for m in lab.rig_params.muscles}
-        self._p_max = max(lab.rig_params.max_pressures_pa)
+        self._muscle_params = tuple(lab.rig_params.muscles)
         self._m = len(grid.marker_s_m)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="softarm-viser", daemon=True)
@@ -88,16 +129,24 @@ class SceneView:
         sc.add_grid("/ground", width=0.6, height=0.6, cell_size=0.05)
         sc.add_box("/clamp", color=(60, 60, 70), dimensions=(0.06, 0.04, 0.02),
                    position=(0.0, 0.0, CLAMP_HEIGHT_M + 0.01))
-        straight = to_world(np.column_stack([np.zeros(self._n + 1),
-                                             np.linspace(0, self._grid.length_m, self._n + 1)]))
-        seg = _segments(straight)
+        straight_rod = np.column_stack([np.zeros(self._n + 1),
+                                        np.linspace(0, self._grid.length_m, self._n + 1)])
+        seg = _segments(to_world(straight_rod))
         self.backbone = sc.add_line_segments("/arm/backbone", seg, (230, 230, 230),
                                              thickness=0.012)
         self.ghost = sc.add_line_segments("/arm/target", seg, (80, 200, 120), thickness=0.006,
                                           visible=False)
-        self.muscles = {side: sc.add_line_segments(f"/arm/muscle{1 if side > 0 else 2}", seg,
-                                                   _pressure_colour(0.0), thickness=0.006)
-                        for side in (1, -1)}
+        # One line per muscle, in channel order (the two-muscle arm's /arm/muscle1 and 2).
+        self.muscles = []
+        self._muscle_segments = []
+        for i, m in enumerate(self._muscle_params):
+            k = _segments_along(m.span_end_m - m.span_start_m, self._grid.length_m, self._n)
+            line = muscle_polyline(straight_rod, self._grid.length_m, m.span_start_m,
+                                   m.span_end_m, m.side * m.offset_m, k)
+            self._muscle_segments.append(k)
+            self.muscles.append(sc.add_line_segments(
+                f"/arm/muscle{i + 1}", _segments(to_world(line)), muscle_colour(i, 0.0),
+                thickness=0.006))
         wxyz = np.tile([1.0, 0.0, 0.0, 0.0], (self._m, 1))
         pos = to_world(np.zeros((self._m, 2)))
         self.markers = sc.add_batched_axes("/arm/markers", wxyz, pos, axes_length=0.015,
@@ -195,16 +244,16 @@ class SceneView:
                 rod = np.asarray(points, dtype=float)
                 world = to_world(rod)
                 self.backbone.points = _segments(world)
-                theta = np.arctan2(np.diff(rod[:, 0]), np.diff(rod[:, 1]))
-                normal = np.column_stack([np.cos(theta), -np.sin(theta)])
-                mid = 0.5 * (rod[:-1] + rod[1:])
-                cmd = snap.get("command_kpa") or [0.0, 0.0]
-                for k, side in enumerate((1, -1)):
-                    off = mid + side * self._offsets[side] * normal
-                    self.muscles[side].points = _segments(to_world(off))
-                    self.muscles[side].colors = np.tile(
-                        np.array(_pressure_colour(1e3 * (cmd[k] or 0.0) / self._p_max),
-                                 np.uint8), (len(mid), 2, 1))
+                cmd = snap.get("command_kpa") or []
+                for i, m in enumerate(self._muscle_params):
+                    k = self._muscle_segments[i]
+                    line = muscle_polyline(rod, self._grid.length_m, m.span_start_m,
+                                           m.span_end_m, m.side * m.offset_m, k)
+                    self.muscles[i].points = _segments(to_world(line))
+                    p_kpa = cmd[i] if i < len(cmd) and cmd[i] is not None else 0.0
+                    self.muscles[i].colors = np.tile(
+                        np.array(muscle_colour(i, 1e3 * p_kpa / m.max_pressure_pa), np.uint8),
+                        (k, 2, 1))
             theta_m = snap.get("theta_markers_rad")
             if theta_m and points and None not in theta_m:
                 s = self._grid.marker_s_m

@@ -7,11 +7,13 @@ import { HistoryPanel } from "./history.js";
 import { TrialView } from "./playback.js";
 import { SignalPlot } from "./signalplot.js";
 import { wireEmergencyStop } from "./estop.js";
+import { muscleLabel, rigMuscles, sameMuscles } from "./muscles.js";
 import { Telemetry } from "./telemetry.js";
 import { $, fmtTime, num, showError, throttle } from "./ui.js";
 
 const state = {
   snapshot: null,
+  muscles: rigMuscles(null),
   connection: "offline",
   health: null,
   faultShown: false,
@@ -38,7 +40,7 @@ const history = new HistoryPanel($("#panel-history"), { onView: (id) => trialVie
 state.trialView = trialView;
 
 // The live chosen-signal plot: the last 60 s of snapshots, redrawn at ~5 Hz.
-const liveChosen = new SignalPlot($("#live-chosen"), { chosen: ["‖e‖", "residual"], log: true, xLabel: "t − now [s]" });
+const liveChosen = new SignalPlot($("#live-chosen"), { chosen: ["‖e‖", "residual"], log: true, xLabel: "t − now [s]", muscles: state.muscles });
 const liveRows = [];
 let liveDrawn = 0;
 function pushLive(s) {
@@ -224,10 +226,30 @@ async function loadViser() {
 
 // ---------- start ----------
 
+// The rig's muscles (from /api/health) set the number of traces, sliders and pressure boxes.
+function applyMuscles(muscles) {
+  const changed = !sameMuscles(state.muscles, muscles);
+  state.muscles = muscles;
+  const key = $("#pressure-key");
+  if (changed || !key.children.length) {
+    key.innerHTML = "";
+    for (const m of muscles) key.appendChild(muscleLabel(m));
+    key.dataset.muscles = String(muscles.length);
+  }
+  if (!changed) return;
+  charts.setMuscles(muscles);
+  target.setMuscles(muscles);
+  openLoop.setMuscles(muscles);
+  history.setMuscles(muscles);
+  trialView.setMuscles(muscles);
+  liveChosen.setMuscles(muscles);
+}
+
 async function loadHealth() {
   try {
     state.health = await get("/api/health");
     $("#sb-rig").textContent = state.health.rig || "—";
+    applyMuscles(rigMuscles(state.health));
     return true;
   } catch {
     return false;
@@ -289,6 +311,8 @@ $("#token-save").addEventListener("click", () => {
 const camera = new Camera($("#camera"), $("#cam-overlay"), $("#cam-info"));
 state.camera = camera;
 state.reloadViser = loadViser;
+
+applyMuscles(state.muscles);
 
 (async () => {
   await loadHealth();

@@ -5,20 +5,35 @@
 import { get, getToken, initToken, post, setToken } from "./api.js";
 import { COLORS, fmt, makeChart } from "./charts.js";
 import { wireEmergencyStop } from "./estop.js";
+import { muscleLabel, rigMuscles } from "./muscles.js";
 import { Telemetry } from "./telemetry.js";
 import { $, $$, clearMessages, num, parseField, showError, showOk } from "./ui.js";
 
-const FREE = [
-  ["ej", "E·J — bending stiffness"],
-  ["force_scale_1", "muscle 1 force scale"],
-  ["force_scale_2", "muscle 2 force scale"],
-  ["dead_zone_1", "muscle 1 dead-zone pressure"],
-  ["dead_zone_2", "muscle 2 dead-zone pressure"],
-  ["clamp_angle", "clamp angle"],
-  ["camera_roll", "camera roll"],
-];
-const LABEL = Object.fromEntries(FREE);
-const QUICK = [[0, 0], [10, 0], [0, 10], [20, 10]];
+// The fit's free parameters for these muscles (core.calibration: one force scale and one dead
+// zone per muscle, numbered by channel), in the server's order.
+function freeParameters(muscles) {
+  return [
+    ["ej", "E·J — bending stiffness"],
+    ...muscles.map((m) => [`force_scale_${m.channel}`, `${m.name} force scale`]),
+    ...muscles.map((m) => [`dead_zone_${m.channel}`, `${m.name} dead-zone pressure`]),
+    ["clamp_angle", "clamp angle"],
+    ["camera_roll", "camera roll"],
+  ];
+}
+
+// The quick sweep: vented, each muscle alone at 10 kPa, then the first at 20 with the others at
+// 10 (two muscles: the four pairs it always was); enough for E·J and every force scale.
+function quickSweep(n) {
+  const zero = Array(n).fill(0);
+  const out = [zero];
+  for (let i = 0; i < n; i++) out.push(zero.map((_, j) => (j === i ? 10 : 0)));
+  out.push(zero.map((_, j) => (j === 0 ? 20 : 10)));
+  return out;
+}
+
+// "pairs" on the two-muscle arm, as the page always said; "vectors" of N pressures otherwise.
+const word = () => (state.muscles.length === 2 ? "pair" : "vector");
+const vec = (p) => `(${(p || []).map((v) => num(v, 1)).join(", ")})`;
 const SETTLE_FIELDS = ["settle_timeout_s", "settle_window_s", "settle_tolerance_rad", "average_frames"];
 const FINAL = new Set(["done", "refused", "aborted"]);
 
@@ -30,25 +45,57 @@ const state = {
   calibration: null, // the latest GET /api/calibrations/{id}
   id: null,
   point: 0,
+  muscles: rigMuscles(null),
 };
+let LABEL = Object.fromEntries(freeParameters(state.muscles));
 window.softarm = state;
 
 initToken();
 
 // ---------- form ----------
 
-// core.calibration.default_sweep_pressures, in kPa, capped at the rig's maximum.
-function defaultSweep(maxKpa = 30) {
-  const levels = [1, 2, 5, 10, 20, 30].filter((p) => p <= maxKpa);
-  const out = [[0, 0]];
-  for (const i of [0, 1]) {
-    for (const p of levels) out.push(i === 0 ? [p, 0] : [0, p]);
-    out.push([0, 0]);
+// core.calibration.default_sweep_pressures, in kPa, each muscle capped at its maximum: each
+// muscle alone at 1 … 30 kPa, vented between; then the six pairs on muscles 1 and 2 (the
+// two-muscle sweep), and on more muscles the same six on each neighbouring pair (i, i+1).
+function defaultSweep(muscles = state.muscles) {
+  const n = muscles.length;
+  const max = muscles.map((m) => m.max_pressure_kpa ?? 30);
+  const zero = Array(n).fill(0);
+  const out = [zero];
+  for (let i = 0; i < n; i++) {
+    for (const p of [1, 2, 5, 10, 20, 30]) if (p <= max[i]) out.push(zero.map((_, j) => (j === i ? p : 0)));
+    out.push(zero);
   }
-  for (const [a, b] of [[5, 2], [2, 5], [10, 5], [5, 10], [20, 10], [10, 20]]) {
-    if (a <= maxKpa && b <= maxKpa) out.push([a, b]);
+  for (let i = 0; i + 1 < n; i++) {
+    for (const [a, b] of [[5, 2], [2, 5], [10, 5], [5, 10], [20, 10], [10, 20]]) {
+      if (a <= max[i] && b <= max[i + 1]) out.push(zero.map((_, j) => (j === i ? a : j === i + 1 ? b : 0)));
+    }
   }
   return out;
+}
+
+// The rig's muscles: the table's columns, the free parameters, the default sweep.
+function applyMuscles(muscles) {
+  state.muscles = muscles;
+  const free = freeParameters(muscles);
+  LABEL = Object.fromEntries(free);
+  const head = $("#pairs-head");
+  head.innerHTML = "<span>#</span>";
+  head.style.gridTemplateColumns = pairColumns(muscles.length);
+  for (const m of muscles) head.appendChild(muscleLabel(m));
+  head.appendChild(document.createElement("span"));
+  head.dataset.muscles = String(muscles.length);
+  $("#pairs-title").textContent = `Pressure ${word()}s [kPa]`;
+  $("#preset-quick").textContent = `Quick (${muscles.length + 2} ${word()}s)`;
+  $("#preset-quick").title = `${muscles.length + 2} ${word()}s: enough for E·J and every force scale (frees those and the clamp angle only)`;
+  $("#sb-pressure-label").innerHTML = `${muscles.map((m) => `P<sub>${m.channel}</sub>`).join(" / ")} measured`;
+  buildFreeList(free);
+  setPairs(defaultSweep(muscles));
+}
+
+// As the two-column table always was, one column per muscle.
+function pairColumns(n) {
+  return `26px repeat(${n}, minmax(0, 1fr)) 28px`;
 }
 
 function setPairs(pairs) {
@@ -58,16 +105,24 @@ function setPairs(pairs) {
   renumber();
 }
 
-function addPair([a, b] = [0, 0]) {
+// One row: a pressure per muscle (inputs .p1 … .pN, channel order).
+function addPair(values = []) {
   const li = document.createElement("li");
   li.className = "pair";
-  li.innerHTML = `<span class="pair-n mono"></span>
-    <input type="text" inputmode="decimal" class="p1" aria-label="P1 kPa">
-    <input type="text" inputmode="decimal" class="p2" aria-label="P2 kPa">
-    <button type="button" class="btn small pair-del" title="remove this pair">×</button>
-    <span class="field-msg pair-msg"></span>`;
-  li.querySelector(".p1").value = a;
-  li.querySelector(".p2").value = b;
+  li.style.gridTemplateColumns = pairColumns(state.muscles.length);
+  li.innerHTML = `<span class="pair-n mono"></span>`;
+  for (const m of state.muscles) {
+    const input = document.createElement("input");
+    input.type = "text";
+    input.inputMode = "decimal";
+    input.className = `p${m.channel}`;
+    input.setAttribute("aria-label", `P${m.channel} (${m.name}) kPa`);
+    input.style.borderLeftColor = m.colour;
+    input.value = values[m.index] ?? 0;
+    li.appendChild(input);
+  }
+  li.insertAdjacentHTML("beforeend", `<button type="button" class="btn small pair-del" title="remove this ${word()}">×</button>
+    <span class="field-msg pair-msg"></span>`);
   li.querySelector(".pair-del").addEventListener("click", () => { li.remove(); renumber(); });
   li.addEventListener("input", estimate);
   $("#pairs").appendChild(li);
@@ -79,7 +134,7 @@ function renumber() {
 }
 
 function readPairs() {
-  return $$("#pairs .pair").map((li) => [parseField(li.querySelector(".p1").value), parseField(li.querySelector(".p2").value)]);
+  return $$("#pairs .pair").map((li) => state.muscles.map((m) => parseField(li.querySelector(`.p${m.channel}`).value)));
 }
 
 function settleValue(name) {
@@ -102,13 +157,14 @@ function estimate() {
   const frames = Number(settleValue("average_frames")) || 15;
   const window_ = Number(settleValue("settle_window_s")) || 1;
   const typical = n * (window_ + 1 + frames / 30);
-  $("#cal-estimate").textContent = `${n} pair${n === 1 ? "" : "s"} · about ${Math.ceil(typical)} s if each settles quickly, at most ${Math.ceil(n * (t + frames / 30 + 1))} s`;
-  $("#new-summary").textContent = `${n} pairs`;
+  $("#cal-estimate").textContent = `${n} ${word()}${n === 1 ? "" : "s"} · about ${Math.ceil(typical)} s if each settles quickly, at most ${Math.ceil(n * (t + frames / 30 + 1))} s`;
+  $("#new-summary").textContent = `${n} ${word()}s`;
 }
 
-function buildFreeList() {
+function buildFreeList(free) {
   const box = $("#free-list");
-  for (const [key, label] of FREE) {
+  box.innerHTML = "";
+  for (const [key, label] of free) {
     const l = document.createElement("label");
     l.className = "check";
     l.innerHTML = `<input type="checkbox" value="${key}" checked> <span></span> <code class="muted"></code>`;
@@ -226,18 +282,18 @@ function renderProgress(c) {
   const frac = total ? done / total : 0;
   $("#prog-bar").style.width = `${(status === "done" ? 1 : frac) * 100}%`;
   $("#prog-bar").dataset.status = status;
-  $("#prog-text").textContent = `${done} / ${total} pairs settled`;
+  $("#prog-text").textContent = `${done} / ${total} ${word()}s settled`;
   const pairs = c.pressures_kpa || [];
   let detail = "";
   if (status === "sweeping") {
     const next = pairs[done];
     const m = state.snapshot?.measured_kpa;
-    detail = next ? `settling at pair ${done + 1}: P = (${num(next[0], 1)}, ${num(next[1], 1)}) kPa` : "settling…";
-    if (m) detail += ` · measured (${num(m[0], 1)}, ${num(m[1], 1)}) kPa`;
+    detail = next ? `settling at ${word()} ${done + 1}: P = ${vec(next)} kPa` : "settling…";
+    if (m) detail += ` · measured ${vec(m)} kPa`;
   } else if (status === "fitting") {
     detail = "sweep complete — fitting the model (a few seconds)…";
   } else if (status === "done") {
-    detail = `${total} pairs · started ${c.started_at ? new Date(c.started_at).toLocaleTimeString() : "—"} · ${c.applied ? "applied to the rig" : "not applied yet"}`;
+    detail = `${total} ${word()}s · started ${c.started_at ? new Date(c.started_at).toLocaleTimeString() : "—"} · ${c.applied ? "applied to the rig" : "not applied yet"}`;
   } else {
     detail = `trial ${c.status}`;
   }
@@ -349,7 +405,7 @@ function renderShapes(c) {
   pts.forEach((p, i) => {
     const o = document.createElement("option");
     o.value = i;
-    o.textContent = `pair ${i + 1} of ${pts.length}: P = (${num(p.pressure_kpa[0], 1)}, ${num(p.pressure_kpa[1], 1)}) kPa`;
+    o.textContent = `${word()} ${i + 1} of ${pts.length}: P = ${vec(p.pressure_kpa)} kPa`;
     pick.appendChild(o);
   });
   state.point = Math.min(state.point, pts.length - 1);
@@ -391,7 +447,7 @@ function showPoint(i) {
   const p = pts[state.point];
   $("#pt-pick").value = state.point;
   if (shapeChart) shapeChart.setData(shapeData(p));
-  $("#pt-info").textContent = `at P = (${num(p.pressure_kpa[0], 1)}, ${num(p.pressure_kpa[1], 1)}) kPa — rms fitted − measured ${num(rms(p.model_rad, p.measured_rad) * 1e3, 2)} mrad · rig file − measured ${num(rms(p.nominal_rad, p.measured_rad) * 1e3, 2)} mrad`;
+  $("#pt-info").textContent = `at P = ${vec(p.pressure_kpa)} kPa — rms fitted − measured ${num(rms(p.model_rad, p.measured_rad) * 1e3, 2)} mrad · rig file − measured ${num(rms(p.nominal_rad, p.measured_rad) * 1e3, 2)} mrad`;
 }
 
 function padRange(min, max) {
@@ -437,7 +493,7 @@ function onSnapshot(s) {
   pill.dataset.state = s.state;
   pill.textContent = String(s.state).toUpperCase();
   const m = s.measured_kpa || [];
-  $("#sb-pressure").textContent = `${num(m[0], 1)} / ${num(m[1], 1)} kPa`;
+  $("#sb-pressure").textContent = `${state.muscles.map((_, i) => num(m[i], 1)).join(" / ")} kPa`;
   const tr = s.trial;
   $("#sb-trial").textContent = tr ? `#${tr.id} ${tr.name || ""} · ${num(tr.elapsed_s, 1)} s` : "none";
   const latched = s.state === "fault" || s.state === "estop";
@@ -489,13 +545,13 @@ $("#token-save").addEventListener("click", () => {
 
 $("#cal-form").addEventListener("submit", start);
 $("#cal-form").addEventListener("input", (e) => { if (e.target.name) estimate(); });
-$("#preset-default").addEventListener("click", () => setPairs(defaultSweep(state.health?.max_pressure_kpa)));
-// Four shapes cannot identify all seven parameters (the server refuses them as
-// unidentifiable): the quick preset frees only what it can fit.
-const QUICK_FREE = new Set(["ej", "force_scale_1", "force_scale_2", "clamp_angle"]);
+$("#preset-default").addEventListener("click", () => setPairs(defaultSweep()));
+// N + 2 shapes cannot identify every parameter (the server refuses them as unidentifiable):
+// the quick preset frees only what it can fit.
+const quickFree = (key) => key === "ej" || key === "clamp_angle" || key.startsWith("force_scale_");
 $("#preset-quick").addEventListener("click", () => {
-  setPairs(QUICK);
-  $$("#free-list input").forEach((c) => { c.checked = QUICK_FREE.has(c.value); });
+  setPairs(quickSweep(state.muscles.length));
+  $$("#free-list input").forEach((c) => { c.checked = quickFree(c.value); });
 });
 
 // The calibrations on record, newest first, to open one.
@@ -517,14 +573,13 @@ loadCalibrationList();
 $("#pair-add").addEventListener("click", () => { addPair(); renumber(); });
 $("#open-btn").addEventListener("click", () => { const id = Number($("#open-id").value); if (id > 0) open(id); });
 
-buildFreeList();
-setPairs(defaultSweep());
+applyMuscles(state.muscles);
 
 (async () => {
   try {
     state.health = await get("/api/health");
     $("#sb-rig").textContent = state.health.rig_name || state.health.rig || "—";
-    setPairs(defaultSweep(state.health.max_pressure_kpa));
+    applyMuscles(rigMuscles(state.health));
   } catch { /* the socket's status tells */ }
   const fromHash = Number(location.hash.slice(1));
   if (fromHash > 0) open(fromHash);

@@ -2,11 +2,13 @@
 
 /* global uPlot */
 
+import { MUSCLE_COLOURS, rigMuscles } from "./muscles.js";
+
 export const COLORS = {
   error: "#1f5fbf",
   stop: "#c62828",
-  m1: "#1f77b4",
-  m2: "#d9711c",
+  m1: MUSCLE_COLOURS[0],
+  m2: MUSCLE_COLOURS[1],
   estimate: "#1f5fbf",
   target: "#d9711c",
   residual: "#6a3d9a",
@@ -35,7 +37,11 @@ function axis(label, extra = {}) {
 export function makeChart(el, opts, data) {
   const size = () => ({ width: Math.max(200, el.clientWidth), height: Math.max(120, el.clientHeight || 170) });
   const chart = new uPlot({ ...size(), ...opts }, data, el);
-  new ResizeObserver(() => chart.setSize(size())).observe(el);
+  const resize = new ResizeObserver(() => chart.setSize(size()));
+  resize.observe(el);
+  // A chart rebuilt (other muscles, other signals) must not be resized after it is gone.
+  const destroy = chart.destroy.bind(chart);
+  chart.destroy = () => { resize.disconnect(); destroy(); };
   return chart;
 }
 
@@ -74,9 +80,9 @@ const cursor = { drag: { x: false, y: false }, points: { size: 5 } };
 const legend = { live: false };
 
 export class LiveCharts {
-  constructor(els) {
+  constructor(els, muscles = rigMuscles(null)) {
+    this.els = els;
     this.errorWin = new Window(1);
-    this.pressureWin = new Window(4);
     this.residualWin = new Window(1);
     this.latestTheta = { estimate: new Array(10).fill(null), target: new Array(10).fill(null) };
     this.dirty = false;
@@ -102,19 +108,7 @@ export class LiveCharts {
       hooks: { draw: [(u) => this.drawStopLine(u)] },
     }, this.errorWin.data());
 
-    this.pressure = makeChart(els.pressure, {
-      scales: { x: xScale, y: { range: (u, min, max) => [0, Math.max(5, (max || 0) * 1.1)] } },
-      axes: [xAxis, axis("kPa")],
-      cursor,
-      legend,
-      series: [
-        { label: "t" },
-        { label: "P1 meas", stroke: COLORS.m1, width: 1.75, value: fmt(2) },
-        { label: "P1 cmd", stroke: COLORS.m1, width: 1, dash: [5, 4], value: fmt(2) },
-        { label: "P2 meas", stroke: COLORS.m2, width: 1.75, value: fmt(2) },
-        { label: "P2 cmd", stroke: COLORS.m2, width: 1, dash: [5, 4], value: fmt(2) },
-      ],
-    }, this.pressureWin.data());
+    this.setMuscles(muscles);
 
     this.theta = makeChart(els.theta, {
       scales: {
@@ -149,6 +143,29 @@ export class LiveCharts {
       requestAnimationFrame(tick);
     };
     requestAnimationFrame(tick);
+  }
+
+  // One measured (solid) and one commanded (dashed) trace per muscle, in its colour; rebuilt
+  // when the rig's muscles are known (the two-muscle arm until /api/health answers).
+  setMuscles(muscles) {
+    this.muscles = muscles;
+    this.pressureWin = new Window(2 * muscles.length);
+    if (this.pressure) { this.pressure.destroy(); this.pressure = null; }
+    this.els.pressure.innerHTML = "";
+    this.els.pressure.dataset.muscles = muscles.map((m) => m.name).join(",");
+    const series = [{ label: "t" }];
+    for (const m of muscles) {
+      series.push({ label: `P${m.channel} meas`, stroke: m.colour, width: 1.75, value: fmt(2) });
+      series.push({ label: `P${m.channel} cmd`, stroke: m.colour, width: 1, dash: [5, 4], value: fmt(2) });
+    }
+    this.pressure = makeChart(this.els.pressure, {
+      scales: { x: xScale, y: { range: (u, min, max) => [0, Math.max(5, (max || 0) * 1.1)] } },
+      axes: [xAxis, axis("kPa")],
+      cursor,
+      legend,
+      series,
+    }, this.pressureWin.data());
+    this.dirty = true;
   }
 
   // The stopping criterion across the whole window, labelled, in the chart's own pixels.
@@ -186,9 +203,9 @@ export class LiveCharts {
     const t = s.t;
     this.stopError = s.stop_error ?? this.stopError;
     this.errorWin.push(t, [s.error_norm]);
-    const c = s.command_kpa || [null, null];
-    const m = s.measured_kpa || [null, null];
-    this.pressureWin.push(t, [m[0], c[0], m[1], c[1]]);
+    const c = s.command_kpa || [];
+    const m = s.measured_kpa || [];
+    this.pressureWin.push(t, this.muscles.flatMap((_, i) => [m[i], c[i]]));
     this.residualWin.push(t, [s.residual]);
     this.latestTheta = {
       estimate: padTen(s.theta_markers_rad),

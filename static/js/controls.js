@@ -1,6 +1,7 @@
 // Target, controller, trial and open-loop panels.
 
 import { get, post, put } from "./api.js";
+import { muscleLabel, rigMuscles, sameMuscles } from "./muscles.js";
 import { $, $$, clearMessages, debounce, num, parseField, showError, showOk, throttle } from "./ui.js";
 
 // ---------- target ----------
@@ -23,13 +24,48 @@ export class TargetPanel {
 
     $$(".tab", root).forEach((b) => b.addEventListener("click", () => this.selectTab(b.dataset.tab)));
     const refresh = debounce(() => this.refreshPreview(), 150);
-    ["#tp-p1", "#tp-p2"].forEach((s) => $(s, root).addEventListener("input", refresh));
+    $("#tp-inputs", root).addEventListener("input", refresh);
+    this.setMuscles(rigMuscles(null));
     $("#target-set", root).addEventListener("click", () => this.apply());
     $("#target-save", root).addEventListener("click", () => this.save());
     $("#target-pick", root).addEventListener("change", (e) => this.pick(e.target.value));
     $("#markers-from-current", root).addEventListener("click", () => this.fillMarkers(this.getSnapshot()?.theta_markers_rad));
     $("#markers-from-target", root).addEventListener("click", () => this.fillMarkers(this.getSnapshot()?.target_markers_rad));
     this.named = [];
+  }
+
+  // One pressure box per muscle (#tp-p1 … #tp-pN, channel order); the first starts at 20 kPa,
+  // the rest at 0, as the two-muscle panel did. Values typed so far are kept where the muscle is.
+  setMuscles(muscles) {
+    if (sameMuscles(this.muscles, muscles)) return;
+    const old = this.pressureInputs ? this.pressureInputs.map((el) => el.value) : [];
+    this.muscles = muscles;
+    this.shapeQuery = null;
+    const box = $("#tp-inputs", this.root);
+    box.innerHTML = "";
+    this.pressureInputs = muscles.map((m, i) => {
+      const label = document.createElement("label");
+      label.className = "pressure-input";
+      const input = document.createElement("input");
+      input.id = `tp-p${m.channel}`;
+      input.type = "number";
+      input.min = "0";
+      input.max = String(m.max_pressure_kpa ?? 30);
+      input.step = "0.5";
+      input.value = old[i] ?? (i === 0 ? "20" : "0");
+      input.title = `${m.name} [kPa], 0 to ${input.max}`;
+      input.style.borderColor = m.colour;
+      label.append(muscleLabel(m), " ", input, " kPa");
+      box.appendChild(label);
+      return input;
+    });
+    box.dataset.muscles = String(muscles.length);
+    // The first build happens before the server is asked anything; app.js asks for the preview.
+    if (old.length) this.refreshPreview();
+  }
+
+  pressures() {
+    return this.pressureInputs.map((el) => parseField(el.value));
   }
 
   selectTab(tab) {
@@ -88,7 +124,7 @@ export class TargetPanel {
 
   // The target as the API's one-of form, from whichever tab is showing.
   form() {
-    if (this.tab === "pressure") return { from_pressure_kpa: [parseField($("#tp-p1", this.root).value), parseField($("#tp-p2", this.root).value)] };
+    if (this.tab === "pressure") return { from_pressure_kpa: this.pressures() };
     if (this.tab === "markers") return { theta_markers_rad: $$("[data-marker]", this.root).map((el) => parseField(el.value)) };
     return { capture: true };
   }
@@ -169,13 +205,16 @@ export class TargetPanel {
     this.selectTab("markers");
   }
 
+  // The model's static shape at the typed pressures. Two muscles: ?p1_kpa=&p2_kpa= (as
+  // before); more: the form the server's own OpenAPI schema gives /api/shape (shapeQuery).
   async refreshPreview() {
-    const p1 = Number($("#tp-p1", this.root).value);
-    const p2 = Number($("#tp-p2", this.root).value);
+    if (!this.pressureInputs) return;
+    const ps = this.pressureInputs.map((el) => Number(el.value));
     const tip = $("#preview-tip", this.root);
-    if (!Number.isFinite(p1) || !Number.isFinite(p2)) return;
+    if (!ps.every(Number.isFinite)) return;
     try {
-      const shape = await get(`/api/shape?p1_kpa=${p1}&p2_kpa=${p2}`);
+      const query = await this.shapeQueryFor(ps);
+      const shape = await get(`/api/shape?${query}`);
       this.previewPoints = shape.points_m;
       const t = shape.tip_m || (shape.points_m && shape.points_m[shape.points_m.length - 1]);
       tip.textContent = t ? `tip y ${num(t[0] * 100, 1)} cm, z ${num(t[1] * 100, 1)} cm` : "";
@@ -188,6 +227,10 @@ export class TargetPanel {
     this.drawPreview();
   }
 
+  async shapeQueryFor(ps) {
+    if (!this.shapeQuery) this.shapeQuery = await shapeQueryStyle(ps.length);
+    return this.shapeQuery(ps);
+  }
   // Rod frame: y to the right, z down, clamp at the top centre.
   drawPreview() {
     const c = this.canvas;
@@ -235,6 +278,36 @@ export class TargetPanel {
       : this.tab === "capture" ? snap && snap.points_m : this.previewPoints;
     line(target, "#d9711c", 2, [6, 4]);
   }
+}
+
+// How GET /api/shape takes n pressures, read once from /openapi.json: one query parameter
+// holding a list (repeated: ?pressure_kpa=1&pressure_kpa=2), or p1_kpa … pn_kpa.
+async function shapeQueryStyle(n) {
+  const numbered = (ps) => ps.map((p, i) => `p${i + 1}_kpa=${encodeURIComponent(p)}`).join("&");
+  let params = [];
+  try {
+    const spec = await get("/openapi.json");
+    params = spec?.paths?.["/api/shape"]?.get?.parameters || [];
+  } catch {
+    return numbered;
+  }
+  const isList = (p) => {
+    const s = p.schema || {};
+    return s.type === "array" || (Array.isArray(s.anyOf) && s.anyOf.some((x) => x.type === "array"));
+  };
+  const list = params.find((p) => p.in === "query" && isList(p));
+  if (list) {
+    return (ps) => ps.map((p) => `${encodeURIComponent(list.name)}=${encodeURIComponent(p)}`).join("&");
+  }
+  // A comma-separated vector in one string parameter ("pressures_kpa=0,15,15,0").
+  const names = params.filter((p) => p.in === "query").map((p) => p.name);
+  if (n !== 2 || !names.includes("p1_kpa")) {
+    const one = names.find((x) => /pressure/.test(x));
+    if (one) return (ps) => `${encodeURIComponent(one)}=${ps.map(encodeURIComponent).join(",")}`;
+  }
+  if (Array.from({ length: n }, (_, i) => `p${i + 1}_kpa`).every((x) => names.includes(x))) return numbered;
+  // Better no preview than one that silently dropped some of the pressures.
+  return () => { throw new Error(`the server's shape preview does not take ${n} pressures`); };
 }
 
 // ---------- controller ----------
@@ -329,7 +402,7 @@ export class TrialPanel {
     $("#trial-stop", root).addEventListener("click", () => this.stop());
     const describe = () => { $("#trial-target", root).textContent = this.target.describe(); };
     document.addEventListener("target-form-changed", describe);
-    ["#tp-p1", "#tp-p2"].forEach((s) => $(s).addEventListener("input", describe));
+    $("#tp-inputs").addEventListener("input", describe);
     describe();
   }
 
@@ -400,23 +473,59 @@ export class TrialPanel {
 export class OpenLoopPanel {
   constructor(root) {
     this.root = root;
-    this.sliders = [$("#ol-p1", root), $("#ol-p2", root)];
-    this.outs = [$("#ol-p1-out", root), $("#ol-p2-out", root)];
     this.touchedAt = 0;
     this.enabled = true;
-    const send = throttle(() => this.send(), 120);
-    this.sliders.forEach((s, i) => {
-      s.addEventListener("input", () => {
-        this.touchedAt = performance.now();
-        this.outs[i].textContent = Number(s.value).toFixed(1);
-        send();
-      });
-    });
+    this.sliders = [];
+    this.outs = [];
+    this.sendSoon = throttle(() => this.send(), 120);
     $("#ol-vent", root).addEventListener("click", () => {
       this.sliders.forEach((s, i) => { s.value = 0; this.outs[i].textContent = "0.0"; });
       this.touchedAt = performance.now();
       this.send();
     });
+    this.setMuscles(rigMuscles(null));
+  }
+
+  // One slider per muscle (#ol-p1 … #ol-pN), 0 to its maximum, in its colour.
+  setMuscles(muscles) {
+    if (sameMuscles(this.muscles, muscles)) return;
+    this.muscles = muscles;
+    const box = $("#ol-sliders", this.root);
+    box.innerHTML = "";
+    this.sliders = [];
+    this.outs = [];
+    for (const m of muscles) {
+      const label = document.createElement("label");
+      label.className = "slider";
+      const input = document.createElement("input");
+      input.id = `ol-p${m.channel}`;
+      input.type = "range";
+      input.min = "0";
+      input.max = String(m.max_pressure_kpa ?? 30);
+      input.step = "0.1";
+      input.value = "0";
+      input.style.accentColor = m.colour;
+      input.title = `${m.name}: 0 to ${input.max} kPa`;
+      const out = document.createElement("output");
+      out.id = `ol-p${m.channel}-out`;
+      out.className = "mono";
+      out.textContent = "0.0";
+      const unit = document.createElement("span");
+      unit.textContent = "kPa";
+      label.append(muscleLabel(m), input, out, unit);
+      const i = this.sliders.length;
+      input.addEventListener("input", () => {
+        this.touchedAt = performance.now();
+        out.textContent = Number(input.value).toFixed(1);
+        this.sendSoon();
+      });
+      this.sliders.push(input);
+      this.outs[i] = out;
+      box.appendChild(label);
+    }
+    box.dataset.muscles = String(muscles.length);
+    $("#ol-vent", this.root).textContent = `Vent (${muscles.map(() => "0").join(", ")})`;
+    if (this.lastSnap) this.update(this.lastSnap);
   }
 
   async send() {
@@ -430,11 +539,8 @@ export class OpenLoopPanel {
     }
   }
 
-  setMax(kpa) {
-    this.sliders.forEach((s) => { s.max = String(kpa); });
-  }
-
   update(snap) {
+    this.lastSnap = snap;
     const busy = snap.state === "running" || (snap.trial && snap.trial.status === "running");
     const latched = snap.state === "fault" || snap.state === "estop";
     const enabled = !busy && !latched;
@@ -444,8 +550,10 @@ export class OpenLoopPanel {
     // Follow the commanded pressures unless the operator is dragging (or just let go).
     if (performance.now() - this.touchedAt > 1500 && Array.isArray(snap.command_kpa)) {
       this.sliders.forEach((s, i) => {
-        s.value = snap.command_kpa[i];
-        this.outs[i].textContent = num(snap.command_kpa[i], 1);
+        const v = snap.command_kpa[i];
+        if (v === undefined || v === null) return;
+        s.value = v;
+        this.outs[i].textContent = num(v, 1);
       });
     }
   }

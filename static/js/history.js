@@ -2,6 +2,7 @@
 
 import { download, get } from "./api.js";
 import { COLORS, fmt, makeChart } from "./charts.js";
+import { MUSCLE_DASHES, musclesFor, rigMuscles } from "./muscles.js";
 import { $, fmtTime, num, showError } from "./ui.js";
 
 const PAGE = 10;
@@ -10,7 +11,9 @@ const PALETTE = ["#1f77b4", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf
 // Sample keys as the server writes them, with the obvious alternatives.
 const sT = (s) => s.t ?? s.t_s ?? s.time_s ?? s.elapsed_s;
 const sErr = (s) => s.error_norm ?? s.error;
-const sPair = (s, k) => s[k] ?? s[k.replace("_kpa", "")] ?? [null, null];
+const sVec = (s, k) => s[k] ?? s[k.replace("_kpa", "")] ?? [];
+// How many pressures the samples carry (the rig they were recorded on).
+const nPressures = (samples) => samples.reduce((n, s) => Math.max(n, sVec(s, "command_kpa").length, sVec(s, "measured_kpa").length), 0);
 
 // One key per distinct target: trials toward different shapes are not averaged together.
 export function targetKey(trial) {
@@ -35,6 +38,7 @@ export class HistoryPanel {
     this.detail = null;
     this.detailP = null;
     this.openId = null;
+    this.muscles = rigMuscles(null);
 
     $("#hist-filters", root).addEventListener("submit", (e) => { e.preventDefault(); this.offset = 0; this.load(); });
     for (const sel of ["#hf-status", "#hf-kind", "#hf-group"]) {
@@ -50,6 +54,11 @@ export class HistoryPanel {
       for (const r of this.rows) { if (e.target.checked) this.selected.add(r.id); else this.selected.delete(r.id); }
       this.render();
     });
+  }
+
+  // The live rig's muscles: names and colours for trials recorded with as many pressures.
+  setMuscles(muscles) {
+    this.muscles = muscles;
   }
 
   query() {
@@ -264,15 +273,23 @@ export class HistoryPanel {
       series: [{ label: "t" }, { label: "‖e‖", stroke: COLORS.error, width: 1.75, value: fmt(3) },
         { label: "stop", stroke: COLORS.stop, dash: [6, 4], width: 1.25, points: { show: false }, value: fmt(3) }],
     }, [t, samples.map(sErr), t.map(() => stop)]);
-    const cmd = samples.map((s) => sPair(s, "command_kpa"));
-    const meas = samples.map((s) => sPair(s, "measured_kpa"));
+    const cmd = samples.map((s) => sVec(s, "command_kpa"));
+    const meas = samples.map((s) => sVec(s, "measured_kpa"));
+    const muscles = musclesFor(nPressures(samples) || this.muscles.length, null, this.muscles);
+    const series = [{ label: "t" }];
+    const data = [t];
+    for (const m of muscles) {
+      series.push({ label: `P${m.channel} meas`, stroke: m.colour, width: 1.5, value: fmt(2) });
+      data.push(meas.map((p) => p[m.index] ?? null));
+      series.push({ label: `P${m.channel} cmd`, stroke: m.colour, dash: [5, 4], value: fmt(2) });
+      data.push(cmd.map((p) => p[m.index] ?? null));
+    }
     this.setDetailP({
       scales: { x: { time: false }, y: { range: (u, min, max) => [0, Math.max(5, (max || 0) * 1.05)] } },
       axes: axes("t [s]", "kPa"),
-      series: [{ label: "t" },
-        { label: "P1 meas", stroke: COLORS.m1, width: 1.5, value: fmt(2) }, { label: "P1 cmd", stroke: COLORS.m1, dash: [5, 4], value: fmt(2) },
-        { label: "P2 meas", stroke: COLORS.m2, width: 1.5, value: fmt(2) }, { label: "P2 cmd", stroke: COLORS.m2, dash: [5, 4], value: fmt(2) }],
-    }, [t, meas.map((p) => p[0]), cmd.map((p) => p[0]), meas.map((p) => p[1]), cmd.map((p) => p[1])]);
+      series,
+    }, data);
+    $("#chart-detail-p", this.root).dataset.muscles = muscles.map((m) => m.name).join(",");
   }
 
   // Fig. 6 of the paper: trials grouped by target (different targets are never averaged
@@ -293,8 +310,9 @@ export class HistoryPanel {
     }
     const curves = all.map((s, i) => {
       const t0 = s.length ? sT(s[0]) : 0;
+      const n = nPressures(s);
       return { id: ids[i], key: targetKey(trials[i]), t: s.map((x) => sT(x) - t0), e: s.map(sErr),
-        p1: s.map((x) => sPair(x, "measured_kpa")[0]), p2: s.map((x) => sPair(x, "measured_kpa")[1]) };
+        p: Array.from({ length: n }, (_, k) => s.map((x) => sVec(x, "measured_kpa")[k] ?? null)) };
     }).filter((c) => c.t.length > 1);
     if (!curves.length) return;
     const groups = new Map();
@@ -331,9 +349,11 @@ export class HistoryPanel {
       series.push({ label: `−1σ ${key}`, stroke: `${colour}55`, width: 0.5, points: plain, value: fmt(3) }); data.push(st.lo);
       bands.push({ series: [data.length - 2, data.length - 1], fill: `${colour}26` });
       series.push({ label: `mean ${key} (n=${cs.length})`, stroke: colour, width: 2.5, points: plain, value: fmt(3) }); data.push(st.mean);
-      for (const [name, k, dash] of [["P1", "p1", undefined], ["P2", "p2", [5, 4]]]) {
-        pSeries.push({ label: `${name} ${key}`, stroke: colour, width: 1.5, dash, points: plain, value: fmt(2) });
-        pData.push(stats(cs.map((c) => grid.map((x) => interp(c.t, c[k], x)))).mean);
+      // Colour is the group here, so each muscle is told by its dash (P1 solid, P2 dashed, …).
+      const n = Math.max(...cs.map((c) => c.p.length));
+      for (let k = 0; k < n; k++) {
+        pSeries.push({ label: `P${k + 1} ${key}`, stroke: colour, width: 1.5, dash: MUSCLE_DASHES[k % MUSCLE_DASHES.length], points: plain, value: fmt(2) });
+        pData.push(stats(cs.filter((c) => c.p[k]).map((c) => grid.map((x) => interp(c.t, c.p[k], x)))).mean);
       }
     });
     series.push({ label: "stop", stroke: COLORS.stop, dash: [6, 4], width: 1.25, points: plain, value: fmt(3) });

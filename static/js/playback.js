@@ -3,6 +3,7 @@
 // ghost at that instant, PUT /api/viz/playback) and a cursor on every plot, together.
 
 import { del, download, get, getToken, patch, put } from "./api.js";
+import { musclesFor, rigMuscles } from "./muscles.js";
 import { SignalPlot } from "./signalplot.js";
 import { $, num, showError } from "./ui.js";
 
@@ -16,6 +17,8 @@ function lastAtOrBefore(ts, t) {
   while (lo < hi) { const mid = (lo + hi + 1) >> 1; if (ts[mid] <= t + 1e-9) lo = mid; else hi = mid - 1; }
   return lo;
 }
+
+const pressureSignals = (muscles) => muscles.flatMap((m) => [`P${m.channel} cmd`, `P${m.channel} meas`]);
 
 export class TrialView {
   constructor(root, { onClose, onSaved } = {}) {
@@ -32,11 +35,13 @@ export class TrialView {
     this.playing = false;
     this.viz = { busy: false, want: null, last: 0, shown: null };
     this.frameLoad = { busy: false, want: null };
+    this.muscles = rigMuscles(null);
     this.plots = [
       new SignalPlot($("#tv-plot-error", root), { chosen: ["‖e‖"], log: true }),
-      new SignalPlot($("#tv-plot-pressure", root), { chosen: ["P1 cmd", "P1 meas", "P2 cmd", "P2 meas"] }),
+      new SignalPlot($("#tv-plot-pressure", root), { chosen: pressureSignals(this.muscles) }),
       new SignalPlot($("#tv-plot-theta", root), { chosen: ["θ10", "θ10 target", "θ5", "θ5 target"] }),
     ];
+    this.shownMuscles = this.muscles;
     this.img = $("#tv-frame", root);
     this.img.addEventListener("load", () => {
       this.img.dataset.n = this.frameLoad.loading;
@@ -61,6 +66,20 @@ export class TrialView {
       if (e.target.tagName === "INPUT" && e.target.type !== "range") return;
       if (e.key === " ") { e.preventDefault(); this.playing ? this.pause() : this.play(); }
     });
+  }
+
+  // The live rig's muscles: names for trials recorded with as many pressures.
+  setMuscles(muscles) {
+    this.muscles = muscles;
+    if (!this.trial) this.showMuscles(muscles);
+  }
+
+  // The pressure signals of these muscles in every plot; the pressure plot shows all of them.
+  showMuscles(muscles) {
+    const names = (ms) => ms.map((m) => m.name).join(",");
+    if (names(muscles) === names(this.shownMuscles)) return;
+    this.shownMuscles = muscles;
+    this.plots.forEach((p, i) => p.setMuscles(muscles, i === 1 ? pressureSignals(muscles) : undefined));
   }
 
   async download(path, ext) {
@@ -107,6 +126,9 @@ export class TrialView {
     this.frames = frames.frames || [];
     this.frameTs = this.frames.map((f) => f.t_s);
     this.sampleTs = this.samples.map((s) => s.t_s);
+    const n = this.samples.reduce((k, s) => Math.max(k, (s.command_kpa || []).length), 0);
+    this.showMuscles(musclesFor(n || this.muscles.length, null, this.muscles));
+    this.root.dataset.muscles = String(this.shownMuscles.length);
     this.duration = Math.max(frames.duration_s || 0, this.sampleTs[this.sampleTs.length - 1] || 0);
     this.root.hidden = false;
     this.root.dataset.trial = String(id);
@@ -140,7 +162,7 @@ export class TrialView {
     const i = lastAtOrBefore(this.sampleTs, this.t);
     const s = i >= 0 ? this.samples[i] : null;
     $("#tv-time", this.root).textContent = `${num(this.t, 2)} / ${num(this.duration, 2)} s` +
-      (s ? ` · k ${s.k} · ‖e‖ ${num(s.error_norm, 3)} · P ${num(s.command_kpa?.[0], 1)} / ${num(s.command_kpa?.[1], 1)} kPa` : "");
+      (s ? ` · k ${s.k} · ‖e‖ ${num(s.error_norm, 3)} · P ${(s.command_kpa || []).map((p) => num(p, 1)).join(" / ")} kPa` : "");
     this.root.dataset.t = String(this.t);
     for (const p of this.plots) p.setCursor(this.t);
     if (this.frames.length) {

@@ -3,21 +3,24 @@
 // cursor marks the timeline's instant (trial view). Used by the live view and the trial view.
 
 import { COLORS, fmt, makeChart } from "./charts.js";
+import { rigMuscles } from "./muscles.js";
 
 const PALETTE = ["#1f5fbf", "#d9711c", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f", "#d62728"];
 
-// Signals by name: how to read each from a sample (the API's JSON) or a live snapshot.
-export function signalCatalogue(nMarkers = 10) {
-  const pair = (k, i) => (s) => (s[k] ? s[k][i] : null);
+// Signals by name: how to read each from a sample (the API's JSON) or a live snapshot. A
+// muscle's pressures are "P<channel> cmd" / "P<channel> meas", drawn in the muscle's colour.
+export function signalCatalogue(nMarkers = 10, muscles = rigMuscles(null)) {
+  const pick = (k, i) => (s) => (s[k] ? s[k][i] : null);
   const cat = [
     { name: "‖e‖", unit: "rad", get: (s) => s.error_norm, positive: true },
     { name: "residual", unit: "", get: (s) => s.residual, positive: true },
-    { name: "P1 cmd", unit: "kPa", get: pair("command_kpa", 0) },
-    { name: "P1 meas", unit: "kPa", get: pair("measured_kpa", 0) },
-    { name: "P2 cmd", unit: "kPa", get: pair("command_kpa", 1) },
-    { name: "P2 meas", unit: "kPa", get: pair("measured_kpa", 1) },
-    { name: "markers found", unit: "", get: (s) => s.markers_found },
   ];
+  for (const m of muscles) {
+    const i = m.index ?? m.channel - 1;
+    cat.push({ name: `P${m.channel} cmd`, unit: "kPa", get: pick("command_kpa", i), colour: m.colour, dash: [5, 4], muscle: m.name });
+    cat.push({ name: `P${m.channel} meas`, unit: "kPa", get: pick("measured_kpa", i), colour: m.colour, muscle: m.name });
+  }
+  cat.push({ name: "markers found", unit: "", get: (s) => s.markers_found });
   for (let i = 0; i < nMarkers; i++) {
     cat.push({ name: `θ${i + 1}`, unit: "rad", get: (s) => (s.theta_markers_rad ? s.theta_markers_rad[i] : null) });
     cat.push({ name: `θ${i + 1} target`, unit: "rad", get: (s) => (s.target_markers_rad ? s.target_markers_rad[i] : null), dash: [5, 4] });
@@ -25,11 +28,22 @@ export function signalCatalogue(nMarkers = 10) {
   return cat;
 }
 
+function rgb(hex) {
+  const v = parseInt(hex.slice(1), 16);
+  return [(v >> 16) & 255, (v >> 8) & 255, v & 255];
+}
+
+// Two colours an operator would mistake for each other on a plot.
+function near(a, b) {
+  const [x, y] = [rgb(a), rgb(b)];
+  return Math.hypot(x[0] - y[0], x[1] - y[1], x[2] - y[2]) < 80;
+}
+
 export class SignalPlot {
   // el: a container; opts: { chosen: [names], log: bool, xLabel, cursor: bool }
   constructor(el, opts = {}) {
     this.el = el;
-    this.catalogue = opts.catalogue || signalCatalogue();
+    this.catalogue = opts.catalogue || signalCatalogue(10, opts.muscles);
     this.chosen = new Set(opts.chosen || ["‖e‖"]);
     this.log = !!opts.log;
     this.xLabel = opts.xLabel || "t [s]";
@@ -47,11 +61,24 @@ export class SignalPlot {
       </div>
       <div class="chart sp-chart"></div>`;
     this.chartEl = el.querySelector(".sp-chart");
-    const list = el.querySelector(".sp-list");
+    this.buildList();
+    const logBox = el.querySelector(".sp-log input");
+    logBox.checked = this.log;
+    logBox.addEventListener("change", () => { this.log = logBox.checked; this.rebuild(); });
+    this.chartEl.addEventListener("wheel", (e) => this.wheel(e), { passive: false });
+    this.chartEl.addEventListener("dblclick", () => { this.zoomed = false; this.rebuild(); });
+  }
+
+  buildList() {
+    const list = this.el.querySelector(".sp-list");
+    list.innerHTML = "";
     for (const sig of this.catalogue) {
       const lab = document.createElement("label");
-      lab.innerHTML = `<input type="checkbox" value="${sig.name}"> ${sig.name}${sig.unit ? ` [${sig.unit}]` : ""}`;
+      lab.innerHTML = `<input type="checkbox"> <span></span>`;
       const box = lab.querySelector("input");
+      box.value = sig.name;
+      lab.querySelector("span").textContent = `${sig.name}${sig.unit ? ` [${sig.unit}]` : ""}${sig.muscle ? ` · ${sig.muscle}` : ""}`;
+      if (sig.colour) lab.style.color = sig.colour;
       box.checked = this.chosen.has(sig.name);
       box.addEventListener("change", () => {
         if (box.checked) this.chosen.add(sig.name); else this.chosen.delete(sig.name);
@@ -59,11 +86,19 @@ export class SignalPlot {
       });
       list.appendChild(lab);
     }
-    const logBox = el.querySelector(".sp-log input");
-    logBox.checked = this.log;
-    logBox.addEventListener("change", () => { this.log = logBox.checked; this.rebuild(); });
-    this.chartEl.addEventListener("wheel", (e) => this.wheel(e), { passive: false });
-    this.chartEl.addEventListener("dblclick", () => { this.zoomed = false; this.rebuild(); });
+  }
+
+  // Another rig (or a trial recorded on one): its muscles' pressure signals. `chosen`, when
+  // given, replaces the choice; else the choice keeps what still exists.
+  setMuscles(muscles, chosen) {
+    const names = (this.catalogue || []).map((s) => s.name).join("|");
+    this.catalogue = signalCatalogue(10, muscles);
+    if (chosen) this.chosen = new Set(chosen);
+    const known = new Set(this.catalogue.map((s) => s.name));
+    this.chosen = new Set([...this.chosen].filter((n) => known.has(n)));
+    const same = this.catalogue.map((s) => s.name).join("|") === names;
+    this.buildList();
+    if (!same || chosen) { this.cols = new Map(); this.t = []; this.rebuild(); }
   }
 
   setChosen(names) {
@@ -110,7 +145,7 @@ export class SignalPlot {
       scales: { x: { time: false }, y },
       axes: [axis(this.xLabel), axis(units.join(", ") || "value")],
       cursor: { drag: { x: true, y: false, setScale: true }, points: { size: 5 } },
-      series: [{ label: "t" }, ...sel.map((s, i) => ({ label: s.name, stroke: PALETTE[i % PALETTE.length], width: 1.5, dash: s.dash, points: { show: false }, value: fmt(3) }))],
+      series: [{ label: "t" }, ...this.strokes(sel).map(([s, stroke]) => ({ label: s.name, stroke, width: 1.5, dash: s.dash, points: { show: false }, value: fmt(3) }))],
       hooks: {
         draw: [(u) => this.drawCursor(u)],
         setSelect: [() => { this.zoomed = true; }],
@@ -118,6 +153,15 @@ export class SignalPlot {
     }, this.data());
     this.el.dataset.signals = sel.map((s) => s.name).join(",");
     this.el.dataset.scale = this.log ? "log" : "linear";
+  }
+
+  // A muscle's pressure in its own colour; every other signal the next palette colour not
+  // already taken by a muscle shown in this plot.
+  strokes(sel) {
+    const taken = sel.map((s) => s.colour).filter(Boolean);
+    const free = PALETTE.filter((c) => !taken.some((t) => near(c, t)));
+    let k = 0;
+    return sel.map((s) => [s, s.colour || free[k++ % free.length] || PALETTE[0]]);
   }
 
   setCursor(t) {
