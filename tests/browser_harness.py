@@ -1,5 +1,6 @@
 """Shared by the browser tests: find Debian's Chromium (skip, or fail when
-SOFTARM_REQUIRE_BROWSER=1), and run `softarm serve` as a subprocess with a small REST client.
+SOFTARM_REQUIRE_BROWSER=1), one headless Chromium for all of them (`browser_for`), a dashboard
+tab (`open_page`), and `softarm serve` as a subprocess with a small REST client.
 Never downloads a browser (`playwright install`)."""
 
 from __future__ import annotations
@@ -132,3 +133,93 @@ def require_chromium() -> str:
     except ImportError:
         _unavailable("the playwright Python package is not installed")
     return path
+
+
+# -- one Chromium for every browser test module --------------------------------------------------
+# Launched by the first module that asks and closed after the last module (in this run's order)
+# that is marked `browser`: a Playwright left running would hold its event loop in this thread,
+# and every later test that calls asyncio.run() would fail.
+
+_shared: dict = {}
+
+
+def _last_browser_module(module) -> bool:
+    items = module.session.items
+    mine = [i for i, it in enumerate(items) if it.getparent(type(module)) is module]
+    later = items[max(mine) + 1:] if mine else []
+    return not any(it.get_closest_marker("browser") for it in later)
+
+
+def browser_for(request):
+    """The shared headless Chromium, for a module-scoped fixture: ``yield browser_for(request)``.
+    The module's own contexts are its business; the browser outlives it unless it is the last."""
+    if "browser" not in _shared:
+        path = require_chromium()
+        from playwright.sync_api import sync_playwright
+
+        pw = sync_playwright().start()
+        try:
+            _shared["browser"] = pw.chromium.launch(executable_path=path, headless=True,
+                                                    args=CHROMIUM_ARGS)
+        except Exception:
+            pw.stop()
+            raise
+        _shared["playwright"] = pw
+    module = request.node
+
+    def done() -> None:
+        if _last_browser_module(module):
+            close_shared_browser()
+
+    request.addfinalizer(done)
+    return _shared["browser"]
+
+
+def close_shared_browser() -> None:
+    browser = _shared.pop("browser", None)
+    pw = _shared.pop("playwright", None)
+    if browser is not None:
+        browser.close()
+    if pw is not None:
+        pw.stop()
+
+
+VISER_STAND_IN = "<!doctype html><title>viser stand-in</title>"
+
+
+def new_context(browser, server, real_viser: bool = False):
+    """A browser context at VIEWPORT. viser's WebGL client renders in software here and would
+    take the CPU the sim loop needs, so unless asked for it is a stand-in page at its address
+    (``context.unroute`` the viser URL to get the real one back)."""
+    context = browser.new_context(viewport=VIEWPORT)
+    if not real_viser:
+        context.route(f"http://127.0.0.1:{server.viser_port}/**", lambda route: route.fulfill(
+            status=200, content_type="text/html", body=VISER_STAND_IN))
+    return context
+
+
+def collect_errors(pg) -> None:
+    """``pg.errors``: the page's console errors and uncaught exceptions, as they happen."""
+    pg.errors = []
+    pg.on("console", lambda m: pg.errors.append(f"console.{m.type}: {m.text} @ {m.location}")
+          if m.type == "error" else None)
+    pg.on("pageerror", lambda e: pg.errors.append(f"pageerror: {e}"))
+
+
+def open_page(browser, server, path: str = "/", real_viser: bool = False):
+    """(context, page): a new tab on ``path`` with the token, connected to the telemetry socket
+    and holding a snapshot; ``page.errors`` collects console errors."""
+    context = new_context(browser, server, real_viser)
+    pg = context.new_page()
+    collect_errors(pg)
+    sep = "&" if "?" in path else "?"
+    pg.goto(f"{server.base}{path}{sep}token={TOKEN}")
+    try:
+        pg.wait_for_function("window.softarm && window.softarm.connection === 'connected'"
+                             " && window.softarm.snapshot", timeout=20000)
+    except Exception as exc:
+        status = pg.evaluate("window.softarm ? window.softarm.connection : 'no app'")
+        context.close()
+        raise AssertionError(f"{path} did not connect (link: {status}); page errors: "
+                             f"{pg.errors}\nserver log:\n{server.logs()}") from exc
+    return context, pg

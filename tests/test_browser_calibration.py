@@ -9,7 +9,7 @@ from __future__ import annotations
 import urllib.request
 
 import pytest
-from browser_harness import CHROMIUM_ARGS, ROOT, TOKEN, VIEWPORT, Server, require_chromium
+from browser_harness import ROOT, TOKEN, Server, browser_for, collect_errors
 
 pytestmark = pytest.mark.browser
 
@@ -18,12 +18,12 @@ MISSPECIFIED = ROOT / "rigs" / "sim_misspecified.toml"
 
 
 @pytest.fixture(scope="module")
-def chromium_path() -> str:
-    return require_chromium()
+def browser(request):
+    return browser_for(request)
 
 
 @pytest.fixture(scope="module")
-def server(chromium_path, tmp_path_factory):
+def server(browser, tmp_path_factory):
     # The sim rig whose plant differs from its rig file, without viser.
     srv = Server(tmp_path_factory.mktemp("browser-calibration"), rig=MISSPECIFIED, viser=False)
     try:
@@ -34,19 +34,12 @@ def server(chromium_path, tmp_path_factory):
 
 
 @pytest.fixture()
-def page(chromium_path, server):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=chromium_path, headless=True,
-                                     args=CHROMIUM_ARGS)
-        pg = browser.new_context(viewport=VIEWPORT).new_page()
-        pg.errors = []
-        pg.on("console", lambda m: pg.errors.append(f"console.{m.type}: {m.text} @ {m.location}")
-              if m.type == "error" else None)
-        pg.on("pageerror", lambda e: pg.errors.append(f"pageerror: {e}"))
-        yield pg
-        browser.close()
+def page(browser, server):
+    context = browser.new_context(viewport={"width": 1600, "height": 1000})
+    pg = context.new_page()
+    collect_errors(pg)
+    yield pg
+    context.close()
 
 
 def test_calibration_page_runs_a_short_sweep_shows_the_fit_and_applies_it(page, server):

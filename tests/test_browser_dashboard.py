@@ -19,12 +19,14 @@ from pathlib import Path
 
 import pytest
 from browser_harness import (
-    CHROMIUM_ARGS,
     ROOT,
     TOKEN,
     VIEWPORT,
+    VISER_STAND_IN,
     Server,
-    require_chromium,
+    browser_for,
+    new_context,
+    open_page,
 )
 
 pytestmark = pytest.mark.browser
@@ -36,12 +38,12 @@ if not SCREENSHOT.is_absolute():
 
 
 @pytest.fixture(scope="module")
-def chromium_path() -> str:
-    return require_chromium()
+def browser(request):
+    return browser_for(request)
 
 
 @pytest.fixture(scope="module")
-def server(chromium_path, tmp_path_factory):
+def server(browser, tmp_path_factory):
     srv = Server(tmp_path_factory.mktemp("browser-server"))
     try:
         srv.health = srv.wait_healthy()
@@ -50,57 +52,15 @@ def server(chromium_path, tmp_path_factory):
         srv.stop()
 
 
-@pytest.fixture(scope="module")
-def browser(chromium_path):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=chromium_path, headless=True, args=CHROMIUM_ARGS)
-        yield b
-        b.close()
-
-
-VISER_STAND_IN = "<!doctype html><title>viser stand-in</title>"
-
-
-def _new_context(browser, server, real_viser: bool):
-    context = browser.new_context(viewport=VIEWPORT)
-    if not real_viser:
-        # viser's WebGL client renders in software here and would take the CPU the sim loop
-        # needs; the tests that do not look at it get a stand-in page at the same address.
-        context.route(f"http://127.0.0.1:{server.viser_port}/**", lambda route: route.fulfill(
-            status=200, content_type="text/html", body=VISER_STAND_IN))
-    return context
-
-
 def _converged(trial_id: int) -> str:
     return ("window.softarm.events.some(e => e.event === 'trial_converged'"
             f" && e.trial_id === {trial_id})")
 
 
-def _open_dashboard(browser, server, real_viser: bool):
-    context = _new_context(browser, server, real_viser)
-    pg = context.new_page()
-    pg.errors = []
-    pg.on("console", lambda m: pg.errors.append(f"console.{m.type}: {m.text} @ {m.location}")
-          if m.type == "error" else None)
-    pg.on("pageerror", lambda e: pg.errors.append(f"pageerror: {e}"))
-    pg.goto(f"{server.base}/?token={TOKEN}")
-    try:
-        pg.wait_for_function("window.softarm && window.softarm.connection === 'connected'"
-                             " && window.softarm.snapshot", timeout=20000)
-    except Exception as exc:
-        status = pg.evaluate("window.softarm ? window.softarm.connection : 'no app'")
-        context.close()
-        raise AssertionError(f"dashboard did not connect (link: {status}); page errors: "
-                             f"{pg.errors}\nserver log:\n{server.logs()}") from exc
-    return context, pg
-
-
 @pytest.fixture()
 def page(browser, server):
     """A fresh tab on the dashboard, with the token, connected; collects console errors."""
-    context, pg = _open_dashboard(browser, server, real_viser=False)
+    context, pg = open_page(browser, server)
     yield pg
     context.close()
 
@@ -169,8 +129,51 @@ def test_connects_with_token_and_shows_status(page, server):
     assert str(server.viser_port) in page.locator("#viser").get_attribute("src")
 
 
+def test_two_muscles_two_sliders_two_boxes_two_trace_pairs(page, server):
+    """The paper's arm as it always was: P1/P2 boxes and sliders, four pressure traces."""
+    names = [m["name"] for m in server.health.get("muscles", [])] or ["muscle1", "muscle2"]
+    assert names == ["muscle1", "muscle2"]
+    assert page.evaluate("window.softarm.muscles.map(m => m.name)") == names
+    assert page.eval_on_selector_all("#ol-sliders input[type=range]", "els => els.map(e => e.id)"
+                                     ) == ["ol-p1", "ol-p2"]
+    assert page.eval_on_selector_all("#tp-inputs input", "els => els.map(e => e.id)"
+                                     ) == ["tp-p1", "tp-p2"]
+    assert [page.input_value("#tp-p1"), page.input_value("#tp-p2")] == ["20", "0"]
+    assert page.locator("#ol-vent").inner_text() == "Vent (0, 0)"
+    assert page.evaluate("window.softarm.charts.pressure.series.slice(1).map(s => s.label)") == \
+        ["P1 muscle1", "P1 cmd", "P2 muscle2", "P2 cmd"]
+    # The legend names each muscle once; the hint says dashed is commanded.
+    assert [t.strip() for t in page.locator(
+        "#chart-pressure .u-legend .u-series:not([hidden])").all_inner_texts()] == \
+        ["P1 muscle1", "P2 muscle2"]
+    assert page.evaluate("[...window.softarm.trialView.plots[1].chosen]") == \
+        ["P1 cmd", "P1 meas", "P2 cmd", "P2 meas"]
+
+
+def test_a_server_without_the_muscle_list_is_the_two_muscle_arm(browser, server):
+    """/api/health before it listed `muscles`: two muscles named muscle1 and muscle2."""
+    context = new_context(browser, server)
+
+    def old_health(route):
+        res = route.fetch()
+        body = res.json()
+        body.pop("muscles", None)
+        body.pop("n_muscles", None)
+        route.fulfill(response=res, json=body)
+
+    context.route("**/api/health", old_health)
+    pg = context.new_page()
+    pg.goto(f"{server.base}/?token={TOKEN}")
+    pg.wait_for_function("window.softarm && window.softarm.connection === 'connected'",
+                         timeout=20000)
+    assert pg.evaluate("window.softarm.muscles.map(m => m.name)") == ["muscle1", "muscle2"]
+    assert pg.locator("#ol-sliders input[type=range]").count() == 2
+    assert pg.locator("#ol-sliders .muscle-name").all_inner_texts() == ["muscle1", "muscle2"]
+    context.close()
+
+
 def test_no_token_asks_for_one(browser, server):
-    context = _new_context(browser, server, real_viser=False)
+    context = new_context(browser, server)
     pg = context.new_page()
     pg.goto(server.base + "/")
     pg.wait_for_selector("#token-prompt:not([hidden])")

@@ -8,7 +8,7 @@ from __future__ import annotations
 import time
 
 import pytest
-from browser_harness import CHROMIUM_ARGS, TOKEN, VIEWPORT, Server, require_chromium
+from browser_harness import Server, browser_for, open_page
 
 pytestmark = pytest.mark.browser
 
@@ -16,8 +16,12 @@ SCREENSHOT = "/tmp/softarm-playback.png"
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    require_chromium()
+def browser(request):
+    return browser_for(request)
+
+
+@pytest.fixture(scope="module")
+def server(browser, tmp_path_factory):
     srv = Server(tmp_path_factory.mktemp("playback-server"))
     try:
         srv.wait_healthy()
@@ -40,26 +44,12 @@ def server(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def page(server):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=require_chromium(), headless=True,
-                               args=CHROMIUM_ARGS)
-        context = b.new_context(viewport=VIEWPORT)
-        # viser's WebGL client would take the CPU the loop needs: a stand-in page; the 3D pose
-        # is read from the server (what viser is told to draw).
-        context.route(f"http://127.0.0.1:{server.viser_port}/**", lambda route: route.fulfill(
-            status=200, content_type="text/html", body="<!doctype html><title>viser</title>"))
-        pg = context.new_page()
-        pg.errors = []
-        pg.on("pageerror", lambda e: pg.errors.append(str(e)))
-        pg.on("console", lambda m: pg.errors.append(m.text) if m.type == "error" else None)
-        pg.goto(f"{server.base}/?token={TOKEN}")
-        pg.wait_for_function("window.softarm && window.softarm.connection === 'connected'",
-                             timeout=20000)
-        yield pg
-        b.close()
+def page(browser, server):
+    # viser's WebGL client would take the CPU the loop needs: a stand-in page; the 3D pose is
+    # read from the server (what viser is told to draw).
+    context, pg = open_page(browser, server)
+    yield pg
+    context.close()
 
 
 PLOTS = ["#tv-plot-error", "#tv-plot-pressure", "#tv-plot-theta"]

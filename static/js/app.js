@@ -7,7 +7,7 @@ import { HistoryPanel } from "./history.js";
 import { TrialView } from "./playback.js";
 import { SignalPlot } from "./signalplot.js";
 import { wireEmergencyStop } from "./estop.js";
-import { muscleLabel, rigMuscles, sameMuscles } from "./muscles.js";
+import { rigMuscles, sameMuscles } from "./muscles.js";
 import { Telemetry } from "./telemetry.js";
 import { $, fmtTime, num, showError, throttle } from "./ui.js";
 
@@ -228,15 +228,8 @@ async function loadViser() {
 
 // The rig's muscles (from /api/health) set the number of traces, sliders and pressure boxes.
 function applyMuscles(muscles) {
-  const changed = !sameMuscles(state.muscles, muscles);
+  if (sameMuscles(state.muscles, muscles)) return;
   state.muscles = muscles;
-  const key = $("#pressure-key");
-  if (changed || !key.children.length) {
-    key.innerHTML = "";
-    for (const m of muscles) key.appendChild(muscleLabel(m));
-    key.dataset.muscles = String(muscles.length);
-  }
-  if (!changed) return;
   charts.setMuscles(muscles);
   target.setMuscles(muscles);
   openLoop.setMuscles(muscles);
@@ -311,8 +304,6 @@ $("#token-save").addEventListener("click", () => {
 const camera = new Camera($("#camera"), $("#cam-overlay"), $("#cam-info"));
 state.camera = camera;
 state.reloadViser = loadViser;
-
-applyMuscles(state.muscles);
 
 (async () => {
   await loadHealth();

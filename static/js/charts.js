@@ -153,18 +153,30 @@ export class LiveCharts {
     if (this.pressure) { this.pressure.destroy(); this.pressure = null; }
     this.els.pressure.innerHTML = "";
     this.els.pressure.dataset.muscles = muscles.map((m) => m.name).join(",");
+    // The legend names each muscle once (its measured trace); its commanded trace follows it
+    // when the entry is clicked, and the panel's hint says which line is which.
     const series = [{ label: "t" }];
     for (const m of muscles) {
-      series.push({ label: `P${m.channel} meas`, stroke: m.colour, width: 1.75, value: fmt(2) });
+      series.push({ label: `P${m.channel} ${m.name}`, stroke: m.colour, width: 1.75, value: fmt(2) });
       series.push({ label: `P${m.channel} cmd`, stroke: m.colour, width: 1, dash: [5, 4], value: fmt(2) });
     }
+    const follow = (u, i) => {
+      if (i % 2 === 1 && u.series[i + 1] && u.series[i + 1].show !== u.series[i].show) {
+        u.setSeries(i + 1, { show: u.series[i].show });
+      }
+    };
     this.pressure = makeChart(this.els.pressure, {
       scales: { x: xScale, y: { range: (u, min, max) => [0, Math.max(5, (max || 0) * 1.1)] } },
       axes: [xAxis, axis("kPa")],
       cursor,
       legend,
       series,
+      hooks: { setSeries: [follow] },
     }, this.pressureWin.data());
+    const commanded = new Set(muscles.map((m) => `P${m.channel} cmd`));
+    this.pressure.root.querySelectorAll(".u-legend .u-series").forEach((row) => {
+      if (commanded.has(row.textContent.trim())) row.hidden = true;
+    });
     this.dirty = true;
   }
 

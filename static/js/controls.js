@@ -54,7 +54,7 @@ export class TargetPanel {
       input.step = "0.5";
       input.value = old[i] ?? (i === 0 ? "20" : "0");
       input.title = `${m.name} [kPa], 0 to ${input.max}`;
-      input.style.borderColor = m.colour;
+      input.style.borderLeftColor = m.colour;
       label.append(muscleLabel(m), " ", input, " kPa");
       box.appendChild(label);
       return input;
