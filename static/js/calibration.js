@@ -54,21 +54,31 @@ initToken();
 
 // ---------- form ----------
 
+// core.calibration.antagonist_pairs: muscles (i < j) on opposite sides whose spans overlap.
+function antagonistPairs(muscles) {
+  const out = [];
+  muscles.forEach((a, i) => muscles.forEach((b, j) => {
+    if (j > i && a.side !== b.side
+        && Math.min(a.span_end_m, b.span_end_m) > Math.max(a.span_start_m, b.span_start_m)) out.push([i, j]);
+  }));
+  return out;
+}
+
 // core.calibration.default_sweep_pressures, in kPa, each muscle capped at its maximum: each
-// muscle alone at 1 … 30 kPa, vented between; then the six pairs on muscles 1 and 2 (the
-// two-muscle sweep), and on more muscles the same six on each neighbouring pair (i, i+1).
+// muscle alone at 1 … 30 kPa, vented between; then each antagonist pair together at six
+// pressure pairs (the two-muscle arm: its one pair, the sweep it always had).
 function defaultSweep(muscles = state.muscles) {
   const n = muscles.length;
   const max = muscles.map((m) => m.max_pressure_kpa ?? 30);
   const zero = Array(n).fill(0);
   const out = [zero];
   for (let i = 0; i < n; i++) {
-    for (const p of [1, 2, 5, 10, 20, 30]) if (p <= max[i]) out.push(zero.map((_, j) => (j === i ? p : 0)));
+    for (const p of [1, 2, 5, 10, 20, 30]) if (p <= max[i]) out.push(zero.map((_, k) => (k === i ? p : 0)));
     out.push(zero);
   }
-  for (let i = 0; i + 1 < n; i++) {
+  for (const [i, j] of antagonistPairs(muscles)) {
     for (const [a, b] of [[5, 2], [2, 5], [10, 5], [5, 10], [20, 10], [10, 20]]) {
-      if (a <= max[i] && b <= max[i + 1]) out.push(zero.map((_, j) => (j === i ? a : j === i + 1 ? b : 0)));
+      if (a <= max[i] && b <= max[j]) out.push(zero.map((_, k) => (k === i ? a : k === j ? b : 0)));
     }
   }
   return out;
