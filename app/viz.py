@@ -25,7 +25,8 @@ import numpy as np
 from core.estimation import grid_from_markers
 from core.kinematics import centreline
 
-__all__ = ["MUSCLE_COLOURS", "SceneView", "muscle_colour", "muscle_polyline", "to_world"]
+__all__ = ["MUSCLE_COLOURS", "SceneView", "muscle_colour", "muscle_polyline", "to_world",
+           "viser_rgb"]
 
 log = logging.getLogger("softarm.viz")
 
@@ -57,6 +58,16 @@ def muscle_colour(index: int, fraction: float) -> tuple[int, int, int]:
     f = float(np.clip(fraction if np.isfinite(fraction) else 0.0, 0.0, 1.0))
     w = _VENTED_TINT + (1.0 - _VENTED_TINT) * f
     rgb = np.rint(w * full + (1.0 - w) * _VENTED_GREY)
+    return (int(rgb[0]), int(rgb[1]), int(rgb[2]))
+
+
+def viser_rgb(srgb: tuple[int, int, int]) -> tuple[int, int, int]:
+    """The 0-255 values to give viser's line segments so they show as ``srgb`` does on the
+    dashboard: viser passes them to three.js as linear vertex colours (value / 255) and the
+    renderer encodes its output as sRGB, so an sRGB colour given as is shows paler."""
+    c = np.asarray(srgb, dtype=float) / 255.0
+    linear = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    rgb = np.rint(255.0 * linear)
     return (int(rgb[0]), int(rgb[1]), int(rgb[2]))
 
 
@@ -145,8 +156,8 @@ class SceneView:
                                    m.span_end_m, m.side * m.offset_m, k)
             self._muscle_segments.append(k)
             self.muscles.append(sc.add_line_segments(
-                f"/arm/muscle{i + 1}", _segments(to_world(line)), muscle_colour(i, 0.0),
-                thickness=0.006))
+                f"/arm/muscle{i + 1}", _segments(to_world(line)),
+                viser_rgb(muscle_colour(i, 0.0)), thickness=0.006))
         wxyz = np.tile([1.0, 0.0, 0.0, 0.0], (self._m, 1))
         pos = to_world(np.zeros((self._m, 2)))
         self.markers = sc.add_batched_axes("/arm/markers", wxyz, pos, axes_length=0.015,
@@ -252,7 +263,8 @@ class SceneView:
                     self.muscles[i].points = _segments(to_world(line))
                     p_kpa = cmd[i] if i < len(cmd) and cmd[i] is not None else 0.0
                     self.muscles[i].colors = np.tile(
-                        np.array(muscle_colour(i, 1e3 * p_kpa / m.max_pressure_pa), np.uint8),
+                        np.array(viser_rgb(muscle_colour(i, 1e3 * p_kpa / m.max_pressure_pa)),
+                                 np.uint8),
                         (k, 2, 1))
             theta_m = snap.get("theta_markers_rad")
             if theta_m and points and None not in theta_m:

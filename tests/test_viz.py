@@ -10,7 +10,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from app.viz import CLAMP_HEIGHT_M, MUSCLE_COLOURS, SceneView, muscle_colour, muscle_polyline
+from app.viz import (
+    CLAMP_HEIGHT_M,
+    MUSCLE_COLOURS,
+    SceneView,
+    muscle_colour,
+    muscle_polyline,
+    viser_rgb,
+)
 from core.kinematics import centreline, make_grid
 from core.params import load_rig
 
@@ -39,6 +46,12 @@ def test_muscle_colour_runs_from_a_pale_tint_to_the_full_colour():
         np.testing.assert_allclose(vented, 0.35 * np.array(_rgb(hex_)) + 0.65 * grey, atol=0.5)
     assert muscle_colour(0, float("nan")) == muscle_colour(0, 0.0)
     assert len({muscle_colour(i, 0.0) for i in range(8)}) == 8
+
+
+def test_colours_for_viser_are_linearised_srgb():
+    """viser shows its 0-255 values as linear light: sRGB mid-grey 188 is linear 0.5."""
+    assert viser_rgb((0, 255, 188)) == (0, 255, 128)
+    assert viser_rgb((10, 10, 10)) == (1, 1, 1)  # the linear toe below 0.04045
 
 
 def test_a_muscle_on_the_straight_rod_lies_on_its_span_at_its_offset():
@@ -110,7 +123,7 @@ def test_four_muscles_each_on_its_own_span_side_and_pressure(scene):
         middle = np.asarray(handle.points)[len(handle.points) // 2, 0]
         assert np.sign(middle[0] - centre_y) == m.side
         colour = np.asarray(handle.colors).reshape(-1, 3)
-        want = muscle_colour(i, [1.0, 0.0, 0.5, 0.0][i])
+        want = viser_rgb(muscle_colour(i, [1.0, 0.0, 0.5, 0.0][i]))
         assert (colour == want).all(), (m.name, colour[0], want)
     base_z = _world_z_range(scene.muscles[0])
     tip_z = _world_z_range(scene.muscles[2])
@@ -130,9 +143,9 @@ def test_two_muscles_run_the_whole_rod_on_opposite_sides(scene):
     for pts in (a, b):
         np.testing.assert_allclose([pts[:, 2].max(), pts[:, 2].min()],
                                    [CLAMP_HEIGHT_M, CLAMP_HEIGHT_M - 0.3], atol=1e-6)
-    assert (np.asarray(scene.muscles[1].colors) == muscle_colour(1, 1.0)).all()
-    assert (np.asarray(scene.muscles[0].colors) == muscle_colour(0, 0.0)).all()
+    assert (np.asarray(scene.muscles[1].colors) == viser_rgb(muscle_colour(1, 1.0))).all()
+    assert (np.asarray(scene.muscles[0].colors) == viser_rgb(muscle_colour(0, 0.0))).all()
     # A snapshot with fewer pressures than muscles (an old record) draws the rest vented.
     scene.update({"points_m": rod.tolist(), "command_kpa": [30.0],
                   "theta_markers_rad": None, "target_markers_rad": None})
-    assert (np.asarray(scene.muscles[1].colors) == muscle_colour(1, 0.0)).all()
+    assert (np.asarray(scene.muscles[1].colors) == viser_rgb(muscle_colour(1, 0.0))).all()
