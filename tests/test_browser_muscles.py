@@ -2,7 +2,8 @@
 slider, one pressure box, one trace pair and one colour per muscle, named from /api/health's
 `muscles`; the sliders send 4-vectors, the target panel a 4-vector, the history and the trial
 view show four pressures. Writes /tmp/softarm-dashboard-4muscle.png (the whole page, with the
-real viser view) to look at. Same skip/require rules as tests/test_browser_dashboard.py."""
+real viser view) and /tmp/softarm-viser-4muscle.png (the 3D view alone) to look at. Same
+skip/require rules as tests/test_browser_dashboard.py."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from browser_harness import ROOT, TOKEN, VIEWPORT, Server, browser_for, open_pag
 pytestmark = pytest.mark.browser
 
 SCREENSHOT = "/tmp/softarm-dashboard-4muscle.png"
+VISER_SCREENSHOT = "/tmp/softarm-viser-4muscle.png"
 RIG = ROOT / "rigs" / "sim_2section.toml"
 NAMES = ["base_plus", "base_minus", "tip_plus", "tip_minus"]
 
@@ -174,3 +176,11 @@ def test_screenshot_of_the_four_muscle_dashboard(page, server):
     assert values[0] > 10 and values[3] > 10 and max(values[1], values[2]) < 1, values
     assert page.errors == [], "\n".join(page.errors)
     assert TOKEN not in page.url
+    # The 3D view on its own, larger: four muscles, each on its span and side, two pressurised.
+    view = page.context.new_page()
+    view.set_viewport_size({"width": 900, "height": 700})
+    view.goto(f"http://127.0.0.1:{server.viser_port}/")
+    view.locator("canvas").first.wait_for(timeout=15000)
+    view.wait_for_timeout(3000)
+    view.screenshot(path=VISER_SCREENSHOT)
+    view.close()

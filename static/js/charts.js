@@ -34,15 +34,55 @@ function axis(label, extra = {}) {
 }
 
 // A chart that follows its container's width (and the CSS height of the container).
+// The layouts leave room for one line of legend below a chart; a legend that wraps (four
+// muscles' names) takes its extra lines from the plot, so the panel keeps its height.
+const LEGEND_LINE_PX = 22;
+
 export function makeChart(el, opts, data) {
-  const size = () => ({ width: Math.max(200, el.clientWidth), height: Math.max(120, el.clientHeight || 170) });
-  const chart = new uPlot({ ...size(), ...opts }, data, el);
+  let chart = null;
+  const size = () => {
+    const legend = chart ? chart.root.querySelector(".u-legend") : null;
+    const extra = legend ? Math.max(0, legend.offsetHeight - LEGEND_LINE_PX) : 0;
+    return { width: Math.max(200, el.clientWidth), height: Math.max(120, (el.clientHeight || 170) - extra) };
+  };
+  chart = new uPlot({ ...size(), ...opts }, data, el);
+  // Again whenever the legend changes height (compactLegend).
+  chart.fit = () => {
+    const fitted = size();
+    if (fitted.height !== chart.height || fitted.width !== chart.width) chart.setSize(fitted);
+  };
+  chart.fit();
   const resize = new ResizeObserver(() => chart.setSize(size()));
   resize.observe(el);
   // A chart rebuilt (other muscles, other signals) must not be resized after it is gone.
   const destroy = chart.destroy.bind(chart);
   chart.destroy = () => { resize.disconnect(); destroy(); };
   return chart;
+}
+
+// Each muscle's measured (solid) and commanded (dashed) pressure, in its colour, in that order
+// (data columns m1, c1, m2, c2, …). The legend names each muscle once, on its measured trace;
+// clicking it hides or shows both, and the panel's hint says which line is which.
+export function pressureSeries(muscles, width = 1.5) {
+  const series = [];
+  for (const m of muscles) {
+    series.push({ label: `P${m.channel} ${m.name}`, stroke: m.colour, width, value: fmt(2) });
+    series.push({ label: `P${m.channel} cmd`, stroke: m.colour, width: 1, dash: [5, 4], value: fmt(2) });
+  }
+  const follow = (u, i) => {
+    if (i % 2 === 1 && u.series[i + 1] && u.series[i + 1].show !== u.series[i].show) {
+      u.setSeries(i + 1, { show: u.series[i].show });
+    }
+  };
+  const commanded = new Set(muscles.map((m) => `P${m.channel} cmd`));
+  const compactLegend = (chart) => {
+    chart.root.querySelectorAll(".u-legend .u-series").forEach((row) => {
+      const name = row.querySelector(".u-label")?.textContent.trim() ?? row.textContent.trim();
+      if (commanded.has(name)) row.hidden = true;
+    });
+    if (chart.fit) chart.fit(); // the legend may be shorter now
+  };
+  return { series, hooks: { setSeries: [follow] }, compactLegend };
 }
 
 // Columnar buffer of the last WINDOW_S seconds.
@@ -153,30 +193,16 @@ export class LiveCharts {
     if (this.pressure) { this.pressure.destroy(); this.pressure = null; }
     this.els.pressure.innerHTML = "";
     this.els.pressure.dataset.muscles = muscles.map((m) => m.name).join(",");
-    // The legend names each muscle once (its measured trace); its commanded trace follows it
-    // when the entry is clicked, and the panel's hint says which line is which.
-    const series = [{ label: "t" }];
-    for (const m of muscles) {
-      series.push({ label: `P${m.channel} ${m.name}`, stroke: m.colour, width: 1.75, value: fmt(2) });
-      series.push({ label: `P${m.channel} cmd`, stroke: m.colour, width: 1, dash: [5, 4], value: fmt(2) });
-    }
-    const follow = (u, i) => {
-      if (i % 2 === 1 && u.series[i + 1] && u.series[i + 1].show !== u.series[i].show) {
-        u.setSeries(i + 1, { show: u.series[i].show });
-      }
-    };
+    const p = pressureSeries(muscles, 1.75);
     this.pressure = makeChart(this.els.pressure, {
       scales: { x: xScale, y: { range: (u, min, max) => [0, Math.max(5, (max || 0) * 1.1)] } },
       axes: [xAxis, axis("kPa")],
       cursor,
       legend,
-      series,
-      hooks: { setSeries: [follow] },
+      series: [{ label: "t" }, ...p.series],
+      hooks: p.hooks,
     }, this.pressureWin.data());
-    const commanded = new Set(muscles.map((m) => `P${m.channel} cmd`));
-    this.pressure.root.querySelectorAll(".u-legend .u-series").forEach((row) => {
-      if (commanded.has(row.textContent.trim())) row.hidden = true;
-    });
+    p.compactLegend(this.pressure);
     this.dirty = true;
   }
 

@@ -1,7 +1,7 @@
 // Trial history: filtered, paged table; one trial's curves; several overlaid with mean ± 1 std.
 
 import { download, get } from "./api.js";
-import { COLORS, fmt, makeChart } from "./charts.js";
+import { COLORS, fmt, makeChart, pressureSeries } from "./charts.js";
 import { MUSCLE_DASHES, musclesFor, rigMuscles } from "./muscles.js";
 import { $, fmtTime, num, showError } from "./ui.js";
 
@@ -276,19 +276,15 @@ export class HistoryPanel {
     const cmd = samples.map((s) => sVec(s, "command_kpa"));
     const meas = samples.map((s) => sVec(s, "measured_kpa"));
     const muscles = musclesFor(nPressures(samples) || this.muscles.length, null, this.muscles);
-    const series = [{ label: "t" }];
-    const data = [t];
-    for (const m of muscles) {
-      series.push({ label: `P${m.channel} meas`, stroke: m.colour, width: 1.5, value: fmt(2) });
-      data.push(meas.map((p) => p[m.index] ?? null));
-      series.push({ label: `P${m.channel} cmd`, stroke: m.colour, dash: [5, 4], value: fmt(2) });
-      data.push(cmd.map((p) => p[m.index] ?? null));
-    }
+    const p = pressureSeries(muscles);
+    const data = [t, ...muscles.flatMap((m) => [meas.map((v) => v[m.index] ?? null), cmd.map((v) => v[m.index] ?? null)])];
     this.setDetailP({
       scales: { x: { time: false }, y: { range: (u, min, max) => [0, Math.max(5, (max || 0) * 1.05)] } },
       axes: axes("t [s]", "kPa"),
-      series,
+      series: [{ label: "t" }, ...p.series],
+      hooks: p.hooks,
     }, data);
+    p.compactLegend(this.detailP);
     $("#chart-detail-p", this.root).dataset.muscles = muscles.map((m) => m.name).join(",");
   }
 
