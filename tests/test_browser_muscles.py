@@ -11,7 +11,7 @@ import json
 import time
 
 import pytest
-from browser_harness import ROOT, TOKEN, VIEWPORT, Server, browser_for, open_page
+from browser_harness import ROOT, TOKEN, VIEWPORT, Server, browser_for, collect_errors, open_page
 
 pytestmark = pytest.mark.browser
 
@@ -184,3 +184,43 @@ def test_screenshot_of_the_four_muscle_dashboard(page, server):
     view.wait_for_timeout(3000)
     view.screenshot(path=VISER_SCREENSHOT)
     view.close()
+
+
+def test_calibration_page_has_a_column_and_parameters_per_muscle(browser, server):
+    context = browser.new_context(viewport=VIEWPORT)
+    pg = context.new_page()
+    collect_errors(pg)
+    pg.goto(f"{server.base}/static/calibration.html?token={TOKEN}")
+    pg.wait_for_function("window.softarm && window.softarm.connection === 'connected'"
+                         " && window.softarm.snapshot", timeout=20000)
+    assert pg.locator("#pairs-head .muscle-name").all_inner_texts() == NAMES
+    assert pg.inner_text("#pairs-title") == "PRESSURE VECTORS [KPA]"  # h3: uppercase by CSS
+    # The default sweep: each muscle alone at six levels with a vent after each, then the two
+    # antagonist pairs (base, tip) together at six pressure pairs: 1 + 4 * 7 + 2 * 6 rows.
+    assert pg.locator("#pairs .pair").count() == 41
+    assert pg.locator("#pairs .pair:first-child input").count() == 4
+    free = pg.eval_on_selector_all("#free-list input", "els => els.map(e => e.value)")
+    assert free == ["ej", *(f"force_scale_{k}" for k in range(1, 5)),
+                    *(f"dead_zone_{k}" for k in range(1, 5)), "clamp_angle", "camera_roll"]
+    assert "base_plus force scale" in pg.inner_text("#free-list")
+    assert pg.inner_text("#sb-pressure-label") == "P1 / P2 / P3 / P4 MEASURED"  # CSS uppercase
+    assert pg.inner_text("#sb-pressure").count(" / ") == 3
+    # The quick sweep: vented, each muscle alone at 10 kPa, then all together.
+    pg.click("#preset-quick")
+    rows = pg.locator("#pairs .pair")
+    assert rows.count() == 6
+    values = [[float(v) for v in rows.nth(i).locator("input").evaluate_all(
+        "els => els.map(e => e.value)")] for i in range(6)]
+    assert values == [[0, 0, 0, 0], [10, 0, 0, 0], [0, 10, 0, 0], [0, 0, 10, 0], [0, 0, 0, 10],
+                      [20, 10, 10, 10]]
+    assert pg.eval_on_selector_all("#free-list input:checked", "els => els.map(e => e.value)") \
+        == ["ej", *(f"force_scale_{k}" for k in range(1, 5)), "clamp_angle"]
+    # The server's 422 about one pressure lands next to its row and box.
+    pg.fill("#pairs .pair:nth-child(3) .p4", "45")
+    pg.click("#cal-start")
+    msg = pg.locator("#pairs .pair:nth-child(3) .pair-msg")
+    msg.wait_for(state="visible", timeout=5000)
+    assert "45" in msg.inner_text(), msg.inner_text()
+    assert "invalid" in pg.get_attribute("#pairs .pair:nth-child(3) .p4", "class")
+    assert all("status of 422" in e for e in pg.errors), "\n".join(pg.errors)
+    context.close()
