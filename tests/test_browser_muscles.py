@@ -17,6 +17,7 @@ pytestmark = pytest.mark.browser
 
 SCREENSHOT = "/tmp/softarm-dashboard-4muscle.png"
 VISER_SCREENSHOT = "/tmp/softarm-viser-4muscle.png"
+CALIBRATION_SCREENSHOT = "/tmp/softarm-calibration-4muscle.png"
 RIG = ROOT / "rigs" / "sim_2section.toml"
 NAMES = ["base_plus", "base_minus", "tip_plus", "tip_minus"]
 
@@ -215,6 +216,7 @@ def test_calibration_page_has_a_column_and_parameters_per_muscle(browser, server
                       [20, 10, 10, 10]]
     assert pg.eval_on_selector_all("#free-list input:checked", "els => els.map(e => e.value)") \
         == ["ej", *(f"force_scale_{k}" for k in range(1, 5)), "clamp_angle"]
+    pg.screenshot(path=CALIBRATION_SCREENSHOT, full_page=True)
     # The server's 422 about one pressure lands next to its row and box.
     pg.fill("#pairs .pair:nth-child(3) .p4", "45")
     pg.click("#cal-start")
