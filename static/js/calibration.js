@@ -96,6 +96,7 @@ function applyMuscles(muscles) {
   head.appendChild(document.createElement("span"));
   head.dataset.muscles = String(muscles.length);
   $("#pairs-title").textContent = `Pressure ${word()}s [kPa]`;
+  $$(".w-pair").forEach((el) => { el.textContent = word(); });
   $("#preset-quick").textContent = `Quick (${muscles.length + 2} ${word()}s)`;
   $("#preset-quick").title = `${muscles.length + 2} ${word()}s: enough for E·J and every force scale (frees those and the clamp angle only)`;
   $("#sb-pressure-label").innerHTML = `${muscles.map((m) => `P<sub>${m.channel}</sub>`).join(" / ")} measured`;
