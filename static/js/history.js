@@ -177,7 +177,7 @@ export class HistoryPanel {
         <td class="mono">${fmtTime(r.started_at)}</td>
         <td class="mono num">${num(r.time_to_converge_s, 2)}</td>
         <td class="mono num">${num(r.final_error, 3)}</td>
-        <td class="mono num">${fp}</td>
+        <td class="mono num pressures" title="final pressure per muscle, channel order">${fp}</td>
         <td class="mono num">${r.samples_count ?? "—"}</td>
         <td class="meta"></td>
         <td><a href="#" class="view" title="play the trial back: frames, 3D, plots on one timeline">view</a> · <a href="#" class="csv">CSV</a></td>`;
