@@ -129,6 +129,7 @@ def test_target_from_four_pressures_a_trial_and_its_history(page, server):
                            timeout=10000)
     assert server.request("GET", "/api/target")["pressure_kpa"] == pytest.approx([15, 0, 0, 15])
     assert "15.0 / 0.0 / 0.0 / 15.0 kPa" in page.inner_text("#target-summary")
+    assert "15.0 / 0.0 / 0.0 / 15.0 kPa" in page.inner_text("#trial-target")
 
     page.fill("#trial-name", "s-shape")
     page.fill("#trial-timeout", "6")

@@ -66,8 +66,8 @@ export function makeChart(el, opts, data) {
 export function pressureSeries(muscles, width = 1.5) {
   const series = [];
   for (const m of muscles) {
-    series.push({ label: `P${m.channel} ${m.name}`, stroke: m.colour, width, value: fmt(2) });
-    series.push({ label: `P${m.channel} cmd`, stroke: m.colour, width: 1, dash: [5, 4], value: fmt(2) });
+    series.push({ label: `P${m.channel} ${m.name}`, stroke: m.colour, width, points: { show: false }, value: fmt(2) });
+    series.push({ label: `P${m.channel} cmd`, stroke: m.colour, width: 1, dash: [5, 4], points: { show: false }, value: fmt(2) });
   }
   const follow = (u, i) => {
     if (i % 2 === 1 && u.series[i + 1] && u.series[i + 1].show !== u.series[i].show) {

@@ -60,6 +60,7 @@ export class TargetPanel {
       return input;
     });
     box.dataset.muscles = String(muscles.length);
+    document.dispatchEvent(new CustomEvent("target-form-changed"));
     // The first build happens before the server is asked anything; app.js asks for the preview.
     if (old.length) this.refreshPreview();
   }
