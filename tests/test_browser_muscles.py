@@ -66,6 +66,7 @@ def test_one_slider_box_and_trace_pair_per_muscle_in_its_colour(page, server):
     assert [float(sliders.nth(i).get_attribute("max")) for i in range(4)] == \
         [m["max_pressure_kpa"] for m in server.health["muscles"]]
     assert page.locator("#tp-inputs input[type=number]").count() == 4
+    assert page.inner_text("#trial-target") == "static shape at 20.0 / 0.0 / 0.0 / 0.0 kPa"
     assert page.locator("#ol-vent").inner_text() == "Vent (0, 0, 0, 0)"
     # One measured and one commanded trace per muscle; the legend names each muscle once.
     labels = page.evaluate("window.softarm.charts.pressure.series.slice(1).map(s => s.label)")
