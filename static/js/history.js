@@ -275,7 +275,7 @@ export class HistoryPanel {
     }, [t, samples.map(sErr), t.map(() => stop)]);
     const cmd = samples.map((s) => sVec(s, "command_kpa"));
     const meas = samples.map((s) => sVec(s, "measured_kpa"));
-    const muscles = musclesFor(nPressures(samples) || this.muscles.length, null, this.muscles);
+    const muscles = musclesFor(nPressures(samples) || this.muscles.length, this.muscles);
     const p = pressureSeries(muscles);
     const data = [t, ...muscles.flatMap((m) => [meas.map((v) => v[m.index] ?? null), cmd.map((v) => v[m.index] ?? null)])];
     this.setDetailP({

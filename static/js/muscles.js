@@ -31,11 +31,9 @@ export function rigMuscles(health) {
   }));
 }
 
-// Muscles for a recorded trial with `n` pressures: the trial's own rig when it lists them, else
-// the live rig's when the count matches, else numbered ones (a trial from another rig).
-export function musclesFor(n, trialRig, live) {
-  const own = Array.isArray(trialRig?.muscles) && trialRig.muscles.length === n ? trialRig.muscles : null;
-  if (own) return own.map((m, i) => ({ name: m.name || `muscle${i + 1}`, index: i, channel: i + 1, colour: muscleColour(i) }));
+// Muscles for a recorded trial with `n` pressures: the live rig's when the count matches (a
+// trial record names its rig but not its muscles), else numbered ones (another rig's trial).
+export function musclesFor(n, live) {
   if (Array.isArray(live) && live.length === n) return live;
   return Array.from({ length: n }, (_, i) => ({ name: `muscle${i + 1}`, index: i, channel: i + 1, colour: muscleColour(i) }));
 }

@@ -127,7 +127,7 @@ export class TrialView {
     this.frameTs = this.frames.map((f) => f.t_s);
     this.sampleTs = this.samples.map((s) => s.t_s);
     const n = this.samples.reduce((k, s) => Math.max(k, (s.command_kpa || []).length), 0);
-    this.showMuscles(musclesFor(n || this.muscles.length, null, this.muscles));
+    this.showMuscles(musclesFor(n || this.muscles.length, this.muscles));
     this.root.dataset.muscles = String(this.shownMuscles.length);
     this.duration = Math.max(frames.duration_s || 0, this.sampleTs[this.sampleTs.length - 1] || 0);
     this.root.hidden = false;
