@@ -44,7 +44,7 @@ export function sameMuscles(a, b) {
 }
 
 // A coloured square and the muscle's label ("P1 muscle1"), for legends and form labels.
-export function muscleLabel(m, { sub = true } = {}) {
+export function muscleLabel(m) {
   const span = document.createElement("span");
   span.className = "muscle-label";
   span.dataset.muscle = m.name;
@@ -52,7 +52,7 @@ export function muscleLabel(m, { sub = true } = {}) {
   sw.className = "swatch";
   sw.style.background = m.colour;
   const p = document.createElement("span");
-  p.innerHTML = sub ? `P<sub>${m.channel}</sub>` : `P${m.channel}`;
+  p.innerHTML = `P<sub>${m.channel}</sub>`;
   const name = document.createElement("span");
   name.className = "muscle-name";
   name.textContent = m.name;
