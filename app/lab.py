@@ -264,8 +264,9 @@ class Lab:
         (a 422 naming ``field``); entries are named by index."""
         n = self.n_muscles
         if len(values) != n:
-            raise unprocessable(field, f"needs {n} values (one per muscle: the rig has {n} "
-                                f"muscle{'s' if n != 1 else ''}), got {len(values)}")
+            s = "s" if n != 1 else ""
+            raise unprocessable(field, f"needs {n} value{s} (one per muscle: the rig has {n} "
+                                f"muscle{s}), got {len(values)}")
         for i, (v, top) in enumerate(zip(values, self.channel_max_pressures_kpa, strict=True)):
             if not 0.0 <= v <= top:
                 raise unprocessable(f"{field}[{i}]", f"{v:g} kPa lies outside [0, {top:g}] kPa")

@@ -324,3 +324,16 @@ def test_the_four_muscle_e_stop_vents_every_channel(srv4):
              what="four channels vented")
     assert srv4.http.post("/api/resume").json()["state"] == "idle"
     assert list(srv4.lab.runner.open_loop_pa) == [0.0] * 4
+
+
+def test_a_one_muscle_rig_takes_one_pressure(tmp_path):
+    rig = load_rig()
+    rig = rig.replace(muscles=rig.muscles[:1])
+    lab = Lab(Settings(db=tmp_path / "lab.db", token="t" * 20, viser=False), rig)
+    assert lab.check_pressures_kpa("pressure_kpa", [12]) == (12e3,)
+    with pytest.raises(Unprocessable) as exc:
+        lab.check_pressures_kpa("pressure_kpa", [12, 0])
+    assert exc.value.field_message == ("needs 1 value (one per muscle: the rig has 1 muscle), "
+                                       "got 2")
+    assert lab.schema_limits()["free_parameters"] == (
+        "ej", "force_scale_1", "dead_zone_1", "clamp_angle", "camera_roll")

@@ -363,3 +363,24 @@ def test_downgrade_below_0003_refuses_while_a_record_holds_more_than_two_pressur
         assert c.execute(sa.text("select command_pa_json from samples")).scalar() \
             == "[1.0,2.0,3.0,4.0]"
     engine.dispose()
+
+
+def test_downgrade_below_0003_keeps_one_muscle_records_with_a_zero_second_command(db_url):
+    run_migrations(db_url)
+    engine = sa.create_engine(db_url, poolclass=sa.pool.NullPool)
+    with engine.begin() as c:
+        tid = c.execute(sa.text(
+            "insert into trials (name, status, started_at, timeout_s, hold_s, target_json, "
+            "controller_json, final_pressure_pa_json) values ('one', 'converged', "
+            "CURRENT_TIMESTAMP, 10, 0.5, '{}', '{}', '[1234.5]') returning id")).scalar()
+        c.execute(sa.text(
+            "insert into samples (trial_id, k, t_s, command_pa_json, measured_pa_json, "
+            "markers_found) values (:t, 1, 0.0, '[1234.5]', '[1200.25]', 10)"), {"t": tid})
+    run_migrations(db_url, "0002", downgrade=True)
+    with engine.connect() as c:
+        assert tuple(c.execute(sa.text(
+            "select command1_pa, command2_pa, measured1_pa, measured2_pa from samples")).one()) \
+            == (1234.5, 0.0, 1200.25, None)
+        assert tuple(c.execute(sa.text(
+            "select final_pressure1_pa, final_pressure2_pa from trials")).one()) == (1234.5, 0.0)
+    engine.dispose()
