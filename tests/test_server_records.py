@@ -327,11 +327,10 @@ def test_migration_0003_keeps_every_pressure_of_existing_records_and_goes_back_d
     engine.dispose()
 
 
-def test_the_server_shows_trials_recorded_before_0003(tmp_path):
-    db = tmp_path / "lab.db"
-    engine, (kept, _), rows = _db_at_0002_with_records(f"sqlite:///{db}")
+def test_the_server_shows_trials_recorded_before_0003(db_url, tmp_path):
+    engine, (kept, _), rows = _db_at_0002_with_records(db_url)
     engine.dispose()
-    with LiveServer(tmp_path, db=db) as srv:
+    with LiveServer(tmp_path, db_url=db_url) as srv:
         t = srv.trial(kept)
         assert t["final_pressure_kpa"] == [round(_P[0] * 1e-3, 4), round(_P[1] * 1e-3, 4)]
         samples = srv.http.get(f"/api/trials/{kept}/samples").json()["samples"]
