@@ -24,7 +24,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -79,8 +79,7 @@ class _TrialRun:
     spec: TrialSpec
     procedure: Procedure
     started_t: float
-    # The last pressures commanded (N,), Pa; zeros until the first command.
-    last_command: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    last_command: np.ndarray  # (N,) Pa: the last pressures commanded; zeros before the first
     k: int = 0
     last_error: float | None = None
 
