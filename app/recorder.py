@@ -2,7 +2,9 @@
 
 The loop thread only puts plain tuples on a queue. The writer inserts samples at least every
 ``flush_s`` (so a crash loses at most that much) and applies a trial's end after its samples,
-so a finished trial's record is complete when its end is visible.
+so a finished trial's record is complete when its end is visible. A trial's end may carry a
+callback run once its row is written (the runner announces the end then, so a client that
+rereads the records on the announcement finds the trial ended, not still running).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy import insert, update
@@ -46,8 +49,11 @@ class Recorder:
     def sample(self, row: dict[str, Any]) -> None:
         self._q.put(("sample", row))
 
-    def end_trial(self, trial_id: int, fields: dict[str, Any]) -> None:
-        self._q.put(("end", trial_id, fields))
+    def end_trial(self, trial_id: int, fields: dict[str, Any],
+                  after: Callable[[], None] | None = None) -> None:
+        """Queue a trial's end; ``after()`` runs on the writer thread once it is written (or
+        failed to be: the announcement must not be lost with the row)."""
+        self._q.put(("end", trial_id, fields, after))
 
     def flush(self, timeout_s: float = 5.0) -> bool:
         """Wait until everything queued so far is written (tests, shutdown)."""
@@ -67,6 +73,7 @@ class Recorder:
                 item = None
             if item is _STOP:
                 self._write_samples(batch)
+                self._drain_ends()
                 return
             if item is not None:
                 kind = item[0]
@@ -78,6 +85,7 @@ class Recorder:
                     self._write_samples(batch)
                     batch = []
                     self._write_end(item[1], item[2])
+                    self._announce(item[3])
                 elif kind == "barrier":
                     self._write_samples(batch)
                     batch = []
@@ -86,6 +94,26 @@ class Recorder:
                 self._write_samples(batch)
                 batch = []
                 deadline = time.monotonic() + self.flush_s
+
+    def _drain_ends(self) -> None:
+        """After the stop: trial ends queued behind it are still written and announced."""
+        while True:
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                return
+            if isinstance(item, tuple) and item[0] == "end":
+                self._write_end(item[1], item[2])
+                self._announce(item[3])
+
+    @staticmethod
+    def _announce(after: Callable[[], None] | None) -> None:
+        if after is None:
+            return
+        try:
+            after()
+        except Exception:  # noqa: BLE001 - the writer must outlive a listener
+            log.exception("trial-end announcement failed")
 
     def _write_samples(self, batch: list[dict[str, Any]]) -> None:
         if not batch:

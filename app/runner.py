@@ -547,7 +547,16 @@ class LoopRunner:
         if status in ("converged", "timeout"):
             # Hold the procedure's last command: the arm stays where the trial left it.
             self.open_loop_pa = np.clip(trial.last_command, 0.0, np.array(self.max_pressures_pa))
+        event = {"converged": "trial_converged", "timeout": "trial_timeout",
+                 "stopped": "trial_stopped", "completed": "trial_completed"
+                 }.get(status, "trial_aborted")
+
+        def announce() -> None:
+            self.hub.publish_event(event, tid, reason)
+
         if self.recorder is not None:
+            # Announced once the record says so: the dashboard rereads the history on this
+            # event, and read before the writer's commit it showed the trial still running.
             self.recorder.end_trial(tid, {
                 "status": status,
                 "reason": reason,
@@ -555,11 +564,9 @@ class LoopRunner:
                 "time_to_converge_s": time_to_converge,
                 "final_error": wire.num(trial.last_error),
                 "final_pressure_pa_json": vector_json(trial.last_command),
-            })
-        event = {"converged": "trial_converged", "timeout": "trial_timeout",
-                 "stopped": "trial_stopped", "completed": "trial_completed"
-                 }.get(status, "trial_aborted")
-        self.hub.publish_event(event, tid, reason)
+            }, after=announce)
+        else:
+            announce()
         self.last_end_reason = reason  # for listeners, which get (id, status) only
         for fn in self.trial_end_listeners:
             try:

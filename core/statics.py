@@ -71,10 +71,12 @@ class StaticsSolver:
 
     def __init__(self, rig: RigParams, n_nodes: int | None = None, *, tol_n_m: float = 1e-11,
                  max_pressure_step_pa: float = 10e3, max_iter: int = 60,
-                 slack_muscles: bool = True) -> None:
-        """``slack_muscles``: True, the controller's muscle law (no force past eps_max); False,
-        the plants' (the chambers resist over-contraction, core.models.muscle_shape_factor).
-        Their equilibria differ only where some muscle would be contracted past eps_max."""
+                 slack_muscles: bool = False) -> None:
+        """``slack_muscles``: False (default), the arm's muscle law as the plants have it (the
+        chambers resist over-contraction, core.models.muscle_shape_factor): the shape the arm
+        takes, for targets, previews, ``softarm shape`` and calibration; True, the
+        controller's (no force past eps_max). Their equilibria differ only where some muscle
+        would be contracted past eps_max, which no two-muscle equilibrium is (docs/model.md)."""
         self.rig = rig
         self.model = RodModel(rig, n_nodes, slack_muscles=slack_muscles)
         self.tol = tol_n_m

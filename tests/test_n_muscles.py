@@ -229,7 +229,8 @@ def test_the_qp_meets_kkt_and_agrees_with_an_exact_solver(n):
 def test_at_a_four_muscle_target_the_qp_asks_for_the_pressures_that_made_it():
     rig = load_rig(SECTIONED)
     p = np.array([12e3, 0.0, 0.0, 9e3])
-    target = StaticsSolver(rig).solve(p).theta
+    # The controller's own law (slack past eps_max): at its model's equilibrium l(P) = 0.
+    target = StaticsSolver(rig, slack_muscles=True).solve(p).theta
     res = QPController(rig).solve(target, target)
     assert res.solved
     np.testing.assert_allclose(res.pressures_pa, p, atol=60.0)

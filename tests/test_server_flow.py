@@ -160,7 +160,10 @@ def test_estop_vents_at_once_and_resume_rearms(tmp_path):
         assert srv.http.post("/api/resume").json()["state"] == "idle"
         assert board.status().armed
         events = [e["event"] for e in srv.events()]
-        assert events == ["trial_started", "trial_aborted", "estop", "estop", "resumed"]
+        # The trial's end is announced once its record is written (app/recorder.py), so it may
+        # come after the e-stop's own announcement; everything else is in order.
+        assert events[0] == "trial_started" and events[-1] == "resumed"
+        assert sorted(events[1:-1]) == ["estop", "estop", "trial_aborted"]
 
 
 @pytest.mark.parametrize("viser_on", [True])

@@ -383,3 +383,33 @@ def test_downgrade_below_0003_keeps_one_muscle_records_with_a_zero_second_comman
         assert tuple(c.execute(sa.text(
             "select final_pressure1_pa, final_pressure2_pa from trials")).one()) == (1234.5, 0.0)
     engine.dispose()
+
+
+def test_a_trial_end_is_announced_only_once_its_record_is_written(tmp_path):
+    """The runner announces a trial's end from the recorder's ``after`` callback: whoever
+    rereads the records on that announcement (the dashboard's history) sees the end."""
+    from sqlmodel import Session
+
+    from app.db import Trial, open_database
+    from app.recorder import Recorder
+
+    engine = open_database(f"sqlite:///{tmp_path / 'lab.db'}")
+    with Session(engine) as session:
+        trial = Trial(name="t", status="running", timeout_s=5.0, hold_s=0.5, target_json="{}",
+                      controller_json="{}")
+        session.add(trial)
+        session.commit()
+        tid = trial.id
+    seen: list[str] = []
+
+    def reread() -> None:
+        with Session(engine) as session:
+            seen.append(session.get(Trial, tid).status)
+
+    recorder = Recorder(engine, flush_s=5.0)  # a long flush: only the end may write it
+    recorder.start()
+    recorder.end_trial(tid, {"status": "converged"}, after=reread)
+    assert recorder.flush()
+    recorder.stop()
+    engine.dispose()
+    assert seen == ["converged"]
