@@ -11,6 +11,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.error
 import urllib.request
@@ -23,6 +24,9 @@ TOKEN = "browser-test-token-42"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--no-first-run"]
 VIEWPORT = {"width": 1600, "height": 1000}
+# Where the tests leave their pictures to look at: the temporary directory, or
+# SOFTARM_SCREENSHOT_DIR (several checkouts on one machine would overwrite each other's).
+SHOT_DIR = Path(os.environ.get("SOFTARM_SCREENSHOT_DIR") or tempfile.gettempdir())
 
 
 def _chromium() -> str | None:

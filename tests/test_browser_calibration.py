@@ -2,18 +2,18 @@
 Chromium, headless, driven by Playwright, against `softarm serve` on the mis-specified sim rig
 (the real CLI, HTTP, websocket and vision pipeline). Same skip/require rules as
 tests/test_browser_dashboard.py (SOFTARM_REQUIRE_BROWSER=1 turns a missing browser into a failure;
-never `playwright install`). Writes /tmp/calibration.png."""
+never `playwright install`). Writes calibration.png into SHOT_DIR (browser_harness)."""
 
 from __future__ import annotations
 
 import urllib.request
 
 import pytest
-from browser_harness import ROOT, TOKEN, Server, browser_for, collect_errors
+from browser_harness import ROOT, SHOT_DIR, TOKEN, Server, browser_for, collect_errors
 
 pytestmark = pytest.mark.browser
 
-SCREENSHOT = "/tmp/calibration.png"
+SCREENSHOT = SHOT_DIR / "calibration.png"
 MISSPECIFIED = ROOT / "rigs" / "sim_misspecified.toml"
 
 

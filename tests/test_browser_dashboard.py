@@ -13,13 +13,13 @@ set, so `make test` leaves the tracked picture alone.
 from __future__ import annotations
 
 import os
-import tempfile
 import time
 from pathlib import Path
 
 import pytest
 from browser_harness import (
     ROOT,
+    SHOT_DIR,
     TOKEN,
     VIEWPORT,
     VISER_STAND_IN,
@@ -32,7 +32,7 @@ from browser_harness import (
 pytestmark = pytest.mark.browser
 
 SCREENSHOT = Path(os.environ.get("SOFTARM_SCREENSHOT")
-                  or Path(tempfile.gettempdir()) / "softarm-dashboard.png")
+                  or SHOT_DIR / "softarm-dashboard.png")
 if not SCREENSHOT.is_absolute():
     SCREENSHOT = ROOT / SCREENSHOT
 

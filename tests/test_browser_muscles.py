@@ -1,9 +1,10 @@
 """The dashboard on the four-muscle, two-section rig (rigs/sim_2section.toml) in Chromium: one
 slider, one pressure box, one trace pair and one colour per muscle, named from /api/health's
 `muscles`; the sliders send 4-vectors, the target panel a 4-vector, the history and the trial
-view show four pressures. Writes /tmp/softarm-dashboard-4muscle.png (the whole page, with the
-real viser view) and /tmp/softarm-viser-4muscle.png (the 3D view alone) to look at. Same
-skip/require rules as tests/test_browser_dashboard.py."""
+view show four pressures. Writes softarm-dashboard-4muscle.png (the whole page, with the real
+viser view), softarm-viser-4muscle.png (the 3D view alone) and softarm-calibration-4muscle.png
+into SHOT_DIR (browser_harness) to look at. Same skip/require rules as
+tests/test_browser_dashboard.py."""
 
 from __future__ import annotations
 
@@ -11,13 +12,22 @@ import json
 import time
 
 import pytest
-from browser_harness import ROOT, TOKEN, VIEWPORT, Server, browser_for, collect_errors, open_page
+from browser_harness import (
+    ROOT,
+    SHOT_DIR,
+    TOKEN,
+    VIEWPORT,
+    Server,
+    browser_for,
+    collect_errors,
+    open_page,
+)
 
 pytestmark = pytest.mark.browser
 
-SCREENSHOT = "/tmp/softarm-dashboard-4muscle.png"
-VISER_SCREENSHOT = "/tmp/softarm-viser-4muscle.png"
-CALIBRATION_SCREENSHOT = "/tmp/softarm-calibration-4muscle.png"
+SCREENSHOT = SHOT_DIR / "softarm-dashboard-4muscle.png"
+VISER_SCREENSHOT = SHOT_DIR / "softarm-viser-4muscle.png"
+CALIBRATION_SCREENSHOT = SHOT_DIR / "softarm-calibration-4muscle.png"
 RIG = ROOT / "rigs" / "sim_2section.toml"
 NAMES = ["base_plus", "base_minus", "tip_plus", "tip_minus"]
 

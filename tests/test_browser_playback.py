@@ -1,18 +1,18 @@
 """The trial view in Chromium (shared harness tests/browser_harness.py): a recorded trial is
 scrubbed and played back, and its camera frame, the viser 3D pose and the cursor of every plot
 move together. Also the chosen-signal plots (signals, log axis) and the overlay grouped by
-target. Writes /tmp/softarm-playback.png to look at."""
+target. Writes softarm-playback.png into SHOT_DIR (browser_harness) to look at."""
 
 from __future__ import annotations
 
 import time
 
 import pytest
-from browser_harness import Server, browser_for, open_page
+from browser_harness import SHOT_DIR, Server, browser_for, open_page
 
 pytestmark = pytest.mark.browser
 
-SCREENSHOT = "/tmp/softarm-playback.png"
+SCREENSHOT = SHOT_DIR / "softarm-playback.png"
 
 
 @pytest.fixture(scope="module")
