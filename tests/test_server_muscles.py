@@ -137,7 +137,7 @@ def test_targets_are_the_shape_the_arm_settles_at_not_the_slack_laws(lab4):
     target, _ = lab4.resolve_target(TargetSpec(from_pressure_kpa=[0, 15, 15, 0]))
     arm = plant_target(lab4.rig_params.replace(plant=PlantParams()), pa)
     np.testing.assert_allclose(target.theta_markers_rad, arm.theta_markers_rad, atol=1e-9)
-    slack = StaticsSolver(lab4.rig_params).solve(pa).theta_markers_rad
+    slack = StaticsSolver(lab4.rig_params, slack_muscles=True).solve(pa).theta_markers_rad
     assert np.max(np.abs(slack - target.theta_markers_rad)) > 0.3
 
 
