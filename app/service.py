@@ -33,7 +33,7 @@ from app.schemas import (
     TrialCreate,
     free_parameters,
 )
-from core.calibration import CalibrationSpec, default_sweep_pressures
+from core.calibration import CalibrationSpec, antagonist_pairs, default_sweep_pressures
 from core.controller import QPController
 
 __all__ = [
@@ -173,7 +173,10 @@ def start_calibration(lab: Lab, body: CalibrationCreate) -> tuple[int, int]:
                   for i, p in enumerate(body.pressures_kpa)]
     else:
         caps = [top * 1e3 for top in lab.channel_max_pressures_kpa]
-        points = [tuple(p) for p in default_sweep_pressures(lab.rig_params.max_pressures_pa)
+        rig = lab.rig_params
+        # Each muscle alone, then each antagonist pair together (as the CLI and the page).
+        points = [tuple(p) for p in default_sweep_pressures(rig.max_pressures_pa,
+                                                            antagonist_pairs(rig))
                   if all(v <= cap for v, cap in zip(p, caps, strict=True))]
     # A sweep point lasts at most the settle timeout plus the frames averaged: the trial's
     # recorded timeout is that bound (the sweep enforces it per point).

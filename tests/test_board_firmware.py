@@ -179,7 +179,10 @@ def test_the_sketch_answers_exactly_like_the_emulator(simavr):
         for line, want in zip(lines, expected, strict=True):
             port.write(line)
             got = b""
-            deadline = time.monotonic() + 2.0
+            # Generous: the reply ends the wait, and on a loaded box simavr has been seen to
+            # take over 2 s, after which the late reply was read as the next line's answer
+            # ("ERR ARG watchdog" where "ERR ARG duty" was due).
+            deadline = time.monotonic() + 10.0
             while got.count(b"\n") < want.count(b"\n") and time.monotonic() < deadline:
                 got += port.read(256)
             if b" OK READ " in want:

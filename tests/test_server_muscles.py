@@ -337,3 +337,22 @@ def test_a_one_muscle_rig_takes_one_pressure(tmp_path):
                                        "got 2")
     assert lab.schema_limits()["free_parameters"] == (
         "ej", "force_scale_1", "dead_zone_1", "clamp_angle", "camera_roll")
+
+
+def test_a_four_muscle_default_sweep_presses_each_sections_antagonists_together(srv4):
+    from core.calibration import antagonist_pairs, default_sweep_pressures
+
+    r = srv4.http.post("/api/calibrations", json={"free": ["ej"]})
+    assert r.status_code == 201, r.text
+    cid = r.json()["id"]
+    try:
+        points = srv4.trial(cid)["target"]["pressure_kpa"]
+        assert all(len(p) == 4 for p in points)
+        # The tip section's pair (muscles 3 and 4) together, not only the base's (1 and 2).
+        assert any(p[2] > 0 and p[3] > 0 for p in points)
+        assert any(p[0] > 0 and p[1] > 0 for p in points)
+        rig = srv4.lab.rig_params
+        expected = default_sweep_pressures(rig.max_pressures_pa, antagonist_pairs(rig))
+        assert r.json()["total"] == len(expected)
+    finally:
+        assert srv4.http.post(f"/api/trials/{cid}/stop").status_code == 200
