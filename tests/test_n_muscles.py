@@ -368,3 +368,22 @@ def test_calibrate_from_recorded_four_muscle_trials(tmp_path, capsys):
     assert cli_calibrate.main(["calibrate", "--from-trials", "7", "--db",
                                str(tmp_path / "lab.db")]) == 2
     assert "has 2 muscles" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("n", [1, 4, 6])
+def test_the_pd_form_meets_kkt_for_n_muscles(n):
+    rig = _rig_of(n)
+    cfg = dataclasses.replace(rig.controller, mode="pd", gain_lower_bound=1e4, k_theta=1e4)
+    controller = QPController(rig, cfg)
+    rng = np.random.default_rng(40 + n)
+    for theta, target in _states(rig, rng, 8):
+        omega = rng.normal(0.0, 0.5, theta.shape)
+        res = controller.solve(theta, target, omega)
+        assert res.solved, res.status
+        assert res.pressures_pa.shape == (n,)
+        prob = controller.problem(theta, target, omega)
+        x_p, x_k = res.pressures_pa / prob.p_max_pa, res.gain / prob.scale
+        p_exact, k_exact = _bvls(prob)
+        exact = problem_cost(prob, p_exact, k_exact)
+        assert problem_cost(prob, x_p, x_k) <= exact * (1 + 1e-4) + 1e-9
+        np.testing.assert_allclose(x_p, p_exact, atol=2e-3)
