@@ -225,15 +225,19 @@ def trial_public(lab: Lab, row: Trial, samples_count: int) -> dict[str, Any]:
     }
 
 
+def _row_or_not_found(session: Session, model: type, row_id: int, what: str):
+    """The row of ``model`` with this id; NotFound for an unknown id (any integer: ids beyond
+    the database's range are simply unknown, and never reach it)."""
+    row = session.get(model, row_id) if 0 <= row_id <= ID_MAX else None
+    if row is None:
+        raise NotFound(f"{what} {row_id} not found")
+    return row
+
+
 def get_trial(lab: Lab, trial_id: int) -> tuple[Trial, int]:
-    """The row and its sample count; NotFound for an unknown id (any integer: ids beyond
-    the database's range are simply unknown)."""
-    if not 0 <= trial_id <= ID_MAX:
-        raise NotFound(f"trial {trial_id} not found")
+    """The row and its sample count; NotFound for an unknown id."""
     with Session(lab.engine) as session:
-        row = session.get(Trial, trial_id)
-        if row is None:
-            raise NotFound(f"trial {trial_id} not found")
+        row = _row_or_not_found(session, Trial, trial_id, "trial")
         if row.status == "running" and lab.runner is not None \
                 and lab.runner.running_trial_id != trial_id and lab.recorder is not None:
             # It ended in the loop; its end is queued behind samples at the writer.
@@ -577,12 +581,8 @@ def _diff(a: dict[str, Any], b: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def rig_config_public(lab: Lab, rig_config_id: int) -> dict[str, Any]:
-    if not 0 <= rig_config_id <= ID_MAX:
-        raise NotFound(f"rig config {rig_config_id} not found")
     with Session(lab.engine) as session:
-        row = session.get(RigConfig, rig_config_id)
-        if row is None:
-            raise NotFound(f"rig config {rig_config_id} not found")
+        row = _row_or_not_found(session, RigConfig, rig_config_id, "rig config")
         return {"id": row.id, "name": row.name, "kind": row.kind, "digest": row.digest,
                 "created_at": iso(row.created_at), "params": json.loads(row.params_json)}
 
