@@ -7,9 +7,10 @@ channel count.
 
 Skipped unless the tools are installed (apt: arduino-builder arduino-core-avr simavr
 libsimavr-dev, and gcc). simavr's UART is a pty; the tests open the pty the harness reports, not
-simavr's fixed symlink /tmp/simavr-uart0, which another run on the same machine may repoint. Its
-clock runs faster than the wall clock, so the firmware's watchdog trips early in wall-clock
-terms, never late.
+simavr's fixed symlink /tmp/simavr-uart0, which another run on the same machine may repoint. The
+harness paces the simulated clock so it is never ahead of the wall clock (unpaced it ran 5.6x
+fast, and the script's 5 s watchdog tripped on a loaded CI box); a busy machine can only make
+the firmware's watchdog trip late, never early.
 """
 
 from __future__ import annotations
@@ -129,6 +130,9 @@ def script(n: int) -> list[bytes]:
         b"#0b READ*00\n",
         b"#0C  READ*" + f"{proto.crc8(b'0C  READ'):02X}".encode() + b"\n",
         b"\x01\x02\xff\n",
+        # An executed command amid the refusals, which do not feed the watchdog: the run of
+        # refusals from the READ above to the PWM below is otherwise a long unfed stretch.
+        f("HELLO"),
         b"#" + b"A" * 250 + b"\n",
         # One byte over the limit, and exactly at it (a frame shape with a wrong CRC).
         b"#10 " + b"B" * (proto.MAX_LINE_BYTES - 6) + b"*00\n",
@@ -195,3 +199,28 @@ def test_the_sketch_answers_exactly_like_the_emulator(simavr):
     # The last READ: setpoints and the -50 kPa monitors of channels 2..n, n of each.
     words = without_uptime(want)[0]
     assert len(words) == 2 + 2 * n + 2 and words[-2:] == ["ARMED", "-"]
+
+
+def test_the_simulated_clock_is_never_ahead_of_the_wall_clock(simavr):
+    """The sketch's uptime may lag real time on a loaded machine but never lead it: unpaced,
+    simavr ran 5.6x fast and a 5 s watchdog tripped in a second of a slow CI run."""
+    link, _ = simavr
+
+    def uptime_ms(port: serial.Serial, seq: int) -> int:
+        port.reset_input_buffer()
+        port.write(proto.encode_frame(seq, "READ"))
+        got, deadline = b"", time.monotonic() + 10.0
+        while b" OK READ " not in got and time.monotonic() < deadline:
+            got += port.read(256)
+        line = next(x for x in got.splitlines(keepends=True) if b" OK READ " in x)
+        return int(proto.parse_frame(line).words[-1])
+
+    with serial.Serial(link, 115200, timeout=0.05) as port:
+        wall0 = time.monotonic()
+        first = uptime_ms(port, 1)
+        time.sleep(1.0)
+        second = uptime_ms(port, 2)
+        wall_ms = (time.monotonic() - wall0) * 1000.0
+    # Both READs fall inside the wall interval, so their uptime difference cannot exceed it
+    # (a few ms of slack for the 1 ms uptime resolution).
+    assert 0 < second - first <= wall_ms + 5.0, (second - first, wall_ms)

@@ -1,8 +1,15 @@
 // Run the compiled sketch (an ATmega328P at 16 MHz) under simavr with UART0 on a pty, the
 // symlink /tmp/simavr-uart0; tests/test_board_firmware.py drives it with the real driver.
-// Build: firmware/sim/build.sh. simavr runs faster than real time (about 2x here), so the
-// firmware's millis() -- and its watchdog -- run fast in wall-clock terms.
+// Build: firmware/sim/build.sh.
+//
+// Paced to the wall clock: left alone simavr runs the 16 MHz core about 5.6x faster than real
+// time on our CI box, so the sketch's millis() -- and with it the protocol watchdog -- ran fast
+// in wall-clock terms, and a test script of slow host round trips under load tripped a 5 s
+// watchdog in under 1 s of wall time. The simulated clock is now never ahead of the wall clock
+// (it may fall behind on a loaded box, which only makes the watchdog later, never early).
+#include <stdint.h>
 #include <stdio.h>
+#include <time.h>
 #include <stdlib.h>
 #include <simavr/sim_avr.h>
 #include <simavr/sim_elf.h>
@@ -19,7 +26,20 @@ int main(int argc, char **argv) {
   uart_pty_init(avr, &pty);
   uart_pty_connect(&pty, '0');
   fflush(stdout);
-  for (;;) { int s = avr_run(avr); if (s == cpu_Done || s == cpu_Crashed) break; }
+  struct timespec start, now;
+  clock_gettime(CLOCK_MONOTONIC, &start);
+  for (unsigned long steps = 0;; steps++) {
+    int s = avr_run(avr);
+    if (s == cpu_Done || s == cpu_Crashed) break;
+    if (steps % 4096) continue;  // a clock read per ~0.3 ms of simulated time is plenty
+    clock_gettime(CLOCK_MONOTONIC, &now);
+    int64_t wall_ns = (int64_t)(now.tv_sec - start.tv_sec) * 1000000000 + (now.tv_nsec - start.tv_nsec);
+    int64_t sim_ns = (int64_t)(avr->cycle * 1000000000.0 / avr->frequency);
+    if (sim_ns > wall_ns) {
+      struct timespec pause = {(time_t)((sim_ns - wall_ns) / 1000000000), (long)((sim_ns - wall_ns) % 1000000000)};
+      nanosleep(&pause, NULL);
+    }
+  }
   uart_pty_stop(&pty);
   return 0;
 }
