@@ -385,12 +385,20 @@ class ControllerPublic(BaseModel):
     model_correction: bool = False
 
 
+class NearestReachable(BaseModel):
+    error_rad: float  # the paper's ||e|| between that shape and the target
+    pressure_kpa: list[float]  # the pressures that hold it, one per muscle
+
+
 class TrialCreated(BaseModel):
     id: int
     status: Literal["running"]
     # The QP's realizability residual at the target (||l - l*|| / ||l*|| with the arm at the
-    # target): near 0 when some pressure pair holds the shape; ``warnings`` says when not.
+    # target): near 0 when the controller's model holds the shape exactly.
     target_residual: float | None = None
+    # Above 1, the static shape nearest the target (app.service.target_reach); ``warnings``
+    # says the target is out of reach when even that is farther than the stopping error.
+    nearest_reachable: NearestReachable | None = None
     warnings: list[str] = Field(default_factory=list)
 
 

@@ -22,7 +22,7 @@ from app.calibration import CALIBRATION_SOURCE
 from app.client import flatten
 from app.db import NamedTarget, RigConfig, Sample, Trial, dumps, iso, vector_of
 from app.errors import Conflict, NotFound, Unavailable, Unprocessable
-from app.lab import Lab
+from app.lab import Lab, target_statics
 from app.runner import LoopRunner, RunnerError, TrialSpec
 from app.schemas import (
     ID_MAX,
@@ -35,6 +35,7 @@ from app.schemas import (
 )
 from core.calibration import CalibrationSpec, antagonist_pairs, default_sweep_pressures
 from core.controller import QPController
+from core.reach import nearest_static_shape
 
 __all__ = [
     "CALIBRATION_NAME", "runner_of", "start_trial", "start_calibration", "get_trial",
@@ -110,8 +111,7 @@ def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = Non
     controller = QPController(lab.rig_params, config)
     timeout = body.timeout_s or lab.settings.default_timeout_s
     if report is not None:
-        report["target_residual"] = target_residual(lab, target, config)
-        report["target_source"] = record.get("source")
+        report.update(target_reach(lab, target, config, record.get("source")))
 
     def row() -> Trial:
         return Trial(name=body.name, status="running", timeout_s=timeout, hold_s=hold,
@@ -125,22 +125,29 @@ def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = Non
 
 
 def start_trial_checked(lab: Lab, body: TrialCreate) -> dict[str, Any]:
-    """start_trial, with the target's realizability residual measured first and a warning
-    when the target is out of reach (the trial still runs: the operator may want to see it
-    fail, and an unreachable shape is not an input error). A target from pressures is the
-    shape the arm settles at under in-range pressures, reachable by construction: no warning
-    (its residual is still reported; see UNREACHABLE_RESIDUAL for why it can be large)."""
+    """start_trial, with the target's reach measured first (target_reach) and a warning when
+    the target is out of reach (the trial still runs: the operator may want to see it fail,
+    and an unreachable shape is not an input error)."""
     report: dict[str, Any] = {}
     trial_id = start_trial(lab, body, report)
     residual = report.get("target_residual", float("nan"))
+    nearest = report.get("nearest")
     warnings = []
-    if not residual <= UNREACHABLE_RESIDUAL and report.get("target_source") != "pressure":
+    if nearest is not None and not nearest.error_rad <= report["stop_error"]:
+        kpa = ", ".join(f"{v / 1e3:.1f}" for v in nearest.pressures_pa)
         warnings.append(
-            f"target unreachable: the QP's realizability residual at the target is "
-            f"{residual:.3g} (reachable shapes: below {UNREACHABLE_RESIDUAL:g}); no pressure "
-            f"vector holds it, so the muscles will chatter until the timeout")
-    return {"id": trial_id, "status": "running", "warnings": warnings,
-            "target_residual": residual if math.isfinite(residual) else None}
+            f"target unreachable: the nearest shape the arm holds (at {kpa} kPa) is "
+            f"{nearest.error_rad:.3g} rad from it, above the stopping error "
+            f"{report['stop_error']:g} rad, and the QP's realizability residual at the target "
+            f"is {residual:.3g}; the muscles will chatter until the timeout")
+    out: dict[str, Any] = {
+        "id": trial_id, "status": "running", "warnings": warnings,
+        "target_residual": residual if math.isfinite(residual) else None}
+    if nearest is not None:
+        out["nearest_reachable"] = {
+            "error_rad": round(nearest.error_rad, 6),
+            "pressure_kpa": [round(v / 1e3, 3) for v in nearest.pressures_pa]}
+    return out
 
 
 def _calibration_spec(lab: Lab, body: CalibrationCreate) -> CalibrationSpec:
@@ -486,23 +493,32 @@ def resume(lab: Lab) -> str:
 
 
 # -- run metadata ----------------------------------------------------------------------------
-# Above this the target is out of the model's reach: reachable targets (static shapes at any
-# pressure pair on the sim rig) measure <= 0.05, hand-made unreachable ones 36..212
-# (tests/test_trial_metadata.py); the muscles would chatter between 0 and P_max to timeout.
-# Not a proof either way on a sectioned arm: an S on rigs/sim_2section.toml (sections bent
-# opposite ways, e.g. 0/15/15/0 or 20/0/0/20 kPa) measures 7..17, because the controller's
-# slack muscle law gives no force where the kink contracts a muscle past eps_max, yet the
-# loop converges to it (1.07 s, final error 0.12; tests/test_server_muscles.py).
+# Below this the controller's model holds the target exactly: reachable targets (static shapes
+# at any pressure pair on the two-muscle sim rig) measure <= 0.05, hand-made unreachable ones
+# 36..212 (tests/test_trial_metadata.py). Above it the residual alone decides nothing: on a
+# sectioned arm the reachable S shapes (sections bent opposite ways, rigs/sim_2section.toml)
+# measure 35..115, because the controller's slack muscle law gives no force where the kink
+# contracts a muscle past eps_max, yet the loop converges to them. So above it the nearest
+# static shape is searched for (core.reach) and decides.
 UNREACHABLE_RESIDUAL = 1.0
 
 
-def target_residual(lab: Lab, target, config) -> float:
-    """The QP's realizability residual with the arm at the target (e = 0): how far the best
-    pressure pair is from holding that shape. A fresh controller: the loop's keeps its warm
-    start."""
+def target_reach(lab: Lab, target, config, source: str | None) -> dict[str, Any]:
+    """How far the target is from the arm's reach, measured before the trial starts:
+    ``target_residual``, the QP's realizability residual with the arm at the target (e = 0);
+    and, where that is above UNREACHABLE_RESIDUAL and the target was not made from pressures
+    (those are the arm's own shapes, reachable by construction), ``nearest``: the static shape
+    closest to it (core.reach.NearestShape), searched from the QP's answer. A fresh controller
+    and statics: the loop's controller keeps its warm start, the lab's statics its own."""
     qp = QPController(lab.rig_params, config).solve(target.theta_grid_rad,
                                                     target.theta_grid_rad)
-    return float(qp.realizability_residual) if qp.solved else float("inf")
+    residual = float(qp.realizability_residual) if qp.solved else float("inf")
+    out: dict[str, Any] = {"target_residual": residual, "stop_error": config.stop_error}
+    if not residual <= UNREACHABLE_RESIDUAL and source != "pressure":
+        starts = [qp.pressures_pa] if qp.solved else []
+        out["nearest"] = nearest_static_shape(target_statics(lab.rig_params),
+                                              target.theta_markers_rad, starts)
+    return out
 
 
 def update_trial(lab: Lab, trial_id: int, body) -> dict[str, Any]:

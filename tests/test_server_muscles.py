@@ -356,3 +356,30 @@ def test_a_four_muscle_default_sweep_presses_each_sections_antagonists_together(
         assert r.json()["total"] == len(expected)
     finally:
         assert srv4.http.post(f"/api/trials/{cid}/stop").status_code == 200
+
+
+def test_an_s_given_as_marker_angles_is_not_called_unreachable(lab4):
+    """The S made at 0/15/15/0 kPa, given as its marker angles: the QP's residual is far above
+    the threshold (the slack law), the nearest static shape is at those pressures, so no
+    warning; a target no section layout can bend into is still found out of reach."""
+    import numpy as np
+
+    from app.service import UNREACHABLE_RESIDUAL, target_reach
+
+    s_shape, _ = lab4.resolve_target(TargetSpec(from_pressure_kpa=[0, 15, 15, 0]))
+    by_markers, _ = lab4.resolve_target(TargetSpec(
+        theta_markers_rad=[float(v) for v in s_shape.theta_markers_rad]))
+    config = lab4.rig_params.controller
+    reach = target_reach(lab4, by_markers, config, "markers")
+    assert reach["target_residual"] > UNREACHABLE_RESIDUAL
+    assert reach["nearest"].error_rad < config.stop_error
+    np.testing.assert_allclose(np.array(reach["nearest"].pressures_pa) / 1e3, [0, 15, 15, 0],
+                               atol=0.5)
+    # From pressures: reachable by construction, not searched.
+    assert "nearest" not in target_reach(lab4, s_shape, config, "pressure")
+    # Three sign changes along the arm: two sections cannot bend that way.
+    m = np.asarray(lab4.rig_params.grid.marker_s_m)
+    wiggle, _ = lab4.resolve_target(TargetSpec(
+        theta_markers_rad=[float(v) for v in 1.2 * np.sin(3 * np.pi * m / m[-1])]))
+    far = target_reach(lab4, wiggle, config, "markers")
+    assert far["nearest"].error_rad > config.stop_error
