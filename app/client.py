@@ -194,7 +194,8 @@ class LabClient:
     def samples(self, trial_ids: int | Iterable[int], *, rig_params: bool = True):
         """A pandas DataFrame of the samples of one or many trials: one row per loop period,
         ``command<i>_kpa`` and ``measured<i>_kpa`` per muscle (i = 1..N, channel order; the
-        CSV export's columns), ``theta<i>_rad`` and ``target_theta<i>_rad`` per marker, and
+        CSV export's columns), ``theta<i>_rad`` and ``target_theta<i>_rad`` per marker,
+        ``gain<k>`` per grid node (the QP's gain; absent before migration 0003), and
         each trial's record as
         columns (``trial_id``, ``name``, ``status``, ``tags`` as one comma-joined string,
         ``target.*``, ``controller.*``, ``rig_name``, ``rig_config_id``, and with ``rig_params``
@@ -228,6 +229,8 @@ class LabClient:
                     r[f"theta{i + 1}_rad"] = v
                 for i, v in enumerate(target):
                     r[f"target_theta{i + 1}_rad"] = v
+                for i, v in enumerate(s.get("gain") or []):
+                    r[f"gain{i + 1}"] = v
                 records.append(r)
             df = pd.DataFrame.from_records(records)
             for k, v in meta.items():

@@ -5,6 +5,11 @@ beside the estimate's.
 Pressures: one column per muscle, numbered in channel order, ``command1_kpa..commandN_kpa`` then
 ``measured1_kpa..measuredN_kpa`` (N = the trial's rig's muscle count; a two-muscle trial has
 the columns it always had). The ``# muscles:`` line names muscle i (channel i) of the columns.
+
+The QP's gain kappa(s) that period, one column per grid node, ``gain1..gainM`` (M = the rig's
+grid.n_nodes, node k at s_k = (k - 1/2) L / M), after the theta columns, so that the columns
+before them are where they always were; empty cells where the QP was not solved. A trial
+recorded before migration 0003 stored no gain and has no such columns.
 Read it with ``pandas.read_csv(path, comment="#")``; the comment lines are ``# key: <json>``.
 """
 
@@ -43,15 +48,18 @@ def samples_csv(trial: dict[str, Any], samples: Sequence[Any], n_markers: int,
             buf.write(f"# {key}: {json.dumps(trial[key], separators=(',', ':'))}\n")
     buf.write(f"# muscles: {json.dumps(list(muscles), separators=(',', ':'))}\n")
     target = (trial.get("target") or {}).get("theta_markers_rad") or [None] * n_markers
+    gains = [vector_of(s.gain_json, 1.0, 1) for s in samples]
+    n_gain = max((len(g) for g in gains if g), default=0)
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(sample_columns(n) + [f"theta{i + 1}_rad" for i in range(n_markers)]
-               + [f"target_theta{i + 1}_rad" for i in range(n_markers)])
-    for s in samples:
+               + [f"target_theta{i + 1}_rad" for i in range(n_markers)]
+               + [f"gain{i + 1}" for i in range(n_gain)])
+    for s, gain in zip(samples, gains, strict=True):
         theta = json.loads(s.theta_markers_json) if s.theta_markers_json else [None] * n_markers
         command = _fit(vector_of(s.command_pa_json, 1e-3, 4), n)
         measured = _fit(vector_of(s.measured_pa_json, 1e-3, 4), n)
         w.writerow([s.k, round(s.t_s, 4), s.error_norm, *command, *measured,
-                    s.residual, s.markers_found, *theta, *target])
+                    s.residual, s.markers_found, *theta, *target, *_fit(gain, n_gain)])
     return buf.getvalue()
 
 

@@ -39,6 +39,10 @@ def test_run_list_and_samples(tmp_path):
     assert df["target_theta10_rad"].notna().all() and "theta10_rad" in df
     assert {"rig_name", "rig_config_id", "tags", "command1_kpa", "measured2_kpa"} <= set(df)
     assert (df["rig.name"] == "sim").all() and "rig.grid.n_nodes" in df  # the stored rig
+    # The QP's gain per grid node; trial b's lower bound shows in its own rows.
+    gains = [f"gain{k}" for k in range(1, 31)]
+    assert set(gains) <= set(df) and "gain31" not in df
+    assert (df.loc[df["trial_id"] == b["id"], gains].min().min()) >= 5e4
 
 
 def test_unreachable_server_is_a_lab_error():

@@ -80,3 +80,11 @@ def test_csv_carries_target_and_controller(recorded):
     assert df["target_theta10_rad"].iloc[0] == pytest.approx(
         trial["target"]["theta_markers_rad"][9])
     assert df["error_norm"].tolist() == pytest.approx([s["error_norm"] for s in samples])
+    # The QP's gain per grid node, after the theta columns (the columns before stay put).
+    solved = [s["gain"] for s in samples if s["gain"] is not None]
+    assert solved and len(solved[0]) == 30
+    assert list(df.columns[-31:]) == ["target_theta10_rad"] + [f"gain{k}" for k in range(1, 31)]
+    gains = df[[f"gain{k}" for k in range(1, 31)]].to_numpy()
+    assert all(g.tolist() == pytest.approx(s["gain"]) for g, s in zip(gains, samples, strict=True)
+               if s["gain"] is not None)
+    assert min(min(g) for g in solved) >= 5e4  # the trial's own gain lower bound, recorded
