@@ -1,9 +1,10 @@
-"""The real sketch, compiled for the Uno and run under simavr, against the real driver.
+"""The real sketch, compiled for the Uno and the Mega and run under simavr, against the real
+driver.
 
-Built twice: the default two-channel sketch and a four-channel one (``-DN_CHANNELS=4``), and a
-six-channel one (the Uno's whole pin table) for the slow run. Each build passes the board
-contract and answers a script of lines byte for byte like the Python emulator of the same
-channel count.
+Built for the Uno as the default two-channel sketch, a four-channel one (``-DN_CHANNELS=4``)
+and a six-channel one (the Uno's whole pin table), and for the Mega 2560 at eight channels (its
+whole pin table, the protocol's most). Each build passes the board contract and answers a
+script of lines byte for byte like the Python emulator of the same channel count.
 
 Skipped unless the tools are installed (apt: arduino-builder arduino-core-avr simavr
 libsimavr-dev, and gcc). simavr's UART is a pty; the tests open the pty the harness reports, not
@@ -35,34 +36,36 @@ TOOLS = ("arduino-builder", "gcc", "simavr")
 HAVE_TOOLS = all(shutil.which(t) for t in TOOLS) and Path("/usr/include/simavr/parts").is_dir()
 pytestmark = pytest.mark.skipif(not HAVE_TOOLS, reason="needs arduino-builder, simavr, gcc")
 PARAMS = BoardParams(kind="serial", timeout_s=1.0, watchdog_s=1.0, banner_timeout_s=0.3)
-# The channel counts built: the default sketch, a two-section arm's, the Uno's most.
-BUILDS = [2, 4, pytest.param(6, marks=pytest.mark.slow)]
+# (board, channels) built: the default sketch, a two-section arm's, the Uno's most, the Mega's.
+BUILDS = [("uno", 2), ("uno", 4), pytest.param(("uno", 6), marks=pytest.mark.slow),
+          pytest.param(("mega", 8), marks=pytest.mark.slow)]
+MCU = {"uno": "atmega328p", "mega": "atmega2560"}
 
 
 @pytest.fixture(scope="session")
 def firmware_builds(tmp_path_factory):
-    """N -> (elf, harness): each channel count built once per session, in its own directory
+    """(board, N) -> (elf, harness): each build once per session, in its own directory
     (arduino-builder reuses what it finds in a build directory)."""
     root = tmp_path_factory.mktemp("firmware")
-    built: dict[int, tuple[Path, Path]] = {}
+    built: dict[tuple[str, int], tuple[Path, Path]] = {}
 
-    def build(n: int) -> tuple[Path, Path]:
-        if n not in built:
-            out = root / f"n{n}"
-            result = subprocess.run([str(ROOT / "firmware/sim/build.sh"), str(out), str(n)],
-                                    capture_output=True, text=True, timeout=120)
+    def build(board: str, n: int) -> tuple[Path, Path]:
+        if (board, n) not in built:
+            out = root / f"{board}{n}"
+            result = subprocess.run([str(ROOT / "firmware/sim/build.sh"), str(out), str(n),
+                                     board], capture_output=True, text=True, timeout=180)
             assert result.returncode == 0, result.stdout + result.stderr
-            built[n] = (out / "sketch" / "softarm_board.ino.elf", out / "harness")
-        return built[n]
+            built[board, n] = (out / "sketch" / "softarm_board.ino.elf", out / "harness")
+        return built[board, n]
 
     return build
 
 
-@pytest.fixture(params=BUILDS, ids=lambda n: f"{n}ch")
+@pytest.fixture(params=BUILDS, ids=lambda b: f"{b[0]}-{b[1]}ch")
 def simavr(request, firmware_builds):
-    n = request.param
-    elf, harness = firmware_builds(n)
-    proc = subprocess.Popen([str(harness), str(elf)], stdout=subprocess.PIPE,
+    board, n = request.param
+    elf, harness = firmware_builds(board, n)
+    proc = subprocess.Popen([str(harness), str(elf), MCU[board]], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 10

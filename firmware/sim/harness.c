@@ -1,5 +1,6 @@
-// Run the compiled sketch (an ATmega328P at 16 MHz) under simavr with UART0 on a pty, the
-// symlink /tmp/simavr-uart0; tests/test_board_firmware.py drives it with the real driver.
+// Run the compiled sketch under simavr (an ATmega328P, the Uno, or with a second argument
+// atmega2560, the Mega; 16 MHz) with UART0 on a pty, the symlink /tmp/simavr-uart0;
+// tests/test_board_firmware.py drives it with the real driver.
 // Build: firmware/sim/build.sh.
 //
 // Paced to the wall clock: left alone simavr runs the 16 MHz core about 5.6x faster than real
@@ -16,9 +17,13 @@
 #include <simavr/parts/uart_pty.h>
 int main(int argc, char **argv) {
   elf_firmware_t f = {{0}};
-  if (argc < 2 || elf_read_firmware(argv[1], &f)) { fprintf(stderr, "usage: harness FILE.elf\n"); return 2; }
-  avr_t *avr = avr_make_mcu_by_name("atmega328p");
-  if (!avr) return 2;
+  if (argc < 2 || elf_read_firmware(argv[1], &f)) {
+    fprintf(stderr, "usage: harness FILE.elf [atmega328p|atmega2560]\n");
+    return 2;
+  }
+  const char *mcu = argc > 2 ? argv[2] : "atmega328p";
+  avr_t *avr = avr_make_mcu_by_name(mcu);
+  if (!avr) { fprintf(stderr, "harness: simavr has no core %s\n", mcu); return 2; }
   avr_init(avr);
   f.frequency = 16000000;
   avr_load_firmware(avr, &f);
