@@ -1,7 +1,7 @@
 // Target, controller, trial and open-loop panels.
 
 import { get, post, put } from "./api.js";
-import { muscleLabel, rigMuscles, sameMuscles } from "./muscles.js";
+import { muscleLabel, pressureInput, rigMuscles, sameMuscles } from "./muscles.js";
 import { $, $$, clearMessages, debounce, num, parseField, showError, showOk, throttle } from "./ui.js";
 
 // ---------- target ----------
@@ -46,13 +46,8 @@ export class TargetPanel {
     this.pressureInputs = muscles.map((m, i) => {
       const label = document.createElement("label");
       label.className = "pressure-input";
-      const input = document.createElement("input");
-      input.id = `tp-p${m.channel}`;
-      input.type = "number";
-      input.min = "0";
-      input.max = String(m.max_pressure_kpa ?? 30);
-      input.step = "0.5";
-      input.value = old[i] ?? (i === 0 ? "20" : "0");
+      const input = pressureInput(m, { id: `tp-p${m.channel}`, type: "number", step: "0.5",
+                                       value: old[i] ?? (i === 0 ? "20" : "0") });
       input.title = `${m.name} [kPa], 0 to ${input.max}`;
       input.style.borderLeftColor = m.colour;
       label.append(muscleLabel(m), " ", input, " kPa");
@@ -498,13 +493,8 @@ export class OpenLoopPanel {
     for (const m of muscles) {
       const label = document.createElement("label");
       label.className = "slider";
-      const input = document.createElement("input");
-      input.id = `ol-p${m.channel}`;
-      input.type = "range";
-      input.min = "0";
-      input.max = String(m.max_pressure_kpa ?? 30);
-      input.step = "0.1";
-      input.value = "0";
+      const input = pressureInput(m, { id: `ol-p${m.channel}`, type: "range", step: "0.1",
+                                       value: "0" });
       input.style.accentColor = m.colour;
       input.title = `${m.name}: 0 to ${input.max} kPa`;
       const out = document.createElement("output");

@@ -60,3 +60,17 @@ export function muscleLabel(m) {
   span.title = `channel ${m.channel}: ${m.name}`;
   return span;
 }
+
+// A pressure input for one muscle, 0 to its maximum (kPa): the target boxes (type "number")
+// and the open-loop sliders (type "range") differ only in type, step, start value and how the
+// muscle's colour is shown.
+export function pressureInput(m, { id, type, step, value }) {
+  const input = document.createElement("input");
+  input.id = id;
+  input.type = type;
+  input.min = "0";
+  input.max = String(m.max_pressure_kpa ?? 30);
+  input.step = step;
+  input.value = value;
+  return input;
+}
