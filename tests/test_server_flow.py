@@ -74,7 +74,8 @@ def test_target_from_20_kpa_converges_through_the_vision_path(tmp_path):
             "".join(line for line in text.splitlines(True) if not line.startswith("#")))))
         header, body = rows[0], rows[1:]
         assert header[:4] == ["k", "t_s", "error_norm", "command1_kpa"]
-        assert len(header) == 9 + 10 + 10  # the estimate's theta, then the target's
+        # The estimate's theta, the target's, then the QP's gain at each of the 30 grid nodes.
+        assert len(header) == 9 + 10 + 10 + srv.lab.rig_params.grid.n_nodes
         assert len(body) == t["samples_count"]
         assert float(body[-1][2]) < 0.15
         js = srv.http.get(f"/api/trials/{trial_id}/samples").json()
