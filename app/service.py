@@ -497,8 +497,10 @@ def resume(lab: Lab) -> str:
 # at any pressure pair on the two-muscle sim rig) measure <= 0.05, hand-made unreachable ones
 # 36..212 (tests/test_trial_metadata.py). Above it the residual alone decides nothing: on a
 # sectioned arm the reachable S shapes (sections bent opposite ways, rigs/sim_2section.toml)
-# measure 35..115, because the controller's slack muscle law gives no force where the kink
-# contracts a muscle past eps_max, yet the loop converges to them. So above it the nearest
+# measure 12..17 made from pressures and 50..88 given as their marker angles (the grid then
+# interpolated from the markers; 35..115 over 5..30 kPa), because the controller's slack
+# muscle law gives no force where the kink contracts a muscle past eps_max, yet the loop
+# converges to them. So above it the nearest
 # static shape is searched for (core.reach) and decides.
 UNREACHABLE_RESIDUAL = 1.0
 

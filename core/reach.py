@@ -3,11 +3,11 @@
 The QP's realizability residual (core.controller) answers "can the controller's model hold
 this shape exactly?" with the controller's slack muscle law. On a sectioned arm that law has no
 force where the kink between two sections bent opposite ways contracts a muscle past eps_max,
-so reachable S shapes measure 7..17 there (docs/results.md §7) and a residual alone would call
-them unreachable. This is the second opinion: search the in-range pressure vectors for the
-static shape (the arm's muscle law, as targets from pressures are made) closest to the target,
-in the paper's error measure (core.loop.error_norm). A target is out of reach when that
-distance is above the loop's stopping error: the loop would stop nowhere.
+so reachable S shapes measure 12..17 there, 50..88 given as marker angles, and a residual
+alone would call them unreachable. This is the second opinion: search the in-range pressure
+vectors for the static shape (the arm's muscle law, as targets from pressures are made) closest
+to the target, in the paper's error measure (core.loop.error_norm). A target is out of reach
+when that distance is above the loop's stopping error: the loop would stop nowhere.
 
 Bounded least squares over the N pressures (scipy's trust-region reflective method), each
 residual evaluation one statics solve warm-started from the last. The problem is not convex;

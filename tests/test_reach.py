@@ -25,9 +25,9 @@ def arm4():
 
 @pytest.mark.parametrize("kpa", [(0, 15, 15, 0), (20, 0, 0, 20), (5, 0, 0, 25)])
 def test_an_s_given_as_marker_angles_is_found_at_the_pressures_that_made_it(arm4, kpa):
-    """The QP's residual cannot tell these S shapes from unreachable ones (35..115 against
-    36..212 for hand-made unreachable targets); the search from the QP's answer finds the
-    pressures that made the shape."""
+    """The QP's residual cannot tell these S shapes from unreachable ones (35..88 as marker
+    angles, against 36..212 for hand-made unreachable targets); the search from the QP's
+    answer finds the pressures that made the shape."""
     rig, statics = arm4
     theta = statics.solve(np.array(kpa) * 1e3).theta_markers_rad
     target = target_from_markers(statics.model.grid, theta)
