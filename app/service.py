@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -46,6 +47,7 @@ __all__ = [
 ]
 
 CALIBRATION_NAME = "calibration"
+log = logging.getLogger("softarm.service")
 
 
 def runner_of(lab: Lab) -> LoopRunner:
@@ -133,7 +135,12 @@ def start_trial_checked(lab: Lab, body: TrialCreate) -> dict[str, Any]:
     residual = report.get("target_residual", float("nan"))
     nearest = report.get("nearest")
     warnings = []
-    if nearest is not None and not nearest.error_rad <= report["stop_error"]:
+    if report.get("search_failed"):
+        warnings.append(
+            f"target may be unreachable: the QP's realizability residual at the target is "
+            f"{residual:.3g} (above {UNREACHABLE_RESIDUAL:g}) and the search for the nearest "
+            f"shape the arm holds failed (see the server log)")
+    elif nearest is not None and not nearest.error_rad <= report["stop_error"]:
         kpa = ", ".join(f"{v / 1e3:.1f}" for v in nearest.pressures_pa)
         warnings.append(
             f"target unreachable: the nearest shape the arm holds (at {kpa} kPa) is "
@@ -500,8 +507,8 @@ def resume(lab: Lab) -> str:
 # measure 12..17 made from pressures and 50..88 given as their marker angles (the grid then
 # interpolated from the markers; 35..115 over 5..30 kPa), because the controller's slack
 # muscle law gives no force where the kink contracts a muscle past eps_max, yet the loop
-# converges to them. So above it the nearest
-# static shape is searched for (core.reach) and decides.
+# converges to them. So above it the nearest static shape is searched for (core.reach) and
+# decides.
 UNREACHABLE_RESIDUAL = 1.0
 
 
@@ -518,8 +525,13 @@ def target_reach(lab: Lab, target, config, source: str | None) -> dict[str, Any]
     out: dict[str, Any] = {"target_residual": residual, "stop_error": config.stop_error}
     if not residual <= UNREACHABLE_RESIDUAL and source != "pressure":
         starts = [qp.pressures_pa] if qp.solved else []
-        out["nearest"] = nearest_static_shape(target_statics(lab.rig_params),
-                                              target.theta_markers_rad, starts)
+        try:
+            out["nearest"] = nearest_static_shape(target_statics(lab.rig_params),
+                                                  target.theta_markers_rad, starts)
+        except Exception:  # noqa: BLE001 - advice only: a failed search must not stop a trial
+            log.exception("the nearest-shape search failed; warning from the residual alone")
+            out["nearest"] = None
+            out["search_failed"] = True
     return out
 
 

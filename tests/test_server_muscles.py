@@ -383,3 +383,22 @@ def test_an_s_given_as_marker_angles_is_not_called_unreachable(lab4):
         theta_markers_rad=[float(v) for v in 1.2 * np.sin(3 * np.pi * m / m[-1])]))
     far = target_reach(lab4, wiggle, config, "markers")
     assert far["nearest"].error_rad > config.stop_error
+
+
+def test_a_failed_reach_search_still_starts_the_trial_with_a_warning(srv, monkeypatch):
+    """The search is advice: if it raises, the trial starts all the same and the warning says
+    the target may be unreachable (from the residual alone)."""
+    import app.service as service
+
+    def broken(*_args, **_kw):
+        raise RuntimeError("statics blew up")
+
+    monkeypatch.setattr(service, "nearest_static_shape", broken)
+    r = srv.http.post("/api/trials", json={
+        "name": "search fails", "timeout_s": 0.5,
+        "target": {"theta_markers_rad": [0.5, 1, 1.2, 1, 0.5, 0, -0.5, -1, -1.2, -1]}})
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert body["target_residual"] > 1 and body.get("nearest_reachable") is None
+    assert len(body["warnings"]) == 1 and "may be unreachable" in body["warnings"][0]
+    srv.wait_trial_end(body["id"], 30.0)
