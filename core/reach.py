@@ -10,10 +10,12 @@ to the target, in the paper's error measure (core.loop.error_norm). A target is 
 when that distance is above the loop's stopping error: the loop would stop nowhere.
 
 Bounded least squares over the N pressures (scipy's trust-region reflective method), each
-residual evaluation one statics solve warm-started from the last. The problem is not convex;
-it starts from the given pressures (the QP's answer at the target) and from each muscle alone
-at half its maximum, and keeps the best. A local search can only over-report the distance,
-so a reachable target may still be called out of reach, never the other way round.
+residual evaluation one statics solve by continuation from the hanging rod (not from the last
+solve: the shape at a pressure must not depend on the search's path), cached per point. The
+problem is not convex; it starts from the given pressures (the QP's answer at the target) and
+from each muscle alone at half its maximum, and keeps the best. A local search can only
+over-report the distance, so a reachable target may still be called out of reach, never the
+other way round.
 """
 
 from __future__ import annotations
@@ -70,7 +72,7 @@ def nearest_static_shape(statics: StaticsSolver, theta_markers_rad, starts_pa=()
     budget = max(1, max_evaluations // max(1, len(starts)))
     for u0 in starts:
         fit = least_squares(residual, u0, bounds=(0.0, 1.0), method="trf", diff_step=1e-3,
-                            max_nfev=budget, x_scale=1.0)
+                            max_nfev=budget)
         err = float(np.linalg.norm(residual(fit.x)))
         if err < best_err:
             best_u, best_err = fit.x, err
