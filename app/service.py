@@ -96,7 +96,7 @@ def _start(lab: Lab, runner: LoopRunner, make_row: Callable[[], Trial],
 
 def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = None) -> int:
     """A closed-loop trial toward ``body.target`` (or the live target). With ``report``, the
-    target's realizability residual is measured before the start and put there."""
+    target's reach (target_reach) is measured once the trial has started and put there."""
     runner = runner_of(lab)
     if body.timeout_s is not None:
         _check_period(lab, "timeout_s", body.timeout_s)
@@ -112,8 +112,6 @@ def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = Non
     config, hold = lab.merged_controller(body.controller)
     controller = QPController(lab.rig_params, config)
     timeout = body.timeout_s or lab.settings.default_timeout_s
-    if report is not None:
-        report.update(target_reach(lab, target, config, record.get("source")))
 
     def row() -> Trial:
         return Trial(name=body.name, status="running", timeout_s=timeout, hold_s=hold,
@@ -122,12 +120,17 @@ def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = Non
                      rig_config_id=lab.rig_config_id, rig_name=lab.rig_name,
                      tags_json=dumps(body.tags or []), note=body.note)
 
-    return _start(lab, runner, row,
-                  lambda tid: TrialSpec(tid, body.name, target, controller, timeout, hold))
+    trial_id = _start(lab, runner, row,
+                      lambda tid: TrialSpec(tid, body.name, target, controller, timeout, hold))
+    # After the start: the reach is advice (up to ~0.35 s of statics on a four-muscle S), so it
+    # neither delays the loop nor runs for a start that _start refuses.
+    if report is not None:
+        report.update(target_reach(lab, target, config, record.get("source")))
+    return trial_id
 
 
 def start_trial_checked(lab: Lab, body: TrialCreate) -> dict[str, Any]:
-    """start_trial, with the target's reach measured first (target_reach) and a warning when
+    """start_trial, with the target's reach measured (target_reach) and a warning when
     the target is out of reach (the trial still runs: the operator may want to see it fail,
     and an unreachable shape is not an input error)."""
     report: dict[str, Any] = {}
@@ -513,7 +516,7 @@ UNREACHABLE_RESIDUAL = 1.0
 
 
 def target_reach(lab: Lab, target, config, source: str | None) -> dict[str, Any]:
-    """How far the target is from the arm's reach, measured before the trial starts:
+    """How far the target is from the arm's reach:
     ``target_residual``, the QP's realizability residual with the arm at the target (e = 0);
     and, where that is above UNREACHABLE_RESIDUAL and the target was not made from pressures
     (those are the arm's own shapes, reachable by construction), ``nearest``: the static shape
