@@ -98,6 +98,9 @@ class Trial(SQLModel, table=True):
     note: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
     rig_name: str | None = Field(default=None, max_length=200, index=True)
     frames_dir: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+    # Migration 0004: the target's reach (app.service.target_reach), measured once the trial
+    # has started; null while the nearest-shape search runs and for older trials.
+    reach_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
 
 
 class Sample(SQLModel, table=True):

@@ -385,20 +385,36 @@ class ControllerPublic(BaseModel):
     model_correction: bool = False
 
 
+TrialStatus = Literal["running", "converged", "timeout", "stopped", "aborted", "interrupted",
+                      "completed"]
+
+
 class NearestReachable(BaseModel):
     error_rad: float  # the paper's ||e|| between that shape and the target
     pressure_kpa: list[float]  # the pressures that hold it, one per muscle
 
 
-class TrialCreated(BaseModel):
-    id: int
-    status: Literal["running"]
+class TargetReach(BaseModel):
+    """The target's reach, as the trial's record keeps it (app.service.nearest_reach)."""
     # The QP's realizability residual at the target (||l - l*|| / ||l*|| with the arm at the
     # target): near 0 when the controller's model holds the shape exactly.
     target_residual: float | None = None
-    # Above 1, the static shape nearest the target (app.service.target_reach); ``warnings``
-    # says the target is out of reach when even that is farther than the stopping error.
+    # Whether the nearest static shape was searched for (residual above 1, a target not made
+    # from pressures); then ``nearest_reachable`` is that shape (absent if the search failed).
+    searched: bool
     nearest_reachable: NearestReachable | None = None
+    warnings: list[str] = Field(default_factory=list)
+
+
+class TrialCreated(BaseModel):
+    id: int
+    # The trial's status when the start was answered: a short trial can have ended already.
+    status: TrialStatus
+    target_residual: float | None = None
+    # "reachable": the residual alone says so (no warning will come); "searching": the
+    # nearest-shape search runs after this answer and reports by the ``target_reach`` event
+    # and the trial's ``reach``.
+    reach: Literal["reachable", "searching"]
     warnings: list[str] = Field(default_factory=list)
 
 
@@ -480,9 +496,6 @@ class PlaybackInstant(BaseModel):
     frame_t_s: float | None = None
 
 
-TrialStatus = Literal["running", "converged", "timeout", "stopped", "aborted", "interrupted",
-                      "completed"]
-
 
 class TrialPublic(BaseModel):
     model_config = ConfigDict(extra="allow")  # metadata other rounds add (tags, note, ...)
@@ -506,6 +519,7 @@ class TrialPublic(BaseModel):
     note: str | None = None
     rig_name: str | None = None
     frames: bool = False
+    reach: TargetReach | None = None
 
 
 class SamplePublic(BaseModel):

@@ -12,6 +12,7 @@ import dataclasses
 import json
 import logging
 import math
+import threading
 from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import Any
@@ -122,42 +123,63 @@ def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = Non
 
     trial_id = _start(lab, runner, row,
                       lambda tid: TrialSpec(tid, body.name, target, controller, timeout, hold))
-    # After the start: the reach is advice (up to ~0.35 s of statics on a four-muscle S), so it
-    # neither delays the loop nor runs for a start that _start refuses.
     if report is not None:
-        report.update(target_reach(lab, target, config, record.get("source")))
+        report.update(target=target, config=config, source=record.get("source"))
     return trial_id
 
 
 def start_trial_checked(lab: Lab, body: TrialCreate) -> dict[str, Any]:
-    """start_trial, with the target's reach measured (target_reach) and a warning when
-    the target is out of reach (the trial still runs: the operator may want to see it fail,
-    and an unreachable shape is not an input error)."""
+    """start_trial, answered at once with the trial's true status and the QP's realizability
+    residual at the target (one QP solve, ~ms). Where the residual alone cannot say the target
+    is reachable, the search for the nearest static shape (up to ~0.35 s of statics, more on a
+    loaded box) runs after the answer, on a thread of its own: its warnings reach the operator
+    as a ``target_reach`` event and the trial's record (``reach``). The search is advice: the
+    trial runs whatever it finds (the operator may want to see an unreachable target fail)."""
     report: dict[str, Any] = {}
     trial_id = start_trial(lab, body, report)
-    residual = report.get("target_residual", float("nan"))
-    nearest = report.get("nearest")
-    warnings = []
-    if report.get("search_failed"):
-        warnings.append(
-            f"target may be unreachable: the QP's realizability residual at the target is "
-            f"{residual:.3g} (above {UNREACHABLE_RESIDUAL:g}) and the search for the nearest "
-            f"shape the arm holds failed (see the server log)")
-    elif nearest is not None and not nearest.error_rad <= report["stop_error"]:
-        kpa = ", ".join(f"{v / 1e3:.1f}" for v in nearest.pressures_pa)
-        warnings.append(
-            f"target unreachable: the nearest shape the arm holds (at {kpa} kPa) is "
-            f"{nearest.error_rad:.3g} rad from it, above the stopping error "
-            f"{report['stop_error']:g} rad, and the QP's realizability residual at the target "
-            f"is {residual:.3g}; the muscles will chatter until the timeout")
-    out: dict[str, Any] = {
-        "id": trial_id, "status": "running", "warnings": warnings,
-        "target_residual": residual if math.isfinite(residual) else None}
-    if nearest is not None:
-        out["nearest_reachable"] = {
-            "error_rad": round(nearest.error_rad, 6),
-            "pressure_kpa": [round(v / 1e3, 3) for v in nearest.pressures_pa]}
+    target, config, source = report["target"], report["config"], report["source"]
+    residual = target_residual(lab, target, config)
+    out: dict[str, Any] = {"id": trial_id, "warnings": [],
+                           "target_residual": residual if math.isfinite(residual) else None}
+    if needs_reach_search(residual, source):
+        out["reach"] = "searching"
+        threading.Thread(target=_search_and_report, name=f"reach-{trial_id}", daemon=True,
+                         args=(lab, trial_id, target, config, residual)).start()
+    else:
+        out["reach"] = "reachable"
+        _store_reach(lab, trial_id, {"target_residual": out["target_residual"],
+                                     "searched": False, "warnings": []})
+    out["status"] = _status_now(lab, trial_id)
     return out
+
+
+def _status_now(lab: Lab, trial_id: int) -> str:
+    """The trial's status as it is when the start is answered: a short trial on a busy box
+    may have ended already, and a 201 saying "running" would then be false."""
+    runner = lab.runner
+    if runner is not None and runner.running_trial_id == trial_id:
+        return "running"
+    return get_trial(lab, trial_id)[0].status
+
+
+def _search_and_report(lab: Lab, trial_id: int, target, config, residual: float) -> None:
+    reach = nearest_reach(lab, target, config, residual)
+    try:
+        _store_reach(lab, trial_id, reach)
+    except Exception:  # noqa: BLE001 - advice: a record that cannot take it must not kill us
+        log.exception("could not store the target's reach of trial %d", trial_id)
+    lab.hub.publish_event("target_reach", trial_id, None, warnings=reach["warnings"],
+                          nearest_reachable=reach.get("nearest_reachable"),
+                          target_residual=reach["target_residual"])
+
+
+def _store_reach(lab: Lab, trial_id: int, reach: dict[str, Any]) -> None:
+    with Session(lab.engine) as session:
+        row = session.get(Trial, trial_id)
+        if row is not None:
+            row.reach_json = dumps(reach)
+            session.add(row)
+            session.commit()
 
 
 def _calibration_spec(lab: Lab, body: CalibrationCreate) -> CalibrationSpec:
@@ -239,6 +261,7 @@ def trial_public(lab: Lab, row: Trial, samples_count: int) -> dict[str, Any]:
         "note": row.note,
         "rig_name": row.rig_name,
         "frames": bool(row.frames_dir),
+        "reach": json.loads(row.reach_json) if row.reach_json else None,
     }
 
 
@@ -515,18 +538,32 @@ def resume(lab: Lab) -> str:
 UNREACHABLE_RESIDUAL = 1.0
 
 
+def target_residual(lab: Lab, target, config) -> float:
+    """The QP's realizability residual with the arm at the target (e = 0); inf if unsolved.
+    A fresh controller: the loop's keeps its warm start."""
+    qp = QPController(lab.rig_params, config).solve(target.theta_grid_rad,
+                                                    target.theta_grid_rad)
+    return float(qp.realizability_residual) if qp.solved else float("inf")
+
+
+def needs_reach_search(residual: float, source: str | None) -> bool:
+    """Whether the residual alone leaves the target's reach open: above UNREACHABLE_RESIDUAL,
+    for a target not made from pressures (those are the arm's own shapes, reachable by
+    construction: their nearest shape is 1e-6 rad away)."""
+    return not residual <= UNREACHABLE_RESIDUAL and source != "pressure"
+
+
 def target_reach(lab: Lab, target, config, source: str | None) -> dict[str, Any]:
     """How far the target is from the arm's reach:
-    ``target_residual``, the QP's realizability residual with the arm at the target (e = 0);
-    and, where that is above UNREACHABLE_RESIDUAL and the target was not made from pressures
-    (those are the arm's own shapes, reachable by construction), ``nearest``: the static shape
-    closest to it (core.reach.NearestShape), searched from the QP's answer. A fresh controller
-    and statics: the loop's controller keeps its warm start, the lab's statics its own."""
+    ``target_residual`` (target_residual above) and, where needs_reach_search, ``nearest``:
+    the static shape closest to it (core.reach.NearestShape), searched from the QP's answer
+    (``search_failed`` where the search raised). A fresh controller and statics: the loop's
+    controller keeps its warm start, the lab's statics its own."""
     qp = QPController(lab.rig_params, config).solve(target.theta_grid_rad,
                                                     target.theta_grid_rad)
     residual = float(qp.realizability_residual) if qp.solved else float("inf")
     out: dict[str, Any] = {"target_residual": residual, "stop_error": config.stop_error}
-    if not residual <= UNREACHABLE_RESIDUAL and source != "pressure":
+    if needs_reach_search(residual, source):
         starts = [qp.pressures_pa] if qp.solved else []
         try:
             out["nearest"] = nearest_static_shape(target_statics(lab.rig_params),
@@ -535,6 +572,35 @@ def target_reach(lab: Lab, target, config, source: str | None) -> dict[str, Any]
             log.exception("the nearest-shape search failed; warning from the residual alone")
             out["nearest"] = None
             out["search_failed"] = True
+    return out
+
+
+def nearest_reach(lab: Lab, target, config, residual: float) -> dict[str, Any]:
+    """The search's verdict as the record and the ``target_reach`` event carry it:
+    ``target_residual``, ``nearest_reachable`` {error_rad, pressure_kpa} (absent where the
+    search failed) and ``warnings`` (empty when the nearest shape is within the stopping
+    error)."""
+    report = target_reach(lab, target, config, None)
+    nearest = report.get("nearest")
+    warnings = []
+    if report.get("search_failed"):
+        warnings.append(
+            f"target may be unreachable: the QP's realizability residual at the target is "
+            f"{residual:.3g} (above {UNREACHABLE_RESIDUAL:g}) and the search for the nearest "
+            f"shape the arm holds failed (see the server log)")
+    elif nearest is not None and not nearest.error_rad <= config.stop_error:
+        kpa = ", ".join(f"{v / 1e3:.1f}" for v in nearest.pressures_pa)
+        warnings.append(
+            f"target unreachable: the nearest shape the arm holds (at {kpa} kPa) is "
+            f"{nearest.error_rad:.3g} rad from it, above the stopping error "
+            f"{config.stop_error:g} rad, and the QP's realizability residual at the target "
+            f"is {residual:.3g}; the muscles will chatter until the timeout")
+    out: dict[str, Any] = {"target_residual": residual if math.isfinite(residual) else None,
+                           "searched": True, "warnings": warnings}
+    if nearest is not None:
+        out["nearest_reachable"] = {
+            "error_rad": round(nearest.error_rad, 6),
+            "pressure_kpa": [round(v / 1e3, 3) for v in nearest.pressures_pa]}
     return out
 
 

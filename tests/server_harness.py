@@ -105,6 +105,12 @@ class LiveServer:
             return t if t["status"] != "running" else None
         return wait_for(done, timeout_s, 0.05, f"trial {trial_id} to end")
 
+    def wait_reach(self, trial_id: int, timeout_s: float = 60.0) -> dict:
+        """The target's reach on the trial's record, once the search after its start is done
+        (it runs after the 201, so a loaded box only makes it later)."""
+        return wait_for(lambda: self.trial(trial_id)["reach"], timeout_s, 0.05,
+                        f"the target's reach of trial {trial_id}")
+
     def wait_samples(self, trial_id: int, n: int = 1) -> dict:
         self.lab.recorder.flush()
         return wait_for(lambda: (t := self.trial(trial_id))["samples_count"] >= n and t,

@@ -106,7 +106,10 @@ def test_named_targets_capture_and_one_trial_at_a_time(tmp_path):
         assert len(shape["points_m"]) == srv.lab.rig_params.grid.n_nodes + 1
         assert len(shape["theta_markers_rad"]) == 10 and len(shape["tip_m"]) == 2
 
-        first = srv.start_trial(name="a", target={"named": "bend10"}, timeout_s=30)
+        # Held for 60 s before it may converge: it is still running for the calls below however
+        # slow the machine (a 10 kPa trial converges in ~1 s, faster than a loaded box answers).
+        first = srv.start_trial(name="a", target={"named": "bend10"}, timeout_s=90,
+                                controller={"hold_s": 60})
         r = srv.http.post("/api/trials", json={"name": "b", "target": {"capture": True}})
         assert r.status_code == 409 and "running" in r.json()["detail"]
         assert srv.http.put("/api/controller", json={"mode": "pd"}).status_code == 409

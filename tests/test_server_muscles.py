@@ -237,6 +237,7 @@ def test_a_four_muscle_trial_is_recorded_with_four_pressures_per_sample(srv4):
     # Reachable by construction (the arm's shape at those pressures): no "unreachable"
     # warning, though the controller's slack law puts its residual far above the threshold.
     assert srv4.created["warnings"] == [] and srv4.created["target_residual"] > 1
+    assert srv4.created["reach"] == "reachable" and not t["reach"]["searched"]
     assert len(t["final_pressure_kpa"]) == 4
     assert t["target"]["pressure_kpa"] == [0, 15, 15, 0]
     samples = srv4.http.get(f"/api/trials/{t['id']}/samples").json()["samples"]
@@ -399,6 +400,8 @@ def test_a_failed_reach_search_still_starts_the_trial_with_a_warning(srv, monkey
         "target": {"theta_markers_rad": [0.5, 1, 1.2, 1, 0.5, 0, -0.5, -1, -1.2, -1]}})
     assert r.status_code == 201, r.text
     body = r.json()
-    assert body["target_residual"] > 1 and body.get("nearest_reachable") is None
-    assert len(body["warnings"]) == 1 and "may be unreachable" in body["warnings"][0]
+    assert body["target_residual"] > 1 and body["reach"] == "searching"
+    reach = srv.wait_reach(body["id"])
+    assert reach.get("nearest_reachable") is None
+    assert len(reach["warnings"]) == 1 and "may be unreachable" in reach["warnings"][0]
     srv.wait_trial_end(body["id"], 30.0)

@@ -357,7 +357,10 @@ def test_downgrade_below_0003_refuses_while_a_record_holds_more_than_two_pressur
             "values (:t, 1, 0.0, '[1.0,2.0,3.0,4.0]', 10)"), {"t": tid})
     with pytest.raises(RuntimeError, match="1 samples and 1 trials hold more than two"):
         run_migrations(db_url, "0002", downgrade=True)
-    assert _version(engine) == _head()  # nothing changed: the records are all there
+    # The refused step changed nothing: the records are all there. PostgreSQL rolls the whole
+    # downgrade back (transactional DDL); SQLite keeps the steps above the refused one (0004's
+    # reach column, advice measured after each start, is dropped).
+    assert _version(engine) == (_head() if engine.dialect.name == "postgresql" else "0003")
     with engine.connect() as c:
         assert c.execute(sa.text("select command_pa_json from samples")).scalar() \
             == "[1.0,2.0,3.0,4.0]"

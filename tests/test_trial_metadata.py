@@ -92,7 +92,19 @@ def test_unreachable_target_is_warned_before_it_runs(srv):
     bad = _run(srv, name="S", target={"theta_markers_rad": [0.5, 1, 1.2, 1, 0.5, 0, -0.5, -1,
                                                              -1.2, -1]})
     assert bad["target_residual"] > 10 * UNREACHABLE_RESIDUAL
-    assert len(bad["warnings"]) == 1 and "unreachable" in bad["warnings"][0]
+    # The search runs after the answer: the answer says so, the record and an event tell.
+    assert bad["reach"] == "searching" and bad["warnings"] == []
+    reach = srv.wait_reach(bad["id"])
+    assert reach["searched"] and len(reach["warnings"]) == 1, reach
+    assert "unreachable" in reach["warnings"][0]
+    assert reach["nearest_reachable"]["error_rad"] > srv.trial(bad["id"])["controller"][
+        "stop_error"]
+    ev = [e for e in srv.events() if e["event"] == "target_reach" and e["trial_id"] == bad["id"]]
+    assert len(ev) == 1 and ev[0]["warnings"] == reach["warnings"]
+    assert ok["reach"] == "reachable"
+    ok_reach = srv.trial(ok["id"])["reach"]
+    assert ok_reach["target_residual"] == ok["target_residual"]
+    assert not ok_reach["searched"] and ok_reach["warnings"] == []
     assert srv.http.delete(f"/api/trials/{bad['id']}").status_code == 204
 
 

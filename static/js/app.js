@@ -287,6 +287,7 @@ function startTelemetry() {
       logEvent(ev);
       if (ev.event.startsWith("trial_") || ev.event === "estop" || ev.event === "fault") reloadHistory();
       if (ev.event.startsWith("trial_") && ev.event !== "trial_started") trial.ended(ev);
+      if (ev.event === "target_reach") trial.reach(ev);
     },
   });
   telemetry.connect();

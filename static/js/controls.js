@@ -421,7 +421,10 @@ export class TrialPanel {
       const res = await post("/api/trials", body);
       showOk(msg, `trial #${res.id} running`);
       this.timeouts[res.id] = body.timeout_s;
-      warn.textContent = (res.warnings || []).join(" · ");
+      // The reach search runs after the answer; its verdict comes as a target_reach event.
+      warn.textContent = res.reach === "searching" ? "checking whether the arm can reach this target…" : "";
+      this.reachPending = res.reach === "searching" ? res.id : null;
+      if (res.status !== "running") this.ended({ event: `trial_${res.status}`, trial_id: res.id });
       this.onStarted(res.id);
     } catch (e) {
       // A bad target is reported next to the Target panel's field, the rest here.
@@ -453,6 +456,13 @@ export class TrialPanel {
     }
     const of = tr && this.timeouts[tr.id] ? ` of ${num(this.timeouts[tr.id], 0)} s` : " s";
     $("#trial-elapsed", this.root).textContent = tr ? `${tr.name || "trial"} · ${num(tr.elapsed_s, 1)}${of} · ‖e‖ ${num(snap.error_norm, 3)}` : "";
+  }
+
+  // The target's reach, searched after the start (the target_reach event).
+  reach(ev) {
+    if (ev.trial_id !== this.reachPending) return;
+    this.reachPending = null;
+    $("#trial-warn", this.root).textContent = (ev.warnings || []).join(" · ");
   }
 
   // A trial's end (from the socket's events): the message says how it ended, not "running".
