@@ -19,7 +19,9 @@ import urllib.request
 from collections.abc import Iterable
 from typing import Any
 
-__all__ = ["LabClient", "LabError", "flatten"]
+from app.columns import flatten
+
+__all__ = ["LabClient", "LabError", "flatten"]  # flatten: app.columns, re-exported
 
 # The trial's record copied onto each of its sample rows by ``samples``.
 _TRIAL_COLUMNS = ("name", "status", "started_at", "rig_name", "rig_config_id",
@@ -33,17 +35,6 @@ class LabError(RuntimeError):
         super().__init__(f"{status}: {message}" if status else message)
         self.status = status
         self.message = message
-
-
-def flatten(prefix: str, value: Any, out: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Nested dicts to ``prefix.key.sub`` columns (lists stay whole)."""
-    out = {} if out is None else out
-    if isinstance(value, dict):
-        for k, v in value.items():
-            flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
-    else:
-        out[prefix] = value
-    return out
 
 
 class LabClient:

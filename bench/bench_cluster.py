@@ -21,8 +21,8 @@ import time
 
 import numpy as np
 
-from app.cluster import Execution, run_tasks
-from app.trial_tasks import TrialTask, run_task
+from app.cli.cluster import Execution, run_tasks
+from app.cli.trial_tasks import TrialTask, run_task
 from core.experiments import TrialSpec, plant_target
 from core.params import load_rig
 
@@ -65,7 +65,7 @@ def _noop(task: TrialTask) -> int:
 
 
 def _warm(_i: int) -> int:
-    import app.trial_tasks  # noqa: F401  (the worker's first import of the trial code)
+    import app.cli.trial_tasks  # noqa: F401  (the worker's first import of the trial code)
 
     return os.getpid()
 

@@ -15,12 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from test_n_muscles import _rig_of  # noqa: E402  (the same rigs the tests check)
-
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from core.controller import QPController  # noqa: E402
 from core.plant import Plant  # noqa: E402
 from core.statics import StaticsSolver  # noqa: E402
+from tests.core.test_n_muscles import _rig_of  # noqa: E402  (the same rigs the tests check)
 
 
 def qp_times(rig, rng) -> np.ndarray:

@@ -27,7 +27,8 @@ from core.estimation import StateEstimate, truth_estimate
 from core.kinematics import theta_at
 from core.loop import Target, target_from_markers, target_from_pressures
 from core.params import ControllerParams, RigParams
-from core.plant import PLANTS, Plant, make_plant, perturbed_rig
+from core.plant import Plant, perturbed_rig
+from core.plants import PLANTS, make_plant
 from core.procedure import TrialProcedure
 from core.statics import StaticsSolver
 
@@ -39,8 +40,6 @@ __all__ = [
     "target_pressures",
     "perturb_rig",
     "convergence_experiment",
-    "gain_sweep",
-    "replication",
 ]
 
 
@@ -56,7 +55,7 @@ class TrialSpec:
     hold_s: float = 0.5
     seed: int = 0
     perturbation: float = 0.05  # relative std of the plant's E and muscle force per seed
-    plant: str = "chain"  # one of core.plant.PLANTS: "chain" | "elastica"
+    plant: str = "chain"  # one of core.plants.PLANTS: "chain" | "elastica"
 
     def __post_init__(self) -> None:
         if self.state not in ("truth", "vision"):
@@ -125,7 +124,7 @@ def plant_target(rig: RigParams, pressures_pa, plant: str = "chain") -> Target:
     """The shape the arm settles at under known pressures, as the paper recorded its targets:
     the rig's plant ([plant] section applied, no per-seed perturbation), so a mis-specified
     model is not handed an unreachable target. The chain plant's equilibria are exactly the
-    statics' of its own muscle law (tests/test_plant.py), so the statics gives them without
+    statics' of its own muscle law (tests/core/test_plant.py), so the statics gives them without
     simulating. That law, not the controller's slack one: where a muscle would be contracted
     past eps_max (the kink between two sections bent opposite ways) the slack law lets gravity
     fold the joint, the arm's chambers do not. The Cosserat rod's equilibria are its own
@@ -259,33 +258,4 @@ def convergence_experiment(rig: RigParams, pressures_pa: list, trials: int,
                                     controller))
             done += 1
             progress(done, total)
-    return out
-
-
-def gain_sweep(rig: RigParams, lower_bounds: list[float], trials: int, spec: TrialSpec,
-               pressure_pa: float = 20e3, progress: Progress = _noop
-               ) -> dict[float, list[TrialResult]]:
-    """Experiment 2: the same targets for each gain lower bound k_bar."""
-    target = plant_target(rig, target_pressures(rig, pressure_pa), spec.plant)
-    out: dict[float, list[TrialResult]] = {}
-    total, done = len(lower_bounds) * trials, 0
-    for kb in lower_bounds:
-        cfg = dataclasses.replace(rig.controller, gain_lower_bound=kb)
-        out[kb] = []
-        for i in range(trials):
-            out[kb].append(run_trial(rig, target, dataclasses.replace(spec, seed=spec.seed + i),
-                                     cfg))
-            done += 1
-            progress(done, total)
-    return out
-
-
-def replication(rig: RigParams, pressures_pa: list[float], spec: TrialSpec,
-                progress: Progress = _noop) -> list[TrialResult]:
-    """Experiment 3: one trial per known pressure; compare settled with known pressure."""
-    out = []
-    for i, p in enumerate(pressures_pa):
-        out.append(run_trial(rig, plant_target(rig, target_pressures(rig, p), spec.plant),
-                             spec))
-        progress(i + 1, len(pressures_pa))
     return out

@@ -26,7 +26,6 @@ __all__ = [
     "contraction",
     "theta_at",
     "positions_at",
-    "tip_position",
 ]
 
 
@@ -93,11 +92,6 @@ def centreline(grid: Grid, theta: np.ndarray) -> np.ndarray:
     out = np.zeros((theta.shape[-1] + 1, 2))
     out[1:] = np.cumsum(steps, axis=0)
     return out
-
-
-def tip_position(grid: Grid, theta: np.ndarray) -> np.ndarray:
-    """(y, z) of the free end, m."""
-    return centreline(grid, theta)[-1]
 
 
 def joint_curvature(grid: Grid, theta: np.ndarray) -> np.ndarray:

@@ -7,7 +7,7 @@ thread and the experiments call it, time it, and act on its ``fault``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -97,8 +97,6 @@ class StepOutput:
     error_norm: float  # nan when the estimate is invalid
     qp: QPResult | None
     fault: str | None
-    converged: bool
-    extra: dict = field(default_factory=dict)
 
 
 def control_step(controller: QPController, estimate: StateEstimate, target: Target,
@@ -107,11 +105,11 @@ def control_step(controller: QPController, estimate: StateEstimate, target: Targ
     or a failed solve is a fault with the safe pressure."""
     safe = controller.safe_pressures()
     if not estimate.valid or estimate.theta_grid_rad is None:
-        return StepOutput(safe, float("nan"), None, estimate.reason or "invalid estimate", False)
+        return StepOutput(safe, float("nan"), None, estimate.reason or "invalid estimate")
     err = error_norm(estimate.theta_markers_rad, target)
     qp = controller.solve(estimate.theta_grid_rad, target.theta_grid_rad,
                           omega if controller.config.mode == "pd" else None)
     if not qp.solved:
-        return StepOutput(safe, err, qp, f"solver failure: {qp.status}", False)
+        return StepOutput(safe, err, qp, f"solver failure: {qp.status}")
     command = np.clip(qp.pressures_pa, 0.0, controller.p_max_command_pa)
-    return StepOutput(command, err, qp, None, bool(err < controller.config.stop_error))
+    return StepOutput(command, err, qp, None)

@@ -489,8 +489,15 @@ class RigParams:
         for m in self.muscles:
             if m.span_end_m > L + 1e-12:
                 raise RigError(f"muscles[{m.name}].span_end_m = {m.span_end_m} exceeds L = {L}")
-        if self.controller.max_pressure_pa > min(m.max_pressure_pa for m in self.muscles):
-            raise RigError("controller.max_pressure_pa exceeds a muscle's max_pressure_pa")
+        for i, top in enumerate(self.max_pressures_pa):
+            if self.controller.max_pressure_pa > top:
+                m = self.muscles[i]
+                which = ("regulator.max_pressure_pa" if top < m.max_pressure_pa
+                         else f"muscles[{m.name}].max_pressure_pa")
+                raise RigError(
+                    f"controller.max_pressure_pa = {self.controller.max_pressure_pa / 1e3:g} kPa "
+                    f"exceeds channel {i + 1}'s limit of {top / 1e3:g} kPa ({which}): the QP "
+                    "would ask the board for pressures it refuses")
 
     @property
     def n_muscles(self) -> int:
@@ -503,8 +510,12 @@ class RigParams:
 
     @property
     def max_pressures_pa(self) -> tuple[float, ...]:
-        """Each muscle's maximum pressure, Pa, in muscle (= channel) order."""
-        return tuple(m.max_pressure_pa for m in self.muscles)
+        """The one pressure limit per channel, Pa, in muscle (= channel) order: the muscle's
+        own maximum, capped by its regulator's. The QP's bound (with the controller's own
+        maximum, which the rig keeps at or below it), the API's ranges, the plants' regulators,
+        the statics' searches and the board's refusal rule all read it here."""
+        cap = self.regulator.max_pressure_pa
+        return tuple(min(m.max_pressure_pa, cap) for m in self.muscles)
 
     def replace(self, **sections: Any) -> RigParams:
         """A copy with whole sections replaced (``rig.replace(rod=...)``)."""

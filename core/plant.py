@@ -29,10 +29,7 @@ from core.kinematics import Grid, centreline
 from core.models import RodModel
 from core.params import RigParams
 
-__all__ = ["PLANTS", "Plant", "RegulatorState", "make_plant", "perturbed_rig"]
-
-# The plants an experiment may run against: this chain, or PyElastica's Cosserat rod.
-PLANTS = ("chain", "elastica")
+__all__ = ["Plant", "RegulatorState", "perturbed_rig"]
 
 
 def perturbed_rig(rig: RigParams) -> RigParams:
@@ -78,8 +75,7 @@ class RegulatorState:
 
     def __init__(self, rig: RigParams) -> None:
         self.params = rig.regulator
-        self.max_pa = np.minimum(np.array([m.max_pressure_pa for m in rig.muscles]),
-                                 rig.regulator.max_pressure_pa)
+        self.max_pa = np.array(rig.max_pressures_pa)  # the channel's limit (RigParams)
         self.n = len(rig.muscles)
         self.pressures_pa = np.zeros(self.n)
 
@@ -308,18 +304,3 @@ class Plant:
         """Run with fixed commands for ``duration_s``."""
         for _ in range(int(round(duration_s / dt))):
             self.step(dt, commanded_pressures_pa)
-
-
-def make_plant(name: str, rig: RigParams, n_nodes: int | None = None):
-    """The plant called ``name`` (one of ``PLANTS``) for ``rig``: ``"chain"`` is ``Plant``,
-    ``"elastica"`` the Cosserat rod of ``core.plant_elastica`` (the optional extra
-    ``.[elastica]``; a missing PyElastica is a ValueError that says what to install)."""
-    if name == "chain":
-        return Plant(rig, n_nodes)
-    if name == "elastica":
-        try:
-            from core.plant_elastica import ElasticaPlant
-        except ImportError as exc:
-            raise ValueError(str(exc)) from exc
-        return ElasticaPlant(rig, n_nodes)
-    raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {name!r}")

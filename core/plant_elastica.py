@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-try:  # the optional extra: core.plant.make_plant says what to install when it is missing
+try:  # the optional extra: core.plants.make_plant says what to install when it is missing
     import elastica as ea
 except ImportError as exc:  # pragma: no cover - exercised only where the extra is missing
     raise ImportError("the elastica plant needs PyElastica: pip install -e '.[elastica]'") from exc
@@ -45,8 +45,8 @@ def stable_time_step_s(rig: RigParams, n_elements: int, safety: float = 0.5) -> 
     rod = rig.rod
     ds = rod.length_m / n_elements
     axial = ds / math.sqrt(rod.youngs_modulus_pa / rod.density_kg_m3)
-    muscle = max(2.0 * m.coefficient_a * m.offset_m**2 * m.area_m2 * m.force_scale
-                 * m.max_pressure_pa for m in rig.muscles)
+    muscle = max(2.0 * m.coefficient_a * m.offset_m**2 * m.area_m2 * m.force_scale * top
+                 for m, top in zip(rig.muscles, rig.max_pressures_pa, strict=True))
     bend = rod.bending_stiffness_n_m2 + muscle
     bending = ds**2 / math.sqrt(bend / (rod.density_kg_m3 * rod.area_m2))
     spin = ds / math.sqrt(bend / (rod.density_kg_m3 * rod.area_m2**2 / (4.0 * math.pi)))
@@ -71,7 +71,7 @@ class _MuscleMoments(ea.NoForces):
     def apply_torques(self, system, time: np.float64 = np.float64(0.0)) -> None:
         plant = self.plant
         # kappa[0] (material d1 component) is the in-plane curvature; with d1 = -z it is our
-        # kappa = d theta / ds (checked by tests/test_elastica_plant.py's sign test).
+        # kappa = d theta / ds (checked by tests/core/test_elastica_plant.py's sign test).
         kappa = system.kappa[0]
         mc = plant._muscles
         factor = muscle_shape_factor(mc.contraction(kappa), mc.a, mc.b, mc.eps_max,

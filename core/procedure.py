@@ -3,7 +3,7 @@
 A ``Procedure`` is asked once per control period: given the newest state estimate (None when no
 new frame came, or an invalid one the driver holds through) and the time since it started, it
 answers a ``Decision``: the pressures to command, or "done, with this outcome". It holds no
-clock, no thread and no device: the server's loop (app/runner.py), the experiments
+clock, no thread and no device: the server's loop (app/server/runner.py), the experiments
 (core/experiments.py) and the calibration sweep on the CLI (core/calibration.py ``run_sweep``)
 drive the same objects, so a trial converges, and a sweep point settles, by one rule each:
 
@@ -30,6 +30,7 @@ import numpy as np
 from core.controller import QPController
 from core.estimation import StateEstimate
 from core.loop import StepOutput, Target, VelocityEstimator, control_step
+from core.sweep_data import SweepData, chord_angles
 
 __all__ = [
     "Outcome",
@@ -58,6 +59,17 @@ class Outcome:
     status: str
     reason: str | None = None
     time_to_converge_s: float | None = None
+
+    @property
+    def holds_command(self) -> bool:
+        """A trial's end (converged, timeout): the arm stays at the last command. A sweep's
+        end goes back to the safe pressure."""
+        return holds_command(self.status)
+
+
+def holds_command(status: str) -> bool:
+    """Whether a record ending with ``status`` leaves the arm at its last command."""
+    return status in ("converged", "timeout")
 
 
 @dataclass(frozen=True)
@@ -277,7 +289,6 @@ class SweepProcedure:
                 self._readings.append(np.asarray(measured, dtype=float))
             pts = self.points_of(estimate) if self.points_of is not None else None
             if pts is not None:
-                from core.calibration import chord_angles
 
                 self._chord_frames.append(chord_angles(pts))
             if len(self._averaged) >= self.spec.average_frames:
@@ -319,8 +330,7 @@ class SweepProcedure:
         return Decision(self.points[self.j])
 
     def data(self):
-        """The settled shapes as core.calibration.SweepData (after the last point)."""
-        from core.calibration import SweepData
+        """The settled shapes as core.sweep_data.SweepData (after the last point)."""
 
         if self.done != self.total:
             raise SweepAborted(f"the sweep has {self.done} of {self.total} points")

@@ -122,7 +122,6 @@ def build_twin_rig(params: RigParams, endpoints: Any) -> Rig:
     The twin's plant runs in its own process on its own clock: the rig is not ``simulated``."""
     from core.devices.serial_board import SerialBoard
     from core.devices.shm_camera import ShmCamera, ShmTruthReader
-    from core.devices.sim_board import channel_limits_pa
 
     camera = ShmCamera(endpoints.camera)
     try:
@@ -136,7 +135,7 @@ def build_twin_rig(params: RigParams, endpoints: Any) -> Rig:
             watchdog_s=max(params.board.watchdog_s, TWIN_BOARD_WATCHDOG_S))
         try:
             board = SerialBoard.open(endpoints.board_port, board_params,
-                                     channel_limits_pa(params))
+                                     params.max_pressures_pa)
         except Exception:
             truth.close()
             raise

@@ -19,7 +19,7 @@ from core.kinematics import centreline, theta_at
 from core.models import RodModel
 from core.params import RigParams
 
-__all__ = ["StaticShape", "StaticsError", "solve_statics", "StaticsSolver"]
+__all__ = ["StaticShape", "StaticsError", "StaticsSolver"]
 
 
 class StaticsError(RuntimeError):
@@ -134,6 +134,3 @@ class StaticsSolver:
         )
 
 
-def solve_statics(rig: RigParams, pressures_pa, n_nodes: int | None = None) -> StaticShape:
-    """The equilibrium shape at ``pressures_pa`` (one per muscle, Pa), from the hanging rod."""
-    return StaticsSolver(rig, n_nodes).solve(pressures_pa)

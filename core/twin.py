@@ -5,7 +5,7 @@ the newest frame into shared memory (docs/architecture.md, "Processes").
 The server reaches it exactly as it reaches the arm: ``SerialBoard`` on the pty, a camera
 driver on the frames (core/devices/shm_camera.py ``ShmCamera``). The true shape goes on a side
 channel that only tests, benches and ``--state truth`` read. ``Twin`` owns three threads in
-its process (``softarm twin``, app/cli_twin.py): the plant, stepped by the wall time that
+its process (``softarm twin``, app/cli/twin.py): the plant, stepped by the wall time that
 passed (capped per step, so a stall loses time rather than bursting); the camera, rendering at
 ``camera.fps`` the state ``camera.latency_s`` old; the emulator's pty server. The plant,
 renderer and emulator are the same classes the in-process, lock-step sim uses.

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from app.plots import plot_shapes
+from app.cli.plots import plot_shapes
 from core.params import load_rig
 from core.statics import StaticsSolver
 

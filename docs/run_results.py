@@ -5,7 +5,7 @@
 Runs the three experiments through the CLI (figures, JSON and tables into docs/results/), then
 the robustness table (plant E +-30 %, muscle force +-20 %, regulator lag 0.05-0.5 s, 2 vs 30 Hz)
 and the vision-vs-truth comparison, printed as markdown. Every trial is a task of
-``app.cluster.run_tasks`` (default: a LocalCluster with one worker per core); the seeds make
+``app.cli.cluster.run_tasks`` (default: a LocalCluster with one worker per core); the seeds make
 the numbers the same on any number of workers.
 """
 
@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from app.cli import main as cli
-from app.cli_experiment import ProgressBar
-from app.cluster import Execution, add_arguments, execution_from_args, run_tasks
-from app.trial_tasks import TrialTask, run_task, task_label
+from app.cli.cluster import Execution, add_arguments, execution_from_args, run_tasks
+from app.cli.experiment import ProgressBar
+from app.cli.trial_tasks import TrialTask, run_task, task_label
 from core.experiments import TrialSpec, plant_target, run_trial
 from core.params import load_rig
 

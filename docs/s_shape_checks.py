@@ -72,7 +72,7 @@ def main() -> int:
             shapes += [StaticsSolver(rig, slack_muscles=False).solve(p), closest]
             labels += [f"two sections, {text} kPa (target)",
                        f"two muscles, closest: ({p1 / 1e3:g}, {p2 / 1e3:g}) kPa"]
-    from app.plots import plot_shapes
+    from app.cli.plots import plot_shapes
 
     plot_shapes(shapes, labels, str(OUT / "s_target_vs_two_muscles.png"),
                 "An S target and the two-muscle arm's closest shape")

@@ -5,12 +5,14 @@ Units are SI (Pa, s). kPa appears only at the serial wire (core/devices/serial_b
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 __all__ = [
+    "check_setpoints",
     "BoardFault",
     "CameraFault",
     "BoardReading",
@@ -89,3 +91,22 @@ class Camera(Protocol):
     def grab(self, timeout_s: float) -> Frame | None: ...
 
     def close(self) -> None: ...
+
+
+def check_setpoints(pressures_pa: object, max_pressures_pa: tuple[float, ...]
+                    ) -> tuple[float, ...]:
+    """The contract's refusal rule: one finite value per channel, each within [0, max] of its
+    channel, else ValueError (nothing is clamped)."""
+    n = len(max_pressures_pa)
+    try:
+        values = np.asarray(pressures_pa, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"need {n} pressures (one per channel), got {pressures_pa!r}") from exc
+    if values.shape != (n,):
+        raise ValueError(f"need {n} pressures (one per channel), got {values.shape[0]}")
+    for i, (v, top) in enumerate(zip(values, max_pressures_pa, strict=True)):
+        if not math.isfinite(v):
+            raise ValueError(f"channel {i + 1}: pressure {v!r} is not finite")
+        if not 0.0 <= v <= top:
+            raise ValueError(f"channel {i + 1}: {v:.1f} Pa outside [0, {top:.1f}] Pa; refused")
+    return tuple(float(v) for v in values)

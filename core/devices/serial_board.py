@@ -27,8 +27,7 @@ from collections.abc import Callable, Iterable
 from typing import Protocol
 
 from core.devices import protocol as proto
-from core.devices.base import BoardFault, BoardReading, BoardStatus, PressureBoard
-from core.devices.sim_board import channel_limits_pa, check_setpoints
+from core.devices.base import BoardFault, BoardReading, BoardStatus, PressureBoard, check_setpoints
 from core.params import BoardParams, RigParams
 
 __all__ = ["Transport", "SerialBoard", "open_serial", "probe_ports", "open_board",
@@ -507,4 +506,4 @@ def open_board(rig: RigParams) -> PressureBoard:
     if rig.board.kind != "serial":
         raise ValueError(f"open_board needs board.kind = 'serial', got {rig.board.kind!r} "
                          "(the sim rig builds SimBoard around its plant)")
-    return SerialBoard.open(rig.board.port or None, rig.board, channel_limits_pa(rig))
+    return SerialBoard.open(rig.board.port or None, rig.board, rig.max_pressures_pa)

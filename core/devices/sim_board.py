@@ -5,7 +5,7 @@ lives in the plant (core/plant.py), which the sim rig steps with ``board.command
 reports the plant's regulator pressures (``pressure_source()``) plus the QB3 sensor noise. The board
 does not import the plant, so tests can hand it any callable.
 
-Semantics shared with the serial board (tests/board_contract.py):
+Semantics shared with the serial board (tests/helpers/board_contract.py):
 - boots vented and disarmed; ``set_pressures`` before ``arm()`` raises BoardFault("not armed");
 - ``set_pressures`` refuses (ValueError) non-finite values and values outside [0, max] and leaves
   the setpoints unchanged;
@@ -17,42 +17,15 @@ Semantics shared with the serial board (tests/board_contract.py):
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 
 import numpy as np
 
-from core.devices.base import BoardFault, BoardReading, BoardStatus
+from core.devices.base import BoardFault, BoardReading, BoardStatus, check_setpoints
 from core.params import RigParams
 
-__all__ = ["SimBoard", "channel_limits_pa", "check_setpoints"]
-
-
-def channel_limits_pa(rig: RigParams) -> tuple[float, ...]:
-    """Each channel's maximum, one per muscle in the rig's order: its muscle's limit, capped by
-    the regulator's."""
-    cap = rig.regulator.max_pressure_pa
-    return tuple(min(top, cap) for top in rig.max_pressures_pa)
-
-
-def check_setpoints(pressures_pa: object, max_pressures_pa: tuple[float, ...]
-                    ) -> tuple[float, ...]:
-    """The contract's refusal rule: one finite value per channel, each within [0, max] of its
-    channel, else ValueError (nothing is clamped)."""
-    n = len(max_pressures_pa)
-    try:
-        values = np.asarray(pressures_pa, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"need {n} pressures (one per channel), got {pressures_pa!r}") from exc
-    if values.shape != (n,):
-        raise ValueError(f"need {n} pressures (one per channel), got {values.shape[0]}")
-    for i, (v, top) in enumerate(zip(values, max_pressures_pa, strict=True)):
-        if not math.isfinite(v):
-            raise ValueError(f"channel {i + 1}: pressure {v!r} is not finite")
-        if not 0.0 <= v <= top:
-            raise ValueError(f"channel {i + 1}: {v:.1f} Pa outside [0, {top:.1f}] Pa; refused")
-    return tuple(float(v) for v in values)
+__all__ = ["SimBoard"]
 
 
 class SimBoard:
@@ -62,7 +35,7 @@ class SimBoard:
 
     def __init__(self, rig: RigParams, pressure_source: Callable[[], np.ndarray], seed: int = 0,
                  *, clock: Callable[[], float] = time.monotonic) -> None:
-        self.max_pressures_pa = channel_limits_pa(rig)
+        self.max_pressures_pa = rig.max_pressures_pa
         self.n_channels = len(self.max_pressures_pa)
         self._zero = (0.0,) * self.n_channels
         self._source = pressure_source

@@ -19,7 +19,6 @@ __all__ = [
     "QUADRANT_NAMES",
     "QUADRANT_BGR",
     "QUADRANT_HUE",
-    "quadrant_centroid_angles",
     "draw_marker",
     "marker_sheet",
 ]
@@ -33,11 +32,6 @@ CENTROID_RADIUS = 4.0 / (3.0 * math.pi)
 
 _SHIFT = 4  # sub-pixel bits for cv2 drawing
 _ONE = 1 << _SHIFT
-
-
-def quadrant_centroid_angles(axis_angle_rad: float) -> np.ndarray:
-    """(4,) image angles of the quadrant centroids of a marker with axis at ``axis_angle_rad``."""
-    return axis_angle_rad + np.pi / 4 + np.arange(4) * np.pi / 2
 
 
 def draw_marker(image: np.ndarray, centre_px: tuple[float, float], radius_px: float,

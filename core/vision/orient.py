@@ -19,7 +19,7 @@ import numpy as np
 
 from core.vision.markers import QUADRANT_HUE
 
-__all__ = ["Orientation", "marker_orientation", "orient_markers", "HUE_TO_QUADRANT"]
+__all__ = ["Orientation", "orient_markers", "HUE_TO_QUADRANT"]
 
 
 def _hue_table() -> np.ndarray:
@@ -47,14 +47,6 @@ class Orientation:
     angle_rad: float
     spread_rad: float
     quadrants: int
-
-
-def marker_orientation(hsv: np.ndarray, x_px: float, y_px: float, radius_px: float,
-                       sat_min: int, val_min: int, outlier_rad: float = 0.35) -> Orientation:
-    """Orientation of one marker centred near (x_px, y_px) in an HSV (H, W, 3) uint8 image."""
-    a, spread, q = orient_markers(hsv, np.array([[x_px, y_px]]), radius_px, sat_min, val_min,
-                                  outlier_rad, is_hsv=True)
-    return Orientation(float(a[0]), float(spread[0]), int(q[0]))
 
 
 def _stack_crops(image: np.ndarray, corners: np.ndarray, size: int) -> np.ndarray:

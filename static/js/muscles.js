@@ -1,6 +1,6 @@
 // The rig's muscles, in board-channel order (channel i drives muscles[i]), and one colour per
 // muscle: the same in the live plots, the sliders, the history and the viser 3D view
-// (app/viz.py MUSCLE_COLOURS holds the same list; tests/test_browser_muscles.py checks they agree).
+// (app/server/viz.py MUSCLE_COLOURS holds the same list; tests/test_browser_muscles.py checks they agree).
 
 export const MUSCLE_COLOURS = ["#1f77b4", "#d9711c", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22"];
 

@@ -1,0 +1,430 @@
+"""`softarm experiment convergence|gain-sweep|replication`: the paper's experiments on the sim.
+
+Each writes a PNG, a JSON file and a markdown table into ``--out`` and prints a progress bar.
+
+Every experiment is planned as a flat list of ``TrialTask``s (app/cli/trial_tasks.py: rig, target,
+spec with its own seed, controller) and run by ``app.cli.cluster.run_tasks``: in this process
+(``--workers 1``), on a Dask LocalCluster (``--workers N``, the default N = the cores) or on a
+running cluster (``--scheduler``). Results are regrouped by each task's ``group``, so the files
+are the same whatever ran them. ``--sweep SECTION.FIELD=V1,V2`` (app/cli/sweep.py) repeats the
+experiment at every point of a grid of rig / controller / trial fields; the table gains one
+column per axis and the JSON one entry per point (``"sweep"``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.cli.cluster import Outcome, add_arguments, execution_from_args, run_tasks
+from app.cli.pressures import parse_pressure_vector
+from app.cli.sweep import Axis, SweepPoint, apply_point, grid, parse_axis
+from app.cli.trial_tasks import TrialTask, run_task, task_label
+from core.experiments import TrialResult, TrialSpec, plant_target, target_pressures
+from core.params import RigError, RigParams, load_rig
+from core.plants import PLANTS
+
+# Exit code when some trials failed (their records are in the JSON, the others written).
+EXIT_TRIALS_FAILED = 1
+EXIT_INTERRUPTED = 130
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rig", default=None, help="rig file (default rigs/sim.toml)")
+    p.add_argument("--rate-hz", type=float, default=30.0, help="control rate (2 = the paper's)")
+    p.add_argument("--seed", type=int, default=0, help="first trial's seed")
+    p.add_argument("--out", default="out", help="output folder")
+    p.add_argument("--duration-s", type=float, default=15.0, help="simulated time per trial")
+    p.add_argument("--delay-s", type=float, default=0.0, help="measurement delay")
+    p.add_argument("--noise-rad", type=float, default=0.01, help="noise on theta at markers")
+    p.add_argument("--state", choices=("truth", "vision"), default="truth",
+                   help="state from the plant + noise, or through rendered camera frames")
+    p.add_argument("--perturbation", type=float, default=0.05,
+                   help="relative std of the plant's E and muscle force per seed")
+    p.add_argument("--plant", choices=PLANTS, default="chain",
+                   help="the simulated arm: the chain twin or PyElastica's Cosserat rod "
+                        "(needs .[elastica]); lock-step, not real time")
+    p.add_argument("--model-correction", action="store_true",
+                   help="estimate the model's moment error online while the arm holds "
+                        "(beyond the paper; the plant's true parameters: the rig's [plant])")
+    p.add_argument("--sweep", action="append", default=[], metavar="SECTION.FIELD=V1,V2,...",
+                   help="repeat the experiment for each value of a rig field (rod., plant., "
+                   "controller., muscles., ...) or trial field (trial.noise_rad, ...); "
+                   "repeat the option for a grid")
+    add_arguments(p)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    exp = sub.add_parser("experiment", help="run one of the paper's experiments on the sim")
+    esub = exp.add_subparsers(dest="experiment", metavar="EXPERIMENT", required=True)
+    c = esub.add_parser("convergence", help="posture convergence (paper Fig. 6)")
+    c.add_argument("--pressures-kpa", type=float, nargs="+", default=None,
+                   help="targets: the shapes at these pressures on muscle 1 alone "
+                        "(default 10 20 30)")
+    c.add_argument("--targets-kpa", nargs="+", default=None, metavar="P1,P2,...",
+                   help="targets: the shapes at these pressure vectors, one comma-separated "
+                        "value per muscle each (e.g. 0,15,15,0 20,0,0,20 on a four-muscle rig)")
+    c.add_argument("--trials", type=int, default=5)
+    _common(c)
+    c.set_defaults(handler=run_convergence)
+    g = esub.add_parser("gain-sweep", help="gain lower bound trade-off (section V)")
+    g.add_argument("--lower-bounds", type=float, nargs="+", default=[1e4, 3e4, 1e5, 3e5, 1e6])
+    g.add_argument("--trials", type=int, default=5)
+    g.add_argument("--pressure-kpa", type=float, default=20.0)
+    _common(g)
+    g.set_defaults(handler=run_gain_sweep)
+    r = esub.add_parser("replication", help="shape replication 5-30 kPa (paper Fig. 7)")
+    r.add_argument("--pressures-kpa", type=float, nargs="+", default=[5, 10, 15, 20, 25, 30])
+    _common(r)
+    r.set_defaults(handler=run_replication)
+
+
+class ProgressBar:
+    """Finished trials out of all, on stderr."""
+
+    def __init__(self, label: str) -> None:
+        self.label, self.t0 = label, time.perf_counter()
+
+    def __call__(self, done: int, total: int) -> None:
+        width = 30
+        filled = int(width * done / total)
+        sys.stderr.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
+                         f"{done}/{total} {time.perf_counter() - self.t0:5.1f}s")
+        if done == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def _spec(args: argparse.Namespace) -> TrialSpec:
+    return TrialSpec(rate_hz=args.rate_hz, duration_s=args.duration_s, delay_s=args.delay_s,
+                     noise_rad=args.noise_rad, state=args.state, seed=args.seed,
+                     perturbation=args.perturbation, plant=args.plant)
+
+
+def _load(args: argparse.Namespace) -> RigParams:
+    """The rig, with the controller's model correction switched on by --model-correction."""
+    rig = load_rig(args.rig)
+    if args.model_correction:
+        rig = rig.replace(controller=dataclasses.replace(rig.controller, model_correction=True))
+    return rig
+
+
+def _run_info(args: argparse.Namespace) -> dict:
+    """What every output file says about how it was made: the plant and the switch."""
+    return {"plant": args.plant, "model_correction": bool(args.model_correction)}
+
+
+def _report_cost(out: Path, stem: str, args: argparse.Namespace, outcome: Outcome,
+                 wall_s: float) -> None:
+    """The run's wall-clock seconds per simulated second (lock-step: the plant's speed, not
+    real time; over all workers together when the run was spread), printed and written to
+    ``<stem>.cost.json`` beside the results, which stay the same bit for bit on any run."""
+    done = [r for r in outcome.results if r is not None]
+    sim_s = sum(float(r.t_s[-1]) + 1.0 / args.rate_hz for r in done)
+    cost = {"plant": args.plant, "wall_s": round(wall_s, 3), "simulated_s": round(sim_s, 3),
+            "wall_s_per_sim_s": round(wall_s / sim_s, 4) if sim_s else None}
+    (out / f"{stem}.cost.json").write_text(json.dumps(cost, indent=2))
+    print(f"{args.plant} plant: {cost['wall_s_per_sim_s']} wall s per simulated s "
+          f"({cost['wall_s']} s for {cost['simulated_s']} simulated s)")
+
+
+def _check_pressures(rig, values_kpa) -> list[float]:
+    pmax = rig.max_pressures_pa[0] / 1e3
+    for v in values_kpa:
+        if not (0 < v <= pmax):
+            raise ValueError(f"--pressures-kpa: {v:g} is outside (0, {pmax:g}] kPa "
+                             f"(muscle 1's range)")
+    return [v * 1e3 for v in values_kpa]
+
+
+def _target_label(key) -> str:
+    """A convergence target's name in tables and JSON: "10" (kPa on muscle 1) or "0,15,15,0"."""
+    if isinstance(key, tuple):
+        return ",".join(f"{v / 1e3:g}" for v in key)
+    return f"{key / 1e3:g}"
+
+
+def _check_trials(n: int) -> None:
+    if n < 1:
+        raise ValueError(f"--trials must be at least 1, got {n}")
+
+
+def _outdir(path: str) -> Path:
+    out = Path(path)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _stats(results: list[TrialResult]) -> dict:
+    times = [r.time_to_converge_s for r in results if r.converged]
+    return {
+        "trials": len(results),
+        "converged": sum(r.converged for r in results),
+        "time_to_converge_s_mean": float(np.mean(times)) if times else None,
+        "time_to_converge_s_std": float(np.std(times)) if times else None,
+        "overshoot_rad_mean": float(np.mean([r.overshoot_rad for r in results])),
+        "final_error_mean": float(np.mean([r.final_error for r in results])),
+    }
+
+
+def _fmt(v, spec=".2f") -> str:
+    return "—" if v is None else format(v, spec)
+
+
+def _cell(v: Any) -> str:
+    return format(v, "g") if isinstance(v, float) else str(v)
+
+
+def _stats_table(label: str, rows: dict[tuple, dict], axes: list[str]) -> list[str]:
+    """Markdown lines of per-row ``_stats``: converged count, time to 0.15, overshoot, error.
+    Row keys are (axis values..., the experiment's own key)."""
+    head = "".join(f"| {a} " for a in axes)
+    lines = [f"{head}| {label} | converged | time to 0.15 (s) | overshoot (rad) | final error |",
+             "|---" * (len(axes) + 5) + "|"]
+    for key, s in rows.items():
+        cells = "".join(f"| {_cell(v)} " for v in key)
+        lines.append(f"{cells}| {s['converged']}/{s['trials']} | "
+                     f"{_fmt(s['time_to_converge_s_mean'])} ± {_fmt(s['time_to_converge_s_std'])}"
+                     f" | {s['overshoot_rad_mean']:.3f} | {s['final_error_mean']:.3f} |")
+    return lines
+
+
+# -- planning and running -------------------------------------------------------------------
+@dataclasses.dataclass
+class _Points:
+    """The sweep's axes and, per grid point, the rig and trial spec it makes."""
+
+    axes: list[Axis]
+    points: list[SweepPoint]
+    setups: list[tuple[RigParams, TrialSpec]]
+
+    @property
+    def names(self) -> list[str]:
+        return [a.name for a in self.axes]
+
+
+def _points(args: argparse.Namespace, rig: RigParams, spec: TrialSpec,
+            taken: dict[str, str] | None = None) -> _Points:
+    """Parse ``--sweep`` options; ``taken`` maps fields the experiment sets itself to the
+    option that sets them (refused as axes)."""
+    taken = {"trial.seed": "--seed and --trials", **(taken or {})}
+    axes = []
+    for text in args.sweep:
+        axis = parse_axis(text, rig, spec)
+        if axis.name in taken:
+            raise RigError(f"--sweep {axis.name}: this experiment sets it ({taken[axis.name]})")
+        axes.append(axis)
+    points = grid(axes)
+    return _Points(axes, points, [apply_point(rig, spec, pt) for pt in points])
+
+
+def _where(point: SweepPoint) -> str:
+    return f" [{point.label()}]" if point.values else ""
+
+
+def _execute(args: argparse.Namespace, tasks: list[TrialTask], what: str) -> Outcome:
+    outcome = run_tasks(run_task, tasks, execution_from_args(args), ProgressBar(what), task_label)
+    for f in outcome.failures:
+        print(f"softarm experiment {what}: trial failed: {f.label}: {f.error}", file=sys.stderr)
+    if outcome.interrupted:
+        print(f"\nsoftarm experiment {what}: interrupted; writing the {outcome.finished} of "
+              f"{len(tasks)} trials that finished", file=sys.stderr)
+    return outcome
+
+
+def _regroup(tasks: list[TrialTask], outcome: Outcome, n_points: int, keys: list
+             ) -> list[dict[Any, list[TrialResult]]]:
+    """Per grid point, the experiment's key -> its finished trials, in task order (not
+    completion order); keys with no finished trial are left out."""
+    per_point: list[dict[Any, list[TrialResult]]] = [{k: [] for k in keys}
+                                                     for _ in range(n_points)]
+    for task, result in zip(tasks, outcome.results, strict=True):
+        if result is not None:
+            point, key = task.group
+            per_point[point][key].append(result)
+    return [{k: rs for k, rs in d.items() if rs} for d in per_point]
+
+
+def _finish(payload: dict, outcome: Outcome, tasks: list[TrialTask]) -> int:
+    """Add failures / interruption to the payload (only when there are any, so a clean run's
+    JSON keeps its fields) and return the exit code."""
+    if outcome.failures:
+        payload["failed"] = [{**tasks[f.index].describe(), "error": f.error}
+                             for f in outcome.failures]
+    if outcome.interrupted:
+        payload["interrupted"] = {"finished": outcome.finished, "planned": len(tasks)}
+        return EXIT_INTERRUPTED
+    return EXIT_TRIALS_FAILED if outcome.failures else 0
+
+
+def _write(out: Path, stem: str, payload: dict, lines: list[str], pictures: list[Path]) -> None:
+    (out / f"{stem}.json").write_text(json.dumps(payload, indent=2))
+    (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"wrote {', '.join(str(p) for p in [*pictures, out / f'{stem}.json'])}")
+
+
+def _per_point(pts: _Points, bodies: list[dict], header: dict) -> dict:
+    """Without --sweep: the header and the one body (today's JSON, field for field). With it:
+    the axes and one entry per grid point."""
+    if not pts.axes:
+        return {**header, **bodies[0]}
+    return {**header, "axes": pts.names,
+            "sweep": [{"point": pt.as_dict(), **body}
+                      for pt, body in zip(pts.points, bodies, strict=True)]}
+
+
+def _plot_if_single(pts: _Points, draw: Callable[[], Path]) -> list[Path]:
+    # One figure per run; a sweep's points are compared in its table and JSON instead.
+    return [] if pts.axes else [draw()]
+
+
+# -- the experiments ------------------------------------------------------------------------
+def run_convergence(args: argparse.Namespace) -> int:
+    rig = _load(args)
+    _check_trials(args.trials)
+    if args.targets_kpa is not None and args.pressures_kpa is not None:
+        raise ValueError("give --pressures-kpa or --targets-kpa, not both")
+    # Keys: a number (muscle 1 alone, the paper's targets) or a pressure vector (any muscles).
+    pressures: list = ([parse_pressure_vector(t, rig, "--targets-kpa") for t in args.targets_kpa]
+                       if args.targets_kpa is not None
+                       else _check_pressures(rig, args.pressures_kpa or [10, 20, 30]))
+    if len(set(pressures)) != len(pressures):
+        raise ValueError("the same target is given twice")
+    pts = _points(args, rig, _spec(args))
+    out = _outdir(args.out)
+    tasks = []
+    for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
+        for p in pressures:
+            target = plant_target(prig, target_pressures(prig, p), pspec.plant)
+            for k in range(args.trials):
+                tasks.append(TrialTask((i, p), f"convergence P={_target_label(p)} kPa"
+                                       f"{_where(point)}", prig, target,
+                                       dataclasses.replace(pspec, seed=pspec.seed + k)))
+    t0 = time.perf_counter()
+    outcome = _execute(args, tasks, "convergence")
+    wall_s, info = time.perf_counter() - t0, _run_info(args)
+    groups = _regroup(tasks, outcome, len(pts.points), pressures)
+    bodies, rows = [], {}
+    for point, results in zip(pts.points, groups, strict=True):
+        per = {_target_label(p): _stats(rs) for p, rs in results.items()}
+        bodies.append({"per_pressure": per,
+                       "trials": [r.summary() for rs in results.values() for r in rs]})
+        rows.update({(*[v for _, v in point.values], k): s for k, s in per.items()})
+
+    def draw() -> Path:
+        from app.cli.plots import plot_convergence
+
+        plot_convergence(groups[0], rig.controller.stop_error, out / "convergence.png",
+                         f"Posture convergence ({args.state}, {args.rate_hz:g} Hz)")
+        return out / "convergence.png"
+
+    pictures = _plot_if_single(pts, draw) if groups[0] else []
+    payload = _per_point(pts, bodies, {"experiment": "convergence", "rate_hz": args.rate_hz,
+                                       "state": args.state,
+                                       "stop_error": rig.controller.stop_error, **info})
+    code = _finish(payload, outcome, tasks)
+    _write(out, "convergence", payload, _stats_table("P (kPa)", rows, pts.names), pictures)
+    _report_cost(out, "convergence", args, outcome, wall_s)
+    return code
+
+
+def run_gain_sweep(args: argparse.Namespace) -> int:
+    rig = _load(args)
+    _check_trials(args.trials)
+    (pressure,) = _check_pressures(rig, [args.pressure_kpa])
+    for kb in args.lower_bounds:
+        if not (np.isfinite(kb) and kb > 0):
+            raise ValueError(f"--lower-bounds: {kb:g} must be positive")
+    pts = _points(args, rig, _spec(args),
+                  taken={"controller.gain_lower_bound": "--lower-bounds"})
+    out = _outdir(args.out)
+    tasks = []
+    for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
+        target = plant_target(prig, target_pressures(prig, pressure), pspec.plant)
+        for kb in args.lower_bounds:
+            cfg = dataclasses.replace(prig.controller, gain_lower_bound=kb)
+            for k in range(args.trials):
+                tasks.append(TrialTask((i, kb), f"gain-sweep k_bar={kb:g}{_where(point)}", prig,
+                                       target, dataclasses.replace(pspec, seed=pspec.seed + k),
+                                       cfg))
+    t0 = time.perf_counter()
+    outcome = _execute(args, tasks, "gain-sweep")
+    wall_s, info = time.perf_counter() - t0, _run_info(args)
+    groups = _regroup(tasks, outcome, len(pts.points), list(args.lower_bounds))
+    bodies, rows = [], {}
+    for point, results in zip(pts.points, groups, strict=True):
+        per = {f"{kb:g}": _stats(rs) for kb, rs in results.items()}
+        bodies.append({"per_lower_bound": per,
+                       "trials": {k: [r.summary() for r in rs]
+                                  for k, rs in zip(per, results.values(), strict=True)}})
+        rows.update({(*[v for _, v in point.values], k): s for k, s in per.items()})
+
+    def draw() -> Path:
+        from app.cli.plots import plot_gain_sweep
+
+        plot_gain_sweep(groups[0], rig.controller.stop_error, out / "gain_sweep.png")
+        return out / "gain_sweep.png"
+
+    pictures = _plot_if_single(pts, draw) if groups[0] else []
+    payload = _per_point(pts, bodies, {"experiment": "gain-sweep",
+                                       "pressure_kpa": args.pressure_kpa,
+                                       "rate_hz": args.rate_hz, **info})
+    code = _finish(payload, outcome, tasks)
+    _write(out, "gain_sweep", payload, _stats_table("k̄", rows, pts.names), pictures)
+    _report_cost(out, "gain_sweep", args, outcome, wall_s)
+    return code
+
+
+def run_replication(args: argparse.Namespace) -> int:
+    rig = _load(args)
+    pressures = _check_pressures(rig, args.pressures_kpa)
+    pts = _points(args, rig, _spec(args))
+    out = _outdir(args.out)
+    tasks = []
+    for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
+        for p in pressures:
+            tasks.append(TrialTask((i, p), f"replication P={p / 1e3:g} kPa{_where(point)}",
+                                   prig, plant_target(prig, target_pressures(prig, p),
+                                                      pspec.plant), pspec))
+    t0 = time.perf_counter()
+    outcome = _execute(args, tasks, "replication")
+    wall_s, info = time.perf_counter() - t0, _run_info(args)
+    groups = _regroup(tasks, outcome, len(pts.points), pressures)
+    head = "".join(f"| {a} " for a in pts.names)
+    lines = [f"{head}| target P (kPa) | settled P (kPa) | ΔP (kPa) | final error | converged |",
+             "|---" * (len(pts.names) + 5) + "|"]
+    bodies = []
+    for point, results in zip(pts.points, groups, strict=True):
+        rows = []
+        cells = "".join(f"| {_cell(v)} " for _, v in point.values)
+        for p, (r,) in results.items():
+            settled = float(np.mean(r.command_pa[-30:, 0])) / 1e3
+            rows.append({**r.summary(), "settled_pressure_kpa": settled,
+                         "target_markers_rad": r.target.theta_markers_rad.round(5).tolist(),
+                         "reached_markers_rad": r.theta_final_markers_rad.round(5).tolist()})
+            lines.append(f"{cells}| {p / 1e3:g} | {settled:.2f} | {settled - p / 1e3:+.2f} | "
+                         f"{r.final_error:.3f} | {r.converged} |")
+        bodies.append({"trials": rows})
+
+    def draw() -> Path:
+        from app.cli.plots import plot_replication
+
+        plot_replication(rig, [rs[0] for rs in groups[0].values()], out / "replication.png")
+        return out / "replication.png"
+
+    pictures = _plot_if_single(pts, draw) if groups[0] else []
+    payload = _per_point(pts, bodies, {"experiment": "replication", "rate_hz": args.rate_hz,
+                                       **info})
+    code = _finish(payload, outcome, tasks)
+    _write(out, "replication", payload, lines, pictures)
+    _report_cost(out, "replication", args, outcome, wall_s)
+    return code

@@ -1,0 +1,100 @@
+"""`softarm serve`: the lab server (FastAPI + loop thread + viser) on one rig."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add this group's subcommands."""
+    p = sub.add_parser("serve", help="run the lab server (REST, websocket, dashboard, viser)",
+                       description="Run the lab server on a rig. Settings also come from "
+                       "SOFTARM_* environment variables (SOFTARM_TOKEN sets the access token).")
+    p.add_argument("--rig", type=Path, default=None, help="rig file (default rigs/sim.toml)")
+    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
+    p.add_argument("--viser-port", type=int, default=None,
+                   help="viser port (default 8080; 0 picks a free one)")
+    p.add_argument("--no-viser", action="store_true", help="run without the viser 3D view")
+    p.add_argument("--db", type=Path, default=None, help="SQLite file (default data/softarm.db)")
+    p.add_argument("--db-url", default=None,
+                   help="another database instead of the SQLite file, e.g. "
+                   "postgresql+psycopg://user:pw@host/softarm (also SOFTARM_DB_URL); "
+                   "one database may hold several rigs' records")
+    p.add_argument("--data-dir", type=Path, default=None,
+                   help="where replays and other large files go (default: the --db folder)")
+    p.add_argument("--rig-name", default=None,
+                   help="the name this rig's trials carry (default: the rig file's name); "
+                   "rigs sharing a database need different names")
+    p.add_argument("--state", choices=("vision", "truth"), default=None,
+                   help="state source: camera + vision (default) or the sim's truth")
+    p.set_defaults(handler=_serve)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import uvicorn
+    from pydantic import ValidationError
+
+    from app.server.db import display_url
+    from app.server.instance import (
+        InstanceLock,
+        StartupError,
+        bind_socket,
+        check_database_file,
+        check_port_free,
+        open_checked,
+    )
+    from app.server.main import create_app
+    from app.server.settings import Settings
+
+    overrides = {k: v for k, v in {
+        "rig": args.rig, "host": args.host, "port": args.port, "viser_port": args.viser_port,
+        "db": args.db, "db_url": args.db_url, "data_dir": args.data_dir,
+        "rig_name": args.rig_name, "state_source": args.state,
+    }.items() if v is not None}
+    if args.no_viser:
+        overrides["viser"] = False
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        msg = str(first["msg"]).removeprefix("Value error, ")
+        raise ValueError(f"{'.'.join(map(str, first['loc']))}: {msg}") from exc
+    # Everything that can refuse comes before anything is printed (URLs, the token) and
+    # before any record is touched: the database's lock, its file, the ports.
+    from core.params import load_rig
+
+    lock = InstanceLock.acquire(settings, settings.rig_name or load_rig(settings.rig).name)
+    try:
+        check_database_file(settings)
+        open_checked(settings)
+        if settings.viser:
+            check_port_free("127.0.0.1", settings.viser_port, "--viser-port")
+        sock = bind_socket(settings.host, settings.port)
+    except StartupError:
+        lock.release()
+        raise
+    port = sock.getsockname()[1]  # --port 0: the one the system picked
+    lock.note(port=port)
+    settings = settings.with_token()
+    shown_host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
+
+    def announce(lab) -> None:
+        print(f"softarm: rig {lab.rig_name} ({lab.rig_params.kind}), "
+              f"database {display_url(settings.database_url)}", file=sys.stderr)
+        print(f"softarm: dashboard  http://{shown_host}:{port}/?token={settings.token}",
+              file=sys.stderr, flush=True)
+        if lab.viz is not None:
+            print(f"softarm: viser 3D   {lab.viz.url} (display only, loopback only)",
+                  file=sys.stderr, flush=True)
+
+    app = create_app(settings, on_started=announce, instance_lock=lock)
+    config = uvicorn.Config(app, workers=1, log_level="warning")
+    server = uvicorn.Server(config)
+    try:
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+    return 0 if server.started else 1

@@ -1,0 +1,68 @@
+"""Host and Origin checks against DNS rebinding (a pure ASGI middleware: cheap, no thread).
+
+A server bound to loopback answers only to loopback Host names (``localhost``, ``127.x``,
+``[::1]``) and the configured ``allowed_hosts``: a page on a rebinding domain that resolves to
+127.0.0.1 sends its own name as Host and is refused (421). Whatever the bind, a request that
+carries an ``Origin`` (browsers send one on websockets and cross-site POSTs) must come from the
+page's own origin (same host and port as the Host header) or from an allowed host: 403 otherwise,
+so no foreign page can read telemetry or press buttons (the token-free e-stop included).
+"""
+
+from __future__ import annotations
+
+import json
+from urllib.parse import urlsplit
+
+from app.server.settings import Settings, is_loopback
+
+__all__ = ["HostOriginGuard", "host_name"]
+
+
+def host_name(host_header: str) -> str:
+    """``example.org:8000`` -> ``example.org``; ``[::1]:80`` -> ``::1``."""
+    h = host_header.strip().lower()
+    if h.startswith("["):
+        return h[1:h.find("]")] if "]" in h else h
+    return h.rsplit(":", 1)[0] if h.count(":") == 1 else h
+
+
+class HostOriginGuard:
+    def __init__(self, app, settings: Settings) -> None:
+        self.app = app
+        self.loopback_only = is_loopback(settings.host)
+        self.allowed = {h.lower() for h in settings.allowed_hosts}
+
+    def _host_ok(self, name: str) -> bool:
+        return is_loopback(name) or name in self.allowed
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            return await self.app(scope, receive, send)
+        headers = {k.decode("latin-1"): v.decode("latin-1") for k, v in scope["headers"]
+                   if k in (b"host", b"origin")}
+        host = headers.get("host", "")
+        if self.loopback_only and not self._host_ok(host_name(host)):
+            return await self._refuse(scope, send, 421, f"Host {host!r} is not this server "
+                                      "(bound to loopback; see allowed_hosts)")
+        origin = headers.get("origin")
+        if origin is not None and origin != "null":
+            parts = urlsplit(origin)
+            same = parts.netloc.lower() == host.lower()
+            if not same and (parts.hostname or "") not in self.allowed:
+                return await self._refuse(scope, send, 403, f"Origin {origin!r} is not this "
+                                          "server's page")
+        elif origin == "null":
+            return await self._refuse(scope, send, 403, "Origin 'null' is not this server's page")
+        return await self.app(scope, receive, send)
+
+    @staticmethod
+    async def _refuse(scope, send, status: int, detail: str) -> None:
+        if scope["type"] == "websocket":
+            # Closing before accepting answers the handshake with HTTP 403.
+            await send({"type": "websocket.close", "code": 4403, "reason": detail[:120]})
+            return
+        body = json.dumps({"detail": detail}).encode()
+        await send({"type": "http.response.start", "status": status,
+                    "headers": [(b"content-type", b"application/json"),
+                                (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})

@@ -1,0 +1,370 @@
+"""The server's parts wired together: database, rig, loop runner, recorder, telemetry, viser.
+
+One ``Lab`` per process, built from the ``Settings`` and started in the FastAPI lifespan. The
+routes reach it through ``app.server.deps``; they read from it and send commands to its runner.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import logging
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlmodel import Session, select
+
+from app.server.calibration_job import CalibrationService
+from app.server.db import mark_interrupted, open_database, store_rig_config
+from app.server.errors import Conflict, NotFound, Unprocessable
+from app.server.instance import InstanceLock, StartupError, check_database_file, database_error_line
+from app.server.recorder import Recorder
+from app.server.runner import LoopRunner, RunnerError
+from app.server.schemas import ControllerSpec, TargetSpec, free_parameters
+from app.server.settings import Settings
+from app.server.telemetry import TelemetryHub
+from core.controller import QPController
+from core.loop import Target, target_from_markers, target_from_pressures
+from core.params import ControllerParams, RigError, RigParams, load_rig, rig_to_dict
+from core.rig import Rig, build_rig
+from core.statics import StaticShape, StaticsSolver
+
+__all__ = ["Lab", "unprocessable", "target_statics"]
+
+log = logging.getLogger("softarm.lab")
+
+
+def unprocessable(field: str, message: str) -> Unprocessable:
+    """The 422 for rig-dependent rules (same shape as validation errors)."""
+    return Unprocessable(field, message)
+
+
+def target_statics(rig: RigParams) -> StaticsSolver:
+    """The statics behind targets from pressures and the shape preview: the shape the arm
+    settles at, as the paper recorded its targets and core.experiments.plant_target computes
+    them, i.e. the muscle law without the controller's slack past eps_max. On the two-muscle
+    arm the two laws give the same shapes; where two sections bend opposite ways (an S on
+    rigs/sim_2section.toml) the slack law lets gravity fold the joint between them, 0.41 rad
+    away at 0/15/15/0 kPa, a shape the arm does not take and the loop could not reach."""
+    return StaticsSolver(rig, slack_muscles=False)
+
+
+class Lab:
+    def __init__(self, settings: Settings, rig_params: RigParams | None = None) -> None:
+        self.settings = settings
+        self.rig_params = rig_params or load_rig(settings.rig)
+        # Fixed at start (a calibration swaps rig_params, not which rig this is): the name
+        # every trial record carries, and the scope of the restart's interrupted marking.
+        self.rig_name = settings.rig_name or self.rig_params.name
+        self.hub = TelemetryHub(settings.client_queue)
+        self.statics = target_statics(self.rig_params)
+        self._statics_lock = threading.Lock()
+        self.trial_lock = threading.Lock()
+        self.controller_config: ControllerParams = self.rig_params.controller
+        self.hold_s = settings.hold_s
+        self.engine = None
+        self.rig: Rig | None = None
+        self.runner: LoopRunner | None = None
+        self.recorder: Recorder | None = None
+        self.viz: Any = None
+        self.frames: Any = None  # app.server.frames.FrameStore, when frames are recorded
+        self.twin: Any = None  # app.server.twin_supervisor.TwinSupervisor on a sim rig with a twin
+        self.rig_config_id: int | None = None
+        self.interrupted_at_start = 0
+        self.replay_dir = settings.data_dir / "replays"
+        self.target_record: dict[str, Any] | None = None
+        self.calibrations = CalibrationService(self)
+        # Per-lab state of the web layer (e.g. the camera's encoder and stream slots).
+        self.extras: dict[str, Any] = {}
+        from app.server.playback import PlaybackCache
+
+        self.playback = PlaybackCache(self)
+        self.instance_lock: InstanceLock | None = None  # app/server/instance.py; taken in start()
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self, loop: asyncio.AbstractEventLoop | None) -> None:
+        s = self.settings
+        if s.gil_switch_interval_s > 0:
+            sys.setswitchinterval(s.gil_switch_interval_s)
+        # One server per database: the lock comes before any record is read or written (a
+        # second server must not mark the first one's running trial interrupted).
+        if self.instance_lock is None:
+            self.instance_lock = InstanceLock.acquire(s, self.rig_name)
+        try:
+            check_database_file(s)
+            self.engine = open_database(s.database_url)
+        except StartupError:
+            self._release_lock()
+            raise
+        except Exception as exc:  # noqa: BLE001 - SQLAlchemy/Alembic: say it in one line
+            self._release_lock()
+            raise StartupError(database_error_line(s, exc)) from exc
+        self.interrupted_at_start = mark_interrupted(self.engine, self.rig_name)
+        self.rig_config_id = self._store_rig_config()
+        self.hub.attach(loop)
+        self.recorder = Recorder(self.engine, s.flush_s)
+        self.recorder.start()
+        self.rig = self._build_rig()
+        estimator = None
+        if s.state_source == "vision":
+            from core.vision.estimator import MarkerEstimator
+
+            estimator = MarkerEstimator(self.rig_params)
+        self.runner = LoopRunner(
+            self.rig, self.hub, estimator=estimator,
+            controller=QPController(self.rig_params, self.controller_config),
+            recorder=self.recorder, state_source=s.state_source,
+            truth_noise_rad=s.truth_noise_rad, sim_speed=s.sim_speed,
+            camera_silence_s=s.camera_silence_s,
+            estimate_grace_periods=s.estimate_grace_periods, hold_s=s.hold_s, seed=s.seed)
+        self.calibrations.attach(self.runner)
+        if s.frames_every > 0 and s.state_source == "vision":
+            from app.server.frames import FrameStore
+
+            self.frames = FrameStore(s.data_dir, every=s.frames_every,
+                                     max_bytes=int(s.frames_max_mb * (1 << 20)))
+            self.frames.attach(self.runner, self.recorder)
+            self.frames.start()
+        if self.twin is not None:
+            self.runner.health_checks.append(self.twin.fault)
+            self.runner.fault_context = self.twin.explain
+        if s.viser:
+            from app.server.viz import SceneView
+
+            self.replay_dir.mkdir(parents=True, exist_ok=True)
+            # Loopback always: viser has no authentication (the dashboard links to it).
+            self.viz = SceneView(self, host="127.0.0.1", port=s.viser_port,
+                                 rate_hz=s.viser_rate_hz)
+            self.viz.start()
+        self.runner.start()
+
+    def stop(self) -> None:
+        if self.runner is not None:
+            self.runner.stop()
+        if self.viz is not None:
+            self.viz.stop()
+        if self.frames is not None:
+            self.frames.stop()
+        if self.recorder is not None:
+            self.recorder.stop()
+        if self.rig is not None:
+            self.rig.close()
+        if self.twin is not None:
+            self.twin.stop()
+        if self.engine is not None:
+            self.engine.dispose()
+        self._release_lock()
+
+    def _release_lock(self) -> None:
+        if self.instance_lock is not None:
+            self.instance_lock.release()
+            self.instance_lock = None
+
+    def _build_rig(self) -> Rig:
+        """The rig file's rig; on a sim rig with ``settings.twin`` the twin as a child process
+        reached like hardware (app/server/twin_supervisor.py)."""
+        if self.rig_params.kind != "sim" or not self.settings.twin:
+            return build_rig(self.rig_params, self.settings.seed)
+        from app.server.twin_supervisor import ExternalTwin, TwinSupervisor
+        from core.rig import build_twin_rig
+
+        if self.settings.twin_endpoints:
+            self.twin = ExternalTwin(self.settings.twin_endpoints)
+        else:
+            self.twin = TwinSupervisor(self.rig_params, self.settings.seed)
+        endpoints = self.twin.start()
+        try:
+            return build_twin_rig(self.rig_params, endpoints)
+        except Exception:
+            self.twin.stop()
+            raise
+
+    def apply_rig(self, rig_params: RigParams) -> None:
+        """Swap the model the controller, the statics and the estimator use (a calibration);
+        the physical rig (board, sim plant, camera) stays. Raises RunnerError (409) while a
+        trial runs; nothing is swapped then."""
+        controller = QPController(rig_params, self.controller_config)
+        estimator = None
+        if self.settings.state_source == "vision":
+            from core.vision.estimator import MarkerEstimator
+
+            estimator = MarkerEstimator(rig_params)  # a fitted camera roll changes gravity
+        runner = self.runner
+        assert runner is not None
+
+        def do() -> None:
+            if runner.state == "running":
+                raise RunnerError("a trial is running; apply a calibration between trials")
+            runner.controller = controller
+            if estimator is not None:
+                runner.estimator = estimator
+        runner.submit(do)
+        with self._statics_lock:
+            self.rig_params = rig_params
+            self.statics = target_statics(rig_params)
+        self.rig_config_id = self._store_rig_config()
+
+    def _store_rig_config(self) -> int | None:
+        params = rig_to_dict(self.rig_params)
+        text = json.dumps(params, sort_keys=True, default=str)
+        return store_rig_config(self.engine, self.rig_params.name, self.rig_params.kind, text)
+
+    # -- rig-dependent validation and resolution ---------------------------------------------
+    @property
+    def n_markers(self) -> int:
+        return len(self.rig_params.grid.marker_s_m)
+
+    @property
+    def n_muscles(self) -> int:
+        """N: the length of every pressure vector this rig takes (channel i drives
+        muscles[i])."""
+        return self.rig_params.n_muscles
+
+    @property
+    def channel_max_pressures_kpa(self) -> tuple[float, ...]:
+        """Each channel's highest pressure a request may name: its muscle's and the
+        regulator's limit, whichever is lower (muscle = channel order)."""
+        return tuple(p * 1e-3 for p in self.rig_params.max_pressures_pa)
+
+    @property
+    def max_pressure_kpa(self) -> float:
+        """The highest pressure any channel accepts everywhere: the lowest channel's limit
+        (the schema's one maximum for every entry; /api/health's ``muscles`` give each)."""
+        return min(self.channel_max_pressures_kpa)
+
+    def muscles_public(self) -> list[dict[str, Any]]:
+        """The rig's muscles in channel order, as /api/health shows them."""
+        tops = self.channel_max_pressures_kpa
+        return [{"name": m.name, "side": m.side, "span_start_m": m.span_start_m,
+                 "span_end_m": m.span_end_m, "offset_m": m.offset_m,
+                 "max_pressure_kpa": round(top, 6)}
+                for m, top in zip(self.rig_params.muscles, tops, strict=True)]
+
+    @property
+    def period_s(self) -> float:
+        """One loop period: the shortest timeout a request may name."""
+        return 1.0 / float(self.rig_params.controller.rate_hz)
+
+    def schema_limits(self) -> dict[str, Any]:
+        """The rig's values for the ``x-rig-*`` markers of app/server/schemas.py (and the shape
+        query's: ``two_muscles`` documents p1_kpa/p2_kpa, ``n_muscles_query`` pressure_kpa)."""
+        return {"max_pressure_kpa": self.max_pressure_kpa, "period_s": self.period_s,
+                "n_markers": self.n_markers, "n_muscles": self.n_muscles,
+                "free_parameters": free_parameters(self.n_muscles),
+                "two_muscles": self.n_muscles == 2, "n_muscles_query": self.n_muscles != 2}
+
+    def check_pressures_kpa(self, field: str, values: list[float]) -> tuple[float, ...]:
+        """A pressure vector from a request, kPa -> Pa: one entry per muscle (channel order),
+        each within [0, its channel's maximum]. The one place the rig's length is checked
+        (a 422 naming ``field``); entries are named by index."""
+        n = self.n_muscles
+        if len(values) != n:
+            s = "s" if n != 1 else ""
+            raise unprocessable(field, f"needs {n} value{s} (one per muscle: the rig has {n} "
+                                f"muscle{s}), got {len(values)}")
+        for i, (v, top) in enumerate(zip(values, self.channel_max_pressures_kpa, strict=True)):
+            if not 0.0 <= v <= top:
+                raise unprocessable(f"{field}[{i}]", f"{v:g} kPa lies outside [0, {top:g}] kPa")
+        return tuple(float(v) * 1e3 for v in values)
+
+    def shape(self, pressures_pa: tuple[float, ...]) -> StaticShape:
+        with self._statics_lock:
+            return self.statics.solve(pressures_pa)
+
+    def resolve_target(self, spec: TargetSpec, field: str = "target"
+                       ) -> tuple[Target, dict[str, Any]]:
+        """A TargetSpec -> (Target, its JSON record). 422 for rig-dependent rules, 409 when
+        a capture finds no valid estimate, 404 for an unknown name."""
+        # Marker targets go onto the model's grid (its clamp angle anchors theta(0)).
+        grid = self.statics.model.grid
+        if spec.from_pressure_kpa is not None:
+            p = self.check_pressures_kpa(f"{field}.from_pressure_kpa", spec.from_pressure_kpa)
+            with self._statics_lock:
+                target = target_from_pressures(self.statics, p)
+            record = {"source": "pressure", "pressure_kpa": list(spec.from_pressure_kpa)}
+        elif spec.theta_markers_rad is not None:
+            if len(spec.theta_markers_rad) != self.n_markers:
+                raise unprocessable(f"{field}.theta_markers_rad",
+                                    f"needs {self.n_markers} values, got "
+                                    f"{len(spec.theta_markers_rad)}")
+            target = target_from_markers(grid, spec.theta_markers_rad)
+            record = {"source": "markers"}
+        elif spec.capture:
+            est = self.runner.latest_estimate if self.runner is not None else None
+            if est is None or not est.valid or est.theta_markers_rad is None:
+                raise Conflict(f"{field}.capture: no valid estimate to capture"
+                               + (f" ({est.reason})" if est is not None else ""))
+            target = target_from_markers(grid, est.theta_markers_rad, source="capture")
+            record = {"source": "capture"}
+        else:
+            from app.server.db import NamedTarget
+
+            with Session(self.engine) as session:
+                row = session.exec(select(NamedTarget).where(NamedTarget.name == spec.named)
+                                   ).first()
+            if row is None:
+                raise NotFound(f"{field}.named: no target named {spec.named!r}")
+            theta = json.loads(row.theta_markers_json)
+            if len(theta) != self.n_markers:
+                raise unprocessable(f"{field}.named", "saved for a rig with another marker count")
+            target = target_from_markers(grid, theta, source="named")
+            record = {"source": "named", "name": row.name}
+            if row.pressure_kpa_json:
+                record["pressure_kpa"] = json.loads(row.pressure_kpa_json)
+        record["theta_markers_rad"] = [round(float(v), 6) for v in target.theta_markers_rad]
+        return target, record
+
+    def merged_controller(self, spec: ControllerSpec | None, field: str = "controller"
+                          ) -> tuple[ControllerParams, float]:
+        """The current configuration with ``spec``'s fields replaced; 422 on a broken rule."""
+        config, hold = self.controller_config, self.hold_s
+        if spec is None:
+            return config, hold
+        updates = spec.model_dump(exclude_none=True)
+        if "hold_s" in updates:
+            hold = float(updates.pop("hold_s"))
+        if "p_max_kpa" in updates:
+            p_max = float(updates.pop("p_max_kpa"))
+            if p_max > self.max_pressure_kpa + 1e-9:
+                raise unprocessable(f"{field}.p_max_kpa", f"{p_max:g} kPa exceeds the rig's "
+                                    f"{self.max_pressure_kpa:g} kPa")
+            updates["max_pressure_pa"] = p_max * 1e3
+        try:
+            config = dataclasses.replace(config, **updates)
+        except RigError as exc:
+            raise unprocessable(field, str(exc)) from exc
+        return config, hold
+
+    def controller_public(self, config: ControllerParams | None = None,
+                          hold_s: float | None = None) -> dict[str, Any]:
+        c = config or self.controller_config
+        return {
+            "mode": c.mode,
+            "gain_lower_bound": c.gain_lower_bound,
+            "k_theta": c.k_theta,
+            "gain_upper_ratio": c.gain_upper_ratio,
+            "regularization": c.regularization,
+            "pressure_regularization": c.pressure_regularization,
+            "p_max_kpa": c.max_pressure_pa * 1e-3,
+            "stop_error": c.stop_error,
+            "hold_s": self.hold_s if hold_s is None else hold_s,
+            "rate_hz": c.rate_hz,
+            "model_correction": c.model_correction,
+        }
+
+    def frames_path(self, frames_dir: str | None) -> Path | None:
+        """A trial's frames directory (Trial.frames_dir is relative to the data directory)."""
+        return None if not frames_dir else self.settings.data_dir / frames_dir
+
+    def replay_path(self, trial_id: int) -> Path:
+        return self.replay_dir / f"trial_{trial_id}.viser"
+
+    def points(self, theta_grid: np.ndarray) -> list[list[float]]:
+        from core.kinematics import centreline
+
+        return [[round(float(y), 5), round(float(z), 5)]
+                for y, z in centreline(self.rig.grid, theta_grid)]

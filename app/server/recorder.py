@@ -1,0 +1,175 @@
+"""The one writer thread for the loop's records: samples in batches, trial ends in order.
+
+The loop thread only puts plain tuples on a queue. The writer inserts samples at least every
+``flush_s`` (so a crash loses at most that much) and applies a trial's end after its samples,
+so a finished trial's record is complete when its end is visible. A trial's end may carry a
+callback run once its row is written (the runner announces the end then, so a client that
+rereads the records on the announcement finds the trial ended, not still running).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy import insert, update
+from sqlalchemy.engine import Engine
+
+from app.server import snapshot as wire
+from app.server.db import Sample, Trial, utcnow, vector_json
+
+if TYPE_CHECKING:
+    from app.server.runner import PeriodSample, TrialEnd
+
+__all__ = ["Recorder"]
+
+log = logging.getLogger("softarm.recorder")
+
+_STOP = object()
+
+
+class Recorder:
+    def __init__(self, engine: Engine, flush_s: float = 0.5) -> None:
+        self.engine = engine
+        self.flush_s = flush_s
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="softarm-recorder", daemon=True)
+        self._idle = threading.Event()
+        self.written = 0
+        self.errors = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._q.put(_STOP)
+        self._thread.join(timeout_s)
+
+    # -- called from the loop thread (never blocks) ------------------------------------------
+    def sample(self, period: PeriodSample) -> None:
+        """A period of a trial, as its samples row (built here, in the caller's thread: the
+        row holds plain values, not the loop's arrays)."""
+        self._q.put(("sample", sample_row(period)))
+
+    def trial_ended(self, end: TrialEnd, after: Callable[[], None] | None = None) -> None:
+        """A trial's end as its record's fields; ``after`` as for end_trial."""
+        self.end_trial(end.trial_id, {
+            "status": str(end.status),
+            "reason": end.reason,
+            "ended_at": utcnow(),
+            "time_to_converge_s": end.time_to_converge_s,
+            "final_error": wire.num(end.final_error),
+            "final_pressure_pa_json": vector_json(end.final_pressure_pa),
+        }, after=after)
+
+    def end_trial(self, trial_id: int, fields: dict[str, Any],
+                  after: Callable[[], None] | None = None) -> None:
+        """Queue a trial's end; ``after()`` runs on the writer thread once it is written (or
+        failed to be: the announcement must not be lost with the row)."""
+        self._q.put(("end", trial_id, fields, after))
+
+    def flush(self, timeout_s: float = 5.0) -> bool:
+        """Wait until everything queued so far is written (tests, shutdown)."""
+        done = threading.Event()
+        self._q.put(("barrier", done))
+        return done.wait(timeout_s)
+
+    # -- writer thread -----------------------------------------------------------------------
+    def _run(self) -> None:
+        batch: list[dict[str, Any]] = []
+        deadline = time.monotonic() + self.flush_s
+        while True:
+            timeout = max(deadline - time.monotonic(), 0.0)
+            try:
+                item = self._q.get(timeout=timeout)
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                self._write_samples(batch)
+                self._drain_ends()
+                return
+            if item is not None:
+                kind = item[0]
+                if kind == "sample":
+                    batch.append(item[1])
+                    if time.monotonic() < deadline:
+                        continue
+                elif kind == "end":
+                    self._write_samples(batch)
+                    batch = []
+                    self._write_end(item[1], item[2])
+                    self._announce(item[3])
+                elif kind == "barrier":
+                    self._write_samples(batch)
+                    batch = []
+                    item[1].set()
+            if time.monotonic() >= deadline:
+                self._write_samples(batch)
+                batch = []
+                deadline = time.monotonic() + self.flush_s
+
+    def _drain_ends(self) -> None:
+        """After the stop: trial ends queued behind it are still written and announced."""
+        while True:
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                return
+            if isinstance(item, tuple) and item[0] == "end":
+                self._write_end(item[1], item[2])
+                self._announce(item[3])
+
+    @staticmethod
+    def _announce(after: Callable[[], None] | None) -> None:
+        if after is None:
+            return
+        try:
+            after()
+        except Exception:  # noqa: BLE001 - the writer must outlive a listener
+            log.exception("trial-end announcement failed")
+
+    def _write_samples(self, batch: list[dict[str, Any]]) -> None:
+        if not batch:
+            return
+        try:
+            with self.engine.begin() as conn:
+                conn.execute(insert(Sample.__table__), batch)
+            self.written += len(batch)
+        except Exception:  # noqa: BLE001 - the writer must outlive a bad batch
+            self.errors += 1
+            log.exception("could not write %d samples", len(batch))
+        batch.clear()
+
+    def _write_end(self, trial_id: int, fields: dict[str, Any]) -> None:
+        try:
+            with self.engine.begin() as conn:
+                conn.execute(update(Trial.__table__).where(Trial.__table__.c.id == trial_id)
+                             .values(**fields))
+        except Exception:  # noqa: BLE001
+            self.errors += 1
+            log.exception("could not end trial %d", trial_id)
+
+
+def sample_row(p: PeriodSample) -> dict[str, Any]:
+    """The ``samples`` row of one period (app.server.db.Sample's columns)."""
+    num, est, out = wire.num, p.estimate, p.output
+    theta = est.theta_markers_rad if est is not None and est.valid else None
+    return {
+        "trial_id": p.trial_id,
+        "k": p.k,
+        "t_s": p.t_s,
+        "error_norm": num(out.error_norm) if out is not None else None,
+        "command_pa_json": vector_json(p.command_pa),
+        "measured_pa_json": vector_json(p.reading.measured_pa) if p.reading else None,
+        "gain_json": vector_json(out.qp.gain)
+        if out is not None and out.qp is not None and out.qp.solved else None,
+        "residual": num(out.qp.realizability_residual)
+        if out is not None and out.qp is not None else None,
+        "markers_found": est.found if est is not None else 0,
+        "theta_markers_json": None if theta is None else
+        "[" + ",".join(f"{v:.6f}" for v in theta) + "]",
+    }

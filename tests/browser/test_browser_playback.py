@@ -1,0 +1,229 @@
+"""The trial view in Chromium (shared harness tests/helpers/browser_harness.py): a recorded trial is
+scrubbed and played back, and its camera frame, the viser 3D pose and the cursor of every plot
+move together. Also the chosen-signal plots (signals, log axis) and the overlay grouped by
+target. Writes softarm-playback.png into SHOT_DIR (browser_harness) to look at."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from tests.helpers.browser_harness import SHOT_DIR, Server, browser_for, open_page
+
+pytestmark = pytest.mark.browser
+
+SCREENSHOT = SHOT_DIR / "softarm-playback.png"
+
+
+@pytest.fixture(scope="module")
+def browser(request):
+    return browser_for(request)
+
+
+@pytest.fixture(scope="module")
+def server(browser, tmp_path_factory):
+    srv = Server(tmp_path_factory.mktemp("playback-server"))
+    try:
+        srv.wait_healthy()
+        ids = []
+        for name, p1 in (("near", 6.0), ("far-a", 12.0), ("far-b", 12.0)):
+            # A stop error no noisy estimate reaches: each trial runs its full 2 s (the twin
+            # converges at 6 kPa within that since the plant's BDF2 stepping, issue 12).
+            ids.append(srv.request("POST", "/api/trials", {
+                "name": name, "target": {"from_pressure_kpa": [p1, 0]}, "timeout_s": 2.0,
+                "controller": {"stop_error": 1e-6},
+                "tags": ["playback"], "note": f"{name} target"})["id"])
+            deadline = time.monotonic() + 30
+            while srv.request("GET", f"/api/trials/{ids[-1]}")["status"] == "running":
+                assert time.monotonic() < deadline
+                time.sleep(0.1)
+        srv.ids = ids
+        yield srv
+    finally:
+        srv.stop()
+
+
+@pytest.fixture(scope="module")
+def page(browser, server):
+    # viser's WebGL client would take the CPU the loop needs: a stand-in page; the 3D pose is
+    # read from the server (what viser is told to draw).
+    context, pg = open_page(browser, server)
+    yield pg
+    context.close()
+
+
+PLOTS = ["#tv-plot-error", "#tv-plot-pressure", "#tv-plot-theta"]
+
+
+def _scrub(page, t: float) -> None:
+    page.evaluate("""(t) => { const s = document.querySelector('#tv-scrub');
+        s.value = String(t); s.dispatchEvent(new Event('input')); }""", t)
+
+
+def _view(page, server) -> dict:
+    frames = page.evaluate("window.softarm.trialView.frames")
+    want = page.evaluate("""() => { const v = window.softarm.trialView;
+        return v.frames.length ? v.frameLoad.want : null; }""")
+    try:
+        page.wait_for_function(f"document.querySelector('#tv-frame').dataset.n === '{want}'",
+                               timeout=10000)
+    except Exception as exc:
+        state = page.evaluate("() => { const v = window.softarm.trialView; return {...v.frameLoad,"
+                              " n: document.querySelector('#tv-frame').dataset.n,"
+                              " src: document.querySelector('#tv-frame').src}; }")
+        raise AssertionError(f"frame {want} not shown: {state}") from exc
+    page.wait_for_function("() => { const v = window.softarm.trialView;"
+                           " return !v.viz.busy && v.viz.want === null; }", timeout=10000)
+    shown = server.request("GET", "/api/viz/playback")
+    return {
+        "t": float(page.get_attribute("#panel-trialview", "data-t")),
+        "frame": int(page.get_attribute("#tv-frame", "data-n")),
+        "n_frames": len(frames),
+        "viz_t": shown["t_s"], "viz_k": shown["k"], "tip": shown["points_m"][-1],
+        "cursors": [float(page.get_attribute(p, "data-cursor-t")) for p in PLOTS],
+    }
+
+
+def test_scrub_moves_frame_pose_and_cursors_together(page, server):
+    tid = server.ids[0]
+    page.evaluate("window.softarm.history.load()")
+    page.locator(f"#hist-table tbody tr[data-id='{tid}'] a.view").click()
+    page.wait_for_function(f"document.querySelector('#panel-trialview').dataset.trial === '{tid}'"
+                           " && !document.querySelector('#panel-trialview').hidden")
+    assert "playback" in page.inner_text(f"#hist-table tbody tr[data-id='{tid}'] td.meta")
+    _scrub(page, 0.3)
+    a = _view(page, server)
+    _scrub(page, 1.6)
+    b = _view(page, server)
+    assert a["n_frames"] > 20
+    assert (a["t"], b["t"]) == (0.3, 1.6)
+    assert a["cursors"] == [0.3] * 3 and b["cursors"] == [1.6] * 3
+    assert a["viz_t"] == 0.3 and b["viz_t"] == 1.6 and a["viz_k"] < b["viz_k"]
+    assert a["frame"] < b["frame"]
+    assert a["tip"] != b["tip"]  # the arm moved between the two instants
+    # The frame shown is the one taken at or just before the instant (the loop's period).
+    ft = page.evaluate("(n) => window.softarm.trialView.frames[n].t_s", b["frame"])
+    assert 1.6 - 0.1 < ft <= 1.6 + 1e-9
+
+    # Play at 4x to the end (2 s of trial in about half a second), where it stops by itself.
+    _scrub(page, 0.0)
+    page.select_option("#tv-speed", "4")
+    page.click("#tv-play")
+    page.wait_for_function("!window.softarm.trialView.playing", timeout=10000)
+    end = _view(page, server)
+    assert end["t"] == pytest.approx(page.evaluate("window.softarm.trialView.duration"))
+    assert end["frame"] == end["n_frames"] - 1 and end["cursors"] == [end["t"]] * 3
+    # At 1x, pause mid-way: time, frame and cursors advanced on their own, and pause holds.
+    _scrub(page, 0.0)
+    page.select_option("#tv-speed", "1")
+    page.click("#tv-play")
+    page.wait_for_function("Number(document.querySelector('#panel-trialview').dataset.t) > 0.5",
+                           timeout=10000)
+    page.click("#tv-play")
+    c = _view(page, server)
+    assert 0.5 < c["t"] < end["t"] and c["cursors"] == [c["t"]] * 3
+    assert c["viz_t"] == pytest.approx(c["t"], abs=1e-3)
+    time.sleep(0.3)
+    assert float(page.get_attribute("#panel-trialview", "data-t")) == c["t"]
+    page.screenshot(path=SCREENSHOT, full_page=True)
+
+    page.click("#tv-close")
+    page.wait_for_function("document.querySelector('#panel-trialview').hidden")
+    assert server.request("GET", "/api/viz/playback")["mode"] == "live"
+    assert page.errors == [], page.errors
+
+
+def test_chosen_signals_and_log_axis(page, server):
+    tid = server.ids[1]
+    page.locator(f"#hist-table tbody tr[data-id='{tid}'] a.view").click()
+    page.wait_for_function(f"document.querySelector('#panel-trialview').dataset.trial === '{tid}'")
+    plot = "#tv-plot-theta"
+    page.click(f"{plot} .sp-pick summary")
+    page.check(f"{plot} .sp-list input[value='P1 cmd']")
+    page.uncheck(f"{plot} .sp-list input[value='θ5']")
+    assert page.get_attribute(plot, "data-signals") == "P1 cmd,θ5 target,θ10,θ10 target"
+    assert page.get_attribute(plot, "data-scale") == "linear"
+    page.check(f"{plot} .sp-log input")
+    assert page.get_attribute(plot, "data-scale") == "log"
+    # The live view has one too, fed by the socket.
+    page.wait_for_function("window.softarm.liveChosen.t.length > 5")
+    assert page.get_attribute("#live-chosen", "data-signals") == "‖e‖,residual"
+    page.click("#tv-close")
+
+
+def test_overlay_groups_by_target(page, server):
+    page.evaluate("window.softarm.history.load()")
+    for tid in server.ids:
+        page.locator(f"#hist-table tbody tr[data-id='{tid}'] input[type=checkbox]").check()
+    page.click("#hist-overlay")
+    page.wait_for_function("document.querySelector('#detail-title').textContent"
+                           ".includes('grouped by target')")
+    assert page.get_attribute("#panel-history", "data-groups") == "2"
+    assert "(2 groups)" in page.text_content("#detail-title")
+    legend = page.text_content("#chart-detail .u-legend")
+    assert "mean from 6.0 / 0.0 kPa (n=1)" in legend and "mean from 12.0 / 0.0 kPa (n=2)" in legend
+    assert page.locator("#chart-detail-p").is_visible()  # pressures overlaid too
+    page.check("#detail-log")
+    page.wait_for_function("document.querySelector('#detail-title').textContent"
+                           ".includes('grouped by target')")
+    assert page.errors == [], page.errors
+
+
+def test_search_groups_diff_and_tags(page, server):
+    near, far_a, far_b = server.ids
+    page.fill("#hf-q", "FAR-")
+    page.click("#hist-filters button[type=submit]")
+    page.wait_for_function(
+        "document.querySelectorAll('#hist-table tbody tr[data-id]').length === 2")
+    page.select_option("#hf-group", "target")
+    page.wait_for_function("document.querySelectorAll('#hist-groups tbody tr').length === 1")
+    assert "from 12.0 / 0.0 kPa" in page.text_content("#hist-groups")
+    page.fill("#hf-q", "")
+    page.click("#hist-filters button[type=submit]")
+    page.wait_for_function("document.querySelectorAll('#hist-groups tbody tr').length === 2")
+    page.select_option("#hf-group", "")
+
+    page.evaluate("window.softarm.history.selected.clear(); window.softarm.history.render()")
+    for tid in (near, far_a):
+        page.locator(f"#hist-table tbody tr[data-id='{tid}'] input[type=checkbox]").check()
+    page.click("#hist-diff")
+    page.wait_for_function(
+        "document.querySelector('#detail-title').textContent.startsWith('Settings')")
+    differs = page.locator("#chart-detail tr.differs")
+    assert differs.count() == int(page.get_attribute("#panel-history", "data-differing")) >= 1
+    assert "pressure_kpa" in differs.first.text_content()
+
+    page.locator(f"#hist-table tbody tr[data-id='{near}'] a.view").click()
+    page.wait_for_function(f"document.querySelector('#panel-trialview').dataset.trial === '{near}'")
+    page.fill("#tv-tags", "playback, looked-at")
+    page.fill("#tv-note", "seen in the trial view")
+    page.click("#tv-meta button")
+    page.wait_for_function("document.querySelector('#tv-msg').textContent === 'saved'")
+    t = server.request("GET", f"/api/trials/{near}")
+    assert t["tags"] == ["playback", "looked-at"] and t["note"] == "seen in the trial view"
+    page.fill("#tv-tags", "bad,,tag!")
+    page.click("#tv-meta button")
+    page.wait_for_function("document.querySelector('#tv-msg').textContent.includes('tags')")
+    page.click("#tv-close")
+    # The refused PATCH is the browser's one logged 422; nothing else went wrong.
+    assert [e for e in page.errors if "status of 422" not in e] == [], page.errors
+
+
+def test_reload_shows_the_live_target_and_marker_tab_counts_from_one(page, server):
+    server.request("PUT", "/api/target", {"from_pressure_kpa": [7, 0]})
+    page.reload()
+    page.wait_for_function("window.softarm && window.softarm.connection === 'connected'",
+                           timeout=20000)
+    page.wait_for_function("document.querySelector('#target-summary').textContent"
+                           ".includes('7.0 / 0.0 kPa')", timeout=10000)
+    # A bad 4th angle: the message names θ4 (as the box is labelled), not index 3.
+    page.click(".tab[data-tab=markers]")
+    page.fill("[data-marker='3']", "99")
+    page.click("#target-set")
+    page.wait_for_function("document.querySelector('#target-msg').textContent.includes('θ4')",
+                           timeout=5000)
+    assert "theta_markers_rad[3]" not in page.text_content("#target-msg")
+    assert "invalid" in page.get_attribute("[data-marker='3']", "class")
+    assert "rad" in page.text_content("#panel-target .tab-body[data-tab-body=markers]")
+    page.click(".tab[data-tab=pressure]")

@@ -1,0 +1,90 @@
+"""The one closed-loop procedure (core/procedure.py): its rules on their own, and the same
+trial through the experiments' lock-step driver and through the server's loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.calibration import CalibrationSpec
+from core.controller import QPController
+from core.estimation import StateEstimate
+from core.experiments import TrialSpec, plant_target, run_trial
+from core.procedure import ConvergenceRule, SettlingRule, SweepProcedure, TrialProcedure
+from tests.helpers.server_harness import LiveServer
+
+DT = 1.0 / 30.0
+
+
+def test_convergence_needs_the_error_held_below_for_hold_s():
+    rule = ConvergenceRule(stop_error=0.15, hold_s=0.5)
+    errors = [0.5, 0.1, 0.1, 0.2] + [0.1] * 16
+    held_at = None
+    for k, e in enumerate(errors):
+        rule.update(e, k * DT)
+        if held_at is None and rule.held(k * DT):
+            held_at = k
+    # The run below that counts starts at k = 4 (k = 3 broke the first run); 0.5 s later is
+    # k = 19 (15 periods of 1/30 s).
+    assert rule.below_since == pytest.approx(4 * DT)
+    assert held_at == 19 and rule.converged_at == pytest.approx(4 * DT)
+    rule.update(float("nan"), 20 * DT)  # an error that is not a number never counts as below
+    assert rule.below_since is None and not rule.held(20 * DT)
+
+
+def test_settling_compares_window_halves_not_frames():
+    rng = np.random.default_rng(0)
+    rule = SettlingRule(window=30, tolerance_rad=1.5e-3)
+    still = [rule.update(0.2 + rng.normal(0, 2e-3, 10)) for _ in range(30)]
+    assert not any(still[:29]) and still[29]  # 2 mrad frame noise, means within 1.5 mrad
+    rule.reset()
+    drifting = [rule.update(np.full(10, 0.01 * k)) for k in range(60)]
+    assert not any(drifting)
+
+
+def test_trial_procedure_holds_without_a_frame_and_times_out(rig, statics):
+    ctrl = QPController(rig)
+    target = plant_target(rig, (10e3, 0.0))
+    proc = TrialProcedure(ctrl, target, timeout_s=1.0, hold_s=0.5)
+    first = proc.step(None, 0.0)
+    assert first.outcome is None and np.all(first.command_pa == ctrl.safe_pressures())
+    bad = proc.step(StateEstimate.invalid("too few markers: 3 of 10", 3, 0.0), DT)
+    assert bad.fault == "too few markers: 3 of 10"
+    end = proc.step(None, 1.0)
+    assert end.outcome.status == "timeout" and "1 s" in end.outcome.reason
+
+
+def test_sweep_procedure_aborts_a_point_that_never_settles():
+    spec = CalibrationSpec(settle_timeout_s=1.0)
+    proc = SweepProcedure([(1e3, 0.0), (2e3, 0.0)], spec, DT)
+    rng = np.random.default_rng(1)
+    assert proc.step(None, 0.0).command_pa.tolist() == [1e3, 0.0]
+    for k in range(1, 100):
+        est = StateEstimate(True, None, 10, k * DT, rng.normal(0.0, 0.1, 10))
+        d = proc.step(est, k * DT)
+        if d.done:
+            break
+    assert d.outcome.status == "aborted" and "did not settle within 1 s" in d.outcome.reason
+    assert 30 <= k <= 32 and d.command_pa is None
+
+
+@pytest.mark.slow
+def test_same_trial_same_outcome_through_experiments_and_server(tmp_path, rig):
+    """Noise-free truth state and an unperturbed plant on both paths (the server's sim plant
+    is the rig file's, and its noise stream has been drawn from while it idled before the
+    trial); the server's loop steps the plant before it observes, so its times run one
+    period behind the experiments' at most."""
+    # 30 kPa: its error stays below 0.12 once under 0.15. At 20 kPa the less damped BDF2 plant
+    # (issue 12) swings back to 0.146-0.188 after first crossing 0.15, so the one-period shift
+    # between the two paths moved the start of the hold by several periods.
+    target = plant_target(rig, (30e3, 0.0))
+    spec = TrialSpec(duration_s=10.0, noise_rad=0.0, perturbation=0.0, hold_s=0.5, seed=3)
+    res = run_trial(rig, target, spec)
+    assert res.converged
+    with LiveServer(tmp_path, state_source="truth", truth_noise_rad=0.0, seed=3,
+                    sim_speed=8.0, hold_s=0.5) as srv:
+        tid = srv.start_trial(target={"from_pressure_kpa": [30.0, 0.0]}, timeout_s=10.0)
+        row = srv.wait_trial_end(tid, 30.0)
+    assert row["status"] == "converged"
+    assert row["time_to_converge_s"] == pytest.approx(res.time_to_converge_s, abs=DT + 1e-6)
+    assert row["final_error"] < rig.controller.stop_error
