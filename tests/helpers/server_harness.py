@@ -41,11 +41,14 @@ def wait_for(predicate, timeout_s: float = 20.0, interval_s: float = 0.02, what:
 
 class LiveServer:
     def __init__(self, tmp_path: Path, **overrides: Any) -> None:
-        # The in-process, lock-step sim by default (fast, and faults can be injected into its
-        # SimBoard and SimCamera); tests of the twin process pass twin=True.
+        # The default path users run (`make run`): the digital twin in its own process,
+        # reached through SerialBoard on its pty and its shared-memory blocks. A test that
+        # injects faults into the in-process SimBoard/SimCamera, or needs the lock-step sim's
+        # speed-up, says twin=False. The state is the twin's true shape (state_source "truth",
+        # read from its shared-memory side channel) unless a test asks for the vision path.
         defaults: dict[str, Any] = dict(db=tmp_path / "lab.db", token=TOKEN, viser=False,
                                         state_source="truth", sim_speed=3.0, flush_s=0.2,
-                                        twin=False)
+                                        twin=True)
         defaults.update(overrides)
         self.settings = Settings(**defaults)
         self.app = create_app(self.settings)

@@ -25,6 +25,10 @@ SWEEP = {"pressures_kpa": [[0, 0], [10, 0], [0, 10], [20, 10]],
 
 def _server(tmp_path, **kw) -> LiveServer:
     kw.setdefault("rig", MISSPECIFIED)
+    # In-process: the sweep runs at sim_speed 4 and its board faults are injected into
+    # SimBoard. (On the twin the fitted EJ came out 1.31x nominal against the plant's 1.4x,
+    # once: not yet investigated.)
+    kw.setdefault("twin", False)
     return LiveServer(tmp_path, truth_noise_rad=5e-4, sim_speed=4.0, **kw)
 
 

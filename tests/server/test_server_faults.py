@@ -57,7 +57,8 @@ FAULTS = {
 @pytest.mark.parametrize("name", list(FAULTS))
 def test_fault_vents_and_aborts_with_its_reason(tmp_path, name):
     inject, source = FAULTS[name]
-    with LiveServer(tmp_path, state_source=source, sim_speed=2.0) as srv:
+    # In-process sim: the faults are injected into its SimBoard and SimCamera.
+    with LiveServer(tmp_path, state_source=source, sim_speed=2.0, twin=False) as srv:
         lab = srv.lab
         tid = srv.start_trial(target={"from_pressure_kpa": [30, 0]}, timeout_s=120)
         srv.wait_samples(tid, 5)
@@ -95,7 +96,8 @@ def test_fault_vents_and_aborts_with_its_reason(tmp_path, name):
 
 def test_invalid_estimates_within_the_grace_are_held(tmp_path):
     """One lost frame (or two) keeps the last command; the third in a row is the fault."""
-    with LiveServer(tmp_path, state_source="vision", estimate_grace_periods=2) as srv:
+    with LiveServer(tmp_path, state_source="vision", estimate_grace_periods=2,
+                    twin=False) as srv:  # invalid estimates injected in-process
         lab = srv.lab
         tid = srv.start_trial(target={"from_pressure_kpa": [20, 0]}, timeout_s=60)
         srv.wait_samples(tid, 3)

@@ -27,7 +27,9 @@ async def _collect(url: str, until_event: str, timeout_s: float = 40.0) -> list[
 def test_target_from_20_kpa_converges_through_the_vision_path(tmp_path):
     """The issue's flow: target from 20 kPa -> trial -> converged below 0.15 -> samples -> CSV,
     with the camera frames going through the real marker estimator."""
-    with LiveServer(tmp_path, state_source="vision", sim_speed=2.0) as srv:
+    # In-process: the vision path on the twin is tests/core/test_twin.py's (its camera
+    # silence limit is wider there: a loaded box delays the twin's frames, issue 22).
+    with LiveServer(tmp_path, state_source="vision", sim_speed=2.0, twin=False) as srv:
         r = srv.http.put("/api/target", json={"from_pressure_kpa": [20, 0]})
         assert r.status_code == 200, r.text
         assert len(r.json()["theta_markers_rad"]) == 10
@@ -149,7 +151,7 @@ def test_timeout_and_controller_update(tmp_path):
 
 
 def test_estop_vents_at_once_and_resume_rearms(tmp_path):
-    with LiveServer(tmp_path) as srv:
+    with LiveServer(tmp_path, twin=False) as srv:  # reads SimBoard's commanded pressures
         tid = srv.start_trial(target={"from_pressure_kpa": [20, 0]}, timeout_s=60)
         srv.wait_samples(tid, 3)
         r = srv.http.post("/api/estop")

@@ -37,7 +37,7 @@ def _open_stream(port: int, fps: float = 0.2) -> tuple[socket.socket, int]:
 
 
 def test_estop_is_answered_and_vents_under_40_open_camera_streams(tmp_path):
-    with LiveServer(tmp_path, state_source="vision", sim_speed=1.0,
+    with LiveServer(tmp_path, state_source="vision", sim_speed=1.0, twin=False,
                     camera_streams_per_client=40, camera_streams_max=40) as srv:
         wait_for(lambda: srv.lab.runner.latest_view is not None, 20.0, what="a camera frame")
         assert srv.http.post("/api/pressure", json={"pressure_kpa": [10, 0]}).status_code == 200

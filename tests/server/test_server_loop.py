@@ -31,7 +31,7 @@ def test_after_an_estop_the_snapshot_shows_the_pressure_falling(tmp_path):
 
 
 def test_estop_vents_while_the_loop_is_blocked(tmp_path):
-    with LiveServer(tmp_path) as srv:
+    with LiveServer(tmp_path, twin=False) as srv:  # reads SimBoard's commanded pressures
         runner = srv.lab.runner
         board = srv.lab.rig.board
         inside, release = threading.Event(), threading.Event()
