@@ -30,9 +30,14 @@ from app.server.schemas import (
     ID_MAX,
     CalibrationCreate,
     ControllerSpec,
+    DiffRow,
     NamedTargetCreate,
     TargetSpec,
     TrialCreate,
+    TrialCreated,
+    TrialDiff,
+    TrialGroup,
+    TrialPublic,
     free_parameters,
 )
 from core.calibration import CalibrationSpec, antagonist_pairs, default_sweep_pressures
@@ -129,7 +134,7 @@ def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = Non
     return trial_id
 
 
-def start_trial_checked(lab: Lab, body: TrialCreate) -> dict[str, Any]:
+def start_trial_checked(lab: Lab, body: TrialCreate) -> TrialCreated:
     """start_trial, answered at once with the trial's true status and the QP's realizability
     residual at the target (one QP solve, ~ms). Where the residual alone cannot say the target
     is reachable, the search for the nearest static shape (up to ~0.35 s of statics, more on a
@@ -150,8 +155,7 @@ def start_trial_checked(lab: Lab, body: TrialCreate) -> dict[str, Any]:
         out["reach"] = "reachable"
         _store_reach(lab, trial_id, {"target_residual": out["target_residual"],
                                      "searched": False, "warnings": []})
-    out["status"] = _status_now(lab, trial_id)
-    return out
+    return TrialCreated(**out, status=_status_now(lab, trial_id))
 
 
 def _status_now(lab: Lab, trial_id: int) -> str:
@@ -239,30 +243,19 @@ def start_calibration(lab: Lab, body: CalibrationCreate) -> tuple[int, int]:
 
 
 # -- trial records ---------------------------------------------------------------------------
-def trial_public(lab: Lab, row: Trial, samples_count: int) -> dict[str, Any]:
-    p = vector_of(row.final_pressure_pa_json, 1e-3, 4)
-    return {
-        "id": row.id,
-        "name": row.name,
-        "status": row.status,
-        "reason": row.reason,
-        "started_at": iso(row.started_at),
-        "ended_at": iso(row.ended_at),
-        "time_to_converge_s": row.time_to_converge_s,
-        "final_error": row.final_error,
-        "final_pressure_kpa": p,
-        "target": json.loads(row.target_json),
-        "controller": json.loads(row.controller_json),
-        "timeout_s": row.timeout_s,
-        "samples_count": samples_count,
-        "rig_config_id": row.rig_config_id,
-        "replay": lab.replay_path(row.id).is_file(),
-        "tags": json.loads(row.tags_json) if row.tags_json else [],
-        "note": row.note,
-        "rig_name": row.rig_name,
-        "frames": bool(row.frames_dir),
-        "reach": json.loads(row.reach_json) if row.reach_json else None,
-    }
+def trial_public(lab: Lab, row: Trial, samples_count: int) -> TrialPublic:
+    """The record as the API shows it: the row's columns, JSON text parsed, Pa as kPa."""
+    return TrialPublic(
+        id=row.id, name=row.name, status=row.status, reason=row.reason,
+        started_at=iso(row.started_at), ended_at=iso(row.ended_at),
+        time_to_converge_s=row.time_to_converge_s, final_error=row.final_error,
+        final_pressure_kpa=vector_of(row.final_pressure_pa_json, 1e-3, 4),
+        target=json.loads(row.target_json), controller=json.loads(row.controller_json),
+        timeout_s=row.timeout_s, samples_count=samples_count,
+        rig_config_id=row.rig_config_id, replay=lab.replay_path(row.id).is_file(),
+        tags=json.loads(row.tags_json) if row.tags_json else [], note=row.note,
+        rig_name=row.rig_name, frames=bool(row.frames_dir),
+        reach=json.loads(row.reach_json) if row.reach_json else None)
 
 
 def _row_or_not_found(session: Session, model: type, row_id: int, what: str):
@@ -324,7 +317,7 @@ def _filtered(q, status: str | None, since: datetime | None, name: str | None,
 
 def list_trials(lab: Lab, status: str | None, since: datetime | None, name: str | None,
                 limit: int, offset: int, rig: str | None = None, text: str | None = None,
-                tag: str | None = None, kind: str | None = None) -> list[dict[str, Any]]:
+                tag: str | None = None, kind: str | None = None) -> list[TrialPublic]:
     """Newest first. ``rig``: one rig's trials of a database several rigs share; ``text``: a
     case-insensitive substring of the name, a tag or the note; ``tag``: carries exactly this
     tag; ``kind``: trial or calibration (sweeps)."""
@@ -375,7 +368,7 @@ def trial_muscles(lab: Lab, row: Trial, samples: list[Sample]) -> list[str]:
     return [names[i] if i < len(names) else f"muscle{i + 1}" for i in range(n)]
 
 
-def stop_trial(lab: Lab, trial_id: int) -> dict[str, Any]:
+def stop_trial(lab: Lab, trial_id: int) -> TrialPublic:
     runner = runner_of(lab)
     get_trial(lab, trial_id)
     if not runner.stop_trial(trial_id):
@@ -604,7 +597,7 @@ def nearest_reach(lab: Lab, target, config, residual: float) -> dict[str, Any]:
     return out
 
 
-def update_trial(lab: Lab, trial_id: int, body) -> dict[str, Any]:
+def update_trial(lab: Lab, trial_id: int, body) -> TrialPublic:
     get_trial(lab, trial_id)
     with Session(lab.engine) as session:
         row = session.get(Trial, trial_id)
@@ -651,13 +644,13 @@ def _target_key(target: dict[str, Any]) -> str:
     return "theta " + ",".join(f"{float(v):.2f}" for v in theta)
 
 
-def group_trials(lab: Lab, by: str, **filters: Any) -> list[dict[str, Any]]:
+def group_trials(lab: Lab, by: str, **filters: Any) -> list[TrialGroup]:
     """Trials (filtered as list_trials) grouped by target or by tag (a trial is in each of its
     tags' groups; untagged ones under ``""``), biggest group first."""
     rows = list_trials(lab, limit=10_000, offset=0, **filters)
-    groups: dict[str, list[dict[str, Any]]] = {}
+    groups: dict[str, list[TrialPublic]] = {}
     for r in rows:
-        keys = [_target_key(r["target"])] if by == "target" else (r["tags"] or [""])
+        keys = [_target_key(r.target)] if by == "target" else (r.tags or [""])
         for k in keys:
             groups.setdefault(k, []).append(r)
 
@@ -665,17 +658,18 @@ def group_trials(lab: Lab, by: str, **filters: Any) -> list[dict[str, Any]]:
         vals = [v for v in values if v is not None]
         return sum(vals) / len(vals) if vals else None
 
-    out = [{"key": k, "count": len(g), "converged": sum(r["status"] == "converged" for r in g),
-            "trial_ids": [r["id"] for r in g],
-            "mean_time_to_converge_s": mean([r["time_to_converge_s"] for r in g]),
-            "mean_final_error": mean([r["final_error"] for r in g])} for k, g in groups.items()]
-    return sorted(out, key=lambda g: (-g["count"], g["key"]))
+    out = [TrialGroup(key=k, count=len(g), converged=sum(r.status == "converged" for r in g),
+                      trial_ids=[r.id for r in g],
+                      mean_time_to_converge_s=mean([r.time_to_converge_s for r in g]),
+                      mean_final_error=mean([r.final_error for r in g]))
+           for k, g in groups.items()]
+    return sorted(out, key=lambda g: (-g.count, g.key))
 
 
-def _diff(a: dict[str, Any], b: dict[str, Any]) -> list[dict[str, Any]]:
+def _diff(a: dict[str, Any], b: dict[str, Any]) -> list[DiffRow]:
     # Keys as the client DataFrame's column names (app.columns.flatten): one flattening.
     fa, fb = flatten("", a), flatten("", b)
-    return [{"key": k, "a": fa.get(k), "b": fb.get(k), "same": fa.get(k) == fb.get(k)}
+    return [DiffRow(key=k, a=fa.get(k), b=fb.get(k), same=fa.get(k) == fb.get(k))
             for k in sorted(set(fa) | set(fb))]
 
 
@@ -686,17 +680,15 @@ def rig_config_public(lab: Lab, rig_config_id: int) -> dict[str, Any]:
                 "created_at": iso(row.created_at), "params": json.loads(row.params_json)}
 
 
-def diff_trials(lab: Lab, a: int, b: int) -> dict[str, Any]:
+def diff_trials(lab: Lab, a: int, b: int) -> TrialDiff:
     """Two trials' settings side by side: target, controller, rig parameters."""
     ra, rb = (trial_public(lab, *get_trial(lab, i)) for i in (a, b))
 
-    def rig(r: dict[str, Any]) -> dict[str, Any]:
-        return {} if r["rig_config_id"] is None else \
-            rig_config_public(lab, r["rig_config_id"])["params"]
+    def rig(r: TrialPublic) -> dict[str, Any]:
+        return {} if r.rig_config_id is None else \
+            rig_config_public(lab, r.rig_config_id)["params"]
 
-    out = {"a": a, "b": b, "target": _diff(ra["target"], rb["target"]),
-           "controller": _diff(ra["controller"], rb["controller"]),
-           "rig": _diff(rig(ra), rig(rb))}
-    out["differing"] = sum(not r["same"] for part in ("target", "controller", "rig")
-                           for r in out[part])
-    return out
+    parts = {"target": _diff(ra.target, rb.target),
+             "controller": _diff(ra.controller, rb.controller), "rig": _diff(rig(ra), rig(rb))}
+    return TrialDiff(a=a, b=b, **parts,
+                     differing=sum(not r.same for rows in parts.values() for r in rows))

@@ -140,7 +140,8 @@ def get_samples(trial_id: TrialId, lab: LabDep,
     row, _n = service.get_trial(lab, trial_id)
     samples = service.samples_of(lab, trial_id)
     if format == "csv":
-        text = samples_csv(service.trial_public(lab, row, len(samples)), samples, lab.n_markers,
+        text = samples_csv(service.trial_public(lab, row, len(samples)).model_dump(), samples,
+                           lab.n_markers,
                            service.trial_muscles(lab, row, samples))
         return Response(text, media_type="text/csv", headers={
             "Content-Disposition": f'attachment; filename="trial_{trial_id}.csv"'})
@@ -189,7 +190,7 @@ def export_mcap(trial_id: TrialId, lab: LabDep) -> Response:
     if lab.frames is not None and row.status == "running":
         lab.frames.flush(2.0)
     frames_dir = lab.frames_path(row.frames_dir)
-    data = TrialExport(trial=service.trial_public(lab, row, len(samples)),
+    data = TrialExport(trial=service.trial_public(lab, row, len(samples)).model_dump(),
                        started_at=row.started_at, samples=samples, grid=lab.statics.model.grid,
                        frames=read_index(frames_dir) if frames_dir else [],
                        frames_dir=frames_dir)
