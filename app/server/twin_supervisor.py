@@ -6,6 +6,12 @@ waits on the process: a twin that exits is a device fault like a pulled cable, r
 ``fault()`` (the loop checks it each period, vents and aborts with a reason naming the twin).
 ``stop()`` ends it (SIGTERM, then SIGKILL) and removes what a killed twin leaves behind. The
 child holds the read end of a pipe as its stdin, so it also ends if this process dies.
+
+The twin runs in a session (and so a process group) of its own: a Ctrl-C in the terminal goes
+to the terminal's foreground group, the server, and not to the twin. The server then shuts
+down in order, the loop venting the board while the twin still answers, and ends the twin
+last (``Lab.stop``); with the twin in the same group it died at the same instant and the vent
+on the loop's exit failed with "link down".
 """
 
 from __future__ import annotations
@@ -53,7 +59,8 @@ class TwinSupervisor:
                "--seed", str(self.seed), "--watch-stdin"]
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True,
-                                     cwd=Path(__file__).resolve().parents[2], bufsize=1)
+                                     cwd=Path(__file__).resolve().parents[2], bufsize=1,
+                                     start_new_session=True)
         threading.Thread(target=self._drain_stderr, name="twin-stderr", daemon=True).start()
         line: list[str] = []
         reader = threading.Thread(target=lambda: line.append(self.proc.stdout.readline()),
