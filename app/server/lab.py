@@ -356,6 +356,11 @@ class Lab:
             "model_correction": c.model_correction,
         }
 
+    def controller_defaults_public(self) -> dict[str, Any]:
+        """The rig file's controller settings (with the server's default hold), whatever the
+        dashboard or a script set since: what a script sends to run "the paper's" trials."""
+        return self.controller_public(self.rig_params.controller, self.settings.hold_s)
+
     def frames_path(self, frames_dir: str | None) -> Path | None:
         """A trial's frames directory (Trial.frames_dir is relative to the data directory)."""
         return None if not frames_dir else self.settings.data_dir / frames_dir

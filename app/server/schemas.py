@@ -356,6 +356,8 @@ class TargetPublic(BaseModel):
     theta_markers_rad: list[float]
     pressure_kpa: list[float] | None = None
     name: str | None = None
+    # PUT /api/target only: how far the target is from the arm's reach (TargetReach below).
+    reach: TargetReach | None = None
 
 
 class NamedTargetPublic(BaseModel):
@@ -402,6 +404,9 @@ class TargetReach(BaseModel):
     searched: bool
     nearest_reachable: NearestReachable | None = None
     warnings: list[str] = Field(default_factory=list)
+
+
+TargetPublic.model_rebuild()  # its ``reach`` is a TargetReach, defined after it
 
 
 class TrialCreated(BaseModel):

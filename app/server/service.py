@@ -43,7 +43,8 @@ __all__ = [
     "CALIBRATION_NAME", "runner_of", "start_trial", "start_calibration", "get_trial",
     "trial_public", "list_trials", "samples_of", "sample_public", "trial_muscles",
     "stop_trial",
-    "calibration_public", "apply_calibration", "set_controller", "set_target", "live_target",
+    "calibration_public", "apply_calibration", "set_controller", "set_target",
+    "live_target_reach", "live_target",
     "save_named_target", "named_targets", "set_open_loop", "shape_pressures_kpa", "resume",
 ]
 
@@ -428,11 +429,26 @@ def set_controller(lab: Lab, spec: ControllerSpec) -> dict[str, Any]:
 
 
 def set_target(lab: Lab, spec: TargetSpec) -> dict[str, Any]:
+    """Set the live target; the answer is its record with its ``reach`` under the current
+    controller settings (the operator learns at "Set target" that a target is out of reach,
+    not when a trial toward it starts). The reach is advice: the target is set whatever it
+    says, and a failed search only turns into a warning."""
     runner = runner_of(lab)
     target, record = lab.resolve_target(spec, field="target")
     runner.set_target(target)
     lab.target_record = record
-    return record
+    return {**record, "reach": live_target_reach(lab, target, record.get("source"))}
+
+
+def live_target_reach(lab: Lab, target, source: str | None) -> dict[str, Any]:
+    """A target's reach as TargetReach carries it: the residual alone where it decides,
+    else the nearest-shape search (run here, before the answer: up to ~0.35 s of statics)."""
+    config = lab.controller_config
+    residual = target_residual(lab, target, config)
+    if needs_reach_search(residual, source):
+        return nearest_reach(lab, target, config, residual)
+    return {"target_residual": residual if math.isfinite(residual) else None,
+            "searched": False, "warnings": []}
 
 
 def live_target(lab: Lab) -> dict[str, Any] | None:

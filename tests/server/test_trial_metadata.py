@@ -108,6 +108,52 @@ def test_unreachable_target_is_warned_before_it_runs(srv):
     assert srv.http.delete(f"/api/trials/{bad['id']}").status_code == 204
 
 
+S_SHAPE = [0.5, 1, 1.2, 1, 0.5, 0, -0.5, -1, -1.2, -1]
+
+
+def test_set_target_answers_with_its_reach(srv):
+    """The operator learns at "Set target" that a target is out of reach, not at the start."""
+    ok = srv.http.put("/api/target", json={"from_pressure_kpa": [10, 0]})
+    assert ok.status_code == 200, ok.text
+    reach = ok.json()["reach"]
+    assert not reach["searched"] and reach["warnings"] == []
+    assert reach["target_residual"] < 0.1 * UNREACHABLE_RESIDUAL
+    # The live target's record (what a trial naming none stores) carries no reach.
+    assert srv.http.get("/api/target").json().get("reach") is None
+    bad = srv.http.put("/api/target", json={"theta_markers_rad": S_SHAPE})
+    assert bad.status_code == 200, bad.text
+    reach = bad.json()["reach"]
+    assert reach["searched"] and len(reach["warnings"]) == 1, reach
+    assert reach["warnings"][0].startswith("target unreachable")
+    assert reach["nearest_reachable"]["error_rad"] > srv.http.get(
+        "/api/controller").json()["stop_error"]
+    assert len(reach["nearest_reachable"]["pressure_kpa"]) == 2
+    # Set all the same: the reach is advice.
+    assert srv.http.get("/api/target").json()["source"] == "markers"
+
+
+def test_controller_defaults_are_the_rig_files_whatever_was_set(srv):
+    before = srv.http.get("/api/controller/defaults")
+    assert before.status_code == 200, before.text
+    rig = srv.lab.rig_params.controller
+    assert before.json()["gain_lower_bound"] == rig.gain_lower_bound
+    assert before.json()["stop_error"] == rig.stop_error
+    assert before.json()["p_max_kpa"] == rig.max_pressure_pa * 1e-3
+    changed = srv.http.put("/api/controller", json={"gain_lower_bound": 1e4, "hold_s": 0.5})
+    assert changed.status_code == 200, changed.text
+    try:
+        assert srv.http.get("/api/controller").json()["gain_lower_bound"] == 1e4
+        assert srv.http.get("/api/controller/defaults").json() == before.json()
+        # What a trial sends (every settable field) is accepted as it is.
+        body = {k: v for k, v in before.json().items() if k != "rate_hz"}
+        t = _run(srv, name="defaults", target={"from_pressure_kpa": [5, 0]}, controller=body)
+        ran = srv.trial(t["id"])["controller"]
+        assert ran == before.json(), ran
+    finally:
+        srv.http.put("/api/controller", json={"gain_lower_bound": rig.gain_lower_bound,
+                                              "hold_s": before.json()["hold_s"]})
+
+
 def test_delete_and_rig_config(srv):
     tid = _run(srv, name="to delete", target={"from_pressure_kpa": [3, 0]})["id"]
     rig_id = srv.trial(tid)["rig_config_id"]

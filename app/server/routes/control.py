@@ -89,7 +89,11 @@ async def state(lab: LabDep) -> Response:
 @router.put("/target", dependencies=[WriteAuth], response_model=TargetPublic,
             responses=errors(401, 403, 404, 409, 422, 503))
 def put_target(body: TargetSpec, lab: LabDep) -> dict:
-    """Set the live target (shown and used by the next trial that names none)."""
+    """Set the live target (shown and used by the next trial that names none). The answer
+    carries the target's ``reach`` under the current controller settings: the QP's
+    realizability residual and, where that leaves it open (a target not made from pressures
+    with a residual above 1), the nearest shape the arm holds, searched before answering (up
+    to ~0.35 s of statics), with a warning when the target lies out of reach."""
     return service.set_target(lab, body)
 
 
@@ -115,6 +119,15 @@ def list_named_targets(lab: LabDep) -> list[dict]:
             responses=READ)
 def get_controller(lab: LabDep) -> dict:
     return lab.controller_public()
+
+
+@router.get("/controller/defaults", dependencies=[ReadAuth], response_model=ControllerPublic,
+            responses=READ)
+def get_controller_defaults(lab: LabDep) -> dict:
+    """The rig's default controller settings (its rig file's ``[controller]``, the server's
+    default hold), not the current ones: send them as a trial's ``controller`` (or PUT them
+    here) to run with the rig's settings whatever was changed since."""
+    return lab.controller_defaults_public()
 
 
 @router.put("/controller", dependencies=[WriteAuth], response_model=ControllerPublic,
