@@ -89,6 +89,17 @@ class LabClient:
             self._n_muscles = int(self.health()["n_muscles"])
         return self._n_muscles
 
+    def controller(self) -> dict:
+        """The server's current controller settings (what a trial naming none runs with)."""
+        return self.request("GET", "/api/controller")
+
+    def controller_defaults(self) -> dict:
+        """The rig's default controller settings (its rig file's, the paper's on the sim
+        rig), as a trial's ``controller`` takes them: every field PUT /api/controller sets
+        (``rate_hz`` is the rig's and not settable, so it is left out)."""
+        body = self.request("GET", "/api/controller/defaults")
+        return {k: v for k, v in body.items() if k != "rate_hz"}
+
     def set_pressure(self, *pressure_kpa: float) -> dict:
         """Open-loop setpoints, one per muscle in channel order: ``set_pressure(10, 0)`` on
         the two-muscle arm, ``set_pressure(0, 15, 15, 0)`` on a four-muscle one (a single
@@ -134,9 +145,15 @@ class LabClient:
             time.sleep(poll_s)
         return trial
 
-    def run_trial(self, name: str, **kwargs: Any) -> dict:
-        """``start_trial`` then ``wait``; returns the finished trial's record."""
-        return self.wait(self.start_trial(name, **kwargs))
+    def run_trial(self, name: str, *, controller: dict | None = None, **kwargs: Any) -> dict:
+        """``start_trial`` then ``wait``; returns the finished trial's record.
+
+        ``controller``: this trial's controller settings (any fields of PUT /api/controller;
+        those left out are the server's current ones). A script that means particular
+        settings sends them, e.g. ``controller=lab.controller_defaults()`` for the rig's
+        own: otherwise it runs with whatever the dashboard was last set to. The record's
+        ``controller`` says what the trial ran with."""
+        return self.wait(self.start_trial(name, controller=controller, **kwargs))
 
     def stop_trial(self, trial_id: int) -> dict:
         return self.request("POST", f"/api/trials/{trial_id}/stop")

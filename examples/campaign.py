@@ -7,6 +7,12 @@ time to converge and mean +- sd of the error over time.
     .venv/bin/python3 examples/campaign.py --token TOKEN [--url http://127.0.0.1:8000]
         [--trials 5] [--pressures 10 20 30] [--muscle 1] [--tag fig6] [--csv samples.csv]
 
+Every trial carries its controller settings: the rig's defaults (GET /api/controller/defaults:
+the paper's on the sim rig), whatever the dashboard was last set to, with ``--controller`` JSON
+replacing some of them; the settings are printed above the table. Aborted, stopped and
+interrupted trials are listed with their reason and left out of the table's statistics (it says
+how many); a timeout is a result and counts.
+
 Every trial is tagged (``--tag``, default ``campaign``) so the history finds the campaign again:
 GET /api/trials?q=campaign, or LabClient.trials(tag=...).
 """
@@ -14,11 +20,17 @@ GET /api/trials?q=campaign, or LabClient.trials(tag=...).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import sys
 
 from app.client import LabClient, LabError
+
+# Trials that did not run to an end of the experiment's own (convergence or timeout): a fault,
+# an e-stop, an operator's stop, a server restart. Their error curves say nothing about the
+# controller, so they stay out of the means.
+EXCLUDED = ("aborted", "stopped", "interrupted")
 
 
 def error_at(df, t_s: float) -> float | None:
@@ -35,69 +47,118 @@ def mean_sd(values: list[float | None]) -> str:
     return f"{statistics.mean(values):.3f}+-{sd:.3f}"
 
 
+def describe_controller(c: dict) -> str:
+    """One line naming every setting a reader needs to rerun the table."""
+    parts = [f"mode {c.get('mode')}", f"k_bar {c.get('gain_lower_bound'):g}",
+             f"k_theta {c.get('k_theta'):g}", f"stop {c.get('stop_error'):g}",
+             f"hold {c.get('hold_s'):g} s", f"P_max {c.get('p_max_kpa'):g} kPa"]
+    if c.get("rate_hz") is not None:
+        parts.append(f"rate {c['rate_hz']:g} Hz")
+    if c.get("model_correction"):
+        parts.append("model correction on")
+    return ", ".join(parts)
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--url", default="http://127.0.0.1:8000")
-    ap.add_argument("--token", default=os.environ.get("SOFTARM_TOKEN"),
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--url", default="http://127.0.0.1:8000",
+                    help="the server (default: %(default)s)")
+    ap.add_argument("--token", default=None,
                     help="the server's token (default: $SOFTARM_TOKEN)")
     ap.add_argument("--pressures", type=float, nargs="+", default=[10.0, 20.0, 30.0],
-                    help="kPa on the muscle that make each target")
+                    help="kPa on the muscle that make each target (default: 10 20 30)")
     ap.add_argument("--muscle", type=int, default=1,
-                    help="the muscle (its board channel, 1..N) that makes the targets")
-    ap.add_argument("--trials", type=int, default=5, help="trials per target")
-    ap.add_argument("--timeout", type=float, default=20.0, help="s per trial")
-    ap.add_argument("--rest", type=float, default=3.0, help="s at zero pressure before a trial")
+                    help="the muscle (its board channel, 1..N) that makes the targets "
+                    "(default: %(default)s)")
+    ap.add_argument("--trials", type=int, default=5,
+                    help="trials per target (default: %(default)s)")
+    ap.add_argument("--timeout", type=float, default=20.0,
+                    help="s per trial before it ends as a timeout (default: %(default)s)")
+    ap.add_argument("--rest", type=float, default=3.0,
+                    help="s at zero pressure before a trial (default: %(default)s)")
     ap.add_argument("--times", type=float, nargs="+", default=[0.5, 1.0, 2.0, 3.0],
-                    help="s at which the error's mean +- sd is tabulated")
-    ap.add_argument("--tag", default="campaign", help="tag put on every trial")
+                    help="s at which the error's mean +- sd is tabulated "
+                    "(default: 0.5 1 2 3)")
+    ap.add_argument("--controller", type=json.loads, default=None, metavar="JSON",
+                    help="controller settings replacing the rig's defaults, e.g. "
+                    "'{\"gain_lower_bound\": 1e4}' (default: none; the rig's defaults)")
+    ap.add_argument("--tag", default="campaign",
+                    help="tag put on every trial (default: %(default)s)")
     ap.add_argument("--csv", help="also write every sample (one DataFrame) to this CSV")
     args = ap.parse_args(argv)
-    if not args.token:
+    token = args.token or os.environ.get("SOFTARM_TOKEN")
+    if not token:
         print("campaign: give --token or set SOFTARM_TOKEN", file=sys.stderr)
         return 2
-    lab = LabClient(args.url, args.token)
+    if args.controller is not None and not isinstance(args.controller, dict):
+        print("campaign: --controller: give a JSON object", file=sys.stderr)
+        return 2
+    lab = LabClient(args.url, token)
+    ids: dict[float, list[int]] = {}
+    excluded: list[dict] = []
     try:
         health = lab.health()
         n = int(health["n_muscles"])
         if not 1 <= args.muscle <= n:
             print(f"campaign: --muscle {args.muscle}: the rig has {n} muscles", file=sys.stderr)
             return 2
-        ctl = lab.request("GET", "/api/controller")
-        print(f"rig {health['rig_name']} ({health['rig']}), mode {ctl['mode']}, "
-              f"k_bar {ctl['gain_lower_bound']:g}, stop {ctl['stop_error']}, "
-              f"hold {ctl['hold_s']} s")
-        ids: dict[float, list[int]] = {}
+        # The rig's settings, sent with every trial: a setting changed in the dashboard must
+        # not change this experiment.
+        controller = {**lab.controller_defaults(), **(args.controller or {})}
+        ran_with: dict | None = None
+        print(f"rig {health['rig_name']} ({health['rig']}, {n} muscles)")
         for p in args.pressures:
             for k in range(args.trials):
                 lab.rest(args.rest)
                 target = [p if i == args.muscle - 1 else 0.0 for i in range(n)]
                 t = lab.run_trial(f"convergence {p:g} kPa #{k + 1}", from_pressure_kpa=target,
-                                  timeout_s=args.timeout, tags=[args.tag, f"{p:g}kPa"])
+                                  controller=controller, timeout_s=args.timeout,
+                                  tags=[args.tag, f"{p:g}kPa"])
+                ran_with = ran_with or t["controller"]
                 tc = t["time_to_converge_s"]
+                reason = f" ({t['reason']})" if t.get("reason") else ""
                 print(f"  {p:4.0f} kPa #{k + 1}: {t['status']:<9} t_conv "
                       f"{'-' if tc is None else f'{tc:.2f} s'}  final "
-                      f"{t['final_pressure_kpa']} kPa", flush=True)
-                ids.setdefault(p, []).append(t["id"])
+                      f"{t['final_pressure_kpa']} kPa{reason}", flush=True)
+                if t["status"] in EXCLUDED:
+                    excluded.append(t)
+                else:
+                    ids.setdefault(p, []).append(t["id"])
         lab.rest(0.0)
-        df = lab.samples([i for group in ids.values() for i in group])
+        kept = [i for group in ids.values() for i in group]
+        df = lab.samples(kept) if kept else None
     except LabError as exc:
         print(f"campaign: {exc}", file=sys.stderr)
         return 1
-    if args.csv:
+    if args.csv and df is not None:
         df.to_csv(args.csv, index=False)
         print(f"wrote {len(df)} samples to {args.csv}")
+    # The settings as the server recorded them (the first trial's record: all were sent alike).
+    print(f"\ncontroller: {describe_controller(ran_with or controller)}; "
+          f"timeout {args.timeout:g} s")
+    if excluded:
+        listed = ", ".join("#{} {}: {}".format(t["id"], t["status"], t.get("reason") or "no reason")
+                           for t in excluded)
+        print(f"excluded from the statistics: {len(excluded)} trial"
+              f"{'s' if len(excluded) != 1 else ''} that did not run to an end ({listed})")
     head = " | ".join(f"e(t={t:g}s)" for t in args.times)
     print(f"\n| target | converged | t_conv s | final P{args.muscle} kPa | {head} |")
     print("|---" * (4 + len(args.times)) + "|")
-    for p, group in ids.items():
+    for p in args.pressures:
+        group = ids.get(p, [])
+        dropped = sum(1 for t in excluded if t["name"].startswith(f"convergence {p:g} kPa "))
+        note = f" ({dropped} excluded)" if dropped else ""
+        if not group or df is None:
+            print(f"| {p:g} kPa{note} | 0/0 | - | - | " + " | ".join("-" for _ in args.times)
+                  + " |")
+            continue
         trials = df[df["trial_id"].isin(group)].groupby("trial_id")
         first = trials.first()
         conv = first[first["status"] == "converged"]
         cells = [mean_sd([error_at(g, ts) for _, g in trials]) for ts in args.times]
-        final_p1 = [float(g[f"command{args.muscle}_kpa"].iloc[-1]) for _, g in trials]
-        print(f"| {p:g} kPa | {len(conv)}/{len(first)} | "
-              f"{mean_sd(list(conv['time_to_converge_s']))} | {mean_sd(final_p1)} | "
+        final_p = [float(g[f"command{args.muscle}_kpa"].iloc[-1]) for _, g in trials]
+        print(f"| {p:g} kPa{note} | {len(conv)}/{len(first)} | "
+              f"{mean_sd(list(conv['time_to_converge_s']))} | {mean_sd(final_p)} | "
               + " | ".join(cells) + " |")
     return 0
 
