@@ -6,6 +6,11 @@ camera call: a render on the in-process sim, a shared-memory copy on the twin, i
 wait for a frame), ``estimate``, ``qp`` (the procedure's step), ``board`` (write and read
 back), ``record`` and ``publish``. Percentiles are over the last ``window`` periods; missed
 periods are counted in total and over the last minute.
+
+``achieved_hz``: the rate the loop actually kept over the last minute (or since its start, if
+younger), the nominal rate times the share of due periods that ran: a loop that misses 1300
+periods a minute at 30 Hz runs at ~8 Hz, which the nominal "30 Hz" hid. In the loop's own time
+(periods of 1/rate_hz), so the in-process sim at ``sim_speed`` 4 keeping up reads 30 Hz too.
 """
 
 from __future__ import annotations
@@ -52,12 +57,17 @@ class StepStats:
         self.missed = 0
         self.periods = 0
         self._missed_at: deque[tuple[float, int]] = deque()
+        self._done_at: deque[float] = deque()  # one entry per period run in the last minute
         self._clock = clock
         self._cached: tuple[int, dict] | None = None
 
     def add(self, step_s: float, parts: dict[str, float] | None = None) -> None:
         self.times_s.append(step_s)
         self.periods += 1
+        now = self._clock()
+        self._done_at.append(now)
+        while self._done_at[0] < now - 60.0:
+            self._done_at.popleft()
         for name, v in (parts or {}).items():
             if name in self.parts_s:
                 self.parts_s[name].append(v)
@@ -73,6 +83,15 @@ class StepStats:
         while self._missed_at and self._missed_at[0][0] < cutoff:
             self._missed_at.popleft()
         return sum(n for _t, n in self._missed_at)
+
+    def achieved_hz(self, rate_hz: float) -> float:
+        """The nominal rate times the share of the last minute's due periods that ran."""
+        missed = self.missed_last_minute()
+        cutoff = self._clock() - 60.0
+        while self._done_at and self._done_at[0] < cutoff:
+            self._done_at.popleft()
+        done = len(self._done_at)
+        return rate_hz * done / (done + missed) if done + missed else rate_hz
 
     @staticmethod
     def _p(times: deque[float]) -> tuple[float, float]:
@@ -91,6 +110,7 @@ class StepStats:
             out = dict(self._cached[1])
             out["missed"] = self.missed
             out["missed_last_minute"] = self.missed_last_minute()
+            out["achieved_hz"] = round(self.achieved_hz(rate_hz), 2)
             return out
         p50, p99 = self.percentiles_ms()
         parts = {}
@@ -99,6 +119,6 @@ class StepStats:
             parts[name] = {"p50_ms": round(a, 3), "p99_ms": round(b, 3)}
         out = {"rate_hz": rate_hz, "step_p50_ms": round(p50, 3), "step_p99_ms": round(p99, 3),
                "missed": self.missed, "missed_last_minute": self.missed_last_minute(),
-               "parts": parts}
+               "achieved_hz": round(self.achieved_hz(rate_hz), 2), "parts": parts}
         self._cached = (self.periods, out)
         return dict(out)

@@ -308,10 +308,13 @@ class HealthPublic(BaseModel):
 class LoopStats(BaseModel):
     model_config = ConfigDict(extra="allow")  # the runner's timing of the period's parts
 
-    rate_hz: float
+    rate_hz: float  # nominal (the controller's)
     step_p50_ms: float
     step_p99_ms: float
     missed: int
+    missed_last_minute: int | None = None
+    # The rate kept over the last minute: rate_hz times the share of due periods that ran.
+    achieved_hz: float | None = None
 
 
 class TrialBrief(BaseModel):

@@ -25,17 +25,21 @@ import numpy as np
 from core.estimation import grid_from_markers
 from core.kinematics import centreline
 
-__all__ = ["MUSCLE_COLOURS", "SceneView", "muscle_colour", "muscle_polyline", "to_world",
-           "viser_rgb"]
+__all__ = ["MUSCLE_COLOURS", "TARGET_COLOUR", "SceneView", "hex_rgb", "muscle_colour",
+           "muscle_polyline", "to_world", "viser_rgb"]
 
 log = logging.getLogger("softarm.viz")
 
 CLAMP_HEIGHT_M = 0.35
 PLAYBACK_IDLE_S = 300.0
+FOV_DEG = 40.0  # the embedded view's vertical field of view: little perspective on the plane
 # One colour per muscle in channel order, as static/js/muscles.js MUSCLE_COLOURS (checked by
 # tests/server/test_viz.py), so a muscle looks the same in the plots, the sliders and here.
 MUSCLE_COLOURS = ("#1f77b4", "#d9711c", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf",
                   "#bcbd22")
+# The target ghost: a colour no muscle has (it was green, beside muscle 3's green), the same as
+# static/js/muscles.js TARGET_COLOUR in the dashboard's charts, preview and legend.
+TARGET_COLOUR = "#222222"
 _VENTED_GREY = np.array([185.0, 185.0, 185.0])
 _VENTED_TINT = 0.35  # how much of its colour a vented muscle keeps
 
@@ -48,6 +52,10 @@ def to_world(points_yz: np.ndarray) -> np.ndarray:
 
 def _segments(points: np.ndarray) -> np.ndarray:
     return np.stack([points[:-1], points[1:]], axis=1).astype(np.float32)
+
+
+def hex_rgb(hex_: str) -> tuple[int, int, int]:
+    return tuple(int(hex_[k:k + 2], 16) for k in (1, 3, 5))  # type: ignore[return-value]
 
 
 def muscle_colour(index: int, fraction: float) -> tuple[int, int, int]:
@@ -110,10 +118,7 @@ class SceneView:
         self.server.gui.configure_theme(control_width="small", show_share_button=False,
                                         show_logo=False)
         self.server.gui.main_panel.minimize()
-        # Face the arm's plane (world x-z, the rod frame's y and -z) from the front.
-        centre = (0.0, 0.0, CLAMP_HEIGHT_M - 0.15)
-        self.server.initial_camera.position = (0.0, -0.5, centre[2] + 0.02)
-        self.server.initial_camera.look_at = centre
+        self._frame_camera(lab.rig.grid.length_m)
         self.port = self.server.get_port()
         shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
         self.url = f"http://{shown}:{self.port}/"
@@ -135,6 +140,21 @@ class SceneView:
         self.playback_drawn = 0  # the version of the last instant drawn (tests wait on it)
         self._build()
 
+    def _frame_camera(self, length_m: float) -> None:
+        """Face the arm's plane (world x-z, the rod frame's y and -z) from the front, framing
+        its whole height: from the clamp (and an arm curled up to it) down to the tip hanging
+        straight, centred. viser's default 75 degree view from 0.5 m left the arm small in
+        the top half of the embedded view, over a wide floor grid."""
+        fov = np.deg2rad(FOV_DEG)
+        top = CLAMP_HEIGHT_M + 0.04
+        bottom = CLAMP_HEIGHT_M - length_m - 0.03
+        centre = (0.0, 0.0, 0.5 * (top + bottom))
+        distance = 0.5 * (top - bottom) / np.tan(0.5 * fov)
+        cam = self.server.initial_camera
+        cam.fov = float(fov)
+        cam.position = (0.0, -float(distance), centre[2])
+        cam.look_at = centre
+
     def _build(self) -> None:
         sc = self.server.scene
         sc.set_up_direction("+z")
@@ -146,8 +166,8 @@ class SceneView:
         seg = _segments(to_world(straight_rod))
         self.backbone = sc.add_line_segments("/arm/backbone", seg, (230, 230, 230),
                                              thickness=0.012)
-        self.ghost = sc.add_line_segments("/arm/target", seg, (80, 200, 120), thickness=0.006,
-                                          visible=False)
+        self.ghost = sc.add_line_segments("/arm/target", seg, viser_rgb(hex_rgb(TARGET_COLOUR)),
+                                          thickness=0.006, visible=False)
         # One line per muscle, in channel order (the two-muscle arm's /arm/muscle1 and 2).
         self.muscles = []
         self._muscle_segments = []

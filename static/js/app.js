@@ -7,7 +7,7 @@ import { HistoryPanel } from "./history.js";
 import { TrialView } from "./playback.js";
 import { SignalPlot } from "./signalplot.js";
 import { wireEmergencyStop } from "./estop.js";
-import { rigMuscles, sameMuscles } from "./muscles.js";
+import { TARGET_COLOUR, rigMuscles, sameMuscles } from "./muscles.js";
 import { Telemetry } from "./telemetry.js";
 import { $, fmtTime, num, showError, throttle } from "./ui.js";
 
@@ -56,6 +56,8 @@ state.liveChosen = liveChosen;
 const trial = new TrialPanel($("#panel-trial"), { target, onStarted: () => history.load() });
 const openLoop = new OpenLoopPanel($("#panel-openloop"));
 state.history = history;
+state.trialPanel = trial;
+state.controllerPanel = controller;
 
 // ---------- status bar ----------
 
@@ -75,17 +77,29 @@ function setConnection(status) {
   }
 }
 
+// The rig by its name and muscle count (the two-section arm is not just "sim"); its kind on hover.
+function showRig() {
+  const h = state.health;
+  const el = $("#sb-rig");
+  if (!h) { el.textContent = state.snapshot?.rig || "—"; return; }
+  const n = h.n_muscles ?? state.muscles.length;
+  el.textContent = `${h.rig_name || h.rig} · ${n} muscle${n === 1 ? "" : "s"}`;
+  el.title = `rig ${h.rig_name || "?"}: ${h.rig} rig, ${n} muscles, ${h.n_markers ?? "?"} markers, state from ${h.state_source || "?"}`;
+}
+
 function setStatusBar(s) {
   $("#statusbar").classList.remove("stale");
-  $("#sb-rig").textContent = s.rig || state.health?.rig || "—";
+  showRig();
   const pill = $("#sb-state");
   pill.dataset.state = s.state;
   pill.textContent = String(s.state).toUpperCase();
   const loop = s.loop || {};
   // The loop's health now: missed periods over the last minute; the total since start on hover.
+  // The rate the loop kept (not the nominal one: 1300 missed periods a minute at 30 Hz is ~8 Hz).
   const recent = loop.missed_last_minute ?? loop.missed;
-  $("#sb-loop").textContent = `${num(loop.rate_hz, 1)} Hz${recent ? ` · ${recent} missed/min` : ""}`;
-  $("#sb-loop").title = `missed periods: ${recent ?? 0} in the last minute, ${loop.missed ?? 0} since start`;
+  const kept = loop.achieved_hz ?? loop.rate_hz;
+  $("#sb-loop").textContent = `${num(kept, 1)} Hz${recent ? ` · ${recent} missed/min` : ""}`;
+  $("#sb-loop").title = `achieved ${num(kept, 1)} Hz of ${num(loop.rate_hz, 1)} Hz nominal over the last minute; missed periods: ${recent ?? 0} in the last minute, ${loop.missed ?? 0} since start`;
   $("#sb-loop").classList.toggle("warn", !!recent);
   $("#sb-step").textContent = `${num(loop.step_p50_ms, 1)} / ${num(loop.step_p99_ms, 1)} ms`;
   const err = $("#sb-error");
@@ -226,10 +240,48 @@ async function loadViser() {
 
 // ---------- start ----------
 
+// The 3D view's legend, as viser draws the scene (app/server/viz.py): the rod estimate, the
+// target ghost, one line per muscle in its colour (pale when vented), the markers' axes.
+function renderLegend(muscles) {
+  const box = $("#viser-legend");
+  box.innerHTML = "";
+  const row = (swatch, text, cls = "lg-line") => {
+    const r = document.createElement("div");
+    r.className = "lg-row";
+    const sw = document.createElement("span");
+    sw.className = cls;
+    if (cls.startsWith("lg-line")) sw.style.borderTopColor = swatch; else sw.textContent = swatch;
+    const label = document.createElement("span");
+    label.textContent = text;
+    r.append(sw, label);
+    box.appendChild(r);
+  };
+  row(TARGET_COLOUR, "target (thin)");
+  row("#b9b9b9", "rod (estimate)");
+  // The muscles on one (wrapping) line: each in its colour, full at its maximum pressure.
+  const ms = document.createElement("div");
+  ms.className = "lg-row lg-muscles";
+  for (const m of muscles) {
+    const item = document.createElement("span");
+    item.className = "lg-muscle";
+    const sw = document.createElement("span");
+    sw.className = "lg-line";
+    sw.style.borderTopColor = m.colour;
+    item.append(sw, document.createTextNode(` ${m.name}`));
+    ms.appendChild(item);
+  }
+  ms.title = "each muscle in its colour: pale when vented, full at its maximum pressure";
+  box.appendChild(ms);
+  row("xyz", "markers", "lg-axes");
+  box.dataset.muscles = String(muscles.length);
+}
+renderLegend(state.muscles);
+
 // The rig's muscles (from /api/health) set the number of traces, sliders and pressure boxes.
 function applyMuscles(muscles) {
   if (sameMuscles(state.muscles, muscles)) return;
   state.muscles = muscles;
+  renderLegend(muscles);
   charts.setMuscles(muscles);
   target.setMuscles(muscles);
   openLoop.setMuscles(muscles);
@@ -241,8 +293,9 @@ function applyMuscles(muscles) {
 async function loadHealth() {
   try {
     state.health = await get("/api/health");
-    $("#sb-rig").textContent = state.health.rig || "—";
     applyMuscles(rigMuscles(state.health));
+    showRig();
+    history.addRigs([], state.health.rig_name);
     return true;
   } catch {
     return false;
@@ -304,6 +357,7 @@ $("#token-save").addEventListener("click", () => {
 
 const camera = new Camera($("#camera"), $("#cam-overlay"), $("#cam-info"));
 state.camera = camera;
+state.setStatusBar = setStatusBar; // the browser tests feed it snapshots the sim cannot make
 state.reloadViser = loadViser;
 
 (async () => {

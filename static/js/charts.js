@@ -10,7 +10,7 @@ export const COLORS = {
   m1: MUSCLE_COLOURS[0],
   m2: MUSCLE_COLOURS[1],
   estimate: "#1f5fbf",
-  target: "#d9711c",
+  target: "#222222", // muscles.js TARGET_COLOUR: no muscle's colour
   residual: "#6a3d9a",
   grid: "rgba(0,0,0,0.07)",
   axis: "#4a5563",

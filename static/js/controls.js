@@ -1,7 +1,7 @@
 // Target, controller, trial and open-loop panels.
 
 import { get, post, put } from "./api.js";
-import { muscleLabel, pressureInput, rigMuscles, sameMuscles } from "./muscles.js";
+import { TARGET_COLOUR, muscleLabel, pressureInput, rigMuscles, sameMuscles } from "./muscles.js";
 import { $, $$, clearMessages, debounce, num, parseField, showError, showOk, throttle } from "./ui.js";
 
 // ---------- target ----------
@@ -140,12 +140,18 @@ export class TargetPanel {
   async apply() {
     clearMessages(this.root);
     const msg = $("#target-msg", this.root);
+    const warn = $("#target-warn", this.root);
+    // A target not made from pressures may need the nearest-shape search (a fraction of a second).
+    warn.textContent = this.tab === "pressure" ? "" : "checking whether the arm can reach this target…";
     try {
       const res = await put("/api/target", this.form());
       showOk(msg, "target set");
       $("#target-summary", this.root).textContent = this.describe();
       if (res && Array.isArray(res.theta_markers_rad)) this.fillMarkers(res.theta_markers_rad);
+      // Its reach under the current controller settings: said here, before any trial runs.
+      warn.textContent = (res?.reach?.warnings || []).join(" · ");
     } catch (e) {
+      warn.textContent = "";
       if (!this.showMarkerErrors(e, msg)) showError(this.root, e, msg);
     }
   }
@@ -272,7 +278,7 @@ export class TargetPanel {
     line(snap && snap.points_m, "#1f5fbf", 2.5);
     const target = this.tab === "markers" ? this.markerPreview()
       : this.tab === "capture" ? snap && snap.points_m : this.previewPoints;
-    line(target, "#d9711c", 2, [6, 4]);
+    line(target, TARGET_COLOUR, 2, [6, 4]);
   }
 }
 
@@ -316,7 +322,24 @@ export class ControllerPanel {
     this.form = $("#ctl-form", root);
     this.form.addEventListener("submit", (e) => { e.preventDefault(); this.apply(); });
     $("#ctl-reload", root).addEventListener("click", () => this.load());
+    $("#ctl-defaults", root).addEventListener("click", () => this.resetToDefaults());
     this.current = null;
+  }
+
+  // Every setting back to the rig file's (not only the fields this panel shows: a script's
+  // k_theta or hold would otherwise stay).
+  async resetToDefaults() {
+    clearMessages(this.root);
+    try {
+      const defaults = await get("/api/controller/defaults");
+      const { rate_hz: _rate, ...body } = defaults;
+      this.current = await put("/api/controller", body);
+      this.fill(this.current);
+      $("#ctl-status", this.root).textContent = this.summary(this.current);
+      showOk($("#ctl-msg", this.root), "rig defaults applied");
+    } catch (e) {
+      showError(this.root, e, $("#ctl-msg", this.root));
+    }
   }
 
   async load() {
@@ -394,6 +417,10 @@ export class TrialPanel {
     this.onStarted = onStarted;
     this.running = null;
     this.timeouts = {};
+    // The trial whose "running" the message shows, and the trials known to have ended: the
+    // message must not say "running" after the end (a late start answer, a missed event).
+    this.shownRunning = null;
+    this.endedIds = new Set();
     $("#trial-start", root).addEventListener("click", () => this.start());
     $("#trial-stop", root).addEventListener("click", () => this.stop());
     const describe = () => { $("#trial-target", root).textContent = this.target.describe(); };
@@ -419,8 +446,12 @@ export class TrialPanel {
     warn.textContent = "";
     try {
       const res = await post("/api/trials", body);
-      showOk(msg, `trial #${res.id} running`);
       this.timeouts[res.id] = body.timeout_s;
+      // Its end may have come over the socket before this answer: then that message stays.
+      if (!this.endedIds.has(res.id)) {
+        showOk(msg, `trial #${res.id} running`);
+        this.shownRunning = res.id;
+      }
       // The reach search runs after the answer; its verdict comes as a target_reach event.
       warn.textContent = res.reach === "searching" ? "checking whether the arm can reach this target…" : "";
       this.reachPending = res.reach === "searching" ? res.id : null;
@@ -446,6 +477,9 @@ export class TrialPanel {
   update(snap) {
     const tr = snap.trial && (!snap.trial.status || snap.trial.status === "running") ? snap.trial : null;
     this.running = tr;
+    // The loop no longer runs the trial the message calls running, and no end event came
+    // (the socket was down, or it is on its way): ask the record how it ended.
+    if (this.shownRunning !== null && (!tr || tr.id !== this.shownRunning)) this.checkEnded(this.shownRunning);
     $("#trial-start", this.root).disabled = !!tr || snap.state === "fault" || snap.state === "estop";
     $("#trial-stop", this.root).disabled = !tr;
     $("#trial-state", this.root).textContent = tr ? `#${tr.id} running` : snap.state;
@@ -465,8 +499,24 @@ export class TrialPanel {
     $("#trial-warn", this.root).textContent = (ev.warnings || []).join(" · ");
   }
 
+  async checkEnded(id) {
+    // At most twice a second: the snapshots just after the start may predate the trial.
+    if (this.checking === id || performance.now() - (this.checkedAt || 0) < 500) return;
+    this.checking = id;
+    this.checkedAt = performance.now();
+    try {
+      const t = await get(`/api/trials/${id}`);
+      if (t.status !== "running" && this.shownRunning === id) this.ended({ event: `trial_${t.status}`, trial_id: id, reason: t.reason });
+    } catch { /* the next snapshot asks again */ }
+    this.checking = null;
+  }
+
   // A trial's end (from the socket's events): the message says how it ended, not "running".
   ended(ev) {
+    this.endedIds.add(ev.trial_id);
+    // Another trial's end (a script's) leaves the message about this panel's trial alone.
+    if (this.shownRunning !== null && this.shownRunning !== ev.trial_id) return;
+    this.shownRunning = null;
     const msg = $("#trial-msg", this.root);
     const how = ev.event.replace("trial_", "");
     msg.classList.toggle("ok", how === "converged" || how === "completed");

@@ -3,7 +3,7 @@
 import { download, get } from "./api.js";
 import { COLORS, fmt, makeChart, pressureSeries } from "./charts.js";
 import { MUSCLE_DASHES, musclesFor, rigMuscles } from "./muscles.js";
-import { $, fmtTime, num, showError } from "./ui.js";
+import { $, fmtShortTime, fmtTime, num, showError } from "./ui.js";
 
 const PAGE = 10;
 const PALETTE = ["#1f77b4", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f", "#d62728", "#ff7f0e"];
@@ -41,7 +41,8 @@ export class HistoryPanel {
     this.muscles = rigMuscles(null);
 
     $("#hist-filters", root).addEventListener("submit", (e) => { e.preventDefault(); this.offset = 0; this.load(); });
-    for (const sel of ["#hf-status", "#hf-kind", "#hf-group"]) {
+    this.rigs = new Set();
+    for (const sel of ["#hf-status", "#hf-kind", "#hf-group", "#hf-rig"]) {
       $(sel, root).addEventListener("change", () => { this.offset = 0; this.load(); });
     }
     $("#hist-diff", root).addEventListener("click", () => this.diff([...this.selected]));
@@ -61,12 +62,33 @@ export class HistoryPanel {
     this.muscles = muscles;
   }
 
+  // The rig filter's choices: this server's rig first, then every rig seen in the records.
+  addRigs(names, current) {
+    if (current) this.currentRig = current;
+    let added = false;
+    for (const n of names) if (n && !this.rigs.has(n)) { this.rigs.add(n); added = true; }
+    if (!added && !current) return;
+    const sel = $("#hf-rig", this.root);
+    const keep = sel.value;
+    sel.innerHTML = '<option value="">all rigs</option>';
+    const names2 = [...this.rigs].sort((a, b) => (a === this.currentRig ? -1 : b === this.currentRig ? 1 : a.localeCompare(b)));
+    for (const n of names2) {
+      const o = document.createElement("option");
+      o.value = n;
+      o.textContent = n === this.currentRig ? `${n} (this rig)` : n;
+      sel.appendChild(o);
+    }
+    sel.value = keep;
+  }
+
   query() {
     const q = new URLSearchParams({ limit: String(PAGE), offset: String(this.offset) });
     const status = $("#hf-status", this.root).value;
     const text = $("#hf-q", this.root).value.trim();
     const kind = $("#hf-kind", this.root).value;
     const since = $("#hf-since", this.root).value;
+    const rig = $("#hf-rig", this.root).value;
+    if (rig) q.set("rig", rig);
     if (status) q.set("status", status);
     if (text) q.set("q", text);
     if (kind) q.set("kind", kind);
@@ -80,6 +102,7 @@ export class HistoryPanel {
       const res = await get(`/api/trials?${this.query()}`);
       this.rows = Array.isArray(res) ? res : res.items || res.trials || [];
       this.total = Array.isArray(res) ? null : res.total ?? null;
+      this.addRigs(this.rows.map((r) => r.rig_name));
       msg.textContent = "";
     } catch (e) {
       showError(this.root, e, msg);
@@ -135,7 +158,8 @@ export class HistoryPanel {
     $("#detail-title", this.root).textContent = `Settings of #${d.a} and #${d.b}`;
     $("#detail-info", this.root).textContent = `${d.differing} setting${d.differing === 1 ? "" : "s"} differ`;
     const el = $("#chart-detail", this.root);
-    const show = (v) => (v === null || v === undefined ? "—" : typeof v === "object" ? JSON.stringify(v) : String(v));
+    // Arrays with a space after each comma, so a long one wraps inside its cell.
+    const show = (v) => (v === null || v === undefined ? "—" : typeof v === "object" ? JSON.stringify(v).replace(/,/g, ", ") : String(v));
     let html = `<table class="diff-table"><thead><tr><th></th><th>setting</th><th>#${d.a}</th><th>#${d.b}</th></tr></thead><tbody>`;
     for (const part of ["target", "controller", "rig"]) {
       const rows = [...d[part]].sort((x, y) => Number(x.same) - Number(y.same));
@@ -169,18 +193,21 @@ export class HistoryPanel {
       tr.dataset.status = r.status;
       if (r.id === this.openId) tr.classList.add("open");
       const fp = Array.isArray(r.final_pressure_kpa) ? r.final_pressure_kpa.map((p) => num(p, 1)).join(" / ") : "—";
+      // The links come right after the id: the way into playback never scrolls out of sight.
       tr.innerHTML = `
         <td><input type="checkbox" ${this.selected.has(r.id) ? "checked" : ""} aria-label="select trial ${r.id}"></td>
         <td class="mono">${r.id}</td>
+        <td class="links"><a href="#" class="view" title="play the trial back: frames, 3D, plots on one timeline">view</a> · <a href="#" class="csv">CSV</a></td>
         <td class="name"></td>
         <td><span class="badge" data-status="${r.status}">${r.status}</span></td>
-        <td class="mono">${fmtTime(r.started_at)}</td>
+        <td class="rig"></td>
+        <td class="mono" title="${fmtTime(r.started_at)}">${fmtShortTime(r.started_at)}</td>
         <td class="mono num">${num(r.time_to_converge_s, 2)}</td>
         <td class="mono num">${num(r.final_error, 3)}</td>
         <td class="mono num pressures" title="final pressure per muscle, channel order">${fp}</td>
         <td class="mono num">${r.samples_count ?? "—"}</td>
-        <td class="meta"></td>
-        <td><a href="#" class="view" title="play the trial back: frames, 3D, plots on one timeline">view</a> · <a href="#" class="csv">CSV</a></td>`;
+        <td class="meta"></td>`;
+      tr.querySelector(".rig").textContent = r.rig_name || "—";
       const meta = tr.querySelector(".meta");
       for (const tag of r.tags || []) {
         const t = document.createElement("span");
@@ -215,7 +242,7 @@ export class HistoryPanel {
       tbody.appendChild(tr);
     }
     if (!this.rows.length) {
-      tbody.innerHTML = `<tr class="empty"><td colspan="11">no trials${this.offset ? " on this page" : " yet"}</td></tr>`;
+      tbody.innerHTML = `<tr class="empty"><td colspan="12">no trials${this.offset ? " on this page" : " yet"}</td></tr>`;
     }
     const page = Math.floor(this.offset / PAGE) + 1;
     const pages = this.total !== null ? Math.max(1, Math.ceil(this.total / PAGE)) : null;

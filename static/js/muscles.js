@@ -8,6 +8,10 @@ export const MUSCLE_COLOURS = ["#1f77b4", "#d9711c", "#2ca02c", "#9467bd", "#8c5
 // overlay colours by target group): the first two as before (solid, dashed).
 export const MUSCLE_DASHES = [undefined, [5, 4], [2, 3], [8, 3, 2, 3], [1, 2], [10, 4], [4, 2, 1, 2], [6, 2]];
 
+// The target shape, wherever it is drawn (θ chart, shape preview, 3D ghost, legends): a colour
+// no muscle has (app/server/viz.py TARGET_COLOUR holds the same), dashed where lines can be.
+export const TARGET_COLOUR = "#222222";
+
 export function muscleColour(i) {
   return MUSCLE_COLOURS[i % MUSCLE_COLOURS.length];
 }

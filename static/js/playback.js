@@ -62,6 +62,8 @@ export class TrialView {
     $("#tv-mcap", root).addEventListener("click", (e) => { e.preventDefault(); this.download("export.mcap", "mcap"); });
     $("#tv-csv", root).addEventListener("click", (e) => { e.preventDefault(); this.download("samples?format=csv", "csv"); });
     $("#tv-meta", root).addEventListener("submit", (e) => { e.preventDefault(); this.saveMeta(); });
+    const away = $("#viser-away-link");
+    if (away) away.addEventListener("click", (e) => { e.preventDefault(); $("#tv-viz-slot", root).scrollIntoView({ block: "nearest" }); });
     root.addEventListener("keydown", (e) => {
       if (e.target.tagName === "INPUT" && e.target.type !== "range") return;
       if (e.key === " ") { e.preventDefault(); this.playing ? this.pause() : this.play(); }
@@ -144,13 +146,36 @@ export class TrialView {
     scrub.max = String(this.duration);
     scrub.step = String(Math.max(this.duration / 1000, 0.001));
     for (const p of this.plots) p.setRows(this.sampleTs, this.samples);
+    this.dock3d();
     this.seek(0);
     this.root.scrollIntoView({ block: "nearest" });
+  }
+
+  // The one 3D view (viser shows one scene) moves beside the recorded frame while a trial is
+  // played back, and back to its live panel on close; the live panel says where it went.
+  // (Moving an iframe reloads it: viser's client reconnects in a moment.)
+  dock3d() {
+    const box = $("#viser-box");
+    const slot = $("#tv-viz-slot", this.root);
+    if (!box || !slot || box.parentElement === slot) return;
+    slot.appendChild(box);
+    $("#viser-away").hidden = false;
+    this.root.dataset.viz = "docked";
+  }
+
+  undock3d() {
+    const box = $("#viser-box");
+    const home = $("#viser-home");
+    if (!box || !home || box.parentElement === home) return;
+    home.prepend(box);
+    $("#viser-away").hidden = true;
+    this.root.dataset.viz = "home";
   }
 
   async close() {
     this.pause();
     this.root.hidden = true;
+    this.undock3d();
     this.trial = null;
     try { await del("/api/viz/playback"); } catch { /* the 3D view goes back to live by itself */ }
     if (this.onClose) this.onClose();
@@ -194,7 +219,7 @@ export class TrialView {
     try {
       v.shown = await put("/api/viz/playback", { trial_id: this.trial.id, t_s: t });
       this.root.dataset.vizK = String(v.shown.k);
-      $("#tv-viz", this.root).textContent = `3D view (above): this trial at ${num(v.shown.t_s, 2)} s`;
+      $("#tv-viz", this.root).textContent = `3D view: this trial at ${num(v.shown.t_s, 2)} s (k ${v.shown.k})`;
     } catch (err) {
       $("#tv-viz", this.root).textContent = `3D view: ${err.message}`;
     } finally {

@@ -56,6 +56,19 @@ export function fmtTime(iso) {
   return `${d.getFullYear()}-${p(d.getMonth() + 1)}-${p(d.getDate())} ${p(d.getHours())}:${p(d.getMinutes())}:${p(d.getSeconds())}`;
 }
 
+// A table's start time: the time alone when it is today, else the date without the year (the
+// full time on hover, fmtTime).
+export function fmtShortTime(iso) {
+  if (!iso) return "—";
+  const d = new Date(typeof iso === "number" ? iso * 1000 : iso);
+  if (isNaN(d)) return String(iso);
+  const p = (n) => String(n).padStart(2, "0");
+  const now = new Date();
+  const time = `${p(d.getHours())}:${p(d.getMinutes())}:${p(d.getSeconds())}`;
+  if (d.toDateString() === now.toDateString()) return time;
+  return `${d.getFullYear() === now.getFullYear() ? "" : `${d.getFullYear()}-`}${p(d.getMonth() + 1)}-${p(d.getDate())} ${time.slice(0, 5)}`;
+}
+
 export function throttle(fn, ms) {
   let last = 0;
   let timer = null;

@@ -117,7 +117,7 @@ def test_page_loads_without_console_errors(page, server):
 
 def test_connects_with_token_and_shows_status(page, server):
     assert page.locator("#sb-conn-text").inner_text() == "connected"
-    assert page.locator("#sb-rig").inner_text() == "sim"
+    assert page.locator("#sb-rig").inner_text() == "sim · 2 muscles"
     assert page.locator("#sb-state").inner_text() in ("IDLE", "RUNNING")
     assert "Hz" in page.locator("#sb-loop").inner_text()
     assert "ms" in page.locator("#sb-step").inner_text()

@@ -92,6 +92,7 @@ def test_scrub_moves_frame_pose_and_cursors_together(page, server):
     page.wait_for_function(f"document.querySelector('#panel-trialview').dataset.trial === '{tid}'"
                            " && !document.querySelector('#panel-trialview').hidden")
     assert "playback" in page.inner_text(f"#hist-table tbody tr[data-id='{tid}'] td.meta")
+    _three_d_beside_the_frame(page)
     _scrub(page, 0.3)
     a = _view(page, server)
     _scrub(page, 1.6)
@@ -131,7 +132,30 @@ def test_scrub_moves_frame_pose_and_cursors_together(page, server):
     page.click("#tv-close")
     page.wait_for_function("document.querySelector('#panel-trialview').hidden")
     assert server.request("GET", "/api/viz/playback")["mode"] == "live"
+    # The 3D view is back in its live panel.
+    assert page.evaluate("document.querySelector('#viser-box').parentElement.id") == "viser-home"
+    assert page.locator("#viser-box").is_visible() and page.locator("#viser-away").is_hidden()
     assert page.errors == [], page.errors
+
+
+def _three_d_beside_the_frame(page) -> None:
+    """The trial's 3D view sits beside its recorded frame, in sight with the timeline (it was
+    a scroll away, "3D view (above)")."""
+    assert page.evaluate("document.querySelector('#viser-box').parentElement.id") == \
+        "tv-viz-slot"
+    frame = page.locator(".tv-frame-box").bounding_box()
+    viz = page.locator("#viser-box").bounding_box()
+    scrub = page.locator("#tv-scrub").bounding_box()
+    assert abs(viz["y"] - frame["y"]) < 2 and viz["x"] >= frame["x"] + frame["width"], (frame, viz)
+    assert viz["height"] >= 300 and viz["width"] >= 250, viz
+    # Timeline, frame and 3D in one view, without scrolling between them (boxes are in the
+    # viewport's coordinates).
+    height = page.viewport_size["height"]
+    for box in (viz, scrub, frame):
+        assert 0 <= box["y"] and box["y"] + box["height"] <= height, (box, height)
+    # The live panel says where the 3D view went.
+    assert page.locator("#viser-away").is_visible()
+    assert "above" not in page.inner_text("#tv-viz")
 
 
 def test_chosen_signals_and_log_axis(page, server):

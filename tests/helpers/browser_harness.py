@@ -59,8 +59,10 @@ def _softarm_cmd() -> list[str]:
 class Server:
     """`softarm serve` on the sim rig in a subprocess, with a small REST client."""
 
-    def __init__(self, tmp: Path, rig: Path | None = None, viser: bool = True) -> None:
+    def __init__(self, tmp: Path, rig: Path | None = None, viser: bool = True,
+                 env: dict[str, str] | None = None) -> None:
         self.tmp = tmp
+        self.env = env or {}
         self.rig = rig or ROOT / "rigs" / "sim.toml"
         self.viser = viser
         self.port = _free_port()
@@ -75,7 +77,7 @@ class Server:
         # trial timings and sweeps that a real-time twin on a loaded box makes ragged; the twin
         # process has its own tests (tests/core/test_twin.py).
         env = {**os.environ, "SOFTARM_TOKEN": TOKEN,
-               "SOFTARM_TWIN": os.environ.get("SOFTARM_TWIN", "false")}
+               "SOFTARM_TWIN": os.environ.get("SOFTARM_TWIN", "false"), **self.env}
         self.proc = subprocess.Popen(
             [*_softarm_cmd(), "serve", "--rig", str(self.rig), "--port", str(self.port),
              *(["--viser-port", str(self.viser_port)] if self.viser else ["--no-viser"]),

@@ -13,6 +13,7 @@ import pytest
 from app.server.viz import (
     CLAMP_HEIGHT_M,
     MUSCLE_COLOURS,
+    TARGET_COLOUR,
     SceneView,
     muscle_colour,
     muscle_polyline,
@@ -34,6 +35,12 @@ def test_the_3d_view_and_the_dashboard_share_the_muscle_colours():
     assert listed, "static/js/muscles.js lists MUSCLE_COLOURS"
     assert tuple(re.findall(r'"(#[0-9a-fA-F]{6})"', listed.group(1))) == MUSCLE_COLOURS
     assert len(set(MUSCLE_COLOURS)) == len(MUSCLE_COLOURS) == 8  # MAX_MUSCLES
+    # The target is drawn in one colour everywhere, and it is no muscle's.
+    target = re.search(r'export const TARGET_COLOUR = "(#[0-9a-fA-F]{6})"', js)
+    assert target and target.group(1) == TARGET_COLOUR
+    assert TARGET_COLOUR not in MUSCLE_COLOURS
+    charts = (ROOT / "static" / "js" / "charts.js").read_text()
+    assert f'target: "{TARGET_COLOUR}"' in charts
 
 
 def test_muscle_colour_runs_from_a_pale_tint_to_the_full_colour():
