@@ -24,11 +24,11 @@ RUN pip install --no-deps . \
  && mkdir -p /data && chown softarm /data
 USER softarm
 
-# viser (8080) listens on the container's loopback only (it has no authentication), so it is
-# not reachable through a published port; the dashboard on 8000 is.
-EXPOSE 8000
+# The dashboard (8000) and viser's 3D view (8080). Both listen on 0.0.0.0 inside the container
+# so they can be published; compose publishes them on the host's loopback only, since viser has
+# no authentication (the same reach as a server run on the host, where it binds 127.0.0.1).
+EXPOSE 8000 8080
 VOLUME ["/data"]
-# 0.0.0.0 inside the container; compose publishes the ports on the host's loopback only.
 # Off loopback every read needs the token too (SOFTARM_TOKEN, or the one printed at start).
 CMD ["softarm", "serve", "--host", "0.0.0.0", "--port", "8000", \
-     "--viser-port", "8080", "--db", "/data/softarm.db"]
+     "--viser-host", "0.0.0.0", "--viser-port", "8080", "--db", "/data/softarm.db"]

@@ -21,7 +21,10 @@ x-server: &server
     - softarm-data:/data
   ports:
     - "127.0.0.1:8000:8000"   # dashboard + REST + websocket
-    # viser (8080) stays on the container's loopback (no authentication): not published.
+    # viser's 3D view (embedded in the dashboard). It has no authentication: the host's loopback
+    # only, never 0.0.0.0. Inside the container it listens on 0.0.0.0 (--viser-host) to be
+    # published at all.
+    - "127.0.0.1:8080:8080"
   healthcheck:
     test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/health', timeout=2)"]
     interval: 10s
@@ -56,13 +59,13 @@ services:
       twin:
         condition: service_healthy
     command: ["softarm", "serve", "--rig", "rigs/sim.toml", "--host", "0.0.0.0",
-              "--port", "8000", "--viser-port", "8080", "--db", "/data/softarm.db"]
+              "--port", "8000", "--viser-host", "0.0.0.0", "--viser-port", "8080", "--db", "/data/softarm.db"]
 
   softarm-hardware:
     <<: *server
     profiles: ["hardware"]
     command: ["softarm", "serve", "--rig", "rigs/hardware.toml", "--host", "0.0.0.0",
-              "--port", "8000", "--viser-port", "8080", "--db", "/data/softarm.db"]
+              "--port", "8000", "--viser-host", "0.0.0.0", "--viser-port", "8080", "--db", "/data/softarm.db"]
     devices:
       - "/dev/ttyACM0:/dev/ttyACM0"   # the Arduino pressure board (rigs/hardware.toml [board].port)
       - "/dev/video0:/dev/video0"     # the webcam (rigs/hardware.toml [camera].source = "0")
@@ -78,7 +81,7 @@ services:
       - SOFTARM_TOKEN
       - SOFTARM_DB_URL=postgresql+psycopg://softarm:${SOFTARM_PG_PASSWORD:-softarm}@postgres:5432/softarm
     command: ["softarm", "serve", "--rig", "rigs/sim.toml", "--host", "0.0.0.0",
-              "--port", "8000", "--viser-port", "8080", "--data-dir", "/data"]
+              "--port", "8000", "--viser-host", "0.0.0.0", "--viser-port", "8080", "--data-dir", "/data"]
     depends_on:
       postgres:
         condition: service_healthy

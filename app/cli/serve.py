@@ -17,6 +17,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
     p.add_argument("--viser-port", type=int, default=None,
                    help="viser port (default 8080; 0 picks a free one)")
+    p.add_argument("--viser-host", default=None,
+                   help="viser's bind address (default 127.0.0.1: it has no authentication; "
+                   "a container gives 0.0.0.0 and publishes the port on the host's loopback)")
     p.add_argument("--no-viser", action="store_true", help="run without the viser 3D view")
     p.add_argument("--db", type=Path, default=None, help="SQLite file (default data/softarm.db)")
     p.add_argument("--db-url", default=None,
@@ -51,6 +54,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     overrides = {k: v for k, v in {
         "rig": args.rig, "host": args.host, "port": args.port, "viser_port": args.viser_port,
+        "viser_host": args.viser_host,
         "db": args.db, "db_url": args.db_url, "data_dir": args.data_dir,
         "rig_name": args.rig_name, "state_source": args.state,
     }.items() if v is not None}
@@ -71,7 +75,7 @@ def _serve(args: argparse.Namespace) -> int:
         check_database_file(settings)
         open_checked(settings)
         if settings.viser:
-            check_port_free("127.0.0.1", settings.viser_port, "--viser-port")
+            check_port_free(settings.viser_host, settings.viser_port, "--viser-port")
         sock = bind_socket(settings.host, settings.port)
     except StartupError:
         lock.release()
@@ -81,14 +85,20 @@ def _serve(args: argparse.Namespace) -> int:
     settings = settings.with_token()
     shown_host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
 
+    # The SQLite file by its absolute path (a relative one says nothing about where it is).
+    database = (display_url(settings.database_url) if settings.db_url
+                else f"{Path(settings.db).resolve()} (SQLite)")
+
     def announce(lab) -> None:
-        print(f"softarm: rig {lab.rig_name} ({lab.rig_params.kind}), "
-              f"database {display_url(settings.database_url)}", file=sys.stderr)
+        print(f"softarm: rig {lab.rig_name} ({lab.rig_params.kind}, {lab.n_muscles} muscles), "
+              f"database {database}", file=sys.stderr)
         print(f"softarm: dashboard  http://{shown_host}:{port}/?token={settings.token}",
               file=sys.stderr, flush=True)
         if lab.viz is not None:
-            print(f"softarm: viser 3D   {lab.viz.url} (display only, loopback only)",
-                  file=sys.stderr, flush=True)
+            where = ("loopback only" if settings.viser_host in ("127.0.0.1", "localhost", "::1")
+                     else f"listening on {settings.viser_host}, no authentication")
+            print(f"softarm: 3D view    {lab.viz.url} (display only, {where}; "
+                  "embedded in the dashboard)", file=sys.stderr, flush=True)
 
     app = create_app(settings, on_started=announce, instance_lock=lock)
     config = uvicorn.Config(app, workers=1, log_level="warning")

@@ -136,8 +136,9 @@ class Lab:
             from app.server.viz import SceneView
 
             self.replay_dir.mkdir(parents=True, exist_ok=True)
-            # Loopback always: viser has no authentication (the dashboard links to it).
-            self.viz = SceneView(self, host="127.0.0.1", port=s.viser_port,
+            # Loopback unless told (a container: settings.viser_host): viser has no
+            # authentication (the dashboard links to it).
+            self.viz = SceneView(self, host=s.viser_host, port=s.viser_port,
                                  rate_hz=s.viser_rate_hz)
             self.viz.start()
         self.runner.start()

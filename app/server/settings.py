@@ -43,6 +43,10 @@ class Settings(BaseSettings):
     # viser's own port; 0 picks a free one. ``viser = False`` runs without it (tests).
     viser: bool = True
     viser_port: int = Field(8080, ge=0, le=65535)
+    # Where viser listens. Loopback by default: viser has no authentication (it is display
+    # only). A container sets 0.0.0.0 so the port can be published, on the host's loopback
+    # only (docker-compose.yml), which keeps the same reach as a server run on the host.
+    viser_host: str = Field("127.0.0.1", min_length=1, max_length=255)
     viser_rate_hz: float = Field(15.0, ge=1.0, le=60.0)
     # Default: a SQLite file under data/; replays sit next to it.
     db: Path = Path("data/softarm.db")
