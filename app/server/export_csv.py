@@ -1,5 +1,5 @@
 """A trial's samples as CSV: leading ``#`` lines carry the trial's record (target, controller
-settings, rig, tags, the muscles' names), then one row per loop period with the target's θ
+settings, the rig's name and its parameters, tags, the muscles' names), then one row per loop period with the target's θ
 beside the estimate's.
 
 Pressures: one column per muscle, numbered in channel order, ``command1_kpa..commandN_kpa`` then
@@ -25,8 +25,9 @@ from app.server.db import vector_of
 
 __all__ = ["samples_csv", "sample_columns", "read_csv_header"]
 
+# ``rig``: the rig parameters the trial ran with (its stored rig configuration), one line.
 HEADER_KEYS = ("id", "name", "status", "started_at", "rig_name", "rig_config_id", "tags",
-               "note", "target", "controller", "timeout_s")
+               "note", "target", "controller", "timeout_s", "rig")
 
 
 def sample_columns(n_muscles: int) -> list[str]:

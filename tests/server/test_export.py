@@ -74,6 +74,9 @@ def test_csv_carries_target_and_controller(recorded):
     assert head["target"]["theta_markers_rad"] == trial["target"]["theta_markers_rad"]
     assert head["controller"]["gain_lower_bound"] == 5e4
     assert head["name"] == "export me" and head["tags"] == []
+    # The rig's parameters, as stored for the trial (the README says the header carries them).
+    assert head["rig"]["name"] == head["rig_name"] == "sim"
+    assert head["rig"]["grid"]["n_nodes"] == 30 and len(head["rig"]["muscles"]) == 2
     df = pd.read_csv(io.StringIO(text), comment="#")
     assert len(df) == len(samples)
     assert list(df.columns[:4]) == ["k", "t_s", "error_norm", "command1_kpa"]

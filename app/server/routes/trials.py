@@ -140,7 +140,11 @@ def get_samples(trial_id: TrialId, lab: LabDep,
     row, _n = service.get_trial(lab, trial_id)
     samples = service.samples_of(lab, trial_id)
     if format == "csv":
-        text = samples_csv(service.trial_public(lab, row, len(samples)), samples, lab.n_markers,
+        record = service.trial_public(lab, row, len(samples))
+        if row.rig_config_id is not None:
+            # The rig parameters it ran with: a CSV read on its own names its rig in full.
+            record["rig"] = service.rig_config_public(lab, row.rig_config_id)["params"]
+        text = samples_csv(record, samples, lab.n_markers,
                            service.trial_muscles(lab, row, samples))
         return Response(text, media_type="text/csv", headers={
             "Content-Disposition": f'attachment; filename="trial_{trial_id}.csv"'})
