@@ -182,7 +182,13 @@ def _dashboard(client) -> str | None:
 
 
 def _run_on_dask(fn, tasks, execution, progress, label, announce) -> Outcome:
-    from distributed import as_completed
+    try:
+        from distributed import as_completed
+    except ImportError:
+        # `make run` installs what serving needs; Dask is the cluster extra (`make test` has it).
+        raise ValueError("running trials on Dask needs the cluster extra: "
+                         ".venv/bin/pip install -e '.[cluster]' (or --workers 1: in this "
+                         "process, without Dask)") from None
 
     out = Outcome([None] * len(tasks))
     with _client(execution) as client:

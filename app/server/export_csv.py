@@ -1,6 +1,6 @@
 """A trial's samples as CSV: leading ``#`` lines carry the trial's record (target, controller
-settings, the rig's name and its parameters, tags, the muscles' names), then one row per loop period with the target's θ
-beside the estimate's.
+settings, the rig's name and its parameters, tags, the muscles' names), then one row per loop
+period with the target's θ beside the estimate's.
 
 Pressures: one column per muscle, numbered in channel order, ``command1_kpa..commandN_kpa`` then
 ``measured1_kpa..measuredN_kpa`` (N = the trial's rig's muscle count; a two-muscle trial has

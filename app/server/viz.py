@@ -40,6 +40,7 @@ MUSCLE_COLOURS = ("#1f77b4", "#d9711c", "#2ca02c", "#9467bd", "#8c564b", "#e377c
 # The target ghost: a colour no muscle has (it was green, beside muscle 3's green), the same as
 # static/js/muscles.js TARGET_COLOUR in the dashboard's charts, preview and legend.
 TARGET_COLOUR = "#222222"
+BACKBONE_COLOUR = "#8c8c8c"  # the rod estimate (the dashboard's legend says so)
 _VENTED_GREY = np.array([185.0, 185.0, 185.0])
 _VENTED_TINT = 0.35  # how much of its colour a vented muscle keeps
 
@@ -164,7 +165,9 @@ class SceneView:
         straight_rod = np.column_stack([np.zeros(self._n + 1),
                                         np.linspace(0, self._grid.length_m, self._n + 1)])
         seg = _segments(to_world(straight_rod))
-        self.backbone = sc.add_line_segments("/arm/backbone", seg, (230, 230, 230),
+        # Mid grey: the old near-white backbone vanished on viser's white background.
+        self.backbone = sc.add_line_segments("/arm/backbone", seg,
+                                             viser_rgb(hex_rgb(BACKBONE_COLOUR)),
                                              thickness=0.012)
         self.ghost = sc.add_line_segments("/arm/target", seg, viser_rgb(hex_rgb(TARGET_COLOUR)),
                                           thickness=0.006, visible=False)
@@ -227,7 +230,7 @@ class SceneView:
                 if pb is not None:
                     if pb[0] != last_playback:
                         last_playback = pb[0]
-                        self.update(pb[1])
+                        self.update(pb[1], playback=True)
                         self.playback_drawn = pb[0]
                     last_seq = -1  # back to live: redraw at once
                     continue
@@ -265,13 +268,19 @@ class SceneView:
             log.exception("could not write the replay of trial %s", tid)
 
     # -- one grouped update ------------------------------------------------------------------
-    def update(self, snap: dict) -> None:
+    def update(self, snap: dict, playback: bool = False) -> None:
+        """Draw one snapshot. Live, a period without an estimate keeps the last shape drawn
+        (the estimate is a frame late at most); in playback an instant without one hides the
+        arm, which otherwise showed whatever was drawn before (the live arm) at that instant."""
         now = time.monotonic()
         if self._recording is not None:
             self._recording[1].insert_sleep(max(now - self._last_t, 0.0))
         self._last_t = now
         with self.server.atomic():
             points = snap.get("points_m")
+            if playback:
+                for line in (self.backbone, *self.muscles, self.markers):
+                    line.visible = bool(points)
             if points:
                 rod = np.asarray(points, dtype=float)
                 world = to_world(rod)

@@ -257,7 +257,7 @@ function renderLegend(muscles) {
     box.appendChild(r);
   };
   row(TARGET_COLOUR, "target (thin)");
-  row("#b9b9b9", "rod (estimate)");
+  row("#8c8c8c", "rod (estimate)"); // app/server/viz.py BACKBONE_COLOUR
   // The muscles on one (wrapping) line: each in its colour, full at its maximum pressure.
   const ms = document.createElement("div");
   ms.className = "lg-row lg-muscles";

@@ -219,7 +219,8 @@ export class TrialView {
     try {
       v.shown = await put("/api/viz/playback", { trial_id: this.trial.id, t_s: t });
       this.root.dataset.vizK = String(v.shown.k);
-      $("#tv-viz", this.root).textContent = `3D view: this trial at ${num(v.shown.t_s, 2)} s (k ${v.shown.k})`;
+      const none = v.shown.points_m ? "" : " · no shape estimate at this instant (the arm is hidden)";
+      $("#tv-viz", this.root).textContent = `3D view: this trial at ${num(v.shown.t_s, 2)} s (k ${v.shown.k})${none}`;
     } catch (err) {
       $("#tv-viz", this.root).textContent = `3D view: ${err.message}`;
     } finally {

@@ -156,3 +156,40 @@ def test_two_muscles_run_the_whole_rod_on_opposite_sides(scene):
     scene.update({"points_m": rod.tolist(), "command_kpa": [30.0],
                   "theta_markers_rad": None, "target_markers_rad": None})
     assert (np.asarray(scene.muscles[1].colors) == viser_rgb(muscle_colour(1, 0.0))).all()
+
+
+@pytest.mark.parametrize("scene", ["sim.toml"], indirect=True)
+def test_a_playback_instant_without_an_estimate_hides_the_arm(scene):
+    """It showed whatever was drawn before (the live arm, pressurised) at that instant."""
+    grid = scene.lab.rig.grid
+    live = {"points_m": centreline(grid, np.full(grid.n, 0.8)).tolist(),
+            "command_kpa": [20.0, 0.0], "theta_markers_rad": None, "target_markers_rad": None}
+    scene.update(live)
+    assert scene.backbone.visible and all(m.visible for m in scene.muscles)
+    scene.update({**live, "points_m": None}, playback=True)
+    assert not scene.backbone.visible and not any(m.visible for m in scene.muscles)
+    assert not scene.markers.visible
+    scene.update(live, playback=True)
+    assert scene.backbone.visible and all(m.visible for m in scene.muscles)
+    # Live, a period without an estimate keeps the last shape (it is a frame late at most).
+    scene.update({**live, "points_m": None})
+    assert scene.backbone.visible
+
+
+@pytest.mark.parametrize("scene", ["sim.toml"], indirect=True)
+def test_the_camera_frames_the_arms_whole_height(scene):
+    """From the front, level with the middle of the arm's height: the clamp (and an arm curled
+    up to it) and the straight-hanging tip both in the view, with a margin; it sat in the top
+    half of viser's default 75 degree view."""
+    from app.server.viz import FOV_DEG
+
+    cam = scene.server.initial_camera
+    pos, look = np.asarray(cam.position), np.asarray(cam.look_at)
+    length = scene.lab.rig.grid.length_m
+    assert pos[0] == look[0] == 0.0 and pos[2] == pytest.approx(look[2])  # level, in front
+    assert cam.fov == pytest.approx(np.deg2rad(FOV_DEG))
+    half_height = -pos[1] * np.tan(0.5 * cam.fov)
+    top, bottom = look[2] + half_height, look[2] - half_height
+    assert top >= CLAMP_HEIGHT_M + 0.02 and bottom <= CLAMP_HEIGHT_M - length - 0.02
+    # Filled: the arm's length is most of the view's height.
+    assert length / (top - bottom) > 0.7
