@@ -208,7 +208,11 @@ class LabClient:
         columns (``trial_id``, ``name``, ``status``, ``tags`` as one comma-joined string,
         ``target.*``, ``controller.*``, ``rig_name``, ``rig_config_id``, and with ``rig_params``
         the rig's parameters as ``rig.<section>.<name>``)."""
-        import pandas as pd
+        try:
+            import pandas as pd
+        except ImportError:
+            raise ImportError("LabClient.samples needs pandas: .venv/bin/pip install -e "
+                              "'.[data]' (the server alone does not install it)") from None
 
         ids = [int(trial_ids)] if isinstance(trial_ids, int) else [int(t) for t in trial_ids]
         frames = []

@@ -93,6 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.controller is not None and not isinstance(args.controller, dict):
         print("campaign: --controller: give a JSON object", file=sys.stderr)
         return 2
+    try:
+        import pandas  # noqa: F401 - LabClient.samples needs it; say so before any trial runs
+    except ImportError:
+        print("campaign: needs pandas (the server alone does not install it): "
+              ".venv/bin/pip install -e '.[examples]'", file=sys.stderr)
+        return 2
     lab = LabClient(args.url, token)
     ids: dict[float, list[int]] = {}
     excluded: list[dict] = []
