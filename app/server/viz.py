@@ -15,6 +15,8 @@ list): pale when vented, full at its maximum pressure.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import threading
 import time
@@ -113,7 +115,10 @@ class SceneView:
 
         self.lab = lab
         self.period_s = 1.0 / rate_hz
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        # viser prints a box of its own URLs (and "Server stopped") whatever ``verbose`` says;
+        # `softarm serve` prints the 3D view's URL itself, once.
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.server = viser.ViserServer(host=host, port=port, verbose=False)
         # Display only: no controls live in viser, so its panel starts minimised, out of the
         # way of the scene when embedded in the dashboard.
         self.server.gui.configure_theme(control_width="small", show_share_button=False,
@@ -195,7 +200,8 @@ class SceneView:
         self._thread.join(3.0)
         self._finish_recording()
         try:
-            self.server.stop()
+            with contextlib.redirect_stdout(io.StringIO()):
+                self.server.stop()
         except Exception:  # noqa: BLE001
             log.exception("viser stop failed")
 

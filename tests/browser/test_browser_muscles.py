@@ -155,7 +155,7 @@ def test_target_from_four_pressures_a_trial_and_its_history(page, server):
     assert len(trial["final_pressure_kpa"]) == 4
     row = page.locator(f"#hist-table tbody tr[data-id='{tid}']")
     row.wait_for(timeout=10000)
-    assert row.locator("td").nth(7).inner_text().count("/") == 3  # four final pressures
+    assert row.locator("td.pressures").inner_text().count("/") == 3  # four final pressures
     row.click()
     page.wait_for_function("document.querySelector('#chart-detail-p').dataset.muscles"
                            f" === '{','.join(NAMES)}'", timeout=10000)

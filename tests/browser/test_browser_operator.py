@@ -9,11 +9,19 @@ softarm-history-1600.png, softarm-diff.png, softarm-controls.png; look at them."
 
 from __future__ import annotations
 
+import json
 import time
 
 import pytest
 
-from tests.helpers.browser_harness import SHOT_DIR, Server, browser_for, open_page
+from tests.helpers.browser_harness import (
+    SHOT_DIR,
+    TOKEN,
+    Server,
+    browser_for,
+    new_context,
+    open_page,
+)
 
 pytestmark = pytest.mark.browser
 
@@ -125,18 +133,40 @@ def test_diff_keeps_the_second_trial_in_sight(page, server):
     assert page.errors == [], page.errors
 
 
-def test_status_bar_says_what_it_means(page, server):
+def _slow_loop(ws) -> None:
+    """The telemetry socket passed through, each snapshot's loop made a loop that keeps 8.34 of
+    its 30 periods a second (the sim cannot be made to miss periods on purpose)."""
+    server = ws.connect_to_server()
+
+    def relay(message) -> None:
+        try:
+            msg = json.loads(message)
+        except (TypeError, ValueError):
+            ws.send(message)
+            return
+        if msg.get("type") == "snapshot":
+            msg["loop"] = {**msg["loop"], "rate_hz": 30.0, "achieved_hz": 8.34,
+                           "missed_last_minute": 1300, "missed": 5000}
+        ws.send(json.dumps(msg))
+
+    server.on_message(relay)
+
+
+def test_status_bar_says_what_it_means(browser, server):
+    context = new_context(browser, server)
+    context.route_web_socket("**/ws/telemetry*", _slow_loop)
+    page = context.new_page()
+    page.goto(f"{server.base}/?token={TOKEN}")
+    page.wait_for_function("window.softarm && window.softarm.connection === 'connected'"
+                           " && window.softarm.snapshot", timeout=20000)
     # ‖e_θ‖ as written: upper case made it "‖EΘ‖".
     assert page.locator(".sb-label.sb-math").inner_text() == "‖eθ‖"
     assert page.locator("#sb-rig").inner_text() == "sim · 2 muscles"
-    # The rate the loop kept, not the nominal one (the sim on this box keeps up: fed here).
-    loop = page.evaluate("window.softarm.snapshot.loop")
-    assert loop["achieved_hz"] <= loop["rate_hz"]
-    page.evaluate("""() => { const s = window.softarm.snapshot;
-        window.softarm.setStatusBar({...s, loop: {...s.loop, rate_hz: 30, achieved_hz: 8.34,
-                                                  missed_last_minute: 1300, missed: 5000}}); }""")
+    # The rate the loop kept, not the nominal one.
+    page.wait_for_function("document.querySelector('#sb-loop').textContent !== '—'")
     assert page.locator("#sb-loop").inner_text() == "8.3 Hz · 1300 missed/min"
     assert "of 30.0 Hz nominal" in page.get_attribute("#sb-loop", "title")
+    context.close()
 
 
 def test_set_target_warns_when_the_arm_cannot_reach_it(page, server):

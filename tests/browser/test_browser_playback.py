@@ -147,7 +147,8 @@ def _three_d_beside_the_frame(page) -> None:
     viz = page.locator("#viser-box").bounding_box()
     scrub = page.locator("#tv-scrub").bounding_box()
     assert abs(viz["y"] - frame["y"]) < 2 and viz["x"] >= frame["x"] + frame["width"], (frame, viz)
-    assert viz["height"] >= 300 and viz["width"] >= 250, viz
+    # Wider than 576 px: below that viser's client opens its panel over the scene.
+    assert viz["height"] >= 300 and viz["width"] > 576, viz
     # Timeline, frame and 3D in one view, without scrolling between them (boxes are in the
     # viewport's coordinates).
     height = page.viewport_size["height"]
