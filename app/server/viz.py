@@ -148,11 +148,11 @@ class SceneView:
 
     def _frame_camera(self, length_m: float) -> None:
         """Face the arm's plane (world x-z, the rod frame's y and -z) from the front, framing
-        its whole height: from the clamp (and an arm curled up to it) down to the tip hanging
-        straight, centred. viser's default 75 degree view from 0.5 m left the arm small in
-        the top half of the embedded view, over a wide floor grid."""
+        its whole height: from above the clamp (an arm curled up past it at full pressure)
+        down to the tip hanging straight, centred. viser's default 75 degree view from 0.5 m
+        left the arm small in the top half of the embedded view, over a wide floor grid."""
         fov = np.deg2rad(FOV_DEG)
-        top = CLAMP_HEIGHT_M + 0.04
+        top = CLAMP_HEIGHT_M + 0.08
         bottom = CLAMP_HEIGHT_M - length_m - 0.03
         centre = (0.0, 0.0, 0.5 * (top + bottom))
         distance = 0.5 * (top - bottom) / np.tan(0.5 * fov)

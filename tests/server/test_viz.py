@@ -190,6 +190,6 @@ def test_the_camera_frames_the_arms_whole_height(scene):
     assert cam.fov == pytest.approx(np.deg2rad(FOV_DEG))
     half_height = -pos[1] * np.tan(0.5 * cam.fov)
     top, bottom = look[2] + half_height, look[2] - half_height
-    assert top >= CLAMP_HEIGHT_M + 0.02 and bottom <= CLAMP_HEIGHT_M - length - 0.02
+    assert top >= CLAMP_HEIGHT_M + 0.06 and bottom <= CLAMP_HEIGHT_M - length - 0.02
     # Filled: the arm's length is most of the view's height.
     assert length / (top - bottom) > 0.7
