@@ -136,8 +136,9 @@ class Lab:
             from app.server.viz import SceneView
 
             self.replay_dir.mkdir(parents=True, exist_ok=True)
-            # Loopback always: viser has no authentication (the dashboard links to it).
-            self.viz = SceneView(self, host="127.0.0.1", port=s.viser_port,
+            # Loopback unless told (a container: settings.viser_host): viser has no
+            # authentication (the dashboard links to it).
+            self.viz = SceneView(self, host=s.viser_host, port=s.viser_port,
                                  rate_hz=s.viser_rate_hz)
             self.viz.start()
         self.runner.start()
@@ -355,6 +356,11 @@ class Lab:
             "rate_hz": c.rate_hz,
             "model_correction": c.model_correction,
         }
+
+    def controller_defaults_public(self) -> dict[str, Any]:
+        """The rig file's controller settings (with the server's default hold), whatever the
+        dashboard or a script set since: what a script sends to run "the paper's" trials."""
+        return self.controller_public(self.rig_params.controller, self.settings.hold_s)
 
     def frames_path(self, frames_dir: str | None) -> Path | None:
         """A trial's frames directory (Trial.frames_dir is relative to the data directory)."""

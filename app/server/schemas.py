@@ -308,10 +308,13 @@ class HealthPublic(BaseModel):
 class LoopStats(BaseModel):
     model_config = ConfigDict(extra="allow")  # the runner's timing of the period's parts
 
-    rate_hz: float
+    rate_hz: float  # nominal (the controller's)
     step_p50_ms: float
     step_p99_ms: float
     missed: int
+    missed_last_minute: int | None = None
+    # The rate kept over the last minute: rate_hz times the share of due periods that ran.
+    achieved_hz: float | None = None
 
 
 class TrialBrief(BaseModel):
@@ -356,6 +359,8 @@ class TargetPublic(BaseModel):
     theta_markers_rad: list[float]
     pressure_kpa: list[float] | None = None
     name: str | None = None
+    # PUT /api/target only: how far the target is from the arm's reach (TargetReach below).
+    reach: TargetReach | None = None
 
 
 class NamedTargetPublic(BaseModel):
@@ -402,6 +407,9 @@ class TargetReach(BaseModel):
     searched: bool
     nearest_reachable: NearestReachable | None = None
     warnings: list[str] = Field(default_factory=list)
+
+
+TargetPublic.model_rebuild()  # its ``reach`` is a TargetReach, defined after it
 
 
 class TrialCreated(BaseModel):

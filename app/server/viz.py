@@ -15,6 +15,8 @@ list): pale when vented, full at its maximum pressure.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import threading
 import time
@@ -25,17 +27,22 @@ import numpy as np
 from core.estimation import grid_from_markers
 from core.kinematics import centreline
 
-__all__ = ["MUSCLE_COLOURS", "SceneView", "muscle_colour", "muscle_polyline", "to_world",
-           "viser_rgb"]
+__all__ = ["MUSCLE_COLOURS", "TARGET_COLOUR", "SceneView", "hex_rgb", "muscle_colour",
+           "muscle_polyline", "to_world", "viser_rgb"]
 
 log = logging.getLogger("softarm.viz")
 
 CLAMP_HEIGHT_M = 0.35
 PLAYBACK_IDLE_S = 300.0
+FOV_DEG = 40.0  # the embedded view's vertical field of view: little perspective on the plane
 # One colour per muscle in channel order, as static/js/muscles.js MUSCLE_COLOURS (checked by
 # tests/server/test_viz.py), so a muscle looks the same in the plots, the sliders and here.
 MUSCLE_COLOURS = ("#1f77b4", "#d9711c", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf",
                   "#bcbd22")
+# The target ghost: a colour no muscle has (it was green, beside muscle 3's green), the same as
+# static/js/muscles.js TARGET_COLOUR in the dashboard's charts, preview and legend.
+TARGET_COLOUR = "#222222"
+BACKBONE_COLOUR = "#8c8c8c"  # the rod estimate (the dashboard's legend says so)
 _VENTED_GREY = np.array([185.0, 185.0, 185.0])
 _VENTED_TINT = 0.35  # how much of its colour a vented muscle keeps
 
@@ -48,6 +55,10 @@ def to_world(points_yz: np.ndarray) -> np.ndarray:
 
 def _segments(points: np.ndarray) -> np.ndarray:
     return np.stack([points[:-1], points[1:]], axis=1).astype(np.float32)
+
+
+def hex_rgb(hex_: str) -> tuple[int, int, int]:
+    return tuple(int(hex_[k:k + 2], 16) for k in (1, 3, 5))  # type: ignore[return-value]
 
 
 def muscle_colour(index: int, fraction: float) -> tuple[int, int, int]:
@@ -104,16 +115,16 @@ class SceneView:
 
         self.lab = lab
         self.period_s = 1.0 / rate_hz
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        # viser prints a box of its own URLs (and "Server stopped") whatever ``verbose`` says;
+        # `softarm serve` prints the 3D view's URL itself, once.
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.server = viser.ViserServer(host=host, port=port, verbose=False)
         # Display only: no controls live in viser, so its panel starts minimised, out of the
         # way of the scene when embedded in the dashboard.
         self.server.gui.configure_theme(control_width="small", show_share_button=False,
                                         show_logo=False)
         self.server.gui.main_panel.minimize()
-        # Face the arm's plane (world x-z, the rod frame's y and -z) from the front.
-        centre = (0.0, 0.0, CLAMP_HEIGHT_M - 0.15)
-        self.server.initial_camera.position = (0.0, -0.5, centre[2] + 0.02)
-        self.server.initial_camera.look_at = centre
+        self._frame_camera(lab.rig.grid.length_m)
         self.port = self.server.get_port()
         shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
         self.url = f"http://{shown}:{self.port}/"
@@ -135,6 +146,21 @@ class SceneView:
         self.playback_drawn = 0  # the version of the last instant drawn (tests wait on it)
         self._build()
 
+    def _frame_camera(self, length_m: float) -> None:
+        """Face the arm's plane (world x-z, the rod frame's y and -z) from the front, framing
+        its whole height: from above the clamp (an arm curled up past it at full pressure)
+        down to the tip hanging straight, centred. viser's default 75 degree view from 0.5 m
+        left the arm small in the top half of the embedded view, over a wide floor grid."""
+        fov = np.deg2rad(FOV_DEG)
+        top = CLAMP_HEIGHT_M + 0.08
+        bottom = CLAMP_HEIGHT_M - length_m - 0.03
+        centre = (0.0, 0.0, 0.5 * (top + bottom))
+        distance = 0.5 * (top - bottom) / np.tan(0.5 * fov)
+        cam = self.server.initial_camera
+        cam.fov = float(fov)
+        cam.position = (0.0, -float(distance), centre[2])
+        cam.look_at = centre
+
     def _build(self) -> None:
         sc = self.server.scene
         sc.set_up_direction("+z")
@@ -144,10 +170,12 @@ class SceneView:
         straight_rod = np.column_stack([np.zeros(self._n + 1),
                                         np.linspace(0, self._grid.length_m, self._n + 1)])
         seg = _segments(to_world(straight_rod))
-        self.backbone = sc.add_line_segments("/arm/backbone", seg, (230, 230, 230),
+        # Mid grey: the old near-white backbone vanished on viser's white background.
+        self.backbone = sc.add_line_segments("/arm/backbone", seg,
+                                             viser_rgb(hex_rgb(BACKBONE_COLOUR)),
                                              thickness=0.012)
-        self.ghost = sc.add_line_segments("/arm/target", seg, (80, 200, 120), thickness=0.006,
-                                          visible=False)
+        self.ghost = sc.add_line_segments("/arm/target", seg, viser_rgb(hex_rgb(TARGET_COLOUR)),
+                                          thickness=0.006, visible=False)
         # One line per muscle, in channel order (the two-muscle arm's /arm/muscle1 and 2).
         self.muscles = []
         self._muscle_segments = []
@@ -172,7 +200,8 @@ class SceneView:
         self._thread.join(3.0)
         self._finish_recording()
         try:
-            self.server.stop()
+            with contextlib.redirect_stdout(io.StringIO()):
+                self.server.stop()
         except Exception:  # noqa: BLE001
             log.exception("viser stop failed")
 
@@ -207,7 +236,7 @@ class SceneView:
                 if pb is not None:
                     if pb[0] != last_playback:
                         last_playback = pb[0]
-                        self.update(pb[1])
+                        self.update(pb[1], playback=True)
                         self.playback_drawn = pb[0]
                     last_seq = -1  # back to live: redraw at once
                     continue
@@ -245,13 +274,19 @@ class SceneView:
             log.exception("could not write the replay of trial %s", tid)
 
     # -- one grouped update ------------------------------------------------------------------
-    def update(self, snap: dict) -> None:
+    def update(self, snap: dict, playback: bool = False) -> None:
+        """Draw one snapshot. Live, a period without an estimate keeps the last shape drawn
+        (the estimate is a frame late at most); in playback an instant without one hides the
+        arm, which otherwise showed whatever was drawn before (the live arm) at that instant."""
         now = time.monotonic()
         if self._recording is not None:
             self._recording[1].insert_sleep(max(now - self._last_t, 0.0))
         self._last_t = now
         with self.server.atomic():
             points = snap.get("points_m")
+            if playback:
+                for line in (self.backbone, *self.muscles, self.markers):
+                    line.visible = bool(points)
             if points:
                 rod = np.asarray(points, dtype=float)
                 world = to_world(rod)
