@@ -21,7 +21,8 @@ from typing import Any
 
 from app.columns import flatten
 
-__all__ = ["LabClient", "LabError", "flatten"]  # flatten: app.columns, re-exported
+# flatten: app.columns, re-exported
+__all__ = ["LabClient", "LabError", "QueueClient", "flatten", "trial_item"]
 
 # The trial's record copied onto each of its sample rows by ``samples``.
 _TRIAL_COLUMNS = ("name", "status", "started_at", "rig_name", "rig_config_id",
@@ -233,3 +234,82 @@ class LabClient:
 
     def export_mcap(self, trial_id: int) -> bytes:
         return self.request("GET", f"/api/trials/{trial_id}/export.mcap", raw=True)
+
+    # -- the experiment queue (server-side: it runs with no script connected) ----------------
+    @property
+    def queue(self) -> QueueClient:
+        """The server's experiment queue (/api/queue): add trials, sweeps, waits and rests,
+        reorder, run, pause. A queue paused by a fault or an e-stop waits for an operator;
+        nothing here resumes it unless you call ``resume`` yourself."""
+        return QueueClient(self)
+
+
+def trial_item(name: str, *, target: dict, controller: dict | None = None,
+               timeout_s: float | None = None, tags: list[str] | None = None,
+               note: str | None = None) -> dict:
+    """A queue item for a closed-loop trial (the POST /api/trials body)."""
+    body: dict[str, Any] = {"name": name, "target": target}
+    for k, v in (("controller", controller), ("timeout_s", timeout_s), ("tags", tags),
+                 ("note", note)):
+        if v is not None:
+            body[k] = v
+    return {"kind": "trial", "trial": body}
+
+
+class QueueClient:
+    def __init__(self, client: LabClient) -> None:
+        self._c = client
+
+    def state(self) -> dict:
+        return self._c.request("GET", "/api/queue")
+
+    def add(self, items: list[dict], *, position: int | None = None,
+            campaign: str | None = None) -> dict:
+        body: dict[str, Any] = {"items": items}
+        if position is not None:
+            body["position"] = position
+        if campaign is not None:
+            body["campaign"] = campaign
+        return self._c.request("POST", "/api/queue/items", body)
+
+    def move(self, item_id: int, position: int) -> dict:
+        return self._c.request("POST", f"/api/queue/items/{item_id}/move",
+                               {"position": position})
+
+    def requeue(self, item_id: int) -> dict:
+        return self._c.request("POST", f"/api/queue/items/{item_id}/requeue")
+
+    def remove(self, item_id: int) -> None:
+        self._c.request("DELETE", f"/api/queue/items/{item_id}")
+
+    def clear(self, which: str = "queued") -> int:
+        return self._c.request("DELETE", "/api/queue/items", params={"which": which})["removed"]
+
+    def start(self) -> dict:
+        return self._c.request("POST", "/api/queue/start")
+
+    def resume(self) -> dict:
+        """An operator's word that a paused queue may run again (refused, 409, while the rig
+        is in fault or e-stop: that is cleared on the rig first)."""
+        return self._c.request("POST", "/api/queue/resume")
+
+    def pause(self, *, now: bool = False) -> dict:
+        return self._c.request("POST", "/api/queue/pause", {"now": now})
+
+    def stop(self) -> dict:
+        return self._c.request("POST", "/api/queue/stop")
+
+    def set_loop(self, on: bool) -> dict:
+        return self._c.request("PUT", "/api/queue/loop", {"loop": on})
+
+    def wait(self, *, poll_s: float = 0.5, timeout_s: float | None = None) -> dict:
+        """Until the queue is idle (all done) or paused (by anyone, a fault included);
+        returns its state then."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            q = self.state()
+            if q["state"] in ("idle", "paused"):
+                return q
+            if deadline is not None and time.monotonic() > deadline:
+                raise TimeoutError(f"the queue is still {q['state']} after {timeout_s} s")
+            time.sleep(poll_s)

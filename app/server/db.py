@@ -21,7 +21,7 @@ import math
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
-from sqlalchemy import Column, Text, event, func, or_
+from sqlalchemy import Column, ForeignKey, Index, Integer, Text, event, func, or_
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, IntegrityError, OperationalError
 from sqlmodel import Field, Session, SQLModel, create_engine, select
@@ -33,6 +33,7 @@ __all__ = [
     "Trial",
     "Sample",
     "NamedTarget",
+    "QueueItem",
     "utcnow",
     "iso",
     "open_database",
@@ -132,6 +133,27 @@ class NamedTarget(SQLModel, table=True):
     theta_markers_json: str = Field(sa_column=Column(Text, nullable=False))
     pressure_kpa_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
     created_at: datetime = Field(default_factory=utcnow)
+
+
+class QueueItem(SQLModel, table=True):
+    """One item of the experiment queue (app.server.queue), in ``position`` order per rig."""
+
+    __tablename__ = "queue_items"
+    __table_args__ = (Index("ix_queue_items_rig_position", "rig_name", "position"),)
+    id: int | None = Field(default=None, primary_key=True)
+    rig_name: str | None = Field(default=None, max_length=200)
+    position: int
+    kind: str = Field(max_length=20)  # trial | calibration | wait | rest
+    spec_json: str = Field(sa_column=Column(Text, nullable=False))
+    status: str = Field(max_length=20, index=True)
+    trial_id: int | None = Field(default=None, sa_column=Column(
+        Integer, ForeignKey("trials.id", ondelete="SET NULL"), nullable=True))
+    outcome: str | None = Field(default=None, max_length=20)
+    message: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+    campaign: str | None = Field(default=None, max_length=200)
+    created_at: datetime = Field(default_factory=utcnow)
+    started_at: datetime | None = None
+    ended_at: datetime | None = None
 
 
 def run_migrations(url: str, revision: str = "head", *, downgrade: bool = False) -> None:

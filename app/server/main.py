@@ -18,8 +18,10 @@ from app.server.deps import require_read
 from app.server.guard import HostOriginGuard
 from app.server.instance import InstanceLock
 from app.server.lab import Lab
+from app.server.queue import ExperimentQueue
 from app.server.resources import static_dir
 from app.server.routes import calibration, camera, control, playback, telemetry, trials
+from app.server.routes import queue as queue_routes
 from app.server.settings import Settings
 from core.params import RigParams
 
@@ -103,12 +105,23 @@ def create_app(settings: Settings, rig_params: RigParams | None = None,
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         await asyncio.to_thread(lab.start, asyncio.get_running_loop())
+        # The experiment queue drives the lab only through the service, as the routes do.
+        queue = ExperimentQueue(lab)
+        lab.extras["queue"] = queue
+        try:
+            queue.start()
+        except BaseException:
+            await asyncio.to_thread(lab.stop)  # vent and release the rig: the start failed
+            raise
         if on_started is not None:
             on_started(lab)
         try:
             yield
         finally:
             lab.hub.attach(None)
+            # The queue first: a server stopping mid-item leaves it running in the records,
+            # marked interrupted at the next start.
+            await asyncio.to_thread(queue.stop_thread)
             await asyncio.to_thread(lab.stop)
 
     app = FastAPI(title="softarm lab server", version="0.1.0", lifespan=lifespan,
@@ -122,6 +135,7 @@ def create_app(settings: Settings, rig_params: RigParams | None = None,
     app.include_router(telemetry.router)
     app.include_router(calibration.router)
     app.include_router(playback.router)
+    app.include_router(queue_routes.router)
     app.openapi = rig_openapi(app, lab)  # type: ignore[method-assign]
 
     @app.get("/", include_in_schema=False, dependencies=[Depends(require_read)])
