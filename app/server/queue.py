@@ -365,7 +365,7 @@ class ExperimentQueue:
             row.ended_at = utcnow()
             session.add(row)
             session.commit()
-            if row.started_at is not None:
+            if row.started_at is not None and status == "done":
                 self._durations.setdefault(row.kind, []).append(
                     (row.ended_at - row.started_at).total_seconds())
         self.lab.hub.publish_event("queue_item", trial_id, message, item_id=item_id,

@@ -80,7 +80,10 @@ class QueueAdd(_Strict):
     items: list[QueueItemCreate] = Field(min_length=1, max_length=1000)
     # Where among all items (0 = first); unset: at the end.
     position: int | None = Field(None, ge=0, le=100000)
-    campaign: str | None = Field(None, min_length=1, max_length=200)
+    # Names the campaign: its trials carry the tag ``campaign:<name>``, so the history shows
+    # one campaign's trials together (filter or group by that tag).
+    campaign: str | None = Field(None, min_length=1, max_length=40,
+                                 pattern=r"^[\w .:+/=-]+$")
 
     _integral_position = field_validator("position", mode="before")(
         classmethod(lambda cls, v: _integral(v)))

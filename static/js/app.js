@@ -4,6 +4,7 @@ import { get, getToken, initToken, post, setToken } from "./api.js";
 import { LiveCharts } from "./charts.js";
 import { ControllerPanel, OpenLoopPanel, TargetPanel, TrialPanel } from "./controls.js";
 import { HistoryPanel } from "./history.js";
+import { QueuePanel } from "./queue.js";
 import { TrialView } from "./playback.js";
 import { SignalPlot } from "./signalplot.js";
 import { wireEmergencyStop } from "./estop.js";
@@ -54,6 +55,8 @@ function pushLive(s) {
 }
 state.liveChosen = liveChosen;
 const trial = new TrialPanel($("#panel-trial"), { target, onStarted: () => history.load() });
+const queue = new QueuePanel($("#panel-queue"), { target, onChanged: () => history.load() });
+state.queue = queue;
 const openLoop = new OpenLoopPanel($("#panel-openloop"));
 state.history = history;
 
@@ -288,6 +291,7 @@ function startTelemetry() {
       if (ev.event.startsWith("trial_") || ev.event === "estop" || ev.event === "fault") reloadHistory();
       if (ev.event.startsWith("trial_") && ev.event !== "trial_started") trial.ended(ev);
       if (ev.event === "target_reach") trial.reach(ev);
+      if (ev.event === "queue_item") queue.load();
     },
   });
   telemetry.connect();

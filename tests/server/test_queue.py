@@ -105,6 +105,9 @@ def test_trials_run_in_order_each_from_the_resting_hanging_arm(tmp_path):
         assert q["rest_error_rad"] is not None and q["rest_error_rad"] < stop_error
         events = [e for e in srv.events() if e["event"] == "queue_item"]
         assert [e["status"] for e in events if e["status"] != "running"] == ["done", "done"]
+        # One campaign's trials together in the history.
+        tagged = srv.http.get("/api/trials", params={"tag": "campaign:fig6"}).json()
+        assert sorted(t["id"] for t in tagged) == sorted(ids)
 
 
 def test_pause_after_the_current_item_then_now(tmp_path):

@@ -49,10 +49,14 @@ def add_items(body: QueueAdd, lab: LabDep) -> dict:
     items = []
     for i, item in enumerate(body.items):
         field = f"items[{i}].{item.kind}"
-        try:
-            items.append((item.kind, q.validate(item.kind, item.body(), field)))
-        except Unprocessable:
-            raise
+        spec = item.body()
+        if body.campaign is not None and item.kind == "trial":
+            tags = [t for t in spec.get("tags", []) if t != f"campaign:{body.campaign}"]
+            if len(tags) >= 20:
+                raise Unprocessable(f"{field}.tags", "at most 19 tags with a campaign (its "
+                                    "tag campaign:<name> is added)")
+            spec["tags"] = [*tags, f"campaign:{body.campaign}"]
+        items.append((item.kind, q.validate(item.kind, spec, field)))
     q.add(items, body.position, body.campaign)
     return q.public()
 
