@@ -288,10 +288,12 @@ class QueueClient:
     def start(self) -> dict:
         return self._c.request("POST", "/api/queue/start")
 
-    def resume(self) -> dict:
+    def resume(self, *, requeue_interrupted: bool = False) -> dict:
         """An operator's word that a paused queue may run again (refused, 409, while the rig
-        is in fault or e-stop: that is cleared on the rig first)."""
-        return self._c.request("POST", "/api/queue/resume")
+        is in fault or e-stop: that is cleared on the rig first); ``requeue_interrupted``
+        queues the items a restart interrupted again first."""
+        return self._c.request("POST", "/api/queue/resume",
+                               {"requeue_interrupted": requeue_interrupted})
 
     def pause(self, *, now: bool = False) -> dict:
         return self._c.request("POST", "/api/queue/pause", {"now": now})

@@ -151,6 +151,8 @@ class QueueItem(SQLModel, table=True):
     outcome: str | None = Field(default=None, max_length=20)
     message: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
     campaign: str | None = Field(default=None, max_length=200)
+    rest_s: float | None = None  # the rest before it (vent, then still)
+    start_error_rad: float | None = None  # the rested arm vs the hanging arm's static shape
     created_at: datetime = Field(default_factory=utcnow)
     started_at: datetime | None = None
     ended_at: datetime | None = None

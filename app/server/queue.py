@@ -219,13 +219,20 @@ class ExperimentQueue:
                 raise Conflict(f"queue item {item_id} is {row.status}; only an item that ran "
                                f"({', '.join(REQUEUEABLE)}) can be queued again")
             row.status, row.trial_id, row.outcome, row.message = "queued", None, None, None
-            row.started_at = row.ended_at = None
+            row.started_at = row.ended_at = row.rest_s = row.start_error_rad = None
             session.add(row)
             session.commit()
             session.refresh(row)
             session.expunge(row)
         self._wake.set()
         return row
+
+    def requeue_interrupted(self) -> int:
+        with self._lock, Session(self.lab.engine) as session:
+            ids = [int(r.id) for r in self._order(session) if r.status == "interrupted"]
+        for item_id in ids:
+            self.requeue(item_id)
+        return len(ids)
 
     # -- control (any thread) ----------------------------------------------------------------
     def run(self) -> str:
@@ -383,10 +390,20 @@ class ExperimentQueue:
                 self._rest(RestSpec(**spec))
                 self._finish(row.id, "done", None, None)
             else:
+                t0 = self.clock()
                 self._rest(self.rest)
+                self._note_rest(row.id, self.clock() - t0)
                 self._run_record(row, spec)
         except _Paused as why:
             self._finish(row.id, "interrupted", None, str(why))
+
+    def _note_rest(self, item_id: int, seconds: float) -> None:
+        with Session(self.lab.engine) as session:
+            row = session.get(QueueItem, item_id)
+            if row is not None:
+                row.rest_s, row.start_error_rad = seconds, self.rest_error_rad
+                session.add(row)
+                session.commit()
 
     def _sleep(self, seconds: float) -> None:
         end = self.clock() + seconds
@@ -489,5 +506,6 @@ def item_public(row: QueueItem) -> dict[str, Any]:
     return {"id": row.id, "position": row.position, "kind": row.kind,
             "spec": json.loads(row.spec_json), "status": row.status, "trial_id": row.trial_id,
             "outcome": row.outcome, "message": row.message, "campaign": row.campaign,
+            "rest_s": row.rest_s, "start_error_rad": row.start_error_rad,
             "created_at": iso(row.created_at), "started_at": iso(row.started_at),
             "ended_at": iso(row.ended_at)}

@@ -8,7 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from app.server.schemas import CalibrationCreate, TargetSpec, TrialCreate
 
-__all__ = ["QueueItemCreate", "QueueAdd", "QueueMove", "QueuePause", "QueueLoop",
+__all__ = ["QueueItemCreate", "QueueAdd", "QueueMove", "QueuePause", "QueueLoop", "QueueResume",
            "QueueItemPublic", "QueuePublic", "RestBody", "QueueCleared"]
 
 
@@ -102,6 +102,11 @@ class QueuePause(_Strict):
     now: bool = False
 
 
+class QueueResume(_Strict):
+    # Re-queue the items a restart or a pause-now interrupted (in their places) first.
+    requeue_interrupted: bool = False
+
+
 class QueueLoop(_Strict):
     loop: bool
 
@@ -116,6 +121,8 @@ class QueueItemPublic(BaseModel):
     outcome: str | None
     message: str | None
     campaign: str | None
+    rest_s: float | None = None
+    start_error_rad: float | None = None
     created_at: str | None
     started_at: str | None
     ended_at: str | None

@@ -6,7 +6,8 @@ restarts.
   the POST /api/trials body, validated the same way); ``status`` ``queued`` | ``running`` |
   ``done`` | ``failed`` | ``interrupted`` | ``stopped``; ``trial_id`` the trial or calibration it
   made; ``outcome`` that record's status (``converged``, ``timeout``, ...); ``message`` why it
-  failed or was interrupted.
+  failed or was interrupted; ``rest_s`` how long the rest before it took and
+  ``start_error_rad`` how far the rested arm was from the hanging arm's static shape.
 
 Revision ID: 0005
 Revises: 0004
@@ -36,6 +37,8 @@ def upgrade() -> None:
         sa.Column("outcome", sa.String(20), nullable=True),
         sa.Column("message", sa.Text(), nullable=True),
         sa.Column("campaign", sa.String(200), nullable=True),
+        sa.Column("rest_s", sa.Float(), nullable=True),
+        sa.Column("start_error_rad", sa.Float(), nullable=True),
         sa.Column("created_at", sa.DateTime(), nullable=False),
         sa.Column("started_at", sa.DateTime(), nullable=True),
         sa.Column("ended_at", sa.DateTime(), nullable=True),

@@ -103,6 +103,7 @@ def test_trials_run_in_order_each_from_the_resting_hanging_arm(tmp_path):
             # without the rest between them.
             assert np.linalg.norm(start - hang) < stop_error, (tid, start)
         assert q["rest_error_rad"] is not None and q["rest_error_rad"] < stop_error
+        assert all(i["rest_s"] > 0 and i["start_error_rad"] < stop_error for i in q["items"])
         events = [e for e in srv.events() if e["event"] == "queue_item"]
         assert [e["status"] for e in events if e["status"] != "running"] == ["done", "done"]
         # One campaign's trials together in the history.
@@ -178,7 +179,8 @@ def test_a_fault_or_estop_pauses_the_queue_until_an_operator_resumes(tmp_path, h
 
 def test_a_restart_leaves_the_queue_paused_at_the_interrupted_item(tmp_path):
     with LiveServer(tmp_path) as srv:
-        _add(srv, [_trial("held", (10, 0), controller={"hold_s": 60.0}, timeout_s=120),
+        # Held 10 s: still running when this server stops, done soon after the resume.
+        _add(srv, [_trial("held", (10, 0), controller={"hold_s": 10.0}, timeout_s=120),
                    _trial("after", (0, 10), timeout_s=30)])
         srv.http.post("/api/queue/start")
         item = _wait_running_trial(srv)
@@ -193,8 +195,13 @@ def test_a_restart_leaves_the_queue_paused_at_the_interrupted_item(tmp_path):
         assert t["status"] == "aborted" and t["reason"] == "server stopped", t
         assert second["status"] == "queued"
         assert srv.lab.runner.running_trial_id is None  # nothing ran by itself
-        q = srv.http.post(f"/api/queue/items/{first['id']}/requeue").json()
-        assert q["items"][0]["status"] == "queued" and q["items"][0]["trial_id"] is None
+        # One operator action picks the campaign up where it stopped.
+        q = srv.http.post("/api/queue/resume", json={"requeue_interrupted": True}).json()
+        assert q["state"] == "running"
+        assert q["items"][0]["status"] in ("queued", "running")
+        q = _wait_state(srv, "idle", timeout_s=200)
+        assert [i["status"] for i in q["items"]] == ["done", "done"], q
+        assert q["items"][0]["trial_id"] != item["trial_id"]
 
 
 def test_loop_mode_queues_the_done_items_again(tmp_path):

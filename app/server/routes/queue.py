@@ -18,6 +18,7 @@ from app.server.queue_schemas import (
     QueueMove,
     QueuePause,
     QueuePublic,
+    QueueResume,
 )
 from app.server.routes.common import errors
 
@@ -104,9 +105,14 @@ def start_queue(lab: LabDep) -> dict:
 
 
 @router.post("/resume", dependencies=[WriteAuth], response_model=QueuePublic,
-             responses=errors(401, 403, 409, 503))
-def resume_queue(lab: LabDep) -> dict:
-    """The same as start: an operator's word that the queue may run again."""
+             responses=errors(401, 403, 409, 422, 503))
+def resume_queue(lab: LabDep, body: QueueResume | None = None) -> dict:
+    """An operator's word that the queue may run again (as start); with
+    ``requeue_interrupted`` the items a restart or a pause-now interrupted are queued again
+    in their places first, so one call picks a campaign up where it stopped."""
+    q = _queue(lab)
+    if body is not None and body.requeue_interrupted:
+        q.requeue_interrupted()
     return start_queue(lab)
 
 
