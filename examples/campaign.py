@@ -1,7 +1,13 @@
-"""The paper's posture-convergence experiment (section V, Fig. 6), scripted through the REST API
-with app/client.py: targets recorded at 10, 20 and 30 kPa on one muscle (``--muscle``, default 1;
-the rig's other muscles at zero), five trials each, stop criterion ||e_theta|| < 0.15; prints
-time to converge and mean +- sd of the error over time.
+"""The paper's posture-convergence experiment (section V, Fig. 6), queued on the server through
+the REST API with app/client.py: targets recorded at 10, 20 and 30 kPa on one muscle
+(``--muscle``, default 1; the rig's other muscles at zero), five trials each, stop criterion
+||e_theta|| < 0.15; prints time to converge and mean +- sd of the error over time.
+
+The trials go into the server's experiment queue (/api/queue) as one campaign, and the server
+runs them: the arm is vented and left to come to rest before each one, the campaign survives
+this script (Ctrl-C leaves the queue running; its trials are in the history under the tag) and
+a server restart. A fault, an e-stop or a stopped trial pauses the queue: this script says
+so and waits for an operator to resume it (the dashboard's queue panel); it never resumes it.
 
     .venv/bin/softarm serve &                         # prints the token (or set SOFTARM_TOKEN)
     .venv/bin/python3 examples/campaign.py --token TOKEN [--url http://127.0.0.1:8000]
@@ -24,8 +30,9 @@ import json
 import os
 import statistics
 import sys
+import time
 
-from app.client import LabClient, LabError
+from app.client import LabClient, LabError, trial_item
 
 # Trials that did not run to an end of the experiment's own (convergence or timeout): a fault,
 # an e-stop, an operator's stop, a server restart. Their error curves say nothing about the
@@ -74,8 +81,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="trials per target (default: %(default)s)")
     ap.add_argument("--timeout", type=float, default=20.0,
                     help="s per trial before it ends as a timeout (default: %(default)s)")
-    ap.add_argument("--rest", type=float, default=3.0,
-                    help="s at zero pressure before a trial (default: %(default)s)")
+    ap.add_argument("--rest-window", type=float, default=1.0,
+                    help="s the arm must be still (vented) before each trial "
+                    "(default: %(default)s)")
+    ap.add_argument("--max-wait", type=float, default=3600.0,
+                    help="s to wait for the queue, paused time included "
+                    "(default: %(default)s)")
     ap.add_argument("--times", type=float, nargs="+", default=[0.5, 1.0, 2.0, 3.0],
                     help="s at which the error's mean +- sd is tabulated "
                     "(default: 0.5 1 2 3)")
@@ -113,24 +124,59 @@ def main(argv: list[str] | None = None) -> int:
         controller = {**lab.controller_defaults(), **(args.controller or {})}
         ran_with: dict | None = None
         print(f"rig {health['rig_name']} ({health['rig']}, {n} muscles)")
+        items, keys = [], []
         for p in args.pressures:
+            items.append({"kind": "rest", "rest": {"window_s": args.rest_window}})
+            keys.append(None)
             for k in range(args.trials):
-                lab.rest(args.rest)
                 target = [p if i == args.muscle - 1 else 0.0 for i in range(n)]
-                t = lab.run_trial(f"convergence {p:g} kPa #{k + 1}", from_pressure_kpa=target,
-                                  controller=controller, timeout_s=args.timeout,
-                                  tags=[args.tag, f"{p:g}kPa"])
+                items.append(trial_item(f"convergence {p:g} kPa #{k + 1}",
+                                        target={"from_pressure_kpa": target},
+                                        controller=controller, timeout_s=args.timeout,
+                                        tags=[args.tag, f"{p:g}kPa"]))
+                keys.append(p)
+        added = lab.queue.add(items, campaign=args.tag)["items"][-len(items):]
+        mine = {item["id"]: key for item, key in zip(added, keys, strict=True)}
+        print(f"queued {len(items)} items (campaign:{args.tag}); the server runs them")
+        q = lab.queue.start()
+        deadline = time.monotonic() + args.max_wait
+        reported: set[int] = set()
+        paused_said = None
+        while True:
+            q = lab.queue.state()
+            for item in q["items"]:
+                key = mine.get(item["id"])
+                if key is None or item["id"] in reported or item["status"] in ("queued",
+                                                                                 "running"):
+                    continue
+                reported.add(item["id"])
+                if item["trial_id"] is None:
+                    print(f"  item {item['id']} {item['status']}: {item['message']}")
+                    continue
+                t = lab.trial(item["trial_id"])
                 ran_with = ran_with or t["controller"]
                 tc = t["time_to_converge_s"]
                 reason = f" ({t['reason']})" if t.get("reason") else ""
-                print(f"  {p:4.0f} kPa #{k + 1}: {t['status']:<9} t_conv "
-                      f"{'-' if tc is None else f'{tc:.2f} s'}  final "
+                print(f"  {key:4.0f} kPa {t['name'].rpartition(' ')[2]}: {t['status']:<9} "
+                      f"t_conv {'-' if tc is None else f'{tc:.2f} s'}  final "
                       f"{t['final_pressure_kpa']} kPa{reason}", flush=True)
                 if t["status"] in EXCLUDED:
                     excluded.append(t)
                 else:
-                    ids.setdefault(p, []).append(t["id"])
-        lab.rest(0.0)
+                    ids.setdefault(key, []).append(t["id"])
+            left = [i for i in q["items"] if i["id"] in mine and i["status"] in ("queued",
+                                                                               "running")]
+            if not left:
+                break
+            if q["state"] == "paused" and q["reason"] != paused_said:
+                paused_said = q["reason"]
+                print(f"queue paused: {q['reason']}; waiting for an operator to resume it "
+                      "(dashboard, queue panel)", flush=True)
+            if time.monotonic() > deadline:
+                print(f"campaign: gave up after {args.max_wait:g} s with {len(left)} items "
+                      "left in the queue (they stay queued)", file=sys.stderr)
+                break
+            time.sleep(0.5)
         kept = [i for group in ids.values() for i in group]
         df = lab.samples(kept) if kept else None
     except LabError as exc:

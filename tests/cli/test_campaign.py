@@ -32,12 +32,17 @@ def test_campaign_sends_the_rigs_settings_and_excludes_a_stopped_trial(tmp_path,
                            if (srv.lab.runner.running_trial_id or 0) >= 2 else None,
                            timeout_s=120, what="the second trial running")
             srv.http.post(f"/api/trials/{tid}/stop")
+            # A stopped trial pauses the campaign's queue; the operator (not the script)
+            # resumes it.
+            wait_for(lambda: srv.http.get("/api/queue").json()["state"] == "paused",
+                     timeout_s=60, what="the queue paused by the stop")
+            assert srv.http.post("/api/queue/resume").status_code == 200
 
         stopper = threading.Thread(target=stop_the_second, daemon=True)
         stopper.start()
         # stop_error tiny: no trial converges before the stopper sees it (each times out).
         rc = campaign.main(["--url", srv.base, "--token", TOKEN, "--pressures", "10",
-                            "--trials", "3", "--timeout", "4", "--rest", "0.1",
+                            "--trials", "3", "--timeout", "4", "--rest-window", "0.5",
                             "--times", "0.5", "--controller", '{"stop_error": 0.001}'])
         stopper.join(5)
         trials = srv.http.get("/api/trials").json()
@@ -52,6 +57,7 @@ def test_campaign_sends_the_rigs_settings_and_excludes_a_stopped_trial(tmp_path,
     assert f"controller: mode {rig.mode}, k_bar {rig.gain_lower_bound:g}" in out, out
     assert "stop 0.001" in out and "timeout 4 s" in out
     assert "excluded from the statistics: 1 trial that did not run to an end (#2 stopped" in out
+    assert "queue paused: item" in out and "waiting for an operator" in out
     row = next(line for line in out.splitlines() if line.startswith("| 10 kPa"))
     # Two trials counted (both timed out), the stopped one named as excluded.
     assert row.startswith("| 10 kPa (1 excluded) | 0/2 |"), row
