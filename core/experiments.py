@@ -132,7 +132,9 @@ def plant_target(rig: RigParams, pressures_pa, plant: str = "chain") -> Target:
     if plant == "elastica":
         from core.plant_elastica import settled_theta
 
-        theta, grid = settled_theta(perturbed_rig(rig), pressures_pa)
+        # The rig as given: the Cosserat plant applies the [plant] scales itself (as the
+        # trial's plant does), so passing perturbed_rig(rig) here applied them twice.
+        theta, grid = settled_theta(rig, pressures_pa)
         target = target_from_markers(StaticsSolver(rig).model.grid, theta_at(grid, theta),
                                      "pressure")
         return dataclasses.replace(target, pressures_pa=tuple(float(v) for v in pressures_pa))

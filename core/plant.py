@@ -29,7 +29,7 @@ from core.kinematics import Grid, centreline
 from core.models import RodModel
 from core.params import RigParams
 
-__all__ = ["Plant", "RegulatorState", "perturbed_rig"]
+__all__ = ["Plant", "RegulatorState", "lag_with_slew", "perturbed_rig"]
 
 
 def perturbed_rig(rig: RigParams) -> RigParams:
@@ -70,8 +70,28 @@ def _extrapolate(states: list[tuple[np.ndarray, np.ndarray, float]],
     return theta, omega
 
 
+def lag_with_slew(p0_pa: np.ndarray, target_pa: np.ndarray, time_constant_s: float,
+                  slew_rate_pa_s: float, times_s: np.ndarray) -> np.ndarray:
+    """The exact pressure of dp/dt = clip((u - p) / tau, -S, S) from p0 under a constant
+    setpoint u, at each of ``times_s`` (k,): (k, N). While the gap |u - p| exceeds S tau the
+    slew limit binds and p moves at S; from then on the lag decays the gap, S tau e^{-t/tau}.
+    Exact at any time, so stepping it in any cut of a period gives the same pressures."""
+    p0 = np.asarray(p0_pa, float)[None, :]
+    u = np.asarray(target_pa, float)[None, :]
+    t = np.asarray(times_s, float)[:, None]
+    gap = u - p0
+    sign = np.sign(gap)
+    band = slew_rate_pa_s * time_constant_s  # the gap below which the lag alone acts
+    t_slew = np.maximum(np.abs(gap) - band, 0.0) / slew_rate_pa_s
+    slewing = t < t_slew
+    start_gap = np.minimum(np.abs(gap), band)  # the gap when the lag takes over
+    lagged = u - sign * start_gap * np.exp(-(t - t_slew) / time_constant_s)
+    return np.where(slewing, p0 + sign * slew_rate_pa_s * t, lagged)
+
+
 class RegulatorState:
-    """One QB3 regulator per muscle: first-order lag toward the setpoint, slew-rate limited."""
+    """One QB3 regulator per muscle: first-order lag toward the setpoint, slew-rate limited,
+    integrated exactly over each step (``lag_with_slew``)."""
 
     def __init__(self, rig: RigParams) -> None:
         self.params = rig.regulator
@@ -79,17 +99,21 @@ class RegulatorState:
         self.n = len(rig.muscles)
         self.pressures_pa = np.zeros(self.n)
 
+    def setpoints(self, commanded_pa) -> np.ndarray:
+        """The commands a regulator can follow: clamped to its channel's range, NaN -> 0."""
+        cmd = np.asarray(commanded_pa, float)[: self.n]
+        cmd = np.where(np.isnan(cmd), 0.0, cmd)
+        return np.minimum(np.maximum(cmd, 0.0), self.max_pa)
+
+    def profile(self, times_s, commanded_pa) -> np.ndarray:
+        """The pressures (k, N) at ``times_s`` after now under a constant command; no change
+        of state (the Cosserat plant reads its sub-steps' pressures from this)."""
+        return lag_with_slew(self.pressures_pa, self.setpoints(commanded_pa),
+                             self.params.time_constant_s, self.params.slew_rate_pa_s,
+                             np.atleast_1d(times_s))
+
     def step(self, dt: float, commanded_pa) -> np.ndarray:
-        decay = math.exp(-dt / self.params.time_constant_s)
-        max_change = self.params.slew_rate_pa_s * dt
-        out = np.empty(self.n)
-        # A few channels in plain floats: numpy's per-call overhead dominated the plant's step.
-        for i in range(self.n):
-            cmd = float(commanded_pa[i])
-            target = min(max(cmd, 0.0), self.max_pa[i]) if cmd == cmd else 0.0
-            p = float(self.pressures_pa[i])
-            lagged = target + (p - target) * decay
-            out[i] = p + min(max(lagged - p, -max_change), max_change)
+        out = self.profile(dt, commanded_pa)[0]
         self.pressures_pa = out
         return out
 

@@ -92,3 +92,65 @@ def test_cli_runs_an_experiment_on_the_cosserat_plant(tmp_path):
     cost = json.loads((tmp_path / "replication.cost.json").read_text())
     assert cost["plant"] == "elastica" and cost["wall_s_per_sim_s"] > 0
     assert set(data["trials"][0]) >= {"settled_pressure_kpa", "converged", "final_error"}
+
+
+def test_theta_is_unwrapped_along_s_across_pi(short_rig):
+    """A rod whose tangent turns past pi (a 20 kPa tip does for periods at a time): theta is
+    continuous along s, as the controller's model has it, not wrapped by 2 pi at the tip."""
+    plant = make_plant("elastica", short_rig)
+    profile = np.linspace(0.1, 4.0, plant.n_elements)  # rad, past pi beyond element 7
+    t = plant._rod.tangents
+    t[0], t[1], t[2] = np.sin(profile), np.cos(profile), 0.0
+    np.testing.assert_allclose(plant.theta, profile, atol=1e-12)
+    assert np.max(np.abs(np.diff(plant.theta))) < 0.5
+
+
+def test_the_muscles_see_the_regulator_at_the_plants_own_steps(short_rig):
+    """Each PyElastica step is driven by the regulator's pressure at its middle (the closed
+    form of lag with slew), not one pressure held over the whole control period."""
+    from core.plant import lag_with_slew
+
+    plant = make_plant("elastica", short_rig)
+    seen = []
+
+    class Spy:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def step(self, sim, t, h):
+            seen.append((float(t) + 0.5 * float(h), float(plant._p_eff[0])))
+            return self.inner.step(sim, t, h)
+
+    plant._stepper = Spy(plant._stepper)
+    dt = 1 / 30
+    for _ in range(3):
+        plant.step(dt, (30e3, 0.0))
+    times = np.array([s for s, _ in seen])
+    got = np.array([p for _, p in seen])
+    reg = short_rig.regulator
+    want = lag_with_slew(np.zeros(2), np.array([30e3, 0.0]), reg.time_constant_s,
+                         reg.slew_rate_pa_s, times)[:, 0]
+    assert len(seen) > 30
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-6)
+    assert plant.regulator_pressures_pa[0] == pytest.approx(reg.slew_rate_pa_s * 3 * dt)
+
+
+def test_the_target_is_the_trial_plants_settled_shape_when_the_plant_is_scaled(short_rig):
+    """plant_target(..., "elastica") on a rig whose [plant] scales are not 1 is the shape the
+    trial's plant (make_plant on the same rig, no seed perturbation) settles at: the scales
+    applied once. Applied twice (force x 0.5625, E x 0.49) the 10 kPa target was 0.39 rad
+    (markers' norm, 30 elements) from it."""
+    from core.experiments import perturb_rig, plant_target
+    from core.kinematics import theta_at
+
+    scaled = short_rig.replace(plant=dataclasses.replace(
+        short_rig.plant, muscle_force_scale=0.75, youngs_modulus_scale=0.7))
+    target = plant_target(scaled, (10e3, 0.0), "elastica")
+    # The trial's plant, with more drag only to settle sooner (the equilibrium is the same).
+    trial_rig = perturb_rig(scaled, 0, 0.0)
+    damped = trial_rig.replace(plant=dataclasses.replace(
+        trial_rig.plant, air_damping_n_s_m2=trial_rig.plant.air_damping_n_s_m2 * 3.0))
+    plant = make_plant("elastica", damped)
+    plant.settle((10e3, 0.0), duration_s=4.0, dt=1 / 30)
+    gap = np.linalg.norm(theta_at(plant.grid, plant.theta) - target.theta_markers_rad)
+    assert gap < 0.02

@@ -98,3 +98,28 @@ def test_perturbed_plant_differs_from_the_model(rig, statics):
 def test_bad_dt_is_refused(rig):
     with pytest.raises(ValueError):
         Plant(rig).step(float("nan"), (0.0, 0.0))
+
+
+def _lag_with_slew_by_hand(t: float, target: float, tau: float, slew: float) -> float:
+    """From rest: the slew limit binds until the gap is slew * tau, then the lag decays it."""
+    t_slew = max(target - slew * tau, 0.0) / slew
+    if t < t_slew:
+        return slew * t
+    return target - min(target, slew * tau) * np.exp(-(t - t_slew) / tau)
+
+
+@pytest.mark.parametrize("target_pa", [30e3, 10e3])
+def test_regulator_at_substeps_matches_the_closed_form_of_lag_with_slew(rig, target_pa):
+    """30 kPa from rest: slew-limited for 0.15 s (the gap above slew * tau = 15 kPa), then the
+    lag; 10 kPa: lag alone. Stepped in uneven cuts, the pressure at every cut is the closed
+    form's (a per-step clip of the lag's change was exact only away from the switch)."""
+    reg = RegulatorState(rig)
+    tau, slew = rig.regulator.time_constant_s, rig.regulator.slew_rate_pa_s
+    t = 0.0
+    for h in [1 / 30 / 7] * 21 + [0.011, 0.05, 0.002, 0.1] + [1 / 30 / 3] * 9:
+        p = reg.step(h, (target_pa, 0.0))
+        t += h
+        assert p[0] == pytest.approx(_lag_with_slew_by_hand(t, target_pa, tau, slew), abs=1e-6)
+        assert p[1] == 0.0
+    # The switch from slew to lag lies inside the run for 30 kPa.
+    assert t > 0.15
