@@ -229,12 +229,20 @@ class PlantParams:
     youngs_modulus_scale: float = 1.0
     muscle_force_scale: float = 1.0
     clamp_angle_offset_rad: float = 0.0
+    # The Cosserat plant's shear (G A) and stretch (E A) stiffness as multiples of the
+    # silicone's own (core/plant_elastica.py; the chain and the paper's model are Kirchhoff:
+    # unshearable, inextensible). 100: the arm's section is the backbone with two fabric
+    # muscles bonded at +-d, which a shear of the silicone alone would have to slide, and the
+    # silicone's own G A lets the rod shear by ~0.1 rad near the clamp under the muscles'
+    # moments, the larger part of its gap to the statics (docs/model.md, "The Cosserat plant").
+    shear_stiffness_scale: float = 100.0
+    stretch_stiffness_scale: float = 100.0
 
     def __post_init__(self) -> None:
         for name in ("joint_damping_n_m_s", "air_damping_n_s_m2"):
             _non_negative("plant", name, getattr(self, name))
         for name in ("max_step_s", "step_error_rad", "youngs_modulus_scale",
-                     "muscle_force_scale"):
+                     "muscle_force_scale", "shear_stiffness_scale", "stretch_stiffness_scale"):
             _positive("plant", name, getattr(self, name))
         _finite("plant", "clamp_angle_offset_rad", self.clamp_angle_offset_rad)
 

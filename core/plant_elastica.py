@@ -44,13 +44,19 @@ def stable_time_step_s(rig: RigParams, n_elements: int, safety: float = 0.5) -> 
     ~tens of us). The spin limit is the binding one; 30 kPa blew up at 2.6x it."""
     rod = rig.rod
     ds = rod.length_m / n_elements
-    axial = ds / math.sqrt(rod.youngs_modulus_pa / rod.density_kg_m3)
+    stretch = rig.plant.stretch_stiffness_scale
+    axial = ds / math.sqrt(stretch * rod.youngs_modulus_pa / rod.density_kg_m3)
     muscle = max(2.0 * m.coefficient_a * m.offset_m**2 * m.area_m2 * m.force_scale * top
                  for m, top in zip(rig.muscles, rig.max_pressures_pa, strict=True))
     bend = rod.bending_stiffness_n_m2 + muscle
     bending = ds**2 / math.sqrt(bend / (rod.density_kg_m3 * rod.area_m2))
-    spin = ds / math.sqrt(bend / (rod.density_kg_m3 * rod.area_m2**2 / (4.0 * math.pi)))
-    return safety * min(axial, bending, spin)
+    rho_i = rod.density_kg_m3 * rod.area_m2**2 / (4.0 * math.pi)
+    spin = ds / math.sqrt(bend / rho_i)
+    # An element spinning against the shear stiffness: omega^2 = G A / (rho I) whatever ds
+    # (Verlet is stable for omega h < 2); binding only for shear scales far above 100.
+    shear_ga = rig.plant.shear_stiffness_scale * rod.youngs_modulus_pa / 3.0 * rod.area_m2
+    shear = 2.0 / math.sqrt(shear_ga / rho_i)
+    return safety * min(axial, bending, spin, shear)
 
 
 class _Simulator(ea.BaseSystemCollection, ea.Constraints, ea.Forcing, ea.Damping):
@@ -94,12 +100,8 @@ class ElasticaPlant:
     """
 
     def __init__(self, rig: RigParams, n_elements: int | None = None, *,
-                 time_step_s: float | None = None, slack_muscles: bool = False,
-                 axial_stiffness_scale: float = 1.0) -> None:
+                 time_step_s: float | None = None, slack_muscles: bool = False) -> None:
         self.rig = rig
-        # > 1 stiffens shear and stretch (docs/model.md: how much of the gap to the
-        # inextensible statics is the rod's stretch); 1 = the rod's own E A, G A.
-        self.axial_stiffness_scale = float(axial_stiffness_scale)
         # False (default, as the chain plant): the law continues below zero past eps_max, the
         # chambers resisting over-contraction; True: the controller's clipped law (slack).
         self.slack_muscles = bool(slack_muscles)
@@ -140,7 +142,11 @@ class ElasticaPlant:
         ej = rod_p.bending_stiffness_n_m2
         rod.bend_matrix[0, 0, :] = ej
         rod.bend_matrix[1, 1, :] = ej
-        rod.shear_matrix *= self.axial_stiffness_scale
+        # PyElastica's shear matrix is diag(G A, G A, E A) in the material frame (d1, d2, d3 =
+        # the tangent): the first two shear, the third stretch; the rig's [plant] scales them.
+        rod.shear_matrix[0, 0, :] *= rig.plant.shear_stiffness_scale
+        rod.shear_matrix[1, 1, :] *= rig.plant.shear_stiffness_scale
+        rod.shear_matrix[2, 2, :] *= rig.plant.stretch_stiffness_scale
         sim = _Simulator()
         sim.append(rod)
         sim.constrain(rod).using(ea.OneEndFixedBC, constrained_position_idx=(0,),
@@ -174,7 +180,12 @@ class ElasticaPlant:
     @property
     def theta(self) -> np.ndarray:
         t = self._rod.tangents
-        return np.arctan2(t[0], t[1])
+        # Unwrapped along s from the clamp's angle: a tip past pi is theta > pi, as the chain
+        # and the controller see it, not a 2 pi jump (arctan2 alone wraps into (-pi, pi]).
+        raw = np.arctan2(t[0], t[1])
+        clamp = self.true_rig.rod.clamp_angle_rad
+        first = raw[0] + 2.0 * math.pi * round((clamp - raw[0]) / (2.0 * math.pi))
+        return np.unwrap(np.concatenate(([first], raw[1:])))
 
     @property
     def omega(self) -> np.ndarray:
@@ -199,16 +210,21 @@ class ElasticaPlant:
 
     def step(self, dt: float, commanded_pressures_pa) -> None:
         """Advance by ``dt`` seconds: ceil(dt / time_step_s) PyElastica steps, the regulators
-        stepped once per period (their lag is 150 ms; the pressures are held in between)."""
+        integrated exactly (core.plant.lag_with_slew) and each step's muscles driven by the
+        pressure at its middle, when position Verlet evaluates the forces."""
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
         n_sub = max(1, math.ceil(dt / self.time_step_s - 1e-9))
-        h = np.float64(dt / n_sub)
-        p = self.regulators.step(dt, commanded_pressures_pa)
-        self._p_eff = self._muscles.effective_pressures(p)
+        h = dt / n_sub
+        regs = self.regulators
+        mids = (np.arange(n_sub) + 0.5) * h
+        p_eff = self._muscles.effective_pressures(regs.profile(mids, commanded_pressures_pa))
         stepper, sim, t = self._stepper, self._sim, self._time
-        for _ in range(n_sub):
-            t = stepper.step(sim, t, h)
+        h64 = np.float64(h)
+        for j in range(n_sub):
+            self._p_eff = p_eff[j]
+            t = stepper.step(sim, t, h64)
+        regs.step(dt, commanded_pressures_pa)
         self._time = t
         self.time_s = float(t)
         if not np.all(np.isfinite(self._rod.position_collection)):

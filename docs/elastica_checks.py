@@ -33,13 +33,14 @@ def statics_table(elements: list[int], pressures_kpa: list[float], settle_s: flo
                   drag_factor: float, axial_scale: float = 1.0) -> list[dict]:
     rig = load_rig()
     damped = rig.replace(plant=dataclasses.replace(
-        rig.plant, air_damping_n_s_m2=rig.plant.air_damping_n_s_m2 * drag_factor))
+        rig.plant, air_damping_n_s_m2=rig.plant.air_damping_n_s_m2 * drag_factor,
+        shear_stiffness_scale=axial_scale, stretch_stiffness_scale=axial_scale))
     exact = StaticsSolver(rig, n_nodes=400)
     rows = []
     for n in elements:
         for p_kpa in pressures_kpa:
             p = (p_kpa * 1e3, 0.0)
-            plant = ElasticaPlant(damped, n, axial_stiffness_scale=axial_scale)
+            plant = ElasticaPlant(damped, n)
             t0 = time.perf_counter()
             plant.settle(p, duration_s=settle_s, dt=1 / 30)
             wall = time.perf_counter() - t0
