@@ -20,7 +20,6 @@ into one or two sub-steps by a local error estimate (docs/model.md, "Plant").
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 from scipy.linalg.lapack import dgetrf, dgetrs
