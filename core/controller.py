@@ -10,16 +10,27 @@ eq. (PD controller) with theta*_tt = 0 (static targets):
 - PD form (Theorem 1): l* = -k_theta e_theta - k_w(s) e_w, k_theta fixed, k_w >= k_bar.
 e_theta = sin(theta - theta*), e_w = omega - omega* (omega* = 0).
 
+Both l and l* are taken at the n joints (the L2 quadrature's points); at the clamp e = 0
+(theta there is the clamp's), so that joint's residual is the model's moment balance at the
+clamp, which no gain absorbs: with the gains free it anchors the pressures.
+
 Well-posedness and scaling (docs/model.md, "The QP"):
-- variables are scaled, x = [P_eff / P_max (N), k / k_bar (n)], and the objective by 1/k_bar^2,
-  so every entry is O(1) whatever the units;
-- where e = 0 a gain is free and the Hessian singular, so a small Tikhonov term
-  lambda ||k/k_bar - 1||^2 pulls idle gains to k_bar; gains are also bounded above
-  (k <= gain_upper_ratio k_bar), which removes OSQP's "dual infeasible" without an upper bound;
+- variables are scaled, x = [P_eff / P_max (N), v (n)] with kappa = k / k_bar = v / s_i and
+  s_i = sqrt(e_i^2 + lambda), and the objective by 1/k_bar^2, so every entry is O(1) whatever
+  the units and the gain block of the Hessian is 2 w whatever e: with kappa itself as the
+  variable that block was 2 w (e^2 + lambda), near-singular near the target once lambda is
+  small (OSQP took 10x the iterations and missed the oracle at n = 100);
+- regularisation (rig fields): where e = 0 a gain is free, so lambda ||k/k_bar - 1||^2 pulls idle
+  gains to k_bar, and mu ||P/P_max||^2 picks the least air where the programme is flat in P.
+  The paper has neither; lambda = 1e-2 held the gains at k_bar near the target and so set where
+  the loop stopped (docs/results.md). The default is small enough not to, large enough to keep
+  the gains at k_bar where e is at the noise's level (docs/model.md says what was measured);
+- gains are bounded above (k <= gain_upper_ratio k_bar), which removes OSQP's "dual
+  infeasible" without an upper bound;
 - a muscle cannot push, so the paper's |P| <= P_max reads 0 <= P <= P_max.
 The Hessian's sparsity (an arrow: a dense N x N pressure block for the N muscles, a diagonal
-gain block, and their N x n coupling) is fixed, so OSQP is set up once and only its values are
-updated each period.
+u block, and their N x n coupling) is fixed, so OSQP is set up once and only its values and
+the u box are updated each period.
 """
 
 from __future__ import annotations
@@ -48,7 +59,7 @@ _CORRECTION_LOWPASS_S = 0.15
 class QPProblem:
     """One period's problem in scaled form (see module docstring), for the solver and oracle.
 
-    r(x) = c + Bs p + diag(e) kappa;  cost = sum w r^2 + lam sum w (kappa - 1)^2.
+    r = c + Bs p + e kappa;  cost = sum w r^2 + lam sum w (kappa - 1)^2 + mu |p|^2.
     """
 
     c: np.ndarray  # (n,)
@@ -164,8 +175,9 @@ class QPController:
         head = m * (m + 1) // 2
         self._head_rows, self._head_cols = np.array(rows[:head]), np.array(cols[:head])
         self._idx_kk = np.array([order[(m + i, m + i)] for i in range(n)])
-        lower = np.concatenate([np.zeros(m), np.ones(n)])
-        upper = np.concatenate([np.ones(m), np.full(n, self.kappa_max)])
+        # The v box moves with e every period (``_box``); this is a placeholder.
+        lower = np.concatenate([np.zeros(m), np.zeros(n)])
+        upper = np.concatenate([np.ones(m), np.zeros(n)])
         settings = dict(eps_abs=eps, eps_rel=eps, max_iter=4000, polishing=False,
                         polish_refine_iter=3, warm_starting=True, verbose=False,
                         check_termination=5, adaptive_rho=True, rho=0.1)
@@ -192,18 +204,34 @@ class QPController:
         l0, b = self.model.actual_input(theta if theta_model is None else theta_model)
         if self.correction is not None:
             l0 = l0 + self.correction.bias_n_m / self.model.rho_j
-        e_theta = np.sin(theta - theta_target)
+        # l lives at the joints, so l* is taken there too: theta at joint i is the mean of
+        # its two segments' angles, and at the clamp (joint 0) the clamp's own angle for both
+        # the shape and the target, so e = 0 there and l* = 0 whatever the gain. That joint's
+        # residual is the model's moment balance at the clamp, which no gain can absorb: the
+        # term of the paper's L2 norm that anchors the pressures where the free gains leave
+        # the rest of the programme flat (docs/model.md, "The QP").
+        e_theta = np.sin(self._at_joints(theta) - self._at_joints(theta_target))
         c = l0 / scale
         if cfg.mode == "p":
             e = e_theta
         else:
             if omega is None:
                 raise ValueError("the PD form needs an angular-velocity estimate")
-            e = np.asarray(omega, float)
+            # The clamp does not turn: omega = 0 at joint 0.
+            e = self._at_joints(np.asarray(omega, float), clamp=0.0)
             c = c + (cfg.k_theta / scale) * e_theta
         return QPProblem(c=c, bs=b * (self.p_max_eff_pa / scale), e=e, w=self.w,
                          lam=self.lam, mu=self.mu, kappa_max=self.kappa_max, scale=scale,
                          p_max_pa=self.p_max_eff_pa, l0=l0 / scale)
+
+    def _at_joints(self, values: np.ndarray, clamp: float | None = None) -> np.ndarray:
+        """Segment-centre values (n,) at the n joints: the clamp's value at joint 0 (the
+        model's clamp angle unless ``clamp`` is given), the mean of the two segments at the
+        others."""
+        out = np.empty(self.n)
+        out[0] = self.model.grid.clamp_angle_rad if clamp is None else clamp
+        out[1:] = 0.5 * (values[:-1] + values[1:])
+        return out
 
     def _model_shape(self, theta: np.ndarray) -> np.ndarray:
         """The shape l is evaluated at: ``theta`` itself, or its low-pass with time constant
@@ -225,18 +253,31 @@ class QPController:
     def _hessian_and_q(self, prob: QPProblem) -> tuple[np.ndarray, np.ndarray]:
         """Hessian values in the fixed CSC order (checked in __init__): the N x N pressure
         block's upper triangle by columns, then per gain column its N couplings and its
-        diagonal."""
+        diagonal. In kappa: sum w (c + Bs p + e kappa)^2 + lam sum w (kappa - 1)^2 + mu |p|^2;
+        with kappa = v / s, s = sqrt(e^2 + lam), the v diagonal is 2 w."""
         w, bs, e, c = prob.w, prob.bs, prob.e, prob.c
         m = self.n_muscles
+        s = self._gain_scale(prob)
         wb = bs * w[:, None]
         hpp = 2.0 * bs.T @ wb + 2.0 * prob.mu * np.eye(m)
         head = hpp[self._head_rows, self._head_cols]
         cols = np.empty((self.n, m + 1))
-        cols[:, :m] = 2.0 * wb * e[:, None]
-        cols[:, m] = 2.0 * w * (e * e + prob.lam)
+        cols[:, :m] = 2.0 * wb * (e / s)[:, None]
+        cols[:, m] = 2.0 * w
         data = np.concatenate([head, cols.ravel()])
-        q = np.concatenate([2.0 * wb.T @ c, 2.0 * w * (e * c - prob.lam)])
+        q = np.concatenate([2.0 * wb.T @ c, 2.0 * w * (e * c - prob.lam) / s])
         return data, q
+
+    @staticmethod
+    def _gain_scale(prob: QPProblem) -> np.ndarray:
+        return np.sqrt(prob.e * prob.e + prob.lam)
+
+    def _box(self, prob: QPProblem) -> tuple[np.ndarray, np.ndarray]:
+        """kappa in [1, kappa_max] as a box on v = s kappa."""
+        s = self._gain_scale(prob)
+        m = self.n_muscles
+        return (np.concatenate([np.zeros(m), s]),
+                np.concatenate([np.ones(m), self.kappa_max * s]))
 
     def safe_pressures(self) -> np.ndarray:
         return np.minimum(np.full(self.n_muscles, self.config.safe_pressure_pa),
@@ -264,8 +305,9 @@ class QPController:
         data, q = self._hessian_and_q(prob)
         if not (np.isfinite(data).all() and np.isfinite(q).all()):
             return self._failed("non-finite problem data", t0)
+        lo, hi = self._box(prob)
         # OSQP keeps its last primal and dual iterates: that is the warm start.
-        self._solver.update(Px=data, q=q)
+        self._solver.update(Px=data, q=q, l=lo, u=hi)
         res = self._solver.solve(raise_error=False)  # the status is read below
         status = str(res.info.status)
         solved = status in ("solved", "solved inaccurate") and res.x is not None \
@@ -275,7 +317,7 @@ class QPController:
         x = res.x
         m = self.n_muscles
         p_hat = np.clip(x[:m], 0.0, 1.0)
-        kappa = np.clip(x[m:], 1.0, self.kappa_max)
+        kappa = np.clip(x[m:] / self._gain_scale(prob), 1.0, self.kappa_max)
         command = self.command_pressures(p_hat * prob.p_max_pa)
         self._last_command_pa = command
         return QPResult(

@@ -426,7 +426,7 @@ class ControllerParams:
     gain_upper_ratio: float = 1e3
     # Tikhonov weights of the scaled QP (core/controller.py): gains toward k_bar, pressures
     # toward zero. They make the problem strongly convex; docs/model.md discusses the bias.
-    regularization: float = 1e-2
+    regularization: float = 1e-4
     pressure_regularization: float = 1e-5
     stop_error: float = 0.15
     rate_hz: float = 30.0

@@ -21,6 +21,7 @@ import dataclasses
 import math
 
 import numpy as np
+from numba import njit
 
 try:  # the optional extra: core.plants.make_plant says what to install when it is missing
     import elastica as ea
@@ -28,7 +29,7 @@ except ImportError as exc:  # pragma: no cover - exercised only where the extra 
     raise ImportError("the elastica plant needs PyElastica: pip install -e '.[elastica]'") from exc
 
 from core.kinematics import Grid, make_grid
-from core.models import MuscleColumns, muscle_shape_factor
+from core.models import _EPS_CAP, MuscleColumns
 from core.params import RigParams
 from core.plant import RegulatorState, perturbed_rig
 
@@ -59,6 +60,30 @@ def stable_time_step_s(rig: RigParams, n_elements: int, safety: float = 0.5) -> 
     return safety * min(axial, bending, spin, shear)
 
 
+@njit(cache=True)
+def _add_muscle_torques(torque_d1: np.ndarray, kappa: np.ndarray, p_eff: np.ndarray,
+                        moment_per_pa: np.ndarray, side: np.ndarray, offset: np.ndarray,
+                        a: np.ndarray, b: np.ndarray, eps_limit: np.ndarray,
+                        slack: bool) -> None:
+    """The muscles' moment at each Voronoi point k, M_k = sum_i m_ik P_i [a_i (1 - eps)^2 - b_i]
+    with eps = d_i max(side_i kappa_k, 0) (core.models.muscle_shape_factor's law, continued past
+    eps_max up to its cap, or held at 0 when ``slack``), added to the d1 torques of the element
+    before (-M) and after (+M) it. Compiled: in numpy this was a quarter of the plant's step
+    (bench/bench_elastica.py)."""
+    for k in range(kappa.shape[0]):
+        moment = 0.0
+        for i in range(p_eff.shape[0]):
+            if p_eff[i] == 0.0:
+                continue
+            eps = min(max(side[i] * kappa[k], 0.0) * offset[i], eps_limit[i])
+            factor = a[i] * (1.0 - eps) ** 2 - b[i]
+            if slack and factor < 0.0:
+                factor = 0.0
+            moment += moment_per_pa[i, k] * factor * p_eff[i]
+        torque_d1[k + 1] += moment
+        torque_d1[k] -= moment
+
+
 class _Simulator(ea.BaseSystemCollection, ea.Constraints, ea.Forcing, ea.Damping):
     """PyElastica's system collection with the modules this plant uses."""
 
@@ -78,17 +103,12 @@ class _MuscleMoments(ea.NoForces):
         plant = self.plant
         # kappa[0] (material d1 component) is the in-plane curvature; with d1 = -z it is our
         # kappa = d theta / ds (checked by tests/core/test_elastica_plant.py's sign test).
-        kappa = system.kappa[0]
-        mc = plant._muscles
-        factor = muscle_shape_factor(mc.contraction(kappa), mc.a, mc.b, mc.eps_max,
-                                     slack=plant.slack_muscles)
-        moment = np.sum(plant._moment_per_pa * factor * plant._p_eff[:, None], axis=0)
-        torque = np.zeros(system.n_elems)
-        # Element k (k >= 1): + M at its proximal Voronoi point (k-1), - M at its distal one.
-        torque[1:] += moment
-        torque[:-1] -= moment
-        # Our +theta torque is a torque about -z = +d1 in the material frame.
-        system.external_torques[0] += torque
+        # Element k (k >= 1): + M at its proximal Voronoi point (k-1), - M at its distal one;
+        # our +theta torque is a torque about -z = +d1 in the material frame.
+        c = plant._law
+        _add_muscle_torques(system.external_torques[0], system.kappa[0], plant._p_eff,
+                            plant._moment_per_pa, c[0], c[1], c[2], c[3], c[4],
+                            plant.slack_muscles)
 
 
 class ElasticaPlant:
@@ -118,7 +138,13 @@ class ElasticaPlant:
         self._muscles = MuscleColumns(self.true_rig.muscles, self.true_rig.rod.length_m)
         ds = self.true_rig.rod.length_m / self.n_elements
         s_voronoi = (np.arange(1, self.n_elements)) * ds
-        self._moment_per_pa = self._muscles.moment_per_pa(s_voronoi)
+        self._moment_per_pa = np.ascontiguousarray(self._muscles.moment_per_pa(s_voronoi))
+        mc = self._muscles
+        # The law's constants per muscle, flat for the compiled forcing: side, d, a, b and the
+        # contraction cap (eps_max when slack; the plant's continuation cap otherwise).
+        cap = mc.eps_max if self.slack_muscles else np.full_like(mc.eps_max, _EPS_CAP)
+        self._law = tuple(np.ascontiguousarray(col[:, 0])
+                          for col in (mc.side, mc.offset, mc.a, mc.b, cap))
         self._p_eff = np.zeros(len(rig.muscles))
         self._build()
 

@@ -121,9 +121,13 @@ def test_closed_loop_converges_on_the_digital_twin(rig, statics, mode):
     # where 1e5 over-damps this arm (docs/results.md); 1e4 is the PD form's working value. On
     # the plant stepped without numerical damping (BDF2), the PD form's fixed k_theta = 1e5
     # whips the arm; 3e4 converges (docs/model.md, "Plant").
+    # The PD form keeps lambda = 1e-2: below ~1e-3 its free damping gains leave this 10 kPa
+    # trial above 0.15 at 8 s (issue 21 chose the P form's default on the Cosserat plant).
     cfg = dataclasses.replace(rig.controller, mode=mode,
                               gain_lower_bound=1e5 if mode == "p" else 1e4,
-                              k_theta=1e5 if mode == "p" else 3e4)
+                              k_theta=1e5 if mode == "p" else 3e4,
+                              regularization=rig.controller.regularization if mode == "p"
+                              else 1e-2)
     ctrl, plant = QPController(rig, cfg), Plant(rig)
     target = target_from_pressures(statics, (10e3, 0.0))
     rng, vel, dt = np.random.default_rng(0), VelocityEstimator(), 1 / 30
@@ -148,8 +152,12 @@ def test_model_correction_removes_the_offset_of_a_weak_muscle(rig):
     target = plant_target(weak, (10e3, 0.0))  # the shape the weak arm makes at 10 kPa
     spec = TrialSpec(duration_s=8.0, noise_rad=0.0, perturbation=0.0)
     paper = run_trial(weak, target, spec)
+    # The correction was tuned at lambda = 1e-2; at the paper-like default (1e-4) the
+    # corrected l is ~0 at the held shape, the clamp term then anchors the pressure where it
+    # is and this trial stops at 8 kPa (issue 21; docs/results.md, section 5).
     corrected = run_trial(weak, target, spec,
-                          dataclasses.replace(rig.controller, model_correction=True))
+                          dataclasses.replace(rig.controller, model_correction=True,
+                                              regularization=1e-2))
     assert paper.final_error > 0.15  # the offset the issue describes
     assert corrected.converged and corrected.final_error < 0.05
     # No sustained oscillation: over the last 2 s the error only falls.

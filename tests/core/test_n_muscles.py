@@ -223,7 +223,11 @@ def test_the_qp_meets_kkt_and_agrees_with_an_exact_solver(n):
         exact = problem_cost(prob, p_exact, k_exact)
         assert problem_cost(prob, p_oracle, k_oracle) <= exact * (1 + 1e-7) + 1e-12
         assert problem_cost(prob, x_p, x_k) <= exact * (1 + 1e-4) + 1e-9
-        np.testing.assert_allclose(x_p, p_exact, atol=2e-3)
+        # At a small lambda the programme is nearly flat along some pressure directions of a
+        # sectioned arm (only mu = 1e-5 curves them): OSQP's cost is the exact one (above)
+        # while its pressures may sit up to ~300 Pa along such a direction (measured 0.009
+        # of P_max at N = 6, lambda = 1e-4).
+        np.testing.assert_allclose(x_p, p_exact, atol=1.5e-2)
 
 
 def test_at_a_four_muscle_target_the_qp_asks_for_the_pressures_that_made_it():
@@ -385,4 +389,8 @@ def test_the_pd_form_meets_kkt_for_n_muscles(n):
         p_exact, k_exact = _bvls(prob)
         exact = problem_cost(prob, p_exact, k_exact)
         assert problem_cost(prob, x_p, x_k) <= exact * (1 + 1e-4) + 1e-9
-        np.testing.assert_allclose(x_p, p_exact, atol=2e-3)
+        # At a small lambda the programme is nearly flat along some pressure directions of a
+        # sectioned arm (only mu = 1e-5 curves them): OSQP's cost is the exact one (above)
+        # while its pressures may sit up to ~300 Pa along such a direction (measured 0.009
+        # of P_max at N = 6, lambda = 1e-4).
+        np.testing.assert_allclose(x_p, p_exact, atol=1.5e-2)
