@@ -151,14 +151,18 @@ def damping_sensitivity(trials: int, execution: Execution) -> list[str]:
     return _table(cases, trials, execution, "plant damping, loop")
 
 
-def elastica(duration_s: float, execution: Execution) -> None:
+def elastica(duration_s: float, execution: Execution, trials: int = 3) -> None:
     """The paper's experiments and the model-error goal on the Cosserat plant, sized for a
-    shared 2-core box: one trial per point, ``duration_s`` each, fewer points."""
+    shared 2-core box: ``trials`` seeds per point (Dask, ``--workers``), ``duration_s`` each.
+    Fig. 6 is run across the gain regularisation lambda (issue 21: the default 1e-4 against
+    the old 1e-2), which is what moved the Cosserat results."""
     out = OUT / "elastica"
     out.mkdir(parents=True, exist_ok=True)
-    common = ["--plant", "elastica", "--duration-s", f"{duration_s:g}", "--out", str(out),
-              "--workers", "1"]
-    cli(["experiment", "convergence", "--trials", "1", *common])
+    where = (["--scheduler", execution.scheduler] if execution.scheduler
+             else ["--workers", str(execution.workers)])
+    common = ["--plant", "elastica", "--duration-s", f"{duration_s:g}", "--out", str(out), *where]
+    cli(["experiment", "convergence", "--trials", str(trials),
+         "--sweep", "controller.regularization=1e-6,1e-5,1e-4,1e-3,1e-2", *common])
     text = ["## Model error, Cosserat plant",
             *model_error_goal(1, execution, "elastica", duration_s, corners=((0.75, 0.7),))]
     (out / "model_error.md").write_text("\n".join(text) + "\n")
@@ -176,7 +180,7 @@ def main() -> None:
     args = ap.parse_args()
     execution = execution_from_args(args)
     if args.elastica:
-        elastica(3.0 if args.quick else 8.0, Execution(workers=1))
+        elastica(3.0 if args.quick else 8.0, execution, 1 if args.quick else 3)
         return
     with contextlib.ExitStack() as stack:
         if execution.uses_dask and execution.scheduler is None:

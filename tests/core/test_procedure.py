@@ -86,5 +86,9 @@ def test_same_trial_same_outcome_through_experiments_and_server(tmp_path, rig):
         tid = srv.start_trial(target={"from_pressure_kpa": [30.0, 0.0]}, timeout_s=10.0)
         row = srv.wait_trial_end(tid, 30.0)
     assert row["status"] == "converged"
-    assert row["time_to_converge_s"] == pytest.approx(res.time_to_converge_s, abs=DT + 1e-6)
+    # Two periods: with lambda = 1e-4 (issue 21) the error still rings at ~5 Hz as it first
+    # crosses 0.15 (0.15, 0.02, 0.25, 0.14, 0.003 at 1.13..1.40 s on this trial), so the
+    # server's one-period lag can shift the start of the hold by one more sample.
+    assert row["time_to_converge_s"] == pytest.approx(res.time_to_converge_s,
+                                                      abs=2 * DT + 1e-6)
     assert row["final_error"] < rig.controller.stop_error
