@@ -107,3 +107,13 @@ def test_a_controller_maximum_above_a_channel_limit_is_refused(tmp_path):
     assert list(QPController(rig).p_max_command_pa) == [20e3, 20e3]
     assert SimBoard(rig, lambda: np.zeros(2)).max_pressures_pa == (20e3, 20e3)
     assert list(Plant(rig).regulators.max_pa) == [20e3, 20e3]
+
+
+@pytest.mark.parametrize("field", ["shear_stiffness_scale", "stretch_stiffness_scale"])
+def test_the_cosserat_stiffness_scales_are_positive_rig_fields(field):
+    from core.params import PlantParams, rig_from_dict
+
+    assert getattr(PlantParams(), field) == 100.0  # the Kirchhoff default (docs/model.md)
+    with pytest.raises(RigError, match=f"plant.{field}"):
+        PlantParams(**{field: 0.0})
+    assert getattr(rig_from_dict({"plant": {field: 3.0}}).plant, field) == 3.0
