@@ -29,8 +29,8 @@ Well-posedness and scaling (docs/model.md, "The QP"):
   infeasible" without an upper bound;
 - a muscle cannot push, so the paper's |P| <= P_max reads 0 <= P <= P_max.
 The Hessian's sparsity (an arrow: a dense N x N pressure block for the N muscles, a diagonal
-u block, and their N x n coupling) is fixed, so OSQP is set up once and only its values and
-the u box are updated each period.
+v block, and their N x n coupling) is fixed, so OSQP is set up once and only its values and
+the v box are updated each period.
 """
 
 from __future__ import annotations
