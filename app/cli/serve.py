@@ -38,6 +38,7 @@ def _serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from app.server.db import display_url
+    from app.server.http_server import server_config
     from app.server.instance import (
         InstanceLock,
         StartupError,
@@ -91,7 +92,7 @@ def _serve(args: argparse.Namespace) -> int:
                   file=sys.stderr, flush=True)
 
     app = create_app(settings, on_started=announce, instance_lock=lock)
-    config = uvicorn.Config(app, workers=1, log_level="warning")
+    config = server_config(app, settings, workers=1, log_level="warning")
     server = uvicorn.Server(config)
     try:
         server.run(sockets=[sock])

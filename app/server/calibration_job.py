@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from app.server.resources import make_private_dir
 from core.calibration import (
     PARAMETER_UNITS,
     CalibrationRefused,
@@ -197,7 +198,7 @@ class CalibrationService:
         if rec is None:
             return
         try:
-            self.directory.mkdir(parents=True, exist_ok=True)
+            make_private_dir(self.directory)
             path = self.directory / f"calibration_{trial_id}.json"
             tmp = path.with_suffix(".tmp")
             tmp.write_text(json.dumps(rec, allow_nan=False))

@@ -26,7 +26,7 @@ from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, IntegrityError, OperationalError
 from sqlmodel import Field, Session, SQLModel, create_engine, select
 
-from app.server.resources import migrations_dir
+from app.server.resources import make_private_dir, migrations_dir
 
 __all__ = [
     "RigConfig",
@@ -194,7 +194,7 @@ def open_database(url: str) -> Engine:
     if url.startswith("sqlite:///"):
         path = Path(url.removeprefix("sqlite:///"))
         if str(path) not in ("", ":memory:"):
-            path.parent.mkdir(parents=True, exist_ok=True)
+            make_private_dir(path.parent)
     try:
         run_migrations(url)
     except OperationalError as exc:

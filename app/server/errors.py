@@ -24,6 +24,7 @@ __all__ = [
     "Unavailable",
     "install",
     "field_name",
+    "database_failure",
 ]
 
 log = logging.getLogger("softarm.errors")
@@ -104,14 +105,36 @@ async def _lab_error(_request: Request, exc: LabError) -> JSONResponse:
     return JSONResponse({"detail": exc.message}, status_code=exc.status, headers=headers)
 
 
-async def _http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route takes at this request's path. Starlette's 405 names only the
+    first route whose path matched (GET /api/trials/{id}'s, not its PATCH and DELETE)."""
+    from starlette.routing import Match
+
+    methods: set[str] = set()
+    scope = {**request.scope, "method": "GET"}
+    for route in request.app.router.routes:
+        route_methods = getattr(route, "methods", None)
+        if not route_methods:
+            continue
+        match, _child = route.matches(scope)
+        if match != Match.NONE:
+            methods.update(route_methods)
+    return sorted(methods)
+
+
+async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
     # Auth (401/403), unknown paths (404), wrong methods (405), and the body parser's 400.
     if exc.status_code == 400 and "parsing the body" in str(exc.detail):
         return unprocessable_body([{"field": "body", "message": "not parseable as JSON "
                                     "(or nested too deeply)", "type": "json_invalid"}])
     detail = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail)
+    headers = dict(getattr(exc, "headers", None) or {})
+    if exc.status_code == 405:
+        allowed = allowed_methods(request)
+        if allowed:
+            headers["Allow"] = ", ".join(allowed)
     return JSONResponse({"detail": detail}, status_code=exc.status_code,
-                        headers=getattr(exc, "headers", None))
+                        headers=headers or None)
 
 
 def _runner_error_types():
@@ -134,5 +157,22 @@ def install(app: FastAPI) -> None:
         return JSONResponse({"detail": "the control loop did not answer in time"},
                             status_code=503, headers={"Retry-After": "1"})
 
+    async def database_failed(_request: Request, exc: Exception) -> JSONResponse:
+        # A disk that is full, read-only or gone: say so (JSON, 503: it may pass), never a
+        # plain-text 500 from the framework.
+        log.error("database error: %s", exc)
+        return JSONResponse({"detail": database_failure(exc)}, status_code=503,
+                            headers={"Retry-After": "5"})
+
+    from sqlalchemy.exc import OperationalError
+
     app.add_exception_handler(_runner_error_types(), runner_refused)
     app.add_exception_handler(TimeoutError, loop_timeout)
+    app.add_exception_handler(OperationalError, database_failed)
+
+
+def database_failure(exc: BaseException) -> str:
+    """A database error as the records' one-line reason (the fault's, the 503's)."""
+    inner = getattr(exc, "orig", None) or exc
+    text = (str(inner).strip().splitlines() or [""])[0]
+    return f"records: cannot write the database: {type(inner).__name__}: {text[:200]}"

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from app.server.resources import make_private_dir
 from core.estimation import MarkerObservation, StateEstimate
 
 __all__ = ["FrameStore", "FrameRecord", "read_index", "overlay_jpeg", "FRAMES_SUBDIR"]
@@ -158,7 +159,7 @@ class FrameStore:
         runner.trial_end_listeners.append(self._on_end)
 
     def start(self) -> None:
-        self.root.mkdir(parents=True, exist_ok=True)
+        make_private_dir(self.root)
         self._thread.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
@@ -246,7 +247,7 @@ class FrameStore:
                     other.index.close()
             open_trials.clear()
             t = open_trials[trial_id] = _TrialFrames(self.directory(trial_id))
-            t.directory.mkdir(parents=True, exist_ok=True)
+            make_private_dir(t.directory)
             t.index = (t.directory / INDEX_NAME).open("a", encoding="utf-8")
         if t.full:
             return

@@ -5,17 +5,30 @@ A server bound to loopback answers only to loopback Host names (``localhost``, `
 127.0.0.1 sends its own name as Host and is refused (421). Whatever the bind, a request that
 carries an ``Origin`` (browsers send one on websockets and cross-site POSTs) must come from the
 page's own origin (same host and port as the Host header) or from an allowed host: 403 otherwise,
-so no foreign page can read telemetry or press buttons (the token-free e-stop included).
+so no foreign page can read telemetry or press buttons (the token-free e-stop included). The
+scheme is part of the origin: an ``https://`` page is not this plain-HTTP server's. A Host header
+that is not a name (or address) with an optional port is refused (400) before any of this.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from urllib.parse import urlsplit
 
 from app.server.settings import Settings, is_loopback
 
-__all__ = ["HostOriginGuard", "host_name"]
+__all__ = ["HostOriginGuard", "host_name", "host_ok"]
+
+
+# A Host header is a name or an address and an optional port, nothing else (RFC 9110 7.2):
+# ``127.0.0.1:1@evil.com`` is not one (a lenient split read it as 127.0.0.1).
+_HOST_RE = re.compile(r"(?:\[[0-9a-f:.]+\]|[a-z0-9_](?:[a-z0-9_.-]*[a-z0-9_])?)(?::[0-9]{1,5})?")
+
+
+def host_ok(host_header: str) -> bool:
+    """Whether the header has the form of a Host: ``name[:port]`` or ``[v6][:port]``."""
+    return _HOST_RE.fullmatch(host_header.strip().lower()) is not None
 
 
 def host_name(host_header: str) -> str:
@@ -41,13 +54,20 @@ class HostOriginGuard:
         headers = {k.decode("latin-1"): v.decode("latin-1") for k, v in scope["headers"]
                    if k in (b"host", b"origin")}
         host = headers.get("host", "")
+        if host and not host_ok(host):
+            return await self._refuse(scope, send, 400, f"Host {host[:100]!r} is not a host "
+                                      "name with an optional port")
         if self.loopback_only and not self._host_ok(host_name(host)):
             return await self._refuse(scope, send, 421, f"Host {host!r} is not this server "
                                       "(bound to loopback; see allowed_hosts)")
         origin = headers.get("origin")
         if origin is not None and origin != "null":
             parts = urlsplit(origin)
-            same = parts.netloc.lower() == host.lower()
+            # The page's own origin has this connection's scheme too: an https:// page is
+            # not this plain-HTTP server's (ws/wss are http/https for a websocket).
+            scheme = {"ws": "http", "wss": "https"}.get(scope.get("scheme", "http"),
+                                                       scope.get("scheme", "http"))
+            same = parts.netloc.lower() == host.lower() and parts.scheme.lower() == scheme
             if not same and (parts.hostname or "") not in self.allowed:
                 return await self._refuse(scope, send, 403, f"Origin {origin!r} is not this "
                                           "server's page")

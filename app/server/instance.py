@@ -19,6 +19,7 @@ import stat
 from datetime import UTC, datetime
 from pathlib import Path
 
+from app.server.resources import make_private_dir
 from app.server.settings import Settings
 
 __all__ = ["StartupError", "InstanceLock", "check_database_file", "open_checked",
@@ -46,6 +47,9 @@ def lock_path(settings: Settings, rig_name: str | None = None) -> Path:
     safe = re.sub(r"[^\w.-]+", "_", rig_name or settings.rig_name or "rig")
     db = sqlite_path(settings)
     if db is not None:
+        # Beside the real file: the same database through a symlink (or a symlinked
+        # folder) must meet the same lock, not start a second server.
+        db = db.resolve()
         return db.with_name(f"{db.name}.{safe}.lock")
     return settings.data_dir / f"server-{safe}.lock"
 
@@ -66,7 +70,7 @@ class InstanceLock:
     def acquire(cls, settings: Settings, rig_name: str | None = None) -> InstanceLock:
         path = lock_path(settings, rig_name)
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
+            make_private_dir(path.parent)
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
         except OSError as exc:
             raise StartupError(f"cannot create the lock file {path}: {exc.strerror}") from exc
@@ -142,9 +146,34 @@ def check_database_file(settings: Settings) -> None:
     pages = int.from_bytes(header[28:32], "big")
     valid_for = int.from_bytes(header[92:96], "big")
     change = int.from_bytes(header[24:28], "big")
-    if pages and valid_for == change and st.st_size < pages * page_size:
+    if pages and valid_for == change and st.st_size < pages * page_size \
+            and not _complete_with_wal(path):
         raise StartupError(f"database {path}: is truncated ({st.st_size} bytes; its header "
                            f"says {pages * page_size})")
+
+
+def _complete_with_wal(path: Path) -> bool:
+    """Whether a main file shorter than its header says is whole with its write-ahead log: a
+    checkpoint that could not grow the file (disk full, a file-size limit) leaves the header
+    written and the pages in the WAL, which SQLite reads first. SQLite's own quick check
+    decides (read-only: nothing is changed here)."""
+    wal = path.with_name(path.name + "-wal")
+    try:
+        if wal.stat().st_size == 0:
+            return False
+    except OSError:
+        return False
+    import sqlite3
+
+    try:
+        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5.0)
+        try:
+            rows = conn.execute("PRAGMA quick_check").fetchall()
+        finally:
+            conn.close()
+    except sqlite3.Error:
+        return False
+    return rows == [("ok",)]
 
 
 def database_error_line(settings: Settings, exc: BaseException) -> str:

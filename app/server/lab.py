@@ -23,6 +23,7 @@ from app.server.db import mark_interrupted, open_database, store_rig_config
 from app.server.errors import Conflict, NotFound, Unprocessable
 from app.server.instance import InstanceLock, StartupError, check_database_file, database_error_line
 from app.server.recorder import Recorder
+from app.server.resources import make_private_dir
 from app.server.runner import LoopRunner, RunnerError
 from app.server.schemas import ControllerSpec, TargetSpec, free_parameters
 from app.server.settings import Settings
@@ -64,6 +65,9 @@ class Lab:
         self.statics = target_statics(self.rig_params)
         self._statics_lock = threading.Lock()
         self.trial_lock = threading.Lock()
+        # Partial controller changes are read-merge-write: one at a time (service).
+        self.controller_lock = threading.Lock()
+        self._twin_lock = threading.Lock()
         self.controller_config: ControllerParams = self.rig_params.controller
         self.hold_s = settings.hold_s
         self.engine = None
@@ -122,6 +126,9 @@ class Lab:
             camera_silence_s=s.camera_silence_s,
             estimate_grace_periods=s.estimate_grace_periods, hold_s=s.hold_s, seed=s.seed)
         self.calibrations.attach(self.runner)
+        # A database that cannot be written is a fault of the rig like a silent camera: the
+        # trial cannot be recorded, so it must not go on (app/server/recorder.py).
+        self.recorder.on_failure = self.runner.report_fault
         if s.frames_every > 0 and s.state_source == "vision":
             from app.server.frames import FrameStore
 
@@ -135,7 +142,7 @@ class Lab:
         if s.viser:
             from app.server.viz import SceneView
 
-            self.replay_dir.mkdir(parents=True, exist_ok=True)
+            make_private_dir(self.replay_dir)
             # Loopback always: viser has no authentication (the dashboard links to it).
             self.viz = SceneView(self, host="127.0.0.1", port=s.viser_port,
                                  rate_hz=s.viser_rate_hz)
@@ -182,6 +189,65 @@ class Lab:
         except Exception:
             self.twin.stop()
             raise
+
+    def twin_dead(self) -> str | None:
+        """Why the digital twin is not running (None while it runs, and without a twin)."""
+        twin = self.twin
+        return twin.fault() if twin is not None else None
+
+    def problems(self) -> list[str]:
+        """What keeps the lab from working though its loop runs (/api/health's
+        ``problems``): a dead twin, a database that cannot be written."""
+        out = []
+        twin = self.twin_dead()
+        if twin is not None:
+            out.append(twin)
+        failure = self.recorder.failure if self.recorder is not None else None
+        if failure is not None:
+            out.append(failure)
+        return out
+
+    def restart_twin(self) -> None:
+        """Start a twin that died again, and swap the rig's devices (camera, board, true
+        shape) for ones on the new twin, on the loop thread between two periods; the old ones
+        are closed. The loop stays in fault: the operator's resume re-arms the new board.
+        Only a twin this server started can be restarted (not one given by twin_endpoints)."""
+        from app.server.twin_supervisor import TwinSupervisor
+        from core.rig import build_twin_rig
+
+        twin, runner, rig = self.twin, self.runner, self.rig
+        if not isinstance(twin, TwinSupervisor) or runner is None or rig is None:
+            raise RuntimeError("this server did not start the twin (twin_endpoints): start "
+                               "it again where it runs")
+        with self._twin_lock:
+            if twin.fault() is None:
+                return  # restarted meanwhile by a concurrent resume
+            log.warning("restarting the digital twin (%s)", twin.fault())
+            twin.stop()
+            endpoints = twin.start()
+            try:
+                fresh = build_twin_rig(twin.params, endpoints)
+            except Exception as exc:
+                twin.stop()
+                twin.mark_dead(f"digital twin restarted but not reachable: {exc}")
+                raise
+
+            def swap() -> tuple:
+                old = (rig.camera, rig.board, rig.truth)
+                rig.camera, rig.board, rig.truth = fresh.camera, fresh.board, fresh.truth
+                return old
+
+            try:
+                old = runner.submit(swap)
+            except Exception:
+                fresh.close()
+                raise
+            for device in old:
+                try:
+                    if device is not None:
+                        device.close()
+                except Exception:  # noqa: BLE001 - the dead twin's devices: best effort
+                    log.debug("closing a dead twin's device failed", exc_info=True)
 
     def apply_rig(self, rig_params: RigParams) -> None:
         """Swap the model the controller, the statics and the estimator use (a calibration);

@@ -15,6 +15,7 @@ from fastapi.staticfiles import StaticFiles
 
 from app.server import errors
 from app.server.deps import require_read
+from app.server.gate import RequestGate
 from app.server.guard import HostOriginGuard
 from app.server.instance import InstanceLock
 from app.server.lab import Lab
@@ -115,6 +116,9 @@ def create_app(settings: Settings, rig_params: RigParams | None = None,
                   description="Closed-loop shape control of a pneumatic soft arm; see docs/api.md.")
     app.state.lab = lab
     errors.install(app)
+    # The last added runs first: the Host/Origin check, then the token and the body's size,
+    # both before any body is read.
+    app.add_middleware(RequestGate, settings=settings)
     app.add_middleware(HostOriginGuard, settings=settings)
     app.include_router(control.router)
     app.include_router(camera.router)

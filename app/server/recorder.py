@@ -5,6 +5,14 @@ The loop thread only puts plain tuples on a queue. The writer inserts samples at
 so a finished trial's record is complete when its end is visible. A trial's end may carry a
 callback run once its row is written (the runner announces the end then, so a client that
 rereads the records on the announcement finds the trial ended, not still running).
+
+A database that cannot be written (disk full, a file-size limit, a read-only or vanished file)
+is never silent: the first failed write sets ``failure`` (the reason, "records: cannot write
+the database: ...") and calls ``on_failure`` once (the lab faults the loop: vent, abort the
+trial with that reason). What failed is kept, in order, and retried every ``flush_s``: samples
+(up to ``max_pending_rows``, the oldest dropped beyond and counted in ``lost``), then the
+trials' ends, which ``unwritten_end`` shows meanwhile. The first retry that succeeds with
+nothing left clears ``failure``.
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ from sqlalchemy.engine import Engine
 
 from app.server import snapshot as wire
 from app.server.db import Sample, Trial, utcnow, vector_json
+from app.server.errors import database_failure
 
 if TYPE_CHECKING:
     from app.server.runner import PeriodSample, TrialEnd
@@ -33,14 +42,24 @@ _STOP = object()
 
 
 class Recorder:
-    def __init__(self, engine: Engine, flush_s: float = 0.5) -> None:
+    def __init__(self, engine: Engine, flush_s: float = 0.5,
+                 max_pending_rows: int = 20_000) -> None:
         self.engine = engine
         self.flush_s = flush_s
+        self.max_pending_rows = max_pending_rows
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name="softarm-recorder", daemon=True)
         self._idle = threading.Event()
         self.written = 0
         self.errors = 0
+        self.lost = 0  # sample rows dropped while the database could not take them
+        self.failure: str | None = None
+        self.on_failure: Callable[[str], None] | None = None
+        # What failed to be written, retried in this order: samples, then ends (by trial id,
+        # the fields of several ends of one trial merged). The ends are read by other threads.
+        self._pending_rows: list[dict[str, Any]] = []
+        self._ends_lock = threading.Lock()
+        self._pending_ends: dict[int, dict[str, Any]] = {}
 
     def start(self) -> None:
         self._thread.start()
@@ -72,6 +91,13 @@ class Recorder:
         failed to be: the announcement must not be lost with the row)."""
         self._q.put(("end", trial_id, fields, after))
 
+    def unwritten_end(self, trial_id: int) -> dict[str, Any] | None:
+        """The fields of this trial's end that the database has not taken yet (None when
+        there are none): the record as it will be once the disk takes it."""
+        with self._ends_lock:
+            fields = self._pending_ends.get(trial_id)
+            return None if fields is None else dict(fields)
+
     def flush(self, timeout_s: float = 5.0) -> bool:
         """Wait until everything queued so far is written (tests, shutdown)."""
         done = threading.Event()
@@ -91,6 +117,12 @@ class Recorder:
             if item is _STOP:
                 self._write_samples(batch)
                 self._drain_ends()
+                if self.failure is not None:
+                    with self._ends_lock:
+                        ends = sorted(self._pending_ends)
+                    log.error("stopping with records unwritten (%s): %d samples, the ends of "
+                              "trials %s; a restart marks those trials interrupted",
+                              self.failure, len(self._pending_rows), ends)
                 return
             if item is not None:
                 kind = item[0]
@@ -110,6 +142,8 @@ class Recorder:
             if time.monotonic() >= deadline:
                 self._write_samples(batch)
                 batch = []
+                if self.failure is not None:
+                    self._retry_ends()
                 deadline = time.monotonic() + self.flush_s
 
     def _drain_ends(self) -> None:
@@ -132,26 +166,90 @@ class Recorder:
         except Exception:  # noqa: BLE001 - the writer must outlive a listener
             log.exception("trial-end announcement failed")
 
-    def _write_samples(self, batch: list[dict[str, Any]]) -> None:
-        if not batch:
-            return
+    def _write_samples(self, batch: list[dict[str, Any]]) -> bool:
+        """Write what failed before, then ``batch``; True when nothing is left unwritten."""
+        rows = self._pending_rows + batch if self._pending_rows else list(batch)
+        batch.clear()
+        if not rows:
+            return True
         try:
             with self.engine.begin() as conn:
-                conn.execute(insert(Sample.__table__), batch)
-            self.written += len(batch)
-        except Exception:  # noqa: BLE001 - the writer must outlive a bad batch
+                conn.execute(insert(Sample.__table__), rows)
+        except Exception as exc:  # noqa: BLE001 - the writer must outlive a bad batch
             self.errors += 1
-            log.exception("could not write %d samples", len(batch))
-        batch.clear()
+            over = len(rows) - self.max_pending_rows
+            if over > 0:
+                self.lost += over
+                rows = rows[over:]
+            self._pending_rows = rows
+            self._failed(exc, f"could not write {len(rows)} samples")
+            return False
+        self.written += len(rows)
+        self._pending_rows = []
+        self._maybe_recovered()
+        return True
 
     def _write_end(self, trial_id: int, fields: dict[str, Any]) -> None:
+        with self._ends_lock:
+            if trial_id in self._pending_ends:  # an earlier end of this trial waits: keep order
+                self._pending_ends[trial_id].update(fields)
+                return
+        if self._pending_rows or not self._update_trial(trial_id, fields):
+            # Its samples come first; the end waits for them (and for the disk).
+            with self._ends_lock:
+                self._pending_ends.setdefault(trial_id, {}).update(fields)
+
+    def _update_trial(self, trial_id: int, fields: dict[str, Any]) -> bool:
         try:
             with self.engine.begin() as conn:
                 conn.execute(update(Trial.__table__).where(Trial.__table__.c.id == trial_id)
                              .values(**fields))
-        except Exception:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001
             self.errors += 1
-            log.exception("could not end trial %d", trial_id)
+            self._failed(exc, f"could not end trial {trial_id}")
+            return False
+        return True
+
+    def _retry_ends(self) -> None:
+        if self._pending_rows and not self._write_samples([]):
+            return
+        while True:
+            with self._ends_lock:
+                if not self._pending_ends:
+                    break
+                trial_id, fields = next(iter(self._pending_ends.items()))
+                fields = dict(fields)
+            if not self._update_trial(trial_id, fields):
+                return
+            with self._ends_lock:
+                # Fields that came while it was written stay for the next round.
+                now = self._pending_ends.get(trial_id)
+                if now == fields:
+                    del self._pending_ends[trial_id]
+        self._maybe_recovered()
+
+    def _failed(self, exc: BaseException, what: str) -> None:
+        reason = database_failure(exc)
+        first = self.failure is None
+        self.failure = reason
+        if not first:
+            return
+        log.error("%s: %s", what, reason)
+        if self.on_failure is not None:
+            try:
+                self.on_failure(reason)
+            except Exception:  # noqa: BLE001 - the writer must outlive a listener
+                log.exception("records failure listener failed")
+
+    def _maybe_recovered(self) -> None:
+        if self.failure is None or self._pending_rows:
+            return
+        with self._ends_lock:
+            if self._pending_ends:
+                return
+        log.warning("records: the database takes writes again (%d sample rows lost)",
+                    self.lost)
+        self.failure = None
 
 
 def sample_row(p: PeriodSample) -> dict[str, Any]:

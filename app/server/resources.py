@@ -12,7 +12,11 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-__all__ = ["static_dir", "migrations_dir"]
+__all__ = ["static_dir", "migrations_dir", "make_private_dir", "PRIVATE_DIR_MODE"]
+
+# Folders the server makes for its records, frames, replays and token: the owner and the group
+# (the lab) may look in, nobody else; a umask can only tighten this (000 made them 0777).
+PRIVATE_DIR_MODE = 0o750
 
 _SOURCE_ROOT = Path(__file__).resolve().parents[2]
 
@@ -35,3 +39,19 @@ def static_dir() -> Path | None:
 
 def migrations_dir() -> Path:
     return _packaged("app", "migrations") or _SOURCE_ROOT / "migrations"
+
+
+def make_private_dir(path: Path, mode: int = PRIVATE_DIR_MODE) -> None:
+    """``mkdir -p path`` where every folder it creates gets ``mode`` at most, whatever the
+    umask (``Path.mkdir(parents=True)`` gives the parents the umask's default); folders that
+    exist are left as they are."""
+    missing = []
+    p = Path(path)
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    for d in reversed(missing):
+        try:
+            d.mkdir(mode=mode)
+        except FileExistsError:
+            continue

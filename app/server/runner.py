@@ -233,6 +233,12 @@ class LoopRunner:
         else:
             self._enter_estop(reason)
 
+    def report_fault(self, reason: str) -> None:
+        """A fault found outside the loop (the records' writer cannot write the database):
+        entered on the loop thread at its next period like any other (vent, abort the running
+        trial with ``reason``, ``fault``). Never blocks the caller."""
+        self._commands.put((lambda: self._enter_fault(reason), None))
+
     def set_target(self, target: Target) -> None:
         def do() -> None:
             if self.state == RUNNING:
@@ -284,8 +290,14 @@ class LoopRunner:
             return True
         return self.submit(do)
 
-    def resume(self) -> None:
+    def resume(self, clear: str | None = None) -> None:
+        """Leave fault/estop. ``clear``: the state the caller means to clear ("estop" or
+        "fault"); checked here, on the loop thread, so a script that clears a fault it saw
+        never clears an e-stop pressed since (RunnerError: 409)."""
         def do() -> None:
+            if clear is not None and self.state != clear:
+                raise RunnerError(f"the loop is in state {self.state}, not {clear}; "
+                                  "nothing was cleared")
             if self.state not in (FAULT, ESTOP):
                 return
             self._estop_flag.clear()
@@ -293,7 +305,8 @@ class LoopRunner:
             self.fault = None
             self.state = IDLE
             self.open_loop_pa = self._safe_pa()
-            self._last_frame_t = None
+            # The camera's silence counts from now (the observer's clock of the last frame).
+            self.observer._last_frame_t = None
             self.hub.publish_event("resumed", None, None)
         self.submit(do)
 

@@ -16,10 +16,12 @@ entry per muscle in channel order (``rig.muscles``; 1..MAX_MUSCLES here, the rig
 from __future__ import annotations
 
 import math
+import re
 from typing import Annotated, Any, Literal
 
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     field_validator,
@@ -40,6 +42,7 @@ __all__ = [
     "CalibrationPublic", "CalibrationApplied",
     "TrialUpdate", "TrialGroup", "TrialDiff", "DiffRow", "RigConfigPublic",
     "FramePublic", "FramesPublic", "PlaybackRequest", "PlaybackInstant",
+    "StrictNumber", "StrictInteger", "IsoTime", "ResumeRequest",
 ]
 
 # Marker angles: a few turns either way. A real arm bends well under one turn; beyond this a
@@ -54,6 +57,29 @@ PRESSURE_LIMIT_KPA = 1000.0
 # the schema's own "maximum"), and 2^63 - 1 is not one, so a validator compares against
 # 9223372036854775808 and lets 2^63 + 191 through.
 ID_MAX = 2**53
+
+# Numbers in a query string as a person writes them. Python's float() and int(), which
+# pydantic follows, also read "1_0" as 10 and " 1" as 1; a query is not Python source, so
+# those are refused (422) rather than guessed at.
+_NUMBER_RE = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_INTEGER_RE = re.compile(r"[+-]?[0-9]+")
+# An ISO 8601 date, optionally with a time: "0.5" is not a time (pydantic reads a number as
+# seconds since 1970).
+_ISO_TIME_RE = re.compile(r"[0-9]{4}-[0-9]{2}-[0-9]{2}(?:[T ][0-9:.]+(?:Z|[+-][0-9:]+)?)?",
+                          re.IGNORECASE)
+
+
+def _strict(pattern: re.Pattern, what: str):
+    def check(value: Any) -> Any:
+        if isinstance(value, str) and pattern.fullmatch(value) is None:
+            raise ValueError(f"{value[:40]!r} is not {what}")
+        return value
+    return BeforeValidator(check)
+
+
+StrictNumber = _strict(_NUMBER_RE, "a plain decimal number")
+StrictInteger = _strict(_INTEGER_RE, "a plain integer")
+IsoTime = _strict(_ISO_TIME_RE, "an ISO 8601 time (2026-01-31 or 2026-01-31T12:00:00Z)")
 
 _RIG_PRESSURE = {"x-rig-maximum": "max_pressure_kpa"}
 _RIG_PERIOD = {"x-rig-minimum": "period_s"}
@@ -290,7 +316,11 @@ class MusclePublic(BaseModel):
 
 
 class HealthPublic(BaseModel):
-    status: Literal["ok", "down"]
+    status: Literal["ok", "degraded", "down"] = Field(
+        description="ok; degraded: the loop runs but something it needs does not "
+        "(``problems`` says what: a dead twin, a database that cannot be written); down: the "
+        "loop does not run")
+    problems: list[str] = Field(default_factory=list)
     rig: Literal["sim", "hardware"]
     rig_name: str
     state: LoopState | None
@@ -544,6 +574,15 @@ class PressurePublic(BaseModel):
 
 class LoopStatePublic(BaseModel):
     state: LoopState
+
+
+class ResumeRequest(BaseModel):
+    """What the caller means to clear. Optional for the dashboard, which asks its operator
+    first; a script names it, and a state that is not the one named is a 409 (nothing is
+    cleared): a script that saw a fault must not clear an e-stop pressed since."""
+
+    model_config = ConfigDict(extra="forbid")
+    clear: Literal["estop", "fault"] | None = None
 
 
 class ShapePublic(BaseModel):

@@ -75,6 +75,10 @@ def _start(lab: Lab, runner: LoopRunner, make_row: Callable[[], Trial],
             raise Conflict(f"trial {runner.running_trial_id} is running")
         if runner.state != "idle":
             raise Conflict(f"the loop is in state {runner.state}; resume first")
+        failure = lab.recorder.failure if lab.recorder is not None else None
+        if failure is not None:
+            # A trial that cannot be recorded is not started (503: it passes with the disk).
+            raise Unavailable(f"{failure}; no trial starts until the records can be written")
         row = make_row()
         with Session(lab.engine) as session:
             session.add(row)
@@ -285,7 +289,14 @@ def get_trial(lab: Lab, trial_id: int) -> tuple[Trial, int]:
             session.refresh(row)
         n = session.exec(select(func.count(Sample.id)).where(Sample.trial_id == trial_id)).one()
         session.expunge(row)
-        return row, int(n)
+    unwritten = lab.recorder.unwritten_end(trial_id) if lab.recorder is not None else None
+    if unwritten:
+        # Its end is waiting for a database that cannot be written: the record as it will
+        # be (aborted, with the reason), not "running" for ever.
+        for key, value in unwritten.items():
+            if hasattr(row, key):
+                setattr(row, key, value)
+    return row, int(n)
 
 
 def _like(text: str) -> str:
@@ -418,13 +429,17 @@ def apply_calibration(lab: Lab, trial_id: int) -> dict[str, Any]:
 
 # -- live controls ---------------------------------------------------------------------------
 def set_controller(lab: Lab, spec: ControllerSpec) -> dict[str, Any]:
+    """A partial change: the fields given replace the current ones. Read, merge and store
+    under the lab's controller lock, so two concurrent changes of different fields both
+    stand (merged outside it, one of two concurrent PUTs was lost 19 times in 20)."""
     runner = runner_of(lab)
-    config, hold = lab.merged_controller(spec)
-    if runner.running_trial_id is not None:
-        raise Conflict("a trial is running; change the controller between trials")
-    runner.set_controller(QPController(lab.rig_params, config))
-    lab.controller_config, lab.hold_s = config, hold
-    return lab.controller_public()
+    with lab.controller_lock:
+        config, hold = lab.merged_controller(spec)
+        if runner.running_trial_id is not None:
+            raise Conflict("a trial is running; change the controller between trials")
+        runner.set_controller(QPController(lab.rig_params, config))
+        lab.controller_config, lab.hold_s = config, hold
+        return lab.controller_public()
 
 
 def set_target(lab: Lab, spec: TargetSpec) -> dict[str, Any]:
@@ -509,12 +524,25 @@ def set_open_loop(lab: Lab, pressure_kpa: list[float]) -> None:
     runner.set_open_loop(lab.check_pressures_kpa("pressure_kpa", pressure_kpa))
 
 
-def resume(lab: Lab) -> str:
-    """Leave fault/estop. A board that will not re-arm (gone, or not answering within the
-    runner's 3 s) is a 409 with the reason, as documented: the state stays latched."""
+def resume(lab: Lab, clear: str | None = None) -> str:
+    """Leave fault/estop. ``clear`` ("estop" or "fault"), when given, must name the current
+    state (409 otherwise: nothing is cleared). A twin that died is started again first
+    (app/server/lab.py, restart_twin). A board that will not re-arm (gone, or not answering
+    within the runner's 3 s) is a 409 with the reason, as documented: the state stays
+    latched."""
     runner = runner_of(lab)
+    if clear is not None and runner.state != clear:
+        raise Conflict(f"the loop is in state {runner.state}, not {clear}; nothing was "
+                       "cleared")
+    if lab.twin_dead() is not None and runner.state in ("fault", "estop"):
+        try:
+            lab.restart_twin()
+        except Exception as exc:  # noqa: BLE001 - a twin that will not start: say why
+            log.exception("restarting the digital twin failed")
+            raise Conflict(f"resume failed: the digital twin did not start again: {exc}"
+                           ) from exc
     try:
-        runner.resume()
+        runner.resume(clear)
     except TimeoutError as exc:
         raise Conflict(f"resume failed: the board did not re-arm within 3 s (state "
                        f"{runner.state})") from exc

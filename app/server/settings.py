@@ -15,6 +15,7 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from app.server.resources import make_private_dir
 from core.params import DEFAULT_RIG_PATH
 
 __all__ = ["Settings", "is_loopback", "TOKEN_FILE", "stored_token"]
@@ -89,6 +90,14 @@ class Settings(BaseSettings):
     # Open MJPEG camera streams: per client address and in all (429 beyond).
     camera_streams_per_client: int = Field(3, ge=1, le=64)
     camera_streams_max: int = Field(8, ge=1, le=256)
+    # The largest request body taken (413 beyond, before it is read or parsed; app/server/gate.py).
+    max_body_bytes: int = Field(1 << 20, ge=1024, le=1 << 30)
+    # A camera stream whose client has not taken a frame for this long is dropped (a client
+    # that never reads would hold its slot for ever).
+    stream_send_timeout_s: float = Field(10.0, gt=0.0, le=600.0)
+    # A connection whose request head is not in this long after it opened is closed
+    # (slow-loris; app/server/http_server.py).
+    header_timeout_s: float = Field(10.0, gt=0.0, le=600.0)
     # Host names (besides loopback ones) a loopback-bound server answers to; any other Host
     # header or a foreign Origin is refused (DNS rebinding). Beyond loopback the token guards.
     allowed_hosts: list[str] = Field(default_factory=list)
@@ -141,7 +150,7 @@ def stored_token(data_dir: Path) -> str:
         if path.stat().st_mode & 0o077:
             os.chmod(path, 0o600)  # someone loosened it: the token is a password
         return text
-    data_dir.mkdir(parents=True, exist_ok=True)
+    make_private_dir(data_dir)
     token = secrets.token_urlsafe(24)
     tmp = path.with_name(f".{TOKEN_FILE}.{os.getpid()}")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)

@@ -45,6 +45,9 @@ class TwinSupervisor:
         self._rig_file: Path | None = None
 
     def start(self) -> TwinEndpoints:
+        """Start the twin (again, after it died: a supervisor can be started once more)."""
+        self._died, self._stopping, self._stderr_tail = None, False, []
+        self.endpoints = None
         fd, name = tempfile.mkstemp(prefix="softarm-twin-rig-", suffix=".json")
         with os.fdopen(fd, "w") as f:
             json.dump(rig_to_dict(self.params), f, default=str)
@@ -95,6 +98,11 @@ class TwinSupervisor:
     def fault(self) -> str | None:
         """None while the twin runs; else the reason (a camera/board fault naming the twin)."""
         return self._died
+
+    def mark_dead(self, reason: str) -> None:
+        """A twin that runs no more for a reason of the server's (stopped after a failed
+        restart): reported like one that died."""
+        self._died = reason
 
     def explain(self, wait_s: float = 0.3) -> str | None:
         """The twin's death as the cause of a device fault: a twin that is exiting closes its

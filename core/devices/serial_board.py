@@ -31,7 +31,7 @@ from core.devices.base import BoardFault, BoardReading, BoardStatus, PressureBoa
 from core.params import BoardParams, RigParams
 
 __all__ = ["Transport", "SerialBoard", "open_serial", "probe_ports", "open_board",
-           "BoardMismatch"]
+           "BoardMismatch", "take_exclusive"]
 
 _LINK_ERRORS = (OSError, ValueError, termios.error)
 # The firmware's ceiling on a channel's maximum (HARD_MAX_KPA in the sketch and the emulator).
@@ -67,8 +67,51 @@ def open_serial(port: str, params: BoardParams):  # -> serial.Serial
     if "://" in port:  # a pyserial URL, e.g. socket://twin:7000 (the twin in another container)
         return serial.serial_for_url(port, **kwargs)
     # exclusive: flock on the port, so a second server (or `softarm board`) on the same board
-    # fails to open it instead of interleaving commands with the running loop's.
-    return serial.Serial(port, exclusive=True, **kwargs)
+    # fails to open it instead of interleaving commands with the running loop's. flock is
+    # advisory: a plain open() (a terminal program, `cat`) ignores it and steals replies (83
+    # bytes once, and the trial aborted: "link: read failed"). TIOCEXCL makes the tty itself
+    # refuse every further open with EBUSY (processes without CAP_SYS_ADMIN) until closed.
+    return _exclusive_serial_class()(port, exclusive=True, **kwargs)
+
+
+@functools.cache
+def _exclusive_serial_class():
+    import serial
+
+    class ExclusiveSerial(serial.Serial):
+        """A pyserial port that holds its tty exclusively (TIOCEXCL) while open, and lets go
+        (TIOCNXCL) before it closes: the flag is the tty's, and a pty's other side (the twin)
+        keeps the tty open, so a flag left behind would refuse this server's own reopen."""
+
+        def open(self) -> None:
+            super().open()
+            try:
+                take_exclusive(self.fd)
+            except OSError:
+                super().close()
+                raise
+
+        def close(self) -> None:
+            if self.is_open and self.fd is not None:
+                with contextlib.suppress(OSError):
+                    take_exclusive(self.fd, False)
+            super().close()
+
+    return ExclusiveSerial
+
+
+def take_exclusive(fd: int, exclusive: bool = True) -> None:
+    """TIOCEXCL on a terminal: no further open() of it succeeds (EBUSY, for processes without
+    CAP_SYS_ADMIN) until TIOCNXCL (``exclusive=False``) or its last close. Not a terminal (a
+    pipe, a socket): nothing to do."""
+    import errno
+    import fcntl
+
+    try:
+        fcntl.ioctl(fd, termios.TIOCEXCL if exclusive else termios.TIOCNXCL)
+    except OSError as exc:
+        if exc.errno not in (errno.ENOTTY, errno.EINVAL):
+            raise
 
 
 def _locked(method):

@@ -14,6 +14,7 @@ from typing import Any
 import httpx
 import uvicorn
 
+from app.server.http_server import server_config
 from app.server.main import create_app
 from app.server.settings import Settings
 
@@ -54,7 +55,8 @@ class LiveServer:
         self.sock.bind(("127.0.0.1", 0))
         self.port = self.sock.getsockname()[1]
         self.base = f"http://127.0.0.1:{self.port}"
-        config = uvicorn.Config(self.app, log_level="warning", lifespan="on", ws="websockets")
+        config = server_config(self.app, self.settings, log_level="warning", lifespan="on",
+                               ws="websockets")
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
                                        daemon=True)

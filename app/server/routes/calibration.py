@@ -31,14 +31,14 @@ def create_calibration(body: CalibrationCreate, lab: LabDep) -> dict:
     return {"id": trial_id, "status": "running", "total": total}
 
 
-@router.get("/{trial_id}", dependencies=[ReadAuth], response_model=CalibrationPublic,
+@router.get("/{trial_id:int}", dependencies=[ReadAuth], response_model=CalibrationPublic,
             responses=errors(401, 403, 404, 422))
 def get_calibration(trial_id: CalibrationId, lab: LabDep) -> dict:
     """The sweep's state and, once fitted, the fit."""
     return service.calibration_public(lab, trial_id)
 
 
-@router.post("/{trial_id}/apply", dependencies=[WriteAuth], response_model=CalibrationApplied,
+@router.post("/{trial_id:int}/apply", dependencies=[WriteAuth], response_model=CalibrationApplied,
              responses=errors(401, 403, 404, 409, 422, 503))
 def apply_calibration(trial_id: CalibrationId, lab: LabDep) -> dict:
     """Swap the controller's model for the calibrated rig; 409 while a trial runs or without a

@@ -9,6 +9,7 @@ once, off the event loop, however many clients watch it.
 from __future__ import annotations
 
 import asyncio
+import logging
 from typing import Annotated, Any
 
 import cv2
@@ -19,12 +20,14 @@ from app.server.deps import LabDep, ReadAuth
 from app.server.errors import NotFound, TooManyRequests
 from app.server.lab import Lab
 from app.server.routes.common import errors
+from app.server.schemas import StrictNumber
 
 __all__ = ["router", "FrameEncoder", "StreamSlots"]
 
 router = APIRouter(prefix="/api")
 
 BOUNDARY = "softarmframe"
+log = logging.getLogger("softarm.camera")
 
 
 def _encode(view: Any, quality: int) -> bytes | None:
@@ -92,18 +95,59 @@ def _camera(lab: Lab) -> tuple[FrameEncoder, StreamSlots]:
 
 
 class _SlotStream(StreamingResponse):
-    """Gives the stream's slot back however the response ends (a client that leaves before
-    the first frame never starts the body's generator, so its ``finally`` cannot do it)."""
+    """The MJPEG response: gives the stream's slot back however it ends (a client that leaves
+    before the first frame never starts the body's generator, so its ``finally`` cannot do
+    it), and drops a client that takes no frame for ``send_timeout_s``: one that never reads
+    would otherwise hold its slot, and its part of the server's buffers, for ever (8 such
+    clients locked every other viewer out with 429). A dropped stream returns unfinished, so
+    the server closes its connection."""
 
-    def __init__(self, *args: Any, release: Any, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, release: Any, send_timeout_s: float, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._release = release
+        self.send_timeout_s = send_timeout_s
 
     async def __call__(self, scope, receive, send) -> None:
         try:
-            await super().__call__(scope, receive, send)
+            await self._stream(receive, send)
         finally:
             self._release()
+
+    async def _stream(self, receive, send) -> None:
+        async def timed(message: dict) -> None:
+            # The server's send waits while the client's buffers are full (flow control).
+            await asyncio.wait_for(send(message), self.send_timeout_s)
+
+        async def gone() -> None:
+            while (await receive())["type"] != "http.disconnect":
+                pass
+
+        listener = asyncio.ensure_future(gone())
+        parts = aiter(self.body_iterator)
+        try:
+            await timed({"type": "http.response.start", "status": self.status_code,
+                         "headers": self.raw_headers})
+            while True:
+                part = asyncio.ensure_future(anext(parts))
+                done, _ = await asyncio.wait({part, listener},
+                                             return_when=asyncio.FIRST_COMPLETED)
+                if part not in done:  # the client left between frames
+                    part.cancel()
+                    return
+                try:
+                    chunk = part.result()
+                except StopAsyncIteration:
+                    break
+                await timed({"type": "http.response.body", "body": chunk, "more_body": True})
+            await timed({"type": "http.response.body", "body": b"", "more_body": False})
+        except TimeoutError:
+            log.info("camera stream dropped: its client took no frame for %g s",
+                     self.send_timeout_s)
+        finally:
+            listener.cancel()
+            aclose = getattr(self.body_iterator, "aclose", None)
+            if aclose is not None:
+                await aclose()
 
 
 JPEG = {"content": {"image/jpeg": {"schema": {"type": "string", "format": "binary"}}},
@@ -128,7 +172,8 @@ async def camera_jpg(lab: LabDep) -> Response:
 @router.get("/camera.mjpeg", dependencies=[ReadAuth], response_class=StreamingResponse,
             responses={200: MJPEG, **errors(401, 403, 404, 422, 429)})
 async def camera_mjpeg(request: Request, lab: LabDep,
-                       fps: Annotated[float, Query(ge=0.1, le=30)] = 10.0) -> StreamingResponse:
+                       fps: Annotated[float, StrictNumber, Query(ge=0.1, le=30)] = 10.0
+                       ) -> StreamingResponse:
     """An MJPEG stream of the annotated frames at up to ``fps`` (default 10); 429 beyond the
     per-client or the total cap on open streams."""
     if lab.settings.state_source != "vision":
@@ -152,4 +197,5 @@ async def camera_mjpeg(request: Request, lab: LabDep,
 
     return _SlotStream(frames(), media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}",
                        headers={"Cache-Control": "no-store"},
-                       release=lambda: slots.give(client))
+                       release=lambda: slots.give(client),
+                       send_timeout_s=lab.settings.stream_send_timeout_s)

@@ -29,8 +29,10 @@ from app.server.schemas import (
     NamedTargetPublic,
     PressureCommand,
     PressurePublic,
+    ResumeRequest,
     ShapePublic,
     Snapshot,
+    StrictNumber,
     TargetPublic,
     TargetSpec,
 )
@@ -46,8 +48,11 @@ WRITE = errors(401, 403, 409, 422, 503)
 async def health(lab: LabDep) -> dict:
     """Liveness; no token needed. Answered on the event loop (never queued)."""
     runner = lab.runner
+    problems = lab.problems()
+    alive = runner is not None and runner.alive
     return {
-        "status": "ok" if runner is not None and runner.alive else "down",
+        "status": "down" if not alive else ("degraded" if problems else "ok"),
+        "problems": problems,
         "rig": lab.rig_params.kind,
         "rig_name": lab.rig_name,
         "state": runner.state if runner is not None else None,
@@ -134,10 +139,11 @@ def post_pressure(body: PressureCommand, lab: LabDep) -> dict:
 
 @router.post("/resume", dependencies=[WriteAuth], response_model=LoopStatePublic,
              responses=errors(401, 403, 409, 503))
-def post_resume(lab: LabDep) -> dict:
-    """Leave ``fault`` or ``estop``: re-arm the board at the safe pressure, state idle; 409
-    when the board will not re-arm."""
-    return {"state": service.resume(lab)}
+def post_resume(lab: LabDep, body: ResumeRequest | None = None) -> dict:
+    """Leave ``fault`` or ``estop``: re-arm the board at the safe pressure, state idle (a
+    digital twin that died is started again first); 409 when the board will not re-arm, or
+    when ``clear`` names another state than the loop's."""
+    return {"state": service.resume(lab, body.clear if body is not None else None)}
 
 
 _PRESSURE_ITEM = dict(allow_inf_nan=False, ge=0.0, le=PRESSURE_LIMIT_KPA,
@@ -145,12 +151,12 @@ _PRESSURE_ITEM = dict(allow_inf_nan=False, ge=0.0, le=PRESSURE_LIMIT_KPA,
 # Two forms of one query. /openapi.json documents the rig's (app/server/main.py, x-rig-param): on a
 # two-muscle rig p1_kpa and p2_kpa, required, as always (pressure_kpa works there too, and is
 # in docs/api.md); on any other rig pressure_kpa, N times. The service checks the form.
-PressureQuery = Annotated[float | None, Query(
+PressureQuery = Annotated[float | None, StrictNumber, Query(
     allow_inf_nan=False, ge=0.0, le=PRESSURE_LIMIT_KPA,
     json_schema_extra={"x-rig-maximum": "max_pressure_kpa", "x-rig-param": "two_muscles"},
     description="two-muscle rigs: this muscle's pressure")]
 PressureListQuery = Annotated[
-    list[Annotated[float, Field(**_PRESSURE_ITEM)]] | None,
+    list[Annotated[float, StrictNumber, Field(**_PRESSURE_ITEM)]] | None,
     Query(min_length=1, max_length=MAX_MUSCLES,
           json_schema_extra={"x-rig-items": "n_muscles", "x-rig-param": "n_muscles_query"},
           description="one per muscle in channel order, repeated: "

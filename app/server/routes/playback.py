@@ -22,6 +22,7 @@ from app.server.schemas import (
     PlaybackInstant,
     PlaybackRequest,
     RigConfigPublic,
+    StrictNumber,
 )
 
 router = APIRouter()
@@ -37,7 +38,7 @@ def _timeline(lab: Lab, trial_id: int) -> TrialTimeline:
     return tl
 
 
-@router.get("/api/trials/{trial_id}/frames", dependencies=[ReadAuth],
+@router.get("/api/trials/{trial_id:int}/frames", dependencies=[ReadAuth],
             response_model=FramesPublic, responses=errors(401, 403, 404, 422))
 def list_frames(trial_id: TrialId, lab: LabDep) -> dict:
     """The trial's recorded camera frames (none on the truth state source or with frames
@@ -48,7 +49,7 @@ def list_frames(trial_id: TrialId, lab: LabDep) -> dict:
                         "reason": f.reason} for f in tl.frames]}
 
 
-@router.get("/api/trials/{trial_id}/frames/{n}.jpg", dependencies=[ReadAuth],
+@router.get("/api/trials/{trial_id:int}/frames/{n:int}.jpg", dependencies=[ReadAuth],
             response_class=Response,
             responses={200: {"content": JPEG, "description": "the frame as JPEG"},
                        **errors(401, 403, 404, 422)})
@@ -73,10 +74,10 @@ def get_frame(trial_id: TrialId, n: Annotated[int, PathParam(ge=0, description="
                     headers={"Cache-Control": "private, max-age=3600"})
 
 
-@router.get("/api/trials/{trial_id}/at", dependencies=[ReadAuth],
+@router.get("/api/trials/{trial_id:int}/at", dependencies=[ReadAuth],
             response_model=PlaybackInstant, responses=errors(401, 403, 404, 422))
 def trial_at(trial_id: TrialId, lab: LabDep,
-             t_s: Annotated[float, Query(ge=0.0, le=1e6, allow_inf_nan=False,
+             t_s: Annotated[float, StrictNumber, Query(ge=0.0, le=1e6, allow_inf_nan=False,
                                          description="s from the trial's start")] = 0.0
              ) -> dict:
     """The trial at one instant (nothing changes on the server)."""
@@ -117,7 +118,7 @@ def end_playback(lab: LabDep) -> dict:
     return {"mode": "live"}
 
 
-@router.get("/api/rig-configs/{rig_config_id}", dependencies=[ReadAuth],
+@router.get("/api/rig-configs/{rig_config_id:int}", dependencies=[ReadAuth],
             response_model=RigConfigPublic, responses=errors(401, 403, 404, 422))
 def get_rig_config(rig_config_id: Annotated[int, PathParam(ge=0)], lab: LabDep) -> dict:
     """A rig's full parameter set as stored when a trial ran with it (trials'

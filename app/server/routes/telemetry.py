@@ -30,10 +30,15 @@ async def telemetry(websocket: WebSocket) -> None:
         return
     sub = lab.hub.subscribe()
 
-    async def drain_incoming() -> None:
-        # Clients have nothing to say; reading notices a close promptly.
+    async def drain_incoming() -> bool:
+        """Clients have nothing to say; reading notices a close promptly. True for a binary
+        frame (this socket speaks text: it is answered with a close, code 1003)."""
         while True:
-            await websocket.receive_text()
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                return False
+            if message.get("bytes") is not None:
+                return True
 
     reader = asyncio.create_task(drain_incoming())
     try:
@@ -45,6 +50,8 @@ async def telemetry(websocket: WebSocket) -> None:
             done, _ = await asyncio.wait({waiter, reader}, return_when=asyncio.FIRST_COMPLETED)
             if reader in done:
                 waiter.cancel()
+                if not reader.cancelled() and reader.exception() is None and reader.result():
+                    await websocket.close(code=1003, reason="binary frames are not accepted")
                 return
             for text in sub.next_batch():
                 await websocket.send_text(text)

@@ -20,7 +20,9 @@ from app.server.export_csv import samples_csv
 from app.server.routes.common import errors
 from app.server.schemas import (
     ID_MAX,
+    IsoTime,
     SamplesPublic,
+    StrictInteger,
     TrialCreate,
     TrialCreated,
     TrialDiff,
@@ -49,7 +51,8 @@ def create_trial(body: TrialCreate, lab: LabDep) -> dict:
 
 StatusQ = Annotated[Literal[STATUSES] | None, Query(  # type: ignore[valid-type]
     description="completed: a calibration sweep that finished")]
-SinceQ = Annotated[datetime | None, Query(description="ISO time: trials started at or after it")]
+SinceQ = Annotated[datetime | None, IsoTime,
+                   Query(description="ISO time: trials started at or after it")]
 NameQ = Annotated[str | None, Query(max_length=200, description="the exact name")]
 TextQ = Annotated[str | None, Query(max_length=200, description="a case-insensitive "
                                     "substring of the name, a tag or the note")]
@@ -71,8 +74,8 @@ def list_trials(
     tag: TagQ = None,
     kind: KindQ = None,
     rig: RigQ = None,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0, le=ID_MAX)] = 0,
+    limit: Annotated[int, StrictInteger, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, StrictInteger, Query(ge=0, le=ID_MAX)] = 0,
 ) -> list[dict]:
     """Newest first."""
     return service.list_trials(lab, status, since, name, limit, offset, rig, text=q, tag=tag,
@@ -96,29 +99,31 @@ def group_trials(
 @router.get("/diff", dependencies=[ReadAuth], response_model=TrialDiff,
             responses=errors(401, 403, 404, 422))
 def diff_trials(lab: LabDep,
-                a: Annotated[int, Query(ge=0, le=ID_MAX, description="a trial's id")],
-                b: Annotated[int, Query(ge=0, le=ID_MAX, description="another trial's id")]
+                a: Annotated[int, StrictInteger, Query(ge=0, le=ID_MAX,
+                                                       description="a trial's id")],
+                b: Annotated[int, StrictInteger, Query(ge=0, le=ID_MAX,
+                                                       description="another trial's id")]
                 ) -> dict:
     """Two trials' settings side by side (target, controller, rig parameters), one row per
     setting, ``same`` false where they differ."""
     return service.diff_trials(lab, a, b)
 
 
-@router.get("/{trial_id}", dependencies=[ReadAuth], response_model=TrialPublic,
+@router.get("/{trial_id:int}", dependencies=[ReadAuth], response_model=TrialPublic,
             responses=errors(401, 403, 404, 422))
 def get_trial(trial_id: TrialId, lab: LabDep) -> dict:
     row, n = service.get_trial(lab, trial_id)
     return service.trial_public(lab, row, n)
 
 
-@router.patch("/{trial_id}", dependencies=[WriteAuth], response_model=TrialPublic,
+@router.patch("/{trial_id:int}", dependencies=[WriteAuth], response_model=TrialPublic,
               responses=errors(401, 403, 404, 422))
 def update_trial(trial_id: TrialId, body: TrialUpdate, lab: LabDep) -> dict:
     """Change a trial's name, tags or note (running or not)."""
     return service.update_trial(lab, trial_id, body)
 
 
-@router.delete("/{trial_id}", status_code=204, dependencies=[WriteAuth],
+@router.delete("/{trial_id:int}", status_code=204, dependencies=[WriteAuth],
                response_class=Response, responses=errors(401, 403, 404, 409, 422))
 def delete_trial(trial_id: TrialId, lab: LabDep) -> Response:
     """Delete the trial with its samples, its camera frames and its replay; 409 while it
@@ -130,7 +135,7 @@ def delete_trial(trial_id: TrialId, lab: LabDep) -> Response:
 CSV = {"text/csv": {"schema": {"type": "string"}}}
 
 
-@router.get("/{trial_id}/samples", dependencies=[ReadAuth], response_model=SamplesPublic,
+@router.get("/{trial_id:int}/samples", dependencies=[ReadAuth], response_model=SamplesPublic,
             responses={200: {"content": CSV, "description": "json (the model) or csv "
                              "(format=csv: app/server/export_csv.py; # lines carry the record)"},
                        **errors(401, 403, 404, 422)})
@@ -149,7 +154,7 @@ def get_samples(trial_id: TrialId, lab: LabDep,
                     media_type="application/json")
 
 
-@router.post("/{trial_id}/stop", dependencies=[WriteAuth], response_model=TrialPublic,
+@router.post("/{trial_id:int}/stop", dependencies=[WriteAuth], response_model=TrialPublic,
              responses=errors(401, 403, 404, 409, 422, 503))
 def stop_trial(trial_id: TrialId, lab: LabDep) -> dict:
     return service.stop_trial(lab, trial_id)
@@ -158,7 +163,7 @@ def stop_trial(trial_id: TrialId, lab: LabDep) -> dict:
 REPLAY = {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}
 
 
-@router.get("/{trial_id}/replay", dependencies=[ReadAuth], response_class=FileResponse,
+@router.get("/{trial_id:int}/replay", dependencies=[ReadAuth], response_class=FileResponse,
             responses={200: {"content": REPLAY, "description": "the .viser scene recording"},
                        **errors(401, 403, 404, 422)})
 def get_replay(trial_id: TrialId, lab: LabDep) -> FileResponse:
@@ -174,7 +179,7 @@ def get_replay(trial_id: TrialId, lab: LabDep) -> FileResponse:
 MCAP = {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}
 
 
-@router.get("/{trial_id}/export.mcap", dependencies=[ReadAuth], response_class=Response,
+@router.get("/{trial_id:int}/export.mcap", dependencies=[ReadAuth], response_class=Response,
             responses={200: {"content": MCAP,
                              "description": "the trial as MCAP (Foxglove schemas)"},
                        **errors(401, 403, 404, 422)})
