@@ -112,13 +112,21 @@ def allowed_methods(request: Request) -> list[str]:
 
     methods: set[str] = set()
     scope = {**request.scope, "method": "GET"}
-    for route in request.app.router.routes:
-        route_methods = getattr(route, "methods", None)
-        if not route_methods:
-            continue
-        match, _child = route.matches(scope)
-        if match != Match.NONE:
-            methods.update(route_methods)
+
+    def visit(routes) -> None:
+        for route in routes:
+            nested = getattr(route, "effective_candidates", None)  # FastAPI's include_router
+            if callable(nested):
+                visit(nested())
+                continue
+            route_methods = getattr(route, "methods", None)
+            if not route_methods:
+                continue
+            match, _child = route.matches(scope)
+            if match != Match.NONE:
+                methods.update(route_methods)
+
+    visit(request.app.router.routes)
     return sorted(methods)
 
 

@@ -124,6 +124,7 @@ class _SlotStream(StreamingResponse):
 
         listener = asyncio.ensure_future(gone())
         parts = aiter(self.body_iterator)
+        part: asyncio.Future | None = None
         try:
             await timed({"type": "http.response.start", "status": self.status_code,
                          "headers": self.raw_headers})
@@ -132,7 +133,6 @@ class _SlotStream(StreamingResponse):
                 done, _ = await asyncio.wait({part, listener},
                                              return_when=asyncio.FIRST_COMPLETED)
                 if part not in done:  # the client left between frames
-                    part.cancel()
                     return
                 try:
                     chunk = part.result()
@@ -145,6 +145,9 @@ class _SlotStream(StreamingResponse):
                      self.send_timeout_s)
         finally:
             listener.cancel()
+            if part is not None and not part.done():
+                part.cancel()
+                await asyncio.gather(part, return_exceptions=True)
             aclose = getattr(self.body_iterator, "aclose", None)
             if aclose is not None:
                 await aclose()
@@ -172,7 +175,7 @@ async def camera_jpg(lab: LabDep) -> Response:
 @router.get("/camera.mjpeg", dependencies=[ReadAuth], response_class=StreamingResponse,
             responses={200: MJPEG, **errors(401, 403, 404, 422, 429)})
 async def camera_mjpeg(request: Request, lab: LabDep,
-                       fps: Annotated[float, StrictNumber, Query(ge=0.1, le=30)] = 10.0
+                       fps: Annotated[float, Query(ge=0.1, le=30), StrictNumber] = 10.0
                        ) -> StreamingResponse:
     """An MJPEG stream of the annotated frames at up to ``fps`` (default 10); 429 beyond the
     per-client or the total cap on open streams."""

@@ -151,12 +151,12 @@ _PRESSURE_ITEM = dict(allow_inf_nan=False, ge=0.0, le=PRESSURE_LIMIT_KPA,
 # Two forms of one query. /openapi.json documents the rig's (app/server/main.py, x-rig-param): on a
 # two-muscle rig p1_kpa and p2_kpa, required, as always (pressure_kpa works there too, and is
 # in docs/api.md); on any other rig pressure_kpa, N times. The service checks the form.
-PressureQuery = Annotated[float | None, StrictNumber, Query(
+PressureQuery = Annotated[float | None, Query(
     allow_inf_nan=False, ge=0.0, le=PRESSURE_LIMIT_KPA,
     json_schema_extra={"x-rig-maximum": "max_pressure_kpa", "x-rig-param": "two_muscles"},
-    description="two-muscle rigs: this muscle's pressure")]
+    description="two-muscle rigs: this muscle's pressure"), StrictNumber]
 PressureListQuery = Annotated[
-    list[Annotated[float, StrictNumber, Field(**_PRESSURE_ITEM)]] | None,
+    list[Annotated[float, Field(**_PRESSURE_ITEM), StrictNumber]] | None,
     Query(min_length=1, max_length=MAX_MUSCLES,
           json_schema_extra={"x-rig-items": "n_muscles", "x-rig-param": "n_muscles_query"},
           description="one per muscle in channel order, repeated: "

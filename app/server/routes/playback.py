@@ -77,8 +77,9 @@ def get_frame(trial_id: TrialId, n: Annotated[int, PathParam(ge=0, description="
 @router.get("/api/trials/{trial_id:int}/at", dependencies=[ReadAuth],
             response_model=PlaybackInstant, responses=errors(401, 403, 404, 422))
 def trial_at(trial_id: TrialId, lab: LabDep,
-             t_s: Annotated[float, StrictNumber, Query(ge=0.0, le=1e6, allow_inf_nan=False,
-                                         description="s from the trial's start")] = 0.0
+             t_s: Annotated[float, Query(ge=0.0, le=1e6, allow_inf_nan=False,
+                                         description="s from the trial's start"),
+                           StrictNumber] = 0.0
              ) -> dict:
     """The trial at one instant (nothing changes on the server)."""
     return _timeline(lab, trial_id).instant(t_s, lab.statics.model.grid)

@@ -51,8 +51,8 @@ def create_trial(body: TrialCreate, lab: LabDep) -> dict:
 
 StatusQ = Annotated[Literal[STATUSES] | None, Query(  # type: ignore[valid-type]
     description="completed: a calibration sweep that finished")]
-SinceQ = Annotated[datetime | None, IsoTime,
-                   Query(description="ISO time: trials started at or after it")]
+SinceQ = Annotated[datetime | None,
+                   Query(description="ISO time: trials started at or after it"), IsoTime]
 NameQ = Annotated[str | None, Query(max_length=200, description="the exact name")]
 TextQ = Annotated[str | None, Query(max_length=200, description="a case-insensitive "
                                     "substring of the name, a tag or the note")]
@@ -74,8 +74,8 @@ def list_trials(
     tag: TagQ = None,
     kind: KindQ = None,
     rig: RigQ = None,
-    limit: Annotated[int, StrictInteger, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, StrictInteger, Query(ge=0, le=ID_MAX)] = 0,
+    limit: Annotated[int, Query(ge=1, le=1000), StrictInteger] = 100,
+    offset: Annotated[int, Query(ge=0, le=ID_MAX), StrictInteger] = 0,
 ) -> list[dict]:
     """Newest first."""
     return service.list_trials(lab, status, since, name, limit, offset, rig, text=q, tag=tag,
@@ -99,10 +99,10 @@ def group_trials(
 @router.get("/diff", dependencies=[ReadAuth], response_model=TrialDiff,
             responses=errors(401, 403, 404, 422))
 def diff_trials(lab: LabDep,
-                a: Annotated[int, StrictInteger, Query(ge=0, le=ID_MAX,
-                                                       description="a trial's id")],
-                b: Annotated[int, StrictInteger, Query(ge=0, le=ID_MAX,
-                                                       description="another trial's id")]
+                a: Annotated[int, Query(ge=0, le=ID_MAX, description="a trial's id"),
+                             StrictInteger],
+                b: Annotated[int, Query(ge=0, le=ID_MAX, description="another trial's id"),
+                             StrictInteger]
                 ) -> dict:
     """Two trials' settings side by side (target, controller, rig parameters), one row per
     setting, ``same`` false where they differ."""
