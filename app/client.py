@@ -21,7 +21,7 @@ from typing import Any
 
 from app.columns import flatten
 
-__all__ = ["LabClient", "LabError", "flatten"]  # flatten: app.columns, re-exported
+__all__ = ["LabClient", "LabError", "RigStopped", "flatten"]  # flatten: app.columns, re-exported
 
 # The trial's record copied onto each of its sample rows by ``samples``.
 _TRIAL_COLUMNS = ("name", "status", "started_at", "rig_name", "rig_config_id",
@@ -35,6 +35,21 @@ class LabError(RuntimeError):
         super().__init__(f"{status}: {message}" if status else message)
         self.status = status
         self.message = message
+
+
+class RigStopped(LabError):
+    """The rig is in ``estop`` or ``fault``: an operator pressed the e-stop, or the loop found
+    a fault and vented. A script does not clear that on its own; an operator does (the
+    dashboard, or ``LabClient.resume(clear=...)`` called on purpose). ``state`` and
+    ``reason`` say what stopped it."""
+
+    def __init__(self, state: str, reason: str | None) -> None:
+        why = f" ({reason})" if reason else ""
+        super().__init__(409, f"the rig is in {state}{why}; this script will not clear it. "
+                         f"Clear it from the dashboard (or LabClient.resume(clear={state!r}) "
+                         "once it is safe) and run again")
+        self.state = state
+        self.reason = reason
 
 
 class LabClient:
@@ -99,11 +114,26 @@ class LabClient:
                             {"pressure_kpa": [float(v) for v in pressure_kpa]})
 
     def rest(self, rest_s: float = 2.0) -> None:
-        """Back to zero pressure (resuming a latched fault first) and let the arm hang."""
-        if self.state()["state"] in ("fault", "estop"):
-            self.request("POST", "/api/resume")
+        """Back to zero pressure and let the arm hang. Raises RigStopped when the rig is in
+        ``estop`` or ``fault``: resting never clears a stop (it used to resume, so a script
+        re-armed a rig its operator had stopped)."""
+        self.check_not_stopped()
         self.set_pressure([0.0] * self.n_muscles)
         time.sleep(rest_s)
+
+    def check_not_stopped(self) -> None:
+        """RigStopped when the rig is in ``estop`` or ``fault``; nothing otherwise."""
+        snap = self.state()
+        if snap["state"] in ("fault", "estop"):
+            raise RigStopped(snap["state"], (snap.get("fault") or {}).get("reason"))
+
+    def resume(self, clear: str) -> dict:
+        """Clear an ``estop`` or a ``fault`` and re-arm the board: a deliberate act, so it
+        names what it clears. The server refuses (409, nothing cleared) when the rig is in
+        another state: a script that saw a fault does not clear an e-stop pressed since."""
+        if clear not in ("estop", "fault"):
+            raise ValueError(f"clear: 'estop' or 'fault', not {clear!r}")
+        return self.request("POST", "/api/resume", {"clear": clear})
 
     # -- trials ----------------------------------------------------------------------------------
     def start_trial(self, name: str, *, target: dict | None = None,

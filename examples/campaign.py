@@ -18,7 +18,7 @@ import os
 import statistics
 import sys
 
-from app.client import LabClient, LabError
+from app.client import LabClient, LabError, RigStopped
 
 
 def error_at(df, t_s: float) -> float | None:
@@ -81,6 +81,11 @@ def main(argv: list[str] | None = None) -> int:
                 ids.setdefault(p, []).append(t["id"])
         lab.rest(0.0)
         df = lab.samples([i for group in ids.values() for i in group])
+    except RigStopped as exc:
+        # An e-stop or a fault is the operator's to clear: stop here and say so (the trials
+        # run so far are recorded; rerun once the rig is cleared).
+        print(f"campaign: stopped: {exc.message}", file=sys.stderr)
+        return 3
     except LabError as exc:
         print(f"campaign: {exc}", file=sys.stderr)
         return 1

@@ -152,7 +152,7 @@ def test_concurrent_partial_controller_changes_both_stand(srv):
         barrier = threading.Barrier(2)
         codes = []
 
-        def put(body):
+        def put(body, barrier=barrier, codes=codes):
             barrier.wait()
             codes.append(srv.http.put("/api/controller", json=body).status_code)
 
