@@ -1,9 +1,21 @@
-"""Soak the lab server one kind of request at a time and see what each costs: the server's RSS
-and the loop's missed periods before and after ``--seconds`` of that request alone (the issue's
-fuzz run grew RSS 282 -> 359 MB and missed ~19 % of periods; this isolates which request).
+"""Soak the lab server and see what it costs.
+
+One kind of request at a time: the server's RSS and the loop's missed periods before and after
+``--seconds`` of that request alone (the issue's fuzz run grew RSS 282 -> 359 MB and missed
+~19 % of periods; this isolates which request):
 
     python bench/bench_soak.py --seconds 15                 # every kind, one after another
     python bench/bench_soak.py --seconds 600 --kinds mixed  # the 10-minute mixed soak
+
+The whole lab at once (issue 23): ``--scenario`` for ``--minutes`` (30 by default), vision
+state and the twin: back-to-back trials, 10 websocket readers and 2 that never read, 20 GETs a
+second, 2 camera streams, e-stops pressed every ``--estop-every`` s (the operator resumes), and
+in the middle a schemathesis pass and four clients posting 25 MB bodies. Reports the e-stop's
+worst latency, the RSS of server and twin at the start (after a warm-up) and the end, trials
+started = records = converged + aborted (by reason) + other, and whether any trial's samples
+have a gap in ``k``:
+
+    python bench/bench_soak.py --scenario --minutes 30
 
 The server is ``softarm serve`` in a subprocess (sim rig, truth state unless --vision), so its
 RSS is its own. Prints one table row per kind; record figures in bench/README.md.
@@ -12,13 +24,18 @@ RSS is its own. Prints one table row per kind; record figures in bench/README.md
 from __future__ import annotations
 
 import argparse
+import asyncio
+import collections
 import itertools
+import json
 import os
 import random
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -45,7 +62,7 @@ def _deep(n: int) -> bytes:
     return b"[" * n + b"]" * n
 
 
-def make_kinds(c: httpx.Client, rng: random.Random) -> dict:
+def make_kinds(c: httpx.Client, rng: random.Random, token: str = TOKEN) -> dict:
     names = itertools.count()
 
     def trial():
@@ -70,7 +87,7 @@ def make_kinds(c: httpx.Client, rng: random.Random) -> dict:
         fps = rng.choice([0.01, 0.5, 5.0, 30.0])
         with socket.create_connection(("127.0.0.1", port), timeout=2) as s:
             s.sendall(f"GET /api/camera.mjpeg?fps={fps} HTTP/1.1\r\nHost: 127.0.0.1:{port}"
-                      f"\r\nAuthorization: Bearer {TOKEN}\r\n\r\n".encode())
+                      f"\r\nAuthorization: Bearer {token}\r\n\r\n".encode())
             s.settimeout(0.3)
             try:
                 s.recv(65536)
@@ -102,12 +119,234 @@ def make_kinds(c: httpx.Client, rng: random.Random) -> dict:
     return kinds
 
 
+def children(pid: int) -> list[int]:
+    try:
+        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+class Scenario:
+    """The whole lab at once for ``minutes`` (see the module docstring)."""
+
+    def __init__(self, c: httpx.Client, port: int, minutes: float, estop_every_s: float,
+                 vision: bool) -> None:
+        self.c, self.port, self.vision = c, port, vision
+        self.minutes, self.estop_every_s = minutes, estop_every_s
+        self.stop = threading.Event()
+        self.started: list[int] = []
+        self.ended: dict[int, dict] = {}
+        self.estops_ms: list[tuple[float, str]] = []  # (ms, what else was going on)
+        self.phase = "steady"
+        self.errors: collections.Counter = collections.Counter()
+        self.gets = 0
+
+    # -- the parts -------------------------------------------------------------------------
+    def trials(self) -> None:
+        rng = random.Random(2)
+        with httpx.Client(base_url=self.c.base_url, headers=AUTH, timeout=30) as c:
+            while not self.stop.is_set():
+                r = c.post("/api/trials", json={
+                    "name": "soak", "timeout_s": 10.0, "tags": ["soak"],
+                    "target": {"from_pressure_kpa": [rng.uniform(2, 20), 0]}})
+                if r.status_code != 201:
+                    self.errors[f"trial start {r.status_code}"] += 1
+                    time.sleep(0.5)
+                    continue
+                tid = r.json()["id"]
+                self.started.append(tid)
+                while not self.stop.is_set():
+                    t = c.get(f"/api/trials/{tid}").json()
+                    if t["status"] != "running":
+                        self.ended[tid] = t
+                        break
+                    time.sleep(0.2)
+
+    def gets20(self) -> None:
+        paths = ["/api/health", "/api/state", "/api/trials?limit=20", "/api/controller"]
+        with httpx.Client(base_url=self.c.base_url, headers=AUTH, timeout=30) as c:
+            k = 0
+            next_t = time.monotonic()
+            while not self.stop.is_set():
+                try:
+                    c.get(paths[k % len(paths)])
+                    self.gets += 1
+                except httpx.HTTPError as exc:
+                    self.errors[f"GET {type(exc).__name__}"] += 1
+                k += 1
+                next_t += 0.05
+                self.stop.wait(max(0.0, next_t - time.monotonic()))
+
+    async def websockets_(self) -> None:
+        import websockets
+
+        url = f"ws://127.0.0.1:{self.port}/ws/telemetry?token={TOKEN}"
+
+        async def reader() -> None:
+            async with websockets.connect(url, max_size=None) as ws:
+                while not self.stop.is_set():
+                    try:
+                        await asyncio.wait_for(ws.recv(), 1.0)
+                    except TimeoutError:
+                        pass
+
+        async def silent() -> None:
+            async with websockets.connect(url, max_size=None) as ws:
+                ws.transport.pause_reading()
+                while not self.stop.is_set():
+                    await asyncio.sleep(0.5)
+
+        tasks = [reader() for _ in range(10)] + [silent() for _ in range(2)]
+        results = await asyncio.gather(*tasks, return_exceptions=True)
+        for res in results:
+            if isinstance(res, BaseException):
+                self.errors[f"websocket {type(res).__name__}"] += 1
+
+    def camera(self) -> None:
+        with httpx.Client(base_url=self.c.base_url, headers=AUTH, timeout=30) as c:
+            while not self.stop.is_set():
+                try:
+                    with c.stream("GET", "/api/camera.mjpeg", params={"fps": 10}) as r:
+                        for _chunk in r.iter_bytes():
+                            if self.stop.is_set():
+                                return
+                except httpx.HTTPError as exc:
+                    self.errors[f"camera {type(exc).__name__}"] += 1
+                    time.sleep(1.0)
+
+    def estops(self) -> None:
+        with httpx.Client(base_url=self.c.base_url, timeout=60) as anon:
+            while not self.stop.wait(self.estop_every_s):
+                t0 = time.perf_counter()
+                r = anon.post("/api/estop")
+                self.estops_ms.append((1e3 * (time.perf_counter() - t0), self.phase))
+                if r.status_code != 200:
+                    self.errors[f"estop {r.status_code}"] += 1
+                self.stop.wait(0.5)
+                anon.post("/api/resume", headers=AUTH, json={"clear": "estop"})
+
+    def flood(self, seconds: float) -> None:
+        body = json.dumps({"pressure_kpa": [1.0] * 5_000_000}).encode()
+        head = (f"POST /api/pressure HTTP/1.1\r\nHost: 127.0.0.1:{self.port}\r\n"
+                f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n\r\n"
+                ).encode()
+        end = time.monotonic() + seconds
+
+        def one() -> None:
+            while time.monotonic() < end and not self.stop.is_set():
+                try:
+                    with socket.create_connection(("127.0.0.1", self.port), timeout=30) as s:
+                        s.sendall(head)
+                        try:
+                            s.sendall(body)
+                        except OSError:
+                            pass
+                        s.recv(64)
+                except OSError:
+                    pass
+
+        threads = [threading.Thread(target=one, daemon=True) for _ in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+
+    def schemathesis(self) -> int:
+        exe = Path(sys.executable).with_name("schemathesis")
+        out = subprocess.run(
+            [str(exe), "run", f"http://127.0.0.1:{self.port}/openapi.json",
+             "-H", f"Authorization: Bearer {TOKEN}", "--max-examples", "5",
+             "--workers", "1",
+             # Not the soak's own records: it counts them afterwards.
+             "--exclude-method", "DELETE", "--exclude-method", "PATCH"],
+            capture_output=True, text=True, timeout=1800)
+        return out.returncode
+
+    # -- the run ---------------------------------------------------------------------------
+    def run(self, server_pid: int) -> dict:
+        c = self.c
+        controller = c.get("/api/controller").json()
+        threads = [threading.Thread(target=f, daemon=True)
+                   for f in (self.trials, self.gets20, self.estops)]
+        threads.append(threading.Thread(target=lambda: asyncio.run(self.websockets_()),
+                                        daemon=True))
+        if self.vision:
+            threads += [threading.Thread(target=self.camera, daemon=True) for _ in range(2)]
+        for t in threads:
+            t.start()
+        total = self.minutes * 60.0
+        t_start = time.monotonic()
+        time.sleep(min(60.0, 0.1 * total))  # warm-up: RSS is measured from here
+        twin = children(server_pid)
+        rss0 = {"server": rss_mb(server_pid), "twin": rss_mb(twin[0]) if twin else None}
+        s0 = c.get("/api/state").json()
+        time.sleep(max(0.0, t_start + 0.5 * total - time.monotonic()))
+        self.phase = "schemathesis"
+        st_rc = self.schemathesis()
+        # The fuzzer changes the controller and may leave the loop stopped: put both back.
+        c.put("/api/controller", json={k: controller[k] for k in (
+            "mode", "gain_lower_bound", "k_theta", "gain_upper_ratio", "regularization",
+            "pressure_regularization", "p_max_kpa", "stop_error", "hold_s")})
+        if c.get("/api/state").json()["state"] in ("estop", "fault"):
+            c.post("/api/resume")
+        self.phase = "25 MB flood"
+        self.flood(min(60.0, 0.05 * total))
+        self.phase = "steady"
+        time.sleep(max(0.0, t_start + total - time.monotonic()))
+        s1 = c.get("/api/state").json()
+        rss1 = {"server": rss_mb(server_pid), "twin": rss_mb(twin[0]) if twin else None}
+        self.stop.set()
+        for t in threads:
+            t.join(30)
+        return self.report(rss0, rss1, s0, s1, st_rc)
+
+    def report(self, rss0, rss1, s0, s1, st_rc) -> dict:
+        c = self.c
+        records = {}
+        for tid in self.started:
+            r = c.get(f"/api/trials/{tid}")
+            if r.status_code == 200:
+                records[tid] = r.json()
+        statuses = collections.Counter(t["status"] for t in records.values())
+        reasons = collections.Counter(t["reason"] for t in records.values()
+                                      if t["status"] == "aborted")
+        gaps = []
+        for tid in self.started:
+            ks = [s["k"] for s in c.get(f"/api/trials/{tid}/samples").json()["samples"]]
+            if ks != list(range(1, len(ks) + 1)):
+                gaps.append(tid)
+        ms = sorted(v for v, _ in self.estops_ms)
+        worst = max(self.estops_ms, default=(float("nan"), ""))
+        spurious = sum(n for r, n in reasons.items() if r not in ("e-stop",))
+        missed = s1["loop"]["missed"] - s0["loop"]["missed"]
+        periods = round((s1["t"] - s0["t"]) * s1["loop"]["rate_hz"])
+        return {
+            "minutes": self.minutes,
+            "estop_ms": {"n": len(ms), "p50": round(statistics.median(ms), 1) if ms else None,
+                         "max": round(worst[0], 1), "max_during": worst[1]},
+            "rss_mb": {"start": rss0, "end": rss1},
+            "trials": {"started": len(self.started), "records": len(records),
+                       "by_status": dict(statuses), "aborted_by_reason": dict(reasons),
+                       "spurious_aborts": spurious,
+                       "started_without_record": sorted(set(self.started) - set(records))},
+            "samples_with_gaps_in_k": gaps,
+            "loop_missed": {"missed": missed, "periods": periods + missed},
+            "gets": self.gets, "schemathesis_rc": st_rc, "errors": dict(self.errors),
+        }
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=15.0, help="per kind")
     ap.add_argument("--kinds", default="all", help="comma list, 'all', or 'mixed'")
     ap.add_argument("--vision", action="store_true", help="the camera + vision state source")
+    ap.add_argument("--scenario", action="store_true",
+                    help="the whole lab at once (see the docstring); implies --vision")
+    ap.add_argument("--minutes", type=float, default=30.0, help="--scenario's length")
+    ap.add_argument("--estop-every", type=float, default=15.0, help="--scenario: s")
     args = ap.parse_args()
+    if args.scenario:
+        args.vision = True
 
     tmp = Path(tempfile.mkdtemp(prefix="softarm-soak-"))
     port = free_port()
@@ -129,6 +368,11 @@ def main() -> int:
                 except httpx.HTTPError:
                     time.sleep(0.1)
             time.sleep(2.0)  # warm up: imports, first solves
+            if args.scenario:
+                report = Scenario(c, port, args.minutes, args.estop_every, args.vision
+                                  ).run(proc.pid)
+                print(json.dumps(report, indent=1))
+                return 0
             kinds = make_kinds(c, rng)
             chosen = list(kinds) if args.kinds in ("all", "mixed") else args.kinds.split(",")
             plan = [("mixed", chosen)] if args.kinds == "mixed" else [(k, [k]) for k in chosen]

@@ -1,0 +1,133 @@
+"""The e-stop's latency while clients post huge bodies (issue 23, item 1): four clients post
+a 25 MB JSON body to /api/pressure in a loop (without a token, or with one: ``--flood``), and
+the e-stop is pressed ``--presses`` times meanwhile (no token, as an operator's panic button
+would). Reports the e-stop's round trip (p50, p95, max) and the loop's missed periods.
+
+    python bench/bench_estop_flood.py                       # this tree's server
+    python bench/bench_estop_flood.py --tree /tmp/base      # another tree's (e.g. git archive)
+
+The server is ``softarm serve`` in a subprocess (sim rig with its twin, truth state). Record
+figures in the issue's note / bench/README.md with the machine's load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+
+TOKEN = "flood-token-0123456789"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def flood(port: int, body: bytes, token: str | None, stop: threading.Event,
+          counts: dict) -> None:
+    auth = f"Authorization: Bearer {token}\r\n" if token else ""
+    head = (f"POST /api/pressure HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n{auth}"
+            f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n"
+            "Connection: close\r\n\r\n").encode()
+    while not stop.is_set():
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=30) as s:
+                s.sendall(head)
+                try:
+                    s.sendall(body)
+                except OSError:
+                    pass  # refused on its head and closed while the body was still going
+                reply = s.recv(64)
+            code = reply.split(b" ", 2)[1].decode() if reply.count(b" ") >= 2 else "closed"
+        except OSError as exc:
+            code = type(exc).__name__
+        counts[code] = counts.get(code, 0) + 1
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tree", type=Path, default=Path(__file__).resolve().parents[1],
+                    help="the source tree whose server runs (python -m app.cli from there)")
+    ap.add_argument("--mb", type=float, default=25.0, help="body size, MB")
+    ap.add_argument("--clients", type=int, default=4)
+    ap.add_argument("--presses", type=int, default=30)
+    ap.add_argument("--flood", choices=("anon", "token"), default="anon",
+                    help="post without a token (401 expected) or with it (413 expected)")
+    args = ap.parse_args()
+
+    n = int(args.mb * 1e6 / 5)  # "1.0, " is 5 bytes
+    body = json.dumps({"pressure_kpa": [1.0] * n}).encode()
+    tmp = Path(tempfile.mkdtemp(prefix="softarm-flood-"))
+    port = free_port()
+    env = dict(os.environ, SOFTARM_TOKEN=TOKEN)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "serve", "--db", str(tmp / "flood.db"), "--port",
+         str(port), "--no-viser", "--state", "truth"],
+        cwd=args.tree, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    stop = threading.Event()
+    counts: dict = {}
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as c:
+            for _ in range(600):
+                try:
+                    if c.get("/api/health").json()["status"] == "ok":
+                        break
+                except httpx.HTTPError:
+                    pass
+                time.sleep(0.1)
+            time.sleep(2.0)
+            s0 = c.get("/api/state").json()
+            threads = [threading.Thread(target=flood, daemon=True,
+                                        args=(port, body, TOKEN if args.flood == "token"
+                                              else None, stop, counts))
+                       for _ in range(args.clients)]
+            for t in threads:
+                t.start()
+            time.sleep(2.0)  # the flood under way
+            latencies = []
+            for _ in range(args.presses):
+                t0 = time.perf_counter()
+                r = c.post("/api/estop")
+                latencies.append(time.perf_counter() - t0)
+                assert r.status_code == 200, r.text
+                c.post("/api/resume", headers=AUTH)
+                time.sleep(0.2)
+            stop.set()
+            for t in threads:
+                t.join(60)
+            s1 = c.get("/api/state").json()
+    finally:
+        stop.set()
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(15)
+    ms = sorted(1e3 * v for v in latencies)
+    missed = s1["loop"]["missed"] - s0["loop"]["missed"]
+    periods = round((s1["t"] - s0["t"]) * s1["loop"]["rate_hz"])
+    print(f"tree {args.tree}: {args.clients} clients x {len(body) / 1e6:.1f} MB ({args.flood}),"
+          f" {args.presses} e-stops")
+    print(f"e-stop ms: p50 {statistics.median(ms):.1f}  p95 {ms[int(0.95 * (len(ms) - 1))]:.1f}"
+          f"  max {ms[-1]:.1f}")
+    print(f"loop: {missed} missed of {periods + missed} periods "
+          f"({100 * missed / max(periods + missed, 1):.1f} %); flood answers {counts}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
