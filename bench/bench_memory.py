@@ -26,6 +26,20 @@ from bench.bench_soak import make_kinds, rss_mb  # noqa: E402
 from tests.helpers.server_harness import TOKEN, LiveServer  # noqa: E402
 
 
+def sqlite_mb() -> float:
+    """SQLite's own heap (page caches and all), which tracemalloc does not see."""
+    import ctypes
+    import ctypes.util
+    import sqlite3  # noqa: F401 - loads the library whose counter is read
+
+    try:
+        lib = ctypes.CDLL(ctypes.util.find_library("sqlite3") or "libsqlite3.so.0")
+        lib.sqlite3_memory_used.restype = ctypes.c_int64
+        return lib.sqlite3_memory_used() / 2**20
+    except (OSError, AttributeError):
+        return float("nan")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=3.0)
@@ -35,11 +49,14 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=6, help="traceback depth kept")
     args = ap.parse_args()
 
-    tracemalloc.start(args.frames)
     tmp = Path(tempfile.mkdtemp(prefix="softarm-mem-"))
     overrides = dict(state_source="vision", sim_speed=1.0) if args.vision else {}
     with LiveServer(tmp, **overrides) as srv:
         import os
+
+        # Traced from here: what the start allocated is not what grows (and tracing it made
+        # the start too slow for the harness on a loaded box).
+        tracemalloc.start(args.frames)
 
         rng = random.Random(1)
         kinds = make_kinds(srv.http, rng, TOKEN)
@@ -61,9 +78,12 @@ def main() -> int:
         soak(args.warmup)
         gc.collect()
         first, rss0, t0 = tracemalloc.take_snapshot(), rss_mb(os.getpid()), time.monotonic()
+        sq0 = sqlite_mb()
         n = soak(args.minutes * 60.0 - args.warmup)
         gc.collect()
         last, rss1 = tracemalloc.take_snapshot(), rss_mb(os.getpid())
+        _current, peak = tracemalloc.get_traced_memory()
+        sq1 = sqlite_mb()
         minutes = (time.monotonic() - t0) / 60.0
     keep = [tracemalloc.Filter(False, tracemalloc.__file__)]
     first, last = first.filter_traces(keep), last.filter_traces(keep)
@@ -72,6 +92,8 @@ def main() -> int:
     print(f"{n} requests over {minutes:.1f} min after a {args.warmup:g} s warm-up")
     print(f"RSS {rss0:.0f} -> {rss1:.0f} MB ({(rss1 - rss0) / minutes:+.2f} MB/min); "
           f"traced {total0:.1f} -> {total1:.1f} MB ({(total1 - total0) / minutes:+.2f} MB/min)")
+    print(f"SQLite heap {sq0:.1f} -> {sq1:.1f} MB")
+    print(f"traced peak {peak / 2**20:.1f} MB (transient: what the allocator may keep)")
     print(f"\nthe {args.top} sites that grew most (size diff, count diff):")
     for stat in last.compare_to(first, "traceback")[:args.top]:
         frames = [f"{Path(f.filename).name}:{f.lineno}" for f in stat.traceback][-4:]
