@@ -120,10 +120,15 @@ def make_kinds(c: httpx.Client, rng: random.Random, token: str = TOKEN) -> dict:
 
 
 def children(pid: int) -> list[int]:
-    try:
-        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except OSError:
-        return []
+    """The process's children, whichever of its threads started them (the twin is started
+    from a worker thread of the server's start)."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            out += [int(p) for p in (task / "children").read_text().split()]
+        except OSError:
+            continue
+    return out
 
 
 class Scenario:
@@ -251,15 +256,20 @@ class Scenario:
         for t in threads:
             t.join()
 
-    def schemathesis(self) -> int:
+    def schemathesis(self, budget_s: float) -> int | str:
+        """One pass of the fuzzer (its fuzzing and stateful phases; the coverage phase alone
+        took over 8 minutes on a loaded box), stopped after ``budget_s``."""
         exe = Path(sys.executable).with_name("schemathesis")
-        out = subprocess.run(
-            [str(exe), "run", f"http://127.0.0.1:{self.port}/openapi.json",
-             "-H", f"Authorization: Bearer {TOKEN}", "--max-examples", "5",
-             "--workers", "1",
-             # Not the soak's own records: it counts them afterwards.
-             "--exclude-method", "DELETE", "--exclude-method", "PATCH"],
-            capture_output=True, text=True, timeout=1800)
+        try:
+            out = subprocess.run(
+                [str(exe), "run", f"http://127.0.0.1:{self.port}/openapi.json",
+                 "-H", f"Authorization: Bearer {TOKEN}", "--max-examples", "5",
+                 "--workers", "1", "--phases", "fuzzing,stateful",
+                 # Not the soak's own records: it counts them afterwards.
+                 "--exclude-method", "DELETE", "--exclude-method", "PATCH"],
+                capture_output=True, text=True, timeout=budget_s)
+        except subprocess.TimeoutExpired:
+            return f"stopped after {budget_s:g} s"
         return out.returncode
 
     # -- the run ---------------------------------------------------------------------------
@@ -282,7 +292,7 @@ class Scenario:
         s0 = c.get("/api/state").json()
         time.sleep(max(0.0, t_start + 0.5 * total - time.monotonic()))
         self.phase = "schemathesis"
-        st_rc = self.schemathesis()
+        st_rc = self.schemathesis(max(60.0, 0.25 * total))
         # The fuzzer changes the controller and may leave the loop stopped: put both back.
         c.put("/api/controller", json={k: controller[k] for k in (
             "mode", "gain_lower_bound", "k_theta", "gain_upper_ratio", "regularization",
