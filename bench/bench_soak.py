@@ -267,7 +267,8 @@ class Scenario:
                  "--workers", "1", "--phases", "fuzzing,stateful",
                  # Not the soak's own records: it counts them afterwards.
                  "--exclude-method", "DELETE", "--exclude-method", "PATCH"],
-                capture_output=True, text=True, timeout=budget_s)
+                capture_output=True, text=True, timeout=budget_s,
+                cwd=tempfile.mkdtemp(prefix="softarm-st-"))  # its cache stays out of the tree
         except subprocess.TimeoutExpired:
             return f"stopped after {budget_s:g} s"
         return out.returncode

@@ -138,7 +138,7 @@ def post_pressure(body: PressureCommand, lab: LabDep) -> dict:
 
 
 @router.post("/resume", dependencies=[WriteAuth], response_model=LoopStatePublic,
-             responses=errors(401, 403, 409, 503))
+             responses=errors(401, 403, 409, 422, 503))
 def post_resume(lab: LabDep, body: ResumeRequest | None = None) -> dict:
     """Leave ``fault`` or ``estop``: re-arm the board at the safe pressure, state idle (a
     digital twin that died is started again first); 409 when the board will not re-arm, or
