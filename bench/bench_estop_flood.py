@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import socket
 import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -36,8 +36,17 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def flood(port: int, body: bytes, token: str | None, stop: threading.Event,
-          counts: dict) -> None:
+def flood(port: int, body: bytes, token: str | None, stop, results) -> None:
+    """One flooding client (its own process: threads here would share the GIL with the
+    e-stop's own client and time the bench, not the server)."""
+    counts: dict = {}
+    try:
+        _flood(port, body, token, stop, counts)
+    finally:
+        results.put(counts)
+
+
+def _flood(port: int, body: bytes, token: str | None, stop, counts: dict) -> None:
     auth = f"Authorization: Bearer {token}\r\n" if token else ""
     head = (f"POST /api/pressure HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n{auth}"
             f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n"
@@ -77,7 +86,8 @@ def main() -> int:
         [sys.executable, "-m", "app.cli", "serve", "--db", str(tmp / "flood.db"), "--port",
          str(port), "--no-viser", "--state", "truth"],
         cwd=args.tree, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    stop = threading.Event()
+    stop = multiprocessing.Event()
+    results: multiprocessing.Queue = multiprocessing.Queue()
     counts: dict = {}
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as c:
@@ -90,9 +100,9 @@ def main() -> int:
                 time.sleep(0.1)
             time.sleep(2.0)
             s0 = c.get("/api/state").json()
-            threads = [threading.Thread(target=flood, daemon=True,
-                                        args=(port, body, TOKEN if args.flood == "token"
-                                              else None, stop, counts))
+            threads = [multiprocessing.Process(target=flood, daemon=True,
+                                               args=(port, body, TOKEN if args.flood == "token"
+                                                     else None, stop, results))
                        for _ in range(args.clients)]
             for t in threads:
                 t.start()
@@ -106,6 +116,9 @@ def main() -> int:
                 c.post("/api/resume", headers=AUTH)
                 time.sleep(0.2)
             stop.set()
+            for _ in threads:
+                for code, n in results.get(timeout=120).items():
+                    counts[code] = counts.get(code, 0) + n
             for t in threads:
                 t.join(60)
             s1 = c.get("/api/state").json()
