@@ -32,7 +32,7 @@ import statistics
 import sys
 import time
 
-from app.client import LabClient, LabError, trial_item
+from app.client import LabClient, LabError, RigStopped, trial_item
 
 # Trials that did not run to an end of the experiment's own (convergence or timeout): a fault,
 # an e-stop, an operator's stop, a server restart. Their error curves say nothing about the
@@ -124,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         controller = {**lab.controller_defaults(), **(args.controller or {})}
         ran_with: dict | None = None
         print(f"rig {health['rig_name']} ({health['rig']}, {n} muscles)")
+        # An e-stop or a fault is the operator's to clear: say so before queueing anything.
+        lab.check_not_stopped()
         items, keys = [], []
         for p in args.pressures:
             items.append({"kind": "rest", "rest": {"window_s": args.rest_window}})
@@ -179,6 +181,10 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(0.5)
         kept = [i for group in ids.values() for i in group]
         df = lab.samples(kept) if kept else None
+    except RigStopped as exc:
+        # The trials run so far are recorded; rerun once the rig is cleared.
+        print(f"campaign: stopped: {exc.message}", file=sys.stderr)
+        return 3
     except LabError as exc:
         print(f"campaign: {exc}", file=sys.stderr)
         return 1
