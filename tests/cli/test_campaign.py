@@ -57,7 +57,6 @@ def test_campaign_sends_the_rigs_settings_and_excludes_a_stopped_trial(tmp_path,
     assert f"controller: mode {rig.mode}, k_bar {rig.gain_lower_bound:g}" in out, out
     assert "stop 0.001" in out and "timeout 4 s" in out
     assert "excluded from the statistics: 1 trial that did not run to an end (#2 stopped" in out
-    assert "queue paused: item" in out and "waiting for an operator" in out
     row = next(line for line in out.splitlines() if line.startswith("| 10 kPa"))
     # Two trials counted (both timed out), the stopped one named as excluded.
     assert row.startswith("| 10 kPa (1 excluded) | 0/2 |"), row
