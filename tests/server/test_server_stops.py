@@ -143,8 +143,11 @@ def test_a_database_that_cannot_be_written_faults_the_trial_and_survives_a_resta
             tid = r.json()["id"]
             wait_for(lambda: c.get(f"/api/trials/{tid}").json()["samples_count"] > 5, 30.0,
                      0.1, "samples written")
-            # Nothing beyond the database's size now: the WAL cannot grow.
-            limit = os.path.getsize(db)
+            # Nothing beyond the smaller file's size now: the WAL cannot grow (with the limit
+            # at the database's size, a WAL smaller than it kept room for the retries, and the
+            # records came back by themselves: a larger schema made this test pass or fail).
+            wal = Path(f"{db}-wal")
+            limit = min(os.path.getsize(db), os.path.getsize(wal) if wal.exists() else 1 << 40)
             resource.prlimit(proc.pid, resource.RLIMIT_FSIZE, (limit, limit))
 
             def aborted():
