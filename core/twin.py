@@ -192,7 +192,9 @@ class Twin:
             # The frame shows the plant at sim time frame.timestamp_s; on the shared clock that
             # is the moment of sampling minus how much older the rendered state was.
             stamp = self._camera_mono - (self._camera_plant_t - frame.timestamp_s)
-            self.frames.write(frame.image, stamp)
+            # When it was taken on the plant's clock goes along: the server judges camera
+            # silence on the rig's clock, which a starved twin slows with its plant.
+            self.frames.write(frame.image, stamp, self._camera_plant_t)
             next_t += period
             now = time.monotonic()
             if now > next_t:

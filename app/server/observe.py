@@ -2,10 +2,21 @@
 of theta (core.vision's MarkerEstimator), or, with ``state_source="truth"``, the sim plant's
 true shape with measurement noise. Camera silence beyond its limit is a CameraFault here; what
 a fault does is the runner's business.
+
+Silence is judged in the rig's terms, not the host's (issue 22): the camera is silent when the
+loop has polled it for at least ``camera_silence_s`` worth of its own periods without a frame
+*and* that much time has passed on the rig's clock since the last one. A server that was off
+the CPU has run few periods, so it does not fault itself; the twin's frames carry its plant
+time, and a twin starved of CPU slows its plant with its camera, so a slow twin is not a
+silent one. A twin that does not advance at all (killed, stopped with SIGSTOP) is caught by
+its heartbeat instead: its side channel, written by the plant thread every few ms, growing
+older than ``twin_stall_s`` on the host's clock.
 """
 
 from __future__ import annotations
 
+import math
+import time
 from typing import Any
 
 import numpy as np
@@ -21,7 +32,9 @@ __all__ = ["Observer"]
 
 class Observer:
     def __init__(self, rig: Rig, state_source: str, estimator: Any, *, grab_timeout_s: float,
-                 camera_silence_s: float, truth_noise_rad: float, seed: int) -> None:
+                 camera_silence_s: float, truth_noise_rad: float, seed: int,
+                 period_s: float = 0.0, twin_stall_s: float = 0.6,
+                 host_clock=time.monotonic) -> None:
         if state_source == "truth" and not rig.has_truth:
             raise ValueError("state_source 'truth' needs the sim rig")
         if state_source == "vision" and estimator is None:
@@ -36,6 +49,57 @@ class Observer:
         # The newest frame with its own estimate, swapped whole (the camera stream, frames).
         self.latest_view: tuple[Frame, StateEstimate] | None = None
         self._last_frame_t: float | None = None
+        self._last_frame_rig_t: float | None = None
+        self.silent_periods = 0
+        # Silence must span this many of the loop's own periods, besides the time.
+        self.silence_periods = (max(1, math.ceil(camera_silence_s / period_s - 1e-9))
+                                if period_s > 0 else 1)
+        self.twin_stall_s = twin_stall_s
+        self._host_clock = host_clock
+        # The twin's side channel (its plant time and heartbeat): only when the plant runs in
+        # another process; the in-process sim's time is the loop's own.
+        self._twin_truth = rig.truth if rig.plant is None else None
+
+    def reset(self) -> None:
+        """Forget the last frame (after a resume: silence counts from now)."""
+        self._last_frame_t = self._last_frame_rig_t = None
+        self.silent_periods = 0
+
+    def _twin_clock(self) -> tuple[float, float] | None:
+        """(plant time, heartbeat age on the host's clock) of the twin, or None."""
+        if self._twin_truth is None:
+            return None
+        sample = self._twin_truth.read()
+        if sample is None:
+            return None
+        _theta, plant_t, _rtf, _commands, stamp = sample
+        return plant_t, self._host_clock() - stamp
+
+    def _check_twin_alive(self, clock: tuple[float, float] | None) -> None:
+        if clock is not None and clock[1] > self.twin_stall_s:
+            raise CameraFault(
+                f"the digital twin stopped responding (no sign of life for {clock[1]:.1f} s: "
+                "its process is stopped, frozen or starved of CPU). The board was vented. "
+                "Check that the twin process is running (restart the server if it is not), "
+                "then press Resume")
+
+    def _silence(self, t: float) -> None:
+        """A period without a frame: raise CameraFault when the silence is real."""
+        self.silent_periods += 1
+        clock = self._twin_clock()
+        self._check_twin_alive(clock)
+        if self._last_frame_t is None:
+            self._last_frame_t = t
+        silent = t - self._last_frame_t
+        if clock is not None:
+            if self._last_frame_rig_t is None:
+                self._last_frame_rig_t = clock[0]
+            silent = clock[0] - self._last_frame_rig_t
+        if self.silent_periods >= self.silence_periods and silent > self.camera_silence_s:
+            raise CameraFault(
+                f"camera silent for {silent:.2f} s ({self.silent_periods} periods without a "
+                "frame). The board was vented. Check that the camera is connected, lit and "
+                "not held by another program, then press Resume")
 
     def observe(self, t: float, timer: PeriodTimer, model_grid: Grid) -> StateEstimate | None:
         """The newest estimate at loop time ``t``, or None when no frame came this period
@@ -46,6 +110,7 @@ class Observer:
             if snap is None:
                 raise CameraFault("the twin's true shape is not available")
             theta, ts = snap
+            self._check_twin_alive(self._twin_clock())
             self._last_frame_t = t
             timer.frame_in_hand = timer.mark("grab")
             est = truth_estimate(self.rig.plant_grid, theta, ts, self.rng, self.truth_noise_rad,
@@ -56,13 +121,14 @@ class Observer:
         timer.frame_in_hand = timer.mark("grab")
         if frame is None:
             timer.frame_in_hand = None
-            if self._last_frame_t is None:
-                self._last_frame_t = t
-            silent = t - self._last_frame_t
-            if silent > self.camera_silence_s:
-                raise CameraFault(f"camera silent for {silent:.2f} s")
+            self._silence(t)
             return None
+        self.silent_periods = 0
         self._last_frame_t = t
+        self._last_frame_rig_t = frame.rig_time_s
+        if self._twin_truth is not None and frame.rig_time_s is None:
+            clock = self._twin_clock()
+            self._last_frame_rig_t = clock[0] if clock is not None else None
         estimate = self.estimator.estimate(frame)
         timer.mark("estimate")
         self.latest_view = (frame, estimate)

@@ -76,11 +76,15 @@ class PressureBoard(Protocol):
 
 @dataclass(frozen=True)
 class Frame:
-    """One camera image: BGR uint8 of shape (H, W, 3), with its capture time and index."""
+    """One camera image: BGR uint8 of shape (H, W, 3), with its capture time and index.
+    ``rig_time_s``: when it was taken on the rig's own clock, where the rig has one apart from
+    the host's (the twin's plant time, which slows when the twin's process is starved of CPU);
+    None for a camera on the host's clock."""
 
     image: np.ndarray
     timestamp_s: float
     index: int
+    rig_time_s: float | None = None
 
 
 @runtime_checkable

@@ -11,14 +11,16 @@ with each other, and each numpy store here is a plain memory store).
 Block layout (little-endian, 64-byte header, then the payload):
   u64 seq | f64 timestamp (time.monotonic, s, system-wide) | u64 index | u32 magic | u32 kind |
   u32 d0 | u32 d1 | u32 d2 | u32 pad | f64 extra[2]
-``kind`` 1: a frame, payload uint8 (d0=H, d1=W, d2=3) BGR. ``kind`` 2: the true shape,
-payload float64: theta (d0 = n values on the plant grid), then the plant time (s), the twin's
-real-time factor and the board emulator's received-command count (d1 = 3).
+``kind`` 1: a frame, payload uint8 (d0=H, d1=W, d2=3) BGR, and extra[0] when it was taken
+on the rig's clock (the twin's plant time, s; NaN when the writer has none). ``kind`` 2: the
+true shape, payload float64: theta (d0 = n values on the plant grid), then the plant time
+(s), the twin's real-time factor and the board emulator's received-command count (d1 = 3).
 """
 
 from __future__ import annotations
 
 import functools
+import math
 import mmap
 import os
 import time
@@ -28,7 +30,13 @@ import numpy as np
 
 from core.devices.base import CameraFault, Frame
 
-__all__ = ["SeqlockBlock", "ShmFrameWriter", "ShmCamera", "ShmTruthWriter", "ShmTruthReader"]
+__all__ = ["TornRead", "SeqlockBlock", "ShmFrameWriter", "ShmCamera", "ShmTruthWriter",
+           "ShmTruthReader"]
+
+
+class TornRead(CameraFault):
+    """No consistent copy of a block within the reader's wait (the writer kept overtaking)."""
+
 
 _MAGIC = 0x534F4654  # "SOFT"
 _HEADER = 64
@@ -85,31 +93,48 @@ class SeqlockBlock:
     def seq(self) -> int:
         return int(self._u64[0])
 
-    def write(self, fill, timestamp_s: float, index: int) -> None:
+    def write(self, fill, timestamp_s: float, index: int, extra: float = float("nan")) -> None:
         """``fill(payload)`` writes the payload; readers retry while it does."""
         self._u64[0] += np.uint64(1)  # odd: writing
         fill()
         self._f64[1] = timestamp_s
         self._u64[2] = np.uint64(index)
+        self._f64[6] = extra
         self._u64[0] += np.uint64(1)  # even: consistent
 
-    def read(self, copy, max_tries: int = 50) -> tuple[int, float, int] | None:
-        """``copy()`` copies the payload out; returns (seq, timestamp, index) of a consistent
-        copy, or None when no even sequence number was seen yet (nothing written)."""
-        for _ in range(max_tries):
+    def read(self, copy, max_wait_s: float = 0.25, clock=time.monotonic
+             ) -> tuple[int, float, int, float] | None:
+        """``copy()`` copies the payload out; returns (seq, timestamp, index, extra) of a
+        consistent copy, or None when nothing was written yet. Raises TornRead when no
+        consistent copy came within ``max_wait_s``.
+
+        Bounded by time, not by a count of tries: on a loaded host the reader can be
+        descheduled in the middle of a 2.7 MB copy while the writer moves on (a frame every
+        33 ms), so any fixed number of tries can be used up in one bad moment. The wait is
+        measured from the first try, so a reader that was itself off the CPU still gets tries
+        once it runs."""
+        deadline = None
+        tries = 0
+        while True:
             s1 = int(self._u64[0])
             if s1 == 0:
                 return None
-            if s1 & 1:
-                time.sleep(0)  # the writer is mid-write: let it finish
-                continue
-            copy()
-            ts = float(self._f64[1])
-            index = int(self._u64[2])
-            if int(self._u64[0]) == s1:
-                return s1, ts, index
-        raise CameraFault(f"shared-memory block {self.name!r}: no consistent copy in "
-                          f"{max_tries} tries")
+            if not s1 & 1:
+                copy()
+                ts = float(self._f64[1])
+                index = int(self._u64[2])
+                extra = float(self._f64[6])
+                if int(self._u64[0]) == s1:
+                    return s1, ts, index, extra
+            tries += 1
+            now = clock()
+            if deadline is None:
+                deadline = now + max_wait_s
+            elif now >= deadline:
+                raise TornRead(f"shared-memory block {self.name!r}: no consistent copy in "
+                               f"{max_wait_s:g} s ({tries} tries)")
+            # The writer is mid-write (or overtook the copy): let it finish.
+            time.sleep(0 if tries < 4 else 0.0005)
 
     def close(self) -> None:
         # Views into the buffer must go before the mapping can close.
@@ -142,10 +167,14 @@ class ShmFrameWriter:
         self._image = np.ndarray((height_px, width_px, 3), np.uint8, buffer=self.block.payload)
         self.index = 0
 
-    def write(self, image: np.ndarray, timestamp_s: float) -> None:
+    def write(self, image: np.ndarray, timestamp_s: float,
+              rig_time_s: float = float("nan")) -> None:
+        """``timestamp_s``: when the frame was taken, on the system-wide monotonic clock;
+        ``rig_time_s``: the same moment on the rig's own clock (the twin's plant time)."""
         if image.shape != self._image.shape:
             raise ValueError(f"frame shape {image.shape} != {self._image.shape}")
-        self.block.write(lambda: np.copyto(self._image, image), timestamp_s, self.index)
+        self.block.write(lambda: np.copyto(self._image, image), timestamp_s, self.index,
+                         rig_time_s)
         self.index += 1
 
     def close(self) -> None:
@@ -161,8 +190,10 @@ class ShmCamera:
     changing for ``dead_after_s`` the camera is gone: CameraFault, as OpenCVCamera does."""
 
     def __init__(self, name: str, *, poll_s: float = 0.001, dead_after_s: float = 2.0,
-                 clock=time.monotonic) -> None:
+                 clock=time.monotonic, torn_wait_s: float = 0.1) -> None:
         self.block = SeqlockBlock(name, kind=KIND_FRAME)
+        self._torn_wait_s = torn_wait_s
+        self.torn_reads = 0
         h, w, c = self.block.dims
         self.shape = (h, w, c)
         self._src = np.ndarray(self.shape, np.uint8, buffer=self.block.payload)
@@ -185,10 +216,18 @@ class ShmCamera:
                 self._seen_seq, self._last_change = seq, now
             if seq != self._returned_seq and not seq & 1:
                 out = np.empty(self.shape, np.uint8)
-                got = self.block.read(functools.partial(np.copyto, out, self._src))
+                try:
+                    got = self.block.read(functools.partial(np.copyto, out, self._src),
+                                          max_wait_s=max(timeout_s, self._torn_wait_s))
+                except TornRead:
+                    # Not a dead camera: the writer kept overtaking a reader that was off the
+                    # CPU. No frame this period; the loop judges silence in the rig's terms.
+                    self.torn_reads += 1
+                    return None
                 if got is not None:
                     self._returned_seq = got[0]
-                    return Frame(out, got[1], got[2])
+                    rig_t = got[3] if math.isfinite(got[3]) else None
+                    return Frame(out, got[1], got[2], rig_t)
             if now - self._last_change > self._dead_after_s:
                 raise CameraFault(f"camera (twin shared memory {self.block.name}) delivered no "
                                   f"frame for {now - self._last_change:.1f} s")

@@ -61,3 +61,76 @@ def test_the_twins_board_is_refused_by_a_host_for_another_muscle_count():
         assert isinstance(BoardMismatch("x"), BoardFault)  # the server treats it as a fault
     finally:
         twin.stop()
+
+
+# -- the shared-memory reader (issue 22) ------------------------------------------------------
+
+def test_the_seqlock_reader_waits_out_a_slow_writer_instead_of_counting_tries():
+    """A writer that holds the block mid-write for longer than 50 quick tries (a loaded host)
+    is waited for, within the reader's time bound; past the bound it is a TornRead."""
+    import threading
+
+    import numpy as np
+
+    from core.devices.shm_camera import SeqlockBlock, TornRead
+
+    name = f"softarm-seqlock-{os.getpid()}"
+    block = SeqlockBlock(name, create=True, kind=1, dims=(1, 1, 1), payload_bytes=8)
+    reader = SeqlockBlock(name, kind=1)
+    try:
+        payload = np.ndarray((1,), np.float64, buffer=block.payload)
+        block.write(lambda: payload.__setitem__(0, 1.0), 1.0, 1, extra=7.5)
+        inside, release = threading.Event(), threading.Event()
+
+        def slow_fill():
+            inside.set()
+            release.wait(5.0)
+            payload[0] = 2.0
+
+        writer = threading.Thread(target=block.write, args=(slow_fill, 2.0, 2))
+        writer.start()
+        assert inside.wait(5.0)
+        out = np.empty(1)
+        src = np.ndarray((1,), np.float64, buffer=reader.payload)
+        with pytest.raises(TornRead, match="no consistent copy in 0.05 s"):
+            reader.read(lambda: np.copyto(out, src), max_wait_s=0.05)
+        # Released while the reader waits: it gets the new copy, not an error.
+        threading.Timer(0.2, release.set).start()
+        got = reader.read(lambda: np.copyto(out, src), max_wait_s=10.0)
+        writer.join(5.0)
+        assert got[2] == 2 and out[0] == 2.0
+    finally:
+        release.set()
+        reader.close()
+        block.close()
+
+
+def test_frames_carry_the_twins_plant_time_and_a_torn_read_is_no_frame(monkeypatch):
+    import numpy as np
+
+    from core.devices.shm_camera import ShmCamera, ShmFrameWriter
+
+    name = f"softarm-rigtime-{os.getpid()}"
+    writer = ShmFrameWriter(name, 4, 4)
+    cam = ShmCamera(name, torn_wait_s=0.01)
+    try:
+        writer.write(np.zeros((4, 4, 3), np.uint8), 100.0, rig_time_s=3.25)
+        frame = cam.grab(0.0)
+        assert frame.timestamp_s == 100.0 and frame.rig_time_s == 3.25
+        writer.write(np.zeros((4, 4, 3), np.uint8), 101.0)
+        assert cam.grab(0.0).rig_time_s is None  # a writer with no rig clock
+        # A writer that overtakes every copy (a reader off the CPU while frames go by): no
+        # consistent copy within the bound is no frame this period, not a camera fault.
+        block = writer.block
+        block._u64[0] += np.uint64(2)
+        real_copy = np.copyto
+
+        def overtaken(dst, src):
+            real_copy(dst, src)
+            block._u64[0] += np.uint64(2)  # the writer finished another frame meanwhile
+        monkeypatch.setattr(np, "copyto", overtaken)
+        assert cam.grab(0.0) is None and cam.torn_reads == 1
+        monkeypatch.undo()
+    finally:
+        cam.close()
+        writer.close()
