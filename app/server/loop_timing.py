@@ -6,6 +6,11 @@ camera call: a render on the in-process sim, a shared-memory copy on the twin, i
 wait for a frame), ``estimate``, ``qp`` (the procedure's step), ``board`` (write and read
 back), ``record`` and ``publish``. Percentiles are over the last ``window`` periods; missed
 periods are counted in total and over the last minute.
+
+``rate_hz`` is the rate the loop achieved, not the one it was asked for (``nominal_hz``):
+periods completed per second over the last ``rate_window_s`` of wall time, divided by the sim
+speed (so a lock-step sim at 3x shows its rig's rate). A loop that overruns shows a lower rate
+and a count of missed periods per minute.
 """
 
 from __future__ import annotations
@@ -46,7 +51,11 @@ class PeriodTimer:
 class StepStats:
     """Step and part percentiles over the last ``window`` periods; missed-period counts."""
 
-    def __init__(self, window: int = 600, clock=time.monotonic) -> None:
+    def __init__(self, window: int = 600, clock=time.monotonic, rate_window_s: float = 5.0,
+                 speed: float = 1.0) -> None:
+        self.rate_window_s = rate_window_s
+        self.speed = speed
+        self._ends: deque[float] = deque()
         self.times_s: deque[float] = deque(maxlen=window)
         self.parts_s: dict[str, deque[float]] = {p: deque(maxlen=window) for p in PARTS}
         self.missed = 0
@@ -61,6 +70,22 @@ class StepStats:
         for name, v in (parts or {}).items():
             if name in self.parts_s:
                 self.parts_s[name].append(v)
+
+    def period_done(self, now: float) -> None:
+        """A period ended at ``now`` (wall clock, s)."""
+        self._ends.append(now)
+        cutoff = now - self.rate_window_s
+        while len(self._ends) > 2 and self._ends[0] < cutoff:
+            self._ends.popleft()
+
+    def achieved_hz(self) -> float | None:
+        """Periods completed per second of the rig's time over the window; None before two."""
+        if len(self._ends) < 2:
+            return None
+        span = self._ends[-1] - self._ends[0]
+        if span <= 0:
+            return None
+        return (len(self._ends) - 1) / span / self.speed
 
     def add_missed(self, n: int) -> None:
         if n <= 0:
@@ -85,19 +110,24 @@ class StepStats:
         return self._p(self.times_s)
 
     def summary(self, rate_hz: float, every: int = 10) -> dict:
-        """The snapshot's ``loop`` field; the percentiles are recomputed every ``every``
-        periods (seven percentiles of 600 values each period would be a part of their own)."""
+        """The snapshot's ``loop`` field (``rate_hz`` the achieved rate, 0 until two
+        periods have ended; ``nominal_hz`` the controller's); the percentiles and the rate are
+        recomputed every ``every`` periods (seven percentiles of 600 values each period would
+        be a part of their own)."""
         if self._cached is not None and self.periods - self._cached[0] < every:
             out = dict(self._cached[1])
             out["missed"] = self.missed
             out["missed_last_minute"] = self.missed_last_minute()
             return out
+        achieved = self.achieved_hz()
         p50, p99 = self.percentiles_ms()
         parts = {}
         for name, times in self.parts_s.items():
             a, b = self._p(times)
             parts[name] = {"p50_ms": round(a, 3), "p99_ms": round(b, 3)}
-        out = {"rate_hz": rate_hz, "step_p50_ms": round(p50, 3), "step_p99_ms": round(p99, 3),
+        out = {"rate_hz": round(achieved, 2) if achieved is not None else 0.0,
+               "nominal_hz": rate_hz, "step_p50_ms": round(p50, 3),
+               "step_p99_ms": round(p99, 3),
                "missed": self.missed, "missed_last_minute": self.missed_last_minute(),
                "parts": parts}
         self._cached = (self.periods, out)

@@ -148,7 +148,8 @@ class LoopRunner:
         # that the period holds and the loop keeps its pace (the in-process sim renders now).
         self.observer = Observer(rig, state_source, estimator, grab_timeout_s=0.5 * self.dt,
                                  camera_silence_s=camera_silence_s,
-                                 truth_noise_rad=truth_noise_rad, seed=seed)
+                                 truth_noise_rad=truth_noise_rad, seed=seed,
+                                 period_s=self.dt)
         self.max_pressures_pa = tuple(float(v) for v in self.rig.board.max_pressures_pa)
         # N: every pressure vector the loop handles has one entry per muscle (= channel).
         self.n_muscles = int(rig.params.n_muscles)
@@ -159,7 +160,7 @@ class LoopRunner:
         self.open_loop_pa = self._safe_pa()
         self.trial: _TrialRun | None = None
         self.t = 0.0
-        self.stats = StepStats()
+        self.stats = StepStats(speed=sim_speed if rig.simulated else 1.0)
         self.latest_estimate: StateEstimate | None = None
         self._invalid_run = 0
         self._last_output: StepOutput | None = None
@@ -173,6 +174,7 @@ class LoopRunner:
         self._venter: threading.Thread | None = None
         self._thread: threading.Thread | None = None
         self._t0_wall = time.monotonic()
+        self._period_end = self._t0_wall
         # Test hook: called inside the guarded period (raise to simulate a bug in the step).
         self.step_hook: Callable[[], None] | None = None
         self.period_listeners: list[Callable[[dict], None]] = []
@@ -293,7 +295,7 @@ class LoopRunner:
             self.fault = None
             self.state = IDLE
             self.open_loop_pa = self._safe_pa()
-            self._last_frame_t = None
+            self.observer.reset()
             self.hub.publish_event("resumed", None, None)
         self.submit(do)
 
@@ -308,6 +310,8 @@ class LoopRunner:
         next_t = time.monotonic()
         try:
             while not self._stop.is_set():
+                # The board's reply is awaited until this period's end, after the write.
+                self._period_end = next_t + period_wall
                 self._run_commands()
                 timer = PeriodTimer()
                 snap = None
@@ -326,6 +330,7 @@ class LoopRunner:
                 self._publish(snap)
                 timer.mark("publish")
                 self.stats.add(step_s, timer.parts)
+                self.stats.period_done(time.monotonic())
                 next_t += period_wall
                 now = time.monotonic()
                 if now > next_t:
@@ -497,30 +502,66 @@ class LoopRunner:
 
     def _board(self, command: np.ndarray | None, timer: PeriodTimer) -> BoardReading | None:
         """Write ``command`` (when the state allows it), then read the board back: in every
-        state, so that after a vent the operator sees the pressure fall."""
+        state, so that after a vent the operator sees the pressure fall.
+
+        A board with a pipelined exchange (SerialBoard: ``submit``/``collect``) gets one write
+        a period and its reply is awaited after the write, until the period's end: the wire
+        and the board's (or the twin's) scheduling are not in the step, and a reply that is
+        missing or bad is known within the period (the driver judges the link down as its
+        synchronous exchange would, after two commands or twice its timeout)."""
         board = self.rig.board
-        if command is not None and self.state in (IDLE, RUNNING) \
-                and not self._estop_flag.is_set():
-            try:
-                board.set_pressures(tuple(float(v) for v in command))
-            except BoardFault as exc:
-                if not self._estop_flag.is_set():
-                    self._enter_fault(f"board fault: {exc}")
-        timer.written = time.perf_counter()
+        commanding = (command is not None and self.state in (IDLE, RUNNING)
+                      and not self._estop_flag.is_set())
         reading: BoardReading | None = None
-        try:
-            reading = board.read()
-        except BoardFault as exc:
-            if self.state in (IDLE, RUNNING) and not self._estop_flag.is_set():
-                self._enter_fault(f"board fault: {exc}")
+        if getattr(board, "pipelined", None) is not None:
+            try:
+                board.submit(tuple(float(v) for v in command) if commanding else None)
+            except BoardFault as exc:
+                if self.state in (IDLE, RUNNING) and not self._estop_flag.is_set():
+                    self._enter_fault(self._board_reason(exc))
+            timer.written = time.perf_counter()
+            try:
+                reading = board.collect(self._period_end)
+            except BoardFault as exc:
+                if self.state in (IDLE, RUNNING) and not self._estop_flag.is_set():
+                    self._enter_fault(self._board_reason(exc))
         else:
-            if self.state in (IDLE, RUNNING):
-                status = board.status()
-                if status.fault:
-                    self._enter_fault(f"board fault: {status.fault}")
+            if commanding:
+                try:
+                    board.set_pressures(tuple(float(v) for v in command))
+                except BoardFault as exc:
+                    if not self._estop_flag.is_set():
+                        self._enter_fault(self._board_reason(exc))
+            timer.written = time.perf_counter()
+            try:
+                reading = board.read()
+            except BoardFault as exc:
+                if self.state in (IDLE, RUNNING) and not self._estop_flag.is_set():
+                    self._enter_fault(self._board_reason(exc))
+        if reading is not None and self.state in (IDLE, RUNNING):
+            status = board.status()
+            if status.fault:
+                self._enter_fault(self._board_reason(status.fault))
         self._last_reading = reading
         timer.mark("board")
         return reading
+
+    @staticmethod
+    def _board_reason(exc: BoardFault | str) -> str:
+        """A board fault in an operator's words, with what to do (the driver's words after)."""
+        text = str(exc)
+        if text.startswith("link"):
+            return (f"board fault: {text}. The board stopped answering; its own watchdog vents "
+                    "it. Check the USB cable and that no other program holds the port, then "
+                    "press Resume")
+        if "overpressure" in text:
+            return (f"board fault: {text}. A muscle's pressure passed its limit and the board "
+                    "vented; check the regulator and the muscle's limit in the rig file, then "
+                    "press Resume")
+        if "watchdog" in text:
+            return (f"board fault: {text}. The board heard no command in time and vented; "
+                    "press Resume to re-arm")
+        return f"board fault: {text}"
 
     def _finish(self, trial: _TrialRun, decision: Decision) -> None:
         outcome = decision.outcome
@@ -581,14 +622,27 @@ class LoopRunner:
             except Exception:  # noqa: BLE001
                 log.exception("trial-end listener failed")
 
+    def _vent_now(self) -> None:
+        """Vent without waiting long: a board with a pipelined exchange gets the VENT on the
+        wire at once and its answer awaited for a few periods only (a board that does not answer
+        then is not answering: its link counts as down and its watchdog vents it), so that the
+        fault is reported at once even when the board, or the twin, is frozen."""
+        board = self.rig.board
+        if getattr(board, "pipelined", None) is not None:
+            board.vent(timeout_s=max(0.1, 2 * self.dt))
+        else:
+            board.vent()
+
     def _enter_fault(self, reason: str) -> None:
         try:
-            self.rig.board.vent()
+            self._vent_now()
         except Exception:  # noqa: BLE001
             log.exception("vent on fault failed")
         if self.state in (FAULT, ESTOP):
             return
-        if self.fault_context is not None:
+        # A reason that names the twin already says what happened; asking the supervisor
+        # would wait for an exit that a stopped (not dead) twin never makes.
+        if self.fault_context is not None and "digital twin" not in reason:
             try:
                 cause = self.fault_context()
             except Exception:  # noqa: BLE001 - the fault stands without its context

@@ -68,6 +68,9 @@ class EmulatorConfig:
     monitor_noise_counts: float = 0.3
     boot_delay_s: float = 0.0
     seed: int = 0
+    # The protocol the emulated firmware speaks: 3 (SETR), or 2 to stand in for a board flashed
+    # before it (no SETR: ``ERR CMD SETR``), which the host must still drive.
+    protocol_version: int = proto.PROTOCOL_VERSION
 
     def __post_init__(self) -> None:
         if not 1 <= self.n_channels <= proto.MAX_CHANNELS:
@@ -169,8 +172,9 @@ class BoardEmulator:
         )]
 
     def _identity(self) -> str:
-        return (f"{proto.FIRMWARE_NAME} {proto.FIRMWARE_VERSION} {proto.PROTOCOL_VERSION} "
-                f"{self.n_channels}")
+        version = self.config.protocol_version
+        firmware = proto.FIRMWARE_VERSION if version == proto.PROTOCOL_VERSION else f"{version}.0.0"
+        return f"{proto.FIRMWARE_NAME} {firmware} {version} {self.n_channels}"
 
     def uptime_ms(self, now_s: float) -> int:
         """Milliseconds since boot, wrapping at 2^32 like the Uno's millis()."""
@@ -265,6 +269,8 @@ class BoardEmulator:
         if len(words) > proto.max_words(self.n_channels):
             return self._error(frame.seq, "ARG", "too-many")
         handler = _COMMANDS.get(words[0])
+        if words[0] == "SETR" and self.config.protocol_version < 3:
+            handler = None
         if handler is None:
             return self._error(frame.seq, "CMD", words[0][:12])
         try:
@@ -326,6 +332,11 @@ class BoardEmulator:
             ch.pwm = int(min(PWM_TOP, max(0, round(ch.pwm_zero + v * ch.pwm_per_kpa))))
         return "OK SET " + " ".join(_fmt(ch.setpoint_kpa) for ch in self.channels)
 
+    def _cmd_setr(self, args: list[str], now_s: float) -> str:
+        """SET, answered with READ's fields (protocol 3): one command a control period."""
+        self._cmd_set(args, now_s)
+        return "OK SETR " + self._cmd_read([], now_s)[len("OK READ "):]
+
     def _cmd_pwm(self, args: list[str], now_s: float) -> str:
         _arity(args, self.n_channels)
         if not all(a.isdigit() and int(a) <= PWM_TOP for a in args):
@@ -386,6 +397,7 @@ _COMMANDS = {
     "CFG": BoardEmulator._cmd_cfg,
     "ARM": BoardEmulator._cmd_arm,
     "SET": BoardEmulator._cmd_set,
+    "SETR": BoardEmulator._cmd_setr,
     "PWM": BoardEmulator._cmd_pwm,
     "READ": BoardEmulator._cmd_read,
     "VENT": BoardEmulator._cmd_vent,

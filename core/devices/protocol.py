@@ -50,12 +50,15 @@ __all__ = [
     "parse_banner",
 ]
 
-# Version 2 (firmware 2.0.0): N channels and 200-byte lines. Version 1 was the two-channel board
-# with 80-byte lines; its frames are version 2's for N = 2, so the host still accepts a version-1
-# board that says it has two channels.
-PROTOCOL_VERSION = 2
+# Version 3 (firmware 3.0.0): SETR, a SET whose reply is the READ line, so that a control
+# period is one command on the wire instead of two (issue 22). Everything else is version 2's,
+# and the host drives a version-2 board with SET and READ. Version 2 (firmware 2.0.0): N
+# channels and 200-byte lines. Version 1 was the two-channel board with 80-byte lines; its
+# frames are version 2's for N = 2, so the host still accepts a version-1 board that says it
+# has two channels.
+PROTOCOL_VERSION = 3
 FIRMWARE_NAME = "softarm-board"
-FIRMWARE_VERSION = "2.0.0"
+FIRMWARE_VERSION = "3.0.0"
 # The most channels a board may have (core.params.MAX_MUSCLES: one channel per muscle).
 MAX_CHANNELS = 8
 # The most kPa a channel's full PWM range (255) or its monitor's full scale (1023 counts) may
@@ -173,7 +176,8 @@ def read_reply_bytes(channels: int) -> int:
     """The longest READ reply frame for ``channels`` channels, newline excluded: ``#SS OK READ``,
     N setpoints of at most 8 characters (``1000.000``), N measurements of at most 9
     (``-1000.000``), ``VENTED``, the longest reason (``overpressure8``), a 32-bit uptime in ms
-    (10 digits, the Uno's millis() wraps there), ``*CC``; single spaces between words."""
+    (10 digits, the Uno's millis() wraps there), ``*CC``; single spaces between words. A SETR
+    reply is as long: ``SETR`` has READ's four letters."""
     return 11 + channels * (1 + 8) + channels * (1 + 9) + 7 + 14 + 11 + 3
 
 
@@ -216,10 +220,12 @@ class ReadReply:
 
 
 def parse_read_reply(words: list[str], channels: int | None = None) -> ReadReply:
-    """The words of a READ reply -> SI units. With ``channels`` the reply must carry exactly that
-    many channels; without, the count follows from the length (2N + 5 words)."""
+    """The words of a READ reply (or of a SETR reply, which carries the same fields) -> SI
+    units. With ``channels`` the reply must carry exactly that many channels; without, the
+    count follows from the length (2N + 5 words)."""
     n, odd = divmod(len(words) - 5, 2)
-    if words[:2] != ["OK", "READ"] or odd or not 1 <= n <= MAX_CHANNELS:
+    if words[:1] != ["OK"] or words[1:2] not in (["READ"], ["SETR"]) or odd \
+            or not 1 <= n <= MAX_CHANNELS:
         raise ValueError(f"not a READ reply: {' '.join(words)!r}")
     if channels is not None and n != channels:
         raise ValueError(f"READ reply for {n} channels from a {channels}-channel board")

@@ -24,6 +24,7 @@ import termios
 import threading
 import time
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Protocol
 
 from core.devices import protocol as proto
@@ -36,9 +37,21 @@ __all__ = ["Transport", "SerialBoard", "open_serial", "probe_ports", "open_board
 _LINK_ERRORS = (OSError, ValueError, termios.error)
 # The firmware's ceiling on a channel's maximum (HARD_MAX_KPA in the sketch and the emulator).
 _HARD_MAX_PA = 100e3
-# Protocol versions this host speaks: 2, and 1 (the two-channel board, whose frames are
-# version 2's for two channels).
-_SUPPORTED_PROTOCOLS = (1, proto.PROTOCOL_VERSION)
+# Protocol versions this host speaks: 3 (SETR, a setpoint answered with the reading), 2, and 1
+# (the two-channel board, whose frames are version 2's for two channels). Version 3 only adds
+# a command, so older boards are driven with SET and READ.
+_SUPPORTED_PROTOCOLS = (1, 2, proto.PROTOCOL_VERSION)
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """A pipelined command on the wire: its number, command word, the setpoints as sent (the
+    reply must echo them) and when it was written."""
+
+    seq: int
+    command: str
+    sent: list[str] | None
+    written_s: float
 
 
 class BoardMismatch(BoardFault):
@@ -132,8 +145,13 @@ class SerialBoard:
         self._reboots_seen = 0
         self._configured_at_reboots = -1
         self.banner: proto.Banner | None = None
+        # Pipelined commands (submit/collect) written and not yet answered, oldest first, and
+        # replies to them that a synchronous exchange read on the way to its own.
+        self._pending: list[_Pending] = []
+        self._answered: dict[int, list[str]] = {}
+        self._lost_run = 0
         self.counters = {"commands": 0, "retries": 0, "bad_lines": 0, "stale_replies": 0,
-                         "reconnects": 0}
+                         "reconnects": 0, "lost_replies": 0}
         self.last_error = ""
         self.port_name = port_name
         self.last_board_state = ""
@@ -216,14 +234,156 @@ class SerialBoard:
         return BoardReading(reply.setpoints_pa, reply.measured_pa, self._clock())
 
     @_locked
-    def vent(self) -> None:
+    def vent(self, timeout_s: float | None = None) -> None:
         """Every channel to zero, disarmed. Raises BoardFault when the link is down (the board's
-        own watchdog then vents it within ``watchdog_s``)."""
+        own watchdog then vents it within ``watchdog_s``). ``timeout_s``: wait at most that
+        long for the board's acknowledgement, without a retry (the loop's vent on a fault: the
+        VENT is on the wire at once, and a board that does not answer soon is not answering;
+        the link is then down and the board's watchdog vents it)."""
         self._armed = False
         if not self._link_ok:
             raise BoardFault(f"cannot vent, link down ({self._fault}); the board's watchdog "
                              f"vents within {self.params.watchdog_s} s")
-        self._expect_ok(self._command("VENT"), "VENT")
+        self._expect_ok(self._command("VENT", timeout_s=timeout_s,
+                                      tries=1 if timeout_s is not None else 2), "VENT")
+
+    # -- pipelined exchange (the control loop) -------------------------------------------------
+
+    @property
+    def pipelined(self) -> bool:
+        """Whether the board answers a setpoint with the reading (protocol 3's SETR): one
+        command a period instead of SET and READ."""
+        return self.banner is not None and self.banner.protocol_version >= 3
+
+    @_locked
+    def submit(self, pressures_pa: tuple[float, ...] | None) -> None:
+        """Write this period's command and return at once: the setpoints (``None``: only a
+        READ, in the states that command nothing). Its reply is ``collect``'s. On a protocol-3
+        board one SETR line, whose reply carries the reading; on an older board SET and READ
+        back to back (both in the board's 64-byte receive buffer, answered in order)."""
+        values = None
+        if pressures_pa is not None:
+            values = check_setpoints(pressures_pa, self.max_pressures_pa)
+        self._check_usable()
+        if values is None:
+            self._send_pipelined("READ", None)
+            return
+        if not self._armed:
+            raise BoardFault("not armed")
+        sent = [proto.format_kpa(v) for v in values]
+        if self.pipelined:
+            self._send_pipelined("SETR " + " ".join(sent), sent)
+        else:
+            self._send_pipelined("SET " + " ".join(sent), sent)
+            self._send_pipelined("READ", None)
+
+    def _send_pipelined(self, payload: str, sent: list[str] | None) -> None:
+        if self._transport is None or not self._link_ok:
+            raise BoardFault(f"link down ({self._fault})")
+        self.counters["commands"] += 1
+        self._seq = proto.next_seq(self._seq)
+        # A number still pending from 255 commands ago would be ambiguous: it is long lost.
+        self._pending = [p for p in self._pending if p.seq != self._seq]
+        try:
+            self._transport.write(proto.encode_frame(self._seq, payload))
+        except _LINK_ERRORS as exc:
+            raise self._lose_link(f"write failed: {exc}") from exc
+        self._pending.append(_Pending(self._seq, payload.split(" ")[0], sent, self._clock()))
+
+    @_locked
+    def collect(self, deadline_s: float) -> BoardReading | None:
+        """The replies to what ``submit`` wrote, waiting until ``deadline_s`` (this object's
+        clock) at most: the newest reading, or None when none came in time (a reply that comes
+        later is still taken by a later call). Raises BoardFault for a refused command or a
+        latched fault, and when the link is judged down: two commands in a row unanswered or
+        answered corruptly (the synchronous exchange's one retry), or a command unanswered for
+        twice ``timeout_s`` (the synchronous exchange's two waits)."""
+        self._check_usable()
+        reading = None
+        while self._pending:
+            head = self._pending[0]
+            words = self._answered.pop(head.seq, None)
+            if words is None:
+                words = self._next_pipelined_reply(deadline_s)
+                if words is None:
+                    break
+                continue  # filed under its number; take them in order
+            self._pending.pop(0)
+            got = self._pipelined_reply(head, words)
+            if got is not None:
+                reading = got
+        if self._pending:
+            age = self._clock() - self._pending[0].written_s
+            if age > 2 * self.params.timeout_s:
+                raise self._lose_link(
+                    f"no reply to {self._pending[0].command} for {age:.2f} s")
+        if self._fault is not None:
+            raise BoardFault(self._fault)
+        return reading
+
+    def _next_pipelined_reply(self, deadline_s: float) -> list[str] | None:
+        """Read one line and file a reply to a pending command under its number; None when
+        nothing more came by the deadline (after one last look at the buffer)."""
+        while True:
+            past = self._clock() >= deadline_s
+            line = self._readline()
+            if line is None:
+                if past:
+                    return None
+                continue
+            frame = self._frame(line)
+            if frame is None:
+                continue  # its command counts as lost when a newer one's reply comes
+            if frame.seq == proto.UNSOLICITED_SEQ:
+                if frame.words[0] == "ERR":
+                    self.last_error = f"board: {' '.join(frame.words)}"
+                continue
+            index = next((i for i, p in enumerate(self._pending) if p.seq == frame.seq), None)
+            if index is None:
+                self.counters["stale_replies"] += 1
+                continue
+            # The board answers in order: commands before this one that got no reply lost it
+            # (or their command was lost on the way); the newer command stands in for a retry.
+            if index and self._count_lost(index):
+                del self._pending[:index]
+                raise self._lose_link("no reply to two commands in a row")
+            del self._pending[:index]
+            self._answered[frame.seq] = frame.words
+            return frame.words
+
+    def _count_lost(self, n: int) -> bool:
+        """Count ``n`` lost replies; True when the link is to be judged down."""
+        self.counters["lost_replies"] += n
+        self._lost_run += n
+        return self._lost_run >= 2
+
+    def _pipelined_reply(self, cmd: _Pending, words: list[str]) -> BoardReading | None:
+        if words[:2] == ["ERR", "CRC"]:
+            self.last_error = "board saw a corrupted command"
+            if self._count_lost(1):
+                raise self._lose_link("the board saw two corrupted commands in a row")
+            return None
+        self._expect_ok(words, cmd.command)
+        self._lost_run = 0
+        if cmd.command == "SET":
+            if words[2:] != cmd.sent:
+                self._latch(f"board echoed {words[2:]} for SET {cmd.sent}")
+            return None
+        if cmd.command not in ("SETR", "READ"):
+            return None
+        try:
+            reply = proto.parse_read_reply(words, self.n_channels)
+        except ValueError as exc:
+            raise self._lose_link(f"unreadable {cmd.command} reply: {exc}") from exc
+        if cmd.sent is not None and [proto.format_kpa(v) for v in reply.setpoints_pa] \
+                != cmd.sent:
+            self._latch(f"board applied {words[2:2 + self.n_channels]} for SETR {cmd.sent}")
+        self.last_board_state = reply.state
+        if reply.state == "FAULT":
+            self._latch(f"board: {reply.reason}")
+        if reply.state == "VENTED":
+            self._armed = False
+        return BoardReading(reply.setpoints_pa, reply.measured_pa, self._clock())
 
     def status(self) -> BoardStatus:
         detail = {"kind": "serial", "port": self.port_name, "board_state": self.last_board_state,
@@ -297,6 +457,7 @@ class SerialBoard:
         """Wait for the READY banner (an Uno resets when the port opens); if none comes, ask
         with HELLO (boards that do not reset). Then vent and send each channel's calibration."""
         self._rx.clear()
+        self._forget_pipelined()
         self.banner = None
         deadline = self._clock() + self.params.banner_timeout_s
         while self.banner is None and self._clock() < deadline:
@@ -362,13 +523,14 @@ class SerialBoard:
         except ValueError as exc:
             raise self._lose_link(f"bad HELLO reply: {exc}") from exc
 
-    def _command(self, payload: str) -> list[str]:
+    def _command(self, payload: str, timeout_s: float | None = None,
+                 tries: int = 2) -> list[str]:
         """Send one framed command and return the words of its reply (same sequence number).
         One retry on silence or corruption; then the link counts as dead."""
         if self._transport is None or not self._link_ok:
             raise BoardFault(f"link down ({self._fault})")
         self.counters["commands"] += 1
-        for attempt in range(2):
+        for attempt in range(tries):
             if attempt:
                 self.counters["retries"] += 1
             self._seq = proto.next_seq(self._seq)
@@ -376,44 +538,66 @@ class SerialBoard:
                 self._transport.write(proto.encode_frame(self._seq, payload))
             except _LINK_ERRORS as exc:
                 raise self._lose_link(f"write failed: {exc}") from exc
-            words = self._await_reply(self._seq)
+            words = self._await_reply(self._seq, timeout_s)
             if words is not None:
                 return words
         raise self._lose_link(f"no valid reply to {payload.split(' ')[0]}")
 
-    def _await_reply(self, seq: int) -> list[str] | None:
-        deadline = self._clock() + self.params.timeout_s
-        while self._clock() < deadline:
+    def _await_reply(self, seq: int, timeout_s: float | None = None) -> list[str] | None:
+        deadline = self._clock() + (self.params.timeout_s if timeout_s is None else timeout_s)
+        late_lines = 0
+        while True:
+            past = self._clock() >= deadline
             line = self._readline()
             if line is None:
+                # Past the deadline still one look: a host that was itself off the CPU past
+                # the deadline finds a reply that came meanwhile waiting in the buffer.
+                if past:
+                    return None
                 continue
-            try:
-                frame = proto.parse_frame(line)
-            except proto.FrameError as exc:
-                self.counters["bad_lines"] += 1
-                self.last_error = f"bad line from board: {exc}"
+            if past:
+                late_lines += 1
+                if late_lines > 16:  # a board that babbles is not answering
+                    return None
+            frame = self._frame(line)
+            if frame is None:
                 continue
             words = frame.words
             if frame.seq == proto.UNSOLICITED_SEQ:
-                if words[0] == "FAULT":
-                    self._latch(f"board: {' '.join(words[1:])}")
-                elif words[0] == "READY":
-                    # The board rebooted under us (brown-out, reset): it is vented and default.
-                    self._reboots_seen += 1
-                    self._latch("board: rebooted")
-                elif words[0] == "ERR":
+                if words[0] == "ERR":
                     # The board could not even read our frame's number: resend now.
                     self.last_error = f"board: {' '.join(words)}"
                     return None
                 continue
             if frame.seq != seq:
-                self.counters["stale_replies"] += 1
+                if any(p.seq == frame.seq for p in self._pending):
+                    self._answered[frame.seq] = words  # a pipelined command's; collect() has it
+                else:
+                    self.counters["stale_replies"] += 1
                 continue
             if words[:2] == ["ERR", "CRC"]:
                 self.last_error = "board saw a corrupted command"
                 return None
             return words
-        return None
+
+    def _frame(self, line: bytes) -> proto.Frame | None:
+        """A received line as a frame, or None (a corrupt line, counted). Unsolicited FAULT and
+        READY lines latch the host's fault state here."""
+        try:
+            frame = proto.parse_frame(line)
+        except proto.FrameError as exc:
+            self.counters["bad_lines"] += 1
+            self.last_error = f"bad line from board: {exc}"
+            return None
+        if frame.seq == proto.UNSOLICITED_SEQ:
+            words = frame.words
+            if words[0] == "FAULT":
+                self._latch(f"board: {' '.join(words[1:])}")
+            elif words[0] == "READY":
+                # The board rebooted under us (brown-out, reset): it is vented and default.
+                self._reboots_seen += 1
+                self._latch("board: rebooted")
+        return frame
 
     def _readline(self) -> bytes | None:
         """One complete line, or None when the transport's short timeout passed first."""
@@ -451,7 +635,13 @@ class SerialBoard:
         self._fault = reason
         self._armed = False
 
+    def _forget_pipelined(self) -> None:
+        self._pending.clear()
+        self._answered.clear()
+        self._lost_run = 0
+
     def _lose_link(self, reason: str) -> BoardFault:
+        self._forget_pipelined()
         self._link_ok = False
         self._armed = False
         self._fault = f"link: {reason}"

@@ -65,8 +65,9 @@ def test_a_trial_converges_through_the_twin_process(twin_server):
     row = srv.wait_trial_end(tid, 40.0)
     assert row["status"] == "converged", row
     _theta, plant_t, rtf, after, _stamp = lab.rig.truth.read()
-    # Every period's SET and READ crossed the pty into the twin's emulator.
-    assert after - before >= 2 * row["samples_count"] * 0.9, (before, after, row)
+    # Every period's command (one SETR: protocol 3 answers a setpoint with the reading)
+    # crossed the pty into the twin's emulator.
+    assert after - before >= row["samples_count"] * 0.9, (before, after, row)
     assert 0.5 < rtf < 1.5 and plant_t > 1.0
     assert srv.state()["measured_kpa"][0] > 0.5  # the twin's regulator, read over the pty
 

@@ -92,7 +92,7 @@ def test_a_protocol_1_board_of_two_channels_is_still_driven():
     ("READY softarm-board 2.0.0 2 4", "has 4 channels but the rig has 2 muscles"),
     ("READY softarm-board 2.0.0 2 1", "has 1 channels but the rig has 2 muscles"),
     ("READY softarm-board 1.0.0 1 4", "protocol-1 board must have 2 channels"),
-    ("READY softarm-board 3.0.0 3 2", "not a softarm board"),
+    ("READY softarm-board 4.0.0 4 2", "not a softarm board"),
 ])
 def test_a_board_of_another_channel_count_or_protocol_is_refused(banner, match):
     transport = ScriptedTransport([(None, frame(0, banner))])

@@ -116,3 +116,66 @@ def test_invalid_estimates_within_the_grace_are_held(tmp_path):
         lab.runner.submit(lambda: None)
         assert lab.runner.state == "running"
         srv.http.post(f"/api/trials/{tid}/stop")
+
+
+# -- real faults of the twin process (issue 22): still caught once faults are judged in the
+# rig's terms. Each reports how long the fault took to be seen (bench/README.md has figures;
+# no timing is asserted here).
+
+GENTLE = {"gain_lower_bound": 3e4, "stop_error": 1e-3}  # a trial that is still running
+
+
+def _twin_trial(srv):
+    tid = srv.start_trial(target={"from_pressure_kpa": [5.0, 0.0]}, timeout_s=60.0,
+                          controller=GENTLE)
+    srv.wait_samples(tid, 5)
+    return tid
+
+
+@pytest.mark.slow
+def test_a_twin_stopped_with_sigstop_is_a_fault_naming_it(tmp_path):
+    """A twin frozen outright (not slowed) stops its own clock, so rig-time silence cannot see
+    it: its heartbeat does. Without that the fault came only from the board link, a second
+    later, and blamed the cable."""
+    import os
+    import signal
+    import time
+
+    with LiveServer(tmp_path, twin=True, state_source="vision") as srv:
+        lab = srv.lab
+        tid = _twin_trial(srv)
+        pid = lab.twin.pid
+        os.kill(pid, signal.SIGSTOP)
+        stopped = time.monotonic()
+        try:
+            row = srv.wait_trial_end(tid, 30.0)
+            seen_s = time.monotonic() - stopped
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        print(f"SIGSTOP of the twin seen after {seen_s:.2f} s")
+        assert row["status"] == "aborted"
+        assert "digital twin stopped responding" in row["reason"], row["reason"]
+        snap = wait_for(lambda: (s := srv.state())["state"] == "fault" and s)
+        assert snap["command_kpa"] == [0.0, 0.0] and not lab.rig.board.status().armed
+
+
+@pytest.mark.slow
+def test_the_twins_serial_line_closed_is_a_board_fault(tmp_path):
+    """The pty gone under the host (the USB cable pulled, on the arm): the next write fails,
+    the link is down, and the reason says what to check."""
+    import time
+
+    with LiveServer(tmp_path, twin=True, state_source="vision") as srv:
+        lab = srv.lab
+        tid = _twin_trial(srv)
+        closed = {}
+
+        def pull():
+            lab.rig.board._transport.close()
+            closed["at"] = time.monotonic()
+        lab.runner.submit(pull)
+        row = srv.wait_trial_end(tid, 30.0)
+        print(f"closed pty seen after {time.monotonic() - closed['at']:.2f} s")
+        assert row["status"] == "aborted"
+        assert "board fault: link" in row["reason"] and "USB cable" in row["reason"], row
+        assert not lab.rig.board.status().connected and not lab.rig.board.status().armed

@@ -4,7 +4,14 @@ is seen falling, and the e-stop vents from the caller's thread without waiting o
 from __future__ import annotations
 
 import threading
+from types import SimpleNamespace
 
+import numpy as np
+import pytest
+
+from app.server.loop_timing import PeriodTimer, StepStats
+from app.server.observe import Observer
+from core.devices.base import CameraFault
 from tests.helpers.server_harness import LiveServer, wait_for
 
 
@@ -50,3 +57,70 @@ def test_estop_vents_while_the_loop_is_blocked(tmp_path):
             runner.step_hook = None
             release.set()
         wait_for(lambda: runner.state == "estop", 5.0, what="the loop to record the e-stop")
+
+
+# -- camera silence in the rig's terms (issue 22) ---------------------------------------------
+
+class _Truth:
+    """The twin's side channel: its plant time and the heartbeat's stamp (host clock)."""
+
+    def __init__(self) -> None:
+        self.plant_t = 0.0
+        self.stamp = 0.0
+
+    def read(self):
+        return np.zeros(3), self.plant_t, 1.0, 0, self.stamp
+
+
+def _observer(camera_silence_s=0.5, period_s=1 / 30):
+    host = {"now": 0.0}
+    truth = _Truth()
+    rig = SimpleNamespace(truth=truth, plant=None, has_truth=True,
+                          camera=SimpleNamespace(grab=lambda timeout_s: None))
+    obs = Observer(rig, "vision", object(), grab_timeout_s=0.0,
+                   camera_silence_s=camera_silence_s, truth_noise_rad=0.0, seed=0,
+                   period_s=period_s, host_clock=lambda: host["now"])
+
+    def period(host_dt, plant_dt):
+        host["now"] += host_dt
+        truth.plant_t += plant_dt
+        truth.stamp = host["now"]  # the twin's plant thread is alive
+        return obs.observe(host["now"], PeriodTimer(), None)
+    return obs, period, truth, host
+
+
+def test_a_twin_slowed_by_a_busy_host_is_not_a_silent_camera():
+    """Host seconds go by without frames while the twin's plant, starved of CPU, advances a
+    tenth as fast: its camera is on time by its own clock."""
+    obs, period, _truth, _host = _observer()
+    for _ in range(60):  # 2 s of host time, 0.2 s of rig time
+        assert period(1 / 30, 1 / 300) is None
+    with pytest.raises(CameraFault, match="camera silent for 0.5"):
+        for _ in range(20):  # the rig's clock now runs on: 0.5 s of it is a silent camera
+            period(1 / 30, 1 / 30)
+
+
+def test_a_server_off_the_cpu_does_not_fault_itself_for_silence():
+    """One long period (the server was descheduled): seconds on both clocks, but the loop
+    polled the camera once; silence needs that many of its own periods."""
+    obs, period, _truth, _host = _observer()
+    assert period(0.0, 0.0) is None
+    assert period(2.0, 2.0) is None
+    assert obs.silent_periods == 2
+
+
+def test_a_stopped_twin_is_caught_by_its_heartbeat():
+    obs, period, truth, host = _observer()
+    period(1 / 30, 1 / 30)
+    host["now"] += 1.0  # SIGSTOP: neither its clock nor its heartbeat moves
+    with pytest.raises(CameraFault, match="digital twin stopped responding"):
+        obs.observe(host["now"], PeriodTimer(), None)
+
+
+def test_the_loop_rate_is_the_achieved_one():
+    stats = StepStats(speed=1.0)
+    for k in range(31):  # 30 periods in 2 s: a loop asked for 30 Hz that manages 15
+        stats.add(0.001)
+        stats.period_done(k * 2 / 30)
+    loop = stats.summary(30.0, every=1)
+    assert loop["rate_hz"] == pytest.approx(15.0) and loop["nominal_hz"] == 30.0
