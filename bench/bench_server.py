@@ -13,6 +13,11 @@ closed-loop step, and lasts ``--seconds`` (the server's statistics cover its las
 the phase).
 
     .venv/bin/python bench/bench_server.py            # --seconds 60 --clients 20 --rest 50
+
+Issue 22 added a third phase, ``--busy-seconds`` (0: none) of back-to-back trials with
+``--spinners`` processes spinning on the CPU beside the server, counting the faults (none is
+injected: every fault there is spurious) and each trial's end; and each phase's load average
+(1 min, at its start and end: the box is shared) and the achieved loop rate.
 """
 
 from __future__ import annotations
@@ -188,7 +193,73 @@ class Load:
             s.close()
 
 
+def _spin() -> None:
+    while True:
+        pass
+
+
+def busy_phase(http: httpx.Client, seconds: float, spinners: int, twin: Twin | None) -> dict:
+    """Back-to-back trials for ``seconds`` with ``spinners`` processes spinning beside the
+    server. A fault is counted, its reason kept, and the loop resumed."""
+    import multiprocessing
+
+    procs = [multiprocessing.Process(target=_spin, daemon=True) for _ in range(spinners)]
+    for pr in procs:
+        pr.start()
+    load0 = os.getloadavg()[0]
+    before = http.get("/api/state").json()["loop"]
+    ends: dict[str, int] = {}
+    faults: list[str] = []
+    steps_p99: list[float] = []
+    targets = itertools.cycle(([5.0, 0.0], [0.0, 5.0]))
+    t_end = time.monotonic() + seconds
+    try:
+        while time.monotonic() < t_end:
+            r = http.post("/api/trials", json={
+                "name": "bench busy", "timeout_s": 25.0,
+                "target": {"from_pressure_kpa": next(targets)},
+                "controller": {"gain_lower_bound": 3e4}})
+            if r.status_code != 201:
+                state = http.get("/api/state").json()
+                if state["state"] in ("fault", "estop"):
+                    faults.append((state.get("fault") or {}).get("reason", "?"))
+                    http.post("/api/resume")
+                    time.sleep(1.0)
+                    continue
+                ends["refused"] = ends.get("refused", 0) + 1
+                time.sleep(1.0)
+                continue
+            tid = r.json()["id"]
+            while True:
+                time.sleep(0.5)
+                row = http.get(f"/api/trials/{tid}").json()
+                if row["status"] != "running":
+                    break
+            ends[row["status"]] = ends.get(row["status"], 0) + 1
+            loop = http.get("/api/state").json()
+            steps_p99.append(loop["loop"]["step_p99_ms"])
+            if loop["state"] == "fault":
+                faults.append((loop.get("fault") or {}).get("reason", "?"))
+                http.post("/api/resume")
+                time.sleep(1.0)
+            http.post("/api/pressure", json={"pressure_kpa": [0, 0]})
+            time.sleep(1.0)  # the arm hangs back toward rest between trials
+    finally:
+        for pr in procs:
+            pr.terminate()
+            pr.join(5)
+    after = http.get("/api/state").json()["loop"]
+    return {"phase": f"busy ({spinners} spinners)", "seconds": seconds, "trial_ends": ends,
+            "spurious_faults": len(faults), "fault_reasons": faults,
+            "p50_ms": after["step_p50_ms"], "p99_ms": after["step_p99_ms"],
+            "p99_after_each_trial_ms_max": max(steps_p99) if steps_p99 else None,
+            "missed": after["missed"] - before["missed"], "rate_hz": after.get("rate_hz"),
+            "load_1min": [round(load0, 2), round(os.getloadavg()[0], 2)],
+            "parts": after.get("parts")}
+
+
 def phase(http: httpx.Client, name: str, seconds: float, twin: Twin | None) -> dict:
+    load0 = os.getloadavg()[0]
     before = http.get("/api/state").json()["loop"]
     t_before = twin.sample() if twin is not None else None
     r = http.post("/api/trials", json={"name": f"bench {name}", "timeout_s": seconds + 30,
@@ -197,18 +268,28 @@ def phase(http: httpx.Client, name: str, seconds: float, twin: Twin | None) -> d
     r.raise_for_status()
     tid = r.json()["id"]
     rtfs = []
-    t_end = time.monotonic() + seconds
+    window_p99 = []  # the server's percentiles cover its last 600 periods (20 s): one a window
+    t_start = time.monotonic()
+    t_end = t_start + seconds
+    next_window = t_start + 20.0
     while time.monotonic() < t_end:
         time.sleep(1.0)
         if twin is not None:
             rtfs.append(twin.sample()[2])
+        if time.monotonic() >= next_window:
+            window_p99.append(http.get("/api/state").json()["loop"]["step_p99_ms"])
+            next_window += 20.0
     state = http.get("/api/state").json()
     loop = state["loop"]
+    window_p99.append(loop["step_p99_ms"])
     t_after = twin.sample() if twin is not None else None
     http.post(f"/api/trials/{tid}/stop").raise_for_status()
     http.post("/api/pressure", json={"pressure_kpa": [0, 0]})
-    row = {"phase": name, "p50_ms": loop["step_p50_ms"], "p99_ms": loop["step_p99_ms"],
+    row = {"phase": name, "p50_ms": loop["step_p50_ms"], "p99_ms": max(window_p99),
+           "p99_windows_ms": window_p99,
            "missed": loop["missed"] - before["missed"], "parts": loop.get("parts"),
+           "rate_hz": loop.get("rate_hz"), "missed_last_minute": loop.get("missed_last_minute"),
+           "load_1min": [round(load0, 2), round(os.getloadavg()[0], 2)],
            "state": state["state"], "fault": state.get("fault")}
     if t_before is not None and t_after is not None:
         wall = t_after[0] - t_before[0]
@@ -228,6 +309,9 @@ def main() -> int:
     ap.add_argument("--in-process", action="store_true",
                     help="the old in-process lock-step sim instead of the twin process")
     ap.add_argument("--no-browser", action="store_true", help="no Chromium in the load")
+    ap.add_argument("--busy-seconds", type=float, default=0.0,
+                    help="back-to-back trials beside spinning processes (0: no such phase)")
+    ap.add_argument("--spinners", type=int, default=2)
     args = ap.parse_args()
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
@@ -247,22 +331,34 @@ def main() -> int:
                 loaded = phase(http, "loaded", args.seconds, twin)
                 elapsed = time.monotonic() - t0
                 load.finish()
+                if close_browser is not None:
+                    close_browser()
+                    close_browser = None
+                busy = None
+                if args.busy_seconds > 0:
+                    busy = busy_phase(http, args.busy_seconds, args.spinners, twin)
                 health = http.get("/api/health").json()
         finally:
             if close_browser is not None:
                 close_browser()
             proc.terminate()
             proc.wait(15)
-    print(json.dumps({"idle": idle, "loaded": loaded, "browser": close_browser is not None,
+    print(json.dumps({"idle": idle, "loaded": loaded, "busy": busy,
+                      "browser": not args.no_browser,
                       "ws_messages_received": load.received,
                       "rest_requests": load.requests, "rest_errors": load.errors,
                       "rest_rate_per_s": round(load.requests / elapsed, 1),
                       "state_after": health["state"]}, indent=2))
-    print("\n| phase | step p50 | step p99 | missed periods | twin RTF |\n|---|---|---|---|---|")
-    for row in (idle, loaded):
+    print("\n| phase | step p50 | step p99 | missed periods | achieved rate | twin RTF | "
+          "load 1 min |\n|---|---|---|---|---|---|---|")
+    for row in (idle, loaded, *([busy] if busy else [])):
         rtf = row.get("twin", {}).get("real_time_factor", "-")
         print(f"| {row['phase']} | {row['p50_ms']:.2f} ms | {row['p99_ms']:.2f} ms | "
-              f"{row['missed']} | {rtf} |")
+              f"{row['missed']} | {row.get('rate_hz')} Hz | {rtf} | "
+              f"{row['load_1min'][0]}-{row['load_1min'][1]} |")
+    if busy:
+        print(f"\nbusy: trial ends {busy['trial_ends']}, spurious faults "
+              f"{busy['spurious_faults']}: {busy['fault_reasons']}")
     print("\n| part | idle p50 | idle p99 | loaded p50 | loaded p99 |\n|---|---|---|---|---|")
     for part in (idle.get("parts") or {}):
         a, b = idle["parts"][part], loaded["parts"][part]

@@ -290,57 +290,72 @@ class SerialBoard:
             raise self._lose_link(f"write failed: {exc}") from exc
         self._pending.append(_Pending(self._seq, payload.split(" ")[0], sent, self._clock()))
 
-    @_locked
     def collect(self, deadline_s: float) -> BoardReading | None:
         """The replies to what ``submit`` wrote, waiting until ``deadline_s`` (this object's
         clock) at most: the newest reading, or None when none came in time (a reply that comes
         later is still taken by a later call). Raises BoardFault for a refused command or a
         latched fault, and when the link is judged down: two commands in a row unanswered or
         answered corruptly (the synchronous exchange's one retry), or a command unanswered for
-        twice ``timeout_s`` (the synchronous exchange's two waits)."""
-        self._check_usable()
+        twice ``timeout_s`` (the synchronous exchange's two waits).
+
+        The lock is taken a line at a time, so that the e-stop's vent from another thread
+        waits at most one line's read (the transport's short timeout), not the period."""
         reading = None
-        while self._pending:
-            head = self._pending[0]
-            words = self._answered.pop(head.seq, None)
-            if words is None:
-                words = self._next_pipelined_reply(deadline_s)
-                if words is None:
+        with self._lock:
+            self._check_usable()
+        while True:
+            with self._lock:
+                if not self._pending:
                     break
-                continue  # filed under its number; take them in order
-            self._pending.pop(0)
-            got = self._pipelined_reply(head, words)
-            if got is not None:
-                reading = got
-        if self._pending:
-            age = self._clock() - self._pending[0].written_s
-            if age > 2 * self.params.timeout_s:
-                raise self._lose_link(
-                    f"no reply to {self._pending[0].command} for {age:.2f} s")
-        if self._fault is not None:
-            raise BoardFault(self._fault)
+                head = self._pending[0]
+                words = self._answered.pop(head.seq, None)
+                if words is None:
+                    if self._next_pipelined_reply(deadline_s, once=True) is None \
+                            and self._clock() >= deadline_s:
+                        break
+                    continue  # filed under its number; take them in order
+                self._pending.pop(0)
+                got = self._pipelined_reply(head, words)
+                if got is not None:
+                    reading = got
+        with self._lock:
+            if self._pending:
+                age = self._clock() - self._pending[0].written_s
+                if age > 2 * self.params.timeout_s:
+                    raise self._lose_link(
+                        f"no reply to {self._pending[0].command} for {age:.2f} s")
+            if self._fault is not None:
+                raise BoardFault(self._fault)
         return reading
 
-    def _next_pipelined_reply(self, deadline_s: float) -> list[str] | None:
-        """Read one line and file a reply to a pending command under its number; None when
-        nothing more came by the deadline (after one last look at the buffer)."""
+    def _next_pipelined_reply(self, deadline_s: float, once: bool = False
+                              ) -> list[str] | None:
+        """Read lines until one is a reply to a pending command, and file it under its
+        number; None when nothing more came by the deadline (after one last look at the
+        buffer), or with ``once`` after one read that brought no such reply."""
         while True:
             past = self._clock() >= deadline_s
             line = self._readline()
             if line is None:
-                if past:
+                if past or once:
                     return None
                 continue
             frame = self._frame(line)
             if frame is None:
+                if once:
+                    return None
                 continue  # its command counts as lost when a newer one's reply comes
             if frame.seq == proto.UNSOLICITED_SEQ:
                 if frame.words[0] == "ERR":
                     self.last_error = f"board: {' '.join(frame.words)}"
+                if once:
+                    return None
                 continue
             index = next((i for i, p in enumerate(self._pending) if p.seq == frame.seq), None)
             if index is None:
                 self.counters["stale_replies"] += 1
+                if once:
+                    return None
                 continue
             # The board answers in order: commands before this one that got no reply lost it
             # (or their command was lost on the way); the newer command stands in for a retry.

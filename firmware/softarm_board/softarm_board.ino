@@ -28,8 +28,8 @@
 #define STR_(x) #x
 #define STR(x) STR_(x)
 #define FW_NAME "softarm-board"
-#define FW_VERSION "2.0.0"
-#define PROTO_VERSION "2"
+#define FW_VERSION "3.0.0"
+#define PROTO_VERSION "3"
 #define IDENTITY FW_NAME " " FW_VERSION " " PROTO_VERSION " " STR(N_CHANNELS)
 // Longest line either way, newline excluded (protocol.MAX_LINE_BYTES): the READ reply of 8
 // channels is at most 198 bytes (protocol.read_reply_bytes).
@@ -353,16 +353,33 @@ static const char *cmd_pwm(uint8_t argc, char **argv) {
   return NULL;
 }
 
-static const char *cmd_read(uint8_t argc, char **argv) {
-  (void)argv;
-  if (argc != 0) REFUSE("ARG", "want-0");
-  reply_begin();
-  reply_word("OK READ");
+// READ's fields after its first two words: setpoints, measured pressures, state, reason,
+// uptime.
+static void reply_reading() {
   for (uint8_t i = 0; i < N_CHANNELS; i++) reply_kpa(ch[i].setpoint_kpa);
   for (uint8_t i = 0; i < N_CHANNELS; i++) reply_kpa(measured_kpa(ch[i]));
   reply_word(STATE_NAME[state]);
   reply_word(reason);
   reply_uint(millis());
+}
+
+static const char *cmd_read(uint8_t argc, char **argv) {
+  (void)argv;
+  if (argc != 0) REFUSE("ARG", "want-0");
+  reply_begin();
+  reply_word("OK READ");
+  reply_reading();
+  return NULL;
+}
+
+// Protocol 3: SET answered with READ's fields, so a control period is one command on the
+// wire (84 bytes a period for N = 2 instead of SET and READ's 124). Refused as SET is.
+static const char *cmd_setr(uint8_t argc, char **argv) {
+  const char *e = cmd_set(argc, argv);
+  if (e) return e;
+  reply_begin();
+  reply_word("OK SETR");
+  reply_reading();
   return NULL;
 }
 
@@ -383,7 +400,7 @@ struct Command {
 
 static const Command COMMANDS[] = {
     {"HELLO", cmd_hello}, {"CFG", cmd_cfg}, {"ARM", cmd_arm},   {"SET", cmd_set},
-    {"PWM", cmd_pwm},     {"READ", cmd_read}, {"VENT", cmd_vent},
+    {"PWM", cmd_pwm},     {"READ", cmd_read}, {"VENT", cmd_vent},  {"SETR", cmd_setr},
 };
 
 // One complete line (no newline) -> exactly one reply frame.

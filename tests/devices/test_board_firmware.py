@@ -162,6 +162,13 @@ def script(n: int) -> list[bytes]:
         f("SET " + vec("10.001", *["0"] * (n - 1))),
         f("SET " + vec("10", *["0.5"] * (n - 1))),
         f("READ"),
+        # Protocol 3's SETR: a SET answered with READ's fields, refused as SET is.
+        f("SETR " + vec("9.5", *["0.25"] * (n - 1))),
+        f("SETR " + vec("10.001", *["0"] * (n - 1))),
+        f("SETR " + vec(*ones[1:])) if n > 1 else f("SETR"),
+        f("VENT"),
+        f("SETR " + vec(*ones)),
+        f("READ"),
     ]
     return lines
 
@@ -171,7 +178,7 @@ def without_uptime(replies: bytes) -> list[list[str]]:
     out = []
     for line in replies.splitlines(keepends=True):
         words = proto.parse_frame(line).words
-        out.append(words[:-1] if words[:2] == ["OK", "READ"] else words)
+        out.append(words[:-1] if words[:2] in (["OK", "READ"], ["OK", "SETR"]) else words)
     return out
 
 
@@ -192,16 +199,16 @@ def test_the_sketch_answers_exactly_like_the_emulator(simavr):
             deadline = time.monotonic() + 10.0
             while got.count(b"\n") < want.count(b"\n") and time.monotonic() < deadline:
                 got += port.read(256)
-            if b" OK READ " in want:
+            if b" OK READ " in want or b" OK SETR " in want:
                 # Everything but the uptime (and so the CRC) byte for byte.
                 assert without_uptime(got) == without_uptime(want), f"for {line!r}"
                 reads += 1
             else:
                 assert got == want, f"for {line!r}"
-    assert reads == 5
-    # The last READ: setpoints and the -50 kPa monitors of channels 2..n, n of each.
+    assert reads == 7
+    # The last READ: setpoints and monitors, n of each, vented by the VENT before it.
     words = without_uptime(want)[0]
-    assert len(words) == 2 + 2 * n + 2 and words[-2:] == ["ARMED", "-"]
+    assert len(words) == 2 + 2 * n + 2 and words[-2:] == ["VENTED", "-"]
 
 
 def test_the_simulated_clock_is_never_ahead_of_the_wall_clock(simavr):
