@@ -208,6 +208,7 @@ def busy_phase(http: httpx.Client, seconds: float, spinners: int, twin: Twin | N
         pr.start()
     load0 = os.getloadavg()[0]
     before = http.get("/api/state").json()["loop"]
+    wall0 = time.monotonic()
     ends: dict[str, int] = {}
     faults: list[str] = []
     steps_p99: list[float] = []
@@ -253,7 +254,10 @@ def busy_phase(http: httpx.Client, seconds: float, spinners: int, twin: Twin | N
             "spurious_faults": len(faults), "fault_reasons": faults,
             "p50_ms": after["step_p50_ms"], "p99_ms": after["step_p99_ms"],
             "p99_after_each_trial_ms_max": max(steps_p99) if steps_p99 else None,
-            "missed": after["missed"] - before["missed"], "rate_hz": after.get("rate_hz"),
+            "missed": after["missed"] - before["missed"],
+            "late": after.get("late", 0) - before.get("late", 0),
+            "rate_hz": round((after.get("periods", 0) - before.get("periods", 0))
+                             / (time.monotonic() - wall0), 2),
             "load_1min": [round(load0, 2), round(os.getloadavg()[0], 2)],
             "parts": after.get("parts")}
 
@@ -261,6 +265,7 @@ def busy_phase(http: httpx.Client, seconds: float, spinners: int, twin: Twin | N
 def phase(http: httpx.Client, name: str, seconds: float, twin: Twin | None) -> dict:
     load0 = os.getloadavg()[0]
     before = http.get("/api/state").json()["loop"]
+    wall0 = time.monotonic()
     t_before = twin.sample() if twin is not None else None
     r = http.post("/api/trials", json={"name": f"bench {name}", "timeout_s": seconds + 30,
                                        "target": {"from_pressure_kpa": [15, 0]},
@@ -288,7 +293,11 @@ def phase(http: httpx.Client, name: str, seconds: float, twin: Twin | None) -> d
     row = {"phase": name, "p50_ms": loop["step_p50_ms"], "p99_ms": max(window_p99),
            "p99_windows_ms": window_p99,
            "missed": loop["missed"] - before["missed"], "parts": loop.get("parts"),
-           "rate_hz": loop.get("rate_hz"), "missed_last_minute": loop.get("missed_last_minute"),
+           "late": loop.get("late", 0) - before.get("late", 0),
+           "rate_hz": round((loop.get("periods", 0) - before.get("periods", 0))
+                            / (time.monotonic() - wall0), 2),
+           "rate_hz_last_5s": loop.get("rate_hz"),
+           "missed_last_minute": loop.get("missed_last_minute"),
            "load_1min": [round(load0, 2), round(os.getloadavg()[0], 2)],
            "state": state["state"], "fault": state.get("fault")}
     if t_before is not None and t_after is not None:
@@ -349,12 +358,12 @@ def main() -> int:
                       "rest_requests": load.requests, "rest_errors": load.errors,
                       "rest_rate_per_s": round(load.requests / elapsed, 1),
                       "state_after": health["state"]}, indent=2))
-    print("\n| phase | step p50 | step p99 | missed periods | achieved rate | twin RTF | "
-          "load 1 min |\n|---|---|---|---|---|---|---|")
+    print("\n| phase | step p50 | step p99 | missed periods | late periods | achieved rate | "
+          "twin RTF | load 1 min |\n|---|---|---|---|---|---|---|---|")
     for row in (idle, loaded, *([busy] if busy else [])):
         rtf = row.get("twin", {}).get("real_time_factor", "-")
         print(f"| {row['phase']} | {row['p50_ms']:.2f} ms | {row['p99_ms']:.2f} ms | "
-              f"{row['missed']} | {row.get('rate_hz')} Hz | {rtf} | "
+              f"{row['missed']} | {row.get('late')} | {row.get('rate_hz')} Hz | {rtf} | "
               f"{row['load_1min'][0]}-{row['load_1min'][1]} |")
     if busy:
         print(f"\nbusy: trial ends {busy['trial_ends']}, spurious faults "

@@ -5,7 +5,9 @@
 camera call: a render on the in-process sim, a shared-memory copy on the twin, including any
 wait for a frame), ``estimate``, ``qp`` (the procedure's step), ``board`` (write and read
 back), ``record`` and ``publish``. Percentiles are over the last ``window`` periods; missed
-periods are counted in total and over the last minute.
+periods (schedule slots that passed with no step) are counted in total and over the last
+minute; late periods (ended after their slot by less than a period, so the next starts at once
+and costs no slot) in total.
 
 ``rate_hz`` is the rate the loop achieved, not the one it was asked for (``nominal_hz``):
 periods completed per second over the last ``rate_window_s`` of wall time, divided by the sim
@@ -58,7 +60,11 @@ class StepStats:
         self._ends: deque[float] = deque()
         self.times_s: deque[float] = deque(maxlen=window)
         self.parts_s: dict[str, deque[float]] = {p: deque(maxlen=window) for p in PARTS}
+        # Missed: slots of the schedule that passed with no step (a period that overran by
+        # more than a whole period). Late: periods that ended after their slot, by less than a
+        # period; the next starts at once and the schedule holds.
         self.missed = 0
+        self.late = 0
         self.periods = 0
         self._missed_at: deque[tuple[float, int]] = deque()
         self._clock = clock
@@ -117,6 +123,8 @@ class StepStats:
         if self._cached is not None and self.periods - self._cached[0] < every:
             out = dict(self._cached[1])
             out["missed"] = self.missed
+            out["late"] = self.late
+            out["periods"] = self.periods
             out["missed_last_minute"] = self.missed_last_minute()
             return out
         achieved = self.achieved_hz()
@@ -128,7 +136,8 @@ class StepStats:
         out = {"rate_hz": round(achieved, 2) if achieved is not None else 0.0,
                "nominal_hz": rate_hz, "step_p50_ms": round(p50, 3),
                "step_p99_ms": round(p99, 3),
-               "missed": self.missed, "missed_last_minute": self.missed_last_minute(),
+               "missed": self.missed, "late": self.late, "periods": self.periods,
+               "missed_last_minute": self.missed_last_minute(),
                "parts": parts}
         self._cached = (self.periods, out)
         return dict(out)

@@ -333,12 +333,18 @@ class LoopRunner:
                 self.stats.period_done(time.monotonic())
                 next_t += period_wall
                 now = time.monotonic()
-                if now > next_t:
-                    # Overran: count it and start afresh rather than bursting to catch up.
-                    self.stats.add_missed(int((now - next_t) // period_wall) + 1)
+                late = now - next_t
+                if late >= period_wall:
+                    # Whole periods went by without a step: those are missed. Start afresh
+                    # rather than bursting to catch up.
+                    self.stats.add_missed(int(late // period_wall))
                     next_t = now
+                elif late > 0:
+                    # Late by less than a period: the next one starts at once, on schedule,
+                    # so a period that ran a little long costs no slot (it is counted late).
+                    self.stats.late += 1
                 else:
-                    self._stop.wait(next_t - now)
+                    self._stop.wait(-late)
         finally:
             try:
                 self.rig.board.vent()
