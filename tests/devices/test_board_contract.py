@@ -63,7 +63,10 @@ def test_sim_board_commands_zero_unless_armed():
 
 def test_sim_board_limits_are_the_smaller_of_muscle_and_regulator():
     rig = RigParams()
-    rig = rig.replace(regulator=type(rig.regulator)(max_pressure_pa=20e3))
+    # The controller's maximum lowered with it: a rig whose QP may ask above a channel's limit
+    # is refused since issue 20.
+    rig = rig.replace(regulator=type(rig.regulator)(max_pressure_pa=20e3),
+                      controller=dataclasses.replace(rig.controller, max_pressure_pa=20e3))
     board = SimBoard(rig, lambda: np.zeros(2))
     assert board.max_pressures_pa == (20e3, 20e3)
     board.arm()
