@@ -49,13 +49,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(tmp: str, port: int, state: str, in_process: bool) -> subprocess.Popen:
+def start_server(tmp: str, port: int, state: str, in_process: bool,
+                 log_path: str | None = None) -> subprocess.Popen:
     env = dict(os.environ, SOFTARM_TOKEN=TOKEN)
     if in_process:
         env["SOFTARM_TWIN"] = "false"
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--db", f"{tmp}/b.db",
                              "--port", str(port), "--viser-port", "0", "--state", state],
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            env=env, stdout=subprocess.DEVNULL,
+                            stderr=open(log_path, "w") if log_path else subprocess.DEVNULL)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         try:
@@ -288,7 +290,12 @@ def phase(http: httpx.Client, name: str, seconds: float, twin: Twin | None) -> d
     loop = state["loop"]
     window_p99.append(loop["step_p99_ms"])
     t_after = twin.sample() if twin is not None else None
-    http.post(f"/api/trials/{tid}/stop").raise_for_status()
+    trial = http.get(f"/api/trials/{tid}").json()
+    if trial["status"] == "running":
+        http.post(f"/api/trials/{tid}/stop").raise_for_status()
+    if state["state"] in ("fault", "estop"):
+        http.post("/api/resume")
+        time.sleep(1.0)
     http.post("/api/pressure", json={"pressure_kpa": [0, 0]})
     row = {"phase": name, "p50_ms": loop["step_p50_ms"], "p99_ms": max(window_p99),
            "p99_windows_ms": window_p99,
@@ -299,7 +306,8 @@ def phase(http: httpx.Client, name: str, seconds: float, twin: Twin | None) -> d
            "rate_hz_last_5s": loop.get("rate_hz"),
            "missed_last_minute": loop.get("missed_last_minute"),
            "load_1min": [round(load0, 2), round(os.getloadavg()[0], 2)],
-           "state": state["state"], "fault": state.get("fault")}
+           "state": state["state"], "fault": state.get("fault"),
+           "trial_status": trial["status"], "trial_reason": trial.get("reason")}
     if t_before is not None and t_after is not None:
         wall = t_after[0] - t_before[0]
         row["twin"] = {"real_time_factor": round((t_after[1] - t_before[1]) / wall, 4),
@@ -321,10 +329,11 @@ def main() -> int:
     ap.add_argument("--busy-seconds", type=float, default=0.0,
                     help="back-to-back trials beside spinning processes (0: no such phase)")
     ap.add_argument("--spinners", type=int, default=2)
+    ap.add_argument("--server-log", help="the server's stderr to this file (fault reasons)")
     args = ap.parse_args()
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
-        proc = start_server(tmp, port, args.state, args.in_process)
+        proc = start_server(tmp, port, args.state, args.in_process, args.server_log)
         twin = None if args.in_process else Twin(proc.pid)
         close_browser = None
         try:

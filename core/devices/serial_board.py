@@ -35,6 +35,11 @@ __all__ = ["Transport", "SerialBoard", "open_serial", "probe_ports", "open_board
            "BoardMismatch"]
 
 _LINK_ERRORS = (OSError, ValueError, termios.error)
+# pyserial's write raises "Write timeout" when its timeout has expired after the bytes were
+# written, which a thread kept off the CPU for that long meets with a healthy port (seen on a
+# loaded box with 0.5 s). A write blocks only when the port's buffer (4 KB on a pty, ~150
+# commands) is full; silence is judged by the replies, so the write gets a long bound.
+_WRITE_TIMEOUT_S = 2.0
 # The firmware's ceiling on a channel's maximum (HARD_MAX_KPA in the sketch and the emulator).
 _HARD_MAX_PA = 100e3
 # Protocol versions this host speaks: 3 (SETR, a setpoint answered with the reading), 2, and 1
@@ -133,7 +138,7 @@ class SerialBoard:
                                  f"{p.monitor_pa_per_count[i]:.4g} puts the monitor's full "
                                  f"scale beyond {proto.MAX_SCALE_KPA:.0f} kPa")
         self._lock = threading.RLock()
-        self._transport: Transport | None = transport
+        self._transport: Transport | None = _long_writes(transport)
         self._reopen = reopen
         self._clock, self._sleep = clock, sleep
         self._seq = 0
@@ -447,7 +452,7 @@ class SerialBoard:
         while True:
             self._close_transport()
             try:
-                self._transport = self._reopen()
+                self._transport = _long_writes(self._reopen())
                 self._link_ok = True
                 self._handshake()
                 self.counters["reconnects"] += 1
@@ -675,6 +680,14 @@ class SerialBoard:
         if close is not None:
             with contextlib.suppress(*_LINK_ERRORS):
                 close()
+
+
+def _long_writes(transport: Transport) -> Transport:
+    """A pyserial port with the write bound above (_WRITE_TIMEOUT_S), at least its own."""
+    current = getattr(transport, "write_timeout", None)
+    if current is not None and current < _WRITE_TIMEOUT_S:
+        transport.write_timeout = _WRITE_TIMEOUT_S  # type: ignore[attr-defined]
+    return transport
 
 
 def probe_ports(board_params: BoardParams, candidates: Iterable[str] | None = None, *,

@@ -181,3 +181,23 @@ def test_setr_is_set_answered_with_the_read_line():
     refused = proto.parse_frame(emulator.handle_line(frame(4, "SETR 99.000 0.000")
                                                      .rstrip(b"\n"), 0.02)).payload
     assert refused == "ERR RANGE ch1"
+
+
+def test_a_write_is_not_timed_out_by_the_hosts_scheduling(tmp_path):
+    """pyserial raises "Write timeout" when its bound has passed by the time the bytes are
+    written, as on a host that kept the loop thread off the CPU for 0.5 s (a spurious fault on
+    a loaded box): the driver gives the port's write a bound the scheduler does not reach, and
+    judges silence by the replies."""
+    emulator = BoardEmulator(EmulatorConfig(seed=1))
+    with PtyBoardEmulator(emulator, link_path=tmp_path / "ttyBOARD") as emu:
+        board = SerialBoard.open(emu.path, BoardParams(**PTY_PARAMS), MAX)
+        try:
+            assert board._transport.write_timeout >= 2.0
+            emu.unplug()
+            with pytest.raises(BoardFault):
+                board.read()
+            emu.replug()
+            board.arm()  # reconnects: the new port gets the same bound
+            assert board._transport.write_timeout >= 2.0
+        finally:
+            board.close()
