@@ -92,8 +92,14 @@ class Twin:
         self._camera_plant_t = 0.0
         self.emulator = BoardEmulator(emulator_config(params, seed=seed), regulators=self)
         # The board on a pty (same machine), or on TCP (``board_tcp``: another container).
-        self.pty = (TcpBoardEmulator(self.emulator, *board_tcp) if board_tcp is not None
-                    else PtyBoardEmulator(self.emulator, link_path=link_path))
+        # The board runs on the plant's clock, as the camera's frames do: a twin starved of
+        # CPU slows its arm, its camera and its board's watchdog together, so that a board
+        # watchdog trip means the server let the arm go uncommanded for watchdog_s of the
+        # arm's time (on a loaded box the host's 2 s passed while the plant moved far less).
+        self.pty = (TcpBoardEmulator(self.emulator, *board_tcp, clock=self.plant_clock)
+                    if board_tcp is not None
+                    else PtyBoardEmulator(self.emulator, link_path=link_path,
+                                          clock=self.plant_clock))
         prefix = name or f"softarm-{os.getpid()}"
         self.frames = ShmFrameWriter(f"{prefix}-camera", cam.height_px, cam.width_px)
         try:
@@ -104,6 +110,11 @@ class Twin:
         self.real_time_factor = 1.0
         self.frames_dropped = 0
         self._threads: list[threading.Thread] = []
+
+    def plant_clock(self) -> float:
+        """The plant's time (s): the twin's own clock."""
+        with self._lock:
+            return self._time_s
 
     # -- core.devices.emulator.RegulatorLink (emulator thread) --------------------------------
     def command_pa(self, pressures_pa: tuple[float, ...]) -> None:

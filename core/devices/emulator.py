@@ -414,8 +414,12 @@ class PtyBoardEmulator:
 
     def __init__(self, emulator: BoardEmulator | None = None, *,
                  link_path: str | Path | None = None, poll_s: float = 0.002,
-                 reset_on_open: bool = True) -> None:
+                 reset_on_open: bool = True,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.emulator = emulator or BoardEmulator()
+        # The board's own time (its millis(): watchdog, regulators, uptime). The twin passes
+        # its plant's clock, so that a twin starved of CPU slows its board with its arm.
+        self.clock = clock
         self.reset_on_open = reset_on_open
         self.link_path = Path(link_path) if link_path is not None else None
         self.poll_s = poll_s
@@ -506,7 +510,7 @@ class PtyBoardEmulator:
         self._reboot()
 
     def _reboot(self) -> None:
-        now = time.monotonic()
+        now = self.clock()
         # Like an Uno's bootloader: deaf for boot_delay_s, then the banner.
         self._banner = self.emulator.boot(now)
         self._booted_at = now + self.emulator.config.boot_delay_s
@@ -528,7 +532,7 @@ class PtyBoardEmulator:
                     done.set()
             if self._master is None:
                 # Cable pulled: the board itself runs on, so its watchdog still vents it.
-                self.emulator.tick(time.monotonic())
+                self.emulator.tick(self.clock())
                 time.sleep(self.poll_s)
             else:
                 self._serve_once(self._master)
@@ -545,7 +549,7 @@ class PtyBoardEmulator:
             data = packet[1:]
         elif packet and packet[0] & termios.TIOCPKT_FLUSHREAD and self.reset_on_open:
             self._reboot()
-        now = time.monotonic()
+        now = self.clock()
         if now < self._booted_at:
             return
         out, self._banner = self._banner, []
@@ -571,8 +575,9 @@ class TcpBoardEmulator:
     connections."""
 
     def __init__(self, emulator: BoardEmulator, host: str, port: int,
-                 poll_s: float = 0.002) -> None:
+                 poll_s: float = 0.002, clock: Callable[[], float] = time.monotonic) -> None:
         self.emulator = emulator
+        self.clock = clock  # the board's own time, as PtyBoardEmulator's
         self.poll_s = poll_s
         self._server = socket.create_server((host, port), reuse_port=False)
         self._server.setblocking(False)
@@ -599,7 +604,7 @@ class TcpBoardEmulator:
         while not self._stop.is_set():
             watch = [self._server] if self._conn is None else [self._conn, self._server]
             ready, _, _ = select.select(watch, [], [], self.poll_s)
-            now = time.monotonic()
+            now = self.clock()
             out: list[bytes] = []
             if self._server in ready:
                 conn, _addr = self._server.accept()

@@ -134,3 +134,28 @@ def test_frames_carry_the_twins_plant_time_and_a_torn_read_is_no_frame(monkeypat
     finally:
         cam.close()
         writer.close()
+
+
+def test_the_twins_board_keeps_the_twins_time(tmp_path):
+    """The board's watchdog runs on the clock it is given (the twin gives its plant's): while
+    that clock stands still (a starved twin) the watchdog does not trip however long the host
+    waits; once it runs past the watchdog, it does."""
+    from core.devices.emulator import BoardEmulator, EmulatorConfig, PtyBoardEmulator
+
+    clock = {"t": 100.0}
+    emulator = BoardEmulator(EmulatorConfig(seed=1))
+    with PtyBoardEmulator(emulator, link_path=tmp_path / "ttyBOARD",
+                          clock=lambda: clock["t"]) as emu:
+        board = SerialBoard.open(emu.path, PARAMS, (30e3, 30e3))
+        try:
+            board.arm()  # watchdog 2 s of the board's time
+            board.set_pressures((5e3, 0.0))
+            time.sleep(2.5)  # host time: the board's clock did not move
+            assert emulator.state == "ARMED"
+            clock["t"] += 2.1
+            deadline = time.monotonic() + 10.0
+            while emulator.state == "ARMED" and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert emulator.state == "FAULT" and emulator.reason == "watchdog"
+        finally:
+            board.close()
