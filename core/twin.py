@@ -70,6 +70,7 @@ class Twin:
 
     def __init__(self, params: RigParams, seed: int = 0, *, name: str | None = None,
                  plant_period_s: float = 0.005, max_step_s: float = 0.05,
+                 max_camera_lag_s: float | None = None,
                  link_path: str | None = None,
                  board_tcp: tuple[str, int] | None = None) -> None:
         self.params = params
@@ -85,11 +86,21 @@ class Twin:
         self._stop = threading.Event()
         self.plant_period_s = plant_period_s
         self.max_step_s = max_step_s
+        # The plant waits for its camera: it runs at most this far (plant time) ahead of the
+        # last frame's sampling (default three frame periods). On a busy host the renderer,
+        # the twin's heaviest thread, falls behind first; a plant that ran on would make the
+        # camera silent in the rig's own terms (seen at a load of 31 on 2 cores: 1.28 s of
+        # plant time without a frame). Time the plant waits is lost, as a stall's is, and
+        # shows in the real-time factor. A camera thread that is dead stops the plant; the
+        # server's ShmCamera then sees no new frame for its dead_after_s.
+        self.max_camera_lag_s = (3.0 / params.camera.fps if max_camera_lag_s is None
+                                 else max_camera_lag_s)
         cam = params.camera
         self.camera = SimCamera(params.replace(camera=dataclasses.replace(cam, seed=seed)),
                                 self._state_for_camera)
         self._camera_mono = 0.0
         self._camera_plant_t = 0.0
+        self._camera_started = False
         self.emulator = BoardEmulator(emulator_config(params, seed=seed), regulators=self)
         # The board on a pty (same machine), or on TCP (``board_tcp``: another container).
         # The board runs on the plant's clock, as the camera's frames do: a twin starved of
@@ -164,6 +175,10 @@ class Twin:
             now = time.monotonic()
             dt = min(now - last, self.max_step_s)
             last = now
+            with self._lock:
+                lead = self._time_s - self._camera_plant_t
+            if self._camera_started and lead > self.max_camera_lag_s:
+                dt = 0.0  # waiting for the camera
             if dt > 0:
                 with self._lock:
                     commanded = self._commanded.copy()
@@ -191,8 +206,9 @@ class Twin:
     def _state_for_camera(self) -> tuple[np.ndarray, float]:
         with self._lock:
             theta, t = self._theta, self._time_s
+            self._camera_plant_t = t
+            self._camera_started = True
         self._camera_mono = time.monotonic()
-        self._camera_plant_t = t
         return theta, t
 
     def _camera_loop(self) -> None:

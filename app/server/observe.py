@@ -8,9 +8,11 @@ loop has polled it for at least ``camera_silence_s`` worth of its own periods wi
 *and* that much time has passed on the rig's clock since the last one. A server that was off
 the CPU has run few periods, so it does not fault itself; the twin's frames carry its plant
 time, and a twin starved of CPU slows its plant with its camera, so a slow twin is not a
-silent one. A twin that does not advance at all (killed, stopped with SIGSTOP) is caught by
-its heartbeat instead: its side channel, written by the plant thread every few ms, growing
-older than ``twin_stall_s`` on the host's clock.
+silent one. A twin that does not advance at all is caught otherwise: killed or stopped
+(SIGSTOP) by its supervisor at once (app/server/twin_supervisor.py), frozen otherwise by its
+heartbeat, its side channel (written by the plant thread every few ms) growing older than
+``twin_stall_s`` on the host's clock (1.5 s: at a load average of 31 on 2 cores a running
+twin's plant thread was seen to go 0.7 s without the CPU).
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ __all__ = ["Observer"]
 class Observer:
     def __init__(self, rig: Rig, state_source: str, estimator: Any, *, grab_timeout_s: float,
                  camera_silence_s: float, truth_noise_rad: float, seed: int,
-                 period_s: float = 0.0, twin_stall_s: float = 0.6,
+                 period_s: float = 0.0, twin_stall_s: float = 1.5,
                  host_clock=time.monotonic) -> None:
         if state_source == "truth" and not rig.has_truth:
             raise ValueError("state_source 'truth' needs the sim rig")

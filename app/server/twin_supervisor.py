@@ -31,6 +31,16 @@ class TwinError(RuntimeError):
     """The twin did not start (the message says why, with its last words)."""
 
 
+def _stopped(pid: int) -> bool:
+    """Whether process ``pid`` is stopped by a signal or traced (Linux /proc state T or t)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            state = f.read().rsplit(b")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state in (b"T", b"t")
+
+
 class TwinSupervisor:
     def __init__(self, params: RigParams, seed: int = 0, *, start_timeout_s: float = 30.0
                  ) -> None:
@@ -94,6 +104,13 @@ class TwinSupervisor:
 
     def fault(self) -> str | None:
         """None while the twin runs; else the reason (a camera/board fault naming the twin)."""
+        if self._died is None and self.proc is not None and not self._stopping \
+                and _stopped(self.proc.pid):
+            # Stopped (SIGSTOP, a debugger) is a fact, not a timing judgement: said at once,
+            # where a starved twin is not a fault (issue 22).
+            return (f"the digital twin stopped responding: its process (pid {self.proc.pid}) "
+                    "is stopped (SIGSTOP or a debugger). The board was vented. Continue it "
+                    f"(kill -CONT {self.proc.pid}) or restart the server, then press Resume")
         return self._died
 
     def explain(self, wait_s: float = 0.3) -> str | None:

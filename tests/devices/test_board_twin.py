@@ -159,3 +159,36 @@ def test_the_twins_board_keeps_the_twins_time(tmp_path):
             assert emulator.state == "FAULT" and emulator.reason == "watchdog"
         finally:
             board.close()
+
+
+def test_the_twins_plant_waits_for_its_camera():
+    """A renderer kept off the CPU holds the plant's clock (within three frame periods of the
+    last frame) instead of letting the arm run on unseen: in the rig's own time the camera is
+    never silent for long because the host is busy."""
+    import threading
+
+    rig = load_rig(RIGS / "sim.toml")
+    twin = Twin(rig, name=f"softarm-camlag-{os.getpid()}")
+    release = threading.Event()
+    real_grab = twin.camera.grab
+    calls = {"n": 0}
+
+    def starved_grab(timeout_s=0.0):
+        calls["n"] += 1
+        if calls["n"] > 3:
+            release.wait(10.0)  # the renderer gets no CPU
+        return real_grab(timeout_s)
+
+    twin.camera.grab = starved_grab
+    try:
+        twin.start()
+        deadline = time.monotonic() + 10.0
+        while calls["n"] <= 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(1.0)  # a second of host time with the renderer stuck
+        with twin._lock:
+            lead = twin._time_s - twin._camera_plant_t
+        assert lead <= twin.max_camera_lag_s + twin.max_step_s, lead
+    finally:
+        release.set()
+        twin.stop()

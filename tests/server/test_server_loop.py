@@ -112,7 +112,7 @@ def test_a_server_off_the_cpu_does_not_fault_itself_for_silence():
 def test_a_stopped_twin_is_caught_by_its_heartbeat():
     obs, period, truth, host = _observer()
     period(1 / 30, 1 / 30)
-    host["now"] += 1.0  # SIGSTOP: neither its clock nor its heartbeat moves
+    host["now"] += 2.0  # frozen: neither its clock nor its heartbeat moves
     with pytest.raises(CameraFault, match="digital twin stopped responding"):
         obs.observe(host["now"], PeriodTimer(), None)
 
