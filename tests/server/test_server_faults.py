@@ -134,9 +134,9 @@ def _twin_trial(srv):
 
 @pytest.mark.slow
 def test_a_twin_stopped_with_sigstop_is_a_fault_naming_it(tmp_path):
-    """A twin frozen outright (not slowed) stops its own clock, so rig-time silence cannot see
-    it: its heartbeat does. Without that the fault came only from the board link, a second
-    later, and blamed the cable."""
+    """A twin stopped outright (not slowed) stops its own clock, so rig-time silence cannot see
+    it: its supervisor does (the process's state), with the heartbeat behind it. Without them
+    the fault came only from the board link, a second later, and blamed the cable."""
     import os
     import signal
     import time
