@@ -53,8 +53,8 @@ def test_target_from_20_kpa_converges_through_the_vision_path(tmp_path):
         assert s["markers_found"] == 10 and len(s["theta_markers_rad"]) == 10
         assert len(s["gain"]) == srv.lab.rig_params.grid.n_nodes
         assert len(s["points_m"]) == srv.lab.rig_params.grid.n_nodes + 1
-        assert set(s["loop"]) == {"rate_hz", "step_p50_ms", "step_p99_ms", "missed",
-                                  "missed_last_minute", "parts"}
+        assert set(s["loop"]) == {"rate_hz", "nominal_hz", "step_p50_ms", "step_p99_ms",
+                                  "missed", "late", "periods", "missed_last_minute", "parts"}
         assert set(s["loop"]["parts"]) == {"grab", "estimate", "qp", "board", "record",
                                            "publish"}
         assert s["loop"]["parts"]["estimate"]["p50_ms"] > 0  # the vision path ran
