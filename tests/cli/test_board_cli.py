@@ -72,7 +72,7 @@ def test_probe_prints_the_banner(tmp_path, capsys):
     with PtyBoardEmulator() as emu:
         assert run(["probe", "--port", emu.path, "--rig", str(HARDWARE)]) == 0
     out = capsys.readouterr().out
-    assert "softarm-board 2.0.0 (protocol 2, 2 channels)" in out and "VENTED" in out
+    assert "softarm-board 3.0.0 (protocol 3, 2 channels)" in out and "VENTED" in out
 
 
 def test_probe_without_a_board_fails_cleanly(capsys):
