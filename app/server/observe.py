@@ -67,6 +67,11 @@ class Observer:
         self._last_frame_t = self._last_frame_rig_t = None
         self.silent_periods = 0
 
+    def rig_time(self) -> float | None:
+        """The twin's plant time (s), or None where the rig has no clock of its own."""
+        clock = self._twin_clock()
+        return None if clock is None else clock[0]
+
     def _twin_clock(self) -> tuple[float, float] | None:
         """(plant time, heartbeat age on the host's clock) of the twin, or None."""
         if self._twin_truth is None:

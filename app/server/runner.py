@@ -150,6 +150,10 @@ class LoopRunner:
                                  camera_silence_s=camera_silence_s,
                                  truth_noise_rad=truth_noise_rad, seed=seed,
                                  period_s=self.dt)
+        if rig.plant is None and rig.truth is not None \
+                and hasattr(rig.board, "link_clock"):
+            # The twin's board is judged on the twin's clock (SerialBoard's link rule).
+            rig.board.link_clock = self.observer.rig_time
         self.max_pressures_pa = tuple(float(v) for v in self.rig.board.max_pressures_pa)
         # N: every pressure vector the loop handles has one entry per muscle (= channel).
         self.n_muscles = int(rig.params.n_muscles)

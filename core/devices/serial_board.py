@@ -57,6 +57,7 @@ class _Pending:
     command: str
     sent: list[str] | None
     written_s: float
+    rig_written_s: float | None = None
 
 
 class BoardMismatch(BoardFault):
@@ -154,6 +155,10 @@ class SerialBoard:
         # replies to them that a synchronous exchange read on the way to its own.
         self._pending: list[_Pending] = []
         self._answered: dict[int, list[str]] = {}
+        # The rig's own clock for the link's age rule, where the board lives in a process that
+        # can be starved of CPU (the twin: its plant time, which slows with it); None: the
+        # host's. Set by whoever knows the rig (the loop runner, for the twin).
+        self.link_clock: Callable[[], float | None] | None = None
         self._lost_run = 0
         self.counters = {"commands": 0, "retries": 0, "bad_lines": 0, "stale_replies": 0,
                          "reconnects": 0, "lost_replies": 0}
@@ -293,7 +298,11 @@ class SerialBoard:
             self._transport.write(proto.encode_frame(self._seq, payload))
         except _LINK_ERRORS as exc:
             raise self._lose_link(f"write failed: {exc}") from exc
-        self._pending.append(_Pending(self._seq, payload.split(" ")[0], sent, self._clock()))
+        self._pending.append(_Pending(self._seq, payload.split(" ")[0], sent, self._clock(),
+                                      self._rig_now()))
+
+    def _rig_now(self) -> float | None:
+        return self.link_clock() if self.link_clock is not None else None
 
     def collect(self, deadline_s: float) -> BoardReading | None:
         """The replies to what ``submit`` wrote, waiting until ``deadline_s`` (this object's
@@ -325,10 +334,15 @@ class SerialBoard:
                     reading = got
         with self._lock:
             if self._pending:
-                age = self._clock() - self._pending[0].written_s
+                oldest = self._pending[0]
+                age = self._clock() - oldest.written_s
+                rig_now = self._rig_now()
+                if rig_now is not None and oldest.rig_written_s is not None:
+                    # On the rig's clock: a board starved with its rig is not late.
+                    age = min(age, rig_now - oldest.rig_written_s)
                 if age > 2 * self.params.timeout_s:
                     raise self._lose_link(
-                        f"no reply to {self._pending[0].command} for {age:.2f} s")
+                        f"no reply to {oldest.command} for {age:.2f} s")
             if self._fault is not None:
                 raise BoardFault(self._fault)
         return reading

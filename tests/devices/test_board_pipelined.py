@@ -201,3 +201,18 @@ def test_a_write_is_not_timed_out_by_the_hosts_scheduling(tmp_path):
             assert board._transport.write_timeout >= 2.0
         finally:
             board.close()
+
+
+def test_a_board_starved_with_its_rig_is_judged_on_the_rigs_clock():
+    """The twin's board and plant share a process: while the twin's clock (its plant time)
+    stands still the board is not late by the host's seconds; once the rig's clock too has
+    run past twice the timeout without a reply, the link is down."""
+    board, transport, clock = scripted(3, [(frame(5, "SETR 1.000 0.000"), b"")])
+    rig = {"t": 50.0}
+    board.link_clock = lambda: rig["t"]
+    board.submit((1000.0, 0.0))
+    clock.now += 5 * board.params.timeout_s  # host seconds; the rig did not move
+    assert board.collect(clock.now + 0.05) is None and board.status().connected
+    rig["t"] += 2.5 * board.params.timeout_s
+    with pytest.raises(BoardFault, match="link: no reply to SETR"):
+        board.collect(clock.now + 0.05)
