@@ -5,12 +5,14 @@
 camera call: a render on the in-process sim, a shared-memory copy on the twin, including any
 wait for a frame), ``estimate``, ``qp`` (the procedure's step), ``board`` (write and read
 back), ``record`` and ``publish``. Percentiles are over the last ``window`` periods; missed
-periods are counted in total and over the last minute.
+periods (schedule slots that passed with no step) are counted in total and over the last
+minute; late periods (ended after their slot by less than a period, so the next starts at once
+and costs no slot) in total.
 
-``achieved_hz``: the rate the loop actually kept over the last minute (or since its start, if
-younger), the nominal rate times the share of due periods that ran: a loop that misses 1300
-periods a minute at 30 Hz runs at ~8 Hz, which the nominal "30 Hz" hid. In the loop's own time
-(periods of 1/rate_hz), so the in-process sim at ``sim_speed`` 4 keeping up reads 30 Hz too.
+``rate_hz`` is the rate the loop achieved, not the one it was asked for (``nominal_hz``):
+periods completed per second over the last ``rate_window_s`` of wall time, divided by the sim
+speed (so a lock-step sim at 3x shows its rig's rate). A loop that overruns shows a lower rate
+and a count of missed periods per minute.
 """
 
 from __future__ import annotations
@@ -51,26 +53,45 @@ class PeriodTimer:
 class StepStats:
     """Step and part percentiles over the last ``window`` periods; missed-period counts."""
 
-    def __init__(self, window: int = 600, clock=time.monotonic) -> None:
+    def __init__(self, window: int = 600, clock=time.monotonic, rate_window_s: float = 5.0,
+                 speed: float = 1.0) -> None:
+        self.rate_window_s = rate_window_s
+        self.speed = speed
+        self._ends: deque[float] = deque()
         self.times_s: deque[float] = deque(maxlen=window)
         self.parts_s: dict[str, deque[float]] = {p: deque(maxlen=window) for p in PARTS}
+        # Missed: slots of the schedule that passed with no step (a period that overran by
+        # more than a whole period). Late: periods that ended after their slot, by less than a
+        # period; the next starts at once and the schedule holds.
         self.missed = 0
+        self.late = 0
         self.periods = 0
         self._missed_at: deque[tuple[float, int]] = deque()
-        self._done_at: deque[float] = deque()  # one entry per period run in the last minute
         self._clock = clock
         self._cached: tuple[int, dict] | None = None
 
     def add(self, step_s: float, parts: dict[str, float] | None = None) -> None:
         self.times_s.append(step_s)
         self.periods += 1
-        now = self._clock()
-        self._done_at.append(now)
-        while self._done_at[0] < now - 60.0:
-            self._done_at.popleft()
         for name, v in (parts or {}).items():
             if name in self.parts_s:
                 self.parts_s[name].append(v)
+
+    def period_done(self, now: float) -> None:
+        """A period ended at ``now`` (wall clock, s)."""
+        self._ends.append(now)
+        cutoff = now - self.rate_window_s
+        while len(self._ends) > 2 and self._ends[0] < cutoff:
+            self._ends.popleft()
+
+    def achieved_hz(self) -> float | None:
+        """Periods completed per second of the rig's time over the window; None before two."""
+        if len(self._ends) < 2:
+            return None
+        span = self._ends[-1] - self._ends[0]
+        if span <= 0:
+            return None
+        return (len(self._ends) - 1) / span / self.speed
 
     def add_missed(self, n: int) -> None:
         if n <= 0:
@@ -84,15 +105,6 @@ class StepStats:
             self._missed_at.popleft()
         return sum(n for _t, n in self._missed_at)
 
-    def achieved_hz(self, rate_hz: float) -> float:
-        """The nominal rate times the share of the last minute's due periods that ran."""
-        missed = self.missed_last_minute()
-        cutoff = self._clock() - 60.0
-        while self._done_at and self._done_at[0] < cutoff:
-            self._done_at.popleft()
-        done = len(self._done_at)
-        return rate_hz * done / (done + missed) if done + missed else rate_hz
-
     @staticmethod
     def _p(times: deque[float]) -> tuple[float, float]:
         if not times:
@@ -104,21 +116,28 @@ class StepStats:
         return self._p(self.times_s)
 
     def summary(self, rate_hz: float, every: int = 10) -> dict:
-        """The snapshot's ``loop`` field; the percentiles are recomputed every ``every``
-        periods (seven percentiles of 600 values each period would be a part of their own)."""
+        """The snapshot's ``loop`` field (``rate_hz`` the achieved rate, 0 until two
+        periods have ended; ``nominal_hz`` the controller's); the percentiles and the rate are
+        recomputed every ``every`` periods (seven percentiles of 600 values each period would
+        be a part of their own)."""
         if self._cached is not None and self.periods - self._cached[0] < every:
             out = dict(self._cached[1])
             out["missed"] = self.missed
+            out["late"] = self.late
+            out["periods"] = self.periods
             out["missed_last_minute"] = self.missed_last_minute()
-            out["achieved_hz"] = round(self.achieved_hz(rate_hz), 2)
             return out
+        achieved = self.achieved_hz()
         p50, p99 = self.percentiles_ms()
         parts = {}
         for name, times in self.parts_s.items():
             a, b = self._p(times)
             parts[name] = {"p50_ms": round(a, 3), "p99_ms": round(b, 3)}
-        out = {"rate_hz": rate_hz, "step_p50_ms": round(p50, 3), "step_p99_ms": round(p99, 3),
-               "missed": self.missed, "missed_last_minute": self.missed_last_minute(),
-               "achieved_hz": round(self.achieved_hz(rate_hz), 2), "parts": parts}
+        out = {"rate_hz": round(achieved, 2) if achieved is not None else 0.0,
+               "nominal_hz": rate_hz, "step_p50_ms": round(p50, 3),
+               "step_p99_ms": round(p99, 3),
+               "missed": self.missed, "late": self.late, "periods": self.periods,
+               "missed_last_minute": self.missed_last_minute(),
+               "parts": parts}
         self._cached = (self.periods, out)
         return dict(out)

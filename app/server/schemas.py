@@ -338,13 +338,14 @@ class HealthPublic(BaseModel):
 class LoopStats(BaseModel):
     model_config = ConfigDict(extra="allow")  # the runner's timing of the period's parts
 
-    rate_hz: float  # nominal (the controller's)
+    rate_hz: float  # achieved: periods completed per second of the rig's time, last 5 s
+    nominal_hz: float | None = None  # the controller's rate
     step_p50_ms: float
     step_p99_ms: float
-    missed: int
+    missed: int  # schedule slots that passed with no step, since start
+    late: int | None = None  # periods that overran by less than one
+    periods: int | None = None
     missed_last_minute: int | None = None
-    # The rate kept over the last minute: rate_hz times the share of due periods that ran.
-    achieved_hz: float | None = None
 
 
 class TrialBrief(BaseModel):

@@ -68,6 +68,9 @@ class EmulatorConfig:
     monitor_noise_counts: float = 0.3
     boot_delay_s: float = 0.0
     seed: int = 0
+    # The protocol the emulated firmware speaks: 3 (SETR), or 2 to stand in for a board flashed
+    # before it (no SETR: ``ERR CMD SETR``), which the host must still drive.
+    protocol_version: int = proto.PROTOCOL_VERSION
 
     def __post_init__(self) -> None:
         if not 1 <= self.n_channels <= proto.MAX_CHANNELS:
@@ -169,8 +172,9 @@ class BoardEmulator:
         )]
 
     def _identity(self) -> str:
-        return (f"{proto.FIRMWARE_NAME} {proto.FIRMWARE_VERSION} {proto.PROTOCOL_VERSION} "
-                f"{self.n_channels}")
+        version = self.config.protocol_version
+        firmware = proto.FIRMWARE_VERSION if version == proto.PROTOCOL_VERSION else f"{version}.0.0"
+        return f"{proto.FIRMWARE_NAME} {firmware} {version} {self.n_channels}"
 
     def uptime_ms(self, now_s: float) -> int:
         """Milliseconds since boot, wrapping at 2^32 like the Uno's millis()."""
@@ -265,6 +269,8 @@ class BoardEmulator:
         if len(words) > proto.max_words(self.n_channels):
             return self._error(frame.seq, "ARG", "too-many")
         handler = _COMMANDS.get(words[0])
+        if words[0] == "SETR" and self.config.protocol_version < 3:
+            handler = None
         if handler is None:
             return self._error(frame.seq, "CMD", words[0][:12])
         try:
@@ -326,6 +332,11 @@ class BoardEmulator:
             ch.pwm = int(min(PWM_TOP, max(0, round(ch.pwm_zero + v * ch.pwm_per_kpa))))
         return "OK SET " + " ".join(_fmt(ch.setpoint_kpa) for ch in self.channels)
 
+    def _cmd_setr(self, args: list[str], now_s: float) -> str:
+        """SET, answered with READ's fields (protocol 3): one command a control period."""
+        self._cmd_set(args, now_s)
+        return "OK SETR " + self._cmd_read([], now_s)[len("OK READ "):]
+
     def _cmd_pwm(self, args: list[str], now_s: float) -> str:
         _arity(args, self.n_channels)
         if not all(a.isdigit() and int(a) <= PWM_TOP for a in args):
@@ -386,6 +397,7 @@ _COMMANDS = {
     "CFG": BoardEmulator._cmd_cfg,
     "ARM": BoardEmulator._cmd_arm,
     "SET": BoardEmulator._cmd_set,
+    "SETR": BoardEmulator._cmd_setr,
     "PWM": BoardEmulator._cmd_pwm,
     "READ": BoardEmulator._cmd_read,
     "VENT": BoardEmulator._cmd_vent,
@@ -402,8 +414,12 @@ class PtyBoardEmulator:
 
     def __init__(self, emulator: BoardEmulator | None = None, *,
                  link_path: str | Path | None = None, poll_s: float = 0.002,
-                 reset_on_open: bool = True) -> None:
+                 reset_on_open: bool = True,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.emulator = emulator or BoardEmulator()
+        # The board's own time (its millis(): watchdog, regulators, uptime). The twin passes
+        # its plant's clock, so that a twin starved of CPU slows its board with its arm.
+        self.clock = clock
         self.reset_on_open = reset_on_open
         self.link_path = Path(link_path) if link_path is not None else None
         self.poll_s = poll_s
@@ -494,7 +510,7 @@ class PtyBoardEmulator:
         self._reboot()
 
     def _reboot(self) -> None:
-        now = time.monotonic()
+        now = self.clock()
         # Like an Uno's bootloader: deaf for boot_delay_s, then the banner.
         self._banner = self.emulator.boot(now)
         self._booted_at = now + self.emulator.config.boot_delay_s
@@ -516,7 +532,7 @@ class PtyBoardEmulator:
                     done.set()
             if self._master is None:
                 # Cable pulled: the board itself runs on, so its watchdog still vents it.
-                self.emulator.tick(time.monotonic())
+                self.emulator.tick(self.clock())
                 time.sleep(self.poll_s)
             else:
                 self._serve_once(self._master)
@@ -533,7 +549,7 @@ class PtyBoardEmulator:
             data = packet[1:]
         elif packet and packet[0] & termios.TIOCPKT_FLUSHREAD and self.reset_on_open:
             self._reboot()
-        now = time.monotonic()
+        now = self.clock()
         if now < self._booted_at:
             return
         out, self._banner = self._banner, []
@@ -559,8 +575,9 @@ class TcpBoardEmulator:
     connections."""
 
     def __init__(self, emulator: BoardEmulator, host: str, port: int,
-                 poll_s: float = 0.002) -> None:
+                 poll_s: float = 0.002, clock: Callable[[], float] = time.monotonic) -> None:
         self.emulator = emulator
+        self.clock = clock  # the board's own time, as PtyBoardEmulator's
         self.poll_s = poll_s
         self._server = socket.create_server((host, port), reuse_port=False)
         self._server.setblocking(False)
@@ -587,7 +604,7 @@ class TcpBoardEmulator:
         while not self._stop.is_set():
             watch = [self._server] if self._conn is None else [self._conn, self._server]
             ready, _, _ = select.select(watch, [], [], self.poll_s)
-            now = time.monotonic()
+            now = self.clock()
             out: list[bytes] = []
             if self._server in ready:
                 conn, _addr = self._server.accept()

@@ -100,9 +100,9 @@ function setStatusBar(s) {
   // The loop's health now: missed periods over the last minute; the total since start on hover.
   // The rate the loop kept (not the nominal one: 1300 missed periods a minute at 30 Hz is ~8 Hz).
   const recent = loop.missed_last_minute ?? loop.missed;
-  const kept = loop.achieved_hz ?? loop.rate_hz;
+  const kept = loop.rate_hz;  // achieved over the last seconds (nominal_hz is the asked-for one)
   $("#sb-loop").textContent = `${num(kept, 1)} Hz${recent ? ` · ${recent} missed/min` : ""}`;
-  $("#sb-loop").title = `achieved ${num(kept, 1)} Hz of ${num(loop.rate_hz, 1)} Hz nominal over the last minute; missed periods: ${recent ?? 0} in the last minute, ${loop.missed ?? 0} since start`;
+  $("#sb-loop").title = `achieved ${num(kept, 1)} Hz of ${num(loop.nominal_hz, 1)} Hz nominal; missed periods: ${recent ?? 0} in the last minute, ${loop.missed ?? 0} since start`;
   $("#sb-loop").classList.toggle("warn", !!recent);
   $("#sb-step").textContent = `${num(loop.step_p50_ms, 1)} / ${num(loop.step_p99_ms, 1)} ms`;
   const err = $("#sb-error");

@@ -145,7 +145,7 @@ def _slow_loop(ws) -> None:
             ws.send(message)
             return
         if msg.get("type") == "snapshot":
-            msg["loop"] = {**msg["loop"], "rate_hz": 30.0, "achieved_hz": 8.34,
+            msg["loop"] = {**msg["loop"], "rate_hz": 8.34, "nominal_hz": 30.0,
                            "missed_last_minute": 1300, "missed": 5000}
         ws.send(json.dumps(msg))
 

@@ -1,7 +1,10 @@
-"""The loop's achieved rate (app/server/loop_timing.py): the status bar's LOOP shows it, not the
-nominal rate, so a loop missing most of its periods does not read "30.0 Hz"."""
+"""The loop's achieved rate (app/server/loop_timing.py): the snapshot's ``rate_hz`` and the
+status bar's LOOP show the rate the loop kept, beside the nominal one, so a loop missing most
+of its periods does not read "30.0 Hz"."""
 
 from __future__ import annotations
+
+import pytest
 
 from app.server.loop_timing import StepStats
 
@@ -14,25 +17,27 @@ class Clock:
         return self.t
 
 
-def test_achieved_rate_is_the_share_of_due_periods_that_ran():
+def _run(stats: StepStats, clock: Clock, n: int, period_s: float, missed: int = 0) -> None:
+    for _ in range(n):
+        stats.add(0.001)
+        stats.add_missed(missed)
+        clock.t += period_s
+        stats.period_done(clock.t)
+
+
+def test_the_rate_is_the_one_kept_and_the_misses_are_counted_a_minute():
     clock = Clock()
     stats = StepStats(clock=clock)
-    assert stats.summary(30.0)["achieved_hz"] == 30.0  # nothing due yet
-    for _ in range(300):  # 10 s at 30 Hz, every period on time
-        stats.add(0.001)
-        clock.t += 1 / 30
-    assert stats.summary(30.0)["achieved_hz"] == 30.0
-    # Then each period overruns by two: one in three due periods runs (10 Hz).
-    for _ in range(600):
-        stats.add(0.09)
-        stats.add_missed(2)
-        clock.t += 0.1
+    assert stats.summary(30.0)["rate_hz"] == 0.0  # nothing run yet
+    _run(stats, clock, 300, 1 / 30)  # 10 s at 30 Hz, every period on time
+    loop = stats.summary(30.0, every=1)
+    assert loop["rate_hz"] == pytest.approx(30.0) and loop["nominal_hz"] == 30.0
+    # Then each period overruns by two: one in three slots runs (10 Hz).
+    _run(stats, clock, 600, 0.1, missed=2)
     loop = stats.summary(30.0, every=1)
     assert loop["missed_last_minute"] == 1200
-    assert loop["achieved_hz"] == round(30.0 * 600 / 1800, 2)
+    assert loop["rate_hz"] == pytest.approx(10.0)
     # A minute later, on time again: the old misses have left the window.
-    for _ in range(1801):
-        stats.add(0.001)
-        clock.t += 1 / 30
+    _run(stats, clock, 1801, 1 / 30)
     loop = stats.summary(30.0, every=1)
-    assert loop["missed_last_minute"] == 0 and loop["achieved_hz"] == 30.0
+    assert loop["missed_last_minute"] == 0 and loop["rate_hz"] == pytest.approx(30.0)
