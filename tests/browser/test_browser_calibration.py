@@ -87,8 +87,9 @@ def test_calibration_page_runs_a_short_sweep_shows_the_fit_and_applies_it(page, 
     assert sorted(rows.nth(i).get_attribute("data-param") for i in range(rows.count())) == \
         ["clamp_angle", "ej", "force_scale_1", "force_scale_2"]
     assert page.locator("#prog-status").inner_text() == "fit done"
-    assert "better than the rig file" in page.locator("#fit-summary").inner_text() or \
-        "worse than the rig file" in page.locator("#fit-summary").inner_text()
+    # On the mis-specified rig the fit is better than the rig file (a fit that is not is
+    # refused by core.calibration, and the page would say "refused").
+    assert "better than the rig file" in page.locator("#fit-summary").inner_text()
     assert page.locator("#resid-table tbody td").count() == 11  # label + 10 markers
     assert page.locator("#chart-shape canvas").count() >= 1
     assert page.locator("#pt-pick option").count() == 4

@@ -35,7 +35,8 @@ def test_solution_is_within_bounds_and_matches_the_oracle(controller, statics):
     for theta, target in _random_states(statics, rng, 60):
         res = controller.solve(theta, target)
         assert res.solved, res.status
-        assert np.all(res.pressures_pa >= 0) and np.all(res.pressures_pa <= 30e3)
+        # The commands are clamped to [0, P_max] on the way out, so a range check here could
+        # not fail; the bounds are the oracle's (bounded least squares), matched below.
         assert np.all(res.gain >= cfg.gain_lower_bound * (1 - 1e-9))
         assert np.all(res.gain <= cfg.gain_lower_bound * cfg.gain_upper_ratio * (1 + 1e-9))
         prob = controller.problem(theta, target)
@@ -74,22 +75,35 @@ def test_at_the_target_the_residual_vanishes_and_pressures_equal_the_statics(rig
 
 @pytest.mark.parametrize("poison", [np.nan, np.inf, -np.inf, 1e300])
 def test_adversarial_states_never_command_outside_limits(controller, statics, poison):
+    """A poisoned angle (non-finite, or 1e300: finite but a problem OSQP cannot take) is a
+    failed solve with the safe pressures, not a command. (The commands are clamped on the way
+    out, so a range check could not fail: the test is on what is commanded.)"""
     target = statics.solve((10e3, 0.0)).theta
     theta = target.copy()
     theta[7] = poison
     res = controller.solve(theta, target)
-    assert np.all(np.isfinite(res.pressures_pa))
-    assert np.all((res.pressures_pa >= 0) & (res.pressures_pa <= 30e3))
-    if not np.isfinite(poison):
-        assert not res.solved
-        np.testing.assert_array_equal(res.pressures_pa, controller.safe_pressures())
+    assert not res.solved, res.status
+    np.testing.assert_array_equal(res.pressures_pa, controller.safe_pressures())
 
 
-def test_huge_errors_are_clamped(controller):
+def test_command_pressures_clamp_whatever_comes_in(controller):
+    """The last line of defence the two tests above rely on: NaN, negative and above-maximum
+    effective pressures come out in [0, P_max]."""
+    out = controller.command_pressures(np.array([np.nan, -5e3]))
+    np.testing.assert_array_equal(out, [0.0, 0.0])
+    out = controller.command_pressures(np.array([1e9, 5e3]))
+    assert out[0] == controller.p_max_command_pa[0] and 5e3 <= out[1] < 30e3
+
+
+def test_huge_errors_are_solved_and_mirror_on_the_symmetric_arm(controller):
+    """Angles far from the target on both sides: solved, and the two-muscle arm's symmetry
+    holds (swapping state and target swaps the muscles), which a clamp cannot fake."""
     n = controller.n
-    res = controller.solve(np.full(n, 3.0), np.full(n, -3.0))
-    assert res.solved
-    assert np.all((res.pressures_pa >= 0) & (res.pressures_pa <= 30e3))
+    a = controller.solve(np.full(n, 3.0), np.full(n, -3.0))
+    b = controller.solve(np.full(n, -3.0), np.full(n, 3.0))
+    assert a.solved and b.solved
+    np.testing.assert_allclose(a.pressures_pa[::-1], b.pressures_pa, atol=5.0)
+    assert a.pressures_pa.max() > 1e3  # it does press
 
 
 def test_wrong_shape_is_a_failed_solve_not_an_exception(controller):

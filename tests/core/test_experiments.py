@@ -18,7 +18,9 @@ def test_trial_converges_and_reports_honestly(rig):
     assert 0 < res.time_to_converge_s < 6.0
     assert res.final_error < rig.controller.stop_error
     assert res.error[0] > 1.0
-    assert np.all((res.command_pa >= 0) & (res.command_pa <= 30e3))
+    # The loop ends at the pressures that made the target (the commands are clamped to the
+    # range by construction, so a range check could not fail; this can).
+    np.testing.assert_allclose(res.command_pa[-1], [10e3, 0.0], atol=1e3)
     assert res.summary()["target_pressure_kpa"] == [10.0, 0.0]
 
 

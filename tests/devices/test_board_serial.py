@@ -388,13 +388,18 @@ def test_watchdog_vents_and_latches_when_the_host_goes_quiet(emu):
 
 def test_unplug_mid_trial_then_reconnect(board, emu):
     board.arm()
+    calls = []
     with pytest.raises(BoardFault):
         for i in range(100):
+            calls.append(("set", i))
             board.set_pressures((100.0 * i, 0.0))
+            calls.append(("read", i))
             board.read()
             if i == 10:
                 emu.unplug()
-    assert i == 11 or i == 10
+    # The first exchange after the unplug is the one that fails: nothing before it, and the
+    # loop learns at once (not some periods later).
+    assert calls[-1] == ("set", 11), calls[-3:]
     status = board.status()
     assert not status.connected and not status.armed and status.fault.startswith("link")
     with pytest.raises(BoardFault, match="link down"):
