@@ -74,9 +74,10 @@ function setConnection(status) {
   const off = status !== "connected";
   $("#statusbar").classList.toggle("stale", off);
   if (off) {
+    // The rig's state is unknown while the link is down: say what the link says.
     const pill = $("#sb-state");
     pill.dataset.state = "disconnected";
-    pill.textContent = "DISCONNECTED";
+    pill.textContent = String(status).toUpperCase();
   }
 }
 
@@ -223,7 +224,9 @@ function viserUrl() {
 
 // A cross-origin iframe cannot tell us it failed, so probe the viser server first (opaque no-cors
 // fetch: it resolves when something answers and rejects when nothing listens).
-async function loadViser() {
+// ``keep``: a telemetry reconnect: viser's own client reconnects by itself, and reloading the
+// iframe left it blank or "Inactive"; it is loaded only if it never was (or its address moved).
+async function loadViser({ keep = false } = {}) {
   const url = viserUrl();
   const frame = $("#viser");
   const overlay = $("#viser-overlay");
@@ -237,7 +240,7 @@ async function loadViser() {
     loadViser.retry = setTimeout(loadViser, 3000);
     return;
   }
-  frame.src = url;
+  if (!keep || !frame.src || new URL(frame.src, window.location.href).href !== new URL(url, window.location.href).href) frame.src = url;
   overlay.hidden = true;
 }
 
@@ -323,7 +326,7 @@ function startTelemetry() {
         target.loadNamed();
         target.loadLive();
         history.load();
-        if (detail && detail.reconnected) loadViser();
+        if (detail && detail.reconnected) loadViser({ keep: true });
       }
       if (status === "reconnecting" || status === "offline") $("#viser-overlay").hidden = false;
     },
