@@ -160,7 +160,9 @@ class TrialProcedure:
             self.last_command = out.command_pa
             self.last_error = out.error_norm
             self.rule.update(out.error_norm, t_s)
-        if self.stop_at_convergence and self.rule.held(t_s):
+        # Converged only on a fresh frame: the hold must not run out while the camera is
+        # silent (the trial would be called converged on no data, ahead of the silence fault).
+        if self.stop_at_convergence and out is not None and self.rule.held(t_s):
             return Decision(self.last_command, self._converged(), output=out)
         if timed_out:  # the server's last period still controls (and is recorded)
             return Decision(self.last_command, self._final(), output=out)

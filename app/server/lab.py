@@ -236,6 +236,8 @@ class Lab:
             def swap() -> tuple:
                 old = (rig.camera, rig.board, rig.truth)
                 rig.camera, rig.board, rig.truth = fresh.camera, fresh.board, fresh.truth
+                # The observer reads the twin's clock from its true-shape channel: the new one.
+                runner.observer.rebind(rig)
                 return old
 
             try:

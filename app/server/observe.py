@@ -62,6 +62,12 @@ class Observer:
         # another process; the in-process sim's time is the loop's own.
         self._twin_truth = rig.truth if rig.plant is None else None
 
+    def rebind(self, rig: Rig) -> None:
+        """The rig's devices were swapped (a restarted twin): read the new ones."""
+        self.rig = rig
+        self._twin_truth = rig.truth if rig.plant is None else None
+        self.reset()
+
     def reset(self) -> None:
         """Forget the last frame (after a resume: silence counts from now)."""
         self._last_frame_t = self._last_frame_rig_t = None

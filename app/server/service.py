@@ -13,6 +13,7 @@ import json
 import logging
 import math
 import threading
+import time
 from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import Any
@@ -559,7 +560,21 @@ def resume(lab: Lab, clear: str | None = None) -> str:
         raise
     except Exception as exc:  # noqa: BLE001 - a board that will not arm
         raise Conflict(f"resume failed: {exc}") from exc
+    _await_published_state(lab, runner.state)
     return runner.state
+
+
+def _await_published_state(lab: Lab, state: str, timeout_s: float = 1.0) -> None:
+    """Until the published snapshot (GET /api/state, the socket) says ``state``: a script
+    that reads /api/state right after this answer must not see the state it just left (a
+    period's snapshot is published at its end). Bounded: a loop that stopped publishing
+    leaves the answer as it is."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        snap = lab.hub.latest
+        if snap is not None and snap.get("state") == state:
+            return
+        time.sleep(0.005)
 
 
 # -- run metadata ----------------------------------------------------------------------------

@@ -92,3 +92,24 @@ def test_same_trial_same_outcome_through_experiments_and_server(tmp_path, rig):
     assert row["time_to_converge_s"] == pytest.approx(res.time_to_converge_s,
                                                       abs=2 * DT + 1e-6)
     assert row["final_error"] < rig.controller.stop_error
+
+
+def test_a_trial_does_not_converge_while_the_camera_is_silent(rig):
+    """Below the stopping error, then no frames: the hold runs out with no data, and the trial
+    is not called converged until a fresh frame says so (the server's silence fault comes
+    first when the camera stays silent)."""
+    from core.estimation import truth_estimate
+
+    target = plant_target(rig, (10e3, 0.0))
+    controller = QPController(rig)
+    grid = controller.model.grid
+    proc = TrialProcedure(controller, target, timeout_s=60.0, hold_s=0.5)
+    rng = np.random.default_rng(0)
+
+    def at_target(t: float):
+        return truth_estimate(grid, target.theta_grid_rad, t, rng, 0.0, model_grid=grid)
+
+    assert proc.step(at_target(0.0), 0.0).outcome is None  # below the error from now on
+    for k in range(1, 60):  # 2 s of silence at 30 Hz: well past the 0.5 s hold
+        assert proc.step(None, k / 30).outcome is None, k
+    assert proc.step(at_target(2.0), 2.0).outcome.status == "converged"

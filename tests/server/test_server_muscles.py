@@ -203,7 +203,11 @@ def test_a_calibration_parameter_of_a_muscle_the_rig_lacks_is_refused(srv):
 # -- the four-muscle rig, end to end: a trial recorded and exported with four pressures ------
 @pytest.fixture(scope="module")
 def srv4(tmp_path_factory):
-    with LiveServer(tmp_path_factory.mktemp("four"), rig=TWO_SECTION, sim_speed=4.0) as s:
+    # In-process (lock-step): the last period's commands are asserted below, and on the
+    # real-time twin under a loaded CI box the trial once converged mid-transit (commands
+    # 0/13.7/2.0/0 kPa), which says nothing about the four-pressure records this checks.
+    with LiveServer(tmp_path_factory.mktemp("four"), rig=TWO_SECTION, sim_speed=4.0,
+                    twin=False) as s:
         # The S-shape: base bent one way, tip the other (opposite sides on the two sections).
         # Converges in 1.07 s of loop time (measured; the experiments' 0.97 s).
         r = s.http.post("/api/trials", json={"name": "S", "timeout_s": 4.0,
