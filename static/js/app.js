@@ -326,11 +326,21 @@ function startTelemetry() {
         target.loadNamed();
         target.loadLive();
         history.load();
-        if (detail && detail.reconnected) loadViser({ keep: true });
       }
-      if (status === "reconnecting" || status === "offline") $("#viser-overlay").hidden = false;
+      if (status === "reconnecting" || status === "offline") {
+        $("#viser-overlay").hidden = false;
+        // The first snapshot after the link is back tells a restarted server (its sequence
+        // starts again) from a dropped link to the same one: only the former's viser needs
+        // a reload (viser's own client reconnects to the same server by itself).
+        if (state.lastSeq !== undefined) state.reconnectPending = true;
+      }
     },
     onSnapshot: (s) => {
+      if (state.reconnectPending) {
+        state.reconnectPending = false;
+        loadViser({ keep: !(s.seq < (state.lastSeq ?? 0)) });
+      }
+      state.lastSeq = s.seq;
       state.snapshot = s;
       charts.push(s);
       pushLive(s);

@@ -314,8 +314,8 @@ def test_server_restart_reconnects_and_brings_the_3d_view_back(page, server):
     page.wait_for_function("window.softarm.connection === 'reconnecting'", timeout=10000)
     assert page.locator("#sb-conn-text").inner_text() == "reconnecting"
     assert page.locator("#viser-overlay").is_visible()
-    # The last numbers are stale: greyed, and the state pill no longer claims IDLE.
-    assert page.locator("#sb-state").inner_text() == "DISCONNECTED"
+    # The last numbers are stale: greyed, and the state pill says what the link says.
+    assert page.locator("#sb-state").inner_text() == "RECONNECTING"
     assert "stale" in page.get_attribute("#statusbar", "class")
     page.errors.clear()  # refused connections while it is down are expected
     server.start()
