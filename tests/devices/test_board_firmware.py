@@ -231,6 +231,8 @@ def test_the_simulated_clock_is_never_ahead_of_the_wall_clock(simavr):
         time.sleep(1.0)
         second = uptime_ms(port, 2)
         wall_ms = (time.monotonic() - wall0) * 1000.0
-    # Both READs fall inside the wall interval, so their uptime difference cannot exceed it
-    # (a few ms of slack for the 1 ms uptime resolution).
-    assert 0 < second - first <= wall_ms + 5.0, (second - first, wall_ms)
+    # Both READs fall inside the wall interval. The harness keeps the simulated clock from
+    # getting ahead of the wall clock since its start, not from catching up: a sketch that was
+    # behind at the first READ (a loaded box: 15 ms, once in CI) may gain on the wall between
+    # the two. So 5 % of slack, plus the 1 ms uptime resolution; the unpaced harness ran 5.6x.
+    assert 0 < second - first <= 1.05 * wall_ms + 5.0, (second - first, wall_ms)

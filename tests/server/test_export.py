@@ -82,7 +82,10 @@ def test_csv_carries_target_and_controller(recorded):
     assert list(df.columns[:4]) == ["k", "t_s", "error_norm", "command1_kpa"]
     assert df["target_theta10_rad"].iloc[0] == pytest.approx(
         trial["target"]["theta_markers_rad"][9])
-    assert df["error_norm"].tolist() == pytest.approx([s["error_norm"] for s in samples])
+    # A period with no new frame has no error (null in JSON, empty in the CSV: NaN).
+    assert df["error_norm"].tolist() == pytest.approx(
+        [float("nan") if s["error_norm"] is None else s["error_norm"] for s in samples],
+        nan_ok=True)
     # The QP's gain per grid node, after the theta columns (the columns before stay put).
     solved = [s["gain"] for s in samples if s["gain"] is not None]
     assert solved and len(solved[0]) == 30

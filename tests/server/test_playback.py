@@ -12,7 +12,10 @@ from tests.helpers.server_harness import LiveServer, wait_for
 
 @pytest.fixture(scope="module")
 def srv(tmp_path_factory):
+    # In-process (lock-step): every period has its frame and estimate, so the instants
+    # asserted below exist (on the real-time twin a period may pass without a frame).
     with LiveServer(tmp_path_factory.mktemp("playback"), state_source="vision", sim_speed=2.0,
+                    twin=False,
                     viser=True, viser_port=0, viser_rate_hz=20) as s:
         s.tid = s.start_trial(target={"from_pressure_kpa": [8, 0]}, timeout_s=1.5)
         s.wait_trial_end(s.tid)
