@@ -129,14 +129,10 @@ class ExperimentQueue:
             if body.target is None:
                 raise Unprocessable(f"{field}.target", "a queued trial needs its target "
                                     "(the live target may change before it runs)")
-            try:
-                self.lab.resolve_target(body.target, field=f"{field}.target")
-                self.lab.merged_controller(body.controller, field=f"{field}.controller")
-            except Unprocessable:
-                raise
-            if body.timeout_s is not None and body.timeout_s < self.lab.period_s:
-                raise Unprocessable(f"{field}.timeout_s",
-                                    f"at least one loop period ({self.lab.period_s:g} s)")
+            self.lab.resolve_target(body.target, field=f"{field}.target")
+            self.lab.merged_controller(body.controller, field=f"{field}.controller")
+            if body.timeout_s is not None:
+                service.check_period(self.lab, f"{field}.timeout_s", body.timeout_s)
             return body.model_dump(exclude_none=True)
         if kind == "calibration":
             return CalibrationCreate.model_validate(spec).model_dump(exclude_none=True)

@@ -64,7 +64,7 @@ def runner_of(lab: Lab) -> LoopRunner:
     return lab.runner
 
 
-def _check_period(lab: Lab, field: str, value: float) -> None:
+def check_period(lab: Lab, field: str, value: float) -> None:
     period = lab.period_s
     if value < period - 1e-12:
         raise Unprocessable(field, f"{value:g} s is shorter than one loop period "
@@ -111,7 +111,7 @@ def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = Non
     target's reach (target_reach) is measured once the trial has started and put there."""
     runner = runner_of(lab)
     if body.timeout_s is not None:
-        _check_period(lab, "timeout_s", body.timeout_s)
+        check_period(lab, "timeout_s", body.timeout_s)
     if body.target is not None:
         target, record = lab.resolve_target(body.target, field="target")
     elif runner.target is not None:
@@ -199,7 +199,7 @@ def _calibration_spec(lab: Lab, body: CalibrationCreate) -> CalibrationSpec:
                         "average_frames")}
     for k in ("settle_timeout_s", "settle_window_s"):
         if k in updates:
-            _check_period(lab, k, updates[k])
+            check_period(lab, k, updates[k])
     if body.free is not None:
         n, known = lab.n_muscles, free_parameters(lab.n_muscles)
         for i, name in enumerate(body.free):

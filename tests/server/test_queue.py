@@ -74,6 +74,10 @@ def test_order_is_kept_through_edits_and_bad_items_add_nothing(tmp_path):
         r = srv.http.post("/api/queue/items", json={"items": [
             {"kind": "wait", "seconds": 1, "trial": {"name": "x"}}]})
         assert r.status_code == 422
+        r = srv.http.post("/api/queue/items", json={"items": [
+            _trial("too short", (10, 0), timeout_s=0.001)]})
+        assert r.status_code == 422 and r.json()["errors"][0]["field"] == \
+            "items[0].trial.timeout_s", r.text
         assert [i["id"] for i in _queue(srv)["items"]] == [d, c, b]
         assert srv.http.delete("/api/queue/items/999").status_code == 404
         assert srv.http.post("/api/queue/items/999/move", json={"position": 0}
