@@ -426,7 +426,10 @@ class ControllerParams:
     gain_upper_ratio: float = 1e3
     # Tikhonov weights of the scaled QP (core/controller.py): gains toward k_bar, pressures
     # toward zero. They make the problem strongly convex; docs/model.md discusses the bias.
-    regularization: float = 1e-4
+    # lambda 1e-2: issue 21 chose 1e-4 on the lock-step experiments, but on the default path
+    # (`make run`: the twin, the camera, the estimate) 1e-4 chattered to the timeout in 4 of 4
+    # 10 kPa trials where 1e-2 converged 4 of 4 in ~1.2 s (docs/model.md, "The QP").
+    regularization: float = 1e-2
     pressure_regularization: float = 1e-5
     stop_error: float = 0.15
     rate_hz: float = 30.0

@@ -78,10 +78,9 @@ def _fixed_point(rig, lam: float, force_scale: float) -> tuple[np.ndarray, float
 def test_fixed_point_with_a_weaker_muscle_moves_toward_the_target_as_lambda_falls(rig):
     """Plant muscle force x 0.9: the P form stops short (the offset model error / k, docs/
     model.md). lambda = 1e-2 holds the gains at k_bar near the target and stops at 16.6 kPa;
-    the default lets them grow and stops closer (measured 17.2 kPa at 1e-4, 18.3 at 1e-6)."""
-    default = rig.controller.regularization
+    a smaller one lets them grow and stops closer (measured 17.2 kPa at 1e-4, 18.3 at 1e-6)."""
     p_old, e_old = _fixed_point(rig, 1e-2, 0.9)
-    p_new, e_new = _fixed_point(rig, default, 0.9)
+    p_new, e_new = _fixed_point(rig, 1e-4, 0.9)
     assert p_new[0] > p_old[0] + 0.5e3 and e_new < e_old
     assert abs(p_new[0] - TARGET_PA) < 3e3
     assert p_new[1] < 100.0
