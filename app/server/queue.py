@@ -214,8 +214,7 @@ class ExperimentQueue:
             if row.status not in REQUEUEABLE:
                 raise Conflict(f"queue item {item_id} is {row.status}; only an item that ran "
                                f"({', '.join(REQUEUEABLE)}) can be queued again")
-            row.status, row.trial_id, row.outcome, row.message = "queued", None, None, None
-            row.started_at = row.ended_at = row.rest_s = row.start_error_rad = None
+            _queue_again(row)
             session.add(row)
             session.commit()
             session.refresh(row)
@@ -350,8 +349,7 @@ class ExperimentQueue:
         with self._lock, Session(self.lab.engine) as session:
             rows = [r for r in self._order(session) if r.status == "done"]
             for r in rows:
-                r.status, r.trial_id, r.outcome, r.message = "queued", None, None, None
-                r.started_at = r.ended_at = None
+                _queue_again(r)
                 session.add(r)
             session.commit()
             return bool(rows)
@@ -496,6 +494,12 @@ class ExperimentQueue:
                        + f"item {row.id}: trial {tid} {status}: {why}")
             return
         self._finish(row.id, "done", status, trial.reason, tid)
+
+
+def _queue_again(row: QueueItem) -> None:
+    """An item that ran, queued as new: what its run left (trial, outcome, rest) forgotten."""
+    row.status, row.trial_id, row.outcome, row.message = "queued", None, None, None
+    row.started_at = row.ended_at = row.rest_s = row.start_error_rad = None
 
 
 def item_public(row: QueueItem) -> dict[str, Any]:

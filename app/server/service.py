@@ -593,9 +593,15 @@ UNREACHABLE_RESIDUAL = 1.0
 def target_residual(lab: Lab, target, config) -> float:
     """The QP's realizability residual with the arm at the target (e = 0); inf if unsolved.
     A fresh controller: the loop's keeps its warm start."""
+    return _target_qp(lab, target, config)[1]
+
+
+def _target_qp(lab: Lab, target, config) -> tuple[Any, float]:
+    """The QP solved with the arm at the target, and its realizability residual (inf if
+    unsolved)."""
     qp = QPController(lab.rig_params, config).solve(target.theta_grid_rad,
                                                     target.theta_grid_rad)
-    return float(qp.realizability_residual) if qp.solved else float("inf")
+    return qp, float(qp.realizability_residual) if qp.solved else float("inf")
 
 
 def needs_reach_search(residual: float, source: str | None) -> bool:
@@ -611,9 +617,7 @@ def target_reach(lab: Lab, target, config, source: str | None) -> dict[str, Any]
     the static shape closest to it (core.reach.NearestShape), searched from the QP's answer
     (``search_failed`` where the search raised). A fresh controller and statics: the loop's
     controller keeps its warm start, the lab's statics its own."""
-    qp = QPController(lab.rig_params, config).solve(target.theta_grid_rad,
-                                                    target.theta_grid_rad)
-    residual = float(qp.realizability_residual) if qp.solved else float("inf")
+    qp, residual = _target_qp(lab, target, config)
     out: dict[str, Any] = {"target_residual": residual, "stop_error": config.stop_error}
     if needs_reach_search(residual, source):
         starts = [qp.pressures_pa] if qp.solved else []
