@@ -41,7 +41,6 @@ class Observer:
             raise ValueError("state_source 'truth' needs the sim rig")
         if state_source == "vision" and estimator is None:
             raise ValueError("state_source 'vision' needs an estimator")
-        self.rig = rig
         self.state_source = state_source
         self.estimator = estimator
         self.grab_timeout_s = grab_timeout_s
@@ -58,13 +57,13 @@ class Observer:
                                 if period_s > 0 else 1)
         self.twin_stall_s = twin_stall_s
         self._host_clock = host_clock
-        # The twin's side channel (its plant time and heartbeat): only when the plant runs in
-        # another process; the in-process sim's time is the loop's own.
-        self._twin_truth = rig.truth if rig.plant is None else None
+        self.rebind(rig)
 
     def rebind(self, rig: Rig) -> None:
-        """The rig's devices were swapped (a restarted twin): read the new ones."""
+        """Read ``rig``'s devices (at start, and after a restarted twin swapped them)."""
         self.rig = rig
+        # The twin's side channel (its plant time and heartbeat): only when the plant runs in
+        # another process; the in-process sim's time is the loop's own.
         self._twin_truth = rig.truth if rig.plant is None else None
         self.reset()
 
