@@ -120,8 +120,12 @@ class ElasticaPlant:
     """
 
     def __init__(self, rig: RigParams, n_elements: int | None = None, *,
-                 time_step_s: float | None = None, slack_muscles: bool = False) -> None:
+                 time_step_s: float | None = None, slack_muscles: bool = False,
+                 centred_clamp: bool = True) -> None:
         self.rig = rig
+        # The clamp at element 0's centre (default), or at its proximal end (PyElastica's
+        # usual set-up, before issue 21's second round): see ``_rod_layout``.
+        self.centred_clamp = bool(centred_clamp)
         # False (default, as the chain plant): the law continues below zero past eps_max, the
         # chambers resisting over-contraction; True: the controller's clipped law (slack).
         self.slack_muscles = bool(slack_muscles)
@@ -136,8 +140,10 @@ class ElasticaPlant:
         self._grid = make_grid(self.true_rig, self.n_elements)
         self.regulators = RegulatorState(rig)
         self._muscles = MuscleColumns(self.true_rig.muscles, self.true_rig.rod.length_m)
-        ds = self.true_rig.rod.length_m / self.n_elements
-        s_voronoi = (np.arange(1, self.n_elements)) * ds
+        self._ds_rod, self._s_first = self._rod_layout()
+        # Arc length (from the clamp) of each element's centre and of each Voronoi point.
+        self._s_elements = self._s_first + (np.arange(self.n_elements) + 0.5) * self._ds_rod
+        s_voronoi = self._s_first + np.arange(1, self.n_elements) * self._ds_rod
         self._moment_per_pa = np.ascontiguousarray(self._muscles.moment_per_pa(s_voronoi))
         mc = self._muscles
         # The law's constants per muscle, flat for the compiled forcing: side, d, a, b and the
@@ -148,11 +154,30 @@ class ElasticaPlant:
         self._p_eff = np.zeros(len(rig.muscles))
         self._build()
 
+    def _rod_layout(self) -> tuple[float, float]:
+        """(element length, arc length of the rod's first node), m.
+
+        ``OneEndFixedBC`` holds element 0's position and director, so that element is rigid
+        and the rod first bends at node 1. Started at the clamp (the usual set-up), the arm's
+        first ds is rigid, a first-order error at the joint that carries the largest moment:
+        at 30 elements the settled tip stood 8 mm off the exact statics at 20 kPa and the gap
+        shrank only as ds (docs/model.md, "The Cosserat plant"). Centred, element 0 straddles
+        the clamp (its centre is the clamp, where the tangent is held: the continuum's
+        boundary condition at the point where it holds), its upper half a clamped stub of
+        rod, and node 1 is ds/2 below the clamp, the first cell's midpoint; the n elements
+        then span [-ds/2, L], ds = L / (n - 1/2)."""
+        length = self.true_rig.rod.length_m
+        n = self.n_elements
+        if self.centred_clamp:
+            ds = length / (n - 0.5)
+            return ds, -0.5 * ds
+        return length / n, 0.0
+
     def _build(self) -> None:
         rig = self.true_rig
         rod_p = rig.rod
         n = self.n_elements
-        ds = rod_p.length_m / n
+        ds = self._ds_rod
         clamp = rod_p.clamp_angle_rad
         direction = np.array([math.sin(clamp), math.cos(clamp), 0.0])
         # The area is Table 1's; PyElastica's circular section then has J = A^2 / (4 pi), not
@@ -160,8 +185,9 @@ class ElasticaPlant:
         # shear stiffness (E A, G A) staying the rod's.
         radius = math.sqrt(rod_p.area_m2 / math.pi)
         rod = ea.CosseratRod.straight_rod(
-            n, start=np.zeros(3), direction=direction, normal=np.array([0.0, 0.0, -1.0]),
-            base_length=rod_p.length_m, base_radius=radius, density=rod_p.density_kg_m3,
+            n, start=self._s_first * direction, direction=direction,
+            normal=np.array([0.0, 0.0, -1.0]), base_length=n * ds, base_radius=radius,
+            density=rod_p.density_kg_m3,
             youngs_modulus=rod_p.youngs_modulus_pa,
             shear_modulus=rod_p.youngs_modulus_pa / 3.0,  # incompressible silicone, nu = 0.5
         )
@@ -211,17 +237,27 @@ class ElasticaPlant:
         raw = np.arctan2(t[0], t[1])
         clamp = self.true_rig.rod.clamp_angle_rad
         first = raw[0] + 2.0 * math.pi * round((clamp - raw[0]) / (2.0 * math.pi))
-        return np.unwrap(np.concatenate(([first], raw[1:])))
+        return self._on_grid(np.unwrap(np.concatenate(([first], raw[1:]))))
 
     @property
     def omega(self) -> np.ndarray:
         # The element's spin about d1 = -z is d theta / dt (material frame, like the torques).
-        return self._rod.omega_collection[0].copy()
+        return self._on_grid(self._rod.omega_collection[0].copy())
+
+    def _on_grid(self, values: np.ndarray) -> np.ndarray:
+        """Element values at the grid's segment centres (the same points when the clamp is
+        at the rod's end; linear interpolation, O(ds^2), when it is centred)."""
+        if not self.centred_clamp:
+            return values
+        return np.interp(self._grid.s_nodes, self._s_elements, values)
 
     @property
     def points_m(self) -> np.ndarray:
         """Node positions (n+1, 2), columns (y, z) in m, row 0 the clamp."""
-        return self._rod.position_collection[:2].T.copy()
+        pts = self._rod.position_collection[:2].T.copy()
+        if self.centred_clamp:
+            pts[0] = 0.0  # the clamp (element 0's centre), not the stub's upper end
+        return pts
 
     @property
     def curvature_per_m(self) -> np.ndarray:

@@ -101,7 +101,9 @@ def test_theta_is_unwrapped_along_s_across_pi(short_rig):
     profile = np.linspace(0.1, 4.0, plant.n_elements)  # rad, past pi beyond element 7
     t = plant._rod.tangents
     t[0], t[1], t[2] = np.sin(profile), np.cos(profile), 0.0
-    np.testing.assert_allclose(plant.theta, profile, atol=1e-12)
+    # Read at the grid's segment centres (element 0 straddles the clamp: its centre is s = 0).
+    expected = np.interp(plant.grid.s_nodes, plant._s_elements, profile)
+    np.testing.assert_allclose(plant.theta, expected, atol=1e-12)
     assert np.max(np.abs(np.diff(plant.theta))) < 0.5
 
 
@@ -154,3 +156,24 @@ def test_the_target_is_the_trial_plants_settled_shape_when_the_plant_is_scaled(s
     plant.settle((10e3, 0.0), duration_s=4.0, dt=1 / 30)
     gap = np.linalg.norm(theta_at(plant.grid, plant.theta) - target.theta_markers_rad)
     assert gap < 0.02
+
+
+def test_the_clamp_holds_the_tangent_at_the_clamp_not_over_the_first_element(short_rig):
+    """With shear and stretch stiff (the default: the paper's Kirchhoff rod) the Cosserat rod's
+    settled tip is the exact statics' (400 segments, the continuum limit) to within a fraction
+    of a millimetre at 10 elements. Clamped at its proximal end instead, PyElastica holds the
+    whole first element rigid and the tip misses by ~ds (24 mm here; 8 mm at 30 elements):
+    that first-order error, not the model, was most of the 0.12 rad gap at 20 kPa."""
+    from core.plant_elastica import ElasticaPlant
+    from core.statics import StaticsSolver
+
+    rig = short_rig.replace(plant=dataclasses.replace(
+        short_rig.plant, air_damping_n_s_m2=short_rig.plant.air_damping_n_s_m2 * 3.0))
+    exact = StaticsSolver(rig, n_nodes=400).solve((20e3, 0.0)).tip_m
+    gaps = {}
+    for centred in (True, False):
+        plant = ElasticaPlant(rig, centred_clamp=centred)
+        plant.settle((20e3, 0.0), duration_s=3.0, dt=1 / 30)
+        gaps[centred] = float(np.linalg.norm(plant.points_m[-1] - exact))
+    assert gaps[True] < 1.5e-3, gaps
+    assert gaps[False] > 10 * gaps[True], gaps
