@@ -151,24 +151,58 @@ def damping_sensitivity(trials: int, execution: Execution) -> list[str]:
     return _table(cases, trials, execution, "plant damping, loop")
 
 
-def elastica(duration_s: float, execution: Execution, trials: int = 3) -> None:
-    """The paper's experiments and the model-error goal on the Cosserat plant, sized for a
-    shared 2-core box: ``trials`` seeds per point (Dask, ``--workers``), ``duration_s`` each.
-    Fig. 6 is run across the gain regularisation lambda (issue 21: the default 1e-4 against
-    the old 1e-2), which is what moved the Cosserat results."""
+# PyElastica's damper as a rate: the drag c per length is c ds per node of mass rho A ds, so
+# velocities decay at nu = c / (rho A) (the rig's c = 1.0 N s/m^2 is 5.6 /s).
+DAMPING_PER_S = (3.0, 5.0, 10.0)
+
+
+def drag_for_rate(rig, nu_per_s: float) -> float:
+    return nu_per_s * rig.rod.density_kg_m3 * rig.rod.area_m2
+
+
+def elastica(duration_s: float, execution: Execution, trials: int = 3,
+             only: set[str] | None = None) -> None:
+    """The paper's experiments and the model-error goal on the Cosserat plant (issue 21):
+    ``trials`` seeds per point (5 for Fig. 6), ``duration_s`` each, every trial a Dask task
+    (``--workers``). ``only`` picks parts by name (``ELASTICA_PARTS``)."""
     out = OUT / "elastica"
     out.mkdir(parents=True, exist_ok=True)
     where = (["--scheduler", execution.scheduler] if execution.scheduler
              else ["--workers", str(execution.workers)])
-    common = ["--plant", "elastica", "--duration-s", f"{duration_s:g}", "--out", str(out), *where]
-    cli(["experiment", "convergence", "--trials", str(trials),
-         "--sweep", "controller.regularization=1e-6,1e-5,1e-4,1e-3,1e-2", *common])
-    text = ["## Model error, Cosserat plant",
-            *model_error_goal(1, execution, "elastica", duration_s, corners=((0.75, 0.7),))]
-    (out / "model_error.md").write_text("\n".join(text) + "\n")
-    cli(["experiment", "replication", "--pressures-kpa", "5", "15", "30", *common])
-    cli(["experiment", "gain-sweep", "--trials", "1", "--lower-bounds", "1e4", "1e6",
-         *common])
+    rig = load_rig()
+
+    def run(part: str, *argv: str) -> None:
+        if only is None or part in only:
+            cli(["experiment", *argv, "--plant", "elastica", "--duration-s", f"{duration_s:g}",
+                 "--out", str(out / part), *where])
+
+    run("fig6", "convergence", "--trials", str(max(trials, 5)))
+    run("lambda", "convergence", "--pressures-kpa", "20", "30", "--trials", str(trials),
+        "--sweep", "controller.regularization=1e-6,1e-5,1e-4,1e-3,1e-2")
+    # The chain's cause of the low settle at high pressure (docs/results.md section 3): the
+    # marker noise's bias of l, which a low-pass of the shape l sees takes out.
+    run("lowpass", "convergence", "--pressures-kpa", "20", "30", "--trials", str(trials),
+        "--sweep", "controller.model_shape_lowpass_s=0,0.15")
+    run("gain", "gain-sweep", "--trials", str(trials),
+        "--lower-bounds", "1e4", "3e4", "1e5", "3e5", "1e6")
+    drags = ",".join(f"{drag_for_rate(rig, nu):.4g}" for nu in DAMPING_PER_S)
+    run("damping", "convergence", "--trials", str(trials),
+        "--sweep", f"plant.air_damping_n_s_m2={drags}")
+    run("shear", "convergence", "--trials", str(trials),
+        "--sweep", "plant.shear_stiffness_scale=1,100")
+    run("replication", "replication", "--pressures-kpa", "5", "10", "15", "20", "25", "30",
+        "--trials", str(trials))
+    run("s_shape", "convergence", "--rig", "rigs/sim_2section.toml", "--targets-kpa",
+        "10,0,0,10", "20,0,0,20", "0,15,15,0", "--trials", str(trials))
+    if only is None or "model_error" in only:
+        text = ["## Model error, Cosserat plant",
+                *model_error_goal(trials, execution, "elastica", duration_s)]
+        (out / "model_error.md").write_text("\n".join(text) + "\n")
+        print("\n".join(text))
+
+
+ELASTICA_PARTS = ("fig6", "lambda", "lowpass", "gain", "damping", "shear", "replication", "s_shape",
+                  "model_error")
 
 
 def main() -> None:
@@ -176,11 +210,14 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="2-trial smoke run")
     ap.add_argument("--elastica", action="store_true",
                     help="the Cosserat plant's runs only (heavy: run it niced)")
+    ap.add_argument("--part", action="append", choices=ELASTICA_PARTS,
+                    help="with --elastica: only these parts (repeatable)")
     add_arguments(ap)
     args = ap.parse_args()
     execution = execution_from_args(args)
     if args.elastica:
-        elastica(3.0 if args.quick else 8.0, execution, 1 if args.quick else 3)
+        elastica(3.0 if args.quick else 15.0, execution, 1 if args.quick else 3,
+                 set(args.part) if args.part else None)
         return
     with contextlib.ExitStack() as stack:
         if execution.uses_dask and execution.scheduler is None:
