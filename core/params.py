@@ -426,10 +426,12 @@ class ControllerParams:
     gain_upper_ratio: float = 1e3
     # Tikhonov weights of the scaled QP (core/controller.py): gains toward k_bar, pressures
     # toward zero. They make the problem strongly convex; docs/model.md discusses the bias.
-    # lambda 1e-2: issue 21 chose 1e-4 on the lock-step experiments, but on the default path
-    # (`make run`: the twin, the camera, the estimate) 1e-4 chattered to the timeout in 4 of 4
-    # 10 kPa trials where 1e-2 converged 4 of 4 in ~1.2 s (docs/model.md, "The QP").
-    regularization: float = 1e-2
+    # lambda 1e-3, chosen on the Cosserat plant (docs/results.md, "Issue 21"): Fig. 6 there
+    # converges 15/15 at 1e-3 against 13/15 at 1e-2 (whose gains held at k_bar stop the 30 kPa
+    # trials short); 1e-4 is slower (3.0 s at 20 kPa) and 1e-5, 1e-6 miss at 20 kPa. On the
+    # default path (`make run`: twin, camera, estimate) 1e-3 converged 8/8 queued trials
+    # (1e-4 had chattered 4/4 to the timeout there). The PD form keeps 1e-2 (docs/model.md).
+    regularization: float = 1e-3
     pressure_regularization: float = 1e-5
     stop_error: float = 0.15
     rate_hz: float = 30.0
