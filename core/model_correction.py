@@ -26,8 +26,11 @@ class MomentCorrection:
 
     Args:
         model: the controller's model (its residual is what is corrected).
-        time_constant_periods: the estimate's low-pass, in control periods (30 = 1 s at 30 Hz):
-            slow against the loop, so it acts as an integrator, and it averages the marker noise.
+        time_constant_periods: the estimate's low-pass, in control periods (15 = 0.5 s at
+            30 Hz): slow against the loop, so it acts as an integrator, and it averages the
+            marker noise. 30 (1 s) took the 25 %-weak corner 4.6-5.7 s to converge on the
+            chain; 15 takes 3.3-4.1 s with the same final error and overshoot (issue 21's aim
+            for the corners' mean is below 3 s; docs/results.md, section 5).
         smoothing_periods: the shape's low-pass for the stillness test.
         still_rad: the arm counts as still when the rms change of the smoothed shape over
             ``window_periods`` periods is below this ...
@@ -36,7 +39,7 @@ class MomentCorrection:
             shape, so a command that jitters with the noise averages out).
     """
 
-    def __init__(self, model: RodModel, *, time_constant_periods: float = 30.0,
+    def __init__(self, model: RodModel, *, time_constant_periods: float = 15.0,
                  smoothing_periods: float = 5.0, still_rad: float = 0.01,
                  lag_periods: float = 4.5, window_periods: int = 10) -> None:
         self.model = model
