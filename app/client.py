@@ -22,7 +22,8 @@ from typing import Any
 from app.columns import flatten
 
 # flatten: app.columns, re-exported
-__all__ = ["LabClient", "LabError", "QueueClient", "RigStopped", "flatten", "trial_item"]
+__all__ = ["LabClient", "LabError", "QueueClient", "RigStopped", "flatten", "shape", "trajectory",
+           "trial_item"]
 
 # The trial's record copied onto each of its sample rows by ``samples``.
 _TRIAL_COLUMNS = ("name", "status", "started_at", "rig_name", "rig_config_id",
@@ -186,6 +187,32 @@ class LabClient:
         ``controller`` says what the trial ran with."""
         return self.wait(self.start_trial(name, controller=controller, **kwargs))
 
+    def track(self, name: str, *, between: Iterable[Any] | None = None,
+              frequency_hz: float | None = None, sequence: Iterable[Any] | None = None,
+              hold_s: float | Iterable[float] | None = None,
+              transition_s: float | Iterable[float] | None = None,
+              duration_s: float | None = None, lead_s: float | None = None,
+              controller: dict | None = None, tags: Iterable[str] | None = None,
+              note: str | None = None, wait: bool = True) -> dict | int:
+        """A tracking trial: the arm follows a moving target until ``duration_s`` (it ends
+        ``completed``; its record's ``tracking`` has the RMS error after the first cycle,
+        the worst error and the lag). Either ``between`` two shapes at ``frequency_hz``
+        (back and forth, for ``duration_s``), or a ``sequence`` of shapes, each held
+        ``hold_s`` and moved to the next over ``transition_s`` (``duration_s`` unset: one
+        pass). A shape is a pressure vector (kPa, one per muscle), a saved target's name, or
+        a target form (``{"theta_markers_rad": [...]}``). Returns the finished record (with
+        ``wait``) or the trial's id."""
+        body: dict[str, Any] = {"name": name, "target": {"trajectory": trajectory(
+            between=between, frequency_hz=frequency_hz, sequence=sequence, hold_s=hold_s,
+            transition_s=transition_s, duration_s=duration_s, lead_s=lead_s)}}
+        for key, value in (("controller", controller), ("note", note)):
+            if value is not None:
+                body[key] = value
+        if tags is not None:
+            body["tags"] = list(tags)
+        trial_id = int(self.request("POST", "/api/trials", body)["id"])
+        return self.wait(trial_id) if wait else trial_id
+
     def stop_trial(self, trial_id: int) -> dict:
         return self.request("POST", f"/api/trials/{trial_id}/stop")
 
@@ -233,7 +260,8 @@ class LabClient:
     def samples(self, trial_ids: int | Iterable[int], *, rig_params: bool = True):
         """A pandas DataFrame of the samples of one or many trials: one row per loop period,
         ``command<i>_kpa`` and ``measured<i>_kpa`` per muscle (i = 1..N, channel order; the
-        CSV export's columns), ``theta<i>_rad`` and ``target_theta<i>_rad`` per marker,
+        CSV export's columns), ``theta<i>_rad`` and ``target_theta<i>_rad`` per marker (the
+        target that period: a tracking trial's moves),
         ``gain<k>`` per grid node (the QP's gain; absent before migration 0003), and
         each trial's record as
         columns (``trial_id``, ``name``, ``status``, ``tags`` as one comma-joined string,
@@ -257,6 +285,8 @@ class LabClient:
             flatten("target", {k: v for k, v in (trial.get("target") or {}).items()
                                if k != "theta_markers_rad"}, meta)
             flatten("controller", trial.get("controller") or {}, meta)
+            if trial.get("tracking"):  # a tracking trial's summary (RMS, worst, lag)
+                flatten("tracking", trial["tracking"], meta)
             if rig_params:
                 rig = self.rig_config(trial.get("rig_config_id"))
                 if rig:
@@ -270,7 +300,8 @@ class LabClient:
                 r["residual"], r["markers_found"] = s["residual"], s["markers_found"]
                 for i, v in enumerate(s["theta_markers_rad"] or [None] * len(target)):
                     r[f"theta{i + 1}_rad"] = v
-                for i, v in enumerate(target):
+                # A tracking trial's target moves: each sample carries its own.
+                for i, v in enumerate(s.get("target_theta_markers_rad") or target):
                     r[f"target_theta{i + 1}_rad"] = v
                 for i, v in enumerate(s.get("gain") or []):
                     r[f"gain{i + 1}"] = v
@@ -293,6 +324,44 @@ class LabClient:
         reorder, run, pause. A queue paused by a fault or an e-stop waits for an operator;
         nothing here resumes it unless you call ``resume`` yourself."""
         return QueueClient(self)
+
+
+def shape(value: Any) -> dict:
+    """One shape of a trajectory as the API's target form: a pressure vector (kPa), a saved
+    target's name, or a form given as is (``{"theta_markers_rad": [...]}``)."""
+    if isinstance(value, dict):
+        return dict(value)
+    if isinstance(value, str):
+        return {"named": value}
+    return {"from_pressure_kpa": [float(v) for v in value]}
+
+
+def trajectory(*, between: Iterable[Any] | None = None, frequency_hz: float | None = None,
+               sequence: Iterable[Any] | None = None,
+               hold_s: float | Iterable[float] | None = None,
+               transition_s: float | Iterable[float] | None = None,
+               duration_s: float | None = None, lead_s: float | None = None) -> dict:
+    """The ``trajectory`` target form (POST /api/trials, queue items): ``between`` two shapes
+    at ``frequency_hz`` for ``duration_s``, or a ``sequence`` of shapes (see LabClient.track)."""
+    if (between is None) == (sequence is None):
+        raise ValueError("give between (two shapes) or sequence (a list of shapes)")
+
+    def times(v: float | Iterable[float]) -> float | list[float]:
+        return float(v) if isinstance(v, (int, float)) else [float(x) for x in v]
+
+    if between is not None:
+        out: dict[str, Any] = {"kind": "periodic", "between": [shape(v) for v in between]}
+        if frequency_hz is not None:
+            out["frequency_hz"] = float(frequency_hz)
+    else:
+        out = {"kind": "sequence", "targets": [shape(v) for v in sequence or []]}
+        for key, value in (("hold_s", hold_s), ("transition_s", transition_s)):
+            if value is not None:
+                out[key] = times(value)
+    for key, value in (("duration_s", duration_s), ("lead_s", lead_s)):
+        if value is not None:
+            out[key] = float(value)
+    return out
 
 
 def trial_item(name: str, *, target: dict, controller: dict | None = None,

@@ -102,6 +102,10 @@ class Trial(SQLModel, table=True):
     # Migration 0004: the target's reach (app.server.service.target_reach), measured once the trial
     # has started; null while the nearest-shape search runs and for older trials.
     reach_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+    # Migration 0006: a tracking trial's trajectory (core.trajectory spec(), SI) and, from its
+    # end, its tracking summary (core.tracking); null for posture trials and calibrations.
+    trajectory_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+    tracking_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
 
 
 class Sample(SQLModel, table=True):
@@ -121,6 +125,10 @@ class Sample(SQLModel, table=True):
     residual: float | None = None
     markers_found: int
     theta_markers_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+    # Migration 0006: the target this period controlled toward (a tracking trial's moving
+    # target, rad at the markers); null for a posture trial (its record's target holds).
+    target_theta_markers_json: str | None = Field(default=None,
+                                                  sa_column=Column(Text, nullable=True))
 
 
 class NamedTarget(SQLModel, table=True):

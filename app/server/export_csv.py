@@ -1,6 +1,7 @@
 """A trial's samples as CSV: leading ``#`` lines carry the trial's record (target, controller
 settings, the rig's name and its parameters, tags, the muscles' names), then one row per loop
-period with the target's θ beside the estimate's.
+period with the target's θ beside the estimate's (the target that period: a tracking trial's
+moves, its samples carry it; a posture trial's is its record's).
 
 Pressures: one column per muscle, numbered in channel order, ``command1_kpa..commandN_kpa`` then
 ``measured1_kpa..measuredN_kpa`` (N = the trial's rig's muscle count; a two-muscle trial has
@@ -59,8 +60,10 @@ def samples_csv(trial: dict[str, Any], samples: Sequence[Any], n_markers: int,
         theta = json.loads(s.theta_markers_json) if s.theta_markers_json else [None] * n_markers
         command = _fit(vector_of(s.command_pa_json, 1e-3, 4), n)
         measured = _fit(vector_of(s.measured_pa_json, 1e-3, 4), n)
+        moving = getattr(s, "target_theta_markers_json", None)
+        here = json.loads(moving) if moving else target
         w.writerow([s.k, round(s.t_s, 4), s.error_norm, *command, *measured,
-                    s.residual, s.markers_found, *theta, *target, *_fit(gain, n_gain)])
+                    s.residual, s.markers_found, *theta, *here, *_fit(gain, n_gain)])
     return buf.getvalue()
 
 

@@ -9,7 +9,8 @@ Channels (every message stamped at the trial's start plus its loop time ``t_s``)
 - ``/signals``             JSON (with its JSON schema): ‖e_θ‖, command and measured pressure per
   muscle (kPa, N entries in channel order; measured null without a reading), the QP's gain
   (null for records made before migration 0003 or when unsolved), its realizability residual,
-  markers found, θ at each marker and the target's θ. A Plot panel reads them as
+  markers found, θ at each marker and the target's θ (that instant's: a tracking trial's target
+  moves, and so does the scene's ``target`` entity). A Plot panel reads them as
   ``/signals.error_norm``, ``/signals.command_kpa[3]``, ``/signals.theta_rad[3]``...
 The trial's record (target, controller settings, rig, tags, note) is written as MCAP metadata
 ``trial`` and as a JSON attachment ``trial.json``.
@@ -131,13 +132,16 @@ def write_trial_mcap(dest: Path | BinaryIO, data: TrialExport) -> dict[str, int]
         for s in data.samples:
             t_ns = _ns(t0_ns, s.t_s)
             theta = json.loads(s.theta_markers_json) if s.theta_markers_json else None
+            moving = getattr(s, "target_theta_markers_json", None)
+            here = json.loads(moving) if moving else target
+            here_world = _shape_world(data.grid, here) if moving else target_world
             signals_ch.log({
                 "k": s.k, "t_s": s.t_s, "error_norm": s.error_norm, "residual": s.residual,
                 "markers_found": s.markers_found,
                 "command_kpa": vector_of(s.command_pa_json, 1e-3, 4),
                 "measured_kpa": vector_of(s.measured_pa_json, 1e-3, 4),
                 "gain": vector_of(s.gain_json),
-                "theta_rad": theta, "target_theta_rad": target,
+                "theta_rad": theta, "target_theta_rad": here,
             }, log_time=t_ns)
             counts["/signals"] += 1
             entities = []
@@ -146,9 +150,9 @@ def write_trial_mcap(dest: Path | BinaryIO, data: TrialExport) -> dict[str, int]
                 entities.append(SceneEntity(timestamp=stamp, frame_id="world", id="rod",
                                             lines=[_line(_shape_world(data.grid, theta),
                                                          (0.9, 0.9, 0.9, 1.0), 0.012)]))
-            if target_world is not None:
+            if here_world is not None:
                 entities.append(SceneEntity(timestamp=stamp, frame_id="world", id="target",
-                                            lines=[_line(target_world, (0.3, 0.8, 0.45, 0.6),
+                                            lines=[_line(here_world, (0.3, 0.8, 0.45, 0.6),
                                                          0.006)]))
             if entities:
                 scene_ch.log(SceneUpdate(entities=entities), log_time=t_ns)

@@ -340,6 +340,11 @@ class Lab:
                 raise unprocessable(f"{field}[{i}]", f"{v:g} kPa lies outside [0, {top:g}] kPa")
         return tuple(float(v) * 1e3 for v in values)
 
+    @property
+    def statics_lock(self) -> threading.Lock:
+        """Held while the lab's statics solve (it keeps a warm start; a calibration swaps it)."""
+        return self._statics_lock
+
     def shape(self, pressures_pa: tuple[float, ...]) -> StaticShape:
         with self._statics_lock:
             return self.statics.solve(pressures_pa)
@@ -347,7 +352,11 @@ class Lab:
     def resolve_target(self, spec: TargetSpec, field: str = "target"
                        ) -> tuple[Target, dict[str, Any]]:
         """A TargetSpec -> (Target, its JSON record). 422 for rig-dependent rules, 409 when
-        a capture finds no valid estimate, 404 for an unknown name."""
+        a capture finds no valid estimate, 404 for an unknown name. A trajectory is not a
+        static target (app/server/trajectories.py resolves it, for a trial)."""
+        if getattr(spec, "trajectory", None) is not None:
+            raise unprocessable(f"{field}.trajectory", "a moving target is followed by a "
+                                "trial (POST /api/trials), not set as a static target")
         # Marker targets go onto the model's grid (its clamp angle anchors theta(0)).
         grid = self.statics.model.grid
         if spec.from_pressure_kpa is not None:

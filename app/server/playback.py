@@ -54,6 +54,10 @@ class TrialTimeline:
         out: dict[str, Any] = {"trial_id": self.trial_id, "t_s": round(float(t_s), 4),
                                "duration_s": self.duration_s,
                                "target_markers_rad": self.target}
+        # A tracking trial's target moves: the sample's own is the target at that instant.
+        moving = self.samples[i].target_theta_markers_json if self.samples else None
+        if moving:
+            out["target_markers_rad"] = json.loads(moving)
         frame = self.frame_at(t_s)
         out["frame"] = None if frame is None else frame.n
         out["frame_t_s"] = None if frame is None else frame.t_s

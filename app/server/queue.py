@@ -37,6 +37,7 @@ from app.server.errors import Conflict, LabError, NotFound, Unprocessable
 from app.server.lab import Lab
 from app.server.runner import RunnerError
 from app.server.schemas import CalibrationCreate, TrialCreate
+from app.server.trajectories import resolve_trajectory
 
 __all__ = ["ExperimentQueue", "QueueState", "RestSpec", "ITEM_KINDS"]
 
@@ -129,8 +130,16 @@ class ExperimentQueue:
             if body.target is None:
                 raise Unprocessable(f"{field}.target", "a queued trial needs its target "
                                     "(the live target may change before it runs)")
-            self.lab.resolve_target(body.target, field=f"{field}.target")
-            self.lab.merged_controller(body.controller, field=f"{field}.controller")
+            config, _hold = self.lab.merged_controller(body.controller,
+                                                       field=f"{field}.controller")
+            if body.target.trajectory is not None:
+                if body.timeout_s is not None:
+                    raise Unprocessable(f"{field}.timeout_s", "a tracking trial ends at its "
+                                        "trajectory's duration_s; leave timeout_s out")
+                resolve_trajectory(self.lab, body.target.trajectory, config,
+                                   f"{field}.target.trajectory")
+            else:
+                self.lab.resolve_target(body.target.static(), field=f"{field}.target")
             if body.timeout_s is not None:
                 service.check_period(self.lab, f"{field}.timeout_s", body.timeout_s)
             return body.model_dump(exclude_none=True)

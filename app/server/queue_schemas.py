@@ -6,7 +6,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from app.server.schemas import CalibrationCreate, TargetSpec, TrialCreate
+from app.server.schemas import CalibrationCreate, TrialCreate, TrialTargetSpec
 
 __all__ = ["QueueItemCreate", "QueueAdd", "QueueMove", "QueuePause", "QueueLoop", "QueueResume",
            "QueueItemPublic", "QueuePublic", "RestBody", "QueueCleared"]
@@ -25,7 +25,7 @@ class RestBody(_Strict):
 
 
 class QueuedTrial(TrialCreate):
-    target: TargetSpec  # required: the live target may change before the item runs
+    target: TrialTargetSpec  # required: the live target may change before the item runs
 
 
 class TrialItem(_Strict):

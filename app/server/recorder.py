@@ -83,6 +83,7 @@ class Recorder:
             "time_to_converge_s": end.time_to_converge_s,
             "final_error": wire.num(end.final_error),
             "final_pressure_pa_json": vector_json(end.final_pressure_pa),
+            **end.fields,
         }, after=after)
 
     def end_trial(self, trial_id: int, fields: dict[str, Any],
@@ -270,4 +271,7 @@ def sample_row(p: PeriodSample) -> dict[str, Any]:
         "markers_found": est.found if est is not None else 0,
         "theta_markers_json": None if theta is None else
         "[" + ",".join(f"{v:.6f}" for v in theta) + "]",
+        # A tracking trial's target this period (core.trajectory.TargetSample); None otherwise.
+        "target_theta_markers_json": None if p.target is None else
+        "[" + ",".join(f"{float(v):.6f}" for v in p.target.theta_markers_rad) + "]",
     }

@@ -19,6 +19,7 @@ records the fault, ends a running trial as ``aborted`` with the reason and leave
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import logging
 import queue
 import threading
@@ -73,6 +74,9 @@ class PeriodSample:
     output: StepOutput | None
     command_pa: np.ndarray  # (N,) what was written to the board
     reading: BoardReading | None
+    # The target this period controlled toward, when the procedure's target moves (a tracking
+    # trial: core.trajectory.TargetSample); None for a fixed target (the trial's own).
+    target: Any = None
 
 
 @dataclass(frozen=True)
@@ -85,6 +89,9 @@ class TrialEnd:
     time_to_converge_s: float | None
     final_error: float | None
     final_pressure_pa: np.ndarray  # (N,) the last command
+    # More of the record's fields the trial's spec writes at its end (a tracking trial's
+    # summary, app.server.db.Trial column names); empty for a posture trial or a sweep.
+    fields: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 class RunnerError(RuntimeError):
@@ -96,19 +103,31 @@ class TrialSpec:
     """What the loop runs for a record: a procedure (core.procedure) the service built. A
     closed-loop trial (``trial``) also becomes the live target; a calibration sweep
     (``sweep``) runs in this same thread, so it loads the loop no more than a trial does.
-    ``controller``: whose stopping error the snapshots show."""
+    ``controller``: whose stopping error the snapshots show. A tracking trial (``tracking``)
+    follows a moving target: each period's target comes with its Decision (``target``), is
+    shown by the snapshots and recorded with the sample, and never becomes the live target.
+    ``end_record``: the record's further fields at the end (called on the loop thread; its
+    failure is logged and leaves them out, never the end)."""
 
     id: int
     name: str
     procedure: Procedure
     controller: QPController
     target: Target | None = None
+    end_record: Callable[[], dict[str, Any]] | None = None
 
     @classmethod
     def trial(cls, trial_id: int, name: str, target: Target, controller: QPController,
               timeout_s: float, hold_s: float) -> TrialSpec:
         return cls(trial_id, name, TrialProcedure(controller, target, timeout_s, hold_s),
                    controller, target)
+
+    @classmethod
+    def tracking(cls, trial_id: int, name: str, procedure: Procedure, controller: QPController,
+                 end_record: Callable[[], dict[str, Any]] | None = None) -> TrialSpec:
+        """A core.procedure.TrackingProcedure: ends ``completed`` at its trajectory's
+        duration; ``end_record`` gives its summary for the record."""
+        return cls(trial_id, name, procedure, controller, None, end_record)
 
     @classmethod
     def sweep(cls, trial_id: int, name: str, procedure: Procedure,
@@ -124,6 +143,7 @@ class _TrialRun:
     last_command: np.ndarray  # (N,) Pa: the last pressures commanded; zeros before the first
     k: int = 0
     last_error: float | None = None
+    moving_target: Any = None  # the last period's target of a tracking trial (TargetSample)
 
 
 class LoopRunner:
@@ -482,7 +502,7 @@ class LoopRunner:
                 and self.state == RUNNING
                 and (decision.outcome is None or decision.output is not None)):
             self._record(trial, estimate, decision.output if decision else None, command,
-                         reading, t)
+                         reading, t, getattr(decision, "target", None))
         if (decision is not None and decision.outcome is not None and self.trial is trial
                 and self.state == RUNNING):
             self._finish(trial, decision)
@@ -521,6 +541,9 @@ class LoopRunner:
             trial.last_command = np.asarray(decision.command_pa, dtype=float)
         if decision.output is not None:
             trial.last_error = decision.output.error_norm
+        moving = getattr(decision, "target", None)
+        if moving is not None:
+            trial.moving_target = moving
         return decision
 
     def _board(self, command: np.ndarray | None, timer: PeriodTimer) -> BoardReading | None:
@@ -599,12 +622,12 @@ class LoopRunner:
 
     def _record(self, trial: _TrialRun, estimate: StateEstimate | None,
                 output: StepOutput | None, command: np.ndarray, reading: BoardReading | None,
-                t: float) -> None:
+                t: float, target: Any = None) -> None:
         trial.k += 1
         if self.recorder is None:
             return
         self.recorder.sample(PeriodSample(trial.spec.id, trial.k, t - trial.started_t,
-                                          estimate, output, command, reading))
+                                          estimate, output, command, reading, target))
 
     def _safe_pa(self) -> np.ndarray:
         """The controller's safe pressures (vented, less any bias it keeps), as a new array."""
@@ -630,11 +653,17 @@ class LoopRunner:
         def announce() -> None:
             self.hub.publish_event(event, tid, reason)
 
+        fields: dict[str, Any] = {}
+        if trial.spec.end_record is not None:
+            try:
+                fields = dict(trial.spec.end_record())
+            except Exception:  # noqa: BLE001 - the end is recorded without its extras
+                log.exception("the end record of trial %d failed", tid)
         if self.recorder is not None:
             # Announced once the record says so: the dashboard rereads the history on this
             # event, and read before the writer's commit it showed the trial still running.
             self.recorder.trial_ended(TrialEnd(tid, status, reason, time_to_converge,
-                                               trial.last_error, trial.last_command),
+                                               trial.last_error, trial.last_command, fields),
                                       after=announce)
         else:
             announce()
@@ -701,10 +730,13 @@ class LoopRunner:
         if command is None:
             command = np.zeros(self.n_muscles) if self.state in (FAULT, ESTOP) \
                 else self.open_loop_pa
+        target = self.target
+        if trial is not None and trial.moving_target is not None:
+            target = trial.moving_target.as_target()  # a tracking trial's target now
         return wire.snapshot(
             t_s=self.t, state=self.state, rig_kind=self.rig.kind, grid=self.rig.grid,
             estimate=estimate if estimate is not None else self.latest_estimate,
-            target=self.target, output=output, command_pa=command,
+            target=target, output=output, command_pa=command,
             measured_pa=reading.measured_pa if reading is not None else None,
             stop_error=ctl.config.stop_error, loop=self.stats.summary(self.rate_hz),
             trial=None if trial is None else {

@@ -33,7 +33,8 @@ from core.params import MAX_MUSCLES
 
 __all__ = [
     "ANGLE_MAX_RAD", "PRESSURE_LIMIT_KPA", "ID_MAX", "free_parameters",
-    "TargetSpec", "NamedTargetCreate", "ControllerSpec", "TrialCreate", "PressureCommand",
+    "TargetSpec", "NamedTargetCreate", "ShapeSpec", "TrajectorySpec", "TrialTargetSpec",
+    "ControllerSpec", "TrialCreate", "PressureCommand", "TrackingSummaryPublic",
     "CalibrationCreate",
     "ErrorBody", "FieldError", "HealthPublic", "MusclePublic", "PressureVector", "Snapshot",
     "TargetPublic", "NamedTargetPublic",
@@ -166,6 +167,93 @@ class NamedTargetCreate(TargetSpec):
         return self
 
 
+class ShapeSpec(TargetSpec):
+    """One shape of a trajectory: a target form that names a fixed shape (from pressures,
+    marker angles or a saved target's name; not ``capture``, which is the arm's shape at an
+    instant the request cannot fix)."""
+
+    model_config = ConfigDict(json_schema_extra={
+        **_one_of("from_pressure_kpa", "theta_markers_rad", "named"),
+        "not": {"required": ["capture"]}})
+
+    @model_validator(mode="after")
+    def _not_capture(self) -> ShapeSpec:
+        if self.capture is not None:
+            raise ValueError("a trajectory's shape is given by pressures, marker angles or a "
+                             "saved target's name, not captured")
+        return self
+
+
+# A trajectory's times: a period of the loop (x-rig-minimum) up to an hour, as timeout_s.
+_TrackTime = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=3600.0)]
+_HoldTime = _TrackTime  # core.trajectory: every hold and transition is positive
+_TRAJECTORY_FIELDS = {"periodic": ("between", "frequency_hz", "duration_s"),
+                      "sequence": ("targets", "hold_s", "transition_s", "duration_s")}
+
+
+class TrajectorySpec(_Strict):
+    """A moving target (core.trajectory). ``periodic``: the static shape at pressures going
+    back and forth between the two shapes of ``between`` (each made from pressures: its own
+    ``from_pressure_kpa`` or a saved target made from them) with a smooth profile of
+    ``frequency_hz``, for ``duration_s``. ``sequence``: ``targets`` (at least two) in turn,
+    each held ``hold_s`` and moved to the next over ``transition_s`` (one number for all, or
+    one per target / one per step between targets), for ``duration_s`` (unset: one pass).
+    ``lead_s``: how far ahead the controller looks along the trajectory (the regulators' lag;
+    unset: the procedure's default). A tracking trial ends ``completed`` at ``duration_s``,
+    never by the stopping error."""
+
+    kind: Literal["periodic", "sequence"]
+    between: list[ShapeSpec] | None = Field(None, min_length=2, max_length=2)
+    frequency_hz: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=100.0)] | None = None
+    targets: list[ShapeSpec] | None = Field(None, min_length=2, max_length=100)
+    hold_s: _HoldTime | Annotated[list[_HoldTime], Field(min_length=1, max_length=100)] \
+        | None = None
+    transition_s: _TrackTime | Annotated[list[_TrackTime], Field(min_length=1,
+                                                                 max_length=100)] | None = None
+    duration_s: _TrackTime | None = None
+    lead_s: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=5.0)] | None = None
+
+    @model_validator(mode="after")
+    def _fields_of_kind(self) -> TrajectorySpec:
+        mine = _TRAJECTORY_FIELDS[self.kind]
+        other = [k for k in ("between", "frequency_hz", "targets", "hold_s", "transition_s")
+                 if k not in mine and getattr(self, k) is not None]
+        if other:
+            raise ValueError(f"{', '.join(other)}: not a field of a {self.kind} trajectory "
+                             f"(it takes {', '.join(mine)})")
+        need = ("between", "frequency_hz", "duration_s") if self.kind == "periodic" \
+            else ("targets", "hold_s", "transition_s")
+        missing = [k for k in need if getattr(self, k) is None]
+        if missing:
+            raise ValueError(f"{', '.join(missing)}: required for a {self.kind} trajectory")
+        return self
+
+
+_TRIAL_TARGET_FORMS = (*_TARGET_FORMS, "trajectory")
+
+
+class TrialTargetSpec(TargetSpec):
+    """A trial's target: one of TargetSpec's forms, or a ``trajectory`` (a moving target; only
+    a trial follows one, so PUT /api/target and saved targets do not take it)."""
+
+    model_config = ConfigDict(json_schema_extra=_one_of(*_TRIAL_TARGET_FORMS))
+
+    trajectory: TrajectorySpec = Field(None)
+
+    @model_validator(mode="after")
+    def _exactly_one(self) -> TrialTargetSpec:  # type: ignore[override]
+        given = [k for k in _TRIAL_TARGET_FORMS if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError(
+                "give exactly one of from_pressure_kpa, theta_markers_rad, capture, named, "
+                "trajectory" + (f" (got {', '.join(given)})" if given else ""))
+        return self
+
+    def static(self) -> TargetSpec:
+        """The same target as a TargetSpec (a form other than trajectory)."""
+        return TargetSpec(**self.model_dump(exclude_none=True))
+
+
 class ControllerSpec(_Strict):
     """A partial update of the controller configuration (unset fields keep their value).
 
@@ -203,9 +291,10 @@ class TrialCreate(_Strict):
     name: str = Field(min_length=1, max_length=200)
     tags: list[Tag] | None = Field(None, max_length=20, json_schema_extra={"uniqueItems": True})
     note: Note | None = None
-    target: TargetSpec | None = None
+    target: TrialTargetSpec | None = None
     controller: ControllerSpec | None = None
-    timeout_s: TimeoutS | None = Field(None, description="at least one loop period")
+    timeout_s: TimeoutS | None = Field(None, description="at least one loop period; not with "
+                                       "a trajectory, which ends at its duration_s")
 
     @model_validator(mode="after")
     def _tags_once(self) -> TrialCreate:
@@ -533,6 +622,19 @@ class PlaybackInstant(BaseModel):
     frame_t_s: float | None = None
 
 
+class TrackingSummaryPublic(BaseModel):
+    """How well a tracking trial followed its trajectory (core.tracking.TrackingSummary):
+    RMS of ||e_theta|| after the first cycle, the worst ||e_theta||, and the lag (s) that best
+    aligns the measured marker angles with the target's. Null where the trial ended before
+    there was enough to say (an e-stop in the first cycle)."""
+
+    model_config = ConfigDict(extra="allow")  # what core's summary adds
+
+    rms_error_after_first_cycle: float | None = None
+    worst_error: float | None = None
+    lag_s: float | None = None
+
+
 class TrialPublic(BaseModel):
     model_config = ConfigDict(extra="allow")  # metadata other rounds add (tags, note, ...)
 
@@ -556,6 +658,10 @@ class TrialPublic(BaseModel):
     rig_name: str | None = None
     frames: bool = False
     reach: TargetReach | None = None
+    # A tracking trial (target.source "trajectory", migration 0006): the trajectory as it ran
+    # (core.trajectory.Trajectory.spec(), SI) and, once it ended, how well it was followed.
+    trajectory: dict[str, Any] | None = None
+    tracking: TrackingSummaryPublic | None = None
 
 
 class SamplePublic(BaseModel):
@@ -570,6 +676,9 @@ class SamplePublic(BaseModel):
     residual: float | None
     markers_found: int
     theta_markers_rad: list[float] | None
+    target_theta_markers_rad: list[float] | None = Field(
+        None, description="the target that period: a tracking trial's moving target, else "
+        "the trial's fixed target (null when the record has none)")
 
 
 class SamplesPublic(BaseModel):

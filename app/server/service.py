@@ -41,6 +41,12 @@ from app.server.schemas import (
     TrialPublic,
     free_parameters,
 )
+from app.server.trajectories import (
+    resolve_trajectory,
+    summary_json,
+    tracking_procedure,
+    trajectory_key,
+)
 from core.calibration import CalibrationSpec, antagonist_pairs, default_sweep_pressures
 from core.controller import QPController
 from core.reach import nearest_static_shape
@@ -110,10 +116,12 @@ def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = Non
     """A closed-loop trial toward ``body.target`` (or the live target). With ``report``, the
     target's reach (target_reach) is measured once the trial has started and put there."""
     runner = runner_of(lab)
+    if body.target is not None and body.target.trajectory is not None:
+        return _start_tracking(lab, runner, body, report)
     if body.timeout_s is not None:
         check_period(lab, "timeout_s", body.timeout_s)
     if body.target is not None:
-        target, record = lab.resolve_target(body.target, field="target")
+        target, record = lab.resolve_target(body.target.static(), field="target")
     elif runner.target is not None:
         target = runner.target
         record = lab.target_record or {
@@ -137,6 +145,38 @@ def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = Non
                                                 hold))
     if report is not None:
         report.update(target=target, config=config, source=record.get("source"))
+    return trial_id
+
+
+def _start_tracking(lab: Lab, runner: LoopRunner, body: TrialCreate,
+                    report: dict[str, Any] | None) -> int:
+    """A tracking trial: the controller follows ``body.target.trajectory`` (a moving target)
+    until its duration and the trial ends ``completed`` (app/server/trajectories.py builds and
+    checks it; a refusal changes nothing). Its summary is written with its end."""
+    assert body.target is not None and body.target.trajectory is not None
+    if body.timeout_s is not None:
+        raise Unprocessable("timeout_s", "a tracking trial ends at its trajectory's "
+                            "duration_s; leave timeout_s out")
+    config, hold = lab.merged_controller(body.controller)
+    built = resolve_trajectory(lab, body.target.trajectory, config, "target.trajectory")
+    controller = QPController(lab.rig_params, config)
+    procedure = tracking_procedure(controller, built)
+
+    def row() -> Trial:
+        return Trial(name=body.name, status="running", timeout_s=built.duration_s, hold_s=hold,
+                     target_json=dumps(built.record), trajectory_json=dumps(built.spec),
+                     controller_json=dumps(lab.controller_public(config, hold)),
+                     rig_config_id=lab.rig_config_id, rig_name=lab.rig_name,
+                     tags_json=dumps(body.tags or []), note=body.note)
+
+    def end_record() -> dict[str, Any]:
+        return {"tracking_json": dumps(summary_json(procedure))}
+
+    trial_id = _start(lab, runner, row,
+                      lambda tid: TrialSpec.tracking(tid, body.name, procedure, controller,
+                                                     end_record))
+    if report is not None:
+        report.update(target=built.first, config=config, source=built.reach_source)
     return trial_id
 
 
@@ -261,7 +301,9 @@ def trial_public(lab: Lab, row: Trial, samples_count: int) -> TrialPublic:
         rig_config_id=row.rig_config_id, replay=lab.replay_path(row.id).is_file(),
         tags=json.loads(row.tags_json) if row.tags_json else [], note=row.note,
         rig_name=row.rig_name, frames=bool(row.frames_dir),
-        reach=json.loads(row.reach_json) if row.reach_json else None)
+        reach=json.loads(row.reach_json) if row.reach_json else None,
+        trajectory=json.loads(row.trajectory_json) if row.trajectory_json else None,
+        tracking=json.loads(row.tracking_json) if row.tracking_json else None)
 
 
 def _row_or_not_found(session: Session, model: type, row_id: int, what: str):
@@ -321,7 +363,9 @@ def _filtered(q, status: str | None, since: datetime | None, name: str | None,
         # tags_json is a JSON list of strings as app.server.db.dumps writes it: ["a","b"].
         q = q.where(func.coalesce(Trial.tags_json, "").like(_like(json.dumps(tag)),
                                                              escape="\\"))
-    if kind is not None:
+    if kind == "tracking":
+        q = q.where(Trial.trajectory_json.is_not(None))
+    elif kind is not None:
         is_cal = Trial.target_json.like(_like(f'"source":"{CALIBRATION_SOURCE}"'),
                                         escape="\\")
         q = q.where(is_cal if kind == "calibration" else ~is_cal)
@@ -333,7 +377,8 @@ def list_trials(lab: Lab, status: str | None, since: datetime | None, name: str 
                 tag: str | None = None, kind: str | None = None) -> list[TrialPublic]:
     """Newest first. ``rig``: one rig's trials of a database several rigs share; ``text``: a
     case-insensitive substring of the name, a tag or the note; ``tag``: carries exactly this
-    tag; ``kind``: trial or calibration (sweeps)."""
+    tag; ``kind``: trial (posture and tracking trials), tracking (those following a
+    trajectory) or calibration (sweeps)."""
     counts = (select(Sample.trial_id, func.count(Sample.id).label("n"))
               .group_by(Sample.trial_id).subquery())
     q = select(Trial, func.coalesce(counts.c.n, 0)).outerjoin(counts,
@@ -351,9 +396,10 @@ def samples_of(lab: Lab, trial_id: int) -> list[Sample]:
                                  .order_by(Sample.k)).all())
 
 
-def sample_public(s: Sample) -> dict[str, Any]:
+def sample_public(s: Sample, target: list[float] | None = None) -> dict[str, Any]:
     """A sample as the API shows it (kPa, one entry per muscle); ``measured_kpa`` is N nulls
-    when the board gave no reading that period."""
+    when the board gave no reading that period. ``target_theta_markers_rad``: the sample's
+    own (a tracking trial's moving target), else ``target`` (the trial's fixed one)."""
     command = vector_of(s.command_pa_json, 1e-3, 4) or []
     return {"k": s.k, "t_s": s.t_s, "error_norm": s.error_norm,
             "command_kpa": command,
@@ -361,7 +407,9 @@ def sample_public(s: Sample) -> dict[str, Any]:
             "gain": vector_of(s.gain_json, 1.0, 1),
             "residual": s.residual, "markers_found": s.markers_found,
             "theta_markers_rad": json.loads(s.theta_markers_json)
-            if s.theta_markers_json else None}
+            if s.theta_markers_json else None,
+            "target_theta_markers_rad": json.loads(s.target_theta_markers_json)
+            if s.target_theta_markers_json else target}
 
 
 def trial_muscles(lab: Lab, row: Trial, samples: list[Sample]) -> list[str]:
@@ -699,6 +747,8 @@ def delete_trial(lab: Lab, trial_id: int) -> None:
 
 
 def _target_key(target: dict[str, Any]) -> str:
+    if target.get("source") == "trajectory":
+        return trajectory_key(target)
     if target.get("source") == "pressure" and target.get("pressure_kpa") is not None:
         return "from " + " / ".join(f"{float(p):.1f}" for p in target["pressure_kpa"]) + " kPa"
     if target.get("source") == "named" and target.get("name"):

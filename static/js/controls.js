@@ -6,6 +6,49 @@ import { $, $$, clearMessages, debounce, num, parseField, showError, showOk, thr
 
 // ---------- target ----------
 
+// A shape from marker angles for the preview: theta linear between the markers from the clamp
+// (theta(0) = 0), integrated along s. Markers assumed evenly spaced to L = 0.3 m (the sim rig's),
+// so on another rig it is a sketch, not the model's shape.
+function markerShape(th) {
+  if (!Array.isArray(th) || !th.every(Number.isFinite)) return null;
+  const L = 0.3;
+  const m = th.length;
+  const s = th.map((_, i) => (L * (i + 1)) / m);
+  const pts = [[0, 0]];
+  const n = 60;
+  let y = 0;
+  let z = 0;
+  for (let k = 0; k < n; k++) {
+    const sm = ((k + 0.5) * L) / n;
+    let t;
+    if (sm <= s[0]) t = (th[0] * sm) / s[0];
+    else {
+      let i = 0;
+      while (i < m - 1 && s[i + 1] < sm) i++;
+      t = i >= m - 1 ? th[m - 1] : th[i] + ((th[i + 1] - th[i]) * (sm - s[i])) / (s[i + 1] - s[i]);
+    }
+    y += (L / n) * Math.sin(t);
+    z += (L / n) * Math.cos(t);
+    pts.push([y, z]);
+  }
+  return pts;
+}
+
+function describeShape(f) {
+  if (f.from_pressure_kpa) return `${f.from_pressure_kpa.map((p) => num(p, 1)).join("/")} kPa`;
+  if (f.named !== undefined) return `“${f.named}”`;
+  return "marker angles";
+}
+
+// A trajectory (request form or record) in words, e.g. "follow 10.0/0.0 kPa ↔ 0.0/10.0 kPa at 0.1 Hz for 30 s".
+export function describeTrajectory(t) {
+  const dur = t.duration_s !== undefined && t.duration_s !== null ? ` for ${num(t.duration_s, 0)} s` : " (one pass)";
+  if (t.kind === "periodic") {
+    return `follow ${(t.between || []).map(describeShape).join(" ↔ ")} at ${t.frequency_hz} Hz${dur}`;
+  }
+  return `follow ${(t.targets || []).map(describeShape).join(" → ")}, hold ${t.hold_s ?? 0} s, move ${t.transition_s ?? "?"} s${dur}`;
+}
+
 export class TargetPanel {
   constructor(root, { getSnapshot }) {
     this.root = root;
@@ -32,6 +75,103 @@ export class TargetPanel {
     $("#markers-from-current", root).addEventListener("click", () => this.fillMarkers(this.getSnapshot()?.theta_markers_rad));
     $("#markers-from-target", root).addEventListener("click", () => this.fillMarkers(this.getSnapshot()?.target_markers_rad));
     this.named = [];
+    // The Follow tab: a moving target (a trajectory), followed by a trial.
+    $$("input[name=follow-kind]", root).forEach((el) => el.addEventListener("change", () => this.followKind(el.value)));
+    $("#follow-add", root).addEventListener("click", () => { this.addShape(""); this.changed(); });
+    $("#follow-remove", root).addEventListener("click", () => {
+      const list = $$("#follow-shapes li", root);
+      if (list.length > 2) list[list.length - 1].remove();
+      this.changed();
+    });
+    const followRefresh = debounce(() => this.refreshFollowPreview(), 200);
+    $("[data-tab-body=follow]", root).addEventListener("input", () => { followRefresh(); document.dispatchEvent(new CustomEvent("target-form-changed")); });
+    this.followPreview = [];
+  }
+
+  changed() {
+    document.dispatchEvent(new CustomEvent("target-form-changed"));
+    this.refreshFollowPreview();
+  }
+
+  // Two shapes (periodic) or two or more (a sequence); the sequence's hold and transition, the
+  // periodic's frequency.
+  followKind(kind) {
+    this.followKindValue = kind;
+    $$("[data-follow]", this.root).forEach((el) => { el.hidden = el.dataset.follow !== kind; });
+    $("#follow-add", this.root).hidden = kind !== "sequence";
+    $("#follow-remove", this.root).hidden = kind !== "sequence";
+    if (kind === "periodic") $$("#follow-shapes li", this.root).slice(2).forEach((li) => li.remove());
+    this.changed();
+  }
+
+  addShape(value) {
+    const list = $("#follow-shapes", this.root);
+    const li = document.createElement("li");
+    const input = document.createElement("input");
+    input.type = "text";
+    input.className = "follow-shape";
+    input.size = 22;
+    input.value = value;
+    input.title = "pressures in kPa, one per muscle (comma-separated), or a saved target's name";
+    li.appendChild(input);
+    list.appendChild(li);
+    return input;
+  }
+
+  // Default shapes: muscle 1 alone at 10 kPa, then muscle 2 alone (the paper's mirrored pair on
+  // the two-muscle arm).
+  resetShapes() {
+    const n = this.muscles.length;
+    const vec = (k) => Array.from({ length: n }, (_, i) => (i === k ? 10 : 0)).join(", ");
+    $("#follow-shapes", this.root).innerHTML = "";
+    this.addShape(vec(0));
+    this.addShape(vec(Math.min(1, n - 1)));
+    $("#follow-example", this.root).textContent = vec(0);
+  }
+
+  // A shape as typed: numbers -> from_pressure_kpa; anything else -> a saved target's name.
+  static shapeForm(text) {
+    const t = String(text).trim();
+    const parts = t.split(/[\s,;]+/).filter(Boolean);
+    if (parts.length && parts.every((p) => Number.isFinite(Number(p)))) return { from_pressure_kpa: parts.map(Number) };
+    return { named: t };
+  }
+
+  trajectoryForm() {
+    const kind = this.followKindValue || "periodic";
+    const shapes = $$(".follow-shape", this.root).map((el) => TargetPanel.shapeForm(el.value));
+    const duration = parseField($("#follow-duration", this.root).value);
+    const out = { kind };
+    if (kind === "periodic") {
+      out.between = shapes;
+      out.frequency_hz = parseField($("#follow-frequency", this.root).value);
+    } else {
+      out.targets = shapes;
+      out.hold_s = parseField($("#follow-hold", this.root).value);
+      out.transition_s = parseField($("#follow-transition", this.root).value);
+    }
+    if (duration !== null) out.duration_s = duration;
+    return out;
+  }
+
+  // The follow tab's preview: every shape of the trajectory, dashed (the target moves among them).
+  async refreshFollowPreview() {
+    if (this.tab !== "follow") return;
+    const forms = $$(".follow-shape", this.root).map((el) => TargetPanel.shapeForm(el.value));
+    const out = [];
+    for (const f of forms) {
+      try {
+        if (f.from_pressure_kpa) {
+          const query = await this.shapeQueryFor(f.from_pressure_kpa);
+          out.push((await get(`/api/shape?${query}`)).points_m);
+        } else {
+          const t = this.named.find((x) => x.name === f.named);
+          if (t) out.push(markerShape(t.theta_markers_rad));
+        }
+      } catch { /* a shape the server refuses is said when the trial starts */ }
+    }
+    this.followPreview = out;
+    this.drawPreview();
   }
 
   // One pressure box per muscle (#tp-p1 … #tp-pN, channel order); the first starts at 20 kPa,
@@ -55,6 +195,7 @@ export class TargetPanel {
       return input;
     });
     box.dataset.muscles = String(muscles.length);
+    this.resetShapes();
     document.dispatchEvent(new CustomEvent("target-form-changed"));
     // The first build happens before the server is asked anything; app.js asks for the preview.
     if (old.length) this.refreshPreview();
@@ -68,7 +209,11 @@ export class TargetPanel {
     this.tab = tab;
     $$(".tab", this.root).forEach((b) => b.classList.toggle("active", b.dataset.tab === tab));
     $$(".tab-body", this.root).forEach((b) => { b.hidden = b.dataset.tabBody !== tab; });
+    // A moving target is not set here: a trial follows it (Start trial).
+    $("#target-set", this.root).disabled = tab === "follow";
+    $("#target-set", this.root).title = tab === "follow" ? "a moving target is followed by a trial: press Start trial" : "";
     document.dispatchEvent(new CustomEvent("target-form-changed"));
+    if (tab === "follow") this.refreshFollowPreview();
     this.drawPreview();
   }
 
@@ -76,29 +221,7 @@ export class TargetPanel {
   // = 0), integrated along s. Markers assumed evenly spaced to L = 0.3 m (the sim rig's), so
   // on another rig it is a sketch, not the model's shape.
   markerPreview() {
-    const th = $$("[data-marker]", this.root).map((el) => Number(el.value));
-    if (!th.every(Number.isFinite)) return null;
-    const L = 0.3;
-    const m = th.length;
-    const s = th.map((_, i) => (L * (i + 1)) / m);
-    const pts = [[0, 0]];
-    const n = 60;
-    let y = 0;
-    let z = 0;
-    for (let k = 0; k < n; k++) {
-      const sm = ((k + 0.5) * L) / n;
-      let t;
-      if (sm <= s[0]) t = (th[0] * sm) / s[0];
-      else {
-        let i = 0;
-        while (i < m - 1 && s[i + 1] < sm) i++;
-        t = i >= m - 1 ? th[m - 1] : th[i] + ((th[i + 1] - th[i]) * (sm - s[i])) / (s[i + 1] - s[i]);
-      }
-      y += (L / n) * Math.sin(t);
-      z += (L / n) * Math.cos(t);
-      pts.push([y, z]);
-    }
-    return pts;
+    return markerShape($$("[data-marker]", this.root).map((el) => Number(el.value)));
   }
 
   // 422s about one marker angle: the box is marked and the message counts from 1, as the
@@ -107,8 +230,8 @@ export class TargetPanel {
     const items = typeof err.items === "function" ? err.items() : [];
     const lines = [];
     for (const it of items) {
-      const m = /theta_markers_rad\[(\d+)\]/.exec(it.path);
-      if (!m) continue;
+      const m = /(?:^|\.)theta_markers_rad\[(\d+)\]/.exec(it.path);
+      if (!m || /trajectory/.test(it.path)) continue;
       const box = $(`[data-marker="${m[1]}"]`, this.root);
       if (box) box.classList.add("invalid");
       lines.push(`θ${Number(m[1]) + 1}: ${it.msg}`);
@@ -118,10 +241,37 @@ export class TargetPanel {
     return true;
   }
 
+  // 422s about the trajectory: each next to its field in the Follow tab (a shape's by its
+  // number, counting from 1 as the list does). True when it handled them all.
+  showTrajectoryErrors(err) {
+    const items = typeof err.items === "function" ? err.items() : [];
+    const mine = items.filter((it) => /(^|\.)trajectory(\.|$)/.test(it.path || ""));
+    if (!mine.length || mine.length !== items.length) return false;
+    const slots = new Map();
+    for (const it of mine) {
+      const rest = it.path.replace(/^.*?trajectory\.?/, "");
+      const m = /^(between|targets)\[(\d+)\](.*)$/.exec(rest);
+      let key = rest.split(/[.[]/)[0] || "trajectory";
+      let text = it.msg;
+      if (m) {
+        key = m[1];
+        text = `shape ${Number(m[2]) + 1}${m[3] ? ` (${m[3].replace(/^\./, "")})` : ""}: ${it.msg}`;
+        const box = $$(".follow-shape", this.root)[Number(m[2])];
+        if (box) box.classList.add("invalid");
+      }
+      const slot = $(`[data-tab-body=follow] .field-msg[data-field="${key}"]`, this.root)
+        || $("[data-tab-body=follow] .field-msg[data-field=trajectory]", this.root);
+      (slots.get(slot) || slots.set(slot, []).get(slot)).push(text);
+    }
+    for (const [slot, msgs] of slots) slot.textContent = msgs.join("; ");
+    return true;
+  }
+
   // The target as the API's one-of form, from whichever tab is showing.
   form() {
     if (this.tab === "pressure") return { from_pressure_kpa: this.pressures() };
     if (this.tab === "markers") return { theta_markers_rad: $$("[data-marker]", this.root).map((el) => parseField(el.value)) };
+    if (this.tab === "follow") return { trajectory: this.trajectoryForm() };
     return { capture: true };
   }
 
@@ -129,6 +279,7 @@ export class TargetPanel {
     const f = this.form();
     if (f.from_pressure_kpa) return `static shape at ${f.from_pressure_kpa.map((p) => num(p, 1)).join(" / ")} kPa`;
     if (f.theta_markers_rad) return "the 10 marker angles in the Target panel";
+    if (f.trajectory) return describeTrajectory(f.trajectory);
     return "the current shape (capture)";
   }
 
@@ -140,6 +291,10 @@ export class TargetPanel {
   async apply() {
     clearMessages(this.root);
     const msg = $("#target-msg", this.root);
+    if (this.tab === "follow") {
+      msg.textContent = "a moving target is followed by a trial: press Start trial";
+      return;
+    }
     const warn = $("#target-warn", this.root);
     // A target not made from pressures may need the nearest-shape search (a fraction of a second).
     warn.textContent = this.tab === "pressure" ? "" : "checking whether the arm can reach this target…";
@@ -276,6 +431,11 @@ export class TargetPanel {
     };
     const snap = this.getSnapshot();
     line(snap && snap.points_m, "#1f5fbf", 2.5);
+    if (this.tab === "follow") {
+      // Every shape the target moves among; the first one darker (where it starts).
+      (this.followPreview || []).forEach((pts, i) => line(pts, i ? "#8a8f96" : TARGET_COLOUR, 2, [6, 4]));
+      return;
+    }
     const target = this.tab === "markers" ? this.markerPreview()
       : this.tab === "capture" ? snap && snap.points_m : this.previewPoints;
     line(target, TARGET_COLOUR, 2, [6, 4]);
@@ -438,6 +598,9 @@ export class TrialPanel {
       target: this.target.form(),
       timeout_s: parseField($("#trial-timeout", this.root).value),
     };
+    // A tracking trial ends at its trajectory's duration: it takes no timeout.
+    const tracking = !!body.target.trajectory;
+    if (tracking) delete body.timeout_s;
     const tags = $("#trial-tags", this.root).value.split(",").map((t) => t.trim()).filter(Boolean);
     if (tags.length) body.tags = tags;
     const note = $("#trial-note", this.root).value.trim();
@@ -446,7 +609,7 @@ export class TrialPanel {
     warn.textContent = "";
     try {
       const res = await post("/api/trials", body);
-      this.timeouts[res.id] = body.timeout_s;
+      this.timeouts[res.id] = tracking ? body.target.trajectory.duration_s ?? null : body.timeout_s;
       // Its end may have come over the socket before this answer: then that message stays.
       if (!this.endedIds.has(res.id)) {
         showOk(msg, `trial #${res.id} running`);
@@ -459,7 +622,9 @@ export class TrialPanel {
       this.onStarted(res.id);
     } catch (e) {
       // A bad target is reported next to the Target panel's field, the rest here.
-      if (!this.target.showMarkerErrors(e)) showError([this.root, this.target.root], e, msg);
+      if (tracking && this.target.showTrajectoryErrors(e)) {
+        msg.textContent = "not started: see the Follow tab";
+      } else if (!this.target.showMarkerErrors(e)) showError([this.root, this.target.root], e, msg);
     }
   }
 

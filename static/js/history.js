@@ -209,6 +209,16 @@ export class HistoryPanel {
         <td class="meta"></td>`;
       tr.querySelector(".rig").textContent = r.rig_name || "—";
       const meta = tr.querySelector(".meta");
+      if (r.trajectory || r.target?.source === "trajectory") {
+        // A tracking trial: how well it followed (no convergence time: it ends by duration).
+        const tk = r.tracking || {};
+        const t = document.createElement("span");
+        t.className = "tracking";
+        t.textContent = `follow · RMS ${num(tk.rms_error_after_first_cycle, 3)} · worst ${num(tk.worst_error, 3)} · lag ${num(tk.lag_s, 2)} s`;
+        t.title = "RMS ‖e‖ after the first cycle, the worst ‖e‖, and the lag that best aligns measured and target";
+        meta.appendChild(t);
+        tr.dataset.kind = "tracking";
+      }
       for (const tag of r.tags || []) {
         const t = document.createElement("span");
         t.className = "tag";
@@ -216,7 +226,7 @@ export class HistoryPanel {
         meta.appendChild(t);
       }
       if (r.note) meta.appendChild(document.createTextNode(r.note));
-      meta.title = [...(r.tags || []), r.note || ""].filter(Boolean).join(" · ");
+      meta.title = meta.title || [...(r.tags || []), r.note || ""].filter(Boolean).join(" · ");
       tr.querySelector(".view").addEventListener("click", (e) => {
         e.preventDefault();
         e.stopPropagation();
@@ -292,8 +302,11 @@ export class HistoryPanel {
     const t = samples.map((s) => sT(s) - t0);
     const stop = trial.controller?.stop_error ?? 0.15;
     $("#detail-title", this.root).textContent = `Trial #${trial.id} — ${trial.name || ""}`;
+    const tk = trial.tracking;
     $("#detail-info", this.root).textContent =
-      `${trial.status}${trial.reason ? ` (${trial.reason})` : ""} · ${samples.length} samples · t_conv ${num(trial.time_to_converge_s, 2)} s · final ‖e‖ ${num(trial.final_error, 3)}`;
+      `${trial.status}${trial.reason ? ` (${trial.reason})` : ""} · ${samples.length} samples · ` + (tk
+        ? `RMS ‖e‖ after the first cycle ${num(tk.rms_error_after_first_cycle, 3)} · worst ${num(tk.worst_error, 3)} · lag ${num(tk.lag_s, 2)} s`
+        : `t_conv ${num(trial.time_to_converge_s, 2)} s · final ‖e‖ ${num(trial.final_error, 3)}`);
     this.setDetail({
       scales: { x: { time: false }, y: this.yError() },
       axes: axes("t [s]", "‖e‖ [rad]"),

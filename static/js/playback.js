@@ -124,7 +124,8 @@ export class TrialView {
     this.pause();
     this.trial = trial;
     const target = trial.target?.theta_markers_rad || null;
-    this.samples = (samples.samples || []).map((s) => ({ ...s, target_markers_rad: target }));
+    // Each sample's own target (a tracking trial's moves), else the trial's.
+    this.samples = (samples.samples || []).map((s) => ({ ...s, target_markers_rad: s.target_theta_markers_rad || target }));
     this.frames = frames.frames || [];
     this.frameTs = this.frames.map((f) => f.t_s);
     this.sampleTs = this.samples.map((s) => s.t_s);
@@ -138,8 +139,10 @@ export class TrialView {
     $("#tv-note", this.root).value = trial.note || "";
     $("#tv-title", this.root).textContent = `Trial #${trial.id} — ${trial.name || ""}`;
     const tags = (trial.tags || []).length ? ` · tags ${trial.tags.join(", ")}` : "";
+    const tk = trial.tracking;
+    const tracking = tk ? ` · RMS ‖e‖ after the first cycle ${num(tk.rms_error_after_first_cycle, 3)} · worst ${num(tk.worst_error, 3)} · lag ${num(tk.lag_s, 2)} s` : "";
     $("#tv-info", this.root).textContent =
-      `${trial.status}${trial.reason ? ` (${trial.reason})` : ""} · ${this.samples.length} samples · ${this.frames.length} frames${tags}`;
+      `${trial.status}${trial.reason ? ` (${trial.reason})` : ""} · ${this.samples.length} samples · ${this.frames.length} frames${tracking}${tags}`;
     $("#tv-frame-info", this.root).textContent = this.frames.length ? "" : "no frames recorded for this trial (truth state source, or frames off)";
     this.img.hidden = !this.frames.length;
     const scrub = $("#tv-scrub", this.root);

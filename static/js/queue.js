@@ -56,8 +56,9 @@ export class QueuePanel {
     const timeout = parseFloat($("#q-timeout", this.root).value) || 60;
     const repeat = Math.max(1, Math.min(100, parseInt($("#q-repeat", this.root).value, 10) || 1));
     const target = this.target.form();
+    // A tracking trial (the Follow tab) ends at its trajectory's duration: no timeout.
     const items = Array.from({ length: repeat }, (_, i) => ({
-      kind: "trial", trial: { name: repeat > 1 ? `${name} #${i + 1}` : name, target, timeout_s: timeout },
+      kind: "trial", trial: { name: repeat > 1 ? `${name} #${i + 1}` : name, target, ...(target.trajectory ? {} : { timeout_s: timeout }) },
     }));
     const campaign = $("#q-campaign", this.root).value.trim() || undefined;
     this.act(() => post("/api/queue/items", { items, campaign }), `${items.length} trial(s) added`);

@@ -34,7 +34,7 @@ from app.server.schemas import (
 router = APIRouter(prefix="/api/trials")
 
 STATUSES = ("running", "converged", "timeout", "stopped", "aborted", "interrupted",
-            "completed")  # completed: a calibration sweep (app/server/calibration_job.py)
+            "completed")  # completed: a calibration sweep or a tracking trial that ran its course
 
 # Ids beyond the database's integer range are unknown ids (404), not a server error.
 TrialId = Annotated[int, Path(ge=0, description="a trial's id")]
@@ -50,7 +50,8 @@ def create_trial(body: TrialCreate, lab: LabDep) -> dict:
 
 
 StatusQ = Annotated[Literal[STATUSES] | None, Query(  # type: ignore[valid-type]
-    description="completed: a calibration sweep that finished")]
+    description="completed: a calibration sweep that finished, or a tracking trial that "
+    "ran its trajectory's duration")]
 SinceQ = Annotated[datetime | None,
                    Query(description="ISO time: trials started at or after it"), IsoTime]
 NameQ = Annotated[str | None, Query(max_length=200, description="the exact name")]
@@ -59,8 +60,9 @@ TextQ = Annotated[str | None, Query(max_length=200, description="a case-insensit
 TagQ = Annotated[str | None, Query(max_length=50, description="carries exactly this tag")]
 RigQ = Annotated[str | None, Query(min_length=1, max_length=200,
                                    description="one rig's trials (a shared database)")]
-KindQ = Annotated[Literal["trial", "calibration"] | None, Query(
-    description="closed-loop trials or calibration sweeps")]
+KindQ = Annotated[Literal["trial", "tracking", "calibration"] | None, Query(
+    description="closed-loop trials (posture and tracking), tracking trials only (a moving "
+    "target), or calibration sweeps")]
 
 
 @router.get("", dependencies=[ReadAuth], response_model=list[TrialPublic],
@@ -153,7 +155,8 @@ def get_samples(trial_id: TrialId, lab: LabDep,
                            service.trial_muscles(lab, row, samples))
         return Response(text, media_type="text/csv", headers={
             "Content-Disposition": f'attachment; filename="trial_{trial_id}.csv"'})
-    out = [service.sample_public(s) for s in samples]
+    target = service.trial_public(lab, row, len(samples)).target.get("theta_markers_rad")
+    out = [service.sample_public(s, target) for s in samples]
     return Response(json.dumps({"trial_id": trial_id, "samples": out}),
                     media_type="application/json")
 
