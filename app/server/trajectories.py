@@ -11,6 +11,7 @@ changes nothing.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -122,14 +123,21 @@ def resolve_trajectory(lab: Lab, spec: TrajectorySpec, config: ControllerParams,
                            spec.lead_s)
 
 
+# The names core.trajectory's ValueErrors begin with (check_trajectory names its field first).
+_CORE_FIELD = re.compile(r"(shapes|targets|pressures_pa(?:\[\d+\])?|frequency_hz|duration_s|"
+                         r"hold_s|transition_s(?:\[\d+\])?|lead_s)(?=[: ]|$):? ?")
+
+
 def _named(field: str, shapes_field: str, exc: ValueError) -> Unprocessable:
-    """core's ValueError as a 422. core names the field it refuses first ("frequency_hz: ...",
-    "pressures_pa[1]: ...", "shapes: ..."): the request's own names for them."""
+    """core's ValueError as a 422 naming the request's field: core's ``pressures_pa[i]`` and
+    ``shapes`` are the request's shapes (``between`` or ``targets``), its times the request's
+    own names."""
     text = str(exc)
-    head, sep, rest = text.partition(": ")
-    if not sep or not head or " " in head:
+    m = _CORE_FIELD.match(text)
+    if m is None:
         return Unprocessable(field, text)
-    if head == "shapes" or head == "targets":
+    head, rest = m.group(1), text[m.end():] if ":" in m.group(0) else text
+    if head in ("shapes", "targets"):
         return Unprocessable(shapes_field, rest)
     if head.startswith("pressures_pa"):
         return Unprocessable(shapes_field + head.removeprefix("pressures_pa"), rest)
