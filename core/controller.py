@@ -8,7 +8,11 @@ eq. (PD controller) with theta*_tt = 0 (static targets):
 - proportional form (what the paper ran, the default): l* = -k(s) e_theta, k the decision
   variable, k >= k_bar;
 - PD form (Theorem 1): l* = -k_theta e_theta - k_w(s) e_w, k_theta fixed, k_w >= k_bar.
-e_theta = sin(theta - theta*), e_w = omega - omega* (omega* = 0).
+e_theta = sin(theta - theta*), e_w = omega - omega* (omega* = 0 for a static target; a moving
+target's rate d theta*/dt when one is given, issue 26).
+
+Beyond the paper (issue 26, off unless asked): a feedforward term mu_ff ||(P - P_ff)/P_max||^2
+pulls the pressures toward the static pressures of a moving target (docs/model.md, "Tracking").
 
 Both l and l* are taken at the n joints (the L2 quadrature's points); at the clamp e = 0
 (theta there is the clamp's), so that joint's residual is the model's moment balance at the
@@ -72,6 +76,9 @@ class QPProblem:
     scale: float  # k_bar: l = scale * r
     p_max_pa: np.ndarray  # (N,) effective-pressure bound
     l0: np.ndarray  # (n,) l0 / k_bar: the actual input at zero pressure, scaled
+    # Beyond the paper (tracking): mu_ff |p - p_ff|^2 toward the target's static pressures.
+    p_ff: np.ndarray | None = None  # (N,) scaled like p
+    mu_ff: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -91,7 +98,20 @@ class QPResult:
 def problem_cost(prob: QPProblem, p: np.ndarray, kappa: np.ndarray) -> float:
     r = prob.c + prob.bs @ p + prob.e * kappa
     return float(np.sum(prob.w * r * r) + prob.lam * np.sum(prob.w * (kappa - 1.0) ** 2)
-                 + prob.mu * float(p @ p))
+                 + prob.mu * float(p @ p) + _ff_cost(prob, p))
+
+
+def _ff_cost(prob: QPProblem, p: np.ndarray) -> float:
+    if prob.p_ff is None or prob.mu_ff == 0.0:
+        return 0.0
+    d = p - prob.p_ff
+    return prob.mu_ff * float(d @ d)
+
+
+def _ff_gradient(prob: QPProblem, p: np.ndarray) -> np.ndarray:
+    if prob.p_ff is None or prob.mu_ff == 0.0:
+        return np.zeros_like(p)
+    return 2.0 * prob.mu_ff * (p - prob.p_ff)
 
 
 def _optimal_gains(prob: QPProblem, p: np.ndarray) -> np.ndarray:
@@ -110,7 +130,8 @@ def reduced_oracle(prob: QPProblem) -> tuple[np.ndarray, np.ndarray]:
         kappa = _optimal_gains(prob, p)
         r = prob.c + prob.bs @ p + prob.e * kappa
         # Envelope theorem: the gains are optimal, so only the explicit p-dependence counts.
-        return problem_cost(prob, p, kappa), 2.0 * prob.bs.T @ (prob.w * r) + 2.0 * prob.mu * p
+        return problem_cost(prob, p, kappa), (2.0 * prob.bs.T @ (prob.w * r) + 2.0 * prob.mu * p
+                                              + _ff_gradient(prob, p))
 
     m = prob.bs.shape[1]
     best = None
@@ -196,9 +217,16 @@ class QPController:
     # -- the problem -------------------------------------------------------------------------
     def problem(self, theta: np.ndarray, theta_target: np.ndarray,
                 omega: np.ndarray | None = None,
-                theta_model: np.ndarray | None = None) -> QPProblem:
+                theta_model: np.ndarray | None = None, *,
+                omega_target: np.ndarray | None = None,
+                feedforward_pa: np.ndarray | None = None,
+                feedforward_weight: float = 0.0) -> QPProblem:
         """The scaled QP for the current shape ``theta`` (n,) and target (n,) on the grid;
-        ``theta_model`` (default ``theta``) is the shape the model's l is evaluated at."""
+        ``theta_model`` (default ``theta``) is the shape the model's l is evaluated at.
+        ``omega_target`` (n,): the target's rate d theta*/dt, so that the PD form's
+        e_w = omega - omega* (zero when not given: a static target; ignored by the P form).
+        ``feedforward_pa`` (N,) with ``feedforward_weight`` > 0: the departure that pulls
+        the pressures toward a moving target's static pressures (module docstring)."""
         cfg = self.config
         scale = cfg.gain_lower_bound
         l0, b = self.model.actual_input(theta if theta_model is None else theta_model)
@@ -219,10 +247,19 @@ class QPController:
                 raise ValueError("the PD form needs an angular-velocity estimate")
             # The clamp does not turn: omega = 0 at joint 0.
             e = self._at_joints(np.asarray(omega, float), clamp=0.0)
+            if omega_target is not None:
+                e = e - self._at_joints(np.asarray(omega_target, float), clamp=0.0)
             c = c + (cfg.k_theta / scale) * e_theta
+        p_ff = None
+        mu_ff = 0.0
+        if feedforward_pa is not None and feedforward_weight > 0.0:
+            # The target's pressures in the solver's scaled effective units (dead zone off).
+            eff = np.maximum(np.asarray(feedforward_pa, float) - self.dead_zone_pa, 0.0)
+            p_ff = np.clip(eff / self.p_max_eff_pa, 0.0, 1.0)
+            mu_ff = float(feedforward_weight)
         return QPProblem(c=c, bs=b * (self.p_max_eff_pa / scale), e=e, w=self.w,
                          lam=self.lam, mu=self.mu, kappa_max=self.kappa_max, scale=scale,
-                         p_max_pa=self.p_max_eff_pa, l0=l0 / scale)
+                         p_max_pa=self.p_max_eff_pa, l0=l0 / scale, p_ff=p_ff, mu_ff=mu_ff)
 
     def _at_joints(self, values: np.ndarray, clamp: float | None = None) -> np.ndarray:
         """Segment-centre values (n,) at the n joints: the clamp's value at joint 0 (the
@@ -259,13 +296,16 @@ class QPController:
         m = self.n_muscles
         s = self._gain_scale(prob)
         wb = bs * w[:, None]
-        hpp = 2.0 * bs.T @ wb + 2.0 * prob.mu * np.eye(m)
+        hpp = 2.0 * bs.T @ wb + 2.0 * (prob.mu + prob.mu_ff) * np.eye(m)
         head = hpp[self._head_rows, self._head_cols]
         cols = np.empty((self.n, m + 1))
         cols[:, :m] = 2.0 * wb * (e / s)[:, None]
         cols[:, m] = 2.0 * w
         data = np.concatenate([head, cols.ravel()])
-        q = np.concatenate([2.0 * wb.T @ c, 2.0 * w * (e * c - prob.lam) / s])
+        q_p = 2.0 * wb.T @ c
+        if prob.p_ff is not None and prob.mu_ff > 0.0:
+            q_p = q_p - 2.0 * prob.mu_ff * prob.p_ff
+        q = np.concatenate([q_p, 2.0 * w * (e * c - prob.lam) / s])
         return data, q
 
     @staticmethod
@@ -284,22 +324,32 @@ class QPController:
                           self.p_max_command_pa)
 
     def solve(self, theta: np.ndarray, theta_target: np.ndarray,
-              omega: np.ndarray | None = None) -> QPResult:
+              omega: np.ndarray | None = None, *, omega_target: np.ndarray | None = None,
+              feedforward_pa: np.ndarray | None = None,
+              feedforward_weight: float = 0.0) -> QPResult:
         """Solve this period's QP. Never raises on bad numbers: a non-finite input or a
-        non-solved status gives ``solved=False`` and the safe pressures."""
+        non-solved status gives ``solved=False`` and the safe pressures. ``omega_target``,
+        ``feedforward_pa`` and ``feedforward_weight``: see ``problem`` (tracking)."""
         t0 = time.perf_counter()
         theta = np.asarray(theta, float)
         theta_target = np.asarray(theta_target, float)
         n = self.n
         if (theta.shape != (n,) or theta_target.shape != (n,)
                 or not (np.isfinite(theta).all() and np.isfinite(theta_target).all())
-                or (omega is not None and not np.isfinite(omega).all())):
+                or (omega is not None and not np.isfinite(omega).all())
+                or (omega_target is not None
+                    and not (np.shape(omega_target) == (n,) and np.isfinite(omega_target).all()))
+                or (feedforward_pa is not None
+                    and not (np.shape(feedforward_pa) == (self.n_muscles,)
+                             and np.isfinite(feedforward_pa).all()))):
             return self._failed("non-finite or mis-shaped state", t0)
         if self.correction is not None:
             self.correction.update(theta, self._last_command_pa)
         theta_model = self._model_shape(theta)
         try:
-            prob = self.problem(theta, theta_target, omega, theta_model)
+            prob = self.problem(theta, theta_target, omega, theta_model,
+                                omega_target=omega_target, feedforward_pa=feedforward_pa,
+                                feedforward_weight=feedforward_weight)
         except ValueError as exc:
             return self._failed(str(exc), t0)
         data, q = self._hessian_and_q(prob)

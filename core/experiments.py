@@ -5,7 +5,10 @@
    parameter perturbations of the plant);
 2. the gain lower bound trade-off: convergence time, overshoot and failures against k_bar;
 3. shape replication: the pressure the controller settles at against the one that made the
-   target.
+   target;
+4. beyond the paper (issue 26): tracking a moving shape, ``run_tracking`` with
+   ``core.procedure.TrackingProcedure`` along a ``core.trajectory.Trajectory`` (the static shapes
+   of the plant at P(t), ``plant_trajectory``), for the CLI's ``softarm experiment tracking``.
 
 The closed loop is ``core.procedure.TrialProcedure`` (the server's) against
 ``core.plant.Plant``. The state comes from the plant's theta at the markers plus noise
@@ -29,8 +32,10 @@ from core.loop import Target, target_from_markers, target_from_pressures
 from core.params import ControllerParams, RigParams
 from core.plant import Plant, perturbed_rig
 from core.plants import PLANTS, make_plant
-from core.procedure import TrialProcedure
+from core.procedure import FEEDFORWARD_WEIGHT, TrackingProcedure, TrialProcedure
 from core.statics import StaticsSolver
+from core.tracking import TrackingSummary, tracking_summary
+from core.trajectory import Trajectory, periodic_between
 
 __all__ = [
     "TrialSpec",
@@ -40,6 +45,10 @@ __all__ = [
     "target_pressures",
     "perturb_rig",
     "convergence_experiment",
+    "TrackingOptions",
+    "TrackingResult",
+    "plant_trajectory",
+    "run_tracking",
 ]
 
 
@@ -261,3 +270,116 @@ def convergence_experiment(rig: RigParams, pressures_pa: list, trials: int,
             done += 1
             progress(done, total)
     return out
+
+
+# -- tracking (issue 26) ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class TrackingOptions:
+    """The tracking departures, each switchable (docs/results.md section 8 isolates them):
+    ``lead_s`` the aim ahead of the target (None: the regulators' time constant), the
+    feedforward weight, and ``use_rate`` (the PD form's omega* = d theta*/dt, else 0)."""
+
+    lead_s: float | None = None
+    feedforward_weight: float = FEEDFORWARD_WEIGHT
+    use_rate: bool = True
+
+    def __post_init__(self) -> None:
+        if self.lead_s is not None and not (np.isfinite(self.lead_s) and self.lead_s >= 0):
+            raise ValueError(f"lead_s must be >= 0 s, got {self.lead_s!r}")
+        if not (np.isfinite(self.feedforward_weight) and self.feedforward_weight >= 0):
+            raise ValueError(f"feedforward_weight must be >= 0, got {self.feedforward_weight!r}")
+
+
+@dataclass
+class TrackingResult:
+    """One tracking trial: per period the time, the error against the target at t (from the
+    estimate, as the server reports it), the commands and regulator pressures, the plant's
+    true marker angles and the target's. ``summary`` is the procedure's (from the estimates);
+    ``truth`` the same measures from the plant's own angles (no sensor noise)."""
+
+    seed: int
+    trajectory: dict
+    t_s: np.ndarray
+    error: np.ndarray
+    command_pa: np.ndarray
+    measured_pa: np.ndarray
+    theta_markers_rad: np.ndarray  # (k, m) the plant's, noise-free
+    target_markers_rad: np.ndarray  # (k, m)
+    summary: TrackingSummary
+    truth: TrackingSummary
+    faults: list[str] = field(default_factory=list)
+
+    def summary_json(self) -> dict:
+        return {"seed": self.seed, **self.summary.to_json(),
+                "truth": self.truth.to_json(), "faults": len(self.faults)}
+
+
+def plant_trajectory(rig: RigParams, pressures_a_pa, pressures_b_pa, frequency_hz: float,
+                     duration_s: float, plant: str = "chain",
+                     table_points: int | None = None) -> Trajectory:
+    """A periodic trajectory between two pressure vectors whose shapes are the arm's
+    (``plant_target``'s rule: the chain's statics with the arm's muscle law and the [plant]
+    scales, or the Cosserat rod's own settled shapes). The Cosserat shapes cost seconds each,
+    so that table has 9 points unless told (the spline is smooth along the path)."""
+    grid = StaticsSolver(rig).model.grid
+    if plant == "elastica":
+        def shape_of(p):
+            return plant_target(rig, p, "elastica")
+
+        return periodic_between(shape_of, pressures_a_pa, pressures_b_pa, frequency_hz,
+                                duration_s, grid=grid, table_points=table_points or 9)
+    statics = StaticsSolver(perturbed_rig(rig), slack_muscles=False)
+    kw = {} if table_points is None else {"table_points": table_points}
+    return periodic_between(statics, pressures_a_pa, pressures_b_pa, frequency_hz,
+                            duration_s, grid=grid, **kw)
+
+
+def run_tracking(rig: RigParams, trajectory: Trajectory, spec: TrialSpec,
+                 controller: ControllerParams | None = None,
+                 options: TrackingOptions = TrackingOptions()) -> TrackingResult:
+    """One tracking trial from rest at zero pressure, in lock-step with the plant, for the
+    trajectory's duration (``spec.duration_s`` and ``hold_s`` are not used: a tracking trial
+    ends by its trajectory). Control-step faults are recorded and the loop goes on."""
+    config = controller or rig.controller
+    ctrl = QPController(rig, config)
+    plant = make_plant(spec.plant, perturb_rig(rig, spec.seed, spec.perturbation))
+    rng = np.random.default_rng(spec.seed)
+    dt = 1.0 / spec.rate_hz
+    delay_steps = int(round(spec.delay_s / dt))
+    if spec.state == "vision":
+        source = _vision_source(rig, plant, spec.seed)
+    else:
+        def source(t: float) -> StateEstimate:
+            return truth_estimate(plant.grid, plant.theta, t, rng, spec.noise_rad,
+                                  model_grid=ctrl.model.grid)
+    procedure = TrackingProcedure(ctrl, trajectory, lead_s=options.lead_s,
+                                  feedforward_weight=options.feedforward_weight,
+                                  use_rate=options.use_rate)
+    queue: deque[StateEstimate] = deque(maxlen=delay_steps + 1)
+    ts, errs, cmds, meas, true_th, goal, faults = [], [], [], [], [], [], []
+    k = 0
+    while True:
+        t = k * dt
+        queue.append(source(t))
+        decision = procedure.step(queue[0], t)
+        if decision.outcome is not None:
+            break
+        out = decision.output
+        if decision.fault:
+            faults.append(decision.fault)
+        true_th.append(theta_at(plant.grid, plant.theta, ctrl.model.grid.marker_s_m))
+        goal.append(decision.target.theta_markers_rad)
+        command = decision.command_pa
+        plant.step(dt, command)
+        ts.append(t)
+        errs.append(out.error_norm if out is not None else float("nan"))
+        cmds.append(command)
+        meas.append(plant.regulator_pressures_pa)
+        k += 1
+    t_arr, th, gl = np.array(ts), np.array(true_th), np.array(goal)
+    d = (th - gl + np.pi) % (2 * np.pi) - np.pi
+    truth = tracking_summary(t_arr, np.linalg.norm(d, axis=1), th, gl, trajectory.cycle_s)
+    return TrackingResult(
+        seed=spec.seed, trajectory=trajectory.spec(), t_s=t_arr, error=np.array(errs),
+        command_pa=np.array(cmds), measured_pa=np.array(meas), theta_markers_rad=th,
+        target_markers_rad=gl, summary=procedure.summary(), truth=truth, faults=faults)

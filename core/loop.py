@@ -100,15 +100,23 @@ class StepOutput:
 
 
 def control_step(controller: QPController, estimate: StateEstimate, target: Target,
-                 omega: np.ndarray | None = None) -> StepOutput:
+                 omega: np.ndarray | None = None, *, target_rate: np.ndarray | None = None,
+                 feedforward_pa=None, feedforward_weight: float = 0.0) -> StepOutput:
     """One period: estimate -> QP -> pressures. Never raises for bad data: an invalid estimate
-    or a failed solve is a fault with the safe pressure."""
+    or a failed solve is a fault with the safe pressure. ``target_rate`` (n,) d theta*/dt of a
+    moving target (the PD form's omega*), ``feedforward_pa``/``feedforward_weight`` the
+    tracking feedforward (core/controller.py); all three default to the static-target QP."""
     safe = controller.safe_pressures()
     if not estimate.valid or estimate.theta_grid_rad is None:
         return StepOutput(safe, float("nan"), None, estimate.reason or "invalid estimate")
     err = error_norm(estimate.theta_markers_rad, target)
+    pd = controller.config.mode == "pd"
     qp = controller.solve(estimate.theta_grid_rad, target.theta_grid_rad,
-                          omega if controller.config.mode == "pd" else None)
+                          omega if pd else None,
+                          omega_target=target_rate if pd else None,
+                          feedforward_pa=(None if feedforward_pa is None
+                                          else np.asarray(feedforward_pa, float)),
+                          feedforward_weight=feedforward_weight)
     if not qp.solved:
         return StepOutput(safe, err, qp, f"solver failure: {qp.status}")
     command = np.clip(qp.pressures_pa, 0.0, controller.p_max_command_pa)

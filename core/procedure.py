@@ -14,6 +14,11 @@ drive the same objects, so a trial converges, and a sweep point settles, by one 
   older half's by less than a tolerance at every marker (means, not single frames, keep the
   camera's frame-to-frame noise out of the test).
 
+``TrackingProcedure`` (issue 26) follows a moving target (core/trajectory.py): the control
+step each period toward the target ``lead_s`` ahead, with its rate (PD form) and, optionally,
+its static pressures as feedforward; it ends ``completed`` at the trajectory's duration, never
+by the stopping error, and summarises itself as a core.tracking.TrackingSummary.
+
 Faults that are the rig's (camera silence, the board, an invalid estimate beyond the loop's
 grace) stay the driver's rules; a Decision only reports a control-step fault (invalid estimate
 given to the QP, solver failure) in ``fault`` with the safe pressure as its command.
@@ -21,6 +26,7 @@ given to the QP, solver failure) in ``fault`` with the safe pressure as its comm
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -29,8 +35,10 @@ import numpy as np
 
 from core.controller import QPController
 from core.estimation import StateEstimate
-from core.loop import StepOutput, Target, VelocityEstimator, control_step
+from core.loop import StepOutput, Target, VelocityEstimator, control_step, error_norm
 from core.sweep_data import SweepData, chord_angles
+from core.tracking import TrackingSummary, tracking_summary
+from core.trajectory import TargetSample, Trajectory
 
 __all__ = [
     "Outcome",
@@ -39,6 +47,7 @@ __all__ = [
     "ConvergenceRule",
     "SettlingRule",
     "TrialProcedure",
+    "TrackingProcedure",
     "SweepProcedure",
     "SweepAborted",
 ]
@@ -77,12 +86,16 @@ class Decision:
     """One period's answer. ``command_pa`` (N,) Pa: what to command now (with an outcome: the
     pressures to leave the arm at, None for the safe pressure). ``output``: the control step's
     diagnostics when one ran this period. ``fault``: a control-step fault (the command is then
-    the safe pressure); the driver decides what a fault means for it."""
+    the safe pressure); the driver decides what a fault means for it. ``target``: a tracking
+    procedure's target at this period's time t (what ``output.error_norm`` is measured
+    against, and what the record stores per sample; the controller aimed ``lead_s`` ahead of
+    it); None for a static target."""
 
     command_pa: np.ndarray | None
     outcome: Outcome | None = None
     output: StepOutput | None = None
     fault: str | None = None
+    target: TargetSample | None = None
 
     @property
     def done(self) -> bool:
@@ -178,6 +191,81 @@ class TrialProcedure:
                 and err is not None and err < self.rule.stop_error):
             return self._converged()
         return Outcome("timeout", f"not converged within {self.timeout_s:g} s")
+
+
+# The tracking departures' defaults (docs/model.md, "Tracking"; docs/results.md section 8 measures
+# each switched off): the feedforward weight on ||(P - P_ff)/P_max||^2 in the scaled QP.
+FEEDFORWARD_WEIGHT = 0.0
+
+
+class TrackingProcedure:
+    """A tracking trial along ``trajectory``: each period the control step toward the target
+    ``lead_s`` ahead (default: the regulators' time constant, whose first-order lag delays
+    every command by about that much at the frequencies the arm can follow), with that target's
+    rate as omega* in the PD form (``use_rate``) and, when the trajectory has pressures and
+    ``feedforward_weight`` > 0, its static pressures as the QP's feedforward. The error (and
+    ``Decision.target``) is against the target at t itself. Ends ``completed`` once
+    t >= ``trajectory.duration_s`` (the window is [0, duration): that period does not control);
+    a control-step fault is returned like TrialProcedure's (the driver decides)."""
+
+    def __init__(self, controller: QPController, trajectory: Trajectory, *,
+                 lead_s: float | None = None, feedforward_weight: float = FEEDFORWARD_WEIGHT,
+                 use_rate: bool = True) -> None:
+        self.controller = controller
+        self.trajectory = trajectory
+        lead = controller.rig.regulator.time_constant_s if lead_s is None else float(lead_s)
+        if not (np.isfinite(lead) and lead >= 0):
+            raise ValueError(f"lead_s must be a non-negative number of seconds, got {lead_s!r}")
+        if not (np.isfinite(feedforward_weight) and feedforward_weight >= 0):
+            raise ValueError(f"feedforward_weight must be >= 0, got {feedforward_weight!r}")
+        self.lead_s = lead
+        self.feedforward_weight = float(feedforward_weight)
+        self.use_rate = bool(use_rate)
+        self.velocity = VelocityEstimator()
+        self.last_command = np.asarray(controller.safe_pressures(), dtype=float)
+        self.last_error: float | None = None
+        self._t: list[float] = []
+        self._err: list[float] = []
+        self._meas: list[np.ndarray] = []
+        self._goal: list[np.ndarray] = []
+
+    def step(self, estimate: StateEstimate | None, t_s: float,
+             reading: object | None = None) -> Decision:
+        if t_s >= self.trajectory.duration_s - _EPS_S:
+            return Decision(self.last_command, Outcome("completed"))
+        now = self.trajectory.at(t_s)
+        if estimate is None:  # no new frame: hold (the driver checks silence)
+            return Decision(self.last_command, target=now)
+        omega = None
+        if estimate.valid and estimate.theta_grid_rad is not None:
+            omega = self.velocity.update(estimate.theta_grid_rad, estimate.timestamp_s)
+        aim = self.trajectory.at(t_s + self.lead_s) if self.lead_s > 0 else now
+        pd = self.controller.config.mode == "pd"
+        out = control_step(self.controller, estimate, aim.as_target(),
+                           omega if pd else None,
+                           target_rate=aim.rate_grid_rad_s if (pd and self.use_rate) else None,
+                           feedforward_pa=aim.pressures_pa if self.feedforward_weight > 0
+                           else None,
+                           feedforward_weight=self.feedforward_weight)
+        if estimate.valid and estimate.theta_markers_rad is not None:
+            err = error_norm(estimate.theta_markers_rad, now.as_target())
+            out = dataclasses.replace(out, error_norm=err)
+            self._t.append(float(t_s))
+            self._err.append(err)
+            self._meas.append(np.asarray(estimate.theta_markers_rad, dtype=float))
+            self._goal.append(now.theta_markers_rad)
+        if out.fault is not None:
+            return Decision(out.command_pa, output=out, fault=out.fault, target=now)
+        self.last_command = out.command_pa
+        self.last_error = out.error_norm
+        return Decision(self.last_command, output=out, target=now)
+
+    def summary(self) -> TrackingSummary:
+        """RMS error after the first cycle, worst error and lag, from the estimates it saw."""
+        m = len(self.controller.model.grid.marker_s_m)
+        return tracking_summary(np.array(self._t), np.array(self._err),
+                                np.array(self._meas).reshape(-1, m),
+                                np.array(self._goal).reshape(-1, m), self.trajectory.cycle_s)
 
 
 class SettlingRule:

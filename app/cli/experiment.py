@@ -1,4 +1,5 @@
-"""`softarm experiment convergence|gain-sweep|replication`: the paper's experiments on the sim.
+"""`softarm experiment convergence|gain-sweep|replication|tracking`: the paper's experiments on
+the sim, and tracking a moving shape (issue 26, beyond the paper).
 
 Each writes a PNG, a JSON file and a markdown table into ``--out`` and prints a progress bar.
 
@@ -27,8 +28,15 @@ import numpy as np
 from app.cli.cluster import Outcome, add_arguments, execution_from_args, run_tasks
 from app.cli.pressures import parse_pressure_vector
 from app.cli.sweep import Axis, SweepPoint, apply_point, grid, parse_axis
-from app.cli.trial_tasks import TrialTask, run_task, task_label
-from core.experiments import TrialResult, TrialSpec, plant_target, target_pressures
+from app.cli.trial_tasks import TrackingTask, TrialTask, run_task, run_tracking_task, task_label
+from core.experiments import (
+    TrackingOptions,
+    TrialResult,
+    TrialSpec,
+    plant_target,
+    plant_trajectory,
+    target_pressures,
+)
 from core.params import RigError, RigParams, load_rig
 from core.plants import PLANTS
 
@@ -85,6 +93,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--pressures-kpa", type=float, nargs="+", default=[5, 10, 15, 20, 25, 30])
     _common(r)
     r.set_defaults(handler=run_replication)
+    k = esub.add_parser("tracking", help="follow a shape that moves between two static shapes "
+                        "(issue 26, beyond the paper)")
+    k.add_argument("--between-kpa", nargs="+", default=["10,0", "0,10"], metavar="P1,P2,...",
+                   help="the two endpoints: the shapes at these pressure vectors (kPa, one value "
+                        "per muscle); P(t) goes between them by a raised cosine")
+    k.add_argument("--frequency-hz", type=float, nargs="+", default=[0.05, 0.1, 0.2, 0.5])
+    k.add_argument("--cycles", type=float, default=2.0,
+                   help="trial length in cycles of each frequency (unless --duration-s)")
+    k.add_argument("--trials", type=int, default=1, help="seeds per frequency")
+    k.add_argument("--mode", choices=("p", "pd"), default=None,
+                   help="the controller's form (default: the rig's)")
+    k.add_argument("--lead-s", type=float, default=None,
+                   help="aim this far ahead of the target (default: the regulators' time "
+                        "constant; 0 switches the lead off)")
+    k.add_argument("--feedforward-weight", type=float, default=None,
+                   help="weight of the QP's pull toward the target's static pressures "
+                        "(0 switches the feedforward off)")
+    k.add_argument("--no-rate", action="store_true",
+                   help="PD form with omega* = 0 instead of the target's rate")
+    _common(k)
+    k.set_defaults(handler=run_tracking_experiment, duration_s=None)
 
 
 class ProgressBar:
@@ -428,3 +457,127 @@ def run_replication(args: argparse.Namespace) -> int:
     _write(out, "replication", payload, lines, pictures)
     _report_cost(out, "replication", args, outcome, wall_s)
     return code
+
+
+def _tracking_table(rows: dict[tuple, dict], axes: list[str]) -> list[str]:
+    head = "".join(f"| {a} " for a in axes)
+    lines = [f"{head}| f (Hz) | trials | RMS ‖e‖ after cycle 1 | worst ‖e‖ | lag (s) | "
+             "RMS (truth) |", "|---" * (len(axes) + 6) + "|"]
+    for key, s in rows.items():
+        cells = "".join(f"| {_cell(v)} " for v in key)
+        lines.append(f"{cells}| {s['trials']} | {_fmt(s['rms_mean'], '.3f')} ± "
+                     f"{_fmt(s['rms_std'], '.3f')} | {_fmt(s['worst_mean'], '.3f')} | "
+                     f"{_fmt(s['lag_mean'], '.3f')} | {_fmt(s['truth_rms_mean'], '.3f')} |")
+    return lines
+
+
+def _mean_std(values: list) -> tuple[float | None, float | None]:
+    vs = [v for v in values if v is not None and np.isfinite(v)]
+    return (float(np.mean(vs)), float(np.std(vs))) if vs else (None, None)
+
+
+def _tracking_stats(results: list) -> dict:
+    rms = _mean_std([r.summary.rms_error_after_first_cycle for r in results])
+    return {"trials": len(results), "rms_mean": rms[0], "rms_std": rms[1],
+            "worst_mean": _mean_std([r.summary.worst_error for r in results])[0],
+            "lag_mean": _mean_std([r.summary.lag_s for r in results])[0],
+            "truth_rms_mean": _mean_std([r.truth.rms_error_after_first_cycle
+                                         for r in results])[0],
+            "truth_lag_mean": _mean_std([r.truth.lag_s for r in results])[0]}
+
+
+def run_tracking_experiment(args: argparse.Namespace) -> int:
+    from core.trajectory import check_trajectory
+
+    rig = _load(args)
+    _check_trials(args.trials)
+    if len(args.between_kpa) != 2:
+        raise ValueError(f"--between-kpa: a periodic trajectory needs two shapes (two pressure "
+                         f"vectors), got {len(args.between_kpa)}")
+    ends = [parse_pressure_vector(t, rig, "--between-kpa", allow_zero=True)
+            for t in args.between_kpa]
+    freqs = list(args.frequency_hz)
+    for f in freqs:
+        if not (np.isfinite(f) and f > 0):
+            raise ValueError(f"--frequency-hz: {f:g} must be positive")
+    if not (np.isfinite(args.cycles) and args.cycles > 0):
+        raise ValueError(f"--cycles: {args.cycles:g} must be positive")
+    if args.duration_s is not None and not (np.isfinite(args.duration_s)
+                                            and args.duration_s > 0):
+        raise ValueError(f"--duration-s: {args.duration_s:g} must be positive")
+    config = rig.controller
+    if args.mode is not None:
+        config = dataclasses.replace(config, mode=args.mode)
+    options = TrackingOptions(
+        lead_s=args.lead_s,
+        use_rate=not args.no_rate,
+        **({} if args.feedforward_weight is None
+           else {"feedforward_weight": args.feedforward_weight}))
+    durations = {f: args.duration_s or args.cycles / f for f in freqs}
+    for f in freqs:
+        try:
+            check_trajectory(rig, config, pressures_pa=ends, frequency_hz=f,
+                             duration_s=durations[f])
+        except ValueError as exc:
+            field, _, rest = str(exc).partition(": ")
+            flag = {"frequency_hz": "--frequency-hz", "shapes": "--between-kpa",
+                    "duration_s": "--duration-s"}.get(field, "--between-kpa")
+            raise ValueError(f"{flag}: {rest}") from None
+    base = _spec_without_duration(args)
+    pts = _points(args, rig, base, taken={"controller.mode": "--mode"})
+    out = _outdir(args.out)
+    tasks = []
+    for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
+        pconfig = dataclasses.replace(prig.controller, mode=config.mode)
+        for f in freqs:
+            traj = plant_trajectory(prig, ends[0], ends[1], f, durations[f], pspec.plant)
+            for k in range(args.trials):
+                tasks.append(TrackingTask((i, f), f"tracking f={f:g} Hz{_where(point)}", prig,
+                                          traj, dataclasses.replace(pspec, seed=pspec.seed + k),
+                                          pconfig, options))
+    t0 = time.perf_counter()
+    outcome = run_tasks(run_tracking_task, tasks, execution_from_args(args),
+                        ProgressBar("tracking"), task_label)
+    for fl in outcome.failures:
+        print(f"softarm experiment tracking: trial failed: {fl.label}: {fl.error}",
+              file=sys.stderr)
+    if outcome.interrupted:
+        print(f"\nsoftarm experiment tracking: interrupted; writing the {outcome.finished} of "
+              f"{len(tasks)} trials that finished", file=sys.stderr)
+    wall_s, info = time.perf_counter() - t0, _run_info(args)
+    groups = _regroup(tasks, outcome, len(pts.points), freqs)
+    bodies, rows = [], {}
+    for point, results in zip(pts.points, groups, strict=True):
+        per = {f"{f:g}": _tracking_stats(rs) for f, rs in results.items()}
+        bodies.append({"per_frequency": per,
+                       "trials": {k: [r.summary_json() for r in rs]
+                                  for k, rs in zip(per, results.values(), strict=True)}})
+        rows.update({(*[v for _, v in point.values], k): s for k, s in per.items()})
+
+    def draw() -> Path:
+        from app.cli.plots import plot_tracking
+
+        plot_tracking(groups[0], rig.controller.stop_error, out / "tracking.png",
+                      f"Tracking ({config.mode.upper()} form, {args.plant})")
+        return out / "tracking.png"
+
+    pictures = _plot_if_single(pts, draw) if groups[0] else []
+    payload = _per_point(pts, bodies, {
+        "experiment": "tracking", "rate_hz": args.rate_hz, "mode": config.mode,
+        "between_kpa": [[v / 1e3 for v in e] for e in ends],
+        "options": {**dataclasses.asdict(options),
+                    "lead_s": (rig.regulator.time_constant_s if options.lead_s is None
+                               else options.lead_s)},
+        "cycles": None if args.duration_s else args.cycles,
+        "stop_error": rig.controller.stop_error, **info})
+    code = _finish(payload, outcome, tasks)
+    _write(out, "tracking", payload, _tracking_table(rows, pts.names), pictures)
+    _report_cost(out, "tracking", args, outcome, wall_s)
+    return code
+
+
+def _spec_without_duration(args: argparse.Namespace) -> TrialSpec:
+    # A tracking trial's length is its trajectory's; the spec's duration is not used.
+    return TrialSpec(rate_hz=args.rate_hz, duration_s=1.0, delay_s=args.delay_s,
+                     noise_rad=args.noise_rad, state=args.state, seed=args.seed,
+                     perturbation=args.perturbation, plant=args.plant)

@@ -120,3 +120,27 @@ def plot_replication(rig, results, path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_tracking(results: dict, stop_error: float, path, title: str) -> None:
+    """Per frequency, ||e_theta|| against time in cycles (mean +- 1 std over seeds), so the
+    frequencies share an axis; the tip's measured and target angle below (the first seed)."""
+    fig, (ax, tip) = plt.subplots(2, 1, figsize=(6.5, 6), dpi=120, sharex=True)
+    for colour, (f, rs) in zip(_COLOURS, results.items(), strict=False):
+        n = min(len(r.t_s) for r in rs)
+        cycles = rs[0].t_s[:n] * f
+        mean_std_band(ax, cycles, [r.error[:n] for r in rs], colour, f"{f:g} Hz")
+        tip.plot(cycles, rs[0].theta_markers_rad[:n, -1], color=colour, lw=1.5)
+        tip.plot(cycles, rs[0].target_markers_rad[:n, -1], color=colour, lw=1, ls="--")
+    ax.axhline(stop_error, color="k", ls="--", lw=1, label=f"{stop_error:g}")
+    ax.set_ylabel(r"$\|e_\theta\|$ [rad]")
+    ax.set_yscale("log")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    tip.set_xlabel("time [cycles]")
+    tip.set_ylabel("tip angle [rad] (dashed: target)")
+    tip.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

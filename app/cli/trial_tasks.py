@@ -14,11 +14,19 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from core.experiments import TrialResult, TrialSpec, run_trial
+from core.experiments import (
+    TrackingOptions,
+    TrackingResult,
+    TrialResult,
+    TrialSpec,
+    run_tracking,
+    run_trial,
+)
 from core.loop import Target
 from core.params import ControllerParams, RigParams
+from core.trajectory import Trajectory
 
-__all__ = ["TrialTask", "run_task", "task_label"]
+__all__ = ["TrialTask", "run_task", "task_label", "TrackingTask", "run_tracking_task"]
 
 
 @dataclass(frozen=True)
@@ -45,3 +53,29 @@ def run_task(task: TrialTask) -> TrialResult:
 
 def task_label(task: TrialTask) -> str:
     return f"{task.label} (seed {task.spec.seed})"
+
+
+@dataclass(frozen=True)
+class TrackingTask:
+    """A tracking trial (issue 26) as a picklable task: like ``TrialTask``, with the trajectory
+    (its table of shapes computed once by the planner) and the tracking options."""
+
+    group: tuple[Any, ...]
+    label: str
+    rig: RigParams
+    trajectory: Trajectory
+    spec: TrialSpec
+    controller: ControllerParams | None = None
+    options: TrackingOptions = TrackingOptions()
+
+    def describe(self) -> dict[str, Any]:
+        out = {"label": self.label, "seed": self.spec.seed,
+               "spec": dataclasses.asdict(self.spec), "trajectory": self.trajectory.spec(),
+               "options": dataclasses.asdict(self.options)}
+        if self.controller is not None:
+            out["controller"] = dataclasses.asdict(self.controller)
+        return out
+
+
+def run_tracking_task(task: TrackingTask) -> TrackingResult:
+    return run_tracking(task.rig, task.trajectory, task.spec, task.controller, task.options)

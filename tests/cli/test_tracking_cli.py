@@ -1,0 +1,41 @@
+"""`softarm experiment tracking` (issue 26): bad trajectories are one-line errors that change
+nothing; a short run writes its table, JSON and figure."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from app.cli import main
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--frequency-hz", "0"], "--frequency-hz: 0 must be positive"),
+    (["--frequency-hz", "-0.1"], "--frequency-hz"),
+    (["--frequency-hz", "5"], "slew limit"),  # pi * 5 Hz * 10 kPa = 157 kPa/s > 100 kPa/s
+    (["--between-kpa", "10,0"], "--between-kpa: a periodic trajectory needs two shapes"),
+    (["--between-kpa", "10,0", "10,0"], "--between-kpa: every pressure vector is the same"),
+    (["--between-kpa", "10,0", "40,0"], "--between-kpa"),
+    (["--between-kpa", "10,0", "0,10,0"], "--between-kpa"),
+    (["--cycles", "0"], "--cycles"),
+])
+def test_a_bad_trajectory_is_a_one_line_error(argv, says, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["experiment", "tracking", *argv, "--workers", "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and says in err, err
+    assert not out.exists()  # refused before anything was written
+
+
+def test_a_short_tracking_run_writes_its_results(tmp_path, capsys):
+    rc = main(["experiment", "tracking", "--frequency-hz", "0.5", "--cycles", "1.5",
+               "--mode", "pd", "--workers", "1", "--out", str(tmp_path)])
+    assert rc == 0
+    data = json.loads((tmp_path / "tracking.json").read_text())
+    assert data["experiment"] == "tracking" and data["mode"] == "pd"
+    assert data["between_kpa"] == [[10.0, 0.0], [0.0, 10.0]]
+    row = data["per_frequency"]["0.5"]
+    assert row["trials"] == 1 and row["rms_mean"] is not None and row["lag_mean"] is not None
+    assert (tmp_path / "tracking.png").stat().st_size > 10_000
+    assert "| 0.5 | 1 |" in capsys.readouterr().out
