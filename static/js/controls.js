@@ -214,6 +214,8 @@ export class TargetPanel {
     $("#target-set", this.root).title = tab === "follow" ? "a moving target is followed by a trial: press Start trial" : "";
     document.dispatchEvent(new CustomEvent("target-form-changed"));
     if (tab === "follow") this.refreshFollowPreview();
+    else if (tab === "pressure") this.refreshPreview();  // its tip line, which Follow replaced
+    else $("#preview-tip", this.root).textContent = "";
     this.drawPreview();
   }
 
@@ -431,7 +433,9 @@ export class TargetPanel {
     };
     const snap = this.getSnapshot();
     line(snap && snap.points_m, "#1f5fbf", 2.5);
+    const tip = $("#preview-tip", this.root);
     if (this.tab === "follow") {
+      tip.textContent = `${(this.followPreview || []).length} shapes: the target moves among them (black: where it starts)`;
       // Every shape the target moves among; the first one darker (where it starts).
       (this.followPreview || []).forEach((pts, i) => line(pts, i ? "#8a8f96" : TARGET_COLOUR, 2, [6, 4]));
       return;
@@ -583,7 +587,14 @@ export class TrialPanel {
     this.endedIds = new Set();
     $("#trial-start", root).addEventListener("click", () => this.start());
     $("#trial-stop", root).addEventListener("click", () => this.stop());
-    const describe = () => { $("#trial-target", root).textContent = this.target.describe(); };
+    const describe = () => {
+      $("#trial-target", root).textContent = this.target.describe();
+      // A tracking trial ends at its trajectory's duration: the timeout does not apply.
+      const follow = this.target.tab === "follow";
+      const timeout = $("#trial-timeout", root);
+      timeout.disabled = follow;
+      timeout.title = follow ? "a tracking trial ends at its duration (Follow tab)" : "";
+    };
     document.addEventListener("target-form-changed", describe);
     $("#tp-inputs").addEventListener("input", describe);
     describe();
