@@ -189,22 +189,24 @@ class LabClient:
 
     def track(self, name: str, *, between: Iterable[Any] | None = None,
               frequency_hz: float | None = None, sequence: Iterable[Any] | None = None,
-              hold_s: float | Iterable[float] | None = None,
-              transition_s: float | Iterable[float] | None = None,
-              duration_s: float | None = None, lead_s: float | None = None,
+              hold_s: float | None = None, transition_s: float | None = None,
+              and_back: bool = False, duration_s: float | None = None,
+              lead_s: float | None = None,
               controller: dict | None = None, tags: Iterable[str] | None = None,
               note: str | None = None, wait: bool = True) -> dict | int:
         """A tracking trial: the arm follows a moving target until ``duration_s`` (it ends
         ``completed``; its record's ``tracking`` has the RMS error after the first cycle,
         the worst error and the lag). Either ``between`` two shapes at ``frequency_hz``
-        (back and forth, for ``duration_s``), or a ``sequence`` of shapes, each held
-        ``hold_s`` and moved to the next over ``transition_s`` (``duration_s`` unset: one
-        pass). A shape is a pressure vector (kPa, one per muscle), a saved target's name, or
-        a target form (``{"theta_markers_rad": [...]}``). Returns the finished record (with
-        ``wait``) or the trial's id."""
+        (back and forth, for ``duration_s``), or a ``sequence`` of shapes (each once), each
+        held ``hold_s`` and moved to the next over ``transition_s``, with ``and_back`` back
+        through them to the first (``duration_s`` unset: one pass). A shape is a pressure
+        vector (kPa, one per muscle), a saved target's name, or a target form
+        (``{"theta_markers_rad": [...]}``). Returns the finished record (with ``wait``) or
+        the trial's id."""
         body: dict[str, Any] = {"name": name, "target": {"trajectory": trajectory(
             between=between, frequency_hz=frequency_hz, sequence=sequence, hold_s=hold_s,
-            transition_s=transition_s, duration_s=duration_s, lead_s=lead_s)}}
+            transition_s=transition_s, and_back=and_back, duration_s=duration_s,
+            lead_s=lead_s)}}
         for key, value in (("controller", controller), ("note", note)):
             if value is not None:
                 body[key] = value
@@ -337,17 +339,13 @@ def shape(value: Any) -> dict:
 
 
 def trajectory(*, between: Iterable[Any] | None = None, frequency_hz: float | None = None,
-               sequence: Iterable[Any] | None = None,
-               hold_s: float | Iterable[float] | None = None,
-               transition_s: float | Iterable[float] | None = None,
+               sequence: Iterable[Any] | None = None, hold_s: float | None = None,
+               transition_s: float | None = None, and_back: bool = False,
                duration_s: float | None = None, lead_s: float | None = None) -> dict:
     """The ``trajectory`` target form (POST /api/trials, queue items): ``between`` two shapes
     at ``frequency_hz`` for ``duration_s``, or a ``sequence`` of shapes (see LabClient.track)."""
     if (between is None) == (sequence is None):
         raise ValueError("give between (two shapes) or sequence (a list of shapes)")
-
-    def times(v: float | Iterable[float]) -> float | list[float]:
-        return float(v) if isinstance(v, (int, float)) else [float(x) for x in v]
 
     if between is not None:
         out: dict[str, Any] = {"kind": "periodic", "between": [shape(v) for v in between]}
@@ -357,7 +355,9 @@ def trajectory(*, between: Iterable[Any] | None = None, frequency_hz: float | No
         out = {"kind": "sequence", "targets": [shape(v) for v in sequence or []]}
         for key, value in (("hold_s", hold_s), ("transition_s", transition_s)):
             if value is not None:
-                out[key] = times(value)
+                out[key] = float(value)
+        if and_back:
+            out["and_back"] = True
     for key, value in (("duration_s", duration_s), ("lead_s", lead_s)):
         if value is not None:
             out[key] = float(value)

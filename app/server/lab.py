@@ -10,6 +10,7 @@ import asyncio
 import dataclasses
 import json
 import logging
+import math
 import sys
 import threading
 from pathlib import Path
@@ -321,7 +322,14 @@ class Lab:
     def schema_limits(self) -> dict[str, Any]:
         """The rig's values for the ``x-rig-*`` markers of app/server/schemas.py (and the shape
         query's: ``two_muscles`` documents p1_kpa/p2_kpa, ``n_muscles_query`` pressure_kpa)."""
-        return {"max_pressure_kpa": self.max_pressure_kpa, "period_s": self.period_s,
+        # A tracking trial's rates any two in-range shapes can ask of the regulators' slew:
+        # pi f |dP| and pi |dP| / 2T at the largest |dP| (core.trajectory check_trajectory),
+        # rounded inward so the schema's figure always passes that check.
+        slew = float(self.rig_params.regulator.slew_rate_pa_s)
+        dp = max(self.rig_params.max_pressures_pa)
+        tracking = {"tracking_max_frequency_hz": math.floor(slew / (math.pi * dp) * 1e6) / 1e6,
+                    "tracking_min_transition_s": math.ceil(math.pi * dp / (2 * slew) * 1e6) / 1e6}
+        return {**tracking, "max_pressure_kpa": self.max_pressure_kpa, "period_s": self.period_s,
                 "n_markers": self.n_markers, "n_muscles": self.n_muscles,
                 "free_parameters": free_parameters(self.n_muscles),
                 "two_muscles": self.n_muscles == 2, "n_muscles_query": self.n_muscles != 2}

@@ -130,13 +130,12 @@ class ExperimentQueue:
             if body.target is None:
                 raise Unprocessable(f"{field}.target", "a queued trial needs its target "
                                     "(the live target may change before it runs)")
-            config, _hold = self.lab.merged_controller(body.controller,
-                                                       field=f"{field}.controller")
+            self.lab.merged_controller(body.controller, field=f"{field}.controller")
             if body.target.trajectory is not None:
                 if body.timeout_s is not None:
                     raise Unprocessable(f"{field}.timeout_s", "a tracking trial ends at its "
                                         "trajectory's duration_s; leave timeout_s out")
-                resolve_trajectory(self.lab, body.target.trajectory, config,
+                resolve_trajectory(self.lab, body.target.trajectory,
                                    f"{field}.target.trajectory")
             else:
                 self.lab.resolve_target(body.target.static(), field=f"{field}.target")

@@ -33,7 +33,8 @@ from core.params import MAX_MUSCLES
 
 __all__ = [
     "ANGLE_MAX_RAD", "PRESSURE_LIMIT_KPA", "ID_MAX", "free_parameters",
-    "TargetSpec", "NamedTargetCreate", "ShapeSpec", "TrajectorySpec", "TrialTargetSpec",
+    "TargetSpec", "NamedTargetCreate", "ShapeSpec", "PressureShapeSpec", "TrajectorySpec",
+    "TrialTargetSpec",
     "ControllerSpec", "TrialCreate", "PressureCommand", "TrackingSummaryPublic",
     "CalibrationCreate",
     "ErrorBody", "FieldError", "HealthPublic", "MusclePublic", "PressureVector", "Snapshot",
@@ -184,49 +185,108 @@ class ShapeSpec(TargetSpec):
         return self
 
 
-# A trajectory's times: a period of the loop (x-rig-minimum) up to an hour, as timeout_s.
+class PressureShapeSpec(ShapeSpec):
+    """An end of a periodic trajectory: a static shape made from pressures, its own
+    ``from_pressure_kpa`` or a saved target's ``named`` (one made from pressures)."""
+
+    model_config = ConfigDict(json_schema_extra={
+        **_one_of("from_pressure_kpa", "named"),
+        "not": {"anyOf": [{"required": ["capture"]}, {"required": ["theta_markers_rad"]}]}})
+
+    @model_validator(mode="after")
+    def _from_pressures(self) -> PressureShapeSpec:
+        if self.theta_markers_rad is not None:
+            raise ValueError("a periodic trajectory goes between static shapes made from "
+                             "pressures: give from_pressure_kpa, or a saved target made "
+                             "from them")
+        return self
+
+
+# A trajectory's times, in seconds; their rig-dependent bounds (x-rig-*) are written into
+# /openapi.json: the loop period, and the regulators' slew (app/server/lab.py schema_limits).
 _TrackTime = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=3600.0)]
-_HoldTime = _TrackTime  # core.trajectory: every hold and transition is positive
-_TRAJECTORY_FIELDS = {"periodic": ("between", "frequency_hz", "duration_s"),
-                      "sequence": ("targets", "hold_s", "transition_s", "duration_s")}
+# The schema's maximum frequency and minimum transition are those any two shapes within the
+# rig's range can follow at the regulators' slew (pi f |dP| and pi |dP| / 2T at the largest
+# |dP|); the server holds a smaller swing to its own bound (core.trajectory check_trajectory),
+# so it may go faster than the schema's figure.
+_Frequency = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=100.0, json_schema_extra={
+    "x-rig-maximum": "tracking_max_frequency_hz"})]
+_Transition = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=3600.0,
+                                     json_schema_extra={
+                                         "x-rig-minimum": "tracking_min_transition_s"})]
+_Duration = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=3600.0,
+                                   json_schema_extra=_RIG_PERIOD)]
+_TRAJECTORY_FIELDS = {"periodic": ("between", "frequency_hz", "duration_s", "lead_s"),
+                      "sequence": ("targets", "hold_s", "transition_s", "and_back",
+                                   "duration_s", "lead_s")}
+_TRAJECTORY_REQUIRED = {"periodic": ("between", "frequency_hz", "duration_s"),
+                        "sequence": ("targets", "hold_s", "transition_s")}
+
+
+def _trajectory_kinds() -> dict[str, Any]:
+    """The schema's rule of kinds: each kind's required fields, and none of the other's."""
+    every = {f for fields in _TRAJECTORY_FIELDS.values() for f in fields}
+    branches = []
+    for kind, fields in _TRAJECTORY_FIELDS.items():
+        foreign = sorted(every - set(fields))
+        branches.append({"properties": {"kind": {"const": kind}},
+                         "required": ["kind", *_TRAJECTORY_REQUIRED[kind]],
+                         "not": {"anyOf": [{"required": [f]} for f in foreign]}})
+    return {"oneOf": branches}
 
 
 class TrajectorySpec(_Strict):
     """A moving target (core.trajectory). ``periodic``: the static shape at pressures going
-    back and forth between the two shapes of ``between`` (each made from pressures: its own
-    ``from_pressure_kpa`` or a saved target made from them) with a smooth profile of
-    ``frequency_hz``, for ``duration_s``. ``sequence``: ``targets`` (at least two) in turn,
-    each held ``hold_s`` and moved to the next over ``transition_s`` (one number for all, or
-    one per target / one per step between targets), for ``duration_s`` (unset: one pass).
-    ``lead_s``: how far ahead the controller looks along the trajectory (the regulators' lag;
-    unset: the procedure's default). A tracking trial ends ``completed`` at ``duration_s``,
-    never by the stopping error."""
+    back and forth between the two shapes of ``between`` (each made from pressures) with a
+    smooth profile of ``frequency_hz``, for ``duration_s``. ``sequence``: ``targets`` (at
+    least two, each listed once) in turn, each held ``hold_s`` and moved to the next over
+    ``transition_s``; ``and_back``: then back through them to the first (S, C: S, C, S); for
+    ``duration_s`` (unset: one pass). ``lead_s``: how far ahead the controller looks along
+    the trajectory (unset: the procedure's default, the regulators' time constant). A tracking
+    trial ends ``completed`` at ``duration_s``, never by the stopping error. Fields are given
+    or left out, never null (as the target forms)."""
+
+    model_config = ConfigDict(json_schema_extra=_trajectory_kinds())
 
     kind: Literal["periodic", "sequence"]
-    between: list[ShapeSpec] | None = Field(None, min_length=2, max_length=2)
-    frequency_hz: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=100.0)] | None = None
-    targets: list[ShapeSpec] | None = Field(None, min_length=2, max_length=100)
-    hold_s: _HoldTime | Annotated[list[_HoldTime], Field(min_length=1, max_length=100)] \
-        | None = None
-    transition_s: _TrackTime | Annotated[list[_TrackTime], Field(min_length=1,
-                                                                 max_length=100)] | None = None
-    duration_s: _TrackTime | None = None
-    lead_s: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=5.0)] | None = None
+    between: list[PressureShapeSpec] = Field(None, min_length=2, max_length=2,
+                                             json_schema_extra={"uniqueItems": True})
+    frequency_hz: _Frequency = Field(None)
+    targets: list[ShapeSpec] = Field(None, min_length=2, max_length=100,
+                                     json_schema_extra={"uniqueItems": True})
+    hold_s: _TrackTime = Field(None)
+    transition_s: _Transition = Field(None)
+    and_back: bool = Field(None)
+    duration_s: _Duration = Field(None)
+    lead_s: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=5.0)] = Field(None)
 
     @model_validator(mode="after")
     def _fields_of_kind(self) -> TrajectorySpec:
         mine = _TRAJECTORY_FIELDS[self.kind]
-        other = [k for k in ("between", "frequency_hz", "targets", "hold_s", "transition_s")
-                 if k not in mine and getattr(self, k) is not None]
+        other = [k for k in ("between", "frequency_hz", "targets", "hold_s", "transition_s",
+                             "and_back") if k not in mine and getattr(self, k) is not None]
         if other:
             raise ValueError(f"{', '.join(other)}: not a field of a {self.kind} trajectory "
                              f"(it takes {', '.join(mine)})")
-        need = ("between", "frequency_hz", "duration_s") if self.kind == "periodic" \
-            else ("targets", "hold_s", "transition_s")
-        missing = [k for k in need if getattr(self, k) is None]
+        missing = [k for k in _TRAJECTORY_REQUIRED[self.kind] if getattr(self, k) is None]
         if missing:
             raise ValueError(f"{', '.join(missing)}: required for a {self.kind} trajectory")
         return self
+
+    @field_validator("between", "targets")
+    @classmethod
+    def _each_once(cls, shapes: list[ShapeSpec] | None, info) -> list[ShapeSpec] | None:
+        # The schema's uniqueItems: the same shape twice is no motion (periodic), and a
+        # sequence that returns says and_back.
+        seen: dict[str, int] = {}
+        for i, shape in enumerate(shapes or []):
+            key = repr(sorted(shape.model_dump(exclude_none=True).items()))
+            if key in seen:
+                raise ValueError(f"shape {i} repeats shape {seen[key]}; list each once"
+                                 + (" (and_back: true returns through them)"
+                                    if info.field_name == "targets" else ""))
+            seen[key] = i
+        return shapes
 
 
 _TRIAL_TARGET_FORMS = (*_TARGET_FORMS, "trajectory")
@@ -288,6 +348,11 @@ def _distinct_tags(tags: list[str] | None) -> list[str] | None:
 
 
 class TrialCreate(_Strict):
+    # A tracking trial ends at its trajectory's duration_s: it takes no timeout_s.
+    model_config = ConfigDict(json_schema_extra={"not": {
+        "required": ["target", "timeout_s"],
+        "properties": {"target": {"required": ["trajectory"]}}}})
+
     name: str = Field(min_length=1, max_length=200)
     tags: list[Tag] | None = Field(None, max_length=20, json_schema_extra={"uniqueItems": True})
     note: Note | None = None

@@ -158,7 +158,7 @@ def _start_tracking(lab: Lab, runner: LoopRunner, body: TrialCreate,
         raise Unprocessable("timeout_s", "a tracking trial ends at its trajectory's "
                             "duration_s; leave timeout_s out")
     config, hold = lab.merged_controller(body.controller)
-    built = resolve_trajectory(lab, body.target.trajectory, config, "target.trajectory")
+    built = resolve_trajectory(lab, body.target.trajectory, "target.trajectory")
     controller = QPController(lab.rig_params, config)
     procedure = tracking_procedure(controller, built)
 

@@ -24,7 +24,6 @@ from core.trajectory import Trajectory, check_trajectory, periodic_between, post
 
 if TYPE_CHECKING:
     from app.server.lab import Lab
-    from core.params import ControllerParams
 
 __all__ = ["BuiltTrajectory", "resolve_trajectory", "tracking_procedure", "summary_json",
            "trajectory_key", "json_safe"]
@@ -69,17 +68,24 @@ def _shape(lab: Lab, spec: ShapeSpec, field: str) -> tuple[Target, dict[str, Any
     return target, record
 
 
-def resolve_trajectory(lab: Lab, spec: TrajectorySpec, config: ControllerParams,
+def resolve_trajectory(lab: Lab, spec: TrajectorySpec,
                        field: str = "target.trajectory") -> BuiltTrajectory:
     """``spec`` as a core Trajectory on the lab's rig, checked first (core.trajectory
-    check_trajectory: at least two different shapes, pressures within the rig's range and the
-    controller's P_max, rates within the regulators' slew, positive times) and then built;
-    Unprocessable naming the field otherwise."""
+    check_trajectory: at least two different shapes, pressures within the rig's range, rates
+    within the regulators' slew, positive times) and then built; Unprocessable naming the
+    field otherwise. The rig's range, not the trial's controller P_max: as for a static target
+    made from pressures, a lower P_max bounds what the QP commands, not the target."""
+    if spec.duration_s is not None and spec.duration_s < lab.period_s - 1e-12:
+        # As a timeout: a trial shorter than one period would end before it controlled.
+        raise Unprocessable(f"{field}.duration_s", f"{spec.duration_s:g} s is shorter than "
+                            f"one loop period ({lab.period_s:g} s)")
     grid = lab.statics.model.grid
     periodic = spec.kind == "periodic"
     shapes_field = f"{field}.{'between' if periodic else 'targets'}"
     forms = (spec.between if periodic else spec.targets) or []
     shapes = [_shape(lab, s, f"{shapes_field}[{i}]") for i, s in enumerate(forms)]
+    if not periodic and spec.and_back:
+        shapes = shapes + shapes[-2::-1]  # and back through them to the first
     targets = [t for t, _rec in shapes]
     if periodic:
         for i, target in enumerate(targets):
@@ -92,7 +98,7 @@ def resolve_trajectory(lab: Lab, spec: TrajectorySpec, config: ControllerParams,
     try:
         if periodic:
             assert spec.frequency_hz is not None and spec.duration_s is not None  # the schema
-            check_trajectory(lab.rig_params, config, pressures_pa=known,
+            check_trajectory(lab.rig_params, None, pressures_pa=known,
                              frequency_hz=spec.frequency_hz, duration_s=spec.duration_s,
                              shapes=len(targets))
             with lab.statics_lock:
@@ -100,7 +106,7 @@ def resolve_trajectory(lab: Lab, spec: TrajectorySpec, config: ControllerParams,
                                               spec.frequency_hz, spec.duration_s, grid=grid)
         else:
             assert spec.hold_s is not None and spec.transition_s is not None  # the schema
-            check_trajectory(lab.rig_params, config, pressures_pa=known, hold_s=spec.hold_s,
+            check_trajectory(lab.rig_params, None, pressures_pa=known, hold_s=spec.hold_s,
                              transition_s=spec.transition_s, duration_s=spec.duration_s,
                              shapes=len(targets))
             trajectory = posture_sequence(targets, spec.hold_s, spec.transition_s,
@@ -113,6 +119,8 @@ def resolve_trajectory(lab: Lab, spec: TrajectorySpec, config: ControllerParams,
     else:
         record.update(targets=[rec for _t, rec in shapes], hold_s=spec.hold_s,
                       transition_s=spec.transition_s)
+        if spec.and_back:
+            record["and_back"] = True
     record["duration_s"] = float(trajectory.duration_s)
     if spec.lead_s is not None:
         record["lead_s"] = spec.lead_s

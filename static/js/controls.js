@@ -46,7 +46,8 @@ export function describeTrajectory(t) {
   if (t.kind === "periodic") {
     return `follow ${(t.between || []).map(describeShape).join(" ↔ ")} at ${t.frequency_hz} Hz${dur}`;
   }
-  return `follow ${(t.targets || []).map(describeShape).join(" → ")}, hold ${t.hold_s ?? 0} s, move ${t.transition_s ?? "?"} s${dur}`;
+  const back = t.and_back ? " and back" : "";
+  return `follow ${(t.targets || []).map(describeShape).join(" → ")}${back}, hold ${t.hold_s ?? "?"} s, move ${t.transition_s ?? "?"} s${dur}`;
 }
 
 export class TargetPanel {
@@ -149,6 +150,7 @@ export class TargetPanel {
       out.targets = shapes;
       out.hold_s = parseField($("#follow-hold", this.root).value);
       out.transition_s = parseField($("#follow-transition", this.root).value);
+      if ($("#follow-and-back", this.root).checked) out.and_back = true;
     }
     if (duration !== null) out.duration_s = duration;
     return out;

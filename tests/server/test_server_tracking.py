@@ -142,6 +142,7 @@ BAD = [
     ({**PERIODIC, "frequency_hz": 0}, "target.trajectory.frequency_hz"),
     ({**PERIODIC, "frequency_hz": -0.1}, "target.trajectory.frequency_hz"),
     ({**PERIODIC, "duration_s": 0}, "target.trajectory.duration_s"),
+    ({**PERIODIC, "duration_s": 0.01}, "target.trajectory.duration_s"),  # under one period
     ({**PERIODIC, "between": [{"from_pressure_kpa": [10, 0]}, {"from_pressure_kpa": [0, 10, 0]}]},
      "target.trajectory.between[1].from_pressure_kpa"),
     ({**PERIODIC, "between": [{"from_pressure_kpa": [40, 0]}, {"from_pressure_kpa": [0, 10]}]},
@@ -162,7 +163,15 @@ BAD = [
       "hold_s": 1, "transition_s": 0.1}, "target.trajectory.transition_s[0]"),
     ({"kind": "sequence", "targets": [{"from_pressure_kpa": [10, 0]},
                                       {"from_pressure_kpa": [0, 10]}],
-      "hold_s": [1, 1, 1], "transition_s": 1}, "target.trajectory.hold_s"),
+      "hold_s": [1, 1], "transition_s": 1}, "target.trajectory.hold_s"),
+    ({"kind": "sequence", "targets": [{"from_pressure_kpa": [10, 0]},
+                                      {"from_pressure_kpa": [0, 10]},
+                                      {"from_pressure_kpa": [10, 0]}],
+      "hold_s": 1, "transition_s": 1}, "target.trajectory.targets"),  # twice: and_back
+    ({"kind": "sequence", "targets": [{"from_pressure_kpa": [10, 0]},
+                                      {"from_pressure_kpa": [0, 10]}],
+      "transition_s": 1}, "target.trajectory"),  # hold_s required
+    ({**PERIODIC, "frequency_hz": None}, "target.trajectory.frequency_hz"),  # not nullable
     ({"kind": "sequence", "targets": [{"from_pressure_kpa": [10, 0]},
                                       {"from_pressure_kpa": [0, 10]}],
       "hold_s": 0, "transition_s": 1}, "target.trajectory.hold_s"),
@@ -251,9 +260,8 @@ def test_the_four_muscle_arm_walks_s_to_c_and_back(tmp_path):
     with LiveServer(tmp_path, rig="rigs/sim_2section.toml") as srv4:
         body = {"name": "S-C-S", "target": {"trajectory": {
             "kind": "sequence", "targets": [{"from_pressure_kpa": s_shape},
-                                            {"from_pressure_kpa": c_shape},
-                                            {"from_pressure_kpa": s_shape}],
-            "hold_s": 0.5, "transition_s": 1.0}}}
+                                            {"from_pressure_kpa": c_shape}],
+            "and_back": True, "hold_s": 0.5, "transition_s": 1.0}}}
         r = srv4.http.post("/api/trials", json=body)
         assert r.status_code == 201, r.text
         trial = srv4.wait_trial_end(r.json()["id"], 60.0)
