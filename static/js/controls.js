@@ -114,6 +114,7 @@ export class TargetPanel {
     input.size = 22;
     input.value = value;
     input.title = "pressures in kPa, one per muscle (comma-separated), or a saved target's name";
+    input.setAttribute("list", "follow-named");  // the saved targets' names, offered as typed
     li.appendChild(input);
     list.appendChild(li);
     return input;
@@ -346,6 +347,13 @@ export class TargetPanel {
       this.named = Array.isArray(list) ? list : list.items || [];
     } catch {
       return;
+    }
+    const names = $("#follow-named", this.root);
+    names.innerHTML = "";
+    for (const t of this.named) {
+      const o = document.createElement("option");
+      o.value = t.name;
+      names.appendChild(o);
     }
     const sel = $("#target-pick", this.root);
     sel.innerHTML = '<option value="">saved targets…</option>';
