@@ -133,6 +133,27 @@ def test_lab_client_track_runs_a_sequence(srv):
     assert tip[0] > 1.0 and tip[-1] < -1.0  # from the first posture to the second
 
 
+def test_a_queued_tracking_trial_runs_and_counts_as_done(srv, tracked):
+    """The queue judges a record by its status: completed (a tracking trial that ran its
+    duration) is done, as converged is; the campaign tag is on the trial."""
+    _ready(srv)
+    item = {"kind": "trial", "trial": {"name": "queued walk", "target": {"trajectory": {
+        "kind": "sequence", "targets": [{"from_pressure_kpa": [10, 0]},
+                                        {"from_pressure_kpa": [0, 10]}],
+        "hold_s": 0.3, "transition_s": 1.0}}}}
+    r = srv.http.post("/api/queue/items", json={"items": [item], "campaign": "walks"})
+    assert r.status_code == 201, r.text
+    assert srv.http.post("/api/queue/start").status_code == 200
+    q = wait_for(lambda: (q := srv.http.get("/api/queue").json())["state"] == "idle"
+                 and q["items"][0]["status"] != "queued" and q, 90.0, 0.1, "the queue to run")
+    it = q["items"][0]
+    assert (it["status"], it["outcome"]) == ("done", "completed"), it
+    trial = srv.trial(it["trial_id"])
+    assert trial["status"] == "completed" and "campaign:walks" in trial["tags"]
+    assert trial["tracking"] is not None
+    srv.http.delete("/api/queue/items?which=all")
+
+
 def _bad(body_target: dict) -> dict:
     return {"name": "bad", "target": {"trajectory": body_target}}
 
