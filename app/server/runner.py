@@ -115,6 +115,7 @@ class TrialSpec:
     controller: QPController
     target: Target | None = None
     end_record: Callable[[], dict[str, Any]] | None = None
+    kind: str = "trial"  # "trial" | "tracking" | "calibration" (the snapshot says which)
 
     @classmethod
     def trial(cls, trial_id: int, name: str, target: Target, controller: QPController,
@@ -127,12 +128,12 @@ class TrialSpec:
                  end_record: Callable[[], dict[str, Any]] | None = None) -> TrialSpec:
         """A core.procedure.TrackingProcedure: ends ``completed`` at its trajectory's
         duration; ``end_record`` gives its summary for the record."""
-        return cls(trial_id, name, procedure, controller, None, end_record)
+        return cls(trial_id, name, procedure, controller, None, end_record, "tracking")
 
     @classmethod
     def sweep(cls, trial_id: int, name: str, procedure: Procedure,
               controller: QPController) -> TrialSpec:
-        return cls(trial_id, name, procedure, controller)
+        return cls(trial_id, name, procedure, controller, kind="calibration")
 
 
 @dataclass
@@ -741,7 +742,7 @@ class LoopRunner:
             stop_error=ctl.config.stop_error, loop=self.stats.summary(self.rate_hz),
             trial=None if trial is None else {
                 "id": trial.spec.id, "name": trial.spec.name, "status": "running",
-                "elapsed_s": round(self.t - trial.started_t, 3)},
+                "elapsed_s": round(self.t - trial.started_t, 3), "kind": trial.spec.kind},
             fault=self.fault)
 
     def _publish(self, snap: dict[str, Any]) -> None:

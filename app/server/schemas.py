@@ -507,6 +507,9 @@ class TrialBrief(BaseModel):
     name: str
     status: str
     elapsed_s: float
+    # "trial" (a posture), "tracking" (its target moves: target_markers_rad is the target
+    # now) or "calibration" (a sweep).
+    kind: Literal["trial", "tracking", "calibration"] | None = None
 
 
 class FaultInfo(BaseModel):

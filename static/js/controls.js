@@ -668,7 +668,7 @@ export class TrialPanel {
     if (this.shownRunning !== null && (!tr || tr.id !== this.shownRunning)) this.checkEnded(this.shownRunning);
     $("#trial-start", this.root).disabled = !!tr || snap.state === "fault" || snap.state === "estop";
     $("#trial-stop", this.root).disabled = !tr;
-    $("#trial-state", this.root).textContent = tr ? `#${tr.id} running` : snap.state;
+    $("#trial-state", this.root).textContent = tr ? `#${tr.id} ${tr.kind === "tracking" ? "following its trajectory" : "running"}` : snap.state;
     if (tr && !(tr.id in this.timeouts)) {
       // Started elsewhere (a script, another tab): read its timeout once.
       this.timeouts[tr.id] = null;

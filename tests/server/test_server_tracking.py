@@ -244,6 +244,8 @@ def test_an_estop_mid_trajectory_vents_and_ends_it(srv, tracked):
     long = {**PERIODIC, "duration_s": 60.0}
     tid = srv.start_trial(name="estop", target={"trajectory": long})
     srv.wait_samples(tid, 15)
+    snap = srv.state()
+    assert snap["trial"]["kind"] == "tracking"  # the socket says this target moves
     assert srv.http.post("/api/estop").status_code == 200
     trial = srv.wait_trial_end(tid, 10.0)
     assert trial["status"] == "aborted" and trial["reason"] == "e-stop"
