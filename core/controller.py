@@ -12,7 +12,8 @@ e_theta = sin(theta - theta*), e_w = omega - omega* (omega* = 0 for a static tar
 target's rate d theta*/dt when one is given, issue 26).
 
 Beyond the paper (issue 26, off unless asked): a feedforward term mu_ff ||(P - P_ff)/P_max||^2
-pulls the pressures toward the static pressures of a moving target (docs/model.md, "Tracking").
+pulls the pressures toward the static pressures of a moving target, mu_ff = the weight times
+the mean diagonal of the L2 fit's Hessian in P (docs/model.md, "Tracking").
 
 Both l and l* are taken at the n joints (the L2 quadrature's points); at the clamp e = 0
 (theta there is the clamp's), so that joint's residual is the model's moment balance at the
@@ -256,8 +257,14 @@ class QPController:
             # The target's pressures in the solver's scaled effective units (dead zone off).
             eff = np.maximum(np.asarray(feedforward_pa, float) - self.dead_zone_pa, 0.0)
             p_ff = np.clip(eff / self.p_max_eff_pa, 0.0, 1.0)
-            mu_ff = float(feedforward_weight)
-        return QPProblem(c=c, bs=b * (self.p_max_eff_pa / scale), e=e, w=self.w,
+        bs = b * (self.p_max_eff_pa / scale)
+        if p_ff is not None:
+            # Relative to the realizability term's own curvature in P (the mean diagonal of
+            # Bs' W Bs): a weight of 1 pulls as hard as the L2 fit does, whatever k_bar and the
+            # units (the P and PD forms' k_bar differ tenfold).
+            mu_ff = float(feedforward_weight) * float(np.mean(np.einsum("i,ij,ij->j", self.w,
+                                                                        bs, bs)))
+        return QPProblem(c=c, bs=bs, e=e, w=self.w,
                          lam=self.lam, mu=self.mu, kappa_max=self.kappa_max, scale=scale,
                          p_max_pa=self.p_max_eff_pa, l0=l0 / scale, p_ff=p_ff, mu_ff=mu_ff)
 

@@ -49,6 +49,7 @@ __all__ = [
     "TrackingResult",
     "plant_trajectory",
     "run_tracking",
+    "PD_GAINS",
 ]
 
 
@@ -282,6 +283,7 @@ class TrackingOptions:
     lead_s: float | None = None
     feedforward_weight: float = FEEDFORWARD_WEIGHT
     use_rate: bool = True
+    lowpass_rate: bool = True
 
     def __post_init__(self) -> None:
         if self.lead_s is not None and not (np.isfinite(self.lead_s) and self.lead_s >= 0):
@@ -314,17 +316,30 @@ class TrackingResult:
                 "truth": self.truth.to_json(), "faults": len(self.faults)}
 
 
+# The PD form's working gains on this arm (tests/core/test_controller.py: k_bar 1e5 over-damps,
+# k_theta 1e5 whips the static 10 kPa trial; 1e4 / 3e4 converge). ``softarm experiment tracking
+# --mode pd`` uses them when the rig's own form is P (docs/results.md section 8).
+PD_GAINS = {"gain_lower_bound": 1e4, "k_theta": 3e4}
+
+
 def plant_trajectory(rig: RigParams, pressures_a_pa, pressures_b_pa, frequency_hz: float,
                      duration_s: float, plant: str = "chain",
-                     table_points: int | None = None) -> Trajectory:
+                     table_points: int | None = None,
+                     shape_cache: dict | None = None) -> Trajectory:
     """A periodic trajectory between two pressure vectors whose shapes are the arm's
     (``plant_target``'s rule: the chain's statics with the arm's muscle law and the [plant]
     scales, or the Cosserat rod's own settled shapes). The Cosserat shapes cost seconds each,
-    so that table has 9 points unless told (the spline is smooth along the path)."""
+    so that table has 9 points unless told (the spline is smooth along the path), and
+    ``shape_cache`` (a dict the caller keeps) lets several frequencies share them."""
     grid = StaticsSolver(rig).model.grid
     if plant == "elastica":
+        cache = {} if shape_cache is None else shape_cache
+
         def shape_of(p):
-            return plant_target(rig, p, "elastica")
+            key = tuple(round(float(v), 6) for v in p)
+            if key not in cache:
+                cache[key] = plant_target(rig, p, "elastica")
+            return cache[key]
 
         return periodic_between(shape_of, pressures_a_pa, pressures_b_pa, frequency_hz,
                                 duration_s, grid=grid, table_points=table_points or 9)
@@ -354,7 +369,8 @@ def run_tracking(rig: RigParams, trajectory: Trajectory, spec: TrialSpec,
                                   model_grid=ctrl.model.grid)
     procedure = TrackingProcedure(ctrl, trajectory, lead_s=options.lead_s,
                                   feedforward_weight=options.feedforward_weight,
-                                  use_rate=options.use_rate)
+                                  use_rate=options.use_rate,
+                                  lowpass_rate=options.lowpass_rate)
     queue: deque[StateEstimate] = deque(maxlen=delay_steps + 1)
     ts, errs, cmds, meas, true_th, goal, faults = [], [], [], [], [], [], []
     k = 0

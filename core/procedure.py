@@ -193,9 +193,11 @@ class TrialProcedure:
         return Outcome("timeout", f"not converged within {self.timeout_s:g} s")
 
 
-# The tracking departures' defaults (docs/model.md, "Tracking"; docs/results.md section 8 measures
-# each switched off): the feedforward weight on ||(P - P_ff)/P_max||^2 in the scaled QP.
-FEEDFORWARD_WEIGHT = 0.0
+# The tracking feedforward's default weight, relative to the L2 fit's curvature in P
+# (core/controller.py). Chosen on the chain at 0.2 Hz, P form, lead = tau, seed 0: RMS ||e||
+# after the first cycle 0.23 / 0.16 / 0.07 / 0.08 at weights 0.01 / 0.1 / 1 / 3 (docs/results.md
+# section 8 has the runs, each departure switched off in turn).
+FEEDFORWARD_WEIGHT = 1.0
 
 
 class TrackingProcedure:
@@ -210,7 +212,7 @@ class TrackingProcedure:
 
     def __init__(self, controller: QPController, trajectory: Trajectory, *,
                  lead_s: float | None = None, feedforward_weight: float = FEEDFORWARD_WEIGHT,
-                 use_rate: bool = True) -> None:
+                 use_rate: bool = True, lowpass_rate: bool = True) -> None:
         self.controller = controller
         self.trajectory = trajectory
         lead = controller.rig.regulator.time_constant_s if lead_s is None else float(lead_s)
@@ -221,6 +223,9 @@ class TrackingProcedure:
         self.lead_s = lead
         self.feedforward_weight = float(feedforward_weight)
         self.use_rate = bool(use_rate)
+        self.lowpass_rate = bool(lowpass_rate)
+        self._rate: np.ndarray | None = None
+        self._rate_t: float | None = None
         self.velocity = VelocityEstimator()
         self.last_command = np.asarray(controller.safe_pressures(), dtype=float)
         self.last_error: float | None = None
@@ -241,9 +246,12 @@ class TrackingProcedure:
             omega = self.velocity.update(estimate.theta_grid_rad, estimate.timestamp_s)
         aim = self.trajectory.at(t_s + self.lead_s) if self.lead_s > 0 else now
         pd = self.controller.config.mode == "pd"
+        rate = None
+        if pd and self.use_rate:
+            rate = self._rate_like_omega(aim.rate_grid_rad_s, estimate.timestamp_s)
         out = control_step(self.controller, estimate, aim.as_target(),
                            omega if pd else None,
-                           target_rate=aim.rate_grid_rad_s if (pd and self.use_rate) else None,
+                           target_rate=rate,
                            feedforward_pa=aim.pressures_pa if self.feedforward_weight > 0
                            else None,
                            feedforward_weight=self.feedforward_weight)
@@ -259,6 +267,22 @@ class TrackingProcedure:
         self.last_command = out.command_pa
         self.last_error = out.error_norm
         return Decision(self.last_command, output=out, target=now)
+
+    def _rate_like_omega(self, rate: np.ndarray, t: float) -> np.ndarray:
+        """The target's rate through the velocity estimate's own low-pass (tau_s), so that
+        e_w = omega - omega* compares two signals with the same lag: the estimate lags the
+        arm's true rate by about tau_s, and an unfiltered omega* would read that lag as an
+        error the damping term then acts on. ``lowpass_rate`` False: the exact rate."""
+        if not self.lowpass_rate:
+            return rate
+        if self._rate is None or self._rate_t is None or t <= self._rate_t:
+            self._rate, self._rate_t = np.array(rate, dtype=float), t
+            return self._rate
+        dt = t - self._rate_t
+        a = dt / (self.velocity.tau_s + dt)
+        self._rate = (1 - a) * self._rate + a * np.asarray(rate, dtype=float)
+        self._rate_t = t
+        return self._rate
 
     def summary(self) -> TrackingSummary:
         """RMS error after the first cycle, worst error and lag, from the estimates it saw."""

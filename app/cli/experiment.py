@@ -30,6 +30,7 @@ from app.cli.pressures import parse_pressure_vector
 from app.cli.sweep import Axis, SweepPoint, apply_point, grid, parse_axis
 from app.cli.trial_tasks import TrackingTask, TrialTask, run_task, run_tracking_task, task_label
 from core.experiments import (
+    PD_GAINS,
     TrackingOptions,
     TrialResult,
     TrialSpec,
@@ -505,9 +506,13 @@ def run_tracking_experiment(args: argparse.Namespace) -> int:
     if args.duration_s is not None and not (np.isfinite(args.duration_s)
                                             and args.duration_s > 0):
         raise ValueError(f"--duration-s: {args.duration_s:g} must be positive")
+    if args.mode is not None and args.mode != rig.controller.mode:
+        # From the rig's P form to PD, the PD form's working gains (PD_GAINS) replace the P
+        # form's, before --sweep so an axis can still vary them.
+        gains = PD_GAINS if args.mode == "pd" else {}
+        rig = rig.replace(controller=dataclasses.replace(rig.controller, mode=args.mode,
+                                                         **gains))
     config = rig.controller
-    if args.mode is not None:
-        config = dataclasses.replace(config, mode=args.mode)
     options = TrackingOptions(
         lead_s=args.lead_s,
         use_rate=not args.no_rate,
@@ -528,9 +533,11 @@ def run_tracking_experiment(args: argparse.Namespace) -> int:
     out = _outdir(args.out)
     tasks = []
     for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
-        pconfig = dataclasses.replace(prig.controller, mode=config.mode)
+        pconfig = prig.controller
+        cache: dict = {}
         for f in freqs:
-            traj = plant_trajectory(prig, ends[0], ends[1], f, durations[f], pspec.plant)
+            traj = plant_trajectory(prig, ends[0], ends[1], f, durations[f], pspec.plant,
+                                    shape_cache=cache)
             for k in range(args.trials):
                 tasks.append(TrackingTask((i, f), f"tracking f={f:g} Hz{_where(point)}", prig,
                                           traj, dataclasses.replace(pspec, seed=pspec.seed + k),
@@ -564,6 +571,7 @@ def run_tracking_experiment(args: argparse.Namespace) -> int:
     pictures = _plot_if_single(pts, draw) if groups[0] else []
     payload = _per_point(pts, bodies, {
         "experiment": "tracking", "rate_hz": args.rate_hz, "mode": config.mode,
+        "gain_lower_bound": config.gain_lower_bound, "k_theta": config.k_theta,
         "between_kpa": [[v / 1e3 for v in e] for e in ends],
         "options": {**dataclasses.asdict(options),
                     "lead_s": (rig.regulator.time_constant_s if options.lead_s is None
