@@ -329,7 +329,7 @@ def plant_trajectory(rig: RigParams, pressures_a_pa, pressures_b_pa, frequency_h
     """A periodic trajectory between two pressure vectors whose shapes are the arm's
     (``plant_target``'s rule: the chain's statics with the arm's muscle law and the [plant]
     scales, or the Cosserat rod's own settled shapes). The Cosserat shapes cost seconds each,
-    so that table has 9 points unless told (the spline is smooth along the path), and
+    so that table has 13 points unless told (the spline is within ~0.01 rad there), and
     ``shape_cache`` (a dict the caller keeps) lets several frequencies share them."""
     grid = StaticsSolver(rig).model.grid
     if plant == "elastica":
@@ -342,7 +342,7 @@ def plant_trajectory(rig: RigParams, pressures_a_pa, pressures_b_pa, frequency_h
             return cache[key]
 
         return periodic_between(shape_of, pressures_a_pa, pressures_b_pa, frequency_hz,
-                                duration_s, grid=grid, table_points=table_points or 9)
+                                duration_s, grid=grid, table_points=table_points or 13)
     statics = StaticsSolver(perturbed_rig(rig), slack_muscles=False)
     kw = {} if table_points is None else {"table_points": table_points}
     return periodic_between(statics, pressures_a_pa, pressures_b_pa, frequency_hz,

@@ -5,11 +5,12 @@
   when the trial is not longer than a cycle.
 - ``worst_error``: the largest ||e_theta|| after the first cycle (over the whole trial when
   there is nothing after it).
-- ``lag_s``: the delay d in [0, cycle/2] that minimises the mean over markers and samples of
-  (theta(t) - theta*(t - d))^2, i.e. the shift that best aligns the measured marker angles
+- ``lag_s``: the delay d in [-cycle/2, cycle/2] that minimises the mean over markers and samples
+  of (theta(t) - theta*(t - d))^2, i.e. the shift that best aligns the measured marker angles
   with the target (a cross-correlation with the mean-square mismatch as its measure), refined
-  between samples by a parabola through the best shift and its neighbours. None without a
-  cycle or with too few samples.
+  between samples by a parabola through the best shift and its neighbours. Negative: the arm
+  runs ahead of its target (a controller that aims ahead can overdo it). None without a cycle
+  or with too few samples.
 """
 
 from __future__ import annotations
@@ -72,21 +73,25 @@ def _lag(t: np.ndarray, meas: np.ndarray, target: np.ndarray,
     if max_shift < 1:
         return None
     ok = np.all(np.isfinite(meas), axis=1)
-    costs = np.full(max_shift + 1, np.inf)
-    for k in range(max_shift + 1):
-        i0 = max(start, k)
-        m = meas[i0:]
-        g = target[i0 - k:t.size - k]
-        valid = ok[i0:] & np.all(np.isfinite(g), axis=1)
+    tok = np.all(np.isfinite(target), axis=1)
+    shifts = np.arange(-max_shift, max_shift + 1)
+    costs = np.full(shifts.size, np.inf)
+    for j, k in enumerate(shifts):
+        # meas[i] against target[i - k], i over the compared window where both exist.
+        i0, i1 = max(start, k), min(t.size, t.size + k)
+        if i1 - i0 < 2:
+            continue
+        m, g = meas[i0:i1], target[i0 - k:i1 - k]
+        valid = ok[i0:i1] & tok[i0 - k:i1 - k]
         if valid.sum() >= 2:
             d = m[valid] - g[valid]
-            costs[k] = float(np.mean(d * d))
-    k = int(np.argmin(costs))
-    if not np.isfinite(costs[k]):
+            costs[j] = float(np.mean(d * d))
+    j = int(np.argmin(costs))
+    if not np.isfinite(costs[j]):
         return None
-    shift = float(k)
-    if 0 < k < max_shift and np.isfinite(costs[k - 1]) and np.isfinite(costs[k + 1]):
-        a, b, c = costs[k - 1], costs[k], costs[k + 1]
+    shift = float(shifts[j])
+    if 0 < j < shifts.size - 1 and np.isfinite(costs[j - 1]) and np.isfinite(costs[j + 1]):
+        a, b, c = costs[j - 1], costs[j], costs[j + 1]
         den = a - 2 * b + c
         if den > 0:
             shift += 0.5 * (a - c) / den

@@ -130,7 +130,11 @@ def test_the_lag_recovers_a_known_shift():
     assert summary.rms_error_after_first_cycle == pytest.approx(
         np.sqrt(np.mean(err[t >= 5.0] ** 2)))
     assert summary.worst_error == pytest.approx(err[t >= 5.0].max())
-    assert tracking_summary(t, err, target, target, cycle_s=5.0).lag_s == pytest.approx(0.0)
+    assert tracking_summary(t, err, target, target, cycle_s=5.0).lag_s == pytest.approx(
+        0.0, abs=1e-3)
+    ahead = 0.9 * np.outer(np.sin(2 * np.pi * f * (t + 0.2)), s)
+    assert tracking_summary(t, err, ahead, target, cycle_s=5.0).lag_s == pytest.approx(
+        -0.2, abs=0.01)
     json.dumps(summary.to_json())
 
 
