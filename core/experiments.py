@@ -316,10 +316,13 @@ class TrackingResult:
                 "truth": self.truth.to_json(), "faults": len(self.faults)}
 
 
-# The PD form's working gains on this arm (tests/core/test_controller.py: k_bar 1e5 over-damps,
-# k_theta 1e5 whips the static 10 kPa trial; 1e4 / 3e4 converge). ``softarm experiment tracking
-# --mode pd`` uses them when the rig's own form is P (docs/results.md section 8).
-PD_GAINS = {"gain_lower_bound": 1e4, "k_theta": 3e4}
+# The PD form's tracking gains on this arm. The rig's k_bar = 1e5 (the P form's) over-damps the
+# PD form (tests/core/test_controller.py), so k_bar = 1e4 on e_w. k_theta: the static 10 kPa PD
+# test whips at 1e5 and converges at 3e4, but tracking with the feedforward does not whip at
+# 1e5, and 3e4 is too weak to follow (chain, 0.1 Hz, 3 seeds: RMS 0.059 at 1e5, 0.347 at 3e4;
+# docs/results.md section 8). ``softarm experiment tracking --mode pd`` uses these when the rig's
+# own form is P.
+PD_GAINS = {"gain_lower_bound": 1e4, "k_theta": 1e5}
 
 
 def plant_trajectory(rig: RigParams, pressures_a_pa, pressures_b_pa, frequency_hz: float,

@@ -175,17 +175,14 @@ def test_a_control_step_fault_is_returned_with_the_target(rig, statics):
 @pytest.mark.parametrize("mode", ["p", "pd"])
 def test_a_slow_swing_is_tracked_within_the_stopping_error(rig, mode):
     # 0.02 Hz: half a cycle (10 kPa on muscle 1 to 10 kPa on muscle 2) in 25 s. After the start
-    # from rest the P form's error stays below the posture stopping error all the way; the PD
-    # form's weaker k_theta (PD_GAINS) leaves a larger offset to the seed's perturbed plant
-    # (up to ~0.15 at the straight shape), so its RMS is held to the stopping error.
+    # from rest the error stays below the posture stopping error all the way (measured: worst
+    # 0.06-0.07 on seeds 0-2 in both forms, against 0.15).
     traj = plant_trajectory(rig, A, B, 0.02, 25.0)
     config = dataclasses.replace(rig.controller, mode=mode, **(PD_GAINS if mode == "pd" else {}))
     res = run_tracking(rig, traj, TrialSpec(seed=2), config, TrackingOptions())
     assert not res.faults
     after = res.t_s >= 5.0
-    if mode == "p":
-        assert np.nanmax(res.error[after]) < rig.controller.stop_error
-    assert np.sqrt(np.nanmean(res.error[after] ** 2)) < rig.controller.stop_error
+    assert np.nanmax(res.error[after]) < rig.controller.stop_error
     # It did move: the tip went from one side to the other.
     assert res.theta_markers_rad[-1, -1] < -0.5 < 0.5 < res.theta_markers_rad[150, -1]
 
