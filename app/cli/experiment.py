@@ -113,6 +113,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(0 switches the feedforward off)")
     k.add_argument("--no-rate", action="store_true",
                    help="PD form with omega* = 0 instead of the target's rate")
+    k.add_argument("--no-rate-lowpass", action="store_true",
+                   help="PD form: the target's exact rate as omega*, not passed through the "
+                        "velocity estimate's low-pass")
     _common(k)
     k.set_defaults(handler=run_tracking_experiment, duration_s=None)
 
@@ -516,6 +519,7 @@ def run_tracking_experiment(args: argparse.Namespace) -> int:
     options = TrackingOptions(
         lead_s=args.lead_s,
         use_rate=not args.no_rate,
+        lowpass_rate=not args.no_rate_lowpass,
         **({} if args.feedforward_weight is None
            else {"feedforward_weight": args.feedforward_weight}))
     durations = {f: args.duration_s or args.cycles / f for f in freqs}
