@@ -39,3 +39,21 @@ def test_a_short_tracking_run_writes_its_results(tmp_path, capsys):
     assert row["trials"] == 1 and row["rms_mean"] is not None and row["lag_mean"] is not None
     assert (tmp_path / "tracking.png").stat().st_size > 10_000
     assert "| 0.5 | 1 |" in capsys.readouterr().out
+
+
+def test_a_tracking_task_survives_pickling_with_the_same_result(rig):
+    # What a Dask worker receives: the task through pickle, the trajectory's table with it.
+    import pickle
+
+    import numpy as np
+
+    from app.cli.trial_tasks import TrackingTask, run_tracking_task
+    from core.experiments import TrackingOptions, TrialSpec, plant_trajectory
+
+    traj = plant_trajectory(rig, (10e3, 0.0), (0.0, 10e3), 0.5, 1.0)
+    task = TrackingTask((0, 0.5), "tracking f=0.5 Hz", rig, traj, TrialSpec(seed=3), None,
+                        TrackingOptions(lead_s=0.1))
+    here, there = run_tracking_task(task), run_tracking_task(pickle.loads(pickle.dumps(task)))
+    np.testing.assert_array_equal(here.error, there.error)
+    np.testing.assert_array_equal(here.command_pa, there.command_pa)
+    assert task.describe()["trajectory"]["frequency_hz"] == 0.5
