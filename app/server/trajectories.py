@@ -112,7 +112,7 @@ def resolve_trajectory(lab: Lab, spec: TrajectorySpec,
             trajectory = posture_sequence(targets, spec.hold_s, spec.transition_s,
                                           spec.duration_s, grid=grid)
     except ValueError as exc:
-        raise _named(field, shapes_field, exc) from exc
+        raise _named(field, shapes_field, exc, len(forms)) from exc
     record: dict[str, Any] = {"source": "trajectory", "kind": spec.kind}
     if periodic:
         record.update(between=[rec for _t, rec in shapes], frequency_hz=spec.frequency_hz)
@@ -136,19 +136,29 @@ _CORE_FIELD = re.compile(r"(shapes|targets|pressures_pa(?:\[\d+\])?|frequency_hz
                          r"hold_s|transition_s(?:\[\d+\])?|lead_s)(?=[: ]|$):? ?")
 
 
-def _named(field: str, shapes_field: str, exc: ValueError) -> Unprocessable:
+def _named(field: str, shapes_field: str, exc: ValueError, n_given: int) -> Unprocessable:
     """core's ValueError as a 422 naming the request's field: core's ``pressures_pa[i]`` and
-    ``shapes`` are the request's shapes (``between`` or ``targets``), its times the request's
-    own names."""
+    ``shapes`` are the request's shapes (``between`` or ``targets``; and_back's return
+    numbered as the shapes it repeats), ``transition_s[j]`` the request's one transition time
+    with the step it failed at, the other times by their own names."""
     text = str(exc)
     m = _CORE_FIELD.match(text)
     if m is None:
         return Unprocessable(field, text)
     head, rest = m.group(1), text[m.end():] if ":" in m.group(0) else text
+
+    def given(i: int) -> int:  # and_back's shape i is the request's 2 (n - 1) - i
+        return i if i < n_given else 2 * (n_given - 1) - i
+
+    index = re.search(r"\[(\d+)\]$", head)
     if head in ("shapes", "targets"):
         return Unprocessable(shapes_field, rest)
-    if head.startswith("pressures_pa"):
-        return Unprocessable(shapes_field + head.removeprefix("pressures_pa"), rest)
+    if head.startswith("pressures_pa") and index:
+        return Unprocessable(f"{shapes_field}[{given(int(index.group(1)))}]", rest)
+    if head.startswith("transition_s") and index:
+        j = int(index.group(1))
+        return Unprocessable(f"{field}.transition_s", f"the step from shape {given(j)} to "
+                             f"shape {given(j + 1)}: {rest}")
     return Unprocessable(f"{field}.{head}", rest)
 
 

@@ -181,7 +181,7 @@ BAD = [
       "transition_s": 1}, "target.trajectory.targets"),
     ({"kind": "sequence", "targets": [{"from_pressure_kpa": [30, 0]},
                                       {"from_pressure_kpa": [0, 30]}],
-      "hold_s": 1, "transition_s": 0.1}, "target.trajectory.transition_s[0]"),
+      "hold_s": 1, "transition_s": 0.1}, "target.trajectory.transition_s"),
     ({"kind": "sequence", "targets": [{"from_pressure_kpa": [10, 0]},
                                       {"from_pressure_kpa": [0, 10]}],
       "hold_s": [1, 1], "transition_s": 1}, "target.trajectory.hold_s"),
@@ -217,6 +217,8 @@ def test_a_bad_trajectory_is_a_422_naming_the_field_and_changes_nothing(srv, tra
         fields = [e["field"] for e in r.json()["errors"]]
         assert any(f == field or f.startswith(field + ".") or f.startswith(field + "[")
                    for f in fields), (field, r.json())
+        if field.endswith("transition_s"):  # the one time, and the step it cannot make
+            assert "the step from shape 0 to shape 1" in r.json()["detail"], r.json()
     # A tracking trial ends at its duration: a timeout is refused, not ignored.
     r = srv.http.post("/api/trials", json={**_bad(PERIODIC), "timeout_s": 10})
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "timeout_s"
