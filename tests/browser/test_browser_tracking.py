@@ -141,3 +141,35 @@ def test_a_tracking_trial_from_the_dashboard_shows_a_target_that_moves(page, ser
     assert shown[0] > 1 and shown[1] < -1, shown
     page.click("#tv-close")
     assert page.errors == [], "\n".join(page.errors)
+
+
+def test_a_sequence_with_and_back_from_the_follow_tab(page, server):
+    page.errors.clear()
+    page.click(".tab[data-tab=follow]")
+    page.check("input[name=follow-kind][value=sequence]")
+    assert page.locator("#follow-add").is_visible() and page.locator("#follow-hold").is_visible()
+    assert not page.locator("#follow-frequency").is_visible()
+    page.click("#follow-add")
+    shapes = page.locator(".follow-shape")
+    assert shapes.count() == 3
+    page.click("#follow-remove")
+    assert shapes.count() == 2
+    shapes.nth(0).fill("10, 0")
+    shapes.nth(1).fill("0, 10")
+    page.fill("#follow-hold", "0.3")
+    page.fill("#follow-transition", "1")
+    page.fill("#follow-duration", "")  # one pass
+    page.check("#follow-and-back")
+    page.fill("#trial-name", "walk")
+    assert "and back" in page.locator("#trial-target").inner_text()
+    seen = page.evaluate("window.softarm.events.length")
+    page.click("#trial-start")
+    page.wait_for_function(f"window.softarm.events.slice({seen})"
+                           ".some(e => e.event === 'trial_completed')", timeout=60000)
+    trial_id = page.evaluate(f"window.softarm.events.slice({seen})"
+                             ".find(e => e.event === 'trial_completed').trial_id")
+    trial = server.request("GET", f"/api/trials/{trial_id}")
+    assert trial["target"]["kind"] == "sequence" and trial["target"]["and_back"] is True
+    assert [t["pressure_kpa"] for t in trial["target"]["targets"]] == [[10, 0], [0, 10], [10, 0]]
+    assert trial["timeout_s"] == pytest.approx(3 * 0.3 + 2 * 1.0)
+    assert page.errors == [], "\n".join(page.errors)
