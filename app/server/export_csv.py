@@ -29,6 +29,8 @@ __all__ = ["samples_csv", "sample_columns", "read_csv_header"]
 # ``rig``: the rig parameters the trial ran with (its stored rig configuration), one line.
 HEADER_KEYS = ("id", "name", "status", "started_at", "rig_name", "rig_config_id", "tags",
                "note", "target", "controller", "timeout_s", "rig")
+# Written only for a tracking trial (core's trajectory spec, its summary).
+TRACKING_KEYS = ("trajectory", "tracking")
 
 
 def sample_columns(n_muscles: int) -> list[str]:
@@ -47,6 +49,9 @@ def samples_csv(trial: dict[str, Any], samples: Sequence[Any], n_markers: int,
     buf = io.StringIO()
     for key in HEADER_KEYS:
         if key in trial:
+            buf.write(f"# {key}: {json.dumps(trial[key], separators=(',', ':'))}\n")
+    for key in TRACKING_KEYS:  # a tracking trial's: what it followed and how well
+        if trial.get(key) is not None:
             buf.write(f"# {key}: {json.dumps(trial[key], separators=(',', ':'))}\n")
     buf.write(f"# muscles: {json.dumps(list(muscles), separators=(',', ':'))}\n")
     target = (trial.get("target") or {}).get("theta_markers_rad") or [None] * n_markers

@@ -92,7 +92,9 @@ def test_the_record_holds_the_moving_target_per_sample(srv, tracked):
 
     df = pd.read_csv(io.StringIO(text), comment="#")
     assert np.allclose(df["target_theta10_rad"].to_numpy(), tip, atol=1e-5)
-    assert read_csv_header(text)["target"]["source"] == "trajectory"
+    head = read_csv_header(text)
+    assert head["target"]["source"] == "trajectory" and head["trajectory"]["kind"] == "periodic"
+    assert head["tracking"] == srv.trial(tid)["tracking"]
 
     # Playback: the instant's target is the sample's.
     early = srv.http.get(f"/api/trials/{tid}/at", params={"t_s": 0.1}).json()
