@@ -75,7 +75,8 @@ class Recorder:
         self._q.put(("sample", sample_row(period)))
 
     def trial_ended(self, end: TrialEnd, after: Callable[[], None] | None = None) -> None:
-        """A trial's end as its record's fields; ``after`` as for end_trial."""
+        """A trial's end as its record's fields; ``after`` as for end_trial; ``end.more``
+        (the spec's further fields) is called here, on the writer thread."""
         self.end_trial(end.trial_id, {
             "status": str(end.status),
             "reason": end.reason,
@@ -83,14 +84,16 @@ class Recorder:
             "time_to_converge_s": end.time_to_converge_s,
             "final_error": wire.num(end.final_error),
             "final_pressure_pa_json": vector_json(end.final_pressure_pa),
-            **end.fields,
-        }, after=after)
+        }, after=after, more=end.more)
 
     def end_trial(self, trial_id: int, fields: dict[str, Any],
-                  after: Callable[[], None] | None = None) -> None:
-        """Queue a trial's end; ``after()`` runs on the writer thread once it is written (or
-        failed to be: the announcement must not be lost with the row)."""
-        self._q.put(("end", trial_id, fields, after))
+                  after: Callable[[], None] | None = None,
+                  more: Callable[[], dict[str, Any]] | None = None) -> None:
+        """Queue a trial's end; ``more()``, when given, adds fields on the writer thread
+        before it is written (a failure is logged and leaves them out); ``after()`` runs on the
+        writer thread once it is written (or failed to be: the announcement must not be lost
+        with the row)."""
+        self._q.put(("end", trial_id, fields, after, more))
 
     def unwritten_end(self, trial_id: int) -> dict[str, Any] | None:
         """The fields of this trial's end that the database has not taken yet (None when
@@ -134,7 +137,7 @@ class Recorder:
                 elif kind == "end":
                     self._write_samples(batch)
                     batch = []
-                    self._write_end(item[1], item[2])
+                    self._write_end(item[1], self._with_more(item[1], item[2], item[4]))
                     self._announce(item[3])
                 elif kind == "barrier":
                     self._write_samples(batch)
@@ -155,8 +158,19 @@ class Recorder:
             except queue.Empty:
                 return
             if isinstance(item, tuple) and item[0] == "end":
-                self._write_end(item[1], item[2])
+                self._write_end(item[1], self._with_more(item[1], item[2], item[4]))
                 self._announce(item[3])
+
+    @staticmethod
+    def _with_more(trial_id: int, fields: dict[str, Any],
+                   more: Callable[[], dict[str, Any]] | None) -> dict[str, Any]:
+        if more is None:
+            return fields
+        try:
+            return {**fields, **more()}
+        except Exception:  # noqa: BLE001 - the end is written without its extras
+            log.exception("the end record of trial %d failed", trial_id)
+            return fields
 
     @staticmethod
     def _announce(after: Callable[[], None] | None) -> None:

@@ -19,7 +19,6 @@ records the fault, ends a running trial as ``aborted`` with the reason and leave
 from __future__ import annotations
 
 import concurrent.futures
-import dataclasses
 import logging
 import queue
 import threading
@@ -90,8 +89,9 @@ class TrialEnd:
     final_error: float | None
     final_pressure_pa: np.ndarray  # (N,) the last command
     # More of the record's fields the trial's spec writes at its end (a tracking trial's
-    # summary, app.server.db.Trial column names); empty for a posture trial or a sweep.
-    fields: dict[str, Any] = dataclasses.field(default_factory=dict)
+    # summary, app.server.db.Trial column names), made by the records' writer thread: a long
+    # trial's summary takes seconds (its lag search), which the loop must not wait for.
+    more: Callable[[], dict[str, Any]] | None = None
 
 
 class RunnerError(RuntimeError):
@@ -106,8 +106,9 @@ class TrialSpec:
     ``controller``: whose stopping error the snapshots show. A tracking trial (``tracking``)
     follows a moving target: each period's target comes with its Decision (``target``), is
     shown by the snapshots and recorded with the sample, and never becomes the live target.
-    ``end_record``: the record's further fields at the end (called on the loop thread; its
-    failure is logged and leaves them out, never the end)."""
+    ``end_record``: the record's further fields at the end (called once the procedure is done,
+    off the loop thread, by the records' writer; its failure is logged and leaves them out,
+    never the end)."""
 
     id: int
     name: str
@@ -654,17 +655,12 @@ class LoopRunner:
         def announce() -> None:
             self.hub.publish_event(event, tid, reason)
 
-        fields: dict[str, Any] = {}
-        if trial.spec.end_record is not None:
-            try:
-                fields = dict(trial.spec.end_record())
-            except Exception:  # noqa: BLE001 - the end is recorded without its extras
-                log.exception("the end record of trial %d failed", tid)
         if self.recorder is not None:
             # Announced once the record says so: the dashboard rereads the history on this
             # event, and read before the writer's commit it showed the trial still running.
             self.recorder.trial_ended(TrialEnd(tid, status, reason, time_to_converge,
-                                               trial.last_error, trial.last_command, fields),
+                                               trial.last_error, trial.last_command,
+                                               trial.spec.end_record),
                                       after=announce)
         else:
             announce()

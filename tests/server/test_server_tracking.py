@@ -156,6 +156,32 @@ def test_a_queued_tracking_trial_runs_and_counts_as_done(srv, tracked):
     srv.http.delete("/api/queue/items?which=all")
 
 
+def test_the_summary_is_made_off_the_loop_thread(srv, tracked, monkeypatch):
+    """A long trial's summary takes seconds (its lag search: 0.9 s for 5 min at 0.02 Hz, 6.6 s
+    for 30 min on the dev box): the loop must not stop for it. The records' writer makes it,
+    before the end is written and announced (so the record has it on the end's event)."""
+    import threading
+
+    from core.procedure import TrackingProcedure
+
+    _ready(srv)
+    made_on: list[str] = []
+    original = TrackingProcedure.summary
+
+    def summary(self):
+        made_on.append(threading.current_thread().name)
+        return original(self)
+
+    monkeypatch.setattr(TrackingProcedure, "summary", summary)
+    tid = srv.start_trial(name="short", target={"trajectory": {
+        "kind": "sequence", "targets": [{"from_pressure_kpa": [10, 0]},
+                                        {"from_pressure_kpa": [0, 10]}],
+        "hold_s": 0.2, "transition_s": 0.5}})
+    trial = srv.wait_trial_end(tid, 30.0)
+    assert trial["status"] == "completed" and trial["tracking"] is not None
+    assert made_on == ["softarm-recorder"], made_on
+
+
 def _bad(body_target: dict) -> dict:
     return {"name": "bad", "target": {"trajectory": body_target}}
 
