@@ -126,8 +126,11 @@ def test_mcap_carries_the_moving_target(srv, tracked):
 def test_lab_client_track_runs_a_sequence(srv):
     _ready(srv)
     lab = LabClient(srv.base, TOKEN)
-    trial = lab.track("walk", sequence=[[10, 0], [0, 10]], hold_s=0.5, transition_s=1.0)
-    assert trial["status"] == "completed"
+    # The PD form (the target's rate as omega*), this trial's own controller settings.
+    trial = lab.track("walk", sequence=[[10, 0], [0, 10]], hold_s=0.5, transition_s=1.0,
+                      controller={"mode": "pd", "gain_lower_bound": 1e4})
+    assert trial["status"] == "completed", trial
+    assert trial["controller"]["mode"] == "pd"
     assert trial["target"]["kind"] == "sequence"
     assert trial["timeout_s"] == pytest.approx(2.0)  # hold + transition + hold: one pass
     samples = srv.http.get(f"/api/trials/{trial['id']}/samples").json()["samples"]
