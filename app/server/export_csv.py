@@ -1,6 +1,7 @@
 """A trial's samples as CSV: leading ``#`` lines carry the trial's record (target, controller
 settings, the rig's name and its parameters, tags, the muscles' names), then one row per loop
-period with the target's θ beside the estimate's.
+period with the target's θ beside the estimate's (the target that period: a tracking trial's
+moves, its samples carry it; a posture trial's is its record's).
 
 Pressures: one column per muscle, numbered in channel order, ``command1_kpa..commandN_kpa`` then
 ``measured1_kpa..measuredN_kpa`` (N = the trial's rig's muscle count; a two-muscle trial has
@@ -28,6 +29,8 @@ __all__ = ["samples_csv", "sample_columns", "read_csv_header"]
 # ``rig``: the rig parameters the trial ran with (its stored rig configuration), one line.
 HEADER_KEYS = ("id", "name", "status", "started_at", "rig_name", "rig_config_id", "tags",
                "note", "target", "controller", "timeout_s", "rig")
+# Written only for a tracking trial (core's trajectory spec, its summary).
+TRACKING_KEYS = ("trajectory", "tracking")
 
 
 def sample_columns(n_muscles: int) -> list[str]:
@@ -47,6 +50,9 @@ def samples_csv(trial: dict[str, Any], samples: Sequence[Any], n_markers: int,
     for key in HEADER_KEYS:
         if key in trial:
             buf.write(f"# {key}: {json.dumps(trial[key], separators=(',', ':'))}\n")
+    for key in TRACKING_KEYS:  # a tracking trial's: what it followed and how well
+        if trial.get(key) is not None:
+            buf.write(f"# {key}: {json.dumps(trial[key], separators=(',', ':'))}\n")
     buf.write(f"# muscles: {json.dumps(list(muscles), separators=(',', ':'))}\n")
     target = (trial.get("target") or {}).get("theta_markers_rad") or [None] * n_markers
     gains = [vector_of(s.gain_json, 1.0, 1) for s in samples]
@@ -59,8 +65,10 @@ def samples_csv(trial: dict[str, Any], samples: Sequence[Any], n_markers: int,
         theta = json.loads(s.theta_markers_json) if s.theta_markers_json else [None] * n_markers
         command = _fit(vector_of(s.command_pa_json, 1e-3, 4), n)
         measured = _fit(vector_of(s.measured_pa_json, 1e-3, 4), n)
+        moving = getattr(s, "target_theta_markers_json", None)
+        here = json.loads(moving) if moving else target
         w.writerow([s.k, round(s.t_s, 4), s.error_norm, *command, *measured,
-                    s.residual, s.markers_found, *theta, *target, *_fit(gain, n_gain)])
+                    s.residual, s.markers_found, *theta, *here, *_fit(gain, n_gain)])
     return buf.getvalue()
 
 

@@ -33,7 +33,9 @@ from core.params import MAX_MUSCLES
 
 __all__ = [
     "ANGLE_MAX_RAD", "PRESSURE_LIMIT_KPA", "ID_MAX", "free_parameters",
-    "TargetSpec", "NamedTargetCreate", "ControllerSpec", "TrialCreate", "PressureCommand",
+    "TargetSpec", "NamedTargetCreate", "ShapeSpec", "PressureShapeSpec", "TrajectorySpec",
+    "TrialTargetSpec",
+    "ControllerSpec", "TrialCreate", "PressureCommand", "TrackingSummaryPublic",
     "CalibrationCreate",
     "ErrorBody", "FieldError", "HealthPublic", "MusclePublic", "PressureVector", "Snapshot",
     "TargetPublic", "NamedTargetPublic",
@@ -166,6 +168,152 @@ class NamedTargetCreate(TargetSpec):
         return self
 
 
+class ShapeSpec(TargetSpec):
+    """One shape of a trajectory: a target form that names a fixed shape (from pressures,
+    marker angles or a saved target's name; not ``capture``, which is the arm's shape at an
+    instant the request cannot fix)."""
+
+    model_config = ConfigDict(json_schema_extra={
+        **_one_of("from_pressure_kpa", "theta_markers_rad", "named"),
+        "not": {"required": ["capture"]}})
+
+    @model_validator(mode="after")
+    def _not_capture(self) -> ShapeSpec:
+        if self.capture is not None:
+            raise ValueError("a trajectory's shape is given by pressures, marker angles or a "
+                             "saved target's name, not captured")
+        return self
+
+
+class PressureShapeSpec(ShapeSpec):
+    """An end of a periodic trajectory: a static shape made from pressures, its own
+    ``from_pressure_kpa`` or a saved target's ``named`` (one made from pressures)."""
+
+    model_config = ConfigDict(json_schema_extra={
+        **_one_of("from_pressure_kpa", "named"),
+        "not": {"anyOf": [{"required": ["capture"]}, {"required": ["theta_markers_rad"]}]}})
+
+    @model_validator(mode="after")
+    def _from_pressures(self) -> PressureShapeSpec:
+        if self.theta_markers_rad is not None:
+            raise ValueError("a periodic trajectory goes between static shapes made from "
+                             "pressures: give from_pressure_kpa, or a saved target made "
+                             "from them")
+        return self
+
+
+# A trajectory's times, in seconds; their rig-dependent bounds (x-rig-*) are written into
+# /openapi.json: the loop period, and the regulators' slew (app/server/lab.py schema_limits).
+_TrackTime = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=3600.0)]
+# The schema's maximum frequency and minimum transition are those any two shapes within the
+# rig's range can follow at the regulators' slew (pi f |dP| and pi |dP| / 2T at the largest
+# |dP|); the server holds a smaller swing to its own bound (core.trajectory check_trajectory),
+# so it may go faster than the schema's figure.
+_Frequency = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=100.0, json_schema_extra={
+    "x-rig-maximum": "tracking_max_frequency_hz"})]
+_Transition = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=3600.0,
+                                     json_schema_extra={
+                                         "x-rig-minimum": "tracking_min_transition_s"})]
+_Duration = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=3600.0,
+                                   json_schema_extra=_RIG_PERIOD)]
+_TRAJECTORY_FIELDS = {"periodic": ("between", "frequency_hz", "duration_s", "lead_s"),
+                      "sequence": ("targets", "hold_s", "transition_s", "and_back",
+                                   "duration_s", "lead_s")}
+_TRAJECTORY_REQUIRED = {"periodic": ("between", "frequency_hz", "duration_s"),
+                        "sequence": ("targets", "hold_s", "transition_s")}
+
+
+def _trajectory_kinds() -> dict[str, Any]:
+    """The schema's rule of kinds: each kind's required fields, and none of the other's."""
+    every = {f for fields in _TRAJECTORY_FIELDS.values() for f in fields}
+    branches = []
+    for kind, fields in _TRAJECTORY_FIELDS.items():
+        foreign = sorted(every - set(fields))
+        branches.append({"properties": {"kind": {"const": kind}},
+                         "required": ["kind", *_TRAJECTORY_REQUIRED[kind]],
+                         "not": {"anyOf": [{"required": [f]} for f in foreign]}})
+    return {"oneOf": branches}
+
+
+class TrajectorySpec(_Strict):
+    """A moving target (core.trajectory). ``periodic``: the static shape at pressures going
+    back and forth between the two shapes of ``between`` (each made from pressures) with a
+    smooth profile of ``frequency_hz``, for ``duration_s``. ``sequence``: ``targets`` (at
+    least two, each listed once) in turn, each held ``hold_s`` and moved to the next over
+    ``transition_s``; ``and_back``: then back through them to the first (S, C: S, C, S); for
+    ``duration_s`` (unset: one pass). ``lead_s``: how far ahead the controller looks along
+    the trajectory (unset: the procedure's default, the regulators' time constant). A tracking
+    trial ends ``completed`` at ``duration_s``, never by the stopping error. Fields are given
+    or left out, never null (as the target forms)."""
+
+    model_config = ConfigDict(json_schema_extra=_trajectory_kinds())
+
+    kind: Literal["periodic", "sequence"]
+    between: list[PressureShapeSpec] = Field(None, min_length=2, max_length=2,
+                                             json_schema_extra={"uniqueItems": True})
+    frequency_hz: _Frequency = Field(None)
+    targets: list[ShapeSpec] = Field(None, min_length=2, max_length=100,
+                                     json_schema_extra={"uniqueItems": True})
+    hold_s: _TrackTime = Field(None)
+    transition_s: _Transition = Field(None)
+    and_back: bool = Field(None)
+    duration_s: _Duration = Field(None)
+    lead_s: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=5.0)] = Field(None)
+
+    @model_validator(mode="after")
+    def _fields_of_kind(self) -> TrajectorySpec:
+        mine = _TRAJECTORY_FIELDS[self.kind]
+        other = [k for k in ("between", "frequency_hz", "targets", "hold_s", "transition_s",
+                             "and_back") if k not in mine and getattr(self, k) is not None]
+        if other:
+            raise ValueError(f"{', '.join(other)}: not a field of a {self.kind} trajectory "
+                             f"(it takes {', '.join(mine)})")
+        missing = [k for k in _TRAJECTORY_REQUIRED[self.kind] if getattr(self, k) is None]
+        if missing:
+            raise ValueError(f"{', '.join(missing)}: required for a {self.kind} trajectory")
+        return self
+
+    @field_validator("between", "targets")
+    @classmethod
+    def _each_once(cls, shapes: list[ShapeSpec] | None, info) -> list[ShapeSpec] | None:
+        # The schema's uniqueItems: the same shape twice is no motion (periodic), and a
+        # sequence that returns says and_back.
+        seen: dict[str, int] = {}
+        for i, shape in enumerate(shapes or []):
+            key = repr(sorted(shape.model_dump(exclude_none=True).items()))
+            if key in seen:
+                raise ValueError(f"shape {i} repeats shape {seen[key]}; list each once"
+                                 + (" (and_back: true returns through them)"
+                                    if info.field_name == "targets" else ""))
+            seen[key] = i
+        return shapes
+
+
+_TRIAL_TARGET_FORMS = (*_TARGET_FORMS, "trajectory")
+
+
+class TrialTargetSpec(TargetSpec):
+    """A trial's target: one of TargetSpec's forms, or a ``trajectory`` (a moving target; only
+    a trial follows one, so PUT /api/target and saved targets do not take it)."""
+
+    model_config = ConfigDict(json_schema_extra=_one_of(*_TRIAL_TARGET_FORMS))
+
+    trajectory: TrajectorySpec = Field(None)
+
+    @model_validator(mode="after")
+    def _exactly_one(self) -> TrialTargetSpec:  # type: ignore[override]
+        given = [k for k in _TRIAL_TARGET_FORMS if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError(
+                "give exactly one of from_pressure_kpa, theta_markers_rad, capture, named, "
+                "trajectory" + (f" (got {', '.join(given)})" if given else ""))
+        return self
+
+    def static(self) -> TargetSpec:
+        """The same target as a TargetSpec (a form other than trajectory)."""
+        return TargetSpec(**self.model_dump(exclude_none=True))
+
+
 class ControllerSpec(_Strict):
     """A partial update of the controller configuration (unset fields keep their value).
 
@@ -200,12 +348,18 @@ def _distinct_tags(tags: list[str] | None) -> list[str] | None:
 
 
 class TrialCreate(_Strict):
+    # A tracking trial ends at its trajectory's duration_s: it takes no timeout_s.
+    model_config = ConfigDict(json_schema_extra={"not": {
+        "required": ["target", "timeout_s"],
+        "properties": {"target": {"required": ["trajectory"]}}}})
+
     name: str = Field(min_length=1, max_length=200)
     tags: list[Tag] | None = Field(None, max_length=20, json_schema_extra={"uniqueItems": True})
     note: Note | None = None
-    target: TargetSpec | None = None
+    target: TrialTargetSpec | None = None
     controller: ControllerSpec | None = None
-    timeout_s: TimeoutS | None = Field(None, description="at least one loop period")
+    timeout_s: TimeoutS | None = Field(None, description="at least one loop period; not with "
+                                       "a trajectory, which ends at its duration_s")
 
     @model_validator(mode="after")
     def _tags_once(self) -> TrialCreate:
@@ -353,6 +507,9 @@ class TrialBrief(BaseModel):
     name: str
     status: str
     elapsed_s: float
+    # "trial" (a posture), "tracking" (its target moves: target_markers_rad is the target
+    # now) or "calibration" (a sweep).
+    kind: Literal["trial", "tracking", "calibration"] | None = None
 
 
 class FaultInfo(BaseModel):
@@ -533,6 +690,19 @@ class PlaybackInstant(BaseModel):
     frame_t_s: float | None = None
 
 
+class TrackingSummaryPublic(BaseModel):
+    """How well a tracking trial followed its trajectory (core.tracking.TrackingSummary):
+    RMS of ||e_theta|| after the first cycle, the worst ||e_theta||, and the lag (s) that best
+    aligns the measured marker angles with the target's. Null where the trial ended before
+    there was enough to say (an e-stop in the first cycle)."""
+
+    model_config = ConfigDict(extra="allow")  # what core's summary adds
+
+    rms_error_after_first_cycle: float | None = None
+    worst_error: float | None = None
+    lag_s: float | None = None
+
+
 class TrialPublic(BaseModel):
     model_config = ConfigDict(extra="allow")  # metadata other rounds add (tags, note, ...)
 
@@ -556,6 +726,10 @@ class TrialPublic(BaseModel):
     rig_name: str | None = None
     frames: bool = False
     reach: TargetReach | None = None
+    # A tracking trial (target.source "trajectory", migration 0006): the trajectory as it ran
+    # (core.trajectory.Trajectory.spec(), SI) and, once it ended, how well it was followed.
+    trajectory: dict[str, Any] | None = None
+    tracking: TrackingSummaryPublic | None = None
 
 
 class SamplePublic(BaseModel):
@@ -570,6 +744,9 @@ class SamplePublic(BaseModel):
     residual: float | None
     markers_found: int
     theta_markers_rad: list[float] | None
+    target_theta_markers_rad: list[float] | None = Field(
+        None, description="the target that period: a tracking trial's moving target, else "
+        "the trial's fixed target (null when the record has none)")
 
 
 class SamplesPublic(BaseModel):
