@@ -1,12 +1,16 @@
 """Vision benchmark (issue 4): per-frame time of the whole estimate and accuracy against the
 renderer's ground truth.
 
-    .venv/bin/python bench/bench_vision.py [--frames N] [--quick]
+    .venv/bin/python bench/bench_vision.py [--frames N] [--quick] [--cv-threads N] [--only 1280x720]
 
 Timing: a smooth swinging motion rendered at 640x480, 1280x720 and 1920x1080 (same field of
 view, so the marker radius scales with the width), each estimated with the full-frame search
 and with ROI tracking, for the contour and the Hough detector; median and p99 of
-MarkerEstimator.estimate. Accuracy: 1280x720, three noise levels, random shapes: fraction of
+MarkerEstimator.estimate, and (issue 22: the box is shared, so a wall-clock p99 measures the
+neighbours) its p99 less the time the thread waited for a CPU (Linux schedstat run delay) and
+the thread's CPU time per frame. ``--cv-threads`` sets OpenCV's threads (the server uses 1);
+the last two columns count the loop thread only, so they are exact with 1. Accuracy:
+1280x720, three noise levels, random shapes: fraction of
 frames with all ten markers found, marker-angle error (median, p95), theta error at the markers,
 centre error in px. Results go in bench/README.md, section Vision, with this command.
 """
@@ -16,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import platform
 import sys
 import time
@@ -59,30 +64,48 @@ def swing(rig: RigParams, n: int) -> list[np.ndarray]:
     return out
 
 
-def timing(frames: int) -> list[tuple]:
+def _run_delay_s() -> float:
+    """This thread's time spent waiting on a run queue so far (s), NaN where not readable."""
+    try:
+        with open("/proc/thread-self/schedstat") as f:
+            return int(f.read().split()[1]) * 1e-9
+    except (OSError, IndexError, ValueError):
+        return math.nan
+
+
+def timing(frames: int, only: str | None = None, coarse: bool = True) -> list[tuple]:
     rows = []
     for w, h in RESOLUTIONS:
+        if only is not None and f"{w}x{h}" != only:
+            continue
         for method in ("contour", "hough"):
             for track in (False, True):
                 rig = rig_for(w, h, method, track)
                 r = Renderer(rig)
                 images = [r.render(th)[0] for th in swing(rig, frames)]
-                est = MarkerEstimator(rig)
+                est = MarkerEstimator(rig) if coarse else MarkerEstimator(rig, coarse_search=False)
                 est.estimate(Frame(images[0], 0.0, 0))  # warm-up
-                ts, tracked, valid = [], 0, 0
+                ts, on_cpu, cpu, tracked, valid = [], [], [], 0, 0
                 for k, img in enumerate(images):
+                    d0, c0 = _run_delay_s(), time.thread_time()
                     t0 = time.perf_counter()
                     e = est.estimate(Frame(img, k / 30, k))
-                    ts.append(time.perf_counter() - t0)
+                    t1 = time.perf_counter()
+                    ts.append(t1 - t0)
+                    on_cpu.append(t1 - t0 - (_run_delay_s() - d0))
+                    cpu.append(time.thread_time() - c0)
                     tracked += est.last_path == "tracked"
                     valid += e.valid
                 ms = np.array(ts) * 1e3
                 rows.append((f"{w}x{h}", method, "tracked" if track else "full",
-                             np.median(ms), np.percentile(ms, 99), tracked / frames,
-                             valid / frames, 0.5 * rig.camera.marker_diameter_m
-                             * rig.camera.focal_px / rig.camera.distance_m))
-                print("| {} | {} | {} | {:.2f} | {:.2f} | {:.0%} | {:.1%} | {:.1f} |".format(
-                    *rows[-1]), flush=True)
+                             np.median(ms), np.percentile(ms, 99),
+                             np.percentile(np.array(on_cpu) * 1e3, 99),
+                             np.median(cpu) * 1e3, np.percentile(np.array(cpu) * 1e3, 99),
+                             tracked / frames, valid / frames,
+                             0.5 * rig.camera.marker_diameter_m * rig.camera.focal_px
+                             / rig.camera.distance_m))
+                print("| {} | {} | {} | {:.2f} | {:.2f} | {:.2f} | {:.2f} | {:.2f} | {:.0%} | "
+                      "{:.1%} | {:.1f} |".format(*rows[-1]), flush=True)
     return rows
 
 
@@ -122,15 +145,28 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--quick", action="store_true", help="60 frames each, for a smoke run")
+    ap.add_argument("--cv-threads", type=int, default=None,
+                    help="cv2.setNumThreads (default: OpenCV's own; the server uses 1)")
+    ap.add_argument("--only", help="one frame size, e.g. 1280x720, and no accuracy tables")
+    ap.add_argument("--no-coarse", action="store_true",
+                    help="the full-frame search at full size only (before issue 22)")
     args = ap.parse_args()
     n = 60 if args.quick else args.frames
     import cv2
 
-    print(f"# {platform.processor() or platform.machine()}, {__import__('os').cpu_count()} "
+    if args.cv_threads is not None:
+        cv2.setNumThreads(args.cv_threads)
+
+    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} "
           f"CPUs, OpenCV {cv2.__version__} ({cv2.getNumThreads()} threads), {n} frames each")
-    print("\n| frame | detector | search | median ms | p99 ms | tracked | valid | r px |")
-    print("|---|---|---|---|---|---|---|---|")
-    timing(n)
+    print(f"# load average {os.getloadavg()[0]:.2f} at the start")
+    print("\n| frame | detector | search | median ms | p99 ms | p99 on CPU ms | CPU median ms "
+          "| CPU p99 ms | tracked | valid | r px |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    timing(n, args.only, not args.no_coarse)
+    print(f"# load average {os.getloadavg()[0]:.2f} at the end")
+    if args.only:
+        return
     print("\n| detector | noise | all 10 found | angle err median deg | p95 | "
           "theta err median deg | p95 | centre err median px | p95 |")
     print("|---|---|---|---|---|---|---|---|---|")

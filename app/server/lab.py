@@ -94,6 +94,10 @@ class Lab:
         s = self.settings
         if s.gil_switch_interval_s > 0:
             sys.setswitchinterval(s.gil_switch_interval_s)
+        if s.state_source == "vision":
+            import cv2
+
+            cv2.setNumThreads(s.opencv_threads if s.opencv_threads > 0 else -1)
         # One server per database: the lock comes before any record is read or written (a
         # second server must not mark the first one's running trial interrupted).
         if self.instance_lock is None:

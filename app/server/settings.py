@@ -85,6 +85,11 @@ class Settings(BaseSettings):
     # Python's GIL switch interval for the server process: shorter lets the loop thread win the
     # GIL back sooner from request threads (sys.setswitchinterval; 0 leaves Python's 5 ms).
     gil_switch_interval_s: float = Field(0.001, ge=0.0, le=0.1)
+    # OpenCV's worker threads in the server process (cv2.setNumThreads; 0: OpenCV's own
+    # choice, one per core). One: the estimate's calls run on the loop thread alone, instead
+    # of splitting a millisecond's work with a worker that the twin or a request may have
+    # preempted on a 2-core machine, where the split step waits for its slower half.
+    opencv_threads: int = Field(1, ge=0, le=64)
     # Camera frames recorded with each trial (app/server/frames.py): one in ``frames_every`` new
     # frames (0: none), at most ``frames_max_mb`` per trial, under data_dir/frames/.
     frames_every: int = Field(1, ge=0, le=1000)

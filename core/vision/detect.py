@@ -18,7 +18,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["Blob", "saturation_mask", "detect_contour", "detect_hough", "clip_rect"]
+__all__ = ["Blob", "saturation_mask", "detect_contour", "blobs_of_mask", "detect_hough",
+           "clip_rect"]
 
 Rect = tuple[int, int, int, int]
 
@@ -46,12 +47,23 @@ def saturation_mask(hsv: np.ndarray, sat_min: int, val_min: int) -> np.ndarray:
 def detect_contour(hsv: np.ndarray, radius_px: float, sat_min: int, val_min: int,
                    offset: tuple[int, int] = (0, 0)) -> list[Blob]:
     """Blobs of marker size in ``hsv`` (a full image or a crop whose corner is ``offset``)."""
-    mask = saturation_mask(hsv, sat_min, val_min)
+    return blobs_of_mask(saturation_mask(hsv, sat_min, val_min), radius_px, offset)
+
+
+def blobs_of_mask(mask: np.ndarray, radius_px: float,
+                  offset: tuple[int, int] = (0, 0)) -> list[Blob]:
+    """Blobs of marker size in a saturation mask (its corner at ``offset`` in the image)."""
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     area_ref = math.pi * radius_px**2
     out = []
     for c in contours:
         if c.shape[0] < 5:
+            continue
+        # A convex hull's area is at most its bounding box's: a contour whose box is too
+        # small is no marker, known without the two OpenCV calls below (most of a tracking
+        # window's contours are slivers of the neighbouring markers).
+        _x, _y, bw, bh = cv2.boundingRect(c)
+        if bw * bh < 0.3 * area_ref:
             continue
         hull = cv2.convexHull(c)
         mo = cv2.moments(hull)

@@ -31,10 +31,14 @@ from core.vision.calibrate import (
     pixel_map_from_camera,
     wrap_angle,
 )
-from core.vision.detect import Blob, clip_rect, detect_contour, detect_hough
+from core.vision.detect import Blob, blobs_of_mask, clip_rect, detect_contour, detect_hough
 from core.vision.orient import orient_markers
 
 __all__ = ["MarkerEstimator", "validate_image", "calibrate_from_image"]
+
+# Below this marker radius (px) at half size the coarse search is not used (the contour
+# detector's area test and the 5-point contour rule want a blob of some pixels).
+_COARSE_MIN_R = 6.0
 
 
 def validate_image(image: object) -> str | None:
@@ -56,7 +60,8 @@ class MarkerEstimator:
     ``pixel_map`` overrides the rig's (calibration or camera model), e.g. in tests.
     """
 
-    def __init__(self, rig: RigParams, pixel_map: PixelMap | None = None) -> None:
+    def __init__(self, rig: RigParams, pixel_map: PixelMap | None = None, *,
+                 coarse_search: bool = True) -> None:
         self.rig = rig
         self.vision = rig.vision
         self.grid = make_grid(rig)
@@ -65,7 +70,14 @@ class MarkerEstimator:
         self.radius_px = 0.5 * rig.camera.marker_diameter_m / self.pixel_map.scale_m_per_px
         self._track: np.ndarray | None = None  # (m, 2) centres px of the last full set
         self._velocity = np.zeros((self.n_markers, 2))
-        self.last_path = "none"  # "tracked" or "full": which search the last frame used
+        # Which search the last frame used: "tracked" (windows around the predicted centres),
+        # "coarse" (the full frame at half size, then windows at full size around what it
+        # found) or "full" (the full frame at full size).
+        self.last_path = "none"
+        # The full-frame search starts at half size when markers are big enough to be found
+        # there (r >= 2 * _COARSE_MIN_R px) and the detector is the contour one.
+        self.coarse_search = coarse_search
+        self._windows: np.ndarray | None = None  # the stacked windows, reused frame to frame
 
     def reset(self) -> None:
         """Forget the track (e.g. after a camera change)."""
@@ -94,6 +106,28 @@ class MarkerEstimator:
             return detect_hough(grey, hsv, self.radius_px, v.saturation_min, v.value_min)
         return detect_contour(hsv, self.radius_px, v.saturation_min, v.value_min)
 
+    def _detect_coarse(self, image: np.ndarray) -> list[Blob] | None:
+        """The full-frame search at a quarter of the pixels: markers found in the image at half
+        size (every second pixel of every second row, so the mask is the full mask's
+        subsample), identified, then each measured in a window of the full image around its
+        coarse centre, as tracking does, so the centres are those of the full-size search.
+        None unless every marker is found so (then the full-size search decides)."""
+        v = self.vision
+        if not self.coarse_search or v.method != "contour" \
+                or self.radius_px < 2 * _COARSE_MIN_R:
+            return None
+        h, w = image.shape[:2]
+        small = cv2.resize(image, (w // 2, h // 2), interpolation=cv2.INTER_NEAREST)
+        blobs = detect_contour(cv2.cvtColor(small, cv2.COLOR_BGR2HSV), 0.5 * self.radius_px,
+                               v.saturation_min, v.value_min)
+        # Nearest-neighbour halving keeps source pixel 2 j as pixel j.
+        found = self._identify([Blob(2.0 * b.x_px, 2.0 * b.y_px, 2.0 * b.radius_px)
+                                for b in blobs])
+        if len(found) != self.n_markers:
+            return None
+        coarse = np.array([[found[i].x_px, found[i].y_px] for i in range(self.n_markers)])
+        return self._detect_windows(image, coarse)
+
     def _detect_tracked(self, image: np.ndarray) -> list[Blob] | None:
         """One blob per marker from windows around the predicted centres, or None."""
         assert self._track is not None
@@ -112,6 +146,14 @@ class MarkerEstimator:
                                  cv2.cvtColor(crop, cv2.COLOR_BGR2HSV), r,
                                  v.saturation_min, v.value_min, (rect[0], rect[1]))
             return self._match(blobs, pred)
+        return self._detect_windows(image, pred)
+
+    def _detect_windows(self, image: np.ndarray, pred: np.ndarray) -> list[Blob] | None:
+        """The contour detector in a window around each of the m centres ``pred`` (m, 2):
+        one blob per marker, the nearest to its prediction, or None when one is missing."""
+        v = self.vision
+        h, w = image.shape[:2]
+        r = self.radius_px
         # Neighbours sit 3 r apart; the window reaches 2 r beyond the prediction, so the nearest
         # blob to the prediction is this marker unless it moved > 1.5 r unpredicted. The m
         # windows are stacked into one image (a blank row between them keeps their blobs
@@ -123,12 +165,21 @@ class MarkerEstimator:
         if (corners[:, 0] + size <= 0).any() or (corners[:, 1] + size <= 0).any() or \
                 (corners[:, 0] >= w).any() or (corners[:, 1] >= h).any():
             return None
-        stack = np.zeros((self.n_markers * pitch, size, 3), np.uint8)
+        # The stack is kept from frame to frame (no allocation a period); the blank rows are
+        # never written, and a window cut by the image's edge is zeroed first.
+        shape = (self.n_markers * pitch, size, 3)
+        stack = self._windows
+        if stack is None or stack.shape != shape:
+            stack = self._windows = np.zeros(shape, np.uint8)
         for i, (x0, y0) in enumerate(corners):
             xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + size, w), min(y0 + size, h)
+            if xb - xa < size or yb - ya < size:
+                stack[i * pitch:i * pitch + size] = 0
             stack[i * pitch + ya - y0:i * pitch + yb - y0, xa - x0:xb - x0] = image[ya:yb, xa:xb]
-        hsv = cv2.cvtColor(stack, cv2.COLOR_BGR2HSV)
-        blobs = detect_contour(hsv, r, v.saturation_min, v.value_min)
+        # Pixelwise steps see the stack as one row (OpenCV converts short rows ~9x slower).
+        mask = cv2.inRange(cv2.cvtColor(stack.reshape(1, -1, 3), cv2.COLOR_BGR2HSV),
+                           (0, v.saturation_min, v.value_min), (180, 255, 255))
+        blobs = blobs_of_mask(mask.reshape(shape[:2]), r)
         best: list[Blob | None] = [None] * self.n_markers
         best_d = np.full(self.n_markers, np.inf)
         for b in blobs:
@@ -220,6 +271,13 @@ class MarkerEstimator:
                 if self._chain_ok(c):
                     found = dict(enumerate(tracked))
                     self.last_path = "tracked"
+        if found is None:
+            coarse = self._detect_coarse(image)
+            if coarse is not None:
+                c = np.array([[b.x_px, b.y_px] for b in coarse])
+                if self._chain_ok(c):
+                    found = dict(enumerate(coarse))
+                    self.last_path = "coarse"
         if found is None:
             found = self._identify(self._detect_full(image))
             self.last_path = "full"

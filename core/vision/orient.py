@@ -49,6 +49,24 @@ class Orientation:
     quadrants: int
 
 
+_GRIDS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _index_grids(k: int, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Column and row index of every pixel of k stacked size x size crops (flat) and each
+    crop's label offset 5 i (k, 1), built once per shape (the estimator asks for one or two)."""
+    key = (k, size)
+    grids = _GRIDS.get(key)
+    if grids is None:
+        j = np.arange(size)
+        cols = np.tile(np.tile(j, size), k)
+        rows = np.tile(np.repeat(j, size), k)
+        grids = (cols, rows, 5 * np.arange(k)[:, None])
+        if len(_GRIDS) < 64:
+            _GRIDS[key] = grids
+    return grids
+
+
 def _stack_crops(image: np.ndarray, corners: np.ndarray, size: int) -> np.ndarray:
     """(k*size, size, 3) crops of ``image`` with top-left ``corners`` (k, 2); zeros (unusable:
     value 0) where a crop leaves the image."""
@@ -80,29 +98,38 @@ def orient_markers(image: np.ndarray, centres_px: np.ndarray, radius_px: float, 
     size = 2 * half + 1
     corners = np.rint(c).astype(int) - half
     stack = _stack_crops(image, corners, size)
-    hsv = stack if is_hsv else cv2.cvtColor(stack, cv2.COLOR_BGR2HSV)
-    usable = cv2.inRange(hsv, (0, sat_min, val_min), (180, 255, 255)) > 0
+    # Pixelwise steps see the stack as one row: OpenCV's colour conversion costs ~9x as much
+    # per pixel on rows as short as a crop's (measured, bench/README.md "Vision").
+    flat = stack.reshape(1, -1, 3)
+    hsv = flat if is_hsv else cv2.cvtColor(flat, cv2.COLOR_BGR2HSV)
+    usable = cv2.inRange(hsv, (0, sat_min, val_min), (180, 255, 255)).reshape(k * size, size) > 0
     # Offsets of every stacked pixel from its own marker's centre.
     off = c - corners  # centre within its crop
     grid = np.arange(size, dtype=np.float32)
-    grid64 = grid.astype(np.float64)
     dx = grid[None, None, :] - off[:, 0, None, None].astype(np.float32)
     dy = grid[None, :, None] - off[:, 1, None, None].astype(np.float32)
     inside = (dx * dx + dy * dy <= rr * rr).reshape(k * size, size)
-    label = cv2.LUT(np.ascontiguousarray(hsv[..., 0]), HUE_TO_QUADRANT)
+    label = cv2.LUT(np.ascontiguousarray(hsv[..., 0]), HUE_TO_QUADRANT).reshape(k * size, size)
     label[~(usable & inside)] = 4
     # A pixel counts only if its 3x3 neighbourhood has one label: this drops the one-pixel
     # seams between quadrants, whose mixed colours take another quadrant's hue (red + green
     # mixes to yellow). A quarter disc erodes symmetrically about its bisector, so its
     # centroid direction is kept. Crop borders are outside every disc, so crops don't mix.
     pure = cv2.erode(label, _KERNEL) == cv2.dilate(label, _KERNEL)
-    lab = np.where(pure, label, 4).reshape(k, 1, size, size)
-    onehot = lab == _CLASSES[None, :, None, None]  # (k, 4, i, j)
-    along_x = onehot.sum(axis=2, dtype=np.int32)  # (k, 4, j)
-    along_y = onehot.sum(axis=3, dtype=np.int32)  # (k, 4, i)
-    counts = along_x.sum(axis=2).astype(float)
-    sx = along_x @ grid64 - counts * off[:, :1]
-    sy = along_y @ grid64 - counts * off[:, 1:]
+    label[~pure] = 4
+    # Per (marker, quadrant) pixel count and sums of column and row indices from two
+    # histograms of the stacked labels, by (marker, label, column) and (marker, label, row):
+    # integer counts, so the sums are exact, at a fraction of the cost of a (k, 4, size, size)
+    # one-hot.
+    cols, rows, base = _index_grids(k, size)
+    bins = (label.reshape(k, size * size) + base).ravel() * size
+    n = 5 * k * size
+    hx = np.bincount(bins + cols, minlength=n).reshape(k, 5, size)[:, :4]
+    hy = np.bincount(bins + rows, minlength=n).reshape(k, 5, size)[:, :4]
+    grid64 = np.arange(size, dtype=float)
+    counts = hx.sum(axis=2).astype(float)
+    sx = hx @ grid64 - counts * off[:, :1]
+    sy = hy @ grid64 - counts * off[:, 1:]
     ok = counts >= 0.15 * (math.pi * rr * rr / 4)
     with np.errstate(invalid="ignore", divide="ignore"):
         cx = np.where(ok, sx / counts, 0.0)

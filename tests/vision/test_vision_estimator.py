@@ -51,8 +51,64 @@ def test_tracking_gives_the_same_answer_as_the_full_search():
         e = est.estimate(Frame(img, k / 30, k))
         paths.append(est.last_path)
         errs.append(angle_error(e.theta_markers_rad, truth.theta_markers_rad).max())
-    assert paths == ["full", "tracked", "tracked", "tracked"]
+    assert paths == ["coarse", "tracked", "tracked", "tracked"]
     assert max(errs) < 2.5 * DEG
+
+
+def _summary(e):
+    """An estimate as numbers: its markers' (index, x, y, angle, radius) and theta."""
+    return (np.array([[m.index, m.x_px, m.y_px, m.angle_rad, m.radius_px] for m in e.markers]),
+            e.theta_grid_rad)
+
+
+@pytest.mark.parametrize("noise", [{}, {"pixel_noise": 6.0, "twist_rad": 0.4, "blur_px": 1.0}])
+def test_the_three_searches_give_the_same_estimate(noise):
+    """Windows around the track, the half-size search refined in windows, and the full-size
+    search find the same blobs, so the same centres, angles and theta (to rounding)."""
+    rig = rig_with(camera=noise)
+    r = Renderer(rig)
+    first, _ = r.render(shape(rig, 0.9, wiggle=0.05))
+    img, truth = r.render(shape(rig, 1.0, wiggle=0.05))
+    tracked = MarkerEstimator(rig)
+    tracked.estimate(Frame(first, 0.0, 0))
+    e_tracked = tracked.estimate(Frame(img, 1 / 30, 1))
+    coarse = MarkerEstimator(rig)
+    e_coarse = coarse.estimate(Frame(img, 1 / 30, 1))
+    full = MarkerEstimator(rig, coarse_search=False)
+    e_full = full.estimate(Frame(img, 1 / 30, 1))
+    assert (tracked.last_path, coarse.last_path, full.last_path) == ("tracked", "coarse", "full")
+    assert e_full.valid and e_full.found == 10
+    ref_markers, ref_theta = _summary(e_full)
+    for e in (e_tracked, e_coarse):
+        markers, theta = _summary(e)
+        np.testing.assert_allclose(markers, ref_markers, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(theta, ref_theta, rtol=0, atol=1e-9)
+    assert angle_error(e_full.theta_markers_rad, truth.theta_markers_rad).max() < 2.5 * DEG
+
+
+def test_a_marker_leaving_its_window_falls_back_to_the_full_size_search():
+    """A marker not in its window (here hidden: the same arm with marker 4 occluded) ends the
+    track; the half-size search then misses it too, so the full-size search decides, and
+    the answer is the full-size search's of that frame."""
+    rig = rig_with(vision={"min_markers": 9})
+    hidden = rig_with(camera={"occluded_markers": (4,)}, vision={"min_markers": 9})
+    theta = shape(rig, 1.2)
+    est = MarkerEstimator(rig)
+    est.estimate(Frame(Renderer(rig).render(theta)[0], 0.0, 0))
+    assert est.last_path == "coarse"
+    img, truth = Renderer(hidden).render(theta)
+    e = est.estimate(Frame(img, 1 / 30, 1))
+    assert est.last_path == "full"
+    ref = MarkerEstimator(rig, coarse_search=False).estimate(Frame(img, 1 / 30, 1))
+    assert e.valid and e.found == 9 and [m.index for m in e.markers] == [0, 1, 2, 3, 5, 6, 7, 8, 9]
+    for a, b in zip(_summary(e), _summary(ref), strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+    assert angle_error(e.theta_markers_rad, truth.theta_markers_rad).max() < 3 * DEG
+    # Back in view: the next frame is found whole again (half-size search), then tracked.
+    est.estimate(Frame(Renderer(rig).render(theta)[0], 2 / 30, 2))
+    assert est.last_path == "coarse"
+    est.estimate(Frame(Renderer(rig).render(theta)[0], 3 / 30, 3))
+    assert est.last_path == "tracked"
 
 
 def test_a_jump_falls_back_to_the_full_search():
@@ -62,7 +118,7 @@ def test_a_jump_falls_back_to_the_full_search():
     est.estimate(Frame(r.render(shape(rig, -1.5))[0], 0.0, 0))
     img, truth = r.render(shape(rig, 1.5))
     e = est.estimate(Frame(img, 0.1, 1))
-    assert est.last_path == "full"
+    assert est.last_path == "coarse"
     assert e.valid
     assert angle_error(e.theta_markers_rad, truth.theta_markers_rad).max() < 2.5 * DEG
 
