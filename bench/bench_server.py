@@ -182,7 +182,10 @@ class Load:
 
     def start(self) -> None:
         self._socks = [silent_ws(self.port) for _ in range(self.silent)]
-        for fn in (self._ws_thread, self._rest_thread):
+        # --clients 0 / --rest 0 switch a load off (issue 22: which load inflates the loop).
+        fns = ([self._ws_thread] if self.clients > self.silent else []) + \
+            ([self._rest_thread] if self.rest_per_s > 0 else [])
+        for fn in fns:
             t = threading.Thread(target=fn, daemon=True)
             t.start()
             self._threads.append(t)

@@ -143,6 +143,8 @@ class Lab:
         if self.twin is not None:
             self.runner.health_checks.append(self.twin.fault)
             self.runner.fault_context = self.twin.explain
+            # The heartbeat judged in the twin's terms: time it waited for a CPU is not stale.
+            self.runner.observer.twin_run_delays = getattr(self.twin, "run_delays", None)
         if s.viser:
             from app.server.viz import SceneView
 

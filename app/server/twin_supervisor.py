@@ -28,7 +28,7 @@ from pathlib import Path
 from core.params import RigParams, rig_to_dict
 from core.twin import TwinEndpoints
 
-__all__ = ["TwinSupervisor", "ExternalTwin", "TwinError"]
+__all__ = ["TwinSupervisor", "ExternalTwin", "TwinError", "run_delays"]
 
 log = logging.getLogger("softarm.twin")
 
@@ -45,6 +45,24 @@ def _stopped(pid: int) -> bool:
     except (OSError, IndexError):
         return False
     return state in (b"T", b"t")
+
+
+def run_delays(pid: int) -> dict[int, float] | None:
+    """Each thread of process ``pid`` -> its time spent runnable but waiting for a CPU (s),
+    from Linux's /proc/<pid>/task/<tid>/schedstat (its second field, ns); None where that is
+    not readable (another OS, a kernel without schedstats, the process gone)."""
+    out: dict[int, float] = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return None
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/schedstat", "rb") as f:
+                out[int(tid)] = int(f.read().split()[1]) * 1e-9
+        except (OSError, IndexError, ValueError):
+            continue  # a thread that just ended
+    return out or None
 
 
 class TwinSupervisor:
@@ -122,6 +140,14 @@ class TwinSupervisor:
                     "is stopped (SIGSTOP or a debugger). The board was vented. Continue it "
                     f"(kill -CONT {self.proc.pid}) or restart the server, then press Resume")
         return self._died
+
+    def run_delays(self) -> dict[int, float] | None:
+        """The twin's threads' run-queue waits (``run_delays``), for the heartbeat's rule in
+        the twin's terms (app/server/observe.py); None without a running twin."""
+        proc = self.proc
+        if proc is None or self._died is not None or self._stopping:
+            return None
+        return run_delays(proc.pid)
 
     def mark_dead(self, reason: str) -> None:
         """A twin that runs no more for a reason of the server's (stopped after a failed

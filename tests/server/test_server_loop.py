@@ -117,6 +117,101 @@ def test_a_stopped_twin_is_caught_by_its_heartbeat():
         obs.observe(host["now"], PeriodTimer(), None)
 
 
+def _heartbeat_age_at_fault(obs, truth, host, waits, wait_share, seconds=12.0):
+    """Periods with no frame and a heartbeat that stands still, the twin's plant thread
+    waiting for a CPU ``wait_share`` of the time: the heartbeat's age (host s) when the
+    observer faults, None if it does not within ``seconds``."""
+    for _ in range(int(seconds * 30)):
+        host["now"] += 1 / 30
+        waits[101] += wait_share / 30
+        try:
+            obs.observe(host["now"], PeriodTimer(), None)
+        except CameraFault as exc:
+            assert "digital twin stopped responding" in str(exc)
+            return host["now"] - truth.stamp
+    return None
+
+
+def _watched():
+    """An observer that sees the twin's threads' run-queue waits (TwinSupervisor.run_delays):
+    101 its plant thread, 102 one that sleeps."""
+    obs, period, truth, host = _observer()
+    waits = {101: 3.0, 102: 1.0}
+    obs.twin_run_delays = lambda: dict(waits)
+    period(1 / 30, 1 / 30)
+    return obs, truth, host, waits
+
+
+def test_a_frozen_twin_is_caught_within_its_limit_in_its_own_terms():
+    """Frozen by a bug (its threads sleep or spin: none waits for a CPU): caught once its
+    heartbeat is older than twin_stall_s, within a period, as on the host's clock."""
+    obs, truth, host, waits = _watched()
+    age = _heartbeat_age_at_fault(obs, truth, host, waits, wait_share=0.0)
+    assert age is not None and obs.twin_stall_s < age <= obs.twin_stall_s + 1 / 30 + 1e-9
+
+
+def test_a_twin_starved_of_cpu_is_not_frozen():
+    """Running but kept off the CPU: its plant thread waits on the run queue the whole time
+    its heartbeat stands still, so the heartbeat is not stale, until the host's own bound
+    (twin_stall_max_s). Without the waits (the old rule) it faulted at 1.5 s."""
+    obs, truth, host, waits = _watched()
+    age = _heartbeat_age_at_fault(obs, truth, host, waits, wait_share=1.0)
+    assert age is not None and obs.twin_stall_max_s < age <= obs.twin_stall_max_s + 0.04
+    obs, truth, host, waits = _watched()
+    obs.twin_run_delays = None
+    age = _heartbeat_age_at_fault(obs, truth, host, waits, wait_share=1.0)
+    assert age is not None and age <= obs.twin_stall_s + 0.04
+
+
+def test_a_twin_half_starved_and_frozen_is_caught_later_but_caught():
+    """Frozen on a busy host: its threads wait half the time (say the frozen plant spins and
+    shares the CPU): past the first _STALL_LOOK_S (counted whole) the stale time counts at
+    half speed, so the fault comes a little before twice twin_stall_s."""
+    obs, truth, host, waits = _watched()
+    age = _heartbeat_age_at_fault(obs, truth, host, waits, wait_share=0.5)
+    assert age is not None and 2 * obs.twin_stall_s - 0.3 < age <= 2 * obs.twin_stall_s
+
+
+def test_a_heartbeat_that_moves_again_ends_the_watch():
+    obs, truth, host, waits = _watched()
+    assert _heartbeat_age_at_fault(obs, truth, host, waits, 1.0, seconds=3.0) is None
+    truth.stamp = host["now"]  # the twin got the CPU back: its plant thread wrote
+    obs.observe(host["now"], PeriodTimer(), None)
+    # Frozen now: what it waited before does not carry over.
+    age = _heartbeat_age_at_fault(obs, truth, host, waits, wait_share=0.0)
+    assert age is not None and age <= obs.twin_stall_s + 1 / 30 + 1e-9
+
+
+def test_run_delays_of_a_sleeping_process_do_not_grow():
+    """The /proc reader behind the rule: a process that sleeps (as a frozen twin's threads
+    do) has threads whose run-queue waits stand still."""
+    import subprocess
+    import sys
+
+    from app.server.twin_supervisor import run_delays
+
+    child = subprocess.Popen([sys.executable, "-c", "import time; print('up', flush=True); "
+                              "time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "up"
+        wait_for(lambda: _sleeping(child.pid), 10.0, what="the child to sleep")
+        first = run_delays(child.pid)
+        assert first and all(v >= 0.0 for v in first.values())
+        threading.Event().wait(0.3)
+        again = run_delays(child.pid)
+        assert set(again) == set(first)
+        assert all(again[t] == first[t] for t in first)
+    finally:
+        child.kill()
+        child.wait()
+    assert run_delays(child.pid) is None
+
+
+def _sleeping(pid):
+    with open(f"/proc/{pid}/stat", "rb") as f:
+        return f.read().rsplit(b")", 1)[1].split()[0] == b"S"
+
+
 def test_the_loop_rate_is_the_achieved_one():
     stats = StepStats(speed=1.0)
     for k in range(31):  # 30 periods in 2 s: a loop asked for 30 Hz that manages 15
