@@ -155,6 +155,23 @@ class Lab:
                                  rate_hz=s.viser_rate_hz)
             self.viz.start()
         self.runner.start()
+        if s.loop_nice != 0:
+            self._set_loop_nice(s.loop_nice)
+
+    def _set_loop_nice(self, nice: int) -> None:
+        """The loop thread's nice value (its native id is a Linux task of its own)."""
+        import os
+
+        thread = self.runner._thread if self.runner is not None else None
+        tid = getattr(thread, "native_id", None)
+        if tid is None or not hasattr(os, "setpriority"):
+            return
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+            log.info("control loop thread %d at nice %d", tid, nice)
+        except OSError as exc:
+            log.warning("loop_nice %d refused (%s): the loop runs at the default priority; "
+                        "grant CAP_SYS_NICE to use it", nice, exc)
 
     def stop(self) -> None:
         if self.runner is not None:

@@ -4,7 +4,11 @@
 (estimate + procedure/QP + board write); the parts are each stage on its own: ``grab`` (the
 camera call: a render on the in-process sim, a shared-memory copy on the twin, including any
 wait for a frame), ``estimate``, ``qp`` (the procedure's step), ``board`` (write and read
-back), ``record`` and ``publish``. Percentiles are over the last ``window`` periods; missed
+back), ``record`` and ``publish``; and, where Linux shows them (/proc/thread-self/schedstat),
+what the step's wall time was made of: ``step_cpu`` (on a CPU) and ``step_wait`` (runnable,
+waiting for a CPU: the host's scheduler) and ``step_blocked``, the rest (waiting for the GIL,
+a lock or I/O: in the web process, mostly the GIL held by another thread). Percentiles are
+over the last ``window`` periods; missed
 periods (schedule slots that passed with no step) are counted in total and over the last
 minute; late periods (ended after their slot by less than a period, so the next starts at once
 and costs no slot) in total.
@@ -24,20 +28,61 @@ import numpy as np
 
 __all__ = ["PARTS", "StepStats", "PeriodTimer"]
 
-PARTS = ("grab", "estimate", "qp", "board", "record", "publish")
+PARTS = ("grab", "estimate", "qp", "board", "record", "publish", "step_cpu", "step_wait",
+         "step_blocked")
+
+
+def _sched_s() -> tuple[float, float] | None:
+    """(time on a CPU, time runnable waiting for one) of the calling thread so far, s; None
+    where /proc/thread-self/schedstat is not readable."""
+    try:
+        with open("/proc/thread-self/schedstat", "rb") as f:
+            on_cpu, wait = f.read().split()[:2]
+        return int(on_cpu) * 1e-9, int(wait) * 1e-9
+    except (OSError, ValueError):
+        return None
 
 
 class PeriodTimer:
     """Stage times of one period, in seconds (``mark(part)`` ends the stage that began at the
     previous mark)."""
 
-    __slots__ = ("parts", "_last", "started", "frame_in_hand", "written")
+    __slots__ = ("parts", "_last", "started", "_in_hand", "_written", "_sched0")
 
     def __init__(self) -> None:
         self.parts: dict[str, float] = {}
         self._last = self.started = time.perf_counter()
-        self.frame_in_hand: float | None = None
-        self.written: float | None = None
+        self._in_hand: float | None = None
+        self._written: float | None = None
+        self._sched0: tuple[float, float] | None = None
+
+    # The step runs from the frame in hand to the bytes written; setting each end also reads
+    # the thread's scheduler times, so the step's CPU and run-queue wait are known.
+    @property
+    def frame_in_hand(self) -> float | None:
+        return self._in_hand
+
+    @frame_in_hand.setter
+    def frame_in_hand(self, t: float | None) -> None:
+        self._in_hand = t
+        self._sched0 = _sched_s() if t is not None else None
+
+    @property
+    def written(self) -> float | None:
+        return self._written
+
+    @written.setter
+    def written(self, t: float | None) -> None:
+        self._written = t
+        s0 = self._sched0
+        if t is None or s0 is None or self._in_hand is None:
+            return
+        s1 = _sched_s()
+        if s1 is not None:
+            cpu, wait = s1[0] - s0[0], s1[1] - s0[1]
+            self.parts["step_cpu"] = cpu
+            self.parts["step_wait"] = wait
+            self.parts["step_blocked"] = max(t - self._in_hand - cpu - wait, 0.0)
 
     def restart(self) -> None:
         """Start timing anew here (what came before the restart belongs to no part)."""

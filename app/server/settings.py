@@ -90,6 +90,11 @@ class Settings(BaseSettings):
     # of splitting a millisecond's work with a worker that the twin or a request may have
     # preempted on a 2-core machine, where the split step waits for its slower half.
     opencv_threads: int = Field(1, ge=0, le=64)
+    # The control-loop thread's nice value (Linux; 0 leaves it). Below 0 the loop wins the CPU
+    # from the dashboard, the browser and other programs on a busy machine; that needs
+    # CAP_SYS_NICE (root, or `setcap cap_sys_nice+ep` on the interpreter, or a limits.conf
+    # nice entry); refused, the server says so in its log and runs on at 0.
+    loop_nice: int = Field(0, ge=-20, le=19)
     # Camera frames recorded with each trial (app/server/frames.py): one in ``frames_every`` new
     # frames (0: none), at most ``frames_max_mb`` per trial, under data_dir/frames/.
     frames_every: int = Field(1, ge=0, le=1000)

@@ -59,7 +59,8 @@ def test_target_from_20_kpa_converges_through_the_vision_path(tmp_path):
                                   "missed", "late", "periods", "missed_last_minute", "parts"}
         assert 0 < s["loop"]["rate_hz"] and s["loop"]["nominal_hz"] == 30.0
         assert set(s["loop"]["parts"]) == {"grab", "estimate", "qp", "board", "record",
-                                           "publish"}
+                                           "publish", "step_cpu", "step_wait",
+                                           "step_blocked"}
         assert s["loop"]["parts"]["estimate"]["p50_ms"] > 0  # the vision path ran
         assert 0 <= s["loop"]["missed_last_minute"] <= s["loop"]["missed"]
 

@@ -212,6 +212,31 @@ def _sleeping(pid):
         return f.read().rsplit(b")", 1)[1].split()[0] == b"S"
 
 
+def test_the_step_is_split_into_cpu_and_run_queue_wait():
+    """The step's parts from the thread's scheduler times: on a CPU and waiting for one, each
+    at most the step's wall time (the rest was blocked: the GIL, a lock, I/O)."""
+    import os
+
+    timer = PeriodTimer()
+    timer.frame_in_hand = timer.mark("grab")
+    x = 0
+    for i in range(200_000):  # some work on the CPU
+        x += i
+    threading.Event().wait(0.01)  # and some time blocked
+    timer.written = timer.mark("qp")
+    wall = timer.written - timer.frame_in_hand
+    if not os.path.exists("/proc/thread-self/schedstat"):
+        pytest.skip("no schedstat on this system")
+    assert 0.0 < timer.parts["step_cpu"] <= wall + 1e-3
+    assert 0.0 <= timer.parts["step_wait"] <= wall + 1e-3
+    assert timer.parts["step_cpu"] + timer.parts["step_wait"] < wall  # 10 ms blocked
+    assert 0.0 < timer.parts["step_blocked"] <= wall
+    idle = PeriodTimer()
+    idle.frame_in_hand = None  # no frame this period: no step to split
+    idle.written = idle.mark("board")
+    assert "step_cpu" not in idle.parts
+
+
 def test_the_loop_rate_is_the_achieved_one():
     stats = StepStats(speed=1.0)
     for k in range(31):  # 30 periods in 2 s: a loop asked for 30 Hz that manages 15
