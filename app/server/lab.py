@@ -144,7 +144,7 @@ class Lab:
             self.runner.health_checks.append(self.twin.fault)
             self.runner.fault_context = self.twin.explain
             # The heartbeat judged in the twin's terms: time it waited for a CPU is not stale.
-            self.runner.observer.twin_run_delays = getattr(self.twin, "run_delays", None)
+            self.runner.observer.twin_waited_since = getattr(self.twin, "waited_since", None)
         if s.viser:
             from app.server.viz import SceneView
 

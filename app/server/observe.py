@@ -13,16 +13,18 @@ silent one. A twin that does not advance at all is caught otherwise: killed or s
 heartbeat, its side channel (written by the plant thread every few ms) growing older than
 ``twin_stall_s``.
 
-That age is judged in the twin's terms where the host lets us see them: a heartbeat that has
-not moved for ``_STALL_LOOK_S`` is watched, and from then on the time the twin's threads spent
-runnable but waiting for a CPU (Linux schedstat, the most any one thread waited: a plant
-thread waiting for the GIL sleeps while the thread that holds it waits on the run queue) is
-not counted as stale. A twin frozen by a bug sleeps or spins: its threads do not wait for a
-CPU, so it is caught at ``twin_stall_s`` (a busy host stretches that by the share of time its
-threads wait, and never past ``twin_stall_max_s`` of the host's clock). A running twin kept
-off the CPU (seen at a load of 31 on 2 cores: its plant thread 0.7 s without the CPU) waits on
-the run queue the whole time, so it is not stale. Without that view (an ExternalTwin in
-another container, a kernel without schedstats) the age is the host's, as before.
+That age is judged in the twin's terms where the host lets us see them: the time since the
+heartbeat's stamp during which the twin was runnable but waiting for a CPU (Linux schedstat:
+the most any one of its threads waited, because a plant thread waiting for the GIL sleeps
+while the thread that holds it waits on the run queue) is not stale. The supervisor samples
+those waits a few times a second (``TwinSupervisor.waited_since``), so the time before the
+server itself first looked counts too: a server kept off the CPU as long as its twin does not
+fault it on its first look. A twin frozen by a bug sleeps or spins: its threads do not wait
+for a CPU, so it is caught at ``twin_stall_s`` (a busy host stretches that by the share of time
+its threads wait, and never past ``twin_stall_max_s`` of the host's clock). A running twin
+kept off the CPU (seen at a load of 31 on 2 cores: its plant thread 0.7 s without the CPU)
+waits on the run queue the whole time, so it is not stale. Without that view (an ExternalTwin
+in another container, a kernel without schedstats) the age is the host's, as before.
 """
 
 from __future__ import annotations
@@ -42,17 +44,13 @@ from core.rig import Rig
 
 __all__ = ["Observer"]
 
-# A heartbeat this old (host clock) is watched: from here on its threads' waits for a CPU are
-# measured (reading /proc every period would cost the loop ~0.1 ms a period for nothing).
-_STALL_LOOK_S = 0.25
-
 
 class Observer:
     def __init__(self, rig: Rig, state_source: str, estimator: Any, *, grab_timeout_s: float,
                  camera_silence_s: float, truth_noise_rad: float, seed: int,
                  period_s: float = 0.0, twin_stall_s: float = 1.5,
                  twin_stall_max_s: float = 10.0, host_clock=time.monotonic,
-                 twin_run_delays: Callable[[], dict[int, float] | None] | None = None
+                 twin_waited_since: Callable[[float], float | None] | None = None
                  ) -> None:
         if state_source == "truth" and not rig.has_truth:
             raise ValueError("state_source 'truth' needs the sim rig")
@@ -75,10 +73,10 @@ class Observer:
         self.twin_stall_s = twin_stall_s
         self.twin_stall_max_s = twin_stall_max_s
         self._host_clock = host_clock
-        # The twin's threads -> their run-queue waits (s) (TwinSupervisor.run_delays), set
-        # where the twin is a local process; None: its heartbeat's age is the host's.
-        self.twin_run_delays = twin_run_delays
-        self._stall_watch: tuple[float, dict[int, float]] | None = None  # (stamp, waits)
+        # Host time -> the most any twin thread has waited for a CPU since then (s)
+        # (TwinSupervisor.waited_since), where the twin is a local process; None: the
+        # heartbeat's age is the host's.
+        self.twin_waited_since = twin_waited_since
         self.rebind(rig)
 
     def rebind(self, rig: Rig) -> None:
@@ -93,7 +91,6 @@ class Observer:
         """Forget the last frame (after a resume: silence counts from now)."""
         self._last_frame_t = self._last_frame_rig_t = None
         self.silent_periods = 0
-        self._stall_watch = None
 
     def rig_time(self) -> float | None:
         """The twin's plant time (s), or None where the rig has no clock of its own."""
@@ -110,29 +107,14 @@ class Observer:
         _theta, plant_t, _rtf, _commands, stamp = sample
         return plant_t, self._host_clock() - stamp, stamp
 
-    def _starved_s(self, stamp: float, age: float) -> float:
-        """How long the twin waited for a CPU while its heartbeat ``stamp`` stood still, as
-        far as has been watched (0 before the watch starts or without the view)."""
-        if age <= _STALL_LOOK_S or self.twin_run_delays is None:
-            self._stall_watch = None
-            return 0.0
-        waits = self.twin_run_delays()
-        if waits is None:
-            return 0.0
-        watch = self._stall_watch
-        if watch is None or watch[0] != stamp:
-            # Nothing forgiven before the watch: a twin frozen is caught a little early, never
-            # late.
-            self._stall_watch = (stamp, waits)
-            return 0.0
-        before = watch[1]
-        return max([w - before.get(tid, w) for tid, w in waits.items()] + [0.0])
-
     def _check_twin_alive(self, clock: tuple[float, float, float] | None) -> None:
         if clock is None:
             return
         _plant_t, age, stamp = clock
-        starved = self._starved_s(stamp, age)
+        if age <= self.twin_stall_s:
+            return
+        starved = None if self.twin_waited_since is None else self.twin_waited_since(stamp)
+        starved = min(starved or 0.0, age)
         if age - starved > self.twin_stall_s or age > self.twin_stall_max_s:
             waited = f", {starved:.1f} s of it waiting for a CPU" if starved > 0 else ""
             raise CameraFault(

@@ -23,12 +23,14 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
+from collections import deque
 from pathlib import Path
 
 from core.params import RigParams, rig_to_dict
 from core.twin import TwinEndpoints
 
-__all__ = ["TwinSupervisor", "ExternalTwin", "TwinError", "run_delays"]
+__all__ = ["TwinSupervisor", "ExternalTwin", "TwinError", "WaitHistory", "run_delays"]
 
 log = logging.getLogger("softarm.twin")
 
@@ -65,6 +67,37 @@ def run_delays(pid: int) -> dict[int, float] | None:
     return out or None
 
 
+class WaitHistory:
+    """Samples of a process's threads' run-queue waits over the host's clock, to tell how long
+    it has waited for a CPU since a given moment (the twin's heartbeat judged in its terms)."""
+
+    def __init__(self, keep: int = 100) -> None:
+        self._samples: deque[tuple[float, dict[int, float]]] = deque(maxlen=keep)
+        self._lock = threading.Lock()
+
+    def add(self, t: float, waits: dict[int, float] | None) -> None:
+        if waits:
+            with self._lock:
+                self._samples.append((t, waits))
+
+    def waited_since(self, t: float, now_waits: dict[int, float] | None) -> float | None:
+        """The most any thread waited between the newest sample at or before ``t`` (the oldest
+        if none is that old: less is forgiven, never more) and ``now_waits``; None without
+        samples or a reading."""
+        if not now_waits:
+            return None
+        with self._lock:
+            samples = list(self._samples)
+        if not samples:
+            return None
+        ref = samples[0][1]
+        for ts, waits in samples:
+            if ts > t:
+                break
+            ref = waits
+        return max([w - ref[tid] for tid, w in now_waits.items() if tid in ref] + [0.0])
+
+
 class TwinSupervisor:
     def __init__(self, params: RigParams, seed: int = 0, *, start_timeout_s: float = 30.0
                  ) -> None:
@@ -77,6 +110,10 @@ class TwinSupervisor:
         self._stopping = False
         self._stderr_tail: list[str] = []
         self._rig_file: Path | None = None
+        # The twin's threads' run-queue waits, sampled every ``wait_sample_s`` (~20 s kept):
+        # the heartbeat's rule asks how long the twin waited for a CPU since its last beat.
+        self.wait_sample_s = 0.2
+        self._waits = WaitHistory()
 
     def start(self) -> TwinEndpoints:
         """Start the twin (again, after it died: a supervisor can be started once more)."""
@@ -111,6 +148,9 @@ class TwinSupervisor:
             raise TwinError(f"the digital twin printed {line[0].strip()[:200]!r}: {exc}") \
                 from exc
         threading.Thread(target=self._wait, name="twin-watch", daemon=True).start()
+        self._waits = WaitHistory()
+        threading.Thread(target=self._sample_waits, args=(self.proc, self._waits),
+                         name="twin-waits", daemon=True).start()
         log.info("digital twin pid %d: %s", self.proc.pid, self.endpoints)
         return self.endpoints
 
@@ -141,13 +181,23 @@ class TwinSupervisor:
                     f"(kill -CONT {self.proc.pid}) or restart the server, then press Resume")
         return self._died
 
+    def _sample_waits(self, proc: subprocess.Popen, history: WaitHistory) -> None:
+        while proc.poll() is None and not self._stopping and self.proc is proc:
+            history.add(time.monotonic(), run_delays(proc.pid))
+            time.sleep(self.wait_sample_s)
+
     def run_delays(self) -> dict[int, float] | None:
-        """The twin's threads' run-queue waits (``run_delays``), for the heartbeat's rule in
-        the twin's terms (app/server/observe.py); None without a running twin."""
+        """The twin's threads' run-queue waits now (``run_delays``); None without a twin."""
         proc = self.proc
         if proc is None or self._died is not None or self._stopping:
             return None
         return run_delays(proc.pid)
+
+    def waited_since(self, t: float) -> float | None:
+        """How long the twin waited for a CPU since host time ``t`` (the most any of its
+        threads did), for the heartbeat's rule in the twin's terms (app/server/observe.py);
+        None where that cannot be seen."""
+        return self._waits.waited_since(t, self.run_delays())
 
     def mark_dead(self, reason: str) -> None:
         """A twin that runs no more for a reason of the server's (stopped after a failed

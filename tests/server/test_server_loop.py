@@ -117,13 +117,13 @@ def test_a_stopped_twin_is_caught_by_its_heartbeat():
         obs.observe(host["now"], PeriodTimer(), None)
 
 
-def _heartbeat_age_at_fault(obs, truth, host, waits, wait_share, seconds=12.0):
+def _heartbeat_age_at_fault(obs, truth, host, waits, wait_share, seconds=12.0, step=1 / 30):
     """Periods with no frame and a heartbeat that stands still, the twin's plant thread
     waiting for a CPU ``wait_share`` of the time: the heartbeat's age (host s) when the
     observer faults, None if it does not within ``seconds``."""
-    for _ in range(int(seconds * 30)):
-        host["now"] += 1 / 30
-        waits[101] += wait_share / 30
+    for _ in range(round(seconds / step)):
+        host["now"] += step
+        waits.grow(101, wait_share * step)
         try:
             obs.observe(host["now"], PeriodTimer(), None)
         except CameraFault as exc:
@@ -132,13 +132,35 @@ def _heartbeat_age_at_fault(obs, truth, host, waits, wait_share, seconds=12.0):
     return None
 
 
+class _Waits:
+    """The twin's threads' run-queue waits (101 its plant thread, 102 one that sleeps) and
+    the supervisor's history of them, sampled every 0.2 s (TwinSupervisor._sample_waits)."""
+
+    def __init__(self, host) -> None:
+        from app.server.twin_supervisor import WaitHistory
+
+        self.host = host
+        self.now = {101: 3.0, 102: 1.0}
+        self.history = WaitHistory()
+        self.history.add(host["now"], dict(self.now))
+        self.sampled = host["now"]
+
+    def grow(self, tid, dt):
+        self.now[tid] += dt
+        if self.host["now"] - self.sampled >= 0.2 - 1e-9:
+            self.sampled = self.host["now"]
+            self.history.add(self.host["now"], dict(self.now))
+
+    def waited_since(self, t):
+        return self.history.waited_since(t, dict(self.now))
+
+
 def _watched():
-    """An observer that sees the twin's threads' run-queue waits (TwinSupervisor.run_delays):
-    101 its plant thread, 102 one that sleeps."""
+    """An observer that sees how long the twin waited for a CPU (TwinSupervisor.waited_since)."""
     obs, period, truth, host = _observer()
-    waits = {101: 3.0, 102: 1.0}
-    obs.twin_run_delays = lambda: dict(waits)
     period(1 / 30, 1 / 30)
+    waits = _Waits(host)
+    obs.twin_waited_since = waits.waited_since
     return obs, truth, host, waits
 
 
@@ -158,28 +180,52 @@ def test_a_twin_starved_of_cpu_is_not_frozen():
     age = _heartbeat_age_at_fault(obs, truth, host, waits, wait_share=1.0)
     assert age is not None and obs.twin_stall_max_s < age <= obs.twin_stall_max_s + 0.04
     obs, truth, host, waits = _watched()
-    obs.twin_run_delays = None
+    obs.twin_waited_since = None
     age = _heartbeat_age_at_fault(obs, truth, host, waits, wait_share=1.0)
     assert age is not None and age <= obs.twin_stall_s + 0.04
 
 
+def test_a_server_off_the_cpu_as_long_as_its_twin_does_not_fault_it_on_its_first_look():
+    """Bench run 2026-12-18 12:45 (busy phase): the loop's first look at a heartbeat came at
+    1.6 s, with the twin starved too; a rule that counted waits only from its own first look
+    found none and faulted. The supervisor's samples from before the beat count them."""
+    obs, truth, host, waits = _watched()
+    assert _heartbeat_age_at_fault(obs, truth, host, waits, 1.0, seconds=1.6, step=1.6) is None
+    assert _heartbeat_age_at_fault(obs, truth, host, waits, 1.0, seconds=1.6, step=0.2) is None
+
+
 def test_a_twin_half_starved_and_frozen_is_caught_later_but_caught():
     """Frozen on a busy host: its threads wait half the time (say the frozen plant spins and
-    shares the CPU): past the first _STALL_LOOK_S (counted whole) the stale time counts at
-    half speed, so the fault comes a little before twice twin_stall_s."""
+    shares the CPU): the stale time counts at half speed, so the fault comes at twice
+    twin_stall_s."""
     obs, truth, host, waits = _watched()
     age = _heartbeat_age_at_fault(obs, truth, host, waits, wait_share=0.5)
-    assert age is not None and 2 * obs.twin_stall_s - 0.3 < age <= 2 * obs.twin_stall_s
+    assert age is not None and 2 * obs.twin_stall_s - 1e-6 < age <= 2 * obs.twin_stall_s + 1 / 15
 
 
-def test_a_heartbeat_that_moves_again_ends_the_watch():
+def test_a_heartbeat_that_moves_again_is_judged_from_its_new_beat():
     obs, truth, host, waits = _watched()
     assert _heartbeat_age_at_fault(obs, truth, host, waits, 1.0, seconds=3.0) is None
     truth.stamp = host["now"]  # the twin got the CPU back: its plant thread wrote
     obs.observe(host["now"], PeriodTimer(), None)
-    # Frozen now: what it waited before does not carry over.
+    # Frozen now: what it waited before the new beat does not count.
     age = _heartbeat_age_at_fault(obs, truth, host, waits, wait_share=0.0)
     assert age is not None and age <= obs.twin_stall_s + 1 / 30 + 1e-9
+
+
+def test_the_wait_history_never_forgives_more_than_it_saw():
+    from app.server.twin_supervisor import WaitHistory
+
+    h = WaitHistory()
+    assert h.waited_since(0.0, {1: 5.0}) is None  # no sample yet
+    h.add(10.0, {1: 1.0, 2: 0.0})
+    h.add(11.0, {1: 1.5, 2: 0.2})
+    # Since 10.5: from the sample at 10.0 (the newest not after it); the most of any thread.
+    assert h.waited_since(10.5, {1: 2.0, 2: 2.0, 3: 9.0}) == pytest.approx(2.0)
+    # Since before the first sample: from the oldest (less forgiven, never more).
+    assert h.waited_since(5.0, {1: 1.2, 2: 0.0}) == pytest.approx(0.2)
+    assert h.waited_since(12.0, {1: 1.5, 2: 0.2}) == 0.0
+    assert h.waited_since(12.0, None) is None
 
 
 def test_run_delays_of_a_sleeping_process_do_not_grow():
