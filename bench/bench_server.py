@@ -114,6 +114,44 @@ class Twin:
         return time.monotonic(), plant_t, rtf, cpu
 
 
+def _descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (Linux /proc)."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat", "rb") as f:
+                ppid = int(f.read().rsplit(b")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(entry))
+    out, todo = [], [pid]
+    while todo:
+        for kid in children.get(todo.pop(), []):
+            out.append(kid)
+            todo.append(kid)
+    return out
+
+
+def renice_browser(nice: int) -> int:
+    """Every thread of the Chromium processes this bench started to ``nice``: run as root,
+    Chromium raises its GPU process to nice -8 (and renders WebGL in software here), which an
+    operator's browser, run as a user, cannot (issue 22). Returns the threads set."""
+    n = 0
+    for pid in _descendants(os.getpid()):
+        try:
+            with open(f"/proc/{pid}/comm") as f:
+                if "chrom" not in f.read():
+                    continue
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+                n += 1
+        except OSError:
+            continue
+    return n
+
+
 def browser_dashboard(port: int):
     """Chromium on the dashboard (the page the operator has open); None when unavailable."""
     try:
@@ -329,6 +367,9 @@ def main() -> int:
     ap.add_argument("--in-process", action="store_true",
                     help="the old in-process lock-step sim instead of the twin process")
     ap.add_argument("--no-browser", action="store_true", help="no Chromium in the load")
+    ap.add_argument("--browser-nice", type=int, default=None,
+                    help="renice Chromium's threads to this once the page is up (default: "
+                    "as Chromium sets them; as root its GPU process runs at -8)")
     ap.add_argument("--busy-seconds", type=float, default=0.0,
                     help="back-to-back trials beside spinning processes (0: no such phase)")
     ap.add_argument("--spinners", type=int, default=2)
@@ -346,6 +387,9 @@ def main() -> int:
                 idle = phase(http, "idle", args.seconds, twin)
                 if not args.no_browser:
                     close_browser = browser_dashboard(port)
+                    if close_browser is not None and args.browser_nice is not None:
+                        print(f"# {renice_browser(args.browser_nice)} Chromium threads at nice "
+                              f"{args.browser_nice}", file=sys.stderr)
                 load = Load(port, args.clients, args.silent, args.rest)
                 load.start()
                 t0 = time.monotonic()
