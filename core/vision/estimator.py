@@ -10,7 +10,7 @@ window around each marker's predicted position (constant velocity); the window r
 only if every marker is found again and the chain's spacing is plausible, otherwise the full
 frame is searched. Identities in a window come from the track. The full-frame search (contour
 detector) starts at half size and measures each marker it identifies there in a full-size
-window, so it finds the same blobs as a full-size search at a third less cost; when a marker
+window, so it finds the same blobs as a full-size search for a fifth less CPU; when a marker
 is missing at half size, the full-size search decides (issue 22).
 
 An estimator keeps this track, so it serves one camera from one thread.
