@@ -9,9 +9,9 @@ Tracking: after a frame where every marker was found, the next frame is searched
 window around each marker's predicted position (constant velocity); the window result is kept
 only if every marker is found again and the chain's spacing is plausible, otherwise the full
 frame is searched. Identities in a window come from the track. The full-frame search (contour
-detector) starts at half size and measures each marker it identifies there in a full-size
-window, so it finds the same blobs as a full-size search for a fifth less CPU; when a marker
-is missing at half size, the full-size search decides (issue 22).
+detector) starts on the frame shrunk (3x at 720p) and measures each marker it identifies there
+in a full-size window, so it finds the same blobs as a full-size search for less CPU; when a
+marker is missing there, the full-size search decides (issue 22).
 
 An estimator keeps this track, so it serves one camera from one thread.
 """
@@ -39,8 +39,8 @@ from core.vision.orient import orient_markers
 
 __all__ = ["MarkerEstimator", "validate_image", "calibrate_from_image"]
 
-# Below this marker radius (px) at half size the coarse search is not used (the contour
-# detector's area test and the 5-point contour rule want a blob of some pixels).
+# The coarse search shrinks the frame as far as markers keep this radius (px), and is not used
+# below twice it (the contour detector's area test and 5-point rule want a blob of some pixels).
 _COARSE_MIN_R = 6.0
 
 
@@ -74,11 +74,11 @@ class MarkerEstimator:
         self._track: np.ndarray | None = None  # (m, 2) centres px of the last full set
         self._velocity = np.zeros((self.n_markers, 2))
         # Which search the last frame used: "tracked" (windows around the predicted centres),
-        # "coarse" (the full frame at half size, then windows at full size around what it
+        # "coarse" (the full frame shrunk, then windows at full size around what it
         # found) or "full" (the full frame at full size).
         self.last_path = "none"
-        # The full-frame search starts at half size when markers are big enough to be found
-        # there (r >= 2 * _COARSE_MIN_R px) and the detector is the contour one.
+        # The full-frame search starts on a shrunk frame when markers are big enough to be
+        # found there (r >= 2 * _COARSE_MIN_R px) and the detector is the contour one.
         self.coarse_search = coarse_search
         self._windows: np.ndarray | None = None  # the stacked windows, reused frame to frame
 
@@ -110,21 +110,23 @@ class MarkerEstimator:
         return detect_contour(hsv, self.radius_px, v.saturation_min, v.value_min)
 
     def _detect_coarse(self, image: np.ndarray) -> list[Blob] | None:
-        """The full-frame search at a quarter of the pixels: markers found in the image at half
-        size (every second pixel of every second row, so the mask is the full mask's
-        subsample), identified, then each measured in a window of the full image around its
+        """The full-frame search on the frame shrunk f times (f >= 2, nearest-neighbour: every
+        f-th pixel of every f-th row, so the mask is the full mask's subsample): markers found
+        there, identified, then each measured in a window of the full image around its
         coarse centre, as tracking does, so the centres are those of the full-size search.
         None unless every marker is found so (then the full-size search decides)."""
         v = self.vision
-        if not self.coarse_search or v.method != "contour" \
-                or self.radius_px < 2 * _COARSE_MIN_R:
+        # The coarsest scale at which a marker keeps _COARSE_MIN_R px (3 at 720p, 4 at 1080p).
+        f = int(self.radius_px // _COARSE_MIN_R)
+        if not self.coarse_search or v.method != "contour" or f < 2:
             return None
         h, w = image.shape[:2]
-        small = cv2.resize(image, (w // 2, h // 2), interpolation=cv2.INTER_NEAREST)
-        blobs = detect_contour(cv2.cvtColor(small, cv2.COLOR_BGR2HSV), 0.5 * self.radius_px,
+        small = cv2.resize(image, (w // f, h // f), interpolation=cv2.INTER_NEAREST)
+        blobs = detect_contour(cv2.cvtColor(small, cv2.COLOR_BGR2HSV), self.radius_px / f,
                                v.saturation_min, v.value_min)
-        # Nearest-neighbour halving keeps source pixel 2 j as pixel j.
-        found = self._identify([Blob(2.0 * b.x_px, 2.0 * b.y_px, 2.0 * b.radius_px)
+        # Nearest-neighbour shrinking keeps source pixel ~f j as pixel j.
+        sx, sy = w / small.shape[1], h / small.shape[0]
+        found = self._identify([Blob(sx * b.x_px, sy * b.y_px, f * b.radius_px)
                                 for b in blobs])
         if len(found) != self.n_markers:
             return None
