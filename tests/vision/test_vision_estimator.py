@@ -63,7 +63,7 @@ def _summary(e):
 
 @pytest.mark.parametrize("noise", [{}, {"pixel_noise": 6.0, "twist_rad": 0.4, "blur_px": 1.0}])
 def test_the_three_searches_give_the_same_estimate(noise):
-    """Windows around the track, the half-size search refined in windows, and the full-size
+    """Windows around the track, the shrunk-frame search refined in windows, and the full-size
     search find the same blobs, so the same centres, angles and theta (to rounding)."""
     rig = rig_with(camera=noise)
     r = Renderer(rig)
@@ -88,7 +88,7 @@ def test_the_three_searches_give_the_same_estimate(noise):
 
 def test_a_marker_leaving_its_window_falls_back_to_the_full_size_search():
     """A marker not in its window (here hidden: the same arm with marker 4 occluded) ends the
-    track; the half-size search then misses it too, so the full-size search decides, and
+    track; the shrunk-frame search then misses it too, so the full-size search decides, and
     the answer is the full-size search's of that frame."""
     rig = rig_with(vision={"min_markers": 9})
     hidden = rig_with(camera={"occluded_markers": (4,)}, vision={"min_markers": 9})
@@ -104,7 +104,7 @@ def test_a_marker_leaving_its_window_falls_back_to_the_full_size_search():
     for a, b in zip(_summary(e), _summary(ref), strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
     assert angle_error(e.theta_markers_rad, truth.theta_markers_rad).max() < 3 * DEG
-    # Back in view: the next frame is found whole again (half-size search), then tracked.
+    # Back in view: the next frame is found whole again (shrunk-frame search), then tracked.
     est.estimate(Frame(Renderer(rig).render(theta)[0], 2 / 30, 2))
     assert est.last_path == "coarse"
     est.estimate(Frame(Renderer(rig).render(theta)[0], 3 / 30, 3))
