@@ -95,6 +95,10 @@ class Lab:
         s = self.settings
         if s.gil_switch_interval_s > 0:
             sys.setswitchinterval(s.gil_switch_interval_s)
+        if s.state_source == "vision":
+            import cv2
+
+            cv2.setNumThreads(s.opencv_threads if s.opencv_threads > 0 else -1)
         # One server per database: the lock comes before any record is read or written (a
         # second server must not mark the first one's running trial interrupted).
         if self.instance_lock is None:
@@ -140,6 +144,8 @@ class Lab:
         if self.twin is not None:
             self.runner.health_checks.append(self.twin.fault)
             self.runner.fault_context = self.twin.explain
+            # The heartbeat judged in the twin's terms: time it waited for a CPU is not stale.
+            self.runner.observer.twin_waited_since = getattr(self.twin, "waited_since", None)
         if s.viser:
             from app.server.viz import SceneView
 
@@ -150,6 +156,23 @@ class Lab:
                                  rate_hz=s.viser_rate_hz)
             self.viz.start()
         self.runner.start()
+        if s.loop_nice != 0:
+            self._set_loop_nice(s.loop_nice)
+
+    def _set_loop_nice(self, nice: int) -> None:
+        """The loop thread's nice value (its native id is a Linux task of its own)."""
+        import os
+
+        thread = self.runner._thread if self.runner is not None else None
+        tid = getattr(thread, "native_id", None)
+        if tid is None or not hasattr(os, "setpriority"):
+            return
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+            log.info("control loop thread %d at nice %d", tid, nice)
+        except OSError as exc:
+            log.warning("loop_nice %d refused (%s): the loop runs at the default priority; "
+                        "grant CAP_SYS_NICE to use it", nice, exc)
 
     def stop(self) -> None:
         if self.runner is not None:

@@ -11,14 +11,27 @@ time, and a twin starved of CPU slows its plant with its camera, so a slow twin 
 silent one. A twin that does not advance at all is caught otherwise: killed or stopped
 (SIGSTOP) by its supervisor at once (app/server/twin_supervisor.py), frozen otherwise by its
 heartbeat, its side channel (written by the plant thread every few ms) growing older than
-``twin_stall_s`` on the host's clock (1.5 s: at a load average of 31 on 2 cores a running
-twin's plant thread was seen to go 0.7 s without the CPU).
+``twin_stall_s``.
+
+That age is judged in the twin's terms where the host lets us see them: the time since the
+heartbeat's stamp during which the twin was runnable but waiting for a CPU (Linux schedstat:
+the most any one of its threads waited, because a plant thread waiting for the GIL sleeps
+while the thread that holds it waits on the run queue) is not stale. The supervisor samples
+those waits a few times a second (``TwinSupervisor.waited_since``), so the time before the
+server itself first looked counts too: a server kept off the CPU as long as its twin does not
+fault it on its first look. A twin frozen by a bug sleeps or spins: its threads do not wait
+for a CPU, so it is caught at ``twin_stall_s`` (a busy host stretches that by the share of time
+its threads wait, and never past ``twin_stall_max_s`` of the host's clock). A running twin
+kept off the CPU (seen at a load of 31 on 2 cores: its plant thread 0.7 s without the CPU)
+waits on the run queue the whole time, so it is not stale. Without that view (an ExternalTwin
+in another container, a kernel without schedstats) the age is the host's, as before.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -36,7 +49,9 @@ class Observer:
     def __init__(self, rig: Rig, state_source: str, estimator: Any, *, grab_timeout_s: float,
                  camera_silence_s: float, truth_noise_rad: float, seed: int,
                  period_s: float = 0.0, twin_stall_s: float = 1.5,
-                 host_clock=time.monotonic) -> None:
+                 twin_stall_max_s: float = 10.0, host_clock=time.monotonic,
+                 twin_waited_since: Callable[[float], float | None] | None = None
+                 ) -> None:
         if state_source == "truth" and not rig.has_truth:
             raise ValueError("state_source 'truth' needs the sim rig")
         if state_source == "vision" and estimator is None:
@@ -56,7 +71,12 @@ class Observer:
         self.silence_periods = (max(1, math.ceil(camera_silence_s / period_s - 1e-9))
                                 if period_s > 0 else 1)
         self.twin_stall_s = twin_stall_s
+        self.twin_stall_max_s = twin_stall_max_s
         self._host_clock = host_clock
+        # Host time -> the most any twin thread has waited for a CPU since then (s)
+        # (TwinSupervisor.waited_since), where the twin is a local process; None: the
+        # heartbeat's age is the host's.
+        self.twin_waited_since = twin_waited_since
         self.rebind(rig)
 
     def rebind(self, rig: Rig) -> None:
@@ -77,21 +97,29 @@ class Observer:
         clock = self._twin_clock()
         return None if clock is None else clock[0]
 
-    def _twin_clock(self) -> tuple[float, float] | None:
-        """(plant time, heartbeat age on the host's clock) of the twin, or None."""
+    def _twin_clock(self) -> tuple[float, float, float] | None:
+        """(plant time, heartbeat age on the host's clock, heartbeat stamp) of the twin."""
         if self._twin_truth is None:
             return None
         sample = self._twin_truth.read()
         if sample is None:
             return None
         _theta, plant_t, _rtf, _commands, stamp = sample
-        return plant_t, self._host_clock() - stamp
+        return plant_t, self._host_clock() - stamp, stamp
 
-    def _check_twin_alive(self, clock: tuple[float, float] | None) -> None:
-        if clock is not None and clock[1] > self.twin_stall_s:
+    def _check_twin_alive(self, clock: tuple[float, float, float] | None) -> None:
+        if clock is None:
+            return
+        _plant_t, age, stamp = clock
+        if age <= self.twin_stall_s:
+            return
+        starved = None if self.twin_waited_since is None else self.twin_waited_since(stamp)
+        starved = min(starved or 0.0, age)
+        if age - starved > self.twin_stall_s or age > self.twin_stall_max_s:
+            waited = f", {starved:.1f} s of it waiting for a CPU" if starved > 0 else ""
             raise CameraFault(
-                f"the digital twin stopped responding (no sign of life for {clock[1]:.1f} s: "
-                "its process is stopped, frozen or starved of CPU). The board was vented. "
+                f"the digital twin stopped responding (no sign of life for {age:.1f} s"
+                f"{waited}: its process is frozen or starved of CPU). The board was vented. "
                 "Check that the twin process is running (restart the server if it is not), "
                 "then press Resume")
 

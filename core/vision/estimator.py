@@ -8,7 +8,10 @@ neighbours' centres, and interpolate theta onto the controller's grid.
 Tracking: after a frame where every marker was found, the next frame is searched only in a small
 window around each marker's predicted position (constant velocity); the window result is kept
 only if every marker is found again and the chain's spacing is plausible, otherwise the full
-frame is searched. Identities in a window come from the track.
+frame is searched. Identities in a window come from the track. The full-frame search (contour
+detector) starts on the frame shrunk (3x at 720p) and measures each marker it identifies there
+in a full-size window, so it finds the same blobs as a full-size search for less CPU; when a
+marker is missing there, the full-size search decides (issue 22).
 
 An estimator keeps this track, so it serves one camera from one thread.
 """
@@ -31,10 +34,14 @@ from core.vision.calibrate import (
     pixel_map_from_camera,
     wrap_angle,
 )
-from core.vision.detect import Blob, clip_rect, detect_contour, detect_hough
+from core.vision.detect import Blob, blobs_of_mask, clip_rect, detect_contour, detect_hough
 from core.vision.orient import orient_markers
 
 __all__ = ["MarkerEstimator", "validate_image", "calibrate_from_image"]
+
+# The coarse search shrinks the frame as far as markers keep this radius (px), and is not used
+# below twice it (the contour detector's area test and 5-point rule want a blob of some pixels).
+_COARSE_MIN_R = 6.0
 
 
 def validate_image(image: object) -> str | None:
@@ -56,7 +63,8 @@ class MarkerEstimator:
     ``pixel_map`` overrides the rig's (calibration or camera model), e.g. in tests.
     """
 
-    def __init__(self, rig: RigParams, pixel_map: PixelMap | None = None) -> None:
+    def __init__(self, rig: RigParams, pixel_map: PixelMap | None = None, *,
+                 coarse_search: bool = True) -> None:
         self.rig = rig
         self.vision = rig.vision
         self.grid = make_grid(rig)
@@ -65,7 +73,14 @@ class MarkerEstimator:
         self.radius_px = 0.5 * rig.camera.marker_diameter_m / self.pixel_map.scale_m_per_px
         self._track: np.ndarray | None = None  # (m, 2) centres px of the last full set
         self._velocity = np.zeros((self.n_markers, 2))
-        self.last_path = "none"  # "tracked" or "full": which search the last frame used
+        # Which search the last frame used: "tracked" (windows around the predicted centres),
+        # "coarse" (the full frame shrunk, then windows at full size around what it
+        # found) or "full" (the full frame at full size).
+        self.last_path = "none"
+        # The full-frame search starts on a shrunk frame when markers are big enough to be
+        # found there (r >= 2 * _COARSE_MIN_R px) and the detector is the contour one.
+        self.coarse_search = coarse_search
+        self._windows: np.ndarray | None = None  # the stacked windows, reused frame to frame
 
     def reset(self) -> None:
         """Forget the track (e.g. after a camera change)."""
@@ -94,6 +109,30 @@ class MarkerEstimator:
             return detect_hough(grey, hsv, self.radius_px, v.saturation_min, v.value_min)
         return detect_contour(hsv, self.radius_px, v.saturation_min, v.value_min)
 
+    def _detect_coarse(self, image: np.ndarray) -> list[Blob] | None:
+        """The full-frame search on the frame shrunk f times (f >= 2, nearest-neighbour: every
+        f-th pixel of every f-th row, so the mask is the full mask's subsample): markers found
+        there, identified, then each measured in a window of the full image around its
+        coarse centre, as tracking does, so the centres are those of the full-size search.
+        None unless every marker is found so (then the full-size search decides)."""
+        v = self.vision
+        # The coarsest scale at which a marker keeps _COARSE_MIN_R px (3 at 720p, 4 at 1080p).
+        f = int(self.radius_px // _COARSE_MIN_R)
+        if not self.coarse_search or v.method != "contour" or f < 2:
+            return None
+        h, w = image.shape[:2]
+        small = cv2.resize(image, (w // f, h // f), interpolation=cv2.INTER_NEAREST)
+        blobs = detect_contour(cv2.cvtColor(small, cv2.COLOR_BGR2HSV), self.radius_px / f,
+                               v.saturation_min, v.value_min)
+        # Nearest-neighbour shrinking keeps source pixel ~f j as pixel j.
+        sx, sy = w / small.shape[1], h / small.shape[0]
+        found = self._identify([Blob(sx * b.x_px, sy * b.y_px, f * b.radius_px)
+                                for b in blobs])
+        if len(found) != self.n_markers:
+            return None
+        coarse = np.array([[found[i].x_px, found[i].y_px] for i in range(self.n_markers)])
+        return self._detect_windows(image, coarse)
+
     def _detect_tracked(self, image: np.ndarray) -> list[Blob] | None:
         """One blob per marker from windows around the predicted centres, or None."""
         assert self._track is not None
@@ -112,6 +151,14 @@ class MarkerEstimator:
                                  cv2.cvtColor(crop, cv2.COLOR_BGR2HSV), r,
                                  v.saturation_min, v.value_min, (rect[0], rect[1]))
             return self._match(blobs, pred)
+        return self._detect_windows(image, pred)
+
+    def _detect_windows(self, image: np.ndarray, pred: np.ndarray) -> list[Blob] | None:
+        """The contour detector in a window around each of the m centres ``pred`` (m, 2):
+        one blob per marker, the nearest to its prediction, or None when one is missing."""
+        v = self.vision
+        h, w = image.shape[:2]
+        r = self.radius_px
         # Neighbours sit 3 r apart; the window reaches 2 r beyond the prediction, so the nearest
         # blob to the prediction is this marker unless it moved > 1.5 r unpredicted. The m
         # windows are stacked into one image (a blank row between them keeps their blobs
@@ -123,12 +170,21 @@ class MarkerEstimator:
         if (corners[:, 0] + size <= 0).any() or (corners[:, 1] + size <= 0).any() or \
                 (corners[:, 0] >= w).any() or (corners[:, 1] >= h).any():
             return None
-        stack = np.zeros((self.n_markers * pitch, size, 3), np.uint8)
+        # The stack is kept from frame to frame (no allocation a period); the blank rows are
+        # never written, and a window cut by the image's edge is zeroed first.
+        shape = (self.n_markers * pitch, size, 3)
+        stack = self._windows
+        if stack is None or stack.shape != shape:
+            stack = self._windows = np.zeros(shape, np.uint8)
         for i, (x0, y0) in enumerate(corners):
             xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + size, w), min(y0 + size, h)
+            if xb - xa < size or yb - ya < size:
+                stack[i * pitch:i * pitch + size] = 0
             stack[i * pitch + ya - y0:i * pitch + yb - y0, xa - x0:xb - x0] = image[ya:yb, xa:xb]
-        hsv = cv2.cvtColor(stack, cv2.COLOR_BGR2HSV)
-        blobs = detect_contour(hsv, r, v.saturation_min, v.value_min)
+        # Pixelwise steps see the stack as one row (OpenCV converts short rows ~9x slower).
+        mask = cv2.inRange(cv2.cvtColor(stack.reshape(1, -1, 3), cv2.COLOR_BGR2HSV),
+                           (0, v.saturation_min, v.value_min), (180, 255, 255))
+        blobs = blobs_of_mask(mask.reshape(shape[:2]), r)
         best: list[Blob | None] = [None] * self.n_markers
         best_d = np.full(self.n_markers, np.inf)
         for b in blobs:
@@ -220,6 +276,13 @@ class MarkerEstimator:
                 if self._chain_ok(c):
                     found = dict(enumerate(tracked))
                     self.last_path = "tracked"
+        if found is None:
+            coarse = self._detect_coarse(image)
+            if coarse is not None:
+                c = np.array([[b.x_px, b.y_px] for b in coarse])
+                if self._chain_ok(c):
+                    found = dict(enumerate(coarse))
+                    self.last_path = "coarse"
         if found is None:
             found = self._identify(self._detect_full(image))
             self.last_path = "full"

@@ -117,6 +117,172 @@ def test_a_stopped_twin_is_caught_by_its_heartbeat():
         obs.observe(host["now"], PeriodTimer(), None)
 
 
+def _heartbeat_age_at_fault(obs, truth, host, waits, wait_share, seconds=12.0, step=1 / 30):
+    """Periods with no frame and a heartbeat that stands still, the twin's plant thread
+    waiting for a CPU ``wait_share`` of the time: the heartbeat's age (host s) when the
+    observer faults, None if it does not within ``seconds``."""
+    for _ in range(round(seconds / step)):
+        host["now"] += step
+        waits.grow(101, wait_share * step)
+        try:
+            obs.observe(host["now"], PeriodTimer(), None)
+        except CameraFault as exc:
+            assert "digital twin stopped responding" in str(exc)
+            return host["now"] - truth.stamp
+    return None
+
+
+class _Waits:
+    """The twin's threads' run-queue waits (101 its plant thread, 102 one that sleeps) and
+    the supervisor's history of them, sampled every 0.2 s (TwinSupervisor._sample_waits)."""
+
+    def __init__(self, host) -> None:
+        from app.server.twin_supervisor import WaitHistory
+
+        self.host = host
+        self.now = {101: 3.0, 102: 1.0}
+        self.history = WaitHistory()
+        self.history.add(host["now"], dict(self.now))
+        self.sampled = host["now"]
+
+    def grow(self, tid, dt):
+        self.now[tid] += dt
+        if self.host["now"] - self.sampled >= 0.2 - 1e-9:
+            self.sampled = self.host["now"]
+            self.history.add(self.host["now"], dict(self.now))
+
+    def waited_since(self, t):
+        return self.history.waited_since(t, dict(self.now))
+
+
+def _watched():
+    """An observer that sees how long the twin waited for a CPU (TwinSupervisor.waited_since)."""
+    obs, period, truth, host = _observer()
+    period(1 / 30, 1 / 30)
+    waits = _Waits(host)
+    obs.twin_waited_since = waits.waited_since
+    return obs, truth, host, waits
+
+
+def test_a_frozen_twin_is_caught_within_its_limit_in_its_own_terms():
+    """Frozen by a bug (its threads sleep or spin: none waits for a CPU): caught once its
+    heartbeat is older than twin_stall_s, within a period, as on the host's clock."""
+    obs, truth, host, waits = _watched()
+    age = _heartbeat_age_at_fault(obs, truth, host, waits, wait_share=0.0)
+    assert age is not None and obs.twin_stall_s < age <= obs.twin_stall_s + 1 / 30 + 1e-9
+
+
+def test_a_twin_starved_of_cpu_is_not_frozen():
+    """Running but kept off the CPU: its plant thread waits on the run queue the whole time
+    its heartbeat stands still, so the heartbeat is not stale, until the host's own bound
+    (twin_stall_max_s). Without the waits (the old rule) it faulted at 1.5 s."""
+    obs, truth, host, waits = _watched()
+    age = _heartbeat_age_at_fault(obs, truth, host, waits, wait_share=1.0)
+    assert age is not None and obs.twin_stall_max_s < age <= obs.twin_stall_max_s + 0.04
+    obs, truth, host, waits = _watched()
+    obs.twin_waited_since = None
+    age = _heartbeat_age_at_fault(obs, truth, host, waits, wait_share=1.0)
+    assert age is not None and age <= obs.twin_stall_s + 0.04
+
+
+def test_a_server_off_the_cpu_as_long_as_its_twin_does_not_fault_it_on_its_first_look():
+    """Bench run 2026-12-18 12:45 (busy phase): the loop's first look at a heartbeat came at
+    1.6 s, with the twin starved too; a rule that counted waits only from its own first look
+    found none and faulted. The supervisor's samples from before the beat count them."""
+    obs, truth, host, waits = _watched()
+    assert _heartbeat_age_at_fault(obs, truth, host, waits, 1.0, seconds=1.6, step=1.6) is None
+    assert _heartbeat_age_at_fault(obs, truth, host, waits, 1.0, seconds=1.6, step=0.2) is None
+
+
+def test_a_twin_half_starved_and_frozen_is_caught_later_but_caught():
+    """Frozen on a busy host: its threads wait half the time (say the frozen plant spins and
+    shares the CPU): the stale time counts at half speed, so the fault comes at twice
+    twin_stall_s."""
+    obs, truth, host, waits = _watched()
+    age = _heartbeat_age_at_fault(obs, truth, host, waits, wait_share=0.5)
+    assert age is not None and 2 * obs.twin_stall_s - 1e-6 < age <= 2 * obs.twin_stall_s + 1 / 15
+
+
+def test_a_heartbeat_that_moves_again_is_judged_from_its_new_beat():
+    obs, truth, host, waits = _watched()
+    assert _heartbeat_age_at_fault(obs, truth, host, waits, 1.0, seconds=3.0) is None
+    truth.stamp = host["now"]  # the twin got the CPU back: its plant thread wrote
+    obs.observe(host["now"], PeriodTimer(), None)
+    # Frozen now: what it waited before the new beat does not count.
+    age = _heartbeat_age_at_fault(obs, truth, host, waits, wait_share=0.0)
+    assert age is not None and age <= obs.twin_stall_s + 1 / 30 + 1e-9
+
+
+def test_the_wait_history_never_forgives_more_than_it_saw():
+    from app.server.twin_supervisor import WaitHistory
+
+    h = WaitHistory()
+    assert h.waited_since(0.0, {1: 5.0}) is None  # no sample yet
+    h.add(10.0, {1: 1.0, 2: 0.0})
+    h.add(11.0, {1: 1.5, 2: 0.2})
+    # Since 10.5: from the sample at 10.0 (the newest not after it); the most of any thread.
+    assert h.waited_since(10.5, {1: 2.0, 2: 2.0, 3: 9.0}) == pytest.approx(2.0)
+    # Since before the first sample: from the oldest (less forgiven, never more).
+    assert h.waited_since(5.0, {1: 1.2, 2: 0.0}) == pytest.approx(0.2)
+    assert h.waited_since(12.0, {1: 1.5, 2: 0.2}) == 0.0
+    assert h.waited_since(12.0, None) is None
+
+
+def test_run_delays_of_a_sleeping_process_do_not_grow():
+    """The /proc reader behind the rule: a process that sleeps (as a frozen twin's threads
+    do) has threads whose run-queue waits stand still."""
+    import subprocess
+    import sys
+
+    from app.server.twin_supervisor import run_delays
+
+    child = subprocess.Popen([sys.executable, "-c", "import time; print('up', flush=True); "
+                              "time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "up"
+        wait_for(lambda: _sleeping(child.pid), 10.0, what="the child to sleep")
+        first = run_delays(child.pid)
+        assert first and all(v >= 0.0 for v in first.values())
+        threading.Event().wait(0.3)
+        again = run_delays(child.pid)
+        assert set(again) == set(first)
+        assert all(again[t] == first[t] for t in first)
+    finally:
+        child.kill()
+        child.wait()
+    assert run_delays(child.pid) is None
+
+
+def _sleeping(pid):
+    with open(f"/proc/{pid}/stat", "rb") as f:
+        return f.read().rsplit(b")", 1)[1].split()[0] == b"S"
+
+
+def test_the_step_is_split_into_cpu_and_run_queue_wait():
+    """The step's parts from the thread's scheduler times: on a CPU and waiting for one, each
+    at most the step's wall time (the rest was blocked: the GIL, a lock, I/O)."""
+    import os
+
+    timer = PeriodTimer()
+    timer.frame_in_hand = timer.mark("grab")
+    x = 0
+    for i in range(200_000):  # some work on the CPU
+        x += i
+    threading.Event().wait(0.01)  # and some time blocked
+    timer.written = timer.mark("qp")
+    wall = timer.written - timer.frame_in_hand
+    if not os.path.exists("/proc/thread-self/schedstat"):
+        pytest.skip("no schedstat on this system")
+    assert 0.0 < timer.parts["step_cpu"] <= wall + 1e-3
+    assert 0.0 <= timer.parts["step_wait"] <= wall + 1e-3
+    assert timer.parts["step_cpu"] + timer.parts["step_wait"] < wall  # 10 ms blocked
+    assert 0.0 < timer.parts["step_blocked"] <= wall
+    idle = PeriodTimer()
+    idle.frame_in_hand = None  # no frame this period: no step to split
+    idle.written = idle.mark("board")
+    assert "step_cpu" not in idle.parts
+
+
 def test_the_loop_rate_is_the_achieved_one():
     stats = StepStats(speed=1.0)
     for k in range(31):  # 30 periods in 2 s: a loop asked for 30 Hz that manages 15
