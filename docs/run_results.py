@@ -171,10 +171,12 @@ def elastica(duration_s: float, execution: Execution, trials: int = 3,
              else ["--workers", str(execution.workers)])
     rig = load_rig()
 
-    def run(part: str, *argv: str) -> None:
+    def run(part: str, *argv: str, sub: str = "") -> None:
         if only is None or part in only:
-            cli(["experiment", *argv, "--plant", "elastica", "--duration-s", f"{duration_s:g}",
-                 "--out", str(out / part), *where])
+            rc = cli(["experiment", *argv, "--plant", "elastica", "--duration-s",
+                      f"{duration_s:g}", "--out", str(out / part / sub), *where])
+            if rc:
+                print(f"part {part} failed (exit {rc})", file=sys.stderr)
 
     run("fig6", "convergence", "--trials", str(max(trials, 5)))
     run("lambda", "convergence", "--pressures-kpa", "20", "30", "--trials", str(trials),
@@ -188,10 +190,19 @@ def elastica(duration_s: float, execution: Execution, trials: int = 3,
     drags = ",".join(f"{drag_for_rate(rig, nu):.4g}" for nu in DAMPING_PER_S)
     run("damping", "convergence", "--trials", str(trials),
         "--sweep", f"plant.air_damping_n_s_m2={drags}")
+    # The PD form of Theorem 1 where the P form whips (3 /s), and at the rig's damping: its
+    # working gains on the chain (k_bar 1e4, k_theta 3e4; tests/core/test_controller.py) and
+    # lambda 1e-2 (docs/model.md, "The QP").
+    low = f"{drag_for_rate(rig, DAMPING_PER_S[0]):.4g}"
+    run("damping_pd", "convergence", "--trials", str(trials),
+        "--sweep", "controller.mode=pd", "--sweep", "controller.gain_lower_bound=1e4",
+        "--sweep", "controller.k_theta=3e4", "--sweep", "controller.regularization=1e-2",
+        "--sweep", f"plant.air_damping_n_s_m2={low},{rig.plant.air_damping_n_s_m2:g}")
     run("shear", "convergence", "--trials", str(trials),
         "--sweep", "plant.shear_stiffness_scale=1,100")
-    run("replication", "replication", "--pressures-kpa", "5", "10", "15", "20", "25", "30",
-        "--trials", str(trials))
+    for seed in range(trials):  # one trial per pressure and seed
+        run("replication", "replication", "--pressures-kpa", "5", "10", "15", "20", "25", "30",
+            "--seed", str(seed), sub=f"seed{seed}")
     run("s_shape", "convergence", "--rig", "rigs/sim_2section.toml", "--targets-kpa",
         "10,0,0,10", "20,0,0,20", "0,15,15,0", "--trials", str(trials))
     if only is None or "model_error" in only:
@@ -201,8 +212,8 @@ def elastica(duration_s: float, execution: Execution, trials: int = 3,
         print("\n".join(text))
 
 
-ELASTICA_PARTS = ("fig6", "lambda", "lowpass", "gain", "damping", "shear", "replication", "s_shape",
-                  "model_error")
+ELASTICA_PARTS = ("fig6", "lambda", "lowpass", "gain", "damping", "damping_pd", "shear",
+                  "replication", "s_shape", "model_error")
 
 
 def main() -> None:
