@@ -104,12 +104,16 @@ def test_vision_trial_records_its_frames(tmp_path):
         d = srv.lab.frames_path(frames_dir)
         frames = read_index(d)
         n_samples = srv.trial(tid)["samples_count"]
+        dropped = srv.lab.frames.dropped
         kept = all((d / f.file).is_file() for f in frames)
         assert srv.http.delete(f"/api/trials/{tid}").status_code == 204
         gone = not d.exists()
     assert kept and gone  # deleted with the trial
     assert d == tmp_path / "frames" / f"trial_{tid}"
-    # One frame per period that brought one; the sim camera renders every period.
-    assert 0.8 * n_samples <= len(frames) <= n_samples + 1
+    # One frame per period that brought one (the sim camera renders every period), kept or
+    # counted as dropped: a writer starved of CPU on a busy box drops frames rather than hold
+    # the loop, and says how many (so this asserts that nothing is lost uncounted, not a rate).
+    assert 0.8 * n_samples <= len(frames) + dropped and len(frames) <= n_samples + 1
+    assert len(frames) >= 1
     assert all(b.t_s > a.t_s for a, b in zip(frames, frames[1:], strict=False))
     assert frames[-1].valid and frames[-1].found == 10
