@@ -92,3 +92,23 @@ def test_fixed_point_with_a_weaker_muscle_moves_toward_the_target_as_lambda_fall
 def test_fixed_point_with_a_weaker_muscle_within_1_kpa(rig):
     p, _ = _fixed_point(rig, rig.controller.regularization, 0.9)
     assert abs(p[0] - TARGET_PA) < 1e3
+
+
+@pytest.mark.parametrize("force_scale", [0.9, 1.1])
+def test_with_the_model_correction_the_fixed_point_is_within_1_kpa(rig, force_scale):
+    """The nearest right thing to the aim above: the P form has no integral action, so its
+    fixed point keeps an offset of model error / k_bar (16.8 kPa with the muscle 10 % weak; with
+    it 10 % strong it runs to 30 kPa). The model correction (beyond the paper, docs/model.md)
+    is that integral action: closed loop on the chain plant, noise-free, 15 s, the loop stops
+    within 1 kPa of the 20 kPa that made the target either way (measured 19.89 kPa)."""
+    from core.experiments import TrialSpec, plant_target, run_trial
+
+    arm = rig.replace(plant=dataclasses.replace(rig.plant, muscle_force_scale=force_scale))
+    target = plant_target(arm, (TARGET_PA, 0.0))
+    spec = TrialSpec(duration_s=15.0, noise_rad=0.0, perturbation=0.0)
+    paper = run_trial(arm, target, spec)
+    corrected = run_trial(arm, target, spec,
+                          dataclasses.replace(rig.controller, model_correction=True))
+    assert abs(paper.command_pa[-30:, 0].mean() - TARGET_PA) > 2e3  # the P form's offset
+    assert abs(corrected.command_pa[-30:, 0].mean() - TARGET_PA) < 1e3
+    assert corrected.command_pa[-30:, 1].mean() < 100.0
