@@ -190,10 +190,18 @@ def periodic_between(statics, pressures_a_pa, pressures_b_pa, frequency_hz: floa
 
 
 def posture_sequence(targets: list[Target], hold_s: list[float], transition_s: list[float],
-                     duration_s: float | None, *, grid: Grid) -> Trajectory:
+                     duration_s: float | None, *, grid: Grid, statics=None,
+                     table_points: int = 17) -> Trajectory:
     """Hold ``targets[j]`` for ``hold_s[j]``, then a raised-cosine transition of
     ``transition_s[j]`` to ``targets[j + 1]``; ``duration_s`` None: the sequence's total. One
-    hold per posture (a single number is used for all), one transition per gap (likewise)."""
+    hold per posture (a single number is used for all), one transition per gap (likewise).
+
+    Between postures the shape is, by default, interpolated linearly in the phase. With
+    ``statics`` (a StaticsSolver or a callable P -> Target) and pressures on every posture, it
+    is instead the static shape at the interpolated pressures (``table_points`` per transition,
+    a spline per gap, as ``periodic_between``), so the transition passes through shapes the arm
+    can hold and agrees with the feedforward pressures: the linear blend of a curled and a
+    straight shape is not an equilibrium (docs/results.md section 8 measures both)."""
     k = len(targets)
     if k < 2:
         raise ValueError(f"targets: a sequence needs at least two postures, got {k}")
@@ -219,13 +227,39 @@ def posture_sequence(targets: list[Target], hold_s: list[float], transition_s: l
             "waypoints_markers_rad": marker_tab.round(6).tolist(),
             "holds_s": holds, "transitions_s": trans, "duration_s": dur,
             "profile": "raised_cosine"}
+    phase = _SequencePhase(tuple(holds), tuple(trans))
+    p_tab = np.array(pressures, dtype=float) if has_pressures else None
+    if statics is not None and has_pressures:
+        shape_of = _shape_function(statics)
+        x = np.linspace(0.0, 1.0, int(table_points))
+        grids, markers = [], []
+        for j in range(k - 1):
+            gap = [shape_of(tuple(float(v) for v in p_tab[j] + (p_tab[j + 1] - p_tab[j]) * xi))
+                   for xi in x]
+            grids.append(_spline(x, np.array([t.theta_grid_rad for t in gap])))
+            markers.append(_spline(x, np.array([t.theta_markers_rad for t in gap])))
+        spec["interpolation"] = "statics"
+        return Trajectory("sequence", dur, total, phase, _Gaps(tuple(grids)),
+                          _Gaps(tuple(markers)), _Linear(p_tab), spec)
     # Each gap is its own segment, linear in u: a cubic through three or more postures would
     # overshoot between them. The raised cosine makes the motion smooth in time (du/dt = 0 at
     # every knot, so the kink in u is invisible in t).
-    return Trajectory("sequence", dur, total, _SequencePhase(tuple(holds), tuple(trans)),
-                      _Linear(grid_tab), _Linear(marker_tab),
-                      _Linear(np.array(pressures, dtype=float)) if has_pressures else None,
-                      spec)
+    spec["interpolation"] = "linear"
+    return Trajectory("sequence", dur, total, phase, _Linear(grid_tab), _Linear(marker_tab),
+                      _Linear(p_tab) if has_pressures else None, spec)
+
+
+@dataclass(frozen=True)
+class _Gaps:
+    """One spline per gap over its own x in [0, 1], called like a CubicSpline over u = 0..k."""
+
+    splines: tuple
+
+    def __call__(self, u: float, nu: int = 0) -> np.ndarray:
+        k = len(self.splines)
+        u = min(max(float(u), 0.0), float(k))
+        j = min(int(math.floor(u)), k - 1)
+        return self.splines[j](u - j, nu)
 
 
 @dataclass(frozen=True)

@@ -86,6 +86,20 @@ def test_posture_sequence_holds_then_moves_smoothly(statics):
         np.testing.assert_allclose(seq.at(t).rate_markers_rad_s, fd_markers, atol=1e-5)
     mid = seq.at(2.0)  # halfway through the first transition
     np.testing.assert_allclose(mid.pressures_pa, (5e3, 0.0), atol=1e-6)
+    # With the statics, a transition passes through the static shapes at the interpolated
+    # pressures (the linear blend of curled and straight is not one).
+    via = posture_sequence(shapes, [1.0, 0.5, 2.0], [2.0, 1.0], None, grid=grid,
+                           statics=statics)
+    np.testing.assert_allclose(via.at(2.0).theta_markers_rad,
+                               target_from_pressures(statics, (5e3, 0.0)).theta_markers_rad,
+                               atol=1e-9)
+    assert np.max(np.abs(mid.theta_markers_rad - via.at(2.0).theta_markers_rad)) > 0.1
+    np.testing.assert_allclose(via.at(3.2).theta_markers_rad, shapes[1].theta_markers_rad,
+                               atol=1e-9)
+    for t in (1.3, 2.7, 4.2):
+        fd_grid, _ = _fd(via, t)
+        np.testing.assert_allclose(via.at(t).rate_grid_rad_s, fd_grid, atol=1e-4)
+    assert via.spec()["interpolation"] == "statics"
     no_pressures = dataclasses.replace(shapes[1], pressures_pa=None)
     seq2 = posture_sequence([shapes[0], no_pressures], 1.0, 1.0, 4.0, grid=grid)
     assert seq2.at(1.5).pressures_pa is None and seq2.duration_s == 4.0
