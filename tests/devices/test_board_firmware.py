@@ -220,9 +220,17 @@ def test_the_simulated_clock_is_never_ahead_of_the_wall_clock(simavr):
         port.reset_input_buffer()
         port.write(proto.encode_frame(seq, "READ"))
         got, deadline = b"", time.monotonic() + 10.0
-        while b" OK READ " not in got and time.monotonic() < deadline:
+
+        def whole_reply() -> bytes | None:
+            # Only a line that has arrived whole (its newline read): on a loaded box the reply
+            # can be half-read when " OK READ " is already in the buffer (seen in CI).
+            return next((x for x in got.splitlines(keepends=True)
+                         if b" OK READ " in x and x.endswith(b"\n")), None)
+
+        while whole_reply() is None and time.monotonic() < deadline:
             got += port.read(256)
-        line = next(x for x in got.splitlines(keepends=True) if b" OK READ " in x)
+        line = whole_reply()
+        assert line is not None, f"no whole READ reply in 10 s: {got!r}"
         return int(proto.parse_frame(line).words[-1])
 
     with serial.Serial(link, 115200, timeout=0.05) as port:
