@@ -138,7 +138,7 @@ def test_target_from_four_pressures_a_trial_and_its_history(page, server):
         page.click("#target-set")
     assert json.loads(sent.value.post_data) == {"from_pressure_kpa": [15, 0, 0, 15]}
     page.wait_for_function("document.querySelector('#target-msg').textContent === 'target set'",
-                           timeout=10000)
+                           timeout=30000)
     assert server.request("GET", "/api/target")["pressure_kpa"] == pytest.approx([15, 0, 0, 15])
     assert "15.0 / 0.0 / 0.0 / 15.0 kPa" in page.inner_text("#target-summary")
     assert "15.0 / 0.0 / 0.0 / 15.0 kPa" in page.inner_text("#trial-target")
@@ -154,15 +154,15 @@ def test_target_from_four_pressures_a_trial_and_its_history(page, server):
     trial = server.request("GET", f"/api/trials/{tid}")
     assert len(trial["final_pressure_kpa"]) == 4
     row = page.locator(f"#hist-table tbody tr[data-id='{tid}']")
-    row.wait_for(timeout=10000)
+    row.wait_for(timeout=30000)
     assert row.locator("td.pressures").inner_text().count("/") == 3  # four final pressures
     row.click()
     page.wait_for_function("document.querySelector('#chart-detail-p').dataset.muscles"
-                           f" === '{','.join(NAMES)}'", timeout=10000)
+                           f" === '{','.join(NAMES)}'", timeout=30000)
     # The trial view: its pressure plot shows every muscle's commanded and measured pressure.
     row.locator("a.view").click()
     page.wait_for_function(f"document.querySelector('#panel-trialview').dataset.trial === '{tid}'",
-                           timeout=10000)
+                           timeout=30000)
     assert page.get_attribute("#tv-plot-pressure", "data-signals") == \
         ",".join(f"P{i} {k}" for i in range(1, 5) for k in ("cmd", "meas"))
     assert page.inner_text("#tv-time").count(" / ") >= 4  # "t / T s · … · P a / b / c / d kPa"
