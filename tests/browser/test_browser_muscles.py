@@ -155,6 +155,11 @@ def test_target_from_four_pressures_a_trial_and_its_history(page, server):
     assert len(trial["final_pressure_kpa"]) == 4
     row = page.locator(f"#hist-table tbody tr[data-id='{tid}']")
     row.wait_for(timeout=30000)
+    # The row may first show the running trial ("—"): wait for the history's reread after the
+    # end (CI saw the cell read between the two), then check it lists four final pressures.
+    page.wait_for_function(
+        f"(document.querySelector(\"#hist-table tbody tr[data-id='{tid}'] td.pressures\")"
+        "?.textContent || '').split('/').length === 4", timeout=30000)
     assert row.locator("td.pressures").inner_text().count("/") == 3  # four final pressures
     row.click()
     page.wait_for_function("document.querySelector('#chart-detail-p').dataset.muscles"
