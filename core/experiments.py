@@ -174,15 +174,11 @@ def _vision_source(rig: RigParams, plant: Plant, seed: int) -> Callable[[float],
     return estimate
 
 
-def run_trial(rig: RigParams, target: Target, spec: TrialSpec,
-              controller: ControllerParams | None = None) -> TrialResult:
-    """One closed-loop trial from rest at zero pressure, in lock-step with the plant.
-
-    The trial is core.procedure.TrialProcedure, the object the server's loop drives; here it
-    runs the whole ``duration_s`` (the paper plots ||e|| over the window) and keeps going
-    through control-step faults (each is recorded in ``faults``, the safe pressure commanded)."""
-    config = controller or rig.controller
-    ctrl = QPController(rig, config)
+def _lock_step(rig: RigParams, spec: TrialSpec, controller: ControllerParams | None):
+    """What a lock-step trial needs, for posture and tracking trials alike: the controller,
+    the seeded plant, the period, the measurement delay in periods and the state source (the
+    plant's theta plus seeded noise, or rendered frames through the marker estimator)."""
+    ctrl = QPController(rig, controller or rig.controller)
     plant = make_plant(spec.plant, perturb_rig(rig, spec.seed, spec.perturbation))
     rng = np.random.default_rng(spec.seed)
     dt = 1.0 / spec.rate_hz
@@ -193,6 +189,17 @@ def run_trial(rig: RigParams, target: Target, spec: TrialSpec,
         def source(t: float) -> StateEstimate:
             return truth_estimate(plant.grid, plant.theta, t, rng, spec.noise_rad,
                                   model_grid=ctrl.model.grid)
+    return ctrl, plant, dt, delay_steps, source
+
+
+def run_trial(rig: RigParams, target: Target, spec: TrialSpec,
+              controller: ControllerParams | None = None) -> TrialResult:
+    """One closed-loop trial from rest at zero pressure, in lock-step with the plant.
+
+    The trial is core.procedure.TrialProcedure, the object the server's loop drives; here it
+    runs the whole ``duration_s`` (the paper plots ||e|| over the window) and keeps going
+    through control-step faults (each is recorded in ``faults``, the safe pressure commanded)."""
+    ctrl, plant, dt, delay_steps, source = _lock_step(rig, spec, controller)
     procedure = TrialProcedure(ctrl, target, spec.duration_s, spec.hold_s,
                                stop_at_convergence=False)
     queue: deque[StateEstimate] = deque(maxlen=delay_steps + 1)
@@ -358,18 +365,7 @@ def run_tracking(rig: RigParams, trajectory: Trajectory, spec: TrialSpec,
     """One tracking trial from rest at zero pressure, in lock-step with the plant, for the
     trajectory's duration (``spec.duration_s`` and ``hold_s`` are not used: a tracking trial
     ends by its trajectory). Control-step faults are recorded and the loop goes on."""
-    config = controller or rig.controller
-    ctrl = QPController(rig, config)
-    plant = make_plant(spec.plant, perturb_rig(rig, spec.seed, spec.perturbation))
-    rng = np.random.default_rng(spec.seed)
-    dt = 1.0 / spec.rate_hz
-    delay_steps = int(round(spec.delay_s / dt))
-    if spec.state == "vision":
-        source = _vision_source(rig, plant, spec.seed)
-    else:
-        def source(t: float) -> StateEstimate:
-            return truth_estimate(plant.grid, plant.theta, t, rng, spec.noise_rad,
-                                  model_grid=ctrl.model.grid)
+    ctrl, plant, dt, delay_steps, source = _lock_step(rig, spec, controller)
     procedure = TrackingProcedure(ctrl, trajectory, lead_s=options.lead_s,
                                   feedforward_weight=options.feedforward_weight,
                                   use_rate=options.use_rate,
