@@ -33,6 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "rigs sharing a database need different names")
     p.add_argument("--state", choices=("vision", "truth"), default=None,
                    help="state source: camera + vision (default) or the sim's truth")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="1..90",
+                   help="run the control loop real-time (Linux SCHED_FIFO at this priority, "
+                   "the sim rig's twin one below), ahead of a browser or a build beside it; "
+                   "needs root or CAP_SYS_NICE (default 0: the ordinary scheduler)")
     p.set_defaults(handler=_serve)
 
 
@@ -58,6 +62,7 @@ def _serve(args: argparse.Namespace) -> int:
         "viser_host": args.viser_host,
         "db": args.db, "db_url": args.db_url, "data_dir": args.data_dir,
         "rig_name": args.rig_name, "state_source": args.state,
+        "rt_priority": args.rt_priority,
     }.items() if v is not None}
     if args.no_viser:
         overrides["viser"] = False

@@ -30,6 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--board-tcp", default=None, metavar="HOST:PORT",
                    help="serve the board on TCP instead of a pty (a server in another "
                         "container opens socket://HOST:PORT)")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="1..90",
+                   help="run the twin's threads in SCHED_FIFO at this priority (Linux; needs "
+                        "CAP_SYS_NICE): hardware has CPUs of its own, a twin on a busy host "
+                        "does not")
     p.add_argument("--rig-json", type=Path, default=None, help=argparse.SUPPRESS)
     p.add_argument("--watch-stdin", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(handler=run_twin)
@@ -61,6 +65,16 @@ def run_twin(args: argparse.Namespace) -> int:
     if args.name is not None and not (args.name.replace("-", "").replace("_", "").isalnum()
                                       and len(args.name) <= 60):
         raise ValueError("--name: letters, digits, '-' and '_' only, at most 60 characters")
+    if args.rt_priority:
+        from core.host import set_process_realtime
+
+        if not 1 <= args.rt_priority <= 90:
+            raise ValueError(f"--rt-priority: 1..90, got {args.rt_priority}")
+        # Before the twin's threads start: they inherit the policy.
+        why = set_process_realtime(args.rt_priority)
+        if why is not None:
+            print(f"softarm twin: {why}; running at the default priority", file=sys.stderr,
+                  flush=True)
     board_tcp = None
     if args.board_tcp is not None:
         host, _, port = args.board_tcp.rpartition(":")

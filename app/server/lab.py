@@ -158,6 +158,8 @@ class Lab:
         self.runner.start()
         if s.loop_nice != 0:
             self._set_loop_nice(s.loop_nice)
+        if s.rt_priority > 0:
+            self._set_loop_realtime(s.rt_priority)
 
     def _set_loop_nice(self, nice: int) -> None:
         """The loop thread's nice value (its native id is a Linux task of its own)."""
@@ -173,6 +175,22 @@ class Lab:
         except OSError as exc:
             log.warning("loop_nice %d refused (%s): the loop runs at the default priority; "
                         "grant CAP_SYS_NICE to use it", nice, exc)
+
+    def _set_loop_realtime(self, priority: int) -> None:
+        """The loop thread and its e-stop vent thread in SCHED_FIFO (each native id is a Linux
+        task of its own): the vent must not wait for a CPU behind the load either."""
+        from core.host import set_realtime
+
+        runner = self.runner
+        for thread in (getattr(runner, "_thread", None), getattr(runner, "_venter", None)):
+            tid = getattr(thread, "native_id", None)
+            if tid is None:
+                continue
+            why = set_realtime(priority, tid)
+            if why is not None:
+                log.warning("rt_priority: %s; the loop runs at the default priority", why)
+                return
+            log.info("%s thread %d real-time (SCHED_FIFO %d)", thread.name, tid, priority)
 
     def stop(self) -> None:
         if self.runner is not None:
@@ -207,7 +225,8 @@ class Lab:
         if self.settings.twin_endpoints:
             self.twin = ExternalTwin(self.settings.twin_endpoints)
         else:
-            self.twin = TwinSupervisor(self.rig_params, self.settings.seed)
+            self.twin = TwinSupervisor(self.rig_params, self.settings.seed,
+                                       rt_priority=max(0, self.settings.rt_priority - 1))
         endpoints = self.twin.start()
         try:
             return build_twin_rig(self.rig_params, endpoints)

@@ -95,6 +95,12 @@ class Settings(BaseSettings):
     # CAP_SYS_NICE (root, or `setcap cap_sys_nice+ep` on the interpreter, or a limits.conf
     # nice entry); refused, the server says so in its log and runs on at 0.
     loop_nice: int = Field(0, ge=-20, le=19)
+    # Real-time scheduling (Linux SCHED_FIFO, core/host.py): the control loop at this priority
+    # and the digital twin, which stands in for hardware that has CPUs of its own, one below;
+    # 0 leaves both to the ordinary scheduler. A real-time loop runs the moment its frame is in,
+    # ahead of the browser and every ordinary job; it needs CAP_SYS_NICE (root) or an rtprio
+    # limit, and refused the server says so in its log and runs on as ordinary.
+    rt_priority: int = Field(0, ge=0, le=90)
     # Camera frames recorded with each trial (app/server/frames.py): one in ``frames_every`` new
     # frames (0: none), at most ``frames_max_mb`` per trial, under data_dir/frames/.
     frames_every: int = Field(1, ge=0, le=1000)

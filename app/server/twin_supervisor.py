@@ -99,9 +99,11 @@ class WaitHistory:
 
 
 class TwinSupervisor:
-    def __init__(self, params: RigParams, seed: int = 0, *, start_timeout_s: float = 30.0
-                 ) -> None:
+    def __init__(self, params: RigParams, seed: int = 0, *, start_timeout_s: float = 30.0,
+                 rt_priority: int = 0) -> None:
         self.params = params
+        # > 0: the twin asks for SCHED_FIFO at this priority before it starts its threads.
+        self.rt_priority = rt_priority
         self.seed = seed
         self.start_timeout_s = start_timeout_s
         self.proc: subprocess.Popen | None = None
@@ -125,6 +127,8 @@ class TwinSupervisor:
         self._rig_file = Path(name)
         cmd = [sys.executable, "-m", "app.cli", "twin", "--rig-json", name,
                "--seed", str(self.seed), "--watch-stdin"]
+        if self.rt_priority > 0:
+            cmd += ["--rt-priority", str(self.rt_priority)]
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True,
                                      cwd=Path(__file__).resolve().parents[2], bufsize=1,

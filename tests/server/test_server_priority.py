@@ -45,3 +45,112 @@ def test_a_refused_loop_nice_is_logged_not_raised(monkeypatch, caplog):
     with caplog.at_level("WARNING", logger="softarm.lab"):
         Lab._set_loop_nice(SimpleNamespace(runner=SimpleNamespace(_thread=loop)), -10)
     assert "loop_nice -10 refused" in caplog.text
+
+
+# -- real-time scheduling (settings.rt_priority, core/host.py) ---------------------------------
+
+def _fifo_allowed() -> bool:
+    """Whether this process may use SCHED_FIFO (root or CAP_SYS_NICE), tried on a thread."""
+    from core.host import set_realtime
+
+    out: list[str | None] = []
+    t = threading.Thread(target=lambda: out.append(set_realtime(1)))
+    t.start()
+    t.join()
+    return out == [None]
+
+
+needs_fifo = pytest.mark.skipif(not sys.platform.startswith("linux") or not _fifo_allowed(),
+                                reason="SCHED_FIFO needs Linux and CAP_SYS_NICE")
+
+
+@needs_fifo
+def test_rt_priority_puts_the_loop_and_its_vent_thread_in_fifo_and_nothing_else():
+    from core.host import scheduling_of
+
+    release = threading.Event()
+    loop = threading.Thread(target=release.wait, name="softarm-loop", daemon=True)
+    venter = threading.Thread(target=release.wait, name="softarm-vent", daemon=True)
+    loop.start()
+    venter.start()
+    try:
+        Lab._set_loop_realtime(SimpleNamespace(runner=SimpleNamespace(_thread=loop,
+                                                                      _venter=venter)), 20)
+        assert scheduling_of(loop.native_id) == ("fifo", 20)
+        assert scheduling_of(venter.native_id) == ("fifo", 20)
+        assert scheduling_of(threading.get_native_id())[0] == "other"
+    finally:
+        release.set()
+        loop.join()
+        venter.join()
+
+
+def test_a_refused_rt_priority_is_logged_not_raised(monkeypatch, caplog):
+    def refuse(*_args):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    loop = threading.Thread(target=lambda: None)
+    loop.start()
+    loop.join()
+    with caplog.at_level("WARNING", logger="softarm.lab"):
+        Lab._set_loop_realtime(SimpleNamespace(runner=SimpleNamespace(_thread=loop,
+                                                                      _venter=None)), 30)
+    assert "SCHED_FIFO 30 refused" in caplog.text
+
+
+def test_a_real_time_priority_out_of_range_is_refused():
+    from core.host import set_realtime
+
+    with pytest.raises(ValueError, match="1..99"):
+        set_realtime(0)
+    with pytest.raises(ValueError, match="1..99"):
+        set_realtime(100)
+
+
+def test_rt_priority_setting_is_range_checked():
+    from pydantic import ValidationError
+
+    from app.server.settings import Settings
+
+    assert Settings(rt_priority=40).rt_priority == 40
+    with pytest.raises(ValidationError):
+        Settings(rt_priority=95)
+    with pytest.raises(ValidationError):
+        Settings(rt_priority=-1)
+
+
+@needs_fifo
+def test_the_twin_started_with_a_priority_runs_every_thread_in_fifo():
+    """Every thread of the twin, the board emulator's included, inherits the policy: asked
+    before the twin's threads start."""
+    from app.server.twin_supervisor import TwinSupervisor
+    from core.host import scheduling_of
+    from core.params import load_rig
+
+    sup = TwinSupervisor(load_rig(None), rt_priority=7)
+    sup.start()
+    try:
+        pid = sup.proc.pid
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        assert len(tids) > 1
+        assert {scheduling_of(t) for t in tids} == {("fifo", 7)}
+    finally:
+        sup.stop()
+
+
+def test_serve_refuses_an_rt_priority_out_of_range_in_one_line(capsys, tmp_path):
+    from app.cli.command import main
+
+    code = main(["serve", "--rt-priority", "95", "--db", str(tmp_path / "x.db")])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "rt_priority" in err and "90" in err
+    assert not (tmp_path / "x.db").exists()
+
+
+def test_the_twin_refuses_an_rt_priority_out_of_range(capsys):
+    from app.cli.command import main
+
+    assert main(["twin", "--rt-priority", "95"]) == 2
+    assert "--rt-priority: 1..90" in capsys.readouterr().err
