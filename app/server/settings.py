@@ -98,9 +98,11 @@ class Settings(BaseSettings):
     # Real-time scheduling (Linux SCHED_FIFO, core/host.py): the control loop at this priority
     # and the digital twin, which stands in for hardware that has CPUs of its own, one below;
     # 0 leaves both to the ordinary scheduler. A real-time loop runs the moment its frame is in,
-    # ahead of the browser and every ordinary job; it needs CAP_SYS_NICE (root) or an rtprio
-    # limit, and refused the server says so in its log and runs on as ordinary.
-    rt_priority: int = Field(0, ge=0, le=90)
+    # ahead of the browser and every ordinary job (bench/README.md, issue 22: on a quiet 2-core
+    # box with Chromium and 70 clients, step p99 51 -> 26 ms, missed periods 23 -> 4 a minute).
+    # It needs CAP_SYS_NICE (root) or an rtprio limit; refused, the server says so in its log
+    # and runs on as ordinary. 50 is the priority ros2_control's loop asks for.
+    rt_priority: int = Field(50, ge=0, le=90)
     # Camera frames recorded with each trial (app/server/frames.py): one in ``frames_every`` new
     # frames (0: none), at most ``frames_max_mb`` per trial, under data_dir/frames/.
     frames_every: int = Field(1, ge=0, le=1000)
