@@ -5,9 +5,13 @@
 camera call: a render on the in-process sim, a shared-memory copy on the twin, including any
 wait for a frame), ``estimate``, ``qp`` (the procedure's step), ``board`` (write and read
 back), ``record`` and ``publish``; and, where Linux shows them (/proc/thread-self/schedstat),
-what the step's wall time was made of: ``step_cpu`` (on a CPU) and ``step_wait`` (runnable,
-waiting for a CPU: the host's scheduler) and ``step_blocked``, the rest (waiting for the GIL,
-a lock or I/O: in the web process, mostly the GIL held by another thread). Percentiles are
+what the step's wall time was made of: ``step_cpu`` (on a CPU, the thread's own CPU clock),
+``step_wait`` (runnable, waiting for a CPU: the host's scheduler, from schedstat) and
+``step_blocked``, the rest (waiting for the GIL, a lock or I/O: in the web process, mostly the
+GIL held by another thread). The CPU part is not schedstat's: its on-CPU figure for a thread
+that is running when read lags by up to a scheduler tick, and for a real-time thread, which
+the kernel updates less often, it read 0.75 ms for 2.16 ms on a CPU (p50), so the missing time
+showed up as "blocked". Percentiles are
 over the last ``window`` periods; missed
 periods (schedule slots that passed with no step) are counted in total and over the last
 minute; late periods (ended after their slot by less than a period, so the next starts at once
@@ -34,12 +38,14 @@ PARTS = ("grab", "estimate", "qp", "board", "record", "publish", "step_cpu", "st
 
 def _sched_s() -> tuple[float, float] | None:
     """(time on a CPU, time runnable waiting for one) of the calling thread so far, s; None
-    where /proc/thread-self/schedstat is not readable."""
+    where /proc/thread-self/schedstat is not readable. The first is the thread's CPU clock
+    (exact when read); the second schedstat's run delay, complete for every wait that has
+    ended, which for the calling thread, running as it reads, is every wait."""
     try:
         with open("/proc/thread-self/schedstat", "rb") as f:
-            on_cpu, wait = f.read().split()[:2]
-        return int(on_cpu) * 1e-9, int(wait) * 1e-9
-    except (OSError, ValueError):
+            wait = f.read().split()[1]
+        return time.thread_time(), int(wait) * 1e-9
+    except (OSError, ValueError, IndexError):
         return None
 
 

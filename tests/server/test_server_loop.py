@@ -283,6 +283,42 @@ def test_the_step_is_split_into_cpu_and_run_queue_wait():
     assert "step_cpu" not in idle.parts
 
 
+def test_a_real_time_step_on_the_cpu_is_not_read_as_blocked():
+    """Schedstat's on-CPU figure for a running real-time thread lags by most of a tick (it
+    read 0.75 ms of 2.16 ms), which showed up as time blocked on the GIL; the step's CPU part
+    is the thread's own CPU clock. A step that only computes is almost all on a CPU."""
+    import os
+
+    from core.host import set_realtime
+
+    if not os.path.exists("/proc/thread-self/schedstat"):
+        pytest.skip("no schedstat on this system")
+    out: list[tuple[float, float]] = []
+    refused: list[str | None] = []
+
+    def steps() -> None:
+        refused.append(set_realtime(10))
+        if refused[0] is not None:
+            return
+        for _ in range(20):
+            timer = PeriodTimer()
+            timer.frame_in_hand = timer.mark("grab")
+            x = 0
+            for i in range(60_000):  # a millisecond or so of the CPU, nothing else
+                x += i
+            timer.written = timer.mark("qp")
+            out.append((timer.written - timer.frame_in_hand, timer.parts["step_blocked"]))
+            threading.Event().wait(0.005)
+
+    t = threading.Thread(target=steps)
+    t.start()
+    t.join()
+    if refused[0] is not None:
+        pytest.skip(refused[0])
+    blocked_share = sorted(b / w for w, b in out)[len(out) // 2]
+    assert blocked_share < 0.2, out
+
+
 def test_the_loop_rate_is_the_achieved_one():
     stats = StepStats(speed=1.0)
     for k in range(31):  # 30 periods in 2 s: a loop asked for 30 Hz that manages 15
