@@ -317,6 +317,7 @@ def phase(http: httpx.Client, name: str, seconds: float, twin: Twin | None) -> d
     tid = r.json()["id"]
     rtfs = []
     window_p99 = []  # the server's percentiles cover its last 600 periods (20 s): one a window
+    window_parts = []  # and the parts' percentiles of the same windows
     t_start = time.monotonic()
     t_end = t_start + seconds
     next_window = t_start + 20.0
@@ -325,11 +326,14 @@ def phase(http: httpx.Client, name: str, seconds: float, twin: Twin | None) -> d
         if twin is not None:
             rtfs.append(twin.sample()[2])
         if time.monotonic() >= next_window:
-            window_p99.append(http.get("/api/state").json()["loop"]["step_p99_ms"])
+            loop_now = http.get("/api/state").json()["loop"]
+            window_p99.append(loop_now["step_p99_ms"])
+            window_parts.append(loop_now.get("parts"))
             next_window += 20.0
     state = http.get("/api/state").json()
     loop = state["loop"]
     window_p99.append(loop["step_p99_ms"])
+    window_parts.append(loop.get("parts"))
     t_after = twin.sample() if twin is not None else None
     trial = http.get(f"/api/trials/{tid}").json()
     if trial["status"] == "running":
@@ -340,6 +344,9 @@ def phase(http: httpx.Client, name: str, seconds: float, twin: Twin | None) -> d
     http.post("/api/pressure", json={"pressure_kpa": [0, 0]})
     row = {"phase": name, "p50_ms": loop["step_p50_ms"], "p99_ms": max(window_p99),
            "p99_windows_ms": window_p99,
+           # What the worst window's step was made of (the phase-end parts are the last 20 s).
+           "worst_window_parts": window_parts[max(range(len(window_p99)),
+                                                  key=window_p99.__getitem__)],
            "missed": loop["missed"] - before["missed"], "parts": loop.get("parts"),
            "late": loop.get("late", 0) - before.get("late", 0),
            "rate_hz": round((loop.get("periods", 0) - before.get("periods", 0))
@@ -429,6 +436,11 @@ def main() -> int:
         a, b = idle["parts"][part], loaded["parts"][part]
         print(f"| {part} | {a['p50_ms']:.2f} | {a['p99_ms']:.2f} | {b['p50_ms']:.2f} | "
               f"{b['p99_ms']:.2f} |")
+    print("\nthe worst 20 s window's parts (p99 ms):")
+    for row in (idle, loaded):
+        worst = row.get("worst_window_parts") or {}
+        print(f"  {row['phase']}: " + ", ".join(f"{k} {v['p99_ms']:.2f}"
+                                               for k, v in worst.items()))
     print(f"\np99 loaded / idle = {loaded['p99_ms'] / max(idle['p99_ms'], 1e-9):.2f}")
     return 0
 

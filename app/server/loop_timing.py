@@ -9,9 +9,9 @@ what the step's wall time was made of: ``step_cpu`` (on a CPU, the thread's own 
 ``step_wait`` (runnable, waiting for a CPU: the host's scheduler, from schedstat) and
 ``step_blocked``, the rest (waiting for the GIL, a lock or I/O: in the web process, mostly the
 GIL held by another thread). The CPU part is not schedstat's: its on-CPU figure for a thread
-that is running when read lags by up to a scheduler tick, and for a real-time thread, which
-the kernel updates less often, it read 0.75 ms for 2.16 ms on a CPU (p50), so the missing time
-showed up as "blocked". Percentiles are
+that is running when read is brought up to date only at scheduler events (a tick, a
+preemption), so for a 2 ms step on a quiet box it read 0.5 ms (p50; bench/bench_schedstat.py,
+ordinary and real-time threads alike) and the missing time showed up as "blocked". Percentiles are
 over the last ``window`` periods; missed
 periods (schedule slots that passed with no step) are counted in total and over the last
 minute; late periods (ended after their slot by less than a period, so the next starts at once

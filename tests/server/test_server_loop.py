@@ -284,9 +284,10 @@ def test_the_step_is_split_into_cpu_and_run_queue_wait():
 
 
 def test_a_real_time_step_on_the_cpu_is_not_read_as_blocked():
-    """Schedstat's on-CPU figure for a running real-time thread lags by most of a tick (it
-    read 0.75 ms of 2.16 ms), which showed up as time blocked on the GIL; the step's CPU part
-    is the thread's own CPU clock. A step that only computes is almost all on a CPU."""
+    """Schedstat's on-CPU figure for a running thread is brought up to date only at scheduler
+    events (it read 0.5 ms of 2.16 ms on a quiet box), which showed up as time blocked on the
+    GIL; the step's CPU part is the thread's own CPU clock. A step that only computes is
+    almost all on a CPU. Real-time here so that no preemption updates the figure by chance."""
     import os
 
     from core.host import set_realtime
