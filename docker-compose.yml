@@ -14,6 +14,10 @@ x-server: &server
   build: .
   image: softarm:latest
   restart: unless-stopped
+  # The control loop asks for SCHED_FIFO (settings.rt_priority); a container needs this
+  # capability for it (without it, or on a kernel with RT group scheduling, the log says it
+  # was refused and the loop runs as an ordinary thread).
+  cap_add: [SYS_NICE]
   environment:
     # Passed through only when set on the host; unset, the server generates and prints one.
     - SOFTARM_TOKEN
@@ -40,8 +44,9 @@ services:
     image: softarm:latest
     restart: unless-stopped
     ipc: shareable
+    cap_add: [SYS_NICE]  # --rt-priority: the twin stands in for hardware, with its own CPUs
     command: ["softarm", "twin", "--rig", "rigs/sim.toml", "--name", "softarm-twin",
-              "--board-tcp", "0.0.0.0:7000"]
+              "--board-tcp", "0.0.0.0:7000", "--rt-priority", "49"]
     healthcheck:
       test: ["CMD", "python", "-c", "import os; os.stat('/dev/shm/softarm-twin-truth')"]
       interval: 5s

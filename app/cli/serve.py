@@ -33,10 +33,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "rigs sharing a database need different names")
     p.add_argument("--state", choices=("vision", "truth"), default=None,
                    help="state source: camera + vision (default) or the sim's truth")
-    p.add_argument("--rt-priority", type=int, default=None, metavar="1..90",
+    p.add_argument("--rt-priority", type=int, default=None, metavar="0..90",
                    help="run the control loop real-time (Linux SCHED_FIFO at this priority, "
                    "the sim rig's twin one below), ahead of a browser or a build beside it; "
-                   "needs root or CAP_SYS_NICE (default 0: the ordinary scheduler)")
+                   "needs root or CAP_SYS_NICE, else it runs as ordinary (default 50; 0: the "
+                   "ordinary scheduler)")
     p.set_defaults(handler=_serve)
 
 

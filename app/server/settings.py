@@ -99,7 +99,8 @@ class Settings(BaseSettings):
     # and the digital twin, which stands in for hardware that has CPUs of its own, one below;
     # 0 leaves both to the ordinary scheduler. A real-time loop runs the moment its frame is in,
     # ahead of the browser and every ordinary job (bench/README.md, issue 22: on a quiet 2-core
-    # box with Chromium and 70 clients, step p99 51 -> 26 ms, missed periods 23 -> 4 a minute).
+    # box with Chromium, 20 websocket clients and 50 REST requests a second, the worst 20 s
+    # window's step p99 went 51 -> 26 ms and missed periods 23 -> 4 a minute).
     # It needs CAP_SYS_NICE (root) or an rtprio limit; refused, the server says so in its log
     # and runs on as ordinary. 50 is the priority ros2_control's loop asks for.
     rt_priority: int = Field(50, ge=0, le=90)
