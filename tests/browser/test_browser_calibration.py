@@ -10,17 +10,12 @@ import urllib.request
 
 import pytest
 
-from tests.helpers.browser_harness import ROOT, SHOT_DIR, TOKEN, Server, browser_for, collect_errors
+from tests.helpers.browser_harness import ROOT, SHOT_DIR, TOKEN, Server, collect_errors
 
 pytestmark = pytest.mark.browser
 
 SCREENSHOT = SHOT_DIR / "calibration.png"
 MISSPECIFIED = ROOT / "rigs" / "sim_misspecified.toml"
-
-
-@pytest.fixture(scope="module")
-def browser(request):
-    return browser_for(request)
 
 
 @pytest.fixture(scope="module")

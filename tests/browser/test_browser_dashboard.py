@@ -25,7 +25,6 @@ from tests.helpers.browser_harness import (
     VIEWPORT,
     VISER_STAND_IN,
     Server,
-    browser_for,
     new_context,
     open_page,
 )
@@ -36,11 +35,6 @@ SCREENSHOT = Path(os.environ.get("SOFTARM_SCREENSHOT")
                   or SHOT_DIR / "softarm-dashboard.png")
 if not SCREENSHOT.is_absolute():
     SCREENSHOT = ROOT / SCREENSHOT
-
-
-@pytest.fixture(scope="module")
-def browser(request):
-    return browser_for(request)
 
 
 @pytest.fixture(scope="module")

@@ -19,9 +19,7 @@ from tests.helpers.browser_harness import (
     TOKEN,
     VIEWPORT,
     Server,
-    browser_for,
     collect_errors,
-    open_page,
 )
 
 pytestmark = pytest.mark.browser
@@ -34,11 +32,6 @@ NAMES = ["base_plus", "base_minus", "tip_plus", "tip_minus"]
 
 
 @pytest.fixture(scope="module")
-def browser(request):
-    return browser_for(request)
-
-
-@pytest.fixture(scope="module")
 def server(browser, tmp_path_factory):
     srv = Server(tmp_path_factory.mktemp("browser-4muscle"), rig=RIG)
     try:
@@ -46,13 +39,6 @@ def server(browser, tmp_path_factory):
         yield srv
     finally:
         srv.stop()
-
-
-@pytest.fixture(scope="module")
-def page(browser, server):
-    context, pg = open_page(browser, server)
-    yield pg
-    context.close()
 
 
 def _rest(server: Server) -> None:

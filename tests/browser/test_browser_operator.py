@@ -18,7 +18,6 @@ from tests.helpers.browser_harness import (
     SHOT_DIR,
     TOKEN,
     Server,
-    browser_for,
     new_context,
     open_page,
 )
@@ -34,11 +33,6 @@ def _wait_end(srv: Server, tid: int) -> dict:
         assert time.monotonic() < deadline, t
         time.sleep(0.1)
     return t
-
-
-@pytest.fixture(scope="module")
-def browser(request):
-    return browser_for(request)
 
 
 @pytest.fixture(scope="module")

@@ -9,16 +9,11 @@ import time
 
 import pytest
 
-from tests.helpers.browser_harness import SHOT_DIR, Server, browser_for, open_page
+from tests.helpers.browser_harness import SHOT_DIR, Server
 
 pytestmark = pytest.mark.browser
 
 SCREENSHOT = SHOT_DIR / "softarm-playback.png"
-
-
-@pytest.fixture(scope="module")
-def browser(request):
-    return browser_for(request)
 
 
 @pytest.fixture(scope="module")
@@ -42,15 +37,6 @@ def server(browser, tmp_path_factory):
         yield srv
     finally:
         srv.stop()
-
-
-@pytest.fixture(scope="module")
-def page(browser, server):
-    # viser's WebGL client would take the CPU the loop needs: a stand-in page; the 3D pose is
-    # read from the server (what viser is told to draw).
-    context, pg = open_page(browser, server)
-    yield pg
-    context.close()
 
 
 PLOTS = ["#tv-plot-error", "#tv-plot-pressure", "#tv-plot-theta"]

@@ -8,16 +8,11 @@ from __future__ import annotations
 
 import pytest
 
-from tests.helpers.browser_harness import SHOT_DIR, Server, browser_for, open_page
+from tests.helpers.browser_harness import SHOT_DIR, Server, open_page
 
 pytestmark = pytest.mark.browser
 
 SCREENSHOT = SHOT_DIR / "softarm-queue.png"
-
-
-@pytest.fixture(scope="module")
-def browser(request):
-    return browser_for(request)
 
 
 @pytest.fixture(scope="module")

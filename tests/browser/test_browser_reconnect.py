@@ -8,14 +8,9 @@ from __future__ import annotations
 
 import pytest
 
-from tests.helpers.browser_harness import TOKEN, Server, browser_for, new_context
+from tests.helpers.browser_harness import TOKEN, Server, new_context
 
 pytestmark = pytest.mark.browser
-
-
-@pytest.fixture(scope="module")
-def browser(request):
-    return browser_for(request)
 
 
 @pytest.fixture(scope="module")

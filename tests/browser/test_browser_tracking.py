@@ -13,18 +13,11 @@ from tests.helpers.browser_harness import (
     VIEWPORT,
     VISER_STAND_IN,
     Server,
-    browser_for,
-    open_page,
 )
 
 pytestmark = pytest.mark.browser
 
 SCREENSHOT = SHOT_DIR / "softarm-tracking.png"
-
-
-@pytest.fixture(scope="module")
-def browser(request):
-    return browser_for(request)
 
 
 @pytest.fixture(scope="module")
@@ -35,13 +28,6 @@ def server(browser, tmp_path_factory):
         yield srv
     finally:
         srv.stop()
-
-
-@pytest.fixture(scope="module")
-def page(browser, server):
-    context, pg = open_page(browser, server)
-    yield pg
-    context.close()
 
 
 def _follow(page, frequency: str, duration: str) -> None:
