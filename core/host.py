@@ -9,13 +9,19 @@ runnable, ahead of every ordinary task; the kernel still keeps 5 % of each secon
 
 Threads a thread starts inherit its policy, so a process that asks before it starts its
 threads has them all at that priority.
+
+A real-time thread still shares its process's GIL and garbage collector: a full collection of
+the web process's heap ran 160-335 ms holding the GIL, 5-10 missed periods each
+(bench/README.md, issue 22 round 4). ``freeze_startup_heap`` takes the objects made while
+starting (imports, the app, the rig) out of every later collection.
 """
 
 from __future__ import annotations
 
+import gc
 import os
 
-__all__ = ["set_realtime", "set_process_realtime", "scheduling_of"]
+__all__ = ["set_realtime", "set_process_realtime", "scheduling_of", "freeze_startup_heap"]
 
 
 def set_realtime(priority: int, tid: int = 0) -> str | None:
@@ -61,3 +67,13 @@ def scheduling_of(tid: int = 0) -> tuple[str, int]:
         if hasattr(os, extra):
             names[getattr(os, extra)] = extra[6:].lower()
     return (names.get(policy, str(policy)), os.sched_getparam(tid).sched_priority)
+
+
+def freeze_startup_heap() -> int:
+    """Collect once, then move every object alive now to the collector's permanent
+    generation (gc.freeze), so later collections scan only what was made since. For a process
+    that has finished starting: its modules, app and rig live as long as it does, and scanning
+    them again in each full collection is the pause. Returns the number of objects frozen."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from core.params import load_rig
@@ -57,3 +59,9 @@ def db_url(request, tmp_path):
         with admin.connect() as c:
             c.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
         admin.dispose()
+
+
+# The servers the tests start leave the collector's scans alone (settings.gc_freeze): a frozen
+# heap is never collected, and one test process starts hundreds of servers, each of whose
+# objects would stay frozen after it stopped. test_server_priority asks for it explicitly.
+os.environ.setdefault("SOFTARM_GC_FREEZE", "false")

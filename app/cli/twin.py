@@ -100,6 +100,11 @@ def run_twin(args: argparse.Namespace) -> int:
         threading.Thread(target=watch, name="twin-parent-watch", daemon=True).start()
     try:
         endpoints = twin.start()
+        # Its threads run the plant and the renders for as long as it lives: the startup heap
+        # leaves the collector's scans (a full one would stop the emulator's replies).
+        from core.host import freeze_startup_heap
+
+        freeze_startup_heap()
         print(endpoints.to_json(), flush=True)
         print(f"softarm twin: board on {endpoints.board_port}, camera in shared memory "
               f"{endpoints.camera}, truth in {endpoints.truth}", file=sys.stderr, flush=True)

@@ -160,6 +160,10 @@ class Lab:
             self._set_loop_nice(s.loop_nice)
         if s.rt_priority > 0:
             self._set_loop_realtime(s.rt_priority)
+        if s.gc_freeze:
+            from core.host import freeze_startup_heap
+
+            log.info("garbage collector: %d startup objects frozen", freeze_startup_heap())
 
     def _set_loop_nice(self, nice: int) -> None:
         """The loop thread's nice value (its native id is a Linux task of its own)."""

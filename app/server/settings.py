@@ -85,6 +85,10 @@ class Settings(BaseSettings):
     # Python's GIL switch interval for the server process: shorter lets the loop thread win the
     # GIL back sooner from request threads (sys.setswitchinterval; 0 leaves Python's 5 ms).
     gil_switch_interval_s: float = Field(0.001, ge=0.0, le=0.1)
+    # Once started, the objects made while starting (modules, app, rig: ~all of the heap) leave
+    # the garbage collector's scans (gc.freeze, core/host.py): a full collection of them held
+    # the GIL 160-335 ms, stopping the loop for 5-10 periods (bench/README.md, issue 22).
+    gc_freeze: bool = True
     # OpenCV's worker threads in the server process (cv2.setNumThreads; 0: OpenCV's own
     # choice, one per core). One: the estimate's calls run on the loop thread alone, instead
     # of splitting a millisecond's work with a worker that the twin or a request may have

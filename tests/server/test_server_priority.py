@@ -154,3 +154,48 @@ def test_the_twin_refuses_an_rt_priority_out_of_range(capsys):
 
     assert main(["twin", "--rt-priority", "95"]) == 2
     assert "--rt-priority: 1..90" in capsys.readouterr().err
+
+
+# -- the garbage collector (settings.gc_freeze, core/host.py) -----------------------------------
+
+class _Node:
+    def __init__(self) -> None:
+        self.me = self  # a reference cycle: only the cyclic collector frees it
+
+
+def test_freezing_the_startup_heap_leaves_later_garbage_collected():
+    """What is alive at the freeze is out of the collector's scans; a cycle made after it is
+    still found and freed."""
+    import gc
+    import weakref
+
+    from core.host import freeze_startup_heap
+
+    assert gc.get_freeze_count() == 0
+    kept = _Node()
+    try:
+        frozen = freeze_startup_heap()
+        assert frozen == gc.get_freeze_count() > 0
+        assert not any(o is kept for o in gc.get_objects())  # frozen: not tracked for scans
+        later = _Node()
+        ref = weakref.ref(later)
+        del later
+        gc.collect()
+        assert ref() is None
+    finally:
+        gc.unfreeze()
+
+
+def test_the_server_freezes_its_startup_heap_when_asked_and_only_then(tmp_path):
+    import gc
+
+    from tests.helpers.server_harness import LiveServer
+
+    assert gc.get_freeze_count() == 0
+    for wanted in (False, True):
+        (tmp_path / str(wanted)).mkdir()
+        try:
+            with LiveServer(tmp_path / str(wanted), twin=False, gc_freeze=wanted):
+                assert (gc.get_freeze_count() > 0) == wanted
+        finally:
+            gc.unfreeze()
