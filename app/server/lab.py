@@ -153,17 +153,19 @@ class Lab:
             # Loopback unless told (a container: settings.viser_host): viser has no
             # authentication (the dashboard links to it).
             self.viz = SceneView(self, host=s.viser_host, port=s.viser_port,
-                                 rate_hz=s.viser_rate_hz)
+                                 rate_hz=s.viser_rate_hz, record=s.viser_replays)
             self.viz.start()
+        if s.gc_freeze:
+            # Before the loop starts: the freeze's own full collection took 135 ms, 4 missed
+            # periods when the loop was already running.
+            from core.host import freeze_startup_heap
+
+            log.info("garbage collector: %d startup objects frozen", freeze_startup_heap())
         self.runner.start()
         if s.loop_nice != 0:
             self._set_loop_nice(s.loop_nice)
         if s.rt_priority > 0:
             self._set_loop_realtime(s.rt_priority)
-        if s.gc_freeze:
-            from core.host import freeze_startup_heap
-
-            log.info("garbage collector: %d startup objects frozen", freeze_startup_heap())
 
     def _set_loop_nice(self, nice: int) -> None:
         """The loop thread's nice value (its native id is a Linux task of its own)."""

@@ -49,6 +49,9 @@ class Settings(BaseSettings):
     # only (docker-compose.yml), which keeps the same reach as a server run on the host.
     viser_host: str = Field("127.0.0.1", min_length=1, max_length=255)
     viser_rate_hz: float = Field(15.0, ge=1.0, le=60.0)
+    # Record each trial's 3D scene for its replay (GET /api/trials/{id}/replay); viser keeps
+    # every message of the trial in the web process and serialises them at its end.
+    viser_replays: bool = True
     # Default: a SQLite file under data/; replays sit next to it.
     db: Path = Path("data/softarm.db")
     # Any other database (``postgresql+psycopg://user:pw@host/db``): one database, many rigs.

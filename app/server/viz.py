@@ -110,11 +110,13 @@ def muscle_polyline(rod_yz: np.ndarray, length_m: float, span_start_m: float,
 
 class SceneView:
     def __init__(self, lab: Any, host: str = "127.0.0.1", port: int = 8080,
-                 rate_hz: float = 15.0) -> None:
+                 rate_hz: float = 15.0, record: bool = True) -> None:
         import viser
 
         self.lab = lab
         self.period_s = 1.0 / rate_hz
+        # Each trial's scene recorded for its 3D replay (settings.viser_replays).
+        self.record = record
         # viser prints a box of its own URLs (and "Server stopped") whatever ``verbose`` says;
         # `softarm serve` prints the 3D view's URL itself, once.
         with contextlib.redirect_stdout(io.StringIO()):
@@ -255,7 +257,7 @@ class SceneView:
         tid = trial["id"] if trial else None
         if self._recording is not None and self._recording[0] != tid:
             self._finish_recording()
-        if tid is not None and self._recording is None:
+        if tid is not None and self._recording is None and self.record:
             self._recording = (tid, self.server.get_scene_serializer())
             self._last_t = time.monotonic()
 

@@ -193,3 +193,20 @@ def test_the_camera_frames_the_arms_whole_height(scene):
     assert top >= CLAMP_HEIGHT_M + 0.06 and bottom <= CLAMP_HEIGHT_M - length - 0.02
     # Filled: the arm's length is most of the view's height.
     assert length / (top - bottom) > 0.7
+
+
+@pytest.mark.parametrize("record", [True, False])
+def test_a_trial_is_recorded_for_its_replay_only_when_replays_are_on(record, tmp_path):
+    """settings.viser_replays: off, a trial's snapshots draw the scene and keep no recording
+    (viser's serializer holds every message of the trial in the web process)."""
+    lab = _lab(ROOT / "rigs" / "sim.toml")
+    lab.replay_path = lambda tid: tmp_path / f"trial_{tid}.viser"
+    view = SceneView(lab, port=0, record=record)
+    try:
+        view._track_recording({"trial": {"id": 7}})
+        assert (view._recording is not None) == record
+        view._track_recording({"trial": None})  # the trial ended
+        assert view._recording is None
+        assert (tmp_path / "trial_7.viser").is_file() == record
+    finally:
+        view.server.stop()
