@@ -178,7 +178,8 @@ def get_replay(trial_id: TrialId, lab: LabDep) -> FileResponse:
     service.get_trial(lab, trial_id)
     path = lab.replay_path(trial_id)
     if not path.is_file():
-        raise NotFound(f"trial {trial_id} has no replay (viser off, or running)")
+        raise NotFound(f"trial {trial_id} has no replay (viser or viser_replays off, or "
+                       "running)")
     return FileResponse(path, media_type="application/octet-stream",
                         filename=f"trial_{trial_id}.viser")
 
