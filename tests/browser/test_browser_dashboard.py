@@ -194,6 +194,12 @@ def test_trial_from_20kpa_converges_in_the_plot_and_history(page, server):
     assert trial["status"] == "converged" and trial["final_error"] < 0.15
     row = page.locator(f"#hist-table tbody tr[data-id='{trial_id}']")
     row.wait_for(timeout=5000)
+    # The history is reread on the trial's end event, which can reach the page after the
+    # record answered "converged" above (a CI run read the row still "running"): wait for it.
+    badge = f"#hist-table tbody tr[data-id='{trial_id}'] .badge"
+    page.wait_for_function(
+        f"document.querySelector(\"{badge}\")?.textContent.trim() === 'converged'",
+        timeout=10000)
     assert row.locator(".badge").inner_text() == "converged"
     assert row.locator(".name").inner_text() == "browser-20kpa"
     # Opening it plots its samples.
