@@ -50,10 +50,12 @@ def free_port() -> int:
 
 
 def start_server(tmp: str, port: int, state: str, in_process: bool,
-                 log_path: str | None = None) -> subprocess.Popen:
+                 log_path: str | None = None, loop: str | None = None) -> subprocess.Popen:
     env = dict(os.environ, SOFTARM_TOKEN=TOKEN)
     if in_process:
         env["SOFTARM_TWIN"] = "false"
+    if loop is not None:  # the loop as a thread of the web process, or a process of its own
+        env["SOFTARM_LOOP_PROCESS"] = "true" if loop == "process" else "false"
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--db", f"{tmp}/b.db",
                              "--port", str(port), "--viser-port", "0", "--state", state],
                             env=env, stdout=subprocess.DEVNULL,
@@ -381,10 +383,14 @@ def main() -> int:
                     help="back-to-back trials beside spinning processes (0: no such phase)")
     ap.add_argument("--spinners", type=int, default=2)
     ap.add_argument("--server-log", help="the server's stderr to this file (fault reasons)")
+    ap.add_argument("--loop", choices=("thread", "process"), default=None,
+                    help="the control loop as a thread of the web process or a process of its "
+                    "own (loop_process; default: the server's setting)")
     args = ap.parse_args()
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
-        proc = start_server(tmp, port, args.state, args.in_process, args.server_log)
+        proc = start_server(tmp, port, args.state, args.in_process, args.server_log,
+                            args.loop)
         twin = None if args.in_process else Twin(proc.pid)
         close_browser = None
         try:

@@ -155,6 +155,9 @@ class QPController:
                  osqp_settings: dict | None = None) -> None:
         self.rig = rig
         self.config = config or rig.controller
+        # What pickling rebuilds from (``__reduce__``): the loop process gets its controllers
+        # from the web process (app/server/loop_process.py) and an OSQP object cannot travel.
+        self._init_args = (rig, config, n_nodes, eps, osqp_settings)
         self.model = RodModel(rig, n_nodes)
         # Beyond the paper (config.model_correction): the model's moment error, estimated
         # while the arm holds, taken out of l (core/model_correction.py).
@@ -214,6 +217,13 @@ class QPController:
             P=placeholder, q=np.zeros(size), A=sp.identity(size, format="csc"),
             l=lower, u=upper, **settings,
         )
+
+    def __reduce__(self):
+        """Pickled as its construction: the unpickled controller is a fresh one (no warm
+        start, no model-correction estimate, no last command). Controllers are sent to the loop
+        process before their trial starts, when they are fresh anyway."""
+        rig, config, n_nodes, eps, osqp_settings = self._init_args
+        return (_rebuild_controller, (rig, config, n_nodes, eps, osqp_settings))
 
     # -- the problem -------------------------------------------------------------------------
     def problem(self, theta: np.ndarray, theta_target: np.ndarray,
@@ -419,3 +429,8 @@ class QPController:
             solve_time_s=time.perf_counter() - t0,
             iterations=iterations,
         )
+
+
+def _rebuild_controller(rig: RigParams, config: ControllerParams | None, n_nodes: int | None,
+                        eps: float, osqp_settings: dict | None) -> QPController:
+    return QPController(rig, config, n_nodes, eps=eps, osqp_settings=osqp_settings)

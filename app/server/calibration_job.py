@@ -51,6 +51,22 @@ def _r(v: float, nd: int = 9) -> float | None:
     return round(v, nd) if math.isfinite(v) else None
 
 
+class RodPoints:
+    """A sweep's ``points_of``: an estimate's marker centres in the rod frame (m, 2), or None
+    unless every marker was seen in order. An object, not a closure: the sweep's procedure
+    travels to the loop process (app/server/loop_process.py)."""
+
+    def __init__(self, pixel_map: Any, n_markers: int) -> None:
+        self.pixel_map = pixel_map
+        self.n_markers = int(n_markers)
+
+    def __call__(self, est: StateEstimate) -> np.ndarray | None:
+        obs = est.markers
+        if [o.index for o in obs] != list(range(self.n_markers)):
+            return None
+        return self.pixel_map.to_rod(np.array([[o.x_px, o.y_px] for o in obs]))
+
+
 class CalibrationService:
     """The lab's calibrations: start one (a sweep trial), fit when it ends, apply a fit."""
 
@@ -83,14 +99,8 @@ class CalibrationService:
 
         points_of = None
         if runner.state_source == "vision" and runner.estimator is not None:
-            estimator = runner.estimator
-            m = len(self.lab.rig_params.grid.marker_s_m)
-
-            def points_of(est: StateEstimate) -> np.ndarray | None:
-                obs = est.markers
-                if [o.index for o in obs] != list(range(m)):
-                    return None
-                return estimator.pixel_map.to_rod(np.array([[o.x_px, o.y_px] for o in obs]))
+            points_of = RodPoints(runner.estimator.pixel_map,
+                                  len(self.lab.rig_params.grid.marker_s_m))
 
         st = SweepProcedure(points_pa, spec, runner.dt, progress, points_of)
         with self._lock:

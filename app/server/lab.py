@@ -117,6 +117,21 @@ class Lab:
         self.hub.attach(loop)
         self.recorder = Recorder(self.engine, s.flush_s)
         self.recorder.start()
+        if self.loop_in_process_of_its_own:
+            self._start_loop_process()
+        else:
+            self._start_loop_thread()
+
+    @property
+    def loop_in_process_of_its_own(self) -> bool:
+        """``loop_process`` on the twin and the hardware rig. The in-process sim (``twin``
+        off) is the loop stepping its plant in lock-step in this process, by definition."""
+        s = self.settings
+        return s.loop_process and (self.rig_params.kind != "sim" or s.twin)
+
+    def _start_loop_thread(self) -> None:
+        """The loop as a thread of this process (``loop_process`` off)."""
+        s = self.settings
         self.rig = self._build_rig()
         estimator = None
         if s.state_source == "vision":
@@ -130,6 +145,64 @@ class Lab:
             truth_noise_rad=s.truth_noise_rad, sim_speed=s.sim_speed,
             camera_silence_s=s.camera_silence_s,
             estimate_grace_periods=s.estimate_grace_periods, hold_s=s.hold_s, seed=s.seed)
+        self._attach_listeners()
+        if self.twin is not None:
+            self.runner.health_checks.append(self.twin.fault)
+            self.runner.fault_context = self.twin.explain
+            # The heartbeat judged in the twin's terms: time it waited for a CPU is not stale.
+            self.runner.observer.twin_waited_since = getattr(self.twin, "waited_since", None)
+        self._start_viewers()
+        self.runner.start()
+        s = self.settings
+        if s.loop_nice != 0:
+            self._set_loop_nice(s.loop_nice)
+        if s.rt_priority > 0:
+            self._set_loop_realtime(s.rt_priority)
+
+    def _start_loop_process(self) -> None:
+        """The loop and the rig's drivers in a process of their own (app/server/loop_process.py).
+        This process keeps the twin's supervision and a rig without devices (its grid)."""
+        from app.server.loop_child import Boot
+        from app.server.loop_process import LoopProcess, LoopProcessError
+        from core.kinematics import make_grid
+        from core.rig import Rig
+
+        s = self.settings
+        endpoints = self._start_twin()
+        self.rig = Rig(self.rig_params, make_grid(self.rig_params), None, None)
+        estimator = None
+        if s.state_source == "vision":
+            from core.vision.estimator import MarkerEstimator
+
+            estimator = MarkerEstimator(self.rig_params)
+        from app.server.twin_supervisor import TwinSupervisor
+
+        boot = Boot(rig_params=self.rig_params, controller_config=self.controller_config,
+                    seed=s.seed, endpoints=endpoints,
+                    twin_pid=self.twin.pid if isinstance(self.twin, TwinSupervisor) else None,
+                    state_source=s.state_source, truth_noise_rad=s.truth_noise_rad,
+                    sim_speed=s.sim_speed, camera_silence_s=s.camera_silence_s,
+                    estimate_grace_periods=s.estimate_grace_periods, hold_s=s.hold_s,
+                    rt_priority=s.rt_priority, loop_nice=s.loop_nice, gc_freeze=s.gc_freeze,
+                    opencv_threads=s.opencv_threads,
+                    gil_switch_interval_s=s.gil_switch_interval_s,
+                    log_level=logging.getLogger().getEffectiveLevel())
+        self.runner = LoopProcess(
+            boot, self.hub, controller=QPController(self.rig_params, self.controller_config),
+            recorder=self.recorder, estimator=estimator)
+        self._attach_listeners()
+        if self.twin is not None and boot.twin_pid is None:
+            # A twin this server did not start (twin_endpoints): its side channel's age,
+            # judged here and reported to the loop process.
+            self.runner.health_checks.append(self.twin.fault)
+        self._start_viewers()
+        try:
+            self.runner.start()
+        except LoopProcessError as exc:
+            raise StartupError(str(exc)) from exc
+
+    def _attach_listeners(self) -> None:
+        s = self.settings
         self.calibrations.attach(self.runner)
         # A database that cannot be written is a fault of the rig like a silent camera: the
         # trial cannot be recorded, so it must not go on (app/server/recorder.py).
@@ -141,11 +214,9 @@ class Lab:
                                      max_bytes=int(s.frames_max_mb * (1 << 20)))
             self.frames.attach(self.runner, self.recorder)
             self.frames.start()
-        if self.twin is not None:
-            self.runner.health_checks.append(self.twin.fault)
-            self.runner.fault_context = self.twin.explain
-            # The heartbeat judged in the twin's terms: time it waited for a CPU is not stale.
-            self.runner.observer.twin_waited_since = getattr(self.twin, "waited_since", None)
+
+    def _start_viewers(self) -> None:
+        s = self.settings
         if s.viser:
             from app.server.viz import SceneView
 
@@ -161,11 +232,6 @@ class Lab:
             from core.host import freeze_startup_heap
 
             log.info("garbage collector: %d startup objects frozen", freeze_startup_heap())
-        self.runner.start()
-        if s.loop_nice != 0:
-            self._set_loop_nice(s.loop_nice)
-        if s.rt_priority > 0:
-            self._set_loop_realtime(s.rt_priority)
 
     def _set_loop_nice(self, nice: int) -> None:
         """The loop thread's nice value (its native id is a Linux task of its own)."""
@@ -223,22 +289,30 @@ class Lab:
     def _build_rig(self) -> Rig:
         """The rig file's rig; on a sim rig with ``settings.twin`` the twin as a child process
         reached like hardware (app/server/twin_supervisor.py)."""
-        if self.rig_params.kind != "sim" or not self.settings.twin:
+        endpoints = self._start_twin()
+        if endpoints is None:
             return build_rig(self.rig_params, self.settings.seed)
-        from app.server.twin_supervisor import ExternalTwin, TwinSupervisor
         from core.rig import build_twin_rig
+
+        try:
+            return build_twin_rig(self.rig_params, endpoints)
+        except Exception:
+            self.twin.stop()
+            raise
+
+    def _start_twin(self) -> Any:
+        """On a sim rig with ``settings.twin``: the twin (started here, or the one given by
+        ``twin_endpoints``) and its endpoints; None otherwise."""
+        if self.rig_params.kind != "sim" or not self.settings.twin:
+            return None
+        from app.server.twin_supervisor import ExternalTwin, TwinSupervisor
 
         if self.settings.twin_endpoints:
             self.twin = ExternalTwin(self.settings.twin_endpoints)
         else:
             self.twin = TwinSupervisor(self.rig_params, self.settings.seed,
                                        rt_priority=max(0, self.settings.rt_priority - 1))
-        endpoints = self.twin.start()
-        try:
-            return build_twin_rig(self.rig_params, endpoints)
-        except Exception:
-            self.twin.stop()
-            raise
+        return self.twin.start()
 
     def twin_dead(self) -> str | None:
         """Why the digital twin is not running (None while it runs, and without a twin)."""
@@ -249,6 +323,9 @@ class Lab:
         """What keeps the lab from working though its loop runs (/api/health's
         ``problems``): a dead twin, a database that cannot be written."""
         out = []
+        loop_dead = getattr(self.runner, "dead", None)  # the loop process died
+        if loop_dead is not None:
+            out.append(loop_dead)
         twin = self.twin_dead()
         if twin is not None:
             out.append(twin)
@@ -262,6 +339,7 @@ class Lab:
         shape) for ones on the new twin, on the loop thread between two periods; the old ones
         are closed. The loop stays in fault: the operator's resume re-arms the new board.
         Only a twin this server started can be restarted (not one given by twin_endpoints)."""
+        from app.server.loop_process import LoopProcess
         from app.server.twin_supervisor import TwinSupervisor
         from core.rig import build_twin_rig
 
@@ -275,6 +353,15 @@ class Lab:
             log.warning("restarting the digital twin (%s)", twin.fault())
             twin.stop()
             endpoints = twin.start()
+            if isinstance(runner, LoopProcess):
+                # The loop process opens the new twin's devices (the single owner).
+                try:
+                    runner.swap_twin(endpoints, twin.pid)
+                except Exception as exc:
+                    twin.stop()
+                    twin.mark_dead(f"digital twin restarted but not reachable: {exc}")
+                    raise
+                return
             try:
                 fresh = build_twin_rig(twin.params, endpoints)
             except Exception as exc:
@@ -320,7 +407,10 @@ class Lab:
             runner.controller = controller
             if estimator is not None:
                 runner.estimator = estimator
-        runner.submit(do)
+        if hasattr(runner, "apply_model"):  # the loop process (app/server/loop_process.py)
+            runner.apply_model(controller, rig_params)
+        else:
+            runner.submit(do)
         with self._statics_lock:
             self.rig_params = rig_params
             self.statics = target_statics(rig_params)

@@ -92,6 +92,11 @@ class Settings(BaseSettings):
     # the garbage collector's scans (gc.freeze, core/host.py): a full collection of them held
     # the GIL 160-335 ms, stopping the loop for 5-10 periods (bench/README.md, issue 22).
     gc_freeze: bool = True
+    # The control loop and the rig's drivers in a process of their own, started and supervised
+    # by the server (app/server/loop_process.py): no request thread, viser or garbage
+    # collection of the web process can hold the loop's GIL (bench/README.md, issue 22).
+    # The twin and the hardware rig; the in-process sim (twin false) keeps its loop here.
+    loop_process: bool = False
     # OpenCV's worker threads in the server process (cv2.setNumThreads; 0: OpenCV's own
     # choice, one per core). One: the estimate's calls run on the loop thread alone, instead
     # of splitting a millisecond's work with a worker that the twin or a request may have

@@ -30,7 +30,8 @@ from pathlib import Path
 from core.params import RigParams, rig_to_dict
 from core.twin import TwinEndpoints
 
-__all__ = ["TwinSupervisor", "ExternalTwin", "TwinError", "WaitHistory", "run_delays"]
+__all__ = ["TwinSupervisor", "ExternalTwin", "TwinWatch", "TwinError", "WaitHistory",
+           "run_delays"]
 
 log = logging.getLogger("softarm.twin")
 
@@ -257,6 +258,62 @@ class TwinSupervisor:
                     pass
         if self._rig_file is not None:
             self._rig_file.unlink(missing_ok=True)
+
+
+def _gone(pid: int) -> bool:
+    """Whether process ``pid`` has exited (no /proc entry, or a zombie not yet reaped)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            state = f.read().rsplit(b")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return True
+    return state in (b"Z", b"X")
+
+
+class TwinWatch:
+    """The twin's health judged by its pid alone, for a process that did not start it (the
+    loop process, app/server/loop_child.py: its parent, the web process, supervises the twin;
+    the loop that must vent on its death runs here). The same rules as ``TwinSupervisor``'s
+    ``fault``/``explain``/``waited_since``: stopped is said at once, an exit once the process
+    is gone or a zombie, and the heartbeat's rule gets the twin's waits for a CPU."""
+
+    def __init__(self, pid: int, wait_sample_s: float = 0.2) -> None:
+        self.pid = int(pid)
+        self.wait_sample_s = wait_sample_s
+        self._waits = WaitHistory()
+        self._closed = threading.Event()
+        threading.Thread(target=self._sample_waits, name="twin-waits", daemon=True).start()
+
+    def fault(self) -> str | None:
+        if _gone(self.pid):
+            return (f"digital twin died (pid {self.pid}). The board was vented; press Resume "
+                    "to restart it")
+        if _stopped(self.pid):
+            return (f"the digital twin stopped responding: its process (pid {self.pid}) "
+                    "is stopped (SIGSTOP or a debugger). The board was vented. Continue it "
+                    f"(kill -CONT {self.pid}) or restart the server, then press Resume")
+        return None
+
+    def explain(self, wait_s: float = 0.3) -> str | None:
+        """The twin's exit as the cause of a device fault: an exiting twin closes its pty and
+        stops its frames a moment before it is gone, so wait briefly for it."""
+        deadline = time.monotonic() + wait_s
+        while not _gone(self.pid):
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(0.01)
+        return self.fault()
+
+    def waited_since(self, t: float) -> float | None:
+        return self._waits.waited_since(t, None if _gone(self.pid) else run_delays(self.pid))
+
+    def _sample_waits(self) -> None:
+        while not self._closed.is_set() and not _gone(self.pid):
+            self._waits.add(time.monotonic(), run_delays(self.pid))
+            self._closed.wait(self.wait_sample_s)
+
+    def close(self) -> None:
+        self._closed.set()
 
 
 class ExternalTwin:

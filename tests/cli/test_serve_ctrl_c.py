@@ -45,11 +45,15 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.slow
-def test_ctrl_c_vents_then_stops_the_twin_quietly(tmp_path):
+@pytest.mark.parametrize("loop_process", ["false", "true"])
+def test_ctrl_c_vents_then_stops_the_twin_quietly(tmp_path, loop_process):
+    """With the loop in a process of its own too (``loop_process``): that process is in a
+    session of its own as well, so the server stops it in order (it vents on its way out)."""
     port = free_port()
     base = f"http://127.0.0.1:{port}"
     db = tmp_path / "lab.db"
-    env = {**os.environ, "SOFTARM_TOKEN": TOKEN, "SOFTARM_TWIN": "true"}
+    env = {**os.environ, "SOFTARM_TOKEN": TOKEN, "SOFTARM_TWIN": "true",
+           "SOFTARM_LOOP_PROCESS": loop_process}
     # Its own session: the process group a terminal's Ctrl-C is delivered to.
     proc = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "serve", "--rig", str(ROOT / "rigs" / "sim.toml"),
@@ -68,12 +72,16 @@ def test_ctrl_c_vents_then_stops_the_twin_quietly(tmp_path):
                 pass
             assert time.monotonic() < deadline, "server not healthy in 90 s"
             time.sleep(0.3)
-        twins = [int(p) for p in subprocess.run(
-            ["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()]
-        assert len(twins) == 1, twins
+        kids = {int(p): Path(f"/proc/{p}/cmdline").read_bytes() for p in subprocess.run(
+            ["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()}
+        twins = [pid for pid, cmd in kids.items() if b"twin" in cmd]
+        loops = [pid for pid, cmd in kids.items() if b"loop_child" in cmd]
+        assert len(twins) == 1, kids
+        assert len(loops) == (1 if loop_process == "true" else 0), kids
         twin = twins[0]
-        # The twin is not in the group the terminal signals.
-        assert os.getpgid(twin) != os.getpgid(proc.pid)
+        # No child is in the group the terminal signals.
+        for pid in kids:
+            assert os.getpgid(pid) != os.getpgid(proc.pid)
         trial = _request(base, "POST", "/api/trials", {
             "name": "pressurised", "target": {"from_pressure_kpa": [20, 0]},
             "timeout_s": 600, "controller": {"stop_error": 1e-4}})
@@ -92,9 +100,10 @@ def test_ctrl_c_vents_then_stops_the_twin_quietly(tmp_path):
     assert proc.returncode in (0, 130, -signal.SIGINT), (proc.returncode, err)
     assert "Traceback" not in err and "failed" not in err, err
     deadline = time.monotonic() + 10
-    while _alive(twin):
-        assert time.monotonic() < deadline, "the twin outlived the server"
+    while any(_alive(pid) for pid in kids):
+        assert time.monotonic() < deadline, "a child outlived the server"
         time.sleep(0.1)
+    assert not _alive(twin)
     with sqlite3.connect(db) as con:
         status, reason = con.execute("SELECT status, reason FROM trials WHERE id = ?",
                                      (trial["id"],)).fetchone()

@@ -47,7 +47,10 @@ def twin_server(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("twin")
     # A real-time twin on a shared 2-core box: its camera thread can stall for longer than the
     # 0.5 s the loop allows by default, which would end these tests with "camera silent".
-    with LiveServer(tmp, twin=True, state_source="vision", camera_silence_s=1.5) as srv:
+    # The loop as a thread of this process, whose devices the tests read; the same paths with
+    # the loop in a process of its own: tests/server/test_loop_process.py.
+    with LiveServer(tmp, twin=True, state_source="vision", camera_silence_s=1.5,
+                    loop_process=False) as srv:
         yield srv
 
 

@@ -96,8 +96,8 @@ def test_server_on_the_hardware_rig_vents_and_aborts_when_the_board_is_unplugged
         record = srv.wait_trial_end(trial_id, timeout_s=20.0)
         assert record["status"] == "aborted"
         assert record["reason"]
-        assert srv.state()["state"] == "fault"
-        assert srv.lab.rig.board.status().fault
+        state = srv.state()
+        assert state["state"] == "fault" and "board fault" in state["fault"]["reason"], state
         # The host cannot reach a board that is gone; the firmware's watchdog vents it.
         wait_for(lambda: emulator.emulator.state != "ARMED", 5.0, what="watchdog vent")
         assert all(ch.setpoint_kpa == 0.0 for ch in emulator.emulator.channels)

@@ -162,11 +162,9 @@ def test_a_fault_or_estop_pauses_the_queue_until_an_operator_resumes(tmp_path, h
         if how == "estop":
             assert srv.anon.post("/api/estop").status_code == 200
         else:
-            def boom():
-                raise RuntimeError("injected bug in the period")
-            srv.lab.runner.step_hook = boom
+            # A fault as the loop enters it (vent, abort, latch), in either loop mode.
+            srv.lab.runner.report_fault("injected fault in the period")
         q = _wait_state(srv, "paused")
-        srv.lab.runner.step_hook = None
         assert how in q["reason"], q["reason"]
         q = wait_for(lambda: (x := _queue(srv))["items"][0]["status"] == "failed" and x, 30.0)
         assert q["items"][0]["outcome"] == "aborted" and q["items"][1]["status"] == "queued"

@@ -205,3 +205,28 @@ def test_input_is_validated_and_auth_required(tmp_path):
         assert srv.http.get(f"/api/calibrations/{tid}").status_code == 404
         # Nothing was started by the refused requests.
         assert all(not e["event"].startswith("calibration") for e in srv.events())
+
+
+def test_a_sweep_in_the_loop_process_reports_progress_fits_and_applies(tmp_path):
+    """The default path (the twin, the loop in a process of its own): the sweep's procedure
+    travels there, its progress comes back as events, its data with its end, and the applied
+    model reaches the loop process's controller."""
+    with LiveServer(tmp_path, rig=MISSPECIFIED, truth_noise_rad=5e-4, twin=True,
+                    loop_process=True) as srv:
+        lab = srv.lab
+        assert lab.loop_in_process_of_its_own
+        r = srv.http.post("/api/calibrations", json=SWEEP)
+        assert r.status_code == 201, r.text
+        cid = r.json()["id"]
+        c = _calibration(srv, cid, "done")
+        events = [e for e in srv.events() if e.get("trial_id") == cid]
+        progress = [(e["done"], e["total"]) for e in events
+                    if e["event"] == "calibration_progress"]
+        assert progress == [(1, 4), (2, 4), (3, 4), (4, 4)]
+        assert c["status"] == "completed" and c["fit"]["rms_rad"] < c["fit"]["nominal_rms_rad"]
+        r = srv.http.post(f"/api/calibrations/{cid}/apply")
+        assert r.status_code == 200, r.text
+        assert lab.runner.controller.rig.rod.youngs_modulus_pa == \
+            lab.rig_params.rod.youngs_modulus_pa
+        tid = srv.start_trial(target={"from_pressure_kpa": [10, 0]}, timeout_s=30)
+        assert srv.wait_trial_end(tid, timeout_s=60.0)["status"] == "converged"

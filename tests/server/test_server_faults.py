@@ -143,7 +143,8 @@ def test_a_twin_stopped_with_sigstop_is_a_fault_naming_it(tmp_path):
     import signal
     import time
 
-    with LiveServer(tmp_path, twin=True, state_source="vision") as srv:
+    with LiveServer(tmp_path, twin=True, state_source="vision",
+                    loop_process=False) as srv:  # reaches into its board
         lab = srv.lab
         tid = _twin_trial(srv)
         pid = lab.twin.pid
@@ -167,7 +168,8 @@ def test_the_twins_serial_line_closed_is_a_board_fault(tmp_path):
     the link is down, and the reason says what to check."""
     import time
 
-    with LiveServer(tmp_path, twin=True, state_source="vision") as srv:
+    with LiveServer(tmp_path, twin=True, state_source="vision",
+                    loop_process=False) as srv:  # reaches into its board
         lab = srv.lab
         tid = _twin_trial(srv)
         closed = {}

@@ -193,22 +193,24 @@ def test_a_foreign_host_or_origin_is_refused(srv):
     assert asyncio.run(handshake(srv.base)) == "snapshot"
 
 
-def test_resume_with_the_board_gone_is_409(srv):
-    board = srv.lab.rig.board
-    assert srv.http.post("/api/estop").status_code == 200
-    original = board.arm
+def test_resume_with_the_board_gone_is_409(tmp_path):
+    # The loop as a thread of this process: the test replaces its board's arm().
+    with LiveServer(tmp_path, loop_process=False) as srv:
+        board = srv.lab.rig.board
+        assert srv.http.post("/api/estop").status_code == 200
+        original = board.arm
 
-    def gone():
-        raise OSError("board unplugged")
+        def gone():
+            raise OSError("board unplugged")
 
-    board.arm = gone
-    try:
-        r = srv.http.post("/api/resume")
-        assert r.status_code == 409 and "board unplugged" in r.json()["detail"], r.text
-        assert srv.lab.runner.state == "estop"
-    finally:
-        board.arm = original
-    assert srv.http.post("/api/resume", headers=AUTH).json() == {"state": "idle"}
+        board.arm = gone
+        try:
+            r = srv.http.post("/api/resume")
+            assert r.status_code == 409 and "board unplugged" in r.json()["detail"], r.text
+            assert srv.lab.runner.state == "estop"
+        finally:
+            board.arm = original
+        assert srv.http.post("/api/resume", headers=AUTH).json() == {"state": "idle"}
 
 
 def test_a_new_subscriber_never_sees_a_snapshot_twice_or_older_events():

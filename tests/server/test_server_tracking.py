@@ -296,15 +296,10 @@ def test_a_fault_mid_trajectory_vents_and_ends_it(srv, tracked):
     tid = srv.start_trial(name="fault", target={"trajectory": long})
     srv.wait_samples(tid, 15)
 
-    def bug() -> None:
-        raise RuntimeError("injected bug")
-
-    srv.lab.runner.step_hook = bug
-    try:
-        trial = srv.wait_trial_end(tid, 10.0)
-    finally:
-        srv.lab.runner.step_hook = None
-    assert trial["status"] == "aborted" and "injected bug" in trial["reason"]
+    # A fault as the loop enters it (vent, abort, latch), in either loop mode.
+    srv.lab.runner.report_fault("injected fault")
+    trial = srv.wait_trial_end(tid, 10.0)
+    assert trial["status"] == "aborted" and "injected fault" in trial["reason"]
     assert srv.state()["state"] == "fault"
     wait_for(lambda: max(srv.state()["measured_kpa"] or [1.0]) < 0.5, 10.0,
              what="the vented pressure")
