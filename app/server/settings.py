@@ -96,7 +96,7 @@ class Settings(BaseSettings):
     # by the server (app/server/loop_process.py): no request thread, viser or garbage
     # collection of the web process can hold the loop's GIL (bench/README.md, issue 22).
     # The twin and the hardware rig; the in-process sim (twin false) keeps its loop here.
-    loop_process: bool = False
+    loop_process: bool = True
     # OpenCV's worker threads in the server process (cv2.setNumThreads; 0: OpenCV's own
     # choice, one per core). One: the estimate's calls run on the loop thread alone, instead
     # of splitting a millisecond's work with a worker that the twin or a request may have
