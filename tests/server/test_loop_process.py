@@ -111,7 +111,9 @@ def test_the_loop_process_killed_mid_trial_vents_aborts_and_resume_starts_it_aga
         tid = _running_trial(srv)
         old = runner.pid
         os.kill(old, signal.SIGKILL)
+        killed = time.monotonic()
         row = srv.wait_trial_end(tid, 20.0)
+        print(f"loop process kill -9 recorded after {time.monotonic() - killed:.2f} s")
         assert row["status"] == "aborted"
         assert "control loop process died" in row["reason"], row["reason"]
         state = wait_for(lambda: (s := srv.http.get("/api/state").json())["state"] == "fault"
@@ -168,8 +170,10 @@ def test_a_twin_stopped_under_the_loop_process_is_a_fault_naming_it(tmp_path):
         tid = _running_trial(srv)
         pid = srv.lab.twin.pid
         os.kill(pid, signal.SIGSTOP)
+        stopped = time.monotonic()
         try:
             row = srv.wait_trial_end(tid, 30.0)
+            print(f"twin SIGSTOP seen after {time.monotonic() - stopped:.2f} s (loop process)")
         finally:
             os.kill(pid, signal.SIGCONT)
         assert row["status"] == "aborted"
