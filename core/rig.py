@@ -116,6 +116,16 @@ def build_sim_rig(params: RigParams, seed: int = 0) -> Rig:
     return rig
 
 
+def twin_board_params(params: RigParams):  # -> core.params.BoardParams
+    """The twin's board timings. It is the firmware emulator in a process that shares its
+    machine with the server and everything else: on a loaded box a reply can be later than the
+    Arduino's 0.2 s and the loop can stall past a 0.5 s watchdog. The sim rig's board gets
+    looser timings (the hardware rig keeps its own)."""
+    return dataclasses.replace(
+        params.board, timeout_s=max(params.board.timeout_s, TWIN_BOARD_TIMEOUT_S),
+        watchdog_s=max(params.board.watchdog_s, TWIN_BOARD_WATCHDOG_S))
+
+
 def build_twin_rig(params: RigParams, endpoints: Any) -> Rig:
     """The sim rig reached as hardware: ``SerialBoard`` on the twin's pty, ``ShmCamera`` on
     its frames, the true shape from its side channel (``endpoints``: core.twin.TwinEndpoints).
@@ -126,15 +136,8 @@ def build_twin_rig(params: RigParams, endpoints: Any) -> Rig:
     camera = ShmCamera(endpoints.camera)
     try:
         truth = ShmTruthReader(endpoints.truth)
-        # The twin's board is the firmware emulator in a process that shares its machine with
-        # the server and everything else: on a loaded box a reply can be later than the
-        # Arduino's 0.2 s and the loop can stall past a 0.5 s watchdog. The sim rig's board
-        # gets looser timings (the hardware rig keeps its own).
-        board_params = dataclasses.replace(
-            params.board, timeout_s=max(params.board.timeout_s, TWIN_BOARD_TIMEOUT_S),
-            watchdog_s=max(params.board.watchdog_s, TWIN_BOARD_WATCHDOG_S))
         try:
-            board = SerialBoard.open(endpoints.board_port, board_params,
+            board = SerialBoard.open(endpoints.board_port, twin_board_params(params),
                                      params.max_pressures_pa)
         except Exception:
             truth.close()

@@ -374,23 +374,37 @@ class _Commands:
             except Exception:  # noqa: BLE001 - the dead twin's devices: best effort
                 log.debug("closing a dead twin's device failed", exc_info=True)
 
+    def do_raise_in_step(self, exc: BaseException | None) -> None:
+        """Test hook (``LoopRunner.step_hook``): every period raises ``exc`` until cleared."""
+        if exc is None:
+            self.runner.step_hook = None
+            return
+
+        def hook() -> None:
+            raise exc
+        self.runner.step_hook = hook
+
     def do_ping(self) -> None:
         return None
 
 
-def child_main(conn_in: Any, conn_out: Any, boot: Boot) -> None:
+def child_main(conn_in: Any, conn_out: Any, boot: Boot) -> int:
     """The loop process: build the rig and the loop, run the web process's commands until it
-    says stop or is gone, then stop the loop (which vents)."""
+    says stop or is gone, then stop the loop (which vents). Returns the exit code: 0, or 3
+    when the loop thread itself ended (a bug outside its period's guard): the process then
+    exits, so that the web process sees a dead loop (vent, abort, fault) rather than a silent
+    one."""
     logging.basicConfig(level=boot.log_level,
                         format="%(asctime)s %(levelname)s %(name)s [loop process]: %(message)s")
     sender = _Sender(conn_out, boot.view_name)
     try:
         runner, recorder, watch = _build(boot, sender)
     except Exception as exc:  # noqa: BLE001 - said to the web process, which refuses to start
-        log.exception("loop process: the rig did not start")
+        log.error("loop process: the rig did not start: %s", exc, exc_info=log.isEnabledFor(
+            logging.DEBUG))
         sender.put(("error", f"{type(exc).__name__}: {exc}"))
         sender.close()
-        return
+        return 1
     if boot.gc_freeze:
         from core.host import freeze_startup_heap
 
@@ -400,9 +414,14 @@ def child_main(conn_in: Any, conn_out: Any, boot: Boot) -> None:
     runner.start()
     _prioritise(runner, boot)
     commands = _Commands(runner, recorder, sender, boot, watch)
+    code = 0
     try:
         while not sender.broken.is_set():
             if not conn_in.poll(0.5):
+                if not runner.alive:
+                    log.error("loop process: the loop thread ended; venting and exiting")
+                    code = 3
+                    break
                 continue
             try:
                 msg = conn_in.recv()
@@ -422,6 +441,7 @@ def child_main(conn_in: Any, conn_out: Any, boot: Boot) -> None:
         if commands.watch is not None:
             commands.watch.close()
         sender.close()
+    return code
 
 
 def _prioritise(runner: LoopRunner, boot: Boot) -> None:
@@ -462,8 +482,7 @@ def main(argv: list[str]) -> int:
         boot = conn_in.recv()
     except (EOFError, OSError):
         return 1
-    child_main(conn_in, conn_out, boot)
-    return 0
+    return child_main(conn_in, conn_out, boot)
 
 
 if __name__ == "__main__":

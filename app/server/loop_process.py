@@ -357,6 +357,12 @@ class LoopProcess:
             procedure.progress = None
         return dataclasses.replace(spec, procedure=procedure, end_record=None)
 
+    def raise_in_step(self, exc: BaseException | None) -> None:
+        """Test hook: the loop process's periods raise ``exc`` (None clears it), as
+        ``LoopRunner.step_hook`` does in-process (an Exception is a fault in the step; a
+        BaseException ends the loop thread, and with it the loop process)."""
+        self._call("raise_in_step", exc)
+
     def stop_trial(self, trial_id: int) -> bool:
         return bool(self._call("stop_trial", trial_id))
 
@@ -491,10 +497,11 @@ class LoopProcess:
         self._trial_id = None
         self._fail_pending(reason)
         if tid is not None:
-            spec = self._specs.pop(tid, None)
-            end = TrialEnd(tid, "aborted", reason, None, None, self._last_command.copy(),
-                           spec.end_record if spec is not None and spec.kind != "tracking"
-                           else None)
+            # The procedure's state died with the process: no end_record (its summary).
+            spec = self._specs.get(tid)
+            if spec is not None:
+                self._specs[tid] = dataclasses.replace(spec, end_record=None)
+            end = TrialEnd(tid, "aborted", reason, None, None, self._last_command.copy())
             self._trial_ended(end, None, [("trial_aborted", tid, reason, {})])
         self.hub.publish_event("fault", None, reason)
         last = getattr(self, "_last_snap", None)
@@ -512,12 +519,10 @@ class LoopProcess:
         port = None
         board_params = params.board
         if self.boot.endpoints is not None:
-            port = self.boot.endpoints.board_port
-            from core.rig import TWIN_BOARD_TIMEOUT_S, TWIN_BOARD_WATCHDOG_S
+            from core.rig import twin_board_params
 
-            board_params = dataclasses.replace(
-                board_params, timeout_s=max(board_params.timeout_s, TWIN_BOARD_TIMEOUT_S),
-                watchdog_s=max(board_params.watchdog_s, TWIN_BOARD_WATCHDOG_S))
+            port = self.boot.endpoints.board_port
+            board_params = twin_board_params(params)
         elif params.kind == "hardware":
             port = params.board.port or None
         else:
@@ -540,8 +545,9 @@ class LoopProcess:
             if self._dead is None:
                 return
             log.warning("starting the control loop process again (%s)", self._dead)
-            if self._conn_out is not None:
-                self._conn_out.close()
+            for conn in (self._conn_out, self._conn_in):
+                if conn is not None:
+                    conn.close()
             self._unlink_view()
             self.boot = dataclasses.replace(self.boot,
                                             controller_config=self.controller.config)

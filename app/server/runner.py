@@ -347,6 +347,7 @@ class LoopRunner:
     def _run(self) -> None:
         period_wall = self.dt / self.sim_speed if self.rig.simulated else self.dt
         next_t = time.monotonic()
+        ended = "server stopped"  # why a trial still running when the thread ends is aborted
         try:
             while not self._stop.is_set():
                 # The board's reply is awaited until this period's end, after the write.
@@ -384,13 +385,18 @@ class LoopRunner:
                     self.stats.late += 1
                 else:
                     self._stop.wait(-late)
+        except BaseException as exc:
+            # Beyond a period's guard (SystemExit, a bug in the pacing): the thread ends.
+            ended = f"the control loop thread ended ({type(exc).__name__}: {exc})"
+            log.exception("the control loop thread ended")
+            raise
         finally:
             try:
                 self.rig.board.vent()
             except Exception:  # noqa: BLE001
                 log.exception("vent on loop exit failed")
             if self.trial is not None:
-                self._end_trial("aborted", "server stopped")
+                self._end_trial("aborted", ended)
             self._fail_pending()
 
     def _vent_worker(self) -> None:

@@ -32,24 +32,17 @@ def _running_trial(srv) -> int:
 def _board_state(srv) -> str:
     """The twin's board as a second client sees it on its pty (READ's state word)."""
     from core.devices.serial_board import SerialBoard
-    from core.rig import TWIN_BOARD_TIMEOUT_S
+    from core.rig import twin_board_params
 
     lab = srv.lab
     params = lab.rig_params
-    board = SerialBoard.open(lab.twin.endpoints.board_port,
-                             _replace(params.board, timeout_s=TWIN_BOARD_TIMEOUT_S),
+    board = SerialBoard.open(lab.twin.endpoints.board_port, twin_board_params(params),
                              params.max_pressures_pa)
     try:
         board.read()
         return board.last_board_state
     finally:
         board._close_transport()  # not close(): that would vent, which is what is tested
-
-
-def _replace(obj, **kw):
-    import dataclasses
-
-    return dataclasses.replace(obj, **kw)
 
 
 def test_the_controller_travels_as_a_fresh_equal_one(rig):
@@ -226,3 +219,31 @@ def test_a_loop_process_that_cannot_start_says_why(tmp_path):
             lab.start(None)
         finally:
             lab.stop()
+
+
+def test_an_exception_in_the_loop_process_period_is_a_fault_and_a_dead_loop_thread_exits(
+        tmp_path):
+    with _server(tmp_path) as srv:
+        runner = srv.lab.runner
+        tid = _running_trial(srv)
+        runner.raise_in_step(RuntimeError("injected bug"))
+        row = srv.wait_trial_end(tid, 10.0)
+        runner.raise_in_step(None)
+        assert row["status"] == "aborted"
+        assert "exception in step: RuntimeError: injected bug" in row["reason"], row
+        wait_for(lambda: srv.state()["state"] == "fault", 10.0, what="fault")
+        assert srv.http.post("/api/resume", json={"clear": "fault"}).status_code == 200
+        # Beyond the period's guard: the loop thread ends, so does its process (exit 3), and
+        # the web process treats it as dead (vent, fault), never as a silent loop.
+        tid = _running_trial(srv)
+        old = runner.pid
+        runner.raise_in_step(SystemExit("loop thread ends"))
+        row = srv.wait_trial_end(tid, 20.0)
+        assert row["status"] == "aborted"
+        assert "control loop thread ended (SystemExit: loop thread ends)" in row["reason"], row
+        state = wait_for(lambda: (s := srv.state())["state"] == "fault" and s, 10.0)
+        assert "control loop process died" in state["fault"]["reason"]
+        assert "exit code 3" in state["fault"]["reason"]
+        assert _board_state(srv) == "VENTED"
+        assert srv.http.post("/api/resume", json={"clear": "fault"}).status_code == 200
+        assert runner.pid != old and srv.state()["state"] == "idle"
