@@ -368,25 +368,7 @@ class Lab:
                 twin.stop()
                 twin.mark_dead(f"digital twin restarted but not reachable: {exc}")
                 raise
-
-            def swap() -> tuple:
-                old = (rig.camera, rig.board, rig.truth)
-                rig.camera, rig.board, rig.truth = fresh.camera, fresh.board, fresh.truth
-                # The observer reads the twin's clock from its true-shape channel: the new one.
-                runner.observer.rebind(rig)
-                return old
-
-            try:
-                old = runner.submit(swap)
-            except Exception:
-                fresh.close()
-                raise
-            for device in old:
-                try:
-                    if device is not None:
-                        device.close()
-                except Exception:  # noqa: BLE001 - the dead twin's devices: best effort
-                    log.debug("closing a dead twin's device failed", exc_info=True)
+            runner.swap_devices(fresh)
 
     def apply_rig(self, rig_params: RigParams) -> None:
         """Swap the model the controller, the statics and the estimator use (a calibration);

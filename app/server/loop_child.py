@@ -349,30 +349,11 @@ class _Commands:
         from core.rig import build_twin_rig
 
         runner = self.runner
-        fresh = build_twin_rig(self.boot.rig_params, endpoints)
-        rig = runner.rig
-
-        def swap() -> tuple:
-            old = (rig.camera, rig.board, rig.truth)
-            rig.camera, rig.board, rig.truth = fresh.camera, fresh.board, fresh.truth
-            runner.observer.rebind(rig)
-            return old
-
-        try:
-            old = runner.submit(swap)
-        except Exception:
-            fresh.close()
-            raise
+        runner.swap_devices(build_twin_rig(self.boot.rig_params, endpoints))
         if pid:
             if self.watch is not None:
                 self.watch.close()
             self.watch = _watch_twin(runner, pid)
-        for device in old:
-            try:
-                if device is not None:
-                    device.close()
-            except Exception:  # noqa: BLE001 - the dead twin's devices: best effort
-                log.debug("closing a dead twin's device failed", exc_info=True)
 
     def do_raise_in_step(self, exc: BaseException | None) -> None:
         """Test hook (``LoopRunner.step_hook``): every period raises ``exc`` until cleared."""

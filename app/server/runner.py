@@ -338,6 +338,31 @@ class LoopRunner:
             self.hub.publish_event("resumed", None, None)
         self.submit(do)
 
+    def swap_devices(self, fresh: Rig) -> None:
+        """A restarted twin's devices (camera, board, true shape) in place of the dead one's,
+        between two periods; the old ones are then closed (best effort). ``fresh`` is closed
+        when the loop does not take them."""
+        rig = self.rig
+
+        def swap() -> tuple:
+            old = (rig.camera, rig.board, rig.truth)
+            rig.camera, rig.board, rig.truth = fresh.camera, fresh.board, fresh.truth
+            # The observer reads the twin's clock from its true-shape channel: the new one.
+            self.observer.rebind(rig)
+            return old
+
+        try:
+            old = self.submit(swap)
+        except Exception:
+            fresh.close()
+            raise
+        for device in old:
+            try:
+                if device is not None:
+                    device.close()
+            except Exception:  # noqa: BLE001 - the dead twin's devices: best effort
+                log.debug("closing a dead twin's device failed", exc_info=True)
+
     @property
     def running_trial_id(self) -> int | None:
         tr = self.trial

@@ -40,14 +40,24 @@ class TwinError(RuntimeError):
     """The twin did not start (the message says why, with its last words)."""
 
 
-def _stopped(pid: int) -> bool:
-    """Whether process ``pid`` is stopped by a signal or traced (Linux /proc state T or t)."""
+def _proc_state(pid: int) -> bytes | None:
+    """Process ``pid``'s state letter in Linux's /proc (R, S, T, Z, ...); None when gone."""
     try:
         with open(f"/proc/{pid}/stat", "rb") as f:
-            state = f.read().rsplit(b")", 1)[1].split()[0]
+            return f.read().rsplit(b")", 1)[1].split()[0]
     except (OSError, IndexError):
-        return False
-    return state in (b"T", b"t")
+        return None
+
+
+def _stopped(pid: int) -> bool:
+    """Whether process ``pid`` is stopped by a signal or traced (Linux /proc state T or t)."""
+    return _proc_state(pid) in (b"T", b"t")
+
+
+def _stopped_reason(pid: int) -> str:
+    return (f"the digital twin stopped responding: its process (pid {pid}) is stopped "
+            "(SIGSTOP or a debugger). The board was vented. Continue it "
+            f"(kill -CONT {pid}) or restart the server, then press Resume")
 
 
 def run_delays(pid: int) -> dict[int, float] | None:
@@ -181,9 +191,7 @@ class TwinSupervisor:
                 and _stopped(self.proc.pid):
             # Stopped (SIGSTOP, a debugger) is a fact, not a timing judgement: said at once,
             # where a starved twin is not a fault (issue 22).
-            return (f"the digital twin stopped responding: its process (pid {self.proc.pid}) "
-                    "is stopped (SIGSTOP or a debugger). The board was vented. Continue it "
-                    f"(kill -CONT {self.proc.pid}) or restart the server, then press Resume")
+            return _stopped_reason(self.proc.pid)
         return self._died
 
     def _sample_waits(self, proc: subprocess.Popen, history: WaitHistory) -> None:
@@ -262,12 +270,7 @@ class TwinSupervisor:
 
 def _gone(pid: int) -> bool:
     """Whether process ``pid`` has exited (no /proc entry, or a zombie not yet reaped)."""
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as f:
-            state = f.read().rsplit(b")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return True
-    return state in (b"Z", b"X")
+    return _proc_state(pid) in (None, b"Z", b"X")
 
 
 class TwinWatch:
@@ -289,9 +292,7 @@ class TwinWatch:
             return (f"digital twin died (pid {self.pid}). The board was vented; press Resume "
                     "to restart it")
         if _stopped(self.pid):
-            return (f"the digital twin stopped responding: its process (pid {self.pid}) "
-                    "is stopped (SIGSTOP or a debugger). The board was vented. Continue it "
-                    f"(kill -CONT {self.pid}) or restart the server, then press Resume")
+            return _stopped_reason(self.pid)
         return None
 
     def explain(self, wait_s: float = 0.3) -> str | None:

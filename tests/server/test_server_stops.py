@@ -67,8 +67,11 @@ def test_resume_naming_the_state_is_checked_on_the_loop(tmp_path):
         assert srv.http.post("/api/resume").json() == {"state": "idle"}  # the dashboard's
 
 
-def test_a_dead_twin_is_reported_and_restarted_by_resume(tmp_path):
-    with LiveServer(tmp_path, twin=True) as srv:
+@pytest.mark.parametrize("loop_process", [True, False])
+def test_a_dead_twin_is_reported_and_restarted_by_resume(tmp_path, loop_process):
+    """The new twin's devices are taken by the loop, in its own process or as a thread of
+    this one (LoopRunner.swap_devices either way)."""
+    with LiveServer(tmp_path, twin=True, loop_process=loop_process) as srv:
         first = srv.lab.twin.pid
         wait_for(lambda: srv.state()["measured_kpa"] is not None, 20.0, what="a board reading")
         os.kill(first, signal.SIGKILL)
