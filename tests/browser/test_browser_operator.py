@@ -83,9 +83,18 @@ def test_history_links_stay_in_sight_with_a_rig_column(page, server, width):
     page.wait_for_function("document.querySelectorAll('#hist-table tbody tr[data-id]').length"
                            " === 3")
     page.locator("#panel-history").scroll_into_view_if_needed()
-    wrap = page.locator(".hist-table-wrap").bounding_box()
+    # Measured in one turn of the page's script: a history reload (the page rereads it on
+    # events) re-renders the rows, and an element handle taken before it measures as None.
+    wrap, boxes = page.evaluate("""() => {
+        const box = (e) => { const r = e.getBoundingClientRect();
+                             return {x: r.x, width: r.width}; };
+        const links = (sel) => [...document.querySelectorAll('#hist-table tbody ' + sel)];
+        return [box(document.querySelector('.hist-table-wrap')),
+                {'a.view': links('a.view').map(box), 'a.csv': links('a.csv').map(box)}];
+    }""")
     for link in ("a.view", "a.csv"):
-        for box in [el.bounding_box() for el in page.locator(f"#hist-table tbody {link}").all()]:
+        assert len(boxes[link]) == 3, (link, boxes)
+        for box in boxes[link]:
             assert box is not None and box["width"] > 0
             # Inside the window and inside the table's visible part (not scrolled away).
             assert 0 <= box["x"] and box["x"] + box["width"] <= width, (link, box)
