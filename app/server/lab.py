@@ -25,7 +25,7 @@ from app.server.errors import Conflict, NotFound, Unprocessable
 from app.server.instance import InstanceLock, StartupError, check_database_file, database_error_line
 from app.server.recorder import Recorder
 from app.server.resources import make_private_dir
-from app.server.runner import LoopRunner, RunnerError
+from app.server.runner import LoopRunner
 from app.server.schemas import ControllerSpec, TargetSpec, free_parameters
 from app.server.settings import Settings
 from app.server.telemetry import TelemetryHub
@@ -374,25 +374,10 @@ class Lab:
         """Swap the model the controller, the statics and the estimator use (a calibration);
         the physical rig (board, sim plant, camera) stays. Raises RunnerError (409) while a
         trial runs; nothing is swapped then."""
-        controller = QPController(rig_params, self.controller_config)
-        estimator = None
-        if self.settings.state_source == "vision":
-            from core.vision.estimator import MarkerEstimator
-
-            estimator = MarkerEstimator(rig_params)  # a fitted camera roll changes gravity
         runner = self.runner
         assert runner is not None
-
-        def do() -> None:
-            if runner.state == "running":
-                raise RunnerError("a trial is running; apply a calibration between trials")
-            runner.controller = controller
-            if estimator is not None:
-                runner.estimator = estimator
-        if hasattr(runner, "apply_model"):  # the loop process (app/server/loop_process.py)
-            runner.apply_model(controller, rig_params)
-        else:
-            runner.submit(do)
+        # The loop thread's or the loop process's (which also updates its web-side copy).
+        runner.apply_model(QPController(rig_params, self.controller_config), rig_params)
         with self._statics_lock:
             self.rig_params = rig_params
             self.statics = target_statics(rig_params)

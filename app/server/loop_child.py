@@ -326,22 +326,9 @@ class _Commands:
     def do_resume(self, clear: str | None) -> None:
         self.runner.resume(clear)
 
-    def do_apply_model(self, controller: Any, estimator_params: Any) -> None:
+    def do_apply_model(self, controller: Any, rig_params: Any) -> None:
         """A calibration's model: the controller and the estimator swap between trials."""
-        runner = self.runner
-        estimator = None
-        if estimator_params is not None and runner.state_source == "vision":
-            from core.vision.estimator import MarkerEstimator
-
-            estimator = MarkerEstimator(estimator_params)
-
-        def do() -> None:
-            if runner.state == "running":
-                raise RunnerError("a trial is running; apply a calibration between trials")
-            runner.controller = controller
-            if estimator is not None:
-                runner.estimator = estimator
-        runner.submit(do)
+        self.runner.apply_model(controller, rig_params)
 
     def do_swap_twin(self, endpoints: Any, pid: int | None) -> None:
         """A restarted twin: its devices replace the dead one's between two periods (as

@@ -323,8 +323,7 @@ class LoopProcess:
 
     def apply_model(self, controller: Any, rig_params: Any) -> None:
         """A calibration's model for the loop process's controller and estimator."""
-        self._call("apply_model", controller,
-                   rig_params if self.boot.state_source == "vision" else None)
+        self._call("apply_model", controller, rig_params)
         self.controller = controller
         self.boot = dataclasses.replace(self.boot, rig_params=rig_params,
                                         controller_config=controller.config)

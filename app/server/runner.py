@@ -338,6 +338,24 @@ class LoopRunner:
             self.hub.publish_event("resumed", None, None)
         self.submit(do)
 
+    def apply_model(self, controller: QPController, rig_params: Any) -> None:
+        """A calibration's model between trials: the controller, and on the vision path an
+        estimator of ``rig_params`` (a fitted camera roll changes gravity). RunnerError (409)
+        while a trial runs; nothing is swapped then."""
+        estimator = None
+        if self.state_source == "vision":
+            from core.vision.estimator import MarkerEstimator
+
+            estimator = MarkerEstimator(rig_params)
+
+        def do() -> None:
+            if self.state == RUNNING:
+                raise RunnerError("a trial is running; apply a calibration between trials")
+            self.controller = controller
+            if estimator is not None:
+                self.estimator = estimator
+        self.submit(do)
+
     def swap_devices(self, fresh: Rig) -> None:
         """A restarted twin's devices (camera, board, true shape) in place of the dead one's,
         between two periods; the old ones are then closed (best effort). ``fresh`` is closed
