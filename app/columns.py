@@ -1,7 +1,8 @@
 """A trial's record as flat columns: nested dicts to ``prefix.key.sub`` names.
 
 One flattening for the two places that name a record's columns: the client's DataFrame
-(app.client) and the server's diff of two trials (app.server.service), so a column in one is
+(app.client) and the server's diff of two trials (app.server.services.service), so a column in one
+is
 the key in the other.
 """
 

@@ -1,5 +1,5 @@
 """Trial frames and exports (issue 14): JPEG cost and size of one sim camera frame (what
-app/server/frames.py writes per recorded period), and the MCAP export of a recorded trial.
+app/server/records/frames.py writes per recorded period), and the MCAP export of a recorded trial.
 
     .venv/bin/python bench/bench_frames.py [--frames 60]
 
@@ -24,8 +24,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=60)
     args = ap.parse_args()
-    from app.server.export_mcap import TrialExport, write_trial_mcap
-    from app.server.frames import FrameStore, read_index
+    from app.server.records.export_mcap import TrialExport, write_trial_mcap
+    from app.server.records.frames import FrameStore, read_index
     from core.devices.base import Frame
     from core.params import load_rig
     from core.statics import StaticsSolver

@@ -23,7 +23,7 @@ import sqlalchemy as sa
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from app.server.db import run_migrations  # noqa: E402
+from app.server.records.db import run_migrations  # noqa: E402
 
 
 def fill(url: str, trials: int, samples: int) -> None:

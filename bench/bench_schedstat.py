@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from app.server.loop_timing import _sched_s
+from app.loop.timing import _sched_s
 from core.host import set_realtime
 
 

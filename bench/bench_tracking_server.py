@@ -2,7 +2,8 @@
 through REST on the default path (LiveServer: the twin process, SerialBoard on its pty, the
 twin's true shape), the rig's default controller, its summary as the record stores it and how
 long the start's answer took; and what a start costs before the answer
-(app.server.trajectories.resolve_trajectory: the periodic statics table, a sequence) with the
+(app.server.services.trajectories.resolve_trajectory: the periodic statics table, a sequence) with
+the
 cost of one Trajectory.at call, on both sim rigs.
 
     .venv/bin/python bench/bench_tracking_server.py [--frequencies 0.1 0.2] [--cycles 2]
@@ -19,10 +20,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from app.server.api.schemas import TrajectorySpec  # noqa: E402
 from app.server.lab import Lab  # noqa: E402
-from app.server.schemas import TrajectorySpec  # noqa: E402
+from app.server.services.trajectories import resolve_trajectory  # noqa: E402
 from app.server.settings import Settings  # noqa: E402
-from app.server.trajectories import resolve_trajectory  # noqa: E402
 from tests.helpers.server_harness import LiveServer  # noqa: E402
 
 

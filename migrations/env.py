@@ -7,7 +7,7 @@ from alembic import context
 from sqlalchemy import create_engine, pool, text
 from sqlmodel import SQLModel
 
-import app.server.db  # noqa: F401  (registers the tables on SQLModel.metadata)
+import app.server.records.db  # noqa: F401  (registers the tables on SQLModel.metadata)
 
 config = context.config
 target_metadata = SQLModel.metadata

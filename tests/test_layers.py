@@ -95,3 +95,21 @@ def test_app_keeps_few_modules_at_its_top():
     """The server and the CLI live in rooms of their own; app/ keeps the public client."""
     top = sorted(p.name for p in (ROOT / "app").glob("*.py"))
     assert top == ["__init__.py", "client.py", "columns.py"]
+
+
+@pytest.mark.parametrize("forbidden", ["fastapi", "sqlmodel", "sqlalchemy", "uvicorn", "viser",
+                                       "starlette", "app.server", "app.cli"])
+def test_the_loop_process_code_imports_no_web_and_no_records(forbidden):
+    """app/loop is what runs in the loop process: no web framework, no database, no server
+    room (the web process reaches it through app/loop/protocol.py, never the reverse)."""
+    assert _offenders(_modules("app/loop"), forbidden) == []
+
+
+def test_the_server_keeps_its_modules_in_rooms():
+    """app/server's top holds the composition root and what every room shares; the rest live
+    in api/, services/, records/ and supervision/ (docs/architecture.md, "Layers")."""
+    top = sorted(p.stem for p in (ROOT / "app/server").glob("*.py") if p.stem != "__init__")
+    assert top == ["lab", "resources", "settings", "telemetry", "viz"]
+    rooms = sorted(p.name for p in (ROOT / "app/server").iterdir()
+                   if p.is_dir() and (p / "__init__.py").exists())
+    assert rooms == ["api", "records", "services", "supervision"]

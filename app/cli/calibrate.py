@@ -85,7 +85,8 @@ def parse_pairs(values: list[str], rig: RigParams) -> list[tuple[float, ...]]:
 
 def trial_samples(db: Path, trial_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t_s (k,), command_pa (k, N), theta_markers_rad (k, m), NaN rows where invalid) of one
-    trial in app/server/db.py's ``samples`` table: the pressures from ``command_pa_json`` (migration
+    trial in app/server/records/db.py's ``samples`` table: the pressures from ``command_pa_json``
+    (migration
     0003), or from ``command1_pa``/``command2_pa`` in a database the server has not migrated
     since. Read-only: the file is opened with mode=ro, so it is never migrated from here."""
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)

@@ -45,9 +45,11 @@ def _serve(args: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
 
-    from app.server.db import display_url
-    from app.server.http_server import server_config
-    from app.server.instance import (
+    from app.server.api.http_server import server_config
+    from app.server.api.main import create_app
+    from app.server.records.db import display_url
+    from app.server.settings import Settings
+    from app.server.supervision.instance import (
         InstanceLock,
         StartupError,
         bind_socket,
@@ -55,8 +57,6 @@ def _serve(args: argparse.Namespace) -> int:
         check_port_free,
         open_checked,
     )
-    from app.server.main import create_app
-    from app.server.settings import Settings
 
     overrides = {k: v for k, v in {
         "rig": args.rig, "host": args.host, "port": args.port, "viser_port": args.viser_port,

@@ -3,7 +3,8 @@
 Prints one JSON line on stdout once it is ready, the endpoints a server needs
 (``{"board_port": "/dev/pts/N", "camera": "<shm name>", "truth": "<shm name>", "pid": N}``),
 then serves until SIGTERM/SIGINT. ``softarm serve`` on a sim rig starts it as a child
-(app/server/twin_supervisor.py) and passes ``--watch-stdin`` so that it also ends with its parent.
+(app/server/supervision/twin_supervisor.py) and passes ``--watch-stdin`` so that it also ends with
+its parent.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The server's parts wired together: database, rig, loop runner, recorder, telemetry, viser.
 
 One ``Lab`` per process, built from the ``Settings`` and started in the FastAPI lifespan. The
-routes reach it through ``app.server.deps``; they read from it and send commands to its runner.
+routes reach it through ``app.server.api.deps``; they read from it and send commands to its runner.
 """
 
 from __future__ import annotations
@@ -19,15 +19,20 @@ from typing import Any
 import numpy as np
 from sqlmodel import Session, select
 
-from app.server.calibration_job import CalibrationService
-from app.server.db import mark_interrupted, open_database, store_rig_config
-from app.server.errors import Conflict, NotFound, Unprocessable
-from app.server.instance import InstanceLock, StartupError, check_database_file, database_error_line
-from app.server.recorder import Recorder
+from app.loop.runner import LoopRunner
+from app.server.api.errors import Conflict, NotFound, Unprocessable
+from app.server.api.schemas import ControllerSpec, TargetSpec, free_parameters
+from app.server.records.db import mark_interrupted, open_database, store_rig_config
+from app.server.records.recorder import Recorder
 from app.server.resources import make_private_dir
-from app.server.runner import LoopRunner
-from app.server.schemas import ControllerSpec, TargetSpec, free_parameters
+from app.server.services.calibration_job import CalibrationService
 from app.server.settings import Settings
+from app.server.supervision.instance import (
+    InstanceLock,
+    StartupError,
+    check_database_file,
+    database_error_line,
+)
 from app.server.telemetry import TelemetryHub
 from core.controller import QPController
 from core.loop import Target, target_from_markers, target_from_pressures
@@ -76,8 +81,9 @@ class Lab:
         self.runner: LoopRunner | None = None
         self.recorder: Recorder | None = None
         self.viz: Any = None
-        self.frames: Any = None  # app.server.frames.FrameStore, when frames are recorded
-        self.twin: Any = None  # app.server.twin_supervisor.TwinSupervisor on a sim rig with a twin
+        self.frames: Any = None  # app.server.records.frames.FrameStore, when frames are recorded
+        self.twin: Any = None  # app.server.supervision.twin_supervisor.TwinSupervisor on a sim rig
+                               # with a twin
         self.rig_config_id: int | None = None
         self.interrupted_at_start = 0
         self.replay_dir = settings.data_dir / "replays"
@@ -85,10 +91,11 @@ class Lab:
         self.calibrations = CalibrationService(self)
         # Per-lab state of the web layer (e.g. the camera's encoder and stream slots).
         self.extras: dict[str, Any] = {}
-        from app.server.playback import PlaybackCache
+        from app.server.records.playback import PlaybackCache
 
         self.playback = PlaybackCache(self)
-        self.instance_lock: InstanceLock | None = None  # app/server/instance.py; taken in start()
+        self.instance_lock: InstanceLock | None = None  # app/server/supervision/instance.py; taken
+                                                        # in start()
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self, loop: asyncio.AbstractEventLoop | None) -> None:
@@ -160,10 +167,11 @@ class Lab:
             self._set_loop_realtime(s.rt_priority)
 
     def _start_loop_process(self) -> None:
-        """The loop and the rig's drivers in a process of their own (app/server/loop_process.py).
+        """The loop and the rig's drivers in a process of their own
+        (app/server/supervision/loop_client.py).
         This process keeps the twin's supervision and a rig without devices (its grid)."""
-        from app.server.loop_child import Boot
-        from app.server.loop_process import LoopProcess, LoopProcessError
+        from app.loop.child import Boot
+        from app.server.supervision.loop_client import LoopProcess, LoopProcessError
         from core.kinematics import make_grid
         from core.rig import Rig
 
@@ -175,7 +183,7 @@ class Lab:
             from core.vision.estimator import MarkerEstimator
 
             estimator = MarkerEstimator(self.rig_params)
-        from app.server.twin_supervisor import TwinSupervisor
+        from app.server.supervision.twin_supervisor import TwinSupervisor
 
         boot = Boot(rig_params=self.rig_params, controller_config=self.controller_config,
                     seed=s.seed, endpoints=endpoints,
@@ -205,10 +213,10 @@ class Lab:
         s = self.settings
         self.calibrations.attach(self.runner)
         # A database that cannot be written is a fault of the rig like a silent camera: the
-        # trial cannot be recorded, so it must not go on (app/server/recorder.py).
+        # trial cannot be recorded, so it must not go on (app/server/records/recorder.py).
         self.recorder.on_failure = self.runner.report_fault
         if s.frames_every > 0 and s.state_source == "vision":
-            from app.server.frames import FrameStore
+            from app.server.records.frames import FrameStore
 
             self.frames = FrameStore(s.data_dir, every=s.frames_every,
                                      max_bytes=int(s.frames_max_mb * (1 << 20)))
@@ -288,7 +296,7 @@ class Lab:
 
     def _build_rig(self) -> Rig:
         """The rig file's rig; on a sim rig with ``settings.twin`` the twin as a child process
-        reached like hardware (app/server/twin_supervisor.py)."""
+        reached like hardware (app/server/supervision/twin_supervisor.py)."""
         endpoints = self._start_twin()
         if endpoints is None:
             return build_rig(self.rig_params, self.settings.seed)
@@ -305,7 +313,7 @@ class Lab:
         ``twin_endpoints``) and its endpoints; None otherwise."""
         if self.rig_params.kind != "sim" or not self.settings.twin:
             return None
-        from app.server.twin_supervisor import ExternalTwin, TwinSupervisor
+        from app.server.supervision.twin_supervisor import ExternalTwin, TwinSupervisor
 
         if self.settings.twin_endpoints:
             self.twin = ExternalTwin(self.settings.twin_endpoints)
@@ -339,8 +347,8 @@ class Lab:
         shape) for ones on the new twin, on the loop thread between two periods; the old ones
         are closed. The loop stays in fault: the operator's resume re-arms the new board.
         Only a twin this server started can be restarted (not one given by twin_endpoints)."""
-        from app.server.loop_process import LoopProcess
-        from app.server.twin_supervisor import TwinSupervisor
+        from app.server.supervision.loop_client import LoopProcess
+        from app.server.supervision.twin_supervisor import TwinSupervisor
         from core.rig import build_twin_rig
 
         twin, runner, rig = self.twin, self.runner, self.rig
@@ -425,7 +433,7 @@ class Lab:
         return 1.0 / float(self.rig_params.controller.rate_hz)
 
     def schema_limits(self) -> dict[str, Any]:
-        """The rig's values for the ``x-rig-*`` markers of app/server/schemas.py (and the shape
+        """The rig's values for the ``x-rig-*`` markers of app/server/api/schemas.py (and the shape
         query's: ``two_muscles`` documents p1_kpa/p2_kpa, ``n_muscles_query`` pressure_kpa)."""
         # A tracking trial's rates any two in-range shapes can ask of the regulators' slew:
         # pi f |dP| and pi |dP| / 2T at the largest |dP| (core.trajectory check_trajectory),
@@ -466,7 +474,7 @@ class Lab:
                        ) -> tuple[Target, dict[str, Any]]:
         """A TargetSpec -> (Target, its JSON record). 422 for rig-dependent rules, 409 when
         a capture finds no valid estimate, 404 for an unknown name. A trajectory is not a
-        static target (app/server/trajectories.py resolves it, for a trial)."""
+        static target (app/server/services/trajectories.py resolves it, for a trial)."""
         if getattr(spec, "trajectory", None) is not None:
             raise unprocessable(f"{field}.trajectory", "a moving target is followed by a "
                                 "trial (POST /api/trials), not set as a static target")
@@ -492,7 +500,7 @@ class Lab:
             target = target_from_markers(grid, est.theta_markers_rad, source="capture")
             record = {"source": "capture"}
         else:
-            from app.server.db import NamedTarget
+            from app.server.records.db import NamedTarget
 
             with Session(self.engine) as session:
                 row = session.exec(select(NamedTarget).where(NamedTarget.name == spec.named)

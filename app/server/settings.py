@@ -93,7 +93,7 @@ class Settings(BaseSettings):
     # the GIL 160-335 ms, stopping the loop for 5-10 periods (bench/README.md, issue 22).
     gc_freeze: bool = True
     # The control loop and the rig's drivers in a process of their own, started and supervised
-    # by the server (app/server/loop_process.py): no request thread, viser or garbage
+    # by the server (app/server/supervision/loop_client.py): no request thread, viser or garbage
     # collection of the web process can hold the loop's GIL (bench/README.md, issue 22).
     # The twin and the hardware rig; the in-process sim (twin false) keeps its loop here.
     loop_process: bool = True
@@ -116,7 +116,8 @@ class Settings(BaseSettings):
     # It needs CAP_SYS_NICE (root) or an rtprio limit; refused, the server says so in its log
     # and runs on as ordinary. 50 is the priority ros2_control's loop asks for.
     rt_priority: int = Field(50, ge=0, le=90)
-    # Camera frames recorded with each trial (app/server/frames.py): one in ``frames_every`` new
+    # Camera frames recorded with each trial (app/server/records/frames.py): one in
+    # ``frames_every`` new
     # frames (0: none), at most ``frames_max_mb`` per trial, under data_dir/frames/.
     frames_every: int = Field(1, ge=0, le=1000)
     frames_max_mb: float = Field(64.0, gt=0.0, le=10_000.0)
@@ -125,13 +126,14 @@ class Settings(BaseSettings):
     # Open MJPEG camera streams: per client address and in all (429 beyond).
     camera_streams_per_client: int = Field(3, ge=1, le=64)
     camera_streams_max: int = Field(8, ge=1, le=256)
-    # The largest request body taken (413 beyond, before it is read or parsed; app/server/gate.py).
+    # The largest request body taken (413 beyond, before it is read or parsed;
+    # app/server/api/gate.py).
     max_body_bytes: int = Field(1 << 20, ge=1024, le=1 << 30)
     # A camera stream whose client has not taken a frame for this long is dropped (a client
     # that never reads would hold its slot for ever).
     stream_send_timeout_s: float = Field(10.0, gt=0.0, le=600.0)
     # A connection whose request head is not in this long after it opened is closed
-    # (slow-loris; app/server/http_server.py).
+    # (slow-loris; app/server/api/http_server.py).
     header_timeout_s: float = Field(10.0, gt=0.0, le=600.0)
     # Host names (besides loopback ones) a loopback-bound server answers to; any other Host
     # header or a foreign Origin is refused (DNS rebinding). Beyond loopback the token guards.
@@ -147,7 +149,7 @@ class Settings(BaseSettings):
     @field_validator("db_url")
     @classmethod
     def _db_url_ok(cls, v: str | None) -> str | None:
-        from app.server.db import check_database_url
+        from app.server.records.db import check_database_url
 
         return check_database_url(v) if v else None
 

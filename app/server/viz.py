@@ -141,7 +141,8 @@ class SceneView:
         self._recording: tuple[int, Any] | None = None
         self._last_t = time.monotonic()
         self.updates = 0
-        # Playback (app/server/playback.py): a recorded instant shown instead of the live arm, until
+        # Playback (app/server/records/playback.py): a recorded instant shown instead of the live
+        # arm, until
         # cleared, a trial starts, or PLAYBACK_IDLE_S pass without a new instant.
         self._playback: tuple[int, dict, float] | None = None
         self._playback_version = 0

@@ -60,9 +60,9 @@ def _sampler():
 
 
 def _patch_missed():
-    while "app.server.loop_timing" not in sys.modules:
+    while "app.loop.timing" not in sys.modules:
         time.sleep(0.05)
-    stats = sys.modules["app.server.loop_timing"].StepStats
+    stats = sys.modules["app.loop.timing"].StepStats
     original = stats.add_missed
 
     def add_missed(self, n):

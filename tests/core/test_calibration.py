@@ -246,11 +246,12 @@ def test_cli_refusal_writes_nothing(tmp_path, capsys):
 
 
 def _trials_db(path, segments, trial_id=7):
-    """A database made by the server's own schema (app/server/db.py, migrated to head), holding one
+    """A database made by the server's own schema (app/server/records/db.py, migrated to head),
+    holding one
     trial whose samples hold each segment's pressures and shape for 4 s."""
     from sqlmodel import Session
 
-    from app.server.db import Sample, Trial, open_database, vector_json
+    from app.server.records.db import Sample, Trial, open_database, vector_json
 
     engine = open_database(f"sqlite:///{path}")
     with Session(engine) as session:

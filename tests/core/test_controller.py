@@ -207,7 +207,7 @@ def test_put_controller_schema_takes_model_correction():
     ControllerParams like every other field (app/server/lab.py merged_controller)."""
     from pydantic import ValidationError
 
-    from app.server.schemas import ControllerSpec
+    from app.server.api.schemas import ControllerSpec
 
     spec = ControllerSpec(model_correction=True)
     assert spec.model_dump(exclude_none=True) == {"model_correction": True}

@@ -1,5 +1,5 @@
 """core.reach: the nearest static shape to a marker-angle target, the second opinion behind
-the server's "target unreachable" warning (app.server.service.target_reach)."""
+the server's "target unreachable" warning (app.server.services.service.target_reach)."""
 
 from __future__ import annotations
 

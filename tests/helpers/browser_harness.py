@@ -75,7 +75,7 @@ class Server:
         self.log = open(self.log_path, "a")  # noqa: SIM115 - closed in stop()
         # The in-process sim (lock-step, exact periods) unless asked: the dashboard tests read
         # trial timings and sweeps that a real-time twin on a loaded box makes ragged; the twin
-        # process has its own tests (tests/core/test_twin.py).
+        # process has its own tests (tests/server/test_twin.py).
         env = {**os.environ, "SOFTARM_TOKEN": TOKEN,
                "SOFTARM_TWIN": os.environ.get("SOFTARM_TWIN", "false"), **self.env}
         self.proc = subprocess.Popen(

@@ -14,8 +14,8 @@ from typing import Any
 import httpx
 import uvicorn
 
-from app.server.http_server import server_config
-from app.server.main import create_app
+from app.server.api.http_server import server_config
+from app.server.api.main import create_app
 from app.server.settings import Settings
 
 TOKEN = "test-token-0123456789"

@@ -10,9 +10,9 @@ import pandas as pd
 import pytest
 from mcap.reader import make_reader
 
-from app.server.export_csv import read_csv_header
-from app.server.export_mcap import TOPICS
-from app.server.frames import read_index
+from app.server.records.export_csv import read_csv_header
+from app.server.records.export_mcap import TOPICS
+from app.server.records.frames import read_index
 from tests.helpers.server_harness import LiveServer
 
 

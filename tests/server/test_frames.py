@@ -1,4 +1,5 @@
-"""Trial frames on disk (app/server/frames.py): recorded with a vision trial, bounded, overlay
+"""Trial frames on disk (app/server/records/frames.py): recorded with a vision trial, bounded,
+overlay
 reproducible from the index, a torn index line survived."""
 
 from __future__ import annotations
@@ -8,7 +9,7 @@ import json
 import cv2
 import numpy as np
 
-from app.server.frames import FrameStore, overlay_jpeg, read_index
+from app.server.records.frames import FrameStore, overlay_jpeg, read_index
 from core.devices.base import Frame
 from core.estimation import MarkerObservation, StateEstimate
 from tests.helpers.server_harness import LiveServer
@@ -98,7 +99,7 @@ def test_vision_trial_records_its_frames(tmp_path):
         srv.lab.recorder.flush()
         from sqlmodel import Session
 
-        from app.server.db import Trial
+        from app.server.records.db import Trial
         with Session(srv.lab.engine) as s:
             frames_dir = s.get(Trial, tid).frames_dir
         d = srv.lab.frames_path(frames_dir)

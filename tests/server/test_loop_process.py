@@ -1,6 +1,6 @@
 """The loop in a process of its own (``loop_process``, issue 22): the server's API and the
 single-owner rule kept, every fault still vented and recorded, the loop process's own death
-included (app/server/loop_process.py, app/server/loop_child.py)."""
+included (app/server/supervision/loop_client.py, app/loop/child.py)."""
 
 from __future__ import annotations
 
@@ -203,9 +203,9 @@ def test_the_loop_process_vents_and_exits_when_the_web_process_is_gone(tmp_path)
 
 
 def test_a_loop_process_that_cannot_start_says_why(tmp_path):
-    from app.server.instance import StartupError
     from app.server.lab import Lab
     from app.server.settings import Settings
+    from app.server.supervision.instance import StartupError
 
     rig = tmp_path / "hw.toml"
     text = open("rigs/hardware.toml").read()

@@ -1,4 +1,4 @@
-"""The loop's achieved rate (app/server/loop_timing.py): the snapshot's ``rate_hz`` and the
+"""The loop's achieved rate (app/loop/timing.py): the snapshot's ``rate_hz`` and the
 status bar's LOOP show the rate the loop kept, beside the nominal one, so a loop missing most
 of its periods does not read "30.0 Hz"."""
 
@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from app.server.loop_timing import StepStats
+from app.loop.timing import StepStats
 
 
 class Clock:

@@ -1,4 +1,5 @@
-"""The experiment queue (app/server/queue.py, /api/queue; issue 25) on the default path (the
+"""The experiment queue (app/server/services/queue.py, /api/queue; issue 25) on the default path
+(the
 twin process): order through edits, validation as a trial start, rest between items, pause
 after the current item or now, a fault or e-stop pausing it, a restart leaving it paused with
 the interrupted item marked. Every wait is on a state or a record, never on a sleep."""

@@ -15,8 +15,8 @@ import threading
 import pytest
 import websockets
 
-from app.server.instance import InstanceLock, StartupError
 from app.server.settings import Settings, stored_token
+from app.server.supervision.instance import InstanceLock, StartupError
 from tests.helpers.server_harness import TOKEN, LiveServer, wait_for
 
 # A hang detector only (these answers come in milliseconds on a quiet box).

@@ -27,7 +27,7 @@ async def _collect(url: str, until_event: str, timeout_s: float = 40.0) -> list[
 def test_target_from_20_kpa_converges_through_the_vision_path(tmp_path):
     """The issue's flow: target from 20 kPa -> trial -> converged below 0.15 -> samples -> CSV,
     with the camera frames going through the real marker estimator."""
-    # In-process: the vision path on the twin is tests/core/test_twin.py's (its camera
+    # In-process: the vision path on the twin is tests/server/test_twin.py's (its camera
     # silence limit is wider there: a loaded box delays the twin's frames, issue 22).
     with LiveServer(tmp_path, state_source="vision", sim_speed=2.0, twin=False) as srv:
         r = srv.http.put("/api/target", json={"from_pressure_kpa": [20, 0]})
@@ -169,7 +169,8 @@ def test_estop_vents_at_once_and_resume_rearms(tmp_path):
         assert srv.http.post("/api/resume").json()["state"] == "idle"
         assert board.status().armed
         events = [e["event"] for e in srv.events()]
-        # The trial's end is announced once its record is written (app/server/recorder.py), so it
+        # The trial's end is announced once its record is written (app/server/records/recorder.py),
+        # so it
         # may come after the e-stop's own announcement; everything else is in order.
         assert events[0] == "trial_started" and events[-1] == "resumed"
         assert sorted(events[1:-1]) == ["estop", "estop", "trial_aborted"]

@@ -10,10 +10,10 @@ import socket
 import pytest
 
 from app.cli import main
-from app.server.db import open_database
-from app.server.instance import StartupError
 from app.server.lab import Lab
+from app.server.records.db import open_database
 from app.server.settings import Settings
+from app.server.supervision.instance import StartupError
 from tests.helpers.server_harness import LiveServer
 
 

@@ -9,8 +9,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from app.server.loop_timing import PeriodTimer, StepStats
-from app.server.observe import Observer
+from app.loop.observe import Observer
+from app.loop.timing import PeriodTimer, StepStats
 from core.devices.base import CameraFault
 from tests.helpers.server_harness import LiveServer, wait_for
 
@@ -137,7 +137,7 @@ class _Waits:
     the supervisor's history of them, sampled every 0.2 s (TwinSupervisor._sample_waits)."""
 
     def __init__(self, host) -> None:
-        from app.server.twin_supervisor import WaitHistory
+        from app.server.supervision.twin_supervisor import WaitHistory
 
         self.host = host
         self.now = {101: 3.0, 102: 1.0}
@@ -214,7 +214,7 @@ def test_a_heartbeat_that_moves_again_is_judged_from_its_new_beat():
 
 
 def test_the_wait_history_never_forgives_more_than_it_saw():
-    from app.server.twin_supervisor import WaitHistory
+    from app.server.supervision.twin_supervisor import WaitHistory
 
     h = WaitHistory()
     assert h.waited_since(0.0, {1: 5.0}) is None  # no sample yet
@@ -234,7 +234,7 @@ def test_run_delays_of_a_sleeping_process_do_not_grow():
     import subprocess
     import sys
 
-    from app.server.twin_supervisor import run_delays
+    from app.server.supervision.twin_supervisor import run_delays
 
     child = subprocess.Popen([sys.executable, "-c", "import time; print('up', flush=True); "
                               "time.sleep(60)"], stdout=subprocess.PIPE, text=True)

@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import pytest
 
-from app.server.errors import Unprocessable
+from app.server.api.errors import Unprocessable
+from app.server.api.schemas import TargetSpec
 from app.server.lab import Lab
-from app.server.schemas import TargetSpec
-from app.server.service import shape_pressures_kpa
+from app.server.services.service import shape_pressures_kpa
 from app.server.settings import Settings
 from core.params import PlantParams, load_rig
 from tests.helpers.server_harness import LiveServer, raw_json
@@ -169,7 +169,7 @@ def test_the_channel_limits_are_each_muscles_own(tmp_path):
 
 
 def test_the_four_muscle_schema_asks_for_four_pressures_and_its_own_parameters(tmp_path):
-    from app.server.main import create_app
+    from app.server.api.main import create_app
 
     app = create_app(Settings(db=tmp_path / "lab.db", token="t" * 20, viser=False,
                               rig=TWO_SECTION))
@@ -255,7 +255,7 @@ def test_a_four_muscle_trial_is_recorded_with_four_pressures_per_sample(srv4):
     assert last[1] > 3 and last[2] > 1 and last[0] < last[1] and last[3] < last[2], last
     from sqlmodel import Session, select
 
-    from app.server.db import Sample
+    from app.server.records.db import Sample
 
     with Session(srv4.lab.engine) as session:
         gains = session.exec(select(Sample.gain_json).where(Sample.trial_id == t["id"])).all()
@@ -271,7 +271,7 @@ def test_a_four_muscle_trial_exports_four_pressure_columns(srv4):
     from mcap.reader import make_reader
 
     from app.client import LabClient
-    from app.server.export_csv import read_csv_header
+    from app.server.records.export_csv import read_csv_header
     from tests.helpers.server_harness import TOKEN
 
     tid = srv4.tid
@@ -372,7 +372,7 @@ def test_an_s_given_as_marker_angles_is_not_called_unreachable(lab4):
     warning; a target no section layout can bend into is still found out of reach."""
     import numpy as np
 
-    from app.server.service import UNREACHABLE_RESIDUAL, target_reach
+    from app.server.services.service import UNREACHABLE_RESIDUAL, target_reach
 
     s_shape, _ = lab4.resolve_target(TargetSpec(from_pressure_kpa=[0, 15, 15, 0]))
     by_markers, _ = lab4.resolve_target(TargetSpec(
@@ -396,7 +396,7 @@ def test_an_s_given_as_marker_angles_is_not_called_unreachable(lab4):
 def test_a_failed_reach_search_still_starts_the_trial_with_a_warning(srv, monkeypatch):
     """The search is advice: if it raises, the trial starts all the same and the warning says
     the target may be unreachable (from the residual alone)."""
-    import app.server.service as service
+    import app.server.services.service as service
 
     def broken(*_args, **_kw):
         raise RuntimeError("statics blew up")

@@ -124,7 +124,7 @@ def test_rt_priority_setting_is_range_checked():
 def test_the_twin_started_with_a_priority_runs_every_thread_in_fifo():
     """Every thread of the twin, the board emulator's included, inherits the policy: asked
     before the twin's threads start."""
-    from app.server.twin_supervisor import TwinSupervisor
+    from app.server.supervision.twin_supervisor import TwinSupervisor
     from core.host import scheduling_of
     from core.params import load_rig
 

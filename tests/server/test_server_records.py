@@ -18,7 +18,7 @@ import sqlalchemy as sa
 from alembic.config import Config
 from alembic.script import ScriptDirectory
 
-from app.server.db import MIGRATIONS_DIR, mark_interrupted, open_database, run_migrations
+from app.server.records.db import MIGRATIONS_DIR, mark_interrupted, open_database, run_migrations
 from tests.helpers.server_harness import AUTH, TOKEN, LiveServer, free_port, wait_for
 
 TABLES = {"rig_configs", "trials", "samples", "named_targets"}
@@ -80,7 +80,7 @@ def test_servers_starting_together_migrate_once(db_url):
     if db_url.startswith("sqlite"):
         pytest.skip("one SQLite file belongs to one server; the lock is PostgreSQL's")
     # Processes, as real servers are (Alembic's context is one per process, not per thread).
-    code = ("import sys; from app.server.db import open_database; "
+    code = ("import sys; from app.server.records.db import open_database; "
             "open_database(sys.argv[1]).dispose()")
     procs = [subprocess.Popen([sys.executable, "-c", code, db_url], stderr=subprocess.PIPE)
              for _ in range(3)]
@@ -227,7 +227,7 @@ def test_servers_racing_to_store_the_same_rig_config_share_one_row(db_url):
     from sqlalchemy import event
     from sqlmodel import Session
 
-    from app.server.db import store_rig_config
+    from app.server.records.db import store_rig_config
 
     engine = open_database(db_url)
     text = '{"rig": "same"}'
@@ -394,8 +394,8 @@ def test_a_trial_end_is_announced_only_once_its_record_is_written(tmp_path):
     rereads the records on that announcement (the dashboard's history) sees the end."""
     from sqlmodel import Session
 
-    from app.server.db import Trial, open_database
-    from app.server.recorder import Recorder
+    from app.server.records.db import Trial, open_database
+    from app.server.records.recorder import Recorder
 
     engine = open_database(f"sqlite:///{tmp_path / 'lab.db'}")
     with Session(engine) as session:

@@ -16,7 +16,7 @@ import httpx
 import pytest
 
 from app.client import LabClient, LabError, RigStopped
-from app.server.errors import Conflict
+from app.server.api.errors import Conflict
 from tests.helpers.server_harness import AUTH, TOKEN, LiveServer, free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from app.client import LabClient
-from app.server.export_csv import read_csv_header
+from app.server.records.export_csv import read_csv_header
 from tests.helpers.server_harness import TOKEN, LiveServer, wait_for
 
 PERIODIC = {"kind": "periodic", "between": [{"from_pressure_kpa": [10, 0]},

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from app.server.service import UNREACHABLE_RESIDUAL
+from app.server.services.service import UNREACHABLE_RESIDUAL
 from tests.helpers.server_harness import LiveServer
 
 

@@ -1,0 +1,460 @@
+"""The loop process (``loop_process``): the control loop and the rig's drivers, away from the web.
+
+The web process (FastAPI, uvicorn, viser, the recorder, the queue) and the control loop shared
+one GIL and one garbage collector: a request thread or a collection that held the GIL for
+20-100 ms stopped the loop for that long, real-time priority or not (bench/README.md, issue
+22 round 4). Here the same ``LoopRunner`` runs in a process of its own, started and supervised
+by the web process (app/server/supervision/loop_client.py), with its own GIL and a small heap.
+
+The web process keeps everything that is not the loop: it sends commands (a target, the gains,
+a trial's spec, an e-stop) down one pipe, and this process sends up another what the loop
+publishes: each period's snapshot with the loop's state, events, the trial's samples and its
+end. The single-owner rule holds: only this process touches the camera and the board.
+
+- The loop thread never waits on the pipe: everything it publishes goes to a queue that one
+  sender thread writes out (a web process that is slow to read costs memory, not periods).
+- The newest camera frame is published through a shared-memory block (a seqlock, as the
+  twin's camera), never through the pipe: the web process reads it when its camera stream or
+  its frame store asks, and pairs it with its estimate by the frame's index.
+- The twin's health (dead, stopped, its waits for a CPU) is judged here from its pid
+  (app/server/supervision/twin_supervisor.py ``TwinWatch``): the loop that must vent on it runs
+  here.
+- A web process that dies closes the command pipe: this process then vents the board (the
+  loop's exit vents) and exits. This process dying is the web process's fault to report.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+from app.loop.runner import LoopRunner, RunnerError, TrialSpec
+
+__all__ = ["Boot", "child_main", "mirror_of"]
+
+log = logging.getLogger("softarm.loop")
+
+
+@dataclass(frozen=True)
+class Boot:
+    """What the loop process is started with (pickled through multiprocessing's spawn)."""
+
+    rig_params: Any  # core.params.RigParams
+    controller_config: Any  # core.params.ControllerParams
+    seed: int
+    endpoints: Any = None  # core.twin.TwinEndpoints: the twin's devices; None: build_rig
+    twin_pid: int | None = None
+    state_source: str = "vision"
+    truth_noise_rad: float = 0.0
+    sim_speed: float = 1.0
+    camera_silence_s: float = 0.5
+    estimate_grace_periods: int = 2
+    hold_s: float = 0.5
+    rt_priority: int = 0
+    loop_nice: int = 0
+    gc_freeze: bool = True
+    opencv_threads: int = 1
+    gil_switch_interval_s: float = 0.001
+    view_name: str | None = None  # the shared-memory block of the newest frame
+    log_level: int = logging.INFO
+
+
+def mirror_of(runner: LoopRunner) -> tuple:
+    """The loop's state as the web process mirrors it (read by its routes and its queue)."""
+    trial = runner.trial
+    return (str(runner.state), runner.fault, None if trial is None else trial.spec.id,
+            runner.target, runner.last_end_reason,
+            tuple(float(v) for v in runner.open_loop_pa))
+
+
+class _Sender:
+    """One thread writes the pipe: the loop thread only puts on a queue."""
+
+    def __init__(self, conn: Any, view_name: str | None) -> None:
+        self.conn = conn
+        self.view_name = view_name
+        self._view = None  # core.devices.shm_camera.SeqlockBlock, made at the first frame
+        self._view_image = None
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self.broken = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="softarm-loop-sender",
+                                        daemon=True)
+        self._thread.start()
+
+    def put(self, msg: tuple) -> None:
+        self._q.put(msg)
+
+    def put_view(self, frame: Any) -> None:
+        # Best effort: a backlog (a web process that reads slowly) skips frames, never periods.
+        if self._q.qsize() < 8:
+            self._q.put(("_view", frame))
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        self._q.put(None)
+        self._thread.join(timeout_s)
+        if self._view is not None:
+            self._view_image = None
+            try:
+                self._view.close()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def _write_view(self, frame: Any) -> None:
+        import numpy as np
+
+        from core.devices.shm_camera import KIND_FRAME, SeqlockBlock
+
+        image = frame.image
+        if self._view is None:
+            h, w, c = image.shape
+            self._view = SeqlockBlock(self.view_name, create=True, kind=KIND_FRAME,
+                                      dims=(h, w, c), payload_bytes=h * w * c)
+            self._view_image = np.ndarray((h, w, c), np.uint8, buffer=self._view.payload)
+        if image.shape != self._view_image.shape:
+            return  # a camera that changed its size mid-run: no view (the loop goes on)
+        rig_t = frame.rig_time_s if frame.rig_time_s is not None else float("nan")
+        self._view.write(lambda: np.copyto(self._view_image, image), frame.timestamp_s,
+                         frame.index, rig_t)
+
+    def _run(self) -> None:
+        while True:
+            msg = self._q.get()
+            if msg is None:
+                return
+            if self.broken.is_set():
+                continue
+            try:
+                if msg[0] == "_view":
+                    if self.view_name is not None:
+                        self._write_view(msg[1])
+                    continue
+                self.conn.send(msg)
+            except (BrokenPipeError, EOFError, OSError):
+                self.broken.set()  # the web process is gone: main() stops the loop
+            except Exception:  # noqa: BLE001 - one message that cannot be sent, not the rest
+                log.exception("loop process: could not send %s", msg[0])
+
+
+class _ChildHub:
+    """The TelemetryHub the runner publishes to, forwarding to the web process. Events
+    published inside ``capture`` are kept for a trial's end (announced once recorded)."""
+
+    def __init__(self, sender: _Sender) -> None:
+        self.sender = sender
+        self.runner: LoopRunner | None = None
+        self._capture: list | None = None
+        self._last_frame = None
+
+    def publish_snapshot(self, snap: dict[str, Any]) -> None:
+        runner = self.runner
+        mirror = mirror_of(runner) if runner is not None else None
+        view_meta = None
+        estimate = None
+        if runner is not None:
+            estimate = runner.latest_estimate
+            view = runner.latest_view
+            if view is not None and view[0] is not self._last_frame:
+                self._last_frame = view[0]
+                self.sender.put_view(view[0])
+                view_meta = (view[0].index, view[1])
+        self.sender.put(("period", snap, mirror, estimate, view_meta))
+
+    def publish_event(self, event: str, trial_id: int | None = None,
+                      reason: str | None = None, **extra: Any) -> None:
+        if self._capture is not None:
+            self._capture.append((event, trial_id, reason, extra))
+            return
+        self.sender.put(("event", event, trial_id, reason, extra))
+
+    def capture(self, fn) -> list:
+        self._capture = []
+        try:
+            fn()
+            return self._capture
+        finally:
+            self._capture = None
+
+
+class _ChildRecorder:
+    """The recorder the runner writes to: samples and ends go to the web process's recorder.
+    A trial's end carries its procedure back when the web process reads its state after the
+    end (a tracking trial's summary, a sweep's data)."""
+
+    def __init__(self, sender: _Sender, hub: _ChildHub) -> None:
+        self.sender = sender
+        self.hub = hub
+        self.specs: dict[int, TrialSpec] = {}
+
+    def sample(self, period: Any) -> None:
+        self.sender.put(("sample", period))
+
+    def trial_ended(self, end: Any, after=None) -> None:
+        events = self.hub.capture(after) if after is not None else []
+        spec = self.specs.pop(end.trial_id, None)
+        procedure = None
+        if spec is not None and spec.kind != "trial":
+            procedure = spec.procedure
+            if hasattr(procedure, "progress"):
+                procedure.progress = None
+        runner = self.hub.runner
+        self.sender.put(("trial_end", end, procedure, events,
+                         mirror_of(runner) if runner is not None else None))
+
+
+def _build(boot: Boot, sender: _Sender) -> tuple[LoopRunner, Any, Any]:
+    import sys
+
+    from core.controller import QPController
+    from core.rig import build_rig, build_twin_rig
+
+    if boot.gil_switch_interval_s > 0:
+        sys.setswitchinterval(boot.gil_switch_interval_s)
+    if boot.state_source == "vision":
+        import cv2
+
+        cv2.setNumThreads(boot.opencv_threads if boot.opencv_threads > 0 else -1)
+    rig = (build_twin_rig(boot.rig_params, boot.endpoints) if boot.endpoints is not None
+           else build_rig(boot.rig_params, boot.seed))
+    estimator = None
+    if boot.state_source == "vision":
+        from core.vision.estimator import MarkerEstimator
+
+        estimator = MarkerEstimator(boot.rig_params)
+    hub = _ChildHub(sender)
+    recorder = _ChildRecorder(sender, hub)
+    runner = LoopRunner(
+        rig, hub, estimator=estimator,
+        controller=QPController(boot.rig_params, boot.controller_config),
+        recorder=recorder, state_source=boot.state_source,
+        truth_noise_rad=boot.truth_noise_rad, sim_speed=boot.sim_speed,
+        camera_silence_s=boot.camera_silence_s,
+        estimate_grace_periods=boot.estimate_grace_periods, hold_s=boot.hold_s, seed=boot.seed)
+    hub.runner = runner
+    watch = None
+    if boot.twin_pid:
+        watch = _watch_twin(runner, boot.twin_pid)
+    return runner, recorder, watch
+
+
+def _watch_twin(runner: LoopRunner, pid: int) -> Any:
+    from app.loop.twin_watch import TwinWatch
+
+    watch = TwinWatch(pid)
+    runner.health_checks[:] = [watch.fault]
+    runner.fault_context = watch.explain
+    runner.observer.twin_waited_since = watch.waited_since
+    return watch
+
+
+class _Commands:
+    """The web process's calls. Each runs on a short thread of its own that calls the
+    runner's method (which waits for the loop thread, ``LoopRunner.submit``), so the pipe's
+    reader is never held and an e-stop behind a call vents at once. A call's answer goes back
+    through the sender after whatever the call published: the web process sees a trial's
+    start event before its reply."""
+
+    def __init__(self, runner: LoopRunner, recorder: _ChildRecorder, sender: _Sender,
+                 boot: Boot, watch: Any) -> None:
+        self.runner = runner
+        self.recorder = recorder
+        self.sender = sender
+        self.boot = boot
+        self.watch = watch
+
+    def handle(self, msg: tuple) -> bool:
+        kind = msg[0]
+        if kind == "stop":
+            return False
+        if kind == "estop":
+            self.runner.estop(msg[1])
+        elif kind == "report_fault":
+            self.runner.report_fault(msg[1])
+        elif kind == "call":
+            _kind, req, name, args = msg
+            threading.Thread(target=self._call, args=(req, name, args), daemon=True,
+                             name=f"softarm-loop-call-{name}").start()
+        return True
+
+    def _call(self, req: int, name: str, args: tuple) -> None:
+        try:
+            value = getattr(self, "do_" + name)(*args)
+        except Exception as exc:  # noqa: BLE001 - handed to the caller
+            self._reply(req, False, exc)
+        else:
+            self._reply(req, True, value)
+
+    def _reply(self, req: int, ok: bool, value: Any) -> None:
+        if not ok:
+            try:
+                import pickle
+
+                pickle.dumps(value)
+            except Exception:  # noqa: BLE001 - an exception that cannot travel: its words
+                value = RunnerError(f"{type(value).__name__}: {value}")
+        self.sender.put(("reply", req, ok, value, mirror_of(self.runner)))
+
+    # -- the calls (LoopRunner's, and the lab's that reach into the loop) ---------------------
+    def do_set_target(self, target: Any) -> None:
+        self.runner.set_target(target)
+
+    def do_set_open_loop(self, pressures: tuple) -> None:
+        self.runner.set_open_loop(pressures)
+
+    def do_set_controller(self, controller: Any) -> None:
+        self.runner.set_controller(controller)
+
+    def do_start_trial(self, spec: TrialSpec) -> None:
+        procedure = spec.procedure
+        if spec.kind == "calibration" and getattr(procedure, "progress", False) is None:
+            sender, tid = self.sender, spec.id
+
+            def progress(done: int, total: int) -> None:  # loop thread: a put, never a wait
+                sender.put(("progress", tid, done, total))
+            procedure.progress = progress
+        self.recorder.specs[spec.id] = spec
+        try:
+            self.runner.start_trial(spec)
+        except BaseException:
+            self.recorder.specs.pop(spec.id, None)
+            raise
+
+    def do_stop_trial(self, trial_id: int) -> bool:
+        return self.runner.stop_trial(trial_id)
+
+    def do_resume(self, clear: str | None) -> None:
+        self.runner.resume(clear)
+
+    def do_apply_model(self, controller: Any, rig_params: Any) -> None:
+        """A calibration's model: the controller and the estimator swap between trials."""
+        self.runner.apply_model(controller, rig_params)
+
+    def do_swap_twin(self, endpoints: Any, pid: int | None) -> None:
+        """A restarted twin: its devices replace the dead one's between two periods (as
+        Lab.restart_twin does in the web process's own loop); the old ones are closed."""
+        from core.rig import build_twin_rig
+
+        runner = self.runner
+        runner.swap_devices(build_twin_rig(self.boot.rig_params, endpoints))
+        if pid:
+            if self.watch is not None:
+                self.watch.close()
+            self.watch = _watch_twin(runner, pid)
+
+    def do_raise_in_step(self, exc: BaseException | None) -> None:
+        """Test hook (``LoopRunner.step_hook``): every period raises ``exc`` until cleared."""
+        if exc is None:
+            self.runner.step_hook = None
+            return
+
+        def hook() -> None:
+            raise exc
+        self.runner.step_hook = hook
+
+    def do_ping(self) -> None:
+        return None
+
+
+def child_main(conn_in: Any, conn_out: Any, boot: Boot) -> int:
+    """The loop process: build the rig and the loop, run the web process's commands until it
+    says stop or is gone, then stop the loop (which vents). Returns the exit code: 0, or 3
+    when the loop thread itself ended (a bug outside its period's guard): the process then
+    exits, so that the web process sees a dead loop (vent, abort, fault) rather than a silent
+    one."""
+    logging.basicConfig(level=boot.log_level,
+                        format="%(asctime)s %(levelname)s %(name)s [loop process]: %(message)s")
+    sender = _Sender(conn_out, boot.view_name)
+    try:
+        runner, recorder, watch = _build(boot, sender)
+    except Exception as exc:  # noqa: BLE001 - said to the web process, which refuses to start
+        log.error("loop process: the rig did not start: %s", exc, exc_info=log.isEnabledFor(
+            logging.DEBUG))
+        sender.put(("error", f"{type(exc).__name__}: {exc}"))
+        sender.close()
+        return 1
+    if boot.gc_freeze:
+        from core.host import freeze_startup_heap
+
+        freeze_startup_heap()
+    # Said before the loop's first period, so that it is the first message.
+    sender.put(("ready", {"max_pressures_pa": runner.max_pressures_pa, "dt": runner.dt}))
+    runner.start()
+    _prioritise(runner, boot)
+    commands = _Commands(runner, recorder, sender, boot, watch)
+    code = 0
+    try:
+        while not sender.broken.is_set():
+            if not conn_in.poll(0.5):
+                if not runner.alive:
+                    log.error("loop process: the loop thread ended; venting and exiting")
+                    code = 3
+                    break
+                continue
+            try:
+                msg = conn_in.recv()
+            except (EOFError, OSError):
+                log.warning("loop process: the web process is gone; venting and exiting")
+                break
+            if not commands.handle(msg):
+                break
+    finally:
+        runner.stop()  # its thread's finally vents the board
+        if runner.alive:
+            try:
+                runner.rig.board.vent()
+            except Exception:  # noqa: BLE001
+                pass
+        runner.rig.close()
+        if commands.watch is not None:
+            commands.watch.close()
+        sender.close()
+    return code
+
+
+def _prioritise(runner: LoopRunner, boot: Boot) -> None:
+    import os
+
+    from core.host import set_realtime
+
+    threads = (getattr(runner, "_thread", None), getattr(runner, "_venter", None),
+               threading.current_thread())
+    if boot.loop_nice != 0 and hasattr(os, "setpriority"):
+        tid = getattr(runner._thread, "native_id", None)
+        try:
+            if tid is not None:
+                os.setpriority(os.PRIO_PROCESS, tid, boot.loop_nice)
+        except OSError as exc:
+            log.warning("loop_nice %d refused (%s)", boot.loop_nice, exc)
+    if boot.rt_priority > 0:
+        for thread in threads:
+            tid = getattr(thread, "native_id", None)
+            if tid is None:
+                continue
+            why = set_realtime(boot.rt_priority, tid)
+            if why is not None:
+                log.warning("rt_priority: %s; the loop runs at the default priority", why)
+                return
+            log.info("%s thread %d real-time (SCHED_FIFO %d)", thread.name, tid,
+                     boot.rt_priority)
+
+
+def main(argv: list[str]) -> int:
+    """``python -m app.loop.child CMD_FD PUB_FD`` (started by LoopProcess): the first
+    message on the command pipe is the Boot."""
+    from multiprocessing.connection import Connection
+
+    conn_in = Connection(int(argv[0]), writable=False)
+    conn_out = Connection(int(argv[1]), readable=False)
+    try:
+        boot = conn_in.recv()
+    except (EOFError, OSError):
+        return 1
+    return child_main(conn_in, conn_out, boot)
+
+
+if __name__ == "__main__":
+    import sys
+
+    raise SystemExit(main(sys.argv[1:]))

@@ -1,0 +1,123 @@
+"""A recorded trial at one instant: the sample at or before ``t_s``, the rod it describes, the
+target's ghost and the camera frame taken then (app/server/records/frames.py). The dashboard's
+trial view
+scrubs through these; the viser scene shows the same instant (SceneView.show_playback).
+
+One trial's samples are kept in memory (the last one asked for), so scrubbing at 10 Hz reads
+the database once per trial, not once per step.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlmodel import Session, select
+
+from app.server.records.db import Sample, Trial, vector_of
+from app.server.records.frames import FrameRecord, read_index
+from core.estimation import grid_from_markers
+from core.kinematics import centreline
+
+__all__ = ["TrialTimeline", "PlaybackCache"]
+
+
+@dataclass
+class TrialTimeline:
+    trial_id: int
+    status: str
+    t_s: list[float]
+    samples: list[Sample]
+    target: list[float] | None
+    frames: list[FrameRecord]
+    directory: Path | None = None  # where the frames are
+
+    @property
+    def duration_s(self) -> float:
+        ends = [self.t_s[-1] if self.t_s else 0.0, self.frames[-1].t_s if self.frames else 0.0]
+        return max(ends)
+
+    def frame_at(self, t_s: float) -> FrameRecord | None:
+        """The last frame taken at or before t (the first one before it was taken)."""
+        if not self.frames:
+            return None
+        i = bisect.bisect_right([f.t_s for f in self.frames], t_s + 1e-9) - 1
+        return self.frames[max(i, 0)]
+
+    def instant(self, t_s: float, grid) -> dict[str, Any]:
+        """The trial at t: the sample at or before it, its rod, the target's, the frame."""
+        i = max(bisect.bisect_right(self.t_s, t_s + 1e-9) - 1, 0)
+        out: dict[str, Any] = {"trial_id": self.trial_id, "t_s": round(float(t_s), 4),
+                               "duration_s": self.duration_s,
+                               "target_markers_rad": self.target}
+        # A tracking trial's target moves: the sample's own is the target at that instant.
+        moving = self.samples[i].target_theta_markers_json if self.samples else None
+        if moving:
+            out["target_markers_rad"] = json.loads(moving)
+        frame = self.frame_at(t_s)
+        out["frame"] = None if frame is None else frame.n
+        out["frame_t_s"] = None if frame is None else frame.t_s
+        if not self.samples:
+            out.update(k=None, sample_t_s=None, theta_markers_rad=None, points_m=None,
+                       command_kpa=None, measured_kpa=None, error_norm=None)
+            return out
+        s = self.samples[i]
+        command = vector_of(s.command_pa_json, 1e-3, 4) or []
+        theta = json.loads(s.theta_markers_json) if s.theta_markers_json else None
+        points = None
+        if theta is not None:
+            rod = centreline(grid, grid_from_markers(grid, np.asarray(theta, float)))
+            points = [[round(float(y), 5), round(float(z), 5)] for y, z in rod]
+        out.update(k=s.k, sample_t_s=s.t_s, theta_markers_rad=theta, points_m=points,
+                   command_kpa=command,
+                   measured_kpa=vector_of(s.measured_pa_json, 1e-3, 4) or [None] * len(command),
+                   error_norm=s.error_norm)
+        return out
+
+
+class PlaybackCache:
+    """The timeline of the trial last asked for; rebuilt when another is asked for or the
+    cached one was still running."""
+
+    def __init__(self, lab: Any) -> None:
+        self.lab = lab
+        self._lock = threading.Lock()
+        self._timeline: TrialTimeline | None = None
+        self.shown: dict[str, Any] | None = None  # the instant viser shows (None: live)
+
+    def forget(self, trial_id: int) -> None:
+        with self._lock:
+            if self._timeline is not None and self._timeline.trial_id == trial_id:
+                self._timeline = None
+            if self.shown is not None and self.shown.get("trial_id") == trial_id:
+                self.shown = None
+                if self.lab.viz is not None:
+                    self.lab.viz.show_playback(None)
+
+    def timeline(self, trial_id: int) -> TrialTimeline | None:
+        with self._lock:
+            tl = self._timeline
+            if tl is not None and tl.trial_id == trial_id and tl.status != "running":
+                return tl
+            lab = self.lab
+            with Session(lab.engine) as session:
+                row = session.get(Trial, trial_id)
+                if row is None:
+                    return None
+                samples = list(session.exec(select(Sample).where(Sample.trial_id == trial_id)
+                                            .order_by(Sample.k)).all())
+                for s in samples:
+                    session.expunge(s)
+                status, frames_dir = row.status, row.frames_dir
+                target = json.loads(row.target_json).get("theta_markers_rad")
+            directory = lab.frames_path(frames_dir)
+            frames = read_index(directory) if directory is not None else []
+            tl = TrialTimeline(trial_id, status, [s.t_s for s in samples], samples, target,
+                               frames, directory)
+            self._timeline = tl
+            return tl
