@@ -316,6 +316,62 @@ class LabClient:
             return pd.DataFrame()
         return pd.concat(frames, ignore_index=True)
 
+    def compare(self, trial_ids: Iterable[int], *, align: str = "start",
+                shifts: dict[int, float] | None = None, rig: str | None = None):
+        """2-6 trials on one time axis (GET /api/compare), as one pandas DataFrame: one row
+        per trial and loop period, ``trial`` (its id) and ``t_aligned_s`` (the comparison's
+        clock: the trial's own ``t_s`` less its ``shift_s``) first, then the samples'
+        columns (``error_norm``, ``command<i>_kpa``, ``measured<i>_kpa``, ``theta<i>_rad``,
+        ``target_theta<i>_rad``) and ``name``, ``status``, ``rig_name``, ``shift_s``.
+        ``align``: start, target_change, convergence, event:<name> or auto (the shift that
+        best aligns the marker angles with the first trial's); ``shifts``: trial id -> s,
+        replacing the computed ones. ``df.attrs``: ``alignment`` (each trial's shift and how
+        it was found), ``differing`` (the settings that differ: part -> rows of
+        ``{"key", "values", "same"}``, values in the ids' order), ``events``, ``warnings``."""
+        try:
+            import pandas as pd
+        except ImportError:
+            raise ImportError("LabClient.compare needs pandas: .venv/bin/pip install -e "
+                              "'.[data]' (the server alone does not install it)") from None
+
+        params: dict[str, Any] = {"ids": ",".join(str(int(t)) for t in trial_ids),
+                                  "align": align, "rig": rig}
+        if shifts:
+            params["shifts"] = ",".join(f"{int(k)}:{float(v):.6f}" for k, v in shifts.items())
+        body = self.request("GET", "/api/compare", params=params)
+        frames = []
+        for t in body["trials"]:
+            cols: dict[str, Any] = {"trial": t["id"], "t_aligned_s": t["t_aligned_s"],
+                                    "t_s": t["t_s"], "error_norm": t["error_norm"]}
+            for name in ("command_kpa", "measured_kpa"):
+                stem = name[:-4]
+                for i in range(len(t[name][0]) if t[name] else 0):
+                    cols[f"{stem}{i + 1}_kpa"] = [row[i] for row in t[name]]
+            for name, stem in (("theta_rad", "theta"), ("target_theta_rad", "target_theta")):
+                for i in range(len(t[name][0]) if t[name] else 0):
+                    cols[f"{stem}{i + 1}_rad"] = [row[i] for row in t[name]]
+            df = pd.DataFrame(cols)
+            for k in ("name", "status", "rig_name", "shift_s"):
+                df[k] = t[k]
+            frames.append(df)
+        out = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+        out.attrs["alignment"] = body["align"]
+        out.attrs["differing"] = {part: [r for r in rows if not r["same"]]
+                                  for part, rows in body["settings"].items()}
+        out.attrs["events"] = {t["id"]: t["events"] for t in body["trials"]}
+        out.attrs["warnings"] = body["warnings"]
+        return out
+
+    def compare_mcap(self, trial_ids: Iterable[int], *, align: str = "start",
+                     shifts: dict[int, float] | None = None) -> bytes:
+        """The compared trials as one MCAP (GET /api/compare/export.mcap): each trial's
+        channels under ``/trial_<id>``, on the comparison's clock."""
+        params: dict[str, Any] = {"ids": ",".join(str(int(t)) for t in trial_ids),
+                                  "align": align}
+        if shifts:
+            params["shifts"] = ",".join(f"{int(k)}:{float(v):.6f}" for k, v in shifts.items())
+        return self.request("GET", "/api/compare/export.mcap", params=params, raw=True)
+
     def export_mcap(self, trial_id: int) -> bytes:
         return self.request("GET", f"/api/trials/{trial_id}/export.mcap", raw=True)
 

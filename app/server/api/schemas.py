@@ -809,3 +809,62 @@ class CalibrationApplied(BaseModel):
     applied: bool
     rig_config_id: int | None
     parameters: dict[str, float]
+
+
+# -- comparisons of 2-6 trials (issue 39: app/server/api/routes/compare.py) ------------------
+class CompareShift(BaseModel):
+    id: int
+    shift_s: float
+    source: str  # the alignment that gave it, or "override"
+    rms_rad: float | None = None  # auto: RMS marker-angle residual at this shift
+    rms_at_zero_rad: float | None = None  # auto: the same with no shift
+
+
+class CompareAlignment(BaseModel):
+    mode: Literal["start", "target_change", "convergence", "auto", "event"]
+    event: str | None
+    reference: int
+    method: str
+    shifts: list[CompareShift]
+
+
+class CompareFrame(BaseModel):
+    n: int
+    t_s: float
+
+
+class CompareTrial(BaseModel):
+    id: int
+    name: str
+    status: str
+    rig_name: str | None
+    started_at: str | None
+    muscles: list[str]
+    shift_s: float
+    duration_s: float
+    period_s: float
+    events: dict[str, float]
+    events_aligned: dict[str, float]
+    t_s: list[float | None]
+    t_aligned_s: list[float | None]
+    error_norm: list[float | None]
+    command_kpa: list[list[float | None]]
+    measured_kpa: list[list[float | None]]
+    theta_rad: list[list[float | None]]
+    target_theta_rad: list[list[float | None]]
+    frames: list[CompareFrame]
+
+
+class CompareRow(BaseModel):
+    key: str
+    values: list[Any]
+    same: bool
+
+
+class ComparePublic(BaseModel):
+    ids: list[int]
+    align: CompareAlignment
+    trials: list[CompareTrial]
+    settings: dict[str, list[CompareRow]]
+    differing: int
+    warnings: list[str]
