@@ -46,6 +46,8 @@ export class HistoryPanel {
       $(sel, root).addEventListener("change", () => { this.offset = 0; this.load(); });
     }
     $("#hist-diff", root).addEventListener("click", () => this.diff([...this.selected]));
+    // The comparison page (static/compare.html) in a new tab, which inherits this tab's token.
+    $("#hist-compare", root)?.addEventListener("click", () => window.open(`/static/compare.html?ids=${[...this.selected].sort((a, b) => a - b).join(",")}`, "_blank"));
     $("#hist-prev", root).addEventListener("click", () => { this.offset = Math.max(0, this.offset - PAGE); this.load(); });
     $("#hist-next", root).addEventListener("click", () => { this.offset += PAGE; this.load(); });
     $("#hist-overlay", root).addEventListener("click", () => this.overlay([...this.selected]));
@@ -265,6 +267,8 @@ export class HistoryPanel {
   updateButtons() {
     const n = this.selected.size;
     $("#hist-diff", this.root).disabled = n !== 2;
+    const cmp = $("#hist-compare", this.root);
+    if (cmp) cmp.disabled = n < 2 || n > 6;
     const b = $("#hist-overlay", this.root);
     b.disabled = n < 2;
     b.textContent = n >= 2 ? `Overlay ${n} selected (mean ± 1σ)` : "Overlay selected (mean ± 1σ)";
