@@ -20,7 +20,10 @@ end. The single-owner rule holds: only this process touches the camera and the b
   (app/server/supervision/twin_supervisor.py ``TwinWatch``): the loop that must vent on it runs
   here.
 - A web process that dies closes the command pipe: this process then vents the board (the
-  loop's exit vents) and exits. This process dying is the web process's fault to report.
+  loop's exit vents) and exits. This process dying, or stalling (its heartbeat,
+  app/loop/heartbeat.py, stamped each period), is the web process's fault to act on.
+- Every message, both ways, is a dataclass of app/loop/protocol.py; the commands are handled
+  in one ``match`` (``Commands.run``), each only before its deadline.
 """
 
 from __future__ import annotations
@@ -31,16 +34,19 @@ import threading
 from dataclasses import dataclass
 from typing import Any
 
+from app.loop import protocol as p
+from app.loop.heartbeat import Heartbeat
 from app.loop.runner import LoopRunner, RunnerError, TrialSpec
 
-__all__ = ["Boot", "child_main", "mirror_of"]
+__all__ = ["Boot", "child_main", "status_of", "Commands"]
 
 log = logging.getLogger("softarm.loop")
 
 
 @dataclass(frozen=True)
 class Boot:
-    """What the loop process is started with (pickled through multiprocessing's spawn)."""
+    """What the loop process is started with: the first message on its command pipe (the
+    process is ``python -m app.loop.child`` started by Popen, its pipes passed as fds)."""
 
     rig_params: Any  # core.params.RigParams
     controller_config: Any  # core.params.ControllerParams
@@ -52,7 +58,6 @@ class Boot:
     sim_speed: float = 1.0
     camera_silence_s: float = 0.5
     estimate_grace_periods: int = 2
-    hold_s: float = 0.5
     rt_priority: int = 0
     loop_nice: int = 0
     gc_freeze: bool = True
@@ -62,12 +67,21 @@ class Boot:
     log_level: int = logging.INFO
 
 
-def mirror_of(runner: LoopRunner) -> tuple:
-    """The loop's state as the web process mirrors it (read by its routes and its queue)."""
+def status_of(runner: LoopRunner) -> p.LoopStatus:
+    """The loop's status as the web process holds it (read by its routes and its queue)."""
     trial = runner.trial
-    return (str(runner.state), runner.fault, None if trial is None else trial.spec.id,
-            runner.target, runner.last_end_reason,
-            tuple(float(v) for v in runner.open_loop_pa))
+    return p.LoopStatus(runner.state, runner.fault, None if trial is None else trial.spec.id,
+                        runner.target, runner.last_end_reason,
+                        tuple(float(v) for v in runner.open_loop_pa))
+
+
+class _View:
+    """A frame for the shared-memory view (the sender's own job, never on the pipe)."""
+
+    __slots__ = ("frame",)
+
+    def __init__(self, frame: Any) -> None:
+        self.frame = frame
 
 
 class _Sender:
@@ -84,13 +98,13 @@ class _Sender:
                                         daemon=True)
         self._thread.start()
 
-    def put(self, msg: tuple) -> None:
+    def put(self, msg: Any) -> None:
         self._q.put(msg)
 
     def put_view(self, frame: Any) -> None:
         # Best effort: a backlog (a web process that reads slowly) skips frames, never periods.
         if self._q.qsize() < 8:
-            self._q.put(("_view", frame))
+            self._q.put(_View(frame))
 
     def close(self, timeout_s: float = 2.0) -> None:
         self._q.put(None)
@@ -127,30 +141,35 @@ class _Sender:
             if self.broken.is_set():
                 continue
             try:
-                if msg[0] == "_view":
+                if isinstance(msg, _View):
                     if self.view_name is not None:
-                        self._write_view(msg[1])
+                        self._write_view(msg.frame)
                     continue
                 self.conn.send(msg)
             except (BrokenPipeError, EOFError, OSError):
                 self.broken.set()  # the web process is gone: main() stops the loop
             except Exception:  # noqa: BLE001 - one message that cannot be sent, not the rest
-                log.exception("loop process: could not send %s", msg[0])
+                log.exception("loop process: could not send %s", type(msg).__name__)
 
 
 class _ChildHub:
     """The TelemetryHub the runner publishes to, forwarding to the web process. Events
     published inside ``capture`` are kept for a trial's end (announced once recorded)."""
 
-    def __init__(self, sender: _Sender) -> None:
+    def __init__(self, sender: _Sender, heartbeat: Heartbeat | None = None) -> None:
         self.sender = sender
+        self.heartbeat = heartbeat
         self.runner: LoopRunner | None = None
         self._capture: list | None = None
         self._last_frame = None
 
     def publish_snapshot(self, snap: dict[str, Any]) -> None:
+        import time
+
         runner = self.runner
-        mirror = mirror_of(runner) if runner is not None else None
+        if self.heartbeat is not None:
+            self.heartbeat.beat(time.monotonic())  # on the loop thread: its period, now
+        status = status_of(runner) if runner is not None else p.LoopStatus()
         view_meta = None
         estimate = None
         if runner is not None:
@@ -160,14 +179,15 @@ class _ChildHub:
                 self._last_frame = view[0]
                 self.sender.put_view(view[0])
                 view_meta = (view[0].index, view[1])
-        self.sender.put(("period", snap, mirror, estimate, view_meta))
+        self.sender.put(p.Period(snap, status, estimate, view_meta))
 
     def publish_event(self, event: str, trial_id: int | None = None,
                       reason: str | None = None, **extra: Any) -> None:
+        msg = p.Event(event, trial_id, reason, dict(extra))
         if self._capture is not None:
-            self._capture.append((event, trial_id, reason, extra))
+            self._capture.append(msg)
             return
-        self.sender.put(("event", event, trial_id, reason, extra))
+        self.sender.put(msg)
 
     def capture(self, fn) -> list:
         self._capture = []
@@ -189,7 +209,7 @@ class _ChildRecorder:
         self.specs: dict[int, TrialSpec] = {}
 
     def sample(self, period: Any) -> None:
-        self.sender.put(("sample", period))
+        self.sender.put(p.SampleRow(period))
 
     def trial_ended(self, end: Any, after=None) -> None:
         events = self.hub.capture(after) if after is not None else []
@@ -200,11 +220,12 @@ class _ChildRecorder:
             if hasattr(procedure, "progress"):
                 procedure.progress = None
         runner = self.hub.runner
-        self.sender.put(("trial_end", end, procedure, events,
-                         mirror_of(runner) if runner is not None else None))
+        self.sender.put(p.TrialEnded(end, procedure, tuple(events),
+                                     status_of(runner) if runner is not None else p.LoopStatus()))
 
 
-def _build(boot: Boot, sender: _Sender) -> tuple[LoopRunner, Any, Any]:
+def _build(boot: Boot, sender: _Sender, heartbeat: Heartbeat | None
+           ) -> tuple[LoopRunner, Any, Any]:
     import sys
 
     from core.controller import QPController
@@ -223,7 +244,7 @@ def _build(boot: Boot, sender: _Sender) -> tuple[LoopRunner, Any, Any]:
         from core.vision.estimator import MarkerEstimator
 
         estimator = MarkerEstimator(boot.rig_params)
-    hub = _ChildHub(sender)
+    hub = _ChildHub(sender, heartbeat)
     recorder = _ChildRecorder(sender, hub)
     runner = LoopRunner(
         rig, hub, estimator=estimator,
@@ -231,7 +252,7 @@ def _build(boot: Boot, sender: _Sender) -> tuple[LoopRunner, Any, Any]:
         recorder=recorder, state_source=boot.state_source,
         truth_noise_rad=boot.truth_noise_rad, sim_speed=boot.sim_speed,
         camera_silence_s=boot.camera_silence_s,
-        estimate_grace_periods=boot.estimate_grace_periods, hold_s=boot.hold_s, seed=boot.seed)
+        estimate_grace_periods=boot.estimate_grace_periods, seed=boot.seed)
     hub.runner = runner
     watch = None
     if boot.twin_pid:
@@ -249,12 +270,14 @@ def _watch_twin(runner: LoopRunner, pid: int) -> Any:
     return watch
 
 
-class _Commands:
-    """The web process's calls. Each runs on a short thread of its own that calls the
-    runner's method (which waits for the loop thread, ``LoopRunner.submit``), so the pipe's
-    reader is never held and an e-stop behind a call vents at once. A call's answer goes back
-    through the sender after whatever the call published: the web process sees a trial's
-    start event before its reply."""
+class Commands:
+    """The web process's commands (app/loop/protocol.py). ``EStop``, ``ReportFault`` and
+    ``Stop`` are handled at once on the pipe's reader; a ``Call`` runs on a short thread of its
+    own that calls the runner's method (which waits for the loop thread, ``LoopRunner.submit``),
+    so the pipe's reader is never held and an e-stop behind a call vents at once. A call is
+    carried out only before its deadline, checked here and again by the loop thread just
+    before it acts. Its reply goes back through the sender after whatever the call published:
+    the web process sees a trial's start event before its reply."""
 
     def __init__(self, runner: LoopRunner, recorder: _ChildRecorder, sender: _Sender,
                  boot: Boot, watch: Any) -> None:
@@ -264,23 +287,34 @@ class _Commands:
         self.boot = boot
         self.watch = watch
 
-    def handle(self, msg: tuple) -> bool:
-        kind = msg[0]
-        if kind == "stop":
-            return False
-        if kind == "estop":
-            self.runner.estop(msg[1])
-        elif kind == "report_fault":
-            self.runner.report_fault(msg[1])
-        elif kind == "call":
-            _kind, req, name, args = msg
-            threading.Thread(target=self._call, args=(req, name, args), daemon=True,
-                             name=f"softarm-loop-call-{name}").start()
+    def handle(self, msg: Any) -> bool:
+        """One message from the web process; False: stop."""
+        import time
+
+        match msg:
+            case p.Stop():
+                return False
+            case p.EStop(req=req, reason=reason):
+                vented, error = self.runner.estop(reason)
+                self.sender.put(p.EStopDone(req, vented, error, status_of(self.runner)))
+            case p.ReportFault(reason=reason):
+                self.runner.report_fault(reason)
+            case p.Call(req=req, command=command, deadline=deadline):
+                if time.monotonic() > deadline:
+                    self._reply(req, False, p.DeadlinePassed(
+                        f"{type(command).__name__} reached the loop process after its "
+                        "deadline; it was not carried out"))
+                else:
+                    threading.Thread(target=self._call, args=(req, command, deadline),
+                                     daemon=True,
+                                     name=f"softarm-loop-{type(command).__name__}").start()
+            case _:
+                log.error("loop process: unknown message %r", type(msg).__name__)
         return True
 
-    def _call(self, req: int, name: str, args: tuple) -> None:
+    def _call(self, req: int, command: p.Command, deadline: float) -> None:
         try:
-            value = getattr(self, "do_" + name)(*args)
+            value = self.run(command, deadline)
         except Exception as exc:  # noqa: BLE001 - handed to the caller
             self._reply(req, False, exc)
         else:
@@ -294,56 +328,65 @@ class _Commands:
                 pickle.dumps(value)
             except Exception:  # noqa: BLE001 - an exception that cannot travel: its words
                 value = RunnerError(f"{type(value).__name__}: {value}")
-        self.sender.put(("reply", req, ok, value, mirror_of(self.runner)))
+        self.sender.put(p.Reply(req, ok, value, status_of(self.runner)))
 
-    # -- the calls (LoopRunner's, and the lab's that reach into the loop) ---------------------
-    def do_set_target(self, target: Any) -> None:
-        self.runner.set_target(target)
+    def run(self, command: p.Command, deadline: float) -> Any:
+        """Carry ``command`` out (before ``deadline``): one case per command of
+        app/loop/protocol.py (tests/server/test_loop_protocol.py checks that each has one)."""
+        runner = self.runner
+        match command:
+            case p.SetTarget(target=target):
+                runner.set_target(target, deadline=deadline)
+            case p.SetOpenLoop(pressures_pa=pressures):
+                runner.set_open_loop(pressures, deadline=deadline)
+            case p.SetController(controller=controller):
+                runner.set_controller(controller, deadline=deadline)
+            case p.ApplyModel(controller=controller, rig_params=rig_params):
+                # A calibration's model: the controller and the estimator swap between trials.
+                runner.apply_model(controller, rig_params, deadline=deadline)
+            case p.StartTrial(spec=spec):
+                self._start_trial(spec, deadline)
+            case p.StopTrial(trial_id=trial_id):
+                return runner.stop_trial(trial_id, deadline=deadline)
+            case p.Resume(clear=clear):
+                runner.resume(clear, deadline=deadline)
+            case p.SwapTwin(endpoints=endpoints, pid=pid):
+                self._swap_twin(endpoints, pid, deadline)
+            case p.RaiseInStep(exc=exc):
+                self._raise_in_step(exc)
+            case _:
+                raise RunnerError(f"the loop process has no handler for "
+                                  f"{type(command).__name__}")
+        return None
 
-    def do_set_open_loop(self, pressures: tuple) -> None:
-        self.runner.set_open_loop(pressures)
-
-    def do_set_controller(self, controller: Any) -> None:
-        self.runner.set_controller(controller)
-
-    def do_start_trial(self, spec: TrialSpec) -> None:
+    def _start_trial(self, spec: TrialSpec, deadline: float) -> None:
         procedure = spec.procedure
         if spec.kind == "calibration" and getattr(procedure, "progress", False) is None:
             sender, tid = self.sender, spec.id
 
             def progress(done: int, total: int) -> None:  # loop thread: a put, never a wait
-                sender.put(("progress", tid, done, total))
+                sender.put(p.Progress(tid, done, total))
             procedure.progress = progress
         self.recorder.specs[spec.id] = spec
         try:
-            self.runner.start_trial(spec)
+            self.runner.start_trial(spec, deadline=deadline)
         except BaseException:
             self.recorder.specs.pop(spec.id, None)
             raise
 
-    def do_stop_trial(self, trial_id: int) -> bool:
-        return self.runner.stop_trial(trial_id)
-
-    def do_resume(self, clear: str | None) -> None:
-        self.runner.resume(clear)
-
-    def do_apply_model(self, controller: Any, rig_params: Any) -> None:
-        """A calibration's model: the controller and the estimator swap between trials."""
-        self.runner.apply_model(controller, rig_params)
-
-    def do_swap_twin(self, endpoints: Any, pid: int | None) -> None:
+    def _swap_twin(self, endpoints: Any, pid: int | None, deadline: float) -> None:
         """A restarted twin: its devices replace the dead one's between two periods (as
         Lab.restart_twin does in the web process's own loop); the old ones are closed."""
         from core.rig import build_twin_rig
 
         runner = self.runner
-        runner.swap_devices(build_twin_rig(self.boot.rig_params, endpoints))
+        runner.swap_devices(build_twin_rig(self.boot.rig_params, endpoints), deadline=deadline)
         if pid:
             if self.watch is not None:
                 self.watch.close()
             self.watch = _watch_twin(runner, pid)
 
-    def do_raise_in_step(self, exc: BaseException | None) -> None:
+    def _raise_in_step(self, exc: BaseException | None) -> None:
         """Test hook (``LoopRunner.step_hook``): every period raises ``exc`` until cleared."""
         if exc is None:
             self.runner.step_hook = None
@@ -352,9 +395,6 @@ class _Commands:
         def hook() -> None:
             raise exc
         self.runner.step_hook = hook
-
-    def do_ping(self) -> None:
-        return None
 
 
 def child_main(conn_in: Any, conn_out: Any, boot: Boot) -> int:
@@ -366,27 +406,33 @@ def child_main(conn_in: Any, conn_out: Any, boot: Boot) -> int:
     logging.basicConfig(level=boot.log_level,
                         format="%(asctime)s %(levelname)s %(name)s [loop process]: %(message)s")
     sender = _Sender(conn_out, boot.view_name)
+    heartbeat = None
     try:
-        runner, recorder, watch = _build(boot, sender)
+        if boot.view_name is not None:
+            heartbeat = Heartbeat(f"{boot.view_name}-hb", create=True)
+        runner, recorder, watch = _build(boot, sender, heartbeat)
     except Exception as exc:  # noqa: BLE001 - said to the web process, which refuses to start
         log.error("loop process: the rig did not start: %s", exc, exc_info=log.isEnabledFor(
             logging.DEBUG))
-        sender.put(("error", f"{type(exc).__name__}: {exc}"))
+        sender.put(p.BootFailed(f"{type(exc).__name__}: {exc}"))
         sender.close()
         return 1
     if boot.gc_freeze:
         from core.host import freeze_startup_heap
 
         freeze_startup_heap()
-    # Said before the loop's first period, so that it is the first message.
-    sender.put(("ready", {"max_pressures_pa": runner.max_pressures_pa, "dt": runner.dt}))
     runner.start()
-    _prioritise(runner, boot)
-    commands = _Commands(runner, recorder, sender, boot, watch)
+    scheduling = _prioritise(runner, boot)
+    # The web process takes nothing before Ready (the periods before it are dropped there).
+    sender.put(p.Ready(tuple(float(v) for v in runner.max_pressures_pa), runner.dt,
+                       heartbeat.name if heartbeat is not None else "", scheduling))
+    commands = Commands(runner, recorder, sender, boot, watch)
     code = 0
     try:
         while not sender.broken.is_set():
-            if not conn_in.poll(0.5):
+            # Polled often: a loop thread that ended is an exit (code 3) well inside the web
+            # process's stall rule, so that the web process reads why.
+            if not conn_in.poll(0.05):
                 if not runner.alive:
                     log.error("loop process: the loop thread ended; venting and exiting")
                     code = 3
@@ -410,23 +456,30 @@ def child_main(conn_in: Any, conn_out: Any, boot: Boot) -> int:
         if commands.watch is not None:
             commands.watch.close()
         sender.close()
+        if heartbeat is not None:
+            heartbeat.close(unlink=True)
     return code
 
 
-def _prioritise(runner: LoopRunner, boot: Boot) -> None:
+def _prioritise(runner: LoopRunner, boot: Boot) -> str:
+    """Apply ``loop_nice`` and ``rt_priority`` to the loop's threads; returns the scheduling
+    granted, in words (the web process logs it at start)."""
     import os
 
     from core.host import set_realtime
 
     threads = (getattr(runner, "_thread", None), getattr(runner, "_venter", None),
                threading.current_thread())
+    granted = "the default scheduling (SCHED_OTHER)"
     if boot.loop_nice != 0 and hasattr(os, "setpriority"):
         tid = getattr(runner._thread, "native_id", None)
         try:
             if tid is not None:
                 os.setpriority(os.PRIO_PROCESS, tid, boot.loop_nice)
+                granted = f"SCHED_OTHER at nice {boot.loop_nice}"
         except OSError as exc:
             log.warning("loop_nice %d refused (%s)", boot.loop_nice, exc)
+            granted += f" (loop_nice {boot.loop_nice} refused: {exc})"
     if boot.rt_priority > 0:
         for thread in threads:
             tid = getattr(thread, "native_id", None)
@@ -435,9 +488,11 @@ def _prioritise(runner: LoopRunner, boot: Boot) -> None:
             why = set_realtime(boot.rt_priority, tid)
             if why is not None:
                 log.warning("rt_priority: %s; the loop runs at the default priority", why)
-                return
+                return f"{granted} (rt_priority {boot.rt_priority} refused: {why})"
             log.info("%s thread %d real-time (SCHED_FIFO %d)", thread.name, tid,
                      boot.rt_priority)
+        granted = f"SCHED_FIFO {boot.rt_priority} (the loop, its vent and its command threads)"
+    return granted
 
 
 def main(argv: list[str]) -> int:

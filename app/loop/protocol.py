@@ -32,7 +32,7 @@ __all__ = [
     "StartTrial", "StopTrial", "Resume", "SwapTwin", "RaiseInStep", "EStop", "ReportFault",
     "Stop", "Call", "Ready", "BootFailed", "Period", "Event", "SampleRow", "Progress",
     "TrialEnded", "Reply", "EStopDone", "COMMANDS", "deadline_in", "DeadlinePassed",
-    "LoopState", "RunnerError",
+    "LoopState", "RunnerError", "IDLE", "RUNNING", "FAULT", "ESTOP",
 ]
 
 
@@ -43,6 +43,10 @@ class LoopState(StrEnum):
     RUNNING = "running"  # a procedure (trial or sweep) commands the board
     FAULT = "fault"  # vented after a fault; only an operator's resume re-arms
     ESTOP = "estop"  # vented by the e-stop; only an operator's resume re-arms
+
+
+IDLE, RUNNING, FAULT, ESTOP = (LoopState.IDLE, LoopState.RUNNING, LoopState.FAULT,
+                               LoopState.ESTOP)
 
 
 class RunnerError(RuntimeError):
@@ -168,6 +172,7 @@ class Ready:
     max_pressures_pa: tuple[float, ...]
     dt: float
     heartbeat_name: str  # the shared-memory block the loop thread stamps each period
+    scheduling: str = ""  # the scheduling the loop's threads were granted, in words
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ import numpy as np
 
 from app.loop import snapshot as wire
 from app.loop.observe import Observer
-from app.loop.protocol import DeadlinePassed, LoopState, RunnerError
+from app.loop.protocol import ESTOP, FAULT, IDLE, RUNNING, DeadlinePassed, LoopState, RunnerError
 from app.loop.timing import PeriodTimer, StepStats
 from core.controller import QPController
 from core.devices.base import BoardFault, BoardReading, CameraFault, Frame
@@ -57,8 +57,13 @@ class Hub(Protocol):
                       reason: str | None = None, **extra: Any) -> None: ...
 
 
-IDLE, RUNNING, FAULT, ESTOP = (LoopState.IDLE, LoopState.RUNNING, LoopState.FAULT,
-                               LoopState.ESTOP)
+
+
+def _vent_not_confirmed(exc: BaseException) -> str:
+    """A failed vent in a fault's or an e-stop's reason (the log has the traceback): the
+    board was not seen to vent."""
+    return (f"The vent was sent but the board did not confirm it ({exc}): its pressures "
+            "stand until it reads the vent or its own watchdog vents it.")
 
 
 @dataclass(frozen=True)
@@ -152,13 +157,12 @@ class LoopRunner:
                  controller: QPController | None = None, recorder: Any = None,
                  state_source: str = "vision", truth_noise_rad: float = 0.0,
                  sim_speed: float = 1.0, camera_silence_s: float = 0.5,
-                 estimate_grace_periods: int = 2, hold_s: float = 0.5, seed: int = 0) -> None:
+                 estimate_grace_periods: int = 2, seed: int = 0) -> None:
         self.rig = rig
         self.hub = hub
         self.recorder = recorder
         self.sim_speed = sim_speed
         self.estimate_grace_periods = estimate_grace_periods
-        self.hold_s = hold_s
         self.controller = controller or QPController(rig.params)
         self.rate_hz = float(self.controller.config.rate_hz)
         self.dt = 1.0 / self.rate_hz
@@ -194,6 +198,7 @@ class LoopRunner:
         self._vent_wanted = threading.Event()
         self._vented = threading.Event()
         self._vent_error: str | None = None
+        self._latched_vented = False  # the vent on entering fault/estop was confirmed
         self._venter: threading.Thread | None = None
         self._thread: threading.Thread | None = None
         self._t0_wall = time.monotonic()
@@ -286,7 +291,7 @@ class LoopRunner:
         """A fault found outside the loop (the records' writer cannot write the database):
         entered on the loop thread at its next period like any other (vent, abort the running
         trial with ``reason``, ``fault``). Never blocks the caller."""
-        self._commands.put((lambda: self._enter_fault(reason), None, None))
+        self._commands.put((lambda: self._enter_fault(reason, device=False), None, None))
 
     def set_target(self, target: Target, deadline: float | None = None) -> None:
         def do() -> None:
@@ -424,7 +429,8 @@ class LoopRunner:
                     snap = self._period(timer)
                 except Exception as exc:  # noqa: BLE001 - any bug in a period is a fault
                     log.exception("exception in the loop period")
-                    self._enter_fault(f"exception in step: {type(exc).__name__}: {exc}")
+                    self._enter_fault(f"exception in step: {type(exc).__name__}: {exc}",
+                                      device=False)
                 if timer.frame_in_hand is not None and timer.written is not None:
                     step_s = timer.written - timer.frame_in_hand
                 else:  # no new frame or nothing written: the period's compute as a whole
@@ -759,16 +765,26 @@ class LoopRunner:
         else:
             board.vent()
 
-    def _enter_fault(self, reason: str) -> None:
+    def _enter_fault(self, reason: str, device: bool = True) -> None:
+        """Vent, abort the running trial with ``reason``, latch ``fault``. ``device``: a
+        fault of the camera or the board, whose cause may be the twin's exit (asked of
+        ``fault_context``, which waits briefly for it); a bug or a fault reported from
+        outside is not, and is entered without that wait."""
+        if self.state in (FAULT, ESTOP) and self._latched_vented:
+            return  # vented when it latched, and commanded nothing since
         try:
             self._vent_now()
-        except Exception:  # noqa: BLE001
+            self._latched_vented = True
+            vent = "The board was vented."
+        except Exception as exc:  # noqa: BLE001
             log.exception("vent on fault failed")
+            self._latched_vented = False
+            vent = _vent_not_confirmed(exc)
         if self.state in (FAULT, ESTOP):
             return
         # A reason that names the twin already says what happened; asking the supervisor
         # would wait for an exit that a stopped (not dead) twin never makes.
-        if self.fault_context is not None and "digital twin" not in reason:
+        if device and self.fault_context is not None and "digital twin" not in reason:
             try:
                 cause = self.fault_context()
             except Exception:  # noqa: BLE001 - the fault stands without its context
@@ -776,6 +792,9 @@ class LoopRunner:
                 cause = None
             if cause and cause not in reason:
                 reason = f"{cause}: {reason}"
+        # The reason says what was done, as the log does (issue 35: "the board was vented"
+        # stood beside "vent on fault failed"): the causes' own words claim no vent.
+        reason = f"{reason.replace(' The board was vented.', '').rstrip()} {vent}"
         log.warning("fault: %s", reason)
         self.state = FAULT
         self.fault = {"reason": reason, "at": wire.now_iso()}
@@ -786,9 +805,14 @@ class LoopRunner:
 
     def _enter_estop(self, reason: str) -> None:
         try:
-            self.rig.board.vent()
-        except Exception:  # noqa: BLE001
+            # Bounded, as on a fault: a frozen board must not hold the loop's period (the web
+            # process judges the loop by its periods).
+            self._vent_now()
+            self._latched_vented = True
+        except Exception as exc:  # noqa: BLE001
             log.exception("vent on e-stop failed")
+            self._latched_vented = False
+            reason = f"{reason}. {_vent_not_confirmed(exc)}"
         if self.trial is not None:
             self._end_trial("aborted", reason)
         self.state = ESTOP

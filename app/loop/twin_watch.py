@@ -10,10 +10,10 @@ import threading
 import time
 from collections import deque
 
-__all__ = ["TwinWatch", "WaitHistory", "run_delays", "proc_stopped", "stopped_reason"]
+__all__ = ["proc_state", "TwinWatch", "WaitHistory", "run_delays", "proc_stopped", "stopped_reason"]
 
 
-def _proc_state(pid: int) -> bytes | None:
+def proc_state(pid: int) -> bytes | None:
     """Process ``pid``'s state letter in Linux's /proc (R, S, T, Z, ...); None when gone."""
     try:
         with open(f"/proc/{pid}/stat", "rb") as f:
@@ -24,12 +24,12 @@ def _proc_state(pid: int) -> bytes | None:
 
 def proc_stopped(pid: int) -> bool:
     """Whether process ``pid`` is stopped by a signal or traced (Linux /proc state T or t)."""
-    return _proc_state(pid) in (b"T", b"t")
+    return proc_state(pid) in (b"T", b"t")
 
 
 def stopped_reason(pid: int) -> str:
     return (f"the digital twin stopped responding: its process (pid {pid}) is stopped "
-            "(SIGSTOP or a debugger). The board was vented. Continue it "
+            "(SIGSTOP or a debugger). Continue it "
             f"(kill -CONT {pid}) or restart the server, then press Resume")
 
 
@@ -84,7 +84,7 @@ class WaitHistory:
 
 def _gone(pid: int) -> bool:
     """Whether process ``pid`` has exited (no /proc entry, or a zombie not yet reaped)."""
-    return _proc_state(pid) in (None, b"Z", b"X")
+    return proc_state(pid) in (None, b"Z", b"X")
 
 
 class TwinWatch:
@@ -103,15 +103,16 @@ class TwinWatch:
 
     def fault(self) -> str | None:
         if _gone(self.pid):
-            return (f"digital twin died (pid {self.pid}). The board was vented; press Resume "
-                    "to restart it")
+            return (f"digital twin died (pid {self.pid}), and its board and plant with it; "
+                    "press Resume to restart it")
         if proc_stopped(self.pid):
             return stopped_reason(self.pid)
         return None
 
-    def explain(self, wait_s: float = 0.3) -> str | None:
+    def explain(self, wait_s: float = 0.1) -> str | None:
         """The twin's exit as the cause of a device fault: an exiting twin closes its pty and
-        stops its frames a moment before it is gone, so wait briefly for it."""
+        stops its frames a moment before it is gone, so wait briefly for it (on the loop
+        thread: well inside the web process's 0.2 s stall rule)."""
         deadline = time.monotonic() + wait_s
         while not _gone(self.pid):
             if time.monotonic() >= deadline:

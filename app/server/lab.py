@@ -7,6 +7,7 @@ routes reach it through ``app.server.api.deps``; they read from it and send comm
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import dataclasses
 import json
 import logging
@@ -71,6 +72,9 @@ class Lab:
         self.statics = target_statics(self.rig_params)
         self._statics_lock = threading.Lock()
         self.trial_lock = threading.Lock()
+        # The e-stop's own threads (Lab.estop): never the event loop's, never a request's.
+        self._estop_pool = concurrent.futures.ThreadPoolExecutor(
+            max_workers=4, thread_name_prefix="softarm-estop")
         # Partial controller changes are read-merge-write: one at a time (service).
         self.controller_lock = threading.Lock()
         self._twin_lock = threading.Lock()
@@ -151,7 +155,7 @@ class Lab:
             recorder=self.recorder, state_source=s.state_source,
             truth_noise_rad=s.truth_noise_rad, sim_speed=s.sim_speed,
             camera_silence_s=s.camera_silence_s,
-            estimate_grace_periods=s.estimate_grace_periods, hold_s=s.hold_s, seed=s.seed)
+            estimate_grace_periods=s.estimate_grace_periods, seed=s.seed)
         self._attach_listeners()
         if self.twin is not None:
             self.runner.health_checks.append(self.twin.fault)
@@ -190,14 +194,15 @@ class Lab:
                     twin_pid=self.twin.pid if isinstance(self.twin, TwinSupervisor) else None,
                     state_source=s.state_source, truth_noise_rad=s.truth_noise_rad,
                     sim_speed=s.sim_speed, camera_silence_s=s.camera_silence_s,
-                    estimate_grace_periods=s.estimate_grace_periods, hold_s=s.hold_s,
+                    estimate_grace_periods=s.estimate_grace_periods,
                     rt_priority=s.rt_priority, loop_nice=s.loop_nice, gc_freeze=s.gc_freeze,
                     opencv_threads=s.opencv_threads,
                     gil_switch_interval_s=s.gil_switch_interval_s,
                     log_level=logging.getLogger().getEffectiveLevel())
         self.runner = LoopProcess(
             boot, self.hub, controller=QPController(self.rig_params, self.controller_config),
-            recorder=self.recorder, estimator=estimator)
+            recorder=self.recorder, estimator=estimator, stall_s=s.loop_stall_s,
+            estop_confirm_s=s.estop_confirm_s)
         self._attach_listeners()
         if self.twin is not None and boot.twin_pid is None:
             # A twin this server did not start (twin_endpoints): its side channel's age,
@@ -271,6 +276,25 @@ class Lab:
                 log.warning("rt_priority: %s; the loop runs at the default priority", why)
                 return
             log.info("%s thread %d real-time (SCHED_FIFO %d)", thread.name, tid, priority)
+
+    def estop(self, reason: str = "e-stop") -> concurrent.futures.Future:
+        """Vent the board now; the future holds what was done (supervision's EStopOutcome:
+        vented or not, by the loop or by this process, in words). On threads of its own, so
+        that neither the event loop nor the request workers wait on it."""
+        from app.server.supervision.loop_client import EStopOutcome
+
+        runner = self.runner
+
+        def act() -> EStopOutcome:
+            if runner is None:
+                return EStopOutcome(False, "web", "the control loop is not running")
+            done = runner.estop(reason)
+            if isinstance(done, EStopOutcome):
+                return done
+            vented, error = done  # the loop as a thread of this process: LoopRunner
+            return EStopOutcome(vented, "loop", "vented by the control loop" if vented else
+                                f"the control loop sent the vent but {error}")
+        return self._estop_pool.submit(act)
 
     def stop(self) -> None:
         if self.runner is not None:

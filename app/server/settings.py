@@ -97,6 +97,14 @@ class Settings(BaseSettings):
     # collection of the web process can hold the loop's GIL (bench/README.md, issue 22).
     # The twin and the hardware rig; the in-process sim (twin false) keeps its loop here.
     loop_process: bool = True
+    # The web process judges the loop process by its periods (its heartbeat, stamped each
+    # period in shared memory): none for this long (stopped, starved, deadlocked) is a fault
+    # the web process acts on itself: it stops the loop process, vents the board through its
+    # own handle and aborts the running trial (app/server/supervision/loop_client.py).
+    loop_stall_s: float = Field(0.2, ge=0.05, le=10.0)
+    # How long an e-stop waits for the loop process to confirm its vent before the web
+    # process stops it and vents the board itself: the e-stop is answered with what was done.
+    estop_confirm_s: float = Field(0.1, ge=0.02, le=2.0)
     # OpenCV's worker threads in the server process (cv2.setNumThreads; 0: OpenCV's own
     # choice, one per core). One: the estimate's calls run on the loop thread alone, instead
     # of splitting a millisecond's work with a worker that the twin or a request may have
@@ -138,6 +146,14 @@ class Settings(BaseSettings):
     # Host names (besides loopback ones) a loopback-bound server answers to; any other Host
     # header or a foreign Origin is refused (DNS rebinding). Beyond loopback the token guards.
     allowed_hosts: list[str] = Field(default_factory=list)
+    # The live loop in Foxglove (app/server/api/foxglove_live.py): a Foxglove WebSocket server
+    # on this port (None: off, the default; 0: a free one, printed at start), on
+    # ``foxglove_host``. The protocol has no authentication: loopback unless the operator
+    # names another address.
+    foxglove_port: int | None = Field(None, ge=0, le=65535)
+    foxglove_host: str = Field("127.0.0.1", min_length=1, max_length=255)
+    # How often the camera goes out to a Foxglove client that subscribes to it (JPEG each).
+    foxglove_camera_hz: float = Field(10.0, ge=0.0, le=60.0)
 
     @field_validator("token")
     @classmethod

@@ -28,6 +28,7 @@ from pydantic import (
     model_validator,
 )
 
+from app.loop.protocol import LoopState as LoopStateEnum
 from core.calibration import CalibrationSpec
 from core.params import MAX_MUSCLES
 
@@ -40,7 +41,7 @@ __all__ = [
     "ErrorBody", "FieldError", "HealthPublic", "MusclePublic", "PressureVector", "Snapshot",
     "TargetPublic", "NamedTargetPublic",
     "ControllerPublic", "TrialCreated", "TrialPublic", "SamplePublic", "SamplesPublic",
-    "PressurePublic", "LoopStatePublic", "ShapePublic", "CalibrationCreated",
+    "PressurePublic", "LoopStatePublic", "EStopPublic", "ShapePublic", "CalibrationCreated",
     "CalibrationPublic", "CalibrationApplied",
     "TrialUpdate", "TrialGroup", "TrialDiff", "DiffRow", "RigConfigPublic",
     "FramePublic", "FramesPublic", "PlaybackRequest", "PlaybackInstant",
@@ -209,7 +210,10 @@ _TrackTime = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=3600.0)]
 # rig's range can follow at the regulators' slew (pi f |dP| and pi |dP| / 2T at the largest
 # |dP|); the server holds a smaller swing to its own bound (core.trajectory check_trajectory),
 # so it may go faster than the schema's figure.
-_Frequency = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=100.0, json_schema_extra={
+# At least half a cycle in the longest duration (3600 s); the server holds each request to
+# half a cycle in its own duration_s (app/server/services/trajectories.py min_frequency_hz).
+_Frequency = Annotated[float, Field(allow_inf_nan=False, ge=1.0 / 7200.0, le=100.0,
+                                    json_schema_extra={
     "x-rig-maximum": "tracking_max_frequency_hz"})]
 _Transition = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=3600.0,
                                      json_schema_extra={
@@ -455,7 +459,8 @@ class ErrorBody(BaseModel):
     errors: list[FieldError] | None = None
 
 
-LoopState = Literal["idle", "running", "fault", "estop"]
+# The loop's states as the API names them: the loop's own enum (app/loop/protocol.py).
+LoopState = Literal[tuple(state.value for state in LoopStateEnum)]  # type: ignore[valid-type]
 
 
 class MusclePublic(BaseModel):
@@ -577,8 +582,10 @@ class ControllerPublic(BaseModel):
     model_correction: bool = False
 
 
+# not_started: a start the loop did not carry out (it refused, or did not answer before the
+# start's deadline); the record stays, with the reason, so that no id is given twice.
 TrialStatus = Literal["running", "converged", "timeout", "stopped", "aborted", "interrupted",
-                      "completed"]
+                      "completed", "not_started"]
 
 
 class NearestReachable(BaseModel):
@@ -762,6 +769,15 @@ class PressurePublic(BaseModel):
 
 class LoopStatePublic(BaseModel):
     state: LoopState
+
+
+class EStopPublic(BaseModel):
+    """What an e-stop did: the board vented, by the control loop (``loop``) or by the web
+    process itself (``web``: the loop did not confirm in time and was stopped)."""
+
+    state: LoopState
+    vented_by: Literal["loop", "web"]
+    detail: str
 
 
 class ResumeRequest(BaseModel):

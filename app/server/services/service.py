@@ -41,7 +41,16 @@ from app.server.api.schemas import (
     free_parameters,
 )
 from app.server.lab import Lab, target_statics
-from app.server.records.db import NamedTarget, RigConfig, Sample, Trial, dumps, iso, vector_of
+from app.server.records.db import (
+    NamedTarget,
+    RigConfig,
+    Sample,
+    Trial,
+    dumps,
+    iso,
+    utcnow,
+    vector_of,
+)
 from app.server.services.calibration_job import CALIBRATION_SOURCE
 from app.server.services.trajectories import (
     resolve_trajectory,
@@ -54,7 +63,8 @@ from core.controller import QPController
 from core.reach import nearest_static_shape
 
 __all__ = [
-    "CALIBRATION_NAME", "runner_of", "start_trial", "start_calibration", "get_trial",
+    "CALIBRATION_NAME", "runner_of", "start_trial", "start_calibration", "check_calibration",
+    "get_trial",
     "trial_public", "list_trials", "samples_of", "sample_public", "trial_muscles",
     "stop_trial",
     "calibration_public", "apply_calibration", "set_controller", "set_target",
@@ -102,13 +112,18 @@ def _start(lab: Lab, runner: LoopRunner, make_row: Callable[[], Trial],
             trial_id = int(row.id)
         try:
             runner.start_trial(make_spec(trial_id))
-        except (RunnerError, TimeoutError):
+        except (RunnerError, TimeoutError) as exc:
             if on_refused is not None:
                 on_refused(trial_id)
+            # Kept, marked: deleting it would give its id to the next start (SQLite reuses
+            # the largest rowid), and a start that ran after all must find its own record.
             with Session(lab.engine) as session:
                 stale = session.get(Trial, trial_id)
-                if stale is not None:
-                    session.delete(stale)
+                if stale is not None and stale.status == "running":
+                    stale.status = "not_started"
+                    stale.reason = f"the control loop did not start it: {exc}"
+                    stale.ended_at = utcnow()
+                    session.add(stale)
                     session.commit()
             raise
     return trial_id
@@ -236,33 +251,36 @@ def _store_reach(lab: Lab, trial_id: int, reach: dict[str, Any]) -> None:
             session.commit()
 
 
-def _calibration_spec(lab: Lab, body: CalibrationCreate) -> CalibrationSpec:
+def _calibration_spec(lab: Lab, body: CalibrationCreate, at: str = "") -> CalibrationSpec:
     updates = {k: v for k, v in body.model_dump(exclude_none=True).items()
                if k in ("settle_timeout_s", "settle_window_s", "settle_tolerance_rad",
                         "average_frames")}
     for k in ("settle_timeout_s", "settle_window_s"):
         if k in updates:
-            check_period(lab, k, updates[k])
+            check_period(lab, f"{at}{k}", updates[k])
     if body.free is not None:
         n, known = lab.n_muscles, free_parameters(lab.n_muscles)
         for i, name in enumerate(body.free):
             if name not in known:
-                raise Unprocessable(f"free[{i}]", f"{name} names muscle "
+                raise Unprocessable(f"{at}free[{i}]", f"{name} names muscle "
                                     f"{name.rpartition('_')[2]}; the rig has {n} muscle"
                                     f"{'s' if n != 1 else ''}")
         updates["free"] = tuple(body.free)
     try:
         return dataclasses.replace(CalibrationSpec(), **updates)
     except ValueError as exc:  # e.g. a settle window shorter than two frames
-        raise Unprocessable("body", str(exc)) from exc
+        raise Unprocessable(at.rstrip(".") or "body", str(exc)) from exc
 
 
-def start_calibration(lab: Lab, body: CalibrationCreate) -> tuple[int, int]:
-    """A calibration sweep as a special trial; returns (id, number of points)."""
-    runner = runner_of(lab)
-    spec = _calibration_spec(lab, body)
+def check_calibration(lab: Lab, body: CalibrationCreate, field: str = ""
+                      ) -> tuple[CalibrationSpec, list[tuple[float, ...]]]:
+    """A calibration request checked against this rig, as its start and the queue both take
+    it (one check: the queue used to take a 45 kPa point its start refused): the sweep's
+    settings and its points (Pa); a 422 naming the field (under ``field``) otherwise."""
+    at = f"{field}." if field else ""
+    spec = _calibration_spec(lab, body, at)
     if body.pressures_kpa is not None:
-        points = [lab.check_pressures_kpa(f"pressures_kpa[{i}]", list(p))
+        points = [lab.check_pressures_kpa(f"{at}pressures_kpa[{i}]", list(p))
                   for i, p in enumerate(body.pressures_kpa)]
     else:
         caps = [top * 1e3 for top in lab.channel_max_pressures_kpa]
@@ -271,6 +289,13 @@ def start_calibration(lab: Lab, body: CalibrationCreate) -> tuple[int, int]:
         points = [tuple(p) for p in default_sweep_pressures(rig.max_pressures_pa,
                                                             antagonist_pairs(rig))
                   if all(v <= cap for v, cap in zip(p, caps, strict=True))]
+    return spec, points
+
+
+def start_calibration(lab: Lab, body: CalibrationCreate) -> tuple[int, int]:
+    """A calibration sweep as a special trial; returns (id, number of points)."""
+    runner = runner_of(lab)
+    spec, points = check_calibration(lab, body)
     # A sweep point lasts at most the settle timeout plus the frames averaged: the trial's
     # recorded timeout is that bound (the sweep enforces it per point).
     timeout = len(points) * (spec.settle_timeout_s + spec.average_frames * runner.dt + 1.0)

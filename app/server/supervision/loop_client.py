@@ -14,10 +14,20 @@ which stay here and are called here: the recorder calls ``end_record`` once the 
 came back with the procedure's final state (a tracking trial's history, a sweep's data),
 adopted into the spec's own procedure object first.
 
-A loop process that dies (killed, a crash in a driver's C code) is a fault like a silent
-camera: the board is vented (opened again from here: the twin's pty or the Arduino's port; on
-the in-process sim the board died with it), a running trial ends ``aborted`` with the reason,
-and the loop shows ``fault``. The operator's resume starts a new loop process.
+Every message both ways is a dataclass of app/loop/protocol.py. The loop's status comes whole
+with every period, reply and trial end (``LoopStatus``) and replaces the one held here; every
+command carries a deadline, and the loop carries out none after it, so a caller that got a
+503 is never acted for later.
+
+The arm's safety does not rest on the loop process alone. This process judges it by its
+periods (its heartbeat in shared memory, app/loop/heartbeat.py, stamped by the loop thread):
+none for ``stall_s`` (stopped, starved, deadlocked) and this process acts itself. So it does
+when the loop process dies (killed, a crash in a driver's C code), and when an e-stop is not
+confirmed by the loop within ``estop_confirm_s``: it stops the loop process (SIGKILL: nothing
+it had queued is carried out), vents the board through its own handle (the twin's pty or the
+Arduino's port; on the in-process sim the board died with it), ends a running trial
+``aborted`` with the reason, and shows ``fault`` (``estop`` for an e-stop) with a reason that
+says what was done and what failed. The operator's resume starts a new loop process.
 """
 
 from __future__ import annotations
@@ -38,12 +48,16 @@ from typing import Any
 
 import numpy as np
 
+from app.loop import protocol as p
 from app.loop import snapshot as wire
 from app.loop.child import Boot
-from app.loop.runner import RunnerError, TrialEnd, TrialSpec
+from app.loop.heartbeat import Heartbeat
+from app.loop.protocol import ESTOP, FAULT, LoopState, RunnerError
+from app.loop.runner import TrialEnd, TrialSpec
+from app.loop.twin_watch import proc_state
 from core.devices.base import Frame
 
-__all__ = ["LoopProcess", "LoopProcessError"]
+__all__ = ["LoopProcess", "LoopProcessError", "EStopOutcome"]
 
 log = logging.getLogger("softarm.loop")
 
@@ -54,10 +68,22 @@ class LoopProcessError(RuntimeError):
     """The loop process did not start (the message says why)."""
 
 
+@dataclasses.dataclass(frozen=True)
+class EStopOutcome:
+    """What an e-stop did: ``vented`` once a vent was confirmed, by ``by`` ("loop": the loop
+    process's reply; "web": this process, through its own handle to the board), with the
+    words for the operator (``detail``: what was done, and what failed)."""
+
+    vented: bool
+    by: str
+    detail: str
+
+
 class LoopProcess:
     def __init__(self, boot: Boot, hub: Any, *, controller: Any, recorder: Any = None,
                  estimator: Any = None, start_timeout_s: float = 60.0,
-                 call_timeout_s: float = 3.0) -> None:
+                 call_timeout_s: float = 3.0, stall_s: float = 0.2,
+                 estop_confirm_s: float = 0.1) -> None:
         self.boot = dataclasses.replace(
             boot, view_name=boot.view_name or f"softarm-view-{os.getpid()}-{next(_views)}")
         self.hub = hub
@@ -67,6 +93,8 @@ class LoopProcess:
         self.estimator = estimator
         self.start_timeout_s = start_timeout_s
         self.call_timeout_s = call_timeout_s
+        self.stall_s = stall_s
+        self.estop_confirm_s = estop_confirm_s
         self.rate_hz = float(controller.config.rate_hz)
         self.dt = 1.0 / self.rate_hz
         self.n_muscles = int(boot.rig_params.n_muscles)
@@ -75,14 +103,10 @@ class LoopProcess:
         self.trial_end_listeners: list[Callable[[int, str], None]] = []
         self.health_checks: list[Callable[[], str | None]] = []  # judged in the loop process
         self.fault_context: Callable[[], str | None] | None = None
-        # The mirror of the loop's state.
-        self.state = "idle"
-        self.fault: dict[str, str] | None = None
-        self.target = None
-        self._trial_id: int | None = None
-        self.last_end_reason: str | None = None
+        # The loop's status, replaced whole by each message that carries it.
+        self.status = p.LoopStatus(open_loop_pa=(0.0,) * self.n_muscles)
         self.latest_estimate = None
-        self.open_loop_pa = np.zeros(self.n_muscles)  # the idle setpoints (N,), Pa
+        self.scheduling: str | None = None  # what the loop's threads were granted
         self._last_command = np.zeros(self.n_muscles)
         # Views: the newest frame's estimate by frame index; the frame itself in shm.
         self._view_estimates: OrderedDict[int, Any] = OrderedDict()
@@ -90,6 +114,7 @@ class LoopProcess:
         self._view_cache: tuple[int, tuple[Frame, Any]] | None = None
         self._view_lock = threading.Lock()
         self._specs: dict[int, TrialSpec] = {}
+        self._abandoned: set[int] = set()  # trials whose start this process gave up on
         self._pending: dict[int, tuple[threading.Event, list]] = {}
         self._pending_lock = threading.Lock()
         self._send_lock = threading.Lock()
@@ -97,11 +122,54 @@ class LoopProcess:
         self._proc: Any = None
         self._conn_out: Any = None  # commands, to the loop process
         self._conn_in: Any = None  # what it publishes
+        self._heartbeat: Heartbeat | None = None
+        self._ready_at = 0.0
         self._reader: threading.Thread | None = None
         self._stopping = False
         self._dead: str | None = None
+        self._dead_lock = threading.Lock()  # one take-over at a time (stall, e-stop, death)
         self._restart_lock = threading.Lock()
+        self._watching = False
         self.pid: int | None = None
+
+    # -- the status --------------------------------------------------------------------------
+    @property
+    def state(self) -> LoopState:
+        return self.status.state
+
+    @property
+    def fault(self) -> dict[str, str] | None:
+        return self.status.fault
+
+    @property
+    def target(self) -> Any:
+        return self.status.target
+
+    @property
+    def running_trial_id(self) -> int | None:
+        return self.status.trial_id
+
+    @property
+    def last_end_reason(self) -> str | None:
+        return self.status.last_end_reason
+
+    @property
+    def open_loop_pa(self) -> np.ndarray:
+        return np.array(self.status.open_loop_pa, dtype=float)
+
+    def _take_status(self, status: p.LoopStatus | None) -> None:
+        """The loop's word on its status, unless this process has acted for a dead or stalled
+        loop process (its own status stands until the resume starts a new one)."""
+        if status is None or self._dead is not None:
+            return
+        self.status = status
+        if status.trial_id is not None and status.trial_id in self._abandoned:
+            # A start this process answered 503 for, run anyway: never under a record that
+            # says it did not start (the deadline rule makes this a bug, so stop it loudly).
+            self._abandoned.discard(status.trial_id)
+            log.error("the loop process runs trial %d, whose start was given up; aborting it",
+                      status.trial_id)
+            self.report_fault(f"trial {status.trial_id} ran after its start was given up")
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -121,20 +189,23 @@ class LoopProcess:
         os.close(pub_w)
         conn_out = Connection(cmd_w, readable=False)
         conn_in = Connection(pub_r, writable=False)
-        first = None
+        first: Any = None
         try:
             conn_out.send(self.boot)
             deadline = time.monotonic() + self.start_timeout_s
             while time.monotonic() < deadline:
                 if conn_in.poll(0.2):
-                    first = conn_in.recv()
-                    break
+                    msg = conn_in.recv()
+                    if isinstance(msg, (p.Ready, p.BootFailed)):
+                        first = msg
+                        break
+                    continue  # periods before Ready: the status comes with the next ones
                 if proc.poll() is not None:
                     break
         except (EOFError, OSError):
             first = None
-        if first is None or first[0] != "ready":
-            why = (first[1] if first is not None and first[0] == "error"
+        if not isinstance(first, p.Ready):
+            why = (first.why if isinstance(first, p.BootFailed)
                    else f"exited with code {proc.poll()}" if proc.poll() is not None
                    else f"was not ready within {self.start_timeout_s:g} s")
             self._kill(proc)
@@ -143,17 +214,24 @@ class LoopProcess:
             raise LoopProcessError(f"the control loop process did not start: {why}")
         self._proc, self._conn_out, self._conn_in = proc, conn_out, conn_in
         self.pid = proc.pid
+        self.scheduling = first.scheduling or None
+        self._heartbeat = Heartbeat(first.heartbeat_name) if first.heartbeat_name else None
+        self._ready_at = time.monotonic()
         self._dead = None
         self._stopping = False
-        self.state, self.fault, self._trial_id = "idle", None, None
+        self.status = p.LoopStatus(open_loop_pa=(0.0,) * self.n_muscles)
         self._reader = threading.Thread(target=self._read, args=(proc, conn_in),
                                         name="softarm-loop-reader", daemon=True)
         self._reader.start()
-        if self.health_checks and not getattr(self, "_health_started", False):
-            self._health_started = True
-            threading.Thread(target=self._check_health, name="softarm-loop-health",
+        if not self._watching:
+            self._watching = True
+            threading.Thread(target=self._watch, name="softarm-loop-watch",
                              daemon=True).start()
-        log.info("control loop process pid %d", proc.pid)
+            if self.health_checks:
+                threading.Thread(target=self._check_health, name="softarm-loop-health",
+                                 daemon=True).start()
+        log.info("control loop process pid %d; its threads run at %s", proc.pid,
+                 self.scheduling or "an unknown scheduling")
 
     def _check_health(self) -> None:
         """Checks of this process (a twin it did not start): a reason is reported to the loop
@@ -170,13 +248,41 @@ class LoopProcess:
                 reported = None
             time.sleep(self.dt)
 
+    def _watch(self) -> None:
+        """The loop process judged by its periods: no heartbeat for ``stall_s`` is a fault
+        this process acts on (the heartbeat is read fresh, so a wait of this process for a
+        CPU or the GIL delays the judgement but never makes a live loop look stalled)."""
+        step = min(0.02, self.stall_s / 5)
+        while True:
+            time.sleep(step)
+            if self._stopping and self._proc is None:
+                continue
+            hb, proc = self._heartbeat, self._proc
+            if self._stopping or self._dead is not None or hb is None or proc is None:
+                continue
+            t, k = hb.read()
+            # Before its first period the loop has a second's grace from its Ready.
+            ref = t if k > 0 else self._ready_at + 1.0
+            age = time.monotonic() - ref
+            if age <= self.stall_s or proc.poll() is not None:
+                continue
+            state = proc_state(proc.pid)
+            how = {b"T": "it is stopped (SIGSTOP or a debugger)",
+                   b"t": "it is stopped by a debugger",
+                   b"D": "it waits in the kernel (uninterruptible)",
+                   b"R": "it is running or waiting for a CPU (starved or busy)",
+                   b"S": "it is asleep (deadlocked or waiting)"}.get(state or b"",
+                                                                       "its state is unknown")
+            self._take_over(f"the control loop process (pid {proc.pid}) published no period "
+                            f"for {age:.2f} s ({how})", FAULT)
+
     def stop(self, timeout_s: float = 5.0) -> None:
         self._stopping = True
         proc = self._proc
         if proc is None:
             return
         try:
-            self._send(("stop",))
+            self._send(p.Stop())
         except RunnerError:
             pass
         try:
@@ -208,13 +314,9 @@ class LoopProcess:
 
     @property
     def dead(self) -> str | None:
-        """Why the loop process is not running (it died; the operator's resume restarts it)."""
+        """Why the loop process is not running (it died, or stalled and was stopped; the
+        operator's resume starts it again)."""
         return self._dead
-
-    # -- the mirror --------------------------------------------------------------------------
-    @property
-    def running_trial_id(self) -> int | None:
-        return self._trial_id
 
     @property
     def state_source(self) -> str:
@@ -265,15 +367,8 @@ class LoopProcess:
             self._view_cache = None
             self._view_estimates.clear()
 
-    def _mirror(self, mirror: tuple | None) -> None:
-        if mirror is None or self._dead is not None:
-            return
-        (self.state, self.fault, self._trial_id, self.target, self.last_end_reason,
-         open_loop) = mirror
-        self.open_loop_pa = np.array(open_loop, dtype=float)
-
     # -- commands ----------------------------------------------------------------------------
-    def _send(self, msg: tuple) -> None:
+    def _send(self, msg: Any) -> None:
         conn = self._conn_out
         if conn is None:
             raise RunnerError("the control loop is not running")
@@ -283,18 +378,27 @@ class LoopProcess:
         except (BrokenPipeError, EOFError, OSError) as exc:
             raise RunnerError(f"the control loop process is gone ({exc})") from exc
 
-    def _call(self, name: str, *args: Any, timeout_s: float | None = None) -> Any:
+    def _call(self, command: p.Command, timeout_s: float | None = None) -> Any:
+        """Send ``command`` with a deadline ``timeout_s`` from now and wait for its reply.
+        TimeoutError when none came: the loop carries out nothing after the deadline; a start
+        it made just before and answered too late is stopped when its status shows it
+        (``_abandoned``), and a loop that went silent is acted for by the stall rule."""
         if self._dead is not None:
-            raise RunnerError(f"the loop is in state fault ({self._dead}); resume first")
+            raise RunnerError(f"the loop is in state {self.state} ({self._dead}); resume first")
+        timeout = self.call_timeout_s if timeout_s is None else timeout_s
         req = next(self._req)
         done = threading.Event()
         box: list = []
         with self._pending_lock:
             self._pending[req] = (done, box)
         try:
-            self._send(("call", req, name, args))
-            if not done.wait(self.call_timeout_s if timeout_s is None else timeout_s):
-                raise TimeoutError(f"the control loop process did not answer {name}")
+            self._send(p.Call(req, command, p.deadline_in(timeout)))
+            # Half a second past the deadline for a reply already on its way; a start the loop
+            # made just before it and answered later still is caught by its status.
+            if not done.wait(timeout + 0.5):
+                raise TimeoutError(f"the control loop process did not answer "
+                                   f"{type(command).__name__} before its deadline; it was "
+                                   "not carried out")
         finally:
             with self._pending_lock:
                 self._pending.pop(req, None)
@@ -304,26 +408,26 @@ class LoopProcess:
         return value
 
     def submit(self, fn: Callable[[], Any], timeout_s: float = 3.0) -> Any:
-        raise RunnerError("the loop runs in its own process (loop_process): it takes named "
-                          "commands, not functions")
+        raise RunnerError("the loop runs in its own process (loop_process): it takes the "
+                          "commands of app/loop/protocol.py, not functions")
 
     def set_target(self, target: Any) -> None:
-        self._call("set_target", target)
+        self._call(p.SetTarget(target))
 
     def set_open_loop(self, pressures_pa: tuple[float, ...]) -> None:
         pressures = tuple(float(v) for v in pressures_pa)
         if len(pressures) != self.n_muscles:
             raise ValueError(f"set_open_loop needs {self.n_muscles} pressures, "
                              f"got {len(pressures)}")
-        self._call("set_open_loop", pressures)
+        self._call(p.SetOpenLoop(pressures))
 
     def set_controller(self, controller: Any) -> None:
-        self._call("set_controller", controller)
+        self._call(p.SetController(controller))
         self.controller = controller
 
     def apply_model(self, controller: Any, rig_params: Any) -> None:
         """A calibration's model for the loop process's controller and estimator."""
-        self._call("apply_model", controller, rig_params)
+        self._call(p.ApplyModel(controller, rig_params))
         self.controller = controller
         self.boot = dataclasses.replace(self.boot, rig_params=rig_params,
                                         controller_config=controller.config)
@@ -336,13 +440,19 @@ class LoopProcess:
         """A restarted twin's devices for the loop process (a dead loop process gets them when
         the resume starts it again)."""
         if self._dead is None:
-            self._call("swap_twin", endpoints, pid, timeout_s=15.0)
+            self._call(p.SwapTwin(endpoints, pid), timeout_s=15.0)
         self.boot = dataclasses.replace(self.boot, endpoints=endpoints, twin_pid=pid)
 
     def start_trial(self, spec: TrialSpec) -> None:
         self._specs[spec.id] = spec
         try:
-            self._call("start_trial", self._travelling(spec))
+            self._call(p.StartTrial(self._travelling(spec)))
+        except TimeoutError:
+            # Given up: the loop will not start it after its deadline; should it have started
+            # it just before, its status says so and the trial is stopped (_take_status).
+            self._specs.pop(spec.id, None)
+            self._abandoned.add(spec.id)
+            raise
         except BaseException:
             self._specs.pop(spec.id, None)
             raise
@@ -360,30 +470,54 @@ class LoopProcess:
         """Test hook: the loop process's periods raise ``exc`` (None clears it), as
         ``LoopRunner.step_hook`` does in-process (an Exception is a fault in the step; a
         BaseException ends the loop thread, and with it the loop process)."""
-        self._call("raise_in_step", exc)
+        self._call(p.RaiseInStep(exc))
 
     def stop_trial(self, trial_id: int) -> bool:
-        return bool(self._call("stop_trial", trial_id))
+        return bool(self._call(p.StopTrial(trial_id)))
 
     def resume(self, clear: str | None = None) -> None:
         if self._dead is not None:
-            if clear is not None and clear != "fault":
-                raise RunnerError(f"the loop is in state fault, not {clear}; nothing was "
-                                  "cleared")
+            if clear is not None and clear != str(self.state):
+                raise RunnerError(f"the loop is in state {self.state}, not {clear}; nothing "
+                                  "was cleared")
             self._restart()
             return
-        self._call("resume", clear)
+        self._call(p.Resume(clear))
 
-    def estop(self, reason: str = "e-stop", wait_s: float = 0.05) -> None:
-        """The loop process vents at once, on its own thread to the board."""
+    def estop(self, reason: str = "e-stop", wait_s: float = 0.05) -> EStopOutcome:
+        """Vent, and say what was done. The loop process vents at once (its reader thread to
+        the vent thread, never behind a call) and confirms; without its confirmation within
+        ``estop_confirm_s`` this process stops it and vents the board itself."""
+        if self._dead is not None:
+            return self._take_over(reason, ESTOP)  # type: ignore[return-value]
+        req = next(self._req)
+        done = threading.Event()
+        box: list = []
+        with self._pending_lock:
+            self._pending[req] = (done, box)
         try:
-            self._send(("estop", reason))
+            self._send(p.EStop(req, reason))
+            confirmed = done.wait(self.estop_confirm_s)
         except RunnerError:
-            log.warning("e-stop: the loop process is gone (its board was vented when it died)")
+            confirmed = False
+        finally:
+            with self._pending_lock:
+                self._pending.pop(req, None)
+        if confirmed and box and box[0][0]:
+            return EStopOutcome(True, "loop", "vented by the control loop")
+        if confirmed and box:
+            # The loop is alive and sent the vent; the board did not confirm it.
+            error = box[0][1]
+            return EStopOutcome(False, "loop", f"the control loop sent the vent but {error}; "
+                                "it vents again on its next period, and the board's "
+                                "watchdog vents a board that hears no command")
+        why = (f"the control loop process did not confirm the vent within "
+               f"{self.estop_confirm_s * 1e3:.0f} ms")
+        return self._take_over(f"{reason}: {why}", ESTOP)  # type: ignore[return-value]
 
     def report_fault(self, reason: str) -> None:
         try:
-            self._send(("report_fault", reason))
+            self._send(p.ReportFault(reason))
         except RunnerError:
             log.warning("fault %r: the loop process is gone", reason)
 
@@ -400,7 +534,7 @@ class LoopProcess:
             try:
                 self._dispatch(msg)
             except Exception:  # noqa: BLE001 - a listener's bug is not the loop's death
-                log.exception("loop process: handling %s failed", msg[0])
+                log.exception("loop process: handling %s failed", type(msg).__name__)
         try:
             proc.wait(2.0)
         except subprocess.TimeoutExpired:
@@ -408,112 +542,143 @@ class LoopProcess:
         if not self._stopping:
             self._died(proc)
 
-    def _dispatch(self, msg: tuple) -> None:
-        kind = msg[0]
-        if kind == "period":
-            _k, snap, mirror, estimate, view_meta = msg
-            self._mirror(mirror)
-            if estimate is not None:
-                self.latest_estimate = estimate
-            if view_meta is not None:
-                with self._view_lock:
-                    self._view_estimates[view_meta[0]] = view_meta[1]
-                    while len(self._view_estimates) > 8:
-                        self._view_estimates.popitem(last=False)
-            command = snap.get("command_kpa") if isinstance(snap, dict) else None
-            if command is not None:
-                self._last_command = np.asarray(command, float) * 1e3
-            self._last_snap = snap
-            self.hub.publish_snapshot(snap)
-            for fn in self.period_listeners:
-                try:
-                    fn(snap)
-                except Exception:  # noqa: BLE001
-                    log.exception("period listener failed")
-        elif kind == "event":
-            _k, event, tid, reason, extra = msg
-            self.hub.publish_event(event, tid, reason, **extra)
-        elif kind == "sample":
-            if self.recorder is not None:
-                self.recorder.sample(msg[1])
-        elif kind == "progress":
-            _k, tid, done, total = msg
-            spec = self._specs.get(tid)
-            progress = getattr(spec.procedure, "progress", None) if spec is not None else None
-            if progress is not None:
-                progress(done, total)
-        elif kind == "trial_end":
-            _k, end, procedure, events, mirror = msg
-            self._mirror(mirror)
-            self._trial_ended(end, procedure, events)
-        elif kind == "reply":
-            _k, req, ok, value, mirror = msg
-            self._mirror(mirror)
-            with self._pending_lock:
-                pending = self._pending.get(req)
-            if pending is not None:
-                pending[1].append((ok, value))
-                pending[0].set()
+    def _dispatch(self, msg: Any) -> None:
+        match msg:
+            case p.Period(snap=snap, status=status, estimate=estimate, view=view_meta):
+                if self._dead is not None:
+                    return  # a stopped loop's last words: this process's status stands
+                self._take_status(status)
+                if estimate is not None:
+                    self.latest_estimate = estimate
+                if view_meta is not None:
+                    with self._view_lock:
+                        self._view_estimates[view_meta[0]] = view_meta[1]
+                        while len(self._view_estimates) > 8:
+                            self._view_estimates.popitem(last=False)
+                command = snap.get("command_kpa") if isinstance(snap, dict) else None
+                if command is not None:
+                    self._last_command = np.asarray(command, float) * 1e3
+                self._last_snap = snap
+                self.hub.publish_snapshot(snap)
+                for fn in self.period_listeners:
+                    try:
+                        fn(snap)
+                    except Exception:  # noqa: BLE001
+                        log.exception("period listener failed")
+            case p.Event(event=event, trial_id=tid, reason=reason, extra=extra):
+                self.hub.publish_event(event, tid, reason, **extra)
+            case p.SampleRow(period=period):
+                if self.recorder is not None:
+                    self.recorder.sample(period)
+            case p.Progress(trial_id=tid, done=n_done, total=total):
+                spec = self._specs.get(tid)
+                progress = getattr(spec.procedure, "progress", None) if spec else None
+                if progress is not None:
+                    progress(n_done, total)
+            case p.TrialEnded(end=end, procedure=procedure, events=events, status=status):
+                self._take_status(status)
+                self._trial_ended(end, procedure, events)
+            case p.Reply(req=req, ok=ok, value=value, status=status):
+                self._take_status(status)
+                self._answer(req, (ok, value))
+            case p.EStopDone(req=req, vented=vented, error=error, status=status):
+                self._take_status(status)
+                self._answer(req, (vented, error))
+            case _:
+                log.error("loop process: unknown message %s", type(msg).__name__)
 
-    def _trial_ended(self, end: TrialEnd, procedure: Any, events: list) -> None:
+    def _answer(self, req: int, answer: tuple) -> None:
+        with self._pending_lock:
+            pending = self._pending.get(req)
+        if pending is not None:
+            pending[1].append(answer)
+            pending[0].set()
+
+    def _trial_ended(self, end: TrialEnd, procedure: Any, events: tuple) -> None:
         spec = self._specs.pop(end.trial_id, None)
         if spec is not None and procedure is not None:
-            # The final state into this process's own procedure (its end_record reads it).
-            local = spec.procedure
-            kept = {k: getattr(local, k) for k in ("progress",) if hasattr(local, k)}
-            local.__dict__.update(procedure.__dict__)
-            local.__dict__.update(kept)
+            _adopt(spec.procedure, procedure)
         if spec is not None and spec.end_record is not None:
             end = dataclasses.replace(end, more=spec.end_record)
         hub = self.hub
 
         def announce() -> None:
-            for event, tid, reason, extra in events:
-                hub.publish_event(event, tid, reason, **extra)
+            for ev in events:
+                hub.publish_event(ev.event, ev.trial_id, ev.reason, **ev.extra)
 
         if self.recorder is not None:
             self.recorder.trial_ended(end, after=announce)
         else:
             announce()
-        self.last_end_reason = end.reason
         for fn in self.trial_end_listeners:
             try:
                 fn(end.trial_id, end.status)
             except Exception:  # noqa: BLE001
                 log.exception("trial-end listener failed")
 
-    # -- the loop process's death ------------------------------------------------------------
+    # -- acting for the loop process ---------------------------------------------------------
     def _died(self, proc: Any) -> None:
         code = proc.poll()
-        reason = (f"the control loop process died (pid {proc.pid}, exit code {code}). The "
-                  "board was vented; press Resume to start it again")
-        log.error("%s", reason)
-        self._vent_from_here()
-        self._dead = reason
-        tid = self._trial_id
-        self.state = "fault"
-        self.fault = {"reason": reason, "at": wire.now_iso()}
-        self._trial_id = None
-        self._fail_pending(reason)
-        if tid is not None:
-            # The procedure's state died with the process: no end_record (its summary).
-            spec = self._specs.get(tid)
-            if spec is not None:
-                self._specs[tid] = dataclasses.replace(spec, end_record=None)
-            end = TrialEnd(tid, "aborted", reason, None, None, self._last_command.copy())
-            self._trial_ended(end, None, [("trial_aborted", tid, reason, {})])
-        self.hub.publish_event("fault", None, reason)
+        self._take_over(f"the control loop process died (pid {proc.pid}, exit code {code})",
+                        FAULT, proc=proc, unless_dead=True)
+
+    def _take_over(self, reason: str, state: LoopState, proc: Any = None,
+                   unless_dead: bool = False) -> EStopOutcome | None:
+        """Act for a loop process that died, stalled or did not confirm an e-stop: stop it
+        (nothing it queued is carried out), vent the board from here, end a running trial
+        ``aborted``, and show ``state`` with a reason that says what was done. Once dead, a
+        later e-stop vents again and shows ``estop``."""
+        with self._dead_lock:
+            if unless_dead and self._dead is not None:
+                return None  # stopped by this process (a stall, an e-stop): acted for
+            proc = proc if proc is not None else self._proc
+            first = self._dead is None
+            if proc is not None and proc.poll() is None:
+                self._kill_now(proc)
+            vented, how = self._vent_from_here()
+            done = ("The board was vented by the web process" if vented else
+                    f"The web process could not vent the board ({how}); its watchdog vents "
+                    "a board that hears no command")
+            words = f"{reason}. {done}; press Resume to start the control loop again"
+            tid = self.status.trial_id if first else None
+            self._dead = words if first else self._dead
+            self.status = dataclasses.replace(
+                self.status, state=state, trial_id=None,
+                fault={"reason": words, "at": wire.now_iso()})
+            log.error("%s", words)
+        if first:
+            self._fail_pending(words)
+            if tid is not None:
+                # The procedure's state died with the process: no end_record (its summary).
+                spec = self._specs.get(tid)
+                if spec is not None:
+                    self._specs[tid] = dataclasses.replace(spec, end_record=None)
+                end = TrialEnd(tid, "aborted", words, None, None, self._last_command.copy())
+                self._trial_ended(end, None, (p.Event("trial_aborted", tid, words),))
+        self.hub.publish_event("estop" if state == ESTOP else "fault", None, words)
         last = getattr(self, "_last_snap", None)
         if isinstance(last, dict):
-            # The last word on the loop until it runs again: vented, in fault, no trial.
+            # The last word on the loop until it runs again: the state, no trial, no command,
+            # and no measured pressure (nothing reads the board now: a stale reading would
+            # look like a pressure still held).
             snap = {k: v for k, v in last.items() if k != "seq"}
-            snap.update(state="fault", fault=self.fault, trial=None,
-                        command_kpa=[0.0] * self.n_muscles)
+            snap.update(state=str(state), fault=self.status.fault, trial=None,
+                        command_kpa=[0.0] * self.n_muscles, measured_kpa=None)
             self.hub.publish_snapshot(snap)
+        return EStopOutcome(vented, "web", words)
 
-    def _vent_from_here(self) -> None:
-        """The dead loop process's board, opened from here and vented (best effort: a board
-        that cannot be opened has its own watchdog, which vents it)."""
+    @staticmethod
+    def _kill_now(proc: Any) -> None:
+        """SIGKILL (a stopped process too) and reap it: its board's port is free after."""
+        try:
+            proc.kill()
+            proc.wait(2.0)
+        except (OSError, subprocess.TimeoutExpired):
+            log.error("the control loop process (pid %d) did not exit on SIGKILL", proc.pid)
+
+    def _vent_from_here(self) -> tuple[bool, str]:
+        """The loop process's board, opened from here and vented: (vented, how or why not).
+        A board that cannot be opened has its own watchdog, which vents it."""
         params = self.boot.rig_params
         port = None
         board_params = params.board
@@ -525,19 +690,20 @@ class LoopProcess:
         elif params.kind == "hardware":
             port = params.board.port or None
         else:
-            return  # the in-process sim: its board died with the process
+            return False, "the in-process sim's board ended with its process"
         try:
             from core.devices.serial_board import SerialBoard
 
             board = SerialBoard.open(port, board_params, params.max_pressures_pa)
             try:
-                board.vent()
+                board.vent(timeout_s=0.1)
             finally:
                 board.close()
-            log.warning("vented the board from the web process after the loop process died")
-        except Exception as exc:  # noqa: BLE001
-            log.error("could not vent the board after the loop process died (%s); its "
-                      "watchdog vents it", exc)
+        except Exception as exc:  # noqa: BLE001 - said in the fault's reason
+            log.error("could not vent the board from the web process (%s)", exc)
+            return False, f"{type(exc).__name__}: {exc}"
+        log.warning("vented the board from the web process")
+        return True, "vented"
 
     def _restart(self) -> None:
         with self._restart_lock:
@@ -547,6 +713,9 @@ class LoopProcess:
             for conn in (self._conn_out, self._conn_in):
                 if conn is not None:
                     conn.close()
+            if self._heartbeat is not None:
+                self._heartbeat.close()
+                self._heartbeat = None
             self._unlink_view()
             self.boot = dataclasses.replace(self.boot,
                                             controller_config=self.controller.config)
@@ -568,7 +737,18 @@ class LoopProcess:
             self._view_estimates.clear()
         if block is not None:
             block.close()
-        try:
-            os.unlink(f"/dev/shm/{self.boot.view_name}")
-        except OSError:
-            pass
+        for name in (self.boot.view_name, f"{self.boot.view_name}-hb"):
+            try:
+                os.unlink(f"/dev/shm/{name}")
+            except OSError:
+                pass
+
+
+def _adopt(local: Any, ended: Any) -> None:
+    """A procedure's final state, as it came back from the loop process, into this
+    process's own procedure object (its ``end_record`` reads it), keeping what stays here
+    (a sweep's ``progress`` callback)."""
+    kept = {k: getattr(local, k) for k in ("progress",) if hasattr(local, k)}
+    for name, value in vars(ended).items():
+        if name not in kept:
+            setattr(local, name, value)

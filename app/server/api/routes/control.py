@@ -22,6 +22,7 @@ from app.server.api.schemas import (
     PRESSURE_LIMIT_KPA,
     ControllerPublic,
     ControllerSpec,
+    EStopPublic,
     HealthPublic,
     LoopStatePublic,
     NamedTargetCreate,
@@ -67,17 +68,20 @@ async def health(lab: LabDep) -> dict:
     }
 
 
-@router.post("/estop", response_model=LoopStatePublic, responses=errors(503))
+@router.post("/estop", response_model=EStopPublic, responses=errors(503))
 async def post_estop(lab: LabDep) -> dict:
     """Vent at once, from any state; ends a running trial as aborted. No token needed
-    (stopping is always safe). The vent is sent from here, on the event loop, not queued
-    behind the loop's period or any worker thread."""
-    runner = lab.runner
-    if runner is None:
+    (stopping is always safe). Answered with what was done, once it is done: vented by the
+    loop (its confirmation), or by the web process itself when the loop did not confirm in
+    time (it stops the loop process first); 503 with what failed when no vent was confirmed.
+    The e-stop runs on threads of its own (Lab.estop), never behind the loop's period or a
+    request worker."""
+    if lab.runner is None:
         raise Unavailable("the control loop is not running")
-    runner.estop("e-stop")
-    await asyncio.sleep(0)
-    return {"state": "estop"}
+    outcome = await asyncio.wrap_future(lab.estop("e-stop"))
+    if not outcome.vented:
+        raise Unavailable(f"e-stop: the vent is not confirmed: {outcome.detail}")
+    return {"state": "estop", "vented_by": outcome.by, "detail": outcome.detail}
 
 
 @router.get("/state", dependencies=[ReadAuth], response_model=Snapshot,
