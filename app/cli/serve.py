@@ -38,6 +38,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "the sim rig's twin one below), ahead of a browser or a build beside it; "
                    "needs root or CAP_SYS_NICE, else it runs as ordinary (default 50; 0: the "
                    "ordinary scheduler)")
+    p.add_argument("--foxglove-port", type=int, default=None, metavar="PORT",
+                   help="also serve the live loop to Foxglove (a Foxglove WebSocket server on "
+                   "this port, loopback only unless SOFTARM_FOXGLOVE_HOST names another; "
+                   "0: a free port; default: off)")
     p.set_defaults(handler=_serve)
 
 
@@ -64,6 +68,7 @@ def _serve(args: argparse.Namespace) -> int:
         "db": args.db, "db_url": args.db_url, "data_dir": args.data_dir,
         "rig_name": args.rig_name, "state_source": args.state,
         "rt_priority": args.rt_priority,
+        "foxglove_port": args.foxglove_port,
     }.items() if v is not None}
     if args.no_viser:
         overrides["viser"] = False

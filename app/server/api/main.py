@@ -94,6 +94,25 @@ def rig_openapi(app: FastAPI, lab: Lab) -> Callable[[], dict[str, Any]]:
     return openapi
 
 
+def _start_foxglove(lab: Lab, settings: Settings):
+    """The live Foxglove server when ``foxglove_port`` is set (off by default); its address
+    printed, as the dashboard's is."""
+    if settings.foxglove_port is None:
+        return None
+    import sys
+
+    from app.server.api.foxglove_live import FoxgloveLive
+
+    live = FoxgloveLive(lab, settings.foxglove_host, settings.foxglove_port,
+                        settings.foxglove_camera_hz).start()
+    lab.extras["foxglove"] = live
+    where = ("loopback only" if settings.foxglove_host in ("127.0.0.1", "localhost", "::1")
+             else f"listening on {settings.foxglove_host}, no authentication")
+    print(f"softarm: Foxglove   {live.url} (the live loop: /signals, /arm/scene, "
+          f"/camera/image, /camera/detections; {where})", file=sys.stderr, flush=True)
+    return live
+
+
 def create_app(settings: Settings, rig_params: RigParams | None = None,
                on_started: Callable[[Lab], None] | None = None,
                instance_lock: InstanceLock | None = None) -> FastAPI:
@@ -116,6 +135,12 @@ def create_app(settings: Settings, rig_params: RigParams | None = None,
         except BaseException:
             await asyncio.to_thread(lab.stop)  # vent and release the rig: the start failed
             raise
+        try:
+            live = _start_foxglove(lab, settings)
+        except BaseException:
+            await asyncio.to_thread(queue.stop_thread)
+            await asyncio.to_thread(lab.stop)
+            raise
         if on_started is not None:
             on_started(lab)
         try:
@@ -125,6 +150,8 @@ def create_app(settings: Settings, rig_params: RigParams | None = None,
             # The queue first: a server stopping mid-item leaves it running in the records,
             # marked interrupted at the next start.
             await asyncio.to_thread(queue.stop_thread)
+            if live is not None:
+                await asyncio.to_thread(live.stop)
             await asyncio.to_thread(lab.stop)
 
     app = FastAPI(title="softarm lab server", version="0.1.0", lifespan=lifespan,
