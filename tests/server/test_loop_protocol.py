@@ -272,3 +272,18 @@ def test_starts_against_a_stopped_loop_never_run_later_and_never_share_an_id(tmp
         assert tid > max(t["id"] for t in rows)
         row = srv.wait_trial_end(tid, 40.0)
         assert row["name"] == "after" and row["status"] == "converged"
+
+
+def test_a_deleted_trials_id_is_never_given_again(tmp_path):
+    with _server(tmp_path) as srv:
+        first = srv.start_trial(target={"from_pressure_kpa": [10.0, 0.0]}, timeout_s=30.0)
+        srv.wait_trial_end(first, 40.0)
+        assert srv.http.delete(f"/api/trials/{first}").status_code == 204
+        second = srv.start_trial(target={"from_pressure_kpa": [10.0, 0.0]}, timeout_s=30.0)
+        assert second > first
+        srv.wait_trial_end(second, 40.0)
+    # And across a restart on the same database (the floor is a record, not memory).
+    with _server(tmp_path) as srv:
+        assert srv.http.delete(f"/api/trials/{second}").status_code == 204
+        third = srv.start_trial(target={"from_pressure_kpa": [10.0, 0.0]}, timeout_s=30.0)
+        assert third > second

@@ -41,6 +41,8 @@ __all__ = [
     "display_url",
     "run_migrations",
     "mark_interrupted",
+    "probe_writable",
+    "RecordsUnwritable",
     "store_rig_config",
     "MIGRATIONS_DIR",
     "vector_json",
@@ -142,6 +144,15 @@ class NamedTarget(SQLModel, table=True):
     theta_markers_json: str = Field(sa_column=Column(Text, nullable=False))
     pressure_kpa_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
     created_at: datetime = Field(default_factory=utcnow)
+
+
+class IdFloor(SQLModel, table=True):
+    """The largest id a table has ever given (migration 0007): trial ids are never given
+    twice, though a trial's record may be deleted."""
+
+    __tablename__ = "id_floors"
+    name: str = Field(primary_key=True, max_length=40)
+    value: int
 
 
 class QueueItem(SQLModel, table=True):
@@ -248,28 +259,79 @@ def open_database(url: str) -> Engine:
     return engine
 
 
+class RecordsUnwritable(ValueError):
+    """The records cannot be written at start (a full disk, a file-size limit): the message
+    is the one line to show."""
+
+
+def _first_line(exc: BaseException) -> str:
+    return str(getattr(exc, "orig", None) or exc).strip().splitlines()[0][:200]
+
+
+def _running_of(rig_name: str | None) -> list:
+    """The conditions of the trials a restart marks interrupted (this rig's, or unnamed)."""
+    where = [Trial.status == "running"]
+    if rig_name is not None:
+        where.append(or_(Trial.rig_name == rig_name, Trial.rig_name.is_(None)))
+    return where
+
+
 def mark_interrupted(engine: Engine, rig_name: str | None = None) -> int:
     """Trials left ``running`` by a previous process become ``interrupted``; returns how many.
 
     With ``rig_name`` only that rig's trials (and unattributed ones, from before migration
     0002) are touched: in a database shared by several rigs, one server's restart must not end
     another rig's running trial. Each one's ``ended_at`` is its last recorded sample's time (its
-    start plus the sample's ``t_s``), not this restart's: the records say when it stopped."""
-    last = (select(Sample.trial_id, func.max(Sample.t_s).label("t"))
-            .group_by(Sample.trial_id).subquery())
-    q = (select(Trial, last.c.t).outerjoin(last, last.c.trial_id == Trial.id)
-         .where(Trial.status == "running"))
-    if rig_name is not None:
-        q = q.where(or_(Trial.rig_name == rig_name, Trial.rig_name.is_(None)))
+    start plus the sample's ``t_s``), not this restart's: the records say when it stopped.
+    RecordsUnwritable (one line) when the database cannot take the change: nothing is
+    changed then."""
+    where = _running_of(rig_name)
     with Session(engine) as session:
-        rows = session.exec(q).all()  # type: ignore[call-overload]
-        for row, t_last in rows:
+        rows = session.exec(select(Trial).where(*where)).all()
+        for row in rows:
+            # Only these trials' samples (a scan of every sample took the start seconds on a
+            # soaked database); ix_samples_trial_id finds them.
+            t_last = session.exec(select(func.max(Sample.t_s)).where(
+                Sample.trial_id == row.id)).one()
             row.status = "interrupted"
             row.reason = "server stopped while the trial ran"
             row.ended_at = row.started_at + timedelta(seconds=float(t_last or 0.0))
             session.add(row)
-        session.commit()
+        try:
+            session.commit()
+        except OperationalError as exc:
+            session.rollback()
+            raise RecordsUnwritable(
+                f"cannot mark the {len(rows)} trial(s) the last server left running as "
+                f"interrupted: the database cannot be written ({_first_line(exc)})") from exc
         return len(rows)
+
+
+def probe_writable(engine: Engine, rig_name: str | None = None) -> None:
+    """Whether the write ``mark_interrupted`` makes at start can be made, without changing
+    anything: the trials it would mark are changed and changed back in one transaction, so
+    their pages are written at its commit as its own would be (a statement that leaves a page
+    as it was writes nothing). RecordsUnwritable (one line) when it fails."""
+    where = _running_of(rig_name)
+    with Session(engine) as session:
+        ids = list(session.exec(select(Trial.id).where(*where)).all())
+        if not ids:
+            return  # mark_interrupted writes nothing either
+        rows = session.exec(select(Trial).where(Trial.id.in_(ids))).all()  # type: ignore[union-attr]
+        try:
+            for row in rows:
+                row.status = "interrupted"
+            session.flush()
+            for row in rows:
+                row.status = "running"
+            session.flush()
+            session.commit()
+        except OperationalError as exc:
+            session.rollback()
+            raise RecordsUnwritable(
+                f"the database cannot be written ({_first_line(exc)}): the {len(ids)} "
+                "trial(s) the last server left running cannot be marked interrupted; free "
+                "space on its disk (or lift the file-size limit) and start again") from exc
 
 
 def store_rig_config(engine: Engine, name: str, kind: str, params_json: str) -> int:

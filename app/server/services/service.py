@@ -42,6 +42,7 @@ from app.server.api.schemas import (
 )
 from app.server.lab import Lab, target_statics
 from app.server.records.db import (
+    IdFloor,
     NamedTarget,
     RigConfig,
     Sample,
@@ -106,6 +107,7 @@ def _start(lab: Lab, runner: LoopRunner, make_row: Callable[[], Trial],
             raise Unavailable(f"{failure}; no trial starts until the records can be written")
         row = make_row()
         with Session(lab.engine) as session:
+            row.id = _next_trial_id(session)
             session.add(row)
             session.commit()
             session.refresh(row)
@@ -127,6 +129,20 @@ def _start(lab: Lab, runner: LoopRunner, make_row: Callable[[], Trial],
                     session.commit()
             raise
     return trial_id
+
+
+def _next_trial_id(session: Session) -> int:
+    """Above every id ever given (``id_floors``, raised in the same transaction as the
+    insert), so that a deleted trial's id is never given again. Called under the trial lock:
+    one server per database (app/server/supervision/instance.py) and one start at a time."""
+    floor = session.get(IdFloor, "trials")
+    newest = session.exec(select(func.max(Trial.id))).one() or 0
+    next_id = max(int(newest), floor.value if floor is not None else 0) + 1
+    if floor is None:
+        floor = IdFloor(name="trials", value=next_id)
+    floor.value = next_id
+    session.add(floor)
+    return next_id
 
 
 def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = None) -> int:
