@@ -6,6 +6,14 @@ protocol here closes a connection whose request head is not complete ``header_ti
 after it opened (or after its previous response): the clock stops when the head is in (a
 slow response, a long camera stream or a websocket are not timed by it). Heads are also capped
 in size (h11's incomplete-event limit; httptools has its own).
+
+The telemetry websocket takes no messages worth more than a few bytes (the dashboard sends
+none): a frame is refused above ``WS_MAX_MESSAGE_BYTES`` (closed with 1009 on the frame's
+header, before its payload is read), compression is off and the receive queue is short.
+uvicorn's defaults (16 MiB frames, permessage-deflate, 32 queued messages) let one client that
+sent 16 MiB text frames hold the event loop, and the e-stop answered on it, for 12-48 s while
+the server grew by 330 MB (issue 35): each frame was inflated, decoded and queued on the
+event loop, several per read. Here a frame costs the loop at most a few KiB of work.
 """
 
 from __future__ import annotations
@@ -18,10 +26,13 @@ from uvicorn.protocols.http.auto import AutoHTTPProtocol
 
 from app.server.settings import Settings
 
-__all__ = ["server_config", "with_header_timeout"]
+__all__ = ["server_config", "with_header_timeout", "WS_MAX_MESSAGE_BYTES"]
 
 KEEP_ALIVE_S = 5
 MAX_HEAD_BYTES = 16 * 1024
+# The largest websocket message a client may send (app/server/api/routes/telemetry.py).
+WS_MAX_MESSAGE_BYTES = 4096
+WS_MAX_QUEUE = 4
 
 
 def with_header_timeout(base: type[asyncio.Protocol], timeout_s: float) -> type:
@@ -71,5 +82,8 @@ def with_header_timeout(base: type[asyncio.Protocol], timeout_s: float) -> type:
 def server_config(app: Any, settings: Settings, **kwargs: Any) -> uvicorn.Config:
     """The uvicorn configuration of a lab server (``kwargs``: uvicorn's own, e.g. log_level)."""
     kwargs.setdefault("http", with_header_timeout(AutoHTTPProtocol, settings.header_timeout_s))
+    kwargs.setdefault("ws_max_size", WS_MAX_MESSAGE_BYTES)
+    kwargs.setdefault("ws_max_queue", WS_MAX_QUEUE)
+    kwargs.setdefault("ws_per_message_deflate", False)
     return uvicorn.Config(app, timeout_keep_alive=KEEP_ALIVE_S,
                           h11_max_incomplete_event_size=MAX_HEAD_BYTES, **kwargs)
