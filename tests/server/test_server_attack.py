@@ -138,8 +138,10 @@ def test_a_host_with_more_than_a_port_is_refused(srv):
 def test_an_https_origin_is_not_this_plain_http_page(srv):
     r = srv.anon.get("/api/health", headers={"Origin": f"https://127.0.0.1:{srv.port}"})
     assert r.status_code == 403
-    r = srv.anon.post("/api/estop", headers={"Origin": f"https://127.0.0.1:{srv.port}"})
-    assert r.status_code == 403 and srv.lab.runner.state != "estop"
+    # Not the e-stop's: stopping is taken from any origin (issue 35,
+    # tests/server/test_safety_round4.py).
+    r = srv.anon.post("/api/pressure", headers={"Origin": f"https://127.0.0.1:{srv.port}"})
+    assert r.status_code == 403
     assert srv.anon.get("/api/health", headers={"Origin": srv.base}).status_code == 200
 
 

@@ -11,6 +11,11 @@ Bodies used to be parsed before the token was looked at, and had no cap: four cl
   without one (chunked) is read here up to the cap and answered 413 the moment it passes it.
   The body is then handed on as it came (at most the cap is ever held).
 
+- a write to a path that takes no such method (``DELETE /api/health``) or to no path at all
+  goes on to the router, which answers 405 (naming the methods in ``Allow``) or 404 without
+  reading the body: the token is asked for where it would let something happen, and a 401
+  there said the method existed (issue 35).
+
 Answering without reading the body leaves it unread, so the server closes that connection
 (h11 cannot find the next request's start): the sender stops, nothing more is received.
 The routes' own token dependencies (app/server/api/deps.py) stay: this gate is the first line.
@@ -20,6 +25,8 @@ from __future__ import annotations
 
 import json
 import secrets
+
+from starlette.routing import Match
 
 from app.server.settings import Settings
 
@@ -50,7 +57,7 @@ class RequestGate:
         for k, v in scope["headers"]:
             if k in (b"authorization", b"content-length", b"transfer-encoding"):
                 headers[k] = v
-        if scope["path"] not in TOKEN_FREE_WRITES:
+        if scope["path"] not in TOKEN_FREE_WRITES and _routed(scope):
             refusal = self._auth_refusal(headers.get(b"authorization"))
             if refusal is not None:
                 return await _answer(send, *refusal, www_authenticate=True)
@@ -109,6 +116,21 @@ class RequestGate:
                 raise _TooLarge
             if not message.get("more_body", False):
                 return messages
+
+
+def _routed(scope) -> bool:
+    """Whether a route takes this method at this path (False: the router answers 405 or 404,
+    reading no body). ``scope["app"]`` is the application Starlette set before its
+    middleware; without one, every write is taken as routed."""
+    app = scope.get("app")
+    routes = getattr(getattr(app, "router", None), "routes", None)
+    if routes is None:
+        return True
+    for route in routes:
+        match, _child = route.matches(scope)
+        if match == Match.FULL:
+            return True
+    return False
 
 
 async def _answer(send, status: int, detail: str, *, www_authenticate: bool = False) -> None:

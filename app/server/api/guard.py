@@ -5,9 +5,12 @@ A server bound to loopback answers only to loopback Host names (``localhost``, `
 127.0.0.1 sends its own name as Host and is refused (421). Whatever the bind, a request that
 carries an ``Origin`` (browsers send one on websockets and cross-site POSTs) must come from the
 page's own origin (same host and port as the Host header) or from an allowed host: 403 otherwise,
-so no foreign page can read telemetry or press buttons (the token-free e-stop included). The
-scheme is part of the origin: an ``https://`` page is not this plain-HTTP server's. A Host header
-that is not a name (or address) with an optional port is refused (400) before any of this.
+so no foreign page can read telemetry or press buttons. The one exception is the e-stop
+(``POST /api/estop``, and its CORS preflight): stopping is always safe, so it is taken from any
+origin, as it needs no token (issue 35: a foreign page's e-stop was answered 403 and nothing
+stopped). The scheme is part of the origin: an ``https://`` page is not this plain-HTTP
+server's. A Host header that is not a name (or address) with an optional port is refused (400)
+before any of this.
 """
 
 from __future__ import annotations
@@ -18,7 +21,9 @@ from urllib.parse import urlsplit
 
 from app.server.settings import Settings, is_loopback
 
-__all__ = ["HostOriginGuard", "host_name", "host_ok"]
+__all__ = ["HostOriginGuard", "host_name", "host_ok", "ESTOP_PATH"]
+
+ESTOP_PATH = "/api/estop"
 
 
 # A Host header is a name or an address and an optional port, nothing else (RFC 9110 7.2):
@@ -61,6 +66,8 @@ class HostOriginGuard:
             return await self._refuse(scope, send, 421, f"Host {host!r} is not this server "
                                       "(bound to loopback; see allowed_hosts)")
         origin = headers.get("origin")
+        if origin is not None and scope["type"] == "http" and scope["path"] == ESTOP_PATH:
+            return await self._estop_from_anywhere(scope, receive, send)
         if origin is not None and origin != "null":
             parts = urlsplit(origin)
             # The page's own origin has this connection's scheme too: an https:// page is
@@ -74,6 +81,27 @@ class HostOriginGuard:
         elif origin == "null":
             return await self._refuse(scope, send, 403, "Origin 'null' is not this server's page")
         return await self.app(scope, receive, send)
+
+    async def _estop_from_anywhere(self, scope, receive, send) -> None:
+        """The e-stop from a page of any origin: its CORS preflight answered here, its POST
+        passed on with ``Access-Control-Allow-Origin: *`` on the answer (so that page can see
+        that it stopped); any other method goes on as usual (405)."""
+        if scope["method"] == "OPTIONS":
+            await send({"type": "http.response.start", "status": 204, "headers": [
+                (b"access-control-allow-origin", b"*"),
+                (b"access-control-allow-methods", b"POST"),
+                (b"access-control-allow-headers", b"content-type"),
+                (b"access-control-max-age", b"600"), (b"content-length", b"0")]})
+            await send({"type": "http.response.body", "body": b""})
+            return
+
+        async def send_open(message) -> None:
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", []),
+                                                  (b"access-control-allow-origin", b"*")]}
+            await send(message)
+
+        return await self.app(scope, receive, send_open)
 
     @staticmethod
     async def _refuse(scope, send, status: int, detail: str) -> None:
