@@ -2,6 +2,12 @@
 of the database file that names what is wrong with it, and the ports checked free before
 anything is printed.
 
+The lock is taken twice: beside the real file (its path resolved, so a symlink meets it; the
+file a refused second server reads the holder from) and on the file's identity, its device and
+inode, in a private folder of this user's (``identity_lock_path``): a hard link is the same file
+under another name, which no path resolves to, and a second server through one ran beside the
+first with its own -wal, -shm and lock (issue 35), two write logs on one database.
+
 ``softarm serve`` runs ``preflight`` first (every failure is one line and exit 2); ``Lab.start``
 takes the lock itself when nobody handed it one (tests, embedding), so a second server on the
 same database never marks the first one's running trial ``interrupted``.
@@ -16,6 +22,7 @@ import os
 import re
 import socket
 import stat
+import tempfile
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -23,7 +30,8 @@ from app.server.resources import make_private_dir
 from app.server.settings import Settings
 
 __all__ = ["StartupError", "InstanceLock", "check_database_file", "open_checked",
-           "bind_socket", "check_port_free", "lock_path", "database_error_line"]
+           "bind_socket", "check_port_free", "lock_path", "identity_lock_path",
+           "database_error_line"]
 
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 
@@ -54,6 +62,45 @@ def lock_path(settings: Settings, rig_name: str | None = None) -> Path:
     return settings.data_dir / f"server-{safe}.lock"
 
 
+def _locks_dir() -> Path:
+    """This user's folder of identity locks (``$XDG_RUNTIME_DIR`` or the temporary folder):
+    private, and refused when someone else made it (they could hold our locks)."""
+    base = Path(os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir())
+    d = base / f"softarm-locks-{os.getuid()}"
+    try:
+        d.mkdir(mode=0o700, exist_ok=True)
+        st = os.lstat(d)
+    except OSError as exc:
+        raise StartupError(f"cannot create the lock folder {d}: {exc.strerror}") from exc
+    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o077:
+        raise StartupError(f"the lock folder {d} is not a private folder of this user's "
+                           "(remove it; the server makes it again)")
+    return d
+
+
+def identity_lock_path(db: Path, rig_name: str) -> Path:
+    """The lock of database file ``db`` (which exists) by its identity: every name of the
+    file (a hard link, a symlink, a bind mount's path) meets the same lock."""
+    st = db.stat()
+    safe = re.sub(r"[^\w.-]+", "_", rig_name or "rig")
+    return _locks_dir() / f"sqlite-{st.st_dev}-{st.st_ino}.{safe}.lock"
+
+
+def _lock_file(path: Path) -> tuple[int, bool]:
+    """An fd of ``path`` and whether it holds ``flock(LOCK_EX | LOCK_NB)`` (False: another
+    process holds it; the caller reads the holder from the fd and closes it)."""
+    try:
+        make_private_dir(path.parent)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    except OSError as exc:
+        raise StartupError(f"cannot create the lock file {path}: {exc.strerror}") from exc
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return fd, False
+    return fd, True
+
+
 def _where(settings: Settings) -> str:
     from app.server.records.db import display_url  # the password masked
 
@@ -61,49 +108,77 @@ def _where(settings: Settings) -> str:
 
 
 class InstanceLock:
-    """``flock(LOCK_EX | LOCK_NB)`` on the lock file, which names the holder (pid, port)."""
+    """``flock(LOCK_EX | LOCK_NB)`` on the lock files (beside the real file, and on its
+    identity), which name the holder (pid, port)."""
 
-    def __init__(self, path: Path, fd: int) -> None:
-        self.path, self._fd = path, fd
+    def __init__(self, path: Path, fd: int, identity_fd: int = -1) -> None:
+        self.path, self._fd, self._identity_fd = path, fd, identity_fd
 
     @classmethod
     def acquire(cls, settings: Settings, rig_name: str | None = None) -> InstanceLock:
+        rig = rig_name or settings.rig_name or "?"
         path = lock_path(settings, rig_name)
+        fds: list[int] = []
         try:
-            make_private_dir(path.parent)
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
-        except OSError as exc:
-            raise StartupError(f"cannot create the lock file {path}: {exc.strerror}") from exc
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = _read_holder(fd)
-            os.close(fd)
-            who = (f"pid {holder.get('pid', '?')}, port {holder.get('port', '?')}"
-                   if holder else "another process")
-            raise StartupError(f"another softarm server ({who}) serves rig "
-                               f"{rig_name or settings.rig_name or '?'!r} on {_where(settings)};"
-                               " stop it, or give this one another --db or --rig-name") from None
-        lock = cls(path, fd)
+            for lock in cls._lock_paths(settings, path, rig):
+                fd, held = _lock_file(lock)
+                if not held:
+                    holder = _read_holder(fd)
+                    os.close(fd)
+                    who = (f"pid {holder.get('pid', '?')}, port {holder.get('port', '?')}"
+                           if holder else "another process")
+                    how = "" if lock == path else " (the same file by another name)"
+                    raise StartupError(f"another softarm server ({who}) serves rig {rig!r} on "
+                                       f"{_where(settings)}{how}; stop it, or give this one "
+                                       "another --db or --rig-name")
+                fds.append(fd)
+        except BaseException:
+            for fd in fds:
+                os.close(fd)
+            raise
+        lock = cls(path, fds[0], fds[1] if len(fds) > 1 else -1)
         lock.note(pid=os.getpid(), host=settings.host, port=settings.port,
                   started_at=datetime.now(UTC).isoformat())
         return lock
 
+    @staticmethod
+    def _lock_paths(settings: Settings, path: Path, rig: str) -> list[Path]:
+        db = sqlite_path(settings)
+        if db is None:
+            return [path]
+        # The file must exist to have an identity: an empty file is SQLite's empty database.
+        # Made here, under the path's lock's folder, before anyone can link to it.
+        real = db.resolve()
+        if not real.exists():
+            try:
+                make_private_dir(real.parent)
+                os.close(os.open(real, os.O_RDWR | os.O_CREAT, 0o600))
+            except OSError:
+                return [path]  # check_database_file names what is wrong with the folder
+        if real.is_dir():
+            return [path]  # check_database_file refuses it
+        return [path, identity_lock_path(real, rig)]
+
     def note(self, **info: object) -> None:
-        """Update what the lock file says about its holder (read by a refused second server)."""
+        """Update what the lock files say about their holder (read by a refused server)."""
         current = _read_holder(self._fd)
         current.update(info)
-        os.ftruncate(self._fd, 0)
-        os.pwrite(self._fd, (json.dumps(current) + "\n").encode(), 0)
+        text = (json.dumps(current) + "\n").encode()
+        for fd in (self._fd, self._identity_fd):
+            if fd >= 0:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, text, 0)
 
     def release(self) -> None:
-        if self._fd < 0:
-            return
-        with contextlib.suppress(OSError):
-            os.ftruncate(self._fd, 0)
-            fcntl.flock(self._fd, fcntl.LOCK_UN)
-        os.close(self._fd)
-        self._fd = -1
+        for name in ("_identity_fd", "_fd"):
+            fd = getattr(self, name)
+            if fd < 0:
+                continue
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, 0)
+                fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+            setattr(self, name, -1)
 
 
 def _read_holder(fd: int) -> dict:
@@ -183,15 +258,26 @@ def database_error_line(settings: Settings, exc: BaseException) -> str:
     return f"database {where}: cannot be opened ({type(exc).__name__}: {msg[:200]})"
 
 
-def open_checked(settings: Settings) -> None:
-    """Open and migrate the database once (then close it): whatever is wrong with it is one
-    line here, not a traceback from inside the server's start."""
-    from app.server.records.db import open_database
+def open_checked(settings: Settings, rig_name: str | None = None) -> None:
+    """Open and migrate the database once (then close it), and make the write the start
+    makes first (the trials the last server left running marked interrupted, db.py
+    probe_writable: changed and changed back): whatever is wrong with it is one line here,
+    not a traceback from inside the server's start (a full disk printed 96 lines from
+    mark_interrupted)."""
+    from app.server.records.db import RecordsUnwritable, open_database, probe_writable
 
     try:
-        open_database(settings.database_url).dispose()
+        engine = open_database(settings.database_url)
     except Exception as exc:  # noqa: BLE001 - SQLAlchemy/Alembic errors of every kind
         raise StartupError(database_error_line(settings, exc)) from exc
+    try:
+        probe_writable(engine, rig_name or settings.rig_name)
+    except RecordsUnwritable as exc:
+        raise StartupError(f"database {_where(settings)}: {exc}") from exc
+    except Exception as exc:  # noqa: BLE001
+        raise StartupError(database_error_line(settings, exc)) from exc
+    finally:
+        engine.dispose()
 
 
 def _family(host: str) -> socket.AddressFamily:
