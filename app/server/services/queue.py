@@ -144,7 +144,9 @@ class ExperimentQueue:
                 service.check_period(self.lab, f"{field}.timeout_s", body.timeout_s)
             return body.model_dump(exclude_none=True)
         if kind == "calibration":
-            return CalibrationCreate.model_validate(spec).model_dump(exclude_none=True)
+            body = CalibrationCreate.model_validate(spec)
+            service.check_calibration(self.lab, body, field)  # the start's own check
+            return body.model_dump(exclude_none=True)
         return spec  # wait and rest: validated by their schemas (app.server.api.queue_schemas)
 
     def add(self, items: list[tuple[str, dict[str, Any]]], position: int | None = None,
