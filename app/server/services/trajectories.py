@@ -26,7 +26,7 @@ if TYPE_CHECKING:
     from app.server.lab import Lab
 
 __all__ = ["BuiltTrajectory", "resolve_trajectory", "tracking_procedure", "summary_json",
-           "trajectory_key", "json_safe"]
+           "trajectory_key", "json_safe", "min_frequency_hz"]
 
 
 @dataclass(frozen=True)
@@ -79,6 +79,9 @@ def resolve_trajectory(lab: Lab, spec: TrajectorySpec,
         # As a timeout: a trial shorter than one period would end before it controlled.
         raise Unprocessable(f"{field}.duration_s", f"{spec.duration_s:g} s is shorter than "
                             f"one loop period ({lab.period_s:g} s)")
+    if spec.kind == "periodic" and spec.frequency_hz is not None \
+            and spec.duration_s is not None:
+        _check_frequency(lab, spec.frequency_hz, spec.duration_s, field)
     grid = lab.statics.model.grid
     periodic = spec.kind == "periodic"
     shapes_field = f"{field}.{'between' if periodic else 'targets'}"
@@ -129,6 +132,23 @@ def resolve_trajectory(lab: Lab, spec: TrajectorySpec,
     source = "pressure" if known is not None else "trajectory"
     return BuiltTrajectory(trajectory, record, json_safe(trajectory.spec()), first, source,
                            spec.lead_s)
+
+
+def min_frequency_hz(duration_s: float) -> float:
+    """The slowest periodic trajectory a trial of ``duration_s`` follows: half a cycle in its
+    duration, so that the target reaches the other shape at least once (1e-300 Hz was taken:
+    a trial whose target never moved). The duration is at least one loop period, so the
+    loop's rate bounds it too: at most 1 / (2 period)."""
+    return 1.0 / (2.0 * duration_s)
+
+
+def _check_frequency(lab: Lab, frequency_hz: float, duration_s: float, field: str) -> None:
+    lowest = min_frequency_hz(duration_s)
+    if frequency_hz < lowest * (1 - 1e-9):
+        raise Unprocessable(f"{field}.frequency_hz", f"{frequency_hz:g} Hz is too slow for "
+                            f"duration_s {duration_s:g} s: the target would not reach the "
+                            f"other shape; at least {lowest:.6g} Hz (half a cycle in the "
+                            "trial's duration), or a longer duration_s")
 
 
 # The names core.trajectory's ValueErrors begin with (check_trajectory names its field first).
