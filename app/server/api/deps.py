@@ -19,7 +19,7 @@ from fastapi.security import HTTPBearer
 
 from app.server.lab import Lab
 
-__all__ = ["LabDep", "WriteAuth", "ReadAuth", "token_ok", "get_lab"]
+__all__ = ["LabDep", "WriteAuth", "ReadAuth", "token_ok", "get_lab", "presented_token"]
 
 # Only so /openapi.json declares the scheme on the routes that need it; the checks are below.
 _bearer_scheme = HTTPBearer(auto_error=False, description="the token softarm serve prints")
@@ -38,6 +38,17 @@ def _bearer(request: Request) -> str | None:
         raise HTTPException(401, detail="Authorization: expected 'Bearer <token>'",
                             headers={"WWW-Authenticate": "Bearer"})
     return value.strip()
+
+
+def presented_token(request: Request) -> str | None:
+    """The token a request carries (the Bearer header, or ``?token=`` on a GET), unchecked."""
+    try:
+        token = _bearer(request)
+    except HTTPException:
+        return None
+    if token is None and request.method in ("GET", "HEAD"):
+        token = request.query_params.get("token")
+    return token
 
 
 def token_ok(lab: Lab, token: str) -> bool:

@@ -16,7 +16,7 @@ import cv2
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response, StreamingResponse
 
-from app.server.api.deps import LabDep, ReadAuth
+from app.server.api.deps import LabDep, ReadAuth, presented_token
 from app.server.api.errors import NotFound, TooManyRequests
 from app.server.api.routes.common import errors
 from app.server.api.schemas import StrictNumber
@@ -57,31 +57,48 @@ class FrameEncoder:
 
 
 class StreamSlots:
-    """Open MJPEG streams, counted per client address and in all."""
+    """Open MJPEG streams, counted per client (its address, and whether it gave the token)
+    and in all. ``reserved`` of the slots are kept for clients that gave the token: streams
+    without it (reads need none on loopback) can hold at most ``total - reserved``, so eight
+    streams that never read cannot lock the operator out (issue 35: 429 for 15-30 s), and the
+    per-client cap counts the two kinds apart (all of loopback is one address)."""
 
-    def __init__(self, per_client: int, total: int) -> None:
+    def __init__(self, per_client: int, total: int, reserved: int = 1) -> None:
         self.per_client, self.total = per_client, total
-        self._by_client: dict[str, int] = {}
+        self.reserved = min(max(reserved, 0), total - 1)
+        self._by_client: dict[tuple[str, bool], int] = {}
 
     @property
     def open(self) -> int:
         return sum(self._by_client.values())
 
-    def take(self, client: str) -> None:
+    def open_by(self, authenticated: bool) -> int:
+        return sum(n for (_c, auth), n in self._by_client.items() if auth == authenticated)
+
+    def take(self, client: str, authenticated: bool = False) -> tuple[str, bool]:
+        """A slot for ``client``; returns its key for ``give``. 429 when none is left."""
         # Event-loop only (no await between check and count): no lock needed.
         if self.open >= self.total:
             raise TooManyRequests(f"camera: {self.total} streams are open (the server's cap)")
-        if self._by_client.get(client, 0) >= self.per_client:
+        if not authenticated and self.open_by(False) >= self.total - self.reserved:
+            raise TooManyRequests(f"camera: {self.total - self.reserved} streams without the "
+                                  f"token are open (the last {self.reserved} are kept for a "
+                                  "client with the token)")
+        key = (client, authenticated)
+        if self._by_client.get(key, 0) >= self.per_client:
             raise TooManyRequests(f"camera: {self.per_client} streams are open from {client} "
                                   "(the per-client cap)")
-        self._by_client[client] = self._by_client.get(client, 0) + 1
+        self._by_client[key] = self._by_client.get(key, 0) + 1
+        return key
 
-    def give(self, client: str) -> None:
-        n = self._by_client.get(client, 0) - 1
+    def give(self, key: tuple[str, bool] | str) -> None:
+        if isinstance(key, str):
+            key = (key, False)
+        n = self._by_client.get(key, 0) - 1
         if n > 0:
-            self._by_client[client] = n
+            self._by_client[key] = n
         else:
-            self._by_client.pop(client, None)
+            self._by_client.pop(key, None)
 
 
 def _camera(lab: Lab) -> tuple[FrameEncoder, StreamSlots]:
@@ -183,7 +200,8 @@ async def camera_mjpeg(request: Request, lab: LabDep,
         raise NotFound("no camera frames with state_source truth")
     encoder, slots = _camera(lab)
     client = request.client.host if request.client is not None else "?"
-    slots.take(client)
+    # ReadAuth refused a wrong token already: one given here is the right one.
+    key = slots.take(client, authenticated=presented_token(request) is not None)
 
     async def frames():
         period = 1.0 / fps
@@ -200,5 +218,5 @@ async def camera_mjpeg(request: Request, lab: LabDep,
 
     return _SlotStream(frames(), media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}",
                        headers={"Cache-Control": "no-store"},
-                       release=lambda: slots.give(client),
+                       release=lambda: slots.give(key),
                        send_timeout_s=lab.settings.stream_send_timeout_s)
