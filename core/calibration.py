@@ -77,7 +77,7 @@ def parameter_names(n_muscles: int) -> tuple[str, ...]:
 
 
 # The paper's two-muscle arm. As a spec's ``free`` (its default) it means "every parameter",
-# whatever the rig's muscle count: ``CalibrationSpec.free_for`` expands it.
+# whatever the rig's muscle count: ``_free_for`` expands it.
 FREE_PARAMETERS: tuple[str, ...] = parameter_names(2)
 PARAMETER_UNITS = {
     name: ("N m^2" if name == "ej" else "-" if name.startswith("force_scale") else
@@ -142,12 +142,6 @@ class CalibrationSpec:
             raise ValueError("calibration.average_frames must be an integer >= 1")
         if self.settle_window_s < 2 * self.frame_period_s:
             raise ValueError("calibration.settle_window_s must cover at least two frames")
-
-    def free_for(self, n_muscles: int) -> tuple[str, ...]:
-        """``free`` on a rig of ``n_muscles`` muscles: the default expanded to every muscle's
-        parameters; a parameter of a muscle the rig does not have is refused."""
-        return _free_for(self.free, n_muscles)
-
 
 def _free_for(free: Sequence[str], n_muscles: int) -> tuple[str, ...]:
     free = tuple(free)

@@ -168,7 +168,3 @@ class TelemetryHub:
 
     def unsubscribe(self, sub: Subscriber) -> None:
         self._subscribers.discard(sub)
-
-    @property
-    def n_subscribers(self) -> int:
-        return len(self._subscribers)

@@ -8,7 +8,6 @@ markers and an out-of-plane twist that foreshortens the markers.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import cv2
@@ -122,10 +121,3 @@ class Renderer:
                                self._noise_neg[o:o + n].reshape(shape))
         return img, truth
 
-    @property
-    def image_radius_px(self) -> float:
-        return self.radius_px
-
-    @staticmethod
-    def marker_area_px(radius_px: float) -> float:
-        return math.pi * radius_px**2
