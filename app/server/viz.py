@@ -121,10 +121,12 @@ class SceneView:
         # `softarm serve` prints the 3D view's URL itself, once.
         with contextlib.redirect_stdout(io.StringIO()):
             self.server = viser.ViserServer(host=host, port=port, verbose=False)
-        # Display only: no controls live in viser, so its panel starts minimised, out of the
-        # way of the scene when embedded in the dashboard.
+        # Display only: no controls live in viser, so its panel starts minimised, floated at
+        # the top right: the dashboard's iframe crops that corner and the top-left one (viser's
+        # notices) out of sight (static/style.css, .viser-scene), so neither covers the arm.
         self.server.gui.configure_theme(control_width="small", show_share_button=False,
                                         show_logo=False)
+        self.server.gui.main_panel.float(x=-12, y=12)
         self.server.gui.main_panel.minimize()
         self._frame_camera(lab.rig.grid.length_m)
         self.port = self.server.get_port()

@@ -193,7 +193,11 @@ export class TargetPanel {
                                        value: old[i] ?? (i === 0 ? "20" : "0") });
       input.title = `${m.name} [kPa], 0 to ${input.max}`;
       input.style.borderLeftColor = m.colour;
-      label.append(muscleLabel(m), " ", input, " kPa");
+      const unit = document.createElement("span");
+      unit.className = "unit";
+      unit.textContent = "kPa";
+      label.append(muscleLabel(m), input, unit);
+      label.title = input.title;
       box.appendChild(label);
       return input;
     });

@@ -154,23 +154,46 @@ export class TrialView {
     this.root.scrollIntoView({ block: "nearest" });
   }
 
-  // The one 3D view (viser shows one scene) moves beside the recorded frame while a trial is
-  // played back, and back to its live panel on close; the live panel says where it went.
-  // (Moving an iframe reloads it: viser's client reconnects in a moment.)
+  // The one 3D view (viser shows one scene) is shown beside the recorded frame while a trial is
+  // played back, and back in its live panel on close; the live panel says where it went.
+  // It is not moved in the document: moving an iframe reloads it, and on a loaded box viser's
+  // client then took tens of seconds to draw again, while the caption already named the
+  // instant. It stays where it is and is laid over the playback's slot (position: absolute,
+  // following the slot's place as the page reflows).
   dock3d() {
     const box = $("#viser-box");
     const slot = $("#tv-viz-slot", this.root);
-    if (!box || !slot || box.parentElement === slot) return;
-    slot.appendChild(box);
+    if (!box || !slot) return;
+    box.classList.add("docked");
     $("#viser-away").hidden = false;
     this.root.dataset.viz = "docked";
+    this.placeDocked();
+    if (!this.dockWatch) {
+      const place = () => this.placeDocked();
+      this.dockWatch = new ResizeObserver(place);
+      this.dockWatch.observe(slot);
+      this.dockWatch.observe(document.body);
+      window.addEventListener("resize", place);
+    }
+  }
+
+  placeDocked() {
+    const box = $("#viser-box");
+    const slot = $("#tv-viz-slot", this.root);
+    if (!box || !slot || !box.classList.contains("docked")) return;
+    const base = box.offsetParent || document.body;
+    const b = base.getBoundingClientRect();
+    const r = slot.getBoundingClientRect();
+    box.style.left = `${r.left - b.left - base.clientLeft}px`;
+    box.style.top = `${r.top - b.top - base.clientTop}px`;
+    box.style.width = `${r.width}px`;
   }
 
   undock3d() {
     const box = $("#viser-box");
-    const home = $("#viser-home");
-    if (!box || !home || box.parentElement === home) return;
-    home.prepend(box);
+    if (!box || !box.classList.contains("docked")) return;
+    box.classList.remove("docked");
+    for (const k of ["left", "top", "width"]) box.style[k] = "";
     $("#viser-away").hidden = true;
     this.root.dataset.viz = "home";
   }

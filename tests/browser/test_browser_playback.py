@@ -118,19 +118,26 @@ def test_scrub_moves_frame_pose_and_cursors_together(page, server):
     page.click("#tv-close")
     page.wait_for_function("document.querySelector('#panel-trialview').hidden")
     assert server.request("GET", "/api/viz/playback")["mode"] == "live"
-    # The 3D view is back in its live panel.
+    # The 3D view is back in its live panel (never moved in the document: that reloads it).
     assert page.evaluate("document.querySelector('#viser-box').parentElement.id") == "viser-home"
+    assert "docked" not in page.get_attribute("#viser-box", "class")
     assert page.locator("#viser-box").is_visible() and page.locator("#viser-away").is_hidden()
+    home = page.locator("#viser-home").bounding_box()
+    box = page.locator("#viser-box").bounding_box()
+    assert abs(box["y"] - home["y"]) < 2 and abs(box["x"] - home["x"]) < 2, (home, box)
     assert page.errors == [], page.errors
 
 
 def _three_d_beside_the_frame(page) -> None:
     """The trial's 3D view sits beside its recorded frame, in sight with the timeline (it was
     a scroll away, "3D view (above)")."""
-    assert page.evaluate("document.querySelector('#viser-box').parentElement.id") == \
-        "tv-viz-slot"
+    # Laid over the playback's slot, not moved into it (moving an iframe reloads it).
+    assert page.evaluate("document.querySelector('#viser-box').parentElement.id") == "viser-home"
+    assert "docked" in page.get_attribute("#viser-box", "class")
     frame = page.locator(".tv-frame-box").bounding_box()
     viz = page.locator("#viser-box").bounding_box()
+    slot = page.locator("#tv-viz-slot").bounding_box()
+    assert abs(viz["x"] - slot["x"]) < 2 and abs(viz["y"] - slot["y"]) < 2, (slot, viz)
     scrub = page.locator("#tv-scrub").bounding_box()
     assert abs(viz["y"] - frame["y"]) < 2 and viz["x"] >= frame["x"] + frame["width"], (frame, viz)
     # Wider than 576 px: below that viser's client opens its panel over the scene.
