@@ -10,13 +10,16 @@ from pathlib import Path
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this group's subcommands."""
     p = sub.add_parser("serve", help="run the lab server (REST, websocket, dashboard, viser)",
-                       description="Run the lab server on a rig. Settings also come from "
-                       "SOFTARM_* environment variables (SOFTARM_TOKEN sets the access token).")
+                       description="Run the lab server on a rig. Every setting also comes from "
+                       "a SOFTARM_* environment variable, the flag winning: SOFTARM_PORT, "
+                       "SOFTARM_VISER_PORT, SOFTARM_HOST, SOFTARM_DB, SOFTARM_RT_PRIORITY, "
+                       "SOFTARM_TWIN, SOFTARM_TOKEN (the access token), ...")
     p.add_argument("--rig", type=Path, default=None, help="rig file (default rigs/sim.toml)")
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
+    p.add_argument("--port", type=int, default=None,
+                   help="HTTP port (default 8000, or SOFTARM_PORT; 0 picks a free one)")
     p.add_argument("--viser-port", type=int, default=None,
-                   help="viser port (default 8080; 0 picks a free one)")
+                   help="viser port (default 8080, or SOFTARM_VISER_PORT; 0 picks a free one)")
     p.add_argument("--viser-host", default=None,
                    help="viser's bind address (default 127.0.0.1: it has no authentication; "
                    "a container gives 0.0.0.0 and publishes the port on the host's loopback)")
@@ -35,9 +38,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="state source: camera + vision (default) or the sim's truth")
     p.add_argument("--rt-priority", type=int, default=None, metavar="0..90",
                    help="run the control loop real-time (Linux SCHED_FIFO at this priority, "
-                   "the sim rig's twin one below), ahead of a browser or a build beside it; "
-                   "needs root or CAP_SYS_NICE, else it runs as ordinary (default 50; 0: the "
-                   "ordinary scheduler)")
+                   "the sim rig's twin one below), ahead of a browser or a build beside it, "
+                   "each process held to SOFTARM_RT_SHARE of a CPU (0.5) so the dashboard and "
+                   "its e-stop still get the CPU; needs root or CAP_SYS_NICE, else it runs as "
+                   "ordinary, and the start log says which (default 50, or "
+                   "SOFTARM_RT_PRIORITY; 0: the ordinary scheduler)")
     p.add_argument("--foxglove-port", type=int, default=None, metavar="PORT",
                    help="also serve the live loop to Foxglove (a Foxglove WebSocket server on "
                    "this port, loopback only unless SOFTARM_FOXGLOVE_HOST names another; "
@@ -86,9 +91,23 @@ def _serve(args: argparse.Namespace) -> int:
     try:
         check_database_file(settings)
         open_checked(settings)
+        # Both ports checked before either is named: one at a time, a second busy port was
+        # found only after the first was fixed.
+        busy = []
+        sock = None
         if settings.viser:
-            check_port_free(settings.viser_host, settings.viser_port, "--viser-port")
-        sock = bind_socket(settings.host, settings.port)
+            try:
+                check_port_free(settings.viser_host, settings.viser_port, "--viser-port")
+            except StartupError as exc:
+                busy.append(str(exc))
+        try:
+            sock = bind_socket(settings.host, settings.port)
+        except StartupError as exc:
+            busy.insert(0, str(exc))
+        if busy:
+            if sock is not None:
+                sock.close()
+            raise StartupError("; ".join(busy))
     except StartupError:
         lock.release()
         raise
@@ -111,6 +130,7 @@ def _serve(args: argparse.Namespace) -> int:
                      else f"listening on {settings.viser_host}, no authentication")
             print(f"softarm: 3D view    {lab.viz.url} (display only, {where}; "
                   "embedded in the dashboard)", file=sys.stderr, flush=True)
+        print(f"softarm: scheduling {_scheduling(lab, settings)}", file=sys.stderr, flush=True)
 
     app = create_app(settings, on_started=announce, instance_lock=lock)
     config = server_config(app, settings, workers=1, log_level="warning")
@@ -119,4 +139,31 @@ def _serve(args: argparse.Namespace) -> int:
         server.run(sockets=[sock])
     finally:
         sock.close()
+        if server.started:
+            # The lab's shutdown (lifespan) has run: the loop vented the board, a running
+            # trial was ended "aborted", the twin stopped. Ctrl-C printed nothing before.
+            print("softarm: vented, stopped", file=sys.stderr, flush=True)
     return 0 if server.started else 1
+
+
+def _scheduling(lab, settings) -> str:
+    """The scheduling the loop (and the twin) were granted, read from /proc: asked for is not
+    granted (without CAP_SYS_NICE SCHED_FIFO is refused and the loop runs as ordinary)."""
+    import os
+
+    from core.host import RT_SHARE_DEFAULT, process_scheduling
+
+    loop_pid = getattr(lab.runner, "pid", None) or os.getpid()
+    where = "loop process" if loop_pid != os.getpid() else "loop (in the server)"
+    parts = [f"{where} {process_scheduling(loop_pid)}"]
+    twin = getattr(getattr(lab, "twin", None), "proc", None)
+    if twin is not None:
+        parts.append(f"twin {process_scheduling(twin.pid)}")
+    text = "; ".join(parts)
+    if settings.rt_priority <= 0:
+        return f"{text} (rt_priority 0: the ordinary scheduler)"
+    if "SCHED_FIFO" not in text:
+        return (f"{text}: SCHED_FIFO {settings.rt_priority} was refused (needs root or "
+                "CAP_SYS_NICE; --rt-priority 0 says so quietly)")
+    share = os.environ.get("SOFTARM_RT_SHARE") or RT_SHARE_DEFAULT
+    return f"{text}; each held to {share} of a CPU (SOFTARM_RT_SHARE)"

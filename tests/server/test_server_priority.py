@@ -134,7 +134,10 @@ def test_the_twin_started_with_a_priority_runs_every_thread_in_fifo():
         pid = sup.proc.pid
         tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
         assert len(tids) > 1
-        assert {scheduling_of(t) for t in tids} == {("fifo", 7)}
+        policies = [scheduling_of(t) for t in tids]
+        # and one more: core/host.py's guard of the real-time share, at 99 (issue 36)
+        assert policies.count(("fifo", 99)) == 1, policies
+        assert set(policies) - {("fifo", 99)} == {("fifo", 7)}, policies
     finally:
         sup.stop()
 
