@@ -7,9 +7,8 @@ rig's muscle count, each value finite and within its muscle's range, kPa at this
 
 from __future__ import annotations
 
-import math
-
 from core.params import RigParams
+from core.pressure import PressureError, PressureLimits
 
 __all__ = ["parse_pressure_vector"]
 
@@ -28,12 +27,12 @@ def parse_pressure_vector(text: str, rig: RigParams, flag: str, *,
     if len(values) != rig.n_muscles:
         raise ValueError(f"{flag}: {text!r} has {len(values)} values; rig '{rig.name}' has "
                          f"{rig.n_muscles} muscles ({', '.join(rig.muscle_names)})")
-    for i, (v, m, top_pa) in enumerate(zip(values, rig.muscles, rig.max_pressures_pa,
-                                           strict=True)):
-        top = top_pa / 1e3
-        if not (math.isfinite(v) and 0 <= v <= top):
-            raise ValueError(f"{flag}: {text!r}: muscle {i + 1} ({m.name}) at {v:g} kPa is "
-                             f"outside [0, {top:g}] kPa")
+    try:
+        pressures = PressureLimits.of(rig.max_pressures_pa).check(values, scale=1e3)
+    except PressureError as exc:
+        i = exc.index or 0
+        raise ValueError(f"{flag}: {text!r}: muscle {i + 1} ({rig.muscles[i].name}) at "
+                         f"{exc.value:g} kPa is outside [0, {exc.top:g}] kPa") from None
     if not allow_zero and not any(values):
         raise ValueError(f"{flag}: {text!r} is all zeros (the hanging arm is not a target)")
-    return tuple(v * 1e3 for v in values)
+    return pressures

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 
 from core.params import RigParams, load_rig
+from core.pressure import PressureError, PressureLimits
 from core.statics import StaticsSolver
 
 
@@ -40,13 +40,14 @@ def pressures_from_args(args: argparse.Namespace, rig: RigParams) -> list[float]
         raise ValueError(f"{len(values)} pressures given; rig '{rig.name}' has "
                          f"{rig.n_muscles} muscles ({', '.join(rig.muscle_names)}), one "
                          "pressure each")
-    for i, (value, m, top) in enumerate(zip(values, rig.muscles, rig.max_pressures_pa,
-                                            strict=True)):
-        top_kpa = top * 1e-3
-        if not (math.isfinite(value) and 0.0 <= value <= top_kpa):
-            flag = flags[i] if flags else f"--pressures-kpa[{i + 1}]"
-            raise ValueError(f"{flag} {value:g} lies outside [0, {top_kpa:g}] kPa "
-                             f"(muscle {i + 1}, {m.name}'s range on rig '{rig.name}')")
+    try:
+        PressureLimits.of(rig.max_pressures_pa).check(values, scale=1e3)
+    except PressureError as exc:
+        i = exc.index or 0
+        flag = flags[i] if flags else f"--pressures-kpa[{i + 1}]"
+        raise ValueError(f"{flag} {exc.value:g} lies outside [0, {exc.top:g}] kPa "
+                         f"(muscle {i + 1}, {rig.muscles[i].name}'s range on rig "
+                         f"'{rig.name}')") from None
     return values
 
 

@@ -38,6 +38,7 @@ from app.server.telemetry import TelemetryHub
 from core.controller import QPController
 from core.loop import Target, target_from_markers, target_from_pressures
 from core.params import ControllerParams, RigError, RigParams, load_rig, rig_to_dict
+from core.pressure import PressureError, PressureLimits
 from core.rig import Rig, build_rig
 from core.statics import StaticShape, StaticsSolver
 
@@ -475,15 +476,21 @@ class Lab:
         """A pressure vector from a request, kPa -> Pa: one entry per muscle (channel order),
         each within [0, its channel's maximum]. The one place the rig's length is checked
         (a 422 naming ``field``); entries are named by index."""
-        n = self.n_muscles
-        if len(values) != n:
-            s = "s" if n != 1 else ""
-            raise unprocessable(field, f"needs {n} value{s} (one per muscle: the rig has {n} "
-                                f"muscle{s}), got {len(values)}")
-        for i, (v, top) in enumerate(zip(values, self.channel_max_pressures_kpa, strict=True)):
-            if not 0.0 <= v <= top:
-                raise unprocessable(f"{field}[{i}]", f"{v:g} kPa lies outside [0, {top:g}] kPa")
-        return tuple(float(v) * 1e3 for v in values)
+        try:
+            return self.pressure_limits.check(values, scale=1e3)
+        except PressureError as exc:
+            if exc.index is None:
+                n = self.n_muscles
+                s = "s" if n != 1 else ""
+                raise unprocessable(field, f"needs {n} value{s} (one per muscle: the rig has "
+                                    f"{n} muscle{s}), got {len(values)}") from None
+            raise unprocessable(f"{field}[{exc.index}]", f"{exc.value:g} kPa lies outside "
+                                f"[0, {exc.top:g}] kPa") from None
+
+    @property
+    def pressure_limits(self) -> PressureLimits:
+        """The rig's per-channel limits (core/pressure.py: the one check)."""
+        return PressureLimits.of(self.rig_params.max_pressures_pa)
 
     @property
     def statics_lock(self) -> threading.Lock:

@@ -11,6 +11,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from core.pressure import PressureError, PressureLimits
+
 __all__ = [
     "check_setpoints",
     "BoardFault",
@@ -99,18 +101,15 @@ class Camera(Protocol):
 
 def check_setpoints(pressures_pa: object, max_pressures_pa: tuple[float, ...]
                     ) -> tuple[float, ...]:
-    """The contract's refusal rule: one finite value per channel, each within [0, max] of its
-    channel, else ValueError (nothing is clamped)."""
-    n = len(max_pressures_pa)
+    """The contract's refusal rule (core/pressure.py's one check): one finite value per
+    channel, each within [0, max] of its channel, else ValueError (nothing is clamped)."""
     try:
-        values = np.asarray(pressures_pa, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"need {n} pressures (one per channel), got {pressures_pa!r}") from exc
-    if values.shape != (n,):
-        raise ValueError(f"need {n} pressures (one per channel), got {values.shape[0]}")
-    for i, (v, top) in enumerate(zip(values, max_pressures_pa, strict=True)):
-        if not math.isfinite(v):
-            raise ValueError(f"channel {i + 1}: pressure {v!r} is not finite")
-        if not 0.0 <= v <= top:
-            raise ValueError(f"channel {i + 1}: {v:.1f} Pa outside [0, {top:.1f}] Pa; refused")
-    return tuple(float(v) for v in values)
+        return PressureLimits.of(max_pressures_pa).check(pressures_pa)
+    except PressureError as exc:
+        if exc.index is None:
+            raise ValueError(str(exc)) from None
+        if not math.isfinite(exc.value):
+            raise ValueError(f"channel {exc.index + 1}: pressure {exc.value!r} is not "
+                             "finite") from None
+        raise ValueError(f"channel {exc.index + 1}: {exc.value:.1f} Pa outside "
+                         f"[0, {exc.top:.1f}] Pa; refused") from None

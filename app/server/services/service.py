@@ -24,6 +24,7 @@ from sqlalchemy import delete, func, or_
 from sqlmodel import Session, select
 
 from app.columns import flatten
+from app.loop.protocol import ESTOP, FAULT, IDLE
 from app.loop.runner import LoopRunner, RunnerError, TrialSpec
 from app.server.api.errors import Conflict, NotFound, Unavailable, Unprocessable
 from app.server.api.schemas import (
@@ -61,6 +62,7 @@ from app.server.services.trajectories import (
 )
 from core.calibration import CalibrationSpec, antagonist_pairs, default_sweep_pressures
 from core.controller import QPController
+from core.pressure import PressureError
 from core.reach import nearest_static_shape
 
 __all__ = [
@@ -99,7 +101,7 @@ def _start(lab: Lab, runner: LoopRunner, make_row: Callable[[], Trial],
     with lab.trial_lock:
         if runner.running_trial_id is not None:
             raise Conflict(f"trial {runner.running_trial_id} is running")
-        if runner.state != "idle":
+        if runner.state != IDLE:
             raise Conflict(f"the loop is in state {runner.state}; resume first")
         failure = lab.recorder.failure if lab.recorder is not None else None
         if failure is not None:
@@ -613,12 +615,13 @@ def shape_pressures_kpa(lab: Lab, pressure_kpa: list[float] | None, p1_kpa: floa
         if name not in pair:
             raise Unprocessable(name, "required (or give pressure_kpa once per muscle)",
                                 "missing")
-    tops = lab.channel_max_pressures_kpa
-    for (name, v), top in zip(pair.items(), tops, strict=True):
-        if not 0.0 <= v <= top:
-            raise Unprocessable(name, f"{v:g} kPa lies outside [0, {top:g}] kPa")
     values = [float(p1_kpa), float(p2_kpa)]  # type: ignore[arg-type]
-    return values, (values[0] * 1e3, values[1] * 1e3)
+    try:
+        return values, lab.pressure_limits.check(values, scale=1e3)
+    except PressureError as exc:
+        name = ("p1_kpa", "p2_kpa")[exc.index or 0]
+        raise Unprocessable(name, f"{exc.value:g} kPa lies outside [0, {exc.top:g}] kPa"
+                            ) from None
 
 
 def set_open_loop(lab: Lab, pressure_kpa: list[float]) -> None:
@@ -636,7 +639,7 @@ def resume(lab: Lab, clear: str | None = None) -> str:
     if clear is not None and runner.state != clear:
         raise Conflict(f"the loop is in state {runner.state}, not {clear}; nothing was "
                        "cleared")
-    if lab.twin_dead() is not None and runner.state in ("fault", "estop"):
+    if lab.twin_dead() is not None and runner.state in (FAULT, ESTOP):
         try:
             lab.restart_twin()
         except Exception as exc:  # noqa: BLE001 - a twin that will not start: say why

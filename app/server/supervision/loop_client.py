@@ -52,7 +52,7 @@ from app.loop import protocol as p
 from app.loop import snapshot as wire
 from app.loop.child import Boot
 from app.loop.heartbeat import Heartbeat
-from app.loop.protocol import ESTOP, FAULT, LoopState, RunnerError
+from app.loop.protocol import ESTOP, FAULT, IDLE, RUNNING, LoopState, RunnerError
 from app.loop.runner import TrialEnd, TrialSpec
 from app.loop.twin_watch import proc_state
 from core.devices.base import Frame
@@ -238,13 +238,13 @@ class LoopProcess:
         process once while the loop is armed (it vents and records the fault)."""
         reported: str | None = None
         while not self._stopping:
-            if self.state in ("idle", "running") and self._dead is None:
+            if self.state in (IDLE, RUNNING) and self._dead is None:
                 reason = next((r for r in (check() for check in self.health_checks)
                                if r is not None), None)
                 if reason is not None and reason != reported:
                     self.report_fault(reason)
                 reported = reason
-            elif self.state not in ("idle", "running"):
+            elif self.state not in (IDLE, RUNNING):
                 reported = None
             time.sleep(self.dt)
 
