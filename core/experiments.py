@@ -27,11 +27,12 @@ import numpy as np
 
 from core.controller import QPController
 from core.estimation import StateEstimate, truth_estimate
+from core.inverse_statics import InverseStatics
 from core.kinematics import theta_at
-from core.loop import Target, target_from_markers, target_from_pressures
+from core.loop import Target, error_norm, target_from_markers, target_from_pressures
 from core.params import ControllerParams, RigParams
 from core.plant import Plant, perturbed_rig
-from core.plants import PLANTS, make_plant
+from core.plants import ELASTICA_PLANTS, PLANTS, is_elastica, make_plant
 from core.procedure import FEEDFORWARD_WEIGHT, TrackingProcedure, TrialProcedure
 from core.statics import StaticsSolver
 from core.tracking import TrackingSummary, tracking_summary
@@ -44,6 +45,7 @@ __all__ = [
     "plant_target",
     "target_pressures",
     "perturb_rig",
+    "static_mismatch",
     "convergence_experiment",
     "TrackingOptions",
     "TrackingResult",
@@ -65,7 +67,7 @@ class TrialSpec:
     hold_s: float = 0.5
     seed: int = 0
     perturbation: float = 0.05  # relative std of the plant's E and muscle force per seed
-    plant: str = "chain"  # one of core.plants.PLANTS: "chain" | "elastica"
+    plant: str = "chain"  # one of core.plants.PLANTS (chain, elastica, elastica-endclamp)
 
     def __post_init__(self) -> None:
         if self.state not in ("truth", "vision"):
@@ -138,18 +140,32 @@ def plant_target(rig: RigParams, pressures_pa, plant: str = "chain") -> Target:
     simulating. That law, not the controller's slack one: where a muscle would be contracted
     past eps_max (the kink between two sections bent opposite ways) the slack law lets gravity
     fold the joint, the arm's chambers do not. The Cosserat rod's equilibria are its own
-    (core.plant_elastica.settled_theta), a centimetre or two off the chain's."""
-    if plant == "elastica":
+    (core.plant_elastica.settled_theta), with the clamp the named rod has."""
+    if is_elastica(plant):
         from core.plant_elastica import settled_theta
 
         # The rig as given: the Cosserat plant applies the [plant] scales itself (as the
         # trial's plant does), so passing perturbed_rig(rig) here applied them twice.
-        theta, grid = settled_theta(rig, pressures_pa)
+        theta, grid = settled_theta(rig, pressures_pa, centred_clamp=ELASTICA_PLANTS[plant])
         target = target_from_markers(StaticsSolver(rig).model.grid, theta_at(grid, theta),
                                      "pressure")
         return dataclasses.replace(target, pressures_pa=tuple(float(v) for v in pressures_pa))
     return target_from_pressures(StaticsSolver(perturbed_rig(rig), slack_muscles=False),
                                  pressures_pa)
+
+
+def static_mismatch(rig: RigParams, target: Target) -> float | None:
+    """How far the arm's own shape at the target's pressures is from the controller's model
+    there, in the paper's error metric (``error_norm`` over the markers, rad): the model's
+    statics (the rig without its [plant] section, the controller's slack muscle law) against
+    the target (the plant's settled shape, ``plant_target``). The P form's steady offset
+    e = delta / (rho J k) scales with it; the chain's is ~0 by construction, the centred
+    Cosserat rod's ~0.002, the end-clamped rod's 0.11-0.16 (docs/results.md, "Issue 34").
+    None for a target without pressures."""
+    if target.pressures_pa is None:
+        return None
+    model = StaticsSolver(rig, slack_muscles=True).solve(target.pressures_pa)
+    return error_norm(model.theta_markers_rad, target)
 
 
 def _tip_overshoot(theta_tip: np.ndarray, start: float, goal: float) -> float:
@@ -335,28 +351,36 @@ PD_GAINS = {"gain_lower_bound": 1e4, "k_theta": 1e5}
 def plant_trajectory(rig: RigParams, pressures_a_pa, pressures_b_pa, frequency_hz: float,
                      duration_s: float, plant: str = "chain",
                      table_points: int | None = None,
-                     shape_cache: dict | None = None) -> Trajectory:
+                     shape_cache: dict | None = None,
+                     oracle_feedforward: bool = False) -> Trajectory:
     """A periodic trajectory between two pressure vectors whose shapes are the arm's
     (``plant_target``'s rule: the chain's statics with the arm's muscle law and the [plant]
     scales, or the Cosserat rod's own settled shapes). The Cosserat shapes cost seconds each,
     so that table has 13 points unless told (the spline is within ~0.01 rad there), and
-    ``shape_cache`` (a dict the caller keeps) lets several frequencies share them."""
+    ``shape_cache`` (a dict the caller keeps) lets several frequencies share them.
+
+    The feedforward (the trajectory's pressures) is the controller's model's inverse statics
+    of each table shape (core.inverse_statics), what a lab has for a recorded shape; the
+    pressures that generated the shapes (an oracle on a simulated plant) are used only with
+    ``oracle_feedforward`` (docs/results.md section 8 compares them)."""
     grid = StaticsSolver(rig).model.grid
-    if plant == "elastica":
+    ff = None if oracle_feedforward else InverseStatics(rig).pressures
+    if is_elastica(plant):
         cache = {} if shape_cache is None else shape_cache
 
         def shape_of(p):
             key = tuple(round(float(v), 6) for v in p)
             if key not in cache:
-                cache[key] = plant_target(rig, p, "elastica")
+                cache[key] = plant_target(rig, p, plant)
             return cache[key]
 
         return periodic_between(shape_of, pressures_a_pa, pressures_b_pa, frequency_hz,
-                                duration_s, grid=grid, table_points=table_points or 13)
+                                duration_s, grid=grid, table_points=table_points or 13,
+                                feedforward=ff)
     statics = StaticsSolver(perturbed_rig(rig), slack_muscles=False)
     kw = {} if table_points is None else {"table_points": table_points}
     return periodic_between(statics, pressures_a_pa, pressures_b_pa, frequency_hz,
-                            duration_s, grid=grid, **kw)
+                            duration_s, grid=grid, feedforward=ff, **kw)
 
 
 def run_tracking(rig: RigParams, trajectory: Trajectory, spec: TrialSpec,

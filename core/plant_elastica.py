@@ -298,12 +298,15 @@ class ElasticaPlant:
 
 
 def settled_theta(rig: RigParams, pressures_pa, *, settle_s: float = 3.0,
-                  drag_factor: float = 3.0) -> tuple[np.ndarray, Grid]:
+                  drag_factor: float = 3.0, centred_clamp: bool = True
+                  ) -> tuple[np.ndarray, Grid]:
     """The Cosserat rod's own equilibrium at fixed pressures: theta (n,) and its grid, after
     ``settle_s`` simulated seconds from rest with the air drag raised ``drag_factor`` times
-    (the equilibrium does not depend on the damping; near-critical drag settles it sooner)."""
+    (the equilibrium does not depend on the damping; near-critical drag settles it sooner).
+    ``centred_clamp``: the rod's clamp, as ``ElasticaPlant``'s (False: PyElastica's end
+    clamp, the ``elastica-endclamp`` plant)."""
     damped = rig.replace(plant=dataclasses.replace(
         rig.plant, air_damping_n_s_m2=rig.plant.air_damping_n_s_m2 * drag_factor))
-    plant = ElasticaPlant(damped)
+    plant = ElasticaPlant(damped, centred_clamp=centred_clamp)
     plant.settle(pressures_pa, duration_s=settle_s, dt=1 / 30)
     return plant.theta, plant.grid

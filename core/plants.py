@@ -1,5 +1,10 @@
 """The plant a name selects: the chain (core.plant, the controller's own discretisation: a
-twin) or the PyElastica Cosserat rod (core.plant_elastica, the independent judge).
+twin), the PyElastica Cosserat rod with its clamp at element 0's centre (core.plant_elastica,
+the independent judge whose statics are the model's to 0.0015 rad), or the same rod with
+PyElastica's ordinary end clamp (``elastica-endclamp``: element 0 rigid, the arm's first ds
+never bends, so its statics miss the model's by 0.11-0.16 in the error metric at 10-30 kPa:
+a plant that is *not* the controller's model, about as far off as a real arm's model is;
+issue 34, docs/results.md "Issue 34").
 
 Its own module so that neither plant imports the other: the Cosserat rod uses the chain's
 regulator and rig perturbation (core.plant), and this picks between them.
@@ -10,21 +15,29 @@ from __future__ import annotations
 from core.params import RigParams
 from core.plant import Plant
 
-__all__ = ["PLANTS", "make_plant"]
+__all__ = ["PLANTS", "ELASTICA_PLANTS", "make_plant", "is_elastica"]
 
-PLANTS = ("chain", "elastica")
+PLANTS = ("chain", "elastica", "elastica-endclamp")
+# The Cosserat rods, and whether each centres its clamp on element 0 (core.plant_elastica).
+ELASTICA_PLANTS = {"elastica": True, "elastica-endclamp": False}
+
+
+def is_elastica(name: str) -> bool:
+    """Whether ``name`` is one of the PyElastica rods (targets are its own settled shapes)."""
+    return name in ELASTICA_PLANTS
 
 
 def make_plant(name: str, rig: RigParams, n_nodes: int | None = None):
     """The plant called ``name`` (one of ``PLANTS``) for ``rig``: ``"chain"`` is ``Plant``,
-    ``"elastica"`` the Cosserat rod of ``core.plant_elastica`` (the optional extra
-    ``.[elastica]``; a missing PyElastica is a ValueError that says what to install)."""
+    ``"elastica"`` and ``"elastica-endclamp"`` the Cosserat rod of ``core.plant_elastica``
+    (the optional extra ``.[elastica]``; a missing PyElastica is a ValueError that says what
+    to install) with its clamp centred on element 0 or at the rod's end."""
     if name == "chain":
         return Plant(rig, n_nodes)
-    if name == "elastica":
+    if name in ELASTICA_PLANTS:
         try:
             from core.plant_elastica import ElasticaPlant
         except ImportError as exc:
             raise ValueError(str(exc)) from exc
-        return ElasticaPlant(rig, n_nodes)
+        return ElasticaPlant(rig, n_nodes, centred_clamp=ELASTICA_PLANTS[name])
     raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {name!r}")

@@ -160,11 +160,16 @@ def _spline(u: np.ndarray, values: np.ndarray) -> CubicSpline:
 
 def periodic_between(statics, pressures_a_pa, pressures_b_pa, frequency_hz: float,
                      duration_s: float, *, grid: Grid,
-                     table_points: int = TABLE_POINTS) -> Trajectory:
+                     table_points: int = TABLE_POINTS,
+                     feedforward: Callable[[np.ndarray], np.ndarray] | None = None
+                     ) -> Trajectory:
     """theta*(s, t) = the static shape at P(t) = P_a + (P_b - P_a) (1 - cos 2 pi f t) / 2,
     starting at P_a. ``statics`` is a StaticsSolver or a callable P -> Target; ``grid`` is the
-    grid the target lives on (the controller's). No validation of the rig's limits here:
-    ``check_trajectory`` does that."""
+    grid the target lives on (the controller's). The trajectory's pressures (the tracking
+    feedforward) are P(t) itself, or with ``feedforward`` (theta on the grid -> pressures,
+    e.g. core.inverse_statics.InverseStatics.pressures) what it says holds each table shape:
+    the controller's own model, not the pressures that generated the shapes (issue 34). No
+    validation of the rig's limits here: ``check_trajectory`` does that."""
     pa = np.asarray(pressures_a_pa, dtype=float)
     pb = np.asarray(pressures_b_pa, dtype=float)
     f = float(frequency_hz)
@@ -181,9 +186,13 @@ def periodic_between(statics, pressures_a_pa, pressures_b_pa, frequency_hz: floa
     if grid_tab.shape[1] != grid.n:
         raise ValueError(f"the shapes have {grid_tab.shape[1]} grid values, the grid {grid.n}")
     marker_tab = np.array([t.theta_markers_rad for t in targets])
-    pressures = np.outer(1.0 - u, pa) + np.outer(u, pb)
+    if feedforward is None:
+        pressures = np.outer(1.0 - u, pa) + np.outer(u, pb)
+    else:
+        pressures = np.array([feedforward(row) for row in grid_tab])
     spec = {"kind": "periodic", "pressures_a_pa": pa.tolist(), "pressures_b_pa": pb.tolist(),
-            "frequency_hz": f, "duration_s": float(duration_s), "profile": "raised_cosine"}
+            "frequency_hz": f, "duration_s": float(duration_s), "profile": "raised_cosine",
+            "feedforward": "generating pressures" if feedforward is None else "model"}
     return Trajectory("periodic", float(duration_s), 1.0 / f, _PeriodicPhase(f),
                       _spline(u, grid_tab), _spline(u, marker_tab), _spline(u, pressures),
                       spec)

@@ -36,9 +36,10 @@ from core.experiments import (
     TrialSpec,
     plant_target,
     plant_trajectory,
+    static_mismatch,
     target_pressures,
 )
-from core.params import RigError, RigParams, load_rig
+from core.params import ControllerParams, RigError, RigParams, load_rig
 from core.plants import PLANTS
 
 # Exit code when some trials failed (their records are in the JSON, the others written).
@@ -59,11 +60,15 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--perturbation", type=float, default=0.05,
                    help="relative std of the plant's E and muscle force per seed")
     p.add_argument("--plant", choices=PLANTS, default="chain",
-                   help="the simulated arm: the chain twin or PyElastica's Cosserat rod "
-                        "(needs .[elastica]); lock-step, not real time")
-    p.add_argument("--model-correction", action="store_true",
-                   help="estimate the model's moment error online while the arm holds "
-                        "(beyond the paper; the plant's true parameters: the rig's [plant])")
+                   help="the simulated arm: the chain twin, PyElastica's Cosserat rod with its "
+                        "clamp at element 0's centre (elastica) or with PyElastica's end clamp "
+                        "(elastica-endclamp: statics 0.08-0.13 off the controller's model; "
+                        "needs .[elastica]); lock-step, not real time. Offsets of its E, muscle "
+                        "force and damping: --sweep plant.youngs_modulus_scale=... etc.")
+    p.add_argument("--model-correction", action=argparse.BooleanOptionalAction, default=None,
+                   help="estimate the model's moment error online while the arm holds and take "
+                        "it out of l (beyond the paper; default: the rig's "
+                        "controller.model_correction)")
     p.add_argument("--sweep", action="append", default=[], metavar="SECTION.FIELD=V1,V2,...",
                    help="repeat the experiment for each value of a rig field (rod., plant., "
                    "controller., muscles., ...) or trial field (trial.noise_rad, ...); "
@@ -113,6 +118,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(0 switches the feedforward off)")
     k.add_argument("--no-rate", action="store_true",
                    help="PD form with omega* = 0 instead of the target's rate")
+    k.add_argument("--oracle-feedforward", action="store_true",
+                   help="feed forward the pressures that generated the target shapes (an "
+                        "oracle on a simulated plant) instead of the controller's model's "
+                        "inverse statics of them")
     k.add_argument("--no-rate-lowpass", action="store_true",
                    help="PD form: the target's exact rate as omega*, not passed through the "
                         "velocity estimate's low-pass")
@@ -145,14 +154,38 @@ def _spec(args: argparse.Namespace) -> TrialSpec:
 def _load(args: argparse.Namespace) -> RigParams:
     """The rig, with the controller's model correction switched on by --model-correction."""
     rig = load_rig(args.rig)
-    if args.model_correction:
-        rig = rig.replace(controller=dataclasses.replace(rig.controller, model_correction=True))
+    if args.model_correction is not None:
+        rig = rig.replace(controller=dataclasses.replace(rig.controller,
+                                                         model_correction=args.model_correction))
+    args.model_correction = rig.controller.model_correction
     return rig
 
 
 def _run_info(args: argparse.Namespace) -> dict:
     """What every output file says about how it was made: the plant and the switch."""
     return {"plant": args.plant, "model_correction": bool(args.model_correction)}
+
+
+def _target(cache: dict, rig: RigParams, pressures: tuple, plant: str):
+    """``plant_target``, once per plant, rig physics and pressures: the Cosserat rod's settle
+    costs seconds, and a sweep of controller fields alone needs the same targets at every
+    point (the controller section is not part of the key)."""
+    key = (rig.replace(controller=ControllerParams()), tuple(pressures), plant)
+    if key not in cache:
+        cache[key] = plant_target(rig, pressures, plant)
+    return cache[key]
+
+
+def _mismatch(rig: RigParams, target, plant: str, label: str) -> float | None:
+    """The target's static mismatch against the controller's model (core.experiments
+    .static_mismatch), printed as it is measured so that every result says how far its plant
+    is from the model."""
+    value = static_mismatch(rig, target)
+    if value is not None:
+        print(f"static mismatch of the {plant} plant against the controller's model at "
+              f"{label}: {value:.4f} rad (||e|| between its settled shape and the model's "
+              "statics)")
+    return value
 
 
 def _report_cost(out: Path, stem: str, args: argparse.Namespace, outcome: Outcome,
@@ -220,13 +253,14 @@ def _stats_table(label: str, rows: dict[tuple, dict], axes: list[str]) -> list[s
     """Markdown lines of per-row ``_stats``: converged count, time to 0.15, overshoot, error.
     Row keys are (axis values..., the experiment's own key)."""
     head = "".join(f"| {a} " for a in axes)
-    lines = [f"{head}| {label} | converged | time to 0.15 (s) | overshoot (rad) | final error |",
-             "|---" * (len(axes) + 5) + "|"]
+    lines = [f"{head}| {label} | converged | time to 0.15 (s) | overshoot (rad) | final error | "
+             "static mismatch |", "|---" * (len(axes) + 6) + "|"]
     for key, s in rows.items():
         cells = "".join(f"| {_cell(v)} " for v in key)
         lines.append(f"{cells}| {s['converged']}/{s['trials']} | "
                      f"{_fmt(s['time_to_converge_s_mean'])} ± {_fmt(s['time_to_converge_s_std'])}"
-                     f" | {s['overshoot_rad_mean']:.3f} | {s['final_error_mean']:.3f} |")
+                     f" | {s['overshoot_rad_mean']:.3f} | {s['final_error_mean']:.3f} | "
+                     f"{_fmt(s.get('static_mismatch'), '.3f')} |")
     return lines
 
 
@@ -334,10 +368,13 @@ def run_convergence(args: argparse.Namespace) -> int:
         raise ValueError("the same target is given twice")
     pts = _points(args, rig, _spec(args))
     out = _outdir(args.out)
-    tasks = []
+    tasks, targets = [], {}
+    mismatch: dict[tuple, float | None] = {}
     for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
         for p in pressures:
-            target = plant_target(prig, target_pressures(prig, p), pspec.plant)
+            target = _target(targets, prig, target_pressures(prig, p), pspec.plant)
+            mismatch[i, p] = _mismatch(prig, target, pspec.plant,
+                                       f"{_target_label(p)} kPa{_where(point)}")
             for k in range(args.trials):
                 tasks.append(TrialTask((i, p), f"convergence P={_target_label(p)} kPa"
                                        f"{_where(point)}", prig, target,
@@ -347,8 +384,9 @@ def run_convergence(args: argparse.Namespace) -> int:
     wall_s, info = time.perf_counter() - t0, _run_info(args)
     groups = _regroup(tasks, outcome, len(pts.points), pressures)
     bodies, rows = [], {}
-    for point, results in zip(pts.points, groups, strict=True):
-        per = {_target_label(p): _stats(rs) for p, rs in results.items()}
+    for i, (point, results) in enumerate(zip(pts.points, groups, strict=True)):
+        per = {_target_label(p): {**_stats(rs), "static_mismatch": mismatch[i, p]}
+               for p, rs in results.items()}
         bodies.append({"per_pressure": per,
                        "trials": [r.summary() for rs in results.values() for r in rs]})
         rows.update({(*[v for _, v in point.values], k): s for k, s in per.items()})
@@ -380,9 +418,11 @@ def run_gain_sweep(args: argparse.Namespace) -> int:
     pts = _points(args, rig, _spec(args),
                   taken={"controller.gain_lower_bound": "--lower-bounds"})
     out = _outdir(args.out)
-    tasks = []
+    tasks, targets = [], {}
     for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
-        target = plant_target(prig, target_pressures(prig, pressure), pspec.plant)
+        target = _target(targets, prig, target_pressures(prig, pressure), pspec.plant)
+        mismatch = _mismatch(prig, target, pspec.plant, f"{args.pressure_kpa:g} kPa"
+                             f"{_where(point)}")
         for kb in args.lower_bounds:
             cfg = dataclasses.replace(prig.controller, gain_lower_bound=kb)
             for k in range(args.trials):
@@ -395,7 +435,8 @@ def run_gain_sweep(args: argparse.Namespace) -> int:
     groups = _regroup(tasks, outcome, len(pts.points), list(args.lower_bounds))
     bodies, rows = [], {}
     for point, results in zip(pts.points, groups, strict=True):
-        per = {f"{kb:g}": _stats(rs) for kb, rs in results.items()}
+        per = {f"{kb:g}": {**_stats(rs), "static_mismatch": mismatch}
+               for kb, rs in results.items()}
         bodies.append({"per_lower_bound": per,
                        "trials": {k: [r.summary() for r in rs]
                                   for k, rs in zip(per, results.values(), strict=True)}})
@@ -422,30 +463,35 @@ def run_replication(args: argparse.Namespace) -> int:
     pressures = _check_pressures(rig, args.pressures_kpa)
     pts = _points(args, rig, _spec(args))
     out = _outdir(args.out)
-    tasks = []
+    tasks, targets = [], {}
+    mismatch: dict[tuple, float | None] = {}
     for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
         for p in pressures:
+            target = _target(targets, prig, target_pressures(prig, p), pspec.plant)
+            mismatch[i, p] = _mismatch(prig, target, pspec.plant, f"{p / 1e3:g} kPa"
+                                       f"{_where(point)}")
             tasks.append(TrialTask((i, p), f"replication P={p / 1e3:g} kPa{_where(point)}",
-                                   prig, plant_target(prig, target_pressures(prig, p),
-                                                      pspec.plant), pspec))
+                                   prig, target, pspec))
     t0 = time.perf_counter()
     outcome = _execute(args, tasks, "replication")
     wall_s, info = time.perf_counter() - t0, _run_info(args)
     groups = _regroup(tasks, outcome, len(pts.points), pressures)
     head = "".join(f"| {a} " for a in pts.names)
-    lines = [f"{head}| target P (kPa) | settled P (kPa) | ΔP (kPa) | final error | converged |",
-             "|---" * (len(pts.names) + 5) + "|"]
+    lines = [f"{head}| target P (kPa) | settled P (kPa) | ΔP (kPa) | final error | converged | "
+             "static mismatch |", "|---" * (len(pts.names) + 6) + "|"]
     bodies = []
-    for point, results in zip(pts.points, groups, strict=True):
+    for i, (point, results) in enumerate(zip(pts.points, groups, strict=True)):
         rows = []
         cells = "".join(f"| {_cell(v)} " for _, v in point.values)
         for p, (r,) in results.items():
             settled = float(np.mean(r.command_pa[-30:, 0])) / 1e3
             rows.append({**r.summary(), "settled_pressure_kpa": settled,
+                         "static_mismatch": mismatch[i, p],
                          "target_markers_rad": r.target.theta_markers_rad.round(5).tolist(),
                          "reached_markers_rad": r.theta_final_markers_rad.round(5).tolist()})
             lines.append(f"{cells}| {p / 1e3:g} | {settled:.2f} | {settled - p / 1e3:+.2f} | "
-                         f"{r.final_error:.3f} | {r.converged} |")
+                         f"{r.final_error:.3f} | {r.converged} | "
+                         f"{_fmt(mismatch[i, p], '.3f')} |")
         bodies.append({"trials": rows})
 
     def draw() -> Path:
@@ -536,12 +582,21 @@ def run_tracking_experiment(args: argparse.Namespace) -> int:
     pts = _points(args, rig, base, taken={"controller.mode": "--mode"})
     out = _outdir(args.out)
     tasks = []
+    mismatch: dict[tuple, float | None] = {}
     for i, (point, (prig, pspec)) in enumerate(zip(pts.points, pts.setups, strict=True)):
         pconfig = prig.controller
         cache: dict = {}
         for f in freqs:
             traj = plant_trajectory(prig, ends[0], ends[1], f, durations[f], pspec.plant,
-                                    shape_cache=cache)
+                                    shape_cache=cache,
+                                    oracle_feedforward=args.oracle_feedforward)
+            if f == freqs[0]:
+                for end in ends:
+                    label = ",".join(f"{v / 1e3:g}" for v in end)
+                    shape = (cache.get(tuple(round(float(v), 6) for v in end))
+                             or plant_target(prig, end, pspec.plant))
+                    mismatch[i, label] = _mismatch(prig, shape, pspec.plant,
+                                                   f"{label} kPa{_where(point)}")
             for k in range(args.trials):
                 tasks.append(TrackingTask((i, f), f"tracking f={f:g} Hz{_where(point)}", prig,
                                           traj, dataclasses.replace(pspec, seed=pspec.seed + k),
@@ -561,6 +616,8 @@ def run_tracking_experiment(args: argparse.Namespace) -> int:
     for point, results in zip(pts.points, groups, strict=True):
         per = {f"{f:g}": _tracking_stats(rs) for f, rs in results.items()}
         bodies.append({"per_frequency": per,
+                       "static_mismatch": {lab: v for (j, lab), v in mismatch.items()
+                                           if j == i},
                        "trials": {k: [r.summary_json() for r in rs]
                                   for k, rs in zip(per, results.values(), strict=True)}})
         rows.update({(*[v for _, v in point.values], k): s for k, s in per.items()})
@@ -577,6 +634,7 @@ def run_tracking_experiment(args: argparse.Namespace) -> int:
         "experiment": "tracking", "rate_hz": args.rate_hz, "mode": config.mode,
         "gain_lower_bound": config.gain_lower_bound, "k_theta": config.k_theta,
         "between_kpa": [[v / 1e3 for v in e] for e in ends],
+        "feedforward": "oracle" if args.oracle_feedforward else "model",
         "options": {**dataclasses.asdict(options),
                     "lead_s": (rig.regulator.time_constant_s if options.lead_s is None
                                else options.lead_s)},
