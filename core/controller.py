@@ -48,16 +48,18 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from core.model_correction import MomentCorrection
+from core.model_correction import MomentCorrection, authority_n_m
 from core.models import RodModel
 from core.params import ControllerParams, RigParams
 
-__all__ = ["QPResult", "QPController", "reduced_oracle", "QPProblem"]
+__all__ = ["QPResult", "QPController", "reduced_oracle", "QPProblem", "WINDUP_STATUS"]
+
+# The status of a period refused because the model correction wound up (a fault, not a
+# solver failure: core/loop.py names it as it is).
+WINDUP_STATUS = "model correction wound up"
 
 # Below this error (rad) the desired input counts as zero when the residual is normalised.
 _RESIDUAL_FLOOR_RAD = 1e-3
-# The shape low-pass the model correction uses unless config.model_shape_lowpass_s sets one.
-_CORRECTION_LOWPASS_S = 0.15
 
 
 @dataclass(frozen=True)
@@ -156,14 +158,18 @@ class QPController:
         self.rig = rig
         self.config = config or rig.controller
         # What pickling rebuilds from (``__reduce__``): the loop process gets its controllers
-        # from the web process (app/server/loop_process.py) and an OSQP object cannot travel.
+        # from the web process (app/server/supervision/loop_client.py) and an OSQP object cannot
+        # travel.
         self._init_args = (rig, config, n_nodes, eps, osqp_settings)
         self.model = RodModel(rig, n_nodes)
         # Beyond the paper (config.model_correction): the model's moment error, estimated
         # while the arm holds, taken out of l (core/model_correction.py).
-        self.correction = (MomentCorrection(self.model, lag_periods=rig.regulator.time_constant_s
-                                            * self.config.rate_hz)
-                           if self.config.model_correction else None)
+        rate = self.config.rate_hz
+        self.correction = (MomentCorrection(
+            self.model, lag_periods=rig.regulator.time_constant_s * rate,
+            time_constant_periods=self.config.correction_time_constant_s * rate,
+            still_rad=self.config.correction_still_rad)
+            if self.config.model_correction else None)
         m = rig.n_muscles
         self.n_muscles = m
         self._last_command_pa = np.zeros(m)
@@ -176,6 +182,9 @@ class QPController:
         p_max = np.minimum(np.array(rig.max_pressures_pa), self.config.max_pressure_pa)
         self.p_max_command_pa = p_max
         self.p_max_eff_pa = np.maximum(p_max - self.dead_zone_pa, 1.0)
+        # The correction's wind-up limit, N m (core/model_correction.py).
+        self.correction_limit_n_m = (self.config.correction_windup_ratio
+                                     * authority_n_m(self.model, self.p_max_eff_pa))
         self.kappa_max = self.config.gain_upper_ratio
         self.lam = self.config.regularization
         self.mu = self.config.pressure_regularization
@@ -251,6 +260,11 @@ class QPController:
         # the rest of the programme flat (docs/model.md, "The QP").
         e_theta = np.sin(self._at_joints(theta) - self._at_joints(theta_target))
         c = l0 / scale
+        if not cfg.clamp_term:
+            # Switched off (for measuring it, docs/results.md "Issue 34"): the clamp joint's
+            # residual leaves the fit, r_0 = 0 whatever P (e_0 = 0, so no gain sees it).
+            c = c.copy()
+            c[0] = 0.0
         if cfg.mode == "p":
             e = e_theta
         else:
@@ -268,6 +282,8 @@ class QPController:
             eff = np.maximum(np.asarray(feedforward_pa, float) - self.dead_zone_pa, 0.0)
             p_ff = np.clip(eff / self.p_max_eff_pa, 0.0, 1.0)
         bs = b * (self.p_max_eff_pa / scale)
+        if not cfg.clamp_term:
+            bs[0] = 0.0
         if p_ff is not None:
             # Relative to the realizability term's own curvature in P (the mean diagonal of
             # Bs' W Bs): a weight of 1 pulls as hard as the L2 fit does, whatever k_bar and the
@@ -294,7 +310,7 @@ class QPController:
         if tau <= 0.0 and self.config.model_correction:
             # The correction cancels the model error but not the marker noise's own bias of l;
             # a 0.15 s low-pass of the shape l sees does (docs/results.md, "Model correction").
-            tau = _CORRECTION_LOWPASS_S
+            tau = self.config.correction_shape_lowpass_s
         if tau <= 0.0:
             return theta
         if self._theta_model is None:
@@ -362,6 +378,12 @@ class QPController:
             return self._failed("non-finite or mis-shaped state", t0)
         if self.correction is not None:
             self.correction.update(theta, self._last_command_pa)
+            if self.correction.wound_up(self.correction_limit_n_m):
+                return self._failed(
+                    f"{WINDUP_STATUS}: |b| = {self.correction.peak_n_m():.3f} N m exceeds "
+                    f"{self.correction_limit_n_m:.3f} N m "
+                    f"({self.config.correction_windup_ratio:g} of the muscles' authority); "
+                    "the model is too far from the arm to be corrected: calibrate it", t0)
         theta_model = self._model_shape(theta)
         try:
             prob = self.problem(theta, theta_target, omega, theta_model,

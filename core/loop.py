@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.controller import QPController, QPResult
+from core.controller import WINDUP_STATUS, QPController, QPResult
 from core.estimation import StateEstimate, grid_from_markers
 from core.kinematics import Grid
 from core.statics import StaticsSolver
@@ -118,6 +118,8 @@ def control_step(controller: QPController, estimate: StateEstimate, target: Targ
                                           else np.asarray(feedforward_pa, float)),
                           feedforward_weight=feedforward_weight)
     if not qp.solved:
-        return StepOutput(safe, err, qp, f"solver failure: {qp.status}")
+        # A wound-up correction is the controller refusing its model, not the solver failing.
+        fault = qp.status if qp.status.startswith(WINDUP_STATUS) else f"solver failure: {qp.status}"
+        return StepOutput(safe, err, qp, fault)
     command = np.clip(qp.pressures_pa, 0.0, controller.p_max_command_pa)
     return StepOutput(command, err, qp, None)

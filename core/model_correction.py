@@ -8,8 +8,15 @@ off by a few degrees. The correction keeps a low-passed estimate b of delta, upd
 the arm is still (the residual then has no inertia in it), and the controller uses the corrected
 actual input l = -(R_model - b) / (rho J). At a steady state b = R_model, so the corrected l is
 zero there and the P-form QP (l* = -k e) has nothing left to balance but the error itself: the
-steady offset model error / k_bar of the paper's form goes away. With b = 0 (the default, the
-switch off) it is the paper's controller.
+steady offset model error / k_bar of the paper's form goes away. With b = 0 (the switch off)
+it is the paper's controller.
+
+Wind-up (issue 34): b is a low-pass of residuals the arm really holds, so it cannot grow without
+bound as an integral of e_theta can against a saturated muscle; but a model wrong by a large
+part of the arm's authority would be "corrected" into a different arm. ``wound_up`` says when
+|b| at some joint exceeds a fraction of the muscles' authority (the largest moment one side's
+muscles give at P_max, uncontracted), and the controller then faults instead of driving the
+arm on that model (core/controller.py).
 """
 
 from __future__ import annotations
@@ -18,7 +25,16 @@ import numpy as np
 
 from core.models import RodModel
 
-__all__ = ["MomentCorrection"]
+__all__ = ["MomentCorrection", "authority_n_m"]
+
+
+def authority_n_m(model: RodModel, p_max_eff_pa: np.ndarray) -> float:
+    """The muscles' authority, N m: the largest moment one side's muscles give together at
+    any joint at their effective P_max, uncontracted (the law's factor a - b). 0.38 N m on
+    the paper's arm (one muscle per side at 30 kPa)."""
+    b0 = model.actuator_matrix(np.zeros(model.grid.n)) * np.asarray(p_max_eff_pa, float)
+    return float(max(np.max(np.sum(np.maximum(b0, 0.0), axis=1)),
+                     np.max(np.sum(np.maximum(-b0, 0.0), axis=1))))
 
 
 class MomentCorrection:
@@ -27,10 +43,11 @@ class MomentCorrection:
     Args:
         model: the controller's model (its residual is what is corrected).
         time_constant_periods: the estimate's low-pass, in control periods (15 = 0.5 s at
-            30 Hz): slow against the loop, so it acts as an integrator, and it averages the
-            marker noise. 30 (1 s) took the 25 %-weak corner 4.6-5.7 s to converge on the
-            chain; 15 takes 3.3-4.1 s with the same final error and overshoot (issue 21's aim
-            for the corners' mean is below 3 s; docs/results.md, section 5).
+            30 Hz, the controller's ``correction_time_constant_s``): slow against the loop,
+            so it acts as an integrator, and it averages the marker noise. 30 (1 s) took the
+            25 %-weak corner 4.6-5.7 s to converge on the chain; 15 takes 3.3-4.1 s with the
+            same final error and overshoot (docs/results.md, section 5). Discretised exactly,
+            gain 1 - exp(-1 / periods), so a slow loop (2 Hz) gets the same time constant.
         smoothing_periods: the shape's low-pass for the stillness test.
         still_rad: the arm counts as still when the rms change of the smoothed shape over
             ``window_periods`` periods is below this ...
@@ -44,7 +61,7 @@ class MomentCorrection:
                  lag_periods: float = 4.5, window_periods: int = 10) -> None:
         self.model = model
         self.bias_n_m = np.zeros(model.grid.n)
-        self._gain = 1.0 / time_constant_periods
+        self._gain = 1.0 - np.exp(-1.0 / time_constant_periods)
         self._smooth = 1.0 / smoothing_periods
         self._still_rad = still_rad
         self._lag = 1.0 - np.exp(-1.0 / lag_periods)
@@ -53,6 +70,14 @@ class MomentCorrection:
         self._theta: np.ndarray | None = None
         self._past: list[np.ndarray] = []
         self.updates = 0
+
+    def peak_n_m(self) -> float:
+        """The largest |b| over the joints, N m."""
+        return float(np.max(np.abs(self.bias_n_m)))
+
+    def wound_up(self, limit_n_m: float) -> bool:
+        """Whether the correction exceeds ``limit_n_m`` at some joint (module docstring)."""
+        return self.peak_n_m() > limit_n_m
 
     def reset(self) -> None:
         self.bias_n_m[:] = 0.0

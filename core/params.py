@@ -426,31 +426,65 @@ class ControllerParams:
     gain_upper_ratio: float = 1e3
     # Tikhonov weights of the scaled QP (core/controller.py): gains toward k_bar, pressures
     # toward zero. They make the problem strongly convex; docs/model.md discusses the bias.
-    # lambda 1e-3, chosen on the Cosserat plant (docs/results.md, "Issue 21"): Fig. 6 there
-    # converges 15/15 at 1e-3 against 13/15 at 1e-2 (whose gains held at k_bar stop the 30 kPa
-    # trials short); 1e-4 is slower (3.0 s at 20 kPa) and 1e-5, 1e-6 miss at 20 kPa. On the
-    # default path (`make run`: twin, camera, estimate) 1e-3 converged 8/8 queued trials
-    # (1e-4 had chattered 4/4 to the timeout there). The PD form keeps 1e-2 (docs/model.md).
-    regularization: float = 1e-3
+    # lambda 1e-2 (issue 34), chosen with the model correction on, on the end-clamped
+    # Cosserat rod (seeds 0-2; reported on seeds 5-7 and the other plants, docs/results.md
+    # "Issue 34"): Fig. 6 there 9/9 in 1.5-2.3 s against 1.9-2.4 s at 1e-3 and the overshoot
+    # 0.15-0.25 rad against 0.27-0.37. Without the correction 1e-2's gains held at k_bar stop
+    # the loop short (issue 21 chose 1e-3 for that); the correction removes that offset.
+    regularization: float = 1e-2
     pressure_regularization: float = 1e-5
     stop_error: float = 0.15
     rate_hz: float = 30.0
     max_pressure_pa: float = 30e3
     safe_pressure_pa: float = 0.0
     # Beyond the paper: estimate the model's moment error online while the arm holds and take
-    # it out of l (core/model_correction.py), with l evaluated at a 0.15 s low-pass of the shape
-    # unless model_shape_lowpass_s says otherwise. Off by default: the paper's controller.
-    model_correction: bool = False
+    # it out of l (core/model_correction.py), with l evaluated at a low-pass of the shape
+    # (correction_shape_lowpass_s) unless model_shape_lowpass_s says otherwise. On by default
+    # since issue 34: the P form's steady offset e = delta / (rho J k) under a model error
+    # delta kept the end-clamped Cosserat rod at 0.23-0.33, 0/9 converged at 20-30 kPa
+    # (docs/results.md "Issue 34"; stability and the wind-up rule: docs/model.md).
+    model_correction: bool = True
     # Low-pass time constant of the shape the model's l is evaluated at (core/controller.py);
     # e_theta always uses the newest estimate. 0 = the paper's form (l at the newest shape).
     # The muscle law is convex and clipped near eps_max, so marker noise in the shape biases
     # the model's moment per Pa high (docs/results.md, "Why the pressure settles low").
     model_shape_lowpass_s: float = 0.0
+    # The model correction's low-pass of the moment error, s (core/model_correction.py): slow
+    # against the loop, so it acts as an integrator, and it averages the marker noise. 0.15 s
+    # (issue 34, end-clamped rod, seeds 0-2): Fig. 6 mean time 2.7 s against 3.1 s at 0.25 s
+    # and 3.5 s at 0.5 s (the shape low-pass off in both).
+    correction_time_constant_s: float = 0.15
+    # With the correction on and model_shape_lowpass_s = 0, l is evaluated at a low-pass of
+    # the shape with this time constant, s (the noise's bias of l, docs/results.md section 3).
+    # 0.05 s (issue 34, end-clamped rod, seeds 0-2): the final error 0.026-0.028 as at 0.15 s,
+    # but 1 s sooner (0.15 s lags the model's l behind a swinging arm); 0 ends at 0.04-0.12.
+    correction_shape_lowpass_s: float = 0.05
+    # The arm counts as still (the correction updates) when the rms change of its smoothed
+    # shape over 10 periods is below this, rad. 0.02 (issue 34, end-clamped rod, seeds 0-2):
+    # the integrator starts sooner, Fig. 6 mean 1.9 s against 2.4 s at 0.01.
+    correction_still_rad: float = 0.02
+    # Wind-up (issue 34): the correction is a fault once its moment at any joint exceeds this
+    # fraction of the muscles' authority (the largest moment one side's muscles give at
+    # P_max, uncontracted: 0.38 N m on the paper's arm). A model that wrong is not corrected
+    # but replaced (calibrated); the loop vents instead of driving the arm on it. 0.25
+    # (0.095 N m): the end-clamped rod's +-25 % corners peak at 0.066 N m, the chain's at 0.023;
+    # an arm with a fifth of the model's force asked for 20 kPa passes it (docs/results.md).
+    correction_windup_ratio: float = 0.25
+    # The L2 norm's term at the clamp joint (e = 0 there, so no gain absorbs it: the model's
+    # moment balance at the clamp, which anchors the pressures; docs/model.md "The QP").
+    # False drops it (the QP then fits the other joints only), for measuring what it does.
+    clamp_term: bool = True
 
     def __post_init__(self) -> None:
         _non_negative("controller", "model_shape_lowpass_s", self.model_shape_lowpass_s)
-        if not isinstance(self.model_correction, bool):
-            raise RigError("controller.model_correction must be true or false")
+        for name in ("model_correction", "clamp_term"):
+            if not isinstance(getattr(self, name), bool):
+                raise RigError(f"controller.{name} must be true or false")
+        _non_negative("controller", "correction_shape_lowpass_s",
+                      self.correction_shape_lowpass_s)
+        for name in ("correction_time_constant_s", "correction_windup_ratio",
+                     "correction_still_rad"):
+            _positive("controller", name, getattr(self, name))
         if self.mode not in ("p", "pd"):
             raise RigError(f"controller.mode must be 'p' or 'pd', got {self.mode!r}")
         for name in ("gain_lower_bound", "k_theta", "stop_error", "rate_hz",

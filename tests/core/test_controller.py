@@ -17,7 +17,9 @@ from core.plant import Plant
 
 @pytest.fixture(scope="module")
 def controller(rig):
-    return QPController(rig)
+    # The paper's programme (the oracle's): the model correction, on by default since issue
+    # 34, keeps state across solves (its estimate, the shape low-pass) and has tests of its own.
+    return QPController(rig, dataclasses.replace(rig.controller, model_correction=False))
 
 
 def _random_states(statics, rng, count):
@@ -165,7 +167,8 @@ def test_model_correction_removes_the_offset_of_a_weak_muscle(rig):
     weak = rig.replace(plant=dataclasses.replace(rig.plant, muscle_force_scale=0.75))
     target = plant_target(weak, (10e3, 0.0))  # the shape the weak arm makes at 10 kPa
     spec = TrialSpec(duration_s=8.0, noise_rad=0.0, perturbation=0.0)
-    paper = run_trial(weak, target, spec)
+    paper = run_trial(weak, target, spec,
+                      dataclasses.replace(rig.controller, model_correction=False))
     # The correction was tuned at lambda = 1e-2; at the paper-like default (1e-4) the
     # corrected l is ~0 at the held shape, the clamp term then anchors the pressure where it
     # is and this trial stops at 8 kPa (issue 21; docs/results.md, section 5).
@@ -178,9 +181,11 @@ def test_model_correction_removes_the_offset_of_a_weak_muscle(rig):
     assert np.max(corrected.error[-60:]) <= corrected.error[-60] + 1e-3 < 0.08
 
 
-def test_model_correction_is_off_by_default_and_validated(rig):
-    assert rig.controller.model_correction is False
-    assert QPController(rig).correction is None
+def test_model_correction_is_on_by_default_and_validated(rig):
+    assert rig.controller.model_correction is True
+    assert QPController(rig).correction is not None
+    off = dataclasses.replace(rig.controller, model_correction=False)
+    assert QPController(rig, off).correction is None
     with pytest.raises(RigError):
         dataclasses.replace(rig.controller, model_correction="yes")
 
@@ -195,7 +200,8 @@ def test_model_correction_with_noise_and_a_wrong_model_holds_30_kpa(rig):
                                                 youngs_modulus_scale=0.7))
     target = plant_target(arm, (30e3, 0.0))
     spec = TrialSpec(duration_s=10.0, perturbation=0.0, seed=0)
-    paper = run_trial(arm, target, spec)
+    paper = run_trial(arm, target, spec,
+                      dataclasses.replace(rig.controller, model_correction=False))
     corrected = run_trial(arm, target, spec,
                           dataclasses.replace(rig.controller, model_correction=True))
     assert not paper.converged

@@ -21,7 +21,7 @@ def test_a_missing_pyelastica_is_a_clear_error(rig, monkeypatch):
         make_plant("elastica", rig)
     with pytest.raises(ValueError, match="plant must be one of"):
         make_plant("cosserat", rig)
-    assert PLANTS == ("chain", "elastica")
+    assert PLANTS == ("chain", "elastica", "elastica-endclamp")
 
 
 elastica = pytest.importorskip("elastica", reason="PyElastica is the optional extra .[elastica]")
@@ -88,7 +88,7 @@ def test_cli_runs_an_experiment_on_the_cosserat_plant(tmp_path):
                "--duration-s", "0.3", "--workers", "1", "--out", str(tmp_path)])
     assert rc == 0
     data = json.loads((tmp_path / "replication.json").read_text())
-    assert data["plant"] == "elastica" and data["model_correction"] is False
+    assert data["plant"] == "elastica" and data["model_correction"] is True  # the default
     cost = json.loads((tmp_path / "replication.cost.json").read_text())
     assert cost["plant"] == "elastica" and cost["wall_s_per_sim_s"] > 0
     assert set(data["trials"][0]) >= {"settled_pressure_kpa", "converged", "final_error"}

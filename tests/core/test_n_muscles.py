@@ -199,7 +199,9 @@ def _bvls(prob):
 def test_the_qp_meets_kkt_and_agrees_with_an_exact_solver(n):
     rig = _rig_of(n)
     assert rig.n_muscles == n
-    controller = QPController(rig)
+    # The paper's programme against the exact solver: no model correction (its shape
+    # low-pass would make each solve's l another shape's than the oracle's).
+    controller = QPController(rig, dataclasses.replace(rig.controller, model_correction=False))
     rng = np.random.default_rng(10 + n)
     for theta, target in _states(rig, rng, 15):
         res = controller.solve(theta, target)
@@ -377,7 +379,8 @@ def test_calibrate_from_recorded_four_muscle_trials(tmp_path, capsys):
 @pytest.mark.parametrize("n", [1, 4, 6])
 def test_the_pd_form_meets_kkt_for_n_muscles(n):
     rig = _rig_of(n)
-    cfg = dataclasses.replace(rig.controller, mode="pd", gain_lower_bound=1e4, k_theta=1e4)
+    cfg = dataclasses.replace(rig.controller, mode="pd", gain_lower_bound=1e4, k_theta=1e4,
+                              model_correction=False)
     controller = QPController(rig, cfg)
     rng = np.random.default_rng(40 + n)
     for theta, target in _states(rig, rng, 8):

@@ -18,14 +18,17 @@ TARGET_PA = 20e3
 
 
 def _controller(rig, lam: float) -> QPController:
-    return QPController(rig, dataclasses.replace(rig.controller, regularization=lam))
+    # The paper's programme: the model correction (on by default since issue 34) is tested in
+    # tests/core/test_model_correction.py and below, where it is asked for.
+    return QPController(rig, dataclasses.replace(rig.controller, regularization=lam,
+                                                 model_correction=False))
 
 
 def test_the_clamp_joint_has_zero_error_and_a_weight(rig, statics):
     """l and l* are both taken at the joints: at the clamp theta is the clamp's for the shape
     and the target, so e = 0 there and that joint's residual (the model's moment balance at
     the clamp) is one no gain can absorb."""
-    ctrl = QPController(rig)
+    ctrl = _controller(rig, rig.controller.regularization)
     theta = statics.solve((12e3, 0.0)).theta
     target = statics.solve((TARGET_PA, 0.0)).theta
     prob = ctrl.problem(theta, target)
@@ -106,7 +109,8 @@ def test_with_the_model_correction_the_fixed_point_is_within_1_kpa(rig, force_sc
     arm = rig.replace(plant=dataclasses.replace(rig.plant, muscle_force_scale=force_scale))
     target = plant_target(arm, (TARGET_PA, 0.0))
     spec = TrialSpec(duration_s=15.0, noise_rad=0.0, perturbation=0.0)
-    paper = run_trial(arm, target, spec)
+    paper = run_trial(arm, target, spec,
+                      dataclasses.replace(rig.controller, model_correction=False))
     corrected = run_trial(arm, target, spec,
                           dataclasses.replace(rig.controller, model_correction=True))
     assert abs(paper.command_pa[-30:, 0].mean() - TARGET_PA) > 2e3  # the P form's offset
