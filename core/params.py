@@ -428,7 +428,7 @@ class ControllerParams:
     # toward zero. They make the problem strongly convex; docs/model.md discusses the bias.
     # lambda 1e-2 (issue 34), chosen with the model correction on, on the end-clamped
     # Cosserat rod (seeds 0-2; reported on seeds 5-7 and the other plants, docs/results.md
-    # "Issue 34"): Fig. 6 there 9/9 in 1.5-2.3 s against 1.9-2.4 s at 1e-3 and the overshoot
+    # "Issue 34"): Fig. 6 there 9/9 in 1.5-2.3 s against 1.9-2.4 s at 1e-3, the overshoot
     # 0.15-0.25 rad against 0.27-0.37. Without the correction 1e-2's gains held at k_bar stop
     # the loop short (issue 21 chose 1e-3 for that); the correction removes that offset.
     regularization: float = 1e-2
@@ -451,17 +451,18 @@ class ControllerParams:
     model_shape_lowpass_s: float = 0.0
     # The model correction's low-pass of the moment error, s (core/model_correction.py): slow
     # against the loop, so it acts as an integrator, and it averages the marker noise. 0.15 s
-    # (issue 34, end-clamped rod, seeds 0-2): Fig. 6 mean time 2.7 s against 3.1 s at 0.25 s
-    # and 3.5 s at 0.5 s (the shape low-pass off in both).
+    # (issue 34, end-clamped rod, seeds 0-2, lambda 1e-3): Fig. 6 mean time 2.7 s against
+    # 2.9 s at 0.25 s and 3.3 s at 0.5 s (the shape low-pass off in all three).
     correction_time_constant_s: float = 0.15
     # With the correction on and model_shape_lowpass_s = 0, l is evaluated at a low-pass of
     # the shape with this time constant, s (the noise's bias of l, docs/results.md section 3).
-    # 0.05 s (issue 34, end-clamped rod, seeds 0-2): the final error 0.026-0.028 as at 0.15 s,
-    # but 1 s sooner (0.15 s lags the model's l behind a swinging arm); 0 ends at 0.04-0.12.
+    # 0.05 s (issue 34, end-clamped rod, seeds 0-2): the final error 0.025-0.028 as at 0.15 s,
+    # but 0.8 s sooner (Fig. 6 mean 2.5 s against 3.4 s: 0.15 s lags the model's l behind a
+    # swinging arm); without it the trials end at 0.037-0.095 (the noise's bias of l).
     correction_shape_lowpass_s: float = 0.05
     # The arm counts as still (the correction updates) when the rms change of its smoothed
     # shape over 10 periods is below this, rad. 0.02 (issue 34, end-clamped rod, seeds 0-2):
-    # the integrator starts sooner, Fig. 6 mean 1.9 s against 2.4 s at 0.01.
+    # the integrator starts sooner, Fig. 6 mean 1.9 s against 2.4 s at 0.01 (lambda 1e-2).
     correction_still_rad: float = 0.02
     # Wind-up (issue 34): the correction is a fault once its moment at any joint exceeds this
     # fraction of the muscles' authority (the largest moment one side's muscles give at
