@@ -34,7 +34,8 @@ from app.loop.observe import Observer
 from app.loop.protocol import ESTOP, FAULT, IDLE, RUNNING, DeadlinePassed, LoopState, RunnerError
 from app.loop.timing import PeriodTimer, StepStats
 from core.controller import QPController
-from core.devices.base import BoardFault, BoardReading, CameraFault, Frame
+from core.devices.base import BoardReading, CameraFault, Frame
+from core.devices.board_link import BoardLink
 from core.estimation import StateEstimate
 from core.loop import StepOutput, Target
 from core.procedure import Decision, Procedure, TrialProcedure, holds_command
@@ -177,6 +178,7 @@ class LoopRunner:
             # The twin's board is judged on the twin's clock (SerialBoard's link rule).
             rig.board.link_clock = self.observer.rig_time
         self.max_pressures_pa = tuple(float(v) for v in self.rig.board.max_pressures_pa)
+        self.link = BoardLink(self.rig, self.dt)  # the exchange, the bounded vent, the words
         # N: every pressure vector the loop handles has one entry per muscle (= channel).
         self.n_muscles = int(rig.params.n_muscles)
 
@@ -632,67 +634,19 @@ class LoopRunner:
         return decision
 
     def _board(self, command: np.ndarray | None, timer: PeriodTimer) -> BoardReading | None:
-        """Write ``command`` (when the state allows it), then read the board back: in every
-        state, so that after a vent the operator sees the pressure fall.
-
-        A board with a pipelined exchange (SerialBoard: ``submit``/``collect``) gets one write
-        a period and its reply is awaited after the write, until the period's end: the wire
-        and the board's (or the twin's) scheduling are not in the step, and a reply that is
-        missing or bad is known within the period (the driver judges the link down as its
-        synchronous exchange would, after two commands or twice its timeout)."""
-        board = self.rig.board
-        commanding = (command is not None and self.state in (IDLE, RUNNING)
-                      and not self._estop_flag.is_set())
-        reading: BoardReading | None = None
-        if getattr(board, "pipelined", None) is not None:
-            try:
-                board.submit(tuple(float(v) for v in command) if commanding else None)
-            except BoardFault as exc:
-                if self.state in (IDLE, RUNNING) and not self._estop_flag.is_set():
-                    self._enter_fault(self._board_reason(exc))
-            timer.written = time.perf_counter()
-            try:
-                reading = board.collect(self._period_end)
-            except BoardFault as exc:
-                if self.state in (IDLE, RUNNING) and not self._estop_flag.is_set():
-                    self._enter_fault(self._board_reason(exc))
-        else:
-            if commanding:
-                try:
-                    board.set_pressures(tuple(float(v) for v in command))
-                except BoardFault as exc:
-                    if not self._estop_flag.is_set():
-                        self._enter_fault(self._board_reason(exc))
-            timer.written = time.perf_counter()
-            try:
-                reading = board.read()
-            except BoardFault as exc:
-                if self.state in (IDLE, RUNNING) and not self._estop_flag.is_set():
-                    self._enter_fault(self._board_reason(exc))
-        if reading is not None and self.state in (IDLE, RUNNING):
-            status = board.status()
-            if status.fault:
-                self._enter_fault(self._board_reason(status.fault))
-        self._last_reading = reading
+        """Write ``command`` (when the state allows it) and read the board back, in every
+        state (core/devices/board_link.py); a board fault while armed is a fault."""
+        armed = self.state in (IDLE, RUNNING) and not self._estop_flag.is_set()
+        done = self.link.exchange(
+            tuple(float(v) for v in command) if command is not None and armed else None,
+            self._period_end, check_status=armed)
+        timer.written = done.written
+        if done.fault is not None and self.state in (IDLE, RUNNING) \
+                and not self._estop_flag.is_set():
+            self._enter_fault(done.fault)
+        self._last_reading = done.reading
         timer.mark("board")
-        return reading
-
-    @staticmethod
-    def _board_reason(exc: BoardFault | str) -> str:
-        """A board fault in an operator's words, with what to do (the driver's words after)."""
-        text = str(exc)
-        if text.startswith("link"):
-            return (f"board fault: {text}. The board stopped answering; its own watchdog vents "
-                    "it. Check the USB cable and that no other program holds the port, then "
-                    "press Resume")
-        if "overpressure" in text:
-            return (f"board fault: {text}. A muscle's pressure passed its limit and the board "
-                    "vented; check the regulator and the muscle's limit in the rig file, then "
-                    "press Resume")
-        if "watchdog" in text:
-            return (f"board fault: {text}. The board heard no command in time and vented; "
-                    "press Resume to re-arm")
-        return f"board fault: {text}"
+        return done.reading
 
     def _finish(self, trial: _TrialRun, decision: Decision) -> None:
         outcome = decision.outcome
@@ -755,15 +709,7 @@ class LoopRunner:
                 log.exception("trial-end listener failed")
 
     def _vent_now(self) -> None:
-        """Vent without waiting long: a board with a pipelined exchange gets the VENT on the
-        wire at once and its answer awaited for a few periods only (a board that does not answer
-        then is not answering: its link counts as down and its watchdog vents it), so that the
-        fault is reported at once even when the board, or the twin, is frozen."""
-        board = self.rig.board
-        if getattr(board, "pipelined", None) is not None:
-            board.vent(timeout_s=max(0.1, 2 * self.dt))
-        else:
-            board.vent()
+        self.link.vent_now()
 
     def _enter_fault(self, reason: str, device: bool = True) -> None:
         """Vent, abort the running trial with ``reason``, latch ``fault``. ``device``: a
