@@ -160,8 +160,15 @@ class Rod3DParams:
 
     poisson_ratio: float = 0.5
     torsion_factor: float = 2.0
+    # J about body axis 2 over J about axis 1 (the planar rig's bending axis, RodParams'
+    # J): 1 for a round backbone (the rings' default). The paper's section is not printed;
+    # a rectangle with its A and J is 9.3 x 18.1 mm, whose ratio would be 3.8.
+    second_moment_ratio: float = 1.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.second_moment_ratio) and self.second_moment_ratio > 0):
+            raise ValueError(f"rod3d.second_moment_ratio must be positive, got "
+                             f"{self.second_moment_ratio!r}")
         if not (math.isfinite(self.poisson_ratio) and -1.0 < self.poisson_ratio <= 0.5):
             raise ValueError(f"rod3d.poisson_ratio must lie in (-1, 0.5], got "
                              f"{self.poisson_ratio!r}")
@@ -289,7 +296,7 @@ class Rod3DModel:
         self.ej = rod.bending_stiffness_n_m2
         shear_modulus = rod.youngs_modulus_pa / (2.0 * (1.0 + self.rod3d.poisson_ratio))
         self.gj = shear_modulus * self.rod3d.torsion_factor * rod.second_moment_m4
-        self.stiffness = np.array([self.ej, self.ej, self.gj])
+        self.stiffness = np.array([self.ej, self.ej * self.rod3d.second_moment_ratio, self.gj])
         self.rho_j = rod.rotational_inertia_kg_m
         self.segment_mass_kg = rod.density_kg_m3 * rod.area_m2 * g.ds
         # The planar model's S_k (core/models.py): the mass beyond segment k seen from its own
@@ -363,8 +370,9 @@ class Rod3DModel:
         = F_j d_j (a_j n_j - b_j e_3) / lambda_j (r_j x e_3 = -d_j n_j; r_j x (kappa x r_j)
         = d_j^2 ((kappa . n_j) n_j + kappa_3 e_3)). Without twist a_j / lambda_j = 1: the
         planar moment F d. With twist the tension, leaning around the backbone, untwists it:
-        -F d^2 kappa_3 / lambda, a torsional stiffness F d^2 (~1.5e-3 N m^2 at 30 kPa, 20 x
-        the silicone's G J_t; docs/model.md) that a couple along n_j alone would miss."""
+        -F d^2 kappa_3 / lambda, a torsional stiffness F d^2 (up to 9e-4 N m^2 on the planar
+        curl at 30 kPa, where F <= 2.8 N: 12 x the silicone's G J_t; docs/model.md) that a
+        couple along n_j alone would miss."""
         mc = self.muscles
         a, b, lam = self._muscle_lines(kappa)
         factor = muscle_shape_factor(self.contraction(kappa), mc.a, mc.b, mc.eps_max,
@@ -382,36 +390,126 @@ class Rod3DModel:
         h = np.flip(np.cumsum(np.flip(self._gds[:, None] * t, axis=-2), axis=-2), axis=-2)
         return np.stack([h[..., 1], -h[..., 0], np.zeros_like(h[..., 0])], axis=-1)
 
+    def _elastic_moment(self, kappa: np.ndarray, pressures_pa) -> np.ndarray:
+        """(..., n, 3) K kappa - M_act: the derivative of the joints' energy density in kappa."""
+        m_act = self.actuator_matrix(kappa) @ self.muscles.effective_pressures(pressures_pa)
+        return self.stiffness * kappa - m_act
+
+    def _gravity_body(self, rotations: np.ndarray) -> np.ndarray:
+        """(..., n, 3) R_i^T G_i: the weight's moment about joint i in segment i's frame."""
+        return np.einsum("...iba,...ib->...ia", rotations, self.gravity_moment(rotations))
+
     def residual(self, rotations: np.ndarray, pressures_pa: np.ndarray) -> np.ndarray:
-        """(..., n, 3) body-frame moment imbalance at each joint (3D-M1), N m; zero at
-        equilibrium. On a planar shape component 1 is minus core.models' R."""
+        """(..., n, 3) the moment imbalance at each joint (3D-M1) in segment i's body frame,
+        N m; zero at equilibrium. On a planar shape component 1 is minus core.models' R.
+
+        The elastic and muscle moment K kappa - M_act is carried into segment i's frame by
+        the inverse left Jacobian of SO(3) at the joint's turn u_i (= I - u^/2 + O(u^2), a
+        half turn back from the joint's midpoint, the physical reading): with it r is exactly
+        the derivative of the energy (``energy``) with respect to a turn of joint i, so
+        equilibria are the energy's stationary points, Newton's matrix is its Hessian, and
+        the statics can tell a stable equilibrium from an unstable one. A turn about one
+        axis leaves vectors along it alone: the planar residual comes out unchanged."""
         kappa = self.curvature(rotations)
+        u = kappa * self.grid.joint_lengths[:, None]
+        moment = np.einsum("...ab,...b->...a", left_jacobian_inverse(u),
+                           self._elastic_moment(kappa, pressures_pa))
+        return moment - self._gravity_body(rotations)
+
+    def energy(self, rotations: np.ndarray, pressures_pa: np.ndarray) -> np.ndarray:
+        """(...,) J: bending and twist, the muscles' work potential and the weight's.
+
+        Muscle j's tension F_j(eps) depends on its stretch lambda alone, so its potential per
+        length of rod is W_j = P A_j int_1^lambda f(1 - mu) d mu (f the law's factor): its
+        kappa-derivative is -M_act,j, which makes the model conservative."""
+        kappa = self.curvature(rotations)
+        elastic = 0.5 * np.sum(self.stiffness * kappa * kappa, axis=-1)  # (..., n)
+        _, _, lam = self._muscle_lines(kappa)  # (..., N, n)
+        mc = self.muscles
+        lam_lim = 1.0 - self._eps_limit
+        f_lim = mc.a * lam_lim**2 - mc.b
+        if self.slack:
+            f_lim = np.maximum(f_lim, 0.0)
+
+        def cubic(x):  # int_1^x (a mu^2 - b) d mu
+            return mc.a * (x**3 - 1.0) / 3.0 - mc.b * (x - 1.0)
+
+        w = np.where(lam >= 1.0, (mc.a - mc.b) * (lam - 1.0),
+                     np.where(lam >= lam_lim, cubic(lam),
+                              cubic(lam_lim) + f_lim * (lam - lam_lim)))
         p_eff = self.muscles.effective_pressures(pressures_pa)
-        m_act = self.actuator_matrix(kappa) @ p_eff
-        frames = self.joint_frames(rotations)
-        g_body = np.einsum("...iba,...ib->...ia", frames, self.gravity_moment(rotations))
-        return self.stiffness * kappa - m_act - g_body
+        per = (mc.force_per_pa * mc.span(self.grid.s_joints)) * p_eff[:, None]  # (N, n)
+        muscle = np.sum(per * w, axis=-2)
+        joints = np.sum(self.grid.joint_lengths * (elastic + muscle), axis=-1)
+        # The weight at the segments' centres: -m g z.
+        centres = self.centreline(rotations)[..., :-1, 2] + 0.5 * self.grid.ds * \
+            rotations[..., :, 2, 2]
+        weight = -self.segment_mass_kg * self.rig.rod.gravity_m_s2 * np.sum(centres, axis=-1)
+        return joints + weight
 
     def actual_input(self, rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The affine map P_eff -> l = l0 + B P_eff of eq. (l*) in 3D, body frame at the
-        joints, in the paper's 1/(rho J) scaling: (l0 (n, 3), B (n, 3, N))."""
+        """The affine map P_eff -> l = l0 + B P_eff of eq. (l*) in 3D, l = -r / (rho J) in
+        segment i's frame at joint i, in the paper's 1/(rho J) scaling: (l0 (n, 3),
+        B (n, 3, N))."""
         kappa = self.curvature(rotations)
-        frames = self.joint_frames(rotations)
-        g_body = np.einsum("...iba,...ib->...ia", frames, self.gravity_moment(rotations))
-        l0 = -(self.stiffness * kappa - g_body) / self.rho_j
-        return l0, self.actuator_matrix(kappa) / self.rho_j
+        jl = left_jacobian_inverse(kappa * self.grid.joint_lengths[:, None])
+        l0 = -(np.einsum("...ab,...b->...a", jl, self.stiffness * kappa)
+               - self._gravity_body(rotations)) / self.rho_j
+        return l0, (jl @ self.actuator_matrix(kappa)) / self.rho_j
+
+    def joint_turns(self, rotations: np.ndarray) -> np.ndarray:
+        """(..., n, 3, 3) Q_i = R_{i-1}^T R_i, the relative rotations the statics moves."""
+        return np.swapaxes(self._previous(rotations), -1, -2) @ rotations
+
+    def compose(self, turns: np.ndarray) -> np.ndarray:
+        """Segment rotations from the joints' turns: R_k = R_clamp Q_0 ... Q_k."""
+        out = np.empty_like(turns)
+        acc = np.broadcast_to(self.clamp_rotation, turns.shape[:-3] + (3, 3))
+        for k in range(turns.shape[-3]):
+            acc = acc @ turns[..., k, :, :]
+            out[..., k, :, :] = acc
+        return out
+
+    def turn_joints(self, rotations: np.ndarray, eta: np.ndarray) -> np.ndarray:
+        """The shape with each joint turned further by eta_i (segment i's frame): Q_i exp(eta_i).
+        Each Q_i is rebuilt from its rotation vector, which projects it onto SO(3): composed as
+        they come, the round-off of R_{i-1}^T R_i grew 20-fold per solver step."""
+        return self.compose(so3_exp(self.joint_rotation_vectors(rotations)) @ so3_exp(eta))
 
     def residual_jacobian(self, rotations: np.ndarray, pressures_pa: np.ndarray,
                           h: float = 1e-6) -> np.ndarray:
-        """d r / d delta, (3n, 3n), delta the body-frame perturbations R_k exp(delta_k), by
-        central differences, every perturbation in one batched residual."""
+        """d r / d eta, (3n, 3n): eta the joints' turns Q_i exp(eta_i), which turn the whole
+        part beyond joint i rigidly about it (R_k -> R_i exp(eta) R_i^T R_k for k >= i); by
+        central differences, every perturbation in one batched residual. At an equilibrium
+        it is the energy's Hessian."""
         n = self.grid.n
         m = 3 * n
         basis = np.zeros((m, n, 3))
         basis.reshape(m, m)[np.arange(m), np.arange(m)] = h
-        batch = np.concatenate([rotations @ so3_exp(basis), rotations @ so3_exp(-basis)])
-        r = self.residual(batch, pressures_pa).reshape(2, m, m)
+        joint = np.repeat(np.arange(n), 3)
+        beyond = (np.arange(n)[None, :] >= joint[:, None])[:, :, None, None]  # (m, n, 1, 1)
+        axes = np.tile(np.eye(3) * h, (n, 1))  # (m, 3)
+        r_i = rotations[joint]  # (m, 3, 3)
+        out = []
+        for sign in (1.0, -1.0):
+            turn = r_i @ so3_exp(sign * axes) @ np.swapaxes(r_i, -1, -2)  # world, (m, 3, 3)
+            out.append(np.where(beyond, turn[:, None] @ rotations[None], rotations[None]))
+        r = self.residual(np.concatenate(out), pressures_pa).reshape(2, m, m)
         return ((r[0] - r[1]) / (2.0 * h)).T
+
+
+def left_jacobian_inverse(u: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) J_l^{-1}(u) = I - u^/2 + (1/t^2 - (1 + cos t)/(2 t sin t)) u^2,
+    t = |u|; the transpose of the right Jacobian's inverse, which maps a joint's extra turn to
+    the change of its rotation vector. Series below 1e-4 rad (the coefficient -> 1/12)."""
+    t2 = np.sum(u * u, axis=-1)
+    t = np.sqrt(t2)
+    small = t < 1e-4
+    ts = np.where(small, 1.0, t)
+    coef = np.where(small, 1.0 / 12.0 + t2 / 720.0,
+                    1.0 / (ts * ts) - (1.0 + np.cos(ts)) / (2.0 * ts * np.sin(ts)))
+    k = hat(u)
+    return np.eye(3) - 0.5 * k + coef[..., None, None] * (k @ k)
 
 
 # -- statics -----------------------------------------------------------------------------------
@@ -421,7 +519,8 @@ class Statics3DError(RuntimeError):
 
 @dataclass(frozen=True)
 class StaticShape3D:
-    """An equilibrium in 3D: the segments' rotations, the centreline and the curvature."""
+    """An equilibrium in 3D: the segments' rotations, the centreline and the curvature, and
+    whether it is stable (the energy's Hessian positive definite)."""
 
     pressures_pa: tuple[float, ...]
     rotations: np.ndarray  # (n, 3, 3) body -> world, at segment centres
@@ -429,6 +528,11 @@ class StaticShape3D:
     curvature: np.ndarray  # (n, 3) body-frame kappa at the joints, 1/m
     iterations: int
     residual_n_m: float
+    # The Hessian's smallest eigenvalue, N m / rad: > 0 stable, < 0 a saddle (the arm would
+    # leave it), ~ 0 at a fold of the load path.
+    min_stiffness_n_m: float = float("nan")
+    # Continuation steps at which the shape left its branch (a fold: the arm snaps).
+    snaps: int = 0
 
     @property
     def tip_m(self) -> np.ndarray:
@@ -438,35 +542,85 @@ class StaticShape3D:
     def tangents(self) -> np.ndarray:
         return self.rotations[:, :, 2]
 
+    @property
+    def stable(self) -> bool:
+        return bool(self.min_stiffness_n_m > 0.0)
+
 
 def _newton(model: Rod3DModel, rot: np.ndarray, p: np.ndarray, tol: float,
-            max_iter: int) -> tuple[np.ndarray, int, float]:
-    r = model.residual(rot, p).ravel()
-    norm = float(np.max(np.abs(r)))
-    n = model.grid.n
+            max_iter: int) -> tuple[np.ndarray, int, float, bool]:
+    """Newton on the joints' turns from ``rot``, backtracking on |r|_2 (Newton's direction
+    descends it; the planar solver's max-norm need not fall along it). It converges to any
+    regular equilibrium, stable or not: the planar rig's curled shapes are saddles in 3D
+    (docs/model.md) and must still be found. Returns (rotations, iterations, max |r|,
+    converged); a line search that cannot progress is a failure."""
+    r = model.residual(rot, p).reshape(-1)
+    norm, merit = float(np.max(np.abs(r))), float(r @ r)
     for it in range(1, max_iter + 1):
         if norm < tol:
-            return rot, it - 1, norm
-        step = np.linalg.solve(model.residual_jacobian(rot, p), -r).reshape(n, 3)
-        # As the planar statics: one step should not turn a segment by more than ~0.5 rad.
-        big = float(np.max(np.linalg.norm(step, axis=-1)))
-        if big > 0.5:
-            step *= 0.5 / big
+            return rot, it - 1, norm, True
+        step = _capped(rot, np.linalg.solve(model.residual_jacobian(rot, p), -r))
         alpha = 1.0
         while True:
-            cand = rot @ so3_exp(alpha * step)
-            r_c = model.residual(cand, p).ravel()
-            n_c = float(np.max(np.abs(r_c)))
-            if n_c < norm or alpha < 1e-3:
+            cand = model.turn_joints(rot, alpha * step)
+            r_c = model.residual(cand, p).reshape(-1)
+            m_c = float(r_c @ r_c)
+            if m_c < merit:
                 break
             alpha *= 0.5
-        rot, r, norm = cand, r_c, n_c
-    return rot, max_iter, norm
+            if alpha < 1e-3:
+                return rot, it, norm, False
+        rot, r, merit = cand, r_c, m_c
+        norm = float(np.max(np.abs(r)))
+    return rot, max_iter, norm, norm < tol
+
+
+def _capped(rot: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """As the planar statics: a step should not turn a segment by more than ~0.5 rad
+    (segment k turns by the sum of its joints' turns, in the world frame)."""
+    step = step.reshape(rot.shape[0], 3)
+    world = np.cumsum(np.einsum("kab,kb->ka", rot, step), axis=0)
+    big = float(np.max(np.linalg.norm(world, axis=-1)))
+    return step * (0.5 / big) if big > 0.5 else step
+
+
+def _descend(model: Rod3DModel, rot: np.ndarray, p: np.ndarray, tol: float,
+             max_iter: int) -> tuple[np.ndarray, int]:
+    """Where Newton stalls (a fold of the load path: the branch ends), slide down the energy
+    as the arm would snap: the Hessian shifted to be positive definite (Levenberg), Armijo on
+    the energy, until |r| is small enough for Newton to finish. r is the energy's gradient
+    (``Rod3DModel.residual``), so every step descends; the end is a stable equilibrium's
+    neighbourhood unless the descent stops on a saddle, which Newton then reports."""
+    r = model.residual(rot, p).reshape(-1)
+    e = float(model.energy(rot, p))
+    for it in range(1, max_iter + 1):
+        if float(np.max(np.abs(r))) < max(1e3 * tol, 1e-7):
+            return rot, it - 1
+        jac = model.residual_jacobian(rot, p)
+        sym = 0.5 * (jac + jac.T)
+        w = np.linalg.eigvalsh(sym)
+        shift = max(0.0, -w[0]) + 1e-3 * max(abs(w[-1]), 1e-12)
+        step = _capped(rot, np.linalg.solve(sym + shift * np.eye(sym.shape[0]), -r))
+        slope = float(step.reshape(-1) @ r)
+        alpha = 1.0
+        while True:
+            cand = model.turn_joints(rot, alpha * step)
+            e_c = float(model.energy(cand, p))
+            if e_c <= e + 1e-4 * alpha * slope:
+                break
+            alpha *= 0.5
+            if alpha < 1e-8:
+                return rot, it
+        rot, e = cand, e_c
+        r = model.residual(rot, p).reshape(-1)
+    return rot, max_iter
 
 
 class Statics3D:
-    """The 3D equilibrium for given pressures: Newton with a step cap and a backtracking line
-    search, continuation in the load (steps <= 10 kPa, uniform in sqrt P), as core/statics.py.
+    """The 3D equilibrium for given pressures: Newton with a step cap and a backtracking
+    line search (an energy descent past folds), continuation in the load (steps <= 10 kPa,
+    uniform in sqrt P), as core/statics.py; each shape says whether it is stable
+    (``StaticShape3D.stable``).
     ``slack_muscles`` as StaticsSolver's: False, the plants' law (the shape the arm takes)."""
 
     def __init__(self, rig: RigParams, layout: MuscleLayout3D | None = None,
@@ -495,6 +649,47 @@ class Statics3D:
         """(n, 3, 3) every segment at the clamp's rotation: the unloaded start."""
         return np.broadcast_to(self.model.clamp_rotation, (self.model.grid.n, 3, 3)).copy()
 
+    def settle(self, shape: StaticShape3D, kick_rad: float = 1e-3,
+               max_kicks: int = 4) -> StaticShape3D:
+        """From an unstable equilibrium (a saddle: ``not shape.stable``) to where the arm
+        would go: a small kick along the Hessian's most negative direction, then down the
+        energy and Newton, until the equilibrium is stable; a stable ``shape`` comes back
+        as it is. Each kick counts as a snap."""
+        p = self._check(shape.pressures_pa)
+        rot, out, total = shape.rotations, shape, 0
+        for _ in range(max_kicks):
+            if out.stable:
+                return out
+            jac = self.model.residual_jacobian(rot, p)
+            w, v = np.linalg.eigh(0.5 * (jac + jac.T))
+            mode = v[:, 0].reshape(-1, 3)
+            # The largest joint turn of the kick is kick_rad.
+            mode = mode * (kick_rad / float(np.max(np.linalg.norm(mode, axis=-1))))
+            kicked = self.model.turn_joints(rot, mode)
+            slid, its = _descend(self.model, kicked, p, self.tol, 20 * self.max_iter)
+            total += its
+            rot, its, norm, ok = _newton(self.model, slid, p, self.tol, self.max_iter)
+            total += its
+            if not ok:
+                raise Statics3DError(f"settling at {np.round(p / 1e3, 2).tolist()} kPa did "
+                                     f"not converge (residual {norm:.2e} N m)")
+            out = self._shape(p, rot, out.iterations + total, norm, out.snaps + 1)
+        return out
+
+    def _shape(self, p: np.ndarray, rot: np.ndarray, iterations: int, norm: float,
+               snaps: int) -> StaticShape3D:
+        jac = self.model.residual_jacobian(rot, p)
+        return StaticShape3D(
+            pressures_pa=tuple(float(v) for v in p),
+            rotations=rot,
+            points_m=self.model.centreline(rot),
+            curvature=self.model.curvature(rot),
+            iterations=iterations,
+            residual_n_m=norm,
+            min_stiffness_n_m=float(np.linalg.eigvalsh(0.5 * (jac + jac.T))[0]),
+            snaps=snaps,
+        )
+
     def solve(self, pressures_pa, rotations0: np.ndarray | None = None,
               p0: np.ndarray | None = None) -> StaticShape3D:
         """Equilibrium at ``pressures_pa`` (N,), by continuation from (rotations0, p0)
@@ -507,21 +702,34 @@ class Statics3D:
             rot = np.array(rotations0, dtype=float)
             p_from = np.zeros(n_m) if p0 is None else np.asarray(p0, dtype=float)
         root_from, root_to = np.sqrt(p_from), np.sqrt(p)
-        n_steps = max(1, int(np.ceil(np.max(np.abs(p - p_from)) / self.max_dp)))
-        total, norm = 0, np.inf
-        for k in range(1, n_steps + 1):
-            pk = (root_from + (root_to - root_from) * k / n_steps) ** 2
-            rot, its, norm = _newton(self.model, rot, pk, self.tol, self.max_iter)
+        # Continuation uniform in sqrt(P) (most of the shape change is at low pressure), in
+        # steps of at most max_dp. A step whose Newton fails is halved and retried from the
+        # last equilibrium; where halving does not help (a fold of the load path: the branch
+        # ends, as a bent rod's out-of-plane twist runs away on three muscles at a few kPa),
+        # a long descent from the last equilibrium at the stalled load finds where the arm
+        # would snap to, and the shape counts a snap.
+        h0 = 1.0 / max(1, int(np.ceil(np.max(np.abs(p - p_from)) / self.max_dp)))
+        t, h, total, norm, snaps = 0.0, h0, 0, np.inf, 0
+        while t < 1.0:
+            t_next = min(1.0, t + h)
+            pk = (root_from + (root_to - root_from) * t_next) ** 2
+            cand, its, norm_k, ok = _newton(self.model, rot, pk, self.tol, self.max_iter)
             total += its
-        if not norm < self.tol * 1e3:
-            raise Statics3DError(f"3D statics did not converge at "
-                                 f"{np.round(p / 1e3, 2).tolist()} kPa (residual {norm:.2e} N m)")
-        return StaticShape3D(
-            pressures_pa=tuple(float(v) for v in p),
-            rotations=rot,
-            points_m=self.model.centreline(rot),
-            curvature=self.model.curvature(rot),
-            iterations=total,
-            residual_n_m=norm,
-        )
+            if not ok and h < h0 / 64:
+                slid, its = _descend(self.model, rot, pk, self.tol, 20 * self.max_iter)
+                total += its
+                cand, its, norm_k, ok = _newton(self.model, slid, pk, self.tol, self.max_iter)
+                total += its
+                snaps += int(ok)
+                if not ok:
+                    raise Statics3DError(
+                        f"3D statics did not converge at {np.round(p / 1e3, 2).tolist()} "
+                        f"kPa (stalled at {np.round(pk / 1e3, 3).tolist()} kPa, residual "
+                        f"{norm_k:.2e} N m)")
+            if ok:
+                rot, t, norm = cand, t_next, norm_k
+                h = min(h0, 2.0 * h)
+            else:
+                h *= 0.5
+        return self._shape(p, rot, total, norm, snaps)
 

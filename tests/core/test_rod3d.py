@@ -13,6 +13,7 @@ from core.models import RodModel, muscle_force
 from core.rod3d import (
     MuscleLayout3D,
     Rod3DModel,
+    Rod3DParams,
     Statics3D,
     planar_rotations,
     planar_theta,
@@ -147,3 +148,36 @@ def test_the_layout_says_which_bends_it_cannot_reach(rig):
     assert note is not None and "115 and 0 deg" in note and "245" in note
     with pytest.raises(ValueError, match="one angle per muscle"):
         MuscleLayout3D.from_rig(rig, [0.0])
+
+
+def test_the_residual_is_the_energys_gradient_in_the_joints_turns(rig):
+    """So that Newton's matrix is the energy's Hessian and stability can be read off it."""
+    ring, layout = ring_rig(rig, 3, 0.3)
+    model = Rod3DModel(ring, layout, slack_muscles=False)
+    rng = np.random.default_rng(3)
+    n = ring.grid.n_nodes
+    shape = model.turn_joints(np.broadcast_to(np.eye(3), (n, 3, 3)).copy(),
+                              rng.normal(scale=0.05, size=(n, 3)))
+    p = np.array([10e3, 3e3, 0.0])
+    grad = model.residual(shape, p)
+    h = 1e-6
+    for i, a in [(0, 0), (3, 2), (11, 1), (29, 0), (17, 2)]:
+        eta = np.zeros((n, 3))
+        eta[i, a] = h
+        fd = (model.energy(model.turn_joints(shape, eta), p)
+              - model.energy(model.turn_joints(shape, -eta), p)) / (2 * h)
+        assert fd == pytest.approx(grad[i, a], abs=1e-9)
+
+
+def test_the_planar_curl_is_a_saddle_in_3d_unless_out_of_plane_is_stiff(rig):
+    """The heavy rod's curled shape, held by the muscle in its plane, tips out of it
+    (docs/model.md): unstable with a round silicone backbone, stable when bending out of
+    the plane and twisting are 100-200 times stiffer."""
+    soft = Statics3D(rig).solve([10e3, 0.0])
+    assert not soft.stable and soft.min_stiffness_n_m < -0.1
+    stiff = Statics3D(rig, rod3d=Rod3DParams(second_moment_ratio=100.0,
+                                             torsion_factor=200.0)).solve([10e3, 0.0])
+    assert stiff.stable
+    # Either way it is the planar equilibrium (the symmetry keeps it in the plane).
+    np.testing.assert_allclose(stiff.points_m, soft.points_m, atol=1e-12)
+    assert Statics3D(rig).solve([0.0, 0.0]).stable  # hanging straight is stable
