@@ -1,0 +1,332 @@
+"""The paper's realizability QP in 3D (issue 38; its remark after eq. programming: "extended to
+the 3D case by changing (eq. PD controller) to its 3D version"), solved with OSQP each period.
+
+    min_{P, k(s)}  || l(P) - l*(k) ||^2_{L2}     s.t.  0 <= P_i <= P_max,  k(s) >= k_bar
+
+l(P) = l0 + B P is now a vector per joint, the body-frame moment balance of core/rod3d.py
+(eq. 3D-M1) in the paper's 1/(rho J) scaling, affine in P for a given shape as in the plane.
+l* is the 3D geometric controller (the paper's reference for it; Lee, Leok and McClamroch's
+attitude errors on SO(3)) with theta*_tt = 0:
+- proportional form (the default, what the paper ran): l* = -k(s) e_R;
+- PD form: l* = -k_theta e_R - k_w(s) e_w, k_w the decision variable;
+    e_R = (R*^T R - R^T R*)^vee / 2,    e_w = w - R^T R* w*
+with R, R* the joint frames of the shape and target and w the body angular velocity. The gain
+stays one scalar function of s, so the QP has the planar one's structure and size (N + n).
+
+e_R, not the log map: on a planar shape R = R_x(-theta), so R*^T R = R_x(-(theta - theta*)) and
+e_R = -sin(theta - theta*) e_1: the paper's e_theta (with the 3D frames' sign on axis 1, as l's).
+The log map would give theta - theta*, which is not the controller the paper ran; |e_R| =
+sin(angle) also keeps the programme's cost bounded as the planar e_theta does.
+
+Everything else is core/controller.py's, and so is the planar reduction: joint 0 takes the
+clamp's frame for shape and target (e = 0 there, the clamp term anchors the pressures), the
+joints' frames are the geodesic midpoints of their segments' (the planar joint angle is the
+mean), the same quadrature weights, scaling x = [P_eff / P_max, v] with v = s kappa and
+s = sqrt(|e|^2 + lambda), the same lambda, mu, upper gain ratio and clamping. On a planar rig
+with a planar target the data are the planar problem's with rows (n, 3) whose components 2, 3
+vanish and component 1 is minus the planar row, so the cost, the optimum and OSQP's iterates
+are the planar ones: the commands agree to round-off (tests/core/test_controller3d.py).
+Not carried over (yet): the model correction, the shape low-pass and the tracking feedforward.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from core.controller import QPResult
+from core.params import ControllerParams, RigParams
+from core.rod3d import MuscleLayout3D, Rod3DModel, Rod3DParams, so3_exp, vee
+
+__all__ = ["QPProblem3D", "QPController3D", "attitude_error", "reduced_oracle3d"]
+
+_RESIDUAL_FLOOR_RAD = 1e-3  # as core/controller.py
+
+
+def attitude_error(rotations: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """e_R = (R*^T R - R^T R*)^vee / 2, (..., 3) in R's body frame."""
+    m = np.swapaxes(targets, -1, -2) @ rotations
+    return vee(m)  # vee already takes the skew part's half: (m - m^T)^vee / 2
+
+
+@dataclass(frozen=True)
+class QPProblem3D:
+    """One period's problem in scaled form: r_i = c_i + Bs_i p + e_i kappa_i (3-vectors);
+    cost = sum w |r|^2 + lam sum w (kappa - 1)^2 + mu |p|^2."""
+
+    c: np.ndarray  # (n, 3)
+    bs: np.ndarray  # (n, 3, N)
+    e: np.ndarray  # (n, 3)
+    w: np.ndarray  # (n,)
+    lam: float
+    mu: float
+    kappa_max: float
+    scale: float
+    p_max_pa: np.ndarray  # (N,)
+    l0: np.ndarray  # (n, 3) l0 / k_bar
+
+
+def problem_cost3d(prob: QPProblem3D, p: np.ndarray, kappa: np.ndarray) -> float:
+    r = prob.c + prob.bs @ p + prob.e * kappa[:, None]
+    return float(np.sum(prob.w * np.sum(r * r, axis=1))
+                 + prob.lam * np.sum(prob.w * (kappa - 1.0) ** 2) + prob.mu * float(p @ p))
+
+
+def _optimal_gains(prob: QPProblem3D, p: np.ndarray) -> np.ndarray:
+    base = prob.c + prob.bs @ p
+    e2 = np.sum(prob.e * prob.e, axis=1)
+    kappa = (prob.lam - np.sum(prob.e * base, axis=1)) / (e2 + prob.lam)
+    return np.clip(kappa, 1.0, prob.kappa_max)
+
+
+def reduced_oracle3d(prob: QPProblem3D) -> tuple[np.ndarray, np.ndarray]:
+    """Exact solution with the gains eliminated (closed-form clipped optimum for fixed P) and
+    L-BFGS-B on the N scaled pressures, as core.controller.reduced_oracle: the tests' check of
+    OSQP. Returns (p, kappa)."""
+    from scipy.optimize import minimize
+
+    def f(p):
+        kappa = _optimal_gains(prob, p)
+        r = prob.c + prob.bs @ p + prob.e * kappa[:, None]
+        grad = 2.0 * np.einsum("i,ia,iaj->j", prob.w, r, prob.bs) + 2.0 * prob.mu * p
+        return problem_cost3d(prob, p, kappa), grad
+
+    m = prob.bs.shape[2]
+    best = None
+    for start in [np.full(m, 0.5), np.zeros(m), *np.eye(m)]:
+        res = minimize(f, start, jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * m,
+                       options={"ftol": 1e-16, "gtol": 1e-13, "maxiter": 500})
+        if best is None or res.fun < best.fun:
+            best = res
+    return best.x, _optimal_gains(prob, best.x)
+
+
+class QPController3D:
+    """The 3D QP for one rig, muscle layout and controller configuration; OSQP set up once."""
+
+    def __init__(self, rig: RigParams, layout: MuscleLayout3D | None = None,
+                 config: ControllerParams | None = None, n_nodes: int | None = None, *,
+                 rod3d: Rod3DParams | None = None, eps: float = 1e-6,
+                 osqp_settings: dict | None = None) -> None:
+        self.rig = rig
+        config = config or rig.controller
+        # The paper's programme only: the model correction and the shape low-pass (beyond the
+        # paper, core/model_correction.py) are not carried to 3D yet. A configuration that
+        # asks for them runs without them, and says so here.
+        self.dropped = tuple(name for name, on in (
+            ("model_correction", config.model_correction),
+            ("model_shape_lowpass_s", config.model_shape_lowpass_s > 0)) if on)
+        self.config = dataclasses.replace(config, model_correction=False,
+                                          model_shape_lowpass_s=0.0)
+        # The controller's model holds the law at zero past eps_max, as core/controller.py's.
+        self.model = Rod3DModel(rig, layout, n_nodes, rod3d=rod3d, slack_muscles=True)
+        grid = self.model.grid
+        self.n = n = grid.n
+        self.n_muscles = m = rig.n_muscles
+        self.w = grid.weights / grid.length_m
+        self.dead_zone_pa = np.array([mu.dead_zone_pa for mu in rig.muscles])
+        p_max = np.minimum(np.array(rig.max_pressures_pa), self.config.max_pressure_pa)
+        self.p_max_command_pa = p_max
+        self.p_max_eff_pa = np.maximum(p_max - self.dead_zone_pa, 1.0)
+        self.kappa_max = self.config.gain_upper_ratio
+        self.lam = self.config.regularization
+        self.mu = self.config.pressure_regularization
+        # The planar controller's Hessian pattern and write order (core/controller.py): the
+        # pressure block's upper triangle by columns, then per gain column its N couplings and
+        # its diagonal. Same pattern, same order, so OSQP sees the planar problem bit for bit
+        # where the data agree.
+        rows = [r for j in range(m) for r in range(j + 1)]
+        cols = [j for j in range(m) for _ in range(j + 1)]
+        for i in range(n):
+            rows += [*range(m), m + i]
+            cols += [m + i] * (m + 1)
+        size = n + m
+        pattern = sp.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=(size, size))
+        pattern.sort_indices()
+        order = {}
+        for col in range(size):
+            for k in range(pattern.indptr[col], pattern.indptr[col + 1]):
+                order[(int(pattern.indices[k]), col)] = k
+        written = [order[(r, c)] for r, c in zip(rows, cols, strict=True)]
+        assert written == list(range(len(rows))), "Hessian data order"
+        head = m * (m + 1) // 2
+        self._head_rows, self._head_cols = np.array(rows[:head]), np.array(cols[:head])
+        settings = dict(eps_abs=eps, eps_rel=eps, max_iter=4000, polishing=False,
+                        polish_refine_iter=3, warm_starting=True, verbose=False,
+                        check_termination=5, adaptive_rho=True, rho=0.1)
+        settings.update(osqp_settings or {})
+        placeholder = pattern.copy()
+        placeholder.data[:] = 0.0
+        placeholder.data[[order[(j, j)] for j in range(m)]] = 1.0
+        placeholder.data[[order[(m + i, m + i)] for i in range(n)]] = 1.0
+        self._solver = osqp.OSQP()
+        self._solver.setup(P=placeholder, q=np.zeros(size), A=sp.identity(size, format="csc"),
+                           l=np.zeros(size), u=np.concatenate([np.ones(m), np.zeros(n)]),
+                           **settings)
+
+    # -- the problem -------------------------------------------------------------------------
+    def joint_frames_for_error(self, rotations: np.ndarray) -> np.ndarray:
+        """The frames e_R compares: the clamp's at joint 0 (for shape and target alike, so
+        e = 0 there), the geodesic midpoint of the two segments at the others (the planar
+        controller's mean angle)."""
+        frames = self.model.joint_frames(rotations)
+        frames[0] = self.model.clamp_rotation
+        return frames
+
+    def errors(self, rotations: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """(n, 3) e_R at the joints, in segment i's frame (where l_i lives: core/rod3d.py's
+        residual): taken between the joints' midpoint frames and carried by exp(-u_i/2)."""
+        mid = self.joint_frames_for_error(rotations)
+        e_mid = attitude_error(mid, self.joint_frames_for_error(targets))
+        half_back = so3_exp(-0.5 * self.model.joint_rotation_vectors(rotations))
+        return np.einsum("iab,ib->ia", half_back, e_mid)
+
+    def _at_joints(self, rotations: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """(n, 3) body angular velocities of the segments at the joints, in segment i's
+        frame: 0 at the clamp (it does not turn), else the mean of segment i's and segment
+        i-1's (carried by Q_i^T); the planar mean when all turn about one axis."""
+        q = self.model.joint_turns(rotations)
+        out = np.zeros((self.n, 3))
+        out[1:] = 0.5 * (np.einsum("iba,ib->ia", q[1:], values[:-1]) + values[1:])
+        return out
+
+    def problem(self, rotations: np.ndarray, targets: np.ndarray,
+                omega: np.ndarray | None = None, *,
+                omega_target: np.ndarray | None = None) -> QPProblem3D:
+        """The scaled QP for the shape ``rotations`` (n, 3, 3) and target (n, 3, 3);
+        ``omega`` (n, 3) body angular velocity at the segments (the PD form's), and
+        ``omega_target`` (n, 3) the target's, in its own body frame."""
+        cfg = self.config
+        scale = cfg.gain_lower_bound
+        l0, b = self.model.actual_input(rotations)
+        e_r = self.errors(rotations, targets)
+        c = l0 / scale
+        if not cfg.clamp_term:
+            c = c.copy()
+            c[0] = 0.0
+        if cfg.mode == "p":
+            e = e_r
+        else:
+            if omega is None:
+                raise ValueError("the PD form needs an angular-velocity estimate")
+            e = self._at_joints(rotations, np.asarray(omega, float))
+            if omega_target is not None:
+                # w* in the target's body frame, seen from the shape's: R_i^T R*_i w*.
+                rel = np.swapaxes(rotations, -1, -2) @ targets
+                e = e - np.einsum("iab,ib->ia", rel,
+                                  self._at_joints(targets, np.asarray(omega_target, float)))
+            c = c + (cfg.k_theta / scale) * e_r
+        bs = b * (self.p_max_eff_pa / scale)
+        if not cfg.clamp_term:
+            bs[0] = 0.0
+        return QPProblem3D(c=c, bs=bs, e=e, w=self.w, lam=self.lam, mu=self.mu,
+                           kappa_max=self.kappa_max, scale=scale, p_max_pa=self.p_max_eff_pa,
+                           l0=l0 / scale)
+
+    def _gain_scale(self, prob: QPProblem3D) -> np.ndarray:
+        return np.sqrt(np.sum(prob.e * prob.e, axis=1) + prob.lam)
+
+    def _hessian_and_q(self, prob: QPProblem3D) -> tuple[np.ndarray, np.ndarray]:
+        """In kappa: sum w |c + Bs p + e kappa|^2 + lam sum w (kappa - 1)^2 + mu |p|^2; with
+        kappa = v / s, s = sqrt(|e|^2 + lam), the v diagonal is 2 w, the couplings
+        2 w Bs^T e / s, and q_v = 2 w (e . c - lam) / s (the planar ones with e^2 -> |e|^2)."""
+        w, bs, e, c = prob.w, prob.bs, prob.e, prob.c
+        m = self.n_muscles
+        s = self._gain_scale(prob)
+        wb = bs * w[:, None, None]  # (n, 3, N)
+        hpp = 2.0 * np.einsum("iaj,iak->jk", bs, wb) + 2.0 * prob.mu * np.eye(m)
+        head = hpp[self._head_rows, self._head_cols]
+        cols = np.empty((self.n, m + 1))
+        cols[:, :m] = 2.0 * np.einsum("iaj,ia->ij", wb, e) / s[:, None]
+        cols[:, m] = 2.0 * w
+        data = np.concatenate([head, cols.ravel()])
+        q_p = 2.0 * np.einsum("iaj,ia->j", wb, c)
+        q = np.concatenate([q_p, 2.0 * w * (np.sum(e * c, axis=1) - prob.lam) / s])
+        return data, q
+
+    def safe_pressures(self) -> np.ndarray:
+        return np.minimum(np.full(self.n_muscles, self.config.safe_pressure_pa),
+                          self.p_max_command_pa)
+
+    def solve(self, rotations: np.ndarray, targets: np.ndarray,
+              omega: np.ndarray | None = None, *,
+              omega_target: np.ndarray | None = None) -> QPResult:
+        """This period's QP; never raises on bad numbers (``solved=False`` and the safe
+        pressures instead), as QPController.solve."""
+        t0 = time.perf_counter()
+        rotations = np.asarray(rotations, float)
+        targets = np.asarray(targets, float)
+        shape = (self.n, 3, 3)
+        if (rotations.shape != shape or targets.shape != shape
+                or not (np.isfinite(rotations).all() and np.isfinite(targets).all())
+                or (omega is not None and not (np.shape(omega) == (self.n, 3)
+                                               and np.isfinite(omega).all()))
+                or (omega_target is not None
+                    and not (np.shape(omega_target) == (self.n, 3)
+                             and np.isfinite(omega_target).all()))):
+            return self._failed("non-finite or mis-shaped state", t0)
+        try:
+            prob = self.problem(rotations, targets, omega, omega_target=omega_target)
+        except ValueError as exc:
+            return self._failed(str(exc), t0)
+        data, q = self._hessian_and_q(prob)
+        if not (np.isfinite(data).all() and np.isfinite(q).all()):
+            return self._failed("non-finite problem data", t0)
+        s = self._gain_scale(prob)
+        m = self.n_muscles
+        lo = np.concatenate([np.zeros(m), s])
+        hi = np.concatenate([np.ones(m), self.kappa_max * s])
+        self._solver.update(Px=data, q=q, l=lo, u=hi)
+        res = self._solver.solve(raise_error=False)
+        status = str(res.info.status)
+        if not (status in ("solved", "solved inaccurate") and res.x is not None
+                and np.isfinite(res.x).all()):
+            return self._failed(f"OSQP: {status}", t0, iterations=int(res.info.iter))
+        x = res.x
+        p_hat = np.clip(x[:m], 0.0, 1.0)
+        kappa = np.clip(x[m:] / s, 1.0, self.kappa_max)
+        return QPResult(
+            pressures_pa=self.command_pressures(p_hat * prob.p_max_pa),
+            gain=kappa * prob.scale,
+            realizability_residual=self.realizability_residual(prob, p_hat, kappa),
+            status=status,
+            solved=True,
+            solve_time_s=time.perf_counter() - t0,
+            iterations=int(res.info.iter),
+        )
+
+    def command_pressures(self, p_eff_pa: np.ndarray) -> np.ndarray:
+        """Dead zone added back where a muscle is used, then clamped to [0, P_max]."""
+        p = np.asarray(p_eff_pa, float)
+        p = np.where(p > 0.0, p + self.dead_zone_pa, 0.0)
+        p = np.where(np.isfinite(p), p, 0.0)
+        return np.minimum(np.maximum(p, 0.0), self.p_max_command_pa)
+
+    def realizability_residual(self, prob: QPProblem3D, p_hat: np.ndarray,
+                               kappa: np.ndarray) -> float:
+        """||l - l*||_{L2} / ||l*||_{L2} over the joints and components, the denominator
+        floored at the l* of a 1 mrad error at k_bar (core/controller.py)."""
+        gain_term = prob.e * kappa[:, None]
+        r = prob.c + prob.bs @ p_hat + gain_term
+        l_star = (prob.l0 - prob.c) - gain_term
+        num = math.sqrt(float(np.sum(prob.w * np.sum(r * r, axis=1))))
+        den = max(math.sqrt(float(np.sum(prob.w * np.sum(l_star * l_star, axis=1)))),
+                  _RESIDUAL_FLOOR_RAD)
+        return num / den
+
+    def _failed(self, status: str, t0: float, iterations: int = 0) -> QPResult:
+        return QPResult(
+            pressures_pa=self.safe_pressures(),
+            gain=np.full(self.n, self.config.gain_lower_bound),
+            realizability_residual=float("nan"),
+            status=status,
+            solved=False,
+            solve_time_s=time.perf_counter() - t0,
+            iterations=iterations,
+        )
