@@ -45,7 +45,16 @@ function lastAtOrBefore(ts, t) {
 
 function params() {
   const q = new URLSearchParams(window.location.search);
-  return { ids: q.get("ids") || "", align: q.get("align") || "start", shifts: q.get("shifts") || "" };
+  return { ids: q.get("ids") || "", tag: q.get("tag") || "", align: q.get("align") || "start", shifts: q.get("shifts") || "" };
+}
+
+// A tag (a campaign's: campaign:<name>) as its trials' ids, oldest first; more than six is
+// said, not cut short.
+async function idsOfTag(tag) {
+  const rows = await get(`/api/trials?${new URLSearchParams({ tag, limit: "7" })}`);
+  if (rows.length > 6) throw new Error(`tag “${tag}” has more than 6 trials: tick the ones to compare in the history, or list their ids`);
+  if (rows.length < 2) throw new Error(`tag “${tag}” has ${rows.length} trial${rows.length === 1 ? "" : "s"}: a comparison needs 2 to 6`);
+  return rows.map((r) => r.id).sort((a, b) => a - b).join(",");
 }
 
 function query(p) {
@@ -56,6 +65,7 @@ function query(p) {
 
 function showForm(p) {
   $("#cmp-ids").value = p.ids;
+  state.shownIds = p.ids;
   const isEvent = p.align.startsWith("event:");
   $("#cmp-align").value = isEvent ? "event" : p.align;
   $("#cmp-event-box").hidden = !isEvent;
@@ -72,8 +82,23 @@ async function load(p) {
   const msg = $("#cmp-msg");
   msg.textContent = "";
   msg.classList.remove("ok");
+  if (p.tag && !p.ids) {
+    try {
+      p = { ...p, ids: await idsOfTag(p.tag) };
+    } catch (err) {
+      state.error = err.message;
+      state.data = null;
+      $("#compare").dataset.state = "error";
+      clearViews();
+      showError($("#compare"), err, msg);
+      return;
+    }
+  }
+  $("#cmp-tag").value = p.tag || "";
   showForm(p);
-  window.history.replaceState(null, "", `${window.location.pathname}?${query(p)}`);
+  const here = query(p);
+  if (p.tag) here.set("tag", p.tag);
+  window.history.replaceState(null, "", `${window.location.pathname}?${here}`);
   let data;
   try {
     data = await get(`/api/compare?${query(p)}`);
@@ -419,7 +444,11 @@ function pause() {
 
 $("#cmp-form").addEventListener("submit", (e) => {
   e.preventDefault();
-  load({ ids: $("#cmp-ids").value.trim().replace(/\s+/g, ""), align: formAlign(), shifts: "" });
+  const tag = $("#cmp-tag").value.trim();
+  const ids = $("#cmp-ids").value.trim().replace(/\s+/g, "");
+  // A tag typed with the ids left as they were: the tag's trials.
+  const fromTag = tag && (!ids || ids === state.shownIds);
+  load({ ids: fromTag ? "" : ids, tag: fromTag ? tag : "", align: formAlign(), shifts: "" });
 });
 $("#cmp-align").addEventListener("change", () => { $("#cmp-event-box").hidden = $("#cmp-align").value !== "event"; });
 $("#cmp-apply-shifts").addEventListener("click", () => {

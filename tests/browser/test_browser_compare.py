@@ -21,7 +21,7 @@ PLOTS = ["#cmp-plot-error", "#cmp-plot-pressure", "#cmp-plot-theta"]
 def _rest(srv) -> None:
     """Vent and wait for the hanging arm, so the next trial starts from it."""
     srv.request("POST", "/api/pressure", {"pressure_kpa": [0, 0]})
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 180
     while True:
         st = srv.request("GET", "/api/state")
         theta, measured = st["theta_markers_rad"], st["measured_kpa"] or [1.0]
@@ -43,8 +43,9 @@ def server(browser, tmp_path_factory):
         for name, p1, gain in (("soft", 8.0, 1e5), ("softer", 8.0, 5e4), ("far", 12.0, 1e5)):
             ids.append(srv.request("POST", "/api/trials", {
                 "name": name, "target": {"from_pressure_kpa": [p1, 0]}, "timeout_s": 2.0,
-                "controller": {"stop_error": 1e-6, "gain_lower_bound": gain}})["id"])
-            deadline = time.monotonic() + 30
+                "controller": {"stop_error": 1e-6, "gain_lower_bound": gain},
+                "tags": ["campaign:cmp"] if p1 == 8.0 else []})["id"])
+            deadline = time.monotonic() + 180  # lock-step: a starved box only makes it later
             while srv.request("GET", f"/api/trials/{ids[-1]}")["status"] == "running":
                 assert time.monotonic() < deadline
                 time.sleep(0.1)
@@ -174,3 +175,19 @@ def test_a_refused_comparison_draws_nothing_and_says_why(page, server):
     page.click("#cmp-form button[type=submit]")
     page.wait_for_function("document.querySelector('#compare').dataset.state === 'error'")
     assert f"trial {server.ids[0]} did not converge" in page.inner_text("#cmp-msg")
+
+
+def test_a_campaign_tag_names_the_trials(page, server):
+    page.fill("#cmp-ids", "")
+    page.fill("#cmp-tag", "campaign:cmp")
+    page.select_option("#cmp-align", "start")
+    page.click("#cmp-form button[type=submit]")
+    page.wait_for_function("document.querySelector('#compare').dataset.state === 'ready'")
+    assert page.evaluate("window.softarm.data.ids") == server.ids[:2]
+    assert page.input_value("#cmp-ids") == ",".join(map(str, server.ids[:2]))
+    assert "tag=campaign%3Acmp" in page.url
+    page.fill("#cmp-ids", "")
+    page.fill("#cmp-tag", "nobody")
+    page.click("#cmp-form button[type=submit]")
+    page.wait_for_function("document.querySelector('#compare').dataset.state === 'error'")
+    assert "tag “nobody” has 0 trials" in page.inner_text("#cmp-msg")

@@ -70,8 +70,12 @@ class FoxgloveClient:
 
     def receive(self, timeout_s: float) -> tuple[str, int, bytes] | None:
         """The next message-data frame as (topic, log time ns, payload); None if a text
-        frame came instead (it is read: a new advertisement is kept)."""
-        msg = self.ws.recv(timeout=timeout_s)
+        frame came instead (it is read: a new advertisement is kept) or none in
+        ``timeout_s``."""
+        try:
+            msg = self.ws.recv(timeout=timeout_s)
+        except TimeoutError:
+            return None
         if isinstance(msg, str):
             self._text(msg)
             return None

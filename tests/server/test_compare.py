@@ -93,7 +93,7 @@ def lab3(tmp_path_factory):
                                ("c", 12, {"stop_error": 1e-6})):
             tid = srv.start_trial(name=name, target={"from_pressure_kpa": [p1, 0]},
                                   controller=ctrl, timeout_s=1.5)
-            srv.wait_trial_end(tid)
+            srv.wait_trial_end(tid, 180.0)  # lock-step: a starved box only makes it later
             ids.append(tid)
             _rest(srv)
         srv.lab.recorder.flush()
@@ -112,7 +112,7 @@ def _rest(srv) -> None:
         st = srv.state()
         theta, measured = st["theta_markers_rad"], st["measured_kpa"] or [1.0]
         return theta is not None and max(map(abs, theta)) < 0.05 and max(measured) < 0.2
-    wait_for(still, 60.0, 0.05, "the hanging arm")
+    wait_for(still, 180.0, 0.05, "the hanging arm")
 
 
 def _late_copy(srv, tid: int, late_s: float) -> int:
@@ -221,6 +221,30 @@ def test_incompatible_rigs_are_refused_naming_the_counts(lab3):
             for s in session.exec(select(Sample).where(Sample.trial_id == b)).all():
                 s.command_pa_json = json.dumps(json.loads(s.command_pa_json)[:2])
                 session.add(s)
+            session.commit()
+
+
+def test_trials_of_two_rigs_are_compared_and_said(lab3):
+    """Rigs of one arm (same muscles and markers) but other names: compared, the warning and
+    the differing rig_name row say so."""
+    a, b = lab3.ids[:2]
+    with Session(lab3.lab.engine) as session:
+        row = session.get(Trial, b)
+        row.rig_name = "arm-2"
+        session.add(row)
+        session.commit()
+    try:
+        body = _get(lab3, ids=f"{a},{b}").json()
+        assert any("different rigs" in w and "arm-2" in w for w in body["warnings"])
+        rig = next(r for r in body["settings"]["record"] if r["key"] == "rig_name")
+        assert rig == {"key": "rig_name", "values": ["sim", "arm-2"], "same": False}
+        r = _get(lab3, ids=f"{a},{b}", rig="sim")
+        assert r.status_code == 409 and f"trial {b} belongs to rig 'arm-2'" in r.json()["detail"]
+    finally:
+        with Session(lab3.lab.engine) as session:
+            row = session.get(Trial, b)
+            row.rig_name = "sim"
+            session.add(row)
             session.commit()
 
 

@@ -33,21 +33,23 @@ def test_a_foxglove_client_receives_the_live_signals(tmp_path, capfd):
             tid = srv.start_trial(name="live", target={"from_pressure_kpa": [8, 0]},
                                   timeout_s=1.0)
             got: dict[str, list] = {"/signals": [], "/arm/scene": [], "/camera/image": []}
+            in_trial = []  # /signals with the trial's error (a loaded box may start it late)
 
             def enough():
                 m = fox.receive(5.0)
                 if m is not None:
                     got[m[0]].append(m)
-                return len(got["/signals"]) >= 60 and got["/arm/scene"] and \
-                    got["/camera/image"]
-            wait_for(enough, 60.0, 0.0, "60 /signals messages, a scene and a frame")
-            srv.wait_trial_end(tid)
+                    if m[0] == "/signals" and json.loads(m[2])["error_norm"] is not None:
+                        in_trial.append(m)
+                return len(in_trial) >= 30 and got["/arm/scene"] and got["/camera/image"]
+            wait_for(enough, 180.0, 0.0, "30 /signals messages of the trial, a scene, a frame")
+            srv.wait_trial_end(tid, 180.0)
         signals = [json.loads(p) for _t, _ns, p in got["/signals"]]
         ks = [s["k"] for s in signals]
         assert ks == list(range(ks[0], ks[0] + len(ks)))  # none lost on the way
         assert set(signals[-1]) == set(SIGNALS_SCHEMA["properties"])
         assert len(signals[-1]["theta_rad"]) == 10 and len(signals[-1]["command_kpa"]) == 2
-        assert any(s["error_norm"] is not None for s in signals)
+        assert len(signals) >= len(in_trial) >= 30
         times = [s["t_s"] for s in signals]
         assert times == sorted(times)
         assert got["/camera/image"][0][2].find(b"\xff\xd8\xff") >= 0  # a JPEG inside
