@@ -265,7 +265,10 @@ def test_starts_against_a_stopped_loop_never_run_later_and_never_share_an_id(tmp
                 break
             assert "watchdog" in srv.state()["fault"]["reason"]
             assert srv.http.post("/api/resume", json={"clear": "fault"}).status_code == 200
-            time.sleep(1.0)  # a second trip, when it comes, comes within this
+            try:  # a second trip, when it comes, comes within this
+                wait_for(lambda: srv.state()["state"] == "fault" or None, 1.5, what="a trip")
+            except AssertionError:
+                break
         # The next start gets a new id and runs under its own name.
         tid = srv.start_trial(name="after", target={"from_pressure_kpa": [10.0, 0.0]},
                               timeout_s=30.0)

@@ -32,12 +32,15 @@ def _server(tmp_path, **kw) -> LiveServer:
     return LiveServer(tmp_path, truth_noise_rad=5e-4, sim_speed=4.0, **kw)
 
 
-async def _collect(url: str, until: set[str], timeout_s: float = 30.0) -> list[dict]:
+async def _collect(url: str, until: set[str], subscribed: asyncio.Event | None = None,
+                   timeout_s: float = 30.0) -> list[dict]:
     out: list[dict] = []
     async with websockets.connect(url) as ws:
         async with asyncio.timeout(timeout_s):
             while True:
                 msg = json.loads(await ws.recv())
+                if subscribed is not None:
+                    subscribed.set()  # a message came: this socket is the hub's subscriber
                 if msg["type"] == "event":
                     out.append(msg)
                     if msg["event"] in until:
@@ -55,9 +58,11 @@ def test_sweep_fits_the_misspecified_plant_and_apply_lets_trials_converge(tmp_pa
         nominal_e = lab.rig_params.rod.youngs_modulus_pa
 
         async def run():
+            subscribed = asyncio.Event()
             task = asyncio.create_task(_collect(srv.ws_url(), {"calibration_done",
-                                                               "calibration_refused"}))
-            await asyncio.sleep(0.3)
+                                                               "calibration_refused"},
+                                                subscribed))
+            await asyncio.wait_for(subscribed.wait(), 30.0)
             r = await asyncio.to_thread(srv.http.post, "/api/calibrations", json=SWEEP)
             return r, await task
 

@@ -13,12 +13,15 @@ import websockets
 from tests.helpers.server_harness import AUTH, LiveServer, wait_for
 
 
-async def _collect(url: str, until_event: str, timeout_s: float = 40.0) -> list[dict]:
+async def _collect(url: str, until_event: str, subscribed: asyncio.Event | None = None,
+                   timeout_s: float = 40.0) -> list[dict]:
     out: list[dict] = []
     async with websockets.connect(url) as ws:
         async with asyncio.timeout(timeout_s):
             while True:
                 msg = json.loads(await ws.recv())
+                if subscribed is not None:
+                    subscribed.set()  # a message came: this socket is the hub's subscriber
                 out.append(msg)
                 if msg["type"] == "event" and msg["event"] == until_event:
                     return out
@@ -35,8 +38,9 @@ def test_target_from_20_kpa_converges_through_the_vision_path(tmp_path):
         assert len(r.json()["theta_markers_rad"]) == 10
 
         async def run() -> list[dict]:
-            task = asyncio.create_task(_collect(srv.ws_url(), "trial_converged"))
-            await asyncio.sleep(0.3)
+            subscribed = asyncio.Event()
+            task = asyncio.create_task(_collect(srv.ws_url(), "trial_converged", subscribed))
+            await asyncio.wait_for(subscribed.wait(), 30.0)
             trial_id = await asyncio.to_thread(srv.start_trial, name="flow", timeout_s=30)
             msgs = await task
             return trial_id, msgs
