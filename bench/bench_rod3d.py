@@ -3,6 +3,7 @@
 
     .venv/bin/python bench/bench_rod3d.py                 # the table of docs/results.md
     .venv/bin/python bench/bench_rod3d.py --nodes 30 60 120 --json out.jsonl
+    .venv/bin/python bench/bench_rod3d.py --part stability | random | controller
 
 The reference is the continuum Kirchhoff rod of docs/model.md ("The rod in three dimensions")
 solved by scipy.integrate.solve_bvp (collocation on an adaptive mesh, its own discretisation):
@@ -17,6 +18,14 @@ collocation (the chain's shape) and of each pointwise Newton (the chain's curvat
 Cases: 10/20/30 kPa on one muscle and on two neighbouring ones, for 3 and 4 muscles around
 the backbone (the first at 0.3 rad, so none lies on an axis); then one unequal pair, which
 twists the rod (beyond the issue's aim).
+
+"settled": the chain's equilibrium kicked along its most unstable direction and slid down
+the energy to a stable one (Statics3D.settle; what the arm would do from a saddle), how far
+its tip moved, its largest twist (1/m), and its own gap to the continuum BVP started from it
+(n0: the first --nodes).
+"min stiff" is the smallest eigenvalue of the chain's energy Hessian at its equilibrium,
+N m/rad: negative, a saddle the arm would leave (docs/model.md); "snaps", continuation steps
+at which the chain's load path ended in a fold and it slid to another branch.
 
 Sizes printed after the table (docs/model.md):
 - torsion: the tip's move when G J_t is made 100x stiffer, and the largest twist;
@@ -86,8 +95,9 @@ class Continuum:
         self.L = rod.length_m
         self.w = rod.weight_per_length_n_m
         g_mod = rod.youngs_modulus_pa / (2 * (1 + rod3d.poisson_ratio))
-        self.k = np.array([rod.bending_stiffness_n_m2] * 2
-                          + [g_mod * rod3d.torsion_factor * rod.second_moment_m4])
+        ej = rod.bending_stiffness_n_m2
+        self.k = np.array([ej, ej * rod3d.second_moment_ratio,
+                           g_mod * rod3d.torsion_factor * rod.second_moment_m4])
         self.dirs = layout.bend_directions  # (N, 3)
         self.d = np.array(layout.offsets_m)
         ms = rig.muscles
@@ -252,20 +262,102 @@ def cases():
     yield 3, "unequal", np.array([30e3, 10e3, 0.0])
 
 
+def part_stability(rig) -> None:
+    """The planar rig's one-muscle equilibria in 3D: the energy Hessian's smallest eigenvalue
+    (N m/rad) as the out-of-plane bending (J_2 / J) and the torsion (J_t / J) stiffen."""
+    pressures = (1e3, 2e3, 5e3, 10e3, 20e3, 30e3)
+    print("planar rig, muscle 1 alone; smallest eigenvalue of the energy Hessian, N m/rad")
+    print(f"{'J2/J':>6} {'Jt/J':>6} " + " ".join(f"{p / 1e3:>8g}kPa" for p in pressures))
+    for ratio, torsion in ((1, 2), (3.8, 2.7), (10, 2), (1, 200), (3.8, 20), (100, 200)):
+        solver = Statics3D(rig, rod3d=Rod3DParams(second_moment_ratio=ratio,
+                                                  torsion_factor=torsion))
+        vals = [solver.solve([p, 0.0]).min_stiffness_n_m for p in pressures]
+        print(f"{ratio:>6g} {torsion:>6g} " + " ".join(f"{v:>+11.2e}" for v in vals))
+
+
+def part_random(rig, count: int = 60, seed: int = 0) -> None:
+    """Robustness: random pressure vectors (each muscle off with probability 0.3, else
+    uniform in [0, 30] kPa) on 3 and 4 muscles, both laws: failures, CPU time, snaps,
+    and how many equilibria are stable."""
+    rng = np.random.default_rng(seed)
+    for n_muscles in (3, 4):
+        ring, layout = ring_rig(rig, n_muscles, FIRST_ANGLE_RAD)
+        for slack in (False, True):
+            solver = Statics3D(ring, layout, slack_muscles=slack)
+            fails, times, stable, snaps = 0, [], 0, 0
+            for _ in range(count):
+                p = rng.uniform(0, 30e3, n_muscles) * (rng.uniform(size=n_muscles) < 0.7)
+                t0 = time.process_time()
+                try:
+                    shape = solver.solve(p)
+                    stable += shape.stable
+                    snaps += shape.snaps > 0
+                except Exception as exc:  # noqa: BLE001 - counted and shown
+                    fails += 1
+                    print(f"   failed at {np.round(p / 1e3, 2).tolist()} kPa: {exc}")
+                times.append(time.process_time() - t0)
+            t = np.array(times)
+            print(f"N={n_muscles} {'slack' if slack else 'arm'} law: {count} solves, {fails} "
+                  f"failed, {stable} stable, {snaps} with a snap; CPU s median "
+                  f"{np.median(t):.3f}, max {t.max():.2f}")
+
+
+def part_controller(rig, periods: int = 40, seed: int = 0) -> None:
+    """The 3D QP on the planar rig with a planar target against core/controller.py: the
+    largest difference of the commands over ``periods`` noisy periods, P and PD forms."""
+    import dataclasses
+
+    from core.controller import QPController
+    from core.controller3d import QPController3D
+    from core.statics import StaticsSolver
+
+    statics = StaticsSolver(rig)
+    target = statics.solve((10e3, 0.0)).theta
+    start = statics.solve((2e3, 6e3)).theta
+    for mode, extra in (("p", {}), ("pd", {"gain_lower_bound": 1e4, "regularization": 1e-2})):
+        cfg = dataclasses.replace(rig.controller, model_correction=False,
+                                  model_shape_lowpass_s=0.0, mode=mode, **extra)
+        flat, solid = QPController(rig, cfg), QPController3D(rig, config=cfg)
+        rng = np.random.default_rng(seed)
+        worst_p, worst_k, t2, t3 = 0.0, 0.0, [], []
+        for k in range(periods):
+            theta = start + (target - start) * k / periods + rng.normal(scale=0.02,
+                                                                       size=start.shape)
+            omega = rng.normal(scale=0.3, size=start.shape)
+            w3 = np.zeros((start.size, 3))
+            w3[:, 0] = -omega
+            a = flat.solve(theta, target, omega)
+            b = solid.solve(planar_rotations(theta), planar_rotations(target), w3)
+            worst_p = max(worst_p, float(np.max(np.abs(a.pressures_pa - b.pressures_pa))))
+            worst_k = max(worst_k, float(np.max(np.abs(a.gain - b.gain) / a.gain)))
+            t2.append(a.solve_time_s)
+            t3.append(b.solve_time_s)
+        print(f"{mode} form, {periods} periods: max |dP| {worst_p:.2e} Pa, max relative "
+              f"|dk| {worst_k:.2e}; solve median {np.median(t2) * 1e3:.2f} ms planar, "
+              f"{np.median(t3) * 1e3:.2f} ms 3D")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--part", choices=["bvp", "stability", "random", "controller"],
+                    default="bvp")
     ap.add_argument("--nodes", type=int, nargs="+", default=[30])
     ap.add_argument("--json", default="", help="append one JSON line per case to this file")
     ap.add_argument("--tol", type=float, default=1e-9, help="solve_bvp's tolerance")
     args = ap.parse_args(argv)
     rig = load_rig()
+    if args.part != "bvp":
+        {"stability": part_stability, "random": part_random,
+         "controller": part_controller}[args.part](rig)
+        return
     rod3d = Rod3DParams()
     stiff_torsion = Rod3DParams(torsion_factor=rod3d.torsion_factor * 100)
     rows = []
     print(f"{'N':>2} {'pressed':>8} {'P kPa':>12} " + " ".join(
         f"{'gap n=' + str(n) + ' mm':>14}" for n in args.nodes)
         + f" {'bvp nodes':>9} {'bvp res':>8} {'chain s':>7} {'bvp s':>6} {'twist max':>9}"
-        f" {'GJx100 tip mm':>13}")
+        f" {'GJx100 tip mm':>13} {'min stiff':>9} {'snaps':>5} | settled: {'moved mm':>8}"
+        f" {'twist':>6} {'gap n0 mm':>9}")
     for n_muscles, which, p in cases():
         ring, layout = ring_rig(rig, n_muscles, FIRST_ANGLE_RAD)
         gaps, row = [], {"n_muscles": n_muscles, "pressed": which,
@@ -291,6 +383,20 @@ def main(argv=None) -> None:
         row["torsion_x100_tip_move_mm"] = float(
             np.linalg.norm(stiff.tip_m - base_shape.tip_m) * 1e3)
         row["max_twist_per_m"] = float(np.max(np.abs(base_shape.curvature[:, 2])))
+        row["min_stiffness_n_m"] = base_shape.min_stiffness_n_m
+        row["snaps"] = base_shape.snaps
+        # Where the arm would go from a saddle: settled (kicked, down the energy), and that
+        # shape against the continuum too (its own BVP, from the settled chain).
+        settled = base_solver.settle(base_shape)
+        row["settled_stable"] = settled.stable
+        row["settled_moved_mm"] = float(np.linalg.norm(settled.tip_m - base_shape.tip_m) * 1e3)
+        row["settled_twist_per_m"] = float(np.max(np.abs(settled.curvature[:, 2])))
+        if settled is base_shape:
+            row["settled_gap_mm"] = gaps[0]
+        else:
+            tip_s, res_s = continuum_solution(ring, layout, p, settled, rod3d, tol=args.tol)
+            row["settled_gap_mm"] = float(np.linalg.norm(settled.tip_m - tip_s) * 1e3)
+            row["settled_bvp_status"] = int(res_s.status)
         row["strains_x1"] = strain_sizes(ring, base_solver.model, base_shape, 1.0)
         row["strains_x100"] = strain_sizes(ring, base_solver.model, base_shape, 100.0)
         rows.append(row)
@@ -298,7 +404,11 @@ def main(argv=None) -> None:
         print(f"{n_muscles:>2} {which:>8} {pk:>12} " + " ".join(f"{g:>14.4f}" for g in gaps)
               + f" {row['bvp_nodes']:>9} {row['bvp_max_residual']:>8.1e}"
               f" {row['chain_cpu_s']:>7.2f} {row['bvp_cpu_s']:>6.1f}"
-              f" {row['max_twist_per_m']:>9.2e} {row['torsion_x100_tip_move_mm']:>13.3f}")
+              f" {row['max_twist_per_m']:>9.2e} {row['torsion_x100_tip_move_mm']:>13.3f}"
+              f" {row['min_stiffness_n_m']:>+9.2e} {row['snaps']:>5} |"
+              f" {'stable' if row['settled_stable'] else 'SADDLE':>7}"
+              f" {row['settled_moved_mm']:>8.1f}"
+              f" {row['settled_twist_per_m']:>6.1f} {row['settled_gap_mm']:>9.4f}")
         if row["bvp_status"] != 0:
             print(f"   solve_bvp status {row['bvp_status']}: not converged")
     print("\nsimplifications (the Kirchhoff solution's force in a shearable, extensible rod):")

@@ -6,13 +6,17 @@ The planar model (core/models.py) is the moment balance of the part of the rod b
 same balance in 3D, in the body frame of the cross-section at s (Kirchhoff rod: no shear, no
 extension), reads
 
-    r(s) = K kappa(s) - sum_j d_j F_j(eps_j) n_j - R(s)^T G(s) = 0                  (3D-M1)
+    r(s) = K kappa - sum_j F_j(eps_j) d_j (a_j n_j - b_j e_3) / lambda_j - R^T G = 0    (3D-M1)
     G(s) = int_s^L (x(sigma) - x(s)) x (rho A g e_z) d sigma                          (3D-M2)
 
-with K = diag(EJ, EJ, G_s J_t) (bending about both axes, torsion), n_j = (-sin phi_j, cos phi_j,
-0) the direction of curvature that contracts muscle j (it sits at d_j (cos phi_j, sin phi_j, 0)
-in the body frame, so its tension pulls the rod's tangent toward it), and eps_j = d_j max(kappa .
-n_j, 0) the planar model's eps = d kappa on the concave side, measured along n_j.
+with K = diag(EJ_1, EJ_2, G_s J_t) (bending about both axes, torsion), n_j = (-sin phi_j,
+cos phi_j, 0) the direction of curvature that contracts muscle j (it sits at r_j = d_j (cos
+phi_j, sin phi_j, 0) in the body frame, so its tension pulls the rod's tangent toward it), and
+the muscle's line e_3 + kappa x r_j = a_j e_3 + b_j (e_3 x r_j / d_j): a_j = 1 - d_j kappa . n_j,
+b_j = d_j kappa_3, its stretch lambda_j = sqrt(a_j^2 + b_j^2) and its contraction eps_j =
+max(1 - lambda_j, 0). The tension acts along the muscle's own line, hence the twist term. On a
+bend without twist lambda_j = a_j and eps_j = d_j max(kappa . n_j, 0): the planar eps = d kappa
+on the concave side, and the moment F d n_j.
 
 Frames (docs/conventions.md, extended): the world frame is (x, y, z) with z down (gravity +z),
 y toward the planar rig's muscle 1, x = y cross z. The body frame's third axis is the tangent;
@@ -24,15 +28,19 @@ term: the 3D statics reproduce the planar statics to round-off (tests/core/test_
 
 Discretisation: the planar chain's, with rotations. n segments of ds, segment k's rotation R_k
 (at its centre, where theta_k lives), joint i between segment i-1 (the clamp for i = 0) and i,
-its curvature kappa_i = log(R_{i-1}^T R_i)^vee / l_i (l_0 = ds/2, else ds) and its frame the
-geodesic midpoint R_{i-1} exp(l_i kappa_i / 2) (on a planar shape the mean of the two angles,
-as the planar controller's joint angle). The weight of each segment sits at its centre, so
-(3D-M2) on the grid is G_i = (sum_{k>=i} g ds S_k t_k) x e_z with the planar model's S_k.
+its turn Q_i = R_{i-1}^T R_i with rotation vector u_i and curvature kappa_i = u_i / l_i (l_0 =
+ds/2, else ds). The weight of each segment sits at its centre, so (3D-M2) on the grid is
+G_i = (sum_{k>=i} g ds S_k t_k) x e_z with the planar model's S_k. The residual at joint i is
+(3D-M1) in segment i's frame, with K kappa - M_act carried there by SO(3)'s inverse left
+Jacobian at u_i: that makes it exactly the derivative of the model's energy (bending, twist,
+the muscles' work potential, the weight) with respect to a turn of joint i (a test checks it),
+so equilibria are the energy's stationary points and Newton's matrix, the Jacobian in the
+joints' turns, is its Hessian: each equilibrium says whether it is stable. On a planar shape
+every turn is about e_1 and the carrying changes nothing.
 
-The Jacobian of the 3n x 3n system is taken by central differences over body-frame
-perturbations R_k exp(delta), all 6n of them evaluated in one batched residual (the residual is
-vectorised over leading axes): a few ms, and Newton converges as with an exact Jacobian (its
-relative error is ~1e-9).
+The Jacobian is taken by central differences over the joints' turns Q_i exp(eta_i) (the part
+beyond joint i turned rigidly about it), all 6n evaluated in one batched residual (vectorised
+over leading axes): a few ms at n = 30, and its relative error is ~1e-10.
 """
 
 from __future__ import annotations
