@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from core.models import RodModel, muscle_force
+from core.params import DEFAULT_RIG_PATH, load_rig
 from core.rod3d import (
     MuscleLayout3D,
     Rod3DModel,
@@ -181,3 +182,14 @@ def test_the_planar_curl_is_a_saddle_in_3d_unless_out_of_plane_is_stiff(rig):
     # Either way it is the planar equilibrium (the symmetry keeps it in the plane).
     np.testing.assert_allclose(stiff.points_m, soft.points_m, atol=1e-12)
     assert Statics3D(rig).solve([0.0, 0.0]).stable  # hanging straight is stable
+
+
+@pytest.mark.parametrize("pressures_kpa", [(10, 0, 0, 10), (0, 20, 5, 0)])
+def test_the_two_section_rig_reduces_too(pressures_kpa):
+    """Muscles on spans (half a muscle at a section's boundary joint): the planar S-shape."""
+    two = load_rig(DEFAULT_RIG_PATH.parent / "sim_2section.toml")
+    p = np.array(pressures_kpa, float) * 1e3
+    flat = StaticsSolver(two).solve(p)
+    shape = Statics3D(two).solve(p)
+    np.testing.assert_allclose(planar_theta(shape.rotations), flat.theta, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(shape.points_m[:, 1:], flat.points_m, rtol=0, atol=1e-12)
