@@ -11,12 +11,14 @@ pandas for ``samples``. Pressures are in kPa and angles in rad, as the API gives
 
 from __future__ import annotations
 
+import io
 import json
 import time
 import urllib.error
 import urllib.parse
 import urllib.request
 from collections.abc import Iterable
+from pathlib import Path
 from typing import Any
 
 from app.columns import flatten
@@ -372,8 +374,41 @@ class LabClient:
             params["shifts"] = ",".join(f"{int(k)}:{float(v):.6f}" for k, v in shifts.items())
         return self.request("GET", "/api/compare/export.mcap", params=params, raw=True)
 
-    def export_mcap(self, trial_id: int) -> bytes:
-        return self.request("GET", f"/api/trials/{trial_id}/export.mcap", raw=True)
+    def export_mcap(self, trial_id: int, dest: str | Path | None = None,
+                    idle_timeout_s: float | None = None) -> bytes | Path:
+        """The trial as MCAP (Foxglove): its bytes, or written to ``dest`` (a path) as they
+        arrive, which is returned. The server streams it as it is written, so the timeout is
+        how long the stream may go silent (``idle_timeout_s``, default the client's
+        ``timeout_s``), never a bound on the whole download: a long trial on a loaded server
+        takes as long as it takes while bytes keep coming (a 2-s trial once took 25.7 s at
+        load 48 and hit the 30-s total this call used to have)."""
+        path = f"/api/trials/{trial_id}/export.mcap"
+        req = urllib.request.Request(self.url + path, method="GET", headers=(
+            {"Authorization": f"Bearer {self.token}"} if self.token else {}))
+        idle = self.timeout_s if idle_timeout_s is None else idle_timeout_s
+        out = io.BytesIO() if dest is None else open(dest, "wb")  # noqa: SIM115 - closed below
+        got = 0
+        try:
+            with urllib.request.urlopen(req, timeout=idle) as resp:
+                while chunk := resp.read1(1 << 16):
+                    out.write(chunk)
+                    got += len(chunk)
+        except urllib.error.HTTPError as exc:
+            text = exc.read().decode(errors="replace")
+            try:
+                detail = json.loads(text).get("detail", text)
+            except (json.JSONDecodeError, AttributeError):
+                detail = text
+            raise LabError(exc.code, f"GET {path}: {detail}") from exc
+        except TimeoutError as exc:
+            raise LabError(0, f"GET {path}: no bytes for {idle:g} s after {got} received "
+                           "(a busy server; idle_timeout_s waits longer)") from exc
+        except urllib.error.URLError as exc:
+            raise LabError(0, f"GET {self.url}{path}: {exc.reason}") from exc
+        finally:
+            if dest is not None:
+                out.close()
+        return out.getvalue() if dest is None else Path(dest)
 
     # -- the experiment queue (server-side: it runs with no script connected) ----------------
     @property

@@ -18,6 +18,7 @@ The trial's record (target, controller settings, rig, tags, note) is written as 
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -33,7 +34,8 @@ from app.server.viz import to_world
 from core.estimation import grid_from_markers
 from core.kinematics import Grid, centreline
 
-__all__ = ["TrialExport", "write_trial_mcap", "TOPICS", "SIGNALS_SCHEMA"]
+__all__ = ["TrialExport", "write_trial_mcap", "TOPICS", "SIGNALS_SCHEMA", "ByteSink",
+           "stream_options", "stream_trial_mcap"]
 
 TOPICS = ("/camera/image", "/camera/detections", "/arm/scene", "/signals")
 
@@ -63,6 +65,115 @@ class TrialExport:
     frames_dir: Path | None = None
 
 
+# Streaming (issue 36: 25.7 s for a 2-s trial at load 48, all of it before the first byte).
+STREAM_CHUNK = 256 << 10  # a chunk's uncompressed size: bytes reach the client as it goes
+
+
+def stream_options():
+    """The MCAP writer's options for a stream: no seeking (each chunk is written once, whole),
+    chunks of STREAM_CHUNK, and zstd on one thread at its fastest level. The writer's default
+    compressed on as many threads as the box has CPUs, which on a loaded 2-core box only
+    queued more runnable threads (bench/README.md, issue 36); the camera's JPEGs barely
+    compress anyway."""
+    from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+    return MCAPWriteOptions(disable_seeking=True, chunk_size=STREAM_CHUNK,
+                            compression=MCAPCompression.Zstd, compression_level=1,
+                            compression_threads=0)
+
+
+class ByteSink:
+    """A write-only binary file that hands each write to ``emit``: the MCAP writer with
+    ``stream_options`` never seeks (it asks for its position at most)."""
+
+    def __init__(self, emit) -> None:
+        self._emit = emit
+        self._pos = 0
+
+    def write(self, b) -> int:
+        data = bytes(b)
+        if data:
+            self._emit(data)
+        self._pos += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        target = {0: offset, 1: self._pos + offset}.get(whence)
+        if target != self._pos:
+            raise OSError("a streamed MCAP cannot seek")
+        return self._pos
+
+    def flush(self) -> None:
+        pass
+
+    def writable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return False
+
+
+def stream_trial_mcap(data: TrialExport, chunk_bytes: int = STREAM_CHUNK):
+    """The trial's MCAP as an iterator of byte strings, written by a thread of its own as they
+    are taken (at most a few chunks ahead), so the first bytes leave before the last frame is
+    read and a large trial never sits in memory whole. Closing the iterator early (the
+    client went away) stops the writer at its next write."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=8)
+    stop = threading.Event()
+    done = object()
+    pending = bytearray()
+
+    def emit(b: bytes) -> None:
+        pending.extend(b)
+        if len(pending) >= chunk_bytes:
+            put(bytes(pending))
+            pending.clear()
+
+    def put(item) -> None:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.5)
+                return
+            except queue.Full:
+                continue
+        raise _Cancelled
+
+    def run() -> None:
+        try:
+            write_trial_mcap(ByteSink(emit), data, stream_options())
+            if pending:
+                put(bytes(pending))
+            put(done)
+        except _Cancelled:
+            pass
+        except BaseException as exc:  # noqa: BLE001 - handed to the reader, which raises it
+            with contextlib.suppress(_Cancelled):
+                put(exc)
+
+    worker = threading.Thread(target=run, name="softarm-mcap-export", daemon=True)
+    worker.start()
+    try:
+        while True:
+            item = q.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+
+
+class _Cancelled(Exception):
+    pass
+
+
 def _ns(t0_ns: int, t_s: float) -> int:
     return t0_ns + int(round(t_s * 1e9))
 
@@ -88,8 +199,10 @@ def _shape_world(grid: Grid, theta_markers: Iterable[float]) -> np.ndarray:
     return to_world(centreline(grid, theta_grid))
 
 
-def write_trial_mcap(dest: Path | BinaryIO, data: TrialExport) -> dict[str, int]:
-    """Write the trial to ``dest`` (a path that does not exist yet, or a seekable binary file).
+def write_trial_mcap(dest: Path | BinaryIO, data: TrialExport,
+                     writer_options: Any = None) -> dict[str, int]:
+    """Write the trial to ``dest`` (a path that does not exist yet, or a binary file: seekable,
+    or any with ``writer_options`` that disable seeking, as ``stream_options`` does).
     Returns the number of messages written per topic."""
     import foxglove
     from foxglove.channels import (
@@ -116,7 +229,7 @@ def write_trial_mcap(dest: Path | BinaryIO, data: TrialExport) -> dict[str, int]
     counts = dict.fromkeys(TOPICS, 0)
 
     ctx = foxglove.Context()  # one per export: nothing shared with other requests
-    with foxglove.open_mcap(dest, context=ctx) as writer:
+    with foxglove.open_mcap(dest, context=ctx, writer_options=writer_options) as writer:
         image_ch = CompressedImageChannel("/camera/image", context=ctx)
         det_ch = ImageAnnotationsChannel("/camera/detections", context=ctx)
         scene_ch = SceneUpdateChannel("/arm/scene", context=ctx)

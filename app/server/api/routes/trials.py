@@ -6,12 +6,11 @@ The work is app/server/services/service.py's; these routes translate HTTP to it 
 from __future__ import annotations
 
 import json
-import tempfile
 from datetime import datetime
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Path, Query
-from fastapi.responses import FileResponse, Response
+from fastapi.responses import FileResponse, Response, StreamingResponse
 
 from app.server.api.deps import LabDep, ReadAuth, WriteAuth
 from app.server.api.errors import NotFound
@@ -195,7 +194,7 @@ MCAP = {"application/octet-stream": {"schema": {"type": "string", "format": "bin
 def export_mcap(trial_id: TrialId, lab: LabDep) -> Response:
     """The trial as an MCAP file for Foxglove: camera frames, detections, the rod and target
     as a 3D scene, and the scalar signals (app/server/records/export_mcap.py lists the channels)."""
-    from app.server.records.export_mcap import TrialExport, write_trial_mcap
+    from app.server.records.export_mcap import TrialExport, stream_trial_mcap
     from app.server.records.frames import read_index
 
     row, _n = service.get_trial(lab, trial_id)
@@ -207,9 +206,8 @@ def export_mcap(trial_id: TrialId, lab: LabDep) -> Response:
                        started_at=row.started_at, samples=samples, grid=lab.statics.model.grid,
                        frames=read_index(frames_dir) if frames_dir else [],
                        frames_dir=frames_dir)
-    with tempfile.SpooledTemporaryFile(max_size=32 << 20) as tmp:
-        write_trial_mcap(tmp, data)  # type: ignore[arg-type]
-        tmp.seek(0)
-        body = tmp.read()
-    return Response(body, media_type="application/octet-stream", headers={
-        "Content-Disposition": f'attachment; filename="trial_{trial_id}.mcap"'})
+    # Streamed as it is written (issue 36): the first bytes leave at once, the whole file is
+    # never held, and a client that goes away stops the writer.
+    return StreamingResponse(stream_trial_mcap(data), media_type="application/octet-stream",
+                             headers={"Content-Disposition":
+                                      f'attachment; filename="trial_{trial_id}.mcap"'})
