@@ -53,6 +53,7 @@ export class HistoryPanel {
     $("#hist-overlay", root).addEventListener("click", () => this.overlay([...this.selected]));
     const logBox = $("#detail-log", root);
     if (logBox) logBox.addEventListener("change", () => { this.log = logBox.checked; this.redraw(); });
+    $("#hist-clear", root)?.addEventListener("click", () => { this.selected.clear(); this.render(); });
     $("#hist-all", root).addEventListener("change", (e) => {
       for (const r of this.rows) { if (e.target.checked) this.selected.add(r.id); else this.selected.delete(r.id); }
       this.render();
@@ -162,33 +163,60 @@ export class HistoryPanel {
     const el = $("#chart-detail", this.root);
     // Arrays with a space after each comma, so a long one wraps inside its cell.
     const show = (v) => (v === null || v === undefined ? "—" : typeof v === "object" ? JSON.stringify(v).replace(/,/g, ", ") : String(v));
-    let html = `<table class="diff-table"><thead><tr><th></th><th>setting</th><th>#${d.a}</th><th>#${d.b}</th></tr></thead><tbody>`;
+    // Per part: what differs first, marked; the identical settings folded under one row that
+    // opens them (the rig's ~90 identical parameters buried the one that differed).
+    const table = document.createElement("table");
+    table.className = "diff-table";
+    table.innerHTML = `<thead><tr><th></th><th>setting</th><th></th><th></th></tr></thead>`;
+    table.tHead.rows[0].cells[2].textContent = `#${d.a}`;
+    table.tHead.rows[0].cells[3].textContent = `#${d.b}`;
+    const body = document.createElement("tbody");
+    const row = (cells, cls = "") => {
+      const tr = document.createElement("tr");
+      tr.className = cls;
+      for (const c of cells) { const td = document.createElement("td"); td.textContent = c; tr.appendChild(td); }
+      for (const td of [...tr.children].slice(1)) td.classList.add("mono");
+      body.appendChild(tr);
+      return tr;
+    };
     for (const part of ["target", "controller", "rig"]) {
-      const rows = [...d[part]].sort((x, y) => Number(x.same) - Number(y.same));
-      const shown = part === "rig" ? rows.filter((r) => !r.same) : rows;
-      if (part === "rig" && !shown.length) { html += `<tr><td>rig</td><td colspan="3" class="muted">same rig parameters</td></tr>`; continue; }
-      shown.forEach((r, i) => {
-        html += `<tr class="${r.same ? "" : "differs"}"><td>${i ? "" : part}</td><td class="mono"></td><td class="mono"></td><td class="mono"></td></tr>`;
+      const rows = d[part] || [];
+      const differs = rows.filter((r) => !r.same);
+      const same = rows.filter((r) => r.same);
+      differs.forEach((r, i) => row([i ? "" : part, r.key, show(r.a), show(r.b)], "differs"));
+      if (!same.length) continue;
+      const fold = row([differs.length ? "" : part, "", "", ""], "diff-fold");
+      fold.dataset.part = part;
+      fold.children[1].colSpan = 3;
+      fold.children[2].remove();
+      fold.children[2].remove();
+      const btn = document.createElement("button");
+      btn.type = "button";
+      btn.className = "btn small";
+      const label = (open) => `${open ? "▾" : "▸"} ${same.length} identical setting${same.length === 1 ? "" : "s"}`;
+      btn.textContent = label(false);
+      fold.children[1].appendChild(btn);
+      const hidden = same.map((r) => { const tr = row(["", r.key, show(r.a), show(r.b)], "same"); tr.hidden = true; tr.dataset.part = part; return tr; });
+      btn.addEventListener("click", () => {
+        const open = hidden[0].hidden;
+        for (const tr of hidden) tr.hidden = !open;
+        btn.textContent = label(open);
       });
     }
-    el.innerHTML = `${html}</tbody></table>`;
-    // Values as text, never as HTML (names and notes come from users).
-    const cells = [...el.querySelectorAll("tbody tr")].filter((tr) => tr.children.length === 4);
-    const all = ["target", "controller", "rig"].flatMap((part) => {
-      const rows = [...d[part]].sort((x, y) => Number(x.same) - Number(y.same));
-      return part === "rig" ? rows.filter((r) => !r.same) : rows;
-    });
-    cells.forEach((tr, i) => {
-      tr.children[1].textContent = all[i].key;
-      tr.children[2].textContent = show(all[i].a);
-      tr.children[3].textContent = show(all[i].b);
-    });
+    table.appendChild(body);
+    el.innerHTML = "";
+    el.appendChild(table);
     this.root.dataset.differing = String(d.differing);
   }
 
   render() {
     const tbody = $("#hist-table tbody", this.root);
     tbody.innerHTML = "";
+    // What is selected is what is ticked here: a trial that left the page (a refresh, a new
+    // trial, a filter, another page) leaves the selection too. It held one you could not see
+    // ("Overlay 3 selected" beside two ticks, and Diff disabled).
+    const shown = new Set(this.rows.map((r) => r.id));
+    for (const id of [...this.selected]) if (!shown.has(id)) this.selected.delete(id);
     for (const r of this.rows) {
       const tr = document.createElement("tr");
       tr.dataset.id = r.id;
@@ -266,6 +294,13 @@ export class HistoryPanel {
 
   updateButtons() {
     const n = this.selected.size;
+    const clear = $("#hist-clear", this.root);
+    if (clear) {
+      clear.disabled = n === 0;
+      clear.textContent = n ? `Clear selection (${n})` : "Clear selection";
+    }
+    const all = $("#hist-all", this.root);
+    if (all) all.checked = this.rows.length > 0 && this.rows.every((r) => this.selected.has(r.id));
     $("#hist-diff", this.root).disabled = n !== 2;
     const cmp = $("#hist-compare", this.root);
     if (cmp) cmp.disabled = n < 2 || n > 6;

@@ -137,22 +137,27 @@ export class SignalPlot {
     this.chartEl.innerHTML = "";
     const sel = this.selected();
     const units = [...new Set(sel.map((s) => s.unit).filter(Boolean))];
-    const axis = (label) => ({ label, stroke: COLORS.axis, grid: { stroke: COLORS.grid }, ticks: { stroke: COLORS.grid },
-      font: "11px system-ui, sans-serif", labelFont: "11px system-ui, sans-serif", size: 50, labelSize: 16 });
+    // ``space``: the least room between ticks; uPlot's 30 px left a 1280-px playback plot, its
+    // area shrunk by a wrapped legend, one y tick ("0").
+    const axis = (label, size) => ({ label, stroke: COLORS.axis, grid: { stroke: COLORS.grid }, ticks: { stroke: COLORS.grid },
+      font: "11px system-ui, sans-serif", labelFont: "11px system-ui, sans-serif", size, labelSize: 16, space: 18 });
     const y = this.log ? { distr: 3, log: 10 } : {};
     this.builtFor = [...this.chosen].join("|") + (this.log ? "/log" : "/lin");
     this.chart = makeChart(this.chartEl, {
       scales: { x: { time: false }, y },
-      axes: [axis(this.xLabel), axis(units.join(", ") || "value")],
+      axes: [axis(this.xLabel, 34), axis(units.join(", ") || "value", 50)],
       cursor: { drag: { x: true, y: false, setScale: true }, points: { size: 5 } },
       series: [{ label: "t" }, ...this.strokes(sel).map(([s, stroke]) => ({ label: s.name, stroke, width: 1.5, dash: s.dash, points: { show: false }, value: fmt(3) }))],
       hooks: {
         draw: [(u) => this.drawCursor(u)],
+        // Off the plot, the readouts say the scrubber's instant (they said "—" unless hovered).
+        setCursor: [(u) => { if (u.cursor.left === undefined || u.cursor.left < 0) this.showCursorValues(); }],
         setSelect: [() => { this.zoomed = true; }],
       },
     }, this.data());
     this.el.dataset.signals = sel.map((s) => s.name).join(",");
     this.el.dataset.scale = this.log ? "log" : "linear";
+    this.showCursorValues();
   }
 
   // A muscle's pressure in its own colour; every other signal the next palette colour not
@@ -166,7 +171,24 @@ export class SignalPlot {
 
   setCursor(t) {
     this.cursorT = t;
-    if (this.chart) this.chart.redraw(false, false);
+    if (this.chart) {
+      this.chart.redraw(false, false);
+      const c = this.chart.cursor;
+      if (c.left === undefined || c.left < 0) this.showCursorValues();
+    }
+  }
+
+  // The legend's values at the scrubber's instant: the last row at or before it.
+  showCursorValues() {
+    const t = this.cursorT;
+    if (!this.chart || t === null || t === undefined || !this.t.length) return;
+    let lo = 0;
+    let hi = this.t.length - 1;
+    if (t < this.t[0]) hi = 0;
+    while (lo < hi) { const mid = (lo + hi + 1) >> 1; if (this.t[mid] <= t + 1e-9) lo = mid; else hi = mid - 1; }
+    if (this.chart.legend.idx === lo) return;
+    this.chart.setLegend({ idx: lo });
+    this.el.dataset.readoutIdx = String(lo);
   }
 
   drawCursor(u) {

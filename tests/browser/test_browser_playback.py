@@ -245,3 +245,93 @@ def test_reload_shows_the_live_target_and_marker_tab_counts_from_one(page, serve
     assert "invalid" in page.get_attribute("[data-marker='3']", "class")
     assert "rad" in page.text_content("#panel-target .tab-body[data-tab-body=markers]")
     page.click(".tab[data-tab=pressure]")
+
+
+def test_the_selection_is_what_is_ticked_and_the_diff_shows_what_differs_first(page, server):
+    """Issue 36: after a refresh two rows were ticked while the button read "Overlay 3
+    selected" and Diff stayed disabled, with no way to clear; the diff listed ~90 identical rig
+    keys before the one that differed."""
+    near, far_a, _far_b = server.ids
+    page.errors.clear()  # the tab is the module's: an earlier test's refused PATCH is logged
+    page.fill("#hf-q", "")
+    page.click("#hist-filters button[type=submit]")
+    page.wait_for_function(
+        "document.querySelectorAll('#hist-table tbody tr[data-id]').length === 3")
+    if page.locator("#hist-clear").is_enabled():
+        page.click("#hist-clear")
+    for tid in (near, far_a):
+        page.locator(f"#hist-table tbody tr[data-id='{tid}'] input[type=checkbox]").check()
+    assert page.inner_text("#hist-clear") == "Clear selection (2)"
+    assert page.locator("#hist-diff").is_enabled()
+    # Near leaves the page: it leaves the selection, which is what the ticks say.
+    page.fill("#hf-q", "far")
+    page.click("#hist-filters button[type=submit]")
+    page.wait_for_function(
+        "document.querySelectorAll('#hist-table tbody tr[data-id]').length === 2")
+    ticked = page.eval_on_selector_all("#hist-table tbody input[type=checkbox]:checked",
+                                       "els => els.length")
+    assert ticked == 1 == page.evaluate("window.softarm.history.selected.size")
+    assert page.inner_text("#hist-clear") == "Clear selection (1)"
+    assert page.locator("#hist-overlay").is_disabled() and page.locator("#hist-diff").is_disabled()
+    page.click("#hist-clear")
+    assert page.evaluate("window.softarm.history.selected.size") == 0
+    assert page.eval_on_selector_all("#hist-table tbody input:checked", "els => els.length") == 0
+    assert page.locator("#hist-clear").is_disabled()
+
+    page.fill("#hf-q", "")
+    page.click("#hist-filters button[type=submit]")
+    page.wait_for_function(
+        "document.querySelectorAll('#hist-table tbody tr[data-id]').length === 3")
+    for tid in (near, far_a):
+        page.locator(f"#hist-table tbody tr[data-id='{tid}'] input[type=checkbox]").check()
+    page.click("#hist-diff")
+    page.wait_for_function(
+        "document.querySelector('#detail-title').textContent.startsWith('Settings')")
+    rows = page.locator("#chart-detail tbody tr")
+    assert "differs" in rows.first.get_attribute("class")
+    assert "pressure_kpa" in rows.first.text_content()
+    # The identical ones are folded: one row per part says how many, and opens them.
+    fold = page.locator("#chart-detail tr.diff-fold[data-part=rig]")
+    assert "identical setting" in fold.text_content()
+    hidden = page.locator("#chart-detail tr.same[data-part=rig]")
+    n = hidden.count()
+    assert n > 10 and not hidden.first.is_visible()
+    assert f"{n} identical settings" in fold.text_content()
+    fold.locator("button").click()
+    assert hidden.first.is_visible() and hidden.last.is_visible()
+    fold.locator("button").click()
+    assert not hidden.first.is_visible()
+    page.locator("#panel-history").screenshot(path=SHOT_DIR / "softarm-diff-folded.png")
+    page.click("#hist-clear")
+    assert page.errors == [], page.errors
+
+
+def test_playback_plots_at_1280_have_y_ticks_and_read_the_scrubbers_instant(page, server):
+    """Issue 36: at 1280 px the pressure and θ plots had one y tick ("0"), and their readouts
+    said "—" unless hovered, even with the scrubber placed."""
+    page.errors.clear()
+    page.set_viewport_size({"width": 1280, "height": 800})
+    try:
+        tid = server.ids[1]
+        page.evaluate(f"window.softarm.trialView.open({tid})")
+        page.wait_for_function(
+            f"document.querySelector('#panel-trialview').dataset.trial === '{tid}'")
+        page.mouse.move(2, 2)  # off every plot: the readouts are the scrubber's
+        page.evaluate("window.softarm.trialView.seek(1.0)")
+        plots = page.evaluate("""() => window.softarm.trialView.plots.map((p) => ({
+            ticks: (p.chart.axes[1]._splits || []).length,
+            idx: p.chart.legend.idx,
+            t: p.t[p.chart.legend.idx],
+            values: [...p.el.querySelectorAll('.u-legend .u-series:not(:first-child) .u-value')]
+                .map((e) => e.textContent.trim())}))""")
+        sample_ts = page.evaluate("window.softarm.trialView.sampleTs")
+        at = max(i for i, t in enumerate(sample_ts) if t <= 1.0 + 1e-9)
+        for name, p in zip(PLOTS, plots, strict=True):
+            assert p["ticks"] >= 3, (name, p)
+            assert p["idx"] == at, (name, p)
+            assert p["values"] and all(v not in ("", "—", "--") for v in p["values"]), (name, p)
+        page.locator("#panel-trialview").screenshot(path=SHOT_DIR / "softarm-playback-1280.png")
+        page.click("#tv-close")
+    finally:
+        page.set_viewport_size({"width": 1600, "height": 1000})
+    assert page.errors == [], page.errors

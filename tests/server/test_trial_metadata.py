@@ -80,6 +80,9 @@ def test_diff_of_two_trials(srv):
     assert changed["pressure_kpa"] == ([10, 0], [20, 0])
     assert all(r["same"] for r in d["controller"]) and all(r["same"] for r in d["rig"])
     assert d["rig"] and d["differing"] == len(changed)
+    # What differs comes first in its part (issue 36).
+    assert [r["same"] for r in d["target"]] == sorted(r["same"] for r in d["target"])
+    assert d["target"][0]["key"] == "pressure_kpa" or not d["target"][0]["same"]
     d = srv.http.get("/api/trials/diff", params={"a": srv.a["id"], "b": srv.b["id"]}).json()
     assert [(r["key"], r["a"], r["b"]) for r in d["controller"] if not r["same"]] == [
         ("gain_lower_bound", 1e5, 3e4)]

@@ -828,9 +828,12 @@ def group_trials(lab: Lab, by: str, **filters: Any) -> list[TrialGroup]:
 
 def _diff(a: dict[str, Any], b: dict[str, Any]) -> list[DiffRow]:
     # Keys as the client DataFrame's column names (app.columns.flatten): one flattening.
+    # What differs first (issue 36: the rig's ~90 identical keys came before the one that
+    # differed), each group in key order.
     fa, fb = flatten("", a), flatten("", b)
-    return [DiffRow(key=k, a=fa.get(k), b=fb.get(k), same=fa.get(k) == fb.get(k))
+    rows = [DiffRow(key=k, a=fa.get(k), b=fb.get(k), same=fa.get(k) == fb.get(k))
             for k in sorted(set(fa) | set(fb))]
+    return sorted(rows, key=lambda r: r.same)
 
 
 def rig_config_public(lab: Lab, rig_config_id: int) -> dict[str, Any]:
