@@ -75,7 +75,7 @@ def test_ctrl_c_vents_then_stops_the_twin_quietly(tmp_path, loop_process):
         kids = {int(p): Path(f"/proc/{p}/cmdline").read_bytes() for p in subprocess.run(
             ["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()}
         twins = [pid for pid, cmd in kids.items() if b"twin" in cmd]
-        loops = [pid for pid, cmd in kids.items() if b"loop_child" in cmd]
+        loops = [pid for pid, cmd in kids.items() if b"app.loop.child" in cmd]
         assert len(twins) == 1, kids
         assert len(loops) == (1 if loop_process == "true" else 0), kids
         twin = twins[0]
@@ -99,6 +99,8 @@ def test_ctrl_c_vents_then_stops_the_twin_quietly(tmp_path, loop_process):
     # an interrupt, the shell's "killed by Ctrl-C").
     assert proc.returncode in (0, 130, -signal.SIGINT), (proc.returncode, err)
     assert "Traceback" not in err and "failed" not in err, err
+    # It says it stopped, and that the board was vented (Ctrl-C printed nothing, issue 36).
+    assert "softarm: vented, stopped" in err, err
     deadline = time.monotonic() + 10
     while any(_alive(pid) for pid in kids):
         assert time.monotonic() < deadline, "a child outlived the server"
