@@ -73,8 +73,9 @@ def main() -> None:
                     first_byte = first_byte or time.perf_counter() - t0
                     n += len(chunk)
             print(f"GET export.mcap ({which}): {time.perf_counter() - t0:.2f} s, first bytes "
-                  f"after {first_byte:.2f} s, {n / 1024:.0f} KiB; {trial.get('samples_count')} samples; "
-                  f"load {os.getloadavg()[0]:.1f}", flush=True)
+                  f"after {first_byte:.2f} s, {n / 1024:.0f} KiB; "
+                  f"{trial.get('samples_count')} samples; load {os.getloadavg()[0]:.1f}",
+                  flush=True)
 
         from sqlmodel import Session, create_engine, select
 
