@@ -303,22 +303,27 @@ class QPController:
         out[1:] = 0.5 * (values[:-1] + values[1:])
         return out
 
-    def _model_shape(self, theta: np.ndarray) -> np.ndarray:
-        """The shape l is evaluated at: ``theta`` itself, or its low-pass with time constant
-        config.model_shape_lowpass_s (one period = 1 / config.rate_hz)."""
+    def _model_shape(self, theta: np.ndarray, theta_target: np.ndarray) -> np.ndarray:
+        """The shape l is evaluated at: ``theta`` itself, or the target plus a low-pass of the
+        arm's deviation from it, with time constant config.model_shape_lowpass_s (one period
+        = 1 / config.rate_hz). For a static target that is the low-pass of the shape; for a
+        moving one (tracking) the filter's lag falls on the deviation only, not on the
+        target's own motion, which is known exactly (issue 34: a 0.05 s low-pass of the shape
+        itself took the chain's 0.2 Hz tracking from 0.099 to 0.123, docs/results.md)."""
         tau = self.config.model_shape_lowpass_s
         if tau <= 0.0 and self.config.model_correction:
             # The correction cancels the model error but not the marker noise's own bias of l;
-            # a 0.15 s low-pass of the shape l sees does (docs/results.md, "Model correction").
+            # a low-pass of the shape l sees does (docs/results.md, "Model correction").
             tau = self.config.correction_shape_lowpass_s
         if tau <= 0.0:
             return theta
+        deviation = theta - theta_target
         if self._theta_model is None:
-            self._theta_model = theta.copy()
+            self._theta_model = deviation.copy()
         else:
             dt = 1.0 / self.config.rate_hz
-            self._theta_model += dt / (tau + dt) * (theta - self._theta_model)
-        return self._theta_model
+            self._theta_model += dt / (tau + dt) * (deviation - self._theta_model)
+        return theta_target + self._theta_model
 
     def _hessian_and_q(self, prob: QPProblem) -> tuple[np.ndarray, np.ndarray]:
         """Hessian values in the fixed CSC order (checked in __init__): the N x N pressure
@@ -384,7 +389,7 @@ class QPController:
                     f"{self.correction_limit_n_m:.3f} N m "
                     f"({self.config.correction_windup_ratio:g} of the muscles' authority); "
                     "the model is too far from the arm to be corrected: calibrate it", t0)
-        theta_model = self._model_shape(theta)
+        theta_model = self._model_shape(theta, theta_target)
         try:
             prob = self.problem(theta, theta_target, omega, theta_model,
                                 omega_target=omega_target, feedforward_pa=feedforward_pa,
