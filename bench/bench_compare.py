@@ -7,12 +7,13 @@
 - the comparison page in Chromium (1280x800): after each of ``--scrubs`` scrubs, the time
   until all six frames, all six rods and the three plot cursors show the new instant.
 
-    .venv/bin/python bench/bench_compare.py [--seconds 30] [--speed 3] [--scrubs 12]
+    .venv/bin/python bench/bench_compare.py [--seconds 30] [--speed 3 | --speed 0] [--scrubs 12]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -60,8 +61,12 @@ def main() -> None:
     ap.add_argument("--speed", type=float, default=3.0)
     ap.add_argument("--scrubs", type=int, default=12)
     args = ap.parse_args()
-    with LiveServer(Path(tempfile.mkdtemp()), twin=False, sim_speed=args.speed,
-                    state_source="vision") as srv:
+    print(f"load average {os.getloadavg()}")
+    # --speed: the in-process sim, lock-step, faster than real time (its vision loop then runs
+    # in the web process, beside the requests measured); 0: the default path (the twin and
+    # the loop process, real time).
+    extra = dict(twin=False, sim_speed=args.speed) if args.speed > 0 else {}
+    with LiveServer(Path(tempfile.mkdtemp()), state_source="vision", **extra) as srv:
         ids = []
         t0 = time.monotonic()
         for p1, gain in ((8, 1e5), (8, 5e4), (12, 1e5), (12, 5e4), (16, 1e5), (16, 5e4)):
@@ -111,18 +116,39 @@ def main() -> None:
                                    "'ready'", timeout=120000)
             print(f"page: ready in {time.perf_counter() - t0:.1f} s")
             tmax = page.evaluate("window.softarm.tMax")
-            page.evaluate(SCRUB_JS, 0.5)  # warm
-            times = []
-            for i in range(args.scrubs):
-                T = (i + 1) * tmax / (args.scrubs + 1)
-                times.append(page.evaluate(SCRUB_JS, T))
-                time.sleep(0.3)
-            times.sort()
-            print(f"scrub → all 6 frames, 6 rods, 3 cursors: median {statistics.median(times):.0f} "
-                  f"ms, p90 {times[int(0.9 * (len(times) - 1))]:.0f} ms, max {times[-1]:.0f} ms "
-                  f"over {len(times)} scrubs (aim: within 100 ms)")
+            page.evaluate(SCRUB_JS, 0.5)  # warm: every trial's timeline read once
+            for overlay in (True, False):
+                page.set_checked("#cmp-overlay", overlay)
+                times = []
+                for i in range(args.scrubs):
+                    T = (i + 1) * tmax / (args.scrubs + 1)
+                    times.append(page.evaluate(SCRUB_JS, T))
+                    time.sleep(0.3)
+                times.sort()
+                print(f"scrub → all 6 frames ({'detections drawn' if overlay else 'raw'}), 6 "
+                      f"rods, 3 cursors: median {statistics.median(times):.0f} ms, p90 "
+                      f"{times[int(0.9 * (len(times) - 1))]:.0f} ms, max {times[-1]:.0f} ms over "
+                      f"{len(times)} scrubs (aim: within 100 ms; load "
+                      f"{os.getloadavg()[0]:.1f})")
             page.screenshot(path="/tmp/softarm-compare-six.png", full_page=True)
             browser.close()
+        # What the page waits for, one request at a time from here (no browser).
+        frames = srv.http.get(f"/api/trials/{ids[0]}/frames").json()["frames"]
+        at = ",".join(f"{i}:12.5" for i in ids)
+        for what, path in (("a frame, detections drawn", f"/api/trials/{ids[0]}/frames/"
+                            f"{frames[len(frames) // 2]['n']}.jpg"),
+                           ("a frame, raw", f"/api/trials/{ids[0]}/frames/"
+                            f"{frames[len(frames) // 2]['n']}.jpg?overlay=false"),
+                           ("six rods (/api/compare/at)", f"/api/compare/at?at={at}")):
+            times = []
+            for _ in range(12):
+                t0 = time.perf_counter()
+                assert srv.http.get(path).status_code == 200
+                times.append((time.perf_counter() - t0) * 1e3)
+                time.sleep(0.1)
+            times.sort()
+            print(f"GET {what}: median {statistics.median(times):.0f} ms, max {times[-1]:.0f} ms "
+                  f"(load {os.getloadavg()[0]:.1f})")
 
 
 if __name__ == "__main__":

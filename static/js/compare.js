@@ -25,6 +25,7 @@ const state = {
   playing: false,
   speed: 1,
   views: [], // per trial: {id, colour, shift, frameTs, frames, img, frame: {...}, ghost: {...}}
+  rods: { busy: false, last: 0, timer: null }, // the one request for every trial's rod
   plots: [],
   loads: 0,
 };
@@ -147,7 +148,7 @@ function render(d) {
     id: t.id, trial: t, colour: PALETTE[i % PALETTE.length], shift: t.shift_s,
     frames: t.frames, frameTs: t.frames.map((f) => f.t_s),
     frame: { busy: false, want: null, loading: null },
-    ghost: { busy: false, want: null, last: 0, timer: null, shown: null },
+    ghost: { busy: false, want: null, shown: null },
   }));
   renderShifts(shiftOf);
   renderFrames();
@@ -360,8 +361,8 @@ function seek(T) {
       loadFrame(v);
     }
     v.ghost.want = Math.min(Math.max(own, 0), t.duration_s);
-    sendGhost(v);
   }
+  sendGhosts();
 }
 
 // One frame request in flight per trial; the newest wish wins.
@@ -370,26 +371,34 @@ function loadFrame(v) {
   if (!v.img || f.busy || f.want === null || String(f.want) === v.img.dataset.n) return;
   f.busy = true;
   f.loading = f.want;
-  v.img.src = `/api/trials/${v.id}/frames/${f.want}.jpg?token=${encodeURIComponent(getToken())}`;
+  const overlay = $("#cmp-overlay").checked ? "true" : "false";
+  v.img.src = `/api/trials/${v.id}/frames/${f.want}.jpg?overlay=${overlay}&token=${encodeURIComponent(getToken())}`;
 }
 
-async function sendGhost(v) {
-  const g = v.ghost;
-  if (g.busy || g.want === null) return;
-  const wait = GHOST_MIN_MS - (performance.now() - g.last);
-  if (wait > 0) { clearTimeout(g.timer); g.timer = setTimeout(() => sendGhost(v), wait); return; }
-  const t = g.want;
-  g.want = null;
-  g.busy = true;
-  g.last = performance.now();
+// Every trial's rod at its own time in one request (GET /api/compare/at), at most ~10 a
+// second; one in flight, the newest wish wins.
+async function sendGhosts() {
+  const r = state.rods;
+  const views = state.views;
+  if (r.busy || !views.length || views.every((v) => v.ghost.want === null)) return;
+  const wait = GHOST_MIN_MS - (performance.now() - r.last);
+  if (wait > 0) { clearTimeout(r.timer); r.timer = setTimeout(sendGhosts, wait); return; }
+  const asked = views.map((v) => [v, v.ghost.want ?? v.ghost.shown?.t_s ?? 0]);
+  for (const v of views) { v.ghost.want = null; v.ghost.busy = true; }
+  r.busy = true;
+  r.last = performance.now();
   try {
-    g.shown = await get(`/api/trials/${v.id}/at?t_s=${t.toFixed(4)}`);
-    drawGhosts();
+    const at = asked.map(([v, t]) => `${v.id}:${t.toFixed(4)}`).join(",");
+    const res = await get(`/api/compare/at?at=${at}`);
+    const byId = Object.fromEntries(res.rods.map((x) => [x.trial_id, x]));
+    for (const v of views) v.ghost.shown = byId[v.id] || v.ghost.shown;
+    if (views === state.views) drawGhosts();
   } catch (err) {
-    $("#cmp-msg").textContent = `trial ${v.id}'s rod: ${err.message}`;
+    $("#cmp-msg").textContent = `the rods: ${err.message}`;
   } finally {
-    g.busy = false;
-    if (g.want !== null) sendGhost(v);
+    for (const v of views) v.ghost.busy = false;
+    r.busy = false;
+    if (views.some((v) => v.ghost.want !== null)) sendGhosts();
   }
 }
 
@@ -405,6 +414,17 @@ function drawGhosts() {
   svg.appendChild(clamp);
   for (const v of state.views) {
     const shown = v.ghost.shown;
+    if (shown && shown.target_points_m) {
+      const target = document.createElementNS(ns, "polyline");
+      target.setAttribute("points", shown.target_points_m.map(([y, z]) => `${y},${z}`).join(" "));
+      target.setAttribute("fill", "none");
+      target.setAttribute("stroke", v.colour);
+      target.setAttribute("stroke-width", "0.002");
+      target.setAttribute("stroke-dasharray", "0.008 0.006");
+      target.setAttribute("opacity", "0.7");
+      target.classList.add("target");
+      svg.appendChild(target);
+    }
     if (!shown || !shown.points_m) continue;
     const line = document.createElementNS(ns, "polyline");
     line.setAttribute("points", shown.points_m.map(([y, z]) => `${y},${z}`).join(" "));
@@ -413,6 +433,7 @@ function drawGhosts() {
     line.setAttribute("stroke-width", "0.006");
     line.setAttribute("stroke-linecap", "round");
     line.setAttribute("opacity", "0.8");
+    line.classList.add("rod");
     line.dataset.id = String(v.id);
     line.dataset.t = String(shown.t_s);
     svg.appendChild(line);
@@ -465,6 +486,9 @@ $("#cmp-apply-shifts").addEventListener("click", () => {
 $("#cmp-scrub").addEventListener("input", () => { pause(); seek(Number($("#cmp-scrub").value)); });
 $("#cmp-play").addEventListener("click", () => (state.playing ? pause() : play()));
 $("#cmp-speed").addEventListener("change", (e) => { state.speed = Number(e.target.value); });
+$("#cmp-overlay").addEventListener("change", () => {
+  for (const v of state.views) if (v.img) { delete v.img.dataset.n; loadFrame(v); }
+});
 $("#cmp-all-settings").addEventListener("change", () => { if (state.data) renderSettings(state.data); });
 $("#cmp-csv").addEventListener("click", async () => {
   const p = params();

@@ -98,7 +98,7 @@ def _view(page) -> dict:
         frameTs: window.softarm.views.map((v) =>
             v.frames.find((f) => String(f.n) === v.img.dataset.n).t_s),
         shifts: window.softarm.views.map((v) => v.shift),
-        ghosts: [...document.querySelectorAll('#cmp-ghosts polyline')].map((l) =>
+        ghosts: [...document.querySelectorAll('#cmp-ghosts polyline.rod')].map((l) =>
             ({id: Number(l.dataset.id), t: Number(l.dataset.t), points: l.getAttribute('points')})),
         cursors: plots.map((s) => Number(document.querySelector(s).dataset.cursorT)),
     })""", PLOTS)

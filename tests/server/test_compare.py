@@ -320,3 +320,19 @@ def test_series_from_real_samples_keeps_the_record(lab3):
     assert s.command_kpa.shape == (len(samples), 2) and s.theta_rad.shape[1] == 10
     assert s.command_kpa[-1, 0] == pytest.approx(
         json.loads(samples[-1].command_pa_json)[0] * 1e-3)
+
+
+def test_every_rod_at_its_own_time_in_one_answer(lab3):
+    a, b = lab3.ids[:2]
+    r = lab3.http.get("/api/compare/at", params={"at": f"{a}:0.5,{b}:1.25"})
+    assert r.status_code == 200, r.text
+    rods = r.json()["rods"]
+    assert [x["trial_id"] for x in rods] == [a, b] and [x["t_s"] for x in rods] == [0.5, 1.25]
+    for x, t in zip(rods, (0.5, 1.25), strict=True):
+        at = lab3.http.get(f"/api/trials/{x['trial_id']}/at", params={"t_s": t}).json()
+        assert x["k"] == at["k"] and x["points_m"] == at["points_m"]
+        assert len(x["target_points_m"]) == len(x["points_m"])
+    assert lab3.http.get("/api/compare/at", params={"at": "999:1"}).status_code == 404
+    assert lab3.http.get("/api/compare/at", params={"at": f"{a}:1,{a}:2"}).status_code == 409
+    bad = lab3.http.get("/api/compare/at", params={"at": f"{a}:-1"})
+    assert bad.status_code == 422 and bad.json()["detail"].startswith("at: 1 to 6 entries")

@@ -220,7 +220,13 @@ def auto_shift(ref: TrialSeries, other: TrialSeries, max_shift_s: float | None =
     coarse_grid = np.arange(tr[0], tr[-1] + period / 2, period)
     n_lag = int(math.ceil(reach / period))
     coarse = np.arange(-n_lag, n_lag + 1) * period
-    costs = _costs(coarse_grid, _resample(tr, yr, coarse_grid), to, yo, coarse)
+    # Whole periods: other's angles once on a grid wide enough for every shift, each shift a
+    # slice of it (no interpolation per shift).
+    a0 = _resample(tr, yr, coarse_grid)
+    wide = _resample(to, yo, np.arange(-n_lag, len(coarse_grid) + n_lag) * period
+                     + coarse_grid[0])
+    n = len(coarse_grid)
+    costs = np.array([float(np.mean((a0 - wide[i:i + n]) ** 2)) for i in range(len(coarse))])
     centre = float(coarse[int(np.argmin(costs))])
     step = period / 8.0
     grid = np.arange(tr[0], tr[-1] + period / 8, period / 4)

@@ -16,6 +16,8 @@ import io
 import json
 import math
 import re
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from datetime import UTC, timedelta
 from typing import Any
@@ -40,12 +42,14 @@ from app.server.records.frames import FrameRecord, read_index
 from app.server.services import service
 
 __all__ = ["Compared", "compare_trials", "compare_public", "compare_csv", "parse_ids",
-           "parse_shifts", "compare_mcap"]
+           "parse_shifts", "compare_mcap", "parse_instants", "rods_at", "AT_PATTERN"]
 
 _ID = r"[0-9]{1,16}"
 _SHIFT = r"[0-9]{1,16}:[+-]?[0-9]{1,4}(\.[0-9]{0,6})?"
 IDS_PATTERN = rf"^{_ID}(,{_ID}){{{MIN_TRIALS - 1},{MAX_TRIALS - 1}}}$"
 SHIFTS_PATTERN = rf"^{_SHIFT}(,{_SHIFT}){{0,{MAX_TRIALS - 1}}}$"
+_AT = r"[0-9]{1,16}:[0-9]{1,4}(\.[0-9]{0,6})?"
+AT_PATTERN = rf"^{_AT}(,{_AT}){{0,{MAX_TRIALS - 1}}}$"
 
 _RECORD_KEYS = ("name", "status", "rig_name", "tags", "timeout_s", "note")
 
@@ -255,3 +259,71 @@ def compare_mcap(lab: Lab, c: Compared, dest) -> dict[str, int]:
     meta = {"align": c.alignment.public(), "ids": c.ids,
             "clock_start": t0.isoformat(), "warnings": c.warnings}
     return write_compare_mcap(dest, exports, meta)
+
+
+# -- the page's rods at one instant ----------------------------------------------------------
+# Each compared trial's timeline (its samples and frames), kept for the page's scrubbing: the
+# playback's cache keeps one trial, and six trials asked in turn would reread each every time.
+_TIMELINES: OrderedDict[tuple[int, int], Any] = OrderedDict()
+_TIMELINES_MAX = 2 * MAX_TRIALS
+_TIMELINES_LOCK = threading.Lock()
+
+
+def parse_instants(text: str) -> list[tuple[int, float]]:
+    """``"3:1.25,5:1.3"`` (trial id: its own time, s) as pairs: 1 to 6 of them, each id once."""
+    if re.fullmatch(AT_PATTERN, text or "") is None:
+        raise Unprocessable("at", f"1 to {MAX_TRIALS} entries <trial id>:<its own time s> "
+                            f"(a decimal, at most 4 digits before the point), got {text!r}")
+    out = [(int(i), float(t)) for i, t in (p.split(":") for p in text.split(","))]
+    ids = [i for i, _t in out]
+    twice = sorted({i for i in ids if ids.count(i) > 1})
+    if twice:
+        raise Conflict(f"at: trial {twice[0]} is listed twice")
+    return out
+
+
+def _timeline(lab: Lab, trial_id: int):
+    from app.server.records.playback import TrialTimeline
+
+    row, _n = service.get_trial(lab, trial_id)  # NotFound
+    key = (id(lab), trial_id)
+    with _TIMELINES_LOCK:
+        tl = _TIMELINES.get(key)
+        if tl is not None and tl.status != "running" and row.status == tl.status:
+            _TIMELINES.move_to_end(key)
+            return tl
+    samples = service.samples_of(lab, trial_id)
+    directory = lab.frames_path(row.frames_dir)
+    frames = read_index(directory) if directory is not None else []
+    target = json.loads(row.target_json).get("theta_markers_rad")
+    tl = TrialTimeline(trial_id, row.status, [s.t_s for s in samples], samples, target, frames,
+                       directory)
+    with _TIMELINES_LOCK:
+        _TIMELINES[key] = tl
+        _TIMELINES.move_to_end(key)
+        while len(_TIMELINES) > _TIMELINES_MAX:
+            _TIMELINES.popitem(last=False)
+    return tl
+
+
+def _points(grid, theta_markers) -> list[list[float]] | None:
+    if not theta_markers:
+        return None
+    from core.estimation import grid_from_markers
+    from core.kinematics import centreline
+
+    rod = centreline(grid, grid_from_markers(grid, np.asarray(theta_markers, dtype=float)))
+    return [[round(float(y), 5), round(float(z), 5)] for y, z in rod]
+
+
+def rods_at(lab: Lab, instants: list[tuple[int, float]]) -> list[dict[str, Any]]:
+    """Each trial's rod and target shape at its own time: one request for the page's side
+    view, whatever the number of trials."""
+    grid = lab.statics.model.grid
+    out = []
+    for tid, t in instants:
+        inst = _timeline(lab, tid).instant(t, grid)
+        out.append({"trial_id": tid, "t_s": inst["t_s"], "k": inst["k"],
+                    "points_m": inst["points_m"],
+                    "target_points_m": _points(grid, inst["target_markers_rad"])})
+    return out

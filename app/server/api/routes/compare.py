@@ -10,12 +10,13 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Query
 from fastapi.responses import Response
 
+from app.server.api.compare_schemas import CompareRods
 from app.server.api.deps import LabDep, ReadAuth
 from app.server.api.routes.common import errors
 from app.server.api.schemas import ComparePublic
 from app.server.records.compare import ALIGN_PATTERN, MAX_TRIALS, MIN_TRIALS
 from app.server.services import compare
-from app.server.services.compare import IDS_PATTERN, SHIFTS_PATTERN
+from app.server.services.compare import AT_PATTERN, IDS_PATTERN, SHIFTS_PATTERN
 
 router = APIRouter(prefix="/api/compare")
 
@@ -87,3 +88,16 @@ def compare_mcap(lab: LabDep, ids: IdsQ, align: AlignQ = "start", shifts: Shifts
     name = "compare_" + "_".join(map(str, c.ids))
     return Response(body, media_type="application/octet-stream", headers={
         "Content-Disposition": f'attachment; filename="{name}.mcap"'})
+
+
+AtQ = Annotated[str, Query(
+    max_length=200, json_schema_extra={"pattern": AT_PATTERN},
+    description="<trial id>:<its own time s>, comma-separated, 1 to 6 (each id once)")]
+
+
+@router.get("/at", dependencies=[ReadAuth], response_model=CompareRods,
+            responses=errors(401, 403, 404, 409, 422))
+def compare_rods(lab: LabDep, at: AtQ) -> dict:
+    """Each trial's rod (and its target's shape) at its own time, in one answer: the
+    comparison page's side view while it scrubs (each trial's timeline is kept for it)."""
+    return {"rods": compare.rods_at(lab, compare.parse_instants(at))}
