@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func
+from sqlalchemy import func, update
 from sqlmodel import Session, select
 
 from app.loop.runner import RunnerError
@@ -45,6 +45,9 @@ __all__ = ["ExperimentQueue", "QueueState", "RestSpec", "ITEM_KINDS"]
 log = logging.getLogger("softarm.queue")
 
 ITEM_KINDS = ("trial", "calibration", "wait", "rest")
+# The most items one rig's queue holds (run ones included, until cleared): each read of the
+# queue returns them all.
+MAX_ITEMS = 5000
 # Statuses an item can be re-queued from (it ran, or tried to, and did not finish cleanly).
 REQUEUEABLE = ("interrupted", "failed", "stopped", "done")
 
@@ -152,21 +155,40 @@ class ExperimentQueue:
     def add(self, items: list[tuple[str, dict[str, Any]]], position: int | None = None,
             campaign: str | None = None) -> list[QueueItem]:
         """Queue ``items`` (kind, validated body) at ``position`` (0 = first of the items not
-        yet run; None = the end), in their order. Nothing is added if one is refused."""
+        yet run; None = the end), in their order. Nothing is added if one is refused; 422
+        when the queue would hold more than MAX_ITEMS."""
         with self._lock, Session(self.lab.engine) as session:
-            order = self._order(session)
-            at = len(order) if position is None else max(0, min(position, len(order)))
-            rows = [QueueItem(rig_name=self.lab.rig_name, position=0, kind=kind,
+            n = self._count(session)
+            if n + len(items) > MAX_ITEMS:
+                raise Unprocessable("items", f"the queue holds {n} items (run ones included) "
+                                    f"and takes at most {MAX_ITEMS}: clear the done ones "
+                                    "(DELETE /api/queue/items?which=all) first")
+            at = n if position is None else max(0, min(position, n))
+            # The rows after ``at`` move down in one statement: positions stay 0..n-1
+            # (renumbering every row, loaded as objects, made an add at 3000 items take 1.7 s
+            # on a loaded box, and over 10 s at load 30).
+            self._shift(session, at, None, len(items))
+            rows = [QueueItem(rig_name=self.lab.rig_name, position=at + i, kind=kind,
                               spec_json=dumps(spec), status="queued", campaign=campaign)
-                    for kind, spec in items]
-            order[at:at] = rows
-            self._renumber(session, order)
+                    for i, (kind, spec) in enumerate(items)]
+            session.add_all(rows)
             session.commit()
             for r in rows:
                 session.refresh(r)
                 session.expunge(r)
         self._wake.set()
         return rows
+
+    def _count(self, session: Session) -> int:
+        return int(session.exec(self._mine(select(func.count(QueueItem.id)))).one())
+
+    def _shift(self, session: Session, start: int, stop: int | None, by: int) -> None:
+        """Positions in [start, stop) (stop None: to the end) moved by ``by``, in SQL."""
+        q = update(QueueItem).where(QueueItem.rig_name == self.lab.rig_name,
+                                    QueueItem.position >= start)
+        if stop is not None:
+            q = q.where(QueueItem.position < stop)
+        session.execute(q.values(position=QueueItem.position + by))
 
     def _order(self, session: Session) -> list[QueueItem]:
         """Every item of this rig in position order (run ones keep their place)."""
@@ -190,9 +212,14 @@ class ExperimentQueue:
             row = self._get(session, item_id)
             if row.status == "running":
                 raise Conflict(f"queue item {item_id} is running")
-            order = [r for r in self._order(session) if r.id != item_id]
-            order.insert(max(0, min(position, len(order))), row)
-            self._renumber(session, order)
+            old, new = row.position, max(0, min(position, self._count(session) - 1))
+            # The rows between move by one, in SQL (positions are 0..n-1).
+            if new > old:
+                self._shift(session, old + 1, new + 1, -1)
+            elif new < old:
+                self._shift(session, new, old, 1)
+            row.position = new
+            session.add(row)
             session.commit()
 
     def remove(self, item_id: int) -> None:
@@ -283,7 +310,8 @@ class ExperimentQueue:
 
     def public(self) -> dict[str, Any]:
         rows = self.items()
-        queued = [r for r in rows if r.status in ("queued", "running")]
+        items = [item_public(r) for r in rows]  # each spec parsed once
+        queued = [i for i in items if i["status"] in ("queued", "running")]
         left = self._time_left(queued)
         return {
             "state": self.state, "reason": self.reason, "loop": self.loop,
@@ -291,20 +319,20 @@ class ExperimentQueue:
             "done": sum(r.status in ("done", "failed", "stopped", "interrupted") for r in rows),
             "queued": sum(r.status == "queued" for r in rows),
             "time_left_s": left, "rest_error_rad": self.rest_error_rad,
-            "items": [item_public(r) for r in rows]}
+            "items": items}
 
-    def _time_left(self, rows: list[QueueItem]) -> float | None:
+    def _time_left(self, items: list[dict[str, Any]]) -> float | None:
         """From the mean of the finished items of each kind (a trial's timeout bounds it
-        before any has finished); None when nothing is known."""
+        before any has finished); None when nothing is known. ``items``: item_public's."""
         total, known = 0.0, False
-        for r in rows:
-            spec = json.loads(r.spec_json)
-            seen = self._durations.get(r.kind)
+        for i in items:
+            spec, kind = i["spec"], i["kind"]
+            seen = self._durations.get(kind)
             if seen:
                 total += sum(seen) / len(seen)
-            elif r.kind == "wait":
+            elif kind == "wait":
                 total += float(spec.get("seconds", 0.0))
-            elif r.kind == "trial":
+            elif kind == "trial":
                 total += float(spec.get("timeout_s") or self.lab.settings.default_timeout_s)
             else:
                 continue
