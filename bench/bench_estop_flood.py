@@ -3,8 +3,14 @@ a 25 MB JSON body to /api/pressure in a loop (without a token, or with one: ``--
 the e-stop is pressed ``--presses`` times meanwhile (no token, as an operator's panic button
 would). Reports the e-stop's round trip (p50, p95, max) and the loop's missed periods.
 
+``--flood ws`` (issue 35, item 1): the clients are telemetry websockets sending 16 MiB text
+frames in a loop instead (``websockets.connect(url, max_size=None)``, then
+``send("x" * (16 * 2**20 - 64))``, connecting again when closed), without the token (reads
+need none on loopback); the server's RSS before and after is reported too.
+
     python bench/bench_estop_flood.py                       # this tree's server
     python bench/bench_estop_flood.py --tree /tmp/base      # another tree's (e.g. git archive)
+    python bench/bench_estop_flood.py --flood ws --clients 1
 
 The server is ``softarm serve`` in a subprocess (sim rig with its twin, truth state). Record
 figures in the issue's note / bench/README.md with the machine's load.
@@ -46,6 +52,44 @@ def flood(port: int, body: bytes, token: str | None, stop, results) -> None:
         results.put(counts)
 
 
+def ws_flood(port: int, mib: float, stop, results) -> None:
+    """One websocket client sending ``mib`` MiB text frames until ``stop`` (its own process),
+    connecting again whenever the server closes it; puts {outcome: count} on ``results``."""
+    import asyncio
+
+    import websockets
+
+    counts: dict = {}
+    frame = "x" * (int(mib * 2**20) - 64)
+    url = f"ws://127.0.0.1:{port}/ws/telemetry"
+
+    async def go() -> None:
+        while not stop.is_set():
+            try:
+                async with websockets.connect(url, max_size=None, open_timeout=30) as ws:
+                    while not stop.is_set():
+                        await ws.send(frame)
+                        counts["sent"] = counts.get("sent", 0) + 1
+            except websockets.ConnectionClosed as exc:
+                code = f"closed {exc.rcvd.code}" if exc.rcvd is not None else "closed"
+                counts[code] = counts.get(code, 0) + 1
+            except (OSError, websockets.WebSocketException, TimeoutError) as exc:
+                counts[type(exc).__name__] = counts.get(type(exc).__name__, 0) + 1
+                await asyncio.sleep(0.05)
+
+    try:
+        asyncio.run(go())
+    finally:
+        results.put(counts)
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
 def _flood(port: int, body: bytes, token: str | None, stop, counts: dict) -> None:
     auth = f"Authorization: Bearer {token}\r\n" if token else ""
     head = (f"POST /api/pressure HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n{auth}"
@@ -73,8 +117,12 @@ def main() -> int:
     ap.add_argument("--mb", type=float, default=25.0, help="body size, MB")
     ap.add_argument("--clients", type=int, default=4)
     ap.add_argument("--presses", type=int, default=30)
-    ap.add_argument("--flood", choices=("anon", "token"), default="anon",
-                    help="post without a token (401 expected) or with it (413 expected)")
+    ap.add_argument("--flood", choices=("anon", "token", "ws"), default="anon",
+                    help="post without a token (401 expected) or with it (413 expected), "
+                    "or ws: 16 MiB websocket text frames")
+    ap.add_argument("--ws-mib", type=float, default=16.0, help="--flood ws: frame size, MiB")
+    ap.add_argument("--start-timeout", type=float, default=180.0,
+                    help="s to wait for the server's health answer")
     args = ap.parse_args()
 
     n = int(args.mb * 1e6 / 5)  # "1.0, " is 5 bytes
@@ -91,19 +139,31 @@ def main() -> int:
     counts: dict = {}
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as c:
-            for _ in range(600):
+            deadline = time.monotonic() + args.start_timeout
+            while True:
+                if proc.poll() is not None:
+                    raise SystemExit(f"the server exited ({proc.returncode}) before it answered")
                 try:
                     if c.get("/api/health").json()["status"] == "ok":
                         break
                 except httpx.HTTPError:
                     pass
+                if time.monotonic() > deadline:
+                    raise SystemExit(f"no health answer within {args.start_timeout:g} s "
+                                     "(--start-timeout)")
                 time.sleep(0.1)
             time.sleep(2.0)
             s0 = c.get("/api/state").json()
-            threads = [multiprocessing.Process(target=flood, daemon=True,
-                                               args=(port, body, TOKEN if args.flood == "token"
-                                                     else None, stop, results))
-                       for _ in range(args.clients)]
+            rss0 = rss_mb(proc.pid)
+            if args.flood == "ws":
+                threads = [multiprocessing.Process(target=ws_flood, daemon=True,
+                                                   args=(port, args.ws_mib, stop, results))
+                           for _ in range(args.clients)]
+            else:
+                threads = [multiprocessing.Process(
+                    target=flood, daemon=True,
+                    args=(port, body, TOKEN if args.flood == "token" else None, stop, results))
+                    for _ in range(args.clients)]
             for t in threads:
                 t.start()
             time.sleep(2.0)  # the flood under way
@@ -115,6 +175,7 @@ def main() -> int:
                 assert r.status_code == 200, r.text
                 c.post("/api/resume", headers=AUTH)
                 time.sleep(0.2)
+            rss_peak = rss_mb(proc.pid)
             stop.set()
             for _ in threads:
                 for code, n in results.get(timeout=120).items():
@@ -122,6 +183,7 @@ def main() -> int:
             for t in threads:
                 t.join(60)
             s1 = c.get("/api/state").json()
+            rss1 = rss_mb(proc.pid)
     finally:
         stop.set()
         proc.terminate()
@@ -133,12 +195,16 @@ def main() -> int:
     ms = sorted(1e3 * v for v in latencies)
     missed = s1["loop"]["missed"] - s0["loop"]["missed"]
     periods = round((s1["t"] - s0["t"]) * s1["loop"]["rate_hz"])
-    print(f"tree {args.tree}: {args.clients} clients x {len(body) / 1e6:.1f} MB ({args.flood}),"
-          f" {args.presses} e-stops")
+    size = (f"{args.ws_mib:g} MiB websocket frames" if args.flood == "ws"
+            else f"{len(body) / 1e6:.1f} MB ({args.flood})")
+    print(f"tree {args.tree}: {args.clients} clients x {size}, {args.presses} e-stops; "
+          f"load {os.getloadavg()[0]:.1f}")
     print(f"e-stop ms: p50 {statistics.median(ms):.1f}  p95 {ms[int(0.95 * (len(ms) - 1))]:.1f}"
           f"  max {ms[-1]:.1f}")
     print(f"loop: {missed} missed of {periods + missed} periods "
           f"({100 * missed / max(periods + missed, 1):.1f} %); flood answers {counts}")
+    print(f"server RSS MB: before {rss0:.0f}, after the presses {rss_peak:.0f}, "
+          f"after the flood {rss1:.0f}")
     return 0
 
 

@@ -17,6 +17,15 @@ have a gap in ``k``:
 
     python bench/bench_soak.py --scenario --minutes 30
 
+Issue 35 adds to the scenario, after the 25 MB flood: a websocket flood of 16 MiB text frames
+(one client, then four, each its own process: bench/bench_estop_flood.py ``ws_flood``) with
+e-stops pressed throughout it (``--flood-presses`` per phase), and, in the middle of the run,
+a second ``softarm serve`` through a hard link to the database, which must refuse (exit 2,
+"another softarm server"; it is stopped and reported if it starts). The server's RSS is read
+at the end of every phase. The server may take 30-50 s to start on a loaded box: the bench
+waits for its health answer up to ``--start-timeout`` s (and says so if the server exits).
+``--minutes`` shortens the scenario (the phases scale with it).
+
 The server is ``softarm serve`` in a subprocess (sim rig, truth state unless --vision), so its
 RSS is its own. Prints one table row per kind; record figures in bench/README.md.
 """
@@ -119,6 +128,27 @@ def make_kinds(c: httpx.Client, rng: random.Random, token: str = TOKEN) -> dict:
     return kinds
 
 
+def wait_up(c: httpx.Client, proc: subprocess.Popen, timeout_s: float) -> dict:
+    """The server's health answer once it says "ok", waited for up to ``timeout_s`` (it used
+    to be 30 s, and a loaded box takes 30-50 s to start the server: the first run crashed);
+    SystemExit with one line if the server exits first or does not answer in time."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if proc.poll() is not None:
+            raise SystemExit(f"bench_soak: the server exited ({proc.returncode}) before it "
+                             "answered /api/health")
+        try:
+            r = c.get("/api/health", timeout=5.0)
+            if r.status_code == 200 and r.json().get("status") == "ok":
+                return r.json()
+        except (httpx.HTTPError, ValueError):
+            pass
+        if time.monotonic() > deadline:
+            raise SystemExit(f"bench_soak: no health answer 'ok' within {timeout_s:g} s "
+                             "(--start-timeout)")
+        time.sleep(0.2)
+
+
 def children(pid: int) -> list[int]:
     """The process's children, whichever of its threads started them (the twin is started
     from a worker thread of the server's start)."""
@@ -135,9 +165,12 @@ class Scenario:
     """The whole lab at once for ``minutes`` (see the module docstring)."""
 
     def __init__(self, c: httpx.Client, port: int, minutes: float, estop_every_s: float,
-                 vision: bool) -> None:
+                 vision: bool, db: Path | None = None, flood_presses: int = 20) -> None:
         self.c, self.port, self.vision = c, port, vision
         self.minutes, self.estop_every_s = minutes, estop_every_s
+        self.db, self.flood_presses = db, flood_presses
+        self.rss: list[tuple[str, float]] = []  # (phase ended, server MB)
+        self.second_server: dict = {}
         self.stop = threading.Event()
         self.started: list[int] = []
         self.ended: dict[int, dict] = {}
@@ -256,6 +289,84 @@ class Scenario:
         for t in threads:
             t.join()
 
+    def press(self, anon: httpx.Client) -> None:
+        """One e-stop, timed under the current phase's name; the operator resumes."""
+        t0 = time.perf_counter()
+        r = anon.post("/api/estop")
+        self.estops_ms.append((1e3 * (time.perf_counter() - t0), self.phase))
+        if r.status_code != 200:
+            self.errors[f"estop {r.status_code}"] += 1
+        self.stop.wait(0.3)
+        anon.post("/api/resume", headers=AUTH, json={"clear": "estop"})
+
+    def ws_flood(self, clients: int, presses: int) -> dict:
+        """``clients`` processes sending 16 MiB websocket text frames while ``presses``
+        e-stops are pressed; returns the flood's outcomes (closed 1009 on today's server)."""
+        import multiprocessing
+
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from bench_estop_flood import ws_flood
+
+        stop = multiprocessing.Event()
+        results: multiprocessing.Queue = multiprocessing.Queue()
+        procs = [multiprocessing.Process(target=ws_flood, daemon=True,
+                                         args=(self.port, 16.0, stop, results))
+                 for _ in range(clients)]
+        for p in procs:
+            p.start()
+        counts: collections.Counter = collections.Counter()
+        try:
+            time.sleep(2.0)  # under way
+            with httpx.Client(base_url=self.c.base_url, timeout=120) as anon:
+                for _ in range(presses):
+                    self.press(anon)
+        finally:
+            stop.set()
+            for _ in procs:
+                try:
+                    counts.update(results.get(timeout=120))
+                except Exception:  # noqa: BLE001 - a client that never reported
+                    counts["no report"] += 1
+            for p in procs:
+                p.join(30)
+                if p.is_alive():
+                    p.kill()
+        return dict(counts)
+
+    def hard_link_server(self) -> dict:
+        """A second ``softarm serve`` on the same database through a hard link in another
+        folder: it must refuse at once (exit 2, one line naming the first server)."""
+        if self.db is None:
+            return {"skipped": "no database path"}
+        other = Path(tempfile.mkdtemp(prefix="softarm-soak-link-"))
+        link = other / "link.db"
+        os.link(self.db, link)
+        env = dict(os.environ, SOFTARM_TOKEN=TOKEN)
+        p = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--db", str(link),
+                              "--port", str(free_port()), "--no-viser"],
+                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                             text=True)
+        try:
+            rc = p.wait(60)
+            err = (p.stderr.read() if p.stderr else "").strip().splitlines()
+            out = {"rc": rc, "stderr_lines": len(err), "line": err[-1][:200] if err else ""}
+        except subprocess.TimeoutExpired:
+            p.terminate()
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(10)
+            out = {"rc": None, "line": "STARTED: a second server ran on the database"}
+        finally:
+            link.unlink(missing_ok=True)
+        health = self.c.get("/api/health").json()
+        out["first_server"] = health["status"]
+        return out
+
+    def note_rss(self, server_pid: int) -> None:
+        self.rss.append((self.phase, round(rss_mb(server_pid), 1)))
+
     def schemathesis(self, budget_s: float) -> int | str:
         """One pass of the fuzzer (its fuzzing and stateful phases; the coverage phase alone
         took over 8 minutes on a loaded box), stopped after ``budget_s``."""
@@ -291,9 +402,15 @@ class Scenario:
         twin = children(server_pid)
         rss0 = {"server": rss_mb(server_pid), "twin": rss_mb(twin[0]) if twin else None}
         s0 = c.get("/api/state").json()
-        time.sleep(max(0.0, t_start + 0.5 * total - time.monotonic()))
+        self.note_rss(server_pid)
+        time.sleep(max(0.0, t_start + 0.45 * total - time.monotonic()))
+        self.note_rss(server_pid)
+        self.phase = "hard-link second server"
+        self.second_server = self.hard_link_server()
+        self.note_rss(server_pid)
         self.phase = "schemathesis"
         st_rc = self.schemathesis(max(60.0, 0.25 * total))
+        self.note_rss(server_pid)
         # The fuzzer changes the controller and may leave the loop stopped: put both back.
         c.put("/api/controller", json={k: controller[k] for k in (
             "mode", "gain_lower_bound", "k_theta", "gain_upper_ratio", "regularization",
@@ -302,8 +419,15 @@ class Scenario:
             c.post("/api/resume")
         self.phase = "25 MB flood"
         self.flood(min(60.0, 0.05 * total))
+        self.note_rss(server_pid)
+        self.ws_outcomes = {}
+        for n in (1, 4):
+            self.phase = f"ws flood x{n}"
+            self.ws_outcomes[self.phase] = self.ws_flood(n, self.flood_presses)
+            self.note_rss(server_pid)
         self.phase = "steady"
         time.sleep(max(0.0, t_start + total - time.monotonic()))
+        self.note_rss(server_pid)
         s1 = c.get("/api/state").json()
         rss1 = {"server": rss_mb(server_pid), "twin": rss_mb(twin[0]) if twin else None}
         self.stop.set()
@@ -328,14 +452,23 @@ class Scenario:
                 gaps.append(tid)
         ms = sorted(v for v, _ in self.estops_ms)
         worst = max(self.estops_ms, default=(float("nan"), ""))
+        by_phase: dict[str, list[float]] = collections.defaultdict(list)
+        for v, phase in self.estops_ms:
+            by_phase[phase].append(v)
+        phases = {phase: {"n": len(v), "p50": round(statistics.median(v), 1),
+                          "max": round(max(v), 1)} for phase, v in by_phase.items()}
         spurious = sum(n for r, n in reasons.items() if r not in ("e-stop",))
         missed = s1["loop"]["missed"] - s0["loop"]["missed"]
         periods = round((s1["t"] - s0["t"]) * s1["loop"]["rate_hz"])
         return {
             "minutes": self.minutes,
+            "load_avg_1min_end": round(os.getloadavg()[0], 1),
             "estop_ms": {"n": len(ms), "p50": round(statistics.median(ms), 1) if ms else None,
-                         "max": round(worst[0], 1), "max_during": worst[1]},
-            "rss_mb": {"start": rss0, "end": rss1},
+                         "max": round(worst[0], 1), "max_during": worst[1],
+                         "by_phase": phases},
+            "rss_mb": {"start": rss0, "end": rss1, "by_phase": self.rss},
+            "ws_flood": getattr(self, "ws_outcomes", {}),
+            "hard_link_second_server": self.second_server,
             "trials": {"started": len(self.started), "records": len(records),
                        "by_status": dict(statuses), "aborted_by_reason": dict(reasons),
                        "spurious_aborts": spurious,
@@ -355,6 +488,10 @@ def main() -> int:
                     help="the whole lab at once (see the docstring); implies --vision")
     ap.add_argument("--minutes", type=float, default=30.0, help="--scenario's length")
     ap.add_argument("--estop-every", type=float, default=15.0, help="--scenario: s")
+    ap.add_argument("--flood-presses", type=int, default=20,
+                    help="--scenario: e-stops pressed in each websocket flood phase")
+    ap.add_argument("--start-timeout", type=float, default=180.0,
+                    help="s to wait for the server's health answer (30-50 s on a loaded box)")
     args = ap.parse_args()
     if args.scenario:
         args.vision = True
@@ -371,16 +508,12 @@ def main() -> int:
     base = f"http://127.0.0.1:{port}"
     rng = random.Random(1)
     try:
-        with httpx.Client(base_url=base, headers=AUTH, timeout=10) as c:
-            for _ in range(300):
-                try:
-                    if c.get("/api/health").json()["status"] == "ok":
-                        break
-                except httpx.HTTPError:
-                    time.sleep(0.1)
+        with httpx.Client(base_url=base, headers=AUTH, timeout=30) as c:
+            wait_up(c, proc, args.start_timeout)
             time.sleep(2.0)  # warm up: imports, first solves
             if args.scenario:
-                report = Scenario(c, port, args.minutes, args.estop_every, args.vision
+                report = Scenario(c, port, args.minutes, args.estop_every, args.vision,
+                                  db=tmp / "soak.db", flood_presses=args.flood_presses
                                   ).run(proc.pid)
                 print(json.dumps(report, indent=1))
                 return 0
