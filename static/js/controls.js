@@ -309,11 +309,14 @@ export class TargetPanel {
     warn.textContent = this.tab === "pressure" ? "" : "checking whether the arm can reach this target…";
     try {
       const res = await put("/api/target", this.form());
-      showOk(msg, "target set");
+      const warnings = res?.reach?.warnings || [];
+      // Set but not reachable is not good news: one amber line says both, no green "target
+      // set" beside the amber warning.
+      if (!warnings.length) showOk(msg, "target set");
       $("#target-summary", this.root).textContent = this.describe();
       if (res && Array.isArray(res.theta_markers_rad)) this.fillMarkers(res.theta_markers_rad);
       // Its reach under the current controller settings: said here, before any trial runs.
-      warn.textContent = (res?.reach?.warnings || []).join(" · ");
+      warn.textContent = warnings.length ? ["target set", ...warnings].join(" · ") : "";
     } catch (e) {
       warn.textContent = "";
       if (!this.showMarkerErrors(e, msg)) showError(this.root, e, msg);

@@ -24,13 +24,32 @@ export function wireEmergencyStop() {
   window.addEventListener("keydown", (e) => {
     if (e.key === "Escape" && !e.repeat) { e.preventDefault(); estop(); }
   }, true);
+  // Said at once and kept until the banner goes: the first click once seemed to do nothing
+  // (the request was slow on a loaded box, or it re-armed into a fault that latched again, and
+  // nothing on the page said which). ``window.softarmAcks`` keeps each click's times and
+  // answer for the browser tests and for whoever asks "did it take my click?".
+  const acks = (window.softarmAcks = []);
   $("#fault-ack").addEventListener("click", async () => {
     const msg = $("#fault-ack-msg");
-    msg.textContent = "";
+    const btn = $("#fault-ack");
+    const ack = { clicked: performance.now(), answered: null, status: null };
+    acks.push(ack);
+    btn.disabled = true;
+    msg.textContent = "re-arming…";
     try {
       await post("/api/resume");
+      ack.status = 200;
+      msg.textContent = "re-armed; waiting for the loop to say so";
     } catch (e) {
+      ack.status = e.status ?? 0;
       showError($("#fault-banner"), e, msg);
+    } finally {
+      ack.answered = performance.now();
+      btn.disabled = false;
     }
   });
+  // A banner shown again (a new fault) starts with no old message.
+  new MutationObserver(() => {
+    if ($("#fault-banner").hidden) $("#fault-ack-msg").textContent = "";
+  }).observe($("#fault-banner"), { attributes: true, attributeFilter: ["hidden"] });
 }

@@ -43,7 +43,12 @@ export class QueuePanel {
     const msg = $("#q-msg", this.root);
     try {
       const q = await fn();
-      if (ok) showOk(msg, ok);
+      if (ok) {
+        showOk(msg, ok);
+        // Said of the state it left the queue in: once that changes, the state says the rest
+        // ("pausing after the current item" stayed beside "paused").
+        this.okAt = (q && q.state) || "?";
+      }
       if (q && q.items) this.render(q); else this.load();
       this.onChanged();
     } catch (e) {
@@ -103,6 +108,13 @@ export class QueuePanel {
 
   render(q) {
     this.last = q;
+    if (this.okAt === "?") this.okAt = q.state;
+    else if (this.okAt !== undefined && q.state !== this.okAt) {
+      const msg = $("#q-msg", this.root);
+      msg.textContent = "";
+      msg.classList.remove("ok");
+      this.okAt = undefined;
+    }
     const state = $("#q-state", this.root);
     state.textContent = q.state;
     state.dataset.state = q.state;

@@ -228,8 +228,20 @@ def test_estop_vents_and_the_fault_shows_until_acknowledged(page, server):
     assert page.locator("#trial-start").is_disabled()
     page.wait_for_timeout(500)
     assert banner.is_visible(), "the fault stays up until acknowledged"
+    # One click, answered on the page at once (issue 36: the first click seemed to do nothing):
+    # the resume is held here until the page has said it is re-arming.
+    held = []
+    page.route("**/api/resume", lambda route: held.append(route))
     page.click("#fault-ack")
+    page.wait_for_function("document.querySelector('#fault-ack-msg').textContent"
+                           " === 're-arming…' && document.querySelector('#fault-ack').disabled")
+    page.wait_for_function("window.softarmAcks.length === 1")
+    assert len(held) == 1, "one click, one request"
+    held[0].continue_()
+    page.unroute("**/api/resume")
     banner.wait_for(state="hidden", timeout=5000)
+    acks = page.evaluate("window.softarmAcks")
+    assert len(acks) == 1 and acks[0]["status"] == 200, acks
     page.wait_for_function("window.softarm.snapshot.state === 'idle'", timeout=5000)
     assert page.locator("#ol-p1").is_enabled()
     # The big button works as well as the shortcut.

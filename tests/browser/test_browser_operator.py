@@ -178,8 +178,10 @@ def test_set_target_warns_when_the_arm_cannot_reach_it(page, server):
         page.fill(f"[data-marker='{i}']", str(v))
     page.click("#target-set")
     page.wait_for_function("document.querySelector('#target-warn').textContent"
-                           ".startsWith('target unreachable')", timeout=20000)
-    assert page.locator("#target-msg").inner_text() == "target set"
+                           ".startsWith('target set · target unreachable')", timeout=20000)
+    # One amber line: no green "target set" beside the warning (issue 36).
+    assert page.locator("#target-msg").inner_text() == ""
+    assert "warn-msg" in page.get_attribute("#target-warn", "class")
     # A reachable one clears it.
     page.click(".tab[data-tab=pressure]")
     page.fill("#tp-p1", "10")

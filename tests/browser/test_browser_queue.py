@@ -50,6 +50,16 @@ def test_the_queue_panel_builds_steers_and_shows_the_queue(browser, server):
         pg.wait_for_function("[...document.querySelectorAll('#q-table tbody tr')]"
                              ".some(r => r.dataset.status === 'interrupted')", timeout=30000)
         assert pg.inner_text("#q-start") == "Resume"
+        # "Pause after current": said while it is pausing, gone once the state says paused
+        # (it stayed beside "paused", issue 36).
+        pg.click("#q-start")
+        pg.wait_for_function("document.querySelector('#q-state').textContent === 'running'")
+        pg.click("#q-pause")
+        pg.wait_for_function("document.querySelector('#q-msg').textContent"
+                             " === 'pausing after the current item'")
+        pg.wait_for_function("document.querySelector('#q-state').textContent === 'paused'",
+                             timeout=120000)
+        pg.wait_for_function("document.querySelector('#q-msg').textContent === ''")
         pg.locator("#panel-queue").screenshot(path=str(SCREENSHOT))
         assert pg.errors == []
     finally:
