@@ -72,8 +72,17 @@ class LiveServer:
 
     def __enter__(self) -> LiveServer:
         self.thread.start()
-        wait_for(lambda: self.server.started, 20.0, what="uvicorn start")
-        wait_for(lambda: self.lab.hub.latest is not None, 10.0, what="first snapshot")
+        try:
+            # Generous: a loaded box starts the twin and the loop process slowly.
+            wait_for(lambda: self.server.started, 60.0, what="uvicorn start")
+            wait_for(lambda: self.lab.hub.latest is not None, 30.0, what="first snapshot")
+        except BaseException:
+            # A server still starting would start its twin and loop process after the test
+            # gave up, and nobody would stop them (each holds a CPU share): stop it here.
+            self.server.should_exit = True
+            self.thread.join(120.0)
+            self.__exit__()
+            raise
         return self
 
     def __exit__(self, *exc) -> None:
