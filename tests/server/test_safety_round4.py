@@ -210,8 +210,15 @@ def _names(fields: list[str], field: str) -> bool:
                or f.startswith(field + ":") for f in fields)
 
 
+@pytest.fixture
+def empty_queue(srv):
+    yield
+    srv.http.delete("/api/queue/items", params={"which": "all"})
+
+
 @pytest.mark.parametrize("body,field", BAD_CALIBRATIONS)
-def test_a_bad_calibration_is_refused_by_its_start_and_by_the_queue(srv, body, field):
+def test_a_bad_calibration_is_refused_by_its_start_and_by_the_queue(srv, empty_queue, body,
+                                                                    field):
     r = srv.http.post("/api/calibrations", json=body)
     assert r.status_code == 422 and _names(_fields(r), field), (r.status_code, r.text)
     r = srv.http.post("/api/queue/items", json={"items": [{"kind": "calibration",
@@ -222,7 +229,9 @@ def test_a_bad_calibration_is_refused_by_its_start_and_by_the_queue(srv, body, f
 
 
 @pytest.mark.parametrize("body,field", BAD_TRIALS)
-def test_a_bad_trial_is_refused_by_its_start_and_by_the_queue(srv, body, field):
+def test_a_bad_trial_is_refused_by_its_start_and_by_the_queue(srv, empty_queue, body, field):
+    """The trial's check was one already (queue.validate calls the start's parts): kept as
+    the same bodies fed to both."""
     r = srv.http.post("/api/trials", json=body)
     assert r.status_code == 422 and _names(_fields(r), field), (r.status_code, r.text)
     r = srv.http.post("/api/queue/items", json={"items": [{"kind": "trial", "trial": body}]})
