@@ -260,7 +260,10 @@ class LoopProcess:
             hb, proc = self._heartbeat, self._proc
             if self._stopping or self._dead is not None or hb is None or proc is None:
                 continue
-            t, k = hb.read()
+            try:
+                t, k = hb.read()
+            except (ValueError, OSError):
+                continue  # closed by a restart meanwhile: the next turn reads the new one
             # Before its first period the loop has a second's grace from its Ready.
             ref = t if k > 0 else self._ready_at + 1.0
             age = time.monotonic() - ref
