@@ -76,8 +76,9 @@ def page(browser, server):
     pg.on("pageerror", lambda e: pg.errors.append(f"pageerror: {e}"))
     pg.on("console", lambda m: pg.errors.append(m.text) if m.type == "error" else None)
     pg.set_viewport_size({"width": 1280, "height": 800})
-    pg.wait_for_function("document.querySelector('#compare').dataset.state === 'ready'",
-                         timeout=20000)
+    # Waits on conditions, generously: a starved box makes them later, not different.
+    pg.set_default_timeout(120000)
+    pg.wait_for_function("document.querySelector('#compare').dataset.state === 'ready'")
     yield pg
     context.close()
 
@@ -91,7 +92,7 @@ def _view(page) -> dict:
     """What the page shows once every frame and rod it asked for is in."""
     page.wait_for_function("""() => window.softarm.views.every((v) =>
         (!v.img || (!v.frame.busy && v.img.dataset.n === String(v.frame.want)))
-        && !v.ghost.busy && v.ghost.want === null && v.ghost.shown)""", timeout=15000)
+        && !v.ghost.busy && v.ghost.want === null && v.ghost.shown)""")
     return page.evaluate("""(plots) => ({
         T: Number(document.querySelector('#compare').dataset.t),
         frames: window.softarm.views.map((v) => Number(v.img.dataset.n)),
@@ -140,7 +141,7 @@ def test_a_scrub_moves_every_frame_rod_and_cursor_together(page, server):
     _scrub(page, 0.0)
     page.select_option("#cmp-speed", "4")
     page.click("#cmp-play")
-    page.wait_for_function("!window.softarm.playing", timeout=15000)
+    page.wait_for_function("!window.softarm.playing")
     end = _view(page)
     assert end["T"] == pytest.approx(page.evaluate("window.softarm.tMax"))
     assert end["cursors"] == [end["T"]] * 3

@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 import json
 
+import httpx
 import numpy as np
 import pandas as pd
 import pytest
@@ -100,6 +101,9 @@ def lab3(tmp_path_factory):
         srv.lab.frames.flush()
         srv.late = _late_copy(srv, ids[1], 0.713)
         srv.ids = ids
+        # A comparison reads and aligns up to six trials: on a starved box that outlasts the
+        # harness client's 10 s (a slow answer is not a wrong one; speed is bench_compare's).
+        srv.http.timeout = httpx.Timeout(180.0)
         yield srv
 
 
@@ -265,7 +269,7 @@ def test_csv_one_row_per_trial_and_instant(lab3):
 
 def test_client_compare_dataframe(lab3):
     b, late = lab3.ids[1], lab3.late
-    client = LabClient(lab3.base, TOKEN)
+    client = LabClient(lab3.base, TOKEN, timeout_s=180.0)
     df = client.compare([b, late], align="auto")
     assert set(df["trial"]) == {b, late}
     assert {"t_aligned_s", "error_norm", "command1_kpa", "theta10_rad", "shift_s"} <= set(df)
@@ -300,7 +304,9 @@ def test_one_mcap_holds_every_trial_on_the_aligned_clock(lab3):
     for tid in (a, b, c):
         n = lab3.trial(tid)["samples_count"]
         assert counts[f"/trial_{tid}/signals"] == n
-        assert counts[f"/trial_{tid}/camera/image"] > 10
+        frames = lab3.http.get(f"/api/trials/{tid}/frames").json()["frames"]
+        assert counts[f"/trial_{tid}/camera/image"] == len(frames) > 0
+        assert counts[f"/trial_{tid}/camera/detections"] == len(frames)
     # On one clock: trial b's messages 0.25 s earlier than its own start would put them.
     (ta, sa), (tb, sb) = first[f"/trial_{a}/signals"], first[f"/trial_{b}/signals"]
     assert (tb - ta) / 1e9 == pytest.approx((sb["t_s"] - 0.25) - sa["t_s"], abs=1e-6)

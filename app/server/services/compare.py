@@ -179,10 +179,11 @@ def compare_trials(lab: Lab, ids: list[int], align_text: str = "start",
 
 
 def _clean(a: np.ndarray, nd: int = 6) -> list:
-    """An array as JSON: NaN as null, rounded."""
-    if a.ndim == 1:
-        return [None if not math.isfinite(v) else round(float(v), nd) for v in a]
-    return [_clean(r, nd) for r in a]
+    """An array as JSON-ready lists: rounded, NaN (and inf) as null."""
+    a = np.asarray(a, dtype=float)
+    out = np.round(a, nd).astype(object)
+    out[~np.isfinite(a)] = None
+    return out.tolist()
 
 
 def compare_public(c: Compared) -> dict[str, Any]:
