@@ -347,10 +347,12 @@ def test_a_stopped_twins_fault_says_what_the_log_says_of_the_vent(tmp_path, capl
         try:
             row = live.wait_trial_end(tid, 60.0)
             snap = wait_for(lambda: (s := live.state())["state"] == "fault" and s, HANG_S)
+            health = live.anon.get("/api/health").json()
         finally:
             os.kill(pid, signal.SIGCONT)
     reason = snap["fault"]["reason"]
     assert row["status"] == "aborted" and row["reason"] == reason, (row, reason)
+    assert health["state"] == "fault" and health["fault"] == reason, health
     vent_failed = any(rec.getMessage() == "vent on fault failed" for rec in caplog.records)
     if vent_failed:
         assert "was vented" not in reason and "did not confirm" in reason, reason

@@ -335,6 +335,13 @@ class ControllerSpec(_Strict):
     stop_error: _range(0.0, 10.0, lo_open=True) | None = None
     hold_s: _range(0.0, 60.0) | None = None
     model_correction: bool | None = None  # beyond the paper (core/model_correction.py)
+    # Bring your own controller (issue 37, docs/controllers.md): a controller by its name
+    # (built in: paper-p, paper-pd; or a package's ``softarm.controllers`` entry point) and
+    # its parameters, for one trial. Left out: the paper's QP, exactly as before. The fields
+    # above still set the stopping error, the hold and the pressure cap it runs under.
+    name: str | None = Field(None, min_length=1, max_length=100,
+                             pattern=r"^[A-Za-z0-9][\w.:-]*$")
+    params: dict[str, Any] | None = Field(None, max_length=100)
 
 
 TimeoutS = Annotated[float, Field(allow_inf_nan=False, ge=0.001, le=3600.0,
@@ -484,6 +491,8 @@ class HealthPublic(BaseModel):
     rig: Literal["sim", "hardware"]
     rig_name: str
     state: LoopState | None
+    fault: str | None = Field(None, description="in fault or estop: the reason, which says "
+                              "what was done (the vent confirmed or not) and what to do")
     state_source: Literal["vision", "truth"]
     n_markers: int
     n_muscles: int = Field(description="N: the length of every pressure vector")

@@ -57,6 +57,7 @@ async def health(lab: LabDep) -> dict:
         "rig": lab.rig_params.kind,
         "rig_name": lab.rig_name,
         "state": runner.state if runner is not None else None,
+        "fault": _latched_reason(runner),
         "state_source": lab.settings.state_source,
         "n_markers": lab.n_markers,
         "n_muscles": lab.n_muscles,
@@ -66,6 +67,15 @@ async def health(lab: LabDep) -> dict:
         "viser_url": lab.viz.url if lab.viz is not None else None,
         "interrupted_at_start": lab.interrupted_at_start,
     }
+
+
+def _latched_reason(runner) -> str | None:
+    """The fault's or the e-stop's reason while latched (it says whether the vent was
+    confirmed), else None."""
+    if runner is None or runner.state not in ("fault", "estop"):
+        return None
+    fault = getattr(runner, "fault", None)
+    return fault.get("reason") if isinstance(fault, dict) else None
 
 
 @router.post("/estop", response_model=EStopPublic, responses=errors(503))
