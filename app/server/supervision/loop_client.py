@@ -255,29 +255,34 @@ class LoopProcess:
         step = min(0.02, self.stall_s / 5)
         while True:
             time.sleep(step)
-            if self._stopping and self._proc is None:
-                continue
-            hb, proc = self._heartbeat, self._proc
-            if self._stopping or self._dead is not None or hb is None or proc is None:
-                continue
             try:
-                t, k = hb.read()
-            except (ValueError, OSError):
-                continue  # closed by a restart meanwhile: the next turn reads the new one
-            # Before its first period the loop has a second's grace from its Ready.
-            ref = t if k > 0 else self._ready_at + 1.0
-            age = time.monotonic() - ref
-            if age <= self.stall_s or proc.poll() is not None:
-                continue
-            state = proc_state(proc.pid)
-            how = {b"T": "it is stopped (SIGSTOP or a debugger)",
-                   b"t": "it is stopped by a debugger",
-                   b"D": "it waits in the kernel (uninterruptible)",
-                   b"R": "it is running or waiting for a CPU (starved or busy)",
-                   b"S": "it is asleep (deadlocked or waiting)"}.get(state or b"",
-                                                                       "its state is unknown")
-            self._take_over(f"the control loop process (pid {proc.pid}) published no period "
-                            f"for {age:.2f} s ({how})", FAULT)
+                self._look()
+            except Exception:  # noqa: BLE001 - the watch must outlive any one look
+                log.exception("loop watch: one look failed")
+
+    def _look(self) -> None:
+        """One look at the heartbeat: a stalled loop process is acted for."""
+        hb, proc = self._heartbeat, self._proc
+        if self._stopping or self._dead is not None or hb is None or proc is None:
+            return
+        try:
+            t, k = hb.read()
+        except (ValueError, OSError):
+            return  # closed by a restart meanwhile: the next turn reads the new one
+        # Before its first period the loop has a second's grace from its Ready.
+        ref = t if k > 0 else self._ready_at + 1.0
+        age = time.monotonic() - ref
+        if age <= self.stall_s or proc.poll() is not None:
+            return
+        state = proc_state(proc.pid)
+        how = {b"T": "it is stopped (SIGSTOP or a debugger)",
+               b"t": "it is stopped by a debugger",
+               b"D": "it waits in the kernel (uninterruptible)",
+               b"R": "it is running or waiting for a CPU (starved or busy)",
+               b"S": "it is asleep (deadlocked or waiting)"}.get(state or b"",
+                                                                   "its state is unknown")
+        self._take_over(f"the control loop process (pid {proc.pid}) published no period "
+                        f"for {age:.2f} s ({how})", FAULT, proc=proc, unless_dead=True)
 
     def stop(self, timeout_s: float = 5.0) -> None:
         self._stopping = True
@@ -634,6 +639,8 @@ class LoopProcess:
         with self._dead_lock:
             if unless_dead and self._dead is not None:
                 return None  # stopped by this process (a stall, an e-stop): acted for
+            if proc is not None and self._proc is not None and proc is not self._proc:
+                return None  # a look at a loop process already replaced by a restart
             proc = proc if proc is not None else self._proc
             first = self._dead is None
             if proc is not None and proc.poll() is None:
