@@ -555,6 +555,9 @@ class Lab:
         if spec is None:
             return config, hold
         updates = spec.model_dump(exclude_none=True)
+        # A named controller (issue 37) is the trial's choice, not the QP's configuration.
+        updates.pop("name", None)
+        updates.pop("params", None)
         if "hold_s" in updates:
             hold = float(updates.pop("hold_s"))
         if "p_max_kpa" in updates:

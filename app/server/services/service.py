@@ -62,6 +62,12 @@ from app.server.services.trajectories import (
 )
 from core.calibration import CalibrationSpec, antagonist_pairs, default_sweep_pressures
 from core.controller import QPController
+from core.controllers.api import ControllerContext, ParamsError
+from core.controllers.procedure import ControllerProcedure
+from core.controllers.registry import ControllerChoice, UnknownController
+from core.controllers.registry import build as build_controller
+from core.controllers.registry import choose as choose_controller
+from core.params import ControllerParams
 from core.pressure import PressureError
 from core.reach import nearest_static_shape
 
@@ -147,6 +153,33 @@ def _next_trial_id(session: Session) -> int:
     return next_id
 
 
+def controller_choice(lab: Lab, spec: ControllerSpec | None, config: ControllerParams
+                      ) -> ControllerChoice | None:
+    """A named controller (issue 37) checked here, so that a bad name or bad parameters is a
+    422 naming it before any record: its name found (built in or by entry point), its
+    parameters validated and the controller built once (a constructor that refuses the rig
+    is refused here too; the loop process builds its own). None: the paper's QP as before."""
+    if spec is None or spec.name is None:
+        if spec is not None and spec.params is not None:
+            raise Unprocessable("controller.params", "parameters need a controller.name")
+        return None
+    try:
+        choice = choose_controller(spec.name, spec.params)
+    except UnknownController as exc:
+        raise Unprocessable("controller.name", str(exc)) from exc
+    except ParamsError as exc:
+        where = "controller.params" + (f".{exc.field}" if exc.field else "")
+        raise Unprocessable(where, f"{spec.name}: {exc}") from exc
+    except TypeError as exc:  # an installed package that does not load
+        raise Unprocessable("controller.name", str(exc)) from exc
+    try:
+        build_controller(choice, ControllerContext.of(lab.rig_params, config))
+    except Exception as exc:  # noqa: BLE001 - a plug-in's refusal, named
+        raise Unprocessable("controller", f"{spec.name} could not be built on this rig: "
+                            f"{type(exc).__name__}: {exc}") from exc
+    return choice
+
+
 def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = None) -> int:
     """A closed-loop trial toward ``body.target`` (or the live target). With ``report``, the
     target's reach (target_reach) is measured once the trial has started and put there."""
@@ -165,19 +198,29 @@ def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = Non
     else:
         raise Unprocessable("target", "no live target set; give one")
     config, hold = lab.merged_controller(body.controller)
+    choice = controller_choice(lab, body.controller, config)
     controller = QPController(lab.rig_params, config)
     timeout = body.timeout_s or lab.settings.default_timeout_s
+    public = lab.controller_public(config, hold)
+    if choice is not None:
+        public.update(choice.record())
 
     def row() -> Trial:
         return Trial(name=body.name, status="running", timeout_s=timeout, hold_s=hold,
                      target_json=dumps(record),
-                     controller_json=dumps(lab.controller_public(config, hold)),
+                     controller_json=dumps(public),
                      rig_config_id=lab.rig_config_id, rig_name=lab.rig_name,
                      tags_json=dumps(body.tags or []), note=body.note)
 
-    trial_id = _start(lab, runner, row,
-                      lambda tid: TrialSpec.trial(tid, body.name, target, controller, timeout,
-                                                hold))
+    def spec(tid: int) -> TrialSpec:
+        if choice is None:
+            return TrialSpec.trial(tid, body.name, target, controller, timeout, hold)
+        # Built in the loop process from (name, params) on its first period (issue 37).
+        procedure = ControllerProcedure(choice, ControllerContext.of(lab.rig_params, config),
+                                        target, timeout, hold)
+        return TrialSpec(tid, body.name, procedure, controller, target)
+
+    trial_id = _start(lab, runner, row, spec)
     if report is not None:
         report.update(target=target, config=config, source=record.get("source"))
     return trial_id
@@ -194,6 +237,9 @@ def _start_tracking(lab: Lab, runner: LoopRunner, body: TrialCreate,
         raise Unprocessable("timeout_s", "a tracking trial ends at its trajectory's "
                             "duration_s; leave timeout_s out")
     config, hold = lab.merged_controller(body.controller)
+    if body.controller is not None and body.controller.name is not None:
+        raise Unprocessable("controller.name", "a named controller runs trials to a static "
+                            "target for now; a trajectory runs the paper's QP (leave name out)")
     built = resolve_trajectory(lab, body.target.trajectory, "target.trajectory")
     controller = QPController(lab.rig_params, config)
     procedure = tracking_procedure(controller, built)
@@ -522,6 +568,10 @@ def set_controller(lab: Lab, spec: ControllerSpec) -> dict[str, Any]:
     under the lab's controller lock, so two concurrent changes of different fields both
     stand (merged outside it, one of two concurrent PUTs was lost 19 times in 20)."""
     runner = runner_of(lab)
+    if spec.name is not None or spec.params is not None:
+        raise Unprocessable("name" if spec.name is not None else "params",
+                            "a named controller is chosen per trial (POST /api/trials with "
+                            "controller.name); the live controller is the paper's QP")
     with lab.controller_lock:
         config, hold = lab.merged_controller(spec)
         if runner.running_trial_id is not None:

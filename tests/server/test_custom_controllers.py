@@ -1,0 +1,91 @@
+"""Bring your own controller on the server (issue 37): a controller from an installed package
+runs a trial end to end on the twin in the loop process, its name, version and parameters in
+the record; a controller that returns 45 kPa, NaN or the wrong length, raises, or sleeps past
+its budget faults: the board vented, the trial aborted with the reason."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.helpers.plugins import install
+from tests.helpers.server_harness import LiveServer, wait_for
+from tests.server.test_loop_process import _board_state
+
+# The default path: the twin in its own process, the loop in its own (where the controller is
+# built from its name); the in-process sim (twin=False) runs the same tests in one process.
+SERVER = {"loop_process": True}
+
+
+@pytest.fixture(scope="module")
+def srv(tmp_path_factory):
+    """One server (twin, loop process) for the module: each test leaves it idle."""
+    tmp = tmp_path_factory.mktemp("custom_controllers")
+    with pytest.MonkeyPatch.context() as mp:
+        install(mp, tmp / "site")
+        with LiveServer(tmp, **SERVER) as server:
+            yield server
+
+
+def test_a_controller_from_an_installed_package_runs_a_trial_and_is_recorded(srv):
+    params = {"gain_pa_per_rad": 30000.0, "feedforward": True}
+    tid = srv.start_trial(target={"from_pressure_kpa": [15.0, 0.0]}, timeout_s=3.0,
+                          controller={"name": "tip-p", "params": params})
+    row = srv.wait_trial_end(tid, 30.0)
+    assert row["status"] in ("converged", "timeout"), row
+    ctl = row["controller"]
+    assert ctl["name"] == "tip-p" and ctl["version"] == "0.1.0"
+    assert ctl["params"] == params
+    assert ctl["stop_error"] > 0  # the QP settings it ran under are kept beside it
+    samples = srv.http.get(f"/api/trials/{tid}/samples").json()["samples"]
+    assert len(samples) == row["samples_count"] > 5
+    # It commanded: the feedforward's 15 kPa on muscle 1 reached the board.
+    assert max(s["command_kpa"][0] for s in samples) > 10.0, samples[-1]
+    # The CSV's header carries the record (and so its controller) too.
+    csv = srv.http.get(f"/api/trials/{tid}/samples", params={"format": "csv"}).text
+    head = [line for line in csv.splitlines() if line.startswith("# controller")]
+    assert head and '"name":"tip-p"' in head[0] and "gain_pa_per_rad" in head[0], head
+    # The default is still the paper's QP, with the record it always had.
+    tid2 = srv.start_trial(target={"from_pressure_kpa": [10.0, 0.0]}, timeout_s=30.0)
+    row2 = srv.wait_trial_end(tid2, 40.0)
+    assert row2["status"] == "converged" and "name" not in row2["controller"]
+
+
+@pytest.mark.parametrize("how, words", [
+    ("45kpa", "muscle 1: 45000 Pa outside [0, 30000] Pa"),
+    ("nan", "muscle 2: nan is not finite"),
+    ("length", "need 2 pressures (one per channel), got 3"),
+    ("raise", "raised RuntimeError: deliberate failure"),
+    ("sleep", "overran its period budget"),
+])
+def test_a_misbehaving_controller_faults_vents_and_aborts_with_the_reason(srv, how, words):
+    tid = srv.start_trial(target={"from_pressure_kpa": [15.0, 0.0]}, timeout_s=30.0,
+                          controller={"name": "test-misbehave",
+                                      "params": {"how": how, "after": 3}})
+    row = srv.wait_trial_end(tid, 30.0)
+    assert row["status"] == "aborted", row
+    assert words in row["reason"] and "controller test-misbehave" in row["reason"], row
+    state = wait_for(lambda: (s := srv.state())["state"] == "fault" and s, 10.0, what="fault")
+    assert words in state["fault"]["reason"]
+    if srv.lab.twin is not None:  # the twin's board, as a second client reads it
+        assert _board_state(srv) == "VENTED"
+    else:  # the in-process SimBoard: zero setpoints, disarmed
+        board = srv.lab.rig.board
+        assert not board.status().armed and not any(board._setpoints)
+    assert srv.http.post("/api/resume", json={"clear": "fault"}).status_code == 200
+
+
+def test_bad_choices_are_422_naming_them(srv):
+    def post(controller):
+        return srv.http.post("/api/trials", json={
+            "name": "x", "target": {"from_pressure_kpa": [10, 0]}, "controller": controller})
+
+    r = post({"name": "nope"})
+    assert r.status_code == 422 and "controller.name" in r.text and "tip-p" in r.text, r.text
+    r = post({"name": "tip-p", "params": {"gain_pa_per_rad": -1}})
+    assert r.status_code == 422 and "gain_pa_per_rad: must be > 0" in r.text, r.text
+    r = post({"name": "tip-p", "params": {"gian": 1}})
+    assert r.status_code == 422 and "controller.params.gian" in r.text, r.text
+    r = post({"params": {"gain_pa_per_rad": 1}})
+    assert r.status_code == 422 and "need a controller.name" in r.text, r.text
+    r = srv.http.put("/api/controller", json={"name": "tip-p"})
+    assert r.status_code == 422 and "per trial" in r.text, r.text
