@@ -22,6 +22,7 @@ import dataclasses
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -68,6 +69,9 @@ class TrialSpec:
     seed: int = 0
     perturbation: float = 0.05  # relative std of the plant's E and muscle force per seed
     plant: str = "chain"  # one of core.plants.PLANTS (chain, elastica, elastica-endclamp)
+    # A named controller (issue 37: core.controllers.registry.ControllerChoice) for posture
+    # trials; None: the paper's QP (TrialProcedure), as before.
+    controller: Any = None
 
     def __post_init__(self) -> None:
         if self.state not in ("truth", "vision"):
@@ -216,8 +220,15 @@ def run_trial(rig: RigParams, target: Target, spec: TrialSpec,
     runs the whole ``duration_s`` (the paper plots ||e|| over the window) and keeps going
     through control-step faults (each is recorded in ``faults``, the safe pressure commanded)."""
     ctrl, plant, dt, delay_steps, source = _lock_step(rig, spec, controller)
-    procedure = TrialProcedure(ctrl, target, spec.duration_s, spec.hold_s,
-                               stop_at_convergence=False)
+    if spec.controller is None:
+        procedure = TrialProcedure(ctrl, target, spec.duration_s, spec.hold_s,
+                                   stop_at_convergence=False)
+    else:  # the same rules as on the server (core/controllers/procedure.py)
+        from core.controllers.api import ControllerContext
+        from core.controllers.procedure import ControllerProcedure
+        procedure = ControllerProcedure(spec.controller, ControllerContext.of(rig, ctrl.config),
+                                        target, spec.duration_s, spec.hold_s,
+                                        stop_at_convergence=False)
     queue: deque[StateEstimate] = deque(maxlen=delay_steps + 1)
     ts, errs, cmds, meas, tips, faults = [], [], [], [], [], []
     k = 0

@@ -73,6 +73,11 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="repeat the experiment for each value of a rig field (rod., plant., "
                    "controller., muscles., ...) or trial field (trial.noise_rad, ...); "
                    "repeat the option for a grid")
+    p.add_argument("--controller", default=None, metavar="NAME",
+                   help="a named controller (docs/controllers.md: paper-p, paper-pd, or an "
+                        "installed package's); default: the paper's QP (posture trials only)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set_params",
+                   help="a parameter of --controller (repeatable)")
     add_arguments(p)
 
 
@@ -145,10 +150,33 @@ class ProgressBar:
         sys.stderr.flush()
 
 
+def _choice(args: argparse.Namespace):
+    """--controller NAME --set key=value ... as a checked ControllerChoice (None: the QP)."""
+    from core.controllers.registry import choose
+
+    if args.controller is None:
+        if args.set_params:
+            raise ValueError("--set needs --controller")
+        return None
+    params = {}
+    for item in args.set_params:
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise ValueError(f"--set {item}: needs KEY=VALUE")
+        params[key.strip()] = value.strip()
+    try:
+        return choose(args.controller, params)
+    except LookupError as exc:
+        raise ValueError(f"--controller: {exc}") from None
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"--set: {args.controller}: {exc}") from None
+
+
 def _spec(args: argparse.Namespace) -> TrialSpec:
     return TrialSpec(rate_hz=args.rate_hz, duration_s=args.duration_s, delay_s=args.delay_s,
                      noise_rad=args.noise_rad, state=args.state, seed=args.seed,
-                     perturbation=args.perturbation, plant=args.plant)
+                     perturbation=args.perturbation, plant=args.plant,
+                     controller=_choice(args))
 
 
 def _load(args: argparse.Namespace) -> RigParams:
@@ -163,7 +191,11 @@ def _load(args: argparse.Namespace) -> RigParams:
 
 def _run_info(args: argparse.Namespace) -> dict:
     """What every output file says about how it was made: the plant and the switch."""
-    return {"plant": args.plant, "model_correction": bool(args.model_correction)}
+    info = {"plant": args.plant, "model_correction": bool(args.model_correction)}
+    choice = _choice(args) if getattr(args, "controller", None) is not None else None
+    if choice is not None:
+        info["controller"] = choice.record()
+    return info
 
 
 def _target(cache: dict, rig: RigParams, pressures: tuple, plant: str):
@@ -539,6 +571,9 @@ def _tracking_stats(results: list) -> dict:
 def run_tracking_experiment(args: argparse.Namespace) -> int:
     from core.trajectory import check_trajectory
 
+    if args.controller is not None or args.set_params:
+        raise ValueError("--controller: a named controller runs posture trials for now "
+                         "(convergence, gains, reach); tracking runs the paper's QP")
     rig = _load(args)
     _check_trials(args.trials)
     if len(args.between_kpa) != 2:

@@ -115,3 +115,16 @@ def test_bad_choices_are_named(rig):
         choose("test-misbehave", {"how": "sideways"})
     assert choose("test-misbehave", {"after": "2"}).params["after"] == 2  # --set's strings
     assert choose("paper-pd").record() == {"name": "paper-pd", "version": "1", "params": {}}
+
+
+def test_an_experiment_runs_a_named_controller_alike(rig):
+    """``softarm experiment ... --controller paper-p``: core.experiments.run_trial with the
+    choice in its spec commands what the default (TrialProcedure) commands."""
+    from core.experiments import TrialSpec, run_trial
+
+    target = plant_target(rig, (15e3, 0.0))
+    spec = TrialSpec(duration_s=1.0, seed=1)
+    a = run_trial(rig, target, spec)
+    b = run_trial(rig, target, TrialSpec(duration_s=1.0, seed=1, controller=choose("paper-p")))
+    assert np.array_equal(a.command_pa, b.command_pa) and a.faults == b.faults == []
+    assert np.any(a.command_pa > 0)
