@@ -21,6 +21,8 @@ x-server: &server
   environment:
     # Passed through only when set on the host; unset, the server generates and prints one.
     - SOFTARM_TOKEN
+    # One rig per container: its loop real-time (off by default outside a container).
+    - SOFTARM_RT_PRIORITY=50
   volumes:
     - softarm-data:/data
   ports:
@@ -59,6 +61,7 @@ services:
     ipc: "service:twin"
     environment:
       - SOFTARM_TOKEN
+      - SOFTARM_RT_PRIORITY=50
       - 'SOFTARM_TWIN_ENDPOINTS={"board_port": "socket://twin:7000", "camera": "softarm-twin-camera", "truth": "softarm-twin-truth"}'
     depends_on:
       twin:
@@ -84,6 +87,7 @@ services:
     profiles: ["postgres"]
     environment:
       - SOFTARM_TOKEN
+      - SOFTARM_RT_PRIORITY=50
       - SOFTARM_DB_URL=postgresql+psycopg://softarm:${SOFTARM_PG_PASSWORD:-softarm}@postgres:5432/softarm
     command: ["softarm", "serve", "--rig", "rigs/sim.toml", "--host", "0.0.0.0",
               "--port", "8000", "--viser-host", "0.0.0.0", "--viser-port", "8080", "--data-dir", "/data"]

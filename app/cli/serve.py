@@ -41,8 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "the sim rig's twin one below), ahead of a browser or a build beside it, "
                    "each process held to SOFTARM_RT_SHARE of a CPU (0.5) so the dashboard and "
                    "its e-stop still get the CPU; needs root or CAP_SYS_NICE, else it runs as "
-                   "ordinary, and the start log says which (default 50, or "
-                   "SOFTARM_RT_PRIORITY; 0: the ordinary scheduler)")
+                   "ordinary, and the start log says which (default 0, the ordinary "
+                   "scheduler, or SOFTARM_RT_PRIORITY; 50 on a machine that runs one rig)")
     p.add_argument("--foxglove-port", type=int, default=None, metavar="PORT",
                    help="also serve the live loop to Foxglove (a Foxglove WebSocket server on "
                    "this port, loopback only unless SOFTARM_FOXGLOVE_HOST names another; "
@@ -161,7 +161,7 @@ def _scheduling(lab, settings) -> str:
         parts.append(f"twin {process_scheduling(twin.pid)}")
     text = "; ".join(parts)
     if settings.rt_priority <= 0:
-        return f"{text} (rt_priority 0: the ordinary scheduler)"
+        return f"{text} (rt_priority 0, the default; --rt-priority 50 for real-time)"
     if "SCHED_FIFO" not in text:
         return (f"{text}: SCHED_FIFO {settings.rt_priority} was refused (needs root or "
                 "CAP_SYS_NICE; --rt-priority 0 says so quietly)")

@@ -123,7 +123,12 @@ class Settings(BaseSettings):
     # window's step p99 went 51 -> 26 ms and missed periods 23 -> 4 a minute).
     # It needs CAP_SYS_NICE (root) or an rtprio limit; refused, the server says so in its log
     # and runs on as ordinary. 50 is the priority ros2_control's loop asks for.
-    rt_priority: int = Field(50, ge=0, le=90)
+    # Off by default (issue 36): as root it was on for every server, and a few servers (each a
+    # real-time loop and twin) on a 2-core box took the CPU from the web processes and the
+    # browser (an E-STOP click timed out after 120 s). core/host.py bounds each real-time
+    # process to SOFTARM_RT_SHARE of a CPU, but that bound is per process, not per box: turn it
+    # on for a machine that runs one rig (--rt-priority 50; docker-compose.yml does).
+    rt_priority: int = Field(0, ge=0, le=90)
     # Camera frames recorded with each trial (app/server/records/frames.py): one in
     # ``frames_every`` new
     # frames (0: none), at most ``frames_max_mb`` per trial, under data_dir/frames/.

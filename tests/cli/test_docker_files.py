@@ -89,8 +89,9 @@ def test_docker_compose_validates_the_file_and_it_gives_the_server_what_it_needs
         # The healthcheck asks the server's own health route on the port it serves.
         check = " ".join(svc["healthcheck"]["test"])
         assert f"http://127.0.0.1:{port}/api/health" in check, check
-        # SCHED_FIFO (rt_priority, the default 50) needs the capability in a container; the
-        # token passes through from the host when set.
+        # One rig per container: its loop real-time (rt_priority is 0 by default), which needs
+        # the capability; the token passes through from the host when set.
+        assert svc["environment"].get("SOFTARM_RT_PRIORITY") == "50", name
         assert "SYS_NICE" in svc.get("cap_add", []), name
         assert "SOFTARM_TOKEN" in svc["environment"], name
     # The sim server reaches its twin service's board and shared memory by the names the twin
