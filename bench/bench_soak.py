@@ -170,6 +170,7 @@ class Scenario:
         self.minutes, self.estop_every_s = minutes, estop_every_s
         self.db, self.flood_presses = db, flood_presses
         self.rss: list[tuple[str, float]] = []  # (phase ended, server MB)
+        self.link_timeout_s = 300.0
         self.second_server: dict = {}
         self.stop = threading.Event()
         self.started: list[int] = []
@@ -342,23 +343,40 @@ class Scenario:
         link = other / "link.db"
         os.link(self.db, link)
         env = dict(os.environ, SOFTARM_TOKEN=TOKEN)
+        port = free_port()
+        t0 = time.monotonic()
         p = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--db", str(link),
-                              "--port", str(free_port()), "--no-viser"],
+                              "--port", str(port), "--no-viser"],
                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                              text=True)
+        # Refused (it exits) or started (its health answers): on a loaded box even its
+        # imports take a minute, so neither is assumed from a silence.
+        out: dict = {"rc": None, "line": f"undecided: neither refused nor answered within "
+                     f"{self.link_timeout_s:g} s"}
         try:
-            rc = p.wait(60)
-            err = (p.stderr.read() if p.stderr else "").strip().splitlines()
-            out = {"rc": rc, "stderr_lines": len(err), "line": err[-1][:200] if err else ""}
-        except subprocess.TimeoutExpired:
-            p.terminate()
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(10)
-            out = {"rc": None, "line": "STARTED: a second server ran on the database"}
+            with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=5) as probe:
+                while time.monotonic() - t0 < self.link_timeout_s:
+                    if p.poll() is not None:
+                        err = (p.stderr.read() if p.stderr else "").strip().splitlines()
+                        out = {"rc": p.returncode, "stderr_lines": len(err),
+                               "line": err[-1][:200] if err else ""}
+                        break
+                    try:
+                        probe.get("/api/health")
+                        out = {"rc": None, "line": "STARTED: a second server answered on the "
+                               "same database"}
+                        break
+                    except httpx.HTTPError:
+                        time.sleep(0.5)
+            out["seconds"] = round(time.monotonic() - t0, 1)
         finally:
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(10)
             link.unlink(missing_ok=True)
         health = self.c.get("/api/health").json()
         out["first_server"] = health["status"]
@@ -457,7 +475,8 @@ class Scenario:
             by_phase[phase].append(v)
         phases = {phase: {"n": len(v), "p50": round(statistics.median(v), 1),
                           "max": round(max(v), 1)} for phase, v in by_phase.items()}
-        spurious = sum(n for r, n in reasons.items() if r not in ("e-stop",))
+        # An e-stop's abort says "e-stop", with what was done where the loop did not confirm.
+        spurious = sum(n for r, n in reasons.items() if not str(r).startswith("e-stop"))
         missed = s1["loop"]["missed"] - s0["loop"]["missed"]
         periods = round((s1["t"] - s0["t"]) * s1["loop"]["rate_hz"])
         return {
@@ -492,6 +511,8 @@ def main() -> int:
                     help="--scenario: e-stops pressed in each websocket flood phase")
     ap.add_argument("--start-timeout", type=float, default=180.0,
                     help="s to wait for the server's health answer (30-50 s on a loaded box)")
+    ap.add_argument("--hard-link-only", action="store_true",
+                    help="start the server, try a second one through a hard link, report")
     args = ap.parse_args()
     if args.scenario:
         args.vision = True
@@ -511,6 +532,11 @@ def main() -> int:
         with httpx.Client(base_url=base, headers=AUTH, timeout=30) as c:
             wait_up(c, proc, args.start_timeout)
             time.sleep(2.0)  # warm up: imports, first solves
+            if args.hard_link_only:
+                scenario = Scenario(c, port, 0.0, 1e9, args.vision, db=tmp / "soak.db")
+                print(json.dumps({"load_avg_1min": round(os.getloadavg()[0], 1),
+                                  **scenario.hard_link_server()}, indent=1))
+                return 0
             if args.scenario:
                 report = Scenario(c, port, args.minutes, args.estop_every, args.vision,
                                   db=tmp / "soak.db", flood_presses=args.flood_presses
