@@ -67,6 +67,9 @@ def main() -> None:
     # the loop process, real time).
     extra = dict(twin=False, sim_speed=args.speed) if args.speed > 0 else {}
     with LiveServer(Path(tempfile.mkdtemp()), state_source="vision", **extra) as srv:
+        import httpx
+
+        srv.http.timeout = httpx.Timeout(300.0)  # a loaded box: slow, not wrong
         ids = []
         t0 = time.monotonic()
         for p1, gain in ((8, 1e5), (8, 5e4), (12, 1e5), (12, 5e4), (16, 1e5), (16, 5e4)):
