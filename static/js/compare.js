@@ -222,27 +222,21 @@ function renderFrames() {
   }
 }
 
-// The cursor on every plot at the comparison's clock.
+// The cursor on every plot at the comparison's clock: a line over the plot area, moved
+// without redrawing the plot (six trials' series on one axis are thousands of points).
 function cursorPlugin(el) {
-  return {
-    hooks: {
-      draw: [(u) => {
-        const t = state.T;
-        const x = u.valToPos(t, "x", true);
-        const ctx = u.ctx;
-        ctx.save();
-        ctx.setLineDash([]);
-        ctx.strokeStyle = "#c62828";
-        ctx.lineWidth = 1.5 * devicePixelRatio;
-        ctx.beginPath();
-        ctx.moveTo(x, u.bbox.top);
-        ctx.lineTo(x, u.bbox.top + u.bbox.height);
-        ctx.stroke();
-        ctx.restore();
-        el.dataset.cursorT = String(t);
-      }],
-    },
+  const place = (u) => {
+    let line = u.over.querySelector(".cmp-cursor");
+    if (!line) {
+      line = document.createElement("div");
+      line.className = "cmp-cursor";
+      line.style.cssText = "position:absolute;top:0;bottom:0;width:0;border-left:1.5px solid #c62828;pointer-events:none";
+      u.over.appendChild(line);
+    }
+    line.style.left = `${u.valToPos(state.T, "x")}px`;
+    el.dataset.cursorT = String(state.T);
   };
+  return { hooks: { ready: [place], setSize: [place], setScale: [(u, key) => { if (key === "x") place(u); }] }, place };
 }
 
 function axes(yLabel) {
@@ -270,9 +264,11 @@ function renderPlots(d) {
   const mk = (sel, yLabel, series, data, y) => {
     const el = $(sel);
     el.innerHTML = "";
+    const cursor = cursorPlugin(el);
     const chart = makeChart(el, { scales: { x: { time: false }, y }, axes: axes(yLabel), series: [{ label: "t" }, ...series],
       // The colours are the trials' (the table above names them): no legend under each plot.
-      legend: { show: false }, plugins: [cursorPlugin(el)], cursor: { drag: { x: true, y: false } } }, [xs, ...data]);
+      legend: { show: false }, plugins: [cursor], cursor: { drag: { x: true, y: false } } }, [xs, ...data]);
+    chart.placeCursor = () => cursor.place(chart);
     state.plots.push(chart);
   };
   const errS = [];
@@ -348,7 +344,7 @@ function seek(T) {
   $("#cmp-scrub").value = String(state.T);
   $("#cmp-time").textContent = `${num(state.T, 2)} s of ${num(state.tMin, 2)}…${num(state.tMax, 2)}`;
   $("#compare").dataset.t = String(state.T);
-  for (const p of state.plots) p.redraw(false, false);
+  for (const p of state.plots) p.placeCursor();
   for (const v of state.views) {
     const own = state.T + v.shift; // the trial's own time at this instant
     const t = v.trial;
