@@ -80,7 +80,7 @@ def main() -> int:
     print("| controller | S target (kPa) | converged | time to 0.15 (s) | final error | "
           "settled P (kPa) |")
     print("|---|---|---|---|---|---|")
-    for label, extra, sub in (("paper's (P form)", [], "paper"),
+    for label, extra, sub in (("paper's (P form)", ["--no-model-correction"], "paper"),
                               ("with model correction", ["--model-correction"],
                                "model_correction")):
         out = OUT / sub
