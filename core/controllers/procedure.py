@@ -7,10 +7,16 @@ the rules that are the same for every controller:
   check (core/pressure.py ``PressureLimits.check`` against min(channel limit, the cap)): a
   value above its channel's limit, NaN, or a wrong length is a fault with the check's reason;
 - a controller that raises, or that reports a fault of its own, is a fault;
-- a call that takes longer than its budget (``budget_fraction`` of the period, 0.5) is a
-  fault. The time counted is the call's wall time less the time its thread waited for a CPU
-  (Linux schedstat's run delay, where readable), so a loaded host's scheduler never makes a
-  controller's call look long; sleeping, blocking and computing all count.
+- calls that take longer than their budget (``budget_fraction`` of the period, 0.5) on
+  ``overrun_limit`` (3) periods in a row are a fault, and so is one call longer than
+  ``HARD_PERIODS`` (1) period at once. The time counted is the call's wall time
+  less the time its thread waited for a CPU (Linux schedstat's run delay, where readable), so
+  a loaded host's scheduler never makes a controller's call look long; sleeping, blocking and
+  computing all count, and so does time waiting for the GIL, which another thread may hold for
+  tens of ms once (in the web process, loop_process off: a trivial call measured 24 ms there),
+  hence three in a row. A call that blocks past the web process's stall rule (no period for
+  0.2 s, app/server/supervision/loop_client.py) is caught by that rule first: the loop
+  process is stopped, the board vented by the web process, the trial aborted.
 
 A fault is returned in ``Decision.fault`` with the safe pressure: the driver (the server's loop,
 app/loop/runner.py) vents the board and aborts the trial with the reason, as for any control
@@ -31,11 +37,17 @@ from core.loop import StepOutput, Target, VelocityEstimator, error_norm
 from core.pressure import PressureError, PressureLimits
 from core.procedure import _EPS_S, ConvergenceRule, Decision, Outcome
 
-__all__ = ["ControllerProcedure", "BUDGET_FRACTION", "own_time_s"]
+__all__ = ["ControllerProcedure", "BUDGET_FRACTION", "OVERRUN_LIMIT", "HARD_PERIODS", "own_time_s"]
 
 # A controller's call may take this share of the period (the rest is the loop's: the estimate,
 # the board exchange, publishing).
 BUDGET_FRACTION = 0.5
+# Over budget this many periods in a row is a fault (one long call may be another thread's GIL).
+OVERRUN_LIMIT = 3
+# One call longer than this many periods is a fault at once: no GIL hold is that long in the
+# loop process, and the period's own work and the fault's vent (bounded at 0.1 s) must still
+# come in under the web process's 0.2 s stall rule (an 83 ms call did not, on the twin).
+HARD_PERIODS = 1.0
 
 
 def own_time_s() -> float:
@@ -66,7 +78,8 @@ class ControllerProcedure:
 
     def __init__(self, choice: ControllerChoice, context: ControllerContext, target: Target,
                  timeout_s: float, hold_s: float, *, stop_at_convergence: bool = True,
-                 budget_fraction: float = BUDGET_FRACTION) -> None:
+                 budget_fraction: float = BUDGET_FRACTION,
+                 overrun_limit: int = OVERRUN_LIMIT) -> None:
         if not (np.isfinite(budget_fraction) and budget_fraction > 0):
             raise ValueError(f"budget_fraction must be > 0, got {budget_fraction!r}")
         self.choice = choice
@@ -76,6 +89,8 @@ class ControllerProcedure:
         self.hold_s = float(hold_s)
         self.stop_at_convergence = stop_at_convergence
         self.budget_s = float(budget_fraction) * context.period_s
+        self.overrun_limit = max(1, int(overrun_limit))
+        self.overruns: list[float] = []  # the current run of calls over budget, s
         self.rule = ConvergenceRule(context.config.stop_error, hold_s)
         self.limits = PressureLimits.of(context.limits.effective_pa)
         self.velocity = VelocityEstimator()
@@ -156,8 +171,18 @@ class ControllerProcedure:
         self.calls += 1
         self.worst_call_s = max(self.worst_call_s, spent)
         if spent > self.budget_s:
-            return self.safe_pa, (f"{self._name()} overran its period budget: "
-                                  f"{spent * 1e3:.1f} ms > {self.budget_s * 1e3:.1f} ms")
+            self.overruns.append(spent)
+            if spent > HARD_PERIODS * self.context.period_s:
+                return self.safe_pa, (f"{self._name()} overran its period budget: "
+                                      f"{spent * 1e3:.1f} ms > {self.budget_s * 1e3:.1f} ms "
+                                      f"(more than {HARD_PERIODS:g} period in one call)")
+            if len(self.overruns) >= self.overrun_limit:
+                took = ", ".join(f"{v * 1e3:.1f}" for v in self.overruns)
+                return self.safe_pa, (f"{self._name()} overran its period budget "
+                                      f"{len(self.overruns)} periods in a row: {took} ms > "
+                                      f"{self.budget_s * 1e3:.1f} ms")
+        else:
+            self.overruns.clear()
         if not isinstance(result, ControllerOutput):
             return self.safe_pa, (f"{self._name()} returned {type(result).__name__}, not a "
                                   "ControllerOutput")

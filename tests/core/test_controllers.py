@@ -97,10 +97,34 @@ def test_a_refused_command_or_a_raise_is_a_fault_with_the_safe_pressure(rig, how
     assert proc._ended
 
 
-def test_a_controller_that_sleeps_ten_periods_overruns_its_budget(rig):
-    k, d, _ = _run(rig, "sleep", periods=2, after=0, sleep_periods=10.0)
-    assert k == 0
-    assert "overran its period budget" in d.fault and "> 16.7 ms" in d.fault
+def test_a_controller_over_its_budget_three_times_in_a_row_faults(rig):
+    """1.5 times its budget each call (within a period): a fault on the third call in a row
+    (one long call may be another thread holding the GIL), each call's time in the reason."""
+    k, d, proc = _run(rig, "sleep", periods=5, after=0, sleep_periods=0.75)
+    assert k == 2, "the third call over budget faults"
+    assert "overran its period budget 3 periods in a row" in d.fault and "> 16.7 ms" in d.fault
+    assert all(v > 0.02 for v in proc.overruns)  # each slept 25 ms
+
+
+def test_a_controller_that_sleeps_ten_periods_faults_on_its_first_call(rig):
+    k, d, _ = _run(rig, "sleep", periods=3, after=0, sleep_periods=10.0)
+    assert k == 0 and "more than 1 period in one call" in d.fault, d.fault
+
+
+def test_one_call_over_budget_is_forgiven(rig):
+    """Over budget once, then within it: the run starts again (no fault)."""
+    class Once(Misbehave):
+        def compute(self, inp):
+            if self.k == 1:
+                self.params = type(self.params)(how="sleep", after=0, sleep_periods=0.75)
+            elif self.k == 2:
+                self.params = type(self.params)(how="sleep", after=10**6)
+            return super().compute(inp)
+
+    BUILTINS[Misbehave.name] = Once
+    k, _d, proc = _run(rig, "sleep", periods=6, after=1, sleep_periods=0.75)
+    assert k is None and proc.calls == 6 and proc.overruns == []
+    assert proc.worst_call_s > proc.budget_s  # the one long call happened
 
 
 def test_bad_choices_are_named(rig):

@@ -39,16 +39,16 @@ class Misbehave(Controller):
     def compute(self, inp):
         self.k += 1
         n = inp.limits.n
-        good = np.full(n, 1e3)
+        good = np.full(n, 8e3)  # a pressure that a vent is then seen to take away
         if self.k <= self.params.after:
             return ControllerOutput(good, {"k": self.k})
         how = self.params.how
         if how == "45kpa":
             return ControllerOutput(np.r_[45e3, np.full(n - 1, 0.0)])
         if how == "nan":
-            return ControllerOutput(np.r_[np.full(n - 1, 1e3), np.nan])
+            return ControllerOutput(np.r_[np.full(n - 1, 8e3), np.nan])
         if how == "length":
-            return ControllerOutput(np.full(n + 1, 1e3))
+            return ControllerOutput(np.full(n + 1, 8e3))
         if how == "raise":
             raise RuntimeError("deliberate failure")
         if how == "fault":

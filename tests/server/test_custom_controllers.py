@@ -9,7 +9,6 @@ import pytest
 
 from tests.helpers.plugins import install
 from tests.helpers.server_harness import LiveServer, wait_for
-from tests.server.test_loop_process import _board_state
 
 # The default path: the twin in its own process, the loop in its own (where the controller is
 # built from its name); the in-process sim (twin=False) runs the same tests in one process.
@@ -55,20 +54,32 @@ def test_a_controller_from_an_installed_package_runs_a_trial_and_is_recorded(srv
     ("nan", "muscle 2: nan is not finite"),
     ("length", "need 2 pressures (one per channel), got 3"),
     ("raise", "raised RuntimeError: deliberate failure"),
-    ("sleep", "overran its period budget"),
+    # 40 ms, 2.4x its budget: past a period in one call, short of the stall rule's 0.2 s.
+    ("sleep", "more than 1 period in one call"),
 ])
 def test_a_misbehaving_controller_faults_vents_and_aborts_with_the_reason(srv, how, words):
+    if srv.state()["state"] == "fault":  # a case before this one failed before its resume
+        srv.http.post("/api/resume", json={"clear": "fault"})
     tid = srv.start_trial(target={"from_pressure_kpa": [15.0, 0.0]}, timeout_s=30.0,
                           controller={"name": "test-misbehave",
-                                      "params": {"how": how, "after": 3}})
+                                      "params": {"how": how, "after": 8,
+                                                 "sleep_periods": 1.2}})
     row = srv.wait_trial_end(tid, 30.0)
     assert row["status"] == "aborted", row
     assert words in row["reason"] and "controller test-misbehave" in row["reason"], row
+    assert "did not confirm" not in row["reason"], row  # the vent was confirmed
     state = wait_for(lambda: (s := srv.state())["state"] == "fault" and s, 10.0, what="fault")
     assert words in state["fault"]["reason"]
-    if srv.lab.twin is not None:  # the twin's board, as a second client reads it
-        assert _board_state(srv) == "VENTED"
-    else:  # the in-process SimBoard: zero setpoints, disarmed
+    # Its 8 good periods at 8 kPa reached the board; the vent takes the pressure away, as
+    # the board reads it back (the loop reads it in every state).
+    samples = srv.http.get(f"/api/trials/{tid}/samples").json()["samples"]
+    peak = max((v for s in samples for v in (s["measured_kpa"] or []) if v is not None),
+               default=0.0)
+    assert peak > 2.0, samples
+    wait_for(lambda: (snap := srv.lab.hub.latest) is not None and snap["state"] == "fault"
+             and snap["measured_kpa"] is not None and max(snap["measured_kpa"]) < 0.5,
+             20.0, what="the vented board's pressures to fall")
+    if srv.lab.twin is None:  # the in-process SimBoard: zero setpoints, disarmed
         board = srv.lab.rig.board
         assert not board.status().armed and not any(board._setpoints)
     assert srv.http.post("/api/resume", json={"clear": "fault"}).status_code == 200
