@@ -183,6 +183,12 @@ class _ChildHub:
 
     def publish_event(self, event: str, trial_id: int | None = None,
                       reason: str | None = None, **extra: Any) -> None:
+        if event == "loop_thread_ended":
+            import time
+
+            if self.heartbeat is not None:
+                self.heartbeat.end(time.monotonic())  # the web process: a death, not a stall
+            return
         msg = p.Event(event, trial_id, reason, dict(extra))
         if self._capture is not None:
             self._capture.append(msg)

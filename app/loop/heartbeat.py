@@ -37,8 +37,15 @@ class Heartbeat:
         self._count += 1
         _LAYOUT.pack_into(self._map, 0, t_monotonic, self._count)
 
+    def end(self, t_monotonic: float) -> None:
+        """The loop thread ended (outside its period's guard): its process exits on its own
+        (code 3), which the web process then reads as a death with its reason, not a stall.
+        Said by a count of -1."""
+        _LAYOUT.pack_into(self._map, 0, t_monotonic, -1)
+
     def read(self) -> tuple[float, int]:
-        """(time of the newest period, periods so far); (0.0, 0) before the first."""
+        """(time of the newest period, periods so far); (0.0, 0) before the first; a count
+        of -1 once the loop thread ended."""
         t, k = _LAYOUT.unpack_from(self._map, 0)
         return float(t), int(k)
 

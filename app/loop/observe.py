@@ -120,7 +120,7 @@ class Observer:
             waited = f", {starved:.1f} s of it waiting for a CPU" if starved > 0 else ""
             raise CameraFault(
                 f"the digital twin stopped responding (no sign of life for {age:.1f} s"
-                f"{waited}: its process is frozen or starved of CPU). The board was vented. "
+                f"{waited}: its process is frozen or starved of CPU). "
                 "Check that the twin process is running (restart the server if it is not), "
                 "then press Resume")
 
@@ -139,7 +139,7 @@ class Observer:
         if self.silent_periods >= self.silence_periods and silent > self.camera_silence_s:
             raise CameraFault(
                 f"camera silent for {silent:.2f} s ({self.silent_periods} periods without a "
-                "frame). The board was vented. Check that the camera is connected, lit and "
+                "frame). Check that the camera is connected, lit and "
                 "not held by another program, then press Resume")
 
     def observe(self, t: float, timer: PeriodTimer, model_grid: Grid) -> StateEstimate | None:

@@ -462,6 +462,10 @@ class LoopRunner:
             # Beyond a period's guard (SystemExit, a bug in the pacing): the thread ends.
             ended = f"the control loop thread ended ({type(exc).__name__}: {exc})"
             log.exception("the control loop thread ended")
+            try:
+                self.hub.publish_event("loop_thread_ended", None, ended)
+            except Exception:  # noqa: BLE001 - the thread's end goes on
+                log.exception("could not say that the loop thread ended")
             raise
         finally:
             try:

@@ -23,7 +23,12 @@ from sqlmodel import Session, select
 from app.loop.runner import LoopRunner
 from app.server.api.errors import Conflict, NotFound, Unprocessable
 from app.server.api.schemas import ControllerSpec, TargetSpec, free_parameters
-from app.server.records.db import mark_interrupted, open_database, store_rig_config
+from app.server.records.db import (
+    RecordsUnwritable,
+    mark_interrupted,
+    open_database,
+    store_rig_config,
+)
 from app.server.records.recorder import Recorder
 from app.server.resources import make_private_dir
 from app.server.services.calibration_job import CalibrationService
@@ -124,7 +129,11 @@ class Lab:
         except Exception as exc:  # noqa: BLE001 - SQLAlchemy/Alembic: say it in one line
             self._release_lock()
             raise StartupError(database_error_line(s, exc)) from exc
-        self.interrupted_at_start = mark_interrupted(self.engine, self.rig_name)
+        try:
+            self.interrupted_at_start = mark_interrupted(self.engine, self.rig_name)
+        except RecordsUnwritable as exc:  # a full disk: one line, as the CLI's preflight
+            self._release_lock()
+            raise StartupError(str(exc)) from exc
         self.rig_config_id = self._store_rig_config()
         self.hub.attach(loop)
         self.recorder = Recorder(self.engine, s.flush_s)

@@ -269,8 +269,9 @@ class LoopProcess:
             t, k = hb.read()
         except (ValueError, OSError):
             return  # closed by a restart meanwhile: the next turn reads the new one
-        # Before its first period the loop has a second's grace from its Ready.
-        ref = t if k > 0 else self._ready_at + 1.0
+        # Before its first period the loop has a second's grace from its Ready. A loop thread
+        # that ended (k = -1) ends its process, whose death says why; it gets 2 s for that.
+        ref = t if k > 0 else self._ready_at + 1.0 if k == 0 else t + 2.0
         age = time.monotonic() - ref
         if age <= self.stall_s or proc.poll() is not None:
             return
