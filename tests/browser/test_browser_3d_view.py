@@ -48,6 +48,9 @@ def server(browser, tmp_path_factory):
 def view(request, browser, server):
     width, height = request.param
     context, pg = open_page(browser, server, real_viser=True)
+    # Software WebGL beside a loaded box: a plain bounding_box once waited past Playwright's
+    # 30 s default for the page's main thread (load 17-28, 3 of 4 cases).
+    pg.set_default_timeout(WAIT_S * 1000)
     pg.set_viewport_size({"width": width, "height": height})
     pg.frame_locator("#viser").locator("canvas").first.wait_for(state="attached",
                                                                  timeout=WAIT_S * 1000)
