@@ -3,7 +3,7 @@
 A ``Procedure`` is asked once per control period: given the newest state estimate (None when no
 new frame came, or an invalid one the driver holds through) and the time since it started, it
 answers a ``Decision``: the pressures to command, or "done, with this outcome". It holds no
-clock, no thread and no device: the server's loop (app/server/runner.py), the experiments
+clock, no thread and no device: the server's loop (app/loop/runner.py), the experiments
 (core/experiments.py) and the calibration sweep on the CLI (core/calibration.py ``run_sweep``)
 drive the same objects, so a trial converges, and a sweep point settles, by one rule each:
 

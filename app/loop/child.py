@@ -373,6 +373,9 @@ class Commands:
             def progress(done: int, total: int) -> None:  # loop thread: a put, never a wait
                 sender.put(p.Progress(tid, done, total))
             procedure.progress = progress
+        prepare = getattr(procedure, "prepare", None)
+        if prepare is not None:
+            prepare()  # here, on the command's thread: never the loop thread's period
         self.recorder.specs[spec.id] = spec
         try:
             self.runner.start_trial(spec, deadline=deadline)

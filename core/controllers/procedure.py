@@ -112,6 +112,12 @@ class ControllerProcedure:
         state["_controller"] = None
         return state
 
+    def prepare(self) -> None:
+        """Build the controller now, in the caller's thread (the loop process's command
+        thread), not on the loop thread's first period: finding a package's entry point and
+        importing it takes longer than the loop may go without a period (0.2 s)."""
+        _ = self.controller
+
     @property
     def controller(self) -> Controller:
         if self._controller is None:

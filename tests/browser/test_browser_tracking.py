@@ -49,7 +49,8 @@ def test_a_bad_frequency_is_said_at_its_field_and_starts_nothing(page, server):
     slot = page.locator("[data-tab-body=follow] .field-msg[data-field=frequency_hz]")
     page.wait_for_function("document.querySelector('[data-tab-body=follow] "
                            ".field-msg[data-field=frequency_hz]').textContent !== ''")
-    assert "greater than 0" in slot.inner_text()
+    # The schema's minimum: half a cycle in the longest duration (issue 35).
+    assert "greater than or equal to" in slot.inner_text()
     assert server.request("GET", "/api/trials") == before
     assert page.locator("#target-set").is_disabled()  # a moving target is not "set"
 

@@ -85,18 +85,20 @@ def test_a_misbehaving_controller_faults_vents_and_aborts_with_the_reason(srv, h
     assert srv.http.post("/api/resume", json={"clear": "fault"}).status_code == 200
 
 
-def test_bad_choices_are_422_naming_them(srv):
+def test_bad_choices_are_refused_naming_them(srv):
+    # 404 (no such controller) and 409 (its parameters refuse): the bodies are schema-valid.
     def post(controller):
         return srv.http.post("/api/trials", json={
             "name": "x", "target": {"from_pressure_kpa": [10, 0]}, "controller": controller})
 
     r = post({"name": "nope"})
-    assert r.status_code == 422 and "controller.name" in r.text and "tip-p" in r.text, r.text
+    assert r.status_code == 404 and "controller.name" in r.text and "tip-p" in r.text, r.text
     r = post({"name": "tip-p", "params": {"gain_pa_per_rad": -1}})
-    assert r.status_code == 422 and "gain_pa_per_rad: must be > 0" in r.text, r.text
+    assert r.status_code == 409 and "gain_pa_per_rad: must be > 0" in r.text, r.text
     r = post({"name": "tip-p", "params": {"gian": 1}})
-    assert r.status_code == 422 and "controller.params.gian" in r.text, r.text
+    assert r.status_code == 409 and "controller.params.gian" in r.text, r.text
     r = post({"params": {"gain_pa_per_rad": 1}})
-    assert r.status_code == 422 and "need a controller.name" in r.text, r.text
+    assert r.status_code == 409 and "need a controller.name" in r.text, r.text
+    # The live controller's schema has no name: a named controller is a trial's choice.
     r = srv.http.put("/api/controller", json={"name": "tip-p"})
-    assert r.status_code == 422 and "per trial" in r.text, r.text
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "name", r.text

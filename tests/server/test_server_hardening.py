@@ -43,11 +43,13 @@ def test_estop_is_answered_and_vents_under_40_open_camera_streams(tmp_path):
         assert srv.http.post("/api/pressure", json={"pressure_kpa": [10, 0]}).status_code == 200
         streams = [_open_stream(srv.port) for _ in range(40)]
         try:
-            assert [code for _s, code in streams] == [200] * 40
+            # The last slot is kept for a client with the token (issue 35): 39 without it.
+            assert [code for _s, code in streams] == [200] * 39 + [429]
             with httpx.Client(base_url=srv.base, timeout=HANG_S) as anon:
                 assert anon.get("/api/health").json()["status"] == "ok"
                 r = anon.post("/api/estop")  # no token: stopping is always safe
-            assert r.status_code == 200 and r.json() == {"state": "estop"}
+            assert r.status_code == 200 and r.json()["state"] == "estop"
+            assert r.json()["vented_by"] == "loop"  # answered once the loop vented
             board = srv.lab.rig.board
             assert not board.status().armed and list(board.commanded_pa) == [0.0, 0.0]
             wait_for(lambda: srv.lab.runner.state == "estop", HANG_S, what="estop state")
@@ -64,8 +66,8 @@ def test_camera_streams_are_capped_per_client_and_in_all(tmp_path):
         held = [_open_stream(srv.port) for _ in range(3)]
         try:
             assert [c for _s, c in held] == [200, 200, 429]  # per client (all are 127.0.0.1)
-            r = srv.http.get("/api/camera.mjpeg")
-            assert r.status_code == 429 and "per-client" in r.json()["detail"]
+            r = srv.anon.get("/api/camera.mjpeg")
+            assert r.status_code == 429 and "without the token" in r.json()["detail"]
         finally:
             for s, _c in held:
                 s.close()
@@ -74,7 +76,8 @@ def test_camera_streams_are_capped_per_client_and_in_all(tmp_path):
         slots.per_client = 10
         more = [_open_stream(srv.port) for _ in range(4)]
         try:
-            assert [c for _s, c in more] == [200, 200, 200, 429]  # the server's cap
+            # The server's cap, its last slot kept for a client with the token (issue 35).
+            assert [c for _s, c in more] == [200, 200, 429, 429]
         finally:
             for s, _c in more:
                 s.close()
@@ -175,8 +178,11 @@ def test_a_foreign_host_or_origin_is_refused(srv):
     assert r.status_code == 421
     r = srv.anon.get("/api/state", headers={"Origin": "http://evil.example"})
     assert r.status_code == 403
+    # Stopping is always safe: a cross-origin e-stop is taken (issue 35), not refused.
     r = srv.anon.post("/api/estop", headers={"Origin": "http://evil.example"})
-    assert r.status_code == 403 and srv.lab.runner.state != "estop"
+    assert r.status_code == 200 and r.json()["state"] == "estop"
+    wait_for(lambda: srv.lab.runner.state == "estop", 10.0, what="the e-stop's state")
+    assert srv.http.post("/api/resume", json={"clear": "estop"}).status_code == 200
     r = srv.anon.get("/api/health", headers={"Origin": srv.base})
     assert r.status_code == 200
     r = srv.anon.get("/api/health", headers={"Host": f"localhost:{srv.port}"})

@@ -41,7 +41,8 @@ __all__ = [
     "ErrorBody", "FieldError", "HealthPublic", "MusclePublic", "PressureVector", "Snapshot",
     "TargetPublic", "NamedTargetPublic",
     "ControllerPublic", "TrialCreated", "TrialPublic", "SamplePublic", "SamplesPublic",
-    "PressurePublic", "LoopStatePublic", "EStopPublic", "ShapePublic", "CalibrationCreated",
+    "PressurePublic", "LoopStatePublic", "EStopPublic", "ControllerSettings", "ShapePublic",
+    "CalibrationCreated",
     "CalibrationPublic", "CalibrationApplied",
     "TrialUpdate", "TrialGroup", "TrialDiff", "DiffRow", "RigConfigPublic",
     "FramePublic", "FramesPublic", "PlaybackRequest", "PlaybackInstant",
@@ -318,8 +319,9 @@ class TrialTargetSpec(TargetSpec):
         return TargetSpec(**self.model_dump(exclude_none=True))
 
 
-class ControllerSpec(_Strict):
-    """A partial update of the controller configuration (unset fields keep their value).
+class ControllerSettings(_Strict):
+    """A partial update of the live controller configuration (PUT /api/controller: the
+    paper's QP; unset fields keep their value).
 
     Ranges: where the scaled QP stays well-conditioned (measured: OSQP solves every state of
     a grid of shapes across them; 1e308 made the problem non-convex in floating point)."""
@@ -335,6 +337,14 @@ class ControllerSpec(_Strict):
     stop_error: _range(0.0, 10.0, lo_open=True) | None = None
     hold_s: _range(0.0, 60.0) | None = None
     model_correction: bool | None = None  # beyond the paper (core/model_correction.py)
+
+
+class ControllerSpec(ControllerSettings):
+    """A trial's controller: the settings above, and optionally a named controller.
+
+    Ranges: where the scaled QP stays well-conditioned (measured: OSQP solves every state of
+    a grid of shapes across them; 1e308 made the problem non-convex in floating point)."""
+
     # Bring your own controller (issue 37, docs/controllers.md): a controller by its name
     # (built in: paper-p, paper-pd; or a package's ``softarm.controllers`` entry point) and
     # its parameters, for one trial. Left out: the paper's QP, exactly as before. The fields

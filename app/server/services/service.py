@@ -159,24 +159,27 @@ def controller_choice(lab: Lab, spec: ControllerSpec | None, config: ControllerP
     422 naming it before any record: its name found (built in or by entry point), its
     parameters validated and the controller built once (a constructor that refuses the rig
     is refused here too; the loop process builds its own). None: the paper's QP as before."""
+    # 404 and 409, not 422: the schema cannot say which names are installed nor what each
+    # controller's parameters are, so these bodies are schema-valid (the schema test holds
+    # every route to that); each answer still names the field.
     if spec is None or spec.name is None:
         if spec is not None and spec.params is not None:
-            raise Unprocessable("controller.params", "parameters need a controller.name")
+            raise Conflict("controller.params: parameters need a controller.name")
         return None
     try:
         choice = choose_controller(spec.name, spec.params)
     except UnknownController as exc:
-        raise Unprocessable("controller.name", str(exc)) from exc
+        raise NotFound(f"controller.name: {exc}") from exc
     except ParamsError as exc:
         where = "controller.params" + (f".{exc.field}" if exc.field else "")
-        raise Unprocessable(where, f"{spec.name}: {exc}") from exc
+        raise Conflict(f"{where}: {spec.name}: {exc}") from exc
     except TypeError as exc:  # an installed package that does not load
-        raise Unprocessable("controller.name", str(exc)) from exc
+        raise Conflict(f"controller.name: {exc}") from exc
     try:
         build_controller(choice, ControllerContext.of(lab.rig_params, config))
     except Exception as exc:  # noqa: BLE001 - a plug-in's refusal, named
-        raise Unprocessable("controller", f"{spec.name} could not be built on this rig: "
-                            f"{type(exc).__name__}: {exc}") from exc
+        raise Conflict(f"controller: {spec.name} could not be built on this rig: "
+                       f"{type(exc).__name__}: {exc}") from exc
     return choice
 
 
@@ -568,8 +571,9 @@ def set_controller(lab: Lab, spec: ControllerSpec) -> dict[str, Any]:
     under the lab's controller lock, so two concurrent changes of different fields both
     stand (merged outside it, one of two concurrent PUTs was lost 19 times in 20)."""
     runner = runner_of(lab)
-    if spec.name is not None or spec.params is not None:
-        raise Unprocessable("name" if spec.name is not None else "params",
+    name, params = getattr(spec, "name", None), getattr(spec, "params", None)
+    if name is not None or params is not None:  # PUT's schema has neither; a script's may
+        raise Unprocessable("name" if name is not None else "params",
                             "a named controller is chosen per trial (POST /api/trials with "
                             "controller.name); the live controller is the paper's QP")
     with lab.controller_lock:

@@ -21,7 +21,7 @@ from app.server.api.routes.common import errors
 from app.server.api.schemas import (
     PRESSURE_LIMIT_KPA,
     ControllerPublic,
-    ControllerSpec,
+    ControllerSettings,
     EStopPublic,
     HealthPublic,
     LoopStatePublic,
@@ -151,7 +151,7 @@ def get_controller_defaults(lab: LabDep) -> dict:
 
 @router.put("/controller", dependencies=[WriteAuth], response_model=ControllerPublic,
             responses=WRITE)
-def put_controller(body: ControllerSpec, lab: LabDep) -> dict:
+def put_controller(body: ControllerSettings, lab: LabDep) -> dict:
     """Change the controller between trials (a new QP is set up); unset fields are kept."""
     return service.set_controller(lab, body)
 
