@@ -19,9 +19,9 @@ import pytest
 
 from app.loop import protocol as p
 from app.loop.child import Commands
-from tests.helpers.server_harness import TOKEN, LiveServer, wait_for
+from tests.helpers.server_harness import TOKEN, wait_for
+from tests.server.test_loop_process import _board_state, _running_trial, _server
 
-GENTLE = {"gain_lower_bound": 3e4, "stop_error": 1e-3}  # a trial that is still running
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -115,33 +115,6 @@ def test_the_loop_thread_checks_the_deadline_just_before_it_acts(rig):
         assert done == []  # the late one never ran
     finally:
         runner.stop()
-
-
-def _server(tmp_path, **kw) -> LiveServer:
-    kw.setdefault("loop_process", True)
-    return LiveServer(tmp_path, **kw)
-
-
-def _running_trial(srv) -> int:
-    tid = srv.start_trial(target={"from_pressure_kpa": [15.0, 0.0]}, timeout_s=60.0,
-                          controller=GENTLE)
-    srv.wait_samples(tid, 5)
-    return tid
-
-
-def _board_state(srv) -> str:
-    """The twin's board as a second client sees it on its pty (READ's state word)."""
-    from core.devices.serial_board import SerialBoard
-    from core.rig import twin_board_params
-
-    params = srv.lab.rig_params
-    board = SerialBoard.open(srv.lab.twin.endpoints.board_port, twin_board_params(params),
-                             params.max_pressures_pa)
-    try:
-        board.read()
-        return board.last_board_state
-    finally:
-        board._close_transport()  # not close(): that would vent, which is what is tested
 
 
 def test_a_stopped_loop_process_is_acted_for_and_the_estop_says_by_whom(tmp_path):
