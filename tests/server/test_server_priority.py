@@ -178,9 +178,9 @@ def test_freezing_the_startup_heap_leaves_later_garbage_collected():
     kept = _Node()
     try:
         frozen = freeze_startup_heap()
-        # At least what it froze (a server thread of an earlier test still starting may freeze
-        # its own heap meanwhile: seen once, 26 objects more).
-        assert 0 < frozen <= gc.get_freeze_count()
+        # Objects were frozen. (Not an equality with a later count: threads of earlier tests
+        # still running free frozen objects or freeze their own meanwhile; seen 26 more, 5 less.)
+        assert frozen > 0 and gc.get_freeze_count() > 0
         assert not any(o is kept for o in gc.get_objects())  # frozen: not tracked for scans
         later = _Node()
         ref = weakref.ref(later)
