@@ -18,6 +18,7 @@ Prints p50 / p95 / max per figure. Record them in bench/README.md with the machi
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import signal
 import socket
@@ -83,6 +84,20 @@ def loop_pid(http: httpx.Client, server_pid: int) -> int:
     raise SystemExit("no loop process found")
 
 
+@contextlib.contextmanager
+def stopped(pid: int):
+    """The loop process stopped (SIGSTOP) inside the block, continued after unless the web
+    process has killed it meanwhile."""
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+
+
 def start_trial(http: httpx.Client) -> int:
     r = http.post("/api/trials", json={"name": "bench", "timeout_s": 60.0,
                                        "target": {"from_pressure_kpa": [15.0, 0.0]},
@@ -131,8 +146,7 @@ def bench_stall(http, server_pid: int, rounds: int) -> None:
         time.sleep(0.5)
         pid = loop_pid(http, server_pid)
         t0 = time.perf_counter()
-        os.kill(pid, signal.SIGSTOP)
-        try:
+        with stopped(pid):
             wait(lambda: http.get("/api/state").json()["state"] == "fault", 30.0, "fault")
             seen.append(time.perf_counter() - t0)
             wait(lambda t=tid: http.get(f"/api/trials/{t}").json()["status"] == "aborted", 30.0,
@@ -142,11 +156,6 @@ def bench_stall(http, server_pid: int, rounds: int) -> None:
             r = http.post("/api/estop")
             estop.append(time.perf_counter() - t1)
             assert r.status_code == 200 and r.json()["vented_by"] == "web", r.text
-        finally:
-            try:
-                os.kill(pid, signal.SIGCONT)
-            except ProcessLookupError:
-                pass
         resume(http)
     print(f"stall -> state fault: {ms(seen)}")
     print(f"stall -> trial aborted (record): {ms(aborted)}")
@@ -159,17 +168,11 @@ def bench_unconfirmed(http, server_pid: int, rounds: int) -> None:
         start_trial(http)
         time.sleep(0.5)
         pid = loop_pid(http, server_pid)
-        os.kill(pid, signal.SIGSTOP)
-        try:
+        with stopped(pid):
             t0 = time.perf_counter()
             r = http.post("/api/estop")
             rtt.append(time.perf_counter() - t0)
             assert r.status_code == 200 and r.json()["vented_by"] == "web", r.text
-        finally:
-            try:
-                os.kill(pid, signal.SIGCONT)
-            except ProcessLookupError:
-                pass
         resume(http)
     print(f"estop, loop process stopped, stall rule 10 s (confirm 0.1 s, then the web "
           f"process vents): {ms(rtt)}")
