@@ -83,6 +83,9 @@ async function load(p) {
   const msg = $("#cmp-msg");
   msg.textContent = "";
   msg.classList.remove("ok");
+  // "loading" until the answer: a test (or a script) waiting for "error" or "ready" waits for
+  // this request's outcome, not the one before it.
+  $("#compare").dataset.state = "loading";
   if (p.tag && !p.ids) {
     try {
       p = { ...p, ids: await idsOfTag(p.tag) };

@@ -48,7 +48,11 @@ def _hardware_rig_file(tmp_path, clip, port):
     text = DEFAULT_RIG_PATH.read_text().replace('kind = "sim"\nname = "sim"',
                                                 'kind = "hardware"\nname = "bench"', 1)
     text = text.replace('source = "sim"', f'source = "{clip}"', 1)
-    text = text.replace('[board]\nkind = "sim"', f'[board]\nkind = "serial"\nport = "{port}"', 1)
+    # The emulator is a thread of this test process: on a loaded CI box it can answer later than
+    # a USB Arduino does, so its reply deadline is 1 s (link lost after 2 s), not the default
+    # 0.2 s. What these tests check (the loop closes, an unplug vents and aborts) is the same.
+    text = text.replace('[board]\nkind = "sim"',
+                        f'[board]\nkind = "serial"\nport = "{port}"\ntimeout_s = 1.0', 1)
     assert 'kind = "hardware"' in text and 'kind = "serial"' in text
     path = tmp_path / "hardware.toml"
     path.write_text(text)
