@@ -4,6 +4,9 @@
     lab = LabClient("http://127.0.0.1:8000", token)
     trial = lab.run_trial("p10", from_pressure_kpa=[10, 0], timeout_s=20, tags=["fig6"])
     df = lab.samples([trial["id"]])        # one row per loop period, the trial's record as columns
+    [c["name"] for c in lab.controllers()]  # ['paper-p', 'paper-pd', 'tip-p', ...]
+    lab.run_trial("tip-p", from_pressure_kpa=[15, 0], timeout_s=10,
+                  controller={"name": "tip-p", "params": {"gain_pa_per_rad": 3e4}})
 
 Only the standard library for HTTP (it runs from any lab machine that reaches the server);
 pandas for ``samples``. Pressures are in kPa and angles in rad, as the API gives them.
@@ -112,6 +115,13 @@ class LabClient:
         """The server's current controller settings (what a trial naming none runs with)."""
         return self.request("GET", "/api/controller")
 
+    def controllers(self) -> list[dict]:
+        """Every controller a trial can name (GET /api/controllers): ``name``, ``version``,
+        ``description``, ``source`` (``built-in`` or ``entry point``, with its ``package``)
+        and ``params``: one ``{"name", "type", "default", "minimum", "maximum", ...}`` per
+        parameter. Choose one with ``controller={"name": ..., "params": {...}}``."""
+        return self.request("GET", "/api/controllers")
+
     def controller_defaults(self) -> dict:
         """The rig's default controller settings (its rig file's, the paper's on the sim
         rig), as a trial's ``controller`` takes them: every field PUT /api/controller sets
@@ -156,7 +166,8 @@ class LabClient:
                     controller: dict | None = None, timeout_s: float | None = None,
                     tags: Iterable[str] | None = None, note: str | None = None) -> int:
         """Start a trial; returns its id. ``from_pressure_kpa`` is a shortcut for the target
-        ``{"from_pressure_kpa": [...]}``."""
+        ``{"from_pressure_kpa": [...]}``. ``controller``: as ``run_trial``'s (a named one:
+        ``{"name": "tip-p", "params": {...}}``)."""
         body: dict[str, Any] = {"name": name}
         if from_pressure_kpa is not None:
             if target is not None:
@@ -186,7 +197,14 @@ class LabClient:
         those left out are the server's current ones). A script that means particular
         settings sends them, e.g. ``controller=lab.controller_defaults()`` for the rig's
         own: otherwise it runs with whatever the dashboard was last set to. The record's
-        ``controller`` says what the trial ran with."""
+        ``controller`` says what the trial ran with.
+
+        A named controller (``controllers()`` lists them) is ``"name"`` and its ``"params"``
+        beside those settings, which still set its stopping error, hold and pressure cap:
+        ``controller={"name": "tip-p", "params": {"gain_pa_per_rad": 3e4}, "stop_error":
+        0.05}``. Left out, the trial runs the paper's QP. An unknown name is a LabError 404,
+        parameters it refuses a 409, both naming the field; the record's ``controller`` then
+        has its ``name``, ``version`` and ``params``."""
         return self.wait(self.start_trial(name, controller=controller, **kwargs))
 
     def track(self, name: str, *, between: Iterable[Any] | None = None,
@@ -458,7 +476,8 @@ def trajectory(*, between: Iterable[Any] | None = None, frequency_hz: float | No
 def trial_item(name: str, *, target: dict, controller: dict | None = None,
                timeout_s: float | None = None, tags: list[str] | None = None,
                note: str | None = None) -> dict:
-    """A queue item for a closed-loop trial (the POST /api/trials body)."""
+    """A queue item for a closed-loop trial (the POST /api/trials body); ``controller`` as
+    ``LabClient.run_trial``'s, a named one included (checked when the item is added: 404, 409)."""
     body: dict[str, Any] = {"name": name, "target": target}
     for k, v in (("controller", controller), ("timeout_s", timeout_s), ("tags", tags),
                  ("note", note)):

@@ -19,6 +19,7 @@ from app.server.api.gate import RequestGate
 from app.server.api.guard import HostOriginGuard
 from app.server.api.routes import calibration, camera, control, playback, telemetry, trials
 from app.server.api.routes import compare as compare_routes
+from app.server.api.routes import controllers as controller_routes
 from app.server.api.routes import queue as queue_routes
 from app.server.lab import Lab
 from app.server.resources import static_dir
@@ -170,6 +171,7 @@ def create_app(settings: Settings, rig_params: RigParams | None = None,
     app.include_router(playback.router)
     app.include_router(queue_routes.router)
     app.include_router(compare_routes.router)
+    app.include_router(controller_routes.router)
     app.openapi = rig_openapi(app, lab)  # type: ignore[method-assign]
 
     @app.get("/", include_in_schema=False, dependencies=[Depends(require_read)])

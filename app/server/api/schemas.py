@@ -40,7 +40,8 @@ __all__ = [
     "CalibrationCreate",
     "ErrorBody", "FieldError", "HealthPublic", "MusclePublic", "PressureVector", "Snapshot",
     "TargetPublic", "NamedTargetPublic",
-    "ControllerPublic", "TrialCreated", "TrialPublic", "SamplePublic", "SamplesPublic",
+    "ControllerPublic", "ControllerParamPublic", "ControllerInfoPublic",
+    "TrialCreated", "TrialPublic", "SamplePublic", "SamplesPublic",
     "PressurePublic", "LoopStatePublic", "EStopPublic", "ControllerSettings", "ShapePublic",
     "CalibrationCreated",
     "CalibrationPublic", "CalibrationApplied",
@@ -599,6 +600,42 @@ class ControllerPublic(BaseModel):
     hold_s: float
     rate_hz: float
     model_correction: bool = False
+
+
+class ControllerParamPublic(BaseModel):
+    """One parameter of a named controller's ``Params`` (app/server/services/controllers.py):
+    its JSON type (``other``: a type a form cannot edit as one value), its default (absent:
+    required, or a default that is not plain JSON) and the bounds its declaration states
+    (pydantic constraints, ``Annotated`` ones, or the dataclass field's metadata); checks made
+    only in ``__post_init__`` are not listed (the 409 names them)."""
+
+    name: str
+    type: Literal["number", "integer", "boolean", "string", "other"]
+    default: Any = None
+    required: bool = False
+    minimum: float | None = None
+    maximum: float | None = None
+    exclusive_minimum: bool = False
+    exclusive_maximum: bool = False
+    description: str | None = None
+
+
+class ControllerInfoPublic(BaseModel):
+    """A controller a trial can name (``controller.name`` of POST /api/trials, a queued
+    trial, ``softarm experiment --controller``). ``source``: ``built-in`` (core's) or
+    ``entry point`` (an installed package's ``softarm.controllers`` entry point: then
+    ``entry_point`` is its ``module:Class`` and ``package`` its distribution). ``error``: a
+    package whose entry point does not load (it cannot be chosen until fixed)."""
+
+    name: str
+    version: str
+    description: str
+    source: Literal["built-in", "entry point"]
+    entry_point: str | None = None
+    package: str | None = None
+    package_version: str | None = None
+    params: list[ControllerParamPublic]
+    error: str | None = None
 
 
 # not_started: a start the loop did not carry out (it refused, or did not answer before the

@@ -134,7 +134,10 @@ class ExperimentQueue:
             if body.target is None:
                 raise Unprocessable(f"{field}.target", "a queued trial needs its target "
                                     "(the live target may change before it runs)")
-            self.lab.merged_controller(body.controller, field=f"{field}.controller")
+            config, _ = self.lab.merged_controller(body.controller, field=f"{field}.controller")
+            # A named controller's name and parameters, as the start checks them (404, 409).
+            service.controller_choice(self.lab, body.controller, config,
+                                      field=f"{field}.controller")
             if body.target.trajectory is not None:
                 if body.timeout_s is not None:
                     raise Unprocessable(f"{field}.timeout_s", "a tracking trial ends at its "

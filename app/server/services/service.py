@@ -153,32 +153,34 @@ def _next_trial_id(session: Session) -> int:
     return next_id
 
 
-def controller_choice(lab: Lab, spec: ControllerSpec | None, config: ControllerParams
-                      ) -> ControllerChoice | None:
-    """A named controller (issue 37) checked here, so that a bad name or bad parameters is a
-    422 naming it before any record: its name found (built in or by entry point), its
-    parameters validated and the controller built once (a constructor that refuses the rig
-    is refused here too; the loop process builds its own). None: the paper's QP as before."""
+def controller_choice(lab: Lab, spec: ControllerSpec | None, config: ControllerParams,
+                      field: str = "controller") -> ControllerChoice | None:
+    """A named controller (issue 37) checked here, so that a bad name (404) or bad parameters
+    (409) is refused naming it before any record: its name found (built in or by entry
+    point), its parameters validated and the controller built once (a constructor that
+    refuses the rig is refused here too; the loop process builds its own). None: the paper's
+    QP as before. ``field``: where the body holds ``spec`` (a queued trial's:
+    ``items[i].trial.controller``)."""
     # 404 and 409, not 422: the schema cannot say which names are installed nor what each
     # controller's parameters are, so these bodies are schema-valid (the schema test holds
     # every route to that); each answer still names the field.
     if spec is None or spec.name is None:
         if spec is not None and spec.params is not None:
-            raise Conflict("controller.params: parameters need a controller.name")
+            raise Conflict(f"{field}.params: parameters need a controller.name")
         return None
     try:
         choice = choose_controller(spec.name, spec.params)
     except UnknownController as exc:
-        raise NotFound(f"controller.name: {exc}") from exc
+        raise NotFound(f"{field}.name: {exc}") from exc
     except ParamsError as exc:
-        where = "controller.params" + (f".{exc.field}" if exc.field else "")
+        where = f"{field}.params" + (f".{exc.field}" if exc.field else "")
         raise Conflict(f"{where}: {spec.name}: {exc}") from exc
     except TypeError as exc:  # an installed package that does not load
-        raise Conflict(f"controller.name: {exc}") from exc
+        raise Conflict(f"{field}.name: {exc}") from exc
     try:
         build_controller(choice, ControllerContext.of(lab.rig_params, config))
     except Exception as exc:  # noqa: BLE001 - a plug-in's refusal, named
-        raise Conflict(f"controller: {spec.name} could not be built on this rig: "
+        raise Conflict(f"{field}: {spec.name} could not be built on this rig: "
                        f"{type(exc).__name__}: {exc}") from exc
     return choice
 

@@ -42,10 +42,11 @@ def get_queue(lab: LabDep) -> dict:
 
 
 @router.post("/items", status_code=201, dependencies=[WriteAuth], response_model=QueuePublic,
-             responses=errors(401, 403, 404, 422, 503))
+             responses=errors(401, 403, 404, 409, 422, 503))
 def add_items(body: QueueAdd, lab: LabDep) -> dict:
-    """Add items (at ``position``, or the end); every item is checked as its start would be,
-    and nothing is added if one is refused."""
+    """Add items (at ``position``, or the end); every item is checked as its start would be
+    (a trial's named controller too: 404 unknown, 409 parameters it refuses), and nothing is
+    added if one is refused."""
     q = _queue(lab)
     items = []
     for i, item in enumerate(body.items):
