@@ -55,7 +55,8 @@ function pushLive(s) {
 }
 state.liveChosen = liveChosen;
 const trial = new TrialPanel($("#panel-trial"), { target, onStarted: () => history.load() });
-const queue = new QueuePanel($("#panel-queue"), { target, onChanged: () => history.load() });
+// Its items run the Trial panel's controller choice too (the paper's QP unless one is named).
+const queue = new QueuePanel($("#panel-queue"), { target, controller: () => trial.controllerChoice.spec(), onChanged: () => history.load() });
 state.queue = queue;
 const openLoop = new OpenLoopPanel($("#panel-openloop"));
 state.history = history;
@@ -323,6 +324,7 @@ function startTelemetry() {
         await loadHealth();
         controller.load();
         controller.loadRanges();
+        trial.controllerChoice.load();
         target.loadNamed();
         target.loadLive();
         history.load();

@@ -1,6 +1,7 @@
 // Target, controller, trial and open-loop panels.
 
 import { get, post, put } from "./api.js";
+import { ControllerChoice } from "./controllers.js";
 import { TARGET_COLOUR, muscleLabel, pressureInput, rigMuscles, sameMuscles } from "./muscles.js";
 import { $, $$, clearMessages, debounce, num, parseField, showError, showOk, throttle } from "./ui.js";
 
@@ -602,6 +603,8 @@ export class TrialPanel {
     // message must not say "running" after the end (a late start answer, a missed event).
     this.shownRunning = null;
     this.endedIds = new Set();
+    // The controller this trial runs: the paper's QP (as before) or a named one (issue 37).
+    this.controllerChoice = new ControllerChoice(root);
     $("#trial-start", root).addEventListener("click", () => this.start());
     $("#trial-stop", root).addEventListener("click", () => this.stop());
     const describe = () => {
@@ -633,6 +636,9 @@ export class TrialPanel {
     if (tags.length) body.tags = tags;
     const note = $("#trial-note", this.root).value.trim();
     if (note) body.note = note;
+    const controller = this.controllerChoice.spec();
+    if (controller) body.controller = controller;
+    this.controllerChoice.clear();
     const warn = $("#trial-warn", this.root);
     warn.textContent = "";
     try {
@@ -652,6 +658,8 @@ export class TrialPanel {
       // A bad target is reported next to the Target panel's field, the rest here.
       if (tracking && this.target.showTrajectoryErrors(e)) {
         msg.textContent = "not started: see the Follow tab";
+      } else if (this.controllerChoice.showError(e)) {
+        msg.textContent = "not started: the controller refused (see above)";
       } else if (!this.target.showMarkerErrors(e)) showError([this.root, this.target.root], e, msg);
     }
   }

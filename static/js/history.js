@@ -2,6 +2,7 @@
 
 import { download, get } from "./api.js";
 import { COLORS, fmt, makeChart, pressureSeries } from "./charts.js";
+import { controllerLabel, controllerText } from "./controllers.js";
 import { MUSCLE_DASHES, musclesFor, rigMuscles } from "./muscles.js";
 import { $, fmtShortTime, fmtTime, num, showError } from "./ui.js";
 
@@ -230,6 +231,7 @@ export class HistoryPanel {
         <td class="links"><a href="#" class="view" title="play the trial back: frames, 3D, plots on one timeline">view</a> · <a href="#" class="csv">CSV</a></td>
         <td class="name"></td>
         <td><span class="badge" data-status="${r.status}">${r.status}</span></td>
+        <td class="ctl"></td>
         <td class="rig"></td>
         <td class="mono" title="${fmtTime(r.started_at)}">${fmtShortTime(r.started_at)}</td>
         <td class="mono num">${num(r.time_to_converge_s, 2)}</td>
@@ -238,6 +240,12 @@ export class HistoryPanel {
         <td class="mono num">${r.samples_count ?? "—"}</td>
         <td class="meta"></td>`;
       tr.querySelector(".rig").textContent = r.rig_name || "—";
+      // Which controller ran: a named one (version, parameters on hover) or the paper's QP.
+      const ctl = tr.querySelector(".ctl");
+      ctl.textContent = controllerLabel(r.controller);  // a calibration's: —
+      ctl.title = controllerText(r.controller);
+      ctl.classList.toggle("named", !!r.controller?.name);
+      if (r.controller?.name) tr.dataset.controller = r.controller.name;
       const meta = tr.querySelector(".meta");
       if (r.trajectory || r.target?.source === "trajectory") {
         // A tracking trial: how well it followed (no convergence time: it ends by duration).
@@ -282,7 +290,7 @@ export class HistoryPanel {
       tbody.appendChild(tr);
     }
     if (!this.rows.length) {
-      tbody.innerHTML = `<tr class="empty"><td colspan="12">no trials${this.offset ? " on this page" : " yet"}</td></tr>`;
+      tbody.innerHTML = `<tr class="empty"><td colspan="13">no trials${this.offset ? " on this page" : " yet"}</td></tr>`;
     }
     const page = Math.floor(this.offset / PAGE) + 1;
     const pages = this.total !== null ? Math.max(1, Math.ceil(this.total / PAGE)) : null;
@@ -346,6 +354,11 @@ export class HistoryPanel {
       `${trial.status}${trial.reason ? ` (${trial.reason})` : ""} · ${samples.length} samples · ` + (tk
         ? `RMS ‖e‖ after the first cycle ${num(tk.rms_error_after_first_cycle, 3)} · worst ${num(tk.worst_error, 3)} · lag ${num(tk.lag_s, 2)} s`
         : `t_conv ${num(trial.time_to_converge_s, 2)} s · final ‖e‖ ${num(trial.final_error, 3)}`);
+    const ctlLine = $("#detail-ctl", this.root);
+    if (ctlLine) {
+      ctlLine.textContent = controllerText(trial.controller);
+      ctlLine.dataset.controller = trial.controller?.name || "";
+    }
     this.setDetail({
       scales: { x: { time: false }, y: this.yError() },
       axes: axes("t [s]", "‖e‖ [rad]"),

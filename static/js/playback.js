@@ -3,6 +3,7 @@
 // ghost at that instant, PUT /api/viz/playback) and a cursor on every plot, together.
 
 import { del, download, get, getToken, patch, put } from "./api.js";
+import { controllerText } from "./controllers.js";
 import { musclesFor, rigMuscles } from "./muscles.js";
 import { SignalPlot } from "./signalplot.js";
 import { $, num, showError } from "./ui.js";
@@ -142,7 +143,7 @@ export class TrialView {
     const tk = trial.tracking;
     const tracking = tk ? ` · RMS ‖e‖ after the first cycle ${num(tk.rms_error_after_first_cycle, 3)} · worst ${num(tk.worst_error, 3)} · lag ${num(tk.lag_s, 2)} s` : "";
     $("#tv-info", this.root).textContent =
-      `${trial.status}${trial.reason ? ` (${trial.reason})` : ""} · ${this.samples.length} samples · ${this.frames.length} frames${tracking}${tags}`;
+      `${trial.status}${trial.reason ? ` (${trial.reason})` : ""} · ${this.samples.length} samples · ${this.frames.length} frames · ${controllerText(trial.controller)}${tracking}${tags}`;
     $("#tv-frame-info", this.root).textContent = this.frames.length ? "" : "no frames recorded for this trial (truth state source, or frames off)";
     this.img.hidden = !this.frames.length;
     const scrub = $("#tv-scrub", this.root);

@@ -3,10 +3,11 @@
 // only when the operator presses Resume here.
 
 import { del, get, post, put } from "./api.js";
+import { controllerLabel, paramsText } from "./controllers.js";
 import { $, num, showError, showOk } from "./ui.js";
 
 const KIND_TEXT = {
-  trial: (s) => `${s.name} → ${describeTarget(s.target)}`,
+  trial: (s) => `${s.name} → ${describeTarget(s.target)}${s.controller?.name ? ` · ${controllerLabel(s.controller)}` : ""}`,
   calibration: () => "calibration sweep",
   wait: (s) => `wait ${num(s.seconds, 1)} s`,
   rest: (s) => `rest (still for ${num(s.window_s, 1)} s)`,
@@ -21,9 +22,11 @@ function describeTarget(t) {
 }
 
 export class QueuePanel {
-  constructor(root, { target, onChanged } = {}) {
+  constructor(root, { target, controller, onChanged } = {}) {
     this.root = root;
     this.target = target;
+    // The Trial panel's controller choice (null: the paper's QP), for "Add target".
+    this.controller = controller || (() => null);
     this.onChanged = onChanged || (() => {});
     this.last = null;
     $("#q-start", root).addEventListener("click", () => this.act(() => post("/api/queue/start"), "queue running"));
@@ -61,9 +64,11 @@ export class QueuePanel {
     const timeout = parseFloat($("#q-timeout", this.root).value) || 60;
     const repeat = Math.max(1, Math.min(100, parseInt($("#q-repeat", this.root).value, 10) || 1));
     const target = this.target.form();
+    const controller = this.controller();
     // A tracking trial (the Follow tab) ends at its trajectory's duration: no timeout.
     const items = Array.from({ length: repeat }, (_, i) => ({
-      kind: "trial", trial: { name: repeat > 1 ? `${name} #${i + 1}` : name, target, ...(target.trajectory ? {} : { timeout_s: timeout }) },
+      kind: "trial",
+      trial: { name: repeat > 1 ? `${name} #${i + 1}` : name, target, ...(target.trajectory ? {} : { timeout_s: timeout }), ...(controller ? { controller } : {}) },
     }));
     const campaign = $("#q-campaign", this.root).value.trim() || undefined;
     this.act(() => post("/api/queue/items", { items, campaign }), `${items.length} trial(s) added`);
@@ -141,6 +146,11 @@ export class QueuePanel {
       const td = document.createElement("td");
       td.textContent = c;
       tr.append(td);
+    }
+    const ctl = it.kind === "trial" ? it.spec?.controller : null;
+    if (ctl?.name) {
+      tr.dataset.controller = ctl.name;
+      tr.children[1].title = `controller ${controllerLabel(ctl)}${ctl.params ? ` (${paramsText(ctl.params)})` : ""}`;
     }
     const td = document.createElement("td");
     const mk = (act, text, title) => {

@@ -1,0 +1,195 @@
+// Named controllers (issue 37): the trial form's choice (GET /api/controllers: a select, and a
+// small form of the chosen one's parameters, typed, defaults shown), and how the history, the
+// trial detail, playback and the queue name the controller a trial ran.
+
+import { get } from "./api.js";
+import { $, num, parseField } from "./ui.js";
+
+// A parameter value as the form shows it (the server's JSON default).
+function shown(v) {
+  if (v === null || v === undefined) return "";
+  if (typeof v === "number") return String(v);
+  if (typeof v === "string") return v;
+  return JSON.stringify(v);
+}
+
+// The bounds a field declares, "(0, ∞)" or "[1, 9]"; "" when it declares none.
+export function rangeText(p) {
+  if (p.minimum == null && p.maximum == null) return "";
+  const lo = p.minimum == null ? "(−∞" : `${p.exclusive_minimum ? "(" : "["}${p.minimum}`;
+  const hi = p.maximum == null ? "∞)" : `${p.maximum}${p.exclusive_maximum ? ")" : "]"}`;
+  return `${lo}, ${hi}`;
+}
+
+// A trial's record's controller, short: "tip-p 0.1.0", or the paper's QP by its mode.
+export function controllerLabel(ctl) {
+  if (!ctl || typeof ctl !== "object") return "—";
+  if (ctl.name) return ctl.version ? `${ctl.name} ${ctl.version}` : String(ctl.name);
+  if (ctl.mode) return `QP · ${String(ctl.mode).toUpperCase()}`;
+  return "—";
+}
+
+// Its parameters in words: "gain_pa_per_rad 30000 · feedforward true".
+export function paramsText(params) {
+  const entries = Object.entries(params || {});
+  return entries.map(([k, v]) => `${k} ${typeof v === "number" ? String(v) : shown(v)}`).join(" · ");
+}
+
+// The long form, for the trial detail and playback: name, version and parameters.
+export function controllerText(ctl) {
+  if (!ctl || typeof ctl !== "object") return "controller —";
+  if (ctl.name) {
+    const p = paramsText(ctl.params);
+    return `controller ${controllerLabel(ctl)}${p ? ` (${p})` : " (no parameters)"}`;
+  }
+  if (ctl.mode) return `controller: the paper's QP, ${String(ctl.mode).toUpperCase()} form (k̄ ${num(ctl.gain_lower_bound, 0)}, stop ${ctl.stop_error})`;
+  return "controller —";
+}
+
+export class ControllerChoice {
+  // root: the Trial panel. Its elements: #trial-controller (select), #trial-ctl-about,
+  // #trial-ctl-params (the parameters' form) and #trial-ctl-msg (the server's refusals).
+  constructor(root) {
+    this.root = root;
+    this.select = $("#trial-controller", root);
+    this.about = $("#trial-ctl-about", root);
+    this.box = $("#trial-ctl-params", root);
+    this.msg = $("#trial-ctl-msg", root);
+    this.list = [];
+    this.select.addEventListener("change", () => { this.clear(); this.render(); });
+    this.render();
+  }
+
+  async load() {
+    let list;
+    try {
+      list = await get("/api/controllers");
+    } catch (e) {
+      this.msg.textContent = `controllers: ${e.message}`;
+      return;
+    }
+    this.list = Array.isArray(list) ? list : [];
+    const keep = this.select.value;
+    this.select.innerHTML = "";
+    const qp = document.createElement("option");
+    qp.value = "";
+    qp.textContent = "paper's QP (Controller panel)";
+    this.select.appendChild(qp);
+    for (const c of this.list) {
+      const o = document.createElement("option");
+      o.value = c.name;
+      o.textContent = c.error ? `${c.name} (does not load)` : `${c.name} ${c.version}`;
+      o.disabled = !!c.error;
+      o.title = c.error || c.description || "";
+      this.select.appendChild(o);
+    }
+    this.select.value = this.list.some((c) => c.name === keep && !c.error) ? keep : "";
+    this.render();
+  }
+
+  chosen() {
+    return this.list.find((c) => c.name === this.select.value) || null;
+  }
+
+  render() {
+    const c = this.chosen();
+    this.box.innerHTML = "";
+    this.root.dataset.controller = c ? c.name : "";
+    if (!c) {
+      this.about.textContent = "the QP with the Controller panel's mode, gains and stop error, as before";
+      this.box.hidden = true;
+      return;
+    }
+    const from = c.source === "built-in" ? "built in" : `package ${c.package || "?"}${c.package_version ? ` ${c.package_version}` : ""} (${c.entry_point})`;
+    this.about.textContent = `${c.description || c.name} · v${c.version} · ${from}`;
+    this.about.title = this.about.textContent;
+    this.box.hidden = false;
+    if (!c.params.length) {
+      const none = document.createElement("div");
+      none.className = "muted small";
+      none.textContent = "no parameters of its own; the Controller panel's stop error and P_max apply";
+      this.box.appendChild(none);
+      return;
+    }
+    for (const p of c.params) this.box.appendChild(this.field(p));
+  }
+
+  // One parameter: its name, a typed input holding the default, the default and the declared
+  // range beside it, and its description.
+  field(p) {
+    const label = document.createElement("label");
+    label.className = "field ctl-param";
+    const name = document.createElement("span");
+    name.className = "mono ctl-param-name";
+    name.textContent = p.name;
+    const input = document.createElement("input");
+    input.id = `ctl-param-${p.name}`;
+    input.dataset.param = p.name;
+    input.dataset.type = p.type;
+    const range = rangeText(p);
+    const hint = document.createElement("span");
+    hint.className = "ctl-param-hint";
+    if (p.type === "boolean") {
+      input.type = "checkbox";
+      input.checked = p.default === true;
+      label.classList.add("ctl-bool");
+      hint.textContent = p.default !== null && p.default !== undefined ? `default ${shown(p.default)}` : "";
+      label.append(input, name, hint);
+    } else {
+      input.type = "text";
+      if (p.type === "number") input.inputMode = "decimal";
+      if (p.type === "integer") input.inputMode = "numeric";
+      input.value = shown(p.default);
+      input.placeholder = p.required ? "required" : shown(p.default);
+      input.autocomplete = "off";
+      hint.textContent = [p.required ? "required" : `default ${shown(p.default) || "—"}`, p.type === "number" || p.type === "integer" ? p.type : p.type === "other" ? "JSON" : "",
+        range ? `allowed ${range}` : ""].filter(Boolean).join(" · ");
+      label.append(name, hint, input);
+    }
+    label.title = [p.description, hint.textContent].filter(Boolean).join(" · ");
+    if (p.description) {
+      const d = document.createElement("span");
+      d.className = "ctl-param-doc";
+      d.textContent = p.description;
+      label.appendChild(d);
+    }
+    return label;
+  }
+
+  // The trial body's controller (name and parameters as typed), or null for the paper's QP.
+  // A number that does not parse goes as typed, so that the server's 409 names it.
+  spec() {
+    const c = this.chosen();
+    if (!c) return null;
+    const params = {};
+    for (const input of this.box.querySelectorAll("input[data-param]")) {
+      const k = input.dataset.param;
+      if (input.dataset.type === "boolean") { params[k] = input.checked; continue; }
+      const raw = input.value.trim();
+      if (raw === "") continue;  // the default
+      if (input.dataset.type === "number" || input.dataset.type === "integer") params[k] = parseField(raw);
+      else if (input.dataset.type === "string") params[k] = raw;
+      else { try { params[k] = JSON.parse(raw); } catch { params[k] = raw; } }
+    }
+    return Object.keys(params).length ? { name: c.name, params } : { name: c.name };
+  }
+
+  clear() {
+    this.msg.textContent = "";
+    this.box.querySelectorAll(".invalid").forEach((el) => el.classList.remove("invalid"));
+  }
+
+  // The server's refusal of the choice (404: no such controller; 409: parameters it refuses,
+  // or a package that does not load; 422 about controller.name or controller.params), shown
+  // here with the parameter it names marked. True when it was about the controller.
+  showError(err) {
+    const text = err && err.message ? String(err.message) : "";
+    if (!/^controller(\.name|\.params|:)/.test(text)) return false;
+    this.msg.textContent = text;
+    const m = /^controller\.params\.(\w+)/.exec(text) || /^controller\.params: [^:]+: (\w+):/.exec(text);
+    const input = m && this.box.querySelector(`input[data-param="${m[1]}"]`);
+    if (input) input.classList.add("invalid");
+    if (err.status === 404) this.load();  // the server's list changed since it was read
+    return true;
+  }
+}
