@@ -279,7 +279,7 @@ def _watch_twin(runner: LoopRunner, pid: int) -> Any:
 class Commands:
     """The web process's commands (app/loop/protocol.py). ``EStop``, ``ReportFault`` and
     ``Stop`` are handled at once on the pipe's reader; a ``Call`` runs on a short thread of its
-    own that calls the runner's method (which waits for the loop thread, ``LoopRunner.submit``),
+    own that hands it to the runner (app/loop/handlers.py; it waits for the loop thread),
     so the pipe's reader is never held and an e-stop behind a call vents at once. A call is
     carried out only before its deadline, checked here and again by the loop thread just
     before it acts. Its reply goes back through the sender after whatever the call published:
@@ -337,35 +337,14 @@ class Commands:
         self.sender.put(p.Reply(req, ok, value, status_of(self.runner)))
 
     def run(self, command: p.Command, deadline: float) -> Any:
-        """Carry ``command`` out (before ``deadline``): one case per command of
-        app/loop/protocol.py (tests/server/test_loop_protocol.py checks that each has one)."""
-        runner = self.runner
-        match command:
-            case p.SetTarget(target=target):
-                runner.set_target(target, deadline=deadline)
-            case p.SetOpenLoop(pressures_pa=pressures):
-                runner.set_open_loop(pressures, deadline=deadline)
-            case p.SetController(controller=controller):
-                runner.set_controller(controller, deadline=deadline)
-            case p.ApplyModel(controller=controller, rig_params=rig_params):
-                # A calibration's model: the controller and the estimator swap between trials.
-                runner.apply_model(controller, rig_params, deadline=deadline)
-            case p.StartTrial(spec=spec):
-                self._start_trial(spec, deadline)
-            case p.StopTrial(trial_id=trial_id):
-                return runner.stop_trial(trial_id, deadline=deadline)
-            case p.Resume(clear=clear):
-                runner.resume(clear, deadline=deadline)
-            case p.SwapTwin(endpoints=endpoints, pid=pid):
-                self._swap_twin(endpoints, pid, deadline)
-            case p.RaiseInStep(exc=exc):
-                self._raise_in_step(exc)
-            case _:
-                raise RunnerError(f"the loop process has no handler for "
-                                  f"{type(command).__name__}")
-        return None
+        """Carry ``command`` out (before ``deadline``): the runner's one ``case`` per command
+        (app/loop/handlers.py), after what only this process knows of a trial's start."""
+        if isinstance(command, p.StartTrial):
+            return self._start_trial(command, deadline)
+        return self.runner.call(command, deadline)
 
-    def _start_trial(self, spec: TrialSpec, deadline: float) -> None:
+    def _start_trial(self, command: p.StartTrial, deadline: float) -> None:
+        spec = command.spec
         procedure = spec.procedure
         if spec.kind == "calibration" and getattr(procedure, "progress", False) is None:
             sender, tid = self.sender, spec.id
@@ -373,37 +352,19 @@ class Commands:
             def progress(done: int, total: int) -> None:  # loop thread: a put, never a wait
                 sender.put(p.Progress(tid, done, total))
             procedure.progress = progress
-        prepare = getattr(procedure, "prepare", None)
-        if prepare is not None:
-            prepare()  # here, on the command's thread: never the loop thread's period
         self.recorder.specs[spec.id] = spec
         try:
-            self.runner.start_trial(spec, deadline=deadline)
+            self.runner.call(command, deadline)
         except BaseException:
             self.recorder.specs.pop(spec.id, None)
             raise
 
-    def _swap_twin(self, endpoints: Any, pid: int | None, deadline: float) -> None:
-        """A restarted twin: its devices replace the dead one's between two periods (as
-        Lab.restart_twin does in the web process's own loop); the old ones are closed."""
-        from core.rig import build_twin_rig
-
-        runner = self.runner
-        runner.swap_devices(build_twin_rig(self.boot.rig_params, endpoints), deadline=deadline)
+    def watch_twin(self, pid: int | None) -> None:
+        """A restarted twin's devices were swapped in: watch its process instead."""
         if pid:
             if self.watch is not None:
                 self.watch.close()
-            self.watch = _watch_twin(runner, pid)
-
-    def _raise_in_step(self, exc: BaseException | None) -> None:
-        """Test hook (``LoopRunner.step_hook``): every period raises ``exc`` until cleared."""
-        if exc is None:
-            self.runner.step_hook = None
-            return
-
-        def hook() -> None:
-            raise exc
-        self.runner.step_hook = hook
+            self.watch = _watch_twin(self.runner, pid)
 
 
 def child_main(conn_in: Any, conn_out: Any, boot: Boot) -> int:
@@ -436,6 +397,9 @@ def child_main(conn_in: Any, conn_out: Any, boot: Boot) -> int:
     sender.put(p.Ready(tuple(float(v) for v in runner.max_pressures_pa), runner.dt,
                        heartbeat.name if heartbeat is not None else "", scheduling))
     commands = Commands(runner, recorder, sender, boot, watch)
+    # A restarted twin's devices are built for the boot's model, and its pid watched here.
+    runner.commands.rig_params = lambda: boot.rig_params
+    runner.commands.on_swap = commands.watch_twin
     code = 0
     try:
         while not sender.broken.is_set():

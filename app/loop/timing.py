@@ -62,6 +62,13 @@ class PeriodTimer:
         self._written: float | None = None
         self._sched0: tuple[float, float] | None = None
 
+    def step_s(self) -> float:
+        """The step: from the frame in hand to the bytes written; without a new frame or a
+        write, the period's compute as a whole."""
+        if self._in_hand is not None and self._written is not None:
+            return self._written - self._in_hand
+        return time.perf_counter() - self.started
+
     # The step runs from the frame in hand to the bytes written; setting each end also reads
     # the thread's scheduler times, so the step's CPU and run-queue wait are known.
     @property

@@ -39,6 +39,11 @@ def test_a_controller_from_an_installed_package_runs_a_trial_and_is_recorded(srv
     assert len(samples) == row["samples_count"] > 5
     # It commanded: the feedforward's 15 kPa on muscle 1 reached the board.
     assert max(s["command_kpa"][0] for s in samples) > 10.0, samples[-1]
+    # Each period keeps the controller's own record (migration 0008): tip-p's tip error,
+    # which shrinks as the arm bends toward the target.
+    errs = [s["controller"]["tip_error_rad"] for s in samples]
+    assert all(isinstance(e, float) for e in errs), samples[:3]
+    assert abs(errs[-1]) < abs(errs[0]), (errs[0], errs[-1])
     # The CSV's header carries the record (and so its controller) too.
     csv = srv.http.get(f"/api/trials/{tid}/samples", params={"format": "csv"}).text
     head = [line for line in csv.splitlines() if line.startswith("# controller")]
@@ -47,6 +52,8 @@ def test_a_controller_from_an_installed_package_runs_a_trial_and_is_recorded(srv
     tid2 = srv.start_trial(target={"from_pressure_kpa": [10.0, 0.0]}, timeout_s=30.0)
     row2 = srv.wait_trial_end(tid2, 40.0)
     assert row2["status"] == "converged" and "name" not in row2["controller"]
+    qp_samples = srv.http.get(f"/api/trials/{tid2}/samples").json()["samples"]
+    assert qp_samples and all(s["controller"] is None for s in qp_samples)
 
 
 @pytest.mark.parametrize("how, words", [

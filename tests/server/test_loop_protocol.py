@@ -33,11 +33,13 @@ def _cases(function) -> set[str]:
             and isinstance(case.pattern.cls, ast.Attribute)}
 
 
-def test_every_command_is_declared_and_has_its_case_in_the_loop_process():
+def test_every_command_is_declared_and_has_its_case_in_the_loop():
     declared = {cls for cls in vars(p).values()
                 if isinstance(cls, type) and issubclass(cls, p.Command) and cls is not p.Command}
     assert set(p.COMMANDS) == declared
-    assert {cls.__name__ for cls in declared} <= _cases(Commands.run)
+    from app.loop.handlers import LoopCommands
+
+    assert {cls.__name__ for cls in declared} <= _cases(LoopCommands.run)
     # And every message the loop process sends up is one the web side matches.
     from app.server.supervision.loop_client import LoopProcess
 

@@ -812,6 +812,10 @@ class SamplePublic(BaseModel):
     target_theta_markers_rad: list[float] | None = Field(
         None, description="the target that period: a tracking trial's moving target, else "
         "the trial's fixed target (null when the record has none)")
+    controller: dict[str, Any] | None = Field(
+        None, description="a named controller's own record of that period (its gains, "
+        "residual, a learning controller's cycle: docs/controllers.md); null for the "
+        "paper's QP")
 
 
 class SamplesPublic(BaseModel):

@@ -132,6 +132,9 @@ class Sample(SQLModel, table=True):
     # target, rad at the markers); null for a posture trial (its record's target holds).
     target_theta_markers_json: str | None = Field(default=None,
                                                   sa_column=Column(Text, nullable=True))
+    # Migration 0008: a named controller's own record of this period (issue 37: a JSON
+    # object, at most 2 KiB, app/server/records/recorder.py); null for the paper's QP.
+    controller_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
 
 
 class NamedTarget(SQLModel, table=True):

@@ -506,7 +506,8 @@ def sample_public(s: Sample, target: list[float] | None = None) -> dict[str, Any
             "theta_markers_rad": json.loads(s.theta_markers_json)
             if s.theta_markers_json else None,
             "target_theta_markers_rad": json.loads(s.target_theta_markers_json)
-            if s.target_theta_markers_json else target}
+            if s.target_theta_markers_json else target,
+            "controller": json.loads(s.controller_json) if s.controller_json else None}
 
 
 def trial_muscles(lab: Lab, row: Trial, samples: list[Sample]) -> list[str]:
