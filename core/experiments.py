@@ -344,10 +344,25 @@ class TrackingResult:
     summary: TrackingSummary
     truth: TrackingSummary
     faults: list[str] = field(default_factory=list)
+    # Per cycle of a periodic trajectory, the RMS ||e|| (the estimates', and the plant's own).
+    cycle_rms: list[float] = field(default_factory=list)
+    truth_cycle_rms: list[float] = field(default_factory=list)
+    # A named controller's (issue 37): what its end_of_trial returned and its last record.
+    end_summary: dict | None = None
+    last_record: dict | None = None
 
     def summary_json(self) -> dict:
-        return {"seed": self.seed, **self.summary.to_json(),
-                "truth": self.truth.to_json(), "faults": len(self.faults)}
+        out = {"seed": self.seed, **self.summary.to_json(),
+               "truth": self.truth.to_json(), "faults": len(self.faults),
+               "cycle_rms": [round(v, 5) for v in self.cycle_rms],
+               "truth_cycle_rms": [round(v, 5) for v in self.truth_cycle_rms]}
+        if self.faults:
+            out["first_fault"] = self.faults[0]
+        if self.end_summary is not None:
+            # The learned table (if any) goes to its own file (the CLI's), not the summary.
+            out["controller_end"] = {k: v for k, v in self.end_summary.items()
+                                     if k != "learned"}
+        return out
 
 
 # The PD form's tracking gains on this arm. The rig's k_bar = 1e5 (the P form's) over-damps the
@@ -399,12 +414,22 @@ def run_tracking(rig: RigParams, trajectory: Trajectory, spec: TrialSpec,
                  options: TrackingOptions = TrackingOptions()) -> TrackingResult:
     """One tracking trial from rest at zero pressure, in lock-step with the plant, for the
     trajectory's duration (``spec.duration_s`` and ``hold_s`` are not used: a tracking trial
-    ends by its trajectory). Control-step faults are recorded and the loop goes on."""
+    ends by its trajectory). Control-step faults are recorded and the loop goes on.
+
+    ``spec.controller`` (a core.controllers.registry.ControllerChoice): the named controller
+    runs the trial under the same rules as on the server (core/controllers/tracking.py);
+    ``options`` are then not used (the controller aims as it chooses)."""
     ctrl, plant, dt, delay_steps, source = _lock_step(rig, spec, controller)
-    procedure = TrackingProcedure(ctrl, trajectory, lead_s=options.lead_s,
-                                  feedforward_weight=options.feedforward_weight,
-                                  use_rate=options.use_rate,
-                                  lowpass_rate=options.lowpass_rate)
+    if spec.controller is None:
+        procedure = TrackingProcedure(ctrl, trajectory, lead_s=options.lead_s,
+                                      feedforward_weight=options.feedforward_weight,
+                                      use_rate=options.use_rate,
+                                      lowpass_rate=options.lowpass_rate)
+    else:
+        from core.controllers.tracking import tracking_procedure
+
+        procedure = tracking_procedure(spec.controller, rig, ctrl.config, trajectory)
+        procedure.prepare()
     queue: deque[StateEstimate] = deque(maxlen=delay_steps + 1)
     ts, errs, cmds, meas, true_th, goal, faults = [], [], [], [], [], [], []
     k = 0
@@ -428,8 +453,16 @@ def run_tracking(rig: RigParams, trajectory: Trajectory, spec: TrialSpec,
         k += 1
     t_arr, th, gl = np.array(ts), np.array(true_th), np.array(goal)
     d = (th - gl + np.pi) % (2 * np.pi) - np.pi
-    truth = tracking_summary(t_arr, np.linalg.norm(d, axis=1), th, gl, trajectory.cycle_s)
+    truth_err = np.linalg.norm(d, axis=1)
+    truth = tracking_summary(t_arr, truth_err, th, gl, trajectory.cycle_s)
+    from core.controllers.tracking import cycle_rms
+
+    named = spec.controller is not None
     return TrackingResult(
         seed=spec.seed, trajectory=trajectory.spec(), t_s=t_arr, error=np.array(errs),
         command_pa=np.array(cmds), measured_pa=np.array(meas), theta_markers_rad=th,
-        target_markers_rad=gl, summary=procedure.summary(), truth=truth, faults=faults)
+        target_markers_rad=gl, summary=procedure.summary(), truth=truth, faults=faults,
+        cycle_rms=cycle_rms(t_arr, np.array(errs), trajectory.cycle_s),
+        truth_cycle_rms=cycle_rms(t_arr, truth_err, trajectory.cycle_s),
+        end_summary=procedure.end_summary if named else None,
+        last_record=procedure.last_record if named else None)

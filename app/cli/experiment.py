@@ -74,8 +74,8 @@ def _common(p: argparse.ArgumentParser) -> None:
                    "controller., muscles., ...) or trial field (trial.noise_rad, ...); "
                    "repeat the option for a grid")
     p.add_argument("--controller", default=None, metavar="NAME",
-                   help="a named controller (docs/controllers.md: paper-p, paper-pd, or an "
-                        "installed package's); default: the paper's QP (posture trials only)")
+                   help="a named controller (docs/controllers.md: paper-p, paper-pd, ilc, or an "
+                        "installed package's); default: the paper's QP")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set_params",
                    help="a parameter of --controller (repeatable)")
     add_arguments(p)
@@ -544,12 +544,14 @@ def run_replication(args: argparse.Namespace) -> int:
 def _tracking_table(rows: dict[tuple, dict], axes: list[str]) -> list[str]:
     head = "".join(f"| {a} " for a in axes)
     lines = [f"{head}| f (Hz) | trials | RMS ‖e‖ after cycle 1 | worst ‖e‖ | lag (s) | "
-             "RMS (truth) |", "|---" * (len(axes) + 6) + "|"]
+             "RMS (truth) | RMS per cycle (mean) |", "|---" * (len(axes) + 7) + "|"]
     for key, s in rows.items():
         cells = "".join(f"| {_cell(v)} " for v in key)
+        per_cycle = " ".join(f"{v:.3f}" for v in s.get("cycle_rms_mean") or []) or "—"
         lines.append(f"{cells}| {s['trials']} | {_fmt(s['rms_mean'], '.3f')} ± "
                      f"{_fmt(s['rms_std'], '.3f')} | {_fmt(s['worst_mean'], '.3f')} | "
-                     f"{_fmt(s['lag_mean'], '.3f')} | {_fmt(s['truth_rms_mean'], '.3f')} |")
+                     f"{_fmt(s['lag_mean'], '.3f')} | {_fmt(s['truth_rms_mean'], '.3f')} | "
+                     f"{per_cycle} |")
     return lines
 
 
@@ -565,16 +567,28 @@ def _tracking_stats(results: list) -> dict:
             "lag_mean": _mean_std([r.summary.lag_s for r in results])[0],
             "truth_rms_mean": _mean_std([r.truth.rms_error_after_first_cycle
                                          for r in results])[0],
-            "truth_lag_mean": _mean_std([r.truth.lag_s for r in results])[0]}
+            "truth_lag_mean": _mean_std([r.truth.lag_s for r in results])[0],
+            "cycle_rms_mean": _per_cycle_mean([r.cycle_rms for r in results]),
+            "fallbacks": sum(1 for r in results
+                             if r.end_summary and r.end_summary.get("fallback"))}
+
+
+def _per_cycle_mean(runs: list[list[float]]) -> list[float]:
+    """The mean over trials of each cycle's RMS ||e|| (cycles every trial has)."""
+    n = min((len(r) for r in runs), default=0)
+    return [round(float(np.mean([r[c] for r in runs])), 5) for c in range(n)]
 
 
 def run_tracking_experiment(args: argparse.Namespace) -> int:
     from core.trajectory import check_trajectory
 
-    if args.controller is not None or args.set_params:
-        raise ValueError("--controller: a named controller runs posture trials for now "
-                         "(convergence, gains, reach); tracking runs the paper's QP")
     rig = _load(args)
+    choice = _choice(args)  # a named controller (issue 37), checked before anything runs
+    if choice is not None and (args.lead_s is not None or args.feedforward_weight is not None
+                               or args.no_rate or args.no_rate_lowpass):
+        raise ValueError("--controller: --lead-s, --feedforward-weight, --no-rate and "
+                         "--no-rate-lowpass set the paper's QP; a named controller aims as it "
+                         "chooses (its own --set parameters)")
     _check_trials(args.trials)
     if len(args.between_kpa) != 2:
         raise ValueError(f"--between-kpa: a periodic trajectory needs two shapes (two pressure "
@@ -613,7 +627,7 @@ def run_tracking_experiment(args: argparse.Namespace) -> int:
             flag = {"frequency_hz": "--frequency-hz", "shapes": "--between-kpa",
                     "duration_s": "--duration-s"}.get(field, "--between-kpa")
             raise ValueError(f"{flag}: {rest}") from None
-    base = _spec_without_duration(args)
+    base = dataclasses.replace(_spec_without_duration(args), controller=choice)
     pts = _points(args, rig, base, taken={"controller.mode": "--mode"})
     out = _outdir(args.out)
     tasks = []
@@ -650,6 +664,17 @@ def run_tracking_experiment(args: argparse.Namespace) -> int:
     bodies, rows = [], {}
     for point, results in zip(pts.points, groups, strict=True):
         per = {f"{f:g}": _tracking_stats(rs) for f, rs in results.items()}
+        learned = {k: [r.end_summary["learned"] for r in rs
+                       if r.end_summary and r.end_summary.get("learned")]
+                   for k, rs in zip(per, results.values(), strict=True)}
+        if any(learned.values()):
+            (out / "learned").mkdir(exist_ok=True)
+            for k, rs in zip(per, results.values(), strict=True):
+                for r in rs:
+                    if r.end_summary and r.end_summary.get("learned"):
+                        suffix = f"_{len(bodies)}" if pts.axes else ""
+                        (out / "learned" / f"f{k}_seed{r.seed}{suffix}.json").write_text(
+                            json.dumps(r.end_summary["learned"]))
         bodies.append({"per_frequency": per,
                        "static_mismatch": {lab: v for (j, lab), v in mismatch.items()
                                            if j == i},
@@ -660,8 +685,10 @@ def run_tracking_experiment(args: argparse.Namespace) -> int:
     def draw() -> Path:
         from app.cli.plots import plot_tracking
 
+        form = choice.name if choice is not None else f"{config.mode.upper()} form"
+
         plot_tracking(groups[0], rig.controller.stop_error, out / "tracking.png",
-                      f"Tracking ({config.mode.upper()} form, {args.plant})")
+                      f"Tracking ({form}, {args.plant})")
         return out / "tracking.png"
 
     pictures = _plot_if_single(pts, draw) if groups[0] else []

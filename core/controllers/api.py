@@ -83,7 +83,10 @@ class ControllerInput:
     is what the convergence rule judges. ``measured_pa`` (N,): the board's last reading, None
     before the first. ``last_command_pa`` (N,): what the loop last commanded. ``t_s``: seconds
     since the trial started; ``period_s``: the control period; ``rig``, ``limits``: as in the
-    context (repeated so that a pure function of the input suffices)."""
+    context (repeated so that a pure function of the input suffices). ``trajectory``: on a
+    tracking trial the core.trajectory.Trajectory the target moves along (``at(t)`` the target
+    at any t from the trial's start, ``cycle_s`` its period when periodic), for a controller
+    that looks ahead or learns per cycle; None for a static target."""
 
     t_s: float
     period_s: float
@@ -96,6 +99,7 @@ class ControllerInput:
     last_command_pa: np.ndarray
     rig: RigParams
     limits: PressureLimits
+    trajectory: Any = None
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,5 @@
-"""Which controllers there are: the built-ins (the paper's P and PD forms) and every class a
+"""Which controllers there are: the built-ins (the paper's P and PD forms, and ``ilc``, the
+learning one on the P form: core/controllers/ilc.py) and every class a
 package declares in the ``softarm.controllers`` entry-point group, e.g. in its pyproject.toml::
 
     [project.entry-points."softarm.controllers"]
@@ -22,6 +23,7 @@ from core.controllers.api import (
     params_dict,
     validate_params,
 )
+from core.controllers.ilc import ILC
 from core.controllers.paper import PaperP, PaperPD
 
 __all__ = ["GROUP", "BUILTINS", "UnknownController", "ControllerChoice", "available",
@@ -30,7 +32,8 @@ __all__ = ["GROUP", "BUILTINS", "UnknownController", "ControllerChoice", "availa
 log = logging.getLogger("softarm.controllers")
 
 GROUP = "softarm.controllers"
-BUILTINS: dict[str, type[Controller]] = {PaperP.name: PaperP, PaperPD.name: PaperPD}
+BUILTINS: dict[str, type[Controller]] = {PaperP.name: PaperP, PaperPD.name: PaperPD,
+                                         ILC.name: ILC}
 
 
 class UnknownController(LookupError):

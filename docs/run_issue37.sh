@@ -1,0 +1,24 @@
+#!/bin/sh
+# Issue 37's runs (docs/results.md section 8, "Issue 37: tracking that learns"), in the order
+# they were run, on the end-clamped PyElastica rod (--plant elastica-endclamp). The learning
+# gain and filter were chosen on seeds 0-2 (tune_*); the rest reports on seeds 5-7
+# (--seed 5 --trials 3). Every trial is a Dask task on 2 workers.
+# Usage: sh docs/run_issue37.sh [NAME ...] (default: all).
+set -e
+X=".venv/bin/softarm experiment tracking --plant elastica-endclamp --mode p --trials 3 --workers 2"
+R=docs/results/issue37
+MIS="--perturbation 0 --sweep plant.muscle_force_scale=0.8 --sweep plant.youngs_modulus_scale=1.3"
+run() { name=$1; shift
+  if [ -n "$ONLY" ] && ! echo " $ONLY " | grep -q " $name "; then return; fi
+  echo "== $name: $X $*"; uptime; date -u +%H:%M:%S
+  $X "$@" --out $R/$name > $R/$name.log 2>&1 || true
+  date -u +%H:%M:%S; uptime; grep '^|' $R/$name/*.md | head -20; }
+ONLY="$*"
+# Choosing (seeds 0-2): the learning gain.
+run tune_g1      --frequency-hz 0.2 --cycles 5 --seed 0 --controller ilc --set gain=1
+run tune_g05     --frequency-hz 0.2 --cycles 5 --seed 0 --controller ilc --set gain=0.5
+# Reporting (seeds 5-7): the ilc at the chosen settings against the paper's P form.
+run ilc_02_05    --frequency-hz 0.2 0.5 --cycles 5 --seed 5 --controller ilc
+run paper_02_05  --frequency-hz 0.2 0.5 --cycles 5 --seed 5
+run ilc_mismatch --frequency-hz 0.2 --cycles 10 --seed 5 --controller ilc $MIS
+run paper_mismatch --frequency-hz 0.2 --cycles 3 --seed 5 $MIS
