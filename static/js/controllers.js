@@ -100,9 +100,18 @@ export class ControllerChoice {
       this.box.hidden = true;
       return;
     }
-    const from = c.source === "built-in" ? "built in" : `package ${c.package || "?"}${c.package_version ? ` ${c.package_version}` : ""} (${c.entry_point})`;
-    this.about.textContent = `${c.description || c.name} · v${c.version} · ${from}`;
-    this.about.title = this.about.textContent;
+    // Its docstring's line (without a leading "name: ", which the select shows), and where
+    // it comes from on a line of its own.
+    const prefix = `${c.name}:`;
+    const described = c.description || "";
+    const doc = described.startsWith(prefix) ? described.slice(prefix.length).trim() : described;
+    const from = c.source === "built-in" ? "built in" : `package ${c.package || "?"}${c.package_version ? ` ${c.package_version}` : ""} · ${c.entry_point}`;
+    this.about.replaceChildren(document.createTextNode(doc ? doc.charAt(0).toUpperCase() + doc.slice(1) : c.name));
+    const origin = document.createElement("span");
+    origin.className = "ctl-origin";
+    origin.textContent = from;
+    this.about.appendChild(origin);
+    this.about.title = `${c.description} (${from})`;
     this.box.hidden = false;
     if (!c.params.length) {
       const none = document.createElement("div");

@@ -231,7 +231,6 @@ export class HistoryPanel {
         <td class="links"><a href="#" class="view" title="play the trial back: frames, 3D, plots on one timeline">view</a> · <a href="#" class="csv">CSV</a></td>
         <td class="name"></td>
         <td><span class="badge" data-status="${r.status}">${r.status}</span></td>
-        <td class="ctl"></td>
         <td class="rig"></td>
         <td class="mono" title="${fmtTime(r.started_at)}">${fmtShortTime(r.started_at)}</td>
         <td class="mono num">${num(r.time_to_converge_s, 2)}</td>
@@ -240,12 +239,7 @@ export class HistoryPanel {
         <td class="mono num">${r.samples_count ?? "—"}</td>
         <td class="meta"></td>`;
       tr.querySelector(".rig").textContent = r.rig_name || "—";
-      // Which controller ran: a named one (version, parameters on hover) or the paper's QP.
-      const ctl = tr.querySelector(".ctl");
-      ctl.textContent = controllerLabel(r.controller);  // a calibration's: —
-      ctl.title = controllerText(r.controller);
-      ctl.classList.toggle("named", !!r.controller?.name);
-      if (r.controller?.name) tr.dataset.controller = r.controller.name;
+
       const meta = tr.querySelector(".meta");
       if (r.trajectory || r.target?.source === "trajectory") {
         // A tracking trial: how well it followed (no convergence time: it ends by duration).
@@ -270,8 +264,19 @@ export class HistoryPanel {
         e.stopPropagation();
         if (this.onView) this.onView(r.id);
       });
-      tr.querySelector(".name").textContent = r.name || "";
-      tr.querySelector(".name").title = r.reason ? `reason: ${r.reason}` : "";
+      const nameCell = tr.querySelector(".name");
+      nameCell.textContent = r.name || "";
+      // Which controller ran: a named one under the name (its version; its parameters on
+      // hover), the paper's QP (the default) only on hover. A table column did not fit.
+      const ctlText = r.controller?.name || r.controller?.mode ? controllerText(r.controller) : "";
+      nameCell.title = [r.reason ? `reason: ${r.reason}` : "", ctlText].filter(Boolean).join("\n");
+      if (r.controller?.name) {
+        const ctl = document.createElement("span");
+        ctl.className = "ctl";
+        ctl.textContent = controllerLabel(r.controller);
+        nameCell.appendChild(ctl);
+        tr.dataset.controller = r.controller.name;
+      }
       tr.querySelector("input").addEventListener("click", (e) => {
         e.stopPropagation();
         if (e.target.checked) this.selected.add(r.id); else this.selected.delete(r.id);
@@ -290,7 +295,7 @@ export class HistoryPanel {
       tbody.appendChild(tr);
     }
     if (!this.rows.length) {
-      tbody.innerHTML = `<tr class="empty"><td colspan="13">no trials${this.offset ? " on this page" : " yet"}</td></tr>`;
+      tbody.innerHTML = `<tr class="empty"><td colspan="12">no trials${this.offset ? " on this page" : " yet"}</td></tr>`;
     }
     const page = Math.floor(this.offset / PAGE) + 1;
     const pages = this.total !== null ? Math.max(1, Math.ceil(this.total / PAGE)) : null;

@@ -4,7 +4,8 @@ package that does not load greyed out), draws the chosen one's parameters as typ
 holding their defaults; a bad parameter shows the server's 409 next to the form and starts
 nothing; a good choice runs a trial whose controller (name, version, parameters) the history
 row and the trial detail name, and the queue's "Add target" takes the same choice. Writes
-softarm-controller-form.png (the Trial panel with tip-p chosen) into SHOT_DIR to look at."""
+softarm-controller-form.png (the Trial panel with tip-p chosen), softarm-controller-refused.png
+(its 409 shown) and softarm-controller-history.png (the row and the detail) into SHOT_DIR."""
 
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ def server(browser, tmp_path_factory):
         write_dist(tmp / "site", "softarm-test-broken", "0.0.1",
                    {"test-broken": "no_such_module_for_softarm:Nothing"})
         install(mp, tmp / "site")
-        srv = Server(tmp, viser=False, env={"SOFTARM_SIM_SPEED": "3"})
+        srv = Server(tmp, env={"SOFTARM_SIM_SPEED": "3"})  # viser: a stand-in page
         try:
             srv.wait_healthy()
             yield srv
@@ -48,8 +49,9 @@ def page(browser, server):
     context.close()
 
 
-def _trials(server) -> int:
-    return server.request("GET", "/api/trials?limit=1")["total"]
+def _trials(server) -> list[int]:
+    """The newest trials' ids (the history's first page)."""
+    return [t["id"] for t in server.request("GET", "/api/trials?limit=10")]
 
 
 def _choose_tip_p(page) -> None:
@@ -98,6 +100,7 @@ def test_a_bad_parameter_shows_the_servers_409_and_starts_nothing(page, server, 
     assert msg.startswith("controller.params") and "tip-p" in msg, msg
     assert "invalid" in page.get_attribute("#ctl-param-gain_pa_per_rad", "class")
     assert "not started" in page.inner_text("#trial-msg")
+    page.locator("#panel-trial").screenshot(path=str(SHOT_DIR / "softarm-controller-refused.png"))
     # Nothing started: no record, no start event (the refusal came before either).
     assert _trials(server) == before
     assert not page.evaluate(f"window.softarm.events.slice({seen})"
@@ -126,15 +129,19 @@ def test_a_chosen_controller_runs_and_the_history_names_it(page, server):
     assert trial["controller"]["name"] == "tip-p", trial["controller"]
     assert trial["controller"]["params"] == {"gain_pa_per_rad": 30000.0, "feedforward": True}
     page.evaluate("window.softarm.history.load()")
-    cell = f"#hist-table tbody tr[data-id='{tid}'] td.ctl"
-    page.wait_for_function(f"document.querySelector(\"{cell}\")?.textContent === 'tip-p 0.1.0'")
-    assert "gain_pa_per_rad 30000" in page.get_attribute(cell, "title")
+    name = f"#hist-table tbody tr[data-id='{tid}'] td.name"
+    page.wait_for_function(
+        f"document.querySelector(\"{name} .ctl\")?.textContent === 'tip-p 0.1.0'")
+    assert page.get_attribute(f"#hist-table tbody tr[data-id='{tid}']", "data-controller") \
+        == "tip-p"
+    assert "gain_pa_per_rad 30000" in page.get_attribute(name, "title")
     page.click(f"#hist-table tbody tr[data-id='{tid}'] td.name")
     page.wait_for_function(f"document.querySelector('#detail-title').textContent.includes('#{tid}')")
     page.wait_for_function("document.querySelector('#detail-ctl').textContent.includes('tip-p')")
     detail = page.inner_text("#detail-ctl")
     assert "tip-p 0.1.0" in detail and "gain_pa_per_rad 30000" in detail, detail
     assert "feedforward true" in detail, detail
+    page.locator("#panel-history").screenshot(path=str(SHOT_DIR / "softarm-controller-history.png"))
     assert page.errors == [], "\n".join(page.errors)
 
 
