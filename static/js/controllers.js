@@ -138,7 +138,22 @@ export class ControllerChoice {
     const range = rangeText(p);
     const hint = document.createElement("span");
     hint.className = "ctl-param-hint";
-    if (p.type === "boolean") {
+    if (Array.isArray(p.choices) && p.choices.length) {
+      // One of a Literal's values: a select (each value as JSON, so that its type travels).
+      const select = document.createElement("select");
+      select.id = input.id;
+      select.dataset.param = p.name;
+      select.dataset.type = "choice";
+      for (const c of p.choices) {
+        const o = document.createElement("option");
+        o.value = JSON.stringify(c);
+        o.textContent = shown(c);
+        select.appendChild(o);
+      }
+      select.value = JSON.stringify(p.default ?? p.choices[0]);
+      hint.textContent = p.default !== null && p.default !== undefined ? `default ${shown(p.default)}` : "";
+      label.append(name, hint, select);
+    } else if (p.type === "boolean") {
       input.type = "checkbox";
       input.checked = p.default === true;
       label.classList.add("ctl-bool");
@@ -171,9 +186,10 @@ export class ControllerChoice {
     const c = this.chosen();
     if (!c) return null;
     const params = {};
-    for (const input of this.box.querySelectorAll("input[data-param]")) {
+    for (const input of this.box.querySelectorAll("[data-param]")) {
       const k = input.dataset.param;
       if (input.dataset.type === "boolean") { params[k] = input.checked; continue; }
+      if (input.dataset.type === "choice") { params[k] = JSON.parse(input.value); continue; }
       const raw = input.value.trim();
       if (raw === "") continue;  // the default
       if (input.dataset.type === "number" || input.dataset.type === "integer") params[k] = parseField(raw);
@@ -196,7 +212,7 @@ export class ControllerChoice {
     if (!/^controller(\.name|\.params|:)/.test(text)) return false;
     this.msg.textContent = text;
     const m = /^controller\.params\.(\w+)/.exec(text) || /^controller\.params: [^:]+: (\w+):/.exec(text);
-    const input = m && this.box.querySelector(`input[data-param="${m[1]}"]`);
+    const input = m && this.box.querySelector(`[data-param="${m[1]}"]`);
     if (input) input.classList.add("invalid");
     if (err.status === 404) this.load();  // the server's list changed since it was read
     return true;

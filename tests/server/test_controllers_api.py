@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
-from typing import Annotated
+from typing import Annotated, Literal
 
 import annotated_types as at
 import pytest
@@ -86,6 +86,7 @@ def test_declared_bounds_and_defaults_are_listed():
         gain: Annotated[float, at.Gt(0), at.Le(5e4)] = 1e4
         steps: int = dataclasses.field(default=3, metadata={"minimum": 1, "maximum": 9})
         label: str = "x"
+        how: Literal["both", "aim"] = "aim"
         needed: bool = dataclasses.field(default=False, metadata={"description": "a flag"})
 
     fields = {f["name"]: f for f in params_fields(Params)}
@@ -95,6 +96,8 @@ def test_declared_bounds_and_defaults_are_listed():
     assert (fields["steps"]["minimum"], fields["steps"]["maximum"]) == (1.0, 9.0)
     assert fields["steps"]["type"] == "integer" and "exclusive_minimum" not in fields["steps"]
     assert fields["label"]["type"] == "string" and fields["needed"]["description"] == "a flag"
+    assert fields["how"] == {"name": "how", "type": "string", "default": "aim",
+                             "choices": ["both", "aim"]}
 
     class Model(BaseModel):
         rate_hz: float = Field(2.0, ge=0.5, lt=50.0, description="how often")

@@ -605,7 +605,8 @@ class ControllerPublic(BaseModel):
 class ControllerParamPublic(BaseModel):
     """One parameter of a named controller's ``Params`` (app/server/services/controllers.py):
     its JSON type (``other``: a type a form cannot edit as one value), its default (absent:
-    required, or a default that is not plain JSON) and the bounds its declaration states
+    required, or a default that is not plain JSON), its ``choices`` (a ``Literal``'s values)
+    and the bounds its declaration states
     (pydantic constraints, ``Annotated`` ones, or the dataclass field's metadata); checks made
     only in ``__post_init__`` are not listed (the 409 names them)."""
 
@@ -613,6 +614,7 @@ class ControllerParamPublic(BaseModel):
     type: Literal["number", "integer", "boolean", "string", "other"]
     default: Any = None
     required: bool = False
+    choices: list[Any] | None = None  # a ``Literal``'s values: one of these
     minimum: float | None = None
     maximum: float | None = None
     exclusive_minimum: bool = False

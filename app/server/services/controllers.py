@@ -95,7 +95,21 @@ def _bounds(prop: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _choices(prop: dict[str, Any]) -> list[Any] | None:
+    """A ``Literal``'s (or an enum's) values, where the schema lists them."""
+    values = prop.get("enum")
+    if values is None and "const" in prop:
+        values = [prop["const"]]
+    if isinstance(values, list) and values and all(_jsonable(v) == v for v in values):
+        return values
+    return None
+
+
 def _schema_type(prop: dict[str, Any]) -> str | None:
+    choices = _choices(prop)
+    if choices is not None:
+        kinds = {_JSON_TYPES.get(type(v)) for v in choices}
+        return kinds.pop() if len(kinds) == 1 and None not in kinds else "other"
     kind = prop.get("type")
     if kind in _SCHEMA_TYPES:
         return kind
@@ -119,9 +133,10 @@ def _pydantic_schema(params_type: type) -> dict[str, Any] | None:
 
 
 def params_fields(params_type: type) -> list[dict[str, Any]]:
-    """``params_type``'s fields as ``{name, type, default, required, minimum, maximum,
-    exclusive_minimum, exclusive_maximum, description}`` (the keys that apply), in their
-    declared order. ``type``: number, integer, boolean, string, or ``other``."""
+    """``params_type``'s fields as ``{name, type, default, required, choices, minimum,
+    maximum, exclusive_minimum, exclusive_maximum, description}`` (the keys that apply), in
+    their declared order. ``type``: number, integer, boolean, string, or ``other``;
+    ``choices``: a ``Literal``'s values."""
     schema = _pydantic_schema(params_type) or {}
     props: dict[str, Any] = schema.get("properties", {}) or {}
     required = set(schema.get("required", []) or [])
@@ -152,6 +167,8 @@ def params_fields(params_type: type) -> list[dict[str, Any]]:
             else:
                 entry["required"] = True
             meta = dict(f.metadata or {})
+            if (choices := _choices(prop)) is not None:
+                entry["choices"] = choices
             entry.update(_bounds(prop))
             entry.update(_bounds(meta))
             description = prop.get("description") or meta.get("description") or docs.get(f.name)
@@ -165,6 +182,8 @@ def params_fields(params_type: type) -> list[dict[str, Any]]:
             entry["default"] = _jsonable(prop["default"])
         elif name in required:
             entry["required"] = True
+        if (choices := _choices(prop)) is not None:
+            entry["choices"] = choices
         entry.update(_bounds(prop))
         description = prop.get("description") or docs.get(name)
         if description:
