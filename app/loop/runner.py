@@ -35,7 +35,7 @@ from app.loop.handlers import LoopCommands
 from app.loop.machine import LoopMachine
 from app.loop.observe import Observer
 from app.loop.pacing import Pacer
-from app.loop.protocol import ESTOP, FAULT, IDLE, RUNNING, LoopState, RunnerError
+from app.loop.protocol import IDLE, RUNNING, LoopState, RunnerError
 from app.loop.session import EVENT_OF, PeriodSample, TrialEnd, TrialSession, TrialSpec
 from app.loop.timing import PeriodTimer, StepStats
 from app.loop.venter import EStopVenter
@@ -60,12 +60,6 @@ class Hub(Protocol):
 
     def publish_event(self, event: str, trial_id: int | None = None,
                       reason: str | None = None, **extra: Any) -> None: ...
-
-
-def _vent_not_confirmed(exc: BaseException) -> str:
-    """A failed vent in a fault's or an e-stop's reason (the log has the traceback)."""
-    return (f"The vent was sent but the board did not confirm it ({exc}): its pressures "
-            "stand until it reads the vent or its own watchdog vents it.")
 
 
 class LoopRunner:
@@ -93,7 +87,9 @@ class LoopRunner:
         self.max_pressures_pa = tuple(float(v) for v in rig.board.max_pressures_pa)
         self.link = BoardLink(rig, self.dt)  # the exchange, the bounded vent, the words
         self.n_muscles = int(rig.params.n_muscles)  # one pressure per muscle (= channel)
-        self.machine = LoopMachine()
+        self.machine = LoopMachine(lambda: self.link.vent_now(),
+                                   lambda *event: self.hub.publish_event(*event),
+                                   self._abort_running)
         self.target: Target | None = None
         self.open_loop_pa = self.safe_pa()
         self.trial: TrialSession | None = None
@@ -409,57 +405,18 @@ class LoopRunner:
             except Exception:  # noqa: BLE001
                 log.exception("trial-end listener failed")
 
-    def _vent_latched(self) -> str | None:
-        """The bounded vent on latching (a frozen board must not hold the period: the web
-        process judges the loop by its periods); None when confirmed, else the words."""
-        try:
-            self.link.vent_now()
-            self.machine.vented = True
-            return None
-        except Exception as exc:  # noqa: BLE001
-            log.exception("vent on fault failed")
-            self.machine.vented = False
-            return _vent_not_confirmed(exc)
+    def _abort_running(self, reason: str) -> None:
+        if self.trial is not None:
+            self.end_trial("aborted", reason)
 
     def _enter_fault(self, reason: str, device: bool = True) -> None:
-        """Vent, abort the running trial with ``reason``, latch ``fault``. ``device``: a
-        fault of the camera or the board, whose cause may be the twin's exit (asked of
-        ``fault_context``, which waits briefly for it); a bug or a fault reported from
-        outside is not, and is entered without that wait."""
-        if self.machine.latched and self.machine.vented:
-            return  # vented when it latched, and commanded nothing since
-        failed = self._vent_latched()
-        if self.machine.latched:
-            return
-        # A reason that names the twin already says what happened; asking the supervisor
-        # would wait for an exit that a stopped (not dead) twin never makes.
-        if device and self.fault_context is not None and "digital twin" not in reason:
-            try:
-                cause = self.fault_context()
-            except Exception:  # noqa: BLE001 - the fault stands without its context
-                log.exception("fault context failed")
-                cause = None
-            if cause and cause not in reason:
-                reason = f"{cause}: {reason}"
-        # The reason says what was done, as the log does (issue 35): the causes' own words
-        # claim no vent.
-        reason = (f"{reason.replace(' The board was vented.', '').rstrip()} "
-                  f"{failed or 'The board was vented.'}")
-        log.warning("fault: %s", reason)
-        self.machine.move(FAULT, reason)
-        if self.trial is not None:
-            self.end_trial("aborted", reason)
-        self.hub.publish_event("fault", None, reason)
+        """A fault (app/loop/machine.py: vent, abort the running trial, latch). ``device``: of
+        the camera or the board, whose cause may be the twin's exit (``fault_context``); a
+        bug or a fault reported from outside is entered without that wait."""
+        self.machine.enter_fault(reason, self.fault_context if device else None)
 
     def _enter_estop(self, reason: str) -> None:
-        failed = self._vent_latched()
-        if failed is not None:
-            reason = f"{reason}. {failed}"
-        # ESTOP before the trial's end: its listeners (the queue) see a latched loop.
-        self.machine.move(ESTOP, reason)
-        if self.trial is not None:
-            self.end_trial("aborted", reason)
-        self.hub.publish_event("estop", None, reason)
+        self.machine.enter_estop(reason)
 
     # -- publishing --------------------------------------------------------------------------
     def _snapshot(self, estimate: StateEstimate | None, output: StepOutput | None = None,
