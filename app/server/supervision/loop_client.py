@@ -41,7 +41,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -54,7 +53,8 @@ from app.loop.child import Boot
 from app.loop.heartbeat import Heartbeat
 from app.loop.protocol import ESTOP, FAULT, IDLE, RUNNING, LoopState, RunnerError
 from app.loop.runner import TrialEnd, TrialSpec
-from app.loop.twin_watch import proc_state
+from app.server.supervision.views import LoopViews
+from app.server.supervision.watchdog import kill_now, stalled, vent_from_web
 from core.devices.base import Frame
 
 __all__ = ["LoopProcess", "LoopProcessError", "EStopOutcome"]
@@ -108,11 +108,7 @@ class LoopProcess:
         self.latest_estimate = None
         self.scheduling: str | None = None  # what the loop's threads were granted
         self._last_command = np.zeros(self.n_muscles)
-        # Views: the newest frame's estimate by frame index; the frame itself in shm.
-        self._view_estimates: OrderedDict[int, Any] = OrderedDict()
-        self._view_block = None
-        self._view_cache: tuple[int, tuple[Frame, Any]] | None = None
-        self._view_lock = threading.Lock()
+        self.views = LoopViews(self.boot.view_name)  # the newest frame, from shared memory
         self._specs: dict[int, TrialSpec] = {}
         self._abandoned: set[int] = set()  # trials whose start this process gave up on
         self._pending: dict[int, tuple[threading.Event, list]] = {}
@@ -261,29 +257,14 @@ class LoopProcess:
                 log.exception("loop watch: one look failed")
 
     def _look(self) -> None:
-        """One look at the heartbeat: a stalled loop process is acted for."""
+        """One look at the heartbeat (app/server/supervision/watchdog.py): a stalled loop
+        process is acted for."""
         hb, proc = self._heartbeat, self._proc
         if self._stopping or self._dead is not None or hb is None or proc is None:
             return
-        try:
-            t, k = hb.read()
-        except (ValueError, OSError):
-            return  # closed by a restart meanwhile: the next turn reads the new one
-        # Before its first period the loop has a second's grace from its Ready. A loop thread
-        # that ended (k = -1) ends its process, whose death says why; it gets 2 s for that.
-        ref = t if k > 0 else self._ready_at + 1.0 if k == 0 else t + 2.0
-        age = time.monotonic() - ref
-        if age <= self.stall_s or proc.poll() is not None:
-            return
-        state = proc_state(proc.pid)
-        how = {b"T": "it is stopped (SIGSTOP or a debugger)",
-               b"t": "it is stopped by a debugger",
-               b"D": "it waits in the kernel (uninterruptible)",
-               b"R": "it is running or waiting for a CPU (starved or busy)",
-               b"S": "it is asleep (deadlocked or waiting)"}.get(state or b"",
-                                                                   "its state is unknown")
-        self._take_over(f"the control loop process (pid {proc.pid}) published no period "
-                        f"for {age:.2f} s ({how})", FAULT, proc=proc, unless_dead=True)
+        why = stalled(hb, proc, self._ready_at, self.stall_s)
+        if why is not None:
+            self._take_over(why, FAULT, proc=proc, unless_dead=True)
 
     def stop(self, timeout_s: float = 5.0) -> None:
         self._stopping = True
@@ -300,7 +281,7 @@ class LoopProcess:
             self._kill(proc)
         if self._reader is not None:
             self._reader.join(timeout_s)
-        self._unlink_view()
+        self.views.close()
         self._fail_pending("the control loop stopped")
 
     @staticmethod
@@ -333,48 +314,12 @@ class LoopProcess:
 
     @property
     def latest_view(self) -> tuple[Frame, Any] | None:
-        """The newest frame with its own estimate, read from the loop process's shared-memory
-        block when it changed (the same object until then: the camera stream compares)."""
-        if self.boot.state_source != "vision":
-            return None
-        with self._view_lock:
-            block = self._view_block
-            if block is None:
-                if not self._view_estimates:
-                    return None
-                from core.devices.shm_camera import KIND_FRAME, SeqlockBlock
-
-                try:
-                    block = self._view_block = SeqlockBlock(self.boot.view_name,
-                                                            kind=KIND_FRAME)
-                except Exception:  # noqa: BLE001 - not written yet
-                    return None
-            seq = block.seq
-            cached = self._view_cache
-            if cached is not None and cached[0] == seq:
-                return cached[1]
-            h, w, c = block.dims
-            out = np.empty((h, w, c), np.uint8)
-            src = np.ndarray((h, w, c), np.uint8, buffer=block.payload)
-            try:
-                got = block.read(lambda: np.copyto(out, src), max_wait_s=0.05)
-            except Exception:  # noqa: BLE001 - torn: the previous view stands
-                return cached[1] if cached is not None else None
-            if got is None:
-                return None
-            seq, stamp, index, extra = got
-            estimate = self._view_estimates.get(index)
-            if estimate is None:
-                return cached[1] if cached is not None else None
-            view = (Frame(out, stamp, index, None if np.isnan(extra) else extra), estimate)
-            self._view_cache = (seq, view)
-            return view
+        """The newest frame with its own estimate (app/server/supervision/views.py)."""
+        return self.views.latest() if self.boot.state_source == "vision" else None
 
     @latest_view.setter
     def latest_view(self, view: Any) -> None:
-        with self._view_lock:
-            self._view_cache = None
-            self._view_estimates.clear()
+        self.views.forget()
 
     # -- commands ----------------------------------------------------------------------------
     def _send(self, msg: Any) -> None:
@@ -560,10 +505,7 @@ class LoopProcess:
                 if estimate is not None:
                     self.latest_estimate = estimate
                 if view_meta is not None:
-                    with self._view_lock:
-                        self._view_estimates[view_meta[0]] = view_meta[1]
-                        while len(self._view_estimates) > 8:
-                            self._view_estimates.popitem(last=False)
+                    self.views.estimate_of(*view_meta)
                 command = snap.get("command_kpa") if isinstance(snap, dict) else None
                 if command is not None:
                     self._last_command = np.asarray(command, float) * 1e3
@@ -645,8 +587,8 @@ class LoopProcess:
             proc = proc if proc is not None else self._proc
             first = self._dead is None
             if proc is not None and proc.poll() is None:
-                self._kill_now(proc)
-            vented, how = self._vent_from_here()
+                kill_now(proc)
+            vented, how = vent_from_web(self.boot)
             done = ("The board was vented by the web process" if vented else
                     f"The web process could not vent the board ({how}); its watchdog vents "
                     "a board that hears no command")
@@ -678,44 +620,6 @@ class LoopProcess:
             self.hub.publish_snapshot(snap)
         return EStopOutcome(vented, "web", words)
 
-    @staticmethod
-    def _kill_now(proc: Any) -> None:
-        """SIGKILL (a stopped process too) and reap it: its board's port is free after."""
-        try:
-            proc.kill()
-            proc.wait(2.0)
-        except (OSError, subprocess.TimeoutExpired):
-            log.error("the control loop process (pid %d) did not exit on SIGKILL", proc.pid)
-
-    def _vent_from_here(self) -> tuple[bool, str]:
-        """The loop process's board, opened from here and vented: (vented, how or why not).
-        A board that cannot be opened has its own watchdog, which vents it."""
-        params = self.boot.rig_params
-        port = None
-        board_params = params.board
-        if self.boot.endpoints is not None:
-            from core.rig import twin_board_params
-
-            port = self.boot.endpoints.board_port
-            board_params = twin_board_params(params)
-        elif params.kind == "hardware":
-            port = params.board.port or None
-        else:
-            return False, "the in-process sim's board ended with its process"
-        try:
-            from core.devices.serial_board import SerialBoard
-
-            board = SerialBoard.open(port, board_params, params.max_pressures_pa)
-            try:
-                board.vent(timeout_s=0.1)
-            finally:
-                board.close()
-        except Exception as exc:  # noqa: BLE001 - said in the fault's reason
-            log.error("could not vent the board from the web process (%s)", exc)
-            return False, f"{type(exc).__name__}: {exc}"
-        log.warning("vented the board from the web process")
-        return True, "vented"
-
     def _restart(self) -> None:
         with self._restart_lock:
             if self._dead is None:
@@ -727,7 +631,7 @@ class LoopProcess:
             if self._heartbeat is not None:
                 self._heartbeat.close()
                 self._heartbeat = None
-            self._unlink_view()
+            self.views.close()
             self.boot = dataclasses.replace(self.boot,
                                             controller_config=self.controller.config)
             try:
@@ -741,18 +645,6 @@ class LoopProcess:
         for done, box in pending:
             box.append((False, RunnerError(reason)))
             done.set()
-
-    def _unlink_view(self) -> None:
-        with self._view_lock:
-            block, self._view_block, self._view_cache = self._view_block, None, None
-            self._view_estimates.clear()
-        if block is not None:
-            block.close()
-        for name in (self.boot.view_name, f"{self.boot.view_name}-hb"):
-            try:
-                os.unlink(f"/dev/shm/{name}")
-            except OSError:
-                pass
 
 
 def _adopt(local: Any, ended: Any) -> None:
