@@ -332,3 +332,32 @@ def test_the_four_muscle_arm_walks_s_to_c_and_back(tmp_path):
         assert np.abs(targets[t > 3.05] - s_ref).max() < 1e-3
         assert np.abs(s_ref - c_ref).max() > 0.5  # the two shapes do differ
         assert len(trial["trajectory"]["waypoints_pa"]) == 3
+
+
+def test_a_learning_controller_tracks_and_keeps_what_it_learned(srv):
+    """The ilc (issue 37) on a periodic trajectory through the product: its per-period
+    record (cycle, per-cycle RMS so far) in the samples, the per-cycle RMS and what it
+    learned in the trial's tracking summary, and that correction seeding a next trial."""
+    _ready(srv)
+    body = {"name": "learn", "target": {"trajectory": {**PERIODIC, "duration_s": 8.0}},
+            "controller": {"name": "ilc", "params": {"warmup_s": 0.0}}}
+    r = srv.http.post("/api/trials", json=body)
+    assert r.status_code == 201, r.text
+    trial = srv.wait_trial_end(r.json()["id"], 60.0)
+    assert trial["status"] == "completed", trial
+    assert trial["controller"]["name"] == "ilc"
+    tracking = trial["tracking"]
+    assert len(tracking["cycle_rms"]) >= 3, tracking
+    end = tracking["controller_end"]
+    assert end["fallback"] is None and end["learned"]["cycle_s"] == pytest.approx(2.0), end
+    samples = srv.http.get(f"/api/trials/{trial['id']}/samples").json()["samples"]
+    cycles = [s["controller"]["cycle"] for s in samples]
+    assert cycles == sorted(cycles) and cycles[-1] >= 2, cycles[-5:]
+    # What it learned seeds the next trial of the same trajectory (the operator's choice).
+    seeded = {**body, "controller": {"name": "ilc", "params": {
+        "learned": json.dumps(end["learned"])}}}
+    r = srv.http.post("/api/trials", json=seeded)
+    assert r.status_code == 201, r.text
+    again = srv.wait_trial_end(r.json()["id"], 60.0)
+    assert again["status"] == "completed", again
+    assert again["tracking"]["controller_end"]["seed"], again["tracking"]

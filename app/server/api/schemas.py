@@ -768,6 +768,13 @@ class TrackingSummaryPublic(BaseModel):
     rms_error_after_first_cycle: float | None = None
     worst_error: float | None = None
     lag_s: float | None = None
+    cycle_rms: list[float | None] | None = Field(
+        None, description="RMS ||e_theta|| of each cycle, in order (a named controller's "
+        "trial: a learning controller's error falls cycle by cycle)")
+    controller_end: dict[str, Any] | None = Field(
+        None, description="what a named controller said at the trial's end (its "
+        "end_of_trial: the ilc's learned correction, which can seed the next trial of the "
+        "same trajectory, and its fallback reason if it fell back)")
 
 
 class TrialPublic(BaseModel):

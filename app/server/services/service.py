@@ -55,6 +55,7 @@ from app.server.records.db import (
 )
 from app.server.services.calibration_job import CALIBRATION_SOURCE
 from app.server.services.trajectories import (
+    json_safe,
     resolve_trajectory,
     summary_json,
     tracking_procedure,
@@ -67,6 +68,7 @@ from core.controllers.procedure import ControllerProcedure
 from core.controllers.registry import ControllerChoice, UnknownController
 from core.controllers.registry import build as build_controller
 from core.controllers.registry import choose as choose_controller
+from core.controllers.tracking import tracking_procedure as named_tracking_procedure
 from core.params import ControllerParams
 from core.pressure import PressureError
 from core.reach import nearest_static_shape
@@ -242,22 +244,32 @@ def _start_tracking(lab: Lab, runner: LoopRunner, body: TrialCreate,
         raise Unprocessable("timeout_s", "a tracking trial ends at its trajectory's "
                             "duration_s; leave timeout_s out")
     config, hold = lab.merged_controller(body.controller)
-    if body.controller is not None and body.controller.name is not None:
-        raise Unprocessable("controller.name", "a named controller runs trials to a static "
-                            "target for now; a trajectory runs the paper's QP (leave name out)")
+    choice = controller_choice(lab, body.controller, config)
     built = resolve_trajectory(lab, body.target.trajectory, "target.trajectory")
     controller = QPController(lab.rig_params, config)
-    procedure = tracking_procedure(controller, built)
+    public = lab.controller_public(config, hold)
+    if choice is None:
+        procedure = tracking_procedure(controller, built)
+    else:
+        # A named controller follows the trajectory (issue 37: core/controllers/tracking.py);
+        # it is built in the loop process from (name, params), off the loop's period.
+        procedure = named_tracking_procedure(choice, lab.rig_params, config, built.trajectory)
+        public.update(choice.record())
 
     def row() -> Trial:
         return Trial(name=body.name, status="running", timeout_s=built.duration_s, hold_s=hold,
                      target_json=dumps(built.record), trajectory_json=dumps(built.spec),
-                     controller_json=dumps(lab.controller_public(config, hold)),
+                     controller_json=dumps(public),
                      rig_config_id=lab.rig_config_id, rig_name=lab.rig_name,
                      tags_json=dumps(body.tags or []), note=body.note)
 
     def end_record() -> dict[str, Any]:
-        return {"tracking_json": dumps(summary_json(procedure))}
+        summary = summary_json(procedure)
+        if choice is not None:
+            summary["cycle_rms"] = json_safe(procedure.cycle_rms())
+            summary["controller_end"] = json_safe(procedure.end_summary) \
+                if procedure.end_summary else None
+        return {"tracking_json": dumps(summary)}
 
     trial_id = _start(lab, runner, row,
                       lambda tid: TrialSpec.tracking(tid, body.name, procedure, controller,
