@@ -17,6 +17,9 @@ ONLY="$*"
 # Choosing (seeds 0-2): the learning gain.
 run tune_g1      --frequency-hz 0.2 --cycles 5 --seed 0 --controller ilc --set gain=1
 run tune_g05     --frequency-hz 0.2 --cycles 5 --seed 0 --controller ilc --set gain=0.5
+run tune_g1_fc15 --frequency-hz 0.2 --cycles 5 --seed 0 --controller ilc --set gain=1 --set cutoff_hz=1.5
+run tune_05hz_fc1 --frequency-hz 0.5 --cycles 5 --seed 0 --controller ilc --set gain=1
+run tune_05hz_fc2 --frequency-hz 0.5 --cycles 5 --seed 0 --controller ilc --set gain=1 --set cutoff_hz=2
 # Reporting (seeds 5-7): the ilc at the chosen settings against the paper's P form.
 run ilc_02_05    --frequency-hz 0.2 0.5 --cycles 5 --seed 5 --controller ilc
 run paper_02_05  --frequency-hz 0.2 0.5 --cycles 5 --seed 5

@@ -28,8 +28,9 @@ grid with 0 at the clamp) and its feedforward is the model's inverse statics of 
 "aim" or "feedforward" applies the correction to one of them alone (for isolating causes).
 
 Fallback: after each cycle its RMS ||e_theta|| is kept; when it grew by more than
-``grow_ratio`` over the cycle before on ``grow_cycles`` cycles in a row (and is above
-``floor``, the noise's level), the correction is dropped and the paper's controller runs
+``grow_ratio`` over the cycle before on ``grow_cycles`` cycles in a row, or to more than
+``worse_ratio`` times the best cycle's (a slow drift), and is above ``floor`` (the noise's
+level), the correction is dropped and the paper's controller runs
 alone for the rest of the trial, with the reason in every later record and in end_summary.
 
 ``end_of_trial`` returns the cycle RMS, the fallback and ``learned`` (the correction table,
@@ -55,6 +56,7 @@ __all__ = ["ILC", "ILCParams", "CycleLearner", "LEARNED_KIND"]
 
 LEARNED_KIND = "softarm-ilc"
 _CORRECT = ("both", "aim", "feedforward")
+_PROJECT = ("model+path", "model", "none")
 
 
 class CycleLearner:
@@ -157,8 +159,10 @@ class ILCParams:
     """``gain``: the learning gain (0 < gain; stable below 2 cos(phi) / |G| per harmonic,
     docs/model.md); ``cutoff_hz``: Q's cutoff; ``shift_s``: the shift (< 0: the regulators'
     time constant); ``bins``: phase bins per cycle (at most one per period); ``warmup_s``: not
-    learned from before this; ``correct``: both | aim | feedforward; the fallback's
-    ``grow_ratio``, ``grow_cycles`` and ``floor`` (rad); ``learned``: a previous trial's
+    learned from before this; ``correct``: both | aim | feedforward; ``project``: the span the
+    error is projected on (model: the model's response to each muscle; model+path: and the
+    direction the target moves in; none); the fallback's ``grow_ratio``, ``grow_cycles``,
+    ``worse_ratio`` and ``floor`` (rad); ``learned``: a previous trial's
     end_summary['learned'] as JSON text, to start from."""
 
     gain: float = 0.5
@@ -169,8 +173,9 @@ class ILCParams:
     correct: str = "both"
     grow_ratio: float = 1.1
     grow_cycles: int = 2
+    worse_ratio: float = 1.5
     floor: float = 0.04
-    project: bool = True
+    project: str = "model"
     learned: str = ""
 
     def __post_init__(self) -> None:
@@ -182,12 +187,16 @@ class ILCParams:
             raise ValueError(f"bins: must be in [2, 1000], got {self.bins!r}")
         if not self.warmup_s >= 0:
             raise ValueError(f"warmup_s: must be >= 0 s, got {self.warmup_s!r}")
+        if self.project not in _PROJECT:
+            raise ValueError(f"project: one of {', '.join(_PROJECT)}, got {self.project!r}")
         if self.correct not in _CORRECT:
             raise ValueError(f"correct: one of {', '.join(_CORRECT)}, got {self.correct!r}")
         if not self.grow_ratio >= 1:
             raise ValueError(f"grow_ratio: must be >= 1, got {self.grow_ratio!r}")
         if not self.grow_cycles >= 1:
             raise ValueError(f"grow_cycles: must be >= 1, got {self.grow_cycles!r}")
+        if not self.worse_ratio >= 1:
+            raise ValueError(f"worse_ratio: must be >= 1, got {self.worse_ratio!r}")
         if not self.floor >= 0:
             raise ValueError(f"floor: must be >= 0 rad, got {self.floor!r}")
         _parse_learned(self.learned)
@@ -269,12 +278,17 @@ class ILC(_Paper):
         if len(r) < p.grow_cycles + 1:
             return None
         run = r[-(p.grow_cycles + 1):]
+        then = (f"the learning is dropped and the paper's controller runs alone from cycle "
+                f"{len(r)}")
         if run[-1] > p.floor and all(b > p.grow_ratio * a for a, b in zip(run, run[1:])):
             first = len(r) - len(run)
             steps = " -> ".join(f"{v:.3f}" for v in run)
             return (f"the error grew cycle over cycle (RMS of cycles {first}..{len(r) - 1}: "
-                    f"{steps}, each more than {p.grow_ratio:g} x the one before): the learning "
-                    f"is dropped and the paper's controller runs alone from cycle {len(r)}")
+                    f"{steps}, each more than {p.grow_ratio:g} x the one before): {then}")
+        best = min(r[1:-1])  # cycle 0 has the start from rest
+        if r[-1] > p.floor and r[-1] > p.worse_ratio * best:
+            return (f"the error grew cycle over cycle to {r[-1]:.3f} in cycle {len(r) - 1}, "
+                    f"more than {p.worse_ratio:g} x its best cycle's {best:.3f}: {then}")
         return None
 
     # -- the period --------------------------------------------------------------------------
@@ -300,7 +314,7 @@ class ILC(_Paper):
         if self.learning:
             e = np.asarray(inp.estimate.theta_markers_rad, float) - inp.target.theta_markers_rad
             e = (e + np.pi) % (2 * np.pi) - np.pi
-            if self.params.project:
+            if self.params.project != "none":
                 e = self._projector(inp) @ e
             self.learner.observe(t, e)
             c = self.learner.at(t)
@@ -340,11 +354,31 @@ class ILC(_Paper):
                 step[i] = 1e3 if base[i] + 1e3 <= top[i] else -1e3
                 shape = self.forward.solve(tuple(base + step)).theta_markers_rad
                 cols.append((shape - ref) / step[i])
-            u, sv, _ = np.linalg.svd(np.array(cols).T, full_matrices=False)
+            basis = self._unit(np.array(cols).T)
+            if self.params.project == "model+path":
+                # The direction the target itself moves in at this phase: its shapes are the
+                # arm's own (a trajectory between postures it holds), so the arm can make it
+                # even where the model's response points elsewhere (the mismatched rod).
+                t0 = j * learner.cycle_s / learner.bins
+                h = learner.cycle_s / learner.bins
+                here = sample.theta_markers_rad
+                ahead = inp.trajectory.at(t0 + h).theta_markers_rad - here
+                behind = here - inp.trajectory.at(max(t0 - h, 0.0)).theta_markers_rad
+                step = ahead if np.linalg.norm(ahead) >= np.linalg.norm(behind) else behind
+                basis = np.column_stack([basis, self._unit(step[:, None])])
+            u, sv, _ = np.linalg.svd(basis, full_matrices=False)
             keep = u[:, sv > 0.1 * sv.max()] if sv.max() > 0 else np.zeros((m, 0))
             proj = keep @ keep.T
         self._projectors[j] = proj
         return proj
+
+    @staticmethod
+    def _unit(cols: np.ndarray) -> np.ndarray:
+        """The span's leading directions (SVD, above a tenth of the largest), orthonormal."""
+        if not np.any(cols):
+            return np.zeros((cols.shape[0], 0))
+        u, sv, _ = np.linalg.svd(cols, full_matrices=False)
+        return u[:, sv > 0.1 * sv.max()]
 
     def _offsets(self, inp: ControllerInput, c: np.ndarray
                  ) -> tuple[np.ndarray | None, np.ndarray | None]:

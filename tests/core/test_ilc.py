@@ -203,7 +203,8 @@ def test_what_the_ilc_learned_seeds_the_next_trial(rig):
                                            ({"correct": "all"}, "correct"),
                                            ({"learned": "{"}, "learned"),
                                            ({"learned": '{"kind": "x"}'}, "learned"),
-                                           ({"bins": 1}, "bins"), ({"speed": 1}, "speed")])
+                                           ({"bins": 1}, "bins"), ({"speed": 1}, "speed"),
+                                           ({"project": "all"}, "project")])
 def test_bad_ilc_parameters_are_refused_naming_the_field(params, field):
     with pytest.raises(ParamsError, match=field):
         choose("ilc", params)
