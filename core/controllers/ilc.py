@@ -42,7 +42,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -170,12 +170,12 @@ class ILCParams:
     shift_s: float = -1.0
     bins: int = 40
     warmup_s: float = 2.0
-    correct: str = "both"
+    correct: Literal["both", "aim", "feedforward"] = "both"
     grow_ratio: float = 1.1
     grow_cycles: int = 2
     worse_ratio: float = 1.5
     floor: float = 0.04
-    project: str = "model"
+    project: Literal["model", "model+path", "none"] = "model"
     learned: str = ""
 
     def __post_init__(self) -> None:
