@@ -152,13 +152,13 @@ export class ControllerChoice {
       }
       select.value = JSON.stringify(p.default ?? p.choices[0]);
       hint.textContent = p.default !== null && p.default !== undefined ? `default ${shown(p.default)}` : "";
-      label.append(name, hint, select);
+      label.append(name, select, hint);
     } else if (p.type === "boolean") {
       input.type = "checkbox";
       input.checked = p.default === true;
       label.classList.add("ctl-bool");
       hint.textContent = p.default !== null && p.default !== undefined ? `default ${shown(p.default)}` : "";
-      label.append(input, name, hint);
+      label.append(name, input, hint);
     } else {
       input.type = "text";
       if (p.type === "number") input.inputMode = "decimal";
@@ -166,9 +166,9 @@ export class ControllerChoice {
       input.value = shown(p.default);
       input.placeholder = p.required ? "required" : shown(p.default);
       input.autocomplete = "off";
-      hint.textContent = [p.required ? "required" : `default ${shown(p.default) || "—"}`, p.type === "number" || p.type === "integer" ? p.type : p.type === "other" ? "JSON" : "",
+      hint.textContent = [p.required ? "required" : `default ${shown(p.default) || "—"}`, p.type === "integer" ? "integer" : p.type === "other" ? "JSON" : "",
         range ? `allowed ${range}` : ""].filter(Boolean).join(" · ");
-      label.append(name, hint, input);
+      label.append(name, input, hint);
     }
     label.title = [p.description, hint.textContent].filter(Boolean).join(" · ");
     if (p.description) {
