@@ -35,15 +35,16 @@ export function paramsText(params) {
   return entries.map(([k, v]) => `${k} ${typeof v === "number" ? String(v) : shown(v)}`).join(" · ");
 }
 
-// The long form, for the trial detail and playback: name, version and parameters.
+// The long form, for the trial detail and playback: name, version and parameters ("" for a
+// record without a controller, e.g. a calibration's).
 export function controllerText(ctl) {
-  if (!ctl || typeof ctl !== "object") return "controller —";
+  if (!ctl || typeof ctl !== "object") return "";
   if (ctl.name) {
     const p = paramsText(ctl.params);
     return `controller ${controllerLabel(ctl)}${p ? ` (${p})` : " (no parameters)"}`;
   }
   if (ctl.mode) return `controller: the paper's QP, ${String(ctl.mode).toUpperCase()} form (k̄ ${num(ctl.gain_lower_bound, 0)}, stop ${ctl.stop_error})`;
-  return "controller —";
+  return "";
 }
 
 export class ControllerChoice {

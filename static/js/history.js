@@ -268,7 +268,7 @@ export class HistoryPanel {
       nameCell.textContent = r.name || "";
       // Which controller ran: a named one under the name (its version; its parameters on
       // hover), the paper's QP (the default) only on hover. A table column did not fit.
-      const ctlText = r.controller?.name || r.controller?.mode ? controllerText(r.controller) : "";
+      const ctlText = controllerText(r.controller);
       nameCell.title = [r.reason ? `reason: ${r.reason}` : "", ctlText].filter(Boolean).join("\n");
       if (r.controller?.name) {
         const ctl = document.createElement("span");

@@ -141,9 +141,10 @@ export class TrialView {
     $("#tv-title", this.root).textContent = `Trial #${trial.id} — ${trial.name || ""}`;
     const tags = (trial.tags || []).length ? ` · tags ${trial.tags.join(", ")}` : "";
     const tk = trial.tracking;
+    const ctl = controllerText(trial.controller);
     const tracking = tk ? ` · RMS ‖e‖ after the first cycle ${num(tk.rms_error_after_first_cycle, 3)} · worst ${num(tk.worst_error, 3)} · lag ${num(tk.lag_s, 2)} s` : "";
     $("#tv-info", this.root).textContent =
-      `${trial.status}${trial.reason ? ` (${trial.reason})` : ""} · ${this.samples.length} samples · ${this.frames.length} frames · ${controllerText(trial.controller)}${tracking}${tags}`;
+      `${trial.status}${trial.reason ? ` (${trial.reason})` : ""} · ${this.samples.length} samples · ${this.frames.length} frames${ctl ? ` · ${ctl}` : ""}${tracking}${tags}`;
     $("#tv-frame-info", this.root).textContent = this.frames.length ? "" : "no frames recorded for this trial (truth state source, or frames off)";
     this.img.hidden = !this.frames.length;
     const scrub = $("#tv-scrub", this.root);
