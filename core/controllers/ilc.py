@@ -165,7 +165,7 @@ class ILCParams:
     ``worse_ratio`` and ``floor`` (rad); ``learned``: a previous trial's
     end_summary['learned'] as JSON text, to start from."""
 
-    gain: float = 0.5
+    gain: float = 1.0
     cutoff_hz: float = 1.0
     shift_s: float = -1.0
     bins: int = 40
