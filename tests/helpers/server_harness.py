@@ -45,11 +45,16 @@ class LiveServer:
         # The default path users run (`make run`): the digital twin in its own process,
         # reached through SerialBoard on its pty and its shared-memory blocks. A test that
         # injects faults into the in-process SimBoard/SimCamera, or needs the lock-step sim's
-        # speed-up, says twin=False. The state is the twin's true shape (state_source "truth",
-        # read from its shared-memory side channel) unless a test asks for the vision path.
+        # speed-up, says twin=False. The state comes through the camera and the marker
+        # estimator (state_source "vision"), as users get it (issue 33); a test that reads the
+        # twin's true shape instead says state_source="truth" and why.
+        # The stall rule is 1 s here, not the product's 0.2 s: the tests share a loaded CI box
+        # on which the loop process (no real-time priority by default) can wait longer than
+        # 0.2 s for a CPU (seen here at load 10: a trial aborted as "published no period").
+        # The rule's own tests (test_loop_protocol.py) set 0.2 s.
         defaults: dict[str, Any] = dict(db=tmp_path / "lab.db", token=TOKEN, viser=False,
-                                        state_source="truth", sim_speed=3.0, flush_s=0.2,
-                                        twin=True)
+                                        state_source="vision", sim_speed=3.0, flush_s=0.2,
+                                        twin=True, loop_stall_s=1.0)
         defaults.update(overrides)
         self.settings = Settings(**defaults)
         self.app = create_app(self.settings)

@@ -123,7 +123,7 @@ def test_a_stopped_loop_process_is_acted_for_and_the_estop_says_by_whom(tmp_path
     """SIGSTOP of the loop process mid-trial: the web process sees no period for
     ``loop_stall_s``, stops it, vents the board itself, aborts the trial with the reason and
     says so in health; an e-stop then is answered by the web process's own vent."""
-    with _server(tmp_path) as srv:
+    with _server(tmp_path, loop_stall_s=0.2) as srv:  # the product's rule
         runner = srv.lab.runner
         tid = _running_trial(srv)
         pid = runner.pid
