@@ -375,6 +375,13 @@ def child_main(conn_in: Any, conn_out: Any, boot: Boot) -> int:
     one."""
     logging.basicConfig(level=boot.log_level,
                         format="%(asctime)s %(levelname)s %(name)s [loop process]: %(message)s")
+    # SIGUSR1 prints every thread's stack to stderr: the web process asks for it before it
+    # kills a stalled loop process, so the log says where the loop thread was held.
+    import faulthandler
+    import signal
+    import sys
+
+    faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
     sender = _Sender(conn_out, boot.view_name)
     heartbeat = None
     try:
@@ -395,7 +402,8 @@ def child_main(conn_in: Any, conn_out: Any, boot: Boot) -> int:
     scheduling = _prioritise(runner, boot)
     # The web process takes nothing before Ready (the periods before it are dropped there).
     sender.put(p.Ready(tuple(float(v) for v in runner.max_pressures_pa), runner.dt,
-                       heartbeat.name if heartbeat is not None else "", scheduling))
+                       heartbeat.name if heartbeat is not None else "", scheduling,
+                       getattr(runner._thread, "native_id", None) or 0))
     commands = Commands(runner, recorder, sender, boot, watch)
     # A restarted twin's devices are built for the boot's model, and its pid watched here.
     runner.commands.rig_params = lambda: boot.rig_params

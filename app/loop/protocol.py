@@ -3,13 +3,13 @@
 Like viser's wire messages, every command, reply, event and status is a frozen dataclass
 declared here and nowhere else; both sides send these objects (pickled on a
 ``multiprocessing.connection`` pipe) and match on their types. Adding a command is one
-dataclass here and one ``case`` in the loop process's handler (app/loop/child.py,
-``Commands.run``); tests/server/test_loop_protocol.py fails for a command without a case.
+dataclass here and one ``case`` in the loop's handler (app/loop/handlers.py,
+``LoopCommands.run``); tests/server/test_loop_protocol.py fails for a command without a case.
 
 Deadlines: every ``Call`` carries ``deadline``, a time on the host's monotonic clock
 (CLOCK_MONOTONIC is one clock for every process of a Linux host). The loop carries a command
 out only while its deadline has not passed, checked on the loop thread just before it acts
-(``LoopRunner.submit``): a command the web side gave up on (its caller got a 503 and moved on)
+(app/loop/commands.py): a command the web side gave up on (its caller got a 503 and moved on)
 is never carried out later, whatever held it in the pipe (a stopped or starved loop process).
 
 Commands down (web → loop): the ``Command`` subclasses, each inside a ``Call``; ``EStop`` and
@@ -79,7 +79,7 @@ class LoopStatus:
 # -- commands (web → loop), each inside a Call ---------------------------------------------
 @dataclass(frozen=True)
 class Command:
-    """A command the loop thread carries out (``LoopRunner``'s method of the same job)."""
+    """A command the loop thread carries out (its ``case`` in app/loop/handlers.py)."""
 
 
 @dataclass(frozen=True)
@@ -131,8 +131,8 @@ class RaiseInStep(Command):
     exc: BaseException | None = None
 
 
-COMMANDS: tuple[type[Command], ...] = (SetTarget, SetOpenLoop, SetController, ApplyModel,
-                                       StartTrial, StopTrial, Resume, SwapTwin, RaiseInStep)
+# Every command declared above (a new one is listed by being declared: no list to keep).
+COMMANDS: tuple[type[Command], ...] = tuple(Command.__subclasses__())
 
 
 @dataclass(frozen=True)
@@ -173,6 +173,7 @@ class Ready:
     dt: float
     heartbeat_name: str  # the shared-memory block the loop thread stamps each period
     scheduling: str = ""  # the scheduling the loop's threads were granted, in words
+    loop_tid: int = 0  # the loop thread's Linux thread id (a stall's words read its state)
 
 
 @dataclass(frozen=True)

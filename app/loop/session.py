@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from app.loop import snapshot as wire
 from core.controller import QPController
 from core.devices.base import BoardReading
 from core.estimation import StateEstimate
@@ -131,6 +132,7 @@ class TrialSession:
         self.last_error: float | None = None
         self.moving_target: Any = None  # the last period's target of a tracking trial
         self._invalid_run = 0
+        self._recorded: Any = None  # the controller's record already given to a sample
 
     @property
     def id(self) -> int:
@@ -168,7 +170,13 @@ class TrialSession:
                target: Any = None) -> PeriodSample:
         """The record of a period that commanded the board (counted)."""
         self.k += 1
+        # This period's record only: a period the controller was not asked (no new frame)
+        # leaves the procedure's last one in place, which belongs to an earlier sample.
         record = getattr(self.spec.procedure, "last_record", None)
+        if record is self._recorded:
+            record = None
+        else:
+            self._recorded = record
         return PeriodSample(self.spec.id, self.k, t - self.started_t, estimate, output,
                             command, reading, target, dict(record) if record else None)
 
@@ -185,6 +193,11 @@ class TrialSession:
         return np.clip(self.last_command, 0.0, max_pa)
 
     def view(self, t: float) -> dict[str, Any]:
-        """The snapshot's ``trial``."""
-        return {"id": self.spec.id, "name": self.spec.name, "status": "running",
+        """The snapshot's ``trial`` (with a named controller's last record: the dashboard
+        shows a learning controller's per-cycle RMS live)."""
+        view = {"id": self.spec.id, "name": self.spec.name, "status": "running",
                 "elapsed_s": round(t - self.started_t, 3), "kind": self.spec.kind}
+        record = getattr(self.spec.procedure, "last_record", None)
+        if record:
+            view["controller"] = wire.plain(record)
+        return view

@@ -78,3 +78,19 @@ def snapshot(*, t_s: float, state: str, rig_kind: str, grid: Grid, estimate: Any
         "fault": fault,
         "rig": rig_kind,
     }
+
+
+def plain(value: Any) -> Any:
+    """``value`` as JSON holds it (a controller's own record, issue 37): numpy scalars and
+    arrays as numbers and lists, a non-finite number as null, anything else as its words."""
+    if isinstance(value, dict):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if hasattr(value, "tolist"):  # numpy
+        return plain(value.tolist())
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return value
+    if isinstance(value, (int, float)):
+        return value if math.isfinite(value) else None
+    return str(value)

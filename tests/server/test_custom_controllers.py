@@ -41,8 +41,9 @@ def test_a_controller_from_an_installed_package_runs_a_trial_and_is_recorded(srv
     assert max(s["command_kpa"][0] for s in samples) > 10.0, samples[-1]
     # Each period keeps the controller's own record (migration 0008): tip-p's tip error,
     # which shrinks as the arm bends toward the target.
-    errs = [s["controller"]["tip_error_rad"] for s in samples]
-    assert all(isinstance(e, float) for e in errs), samples[:3]
+    # (A period without a new frame asked it nothing: null there.)
+    errs = [s["controller"]["tip_error_rad"] for s in samples if s["controller"] is not None]
+    assert len(errs) >= 2 and all(isinstance(e, float) for e in errs), samples[:3]
     assert abs(errs[-1]) < abs(errs[0]), (errs[0], errs[-1])
     # The CSV's header carries the record (and so its controller) too.
     csv = srv.http.get(f"/api/trials/{tid}/samples", params={"format": "csv"}).text

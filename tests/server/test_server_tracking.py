@@ -343,6 +343,10 @@ def test_a_learning_controller_tracks_and_keeps_what_it_learned(srv):
             "controller": {"name": "ilc", "params": {"warmup_s": 0.0}}}
     r = srv.http.post("/api/trials", json=body)
     assert r.status_code == 201, r.text
+    # Live: the snapshots carry its record (the dashboard's per-cycle RMS).
+    live = wait_for(lambda: ((srv.lab.hub.latest or {}).get("trial") or {}).get("controller"),
+                    30.0, what="the controller's record in a snapshot")
+    assert {"cycle", "cycle_rms"} <= set(live), live
     trial = srv.wait_trial_end(r.json()["id"], 60.0)
     assert trial["status"] == "completed", trial
     assert trial["controller"]["name"] == "ilc"
@@ -351,7 +355,9 @@ def test_a_learning_controller_tracks_and_keeps_what_it_learned(srv):
     end = tracking["controller_end"]
     assert end["fallback"] is None and end["learned"]["cycle_s"] == pytest.approx(2.0), end
     samples = srv.http.get(f"/api/trials/{trial['id']}/samples").json()["samples"]
-    cycles = [s["controller"]["cycle"] for s in samples]
+    # A period without a new frame asked the controller nothing: its record is null.
+    cycles = [s["controller"]["cycle"] for s in samples if s["controller"] is not None]
+    assert cycles, samples[:3]
     assert cycles == sorted(cycles) and cycles[-1] >= 2, cycles[-5:]
     # What it learned seeds the next trial of the same trajectory (the operator's choice).
     seeded = {**body, "controller": {"name": "ilc", "params": {

@@ -536,6 +536,9 @@ class TrialBrief(BaseModel):
     # "trial" (a posture), "tracking" (its target moves: target_markers_rad is the target
     # now) or "calibration" (a sweep).
     kind: Literal["trial", "tracking", "calibration"] | None = None
+    controller: dict[str, Any] | None = Field(
+        None, description="a named controller's own record of the last period (issue 37; "
+        "the ilc's cycle and per-cycle RMS so far); absent for the paper's QP")
 
 
 class FaultInfo(BaseModel):

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import queue
 import threading
 import time
@@ -300,27 +299,11 @@ def sample_row(p: PeriodSample) -> dict[str, Any]:
 CONTROLLER_RECORD_MAX_CHARS = 2048
 
 
-def _plain(value: Any) -> Any:
-    """``value`` as JSON can hold it: numpy scalars and arrays as numbers and lists, a
-    non-finite number as null, anything else as its words."""
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if hasattr(value, "tolist"):  # numpy
-        return _plain(value.tolist())
-    if isinstance(value, bool) or value is None or isinstance(value, str):
-        return value
-    if isinstance(value, (int, float)):
-        return value if math.isfinite(value) else None
-    return str(value)
-
-
 def controller_record_json(record: Any) -> str | None:
     """A named controller's record of one period as the ``samples.controller_json`` text."""
     if not record:
         return None
-    text = json.dumps(_plain(record), separators=(",", ":"), allow_nan=False)
+    text = json.dumps(wire.plain(record), separators=(",", ":"), allow_nan=False)
     if len(text) > CONTROLLER_RECORD_MAX_CHARS:
         text = json.dumps({"_dropped": f"the controller's record was {len(text)} characters "
                                         f"(more than {CONTROLLER_RECORD_MAX_CHARS})"})

@@ -120,6 +120,7 @@ class LoopProcess:
         self._conn_in: Any = None  # what it publishes
         self._heartbeat: Heartbeat | None = None
         self._ready_at = 0.0
+        self._loop_tid = 0  # the loop thread's Linux thread id, from Ready
         self._reader: threading.Thread | None = None
         self._stopping = False
         self._dead: str | None = None
@@ -213,6 +214,7 @@ class LoopProcess:
         self.scheduling = first.scheduling or None
         self._heartbeat = Heartbeat(first.heartbeat_name) if first.heartbeat_name else None
         self._ready_at = time.monotonic()
+        self._loop_tid = first.loop_tid
         self._dead = None
         self._stopping = False
         self.status = p.LoopStatus(open_loop_pa=(0.0,) * self.n_muscles)
@@ -262,7 +264,7 @@ class LoopProcess:
         hb, proc = self._heartbeat, self._proc
         if self._stopping or self._dead is not None or hb is None or proc is None:
             return
-        why = stalled(hb, proc, self._ready_at, self.stall_s)
+        why = stalled(hb, proc, self._ready_at, self.stall_s, self._loop_tid)
         if why is not None:
             self._take_over(why, FAULT, proc=proc, unless_dead=True)
 

@@ -11,6 +11,8 @@ would have.
 from __future__ import annotations
 
 import logging
+import os
+import signal
 import subprocess
 import time
 from typing import Any
@@ -29,9 +31,22 @@ _HOW = {b"T": "it is stopped (SIGSTOP or a debugger)",
         b"S": "it is asleep (deadlocked or waiting)"}
 
 
-def stalled(hb: Heartbeat, proc: Any, ready_at: float, stall_s: float) -> str | None:
+def _thread_state(pid: int, tid: int) -> bytes | None:
+    """The state letter of thread ``tid`` of process ``pid`` (/proc/PID/task/TID/stat)."""
+    try:
+        with open(f"/proc/{pid}/task/{tid}/stat", "rb") as f:
+            return f.read().rsplit(b")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return None
+
+
+def stalled(hb: Heartbeat, proc: Any, ready_at: float, stall_s: float,
+            loop_tid: int = 0) -> str | None:
     """Why the loop process counts as stalled now, or None. A wait of this process for a CPU
-    delays the judgement but never makes a live loop look stalled (the stamp is read fresh)."""
+    delays the judgement but never makes a live loop look stalled (the stamp is read fresh).
+    ``loop_tid``: the loop thread, whose own state the words give (the process's main thread
+    only waits on the pipe); a stall of a live thread also has every thread's stack printed
+    by the loop process (SIGUSR1, app/loop/child.py) before it is killed."""
     try:
         t, k = hb.read()
     except (ValueError, OSError):
@@ -42,8 +57,24 @@ def stalled(hb: Heartbeat, proc: Any, ready_at: float, stall_s: float) -> str | 
     age = time.monotonic() - ref
     if age <= stall_s or proc.poll() is not None:
         return None
-    how = _HOW.get(proc_state(proc.pid) or b"", "its state is unknown")
+    state = proc_state(proc.pid)
+    thread = _thread_state(proc.pid, loop_tid) if loop_tid and state not in (b"T", b"t") \
+        else None
+    how = _HOW.get(thread or state or b"", "its state is unknown")
+    if thread is not None:
+        how = f"its loop thread: {how}"
+        _ask_for_stacks(proc.pid)
     return f"the control loop process (pid {proc.pid}) published no period for {age:.2f} s ({how})"
+
+
+def _ask_for_stacks(pid: int) -> None:
+    """The loop process prints its threads' stacks (faulthandler on SIGUSR1) to its stderr,
+    the server's log; a short wait lets it, before the kill."""
+    try:
+        os.kill(pid, signal.SIGUSR1)
+        time.sleep(0.05)
+    except OSError:
+        pass
 
 
 def kill_now(proc: Any) -> None:
