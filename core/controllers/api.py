@@ -139,6 +139,12 @@ class Controller(ABC):
     def reset(self) -> None:  # noqa: B027 - a hook: most controllers need nothing here
         """Forget every state kept between periods (called before a trial's first period)."""
 
+    def prepare_trajectory(self, trajectory: Any) -> None:  # noqa: B027 - an optional hook
+        """On a tracking trial, once after ``reset`` and before the first period, in the thread
+        that builds the controller (the loop process's command thread, not the loop's): the
+        core.trajectory.Trajectory it will be given, for work that would not fit a period
+        (tables over the cycle). Not called for a static target."""
+
     def end_of_trial(self, outcome: Any) -> dict[str, Any] | None:
         """The trial ended by itself (``outcome``: core.procedure.Outcome) or on a fault of the
         controller's (``outcome.status`` is ``aborted``, its reason the fault). What it

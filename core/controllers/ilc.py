@@ -235,8 +235,7 @@ class ILC(_Paper):
     # -- the cycle's bookkeeping -------------------------------------------------------------
     def _setup(self, inp: ControllerInput) -> None:
         cycle_s = float(inp.trajectory.cycle_s)
-        per_cycle = int(math.floor(cycle_s / inp.period_s + 1e-9))
-        bins = max(2, min(self.params.bins, per_cycle))
+        bins = self._bins(cycle_s)
         width = len(inp.target.theta_markers_rad)
         self.learner = CycleLearner(cycle_s, bins, width, self.params.gain,
                                     self.params.cutoff_hz, self.shift_s, self.params.warmup_s)
@@ -326,20 +325,43 @@ class ILC(_Paper):
                   "fallback": self.fallback, "seed": self.seed}
         return self.track(inp, aim_offset, ff_offset, record)
 
+    def _bins(self, cycle_s: float) -> int:
+        per_cycle = int(math.floor(cycle_s / self.context.period_s + 1e-9))
+        return max(2, min(self.params.bins, per_cycle))
+
+    def prepare_trajectory(self, trajectory: Any) -> None:
+        """Before a tracking trial's first period, off the loop's clock: every phase bin's
+        projector (N + 1 statics solves a bin), which the first cycle would otherwise pay for
+        inside its periods (up to 7 ms a call, 35 ms on a loaded box)."""
+        if (trajectory is None or trajectory.cycle_s is None or trajectory.kind != "periodic"
+                or self.params.project == "none"):
+            return
+        cycle_s = float(trajectory.cycle_s)
+        bins = self._bins(cycle_s)
+        width = len(trajectory.at(0.0).theta_markers_rad)
+        for j in range(bins):
+            self._projector_at(j, trajectory, cycle_s, bins, width)
+
     def _projector(self, inp: ControllerInput) -> np.ndarray:
-        """The projector (m, m) onto the marker shapes the muscles can make near the target
-        at t: the span of the model's static response to each muscle's pressure, from the
-        target's feedforward pressures (one SVD direction per muscle, those above a tenth of
-        the largest). Errors outside it no pressure removes; learning them would only drift.
-        Cached per phase bin (the first cycle pays for it: N + 1 statics solves a bin)."""
         learner = self.learner
         j = int(round((inp.t_s % learner.cycle_s) / learner.cycle_s * learner.bins)) \
             % learner.bins
-        proj = self._projectors.get(j)
+        return self._projector_at(j, inp.trajectory, learner.cycle_s, learner.bins,
+                                  learner.width)
+
+    def _projector_at(self, j: int, trajectory: Any, cycle_s: float, bins: int,
+                      m: int) -> np.ndarray:
+        """The projector (m, m) onto the marker shapes the muscles can make near the target
+        at bin j: the span of the model's static response to each muscle's pressure, from the
+        target's feedforward pressures (one SVD direction per muscle, those above a tenth of
+        the largest). Errors outside it no pressure removes; learning them would only drift.
+        Cached per phase bin (``prepare_trajectory`` fills the cache before the trial)."""
+        key = (j, bins, round(cycle_s, 9))
+        proj = self._projectors.get(key)
         if proj is not None:
             return proj
-        m = learner.width
-        sample = inp.trajectory.at(j * learner.cycle_s / learner.bins)
+        t0 = j * cycle_s / bins
+        sample = trajectory.at(t0)
         if sample.pressures_pa is None:
             proj = np.eye(m)
         else:
@@ -359,17 +381,16 @@ class ILC(_Paper):
                 # The direction the target itself moves in at this phase: its shapes are the
                 # arm's own (a trajectory between postures it holds), so the arm can make it
                 # even where the model's response points elsewhere (the mismatched rod).
-                t0 = j * learner.cycle_s / learner.bins
-                h = learner.cycle_s / learner.bins
+                h = cycle_s / bins
                 here = sample.theta_markers_rad
-                ahead = inp.trajectory.at(t0 + h).theta_markers_rad - here
-                behind = here - inp.trajectory.at(max(t0 - h, 0.0)).theta_markers_rad
+                ahead = trajectory.at(t0 + h).theta_markers_rad - here
+                behind = here - trajectory.at(max(t0 - h, 0.0)).theta_markers_rad
                 step = ahead if np.linalg.norm(ahead) >= np.linalg.norm(behind) else behind
                 basis = np.column_stack([basis, self._unit(step[:, None])])
             u, sv, _ = np.linalg.svd(basis, full_matrices=False)
             keep = u[:, sv > 0.1 * sv.max()] if sv.max() > 0 else np.zeros((m, 0))
             proj = keep @ keep.T
-        self._projectors[j] = proj
+        self._projectors[key] = proj
         return proj
 
     @staticmethod

@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.controllers.api import ControllerContext, ControllerInput
+from core.controllers.api import Controller, ControllerContext, ControllerInput
 from core.controllers.procedure import BUDGET_FRACTION, OVERRUN_LIMIT, ControllerProcedure
-from core.controllers.registry import ControllerChoice
+from core.controllers.registry import ControllerChoice, build
 from core.estimation import StateEstimate
 from core.loop import StepOutput, error_norm
 from core.params import ControllerParams, RigParams
@@ -67,6 +67,17 @@ class ControllerTrackingProcedure(ControllerProcedure):
         self._err: list[float] = []
         self._meas: list[np.ndarray] = []
         self._goal: list[np.ndarray] = []
+
+    @property
+    def controller(self) -> Controller:
+        """Built, reset and given the trajectory (``Controller.prepare_trajectory``) on first
+        use; ``prepare()`` does it in the caller's thread."""
+        if self._controller is None:
+            controller = build(self.choice, self.context)
+            controller.reset()
+            controller.prepare_trajectory(self.trajectory)
+            self._controller = controller
+        return self._controller
 
     def step(self, estimate: StateEstimate | None, t_s: float,
              reading: object | None = None) -> Decision:

@@ -230,3 +230,23 @@ def test_a_static_target_runs_the_paper_form_and_says_so(rig):
     d = proc.step(est, 0.0)
     assert d.fault is None and proc.last_record["learning"] is False
     assert "no periodic target" in proc.last_record["note"]
+
+
+def test_the_ilc_builds_its_tables_before_the_first_period_not_inside_one(rig):
+    """prepare() (the loop process's command thread) gives the controller the trajectory: every
+    phase bin's projector is built then, and the periods add none (no statics solve inside a
+    period's budget)."""
+    traj = plant_trajectory(rig, (10e3, 0.0), (0.0, 10e3), 0.5, 4.0)
+    proc = tracking_procedure(choose("ilc"), rig, rig.controller, traj)
+    proc.prepare()
+    built = dict(proc.controller._projectors)
+    assert len(built) == 40
+    plant = make_plant("chain", rig)
+    grid = QPController(rig).model.grid
+    for k in range(90):
+        est = truth_estimate(plant.grid, plant.theta, k / 30, None, 0.0, model_grid=grid)
+        d = proc.step(est, k / 30)
+        assert d.fault is None, d.fault
+        plant.step(1 / 30, d.command_pa)
+    assert proc.controller._projectors.keys() == built.keys()
+    assert proc.last_record["cycle"] == 1
