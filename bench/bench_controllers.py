@@ -61,7 +61,8 @@ def bench(name: str, cycles: float, frequency_hz: float) -> None:
     print(f"{name:8s} {len(ms)} calls: median {np.median(ms):.2f} ms, p99 "
           f"{np.percentile(ms, 99):.2f} ms, max {ms.max():.2f} ms; after cycle 1: median "
           f"{np.median(after):.2f}, p99 {np.percentile(after, 99):.2f}, max {after.max():.2f} "
-          f"ms (budget {budget:.1f} ms); end: {proc.end_summary and proc.end_summary.get('fallback')}")
+          f"ms (budget {budget:.1f} ms); fallback: "
+          f"{proc.end_summary and proc.end_summary.get('fallback')}")
 
 
 def main() -> None:

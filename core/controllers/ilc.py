@@ -279,7 +279,8 @@ class ILC(_Paper):
         run = r[-(p.grow_cycles + 1):]
         then = (f"the learning is dropped and the paper's controller runs alone from cycle "
                 f"{len(r)}")
-        if run[-1] > p.floor and all(b > p.grow_ratio * a for a, b in zip(run, run[1:])):
+        grew = all(b > p.grow_ratio * a for a, b in zip(run[:-1], run[1:], strict=True))
+        if run[-1] > p.floor and grew:
             first = len(r) - len(run)
             steps = " -> ".join(f"{v:.3f}" for v in run)
             return (f"the error grew cycle over cycle (RMS of cycles {first}..{len(r) - 1}: "

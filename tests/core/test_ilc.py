@@ -128,7 +128,8 @@ def test_the_paper_forms_on_the_tracking_path_command_what_tracking_procedure_do
 
 
 @pytest.mark.parametrize("how, says", [("nan", "not finite"), ("45kpa", "45000 Pa outside"),
-                                       ("length", "need 2 pressures"), ("raise", "raised RuntimeError")])
+                                       ("length", "need 2 pressures"),
+                                       ("raise", "raised RuntimeError")])
 def test_a_controller_that_misbehaves_on_a_tracking_trial_faults(rig, monkeypatch, how, says):
     monkeypatch.setitem(BUILTINS, Misbehave.name, Misbehave)
     traj = plant_trajectory(rig, (10e3, 0.0), (0.0, 10e3), 0.5, 2.0)
