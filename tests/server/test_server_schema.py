@@ -28,6 +28,12 @@ def test_every_route_answers_as_its_schema_says(tmp_path, rig):
         schema = schemathesis.openapi.from_url(f"{live.base}/openapi.json")
         ops = [r.ok() for r in schema.get_all_operations()]
         assert len(ops) >= 18, [op.label for op in ops]
+        # The camera's MJPEG stream has no end on the vision path (the default): schemathesis
+        # would wait on it forever. Its frames, 404 and 429 are tested where it is read
+        # (tests/server/test_server_hardening.py, test_loop_process.py).
+        streams = [op for op in ops if op.path.endswith("/camera.mjpeg")]
+        assert len(streams) == 1, [op.label for op in ops]
+        ops = [op for op in ops if op not in streams]
         failures: dict[str, str] = {}
         for op in ops:
             @given(case=op.as_strategy())
