@@ -691,6 +691,16 @@ export class TrialPanel {
     }
     const of = tr && this.timeouts[tr.id] ? ` of ${num(this.timeouts[tr.id], 0)} s` : " s";
     $("#trial-elapsed", this.root).textContent = tr ? `${tr.name || "trial"} · ${num(tr.elapsed_s, 1)}${of} · ‖e‖ ${num(snap.error_norm, 3)}` : "";
+    // A controller that keeps a per-cycle RMS (the ilc) shows it live: each cycle's miss,
+    // which a learning controller should shrink cycle by cycle.
+    const rec = tr && tr.controller;
+    const cycles = $("#trial-cycles", this.root);
+    const rms = rec && Array.isArray(rec.cycle_rms) ? rec.cycle_rms : null;
+    cycles.hidden = !rms;
+    if (rms) {
+      const shown = rms.slice(-6).map((v) => num(v, 3)).join(" → ");
+      cycles.textContent = `cycle ${rec.cycle ?? rms.length} · RMS per cycle ${rms.length > 6 ? "… → " : ""}${shown || "—"}${rec.fallback ? ` · fell back: ${rec.fallback}` : ""}`;
+    }
   }
 
   // The target's reach, searched after the start (the target_reach event).

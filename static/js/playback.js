@@ -142,7 +142,9 @@ export class TrialView {
     const tags = (trial.tags || []).length ? ` · tags ${trial.tags.join(", ")}` : "";
     const tk = trial.tracking;
     const ctl = controllerText(trial.controller);
-    const tracking = tk ? ` · RMS ‖e‖ after the first cycle ${num(tk.rms_error_after_first_cycle, 3)} · worst ${num(tk.worst_error, 3)} · lag ${num(tk.lag_s, 2)} s` : "";
+    const perCycle = tk && Array.isArray(tk.cycle_rms) && tk.cycle_rms.length
+      ? ` · RMS per cycle ${tk.cycle_rms.map((v) => num(v, 3)).join(" → ")}` : "";
+    const tracking = tk ? ` · RMS ‖e‖ after the first cycle ${num(tk.rms_error_after_first_cycle, 3)} · worst ${num(tk.worst_error, 3)} · lag ${num(tk.lag_s, 2)} s${perCycle}` : "";
     $("#tv-info", this.root).textContent =
       `${trial.status}${trial.reason ? ` (${trial.reason})` : ""} · ${this.samples.length} samples · ${this.frames.length} frames${ctl ? ` · ${ctl}` : ""}${tracking}${tags}`;
     $("#tv-frame-info", this.root).textContent = this.frames.length ? "" : "no frames recorded for this trial (truth state source, or frames off)";

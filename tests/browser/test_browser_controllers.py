@@ -159,3 +159,25 @@ def test_the_queue_takes_the_trial_panels_choice(page, server):
         "name": "tip-p", "params": {"gain_pa_per_rad": 25000.0, "feedforward": True}}
     server.request("DELETE", "/api/queue/items?which=queued")
     assert page.errors == [], "\n".join(page.errors)
+
+
+def test_a_learning_controllers_per_cycle_rms_is_live_and_in_playback(page, server):
+    """The ilc on a periodic trajectory: the Trial panel shows each cycle's RMS while it
+    runs (its per-period record, in the snapshot), and the record keeps them after. Writes
+    softarm-ilc-live.png (the Trial panel mid-trial)."""
+    periodic = {"kind": "periodic", "between": [{"from_pressure_kpa": [10, 0]},
+                                                {"from_pressure_kpa": [0, 10]}],
+                "frequency_hz": 0.5, "duration_s": 8.0}
+    tid = server.request("POST", "/api/trials", {
+        "name": "learn", "target": {"trajectory": periodic},
+        "controller": {"name": "ilc", "params": {"warmup_s": 0.0}}})["id"]
+    page.wait_for_function("""() => { const el = document.querySelector('#trial-cycles');
+        return !el.hidden && /cycle [2-9].*RMS per cycle \\d.* → \\d/.test(el.textContent); }""")
+    page.locator("#panel-trial").screenshot(path=str(SHOT_DIR / "softarm-ilc-live.png"))
+    deadline = time.monotonic() + 60
+    while server.request("GET", f"/api/trials/{tid}")["status"] == "running":
+        assert time.monotonic() < deadline, "the ilc trial did not end"
+        time.sleep(0.2)
+    page.wait_for_function("document.querySelector('#trial-cycles').hidden")
+    trial = server.request("GET", f"/api/trials/{tid}")
+    assert trial["status"] == "completed" and len(trial["tracking"]["cycle_rms"]) >= 3, trial
