@@ -31,7 +31,7 @@ run ilc_mismatch --frequency-hz 0.2 --cycles 10 --seed 5 --controller ilc $MIS
 run paper_mismatch --frequency-hz 0.2 --cycles 3 --seed 5 $MIS
 # Isolating (seeds 0-2, 0.2 Hz): the projection off, the feedforward's correction off.
 run iso_noproj   --frequency-hz 0.2 --cycles 5 --seed 0 --controller ilc --set project=none
-# Not run in issue 37's session (the time): the feedforward's correction off.
+# The feedforward's correction off (run last, after ilc_mismatch_rerun).
 run iso_aim      --frequency-hz 0.2 --cycles 5 --seed 0 --controller ilc --set correct=aim
 # ilc_mismatch ran before Controller.prepare_trajectory (its first cycle built the projectors
 # inside its periods: 5, 1 and 0 budget faults on seeds 5, 6, 7 at load 16-19, one period at
