@@ -29,6 +29,11 @@ def _server(tmp_path, **kw) -> LiveServer:
     # SimBoard. (On the twin the fitted EJ came out 1.31x nominal against the plant's 1.4x,
     # once: not yet investigated.)
     kw.setdefault("twin", False)
+    # The true shape with 5e-4 rad of noise: these tests hold the fit's per-marker residual
+    # to 0.01 rad, below the camera path's per-marker error (0.012 seen at one marker of a
+    # 5-frame average). The sweep through the camera, on the twin and the loop process, is
+    # test_a_sweep_in_the_loop_process_reports_progress_fits_and_applies below.
+    kw.setdefault("state_source", "truth")
     return LiveServer(tmp_path, truth_noise_rad=5e-4, sim_speed=4.0, **kw)
 
 
