@@ -406,8 +406,8 @@ def child_main(conn_in: Any, conn_out: Any, boot: Boot) -> int:
                        getattr(runner._thread, "native_id", None) or 0))
     commands = Commands(runner, recorder, sender, boot, watch)
     # A restarted twin's devices are built for the boot's model, and its pid watched here.
-    runner.commands.rig_params = lambda: boot.rig_params
-    runner.commands.on_swap = commands.watch_twin
+    runner.handlers.rig_params = lambda: boot.rig_params
+    runner.handlers.on_swap = commands.watch_twin
     code = 0
     try:
         while not sender.broken.is_set():

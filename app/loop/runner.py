@@ -98,7 +98,7 @@ class LoopRunner:
         self.latest_estimate: StateEstimate | None = None
         self._last_reading: BoardReading | None = None
         self._commands = CommandQueue()
-        self.commands = LoopCommands(self)  # what each protocol command does
+        self.handlers = LoopCommands(self)  # what each protocol command does
         self._stop = threading.Event()
         self._estop_flag = threading.Event()  # set by an e-stop at once: the loop commands nothing
         self._venter = EStopVenter(lambda: self.rig.board, self._stop)
@@ -179,7 +179,7 @@ class LoopRunner:
              timeout_s: float = 3.0) -> Any:
         """Carry out a command of app/loop/protocol.py (app/loop/handlers.py has the one
         ``case`` per command) before ``deadline`` (default ``timeout_s`` from now)."""
-        return self.commands.run(command, time.monotonic() + timeout_s if deadline is None
+        return self.handlers.run(command, time.monotonic() + timeout_s if deadline is None
                                  else deadline)
 
     # The web side's names for the commands (the same as LoopProcess's), each one call.
@@ -209,7 +209,7 @@ class LoopRunner:
     def swap_devices(self, fresh: Rig, deadline: float | None = None) -> None:
         """A restarted twin's devices, opened by the caller (in-process only: a Rig does not
         travel between processes; the loop process takes ``SwapTwin``)."""
-        self.commands.swap(fresh, time.monotonic() + 15.0 if deadline is None else deadline)
+        self.handlers.swap(fresh, time.monotonic() + 15.0 if deadline is None else deadline)
 
     def rearm(self) -> None:
         """The board armed again on leaving fault/estop (loop thread)."""
