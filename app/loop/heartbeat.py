@@ -4,19 +4,28 @@ The loop thread stamps it at the end of every period; the web process reads it t
 loop process by its periods (app/server/supervision/loop_client.py). It does not travel on
 the pipe, so neither the loop process's sender thread nor the web process's reader (either
 may wait for a CPU or the GIL on a busy host) can make a live loop look stalled, or a stalled
-one look live. One aligned 8-byte float and one 8-byte count: a reader sees either the old
-value or the new, never a torn one.
+one look live.
+
+Two aligned 8-byte integers, each written and read by one machine store or load (a numpy
+element of a page-aligned mapping), so a reader sees either a cell's old value or its new
+one, never a mix. Not ``struct.pack_into``: it zeroes its bytes before it writes them, one
+byte at a time, and a reader in between read a count of 0 or a time of 0 from a live loop
+(a spurious stall that killed it: bench/README.md, issue 33; tests/loop/test_heartbeat.py
+catches it). The writer stores the time before the count, and the reader loads the count
+before the time, so the time read is from the count's period or a newer one.
 """
 
 from __future__ import annotations
 
 import mmap
 import os
-import struct
+
+import numpy as np
 
 __all__ = ["Heartbeat"]
 
-_LAYOUT = struct.Struct("<dq")  # period time (host monotonic, s), period count
+_SIZE = 16  # int64 period time (host monotonic, ns) | int64 period count
+_ENDED = -1
 
 
 class Heartbeat:
@@ -27,29 +36,42 @@ class Heartbeat:
         fd = os.open(self.path, flags, 0o600)
         try:
             if create:
-                os.ftruncate(fd, _LAYOUT.size)
-            self._map = mmap.mmap(fd, _LAYOUT.size)
+                os.ftruncate(fd, _SIZE)
+            self._map = mmap.mmap(fd, _SIZE)
         finally:
             os.close(fd)
+        self._cells: np.ndarray | None = np.ndarray((2,), np.int64, buffer=self._map)
         self._count = 0
 
     def beat(self, t_monotonic: float) -> None:
         self._count += 1
-        _LAYOUT.pack_into(self._map, 0, t_monotonic, self._count)
+        self._store(t_monotonic, self._count)
 
     def end(self, t_monotonic: float) -> None:
         """The loop thread ended (outside its period's guard): its process exits on its own
         (code 3), which the web process then reads as a death with its reason, not a stall.
         Said by a count of -1."""
-        _LAYOUT.pack_into(self._map, 0, t_monotonic, -1)
+        self._store(t_monotonic, _ENDED)
+
+    def _store(self, t_monotonic: float, count: int) -> None:
+        cells = self._cells
+        if cells is None:
+            raise ValueError("the heartbeat is closed")
+        cells[0] = round(t_monotonic * 1e9)
+        cells[1] = count
 
     def read(self) -> tuple[float, int]:
         """(time of the newest period, periods so far); (0.0, 0) before the first; a count
         of -1 once the loop thread ended."""
-        t, k = _LAYOUT.unpack_from(self._map, 0)
-        return float(t), int(k)
+        cells = self._cells
+        if cells is None:
+            raise ValueError("the heartbeat is closed")
+        k = int(cells[1])
+        t = int(cells[0])
+        return t * 1e-9, k
 
     def close(self, unlink: bool = False) -> None:
+        self._cells = None  # the view first: a mapping with a live export cannot close
         try:
             self._map.close()
         except (BufferError, ValueError):
