@@ -45,17 +45,16 @@ class LiveServer:
         # The default path users run (`make run`): the digital twin in its own process,
         # reached through SerialBoard on its pty and its shared-memory blocks. A test that
         # injects faults into the in-process SimBoard/SimCamera, or needs the lock-step sim's
-        # speed-up, says twin=False. The state is the twin's true shape (state_source "truth")
-        # unless a test asks for the vision path. Issue 33 asks for "vision" here, as users
-        # run it; flipped, two whole runs showed a spurious stall on the vision path (the web
-        # process read a heartbeat count of 0 from a live loop: bench/README.md, "Issue 33,
-        # this round"), which aborted 1-2 trials a run. Back to "truth" until that is found.
+        # speed-up, says twin=False. The state comes through the camera and the marker
+        # estimator (state_source "vision"), as users get it (issue 33); a test that reads the
+        # twin's true shape instead says state_source="truth" and why.
+        # (A first flip to "vision" lost trials to a spurious stall: a torn read of the loop's
+        # heartbeat, fixed in app/loop/heartbeat.py and caught by tests/server/test_heartbeat.py.)
         # The stall rule is 1 s here, not the product's 0.2 s: the tests share a loaded CI box
         # on which the loop process (no real-time priority by default) can wait longer than
-        # 0.2 s for a CPU (seen here at load 10: a trial aborted as "published no period").
-        # The rule's own tests (test_loop_protocol.py) set 0.2 s.
+        # 0.2 s for a CPU. The rule's own tests (test_loop_protocol.py) set 0.2 s.
         defaults: dict[str, Any] = dict(db=tmp_path / "lab.db", token=TOKEN, viser=False,
-                                        state_source="truth", sim_speed=3.0, flush_s=0.2,
+                                        state_source="vision", sim_speed=3.0, flush_s=0.2,
                                         twin=True, loop_stall_s=1.0)
         defaults.update(overrides)
         self.settings = Settings(**defaults)
