@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from core.kinematics import Grid, theta_at
+from core.kinematics import Grid
 from core.loop import Target, target_from_pressures
 
 __all__ = [
@@ -60,17 +60,6 @@ class TargetSample:
         """A static Target with these values (source "trajectory"), for the control step."""
         return Target(self.theta_markers_rad, self.theta_grid_rad, "trajectory",
                       self.pressures_pa)
-
-
-def _markers_of(grid: Grid, theta_grid: np.ndarray) -> np.ndarray:
-    return theta_at(grid, theta_grid)
-
-
-def _marker_rate(grid: Grid, rate_grid: np.ndarray) -> np.ndarray:
-    # theta_at is affine in theta with the clamp angle as its constant; the clamp does not turn,
-    # so the rate at the markers is the linear part applied to the rate.
-    z = np.zeros_like(rate_grid)
-    return theta_at(grid, rate_grid) - theta_at(grid, z)
 
 
 @dataclass(frozen=True)
