@@ -5,7 +5,12 @@ its budget faults: the board vented, the trial aborted with the reason."""
 
 from __future__ import annotations
 
+import csv as csvmod
+import io
+import json
+
 import pytest
+from mcap.reader import make_reader
 
 from tests.helpers.plugins import install
 from tests.helpers.server_harness import LiveServer, wait_for
@@ -49,12 +54,27 @@ def test_a_controller_from_an_installed_package_runs_a_trial_and_is_recorded(srv
     csv = srv.http.get(f"/api/trials/{tid}/samples", params={"format": "csv"}).text
     head = [line for line in csv.splitlines() if line.startswith("# controller")]
     assert head and '"name":"tip-p"' in head[0] and "gain_pa_per_rad" in head[0], head
+    # ...and each period's own record, the last column (empty where it was not asked).
+    table = list(csvmod.DictReader(line for line in csv.splitlines()
+                                   if not line.startswith("#")))
+    assert len(table) == len(samples)
+    kept = [json.loads(r["controller"]) for r in table if r["controller"]]
+    assert [k["tip_error_rad"] for k in kept] == pytest.approx(errs), table[:2]
+    # MCAP's /signals carry it too.
+    mcap = srv.http.get(f"/api/trials/{tid}/export.mcap").content
+    signals = [json.loads(m.data) for _s, c, m in make_reader(io.BytesIO(mcap)).iter_messages()
+               if c.topic == "/signals"]
+    assert [s["controller"]["tip_error_rad"] for s in signals
+            if s["controller"] is not None] == pytest.approx(errs)
     # The default is still the paper's QP, with the record it always had.
     tid2 = srv.start_trial(target={"from_pressure_kpa": [10.0, 0.0]}, timeout_s=30.0)
     row2 = srv.wait_trial_end(tid2, 40.0)
     assert row2["status"] == "converged" and "name" not in row2["controller"]
     qp_samples = srv.http.get(f"/api/trials/{tid2}/samples").json()["samples"]
     assert qp_samples and all(s["controller"] is None for s in qp_samples)
+    qp_csv = srv.http.get(f"/api/trials/{tid2}/samples", params={"format": "csv"}).text
+    columns = next(line for line in qp_csv.splitlines() if not line.startswith("#"))
+    assert not columns.endswith(",controller"), columns  # the paper's columns, unchanged
 
 
 @pytest.mark.parametrize("how, words", [

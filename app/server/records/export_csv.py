@@ -11,6 +11,11 @@ The QP's gain kappa(s) that period, one column per grid node, ``gain1..gainM`` (
 grid.n_nodes, node k at s_k = (k - 1/2) L / M), after the theta columns, so that the columns
 before them are where they always were; empty cells where the QP was not solved. A trial
 recorded before migration 0003 stored no gain and has no such columns.
+
+A named controller's own record of each period (``samples.controller_json``, issue 37: its
+gains, its residual, what it learned that cycle) is the last column, ``controller``, one JSON
+object a cell (empty for a period it was not asked), written only when some period has one, so
+a paper-controller trial's columns are unchanged.
 Read it with ``pandas.read_csv(path, comment="#")``; the comment lines are ``# key: <json>``.
 """
 
@@ -58,18 +63,21 @@ def samples_csv(trial: dict[str, Any], samples: Sequence[Any], n_markers: int,
     target = (trial.get("target") or {}).get("theta_markers_rad") or [None] * n_markers
     gains = [vector_of(s.gain_json, 1.0, 1) for s in samples]
     n_gain = max((len(g) for g in gains if g), default=0)
+    records = [getattr(s, "controller_json", None) for s in samples]
+    own = any(records)
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(sample_columns(n) + [f"theta{i + 1}_rad" for i in range(n_markers)]
                + [f"target_theta{i + 1}_rad" for i in range(n_markers)]
-               + [f"gain{i + 1}" for i in range(n_gain)])
-    for s, gain in zip(samples, gains, strict=True):
+               + [f"gain{i + 1}" for i in range(n_gain)] + (["controller"] if own else []))
+    for s, gain, record in zip(samples, gains, records, strict=True):
         theta = json.loads(s.theta_markers_json) if s.theta_markers_json else [None] * n_markers
         command = _fit(vector_of(s.command_pa_json, 1e-3, 4), n)
         measured = _fit(vector_of(s.measured_pa_json, 1e-3, 4), n)
         moving = getattr(s, "target_theta_markers_json", None)
         here = json.loads(moving) if moving else target
         w.writerow([s.k, round(s.t_s, 4), s.error_norm, *command, *measured,
-                    s.residual, s.markers_found, *theta, *here, *_fit(gain, n_gain)])
+                    s.residual, s.markers_found, *theta, *here, *_fit(gain, n_gain),
+                    *([record or ""] if own else [])])
     return buf.getvalue()
 
 

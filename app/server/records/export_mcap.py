@@ -10,7 +10,8 @@ Channels (every message stamped at the trial's start plus its loop time ``t_s``)
   muscle (kPa, N entries in channel order; measured null without a reading), the QP's gain
   (null for records made before migration 0003 or when unsolved), its realizability residual,
   markers found, θ at each marker and the target's θ (that instant's: a tracking trial's target
-  moves, and so does the scene's ``target`` entity). A Plot panel reads them as
+  moves, and so does the scene's ``target`` entity), and a named controller's own record of
+  the period (``controller``, null when not asked). A Plot panel reads them as
   ``/signals.error_norm``, ``/signals.command_kpa[3]``, ``/signals.theta_rad[3]``...
 The trial's record (target, controller settings, rig, tags, note) is written as MCAP metadata
 ``trial`` and as a JSON attachment ``trial.json``.
@@ -49,6 +50,8 @@ SIGNALS_SCHEMA: dict[str, Any] = {
         "error_norm": _NUM, "residual": _NUM, "markers_found": {"type": "integer"},
         "command_kpa": _NUMS, "measured_kpa": _NUMS, "gain": _NUMS,
         "theta_rad": _NUMS, "target_theta_rad": _NUMS,
+        # A named controller's own record of the period (issue 37), null when not asked.
+        "controller": {"type": ["object", "null"]},
     },
 }
 
@@ -174,6 +177,10 @@ class _Cancelled(Exception):
     pass
 
 
+def _record(text: str | None) -> dict[str, Any] | None:
+    return json.loads(text) if text else None
+
+
 def _ns(t0_ns: int, t_s: float) -> int:
     return t0_ns + int(round(t_s * 1e9))
 
@@ -255,6 +262,7 @@ def write_trial_mcap(dest: Path | BinaryIO, data: TrialExport,
                 "measured_kpa": vector_of(s.measured_pa_json, 1e-3, 4),
                 "gain": vector_of(s.gain_json),
                 "theta_rad": theta, "target_theta_rad": here,
+                "controller": _record(getattr(s, "controller_json", None)),
             }, log_time=t_ns)
             counts["/signals"] += 1
             entities = []
