@@ -48,7 +48,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from core.model_correction import MomentCorrection, authority_n_m
+from core.model_correction import MomentCorrection, authority_n_m, still_periods
 from core.models import RodModel
 from core.params import ControllerParams, RigParams
 
@@ -165,10 +165,12 @@ class QPController:
         # Beyond the paper (config.model_correction): the model's moment error, estimated
         # while the arm holds, taken out of l (core/model_correction.py).
         rate = self.config.rate_hz
+        smoothing, window = still_periods(rate)
         self.correction = (MomentCorrection(
             self.model, lag_periods=rig.regulator.time_constant_s * rate,
             time_constant_periods=self.config.correction_time_constant_s * rate,
-            still_rad=self.config.correction_still_rad)
+            still_rad=self.config.correction_still_rad, smoothing_periods=smoothing,
+            window_periods=window)
             if self.config.model_correction else None)
         m = rig.n_muscles
         self.n_muscles = m

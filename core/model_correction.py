@@ -25,7 +25,22 @@ import numpy as np
 
 from core.models import RodModel
 
-__all__ = ["MomentCorrection", "authority_n_m"]
+__all__ = ["MomentCorrection", "authority_n_m", "STILL_SMOOTHING_S", "STILL_WINDOW_S",
+           "still_periods"]
+
+# The stillness test's shape low-pass and window, in seconds: 5 and 10 periods at the 30 Hz
+# they were chosen at (issue 34). Counted in periods, at the paper's 2 Hz they were 2.5 s and
+# 5 s, and the correction barely updated within a 15 s trial (Fig. 6 at 2 Hz on the
+# end-clamped rod, 0/3: docs/results.md "Issue 34"). At 30 Hz the periods are the same.
+STILL_SMOOTHING_S = 5.0 / 30.0
+STILL_WINDOW_S = 10.0 / 30.0
+
+
+def still_periods(rate_hz: float) -> tuple[float, int]:
+    """(smoothing_periods, window_periods) of the stillness test at ``rate_hz``: the times
+    above in periods, at least one period each (a slow loop compares consecutive shapes)."""
+    return (max(1.0, STILL_SMOOTHING_S * rate_hz),
+            max(1, int(round(STILL_WINDOW_S * rate_hz))))
 
 
 def authority_n_m(model: RodModel, p_max_eff_pa: np.ndarray) -> float:
@@ -48,7 +63,8 @@ class MomentCorrection:
             25 %-weak corner 4.6-5.7 s to converge on the chain; 15 takes 3.3-4.1 s with the
             same final error and overshoot (docs/results.md, section 5). Discretised exactly,
             gain 1 - exp(-1 / periods), so a slow loop (2 Hz) gets the same time constant.
-        smoothing_periods: the shape's low-pass for the stillness test.
+        smoothing_periods: the shape's low-pass for the stillness test (``still_periods``
+            gives it, and the window, from a time at the loop's rate).
         still_rad: the arm counts as still when the rms change of the smoothed shape over
             ``window_periods`` periods is below this ...
         lag_periods: the regulators' lag in periods: the pressure in the muscles is taken as

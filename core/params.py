@@ -461,8 +461,9 @@ class ControllerParams:
     # swinging arm); without it the trials end at 0.037-0.095 (the noise's bias of l).
     correction_shape_lowpass_s: float = 0.05
     # The arm counts as still (the correction updates) when the rms change of its smoothed
-    # shape over 10 periods is below this, rad. 0.02 (issue 34, end-clamped rod, seeds 0-2):
-    # the integrator starts sooner, Fig. 6 mean 1.9 s against 2.4 s at 0.01 (lambda 1e-2).
+    # shape over 1/3 s (10 periods at 30 Hz) is below this, rad. 0.02 (issue 34, end-clamped
+    # rod, seeds 0-2): the integrator starts sooner, Fig. 6 mean 1.9 s against 2.4 s at 0.01
+    # (lambda 1e-2).
     correction_still_rad: float = 0.02
     # Wind-up (issue 34): the correction is a fault once its moment at any joint exceeds this
     # fraction of the muscles' authority (the largest moment one side's muscles give at

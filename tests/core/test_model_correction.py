@@ -17,7 +17,7 @@ import pytest
 from core.controller import WINDUP_STATUS, QPController
 from core.experiments import TrialSpec, plant_target, run_trial
 from core.loop import target_from_pressures
-from core.model_correction import MomentCorrection, authority_n_m
+from core.model_correction import MomentCorrection, authority_n_m, still_periods
 from core.models import RodModel
 
 
@@ -48,6 +48,24 @@ def test_on_a_known_model_error_the_estimate_converges_to_it(rig, statics):
     moved = [corr.update(shape.theta + 0.2 * (k + 1), applied) for k in range(5)]
     assert not any(moved)
     np.testing.assert_array_equal(corr.bias_n_m, before)
+
+
+def test_the_stillness_test_is_a_time_not_a_count_of_periods(rig, statics):
+    """At the 30 Hz it was chosen at, the test is the one it was (5-period smoothing, a
+    10-period window); at the paper's 2 Hz a held arm updates the estimate from its second
+    period on (counted in periods, the window was 5 s there and Fig. 6 at 2 Hz stopped short:
+    docs/results.md "Issue 34")."""
+    assert still_periods(30.0) == (pytest.approx(5.0), 10)
+    assert still_periods(2.0) == (1.0, 1)
+    slow = dataclasses.replace(rig.controller, rate_hz=2.0)
+    ctl = QPController(rig, slow)
+    shape = statics.solve((10e3, 0.0))
+    applied = np.array([11e3, 0.0])  # not its equilibrium's: the model's residual is not 0
+    moved = [ctl.correction.update(shape.theta, applied) for _ in range(3)]
+    assert moved == [False, True, True]
+    assert ctl.correction.peak_n_m() > 0.0
+    fast = QPController(rig).correction
+    assert [fast.update(shape.theta, applied) for _ in range(11)] == [False] * 10 + [True]
 
 
 def test_the_correction_is_on_by_default_and_closes_the_offset_of_a_weak_arm(rig):
