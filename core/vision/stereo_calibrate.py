@@ -1,0 +1,181 @@
+"""Calibration of the two cameras from chessboard images (issue 38), and its refusals.
+
+1. Corners: cv2.findChessboardCorners, then cv2.cornerSubPix (to ~0.05 px on a sharp board).
+2. Each camera's intrinsics K and lens (k1 k2 p1 p2; k3 held at 0: a webcam's lens needs no
+   sixth-order term, and boards that leave the image's corners bare let it run away, tens
+   in size) by cv2.calibrateCamera from every image of it in which the board was found
+   (Zhang's method: each pose's homography constrains K; a handful of tilted poses fixes it).
+3. The pair's relative pose (R, T: camera 1 -> camera 2) by cv2.stereoCalibrate with the
+   intrinsics fixed, from the boards both cameras found in the same shot.
+4. The world: one shot (``reference``) has the board at a known pose in the world (rod3d's
+   frame, the clamp at the origin: a jig on the clamp holds it there); camera 1's pose in the
+   world is cv2.solvePnP of that shot, camera 2's the stereo pose composed onto it, so the
+   pair stays consistent with step 3.
+5. Checks between the views: the triangulated corners of every shot, whose neighbours must be
+   one square apart.
+Refused (StereoCalibrationError, naming the reprojection error in px and the limit, or what is
+missing): too few boards in a camera or in both, a calibration that does not converge (OpenCV
+raises, or a non-finite result), a per-camera or stereo reprojection error above its limit
+(images of one camera swapped for another shot's: no single relative pose fits), or triangulated
+squares that disagree with the board's square.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from core.vision.stereo import triangulate
+from core.vision.stereo_camera import BoardSpec, PinholeCamera
+
+__all__ = ["StereoCalibrationError", "StereoCalibration", "find_board", "calibrate_stereo"]
+
+_SUBPIX = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
+_CALIB = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 200, 1e-12)
+
+
+class StereoCalibrationError(ValueError):
+    """The images cannot give a calibration of the pair (why, with the figures)."""
+
+
+@dataclass(frozen=True, eq=False)
+class StereoCalibration:
+    """A calibrated pair in the world frame, and how well it fits.
+
+    Attributes:
+        cameras: the two cameras (intrinsics, lens, world -> camera pose).
+        intrinsic_rms_px: each camera's calibrateCamera reprojection error (rms, px).
+        stereo_rms_px: stereoCalibrate's reprojection error over both views (rms, px).
+        shots: how many shots each camera's intrinsics used, and how many both (pairs).
+        square_error_m: rms over every shot of the triangulated neighbouring corners'
+            distance less the board's square, m.
+    """
+
+    cameras: tuple[PinholeCamera, PinholeCamera]
+    intrinsic_rms_px: tuple[float, float]
+    stereo_rms_px: float
+    shots: tuple[int, int, int]
+    square_error_m: float
+
+
+def find_board(image: np.ndarray, board: BoardSpec) -> np.ndarray | None:
+    """(columns * rows, 2) the board's inner corners in OpenCV's order, px, or None."""
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    ok, corners = cv2.findChessboardCorners(
+        grey, board.pattern_size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH
+        + cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not ok:
+        return None
+    corners = cv2.cornerSubPix(grey, corners, (5, 5), (-1, -1), _SUBPIX)
+    return corners.reshape(-1, 2).astype(float)
+
+
+def _intrinsics(obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, int],
+                which: int, limit: float) -> tuple[float, np.ndarray, np.ndarray]:
+    try:
+        rms, k, d, _r, _t = cv2.calibrateCamera(
+            [o.astype(np.float32) for o in obj], [i.astype(np.float32) for i in img], size,
+            None, None, flags=cv2.CALIB_FIX_K3, criteria=_CALIB)
+    except cv2.error as exc:
+        raise StereoCalibrationError(f"camera {which}: calibration did not converge "
+                                     f"({exc.err})") from exc
+    d = np.ravel(d)[:5]
+    if not (math.isfinite(rms) and np.all(np.isfinite(k)) and np.all(np.isfinite(d))):
+        raise StereoCalibrationError(f"camera {which}: calibration did not converge "
+                                     f"(reprojection error {rms} px, limit {limit:g} px)")
+    if rms > limit:
+        raise StereoCalibrationError(f"camera {which}: reprojection error {rms:.3f} px "
+                                     f"exceeds the limit {limit:g} px")
+    return float(rms), k, d
+
+
+def calibrate_stereo(images: tuple[Sequence[np.ndarray], Sequence[np.ndarray]],
+                     board: BoardSpec, reference_rotation: np.ndarray,
+                     reference_translation_m: np.ndarray, *, reference: int = 0,
+                     min_shots: int = 5, max_rms_px: float = 0.5,
+                     max_stereo_rms_px: float = 1.0,
+                     max_square_error: float = 0.01) -> StereoCalibration:
+    """The pair from shots of ``board``: ``images[0][k]`` and ``images[1][k]`` taken at the
+    same time, shot ``reference`` with the board at the world pose (``reference_rotation``
+    (3, 3), board -> world, and ``reference_translation_m`` (3,)). ``max_square_error`` is
+    relative to the square. Raises StereoCalibrationError (module docstring)."""
+    if len(images) != 2 or len(images[0]) != len(images[1]):
+        raise StereoCalibrationError("need the same number of shots from each of two cameras")
+    n = len(images[0])
+    if not 0 <= reference < n:
+        raise StereoCalibrationError(f"reference shot {reference} is not among the {n}")
+    sizes = {(im.shape[1], im.shape[0]) for im in images[0]}, \
+        {(im.shape[1], im.shape[0]) for im in images[1]}
+    if len(sizes[0]) != 1 or len(sizes[1]) != 1:
+        raise StereoCalibrationError("each camera's shots must share one image size")
+    found = [[find_board(im, board) for im in images[v]] for v in range(2)]
+    counts = [sum(c is not None for c in found[v]) for v in range(2)]
+    both = [k for k in range(n) if found[0][k] is not None and found[1][k] is not None]
+    for v in range(2):
+        if counts[v] < min_shots:
+            raise StereoCalibrationError(
+                f"camera {v + 1}: the board was found in {counts[v]} of {n} shots (need "
+                f"{min_shots}); no reprojection error can be computed")
+    if len(both) < min_shots:
+        raise StereoCalibrationError(f"the board was found by both cameras in {len(both)} of "
+                                     f"{n} shots (need {min_shots})")
+    if reference not in both:
+        raise StereoCalibrationError(f"the reference shot {reference} (the board at its "
+                                     "known world pose) was not found by both cameras")
+    obj = board.object_points()
+    intr = []
+    for v in range(2):
+        shots = [c for c in found[v] if c is not None]
+        intr.append(_intrinsics([obj] * len(shots), shots, next(iter(sizes[v])), v + 1,
+                                max_rms_px))
+    (rms1, k1, d1), (rms2, k2, d2) = intr
+    o32 = [obj.astype(np.float32)] * len(both)
+    p1 = [found[0][k].astype(np.float32) for k in both]
+    p2 = [found[1][k].astype(np.float32) for k in both]
+    try:
+        out = cv2.stereoCalibrate(o32, p1, p2, k1, d1, k2, d2, next(iter(sizes[0])),
+                                  flags=cv2.CALIB_FIX_INTRINSIC, criteria=_CALIB)
+    except cv2.error as exc:
+        raise StereoCalibrationError(f"stereo calibration did not converge ({exc.err})") \
+            from exc
+    rms_s, r12, t12 = float(out[0]), out[5], np.ravel(out[6])
+    if not (math.isfinite(rms_s) and np.all(np.isfinite(r12)) and np.all(np.isfinite(t12))):
+        raise StereoCalibrationError(f"stereo calibration did not converge (reprojection "
+                                     f"error {rms_s} px, limit {max_stereo_rms_px:g} px)")
+    if rms_s > max_stereo_rms_px:
+        raise StereoCalibrationError(
+            f"the views disagree: stereo reprojection error {rms_s:.3f} px exceeds the limit "
+            f"{max_stereo_rms_px:g} px (were both cameras' shots taken together?)")
+    ok, rvec, tvec = cv2.solvePnP(obj, found[0][reference], k1, d1,
+                                  flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        raise StereoCalibrationError("camera 1: the reference board's pose did not converge")
+    r_cb = cv2.Rodrigues(rvec)[0]
+    r_wb = np.asarray(reference_rotation, float)
+    t_wb = np.asarray(reference_translation_m, float)
+    # world -> camera 1: x_c = R_cb (R_wb^T (x_w - t_wb)) + t_cb.
+    r1 = r_cb @ r_wb.T
+    t1 = np.ravel(tvec) - r1 @ t_wb
+    w, h = next(iter(sizes[0]))
+    cam1 = PinholeCamera(k1, d1, r1, t1, w, h)
+    w2, h2 = next(iter(sizes[1]))
+    cam2 = PinholeCamera(k2, d2, r12 @ r1, r12 @ t1 + t12, w2, h2)
+    sq = []
+    for k in both:
+        pts = triangulate(cam1, cam2, found[0][k], found[1][k]).reshape(board.rows,
+                                                                         board.columns, 3)
+        sq.append(np.linalg.norm(np.diff(pts, axis=1), axis=-1).ravel())
+        sq.append(np.linalg.norm(np.diff(pts, axis=0), axis=-1).ravel())
+    sq_err = float(np.sqrt(np.mean((np.concatenate(sq) - board.square_m) ** 2)))
+    if not sq_err <= max_square_error * board.square_m:
+        raise StereoCalibrationError(
+            f"the views disagree: triangulated squares are off the board's "
+            f"{board.square_m * 1e3:g} mm by {sq_err * 1e3:.3f} mm rms (limit "
+            f"{max_square_error * board.square_m * 1e3:g} mm; stereo reprojection error "
+            f"{rms_s:.3f} px)")
+    return StereoCalibration((cam1, cam2), (rms1, rms2), rms_s,
+                             (counts[0], counts[1], len(both)), sq_err)
