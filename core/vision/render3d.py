@@ -287,26 +287,48 @@ def sim_camera_pair(rig: RigParams, *, half_angle_rad: float = math.radians(40.0
 
 
 def board_poses(board: BoardSpec, count: int, seed: int = 0, *,
-                target_m=(0.0, 0.0, 0.15), tilt_rad: float = math.radians(25.0),
-                shift_m=(0.15, 0.15, 0.1)) -> list[tuple[np.ndarray, np.ndarray]]:
+                cameras: tuple[PinholeCamera, ...] = (), margin_px: float = 20.0,
+                target_m=(0.0, 0.0, 0.15), tilt_rad: float = math.radians(30.0),
+                shift_m=(0.2, 0.2, 0.12)) -> list[tuple[np.ndarray, np.ndarray]]:
     """``count`` board -> world poses (R (3, 3), t (3,)) for a calibration session in front
     of the sim pair: the board's face toward -x (both cameras), its rows along +y, centred
     within ``shift_m`` (x, y, z; x only toward the cameras) of ``target_m``, so the corners
     reach the images' edges where the lens distorts most, and turned up to ``tilt_rad``
     about each axis (a board square-on to a camera does not fix its focal length). Pose 0
-    is the reference: untilted, centred on ``target_m``."""
+    is the reference: untilted, centred on ``target_m``. With ``cameras``, a pose is drawn
+    again until the whole card lies ``margin_px`` inside every camera's image, as an operator
+    keeps the board in view (findChessboardCorners takes seconds to give up on a cut board)."""
     rng = np.random.default_rng(seed)
     face = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # bx->y, by->z, bz->x
     centre = np.array([(board.columns - 1) * board.square_m / 2,
                        (board.rows - 1) * board.square_m / 2, 0.0])
+    q = board.square_m
+    card = np.array([[x, y, 0.0] for x in (-2 * q, (board.columns + 1) * q)
+                     for y in (-2 * q, (board.rows + 1) * q)])
+
+    def in_view(r: np.ndarray, t: np.ndarray) -> bool:
+        for cam in cameras:
+            world = card @ r.T + t
+            p = cam.project(world)
+            if np.any(cam.depth_m(world) <= 0) or not np.all(
+                    (p >= margin_px) & (p <= np.array([cam.width_px, cam.height_px])
+                                        - 1 - margin_px)):
+                return False
+        return True
+
     out = []
+    lim = np.asarray(shift_m, float)
     for k in range(count):
-        if k == 0:
-            r, c = face, np.asarray(target_m, float)
+        for _ in range(1000):
+            if k == 0:
+                r, c = face, np.asarray(target_m, float)
+            else:
+                w = rng.uniform(-tilt_rad, tilt_rad, 3) * np.array([1.0, 1.0, 0.5])
+                r = so3_exp(w) @ face
+                c = np.asarray(target_m, float) + rng.uniform(-lim, lim * [0.0, 1.0, 1.0])
+            if in_view(r, c - r @ centre):
+                break
         else:
-            w = rng.uniform(-tilt_rad, tilt_rad, 3) * np.array([1.0, 1.0, 0.5])
-            r = so3_exp(w) @ face
-            lim = np.asarray(shift_m, float)
-            c = np.asarray(target_m, float) + rng.uniform(-lim, lim * [0.0, 1.0, 1.0])
+            raise ValueError("board_poses: no pose keeps the board in every camera's view")
         out.append((r, c - r @ centre))
     return out

@@ -40,7 +40,6 @@ import cv2
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from core.estimation import pratt_circle_fit
 from core.params import RigParams
 from core.rod3d import planar_rotations
 from core.vision.detect import Blob, blobs_of_mask, saturation_mask
@@ -108,12 +107,28 @@ def walk_from_clamp(blobs: list[Blob], start_px: np.ndarray, max_step_px: float,
     return out
 
 
+def _circle_centre(p: np.ndarray) -> np.ndarray:
+    """The centre of the least-squares circle x^2 + y^2 = 2 a x + 2 b y + c through (k, 2)
+    points (Kasa's fit: linear, and as good as Pratt's on an arc of more than half the
+    circle, which rim_centre keeps; ~10x cheaper). NaN for a degenerate set."""
+    m = p.mean(axis=0)
+    q = p - m
+    a = np.column_stack([2 * q, np.ones(len(q))])
+    try:
+        sol = np.linalg.solve(a.T @ a, a.T @ np.sum(q * q, axis=1))
+    except np.linalg.LinAlgError:
+        return np.full(2, np.nan)
+    return sol[:2] + m
+
+
 def rim_centre(mask: np.ndarray, blob: Blob) -> Blob:
     """``blob`` re-centred on a circle fitted to its rim in the saturation ``mask``: the
     outline's points (OpenCV contour, every pixel) within 1.5 px of its enclosing circle,
-    Pratt's fit (core/estimation.py) through them. A bite out of the disc (the tube in front)
+    a least-squares circle through them. A bite out of the disc (the tube in front)
     is inside the enclosing circle while more than half the rim is seen, so it is left out;
-    on a whole disc every point is kept. ``blob`` unchanged when too little rim is left."""
+    on a whole disc every point is kept. The radius returned is the outline's hull's, as
+    detect.py measures it (what was seen, for the confidence). ``blob`` unchanged when too
+    little rim is left."""
     h, w = mask.shape
     half = int(math.ceil(1.4 * blob.radius_px)) + 3
     x0, y0 = max(int(blob.x_px) - half, 0), max(int(blob.y_px) - half, 0)
@@ -134,13 +149,11 @@ def rim_centre(mask: np.ndarray, blob: Blob) -> Blob:
     keep = np.linalg.norm(pts - [cx, cy], axis=-1) > r - 1.5
     if keep.sum() < 12:
         return blob
-    try:
-        c, r_fit = pratt_circle_fit(pts[keep])
-    except ValueError:
-        return blob
+    c = _circle_centre(pts[keep])
     if not (np.all(np.isfinite(c)) and np.hypot(*(c - here)) < 0.5 * blob.radius_px):
         return blob
-    return Blob(float(c[0]) + x0, float(c[1]) + y0, blob.radius_px)
+    seen = math.sqrt(cv2.contourArea(cv2.convexHull(best)) / math.pi) + 0.5
+    return Blob(float(c[0]) + x0, float(c[1]) + y0, seen)
 
 
 @dataclass(frozen=True)
@@ -215,13 +228,37 @@ class StereoEstimator:
                                      / near)
 
     def detect_view(self, view: int, image: np.ndarray) -> list[Blob]:
-        """The identified blobs of one view (0 or 1), in order from the clamp."""
+        """The identified blobs of one view (0 or 1), in order from the clamp.
+
+        The search runs on the frame shrunk f times (every f-th pixel of every f-th row, f
+        the largest keeping a marker 6 px in radius, as the planar estimator's coarse search:
+        2 here), and each blob it finds is measured again in a window of the full frame
+        (``rim_centre``): a quarter of the pixels converted and thresholded, the same
+        centres."""
         v = self.vision
-        mask = saturation_mask(cv2.cvtColor(image, cv2.COLOR_BGR2HSV), v.saturation_min,
+        r = self._radius_px[view]
+        f = max(1, int(r // 6.0))
+        h, w = image.shape[:2]
+        # Nearest-neighbour: small pixel j is full pixel f j (a strided numpy copy of the
+        # same pixels costs ~5 ms, cv2.resize ~0.2 ms).
+        small = cv2.resize(image, (w // f, h // f), interpolation=cv2.INTER_NEAREST) \
+            if f > 1 else image
+        mask = saturation_mask(cv2.cvtColor(small, cv2.COLOR_BGR2HSV), v.saturation_min,
                                v.value_min)
-        blobs = walk_from_clamp(blobs_of_mask(mask, self._radius_px[view]),
-                                self._start_px[view], self._max_step_px[view], self.n_markers)
-        return [rim_centre(mask, b) for b in blobs]
+        coarse = [Blob(f * b.x_px, f * b.y_px, f * b.radius_px)
+                  for b in blobs_of_mask(mask, r / f)]
+        blobs = walk_from_clamp(coarse, self._start_px[view], self._max_step_px[view],
+                                self.n_markers)
+        out = []
+        for b in blobs:
+            half = int(math.ceil(1.4 * b.radius_px)) + 3 + f
+            x0, y0 = max(int(b.x_px) - half, 0), max(int(b.y_px) - half, 0)
+            x1, y1 = min(int(b.x_px) + half + 1, w), min(int(b.y_px) + half + 1, h)
+            win = saturation_mask(cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2HSV),
+                                  v.saturation_min, v.value_min)
+            got = rim_centre(win, Blob(b.x_px - x0, b.y_px - y0, b.radius_px))
+            out.append(Blob(got.x_px + x0, got.y_px + y0, got.radius_px))
+        return out
 
     def estimate(self, images: tuple[np.ndarray, np.ndarray],
                  timestamp_s: float = math.nan) -> StereoEstimate:

@@ -8,9 +8,10 @@
 3. The pair's relative pose (R, T: camera 1 -> camera 2) by cv2.stereoCalibrate with the
    intrinsics fixed, from the boards both cameras found in the same shot.
 4. The world: one shot (``reference``) has the board at a known pose in the world (rod3d's
-   frame, the clamp at the origin: a jig on the clamp holds it there); camera 1's pose in the
-   world is cv2.solvePnP of that shot, camera 2's the stereo pose composed onto it, so the
-   pair stays consistent with step 3.
+   frame, the clamp at the origin: a jig on the clamp holds it there); its corners are
+   triangulated by the pair and the rigid motion from their world positions onto them
+   (Kabsch) is camera 1's pose, camera 2's the stereo pose composed onto it, so the pair
+   stays consistent with step 3.
 5. Checks between the views: the triangulated corners of every shot, whose neighbours must be
    one square apart.
 Refused (StereoCalibrationError, naming the reprojection error in px and the limit, or what is
@@ -42,6 +43,15 @@ class StereoCalibrationError(ValueError):
     """The images cannot give a calibration of the pair (why, with the figures)."""
 
 
+def _rigid(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The proper rotation R and translation t minimising |R a_i + t - b_i|^2 (Kabsch)."""
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    u, _s, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return r, cb - r @ ca
+
+
 @dataclass(frozen=True, eq=False)
 class StereoCalibration:
     """A calibrated pair in the world frame, and how well it fits.
@@ -67,7 +77,7 @@ def find_board(image: np.ndarray, board: BoardSpec) -> np.ndarray | None:
     grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
     ok, corners = cv2.findChessboardCorners(
         grey, board.pattern_size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH
-        + cv2.CALIB_CB_NORMALIZE_IMAGE)
+        + cv2.CALIB_CB_NORMALIZE_IMAGE + cv2.CALIB_CB_FAST_CHECK)
     if not ok:
         return None
     corners = cv2.cornerSubPix(grey, corners, (5, 5), (-1, -1), _SUBPIX)
@@ -150,19 +160,25 @@ def calibrate_stereo(images: tuple[Sequence[np.ndarray], Sequence[np.ndarray]],
         raise StereoCalibrationError(
             f"the views disagree: stereo reprojection error {rms_s:.3f} px exceeds the limit "
             f"{max_stereo_rms_px:g} px (were both cameras' shots taken together?)")
-    ok, rvec, tvec = cv2.solvePnP(obj, found[0][reference], k1, d1,
-                                  flags=cv2.SOLVEPNP_ITERATIVE)
-    if not ok:
-        raise StereoCalibrationError("camera 1: the reference board's pose did not converge")
-    r_cb = cv2.Rodrigues(rvec)[0]
-    r_wb = np.asarray(reference_rotation, float)
-    t_wb = np.asarray(reference_translation_m, float)
-    # world -> camera 1: x_c = R_cb (R_wb^T (x_w - t_wb)) + t_cb.
-    r1 = r_cb @ r_wb.T
-    t1 = np.ravel(tvec) - r1 @ t_wb
     w, h = next(iter(sizes[0]))
-    cam1 = PinholeCamera(k1, d1, r1, t1, w, h)
     w2, h2 = next(iter(sizes[1]))
+    # The world: the reference shot's corners triangulated in camera 1's frame by the pair,
+    # and the rigid motion that carries their known world positions onto them (Kabsch). One
+    # camera's solvePnP would put its depth error (~f's error x distance: 1-2 mm at 0.7 m)
+    # straight into the world; the pair's triangulation measures depth from the baseline.
+    pair = (PinholeCamera(k1, d1, np.eye(3), np.zeros(3), w, h),
+            PinholeCamera(k2, d2, r12, t12, w2, h2))
+    seen = triangulate(*pair, found[0][reference], found[1][reference])
+    world = obj @ np.asarray(reference_rotation, float).T + np.asarray(
+        reference_translation_m, float)
+    r1, t1 = _rigid(world, seen)
+    fit = float(np.sqrt(np.mean(np.sum((world @ r1.T + t1 - seen) ** 2, axis=1))))
+    if not fit <= max_square_error * board.square_m:
+        raise StereoCalibrationError(
+            f"the views disagree: the reference board's corners fit its known pose to "
+            f"{fit * 1e3:.3f} mm rms (limit {max_square_error * board.square_m * 1e3:g} mm; "
+            f"stereo reprojection error {rms_s:.3f} px)")
+    cam1 = PinholeCamera(k1, d1, r1, t1, w, h)
     cam2 = PinholeCamera(k2, d2, r12 @ r1, r12 @ t1 + t12, w2, h2)
     sq = []
     for k in both:

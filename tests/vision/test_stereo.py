@@ -30,9 +30,10 @@ def cams(rig):
 
 @pytest.fixture(scope="module")
 def session(rig, cams):
-    """A calibration session of the sim pair: 15 shots of the board, pose 0 the reference."""
+    """A calibration session of the sim pair: 20 shots of the board, in both views, pose 0
+    the reference."""
     board = BoardSpec()
-    poses = board_poses(board, 15, seed=0)
+    poses = board_poses(board, 20, seed=0, cameras=cams)
     shots = tuple([ViewRenderer.for_rig(c, rig, seed=v).render_board(board, r, t)
                    for r, t in poses] for v, c in enumerate(cams))
     return board, poses, shots
@@ -99,13 +100,13 @@ def test_triangulation_error_is_bounded_by_the_pixel_noise(cams):
 
 def test_calibration_recovers_each_camera_and_the_pair(calibration, cams):
     cal = calibration
-    assert cal.shots == (15, 15, 15)
+    assert cal.shots == (20, 20, 20)
     assert max(cal.intrinsic_rms_px) < 0.3 and cal.stereo_rms_px < 0.3
     assert cal.square_error_m < 0.2e-3
     for got, true in zip(cal.cameras, cams, strict=True):
         k, kt = got.camera_matrix, true.camera_matrix
-        assert abs(k[0, 0] / kt[0, 0] - 1) < 0.01 and abs(k[1, 1] / kt[1, 1] - 1) < 0.01
-        assert np.hypot(*(k[:2, 2] - kt[:2, 2])) < 15.0
+        assert abs(k[0, 0] / kt[0, 0] - 1) < 0.005 and abs(k[1, 1] / kt[1, 1] - 1) < 0.005
+        assert np.hypot(*(k[:2, 2] - kt[:2, 2])) < 6.0
         assert np.linalg.norm(got.centre_m - true.centre_m) < 8e-3
         turn = np.linalg.norm(cv2.Rodrigues(got.rotation @ true.rotation.T)[0])
         assert math.degrees(turn) < 0.6
@@ -133,7 +134,7 @@ def test_calibration_with_one_cameras_shots_out_of_step_is_refused(session):
 def test_calibration_without_boards_is_refused(session):
     board, poses, shots = session
     blank = [np.full_like(im, 200) for im in shots[1]]
-    with pytest.raises(StereoCalibrationError, match="camera 2: the board was found in 0 of 15"):
+    with pytest.raises(StereoCalibrationError, match="camera 2: the board was found in 0 of 20"):
         calibrate_stereo((shots[0], blank), board, *poses[0])
     # A camera whose error exceeds its limit names both.
     with pytest.raises(StereoCalibrationError,
