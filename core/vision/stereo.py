@@ -2,8 +2,9 @@
 
 Pipeline, per pair of frames:
 1. in each view, marker blobs by the planar contour detector (detect.py: chroma threshold,
-   convex hulls), at the size a marker has at the depth of the rod's middle; each centre then
-   refined by a circle fitted to the blob's rim only (``rim_centre``): where the tube leaves a
+   convex hulls) on the frame shrunk 2x, at the size a marker has at the depth of the rod's
+   middle; each centre then refined in a full-size window by a circle fitted to the blob's
+   rim only (``rim_centre``): where the tube leaves a
    ball marker toward a camera it hides a bite of it, which moves the hull's centroid by
    1.0-1.5 px (render3d's views) but leaves the rest of its outline on the circle;
 2. identities by walking each view's blobs from the clamp's projection, nearest first, a step
@@ -293,9 +294,10 @@ class StereoEstimator:
         slack = 0.2 * self.rig.camera.marker_diameter_m
         bad = np.flatnonzero((d < 0.6 * gap) | (d > gap + slack))
         if bad.size:
-            i = int(bad[0])
+            i = int(bad[0])  # d[i] joins marker i and i + 1, numbered from 1, the clamp 0
+            first = "the clamp" if i == 0 else f"marker {i}"
             return StereoEstimate(
-                False, f"identities disagree between the views: markers {i} and {i + 1} "
+                False, f"identities disagree between the views: {first} and marker {i + 1} "
                 f"triangulated {d[i] * 1e3:.0f} mm apart, the rod holds {gap[i] * 1e3:.0f} mm",
                 counts, timestamp_s, centres_px=centres)
         err = reprojection_errors(self.cameras, pts, pix)

@@ -4,6 +4,7 @@ shape within the issue's aims (tip <= 2 mm, each marker's tangent <= 1.5 deg).""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import cv2
@@ -196,3 +197,25 @@ def test_a_marker_hidden_in_one_view_lowers_only_its_confidence(bent, cams):
     others = np.delete(est.confidence, 4)
     assert est.confidence[4] < 0.85 < others.min()
     assert np.linalg.norm(est.points_m[4] - markers.points_m[4]) < 1e-3
+
+
+def test_identities_that_disagree_between_the_views_are_refused(bent, cams):
+    ring, markers, shape = bent
+    # With 9 of 10 enough, camera 2 losing marker 3 shifts its identities from there on.
+    lenient = ring.replace(vision=dataclasses.replace(ring.vision, min_markers=9))
+    r = [ViewRenderer.for_rig(c, ring, seed=v) for v, c in enumerate(cams)]
+    views = [r[v].render_rod(shape.points_m, markers)[0] for v in range(2)]
+    t = r[1].truth(markers)
+    c, rad = t.centres_px[2], t.radius_px[2]
+    cv2.circle(views[1], (int(c[0]), int(c[1])), int(rad + 3), (200, 200, 200), -1)
+    est = StereoEstimator(lenient, cams).estimate(views)
+    assert not est.valid and est.found == (10, 9)
+    assert est.reason.startswith("identities disagree between the views: marker 2 and marker 3 ")
+
+
+def test_views_are_deterministic_for_their_seed(bent, cams):
+    ring, markers, shape = bent
+    a = ViewRenderer.for_rig(cams[0], ring, seed=4).render_rod(shape.points_m, markers)[0]
+    b = ViewRenderer.for_rig(cams[0], ring, seed=4).render_rod(shape.points_m, markers)[0]
+    c = ViewRenderer.for_rig(cams[0], ring, seed=5).render_rod(shape.points_m, markers)[0]
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
