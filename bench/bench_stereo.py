@@ -13,7 +13,8 @@
    cameras). Each is rendered by both views with pixel noise 2 (the rig's), three noise seeds
    (camera 2's seed is camera 1's + 100), and estimated with the *calibrated* cameras
    (StereoEstimator). Errors against the shape's markers (render3d.marker_poses): tip position
-   (marker 10 at s = L), mm; the tangent at each marker, deg.
+   (marker 10 at s = L), mm; the tangent at each marker, deg. The same views through the true
+   cameras give the calibration's share.
 3. Time per estimate: detection in both views (HSV, threshold, contours, rim fits), the walk,
    triangulation, the checks and the spline: StereoEstimator.estimate on a pair already in
    memory, ``--repeats`` times per pair, process CPU and wall clock.
@@ -79,24 +80,36 @@ def shapes_part(rig, cams, cal, seeds, repeats):
     ring, layout = ring_rig(rig, 3, math.pi / 2)
     statics = Statics3D(ring, layout)
     est = StereoEstimator(ring, cal.cameras)
+    # The same views through the true cameras: the calibration's share of the errors.
+    est_true = StereoEstimator(ring, cams)
     print("\n| pressures kPa | valid | tip err mm mean / max | tangent err deg: worst marker "
-          "(mean / max over seeds) | all tangents max | min confidence | ms per estimate "
-          "median / p95 (wall) | CPU ms median |")
-    print("|---|---|---|---|---|---|---|---|")
-    all_tip, all_tan, all_wall = [], [], []
+          "(mean / max over seeds) | all tangents max | true cameras: tip max / tangents max "
+          "| min confidence | ms per estimate median / p95 (wall) | CPU ms median |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    all_tip, all_tan, all_wall, all_detect = [], [], [], []
     for p_kpa in SHAPES_KPA:
         shape = statics.solve(np.array(p_kpa) * 1e3)
         markers = marker_poses(statics.model, shape)
         tips, tans, confs, walls, cpus, faults = [], [], [], [], [], []
+        detects, true_tip, true_tan = [], [], []
         for seed in seeds:
             views = [ViewRenderer.for_rig(c, ring, seed=seed + 100 * v)
                      .render_rod(shape.points_m, markers)[0] for v, c in enumerate(cams)]
             e = est.estimate(views)
+            et = est_true.estimate(views)
+            if et.valid:
+                true_tip.append(np.linalg.norm(et.tip_m - markers.points_m[-1]) * 1e3)
+                true_tan.append(float(np.max(np.degrees(np.arccos(np.clip(np.einsum(
+                    "ij,ij->i", et.tangents, markers.tangents), -1, 1))))))
             for _ in range(repeats):
                 w0, c0 = time.perf_counter(), time.process_time()
                 est.estimate(views)
                 walls.append(time.perf_counter() - w0)
                 cpus.append(time.process_time() - c0)
+                w0 = time.perf_counter()
+                est.detect_view(0, views[0])
+                est.detect_view(1, views[1])
+                detects.append(time.perf_counter() - w0)
             if not e.valid:
                 faults.append(e.reason)
                 continue
@@ -107,11 +120,13 @@ def shapes_part(rig, cams, cal, seeds, repeats):
             confs.append(float(e.confidence.min()))
         walls_ms = np.array(walls) * 1e3
         all_wall.extend(walls_ms)
+        all_detect.extend(np.array(detects) * 1e3)
         timing = (f"{np.median(walls_ms):.1f} / {np.percentile(walls_ms, 95):.1f} | "
                   f"{np.median(cpus) * 1e3:.1f}")
         label = ", ".join(f"{p:g}" for p in p_kpa)
         if not tips:
-            print(f"| {label} | 0 of {len(seeds)}: {faults[0]} | - | - | - | - | {timing} |")
+            print(f"| {label} | 0 of {len(seeds)}: {faults[0]} | - | - | - | - | - | "
+                  f"{timing} |")
             continue
         tan = np.array(tans)
         worst = int(np.argmax(tan.max(axis=0)))
@@ -119,11 +134,13 @@ def shapes_part(rig, cams, cal, seeds, repeats):
         all_tan.append(tan.max())
         print(f"| {label} | {len(tips)} of {len(seeds)} | {np.mean(tips):.2f} / "
               f"{np.max(tips):.2f} | marker {worst + 1}: {tan[:, worst].mean():.2f} / "
-              f"{tan[:, worst].max():.2f} | {tan.max():.2f} | {min(confs):.2f} | {timing} |")
+              f"{tan[:, worst].max():.2f} | {tan.max():.2f} | {max(true_tip):.2f} / "
+              f"{max(true_tan):.2f} | {min(confs):.2f} | {timing} |")
     print(f"\nover the valid estimates: tip error max {max(all_tip):.2f} mm, tangent error max "
           f"{max(all_tan):.2f} deg; time per estimate median {np.median(all_wall):.1f} ms, "
           f"p95 {np.percentile(all_wall, 95):.1f} ms, max {np.max(all_wall):.1f} ms "
-          f"(30 Hz: 33.3 ms)")
+          f"(30 Hz: 33.3 ms); of which detection in both views (timed apart) median "
+          f"{np.median(all_detect):.1f} ms")
 
 
 def main() -> None:
