@@ -38,8 +38,9 @@ from core.vision.stereo import StereoEstimator
 from core.vision.stereo_calibrate import calibrate_stereo
 from core.vision.stereo_camera import BoardSpec
 
-SHAPES_KPA = ((2.0, 0.0, 0.0), (5.0, 0.0, 0.0), (10.0, 0.0, 0.0), (1.5, 1.0, 0.0),
-              (1.0, 1.0, 1.0), (2.0, 0.0, 1.0), (0.0, 0.0, 2.0), (0.0, 3.0, 0.0))
+SHAPES_KPA = ((0.0, 0.0, 0.0), (0.5, 0.0, 0.0), (2.0, 0.0, 0.0), (5.0, 0.0, 0.0),
+              (10.0, 0.0, 0.0), (30.0, 0.0, 0.0), (1.5, 1.0, 0.0), (1.0, 1.0, 1.0),
+              (30.0, 5.0, 5.0), (2.0, 0.0, 1.0), (0.0, 0.0, 2.0), (0.0, 3.0, 0.0))
 
 
 def _turn_deg(r):
