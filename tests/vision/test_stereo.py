@@ -219,3 +219,18 @@ def test_views_are_deterministic_for_their_seed(bent, cams):
     b = ViewRenderer.for_rig(cams[0], ring, seed=4).render_rod(shape.points_m, markers)[0]
     c = ViewRenderer.for_rig(cams[0], ring, seed=5).render_rod(shape.points_m, markers)[0]
     assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_with_fewer_markers_allowed_a_lost_tip_leaves_the_rest(bent, cams):
+    ring, markers, shape = bent
+    lenient = ring.replace(vision=dataclasses.replace(ring.vision, min_markers=9))
+    r = [ViewRenderer.for_rig(c, ring, seed=v) for v, c in enumerate(cams)]
+    views = [r[v].render_rod(shape.points_m, markers)[0] for v in range(2)]
+    t = r[1].truth(markers)
+    c, rad = t.centres_px[9], t.radius_px[9]
+    cv2.circle(views[1], (int(c[0]), int(c[1])), int(rad + 3), (200, 200, 200), -1)
+    est = StereoEstimator(lenient, cams).estimate(views)
+    assert est.valid and est.found == (10, 9)
+    assert np.isnan(est.tip_m).all() and est.confidence[9] == 0.0
+    assert np.max(np.linalg.norm(est.points_m[:9] - markers.points_m[:9], axis=1)) < 1e-3
+    assert np.max(_angle_deg(est.tangents[:9], markers.tangents[:9])) < 1.5
