@@ -133,7 +133,7 @@ def test_the_playback_view_follows_the_scrubber(view, server):
                   ".addEventListener('load', () => { window.viserLoads += 1; })")
     _at(server, 0.0)
     view.evaluate(f"window.softarm.trialView.open({server.trial_id})")
-    view.wait_for_function("document.querySelector('#panel-trialview').dataset.viz === 'docked'")
+    view.wait_for_function("document.querySelector('#panel-trialview')?.dataset.viz === 'docked'")
     _scene_is_the_centre_of_viser(view)
     scene = view.locator("#viser-scene")
     end = view.evaluate("window.softarm.trialView.duration")

@@ -78,7 +78,10 @@ def page(browser, server):
     pg.set_viewport_size({"width": 1280, "height": 800})
     # Waits on conditions, generously: a starved box makes them later, not different.
     pg.set_default_timeout(120000)
-    pg.wait_for_function("document.querySelector('#compare').dataset.state === 'ready'")
+    # The new tab may not have its document yet (CI: "null .dataset", which ends the wait
+    # at once rather than retrying): wait for it, and for the page's own word.
+    pg.wait_for_load_state("domcontentloaded")
+    pg.wait_for_function("document.querySelector('#compare')?.dataset.state === 'ready'")
     yield pg
     context.close()
 
@@ -167,14 +170,14 @@ def test_a_typed_shift_replaces_the_computed_one(page, server):
 def test_a_refused_comparison_draws_nothing_and_says_why(page, server):
     page.fill("#cmp-ids", str(server.ids[0]))
     page.click("#cmp-form button[type=submit]")
-    page.wait_for_function("document.querySelector('#compare').dataset.state === 'error'")
+    page.wait_for_function("document.querySelector('#compare')?.dataset.state === 'error'")
     assert "at least 2 trials" in page.inner_text("#cmp-msg")
     assert page.locator("#cmp-frames figure").count() == 0
     assert page.locator("#cmp-shifts tbody tr").count() == 0
     page.fill("#cmp-ids", ",".join(map(str, server.ids[:2])))
     page.select_option("#cmp-align", "convergence")
     page.click("#cmp-form button[type=submit]")
-    page.wait_for_function("document.querySelector('#compare').dataset.state === 'error'")
+    page.wait_for_function("document.querySelector('#compare')?.dataset.state === 'error'")
     assert f"trial {server.ids[0]} did not converge" in page.inner_text("#cmp-msg")
 
 
@@ -183,12 +186,12 @@ def test_a_campaign_tag_names_the_trials(page, server):
     page.fill("#cmp-tag", "campaign:cmp")
     page.select_option("#cmp-align", "start")
     page.click("#cmp-form button[type=submit]")
-    page.wait_for_function("document.querySelector('#compare').dataset.state === 'ready'")
+    page.wait_for_function("document.querySelector('#compare')?.dataset.state === 'ready'")
     assert page.evaluate("window.softarm.data.ids") == server.ids[:2]
     assert page.input_value("#cmp-ids") == ",".join(map(str, server.ids[:2]))
     assert "tag=campaign%3Acmp" in page.url
     page.fill("#cmp-ids", "")
     page.fill("#cmp-tag", "nobody")
     page.click("#cmp-form button[type=submit]")
-    page.wait_for_function("document.querySelector('#compare').dataset.state === 'error'")
+    page.wait_for_function("document.querySelector('#compare')?.dataset.state === 'error'")
     assert "tag “nobody” has 0 trials" in page.inner_text("#cmp-msg")

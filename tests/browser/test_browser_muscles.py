@@ -148,11 +148,11 @@ def test_target_from_four_pressures_a_trial_and_its_history(page, server):
         "?.textContent || '').split('/').length === 4", timeout=30000)
     assert row.locator("td.pressures").inner_text().count("/") == 3  # four final pressures
     row.click()
-    page.wait_for_function("document.querySelector('#chart-detail-p').dataset.muscles"
+    page.wait_for_function("document.querySelector('#chart-detail-p')?.dataset.muscles"
                            f" === '{','.join(NAMES)}'", timeout=30000)
     # The trial view: its pressure plot shows every muscle's commanded and measured pressure.
     row.locator("a.view").click()
-    page.wait_for_function(f"document.querySelector('#panel-trialview').dataset.trial === '{tid}'",
+    page.wait_for_function(f"document.querySelector('#panel-trialview')?.dataset.trial === '{tid}'",
                            timeout=30000)
     assert page.get_attribute("#tv-plot-pressure", "data-signals") == \
         ",".join(f"P{i} {k}" for i in range(1, 5) for k in ("cmd", "meas"))

@@ -52,7 +52,7 @@ def _view(page, server) -> dict:
     want = page.evaluate("""() => { const v = window.softarm.trialView;
         return v.frames.length ? v.frameLoad.want : null; }""")
     try:
-        page.wait_for_function(f"document.querySelector('#tv-frame').dataset.n === '{want}'",
+        page.wait_for_function(f"document.querySelector('#tv-frame')?.dataset.n === '{want}'",
                                timeout=10000)
     except Exception as exc:
         state = page.evaluate("() => { const v = window.softarm.trialView; return {...v.frameLoad,"
@@ -75,7 +75,7 @@ def test_scrub_moves_frame_pose_and_cursors_together(page, server):
     tid = server.ids[0]
     page.evaluate("window.softarm.history.load()")
     page.locator(f"#hist-table tbody tr[data-id='{tid}'] a.view").click()
-    page.wait_for_function(f"document.querySelector('#panel-trialview').dataset.trial === '{tid}'"
+    page.wait_for_function(f"document.querySelector('#panel-trialview')?.dataset.trial === '{tid}'"
                            " && !document.querySelector('#panel-trialview').hidden")
     assert "playback" in page.inner_text(f"#hist-table tbody tr[data-id='{tid}'] td.meta")
     _three_d_beside_the_frame(page)
@@ -105,7 +105,7 @@ def test_scrub_moves_frame_pose_and_cursors_together(page, server):
     _scrub(page, 0.0)
     page.select_option("#tv-speed", "1")
     page.click("#tv-play")
-    page.wait_for_function("Number(document.querySelector('#panel-trialview').dataset.t) > 0.5",
+    page.wait_for_function("Number(document.querySelector('#panel-trialview')?.dataset.t) > 0.5",
                            timeout=10000)
     page.click("#tv-play")
     c = _view(page, server)
@@ -155,7 +155,7 @@ def _three_d_beside_the_frame(page) -> None:
 def test_chosen_signals_and_log_axis(page, server):
     tid = server.ids[1]
     page.locator(f"#hist-table tbody tr[data-id='{tid}'] a.view").click()
-    page.wait_for_function(f"document.querySelector('#panel-trialview').dataset.trial === '{tid}'")
+    page.wait_for_function(f"document.querySelector('#panel-trialview')?.dataset.trial === '{tid}'")
     plot = "#tv-plot-theta"
     page.click(f"{plot} .sp-pick summary")
     page.check(f"{plot} .sp-list input[value='P1 cmd']")
@@ -213,7 +213,8 @@ def test_search_groups_diff_and_tags(page, server):
     assert "pressure_kpa" in differs.first.text_content()
 
     page.locator(f"#hist-table tbody tr[data-id='{near}'] a.view").click()
-    page.wait_for_function(f"document.querySelector('#panel-trialview').dataset.trial === '{near}'")
+    page.wait_for_function(
+        f"document.querySelector('#panel-trialview')?.dataset.trial === '{near}'")
     page.fill("#tv-tags", "playback, looked-at")
     page.fill("#tv-note", "seen in the trial view")
     page.click("#tv-meta button")

@@ -14,6 +14,25 @@ schemathesis = pytest.importorskip("schemathesis")
 MAX_EXAMPLES = 12
 
 
+def a_422_names_its_field(ctx, response, case):
+    """What stands for schemathesis' positive_data_acceptance: a request the schema allows may
+    still break a rule no JSON schema states (a frequency too slow for its duration, a
+    pressure above this rig's limit for one channel: app/server/api/errors.py
+    ``Unprocessable``), and gets the documented 422. That check failed such a 422 whenever
+    hypothesis drew one (CI, a periodic trajectory at 0.92 Hz for 0.33 s); this one holds
+    every 422 to the error shape the API promises: the wrong field named, with why."""
+    if response.status_code != 422:
+        return None
+    body = response.json()
+    errors = body.get("errors") if isinstance(body, dict) else None
+    assert isinstance(body, dict) and isinstance(body.get("detail"), str) and body["detail"], \
+        f"a 422 without its detail: {body!r}"
+    assert errors and all(isinstance(e.get("field"), str) and e["field"]
+                          and isinstance(e.get("message"), str) and e["message"]
+                          for e in errors), f"a 422 that names no field: {body!r}"
+    return None
+
+
 # The paper's two-muscle arm, and the four-muscle arm (pressure vectors, free parameters and
 # the shape query's form differ by rig: /openapi.json states each rig's).
 RIGS = {"sim": ({}, [5, 0]), "sim_2section": ({"rig": "rigs/sim_2section.toml"}, [5, 0, 0, 5])}
@@ -40,7 +59,9 @@ def test_every_route_answers_as_its_schema_says(tmp_path, rig):
             @settings(max_examples=MAX_EXAMPLES, deadline=None, database=None,
                       suppress_health_check=list(HealthCheck))
             def run(case):
-                case.call_and_validate(headers=AUTH)
+                case.call_and_validate(headers=AUTH,
+                                       excluded_checks=[schemathesis.checks.positive_data_acceptance],
+                                       additional_checks=[a_422_names_its_field])
 
             try:
                 run()
