@@ -198,7 +198,11 @@ def _lock_step(rig: RigParams, spec: TrialSpec, controller: ControllerParams | N
     """What a lock-step trial needs, for posture and tracking trials alike: the controller,
     the seeded plant, the period, the measurement delay in periods and the state source (the
     plant's theta plus seeded noise, or rendered frames through the marker estimator)."""
-    ctrl = QPController(rig, controller or rig.controller)
+    # The controller runs at the trial's rate and must know it: its time constants (the
+    # correction's, the shape low-pass, the regulators' lag) are converted to periods of
+    # config.rate_hz. Before, --rate-hz 2 ran a controller that believed it ran at 30 Hz.
+    config = dataclasses.replace(controller or rig.controller, rate_hz=spec.rate_hz)
+    ctrl = QPController(rig, config)
     plant = make_plant(spec.plant, perturb_rig(rig, spec.seed, spec.perturbation))
     rng = np.random.default_rng(spec.seed)
     dt = 1.0 / spec.rate_hz

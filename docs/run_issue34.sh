@@ -34,6 +34,14 @@ run ec_fig6_paper       $F6 --pressures-kpa 20 30 --seed 5 --plant elastica-endc
 run ec_nu5_nu10         $F6 --pressures-kpa 20 --seed 5 --plant elastica-endclamp --sweep plant.air_damping_n_s_m2=0.8988,1.7976
 run ec_fig6_2hz         convergence --pressures-kpa 20 --trials 3 --duration-s 15 --workers 2 --seed 5 \
                         --plant elastica-endclamp --rate-hz 2
+# The next session (the controller told the trial's rate, the stillness test a time): the
+# 2 Hz run again, the same with the stillness test in periods (a temporary edit of
+# core/model_correction.py still_periods to return (5.0, 10); ec_fig6_2hz_rate_periods), and
+# the whole of Fig. 6 at 2 Hz.
+run ec_fig6_2hz_rate    convergence --pressures-kpa 20 --trials 3 --duration-s 15 --workers 2 --seed 5 \
+                        --plant elastica-endclamp --rate-hz 2
+run ec_fig6_2hz_all     convergence --pressures-kpa 10 20 30 --trials 3 --duration-s 15 --workers 2 \
+                        --seed 5 --plant elastica-endclamp --rate-hz 2
 # Not run in issue 34's session (the loaded box's time ran out): the two below.
 run centred_tracking_0.2hz tracking --frequency-hz 0.2 --trials 3 --seed 5 --mode p --workers 2 --plant elastica
 run ec_tracking_0.2hz_oracle tracking --frequency-hz 0.2 --trials 3 --seed 5 --mode p --workers 2 \

@@ -127,3 +127,16 @@ def test_the_wind_up_limit_is_validated(rig):
             dataclasses.replace(rig.controller, **{name: 0.0})
     with pytest.raises(RigError, match="clamp_term"):
         dataclasses.replace(rig.controller, clamp_term="no")
+
+
+def test_a_lock_step_trial_tells_the_controller_its_rate(rig):
+    """`softarm experiment --rate-hz 2` ran a controller configured for 30 Hz: its time
+    constants, counted in periods of its own rate, were 15x too long. The trial's rate is the
+    controller's now, and at 30 Hz nothing changes."""
+    from core.experiments import _lock_step
+
+    slow = _lock_step(rig, TrialSpec(rate_hz=2.0, duration_s=1.0), None)
+    assert slow[0].config.rate_hz == 2.0 and slow[2] == 0.5
+    assert slow[0].correction._window == 1
+    fast = _lock_step(rig, TrialSpec(duration_s=1.0), None)
+    assert fast[0].config == rig.controller
