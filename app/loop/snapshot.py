@@ -81,8 +81,10 @@ def snapshot(*, t_s: float, state: str, rig_kind: str, grid: Grid, estimate: Any
 
 
 def plain(value: Any) -> Any:
-    """``value`` as JSON holds it (a controller's own record, issue 37): numpy scalars and
-    arrays as numbers and lists, a non-finite number as null, anything else as its words."""
+    """``value`` as JSON holds it: numpy scalars and arrays as numbers and lists, a
+    non-finite number as null (the records' JSON refuses NaN), anything else as its words, so
+    a record is never lost to a type json cannot write. The one such function (a
+    controller's own record, a trajectory's spec, a tracking summary)."""
     if isinstance(value, dict):
         return {str(k): plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):

@@ -26,6 +26,7 @@ from sqlmodel import Session, select
 from app.columns import flatten
 from app.loop.protocol import ESTOP, FAULT, IDLE
 from app.loop.runner import LoopRunner, RunnerError, TrialSpec
+from app.loop.snapshot import plain
 from app.server.api.errors import Conflict, NotFound, Unavailable, Unprocessable
 from app.server.api.schemas import (
     ID_MAX,
@@ -55,7 +56,6 @@ from app.server.records.db import (
 )
 from app.server.services.calibration_job import CALIBRATION_SOURCE
 from app.server.services.trajectories import (
-    json_safe,
     resolve_trajectory,
     summary_json,
     tracking_procedure,
@@ -266,8 +266,8 @@ def _start_tracking(lab: Lab, runner: LoopRunner, body: TrialCreate,
     def end_record() -> dict[str, Any]:
         summary = summary_json(procedure)
         if choice is not None:
-            summary["cycle_rms"] = json_safe(procedure.cycle_rms())
-            summary["controller_end"] = json_safe(procedure.end_summary) \
+            summary["cycle_rms"] = plain(procedure.cycle_rms())
+            summary["controller_end"] = plain(procedure.end_summary) \
                 if procedure.end_summary else None
         return {"tracking_json": dumps(summary)}
 

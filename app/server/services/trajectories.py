@@ -10,11 +10,11 @@ changes nothing.
 
 from __future__ import annotations
 
-import math
 import re
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from app.loop.snapshot import plain
 from app.server.api.errors import Unprocessable
 from app.server.api.schemas import ShapeSpec, TrajectorySpec
 from core.controller import QPController
@@ -26,7 +26,7 @@ if TYPE_CHECKING:
     from app.server.lab import Lab
 
 __all__ = ["BuiltTrajectory", "resolve_trajectory", "tracking_procedure", "summary_json",
-           "trajectory_key", "json_safe", "min_frequency_hz"]
+           "trajectory_key", "min_frequency_hz"]
 
 
 @dataclass(frozen=True)
@@ -43,20 +43,6 @@ class BuiltTrajectory:
     @property
     def duration_s(self) -> float:
         return float(self.trajectory.duration_s)
-
-
-def json_safe(value: Any) -> Any:
-    """``value`` with numpy scalars and arrays as plain numbers and lists, non-finite floats as
-    None (the records' JSON refuses NaN)."""
-    if isinstance(value, dict):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    if hasattr(value, "tolist"):  # numpy arrays and scalars
-        return json_safe(value.tolist())
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    return value
 
 
 def _shape(lab: Lab, spec: ShapeSpec, field: str) -> tuple[Target, dict[str, Any]]:
@@ -130,7 +116,7 @@ def resolve_trajectory(lab: Lab, spec: TrajectorySpec,
     first = trajectory.at(0.0).as_target()
     record["theta_markers_rad"] = [round(float(v), 6) for v in first.theta_markers_rad]
     source = "pressure" if known is not None else "trajectory"
-    return BuiltTrajectory(trajectory, record, json_safe(trajectory.spec()), first, source,
+    return BuiltTrajectory(trajectory, record, plain(trajectory.spec()), first, source,
                            spec.lead_s)
 
 
@@ -190,7 +176,7 @@ def tracking_procedure(controller: QPController, built: BuiltTrajectory) -> Trac
 
 def summary_json(procedure: TrackingProcedure) -> dict[str, Any]:
     """The procedure's tracking summary as the record keeps it (non-finite figures null)."""
-    return json_safe(procedure.summary().to_json())
+    return plain(procedure.summary().to_json())
 
 
 def trajectory_key(target: dict[str, Any]) -> str:

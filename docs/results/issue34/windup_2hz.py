@@ -1,10 +1,9 @@
 """Issue 34, Fig. 6 at 2 Hz, end-clamped rod, 30 kPa, seed 7: the correction's peak |b| with
 the marker noise on (TrialSpec's default, 0.01 rad) and off; the wind-up limit is 0.095 N m."""
-import sys
-import numpy as np
 import core.controller as cc
-from core.params import load_rig
 from core.experiments import TrialSpec, plant_target, run_trial
+from core.params import load_rig
+
 peaks = []
 orig = cc.MomentCorrection.update
 def update(self, theta, applied):
