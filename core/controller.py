@@ -48,7 +48,12 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from core.model_correction import MomentCorrection, authority_n_m, still_periods
+from core.model_correction import (
+    MIN_TIME_CONSTANT_PERIODS,
+    MomentCorrection,
+    authority_n_m,
+    still_periods,
+)
 from core.models import RodModel
 from core.params import ControllerParams, RigParams
 
@@ -168,7 +173,8 @@ class QPController:
         smoothing, window = still_periods(rate)
         self.correction = (MomentCorrection(
             self.model, lag_periods=rig.regulator.time_constant_s * rate,
-            time_constant_periods=self.config.correction_time_constant_s * rate,
+            time_constant_periods=max(self.config.correction_time_constant_s * rate,
+                                      MIN_TIME_CONSTANT_PERIODS),
             still_rad=self.config.correction_still_rad, smoothing_periods=smoothing,
             window_periods=window)
             if self.config.model_correction else None)

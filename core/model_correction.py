@@ -26,7 +26,7 @@ import numpy as np
 from core.models import RodModel
 
 __all__ = ["MomentCorrection", "authority_n_m", "STILL_SMOOTHING_S", "STILL_WINDOW_S",
-           "still_periods"]
+           "MIN_TIME_CONSTANT_PERIODS", "still_periods"]
 
 # The stillness test's shape low-pass and window, in seconds: 5 and 10 periods at the 30 Hz
 # they were chosen at (issue 34). Counted in periods, at the paper's 2 Hz they were 2.5 s and
@@ -34,6 +34,15 @@ __all__ = ["MomentCorrection", "authority_n_m", "STILL_SMOOTHING_S", "STILL_WIND
 # end-clamped rod, 0/3: docs/results.md "Issue 34"). At 30 Hz the periods are the same.
 STILL_SMOOTHING_S = 5.0 / 30.0
 STILL_WINDOW_S = 10.0 / 30.0
+
+
+# The estimate's low-pass is at least this many periods. Its 0.15 s is 4.5 periods at 30 Hz
+# but 0.3 at the paper's 2 Hz, where it averaged no marker noise and one Fig. 6 trial wound up
+# after converging (peak |b| 0.0955 N m with the noise, 0.057 without). Chosen on the tuning
+# seeds 0-2 (docs/results/issue34/choose_tau_floor_2hz.py): floors 0 / 2 / 4 periods all 9/9,
+# mean time 3.44 / 4.61 / 5.78 s, peak |b| 0.070 / 0.051 / 0.044 N m; 2 takes most of the
+# noise out of b for 1.2 s. At 30 Hz it changes nothing.
+MIN_TIME_CONSTANT_PERIODS = 2.0
 
 
 def still_periods(rate_hz: float) -> tuple[float, int]:

@@ -66,6 +66,10 @@ def test_the_stillness_test_is_a_time_not_a_count_of_periods(rig, statics):
     assert ctl.correction.peak_n_m() > 0.0
     fast = QPController(rig).correction
     assert [fast.update(shape.theta, applied) for _ in range(11)] == [False] * 10 + [True]
+    # The estimate's low-pass: 0.15 s (4.5 periods) at 30 Hz, at least 2 periods at 2 Hz
+    # (0.3 of a period averaged no noise there: a Fig. 6 trial wound up).
+    assert fast._gain == pytest.approx(1.0 - np.exp(-1.0 / 4.5))
+    assert ctl.correction._gain == pytest.approx(1.0 - np.exp(-1.0 / 2.0))
 
 
 def test_the_correction_is_on_by_default_and_closes_the_offset_of_a_weak_arm(rig):
