@@ -151,6 +151,8 @@ class FoxgloveLive:
             "command_kpa": s.get("command_kpa"), "measured_kpa": s.get("measured_kpa"),
             "gain": s.get("gain"), "theta_rad": s.get("theta_markers_rad"),
             "target_theta_rad": s.get("target_markers_rad"),
+            # A named controller's own record of the period (issue 37), as in the export.
+            "controller": (s.get("trial") or {}).get("controller"),
         }, log_time=now)
         self.published = k + 1
         if self.scene.has_sinks():
