@@ -42,6 +42,10 @@ run ec_fig6_2hz_rate    convergence --pressures-kpa 20 --trials 3 --duration-s 1
                         --plant elastica-endclamp --rate-hz 2
 run ec_fig6_2hz_all     convergence --pressures-kpa 10 20 30 --trials 3 --duration-s 15 --workers 2 \
                         --seed 5 --plant elastica-endclamp --rate-hz 2
+# The floor on the correction's low-pass (2 periods), chosen on seeds 0-2 with
+# `python docs/results/issue34/choose_tau_floor_2hz.py 0 0 2 4`, reported here:
+run ec_fig6_2hz_floor2  convergence --pressures-kpa 10 20 30 --trials 3 --duration-s 15 --workers 2 \
+                        --seed 5 --plant elastica-endclamp --rate-hz 2
 # Not run in issue 34's session (the loaded box's time ran out): the two below.
 run centred_tracking_0.2hz tracking --frequency-hz 0.2 --trials 3 --seed 5 --mode p --workers 2 --plant elastica
 run ec_tracking_0.2hz_oracle tracking --frequency-hz 0.2 --trials 3 --seed 5 --mode p --workers 2 \
