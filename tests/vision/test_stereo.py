@@ -199,16 +199,21 @@ def test_a_marker_hidden_in_one_view_lowers_only_its_confidence(bent, cams):
     assert np.linalg.norm(est.points_m[4] - markers.points_m[4]) < 1e-3
 
 
-def test_identities_that_disagree_between_the_views_are_refused(bent, cams):
+def _hidden_in_camera_2(bent, cams, index):
+    """The estimate, 9 of 10 markers enough, with marker ``index`` painted over in camera 2."""
     ring, markers, shape = bent
-    # With 9 of 10 enough, camera 2 losing marker 3 shifts its identities from there on.
     lenient = ring.replace(vision=dataclasses.replace(ring.vision, min_markers=9))
     r = [ViewRenderer.for_rig(c, ring, seed=v) for v, c in enumerate(cams)]
     views = [r[v].render_rod(shape.points_m, markers)[0] for v in range(2)]
     t = r[1].truth(markers)
-    c, rad = t.centres_px[2], t.radius_px[2]
+    c, rad = t.centres_px[index], t.radius_px[index]
     cv2.circle(views[1], (int(c[0]), int(c[1])), int(rad + 3), (200, 200, 200), -1)
-    est = StereoEstimator(lenient, cams).estimate(views)
+    return StereoEstimator(lenient, cams).estimate(views)
+
+
+def test_identities_that_disagree_between_the_views_are_refused(bent, cams):
+    # With 9 of 10 enough, camera 2 losing marker 3 shifts its identities from there on.
+    est = _hidden_in_camera_2(bent, cams, 2)
     assert not est.valid and est.found == (10, 9)
     assert est.reason.startswith("identities disagree between the views: marker 2 and marker 3 ")
 
@@ -222,14 +227,8 @@ def test_views_are_deterministic_for_their_seed(bent, cams):
 
 
 def test_with_fewer_markers_allowed_a_lost_tip_leaves_the_rest(bent, cams):
-    ring, markers, shape = bent
-    lenient = ring.replace(vision=dataclasses.replace(ring.vision, min_markers=9))
-    r = [ViewRenderer.for_rig(c, ring, seed=v) for v, c in enumerate(cams)]
-    views = [r[v].render_rod(shape.points_m, markers)[0] for v in range(2)]
-    t = r[1].truth(markers)
-    c, rad = t.centres_px[9], t.radius_px[9]
-    cv2.circle(views[1], (int(c[0]), int(c[1])), int(rad + 3), (200, 200, 200), -1)
-    est = StereoEstimator(lenient, cams).estimate(views)
+    markers = bent[1]
+    est = _hidden_in_camera_2(bent, cams, 9)
     assert est.valid and est.found == (10, 9)
     assert np.isnan(est.tip_m).all() and est.confidence[9] == 0.0
     assert np.max(np.linalg.norm(est.points_m[:9] - markers.points_m[:9], axis=1)) < 1e-3
