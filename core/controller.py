@@ -49,9 +49,9 @@ import osqp
 import scipy.sparse as sp
 
 from core.model_correction import (
-    MIN_TIME_CONSTANT_PERIODS,
     MomentCorrection,
     authority_n_m,
+    low_pass_periods,
     still_periods,
 )
 from core.models import RodModel
@@ -173,8 +173,8 @@ class QPController:
         smoothing, window = still_periods(rate)
         self.correction = (MomentCorrection(
             self.model, lag_periods=rig.regulator.time_constant_s * rate,
-            time_constant_periods=max(self.config.correction_time_constant_s * rate,
-                                      MIN_TIME_CONSTANT_PERIODS),
+            time_constant_periods=low_pass_periods(self.config.correction_time_constant_s,
+                                                   rate),
             still_rad=self.config.correction_still_rad, smoothing_periods=smoothing,
             window_periods=window)
             if self.config.model_correction else None)

@@ -26,7 +26,7 @@ import numpy as np
 from core.models import RodModel
 
 __all__ = ["MomentCorrection", "authority_n_m", "STILL_SMOOTHING_S", "STILL_WINDOW_S",
-           "MIN_TIME_CONSTANT_PERIODS", "still_periods"]
+           "MIN_TIME_CONSTANT_PERIODS", "low_pass_periods", "still_periods"]
 
 # The stillness test's shape low-pass and window, in seconds: 5 and 10 periods at the 30 Hz
 # they were chosen at (issue 34). Counted in periods, at the paper's 2 Hz they were 2.5 s and
@@ -43,6 +43,12 @@ STILL_WINDOW_S = 10.0 / 30.0
 # mean time 3.44 / 4.61 / 5.78 s, peak |b| 0.070 / 0.051 / 0.044 N m; 2 takes most of the
 # noise out of b for 1.2 s. At 30 Hz it changes nothing.
 MIN_TIME_CONSTANT_PERIODS = 2.0
+
+
+def low_pass_periods(time_constant_s: float, rate_hz: float) -> float:
+    """The estimate's low-pass at ``rate_hz``, in periods: its time constant, at least
+    MIN_TIME_CONSTANT_PERIODS."""
+    return max(time_constant_s * rate_hz, MIN_TIME_CONSTANT_PERIODS)
 
 
 def still_periods(rate_hz: float) -> tuple[float, int]:
