@@ -10,7 +10,7 @@ Two aligned 8-byte integers, each written and read by one machine store or load 
 element of a page-aligned mapping), so a reader sees either a cell's old value or its new
 one, never a mix. Not ``struct.pack_into``: it zeroes its bytes before it writes them, one
 byte at a time, and a reader in between read a count of 0 or a time of 0 from a live loop
-(a spurious stall that killed it: bench/README.md, issue 33; tests/loop/test_heartbeat.py
+(a spurious stall that killed it: bench/README.md, issue 33; tests/server/test_heartbeat.py
 catches it). The writer stores the time before the count, and the reader loads the count
 before the time, so the time read is from the count's period or a newer one.
 """

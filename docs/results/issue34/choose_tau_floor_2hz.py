@@ -2,7 +2,11 @@
 in periods (at 2 Hz its 0.15 s is 0.3 of a period: gain 0.96, no averaging of the marker
 noise, and one trial wound up; docs/results.md "Issue 34"). CHOOSING run: seeds 0-2 (the
 tuning seeds). Usage: python choose_tau_floor_2hz.py SEED0 [FLOOR ...]; prints one line per
-floor: converged, mean time to 0.15, peak |b| (N m), wind-up faults."""
+floor: converged, mean time to 0.15, peak |b| (N m), wind-up faults.
+
+Run (and recorded in choose_tau_floor_2hz.log) at commit e5861ef, before the floor it chose
+was built in: it applies each floor to the low-pass's periods itself. Since commit 1666b63
+the controller applies a floor of 2 first, so floors below 2 here read as 2."""
 import sys
 from multiprocessing import Pool
 
