@@ -31,6 +31,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,7 +39,7 @@ from app.loop import protocol as p
 from app.loop.heartbeat import Heartbeat
 from app.loop.runner import LoopRunner, RunnerError, TrialSpec
 
-__all__ = ["Boot", "child_main", "status_of", "Commands"]
+__all__ = ["Boot", "child_main", "run_connections", "status_of", "Commands"]
 
 log = logging.getLogger("softarm.loop")
 
@@ -367,27 +368,34 @@ class Commands:
             self.watch = _watch_twin(self.runner, pid)
 
 
-def child_main(conn_in: Any, conn_out: Any, boot: Boot) -> int:
+def child_main(conn_in: Any, conn_out: Any, boot: Boot, *,
+               on_built: Callable[[LoopRunner], None] | None = None,
+               in_process: bool = False) -> int:
     """The loop process: build the rig and the loop, run the web process's commands until it
     says stop or is gone, then stop the loop (which vents). Returns the exit code: 0, or 3
     when the loop thread itself ended (a bug outside its period's guard): the process then
     exits, so that the web process sees a dead loop (vent, abort, fault) rather than a silent
-    one."""
-    logging.basicConfig(level=boot.log_level,
-                        format="%(asctime)s %(levelname)s %(name)s [loop process]: %(message)s")
-    # SIGUSR1 prints every thread's stack to stderr: the web process asks for it before it
-    # kills a stalled loop process, so the log says where the loop thread was held.
-    import faulthandler
-    import signal
-    import sys
+    one. ``in_process``: the same, as a thread of the web process over an in-memory channel
+    (app/server/supervision/links.py ``ThreadLink``), which keeps that process's logging and
+    signals; ``on_built`` is handed the runner (its tests reach into it)."""
+    if not in_process:
+        logging.basicConfig(level=boot.log_level, format="%(asctime)s %(levelname)s "
+                            "%(name)s [loop process]: %(message)s")
+        # SIGUSR1 prints every thread's stack to stderr: the web process asks for it before
+        # it kills a stalled loop process, so the log says where the loop thread was held.
+        import faulthandler
+        import signal
+        import sys
 
-    faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
+        faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
     sender = _Sender(conn_out, boot.view_name)
     heartbeat = None
     try:
         if boot.view_name is not None:
             heartbeat = Heartbeat(f"{boot.view_name}-hb", create=True)
         runner, recorder, watch = _build(boot, sender, heartbeat)
+        if on_built is not None:
+            on_built(runner)
     except Exception as exc:  # noqa: BLE001 - said to the web process, which refuses to start
         log.error("loop process: the rig did not start: %s", exc, exc_info=log.isEnabledFor(
             logging.DEBUG))
@@ -476,18 +484,23 @@ def _prioritise(runner: LoopRunner, boot: Boot) -> str:
     return granted
 
 
-def main(argv: list[str]) -> int:
-    """``python -m app.loop.child CMD_FD PUB_FD`` (started by LoopProcess): the first
-    message on the command pipe is the Boot."""
-    from multiprocessing.connection import Connection
-
-    conn_in = Connection(int(argv[0]), writable=False)
-    conn_out = Connection(int(argv[1]), readable=False)
+def run_connections(conn_in: Any, conn_out: Any, **how: Any) -> int:
+    """The loop on two connections whose first message is the Boot (``child_main``'s
+    keywords in ``how``)."""
     try:
         boot = conn_in.recv()
     except (EOFError, OSError):
         return 1
-    return child_main(conn_in, conn_out, boot)
+    return child_main(conn_in, conn_out, boot, **how)
+
+
+def main(argv: list[str]) -> int:
+    """``python -m app.loop.child CMD_FD PUB_FD`` (started by ``ProcessLink``,
+    app/server/supervision/links.py): the first message on the command pipe is the Boot."""
+    from multiprocessing.connection import Connection
+
+    return run_connections(Connection(int(argv[0]), writable=False),
+                           Connection(int(argv[1]), readable=False))
 
 
 if __name__ == "__main__":

@@ -15,12 +15,11 @@ import math
 import sys
 import threading
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from sqlmodel import Session, select
 
-from app.loop.runner import LoopRunner
 from app.server.api.errors import Conflict, NotFound, Unprocessable
 from app.server.api.schemas import ControllerSpec, TargetSpec, free_parameters
 from app.server.records.db import (
@@ -44,8 +43,11 @@ from core.controller import QPController
 from core.loop import Target, target_from_markers, target_from_pressures
 from core.params import ControllerParams, RigError, RigParams, load_rig, rig_to_dict
 from core.pressure import PressureError, PressureLimits
-from core.rig import Rig, build_rig
+from core.rig import Rig
 from core.statics import StaticShape, StaticsSolver
+
+if TYPE_CHECKING:
+    from app.server.supervision.loop_client import LoopClient
 
 __all__ = ["Lab", "unprocessable", "target_statics"]
 
@@ -87,8 +89,8 @@ class Lab:
         self.controller_config: ControllerParams = self.rig_params.controller
         self.hold_s = settings.hold_s
         self.engine = None
-        self.rig: Rig | None = None
-        self.runner: LoopRunner | None = None
+        self._rig: Rig | None = None  # without devices: the loop owns them (``rig``)
+        self.runner: LoopClient | None = None
         self.recorder: Recorder | None = None
         self.viz: Any = None
         self.frames: Any = None  # app.server.records.frames.FrameStore, when frames are recorded
@@ -138,67 +140,41 @@ class Lab:
         self.hub.attach(loop)
         self.recorder = Recorder(self.engine, s.flush_s)
         self.recorder.start()
-        if self.loop_in_process_of_its_own:
-            self._start_loop_process()
-        else:
-            self._start_loop_thread()
+        self._start_loop()
 
     @property
     def loop_in_process_of_its_own(self) -> bool:
         """``loop_process`` on the twin and the hardware rig. The in-process sim (``twin``
-        off) is the loop stepping its plant in lock-step in this process, by definition."""
+        off) steps its plant in lock-step inside the loop, so its loop is a thread of this
+        process; either way it is reached through the one protocol (app/loop/protocol.py)."""
         s = self.settings
         return s.loop_process and (self.rig_params.kind != "sim" or s.twin)
 
-    def _start_loop_thread(self) -> None:
-        """The loop as a thread of this process (``loop_process`` off)."""
-        s = self.settings
-        self.rig = self._build_rig()
-        estimator = None
-        if s.state_source == "vision":
-            from core.vision.estimator import MarkerEstimator
+    @property
+    def rig(self) -> Rig | None:
+        """The rig as this process sees it: where the loop runs in this process, its own rig
+        (tests read its devices; only the loop commands them); otherwise one without devices
+        (its grid), the devices being the loop process's alone."""
+        local = getattr(self.runner, "local", None)
+        return local.rig if local is not None else self._rig
 
-            estimator = MarkerEstimator(self.rig_params)
-        self.runner = LoopRunner(
-            self.rig, self.hub, estimator=estimator,
-            controller=QPController(self.rig_params, self.controller_config),
-            recorder=self.recorder, state_source=s.state_source,
-            truth_noise_rad=s.truth_noise_rad, sim_speed=s.sim_speed,
-            camera_silence_s=s.camera_silence_s,
-            estimate_grace_periods=s.estimate_grace_periods, seed=s.seed)
-        self._attach_listeners()
-        if self.twin is not None:
-            self.runner.health_checks.append(self.twin.fault)
-            self.runner.fault_context = self.twin.explain
-            # The heartbeat judged in the twin's terms: time it waited for a CPU is not stale.
-            self.runner.observer.twin_waited_since = getattr(self.twin, "waited_since", None)
-        self._start_viewers()
-        self.runner.start()
-        s = self.settings
-        if s.loop_nice != 0:
-            self._set_loop_nice(s.loop_nice)
-        if s.rt_priority > 0:
-            self._set_loop_realtime(s.rt_priority)
-
-    def _start_loop_process(self) -> None:
-        """The loop and the rig's drivers in a process of their own
-        (app/server/supervision/loop_client.py).
-        This process keeps the twin's supervision and a rig without devices (its grid)."""
+    def _start_loop(self) -> None:
+        """The loop and the rig's drivers, in a process of their own or a thread of this one
+        (app/server/supervision/links.py), reached through one client
+        (app/server/supervision/loop_client.py). This process keeps the twin's supervision."""
         from app.loop.child import Boot
-        from app.server.supervision.loop_client import LoopProcess, LoopProcessError
+        from app.server.supervision.loop_client import LoopClient, LoopProcessError
+        from app.server.supervision.twin_supervisor import TwinSupervisor
         from core.kinematics import make_grid
-        from core.rig import Rig
 
         s = self.settings
         endpoints = self._start_twin()
-        self.rig = Rig(self.rig_params, make_grid(self.rig_params), None, None)
+        self._rig = Rig(self.rig_params, make_grid(self.rig_params), None, None)
         estimator = None
         if s.state_source == "vision":
             from core.vision.estimator import MarkerEstimator
 
             estimator = MarkerEstimator(self.rig_params)
-        from app.server.supervision.twin_supervisor import TwinSupervisor
-
         boot = Boot(rig_params=self.rig_params, controller_config=self.controller_config,
                     seed=s.seed, endpoints=endpoints,
                     twin_pid=self.twin.pid if isinstance(self.twin, TwinSupervisor) else None,
@@ -209,14 +185,15 @@ class Lab:
                     opencv_threads=s.opencv_threads,
                     gil_switch_interval_s=s.gil_switch_interval_s,
                     log_level=logging.getLogger().getEffectiveLevel())
-        self.runner = LoopProcess(
+        self.runner = LoopClient(
             boot, self.hub, controller=QPController(self.rig_params, self.controller_config),
-            recorder=self.recorder, estimator=estimator, stall_s=s.loop_stall_s,
+            recorder=self.recorder, estimator=estimator,
+            in_process=not self.loop_in_process_of_its_own, stall_s=s.loop_stall_s,
             estop_confirm_s=s.estop_confirm_s)
         self._attach_listeners()
         if self.twin is not None and boot.twin_pid is None:
             # A twin this server did not start (twin_endpoints): its side channel's age,
-            # judged here and reported to the loop process.
+            # judged here and reported to the loop.
             self.runner.health_checks.append(self.twin.fault)
         self._start_viewers()
         try:
@@ -256,37 +233,6 @@ class Lab:
 
             log.info("garbage collector: %d startup objects frozen", freeze_startup_heap())
 
-    def _set_loop_nice(self, nice: int) -> None:
-        """The loop thread's nice value (its native id is a Linux task of its own)."""
-        import os
-
-        thread = self.runner._thread if self.runner is not None else None
-        tid = getattr(thread, "native_id", None)
-        if tid is None or not hasattr(os, "setpriority"):
-            return
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, nice)
-            log.info("control loop thread %d at nice %d", tid, nice)
-        except OSError as exc:
-            log.warning("loop_nice %d refused (%s): the loop runs at the default priority; "
-                        "grant CAP_SYS_NICE to use it", nice, exc)
-
-    def _set_loop_realtime(self, priority: int) -> None:
-        """The loop thread and its e-stop vent thread in SCHED_FIFO (each native id is a Linux
-        task of its own): the vent must not wait for a CPU behind the load either."""
-        from core.host import set_realtime
-
-        runner = self.runner
-        for thread in (getattr(runner, "_thread", None), getattr(runner, "_venter", None)):
-            tid = getattr(thread, "native_id", None)
-            if tid is None:
-                continue
-            why = set_realtime(priority, tid)
-            if why is not None:
-                log.warning("rt_priority: %s; the loop runs at the default priority", why)
-                return
-            log.info("%s thread %d real-time (SCHED_FIFO %d)", thread.name, tid, priority)
-
     def estop(self, reason: str = "e-stop") -> concurrent.futures.Future:
         """Vent the board now; the future holds what was done (supervision's EStopOutcome:
         vented or not, by the loop or by this process, in words). On threads of its own, so
@@ -298,12 +244,7 @@ class Lab:
         def act() -> EStopOutcome:
             if runner is None:
                 return EStopOutcome(False, "web", "the control loop is not running")
-            done = runner.estop(reason)
-            if isinstance(done, EStopOutcome):
-                return done
-            vented, error = done  # the loop as a thread of this process: LoopRunner
-            return EStopOutcome(vented, "loop", "vented by the control loop" if vented else
-                                f"the control loop sent the vent but {error}")
+            return runner.estop(reason)
         return self._estop_pool.submit(act)
 
     def stop(self) -> None:
@@ -315,8 +256,6 @@ class Lab:
             self.frames.stop()
         if self.recorder is not None:
             self.recorder.stop()
-        if self.rig is not None:
-            self.rig.close()
         if self.twin is not None:
             self.twin.stop()
         if self.engine is not None:
@@ -327,20 +266,6 @@ class Lab:
         if self.instance_lock is not None:
             self.instance_lock.release()
             self.instance_lock = None
-
-    def _build_rig(self) -> Rig:
-        """The rig file's rig; on a sim rig with ``settings.twin`` the twin as a child process
-        reached like hardware (app/server/supervision/twin_supervisor.py)."""
-        endpoints = self._start_twin()
-        if endpoints is None:
-            return build_rig(self.rig_params, self.settings.seed)
-        from core.rig import build_twin_rig
-
-        try:
-            return build_twin_rig(self.rig_params, endpoints)
-        except Exception:
-            self.twin.stop()
-            raise
 
     def _start_twin(self) -> Any:
         """On a sim rig with ``settings.twin``: the twin (started here, or the one given by
@@ -381,12 +306,10 @@ class Lab:
         shape) for ones on the new twin, on the loop thread between two periods; the old ones
         are closed. The loop stays in fault: the operator's resume re-arms the new board.
         Only a twin this server started can be restarted (not one given by twin_endpoints)."""
-        from app.server.supervision.loop_client import LoopProcess
         from app.server.supervision.twin_supervisor import TwinSupervisor
-        from core.rig import build_twin_rig
 
-        twin, runner, rig = self.twin, self.runner, self.rig
-        if not isinstance(twin, TwinSupervisor) or runner is None or rig is None:
+        twin, runner = self.twin, self.runner
+        if not isinstance(twin, TwinSupervisor) or runner is None:
             raise RuntimeError("this server did not start the twin (twin_endpoints): start "
                                "it again where it runs")
         with self._twin_lock:
@@ -395,22 +318,13 @@ class Lab:
             log.warning("restarting the digital twin (%s)", twin.fault())
             twin.stop()
             endpoints = twin.start()
-            if isinstance(runner, LoopProcess):
-                # The loop process opens the new twin's devices (the single owner).
-                try:
-                    runner.swap_twin(endpoints, twin.pid)
-                except Exception as exc:
-                    twin.stop()
-                    twin.mark_dead(f"digital twin restarted but not reachable: {exc}")
-                    raise
-                return
+            # The loop opens the new twin's devices (the single owner).
             try:
-                fresh = build_twin_rig(twin.params, endpoints)
+                runner.swap_twin(endpoints, twin.pid)
             except Exception as exc:
                 twin.stop()
                 twin.mark_dead(f"digital twin restarted but not reachable: {exc}")
                 raise
-            runner.swap_devices(fresh)
 
     def apply_rig(self, rig_params: RigParams) -> None:
         """Swap the model the controller, the statics and the estimator use (a calibration);

@@ -41,10 +41,10 @@ def test_every_command_is_declared_and_has_its_case_in_the_loop():
 
     assert {cls.__name__ for cls in declared} <= _cases(LoopCommands.run)
     # And every message the loop process sends up is one the web side matches.
-    from app.server.supervision.loop_client import LoopProcess
+    from app.server.supervision.inbox import Inbox
 
     up = {"Period", "Event", "SampleRow", "Progress", "TrialEnded", "Reply", "EStopDone"}
-    assert up <= _cases(LoopProcess._dispatch)
+    assert up <= _cases(Inbox.dispatch)
     assert {"Stop", "EStop", "ReportFault", "Call"} <= _cases(Commands.handle)
 
 

@@ -32,8 +32,7 @@ def _board_fault(lab):
 
 
 def _solver_failure(lab):
-    runner = lab.runner
-    ctl = runner.trial.spec.controller
+    ctl = lab.runner.local.trial.spec.controller  # the loop's own (in this process)
     ctl.solve = lambda *a, **k: ctl._failed("OSQP: primal infeasible", 0.0)
     return "solver failure: OSQP: primal infeasible"
 
@@ -41,7 +40,7 @@ def _solver_failure(lab):
 def _exception(lab):
     def boom():
         raise RuntimeError("boom in the step")
-    lab.runner.step_hook = boom
+    lab.runner.local.step_hook = boom
     return "exception in step: RuntimeError: boom in the step"
 
 
@@ -81,11 +80,11 @@ def test_fault_vents_and_aborts_with_its_reason(tmp_path, name):
         assert r.status_code == 409
         assert srv.http.post("/api/pressure", json={"pressure_kpa": [1, 0]}).status_code == 409
         # Stays faulted for a while (nothing re-arms by itself).
-        lab.runner.submit(lambda: None)
+        lab.runner.local.submit(lambda: None)
         assert lab.runner.state == "fault" and not board.status().armed
 
         # Repair and resume.
-        lab.runner.step_hook = None
+        lab.runner.local.step_hook = None
         if source == "vision":
             lab.rig.camera.grab = type(lab.rig.camera).grab.__get__(lab.rig.camera)
         r = srv.http.post("/api/resume")
@@ -113,10 +112,10 @@ def test_invalid_estimates_within_the_grace_are_held(tmp_path):
                 return Frame(blank, f.timestamp_s, f.index)
             return f
 
-        lab.runner.submit(lambda: setattr(cam, "grab", flaky))
+        lab.runner.local.submit(lambda: setattr(cam, "grab", flaky))
         wait_for(lambda: left["n"] == 0)
-        lab.runner.submit(lambda: None)
-        assert lab.runner.state == "running"
+        lab.runner.local.submit(lambda: None)
+        assert lab.runner.local.state == "running"
         srv.http.post(f"/api/trials/{tid}/stop")
 
 
@@ -177,7 +176,7 @@ def test_the_twins_serial_line_closed_is_a_board_fault(tmp_path):
         def pull():
             lab.rig.board._transport.close()
             closed["at"] = time.monotonic()
-        lab.runner.submit(pull)
+        lab.runner.local.submit(pull)
         row = srv.wait_trial_end(tid, 30.0)
         print(f"closed pty seen after {time.monotonic() - closed['at']:.2f} s")
         assert row["status"] == "aborted"

@@ -46,7 +46,7 @@ def test_estop_vents_while_the_loop_is_blocked(tmp_path):
         def block():
             inside.set()
             release.wait(10.0)
-        runner.step_hook = block
+        runner.local.step_hook = block
         try:
             assert inside.wait(5.0)
             assert board.status().armed
@@ -54,7 +54,7 @@ def test_estop_vents_while_the_loop_is_blocked(tmp_path):
             assert not board.status().armed and list(board.commanded_pa) == [0.0, 0.0]
             assert not release.is_set() and runner.state != "estop"  # the loop had not run
         finally:
-            runner.step_hook = None
+            runner.local.step_hook = None
             release.set()
         wait_for(lambda: runner.state == "estop", 5.0, what="the loop to record the e-stop")
 

@@ -3,24 +3,21 @@
 
 The loop thread stamps a heartbeat each period (app/loop/heartbeat.py). ``stalled`` reads
 it fresh: no period for ``stall_s`` (stopped, starved, deadlocked) is a fault this process
-acts on. ``kill_now`` stops the loop process for good (nothing it queued is carried out) and
-``vent_from_web`` vents the board through this process's own handle, as the loop process
-would have.
+acts on. ``vent_from_web`` vents the board through this process's own handle, as the loop process
+would have; the link (app/server/supervision/links.py) stops the loop for good first
+(nothing it queued is carried out), and app/server/supervision/guard.py decides when.
 """
 
 from __future__ import annotations
 
 import logging
-import os
-import signal
-import subprocess
 import time
 from typing import Any
 
 from app.loop.heartbeat import Heartbeat
 from app.loop.twin_watch import proc_state
 
-__all__ = ["stalled", "kill_now", "vent_from_web"]
+__all__ = ["stalled", "vent_from_web"]
 
 log = logging.getLogger("softarm.loop")
 
@@ -40,13 +37,13 @@ def _thread_state(pid: int, tid: int) -> bytes | None:
         return None
 
 
-def stalled(hb: Heartbeat, proc: Any, ready_at: float, stall_s: float,
+def stalled(hb: Heartbeat, link: Any, ready_at: float, stall_s: float,
             loop_tid: int = 0) -> str | None:
-    """Why the loop process counts as stalled now, or None. A wait of this process for a CPU
-    delays the judgement but never makes a live loop look stalled (the stamp is read fresh).
-    ``loop_tid``: the loop thread, whose own state the words give (the process's main thread
-    only waits on the pipe); a stall of a live thread also has every thread's stack printed
-    by the loop process (SIGUSR1, app/loop/child.py) before it is killed."""
+    """Why the loop counts as stalled now, or None (``link``: app/server/supervision/links.py).
+    A wait of this process for a CPU delays the judgement but never makes a live loop look
+    stalled (the stamp is read fresh). ``loop_tid``: the loop thread, whose own state the words
+    give (the loop process's main thread only waits on the pipe); a stall of a live thread also
+    has every thread's stack printed (``link.dump_stacks``) before it is acted for."""
     try:
         t, k = hb.read()
     except (ValueError, OSError):
@@ -55,35 +52,16 @@ def stalled(hb: Heartbeat, proc: Any, ready_at: float, stall_s: float,
     # that ended (k = -1) ends its process, whose death says why; it gets 2 s for that.
     ref = t if k > 0 else ready_at + 1.0 if k == 0 else t + 2.0
     age = time.monotonic() - ref
-    if age <= stall_s or proc.poll() is not None:
+    if age <= stall_s or link.poll() is not None:
         return None
-    state = proc_state(proc.pid)
-    thread = _thread_state(proc.pid, loop_tid) if loop_tid and state not in (b"T", b"t") \
+    state = proc_state(link.pid)
+    thread = _thread_state(link.pid, loop_tid) if loop_tid and state not in (b"T", b"t") \
         else None
     how = _HOW.get(thread or state or b"", "its state is unknown")
     if thread is not None:
         how = f"its loop thread: {how}"
-        _ask_for_stacks(proc.pid)
-    return f"the control loop process (pid {proc.pid}) published no period for {age:.2f} s ({how})"
-
-
-def _ask_for_stacks(pid: int) -> None:
-    """The loop process prints its threads' stacks (faulthandler on SIGUSR1) to its stderr,
-    the server's log; a short wait lets it, before the kill."""
-    try:
-        os.kill(pid, signal.SIGUSR1)
-        time.sleep(0.05)
-    except OSError:
-        pass
-
-
-def kill_now(proc: Any) -> None:
-    """SIGKILL (a stopped process too) and reap it: its board's port is free after."""
-    try:
-        proc.kill()
-        proc.wait(2.0)
-    except (OSError, subprocess.TimeoutExpired):
-        log.error("the control loop process (pid %d) did not exit on SIGKILL", proc.pid)
+        link.dump_stacks()
+    return f"{link.who} published no period for {age:.2f} s ({how})"
 
 
 def vent_from_web(boot: Any) -> tuple[bool, str]:
