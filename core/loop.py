@@ -121,5 +121,5 @@ def control_step(controller: QPController, estimate: StateEstimate, target: Targ
         # A wound-up correction is the controller refusing its model, not the solver failing.
         fault = qp.status if qp.status.startswith(WINDUP_STATUS) else f"solver failure: {qp.status}"
         return StepOutput(safe, err, qp, fault)
-    command = np.clip(qp.pressures_pa, 0.0, controller.p_max_command_pa)
-    return StepOutput(command, err, qp, None)
+    # Already within [0, P_max] per channel: the QP's one clamp (QPController.command_pressures).
+    return StepOutput(qp.pressures_pa.copy(), err, qp, None)

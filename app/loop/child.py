@@ -1,4 +1,5 @@
-"""The loop process (``loop_process``): the control loop and the rig's drivers, away from the web.
+"""The loop process (``loop_process``): the control loop and the rig's drivers, away from the web
+(the in-process sim runs the same ``child_main`` as a thread, app/server/supervision/links.py).
 
 The web process (FastAPI, uvicorn, viser, the recorder, the queue) and the control loop shared
 one GIL and one garbage collector: a request thread or a collection that held the GIL for
@@ -175,7 +176,7 @@ class _ChildHub:
         estimate = None
         if runner is not None:
             estimate = runner.latest_estimate
-            view = runner.latest_view
+            view = runner.observer.latest_view
             if view is not None and view[0] is not self._last_frame:
                 self._last_frame = view[0]
                 self.sender.put_view(view[0])
@@ -342,7 +343,7 @@ class Commands:
         (app/loop/handlers.py), after what only this process knows of a trial's start."""
         if isinstance(command, p.StartTrial):
             return self._start_trial(command, deadline)
-        return self.runner.call(command, deadline)
+        return self.runner.handlers.run(command, deadline)
 
     def _start_trial(self, command: p.StartTrial, deadline: float) -> None:
         spec = command.spec
@@ -355,7 +356,7 @@ class Commands:
             procedure.progress = progress
         self.recorder.specs[spec.id] = spec
         try:
-            self.runner.call(command, deadline)
+            self.runner.handlers.run(command, deadline)
         except BaseException:
             self.recorder.specs.pop(spec.id, None)
             raise

@@ -60,7 +60,7 @@ class LoopCommands:
                 # A calibration's model: the controller, and on the vision path an estimator
                 # of the fitted parameters (a camera roll changes gravity), built here.
                 estimator = None
-                if r.state_source == "vision":
+                if r.observer.state_source == "vision":
                     from core.vision.estimator import MarkerEstimator
 
                     estimator = MarkerEstimator(rig_params)

@@ -28,7 +28,6 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from app.loop import protocol as p
 from app.loop import snapshot as wire
 from app.loop.commands import CommandQueue
 from app.loop.handlers import LoopCommands
@@ -107,8 +106,6 @@ class LoopRunner:
         self._pacer: Pacer | None = None
         # Test hook: called inside the guarded period (raise to simulate a bug in the step).
         self.step_hook: Callable[[], None] | None = None
-        self.period_listeners: list[Callable[[dict], None]] = []
-        self.trial_end_listeners: list[Callable[[int, str], None]] = []
         self.last_end_reason: str | None = None
         # Device health outside the drivers (the twin process): each returns a fault reason or
         # None, checked every period. ``fault_context`` names a cause behind a device fault
@@ -165,9 +162,9 @@ class LoopRunner:
         self._estop_flag.set()
         done = self._venter.vent(wait_s)
         if self.alive:
-            self._commands.post(lambda: self._enter_estop(reason))
+            self._commands.post(lambda: self.machine.enter_estop(reason))
         else:
-            self._enter_estop(reason)
+            self.machine.enter_estop(reason)
         return done
 
     def report_fault(self, reason: str) -> None:
@@ -175,67 +172,10 @@ class LoopRunner:
         entered at the loop's next period like any other. Never blocks the caller."""
         self._commands.post(lambda: self._enter_fault(reason, device=False))
 
-    def call(self, command: p.Command, deadline: float | None = None,
-             timeout_s: float = 3.0) -> Any:
-        """Carry out a command of app/loop/protocol.py (app/loop/handlers.py has the one
-        ``case`` per command) before ``deadline`` (default ``timeout_s`` from now)."""
-        return self.handlers.run(command, time.monotonic() + timeout_s if deadline is None
-                                 else deadline)
-
-    # The web side's names for the commands (the same as LoopProcess's), each one call.
-    def set_target(self, target: Target, deadline: float | None = None) -> None:
-        self.call(p.SetTarget(target), deadline)
-
-    def set_open_loop(self, pressures_pa: tuple[float, ...], deadline: float | None = None) -> None:
-        """Setpoints (N,), Pa, held while idle (the service checked length and range)."""
-        self.call(p.SetOpenLoop(tuple(pressures_pa)), deadline)
-
-    def set_controller(self, controller: QPController, deadline: float | None = None) -> None:
-        self.call(p.SetController(controller), deadline)
-
-    def apply_model(self, controller: QPController, rig_params: Any,
-                    deadline: float | None = None) -> None:
-        self.call(p.ApplyModel(controller, rig_params), deadline)
-
-    def start_trial(self, spec: TrialSpec, deadline: float | None = None) -> None:
-        self.call(p.StartTrial(spec), deadline)
-
-    def stop_trial(self, trial_id: int, deadline: float | None = None) -> bool:
-        return bool(self.call(p.StopTrial(trial_id), deadline))
-
-    def resume(self, clear: str | None = None, deadline: float | None = None) -> None:
-        self.call(p.Resume(clear), deadline)
-
-    def swap_devices(self, fresh: Rig, deadline: float | None = None) -> None:
-        """A restarted twin's devices, opened by the caller (in-process only: a Rig does not
-        travel between processes; the loop process takes ``SwapTwin``)."""
-        self.handlers.swap(fresh, time.monotonic() + 15.0 if deadline is None else deadline)
-
     def rearm(self) -> None:
         """The board armed again on leaving fault/estop (loop thread)."""
         self._estop_flag.clear()
         self.rig.board.arm()
-
-    # -- the observer's view (app/loop/observe.py) -------------------------------------------
-    @property
-    def latest_view(self) -> Any:
-        return self.observer.latest_view
-
-    @latest_view.setter
-    def latest_view(self, view: Any) -> None:
-        self.observer.latest_view = view
-
-    @property
-    def estimator(self) -> Any:
-        return self.observer.estimator
-
-    @estimator.setter
-    def estimator(self, estimator: Any) -> None:
-        self.observer.estimator = estimator
-
-    @property
-    def state_source(self) -> str:
-        return self.observer.state_source
 
     # -- the thread --------------------------------------------------------------------------
     def _run(self) -> None:
@@ -255,7 +195,7 @@ class LoopRunner:
                                       device=False)
                 step_s = timer.step_s()
                 timer.restart()
-                self._publish(snap if snap is not None else self._snapshot(None))
+                self.hub.publish_snapshot(snap if snap is not None else self._snapshot(None))
                 timer.mark("publish")
                 self.stats.add(step_s, timer.parts)
                 pacer.wait_next()
@@ -398,12 +338,7 @@ class LoopRunner:
                                       after=announce)
         else:
             announce()
-        self.last_end_reason = reason  # for listeners, which get (id, status) only
-        for fn in self.trial_end_listeners:
-            try:
-                fn(tid, status)
-            except Exception:  # noqa: BLE001
-                log.exception("trial-end listener failed")
+        self.last_end_reason = reason  # in the status (its listeners get (id, status) only)
 
     def _abort_running(self, reason: str) -> None:
         if self.trial is not None:
@@ -415,32 +350,7 @@ class LoopRunner:
         bug or a fault reported from outside is entered without that wait."""
         self.machine.enter_fault(reason, self.fault_context if device else None)
 
-    def _enter_estop(self, reason: str) -> None:
-        self.machine.enter_estop(reason)
-
-    # -- publishing --------------------------------------------------------------------------
     def _snapshot(self, estimate: StateEstimate | None, output: StepOutput | None = None,
                   command: np.ndarray | None = None, reading: BoardReading | None = None
                   ) -> dict[str, Any]:
-        trial = self.trial
-        ctl = trial.spec.controller if trial is not None else self.controller
-        if command is None:
-            command = np.zeros(self.n_muscles) if self.machine.latched else self.open_loop_pa
-        target = self.target
-        if trial is not None and trial.moving_target is not None:
-            target = trial.moving_target.as_target()  # a tracking trial's target now
-        return wire.snapshot(
-            t_s=self.t, state=self.state, rig_kind=self.rig.kind, grid=self.rig.grid,
-            estimate=estimate if estimate is not None else self.latest_estimate,
-            target=target, output=output, command_pa=command,
-            measured_pa=reading.measured_pa if reading is not None else None,
-            stop_error=ctl.config.stop_error, loop=self.stats.summary(self.rate_hz),
-            trial=None if trial is None else trial.view(self.t), fault=self.fault)
-
-    def _publish(self, snap: dict[str, Any]) -> None:
-        self.hub.publish_snapshot(snap)
-        for fn in self.period_listeners:
-            try:
-                fn(snap)
-            except Exception:  # noqa: BLE001
-                log.exception("period listener failed")
+        return wire.of_runner(self, estimate, output, command, reading)

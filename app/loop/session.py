@@ -9,6 +9,8 @@ touches the board or the state: the runner acts on what ``step`` says (``Verdict
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -105,6 +107,15 @@ class TrialSpec:
     def sweep(cls, trial_id: int, name: str, procedure: Procedure,
               controller: QPController) -> TrialSpec:
         return cls(trial_id, name, procedure, controller, kind="calibration")
+
+    def travelling(self) -> TrialSpec:
+        """The spec as it travels to the loop: without the web process's callables (they
+        stay with its own spec: ``end_record``, a sweep's ``progress``)."""
+        procedure = self.procedure
+        if getattr(procedure, "progress", None) is not None:
+            procedure = copy.copy(procedure)
+            procedure.progress = None
+        return dataclasses.replace(self, procedure=procedure, end_record=None)
 
 
 @dataclass(frozen=True)

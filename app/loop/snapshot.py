@@ -96,3 +96,24 @@ def plain(value: Any) -> Any:
     if isinstance(value, (int, float)):
         return value if math.isfinite(value) else None
     return str(value)
+
+
+def of_runner(runner: Any, estimate: Any, output: Any = None, command: np.ndarray | None = None,
+              reading: Any = None) -> dict[str, Any]:
+    """The loop's snapshot of this period (app/loop/runner.py ``LoopRunner``): a running
+    trial's controller and its target now (a tracking trial's moves), zero command once
+    vented, the last estimate when this period had none."""
+    trial = runner.trial
+    ctl = trial.spec.controller if trial is not None else runner.controller
+    if command is None:
+        command = np.zeros(runner.n_muscles) if runner.machine.latched else runner.open_loop_pa
+    target = runner.target
+    if trial is not None and trial.moving_target is not None:
+        target = trial.moving_target.as_target()  # a tracking trial's target now
+    return snapshot(
+        t_s=runner.t, state=runner.state, rig_kind=runner.rig.kind, grid=runner.rig.grid,
+        estimate=estimate if estimate is not None else runner.latest_estimate,
+        target=target, output=output, command_pa=command,
+        measured_pa=reading.measured_pa if reading is not None else None,
+        stop_error=ctl.config.stop_error, loop=runner.stats.summary(runner.rate_hz),
+        trial=None if trial is None else trial.view(runner.t), fault=runner.fault)

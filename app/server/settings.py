@@ -95,7 +95,9 @@ class Settings(BaseSettings):
     # The control loop and the rig's drivers in a process of their own, started and supervised
     # by the server (app/server/supervision/loop_client.py): no request thread, viser or garbage
     # collection of the web process can hold the loop's GIL (bench/README.md, issue 22).
-    # The twin and the hardware rig; the in-process sim (twin false) keeps its loop here.
+    # The twin and the hardware rig; the in-process sim (twin false) runs the same loop as a
+    # thread of this process, over an in-memory channel (app/server/supervision/links.py):
+    # false does that on the twin and hardware too (tests that reach into the loop's devices).
     loop_process: bool = True
     # The web process judges the loop process by its periods (its heartbeat, stamped each
     # period in shared memory): none for this long (stopped, starved, deadlocked) is a fault

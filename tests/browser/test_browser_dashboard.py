@@ -73,7 +73,7 @@ def _settle_at_rest(server: Server, page) -> None:
             break
         assert time.monotonic() < deadline, f"the arm did not come to rest: {s}"
         time.sleep(0.1)
-    time.sleep(1.5)  # the chain stops swinging
+    server.wait_still()  # the chain stops swinging
 
 
 def _tidy_viser(page) -> None:

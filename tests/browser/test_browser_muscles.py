@@ -115,7 +115,7 @@ def test_a_slider_sends_a_four_vector_and_its_trace_follows(page, server):
 
 def test_target_from_four_pressures_a_trial_and_its_history(page, server):
     _rest(server)
-    time.sleep(1.0)
+    server.wait_still()
     page.click(".tab[data-tab=pressure]")
     for i, p in enumerate((15, 0, 0, 15), 1):  # an S: the sections bend opposite ways
         page.fill(f"#tp-p{i}", str(p))

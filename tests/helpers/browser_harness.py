@@ -113,6 +113,24 @@ class Server:
             return exc.code, json.loads(exc.read())
         raise AssertionError(f"{method} {path} {body} did not fail")
 
+    def wait_still(self, tol_rad: float = 0.003, over_s: float = 0.5,
+                   timeout_s: float = 20.0) -> dict:
+        """Until the arm's estimated shape moves less than ``tol_rad`` at every marker over
+        ``over_s`` of the loop's own time (the chain stops swinging); the last state."""
+        deadline = time.monotonic() + timeout_s
+        ref = self.request("GET", "/api/state")
+        while True:
+            s = self.request("GET", "/api/state")
+            a, b = ref.get("theta_markers_rad"), s.get("theta_markers_rad")
+            if a is None or b is None or s["t"] < ref["t"]:
+                ref = s
+            elif s["t"] - ref["t"] >= over_s:
+                if max(abs(x - y) for x, y in zip(a, b, strict=True)) < tol_rad:
+                    return s
+                ref = s
+            assert time.monotonic() < deadline, f"the arm did not come to rest: {s}"
+            time.sleep(0.05)
+
     def logs(self) -> str:
         self.log.flush()
         return self.log_path.read_text()[-4000:]

@@ -194,8 +194,8 @@ def test_the_loop_process_vents_and_exits_when_the_web_process_is_gone(tmp_path)
     with _server(tmp_path) as srv:
         runner = srv.lab.runner
         _running_trial(srv)
-        proc = runner._proc
-        runner._stopping = True  # this test is the web process's death: no handling here
+        proc = runner.link.proc
+        runner.stopping = True  # this test is the web process's death: no handling here
         runner._conn_out.close()  # what the kernel does to a dead web process's pipe end
         proc.wait(10.0)
         assert proc.returncode == 0

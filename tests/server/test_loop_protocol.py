@@ -78,9 +78,10 @@ class _FakeRunner:
 
     def __init__(self) -> None:
         self.calls: list = []
+        self.handlers = self  # Commands hands every call to ``runner.handlers.run``
 
-    def set_target(self, target, deadline=None) -> None:
-        self.calls.append(("set_target", target))
+    def run(self, command, deadline) -> None:
+        self.calls.append(command)
 
 
 def test_a_call_past_its_deadline_is_answered_and_not_carried_out():

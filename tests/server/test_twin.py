@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import signal
-import time
 
 import numpy as np
 import pytest
@@ -81,8 +80,7 @@ def test_killing_the_twin_mid_trial_vents_aborts_and_faults(twin_server):
     # A stopping error it cannot reach: the trial is still running when the twin dies.
     tid = srv.start_trial(target={"from_pressure_kpa": [5.0, 0.0]}, timeout_s=25.0,
                           controller={**GENTLE, "stop_error": 1e-3})
-    wait_for(lambda: srv.state()["trial"] is not None, 10.0, what="the trial running")
-    time.sleep(0.5)
+    srv.wait_samples(tid, 10)  # the trial running, its samples recorded
     pid = lab.twin.pid
     os.kill(pid, signal.SIGKILL)
     row = srv.wait_trial_end(tid, 10.0)

@@ -24,7 +24,6 @@ an e-stop (app/server/supervision/guard.py).
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import itertools
 import logging
@@ -104,15 +103,13 @@ class LoopClient:
         self._send_lock = threading.Lock()
         self._req = itertools.count(1)
         self.link: Any = None
-        self._conn_out: Any = None  # commands, to the loop
-        self._conn_in: Any = None  # what it publishes
+        self._conn_out = self._conn_in = None  # commands to the loop; what it publishes
         self.heartbeat: Heartbeat | None = None
         self.ready_at = 0.0
         self.loop_tid = 0  # the loop thread's Linux thread id, from Ready
         self.stopping = False
         self.dead: str | None = None  # why the loop is not running (acted for; resume restarts)
-        self.inbox = Inbox(self)
-        self.guard = LoopGuard(self)
+        self.inbox, self.guard = Inbox(self), LoopGuard(self)
         self.pid: int | None = None
 
     # -- the status --------------------------------------------------------------------------
@@ -194,8 +191,7 @@ class LoopClient:
         self.heartbeat = Heartbeat(first.heartbeat_name) if first.heartbeat_name else None
         self.ready_at = time.monotonic()
         self.loop_tid = first.loop_tid
-        self.dead = None
-        self.stopping = False
+        self.dead, self.stopping = None, False
         self.status = p.LoopStatus(open_loop_pa=(0.0,) * self.n_muscles)
         threading.Thread(target=self.inbox.read, args=(link, conn_in),
                          name="softarm-loop-reader", daemon=True).start()
@@ -286,11 +282,8 @@ class LoopClient:
         self.call(p.SetTarget(target))
 
     def set_open_loop(self, pressures_pa: tuple[float, ...]) -> None:
-        pressures = tuple(float(v) for v in pressures_pa)
-        if len(pressures) != self.n_muscles:
-            raise ValueError(f"set_open_loop needs {self.n_muscles} pressures, "
-                             f"got {len(pressures)}")
-        self.call(p.SetOpenLoop(pressures))
+        """Setpoints (N,), Pa, held while idle (checked by the service, and by the loop)."""
+        self.call(p.SetOpenLoop(tuple(float(v) for v in pressures_pa)))
 
     def set_controller(self, controller: Any) -> None:
         self.call(p.SetController(controller))
@@ -317,7 +310,7 @@ class LoopClient:
     def start_trial(self, spec: TrialSpec) -> None:
         self.specs[spec.id] = spec
         try:
-            self.call(p.StartTrial(self._travelling(spec)))
+            self.call(p.StartTrial(spec.travelling()))
         except TimeoutError:
             # Given up: the loop will not start it after its deadline; should it have started
             # it just before, its status says so and the trial is stopped (take_status).
@@ -328,19 +321,9 @@ class LoopClient:
             self.specs.pop(spec.id, None)
             raise
 
-    @staticmethod
-    def _travelling(spec: TrialSpec) -> TrialSpec:
-        """The spec as it travels: no callables of this process (they stay in ``specs``)."""
-        procedure = spec.procedure
-        if getattr(procedure, "progress", None) is not None:
-            procedure = copy.copy(procedure)
-            procedure.progress = None
-        return dataclasses.replace(spec, procedure=procedure, end_record=None)
-
     def raise_in_step(self, exc: BaseException | None) -> None:
-        """Test hook: the loop's periods raise ``exc`` (None clears it), as
-        ``LoopRunner.step_hook`` does (an Exception is a fault in the step; a BaseException
-        ends the loop thread, and with it the loop process)."""
+        """Test hook: the loop's periods raise ``exc`` (None clears it; a BaseException ends
+        the loop thread, and with it the loop process)."""
         self.call(p.RaiseInStep(exc))
 
     def stop_trial(self, trial_id: int) -> bool:
