@@ -19,7 +19,7 @@ import pytest
 
 from app.loop import protocol as p
 from app.loop.child import Commands
-from tests.helpers.server_harness import TOKEN, wait_for
+from tests.helpers.server_harness import TOKEN, LiveServer, wait_for
 from tests.server.test_loop_process import _board_state, _running_trial, _server
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -266,3 +266,43 @@ def test_a_deleted_trials_id_is_never_given_again(tmp_path):
         assert srv.http.delete(f"/api/trials/{second}").status_code == 204
         third = srv.start_trial(target={"from_pressure_kpa": [10.0, 0.0]}, timeout_s=30.0)
         assert third > second
+
+
+def test_a_held_in_process_loop_is_acted_for_like_the_loop_process(tmp_path):
+    """The in-process sim's loop is the same protocol over an in-memory channel, judged by
+    the same heartbeat: its loop thread held inside a period for longer than ``loop_stall_s``
+    is acted for (its board object vented, the trial aborted with the reason, health says
+    why), and the resume starts a fresh loop that runs a trial."""
+    import threading
+
+    with LiveServer(tmp_path, twin=False, loop_stall_s=0.2,
+                    state_source="truth") as srv:  # in-process: the test holds its thread
+        runner = srv.lab.runner
+        assert runner.local is not None and runner.link.name == "the control loop thread"
+        old = runner.local
+        tid = _running_trial(srv)
+        board = srv.lab.rig.board
+        assert board.status().armed
+        release = threading.Event()
+        old.step_hook = lambda: release.wait(10.0)
+        try:
+            row = srv.wait_trial_end(tid, 10.0)
+            assert row["status"] == "aborted", row
+            assert "control loop thread" in row["reason"], row["reason"]
+            assert "published no period" in row["reason"], row["reason"]
+            assert "vented by the web process" in row["reason"], row["reason"]
+            assert not board.status().armed and list(board.commanded_pa) == [0.0, 0.0]
+            state = srv.state()
+            assert state["state"] == "fault" and state["trial"] is None
+            health = srv.http.get("/api/health").json()
+            assert any("published no period" in why for why in health["problems"]), health
+        finally:
+            old.step_hook = None
+            release.set()
+        # The held thread, released, stops (its channel closed): it commands nothing more.
+        wait_for(lambda: not old.alive, 10.0, what="the held loop thread to end")
+        assert not board.status().armed
+        assert srv.http.post("/api/resume").status_code == 200
+        assert runner.local is not old and srv.state()["state"] == "idle"
+        tid2 = srv.start_trial(target={"from_pressure_kpa": [10.0, 0.0]}, timeout_s=30.0)
+        assert srv.wait_trial_end(tid2, 40.0)["status"] == "converged"

@@ -32,7 +32,7 @@ import numpy as np
 from sqlalchemy import func, update
 from sqlmodel import Session, select
 
-from app.loop.runner import RunnerError
+from app.loop.protocol import ESTOP, FAULT, RunnerError
 from app.server.api.errors import Conflict, LabError, NotFound, Unprocessable
 from app.server.api.schemas import CalibrationCreate, TrialCreate
 from app.server.lab import Lab
@@ -275,7 +275,7 @@ class ExperimentQueue:
         """Start, or resume after a pause. Refused while the loop is latched in fault or
         e-stop: the operator clears the rig first (POST /api/resume), then the queue."""
         runner = service.runner_of(self.lab)
-        if runner.state in ("fault", "estop"):
+        if runner.state in (FAULT, ESTOP):
             raise Conflict(f"the loop is in {runner.state}: clear it first (POST /api/resume), "
                            "then resume the queue")
         with self._lock:
@@ -451,7 +451,7 @@ class ExperimentQueue:
         if self._pause_now.is_set() or self._stop.is_set():
             raise _Paused(self.reason or "paused")
         runner = self.lab.runner
-        if runner is not None and runner.state in ("fault", "estop"):
+        if runner is not None and runner.state in (FAULT, ESTOP):
             reason = (runner.fault or {}).get("reason") or runner.state
             self.pause(now=True, reason=f"{runner.state}: {reason}")
             raise _Paused(f"{runner.state}: {reason}")
@@ -530,7 +530,7 @@ class ExperimentQueue:
             # Any fault or e-stop (or an operator's stop) pauses the queue: only an operator
             # runs it again.
             why = trial.reason or status
-            latched = runner.state if runner.state in ("fault", "estop") else None
+            latched = runner.state if runner.state in (FAULT, ESTOP) else None
             self._finish(row.id, "failed", status, why, tid)
             self.pause(now=True, reason=(f"{latched}: " if latched else "")
                        + f"item {row.id}: trial {tid} {status}: {why}")

@@ -78,8 +78,7 @@ class LoopClient:
                  estimator: Any = None, in_process: bool = False,
                  start_timeout_s: float = 60.0, call_timeout_s: float = 3.0,
                  stall_s: float = 0.2, estop_confirm_s: float = 0.1) -> None:
-        self.boot = dataclasses.replace(
-            boot, view_name=boot.view_name or f"softarm-view-{os.getpid()}-{next(_views)}")
+        self.boot = boot
         self.hub, self.recorder, self.controller = hub, recorder, controller
         # This process's copy (the calibration's rod points); the loop has its own.
         self.estimator = estimator
@@ -97,7 +96,7 @@ class LoopClient:
         self.status = p.LoopStatus(open_loop_pa=(0.0,) * self.n_muscles)
         self.latest_estimate = None
         self.scheduling: str | None = None  # what the loop's threads were granted
-        self.views = LoopViews(self.boot.view_name)  # the newest frame, from shared memory
+        self.views = LoopViews("")  # the newest frame, from shared memory (named per start)
         self.specs: dict[int, TrialSpec] = {}  # this process's specs of running trials
         self._abandoned: set[int] = set()  # trials whose start this process gave up on
         self._send_lock = threading.Lock()
@@ -105,10 +104,8 @@ class LoopClient:
         self.link: Any = None
         self._conn_out = self._conn_in = None  # commands to the loop; what it publishes
         self.heartbeat: Heartbeat | None = None
-        self.ready_at = 0.0
-        self.loop_tid = 0  # the loop thread's Linux thread id, from Ready
-        self.stopping = False
-        self.dead: str | None = None  # why the loop is not running (acted for; resume restarts)
+        self.ready_at, self.loop_tid = 0.0, 0  # its Ready: when, and its loop thread's id
+        self.stopping, self.dead = False, None  # dead: why not running (resume restarts)
         self.inbox, self.guard = Inbox(self), LoopGuard(self)
         self.pid: int | None = None
 
@@ -159,7 +156,11 @@ class LoopClient:
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
-        """Start the loop and wait for its rig (LoopProcessError: why not)."""
+        """Start the loop and wait for its rig (LoopProcessError: why not). Shared memory is
+        named per start: a replaced loop thread removes its own on its way out, not ours."""
+        self.boot = dataclasses.replace(
+            self.boot, view_name=f"softarm-view-{os.getpid()}-{next(_views)}")
+        self.views = LoopViews(self.boot.view_name)
         link = ThreadLink() if self.in_process else ProcessLink()
         conn_out, conn_in = link.open()
         first: Any = None
@@ -189,8 +190,7 @@ class LoopClient:
         self.pid = link.pid
         self.scheduling = first.scheduling or None
         self.heartbeat = Heartbeat(first.heartbeat_name) if first.heartbeat_name else None
-        self.ready_at = time.monotonic()
-        self.loop_tid = first.loop_tid
+        self.ready_at, self.loop_tid = time.monotonic(), first.loop_tid
         self.dead, self.stopping = None, False
         self.status = p.LoopStatus(open_loop_pa=(0.0,) * self.n_muscles)
         threading.Thread(target=self.inbox.read, args=(link, conn_in),
