@@ -331,6 +331,9 @@ class LoopRunner:
         def announce() -> None:
             self.hub.publish_event(event, tid, reason)
 
+        # Before the end goes out: the status that travels with it carries the reason, which
+        # its listeners (they get (id, status) only) read there.
+        self.last_end_reason = reason
         if self.recorder is not None:
             # Announced once the record says so: the dashboard rereads the history on this
             # event, and read before the writer's commit it showed the trial still running.
@@ -338,7 +341,6 @@ class LoopRunner:
                                       after=announce)
         else:
             announce()
-        self.last_end_reason = reason  # in the status (its listeners get (id, status) only)
 
     def _abort_running(self, reason: str) -> None:
         if self.trial is not None:

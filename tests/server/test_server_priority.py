@@ -1,4 +1,6 @@
-"""The loop thread's priority (settings.loop_nice, issue 22)."""
+"""The loop's threads' priority (settings.loop_nice and rt_priority, issue 22), as the loop
+applies them to itself (app/loop/child.py ``_prioritise``, on the loop process and on the
+in-process loop alike)."""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from app.server.lab import Lab
+from app.loop.child import _prioritise
 
 
 def _nice_of(tid: int) -> int:
@@ -26,7 +28,9 @@ def test_loop_nice_applies_to_the_loop_thread_only():
     loop.start()
     try:
         before = _nice_of(threading.get_native_id())
-        Lab._set_loop_nice(SimpleNamespace(runner=SimpleNamespace(_thread=loop)), 5)
+        granted = _prioritise(SimpleNamespace(_thread=loop, _venter=None),
+                              SimpleNamespace(loop_nice=5, rt_priority=0))
+        assert granted == "SCHED_OTHER at nice 5"
         assert _nice_of(loop.native_id) == 5
         assert _nice_of(threading.get_native_id()) == before
     finally:
@@ -42,9 +46,10 @@ def test_a_refused_loop_nice_is_logged_not_raised(monkeypatch, caplog):
     loop = threading.Thread(target=lambda: None)
     loop.start()
     loop.join()
-    with caplog.at_level("WARNING", logger="softarm.lab"):
-        Lab._set_loop_nice(SimpleNamespace(runner=SimpleNamespace(_thread=loop)), -10)
-    assert "loop_nice -10 refused" in caplog.text
+    with caplog.at_level("WARNING", logger="softarm.loop"):
+        granted = _prioritise(SimpleNamespace(_thread=loop, _venter=None),
+                              SimpleNamespace(loop_nice=-10, rt_priority=0))
+    assert "loop_nice -10 refused" in caplog.text and "refused" in granted
 
 
 # -- real-time scheduling (settings.rt_priority, core/host.py) ---------------------------------
@@ -74,8 +79,12 @@ def test_rt_priority_puts_the_loop_and_its_vent_thread_in_fifo_and_nothing_else(
     loop.start()
     venter.start()
     try:
-        Lab._set_loop_realtime(SimpleNamespace(runner=SimpleNamespace(_thread=loop,
-                                                                      _venter=venter)), 20)
+        # From a thread of its own: the loop's command thread (its third FIFO thread).
+        commands = threading.Thread(target=lambda: _prioritise(
+            SimpleNamespace(_thread=loop, _venter=venter),
+            SimpleNamespace(loop_nice=0, rt_priority=20)))
+        commands.start()
+        commands.join()
         assert scheduling_of(loop.native_id) == ("fifo", 20)
         assert scheduling_of(venter.native_id) == ("fifo", 20)
         assert scheduling_of(threading.get_native_id())[0] == "other"
@@ -93,10 +102,10 @@ def test_a_refused_rt_priority_is_logged_not_raised(monkeypatch, caplog):
     loop = threading.Thread(target=lambda: None)
     loop.start()
     loop.join()
-    with caplog.at_level("WARNING", logger="softarm.lab"):
-        Lab._set_loop_realtime(SimpleNamespace(runner=SimpleNamespace(_thread=loop,
-                                                                      _venter=None)), 30)
-    assert "SCHED_FIFO 30 refused" in caplog.text
+    with caplog.at_level("WARNING", logger="softarm.loop"):
+        granted = _prioritise(SimpleNamespace(_thread=loop, _venter=None),
+                              SimpleNamespace(loop_nice=0, rt_priority=30))
+    assert "SCHED_FIFO 30 refused" in caplog.text and "refused" in granted
 
 
 def test_a_real_time_priority_out_of_range_is_refused():

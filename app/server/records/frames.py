@@ -189,7 +189,12 @@ class FrameStore:
         frame, estimate = view
         if frame is self._last_frame:
             return  # no new frame this period
+        last = getattr(self._last_frame, "index", None)
         self._last_frame = frame
+        if last is not None and self._periods and frame.index > last + 1:
+            # Frames the loop's view replaced before this process read them (a web process
+            # that waited for a CPU): not written, so counted as the full queue's are.
+            self.dropped += (frame.index - last - 1) // self.every
         self._periods += 1
         if (self._periods - 1) % self.every:
             return
