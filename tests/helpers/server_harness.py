@@ -69,7 +69,8 @@ class LiveServer:
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
                                        daemon=True)
-        self.http = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
+        # 30 s: at load 14 on a 2-core box a tracking trial's samples once took over 10 s.
+        self.http = httpx.Client(base_url=self.base, headers=AUTH, timeout=30.0)
         self.anon = httpx.Client(base_url=self.base, timeout=10.0)
 
     @property
