@@ -130,11 +130,27 @@ class MuscleParams:
     max_pressure_pa: float = 30e3
     force_scale: float = 1.0
     dead_zone_pa: float = 0.0
+    # Issue 38: the muscle's angle phi around the backbone (rad, from body axis 1 toward axis
+    # 2: the bend it makes points that way). None: the planar rig's reading, phi = side x 90
+    # deg. A rig whose muscles leave the plane (3 or 4 around the backbone) is a 3D rig.
+    angle_rad: float | None = None
 
     def __post_init__(self) -> None:
         owner = f"muscles[{self.name}]"
         if self.side not in (1, -1):
             raise RigError(f"{owner}.side must be +1 or -1, got {self.side!r}")
+        if self.angle_rad is not None:
+            if isinstance(self.angle_rad, bool) or not isinstance(self.angle_rad, int | float) \
+                    or not math.isfinite(self.angle_rad):
+                raise RigError(f"{owner}.angle_rad must be a finite number (or angle_deg), got "
+                               f"{self.angle_rad!r}")
+            # One angle per direction, in (-pi, pi].
+            wrapped = math.pi - (math.pi - float(self.angle_rad)) % (2 * math.pi)
+            object.__setattr__(self, "angle_rad", wrapped)
+            if abs(abs(math.sin(wrapped)) - 1.0) < 1e-9 and math.copysign(1, math.sin(wrapped)) \
+                    != self.side:
+                raise RigError(f"{owner}: angle {math.degrees(wrapped):g} deg bends toward "
+                               f"side {-self.side:+d}, but side = {self.side:+d}")
         for name in ("radius_m", "offset_m", "max_pressure_pa", "force_scale"):
             _positive(owner, name, getattr(self, name))
         _non_negative(owner, "span_start_m", self.span_start_m)
@@ -150,6 +166,16 @@ class MuscleParams:
                 f"{owner}.braid_angle_rad = {math.degrees(self.braid_angle_rad):.1f} deg makes "
                 "the muscle push (a <= b); it must be below 54.7 deg"
             )
+
+    @property
+    def phi_rad(self) -> float:
+        """The angle around the backbone (``angle_rad``, or the planar side x 90 deg)."""
+        return self.angle_rad if self.angle_rad is not None else self.side * math.pi / 2
+
+    @property
+    def in_plane(self) -> bool:
+        """Whether the muscle bends the rod in the planar rig's plane (phi = +-90 deg)."""
+        return abs(abs(math.sin(self.phi_rad)) - 1.0) < 1e-9
 
     @property
     def coefficient_a(self) -> float:
@@ -558,6 +584,17 @@ class RigParams:
         return tuple(m.name for m in self.muscles)
 
     @property
+    def planar(self) -> bool:
+        """Every muscle bends the rod in one plane (phi = +-90 deg): what the planar loop,
+        estimator and dashboard run. Otherwise a 3D rig (core/rod3d.py, issue 38)."""
+        return all(m.in_plane for m in self.muscles)
+
+    @property
+    def muscle_angles_rad(self) -> tuple[float, ...]:
+        """phi per muscle (rad), in muscle (= channel) order."""
+        return tuple(m.phi_rad for m in self.muscles)
+
+    @property
     def max_pressures_pa(self) -> tuple[float, ...]:
         """The one pressure limit per channel, Pa, in muscle (= channel) order: the muscle's
         own maximum, capped by its regulator's. The QP's bound (with the controller's own
@@ -620,6 +657,14 @@ def _build(cls: type, owner: str, raw: Any) -> Any:
         raise RigError(f"[{owner}]: {exc}") from exc
 
 
+def _side_of(angle: Any, in_rad: bool) -> int:
+    """The planar side a muscle's bend leans to (sin phi's sign; +1 on the axis); +1 for an
+    angle that is not a number (MuscleParams then says what is wrong with it)."""
+    if isinstance(angle, bool) or not isinstance(angle, int | float) or not math.isfinite(angle):
+        return 1
+    return -1 if math.sin(angle if in_rad else math.radians(angle)) < -1e-12 else 1
+
+
 def rig_from_dict(raw: dict[str, Any]) -> RigParams:
     """Build and validate a rig from the parsed TOML tables."""
     # [calibration] marks the parameters `softarm calibrate` may fit (core/calibration.py);
@@ -642,9 +687,15 @@ def rig_from_dict(raw: dict[str, Any]) -> RigParams:
             raise RigError("muscles must be an array of tables ([[muscles]])")
         muscles = []
         for i, m in enumerate(raw["muscles"]):
-            for required in ("name", "side"):
+            angled = isinstance(m, dict) and ("angle_deg" in m or "angle_rad" in m)
+            # A muscle given by its angle around the backbone needs no planar side: the side
+            # its bend leans to (sin phi's sign; +1 on the axis) is taken.
+            for required in ("name",) if angled else ("name", "side"):
                 if not isinstance(m, dict) or required not in m:
                     raise RigError(f"muscles[{i}].{required}: missing required value")
+            if angled and "side" not in m:
+                m = {**m, "side": _side_of(m.get("angle_rad", m.get("angle_deg")),
+                                           "angle_rad" in m)}
             muscles.append(_build(MuscleParams, f"muscles[{i}]", m))
         kwargs["muscles"] = tuple(muscles)
     try:
@@ -666,9 +717,24 @@ def read_rig_tables(path: str | Path | None = None) -> dict[str, Any]:
         raise RigError(f"{p}: not valid TOML: {exc}") from exc
 
 
-def load_rig(path: str | Path | None = None) -> RigParams:
-    """Read and validate a TOML rig file (default ``rigs/sim.toml``)."""
-    return rig_from_dict(read_rig_tables(path))
+def load_rig(path: str | Path | None = None, *, planar: bool = True) -> RigParams:
+    """Read and validate a TOML rig file (default ``rigs/sim.toml``). ``planar``: refuse a
+    rig whose muscles leave the plane (the loop, the estimator and the dashboard are planar;
+    core/rod3d.py and core/controller3d.py take 3D rigs, ``planar=False``)."""
+    rig = rig_from_dict(read_rig_tables(path))
+    if planar and not rig.planar:
+        angles = ", ".join(f"{m.name} {math.degrees(m.phi_rad):g} deg" for m in rig.muscles)
+        raise RigError(f"{path or DEFAULT_RIG_PATH}: a 3D rig (muscles around the backbone: "
+                       f"{angles}); the control loop, the estimator and the dashboard run "
+                       "planar rigs only (muscles at +-90 deg) so far (issue 38)")
+    if not rig.planar:
+        import logging
+
+        from core.muscle_ring import unreachable_bends
+
+        for note in unreachable_bends(rig):
+            logging.getLogger("softarm.rig").warning("%s: %s", rig.name, note)
+    return rig
 
 
 def rig_to_dict(rig: RigParams) -> dict[str, Any]:

@@ -208,9 +208,10 @@ class MuscleLayout3D:
     @classmethod
     def from_rig(cls, rig: RigParams, angles_rad=None) -> MuscleLayout3D:
         """The layout of ``rig``'s muscles at ``angles_rad`` (one per muscle); by default the
-        planar reading, phi = side x 90 deg (muscle 1 toward +y)."""
+        rig file's (``angle_deg``; without it the planar reading, phi = side x 90 deg: muscle 1
+        toward +y)."""
         if angles_rad is None:
-            angles_rad = [m.side * math.pi / 2 for m in rig.muscles]
+            angles_rad = rig.muscle_angles_rad
         angles = tuple(float(a) for a in angles_rad)
         if len(angles) != rig.n_muscles:
             raise ValueError(f"need one angle per muscle ({rig.n_muscles}), got {len(angles)}")
