@@ -72,6 +72,8 @@ class Inbox:
             except (EOFError, OSError):
                 break
             except Exception:  # noqa: BLE001 - one message that cannot be read
+                if conn.closed:  # closed under the read (a restart): the channel's end
+                    break
                 log.exception("loop: unreadable message")
                 continue
             try:

@@ -171,18 +171,18 @@ class ThreadLink:
         return self.poll() is not None
 
     def kill(self) -> None:
-        """Close its channel: the loop reads EOF and stops (its exit vents); a loop thread
-        held inside a period stops at the end of it, its commands refused by a vented
-        board (``vent``). Never waits for a held thread."""
+        """Close its command channel: the loop reads EOF and stops (its exit vents, then it
+        closes its publish end, which ends this side's reader); a loop thread held inside a
+        period stops at the end of it, its commands refused by a vented board (``vent``).
+        Never waits for a held thread."""
         runner = self.local
         if runner is not None:
             runner._stop.set()  # noqa: SLF001 - the loop thread's own stop flag
         if self._conns is not None:
-            for conn in self._conns:
-                try:
-                    conn.close()
-                except OSError:
-                    pass
+            try:
+                self._conns[0].close()
+            except OSError:
+                pass
 
     def stop(self, timeout_s: float) -> None:
         if not self.wait(timeout_s):

@@ -51,6 +51,7 @@ __all__ = ["LoopClient", "LoopProcessError", "EStopOutcome"]
 log = logging.getLogger("softarm.loop")
 
 _views = itertools.count(1)
+IN_PROCESS_STALL_S = 2.0  # the stall rule's floor for the loop as a thread of this process
 
 
 class LoopProcessError(RuntimeError):
@@ -78,13 +79,14 @@ class LoopClient:
                  estimator: Any = None, in_process: bool = False,
                  start_timeout_s: float = 60.0, call_timeout_s: float = 3.0,
                  stall_s: float = 0.2, estop_confirm_s: float = 0.1) -> None:
-        self.boot = boot
-        self.hub, self.recorder, self.controller = hub, recorder, controller
-        # This process's copy (the calibration's rod points); the loop has its own.
-        self.estimator = estimator
+        self.boot, self.hub, self.recorder, self.controller = boot, hub, recorder, controller
+        self.estimator = estimator  # this process's copy (the calibration's rod points)
         self.in_process = in_process
         self.start_timeout_s, self.call_timeout_s = start_timeout_s, call_timeout_s
-        self.stall_s, self.estop_confirm_s = stall_s, estop_confirm_s
+        # A loop thread of this process waits on its GIL and its collections (20-335 ms holds,
+        # bench/README.md issue 22; 0.34 s seen beside Chromium): a longer stall rule there.
+        self.stall_s = max(stall_s, IN_PROCESS_STALL_S) if in_process else stall_s
+        self.estop_confirm_s = estop_confirm_s
         self.rate_hz = float(controller.config.rate_hz)
         self.dt = 1.0 / self.rate_hz
         self.n_muscles = int(boot.rig_params.n_muscles)
@@ -99,8 +101,7 @@ class LoopClient:
         self.views = LoopViews("")  # the newest frame, from shared memory (named per start)
         self.specs: dict[int, TrialSpec] = {}  # this process's specs of running trials
         self._abandoned: set[int] = set()  # trials whose start this process gave up on
-        self._send_lock = threading.Lock()
-        self._req = itertools.count(1)
+        self._send_lock, self._req = threading.Lock(), itertools.count(1)
         self.link: Any = None
         self._conn_out = self._conn_in = None  # commands to the loop; what it publishes
         self.heartbeat: Heartbeat | None = None
