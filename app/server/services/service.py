@@ -30,10 +30,15 @@ from app.loop.snapshot import plain
 from app.server.api.errors import Conflict, NotFound, Unavailable, Unprocessable
 from app.server.api.schemas import (
     ID_MAX,
+    CalibrationApplied,
     CalibrationCreate,
+    CalibrationPublic,
+    ControllerPublic,
     ControllerSpec,
     DiffRow,
     NamedTargetCreate,
+    NamedTargetPublic,
+    TargetPublic,
     TargetSpec,
     TrialCreate,
     TrialCreated,
@@ -551,22 +556,23 @@ def stop_trial(lab: Lab, trial_id: int) -> TrialPublic:
 
 
 # -- calibrations ----------------------------------------------------------------------------
-def calibration_public(lab: Lab, trial_id: int) -> dict[str, Any]:
+def calibration_public(lab: Lab, trial_id: int) -> CalibrationPublic:
     row, n = get_trial(lab, trial_id)
     rec = lab.calibrations.record(trial_id)
     if rec is None or row.name != CALIBRATION_NAME:
         raise NotFound(f"calibration {trial_id} not found")
-    return {**rec, "status": row.status, "trial_reason": row.reason,
-            "samples_count": n, "started_at": iso(row.started_at)}
+    return CalibrationPublic.model_validate({
+        **rec, "status": row.status, "trial_reason": row.reason, "samples_count": n,
+        "started_at": iso(row.started_at)})
 
 
-def apply_calibration(lab: Lab, trial_id: int) -> dict[str, Any]:
+def apply_calibration(lab: Lab, trial_id: int) -> CalibrationApplied:
     """Swap the controller's model for the calibrated rig (between trials only)."""
     runner = runner_of(lab)
     rec = calibration_public(lab, trial_id)
-    if rec["fit_status"] != "done":
+    if rec.fit_status != "done":
         raise Conflict(f"calibration {trial_id} has no fit to apply "
-                       f"({rec['fit_status']}{': ' + rec['reason'] if rec['reason'] else ''})")
+                       f"({rec.fit_status}{': ' + rec.reason if rec.reason else ''})")
     rig = lab.calibrations.calibrated_rig(trial_id)
     if rig is None:
         raise Conflict(f"calibration {trial_id} has no fit to apply")
@@ -576,12 +582,13 @@ def apply_calibration(lab: Lab, trial_id: int) -> dict[str, Any]:
                            "between trials")
         lab.apply_rig(rig)
     lab.calibrations.mark_applied(trial_id)
-    return {"id": trial_id, "applied": True, "rig_config_id": lab.rig_config_id,
-            "parameters": {p["name"]: p["fitted"] for p in rec["fit"]["parameters"]}}
+    return CalibrationApplied(
+        id=trial_id, applied=True, rig_config_id=lab.rig_config_id,
+        parameters={p["name"]: p["fitted"] for p in rec.fit["parameters"]})
 
 
 # -- live controls ---------------------------------------------------------------------------
-def set_controller(lab: Lab, spec: ControllerSpec) -> dict[str, Any]:
+def set_controller(lab: Lab, spec: ControllerSpec) -> ControllerPublic:
     """A partial change: the fields given replace the current ones. Read, merge and store
     under the lab's controller lock, so two concurrent changes of different fields both
     stand (merged outside it, one of two concurrent PUTs was lost 19 times in 20)."""
@@ -597,10 +604,10 @@ def set_controller(lab: Lab, spec: ControllerSpec) -> dict[str, Any]:
             raise Conflict("a trial is running; change the controller between trials")
         runner.set_controller(QPController(lab.rig_params, config))
         lab.controller_config, lab.hold_s = config, hold
-        return lab.controller_public()
+        return ControllerPublic.model_validate(lab.controller_public())
 
 
-def set_target(lab: Lab, spec: TargetSpec) -> dict[str, Any]:
+def set_target(lab: Lab, spec: TargetSpec) -> TargetPublic:
     """Set the live target; the answer is its record with its ``reach`` under the current
     controller settings (the operator learns at "Set target" that a target is out of reach,
     not when a trial toward it starts). The reach is advice: the target is set whatever it
@@ -609,7 +616,8 @@ def set_target(lab: Lab, spec: TargetSpec) -> dict[str, Any]:
     target, record = lab.resolve_target(spec, field="target")
     runner.set_target(target)
     lab.target_record = record
-    return {**record, "reach": live_target_reach(lab, target, record.get("source"))}
+    return TargetPublic.model_validate(
+        {**record, "reach": live_target_reach(lab, target, record.get("source"))})
 
 
 def live_target_reach(lab: Lab, target, source: str | None) -> dict[str, Any]:
@@ -623,23 +631,24 @@ def live_target_reach(lab: Lab, target, source: str | None) -> dict[str, Any]:
             "searched": False, "warnings": []}
 
 
-def live_target(lab: Lab) -> dict[str, Any] | None:
+def live_target(lab: Lab) -> TargetPublic | None:
     runner = runner_of(lab)
     if runner.target is None:
         return None
-    return lab.target_record or {
+    return TargetPublic.model_validate(lab.target_record or {
         "source": runner.target.source,
-        "theta_markers_rad": [float(v) for v in runner.target.theta_markers_rad]}
+        "theta_markers_rad": [float(v) for v in runner.target.theta_markers_rad]})
 
 
-def _named_public(row: NamedTarget) -> dict[str, Any]:
-    return {"id": row.id, "name": row.name, "source": row.source,
-            "theta_markers_rad": json.loads(row.theta_markers_json),
-            "pressure_kpa": json.loads(row.pressure_kpa_json) if row.pressure_kpa_json else None,
-            "created_at": iso(row.created_at)}
+def _named_public(row: NamedTarget) -> NamedTargetPublic:
+    return NamedTargetPublic(
+        id=row.id, name=row.name, source=row.source,
+        theta_markers_rad=json.loads(row.theta_markers_json),
+        pressure_kpa=json.loads(row.pressure_kpa_json) if row.pressure_kpa_json else None,
+        created_at=iso(row.created_at))
 
 
-def save_named_target(lab: Lab, body: NamedTargetCreate) -> dict[str, Any]:
+def save_named_target(lab: Lab, body: NamedTargetCreate) -> NamedTargetPublic:
     from sqlalchemy.exc import IntegrityError
 
     spec = TargetSpec(**body.model_dump(exclude={"name"}, exclude_none=True))
@@ -658,7 +667,7 @@ def save_named_target(lab: Lab, body: NamedTargetCreate) -> dict[str, Any]:
         return _named_public(row)
 
 
-def named_targets(lab: Lab) -> list[dict[str, Any]]:
+def named_targets(lab: Lab) -> list[NamedTargetPublic]:
     with Session(lab.engine) as session:
         rows = session.exec(select(NamedTarget).order_by(NamedTarget.name)).all()
         return [_named_public(r) for r in rows]
