@@ -13,11 +13,15 @@ geometry of the rig file: no model, no solver.
 
 from __future__ import annotations
 
+import logging
 import math
+from pathlib import Path
 
-from core.params import RigParams
+from core.params import RigParams, load_rig
 
-__all__ = ["largest_gap", "unreachable_bends"]
+__all__ = ["largest_gap", "unreachable_bends", "load_rig3d"]
+
+log = logging.getLogger("softarm.rig")
 
 _TOL = 1e-9
 
@@ -77,3 +81,12 @@ def unreachable_bends(rig: RigParams) -> list[str]:
                          f"between {math.degrees(lo):g} and {math.degrees(hi):g} deg "
                          f"(counter-clockwise, a {math.degrees(gap):g} deg gap) out of reach")
     return notes
+
+
+def load_rig3d(path: str | Path) -> RigParams:
+    """A rig file read for the 3D modules (planar or not), each direction its muscles leave
+    out of reach said as it loads (a warning per stretch of rod: the rig is still usable)."""
+    rig = load_rig(path, planar=False)
+    for note in unreachable_bends(rig):
+        log.warning("%s: %s", rig.name, note)
+    return rig

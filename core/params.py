@@ -720,20 +720,13 @@ def read_rig_tables(path: str | Path | None = None) -> dict[str, Any]:
 def load_rig(path: str | Path | None = None, *, planar: bool = True) -> RigParams:
     """Read and validate a TOML rig file (default ``rigs/sim.toml``). ``planar``: refuse a
     rig whose muscles leave the plane (the loop, the estimator and the dashboard are planar;
-    core/rod3d.py and core/controller3d.py take 3D rigs, ``planar=False``)."""
+    core/rod3d.py and core/controller3d.py take 3D rigs: core/muscle_ring.py ``load_rig3d``)."""
     rig = rig_from_dict(read_rig_tables(path))
     if planar and not rig.planar:
         angles = ", ".join(f"{m.name} {math.degrees(m.phi_rad):g} deg" for m in rig.muscles)
         raise RigError(f"{path or DEFAULT_RIG_PATH}: a 3D rig (muscles around the backbone: "
                        f"{angles}); the control loop, the estimator and the dashboard run "
                        "planar rigs only (muscles at +-90 deg) so far (issue 38)")
-    if not rig.planar:
-        import logging
-
-        from core.muscle_ring import unreachable_bends
-
-        for note in unreachable_bends(rig):
-            logging.getLogger("softarm.rig").warning("%s: %s", rig.name, note)
     return rig
 
 

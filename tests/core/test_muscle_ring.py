@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from core.muscle_ring import largest_gap, unreachable_bends
+from core.muscle_ring import largest_gap, load_rig3d, unreachable_bends
 from core.params import RigError, load_rig, read_rig_tables, rig_from_dict
 from core.rod3d import MuscleLayout3D
 
@@ -58,7 +58,7 @@ def test_the_three_muscle_ring_is_a_3d_rig_the_planar_tools_refuse():
     with pytest.raises(RigError, match="a 3D rig .*muscle1 90 deg, muscle2 -150 deg, "
                                        "muscle3 -30 deg.*planar rigs only"):
         load_rig(RIGS / "sim_ring3.toml")
-    rig = load_rig(RIGS / "sim_ring3.toml", planar=False)
+    rig = load_rig3d(RIGS / "sim_ring3.toml")
     assert not rig.planar and rig.n_muscles == 3
     # Sides taken from the angles (the planar side its bend leans to).
     assert [m.side for m in rig.muscles] == [1, -1, -1]
@@ -95,7 +95,7 @@ def test_directions_left_out_are_stated_when_the_rig_loads(tmp_path, caplog):
                                                          "angle_deg = 100.0")
     path.write_text(text.replace("angle_deg = 330.0", "angle_deg = 110.0"))
     with caplog.at_level(logging.WARNING, logger="softarm.rig"):
-        load_rig(path, planar=False)
+        load_rig3d(path)
     assert "out of reach" in caplog.text and "sim-ring3" in caplog.text
 
 
