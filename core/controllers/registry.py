@@ -1,5 +1,6 @@
 """Which controllers there are: the built-ins (the paper's P and PD forms, and ``ilc``, the
-learning one on the P form: core/controllers/ilc.py) and every class a
+learning one on the P form: core/controllers/ilc.py; ``horizon``, the receding-horizon QP over
+the regulators' lag: core/controllers/horizon.py) and every class a
 package declares in the ``softarm.controllers`` entry-point group, e.g. in its pyproject.toml::
 
     [project.entry-points."softarm.controllers"]
@@ -23,6 +24,7 @@ from core.controllers.api import (
     params_dict,
     validate_params,
 )
+from core.controllers.horizon import Horizon
 from core.controllers.ilc import ILC
 from core.controllers.paper import PaperP, PaperPD
 
@@ -33,7 +35,7 @@ log = logging.getLogger("softarm.controllers")
 
 GROUP = "softarm.controllers"
 BUILTINS: dict[str, type[Controller]] = {PaperP.name: PaperP, PaperPD.name: PaperPD,
-                                         ILC.name: ILC}
+                                         ILC.name: ILC, Horizon.name: Horizon}
 
 
 class UnknownController(LookupError):

@@ -1,0 +1,263 @@
+"""Tracking over a horizon (issue 37): a receding-horizon QP over the regulators' lag.
+
+The paper's P form on a tracking trial aims at the target the regulators' time constant tau
+ahead, a shift that keeps the phase but not the amplitude a first-order lag loses
+(|e^{i w tau} / (1 + i w tau) - 1| of the swing: 10 % at 0.5 Hz). ``horizon`` plans instead:
+each period, over the next ``horizon_s`` seconds in ``steps`` steps (the first one the control
+period), the commands whose pressures, through the lag (and the arm's own lag ``arm_tau_s``)
+and inside the box [0, the channel's effective limit] and the slew band, bring the model's
+linearised shape closest to the target's future shapes (core/controllers/lag_horizon.py has
+the QP; docs/model.md, "Tracking over a horizon", its derivation). OSQP solves it, warm-
+started from the last period's plan; the first command is applied and goes through the one
+pressure check like any controller's.
+
+What it is given and keeps:
+
+- the target ahead: ``ControllerInput.trajectory.at(t_k)`` (shape and static pressures F_k,
+  the model's inverse statics of the shape, what the paper's feedforward uses);
+- the model's response J (m markers x N muscles) and its static miss theta_model(F) - theta*
+  per phase bin of the cycle, from the rig's forward statics (as ilc's projector), built in
+  ``prepare_trajectory`` before the trial (N + 1 statics solves a bin);
+- the regulators' pressures P and the arm's Q, predicted from the commands it sent (the board's
+  reading replaces P when there is one);
+- the offset d: the estimate less the model's linearised shape at the predicted pressures,
+  low-passed over ``offset_tau_s`` and fed back with ``feedback`` (the P form's job: what the
+  model gets wrong at rest, and disturbances);
+- optionally ilc's learning (``learn_gain`` > 0, core/controllers/ilc.py CycleLearner): the
+  error of cycle k, per phase bin, moves cycle k+1's planned shapes (unshifted: the plan
+  itself accounts for the lag).
+
+A target that is not periodic is tracked by the paper's P form alone (recorded as ``note``)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from core.controllers.api import ControllerContext, ControllerInput, ControllerOutput
+from core.controllers.ilc import ILC, ILCParams
+from core.controllers.lag_horizon import LagHorizonPlanner, LagModel
+from core.inverse_statics import InverseStatics
+from core.statics import StaticsSolver
+
+__all__ = ["Horizon", "HorizonParams", "PhaseTable"]
+
+# The step of the finite difference for J: 1 kPa, small against the 10 kPa swing, large against
+# the statics solver's tolerance.
+_DP_PA = 1e3
+
+
+@dataclass(frozen=True)
+class HorizonParams(ILCParams):
+    """``horizon_s``: how far the plan looks ahead (s); ``steps``: its steps (the first the
+    control period, the rest equal); ``arm_tau_s``: the arm's own lag behind its statics (s,
+    0: none); ``regularization``: rad^2 per kPa^2 toward the target's static pressures where
+    the shape does not decide them; ``effort_weight``: rad^2 per kPa^2 on each change of
+    command; ``table_bins``: phase bins of the model's response per cycle; ``learn``: ilc's
+    learning on top (then ilc's parameters, ``gain``, ``cutoff_hz``, ... apply as in ilc)."""
+
+    horizon_s: float = 0.6
+    steps: int = 12
+    arm_tau_s: float = 0.0
+    regularization: float = 1e-3
+    effort_weight: float = 1e-4
+    table_bins: int = 40
+    learn: bool = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0.0 < self.horizon_s <= 10.0:
+            raise ValueError(f"horizon_s: must be in (0, 10] s, got {self.horizon_s!r}")
+        if not 1 <= self.steps <= 60:
+            raise ValueError(f"steps: must be in [1, 60], got {self.steps!r}")
+        if not 0.0 <= self.arm_tau_s <= 5.0:
+            raise ValueError(f"arm_tau_s: must be in [0, 5] s, got {self.arm_tau_s!r}")
+        for name in ("regularization", "effort_weight"):
+            value = getattr(self, name)
+            if not value >= 0.0:
+                raise ValueError(f"{name}: must be >= 0 rad^2/kPa^2, got {value!r}")
+        if not 2 <= self.table_bins <= 1000:
+            raise ValueError(f"table_bins: must be in [2, 1000], got {self.table_bins!r}")
+
+
+class PhaseTable:
+    """Per phase bin j of a periodic trajectory: the model's response ``jac`` (bins, m, N)
+    rad/Pa at the target's static pressures F_j, and its static miss ``miss`` (bins, m) rad,
+    theta_model(F_j) - theta*_j. ``at(t)`` interpolates both linearly over the phase."""
+
+    def __init__(self, trajectory: Any, bins: int, forward: StaticsSolver,
+                 statics: InverseStatics) -> None:
+        self.cycle_s = float(trajectory.cycle_s)
+        self.bins = int(bins)
+        jac, miss = [], []
+        dead = statics.dead_zone_pa
+        top = statics.p_max_eff_pa + dead
+        for j in range(self.bins):
+            sample = trajectory.at(j * self.cycle_s / self.bins)
+            p = np.asarray(sample.pressures_pa, float)
+            here = forward.solve(tuple(p)).theta_markers_rad
+            # The response where each muscle acts: from its dead zone up (below it the
+            # muscle is slack and its column would be 0, which no plan could use).
+            base = np.maximum(p, dead)
+            ref = forward.solve(tuple(base)).theta_markers_rad
+            cols = []
+            for i in range(len(p)):
+                step = np.zeros_like(p)
+                step[i] = _DP_PA if base[i] + _DP_PA <= top[i] else -_DP_PA
+                cols.append((forward.solve(tuple(base + step)).theta_markers_rad - ref)
+                            / step[i])
+            jac.append(np.array(cols).T)
+            miss.append(_wrap(here - sample.theta_markers_rad))
+        self.jac = np.array(jac)
+        self.miss = np.array(miss)
+
+    def at(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(jac (k, m, N), miss (k, m)) at the times ``t_s`` (k,)."""
+        x = (np.asarray(t_s, float) % self.cycle_s) / self.cycle_s * self.bins
+        j0 = np.floor(x).astype(int) % self.bins
+        j1 = (j0 + 1) % self.bins
+        w = (x - np.floor(x))
+        jac = (1 - w)[:, None, None] * self.jac[j0] + w[:, None, None] * self.jac[j1]
+        miss = (1 - w)[:, None] * self.miss[j0] + w[:, None] * self.miss[j1]
+        return jac, miss
+
+
+def _wrap(x: np.ndarray) -> np.ndarray:
+    return (np.asarray(x, float) + np.pi) % (2 * np.pi) - np.pi
+
+
+class Horizon(ILC):
+    """The receding-horizon tracking controller (the module's doc)."""
+
+    name = "horizon"
+    version = "1"
+    mode = "p"
+    Params = HorizonParams
+
+    def __init__(self, params: HorizonParams, context: ControllerContext) -> None:
+        super().__init__(params, context)
+        rig = context.rig
+        self.lag = LagModel(rig.regulator.time_constant_s, rig.regulator.slew_rate_pa_s,
+                            params.arm_tau_s)
+        dt = context.period_s
+        rest = max(params.horizon_s - dt, 0.0)
+        k = params.steps if rest > 0 else 1
+        steps = [dt] + ([rest / (k - 1)] * (k - 1) if k > 1 else [])
+        self.steps_s = np.array(steps)
+        self.ends_s = np.cumsum(self.steps_s)  # each step's end, from now
+        self.planner = LagHorizonPlanner(self.lag, self.steps_s, context.limits.effective_pa,
+                                         params.regularization, params.effort_weight)
+        self._tables: dict[tuple[float, int], PhaseTable] = {}
+
+    def reset(self) -> None:
+        super().reset()
+        n = self.context.limits.n
+        # (P, Q), Pa, both from rest (the trial starts vented): ``x`` the regulators' and the
+        # arm's under the commands sent, ``x_ff`` under the plan's own first moves alone.
+        self.x = np.zeros((2, n))
+        self.x_ff = np.zeros((2, n))
+        self._u_ff = np.zeros(n)
+        self._t: float | None = None
+        self.table: PhaseTable | None = None
+        self.iterations: list[int] = []
+        self.unsolved = 0
+
+    def prepare_trajectory(self, trajectory: Any) -> None:
+        """The phase table (and, learning, ilc's projectors) before the trial's first period,
+        off the loop's clock."""
+        if _periodic(trajectory):
+            self._table(trajectory)
+            if self.params.learn:
+                super().prepare_trajectory(trajectory)
+
+    def _table(self, trajectory: Any) -> PhaseTable:
+        cycle_s = float(trajectory.cycle_s)
+        bins = max(2, min(self.params.table_bins,
+                          int(math.floor(cycle_s / self.context.period_s + 1e-9))))
+        key = (round(cycle_s, 9), bins)
+        if key not in self._tables:
+            self._tables[key] = PhaseTable(trajectory, bins, self.forward, self.statics)
+        return self._tables[key]
+
+    def compute(self, inp: ControllerInput) -> ControllerOutput:
+        if self.params.learn or not _periodic(inp.trajectory):
+            # ilc's learning (its aim and feedforward offsets) through ``track`` below, or,
+            # for a target that is not periodic, the paper's controller alone.
+            return super().compute(inp)
+        return self.track(inp, None, None, {})
+
+    def track(self, inp: ControllerInput, aim_offset_grid: np.ndarray | None = None,
+              feedforward_offset_pa: np.ndarray | None = None,
+              record: dict[str, Any] | None = None) -> ControllerOutput:
+        """The paper's QP (its aim the lag ahead, its feedback) with the planned command as its
+        feedforward, in place of the target's static pressures the lag ahead."""
+        if not _periodic(inp.trajectory):
+            return super().track(inp, aim_offset_grid, feedforward_offset_pa, record)
+        if self.table is None:
+            self.table = self._table(inp.trajectory)
+        t = float(inp.t_s)
+        self._predict(inp, t)
+        times = t + self.ends_s
+        jac, _ = self.table.at(times)
+        ff = np.array([_pressures(inp.trajectory.at(tk)) for tk in times])
+        if feedforward_offset_pa is not None:  # ilc's move of the feedforward, held
+            ff = ff + np.asarray(feedforward_offset_pa, float)[None, :]
+        # The plan starts from the feedforward's own state, not the arm's: planned from the
+        # pressures the commands sent reached, it would steer them back to F and so undo the
+        # P form's feedback, which pushed them off F on purpose (chain, 0.5 Hz, seed 0: RMS
+        # 0.27 so against 0.22 for the paper's P form alone, docs/results.md).
+        plan = self.planner.solve(self.x_ff, self._u_ff, jac, ff, np.zeros(jac.shape[:2]))
+        if not np.all(np.isfinite(plan.u_pa)):
+            return ControllerOutput(inp.last_command_pa, {"status": plan.status},
+                                    fault=f"horizon QP: no finite plan ({plan.status})")
+        if not plan.solved:
+            self.unsolved += 1
+        self.iterations.append(plan.iterations)
+        lead = self.aim.lead_s
+        paper_ff = _pressures(inp.trajectory.at(t + lead) if lead > 0 else inp.trajectory.at(t))
+        record = {**(record or {}), "status": plan.status, "iterations": plan.iterations,
+                  "planned_pa": [round(float(v), 1) for v in plan.u_pa[0]],
+                  "predicted_pa": [round(float(v), 1) for v in self.x[0]]}
+        self._u_ff = plan.u_pa[0].copy()
+        out = super().track(inp, aim_offset_grid, plan.u_pa[0] - paper_ff, record)
+        if out.fault is not None:
+            return out
+        # The command sent kept inside the band the lag's model holds in (|u - P| <= S tau,
+        # so the regulators never slew) and the box: the plan's constraints on what is sent.
+        band = self.planner.band_kpa * 1e3
+        u = np.clip(np.asarray(out.pressures_pa, float), self.x[0] - band, self.x[0] + band)
+        u = np.clip(u, 0.0, np.asarray(self.context.limits.effective_pa, float))
+        return ControllerOutput(u, out.record)
+
+    def _predict(self, inp: ControllerInput, t: float) -> None:
+        """The regulators' and the arm's pressures now, from the last command over the time
+        since the last period (exact lag); the board's reading, when given, replaces P."""
+        if self._t is not None and t > self._t:
+            self.x = self.lag.advance(self.x, inp.last_command_pa, t - self._t)
+            self.x_ff = self.lag.advance(self.x_ff, self._u_ff, t - self._t)
+        self._t = t
+        if inp.measured_pa is not None and np.all(np.isfinite(inp.measured_pa)):
+            self.x[0] = np.asarray(inp.measured_pa, float)
+            if self.lag.arm_tau_s == 0:
+                self.x[1] = self.x[0]
+
+    def end_of_trial(self, outcome: Any) -> dict[str, Any]:
+        out = super().end_of_trial(outcome) if self.params.learn else {"note": self.note}
+        it = np.array(self.iterations) if self.iterations else np.zeros(1)
+        return {**out, "periods": len(self.iterations), "unsolved": self.unsolved,
+                "iterations_p50": float(np.percentile(it, 50)),
+                "iterations_max": int(it.max())}
+
+
+def _periodic(trajectory: Any) -> bool:
+    return (trajectory is not None and trajectory.cycle_s is not None
+            and trajectory.kind == "periodic")
+
+
+def _pressures(sample: Any) -> np.ndarray:
+    if sample.pressures_pa is None:
+        raise ValueError("horizon: the trajectory has no static pressures (its feedforward)")
+    return np.asarray(sample.pressures_pa, float)
