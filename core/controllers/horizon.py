@@ -56,7 +56,8 @@ class HorizonParams(ILCParams):
     control period, the rest equal); ``arm_tau_s``: the arm's own lag behind its statics (s,
     0: none); ``regularization``: rad^2 per kPa^2 toward the target's static pressures where
     the shape does not decide them; ``effort_weight``: rad^2 per kPa^2 on each change of
-    command; ``table_bins``: phase bins of the model's response per cycle; ``learn``: ilc's
+    command; ``table_bins``: phase bins of the model's response per cycle; ``aim_lead_s``: how
+    far ahead the P form's QP aims (< 0: the regulators' tau, as the paper's); ``learn``: ilc's
     learning on top (then ilc's parameters, ``gain``, ``cutoff_hz``, ... apply as in ilc)."""
 
     horizon_s: float = 0.6
@@ -65,6 +66,7 @@ class HorizonParams(ILCParams):
     regularization: float = 1e-3
     effort_weight: float = 1e-4
     table_bins: int = 40
+    aim_lead_s: float = -1.0
     learn: bool = False
 
     def __post_init__(self) -> None:
@@ -79,6 +81,8 @@ class HorizonParams(ILCParams):
             value = getattr(self, name)
             if not value >= 0.0:
                 raise ValueError(f"{name}: must be >= 0 rad^2/kPa^2, got {value!r}")
+        if not self.aim_lead_s <= 5.0:
+            raise ValueError(f"aim_lead_s: must be <= 5 s (< 0: tau), got {self.aim_lead_s!r}")
         if not 2 <= self.table_bins <= 1000:
             raise ValueError(f"table_bins: must be in [2, 1000], got {self.table_bins!r}")
 
@@ -89,9 +93,14 @@ class PhaseTable:
     theta_model(F_j) - theta*_j. ``at(t)`` interpolates both linearly over the phase."""
 
     def __init__(self, trajectory: Any, bins: int, forward: StaticsSolver,
-                 statics: InverseStatics) -> None:
+                 statics: InverseStatics, ff_step_s: float) -> None:
         self.cycle_s = float(trajectory.cycle_s)
         self.bins = int(bins)
+        # The static pressures F on a finer grid (``ff_step_s`` apart): the plan needs them at
+        # every step's end each period, and the trajectory's own spline costs ~0.1 ms a call.
+        fine = max(self.bins, int(math.ceil(self.cycle_s / ff_step_s)))
+        self.ff_pa = np.array([_pressures(trajectory.at(i * self.cycle_s / fine))
+                               for i in range(fine)])
         jac, miss = [], []
         dead = statics.dead_zone_pa
         top = statics.p_max_eff_pa + dead
@@ -113,6 +122,14 @@ class PhaseTable:
             miss.append(_wrap(here - sample.theta_markers_rad))
         self.jac = np.array(jac)
         self.miss = np.array(miss)
+
+    def pressures(self, t_s: np.ndarray) -> np.ndarray:
+        """F (k, N) Pa at the times ``t_s`` (k,), linear between the fine grid's points."""
+        fine = len(self.ff_pa)
+        x = (np.asarray(t_s, float) % self.cycle_s) / self.cycle_s * fine
+        j0 = np.floor(x).astype(int) % fine
+        w = (x - np.floor(x))[:, None]
+        return (1 - w) * self.ff_pa[j0] + w * self.ff_pa[(j0 + 1) % fine]
 
     def at(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(jac (k, m, N), miss (k, m)) at the times ``t_s`` (k,)."""
@@ -151,6 +168,8 @@ class Horizon(ILC):
         self.planner = LagHorizonPlanner(self.lag, self.steps_s, context.limits.effective_pa,
                                          params.regularization, params.effort_weight)
         self._tables: dict[tuple[float, int], PhaseTable] = {}
+        if params.aim_lead_s >= 0:
+            self.aim.lead_s = float(params.aim_lead_s)
 
     def reset(self) -> None:
         super().reset()
@@ -179,7 +198,8 @@ class Horizon(ILC):
                           int(math.floor(cycle_s / self.context.period_s + 1e-9))))
         key = (round(cycle_s, 9), bins)
         if key not in self._tables:
-            self._tables[key] = PhaseTable(trajectory, bins, self.forward, self.statics)
+            self._tables[key] = PhaseTable(trajectory, bins, self.forward, self.statics,
+                                           0.25 * self.context.period_s)
         return self._tables[key]
 
     def compute(self, inp: ControllerInput) -> ControllerOutput:
@@ -202,7 +222,7 @@ class Horizon(ILC):
         self._predict(inp, t)
         times = t + self.ends_s
         jac, _ = self.table.at(times)
-        ff = np.array([_pressures(inp.trajectory.at(tk)) for tk in times])
+        ff = self.table.pressures(times)
         if feedforward_offset_pa is not None:  # ilc's move of the feedforward, held
             ff = ff + np.asarray(feedforward_offset_pa, float)[None, :]
         # The plan starts from the feedforward's own state, not the arm's: planned from the

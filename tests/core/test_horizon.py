@@ -15,8 +15,11 @@ from core.controllers.api import ParamsError
 from core.controllers.horizon import Horizon
 from core.controllers.lag_horizon import LagHorizonPlanner, LagModel
 from core.controllers.registry import available, choose, lookup
-from core.experiments import TrialSpec, plant_trajectory, run_tracking
+from core.controllers.tracking import tracking_procedure
+from core.estimation import truth_estimate
+from core.experiments import plant_trajectory
 from core.plant import lag_with_slew
+from core.plants import make_plant
 
 TAU, DT = 0.15, 1.0 / 30.0
 
@@ -113,7 +116,8 @@ def test_the_arm_lag_is_the_exact_cascade():
 
 @pytest.mark.parametrize("key, value", [
     ("horizon_s", 0.0), ("horizon_s", 11.0), ("steps", 0), ("arm_tau_s", -0.1),
-    ("regularization", -1.0), ("effort_weight", -1e-3), ("table_bins", 1), ("gain", 0.0)])
+    ("regularization", -1.0), ("effort_weight", -1e-3), ("table_bins", 1), ("aim_lead_s", 6.0),
+    ("gain", 0.0)])
 def test_bad_parameters_are_refused_by_name(key, value):
     with pytest.raises(ParamsError, match=key):
         choose("horizon", {key: value})
@@ -138,18 +142,36 @@ def test_it_is_selectable_by_name_and_runs_a_tracking_trial_within_its_constrain
     assert choice.params["horizon_s"] == 0.5 and choice.params["steps"] == 10
     assert choice.record()["name"] == "horizon"
     traj = plant_trajectory(rig, (10e3, 0.0), (0.0, 10e3), 0.5, 4.0)
-    r = run_tracking(rig, traj, TrialSpec(seed=0, controller=choice))
-    assert not r.faults
-    top = min(rig.max_pressures_pa + (rig.controller.max_pressure_pa,))
-    assert r.command_pa.min() >= 0.0 and r.command_pa.max() <= top + 1e-6
-    # Each command within S tau of the regulators' pressure it acts on (the plant's, after
-    # the step before: measured_pa[k - 1]), so the regulators never slew.
+    # The budget rule has its own tests (tests/core/test_controllers.py); here a budget a
+    # loaded box cannot overrun, so that every period is the controller's own command.
+    proc = tracking_procedure(choice, rig, rig.controller, traj, budget_fraction=1e3)
+    proc.prepare()
+    plant = make_plant("chain", rig)
+    grid = proc.controller.qp.model.grid
+    rng = np.random.default_rng(0)
+    dt = 1.0 / rig.controller.rate_hz
     band = rig.regulator.slew_rate_pa_s * rig.regulator.time_constant_s
-    gap = np.abs(r.command_pa[1:] - r.measured_pa[:-1])
-    assert gap.max() <= band * (1 + 1e-6)
-    end = r.end_summary
-    assert end["unsolved"] == 0 and end["periods"] == len(r.t_s)
-    assert r.last_record["status"] == "solved"
+    top = min(rig.max_pressures_pa + (rig.controller.max_pressure_pa,))
+    gaps, commands, k = [], [], 0
+    while True:
+        est = truth_estimate(plant.grid, plant.theta, k * dt, rng, 0.01, model_grid=grid)
+        before = plant.regulator_pressures_pa.copy()
+        d = proc.step(est, k * dt)
+        if d.outcome is not None:
+            break
+        assert d.fault is None, d.fault
+        commands.append(d.command_pa)
+        gaps.append(np.abs(d.command_pa - before))
+        plant.step(dt, d.command_pa)
+        k += 1
+    commands = np.array(commands)
+    assert commands.min() >= 0.0 and commands.max() <= top + 1e-6
+    # Each command within S tau of the regulators' pressure it acts on, so they never slew.
+    assert np.max(gaps) <= band * (1 + 1e-6)
+    end = proc.end_summary
+    assert end["unsolved"] == 0 and end["periods"] == k
+    assert proc.last_record["status"] == "solved"
     # Tracking, not just commanding: after the start from rest the error is far below the
     # start's (the swing's own size).
-    assert max(r.cycle_rms[1:]) < 0.5 * r.cycle_rms[0], r.cycle_rms
+    rms = proc.cycle_rms()
+    assert len(rms) == 2 and rms[1] < 0.5 * rms[0], rms
