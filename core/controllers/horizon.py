@@ -1,31 +1,30 @@
-"""Tracking over a horizon (issue 37): a receding-horizon QP over the regulators' lag.
+"""Tracking over a horizon (issue 37): a receding-horizon QP over the regulators' lag plans the
+paper's P form's feedforward.
 
-The paper's P form on a tracking trial aims at the target the regulators' time constant tau
-ahead, a shift that keeps the phase but not the amplitude a first-order lag loses
-(|e^{i w tau} / (1 + i w tau) - 1| of the swing: 10 % at 0.5 Hz). ``horizon`` plans instead:
-each period, over the next ``horizon_s`` seconds in ``steps`` steps (the first one the control
-period), the commands whose pressures, through the lag (and the arm's own lag ``arm_tau_s``)
-and inside the box [0, the channel's effective limit] and the slew band, bring the model's
-linearised shape closest to the target's future shapes (core/controllers/lag_horizon.py has
-the QP; docs/model.md, "Tracking over a horizon", its derivation). OSQP solves it, warm-
-started from the last period's plan; the first command is applied and goes through the one
+The paper's P form on a tracking trial aims its QP at the target the regulators' time constant
+tau ahead and pulls its pressures toward the target's static pressures F there, F(t + tau): a
+shift that keeps the phase of a first-order lag but not its amplitude (|e^{i w tau} / (1 +
+i w tau) - 1| of the swing: 10 % at 0.5 Hz). ``horizon`` keeps the P form's QP, its aim and
+its feedback, and replaces that feedforward by a plan: each period, over the next ``horizon_s``
+seconds in ``steps`` steps (the first one the control period), the commands whose pressures,
+through the lag discretised exactly, inside the box [0, the channel's effective limit] and the
+slew band |u - P| <= S tau, bring the model's linearised shape J_k (Q_k - F_k) closest to the
+target's (core/controllers/lag_horizon.py has the QP; docs/model.md, "Tracking over a
+horizon", its derivation). OSQP solves it, warm-started from the last period's plan; its first
+command is the QP's feedforward. What the QP returns is then kept inside the band and the box
+about the regulators' predicted pressure (so the regulators never slew) and passes the one
 pressure check like any controller's.
 
-What it is given and keeps:
+What it keeps:
 
-- the target ahead: ``ControllerInput.trajectory.at(t_k)`` (shape and static pressures F_k,
-  the model's inverse statics of the shape, what the paper's feedforward uses);
-- the model's response J (m markers x N muscles) and its static miss theta_model(F) - theta*
-  per phase bin of the cycle, from the rig's forward statics (as ilc's projector), built in
-  ``prepare_trajectory`` before the trial (N + 1 statics solves a bin);
-- the regulators' pressures P and the arm's Q, predicted from the commands it sent (the board's
-  reading replaces P when there is one);
-- the offset d: the estimate less the model's linearised shape at the predicted pressures,
-  low-passed over ``offset_tau_s`` and fed back with ``feedback`` (the P form's job: what the
-  model gets wrong at rest, and disturbances);
-- optionally ilc's learning (``learn_gain`` > 0, core/controllers/ilc.py CycleLearner): the
-  error of cycle k, per phase bin, moves cycle k+1's planned shapes (unshifted: the plan
-  itself accounts for the lag).
+- the model's response J (m markers x N muscles) per phase bin of the cycle, from the rig's
+  forward statics (as ilc's projector), and F on a grid four times finer than the period,
+  built in ``prepare_trajectory`` before the trial (N + 1 statics solves a bin);
+- two predicted states of the lag cascade (regulators P, arm Q; ``arm_tau_s`` = 0: Q = P):
+  one under the commands sent (for the band; the board's reading replaces P when there is
+  one), one under the plan's own first moves (where the plan starts: see ``track``);
+- with ``learn`` on, ilc's learning (core/controllers/ilc.py, its parameters): the error of
+  cycle k moves cycle k+1's aim and the plan's F.
 
 A target that is not periodic is tracked by the paper's P form alone (recorded as ``note``)."""
 
@@ -89,8 +88,8 @@ class HorizonParams(ILCParams):
 
 class PhaseTable:
     """Per phase bin j of a periodic trajectory: the model's response ``jac`` (bins, m, N)
-    rad/Pa at the target's static pressures F_j, and its static miss ``miss`` (bins, m) rad,
-    theta_model(F_j) - theta*_j. ``at(t)`` interpolates both linearly over the phase."""
+    rad/Pa at the target's static pressures F_j; ``at(t)`` interpolates it linearly over the
+    phase."""
 
     def __init__(self, trajectory: Any, bins: int, forward: StaticsSolver,
                  statics: InverseStatics, ff_step_s: float) -> None:
@@ -101,13 +100,12 @@ class PhaseTable:
         fine = max(self.bins, int(math.ceil(self.cycle_s / ff_step_s)))
         self.ff_pa = np.array([_pressures(trajectory.at(i * self.cycle_s / fine))
                                for i in range(fine)])
-        jac, miss = [], []
+        jac = []
         dead = statics.dead_zone_pa
         top = statics.p_max_eff_pa + dead
         for j in range(self.bins):
             sample = trajectory.at(j * self.cycle_s / self.bins)
             p = np.asarray(sample.pressures_pa, float)
-            here = forward.solve(tuple(p)).theta_markers_rad
             # The response where each muscle acts: from its dead zone up (below it the
             # muscle is slack and its column would be 0, which no plan could use).
             base = np.maximum(p, dead)
@@ -119,9 +117,7 @@ class PhaseTable:
                 cols.append((forward.solve(tuple(base + step)).theta_markers_rad - ref)
                             / step[i])
             jac.append(np.array(cols).T)
-            miss.append(_wrap(here - sample.theta_markers_rad))
         self.jac = np.array(jac)
-        self.miss = np.array(miss)
 
     def pressures(self, t_s: np.ndarray) -> np.ndarray:
         """F (k, N) Pa at the times ``t_s`` (k,), linear between the fine grid's points."""
@@ -132,18 +128,13 @@ class PhaseTable:
         return (1 - w) * self.ff_pa[j0] + w * self.ff_pa[(j0 + 1) % fine]
 
     def at(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(jac (k, m, N), miss (k, m)) at the times ``t_s`` (k,)."""
+        """J (k, m, N) at the times ``t_s`` (k,)."""
         x = (np.asarray(t_s, float) % self.cycle_s) / self.cycle_s * self.bins
         j0 = np.floor(x).astype(int) % self.bins
         j1 = (j0 + 1) % self.bins
         w = (x - np.floor(x))
         jac = (1 - w)[:, None, None] * self.jac[j0] + w[:, None, None] * self.jac[j1]
-        miss = (1 - w)[:, None] * self.miss[j0] + w[:, None] * self.miss[j1]
-        return jac, miss
-
-
-def _wrap(x: np.ndarray) -> np.ndarray:
-    return (np.asarray(x, float) + np.pi) % (2 * np.pi) - np.pi
+        return jac
 
 
 class Horizon(ILC):
@@ -221,7 +212,7 @@ class Horizon(ILC):
         t = float(inp.t_s)
         self._predict(inp, t)
         times = t + self.ends_s
-        jac, _ = self.table.at(times)
+        jac = self.table.at(times)
         ff = self.table.pressures(times)
         if feedforward_offset_pa is not None:  # ilc's move of the feedforward, held
             ff = ff + np.asarray(feedforward_offset_pa, float)[None, :]
