@@ -74,8 +74,8 @@ def _common(p: argparse.ArgumentParser) -> None:
                    "controller., muscles., ...) or trial field (trial.noise_rad, ...); "
                    "repeat the option for a grid")
     p.add_argument("--controller", default=None, metavar="NAME",
-                   help="a named controller (docs/controllers.md: paper-p, paper-pd, ilc, or an "
-                        "installed package's); default: the paper's QP")
+                   help="a named controller (docs/controllers.md: paper-p, paper-pd, ilc, "
+                        "horizon, or an installed package's); default: the paper's QP")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set_params",
                    help="a parameter of --controller (repeatable)")
     add_arguments(p)

@@ -138,7 +138,8 @@ class PhaseTable:
 
 
 class Horizon(ILC):
-    """The receding-horizon tracking controller (the module's doc)."""
+    """The paper's P form with a receding-horizon plan over the regulators' lag (OSQP) as its
+    feedforward, optionally with ilc's learning (the module's doc)."""
 
     name = "horizon"
     version = "1"
