@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -56,7 +56,9 @@ class HorizonParams(ILCParams):
     0: none); ``regularization``: rad^2 per kPa^2 toward the target's static pressures where
     the shape does not decide them; ``effort_weight``: rad^2 per kPa^2 on each change of
     command; ``table_bins``: phase bins of the model's response per cycle; ``aim_lead_s``: how
-    far ahead the P form's QP aims (< 0: the regulators' tau, as the paper's); ``learn``: ilc's
+    far ahead the P form's QP aims (< 0: the regulators' tau, as the paper's); ``plan_from``:
+    the state the plan starts from, the feedforward's own (its first moves') or the commands
+    sent (for isolating that choice: docs/model.md); ``learn``: ilc's
     learning on top (then ilc's parameters, ``gain``, ``cutoff_hz``, ... apply as in ilc)."""
 
     horizon_s: float = 0.6
@@ -66,6 +68,7 @@ class HorizonParams(ILCParams):
     effort_weight: float = 1e-4
     table_bins: int = 40
     aim_lead_s: float = -1.0
+    plan_from: Literal["feedforward", "sent"] = "feedforward"
     learn: bool = False
 
     def __post_init__(self) -> None:
@@ -82,6 +85,8 @@ class HorizonParams(ILCParams):
                 raise ValueError(f"{name}: must be >= 0 rad^2/kPa^2, got {value!r}")
         if not self.aim_lead_s <= 5.0:
             raise ValueError(f"aim_lead_s: must be <= 5 s (< 0: tau), got {self.aim_lead_s!r}")
+        if self.plan_from not in ("feedforward", "sent"):
+            raise ValueError(f"plan_from: feedforward or sent, got {self.plan_from!r}")
         if not 2 <= self.table_bins <= 1000:
             raise ValueError(f"table_bins: must be in [2, 1000], got {self.table_bins!r}")
 
@@ -220,8 +225,11 @@ class Horizon(ILC):
         # The plan starts from the feedforward's own state, not the arm's: planned from the
         # pressures the commands sent reached, it would steer them back to F and so undo the
         # P form's feedback, which pushed them off F on purpose (chain, 0.5 Hz, seed 0: RMS
-        # 0.27 so against 0.22 for the paper's P form alone, docs/results.md).
-        plan = self.planner.solve(self.x_ff, self._u_ff, jac, ff, np.zeros(jac.shape[:2]))
+        # 0.27 against 0.22 for the paper's P form alone; plan_from=sent measures it, docs/
+        # results.md section 8, "Issue 37: a horizon over the lag").
+        start, last = ((self.x_ff, self._u_ff) if self.params.plan_from == "feedforward"
+                       else (self.x, np.asarray(inp.last_command_pa, float)))
+        plan = self.planner.solve(start, last, jac, ff, np.zeros(jac.shape[:2]))
         if not np.all(np.isfinite(plan.u_pa)):
             return ControllerOutput(inp.last_command_pa, {"status": plan.status},
                                     fault=f"horizon QP: no finite plan ({plan.status})")

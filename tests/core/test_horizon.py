@@ -117,6 +117,7 @@ def test_the_arm_lag_is_the_exact_cascade():
 @pytest.mark.parametrize("key, value", [
     ("horizon_s", 0.0), ("horizon_s", 11.0), ("steps", 0), ("arm_tau_s", -0.1),
     ("regularization", -1.0), ("effort_weight", -1e-3), ("table_bins", 1), ("aim_lead_s", 6.0),
+    ("plan_from", "arm"),
     ("gain", 0.0)])
 def test_bad_parameters_are_refused_by_name(key, value):
     with pytest.raises(ParamsError, match=key):
