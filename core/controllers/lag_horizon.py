@@ -116,6 +116,11 @@ class LagHorizonPlanner:
         self.band_kpa = model.slew_pa_s * model.tau_s / _KPA  # S tau: the lag's linear band
         self._lift()
         kn = self.k * self.n
+        # The Hessian's parts that do not move with the phase: rho's and r's.
+        self._gq_full = np.kron(self._gq[1:], np.eye(self.n))
+        self._diff = np.eye(kn) - np.eye(kn, k=-self.n)  # u_k - u_{k-1}
+        self._fixed_hess = (self.rho * self._gq_full.T @ self._gq_full
+                            + self.r * self._diff.T @ self._diff)
         # Constraints on u (kn): the box, then u_k - P_k (P_k affine in u_0..u_{k-1}).
         gap = np.eye(self.k) - self._gp[:-1]  # rows k: u_k - (G_P u)_k
         a = sp.vstack([sp.identity(kn), sp.csc_matrix(np.kron(gap, np.eye(self.n)))])
@@ -168,16 +173,14 @@ class LagHorizonPlanner:
         q_free = np.einsum("kj,jn->kn", self._phi[1:, 1, :], x0)
         p_free = np.einsum("kj,jn->kn", self._phi[:, 0, :], x0)
         gq = self._gq[1:]  # (K, K)
-        # Each step's residual J_k (Q_k - F_k) + miss_k: rows (k, m), columns (j, n).
+        # Each step's residual J_k (Q_k - F_k): rows (k, m), columns (j, n).
         big_g = np.einsum("kj,kmn->kmjn", gq, jac).reshape(k * m, k * n)
         c0 = (np.einsum("kmn,kn->km", jac, q_free - ff) + miss).reshape(k * m)
-        gq_full = np.kron(gq, np.eye(n))
         q0 = (q_free - ff).reshape(k * n)
-        diff = np.eye(k * n) - np.eye(k * n, k=-n)  # u_k - u_{k-1}
         d0 = np.zeros(k * n)
         d0[:n] = -np.asarray(last_u_pa, float) / _KPA
-        hess = big_g.T @ big_g + self.rho * gq_full.T @ gq_full + self.r * diff.T @ diff
-        lin = big_g.T @ c0 + self.rho * gq_full.T @ q0 + self.r * diff.T @ d0
+        hess = big_g.T @ big_g + self._fixed_hess
+        lin = big_g.T @ c0 + self.rho * self._gq_full.T @ q0 + self.r * self._diff.T @ d0
         hess = 2.0 * hess
         lin = 2.0 * lin
         const = float(c0 @ c0 + self.rho * q0 @ q0 + self.r * d0 @ d0)
