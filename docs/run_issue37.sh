@@ -37,3 +37,32 @@ run iso_aim      --frequency-hz 0.2 --cycles 5 --seed 0 --controller ilc --set c
 # inside its periods: 5, 1 and 0 budget faults on seeds 5, 6, 7 at load 16-19, one period at
 # the safe pressure each); the same command again with the projectors built before the trial.
 run ilc_mismatch_rerun --frequency-hz 0.2 --cycles 10 --seed 5 --controller ilc $MIS
+# -- The receding-horizon controller (docs/results.md, "Issue 37: the horizon over the lag") --
+# The frequency sweep, reported on seeds 5-7: the paper's P form (3 cycles: its error repeats),
+# ilc (5 cycles, at its chosen settings: the default low-pass at 0.1-0.3 Hz, the 2 Hz one
+# chosen at 0.5 Hz for 0.4-0.6 Hz).
+run paper_sweep  --frequency-hz 0.1 0.2 0.3 0.4 0.5 0.6 --cycles 3 --seed 5
+run ilc_sweep_lo --frequency-hz 0.1 0.2 0.3 --cycles 5 --seed 5 --controller ilc
+run ilc_sweep_hi --frequency-hz 0.4 0.5 0.6 --cycles 5 --seed 5 --controller ilc $ILC05
+# Choosing the horizon's settings (seeds 0-2, 0.5 Hz). The runs with FF ran when the plan
+# started from its own feedforward by default (chosen first on the chain at 0.5 Hz), without
+# the --set; the same code path. hz_tune_05_sent (run after hz_sweep, hz_learn_lo) chose the
+# default now: the plan started from the commands sent.
+FF="--set plan_from=feedforward"
+run hz_tune_05       --frequency-hz 0.5 --cycles 5 --seed 0 --controller horizon $FF
+run hz_tune_05_learn --frequency-hz 0.5 --cycles 5 --seed 0 --controller horizon $FF --set learn=true $ILC05
+run hz_tune_05_sent  --frequency-hz 0.5 --cycles 5 --seed 0 --controller horizon --set plan_from=sent
+run hz_tune_05_sent_learn --frequency-hz 0.5 --cycles 5 --seed 0 --controller horizon --set learn=true $ILC05
+# Reporting (seeds 5-7): the plan alone over the sweep (3 cycles: without learning its error
+# repeats, as the paper's does: hz_tune_05's cycles 2-5 0.338 0.337 0.340 0.328).
+run hz_sweep     --frequency-hz 0.1 0.2 0.3 0.4 0.5 0.6 --cycles 3 --seed 5 --controller horizon $FF
+# The plan from its own feedforward with ilc's learning (then the chosen form: hz_tune_05_learn
+# 0.337 0.211 0.175 0.173 against the plan alone's 0.338 0.337 0.340 0.328, seeds 0-2, 0.5 Hz),
+# at ilc's own low-pass per band; its 0.4-0.6 Hz half was stopped unfinished when
+# hz_tune_05_sent changed the choice.
+run hz_learn_lo  --frequency-hz 0.2 0.3 --cycles 5 --seed 5 --controller horizon $FF --set learn=true
+# The chosen form (the plan from the commands sent), over the sweep on seeds 5-7.
+run hz_sent_sweep --frequency-hz 0.1 0.2 0.3 0.4 0.5 0.6 --cycles 3 --seed 5 --controller horizon
+# Isolating (seeds 0-2, 0.5 Hz): is the regulators' lag what limits the paper's P form? The same
+# trials with the lag at 1 ms (plant and controller alike: the lead follows it; the slew stays).
+run iso_lag      --frequency-hz 0.5 --cycles 3 --seed 0 --sweep regulator.time_constant_s=0.15,0.001

@@ -68,7 +68,7 @@ class HorizonParams(ILCParams):
     effort_weight: float = 1e-4
     table_bins: int = 40
     aim_lead_s: float = -1.0
-    plan_from: Literal["feedforward", "sent"] = "feedforward"
+    plan_from: Literal["feedforward", "sent"] = "sent"
     learn: bool = False
 
     def __post_init__(self) -> None:
