@@ -66,3 +66,8 @@ run hz_sent_sweep --frequency-hz 0.1 0.2 0.3 0.4 0.5 0.6 --cycles 3 --seed 5 --c
 # Isolating (seeds 0-2, 0.5 Hz): is the regulators' lag what limits the paper's P form? The same
 # trials with the lag at 1 ms (plant and controller alike: the lead follows it; the slew stays).
 run iso_lag      --frequency-hz 0.5 --cycles 3 --seed 0 --sweep regulator.time_constant_s=0.15,0.001
+# The chosen form with ilc's learning (hz_tune_05_sent_learn 0.224 0.182 0.177 0.176, seeds 0-2,
+# 0.5 Hz, against ilc's 0.337 0.192 0.166 0.165 in tune_05hz_fc2): at 0.2 and 0.5 Hz on seeds
+# 5-7, at ilc's low-pass for each (run after hz_sent_sweep, alone on its 2 workers).
+run hz_sent_learn_02 --frequency-hz 0.2 --cycles 5 --seed 5 --controller horizon --set learn=true
+run hz_sent_learn_05 --frequency-hz 0.5 --cycles 5 --seed 5 --controller horizon --set learn=true $ILC05

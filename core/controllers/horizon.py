@@ -21,8 +21,9 @@ What it keeps:
   forward statics (as ilc's projector), and F on a grid four times finer than the period,
   built in ``prepare_trajectory`` before the trial (N + 1 statics solves a bin);
 - two predicted states of the lag cascade (regulators P, arm Q; ``arm_tau_s`` = 0: Q = P):
-  one under the commands sent (for the band; the board's reading replaces P when there is
-  one), one under the plan's own first moves (where the plan starts: see ``track``);
+  one under the commands sent (the band's centre, and where the plan starts by default; the
+  board's reading replaces P when there is one), one under the plan's own first moves
+  (where it starts with ``plan_from=feedforward``);
 - with ``learn`` on, ilc's learning (core/controllers/ilc.py, its parameters): the error of
   cycle k moves cycle k+1's aim and the plan's F.
 
@@ -222,11 +223,11 @@ class Horizon(ILC):
         ff = self.table.pressures(times)
         if feedforward_offset_pa is not None:  # ilc's move of the feedforward, held
             ff = ff + np.asarray(feedforward_offset_pa, float)[None, :]
-        # The plan starts from the feedforward's own state, not the arm's: planned from the
-        # pressures the commands sent reached, it would steer them back to F and so undo the
-        # P form's feedback, which pushed them off F on purpose (chain, 0.5 Hz, seed 0: RMS
-        # 0.27 against 0.22 for the paper's P form alone; plan_from=sent measures it, docs/
-        # results.md section 8, "Issue 37: a horizon over the lag").
+        # Where the plan starts (``plan_from``): the pressures the commands sent reached (the
+        # default, chosen on the rod: seeds 0-2, 0.5 Hz, RMS 0.22-0.24 against 0.33-0.34 from
+        # its own feedforward), or the feedforward's own state, so that the plan does not pull
+        # the pressures back from where the P form's feedback pushed them (docs/model.md,
+        # "Tracking over a horizon"; docs/results.md section 8).
         start, last = ((self.x_ff, self._u_ff) if self.params.plan_from == "feedforward"
                        else (self.x, np.asarray(inp.last_command_pa, float)))
         plan = self.planner.solve(start, last, jac, ff, np.zeros(jac.shape[:2]))
