@@ -71,3 +71,7 @@ run iso_lag      --frequency-hz 0.5 --cycles 3 --seed 0 --sweep regulator.time_c
 # 5-7, at ilc's low-pass for each (run after hz_sent_sweep, alone on its 2 workers).
 run hz_sent_learn_02 --frequency-hz 0.2 --cycles 5 --seed 5 --controller horizon --set learn=true
 run hz_sent_learn_05 --frequency-hz 0.5 --cycles 5 --seed 5 --controller horizon --set learn=true $ILC05
+# ilc_sweep_hi ran beside three other runs (load 21-25): 1-3 periods of 6 of its 9 trials
+# overran their budget and were vented (the faults in its tracking.json); the same command
+# again, alone on its 2 workers.
+run ilc_sweep_hi_rerun --frequency-hz 0.4 0.5 0.6 --cycles 5 --seed 5 --controller ilc $ILC05
