@@ -37,7 +37,7 @@ run iso_aim      --frequency-hz 0.2 --cycles 5 --seed 0 --controller ilc --set c
 # inside its periods: 5, 1 and 0 budget faults on seeds 5, 6, 7 at load 16-19, one period at
 # the safe pressure each); the same command again with the projectors built before the trial.
 run ilc_mismatch_rerun --frequency-hz 0.2 --cycles 10 --seed 5 --controller ilc $MIS
-# -- The receding-horizon controller (docs/results.md, "Issue 37: the horizon over the lag") --
+# -- The receding-horizon controller (docs/results.md, "Issue 37: a horizon over the lag") --
 # The frequency sweep, reported on seeds 5-7: the paper's P form (3 cycles: its error repeats),
 # ilc (5 cycles, at its chosen settings: the default low-pass at 0.1-0.3 Hz, the 2 Hz one
 # chosen at 0.5 Hz for 0.4-0.6 Hz).
