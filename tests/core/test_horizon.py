@@ -176,3 +176,31 @@ def test_it_is_selectable_by_name_and_runs_a_tracking_trial_within_its_constrain
     # start's (the swing's own size).
     rms = proc.cycle_rms()
     assert len(rms) == 2 and rms[1] < 0.5 * rms[0], rms
+
+
+def test_on_a_static_target_it_is_the_paper_p_form_and_says_so(rig):
+    """No trajectory to plan along: the same commands as paper-p, bit for bit, each period."""
+    from core.controllers.api import ControllerContext
+    from core.controllers.procedure import ControllerProcedure
+    from core.experiments import plant_target
+
+    target = plant_target(rig, (15e3, 5e3))
+    context = ControllerContext.of(rig, rig.controller)
+    ref = ControllerProcedure(choose("paper-p"), context, target, 2.0, 0.5,
+                              stop_at_convergence=False, budget_fraction=1e3)
+    ours = ControllerProcedure(choose("horizon"), context, target, 2.0, 0.5,
+                               stop_at_convergence=False, budget_fraction=1e3)
+    plant = make_plant("chain", rig)
+    grid = ref.controller.qp.model.grid
+    rng = np.random.default_rng(3)
+    dt = 1.0 / rig.controller.rate_hz
+    moved = 0
+    for k in range(30):
+        est = truth_estimate(plant.grid, plant.theta, k * dt, rng, 0.01, model_grid=grid)
+        a, b = ref.step(est, k * dt), ours.step(est, k * dt)
+        assert a.fault is None and b.fault is None, (a.fault, b.fault)
+        assert np.array_equal(a.command_pa, b.command_pa), (k, a.command_pa, b.command_pa)
+        moved += bool(np.any(a.command_pa > 0))
+        plant.step(dt, a.command_pa)
+    assert moved > 20
+    assert ours.last_record["note"].startswith("no periodic target")
