@@ -1,0 +1,132 @@
+"""Issue 38: posture convergence of the paper's 3D controller (P form, core/controller3d.py) on
+the 3D PyElastica rod (core/plant_elastica3d.py), every trial a Dask task (LocalCluster, at
+most 2 workers). Targets: core/rod3d.py's statics at 3 magnitudes x 4 bend directions
+(core.experiments3d.direction_targets). Writes trials.jsonl, summary.md and cost.json.
+
+    PYTHONPATH=. .venv/bin/python docs/issue38_convergence.py --seeds 5 6 7 \\
+        --backbone round|stiff [--set regularization=1e-3] --out docs/results/issue38/NAME
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+from core.experiments3d import Trial3DSpec, direction_targets, run_trial3d, target_from_statics
+from core.params import load_rig
+from core.rod3d import Rod3DParams, ring_rig
+
+# "round": the silicone as modelled (J_2 = J, G J_t = 0.67 EJ), on which the one-muscle curls
+# are saddles (docs/model.md, "Stability"); "torsion100": the twist stiffened 100 x
+# (J_t = 200 J), bending still isotropic: every one of the 12 targets is then a stable
+# equilibrium (docs/results.md). Both the plant and the controller's model take the same.
+BACKBONES = {"round": Rod3DParams(), "torsion100": Rod3DParams(torsion_factor=200.0)}
+
+
+def _value(text: str):
+    try:
+        return float(text)
+    except ValueError:
+        return {"true": True, "false": False}.get(text.lower(), text)
+
+
+def _task(args):
+    n_muscles, first_angle, backbone, target, spec = args
+    rig = load_rig()
+    ring, layout = ring_rig(rig, n_muscles, first_angle)
+    t0, c0 = time.time(), time.process_time()
+    out = run_trial3d(ring, layout, target, spec, rod3d=BACKBONES[backbone])
+    out["wall_s"], out["cpu_s"] = time.time() - t0, time.process_time() - c0
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--muscles", type=int, default=3)
+    ap.add_argument("--first-angle-rad", type=float, default=0.3)
+    ap.add_argument("--magnitudes-kpa", type=float, nargs="+", default=[2.0, 4.0, 6.0])
+    ap.add_argument("--directions", type=int, nargs="+", default=[0, 1, 2, 3],
+                    help="which of the four bend directions (0 on 1, 1 between 1,2, ...)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[5, 6, 7])
+    ap.add_argument("--duration-s", type=float, default=6.0)
+    ap.add_argument("--rate-hz", type=float, default=30.0)
+    ap.add_argument("--noise-rad", type=float, default=0.01)
+    ap.add_argument("--backbone", choices=sorted(BACKBONES), default="round")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="a [controller] override, e.g. regularization=1e-3")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args()
+    if not 1 <= args.workers <= 2:
+        raise SystemExit("--workers must be 1 or 2 (the box has 2 cores)")
+    overrides = []
+    for item in args.set:
+        if "=" not in item:
+            raise SystemExit(f"--set needs NAME=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        overrides.append((k, _value(v)))
+    rig = load_rig()
+    ring, layout = ring_rig(rig, args.muscles, args.first_angle_rad)
+    rod3d = BACKBONES[args.backbone]
+    pairs = direction_targets(layout, [m * 1e3 for m in args.magnitudes_kpa])
+    pairs = [pr for i, pr in enumerate(pairs) if i % 4 in args.directions]
+    targets = [target_from_statics(ring, layout, p, label, rod3d=rod3d) for label, p in pairs]
+    tasks = [(args.muscles, args.first_angle_rad, args.backbone, t,
+              Trial3DSpec(rate_hz=args.rate_hz, duration_s=args.duration_s,
+                          noise_rad=args.noise_rad, seed=s, controller=tuple(overrides)))
+             for s in args.seeds for t in targets]
+    args.out.mkdir(parents=True, exist_ok=True)
+    load_before = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    t0 = time.time()
+    from dask.distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        futures = client.map(_task, tasks, pure=False)
+        results = client.gather(futures)
+    wall = time.time() - t0
+    load_after = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    with open(args.out / "trials.jsonl", "w") as f:
+        for r in results:
+            f.write(json.dumps(r) + "\n")
+    lines = [f"# {args.muscles} muscles, backbone {args.backbone}, seeds {args.seeds}, "
+             f"{args.duration_s:g} s, {args.rate_hz:g} Hz, noise {args.noise_rad} rad, "
+             f"controller overrides {overrides or 'none'}", "",
+             "| target | target stable | converged | time to stop error (s) | final error "
+             "(per seed) | final true error | tip gap mm | final twist 1/m | "
+             "final P kPa (seed 1) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for t in targets:
+        rs = [r for r in results if r["label"] == t.label]
+        times = [r["time_to_converge_s"] for r in rs if r["converged"]]
+        lines.append(
+            f"| {t.label} | {t.stable} | {sum(r['converged'] for r in rs)}/{len(rs)} | "
+            + (f"{np.mean(times):.2f}" if times else "–") + " | "
+            + " ".join(f"{r['final_error']:.3f}" for r in rs) + " | "
+            + " ".join(f"{r['final_true_error']:.3f}" for r in rs) + " | "
+            + " ".join(f"{r['final_tip_gap_mm']:.1f}" for r in rs) + " | "
+            + " ".join(f"{r['final_max_twist_per_m']:.2f}" for r in rs) + " | "
+            + ", ".join(f"{v:.2f}" for v in rs[0]["final_pressures_kpa"]) + " |")
+    per_seed = {s: sum(r["converged"] for r in results if r["seed"] == s) for s in args.seeds}
+    times = [r["time_to_converge_s"] for r in results if r["converged"]]
+    lines += ["", f"converged per seed: {per_seed} of {len(targets)}; mean time "
+              + (f"{np.mean(times):.2f} s (max {np.max(times):.2f})" if times else "–")
+              + f"; QP failures {sum(r['qp_failures'] for r in results)}"]
+    (args.out / "summary.md").write_text("\n".join(lines) + "\n")
+    sim_s = args.duration_s * len(tasks)
+    (args.out / "cost.json").write_text(json.dumps({
+        "wall_s": wall, "trials": len(tasks), "simulated_s": sim_s,
+        "cpu_s": sum(r["cpu_s"] for r in results),
+        "wall_s_per_simulated_s_per_worker": wall * args.workers / sim_s,
+        "load_before": load_before, "load_after": load_after, "pid": os.getpid()}, indent=1))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

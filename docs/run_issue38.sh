@@ -1,0 +1,34 @@
+#!/bin/sh
+# Issue 38's 3D PyElastica runs (docs/results.md, "The 3D PyElastica judge"), in the order
+# they were run. Settings chosen on seeds 0-2 (tune_*), reported on seeds 5-7. Every trial is
+# a Dask task on 2 workers. Usage: sh docs/run_issue38.sh [NAME ...] (default: all).
+set -e
+PY="env PYTHONPATH=. ${PYTHON:-.venv/bin/python}"
+R=docs/results/issue38
+C="docs/issue38_convergence.py --workers 2"
+run() { name=$1; shift
+  if [ -n "$ONLY" ] && ! echo " $ONLY " | grep -q " $name "; then return; fi
+  echo "== $name: $C $*"; uptime; date -u +%H:%M:%S
+  $PY $C "$@" --out $R/$name > $R/$name.log 2>&1 || true
+  date -u +%H:%M:%S; uptime; tail -3 $R/$name.log; }
+ONLY="$*"
+# The plant against the planar plant, a closed-form arc and the 3D statics.
+if [ -z "$ONLY" ] || echo " $ONLY " | grep -q " checks "; then
+  $PY docs/issue38_plant_checks.py --n 30 > $R/plant_checks_n30.jsonl; fi
+# First tries (not reported as results): a backbone stiffened as docs/model.md's stability
+# table's last row (J2/J = 100, J_t/J = 400), which is anisotropic: the ring's directions
+# then differ (its "on 2" bends about the stiff axis), so the stiffening was changed to
+# twist alone (torsion100). Their outputs are kept in tune_stiff_*.
+# Tuning on seeds 0-2, the middle magnitude, all four directions, twist stiffened x 100 (every
+# target a stable equilibrium): the rig's lambda = 1e-2 and 1e-3.
+run tune_t100_l1e-2    --backbone torsion100 --seeds 0 1 2 --magnitudes-kpa 4
+run tune_t100_l1e-3    --backbone torsion100 --seeds 0 1 2 --magnitudes-kpa 4 --set regularization=1e-3
+run tune_round_l1e-2   --backbone round --seeds 0 1 2 --magnitudes-kpa 4
+# None of the three converged anywhere (0/12 each). Isolated on seed 0 (docs/results.md): the
+# bends between two muscles whip at k_bar = 1e5 even without noise, and converge at 3e4. So
+# the gain bound, on seeds 0-2:
+run tune_t100_k3e4     --backbone torsion100 --seeds 0 1 2 --magnitudes-kpa 4 --set gain_lower_bound=3e4
+run tune_t100_k5e4     --backbone torsion100 --seeds 0 1 2 --magnitudes-kpa 4 --set gain_lower_bound=5e4
+# Reported on seeds 5-7: 3 magnitudes x 4 directions, three muscles.
+run t100_seeds5-7      --backbone torsion100 --seeds 5 6 7 $SETTING
+run round_seeds5-7     --backbone round --seeds 5 6 7 $SETTING
