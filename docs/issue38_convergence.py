@@ -57,12 +57,18 @@ def main() -> None:
     ap.add_argument("--duration-s", type=float, default=6.0)
     ap.add_argument("--rate-hz", type=float, default=30.0)
     ap.add_argument("--noise-rad", type=float, default=0.01)
+    ap.add_argument("--perturbation", type=float, default=0.05,
+                    help="relative std of the plant's E and muscle force per seed")
     ap.add_argument("--backbone", choices=sorted(BACKBONES), default="round")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="a [controller] override, e.g. regularization=1e-3")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--out", type=Path)
+    ap.add_argument("--list-targets", action="store_true",
+                    help="print each target's stability and tip angle, run nothing")
     args = ap.parse_args()
+    if args.out is None and not args.list_targets:
+        raise SystemExit("--out is required (or --list-targets)")
     if not 1 <= args.workers <= 2:
         raise SystemExit("--workers must be 1 or 2 (the box has 2 cores)")
     overrides = []
@@ -77,9 +83,17 @@ def main() -> None:
     pairs = direction_targets(layout, [m * 1e3 for m in args.magnitudes_kpa])
     pairs = [pr for i, pr in enumerate(pairs) if i % 4 in args.directions]
     targets = [target_from_statics(ring, layout, p, label, rod3d=rod3d) for label, p in pairs]
+    if args.list_targets:
+        for t in targets:
+            tilt = np.degrees(np.arccos(np.clip(t.rotations[-1][2, 2], -1.0, 1.0)))
+            print(f"{args.muscles} muscles, {args.backbone}: {t.label}: "
+                  f"{'stable' if t.stable else 'saddle'}, tip tangent {tilt:.0f} deg from "
+                  f"down, tip {np.round(np.array(t.tip_m) * 1e3, 1).tolist()} mm")
+        return
     tasks = [(args.muscles, args.first_angle_rad, args.backbone, t,
               Trial3DSpec(rate_hz=args.rate_hz, duration_s=args.duration_s,
-                          noise_rad=args.noise_rad, seed=s, controller=tuple(overrides)))
+                          noise_rad=args.noise_rad, seed=s, perturbation=args.perturbation,
+                          controller=tuple(overrides)))
              for s in args.seeds for t in targets]
     args.out.mkdir(parents=True, exist_ok=True)
     load_before = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
@@ -97,6 +111,7 @@ def main() -> None:
             f.write(json.dumps(r) + "\n")
     lines = [f"# {args.muscles} muscles, backbone {args.backbone}, seeds {args.seeds}, "
              f"{args.duration_s:g} s, {args.rate_hz:g} Hz, noise {args.noise_rad} rad, "
+             f"perturbation {args.perturbation:g}, "
              f"controller overrides {overrides or 'none'}", "",
              "| target | target stable | converged | time to stop error (s) | final error "
              "(per seed) | final true error | tip gap mm | final twist 1/m | "

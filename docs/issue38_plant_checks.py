@@ -19,7 +19,7 @@ from core.models import muscle_force
 from core.params import load_rig
 from core.plant_elastica import ElasticaPlant
 from core.plant_elastica3d import ElasticaPlant3D
-from core.rod3d import MuscleLayout3D, Statics3D, planar_theta, ring_rig
+from core.rod3d import MuscleLayout3D, Rod3DParams, Statics3D, planar_theta, ring_rig
 
 
 def damped(rig, factor=3.0):
@@ -27,17 +27,26 @@ def damped(rig, factor=3.0):
         rig.plant, air_damping_n_s_m2=rig.plant.air_damping_n_s_m2 * factor))
 
 
+# Out-of-plane bending and twist stiffened (J_2 = 100 J, J_t = 400 J): the planar curls are
+# stable, so a planar shape stays planar whatever the round-off.
+STIFF = Rod3DParams(torsion_factor=400.0, second_moment_ratio=100.0)
+
+
 def planar(rig, n, settle_s):
-    """The planar layout (phi = +-90 deg) against the planar plant, the same rig and steps."""
+    """The planar layout (phi = +-90 deg) against the planar plant, the same rig and steps:
+    on the stiffened backbone, and on the round one (where the curl is a saddle)."""
     out = []
     r = damped(rig).replace(grid=dataclasses.replace(rig.grid, n_nodes=n))
-    for p in ((10e3, 0.0), (0.0, 20e3), (30e3, 5e3)):
-        a, b = ElasticaPlant(r), ElasticaPlant3D(r)
+    for backbone, p in [(b, p) for b in ("stiff", "round")
+                        for p in ((10e3, 0.0), (0.0, 20e3), (30e3, 5e3))]:
+        a = ElasticaPlant(r)
+        b = ElasticaPlant3D(r, rod3d=STIFF if backbone == "stiff" else None)
         t0 = time.process_time()
         a.settle(p, settle_s, 1 / 30)
         b.settle(p, settle_s, 1 / 30)
         pts3 = b.points_m
-        out.append({"check": "planar", "n": n, "kpa": [v / 1e3 for v in p],
+        out.append({"check": "planar", "backbone": backbone, "n": n,
+                    "kpa": [v / 1e3 for v in p],
                     "theta_max_diff_rad": float(np.max(np.abs(planar_theta(b.rotations)
                                                               - a.theta))),
                     "points_max_diff_m": float(np.max(np.abs(pts3[:, 1:] - a.points_m))),
@@ -48,13 +57,14 @@ def planar(rig, n, settle_s):
 
 def arc(rig, n, settle_s):
     """g = 0, one muscle over the whole rod at phi: the arc of curvature kappa*,
-    EJ kappa* = d F(d kappa*), in the vertical plane through the muscle."""
+    EJ kappa* = d F(d kappa*), in the vertical plane through the muscle. 200 Pa, the drag at
+    0.3 x (near critical: weightless, the first mode is ~1 rad/s), ``settle_s`` x 2."""
     out = []
     rod = dataclasses.replace(rig.rod, gravity_m_s2=0.0)
-    one = damped(rig).replace(rod=rod, muscles=(rig.muscles[0],),
-                              grid=dataclasses.replace(rig.grid, n_nodes=n))
+    one = damped(rig, 0.3).replace(rod=rod, muscles=(rig.muscles[0],),
+                                   grid=dataclasses.replace(rig.grid, n_nodes=n))
     m = one.muscles[0]
-    p = 20.0
+    p = 200.0
     from scipy.optimize import brentq
 
     def f(k):
@@ -62,11 +72,11 @@ def arc(rig, n, settle_s):
                                                a=m.coefficient_a, b=m.coefficient_b,
                                                eps_max=m.max_contraction)) \
             - rod.bending_stiffness_n_m2 * k
-    k_star = brentq(f, 1e-6, 100.0)
+    k_star = brentq(f, 1e-6, 0.99 / m.offset_m)
     for phi_deg in (0.0, 37.0, 200.0):
         phi = math.radians(phi_deg)
         plant = ElasticaPlant3D(one, MuscleLayout3D.from_rig(one, [phi]))
-        plant.settle([p], settle_s, 1 / 30)
+        plant.settle([p], 2.0 * settle_s, 1 / 30)
         kap = plant.curvature_per_m
         n_phi = np.array([-math.sin(phi), math.cos(phi), 0.0])
         toward = np.array([math.cos(phi), math.sin(phi), 0.0])
@@ -81,7 +91,8 @@ def arc(rig, n, settle_s):
                     "kappa_rel_spread": float(np.ptp(kap @ n_phi) / k_star),
                     "kappa_off_n_max": float(np.max(np.abs(kap - np.outer(kap @ n_phi, n_phi)))),
                     "out_of_plane_m": float(np.max(np.abs(pts @ normal))),
-                    "points_vs_arc_max_m": float(np.max(np.linalg.norm(pts - exact, axis=1)))})
+                    "points_vs_arc_max_m": float(np.max(np.linalg.norm(pts - exact, axis=1))),
+                    "clamped_half_element_m": k_star * (plant._ds_rod / 2) ** 2 / 2})
     return out
 
 

@@ -29,6 +29,15 @@ run tune_round_l1e-2   --backbone round --seeds 0 1 2 --magnitudes-kpa 4
 # the gain bound, on seeds 0-2:
 run tune_t100_k3e4     --backbone torsion100 --seeds 0 1 2 --magnitudes-kpa 4 --set gain_lower_bound=3e4
 run tune_t100_k5e4     --backbone torsion100 --seeds 0 1 2 --magnitudes-kpa 4 --set gain_lower_bound=5e4
-# Reported on seeds 5-7: 3 magnitudes x 4 directions, three muscles.
+# Reported on seeds 5-7: 3 magnitudes x 4 directions, three muscles, with the bound that
+# docs/results/issue38/choose_and_report.sh chose on seeds 0-2 (SETTING="--set
+# gain_lower_bound=3e4": 12/12 against 10/12 at 5e4).
 run t100_seeds5-7      --backbone torsion100 --seeds 5 6 7 $SETTING
 run round_seeds5-7     --backbone round --seeds 5 6 7 $SETTING
+# Seeds 5 and 7 draw muscles 13 % and 11 % weak (seed 6: 2 % strong; seeds 0-2 within 4 %)
+# and did not converge: the P form's steady offset. Isolated: the same seeds, no perturbation
+# (noise kept), the middle magnitude.
+run t100_seeds5-7_noperturb --backbone torsion100 --seeds 5 6 7 --magnitudes-kpa 4 \
+                        --perturbation 0 $SETTING
+# Not run (the session's time): four muscles at 90 deg,
+#   run t100_4m_seeds5-7 --backbone torsion100 --muscles 4 --seeds 5 6 7 $SETTING
