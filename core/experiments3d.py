@@ -147,6 +147,13 @@ def run_trial3d(rig: RigParams, layout: MuscleLayout3D, target: Target3D, spec: 
     errs, true_errs, cmds, tips, twist, failed = [], [], [], [], [], 0
     if plant.grid.n != grid.n:
         raise ValueError("the plant's grid must be the controller's")
+    if (target.rotations.shape != (grid.n, 3, 3)
+            or target.markers.shape != (len(grid.marker_s_m), 3, 3)):
+        raise ValueError(f"the target must be on the controller's grid ({grid.n} segments, "
+                         f"{len(grid.marker_s_m)} markers), got {target.rotations.shape}")
+    if len(target.pressures_pa) != rig.n_muscles:
+        raise ValueError(f"the target has {len(target.pressures_pa)} pressures, the rig "
+                         f"{rig.n_muscles} muscles")
     for k in range(steps):
         t = k * dt
         rot = plant.rotations

@@ -178,6 +178,11 @@ def frames_at(grid: Grid, rotations: np.ndarray, clamp: np.ndarray,
     planar shape it is R_x(-theta_at)."""
     s_query = grid.marker_s_m if s_query is None else np.asarray(s_query, float)
     rot = np.asarray(rotations, float)
+    if rot.shape != (grid.n, 3, 3) or np.shape(clamp) != (3, 3):
+        raise ValueError(f"need ({grid.n}, 3, 3) rotations and a (3, 3) clamp frame, got "
+                         f"{rot.shape} and {np.shape(clamp)}")
+    if np.any(s_query < 0) or np.any(s_query > grid.length_m):
+        raise ValueError(f"arc lengths must lie in [0, {grid.length_m}] m")
     tip = rot[-1] @ so3_exp(0.5 * so3_log(np.swapaxes(rot[-2], -1, -2) @ rot[-1]))
     s = np.concatenate([[0.0], grid.s_nodes, [grid.length_m]])
     return _slerp_profile(s, np.concatenate([clamp[None], rot, tip[None]]), s_query)
@@ -337,6 +342,9 @@ class ElasticaPlant3D:
     # -- time ------------------------------------------------------------------------------
     def reset(self, pressures_pa=None) -> None:
         """Back to the hanging rod at rest (a fresh PyElastica system)."""
+        if pressures_pa is not None and np.shape(pressures_pa) != (self.regulators.n,):
+            raise ValueError(f"need {self.regulators.n} regulator pressures, got "
+                             f"{pressures_pa!r}")
         self._build()
         self.regulators.pressures_pa = (np.zeros(self.regulators.n) if pressures_pa is None
                                         else np.asarray(pressures_pa, float).copy())

@@ -120,17 +120,40 @@ def statics(rig, n, settle_s, cases):
     return out
 
 
+def targets(rig, n, settle_s):
+    """Two convergence targets (core.experiments3d, twist stiffened x 100) against the plant
+    settled at their pressures: are they the plant's own equilibria?"""
+    from core.experiments3d import error_norm3d, target_from_statics
+    from core.plant_elastica3d import frames_at
+
+    out = []
+    ring, layout = ring_rig(rig, 3, 0.3)
+    ring = ring.replace(grid=dataclasses.replace(ring.grid, n_nodes=n))
+    r3 = Rod3DParams(torsion_factor=200.0)
+    for p in ((0.0, 2e3, 2e3), (4e3, 0.0, 0.0)):
+        t = target_from_statics(ring, layout, p, rod3d=r3)
+        plant = ElasticaPlant3D(damped(ring), layout, rod3d=r3)
+        plant.settle(p, settle_s, 1 / 30)
+        marks = frames_at(plant.grid, plant.rotations, plant.clamp_rotation)
+        out.append({"check": "target", "n": n, "kpa": [v / 1e3 for v in p],
+                    "error_norm_rad": error_norm3d(marks, t.markers),
+                    "tip_gap_mm": 1e3 * float(np.linalg.norm(plant.points_m[-1]
+                                                             - np.array(t.tip_m)))})
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, nargs="+", default=[30])
     ap.add_argument("--settle-s", type=float, default=3.0)
-    ap.add_argument("--part", nargs="+", default=["planar", "arc", "statics"])
+    ap.add_argument("--part", nargs="+", default=["planar", "arc", "statics", "targets"])
     args = ap.parse_args()
     rig = load_rig()
     cases = [(3, (30, 10, 0)), (3, (10, 0, 0)), (3, (20, 20, 0)),
              (4, (30, 10, 0, 0)), (4, (10, 0, 0, 0)), (4, (20, 20, 0, 0))]
     for n in args.n:
-        for part, fn in (("planar", planar), ("arc", arc), ("statics", statics)):
+        for part, fn in (("planar", planar), ("arc", arc), ("statics", statics),
+                         ("targets", targets)):
             if part in args.part:
                 for r in (fn(rig, n, args.settle_s, cases) if part == "statics"
                           else fn(rig, n, args.settle_s)):

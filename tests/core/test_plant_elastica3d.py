@@ -48,6 +48,10 @@ def test_bad_input_is_refused(rig):
         plant.step(0.0, (0.0, 0.0))
     with pytest.raises(ValueError, match="at least 4"):
         ElasticaPlant3D(rig, n_elements=3)
+    with pytest.raises(ValueError, match="2 regulator pressures"):
+        plant.reset((1e3,))
+    with pytest.raises(ValueError, match="rotations"):
+        frames_at(plant.grid, np.zeros((3, 3, 3)), np.eye(3))
 
 
 def test_the_time_step_is_the_planar_one_for_the_planar_pair_and_smaller_on_three(rig):
