@@ -39,5 +39,7 @@ run round_seeds5-7     --backbone round --seeds 5 6 7 $SETTING
 # (noise kept), the middle magnitude.
 run t100_seeds5-7_noperturb --backbone torsion100 --seeds 5 6 7 --magnitudes-kpa 4 \
                         --perturbation 0 $SETTING
-# Not run (the session's time): four muscles at 90 deg,
-#   run t100_4m_seeds5-7 --backbone torsion100 --muscles 4 --seeds 5 6 7 $SETTING
+# Four muscles at 90 deg, the middle magnitude only (the session's time), the bound chosen on
+# three muscles (not tuned on four).
+run t100_4m_4kpa_seeds5-7 --backbone torsion100 --muscles 4 --seeds 5 6 7 --magnitudes-kpa 4 \
+                        $SETTING
