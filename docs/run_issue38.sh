@@ -43,3 +43,5 @@ run t100_seeds5-7_noperturb --backbone torsion100 --seeds 5 6 7 --magnitudes-kpa
 # three muscles (not tuned on four).
 run t100_4m_4kpa_seeds5-7 --backbone torsion100 --muscles 4 --seeds 5 6 7 --magnitudes-kpa 4 \
                         $SETTING
+# Then, the box quieter, all three magnitudes on four muscles.
+run t100_4m_seeds5-7   --backbone torsion100 --muscles 4 --seeds 5 6 7 $SETTING
