@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -82,6 +83,35 @@ def _add_muscle_torques(torque_d1: np.ndarray, kappa: np.ndarray, p_eff: np.ndar
             moment += moment_per_pa[i, k] * factor * p_eff[i]
         torque_d1[k + 1] += moment
         torque_d1[k] -= moment
+
+
+def assemble_simulation(rod: Any, rig: RigParams, ds: float, time_step_s: float,
+                        gravity: np.ndarray, forcing: type, plant: Any) -> Any:
+    """``rod`` in a finalised simulator, as both Cosserat plants build it (this one and
+    core/plant_elastica3d.py): the rig's [plant] scales on its shear and stretch, the clamp at
+    its first node, gravity, the muscles (``forcing``, given ``plant``) and the chain's air
+    drag."""
+    # PyElastica's shear matrix is diag(G A, G A, E A) in the material frame (d1, d2, d3 =
+    # the tangent): the first two shear, the third stretch; the rig's [plant] scales them.
+    rod.shear_matrix[0, 0, :] *= rig.plant.shear_stiffness_scale
+    rod.shear_matrix[1, 1, :] *= rig.plant.shear_stiffness_scale
+    rod.shear_matrix[2, 2, :] *= rig.plant.stretch_stiffness_scale
+    sim = _Simulator()
+    sim.append(rod)
+    sim.constrain(rod).using(ea.OneEndFixedBC, constrained_position_idx=(0,),
+                             constrained_director_idx=(0,))
+    sim.add_forcing_to(rod).using(ea.GravityForces, acc_gravity=gravity)
+    sim.add_forcing_to(rod).using(forcing, plant=plant)
+    # The chain's air drag c per length: c ds per node on the translation, and on each
+    # element's spin the drag moment of a segment, c ds^3 / 12 (joint damping has no
+    # counterpart in PyElastica's dampers and is left out).
+    c_air = rig.plant.air_damping_n_s_m2
+    sim.dampen(rod).using(ea.AnalyticalLinearDamper,
+                          translational_damping_constant=c_air * ds,
+                          rotational_damping_constant=c_air * ds**3 / 12.0,
+                          time_step=np.float64(time_step_s))
+    sim.finalize()
+    return sim
 
 
 class _Simulator(ea.BaseSystemCollection, ea.Constraints, ea.Forcing, ea.Damping):
@@ -194,27 +224,8 @@ class ElasticaPlant:
         ej = rod_p.bending_stiffness_n_m2
         rod.bend_matrix[0, 0, :] = ej
         rod.bend_matrix[1, 1, :] = ej
-        # PyElastica's shear matrix is diag(G A, G A, E A) in the material frame (d1, d2, d3 =
-        # the tangent): the first two shear, the third stretch; the rig's [plant] scales them.
-        rod.shear_matrix[0, 0, :] *= rig.plant.shear_stiffness_scale
-        rod.shear_matrix[1, 1, :] *= rig.plant.shear_stiffness_scale
-        rod.shear_matrix[2, 2, :] *= rig.plant.stretch_stiffness_scale
-        sim = _Simulator()
-        sim.append(rod)
-        sim.constrain(rod).using(ea.OneEndFixedBC, constrained_position_idx=(0,),
-                                 constrained_director_idx=(0,))
-        sim.add_forcing_to(rod).using(ea.GravityForces,
-                                      acc_gravity=np.array([0.0, rod_p.gravity_m_s2, 0.0]))
-        sim.add_forcing_to(rod).using(_MuscleMoments, plant=self)
-        # The chain's air drag c per length: c ds per node on the translation, and on each
-        # element's spin the drag moment of a segment, c ds^3 / 12 (joint damping has no
-        # counterpart in PyElastica's dampers and is left out).
-        c_air = rig.plant.air_damping_n_s_m2
-        sim.dampen(rod).using(ea.AnalyticalLinearDamper,
-                              translational_damping_constant=c_air * ds,
-                              rotational_damping_constant=c_air * ds**3 / 12.0,
-                              time_step=np.float64(self.time_step_s))
-        sim.finalize()
+        sim = assemble_simulation(rod, rig, ds, self.time_step_s,
+                                  np.array([0.0, rod_p.gravity_m_s2, 0.0]), _MuscleMoments, self)
         self._sim, self._rod = sim, rod
         self._stepper = ea.PositionVerlet()
         self._time = np.float64(0.0)

@@ -34,7 +34,7 @@ from core.kinematics import Grid, make_grid
 from core.models import _EPS_CAP, MuscleColumns
 from core.params import RigParams
 from core.plant import RegulatorState, perturbed_rig
-from core.plant_elastica import _Simulator
+from core.plant_elastica import assemble_simulation
 from core.rod3d import MuscleLayout3D, Rod3DParams, hat, planar_rotations, so3_exp, so3_log
 
 __all__ = ["ElasticaPlant3D", "stable_time_step_3d_s", "frames_at", "settled_rotations"]
@@ -257,22 +257,8 @@ class ElasticaPlant3D:
         rod.bend_matrix[1, 1, :] = ej * self.rod3d.second_moment_ratio
         rod.bend_matrix[2, 2, :] = (shear_modulus * self.rod3d.torsion_factor
                                     * rod_p.second_moment_m4)
-        rod.shear_matrix[0, 0, :] *= rig.plant.shear_stiffness_scale
-        rod.shear_matrix[1, 1, :] *= rig.plant.shear_stiffness_scale
-        rod.shear_matrix[2, 2, :] *= rig.plant.stretch_stiffness_scale
-        sim = _Simulator()
-        sim.append(rod)
-        sim.constrain(rod).using(ea.OneEndFixedBC, constrained_position_idx=(0,),
-                                 constrained_director_idx=(0,))
-        sim.add_forcing_to(rod).using(ea.GravityForces,
-                                      acc_gravity=np.array([0.0, 0.0, rod_p.gravity_m_s2]))
-        sim.add_forcing_to(rod).using(_MuscleCouples, plant=self)
-        c_air = rig.plant.air_damping_n_s_m2
-        sim.dampen(rod).using(ea.AnalyticalLinearDamper,
-                              translational_damping_constant=c_air * ds,
-                              rotational_damping_constant=c_air * ds**3 / 12.0,
-                              time_step=np.float64(self.time_step_s))
-        sim.finalize()
+        sim = assemble_simulation(rod, rig, ds, self.time_step_s,
+                                  np.array([0.0, 0.0, rod_p.gravity_m_s2]), _MuscleCouples, self)
         self._sim, self._rod = sim, rod
         self._stepper = ea.PositionVerlet()
         self._time = np.float64(0.0)
