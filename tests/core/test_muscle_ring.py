@@ -106,3 +106,4 @@ def test_a_muscle_alone_on_its_stretch_bends_one_way():
     notes = unreachable_bends(rig)
     assert any("s in [0.1, 0.2] m" in n and "m2, m3" in n for n in notes), notes
     assert any("s in [0.2, 0.3] m: no muscle acts" in n for n in notes), notes
+
