@@ -113,3 +113,13 @@ def test_the_server_keeps_its_modules_in_rooms():
     rooms = sorted(p.name for p in (ROOT / "app/server").iterdir()
                    if p.is_dir() and (p / "__init__.py").exists())
     assert rooms == ["api", "records", "services", "supervision"]
+
+
+@pytest.mark.parametrize("folder", ["tests/core", "tests/devices", "tests/vision"])
+@pytest.mark.parametrize("forbidden", ["app.server.lab", "app.server.api", "app.server.supervision",
+                                       "tests.helpers.server_harness",
+                                       "tests.helpers.browser_harness"])
+def test_the_tests_of_core_start_no_server(folder, forbidden):
+    """A test that needs a live server (the lab, its API, its loop client) belongs in
+    tests/server or tests/browser; the tests of core, the devices and vision import none."""
+    assert _offenders(_modules(folder), forbidden) == []

@@ -206,18 +206,3 @@ def test_model_correction_with_noise_and_a_wrong_model_holds_30_kpa(rig):
                           dataclasses.replace(rig.controller, model_correction=True))
     assert not paper.converged
     assert corrected.converged and np.max(corrected.error[-90:]) < 0.1
-
-
-def test_put_controller_schema_takes_model_correction():
-    """PUT /api/controller's body: ``model_correction`` is a strict boolean, passed through to
-    ControllerParams like every other field (app/server/lab.py merged_controller)."""
-    from pydantic import ValidationError
-
-    from app.server.api.schemas import ControllerSpec
-
-    spec = ControllerSpec(model_correction=True)
-    assert spec.model_dump(exclude_none=True) == {"model_correction": True}
-    with pytest.raises(ValidationError, match="model_correction"):
-        ControllerSpec(model_correction="yes")
-    with pytest.raises(ValidationError, match="model_correction"):
-        ControllerSpec(model_correction=1)

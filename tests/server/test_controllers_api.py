@@ -162,3 +162,18 @@ def test_the_record_headers_and_the_diff_name_the_controller(srv):
     assert rows["name"]["a"] == "tip-p" and rows["name"]["b"] is None and not rows["name"]["same"]
     assert rows["version"]["a"] == "0.1.0"
     assert rows["params.gain_pa_per_rad"]["a"] == 30000.0
+
+
+def test_put_controller_schema_takes_model_correction():
+    """PUT /api/controller's body: ``model_correction`` is a strict boolean, passed through to
+    ControllerParams like every other field (app/server/lab.py merged_controller)."""
+    from pydantic import ValidationError
+
+    from app.server.api.schemas import ControllerSpec
+
+    spec = ControllerSpec(model_correction=True)
+    assert spec.model_dump(exclude_none=True) == {"model_correction": True}
+    with pytest.raises(ValidationError, match="model_correction"):
+        ControllerSpec(model_correction="yes")
+    with pytest.raises(ValidationError, match="model_correction"):
+        ControllerSpec(model_correction=1)
