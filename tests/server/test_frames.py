@@ -92,7 +92,10 @@ def test_torn_index_line_is_skipped(tmp_path):
 
 
 def test_vision_trial_records_its_frames(tmp_path):
-    with LiveServer(tmp_path, state_source="vision", sim_speed=2.0) as srv:
+    # The lock-step in-process sim: its camera renders one frame each period, which the bound
+    # below counts on (the twin renders on its own clock: on a busy box the store saw 24 of
+    # its frames in 31 periods, 14 written and 10 counted dropped, and this test failed).
+    with LiveServer(tmp_path, state_source="vision", sim_speed=2.0, twin=False) as srv:
         tid = srv.start_trial(target={"from_pressure_kpa": [5, 0]}, timeout_s=1.0)
         srv.wait_trial_end(tid)
         srv.lab.frames.flush()
