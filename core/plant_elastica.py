@@ -34,7 +34,7 @@ from core.models import _EPS_CAP, MuscleColumns
 from core.params import RigParams
 from core.plant import RegulatorState, perturbed_rig
 
-__all__ = ["ElasticaPlant", "settled_theta", "stable_time_step_s"]
+__all__ = ["CosseratStepping", "ElasticaPlant", "settled_theta", "stable_time_step_s"]
 
 
 def stable_time_step_s(rig: RigParams, n_elements: int, safety: float = 0.5) -> float:
@@ -141,7 +141,47 @@ class _MuscleMoments(ea.NoForces):
                             plant.slack_muscles)
 
 
-class ElasticaPlant:
+class CosseratStepping:
+    """What both Cosserat plants (this one and core/plant_elastica3d.py) do the same way once
+    built: their grid, their regulators' pressures, and the stepping (``_stepper``, ``_sim``,
+    ``_rod``, ``_muscles``, ``regulators`` and ``time_step_s`` are the plant's)."""
+
+    @property
+    def grid(self) -> Grid:
+        return self._grid
+
+    @property
+    def regulator_pressures_pa(self) -> np.ndarray:
+        return self.regulators.pressures_pa.copy()
+
+    def step(self, dt: float, commanded_pressures_pa) -> None:
+        """Advance by ``dt`` seconds: ceil(dt / time_step_s) PyElastica steps, the regulators
+        integrated exactly (core.plant.lag_with_slew) and each step's muscles driven by the
+        pressure at its middle, when position Verlet evaluates the forces."""
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
+        n_sub = max(1, math.ceil(dt / self.time_step_s - 1e-9))
+        h = dt / n_sub
+        regs = self.regulators
+        mids = (np.arange(n_sub) + 0.5) * h
+        p_eff = self._muscles.effective_pressures(regs.profile(mids, commanded_pressures_pa))
+        stepper, sim, t = self._stepper, self._sim, self._time
+        h64 = np.float64(h)
+        for j in range(n_sub):
+            self._p_eff = p_eff[j]
+            t = stepper.step(sim, t, h64)
+        regs.step(dt, commanded_pressures_pa)
+        self._time = t
+        self.time_s = float(t)
+        if not np.all(np.isfinite(self._rod.position_collection)):
+            raise FloatingPointError("the Cosserat rod blew up (non-finite positions)")
+
+    def settle(self, commanded_pressures_pa, duration_s: float = 10.0, dt: float = 0.02) -> None:
+        for _ in range(int(round(duration_s / dt))):
+            self.step(dt, commanded_pressures_pa)
+
+
+class ElasticaPlant(CosseratStepping):
     """The simulated arm as a PyElastica Cosserat rod of ``n_elements`` elements.
 
     ``theta`` (n,) is each element's tangent angle from the downward vertical (positive toward
@@ -232,13 +272,6 @@ class ElasticaPlant:
         self.time_s = 0.0
 
     # -- the Plant interface ---------------------------------------------------------------
-    @property
-    def grid(self) -> Grid:
-        return self._grid
-
-    @property
-    def regulator_pressures_pa(self) -> np.ndarray:
-        return self.regulators.pressures_pa.copy()
 
     @property
     def theta(self) -> np.ndarray:
@@ -280,32 +313,6 @@ class ElasticaPlant:
         self._build()
         self.regulators.pressures_pa = (np.zeros(self.regulators.n) if pressures_pa is None
                                         else np.asarray(pressures_pa, float).copy())
-
-    def step(self, dt: float, commanded_pressures_pa) -> None:
-        """Advance by ``dt`` seconds: ceil(dt / time_step_s) PyElastica steps, the regulators
-        integrated exactly (core.plant.lag_with_slew) and each step's muscles driven by the
-        pressure at its middle, when position Verlet evaluates the forces."""
-        if not (np.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
-        n_sub = max(1, math.ceil(dt / self.time_step_s - 1e-9))
-        h = dt / n_sub
-        regs = self.regulators
-        mids = (np.arange(n_sub) + 0.5) * h
-        p_eff = self._muscles.effective_pressures(regs.profile(mids, commanded_pressures_pa))
-        stepper, sim, t = self._stepper, self._sim, self._time
-        h64 = np.float64(h)
-        for j in range(n_sub):
-            self._p_eff = p_eff[j]
-            t = stepper.step(sim, t, h64)
-        regs.step(dt, commanded_pressures_pa)
-        self._time = t
-        self.time_s = float(t)
-        if not np.all(np.isfinite(self._rod.position_collection)):
-            raise FloatingPointError("the Cosserat rod blew up (non-finite positions)")
-
-    def settle(self, commanded_pressures_pa, duration_s: float = 10.0, dt: float = 0.02) -> None:
-        for _ in range(int(round(duration_s / dt))):
-            self.step(dt, commanded_pressures_pa)
 
 
 def settled_theta(rig: RigParams, pressures_pa, *, settle_s: float = 3.0,

@@ -34,7 +34,7 @@ from core.kinematics import Grid, make_grid
 from core.models import _EPS_CAP, MuscleColumns
 from core.params import RigParams
 from core.plant import RegulatorState, perturbed_rig
-from core.plant_elastica import assemble_simulation
+from core.plant_elastica import CosseratStepping, assemble_simulation
 from core.rod3d import MuscleLayout3D, Rod3DParams, hat, planar_rotations, so3_exp, so3_log
 
 __all__ = ["ElasticaPlant3D", "stable_time_step_3d_s", "frames_at", "settled_rotations"]
@@ -188,7 +188,7 @@ def frames_at(grid: Grid, rotations: np.ndarray, clamp: np.ndarray,
     return _slerp_profile(s, np.concatenate([clamp[None], rot, tip[None]]), s_query)
 
 
-class ElasticaPlant3D:
+class ElasticaPlant3D(CosseratStepping):
     """PyElastica's rod with the muscles of ``layout`` around it.
 
     ``rotations`` (n, 3, 3) body-to-world frames and ``omega`` (n, 3) body angular velocities
@@ -265,13 +265,6 @@ class ElasticaPlant3D:
         self.time_s = 0.0
 
     # -- the shape -------------------------------------------------------------------------
-    @property
-    def grid(self) -> Grid:
-        return self._grid
-
-    @property
-    def regulator_pressures_pa(self) -> np.ndarray:
-        return self.regulators.pressures_pa.copy()
 
     @property
     def director_rotations(self) -> np.ndarray:
@@ -336,33 +329,15 @@ class ElasticaPlant3D:
                                         else np.asarray(pressures_pa, float).copy())
 
     def step(self, dt: float, commanded_pressures_pa) -> None:
-        """Advance by ``dt`` seconds, as ElasticaPlant.step: ceil(dt / time_step_s) steps,
-        each step's muscles at the regulators' pressure at its middle."""
+        """Advance by ``dt`` seconds, as ElasticaPlant.step, after checking the command has
+        one pressure per regulator."""
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
         cmd = np.asarray(commanded_pressures_pa, float)
         if cmd.shape != (self.regulators.n,):
             raise ValueError(f"need {self.regulators.n} commanded pressures, got "
                              f"{commanded_pressures_pa!r}")
-        n_sub = max(1, math.ceil(dt / self.time_step_s - 1e-9))
-        h = dt / n_sub
-        regs = self.regulators
-        mids = (np.arange(n_sub) + 0.5) * h
-        p_eff = self._muscles.effective_pressures(regs.profile(mids, cmd))
-        stepper, sim, t = self._stepper, self._sim, self._time
-        h64 = np.float64(h)
-        for j in range(n_sub):
-            self._p_eff = p_eff[j]
-            t = stepper.step(sim, t, h64)
-        regs.step(dt, cmd)
-        self._time = t
-        self.time_s = float(t)
-        if not np.all(np.isfinite(self._rod.position_collection)):
-            raise FloatingPointError("the Cosserat rod blew up (non-finite positions)")
-
-    def settle(self, commanded_pressures_pa, duration_s: float = 10.0, dt: float = 0.02) -> None:
-        for _ in range(int(round(duration_s / dt))):
-            self.step(dt, commanded_pressures_pa)
+        super().step(dt, cmd)
 
 
 def settled_rotations(rig: RigParams, layout: MuscleLayout3D, pressures_pa, *,
