@@ -240,6 +240,9 @@ def test_estop_vents_and_the_fault_shows_until_acknowledged(page, server):
     held[0].continue_()
     page.unroute("**/api/resume")
     banner.wait_for(state="hidden", timeout=5000)
+    # The banner goes when a snapshot says the loop re-armed, which may come before the
+    # resume's own answer: wait for the answer, then judge it.
+    page.wait_for_function("window.softarmAcks[0].answered !== null", timeout=10000)
     acks = page.evaluate("window.softarmAcks")
     assert len(acks) == 1 and acks[0]["status"] == 200, acks
     page.wait_for_function("window.softarm.snapshot.state === 'idle'", timeout=5000)

@@ -355,7 +355,10 @@ def test_a_stopped_twins_fault_says_what_the_log_says_of_the_vent(tmp_path, capl
     assert health["state"] == "fault" and health["fault"] == reason, health
     vent_failed = any(rec.getMessage() == "vent on fault failed" for rec in caplog.records)
     if vent_failed:
-        assert "was vented" not in reason and "did not confirm" in reason, reason
+        # Either the loop said so (the board did not confirm), or the loop stalled in the vent
+        # and the web process took over and said its own vent failed too: both say "not vented".
+        assert "was vented" not in reason, reason
+        assert "did not confirm" in reason or "could not vent the board" in reason, reason
     else:
         assert reason.endswith("The board was vented."), reason
 
