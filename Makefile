@@ -28,7 +28,7 @@ run: $(RUN_STAMP)
 
 test: $(DEV_STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -rs
+	$(BIN)/python -m pytest -q -rfEs
 
 lint: $(DEV_STAMP)
 	$(BIN)/ruff check .
