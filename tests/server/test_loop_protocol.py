@@ -19,6 +19,7 @@ import pytest
 
 from app.loop import protocol as p
 from app.loop.child import Commands
+from app.server.supervision import guard as guard_mod
 from tests.helpers.server_harness import TOKEN, LiveServer, wait_for
 from tests.server.test_loop_process import _board_state, _running_trial, _server
 
@@ -268,7 +269,7 @@ def test_a_deleted_trials_id_is_never_given_again(tmp_path):
         assert third > second
 
 
-def test_a_held_in_process_loop_is_acted_for_like_the_loop_process(tmp_path):
+def test_a_held_in_process_loop_is_acted_for_like_the_loop_process(tmp_path, monkeypatch):
     """The in-process sim's loop is the same protocol over an in-memory channel, judged by
     the same heartbeat: its loop thread held inside a period for longer than ``loop_stall_s``
     is acted for (its board object vented, the trial aborted with the reason, health says
@@ -296,6 +297,11 @@ def test_a_held_in_process_loop_is_acted_for_like_the_loop_process(tmp_path):
             assert state["state"] == "fault" and state["trial"] is None
             health = srv.http.get("/api/health").json()
             assert any("published no period" in why for why in health["problems"]), health
+            # While the old thread is held it holds the rig: a resume says so, starts nothing.
+            monkeypatch.setattr(guard_mod, "OLD_LOOP_END_S", 0.2)
+            r = srv.http.post("/api/resume")
+            assert r.status_code == 409 and "still holds the rig" in r.json()["detail"], r.text
+            assert runner.local is old and srv.state()["state"] == "fault"
         finally:
             old.step_hook = None
             release.set()

@@ -26,6 +26,11 @@ from app.loop.protocol import ESTOP, FAULT, IDLE, RUNNING, LoopState, RunnerErro
 from app.loop.session import TrialEnd
 from app.server.supervision.watchdog import stalled
 
+# How long a resume waits for the loop it replaces to have ended. A killed process ends at
+# once; a loop thread stopped inside a period ends when its device call returns (a serial
+# read's timeout, well under a second).
+OLD_LOOP_END_S = 5.0
+
 __all__ = ["LoopGuard"]
 
 log = logging.getLogger("softarm.loop")
@@ -148,6 +153,15 @@ class LoopGuard:
         with self._restart_lock:
             if c.dead is None:
                 return
+            old = c.link
+            if old is not None and not old.wait(OLD_LOOP_END_S):
+                # A loop thread held in a device call cannot be killed, and it still holds the
+                # rig's devices (a serial port is locked to one opener): a new loop would fail
+                # to open them. Say so, and keep the fault; the board was vented at take-over.
+                raise RunnerError(
+                    f"{old.who} has not ended {OLD_LOOP_END_S:g} s after it was stopped: it "
+                    "still holds the rig's devices, so no new loop was started; press Resume "
+                    "again once it ends (or restart the server)")
             log.warning("starting the control loop again (%s)", c.dead)
             c.close_channel()
             c.boot = dataclasses.replace(c.boot, controller_config=c.controller.config)
