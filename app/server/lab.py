@@ -189,6 +189,7 @@ class Lab:
             boot, self.hub, controller=QPController(self.rig_params, self.controller_config),
             recorder=self.recorder, estimator=estimator,
             in_process=not self.loop_in_process_of_its_own, stall_s=s.loop_stall_s,
+            lock_step=self.rig_params.kind == "sim" and not s.twin,
             estop_confirm_s=s.estop_confirm_s)
         self._attach_listeners()
         if self.twin is not None and boot.twin_pid is None:

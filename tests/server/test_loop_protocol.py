@@ -276,8 +276,12 @@ def test_a_held_in_process_loop_is_acted_for_like_the_loop_process(tmp_path, mon
     why), and the resume starts a fresh loop that runs a trial."""
     import threading
 
+    from app.server.supervision.loop_client import LOCK_STEP_STALL_S
+
     with LiveServer(tmp_path, twin=False, loop_stall_s=0.2,
                     state_source="truth") as srv:  # in-process: the test holds its thread
+        # The lock-step sim's stall rule has its own floor (its plant waits with the loop).
+        assert srv.lab.runner.stall_s == LOCK_STEP_STALL_S
         runner = srv.lab.runner
         assert runner.local is not None and runner.link.name == "the control loop thread"
         old = runner.local
@@ -285,9 +289,9 @@ def test_a_held_in_process_loop_is_acted_for_like_the_loop_process(tmp_path, mon
         board = srv.lab.rig.board
         assert board.status().armed
         release = threading.Event()
-        old.step_hook = lambda: release.wait(10.0)
+        old.step_hook = lambda: release.wait(60.0)
         try:
-            row = srv.wait_trial_end(tid, 10.0)
+            row = srv.wait_trial_end(tid, LOCK_STEP_STALL_S + 30.0)
             assert row["status"] == "aborted", row
             assert "control loop thread" in row["reason"], row["reason"]
             assert "published no period" in row["reason"], row["reason"]

@@ -52,6 +52,10 @@ log = logging.getLogger("softarm.loop")
 
 _views = itertools.count(1)
 IN_PROCESS_STALL_S = 2.0  # the stall rule's floor for the loop as a thread of this process
+# ... and for the lock-step sim, whose plant steps only with the loop's periods: a starved loop
+# leaves its simulated arm where it is. CI at load 16 held one 4.4 s (a collection of a process
+# full of test servers); a deadlocked loop is still caught, 10 s later.
+LOCK_STEP_STALL_S = 10.0
 
 
 class LoopProcessError(RuntimeError):
@@ -76,7 +80,7 @@ class LoopClient:
     process of its own (``ProcessLink``); everything else is the same."""
 
     def __init__(self, boot: Boot, hub: Any, *, controller: Any, recorder: Any = None,
-                 estimator: Any = None, in_process: bool = False,
+                 estimator: Any = None, in_process: bool = False, lock_step: bool = False,
                  start_timeout_s: float = 60.0, call_timeout_s: float = 3.0,
                  stall_s: float = 0.2, estop_confirm_s: float = 0.1) -> None:
         self.boot, self.hub, self.recorder, self.controller = boot, hub, recorder, controller
@@ -85,8 +89,8 @@ class LoopClient:
         self.start_timeout_s, self.call_timeout_s = start_timeout_s, call_timeout_s
         # A loop thread of this process waits on its GIL and its collections (20-335 ms holds,
         # bench/README.md issue 22; 0.34 s seen beside Chromium): a longer stall rule there.
-        self.stall_s = max(stall_s, IN_PROCESS_STALL_S) if in_process else stall_s
-        self.estop_confirm_s = estop_confirm_s
+        floor = LOCK_STEP_STALL_S if lock_step else IN_PROCESS_STALL_S if in_process else 0.0
+        self.stall_s, self.estop_confirm_s = max(stall_s, floor), estop_confirm_s
         self.rate_hz = float(controller.config.rate_hz)
         self.dt = 1.0 / self.rate_hz
         self.n_muscles = int(boot.rig_params.n_muscles)
