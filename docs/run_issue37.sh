@@ -75,3 +75,9 @@ run hz_sent_learn_05 --frequency-hz 0.5 --cycles 5 --seed 5 --controller horizon
 # overran their budget and were vented (the faults in its tracking.json); the same command
 # again, alone on its 2 workers.
 run ilc_sweep_hi_rerun --frequency-hz 0.4 0.5 0.6 --cycles 5 --seed 5 --controller ilc $ILC05
+# The horizon on the mismatched plant (issue 37's aim: muscle force -20 %, E +30 %, 0.2 Hz,
+# 10 cycles, seeds 5-7, as ilc_mismatch_rerun and paper_mismatch), at the settings chosen on
+# seeds 0-2: the defaults (the plan from the commands sent), then with ilc's learning (its
+# default low-pass at 0.2 Hz, as hz_sent_learn_02).
+run hz_mismatch       --frequency-hz 0.2 --cycles 10 --seed 5 --controller horizon $MIS
+run hz_learn_mismatch --frequency-hz 0.2 --cycles 10 --seed 5 --controller horizon --set learn=true $MIS
