@@ -81,3 +81,23 @@ run ilc_sweep_hi_rerun --frequency-hz 0.4 0.5 0.6 --cycles 5 --seed 5 --controll
 # default low-pass at 0.2 Hz, as hz_sent_learn_02).
 run hz_mismatch       --frequency-hz 0.2 --cycles 10 --seed 5 --controller horizon $MIS
 run hz_learn_mismatch --frequency-hz 0.2 --cycles 10 --seed 5 --controller horizon --set learn=true $MIS
+# Isolating why the plan from the commands sent beats the plan from its own feedforward (seeds
+# 0-2, 0.5 Hz, 3 cycles, as hz_tune_05_sent / hz_tune_05): plan_from hands the plan two things,
+# the state it starts from and the last command its effort term prices a change from; each
+# switched alone (docs/horizon_plan_from.py, the horizon with its solve handed the other side's;
+# shadow=true also solves the plan from the other start, recorded, not sent). In this process
+# (--workers 1, where the script's controller is registered), two runs at a time.
+X="env PYTHONPATH=. .venv/bin/python docs/horizon_plan_from.py experiment tracking --plant elastica-endclamp --mode p --trials 3 --workers 1"
+HI="--frequency-hz 0.5 --cycles 3 --seed 0 --controller horizon-iso --set shadow=true"
+run iso_pf_sent      $HI
+run iso_pf_ff        $HI --set start=feedforward --set anchor=feedforward
+run iso_pf_start_ff  $HI --set start=feedforward
+run iso_pf_anchor_ff $HI --set anchor=feedforward
+# The start is the cause (iso_pf_start_ff against iso_pf_anchor_ff); how much of it: the plan
+# started from x_ff + start_mix (x - x_ff), the feedforward's state moved toward the sent's by
+# the fraction start_mix (0: the feedforward's, 1: the sent's), with the commands' diagnostics
+# (p_err_rms_kpa, fb_rms_kpa, u0_ff_rms_kpa: docs/horizon_plan_from.py), two at a time.
+run iso_pf_mix0   $HI --set start_mix=0
+run iso_pf_mix025 $HI --set start_mix=0.25
+run iso_pf_mix05  $HI --set start_mix=0.5
+run iso_pf_mix1   $HI --set start_mix=1
