@@ -101,3 +101,8 @@ run iso_pf_mix0   $HI --set start_mix=0
 run iso_pf_mix025 $HI --set start_mix=0.25
 run iso_pf_mix05  $HI --set start_mix=0.5
 run iso_pf_mix1   $HI --set start_mix=1
+# Does the start still carry a gain on the mismatched plant (where hz_mismatch is at the paper's
+# form)? The two starts there (seeds 0-2, 0.2 Hz, 3 cycles: without learning the error repeats).
+HM="--frequency-hz 0.2 --cycles 3 --seed 0 --controller horizon-iso --set shadow=true $MIS"
+run iso_pf_mis_sent $HM
+run iso_pf_mis_ff   $HM --set start=feedforward --set anchor=feedforward
