@@ -8,8 +8,8 @@ the last command its effort term prices a change from (the command sent, or the 
 last first move). This script registers ``horizon-iso``, the horizon at ``plan_from=sent``
 whose plan is given each of the two from the side its parameters name (``start``, ``anchor``:
 ``sent`` | ``feedforward``); both ``sent`` is the default horizon, both ``feedforward`` is
-``plan_from=feedforward``, bit for bit (the same code path: the horizon's own track, the solve
-only handed other arguments). Each trial's ``controller_end`` in tracking.json adds what the
+``plan_from=feedforward`` (the same code path: the horizon's own track, the solve only handed
+other arguments; they reproduced hz_tune_05_sent and hz_tune_05 to the digits recorded). Each trial's ``controller_end`` in tracking.json adds what the
 commands did: ``dp_rms_kpa``, the RMS over periods and muscles of the regulators' pressure
 under the commands sent less that under the plan's own first moves (how far the P form's
 feedback and the band moved the pressures from the feedforward's); ``band_frac``, the
