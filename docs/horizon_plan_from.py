@@ -9,9 +9,10 @@ last first move). This script registers ``horizon-iso``, the horizon at ``plan_f
 whose plan is given each of the two from the side its parameters name (``start``, ``anchor``:
 ``sent`` | ``feedforward``); both ``sent`` is the default horizon, both ``feedforward`` is
 ``plan_from=feedforward`` (the same code path: the horizon's own track, the solve only handed
-other arguments; they reproduced hz_tune_05_sent and hz_tune_05 to the digits recorded). Each trial's ``controller_end`` in tracking.json adds what the
-commands did: ``dp_rms_kpa``, the RMS over periods and muscles of the regulators' pressure
-under the commands sent less that under the plan's own first moves (how far the P form's
+other arguments; they reproduced hz_tune_05_sent and hz_tune_05 to the digits recorded).
+Each trial's ``controller_end`` in tracking.json adds what the commands did: ``dp_rms_kpa``,
+the RMS over periods and muscles of the regulators' pressure under the commands sent less that
+under the plan's own first moves (how far the P form's
 feedback and the band moved the pressures from the feedforward's); ``band_frac``, the
 fraction of periods where the command sent sits on the band |u - P| = S tau; with
 ``shadow=true`` also the plan solved from the other start each period (diagnostics only, a
