@@ -26,7 +26,10 @@ s = sqrt(|e|^2 + lambda), the same lambda, mu, upper gain ratio and clamping. On
 with a planar target the data are the planar problem's with rows (n, 3) whose components 2, 3
 vanish and component 1 is minus the planar row, so the cost, the optimum and OSQP's iterates
 are the planar ones: the commands agree to round-off (tests/core/test_controller3d.py).
-Not carried over (yet): the model correction, the shape low-pass and the tracking feedforward.
+Beyond the paper, carried over: the model correction (config.model_correction,
+core/model_correction3d.py: the low-passed moment error b (n, 3), its bends taken out of l,
+the wind-up fault). Not carried over (yet): the shape low-pass (model_shape_lowpass_s and the
+correction's own correction_shape_lowpass_s) and the tracking feedforward.
 """
 
 from __future__ import annotations
@@ -40,7 +43,9 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from core.controller import QPResult
+from core.controller import WINDUP_STATUS, QPResult
+from core.model_correction import low_pass_periods, still_periods
+from core.model_correction3d import MomentCorrection3D, authority_n_m_3d
 from core.params import ControllerParams, RigParams
 from core.rod3d import MuscleLayout3D, Rod3DModel, Rod3DParams, so3_exp, vee
 
@@ -116,14 +121,17 @@ class QPController3D:
                  osqp_settings: dict | None = None) -> None:
         self.rig = rig
         config = config or rig.controller
-        # The paper's programme only: the model correction and the shape low-pass (beyond the
-        # paper, core/model_correction.py) are not carried to 3D yet. A configuration that
-        # asks for them runs without them, and says so here.
+        # Beyond the paper: the model correction (config.model_correction, as the planar
+        # controller's, core/model_correction3d.py). The shape low-pass is not carried to 3D
+        # yet: a configuration that asks for it (or the correction's own shape low-pass,
+        # which the planar controller applies with the correction on) runs without it, and
+        # says so here.
         self.dropped = tuple(name for name, on in (
-            ("model_correction", config.model_correction),
-            ("model_shape_lowpass_s", config.model_shape_lowpass_s > 0)) if on)
-        self.config = dataclasses.replace(config, model_correction=False,
-                                          model_shape_lowpass_s=0.0)
+            ("model_shape_lowpass_s", config.model_shape_lowpass_s > 0),
+            ("correction_shape_lowpass_s", config.model_correction
+             and config.model_shape_lowpass_s <= 0 and config.correction_shape_lowpass_s > 0))
+            if on)
+        self.config = dataclasses.replace(config, model_shape_lowpass_s=0.0)
         # The controller's model holds the law at zero past eps_max, as core/controller.py's.
         self.model = Rod3DModel(rig, layout, n_nodes, rod3d=rod3d, slack_muscles=True)
         grid = self.model.grid
@@ -134,6 +142,19 @@ class QPController3D:
         p_max = np.minimum(np.array(rig.max_pressures_pa), self.config.max_pressure_pa)
         self.p_max_command_pa = p_max
         self.p_max_eff_pa = np.maximum(p_max - self.dead_zone_pa, 1.0)
+        rate = self.config.rate_hz
+        smoothing, window = still_periods(rate)
+        self.correction = (MomentCorrection3D(
+            self.model, lag_periods=rig.regulator.time_constant_s * rate,
+            time_constant_periods=low_pass_periods(self.config.correction_time_constant_s,
+                                                   rate),
+            still_rad=self.config.correction_still_rad, smoothing_periods=smoothing,
+            window_periods=window)
+            if self.config.model_correction else None)
+        # The wind-up limits per body component, N m (twist's unused: core/model_correction3d).
+        self.correction_limit_n_m = (self.config.correction_windup_ratio
+                                     * authority_n_m_3d(self.model, self.p_max_eff_pa))
+        self._last_command_pa = np.zeros(m)
         self.kappa_max = self.config.gain_upper_ratio
         self.lam = self.config.regularization
         self.mu = self.config.pressure_regularization
@@ -205,6 +226,8 @@ class QPController3D:
         cfg = self.config
         scale = cfg.gain_lower_bound
         l0, b = self.model.actual_input(rotations)
+        if self.correction is not None:
+            l0 = l0 + self.correction.bias_n_m / self.model.rho_j  # l = -(r - b) / (rho J)
         e_r = self.errors(rotations, targets)
         c = l0 / scale
         if not cfg.clamp_term:
@@ -271,6 +294,15 @@ class QPController3D:
                     and not (np.shape(omega_target) == (self.n, 3)
                              and np.isfinite(omega_target).all()))):
             return self._failed("non-finite or mis-shaped state", t0)
+        if self.correction is not None:
+            self.correction.update(rotations, self._last_command_pa)
+            if self.correction.wound_up(self.correction_limit_n_m):
+                peak = self.correction.peak_n_m()
+                return self._failed(
+                    f"{WINDUP_STATUS}: |b| = {peak[0]:.3f}, {peak[1]:.3f} N m (bends) exceeds "
+                    f"{self.correction_limit_n_m[0]:.3f}, {self.correction_limit_n_m[1]:.3f} N m "
+                    f"({self.config.correction_windup_ratio:g} of the muscles' authority); "
+                    "the model is too far from the arm to be corrected: calibrate it", t0)
         try:
             prob = self.problem(rotations, targets, omega, omega_target=omega_target)
         except ValueError as exc:
@@ -291,8 +323,10 @@ class QPController3D:
         x = res.x
         p_hat = np.clip(x[:m], 0.0, 1.0)
         kappa = np.clip(x[m:] / s, 1.0, self.kappa_max)
+        command = self.command_pressures(p_hat * prob.p_max_pa)
+        self._last_command_pa = command
         return QPResult(
-            pressures_pa=self.command_pressures(p_hat * prob.p_max_pa),
+            pressures_pa=command,
             gain=kappa * prob.scale,
             realizability_residual=self.realizability_residual(prob, p_hat, kappa),
             status=status,

@@ -58,7 +58,8 @@ class Trial3DSpec:
     hold_s: float = 0.5
     seed: int = 0
     perturbation: float = 0.05
-    # overrides of the rig's [controller] (e.g. {"regularization": 1e-3}); P or PD form
+    # overrides of the rig's [controller] (e.g. {"regularization": 1e-3}); P or PD form;
+    # model_correction is False unless given here (run_trial3d)
     controller: tuple[tuple[str, object], ...] = ()
 
     def __post_init__(self) -> None:
@@ -135,7 +136,11 @@ def run_trial3d(rig: RigParams, layout: MuscleLayout3D, target: Target3D, spec: 
                 rod3d: Rod3DParams | None = None, record_every: int = 3) -> dict:
     """One closed-loop trial from rest at zero pressure; the whole ``duration_s`` runs. The
     controller keeps the nominal model (rig without [plant] scales, no seed perturbation)."""
-    config = dataclasses.replace(rig.controller, rate_hz=spec.rate_hz, **dict(spec.controller))
+    # The model correction is off unless the spec asks for it (("model_correction", True)):
+    # the issue-38 trials were reported on the paper's programme before the 3D controller had
+    # it, and their commands keep meaning that (the rig's default is on, as in the plane).
+    changes = {"model_correction": False, **dict(spec.controller)}
+    config = dataclasses.replace(rig.controller, rate_hz=spec.rate_hz, **changes)
     ctrl = QPController3D(rig, layout, config, rod3d=rod3d)
     plant = ElasticaPlant3D(perturb_rig(rig, spec.seed, spec.perturbation), layout, rod3d=rod3d)
     rng = np.random.default_rng(spec.seed)
@@ -188,4 +193,10 @@ def run_trial3d(rig: RigParams, layout: MuscleLayout3D, target: Target3D, spec: 
         "t_s": [round(i * record_every * dt, 4) for i in range(len(errs))],
         "error": errs, "true_error": true_errs, "command_pa": cmds, "tip_m": tips,
         "max_twist_per_m": twist,
+        # The model correction's final |b| per body component (N m; twist: its estimate,
+        # not applied) and its updates, when it ran (core/model_correction3d.py).
+        "correction_peak_n_m": (None if ctrl.correction is None
+                                else [float(v) for v in ctrl.correction.peak_n_m()]),
+        "correction_updates": None if ctrl.correction is None else ctrl.correction.updates,
+        "last_status": res.status,
     }

@@ -136,7 +136,13 @@ def test_bad_states_are_failed_solves_with_the_safe_pressure(rig):
 
 
 def test_what_is_beyond_the_paper_is_dropped_and_said(rig):
+    """The model correction is carried to 3D (config.model_correction); the shape low-pass,
+    asked for directly or as the correction's own, is not, and is said."""
     asked = dataclasses.replace(rig.controller, model_correction=True)
     ctrl = QPController3D(rig, config=asked)
-    assert "model_correction" in ctrl.dropped and not ctrl.config.model_correction
+    assert ctrl.config.model_correction and ctrl.correction is not None
+    assert ctrl.dropped == ("correction_shape_lowpass_s",)
+    lowpass = dataclasses.replace(asked, model_shape_lowpass_s=0.05)
+    assert QPController3D(rig, config=lowpass).dropped == ("model_shape_lowpass_s",)
     assert QPController3D(rig, config=_paper(rig)).dropped == ()
+    assert QPController3D(rig, config=_paper(rig)).correction is None
