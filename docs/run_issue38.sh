@@ -45,3 +45,12 @@ run t100_4m_4kpa_seeds5-7 --backbone torsion100 --muscles 4 --seeds 5 6 7 --magn
                         $SETTING
 # Then, the box quieter, all three magnitudes on four muscles.
 run t100_4m_seeds5-7   --backbone torsion100 --muscles 4 --seeds 5 6 7 $SETTING
+# The model correction in 3D (core/model_correction3d.py, the planar defaults: time constant
+# 0.15 s, still 0.02 rad, wind-up 0.25; the shape low-pass not carried). On seeds 0-2 first, to
+# check the planar defaults (kept unless they fail there), then the report runs' arguments
+# with the switch, seeds 5-7. SETTING as above (--set gain_lower_bound=3e4).
+MC="--set model_correction=true"
+run tune_t100_mc       --backbone torsion100 --seeds 0 1 2 --magnitudes-kpa 4 $SETTING $MC
+run t100_mc_seeds5-7   --backbone torsion100 --seeds 5 6 7 $SETTING $MC
+run t100_4m_mc_seeds5-7 --backbone torsion100 --muscles 4 --seeds 5 6 7 $SETTING $MC
+run round_mc_seeds5-7  --backbone round --seeds 5 6 7 $SETTING $MC
