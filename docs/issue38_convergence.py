@@ -4,7 +4,10 @@ most 2 workers). Targets: core/rod3d.py's statics at 3 magnitudes x 4 bend direc
 (core.experiments3d.direction_targets). Writes trials.jsonl, summary.md and cost.json.
 
     PYTHONPATH=. .venv/bin/python docs/issue38_convergence.py --seeds 5 6 7 \\
-        --backbone round|stiff [--set regularization=1e-3] --out docs/results/issue38/NAME
+        --backbone round|torsion100 [--set regularization=1e-3] --out docs/results/issue38/NAME
+
+The model correction (core/model_correction3d.py) is off unless ``--set model_correction=true``
+(core.experiments3d.run_trial3d); each trial then records its final |b| and updates.
 """
 
 from __future__ import annotations
