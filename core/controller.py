@@ -48,12 +48,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from core.model_correction import (
-    MomentCorrection,
-    authority_n_m,
-    low_pass_periods,
-    still_periods,
-)
+from core.model_correction import MomentCorrection, authority_n_m, correction_from_config
 from core.models import RodModel
 from core.params import ControllerParams, RigParams
 
@@ -169,15 +164,7 @@ class QPController:
         self.model = RodModel(rig, n_nodes)
         # Beyond the paper (config.model_correction): the model's moment error, estimated
         # while the arm holds, taken out of l (core/model_correction.py).
-        rate = self.config.rate_hz
-        smoothing, window = still_periods(rate)
-        self.correction = (MomentCorrection(
-            self.model, lag_periods=rig.regulator.time_constant_s * rate,
-            time_constant_periods=low_pass_periods(self.config.correction_time_constant_s,
-                                                   rate),
-            still_rad=self.config.correction_still_rad, smoothing_periods=smoothing,
-            window_periods=window)
-            if self.config.model_correction else None)
+        self.correction = correction_from_config(MomentCorrection, self.model, rig, self.config)
         m = rig.n_muscles
         self.n_muscles = m
         self._last_command_pa = np.zeros(m)

@@ -44,7 +44,7 @@ import osqp
 import scipy.sparse as sp
 
 from core.controller import WINDUP_STATUS, QPResult
-from core.model_correction import low_pass_periods, still_periods
+from core.model_correction import correction_from_config
 from core.model_correction3d import MomentCorrection3D, authority_n_m_3d
 from core.params import ControllerParams, RigParams
 from core.rod3d import MuscleLayout3D, Rod3DModel, Rod3DParams, so3_exp, vee
@@ -142,15 +142,7 @@ class QPController3D:
         p_max = np.minimum(np.array(rig.max_pressures_pa), self.config.max_pressure_pa)
         self.p_max_command_pa = p_max
         self.p_max_eff_pa = np.maximum(p_max - self.dead_zone_pa, 1.0)
-        rate = self.config.rate_hz
-        smoothing, window = still_periods(rate)
-        self.correction = (MomentCorrection3D(
-            self.model, lag_periods=rig.regulator.time_constant_s * rate,
-            time_constant_periods=low_pass_periods(self.config.correction_time_constant_s,
-                                                   rate),
-            still_rad=self.config.correction_still_rad, smoothing_periods=smoothing,
-            window_periods=window)
-            if self.config.model_correction else None)
+        self.correction = correction_from_config(MomentCorrection3D, self.model, rig, self.config)
         # The wind-up limits per body component, N m (twist's unused: core/model_correction3d).
         self.correction_limit_n_m = (self.config.correction_windup_ratio
                                      * authority_n_m_3d(self.model, self.p_max_eff_pa))

@@ -25,8 +25,9 @@ import numpy as np
 
 from core.models import RodModel
 
-__all__ = ["MomentCorrection", "authority_n_m", "STILL_SMOOTHING_S", "STILL_WINDOW_S",
-           "MIN_TIME_CONSTANT_PERIODS", "low_pass_periods", "still_periods"]
+__all__ = ["MomentCorrection", "StillArm", "correction_from_config", "authority_n_m",
+           "STILL_SMOOTHING_S", "STILL_WINDOW_S", "MIN_TIME_CONSTANT_PERIODS",
+           "low_pass_periods", "still_periods"]
 
 # The stillness test's shape low-pass and window, in seconds: 5 and 10 periods at the 30 Hz
 # they were chosen at (issue 34). Counted in periods, at the paper's 2 Hz they were 2.5 s and
@@ -67,6 +68,57 @@ def authority_n_m(model: RodModel, p_max_eff_pa: np.ndarray) -> float:
                      np.max(np.sum(np.maximum(-b0, 0.0), axis=1))))
 
 
+def correction_from_config(cls, model, rig, config):
+    """The correction ``cls`` (MomentCorrection or its 3D form) that ``config`` (the
+    controller's parameters) asks for on ``model``, its times in periods of the loop's rate;
+    None where the switch is off (the paper's controller)."""
+    if not config.model_correction:
+        return None
+    rate = config.rate_hz
+    smoothing, window = still_periods(rate)
+    return cls(model, lag_periods=rig.regulator.time_constant_s * rate,
+               time_constant_periods=low_pass_periods(config.correction_time_constant_s, rate),
+               still_rad=config.correction_still_rad, smoothing_periods=smoothing,
+               window_periods=window)
+
+
+class StillArm:
+    """What both corrections (planar and 3D) learn from: whether the arm holds still, and the
+    pressure in the muscles. A shape (n,) or (n, 3) is low-passed (``smoothing_periods``) and
+    the arm counts as still when the rms over the joints of the smoothed shape's change over
+    ``window_periods`` periods is below ``still_rad``; the commands pass the regulators'
+    first-order lag (``lag_periods``) to give ``applied_pa``. Arguments as MomentCorrection's."""
+
+    def __init__(self, n_muscles: int, *, smoothing_periods: float, still_rad: float,
+                 lag_periods: float, window_periods: int) -> None:
+        self._n = int(n_muscles)
+        self._smooth = 1.0 / smoothing_periods
+        self._still_rad = still_rad
+        self._lag = 1.0 - np.exp(-1.0 / lag_periods)
+        self._window = int(window_periods)
+        self.reset()
+
+    def reset(self) -> None:
+        self.applied_pa = np.zeros(self._n)
+        self._shape: np.ndarray | None = None
+        self._past: list[np.ndarray] = []
+
+    def observe(self, shape: np.ndarray, commanded_pa: np.ndarray) -> bool:
+        """One period's shape and the pressures commanded in the period before; whether the
+        arm is still (a full window seen, its smoothed shape moved less than the bound)."""
+        shape = np.asarray(shape, float)
+        if self._shape is None:
+            self._shape = shape.copy()
+        else:
+            self._shape += self._smooth * (shape - self._shape)
+        self.applied_pa += self._lag * (np.asarray(commanded_pa, float) - self.applied_pa)
+        self._past.append(self._shape.copy())
+        if len(self._past) <= self._window:
+            return False
+        change = (self._shape - self._past.pop(0)).reshape(len(shape), -1)
+        return bool(np.sqrt(np.mean(np.sum(change ** 2, axis=1))) <= self._still_rad)
+
+
 class MomentCorrection:
     """The model's moment error b (n,), N m, estimated from (shape, applied pressure) pairs.
 
@@ -93,13 +145,9 @@ class MomentCorrection:
         self.model = model
         self.bias_n_m = np.zeros(model.grid.n)
         self._gain = 1.0 - np.exp(-1.0 / time_constant_periods)
-        self._smooth = 1.0 / smoothing_periods
-        self._still_rad = still_rad
-        self._lag = 1.0 - np.exp(-1.0 / lag_periods)
-        self._applied = np.zeros(model.n_muscles)
-        self._window = int(window_periods)
-        self._theta: np.ndarray | None = None
-        self._past: list[np.ndarray] = []
+        self._still = StillArm(model.n_muscles, smoothing_periods=smoothing_periods,
+                               still_rad=still_rad, lag_periods=lag_periods,
+                               window_periods=window_periods)
         self.updates = 0
 
     def peak_n_m(self) -> float:
@@ -112,28 +160,19 @@ class MomentCorrection:
 
     def reset(self) -> None:
         self.bias_n_m[:] = 0.0
-        self._theta, self._past, self.updates = None, [], 0
-        self._applied = np.zeros(self.model.n_muscles)
+        self._still.reset()
+        self.updates = 0
 
     def update(self, theta: np.ndarray, applied_pa: np.ndarray) -> bool:
         """One period's shape (n,) and the pressures commanded in the period before (N,), Pa;
         returns whether the estimate moved (the arm was still)."""
         theta = np.asarray(theta, float)
-        if self._theta is None:
-            self._theta = theta.copy()
-        else:
-            self._theta += self._smooth * (theta - self._theta)
-        self._applied += self._lag * (np.asarray(applied_pa, float) - self._applied)
-        self._past.append(self._theta.copy())
-        if len(self._past) <= self._window:
-            return False
-        oldest = self._past.pop(0)
-        if np.sqrt(np.mean((self._theta - oldest) ** 2)) > self._still_rad:
+        if not self._still.observe(theta, applied_pa):
             return False
         # The residual at the newest (noisy) shape, the one the QP evaluates l at: averaged by
         # the low-pass it then carries the noise's own bias of l (the muscle law is convex),
         # which the correction takes out with the model error.
-        residual = self.model.residual(theta, self._applied)
+        residual = self.model.residual(theta, self._still.applied_pa)
         self.bias_n_m += self._gain * (residual - self.bias_n_m)
         self.updates += 1
         return True

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from core.model_correction import StillArm
 from core.rod3d import Rod3DModel
 
 __all__ = ["MomentCorrection3D", "authority_n_m_3d", "BEND_COMPONENTS"]
@@ -65,13 +66,9 @@ class MomentCorrection3D:
         self.estimate_n_m = np.zeros((n, 3))
         self.bias_n_m = np.zeros((n, 3))
         self._gain = 1.0 - np.exp(-1.0 / time_constant_periods)
-        self._smooth = 1.0 / smoothing_periods
-        self._still_rad = still_rad
-        self._lag = 1.0 - np.exp(-1.0 / lag_periods)
-        self._applied = np.zeros(model.n_muscles)
-        self._window = int(window_periods)
-        self._phi: np.ndarray | None = None
-        self._past: list[np.ndarray] = []
+        self._still = StillArm(model.n_muscles, smoothing_periods=smoothing_periods,
+                               still_rad=still_rad, lag_periods=lag_periods,
+                               window_periods=window_periods)
         self.updates = 0
 
     def peak_n_m(self) -> np.ndarray:
@@ -87,27 +84,18 @@ class MomentCorrection3D:
     def reset(self) -> None:
         self.estimate_n_m[:] = 0.0
         self.bias_n_m[:] = 0.0
-        self._phi, self._past, self.updates = None, [], 0
-        self._applied = np.zeros(self.model.n_muscles)
+        self._still.reset()
+        self.updates = 0
 
     def update(self, rotations: np.ndarray, applied_pa: np.ndarray) -> bool:
         """One period's shape (n, 3, 3) and the pressures commanded in the period before
         (N,), Pa; returns whether the estimate moved (the arm was still)."""
         rotations = np.asarray(rotations, float)
         phi = np.cumsum(self.model.joint_rotation_vectors(rotations), axis=0)
-        if self._phi is None:
-            self._phi = phi.copy()
-        else:
-            self._phi += self._smooth * (phi - self._phi)
-        self._applied += self._lag * (np.asarray(applied_pa, float) - self._applied)
-        self._past.append(self._phi.copy())
-        if len(self._past) <= self._window:
-            return False
-        oldest = self._past.pop(0)
-        if np.sqrt(np.mean(np.sum((self._phi - oldest) ** 2, axis=1))) > self._still_rad:
+        if not self._still.observe(phi, applied_pa):
             return False
         # At the newest (noisy) shape, the one l is evaluated at, as in the plane.
-        residual = self.model.residual(rotations, self._applied)
+        residual = self.model.residual(rotations, self._still.applied_pa)
         self.estimate_n_m += self._gain * (residual - self.estimate_n_m)
         self.bias_n_m[:, list(BEND_COMPONENTS)] = self.estimate_n_m[:, list(BEND_COMPONENTS)]
         self.updates += 1

@@ -141,6 +141,6 @@ def test_a_lock_step_trial_tells_the_controller_its_rate(rig):
 
     slow = _lock_step(rig, TrialSpec(rate_hz=2.0, duration_s=1.0), None)
     assert slow[0].config.rate_hz == 2.0 and slow[2] == 0.5
-    assert slow[0].correction._window == 1
+    assert slow[0].correction._still._window == 1
     fast = _lock_step(rig, TrialSpec(duration_s=1.0), None)
     assert fast[0].config == rig.controller
