@@ -13,6 +13,7 @@ import { $, num, showError } from "./ui.js";
 
 const PALETTE = ["#1f5fbf", "#d9711c", "#2ca02c", "#9467bd", "#8c564b", "#d62728"];
 const GHOST_MIN_MS = 100; // each trial's rod is asked for at most ~10 times a second
+const GHOST_RETRY_MS = 500; // a failed request for the rods is asked again after this
 
 const state = {
   connection: "offline",
@@ -383,6 +384,7 @@ async function sendGhosts() {
   const wait = GHOST_MIN_MS - (performance.now() - r.last);
   if (wait > 0) { clearTimeout(r.timer); r.timer = setTimeout(sendGhosts, wait); return; }
   const asked = views.map((v) => [v, v.ghost.want ?? v.ghost.shown?.t_s ?? 0]);
+  let failed = false;
   for (const v of views) { v.ghost.want = null; v.ghost.busy = true; }
   r.busy = true;
   r.last = performance.now();
@@ -394,10 +396,19 @@ async function sendGhosts() {
     if (views === state.views) drawGhosts();
   } catch (err) {
     $("#cmp-msg").textContent = `the rods: ${err.message}`;
+    // Asked again, unless a newer wish came: a failed request (a loaded server) must not
+    // leave the rods unshown for good.
+    for (const [v, t] of asked) if (v.ghost.want === null) v.ghost.want = t;
+    failed = true;
   } finally {
     for (const v of views) v.ghost.busy = false;
     r.busy = false;
-    if (views.some((v) => v.ghost.want !== null)) sendGhosts();
+    // The views now shown, which a re-alignment may have replaced while this was in flight
+    // (their wishes were held back by ``busy``: CI once waited for them for good).
+    if (state.views.some((v) => v.ghost.want !== null)) {
+      if (failed) { clearTimeout(r.timer); r.timer = setTimeout(sendGhosts, GHOST_RETRY_MS); }
+      else sendGhosts();
+    }
   }
 }
 

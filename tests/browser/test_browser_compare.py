@@ -119,6 +119,48 @@ def test_opened_from_the_history_with_the_selected_trials(page, server):
     assert "target.pressure_kpa" in keys
 
 
+def test_rods_asked_for_while_a_realignment_replaced_the_views_are_shown(page, server):
+    """A request for the rods in flight while the views are rebuilt (a re-alignment) held
+    back the new views' wish, and its end looked only at the old views: the rods were never
+    asked for again (CI waited 120 s for them)."""
+    held = []
+    page.route("**/api/compare/at*", lambda route: held.append(route))
+    _scrub(page, 0.2)
+    page.wait_for_function("window.softarm.views.some((v) => v.ghost.busy)", timeout=10000)
+    page.select_option("#cmp-align", "auto")
+    page.click("#cmp-form button[type=submit]")
+    page.wait_for_function("window.softarm.data && window.softarm.data.align.mode === 'auto'")
+    _scrub(page, 0.3)
+    assert len(held) == 1, "one request in flight, the new wish held back"
+    held[0].continue_()
+    page.unroute("**/api/compare/at*")
+    page.wait_for_function("""() => window.softarm.views.every((v) => !v.ghost.busy
+        && v.ghost.want === null && v.ghost.shown && Math.abs(v.ghost.shown.t_s
+        - Math.min(Math.max(0.3 + v.shift, 0), v.trial.duration_s)) < 0.1)""", timeout=20000)
+    assert page.errors == [], "\n".join(page.errors)
+
+
+def test_a_failed_request_for_the_rods_is_asked_again(page, server):
+    failed = []
+
+    def fail_once(route):
+        if not failed:
+            failed.append(route.request.url)
+            route.fulfill(status=503, content_type="application/json",
+                          body='{"detail": "busy"}', headers={"Retry-After": "1"})
+        else:
+            route.continue_()
+    page.route("**/api/compare/at*", fail_once)
+    _scrub(page, 0.7)
+    page.wait_for_function("""() => window.softarm.views.every((v) => !v.ghost.busy
+        && v.ghost.want === null && v.ghost.shown && Math.abs(v.ghost.shown.t_s
+        - Math.min(Math.max(0.7 + v.shift, 0), v.trial.duration_s)) < 0.1)""", timeout=20000)
+    assert len(failed) == 1
+    page.unroute("**/api/compare/at*")
+    # The browser logs the 503 it was given; that one is this test's own.
+    page.errors[:] = [e for e in page.errors if "503" not in e]
+
+
 def test_a_scrub_moves_every_frame_rod_and_cursor_together(page, server):
     page.select_option("#cmp-align", "auto")
     page.click("#cmp-form button[type=submit]")

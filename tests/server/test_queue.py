@@ -102,7 +102,12 @@ def test_trials_run_in_order_each_from_the_resting_hanging_arm(tmp_path):
         ids = [i["trial_id"] for i in q["items"]]
         assert ids[0] < ids[1]
         for tid in ids:
-            first = srv.http.get(f"/api/trials/{tid}/samples").json()["samples"][0]
+            samples = srv.http.get(f"/api/trials/{tid}/samples").json()["samples"]
+            # The first period may have had no frame yet (the twin's camera runs on its own
+            # clock; CI once recorded a null estimate there): the first estimate, within the
+            # periods the loop waits for one before it faults.
+            first = next(s for s in samples if s["theta_markers_rad"] is not None)
+            assert first["k"] - samples[0]["k"] <= srv.lab.settings.estimate_grace_periods
             start = np.asarray(first["theta_markers_rad"], dtype=float)
             # The second trial would start at the first's 10 kPa bend (~2.5 rad at the tip)
             # without the rest between them.
