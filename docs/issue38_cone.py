@@ -1,0 +1,163 @@
+"""Issue 38: tracking a cone (core/tracking3d.py: the tip tangent at the bend of m on one
+muscle, its direction turning around the ring at f) with the paper's 3D controller (P form,
+core/controller3d.py) on the 3D PyElastica rod, every trial a Dask task (LocalCluster, at most
+2 workers). Writes cone.json (the trajectory's check), trials.jsonl, summary.md, cost.json.
+
+    PYTHONPATH=. .venv/bin/python docs/issue38_cone.py --seeds 0 1 2 --leads-s 0 0.15 \\
+        [--set gain_lower_bound=3e4] [--set model_correction=true] --out docs/results/issue38/NAME
+
+Each seed runs once per lead (0: the controller aims at the target of now; 0.15 s: of now +
+the regulators' time constant). The model correction is off unless asked, as in
+docs/issue38_convergence.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+from core.experiments3d import Trial3DSpec
+from core.params import load_rig
+from core.plant_elastica3d import frames_at
+from core.rod3d import ring_rig
+from core.tracking3d import cone_trajectory, run_tracking3d, tip_azimuth
+from docs.issue38_convergence import BACKBONES, _value
+
+
+def _task(args):
+    n_muscles, first_angle, backbone, cone, spec, lead = args
+    rig = load_rig()
+    ring, layout = ring_rig(rig, n_muscles, first_angle)
+    t0, c0 = time.time(), time.process_time()
+    out = run_tracking3d(ring, layout, cone, spec, rod3d=BACKBONES[backbone], lead_s=lead)
+    out["wall_s"], out["cpu_s"] = time.time() - t0, time.process_time() - c0
+    return out
+
+
+def cone_check(cone) -> dict:
+    az = [math.remainder(tip_azimuth(t) - p, 2 * math.pi)
+          for t, p in zip(cone.tips_m, cone.phases_rad, strict=True)]
+    turn = np.unwrap([tip_azimuth(t) for t in [*cone.tips_m, cone.tips_m[0]]])
+    radius = np.hypot(cone.tips_m[:, 0], cone.tips_m[:, 1])
+    # The tip's own frame (half a segment past the last centre) and its tangent.
+    tip_frames = np.array([frames_at(cone.grid, r, cone.clamp, np.array([cone.grid.length_m]))[0]
+                           for r in cone.rotations])
+    tangent = tip_frames[:, :, 2]
+    tilt = np.degrees(np.arccos(np.clip(tangent[:, 2], -1.0, 1.0)))
+    tangent_off = np.degrees([math.remainder(math.atan2(t[1], t[0]) - p, 2 * math.pi)
+                              for t, p in zip(tangent, cone.phases_rad, strict=True)])
+    return {"phases": cone.k, "frequency_hz": cone.frequency_hz,
+            "magnitude_kpa": cone.magnitude_pa / 1e3,
+            "reference_bend_deg": math.degrees(cone.reference_bend_rad),
+            "bend_deg_range": [float(np.degrees(cone.bends_rad.min())),
+                               float(np.degrees(cone.bends_rad.max()))],
+            "tip_tangent_tilt_deg_range": [float(tilt.min()), float(tilt.max())],
+            "tip_tangent_azimuth_off_phase_deg_range": [float(tangent_off.min()),
+                                                        float(tangent_off.max())],
+            "azimuth_error_deg_max": float(np.degrees(np.max(np.abs(az)))),
+            "azimuth_turn_per_cycle_rad": float(turn[-1] - turn[0]),
+            "tip_radius_mm_range": [float(1e3 * radius.min()), float(1e3 * radius.max())],
+            "tip_z_mm_range": [float(1e3 * cone.tips_m[:, 2].min()),
+                               float(1e3 * cone.tips_m[:, 2].max())],
+            "all_stable": all(cone.stable),
+            "pressures_kpa": np.round(cone.pressures_pa / 1e3, 3).tolist()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--muscles", type=int, default=3)
+    ap.add_argument("--first-angle-rad", type=float, default=0.3)
+    ap.add_argument("--magnitude-kpa", type=float, default=4.0)
+    ap.add_argument("--frequency-hz", type=float, default=0.1)
+    ap.add_argument("--cycles", type=float, default=3.0)
+    ap.add_argument("--phases", type=int, default=36)
+    ap.add_argument("--leads-s", type=float, nargs="+", default=[0.15])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[5, 6, 7])
+    ap.add_argument("--rate-hz", type=float, default=30.0)
+    ap.add_argument("--noise-rad", type=float, default=0.01)
+    ap.add_argument("--perturbation", type=float, default=0.05)
+    ap.add_argument("--backbone", choices=sorted(BACKBONES), default="torsion100")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args()
+    if not 1 <= args.workers <= 2:
+        raise SystemExit("--workers must be 1 or 2 (the box has 2 cores)")
+    overrides = []
+    for item in args.set:
+        if "=" not in item:
+            raise SystemExit(f"--set needs NAME=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        overrides.append((k, _value(v)))
+    rig = load_rig()
+    ring, layout = ring_rig(rig, args.muscles, args.first_angle_rad)
+    args.out.mkdir(parents=True, exist_ok=True)
+    load_before = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    t0 = time.time()
+    cone = cone_trajectory(ring, layout, args.magnitude_kpa * 1e3, args.frequency_hz,
+                           args.phases, rod3d=BACKBONES[args.backbone])
+    check = cone_check(cone)
+    check["build_wall_s"] = time.time() - t0
+    (args.out / "cone.json").write_text(json.dumps(check, indent=1))
+    duration = args.cycles / args.frequency_hz
+    tasks = [(args.muscles, args.first_angle_rad, args.backbone, cone,
+              Trial3DSpec(rate_hz=args.rate_hz, duration_s=duration, noise_rad=args.noise_rad,
+                          seed=s, perturbation=args.perturbation,
+                          controller=tuple(overrides)), lead)
+             for lead in args.leads_s for s in args.seeds]
+    from dask.distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        results = client.gather(client.map(_task, tasks, pure=False))
+    wall = time.time() - t0
+    load_after = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    with open(args.out / "trials.jsonl", "w") as f:
+        for r in results:
+            f.write(json.dumps(r) + "\n")
+    lines = [f"# cone: {args.muscles} muscles, backbone {args.backbone}, "
+             f"{args.magnitude_kpa:g} kPa, {args.frequency_hz:g} Hz, {args.cycles:g} cycles, "
+             f"{args.phases} phases, seeds {args.seeds}, {args.rate_hz:g} Hz, noise "
+             f"{args.noise_rad} rad, perturbation {args.perturbation:g}, controller overrides "
+             f"{overrides or 'none'}", "",
+             f"trajectory: bend {check['bend_deg_range'][0]:.2f}-{check['bend_deg_range'][1]:.2f}"
+             f" deg, tip azimuth off its phase <= {check['azimuth_error_deg_max']:.4f} deg, tip "
+             f"radius {check['tip_radius_mm_range'][0]:.0f}-{check['tip_radius_mm_range'][1]:.0f}"
+             f" mm, all stable {check['all_stable']}", "",
+             "| lead (s) | seed | per-cycle RMS ||e|| (estimate) | per-cycle RMS (truth) | RMS "
+             "after cycle 1 est / truth | worst after 1 | tip lag (s) | QP failures |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        lines.append(
+            f"| {r['lead_s']:g} | {r['seed']} | "
+            + " ".join(f"{v:.3f}" for v in r["cycle_rms_error"]) + " | "
+            + " ".join(f"{v:.3f}" for v in r["cycle_rms_true_error"]) + " | "
+            + f"{r['rms_error_after_first_cycle']:.3f} / "
+            + f"{r['rms_true_error_after_first_cycle']:.3f} | "
+            + f"{r['worst_error_after_first_cycle']:.3f} | {r['tip_lag_s']:.3f} | "
+            + f"{r['qp_failures']} |")
+    lines.append("")
+    for lead in args.leads_s:
+        rs = [r for r in results if r["lead_s"] == lead]
+        lines.append(f"lead {lead:g} s: mean RMS after cycle 1, estimate "
+                     f"{np.mean([r['rms_error_after_first_cycle'] for r in rs]):.3f}, truth "
+                     f"{np.mean([r['rms_true_error_after_first_cycle'] for r in rs]):.3f}")
+    (args.out / "summary.md").write_text("\n".join(lines) + "\n")
+    sim_s = duration * len(tasks)
+    (args.out / "cost.json").write_text(json.dumps({
+        "wall_s": wall, "trials": len(tasks), "simulated_s": sim_s,
+        "cpu_s": sum(r["cpu_s"] for r in results),
+        "wall_s_per_simulated_s_per_worker": wall * args.workers / sim_s,
+        "load_before": load_before, "load_after": load_after, "pid": os.getpid()}, indent=1))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
