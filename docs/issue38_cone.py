@@ -85,17 +85,30 @@ def main() -> None:
     ap.add_argument("--perturbation", type=float, default=0.05)
     ap.add_argument("--backbone", choices=sorted(BACKBONES), default="torsion100")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
+    ap.add_argument("--variant", action="append", default=[], metavar="LABEL:NAME=VALUE,...",
+                    help="run every seed and lead also under these overrides (on top of --set)"
+                         "; without any, one variant, 'base'")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     if not 1 <= args.workers <= 2:
         raise SystemExit("--workers must be 1 or 2 (the box has 2 cores)")
-    overrides = []
-    for item in args.set:
-        if "=" not in item:
-            raise SystemExit(f"--set needs NAME=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        overrides.append((k, _value(v)))
+    def parse(items):
+        out = []
+        for item in items:
+            if "=" not in item:
+                raise SystemExit(f"--set needs NAME=VALUE, got {item!r}")
+            k, v = item.split("=", 1)
+            out.append((k, _value(v)))
+        return out
+
+    overrides = parse(args.set)
+    variants = {"base": overrides}
+    if args.variant:
+        variants = {}
+        for item in args.variant:
+            label, _, rest = item.partition(":")
+            variants[label] = overrides + parse([x for x in rest.split(",") if x])
     rig = load_rig()
     ring, layout = ring_rig(rig, args.muscles, args.first_angle_rad)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -110,13 +123,17 @@ def main() -> None:
     tasks = [(args.muscles, args.first_angle_rad, args.backbone, cone,
               Trial3DSpec(rate_hz=args.rate_hz, duration_s=duration, noise_rad=args.noise_rad,
                           seed=s, perturbation=args.perturbation,
-                          controller=tuple(overrides)), lead)
-             for lead in args.leads_s for s in args.seeds]
+                          controller=tuple(ov)), lead)
+             for ov in variants.values() for lead in args.leads_s for s in args.seeds]
+    labels = [label for label in variants for _ in args.leads_s for _ in args.seeds]
     from dask.distributed import Client, LocalCluster
 
     with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
                       dashboard_address=None) as cluster, Client(cluster) as client:
         results = client.gather(client.map(_task, tasks, pure=False))
+    for r, label in zip(results, labels, strict=True):
+        r["variant"] = label
+        r["overrides"] = [list(x) for x in variants[label]]
     wall = time.time() - t0
     load_after = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     with open(args.out / "trials.jsonl", "w") as f:
@@ -126,27 +143,28 @@ def main() -> None:
              f"{args.magnitude_kpa:g} kPa, {args.frequency_hz:g} Hz, {args.cycles:g} cycles, "
              f"{args.phases} phases, seeds {args.seeds}, {args.rate_hz:g} Hz, noise "
              f"{args.noise_rad} rad, perturbation {args.perturbation:g}, controller overrides "
-             f"{overrides or 'none'}", "",
+             f"{overrides or 'none'}, variants {variants}", "",
              f"trajectory: bend {check['bend_deg_range'][0]:.2f}-{check['bend_deg_range'][1]:.2f}"
              f" deg, tip azimuth off its phase <= {check['azimuth_error_deg_max']:.4f} deg, tip "
              f"radius {check['tip_radius_mm_range'][0]:.0f}-{check['tip_radius_mm_range'][1]:.0f}"
              f" mm, all stable {check['all_stable']}", "",
-             "| lead (s) | seed | per-cycle RMS ||e|| (estimate) | per-cycle RMS (truth) | RMS "
-             "after cycle 1 est / truth | worst after 1 | tip lag (s) | QP failures |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| variant | lead (s) | seed | per-cycle RMS ||e|| (estimate) | per-cycle RMS "
+             "(truth) | RMS after cycle 1 est / truth | worst after 1 | tip lag (s) | QP "
+             "failures | correction updates |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         lines.append(
-            f"| {r['lead_s']:g} | {r['seed']} | "
+            f"| {r['variant']} | {r['lead_s']:g} | {r['seed']} | "
             + " ".join(f"{v:.3f}" for v in r["cycle_rms_error"]) + " | "
             + " ".join(f"{v:.3f}" for v in r["cycle_rms_true_error"]) + " | "
             + f"{r['rms_error_after_first_cycle']:.3f} / "
             + f"{r['rms_true_error_after_first_cycle']:.3f} | "
             + f"{r['worst_error_after_first_cycle']:.3f} | {r['tip_lag_s']:.3f} | "
-            + f"{r['qp_failures']} |")
+            + f"{r['qp_failures']} | {r['correction_updates']} |")
     lines.append("")
-    for lead in args.leads_s:
-        rs = [r for r in results if r["lead_s"] == lead]
-        lines.append(f"lead {lead:g} s: mean RMS after cycle 1, estimate "
+    for label, lead in [(v, d) for v in variants for d in args.leads_s]:
+        rs = [r for r in results if r["lead_s"] == lead and r["variant"] == label]
+        lines.append(f"{label}, lead {lead:g} s: mean RMS after cycle 1, estimate "
                      f"{np.mean([r['rms_error_after_first_cycle'] for r in rs]):.3f}, truth "
                      f"{np.mean([r['rms_true_error_after_first_cycle'] for r in rs]):.3f}")
     (args.out / "summary.md").write_text("\n".join(lines) + "\n")
