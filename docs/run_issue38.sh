@@ -54,3 +54,29 @@ run tune_t100_mc       --backbone torsion100 --seeds 0 1 2 --magnitudes-kpa 4 $S
 run t100_mc_seeds5-7   --backbone torsion100 --seeds 5 6 7 $SETTING $MC
 run t100_4m_mc_seeds5-7 --backbone torsion100 --muscles 4 --seeds 5 6 7 $SETTING $MC
 run round_mc_seeds5-7  --backbone round --seeds 5 6 7 $SETTING $MC
+# Tracking a cone (docs/issue38_cone.py, core/tracking3d.py): the tip tangent at the bend of
+# 4 kPa on one muscle, its direction turning at 0.1 Hz, 3 cycles (the first from rest), 36
+# phases, torsion100, k_bar = 3e4 (the posture runs' bound). Tuned on seeds 0-2: the lead
+# (0 or the regulators' 0.15 s) x the model correction (off / on); reported on seeds 5-7 with
+# the setting chosen there (CONE_SETTING).
+CONE="docs/issue38_cone.py --workers 2"
+runc() { name=$1; shift
+  if [ -n "$ONLY" ] && ! echo " $ONLY " | grep -q " $name "; then return; fi
+  echo "== $name: $CONE $*"; uptime; date -u +%H:%M:%S
+  $PY $CONE "$@" --out $R/$name > $R/$name.log 2>&1 || true
+  date -u +%H:%M:%S; uptime; tail -3 $R/$name.log; }
+K3="--set gain_lower_bound=3e4"
+runc cone_tune          --seeds 0 1 2 --leads-s 0 0.15 $K3
+runc cone_tune_mc       --seeds 0 1 2 --leads-s 0 0.15 $K3 $MC
+# The lead of 0.15 s left the tip 0.12 s late (no lead: 0.27 s): the P form's own lag at this
+# bound adds to the regulators'. So longer leads, on the same seeds:
+runc cone_tune_lead     --seeds 0 1 2 --leads-s 0.25 0.35 $K3
+# 0.25 s put the tip on time (lag 0.02 s) but left ||e|| at 0.33, largest where the bend
+# passes a muscle (there the cone's pressures turn sharply: 4 kPa on the muscle, 3.05 at
+# 10 deg past it). The correction never updated in the runs above (0 updates: the arm is never
+# still by the 0.02 rad rule). Two more on seeds 0-2, lead 0.25 s: the bound 5e4 (faster
+# feedback), and the correction updating while the arm moves (still rule 1 rad: always).
+runc cone_tune_k5e4_mcmoving --seeds 0 1 2 --leads-s 0.25 \
+  --variant k5e4:gain_lower_bound=5e4 \
+  --variant mcmoving:gain_lower_bound=3e4,model_correction=true,correction_still_rad=1.0
+runc cone_seeds5-7      --seeds 5 6 7 $CONE_SETTING
