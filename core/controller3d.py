@@ -28,8 +28,10 @@ vanish and component 1 is minus the planar row, so the cost, the optimum and OSQ
 are the planar ones: the commands agree to round-off (tests/core/test_controller3d.py).
 Beyond the paper, carried over: the model correction (config.model_correction,
 core/model_correction3d.py: the low-passed moment error b (n, 3), its bends taken out of l,
-the wind-up fault). Not carried over (yet): the shape low-pass (model_shape_lowpass_s and the
-correction's own correction_shape_lowpass_s) and the tracking feedforward.
+the wind-up fault); the tracking feedforward (issue 38's cone, off unless given: the planar
+mu_ff |p - p_ff|^2 toward a moving target's static pressures, mu_ff the weight times the mean
+diagonal of the L2 fit's Hessian in p, as core/controller.py). Not carried over (yet): the
+shape low-pass (model_shape_lowpass_s and the correction's own correction_shape_lowpass_s).
 """
 
 from __future__ import annotations
@@ -75,12 +77,23 @@ class QPProblem3D:
     scale: float
     p_max_pa: np.ndarray  # (N,)
     l0: np.ndarray  # (n, 3) l0 / k_bar
+    # Beyond the paper (tracking): mu_ff |p - p_ff|^2 toward the target's static pressures.
+    p_ff: np.ndarray | None = None  # (N,) scaled like p
+    mu_ff: float = 0.0
+
+
+def _ff_cost(prob: QPProblem3D, p: np.ndarray) -> float:
+    if prob.p_ff is None or prob.mu_ff == 0.0:
+        return 0.0
+    d = p - prob.p_ff
+    return prob.mu_ff * float(d @ d)
 
 
 def problem_cost3d(prob: QPProblem3D, p: np.ndarray, kappa: np.ndarray) -> float:
     r = prob.c + prob.bs @ p + prob.e * kappa[:, None]
     return float(np.sum(prob.w * np.sum(r * r, axis=1))
-                 + prob.lam * np.sum(prob.w * (kappa - 1.0) ** 2) + prob.mu * float(p @ p))
+                 + prob.lam * np.sum(prob.w * (kappa - 1.0) ** 2) + prob.mu * float(p @ p)
+                 + _ff_cost(prob, p))
 
 
 def _optimal_gains(prob: QPProblem3D, p: np.ndarray) -> np.ndarray:
@@ -100,6 +113,8 @@ def reduced_oracle3d(prob: QPProblem3D) -> tuple[np.ndarray, np.ndarray]:
         kappa = _optimal_gains(prob, p)
         r = prob.c + prob.bs @ p + prob.e * kappa[:, None]
         grad = 2.0 * np.einsum("i,ia,iaj->j", prob.w, r, prob.bs) + 2.0 * prob.mu * p
+        if prob.p_ff is not None and prob.mu_ff > 0.0:
+            grad = grad + 2.0 * prob.mu_ff * (p - prob.p_ff)
         return problem_cost3d(prob, p, kappa), grad
 
     m = prob.bs.shape[2]
@@ -211,10 +226,14 @@ class QPController3D:
 
     def problem(self, rotations: np.ndarray, targets: np.ndarray,
                 omega: np.ndarray | None = None, *,
-                omega_target: np.ndarray | None = None) -> QPProblem3D:
+                omega_target: np.ndarray | None = None,
+                feedforward_pa: np.ndarray | None = None,
+                feedforward_weight: float = 0.0) -> QPProblem3D:
         """The scaled QP for the shape ``rotations`` (n, 3, 3) and target (n, 3, 3);
         ``omega`` (n, 3) body angular velocity at the segments (the PD form's), and
-        ``omega_target`` (n, 3) the target's, in its own body frame."""
+        ``omega_target`` (n, 3) the target's, in its own body frame; ``feedforward_pa`` (N,)
+        with ``feedforward_weight`` > 0 the pull toward a moving target's static pressures
+        (the module's doc)."""
         cfg = self.config
         scale = cfg.gain_lower_bound
         l0, b = self.model.actual_input(rotations)
@@ -240,9 +259,17 @@ class QPController3D:
         bs = b * (self.p_max_eff_pa / scale)
         if not cfg.clamp_term:
             bs[0] = 0.0
+        p_ff, mu_ff = None, 0.0
+        if feedforward_pa is not None and feedforward_weight > 0.0:
+            # As core/controller.py: the target's pressures in the solver's scaled effective
+            # units, the weight relative to the L2 fit's mean curvature in p.
+            eff = np.maximum(np.asarray(feedforward_pa, float) - self.dead_zone_pa, 0.0)
+            p_ff = np.clip(eff / self.p_max_eff_pa, 0.0, 1.0)
+            mu_ff = float(feedforward_weight) * float(np.mean(np.einsum("i,iaj,iaj->j", self.w,
+                                                                        bs, bs)))
         return QPProblem3D(c=c, bs=bs, e=e, w=self.w, lam=self.lam, mu=self.mu,
                            kappa_max=self.kappa_max, scale=scale, p_max_pa=self.p_max_eff_pa,
-                           l0=l0 / scale)
+                           l0=l0 / scale, p_ff=p_ff, mu_ff=mu_ff)
 
     def _gain_scale(self, prob: QPProblem3D) -> np.ndarray:
         return np.sqrt(np.sum(prob.e * prob.e, axis=1) + prob.lam)
@@ -255,13 +282,15 @@ class QPController3D:
         m = self.n_muscles
         s = self._gain_scale(prob)
         wb = bs * w[:, None, None]  # (n, 3, N)
-        hpp = 2.0 * np.einsum("iaj,iak->jk", bs, wb) + 2.0 * prob.mu * np.eye(m)
+        hpp = 2.0 * np.einsum("iaj,iak->jk", bs, wb) + 2.0 * (prob.mu + prob.mu_ff) * np.eye(m)
         head = hpp[self._head_rows, self._head_cols]
         cols = np.empty((self.n, m + 1))
         cols[:, :m] = 2.0 * np.einsum("iaj,ia->ij", wb, e) / s[:, None]
         cols[:, m] = 2.0 * w
         data = np.concatenate([head, cols.ravel()])
         q_p = 2.0 * np.einsum("iaj,ia->j", wb, c)
+        if prob.p_ff is not None and prob.mu_ff > 0.0:
+            q_p = q_p - 2.0 * prob.mu_ff * prob.p_ff
         q = np.concatenate([q_p, 2.0 * w * (np.sum(e * c, axis=1) - prob.lam) / s])
         return data, q
 
@@ -271,7 +300,9 @@ class QPController3D:
 
     def solve(self, rotations: np.ndarray, targets: np.ndarray,
               omega: np.ndarray | None = None, *,
-              omega_target: np.ndarray | None = None) -> QPResult:
+              omega_target: np.ndarray | None = None,
+              feedforward_pa: np.ndarray | None = None,
+              feedforward_weight: float = 0.0) -> QPResult:
         """This period's QP; never raises on bad numbers (``solved=False`` and the safe
         pressures instead), as QPController.solve."""
         t0 = time.perf_counter()
@@ -284,7 +315,10 @@ class QPController3D:
                                                and np.isfinite(omega).all()))
                 or (omega_target is not None
                     and not (np.shape(omega_target) == (self.n, 3)
-                             and np.isfinite(omega_target).all()))):
+                             and np.isfinite(omega_target).all()))
+                or (feedforward_pa is not None
+                    and not (np.shape(feedforward_pa) == (self.n_muscles,)
+                             and np.isfinite(feedforward_pa).all()))):
             return self._failed("non-finite or mis-shaped state", t0)
         if self.correction is not None:
             self.correction.update(rotations, self._last_command_pa)
@@ -296,7 +330,9 @@ class QPController3D:
                     f"({self.config.correction_windup_ratio:g} of the muscles' authority); "
                     "the model is too far from the arm to be corrected: calibrate it", t0)
         try:
-            prob = self.problem(rotations, targets, omega, omega_target=omega_target)
+            prob = self.problem(rotations, targets, omega, omega_target=omega_target,
+                                feedforward_pa=feedforward_pa,
+                                feedforward_weight=feedforward_weight)
         except ValueError as exc:
             return self._failed(str(exc), t0)
         data, q = self._hessian_and_q(prob)

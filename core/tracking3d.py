@@ -32,9 +32,11 @@ the interpolated rotations (the shapes between phases are near, not exactly, equ
 The trial (``run_tracking3d``): core.experiments3d.run_trial3d's loop (the same plant, seed,
 noise, estimate and error) with the target of time t; the controller is given the target of
 t + ``lead_s`` (aiming ahead by the regulators' lag, as the planar tracking's lead;
-0 = no lead), the error is against the target of t. There is no feedforward in the 3D
-controller. Summary: the per-cycle RMS of ||e|| (estimate and truth; the first cycle is the
-start from rest), the RMS after the first cycle, and the tip's phase lag.
+0 = no lead), the error is against the target of t; optionally (``feedforward_weight``) the
+QP is pulled toward the cone's own statics pressures of that time (the planar tracking's
+feedforward, carried to core/controller3d.py). Summary: the per-cycle RMS of ||e|| (estimate
+and truth; the first cycle is the start from rest), the RMS after the first cycle, and the
+tip's phase lag.
 """
 
 from __future__ import annotations
@@ -223,13 +225,19 @@ def cone_trajectory(rig: RigParams, layout: MuscleLayout3D, magnitude_pa: float,
 
 def run_tracking3d(rig: RigParams, layout: MuscleLayout3D, cone: Cone3D, spec: Trial3DSpec,
                    rod3d: Rod3DParams | None = None, *, lead_s: float = 0.0,
-                   hold_first: bool = False, record_every: int = 3) -> dict:
+                   feedforward_weight: float = 0.0, hold_first: bool = False,
+                   record_every: int = 3) -> dict:
     """One tracking trial from rest at zero pressure along ``cone`` for ``spec.duration_s``
     (see the module's doc; ``spec.hold_s`` is unused). ``hold_first``: a check, the controller
-    aims at the first target throughout while the error is still against the moving one. The
-    controller keeps the nominal model; the model correction is off unless the spec asks."""
+    aims at the first target throughout while the error is still against the moving one.
+    ``feedforward_weight`` > 0: the QP is pulled toward the cone's statics pressures of the
+    aimed-at time (core/controller3d.py; the planar tracking's feedforward, P_ff(t + lead)).
+    The controller keeps the nominal model; the model correction is off unless the spec asks."""
     if not (np.isfinite(lead_s) and lead_s >= 0):
         raise ValueError(f"lead_s must be non-negative, got {lead_s!r}")
+    if not (np.isfinite(feedforward_weight) and feedforward_weight >= 0):
+        raise ValueError(f"feedforward_weight must be non-negative, got {feedforward_weight!r}")
+    ff = {}
     changes = {"model_correction": False, **dict(spec.controller)}
     config = dataclasses.replace(rig.controller, rate_hz=spec.rate_hz, **changes)
     ctrl = QPController3D(rig, layout, config, rod3d=rod3d)
@@ -256,11 +264,13 @@ def run_tracking3d(rig: RigParams, layout: MuscleLayout3D, cone: Cone3D, spec: T
         est, markers = estimate_rotations(grid, rot, clamp, rng, spec.noise_rad)
         now = cone.at(t)
         aim = first if hold_first else (cone.at(t + lead_s) if lead_s > 0 else now)
+        if feedforward_weight > 0:
+            ff = {"feedforward_pa": aim.pressures_pa, "feedforward_weight": feedforward_weight}
         if pd:
             res = ctrl.solve(est, aim.rotations, plant.omega, omega_target=(
-                None if hold_first else aim.omega))
+                None if hold_first else aim.omega), **ff)
         else:
-            res = ctrl.solve(est, aim.rotations)
+            res = ctrl.solve(est, aim.rotations, **ff)
         failed += int(not res.solved)
         err = error_norm3d(markers, now.markers)
         true_err = error_norm3d(frames_at(grid, rot, clamp), now.markers)
@@ -287,7 +297,8 @@ def run_tracking3d(rig: RigParams, layout: MuscleLayout3D, cone: Cone3D, spec: T
 
     lag = np.array(lag_all)
     return {
-        "seed": spec.seed, "lead_s": lead_s, "hold_first": hold_first,
+        "seed": spec.seed, "lead_s": lead_s, "feedforward_weight": feedforward_weight,
+        "hold_first": hold_first,
         "frequency_hz": cone.frequency_hz, "magnitude_kpa": cone.magnitude_pa / 1e3,
         "cycle_rms_error": cycle_rms(t_arr, err_arr, cone.cycle_s),
         "cycle_rms_true_error": cycle_rms(t_arr, true_arr, cone.cycle_s),

@@ -32,11 +32,12 @@ from docs.issue38_convergence import BACKBONES, _value
 
 
 def _task(args):
-    n_muscles, first_angle, backbone, cone, spec, lead = args
+    n_muscles, first_angle, backbone, cone, spec, lead, ffw = args
     rig = load_rig()
     ring, layout = ring_rig(rig, n_muscles, first_angle)
     t0, c0 = time.time(), time.process_time()
-    out = run_tracking3d(ring, layout, cone, spec, rod3d=BACKBONES[backbone], lead_s=lead)
+    out = run_tracking3d(ring, layout, cone, spec, rod3d=BACKBONES[backbone], lead_s=lead,
+                         feedforward_weight=ffw)
     out["wall_s"], out["cpu_s"] = time.time() - t0, time.process_time() - c0
     return out
 
@@ -79,6 +80,8 @@ def main() -> None:
     ap.add_argument("--cycles", type=float, default=3.0)
     ap.add_argument("--phases", type=int, default=36)
     ap.add_argument("--leads-s", type=float, nargs="+", default=[0.15])
+    ap.add_argument("--ff-weights", type=float, nargs="+", default=[0.0],
+                    help="the feedforward's weights (0: none), each run with every lead")
     ap.add_argument("--seeds", type=int, nargs="+", default=[5, 6, 7])
     ap.add_argument("--rate-hz", type=float, default=30.0)
     ap.add_argument("--noise-rad", type=float, default=0.01)
@@ -123,9 +126,11 @@ def main() -> None:
     tasks = [(args.muscles, args.first_angle_rad, args.backbone, cone,
               Trial3DSpec(rate_hz=args.rate_hz, duration_s=duration, noise_rad=args.noise_rad,
                           seed=s, perturbation=args.perturbation,
-                          controller=tuple(ov)), lead)
-             for ov in variants.values() for lead in args.leads_s for s in args.seeds]
-    labels = [label for label in variants for _ in args.leads_s for _ in args.seeds]
+                          controller=tuple(ov)), lead, ffw)
+             for ov in variants.values() for ffw in args.ff_weights for lead in args.leads_s
+             for s in args.seeds]
+    labels = [label for label in variants for _ in args.ff_weights for _ in args.leads_s
+              for _ in args.seeds]
     from dask.distributed import Client, LocalCluster
 
     with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
@@ -148,13 +153,13 @@ def main() -> None:
              f" deg, tip azimuth off its phase <= {check['azimuth_error_deg_max']:.4f} deg, tip "
              f"radius {check['tip_radius_mm_range'][0]:.0f}-{check['tip_radius_mm_range'][1]:.0f}"
              f" mm, all stable {check['all_stable']}", "",
-             "| variant | lead (s) | seed | per-cycle RMS ||e|| (estimate) | per-cycle RMS "
-             "(truth) | RMS after cycle 1 est / truth | worst after 1 | tip lag (s) | QP "
-             "failures | correction updates |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| variant | ff weight | lead (s) | seed | per-cycle RMS ||e|| (estimate) | "
+             "per-cycle RMS (truth) | RMS after cycle 1 est / truth | worst after 1 | "
+             "tip lag (s) | QP failures | correction updates |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         lines.append(
-            f"| {r['variant']} | {r['lead_s']:g} | {r['seed']} | "
+            f"| {r['variant']} | {r['feedforward_weight']:g} | {r['lead_s']:g} | {r['seed']} | "
             + " ".join(f"{v:.3f}" for v in r["cycle_rms_error"]) + " | "
             + " ".join(f"{v:.3f}" for v in r["cycle_rms_true_error"]) + " | "
             + f"{r['rms_error_after_first_cycle']:.3f} / "
@@ -162,9 +167,11 @@ def main() -> None:
             + f"{r['worst_error_after_first_cycle']:.3f} | {r['tip_lag_s']:.3f} | "
             + f"{r['qp_failures']} | {r['correction_updates']} |")
     lines.append("")
-    for label, lead in [(v, d) for v in variants for d in args.leads_s]:
-        rs = [r for r in results if r["lead_s"] == lead and r["variant"] == label]
-        lines.append(f"{label}, lead {lead:g} s: mean RMS after cycle 1, estimate "
+    for label, ffw, lead in [(v, w, d) for v in variants for w in args.ff_weights
+                             for d in args.leads_s]:
+        rs = [r for r in results if r["lead_s"] == lead and r["variant"] == label
+              and r["feedforward_weight"] == ffw]
+        lines.append(f"{label}, ff {ffw:g}, lead {lead:g} s: mean RMS after cycle 1, estimate "
                      f"{np.mean([r['rms_error_after_first_cycle'] for r in rs]):.3f}, truth "
                      f"{np.mean([r['rms_true_error_after_first_cycle'] for r in rs]):.3f}")
     (args.out / "summary.md").write_text("\n".join(lines) + "\n")

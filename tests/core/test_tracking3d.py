@@ -13,9 +13,17 @@ import pytest
 
 pytest.importorskip("elastica", reason="PyElastica is the optional extra .[elastica]")
 
+from core.controller3d import QPController3D  # noqa: E402
 from core.experiments3d import Trial3DSpec  # noqa: E402
 from core.plant import perturbed_rig  # noqa: E402
-from core.rod3d import Rod3DModel, Rod3DParams, ring_rig, so3_exp, so3_log  # noqa: E402
+from core.rod3d import (  # noqa: E402
+    Rod3DModel,
+    Rod3DParams,
+    Statics3D,
+    ring_rig,
+    so3_exp,
+    so3_log,
+)
 from core.tracking3d import (  # noqa: E402
     bend_angle,
     bracket_weights,
@@ -110,3 +118,22 @@ def test_a_short_lockstep_run_follows_the_moving_cone(ring10, cone):
     assert moving["rms_true_error_after_first_cycle"] < 1.5
     with pytest.raises(ValueError, match="lead_s"):
         run_tracking3d(ring, layout, cone, spec, rod3d=BACKBONE, lead_s=-0.1)
+
+
+def test_the_3d_feedforward_is_off_at_weight_zero_and_pulls_to_its_pressures(ring10):
+    ring, layout = ring10
+    cfg = dataclasses.replace(ring.controller, gain_lower_bound=3e4, model_correction=False)
+    statics = Statics3D(perturbed_rig(ring), layout, rod3d=BACKBONE)
+    shape = statics.solve(np.array([4e3, 0.0, 0.0])).rotations
+    goal = statics.solve(np.array([2e3, 2e3, 0.0])).rotations
+    ff = np.array([1e3, 3e3, 5e3])
+
+    def command(**kw):
+        return QPController3D(ring, layout, cfg, rod3d=BACKBONE).solve(shape, goal,
+                                                                        **kw).pressures_pa
+
+    plain = command()
+    np.testing.assert_array_equal(command(feedforward_pa=ff, feedforward_weight=0.0), plain)
+    np.testing.assert_allclose(command(feedforward_pa=ff, feedforward_weight=1e4), ff, atol=5.0)
+    one = command(feedforward_pa=ff, feedforward_weight=1.0)
+    assert np.linalg.norm(one - ff) < np.linalg.norm(plain - ff)
