@@ -79,4 +79,16 @@ runc cone_tune_lead     --seeds 0 1 2 --leads-s 0.25 0.35 $K3
 runc cone_tune_k5e4_mcmoving --seeds 0 1 2 --leads-s 0.25 \
   --variant k5e4:gain_lower_bound=5e4 \
   --variant mcmoving:gain_lower_bound=3e4,model_correction=true,correction_still_rad=1.0
-runc cone_seeds5-7      --seeds 5 6 7 $CONE_SETTING
+# The planar tracking's other half: the feedforward (the QP pulled toward the cone's statics
+# pressures of the aimed-at time, core/controller3d.py; planar weight 1), leads 0.15 and 0.25 s.
+runc cone_tune_ff       --seeds 0 1 2 --leads-s 0.15 0.25 --ff-weights 1 3 $K3
+# Weight 3 beat 1 at both leads, and 0.15 s beat 0.25 s with it (the feedforward carries the
+# motion, so the lead is the regulators' again). Heavier weights, lead 0.15 s:
+runc cone_tune_ff_heavy --seeds 0 1 2 --leads-s 0.15 --ff-weights 10 30 $K3
+# Chosen on seeds 0-2: lead 0.15 s, feedforward weight 10, k_bar 3e4, correction off (0.150 /
+# 0.140 truth; weight 30: 0.158). Reported on seeds 5-7, and beside it, not chosen (it was
+# slightly worse on seeds 0-2), the correction updating while moving: whether seeds 5 and 7's
+# weak muscles (the posture runs' offset) are what is left.
+CONE_SETTING="--leads-s 0.15 --ff-weights 10"
+runc cone_seeds5-7      --seeds 5 6 7 $CONE_SETTING --variant chosen:gain_lower_bound=3e4 \
+  --variant mcmoving:gain_lower_bound=3e4,model_correction=true,correction_still_rad=1.0
