@@ -92,3 +92,7 @@ runc cone_tune_ff_heavy --seeds 0 1 2 --leads-s 0.15 --ff-weights 10 30 $K3
 CONE_SETTING="--leads-s 0.15 --ff-weights 10"
 runc cone_seeds5-7      --seeds 5 6 7 $CONE_SETTING --variant chosen:gain_lower_bound=3e4 \
   --variant mcmoving:gain_lower_bound=3e4,model_correction=true,correction_still_rad=1.0
+# Seeds 5 and 7 missed (weak muscles, as in the posture runs). Isolated: the same seeds and
+# setting, the plant's parameters not perturbed (noise kept).
+runc cone_seeds5-7_noperturb --seeds 5 6 7 $CONE_SETTING --perturbation 0 \
+  --variant chosen:gain_lower_bound=3e4
