@@ -33,7 +33,7 @@ from core.plant_elastica3d import ElasticaPlant3D, _slerp_profile, frames_at
 from core.procedure import ConvergenceRule
 from core.rod3d import MuscleLayout3D, Rod3DParams, Statics3D, so3_exp, so3_log
 
-__all__ = ["Target3D", "Trial3DSpec", "target_from_statics", "estimate_rotations",
+__all__ = ["Target3D", "Trial3DSpec", "trial_parts", "target_from_statics", "estimate_rotations",
            "error_norm3d", "run_trial3d", "direction_targets"]
 
 
@@ -132,10 +132,10 @@ def error_norm3d(markers: np.ndarray, target_markers: np.ndarray) -> float:
     return float(np.linalg.norm(np.linalg.norm(u, axis=-1)))
 
 
-def run_trial3d(rig: RigParams, layout: MuscleLayout3D, target: Target3D, spec: Trial3DSpec,
-                rod3d: Rod3DParams | None = None, record_every: int = 3) -> dict:
-    """One closed-loop trial from rest at zero pressure; the whole ``duration_s`` runs. The
-    controller keeps the nominal model (rig without [plant] scales, no seed perturbation)."""
+def trial_parts(rig: RigParams, layout: MuscleLayout3D, spec: Trial3DSpec,
+                rod3d: Rod3DParams | None = None):
+    """(config, controller, plant, noise rng) of one 3D trial: the controller on the nominal
+    model at the spec's rate and settings, the plant perturbed by the spec's seed."""
     # The model correction is off unless the spec asks for it (("model_correction", True)):
     # the issue-38 trials were reported on the paper's programme before the 3D controller had
     # it, and their commands keep meaning that (the rig's default is on, as in the plane).
@@ -143,7 +143,14 @@ def run_trial3d(rig: RigParams, layout: MuscleLayout3D, target: Target3D, spec: 
     config = dataclasses.replace(rig.controller, rate_hz=spec.rate_hz, **changes)
     ctrl = QPController3D(rig, layout, config, rod3d=rod3d)
     plant = ElasticaPlant3D(perturb_rig(rig, spec.seed, spec.perturbation), layout, rod3d=rod3d)
-    rng = np.random.default_rng(spec.seed)
+    return config, ctrl, plant, np.random.default_rng(spec.seed)
+
+
+def run_trial3d(rig: RigParams, layout: MuscleLayout3D, target: Target3D, spec: Trial3DSpec,
+                rod3d: Rod3DParams | None = None, record_every: int = 3) -> dict:
+    """One closed-loop trial from rest at zero pressure; the whole ``duration_s`` runs. The
+    controller keeps the nominal model (rig without [plant] scales, no seed perturbation)."""
+    config, ctrl, plant, rng = trial_parts(rig, layout, spec, rod3d)
     grid = ctrl.model.grid
     clamp = ctrl.model.clamp_rotation
     rule = ConvergenceRule(config.stop_error, spec.hold_s)

@@ -41,19 +41,16 @@ tip's phase lag.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from core.controller3d import QPController3D
 from core.controllers.tracking import cycle_rms
-from core.experiments import perturb_rig
-from core.experiments3d import Trial3DSpec, error_norm3d, estimate_rotations
+from core.experiments3d import Trial3DSpec, error_norm3d, estimate_rotations, trial_parts
 from core.params import RigParams
 from core.plant import perturbed_rig
-from core.plant_elastica3d import ElasticaPlant3D, frames_at
+from core.plant_elastica3d import frames_at
 from core.rod3d import MuscleLayout3D, Rod3DParams, Statics3D, so3_exp, so3_log
 
 __all__ = ["Cone3D", "ConeTarget", "bracket_weights", "bend_angle", "tip_azimuth",
@@ -238,11 +235,7 @@ def run_tracking3d(rig: RigParams, layout: MuscleLayout3D, cone: Cone3D, spec: T
     if not (np.isfinite(feedforward_weight) and feedforward_weight >= 0):
         raise ValueError(f"feedforward_weight must be non-negative, got {feedforward_weight!r}")
     ff = {}
-    changes = {"model_correction": False, **dict(spec.controller)}
-    config = dataclasses.replace(rig.controller, rate_hz=spec.rate_hz, **changes)
-    ctrl = QPController3D(rig, layout, config, rod3d=rod3d)
-    plant = ElasticaPlant3D(perturb_rig(rig, spec.seed, spec.perturbation), layout, rod3d=rod3d)
-    rng = np.random.default_rng(spec.seed)
+    config, ctrl, plant, rng = trial_parts(rig, layout, spec, rod3d)
     grid = ctrl.model.grid
     clamp = ctrl.model.clamp_rotation
     if plant.grid.n != grid.n or cone.rotations.shape[1] != grid.n:
