@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import subprocess
 import time
 from pathlib import Path
@@ -28,7 +27,7 @@ from core.params import load_rig
 from core.plant_elastica3d import frames_at
 from core.rod3d import ring_rig
 from core.tracking3d import cone_trajectory, run_tracking3d, tip_azimuth
-from docs.issue38_convergence import BACKBONES, _value
+from docs.issue38_convergence import BACKBONES, _value, dask_map, write_cost
 
 
 def _task(args):
@@ -131,11 +130,7 @@ def main() -> None:
              for s in args.seeds]
     labels = [label for label in variants for _ in args.ff_weights for _ in args.leads_s
               for _ in args.seeds]
-    from dask.distributed import Client, LocalCluster
-
-    with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
-                      dashboard_address=None) as cluster, Client(cluster) as client:
-        results = client.gather(client.map(_task, tasks, pure=False))
+    results = dask_map(_task, tasks, args.workers)
     for r, label in zip(results, labels, strict=True):
         r["variant"] = label
         r["overrides"] = [list(x) for x in variants[label]]
@@ -175,12 +170,7 @@ def main() -> None:
                      f"{np.mean([r['rms_error_after_first_cycle'] for r in rs]):.3f}, truth "
                      f"{np.mean([r['rms_true_error_after_first_cycle'] for r in rs]):.3f}")
     (args.out / "summary.md").write_text("\n".join(lines) + "\n")
-    sim_s = duration * len(tasks)
-    (args.out / "cost.json").write_text(json.dumps({
-        "wall_s": wall, "trials": len(tasks), "simulated_s": sim_s,
-        "cpu_s": sum(r["cpu_s"] for r in results),
-        "wall_s_per_simulated_s_per_worker": wall * args.workers / sim_s,
-        "load_before": load_before, "load_after": load_after, "pid": os.getpid()}, indent=1))
+    write_cost(args.out, wall, duration, results, args.workers, load_before, load_after)
     print("\n".join(lines))
 
 

@@ -49,6 +49,26 @@ def _task(args):
     return out
 
 
+
+def dask_map(task, tasks: list, workers: int) -> list:
+    """Every task on a local Dask cluster of ``workers`` single-threaded processes, in order."""
+    from dask.distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        return client.gather(client.map(task, tasks, pure=False))
+
+
+def write_cost(out: Path, wall_s: float, duration_s: float, results: list, workers: int,
+               load_before: str, load_after: str) -> None:
+    """A run's cost.json: its wall time, the trials' simulated and CPU time, the box's load."""
+    sim_s = duration_s * len(results)
+    (out / "cost.json").write_text(json.dumps({
+        "wall_s": wall_s, "trials": len(results), "simulated_s": sim_s,
+        "cpu_s": sum(r["cpu_s"] for r in results),
+        "wall_s_per_simulated_s_per_worker": wall_s * workers / sim_s,
+        "load_before": load_before, "load_after": load_after, "pid": os.getpid()}, indent=1))
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--muscles", type=int, default=3)
@@ -101,12 +121,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     load_before = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     t0 = time.time()
-    from dask.distributed import Client, LocalCluster
-
-    with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
-                      dashboard_address=None) as cluster, Client(cluster) as client:
-        futures = client.map(_task, tasks, pure=False)
-        results = client.gather(futures)
+    results = dask_map(_task, tasks, args.workers)
     wall = time.time() - t0
     load_after = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     with open(args.out / "trials.jsonl", "w") as f:
@@ -137,12 +152,7 @@ def main() -> None:
               + (f"{np.mean(times):.2f} s (max {np.max(times):.2f})" if times else "–")
               + f"; QP failures {sum(r['qp_failures'] for r in results)}"]
     (args.out / "summary.md").write_text("\n".join(lines) + "\n")
-    sim_s = args.duration_s * len(tasks)
-    (args.out / "cost.json").write_text(json.dumps({
-        "wall_s": wall, "trials": len(tasks), "simulated_s": sim_s,
-        "cpu_s": sum(r["cpu_s"] for r in results),
-        "wall_s_per_simulated_s_per_worker": wall * args.workers / sim_s,
-        "load_before": load_before, "load_after": load_after, "pid": os.getpid()}, indent=1))
+    write_cost(args.out, wall, args.duration_s, results, args.workers, load_before, load_after)
     print("\n".join(lines))
 
 
