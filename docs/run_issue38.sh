@@ -6,11 +6,13 @@ set -e
 PY="env PYTHONPATH=. ${PYTHON:-.venv/bin/python}"
 R=docs/results/issue38
 C="docs/issue38_convergence.py --workers 2"
-run() { name=$1; shift
+# run_with DRIVER NAME ARGS...: one run of a driver, its output in $R/NAME; run: the posture one.
+run_with() { driver=$1; name=$2; shift 2
   if [ -n "$ONLY" ] && ! echo " $ONLY " | grep -q " $name "; then return; fi
-  echo "== $name: $C $*"; uptime; date -u +%H:%M:%S
-  $PY $C "$@" --out $R/$name > $R/$name.log 2>&1 || true
+  echo "== $name: $driver $*"; uptime; date -u +%H:%M:%S
+  $PY $driver "$@" --out $R/$name > $R/$name.log 2>&1 || true
   date -u +%H:%M:%S; uptime; tail -3 $R/$name.log; }
+run() { run_with "$C" "$@"; }
 ONLY="$*"
 # The plant against the planar plant, a closed-form arc and the 3D statics.
 if [ -z "$ONLY" ] || echo " $ONLY " | grep -q " checks "; then
@@ -60,11 +62,7 @@ run round_mc_seeds5-7  --backbone round --seeds 5 6 7 $SETTING $MC
 # (0 or the regulators' 0.15 s) x the model correction (off / on); reported on seeds 5-7 with
 # the setting chosen there (CONE_SETTING).
 CONE="docs/issue38_cone.py --workers 2"
-runc() { name=$1; shift
-  if [ -n "$ONLY" ] && ! echo " $ONLY " | grep -q " $name "; then return; fi
-  echo "== $name: $CONE $*"; uptime; date -u +%H:%M:%S
-  $PY $CONE "$@" --out $R/$name > $R/$name.log 2>&1 || true
-  date -u +%H:%M:%S; uptime; tail -3 $R/$name.log; }
+runc() { run_with "$CONE" "$@"; }
 K3="--set gain_lower_bound=3e4"
 runc cone_tune          --seeds 0 1 2 --leads-s 0 0.15 $K3
 runc cone_tune_mc       --seeds 0 1 2 --leads-s 0 0.15 $K3 $MC
