@@ -384,7 +384,6 @@ async function sendGhosts() {
   const wait = GHOST_MIN_MS - (performance.now() - r.last);
   if (wait > 0) { clearTimeout(r.timer); r.timer = setTimeout(sendGhosts, wait); return; }
   const asked = views.map((v) => [v, v.ghost.want ?? v.ghost.shown?.t_s ?? 0]);
-  let failed = false;
   for (const v of views) { v.ghost.want = null; v.ghost.busy = true; }
   r.busy = true;
   r.last = performance.now();
@@ -399,16 +398,13 @@ async function sendGhosts() {
     // Asked again, unless a newer wish came: a failed request (a loaded server) must not
     // leave the rods unshown for good.
     for (const [v, t] of asked) if (v.ghost.want === null) v.ghost.want = t;
-    failed = true;
+    r.last = performance.now() + GHOST_RETRY_MS - GHOST_MIN_MS; // the throttle then waits RETRY
   } finally {
     for (const v of views) v.ghost.busy = false;
     r.busy = false;
     // The views now shown, which a re-alignment may have replaced while this was in flight
     // (their wishes were held back by ``busy``: CI once waited for them for good).
-    if (state.views.some((v) => v.ghost.want !== null)) {
-      if (failed) { clearTimeout(r.timer); r.timer = setTimeout(sendGhosts, GHOST_RETRY_MS); }
-      else sendGhosts();
-    }
+    if (state.views.some((v) => v.ghost.want !== null)) sendGhosts();
   }
 }
 
