@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import subprocess
 import time
 from pathlib import Path
 
@@ -27,7 +26,14 @@ from core.params import load_rig
 from core.plant_elastica3d import frames_at
 from core.rod3d import ring_rig
 from core.tracking3d import cone_trajectory, run_tracking3d, tip_azimuth
-from docs.issue38_convergence import BACKBONES, _value, dask_map, write_cost
+from docs.issue38_convergence import (
+    BACKBONES,
+    _value,
+    dask_map,
+    uptime,
+    write_cost,
+    write_trials,
+)
 
 
 def _task(args):
@@ -114,7 +120,7 @@ def main() -> None:
     rig = load_rig()
     ring, layout = ring_rig(rig, args.muscles, args.first_angle_rad)
     args.out.mkdir(parents=True, exist_ok=True)
-    load_before = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    load_before = uptime()
     t0 = time.time()
     cone = cone_trajectory(ring, layout, args.magnitude_kpa * 1e3, args.frequency_hz,
                            args.phases, rod3d=BACKBONES[args.backbone])
@@ -135,10 +141,8 @@ def main() -> None:
         r["variant"] = label
         r["overrides"] = [list(x) for x in variants[label]]
     wall = time.time() - t0
-    load_after = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-    with open(args.out / "trials.jsonl", "w") as f:
-        for r in results:
-            f.write(json.dumps(r) + "\n")
+    load_after = uptime()
+    write_trials(args.out, results)
     lines = [f"# cone: {args.muscles} muscles, backbone {args.backbone}, "
              f"{args.magnitude_kpa:g} kPa, {args.frequency_hz:g} Hz, {args.cycles:g} cycles, "
              f"{args.phases} phases, seeds {args.seeds}, {args.rate_hz:g} Hz, noise "

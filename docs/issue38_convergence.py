@@ -59,6 +59,18 @@ def dask_map(task, tasks: list, workers: int) -> list:
         return client.gather(client.map(task, tasks, pure=False))
 
 
+def uptime() -> str:
+    """The box's load as ``uptime`` prints it (each run records it before and after)."""
+    return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+
+
+def write_trials(out: Path, results: list) -> None:
+    """One JSON line per trial, in the tasks' order."""
+    with open(out / "trials.jsonl", "w") as f:
+        for r in results:
+            f.write(json.dumps(r) + "\n")
+
+
 def write_cost(out: Path, wall_s: float, duration_s: float, results: list, workers: int,
                load_before: str, load_after: str) -> None:
     """A run's cost.json: its wall time, the trials' simulated and CPU time, the box's load."""
@@ -119,14 +131,12 @@ def main() -> None:
                           controller=tuple(overrides)))
              for s in args.seeds for t in targets]
     args.out.mkdir(parents=True, exist_ok=True)
-    load_before = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    load_before = uptime()
     t0 = time.time()
     results = dask_map(_task, tasks, args.workers)
     wall = time.time() - t0
-    load_after = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-    with open(args.out / "trials.jsonl", "w") as f:
-        for r in results:
-            f.write(json.dumps(r) + "\n")
+    load_after = uptime()
+    write_trials(args.out, results)
     lines = [f"# {args.muscles} muscles, backbone {args.backbone}, seeds {args.seeds}, "
              f"{args.duration_s:g} s, {args.rate_hz:g} Hz, noise {args.noise_rad} rad, "
              f"perturbation {args.perturbation:g}, "
