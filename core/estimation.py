@@ -18,6 +18,7 @@ __all__ = [
     "MarkerObservation",
     "StateEstimate",
     "grid_from_markers",
+    "bend_angles",
     "truth_estimate",
     "pratt_circle_fit",
     "signed_curvature_from_points",
@@ -55,6 +56,13 @@ class StateEstimate:
         cross_check_rad: the largest gap between a marker's orientation and the direction
             between its neighbours' centres (NaN when not measured); orientations further off
             than vision.cross_check_rad were replaced by that direction.
+        rotations_markers, rotations_grid: a 3D rig's (issue 38) frames R at the markers
+            (m, 3, 3) and on the controller's grid (n, 3, 3), world frame (core/rod3d.py);
+            None on a planar rig. A 3D estimate's ``theta_*`` hold each frame's bend angle
+            from the clamp's tangent (``bend_angles``), what the planar plots and records
+            show.
+        points_m: a 3D estimate's triangulated marker centres (m, 3), m (None otherwise).
+        confidence: a 3D estimate's per-marker confidence in [0, 1] (m,) (None otherwise).
     """
 
     valid: bool
@@ -65,11 +73,29 @@ class StateEstimate:
     theta_grid_rad: np.ndarray | None = None
     markers: tuple[MarkerObservation, ...] = field(default_factory=tuple)
     cross_check_rad: float = float("nan")
+    rotations_markers: np.ndarray | None = None
+    rotations_grid: np.ndarray | None = None
+    points_m: np.ndarray | None = None
+    confidence: np.ndarray | None = None
+
+    @property
+    def three_d(self) -> bool:
+        """A 3D rig's estimate (its frames given), not a planar one."""
+        return self.rotations_markers is not None
 
     @staticmethod
     def invalid(reason: str, found: int, timestamp_s: float,
                 markers: tuple[MarkerObservation, ...] = ()) -> StateEstimate:
         return StateEstimate(False, reason, found, timestamp_s, None, None, tuple(markers))
+
+
+def bend_angles(rotations: np.ndarray, clamp_tangent: np.ndarray) -> np.ndarray:
+    """Each frame's bend angle (rad): the angle between its tangent (third column, the body's
+    axis 3) and the clamp's tangent, in [0, pi]. A 3D shape's one-number summary per marker
+    (unsigned: a planar theta's |theta - clamp angle|)."""
+    t = np.asarray(rotations, float)[..., :, 2]
+    c = np.clip(t @ np.asarray(clamp_tangent, float), -1.0, 1.0)
+    return np.arccos(c)
 
 
 def grid_from_markers(grid: Grid, theta_markers: np.ndarray) -> np.ndarray:

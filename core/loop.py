@@ -14,6 +14,7 @@ import numpy as np
 from core.controller import WINDUP_STATUS, QPController, QPResult
 from core.estimation import StateEstimate, grid_from_markers
 from core.kinematics import Grid
+from core.rod3d import so3_log
 from core.statics import StaticsSolver
 
 __all__ = [
@@ -21,6 +22,7 @@ __all__ = [
     "target_from_pressures",
     "target_from_markers",
     "error_norm",
+    "error_norm_of",
     "VelocityEstimator",
     "StepOutput",
     "control_step",
@@ -33,8 +35,18 @@ class Target:
 
     theta_markers_rad: np.ndarray
     theta_grid_rad: np.ndarray
-    source: str  # "pressure" | "markers" | "capture" | "named"
+    source: str  # "pressure" | "markers" | "capture" | "named" | "direction"
     pressures_pa: tuple[float, ...] | None = None  # one per muscle, when made by pressures
+    # A 3D rig's target (issue 38): its frames at the markers (m, 3, 3) and on the grid
+    # (n, 3, 3), world frame (core/rod3d.py), and the tip (3,) m; ``theta_*`` then hold the
+    # frames' bend angles (core.estimation.bend_angles). None on a planar rig.
+    rotations_markers: np.ndarray | None = None
+    rotations_grid: np.ndarray | None = None
+    tip_m: tuple[float, float, float] | None = None
+
+    @property
+    def three_d(self) -> bool:
+        return self.rotations_markers is not None
 
 
 def target_from_pressures(statics: StaticsSolver, pressures_pa) -> Target:
@@ -60,6 +72,18 @@ def error_norm(theta_markers_rad: np.ndarray, target: Target) -> float:
     d = np.asarray(theta_markers_rad, float) - target.theta_markers_rad
     d = (d + np.pi) % (2 * np.pi) - np.pi
     return float(np.linalg.norm(d))
+
+
+def error_norm_of(estimate: StateEstimate, target: Target) -> float:
+    """The paper's ||e|| of a valid estimate against a target: over the markers, each error
+    the wrapped angle difference on a planar rig, the rotation angle of R*^T R on a 3D one
+    (its reduction: |theta - theta*| on a planar shape)."""
+    if target.three_d != estimate.three_d:
+        raise ValueError("a 3D target needs a 3D estimate, and a planar one a planar estimate")
+    if target.three_d:
+        rel = np.swapaxes(target.rotations_markers, -1, -2) @ estimate.rotations_markers
+        return float(np.linalg.norm(np.linalg.norm(so3_log(rel), axis=-1)))
+    return error_norm(estimate.theta_markers_rad, target)
 
 
 @dataclass
