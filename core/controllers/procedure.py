@@ -33,7 +33,7 @@ import numpy as np
 from core.controllers.api import Controller, ControllerContext, ControllerInput, ControllerOutput
 from core.controllers.registry import ControllerChoice, build
 from core.estimation import StateEstimate
-from core.loop import StepOutput, Target, VelocityEstimator, error_norm
+from core.loop import StepOutput, Target, VelocityEstimator, error_norm_of
 from core.pressure import PressureError, PressureLimits
 from core.procedure import _EPS_S, ConvergenceRule, Decision, Outcome
 
@@ -128,6 +128,11 @@ class ControllerProcedure:
     def _name(self) -> str:
         return f"controller {self.choice.name}"
 
+    def _error(self, estimate: StateEstimate) -> float:
+        """The paper's ||e|| of this estimate: over the markers' angles on a planar rig, their
+        frames' rotation angles on a 3D one (core.loop.error_norm_of)."""
+        return error_norm_of(estimate, self.target)
+
     def step(self, estimate: StateEstimate | None, t_s: float,
              reading: object | None = None) -> Decision:
         timed_out = t_s >= self.timeout_s - _EPS_S
@@ -140,7 +145,10 @@ class ControllerProcedure:
                 return Decision(self.safe_pa, output=StepOutput(self.safe_pa, float("nan"),
                                                                 None, reason), fault=reason)
             omega = self.velocity.update(estimate.theta_grid_rad, estimate.timestamp_s)
-            err = error_norm(estimate.theta_markers_rad, self.target)
+            try:
+                err = self._error(estimate)
+            except ValueError as exc:  # a planar estimate for a 3D target, or the reverse
+                return self._fault(str(exc), float("nan"))
             measured = getattr(reading, "measured_pa", None)
             inp = ControllerInput(
                 t_s=float(t_s), period_s=self.context.period_s, estimate=estimate,

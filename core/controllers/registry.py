@@ -1,6 +1,7 @@
 """Which controllers there are: the built-ins (the paper's P and PD forms, and ``ilc``, the
 learning one on the P form: core/controllers/ilc.py; ``horizon``, the receding-horizon QP over
-the regulators' lag: core/controllers/horizon.py) and every class a
+the regulators' lag: core/controllers/horizon.py; ``paper3d`` and ``paper3d_pd``, the paper's
+forms in 3D for muscles around the backbone: core/controllers/paper3d.py) and every class a
 package declares in the ``softarm.controllers`` entry-point group, e.g. in its pyproject.toml::
 
     [project.entry-points."softarm.controllers"]
@@ -27,6 +28,7 @@ from core.controllers.api import (
 from core.controllers.horizon import Horizon
 from core.controllers.ilc import ILC
 from core.controllers.paper import PaperP, PaperPD
+from core.controllers.paper3d import Paper3DP, Paper3DPD
 
 __all__ = ["GROUP", "BUILTINS", "UnknownController", "ControllerChoice", "available",
            "lookup", "choose", "build"]
@@ -35,7 +37,8 @@ log = logging.getLogger("softarm.controllers")
 
 GROUP = "softarm.controllers"
 BUILTINS: dict[str, type[Controller]] = {PaperP.name: PaperP, PaperPD.name: PaperPD,
-                                         ILC.name: ILC, Horizon.name: Horizon}
+                                         ILC.name: ILC, Horizon.name: Horizon,
+                                         Paper3DP.name: Paper3DP, Paper3DPD.name: Paper3DPD}
 
 
 class UnknownController(LookupError):
