@@ -29,9 +29,17 @@ from core.controller3d import QPController3D
 from core.experiments import perturb_rig
 from core.params import RigParams
 from core.plant import perturbed_rig
-from core.plant_elastica3d import ElasticaPlant3D, _slerp_profile, frames_at
+from core.plant_elastica3d import ElasticaPlant3D
 from core.procedure import ConvergenceRule
-from core.rod3d import MuscleLayout3D, Rod3DParams, Statics3D, so3_exp, so3_log
+from core.rod3d import (
+    MuscleLayout3D,
+    Rod3DParams,
+    Statics3D,
+    _slerp_profile,
+    frames_at,
+    so3_exp,
+    so3_log,
+)
 
 __all__ = ["Target3D", "Trial3DSpec", "trial_parts", "target_from_statics", "estimate_rotations",
            "error_norm3d", "run_trial3d", "direction_targets"]

@@ -23,6 +23,8 @@ __all__ = [
     "target_from_markers",
     "error_norm",
     "error_norm_of",
+    "error_axes",
+    "centreline3d",
     "VelocityEstimator",
     "StepOutput",
     "control_step",
@@ -84,6 +86,23 @@ def error_norm_of(estimate: StateEstimate, target: Target) -> float:
         rel = np.swapaxes(target.rotations_markers, -1, -2) @ estimate.rotations_markers
         return float(np.linalg.norm(np.linalg.norm(so3_log(rel), axis=-1)))
     return error_norm(estimate.theta_markers_rad, target)
+
+
+def error_axes(estimate: StateEstimate, target: Target) -> np.ndarray | None:
+    """A 3D estimate's error per bending plane: the norm over the markers of each body-frame
+    component of log(R*^T R) (rad): (bend about body axis 1, bend about axis 2, twist). None
+    for a planar pair (its one plane is ``error_norm``)."""
+    if not (target.three_d and estimate.three_d):
+        return None
+    rel = np.swapaxes(target.rotations_markers, -1, -2) @ estimate.rotations_markers
+    return np.linalg.norm(so3_log(rel), axis=0)
+
+
+def centreline3d(ds_m: float, rotations: np.ndarray) -> np.ndarray:
+    """(n+1, 3) joint positions of segment frames (n, 3, 3), m, row 0 the clamp
+    (core/rod3d.py ``Rod3DModel.centreline``, for one shape)."""
+    steps = ds_m * np.asarray(rotations, float)[:, :, 2]
+    return np.vstack([np.zeros(3), np.cumsum(steps, axis=0)])
 
 
 @dataclass

@@ -12,10 +12,13 @@ regulator and rig perturbation (core.plant), and this picks between them.
 
 from __future__ import annotations
 
+import numpy as np
+
 from core.params import RigParams
 from core.plant import Plant
 
-__all__ = ["PLANTS", "ELASTICA_PLANTS", "make_plant", "is_elastica"]
+__all__ = ["PLANTS", "ELASTICA_PLANTS", "make_plant", "is_elastica", "plant_for", "state_vector",
+           "rotations_of_state"]
 
 PLANTS = ("chain", "elastica", "elastica-endclamp")
 # The Cosserat rods, and whether each centres its clamp on element 0 (core.plant_elastica).
@@ -41,3 +44,27 @@ def make_plant(name: str, rig: RigParams, n_nodes: int | None = None):
             raise ValueError(str(exc)) from exc
         return ElasticaPlant(rig, n_nodes, centred_clamp=ELASTICA_PLANTS[name])
     raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {name!r}")
+
+
+def plant_for(params: RigParams):
+    """The twin's plant: the planar chain (core/plant.py), or the 3D chain for a rig whose
+    muscles leave the plane (core/plant3d.py)."""
+    if params.planar:
+        return Plant(params)
+    from core.plant3d import Plant3D
+
+    return Plant3D(params)
+
+
+def state_vector(plant) -> np.ndarray:
+    """What the truth channel carries of the plant's shape: theta (n,) of the planar chain, the
+    segments' rotation matrices (9n,) of the 3D one, whole (a rotation vector is ambiguous
+    near pi, which a rod curled back up reaches; ``rotations_of_state`` undoes it)."""
+    if isinstance(plant, Plant):
+        return plant.theta.copy()
+    return np.asarray(plant.rotations, float).ravel().copy()
+
+
+def rotations_of_state(state: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) segment frames from a 3D plant's state vector (9n,)."""
+    return np.asarray(state, float).reshape(-1, 3, 3).copy()

@@ -19,6 +19,7 @@ from core.devices.base import Camera, PressureBoard
 from core.kinematics import Grid, make_grid
 from core.params import RigParams
 from core.plant import Plant
+from core.plants import plant_for, rotations_of_state, state_vector
 
 __all__ = ["Rig", "build_rig", "build_sim_rig", "build_twin_rig", "build_hardware_rig"]
 
@@ -45,6 +46,11 @@ class Rig:
         return self.params.kind
 
     @property
+    def three_d(self) -> bool:
+        """A rig whose muscles leave the plane (issue 38): the 3D chain, two cameras."""
+        return not self.params.planar
+
+    @property
     def simulated(self) -> bool:
         """In-process, lock-step sim: the loop lets its time pass (``advance``)."""
         return self.plant is not None
@@ -68,8 +74,10 @@ class Rig:
         return self.truth_grid if self.truth_grid is not None else self.grid
 
     def true_theta(self) -> tuple[np.ndarray, float] | None:
-        """The plant's true shape and time (sim only; for ``--state truth`` and tests). From
-        the twin: the plant time on the shared monotonic clock, the frames' clock."""
+        """The plant's true shape and time (sim only; for ``--state truth`` and tests): theta
+        (n,) on a planar rig, the segments' rotations flattened (9n,) on a 3D one
+        (core.twin.rotations_of_state). From the twin: the plant time on the shared
+        monotonic clock, the frames' clock."""
         if self.plant is None:
             if self.truth is None:
                 return None
@@ -79,7 +87,7 @@ class Rig:
             theta, _plant_t, _rtf, _commands, stamp = sample
             return theta, stamp
         with self._lock:
-            return self.plant.theta.copy(), self.plant.time_s
+            return state_vector(self.plant), self.plant.time_s
 
     def close(self) -> None:
         for device in (self.board, self.camera, self.truth):
@@ -100,7 +108,7 @@ def build_sim_rig(params: RigParams, seed: int = 0) -> Rig:
     from core.devices.camera import SimCamera
     from core.devices.sim_board import SimBoard
 
-    plant = Plant(params)
+    plant = plant_for(params)
     board = SimBoard(params, lambda: plant.regulator_pressures_pa, seed=seed,
                      clock=lambda: plant.time_s)
     rig_holder: dict[str, Rig] = {}
@@ -110,7 +118,16 @@ def build_sim_rig(params: RigParams, seed: int = 0) -> Rig:
         assert snap is not None
         return snap
 
-    camera = SimCamera(params, state)
+    if params.planar:
+        camera = SimCamera(params, state)
+    else:
+        from core.devices.stereo import SimStereoCamera
+
+        def rotations() -> tuple[np.ndarray, float]:
+            vec, t = state()
+            return rotations_of_state(vec), t
+
+        camera = SimStereoCamera(params, rotations, seed=seed)
     rig = Rig(params, make_grid(params), camera, board, plant)
     rig_holder["rig"] = rig
     return rig
@@ -146,7 +163,7 @@ def build_twin_rig(params: RigParams, endpoints: Any) -> Rig:
         camera.close()
         raise
     return Rig(params, make_grid(params), camera, board, None, truth=truth,
-               truth_grid=Plant(params).grid)
+               truth_grid=plant_for(params).grid)
 
 
 def build_hardware_rig(params: RigParams) -> Rig:

@@ -59,6 +59,7 @@ __all__ = [
     "hat",
     "vee",
     "so3_exp",
+    "frames_at",
     "so3_log",
     "rot_x",
     "rot_z",
@@ -522,6 +523,36 @@ def left_jacobian_inverse(u: np.ndarray) -> np.ndarray:
 
 
 # -- statics -----------------------------------------------------------------------------------
+# -- frames along the rod (here, not in core/plant_elastica3d.py: no PyElastica needed) ---
+def _slerp_profile(s_from: np.ndarray, rot: np.ndarray, s_query: np.ndarray) -> np.ndarray:
+    """Rotations at ``s_query`` by geodesic interpolation between the frames ``rot`` (k, 3, 3)
+    at increasing arc lengths ``s_from``, held at the end frames beyond them (np.interp's
+    rule: on a planar shape this is the planar plant's theta on its grid, to round-off)."""
+    idx = np.clip(np.searchsorted(s_from, s_query, side="right") - 1, 0, len(s_from) - 2)
+    r0, r1 = rot[idx], rot[idx + 1]
+    t = np.clip((s_query - s_from[idx]) / (s_from[idx + 1] - s_from[idx]), 0.0, 1.0)
+    u = so3_log(np.swapaxes(r0, -1, -2) @ r1)
+    return r0 @ so3_exp(t[:, None] * u)
+
+
+def frames_at(grid: Grid, rotations: np.ndarray, clamp: np.ndarray,
+              s_query: np.ndarray | None = None) -> np.ndarray:
+    """Frames at arc lengths ``s_query`` (default the markers) from the segment rotations
+    (n, 3, 3) on ``grid``: the 3D ``core.kinematics.theta_at`` (the clamp's frame at s = 0,
+    geodesic interpolation between centres, the tip half a segment along the last turn). On a
+    planar shape it is R_x(-theta_at)."""
+    s_query = grid.marker_s_m if s_query is None else np.asarray(s_query, float)
+    rot = np.asarray(rotations, float)
+    if rot.shape != (grid.n, 3, 3) or np.shape(clamp) != (3, 3):
+        raise ValueError(f"need ({grid.n}, 3, 3) rotations and a (3, 3) clamp frame, got "
+                         f"{rot.shape} and {np.shape(clamp)}")
+    if np.any(s_query < 0) or np.any(s_query > grid.length_m):
+        raise ValueError(f"arc lengths must lie in [0, {grid.length_m}] m")
+    tip = rot[-1] @ so3_exp(0.5 * so3_log(np.swapaxes(rot[-2], -1, -2) @ rot[-1]))
+    s = np.concatenate([[0.0], grid.s_nodes, [grid.length_m]])
+    return _slerp_profile(s, np.concatenate([clamp[None], rot, tip[None]]), s_query)
+
+
 class Statics3DError(RuntimeError):
     """Newton did not converge."""
 

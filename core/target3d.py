@@ -7,7 +7,7 @@ muscles sit around the backbone, made from pressures or from a bend per section.
 - From a bend per section: a section is the muscles that share one span; its bend direction
   psi (around the backbone, the muscles' phi convention: the rod bends toward a muscle at
   phi) and magnitude P give the two muscles either side of psi the linear moment model's
-  non-negative split times P (core/tracking3d.py ``bracket_weights``): P on a muscle when
+  non-negative split times P (``bracket_weights``): P on a muscle when
   psi is its angle. A direction no muscle of the section can bend toward (a gap of 180 deg
   or more) is refused, naming the gap; a split that asks more than a muscle's limit is
   refused with the largest magnitude that direction allows.
@@ -27,12 +27,10 @@ import numpy as np
 from core.estimation import bend_angles
 from core.loop import Target
 from core.params import RigParams
-from core.plant_elastica3d import frames_at
-from core.rod3d import MuscleLayout3D, Statics3D
-from core.tracking3d import bracket_weights
+from core.rod3d import MuscleLayout3D, Statics3D, frames_at
 
 __all__ = ["Section", "sections_of", "target3d_from_pressures", "bend_pressures",
-           "target3d_from_rotations", "Target3DError"]
+           "target3d_from_rotations", "Target3DError", "bracket_weights"]
 
 
 class Target3DError(ValueError):
@@ -121,6 +119,24 @@ def bend_pressures(rig: RigParams, layout: MuscleLayout3D, bends: list[tuple[flo
                 f"{ratio / 1e3:.3g} kPa that way", where)
         p[list(section.channels)] = need
     return p
+
+
+def bracket_weights(layout: MuscleLayout3D, psi: float) -> np.ndarray:
+    """(N,) the linear moment model's non-negative pressures (per unit) for a bend toward
+    ``psi`` from the two muscles either side of it: sum w_i n_i = u_psi on a ring whose
+    neighbours are less than 180 deg apart."""
+    phi = np.mod(np.array(layout.angles_rad, float), 2 * math.pi)
+    order = np.argsort(phi)
+    ang = phi[order]
+    x = math.fmod(psi - ang[0], 2 * math.pi) % (2 * math.pi) + ang[0]
+    j = int(np.searchsorted(ang, x, side="right") - 1) % len(ang)
+    a, b = ang[j], ang[(j + 1) % len(ang)]
+    gap = (b - a) % (2 * math.pi)
+    off = (x - a) % (2 * math.pi)
+    w = np.zeros(len(phi))
+    w[order[j]] = math.sin(gap - off) / math.sin(gap)
+    w[order[(j + 1) % len(ang)]] += math.sin(off) / math.sin(gap)
+    return w
 
 
 def _wrap(a: float) -> float:

@@ -50,29 +50,11 @@ from core.controllers.tracking import cycle_rms
 from core.experiments3d import Trial3DSpec, error_norm3d, estimate_rotations, trial_parts
 from core.params import RigParams
 from core.plant import perturbed_rig
-from core.plant_elastica3d import frames_at
-from core.rod3d import MuscleLayout3D, Rod3DParams, Statics3D, so3_exp, so3_log
+from core.rod3d import MuscleLayout3D, Rod3DParams, Statics3D, frames_at, so3_exp, so3_log
+from core.target3d import bracket_weights
 
 __all__ = ["Cone3D", "ConeTarget", "bracket_weights", "bend_angle", "tip_azimuth",
            "cone_trajectory", "run_tracking3d"]
-
-
-def bracket_weights(layout: MuscleLayout3D, psi: float) -> np.ndarray:
-    """(N,) the linear moment model's non-negative pressures (per unit) for a bend toward
-    ``psi`` from the two muscles either side of it: sum w_i n_i = u_psi on a ring whose
-    neighbours are less than 180 deg apart."""
-    phi = np.mod(np.array(layout.angles_rad, float), 2 * math.pi)
-    order = np.argsort(phi)
-    ang = phi[order]
-    x = math.fmod(psi - ang[0], 2 * math.pi) % (2 * math.pi) + ang[0]
-    j = int(np.searchsorted(ang, x, side="right") - 1) % len(ang)
-    a, b = ang[j], ang[(j + 1) % len(ang)]
-    gap = (b - a) % (2 * math.pi)
-    off = (x - a) % (2 * math.pi)
-    w = np.zeros(len(phi))
-    w[order[j]] = math.sin(gap - off) / math.sin(gap)
-    w[order[(j + 1) % len(ang)]] += math.sin(off) / math.sin(gap)
-    return w
 
 
 def bend_angle(model, rotations: np.ndarray) -> float:

@@ -31,7 +31,7 @@ from core.devices.emulator import (
 )
 from core.devices.shm_camera import ShmFrameWriter, ShmTruthWriter
 from core.params import RigParams
-from core.plant import Plant
+from core.plants import plant_for, rotations_of_state, state_vector
 
 __all__ = ["TwinEndpoints", "Twin"]
 
@@ -74,13 +74,16 @@ class Twin:
                  link_path: str | None = None,
                  board_tcp: tuple[str, int] | None = None) -> None:
         self.params = params
-        self.plant = Plant(params)  # touched by the plant thread only
+        # A 3D rig (issue 38: muscles around the backbone) has the 3D chain and two cameras;
+        # the truth channel then carries its segments' rotations (9n) for theta (n).
+        self.three_d = not params.planar
+        self.plant = plant_for(params)  # touched by the plant thread only
         # What the other threads see, swapped under the lock after each step (the step itself
         # runs outside it, so the emulator's replies never wait for the plant).
         self._lock = threading.Lock()
         # One pressure per board channel = per muscle, in the rig's order.
         self._commanded = np.zeros(params.n_muscles)
-        self._theta = self.plant.theta.copy()
+        self._theta = state_vector(self.plant)
         self._time_s = self.plant.time_s
         self._pressures = self.plant.regulator_pressures_pa
         self._stop = threading.Event()
@@ -96,8 +99,14 @@ class Twin:
         self.max_camera_lag_s = (3.0 / params.camera.fps if max_camera_lag_s is None
                                  else max_camera_lag_s)
         cam = params.camera
-        self.camera = SimCamera(params.replace(camera=dataclasses.replace(cam, seed=seed)),
-                                self._state_for_camera)
+        seeded = params.replace(camera=dataclasses.replace(cam, seed=seed))
+        if self.three_d:
+            from core.devices.stereo import SimStereoCamera
+
+            # Both views side by side in one frame (core/devices/stereo.py).
+            self.camera = SimStereoCamera(seeded, self._rotations_for_camera, seed=seed)
+        else:
+            self.camera = SimCamera(seeded, self._state_for_camera)
         self._camera_mono = 0.0
         self._camera_plant_t = 0.0
         self._camera_started = False
@@ -112,9 +121,10 @@ class Twin:
                     else PtyBoardEmulator(self.emulator, link_path=link_path,
                                           clock=self.plant_clock))
         prefix = name or f"softarm-{os.getpid()}"
-        self.frames = ShmFrameWriter(f"{prefix}-camera", cam.height_px, cam.width_px)
+        self.frames = ShmFrameWriter(f"{prefix}-camera", cam.height_px,
+                                     cam.width_px * (2 if self.three_d else 1))
         try:
-            self.truth = ShmTruthWriter(f"{prefix}-truth", self.plant.grid.n)
+            self.truth = ShmTruthWriter(f"{prefix}-truth", self._theta.size)
         except Exception:
             self.frames.close()
             raise
@@ -183,7 +193,7 @@ class Twin:
                 with self._lock:
                     commanded = self._commanded.copy()
                 self.plant.step(dt, commanded)
-                theta, t = self.plant.theta.copy(), self.plant.time_s
+                theta, t = state_vector(self.plant), self.plant.time_s
                 pressures = self.plant.regulator_pressures_pa
                 with self._lock:
                     self._theta, self._time_s, self._pressures = theta, t, pressures
@@ -210,6 +220,10 @@ class Twin:
             self._camera_started = True
         self._camera_mono = time.monotonic()
         return theta, t
+
+    def _rotations_for_camera(self) -> tuple[np.ndarray, float]:
+        state, t = self._state_for_camera()
+        return rotations_of_state(state), t
 
     def _camera_loop(self) -> None:
         period = 1.0 / self.params.camera.fps

@@ -23,8 +23,7 @@ import numpy as np
 
 from core.experiments3d import Trial3DSpec
 from core.params import load_rig
-from core.plant_elastica3d import frames_at
-from core.rod3d import ring_rig
+from core.rod3d import frames_at, ring_rig
 from core.tracking3d import cone_trajectory, run_tracking3d, tip_azimuth
 from docs.issue38_convergence import (
     BACKBONES,

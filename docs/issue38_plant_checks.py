@@ -124,7 +124,7 @@ def targets(rig, n, settle_s):
     """Two convergence targets (core.experiments3d, twist stiffened x 100) against the plant
     settled at their pressures: are they the plant's own equilibria?"""
     from core.experiments3d import error_norm3d, target_from_statics
-    from core.plant_elastica3d import frames_at
+    from core.rod3d import frames_at
 
     out = []
     ring, layout = ring_rig(rig, 3, 0.3)

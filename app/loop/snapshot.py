@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from core.kinematics import Grid, centreline
-from core.loop import StepOutput, Target, error_norm
+from core.loop import StepOutput, Target, centreline3d, error_axes, error_norm_of
 
 __all__ = ["num", "values", "now_iso", "snapshot"]
 
@@ -48,14 +48,21 @@ def snapshot(*, t_s: float, state: str, rig_kind: str, grid: Grid, estimate: Any
     est = estimate
     theta_m = est.theta_markers_rad if est is not None and est.valid else None
     points = None
-    if est is not None and est.valid and est.theta_grid_rad is not None:
+    if est is not None and est.valid and est.three_d:
+        # A 3D shape's planar view: its centreline's (y, z), the plane the planar rig bends
+        # in (docs/conventions.md), seen along x; the 3D fields carry all of it.
+        flat = values(centreline3d(grid.ds, est.rotations_grid)[:, 1:], nd=5)
+        points = [flat[i:i + 2] for i in range(0, len(flat), 2)]
+    elif est is not None and est.valid and est.theta_grid_rad is not None:
         flat = values(centreline(grid, est.theta_grid_rad), nd=5)
         points = [flat[i:i + 2] for i in range(0, len(flat), 2)]
     err = None
+    three_d = _three_d(est, target, grid)
     if output is not None:
         err = num(output.error_norm)
     elif theta_m is not None and target is not None:
-        err = num(error_norm(theta_m, target))
+        err = (num(error_norm_of(est, target)) if est.three_d == target.three_d
+               else None)
     qp = output.qp if output is not None else None
     return {
         "type": "snapshot",
@@ -77,7 +84,31 @@ def snapshot(*, t_s: float, state: str, rig_kind: str, grid: Grid, estimate: Any
         "trial": trial,
         "fault": fault,
         "rig": rig_kind,
+        **three_d,
     }
+
+
+def _three_d(est: Any, target: Target | None, grid: Grid) -> dict[str, Any]:
+    """A 3D rig's fields (issue 38): the centreline and the target's in 3D (m, world frame:
+    z down, the clamp at the origin), the triangulated markers and their confidence, and the
+    error per bending plane (core.loop.error_axes). Absent on a planar rig."""
+    out: dict[str, Any] = {}
+    valid = est is not None and est.valid
+    if valid and est.three_d and est.rotations_grid is not None:
+        out["points3d_m"] = _rows(centreline3d(grid.ds, est.rotations_grid))
+        if est.points_m is not None:
+            out["markers3d_m"] = _rows(est.points_m)
+        if est.confidence is not None:
+            out["confidence"] = values(est.confidence, nd=3)
+    if target is not None and target.three_d:
+        out["target_points3d_m"] = _rows(centreline3d(grid.ds, target.rotations_grid))
+        if valid and est.three_d:
+            out["error_axes_rad"] = values(error_axes(est, target), nd=4)
+    return out
+
+
+def _rows(a: np.ndarray) -> list:
+    return [values(row, nd=5) for row in np.asarray(a, float)]
 
 
 def plain(value: Any) -> Any:

@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from core.controller import WINDUP_STATUS
 from core.controller3d import QPController3D
 from core.controllers.api import Controller, ControllerContext, ControllerInput, ControllerOutput
-from core.controller import WINDUP_STATUS
 from core.loop import Target, VelocityEstimator
 from core.rod3d import MuscleLayout3D, planar_rotations, so3_log
 

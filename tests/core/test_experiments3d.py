@@ -20,8 +20,13 @@ from core.experiments3d import (  # noqa: E402
 )
 from core.kinematics import make_grid, theta_at  # noqa: E402
 from core.loop import error_norm, target_from_markers  # noqa: E402
-from core.plant_elastica3d import frames_at  # noqa: E402
-from core.rod3d import MuscleLayout3D, planar_rotations, planar_theta, ring_rig  # noqa: E402
+from core.rod3d import (  # noqa: E402
+    MuscleLayout3D,
+    frames_at,  # noqa: E402
+    planar_rotations,
+    planar_theta,
+    ring_rig,
+)
 from core.statics import StaticsSolver  # noqa: E402
 
 

@@ -21,11 +21,11 @@ from core.model_correction import MomentCorrection, authority_n_m
 from core.model_correction3d import MomentCorrection3D, authority_n_m_3d
 from core.models import RodModel
 from core.plant import perturbed_rig
-from core.plant_elastica3d import frames_at
 from core.rod3d import (
     Rod3DModel,
     Rod3DParams,
     Statics3D,
+    frames_at,
     left_jacobian_inverse,
     planar_rotations,
     ring_rig,

@@ -16,11 +16,12 @@ elastica = pytest.importorskip("elastica", reason="PyElastica is the optional ex
 
 from core.models import muscle_force  # noqa: E402
 from core.plant_elastica import ElasticaPlant  # noqa: E402
-from core.plant_elastica3d import ElasticaPlant3D, frames_at, stable_time_step_3d_s  # noqa: E402
+from core.plant_elastica3d import ElasticaPlant3D, stable_time_step_3d_s  # noqa: E402
 from core.rod3d import (  # noqa: E402
     MuscleLayout3D,
     Rod3DParams,
     Statics3D,
+    frames_at,  # noqa: E402
     planar_rotations,
     planar_theta,
     ring_rig,

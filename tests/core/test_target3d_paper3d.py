@@ -126,7 +126,7 @@ def test_the_3d_forms_are_built_in_and_run_under_the_procedures_rules(ring, ring
     t = target3d_from_pressures(ring_statics, [6e3, 0.0, 0.0])
     straight = ring_statics.straight()
     tangent = ring_statics.model.clamp_rotation[:, 2]
-    from core.plant_elastica3d import frames_at
+    from core.rod3d import frames_at
 
     markers = frames_at(ring_statics.model.grid, straight, ring_statics.model.clamp_rotation)
     est = StateEstimate(True, None, 10, 0.0, bend_angles(markers, tangent),
