@@ -87,7 +87,8 @@ def _serve(args: argparse.Namespace) -> int:
     # before any record is touched: the database's lock, its file, the ports.
     from core.params import load_rig
 
-    lock = InstanceLock.acquire(settings, settings.rig_name or load_rig(settings.rig).name)
+    name = settings.rig_name or load_rig(settings.rig, planar=False).name
+    lock = InstanceLock.acquire(settings, name)
     try:
         check_database_file(settings)
         open_checked(settings)

@@ -50,7 +50,7 @@ def _rig(args: argparse.Namespace):
             raise ValueError(f"--rig-json {args.rig_json}: {exc}") from exc
         rig = rig_from_dict(raw)
     else:
-        rig = load_rig(args.rig)
+        rig = load_rig(args.rig, planar=False)  # the twin runs 3D rigs too (core/plant3d.py)
     if rig.kind != "sim":
         raise ValueError(f"the twin needs a sim rig (kind = \"sim\"), got kind {rig.kind!r}")
     return rig

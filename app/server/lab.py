@@ -41,10 +41,13 @@ from app.server.supervision.instance import (
 from app.server.telemetry import TelemetryHub
 from core.controller import QPController
 from core.loop import Target, target_from_markers, target_from_pressures
-from core.params import ControllerParams, RigError, RigParams, load_rig, rig_to_dict
+from core.muscle_ring import load_rig3d
+from core.params import ControllerParams, RigError, RigParams, rig_to_dict
 from core.pressure import PressureError, PressureLimits
 from core.rig import Rig
+from core.rod3d import MuscleLayout3D, Statics3D
 from core.statics import StaticShape, StaticsSolver
+from core.target3d import sections_of
 
 if TYPE_CHECKING:
     from app.server.supervision.loop_client import LoopClient
@@ -72,12 +75,19 @@ def target_statics(rig: RigParams) -> StaticsSolver:
 class Lab:
     def __init__(self, settings: Settings, rig_params: RigParams | None = None) -> None:
         self.settings = settings
-        self.rig_params = rig_params or load_rig(settings.rig)
+        # A rig whose muscles leave the plane is a 3D rig (issue 38): the loop controls it with
+        # the paper's 3D forms from two cameras; the directions its muscles leave out of reach
+        # are said as it loads (core.muscle_ring.load_rig3d).
+        self.rig_params = rig_params or load_rig3d(settings.rig)
         # Fixed at start (a calibration swaps rig_params, not which rig this is): the name
         # every trial record carries, and the scope of the restart's interrupted marking.
         self.rig_name = settings.rig_name or self.rig_params.name
         self.hub = TelemetryHub(settings.client_queue)
         self.statics = target_statics(self.rig_params)
+        self.three_d = not self.rig_params.planar
+        # The 3D targets' statics (core/target3d.py): the arm's law, as target_statics.
+        self.statics3d = (Statics3D(self.rig_params, MuscleLayout3D.from_rig(self.rig_params),
+                                    slack_muscles=False) if self.three_d else None)
         self._statics_lock = threading.Lock()
         self.trial_lock = threading.Lock()
         # The e-stop's own threads (Lab.estop): never the event loop's, never a request's.
@@ -393,6 +403,7 @@ class Lab:
                     "tracking_min_transition_s": math.ceil(math.pi * dp / (2 * slew) * 1e6) / 1e6}
         return {**tracking, "max_pressure_kpa": self.max_pressure_kpa, "period_s": self.period_s,
                 "n_markers": self.n_markers, "n_muscles": self.n_muscles,
+                "n_sections": len(sections_of(self.rig_params)),
                 "free_parameters": free_parameters(self.n_muscles),
                 "two_muscles": self.n_muscles == 2, "n_muscles_query": self.n_muscles != 2}
 
@@ -433,6 +444,10 @@ class Lab:
         if getattr(spec, "trajectory", None) is not None:
             raise unprocessable(f"{field}.trajectory", "a moving target is followed by a "
                                 "trial (POST /api/trials), not set as a static target")
+        if self.three_d or spec.bends is not None:
+            from app.server.services.targets3d import resolve_target3d
+
+            return resolve_target3d(self, spec, field)
         # Marker targets go onto the model's grid (its clamp angle anchors theta(0)).
         grid = self.statics.model.grid
         if spec.from_pressure_kpa is not None:

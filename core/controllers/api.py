@@ -127,6 +127,10 @@ class Controller(ABC):
     name: ClassVar[str]
     version: ClassVar[str] = "0"
     Params: ClassVar[type] = NoParams
+    # The rigs it can control: 2, a planar rig (theta in its input); 3, a rig whose muscles
+    # sit around the backbone (the estimate's and target's frames, issue 38). A 3D rig's
+    # trials refuse a controller without 3 here, by name, before any record.
+    dimensions: ClassVar[tuple[int, ...]] = (2,)
 
     def __init__(self, params: Any, context: ControllerContext) -> None:
         self.params = params

@@ -67,6 +67,7 @@ class AngularVelocity3D:
 class _Paper3D(Controller):
     version = "1"
     mode = "p"
+    dimensions = (2, 3)
 
     def __init__(self, params: Any, context: ControllerContext) -> None:
         super().__init__(params, context)

@@ -34,7 +34,7 @@ from core.params import MAX_MUSCLES
 
 __all__ = [
     "ANGLE_MAX_RAD", "PRESSURE_LIMIT_KPA", "ID_MAX", "free_parameters",
-    "TargetSpec", "NamedTargetCreate", "ShapeSpec", "PressureShapeSpec", "TrajectorySpec",
+    "TargetSpec", "Bend", "NamedTargetCreate", "ShapeSpec", "PressureShapeSpec", "TrajectorySpec",
     "TrialTargetSpec",
     "ControllerSpec", "TrialCreate", "PressureCommand", "TrackingSummaryPublic",
     "CalibrationCreate",
@@ -113,7 +113,7 @@ def _range(lo: float, hi: float, *, lo_open: bool = False) -> Any:
 
 _TWO_FRAMES_S = math.ceil(2 * CalibrationSpec.frame_period_s * 1e6) / 1e6
 
-_TARGET_FORMS = ("from_pressure_kpa", "theta_markers_rad", "capture", "named")
+_TARGET_FORMS = ("from_pressure_kpa", "theta_markers_rad", "capture", "named", "bends")
 
 
 class _Strict(BaseModel):
@@ -124,11 +124,22 @@ def _one_of(*forms: str) -> dict[str, Any]:
     return {"oneOf": [{"required": [f]} for f in forms]}
 
 
+class Bend(_Strict):
+    """One section's bend (issue 38): toward ``direction_deg`` around the backbone (the
+    muscles' angle convention, the rod bends toward a muscle at its angle), with the two
+    muscles either side of it sharing ``magnitude_kpa`` (all of it on a muscle at exactly
+    that angle)."""
+
+    direction_deg: float = Field(allow_inf_nan=False, ge=-360.0, le=360.0)
+    magnitude_kpa: PressureKPa
+
+
 class TargetSpec(_Strict):
     """Exactly one of: the static shape at given pressures (one per muscle), the marker
-    angles (one per marker of the rig), the current estimate (``capture: true``), or a saved
-    target's ``named``. The forms are not nullable: a form is given or left out (the schema's
-    ``oneOf`` says so)."""
+    angles (one per marker of the rig; a planar rig's), the current estimate (``capture:
+    true``), a saved target's ``named``, or a bend per section (``bends``, from the clamp
+    outward: the form for a rig whose muscles sit around the backbone). The forms are not
+    nullable: a form is given or left out (the schema's ``oneOf`` says so)."""
 
     model_config = ConfigDict(json_schema_extra=_one_of(*_TARGET_FORMS))
 
@@ -138,6 +149,8 @@ class TargetSpec(_Strict):
     capture: Literal[True] = Field(None, description="true: the current estimate",
                                    json_schema_extra={"type": "boolean"})
     named: str = Field(None, min_length=1, max_length=100)
+    bends: list[Bend] = Field(None, min_length=1, max_length=MAX_MUSCLES,
+                              json_schema_extra={"x-rig-items": "n_sections"})
 
     @field_validator("capture", mode="before")
     @classmethod
@@ -151,15 +164,15 @@ class TargetSpec(_Strict):
         given = [k for k in _TARGET_FORMS if getattr(self, k) is not None]
         if len(given) != 1:
             raise ValueError(
-                "give exactly one of from_pressure_kpa, theta_markers_rad, capture, named"
-                + (f" (got {', '.join(given)})" if given else "")
+                "give exactly one of from_pressure_kpa, theta_markers_rad, capture, named, "
+                "bends" + (f" (got {', '.join(given)})" if given else "")
             )
         return self
 
 
 class NamedTargetCreate(TargetSpec):
     model_config = ConfigDict(json_schema_extra={
-        **_one_of("from_pressure_kpa", "theta_markers_rad", "capture"),
+        **_one_of("from_pressure_kpa", "theta_markers_rad", "capture", "bends"),
         "not": {"required": ["named"]}})
 
     name: str = Field(min_length=1, max_length=100, pattern=r"^[\w .:+-]+$")
@@ -312,7 +325,7 @@ class TrialTargetSpec(TargetSpec):
         if len(given) != 1:
             raise ValueError(
                 "give exactly one of from_pressure_kpa, theta_markers_rad, capture, named, "
-                "trajectory" + (f" (got {', '.join(given)})" if given else ""))
+                "bends, trajectory" + (f" (got {', '.join(given)})" if given else ""))
         return self
 
     def static(self) -> TargetSpec:

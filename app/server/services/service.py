@@ -68,15 +68,18 @@ from app.server.services.trajectories import (
 )
 from core.calibration import CalibrationSpec, antagonist_pairs, default_sweep_pressures
 from core.controller import QPController
+from core.controller3d import QPController3D
 from core.controllers.api import ControllerContext, ParamsError
 from core.controllers.procedure import ControllerProcedure
 from core.controllers.registry import ControllerChoice, UnknownController
 from core.controllers.registry import build as build_controller
 from core.controllers.registry import choose as choose_controller
+from core.controllers.registry import lookup as lookup_controller
 from core.controllers.tracking import tracking_procedure as named_tracking_procedure
 from core.params import ControllerParams
 from core.pressure import PressureError
 from core.reach import nearest_static_shape
+from core.rod3d import MuscleLayout3D
 
 __all__ = [
     "CALIBRATION_NAME", "runner_of", "start_trial", "start_calibration", "check_calibration",
@@ -174,6 +177,8 @@ def controller_choice(lab: Lab, spec: ControllerSpec | None, config: ControllerP
     if spec is None or spec.name is None:
         if spec is not None and spec.params is not None:
             raise Conflict(f"{field}.params: parameters need a controller.name")
+        if lab.three_d:  # the paper's QP on a 3D rig is its 3D form (issue 38)
+            return choose_controller("paper3d_pd" if config.mode == "pd" else "paper3d", None)
         return None
     try:
         choice = choose_controller(spec.name, spec.params)
@@ -184,6 +189,9 @@ def controller_choice(lab: Lab, spec: ControllerSpec | None, config: ControllerP
         raise Conflict(f"{where}: {spec.name}: {exc}") from exc
     except TypeError as exc:  # an installed package that does not load
         raise Conflict(f"{field}.name: {exc}") from exc
+    if lab.three_d and 3 not in getattr(lookup_controller(choice.name), "dimensions", (2,)):
+        raise Conflict(f"{field}.name: {spec.name} controls planar rigs only; this rig's "
+                       "muscles sit around the backbone: use paper3d or paper3d_pd")
     try:
         build_controller(choice, ControllerContext.of(lab.rig_params, config))
     except Exception as exc:  # noqa: BLE001 - a plug-in's refusal, named
@@ -245,6 +253,9 @@ def _start_tracking(lab: Lab, runner: LoopRunner, body: TrialCreate,
     and
     checks it; a refusal changes nothing). Its summary is written with its end."""
     assert body.target is not None and body.target.trajectory is not None
+    if lab.three_d:
+        raise Conflict("target.trajectory: tracking runs on planar rigs only so far; on this "
+                       "3D rig give a static target (from_pressure_kpa, bends, capture, named)")
     if body.timeout_s is not None:
         raise Unprocessable("timeout_s", "a tracking trial ends at its trajectory's "
                             "duration_s; leave timeout_s out")
@@ -363,6 +374,9 @@ def check_calibration(lab: Lab, body: CalibrationCreate, field: str = ""
     """A calibration request checked against this rig, as its start and the queue both take
     it (one check: the queue used to take a 45 kPa point its start refused): the sweep's
     settings and its points (Pa); a 422 naming the field (under ``field``) otherwise."""
+    if lab.three_d:
+        raise Conflict("calibration: the sweep fits a planar arm's model; this rig's muscles "
+                       "sit around the backbone (issue 38), which it does not calibrate yet")
     at = f"{field}." if field else ""
     spec = _calibration_spec(lab, body, at)
     if body.pressures_kpa is not None:
@@ -772,8 +786,12 @@ def target_residual(lab: Lab, target, config) -> float:
 def _target_qp(lab: Lab, target, config) -> tuple[Any, float]:
     """The QP solved with the arm at the target, and its realizability residual (inf if
     unsolved)."""
-    qp = QPController(lab.rig_params, config).solve(target.theta_grid_rad,
-                                                    target.theta_grid_rad)
+    if target.three_d:  # the 3D QP at the target's frames (core/controller3d.py)
+        qp = QPController3D(lab.rig_params, MuscleLayout3D.from_rig(lab.rig_params),
+                            config).solve(target.rotations_grid, target.rotations_grid)
+    else:
+        qp = QPController(lab.rig_params, config).solve(target.theta_grid_rad,
+                                                        target.theta_grid_rad)
     return qp, float(qp.realizability_residual) if qp.solved else float("inf")
 
 
@@ -792,7 +810,12 @@ def target_reach(lab: Lab, target, config, source: str | None) -> dict[str, Any]
     controller keeps its warm start, the lab's statics its own."""
     qp, residual = _target_qp(lab, target, config)
     out: dict[str, Any] = {"target_residual": residual, "stop_error": config.stop_error}
-    if needs_reach_search(residual, source):
+    if needs_reach_search(residual, source) and target.three_d:
+        # The nearest-shape search (core/reach.py) is planar; a 3D target's reach is its
+        # residual alone, said as such.
+        out["nearest"] = None
+        out["planar_search_only"] = True
+    elif needs_reach_search(residual, source):
         starts = [qp.pressures_pa] if qp.solved else []
         try:
             out["nearest"] = nearest_static_shape(target_statics(lab.rig_params),
@@ -812,7 +835,12 @@ def nearest_reach(lab: Lab, target, config, residual: float) -> dict[str, Any]:
     report = target_reach(lab, target, config, None)
     nearest = report.get("nearest")
     warnings = []
-    if report.get("search_failed"):
+    if report.get("planar_search_only"):
+        warnings.append(
+            f"target may be unreachable: the QP's realizability residual at the target is "
+            f"{residual:.3g} (above {UNREACHABLE_RESIDUAL:g}); the search for the nearest "
+            f"shape the arm holds runs on planar rigs only")
+    elif report.get("search_failed"):
         warnings.append(
             f"target may be unreachable: the QP's realizability residual at the target is "
             f"{residual:.3g} (above {UNREACHABLE_RESIDUAL:g}) and the search for the nearest "
