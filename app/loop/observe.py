@@ -40,8 +40,11 @@ import numpy as np
 from app.loop.timing import PeriodTimer
 from core.devices.base import CameraFault, Frame
 from core.estimation import StateEstimate, truth_estimate
+from core.estimation3d import truth_estimate3d
 from core.kinematics import Grid
+from core.plants import rotations_of_state
 from core.rig import Rig
+from core.rod3d import planar_rotations
 
 __all__ = ["Observer"]
 
@@ -78,6 +81,8 @@ class Observer:
         # (TwinSupervisor.waited_since), where the twin is a local process; None: the
         # heartbeat's age is the host's.
         self.twin_waited_since = twin_waited_since
+        # A 3D rig's clamp frame, which anchors its truth estimate's frames (core/rod3d.py).
+        self._clamp = planar_rotations(rig.params.rod.clamp_angle_rad)
         self.rebind(rig)
 
     def rebind(self, rig: Rig) -> None:
@@ -154,8 +159,13 @@ class Observer:
             self._check_twin_alive(self._twin_clock())
             self._last_frame_t = t
             timer.frame_in_hand = timer.mark("grab")
-            est = truth_estimate(self.rig.plant_grid, theta, ts, self.rng, self.truth_noise_rad,
-                                 model_grid=model_grid)
+            if self.rig.three_d:  # the plant's frames, whole (core.plants.state_vector)
+                est = truth_estimate3d(self.rig.plant_grid, rotations_of_state(theta),
+                                       self._clamp, ts, self.rng, self.truth_noise_rad,
+                                       model_grid=model_grid)
+            else:
+                est = truth_estimate(self.rig.plant_grid, theta, ts, self.rng,
+                                     self.truth_noise_rad, model_grid=model_grid)
             timer.mark("estimate")
             return est
         frame = self.rig.camera.grab(self.grab_timeout_s)

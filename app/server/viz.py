@@ -28,7 +28,7 @@ from core.estimation import grid_from_markers
 from core.kinematics import centreline
 
 __all__ = ["MUSCLE_COLOURS", "TARGET_COLOUR", "SceneView", "hex_rgb", "muscle_colour",
-           "muscle_polyline", "to_world", "viser_rgb"]
+           "muscle_polyline", "muscle_polyline3d", "to_world", "to_world3d", "viser_rgb"]
 
 log = logging.getLogger("softarm.viz")
 
@@ -51,6 +51,46 @@ def to_world(points_yz: np.ndarray) -> np.ndarray:
     """Rod-frame (k, 2) points (y, z down) -> world (k, 3)."""
     p = np.asarray(points_yz, dtype=float).reshape(-1, 2)
     return np.column_stack([p[:, 0], np.zeros(len(p)), CLAMP_HEIGHT_M - p[:, 1]])
+
+
+def to_world3d(points_xyz: np.ndarray) -> np.ndarray:
+    """A 3D rig's rod-frame (k, 3) points (x, y, z down; core/rod3d.py) -> world (k, 3): rod y
+    -> world x and rod z -> world -z as ``to_world``, rod x -> world y (a proper rotation)."""
+    p = np.asarray(points_xyz, dtype=float).reshape(-1, 3)
+    return np.column_stack([p[:, 1], p[:, 0], CLAMP_HEIGHT_M - p[:, 2]])
+
+
+def muscle_polyline3d(rod_xyz: np.ndarray, length_m: float, span_start_m: float,
+                      span_end_m: float, angle_rad: float, offset_m: float,
+                      n_segments: int) -> np.ndarray:
+    """A 3D rig's muscle line in the rod frame, (n_segments + 1, 3): the centreline plus
+    ``offset_m`` along (cos phi, sin phi) of a frame carried from the clamp's by parallel
+    transport along the polyline's tangents. The snapshot carries points, not frames, so the
+    rod's twist is not drawn (the controller applies none: core/controller3d.py)."""
+    rod = np.asarray(rod_xyz, dtype=float).reshape(-1, 3)
+    tang = np.diff(rod, axis=0)
+    tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-12)
+    e1 = np.empty_like(tang)
+    a = np.array([1.0, 0.0, 0.0])  # the clamp's body axis 1 (core/rod3d.py: R = I hanging)
+    t_prev = np.array([0.0, 0.0, 1.0])
+    for k, t in enumerate(tang):
+        # Rotate a by the turn from t_prev to t (Rodrigues), then keep it normal to t.
+        axis = np.cross(t_prev, t)
+        sn, cs = np.linalg.norm(axis), float(np.dot(t_prev, t))
+        if sn > 1e-12:
+            u = axis / sn
+            a = a * cs + np.cross(u, a) * sn + u * np.dot(u, a) * (1 - cs)
+        a = a - np.dot(a, t) * t
+        a /= max(np.linalg.norm(a), 1e-12)
+        e1[k], t_prev = a, t
+    e2 = np.cross(tang, e1)
+    offsets = offset_m * (np.cos(angle_rad) * e1 + np.sin(angle_rad) * e2)
+    s_nodes = np.linspace(0.0, length_m, len(rod))
+    s_mid = 0.5 * (s_nodes[:-1] + s_nodes[1:])
+    s = np.linspace(span_start_m, min(span_end_m, length_m), n_segments + 1)
+    centre = np.stack([np.interp(s, s_nodes, rod[:, i]) for i in range(3)], axis=-1)
+    off = np.stack([np.interp(s, s_mid, offsets[:, i]) for i in range(3)], axis=-1)
+    return centre + off
 
 
 def _segments(points: np.ndarray) -> np.ndarray:
@@ -288,6 +328,10 @@ class SceneView:
             self._recording[1].insert_sleep(max(now - self._last_t, 0.0))
         self._last_t = now
         with self.server.atomic():
+            if snap.get("points3d_m") is not None or snap.get("target_points3d_m") is not None:
+                self._update3d(snap, playback)
+                self.updates += 1
+                return
             points = snap.get("points_m")
             if playback:
                 for line in (self.backbone, *self.muscles, self.markers):
@@ -327,3 +371,34 @@ class SceneView:
             else:
                 self.ghost.visible = False
         self.updates += 1
+
+    def _update3d(self, snap: dict, playback: bool) -> None:
+        """A 3D rig's snapshot (app/loop/snapshot.py's 3D fields): the rod and its muscles
+        from ``points3d_m``, the markers at their triangulated centres, the target's ghost."""
+        points = snap.get("points3d_m")
+        if playback:
+            for line in (self.backbone, *self.muscles, self.markers):
+                line.visible = bool(points)
+        if points:
+            rod = np.asarray(points, dtype=float)
+            self.backbone.points = _segments(to_world3d(rod))
+            cmd = snap.get("command_kpa") or []
+            for i, m in enumerate(self._muscle_params):
+                k = self._muscle_segments[i]
+                line = muscle_polyline3d(rod, self._grid.length_m, m.span_start_m, m.span_end_m,
+                                         m.phi_rad, m.offset_m, k)
+                self.muscles[i].points = _segments(to_world3d(line))
+                p_kpa = cmd[i] if i < len(cmd) and cmd[i] is not None else 0.0
+                self.muscles[i].colors = np.tile(
+                    np.array(viser_rgb(muscle_colour(i, 1e3 * p_kpa / self._channel_max_pa[i])),
+                             np.uint8), (k, 2, 1))
+        markers = snap.get("markers3d_m")
+        if markers and all(r is not None and None not in r for r in markers):
+            self.markers.batched_positions = to_world3d(np.asarray(markers, float)).astype(
+                np.float32)
+        target = snap.get("target_points3d_m")
+        if target:
+            self.ghost.points = _segments(to_world3d(np.asarray(target, float)))
+            self.ghost.visible = True
+        else:
+            self.ghost.visible = False
