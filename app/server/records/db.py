@@ -11,6 +11,9 @@ Pressure vectors (one entry per muscle, channel order: a rig has 1..8) are store
 of Pa in text columns (migration 0003): ``samples.command_pa_json``/``measured_pa_json``,
 ``trials.final_pressure_pa_json``; ``samples.gain_json`` is the QP's gain that period. A
 non-finite entry is stored as null. ``vector_json``/``vector_of`` write and read them.
+
+A 3D rig's samples (issue 38, migration 0009) add their markers' frames, centres and
+confidences, and a 3D target's record its frames and tip: app/server/records/three_d.py.
 """
 
 from __future__ import annotations
@@ -109,6 +112,9 @@ class Trial(SQLModel, table=True):
     # end, its tracking summary (core.tracking); null for posture trials and calibrations.
     trajectory_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
     tracking_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+    # Migration 0009 (issue 38): 3 for a trial on a 3D rig (set by the recorder with its first
+    # 3D sample), null for a planar trial.
+    dimension: int | None = None
 
 
 class Sample(SQLModel, table=True):
@@ -135,6 +141,12 @@ class Sample(SQLModel, table=True):
     # Migration 0008: a named controller's own record of this period (issue 37: a JSON
     # object, at most 2 KiB, app/server/records/recorder.py); null for the paper's QP.
     controller_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+    # Migration 0009 (issue 38): a 3D estimate's markers (app/server/records/three_d.py): m
+    # rotation vectors [x, y, z] (rad, so3_log of each frame, core/rod3d.py's world frame),
+    # m triangulated centres [x, y, z] (m) and m confidences; null for a planar sample.
+    rotvec_markers_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+    points_markers_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+    confidence_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
 
 
 class NamedTarget(SQLModel, table=True):

@@ -31,6 +31,7 @@ from sqlalchemy.engine import Engine
 from app.loop import snapshot as wire
 from app.server.api.errors import database_failure
 from app.server.records.db import Sample, Trial, utcnow, vector_json
+from app.server.records.three_d import estimate_columns
 
 if TYPE_CHECKING:
     from app.loop.runner import PeriodSample, TrialEnd
@@ -61,6 +62,8 @@ class Recorder:
         self._pending_rows: list[dict[str, Any]] = []
         self._ends_lock = threading.Lock()
         self._pending_ends: dict[int, dict[str, Any]] = {}
+        # Trials whose record says ``dimension`` 3 (set with their first 3D sample's write).
+        self._three_d: set[int] = set()
 
     def start(self) -> None:
         self._thread.start()
@@ -188,9 +191,15 @@ class Recorder:
         batch.clear()
         if not rows:
             return True
+        new_3d = {r["trial_id"] for r in rows if r.get("rotvec_markers_json") is not None
+                  and r["trial_id"] not in self._three_d}
         try:
             with self.engine.begin() as conn:
                 conn.execute(insert(Sample.__table__), rows)
+                if new_3d:  # the trial is on a 3D rig: its record says so (issue 38)
+                    t = Trial.__table__
+                    conn.execute(update(t).where(t.c.id.in_(sorted(new_3d)))
+                                 .values(dimension=3))
         except Exception as exc:  # noqa: BLE001 - the writer must outlive a bad batch
             self.errors += 1
             over = len(rows) - self.max_pending_rows
@@ -201,6 +210,7 @@ class Recorder:
             self._failed(exc, f"could not write {len(rows)} samples")
             return False
         self.written += len(rows)
+        self._three_d |= new_3d
         self._pending_rows = []
         self._maybe_recovered()
         return True
@@ -290,6 +300,8 @@ def sample_row(p: PeriodSample) -> dict[str, Any]:
         "target_theta_markers_json": None if p.target is None else
         "[" + ",".join(f"{float(v):.6f}" for v in p.target.theta_markers_rad) + "]",
         "controller_json": controller_record_json(getattr(p, "controller_record", None)),
+        # A 3D estimate's markers (issue 38, migration 0009); null for a planar one.
+        **estimate_columns(est),
     }
 
 
