@@ -758,6 +758,13 @@ class PlaybackInstant(BaseModel):
     measured_kpa: list[float | None] | None = None
     frame: int | None = None
     frame_t_s: float | None = None
+    # A 3D trial's instant (issue 38; null for a planar one): the sample's marker frames as
+    # rotation vectors (rad, core/rod3d.py's world frame), their centres (m), confidences,
+    # and the target's marker rotation vectors.
+    rotvec_markers_rad: list[list[float | None] | None] | None = None
+    points_markers_m: list[list[float | None] | None] | None = None
+    confidence: list[float | None] | None = None
+    target_rotvec_markers_rad: list[list[float | None] | None] | None = None
 
 
 class TrackingSummaryPublic(BaseModel):
@@ -828,6 +835,18 @@ class SamplePublic(BaseModel):
         None, description="a named controller's own record of that period (its gains, "
         "residual, a learning controller's cycle: docs/controllers.md); null for the "
         "paper's QP")
+    # A 3D rig's sample (issue 38, migration 0009; app/server/records/three_d.py): absent for
+    # a planar one. Its theta_markers_rad are then the markers' bend angles.
+    rotvec_markers_rad: list[list[float | None] | None] | None = Field(
+        None, description="a 3D trial's marker frames as rotation vectors [x, y, z] (rad, "
+        "core/rod3d.py's world frame: z down, the clamp at the origin; core.rod3d.so3_exp "
+        "gives the frame back); absent for a planar trial")
+    points_markers_m: list[list[float | None] | None] | None = Field(
+        None, description="a 3D trial's triangulated marker centres [x, y, z] (m); absent "
+        "for a planar trial")
+    confidence: list[float | None] | None = Field(
+        None, description="a 3D trial's per-marker confidence in [0, 1]; absent for a planar "
+        "trial")
 
 
 class SamplesPublic(BaseModel):

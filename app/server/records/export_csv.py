@@ -16,6 +16,13 @@ A named controller's own record of each period (``samples.controller_json``, iss
 gains, its residual, what it learned that cycle) is the last column, ``controller``, one JSON
 object a cell (empty for a period it was not asked), written only when some period has one, so
 a paper-controller trial's columns are unchanged.
+A 3D trial's (issue 38, app/server/records/three_d.py) adds, after the gain columns and
+before ``controller``, per marker i = 1..m: its frame's rotation vector ``rx_i, ry_i, rz_i``
+(rad, core/rod3d.py's world frame; ``core.rod3d.so3_exp`` gives the frame back), its
+triangulated centre ``x_i, y_i, z_i`` (m), its ``confidence_i``, and the target's rotation
+vector ``target_rx_i, target_ry_i, target_rz_i`` when its record has one; a ``# dimension: 3``
+line says so in the header. Its ``theta<i>_rad`` are the markers' bend angles. A planar trial
+has none of these.
 Read it with ``pandas.read_csv(path, comment="#")``; the comment lines are ``# key: <json>``.
 """
 
@@ -28,8 +35,9 @@ from collections.abc import Sequence
 from typing import Any
 
 from app.server.records.db import vector_of
+from app.server.records.three_d import is_three_d, n_markers_3d, target_rotvecs
 
-__all__ = ["samples_csv", "sample_columns", "read_csv_header"]
+__all__ = ["samples_csv", "sample_columns", "columns_3d", "read_csv_header"]
 
 # ``rig``: the rig parameters the trial ran with (its stored rig configuration), one line.
 HEADER_KEYS = ("id", "name", "status", "started_at", "rig_name", "rig_config_id", "tags",
@@ -46,6 +54,30 @@ def sample_columns(n_muscles: int) -> list[str]:
             + ["residual", "markers_found"])
 
 
+def columns_3d(m: int, target: bool) -> list[str]:
+    """A 3D trial's columns for m markers (after the gain columns); ``target``: with the
+    target's rotation vectors."""
+    cols = [f"{c}_{i + 1}" for i in range(m) for c in ("rx", "ry", "rz")]
+    cols += [f"{c}_{i + 1}" for i in range(m) for c in ("x", "y", "z")]
+    cols += [f"confidence_{i + 1}" for i in range(m)]
+    if target:
+        cols += [f"target_{c}_{i + 1}" for i in range(m) for c in ("rx", "ry", "rz")]
+    return cols
+
+
+def _cells_3d(text: str | None, m: int, width: int) -> list[Any]:
+    """A stored per-marker list (``width`` numbers a marker, or 1) as m * width cells."""
+    values = json.loads(text) if text else []
+    out: list[Any] = []
+    for i in range(m):
+        v = values[i] if i < len(values) else None
+        if width == 1:
+            out.append(v)
+        else:
+            out.extend(v if v is not None else [None] * width)
+    return out
+
+
 def samples_csv(trial: dict[str, Any], samples: Sequence[Any], n_markers: int,
                 muscles: Sequence[str]) -> str:
     """``trial``: the trial as the API shows it; ``samples``: app.server.records.db.Sample rows
@@ -60,16 +92,29 @@ def samples_csv(trial: dict[str, Any], samples: Sequence[Any], n_markers: int,
         if trial.get(key) is not None:
             buf.write(f"# {key}: {json.dumps(trial[key], separators=(',', ':'))}\n")
     buf.write(f"# muscles: {json.dumps(list(muscles), separators=(',', ':'))}\n")
+    three_d = is_three_d(samples, trial.get("target"))
+    if three_d:
+        buf.write("# dimension: 3\n")
     target = (trial.get("target") or {}).get("theta_markers_rad") or [None] * n_markers
     gains = [vector_of(s.gain_json, 1.0, 1) for s in samples]
     n_gain = max((len(g) for g in gains if g), default=0)
     records = [getattr(s, "controller_json", None) for s in samples]
     own = any(records)
+    target_rot = target_rotvecs(trial.get("target")) if three_d else None
+    m3 = max(n_markers_3d(samples), len(target_rot or [])) if three_d else 0
+    target_cells = _cells_3d(json.dumps(target_rot), m3, 3) if target_rot else []
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(sample_columns(n) + [f"theta{i + 1}_rad" for i in range(n_markers)]
                + [f"target_theta{i + 1}_rad" for i in range(n_markers)]
-               + [f"gain{i + 1}" for i in range(n_gain)] + (["controller"] if own else []))
+               + [f"gain{i + 1}" for i in range(n_gain)]
+               + (columns_3d(m3, bool(target_rot)) if three_d else [])
+               + (["controller"] if own else []))
     for s, gain, record in zip(samples, gains, records, strict=True):
+        extra = []
+        if three_d:
+            extra = (_cells_3d(getattr(s, "rotvec_markers_json", None), m3, 3)
+                     + _cells_3d(getattr(s, "points_markers_json", None), m3, 3)
+                     + _cells_3d(getattr(s, "confidence_json", None), m3, 1) + target_cells)
         theta = json.loads(s.theta_markers_json) if s.theta_markers_json else [None] * n_markers
         command = _fit(vector_of(s.command_pa_json, 1e-3, 4), n)
         measured = _fit(vector_of(s.measured_pa_json, 1e-3, 4), n)
@@ -77,7 +122,7 @@ def samples_csv(trial: dict[str, Any], samples: Sequence[Any], n_markers: int,
         here = json.loads(moving) if moving else target
         w.writerow([s.k, round(s.t_s, 4), s.error_norm, *command, *measured,
                     s.residual, s.markers_found, *theta, *here, *_fit(gain, n_gain),
-                    *([record or ""] if own else [])])
+                    *extra, *([record or ""] if own else [])])
     return buf.getvalue()
 
 

@@ -3,6 +3,10 @@ target's ghost and the camera frame taken then (app/server/records/frames.py). T
 trial view
 scrubs through these; the viser scene shows the same instant (SceneView.show_playback).
 
+A 3D trial's instant (issue 38) adds the sample's markers: ``rotvec_markers_rad`` (m rotation
+vectors, core/rod3d.py's world frame), ``points_markers_m`` (their centres, m) and
+``confidence``, and the target's ``target_rotvec_markers_rad``; a planar instant is as before.
+
 One trial's samples are kept in memory (the last one asked for), so scrubbing at 10 Hz reads
 the database once per trial, not once per step.
 """
@@ -21,6 +25,7 @@ from sqlmodel import Session, select
 
 from app.server.records.db import Sample, Trial, vector_of
 from app.server.records.frames import FrameRecord, read_index
+from app.server.records.three_d import sample_fields
 from core.estimation import grid_from_markers
 from core.kinematics import centreline
 
@@ -36,6 +41,8 @@ class TrialTimeline:
     target: list[float] | None
     frames: list[FrameRecord]
     directory: Path | None = None  # where the frames are
+    # A 3D trial's target frames (its record's rotation vectors, issue 38); None when planar.
+    target_rotvec: list | None = None
 
     @property
     def duration_s(self) -> float:
@@ -59,6 +66,8 @@ class TrialTimeline:
         moving = self.samples[i].target_theta_markers_json if self.samples else None
         if moving:
             out["target_markers_rad"] = json.loads(moving)
+        if self.target_rotvec is not None:
+            out["target_rotvec_markers_rad"] = self.target_rotvec
         frame = self.frame_at(t_s)
         out["frame"] = None if frame is None else frame.n
         out["frame_t_s"] = None if frame is None else frame.t_s
@@ -77,6 +86,7 @@ class TrialTimeline:
                    command_kpa=command,
                    measured_kpa=vector_of(s.measured_pa_json, 1e-3, 4) or [None] * len(command),
                    error_norm=s.error_norm)
+        out.update(sample_fields(s))  # a 3D sample's markers (nothing for a planar one)
         return out
 
 
@@ -114,10 +124,12 @@ class PlaybackCache:
                 for s in samples:
                     session.expunge(s)
                 status, frames_dir = row.status, row.frames_dir
-                target = json.loads(row.target_json).get("theta_markers_rad")
+                record = json.loads(row.target_json)
+                target = record.get("theta_markers_rad")
+                target_rotvec = record.get("rotvec_markers_rad") or None
             directory = lab.frames_path(frames_dir)
             frames = read_index(directory) if directory is not None else []
             tl = TrialTimeline(trial_id, status, [s.t_s for s in samples], samples, target,
-                               frames, directory)
+                               frames, directory, target_rotvec)
             self._timeline = tl
             return tl

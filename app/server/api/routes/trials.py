@@ -28,6 +28,7 @@ from app.server.api.schemas import (
     TrialUpdate,
 )
 from app.server.records.export_csv import samples_csv
+from app.server.records.three_d import sample_fields
 from app.server.services import service
 
 router = APIRouter(prefix="/api/trials")
@@ -156,7 +157,8 @@ def get_samples(trial_id: TrialId, lab: LabDep,
         return Response(text, media_type="text/csv", headers={
             "Content-Disposition": f'attachment; filename="trial_{trial_id}.csv"'})
     target = service.trial_public(lab, row, len(samples)).target.get("theta_markers_rad")
-    out = [service.sample_public(s, target) for s in samples]
+    # A 3D sample's markers (issue 38) beside its planar fields; a planar one's unchanged.
+    out = [{**service.sample_public(s, target), **sample_fields(s)} for s in samples]
     return Response(json.dumps({"trial_id": trial_id, "samples": out}),
                     media_type="application/json")
 
