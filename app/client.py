@@ -27,8 +27,8 @@ from typing import Any
 from app.columns import flatten
 
 # flatten: app.columns, re-exported
-__all__ = ["LabClient", "LabError", "QueueClient", "RigStopped", "flatten", "shape", "trajectory",
-           "trial_item"]
+__all__ = ["LabClient", "LabError", "QueueClient", "RigStopped", "flatten", "frames_3d", "shape",
+           "trajectory", "trial_item"]
 
 # The trial's record copied onto each of its sample rows by ``samples``.
 _TRIAL_COLUMNS = ("name", "status", "started_at", "rig_name", "rig_config_id",
@@ -284,7 +284,12 @@ class LabClient:
         ``command<i>_kpa`` and ``measured<i>_kpa`` per muscle (i = 1..N, channel order; the
         CSV export's columns), ``theta<i>_rad`` and ``target_theta<i>_rad`` per marker (the
         target that period: a tracking trial's moves),
-        ``gain<k>`` per grid node (the QP's gain; absent before migration 0003), and
+        ``gain<k>`` per grid node (the QP's gain; absent before migration 0003), for a 3D
+        trial (issue 38) per marker i its frame's rotation vector ``rx_i, ry_i, rz_i`` (rad,
+        core/rod3d.py's world frame; ``frames_3d`` or ``core.rod3d.so3_exp`` turn them back
+        into frames), its centre ``x_i, y_i, z_i`` (m), ``confidence_i`` and the target's
+        ``target_rx_i, target_ry_i, target_rz_i`` (the CSV export's columns; a planar trial
+        has none, and its ``theta<i>_rad`` are then the bend angles), and
         each trial's record as
         columns (``trial_id``, ``name``, ``status``, ``tags`` as one comma-joined string,
         ``target.*``, ``controller.*``, ``rig_name``, ``rig_config_id``, and with ``rig_params``
@@ -301,11 +306,16 @@ class LabClient:
             trial = self.trial(tid)
             rows = self.request("GET", f"/api/trials/{tid}/samples")["samples"]
             target = (trial.get("target") or {}).get("theta_markers_rad") or []
+            # A 3D trial (issue 38): its samples carry their markers' frames and centres.
+            target_rot = (trial.get("target") or {}).get("rotvec_markers_rad") or None
+            three_d = target_rot is not None or any(
+                s.get("rotvec_markers_rad") or s.get("points_markers_m") for s in rows)
             meta: dict[str, Any] = {"trial_id": tid}
             meta.update({k: trial.get(k) for k in _TRIAL_COLUMNS})
             meta["tags"] = ",".join(trial.get("tags") or [])
             flatten("target", {k: v for k, v in (trial.get("target") or {}).items()
-                               if k != "theta_markers_rad"}, meta)
+                               if k not in ("theta_markers_rad", "rotvec_markers_rad",
+                                            "rotvec_grid_rad")}, meta)
             flatten("controller", trial.get("controller") or {}, meta)
             if trial.get("tracking"):  # a tracking trial's summary (RMS, worst, lag)
                 flatten("tracking", trial["tracking"], meta)
@@ -327,6 +337,8 @@ class LabClient:
                     r[f"target_theta{i + 1}_rad"] = v
                 for i, v in enumerate(s.get("gain") or []):
                     r[f"gain{i + 1}"] = v
+                if three_d:
+                    r.update(_columns_3d(s, target_rot))
                 records.append(r)
             df = pd.DataFrame.from_records(records)
             for k, v in meta.items():
@@ -435,6 +447,55 @@ class LabClient:
         reorder, run, pause. A queue paused by a fault or an e-stop waits for an operator;
         nothing here resumes it unless you call ``resume`` yourself."""
         return QueueClient(self)
+
+
+def _columns_3d(s: dict, target_rot: list | None) -> dict[str, Any]:
+    """A 3D sample's per-marker columns (the CSV export's names)."""
+    out: dict[str, Any] = {}
+    m = max(len(s.get("rotvec_markers_rad") or []), len(s.get("points_markers_m") or []),
+            len(s.get("confidence") or []), len(target_rot or []))
+    for key, stems in (("rotvec_markers_rad", ("rx", "ry", "rz")),
+                       ("points_markers_m", ("x", "y", "z"))):
+        values = s.get(key) or []
+        for i in range(m):
+            v = (values[i] if i < len(values) else None) or [None] * 3
+            for stem, c in zip(stems, v, strict=True):
+                out[f"{stem}_{i + 1}"] = c
+    conf = s.get("confidence") or []
+    for i in range(m):
+        out[f"confidence_{i + 1}"] = conf[i] if i < len(conf) else None
+    if target_rot:
+        for i in range(m):
+            v = (target_rot[i] if i < len(target_rot) else None) or [None] * 3
+            for stem, c in zip(("rx", "ry", "rz"), v, strict=True):
+                out[f"target_{stem}_{i + 1}"] = c
+    return out
+
+
+def frames_3d(row: Any, prefix: str = "") -> Any:
+    """A 3D sample's marker frames (m, 3, 3) from a DataFrame row (or a dict) of
+    ``LabClient.samples``: its ``rx_i, ry_i, rz_i`` (``prefix`` "target_": the target's)
+    through Rodrigues' formula (core.rod3d.so3_exp's, numpy only); NaN for a marker without
+    one."""
+    import numpy as np
+
+    m = 0
+    while f"{prefix}rx_{m + 1}" in row:
+        m += 1
+    w = np.array([[row[f"{prefix}{c}_{i + 1}"] for c in ("rx", "ry", "rz")]
+                  for i in range(m)], dtype=float).reshape(-1, 3)
+    out = np.full((m, 3, 3), np.nan)
+    for i, v in enumerate(w):
+        if not np.all(np.isfinite(v)):
+            continue
+        th = float(np.linalg.norm(v))
+        k = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+        if th < 1e-4:
+            a, b = 1.0 - th * th / 6.0, 0.5 - th * th / 24.0
+        else:
+            a, b = np.sin(th) / th, (1.0 - np.cos(th)) / (th * th)
+        out[i] = np.eye(3) + a * k + b * (k @ k)
+    return out
 
 
 def shape(value: Any) -> dict:
