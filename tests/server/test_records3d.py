@@ -30,7 +30,7 @@ from app.server.records.export_mcap import (
 )
 from app.server.records.playback import PlaybackCache
 from app.server.records.recorder import Recorder
-from app.server.records.three_d import frames_of, target_json, target_record
+from app.server.records.three_d import frames_of, rotvec_json, target_json, target_record
 from core.devices.base import BoardReading
 from core.estimation import StateEstimate, bend_angles
 from core.loop import StepOutput, Target
@@ -253,6 +253,21 @@ def test_a_3d_targets_record_carries_its_frames_and_tip_and_a_planar_one_is_unch
     assert rec["tip_m"] == [0.01, -0.02, 0.28]
     assert np.max(np.abs(frames_of(rec["rotvec_markers_rad"]) - target.rotations_markers)) < 1e-6
     assert np.max(np.abs(frames_of(rec["rotvec_grid_rad"]) - target.rotations_grid)) < 1e-6
+
+
+def test_stored_rotation_vectors_give_the_frames_back_at_every_angle():
+    """Up to a turn of pi (an arm bent back up), where so3_log's axis from the skew part
+    vanishes: the stored vectors give the frames back within 1e-6."""
+    rng = np.random.default_rng(7)
+    axes = rng.normal(size=(400, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([rng.uniform(0.0, np.pi, 300), np.pi - 10.0 ** -rng.uniform(
+        1, 9, 99), [0.0]])
+    frames = so3_exp(axes * angles[:, None])
+    back = frames_of(rotvec_json(frames))
+    assert np.max(np.abs(back - frames)) < 1e-6
+    assert frames_of("[null,[0.1,null,0.2]]").shape == (2, 3, 3)
+    assert np.isnan(frames_of("[null,[0.1,null,0.2]]")).all()
 
 
 # -- the readers ---------------------------------------------------------------------------------

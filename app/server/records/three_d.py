@@ -74,14 +74,35 @@ def _dumps(value: Any) -> str:
     return json.dumps(value, separators=(",", ":"), allow_nan=False)
 
 
+def _log(r: np.ndarray) -> np.ndarray:
+    """``so3_log``, with the axis of a turn near pi taken from the symmetric part: so3_log
+    takes it from the skew part, sin(angle) times the axis, which vanishes there (an arm bent
+    back up past ~170 degrees from hanging). (k, 3, 3) -> (k, 3)."""
+    w = so3_log(r)
+    c = 0.5 * (np.trace(r, axis1=-2, axis2=-1) - 1.0)
+    for i in np.flatnonzero(c < -0.9):
+        v = np.array([r[i, 2, 1] - r[i, 1, 2], r[i, 0, 2] - r[i, 2, 0],
+                      r[i, 1, 0] - r[i, 0, 1]]) / 2.0
+        angle = float(np.arctan2(np.linalg.norm(v), c[i]))
+        aat = (0.5 * (r[i] + r[i].T) - c[i] * np.eye(3)) / (1.0 - c[i])
+        j = int(np.argmax(np.diag(aat)))
+        axis = aat[:, j] / np.sqrt(max(aat[j, j], 1e-300))
+        axis /= np.linalg.norm(axis)
+        if axis @ v < 0.0:
+            axis = -axis
+        w[i] = angle * axis
+    return w
+
+
 def rotvecs_of_frames(rotations: np.ndarray) -> np.ndarray:
-    """(m, 3, 3) frames -> (m, 3) rotation vectors (rad); a frame with a non-finite entry gives
-    a NaN vector."""
+    """(m, 3, 3) frames -> (m, 3) rotation vectors (rad), ``core.rod3d.so3_log``'s (a turn
+    near pi's axis from the frame's symmetric part); a frame with a non-finite entry gives a
+    NaN vector."""
     r = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
     ok = np.all(np.isfinite(r), axis=(-2, -1))
     out = np.full((r.shape[0], 3), np.nan)
     if ok.any():
-        out[ok] = so3_log(r[ok])
+        out[ok] = _log(r[ok])
     return out
 
 
