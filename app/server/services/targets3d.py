@@ -20,8 +20,9 @@ from typing import TYPE_CHECKING, Any
 from sqlmodel import Session, select
 
 from app.server.api.errors import Conflict, NotFound, Unprocessable
+from app.server.records.three_d import target_record
 from core.loop import Target, target_from_pressures
-from core.rod3d import MuscleLayout3D, so3_log
+from core.rod3d import MuscleLayout3D
 from core.target3d import (
     Target3DError,
     bend_pressures,
@@ -33,7 +34,7 @@ if TYPE_CHECKING:
     from app.server.api.schemas import TargetSpec
     from app.server.lab import Lab
 
-__all__ = ["resolve_target3d", "bend_target_pressures", "target_record3d"]
+__all__ = ["resolve_target3d", "bend_target_pressures"]
 
 
 def bend_target_pressures(lab: Lab, spec: TargetSpec, field: str) -> tuple[float, ...]:
@@ -46,15 +47,6 @@ def bend_target_pressures(lab: Lab, spec: TargetSpec, field: str) -> tuple[float
         where = f"{field}.{exc.field}" if exc.field else field
         raise Unprocessable(where, str(exc)) from exc
     return tuple(float(v) for v in p)
-
-
-def target_record3d(target: Target) -> dict[str, Any]:
-    """What a 3D target's record adds: its marker frames as rotation vectors (rad, world
-    frame; core.rod3d.so3_exp turns them back) and its tip (m)."""
-    return {"dimension": 3,
-            "rotvec_markers": [[round(float(v), 7) for v in row]
-                               for row in so3_log(target.rotations_markers)],
-            "tip_m": [round(float(v), 6) for v in target.tip_m]}
 
 
 def resolve_target3d(lab: Lab, spec: TargetSpec, field: str) -> tuple[Target, dict[str, Any]]:
@@ -105,9 +97,8 @@ def resolve_target3d(lab: Lab, spec: TargetSpec, field: str) -> tuple[Target, di
         p = lab.check_pressures_kpa(f"{field}.named", kpa)
         target = _solve(lab, statics, p, "named", field)
         record = {"source": "named", "name": row.name, "pressure_kpa": kpa}
-    record["theta_markers_rad"] = [round(float(v), 6) for v in target.theta_markers_rad]
-    record.update(target_record3d(target))
-    return target, record
+    # Its bend angles, marker and grid frames (rotation vectors) and tip: the records' one form.
+    return target, target_record(target, record)
 
 
 def _bends(spec: TargetSpec) -> list[dict[str, float]]:
