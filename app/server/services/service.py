@@ -230,7 +230,8 @@ def start_trial(lab: Lab, body: TrialCreate, report: dict[str, Any] | None = Non
                      target_json=dumps(record),
                      controller_json=dumps(public),
                      rig_config_id=lab.rig_config_id, rig_name=lab.rig_name,
-                     tags_json=dumps(body.tags or []), note=body.note)
+                     tags_json=dumps(body.tags or []), note=body.note,
+                     dimension=3 if lab.three_d else None)
 
     def spec(tid: int) -> TrialSpec:
         if choice is None:
