@@ -29,6 +29,7 @@ __all__ = [
     "VisionParams",
     "BoardParams",
     "ControllerParams",
+    "StereoParams",
     "RigParams",
     "load_rig",
     "read_rig_tables",
@@ -524,6 +525,59 @@ class ControllerParams:
 
 
 @dataclass(frozen=True)
+class StereoParams:
+    """A 3D rig's two cameras (issue 38), the rig file's ``[stereo]`` table.
+
+    ``sources``: camera 1's and camera 2's, each a device index (``"0"``), a URL or a recorded
+    video's path, as ``camera.source`` (paths relative to the working directory); ``"sim"``
+    for both on a sim rig (its renderer draws the two views). ``calibration``: the path of the
+    pair's calibration (the JSON file ``StereoCalibration.save`` writes); empty on a sim rig
+    means the sim's own pair (``render3d.sim_camera_pair``); a hardware rig needs one.
+    ``max_skew_s``: the most two views' capture times may differ and still make one stereo
+    frame (unsynchronised cameras at f Hz pair within half a period, 1/(2f): 17 ms at 30 Hz).
+    The files are read when the cameras open, not here.
+    """
+
+    sources: tuple[str, ...] = ("sim", "sim")
+    calibration: str = ""
+    max_skew_s: float = 0.02
+
+    def __post_init__(self) -> None:
+        src = self.sources
+        if not isinstance(src, tuple | list) or len(src) != 2:
+            raise RigError(f"stereo.sources must list two cameras' sources (camera 1, camera "
+                           f"2), got {src!r}")
+        out = []
+        for i, v in enumerate(src):
+            if isinstance(v, int) and not isinstance(v, bool) and v >= 0:
+                v = str(v)  # a device index written as a number
+            if not isinstance(v, str) or not v.strip():
+                raise RigError(f"stereo.sources[{i}] (camera {i + 1}) must be a device index "
+                               f"(\"0\"), a URL, a video file's path or \"sim\", got {v!r}")
+            out.append(v.strip())
+        if ("sim" in out) and out != ["sim", "sim"]:
+            raise RigError(f"stereo.sources: \"sim\" is both cameras' source or neither's, "
+                           f"got {out}")
+        object.__setattr__(self, "sources", tuple(out))
+        if not isinstance(self.calibration, str):
+            raise RigError(f"stereo.calibration must be a file path (a string), got "
+                           f"{self.calibration!r}")
+        object.__setattr__(self, "calibration", self.calibration.strip())
+        if isinstance(self.max_skew_s, bool):
+            raise RigError(f"stereo.max_skew_s must be a positive number of seconds, got "
+                           f"{self.max_skew_s!r}")
+        _positive("stereo", "max_skew_s", self.max_skew_s)
+        if self.max_skew_s > 1.0:
+            raise RigError(f"stereo.max_skew_s must be at most 1 s (two views that far apart "
+                           f"are not one shape), got {self.max_skew_s!r}")
+
+    @property
+    def simulated(self) -> bool:
+        """Both views are the sim's renderer's."""
+        return self.sources == ("sim", "sim")
+
+
+@dataclass(frozen=True)
 class RigParams:
     """Everything a rig is: physics, grid, devices and controller defaults."""
 
@@ -543,10 +597,21 @@ class RigParams:
     vision: VisionParams = field(default_factory=VisionParams)
     board: BoardParams = field(default_factory=BoardParams)
     controller: ControllerParams = field(default_factory=ControllerParams)
+    # A 3D rig's two cameras (issue 38); None without a [stereo] table.
+    stereo: StereoParams | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("sim", "hardware"):
             raise RigError(f"kind must be 'sim' or 'hardware', got {self.kind!r}")
+        if self.stereo is not None:
+            if not isinstance(self.stereo, StereoParams):
+                raise RigError("stereo must be a [stereo] table")
+            if self.kind == "hardware" and self.stereo.simulated:
+                raise RigError("stereo.sources: a hardware rig's cameras are devices, URLs or "
+                               "videos, not \"sim\"")
+            if self.kind == "hardware" and not self.stereo.calibration:
+                raise RigError("stereo.calibration: a hardware rig's two cameras need their "
+                               "calibration file (StereoCalibration.save's JSON)")
         object.__setattr__(self, "muscles", tuple(self.muscles))
         n = len(self.muscles)
         if not 1 <= n <= MAX_MUSCLES:
@@ -669,7 +734,7 @@ def rig_from_dict(raw: dict[str, Any]) -> RigParams:
     """Build and validate a rig from the parsed TOML tables."""
     # [calibration] marks the parameters `softarm calibrate` may fit (core/calibration.py);
     # it is not part of the rig's physics, so it is accepted here and read there.
-    known = {"kind", "name", "muscles", "calibration", *_SECTIONS}
+    known = {"kind", "name", "muscles", "calibration", "stereo", *_SECTIONS}
     for key in raw:
         if key not in known:
             raise RigError(f"{key}: unknown key (known: {', '.join(sorted(known))})")
@@ -682,6 +747,9 @@ def rig_from_dict(raw: dict[str, Any]) -> RigParams:
     for key, cls in _SECTIONS.items():
         if key in raw:
             kwargs[key] = _build(cls, key, raw[key])
+    # [stereo] (issue 38): optional; None is rig_to_dict's form of a rig without one.
+    if raw.get("stereo") is not None:
+        kwargs["stereo"] = _build(StereoParams, "stereo", raw["stereo"])
     if "muscles" in raw:
         if not isinstance(raw["muscles"], list):
             raise RigError("muscles must be an array of tables ([[muscles]])")

@@ -23,9 +23,11 @@ squares that disagree with the board's square.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -70,6 +72,91 @@ class StereoCalibration:
     stereo_rms_px: float
     shots: tuple[int, int, int]
     square_error_m: float
+
+    FORMAT = "softarm stereo calibration"
+    VERSION = 1
+
+    def to_dict(self) -> dict:
+        """Plain data (lists and numbers), SI and px, as ``save`` writes it."""
+        return {
+            "format": self.FORMAT, "version": self.VERSION,
+            "cameras": [{"camera_matrix": c.camera_matrix.tolist(),
+                         "dist_coeffs": c.dist_coeffs.tolist(),
+                         "rotation": c.rotation.tolist(),
+                         "translation_m": c.translation_m.tolist(),
+                         "width_px": c.width_px, "height_px": c.height_px}
+                        for c in self.cameras],
+            "intrinsic_rms_px": list(self.intrinsic_rms_px),
+            "stereo_rms_px": self.stereo_rms_px,
+            "shots": list(self.shots),
+            "square_error_m": self.square_error_m,
+        }
+
+    @classmethod
+    def from_dict(cls, raw: object, where: str = "calibration") -> StereoCalibration:
+        """The calibration ``to_dict`` gave; StereoCalibrationError naming what is wrong."""
+        if not isinstance(raw, dict) or raw.get("format") != cls.FORMAT:
+            raise StereoCalibrationError(f"{where}: not a stereo calibration (no \"format\": "
+                                         f"\"{cls.FORMAT}\")")
+        if raw.get("version") != cls.VERSION:
+            raise StereoCalibrationError(f"{where}: version {raw.get('version')!r}, this "
+                                         f"softarm reads version {cls.VERSION}")
+        cams = raw.get("cameras")
+        if not isinstance(cams, list) or len(cams) != 2:
+            raise StereoCalibrationError(f"{where}: \"cameras\" must list two cameras")
+        keys = ("camera_matrix", "dist_coeffs", "rotation", "translation_m", "width_px",
+                "height_px")
+        out = []
+        for i, c in enumerate(cams):
+            missing = [k for k in keys if not isinstance(c, dict) or k not in c]
+            if missing:
+                raise StereoCalibrationError(f"{where}: camera {i + 1} lacks "
+                                             f"{', '.join(missing)}")
+            try:
+                out.append(PinholeCamera(np.array(c["camera_matrix"], float),
+                                         np.array(c["dist_coeffs"], float),
+                                         np.array(c["rotation"], float),
+                                         np.array(c["translation_m"], float),
+                                         c["width_px"], c["height_px"]))
+            except (TypeError, ValueError) as exc:
+                raise StereoCalibrationError(f"{where}: camera {i + 1}: {exc}") from None
+        try:
+            rms = tuple(float(v) for v in raw["intrinsic_rms_px"])
+            stereo_rms = float(raw["stereo_rms_px"])
+            shots = tuple(int(v) for v in raw["shots"])
+            sq = float(raw["square_error_m"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise StereoCalibrationError(f"{where}: its fit figures (intrinsic_rms_px, "
+                                         f"stereo_rms_px, shots, square_error_m) are missing "
+                                         f"or not numbers ({exc!r})") from None
+        if len(rms) != 2 or len(shots) != 3:
+            raise StereoCalibrationError(f"{where}: intrinsic_rms_px needs 2 values and shots "
+                                         "3")
+        return cls((out[0], out[1]), (rms[0], rms[1]), stereo_rms, (shots[0], shots[1],
+                                                                      shots[2]), sq)
+
+    def save(self, path: str | Path) -> Path:
+        """Write the calibration as JSON (``load`` reads it back exactly); the path."""
+        p = Path(path)
+        p.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        return p
+
+    @classmethod
+    def load(cls, path: str | Path) -> StereoCalibration:
+        """The calibration ``save`` wrote at ``path``; StereoCalibrationError (naming the
+        file and what is wrong) for a missing or unreadable file, or one that is not one."""
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as exc:
+            raise StereoCalibrationError(f"cannot read the stereo calibration {p}: "
+                                         f"{exc.strerror or exc}") from None
+        try:
+            raw = json.loads(text)
+        except ValueError as exc:
+            raise StereoCalibrationError(f"{p}: not a stereo calibration (not JSON: {exc})") \
+                from None
+        return cls.from_dict(raw, str(p))
 
 
 def find_board(image: np.ndarray, board: BoardSpec) -> np.ndarray | None:
