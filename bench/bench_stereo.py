@@ -3,6 +3,7 @@
 
     .venv/bin/python bench/bench_stereo.py                # the tables of docs/results.md
     .venv/bin/python bench/bench_stereo.py --seeds 0 1 2 --repeats 20
+    .venv/bin/python bench/bench_stereo.py --estimator      # the loop's estimator only (4.)
 
 1. The sim pair (render3d.sim_camera_pair: 80 deg apart, 0.7 m, a mild barrel lens) is
    calibrated from 20 rendered shots of a 9 x 6 chessboard (stereo_calibrate); printed: each
@@ -18,6 +19,13 @@
 3. Time per estimate: detection in both views (HSV, threshold, contours, rim fits), the walk,
    triangulation, the checks and the spline: StereoEstimator.estimate on a pair already in
    memory, ``--repeats`` times per pair, process CPU and wall clock.
+4. ``--estimator``: the loop's call, StereoStateEstimator.estimate on a side-by-side Frame
+   (core/vision/estimator3d.py: the split, StereoEstimator, the frames by parallel transport
+   and geodesically onto the grid) on rigs/sim_ring3.toml, the sim's true pair, at the sim's
+   camera size (1280 x 720 per view) and with views scaled down (focal length with them),
+   against the 5 ms period budget; mean and p99 wall clock and process CPU, the frames-only
+   part apart, the errors against the truth at each size (a smaller view is only worth its
+   time if it still sees the shape), and StereoRenderer.render's time (the twin's camera).
 """
 
 from __future__ import annotations
@@ -31,8 +39,12 @@ import time
 import cv2
 import numpy as np
 
+from core.devices.base import Frame
+from core.devices.stereo import StereoRenderer
+from core.muscle_ring import load_rig3d
 from core.params import load_rig
 from core.rod3d import Statics3D, ring_rig
+from core.vision.estimator3d import StereoStateEstimator, slerp_profile, transport_frames
 from core.vision.render3d import ViewRenderer, board_poses, marker_poses, sim_camera_pair
 from core.vision.stereo import StereoEstimator
 from core.vision.stereo_calibrate import calibrate_stereo
@@ -144,15 +156,84 @@ def shapes_part(rig, cams, cal, seeds, repeats):
           f"{np.median(all_detect):.1f} ms")
 
 
+ESTIMATOR_SHAPES_KPA = ((0.0, 0.0, 0.0), (2.0, 0.0, 0.0), (5.0, 0.0, 0.0), (30.0, 0.0, 0.0),
+                        (1.5, 1.0, 0.0), (1.0, 1.0, 1.0), (30.0, 5.0, 5.0))
+RIG3 = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "rigs", "sim_ring3.toml")
+
+
+def estimator_part(scales, repeats: int, seeds) -> None:
+    import dataclasses
+
+    rig0 = load_rig3d(RIG3)
+    statics = Statics3D(rig0)
+    shapes = [statics.solve(np.array(p) * 1e3) for p in ESTIMATOR_SHAPES_KPA]
+    truth = [marker_poses(statics.model, sh) for sh in shapes]
+    print(f"\nStereoStateEstimator.estimate on side-by-side frames, {RIG3.split('/')[-1]}, "
+          f"the sim's true pair; {len(shapes)} shapes x {len(seeds)} noise seeds x {repeats} "
+          "calls; budget 5 ms")
+    print("| view (each) | frame | calls | wall ms mean / p99 | CPU ms mean / p99 | frames "
+          "only ms mean | valid | tip err mm max | tangent err deg max | render ms mean |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for scale in scales:
+        cam = rig0.camera
+        w, h = int(round(cam.width_px * scale)), int(round(cam.height_px * scale))
+        rig = rig0.replace(camera=dataclasses.replace(cam, width_px=w, height_px=h,
+                                                      focal_px=cam.focal_px * scale))
+        est = StereoStateEstimator(rig, sim_camera_pair(rig))
+        walls, cpus, parts, renders, tips, tans = [], [], [], [], [], []
+        valid = total = 0
+        for seed in seeds:
+            rend = StereoRenderer(rig, seed=seed)
+            for sh, mk in zip(shapes, truth, strict=True):
+                t0 = time.perf_counter()
+                img = rend.render(sh.rotations)
+                renders.append(time.perf_counter() - t0)
+                frame = Frame(img, 0.0, 0)
+                e = est.estimate(frame)
+                total += 1
+                if e.valid:
+                    valid += 1
+                    tips.append(np.linalg.norm(e.points_m[-1] - mk.points_m[-1]) * 1e3)
+                    tans.append(float(np.max(np.degrees(np.arccos(np.clip(np.einsum(
+                        "ij,ij->i", e.rotations_markers[:, :, 2], mk.tangents), -1, 1))))))
+                    tang = est.last_stereo.tangents
+                for _ in range(repeats):
+                    w0, c0 = time.perf_counter(), time.process_time()
+                    est.estimate(frame)
+                    walls.append(time.perf_counter() - w0)
+                    cpus.append(time.process_time() - c0)
+                if e.valid:
+                    for _ in range(repeats):
+                        w0 = time.perf_counter()
+                        fr = transport_frames(est.clamp_rotation, tang)
+                        slerp_profile(est._knots_s, np.concatenate(
+                            [est.clamp_rotation[None], fr]), est._query_s)
+                        parts.append(time.perf_counter() - w0)
+        wm, cm = np.array(walls) * 1e3, np.array(cpus) * 1e3
+        print(f"| {w} x {h} | {2 * w} x {h} | {wm.size} | {wm.mean():.2f} / "
+              f"{np.percentile(wm, 99):.2f} | {cm.mean():.2f} / {np.percentile(cm, 99):.2f} | "
+              f"{np.mean(parts) * 1e3:.3f} | {valid} of {total} | "
+              f"{max(tips) if tips else float('nan'):.2f} | "
+              f"{max(tans) if tans else float('nan'):.2f} | {np.mean(renders) * 1e3:.1f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--estimator", action="store_true",
+                    help="time the loop's StereoStateEstimator only (part 4)")
+    ap.add_argument("--scales", type=float, nargs="+", default=[1.0, 0.75, 0.5],
+                    help="view sizes for --estimator, as fractions of the sim camera's")
     args = ap.parse_args()
     load = os.getloadavg()
     print(f"box: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load "
           f"{load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; OpenCV {cv2.__version__}, "
           f"{cv2.getNumThreads()} OpenCV threads")
+    if args.estimator:
+        estimator_part(args.scales, args.repeats, args.seeds)
+        print(f"load at the end {os.getloadavg()[0]:.2f}")
+        return
     rig = load_rig()
     cams = sim_camera_pair(rig)
     cal = calibration_part(rig, cams, BoardSpec())
