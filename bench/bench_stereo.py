@@ -43,8 +43,8 @@ from core.devices.base import Frame
 from core.devices.stereo import StereoRenderer
 from core.muscle_ring import load_rig3d
 from core.params import load_rig
-from core.rod3d import Statics3D, ring_rig
-from core.vision.estimator3d import StereoStateEstimator, slerp_profile, transport_frames
+from core.rod3d import Statics3D, ring_rig, slerp_profile, transport_frames
+from core.vision.estimator3d import StereoStateEstimator
 from core.vision.render3d import ViewRenderer, board_poses, marker_poses, sim_camera_pair
 from core.vision.stereo import StereoEstimator
 from core.vision.stereo_calibrate import calibrate_stereo

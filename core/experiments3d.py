@@ -35,8 +35,8 @@ from core.rod3d import (
     MuscleLayout3D,
     Rod3DParams,
     Statics3D,
-    _slerp_profile,
     frames_at,
+    slerp_profile,
     so3_exp,
     so3_log,
 )
@@ -131,7 +131,7 @@ def estimate_rotations(grid, rotations: np.ndarray, clamp: np.ndarray,
     s = np.concatenate([[0.0], grid.marker_s_m])
     frames = np.concatenate([clamp[None], markers])
     query = np.minimum(grid.s_nodes, s[-1])
-    return _slerp_profile(s, frames, query), markers
+    return slerp_profile(s, frames, query), markers
 
 
 def error_norm3d(markers: np.ndarray, target_markers: np.ndarray) -> float:

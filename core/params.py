@@ -21,6 +21,7 @@ from typing import Any
 __all__ = [
     "RigError",
     "RodParams",
+    "Rod3DParams",
     "MuscleParams",
     "GridParams",
     "PlantParams",
@@ -525,6 +526,36 @@ class ControllerParams:
 
 
 @dataclass(frozen=True)
+class Rod3DParams:
+    """What the third dimension adds to RodParams: the torsional stiffness G_s J_t.
+
+    G_s = E / (2 (1 + nu)); silicone is nearly incompressible, nu = 0.5, so G_s = E/3. J_t is
+    the torsion constant, ``torsion_factor`` x J: 2 J for a circular section (the polar
+    moment); the backbone's real section is not printed (its A and J are not a circle's:
+    a disc of A = 1.68e-4 m^2 has J = 2.2e-9 m^4, not 1.2e-9), so the factor is a parameter.
+    The muscles apply no twisting moment (n_j lies in the section), so twist comes only from
+    gravity on a shape bent out of one plane (docs/model.md measures how much)."""
+
+    poisson_ratio: float = 0.5
+    torsion_factor: float = 2.0
+    # J about body axis 2 over J about axis 1 (the planar rig's bending axis, RodParams'
+    # J): 1 for a round backbone (the rings' default). The paper's section is not printed;
+    # a rectangle with its A and J is 9.3 x 18.1 mm, whose ratio would be 3.8.
+    second_moment_ratio: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.second_moment_ratio) and self.second_moment_ratio > 0):
+            raise RigError(f"rod3d.second_moment_ratio must be positive, got "
+                             f"{self.second_moment_ratio!r}")
+        if not (math.isfinite(self.poisson_ratio) and -1.0 < self.poisson_ratio <= 0.5):
+            raise RigError(f"rod3d.poisson_ratio must lie in (-1, 0.5], got "
+                             f"{self.poisson_ratio!r}")
+        if not (math.isfinite(self.torsion_factor) and self.torsion_factor > 0):
+            raise RigError(f"rod3d.torsion_factor must be positive, got "
+                             f"{self.torsion_factor!r}")
+
+
+@dataclass(frozen=True)
 class StereoParams:
     """A 3D rig's two cameras (issue 38), the rig file's ``[stereo]`` table.
 
@@ -599,10 +630,15 @@ class RigParams:
     controller: ControllerParams = field(default_factory=ControllerParams)
     # A 3D rig's two cameras (issue 38); None without a [stereo] table.
     stereo: StereoParams | None = None
+    # A 3D rig's backbone beyond the planar rod: torsion and the second bending axis (issue
+    # 38); None without a [rod3d] table (core/rod3d.py then takes a round section's).
+    rod3d: Rod3DParams | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("sim", "hardware"):
             raise RigError(f"kind must be 'sim' or 'hardware', got {self.kind!r}")
+        if self.rod3d is not None and not isinstance(self.rod3d, Rod3DParams):
+            raise RigError("rod3d must be a [rod3d] table")
         if self.stereo is not None:
             if not isinstance(self.stereo, StereoParams):
                 raise RigError("stereo must be a [stereo] table")
@@ -734,7 +770,7 @@ def rig_from_dict(raw: dict[str, Any]) -> RigParams:
     """Build and validate a rig from the parsed TOML tables."""
     # [calibration] marks the parameters `softarm calibrate` may fit (core/calibration.py);
     # it is not part of the rig's physics, so it is accepted here and read there.
-    known = {"kind", "name", "muscles", "calibration", "stereo", *_SECTIONS}
+    known = {"kind", "name", "muscles", "calibration", "stereo", "rod3d", *_SECTIONS}
     for key in raw:
         if key not in known:
             raise RigError(f"{key}: unknown key (known: {', '.join(sorted(known))})")
@@ -750,6 +786,8 @@ def rig_from_dict(raw: dict[str, Any]) -> RigParams:
     # [stereo] (issue 38): optional; None is rig_to_dict's form of a rig without one.
     if raw.get("stereo") is not None:
         kwargs["stereo"] = _build(StereoParams, "stereo", raw["stereo"])
+    if raw.get("rod3d") is not None:
+        kwargs["rod3d"] = _build(Rod3DParams, "rod3d", raw["rod3d"])
     if "muscles" in raw:
         if not isinstance(raw["muscles"], list):
             raise RigError("muscles must be an array of tables ([[muscles]])")

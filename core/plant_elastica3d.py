@@ -38,9 +38,9 @@ from core.plant_elastica import CosseratStepping, assemble_simulation
 from core.rod3d import (
     MuscleLayout3D,
     Rod3DParams,
-    _slerp_profile,
     hat,
     planar_rotations,
+    slerp_profile,
 )
 
 __all__ = ["ElasticaPlant3D", "stable_time_step_3d_s", "settled_rotations"]
@@ -273,7 +273,7 @@ class ElasticaPlant3D(CosseratStepping):
     def rotations(self) -> np.ndarray:
         """(n, 3, 3) the frames at the grid's segment centres, by geodesic interpolation
         between the elements' (O(ds^2), as the planar plant's theta)."""
-        return _slerp_profile(self._s_elements, self.element_rotations, self._grid.s_nodes)
+        return slerp_profile(self._s_elements, self.element_rotations, self._grid.s_nodes)
 
     @property
     def omega(self) -> np.ndarray:

@@ -53,13 +53,15 @@ import numpy as np
 
 from core.kinematics import Grid, make_grid
 from core.models import MuscleColumns, muscle_shape_factor
-from core.params import RigParams
+from core.params import RigParams, Rod3DParams
 
 __all__ = [
     "hat",
     "vee",
     "so3_exp",
     "frames_at",
+    "slerp_profile",
+    "transport_frames",
     "so3_log",
     "rot_x",
     "rot_z",
@@ -156,36 +158,6 @@ def planar_theta(rotations: np.ndarray) -> np.ndarray:
 
 
 # -- parameters --------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Rod3DParams:
-    """What the third dimension adds to RodParams: the torsional stiffness G_s J_t.
-
-    G_s = E / (2 (1 + nu)); silicone is nearly incompressible, nu = 0.5, so G_s = E/3. J_t is
-    the torsion constant, ``torsion_factor`` x J: 2 J for a circular section (the polar
-    moment); the backbone's real section is not printed (its A and J are not a circle's:
-    a disc of A = 1.68e-4 m^2 has J = 2.2e-9 m^4, not 1.2e-9), so the factor is a parameter.
-    The muscles apply no twisting moment (n_j lies in the section), so twist comes only from
-    gravity on a shape bent out of one plane (docs/model.md measures how much)."""
-
-    poisson_ratio: float = 0.5
-    torsion_factor: float = 2.0
-    # J about body axis 2 over J about axis 1 (the planar rig's bending axis, RodParams'
-    # J): 1 for a round backbone (the rings' default). The paper's section is not printed;
-    # a rectangle with its A and J is 9.3 x 18.1 mm, whose ratio would be 3.8.
-    second_moment_ratio: float = 1.0
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.second_moment_ratio) and self.second_moment_ratio > 0):
-            raise ValueError(f"rod3d.second_moment_ratio must be positive, got "
-                             f"{self.second_moment_ratio!r}")
-        if not (math.isfinite(self.poisson_ratio) and -1.0 < self.poisson_ratio <= 0.5):
-            raise ValueError(f"rod3d.poisson_ratio must lie in (-1, 0.5], got "
-                             f"{self.poisson_ratio!r}")
-        if not (math.isfinite(self.torsion_factor) and self.torsion_factor > 0):
-            raise ValueError(f"rod3d.torsion_factor must be positive, got "
-                             f"{self.torsion_factor!r}")
-
-
 @dataclass(frozen=True)
 class MuscleLayout3D:
     """Where each of the rig's muscles sits around the backbone: angle phi_j (from body axis 1
@@ -297,7 +269,9 @@ class Rod3DModel:
         self.layout = layout or MuscleLayout3D.from_rig(rig)
         if self.layout.n != rig.n_muscles:
             raise ValueError(f"layout has {self.layout.n} muscles, the rig {rig.n_muscles}")
-        self.rod3d = rod3d or Rod3DParams()
+        # The backbone's 3D stiffnesses: the argument, else the rig file's [rod3d], else a
+        # round section's (core/params.py Rod3DParams).
+        self.rod3d = rod3d or rig.rod3d or Rod3DParams()
         self.slack = slack_muscles
         self.grid: Grid = make_grid(rig, n_nodes)
         g = self.grid
@@ -524,7 +498,7 @@ def left_jacobian_inverse(u: np.ndarray) -> np.ndarray:
 
 # -- statics -----------------------------------------------------------------------------------
 # -- frames along the rod (here, not in core/plant_elastica3d.py: no PyElastica needed) ---
-def _slerp_profile(s_from: np.ndarray, rot: np.ndarray, s_query: np.ndarray) -> np.ndarray:
+def slerp_profile(s_from: np.ndarray, rot: np.ndarray, s_query: np.ndarray) -> np.ndarray:
     """Rotations at ``s_query`` by geodesic interpolation between the frames ``rot`` (k, 3, 3)
     at increasing arc lengths ``s_from``, held at the end frames beyond them (np.interp's
     rule: on a planar shape this is the planar plant's theta on its grid, to round-off)."""
@@ -533,6 +507,35 @@ def _slerp_profile(s_from: np.ndarray, rot: np.ndarray, s_query: np.ndarray) -> 
     t = np.clip((s_query - s_from[idx]) / (s_from[idx + 1] - s_from[idx]), 0.0, 1.0)
     u = so3_log(np.swapaxes(r0, -1, -2) @ r1)
     return r0 @ so3_exp(t[:, None] * u)
+
+
+def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The rotation by the smallest angle taking unit vector ``a`` onto unit ``b``
+    (Rodrigues: I + [v]x + [v]x^2 / (1 + c), v = a x b, c = a . b). For opposite vectors
+    (no unique one) a half turn about an axis normal to ``a``."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if c < -1.0 + 1e-12:
+        n = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        return so3_exp(math.pi * n / np.linalg.norm(n))
+    k = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + k + (k @ k) / (1.0 + c)
+
+
+def transport_frames(clamp: np.ndarray, tangents: np.ndarray) -> np.ndarray:
+    """(k, 3, 3) frames along ``tangents`` (k, 3), unit: the clamp's frame (3, 3) carried by
+    parallel transport (each step the minimal rotation from the previous tangent, the clamp's
+    third column first, to the next). Frame i's third column is tangent i; its twist about it
+    is the rotation-minimising one (none added), not observed."""
+    r = np.asarray(clamp, float)
+    prev = r[:, 2]
+    out = np.empty((len(tangents), 3, 3))
+    for i, t in enumerate(np.asarray(tangents, float)):
+        t = t / np.linalg.norm(t)
+        r = _min_rotation(prev, t) @ r
+        out[i] = r
+        prev = t
+    return out
 
 
 def frames_at(grid: Grid, rotations: np.ndarray, clamp: np.ndarray,
@@ -550,7 +553,7 @@ def frames_at(grid: Grid, rotations: np.ndarray, clamp: np.ndarray,
         raise ValueError(f"arc lengths must lie in [0, {grid.length_m}] m")
     tip = rot[-1] @ so3_exp(0.5 * so3_log(np.swapaxes(rot[-2], -1, -2) @ rot[-1]))
     s = np.concatenate([[0.0], grid.s_nodes, [grid.length_m]])
-    return _slerp_profile(s, np.concatenate([clamp[None], rot, tip[None]]), s_query)
+    return slerp_profile(s, np.concatenate([clamp[None], rot, tip[None]]), s_query)
 
 
 class Statics3DError(RuntimeError):

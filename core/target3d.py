@@ -12,9 +12,11 @@ muscles sit around the backbone, made from pressures or from a bend per section.
   or more) is refused, naming the gap; a split that asks more than a muscle's limit is
   refused with the largest magnitude that direction allows.
 
-A target's frames are the model's segments (grid) and their values at the markers (the same
-geodesic interpolation as the 3D experiments, core/plant_elastica3d.py ``frames_at``);
-``theta_*`` hold their bend angles (core.estimation.bend_angles), what planar plots show.
+A target's frames are the observable ones (core/estimation3d.py): the shape's frames at the
+markers (core.rod3d.frames_at), their twist dropped by parallel transport along their
+tangents, and back onto the grid by the estimator's geodesic rule; so a camera estimate of
+the target's shape is the target to the estimate's precision. ``theta_*`` hold their bend
+angles (core.estimation.bend_angles), what planar plots show.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.estimation import bend_angles
+from core.estimation3d import grid_frames_from_markers, observable_frames
 from core.loop import Target
 from core.params import RigParams
 from core.rod3d import MuscleLayout3D, Statics3D, frames_at
@@ -62,12 +65,16 @@ def target3d_from_rotations(statics: Statics3D, rotations: np.ndarray, source: s
     """The Target of segment frames ``rotations`` (n, 3, 3) on the statics' grid."""
     model = statics.model
     rot = np.asarray(rotations, float)
-    markers = frames_at(model.grid, rot, model.clamp_rotation)
-    tangent = model.clamp_rotation[:, 2]
+    clamp = model.clamp_rotation
+    # The frames the cameras can see (core/estimation3d.py): the shape's twist dropped, as
+    # it is from every estimate the loop compares with this target.
+    markers = observable_frames(frames_at(model.grid, rot, clamp), clamp)
+    on_grid = grid_frames_from_markers(model.grid, markers, clamp)
+    tangent = clamp[:, 2]
     tip = model.centreline(rot)[-1]
-    return Target(bend_angles(markers, tangent), bend_angles(rot, tangent), source,
+    return Target(bend_angles(markers, tangent), bend_angles(on_grid, tangent), source,
                   None if pressures_pa is None else tuple(float(v) for v in pressures_pa),
-                  rotations_markers=markers, rotations_grid=rot,
+                  rotations_markers=markers, rotations_grid=on_grid,
                   tip_m=(float(tip[0]), float(tip[1]), float(tip[2])))
 
 

@@ -33,7 +33,7 @@ def _bend_noise_estimate(grid, rotations, clamp, rng, noise):
     markers = markers @ so3_exp(turn)
     s = np.concatenate([[0.0], grid.marker_s_m])
     frames = np.concatenate([clamp[None], markers])
-    return X._slerp_profile(s, frames, np.minimum(grid.s_nodes, s[-1])), markers
+    return X.slerp_profile(s, frames, np.minimum(grid.s_nodes, s[-1])), markers
 
 
 def main() -> None:

@@ -19,9 +19,7 @@ their tangents from the spline through them), then the estimate in the loop's te
   what the loop reads from these frames is their bend;
 - the frames on the controller's grid, ``rotations_grid`` (n, 3, 3): geodesic interpolation
   on SO(3) from the clamp's frame (s = 0) through the marker frames, held beyond the last
-  marker (core.experiments3d.estimate_rotations' rule; the same interpolation as
-  core.plant_elastica3d._slerp_profile, written out here so the loop does not import the
-  optional PyElastica extra);
+  marker (core.experiments3d.estimate_rotations' rule: core.rod3d.slerp_profile);
 - ``theta_markers_rad`` / ``theta_grid_rad``: each frame's bend angle from the clamp's tangent
   (core.estimation.bend_angles), what the planar plots and records show;
 - ``points_m`` and ``confidence`` as the StereoEstimate's; ``found`` the fewer of the two
@@ -46,14 +44,14 @@ import numpy as np
 from core.estimation import MarkerObservation, StateEstimate, bend_angles
 from core.kinematics import Grid, make_grid
 from core.params import RigError, RigParams
-from core.rod3d import planar_rotations, so3_exp, so3_log
+from core.rod3d import planar_rotations, slerp_profile, transport_frames
 from core.vision.estimator import validate_image
 from core.vision.render3d import sim_camera_pair
 from core.vision.stereo import StereoEstimate, StereoEstimator
 from core.vision.stereo_calibrate import StereoCalibration, StereoCalibrationError
 from core.vision.stereo_camera import PinholeCamera
 
-__all__ = ["StereoStateEstimator", "split_views", "transport_frames", "slerp_profile",
+__all__ = ["StereoStateEstimator", "split_views",
            "stereo_cameras", "view_size"]
 
 
@@ -80,46 +78,6 @@ def split_views(image: np.ndarray, width_px: int, height_px: int
                 f"cameras' {width_px}x{height_px} views side by side (camera 1 left, camera 2 "
                 "right)")
     return image[:, :width_px], image[:, width_px:]
-
-
-def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The rotation by the smallest angle taking unit vector ``a`` onto unit ``b``
-    (Rodrigues: I + [v]x + [v]x^2 / (1 + c), v = a x b, c = a . b). For opposite vectors
-    (no unique one) a half turn about an axis normal to ``a``."""
-    v = np.cross(a, b)
-    c = float(a @ b)
-    if c < -1.0 + 1e-12:
-        n = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-        return so3_exp(math.pi * n / np.linalg.norm(n))
-    k = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    return np.eye(3) + k + (k @ k) / (1.0 + c)
-
-
-def transport_frames(clamp: np.ndarray, tangents: np.ndarray) -> np.ndarray:
-    """(k, 3, 3) frames along ``tangents`` (k, 3), unit: the clamp's frame (3, 3) carried by
-    parallel transport (each step the minimal rotation from the previous tangent, the clamp's
-    third column first, to the next). Frame i's third column is tangent i; its twist about it
-    is the rotation-minimising one (none added), not observed."""
-    r = np.asarray(clamp, float)
-    prev = r[:, 2]
-    out = np.empty((len(tangents), 3, 3))
-    for i, t in enumerate(np.asarray(tangents, float)):
-        t = t / np.linalg.norm(t)
-        r = _min_rotation(prev, t) @ r
-        out[i] = r
-        prev = t
-    return out
-
-
-def slerp_profile(s_from: np.ndarray, rot: np.ndarray, s_query: np.ndarray) -> np.ndarray:
-    """Rotations at ``s_query`` by geodesic interpolation between the frames ``rot`` (k, 3, 3)
-    at increasing arc lengths ``s_from``, held at the end frames beyond them: the rule of
-    core.plant_elastica3d._slerp_profile (a test compares them)."""
-    idx = np.clip(np.searchsorted(s_from, s_query, side="right") - 1, 0, len(s_from) - 2)
-    r0, r1 = rot[idx], rot[idx + 1]
-    t = np.clip((s_query - s_from[idx]) / (s_from[idx + 1] - s_from[idx]), 0.0, 1.0)
-    u = so3_log(np.swapaxes(r0, -1, -2) @ r1)
-    return r0 @ so3_exp(t[:, None] * u)
 
 
 def stereo_cameras(rig: RigParams) -> tuple[PinholeCamera, PinholeCamera]:

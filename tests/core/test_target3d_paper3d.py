@@ -18,7 +18,14 @@ from core.estimation import StateEstimate, bend_angles
 from core.loop import error_norm, error_norm_of, target_from_pressures
 from core.muscle_ring import load_rig3d
 from core.params import load_rig
-from core.rod3d import MuscleLayout3D, Statics3D, planar_rotations, so3_exp
+from core.rod3d import (
+    MuscleLayout3D,
+    Statics3D,
+    frames_at,
+    planar_rotations,
+    so3_exp,
+    transport_frames,
+)
 from core.statics import StaticsSolver
 from core.target3d import (
     Target3DError,
@@ -66,7 +73,16 @@ def test_a_target_from_pressures_is_the_statics_shape_and_its_angles_are_its_ben
     t = target3d_from_pressures(ring_statics, p)
     shape = ring_statics.solve(p)
     assert t.three_d and t.source == "pressure"
-    np.testing.assert_allclose(t.rotations_grid, shape.rotations, atol=1e-12)
+    # Its frames are what the cameras see: the shape's tangents at the markers exactly, its
+    # twist dropped (the clamp's frame transported along them: core/estimation3d.py).
+    model = ring_statics.model
+    true_markers = frames_at(model.grid, shape.rotations, model.clamp_rotation)
+    np.testing.assert_allclose(t.rotations_markers[:, :, 2], true_markers[:, :, 2], atol=1e-12)
+    np.testing.assert_allclose(t.rotations_markers,
+                               transport_frames(model.clamp_rotation, true_markers[:, :, 2]))
+    # On the grid, the estimator's geodesic rule between them: within a degree of the shape.
+    cos = np.clip(np.sum(t.rotations_grid[:, :, 2] * shape.rotations[:, :, 2], axis=1), -1, 1)
+    assert np.degrees(np.arccos(cos)).max() < 1.0
     np.testing.assert_allclose(t.tip_m, shape.tip_m, atol=1e-12)
     assert t.rotations_markers.shape == (10, 3, 3)
     tangent = ring_statics.model.clamp_rotation[:, 2]
@@ -75,8 +91,11 @@ def test_a_target_from_pressures_is_the_statics_shape_and_its_angles_are_its_ben
     assert t.theta_markers_rad[-1] > 0.3 and np.all(np.diff(t.theta_markers_rad) > 0)
 
 
-def test_at_its_3d_target_paper3d_commands_the_targets_pressures(ring, ring_statics):
-    p = np.array([8e3, 4e3, 0.0])
+@pytest.mark.parametrize("p", [[6e3, 0.0, 0.0], [4e3, 4e3, 0.0]])
+def test_at_its_3d_target_paper3d_commands_the_targets_pressures(ring, ring_statics, p):
+    # Bends on a muscle and between two: shapes without twist, whose observable frames (the
+    # target's, core/estimation3d.py) are the shape's own.
+    p = np.array(p)
     t = target3d_from_pressures(ring_statics, p)
     est = StateEstimate(True, None, 10, 0.0, t.theta_markers_rad, t.theta_grid_rad,
                         rotations_markers=t.rotations_markers, rotations_grid=t.rotations_grid)
@@ -126,8 +145,6 @@ def test_the_3d_forms_are_built_in_and_run_under_the_procedures_rules(ring, ring
     t = target3d_from_pressures(ring_statics, [6e3, 0.0, 0.0])
     straight = ring_statics.straight()
     tangent = ring_statics.model.clamp_rotation[:, 2]
-    from core.rod3d import frames_at
-
     markers = frames_at(ring_statics.model.grid, straight, ring_statics.model.clamp_rotation)
     est = StateEstimate(True, None, 10, 0.0, bend_angles(markers, tangent),
                         bend_angles(straight, tangent), rotations_markers=markers,

@@ -14,6 +14,7 @@ import pytest
 from core.devices.base import Frame
 from core.estimation import bend_angles
 from core.muscle_ring import load_rig3d
+from core.params import Rod3DParams
 from core.rod3d import Statics3D, so3_exp, so3_log
 from core.vision.estimator3d import (
     StereoStateEstimator,
@@ -42,7 +43,11 @@ def rig3():
 
 @pytest.fixture(scope="module")
 def statics(rig3):
-    return Statics3D(rig3)
+    # The round backbone (J_t = 2 J), not the rig file's stiffened one: its 1.5/1/0 kPa shape
+    # twists (what these tests hold the estimator to) and is seen whole by both cameras (the
+    # stiffened backbone's bends toward camera 2's azimuth, 140 deg, where its tip markers
+    # hide behind each other in that view).
+    return Statics3D(rig3, rod3d=Rod3DParams())
 
 
 @pytest.fixture(scope="module")
@@ -129,19 +134,15 @@ def test_frames_are_parallel_transported_and_twist_is_not_observed(statics, rend
 
 
 def test_grid_frames_are_the_geodesic_rule_of_the_3d_experiments(rig3, estimator):
-    """slerp_profile is core.plant_elastica3d's rule, and the grid frames of given marker
-    frames are experiments3d.estimate_rotations' (held beyond the last marker)."""
+    """The grid frames of given marker frames are experiments3d.estimate_rotations' (held
+    beyond the last marker)."""
     pytest.importorskip("elastica")
     from core.experiments3d import estimate_rotations
-    from core.plant_elastica3d import _slerp_profile, frames_at
+    from core.rod3d import frames_at
 
     rng = np.random.default_rng(4)
     grid = estimator.grid
     rot = so3_exp(np.cumsum(rng.normal(0, 0.08, (grid.n, 3)), axis=0))
-    s = np.sort(rng.uniform(0, 0.3, 7))
-    q = np.linspace(-0.01, 0.31, 40)
-    assert np.allclose(slerp_profile(s, rot[:7], q), _slerp_profile(s, rot[:7], q),
-                       atol=1e-14)
     clamp = estimator.clamp_rotation
     want, marks = estimate_rotations(grid, rot, clamp, None, 0.0)
     assert np.allclose(marks, frames_at(grid, rot, clamp))
