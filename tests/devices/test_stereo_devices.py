@@ -24,7 +24,14 @@ from core.devices.stereo import (
     open_stereo_camera,
 )
 from core.muscle_ring import load_rig3d
-from core.params import RigError, StereoParams, read_rig_tables, rig_from_dict, rig_to_dict
+from core.params import (
+    RigError,
+    Rod3DParams,
+    StereoParams,
+    read_rig_tables,
+    rig_from_dict,
+    rig_to_dict,
+)
 from core.rod3d import Statics3D
 from core.vision.estimator3d import StereoStateEstimator, stereo_cameras
 from core.vision.render3d import ViewRenderer, marker_poses, sim_camera_pair
@@ -41,7 +48,9 @@ def rig3():
 
 @pytest.fixture(scope="module")
 def statics(rig3):
-    return Statics3D(rig3)
+    # The round backbone: its shapes are the ones these recordings were made of, seen whole by
+    # both cameras (tests/vision/test_estimator3d.py says why not the rig file's).
+    return Statics3D(rig3, rod3d=Rod3DParams())
 
 
 @pytest.fixture(scope="module")
