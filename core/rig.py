@@ -173,11 +173,25 @@ def build_hardware_rig(params: RigParams) -> Rig:
 
     board = open_board(params)
     try:
-        camera = open_camera(params)
+        camera = open_camera(params) if params.planar else _open_stereo(params)
     except Exception:
         board.close()
         raise
     return Rig(params, make_grid(params), camera, board, None)
+
+
+def _open_stereo(params: RigParams):
+    """A 3D rig's two cameras as one (core/devices/stereo.py PairedCamera): each source of
+    ``[stereo]`` opened as ``camera.source`` would be, held to its calibration's size."""
+    from core.devices.camera import open_camera
+    from core.devices.stereo import open_stereo_camera
+    from core.vision.estimator3d import stereo_cameras
+
+    def open_view(source: str):
+        return open_camera(params.replace(camera=dataclasses.replace(params.camera,
+                                                                     source=source)))
+
+    return open_stereo_camera(params, open_view=open_view, cameras=stereo_cameras(params))
 
 
 def build_rig(params: RigParams, seed: int = 0) -> Rig:

@@ -249,9 +249,9 @@ def _build(boot: Boot, sender: _Sender, heartbeat: Heartbeat | None
            else build_rig(boot.rig_params, boot.seed))
     estimator = None
     if boot.state_source == "vision":
-        from core.vision.estimator import MarkerEstimator
+        from core.vision.estimators import estimator_for
 
-        estimator = MarkerEstimator(boot.rig_params)
+        estimator = estimator_for(boot.rig_params)
     hub = _ChildHub(sender, heartbeat)
     recorder = _ChildRecorder(sender, hub)
     runner = LoopRunner(

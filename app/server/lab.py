@@ -182,9 +182,9 @@ class Lab:
         self._rig = Rig(self.rig_params, make_grid(self.rig_params), None, None)
         estimator = None
         if s.state_source == "vision":
-            from core.vision.estimator import MarkerEstimator
+            from core.vision.estimators import estimator_for
 
-            estimator = MarkerEstimator(self.rig_params)
+            estimator = estimator_for(self.rig_params)
         boot = Boot(rig_params=self.rig_params, controller_config=self.controller_config,
                     seed=s.seed, endpoints=endpoints,
                     twin_pid=self.twin.pid if isinstance(self.twin, TwinSupervisor) else None,
