@@ -64,8 +64,15 @@ from scipy.linalg.lapack import dgetrf, dgetrs
 from core.kinematics import Grid
 from core.params import RigParams
 from core.plant import RegulatorState, perturbed_rig
-from core.rod3d import (MuscleLayout3D, Rod3DModel, Rod3DParams, hat, left_jacobian_inverse,
-                        so3_exp, so3_log)
+from core.rod3d import (
+    MuscleLayout3D,
+    Rod3DModel,
+    Rod3DParams,
+    hat,
+    left_jacobian_inverse,
+    so3_exp,
+    so3_log,
+)
 
 __all__ = ["Plant3D"]
 
@@ -75,6 +82,10 @@ _MAX_NEWTON = 10
 # Variable-step BDF2 is zero-stable for step ratios below 1 + sqrt 2; beyond this ratio (or
 # below its inverse) a step restarts with backward Euler.
 _MAX_RATIO = 2.0
+# Newton's LU factors are reused over at most this many steps, and rebuilt when an update
+# shrinks by less than this rate.
+_MAX_AGE = 20
+_SLOW_RATE = 0.3
 _FD_STEP = 1e-6  # rad, the elastic blocks' central differences (as residual_jacobian)
 
 
@@ -164,7 +175,8 @@ class Plant3D:
                                         else np.asarray(pressures_pa, float).copy())
         self.time_s = 0.0
         self._history: tuple[np.ndarray, np.ndarray, float] | None = None
-        self._h_last = 0.0
+        # Newton's LU factors, kept across steps while they serve: (lu, piv, h', steps used).
+        self._factor: tuple | None = None
 
     # -- the joint moments' stiffness ------------------------------------------------------
     def joint_stiffness(self, rotations: np.ndarray, pressures_pa: np.ndarray) -> np.ndarray:
@@ -290,7 +302,12 @@ class Plant3D:
         else:
             psi_base, om_base, he, om = np.zeros_like(om0), om0, h, om0.copy()
         p = self.regulators.pressures_pa
-        factor = None
+        # Reuse the last step's factors if they were made for this h' and are young (the
+        # matrix changes with the shape; a slow contraction below rebuilds them anyway).
+        kept = self._factor
+        factor = (kept[:2] if kept is not None and kept[2] == he and kept[3] < _MAX_AGE
+                  else None)
+        age = kept[3] + 1 if factor is not None else 0
         converged = False
         last = 0.0
         for _ in range(_MAX_NEWTON):
@@ -299,6 +316,7 @@ class Plant3D:
             force, b = self._forces(rot, om, p)
             if factor is None:
                 factor = self._iteration_matrix(rot, p, b, he)
+                age = 0
             v = om - om_base
             t = rot[:, :, 2]
             mv = self._mass_times(t, v) + self._inertia_times(rot, v)
@@ -317,10 +335,13 @@ class Plant3D:
                                           and rate / (1.0 - rate) * size < _NEWTON_TOL_RAD):
                 converged = True
                 break
-            if last > 0.0 and rate > 0.5:
-                factor = None  # contracting too slowly: a fresh Jacobian at the new guess
+            # Contracting too slowly: a fresh Jacobian at the new guess.
+            if last > 0.0 and rate > _SLOW_RATE:
+                factor = None
             last = size
+        self._factor = None if factor is None else (*factor, he, age)
         if not converged and depth < 4:
+            self._factor = None
             self.substeps_halved += 1
             self._substep(h / 2, depth + 1)
             self._substep(h / 2, depth + 1)
