@@ -82,11 +82,40 @@ _MAX_NEWTON = 10
 # Variable-step BDF2 is zero-stable for step ratios below 1 + sqrt 2; beyond this ratio (or
 # below its inverse) a step restarts with backward Euler.
 _MAX_RATIO = 2.0
-# Newton's LU factors are reused over at most this many steps, and rebuilt when an update
-# shrinks by less than this rate.
-_MAX_AGE = 20
+# Newton's LU factors are reused for at most this long (s of simulated time), and rebuilt
+# when an update shrinks by less than _SLOW_RATE. Older factors let the planar rig's
+# out-of-plane components, round-off that the max-norm of the updates cannot see, grow by
+# up to 1e3 a step in a swing (measured: factors kept 20 steps at 2 ms, or 3 at 33 ms).
+_MAX_AGE_S = 0.02
 _SLOW_RATE = 0.3
+# The rate assumed for kept factors' first update at least (their last step's may have been
+# a fresh Jacobian's quadratic tail, too good to carry over).
+_RATE_FLOOR = 0.01
 _FD_STEP = 1e-6  # rad, the elastic blocks' central differences (as residual_jacobian)
+
+
+def _extrapolate(states: list[tuple[np.ndarray, float]], t: float) -> np.ndarray:
+    """W at time t by the Lagrange polynomial through the (W, t) states."""
+    out = np.zeros_like(states[0][0])
+    for i, (w, ti) in enumerate(states):
+        c = 1.0
+        for j, (_, tj) in enumerate(states):
+            if j != i:
+                c *= (t - tj) / (ti - tj)
+        out += c * w
+    return out
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (3): np.cross's argument handling costs more than the
+    product on (n, 3) arrays."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
 
 
 class Plant3D:
@@ -127,6 +156,7 @@ class Plant3D:
         d = np.eye(n) - np.eye(n, k=-1)
         self._damp = np.kron(self._c_joint * (d.T @ d), np.eye(3))
         self.substeps_halved = 0
+        self._trace = None
         self.newton_iterations = 0
         self.jacobians = 0
         self.reset()
@@ -175,6 +205,8 @@ class Plant3D:
                                         else np.asarray(pressures_pa, float).copy())
         self.time_s = 0.0
         self._history: tuple[np.ndarray, np.ndarray, float] | None = None
+        self._older: list[tuple[np.ndarray, float]] = []  # (W, t) before the history's
+        self._rate = 1.0  # the kept factors' last contraction rate
         # Newton's LU factors, kept across steps while they serve: (lu, piv, h', steps used).
         self._factor: tuple | None = None
 
@@ -227,7 +259,7 @@ class Plant3D:
     # -- dynamics --------------------------------------------------------------------------
     def _mass_times(self, t: np.ndarray, v: np.ndarray) -> np.ndarray:
         """M_trans v, (n, 3): ds^2 sum_j W_kj hat(t_k)^T hat(t_j) v_j = -t_k x (W (t x v))_k."""
-        return -np.cross(t, self._w @ np.cross(t, v))
+        return -_cross(t, self._w @ _cross(t, v))
 
     def _inertia_times(self, rot: np.ndarray, v: np.ndarray) -> np.ndarray:
         """R_k I_b R_k^T v_k, (n, 3)."""
@@ -242,14 +274,14 @@ class Plant3D:
         b = np.einsum("kab,kb->ka", rot, r)  # R_k r_k, world
         joint = -b
         joint[:-1] += b[1:]
-        cent = np.cross(t, self._w @ np.cross(om, np.cross(om, t)))
+        cent = _cross(t, self._w @ _cross(om, _cross(om, t)))
         i_om = self._inertia_times(rot, om)
         mt_om = self._mass_times(t, om)
         rel = om.copy()
         rel[1:] -= om[:-1]
         damp = self._c_joint * rel
         damp[:-1] -= self._c_joint * rel[1:]
-        force = joint - cent - np.cross(om, i_om) - damp - self._air * mt_om
+        force = joint - cent - _cross(om, i_om) - damp - self._air * mt_om
         return force, b
 
     def _mass_matrix(self, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -267,11 +299,41 @@ class Plant3D:
         return mass, mt
 
     def _iteration_matrix(self, rot: np.ndarray, p: np.ndarray, b: np.ndarray,
-                          he: float) -> tuple:
-        """The LU factors of Newton's matrix M + h' (C_joint + c_air M_trans) + h'^2 K at
-        ``rot``, with b = R_k r_k (n, 3) the joint moments there."""
+                          he: float, om: np.ndarray, v: np.ndarray, factor: bool = True):
+        """The LU factors of Newton's matrix dG/dW+ at ``rot``, with b = R_k r_k (n, 3) the
+        joint moments there, W+ = ``om`` and v = W+ - W^:
+
+            M + h' (C_joint + c_air M_trans + d cent/dW + d(M_trans u)/dphi) + h'^2 K,
+
+        u = v + h' c_air W (the inertial and drag terms' dependence on the shape, dphi =
+        h' dW); what it leaves out (the centrifugal term's and the rotational inertia's
+        dependence on the shape, the gyroscopic term) is second order in W or 1e-4 smaller."""
         n = self.grid.n
         mass, mt = self._mass_matrix(rot)
+        t = rot[:, :, 2]
+        w4 = self._w[:, None, :, None]  # (j, 1, l, 1)
+        eye = np.eye(3)
+        # d(M_trans u)/dphi: M_trans u = -t_j x (W (t x u))_j; turning t_j outside gives
+        # (y_j . t_j) I - t_j y_j^T (y = W (t x u)), turning t_l inside
+        # -W_jl [(t_j x t_l) u_l^T - (t_l . u_l) hat(t_j)].
+        u = v + he * self._air * om
+        y = self._w @ _cross(t, u)
+        tt = _cross(t[:, None, :], t[None, :, :])  # (j, l, 3) t_j x t_l
+        config = -w4 * (np.transpose(tt, (0, 2, 1))[:, :, :, None] * u[None, None, :, :]
+                        - np.einsum("l,jab->jalb", np.einsum("la,la->l", t, u), hat(t)))
+        k = np.arange(n)
+        config[k, :, k, :] += (np.einsum("ja,ja->j", y, t)[:, None, None] * eye
+                               - t[:, :, None] * y[:, None, :])
+        # d cent/dW: cent_j = t_j x (W a)_j, a_l = W_l (W_l . t_l) - t_l |W_l|^2, so the
+        # block is W_jl hat(t_j) C_l, C_l = (W . t) I + W t^T - 2 t W^T, i.e.
+        # W_jl [(W_l . t_l) hat(t_j) + (t_j x W_l) t_l^T - 2 (t_j x t_l) W_l^T].
+        ot = np.einsum("la,la->l", om, t)
+        t_om = _cross(t[:, None, :], om[None, :, :])  # (j, l, 3) t_j x W_l
+        cent = w4 * (np.einsum("l,jab->jalb", ot, hat(t))
+                     + np.transpose(t_om, (0, 2, 1))[:, :, :, None] * t[None, None, :, :]
+                     - 2.0 * np.transpose(tt, (0, 2, 1))[:, :, :, None]
+                     * om[None, None, :, :])
+        mass = mass + he * (config + cent).reshape(3 * n, 3 * n)
         world = self._world_stiffness(rot, p)
         # K_phi = D^T (world) D - D^T diag(hat(R r)) with D the joints' first difference: the
         # joint moments' stiffness in the segments' turns (dphi = h' dW).
@@ -286,7 +348,21 @@ class Plant3D:
         stiff = y.reshape(3 * n, 3 * n)
         jac = mass + he * (self._damp + self._air * mt) + he * he * stiff
         self.jacobians += 1
+        if not factor:
+            return jac
         return dgetrf(jac, overwrite_a=True)[:2]
+
+    def _newton_residual(self, om: np.ndarray, rot0: np.ndarray, psi_base: np.ndarray,
+                         om_base: np.ndarray, he: float, p: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(G (3n,), R+, b): G(W+) = M(R+) (W+ - W^) - h' F(R+, W+) with R+ = exp(psi^ +
+        h' (W+ - psi^ x W+ / 2)) R_n."""
+        psi = psi_base + he * (om - 0.5 * _cross(psi_base, om))
+        rot = so3_exp(psi) @ rot0
+        force, b = self._forces(rot, om, p)
+        v = om - om_base
+        mv = self._mass_times(rot[:, :, 2], v) + self._inertia_times(rot, v)
+        return (mv - he * force).reshape(-1), rot, b
 
     def _substep(self, h: float, depth: int = 0) -> None:
         rot0, om0, t0 = self._rot, self._om, self.time_s
@@ -298,58 +374,66 @@ class Plant3D:
             psi_base = -r * r * psi_prev / (1.0 + 2.0 * r)
             om_base = ((1.0 + r) ** 2 * om0 - r * r * hist[1]) / (1.0 + 2.0 * r)
             he = h * (1.0 + r) / (1.0 + 2.0 * r)
-            om = om0 + r * (om0 - hist[1])  # linear extrapolation: Newton's first guess
+            # Newton's first guess: W extrapolated through the last two or three states.
+            om = _extrapolate([*self._older, (hist[1], hist[2]), (om0, t0)], t0 + h)
         else:
             psi_base, om_base, he, om = np.zeros_like(om0), om0, h, om0.copy()
         p = self.regulators.pressures_pa
         # Reuse the last step's factors if they were made for this h' and are young (the
         # matrix changes with the shape; a slow contraction below rebuilds them anyway).
         kept = self._factor
-        factor = (kept[:2] if kept is not None and kept[2] == he and kept[3] < _MAX_AGE
-                  else None)
-        age = kept[3] + 1 if factor is not None else 0
+        factor = (kept[:2] if kept is not None and kept[2] == he
+                  and t0 - kept[3] < _MAX_AGE_S - 1e-12 else None)
+        age, built = (kept[4] + 1, kept[3]) if factor is not None else (0, t0)
         converged = False
         last = 0.0
+        rebuilt = 0
         for _ in range(_MAX_NEWTON):
-            psi = psi_base + he * (om - 0.5 * np.cross(psi_base, om))
-            rot = so3_exp(psi) @ rot0
-            force, b = self._forces(rot, om, p)
+            g, rot, b = self._newton_residual(om, rot0, psi_base, om_base, he, p)
             if factor is None:
-                factor = self._iteration_matrix(rot, p, b, he)
-                age = 0
-            v = om - om_base
-            t = rot[:, :, 2]
-            mv = self._mass_times(t, v) + self._inertia_times(rot, v)
-            g = (mv - he * force).reshape(-1)
+                factor = self._iteration_matrix(rot, p, b, he, om, om - om_base)
+                age, built = 0, t0
+                rebuilt += 1
             delta = dgetrs(factor[0], factor[1], g)[0].reshape(-1, 3)
             big = float(np.max(np.abs(delta))) * he
             if big > 0.2:
                 delta *= 0.2 / big
             om = om - delta
             self.newton_iterations += 1
+            if self._trace is not None:
+                self._trace.append((self.time_s, age, float(np.max(np.abs(delta))) * he))
             size = float(np.max(np.abs(delta))) * he
-            rate = size / last if last > 0.0 else 1.0
+            # The contraction rate; for the first update of kept factors the rate they had
+            # (Hairer & Wanner's reuse of the last step's rate, RADAU5), else unknown.
+            if last > 0.0:
+                rate = size / last
+                self._rate = max(rate, 0.5 * self._rate) if age else rate
+            else:
+                rate = max(self._rate, _RATE_FLOOR) if age else 1.0
             if not np.isfinite(size):
                 break
             if size < _NEWTON_TOL_RAD or (rate < 1.0
                                           and rate / (1.0 - rate) * size < _NEWTON_TOL_RAD):
                 converged = True
                 break
-            # Contracting too slowly: a fresh Jacobian at the new guess.
-            if last > 0.0 and rate > _SLOW_RATE:
+            # Contracting too slowly with kept factors: fresh ones at the new guess (fresh
+            # factors that contract slowly have met a kink of the muscle law: a new Jacobian
+            # on either side of it does no better, so Newton goes on).
+            if last > 0.0 and rate > _SLOW_RATE and (age > 0 or rebuilt < 2):
                 factor = None
             last = size
-        self._factor = None if factor is None else (*factor, he, age)
+        self._factor = None if factor is None else (*factor, he, built, age)
         if not converged and depth < 4:
             self._factor = None
             self.substeps_halved += 1
             self._substep(h / 2, depth + 1)
             self._substep(h / 2, depth + 1)
             return
-        psi = psi_base + he * (om - 0.5 * np.cross(psi_base, om))
+        psi = psi_base + he * (om - 0.5 * _cross(psi_base, om))
         rot = so3_exp(psi) @ rot0
         # One step of the polar projection back onto SO(3) against round-off's drift.
         rot = 0.5 * rot @ (3.0 * np.eye(3) - np.swapaxes(rot, -1, -2) @ rot)
+        self._older = [] if hist is None else [(hist[1], hist[2])]
         self._history = (rot0, om0, t0)
         self._rot, self._om = rot, om
         self.time_s = t0 + h
