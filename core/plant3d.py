@@ -191,6 +191,19 @@ class Plant3D:
     def regulator_pressures_pa(self) -> np.ndarray:
         return self.regulators.pressures_pa.copy()
 
+    def kinetic_energy_j(self) -> float:
+        """1/2 W^T M(R) W, J: the segments' translational and rotational kinetic energy."""
+        om = self._om
+        mv = self._mass_times(self._rot[:, :, 2], om) + self._inertia_times(self._rot, om)
+        return 0.5 * float(np.sum(om * mv))
+
+    def energy_j(self) -> float:
+        """Kinetic plus the model's energy (bending, twist, muscles' work potential, weight)
+        at the regulators' pressures now, J: with constant pressures it can only fall
+        (damping, drag and BDF2's own dissipation)."""
+        return self.kinetic_energy_j() + float(
+            self.model.energy(self._rot, self.regulators.pressures_pa))
+
     def reset(self, rotations: np.ndarray | None = None, pressures_pa=None) -> None:
         n = self.grid.n
         if rotations is None:
