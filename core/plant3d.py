@@ -2,7 +2,8 @@
 rotations (issue 38; docs/model.md, "The 3D chain twin").
 
 A chain of n rigid segments on ``Rod3DModel``'s grid, segment k's rotation R_k (body -> world,
-rod3d's frames: z down, the clamp at the origin), its world angular velocity W_k, with
+rod3d's frames: z down, the clamp at the origin), its world angular velocity w_k (``omega``
+is its body-frame R_k^T w_k), with
 - the segments' translational inertia (mass m = rho A ds at each centre) and rotational inertia
   (body diag(m ds^2/12 + rho J_1 ds, m ds^2/12 + rho J_2 ds, rho (J_1 + J_2) ds)),
 - the joint moments of ``Rod3DModel.residual`` of ``perturbed_rig(rig)`` with the plants'
@@ -15,13 +16,13 @@ rod3d's frames: z down, the clamp at the origin), its world angular velocity W_k
 
 Equations of motion (d'Alembert over the segments' virtual turns dphi_k, world frame):
 
-    M(R) W' = F(R, W),  M = ds^2 (W_kj hat(t_k)^T hat(t_j))_kj + blockdiag(R_k I_b R_k^T)
-    F_k = -(R_k r_k - R_{k+1} r_{k+1}) - ds^2 t_k x sum_j W_kj W_j x (W_j x t_j)
-          - W_k x I_k W_k - (C_joint W)_k - (c_air ds / m) (M_trans W)_k
+    M(R) w' = F(R, w),  M = ds^2 (W_kj hat(t_k)^T hat(t_j))_kj + blockdiag(R_k I_b R_k^T)
+    F_k = -(R_k r_k - R_{k+1} r_{k+1}) - ds^2 t_k x sum_j W_kj w_j x (w_j x t_j)
+          - w_k x I_k w_k - (C_joint w)_k - (c_air ds / m) (M_trans w)_k
 
 with t_k = R_k e_3 the tangents, W_kj the planar plant's weights (the segment centres beyond
 both k and j), r the residual at the joints (segment i's frame) and R_n r_n = 0 past the tip. On
-a planar shape (R = R_x(-theta), W = -theta' e_1) it is the planar plant's equation term for
+a planar shape (R = R_x(-theta), w = -theta' e_1) it is the planar plant's equation term for
 term: hat(t_k)^T hat(t_j) restricted to e_1 is cos(theta_k - theta_j), the centrifugal term
 W sin(theta_k - theta_j) theta_j'^2.
 
@@ -29,29 +30,42 @@ Time stepping: variable-step BDF2 (backward Euler after a reset or a jump in the
 length), as the planar plant, on SO(3) in the chart R = exp(psi) R_n at the last state:
 psi_{n-1} = log(R_{n-1} R_n^T), psi^ = -r^2 psi_{n-1} / (1 + 2r), and
 
-    psi+ = psi^ + h' (W+ - psi^ x W+ / 2),  R+ = exp(psi+) R_n,
-    M(R+) (W+ - W^) = h' F(R+, W+)
+    psi+ = psi^ + h' (w+ - psi^ x w+ / 2),  R+ = exp(psi+) R_n,
+    M(R+) (w+ - w^) = h' F(R+, w+)
 
-(psi' = J_l(psi)^{-1} W = W - psi x W / 2 + O(psi^2): second order). Newton on W+ with the
-Jacobian M + h' (C_joint + c_air M_trans) + h'^2 K, K the joint moments' stiffness carried to the
-segments' turns: rod3d's residual Jacobian in the joints' turns, built here in ~0.2 ms instead
-of the ~5 ms of ``Rod3DModel.residual_jacobian`` (central differences over all 6n turns) because
-of its structure: a turn of joint j changes the curvature of joint j alone, so the elastic and
-muscle part is block-diagonal (3 x 3 blocks by central differences, all joints at once: 6
-batched evaluations), and the weight's part is analytic (``joint_stiffness``; a test checks
-both against ``residual_jacobian``). LAPACK dgetrf/dgetrs on the 3n x 3n system.
+(psi' = J_l(psi)^{-1} w = w - psi x w / 2 + O(psi^2): second order). Newton on w+ with the
+matrix M + h' (C_joint + c_air M_trans + the inertial, drag and centrifugal terms' dependence
+on R and w) + h'^2 K, K the joint moments' stiffness carried to the segments' turns: rod3d's
+residual Jacobian in the joints' turns, built here in well under a millisecond instead of the
+~5 ms of ``Rod3DModel.residual_jacobian`` (central differences over all 6n turns) from its
+structure: a turn of joint j changes the curvature of joint j alone, so the elastic and muscle
+part is block-diagonal (3 x 3 blocks by central differences, all joints at once: 6 batched
+evaluations), and the weight's part is analytic (``joint_stiffness``; a test checks it against
+``residual_jacobian``). LAPACK dgetrf/dgetrs on the 3n x 3n system; the LU factors are kept
+over steps (at most 20 ms of simulated time, for the same h') while Newton contracts by 0.3 or
+better, so a step of a held or slowly moving arm costs one residual and one back-substitution.
+Newton stops when the segments' turns are known to 1e-6 rad (the planar plant's criterion, the
+last step's contraction rate standing in for the first update's); a step whose Newton does not
+converge (a kink of the muscle law crossed) is halved, up to 4 times.
 
 What it leaves out, and why:
-- The Jacobian drops the configuration terms (dM/dR, the centrifugal and drag terms'
-  dependence on R and W, the gyroscopic term): Newton is then linear, not quadratic, in a fast
-  swing (it costs an iteration or two, measured in bench/bench_plant3d.py), but the Jacobian
-  stays cheap; the equations themselves keep every term.
+- Newton's matrix leaves out the centrifugal term's and the rotational inertia's dependence on
+  the shape and the gyroscopic term (second order in w, or ~1e-4 of the translational terms),
+  and kept factors are up to 20 ms old: Newton is linear rather than quadratic in a fast swing
+  (1.4-1.7 iterations a 5 ms step, bench/bench_plant3d.py); the equations keep every term, so
+  this costs iterations, not accuracy.
 - No error control of the sub-steps (the planar plant's): a period is cut into
-  ceil(dt / plant.max_step_s) equal sub-steps (one at 5 ms and 33 ms, two at 50 ms).
+  ceil(dt / plant.max_step_s) equal sub-steps (one at 5 ms and 33 ms, two at 50 ms). At 33 ms
+  the first second of a 0 -> 20 kPa swing is 19 mm off the 5 ms run at the tip, as the planar
+  plant at 1/30 s is 18 mm off its 1 ms run; the equilibria are exact at any dt.
 - As the planar plant and the 3D statics: no shear or extension (Kirchhoff), one tension per
   joint, the muscles' own inertia and their axial pull on the backbone.
-- The segments' axial spin inertia rho (J_1 + J_2) ds is the section's polar moment; the
-  torsion mode (~80 Hz) is far above the loop's and BDF2 damps it (L-stable).
+- The segments' axial spin inertia rho (J_1 + J_2) ds is the section's polar moment (its
+  share of the dynamics is ~1e-4 of the translational); the torsion modes (from ~80 Hz on the
+  round backbone) are far above the loop's and BDF2 damps them (L-stable).
+- Nothing holds the planar rig's curls in their plane but symmetry: on the round backbone they
+  are saddles (docs/model.md), and the plant leaves them from round-off, as the 3D PyElastica
+  judge does.
 """
 
 from __future__ import annotations
@@ -156,7 +170,6 @@ class Plant3D:
         d = np.eye(n) - np.eye(n, k=-1)
         self._damp = np.kron(self._c_joint * (d.T @ d), np.eye(3))
         self.substeps_halved = 0
-        self._trace = None
         self.newton_iterations = 0
         self.jacobians = 0
         self.reset()
@@ -413,8 +426,6 @@ class Plant3D:
                 delta *= 0.2 / big
             om = om - delta
             self.newton_iterations += 1
-            if self._trace is not None:
-                self._trace.append((self.time_s, age, float(np.max(np.abs(delta))) * he))
             size = float(np.max(np.abs(delta))) * he
             # The contraction rate; for the first update of kept factors the rate they had
             # (Hairer & Wanner's reuse of the last step's rate, RADAU5), else unknown.
