@@ -326,14 +326,17 @@ class Plant3D:
 
     def _iteration_matrix(self, rot: np.ndarray, p: np.ndarray, b: np.ndarray,
                           he: float, om: np.ndarray, v: np.ndarray, factor: bool = True):
-        """The LU factors of Newton's matrix dG/dW+ at ``rot``, with b = R_k r_k (n, 3) the
-        joint moments there, W+ = ``om`` and v = W+ - W^:
+        """The LU factors of Newton's matrix dG/dw+ at ``rot`` (the matrix itself if not
+        ``factor``), with b = R_k r_k (n, 3) the joint moments there, w+ = ``om`` and
+        v = w+ - w^:
 
-            M + h' (C_joint + c_air M_trans + d cent/dW + d(M_trans u)/dphi) + h'^2 K,
+            M + h' (C_joint + c_air M_trans + d cent/dw + d(M_trans u)/dphi) + h'^2 K,
 
-        u = v + h' c_air W (the inertial and drag terms' dependence on the shape, dphi =
-        h' dW); what it leaves out (the centrifugal term's and the rotational inertia's
-        dependence on the shape, the gyroscopic term) is second order in W or 1e-4 smaller."""
+        u = v + h' c_air w (the inertial and drag terms' dependence on the shape, dphi =
+        h' dw); what it leaves out (the centrifugal term's and the rotational inertia's
+        dependence on the shape, the gyroscopic term) is second order in w or 1e-4 smaller.
+        The shape terms cost ~0.2 ms and save a fifth of the iterations and a third of the
+        halvings at 33 ms (nothing at 5 ms)."""
         n = self.grid.n
         mass, mt = self._mass_matrix(rot)
         t = rot[:, :, 2]
@@ -343,19 +346,20 @@ class Plant3D:
         # (y_j . t_j) I - t_j y_j^T (y = W (t x u)), turning t_l inside
         # -W_jl [(t_j x t_l) u_l^T - (t_l . u_l) hat(t_j)].
         u = v + he * self._air * om
+        hat_t = hat(t)
         y = self._w @ _cross(t, u)
         tt = _cross(t[:, None, :], t[None, :, :])  # (j, l, 3) t_j x t_l
         config = -w4 * (np.transpose(tt, (0, 2, 1))[:, :, :, None] * u[None, None, :, :]
-                        - np.einsum("l,jab->jalb", np.einsum("la,la->l", t, u), hat(t)))
+                        - hat_t[:, :, None, :] * np.sum(t * u, axis=-1)[None, None, :, None])
         k = np.arange(n)
-        config[k, :, k, :] += (np.einsum("ja,ja->j", y, t)[:, None, None] * eye
+        config[k, :, k, :] += (np.sum(y * t, axis=-1)[:, None, None] * eye
                                - t[:, :, None] * y[:, None, :])
         # d cent/dW: cent_j = t_j x (W a)_j, a_l = W_l (W_l . t_l) - t_l |W_l|^2, so the
         # block is W_jl hat(t_j) C_l, C_l = (W . t) I + W t^T - 2 t W^T, i.e.
         # W_jl [(W_l . t_l) hat(t_j) + (t_j x W_l) t_l^T - 2 (t_j x t_l) W_l^T].
-        ot = np.einsum("la,la->l", om, t)
+        ot = np.sum(om * t, axis=-1)
         t_om = _cross(t[:, None, :], om[None, :, :])  # (j, l, 3) t_j x W_l
-        cent = w4 * (np.einsum("l,jab->jalb", ot, hat(t))
+        cent = w4 * (hat_t[:, :, None, :] * ot[None, None, :, None]
                      + np.transpose(t_om, (0, 2, 1))[:, :, :, None] * t[None, None, :, :]
                      - 2.0 * np.transpose(tt, (0, 2, 1))[:, :, :, None]
                      * om[None, None, :, :])
