@@ -102,6 +102,9 @@ _MAX_RATIO = 2.0
 # up to 1e3 a step in a swing (measured: factors kept 20 steps at 2 ms, or 3 at 33 ms).
 _MAX_AGE_S = 0.02
 _SLOW_RATE = 0.3
+# Kept factors serve an h' within this fraction of theirs (a loop whose period jitters by a
+# few per cent would otherwise rebuild them every step; their contraction rate is checked).
+_HE_SPREAD = 0.25
 # The rate assumed for kept factors' first update at least (their last step's may have been
 # a fresh Jacobian's quadratic tail, too good to carry over).
 _RATE_FLOOR = 0.01
@@ -412,7 +415,7 @@ class Plant3D:
         # Reuse the last step's factors if they were made for this h' and are young (the
         # matrix changes with the shape; a slow contraction below rebuilds them anyway).
         kept = self._factor
-        factor = (kept[:2] if kept is not None and kept[2] == he
+        factor = (kept[:2] if kept is not None and abs(he / kept[2] - 1.0) < _HE_SPREAD
                   and t0 - kept[3] < _MAX_AGE_S - 1e-12 else None)
         age, built = (kept[4] + 1, kept[3]) if factor is not None else (0, t0)
         converged = False

@@ -182,3 +182,17 @@ def test_reset_and_bad_dt(ring3):
         plant.step(0.0, [0.0, 0.0, 0.0])
     with pytest.raises(ValueError):
         plant.reset(np.eye(3))
+
+
+def test_a_jittering_period_keeps_newtons_factors_and_the_plane(planar_rig):
+    """The twin's period jitters by a few per cent: Newton's factors serve an h' within 25 %
+    of theirs (fewer than one rebuild in two steps; one a step before), and the planar rig's
+    out-of-plane x stays at round-off with them."""
+    plant = Plant3D(planar_rig, rod3d=STIFF)
+    dts = 0.005 * (1.0 + 0.1 * np.sin(1.7 * np.arange(600)))
+    worst = 0.0
+    for dt in dts:
+        plant.step(float(dt), (20e3, 0.0) if plant.time_s < 1.5 else (5e3, 15e3))
+        worst = max(worst, float(np.max(np.abs(plant.points_m[:, 0]))))
+    assert worst < 1e-15
+    assert plant.jacobians < 0.5 * len(dts)
