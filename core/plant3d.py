@@ -42,8 +42,9 @@ structure: a turn of joint j changes the curvature of joint j alone, so the elas
 part is block-diagonal (3 x 3 blocks by central differences, all joints at once: 6 batched
 evaluations), and the weight's part is analytic (``joint_stiffness``; a test checks it against
 ``residual_jacobian``). LAPACK dgetrf/dgetrs on the 3n x 3n system; the LU factors are kept
-over steps (at most 20 ms of simulated time, for the same h') while Newton contracts by 0.3 or
-better, so a step of a held or slowly moving arm costs one residual and one back-substitution.
+over steps (at most 20 ms of simulated time, for an h' within 25 % of theirs) while Newton
+contracts by 0.3 or better, so a step of a held or slowly moving arm costs one residual and one
+back-substitution.
 Newton stops when the segments' turns are known to 1e-6 rad (the planar plant's criterion, the
 last step's contraction rate standing in for the first update's); a step whose Newton does not
 converge (a kink of the muscle law crossed) is halved, up to 4 times.
