@@ -10,8 +10,8 @@ steps (one muscle, then two neighbours, then all but one; each held a third of t
 the arm swings, twists and holds. Each call of ``step(dt)`` is timed with
 ``time.perf_counter`` (wall time: the load shows in p99); the real-time factor is the simulated
 time over the wall time of all calls. Also printed: Newton iterations and Jacobians per step,
-halved sub-steps, and the tip's largest gap between dt = 5 ms and 33 ms runs (the stepper's
-accuracy at the loop's period). Nothing is asserted.
+halved sub-steps, and the tip's largest gap between dt = 5 ms and 33 ms runs in the first
+second of the first swing (the stepper's accuracy at the loop's period). Nothing is asserted.
 """
 
 from __future__ import annotations
@@ -92,18 +92,19 @@ def main() -> None:
                   f"| {r['max_ms']:.2f} ms | {r['rt_factor']:.0f}x | "
                   f"{r['newton_per_step']:.2f} | {r['jacobians_per_step']:.2f} | "
                   f"{r['halved']} |", flush=True)
-        # Over the first swing only: the later holds on this backbone are saddles
-        # (docs/model.md), left at times set by round-off.
+        # Over the first second of the swing only: the one-muscle shape it swings to is a
+        # saddle on this backbone (docs/model.md), which the two runs leave at times set by
+        # round-off (within 2 s at 20 kPa on four muscles).
+        span = min(1.0, args.sim_s / 3)
         ft = np.array([s for s, _ in out[0.005]["tips"]])
         fx = np.array([x for _, x in out[0.005]["tips"]])
         gap = 0.0
         for s, x in out[0.033]["tips"]:
-            if s <= args.sim_s / 3:
+            if s <= span:
                 ref = np.array([np.interp(s, ft, fx[:, a]) for a in range(3)])
                 gap = max(gap, float(np.linalg.norm(x - ref)))
         print(f"  {name}: the tip's largest gap between dt = 33 ms and 5 ms in the first "
-              f"{args.sim_s / 3:g} s (one muscle, 0 -> 20 kPa): {gap * 1e3:.1f} mm")
-
+              f"{span:g} s (one muscle, 0 -> 20 kPa): {gap * 1e3:.1f} mm")
 
 if __name__ == "__main__":
     main()
