@@ -40,6 +40,10 @@ import httpx
 import websockets
 
 TOKEN = "bench-token-0123456789"
+# The rig's muscle count (from /api/health) and each phase's trial target (--target): set in
+# main, read by the phases.
+N_MUSCLES = [2]
+PHASE_TARGET: list[dict] = [{"from_pressure_kpa": [15, 0]}]
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
@@ -50,14 +54,16 @@ def free_port() -> int:
 
 
 def start_server(tmp: str, port: int, state: str, in_process: bool,
-                 log_path: str | None = None, loop: str | None = None) -> subprocess.Popen:
+                 log_path: str | None = None, loop: str | None = None,
+                 rig: str | None = None) -> subprocess.Popen:
     env = dict(os.environ, SOFTARM_TOKEN=TOKEN)
     if in_process:
         env["SOFTARM_TWIN"] = "false"
     if loop is not None:  # the loop as a thread of the web process, or a process of its own
         env["SOFTARM_LOOP_PROCESS"] = "true" if loop == "process" else "false"
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--db", f"{tmp}/b.db",
-                             "--port", str(port), "--viser-port", "0", "--state", state],
+                             "--port", str(port), "--viser-port", "0", "--state", state,
+                             *(["--rig", rig] if rig else [])],
                             env=env, stdout=subprocess.DEVNULL,
                             stderr=open(log_path, "w") if log_path else subprocess.DEVNULL)
     deadline = time.monotonic() + 60
@@ -257,7 +263,8 @@ def busy_phase(http: httpx.Client, seconds: float, spinners: int, twin: Twin | N
     ends: dict[str, int] = {}
     faults: list[str] = []
     steps_p99: list[float] = []
-    targets = itertools.cycle(([5.0, 0.0], [0.0, 5.0]))
+    n = N_MUSCLES[0]
+    targets = itertools.cycle(([5.0] + [0.0] * (n - 1), [0.0, 5.0] + [0.0] * (n - 2)))
     t_end = time.monotonic() + seconds
     try:
         while time.monotonic() < t_end:
@@ -288,7 +295,7 @@ def busy_phase(http: httpx.Client, seconds: float, spinners: int, twin: Twin | N
                 faults.append((loop.get("fault") or {}).get("reason", "?"))
                 http.post("/api/resume")
                 time.sleep(1.0)
-            http.post("/api/pressure", json={"pressure_kpa": [0, 0]})
+            http.post("/api/pressure", json={"pressure_kpa": [0] * N_MUSCLES[0]})
             time.sleep(1.0)  # the arm hangs back toward rest between trials
     finally:
         for pr in procs:
@@ -313,7 +320,7 @@ def phase(http: httpx.Client, name: str, seconds: float, twin: Twin | None) -> d
     wall0 = time.monotonic()
     t_before = twin.sample() if twin is not None else None
     r = http.post("/api/trials", json={"name": f"bench {name}", "timeout_s": seconds + 30,
-                                       "target": {"from_pressure_kpa": [15, 0]},
+                                       "target": PHASE_TARGET[0],
                                        "controller": {"stop_error": 1e-3}})
     r.raise_for_status()
     tid = r.json()["id"]
@@ -343,7 +350,7 @@ def phase(http: httpx.Client, name: str, seconds: float, twin: Twin | None) -> d
     if state["state"] in ("fault", "estop"):
         http.post("/api/resume")
         time.sleep(1.0)
-    http.post("/api/pressure", json={"pressure_kpa": [0, 0]})
+    http.post("/api/pressure", json={"pressure_kpa": [0] * N_MUSCLES[0]})
     row = {"phase": name, "p50_ms": loop["step_p50_ms"], "p99_ms": max(window_p99),
            "p99_windows_ms": window_p99,
            # What the worst window's step was made of (the phase-end parts are the last 20 s).
@@ -386,17 +393,26 @@ def main() -> int:
     ap.add_argument("--loop", choices=("thread", "process"), default=None,
                     help="the control loop as a thread of the web process or a process of its "
                     "own (loop_process; default: the server's setting)")
+    ap.add_argument("--rig", help="the rig file the server runs (default: the server's, "
+                    "rigs/sim.toml); e.g. rigs/sim_ring3.toml, the 3D rig and its two cameras")
+    ap.add_argument("--target", default=None,
+                    help="each phase's trial target as JSON (default: 15 kPa on muscle 1)")
     args = ap.parse_args()
+    if args.target is not None:
+        PHASE_TARGET[0] = json.loads(args.target)
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
         proc = start_server(tmp, port, args.state, args.in_process, args.server_log,
-                            args.loop)
+                            args.loop, args.rig)
         twin = None if args.in_process else Twin(proc.pid)
         close_browser = None
         try:
             with httpx.Client(base_url=f"http://127.0.0.1:{port}", headers=AUTH,
                               timeout=10) as http:
                 time.sleep(2.0)
+                N_MUSCLES[0] = int(http.get("/api/health").json()["n_muscles"])
+                if args.target is None:
+                    PHASE_TARGET[0] = {"from_pressure_kpa": [15] + [0] * (N_MUSCLES[0] - 1)}
                 idle = phase(http, "idle", args.seconds, twin)
                 if not args.no_browser:
                     close_browser = browser_dashboard(port)
