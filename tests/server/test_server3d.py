@@ -52,6 +52,12 @@ def test_a_3d_trial_converges_through_both_cameras_and_is_recorded_in_3d(srv):
     # The last marker's tangent (its frame's third column) points where the target's does.
     want = so3_exp(np.array(target["rotvec_markers_rad"]))[-1][:, 2]
     assert float(frames[-1][:, 2] @ want) > np.cos(np.radians(10.0))
+    # Played back, an instant carries the rod and the target's in 3D (the viser view's).
+    at = srv.http.get(f"/api/trials/{tid}/at", params={"t_s": end["time_to_converge_s"]}).json()
+    assert len(at["points3d_m"]) == 11 and at["points3d_m"][0] == [0.0, 0.0, 0.0]
+    # (Its centreline is of the target's observable grid frames, geodesic between markers 30 mm
+    # apart: 0.7 mm from the statics' tip here.)
+    assert np.linalg.norm(np.array(at["target_points3d_m"][-1]) - tip) < 2e-3
 
 
 @pytest.mark.parametrize("body, status, field, words", [

@@ -778,6 +778,10 @@ class PlaybackInstant(BaseModel):
     points_markers_m: list[list[float | None] | None] | None = None
     confidence: list[float | None] | None = None
     target_rotvec_markers_rad: list[list[float | None] | None] | None = None
+    # ... and its rod in 3D for the viser view: the clamp and the markers' centres, and the
+    # target's centreline (m, the same frame).
+    points3d_m: list[list[float]] | None = None
+    target_points3d_m: list[list[float]] | None = None
 
 
 class TrackingSummaryPublic(BaseModel):

@@ -28,6 +28,8 @@ from app.server.records.frames import FrameRecord, read_index
 from app.server.records.three_d import sample_fields
 from core.estimation import grid_from_markers
 from core.kinematics import centreline
+from core.loop import centreline3d
+from core.rod3d import so3_exp
 
 __all__ = ["TrialTimeline", "PlaybackCache"]
 
@@ -43,6 +45,8 @@ class TrialTimeline:
     directory: Path | None = None  # where the frames are
     # A 3D trial's target frames (its record's rotation vectors, issue 38); None when planar.
     target_rotvec: list | None = None
+    # ... and its frames on the grid, for its ghost in 3D (None when planar or not recorded).
+    target_rotvec_grid: list | None = None
 
     @property
     def duration_s(self) -> float:
@@ -86,7 +90,19 @@ class TrialTimeline:
                    command_kpa=command,
                    measured_kpa=vector_of(s.measured_pa_json, 1e-3, 4) or [None] * len(command),
                    error_norm=s.error_norm)
-        out.update(sample_fields(s))  # a 3D sample's markers (nothing for a planar one)
+        three = sample_fields(s)  # a 3D sample's markers (nothing for a planar one)
+        out.update(three)
+        if three.get("points_markers_m"):
+            # The viser view's 3D rod (app/server/viz.py, as a live snapshot's ``points3d_m``):
+            # the clamp and the markers' triangulated centres (the grid's frames are not
+            # recorded); its side view (y, z) for the planar drawing.
+            pts = [[0.0, 0.0, 0.0]] + [p for p in three["points_markers_m"] if p is not None]
+            out["points3d_m"] = pts
+            out["points_m"] = [[p[1], p[2]] for p in pts]
+        if self.target_rotvec_grid is not None:
+            rot = so3_exp(np.asarray(self.target_rotvec_grid, float))
+            out["target_points3d_m"] = [[round(float(v), 5) for v in row]
+                                        for row in centreline3d(grid.ds, rot)]
         return out
 
 
@@ -127,9 +143,10 @@ class PlaybackCache:
                 record = json.loads(row.target_json)
                 target = record.get("theta_markers_rad")
                 target_rotvec = record.get("rotvec_markers_rad") or None
+                target_grid = record.get("rotvec_grid_rad") or None
             directory = lab.frames_path(frames_dir)
             frames = read_index(directory) if directory is not None else []
             tl = TrialTimeline(trial_id, status, [s.t_s for s in samples], samples, target,
-                               frames, directory, target_rotvec)
+                               frames, directory, target_rotvec, target_grid)
             self._timeline = tl
             return tl
