@@ -13,10 +13,10 @@ muscles sit around the backbone, made from pressures or from a bend per section.
   refused with the largest magnitude that direction allows.
 
 A target's frames are the observable ones (core/estimation3d.py): the shape's frames at the
-markers (core.rod3d.frames_at), their twist dropped by parallel transport along their
-tangents, and back onto the grid by the estimator's geodesic rule; so a camera estimate of
-the target's shape is the target to the estimate's precision. ``theta_*`` hold their bend
-angles (core.estimation.bend_angles), what planar plots show.
+markers (core.rod3d.frames_at) and on the grid (its segments), each set with its twist
+dropped by parallel transport of the clamp's frame along its tangents; so a camera estimate
+of the target's shape is the target at the markers to the estimate's precision. ``theta_*``
+hold their bend angles (core.estimation.bend_angles), what planar plots show.
 """
 
 from __future__ import annotations
@@ -27,10 +27,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.estimation import bend_angles
-from core.estimation3d import grid_frames_from_markers, observable_frames
+from core.estimation3d import observable_frames
 from core.loop import Target
 from core.params import RigParams
-from core.rod3d import MuscleLayout3D, Statics3D, frames_at
+from core.rod3d import MuscleLayout3D, Statics3D, frames_at, transport_frames
 
 __all__ = ["Section", "sections_of", "target3d_from_pressures", "bend_pressures",
            "target3d_from_rotations", "Target3DError", "bracket_weights"]
@@ -69,7 +69,11 @@ def target3d_from_rotations(statics: Statics3D, rotations: np.ndarray, source: s
     # The frames the cameras can see (core/estimation3d.py): the shape's twist dropped, as
     # it is from every estimate the loop compares with this target.
     markers = observable_frames(frames_at(model.grid, rot, clamp), clamp)
-    on_grid = grid_frames_from_markers(model.grid, markers, clamp)
+    # On the grid, the shape's own tangents with the twist dropped the same way (the planar
+    # target's rule: the statics' theta on the grid, not one interpolated from the markers:
+    # with those the 3D QP at the target itself asked 1529/9/9 Pa of a 1500/0/0 Pa shape, a
+    # realizability residual of 2.05 against 0.0003 now).
+    on_grid = transport_frames(clamp, rot[:, :, 2])
     tangent = clamp[:, 2]
     tip = model.centreline(rot)[-1]
     return Target(bend_angles(markers, tangent), bend_angles(on_grid, tangent), source,

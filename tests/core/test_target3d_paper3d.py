@@ -80,7 +80,7 @@ def test_a_target_from_pressures_is_the_statics_shape_and_its_angles_are_its_ben
     np.testing.assert_allclose(t.rotations_markers[:, :, 2], true_markers[:, :, 2], atol=1e-12)
     np.testing.assert_allclose(t.rotations_markers,
                                transport_frames(model.clamp_rotation, true_markers[:, :, 2]))
-    # On the grid, the estimator's geodesic rule between them: within a degree of the shape.
+    # On the grid, the shape's own tangents.
     cos = np.clip(np.sum(t.rotations_grid[:, :, 2] * shape.rotations[:, :, 2], axis=1), -1, 1)
     assert np.degrees(np.arccos(cos)).max() < 1.0
     np.testing.assert_allclose(t.tip_m, shape.tip_m, atol=1e-12)

@@ -776,6 +776,11 @@ def _await_published_state(lab: Lab, state: str, timeout_s: float = 1.0) -> None
 # converges to them. So above it the nearest static shape is searched for (core.reach) and
 # decides.
 UNREACHABLE_RESIDUAL = 1.0
+# Targets made by pressures (from_pressure_kpa; a bend per section, issue 38): the arm's own
+# static shapes, reachable by construction. (A 3D target twisted by gravity loses its twist
+# to the cameras, core/estimation3d.py, so its residual at e = 0 can read far above 1 though
+# the QP finds its pressures: 37 on 4/1/0 kPa, the pressures to 0.25 kPa.)
+MADE_BY_PRESSURES = ("pressure", "direction")
 
 
 def target_residual(lab: Lab, target, config) -> float:
@@ -800,7 +805,7 @@ def needs_reach_search(residual: float, source: str | None) -> bool:
     """Whether the residual alone leaves the target's reach open: above UNREACHABLE_RESIDUAL,
     for a target not made from pressures (those are the arm's own shapes, reachable by
     construction: their nearest shape is 1e-6 rad away)."""
-    return not residual <= UNREACHABLE_RESIDUAL and source != "pressure"
+    return not residual <= UNREACHABLE_RESIDUAL and source not in MADE_BY_PRESSURES
 
 
 def target_reach(lab: Lab, target, config, source: str | None) -> dict[str, Any]:
