@@ -8,7 +8,7 @@ BIN := $(VENV)/bin
 RUN_STAMP := $(VENV)/.installed-run
 DEV_STAMP := $(VENV)/.installed-dev
 
-.PHONY: run test lint bench clean
+.PHONY: run run3d test lint bench clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -25,6 +25,10 @@ $(DEV_STAMP): $(BIN)/python pyproject.toml
 
 run: $(RUN_STAMP)
 	$(BIN)/softarm serve --rig rigs/sim.toml
+
+# The 3D arm (issue 38): three muscles around the backbone, two cameras, the 3D controller.
+run3d: $(RUN_STAMP)
+	$(BIN)/softarm serve --rig rigs/sim_ring3.toml
 
 test: $(DEV_STAMP)
 	$(BIN)/ruff check .
