@@ -1,6 +1,8 @@
 """Posture convergence in 3D (issue 38): the paper's controller in its 3D form
 (core/controller3d.py) on the 3D PyElastica rod (core/plant_elastica3d.py), from rest to a
-target shape, in lock-step, as core.experiments.run_trial does in the plane.
+target shape, in lock-step, as core.experiments.run_trial does in the plane. ``Trial3DSpec.plant``
+"chain" runs it on the 3D chain (core/plant3d.py) instead: the controller's own model, a twin,
+not a validation. The backbone is the rig file's [rod3d] unless ``rod3d=`` is given.
 
 - Targets: the 3D model's statics (core/rod3d.py, ``Statics3D`` with the arm's muscle law,
   the rig's [plant] scales, as the planar chain's targets) at a pressure vector, named by
@@ -29,7 +31,6 @@ from core.controller3d import QPController3D
 from core.experiments import perturb_rig
 from core.params import RigParams
 from core.plant import perturbed_rig
-from core.plant_elastica3d import ElasticaPlant3D
 from core.procedure import ConvergenceRule
 from core.rod3d import (
     MuscleLayout3D,
@@ -41,8 +42,12 @@ from core.rod3d import (
     so3_log,
 )
 
-__all__ = ["Target3D", "Trial3DSpec", "trial_parts", "target_from_statics", "estimate_rotations",
+__all__ = ["PLANTS3D", "Target3D", "Trial3DSpec", "trial_parts", "target_from_statics", "estimate_rotations",
            "error_norm3d", "run_trial3d", "direction_targets"]
+
+
+# The 3D plants a trial may run on (Trial3DSpec.plant).
+PLANTS3D = ("elastica", "chain")
 
 
 @dataclass(frozen=True)
@@ -69,6 +74,9 @@ class Trial3DSpec:
     # overrides of the rig's [controller] (e.g. {"regularization": 1e-3}); P or PD form;
     # model_correction is False unless given here (run_trial3d)
     controller: tuple[tuple[str, object], ...] = ()
+    # the simulated arm: "elastica" (PyElastica's 3D Cosserat rod, core/plant_elastica3d.py:
+    # the independent judge) or "chain" (core/plant3d.py: the controller's own model, a twin)
+    plant: str = "elastica"
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "duration_s", "hold_s"):
@@ -79,6 +87,8 @@ class Trial3DSpec:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be non-negative, got {v!r}")
+        if self.plant not in PLANTS3D:
+            raise ValueError(f"plant must be one of {', '.join(PLANTS3D)}, got {self.plant!r}")
 
 
 def target_from_statics(rig: RigParams, layout: MuscleLayout3D, pressures_pa, label: str = "",
@@ -143,15 +153,42 @@ def error_norm3d(markers: np.ndarray, target_markers: np.ndarray) -> float:
 def trial_parts(rig: RigParams, layout: MuscleLayout3D, spec: Trial3DSpec,
                 rod3d: Rod3DParams | None = None):
     """(config, controller, plant, noise rng) of one 3D trial: the controller on the nominal
-    model at the spec's rate and settings, the plant perturbed by the spec's seed."""
+    model at the spec's rate and settings, the plant (``spec.plant``) perturbed by the spec's
+    seed. The backbone: ``rod3d``, else the rig file's [rod3d] (``rig.rod3d``), for the plant
+    as for the controller's model (core/rod3d.py reads the rig's by itself; the PyElastica rod
+    is given it here)."""
+    rod3d = rod3d or rig.rod3d
     # The model correction is off unless the spec asks for it (("model_correction", True)):
     # the issue-38 trials were reported on the paper's programme before the 3D controller had
     # it, and their commands keep meaning that (the rig's default is on, as in the plane).
     changes = {"model_correction": False, **dict(spec.controller)}
     config = dataclasses.replace(rig.controller, rate_hz=spec.rate_hz, **changes)
     ctrl = QPController3D(rig, layout, config, rod3d=rod3d)
-    plant = ElasticaPlant3D(perturb_rig(rig, spec.seed, spec.perturbation), layout, rod3d=rod3d)
+    plant = _plant3d(spec.plant, perturb_rig(rig, spec.seed, spec.perturbation), layout, rod3d)
     return config, ctrl, plant, np.random.default_rng(spec.seed)
+
+
+def _plant3d(name: str, rig: RigParams, layout: MuscleLayout3D, rod3d: Rod3DParams | None):
+    if name == "chain":
+        from core.plant3d import Plant3D
+
+        return Plant3D(rig, layout, rod3d=rod3d)
+    if name != "elastica":
+        raise ValueError(f"plant must be one of {', '.join(PLANTS3D)}, got {name!r}")
+    try:
+        from core.plant_elastica3d import ElasticaPlant3D
+    except ImportError as exc:
+        raise ValueError(str(exc)) from exc
+    return ElasticaPlant3D(rig, layout, rod3d=rod3d)
+
+
+def max_twist_per_m(plant) -> float:
+    """The largest |kappa_3| along the plant's rod (1/m): the PyElastica rod's own curvature
+    vector, the chain's from its joints (core/rod3d.py ``Rod3DModel.curvature``)."""
+    kappa = getattr(plant, "curvature_per_m", None)
+    if kappa is None:
+        kappa = plant.model.curvature(plant.rotations)
+    return float(np.max(np.abs(kappa[:, 2])))
 
 
 def run_trial3d(rig: RigParams, layout: MuscleLayout3D, target: Target3D, spec: Trial3DSpec,
@@ -187,13 +224,13 @@ def run_trial3d(rig: RigParams, layout: MuscleLayout3D, target: Target3D, spec: 
             true_errs.append(round(error_norm3d(frames_at(grid, rot, clamp), target.markers), 5))
             cmds.append([round(float(v), 1) for v in res.pressures_pa])
             tips.append([round(float(v), 5) for v in plant.points_m[-1]])
-            twist.append(round(float(np.max(np.abs(plant.curvature_per_m[:, 2]))), 4))
+            twist.append(round(max_twist_per_m(plant), 4))
         plant.step(dt, res.pressures_pa)
     final = err
     converged = rule.converged_at is not None and final < config.stop_error
     tip = plant.points_m[-1]
     return {
-        "label": target.label, "seed": spec.seed,
+        "label": target.label, "seed": spec.seed, "plant": spec.plant,
         "target_kpa": [v / 1e3 for v in target.pressures_pa],
         "target_stable": target.stable,
         "converged": bool(converged),
@@ -203,7 +240,7 @@ def run_trial3d(rig: RigParams, layout: MuscleLayout3D, target: Target3D, spec: 
                                          target.markers),
         "final_tip_gap_mm": 1e3 * float(np.linalg.norm(tip - np.array(target.tip_m))),
         "final_pressures_kpa": [float(v) / 1e3 for v in res.pressures_pa],
-        "final_max_twist_per_m": float(np.max(np.abs(plant.curvature_per_m[:, 2]))),
+        "final_max_twist_per_m": max_twist_per_m(plant),
         "qp_failures": failed,
         "t_s": [round(i * record_every * dt, 4) for i in range(len(errs))],
         "error": errs, "true_error": true_errs, "command_pa": cmds, "tip_m": tips,

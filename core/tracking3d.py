@@ -1,6 +1,7 @@
 """A cone for the 3D arm (issue 38): the tip circling, the bend direction turning around the
 ring at ``f`` with a fixed bend magnitude, as target shapes of the model's statics; and its
-tracking trial on the 3D PyElastica rod, beside core.experiments3d.run_trial3d.
+tracking trial on the 3D PyElastica rod (or the 3D chain twin: ``Trial3DSpec.plant``), beside
+core.experiments3d.run_trial3d.
 
 The pressure law (``cone_trajectory``) is the model's inverse statics for a bend direction and a
 magnitude, not a closed-form law of the phase. Two closed forms were tried on the nominal
@@ -272,7 +273,7 @@ def run_tracking3d(rig: RigParams, layout: MuscleLayout3D, cone: Cone3D, spec: T
 
     lag = np.array(lag_all)
     return {
-        "seed": spec.seed, "lead_s": lead_s, "feedforward_weight": feedforward_weight,
+        "seed": spec.seed, "plant": spec.plant, "lead_s": lead_s, "feedforward_weight": feedforward_weight,
         "hold_first": hold_first,
         "frequency_hz": cone.frequency_hz, "magnitude_kpa": cone.magnitude_pa / 1e3,
         "cycle_rms_error": cycle_rms(t_arr, err_arr, cone.cycle_s),
