@@ -42,8 +42,9 @@ from core.rod3d import (
     so3_log,
 )
 
-__all__ = ["PLANTS3D", "Target3D", "Trial3DSpec", "trial_parts", "target_from_statics", "estimate_rotations",
-           "error_norm3d", "run_trial3d", "direction_targets"]
+__all__ = ["PLANTS3D", "Target3D", "Trial3DSpec", "trial_parts", "target_from_statics",
+           "estimate_rotations", "error_norm3d", "run_trial3d", "direction_targets",
+           "max_twist_per_m"]
 
 
 # The 3D plants a trial may run on (Trial3DSpec.plant).

@@ -273,8 +273,8 @@ def run_tracking3d(rig: RigParams, layout: MuscleLayout3D, cone: Cone3D, spec: T
 
     lag = np.array(lag_all)
     return {
-        "seed": spec.seed, "plant": spec.plant, "lead_s": lead_s, "feedforward_weight": feedforward_weight,
-        "hold_first": hold_first,
+        "seed": spec.seed, "plant": spec.plant, "lead_s": lead_s,
+        "feedforward_weight": feedforward_weight, "hold_first": hold_first,
         "frequency_hz": cone.frequency_hz, "magnitude_kpa": cone.magnitude_pa / 1e3,
         "cycle_rms_error": cycle_rms(t_arr, err_arr, cone.cycle_s),
         "cycle_rms_true_error": cycle_rms(t_arr, true_arr, cone.cycle_s),

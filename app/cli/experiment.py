@@ -1,5 +1,8 @@
 """`softarm experiment convergence|gain-sweep|replication|tracking`: the paper's experiments on
-the sim, and tracking a moving shape (issue 26, beyond the paper).
+the sim, and tracking a moving shape (issue 26, beyond the paper). On a 3D rig (muscles around
+the backbone, issue 38) ``convergence`` and ``tracking`` run the 3D experiments instead
+(app/cli/experiment3d.py: the posture targets of core/experiments3d.py, the cone of
+core/tracking3d.py); the planar options they cannot take are refused in one line.
 
 Each writes a PNG, a JSON file and a markdown table into ``--out`` and prints a progress bar.
 
@@ -50,7 +53,7 @@ EXIT_INTERRUPTED = 130
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", default=None, help="rig file (default rigs/sim.toml)")
     p.add_argument("--rate-hz", type=float, default=30.0, help="control rate (2 = the paper's)")
-    p.add_argument("--seed", type=int, default=0, help="first trial's seed")
+    p.add_argument("--seed", type=int, default=0, help="first trial's seed (planar rigs)")
     p.add_argument("--out", default="out", help="output folder")
     p.add_argument("--duration-s", type=float, default=15.0, help="simulated time per trial")
     p.add_argument("--delay-s", type=float, default=0.0, help="measurement delay")
@@ -59,12 +62,15 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="state from the plant + noise, or through rendered camera frames")
     p.add_argument("--perturbation", type=float, default=0.05,
                    help="relative std of the plant's E and muscle force per seed")
-    p.add_argument("--plant", choices=PLANTS, default="chain",
+    p.add_argument("--plant", default=None, metavar="{" + ",".join(PLANTS) + "}",
                    help="the simulated arm: the chain twin, PyElastica's Cosserat rod with its "
                         "clamp at element 0's centre (elastica) or with PyElastica's end clamp "
                         "(elastica-endclamp: statics 0.08-0.13 off the controller's model; "
                         "needs .[elastica]); lock-step, not real time. Offsets of its E, muscle "
-                        "force and damping: --sweep plant.youngs_modulus_scale=... etc.")
+                        "force and damping: --sweep plant.youngs_modulus_scale=... etc. "
+                        "Default: chain; on a 3D rig elastica (the 3D Cosserat rod, the judge) "
+                        "where installed, else chain (the 3D chain: the controller's own model, "
+                        "a twin)")
     p.add_argument("--model-correction", action=argparse.BooleanOptionalAction, default=None,
                    help="estimate the model's moment error online while the arm holds and take "
                         "it out of l (beyond the paper; default: the rig's "
@@ -84,16 +90,24 @@ def _common(p: argparse.ArgumentParser) -> None:
 def register(sub: argparse._SubParsersAction) -> None:
     exp = sub.add_parser("experiment", help="run one of the paper's experiments on the sim")
     esub = exp.add_subparsers(dest="experiment", metavar="EXPERIMENT", required=True)
-    c = esub.add_parser("convergence", help="posture convergence (paper Fig. 6)")
+    c = esub.add_parser("convergence", help="posture convergence (paper Fig. 6; on a 3D rig "
+                        "the 3D controller toward bends in four directions, issue 38)")
     c.add_argument("--pressures-kpa", type=float, nargs="+", default=None,
                    help="targets: the shapes at these pressures on muscle 1 alone "
-                        "(default 10 20 30)")
+                        "(default 10 20 30; planar rigs)")
     c.add_argument("--targets-kpa", nargs="+", default=None, metavar="P1,P2,...",
                    help="targets: the shapes at these pressure vectors, one comma-separated "
-                        "value per muscle each (e.g. 0,15,15,0 20,0,0,20 on a four-muscle rig)")
-    c.add_argument("--trials", type=int, default=5)
+                        "value per muscle each (e.g. 0,15,15,0 20,0,0,20 on a four-muscle rig; "
+                        "planar rigs)")
+    c.add_argument("--trials", type=int, default=None, help="seeds per target (default 5; "
+                   "planar rigs)")
+    c.add_argument("--magnitudes-kpa", type=float, nargs="+", default=None,
+                   help="3D rigs: the bend magnitudes, each in four directions (on muscle 1, "
+                        "between 1 and 2, on 2, between 2 and 3: core.experiments3d"
+                        ".direction_targets; default 2 4 6)")
+    _seeds_argument(c)
     _common(c)
-    c.set_defaults(handler=run_convergence)
+    c.set_defaults(handler=run_convergence, duration_s=None, seed=None)
     g = esub.add_parser("gain-sweep", help="gain lower bound trade-off (section V)")
     g.add_argument("--lower-bounds", type=float, nargs="+", default=[1e4, 3e4, 1e5, 3e5, 1e6])
     g.add_argument("--trials", type=int, default=5)
@@ -106,13 +120,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.set_defaults(handler=run_replication)
     k = esub.add_parser("tracking", help="follow a shape that moves between two static shapes "
                         "(issue 26, beyond the paper)")
-    k.add_argument("--between-kpa", nargs="+", default=["10,0", "0,10"], metavar="P1,P2,...",
+    k.add_argument("--between-kpa", nargs="+", default=None, metavar="P1,P2,...",
                    help="the two endpoints: the shapes at these pressure vectors (kPa, one value "
-                        "per muscle); P(t) goes between them by a raised cosine")
-    k.add_argument("--frequency-hz", type=float, nargs="+", default=[0.05, 0.1, 0.2, 0.5])
+                        "per muscle); P(t) goes between them by a raised cosine (default 10,0 "
+                        "0,10; planar rigs)")
+    k.add_argument("--frequency-hz", type=float, nargs="+", default=None,
+                   help="default 0.05 0.1 0.2 0.5; on a 3D rig the cone's turns per second, "
+                        "default 0.1")
     k.add_argument("--cycles", type=float, default=2.0,
                    help="trial length in cycles of each frequency (unless --duration-s)")
-    k.add_argument("--trials", type=int, default=1, help="seeds per frequency")
+    k.add_argument("--trials", type=int, default=None, help="seeds per frequency (default 1; "
+                   "planar rigs)")
+    k.add_argument("--magnitude-kpa", type=float, default=None,
+                   help="3D rigs: the cone's bend, that of this pressure on one muscle "
+                        "(core.tracking3d.cone_trajectory; default 4)")
+    k.add_argument("--phases", type=int, default=None,
+                   help="3D rigs: the cone's precomputed shapes per turn (default 36)")
+    _seeds_argument(k)
     k.add_argument("--mode", choices=("p", "pd"), default=None,
                    help="the controller's form (default: the rig's)")
     k.add_argument("--lead-s", type=float, default=None,
@@ -120,7 +144,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "constant; 0 switches the lead off)")
     k.add_argument("--feedforward-weight", type=float, default=None,
                    help="weight of the QP's pull toward the target's static pressures "
-                        "(0 switches the feedforward off)")
+                        "(0 switches the feedforward off; default: the planar QP's, on a 3D "
+                        "rig 0)")
     k.add_argument("--no-rate", action="store_true",
                    help="PD form with omega* = 0 instead of the target's rate")
     k.add_argument("--oracle-feedforward", action="store_true",
@@ -131,7 +156,29 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="PD form: the target's exact rate as omega*, not passed through the "
                         "velocity estimate's low-pass")
     _common(k)
-    k.set_defaults(handler=run_tracking_experiment, duration_s=None)
+    k.set_defaults(handler=run_tracking_experiment, duration_s=None, seed=None)
+
+
+def _seeds_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seeds", type=int, nargs="+", default=None,
+                   help="3D rigs: the trials' seeds (each seed: the plant's E and muscle force "
+                        "perturbed, the noise drawn; default 0)")
+
+
+# A planar run's defaults of the options whose default is None so that a 3D rig can refuse
+# them when given (app/cli/experiment3d.py), and the 3D experiments' own options.
+PLANAR_DEFAULTS = {"convergence": {"trials": 5, "duration_s": 15.0, "seed": 0},
+                   "tracking": {"trials": 1, "seed": 0, "between_kpa": ("10,0", "0,10"),
+                                "frequency_hz": (0.05, 0.1, 0.2, 0.5)}}
+THREE_D_ONLY = (("seeds", "--seeds", "--seed and --trials"),
+                ("magnitudes_kpa", "--magnitudes-kpa", "--pressures-kpa or --targets-kpa"),
+                ("magnitude_kpa", "--magnitude-kpa", "--between-kpa"),
+                ("phases", "--phases", None))
+
+
+def _is_3d(args: argparse.Namespace) -> bool:
+    """Whether ``--rig`` is a 3D rig (muscles around the backbone)."""
+    return not load_rig(args.rig, planar=False).planar
 
 
 class ProgressBar:
@@ -179,8 +226,24 @@ def _spec(args: argparse.Namespace) -> TrialSpec:
                      controller=_choice(args))
 
 
+def _planar_options(args: argparse.Namespace) -> None:
+    """A planar run: the 3D experiments' options refused, the planar defaults filled in."""
+    for dest, flag, instead in THREE_D_ONLY:
+        if getattr(args, dest, None) is not None:
+            raise ValueError(f"{flag}: 3D rigs only (muscles around the backbone)"
+                             + (f"; a planar rig takes {instead}" if instead else ""))
+    for dest, value in PLANAR_DEFAULTS.get(args.experiment, {}).items():
+        if getattr(args, dest) is None:
+            setattr(args, dest, list(value) if isinstance(value, tuple) else value)
+    if args.plant is None:
+        args.plant = "chain"
+    if args.plant not in PLANTS:
+        raise ValueError(f"--plant {args.plant}: unknown plant (one of {', '.join(PLANTS)})")
+
+
 def _load(args: argparse.Namespace) -> RigParams:
     """The rig, with the controller's model correction switched on by --model-correction."""
+    _planar_options(args)
     rig = load_rig(args.rig)
     if args.model_correction is not None:
         rig = rig.replace(controller=dataclasses.replace(rig.controller,
@@ -331,12 +394,17 @@ def _where(point: SweepPoint) -> str:
 
 def _execute(args: argparse.Namespace, tasks: list[TrialTask], what: str) -> Outcome:
     outcome = run_tasks(run_task, tasks, execution_from_args(args), ProgressBar(what), task_label)
+    report_outcome(outcome, len(tasks), what)
+    return outcome
+
+
+def report_outcome(outcome: Outcome, planned: int, what: str) -> None:
+    """Each failed trial, and an interruption, on stderr."""
     for f in outcome.failures:
         print(f"softarm experiment {what}: trial failed: {f.label}: {f.error}", file=sys.stderr)
     if outcome.interrupted:
         print(f"\nsoftarm experiment {what}: interrupted; writing the {outcome.finished} of "
-              f"{len(tasks)} trials that finished", file=sys.stderr)
-    return outcome
+              f"{planned} trials that finished", file=sys.stderr)
 
 
 def _regroup(tasks: list[TrialTask], outcome: Outcome, n_points: int, keys: list
@@ -388,6 +456,10 @@ def _plot_if_single(pts: _Points, draw: Callable[[], Path]) -> list[Path]:
 
 # -- the experiments ------------------------------------------------------------------------
 def run_convergence(args: argparse.Namespace) -> int:
+    if _is_3d(args):
+        from app.cli.experiment3d import run_convergence3d
+
+        return run_convergence3d(args)
     rig = _load(args)
     _check_trials(args.trials)
     if args.targets_kpa is not None and args.pressures_kpa is not None:
@@ -582,6 +654,10 @@ def _per_cycle_mean(runs: list[list[float]]) -> list[float]:
 def run_tracking_experiment(args: argparse.Namespace) -> int:
     from core.trajectory import check_trajectory
 
+    if _is_3d(args):
+        from app.cli.experiment3d import run_tracking3d_experiment
+
+        return run_tracking3d_experiment(args)
     rig = _load(args)
     choice = _choice(args)  # a named controller (issue 37), checked before anything runs
     if choice is not None and (args.lead_s is not None or args.feedforward_weight is not None
@@ -653,12 +729,7 @@ def run_tracking_experiment(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     outcome = run_tasks(run_tracking_task, tasks, execution_from_args(args),
                         ProgressBar("tracking"), task_label)
-    for fl in outcome.failures:
-        print(f"softarm experiment tracking: trial failed: {fl.label}: {fl.error}",
-              file=sys.stderr)
-    if outcome.interrupted:
-        print(f"\nsoftarm experiment tracking: interrupted; writing the {outcome.finished} of "
-              f"{len(tasks)} trials that finished", file=sys.stderr)
+    report_outcome(outcome, len(tasks), "tracking")
     wall_s, info = time.perf_counter() - t0, _run_info(args)
     groups = _regroup(tasks, outcome, len(pts.points), freqs)
     bodies, rows = [], {}
