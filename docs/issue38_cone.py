@@ -1,7 +1,14 @@
 """Issue 38: tracking a cone (core/tracking3d.py: the tip tangent at the bend of m on one
 muscle, its direction turning around the ring at f) with the paper's 3D controller (P form,
-core/controller3d.py) on the 3D PyElastica rod, every trial a Dask task (LocalCluster, at most
-2 workers). Writes cone.json (the trajectory's check), trials.jsonl, summary.md, cost.json.
+core/controller3d.py) on the 3D PyElastica rod, every trial a Dask task (LocalCluster of 2
+workers; ``--workers 1``: in this process). Writes cone.json (the trajectory's check),
+trials.jsonl, summary.md, cost.json.
+
+The command ``softarm experiment tracking --rig rigs/sim_ring3.toml`` tracks the same cone on a
+rig file (one lead and feedforward weight a run); this driver keeps the issue's recorded runs
+(ring rigs from rigs/sim.toml, named backbones, lists of leads, weights and variants) and runs
+them through the command's task, Dask plumbing, writers and cone check
+(app/cli/experiment3d.py).
 
     PYTHONPATH=. .venv/bin/python docs/issue38_cone.py --seeds 0 1 2 --leads-s 0 0.15 \\
         [--set gain_lower_bound=3e4] [--set model_correction=true] --out docs/results/issue38/NAME
@@ -15,64 +22,25 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
 import numpy as np
 
-from core.experiments3d import Trial3DSpec
-from core.params import load_rig
-from core.rod3d import frames_at, ring_rig
-from core.tracking3d import cone_trajectory, run_tracking3d, tip_azimuth
-from docs.issue38_convergence import (
-    BACKBONES,
-    _value,
-    dask_map,
+from app.cli.cluster import Execution
+from app.cli.experiment3d import (
+    Task3D,
+    cone_check,
+    run_trials3d,
     uptime,
     write_cost,
     write_trials,
 )
-
-
-def _task(args):
-    n_muscles, first_angle, backbone, cone, spec, lead, ffw = args
-    rig = load_rig()
-    ring, layout = ring_rig(rig, n_muscles, first_angle)
-    t0, c0 = time.time(), time.process_time()
-    out = run_tracking3d(ring, layout, cone, spec, rod3d=BACKBONES[backbone], lead_s=lead,
-                         feedforward_weight=ffw)
-    out["wall_s"], out["cpu_s"] = time.time() - t0, time.process_time() - c0
-    return out
-
-
-def cone_check(cone) -> dict:
-    az = [math.remainder(tip_azimuth(t) - p, 2 * math.pi)
-          for t, p in zip(cone.tips_m, cone.phases_rad, strict=True)]
-    turn = np.unwrap([tip_azimuth(t) for t in [*cone.tips_m, cone.tips_m[0]]])
-    radius = np.hypot(cone.tips_m[:, 0], cone.tips_m[:, 1])
-    # The tip's own frame (half a segment past the last centre) and its tangent.
-    tip_frames = np.array([frames_at(cone.grid, r, cone.clamp, np.array([cone.grid.length_m]))[0]
-                           for r in cone.rotations])
-    tangent = tip_frames[:, :, 2]
-    tilt = np.degrees(np.arccos(np.clip(tangent[:, 2], -1.0, 1.0)))
-    tangent_off = np.degrees([math.remainder(math.atan2(t[1], t[0]) - p, 2 * math.pi)
-                              for t, p in zip(tangent, cone.phases_rad, strict=True)])
-    return {"phases": cone.k, "frequency_hz": cone.frequency_hz,
-            "magnitude_kpa": cone.magnitude_pa / 1e3,
-            "reference_bend_deg": math.degrees(cone.reference_bend_rad),
-            "bend_deg_range": [float(np.degrees(cone.bends_rad.min())),
-                               float(np.degrees(cone.bends_rad.max()))],
-            "tip_tangent_tilt_deg_range": [float(tilt.min()), float(tilt.max())],
-            "tip_tangent_azimuth_off_phase_deg_range": [float(tangent_off.min()),
-                                                        float(tangent_off.max())],
-            "azimuth_error_deg_max": float(np.degrees(np.max(np.abs(az)))),
-            "azimuth_turn_per_cycle_rad": float(turn[-1] - turn[0]),
-            "tip_radius_mm_range": [float(1e3 * radius.min()), float(1e3 * radius.max())],
-            "tip_z_mm_range": [float(1e3 * cone.tips_m[:, 2].min()),
-                               float(1e3 * cone.tips_m[:, 2].max())],
-            "all_stable": all(cone.stable),
-            "pressures_kpa": np.round(cone.pressures_pa / 1e3, 3).tolist()}
+from core.experiments3d import Trial3DSpec
+from core.params import load_rig
+from core.rod3d import ring_rig
+from core.tracking3d import cone_trajectory
+from docs.issue38_convergence import BACKBONES, _value
 
 
 def main() -> None:
@@ -127,21 +95,25 @@ def main() -> None:
     check["build_wall_s"] = time.time() - t0
     (args.out / "cone.json").write_text(json.dumps(check, indent=1))
     duration = args.cycles / args.frequency_hz
-    tasks = [(args.muscles, args.first_angle_rad, args.backbone, cone,
-              Trial3DSpec(rate_hz=args.rate_hz, duration_s=duration, noise_rad=args.noise_rad,
-                          seed=s, perturbation=args.perturbation,
-                          controller=tuple(ov)), lead, ffw)
-             for ov in variants.values() for ffw in args.ff_weights for lead in args.leads_s
-             for s in args.seeds]
-    labels = [label for label in variants for _ in args.ff_weights for _ in args.leads_s
-              for _ in args.seeds]
-    results = dask_map(_task, tasks, args.workers)
-    for r, label in zip(results, labels, strict=True):
-        r["variant"] = label
-        r["overrides"] = [list(x) for x in variants[label]]
+    rod3d = BACKBONES[args.backbone]
+    tasks = [Task3D((label, ffw, lead), f"cone {label}, ff {ffw:g}, lead {lead:g} s", ring,
+                    layout, cone,
+                    Trial3DSpec(rate_hz=args.rate_hz, duration_s=duration,
+                                noise_rad=args.noise_rad, seed=s,
+                                perturbation=args.perturbation, controller=tuple(ov)),
+                    rod3d=rod3d, lead_s=lead, feedforward_weight=ffw)
+             for label, ov in variants.items() for ffw in args.ff_weights
+             for lead in args.leads_s for s in args.seeds]
+    outcome = run_trials3d(tasks, Execution(workers=args.workers), "cone")
+    results = []
+    for task, r in zip(tasks, outcome.results, strict=True):
+        if r is not None:
+            label = task.group[0]
+            results.append({**r, "variant": label,
+                            "overrides": [list(x) for x in variants[label]]})
     wall = time.time() - t0
     load_after = uptime()
-    write_trials(args.out, results)
+    write_trials(args.out / "trials.jsonl", results)
     lines = [f"# cone: {args.muscles} muscles, backbone {args.backbone}, "
              f"{args.magnitude_kpa:g} kPa, {args.frequency_hz:g} Hz, {args.cycles:g} cycles, "
              f"{args.phases} phases, seeds {args.seeds}, {args.rate_hz:g} Hz, noise "
@@ -173,8 +145,11 @@ def main() -> None:
                      f"{np.mean([r['rms_error_after_first_cycle'] for r in rs]):.3f}, truth "
                      f"{np.mean([r['rms_true_error_after_first_cycle'] for r in rs]):.3f}")
     (args.out / "summary.md").write_text("\n".join(lines) + "\n")
-    write_cost(args.out, wall, duration, results, args.workers, load_before, load_after)
+    write_cost(args.out / "cost.json", wall, duration * len(results), results, args.workers,
+               load_before, load_after)
     print("\n".join(lines))
+    if outcome.failures or outcome.interrupted:
+        raise SystemExit(f"{len(tasks) - len(results)} of {len(tasks)} trials did not finish")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,14 @@
 """Issue 38: posture convergence of the paper's 3D controller (P form, core/controller3d.py) on
-the 3D PyElastica rod (core/plant_elastica3d.py), every trial a Dask task (LocalCluster, at
-most 2 workers). Targets: core/rod3d.py's statics at 3 magnitudes x 4 bend directions
-(core.experiments3d.direction_targets). Writes trials.jsonl, summary.md and cost.json.
+the 3D PyElastica rod (core/plant_elastica3d.py), every trial a Dask task (LocalCluster of 2
+workers; ``--workers 1``: in this process). Targets: core/rod3d.py's statics at 3 magnitudes x
+4 bend directions (core.experiments3d.direction_targets). Writes trials.jsonl, summary.md and
+cost.json.
+
+The command ``softarm experiment convergence --rig rigs/sim_ring3.toml`` runs the same trials
+on a rig file (its muscles' angles and its [rod3d] backbone); this driver keeps the issue's
+recorded runs reproducible (ring rigs built from rigs/sim.toml, the named backbones below) and
+runs them through the command's task, Dask plumbing, writers and table
+(app/cli/experiment3d.py).
 
     PYTHONPATH=. .venv/bin/python docs/issue38_convergence.py --seeds 5 6 7 \\
         --backbone round|torsion100 [--set regularization=1e-3] --out docs/results/issue38/NAME
@@ -13,15 +20,21 @@ The model correction (core/model_correction3d.py) is off unless ``--set model_co
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
 
-from core.experiments3d import Trial3DSpec, direction_targets, run_trial3d, target_from_statics
+from app.cli.cluster import Execution
+from app.cli.experiment3d import (
+    Task3D,
+    convergence_table,
+    run_trials3d,
+    uptime,
+    write_cost,
+    write_trials,
+)
+from core.experiments3d import Trial3DSpec, direction_targets, target_from_statics
 from core.params import load_rig
 from core.rod3d import Rod3DParams, ring_rig
 
@@ -38,48 +51,6 @@ def _value(text: str):
     except ValueError:
         return {"true": True, "false": False}.get(text.lower(), text)
 
-
-def _task(args):
-    n_muscles, first_angle, backbone, target, spec = args
-    rig = load_rig()
-    ring, layout = ring_rig(rig, n_muscles, first_angle)
-    t0, c0 = time.time(), time.process_time()
-    out = run_trial3d(ring, layout, target, spec, rod3d=BACKBONES[backbone])
-    out["wall_s"], out["cpu_s"] = time.time() - t0, time.process_time() - c0
-    return out
-
-
-
-def dask_map(task, tasks: list, workers: int) -> list:
-    """Every task on a local Dask cluster of ``workers`` single-threaded processes, in order."""
-    from dask.distributed import Client, LocalCluster
-
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                      dashboard_address=None) as cluster, Client(cluster) as client:
-        return client.gather(client.map(task, tasks, pure=False))
-
-
-def uptime() -> str:
-    """The box's load as ``uptime`` prints it (each run records it before and after)."""
-    return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-
-
-def write_trials(out: Path, results: list) -> None:
-    """One JSON line per trial, in the tasks' order."""
-    with open(out / "trials.jsonl", "w") as f:
-        for r in results:
-            f.write(json.dumps(r) + "\n")
-
-
-def write_cost(out: Path, wall_s: float, duration_s: float, results: list, workers: int,
-               load_before: str, load_after: str) -> None:
-    """A run's cost.json: its wall time, the trials' simulated and CPU time, the box's load."""
-    sim_s = duration_s * len(results)
-    (out / "cost.json").write_text(json.dumps({
-        "wall_s": wall_s, "trials": len(results), "simulated_s": sim_s,
-        "cpu_s": sum(r["cpu_s"] for r in results),
-        "wall_s_per_simulated_s_per_worker": wall_s * workers / sim_s,
-        "load_before": load_before, "load_after": load_after, "pid": os.getpid()}, indent=1))
 
 def main() -> None:
     ap = argparse.ArgumentParser()
@@ -125,45 +96,32 @@ def main() -> None:
                   f"{'stable' if t.stable else 'saddle'}, tip tangent {tilt:.0f} deg from "
                   f"down, tip {np.round(np.array(t.tip_m) * 1e3, 1).tolist()} mm")
         return
-    tasks = [(args.muscles, args.first_angle_rad, args.backbone, t,
-              Trial3DSpec(rate_hz=args.rate_hz, duration_s=args.duration_s,
-                          noise_rad=args.noise_rad, seed=s, perturbation=args.perturbation,
-                          controller=tuple(overrides)))
+    tasks = [Task3D((s, t.label), f"{args.muscles} muscles, {args.backbone}: {t.label}", ring,
+                    layout, t,
+                    Trial3DSpec(rate_hz=args.rate_hz, duration_s=args.duration_s,
+                                noise_rad=args.noise_rad, seed=s,
+                                perturbation=args.perturbation, controller=tuple(overrides)),
+                    rod3d=rod3d)
              for s in args.seeds for t in targets]
     args.out.mkdir(parents=True, exist_ok=True)
     load_before = uptime()
     t0 = time.time()
-    results = dask_map(_task, tasks, args.workers)
+    outcome = run_trials3d(tasks, Execution(workers=args.workers), "convergence")
     wall = time.time() - t0
     load_after = uptime()
-    write_trials(args.out, results)
+    results = [r for r in outcome.results if r is not None]
+    write_trials(args.out / "trials.jsonl", results)
     lines = [f"# {args.muscles} muscles, backbone {args.backbone}, seeds {args.seeds}, "
              f"{args.duration_s:g} s, {args.rate_hz:g} Hz, noise {args.noise_rad} rad, "
              f"perturbation {args.perturbation:g}, "
              f"controller overrides {overrides or 'none'}", "",
-             "| target | target stable | converged | time to stop error (s) | final error "
-             "(per seed) | final true error | tip gap mm | final twist 1/m | "
-             "final P kPa (seed 1) |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for t in targets:
-        rs = [r for r in results if r["label"] == t.label]
-        times = [r["time_to_converge_s"] for r in rs if r["converged"]]
-        lines.append(
-            f"| {t.label} | {t.stable} | {sum(r['converged'] for r in rs)}/{len(rs)} | "
-            + (f"{np.mean(times):.2f}" if times else "–") + " | "
-            + " ".join(f"{r['final_error']:.3f}" for r in rs) + " | "
-            + " ".join(f"{r['final_true_error']:.3f}" for r in rs) + " | "
-            + " ".join(f"{r['final_tip_gap_mm']:.1f}" for r in rs) + " | "
-            + " ".join(f"{r['final_max_twist_per_m']:.2f}" for r in rs) + " | "
-            + ", ".join(f"{v:.2f}" for v in rs[0]["final_pressures_kpa"]) + " |")
-    per_seed = {s: sum(r["converged"] for r in results if r["seed"] == s) for s in args.seeds}
-    times = [r["time_to_converge_s"] for r in results if r["converged"]]
-    lines += ["", f"converged per seed: {per_seed} of {len(targets)}; mean time "
-              + (f"{np.mean(times):.2f} s (max {np.max(times):.2f})" if times else "–")
-              + f"; QP failures {sum(r['qp_failures'] for r in results)}"]
+             *convergence_table(targets, results, args.seeds)]
     (args.out / "summary.md").write_text("\n".join(lines) + "\n")
-    write_cost(args.out, wall, args.duration_s, results, args.workers, load_before, load_after)
+    write_cost(args.out / "cost.json", wall, args.duration_s * len(results), results,
+               args.workers, load_before, load_after)
     print("\n".join(lines))
+    if outcome.failures or outcome.interrupted:
+        raise SystemExit(f"{len(tasks) - len(results)} of {len(tasks)} trials did not finish")
 
 
 if __name__ == "__main__":

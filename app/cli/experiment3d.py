@@ -547,6 +547,10 @@ def run_tracking3d_experiment(args: argparse.Namespace) -> int:
     durations = {f: args.duration_s or args.cycles / f for f in freqs}
     for f in freqs:
         _spec(args, plant, durations[f])
+        if durations[f] <= 1.0 / f + 1.0 / args.rate_hz:
+            flag = "--duration-s" if args.duration_s else "--cycles"
+            raise ValueError(f"{flag}: {durations[f]:g} s at {f:g} Hz ends within the first "
+                             "cycle (the RMS is taken after it, the start from rest)")
     base = _base_overrides(args)
     if args.mode is not None and args.mode != rig.controller.mode:
         # As the planar command: from the P form to PD, the PD form's working gains.

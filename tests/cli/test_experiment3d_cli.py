@@ -142,6 +142,8 @@ def test_3d_trials_on_a_dask_scheduler_are_the_trials_run_here(ring10, tmp_path)
     (["tracking", "--magnitude-kpa", "31"], "--magnitude-kpa: 31 kPa is beyond"),
     (["tracking", "--frequency-hz", "0"], "--frequency-hz: 0 must be positive"),
     (["tracking", "--phases", "2"], "--phases: 2 is too few"),
+    (["tracking", "--frequency-hz", "0.5", "--cycles", "1"], "--cycles: 2 s at 0.5 Hz ends "
+                                                              "within the first cycle"),
     (["tracking", "--lead-s", "-1"], "--lead-s: -1 must be non-negative"),
 ])
 def test_bad_input_on_a_3d_rig_is_a_one_line_error(argv, says, ring10, tmp_path, capsys):
