@@ -374,6 +374,13 @@ def _header(args: argparse.Namespace, rig: RigParams, plant: str, seeds: list[in
             "model_correction": dict(overrides).get("model_correction", False)}
 
 
+def _title(what: str, args: argparse.Namespace, rig: RigParams, plant: str, seeds: list[int],
+           details: str) -> str:
+    return (f"# 3D {what}: {rig.name}, plant {plant} ({plant_note(plant)}), seeds {seeds}, "
+            f"{details}, {args.rate_hz:g} Hz, noise {args.noise_rad:g} rad, perturbation "
+            f"{args.perturbation:g}")
+
+
 def _per_point(pts: _Points3D, bodies: list[dict], header: dict) -> dict:
     if not pts.names:
         return {**header, "controller_overrides": dict(pts.overrides[0]), **bodies[0]}
@@ -482,10 +489,9 @@ def run_convergence3d(args: argparse.Namespace) -> int:
                   "magnitudes_kpa": [m / 1e3 for m in magnitudes],
                   "targets": [{"label": t.label, "target_kpa": [v / 1e3 for v in t.pressures_pa],
                                "stable": t.stable, "tip_m": list(t.tip_m)} for t in targets]}
-        title = (f"# 3D posture convergence: {rig.name}, plant {plant} ({plant_note(plant)}), "
-                 f"seeds {seeds}, {duration:g} s, {args.rate_hz:g} Hz, noise {args.noise_rad:g}"
-                 f" rad, perturbation {args.perturbation:g}, controller overrides "
-                 f"{dict(pts.overrides[0]) if not pts.names else pts.names}")
+        title = _title("posture convergence", args, rig, plant, seeds,
+                       f"{duration:g} s, controller overrides "
+                       f"{dict(pts.overrides[0]) if not pts.names else pts.names}")
         return _per_point(pts, bodies, header), [title, "", *lines], rows, CONVERGENCE_COLUMNS
 
     return _run_and_write(args, tasks, "convergence", plant, build)
@@ -604,10 +610,9 @@ def run_tracking3d_experiment(args: argparse.Namespace) -> int:
                   "magnitude_kpa": magnitude / 1e3, "frequencies_hz": freqs,
                   "cycles": None if args.duration_s else args.cycles, "lead_s": lead,
                   "feedforward_weight": ffw, "cone": check}
-        title = (f"# 3D cone tracking: {rig.name}, plant {plant} ({plant_note(plant)}), "
-                 f"{magnitude / 1e3:g} kPa, {phases} phases, seeds {seeds}, lead "
-                 f"{lead:g} s, feedforward weight {ffw:g}, {args.rate_hz:g} Hz, noise "
-                 f"{args.noise_rad:g} rad, perturbation {args.perturbation:g}")
+        title = _title("cone tracking", args, rig, plant, seeds,
+                       f"{magnitude / 1e3:g} kPa, {phases} phases, lead {lead:g} s, "
+                       f"feedforward weight {ffw:g}")
         return _per_point(pts, bodies, header), [title, "", *lines], rows, TRACKING_COLUMNS
 
     return _run_and_write(args, tasks, "tracking", plant, build)
