@@ -2,6 +2,12 @@
 # Issue 38's 3D PyElastica runs (docs/results.md, "The 3D PyElastica judge"), in the order
 # they were run. Settings chosen on seeds 0-2 (tune_*), reported on seeds 5-7. Every trial is
 # a Dask task on 2 workers. Usage: sh docs/run_issue38.sh [NAME ...] (default: all).
+# The drivers run their trials through `softarm experiment convergence|tracking`'s task, Dask
+# plumbing and writers (app/cli/experiment3d.py); on a rig file the command itself does, e.g.
+#   softarm experiment convergence --rig rigs/sim_ring3.toml --seeds 5 6 7 \
+#       --sweep controller.gain_lower_bound=3e4 --workers 2 --out OUT
+# (rigs/sim_ring3.toml: muscles at 90/210/330 deg and the torsion100 backbone; the runs below
+# are ring rigs of rigs/sim.toml at 0.3 rad, as recorded).
 set -e
 PY="env PYTHONPATH=. ${PYTHON:-.venv/bin/python}"
 R=docs/results/issue38
