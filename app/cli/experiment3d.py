@@ -260,7 +260,8 @@ COMMON_PLANAR_ONLY = (("controller", "--controller", "--sweep controller.FIELD=V
 
 def _refuse_planar_options(args: argparse.Namespace) -> None:
     for dest, flag, instead in (*PLANAR_ONLY[args.experiment], *COMMON_PLANAR_ONLY):
-        if getattr(args, dest, None) not in (None, False, []):
+        value = getattr(args, dest, None)
+        if value is not None and value is not False and value != []:  # given (0 included)
             hint = f" (use {instead})" if instead else ""
             raise ValueError(f"{flag}: planar rigs only; this 3D rig's experiment "
                              f"{args.experiment} does not take it{hint}")

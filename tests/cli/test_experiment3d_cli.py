@@ -132,6 +132,7 @@ def test_3d_trials_on_a_dask_scheduler_are_the_trials_run_here(ring10, tmp_path)
     (["convergence", "--pressures-kpa", "10"], "--pressures-kpa: planar rigs only"),
     (["convergence", "--trials", "2"], "--trials: planar rigs only; this 3D rig's experiment "
                                        "convergence does not take it (use --seeds)"),
+    (["convergence", "--seed", "0"], "--seed: planar rigs only"),
     (["convergence", "--state", "vision"], "--state vision: planar rigs only"),
     (["convergence", "--controller", "ilc"], "--controller: planar rigs only"),
     (["convergence", "--sweep", "rod.youngs_modulus_pa=1e5"], "sweep the controller's "
