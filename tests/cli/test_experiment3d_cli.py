@@ -35,7 +35,7 @@ def _json(path: Path):
 
 
 CONVERGENCE = ["experiment", "convergence", "--plant", "chain", "--magnitudes-kpa", "4",
-               "--seeds", "3", "--sweep", "controller.gain_lower_bound=3e4"]
+               "--seeds", "3", "--sweep", "controller.gain_lower_bound=5e4"]
 
 
 def test_3d_convergence_writes_its_trials_with_the_targets_labels_and_converged_flags(
@@ -49,7 +49,7 @@ def test_3d_convergence_writes_its_trials_with_the_targets_labels_and_converged_
     assert data["dimensions"] == 3 and data["plant"] == "chain" and "twin" in data["plant_note"]
     assert data["rod3d"]["torsion_factor"] == 200.0  # the rig file's [rod3d]
     (point,) = data["sweep"]
-    assert point["controller_overrides"] == {"gain_lower_bound": 3e4}
+    assert point["controller_overrides"] == {"gain_lower_bound": 5e4}
     trials = point["trials"]
     assert [t["label"] for t in trials] == LABELS and all(t["seed"] == 3 for t in trials)
     assert [t["converged"] for t in trials] == [True, False, True, False]
