@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.controller3d import QPController3D
+from core.controllers.paper3d import AngularVelocity3D
 from core.experiments import perturb_rig
 from core.params import RigParams
 from core.plant import perturbed_rig
@@ -212,11 +213,16 @@ def run_trial3d(rig: RigParams, layout: MuscleLayout3D, target: Target3D, spec: 
     if len(target.pressures_pa) != rig.n_muscles:
         raise ValueError(f"the target has {len(target.pressures_pa)} pressures, the rig "
                          f"{rig.n_muscles} muscles")
+    # The PD form's angular velocities: the estimate's finite difference, low-passed, as the
+    # loop's paper3d_pd (core/controllers/paper3d.py); zero target rate (a posture target).
+    velocity = AngularVelocity3D() if config.mode == "pd" else None
     for k in range(steps):
         t = k * dt
         rot = plant.rotations
         est, markers = estimate_rotations(grid, rot, clamp, rng, spec.noise_rad)
-        res = ctrl.solve(est, target.rotations)
+        omega = None if velocity is None else velocity.update(est, t)
+        res = ctrl.solve(est, target.rotations, omega,
+                         omega_target=None if omega is None else np.zeros_like(omega))
         failed += int(not res.solved)
         err = error_norm3d(markers, target.markers)
         rule.update(err, t)
