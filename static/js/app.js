@@ -10,6 +10,7 @@ import { SignalPlot } from "./signalplot.js";
 import { wireEmergencyStop } from "./estop.js";
 import { TARGET_COLOUR, rigMuscles, sameMuscles } from "./muscles.js";
 import { Telemetry } from "./telemetry.js";
+import { Shape3DPanel, healthIs3D, muscleAngles, sectionsOf, snapshotIs3D } from "./rig3d.js";
 import { $, fmtTime, num, showError, throttle } from "./ui.js";
 
 const state = {
@@ -59,9 +60,38 @@ const trial = new TrialPanel($("#panel-trial"), { target, onStarted: () => histo
 const queue = new QueuePanel($("#panel-queue"), { target, controller: () => trial.controllerChoice.spec(), onChanged: () => history.load() });
 state.queue = queue;
 const openLoop = new OpenLoopPanel($("#panel-openloop"));
+const shape3d = new Shape3DPanel($("#panel-shape3d"));
+state.shape3d = shape3d;
+state.rig3d = false;
 state.history = history;
 state.trialPanel = trial;
 state.controllerPanel = controller;
+
+// ---------- a 3D rig (issue 38) ----------
+
+// Its muscles sit around the backbone: the Bend target, the 3D shape panel (top view, error
+// per bending plane), both cameras labelled; what runs on planar rigs only is disabled with
+// its reason. /api/health does not say which kind a rig is: a server that says so is read
+// first, else the first snapshot with 3D fields turns it on (app/loop/snapshot.py).
+function apply3D(on) {
+  on = !!on;
+  if (on === state.rig3d && state.rig3dMuscles === state.muscles) return;
+  state.rig3d = on;
+  state.rig3dMuscles = state.muscles;
+  const { angles, assumed } = muscleAngles(state.muscles);
+  state.muscleAngles = angles;
+  state.muscleAnglesAssumed = assumed;
+  document.body.classList.toggle("rig-3d", on);
+  document.body.dataset.rig3d = on ? "true" : "false";
+  $("#panel-shape3d").hidden = !on;
+  shape3d.setMuscles(state.muscles, angles);
+  target.set3D({ on, sections: sectionsOf(state.muscles), angles, assumed });
+  trial.controllerChoice.set3D(on);
+  $("#calibrate-link").hidden = on;
+  $("#calibrate-off").hidden = !on;
+  $("#theta-hint").textContent = on ? "unsigned bend angle vs target" : "estimate vs target";
+  camera.layout();
+}
 
 // ---------- status bar ----------
 
@@ -174,6 +204,11 @@ class Camera {
     this.rateT0 = performance.now();
     img.addEventListener("load", () => {
       this.overlay.hidden = true;
+      if (img.naturalWidth !== this.naturalWidth || img.naturalHeight !== this.naturalHeight) {
+        this.naturalWidth = img.naturalWidth;
+        this.naturalHeight = img.naturalHeight;
+        this.layout();
+      }
       this.errorDelay = 0;
       this.frames += 1;
       this.total += 1;
@@ -194,6 +229,18 @@ class Camera {
       this.rateT0 = performance.now();
     }, 2000);
   }
+  // A 3D rig's frame holds both cameras side by side (camera 1 left): the box takes the
+  // frame's shape (no letterbox) and each half is labelled. A planar rig's box is as before.
+  layout() {
+    const two = !!state.rig3d;
+    const box = this.img.parentElement;
+    box.classList.toggle("two-views", two);
+    box.style.aspectRatio = two && this.naturalWidth ? `${this.naturalWidth} / ${this.naturalHeight}` : "";
+    const labels = $("#cam-labels");
+    labels.hidden = !two;
+    if (two) labels.style.inset = "0";
+  }
+
   // The next frame is asked for only once the last one arrived, so a slow link never piles requests.
   schedule(ms) {
     clearTimeout(this.timer);
@@ -299,8 +346,14 @@ function applyMuscles(muscles) {
 
 async function loadHealth() {
   try {
+    const before = state.health;
     state.health = await get("/api/health");
     applyMuscles(rigMuscles(state.health));
+    const said = healthIs3D(state.health);
+    // Another rig behind the same address (a restart): its first snapshot says again.
+    const other = before && (before.rig_name !== state.health.rig_name || before.n_muscles !== state.health.n_muscles);
+    if (said !== null) apply3D(said);
+    else if (other || state.rig3d) apply3D(other ? false : state.rig3d);
     showRig();
     history.addRigs([], state.health.rig_name);
     return true;
@@ -344,6 +397,8 @@ function startTelemetry() {
       }
       state.lastSeq = s.seq;
       state.snapshot = s;
+      if (!state.rig3d && snapshotIs3D(s) && healthIs3D(state.health) !== false) apply3D(true);
+      if (state.rig3d) shape3d.push(s);
       charts.push(s);
       pushLive(s);
       setStatusBar(s);

@@ -19,7 +19,7 @@ export const COLORS = {
 const WINDOW_S = 60;
 const FRAME_MS = 1000 / 30;
 
-function axis(label, extra = {}) {
+export function axis(label, extra = {}) {
   return {
     label,
     stroke: COLORS.axis,

@@ -74,18 +74,29 @@ export class ControllerChoice {
     this.select.innerHTML = "";
     const qp = document.createElement("option");
     qp.value = "";
-    qp.textContent = "paper's QP (Controller panel)";
+    qp.textContent = this.threeD ? "paper's QP in 3D (paper3d; Controller panel)" : "paper's QP (Controller panel)";
     this.select.appendChild(qp);
     for (const c of this.list) {
       const o = document.createElement("option");
       o.value = c.name;
-      o.textContent = c.error ? `${c.name} (does not load)` : `${c.name} ${c.version}`;
-      o.disabled = !!c.error;
-      o.title = c.error || c.description || "";
+      // On a 3D rig the built-in planar controllers are refused (409): offered disabled, with
+      // why. (/api/controllers does not say which rigs a controller runs on; a plug-in's
+      // refusal is the server's to say.)
+      const planarOnly = this.threeD && c.source === "built-in" && !/3d/i.test(c.name);
+      o.textContent = c.error ? `${c.name} (does not load)` : planarOnly ? `${c.name} ${c.version} (planar rigs only)` : `${c.name} ${c.version}`;
+      o.disabled = !!c.error || planarOnly;
+      o.title = c.error || (planarOnly ? "controls planar rigs only; this rig's muscles sit around the backbone: use paper3d or paper3d_pd" : c.description || "");
       this.select.appendChild(o);
     }
-    this.select.value = this.list.some((c) => c.name === keep && !c.error) ? keep : "";
+    this.select.value = this.list.some((c) => c.name === keep && !c.error && !(this.threeD && c.source === "built-in" && !/3d/i.test(c.name))) ? keep : "";
     this.render();
+  }
+
+  // A 3D rig (issue 38): the planar built-ins offered disabled, the QP named as its 3D form.
+  set3D(on) {
+    if (!!on === !!this.threeD) return;
+    this.threeD = !!on;
+    if (this.list.length) this.load();
   }
 
   chosen() {
@@ -97,7 +108,9 @@ export class ControllerChoice {
     this.box.innerHTML = "";
     this.root.dataset.controller = c ? c.name : "";
     if (!c) {
-      this.about.textContent = "the QP with the Controller panel's mode, gains and stop error, as before";
+      this.about.textContent = this.threeD
+        ? "the QP in 3D (paper3d, or paper3d_pd in PD mode) with the Controller panel's mode, gains and stop error"
+        : "the QP with the Controller panel's mode, gains and stop error, as before";
       this.box.hidden = true;
       return;
     }

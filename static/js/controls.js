@@ -3,6 +3,7 @@
 import { get, post, put } from "./api.js";
 import { ControllerChoice } from "./controllers.js";
 import { TARGET_COLOUR, muscleLabel, pressureInput, rigMuscles, sameMuscles } from "./muscles.js";
+import { compassAngle, drawCompass, maxMagnitude } from "./rig3d.js";
 import { $, $$, clearMessages, debounce, num, parseField, showError, showOk, throttle } from "./ui.js";
 
 // ---------- target ----------
@@ -38,7 +39,13 @@ function markerShape(th) {
 function describeShape(f) {
   if (f.from_pressure_kpa) return `${f.from_pressure_kpa.map((p) => num(p, 1)).join("/")} kPa`;
   if (f.named !== undefined) return `“${f.named}”`;
+  if (f.bends) return describeBends(f.bends);
   return "marker angles";
+}
+
+// A bend target in words: "bend 1.5 kPa toward 90°" (one per section, "; " between).
+export function describeBends(bends) {
+  return `bend ${bends.map((b) => `${num(b.magnitude_kpa, 1)} kPa toward ${num(b.direction_deg, 0)}°`).join("; ")}`;
 }
 
 // A trajectory (request form or record) in words, e.g. "follow 10.0/0.0 kPa ↔ 0.0/10.0 kPa at 0.1 Hz for 30 s".
@@ -282,6 +289,7 @@ export class TargetPanel {
     if (this.tab === "pressure") return { from_pressure_kpa: this.pressures() };
     if (this.tab === "markers") return { theta_markers_rad: $$("[data-marker]", this.root).map((el) => parseField(el.value)) };
     if (this.tab === "follow") return { trajectory: this.trajectoryForm() };
+    if (this.tab === "bend") return { bends: this.bendsForm() };
     return { capture: true };
   }
 
@@ -290,6 +298,7 @@ export class TargetPanel {
     if (f.from_pressure_kpa) return `static shape at ${f.from_pressure_kpa.map((p) => num(p, 1)).join(" / ")} kPa`;
     if (f.theta_markers_rad) return "the 10 marker angles in the Target panel";
     if (f.trajectory) return describeTrajectory(f.trajectory);
+    if (f.bends) return describeBends(f.bends);
     return "the current shape (capture)";
   }
 
@@ -307,7 +316,7 @@ export class TargetPanel {
     }
     const warn = $("#target-warn", this.root);
     // A target not made from pressures may need the nearest-shape search (a fraction of a second).
-    warn.textContent = this.tab === "pressure" ? "" : "checking whether the arm can reach this target…";
+    warn.textContent = this.tab === "pressure" || this.tab === "bend" ? "" : "checking whether the arm can reach this target…";
     try {
       const res = await put("/api/target", this.form());
       const warnings = res?.reach?.warnings || [];
@@ -320,8 +329,121 @@ export class TargetPanel {
       warn.textContent = warnings.length ? ["target set", ...warnings].join(" · ") : "";
     } catch (e) {
       warn.textContent = "";
-      if (!this.showMarkerErrors(e, msg)) showError(this.root, e, msg);
+      if (!this.showBendErrors(e, msg) && !this.showMarkerErrors(e, msg)) showError(this.root, e, msg);
     }
+  }
+
+  // ---------- a 3D rig (issue 38) ----------
+
+  // On a 3D rig: the Bend tab (one direction and magnitude per section, with a compass of the
+  // section's muscles), Marker angles and Follow disabled with their reason; off: as before.
+  set3D({ on, sections = [], angles = [], assumed = false }) {
+    const was = !!this.threeD;
+    this.threeD = !!on;
+    this.sections = sections;
+    this.angles = angles;
+    const bendTab = $(".tab[data-tab=bend]", this.root);
+    bendTab.hidden = !on;
+    for (const t of ["markers", "follow"]) {
+      const b = $(`.tab[data-tab=${t}]`, this.root);
+      if (b.dataset.title0 === undefined) b.dataset.title0 = b.title;
+      b.disabled = !!on;
+      b.title = on ? (t === "markers" ? "planar rigs only: a 3D rig's marker angles do not say which way it bends"
+        : "planar rigs only: tracking does not run on a 3D rig yet") : b.dataset.title0;
+    }
+    $("#planar-only-target", this.root).hidden = !on;
+    this.root.dataset.rig3d = on ? "true" : "false";
+    if (!on) {
+      if (this.tab === "bend") this.selectTab("pressure");
+      if (was) this.refreshPreview();
+      return;
+    }
+    this.buildBends(assumed);
+    if (!was || this.tab === "markers" || this.tab === "follow") this.selectTab("bend");
+    this.refreshPreview();
+  }
+
+  buildBends(assumed) {
+    const box = $("#bend-sections", this.root);
+    const old = $$(".bend-section", box).map((el) => [el.querySelector(".bend-dir").value, el.querySelector(".bend-mag").value]);
+    box.innerHTML = "";
+    this.sections.forEach((sec, i) => {
+      const row = document.createElement("div");
+      row.className = "bend-section";
+      row.dataset.section = String(i);
+      const canvas = document.createElement("canvas");
+      canvas.className = "bend-compass";
+      canvas.width = 120;
+      canvas.height = 120;
+      canvas.title = `section ${i + 1} (${num(sec.start * 100, 0)}–${num(sec.end * 100, 0)} cm) seen from above: its muscles at their angles${assumed ? " (assumed: the server does not list them)" : ""}; click to choose the direction`;
+      const fields = document.createElement("div");
+      fields.className = "bend-fields";
+      const first = sec.muscles[0];
+      const dir0 = old[i]?.[0] ?? String(num(this.angles[first.index] ?? 90, 0));
+      const mag0 = old[i]?.[1] ?? "1.5";
+      fields.innerHTML = `<div class="small"><b>section ${i + 1}</b> <span class="muted">${num(sec.start * 100, 0)}–${num(sec.end * 100, 0)} cm · ${sec.muscles.map((m) => `${m.name} ${num(this.angles[m.index], 0)}°`).join(", ")}${assumed ? " (angles assumed)" : ""}</span></div>
+        <label>direction [deg] <input class="bend-dir" type="number" step="1" min="-360" max="360" inputmode="decimal"></label>
+        <label>magnitude [kPa] <input class="bend-mag" type="number" step="0.1" min="0" inputmode="decimal"></label>
+        <div class="bend-limit"></div>
+        <div class="field-msg bend-msg"></div>`;
+      const dir = fields.querySelector(".bend-dir");
+      const mag = fields.querySelector(".bend-mag");
+      dir.id = `bend-dir-${i + 1}`;
+      mag.id = `bend-mag-${i + 1}`;
+      dir.value = dir0;
+      mag.value = mag0;
+      const redraw = () => {
+        const d = Number(dir.value);
+        const top = Number.isFinite(d) ? maxMagnitude(sec.muscles, this.angles, d) : null;
+        const m = Number(mag.value);
+        drawCompass(canvas, sec.muscles, this.angles, Number.isFinite(d) ? d : NaN, top ? m / top : 0.5);
+        const lim = fields.querySelector(".bend-limit");
+        lim.textContent = top === null ? "out of this section's reach" : `at most ${num(top, 1)} kPa toward ${num(((d % 360) + 360) % 360, 0)}°`;
+        lim.dataset.max = top === null ? "" : String(top);
+        document.dispatchEvent(new CustomEvent("target-form-changed"));
+      };
+      canvas.addEventListener("click", (e) => {
+        const r = canvas.getBoundingClientRect();
+        dir.value = String(Math.round(compassAngle(canvas, e.clientX - r.left, e.clientY - r.top)));
+        redraw();
+      });
+      dir.addEventListener("input", redraw);
+      mag.addEventListener("input", redraw);
+      row.append(canvas, fields);
+      box.appendChild(row);
+      requestAnimationFrame(redraw);
+    });
+  }
+
+  bendsForm() {
+    return $$(".bend-section", this.root).map((el) => ({
+      direction_deg: parseField(el.querySelector(".bend-dir").value),
+      magnitude_kpa: parseField(el.querySelector(".bend-mag").value),
+    }));
+  }
+
+  // 422s about a bend ("target.bends[0]": "… at most 26 kPa that way"): the server's words
+  // under that section's fields, its magnitude box marked. True when it handled them all.
+  showBendErrors(err, msg) {
+    const items = typeof err.items === "function" ? err.items() : [];
+    const mine = items.filter((it) => /(?:^|\.)bends(\[|$|\.)/.test(it.path || ""));
+    if (!mine.length) return false;
+    const rows = $$(".bend-section", this.root);
+    for (const it of mine) {
+      const m = /bends\[(\d+)\]/.exec(it.path);
+      const row = m ? rows[Number(m[1])] : null;
+      if (row) {
+        const slot = row.querySelector(".bend-msg");
+        slot.textContent = slot.textContent ? `${slot.textContent}; ${it.msg}` : it.msg;
+        const which = /direction/.test(it.msg + it.path) && !/magnitude/.test(it.msg + it.path) ? ".bend-dir" : ".bend-mag";
+        row.querySelector(which).classList.add("invalid");
+      } else {
+        const slot = $("[data-tab-body=bend] .field-msg[data-field=bends]", this.root);
+        slot.textContent = it.msg;
+      }
+    }
+    if (msg) msg.textContent = "not set: see the bend above";
+    return mine.length === items.length;
   }
 
   // After a reload: the live target the server holds (the panel said "none set").
@@ -332,7 +454,9 @@ export class TargetPanel {
       if (!t) { el.textContent = "none set"; return; }
       el.textContent = t.source === "pressure" && Array.isArray(t.pressure_kpa)
         ? `static shape at ${t.pressure_kpa.map((p) => num(p, 1)).join(" / ")} kPa`
-        : t.source === "named" ? `named “${t.name}”` : `${t.source} (10 marker angles)`;
+        : t.source === "named" ? `named “${t.name}”`
+          : t.source === "direction" ? (Array.isArray(t.bends) ? describeBends(t.bends)
+            : `a bend (${(t.pressure_kpa || []).map((p) => num(p, 1)).join(" / ")} kPa)`) : `${t.source} (10 marker angles)`;
     } catch { /* the socket's status says why */ }
   }
 
@@ -388,10 +512,18 @@ export class TargetPanel {
     if (!this.pressureInputs) return;
     const ps = this.pressureInputs.map((el) => Number(el.value));
     const tip = $("#preview-tip", this.root);
+    if (this.threeD) {
+      // GET /api/shape solves the planar model: on a 3D rig it would draw a wrong bend.
+      this.previewPoints = null;
+      tip.textContent = "target: the one set (no preview before it is set on a 3D rig)";
+      this.drawPreview();
+      return;
+    }
     if (!ps.every(Number.isFinite)) return;
     try {
       const query = await this.shapeQueryFor(ps);
       const shape = await get(`/api/shape?${query}`);
+      if (this.threeD) return;  // a 3D rig became known meanwhile: its planar shape is no preview
       this.previewPoints = shape.points_m;
       const t = shape.tip_m || (shape.points_m && shape.points_m[shape.points_m.length - 1]);
       tip.textContent = t ? `tip y ${num(t[0] * 100, 1)} cm, z ${num(t[1] * 100, 1)} cm` : "";
@@ -458,8 +590,10 @@ export class TargetPanel {
       (this.followPreview || []).forEach((pts, i) => line(pts, i ? "#8a8f96" : TARGET_COLOUR, 2, [6, 4]));
       return;
     }
-    const target = this.tab === "markers" ? this.markerPreview()
-      : this.tab === "capture" ? snap && snap.points_m : this.previewPoints;
+    const target3d = snap && Array.isArray(snap.target_points3d_m) ? snap.target_points3d_m.map((p) => [p[1], p[2]]) : null;
+    const target = this.threeD ? (this.tab === "capture" ? snap && snap.points_m : target3d)
+      : this.tab === "markers" ? this.markerPreview()
+        : this.tab === "capture" ? snap && snap.points_m : this.previewPoints;
     line(target, TARGET_COLOUR, 2, [6, 4]);
   }
 }
@@ -658,6 +792,8 @@ export class TrialPanel {
       // A bad target is reported next to the Target panel's field, the rest here.
       if (tracking && this.target.showTrajectoryErrors(e)) {
         msg.textContent = "not started: see the Follow tab";
+      } else if (this.target.threeD && this.target.showBendErrors(e)) {
+        msg.textContent = "not started: see the bend in the Target panel";
       } else if (this.controllerChoice.showError(e)) {
         msg.textContent = "not started: the controller refused (see above)";
       } else if (!this.target.showMarkerErrors(e)) showError([this.root, this.target.root], e, msg);
