@@ -501,6 +501,19 @@ export class TargetPanel {
   pick(id) {
     const t = this.named.find((x) => String(x.id) === id);
     if (!t) return;
+    if (this.threeD) {
+      // A 3D rig makes a saved target again from its pressures (marker angles are planar).
+      const msg = $("#target-save-msg", this.root);
+      $("#target-name", this.root).value = t.name;
+      if (Array.isArray(t.pressure_kpa) && t.pressure_kpa.length === this.pressureInputs.length) {
+        this.pressureInputs.forEach((el, i) => { el.value = String(t.pressure_kpa[i]); });
+        msg.textContent = "";
+        this.selectTab("pressure");
+      } else {
+        msg.textContent = `“${t.name}” has no pressures for this rig's ${this.pressureInputs.length} muscles: a 3D rig makes a saved target from its pressures`;
+      }
+      return;
+    }
     this.fillMarkers(t.theta_markers_rad);
     $("#target-name", this.root).value = t.name;
     this.selectTab("markers");

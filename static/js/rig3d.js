@@ -14,7 +14,7 @@ import { TARGET_COLOUR } from "./muscles.js";
 import { num } from "./ui.js";
 
 // A snapshot of a 3D rig carries its 3D fields (app/loop/snapshot.py); /api/health says nothing
-// of the kind (a server that adds `three_d` or the muscles' angles is read first).
+// of the kind (a server that adds `three_d` or `planar` to it is read first).
 export function snapshotIs3D(s) {
   return !!s && (Array.isArray(s.points3d_m) || Array.isArray(s.target_points3d_m) || Array.isArray(s.error_axes_rad));
 }
@@ -23,9 +23,6 @@ export function healthIs3D(h) {
   if (!h) return null;
   if (typeof h.three_d === "boolean") return h.three_d;
   if (typeof h.planar === "boolean") return !h.planar;
-  if (Array.isArray(h.muscles) && h.muscles.some((m) => m.angle_deg !== undefined || m.angle_rad !== undefined)) {
-    return h.muscles.some((m) => m.angle_deg !== undefined || m.angle_rad !== undefined);
-  }
   return null;
 }
 

@@ -21,11 +21,19 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers.browser_harness import ROOT, SHOT_DIR, Server, open_page
+from tests.helpers.browser_harness import (
+    ROOT,
+    SHOT_DIR,
+    VIEWPORT,
+    VISER_STAND_IN,
+    Server,
+    open_page,
+)
 
 pytestmark = pytest.mark.browser
 
 RING3 = ROOT / "rigs" / "sim_ring3.toml"
+PICTURE = bool(os.environ.get("SOFTARM_SCREENSHOT_3D"))
 SCREENSHOT = Path(os.environ.get("SOFTARM_SCREENSHOT_3D")
                   or SHOT_DIR / "softarm-dashboard-3d.png")
 if not SCREENSHOT.is_absolute():
@@ -59,6 +67,15 @@ def _settle_at_rest(server: Server) -> None:
         assert time.monotonic() < deadline, f"the arm did not come to rest: {s}"
         time.sleep(0.1)
     server.wait_still(timeout_s=30)
+
+
+def _tidy_viser(page) -> None:
+    """Best effort, for the picture only: dismiss viser's software-WebGL notice."""
+    try:
+        page.frame_locator("#viser").locator(".mantine-Notification-closeButton").first.click(
+            timeout=5000)
+    except Exception:  # noqa: BLE001 - viser's markup is not ours; the picture is still fine
+        pass
 
 
 def _fill_bend(page, direction: float, magnitude: float) -> None:
@@ -162,6 +179,9 @@ def test_a_bend_target_trial_converges_and_the_3d_panels_follow(page, server):
     page.errors.clear()  # the refusals above were meant
     _settle_at_rest(server)
     _record_trial_posts(page)
+    # Toward muscle 1 (90 deg, +y), as tests/server/test_server3d.py: all of it on muscle 1.
+    # (Toward 150 deg, between muscles 1 and 2, the in-process sim's camera 2 lost sight of
+    # four markers and the trial aborted: a vision matter, not this page's.)
     _fill_bend(page, 90, 1.5)
     page.click("#target-set")
     page.wait_for_function(
@@ -169,6 +189,11 @@ def test_a_bend_target_trial_converges_and_the_3d_panels_follow(page, server):
         " + document.querySelector('#target-warn').textContent)", timeout=15000)
     live = server.request("GET", "/api/target")
     assert live["source"] == "direction" and live["pressure_kpa"] == [1.5, 0.0, 0.0], live
+    if PICTURE:  # viser's real 3D view for the tracked picture only (software WebGL is costly)
+        page.context.unroute(f"http://127.0.0.1:{server.viser_port}/**")
+        page.evaluate("window.softarm.reloadViser()")
+        page.frame_locator("#viser").locator("canvas").first.wait_for(timeout=20000)
+        _tidy_viser(page)
     page.fill("#trial-name", "browser-bend-90")
     page.fill("#trial-timeout", "60")
     seen = page.evaluate("window.softarm.events.length")
@@ -194,8 +219,17 @@ def test_a_bend_target_trial_converges_and_the_3d_panels_follow(page, server):
                            ".map(c => c.filter(v => v !== null).length)")
     assert min(planes) > 5, planes
     drawn = int(page.locator("#view-top").get_attribute("data-drawn"))
-    page.wait_for_timeout(1500)  # the rod partway bent, for the picture
-    page.screenshot(path=str(SCREENSHOT), full_page=True)
+    page.wait_for_timeout(1000)  # the rod partway bent, for the picture
+    SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
+    # A viewport as tall as the page: full_page scrolling would paint the sticky bar mid-page.
+    page.set_viewport_size({"width": VIEWPORT["width"],
+                            "height": page.evaluate("document.documentElement.scrollHeight")})
+    page.screenshot(path=str(SCREENSHOT))
+    page.set_viewport_size(VIEWPORT)
+    assert SCREENSHOT.stat().st_size > 50_000
+    if PICTURE:
+        page.context.route(f"http://127.0.0.1:{server.viser_port}/**", lambda route: route.fulfill(
+            status=200, content_type="text/html", body=VISER_STAND_IN))
     assert int(page.locator("#view-top").get_attribute("data-drawn")) > drawn
     page.wait_for_function(
         "window.softarm.events.some(e => e.event === 'trial_converged'"
@@ -205,7 +239,7 @@ def test_a_bend_target_trial_converges_and_the_3d_panels_follow(page, server):
     target = trial["target"]
     assert target["source"] == "direction", target
     assert target["bends"] == [{"direction_deg": 90.0, "magnitude_kpa": 1.5}]
-    # The top view: the target's tip toward muscle 1 (90 deg, +y), the estimate's beside it.
+    # The top view: the target's tip toward 90 deg (+y), the estimate's beside it.
     page.wait_for_timeout(400)
     got = page.evaluate("""() => { const s = window.softarm.snapshot;
       const r = window.softarm.shape3d.root;
@@ -216,8 +250,9 @@ def test_a_bend_target_trial_converges_and_the_3d_panels_follow(page, server):
                info: document.querySelector('#view-top-info').textContent }; }""")
     assert got["ttip"] == got["snapT"]
     assert math.dist(got["tip"], got["snap"]) < 0.01, got
-    assert got["ttip"][1] > 0.03 and abs(got["ttip"][0]) < 0.005, got
-    assert "target" in got["info"] and "toward 90°" in got["info"], got["info"]
+    assert math.degrees(math.atan2(got["ttip"][1], got["ttip"][0])) == pytest.approx(90, abs=1)
+    assert math.hypot(got["ttip"][0], got["ttip"][1]) > 0.05, got
+    assert "toward 90°" in got["info"].split("target")[1], got["info"]
     assert page.errors == [], "\n".join(page.errors)
 
 
