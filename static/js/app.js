@@ -238,7 +238,6 @@ class Camera {
     box.style.aspectRatio = two && this.naturalWidth ? `${this.naturalWidth} / ${this.naturalHeight}` : "";
     const labels = $("#cam-labels");
     labels.hidden = !two;
-    if (two) labels.style.inset = "0";
   }
 
   // The next frame is asked for only once the last one arrived, so a slow link never piles requests.

@@ -799,6 +799,9 @@ export class TrialPanel {
       // The reach search runs after the answer; its verdict comes as a target_reach event.
       warn.textContent = res.reach === "searching" ? "checking whether the arm can reach this target…" : "";
       this.reachPending = res.reach === "searching" ? res.id : null;
+      // Its verdict may have come over the socket before this answer (a busy machine).
+      const early = (this.reachEarly || {})[res.id];
+      if (early && this.reachPending === res.id) this.reach(early);
       if (res.status !== "running") this.ended({ event: `trial_${res.status}`, trial_id: res.id });
       this.onStarted(res.id);
     } catch (e) {
@@ -854,7 +857,10 @@ export class TrialPanel {
 
   // The target's reach, searched after the start (the target_reach event).
   reach(ev) {
-    if (ev.trial_id !== this.reachPending) return;
+    if (ev.trial_id !== this.reachPending) {
+      this.reachEarly = { [ev.trial_id]: ev };  // the newest only: kept for a start not yet answered
+      return;
+    }
     this.reachPending = null;
     $("#trial-warn", this.root).textContent = (ev.warnings || []).join(" · ");
   }
