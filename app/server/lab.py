@@ -383,7 +383,9 @@ class Lab:
         tops = self.channel_max_pressures_kpa
         return [{"name": m.name, "side": m.side, "span_start_m": m.span_start_m,
                  "span_end_m": m.span_end_m, "offset_m": m.offset_m,
-                 "max_pressure_kpa": round(top, 6)}
+                 "max_pressure_kpa": round(top, 6),
+                 # Its angle around the backbone (issue 38; +-90 on a planar rig).
+                 "angle_deg": round(math.degrees(m.phi_rad), 6)}
                 for m, top in zip(self.rig_params.muscles, tops, strict=True)]
 
     @property

@@ -80,6 +80,27 @@ def test_a_3d_target_it_cannot_make_is_refused_naming_the_field(srv, body, statu
     assert field in text and words in text, text
 
 
+def test_health_controllers_target_and_shape_say_the_rig_is_3d(srv):
+    health = srv.http.get("/api/health").json()
+    assert health["dimension"] == 3
+    assert [m["angle_deg"] for m in health["muscles"]] == pytest.approx([90.0, -150.0, -30.0])
+    dims = {c["name"]: c["dimensions"] for c in srv.http.get("/api/controllers").json()}
+    assert dims["paper3d"] == [2, 3] and dims["paper3d_pd"] == [2, 3] and dims["ilc"] == [2]
+    r = srv.http.put("/api/target", json={"bends": [{"direction_deg": 210,
+                                                    "magnitude_kpa": 1.2}]})
+    assert r.status_code == 200, r.text
+    live = srv.http.get("/api/target").json()
+    assert live["bends"] == [{"direction_deg": 210.0, "magnitude_kpa": 1.2}]
+    assert live["dimension"] == 3 and len(live["rotvec_markers_rad"]) == 10
+    shape = srv.http.get("/api/shape", params=[("pressure_kpa", 0), ("pressure_kpa", 1.2),
+                                               ("pressure_kpa", 0)]).json()
+    assert len(shape["points3d_m"]) == 31
+    # The rod bends toward muscle 2 (210 deg): the tip's azimuth.
+    tip = shape["points3d_m"][-1]
+    assert abs(np.degrees(np.arctan2(tip[1], tip[0])) % 360 - 210.0) < 2.0
+    assert shape["tip_m"] == pytest.approx(tip, abs=2e-5)
+
+
 def test_planar_only_work_on_a_3d_rig_is_refused_by_name(srv):
     r = srv.http.post("/api/trials", json={"name": "x", "target": BEND,
                                            "controller": {"name": "ilc"}})

@@ -504,6 +504,8 @@ class MusclePublic(BaseModel):
     offset_m: float
     max_pressure_kpa: float = Field(description="the most this channel accepts: the "
                                     "muscle's and the regulator's limit, whichever is lower")
+    angle_deg: float | None = Field(None, description="its angle around the backbone "
+                                    "(issue 38; +-90 on a planar rig)")
 
 
 class HealthPublic(BaseModel):
@@ -520,6 +522,8 @@ class HealthPublic(BaseModel):
     state_source: Literal["vision", "truth"]
     n_markers: int
     n_muscles: int = Field(description="N: the length of every pressure vector")
+    dimension: Literal[2, 3] = Field(2, description="3: a rig whose muscles sit around the "
+                                     "backbone (issue 38: 3D targets, two cameras); 2: planar")
     muscles: list[MusclePublic] = Field(description="in channel order (channel i+1 drives "
                                         "muscles[i])")
     max_pressure_kpa: float = Field(description="the lowest channel's maximum")
@@ -585,10 +589,17 @@ class Snapshot(BaseModel):
 
 
 class TargetPublic(BaseModel):
-    source: str = Field(description="pressure, markers, capture or named")
+    source: str = Field(description="pressure, markers, capture, named or direction")
     theta_markers_rad: list[float]
     pressure_kpa: list[float] | None = None
     name: str | None = None
+    # A bend per section's target (issue 38) and a 3D rig's target (its marker and grid
+    # frames as rotation vectors, rad, and its tip, m: app/server/records/three_d.py).
+    bends: list[Bend] | None = None
+    dimension: int | None = None
+    rotvec_markers_rad: list[list[float | None]] | None = None
+    rotvec_grid_rad: list[list[float | None]] | None = None
+    tip_m: list[float | None] | None = None
     # PUT /api/target only: how far the target is from the arm's reach (TargetReach below).
     reach: TargetReach | None = None
 
@@ -649,6 +660,8 @@ class ControllerInfoPublic(BaseModel):
     version: str
     description: str
     source: Literal["built-in", "entry point"]
+    dimensions: list[int] = Field(default_factory=lambda: [2], description="the rigs it "
+                                  "controls: 2 planar, 3 muscles around the backbone")
     entry_point: str | None = None
     package: str | None = None
     package_version: str | None = None
@@ -902,6 +915,7 @@ class ShapePublic(BaseModel):
     points_m: list[list[float]]
     theta_markers_rad: list[float]
     tip_m: list[float]
+    points3d_m: list[list[float]] | None = None  # a 3D rig's (issue 38)
 
 
 class CalibrationCreated(BaseModel):

@@ -200,6 +200,8 @@ def describe(name: str, cls: type[Controller], entry_point: metadata.EntryPoint 
         "description": _class_doc(cls),
         "source": "built-in" if entry_point is None else "entry point",
         "params": params_fields(cls.Params),
+        # The rigs it controls: 2 planar, 3 muscles around the backbone (issue 38).
+        "dimensions": [int(d) for d in getattr(cls, "dimensions", (2,))],
     }
     out.update(_origin(entry_point))
     return out

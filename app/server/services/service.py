@@ -717,6 +717,23 @@ def shape_pressures_kpa(lab: Lab, pressure_kpa: list[float] | None, p1_kpa: floa
                             ) from None
 
 
+def shape3d_public(lab: Lab, pressure_kpa: list[float], pressures_pa) -> dict[str, Any]:
+    """GET /api/shape on a 3D rig: the 3D statics' shape at those pressures (the arm's law, as
+    a target from them: core/target3d.py), its centreline in 3D and seen along x."""
+    from core.loop import centreline3d
+    from core.target3d import target3d_from_pressures
+
+    with lab.statics_lock:
+        shape = lab.statics3d.solve(pressures_pa)
+    target = target3d_from_pressures(lab.statics3d, pressures_pa)
+    pts = centreline3d(lab.statics3d.model.grid.ds, shape.rotations)
+    return {"pressure_kpa": pressure_kpa,
+            "points_m": [[round(float(y), 5), round(float(z), 5)] for _x, y, z in pts],
+            "points3d_m": [[round(float(v), 5) for v in row] for row in pts],
+            "theta_markers_rad": [round(float(v), 6) for v in target.theta_markers_rad],
+            "tip_m": [round(float(v), 5) for v in shape.tip_m]}
+
+
 def set_open_loop(lab: Lab, pressure_kpa: list[float]) -> None:
     runner = runner_of(lab)
     runner.set_open_loop(lab.check_pressures_kpa("pressure_kpa", pressure_kpa))

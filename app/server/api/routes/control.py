@@ -61,6 +61,8 @@ async def health(lab: LabDep) -> dict:
         "state_source": lab.settings.state_source,
         "n_markers": lab.n_markers,
         "n_muscles": lab.n_muscles,
+        # A rig whose muscles sit around the backbone (issue 38): 3; a planar rig: 2.
+        "dimension": 3 if lab.three_d else 2,
         "muscles": lab.muscles_public(),
         "max_pressure_kpa": lab.max_pressure_kpa,
         "rate_hz": lab.rig_params.controller.rate_hz,
@@ -196,8 +198,12 @@ PressureListQuery = Annotated[
 def get_shape(lab: LabDep, pressure_kpa: PressureListQuery = None,
               p1_kpa: PressureQuery = None, p2_kpa: PressureQuery = None) -> dict:
     """The model's static shape at one pressure per muscle (the target preview):
-    ``pressure_kpa`` repeated N times, or on a two-muscle rig ``p1_kpa`` and ``p2_kpa``."""
+    ``pressure_kpa`` repeated N times, or on a two-muscle rig ``p1_kpa`` and ``p2_kpa``. On a
+    3D rig the 3D statics' shape: ``points3d_m`` (x, y, z down, m), ``points_m`` its (y, z),
+    ``theta_markers_rad`` the markers' bend angles, ``tip_m`` (x, y, z)."""
     p, pressures_pa = service.shape_pressures_kpa(lab, pressure_kpa, p1_kpa, p2_kpa)
+    if lab.three_d:
+        return service.shape3d_public(lab, p, pressures_pa)
     shape = lab.shape(pressures_pa)
     return {
         "pressure_kpa": p,
