@@ -472,13 +472,7 @@ class Lab:
             target = target_from_markers(grid, est.theta_markers_rad, source="capture")
             record = {"source": "capture"}
         else:
-            from app.server.records.db import NamedTarget
-
-            with Session(self.engine) as session:
-                row = session.exec(select(NamedTarget).where(NamedTarget.name == spec.named)
-                                   ).first()
-            if row is None:
-                raise NotFound(f"{field}.named: no target named {spec.named!r}")
+            row = self.named_target_row(spec.named, field)
             theta = json.loads(row.theta_markers_json)
             if len(theta) != self.n_markers:
                 raise unprocessable(f"{field}.named", "saved for a rig with another marker count")
@@ -488,6 +482,17 @@ class Lab:
                 record["pressure_kpa"] = json.loads(row.pressure_kpa_json)
         record["theta_markers_rad"] = [round(float(v), 6) for v in target.theta_markers_rad]
         return target, record
+
+    def named_target_row(self, name: str, field: str):
+        """The saved target called ``name`` (app.server.records.db.NamedTarget); 404 naming
+        ``field``.named when there is none."""
+        from app.server.records.db import NamedTarget
+
+        with Session(self.engine) as session:
+            row = session.exec(select(NamedTarget).where(NamedTarget.name == name)).first()
+        if row is None:
+            raise NotFound(f"{field}.named: no target named {name!r}")
+        return row
 
     def merged_controller(self, spec: ControllerSpec | None, field: str = "controller"
                           ) -> tuple[ControllerParams, float]:

@@ -101,6 +101,19 @@ def test_health_controllers_target_and_shape_say_the_rig_is_3d(srv):
     assert shape["tip_m"] == pytest.approx(tip, abs=2e-5)
 
 
+def test_a_saved_3d_target_is_made_again_from_its_pressures(srv):
+    r = srv.http.post("/api/targets", json={"name": "toward muscle 3", "bends": [
+        {"direction_deg": 330, "magnitude_kpa": 1.0}]})
+    assert r.status_code in (200, 201), r.text
+    r = srv.http.put("/api/target", json={"named": "toward muscle 3"})
+    assert r.status_code == 200, r.text
+    live = r.json()
+    assert live["source"] == "named" and live["pressure_kpa"] == pytest.approx([0, 0, 1.0])
+    assert live["dimension"] == 3 and live["tip_m"][0] > 0.03  # muscle 3: -30 deg, +x side
+    r = srv.http.put("/api/target", json={"named": "nowhere"})
+    assert r.status_code == 404 and "target.named" in r.text
+
+
 def test_planar_only_work_on_a_3d_rig_is_refused_by_name(srv):
     r = srv.http.post("/api/trials", json={"name": "x", "target": BEND,
                                            "controller": {"name": "ilc"}})

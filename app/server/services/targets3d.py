@@ -17,9 +17,7 @@ import json
 import math
 from typing import TYPE_CHECKING, Any
 
-from sqlmodel import Session, select
-
-from app.server.api.errors import Conflict, NotFound, Unprocessable
+from app.server.api.errors import Conflict, Unprocessable
 from app.server.records.three_d import target_record
 from core.loop import Target, target_from_pressures
 from core.rod3d import MuscleLayout3D
@@ -83,13 +81,7 @@ def resolve_target3d(lab: Lab, spec: TargetSpec, field: str) -> tuple[Target, di
         target = target3d_from_rotations(statics, est.rotations_grid, "capture")
         record = {"source": "capture"}
     else:
-        from app.server.records.db import NamedTarget
-
-        with Session(lab.engine) as session:
-            row = session.exec(select(NamedTarget).where(NamedTarget.name == spec.named)
-                               ).first()
-        if row is None:
-            raise NotFound(f"{field}.named: no target named {spec.named!r}")
+        row = lab.named_target_row(spec.named, field)
         if not row.pressure_kpa_json:
             raise Unprocessable(f"{field}.named", f"{row.name!r} was saved without pressures; "
                                 "a 3D rig's saved target is made again from its pressures")
