@@ -136,26 +136,26 @@ class StereoStateEstimator:
         out: list[MarkerObservation] = []
         for view, (cam, centres) in enumerate(zip(self.cameras, st.centres_px, strict=False)):
             shift = view * self.width_px
+            index = st.identified[view] if len(st.identified) > view else \
+                np.arange(len(centres))
             angles = np.full(len(centres), np.nan)
+            # The marker's image radius at its triangulated depth (the detector's expected
+            # one where not triangulated): the blobs' own are not kept by the StereoEstimate.
+            radii = np.full(len(centres), self.stereo._radius_px[view])
             if st.points_m is not None and len(centres):
-                k = len(centres)
-                p, t = st.points_m[:k], st.tangents[:k]
+                p, t = st.points_m[index], st.tangents[index]
                 ok = np.all(np.isfinite(p), axis=1)
                 if ok.any():
                     c = cam.project(p[ok])
                     d = cam.project(p[ok] + 1e-3 * t[ok]) - c
                     angles[ok] = np.arctan2(d[:, 0], d[:, 1])
-            # The marker's image radius at its triangulated depth (the detector's expected
-            # one where not triangulated): the blobs' own are not kept by the StereoEstimate.
-            radii = np.full(len(centres), self.stereo._radius_px[view])
-            if st.points_m is not None and len(centres):
-                z = cam.depth_m(st.points_m[:len(centres)])
+                z = cam.depth_m(p)
                 with np.errstate(invalid="ignore", divide="ignore"):
                     r = cam.focal_px * self.stereo.marker_radius_m / z
                 radii = np.where(np.isfinite(r) & (r > 0), r, radii)
             for i, (x, y) in enumerate(centres):
                 out.append(MarkerObservation(float(x) + shift, float(y), float(angles[i]),
-                                             float(radii[i]), i))
+                                             float(radii[i]), int(index[i])))
         return tuple(out)
 
     def estimate(self, frame: object) -> StateEstimate:

@@ -73,20 +73,68 @@ def reprojection_errors(cams: tuple[PinholeCamera, PinholeCamera], points_m: np.
                      for c, p in zip(cams, pixels, strict=True)], axis=-1)
 
 
+def _end_curvature(points_m: np.ndarray) -> np.ndarray:
+    """(3,) the curvature vector (1/R toward the centre) at the last of three points of the
+    circle through them; zero for collinear points."""
+    a, b, c = points_m
+    u, v = b - a, c - a
+    w = np.cross(u, v)
+    ww = float(w @ w)
+    if ww < 1e-18:
+        return np.zeros(3)
+    centre = a + (float(u @ u) * np.cross(v, w) + float(v @ v) * np.cross(w, u)) / (2 * ww)
+    r = c - centre
+    return -r / float(r @ r)
+
+
 def spline_tangents(s_m: np.ndarray, points_m: np.ndarray, clamp_tangent: np.ndarray
                     ) -> np.ndarray:
     """(k, 3) unit tangents at ``s_m`` (k,) of the cubic spline through the clamp (origin,
-    s = 0, slope ``clamp_tangent``) and ``points_m`` (k, 3), not-a-knot at the far end. On a
-    rod |dr/ds| = 1, so the clamp's slope is the unit tangent itself."""
+    s = 0, slope ``clamp_tangent``) and ``points_m`` (k, 3), its second derivative at the far
+    end the curvature of the circle through the last three points. On a rod |dr/ds| = 1, so
+    the clamp's slope is the unit tangent itself. (Not-a-knot at the tip missed the tip's
+    tangent by 1.8 deg on the exact markers of sim_ring3's 5 kPa bends, curvature 20 /m;
+    the circle's curvature 0.8 deg.)"""
     s = np.concatenate([[0.0], np.asarray(s_m, float)])
     p = np.vstack([np.zeros(3), np.asarray(points_m, float)])
     if s.size < 3:
-        d = p[-1] - p[0]
+        d = p[-1] - p[-2]
         return (d / np.linalg.norm(d))[None]
     spline = CubicSpline(s, p, axis=0, bc_type=((1, np.asarray(clamp_tangent, float)),
-                                                "not-a-knot"))
+                                                (2, _end_curvature(p[-3:]))))
     t = spline(s[1:], 1)
     return t / np.linalg.norm(t, axis=-1, keepdims=True)
+
+
+def _next_step(points_m: np.ndarray, clamp_tangent: np.ndarray) -> np.ndarray:
+    """The unit direction of the chain's next step after ``points_m`` (k, 3) from the clamp
+    (the origin): the last step turned as the one before turned (a circle continued); after
+    one marker, the turn from the clamp's tangent to its chord twice (the chord turns half as
+    much as the tangent); the clamp's tangent first."""
+    p = np.vstack([np.zeros(3), points_m])
+    if p.shape[0] == 1:
+        return np.asarray(clamp_tangent, float)
+    last = p[-1] - p[-2]
+    last = last / np.linalg.norm(last)
+    if p.shape[0] == 2:
+        before, times = np.asarray(clamp_tangent, float), 2.0
+    else:
+        before = p[-2] - p[-3]
+        before, times = before / np.linalg.norm(before), 1.0
+    axis = _cross(before, last)
+    sin = math.sqrt(float(axis @ axis))
+    if sin < 1e-12:
+        return last
+    angle = times * math.atan2(sin, float(before @ last))
+    axis = axis / sin
+    # Rodrigues: last turned by angle about axis (axis is normal to last).
+    return last * math.cos(angle) + _cross(axis, last) * math.sin(angle)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors (np.cross costs ~20 us a call)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
 
 
 def walk_from_clamp(blobs: list[Blob], start_px: np.ndarray, max_step_px: float,
@@ -157,6 +205,58 @@ def rim_centre(mask: np.ndarray, blob: Blob) -> Blob:
     return Blob(float(c[0]) + x0, float(c[1]) + y0, seen)
 
 
+# Matching a guide marker's ray with a blob of the other view: the refined centres'
+# reprojection error at most this.
+_MATCH_TOL_PX = 1.5
+# ... and its radius within this fraction of the marker's at the triangulated depth.
+_SIZE_TOL = 0.1
+# The depth along a guide's ray from the other view's outline: searched +-40 mm about the
+# chain's guess in 0.5 mm steps, then +-1.5 mm in 0.05 mm; an outline point within 1.5 px
+# of the circle counts; the chain's spacing a prior of 1.5 mm.
+_SEARCH_M = 0.02
+_STEP_M = 0.001
+# How far a marker may be from where the chain's last turn puts it.
+_GUESS_M = 0.008
+_FINE_M = 0.002
+_FINE_STEP_M = 0.0002
+_ROUNDS = 4
+_OUTLINE_TOL_PX = 1.5
+_CHAIN_SIGMA_M = 0.0015
+_MIN_OWN_POINTS = 8
+# Two markers' circles in a view whose centres are closer than this many radii: neither's
+# outline places it.
+_OVERLAP = 0.5
+# A matched blob whose circle and another marker's in that view overlap (centres closer than
+# this many times the sum of their radii) is placed on the outline instead.
+_TOUCH = 0.85
+_MAX_FILLED = 2
+_TURN_30 = np.array([[math.cos(math.pi / 6), math.sin(math.pi / 6)],
+                     [-math.sin(math.pi / 6), math.cos(math.pi / 6)]])
+# The confidence's factor by support: [filled in, one view + the other's outline, both].
+_SUPPORT_WEIGHT = (0.25, 0.5, 1.0)
+
+
+@dataclass
+class _ViewData:
+    image: np.ndarray
+    f: int
+    mask: np.ndarray
+    coarse: list[Blob]
+    walk_index: list[int]
+    refined: dict[int, Blob] = field(default_factory=dict)
+
+
+@dataclass
+class _Match:
+    points_m: np.ndarray
+    support: np.ndarray
+    g_px: np.ndarray
+    g_blobs: list[Blob]
+    o_blobs: list[Blob | None]
+    walked: int
+    g_px_all: np.ndarray
+
+
 @dataclass(frozen=True)
 class StereoEstimate:
     """The rod's markers in 3D, world frame (rod3d's: z down, the clamp at the origin).
@@ -182,6 +282,8 @@ class StereoEstimate:
     confidence: np.ndarray | None = None
     reprojection_px: np.ndarray | None = None
     centres_px: tuple[np.ndarray, ...] = field(default_factory=tuple)
+    identified: tuple[np.ndarray, ...] = field(default_factory=tuple)
+    support: np.ndarray | None = None
 
     @property
     def tip_m(self) -> np.ndarray | None:
@@ -228,14 +330,9 @@ class StereoEstimator:
             self._max_step_px.append(cam.focal_px * (float(np.max(gaps)) + self.marker_radius_m)
                                      / near)
 
-    def detect_view(self, view: int, image: np.ndarray) -> list[Blob]:
-        """The identified blobs of one view (0 or 1), in order from the clamp.
-
-        The search runs on the frame shrunk f times (every f-th pixel of every f-th row, f
-        the largest keeping a marker 6 px in radius, as the planar estimator's coarse search:
-        2 here), and each blob it finds is measured again in a window of the full frame
-        (``rim_centre``): a quarter of the pixels converted and thresholded, the same
-        centres."""
+    def _view(self, view: int, image: np.ndarray) -> _ViewData:
+        """One view's blobs: every marker-sized blob of the coarse search, the walk's
+        identified ones (refined by ``rim_centre``), the coarse mask."""
         v = self.vision
         r = self._radius_px[view]
         f = max(1, int(r // 6.0))
@@ -250,48 +347,367 @@ class StereoEstimator:
                   for b in blobs_of_mask(mask, r / f)]
         blobs = walk_from_clamp(coarse, self._start_px[view], self._max_step_px[view],
                                 self.n_markers)
-        out = []
-        for b in blobs:
-            half = int(math.ceil(1.4 * b.radius_px)) + 3 + f
-            x0, y0 = max(int(b.x_px) - half, 0), max(int(b.y_px) - half, 0)
-            x1, y1 = min(int(b.x_px) + half + 1, w), min(int(b.y_px) + half + 1, h)
-            win = saturation_mask(cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2HSV),
-                                  v.saturation_min, v.value_min)
-            got = rim_centre(win, Blob(b.x_px - x0, b.y_px - y0, b.radius_px))
-            out.append(Blob(got.x_px + x0, got.y_px + y0, got.radius_px))
-        return out
+        return _ViewData(image, f, mask, coarse, [coarse.index(b) for b in blobs])
+
+    def _blob(self, data: _ViewData, j: int) -> Blob:
+        """Coarse blob ``j`` of a view refined (``_refine``), once."""
+        if j not in data.refined:
+            data.refined[j] = self._refine(data.image, data.coarse[j], data.f)
+        return data.refined[j]
+
+    def _walk(self, data: _ViewData | None) -> list[Blob]:
+        return [] if data is None else [self._blob(data, j) for j in data.walk_index]
+
+    def _refine(self, image: np.ndarray, b: Blob, f: int) -> Blob:
+        """``b`` (a coarse blob) measured again in a full-size window (``rim_centre``)."""
+        v = self.vision
+        h, w = image.shape[:2]
+        half = int(math.ceil(1.4 * b.radius_px)) + 3 + f
+        x0, y0 = max(int(b.x_px) - half, 0), max(int(b.y_px) - half, 0)
+        x1, y1 = min(int(b.x_px) + half + 1, w), min(int(b.y_px) + half + 1, h)
+        win = saturation_mask(cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2HSV),
+                              v.saturation_min, v.value_min)
+        got = rim_centre(win, Blob(b.x_px - x0, b.y_px - y0, b.radius_px))
+        return Blob(got.x_px + x0, got.y_px + y0, got.radius_px)
+
+    def detect_view(self, view: int, image: np.ndarray) -> list[Blob]:
+        """The identified blobs of one view (0 or 1), in order from the clamp, by its own
+        walk.
+
+        The search runs on the frame shrunk f times (every f-th pixel of every f-th row, f
+        the largest keeping a marker 6 px in radius, as the planar estimator's coarse search:
+        2 here), and each blob it finds is measured again in a window of the full frame
+        (``rim_centre``): a quarter of the pixels converted and thresholded, the same
+        centres."""
+        return self._walk(self._view(view, image))
+
+    def _rays(self, view: int, px: np.ndarray) -> np.ndarray:
+        """(k, 3) unit world directions of the rays through pixels ``px`` of ``view``."""
+        cam = self.cameras[view]
+        n = cam.normalised(px)
+        d = np.column_stack([n, np.ones(len(n))]) @ cam.rotation
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def _outline(self, data: _ViewData) -> np.ndarray:
+        """(p, 2) the full-size outline points (every pixel of the saturated mask's outer
+        contours) over the coarse mask's extent in one view."""
+        ys, xs = np.nonzero(data.mask)
+        if xs.size == 0:
+            return np.zeros((0, 2))
+        f = data.f
+        h, w = data.image.shape[:2]
+        x0, y0 = max(f * int(xs.min()) - 2 * f, 0), max(f * int(ys.min()) - 2 * f, 0)
+        x1, y1 = min(f * int(xs.max()) + 3 * f, w), min(f * int(ys.max()) + 3 * f, h)
+        v = self.vision
+        win = saturation_mask(cv2.cvtColor(data.image[y0:y1, x0:x1], cv2.COLOR_BGR2HSV),
+                              v.saturation_min, v.value_min)
+        contours, _ = cv2.findContours(win, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        big = [c[:, 0, :] for c in contours if c.shape[0] >= 12]
+        if not big:
+            return np.zeros((0, 2))
+        return np.concatenate(big).astype(float) + [x0, y0]
+
+    def _seen(self, data: _ViewData, centre: np.ndarray, radius: float) -> bool:
+        """Whether a disc of ``radius`` at ``centre`` lies on the view's saturated mask: at
+        least 4 of 13 samples (its centre, six points at half its radius, six at 0.85 of
+        it) saturated. The tube in front may cover a band across the disc, so a third of it
+        is enough; a marker cut out of the view or painted over leaves none."""
+        a = np.linspace(0.0, 2 * math.pi, 6, endpoint=False)
+        ring = np.column_stack([np.cos(a), np.sin(a)])
+        p = np.vstack([centre, centre + 0.5 * radius * ring,
+                       centre + 0.85 * radius * np.roll(ring, 1, axis=0) @ _TURN_30])
+        if not np.all(np.isfinite(p)):
+            return False
+        q = np.floor(p / data.f + 0.5).astype(int)
+        h, w = data.mask.shape
+        ok = (q[:, 0] >= 0) & (q[:, 0] < w) & (q[:, 1] >= 0) & (q[:, 1] < h)
+        return int(np.count_nonzero(data.mask[q[ok, 1], q[ok, 0]])) >= 4
 
     def estimate(self, images: tuple[np.ndarray, np.ndarray],
                  timestamp_s: float = math.nan) -> StereoEstimate:
         """The StereoEstimate of one pair of frames, taken at the same time."""
         m = self.n_markers
-        found: list[list[Blob]] = []
+        data: list[_ViewData | None] = []
         problems: list[str] = []
         for i, image in enumerate(images):
             why = validate_image(image)
             if why is not None:
                 problems.append(f"camera {i + 1}: bad frame: {why}")
-                found.append([])
+                data.append(None)
                 continue
-            blobs = self.detect_view(i, np.ascontiguousarray(image))
-            found.append(blobs)
-            if len(blobs) < self.vision.min_markers:
-                problems.append(f"camera {i + 1}: too few markers: {len(blobs)} of {m}")
-        counts = (len(found[0]), len(found[1])) if len(found) == 2 else (0, 0)
-        centres = tuple(np.array([[b.x_px, b.y_px] for b in f]).reshape(-1, 2) for f in found)
+            data.append(self._view(i, np.ascontiguousarray(image)))
+        counts = tuple(len(d.walk_index) if d is not None else 0 for d in data)
         if len(images) != 2:
-            return StereoEstimate(False, f"need two frames, got {len(images)}", counts,
+            return StereoEstimate(False, f"need two frames, got {len(images)}", (0, 0),
                                   timestamp_s)
+
+        def walks() -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
+            centres = tuple(np.array([[b.x_px, b.y_px] for b in self._walk(d)]).reshape(-1, 2)
+                            for d in data)
+            return centres, tuple(np.arange(len(c)) for c in centres)
+
         if problems:
+            centres, ident = walks()
             return StereoEstimate(False, "; ".join(problems), counts, timestamp_s,
-                                  centres_px=centres)
-        k = min(counts)
-        pix = (centres[0][:k], centres[1][:k])
-        pts = triangulate(*self.cameras, *pix)
+                                  centres_px=centres, identified=ident)
+        # The guide: the view whose walk identified more markers (camera 1 on a tie).
+        g = 0 if counts[0] >= counts[1] else 1
+        o = 1 - g
+        k = counts[g]
+        if k < self.vision.min_markers:
+            why = [f"camera {v + 1}: too few markers: {counts[v]} of {m}" for v in (0, 1)
+                   if counts[v] < self.vision.min_markers]
+            centres, ident = walks()
+            return StereoEstimate(False, "; ".join(why), counts, timestamp_s,
+                                  centres_px=centres, identified=ident)
+        res = self._match(g, o, data[g], data[o], k)
+        if isinstance(res, str):
+            centres, ident = walks()
+            return StereoEstimate(False, res, counts, timestamp_s, centres_px=centres,
+                                  identified=ident)
+        return self._finish(g, o, data, res, timestamp_s)
+
+    def _depth_costs(self, o: int, origin: np.ndarray, ray: np.ndarray, ts: np.ndarray,
+                     outline: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For points ``origin + t ray`` at each t of ``ts``: (T, p) the signed distance, px,
+        of each nearby outline point of view ``o`` from the marker's circle there, the
+        points (p, 2), the 3D points (T, 3)."""
+        cam = self.cameras[o]
+        p3 = origin + ts[:, None] * ray
+        q = cam.project(p3)
+        # The contour runs through boundary pixels' centres, half a pixel inside the edge.
+        r = cam.focal_px * self.marker_radius_m / cam.depth_m(p3) - 0.5
+        if outline.shape[0] == 0 or not np.all(np.isfinite(q)):
+            return np.zeros((ts.size, 0)), np.zeros((0, 2)), p3
+        lo = q.min(axis=0) - r.max() - 3
+        hi = q.max(axis=0) + r.max() + 3
+        near = outline[np.all((outline >= lo) & (outline <= hi), axis=1)]
+        d = np.linalg.norm(near[None] - q[:, None], axis=-1) - r[:, None]
+        return d, near, p3
+
+    def _fill(self, origin: np.ndarray, rays: np.ndarray, pts: np.ndarray,
+              support: np.ndarray) -> None:
+        """Each marker of ``support`` 0 put on its guide ray where the spline through the
+        others (clamp, slope, and every marker of support > 0) passes nearest."""
+        keep = np.flatnonzero(support > 0)
+        s = np.concatenate([[0.0], self.s_m[keep]])
+        p = np.vstack([np.zeros(3), pts[keep]])
+        if s.size < 3:
+            return
+        spline = CubicSpline(s, p, axis=0, bc_type=((1, self.clamp_tangent), "not-a-knot"))
+        for i in np.flatnonzero(support == 0):
+            want = spline(self.s_m[i])
+            pts[i] = origin + float(rays[i] @ (want - origin)) * rays[i]
+
+    def _refine_on_outline(self, o: int, origin: np.ndarray, rays: np.ndarray,
+                           pts: np.ndarray, support: np.ndarray, t_ray: np.ndarray,
+                           gaps: np.ndarray, outline: np.ndarray) -> None:
+        """The markers of ``support`` 1 placed on their guide rays by view ``o``'s outline,
+        in place: those whose circle in view o lies on another's (within ``_OVERLAP``
+        radii) started from the spline through the rest; then rounds of a fine search of
+        each along its ray, fitting the outline points that are its own (nearer its circle
+        than any other marker's), a prior of the spacing to both neighbours; a marker left
+        with fewer than ``_MIN_OWN_POINTS`` own points within 1 px is hidden within the
+        others: support 0 (filled in)."""
+        co = self.cameras[o]
+        k = pts.shape[0]
+
+        def circles() -> tuple[np.ndarray, np.ndarray]:
+            return co.project(pts), co.focal_px * self.marker_radius_m / co.depth_m(pts) - 0.5
+
+        centres_o, radii = circles()
+        sep = np.linalg.norm(centres_o[:, None] - centres_o[None], axis=-1)
+        np.fill_diagonal(sep, np.inf)
+        stacked = (support == 1) & (sep.min(axis=1) < _OVERLAP * radii)
+        if stacked.any():
+            mark = support.copy()
+            mark[stacked] = 0
+            self._fill(origin, rays, pts, mark)
+            for i in np.flatnonzero(stacked):
+                t_ray[i] = float(rays[i] @ (pts[i] - origin))
+            centres_o, radii = circles()
+        # All of them at once (Jacobi rounds): each round, every outline point near the rod
+        # belongs to the marker whose circle it is nearest; each marker's own points'
+        # squared residuals plus the spacing to both neighbours are a parabola in t (the
+        # residuals are near linear in it) through three costs, and one Newton step on it
+        # moves t.
+        h = _FINE_STEP_M
+        move = np.flatnonzero(support == 1)
+        n = move.size
+        lo = centres_o.min(axis=0) - radii.max() - 4
+        hi = centres_o.max(axis=0) + radii.max() + 4
+        pts_2d = outline[np.all((outline >= lo) & (outline <= hi), axis=1)]
+        own_count = np.zeros(k, int)
+        if pts_2d.shape[0] == 0:
+            support[move] = 0
+            return
+        left = np.vstack([np.zeros(3), pts])[move]  # the neighbour toward the clamp
+        right = np.vstack([pts, np.full((1, 3), np.nan)])[move + 1]
+        gap_l, gap_r = gaps[move], np.append(gaps, np.nan)[move + 1]
+        for _round in range(_ROUNDS + 1):
+            ts = t_ray[move, None] + np.array([-h, 0.0, h])[None]  # (n, 3)
+            p3 = origin + ts[..., None] * rays[move, None]  # (n, 3, 3)
+            q = co.project(p3.reshape(-1, 3)).reshape(n, 3, 2)
+            r = (co.focal_px * self.marker_radius_m / co.depth_m(p3.reshape(-1, 3))
+                 ).reshape(n, 3) - 0.5
+            centres_o[move], radii[move] = q[:, 1], r[:, 1]
+            res_all = np.abs(np.linalg.norm(pts_2d[:, None] - centres_o[None], axis=-1)
+                             - radii[None])  # (p, k)
+            owner = np.argmin(res_all, axis=1)
+            best = res_all[np.arange(pts_2d.shape[0]), owner]
+            dist = np.linalg.norm(pts_2d[None, None] - q[:, :, None], axis=-1) - r[..., None]
+            own = (owner[None] == move[:, None]) & (best[None] < 2.0)  # (n, p)
+            own_count[move] = np.sum(own & (best[None] < 1.0), axis=1)
+            if _round == _ROUNDS:
+                break
+            cost = np.sum(np.where(own[:, None], dist ** 2, 0.0), axis=-1)  # (n, 3)
+            cost = cost + ((np.linalg.norm(p3 - left[:, None], axis=-1) - gap_l[:, None])
+                           / _CHAIN_SIGMA_M) ** 2
+            tail = np.nan_to_num((np.linalg.norm(p3 - right[:, None], axis=-1)
+                                  - gap_r[:, None]) / _CHAIN_SIGMA_M)
+            cost = cost + tail ** 2
+            curv = cost[:, 0] - 2 * cost[:, 1] + cost[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                step = np.where(curv > 0, 0.5 * h * (cost[:, 0] - cost[:, 2]) / curv,
+                                np.where(cost[:, 2] < cost[:, 0], h, -h))
+            t_ray[move] += np.clip(step, -_FINE_M, _FINE_M)
+            pts[move] = origin + t_ray[move, None] * rays[move]
+            left = np.vstack([np.zeros(3), pts])[move]
+            right = np.vstack([pts, np.full((1, 3), np.nan)])[move + 1]
+        support[(support == 1) & (own_count < _MIN_OWN_POINTS)] = 0
+
+    def _match(self, g: int, o: int, dg: _ViewData, do: _ViewData, k: int) -> _Match | str:
+        """Each of the guide view ``g``'s first ``k`` markers placed in 3D with view ``o``'s
+        help (module docstring, step 3), or why not."""
+        cg, co = self.cameras[g], self.cameras[o]
+        m = self.n_markers
+        walk_g = self._walk(dg)[:k]
+        pix_g = np.array([[b.x_px, b.y_px] for b in walk_g])
+        origin = cg.centre_m
+        rays = self._rays(g, pix_g)
+        gaps = np.diff(np.concatenate([[0.0], self.s_m[:k]]))
+        slack = 0.2 * self.rig.camera.marker_diameter_m
+        cand = np.array([[b.x_px, b.y_px] for b in do.coarse]).reshape(-1, 2)
+        nc = cand.shape[0]
+        if nc:
+            # Every blob of view o refined, then triangulated with each guide marker at once.
+            live = np.arange(nc)
+            blobs_o = {int(j): self._blob(do, int(j)) for j in live}
+            cand = np.array([[blobs_o[int(j)].x_px, blobs_o[int(j)].y_px] for j in live]
+                            ).reshape(-1, 2)
+            nc = cand.shape[0]
+        if nc:
+            pa, pb = np.repeat(pix_g, nc, axis=0), np.tile(cand, (k, 1))
+            tri = triangulate(cg, co, pa, pb)
+            tri_err = reprojection_errors((cg, co), tri, (pa, pb)).max(axis=1).reshape(k, nc)
+            # A whole disc of the marker's size at that depth: a blob of two merged discs,
+            # or one cut by the tube, is no measure of its centre.
+            radius = np.array([blobs_o[int(j)].radius_px for j in live])
+            size = np.abs(np.tile(radius, k) * co.depth_m(tri)
+                          / (co.focal_px * self.marker_radius_m) - 1.0).reshape(k, nc)
+            tri = tri.reshape(k, nc, 3)
+            whole = (tri_err < _MATCH_TOL_PX) & (size < _SIZE_TOL)
+        used = np.zeros(nc, bool)
+        pts = np.full((k, 3), np.nan)
+        support = np.zeros(k, int)
+        o_blobs: list[Blob | None] = [None] * k
+        outline: np.ndarray | None = None
+        t_ray = np.full(k, np.nan)
+        for i in range(k):
+            prev = pts[i - 1] if i else np.zeros(3)
+            guess = prev + gaps[i] * _next_step(pts[:i], self.clamp_tangent)
+            if nc:
+                d = np.linalg.norm(tri[i] - prev, axis=1)
+                near = np.linalg.norm(tri[i] - guess, axis=1)
+                ok = ~used & whole[i] & (near < _GUESS_M) & (np.abs(d - gaps[i]) < slack)
+                if ok.any():
+                    j = int(np.flatnonzero(ok)[np.argmin(near[ok])])
+                    pts[i], support[i], o_blobs[i] = tri[i, j], 2, blobs_o[int(live[j])]
+                    used[j] = True
+            if support[i] == 2:
+                continue
+            # Not a clear blob in view o: its depth along the guide's ray from view o's
+            # outline (the circle of its size on the ray that the outline's points fit),
+            # near where the chain's last turn would put it.
+            if outline is None:
+                outline = self._outline(do)
+            t0 = float(rays[i] @ (guess - origin))
+            ts = t0 + np.arange(-_SEARCH_M, _SEARCH_M + 1e-9, _STEP_M)
+            dist, _near, p3 = self._depth_costs(o, origin, rays[i], ts, outline)
+            fit = np.sum(np.maximum(0.0, 1.0 - (dist / _OUTLINE_TOL_PX) ** 2), axis=1)
+            chain = ((np.linalg.norm(p3 - prev, axis=1) - gaps[i]) / _CHAIN_SIGMA_M) ** 2 + \
+                (np.linalg.norm(p3 - guess, axis=1) / _GUESS_M) ** 2
+            best = int(np.argmin(chain - fit))
+            t_ray[i] = ts[best]
+            pts[i] = p3[best]
+            support[i] = 1
+        # A blob of view o on another marker's disc there (the two overlap by more than
+        # _TOUCH allows) measures neither: such a marker is placed on the outline with the
+        # rest.
+        if k > 1:
+            radii = co.focal_px * self.marker_radius_m / co.depth_m(pts)
+            centres_o = co.project(pts)
+            sep = np.linalg.norm(centres_o[:, None] - centres_o[None], axis=-1) - \
+                _TOUCH * (radii[:, None] + radii[None])
+            np.fill_diagonal(sep, 1.0)
+            for i in np.flatnonzero((support == 2) & (sep.min(axis=1) < 0)):
+                support[i] = 1
+                o_blobs[i] = None
+                t_ray[i] = float(rays[i] @ (pts[i] - origin))
+                pts[i] = origin + t_ray[i] * rays[i]
+        if np.any(support == 1):
+            if outline is None:
+                outline = self._outline(do)
+            self._refine_on_outline(o, origin, rays, pts, support, t_ray, gaps, outline)
+        # Filled: the point on the guide's ray nearest the spline through the others.
+        if np.any(support == 0):
+            self._fill(origin, rays, pts, support)
+        # View o must show each marker it did not identify (its disc there on the saturated
+        # mask), but for one alone between two it shows (filled in from them): the markers
+        # are kept from the clamp up to the first unshown one that is the last or has an
+        # unshown neighbour toward the tip.
+        shown = support == 2
+        for i in np.flatnonzero(~shown):
+            c = co.project(pts[i:i + 1])[0]
+            r = co.focal_px * self.marker_radius_m / float(co.depth_m(pts[i:i + 1])[0])
+            shown[i] = self._seen(do, c, r)
+        kept = k
+        for i in np.flatnonzero(~shown):
+            if i == k - 1 or not shown[i + 1]:
+                kept = int(i)
+                break
+        if kept < self.vision.min_markers:
+            return f"camera {o + 1}: too few markers: {kept} of {m}"
+        lone = np.flatnonzero(~shown[:kept])
+        if lone.size:
+            support[lone] = 0
+            self._fill(origin, rays, pts, support)
+        sup = support[:kept]
+        n_filled = int(np.sum(sup == 0))
+        if n_filled > _MAX_FILLED or np.any((sup[1:] == 0) & (sup[:-1] == 0)):
+            hidden = ", ".join(str(i + 1) for i in np.flatnonzero(sup == 0))
+            return (f"camera {o + 1}: markers {hidden} not measured in this view (at most "
+                    f"{_MAX_FILLED}, none adjacent, are filled in from their neighbours)")
+        return _Match(pts[:kept], sup, pix_g[:kept], walk_g[:kept], o_blobs[:kept], k, pix_g)
+
+    def _finish(self, g: int, o: int, data: list[_ViewData | None], res: _Match,
+                timestamp_s: float) -> StereoEstimate:
+        m = self.n_markers
+        k = res.points_m.shape[0]
+        pts = res.points_m
         chain = np.vstack([np.zeros(3), pts])
         d = np.linalg.norm(np.diff(chain, axis=0), axis=-1)
         gap = np.diff(np.concatenate([[0.0], self.s_m[:k]]))
         slack = 0.2 * self.rig.camera.marker_diameter_m
+        both = res.support == 2
+        o_idx = np.flatnonzero(both)
+        o_px = np.array([[res.o_blobs[i].x_px, res.o_blobs[i].y_px] for i in o_idx]
+                        ).reshape(-1, 2)
+        ident = [None, None]
+        cen = [None, None]
+        ident[g], cen[g] = np.arange(res.walked), res.g_px_all
+        ident[o], cen[o] = o_idx, o_px
+        found = (len(ident[0]), len(ident[1]))
         bad = np.flatnonzero((d < 0.6 * gap) | (d > gap + slack))
         if bad.size:
             i = int(bad[0])  # d[i] joins marker i and i + 1, numbered from 1, the clamp 0
@@ -299,20 +715,32 @@ class StereoEstimator:
             return StereoEstimate(
                 False, f"identities disagree between the views: {first} and marker {i + 1} "
                 f"triangulated {d[i] * 1e3:.0f} mm apart, the rod holds {gap[i] * 1e3:.0f} mm",
-                counts, timestamp_s, centres_px=centres)
-        err = reprojection_errors(self.cameras, pts, pix)
+                found, timestamp_s, centres_px=tuple(cen), identified=tuple(ident))
+        err = np.full((k, 2), np.nan)
+        err[:, g] = np.linalg.norm(self.cameras[g].project(pts) - res.g_px, axis=-1)
+        if o_idx.size:
+            err[o_idx, o] = np.linalg.norm(self.cameras[o].project(pts[o_idx]) - o_px,
+                                           axis=-1)
         area = np.ones(k)
-        for view, cam in enumerate(self.cameras):
-            predicted = cam.focal_px * self.marker_radius_m / cam.depth_m(pts)
-            measured = np.array([b.radius_px for b in found[view][:k]])
+        for view, blobs, idx in ((g, res.g_blobs, np.arange(k)),
+                                 (o, [res.o_blobs[i] for i in o_idx], o_idx)):
+            if not len(idx):
+                continue
+            cam = self.cameras[view]
+            predicted = cam.focal_px * self.marker_radius_m / cam.depth_m(pts[idx])
+            measured = np.array([b.radius_px for b in blobs])
             ratio = (measured / predicted) ** 2
-            area = np.minimum(area, np.minimum(ratio, 1.0 / ratio))
-        conf = np.exp(-0.5 * (err.max(axis=1) / self.sigma_px) ** 2) * area
+            area[idx] = np.minimum(area[idx], np.minimum(ratio, 1.0 / ratio))
+        worst = np.nanmax(err, axis=1)
+        conf = np.exp(-0.5 * (worst / self.sigma_px) ** 2) * area * \
+            np.array(_SUPPORT_WEIGHT)[res.support]
         tang = spline_tangents(self.s_m[:k], pts, self.clamp_tangent)
         out_p = np.full((m, 3), np.nan)
         out_t = np.full((m, 3), np.nan)
         out_c = np.zeros(m)
         out_e = np.full((m, 2), np.nan)
-        out_p[:k], out_t[:k], out_c[:k], out_e[:k] = pts, tang, conf, err
-        return StereoEstimate(True, None, counts, timestamp_s, out_p, out_t, out_c, out_e,
-                              centres)
+        out_s = np.full(m, -1)
+        out_p[:k], out_t[:k], out_c[:k], out_e[:k], out_s[:k] = pts, tang, conf, err, \
+            res.support
+        return StereoEstimate(True, None, found, timestamp_s, out_p, out_t, out_c, out_e,
+                              tuple(cen), tuple(ident), out_s)
