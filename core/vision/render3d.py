@@ -270,17 +270,22 @@ class ViewRenderer:
 
 def sim_camera_pair(rig: RigParams, *, half_angle_rad: float = math.radians(40.0),
                     distance_m: float = 0.7, target_m=(0.0, 0.0, 0.15),
-                    dist_coeffs=(-0.05, 0.02, 0.0, 0.0, 0.0)
+                    dist_coeffs=(-0.05, 0.02, 0.0, 0.0, 0.0), elevation_rad: float = 0.0
                     ) -> tuple[PinholeCamera, PinholeCamera]:
-    """The sim rig's two cameras: level, ``distance_m`` from ``target_m``, either side of the
-    -x axis by ``half_angle_rad`` (80 deg apart by default: depth from a wide baseline), with
-    ``rig.camera``'s image size and focal length and a mild barrel lens (what a webcam has;
-    the calibration must recover it). Camera 1 is at azimuth -half_angle (toward -y)."""
+    """The sim rig's two cameras: ``distance_m`` from ``target_m``, either side of the -x
+    axis by ``half_angle_rad`` (80 deg apart by default: depth from a wide baseline), level
+    unless ``elevation_rad`` raises both (looking down at the target), with ``rig.camera``'s
+    image size and focal length and a mild barrel lens (what a webcam has; the calibration
+    must recover it). Camera 1 is at azimuth -half_angle (toward -y). The level 80 deg pair
+    stays the default: with the estimator's two-view identification every one of the 36
+    bends of bench/scan_stereo_shapes.py is valid from it (docs/markers.md, "Two
+    cameras")."""
     c = rig.camera
     tgt = np.asarray(target_m, float)
     out = []
+    ce, se = math.cos(elevation_rad), math.sin(elevation_rad)
     for a in (-half_angle_rad, half_angle_rad):
-        eye = tgt + distance_m * np.array([-math.cos(a), math.sin(a), 0.0])
+        eye = tgt + distance_m * np.array([-math.cos(a) * ce, math.sin(a) * ce, -se])
         out.append(PinholeCamera.looking_at(eye, tgt, c.focal_px, c.width_px, c.height_px,
                                             dist_coeffs))
     return out[0], out[1]

@@ -221,6 +221,11 @@ _FINE_M = 0.002
 _FINE_STEP_M = 0.0002
 _ROUNDS = 4
 _OUTLINE_TOL_PX = 1.5
+# The outline (OpenCV's contour) runs through the boundary pixels' centres, this far inside
+# the disc's edge.
+_RIM_PX = 0.3
+# An outline point is a marker's own within this distance of its circle (and nearest it).
+_OWN_PX = 1.0
 _CHAIN_SIGMA_M = 0.0015
 _MIN_OWN_POINTS = 8
 # Two markers' circles in a view whose centres are closer than this many radii: neither's
@@ -476,7 +481,7 @@ class StereoEstimator:
         p3 = origin + ts[:, None] * ray
         q = cam.project(p3)
         # The contour runs through boundary pixels' centres, half a pixel inside the edge.
-        r = cam.focal_px * self.marker_radius_m / cam.depth_m(p3) - 0.5
+        r = cam.focal_px * self.marker_radius_m / cam.depth_m(p3) - _RIM_PX
         if outline.shape[0] == 0 or not np.all(np.isfinite(q)):
             return np.zeros((ts.size, 0)), np.zeros((0, 2)), p3
         lo = q.min(axis=0) - r.max() - 3
@@ -513,7 +518,7 @@ class StereoEstimator:
         k = pts.shape[0]
 
         def circles() -> tuple[np.ndarray, np.ndarray]:
-            return co.project(pts), co.focal_px * self.marker_radius_m / co.depth_m(pts) - 0.5
+            return co.project(pts), co.focal_px * self.marker_radius_m / co.depth_m(pts) - _RIM_PX
 
         centres_o, radii = circles()
         sep = np.linalg.norm(centres_o[:, None] - centres_o[None], axis=-1)
@@ -549,14 +554,14 @@ class StereoEstimator:
             p3 = origin + ts[..., None] * rays[move, None]  # (n, 3, 3)
             q = co.project(p3.reshape(-1, 3)).reshape(n, 3, 2)
             r = (co.focal_px * self.marker_radius_m / co.depth_m(p3.reshape(-1, 3))
-                 ).reshape(n, 3) - 0.5
+                 ).reshape(n, 3) - _RIM_PX
             centres_o[move], radii[move] = q[:, 1], r[:, 1]
             res_all = np.abs(np.linalg.norm(pts_2d[:, None] - centres_o[None], axis=-1)
                              - radii[None])  # (p, k)
             owner = np.argmin(res_all, axis=1)
             best = res_all[np.arange(pts_2d.shape[0]), owner]
             dist = np.linalg.norm(pts_2d[None, None] - q[:, :, None], axis=-1) - r[..., None]
-            own = (owner[None] == move[:, None]) & (best[None] < 2.0)  # (n, p)
+            own = (owner[None] == move[:, None]) & (best[None] < _OWN_PX)  # (n, p)
             own_count[move] = np.sum(own & (best[None] < 1.0), axis=1)
             if _round == _ROUNDS:
                 break
