@@ -152,13 +152,19 @@ def test_grid_frames_are_the_geodesic_rule_of_the_3d_experiments(rig3, estimator
     assert np.allclose(got, want, atol=1e-12)
 
 
+def _hide_tip(view, truth):
+    """``view`` with markers 8 to 10 painted over."""
+    hidden = view.copy()
+    for c, r in zip(truth.centres_px[7:], truth.radius_px[7:], strict=True):
+        cv2.circle(hidden, (int(round(c[0])), int(round(c[1]))), int(2 * r), BACKGROUND_BGR,
+                   -1)
+    return hidden
+
+
 def test_a_view_with_hidden_markers_is_invalid_naming_that_camera(statics, renderers,
                                                                   estimator):
     _, _, views, truths = _scene(statics, renderers, SHAPES_KPA[0])
-    hidden = views[1].copy()
-    for c, r in zip(truths[1].centres_px[7:], truths[1].radius_px[7:], strict=True):
-        cv2.circle(hidden, (int(round(c[0])), int(round(c[1]))), int(2 * r), BACKGROUND_BGR,
-                   -1)
+    hidden = _hide_tip(views[1], truths[1])
     est = estimator.estimate(Frame(np.hstack([views[0], hidden]), 2.0, 0))
     assert not est.valid and est.rotations_markers is None
     assert est.reason.startswith("camera 2: too few markers: 7 of 10"), est.reason
@@ -167,8 +173,10 @@ def test_a_view_with_hidden_markers_is_invalid_naming_that_camera(statics, rende
     # What each view did find, for the overlay: camera 1's ten, camera 2's seven.
     assert [o.index for o in est.markers] == list(range(10)) + list(range(7))
     assert min(o.x_px for o in est.markers[10:]) >= views[0].shape[1]
-    # The same hidden view on the left names camera 1.
-    est = estimator.estimate(Frame(np.hstack([hidden, views[1]]), 2.0, 0))
+    # Camera 1's view so hidden names camera 1 (the views are matched by their cameras'
+    # geometry, so each stays on its own side).
+    est = estimator.estimate(Frame(np.hstack([_hide_tip(views[0], truths[0]), views[1]]), 2.0,
+                                   0))
     assert not est.valid and est.reason.startswith("camera 1: too few markers: 7 of 10")
 
 
@@ -192,3 +200,81 @@ def test_cameras_of_two_sizes_are_refused(rig3, cams):
     small = PinholeCamera(a.camera_matrix, a.dist_coeffs, a.rotation, a.translation_m, 640, 360)
     with pytest.raises(ValueError, match="camera 1 1280x720, camera 2 640x360"):
         StereoStateEstimator(rig3, (a, small))
+
+
+# Issue 38's scan (bench/scan_stereo_shapes.py): bends of the rig's own (stiffened) backbone
+# toward 12 directions at 1.5, 3 and 5 kPa. A subset of 12 of its 36 that covers where one
+# view sees the rod edge-on: bent toward or away from a camera (its markers' discs overlap
+# in that view), curled past horizontal (the rod folds over itself), and bends seen whole by
+# both; rendered with a noise seed the scan's figures did not use.
+SCAN_SHAPES = ((1.5, 0), (1.5, 30), (1.5, 330), (3.0, 0), (3.0, 30), (3.0, 120),
+               (3.0, 210), (3.0, 270), (5.0, 30), (5.0, 60), (5.0, 150), (5.0, 330))
+
+
+@pytest.fixture(scope="module")
+def scan_views(rig3, cams):
+    from core.devices.stereo import StereoRenderer
+    from core.rod3d import MuscleLayout3D
+    from core.target3d import bend_pressures
+
+    layout = MuscleLayout3D.from_rig(rig3)
+    stiff = Statics3D(rig3, layout, slack_muscles=False)
+    ren = StereoRenderer(rig3, cams, seed=7)
+    out = []
+    for kpa, deg in SCAN_SHAPES:
+        shape = stiff.solve(bend_pressures(rig3, layout, [(np.radians(deg), kpa * 1e3)]))
+        image = ren.render(shape.rotations)
+        out.append((kpa, deg, image, ren.last_truth[1]))
+    return out
+
+
+def test_the_bends_of_the_scan_are_estimated_within_the_aims(estimator, scan_views):
+    """Every shape of the subset valid (the default pair lost 11 of these 12 before the
+    two-view identification: a view with fewer than ten markers of its own walk), the tip
+    within 2 mm and each estimated marker's tangent within 1.5 deg; a marker not identified
+    in a view has at most half the confidence, and ``found`` counts the fewer identified."""
+    one_view = 0
+    for kpa, deg, image, truth in scan_views:
+        est = estimator.estimate(Frame(image, 0.0, 0))
+        assert est.valid, (kpa, deg, est.reason)
+        st = estimator.last_stereo
+        assert np.all(st.support >= 0)
+        assert np.linalg.norm(est.points_m[-1] - truth.points_m[-1]) < 2e-3, (kpa, deg)
+        assert _deg(est.rotations_markers[:, :, 2], truth.tangents).max() < 1.5, (kpa, deg)
+        assert est.found == min(len(i) for i in st.identified)
+        assert est.found == int(np.sum(st.support == 2))
+        assert np.all(est.confidence[st.support < 2] <= 0.5)
+        one_view += int(np.sum(st.support < 2))
+        # The overlay: each view's identified markers, numbered by the rod's markers.
+        for v in (0, 1):
+            idx = [o.index for o in est.markers if (o.x_px >= 1280) == (v == 1)]
+            assert idx == st.identified[v].tolist()
+    assert one_view >= 30  # the subset exercises the one-view path, not only clear views
+
+
+def test_a_marker_hidden_in_one_view_still_estimates_at_lower_confidence(statics, renderers,
+                                                                         estimator):
+    shape, markers, views, truths = _scene(statics, renderers, SHAPES_KPA[0])
+    hidden = views[1].copy()
+    c, r = truths[1].centres_px[4], truths[1].radius_px[4]
+    cv2.circle(hidden, (int(round(c[0])), int(round(c[1]))), int(r + 3), BACKGROUND_BGR, -1)
+    est = estimator.estimate(Frame(np.hstack([views[0], hidden]), 3.0, 0))
+    assert est.valid, est.reason
+    assert est.found == 9  # camera 2 identified 9
+    assert estimator.last_stereo.support.tolist() == [2] * 4 + [0] + [2] * 5
+    assert est.confidence[4] < 0.3 < 0.8 < np.delete(est.confidence, 4).min()
+    assert np.linalg.norm(est.points_m[-1] - markers.points_m[-1]) < 2e-3
+    assert _deg(est.rotations_markers[:, :, 2], markers.tangents).max() < 1.5
+    assert [o.index for o in est.markers] == list(range(10)) + [0, 1, 2, 3, 5, 6, 7, 8, 9]
+
+
+def test_a_view_that_lost_half_the_rod_is_invalid_naming_that_camera(statics, renderers,
+                                                                     estimator):
+    _, _, views, truths = _scene(statics, renderers, SHAPES_KPA[0])
+    cropped = views[0].copy()
+    y = int(round(0.5 * (truths[0].centres_px[4, 1] + truths[0].centres_px[5, 1])))
+    cropped[y:] = BACKGROUND_BGR  # markers 6 to 10 out of camera 1's picture
+    est = estimator.estimate(Frame(np.hstack([cropped, views[1]]), 4.0, 0))
+    assert not est.valid and est.rotations_markers is None
+    assert est.reason == "camera 1: too few markers: 5 of 10", est.reason
+    assert est.found == 5

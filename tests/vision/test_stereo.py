@@ -199,23 +199,51 @@ def test_a_marker_hidden_in_one_view_lowers_only_its_confidence(bent, cams):
     assert np.linalg.norm(est.points_m[4] - markers.points_m[4]) < 1e-3
 
 
-def _hidden_in_camera_2(bent, cams, index):
-    """The estimate, 9 of 10 markers enough, with marker ``index`` painted over in camera 2."""
+def _hidden(bent, cams, index, views_hidden=(1,), min_markers=9):
+    """The estimate with marker ``index`` painted over in the views ``views_hidden``
+    (0: camera 1), ``min_markers`` enough."""
     ring, markers, shape = bent
-    lenient = ring.replace(vision=dataclasses.replace(ring.vision, min_markers=9))
+    lenient = ring.replace(vision=dataclasses.replace(ring.vision, min_markers=min_markers))
     r = [ViewRenderer.for_rig(c, ring, seed=v) for v, c in enumerate(cams)]
     views = [r[v].render_rod(shape.points_m, markers)[0] for v in range(2)]
-    t = r[1].truth(markers)
-    c, rad = t.centres_px[index], t.radius_px[index]
-    cv2.circle(views[1], (int(c[0]), int(c[1])), int(rad + 3), (200, 200, 200), -1)
+    for v in views_hidden:
+        t = r[v].truth(markers)
+        c, rad = t.centres_px[index], t.radius_px[index]
+        cv2.circle(views[v], (int(c[0]), int(c[1])), int(rad + 3), (200, 200, 200), -1)
     return StereoEstimator(lenient, cams).estimate(views)
 
 
-def test_identities_that_disagree_between_the_views_are_refused(bent, cams):
-    # With 9 of 10 enough, camera 2 losing marker 3 shifts its identities from there on.
-    est = _hidden_in_camera_2(bent, cams, 2)
-    assert not est.valid and est.found == (10, 9)
-    assert est.reason.startswith("identities disagree between the views: marker 2 and marker 3 ")
+def _hidden_in_camera_2(bent, cams, index):
+    return _hidden(bent, cams, index)
+
+
+@pytest.mark.parametrize("view", [0, 1])
+def test_a_marker_lost_in_one_view_is_filled_in_from_the_other(bent, cams, view):
+    """Marker 3 painted over in one view, all ten required: that view's walk skips it
+    (its identities from there on are wrong), but each of the other view's rays finds its
+    own blob there, and marker 3, alone between two it shows, is put on its ray in the
+    other view where the spline through the rest passes: valid, marker 3 at a quarter of the
+    confidence, not counted as identified in that view."""
+    markers = bent[1]
+    est = _hidden(bent, cams, 2, views_hidden=(view,), min_markers=10)
+    assert est.valid, est.reason
+    found = [10, 10]
+    found[view] = 9
+    assert est.found == tuple(found)
+    assert 2 not in est.identified[view] and len(est.identified[1 - view]) == 10
+    assert est.support.tolist() == [2, 2, 0] + [2] * 7
+    assert est.confidence[2] < 0.3 < 0.85 < np.delete(est.confidence, 2).min()
+    assert np.max(np.linalg.norm(est.points_m - markers.points_m, axis=1)) < 1e-3
+    assert np.max(_angle_deg(est.tangents, markers.tangents)) < 1.5
+
+
+def test_identities_that_disagree_along_the_rod_are_refused(bent, cams):
+    # Marker 3 lost in both views (9 of 10 enough): both walks step from marker 2 to marker
+    # 4, which the rays put 60 mm from marker 2.
+    est = _hidden(bent, cams, 2, views_hidden=(0, 1))
+    assert not est.valid and est.points_m is None
+    assert est.reason.startswith("identities disagree between the views: marker 2 and marker 3 "
+                                 "triangulated 60 mm apart"), est.reason
 
 
 def test_views_are_deterministic_for_their_seed(bent, cams):
