@@ -16,7 +16,8 @@ StereoStateEstimator on the side-by-side frame with the same (true) cameras.
 Printed per configuration: invalid estimates (and their reasons), over the valid ones the
 largest tip error (marker 10, mm) and the largest tangent error of any estimated marker
 (deg), the markers identified in both views / from one view and the other's outline / filled
-in, and the mean and p99 time per estimate (wall, ms); ``-v`` prints each shape.
+in, and the time per estimate (wall mean and p99, process CPU mean, ms); ``-v`` prints each
+shape.
 """
 
 from __future__ import annotations
@@ -53,16 +54,17 @@ def shapes(rig):
 def scan(rig, cams, cases, seeds, verbose=False):
     """One configuration over ``cases`` and ``seeds``: a dict of the figures."""
     est = StereoStateEstimator(rig, cams)
-    bad, tips, tans, walls = [], [], [], []
+    bad, tips, tans, walls, cpus = [], [], [], [], []
     support = np.zeros(3, int)
     for seed in seeds:
         ren = StereoRenderer(rig, cams, seed=seed)
         for kpa, d, sh in cases:
             frame = Frame(ren.render(sh.rotations), 0.0, 0)
             truth = ren.last_truth[1]
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             e = est.estimate(frame)
             walls.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
             if not e.valid:
                 bad.append((kpa, d, seed, e.reason))
                 if verbose:
@@ -86,7 +88,8 @@ def scan(rig, cams, cases, seeds, verbose=False):
     return dict(total=len(walls), bad=bad, tip=max(tips, default=math.nan),
                 tan=max(tans, default=math.nan),
                 tan_over=sum(t > 1.5 for t in tans), tip_over=sum(t > 2.0 for t in tips),
-                support=support, mean=w.mean(), p99=np.percentile(w, 99))
+                support=support, mean=w.mean(), p99=np.percentile(w, 99),
+                cpu=np.mean(cpus) * 1e3)
 
 
 def main() -> None:
@@ -106,8 +109,9 @@ def main() -> None:
     cases = shapes(rig0)
     print(f"{len(cases)} shapes solved in {time.perf_counter() - t0:.1f} s; seeds {args.seeds}")
     print("| marker mm | half-angle, elevation deg | invalid | tip err max mm | tangent err "
-          "max deg (shapes > 1.5) | markers: both / one + outline / filled | ms mean / p99 |")
-    print("|---|---|---|---|---|---|---|")
+          "max deg (shapes > 1.5) | markers: both / one + outline / filled | wall ms mean / p99 | "
+          "CPU ms mean |")
+    print("|---|---|---|---|---|---|---|---|")
     for diam in args.diameters:
         rig = rig0 if diam is None else rig0.replace(
             camera=dataclasses.replace(rig0.camera, marker_diameter_m=diam))
@@ -120,7 +124,7 @@ def main() -> None:
             print(f"| {rig.camera.marker_diameter_m * 1e3:g} | {half:g}, {elev:g} | "
                   f"{len(r['bad'])} of {r['total']} | {r['tip']:.2f} | {r['tan']:.2f} "
                   f"({r['tan_over']}) | {s[2]} / {s[1]} / {s[0]} | {r['mean']:.1f} / "
-                  f"{r['p99']:.1f} |", flush=True)
+                  f"{r['p99']:.1f} | {r['cpu']:.1f} |", flush=True)
             for kpa, d, seed, why in r["bad"][:6]:
                 print(f"    invalid: {kpa:g} kPa toward {d} deg (seed {seed}): {why}")
     load = os.getloadavg()

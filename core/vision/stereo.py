@@ -10,26 +10,53 @@ Pipeline, per pair of frames:
 2. identities by walking each view's blobs from the clamp's projection, nearest first, a step
    being at most the image length a marker spacing can have (f ds / z_near, with slack); the
    walk stops at the first longer step, so a view that lost a marker keeps only the markers
-   before it (the planar estimator's rule: nothing at a marker's distance is not on the arm);
-3. a view with fewer than ``vision.min_markers`` is a fault, as the planar estimator's, named
-   for the view ("camera 2: too few markers: 8 of 10");
-4. each marker seen in both views triangulated (cv2.triangulatePoints, the linear DLT, on
-   coordinates the lens's distortion is taken out of), and checked as a chain: neighbours
-   (the clamp before the first) must be about one marker spacing apart, which a wrong identity
-   in one view breaks (a fault: "identities disagree between the views");
-5. the tangent at each marker from the triangulated centreline: a cubic spline through the
-   clamp and the markers in arc length s (the rod is inextensible, so the markers' s are
-   known), its slope at the clamp the clamp's direction, not-a-knot at the tip; the tangent is
-   the spline's unit derivative.
+   before it (the planar estimator's rule: nothing at a marker's distance is not on the arm).
+   The view whose walk reached more markers is the *guide* (camera 1 on a tie); a guide with
+   fewer than ``vision.min_markers`` is a fault named for the views short of them ("camera 2:
+   too few markers: 8 of 10");
+3. each guide marker placed in 3D with the other view's help, from the clamp on. Where the
+   rod points within ~40 deg of a camera's axis, its markers' discs overlap in that view (30
+   mm spacing foreshortened below the 20 mm diameter) and the walk there stops, but each
+   guide marker lies on a known ray, whose image in the other view is its epipolar line:
+   a. a blob of the other view on that line (the refined centres' reprojection errors under
+      1.5 px), whole (its radius within 10 % of the marker's at the triangulated depth),
+      within 8 mm of where the chain's last turn continued puts the marker and one spacing
+      (+-4 mm) from the previous marker: *identified in both views*, triangulated (DLT on
+      undistorted coordinates) -- unless its circle there overlaps another marker's (centres
+      closer than 0.85 of their radii's sum), which makes its centre no measure;
+   b. else the point of the ray whose circle (the marker's radius at that depth) the other
+      view's outline fits: the outer contours of its saturated mask at full size, each point
+      the *own* of the marker whose circle it is nearest, within 1 px; a coarse search along
+      the ray about the chain's guess, then rounds of a Newton step of every such marker at
+      once on its own points' squared distances plus the spacing to both neighbours (a prior
+      of 1.5 mm): *one view and the other's outline*. A marker whose circle lies on
+      another's (centres within half a radius) starts from the spline through the rest;
+   c. a marker left with fewer than 8 own points (hidden within the others' discs), or not
+      on the other view's mask at all but alone between two it shows (a bite, a reflection,
+      a marker painted over): *filled in*, the point of its ray nearest the spline through
+      the measured markers;
+   the other view must show every marker but such lone ones (its disc there on the mask: 4
+   of 13 samples, the tube in front may cover the rest): the estimate keeps the markers up
+   to the first unshown one that is the last or has an unshown neighbour, and a view that so
+   keeps fewer than ``vision.min_markers`` is a fault named for it ("camera 1: too few
+   markers: 5 of 10"); more than two filled in, or two adjacent, is a fault too;
+4. the chain checked: neighbours (the clamp before the first) must be about one marker
+   spacing apart, which a wrong identity in the guide breaks (a fault: "identities disagree
+   between the views");
+5. the tangent at each marker from the centreline: a cubic spline through the clamp and the
+   markers in arc length s (the rod is inextensible, so the markers' s are known), its slope
+   at the clamp the clamp's direction, its second derivative at the tip the curvature of the
+   circle through the last three markers; the tangent is the spline's unit derivative.
 Roll about the tangent is not estimated: the sim's markers are balls (render3d.py), whose look
 carries no roll, and the quadrants' image direction is the tangent's, already given by the
 centreline (docs/markers.md, "Two cameras").
 
-Per-marker confidence in [0, 1]: exp(-e^2 / (2 sigma^2)), e the larger of the two views'
-reprojection errors (px) and sigma ``reprojection_scale_px``, times the smaller of the two
-views' area ratios min(A/A*, A*/A) of the blob to the marker's predicted image at its
-triangulated depth (a marker cut by the tube or the image's edge, or merged with a neighbour,
-loses it).
+Per-marker confidence in [0, 1]: exp(-e^2 / (2 sigma^2)), e the larger of the views'
+reprojection errors (px) where it was identified and sigma ``reprojection_scale_px``, times
+the smaller of those views' area ratios min(A/A*, A*/A) of the blob to the marker's predicted
+image at its depth (a marker cut by the tube or the image's edge, or merged with a neighbour,
+loses it), times 1 for a marker identified in both views, 0.5 for one placed on the other
+view's outline, 0.25 for one filled in (``StereoEstimate.support`` 2, 1, 0).
 """
 
 from __future__ import annotations
@@ -269,13 +296,20 @@ class StereoEstimate:
     Attributes:
         valid: False when the shape cannot be trusted (a view lost markers, a bad frame,
             identities that disagree); ``reason`` says why and which view.
-        found: markers identified in each view.
+        found: markers identified in each view (by a blob of its own: the guide's walk, the
+            other view's blobs on the guide's rays).
         timestamp_s: the frames' capture time.
-        points_m: (m, 3) each marker's triangulated centre (NaN where not seen in both).
-        tangents: (m, 3) unit tangent at each marker (NaN where not triangulated).
-        confidence: (m,) in [0, 1] (0 where not triangulated), module docstring.
-        reprojection_px: (m, 2) each view's reprojection error (NaN where not triangulated).
+        points_m: (m, 3) each marker's centre (NaN where not estimated: beyond the markers
+            kept, module docstring step 3).
+        tangents: (m, 3) unit tangent at each marker (NaN where not estimated).
+        confidence: (m,) in [0, 1] (0 where not estimated), module docstring.
+        reprojection_px: (m, 2) each view's reprojection error (NaN where that view did not
+            identify the marker).
         centres_px: the identified blob centres of each view, (found_i, 2), from the clamp.
+        identified: for each view, (found_i,) the marker index of each of its centres.
+        support: (m,) how each marker was placed: 2 identified in both views, 1 in one and on
+            the other's outline, 0 in one and filled in, -1 not estimated (None when
+            invalid).
     """
 
     valid: bool
