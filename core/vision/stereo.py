@@ -499,7 +499,11 @@ class StereoEstimator:
             centres, ident = walks()
             return StereoEstimate(False, "; ".join(why), counts, timestamp_s,
                                   centres_px=centres, identified=ident)
-        res = self._match(g, o, data[g], data[o], k)
+        res = self._both_walks(data[0], data[1]) if counts[0] == counts[1] == m else None
+        if res is None:
+            res = self._match(g, o, data[g], data[o], k)
+        else:
+            g, o = 0, 1
         if isinstance(res, str):
             centres, ident = walks()
             return StereoEstimate(False, res, counts, timestamp_s, centres_px=centres,
@@ -614,6 +618,32 @@ class StereoEstimator:
             left = np.vstack([np.zeros(3), pts])[move]
             right = np.vstack([pts, np.full((1, 3), np.nan)])[move + 1]
         support[(support == 1) & (own_count < _MIN_OWN_POINTS)] = 0
+
+    def _both_walks(self, d0: _ViewData, d1: _ViewData) -> _Match | None:
+        """The common case's shortcut: both walks reached every marker, and each pair of
+        their blobs is what step 3a would take (reprojection < 1.5 px, whole discs, a spacing
+        from the previous marker, circles not overlapping in either view); None when any is
+        not."""
+        w0, w1 = self._walk(d0), self._walk(d1)
+        pix = (np.array([[b.x_px, b.y_px] for b in w0]), np.array([[b.x_px, b.y_px] for b in w1]))
+        pts = triangulate(*self.cameras, *pix)
+        if np.max(reprojection_errors(self.cameras, pts, pix)) >= _MATCH_TOL_PX:
+            return None
+        gaps = np.diff(np.concatenate([[0.0], self.s_m]))
+        d = np.linalg.norm(np.diff(np.vstack([np.zeros(3), pts]), axis=0), axis=1)
+        if np.any(np.abs(d - gaps) >= 0.2 * self.rig.camera.marker_diameter_m):
+            return None
+        for cam, blobs, px in zip(self.cameras, (w0, w1), pix, strict=True):
+            r = cam.focal_px * self.marker_radius_m / cam.depth_m(pts)
+            if np.any(np.abs(np.array([b.radius_px for b in blobs]) / r - 1.0) >= _SIZE_TOL):
+                return None
+            sep = np.linalg.norm(px[:, None] - px[None], axis=-1) - _TOUCH * (r[:, None]
+                                                                               + r[None])
+            np.fill_diagonal(sep, 1.0)
+            if np.any(sep < 0):
+                return None
+        m = self.n_markers
+        return _Match(pts, np.full(m, 2), pix[0], w0, list(w1), m, pix[0])
 
     def _match(self, g: int, o: int, dg: _ViewData, do: _ViewData, k: int) -> _Match | str:
         """Each of the guide view ``g``'s first ``k`` markers placed in 3D with view ``o``'s
