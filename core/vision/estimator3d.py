@@ -22,17 +22,23 @@ their tangents from the spline through them), then the estimate in the loop's te
   marker (core.experiments3d.estimate_rotations' rule: core.rod3d.slerp_profile);
 - ``theta_markers_rad`` / ``theta_grid_rad``: each frame's bend angle from the clamp's tangent
   (core.estimation.bend_angles), what the planar plots and records show;
-- ``points_m`` and ``confidence`` as the StereoEstimate's; ``found`` the fewer of the two
-  views' identified markers; ``markers`` both views' identified centres (camera 2's x shifted
-  by W, so an overlay drawn on the side-by-side image lands on them), ``index`` the marker's
-  number from the clamp, ``angle_rad`` the image angle of the estimated tangent's projection
-  in that view (NaN where not triangulated): the estimate drawn back, not a measured axis.
+- ``points_m`` and ``confidence`` as the StereoEstimate's (a marker identified in one view
+  only, placed on the other's outline or filled in, has half or a quarter of the confidence);
+  ``found`` the fewer of the two views' identified markers (each by a blob of its own: an
+  estimate whose rod is edge-on to one camera is valid with few found there);
+  ``markers`` both views' identified centres (camera 2's x shifted by W, so an overlay drawn
+  on the side-by-side image lands on them), ``index`` the marker's number from the clamp
+  (``StereoEstimate.identified``: a view may skip one), ``angle_rad`` the image angle of the
+  estimated tangent's projection in that view (NaN where not triangulated): the estimate
+  drawn back, not a measured axis.
 
 Markers triangulated by only the first k of m (``vision.min_markers`` < m lets a view lose
 its last ones) keep NaN points and zero confidence beyond k, and their frames hold the k-th
 (the grid's rule beyond the last marker). An estimate is invalid (``StateEstimate.invalid``,
 the reason naming the camera where one is to blame) for a frame of the wrong shape or type, a
-view with too few markers, or identities that disagree between the views.
+view with too few markers (neither view's walk reaching ``vision.min_markers``, or the other
+view not showing the rod's markers up to it), more than two markers filled in, or identities
+that disagree between the views (core/vision/stereo.py, step 3).
 """
 
 from __future__ import annotations
