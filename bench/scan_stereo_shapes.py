@@ -43,18 +43,18 @@ MAGNITUDES_PA = (1.5e3, 3e3, 5e3)
 DIRECTIONS_DEG = tuple(range(0, 360, 30))
 
 
-def shapes(rig):
-    """[(kPa, direction deg, StaticShape3D)] of the 36 bends."""
+def shapes(rig, magnitudes_pa=MAGNITUDES_PA, directions_deg=DIRECTIONS_DEG):
+    """[(kPa, direction deg, StaticShape3D)] of the bends (by default the 36)."""
     layout = MuscleLayout3D.from_rig(rig)
     statics = Statics3D(rig, layout, slack_muscles=False)
     return [(mag / 1e3, d, statics.solve(bend_pressures(rig, layout, [(math.radians(d), mag)])))
-            for mag in MAGNITUDES_PA for d in DIRECTIONS_DEG]
+            for mag in magnitudes_pa for d in directions_deg]
 
 
 def scan(rig, cams, cases, seeds, verbose=False):
     """One configuration over ``cases`` and ``seeds``: a dict of the figures."""
     est = StereoStateEstimator(rig, cams)
-    bad, tips, tans, walls, cpus = [], [], [], [], []
+    bad, tips, tans, walls, cpus, wrong = [], [], [], [], [], []
     support = np.zeros(3, int)
     for seed in seeds:
         ren = StereoRenderer(rig, cams, seed=seed)
@@ -68,7 +68,7 @@ def scan(rig, cams, cases, seeds, verbose=False):
             if not e.valid:
                 bad.append((kpa, d, seed, e.reason))
                 if verbose:
-                    print(f"  {kpa:g} kPa {d:3d} deg seed {seed}: invalid: {e.reason}")
+                    print(f"  {kpa:g} kPa {d:3g} deg seed {seed}: invalid: {e.reason}")
                 continue
             st = est.last_stereo
             ok = st.support >= 0
@@ -78,10 +78,12 @@ def scan(rig, cams, cases, seeds, verbose=False):
                 "ij,ij->i", st.tangents[ok], truth.tangents[ok]), -1.0, 1.0)))
             tips.append(tip)
             tans.append(float(tan.max()))
+            if tan.max() > 1.5 or tip > 2.0:
+                wrong.append((kpa, d, seed, tip, float(tan.max())))
             for s in st.support[ok]:
                 support[s] += 1
             if verbose:
-                print(f"  {kpa:g} kPa {d:3d} deg seed {seed}: found {e.found}, support "
+                print(f"  {kpa:g} kPa {d:3g} deg seed {seed}: found {e.found}, support "
                       f"{''.join(map(str, st.support))}, tip {tip:.2f} mm, tangent "
                       f"{tan.max():.2f} deg")
     w = np.array(walls) * 1e3
@@ -89,7 +91,7 @@ def scan(rig, cams, cases, seeds, verbose=False):
                 tan=max(tans, default=math.nan),
                 tan_over=sum(t > 1.5 for t in tans), tip_over=sum(t > 2.0 for t in tips),
                 support=support, mean=w.mean(), p99=np.percentile(w, 99),
-                cpu=np.mean(cpus) * 1e3)
+                cpu=np.mean(cpus) * 1e3, wrong=wrong)
 
 
 def main() -> None:
@@ -100,13 +102,20 @@ def main() -> None:
                          "sim's pair)")
     ap.add_argument("--diameters", type=float, nargs="+", default=[None],
                     help="marker diameters, m (default: the rig's)")
+    ap.add_argument("--kpa", type=float, nargs="+", default=None,
+                    help="bend magnitudes, kPa (default 1.5 3 5)")
+    ap.add_argument("--directions", type=float, nargs="+", default=None,
+                    help="bend directions, deg (default 0 30 ... 330); the shapes off the "
+                         "scan: --kpa 2.25 4 6 --directions 15 45 ... 345")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args()
     rig0 = load_rig3d(RIG3)
     load = os.getloadavg()
     print(f"load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, {os.cpu_count()} CPUs")
     t0 = time.perf_counter()
-    cases = shapes(rig0)
+    cases = shapes(rig0,
+                   MAGNITUDES_PA if args.kpa is None else [k * 1e3 for k in args.kpa],
+                   DIRECTIONS_DEG if args.directions is None else args.directions)
     print(f"{len(cases)} shapes solved in {time.perf_counter() - t0:.1f} s; seeds {args.seeds}")
     print("| marker mm | half-angle, elevation deg | invalid | tip err max mm | tangent err "
           "max deg (shapes > 1.5) | markers: both / one + outline / filled | wall ms mean / p99 | "
@@ -126,7 +135,10 @@ def main() -> None:
                   f"({r['tan_over']}) | {s[2]} / {s[1]} / {s[0]} | {r['mean']:.1f} / "
                   f"{r['p99']:.1f} | {r['cpu']:.1f} |", flush=True)
             for kpa, d, seed, why in r["bad"][:6]:
-                print(f"    invalid: {kpa:g} kPa toward {d} deg (seed {seed}): {why}")
+                print(f"    invalid: {kpa:g} kPa toward {d:g} deg (seed {seed}): {why}")
+            for kpa, d, seed, tip, tan in r["wrong"][:6]:
+                print(f"    valid but off: {kpa:g} kPa toward {d:g} deg (seed {seed}): tip "
+                      f"{tip:.2f} mm, tangent {tan:.2f} deg")
     load = os.getloadavg()
     print(f"load at the end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
 

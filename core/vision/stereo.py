@@ -546,10 +546,11 @@ class StereoEstimator:
                            pts: np.ndarray, support: np.ndarray, t_ray: np.ndarray,
                            gaps: np.ndarray, outline: np.ndarray) -> None:
         """The markers of ``support`` 1 placed on their guide rays by view ``o``'s outline,
-        in place: those whose circle in view o lies on another's (within ``_OVERLAP``
-        radii) started from the spline through the rest; then rounds of a fine search of
-        each along its ray, fitting the outline points that are its own (nearer its circle
-        than any other marker's), a prior of the spacing to both neighbours; a marker left
+        in place: rounds of a Newton step of each along its ray, fitting the outline points
+        that are its own (nearer its circle than any other marker's), a prior of the spacing
+        to both neighbours; then those whose circle in view o lies on another's (within
+        ``_OVERLAP`` radii) restarted from the spline through the rest, and rounds of all
+        again; a marker left
         with fewer than ``_MIN_OWN_POINTS`` own points within 1 px is hidden within the
         others: support 0 (filled in)."""
         co = self.cameras[o]
@@ -562,61 +563,66 @@ class StereoEstimator:
         sep = np.linalg.norm(centres_o[:, None] - centres_o[None], axis=-1)
         np.fill_diagonal(sep, np.inf)
         stacked = (support == 1) & (sep.min(axis=1) < _OVERLAP * radii)
+        lo = centres_o.min(axis=0) - radii.max() - 4
+        hi = centres_o.max(axis=0) + radii.max() + 4
+        pts_2d = outline[np.all((outline >= lo) & (outline <= hi), axis=1)]
+        if pts_2d.shape[0] == 0:
+            support[support == 1] = 0
+            return
+        h = _FINE_STEP_M
+        own_count = np.zeros(k, int)
+
+        def rounds(move: np.ndarray) -> None:
+            """Jacobi rounds of the markers ``move``, the others held: each round, every
+            outline point near the rod belongs to the marker whose circle it is nearest;
+            each marker's own points' squared residuals plus the spacing to both neighbours
+            are a parabola in t (the residuals are near linear in it) through three costs,
+            and one Newton step on it moves t."""
+            n = move.size
+            gap_l, gap_r = gaps[move], np.append(gaps, np.nan)[move + 1]
+            for _round in range(_ROUNDS + 1):
+                left = np.vstack([np.zeros(3), pts])[move]  # the neighbour toward the clamp
+                right = np.vstack([pts, np.full((1, 3), np.nan)])[move + 1]
+                ts = t_ray[move, None] + np.array([-h, 0.0, h])[None]  # (n, 3)
+                p3 = origin + ts[..., None] * rays[move, None]  # (n, 3, 3)
+                q = co.project(p3.reshape(-1, 3)).reshape(n, 3, 2)
+                r = (co.focal_px * self.marker_radius_m / co.depth_m(p3.reshape(-1, 3))
+                     ).reshape(n, 3) - _RIM_PX
+                centres_o[move], radii[move] = q[:, 1], r[:, 1]
+                res_all = np.abs(np.linalg.norm(pts_2d[:, None] - centres_o[None], axis=-1)
+                                 - radii[None])  # (p, k)
+                owner = np.argmin(res_all, axis=1)
+                best = res_all[np.arange(pts_2d.shape[0]), owner]
+                own = (owner[None] == move[:, None]) & (best[None] < _OWN_PX)  # (n, p)
+                own_count[move] = np.sum(own & (best[None] < 1.0), axis=1)
+                if _round == _ROUNDS:
+                    break
+                dist = np.linalg.norm(pts_2d[None, None] - q[:, :, None], axis=-1) - \
+                    r[..., None]
+                cost = np.sum(np.where(own[:, None], dist ** 2, 0.0), axis=-1)  # (n, 3)
+                cost = cost + ((np.linalg.norm(p3 - left[:, None], axis=-1) - gap_l[:, None])
+                               / _CHAIN_SIGMA_M) ** 2
+                tail = np.nan_to_num((np.linalg.norm(p3 - right[:, None], axis=-1)
+                                      - gap_r[:, None]) / _CHAIN_SIGMA_M)
+                cost = cost + tail ** 2
+                curv = cost[:, 0] - 2 * cost[:, 1] + cost[:, 2]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    step = np.where(curv > 0, 0.5 * h * (cost[:, 0] - cost[:, 2]) / curv,
+                                    np.where(cost[:, 2] < cost[:, 0], h, -h))
+                t_ray[move] += np.clip(step, -_FINE_M, _FINE_M)
+                pts[move] = origin + t_ray[move, None] * rays[move]
+
+        # The markers whose outline places them first; then those stacked on another
+        # restart from the spline through the rest, and all move again.
+        rounds(np.flatnonzero((support == 1) & ~stacked))
         if stacked.any():
             mark = support.copy()
             mark[stacked] = 0
             self._fill(origin, rays, pts, mark)
             for i in np.flatnonzero(stacked):
                 t_ray[i] = float(rays[i] @ (pts[i] - origin))
-            centres_o, radii = circles()
-        # All of them at once (Jacobi rounds): each round, every outline point near the rod
-        # belongs to the marker whose circle it is nearest; each marker's own points'
-        # squared residuals plus the spacing to both neighbours are a parabola in t (the
-        # residuals are near linear in it) through three costs, and one Newton step on it
-        # moves t.
-        h = _FINE_STEP_M
-        move = np.flatnonzero(support == 1)
-        n = move.size
-        lo = centres_o.min(axis=0) - radii.max() - 4
-        hi = centres_o.max(axis=0) + radii.max() + 4
-        pts_2d = outline[np.all((outline >= lo) & (outline <= hi), axis=1)]
-        own_count = np.zeros(k, int)
-        if pts_2d.shape[0] == 0:
-            support[move] = 0
-            return
-        left = np.vstack([np.zeros(3), pts])[move]  # the neighbour toward the clamp
-        right = np.vstack([pts, np.full((1, 3), np.nan)])[move + 1]
-        gap_l, gap_r = gaps[move], np.append(gaps, np.nan)[move + 1]
-        for _round in range(_ROUNDS + 1):
-            ts = t_ray[move, None] + np.array([-h, 0.0, h])[None]  # (n, 3)
-            p3 = origin + ts[..., None] * rays[move, None]  # (n, 3, 3)
-            q = co.project(p3.reshape(-1, 3)).reshape(n, 3, 2)
-            r = (co.focal_px * self.marker_radius_m / co.depth_m(p3.reshape(-1, 3))
-                 ).reshape(n, 3) - _RIM_PX
-            centres_o[move], radii[move] = q[:, 1], r[:, 1]
-            res_all = np.abs(np.linalg.norm(pts_2d[:, None] - centres_o[None], axis=-1)
-                             - radii[None])  # (p, k)
-            owner = np.argmin(res_all, axis=1)
-            best = res_all[np.arange(pts_2d.shape[0]), owner]
-            dist = np.linalg.norm(pts_2d[None, None] - q[:, :, None], axis=-1) - r[..., None]
-            own = (owner[None] == move[:, None]) & (best[None] < _OWN_PX)  # (n, p)
-            own_count[move] = np.sum(own & (best[None] < 1.0), axis=1)
-            if _round == _ROUNDS:
-                break
-            cost = np.sum(np.where(own[:, None], dist ** 2, 0.0), axis=-1)  # (n, 3)
-            cost = cost + ((np.linalg.norm(p3 - left[:, None], axis=-1) - gap_l[:, None])
-                           / _CHAIN_SIGMA_M) ** 2
-            tail = np.nan_to_num((np.linalg.norm(p3 - right[:, None], axis=-1)
-                                  - gap_r[:, None]) / _CHAIN_SIGMA_M)
-            cost = cost + tail ** 2
-            curv = cost[:, 0] - 2 * cost[:, 1] + cost[:, 2]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                step = np.where(curv > 0, 0.5 * h * (cost[:, 0] - cost[:, 2]) / curv,
-                                np.where(cost[:, 2] < cost[:, 0], h, -h))
-            t_ray[move] += np.clip(step, -_FINE_M, _FINE_M)
-            pts[move] = origin + t_ray[move, None] * rays[move]
-            left = np.vstack([np.zeros(3), pts])[move]
-            right = np.vstack([pts, np.full((1, 3), np.nan)])[move + 1]
+            centres_o[:], radii[:] = circles()
+            rounds(np.flatnonzero(support == 1))
         support[(support == 1) & (own_count < _MIN_OWN_POINTS)] = 0
 
     def _both_walks(self, d0: _ViewData, d1: _ViewData) -> _Match | None:
