@@ -262,6 +262,11 @@ _OVERLAP = 0.5
 # this many times the sum of their radii) is placed on the outline instead.
 _TOUCH = 0.85
 _MAX_FILLED = 2
+# A marker placed on the outline whose exposed rim the outline follows for less than this
+# fraction is refused (``_check_rims``).
+_RIM_SEEN_MIN = 0.4
+_RING_48 = np.column_stack([np.cos(np.linspace(0, 2 * math.pi, 48, endpoint=False)),
+                            np.sin(np.linspace(0, 2 * math.pi, 48, endpoint=False))])
 _TURN_30 = np.array([[math.cos(math.pi / 6), math.sin(math.pi / 6)],
                      [-math.sin(math.pi / 6), math.cos(math.pi / 6)]])
 # The confidence's factor by support: [filled in, one view + the other's outline, both].
@@ -625,6 +630,37 @@ class StereoEstimator:
             rounds(np.flatnonzero(support == 1))
         support[(support == 1) & (own_count < _MIN_OWN_POINTS)] = 0
 
+    def _check_rims(self, o: int, pts: np.ndarray, support: np.ndarray,
+                    outline: np.ndarray) -> str | None:
+        """Why the markers of ``support`` 1 do not fit view ``o``'s outline, or None: of the
+        48 points of a marker's circle there outside every other marker's disc (at least
+        8), fewer than ``_RIM_SEEN_MIN`` with an outline point within 1.5 px. A marker the
+        outline fit slid along its ray onto others' circles (where the rod folds back past
+        them) leaves its own circle's exposed arc off the outline (29-39 % on the shapes
+        that did, 41 % the least of a good one)."""
+        co = self.cameras[o]
+        c = co.project(pts)
+        r = co.focal_px * self.marker_radius_m / co.depth_m(pts) - _RIM_PX
+        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(r))):
+            return None
+        k = pts.shape[0]
+        for i in np.flatnonzero(support == 1):
+            ring = c[i] + r[i] * _RING_48
+            others = np.delete(np.arange(k), i)
+            inside = np.any(np.linalg.norm(ring[:, None] - c[others][None], axis=-1)
+                            < r[others][None] - 1.0, axis=1)
+            exposed = ring[~inside]
+            if exposed.shape[0] < 8:
+                continue
+            lo, hi = exposed.min(axis=0) - 2, exposed.max(axis=0) + 2
+            near = outline[np.all((outline >= lo) & (outline <= hi), axis=1)]
+            seen = 0.0 if near.shape[0] == 0 else float(np.mean(np.min(np.linalg.norm(
+                exposed[:, None] - near[None], axis=-1), axis=1) < 1.5))
+            if seen < _RIM_SEEN_MIN:
+                return (f"camera {o + 1}: marker {i + 1} does not fit its outline there "
+                        f"({seen:.0%} of its exposed rim seen)")
+        return None
+
     def _both_walks(self, d0: _ViewData, d1: _ViewData) -> _Match | None:
         """The common case's shortcut: both walks reached every marker, and each pair of
         their blobs is what step 3a would take (reprojection < 1.5 px, whole discs, a spacing
@@ -734,6 +770,13 @@ class StereoEstimator:
             if outline is None:
                 outline = self._outline(do)
             self._refine_on_outline(o, origin, rays, pts, support, t_ray, gaps, outline)
+        # Each marker the outline placed checked against it: where its circle there is not
+        # inside another marker's disc it is the mask's edge, so the outline must run along
+        # it (but where the tube in front crosses it: 41 % at least on the scan's shapes).
+        if outline is not None and np.any(support == 1):
+            why = self._check_rims(o, pts, support, outline)
+            if why is not None:
+                return why
         # Filled: the point on the guide's ray nearest the spline through the others.
         if np.any(support == 0):
             self._fill(origin, rays, pts, support)
