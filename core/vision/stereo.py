@@ -770,13 +770,6 @@ class StereoEstimator:
             if outline is None:
                 outline = self._outline(do)
             self._refine_on_outline(o, origin, rays, pts, support, t_ray, gaps, outline)
-        # Each marker the outline placed checked against it: where its circle there is not
-        # inside another marker's disc it is the mask's edge, so the outline must run along
-        # it (but where the tube in front crosses it: 41 % at least on the scan's shapes).
-        if outline is not None and np.any(support == 1):
-            why = self._check_rims(o, pts, support, outline)
-            if why is not None:
-                return why
         # Filled: the point on the guide's ray nearest the spline through the others.
         if np.any(support == 0):
             self._fill(origin, rays, pts, support)
@@ -801,6 +794,14 @@ class StereoEstimator:
             support[lone] = 0
             self._fill(origin, rays, pts, support)
         sup = support[:kept]
+        # Each kept marker the outline placed checked against it: where its circle there is
+        # not inside another marker's disc it is the mask's edge, so the outline must run
+        # along it (but where the tube in front crosses it: 41 % at least on the scan's
+        # shapes).
+        if outline is not None and np.any(sup == 1):
+            why = self._check_rims(o, pts[:kept], sup, outline)
+            if why is not None:
+                return why
         n_filled = int(np.sum(sup == 0))
         if n_filled > _MAX_FILLED or np.any((sup[1:] == 0) & (sup[:-1] == 0)):
             hidden = ", ".join(str(i + 1) for i in np.flatnonzero(sup == 0))

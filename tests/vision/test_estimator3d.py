@@ -278,3 +278,27 @@ def test_a_view_that_lost_half_the_rod_is_invalid_naming_that_camera(statics, re
     assert not est.valid and est.rotations_markers is None
     assert est.reason == "camera 1: too few markers: 5 of 10", est.reason
     assert est.found == 5
+
+
+def test_a_marker_slid_off_its_outline_is_refused(estimator, scan_views):
+    """The outline check (StereoEstimator._check_rims): a one-view marker moved 10 mm along
+    its guide ray (where a fit slid onto other markers' circles would put it) no longer has
+    its exposed rim on the other view's outline; in place it does."""
+    st_est = estimator.stereo
+    kpa, deg, image, truth = scan_views[3]  # 3 kPa toward 0 deg: camera 1 edge-on
+    est = estimator.estimate(Frame(image, 0.0, 0))
+    assert est.valid, est.reason
+    st = estimator.last_stereo
+    o = 0 if len(st.identified[0]) < len(st.identified[1]) else 1
+    g = 1 - o
+    view = np.ascontiguousarray(image[:, o * 1280:(o + 1) * 1280])
+    outline = st_est._outline(st_est._view(o, view))
+    k = int(np.sum(st.support >= 0))
+    pts, sup = st.points_m[:k].copy(), st.support[:k].copy()
+    assert st_est._check_rims(o, pts, sup, outline) is None
+    i = int(np.flatnonzero(sup == 1)[-2])
+    ray = pts[i] - estimator.cameras[g].centre_m
+    pts[i] += 0.01 * ray / np.linalg.norm(ray)
+    why = st_est._check_rims(o, pts, sup, outline)
+    assert why is not None and why.startswith(f"camera {o + 1}: marker {i + 1} does not fit "
+                                              "its outline there"), why
