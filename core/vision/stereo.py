@@ -39,7 +39,10 @@ Pipeline, per pair of frames:
    of 13 samples, the tube in front may cover the rest): the estimate keeps the markers up
    to the first unshown one that is the last or has an unshown neighbour, and a view that so
    keeps fewer than ``vision.min_markers`` is a fault named for it ("camera 1: too few
-   markers: 5 of 10"); more than two filled in, or two adjacent, is a fault too;
+   markers: 5 of 10"); more than two filled in, or two adjacent, is a fault too, and so is a
+   marker placed on the outline whose circle's arc outside the other markers' discs the
+   outline follows for less than 40 % ("camera 2: marker 8 does not fit its outline there":
+   the fit slid it along its ray onto others' circles, ``_check_rims``);
 4. the chain checked: neighbours (the clamp before the first) must be about one marker
    spacing apart, which a wrong identity in the guide breaks (a fault: "identities disagree
    between the views");
