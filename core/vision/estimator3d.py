@@ -22,17 +22,23 @@ their tangents from the spline through them), then the estimate in the loop's te
   marker (core.experiments3d.estimate_rotations' rule: core.rod3d.slerp_profile);
 - ``theta_markers_rad`` / ``theta_grid_rad``: each frame's bend angle from the clamp's tangent
   (core.estimation.bend_angles), what the planar plots and records show;
-- ``points_m`` and ``confidence`` as the StereoEstimate's; ``found`` the fewer of the two
-  views' identified markers; ``markers`` both views' identified centres (camera 2's x shifted
-  by W, so an overlay drawn on the side-by-side image lands on them), ``index`` the marker's
-  number from the clamp, ``angle_rad`` the image angle of the estimated tangent's projection
-  in that view (NaN where not triangulated): the estimate drawn back, not a measured axis.
+- ``points_m`` and ``confidence`` as the StereoEstimate's (a marker identified in one view
+  only, placed on the other's outline or filled in, has half or a quarter of the confidence);
+  ``found`` the fewer of the two views' identified markers (each by a blob of its own: an
+  estimate whose rod is edge-on to one camera is valid with few found there);
+  ``markers`` both views' identified centres (camera 2's x shifted by W, so an overlay drawn
+  on the side-by-side image lands on them), ``index`` the marker's number from the clamp
+  (``StereoEstimate.identified``: a view may skip one), ``angle_rad`` the image angle of the
+  estimated tangent's projection in that view (NaN where not triangulated): the estimate
+  drawn back, not a measured axis.
 
 Markers triangulated by only the first k of m (``vision.min_markers`` < m lets a view lose
 its last ones) keep NaN points and zero confidence beyond k, and their frames hold the k-th
 (the grid's rule beyond the last marker). An estimate is invalid (``StateEstimate.invalid``,
 the reason naming the camera where one is to blame) for a frame of the wrong shape or type, a
-view with too few markers, or identities that disagree between the views.
+view with too few markers (neither view's walk reaching ``vision.min_markers``, or the other
+view not showing the rod's markers up to it), more than two markers filled in, or identities
+that disagree between the views (core/vision/stereo.py, step 3).
 """
 
 from __future__ import annotations
@@ -136,26 +142,26 @@ class StereoStateEstimator:
         out: list[MarkerObservation] = []
         for view, (cam, centres) in enumerate(zip(self.cameras, st.centres_px, strict=False)):
             shift = view * self.width_px
+            index = st.identified[view] if len(st.identified) > view else \
+                np.arange(len(centres))
             angles = np.full(len(centres), np.nan)
+            # The marker's image radius at its triangulated depth (the detector's expected
+            # one where not triangulated): the blobs' own are not kept by the StereoEstimate.
+            radii = np.full(len(centres), self.stereo._radius_px[view])
             if st.points_m is not None and len(centres):
-                k = len(centres)
-                p, t = st.points_m[:k], st.tangents[:k]
+                p, t = st.points_m[index], st.tangents[index]
                 ok = np.all(np.isfinite(p), axis=1)
                 if ok.any():
                     c = cam.project(p[ok])
                     d = cam.project(p[ok] + 1e-3 * t[ok]) - c
                     angles[ok] = np.arctan2(d[:, 0], d[:, 1])
-            # The marker's image radius at its triangulated depth (the detector's expected
-            # one where not triangulated): the blobs' own are not kept by the StereoEstimate.
-            radii = np.full(len(centres), self.stereo._radius_px[view])
-            if st.points_m is not None and len(centres):
-                z = cam.depth_m(st.points_m[:len(centres)])
+                z = cam.depth_m(p)
                 with np.errstate(invalid="ignore", divide="ignore"):
                     r = cam.focal_px * self.stereo.marker_radius_m / z
                 radii = np.where(np.isfinite(r) & (r > 0), r, radii)
             for i, (x, y) in enumerate(centres):
                 out.append(MarkerObservation(float(x) + shift, float(y), float(angles[i]),
-                                             float(radii[i]), i))
+                                             float(radii[i]), int(index[i])))
         return tuple(out)
 
     def estimate(self, frame: object) -> StateEstimate:
