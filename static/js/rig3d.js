@@ -13,14 +13,15 @@ import { axis, fmt, makeChart } from "./charts.js";
 import { TARGET_COLOUR } from "./muscles.js";
 import { num } from "./ui.js";
 
-// A snapshot of a 3D rig carries its 3D fields (app/loop/snapshot.py); /api/health says nothing
-// of the kind (a server that adds `three_d` or `planar` to it is read first).
+// A snapshot of a 3D rig carries its 3D fields (app/loop/snapshot.py); /api/health says which
+// kind of rig it is (`dimension`: 3 or 2), read first.
 export function snapshotIs3D(s) {
   return !!s && (Array.isArray(s.points3d_m) || Array.isArray(s.target_points3d_m) || Array.isArray(s.error_axes_rad));
 }
 
 export function healthIs3D(h) {
   if (!h) return null;
+  if (h.dimension === 3 || h.dimension === 2) return h.dimension === 3;
   if (typeof h.three_d === "boolean") return h.three_d;
   if (typeof h.planar === "boolean") return !h.planar;
   return null;
