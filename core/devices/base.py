@@ -5,7 +5,9 @@ Units are SI (Pa, s). kPa appears only at the serial wire (core/devices/serial_b
 
 from __future__ import annotations
 
+import bisect
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -14,6 +16,7 @@ import numpy as np
 from core.pressure import PressureError, PressureLimits
 
 __all__ = [
+    "StateDelay",
     "check_setpoints",
     "BoardFault",
     "CameraFault",
@@ -113,3 +116,29 @@ def check_setpoints(pressures_pa: object, max_pressures_pa: tuple[float, ...]
                              "finite") from None
         raise ValueError(f"channel {exc.index + 1}: {exc.value:.1f} Pa outside "
                          f"[0, {exc.top:.1f}] Pa; refused") from None
+
+
+class StateDelay:
+    """A simulated camera's latency: the states it was shown (any array) with their times, and
+    the one ``latency_s`` old at each new time (the oldest kept when none is that old). A
+    time that goes backwards (a plant reset) starts a new history. Shared by the sim's one
+    camera and its stereo pair (core/devices/camera.py, core/devices/stereo.py)."""
+
+    def __init__(self, latency_s: float) -> None:
+        self.latency_s = float(latency_s)
+        self._times: deque[float] = deque()
+        self._states: deque[np.ndarray] = deque()
+
+    def __call__(self, state: np.ndarray, t: float) -> tuple[np.ndarray, float]:
+        if self._times and t < self._times[-1]:
+            self._times.clear()
+            self._states.clear()
+        self._times.append(t)
+        self._states.append(state)
+        target = t - self.latency_s
+        # Drop history older than what the latency needs, keeping one state at or before it.
+        while len(self._times) > 1 and self._times[1] <= target:
+            self._times.popleft()
+            self._states.popleft()
+        k = max(bisect.bisect_right(list(self._times), target) - 1, 0)
+        return self._states[k], self._times[k]

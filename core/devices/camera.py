@@ -7,18 +7,16 @@ newest frame, so the loop never works on a stale one. VideoFileCamera replays a 
 
 from __future__ import annotations
 
-import bisect
 import math
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from core.devices.base import CameraFault, Frame
+from core.devices.base import CameraFault, Frame, StateDelay
 from core.params import RigParams
 from core.vision.render import Renderer, RenderTruth
 
@@ -39,9 +37,7 @@ class SimCamera:
         self.rig = rig
         self.renderer = Renderer(rig)
         self._state_fn = state_fn
-        self._latency_s = rig.camera.latency_s
-        self._times: deque[float] = deque()
-        self._thetas: deque[np.ndarray] = deque()
+        self._delayed = StateDelay(rig.camera.latency_s)
         self._index = 0
         self._closed = False
         self.last_truth: RenderTruth | None = None
@@ -54,22 +50,6 @@ class SimCamera:
     def truth(self, theta: np.ndarray) -> RenderTruth:
         """Marker pixel centres and image angles the renderer draws for ``theta``."""
         return self.renderer.truth(theta)
-
-    def _delayed(self, theta: np.ndarray, t: float) -> tuple[np.ndarray, float]:
-        if self._times and t < self._times[-1]:
-            # Time went backwards (plant reset): the history is of another run.
-            self._times.clear()
-            self._thetas.clear()
-        self._times.append(t)
-        self._thetas.append(theta)
-        target = t - self._latency_s
-        # Drop history older than what the latency needs, keeping one state at or before it.
-        while len(self._times) > 1 and self._times[1] <= target:
-            self._times.popleft()
-            self._thetas.popleft()
-        k = bisect.bisect_right(list(self._times), target) - 1
-        k = max(k, 0)
-        return self._thetas[k], self._times[k]
 
     def grab(self, timeout_s: float = 0.0) -> Frame | None:
         if self._closed:

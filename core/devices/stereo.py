@@ -20,15 +20,13 @@ No device imports another (tests/test_layers.py): the two views' devices are mad
 
 from __future__ import annotations
 
-import bisect
 import math
 import time
-from collections import deque
 from collections.abc import Callable
 
 import numpy as np
 
-from core.devices.base import Camera, CameraFault, Frame
+from core.devices.base import Camera, CameraFault, Frame, StateDelay
 from core.params import RigError, RigParams, StereoParams
 from core.rod3d import Rod3DModel, StaticShape3D
 from core.vision.render3d import (
@@ -112,9 +110,7 @@ class SimStereoCamera:
         self.rig = rig
         self.renderer = StereoRenderer(rig, cameras, seed)
         self._state_fn = state_fn
-        self._latency_s = rig.camera.latency_s
-        self._times: deque[float] = deque()
-        self._states: deque[np.ndarray] = deque()
+        self._delayed = StateDelay(rig.camera.latency_s)
         self._index = 0
         self._closed = False
 
@@ -125,20 +121,6 @@ class SimStereoCamera:
     def render(self, rotations: np.ndarray) -> np.ndarray:
         """The side-by-side image of ``rotations`` (no latency, no frame counted)."""
         return self.renderer.render(rotations)
-
-    def _delayed(self, rot: np.ndarray, t: float) -> tuple[np.ndarray, float]:
-        if self._times and t < self._times[-1]:
-            # Time went backwards (plant reset): the history is of another run.
-            self._times.clear()
-            self._states.clear()
-        self._times.append(t)
-        self._states.append(rot)
-        target = t - self._latency_s
-        while len(self._times) > 1 and self._times[1] <= target:
-            self._times.popleft()
-            self._states.popleft()
-        k = max(bisect.bisect_right(list(self._times), target) - 1, 0)
-        return self._states[k], self._times[k]
 
     def grab(self, timeout_s: float = 0.0) -> Frame | None:
         if self._closed:
