@@ -81,8 +81,6 @@ class Observer:
         # (TwinSupervisor.waited_since), where the twin is a local process; None: the
         # heartbeat's age is the host's.
         self.twin_waited_since = twin_waited_since
-        # A 3D rig's clamp frame, which anchors its truth estimate's frames (core/rod3d.py).
-        self._clamp = planar_rotations(rig.params.rod.clamp_angle_rad)
         self.rebind(rig)
 
     def rebind(self, rig: Rig) -> None:
@@ -159,9 +157,11 @@ class Observer:
             self._check_twin_alive(self._twin_clock())
             self._last_frame_t = t
             timer.frame_in_hand = timer.mark("grab")
-            if self.rig.three_d:  # the plant's frames, whole (core.plants.state_vector)
-                est = truth_estimate3d(self.rig.plant_grid, rotations_of_state(theta),
-                                       self._clamp, ts, self.rng, self.truth_noise_rad,
+            if getattr(self.rig, "three_d", False):  # the plant's frames, whole (core.plants)
+                # The rig's clamp frame anchors the frames (core/rod3d.py).
+                clamp = planar_rotations(self.rig.params.rod.clamp_angle_rad)
+                est = truth_estimate3d(self.rig.plant_grid, rotations_of_state(theta), clamp,
+                                       ts, self.rng, self.truth_noise_rad,
                                        model_grid=model_grid)
             else:
                 est = truth_estimate(self.rig.plant_grid, theta, ts, self.rng,

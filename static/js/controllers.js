@@ -5,6 +5,14 @@
 import { get } from "./api.js";
 import { $, num, parseField } from "./ui.js";
 
+// Whether a catalogue entry controls a 3D rig: its ``dimensions`` (GET /api/controllers lists
+// the rigs each controller controls: 2 planar, 3 around the backbone); an entry without them
+// (an older server) is judged by its name.
+function controls3D(c) {
+  if (Array.isArray(c.dimensions)) return c.dimensions.includes(3);
+  return !(c.source === "built-in" && !/3d/i.test(c.name));
+}
+
 // A parameter value as the form shows it (the server's JSON default).
 function shown(v) {
   if (v === null || v === undefined) return "";
@@ -79,16 +87,16 @@ export class ControllerChoice {
     for (const c of this.list) {
       const o = document.createElement("option");
       o.value = c.name;
-      // On a 3D rig the built-in planar controllers are refused (409): offered disabled, with
+      // On a 3D rig the planar controllers are refused (409): offered disabled, with
       // why. (/api/controllers does not say which rigs a controller runs on; a plug-in's
       // refusal is the server's to say.)
-      const planarOnly = this.threeD && c.source === "built-in" && !/3d/i.test(c.name);
+      const planarOnly = this.threeD && !controls3D(c);
       o.textContent = c.error ? `${c.name} (does not load)` : planarOnly ? `${c.name} ${c.version} (planar rigs only)` : `${c.name} ${c.version}`;
       o.disabled = !!c.error || planarOnly;
       o.title = c.error || (planarOnly ? "controls planar rigs only; this rig's muscles sit around the backbone: use paper3d or paper3d_pd" : c.description || "");
       this.select.appendChild(o);
     }
-    this.select.value = this.list.some((c) => c.name === keep && !c.error && !(this.threeD && c.source === "built-in" && !/3d/i.test(c.name))) ? keep : "";
+    this.select.value = this.list.some((c) => c.name === keep && !c.error && !(this.threeD && !controls3D(c))) ? keep : "";
     this.render();
   }
 

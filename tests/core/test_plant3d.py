@@ -79,12 +79,14 @@ def test_settles_to_the_3d_statics(planar_rig, ring3, n_muscles, pressure, pair)
 
 
 def test_settles_to_a_twisted_equilibrium_of_the_round_backbone(ring3):
-    """(30, 10, 0) kPa on three muscles is a stable equilibrium of the rig's own backbone,
-    twisted by 34 /m: the plant settles to it (the twist's slow mode rings longest)."""
+    """(30, 10, 0) kPa on three muscles is a stable equilibrium of the round backbone
+    (J_t = 2 J, not the rig file's stiffened one), twisted by 34 /m: the plant settles to it
+    (the twist's slow mode rings longest)."""
     p = np.array([30e3, 10e3, 0.0])
-    shape = Statics3D(perturbed_rig(ring3), slack_muscles=False).solve(p)
+    round_backbone = ring3.replace(rod3d=Rod3DParams())
+    shape = Statics3D(perturbed_rig(round_backbone), slack_muscles=False).solve(p)
     assert shape.stable and np.max(np.abs(shape.curvature[:, 2])) > 30.0
-    plant = Plant3D(ring3)
+    plant = Plant3D(round_backbone)
     plant.settle(p, duration_s=10.0, dt=1 / 30)
     assert np.linalg.norm(plant.tip_m - shape.tip_m) < 1e-4
 

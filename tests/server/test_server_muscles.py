@@ -65,9 +65,9 @@ def test_health_lists_the_two_muscles_in_channel_order(srv):
     assert h["n_muscles"] == 2
     assert h["muscles"] == [
         {"name": "muscle1", "side": 1, "span_start_m": 0.0, "span_end_m": 0.3,
-         "offset_m": 0.018, "max_pressure_kpa": 30.0},
+         "offset_m": 0.018, "max_pressure_kpa": 30.0, "angle_deg": 90.0},
         {"name": "muscle2", "side": -1, "span_start_m": 0.0, "span_end_m": 0.3,
-         "offset_m": 0.018, "max_pressure_kpa": 30.0}]
+         "offset_m": 0.018, "max_pressure_kpa": 30.0, "angle_deg": -90.0}]
     assert h["max_pressure_kpa"] == 30.0  # as before: the lowest channel's
 
 
