@@ -312,13 +312,18 @@ class ExperimentQueue:
             return rows
 
     def public(self) -> dict[str, Any]:
+        # The state before the items: the queue's thread writes an item's end before it sets
+        # the state idle, so a state read after the items could say idle beside an item still
+        # running (seen in the suite: ['done', 'running'] with "idle"). Read first, an idle
+        # state's items are all ended.
+        state, reason, loop, current = self.state, self.reason, self.loop, self.current
         rows = self.items()
         items = [item_public(r) for r in rows]  # each spec parsed once
         queued = [i for i in items if i["status"] in ("queued", "running")]
         left = self._time_left(queued)
         return {
-            "state": self.state, "reason": self.reason, "loop": self.loop,
-            "current": self.current, "total": len(rows),
+            "state": state, "reason": reason, "loop": loop,
+            "current": current, "total": len(rows),
             "done": sum(r.status in ("done", "failed", "stopped", "interrupted") for r in rows),
             "queued": sum(r.status == "queued" for r in rows),
             "time_left_s": left, "rest_error_rad": self.rest_error_rad,
