@@ -75,7 +75,8 @@ class _Paper3D(Controller):
         self.layout = MuscleLayout3D.from_rig(context.rig)
         self.qp = QPController3D(context.rig, self.layout, self.config)
         self.velocity = AngularVelocity3D()
-        self._target_id: int | None = None
+        # The target whose frames are kept (the object itself: an id could be reused).
+        self._target: Target | None = None
         self._target_frames: np.ndarray | None = None
 
     def reset(self) -> None:
@@ -83,17 +84,17 @@ class _Paper3D(Controller):
         self.qp = QPController3D(self.context.rig, self.layout, self.config)
         self.velocity.reset()
 
-    def _target(self, target: Target) -> np.ndarray:
-        if self._target_id != id(target) or self._target_frames is None:
+    def _target_of(self, target: Target) -> np.ndarray:
+        if self._target is not target or self._target_frames is None:
             self._target_frames = frames_of(target.theta_grid_rad, target.rotations_grid)
-            self._target_id = id(target)
+            self._target = target
         return self._target_frames
 
     def compute(self, inp: ControllerInput) -> ControllerOutput:
         est = inp.estimate
         rot = frames_of(est.theta_grid_rad, est.rotations_grid)
         omega = self.velocity.update(rot, est.timestamp_s) if self.mode == "pd" else None
-        qp = self.qp.solve(rot, self._target(inp.target), omega,
+        qp = self.qp.solve(rot, self._target_of(inp.target), omega,
                            omega_target=None if omega is None else np.zeros_like(omega))
         record = {"gain_max": float(np.max(qp.gain)) if qp.gain is not None else None,
                   "residual": (float(qp.realizability_residual)
