@@ -28,7 +28,7 @@ from core.kinematics import Grid, centreline
 from core.models import RodModel
 from core.params import RigParams
 
-__all__ = ["Plant", "RegulatorState", "lag_with_slew", "perturbed_rig"]
+__all__ = ["Plant", "RegulatorState", "chain_w", "lag_with_slew", "perturbed_rig"]
 
 
 def perturbed_rig(rig: RigParams) -> RigParams:
@@ -117,6 +117,17 @@ class RegulatorState:
         return out
 
 
+def chain_w(segment_mass_kg: float, n: int, ds_m: float) -> np.ndarray:
+    """(n, n) the chain's translational inertia coupling, times ds^2: W_kj = sum_l m c_lk c_lj
+    with c_lk = 1 (k < l), 1/2 (k = l): the segment centres beyond both k and j, each
+    segment's own centre half a segment past its joint (the planar and the 3D chain's)."""
+    m = segment_mass_kg
+    idx = np.arange(n)
+    w = m * (n - 1 - np.maximum.outer(idx, idx) + 0.5)
+    w[idx, idx] = m * (n - 1 - idx + 0.25)
+    return w * ds_m**2
+
+
 class Plant:
     """The simulated arm. ``step(dt, commanded_pressures_pa)`` advances it; ``theta`` and
     ``omega`` (n,) are its state, ``time_s`` its clock. Deterministic: it draws nothing random
@@ -134,12 +145,7 @@ class Plant:
         self.omega = np.zeros(n)
         self.time_s = 0.0
         m = self.model.segment_mass_kg
-        idx = np.arange(n)
-        # W_kj = sum_l m c_lk c_lj with c_lk = 1 (k < l), 1/2 (k = l): the segment centres
-        # beyond both k and j, each segment's own centre half a segment past its joint.
-        w = m * (n - 1 - np.maximum.outer(idx, idx) + 0.5)
-        w[idx, idx] = m * (n - 1 - idx + 0.25)
-        self._w = w * grid.ds**2
+        self._w = chain_w(m, n, grid.ds)
         rod = self.true_rig.rod
         inertia = m * grid.ds**2 / 12.0 + rod.density_kg_m3 * rod.second_moment_m4 * grid.ds
         self._inertia_diag = np.diag(np.full(n, inertia))

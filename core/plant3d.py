@@ -78,7 +78,7 @@ from scipy.linalg.lapack import dgetrf, dgetrs
 
 from core.kinematics import Grid
 from core.params import RigParams
-from core.plant import RegulatorState, perturbed_rig
+from core.plant import RegulatorState, chain_w, perturbed_rig
 from core.rod3d import (
     MuscleLayout3D,
     Rod3DModel,
@@ -152,11 +152,8 @@ class Plant3D:
         n = grid.n
         self.regulators = RegulatorState(rig)
         m = self.model.segment_mass_kg
-        idx = np.arange(n)
         # The planar plant's W (core/plant.py), times ds^2.
-        w = m * (n - 1 - np.maximum.outer(idx, idx) + 0.5)
-        w[idx, idx] = m * (n - 1 - idx + 0.25)
-        self._w = w * grid.ds**2
+        self._w = chain_w(m, n, grid.ds)
         rod = self.true_rig.rod
         j1 = rod.second_moment_m4
         j2 = j1 * self.model.rod3d.second_moment_ratio
