@@ -24,7 +24,7 @@ from app.loop import protocol as p
 from app.loop import snapshot as wire
 from app.loop.protocol import ESTOP, FAULT, IDLE, RUNNING, LoopState, RunnerError
 from app.loop.session import TrialEnd
-from app.server.supervision.watchdog import stalled
+from app.server.supervision.watchdog import WatchHolds, stalled
 
 # How long a resume waits for the loop it replaces to have ended. A killed process ends at
 # once; a loop thread stopped inside a period ends when its device call returns (a serial
@@ -42,6 +42,7 @@ class LoopGuard:
         self._dead_lock = threading.Lock()  # one take-over at a time (stall, e-stop, death)
         self._restart_lock = threading.Lock()
         self._watching = False
+        self._holds = WatchHolds()  # the watch's own holds (for a loop thread of this process)
 
     def watch(self) -> None:
         """Start the watch (and the health checks, when there are any), once per client."""
@@ -75,7 +76,9 @@ class LoopGuard:
         stalled."""
         step = min(0.02, self.client.stall_s / 5)
         while True:
+            asleep_at = time.monotonic()
             time.sleep(step)
+            self._holds.slept(asleep_at, step, time.monotonic())
             try:
                 self._look()
             except Exception:  # noqa: BLE001 - the watch must outlive any one look
@@ -86,7 +89,8 @@ class LoopGuard:
         hb, link = c.heartbeat, c.link
         if c.stopping or c.dead is not None or hb is None or link is None:
             return
-        why = stalled(hb, link, c.ready_at, c.stall_s, c.loop_tid)
+        holds = self._holds if getattr(link, "same_process", False) else None
+        why = stalled(hb, link, c.ready_at, c.stall_s, c.loop_tid, holds)
         if why is not None:
             self.take_over(why, FAULT, link=link, unless_dead=True)
 

@@ -46,6 +46,7 @@ class ProcessLink:
     side reads EOF when the other dies."""
 
     local = None  # nothing of the loop lives in this process
+    same_process = False  # this process's holds do not hold it
     name = "the control loop process"
 
     def __init__(self) -> None:
@@ -120,6 +121,7 @@ class ThreadLink:
     """The loop as a thread of this process, through the same protocol in memory."""
 
     name = "the control loop thread"
+    same_process = True  # held by whatever holds this process (its GIL, a collection)
 
     def __init__(self) -> None:
         self._thread: threading.Thread | None = None

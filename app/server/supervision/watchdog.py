@@ -11,13 +11,15 @@ would have; the link (app/server/supervision/links.py) stops the loop for good f
 from __future__ import annotations
 
 import logging
+import threading
 import time
+from collections import deque
 from typing import Any
 
 from app.loop.heartbeat import Heartbeat
 from app.loop.twin_watch import proc_state
 
-__all__ = ["stalled", "vent_from_web"]
+__all__ = ["stalled", "vent_from_web", "WatchHolds"]
 
 log = logging.getLogger("softarm.loop")
 
@@ -37,13 +39,45 @@ def _thread_state(pid: int, tid: int) -> bytes | None:
         return None
 
 
+class WatchHolds:
+    """The times the watch thread itself was held past its sleep (this process's GIL or a
+    collection holding it, or the process off the CPU), for a loop that is a thread of this
+    same process: whatever held the watch held the loop thread too, so that time is not the
+    loop's stall. (A loop process is not held by this process's holds, and its stamp is read
+    fresh after one: nothing to forgive there.)
+
+    CI caught it (issue 38's stop): the in-process loop of tests/server/test_twin.py judged
+    stalled at its server's start, with the loop thread found mid-period when the watch woke.
+    """
+
+    def __init__(self, keep: int = 512) -> None:
+        self._holds: deque[tuple[float, float]] = deque(maxlen=keep)
+        self._lock = threading.Lock()
+
+    def slept(self, asleep_at: float, planned_s: float, woke_at: float,
+              noise_s: float = 0.002) -> None:
+        """One sleep of the watch: held from its planned wake to its real one."""
+        due = asleep_at + planned_s
+        if woke_at - due > noise_s:
+            with self._lock:
+                self._holds.append((due, woke_at))
+
+    def held_since(self, t: float) -> float:
+        """How long the watch was held after ``t`` (s)."""
+        with self._lock:
+            holds = list(self._holds)
+        return sum(max(0.0, end - max(start, t)) for start, end in holds)
+
+
 def stalled(hb: Heartbeat, link: Any, ready_at: float, stall_s: float,
-            loop_tid: int = 0) -> str | None:
+            loop_tid: int = 0, holds: WatchHolds | None = None) -> str | None:
     """Why the loop counts as stalled now, or None (``link``: app/server/supervision/links.py).
     A wait of this process for a CPU delays the judgement but never makes a live loop look
     stalled (the stamp is read fresh). ``loop_tid``: the loop thread, whose own state the words
     give (the loop process's main thread only waits on the pipe); a stall of a live thread also
-    has every thread's stack printed (``link.dump_stacks``) before it is acted for."""
+    has every thread's stack printed (``link.dump_stacks``) before it is acted for.
+    ``holds``: for a loop thread of this process, the watch's own holds since the stamp are
+    not the loop's (``WatchHolds``)."""
     try:
         t, k = hb.read()
     except (ValueError, OSError):
@@ -54,6 +88,11 @@ def stalled(hb: Heartbeat, link: Any, ready_at: float, stall_s: float,
     age = time.monotonic() - ref
     if age <= stall_s or link.poll() is not None:
         return None
+    held = holds.held_since(ref) if holds is not None else 0.0
+    if age - held <= stall_s:
+        log.info("the loop's %.2f s without a period is not a stall: this process held its "
+                 "watch %.2f s of it, and so its loop thread", age, held)
+        return None
     state = proc_state(link.pid)
     thread = _thread_state(link.pid, loop_tid) if loop_tid and state not in (b"T", b"t") \
         else None
@@ -61,7 +100,8 @@ def stalled(hb: Heartbeat, link: Any, ready_at: float, stall_s: float,
     if thread is not None:
         how = f"its loop thread: {how}"
         link.dump_stacks()
-    return f"{link.who} published no period for {age:.2f} s ({how})"
+    held_words = f"; this process held its watch {held:.2f} s of it" if held > 0.0 else ""
+    return f"{link.who} published no period for {age:.2f} s ({how}{held_words})"
 
 
 def vent_from_web(boot: Any) -> tuple[bool, str]:
