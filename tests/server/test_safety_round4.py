@@ -17,7 +17,6 @@ No timing is asserted: ``HANG_S`` only tells a hang from an answer.
 from __future__ import annotations
 
 import asyncio
-import logging
 import os
 import resource
 import signal
@@ -333,11 +332,12 @@ def test_the_twins_stopped_reason_claims_no_vent():
 
 
 @pytest.mark.slow
-def test_a_stopped_twins_fault_says_what_the_log_says_of_the_vent(tmp_path, caplog):
+def test_a_stopped_twins_fault_says_what_the_log_says_of_the_vent(tmp_path, capfd):
     """SIGSTOP: the twin's board cannot answer the vent. The fault said "The board was
-    vented" while the log said "vent on fault failed"."""
-    caplog.set_level(logging.WARNING)
-    with LiveServer(tmp_path, loop_process=False) as live:
+    vented" while the log said "vent on fault failed". The default path: the loop process,
+    whose log is its stderr (this process's, read at the descriptor). (As a thread of the
+    test process it stalled in CI with that process held: issue 38's stop.)"""
+    with LiveServer(tmp_path) as live:
         r = live.http.post("/api/trials", json={"name": "t", "timeout_s": 600,
                                                 "target": {"from_pressure_kpa": [6, 0]}})
         assert r.status_code == 201, r.text
@@ -353,7 +353,9 @@ def test_a_stopped_twins_fault_says_what_the_log_says_of_the_vent(tmp_path, capl
     reason = snap["fault"]["reason"]
     assert row["status"] == "aborted" and row["reason"] == reason, (row, reason)
     assert health["state"] == "fault" and health["fault"] == reason, health
-    vent_failed = any(rec.getMessage() == "vent on fault failed" for rec in caplog.records)
+    log = capfd.readouterr().err
+    assert "[loop process]" in log  # the loop process's log is read here
+    vent_failed = "vent on fault failed" in log
     if vent_failed:
         # Either the loop said so (the board did not confirm), or the loop stalled in the vent
         # and the web process took over and said its own vent failed too: both say "not vented".

@@ -10,8 +10,7 @@ import signal
 import numpy as np
 import pytest
 
-from core.devices.serial_board import SerialBoard
-from core.devices.shm_camera import ShmCamera, ShmFrameWriter
+from core.devices.shm_camera import ShmCamera, ShmFrameWriter, ShmTruthReader
 from tests.helpers.server_harness import LiveServer, wait_for
 
 pytestmark = pytest.mark.slow
@@ -46,27 +45,36 @@ def twin_server(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("twin")
     # A real-time twin on a shared 2-core box: its camera thread can stall for longer than the
     # 0.5 s the loop allows by default, which would end these tests with "camera silent".
-    # The loop as a thread of this process, whose devices the tests read; the same paths with
-    # the loop in a process of its own: tests/server/test_loop_process.py.
-    with LiveServer(tmp, twin=True, state_source="vision", camera_silence_s=1.5,
-                    loop_process=False) as srv:
+    # The default path (`make run`): the loop in a process of its own. (As a thread of the test
+    # process it stalled in CI with this process held: issue 38's stop, app/server/supervision/
+    # watchdog.py WatchHolds.) The tests read the twin through its endpoints, as a bench does.
+    with LiveServer(tmp, twin=True, state_source="vision", camera_silence_s=1.5) as srv:
         yield srv
+
+
+def _truth(srv) -> ShmTruthReader:
+    return ShmTruthReader(srv.lab.twin.endpoints.truth)
 
 
 def test_a_trial_converges_through_the_twin_process(twin_server):
     srv = twin_server
     lab = srv.lab
-    assert isinstance(lab.rig.board, SerialBoard) and isinstance(lab.rig.camera, ShmCamera)
-    assert lab.twin.pid != os.getpid() and lab.rig.board.port_name.startswith("/dev/pts/")
-    before = lab.rig.truth.read()[3]
-    # A gentler gain bound than the rig's 1e5: with the real-time loop's delay the default's
-    # first swing overshoots until the tip leaves the camera's view at times (a fault, as it
-    # would be on the arm).
-    tid = srv.start_trial(target={"from_pressure_kpa": [5.0, 0.0]}, timeout_s=25.0,
-                          controller=GENTLE)
-    row = srv.wait_trial_end(tid, 40.0)
-    assert row["status"] == "converged", row
-    _theta, plant_t, rtf, after, _stamp = lab.rig.truth.read()
+    assert lab.runner.local is None and lab.runner.link.pid not in (os.getpid(), lab.twin.pid)
+    assert lab.twin.pid != os.getpid()
+    assert lab.twin.endpoints.board_port.startswith("/dev/pts/")
+    truth = _truth(srv)
+    try:
+        before = truth.read()[3]
+        # A gentler gain bound than the rig's 1e5: with the real-time loop's delay the
+        # default's first swing overshoots until the tip leaves the camera's view at times (a
+        # fault, as it would be on the arm).
+        tid = srv.start_trial(target={"from_pressure_kpa": [5.0, 0.0]}, timeout_s=25.0,
+                              controller=GENTLE)
+        row = srv.wait_trial_end(tid, 40.0)
+        assert row["status"] == "converged", row
+        _theta, plant_t, rtf, after, _stamp = truth.read()
+    finally:
+        truth.close()
     # Every period's command (one SETR: protocol 3 answers a setpoint with the reading)
     # crossed the pty into the twin's emulator.
     assert after - before >= row["samples_count"] * 0.9, (before, after, row)
@@ -88,7 +96,8 @@ def test_killing_the_twin_mid_trial_vents_aborts_and_faults(twin_server):
     assert f"pid {pid}" in row["reason"]
     state = srv.state()
     assert state["state"] == "fault" and "digital twin died" in state["fault"]["reason"]
-    assert not lab.rig.board.status().armed
+    # No command held (the board died with the twin; the loop process's handle is closed).
+    assert state["command_kpa"] == [0.0, 0.0], state
 
 
 def test_restarting_the_server_restarts_the_twin(tmp_path):
