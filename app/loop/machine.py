@@ -109,8 +109,9 @@ class LoopMachine:
                 reason = f"{why}: {reason}"
         # The reason says what was done, as the log does (issue 35): the causes' own words
         # claim no vent.
-        reason = (f"{reason.replace(' The board was vented.', '').rstrip()} "
-                  f"{failed or 'The board was vented.'}")
+        said = reason.replace(" The board was vented.", "").rstrip()
+        said += "" if said.endswith((".", "!", "?")) else "."  # two sentences, not one run on
+        reason = f"{said} {failed or 'The board was vented.'}"
         log.warning("fault: %s", reason)
         self.move(FAULT, reason)
         self._abort(reason)

@@ -45,8 +45,8 @@ def test_a_fault_vents_aborts_latches_and_says_it_vented():
     m.enter_fault("camera silent for 0.5 s", cause=lambda: "digital twin died (code 9)")
     assert m.state == FAULT and log.vents == 1 and m.vented
     reason = m.fault["reason"]
-    assert reason.startswith("digital twin died (code 9): camera silent") \
-        and reason.endswith("The board was vented."), reason
+    assert reason == ("digital twin died (code 9): camera silent for 0.5 s. "
+                      "The board was vented."), reason
     assert log.aborted == [reason] and log.events == [("fault", None, reason)]
     # Latched and vented: a second fault changes nothing and vents no more.
     m.enter_fault("markers lost")
