@@ -228,12 +228,14 @@ class QPController3D:
                 omega: np.ndarray | None = None, *,
                 omega_target: np.ndarray | None = None,
                 feedforward_pa: np.ndarray | None = None,
-                feedforward_weight: float = 0.0) -> QPProblem3D:
+                feedforward_weight: float = 0.0,
+                feedforward_corrected: bool = False) -> QPProblem3D:
         """The scaled QP for the shape ``rotations`` (n, 3, 3) and target (n, 3, 3);
         ``omega`` (n, 3) body angular velocity at the segments (the PD form's), and
         ``omega_target`` (n, 3) the target's, in its own body frame; ``feedforward_pa`` (N,)
         with ``feedforward_weight`` > 0 the pull toward a moving target's static pressures
-        (the module's doc)."""
+        (the module's doc). ``feedforward_corrected`` (with the model correction on): those
+        pressures moved by what realises the correction's moment (``_corrected_feedforward``)."""
         cfg = self.config
         scale = cfg.gain_lower_bound
         l0, b = self.model.actual_input(rotations)
@@ -265,11 +267,30 @@ class QPController3D:
             # units, the weight relative to the L2 fit's mean curvature in p.
             eff = np.maximum(np.asarray(feedforward_pa, float) - self.dead_zone_pa, 0.0)
             p_ff = np.clip(eff / self.p_max_eff_pa, 0.0, 1.0)
+            if feedforward_corrected and self.correction is not None:
+                p_ff = self._corrected_feedforward(p_ff, bs, scale)
             mu_ff = float(feedforward_weight) * float(np.mean(np.einsum("i,iaj,iaj->j", self.w,
                                                                         bs, bs)))
         return QPProblem3D(c=c, bs=bs, e=e, w=self.w, lam=self.lam, mu=self.mu,
                            kappa_max=self.kappa_max, scale=scale, p_max_pa=self.p_max_eff_pa,
                            l0=l0 / scale, p_ff=p_ff, mu_ff=mu_ff)
+
+    def _corrected_feedforward(self, p_ff: np.ndarray, bs: np.ndarray,
+                               scale: float) -> np.ndarray:
+        """The feedforward's pressures (scaled effective units) on the corrected model
+        (issue 38's cone, beyond the paper): the correction moves the actual input by
+        dc = b / (rho J) / k_bar, so the pressures that balance the target move by the dp
+        with Bs dp = -dc in the L2 fit's weighted least squares. Without it the weighted pull
+        toward the nominal model's pressures undoes the correction on a moving arm (a weak
+        arm's muscles bent short: docs/results.md, "Tracking a cone")."""
+        dc = self.correction.bias_n_m / self.model.rho_j / scale
+        if not self.config.clamp_term:
+            dc = dc.copy()
+            dc[0] = 0.0
+        sw = np.sqrt(self.w)[:, None, None]
+        a = (bs * sw).reshape(-1, self.n_muscles)
+        dp = np.linalg.lstsq(a, -(dc * sw[:, :, 0]).ravel(), rcond=None)[0]
+        return np.clip(p_ff + dp, 0.0, 1.0)
 
     def _gain_scale(self, prob: QPProblem3D) -> np.ndarray:
         return np.sqrt(np.sum(prob.e * prob.e, axis=1) + prob.lam)
@@ -302,7 +323,8 @@ class QPController3D:
               omega: np.ndarray | None = None, *,
               omega_target: np.ndarray | None = None,
               feedforward_pa: np.ndarray | None = None,
-              feedforward_weight: float = 0.0) -> QPResult:
+              feedforward_weight: float = 0.0,
+              feedforward_corrected: bool = False) -> QPResult:
         """This period's QP; never raises on bad numbers (``solved=False`` and the safe
         pressures instead), as QPController.solve."""
         t0 = time.perf_counter()
@@ -332,7 +354,8 @@ class QPController3D:
         try:
             prob = self.problem(rotations, targets, omega, omega_target=omega_target,
                                 feedforward_pa=feedforward_pa,
-                                feedforward_weight=feedforward_weight)
+                                feedforward_weight=feedforward_weight,
+                                feedforward_corrected=feedforward_corrected)
         except ValueError as exc:
             return self._failed(str(exc), t0)
         data, q = self._hessian_and_q(prob)

@@ -206,13 +206,15 @@ def cone_trajectory(rig: RigParams, layout: MuscleLayout3D, magnitude_pa: float,
 def run_tracking3d(rig: RigParams, layout: MuscleLayout3D, cone: Cone3D, spec: Trial3DSpec,
                    rod3d: Rod3DParams | None = None, *, lead_s: float = 0.0,
                    feedforward_weight: float = 0.0, hold_first: bool = False,
-                   record_every: int = 3) -> dict:
+                   record_every: int = 3, feedforward_corrected: bool = False) -> dict:
     """One tracking trial from rest at zero pressure along ``cone`` for ``spec.duration_s``
     (see the module's doc; ``spec.hold_s`` is unused). ``hold_first``: a check, the controller
     aims at the first target throughout while the error is still against the moving one.
     ``feedforward_weight`` > 0: the QP is pulled toward the cone's statics pressures of the
     aimed-at time (core/controller3d.py; the planar tracking's feedforward, P_ff(t + lead)).
-    The controller keeps the nominal model; the model correction is off unless the spec asks."""
+    The controller keeps the nominal model; the model correction is off unless the spec asks.
+    ``feedforward_corrected``: with the correction on, the feedforward's pressures are the
+    corrected model's (core/controller3d.py ``_corrected_feedforward``)."""
     if not (np.isfinite(lead_s) and lead_s >= 0):
         raise ValueError(f"lead_s must be non-negative, got {lead_s!r}")
     if not (np.isfinite(feedforward_weight) and feedforward_weight >= 0):
@@ -241,7 +243,8 @@ def run_tracking3d(rig: RigParams, layout: MuscleLayout3D, cone: Cone3D, spec: T
         now = cone.at(t)
         aim = first if hold_first else (cone.at(t + lead_s) if lead_s > 0 else now)
         if feedforward_weight > 0:
-            ff = {"feedforward_pa": aim.pressures_pa, "feedforward_weight": feedforward_weight}
+            ff = {"feedforward_pa": aim.pressures_pa, "feedforward_weight": feedforward_weight,
+                  "feedforward_corrected": feedforward_corrected}
         if pd:
             res = ctrl.solve(est, aim.rotations, plant.omega, omega_target=(
                 None if hold_first else aim.omega), **ff)
@@ -275,6 +278,7 @@ def run_tracking3d(rig: RigParams, layout: MuscleLayout3D, cone: Cone3D, spec: T
     return {
         "seed": spec.seed, "plant": spec.plant, "lead_s": lead_s,
         "feedforward_weight": feedforward_weight, "hold_first": hold_first,
+        "feedforward_corrected": feedforward_corrected,
         "frequency_hz": cone.frequency_hz, "magnitude_kpa": cone.magnitude_pa / 1e3,
         "cycle_rms_error": cycle_rms(t_arr, err_arr, cone.cycle_s),
         "cycle_rms_true_error": cycle_rms(t_arr, true_arr, cone.cycle_s),

@@ -96,13 +96,21 @@ def main() -> None:
     (args.out / "cone.json").write_text(json.dumps(check, indent=1))
     duration = args.cycles / args.frequency_hz
     rod3d = BACKBONES[args.backbone]
+    # A variant's ff_corrected=true is the trial's, not the controller's: the feedforward on
+    # the corrected model (core/controller3d.py _corrected_feedforward; with the correction).
+    ff_corrected = {label: any(k == "ff_corrected" and v for k, v in ov)
+                    for label, ov in variants.items()}
+    controller_ov = {label: tuple((k, v) for k, v in ov if k != "ff_corrected")
+                     for label, ov in variants.items()}
     tasks = [Task3D((label, ffw, lead), f"cone {label}, ff {ffw:g}, lead {lead:g} s", ring,
                     layout, cone,
                     Trial3DSpec(rate_hz=args.rate_hz, duration_s=duration,
                                 noise_rad=args.noise_rad, seed=s,
-                                perturbation=args.perturbation, controller=tuple(ov)),
-                    rod3d=rod3d, lead_s=lead, feedforward_weight=ffw)
-             for label, ov in variants.items() for ffw in args.ff_weights
+                                perturbation=args.perturbation,
+                                controller=controller_ov[label]),
+                    rod3d=rod3d, lead_s=lead, feedforward_weight=ffw,
+                    feedforward_corrected=ff_corrected[label])
+             for label in variants for ffw in args.ff_weights
              for lead in args.leads_s for s in args.seeds]
     outcome = run_trials3d(tasks, Execution(workers=args.workers), "cone")
     results = []

@@ -100,6 +100,7 @@ class Task3D:
     rod3d: Rod3DParams | None = None
     lead_s: float = 0.0
     feedforward_weight: float = 0.0
+    feedforward_corrected: bool = False
 
     def describe(self) -> dict[str, Any]:
         """The task as plain data, for a failure's record in the results JSON."""
@@ -113,7 +114,8 @@ def run_task3d(task: Task3D) -> dict:
     t0, c0 = time.time(), time.process_time()
     if isinstance(task.shape, Cone3D):
         out = run_tracking3d(task.rig, task.layout, task.shape, task.spec, rod3d=task.rod3d,
-                             lead_s=task.lead_s, feedforward_weight=task.feedforward_weight)
+                             lead_s=task.lead_s, feedforward_weight=task.feedforward_weight,
+                             feedforward_corrected=task.feedforward_corrected)
     else:
         out = run_trial3d(task.rig, task.layout, task.shape, task.spec, rod3d=task.rod3d)
     out["wall_s"], out["cpu_s"] = time.time() - t0, time.process_time() - c0

@@ -137,3 +137,37 @@ def test_the_3d_feedforward_is_off_at_weight_zero_and_pulls_to_its_pressures(rin
     np.testing.assert_allclose(command(feedforward_pa=ff, feedforward_weight=1e4), ff, atol=5.0)
     one = command(feedforward_pa=ff, feedforward_weight=1.0)
     assert np.linalg.norm(one - ff) < np.linalg.norm(plain - ff)
+
+
+def test_the_corrected_feedforward_moves_its_pressures_by_what_realises_the_correction(ring10):
+    """Beyond the paper (the cone's miss on weak arms): with the model correction's moment b,
+    the feedforward's pressures become the corrected model's, p_ff + dp with Bs dp = -dc in
+    the L2 fit's weighted least squares (dc = b / (rho J) / k_bar); with b = 0, or without
+    the flag, they are the nominal ones."""
+    ring, layout = ring10
+    cfg = dataclasses.replace(ring.controller, gain_lower_bound=3e4, model_correction=True)
+    statics = Statics3D(ring, layout, rod3d=BACKBONE)
+    shape = statics.solve(np.array([4e3, 0.0, 0.0])).rotations
+    ff = np.array([3e3, 1e3, 0.5e3])
+    ctrl = QPController3D(ring, layout, cfg, rod3d=BACKBONE)
+    assert ctrl.correction is not None
+
+    def p_ff(corrected):
+        return ctrl.problem(shape, shape, feedforward_pa=ff, feedforward_weight=10.0,
+                            feedforward_corrected=corrected).p_ff
+
+    np.testing.assert_array_equal(p_ff(True), p_ff(False))  # b = 0 yet
+    # A weak arm's moment error: the muscles' bend about body axis 1 is short by a tenth.
+    bias = np.zeros((ctrl.n, 3))
+    bias[:, 0] = 0.1 * ctrl.model.actuator_matrix(np.zeros((ctrl.n, 3)))[:, 0, :] @ ff
+    ctrl.correction.bias_n_m = bias
+    plain, moved = p_ff(False), p_ff(True)
+    prob = ctrl.problem(shape, shape)
+    dc = bias / ctrl.model.rho_j / cfg.gain_lower_bound
+
+    def fit(p):  # the weighted misfit of Bs (p - plain) against -dc
+        r = np.einsum("iaj,j->ia", prob.bs, p - plain) + dc
+        return float(np.sum(ctrl.w[:, None] * r * r))
+
+    assert not np.allclose(moved, plain)
+    assert fit(moved) < 0.5 * fit(plain), (fit(moved), fit(plain))
