@@ -43,6 +43,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import osqp
@@ -52,7 +53,7 @@ from core.model_correction import MomentCorrection, authority_n_m, correction_fr
 from core.models import RodModel
 from core.params import ControllerParams, RigParams
 
-__all__ = ["QPResult", "QPController", "reduced_oracle", "QPProblem", "WINDUP_STATUS"]
+__all__ = ["QPResult", "QPController", "BoxQP", "reduced_oracle", "QPProblem", "WINDUP_STATUS"]
 
 # The status of a period refused because the model correction wound up (a fault, not a
 # solver failure: core/loop.py names it as it is).
@@ -149,7 +150,79 @@ def reduced_oracle(prob: QPProblem) -> tuple[np.ndarray, np.ndarray]:
     return p, _optimal_gains(prob, p)
 
 
-class QPController:
+class BoxQP:
+    """What the planar and the 3D QP (core/controller3d.py) share once a period's problem is
+    built: the gains as a box on v = s kappa, the OSQP step warm-started from its last
+    iterates, the command's clamp, and the safe answer on any failure. A subclass gives
+    n, n_muscles, config, kappa_max, dead_zone_pa, p_max_command_pa, _solver,
+    _last_command_pa, ``_gain_scale(prob)`` and ``realizability_residual(prob, p, kappa)``."""
+
+    def _box(self, prob: Any) -> tuple[np.ndarray, np.ndarray]:
+        """kappa in [1, kappa_max] as a box on v = s kappa."""
+        s = self._gain_scale(prob)
+        m = self.n_muscles
+        return (np.concatenate([np.zeros(m), s]),
+                np.concatenate([np.ones(m), self.kappa_max * s]))
+
+    def _step(self, prob: Any, data: np.ndarray, q: np.ndarray, t0: float) -> QPResult:
+        """The OSQP step on the problem's Hessian data and linear term, and its result."""
+        if not (np.isfinite(data).all() and np.isfinite(q).all()):
+            return self._failed("non-finite problem data", t0)
+        lo, hi = self._box(prob)
+        # OSQP keeps its last primal and dual iterates: that is the warm start.
+        self._solver.update(Px=data, q=q, l=lo, u=hi)
+        res = self._solver.solve(raise_error=False)  # the status is read below
+        status = str(res.info.status)
+        solved = status in ("solved", "solved inaccurate") and res.x is not None \
+            and np.isfinite(res.x).all()
+        if not solved:
+            return self._failed(f"OSQP: {status}", t0, iterations=int(res.info.iter))
+        x = res.x
+        m = self.n_muscles
+        p_hat = np.clip(x[:m], 0.0, 1.0)
+        kappa = np.clip(x[m:] / self._gain_scale(prob), 1.0, self.kappa_max)
+        command = self.command_pressures(p_hat * prob.p_max_pa)
+        self._last_command_pa = command
+        return QPResult(
+            pressures_pa=command,
+            gain=kappa * prob.scale,
+            realizability_residual=self.realizability_residual(prob, p_hat, kappa),
+            status=status,
+            solved=True,
+            solve_time_s=time.perf_counter() - t0,
+            iterations=int(res.info.iter),
+        )
+
+    def safe_pressures(self) -> np.ndarray:
+        return np.minimum(np.full(self.n_muscles, self.config.safe_pressure_pa),
+                          self.p_max_command_pa)
+
+    def command_pressures(self, p_eff_pa: np.ndarray) -> np.ndarray:
+        """Effective pressures -> commanded ones: the dead zone added back where a muscle is
+        used, then clamped to [0, P_max] whatever happened before (a NaN: 0)."""
+        out = np.zeros(self.n_muscles)
+        for i in range(self.n_muscles):  # a few floats: plain Python beats numpy's overhead
+            p = float(p_eff_pa[i])
+            p = p + self.dead_zone_pa[i] if p > 0.0 else 0.0
+            out[i] = min(max(p, 0.0), self.p_max_command_pa[i]) if p == p else 0.0
+        return out
+
+    def _failed(self, status: str, t0: float, iterations: int = 0) -> QPResult:
+        # The safe pressures are what the loop applies now: the correction's next update
+        # pairs the shape with them, not with the last solved command.
+        self._last_command_pa = self.safe_pressures()
+        return QPResult(
+            pressures_pa=self.safe_pressures(),
+            gain=np.full(self.n, self.config.gain_lower_bound),
+            realizability_residual=float("nan"),
+            status=status,
+            solved=False,
+            solve_time_s=time.perf_counter() - t0,
+            iterations=iterations,
+        )
+
+
+class QPController(BoxQP):
     """The QP for one rig and controller configuration; OSQP set up once, warm-started."""
 
     def __init__(self, rig: RigParams, config: ControllerParams | None = None,
@@ -345,17 +418,6 @@ class QPController:
     def _gain_scale(prob: QPProblem) -> np.ndarray:
         return np.sqrt(prob.e * prob.e + prob.lam)
 
-    def _box(self, prob: QPProblem) -> tuple[np.ndarray, np.ndarray]:
-        """kappa in [1, kappa_max] as a box on v = s kappa."""
-        s = self._gain_scale(prob)
-        m = self.n_muscles
-        return (np.concatenate([np.zeros(m), s]),
-                np.concatenate([np.ones(m), self.kappa_max * s]))
-
-    def safe_pressures(self) -> np.ndarray:
-        return np.minimum(np.full(self.n_muscles, self.config.safe_pressure_pa),
-                          self.p_max_command_pa)
-
     def solve(self, theta: np.ndarray, theta_target: np.ndarray,
               omega: np.ndarray | None = None, *, omega_target: np.ndarray | None = None,
               feedforward_pa: np.ndarray | None = None,
@@ -392,42 +454,7 @@ class QPController:
         except ValueError as exc:
             return self._failed(str(exc), t0)
         data, q = self._hessian_and_q(prob)
-        if not (np.isfinite(data).all() and np.isfinite(q).all()):
-            return self._failed("non-finite problem data", t0)
-        lo, hi = self._box(prob)
-        # OSQP keeps its last primal and dual iterates: that is the warm start.
-        self._solver.update(Px=data, q=q, l=lo, u=hi)
-        res = self._solver.solve(raise_error=False)  # the status is read below
-        status = str(res.info.status)
-        solved = status in ("solved", "solved inaccurate") and res.x is not None \
-            and np.isfinite(res.x).all()
-        if not solved:
-            return self._failed(f"OSQP: {status}", t0, iterations=int(res.info.iter))
-        x = res.x
-        m = self.n_muscles
-        p_hat = np.clip(x[:m], 0.0, 1.0)
-        kappa = np.clip(x[m:] / self._gain_scale(prob), 1.0, self.kappa_max)
-        command = self.command_pressures(p_hat * prob.p_max_pa)
-        self._last_command_pa = command
-        return QPResult(
-            pressures_pa=command,
-            gain=kappa * prob.scale,
-            realizability_residual=self.realizability_residual(prob, p_hat, kappa),
-            status=status,
-            solved=True,
-            solve_time_s=time.perf_counter() - t0,
-            iterations=int(res.info.iter),
-        )
-
-    def command_pressures(self, p_eff_pa: np.ndarray) -> np.ndarray:
-        """Effective pressures -> commanded ones: the dead zone added back where a muscle is
-        used, then clamped to [0, P_max] whatever happened before."""
-        out = np.zeros(self.n_muscles)
-        for i in range(self.n_muscles):  # a few floats: plain Python beats numpy's overhead
-            p = float(p_eff_pa[i])
-            p = p + self.dead_zone_pa[i] if p > 0.0 else 0.0
-            out[i] = min(max(p, 0.0), self.p_max_command_pa[i]) if p == p else 0.0
-        return out
+        return self._step(prob, data, q, t0)
 
     def realizability_residual(self, prob: QPProblem, p_hat: np.ndarray,
                                kappa: np.ndarray) -> float:
@@ -439,19 +466,6 @@ class QPController:
         num = math.sqrt(r @ (prob.w * r))
         den = max(math.sqrt(l_star @ (prob.w * l_star)), _RESIDUAL_FLOOR_RAD)
         return num / den
-
-    def _failed(self, status: str, t0: float, iterations: int = 0) -> QPResult:
-        self._last_command_pa = self.safe_pressures()
-        return QPResult(
-            pressures_pa=self.safe_pressures(),
-            gain=np.full(self.n, self.config.gain_lower_bound),
-            realizability_residual=float("nan"),
-            status=status,
-            solved=False,
-            solve_time_s=time.perf_counter() - t0,
-            iterations=iterations,
-        )
-
 
 def _rebuild_controller(rig: RigParams, config: ControllerParams | None, n_nodes: int | None,
                         eps: float, osqp_settings: dict | None) -> QPController:

@@ -45,7 +45,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from core.controller import WINDUP_STATUS, QPResult
+from core.controller import WINDUP_STATUS, BoxQP, QPResult
 from core.model_correction import correction_from_config
 from core.model_correction3d import MomentCorrection3D, authority_n_m_3d
 from core.params import ControllerParams, RigParams
@@ -127,7 +127,7 @@ def reduced_oracle3d(prob: QPProblem3D) -> tuple[np.ndarray, np.ndarray]:
     return best.x, _optimal_gains(prob, best.x)
 
 
-class QPController3D:
+class QPController3D(BoxQP):
     """The 3D QP for one rig, muscle layout and controller configuration; OSQP set up once."""
 
     def __init__(self, rig: RigParams, layout: MuscleLayout3D | None = None,
@@ -315,10 +315,6 @@ class QPController3D:
         q = np.concatenate([q_p, 2.0 * w * (np.sum(e * c, axis=1) - prob.lam) / s])
         return data, q
 
-    def safe_pressures(self) -> np.ndarray:
-        return np.minimum(np.full(self.n_muscles, self.config.safe_pressure_pa),
-                          self.p_max_command_pa)
-
     def solve(self, rotations: np.ndarray, targets: np.ndarray,
               omega: np.ndarray | None = None, *,
               omega_target: np.ndarray | None = None,
@@ -359,39 +355,7 @@ class QPController3D:
         except ValueError as exc:
             return self._failed(str(exc), t0)
         data, q = self._hessian_and_q(prob)
-        if not (np.isfinite(data).all() and np.isfinite(q).all()):
-            return self._failed("non-finite problem data", t0)
-        s = self._gain_scale(prob)
-        m = self.n_muscles
-        lo = np.concatenate([np.zeros(m), s])
-        hi = np.concatenate([np.ones(m), self.kappa_max * s])
-        self._solver.update(Px=data, q=q, l=lo, u=hi)
-        res = self._solver.solve(raise_error=False)
-        status = str(res.info.status)
-        if not (status in ("solved", "solved inaccurate") and res.x is not None
-                and np.isfinite(res.x).all()):
-            return self._failed(f"OSQP: {status}", t0, iterations=int(res.info.iter))
-        x = res.x
-        p_hat = np.clip(x[:m], 0.0, 1.0)
-        kappa = np.clip(x[m:] / s, 1.0, self.kappa_max)
-        command = self.command_pressures(p_hat * prob.p_max_pa)
-        self._last_command_pa = command
-        return QPResult(
-            pressures_pa=command,
-            gain=kappa * prob.scale,
-            realizability_residual=self.realizability_residual(prob, p_hat, kappa),
-            status=status,
-            solved=True,
-            solve_time_s=time.perf_counter() - t0,
-            iterations=int(res.info.iter),
-        )
-
-    def command_pressures(self, p_eff_pa: np.ndarray) -> np.ndarray:
-        """Dead zone added back where a muscle is used, then clamped to [0, P_max]."""
-        p = np.asarray(p_eff_pa, float)
-        p = np.where(p > 0.0, p + self.dead_zone_pa, 0.0)
-        p = np.where(np.isfinite(p), p, 0.0)
-        return np.minimum(np.maximum(p, 0.0), self.p_max_command_pa)
+        return self._step(prob, data, q, t0)
 
     def realizability_residual(self, prob: QPProblem3D, p_hat: np.ndarray,
                                kappa: np.ndarray) -> float:
@@ -404,14 +368,3 @@ class QPController3D:
         den = max(math.sqrt(float(np.sum(prob.w * np.sum(l_star * l_star, axis=1)))),
                   _RESIDUAL_FLOOR_RAD)
         return num / den
-
-    def _failed(self, status: str, t0: float, iterations: int = 0) -> QPResult:
-        return QPResult(
-            pressures_pa=self.safe_pressures(),
-            gain=np.full(self.n, self.config.gain_lower_bound),
-            realizability_residual=float("nan"),
-            status=status,
-            solved=False,
-            solve_time_s=time.perf_counter() - t0,
-            iterations=iterations,
-        )
