@@ -157,6 +157,43 @@ class BoxQP:
     n, n_muscles, config, kappa_max, dead_zone_pa, p_max_command_pa, _solver,
     _last_command_pa, ``_gain_scale(prob)`` and ``realizability_residual(prob, p, kappa)``."""
 
+    def _setup_solver(self, eps: float, osqp_settings: dict | None) -> None:
+        """OSQP set up once on the Hessian's fixed pattern (the values change each period).
+        Upper-triangular CSC: the pressure block's upper triangle by columns (column j: rows
+        0..j), then per gain column i its N couplings to the pressures and its diagonal;
+        ``_hessian_and_q`` writes the values in exactly that order (checked here once)."""
+        n, m = self.n, self.n_muscles
+        rows = [r for j in range(m) for r in range(j + 1)]
+        cols = [j for j in range(m) for _ in range(j + 1)]
+        for i in range(n):
+            rows += [*range(m), m + i]
+            cols += [m + i] * (m + 1)
+        size = n + m
+        pattern = sp.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=(size, size))
+        pattern.sort_indices()
+        order = {}
+        for col in range(size):
+            for k in range(pattern.indptr[col], pattern.indptr[col + 1]):
+                order[(int(pattern.indices[k]), col)] = k
+        written = [order[(r, c)] for r, c in zip(rows, cols, strict=True)]
+        assert written == list(range(len(rows))), "Hessian data order"
+        head = m * (m + 1) // 2
+        self._head_rows, self._head_cols = np.array(rows[:head]), np.array(cols[:head])
+        settings = dict(eps_abs=eps, eps_rel=eps, max_iter=4000, polishing=False,
+                        polish_refine_iter=3, warm_starting=True, verbose=False,
+                        check_termination=5, adaptive_rho=True, rho=0.1)
+        settings.update(osqp_settings or {})
+        # Set up with a PSD placeholder of the same pattern (identity, explicit zeros kept);
+        # the v box moves with e every period (``_box``): a placeholder too.
+        placeholder = pattern.copy()
+        placeholder.data[:] = 0.0
+        placeholder.data[[order[(j, j)] for j in range(m)]] = 1.0
+        placeholder.data[[order[(m + i, m + i)] for i in range(n)]] = 1.0
+        self._solver = osqp.OSQP()
+        self._solver.setup(P=placeholder, q=np.zeros(size), A=sp.identity(size, format="csc"),
+                           l=np.zeros(size), u=np.concatenate([np.ones(m), np.zeros(n)]),
+                           **settings)
+
     def _box(self, prob: Any) -> tuple[np.ndarray, np.ndarray]:
         """kappa in [1, kappa_max] as a box on v = s kappa."""
         s = self._gain_scale(prob)
@@ -256,44 +293,7 @@ class QPController(BoxQP):
         self.kappa_max = self.config.gain_upper_ratio
         self.lam = self.config.regularization
         self.mu = self.config.pressure_regularization
-        # Fixed upper-triangular CSC pattern of the Hessian: column j lists its rows. The
-        # pressure block's upper triangle (column j: rows 0..j), then per gain column i its N
-        # couplings to the pressures and its diagonal.
-        rows = [r for j in range(m) for r in range(j + 1)]
-        cols = [j for j in range(m) for _ in range(j + 1)]
-        for i in range(n):
-            rows += [*range(m), m + i]
-            cols += [m + i] * (m + 1)
-        size = n + m
-        self._pattern = sp.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=(size, size))
-        self._pattern.sort_indices()
-        # The values are written in exactly that order (``_hessian_and_q``): check it once.
-        order = {}
-        for col in range(size):
-            for k in range(self._pattern.indptr[col], self._pattern.indptr[col + 1]):
-                order[(int(self._pattern.indices[k]), col)] = k
-        written = [order[(r, c)] for r, c in zip(rows, cols, strict=True)]
-        assert written == list(range(len(rows))), "Hessian data order"
-        head = m * (m + 1) // 2
-        self._head_rows, self._head_cols = np.array(rows[:head]), np.array(cols[:head])
-        self._idx_kk = np.array([order[(m + i, m + i)] for i in range(n)])
-        # The v box moves with e every period (``_box``); this is a placeholder.
-        lower = np.concatenate([np.zeros(m), np.zeros(n)])
-        upper = np.concatenate([np.ones(m), np.zeros(n)])
-        settings = dict(eps_abs=eps, eps_rel=eps, max_iter=4000, polishing=False,
-                        polish_refine_iter=3, warm_starting=True, verbose=False,
-                        check_termination=5, adaptive_rho=True, rho=0.1)
-        settings.update(osqp_settings or {})
-        self._solver = osqp.OSQP()
-        # Set up with a PSD placeholder of the same pattern (identity, explicit zeros kept).
-        placeholder = self._pattern.copy()
-        placeholder.data[:] = 0.0
-        placeholder.data[[order[(j, j)] for j in range(m)]] = 1.0
-        placeholder.data[self._idx_kk] = 1.0
-        self._solver.setup(
-            P=placeholder, q=np.zeros(size), A=sp.identity(size, format="csc"),
-            l=lower, u=upper, **settings,
-        )
+        self._setup_solver(eps, osqp_settings)
 
     def __reduce__(self):
         """Pickled as its construction: the unpickled controller is a fresh one (no warm

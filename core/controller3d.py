@@ -42,8 +42,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
 from core.controller import WINDUP_STATUS, BoxQP, QPResult
 from core.model_correction import correction_from_config
@@ -150,7 +148,7 @@ class QPController3D(BoxQP):
         # The controller's model holds the law at zero past eps_max, as core/controller.py's.
         self.model = Rod3DModel(rig, layout, n_nodes, rod3d=rod3d, slack_muscles=True)
         grid = self.model.grid
-        self.n = n = grid.n
+        self.n = grid.n
         self.n_muscles = m = rig.n_muscles
         self.w = grid.weights / grid.length_m
         self.dead_zone_pa = np.array([mu.dead_zone_pa for mu in rig.muscles])
@@ -165,38 +163,9 @@ class QPController3D(BoxQP):
         self.kappa_max = self.config.gain_upper_ratio
         self.lam = self.config.regularization
         self.mu = self.config.pressure_regularization
-        # The planar controller's Hessian pattern and write order (core/controller.py): the
-        # pressure block's upper triangle by columns, then per gain column its N couplings and
-        # its diagonal. Same pattern, same order, so OSQP sees the planar problem bit for bit
-        # where the data agree.
-        rows = [r for j in range(m) for r in range(j + 1)]
-        cols = [j for j in range(m) for _ in range(j + 1)]
-        for i in range(n):
-            rows += [*range(m), m + i]
-            cols += [m + i] * (m + 1)
-        size = n + m
-        pattern = sp.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=(size, size))
-        pattern.sort_indices()
-        order = {}
-        for col in range(size):
-            for k in range(pattern.indptr[col], pattern.indptr[col + 1]):
-                order[(int(pattern.indices[k]), col)] = k
-        written = [order[(r, c)] for r, c in zip(rows, cols, strict=True)]
-        assert written == list(range(len(rows))), "Hessian data order"
-        head = m * (m + 1) // 2
-        self._head_rows, self._head_cols = np.array(rows[:head]), np.array(cols[:head])
-        settings = dict(eps_abs=eps, eps_rel=eps, max_iter=4000, polishing=False,
-                        polish_refine_iter=3, warm_starting=True, verbose=False,
-                        check_termination=5, adaptive_rho=True, rho=0.1)
-        settings.update(osqp_settings or {})
-        placeholder = pattern.copy()
-        placeholder.data[:] = 0.0
-        placeholder.data[[order[(j, j)] for j in range(m)]] = 1.0
-        placeholder.data[[order[(m + i, m + i)] for i in range(n)]] = 1.0
-        self._solver = osqp.OSQP()
-        self._solver.setup(P=placeholder, q=np.zeros(size), A=sp.identity(size, format="csc"),
-                           l=np.zeros(size), u=np.concatenate([np.ones(m), np.zeros(n)]),
-                           **settings)
+        # The planar controller's Hessian pattern and write order (core/controller.py): OSQP
+        # sees the planar problem bit for bit where the data agree.
+        self._setup_solver(eps, osqp_settings)
 
     # -- the problem -------------------------------------------------------------------------
     def joint_frames_for_error(self, rotations: np.ndarray) -> np.ndarray:
