@@ -100,3 +100,17 @@ runc cone_seeds5-7      --seeds 5 6 7 $CONE_SETTING --variant chosen:gain_lower_
 # setting, the plant's parameters not perturbed (noise kept).
 runc cone_seeds5-7_noperturb --seeds 5 6 7 $CONE_SETTING --perturbation 0 \
   --variant chosen:gain_lower_bound=3e4
+# The next round: the correction updating while the arm moves, now beside the feedforward, and
+# the feedforward's pressures on the corrected model (ff_corrected, core/controller3d.py), at
+# the correction's own time constant and at 5 and 10 s (about a cycle). Tuned on seeds 0-2
+# (the baseline rerun in the same run: its rows reproduce to the digit).
+MCM="gain_lower_bound=3e4,model_correction=true,correction_still_rad=1.0"
+runc cone_tune_ffcorr     --seeds 0 1 2 $CONE_SETTING --variant chosen:gain_lower_bound=3e4 \
+  --variant mcff:$MCM,ff_corrected=true
+runc cone_tune_ffcorr_tau --seeds 0 1 2 $CONE_SETTING --variant mcmoving:$MCM \
+  --variant mcff_tau5:$MCM,correction_time_constant_s=5.0,ff_corrected=true \
+  --variant mcff_tau10:$MCM,correction_time_constant_s=10.0,ff_corrected=true
+# Chosen on seeds 0-2: mcmoving (0.139; its seeds 5-7 row is cone_seeds5-7's). Beside it, not
+# chosen, the corrected feedforward on seeds 5-7 (the weak arms are its point):
+runc cone_ffcorr_seeds5-7 --seeds 5 6 7 $CONE_SETTING --variant mcff:$MCM,ff_corrected=true \
+  --variant mcff_tau5:$MCM,correction_time_constant_s=5.0,ff_corrected=true
