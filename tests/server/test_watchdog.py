@@ -97,3 +97,20 @@ def test_the_web_process_held_past_the_stall_rule_is_not_blamed_on_its_loop_thre
         pytest.skip(f"the hold ({held:.2f} s) did not pass the stall rule ({stall_s} s)")
     reason = (state["fault"] or {}).get("reason", "")
     assert "published no period" not in reason, reason
+
+
+def test_the_watch_ends_with_its_server(tmp_path):
+    """The watch ran forever: one thread per server, waking at 50 Hz and keeping its lab
+    alive. Over a test suite's hundred-odd servers their wake-ups crowded the test process
+    (issue 38's stop: found chasing the suite's late stalls)."""
+    import threading
+
+    def watches() -> set[int]:
+        return {t.ident for t in threading.enumerate() if t.name == "softarm-loop-watch"}
+
+    before = watches()
+    with LiveServer(tmp_path, twin=False, state_source="truth") as srv:
+        mine = watches() - before
+        assert len(mine) == 1, mine
+        assert srv.state()["state"] == "idle"
+    wait_for(lambda: not (watches() & mine), 5.0, what="the server's watch to end")

@@ -42,13 +42,16 @@ class LoopGuard:
         self._dead_lock = threading.Lock()  # one take-over at a time (stall, e-stop, death)
         self._restart_lock = threading.Lock()
         self._watching = False
+        self._watch_lock = threading.Lock()  # the watch's start against its end
         self._holds = WatchHolds()  # the watch's own holds (for a loop thread of this process)
 
     def watch(self) -> None:
-        """Start the watch (and the health checks, when there are any), once per client."""
-        if self._watching:
-            return
-        self._watching = True
+        """Start the watch (and the health checks, when there are any), once per client and
+        again after a stop (the watch ends with its client's stop)."""
+        with self._watch_lock:
+            if self._watching:
+                return
+            self._watching = True
         threading.Thread(target=self._watch, name="softarm-loop-watch", daemon=True).start()
         if self.client.health_checks:
             threading.Thread(target=self._check_health, name="softarm-loop-health",
@@ -79,6 +82,13 @@ class LoopGuard:
             asleep_at = time.monotonic()
             time.sleep(step)
             self._holds.slept(asleep_at, step, time.monotonic())
+            with self._watch_lock:
+                # The client stopped (the server's shutdown): the watch ends with it. It ran
+                # forever before, one thread per server waking at 50 Hz and keeping its lab
+                # alive: the test suite's process held over a hundred of them.
+                if self.client.stopping:
+                    self._watching = False
+                    return
             try:
                 self._look()
             except Exception:  # noqa: BLE001 - the watch must outlive any one look
